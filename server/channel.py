@@ -1,0 +1,320 @@
+"""The inter-robot channel: delay lines and the three couplings of model.md.
+
+Every coupling, whatever its kind, is one linear map per tick. Stack the robots' states and
+the messages arriving this tick into one array ``V`` of shape (2n + 2H, 2) (columns x and y,
+since M acts on both axes alike):
+
+- rows ``0 .. n-1``: q_i; rows ``n .. 2n-1``: xi_i (the robot state X),
+- rows ``2n + c*H + h``: component c (0 = q part, 1 = xi part) of the message that half-edge h
+  receives this tick (a scattering wave, or a neighbour's delayed state).
+
+Then ``B @ V`` gives, in the same layout, mu_i (rows 0 .. 2n-1) and the messages each
+half-edge *emits* this tick, filed under the half-edge that will receive them (rows 2n ..).
+``B`` is assembled once from each half-edge's 2x2 blocks (the closed-form solution of the
+scattering loop, model.md); a tick is then one matrix product plus copies in and out of the
+delay line, with no Python loop over robots or edges. Small networks use a dense ``B``,
+large ones a sparse one.
+
+Half-edges whose delay rounds to zero ticks take their neighbour's current state instead of a
+message: ``direct`` (eq. uriorig), ``delayed`` with T = 0, and ``scattering`` with T = 0,
+which is the direct scheme at half gain (both sides meet at r = (x_i + x_j)/2).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from server.network import Network
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+Kind = Literal["direct", "delayed", "scattering"]
+History = Literal["steady", "zero"]
+
+#: Above this many rows of V, B is kept sparse (a dense product costs O(rows^2)).
+DENSE_LIMIT = 600
+
+
+def edge_blocks(
+    kind: Kind, a: FloatArray, b: FloatArray, sigma: float, side_i: bool, delayed: bool
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Per half-edge 2x2 blocks of the linear map (own x, incoming) -> (p, emitted message).
+
+    Parameters
+    ----------
+    a, b : arrays with shape (k,)
+        Gains of the k half-edges.
+    side_i : bool
+        Whether these half-edges are the lower-id side i of their edge.
+    delayed : bool
+        Whether the incoming value is a delayed message (else the neighbour's current state).
+
+    Returns
+    -------
+    gx, gs, mx, ms : arrays with shape (k, 2, 2)
+        p = gx @ x_own + gs @ incoming; message = mx @ x_own + ms @ incoming.
+    """
+    k = len(a)
+    m = np.zeros((k, 2, 2))
+    m[:, 0, 0], m[:, 0, 1], m[:, 1, 0] = a, -b, b
+    eye = np.broadcast_to(np.eye(2), (k, 2, 2))
+    zero = np.zeros((k, 2, 2))
+    if kind != "scattering" or not delayed:
+        gain = 0.5 if kind == "scattering" else 1.0  # scattering at T = 0: half gain
+        # delayed messages are the emitter's own state; zero-delay edges send nothing.
+        mx = eye.copy() if delayed else zero
+        return -gain * m, gain * m, mx, zero.copy()
+    kappa = math.sqrt(2.0 * sigma)
+    a_inv = np.linalg.inv(m + sigma * eye)
+    rx = a_inv @ m
+    rs = (-kappa if side_i else kappa) * a_inv
+    px = m @ rx - m
+    ps = m @ rs
+    if side_i:  # s+_ij = (sigma r_ij - p_ij) / sqrt(2 sigma)
+        return px, ps, (sigma * rx - px) / kappa, (sigma * rs - ps) / kappa
+    # s-_ji = (p_ji - sigma r_ji) / sqrt(2 sigma)
+    return px, ps, (px - sigma * rx) / kappa, (ps - sigma * rs) / kappa
+
+
+class Channel:
+    """Couplings of a network through delay lines.
+
+    Parameters
+    ----------
+    network : Network
+    kind : "direct" | "delayed" | "scattering"
+    delays : array with shape (E,)
+        T of each edge (s); rounded to whole ticks.
+    sigma : float
+        Scattering impedance.
+    history : "steady" | "zero"
+        What the delay lines hold before t = 0 (model.md).
+    dt : float
+        Tick period h (s).
+    x0 : array with shape (2n, 2)
+        Initial robot state [q; xi] (m), to fill the ``steady`` history.
+    q_r : array with shape (2,)
+        Reference (m), for the wave storage S_ch.
+    """
+
+    def __init__(
+        self,
+        network: Network,
+        kind: Kind,
+        delays: FloatArray,
+        sigma: float,
+        history: History,
+        dt: float,
+        x0: FloatArray,
+        q_r: FloatArray,
+    ) -> None:
+        self.network = network
+        self.kind: Kind = kind
+        self.sigma = float(sigma)
+        self.history: History = history
+        self.dt = float(dt)
+        self.q_r = np.asarray(q_r, dtype=np.float64)
+        n, e = network.n, network.n_edges
+        self._h = 2 * e
+        self._rows = 2 * n
+        self._build(np.asarray(delays, dtype=np.float64))
+        self.state[:] = np.asarray(x0, dtype=np.float64)
+        self._fill(self.state)
+
+    # -- construction ----------------------------------------------------------------------
+
+    def _build(self, delays: FloatArray) -> None:
+        net, n, h = self.network, self.network.n, self._h
+        if delays.shape != (net.n_edges,):
+            raise ValueError(f"delays: expected shape ({net.n_edges},), got {delays.shape}")
+        ticks = np.rint(delays / self.dt).astype(np.int64)
+        if self.kind == "direct":
+            ticks[:] = 0
+        self.edge_ticks: IntArray = ticks
+        self._ticks = np.concatenate([ticks, ticks])  # per half-edge
+        line_h = self._ticks > 0
+        self._line_mask = line_h
+        has_line = bool(line_h.any())
+        rows = 2 * n + (2 * h if has_line else 0)
+        self._v = np.zeros((rows, 2))
+        self._out = np.zeros((rows, 2))
+
+        owner, other, partner = net.owner, net.other, net.partner
+        a2, b2 = np.concatenate([net.a, net.a]), np.concatenate([net.b, net.b])
+        side_i = np.arange(h) < net.n_edges
+        gx = np.zeros((h, 2, 2))
+        gs, mx, ms = gx.copy(), gx.copy(), gx.copy()
+        for si in (True, False):
+            for dl in (True, False):
+                sel = (side_i == si) & (line_h == dl)
+                if sel.any():
+                    gx[sel], gs[sel], mx[sel], ms[sel] = edge_blocks(
+                        self.kind, a2[sel], b2[sel], self.sigma, si, dl
+                    )
+        r_idx: list[IntArray] = []
+        c_idx: list[IntArray] = []
+        vals: list[FloatArray] = []
+
+        def put(rows_: IntArray, cols_: IntArray, v: FloatArray) -> None:
+            keep = v != 0
+            r_idx.append(rows_[keep])
+            c_idx.append(cols_[keep])
+            vals.append(v[keep])
+
+        hs = np.arange(h)
+        for c in range(2):
+            for c2 in range(2):
+                # mu_owner[c] += gx[c, c2] x_owner[c2]
+                put(c * n + owner, c2 * n + owner, gx[:, c, c2])
+                # ... + gs[c, c2] * (message received, or the neighbour's current state)
+                src = np.where(line_h, 2 * n + c2 * h + hs, c2 * n + other)
+                put(c * n + owner, src, gs[:, c, c2])
+                if has_line:
+                    # emitted message, filed under the receiving half-edge
+                    dst = 2 * n + c * h + partner
+                    put(dst[line_h], (c2 * n + owner)[line_h], mx[line_h, c, c2])
+                    put(dst[line_h], (2 * n + c2 * h + hs)[line_h], ms[line_h, c, c2])
+        op = sp.coo_matrix(
+            (np.concatenate(vals), (np.concatenate(r_idx), np.concatenate(c_idx))),
+            shape=(rows, rows),
+        ).tocsr()
+        self._dense = rows <= DENSE_LIMIT
+        self._op_dense: FloatArray | None = op.toarray() if self._dense else None
+        self._op_sparse = op
+
+        # Delay line: slot k % D holds the messages emitted at tick k, by receiver.
+        self._depth = int(self._ticks.max()) if has_line else 0
+        self._uniform = has_line and bool((self._ticks[line_h] == self._depth).all()) and bool(
+            line_h.all()
+        )
+        self._line = np.zeros((max(self._depth, 1), 2 * h, 2))
+        # Energy offsets: the wave's emitter is side i (s+, offset +s_q) or side j (-s_q).
+        s_q = np.zeros((2 * h, 2))
+        if self.kind == "scattering" and has_line:
+            emitter_is_i = side_i[partner]  # the receiver's partner emitted it
+            sign = np.where(emitter_is_i, 1.0, -1.0) * line_h
+            s_q[:h] = sign[:, None] * (math.sqrt(self.sigma / 2) * self.q_r)[None, :]
+        self._c = s_q
+        self._ticks_rows = np.concatenate([self._ticks, self._ticks])
+        self._row_index = np.arange(2 * h)
+
+    def _fill(self, x0: FloatArray) -> None:
+        """Fill the delay lines with the history before t = 0 and set S_ch."""
+        self._k = 0
+        self._line[:] = 0.0
+        if self._depth:
+            self._line[:] = self._history_messages(x0)[None]
+        self._recount_energy()
+
+    def _history_messages(self, x: FloatArray) -> FloatArray:
+        """Messages of a channel at rest at state x (``steady``) or zeros, shape (2H, 2)."""
+        net, n, h = self.network, self.network.n, self._h
+        if self.history == "zero" or not self._depth:
+            return np.zeros((2 * h, 2))
+        emitter = net.owner[net.partner]  # receiver h hears from its partner's owner
+        x_em = np.stack([x[emitter], x[n + emitter]])  # (2, H, 2): q and xi parts
+        if self.kind == "scattering":
+            # s+_ij = sigma x_i / sqrt(2 sigma) from side i, s-_ji = -sigma x_j / ... from j
+            sign = np.where(net.partner < net.n_edges, 1.0, -1.0)[None, :, None]
+            x_em = sign * self.sigma * x_em / math.sqrt(2 * self.sigma)
+        return x_em.reshape(2 * h, 2) * self._line_mask_rows[:, None]
+
+    @property
+    def _line_mask_rows(self) -> NDArray[np.bool_]:
+        return self._ticks_rows > 0
+
+    def _recount_energy(self) -> None:
+        """S_ch (before the 1/m factor) from the waves in flight, summed afresh."""
+        self.wave_energy = 0.0
+        if self.kind != "scattering" or not self._depth:
+            return
+        total = 0.0
+        d = self._ticks_rows
+        for s in range(self._depth):
+            # The message a receiver reads at tick k + s sits in slot (k + s - d) % D.
+            live = d > s
+            slot = (self._k + s - d) % self._depth
+            seg = self._line[slot, self._row_index][live] - self._c[live]
+            total += float((seg * seg).sum())
+        self.wave_energy = 0.5 * self.dt * total
+
+    # -- the tick ----------------------------------------------------------------------------
+
+    @property
+    def state(self) -> FloatArray:
+        """The robot state X = [q; xi], shape (2n, 2) (m); a view the simulation updates."""
+        return self._v[: self._rows]
+
+    def couple(self) -> FloatArray:
+        """Run one tick of the channel on the current ``state``.
+
+        Reads the messages arriving now, computes mu, files the messages emitted now and
+        updates the wave energy. Returns mu = sum_j p_ij, shape (2n, 2), a view valid until
+        the next call.
+        """
+        v, out, rows = self._v, self._out, self._rows
+        depth = self._depth
+        if depth:
+            slot = self._k % depth
+            if self._uniform:
+                v[rows:] = self._line[slot]
+            else:
+                flat = self._line.reshape(-1, 2)
+                v[rows:] = flat[((self._k - self._ticks_rows) % depth) * 2 * self._h + self._row_index]
+        if self._op_dense is not None:
+            np.matmul(self._op_dense, v, out=out)
+        else:
+            out[:] = self._op_sparse @ v
+        if depth:
+            msg = out[rows:]
+            self._line[slot] = msg
+            if self.kind == "scattering":
+                inc = v[rows:]
+                c = self._c
+                e_in = float(np.vdot(msg, msg)) - 2.0 * float(np.vdot(c, msg))
+                e_out = float(np.vdot(inc, inc)) - 2.0 * float(np.vdot(c, inc))
+                # Both terms carry |c|^2 once per delayed message: it cancels.
+                self.wave_energy += 0.5 * self.dt * (e_in - e_out)
+        self._k += 1
+        return out[:rows]
+
+    # -- live changes ------------------------------------------------------------------------
+
+    def retime(self, delays: FloatArray) -> None:
+        """Change the edges' delays now (a live parameter change), shape (E,) (s).
+
+        Each receiver keeps the messages already in flight to it, newest last: a shorter
+        line drops the oldest, a longer one repeats the oldest as if the channel had held it,
+        and an edge that had no delay starts from the ``steady``/``zero`` history at the
+        current state. S_ch is then recounted from what is in flight.
+        """
+        x = self.state.copy()
+        k = self._k
+        old_line, old_depth, old_d = self._line, self._depth, self._ticks_rows
+        self._build(np.asarray(delays, dtype=np.float64))
+        self.state[:] = x
+        self._k = k
+        new_d = self._ticks_rows
+        rows = self._row_index
+        fresh = self._history_messages(x)
+        line = np.zeros_like(self._line)
+        for s in range(self._depth):
+            # Old in-flight message number i (0 = oldest, read next) was emitted at
+            # k - old_d + i and sits in old slot (k - old_d + i) % old_depth.
+            i = np.clip(s + old_d - new_d, 0, np.maximum(old_d - 1, 0))
+            msg = (
+                old_line[(k - old_d + i) % old_depth, rows]
+                if old_depth
+                else np.zeros_like(fresh)
+            )
+            msg = np.where((old_d > 0)[:, None], msg, fresh)
+            line[(k + s - new_d) % self._depth, rows] = np.where(
+                (new_d > s)[:, None], msg, line[(k + s - new_d) % self._depth, rows]
+            )
+        self._line = line
+        self._recount_energy()

@@ -1,0 +1,153 @@
+"""Per-trial measures, computed from sample rows, in chunks as they arrive.
+
+The paper compares trials by arrival time (the delay made it about 70 s later) and by how
+much the operator's input fluctuates; the energy balance tells whether the network stayed
+passive. All of it comes from the rows of ``samples.csv`` (see ``simulation.columns``), so a
+headless run, a live trial and a recorded one give the same numbers.
+
+Definitions (model.md):
+- ``arrival_time``: the first sample time after which every robot stays within the
+  tolerance of q_r until the end; null if the last sample is outside.
+- ``z_arrival_time``: the same for z.
+- ``input_integral``: sum of |u_h| h (m); ``input_variation``: sum of |u_h[k] - u_h[k-1]|
+  (m/s); ``input_reversals``: times a command points more than 90 degrees away from the
+  last command faster than ``REVERSAL_SPEED``.
+- ``path_length``: per robot, sum of |q_i[k+1] - q_i[k]| (m).
+- ``passivity_excess``: max over k of S[k] - S[0] - W[k]; at most O(h) for ``scattering``
+  without contact (paper eq. totalstrfunc).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Commands slower than this (m/s) do not count for reversals (a hand at rest jitters).
+REVERSAL_SPEED = 1e-3
+
+
+class Metrics:
+    """Streaming trial measures over sample rows.
+
+    Parameters
+    ----------
+    n : int
+        Number of robots.
+    q_r : array with shape (2,)
+        Reference (m).
+    tolerance : float
+        Arrival tolerance (m).
+    dt : float
+        Tick period (s).
+    """
+
+    def __init__(self, n: int, q_r: FloatArray, tolerance: float, dt: float) -> None:
+        self.n = n
+        self.q_r = np.asarray(q_r, dtype=np.float64)
+        self.tol = float(tolerance)
+        self.dt = float(dt)
+        self.samples = 0
+        self._t_first: float | None = None
+        self._t_last = 0.0
+        self._last_bad: float | None = None  # time of the last row outside tolerance
+        self._last_bad_z: float | None = None
+        self._bad_last_row = True
+        self._bad_last_row_z = True
+        self._final_error = math.nan
+        self._final_z_error = math.nan
+        self._prev: FloatArray | None = None  # last row seen
+        self._last_dir: FloatArray | None = None  # last significant command
+        self.input_integral = 0.0
+        self.input_variation = 0.0
+        self.input_reversals = 0
+        self.path = np.zeros(n)
+        self._s0: float | None = None
+        self.passivity_excess = -math.inf
+
+    def update(self, rows: FloatArray) -> None:
+        """Take a chunk of sample rows, shape (k, 8 + 4n), in time order."""
+        if rows.ndim != 2 or rows.shape[1] != 8 + 4 * self.n:
+            raise ValueError(f"rows: expected shape (k, {8 + 4 * self.n}), got {rows.shape}")
+        if len(rows) == 0:
+            return
+        n = self.n
+        t = rows[:, 0]
+        if self._t_first is None:
+            self._t_first = float(t[0])
+        q = rows[:, 5 : 5 + 2 * n].reshape(len(rows), n, 2)
+        err = np.sqrt(((q - self.q_r) ** 2).sum(axis=2)).max(axis=1)
+        zerr = np.sqrt(((rows[:, 1:3] - self.q_r) ** 2).sum(axis=1))
+        bad = np.flatnonzero(err > self.tol)
+        if len(bad):
+            self._last_bad = float(t[bad[-1]])
+        badz = np.flatnonzero(zerr > self.tol)
+        if len(badz):
+            self._last_bad_z = float(t[badz[-1]])
+        self._bad_last_row = bool(err[-1] > self.tol)
+        self._bad_last_row_z = bool(zerr[-1] > self.tol)
+        self._final_error = float(err[-1])
+        self._final_z_error = float(zerr[-1])
+
+        u = rows[:, 3:5]
+        speed = np.sqrt((u * u).sum(axis=1))
+        self.input_integral += float(speed.sum()) * self.dt
+        full = rows if self._prev is None else np.vstack([self._prev[None], rows])
+        fu = full[:, 3:5]
+        self.input_variation += float(np.sqrt((np.diff(fu, axis=0) ** 2).sum(axis=1)).sum())
+        fq = full[:, 5 : 5 + 2 * n].reshape(len(full), n, 2)
+        self.path += np.sqrt((np.diff(fq, axis=0) ** 2).sum(axis=2)).sum(axis=0)
+
+        sig = u[speed > REVERSAL_SPEED]
+        if len(sig):
+            seq = sig if self._last_dir is None else np.vstack([self._last_dir[None], sig])
+            dots = (seq[1:] * seq[:-1]).sum(axis=1)
+            self.input_reversals += int((dots < 0).sum())
+            self._last_dir = sig[-1].copy()
+
+        s = rows[:, -3] + rows[:, -2]
+        if self._s0 is None:
+            self._s0 = float(s[0])
+        self.passivity_excess = max(
+            self.passivity_excess, float((s - self._s0 - rows[:, -1]).max())
+        )
+        self._prev = rows[-1].copy()
+        self._t_last = float(t[-1])
+        self.samples += len(rows)
+
+    def _arrival(self, last_bad: float | None, bad_last_row: bool) -> float | None:
+        if self.samples == 0 or bad_last_row:
+            return None
+        if last_bad is None:
+            return self._t_first
+        return last_bad + self.dt
+
+    def result(self) -> dict[str, Any]:
+        """The measures so far, JSON-ready (None where undefined)."""
+        fin = (lambda v: v if math.isfinite(v) else None)
+        return {
+            "samples": self.samples,
+            "duration": self._t_last - (self._t_first or 0.0) + self.dt if self.samples else 0.0,
+            "arrival_time": self._arrival(self._last_bad, self._bad_last_row),
+            "z_arrival_time": self._arrival(self._last_bad_z, self._bad_last_row_z),
+            "final_max_error": fin(self._final_error),
+            "final_z_error": fin(self._final_z_error),
+            "input_integral": self.input_integral,
+            "input_variation": self.input_variation,
+            "input_reversals": self.input_reversals,
+            "path_length": self.path.tolist(),
+            "passivity_excess": fin(self.passivity_excess),
+        }
+
+
+def from_rows(rows: FloatArray, n: int, q_r: FloatArray, tolerance: float, dt: float) -> dict[
+    str, Any
+]:
+    """The measures of a whole recorded trial."""
+    m = Metrics(n, q_r, tolerance, dt)
+    m.update(rows)
+    return m.result()

@@ -1,0 +1,667 @@
+"""Scenario files: the pydantic model, TOML loading and saving, and ``--set`` overrides.
+
+A scenario is everything that defines a trial: the field, the robots, the graph, the channel,
+the reference, the time step, the default operator model, what the participant sees and the
+obstacles. Every field has a default that reproduces the paper's experiment (6 robots on a
+ring, T = 0.5 s, scattering), so an empty file is a valid scenario.
+
+Validation happens in two passes, both reported together as one :class:`ScenarioError`:
+the model's own field checks (types, ranges, unknown keys), then the cross-field checks
+(graph connectivity, counts, obstacles inside the field, robots clear of obstacles).
+Every problem names the field (dotted path, robot ids 1-based), the value that arrived and
+what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Point = tuple[Finite, Finite]
+
+#: The paper's formation offsets d_1..d_6 (m), Section V-A.
+PAPER_OFFSETS: tuple[Point, ...] = (
+    (0.35, 0.175),
+    (0.0, 0.175),
+    (-0.35, 0.175),
+    (-0.35, -0.175),
+    (0.0, -0.175),
+    (0.35, -0.175),
+)
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class FieldSize(_Model):
+    """The rectangular arena [0, width] x [0, height] (m), walled on all four sides."""
+
+    width: Positive = 3.5
+    height: Positive = 2.5
+
+
+class Robots(_Model):
+    count: Annotated[int, Field(ge=1, le=100_000)] = 6
+    radius: Positive = 0.06
+    """Body radius (m)."""
+    initial: Point | list[Point] = (2.6, 1.6)
+    """q_i(0) (m): one point for every robot, or one point per robot."""
+    offsets: list[Point] | None = None
+    """d_i (m); the body sits at eta_i = q_i + d_i. Default: the paper's six offsets for
+    count = 6, a centred grid with spacing 3 radius otherwise."""
+    accessible: list[int] = [3, 4]
+    """V_h, 1-based ids of the robots the operator commands and sees."""
+    max_speed: Positive | None = None
+    """Cap on each robot's speed (m/s); none by default."""
+
+
+class Graph(_Model):
+    edges: list[tuple[int, int]] | None = None
+    """Undirected edges, each pair once, 1-based. Default: the ring 1-2-...-n-1 (the paper's
+    graph is only drawn in a lost figure; the ring is our stated assumption)."""
+    a: Positive | list[Positive] = 0.2
+    """a_ij: scalar, or one per edge in the order of ``edges``."""
+    b: Positive | list[Positive] = 0.05
+    """b_ij: scalar, or one per edge."""
+
+
+class Channel(_Model):
+    kind: Literal["direct", "delayed", "scattering"] = "scattering"
+    delay: NonNegative | list[NonNegative] = 0.5
+    """T (s): scalar, or one per edge. Must be 0 for ``direct``."""
+    sigma: Positive = 1.0
+    """Scattering impedance."""
+    history: Literal["steady", "zero"] = "steady"
+    """What the delay lines hold before t = 0."""
+
+
+class Reference(_Model):
+    position: Point = (0.55, 0.60)
+    """q_r (m)."""
+    tolerance: Positive = 0.05
+    """Arrival tolerance (m)."""
+
+
+class Sim(_Model):
+    dt: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = 0.01
+    """Tick period h (s)."""
+    duration: Positive = 600.0
+    """Trial length (s)."""
+    plant: Literal["pymunk", "kinematic"] = "pymunk"
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+class Operator(_Model):
+    """The operator model of headless runs, and the speed limit of every operator."""
+
+    model: Literal["proportional", "waypoints", "replay", "none"] = "proportional"
+    gain: Positive = 0.5
+    """K in u_h = sat_vmax(K (target - z)) (1/s)."""
+    vmax: Positive = 0.2
+    """Operator speed limit (m/s): caps models and clamps human commands alike."""
+    reaction_delay: NonNegative = 0.0
+    """tau_h (s): the model sees z(t - tau_h)."""
+    lag: NonNegative = 0.0
+    """Time constant of a first-order lag on u_h (s); 0 means none."""
+    noise: NonNegative = 0.0
+    """Standard deviation of white noise added to u_h per axis (m/s), seeded by sim.seed."""
+    points: list[Point] = []
+    """waypoints: targets visited in order before q_r."""
+    reach: Positive = 0.05
+    """waypoints: distance (m) at which z counts as having reached a target."""
+    file: str | None = None
+    """replay: a samples.csv whose uh_x, uh_y columns are played back."""
+
+
+class Display(_Model):
+    """What the participant sees. The paper's information structure: z, q_r, obstacles."""
+
+    z: bool = True
+    reference: bool = True
+    obstacles: bool = True
+    trail: bool = True
+    robots: bool = False
+    graph: bool = False
+    condition: bool = False
+    rate: Annotated[float, Field(gt=0, le=240, allow_inf_nan=False)] = 60.0
+    """Frames per second sent to browsers."""
+    drag_gain: Positive = 1.0
+    """Browser drag: u_h = drag_gain * (pointer - press point) (1/s), then clamped."""
+
+
+class Box(_Model):
+    kind: Literal["box"]
+    min: Point
+    max: Point
+
+
+class Circle(_Model):
+    kind: Literal["circle"]
+    center: Point
+    radius: Positive
+
+
+class Segment(_Model):
+    kind: Literal["segment"]
+    a: Point
+    b: Point
+    thickness: Positive = 0.02
+
+
+class Polygon(_Model):
+    kind: Literal["polygon"]
+    points: Annotated[list[Point], Field(min_length=3)]
+
+
+Obstacle = Annotated[Box | Circle | Segment | Polygon, Field(discriminator="kind")]
+
+
+class Scenario(_Model):
+    name: str = "paper-delay"
+    description: str = ""
+    field: FieldSize = FieldSize()
+    robots: Robots = Robots()
+    graph: Graph = Graph()
+    channel: Channel = Channel()
+    reference: Reference = Reference()
+    sim: Sim = Sim()
+    operator: Operator = Operator()
+    display: Display = Display()
+    obstacles: list[Obstacle] = []
+
+    # Resolved views: what the defaults mean for this robot count.
+
+    def edge_list(self) -> list[tuple[int, int]]:
+        """The graph's edges (1-based pairs); the ring when none are given."""
+        if self.graph.edges is not None:
+            return [(int(a), int(b)) for a, b in self.graph.edges]
+        n = self.robots.count
+        if n == 1:
+            return []
+        if n == 2:
+            return [(1, 2)]
+        return [(i, i % n + 1) for i in range(1, n + 1)]
+
+    def offset_list(self) -> list[Point]:
+        if self.robots.offsets is not None:
+            return list(self.robots.offsets)
+        n = self.robots.count
+        if n == len(PAPER_OFFSETS):
+            return list(PAPER_OFFSETS)
+        cols = math.ceil(math.sqrt(n))
+        rows = math.ceil(n / cols)
+        s = 3.0 * self.robots.radius
+        return [
+            ((i % cols - (cols - 1) / 2) * s, ((rows - 1) / 2 - i // cols) * s) for i in range(n)
+        ]
+
+    def initial_list(self) -> list[Point]:
+        init = self.robots.initial
+        if isinstance(init, tuple):
+            return [init] * self.robots.count
+        return list(init)
+
+    def per_edge(self, value: float | list[float]) -> list[float]:
+        if isinstance(value, list):
+            return [float(v) for v in value]
+        return [float(value)] * len(self.edge_list())
+
+    def resolved(self) -> Scenario:
+        """The same scenario with every default spelled out (what a summary records)."""
+        return self.model_copy(
+            update={
+                "robots": self.robots.model_copy(update={"offsets": self.offset_list()}),
+                "graph": self.graph.model_copy(update={"edges": self.edge_list()}),
+            }
+        )
+
+    @classmethod
+    def parse(cls, data: Mapping[str, Any], source: str = "scenario") -> Scenario:
+        """Validate raw data (a parsed TOML or JSON document); raise ScenarioError listing
+        every problem found."""
+        try:
+            scenario = cls.model_validate(dict(data))
+        except ValidationError as exc:
+            raise ScenarioError(source, [_problem_from_pydantic(e) for e in exc.errors()]) from None
+        problems = check(scenario)
+        if problems:
+            raise ScenarioError(source, problems)
+        return scenario
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(_tomlable(self.model_dump(mode="json", exclude_none=True)))
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One thing wrong with a scenario: where, what arrived, what is allowed."""
+
+    field: str
+    value: Any
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.field}: {self.message} (got {self.value!r})"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"field": self.field, "value": _jsonable(self.value), "message": self.message}
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run; ``problems`` lists every reason."""
+
+    def __init__(self, source: str, problems: Sequence[Problem]) -> None:
+        self.source = source
+        self.problems = list(problems)
+        lines = "\n".join(f"  - {p}" for p in self.problems)
+        super().__init__(f"{source}: {len(self.problems)} problem(s)\n{lines}")
+
+
+# -- loading, saving, overrides ------------------------------------------------------------
+
+
+def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
+    """Read a scenario TOML file, apply ``key=value`` overrides, validate."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(str(path), [Problem("file", str(path), f"cannot read: {exc}")]) from None
+    return loads(text, source=str(path), overrides=overrides)
+
+
+def loads(text: str, source: str = "scenario", overrides: Sequence[str] = ()) -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(source, [Problem("toml", None, f"not valid TOML: {exc}")]) from None
+    return Scenario.parse(apply_overrides(data, overrides, source), source=source)
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """``"channel.delay=1.0"`` -> ``("channel.delay", 1.0)``; the value is read as TOML
+    (numbers, strings, booleans, arrays), else taken as a bare string."""
+    key, sep, raw = item.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ScenarioError(
+            "--set", [Problem("--set", item, "expected key=value, e.g. channel.delay=1.0")]
+        )
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def apply_overrides(
+    data: Mapping[str, Any], overrides: Sequence[str] | Mapping[str, Any], source: str = "--set"
+) -> dict[str, Any]:
+    """A copy of ``data`` with dotted-key overrides set. Unknown keys are left for the model
+    to refuse, so the error names them like any other unknown key."""
+    out: dict[str, Any] = _deepcopy(dict(data))
+    items = (
+        list(overrides.items())
+        if isinstance(overrides, Mapping)
+        else [parse_override(s) for s in overrides]
+    )
+    for key, value in items:
+        parts = key.split(".")
+        node = out
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ScenarioError(
+                    source, [Problem(key, value, f"'{part}' is not a table, cannot set '{key}'")]
+                )
+            node = child
+        node[parts[-1]] = value
+    return out
+
+
+# -- cross-field checks --------------------------------------------------------------------
+
+
+def check(s: Scenario) -> list[Problem]:
+    """Every cross-field problem of a scenario that passed the model's field checks."""
+    problems: list[Problem] = []
+    n = s.robots.count
+    add = problems.append
+
+    # Graph.
+    edges = s.edge_list()
+    seen: set[tuple[int, int]] = set()
+    for k, (a, b) in enumerate(edges):
+        where = f"graph.edges[{k}]"
+        if not (1 <= a <= n and 1 <= b <= n):
+            add(Problem(where, [a, b], f"robot ids must be between 1 and robots.count = {n}"))
+            continue
+        if a == b:
+            add(Problem(where, [a, b], "self-loops are not allowed: an edge joins two robots"))
+            continue
+        key = (min(a, b), max(a, b))
+        if key in seen:
+            add(Problem(where, [a, b], "duplicate edge: each pair is listed once"))
+        seen.add(key)
+    if n > 1 and not problems:
+        comps = _components(n, seen)
+        if len(comps) > 1:
+            add(
+                Problem(
+                    "graph.edges",
+                    [list(e) for e in edges] if len(edges) <= 20 else f"{len(edges)} edges",
+                    "the graph must be connected; separate groups of robots: "
+                    + "; ".join("{" + ", ".join(map(str, c)) + "}" for c in comps[:5]),
+                )
+            )
+    for gain in ("a", "b"):
+        value = getattr(s.graph, gain)
+        if isinstance(value, list) and len(value) != len(edges):
+            add(
+                Problem(
+                    f"graph.{gain}",
+                    value,
+                    f"one gain per edge: expected {len(edges)} values, or a single number",
+                )
+            )
+    if isinstance(s.channel.delay, list) and len(s.channel.delay) != len(edges):
+        add(
+            Problem(
+                "channel.delay",
+                s.channel.delay,
+                f"one delay per edge: expected {len(edges)} values, or a single number",
+            )
+        )
+    if s.channel.kind == "direct" and any(d > 0 for d in s.per_edge(s.channel.delay)):
+        add(
+            Problem(
+                "channel.delay",
+                s.channel.delay,
+                "kind 'direct' has no delay: set channel.delay = 0, or kind 'scattering' "
+                "or 'delayed'",
+            )
+        )
+
+    # Accessible robots.
+    acc = s.robots.accessible
+    if not acc:
+        add(Problem("robots.accessible", acc, "at least one robot must be accessible"))
+    for k, i in enumerate(acc):
+        if not 1 <= i <= n:
+            add(
+                Problem(
+                    f"robots.accessible[{k}]", i, f"robot ids must be between 1 and {n}"
+                )
+            )
+    if len(set(acc)) != len(acc):
+        add(Problem("robots.accessible", acc, "each robot is listed once"))
+
+    # Counts.
+    if isinstance(s.robots.initial, list) and len(s.robots.initial) != n:
+        add(
+            Problem(
+                "robots.initial",
+                s.robots.initial,
+                f"one point for all robots, or one per robot: expected {n} points",
+            )
+        )
+    if s.robots.offsets is not None and len(s.robots.offsets) != n:
+        add(
+            Problem(
+                "robots.offsets", s.robots.offsets, f"one offset per robot: expected {n} points"
+            )
+        )
+
+    # Geometry: obstacles inside the field, robots inside the field and clear of obstacles.
+    w, h = s.field.width, s.field.height
+    for k, ob in enumerate(s.obstacles):
+        pts = _obstacle_extent(ob)
+        if any(not (0 <= x <= w and 0 <= y <= h) for x, y in pts):
+            add(
+                Problem(
+                    f"obstacles[{k}]",
+                    ob.model_dump(mode="json"),
+                    f"obstacles must lie inside the field [0, {w}] x [0, {h}]",
+                )
+            )
+        if isinstance(ob, Box) and not (ob.min[0] < ob.max[0] and ob.min[1] < ob.max[1]):
+            add(Problem(f"obstacles[{k}].max", list(ob.max), "max must exceed min on both axes"))
+    if (
+        s.reference.position[0] < 0
+        or s.reference.position[0] > w
+        or s.reference.position[1] < 0
+        or s.reference.position[1] > h
+    ):
+        add(
+            Problem(
+                "reference.position",
+                list(s.reference.position),
+                f"q_r must lie inside the field [0, {w}] x [0, {h}]",
+            )
+        )
+    if not any(p.field.startswith("robots.") for p in problems):
+        r = s.robots.radius
+        bodies = [
+            (q[0] + d[0], q[1] + d[1])
+            for q, d in zip(s.initial_list(), s.offset_list(), strict=True)
+        ]
+        for i, (x, y) in enumerate(bodies, start=1):
+            if not (r <= x <= w - r and r <= y <= h - r):
+                add(
+                    Problem(
+                        f"robots.initial (robot {i})",
+                        [x, y],
+                        f"robot {i}'s body (q_i(0) + d_i, radius {r}) must start inside the "
+                        f"field [0, {w}] x [0, {h}]",
+                    )
+                )
+                continue
+            for k, ob in enumerate(s.obstacles):
+                if _circle_hits(ob, x, y, r):
+                    add(
+                        Problem(
+                            f"robots.initial (robot {i})",
+                            [x, y],
+                            f"robot {i} would start inside obstacles[{k}] ({ob.kind}); "
+                            "move the robot or the obstacle",
+                        )
+                    )
+        if n <= 2000:
+            # Overlapping bodies at start would be pushed apart by the physics at t = 0.
+            for i in range(n):
+                for j in range(i + 1, n):
+                    dx = bodies[i][0] - bodies[j][0]
+                    dy = bodies[i][1] - bodies[j][1]
+                    if dx * dx + dy * dy < (2 * r) ** 2 * (1 - 1e-9):
+                        add(
+                            Problem(
+                                "robots.offsets",
+                                [i + 1, j + 1],
+                                f"robots {i + 1} and {j + 1} would start overlapping "
+                                f"(bodies closer than 2 x radius = {2 * r})",
+                            )
+                        )
+                        break
+                else:
+                    continue
+                break
+
+    # Operator.
+    if s.operator.model == "replay" and not s.operator.file:
+        add(Problem("operator.file", None, "model 'replay' needs operator.file (a samples.csv)"))
+
+    # Time: the physics needs a step shorter than a body radius at the top speed.
+    vtop = s.robots.max_speed or max(1.0, s.operator.vmax)
+    if s.sim.plant == "pymunk" and s.sim.dt * vtop > s.robots.radius:
+        add(
+            Problem(
+                "sim.dt",
+                s.sim.dt,
+                f"with the pymunk plant a tick must move a robot less than its radius: "
+                f"dt x speed ({vtop} m/s) must stay below robots.radius = {s.robots.radius}",
+            )
+        )
+    return problems
+
+
+def _components(n: int, edges: set[tuple[int, int]]) -> list[list[int]]:
+    adj: dict[int, list[int]] = {i: [] for i in range(1, n + 1)}
+    for a, b in edges:
+        adj[a].append(b)
+        adj[b].append(a)
+    seen: set[int] = set()
+    comps: list[list[int]] = []
+    for start in range(1, n + 1):
+        if start in seen:
+            continue
+        stack, comp = [start], []
+        seen.add(start)
+        while stack:
+            v = stack.pop()
+            comp.append(v)
+            for u in adj[v]:
+                if u not in seen:
+                    seen.add(u)
+                    stack.append(u)
+        comps.append(sorted(comp))
+    return comps
+
+
+def _obstacle_extent(ob: Box | Circle | Segment | Polygon) -> list[tuple[float, float]]:
+    if isinstance(ob, Box):
+        return [ob.min, ob.max]
+    if isinstance(ob, Circle):
+        (x, y), r = ob.center, ob.radius
+        return [(x - r, y - r), (x + r, y + r)]
+    if isinstance(ob, Segment):
+        t = ob.thickness / 2
+        return [(p[0] + sx * t, p[1] + sy * t) for p in (ob.a, ob.b) for sx in (-1, 1) for sy in (-1, 1)]
+    return list(ob.points)
+
+
+def _circle_hits(ob: Box | Circle | Segment | Polygon, x: float, y: float, r: float) -> bool:
+    """Whether a disc of radius r at (x, y) overlaps the obstacle."""
+    if isinstance(ob, Box):
+        cx = min(max(x, ob.min[0]), ob.max[0])
+        cy = min(max(y, ob.min[1]), ob.max[1])
+        return (x - cx) ** 2 + (y - cy) ** 2 < r * r
+    if isinstance(ob, Circle):
+        return (x - ob.center[0]) ** 2 + (y - ob.center[1]) ** 2 < (r + ob.radius) ** 2
+    if isinstance(ob, Segment):
+        return _segment_distance(x, y, ob.a, ob.b) < r + ob.thickness / 2
+    pts = ob.points
+    if _point_in_polygon(x, y, pts):
+        return True
+    return any(
+        _segment_distance(x, y, pts[k], pts[(k + 1) % len(pts)]) < r for k in range(len(pts))
+    )
+
+
+def _segment_distance(x: float, y: float, a: Point, b: Point) -> float:
+    ax, ay = a
+    dx, dy = b[0] - ax, b[1] - ay
+    ll = dx * dx + dy * dy
+    t = 0.0 if ll == 0 else min(1.0, max(0.0, ((x - ax) * dx + (y - ay) * dy) / ll))
+    return math.hypot(x - ax - t * dx, y - ay - t * dy)
+
+
+def _point_in_polygon(x: float, y: float, pts: Sequence[Point]) -> bool:
+    inside = False
+    for k in range(len(pts)):
+        (x1, y1), (x2, y2) = pts[k], pts[(k + 1) % len(pts)]
+        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
+            inside = not inside
+    return inside
+
+
+# -- error formatting ----------------------------------------------------------------------
+
+
+def _problem_from_pydantic(err: Mapping[str, Any]) -> Problem:
+    loc = [p for p in err.get("loc", ()) if not _is_union_tag(p)]
+    field = ""
+    for part in loc:
+        if isinstance(part, int):
+            field += f"[{part}]"
+        else:
+            field += ("." if field else "") + str(part)
+    kind = err.get("type", "")
+    ctx = err.get("ctx") or {}
+    if kind == "extra_forbidden":
+        parent = field.rpartition(".")[0] or "the top level"
+        allowed = _allowed_keys(loc[:-1])
+        msg = f"unknown key in {parent}" + (f"; allowed: {', '.join(allowed)}" if allowed else "")
+    elif kind == "finite_number":
+        msg = "must be a finite number (no inf or nan)"
+    elif kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+        sym = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
+               "less_than_equal": "<="}[kind]
+        bound = next(iter(ctx.values()), "?")
+        msg = f"must be {sym} {bound}"
+    elif kind == "literal_error":
+        msg = f"must be one of {ctx.get('expected', '?')}"
+    elif kind == "union_tag_invalid":
+        msg = f"obstacle kind must be one of {ctx.get('expected_tags', '?')}"
+    else:
+        msg = str(err.get("msg", "invalid"))
+    return Problem(field or "scenario", err.get("input"), msg)
+
+
+def _is_union_tag(part: Any) -> bool:
+    # pydantic puts the union member's name into loc ("float", "list[...]", "box"...).
+    return isinstance(part, str) and (
+        part in {"float", "int", "box", "circle", "segment", "polygon", "constrained-float"}
+        or part.startswith(("list[", "tuple[", "function-"))
+    )
+
+
+def _allowed_keys(loc: Sequence[Any]) -> list[str]:
+    model: type[BaseModel] | None = Scenario
+    for part in loc:
+        if model is None or isinstance(part, int):
+            continue
+        info = model.model_fields.get(str(part))
+        if info is None:
+            return []
+        ann = info.annotation
+        model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+    return sorted(model.model_fields) if model is not None else []
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, tuple | list):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return repr(value)
+
+
+def _deepcopy(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _deepcopy(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_deepcopy(v) for v in value]
+    return value
+
+
+def _tomlable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _tomlable(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list | tuple):
+        return [_tomlable(v) for v in value]
+    return value

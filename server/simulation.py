@@ -1,0 +1,251 @@
+"""The simulation core: one scenario, one network, one channel, one plant; ``step(u_h)``.
+
+Sans-I/O, as the ``websockets`` protocol objects are: no clock, socket, file or event loop in
+here. Headless runs, the real-time server, the tests and the benchmarks all drive this one
+object, so they all compute the same numbers.
+
+A tick k (model.md): the channel gives mu from x[k]; each robot's velocity is
+mu_i^q + delta_i u_h[k] (capped at ``robots.max_speed``); the plant moves the bodies and
+q[k+1] is read back from them (q = eta - d); xi[k+1] = xi[k] + h mu^xi.
+``step`` returns the *sample* of tick k: t_k, the state x[k] at which u_h[k] was applied,
+u_h[k], and the energy S[k] with the supply W[k] = sum_{j<k} h zbar[j]^T u_h[j].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.channel import Channel
+from server.network import Network
+from server.plant import Contacts, KinematicPlant, Plant
+from server.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+#: Leading columns of a sample row, before q and xi.
+HEAD = ("t", "z_x", "z_y", "uh_x", "uh_y")
+#: Trailing columns: the energy balance.
+TAIL = ("S_rob", "S_ch", "W")
+
+
+def columns(n: int) -> list[str]:
+    """The CSV header of a sample row for n robots (ids 1-based)."""
+    q = [f"q{i}_{a}" for i in range(1, n + 1) for a in "xy"]
+    xi = [f"xi{i}_{a}" for i in range(1, n + 1) for a in "xy"]
+    return [*HEAD, *q, *xi, *TAIL]
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One tick's sample, as one row of ``samples.csv``.
+
+    ``row`` has shape (8 + 4n,): t (s), z (m, 2), u_h (m/s, 2), q_1..q_n (m, 2 each),
+    xi_1..xi_n (2 each), S_rob, S_ch, W. The properties are views into it.
+    """
+
+    row: FloatArray
+    n: int
+
+    @property
+    def t(self) -> float:
+        return float(self.row[0])
+
+    @property
+    def z(self) -> FloatArray:
+        """Shape (2,): mean position of the accessible robots (m)."""
+        return self.row[1:3]
+
+    @property
+    def u_h(self) -> FloatArray:
+        """Shape (2,): the operator command applied over this tick (m/s)."""
+        return self.row[3:5]
+
+    @property
+    def q(self) -> FloatArray:
+        """Shape (n, 2): biased positions q_i (m)."""
+        return self.row[5 : 5 + 2 * self.n].reshape(self.n, 2)
+
+    @property
+    def xi(self) -> FloatArray:
+        """Shape (n, 2): integral states xi_i."""
+        return self.row[5 + 2 * self.n : 5 + 4 * self.n].reshape(self.n, 2)
+
+    @property
+    def s_rob(self) -> float:
+        return float(self.row[-3])
+
+    @property
+    def s_ch(self) -> float:
+        return float(self.row[-2])
+
+    @property
+    def w(self) -> float:
+        return float(self.row[-1])
+
+
+def make_plant(scenario: Scenario) -> Plant:
+    """The plant that ``sim.plant`` names, at the scenario's initial body positions."""
+    if scenario.sim.plant == "kinematic":
+        eta0 = np.array(scenario.initial_list()) + np.array(scenario.offset_list())
+        return KinematicPlant(eta0, n_obstacles=len(scenario.obstacles))
+    from server.physics import PymunkPlant  # pymunk loads only when a scenario needs it
+
+    return PymunkPlant.from_scenario(scenario)
+
+
+class Simulation:
+    """The robot network of one scenario, stepped one tick at a time.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        A validated scenario.
+    plant : Plant, optional
+        What moves the bodies; by default the one ``scenario.sim.plant`` names.
+    """
+
+    def __init__(self, scenario: Scenario, plant: Plant | None = None) -> None:
+        self.scenario = scenario
+        self.network = net = Network.from_scenario(scenario)
+        self.dt = scenario.sim.dt
+        self.q_r = np.array(scenario.reference.position, dtype=np.float64)
+        n = net.n
+        x0 = np.zeros((2 * n, 2))
+        x0[:n] = scenario.initial_list()
+        self.channel = Channel(
+            net,
+            scenario.channel.kind,
+            np.array(scenario.per_edge(scenario.channel.delay)),
+            scenario.channel.sigma,
+            scenario.channel.history,
+            self.dt,
+            x0,
+            self.q_r,
+        )
+        self.plant = plant if plant is not None else make_plant(scenario)
+        if self.plant.count != n:
+            raise ValueError(f"plant has {self.plant.count} robots, the scenario {n}")
+        self.k = 0
+        self.w = 0.0
+        self._n = n
+        self._m = float(net.m)
+        self._acc_w = net.delta / net.m  # z = acc_w @ q
+        self._delta = net.delta[:, None]
+        self._offsets = net.offsets
+        self._vel = np.zeros((n, 2))
+        self._max_speed = scenario.robots.max_speed
+        self._qr_sq = float(self.q_r @ self.q_r)
+        self._z = self._acc_w @ self.state[:n]
+        self.s0 = self.storage()
+
+    # -- state -----------------------------------------------------------------------------
+
+    @property
+    def state(self) -> FloatArray:
+        """x = [q; xi], shape (2n, 2): rows q_1..q_n then xi_1..xi_n, columns x, y."""
+        return self.channel.state
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    @property
+    def n(self) -> int:
+        return self._n
+
+    @property
+    def q(self) -> FloatArray:
+        """Shape (n, 2): biased positions q_i (m), a copy."""
+        return self.state[: self._n].copy()
+
+    @property
+    def xi(self) -> FloatArray:
+        return self.state[self._n :].copy()
+
+    @property
+    def eta(self) -> FloatArray:
+        """Shape (n, 2): body positions eta_i = q_i + d_i (m)."""
+        return self.state[: self._n] + self._offsets
+
+    @property
+    def z(self) -> FloatArray:
+        """Shape (2,): z, mean of q_i over the accessible robots (m), a copy."""
+        return self._z.copy()
+
+    def robot_storage(self) -> float:
+        """S_rob = (1/m) sum_i (|q_i - q_r|^2 + |xi_i|^2) / 2."""
+        x = self.state
+        n = self._n
+        sq = float(np.vdot(x, x))
+        sum_q = x[:n].sum(axis=0)
+        return 0.5 * (sq - 2.0 * float(sum_q @ self.q_r) + n * self._qr_sq) / self._m
+
+    def storage(self) -> float:
+        """S = S_rob + S_ch, the paper's total storage (eq. totalstrfunc)."""
+        return self.robot_storage() + self.channel.wave_energy / self._m
+
+    def contacts(self) -> Contacts:
+        return self.plant.contacts()
+
+    @property
+    def z_view(self) -> FloatArray:
+        """z without a copy, for a caller that reads it at once (the hot loop)."""
+        return self._z
+
+    def sample(
+        self, u_h: tuple[float, float] = (0.0, 0.0), out: FloatArray | None = None
+    ) -> Frame:
+        """The current tick's sample without stepping (u_h as it would be applied).
+
+        ``out``: a row of shape (8 + 4n,) to write into instead of a new array.
+        """
+        row = np.empty(8 + 4 * self._n) if out is None else out
+        row[0] = self.k * self.dt
+        row[1:3] = self._z
+        row[3] = u_h[0]
+        row[4] = u_h[1]
+        row[5:-3] = self.state.reshape(-1)
+        row[-3] = self.robot_storage()
+        row[-2] = self.channel.wave_energy / self._m
+        row[-1] = self.w
+        return Frame(row, self._n)
+
+    # -- the tick --------------------------------------------------------------------------
+
+    def step(
+        self, u_h: tuple[float, float] | FloatArray = (0.0, 0.0), out: FloatArray | None = None
+    ) -> Frame:
+        """Apply u_h (m/s, shape (2,)) for one tick; return the sample of the tick applied
+        (written into ``out``, shape (8 + 4n,), when given).
+
+        Raises ValueError for a non-finite command: the core never integrates a NaN.
+        """
+        ux, uy = float(u_h[0]), float(u_h[1])
+        if not (math.isfinite(ux) and math.isfinite(uy)):
+            raise ValueError(f"u_h must be two finite numbers (m/s), got ({ux!r}, {uy!r})")
+        frame = self.sample((ux, uy), out)
+        n, h = self._n, self.dt
+        zx, zy = self._z[0], self._z[1]
+        self.w += h * ((zx - self.q_r[0]) * ux + (zy - self.q_r[1]) * uy)
+
+        mu = self.channel.couple()
+        vel = self._vel
+        vel[:] = mu[:n]
+        vel[:, 0] += self._delta[:, 0] * ux
+        vel[:, 1] += self._delta[:, 0] * uy
+        if self._max_speed is not None:
+            speed = np.sqrt((vel * vel).sum(axis=1))
+            over = speed > self._max_speed
+            if over.any():
+                vel[over] *= (self._max_speed / speed[over])[:, None]
+        x = self.state
+        x[n:] += h * mu[n:]
+        eta = self.plant.step(vel, h)
+        np.subtract(eta, self._offsets, out=x[:n])
+        self._z = self._acc_w @ x[:n]
+        self.k += 1
+        return frame
