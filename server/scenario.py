@@ -233,7 +233,7 @@ class Scenario(_Model):
         try:
             scenario = cls.model_validate(dict(data))
         except ValidationError as exc:
-            raise ScenarioError(source, [_problem_from_pydantic(e) for e in exc.errors()]) from None
+            raise ScenarioError(source, _problems_from_pydantic(exc)) from None
         problems = check(scenario)
         if problems:
             raise ScenarioError(source, problems)
@@ -586,6 +586,16 @@ def _point_in_polygon(x: float, y: float, pts: Sequence[Point]) -> bool:
 
 
 # -- error formatting ----------------------------------------------------------------------
+
+
+def _problems_from_pydantic(exc: ValidationError) -> list[Problem]:
+    # A union (number | list) reports once per member; the first member's reason is the
+    # one a person needs, so keep one problem per field.
+    out: dict[str, Problem] = {}
+    for err in exc.errors():
+        p = _problem_from_pydantic(err)
+        out.setdefault(p.field, p)
+    return list(out.values())
 
 
 def _problem_from_pydantic(err: Mapping[str, Any]) -> Problem:

@@ -1,0 +1,128 @@
+"""``hrn``: the command line. ``hrn run | validate | serve | operate | plot``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from server.scenario import Scenario, ScenarioError
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="a scenario TOML file (see scenarios/)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, e.g. --set channel.delay=1.0 (repeatable)",
+    )
+
+
+def _load(args: argparse.Namespace) -> Scenario:
+    from server import scenario
+
+    return scenario.load(args.scenario, args.overrides)
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    s = _load(args)
+    net_edges = s.edge_list()
+    delay = s.channel.delay
+    print(f"{args.scenario}: ok")
+    print(f"  name        {s.name}")
+    if s.description:
+        print(f"  description {s.description.strip().splitlines()[0]}")
+    print(f"  robots      {s.robots.count}, accessible {s.robots.accessible}")
+    print(f"  graph       {len(net_edges)} edges, a = {s.graph.a}, b = {s.graph.b}")
+    print(f"  channel     {s.channel.kind}, T = {delay} s, sigma = {s.channel.sigma}, "
+          f"history {s.channel.history}")
+    print(f"  reference   q_r = {list(s.reference.position)}, tolerance {s.reference.tolerance} m")
+    print(f"  sim         dt = {s.sim.dt} s, duration {s.sim.duration} s, plant {s.sim.plant}")
+    print(f"  operator    {s.operator.model} (gain {s.operator.gain}, vmax {s.operator.vmax})")
+    print(f"  obstacles   {len(s.obstacles)}")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from server import headless
+    from server.operator import with_operator
+
+    s = with_operator(_load(args), args.operator)
+    result = headless.run(s, duration=args.duration, progress=headless.progress_stream())
+    headless.write(result, args.out)
+    m = result.summary["metrics"]
+    arrival = m["arrival_time"]
+    print(
+        f"{s.name}: {result.summary['ticks']} ticks; "
+        + (f"every robot within {s.reference.tolerance} m of q_r from t = {arrival:.2f} s"
+           if arrival is not None else
+           f"not every robot reached q_r (max error at the end {m['final_max_error']:.3f} m)")
+    )
+    print(f"  wrote {Path(args.out) / 'samples.csv'} and {Path(args.out) / 'summary.json'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hrn", description="hrn-testbed: human-robot networks with communication delays"
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("validate", help="check a scenario file and print a summary")
+    _scenario_args(p)
+    p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("run", help="run a scenario headless with an operator model")
+    _scenario_args(p)
+    p.add_argument(
+        "--operator",
+        metavar="MODEL",
+        help="operator model, e.g. proportional:gain=0.5,vmax=0.2 or "
+        "waypoints:points=[[1.6,2.0]] or replay:file=out/samples.csv (default: [operator])",
+    )
+    p.add_argument("--duration", type=float, help="seconds to simulate (default sim.duration)")
+    p.add_argument("--out", required=True, help="folder for samples.csv and summary.json")
+    p.set_defaults(func=cmd_run)
+
+    for extra in _EXTRA_COMMANDS:
+        extra(sub)
+    return parser
+
+
+def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    try:
+        from server.api.commands import add_commands
+    except ImportError:  # the live server is optional at this layer
+        return
+    add_commands(sub)
+
+
+def _add_plot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    try:
+        from server.figures import add_command
+    except ImportError:
+        return
+    add_command(sub)
+
+
+_EXTRA_COMMANDS = (_add_serve, _add_plot)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        code: int = args.func(args)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
