@@ -1,19 +1,21 @@
 """The inter-robot channel: delay lines and the three couplings of model.md.
 
-Every coupling, whatever its kind, is one linear map per tick. Stack the robots' states and
-the messages arriving this tick into one array ``V`` of shape (2n + 2H, 2) (columns x and y,
-since M acts on both axes alike):
+Every coupling, whatever its kind, is one linear map per tick, and so is everything else in
+the tick that is linear. Stack into one array ``V`` of shape (R, 2) (columns x and y, since
+M acts on both axes alike), with H = 2E half-edges:
 
-- rows ``0 .. n-1``: q_i; rows ``n .. 2n-1``: xi_i (the robot state X),
+- rows ``0 .. n-1``: q_i; rows ``n .. 2n-1``: xi_i (the robot state x),
 - rows ``2n + c*H + h``: component c (0 = q part, 1 = xi part) of the message that half-edge h
-  receives this tick (a scattering wave, or a neighbour's delayed state).
+  receives this tick (a scattering wave, or a neighbour's delayed state),
+- the last row: u_h.
 
-Then ``B @ V`` gives, in the same layout, mu_i (rows 0 .. 2n-1) and the messages each
-half-edge *emits* this tick, filed under the half-edge that will receive them (rows 2n ..).
-``B`` is assembled once from each half-edge's 2x2 blocks (the closed-form solution of the
-scattering loop, model.md); a tick is then one matrix product plus copies in and out of the
-delay line, with no Python loop over robots or edges. Small networks use a dense ``B``,
-large ones a sparse one.
+Then ``B @ V`` gives, in the same layout: the velocity command mu_i^q + delta_i u_h of each
+robot (rows 0 .. n-1), xi_i + h mu_i^xi (rows n .. 2n-1), the messages each half-edge
+*emits* this tick filed under the half-edge that will receive them, and sum_i q_i (last row,
+for the storage S_rob). ``B`` is assembled once from each half-edge's 2x2 blocks (the
+closed-form solution of the scattering loop, model.md); a tick is then one matrix product
+plus copies in and out of the delay line, with no Python loop over robots or edges. Small
+networks use a dense ``B``, large ones a sparse one.
 
 Half-edges whose delay rounds to zero ticks take their neighbour's current state instead of a
 message: ``direct`` (eq. uriorig), ``delayed`` with T = 0, and ``scattering`` with T = 0,
@@ -100,6 +102,12 @@ class Channel:
         Initial robot state [q; xi] (m), to fill the ``steady`` history.
     q_r : array with shape (2,)
         Reference (m), for the wave storage S_ch.
+
+    Attributes
+    ----------
+    wave_energy : float
+        The channels' storage before the paper's 1/m factor: sum over edges of
+        (h/2) sum over the waves in flight of |s+ - s_q|^2 + |s- + s_q|^2 (``scattering``).
     """
 
     def __init__(
@@ -140,9 +148,19 @@ class Channel:
         line_h = self._ticks > 0
         self._line_mask = line_h
         has_line = bool(line_h.any())
-        rows = 2 * n + (2 * h if has_line else 0)
+        rows = 2 * n + (2 * h if has_line else 0) + 1
+        last = rows - 1
         self._v = np.zeros((rows, 2))
         self._out = np.zeros((rows, 2))
+        self._msg_rows = slice(2 * n, last)
+        # Views the simulation reads and writes every tick (renewed by every rebuild).
+        self.q: FloatArray = self._v[:n]
+        self.xi: FloatArray = self._v[n : 2 * n]
+        self.flat: FloatArray = self._v[: 2 * n].reshape(-1)
+        self.u: FloatArray = self._v[last]
+        self.velocity: FloatArray = self._out[:n]
+        self.xi_next: FloatArray = self._out[n : 2 * n]
+        self.sum_q: FloatArray = self._out[last]
 
         owner, other, partner = net.owner, net.other, net.partner
         a2, b2 = np.concatenate([net.a, net.a]), np.concatenate([net.b, net.b])
@@ -167,13 +185,20 @@ class Channel:
             vals.append(v[keep])
 
         hs = np.arange(h)
+        ar = np.arange(n)
+        # The tick's other linear parts: delta_i u_h into the velocity, xi carried over to
+        # xi + h mu^xi (so the xi rows of the couplings are scaled by h), sum of q.
+        put(ar, np.full(n, last), net.delta)
+        put(n + ar, n + ar, np.ones(n))
+        put(np.full(n, last), ar, np.ones(n))
+        scale = np.array([1.0, self.dt])  # q rows give mu^q, xi rows h mu^xi
         for c in range(2):
             for c2 in range(2):
                 # mu_owner[c] += gx[c, c2] x_owner[c2]
-                put(c * n + owner, c2 * n + owner, gx[:, c, c2])
+                put(c * n + owner, c2 * n + owner, scale[c] * gx[:, c, c2])
                 # ... + gs[c, c2] * (message received, or the neighbour's current state)
                 src = np.where(line_h, 2 * n + c2 * h + hs, c2 * n + other)
-                put(c * n + owner, src, gs[:, c, c2])
+                put(c * n + owner, src, scale[c] * gs[:, c, c2])
                 if has_line:
                     # emitted message, filed under the receiving half-edge
                     dst = 2 * n + c * h + partner
@@ -193,6 +218,7 @@ class Channel:
             line_h.all()
         )
         self._line = np.zeros((max(self._depth, 1), 2 * h, 2))
+        self._slot_energy = np.zeros(max(self._depth, 1))
         # Energy offsets: the wave's emitter is side i (s+, offset +s_q) or side j (-s_q).
         s_q = np.zeros((2 * h, 2))
         if self.kind == "scattering" and has_line:
@@ -229,10 +255,15 @@ class Channel:
         return self._ticks_rows > 0
 
     def _recount_energy(self) -> None:
-        """S_ch (before the 1/m factor) from the waves in flight, summed afresh."""
+        """S_ch (before the 1/m factor) from the waves in flight, summed afresh, and each
+        slot's |m|^2 - 2 c.m, which ``couple`` subtracts when the slot's waves leave."""
         self.wave_energy = 0.0
         if self.kind != "scattering" or not self._depth:
             return
+        c = self._c
+        for s in range(self._depth):
+            m = self._line[s]
+            self._slot_energy[s] = float(np.vdot(m, m)) - 2.0 * float(np.vdot(c, m))
         total = 0.0
         d = self._ticks_rows
         for s in range(self._depth):
@@ -247,41 +278,53 @@ class Channel:
 
     @property
     def state(self) -> FloatArray:
-        """The robot state X = [q; xi], shape (2n, 2) (m); a view the simulation updates."""
+        """The robot state x = [q; xi], shape (2n, 2) (m); a view the simulation updates."""
         return self._v[: self._rows]
 
-    def couple(self) -> FloatArray:
-        """Run one tick of the channel on the current ``state``.
+    @property
+    def input(self) -> FloatArray:
+        """u_h, shape (2,) (m/s): a view the simulation writes before ``couple``."""
+        return self._v[-1]
 
-        Reads the messages arriving now, computes mu, files the messages emitted now and
-        updates the wave energy. Returns mu = sum_j p_ij, shape (2n, 2), a view valid until
-        the next call.
+    def couple(self) -> FloatArray:
+        """Run one tick of the channel on the current ``state`` and ``input``.
+
+        Reads the messages arriving now, applies B, files the messages emitted now and
+        updates ``wave_energy``. Returns B V, shape (R, 2), a view valid until the next call:
+        rows 0 .. n-1 the velocity commands (m/s), rows n .. 2n-1 the next xi, the last row
+        sum_i q_i of the current state (m).
         """
-        v, out, rows = self._v, self._out, self._rows
+        v, out = self._v, self._out
         depth = self._depth
         if depth:
+            rows = self._msg_rows
             slot = self._k % depth
             if self._uniform:
-                v[rows:] = self._line[slot]
+                v[rows] = self._line[slot]
             else:
                 flat = self._line.reshape(-1, 2)
-                v[rows:] = flat[((self._k - self._ticks_rows) % depth) * 2 * self._h + self._row_index]
+                idx = ((self._k - self._ticks_rows) % depth) * 2 * self._h + self._row_index
+                v[rows] = flat[idx]
         if self._op_dense is not None:
             np.matmul(self._op_dense, v, out=out)
         else:
             out[:] = self._op_sparse @ v
         if depth:
-            msg = out[rows:]
+            msg = out[rows]
             self._line[slot] = msg
             if self.kind == "scattering":
-                inc = v[rows:]
                 c = self._c
+                # |m - c|^2 summed; the |c|^2 terms of what enters and what leaves cancel.
                 e_in = float(np.vdot(msg, msg)) - 2.0 * float(np.vdot(c, msg))
-                e_out = float(np.vdot(inc, inc)) - 2.0 * float(np.vdot(c, inc))
-                # Both terms carry |c|^2 once per delayed message: it cancels.
+                if self._uniform:
+                    e_out = float(self._slot_energy[slot])
+                else:
+                    inc = v[rows]
+                    e_out = float(np.vdot(inc, inc)) - 2.0 * float(np.vdot(c, inc))
+                self._slot_energy[slot] = e_in
                 self.wave_energy += 0.5 * self.dt * (e_in - e_out)
         self._k += 1
-        return out[:rows]
+        return out
 
     # -- live changes ------------------------------------------------------------------------
 

@@ -136,10 +136,11 @@ class Simulation:
         self._acc_w = net.delta / net.m  # z = acc_w @ q
         self._delta = net.delta[:, None]
         self._offsets = net.offsets
-        self._vel = np.zeros((n, 2))
         self._max_speed = scenario.robots.max_speed
+        self._qr = (float(self.q_r[0]), float(self.q_r[1]))
         self._qr_sq = float(self.q_r @ self.q_r)
         self._z = self._acc_w @ self.state[:n]
+        self._zxy: list[float] = self._z.tolist()
         self.s0 = self.storage()
 
     # -- state -----------------------------------------------------------------------------
@@ -179,10 +180,10 @@ class Simulation:
     def robot_storage(self) -> float:
         """S_rob = (1/m) sum_i (|q_i - q_r|^2 + |xi_i|^2) / 2."""
         x = self.state
-        n = self._n
-        sq = float(np.vdot(x, x))
-        sum_q = x[:n].sum(axis=0)
-        return 0.5 * (sq - 2.0 * float(sum_q @ self.q_r) + n * self._qr_sq) / self._m
+        qbar = x[: self._n] - self.q_r
+        return 0.5 * (float(np.vdot(qbar, qbar)) + float(np.vdot(x[self._n :], x[self._n :]))) / (
+            self._m
+        )
 
     def storage(self) -> float:
         """S = S_rob + S_ch, the paper's total storage (eq. totalstrfunc)."""
@@ -227,25 +228,44 @@ class Simulation:
         ux, uy = float(u_h[0]), float(u_h[1])
         if not (math.isfinite(ux) and math.isfinite(uy)):
             raise ValueError(f"u_h must be two finite numbers (m/s), got ({ux!r}, {uy!r})")
-        frame = self.sample((ux, uy), out)
         n, h = self._n, self.dt
-        zx, zy = self._z[0], self._z[1]
-        self.w += h * ((zx - self.q_r[0]) * ux + (zy - self.q_r[1]) * uy)
+        ch = self.channel
+        row = np.empty(8 + 4 * n) if out is None else out
+        zx, zy = self._zxy
+        row[0] = self.k * h
+        row[1] = zx
+        row[2] = zy
+        row[3] = ux
+        row[4] = uy
+        flat = ch.flat
+        row[5:-3] = flat
+        row[-2] = ch.wave_energy / self._m
+        row[-1] = self.w
+        sq = float(np.vdot(flat, flat))
+        u = ch.u
+        u[0] = ux
+        u[1] = uy
+        ch.couple()
+        sx, sy = ch.sum_q.tolist()
+        qrx, qry = self._qr
+        row[-3] = 0.5 * (sq - 2.0 * (sx * qrx + sy * qry) + self._n * self._qr_sq) / self._m
+        self.w += h * ((zx - qrx) * ux + (zy - qry) * uy)
 
-        mu = self.channel.couple()
-        vel = self._vel
-        vel[:] = mu[:n]
-        vel[:, 0] += self._delta[:, 0] * ux
-        vel[:, 1] += self._delta[:, 0] * uy
-        if self._max_speed is not None:
-            speed = np.sqrt((vel * vel).sum(axis=1))
-            over = speed > self._max_speed
-            if over.any():
-                vel[over] *= (self._max_speed / speed[over])[:, None]
-        x = self.state
-        x[n:] += h * mu[n:]
-        eta = self.plant.step(vel, h)
-        np.subtract(eta, self._offsets, out=x[:n])
-        self._z = self._acc_w @ x[:n]
+        vel = ch.velocity if self._max_speed is None else self._cap(ch.velocity)
+        ch.xi[:] = ch.xi_next
+        q = ch.q
+        np.subtract(self.plant.step(vel, h), self._offsets, out=q)
+        z = self._acc_w @ q
+        self._z = z
+        self._zxy = z.tolist()
         self.k += 1
-        return frame
+        return Frame(row, n)
+
+    def _cap(self, vel: FloatArray) -> FloatArray:
+        speed = np.sqrt((vel * vel).sum(axis=1))
+        over = speed > self._max_speed
+        if not over.any():
+            return vel
+        capped = vel.copy()
+        capped[over] *= (self._max_speed / speed[over])[:, None]
+        return capped
