@@ -138,6 +138,64 @@ class Display(_Model):
     """Frames per second sent to browsers."""
     drag_gain: Positive = 1.0
     """Browser drag: u_h = drag_gain * (pointer - press point) (1/s), then clamped."""
+    on_disconnect: Literal["pause", "continue", "model"] = "pause"
+    """What a live trial does when its participant's connection drops: ``pause`` it,
+    ``continue`` with zero input, or let the ``[operator]`` model take over (recorded)."""
+    deadman: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.25
+    """Dead-man timeout (s): a participant command older than this counts as zero."""
+    command_rate: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 100.0
+    """Most participant commands per second the server accepts; the excess is dropped."""
+
+
+class Driver(_Model):
+    """Real robots (issue 5): where the velocity commands go and, in ``closed`` mode, where
+    the measured positions come from. See docs/robots.md. Fields that belong to another
+    ``kind`` are refused, so a typo in ``kind`` cannot pass silently."""
+
+    kind: Literal["rosbridge", "omni-serial", "udp"]
+    mode: Literal["mirror", "closed"] = "mirror"
+    """``mirror``: the simulation stays the plant and the robots get the same velocities (a
+    dry run); ``closed``: the robots are the plant, their measured poses are the positions."""
+    max_speed: Positive = 0.3
+    """Speed limit per robot applied before a command leaves the process (m/s)."""
+    max_accel: Positive = 1.0
+    """Acceleration limit per robot (m/s^2): |v[k] - v[k-1]| <= max_accel * dt."""
+    pose_timeout: Positive = 0.2
+    """A pose older than this (s) stops the robots and makes the driver unhealthy."""
+    command_timeout: Positive = 0.5
+    """Dead-man (s): with no new command for this long the driver sends zero by itself."""
+    # rosbridge
+    url: str = "ws://127.0.0.1:9090"
+    """rosbridge websocket, ``ws://host:port``."""
+    cmd_topic: str = "/robot{i}/cmd_vel"
+    """geometry_msgs/Twist topic per robot; ``{i}`` is the 1-based robot id."""
+    pose_topic: str | None = "/robot{i}/pose"
+    """geometry_msgs/PoseStamped topic per robot; ``{i}`` is the 1-based robot id."""
+    cmd_frame: Literal["body", "world"] = "body"
+    """Frame of the Twist: ``body`` (the ROS convention for cmd_vel: rotated by the measured
+    heading) or ``world``."""
+    # udp
+    host: str = "127.0.0.1"
+    """Where command datagrams go."""
+    send_port: Annotated[int, Field(ge=1, le=65535)] = 9870
+    listen_port: Annotated[int, Field(ge=0, le=65535)] = 9871
+    """Local UDP port that receives pose datagrams, on 127.0.0.1 unless listen_host says
+    otherwise (0: any free port)."""
+    listen_host: str = "127.0.0.1"
+    # omni-serial
+    port: str = "/dev/rfcomm0"
+    """Serial device (a Bluetooth SPP link appears as one, e.g. /dev/rfcomm0)."""
+    baud: Annotated[int, Field(ge=300, le=4_000_000)] = 115200
+    wheel_angles: list[Finite] = [90.0, 210.0, 330.0]
+    """Angle of each wheel's position around the base from the body x axis (degrees); 3 or
+    4 wheels, each driving tangentially (counter-clockwise positive)."""
+    wheel_radius: Positive = 0.024
+    """m."""
+    base_radius: Positive = 0.06
+    """Distance from the base centre to each wheel (m)."""
+    pose_source: Literal["serial", "udp", "none"] = "serial"
+    """omni-serial: where poses come from: pose frames on the same serial link, pose
+    datagrams on ``listen_port`` (a camera tracker), or none (mirror mode only: heading 0)."""
 
 
 class Box(_Model):
@@ -179,6 +237,7 @@ class Scenario(_Model):
     operator: Operator = Operator()
     display: Display = Display()
     obstacles: list[Obstacle] = []
+    driver: Driver | None = None
 
     # Resolved views: what the defaults mean for this robot count.
 
@@ -501,6 +560,9 @@ def check(s: Scenario) -> list[Problem]:
     if s.operator.model == "replay" and not s.operator.file:
         add(Problem("operator.file", None, "model 'replay' needs operator.file (a samples.csv)"))
 
+    if s.driver is not None:
+        problems.extend(_check_driver(s.driver, n))
+
     # Time: the physics needs a step shorter than a body radius at the top speed.
     vtop = s.robots.max_speed or max(1.0, s.operator.vmax)
     if s.sim.plant == "pymunk" and s.sim.dt * vtop > s.robots.radius:
@@ -512,6 +574,105 @@ def check(s: Scenario) -> list[Problem]:
                 f"dt x speed ({vtop} m/s) must stay below robots.radius = {s.robots.radius}",
             )
         )
+    return problems
+
+
+#: Which fields of [driver] each kind uses; the rest are refused when given.
+_DRIVER_FIELDS: dict[str, frozenset[str]] = {
+    "rosbridge": frozenset({"url", "cmd_topic", "pose_topic", "cmd_frame"}),
+    "udp": frozenset({"host", "send_port", "listen_port", "listen_host"}),
+    "omni-serial": frozenset(
+        {
+            "port",
+            "baud",
+            "wheel_angles",
+            "wheel_radius",
+            "base_radius",
+            "pose_source",
+            "listen_port",
+            "listen_host",
+        }
+    ),
+}
+_DRIVER_COMMON = frozenset(
+    {"kind", "mode", "max_speed", "max_accel", "pose_timeout", "command_timeout"}
+)
+
+
+def _check_driver(d: Driver, n: int) -> list[Problem]:
+    """Cross-field problems of the [driver] table, for n robots."""
+    problems: list[Problem] = []
+    add = problems.append
+    own = _DRIVER_FIELDS[d.kind]
+    # A saved scenario spells out every default, so only a value that differs is refused.
+    foreign = [
+        name
+        for name in sorted(d.model_fields_set - _DRIVER_COMMON - own)
+        if getattr(d, name) != Driver.model_fields[name].default
+    ]
+    for name in foreign:
+        users = [k for k, f in _DRIVER_FIELDS.items() if name in f]
+        add(
+            Problem(
+                f"driver.{name}",
+                getattr(d, name),
+                f"not used by kind '{d.kind}' (only by {', '.join(users)}); "
+                f"kind '{d.kind}' takes: {', '.join(sorted(own | _DRIVER_COMMON))}",
+            )
+        )
+    if d.kind == "rosbridge":
+        if not d.url.startswith(("ws://", "wss://")):
+            add(Problem("driver.url", d.url, "a websocket URL: ws://host:port or wss://..."))
+        topics: list[tuple[str, str | None]] = [("cmd_topic", d.cmd_topic)]
+        topics.append(("pose_topic", d.pose_topic))
+        for name, template in topics:
+            if template is None:
+                continue
+            try:
+                names = {template.format(i=i) for i in range(1, n + 1)}
+            except (KeyError, IndexError, ValueError) as exc:
+                add(
+                    Problem(
+                        f"driver.{name}",
+                        template,
+                        f"a topic template whose only placeholder is {{i}}, the 1-based "
+                        f"robot id, e.g. '/robot{{i}}/cmd_vel' ({exc!r})",
+                    )
+                )
+                continue
+            if len(names) < n:
+                add(
+                    Problem(
+                        f"driver.{name}",
+                        template,
+                        f"the {n} robots need one topic each: put {{i}} (the 1-based robot "
+                        "id) in the template, e.g. '/robot{i}/cmd_vel'",
+                    )
+                )
+        if d.pose_topic is None and (d.mode == "closed" or d.cmd_frame == "body"):
+            why = "mode 'closed'" if d.mode == "closed" else "cmd_frame 'body' (needs headings)"
+            add(Problem("driver.pose_topic", None, f"{why} needs a pose topic per robot"))
+    if d.kind == "omni-serial":
+        if len(d.wheel_angles) not in (3, 4):
+            add(
+                Problem(
+                    "driver.wheel_angles",
+                    d.wheel_angles,
+                    "3 or 4 wheel angles (degrees from the body x axis)",
+                )
+            )
+        elif len({round(a % 360.0, 6) for a in d.wheel_angles}) < len(d.wheel_angles):
+            add(Problem("driver.wheel_angles", d.wheel_angles, "each wheel at its own angle"))
+        if d.pose_source == "none" and d.mode == "closed":
+            add(
+                Problem(
+                    "driver.pose_source",
+                    d.pose_source,
+                    "mode 'closed' needs poses: 'serial' or 'udp'",
+                )
+            )
+        if n > 255:
+            add(Problem("robots.count", n, "omni-serial frames carry robot ids 1..255"))
     return problems
 
 
