@@ -1,0 +1,450 @@
+"""The pymunk plant: exact free motion, contact that stops bodies, contact counting, speed.
+
+What every plant must do is in ``test_plant_conformance.py``; this file checks what is
+particular to rigid bodies with contact.
+"""
+
+from __future__ import annotations
+
+import math
+import timeit
+from collections.abc import Sequence
+
+import numpy as np
+import pymunk
+import pytest
+
+from server.physics import PymunkPlant
+from server.plant import KinematicPlant
+from server.scenario import PAPER_OFFSETS, Box, Circle, Polygon, Scenario, Segment
+
+R = 0.06  # robot radius (m)
+W, H = 3.5, 2.5  # field (m)
+DT = 0.01  # tick (s)
+
+Obstacle = Box | Circle | Segment | Polygon
+
+
+def one(x: float, y: float, obstacles: Sequence[Obstacle] = (), **kw: float) -> PymunkPlant:
+    return PymunkPlant(np.array([[x, y]]), R, W, H, obstacles, **kw)
+
+
+def drive(plant: PymunkPlant, velocity: Sequence[Sequence[float]], seconds: float) -> np.ndarray:
+    """Step with a constant velocity; return the poses of every tick, shape (ticks, n, 2)."""
+    v = np.array(velocity, dtype=np.float64)
+    return np.array([plant.step(v, DT).copy() for _ in range(round(seconds / DT))])
+
+
+# -- geometry helpers for the checks (independent of the plant) ----------------------------
+
+
+def _segment_distance(p: np.ndarray, a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+    """Distance of points p (shape (k, 2)) to the segment ab."""
+    a_, b_ = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    d = b_ - a_
+    t = np.clip(((p - a_) @ d) / (d @ d), 0.0, 1.0)
+    return np.hypot(*(p - a_ - t[:, None] * d).T)
+
+
+def _inside_polygon(p: np.ndarray, pts: Sequence[Sequence[float]]) -> np.ndarray:
+    inside = np.zeros(len(p), dtype=bool)
+    x, y = p[:, 0], p[:, 1]
+    for k in range(len(pts)):
+        (x1, y1), (x2, y2) = pts[k], pts[(k + 1) % len(pts)]
+        if y1 == y2:
+            continue
+        crosses = ((y1 > y) != (y2 > y)) & (x < x1 + (y - y1) * (x2 - x1) / (y2 - y1))
+        inside ^= crosses
+    return inside
+
+
+def signed_distance(ob: Obstacle, p: np.ndarray) -> np.ndarray:
+    """Distance of the centres p (shape (k, 2)) to the obstacle's surface (m), negative
+    inside it."""
+    if isinstance(ob, Circle):
+        return np.hypot(*(p - np.array(ob.center)).T) - ob.radius
+    if isinstance(ob, Segment):
+        return _segment_distance(p, ob.a, ob.b) - ob.thickness / 2
+    if isinstance(ob, Box):
+        (x0, y0), (x1, y1) = ob.min, ob.max
+        pts: list[tuple[float, float]] = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+    else:
+        pts = list(ob.points)
+    d = np.min([_segment_distance(p, pts[k], pts[(k + 1) % len(pts)]) for k in range(len(pts))], 0)
+    return np.where(_inside_polygon(p, pts), -d, d)
+
+
+# -- free motion ---------------------------------------------------------------------------
+
+
+def test_first_tick_moves_by_dt_v() -> None:
+    plant = one(1.0, 1.0)
+    eta = plant.step(np.array([[0.3, -0.2]]), DT)
+    np.testing.assert_allclose(eta, [[1.0 + 0.003, 1.0 - 0.002]], rtol=0, atol=1e-12)
+
+
+def test_free_motion_equals_kinematic_update_every_tick() -> None:
+    """Random speeds (so the number of substeps varies from 1 to 10) and three tick lengths
+    (so the substep length changes often): still eta[k+1] = eta[k] + dt v[k] to 1e-9 m."""
+    rng = np.random.default_rng(1)
+    n = 9
+    start = np.array([[20.0 + 20 * (i % 3), 20.0 + 20 * (i // 3)] for i in range(n)])
+    plant = PymunkPlant(start, R, 80.0, 80.0)
+    kin = KinematicPlant(start)
+    for k in range(400):
+        v = rng.uniform(-1.0, 1.0, (n, 2)) * rng.choice([0.0, 0.01, 0.1, 1.0])
+        dt = [0.01, 0.005, 0.02][k % 7 % 3]
+        got = plant.step(v, dt)
+        want = kin.step(v, dt)
+        assert np.abs(got - want).max() < 1e-9, f"tick {k}"
+    assert plant.contacts().robot_events.sum() == 0
+
+
+def test_free_motion_exact_for_a_thousand_robots() -> None:
+    n, cols = 1000, 32
+    start = np.array([[0.5 + 0.3 * (i % cols), 0.5 + 0.3 * (i // cols)] for i in range(n)])
+    plant = PymunkPlant(start, R, 11.0, 11.0)
+    kin = KinematicPlant(start)
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        v = rng.uniform(-0.1, 0.1, (n, 2))
+        assert np.abs(plant.step(v, DT) - kin.step(v, DT)).max() < 1e-9
+    assert plant.contacts().robot_robot_events == 0
+
+
+def test_bodies_never_rotate_and_static_body_stays_put() -> None:
+    plant = PymunkPlant(np.array([[1.0, 1.0], [1.5, 1.02]]), R, W, H, [Circle(kind="circle", center=(2.0, 1.0), radius=0.1)])
+    drive(plant, [[0.5, 0.1], [-0.5, 0.0]], 2.0)
+    plant.halt()
+    drive(plant, [[0.3, 0.4], [0.0, -1.0]], 3.0)
+    assert plant.contacts().robot_events.sum() >= 3
+    for body in plant.space.bodies:
+        assert body.angle == 0.0
+        assert body.angular_velocity == 0.0
+    static = plant.space.static_body
+    assert tuple(static.position) == (0.0, 0.0)
+    assert tuple(static.velocity) == (0.0, 0.0)
+
+
+def test_space_and_bodies_are_set_up_as_specified() -> None:
+    obstacles = [
+        Box(kind="box", min=(0.5, 0.5), max=(0.7, 0.7)),
+        Circle(kind="circle", center=(1.0, 2.0), radius=0.1),
+        Segment(kind="segment", a=(2.0, 0.5), b=(2.0, 1.5), thickness=0.02),
+        Polygon(kind="polygon", points=[(3.0, 0.2), (3.3, 0.2), (3.1, 0.5)]),
+    ]
+    plant = PymunkPlant(np.array([[1.5, 1.5], [2.5, 1.5]]), R, W, H, obstacles)
+    space = plant.space
+    assert tuple(space.gravity) == (0.0, 0.0)
+    assert space.damping == 1.0
+    assert space.collision_slop <= 1e-3
+    robots = [b for b in space.bodies if b.body_type == pymunk.Body.DYNAMIC]
+    assert len(robots) == 2
+    for body in robots:
+        assert body.moment == math.inf
+        (shape,) = body.shapes
+        assert isinstance(shape, pymunk.Circle)
+        assert shape.radius == R
+        assert shape.elasticity == 0.0
+    statics = [s for s in space.shapes if s.body is space.static_body]
+    assert len(statics) == 4 + len(obstacles)
+    seg = next(s for s in statics if isinstance(s, pymunk.Segment))
+    assert seg.radius == pytest.approx(0.01)
+    assert all(s.elasticity == 0.0 for s in statics)
+
+
+# -- contact -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("direction", [(1, 0), (-1, 0), (0, 1), (0, -1)])
+@pytest.mark.parametrize("start", [(1.75, 1.25), (1.7531, 1.2517)])
+def test_robot_driven_into_a_wall_stops_at_it(
+    direction: tuple[int, int], start: tuple[float, float]
+) -> None:
+    plant = one(*start)
+    track = drive(plant, [direction], 10.0)[:, 0]
+    x, y = track[:, 0], track[:, 1]
+    penetration = np.max([R - x, x - (W - R), R - y, y - (H - R)], axis=0)
+    assert penetration.max() < 2e-3  # m
+    assert penetration[-1] > -1e-6  # it did reach the wall and stays pressed on it
+    assert (x > 0).all() and (x < W).all() and (y > 0).all() and (y < H).all()
+    assert plant.contacts().wall_events == 1
+
+
+@pytest.mark.parametrize("x0", [1.0, 1.0037])
+def test_robot_driven_into_a_thin_segment_stops_at_it(x0: float) -> None:
+    wall = Segment(kind="segment", a=(1.75, 0.5), b=(1.75, 2.0), thickness=0.02)
+    plant = one(x0, 1.25, [wall])
+    track = drive(plant, [[1.0, 0.0]], 10.0)[:, 0]
+    depth = R - signed_distance(wall, track)
+    assert (track[:, 0] < 1.75).all()  # never crosses
+    assert depth.max() < 2e-3
+    assert depth[-1] > -1e-6
+    assert plant.contacts().obstacle_events.tolist() == [1]
+
+
+U_SHAPE = [(2.0, 0.8), (2.6, 0.8), (2.6, 1.7), (2.0, 1.7), (2.0, 1.5), (2.4, 1.5), (2.4, 1.0), (2.0, 1.0)]
+OBSTACLES: list[Obstacle] = [
+    Box(kind="box", min=(2.0, 1.0), max=(2.4, 1.5)),
+    Circle(kind="circle", center=(2.2, 1.25), radius=0.2),
+    Segment(kind="segment", a=(2.0, 0.9), b=(2.0, 1.6), thickness=0.02),
+    Polygon(kind="polygon", points=[(2.0, 0.9), (2.5, 1.25), (2.0, 1.6)]),
+    Polygon(kind="polygon", points=U_SHAPE),
+    Polygon(kind="polygon", points=U_SHAPE[::-1]),
+]
+
+
+@pytest.mark.parametrize("obstacle", OBSTACLES, ids=lambda ob: ob.kind)
+def test_every_obstacle_kind_stops_a_robot(obstacle: Obstacle) -> None:
+    decoy = Circle(kind="circle", center=(3.0, 0.3), radius=0.1)
+    plant = one(1.0, 1.25, [decoy, obstacle])
+    track = drive(plant, [[1.0, 0.0]], 4.0)[:, 0]
+    depth = R - signed_distance(obstacle, track)
+    assert depth.max() < 2e-3
+    assert depth[-1] > -1e-6
+    assert plant.contacts().obstacle_events.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize("points", [U_SHAPE, U_SHAPE[::-1]], ids=["ccw", "cw"])
+def test_concave_polygon_is_not_filled_in(points: list[tuple[float, float]]) -> None:
+    """A robot drives into the notch of a U to its bottom (x = 2.4), not only to the mouth
+    (x = 2.0), where the polygon's convex hull would stop it."""
+    plant = one(1.0, 1.25, [Polygon(kind="polygon", points=points)])
+    final = drive(plant, [[0.5, 0.0]], 5.0)[-1, 0]
+    assert final[0] == pytest.approx(2.4 - R, abs=2e-3)
+    assert final[1] == pytest.approx(1.25, abs=1e-6)
+
+
+def test_robots_driven_into_each_other_do_not_overlap() -> None:
+    plant = PymunkPlant(np.array([[1.0, 1.25], [2.0, 1.27]]), R, W, H)
+    track = drive(plant, [[0.2, 0.0], [-0.2, 0.0]], 5.0)
+    gap = np.hypot(*(track[:, 0] - track[:, 1]).T) - 2 * R
+    assert gap.min() > -5e-3
+    assert gap.min() < 1e-3  # they did meet (then, frictionless and off-centre, slid past)
+    assert plant.contacts().robot_robot_events == 1
+
+
+def test_a_crowd_converging_on_one_point_does_not_overlap() -> None:
+    rng = np.random.default_rng(3)
+    n = 12
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    start = np.c_[1.75 + 0.9 * np.cos(angles), 1.25 + 0.9 * np.sin(angles)]
+    plant = PymunkPlant(start, R, W, H)
+    target = np.array([1.75, 1.25])
+    worst = 0.0
+    for _ in range(800):
+        eta = plant.poses()
+        v = target - eta
+        v *= 0.2 / np.maximum(np.hypot(*v.T), 0.2)[:, None]
+        v += rng.normal(0, 0.02, v.shape)
+        eta = plant.step(v, DT)
+        d = np.hypot(*(eta[:, None] - eta[None]).transpose(2, 0, 1)) + 10 * np.eye(n)
+        worst = max(worst, 2 * R - d.min())
+    assert worst < 5e-3
+    assert plant.contacts().robot_robot_events > 0
+
+
+def test_robot_pushed_along_a_wall_slides_along_it() -> None:
+    plant = one(1.0, 0.3)
+    track = drive(plant, [[0.3, -0.3]], 3.0)[:, 0]
+    pressed = track[150:]  # on the wall since ~0.8 s
+    np.testing.assert_allclose(pressed[:, 1], R, atol=2e-3)
+    np.testing.assert_allclose(np.diff(pressed[:, 0]), 0.3 * DT, atol=1e-6)
+
+
+# -- speed cap -----------------------------------------------------------------------------
+
+
+def test_max_speed_scales_fast_commands_and_keeps_direction() -> None:
+    plant = PymunkPlant(np.array([[1.0, 1.0], [2.0, 1.0]]), R, W, H, max_speed=0.1)
+    v = np.array([[0.3, 0.4], [0.06, -0.08]])  # 0.5 m/s (capped) and 0.1 m/s (kept)
+    before = v.copy()
+    eta = plant.step(v, DT).copy()
+    np.testing.assert_allclose(eta, [[1.0 + 0.0006, 1.0 + 0.0008], [2.0 + 0.0006, 1.0 - 0.0008]], atol=1e-12)
+    np.testing.assert_array_equal(v, before)  # the caller's array is left alone
+    eta2 = plant.step(v, DT)
+    np.testing.assert_allclose(eta2 - eta, [[0.0006, 0.0008], [0.0006, -0.0008]], atol=1e-12)
+
+
+def test_no_cap_without_max_speed() -> None:
+    plant = one(1.0, 1.0)
+    eta = plant.step(np.array([[3.0, 4.0]]), DT)
+    np.testing.assert_allclose(eta, [[1.03, 1.04]], atol=1e-12)
+
+
+# -- contact counting ----------------------------------------------------------------------
+
+
+def test_wall_contacts_count_events_and_time() -> None:
+    plant = one(3.0, 1.25)
+    drive(plant, [[0.5, 0.0]], 2.0)  # reaches the wall after 0.88 s: 1.12 s in contact
+    drive(plant, [[-0.5, 0.0]], 1.0)  # leaves at once
+    drive(plant, [[0.5, 0.0]], 2.0)  # from 2.94: 1.0 s to get there, 1.0 s in contact
+    c = plant.contacts()
+    assert c.wall_events == 2
+    assert c.robot_events.tolist() == [2]
+    assert c.wall_time == pytest.approx(2.12, abs=0.03)
+    assert c.robot_time[0] == pytest.approx(c.wall_time)
+    assert c.robot_robot_events == 0
+
+
+def test_a_corner_is_one_wall_contact() -> None:
+    plant = one(3.0, 2.0)
+    drive(plant, [[0.5, 0.5]], 3.0)
+    np.testing.assert_allclose(plant.poses(), [[W - R, H - R]], atol=2e-3)
+    c = plant.contacts()
+    assert c.wall_events == 1
+    assert c.robot_events.tolist() == [1]
+
+
+def test_obstacle_and_robot_contacts_are_attributed() -> None:
+    obstacles = [
+        Circle(kind="circle", center=(0.5, 2.0), radius=0.1),
+        Box(kind="box", min=(2.0, 0.2), max=(2.2, 0.6)),
+        Circle(kind="circle", center=(3.0, 2.0), radius=0.1),
+    ]
+    start = np.array([[1.0, 0.4], [1.0, 1.5], [1.3, 1.5], [3.0, 1.0]])
+    plant = PymunkPlant(start, R, W, H, obstacles)
+    # Robot 1 into obstacle 1; robots 2 and 3 into each other; robot 4 stays free.
+    drive(plant, [[0.5, 0.0], [0.1, 0.0], [-0.1, 0.0], [0.0, 0.0]], 3.0)
+    c = plant.contacts()
+    assert c.obstacle_events.tolist() == [0, 1, 0]
+    assert c.robot_robot_events == 1
+    assert c.robot_events.tolist() == [1, 1, 1, 0]
+    assert c.wall_events == 0
+    # Robot 1 touches from t ~ 1.88 s, robots 2 and 3 from t ~ 0.9 s.
+    np.testing.assert_allclose(c.robot_time, [1.12, 2.1, 2.1, 0.0], atol=0.03)
+    np.testing.assert_allclose(c.obstacle_time, [0.0, 1.12, 0.0], atol=0.03)
+    assert c.as_dict()["total_events"] == 3
+
+
+# -- halt and close ------------------------------------------------------------------------
+
+
+def test_halt_stops_every_body_where_it_is_reported() -> None:
+    plant = PymunkPlant(np.array([[1.0, 1.0], [2.0, 1.0]]), R, W, H)
+    drive(plant, [[0.5, 0.2], [-0.3, 0.1]], 0.5)
+    here = plant.poses()
+    plant.halt()
+    np.testing.assert_array_equal(plant.poses(), here)
+    for body in plant.space.bodies:
+        assert tuple(body.velocity) == (0.0, 0.0)
+    for _ in range(10):
+        np.testing.assert_allclose(plant.step(np.zeros((2, 2)), DT), here, atol=1e-12)
+    v = np.array([[0.1, 0.0], [0.0, 0.1]])
+    np.testing.assert_allclose(plant.step(v, DT), here + DT * v, atol=1e-12)
+
+
+def test_close_halts_and_refuses_further_steps() -> None:
+    plant = one(1.0, 1.0)
+    drive(plant, [[0.5, 0.0]], 0.2)
+    plant.close()
+    plant.close()
+    for body in plant.space.bodies:
+        assert tuple(body.velocity) == (0.0, 0.0)
+    with pytest.raises(RuntimeError, match="closed"):
+        plant.step(np.zeros((1, 2)), DT)
+
+
+# -- construction and input checks ---------------------------------------------------------
+
+
+def test_from_scenario_places_bodies_at_q_plus_d() -> None:
+    scenario = Scenario.parse(
+        {
+            "robots": {"max_speed": 0.1},
+            "obstacles": [
+                {"kind": "box", "min": [0.2, 0.2], "max": [0.5, 0.4]},
+                {"kind": "segment", "a": [1.0, 0.2], "b": [1.0, 0.8]},
+            ],
+        }
+    )
+    plant = PymunkPlant.from_scenario(scenario)
+    assert plant.count == 6
+    np.testing.assert_allclose(plant.poses(), np.array(PAPER_OFFSETS) + [2.6, 1.6])
+    assert plant.contacts().obstacle_events.shape == (2,)
+    eta = plant.step(np.ones((6, 2)), DT)  # 1.41 m/s, capped at 0.1
+    step = eta - (np.array(PAPER_OFFSETS) + [2.6, 1.6])
+    np.testing.assert_allclose(np.hypot(*step.T), 0.1 * DT)
+    radii = {s.radius for s in plant.space.shapes if isinstance(s, pymunk.Circle)}
+    assert radii == {scenario.robots.radius}
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.01, math.nan, math.inf])
+def test_bad_dt_is_refused(dt: float) -> None:
+    plant = one(1.0, 1.0)
+    with pytest.raises(ValueError, match="dt"):
+        plant.step(np.zeros((1, 2)), dt)
+    np.testing.assert_array_equal(plant.poses(), [[1.0, 1.0]])
+
+
+@pytest.mark.parametrize(
+    ("initial", "kw", "match"),
+    [
+        (np.zeros((3,)), {}, "shape"),
+        (np.zeros((0, 2)), {}, "shape"),
+        (np.array([[1.0, math.nan]]), {}, "finite"),
+        (np.ones((1, 2)), {"radius": 0.0}, "radius"),
+        (np.ones((1, 2)), {"width": -1.0}, "width"),
+        (np.ones((1, 2)), {"max_speed": 0.0}, "max_speed"),
+    ],
+)
+def test_bad_construction_is_refused(initial: np.ndarray, kw: dict[str, float], match: str) -> None:
+    args: dict[str, float] = {"radius": R, "width": W, "height": H, **kw}
+    with pytest.raises(ValueError, match=match):
+        PymunkPlant(initial, **args)  # type: ignore[arg-type]
+
+
+# -- how the work is done, and what it costs -----------------------------------------------
+
+
+def test_each_step_is_one_batch_write_and_one_batch_read(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No Python loop over bodies: a tick at n = 1000 costs one batch call each way."""
+    import server.physics as physics
+
+    calls = {"set": 0, "get": 0}
+    set_space_bodies, get_space_bodies = physics.batch.set_space_bodies, physics.batch.get_space_bodies
+
+    def counting_set(*args: object) -> None:
+        calls["set"] += 1
+        set_space_bodies(*args)  # type: ignore[arg-type]
+
+    def counting_get(*args: object) -> None:
+        calls["get"] += 1
+        get_space_bodies(*args)  # type: ignore[arg-type]
+
+    n, cols = 1000, 32
+    start = np.array([[0.5 + 0.3 * (i % cols), 0.5 + 0.3 * (i // cols)] for i in range(n)])
+    plant = PymunkPlant(start, R, 11.0, 11.0)
+    v = np.full((n, 2), 0.01)
+    plant.step(v, DT)
+    monkeypatch.setattr(physics.batch, "set_space_bodies", counting_set)
+    monkeypatch.setattr(physics.batch, "get_space_bodies", counting_get)
+    for _ in range(5):
+        plant.step(v, DT)
+    assert calls == {"set": 5, "get": 5}
+
+
+def _median_step_us(plant: PymunkPlant, speed: float, number: int) -> float:
+    n = plant.count
+    v = np.full((n, 2), speed)
+    v[::2] *= -1
+    pair = [v, -v]  # to and fro, so the robots stay where they are
+    k = [0]
+
+    def tick() -> None:
+        k[0] ^= 1
+        plant.step(pair[k[0]], DT)
+
+    return float(np.median(timeit.repeat(tick, number=number, repeat=5)) / number * 1e6)
+
+
+def test_step_cost_stays_reasonable() -> None:
+    """Generous bounds (the measured medians are ~10 us at n = 6 and ~80 us at n = 1000 on a
+    2-core machine): this catches a Python loop over bodies, not a slow machine."""
+    six = PymunkPlant(np.array([[1.0 + 0.3 * i, 1.0] for i in range(6)]), R, W, H)
+    assert _median_step_us(six, 0.01, 2000) < 100.0
+    n, cols = 1000, 32
+    start = np.array([[0.5 + 0.3 * (i % cols), 0.5 + 0.3 * (i // cols)] for i in range(n)])
+    grid = PymunkPlant(start, R, 11.0, 11.0)
+    assert _median_step_us(grid, 0.01, 50) < 2000.0

@@ -1,0 +1,151 @@
+"""The closed loop against the paper: eigenvalues, passivity, Proposition 1, and the naive
+scheme's failure."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server import headless, scenario
+from server.network import Network
+from server.operator import Proportional
+from server.scenario import Scenario
+from server.simulation import Simulation, columns
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def test_delay_free_decay_rate_matches_the_eigenvalues() -> None:
+    s = Scenario.parse({
+        "robots": {"initial": [[1.0, 1.0], [1.5, 1.2], [2.0, 0.8], [2.2, 1.6], [1.4, 1.8],
+                               [0.9, 1.5]]},
+        "channel": {"kind": "direct", "delay": 0.0},
+        "graph": {"a": 1.0, "b": 0.3},
+        "sim": {"plant": "kinematic", "dt": 0.001},
+    })
+    net = Network.from_scenario(s)
+    eig = np.linalg.eigvals(net.direct_system())
+    # Consensus modes sit at 0; the slowest of the rest sets the decay of disagreement.
+    rate = max(e.real for e in eig if abs(e) > 1e-9)
+    sim = Simulation(s)
+    spread = []
+    for k in range(30_000):
+        sim.step((0.0, 0.0))
+        if k % 1000 == 0:
+            q = sim.q
+            spread.append(np.linalg.norm(q - q.mean(axis=0)))
+    # Late in the run the slowest mode dominates: fit log(spread) = rate t + c.
+    t = np.arange(len(spread)) * 1.0
+    slope = np.polyfit(t[15:], np.log(spread[15:]), 1)[0]
+    assert slope == pytest.approx(rate, rel=0.02)
+
+
+def test_paper_gains_have_a_slow_mode() -> None:
+    """The paper's a = 0.2, b = 0.05 on the ring: the slowest mode has a time constant of
+    minutes' order, which is why the robots take minutes to gather."""
+    net = Network.from_scenario(Scenario())
+    eig = np.linalg.eigvals(net.direct_system())
+    slowest = max(e.real for e in eig if abs(e) > 1e-9)
+    assert 20 < -1 / slowest < 200
+
+
+@pytest.mark.parametrize("name", ["paper-no-delay", "paper-delay", "why-scattering"])
+def test_energy_inequality_on_shipped_scenarios(name: str) -> None:
+    s = scenario.load(SCENARIOS / f"{name}.toml", ["sim.plant=kinematic"])
+    result = headless.run(s, duration=300)
+    rows = result.rows
+    excess = rows[:, -3] + rows[:, -2] - (rows[0, -3] + rows[0, -2]) - rows[:, -1]
+    assert excess.max() < 1e-3
+    assert result.summary["metrics"]["passivity_excess"] == pytest.approx(excess.max())
+    # The balance is not trivially satisfied: storage really moves.
+    assert rows[:, -3].min() < 0.5 * rows[0, -3]
+
+
+def test_naive_delayed_scheme_breaks_the_energy_balance() -> None:
+    s = scenario.load(SCENARIOS / "why-scattering.toml", ["channel.kind=delayed"])
+    assert headless.run(s, duration=100).summary["metrics"]["passivity_excess"] > 1.0
+
+
+@pytest.mark.parametrize("delay", [0.1, 1.0, 5.0])
+def test_proposition_1_every_robot_reaches_q_r(delay: float) -> None:
+    s = Scenario.parse({
+        "graph": {"a": 2.0, "b": 1.0},
+        "channel": {"kind": "scattering", "delay": delay},
+        "sim": {"plant": "kinematic", "duration": 300.0},
+        "operator": {"model": "proportional", "gain": 0.5, "vmax": 0.2},
+    })
+    result = headless.run(s)
+    q = result.rows[-1, 5:17].reshape(6, 2)
+    err = np.linalg.norm(q - np.array(s.reference.position), axis=1)
+    assert err.max() < 0.05
+    assert result.summary["metrics"]["arrival_time"] is not None
+
+
+def test_delayed_fails_on_why_scattering() -> None:
+    base = scenario.load(SCENARIOS / "why-scattering.toml")
+    ok = headless.run(base, duration=200)
+    bad = headless.run(base.model_copy(update={
+        "channel": base.channel.model_copy(update={"kind": "delayed"})}), duration=300)
+    q_r = np.array(base.reference.position)
+
+    def err(rows: np.ndarray, t: float) -> float:
+        q = rows[round(t / base.sim.dt) - 1, 5:17].reshape(6, 2)
+        return float(np.linalg.norm(q - q_r, axis=1).max())
+
+    assert err(ok.rows, 200) < 1e-5
+    assert err(bad.rows, 200) > 0.5  # model.md: still 0.8 m off after 200 s
+    assert bad.summary["metrics"]["arrival_time"] is None
+
+
+def test_rows_follow_the_csv_layout() -> None:
+    s = Scenario.parse({"sim": {"plant": "kinematic"}})
+    sim = Simulation(s)
+    frame = sim.step((0.1, -0.05))
+    cols = columns(6)
+    assert len(frame.row) == len(cols)
+    assert cols[:5] == ["t", "z_x", "z_y", "uh_x", "uh_y"]
+    assert cols[5:7] == ["q1_x", "q1_y"] and cols[17:19] == ["xi1_x", "xi1_y"]
+    assert cols[-3:] == ["S_rob", "S_ch", "W"]
+    assert frame.t == 0.0 and tuple(frame.u_h) == (0.1, -0.05)
+    np.testing.assert_allclose(frame.q, np.tile([2.6, 1.6], (6, 1)))
+    # The next sample carries the new state: only the accessible robots moved.
+    nxt = sim.sample()
+    moved = np.linalg.norm(nxt.q - frame.q, axis=1) > 0
+    assert moved.tolist() == [False, False, True, True, False, False]
+    np.testing.assert_allclose(nxt.z, [2.6 + 0.001, 1.6 - 0.0005])
+
+
+def test_max_speed_caps_each_robot() -> None:
+    s = Scenario.parse({"robots": {"max_speed": 0.05}, "sim": {"plant": "kinematic"}})
+    sim = Simulation(s)
+    before = sim.q
+    sim.step((0.2, 0.0))
+    step = np.linalg.norm(sim.q - before, axis=1)
+    assert step.max() == pytest.approx(0.05 * 0.01)
+
+
+def test_non_finite_command_is_refused_and_nothing_moves() -> None:
+    sim = Simulation(Scenario.parse({"sim": {"plant": "kinematic"}}))
+    q = sim.q
+    with pytest.raises(ValueError, match="finite"):
+        sim.step((float("nan"), 0.0))
+    np.testing.assert_array_equal(sim.q, q)
+    assert sim.k == 0
+
+
+def test_deterministic_for_a_seed() -> None:
+    s = Scenario.parse({"operator": {"noise": 0.05}, "sim": {"plant": "kinematic"}})
+    a = headless.run(s, duration=20).rows
+    b = headless.run(s, duration=20).rows
+    np.testing.assert_array_equal(a, b)
+    c = headless.run(s.model_copy(update={"sim": s.sim.model_copy(update={"seed": 7})}),
+                     duration=20).rows
+    assert not np.array_equal(a, c)
+
+
+def test_operator_sees_only_z() -> None:
+    """The operator model's interface carries z and time, nothing about single robots."""
+    op = Proportional((0.0, 0.0), gain=1.0, vmax=10.0, dt=0.01)
+    assert op.command(0.0, np.array([1.0, -2.0])) == (-1.0, 2.0)
