@@ -48,7 +48,7 @@ def test_paper_gains_have_a_slow_mode() -> None:
     net = Network.from_scenario(Scenario())
     eig = np.linalg.eigvals(net.direct_system())
     slowest = max(e.real for e in eig if abs(e) > 1e-9)
-    assert 20 < -1 / slowest < 200
+    assert 70 < -1 / slowest < 80  # the issue: "a slow mode of about 75 s"
 
 
 @pytest.mark.parametrize("name", ["paper-no-delay", "paper-delay", "why-scattering"])

@@ -1,0 +1,211 @@
+"""Scenario files: defaults, loading, overrides, and every refusal naming its field."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from server import scenario
+from server.scenario import PAPER_OFFSETS, Scenario, ScenarioError
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def problems(data: dict[str, Any]) -> list[scenario.Problem]:
+    with pytest.raises(ScenarioError) as info:
+        Scenario.parse(data)
+    return info.value.problems
+
+
+def refused(data: dict[str, Any], field: str, *words: str) -> scenario.Problem:
+    found = problems(data)
+    match = [p for p in found if p.field.startswith(field)]
+    assert match, f"no problem at {field}: {[str(p) for p in found]}"
+    for w in words:
+        assert any(w in p.message for p in match), (w, [str(p) for p in match])
+    return match[0]
+
+
+def test_defaults_are_the_papers_experiment() -> None:
+    s = Scenario()
+    assert s.robots.count == 6 and s.robots.accessible == [3, 4]
+    assert s.offset_list() == list(PAPER_OFFSETS)
+    assert s.initial_list() == [(2.6, 1.6)] * 6
+    assert (s.graph.a, s.graph.b, s.channel.sigma) == (0.2, 0.05, 1.0)
+    assert (s.channel.kind, s.channel.delay) == ("scattering", 0.5)
+    assert s.reference.position == (0.55, 0.60)
+    assert s.edge_list() == [(1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 1)]
+    assert scenario.loads("") == s
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
+def test_shipped_scenarios_load_and_say_what_they_show(path: Path) -> None:
+    s = scenario.load(path)
+    assert s.name == path.stem
+    assert s.description
+    assert path.read_text().lstrip().startswith("#"), "each shipped scenario opens with comments"
+
+
+def test_resolved_scenario_round_trips_through_toml() -> None:
+    s = scenario.load(SCENARIOS / "paper-delay.toml").resolved()
+    again = scenario.loads(s.to_toml())
+    assert again == s
+
+
+def test_overrides_use_the_same_validation() -> None:
+    s = scenario.loads("", overrides=["channel.delay=1.0", "graph.a=2", "channel.kind=delayed"])
+    assert (s.channel.delay, s.graph.a, s.channel.kind) == (1.0, 2.0, "delayed")
+    s = scenario.loads("", overrides=["reference.position=[1.0, 1.2]"])
+    assert s.reference.position == (1.0, 1.2)
+    with pytest.raises(ScenarioError, match=r"channel\.delay: must be >= 0"):
+        scenario.loads("", overrides=["channel.delay=-1"])
+    with pytest.raises(ScenarioError, match="expected key=value"):
+        scenario.loads("", overrides=["channel.delay"])
+    with pytest.raises(ScenarioError, match="unknown key in channel; allowed: delay"):
+        scenario.loads("", overrides=["channel.dealy=1"])
+
+
+def test_bad_toml_says_where() -> None:
+    with pytest.raises(ScenarioError, match="not valid TOML.*line 2"):
+        scenario.loads("[robots]\ncount = = 3\n")
+
+
+def test_missing_file_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="cannot read"):
+        scenario.load(tmp_path / "nope.toml")
+
+
+def test_disconnected_graph() -> None:
+    p = refused({"graph": {"edges": [[1, 2], [2, 3], [4, 5], [5, 6]]}}, "graph.edges",
+                "connected", "{1, 2, 3}", "{4, 5, 6}")
+    assert p.value == [[1, 2], [2, 3], [4, 5], [5, 6]]
+
+
+def test_self_loop() -> None:
+    refused({"graph": {"edges": [[1, 2], [2, 2], [2, 3], [3, 4], [4, 5], [5, 6]]}},
+            "graph.edges[1]", "self-loop")
+
+
+def test_duplicate_edge_either_way_round() -> None:
+    refused({"graph": {"edges": [[1, 2], [2, 1], [2, 3], [3, 4], [4, 5], [5, 6]]}},
+            "graph.edges[1]", "duplicate")
+
+
+def test_out_of_range_robot_id_in_an_edge() -> None:
+    p = refused({"graph": {"edges": [[1, 2], [2, 7]]}}, "graph.edges[1]", "between 1 and")
+    assert p.value == [2, 7]
+    refused({"graph": {"edges": [[0, 1]]}}, "graph.edges[0]", "between 1 and")
+
+
+def test_accessible_set() -> None:
+    refused({"robots": {"accessible": []}}, "robots.accessible", "at least one")
+    refused({"robots": {"accessible": [3, 9]}}, "robots.accessible[1]", "between 1 and 6")
+    refused({"robots": {"accessible": [3, 3]}}, "robots.accessible", "once")
+
+
+@pytest.mark.parametrize("field", ["graph.a", "graph.b", "channel.sigma", "sim.dt"])
+@pytest.mark.parametrize("value", [0, -1.5])
+def test_non_positive_gains_sigma_and_dt(field: str, value: float) -> None:
+    table, key = field.split(".")
+    p = refused({table: {key: value}}, field, "> 0")
+    assert p.value == value
+
+
+def test_per_edge_gain_must_be_positive_and_counted() -> None:
+    refused({"graph": {"a": [0.2, 0.2, -0.1, 0.2, 0.2, 0.2]}}, "graph.a", "> 0")
+    refused({"graph": {"b": [0.1, 0.1]}}, "graph.b", "expected 6 values")
+
+
+def test_negative_delay() -> None:
+    assert refused({"channel": {"delay": -0.5}}, "channel.delay", ">= 0").value == -0.5
+    refused({"channel": {"delay": [0.5, -0.1, 0, 0, 0, 0]}}, "channel.delay", ">= 0")
+    refused({"channel": {"delay": [0.5]}}, "channel.delay", "expected 6 values")
+
+
+def test_direct_has_no_delay() -> None:
+    refused({"channel": {"kind": "direct", "delay": 0.5}}, "channel.delay", "direct")
+
+
+def test_offsets_and_initial_counts() -> None:
+    refused({"robots": {"offsets": [[0, 0]] * 5}}, "robots.offsets", "expected 6")
+    refused({"robots": {"initial": [[1, 1]] * 7}}, "robots.initial", "expected 6")
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("nan"), float("-inf")])
+def test_non_finite_numbers(value: float) -> None:
+    refused({"reference": {"position": [value, 0.5]}}, "reference.position", "finite")
+    refused({"graph": {"a": value}}, "graph.a")
+    refused({"sim": {"duration": value}}, "sim.duration")
+
+
+def test_non_finite_in_toml_text() -> None:
+    with pytest.raises(ScenarioError, match="channel.delay: must be a finite number"):
+        scenario.loads("[channel]\ndelay = inf\n")
+
+
+def test_obstacles_outside_the_field() -> None:
+    refused({"obstacles": [{"kind": "box", "min": [3.0, 0.5], "max": [4.0, 1.0]}]},
+            "obstacles[0]", "inside the field")
+    refused({"obstacles": [{"kind": "circle", "center": [0.05, 1.0], "radius": 0.1}]},
+            "obstacles[0]", "inside the field")
+    refused({"obstacles": [{"kind": "segment", "a": [1, 1], "b": [1, 3]}]},
+            "obstacles[0]", "inside the field")
+    refused({"obstacles": [{"kind": "polygon", "points": [[1, 1], [2, 1], [1.5, -1]]}]},
+            "obstacles[0]", "inside the field")
+
+
+def test_unknown_obstacle_kind_and_box_order() -> None:
+    refused({"obstacles": [{"kind": "star", "center": [1, 1]}]}, "obstacles[0]", "kind")
+    refused({"obstacles": [{"kind": "box", "min": [2, 1], "max": [1, 2]}]}, "obstacles[0].max",
+            "exceed")
+
+
+@pytest.mark.parametrize("ob", [
+    {"kind": "box", "min": [2.1, 1.6], "max": [2.4, 2.0]},
+    {"kind": "circle", "center": [2.95, 1.5], "radius": 0.05},
+    {"kind": "segment", "a": [2.0, 1.775], "b": [3.2, 1.775], "thickness": 0.01},
+    {"kind": "polygon", "points": [[2.5, 1.3], [2.7, 1.3], [2.6, 1.5]]},
+])
+def test_robot_starting_inside_an_obstacle(ob: dict[str, Any]) -> None:
+    refused({"obstacles": [ob]}, "robots.initial (robot", "inside obstacles[0]")
+
+
+def test_robot_starting_outside_the_field() -> None:
+    refused({"robots": {"initial": [3.4, 1.6]}}, "robots.initial (robot 1)", "inside the field")
+
+
+def test_robots_starting_on_top_of_each_other() -> None:
+    refused({"robots": {"offsets": [[0, 0]] * 6}}, "robots.offsets", "overlapping")
+
+
+def test_unknown_keys_name_the_table_and_the_allowed_keys() -> None:
+    p = refused({"robots": {"cuont": 6}}, "robots.cuont", "unknown key in robots", "count")
+    assert p.value == 6
+    refused({"robot": {}}, "robot", "unknown key in the top level")
+    refused({"obstacles": [{"kind": "box", "min": [1, 1], "max": [2, 2], "color": "red"}]},
+            "obstacles[0].color", "unknown key")
+
+
+def test_every_problem_is_reported_at_once() -> None:
+    found = problems({"graph": {"a": -1, "b": 0}, "channel": {"sigma": 0, "kind": "fast"}})
+    assert {p.field for p in found} == {"graph.a", "graph.b", "channel.sigma", "channel.kind"}
+    kind = next(p for p in found if p.field == "channel.kind")
+    assert "'direct', 'delayed' or 'scattering'" in kind.message and kind.value == "fast"
+
+
+def test_error_text_names_field_value_and_allowed() -> None:
+    with pytest.raises(ScenarioError) as info:
+        Scenario.parse({"sim": {"dt": -0.01}})
+    text = str(info.value)
+    assert "sim.dt" in text and "-0.01" in text and "> 0" in text
+    assert info.value.problems[0].as_dict() == {
+        "field": "sim.dt", "value": -0.01, "message": "must be > 0.0"}
+
+
+def test_large_networks_get_a_grid_formation() -> None:
+    s = Scenario.parse({"field": {"width": 30, "height": 30},
+                        "robots": {"count": 100, "initial": [15, 15], "accessible": [1]}})
+    offs = s.offset_list()
+    assert len(offs) == 100 and len(set(offs)) == 100
