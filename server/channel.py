@@ -72,7 +72,7 @@ def edge_blocks(
         mx = eye.copy() if delayed else zero
         return -gain * m, gain * m, mx, zero.copy()
     kappa = math.sqrt(2.0 * sigma)
-    a_inv = np.linalg.inv(m + sigma * eye)
+    a_inv: FloatArray = np.linalg.inv(m + sigma * eye).astype(np.float64)
     rx = a_inv @ m
     rs = (-kappa if side_i else kappa) * a_inv
     px = m @ rx - m
@@ -214,8 +214,8 @@ class Channel:
 
         # Delay line: slot k % D holds the messages emitted at tick k, by receiver.
         self._depth = int(self._ticks.max()) if has_line else 0
-        self._uniform = has_line and bool((self._ticks[line_h] == self._depth).all()) and bool(
-            line_h.all()
+        self._uniform = (
+            has_line and bool((self._ticks[line_h] == self._depth).all()) and bool(line_h.all())
         )
         self._line = np.zeros((max(self._depth, 1), 2 * h, 2))
         self._slot_energy = np.zeros(max(self._depth, 1))
@@ -279,15 +279,11 @@ class Channel:
     @property
     def state(self) -> FloatArray:
         """The robot state x = [q; xi], shape (2n, 2) (m); a view the simulation updates."""
-        return self._v[: self._rows]
-
-    @property
-    def input(self) -> FloatArray:
-        """u_h, shape (2,) (m/s): a view the simulation writes before ``couple``."""
-        return self._v[-1]
+        state: FloatArray = self._v[: self._rows]
+        return state
 
     def couple(self) -> FloatArray:
-        """Run one tick of the channel on the current ``state`` and ``input``.
+        """Run one tick of the channel on the current ``state`` and ``u`` (u_h, m/s).
 
         Reads the messages arriving now, applies B, files the messages emitted now and
         updates ``wave_energy``. Returns B V, shape (R, 2), a view valid until the next call:
@@ -350,11 +346,7 @@ class Channel:
             # Old in-flight message number i (0 = oldest, read next) was emitted at
             # k - old_d + i and sits in old slot (k - old_d + i) % old_depth.
             i = np.clip(s + old_d - new_d, 0, np.maximum(old_d - 1, 0))
-            msg = (
-                old_line[(k - old_d + i) % old_depth, rows]
-                if old_depth
-                else np.zeros_like(fresh)
-            )
+            msg = old_line[(k - old_d + i) % old_depth, rows] if old_depth else np.zeros_like(fresh)
             msg = np.where((old_d > 0)[:, None], msg, fresh)
             line[(k + s - new_d) % self._depth, rows] = np.where(
                 (new_d > s)[:, None], msg, line[(k + s - new_d) % self._depth, rows]

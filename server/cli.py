@@ -38,8 +38,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
         print(f"  description {s.description.strip().splitlines()[0]}")
     print(f"  robots      {s.robots.count}, accessible {s.robots.accessible}")
     print(f"  graph       {len(net_edges)} edges, a = {s.graph.a}, b = {s.graph.b}")
-    print(f"  channel     {s.channel.kind}, T = {delay} s, sigma = {s.channel.sigma}, "
-          f"history {s.channel.history}")
+    print(
+        f"  channel     {s.channel.kind}, T = {delay} s, sigma = {s.channel.sigma}, "
+        f"history {s.channel.history}"
+    )
     print(f"  reference   q_r = {list(s.reference.position)}, tolerance {s.reference.tolerance} m")
     print(f"  sim         dt = {s.sim.dt} s, duration {s.sim.duration} s, plant {s.sim.plant}")
     print(f"  operator    {s.operator.model} (gain {s.operator.gain}, vmax {s.operator.vmax})")
@@ -58,9 +60,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     arrival = m["arrival_time"]
     print(
         f"{s.name}: {result.summary['ticks']} ticks; "
-        + (f"every robot within {s.reference.tolerance} m of q_r from t = {arrival:.2f} s"
-           if arrival is not None else
-           f"not every robot reached q_r (max error at the end {m['final_max_error']:.3f} m)")
+        + (
+            f"every robot within {s.reference.tolerance} m of q_r from t = {arrival:.2f} s"
+            if arrival is not None
+            else f"not every robot reached q_r (max error at the end {m['final_max_error']:.3f} m)"
+        )
     )
     print(f"  wrote {Path(args.out) / 'samples.csv'} and {Path(args.out) / 'summary.json'}")
     return 0

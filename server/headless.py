@@ -57,18 +57,34 @@ def run(
             bar.update(done)
     if bar is not None:
         bar.close()
-    result = metrics.result()
-    result["contacts"] = sim.contacts().as_dict()
-    result["s0"] = sim.s0
-    summary = {
-        "scenario": scenario.resolved().model_dump(mode="json"),
-        "operator": scenario.operator.model_dump(mode="json", exclude_none=True),
-        "dt": sim.dt,
-        "ticks": total,
-        "metrics": result,
-    }
+    summary = summarize(scenario, metrics, sim.contacts().as_dict(), sim.s0, total)
     sim.plant.close()
     return RunResult(rows, summary)
+
+
+def summarize(
+    scenario: Scenario,
+    metrics: Metrics,
+    contacts: dict[str, object] | None,
+    s0: float,
+    ticks: int,
+) -> dict[str, Any]:
+    """The ``summary.json`` of a trial: the resolved scenario, the operator model, the
+    measures. One construction for ``hrn run`` and the live server, so their files agree.
+
+    ``contacts``: the plant's counts (``Contacts.as_dict``), None when unknown (a trial
+    interrupted by a crash); ``s0``: the storage S[0].
+    """
+    result = metrics.result()
+    result["contacts"] = contacts
+    result["s0"] = s0
+    return {
+        "scenario": scenario.resolved().model_dump(mode="json"),
+        "operator": scenario.operator.model_dump(mode="json", exclude_none=True),
+        "dt": scenario.sim.dt,
+        "ticks": ticks,
+        "metrics": result,
+    }
 
 
 def write(result: RunResult, out: str | Path) -> None:

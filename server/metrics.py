@@ -128,26 +128,29 @@ class Metrics:
 
     def result(self) -> dict[str, Any]:
         """The measures so far, JSON-ready (None where undefined)."""
-        fin = (lambda v: v if math.isfinite(v) else None)
         return {
             "samples": self.samples,
             "duration": self._t_last - (self._t_first or 0.0) + self.dt if self.samples else 0.0,
             "arrival_time": self._arrival(self._last_bad, self._bad_last_row),
             "z_arrival_time": self._arrival(self._last_bad_z, self._bad_last_row_z),
-            "final_max_error": fin(self._final_error),
-            "final_z_error": fin(self._final_z_error),
+            "final_max_error": _finite_or_none(self._final_error),
+            "final_z_error": _finite_or_none(self._final_z_error),
             "input_integral": self.input_integral,
             "input_variation": self.input_variation,
             "input_reversals": self.input_reversals,
             "path_length": self.path.tolist(),
-            "passivity_excess": fin(self.passivity_excess),
+            "passivity_excess": _finite_or_none(self.passivity_excess),
         }
 
 
-def from_rows(rows: FloatArray, n: int, q_r: FloatArray, tolerance: float, dt: float) -> dict[
-    str, Any
-]:
+def from_rows(
+    rows: FloatArray, n: int, q_r: FloatArray, tolerance: float, dt: float
+) -> dict[str, Any]:
     """The measures of a whole recorded trial."""
     m = Metrics(n, q_r, tolerance, dt)
     m.update(rows)
     return m.result()
+
+
+def _finite_or_none(v: float) -> float | None:
+    return v if math.isfinite(v) else None

@@ -140,8 +140,13 @@ class Replay:
         except (OSError, StopIteration, ValueError) as exc:
             raise ScenarioError(
                 "operator.file",
-                [Problem("operator.file", str(path),
-                         f"cannot replay: expected a samples.csv with t, uh_x, uh_y ({exc})")],
+                [
+                    Problem(
+                        "operator.file",
+                        str(path),
+                        f"cannot replay: expected a samples.csv with t, uh_x, uh_y ({exc})",
+                    )
+                ],
             ) from None
         if data.size == 0:
             data = np.zeros((0, 3))
@@ -166,8 +171,13 @@ def make_operator(scenario: Scenario) -> OperatorModel:
     op, dt = scenario.operator, scenario.sim.dt
     q_r = scenario.reference.position
     kw: dict[str, Any] = dict(
-        gain=op.gain, vmax=op.vmax, dt=dt, reaction_delay=op.reaction_delay, lag=op.lag,
-        noise=op.noise, seed=scenario.sim.seed,
+        gain=op.gain,
+        vmax=op.vmax,
+        dt=dt,
+        reaction_delay=op.reaction_delay,
+        lag=op.lag,
+        noise=op.noise,
+        seed=scenario.sim.seed,
     )
     if op.model == "proportional":
         return Proportional(q_r, **kw)
@@ -194,9 +204,14 @@ def parse_spec(spec: str) -> dict[str, Any]:
         if not sep or not key.strip():
             raise ScenarioError(
                 "--operator",
-                [Problem("--operator", spec,
-                         f"expected MODEL:key=value,key=value, e.g. proportional:gain=0.5 "
-                         f"(bad item {item!r})")],
+                [
+                    Problem(
+                        "--operator",
+                        spec,
+                        f"expected MODEL:key=value,key=value, e.g. proportional:gain=0.5 "
+                        f"(bad item {item!r})",
+                    )
+                ],
             )
         try:
             value: Any = json.loads(raw)
@@ -213,8 +228,11 @@ def with_operator(scenario: Scenario, spec: str | None) -> Scenario:
     fields = parse_spec(spec)
     data = scenario.model_dump(mode="json", exclude_none=True)
     data["operator"] = {**{"model": fields["model"]}, **{k: v for k, v in fields.items()}}
-    keep = {k: v for k, v in scenario.operator.model_dump(exclude_none=True).items()
-            if k in ("gain", "vmax") and k not in fields}
+    keep = {
+        k: v
+        for k, v in scenario.operator.model_dump(exclude_none=True).items()
+        if k in ("gain", "vmax") and k not in fields
+    }
     data["operator"] = {**keep, **data["operator"]}
     return Scenario.parse(apply_overrides(data, {}), source="--operator")
 

@@ -336,7 +336,9 @@ def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ScenarioError(str(path), [Problem("file", str(path), f"cannot read: {exc}")]) from None
+        raise ScenarioError(
+            str(path), [Problem("file", str(path), f"cannot read: {exc}")]
+        ) from None
     return loads(text, source=str(path), overrides=overrides)
 
 
@@ -458,11 +460,7 @@ def check(s: Scenario) -> list[Problem]:
         add(Problem("robots.accessible", acc, "at least one robot must be accessible"))
     for k, i in enumerate(acc):
         if not 1 <= i <= n:
-            add(
-                Problem(
-                    f"robots.accessible[{k}]", i, f"robot ids must be between 1 and {n}"
-                )
-            )
+            add(Problem(f"robots.accessible[{k}]", i, f"robot ids must be between 1 and {n}"))
     if len(set(acc)) != len(acc):
         add(Problem("robots.accessible", acc, "each robot is listed once"))
 
@@ -707,7 +705,9 @@ def _obstacle_extent(ob: Box | Circle | Segment | Polygon) -> list[tuple[float, 
         return [(x - r, y - r), (x + r, y + r)]
     if isinstance(ob, Segment):
         t = ob.thickness / 2
-        return [(p[0] + sx * t, p[1] + sy * t) for p in (ob.a, ob.b) for sx in (-1, 1) for sy in (-1, 1)]
+        return [
+            (p[0] + sx * t, p[1] + sy * t) for p in (ob.a, ob.b) for sx in (-1, 1) for sy in (-1, 1)
+        ]
     return list(ob.points)
 
 
@@ -776,8 +776,12 @@ def _problem_from_pydantic(err: Mapping[str, Any]) -> Problem:
     elif kind == "finite_number":
         msg = "must be a finite number (no inf or nan)"
     elif kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
-        sym = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<",
-               "less_than_equal": "<="}[kind]
+        sym = {
+            "greater_than": ">",
+            "greater_than_equal": ">=",
+            "less_than": "<",
+            "less_than_equal": "<=",
+        }[kind]
         bound = next(iter(ctx.values()), "?")
         msg = f"must be {sym} {bound}"
     elif kind == "literal_error":

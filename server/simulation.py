@@ -181,8 +181,10 @@ class Simulation:
         """S_rob = (1/m) sum_i (|q_i - q_r|^2 + |xi_i|^2) / 2."""
         x = self.state
         qbar = x[: self._n] - self.q_r
-        return 0.5 * (float(np.vdot(qbar, qbar)) + float(np.vdot(x[self._n :], x[self._n :]))) / (
-            self._m
+        return (
+            0.5
+            * (float(np.vdot(qbar, qbar)) + float(np.vdot(x[self._n :], x[self._n :])))
+            / (self._m)
         )
 
     def storage(self) -> float:
@@ -197,9 +199,7 @@ class Simulation:
         """z without a copy, for a caller that reads it at once (the hot loop)."""
         return self._z
 
-    def sample(
-        self, u_h: tuple[float, float] = (0.0, 0.0), out: FloatArray | None = None
-    ) -> Frame:
+    def sample(self, u_h: tuple[float, float] = (0.0, 0.0), out: FloatArray | None = None) -> Frame:
         """The current tick's sample without stepping (u_h as it would be applied).
 
         ``out``: a row of shape (8 + 4n,) to write into instead of a new array.

@@ -16,9 +16,7 @@ from server.scenario import Scenario
 FloatArray = NDArray[np.float64]
 
 
-def run_reference(
-    s: Scenario, u: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+def run_reference(s: Scenario, u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Simulate ``len(u)`` ticks of scenario ``s`` (kinematic plant, no speed cap) with the
     operator input ``u`` of shape (ticks, 2).
 

@@ -38,10 +38,18 @@ def wiggle(ticks: int, seed: int = 1) -> np.ndarray:
 
 
 SMALL = {
-    "robots": {"count": 5, "initial": [[1.0, 1.0], [1.3, 0.8], [1.6, 1.2], [0.8, 1.6], [1.2, 1.5]],
-               "offsets": [[0, 0]] * 5, "accessible": [2, 5], "radius": 0.01},
-    "graph": {"edges": [[1, 2], [2, 3], [3, 4], [4, 1], [2, 5], [3, 5]],
-              "a": [0.5, 1.0, 0.3, 2.0, 0.7, 1.1], "b": [0.2, 0.4, 1.0, 0.3, 0.5, 0.05]},
+    "robots": {
+        "count": 5,
+        "initial": [[1.0, 1.0], [1.3, 0.8], [1.6, 1.2], [0.8, 1.6], [1.2, 1.5]],
+        "offsets": [[0, 0]] * 5,
+        "accessible": [2, 5],
+        "radius": 0.01,
+    },
+    "graph": {
+        "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [2, 5], [3, 5]],
+        "a": [0.5, 1.0, 0.3, 2.0, 0.7, 1.1],
+        "b": [0.2, 0.4, 1.0, 0.3, 0.5, 0.05],
+    },
 }
 
 
@@ -54,8 +62,7 @@ DELAYS: list[Any] = [0.0, 0.03, [0.01, 0.05, 0.0, 0.02, 0.04, 0.03]]
 )
 @pytest.mark.parametrize("history", ["steady", "zero"])
 def test_matches_the_papers_equations(kind: str, history: str, delay: Any) -> None:
-    s = scenario(**SMALL, channel={"kind": kind, "history": history, "delay": delay,
-                                   "sigma": 0.7})
+    s = scenario(**SMALL, channel={"kind": kind, "history": history, "delay": delay, "sigma": 0.7})
     u = wiggle(150)
     q, rows = simulate(s, u)
     q_ref, xi_ref, e_ref = run_reference(s, u)
@@ -71,12 +78,15 @@ def test_scattering_at_zero_delay_is_direct_at_half_gain() -> None:
     a = np.array(SMALL["graph"]["a"])
     b = np.array(SMALL["graph"]["b"])
     scat = scenario(**base, channel={"kind": "scattering", "delay": 0.0})
-    scat = scat.model_copy(update={"graph": scat.graph.model_copy(
-        update={"a": a.tolist(), "b": b.tolist()})})
-    half = scat.model_copy(update={
-        "channel": scat.channel.model_copy(update={"kind": "direct"}),
-        "graph": scat.graph.model_copy(update={"a": (a / 2).tolist(), "b": (b / 2).tolist()}),
-    })
+    scat = scat.model_copy(
+        update={"graph": scat.graph.model_copy(update={"a": a.tolist(), "b": b.tolist()})}
+    )
+    half = scat.model_copy(
+        update={
+            "channel": scat.channel.model_copy(update={"kind": "direct"}),
+            "graph": scat.graph.model_copy(update={"a": (a / 2).tolist(), "b": (b / 2).tolist()}),
+        }
+    )
     u = wiggle(400)
     q_s, rows_s = simulate(scat, u)
     q_d, rows_d = simulate(half, u)
@@ -131,20 +141,22 @@ def test_zero_history_makes_robots_lurch_toward_the_origin() -> None:
 
 
 def test_sparse_operator_equals_dense(monkeypatch: pytest.MonkeyPatch) -> None:
-    s = scenario(**SMALL, channel={"kind": "scattering", "delay": [0.01, 0.05, 0.0, 0.02, 0.04,
-                                                                   0.03]})
+    s = scenario(
+        **SMALL, channel={"kind": "scattering", "delay": [0.01, 0.05, 0.0, 0.02, 0.04, 0.03]}
+    )
     u = wiggle(120)
-    q_dense, rows_dense = simulate(s, u)
+    _, rows_dense = simulate(s, u)
     monkeypatch.setattr(channel_mod, "DENSE_LIMIT", 0)
     sim = Simulation(s)
     assert sim.channel._op_dense is None
-    q_sparse, rows_sparse = simulate(s, u)
+    _, rows_sparse = simulate(s, u)
     np.testing.assert_allclose(rows_sparse, rows_dense, atol=1e-13, rtol=1e-13)
 
 
 def test_energy_bookkeeping_matches_a_recount() -> None:
-    s = scenario(**SMALL, channel={"kind": "scattering", "delay": [0.01, 0.05, 0.0, 0.02, 0.04,
-                                                                   0.03]})
+    s = scenario(
+        **SMALL, channel={"kind": "scattering", "delay": [0.01, 0.05, 0.0, 0.02, 0.04, 0.03]}
+    )
     sim = Simulation(s)
     for uk in wiggle(500):
         sim.step(tuple(uk))

@@ -36,8 +36,9 @@ def test_no_arrival_when_the_end_is_outside() -> None:
 
 def test_inside_from_the_start() -> None:
     q = np.zeros((4, 1, 2))
-    assert from_rows(rows_for(q, np.zeros((4, 2))), 1, np.zeros(2), 0.05, 0.1)[
-        "arrival_time"] == 0.0
+    assert (
+        from_rows(rows_for(q, np.zeros((4, 2))), 1, np.zeros(2), 0.05, 0.1)["arrival_time"] == 0.0
+    )
 
 
 def test_input_measures_and_path_length() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -48,7 +49,7 @@ def test_lag_is_first_order() -> None:
     z = np.zeros(2)
     u = [op.command(k * 0.01, z)[0] for k in range(50)]
     assert u[-1] == pytest.approx(1.0 - math.exp(-50 * 0.01 / 0.5), rel=1e-9)
-    assert all(a < b for a, b in zip(u, u[1:], strict=False))
+    assert all(a < b for a, b in itertools.pairwise(u))
 
 
 def test_noise_is_seeded() -> None:
@@ -62,8 +63,7 @@ def test_noise_is_seeded() -> None:
 
 
 def test_waypoints_visit_targets_in_order_then_q_r() -> None:
-    op = Waypoints((0.0, 0.0), [(1.0, 0.0), (1.0, 1.0)], reach=0.1, gain=1.0, vmax=10.0,
-                   dt=0.01)
+    op = Waypoints((0.0, 0.0), [(1.0, 0.0), (1.0, 1.0)], reach=0.1, gain=1.0, vmax=10.0, dt=0.01)
     assert op.command(0, np.array([0.0, 0.0])) == pytest.approx((1.0, 0.0))
     assert op.command(0, np.array([0.95, 0.0])) == pytest.approx((0.05, 1.0))
     assert op.index == 1
@@ -90,9 +90,15 @@ def test_replay_refuses_a_file_without_the_columns(tmp_path: Path) -> None:
 
 def test_spec_parsing() -> None:
     assert parse_spec("proportional:gain=0.5,vmax=0.2") == {
-        "model": "proportional", "gain": 0.5, "vmax": 0.2}
+        "model": "proportional",
+        "gain": 0.5,
+        "vmax": 0.2,
+    }
     assert parse_spec("waypoints:points=[[1.6,2.0],[0.5,0.6]],reach=0.1") == {
-        "model": "waypoints", "points": [[1.6, 2.0], [0.5, 0.6]], "reach": 0.1}
+        "model": "waypoints",
+        "points": [[1.6, 2.0], [0.5, 0.6]],
+        "reach": 0.1,
+    }
     assert parse_spec("replay:file=out/samples.csv")["file"] == "out/samples.csv"
     with pytest.raises(ScenarioError, match="expected MODEL:key=value"):
         parse_spec("proportional:gain")
@@ -102,7 +108,7 @@ def test_spec_is_validated_like_the_scenario() -> None:
     s = Scenario()
     with pytest.raises(ScenarioError, match=r"operator\.gain: must be > 0"):
         with_operator(s, "proportional:gain=-1")
-    with pytest.raises(ScenarioError, match="operator.model"):
+    with pytest.raises(ScenarioError, match=r"operator\.model"):
         with_operator(s, "telepathy:gain=1")
     with pytest.raises(ScenarioError, match="unknown key in operator"):
         with_operator(s, "proportional:gian=1")

@@ -68,7 +68,7 @@ def test_overrides_use_the_same_validation() -> None:
 
 
 def test_bad_toml_says_where() -> None:
-    with pytest.raises(ScenarioError, match="not valid TOML.*line 2"):
+    with pytest.raises(ScenarioError, match=r"not valid TOML.*line 2"):
         scenario.loads("[robots]\ncount = = 3\n")
 
 
@@ -78,19 +78,30 @@ def test_missing_file_is_named(tmp_path: Path) -> None:
 
 
 def test_disconnected_graph() -> None:
-    p = refused({"graph": {"edges": [[1, 2], [2, 3], [4, 5], [5, 6]]}}, "graph.edges",
-                "connected", "{1, 2, 3}", "{4, 5, 6}")
+    p = refused(
+        {"graph": {"edges": [[1, 2], [2, 3], [4, 5], [5, 6]]}},
+        "graph.edges",
+        "connected",
+        "{1, 2, 3}",
+        "{4, 5, 6}",
+    )
     assert p.value == [[1, 2], [2, 3], [4, 5], [5, 6]]
 
 
 def test_self_loop() -> None:
-    refused({"graph": {"edges": [[1, 2], [2, 2], [2, 3], [3, 4], [4, 5], [5, 6]]}},
-            "graph.edges[1]", "self-loop")
+    refused(
+        {"graph": {"edges": [[1, 2], [2, 2], [2, 3], [3, 4], [4, 5], [5, 6]]}},
+        "graph.edges[1]",
+        "self-loop",
+    )
 
 
 def test_duplicate_edge_either_way_round() -> None:
-    refused({"graph": {"edges": [[1, 2], [2, 1], [2, 3], [3, 4], [4, 5], [5, 6]]}},
-            "graph.edges[1]", "duplicate")
+    refused(
+        {"graph": {"edges": [[1, 2], [2, 1], [2, 3], [3, 4], [4, 5], [5, 6]]}},
+        "graph.edges[1]",
+        "duplicate",
+    )
 
 
 def test_out_of_range_robot_id_in_an_edge() -> None:
@@ -141,33 +152,49 @@ def test_non_finite_numbers(value: float) -> None:
 
 
 def test_non_finite_in_toml_text() -> None:
-    with pytest.raises(ScenarioError, match="channel.delay: must be a finite number"):
+    with pytest.raises(ScenarioError, match=r"channel\.delay: must be a finite number"):
         scenario.loads("[channel]\ndelay = inf\n")
 
 
 def test_obstacles_outside_the_field() -> None:
-    refused({"obstacles": [{"kind": "box", "min": [3.0, 0.5], "max": [4.0, 1.0]}]},
-            "obstacles[0]", "inside the field")
-    refused({"obstacles": [{"kind": "circle", "center": [0.05, 1.0], "radius": 0.1}]},
-            "obstacles[0]", "inside the field")
-    refused({"obstacles": [{"kind": "segment", "a": [1, 1], "b": [1, 3]}]},
-            "obstacles[0]", "inside the field")
-    refused({"obstacles": [{"kind": "polygon", "points": [[1, 1], [2, 1], [1.5, -1]]}]},
-            "obstacles[0]", "inside the field")
+    refused(
+        {"obstacles": [{"kind": "box", "min": [3.0, 0.5], "max": [4.0, 1.0]}]},
+        "obstacles[0]",
+        "inside the field",
+    )
+    refused(
+        {"obstacles": [{"kind": "circle", "center": [0.05, 1.0], "radius": 0.1}]},
+        "obstacles[0]",
+        "inside the field",
+    )
+    refused(
+        {"obstacles": [{"kind": "segment", "a": [1, 1], "b": [1, 3]}]},
+        "obstacles[0]",
+        "inside the field",
+    )
+    refused(
+        {"obstacles": [{"kind": "polygon", "points": [[1, 1], [2, 1], [1.5, -1]]}]},
+        "obstacles[0]",
+        "inside the field",
+    )
 
 
 def test_unknown_obstacle_kind_and_box_order() -> None:
     refused({"obstacles": [{"kind": "star", "center": [1, 1]}]}, "obstacles[0]", "kind")
-    refused({"obstacles": [{"kind": "box", "min": [2, 1], "max": [1, 2]}]}, "obstacles[0].max",
-            "exceed")
+    refused(
+        {"obstacles": [{"kind": "box", "min": [2, 1], "max": [1, 2]}]}, "obstacles[0].max", "exceed"
+    )
 
 
-@pytest.mark.parametrize("ob", [
-    {"kind": "box", "min": [2.1, 1.6], "max": [2.4, 2.0]},
-    {"kind": "circle", "center": [2.95, 1.5], "radius": 0.05},
-    {"kind": "segment", "a": [2.0, 1.775], "b": [3.2, 1.775], "thickness": 0.01},
-    {"kind": "polygon", "points": [[2.5, 1.3], [2.7, 1.3], [2.6, 1.5]]},
-])
+@pytest.mark.parametrize(
+    "ob",
+    [
+        {"kind": "box", "min": [2.1, 1.6], "max": [2.4, 2.0]},
+        {"kind": "circle", "center": [2.95, 1.5], "radius": 0.05},
+        {"kind": "segment", "a": [2.0, 1.775], "b": [3.2, 1.775], "thickness": 0.01},
+        {"kind": "polygon", "points": [[2.5, 1.3], [2.7, 1.3], [2.6, 1.5]]},
+    ],
+)
 def test_robot_starting_inside_an_obstacle(ob: dict[str, Any]) -> None:
     refused({"obstacles": [ob]}, "robots.initial (robot", "inside obstacles[0]")
 
@@ -184,8 +211,11 @@ def test_unknown_keys_name_the_table_and_the_allowed_keys() -> None:
     p = refused({"robots": {"cuont": 6}}, "robots.cuont", "unknown key in robots", "count")
     assert p.value == 6
     refused({"robot": {}}, "robot", "unknown key in the top level")
-    refused({"obstacles": [{"kind": "box", "min": [1, 1], "max": [2, 2], "color": "red"}]},
-            "obstacles[0].color", "unknown key")
+    refused(
+        {"obstacles": [{"kind": "box", "min": [1, 1], "max": [2, 2], "color": "red"}]},
+        "obstacles[0].color",
+        "unknown key",
+    )
 
 
 def test_every_problem_is_reported_at_once() -> None:
@@ -201,11 +231,18 @@ def test_error_text_names_field_value_and_allowed() -> None:
     text = str(info.value)
     assert "sim.dt" in text and "-0.01" in text and "> 0" in text
     assert info.value.problems[0].as_dict() == {
-        "field": "sim.dt", "value": -0.01, "message": "must be > 0.0"}
+        "field": "sim.dt",
+        "value": -0.01,
+        "message": "must be > 0.0",
+    }
 
 
 def test_large_networks_get_a_grid_formation() -> None:
-    s = Scenario.parse({"field": {"width": 30, "height": 30},
-                        "robots": {"count": 100, "initial": [15, 15], "accessible": [1]}})
+    s = Scenario.parse(
+        {
+            "field": {"width": 30, "height": 30},
+            "robots": {"count": 100, "initial": [15, 15], "accessible": [1]},
+        }
+    )
     offs = s.offset_list()
     assert len(offs) == 100 and len(set(offs)) == 100

@@ -18,13 +18,16 @@ SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
 
 def test_delay_free_decay_rate_matches_the_eigenvalues() -> None:
-    s = Scenario.parse({
-        "robots": {"initial": [[1.0, 1.0], [1.5, 1.2], [2.0, 0.8], [2.2, 1.6], [1.4, 1.8],
-                               [0.9, 1.5]]},
-        "channel": {"kind": "direct", "delay": 0.0},
-        "graph": {"a": 1.0, "b": 0.3},
-        "sim": {"plant": "kinematic", "dt": 0.001},
-    })
+    s = Scenario.parse(
+        {
+            "robots": {
+                "initial": [[1.0, 1.0], [1.5, 1.2], [2.0, 0.8], [2.2, 1.6], [1.4, 1.8], [0.9, 1.5]]
+            },
+            "channel": {"kind": "direct", "delay": 0.0},
+            "graph": {"a": 1.0, "b": 0.3},
+            "sim": {"plant": "kinematic", "dt": 0.001},
+        }
+    )
     net = Network.from_scenario(s)
     eig = np.linalg.eigvals(net.direct_system())
     # Consensus modes sit at 0; the slowest of the rest sets the decay of disagreement.
@@ -70,12 +73,14 @@ def test_naive_delayed_scheme_breaks_the_energy_balance() -> None:
 
 @pytest.mark.parametrize("delay", [0.1, 1.0, 5.0])
 def test_proposition_1_every_robot_reaches_q_r(delay: float) -> None:
-    s = Scenario.parse({
-        "graph": {"a": 2.0, "b": 1.0},
-        "channel": {"kind": "scattering", "delay": delay},
-        "sim": {"plant": "kinematic", "duration": 300.0},
-        "operator": {"model": "proportional", "gain": 0.5, "vmax": 0.2},
-    })
+    s = Scenario.parse(
+        {
+            "graph": {"a": 2.0, "b": 1.0},
+            "channel": {"kind": "scattering", "delay": delay},
+            "sim": {"plant": "kinematic", "duration": 300.0},
+            "operator": {"model": "proportional", "gain": 0.5, "vmax": 0.2},
+        }
+    )
     result = headless.run(s)
     q = result.rows[-1, 5:17].reshape(6, 2)
     err = np.linalg.norm(q - np.array(s.reference.position), axis=1)
@@ -86,8 +91,10 @@ def test_proposition_1_every_robot_reaches_q_r(delay: float) -> None:
 def test_delayed_fails_on_why_scattering() -> None:
     base = scenario.load(SCENARIOS / "why-scattering.toml")
     ok = headless.run(base, duration=200)
-    bad = headless.run(base.model_copy(update={
-        "channel": base.channel.model_copy(update={"kind": "delayed"})}), duration=300)
+    bad = headless.run(
+        base.model_copy(update={"channel": base.channel.model_copy(update={"kind": "delayed"})}),
+        duration=300,
+    )
     q_r = np.array(base.reference.position)
 
     def err(rows: np.ndarray, t: float) -> float:
@@ -140,8 +147,9 @@ def test_deterministic_for_a_seed() -> None:
     a = headless.run(s, duration=20).rows
     b = headless.run(s, duration=20).rows
     np.testing.assert_array_equal(a, b)
-    c = headless.run(s.model_copy(update={"sim": s.sim.model_copy(update={"seed": 7})}),
-                     duration=20).rows
+    c = headless.run(
+        s.model_copy(update={"sim": s.sim.model_copy(update={"seed": 7})}), duration=20
+    ).rows
     assert not np.array_equal(a, c)
 
 
