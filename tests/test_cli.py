@@ -1,0 +1,139 @@
+"""``hrn validate`` and ``hrn run`` as a user runs them: real processes, real files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from server.simulation import columns
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+
+
+def hrn(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "server", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+
+
+def test_validate_ok_prints_a_summary() -> None:
+    res = hrn("validate", str(SCENARIOS / "paper-delay.toml"))
+    assert res.returncode == 0, res.stderr
+    assert "ok" in res.stdout and "scattering, T = 0.5 s" in res.stdout
+
+
+def test_validate_bad_file_lists_every_problem(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[graph]\na = -1\n[channel]\nkind = "fast"\n[robots]\ncuont = 3\n')
+    res = hrn("validate", str(bad))
+    assert res.returncode == 1
+    for text in ("graph.a: must be > 0", "channel.kind: must be one of", "robots.cuont"):
+        assert text in res.stderr
+    assert res.stdout == ""
+
+
+def test_validate_with_overrides() -> None:
+    res = hrn("validate", str(SCENARIOS / "paper-delay.toml"), "--set", "channel.delay=-2")
+    assert res.returncode == 1 and "channel.delay: must be >= 0" in res.stderr
+    res = hrn("validate", str(SCENARIOS / "paper-delay.toml"), "--set", "channel.delay=1.0")
+    assert res.returncode == 0 and "T = 1.0 s" in res.stdout
+
+
+def test_run_writes_samples_and_summary(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    res = hrn(
+        "run",
+        str(SCENARIOS / "paper-delay.toml"),
+        "--duration",
+        "5",
+        "--set",
+        "sim.plant=kinematic",
+        "--operator",
+        "proportional:gain=0.5,vmax=0.2",
+        "--out",
+        str(out),
+    )
+    assert res.returncode == 0, res.stderr
+    assert res.stderr == ""  # no progress bar when piped
+    with (out / "samples.csv").open() as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        rows = list(reader)
+    assert header == columns(6)
+    assert len(rows) == 500
+    assert float(rows[0][0]) == 0.0 and float(rows[-1][0]) == pytest.approx(4.99)
+    summary = json.loads((out / "summary.json").read_text())
+    m = summary["metrics"]
+    for key in (
+        "arrival_time",
+        "z_arrival_time",
+        "final_max_error",
+        "input_integral",
+        "input_variation",
+        "input_reversals",
+        "path_length",
+        "contacts",
+        "passivity_excess",
+    ):
+        assert key in m
+    assert m["arrival_time"] is None  # 5 s is far too short to arrive
+    assert summary["scenario"]["channel"]["delay"] == 0.5
+    assert summary["scenario"]["graph"]["edges"][0] == [1, 2]
+    assert summary["operator"]["model"] == "proportional"
+
+
+def test_run_refuses_a_bad_operator(tmp_path: Path) -> None:
+    res = hrn(
+        "run",
+        str(SCENARIOS / "paper-delay.toml"),
+        "--operator",
+        "proportional:gain=x",
+        "--out",
+        str(tmp_path),
+    )
+    assert res.returncode == 1
+    assert "operator.gain" in res.stderr
+    assert not (tmp_path / "samples.csv").exists()
+
+
+def test_run_without_out_is_a_usage_error() -> None:
+    res = hrn("run", str(SCENARIOS / "paper-delay.toml"))
+    assert res.returncode == 2 and "--out" in res.stderr
+
+
+def test_progress_bar_draws_only_after_a_second(monkeypatch: pytest.MonkeyPatch) -> None:
+    import io
+
+    from server import headless
+
+    now = [100.0]
+    monkeypatch.setattr(headless.time, "monotonic", lambda: now[0])
+    out = io.StringIO()
+    bar = headless._Bar(out, 1000)
+    bar.update(100)
+    assert out.getvalue() == ""  # a short run prints nothing
+    now[0] = 102.0
+    bar.update(500)
+    bar.close()
+    text = out.getvalue()
+    assert "50.0%" in text and "2.0s left" in text and text.endswith("\n")
+
+
+def test_progress_goes_to_a_terminal_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    import io
+
+    from server import headless
+
+    monkeypatch.setattr(headless.sys, "stderr", io.StringIO())
+    assert headless.progress_stream() is None
