@@ -12,6 +12,7 @@ float64, C-contiguous, row i-1 for robot i; velocities (m/s) likewise.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -56,6 +57,32 @@ class Contacts:
             "robot_robot_events": int(self.robot_robot_events),
             "total_events": int(self.robot_events.sum()),
         }
+
+
+def check_velocity(velocity: FloatArray, shape: tuple[int, ...]) -> float:
+    """Check a velocity command; return its sum of squares sum_i |v_i|^2 ((m/s)^2).
+
+    Raises TypeError unless ``velocity`` is a numpy array, ValueError unless it has ``shape``
+    (n, 2) and finite entries. Cheap enough for every tick (~0.5 us at n = 6): a shape
+    comparison and one dot product, which is NaN or infinite exactly when an entry is (or when
+    a speed exceeds ~1e154 m/s, which is refused too).
+    """
+    if not isinstance(velocity, np.ndarray):
+        raise TypeError(
+            f"velocity must be a numpy array with shape {shape} (m/s), "
+            f"got {type(velocity).__name__}"
+        )
+    if velocity.shape != shape:
+        raise ValueError(
+            f"velocity must have shape {shape} (one (vx, vy) row per robot, m/s), "
+            f"got {velocity.shape}"
+        )
+    sumsq = float(np.vdot(velocity, velocity))
+    if not math.isfinite(sumsq):
+        if np.isfinite(velocity).all():
+            raise ValueError("velocity is too large to be a speed (|v| > 1e150 m/s)")
+        raise ValueError("velocity must be finite (m/s): got NaN or infinity")
+    return sumsq
 
 
 @runtime_checkable
@@ -120,6 +147,9 @@ class KinematicPlant:
         return self._eta.copy()
 
     def step(self, velocity: FloatArray, dt: float) -> FloatArray:
+        """eta += dt * velocity (shape (n, 2), m/s); returns eta, reused by the next call.
+        Raises as ``check_velocity`` does, before changing anything."""
+        check_velocity(velocity, self._eta.shape)
         self._eta += dt * velocity
         return self._eta
 

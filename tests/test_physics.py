@@ -12,10 +12,11 @@ from collections.abc import Sequence
 
 import numpy as np
 import pymunk
+import pymunk.batch as batch
 import pytest
 
 from server.physics import PymunkPlant
-from server.plant import KinematicPlant
+from server.plant import FloatArray, KinematicPlant
 from server.scenario import PAPER_OFFSETS, Box, Circle, Polygon, Scenario, Segment
 
 R = 0.06  # robot radius (m)
@@ -25,28 +26,30 @@ DT = 0.01  # tick (s)
 Obstacle = Box | Circle | Segment | Polygon
 
 
-def one(x: float, y: float, obstacles: Sequence[Obstacle] = (), **kw: float) -> PymunkPlant:
-    return PymunkPlant(np.array([[x, y]]), R, W, H, obstacles, **kw)
+def one(x: float, y: float, obstacles: Sequence[Obstacle] = (), grace: float = 0.1) -> PymunkPlant:
+    return PymunkPlant(np.array([[x, y]]), R, W, H, obstacles, grace=grace)
 
 
-def drive(plant: PymunkPlant, velocity: Sequence[Sequence[float]], seconds: float) -> np.ndarray:
+def drive(plant: PymunkPlant, velocity: Sequence[Sequence[float]], seconds: float) -> FloatArray:
     """Step with a constant velocity; return the poses of every tick, shape (ticks, n, 2)."""
     v = np.array(velocity, dtype=np.float64)
-    return np.array([plant.step(v, DT).copy() for _ in range(round(seconds / DT))])
+    track: FloatArray = np.array([plant.step(v, DT).copy() for _ in range(round(seconds / DT))])
+    return track
 
 
 # -- geometry helpers for the checks (independent of the plant) ----------------------------
 
 
-def _segment_distance(p: np.ndarray, a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+def _segment_distance(p: FloatArray, a: Sequence[float], b: Sequence[float]) -> FloatArray:
     """Distance of points p (shape (k, 2)) to the segment ab."""
     a_, b_ = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     d = b_ - a_
     t = np.clip(((p - a_) @ d) / (d @ d), 0.0, 1.0)
-    return np.hypot(*(p - a_ - t[:, None] * d).T)
+    dist: FloatArray = np.hypot(*(p - a_ - t[:, None] * d).T)
+    return dist
 
 
-def _inside_polygon(p: np.ndarray, pts: Sequence[Sequence[float]]) -> np.ndarray:
+def _inside_polygon(p: FloatArray, pts: Sequence[Sequence[float]]) -> FloatArray:
     inside = np.zeros(len(p), dtype=bool)
     x, y = p[:, 0], p[:, 1]
     for k in range(len(pts)):
@@ -58,11 +61,12 @@ def _inside_polygon(p: np.ndarray, pts: Sequence[Sequence[float]]) -> np.ndarray
     return inside
 
 
-def signed_distance(ob: Obstacle, p: np.ndarray) -> np.ndarray:
+def signed_distance(ob: Obstacle, p: FloatArray) -> FloatArray:
     """Distance of the centres p (shape (k, 2)) to the obstacle's surface (m), negative
     inside it."""
     if isinstance(ob, Circle):
-        return np.hypot(*(p - np.array(ob.center)).T) - ob.radius
+        dist: FloatArray = np.hypot(*(p - np.array(ob.center)).T) - ob.radius
+        return dist
     if isinstance(ob, Segment):
         return _segment_distance(p, ob.a, ob.b) - ob.thickness / 2
     if isinstance(ob, Box):
@@ -71,7 +75,8 @@ def signed_distance(ob: Obstacle, p: np.ndarray) -> np.ndarray:
     else:
         pts = list(ob.points)
     d = np.min([_segment_distance(p, pts[k], pts[(k + 1) % len(pts)]) for k in range(len(pts))], 0)
-    return np.where(_inside_polygon(p, pts), -d, d)
+    signed: FloatArray = np.where(_inside_polygon(p, pts), -d, d)
+    return signed
 
 
 # -- free motion ---------------------------------------------------------------------------
@@ -113,7 +118,8 @@ def test_free_motion_exact_for_a_thousand_robots() -> None:
 
 
 def test_bodies_never_rotate_and_static_body_stays_put() -> None:
-    plant = PymunkPlant(np.array([[1.0, 1.0], [1.5, 1.02]]), R, W, H, [Circle(kind="circle", center=(2.0, 1.0), radius=0.1)])
+    post: list[Obstacle] = [Circle(kind="circle", center=(2.0, 1.0), radius=0.1)]
+    plant = PymunkPlant(np.array([[1.0, 1.0], [1.5, 1.02]]), R, W, H, post)
     drive(plant, [[0.5, 0.1], [-0.5, 0.0]], 2.0)
     plant.halt()
     drive(plant, [[0.3, 0.4], [0.0, -1.0]], 3.0)
@@ -127,7 +133,7 @@ def test_bodies_never_rotate_and_static_body_stays_put() -> None:
 
 
 def test_space_and_bodies_are_set_up_as_specified() -> None:
-    obstacles = [
+    obstacles: list[Obstacle] = [
         Box(kind="box", min=(0.5, 0.5), max=(0.7, 0.7)),
         Circle(kind="circle", center=(1.0, 2.0), radius=0.1),
         Segment(kind="segment", a=(2.0, 0.5), b=(2.0, 1.5), thickness=0.02),
@@ -183,7 +189,16 @@ def test_robot_driven_into_a_thin_segment_stops_at_it(x0: float) -> None:
     assert plant.contacts().obstacle_events.tolist() == [1]
 
 
-U_SHAPE = [(2.0, 0.8), (2.6, 0.8), (2.6, 1.7), (2.0, 1.7), (2.0, 1.5), (2.4, 1.5), (2.4, 1.0), (2.0, 1.0)]
+U_SHAPE = [
+    (2.0, 0.8),
+    (2.6, 0.8),
+    (2.6, 1.7),
+    (2.0, 1.7),
+    (2.0, 1.5),
+    (2.4, 1.5),
+    (2.4, 1.0),
+    (2.0, 1.0),
+]
 OBSTACLES: list[Obstacle] = [
     Box(kind="box", min=(2.0, 1.0), max=(2.4, 1.5)),
     Circle(kind="circle", center=(2.2, 1.25), radius=0.2),
@@ -260,7 +275,9 @@ def test_max_speed_scales_fast_commands_and_keeps_direction() -> None:
     v = np.array([[0.3, 0.4], [0.06, -0.08]])  # 0.5 m/s (capped) and 0.1 m/s (kept)
     before = v.copy()
     eta = plant.step(v, DT).copy()
-    np.testing.assert_allclose(eta, [[1.0 + 0.0006, 1.0 + 0.0008], [2.0 + 0.0006, 1.0 - 0.0008]], atol=1e-12)
+    np.testing.assert_allclose(
+        eta, [[1.0 + 0.0006, 1.0 + 0.0008], [2.0 + 0.0006, 1.0 - 0.0008]], atol=1e-12
+    )
     np.testing.assert_array_equal(v, before)  # the caller's array is left alone
     eta2 = plant.step(v, DT)
     np.testing.assert_allclose(eta2 - eta, [[0.0006, 0.0008], [0.0006, -0.0008]], atol=1e-12)
@@ -288,6 +305,20 @@ def test_wall_contacts_count_events_and_time() -> None:
     assert c.robot_robot_events == 0
 
 
+def test_sliding_round_a_curved_obstacle_is_one_event() -> None:
+    """Sliding round a circle the body parts from it by micrometres and strikes it again a
+    tick later, over and over; the grace period makes that one event."""
+    post = Circle(kind="circle", center=(2.0, 1.25), radius=0.2)
+    plant = one(1.0, 1.3, [post])
+    track = drive(plant, [[0.3, 0.0]], 8.0)[:, 0]
+    assert track[-1, 0] > 2.5  # it got round
+    assert (R - signed_distance(post, track)).max() < 3e-3
+    assert plant.contacts().obstacle_events.tolist() == [1]
+    chattering = one(1.0, 1.3, [post], grace=0.0)
+    drive(chattering, [[0.3, 0.0]], 8.0)
+    assert chattering.contacts().obstacle_events[0] > 1  # what the grace period hides
+
+
 def test_a_corner_is_one_wall_contact() -> None:
     plant = one(3.0, 2.0)
     drive(plant, [[0.5, 0.5]], 3.0)
@@ -298,7 +329,7 @@ def test_a_corner_is_one_wall_contact() -> None:
 
 
 def test_obstacle_and_robot_contacts_are_attributed() -> None:
-    obstacles = [
+    obstacles: list[Obstacle] = [
         Circle(kind="circle", center=(0.5, 2.0), radius=0.1),
         Box(kind="box", min=(2.0, 0.2), max=(2.2, 0.6)),
         Circle(kind="circle", center=(3.0, 2.0), radius=0.1),
@@ -361,10 +392,10 @@ def test_from_scenario_places_bodies_at_q_plus_d() -> None:
     )
     plant = PymunkPlant.from_scenario(scenario)
     assert plant.count == 6
-    np.testing.assert_allclose(plant.poses(), np.array(PAPER_OFFSETS) + [2.6, 1.6])
+    np.testing.assert_allclose(plant.poses(), np.add(PAPER_OFFSETS, [2.6, 1.6]))
     assert plant.contacts().obstacle_events.shape == (2,)
     eta = plant.step(np.ones((6, 2)), DT)  # 1.41 m/s, capped at 0.1
-    step = eta - (np.array(PAPER_OFFSETS) + [2.6, 1.6])
+    step = eta - (np.add(PAPER_OFFSETS, [2.6, 1.6]))
     np.testing.assert_allclose(np.hypot(*step.T), 0.1 * DT)
     radii = {s.radius for s in plant.space.shapes if isinstance(s, pymunk.Circle)}
     assert radii == {scenario.robots.radius}
@@ -389,7 +420,7 @@ def test_bad_dt_is_refused(dt: float) -> None:
         (np.ones((1, 2)), {"max_speed": 0.0}, "max_speed"),
     ],
 )
-def test_bad_construction_is_refused(initial: np.ndarray, kw: dict[str, float], match: str) -> None:
+def test_bad_construction_is_refused(initial: FloatArray, kw: dict[str, float], match: str) -> None:
     args: dict[str, float] = {"radius": R, "width": W, "height": H, **kw}
     with pytest.raises(ValueError, match=match):
         PymunkPlant(initial, **args)  # type: ignore[arg-type]
@@ -400,26 +431,24 @@ def test_bad_construction_is_refused(initial: np.ndarray, kw: dict[str, float], 
 
 def test_each_step_is_one_batch_write_and_one_batch_read(monkeypatch: pytest.MonkeyPatch) -> None:
     """No Python loop over bodies: a tick at n = 1000 costs one batch call each way."""
-    import server.physics as physics
-
     calls = {"set": 0, "get": 0}
-    set_space_bodies, get_space_bodies = physics.batch.set_space_bodies, physics.batch.get_space_bodies
+    set_space_bodies, get_space_bodies = batch.set_space_bodies, batch.get_space_bodies
 
-    def counting_set(*args: object) -> None:
+    def counting_set(space: pymunk.Space, fields: batch.BodyFields, buf: batch.Buffer) -> None:
         calls["set"] += 1
-        set_space_bodies(*args)  # type: ignore[arg-type]
+        set_space_bodies(space, fields, buf)
 
-    def counting_get(*args: object) -> None:
+    def counting_get(space: pymunk.Space, fields: batch.BodyFields, buf: batch.Buffer) -> None:
         calls["get"] += 1
-        get_space_bodies(*args)  # type: ignore[arg-type]
+        get_space_bodies(space, fields, buf)
 
     n, cols = 1000, 32
     start = np.array([[0.5 + 0.3 * (i % cols), 0.5 + 0.3 * (i // cols)] for i in range(n)])
     plant = PymunkPlant(start, R, 11.0, 11.0)
     v = np.full((n, 2), 0.01)
     plant.step(v, DT)
-    monkeypatch.setattr(physics.batch, "set_space_bodies", counting_set)
-    monkeypatch.setattr(physics.batch, "get_space_bodies", counting_get)
+    monkeypatch.setattr(batch, "set_space_bodies", counting_set)
+    monkeypatch.setattr(batch, "get_space_bodies", counting_get)
     for _ in range(5):
         plant.step(v, DT)
     assert calls == {"set": 5, "get": 5}
