@@ -25,10 +25,9 @@ which is the direct scheme at half gain (both sides meet at r = (x_i + x_j)/2).
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from server.network import Network
@@ -204,13 +203,16 @@ class Channel:
                     dst = 2 * n + c * h + partner
                     put(dst[line_h], (c2 * n + owner)[line_h], mx[line_h, c, c2])
                     put(dst[line_h], (2 * n + c2 * h + hs)[line_h], ms[line_h, c, c2])
-        op = sp.coo_matrix(
-            (np.concatenate(vals), (np.concatenate(r_idx), np.concatenate(c_idx))),
-            shape=(rows, rows),
-        ).tocsr()
-        self._dense = rows <= DENSE_LIMIT
-        self._op_dense: FloatArray | None = op.toarray() if self._dense else None
-        self._op_sparse = op
+        r_all, c_all, v_all = np.concatenate(r_idx), np.concatenate(c_idx), np.concatenate(vals)
+        self._op_dense: FloatArray | None = None
+        self._op_sparse: Any = None
+        if rows <= DENSE_LIMIT:
+            self._op_dense = np.zeros((rows, rows))
+            np.add.at(self._op_dense, (r_all, c_all), v_all)
+        else:
+            import scipy.sparse  # only large networks pay for importing it
+
+            self._op_sparse = scipy.sparse.csr_matrix((v_all, (r_all, c_all)), shape=(rows, rows))
 
         # Delay line: slot k % D holds the messages emitted at tick k, by receiver.
         self._depth = int(self._ticks.max()) if has_line else 0

@@ -54,8 +54,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from server.operator import with_operator
 
     s = with_operator(_load(args), args.operator)
-    result = headless.run(s, duration=args.duration, progress=headless.progress_stream())
-    headless.write(result, args.out)
+    result = headless.run_to(
+        s, args.out, duration=args.duration, progress=headless.progress_stream()
+    )
     m = result.summary["metrics"]
     arrival = m["arrival_time"]
     print(

@@ -1,8 +1,10 @@
-"""What a trial leaves as files: ``samples.csv`` and ``summary.json``.
+"""What a trial leaves as files: ``samples.csv`` and ``summary.json``, and the row layout.
 
 One writer for the headless run and the server's exports, so the two are byte-for-byte the
 same for the same rows. Numbers are written with 12 significant digits: far below a
 micrometre for positions, and enough for a replay to reproduce a command to 1e-12 m/s.
+
+This module imports only numpy, so that ``CsvWriter``'s second process starts fast.
 """
 
 from __future__ import annotations
@@ -15,11 +17,21 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from server.simulation import columns
-
 FloatArray = NDArray[np.float64]
 
 FORMAT = "%.12g"
+#: Leading columns of a sample row, before q and xi.
+HEAD = ("t", "z_x", "z_y", "uh_x", "uh_y")
+#: Trailing columns: the energy balance.
+TAIL = ("S_rob", "S_ch", "W")
+
+
+def columns(n: int) -> list[str]:
+    """The CSV header of a sample row for n robots (ids 1-based): t, z, u_h, q_1..q_n,
+    xi_1..xi_n (x then y each), S_rob, S_ch, W."""
+    q = [f"q{i}_{a}" for i in range(1, n + 1) for a in "xy"]
+    xi = [f"xi{i}_{a}" for i in range(1, n + 1) for a in "xy"]
+    return [*HEAD, *q, *xi, *TAIL]
 
 
 def csv_header(n: int) -> str:
@@ -43,6 +55,50 @@ def write_samples(target: str | Path | IO[str], chunks: Iterable[FloatArray], n:
     target.write(csv_header(n))
     for chunk in chunks:
         target.write(csv_rows(chunk))
+
+
+class CsvWriter:
+    """Writes ``samples.csv`` in a second process while the caller goes on simulating.
+
+    Formatting numbers as text costs about as much as simulating them; on a machine with two
+    cores the two overlap. Chunks are written in the order they are put. ``close`` waits for
+    the file to be complete and raises if the writer failed.
+    """
+
+    def __init__(self, path: str | Path, n: int) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")  # no fork: the caller may have threads
+        recv, self._send = ctx.Pipe(duplex=False)
+        self._cols = 8 + 4 * n
+        self._proc = ctx.Process(target=_write_from_pipe, args=(str(path), n, recv), daemon=True)
+        self._proc.start()
+        recv.close()
+
+    def put(self, rows: FloatArray) -> None:
+        """Queue rows of shape (k, 8 + 4n) for writing."""
+        if rows.ndim != 2 or rows.shape[1] != self._cols:
+            raise ValueError(f"rows: expected shape (k, {self._cols}), got {rows.shape}")
+        if len(rows):
+            self._send.send_bytes(np.ascontiguousarray(rows, dtype=np.float64).tobytes())
+
+    def close(self) -> None:
+        self._send.send_bytes(b"")
+        self._send.close()
+        self._proc.join()
+        if self._proc.exitcode != 0:
+            raise OSError(f"the CSV writer process failed (exit code {self._proc.exitcode})")
+
+
+def _write_from_pipe(path: str, n: int, recv: Any) -> None:
+    cols = 8 + 4 * n
+    with open(path, "w", encoding="utf-8", newline="") as f:
+        f.write(csv_header(n))
+        while True:
+            data = recv.recv_bytes()
+            if not data:
+                break
+            f.write(csv_rows(np.frombuffer(data, dtype=np.float64).reshape(-1, cols)))
 
 
 def summary_json(summary: dict[str, Any]) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -35,9 +36,11 @@ def run(
     operator: OperatorModel | None = None,
     duration: float | None = None,
     progress: IO[str] | None = None,
+    sink: Callable[[FloatArray], None] | None = None,
 ) -> RunResult:
     """Run a scenario for ``duration`` s (default ``sim.duration``) with an operator model
-    (default the scenario's ``[operator]``). ``progress``: a terminal to draw a bar on."""
+    (default the scenario's ``[operator]``). ``progress``: a terminal to draw a bar on;
+    ``sink``: called with each chunk of rows as soon as it is simulated."""
     sim = Simulation(scenario)
     op = operator if operator is not None else make_operator(scenario)
     total = round((duration if duration is not None else scenario.sim.duration) / sim.dt)
@@ -52,6 +55,8 @@ def run(
         for k in range(done, end):
             step(command(k * sim.dt, sim.z_view), rows[k])
         metrics.update(rows[done:end])
+        if sink is not None:
+            sink(rows[done:end])
         done = end
         if bar is not None:
             bar.update(done)
@@ -87,17 +92,38 @@ def summarize(
     }
 
 
-def write(result: RunResult, out: str | Path) -> None:
-    """``out/samples.csv`` and ``out/summary.json``."""
+def write(result: RunResult, out: str | Path, samples: bool = True) -> None:
+    """``out/samples.csv`` (unless ``samples`` is False: already written by a
+    ``CsvWriter``) and ``out/summary.json``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    n = (result.rows.shape[1] - 8) // 4
-    export.write_samples(
-        out / "samples.csv",
-        (result.rows[i : i + 16384] for i in range(0, len(result.rows), 16384)),
-        n,
-    )
+    if samples:
+        n = (result.rows.shape[1] - 8) // 4
+        export.write_samples(
+            out / "samples.csv",
+            (result.rows[i : i + 16384] for i in range(0, len(result.rows), 16384)),
+            n,
+        )
     (out / "summary.json").write_text(export.summary_json(result.summary), encoding="utf-8")
+
+
+def run_to(
+    scenario: Scenario,
+    out: str | Path,
+    duration: float | None = None,
+    progress: IO[str] | None = None,
+) -> RunResult:
+    """``run`` with ``samples.csv`` written by a second process as the run goes, then
+    ``summary.json``: what ``hrn run`` does."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    writer = export.CsvWriter(out / "samples.csv", scenario.robots.count)
+    try:
+        result = run(scenario, duration=duration, progress=progress, sink=writer.put)
+    finally:
+        writer.close()
+    write(result, out, samples=False)
+    return result
 
 
 class _Bar:

@@ -20,23 +20,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.channel import Channel
+from server.export import columns
 from server.network import Network
 from server.plant import Contacts, KinematicPlant, Plant
 from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 
-#: Leading columns of a sample row, before q and xi.
-HEAD = ("t", "z_x", "z_y", "uh_x", "uh_y")
-#: Trailing columns: the energy balance.
-TAIL = ("S_rob", "S_ch", "W")
-
-
-def columns(n: int) -> list[str]:
-    """The CSV header of a sample row for n robots (ids 1-based)."""
-    q = [f"q{i}_{a}" for i in range(1, n + 1) for a in "xy"]
-    xi = [f"xi{i}_{a}" for i in range(1, n + 1) for a in "xy"]
-    return [*HEAD, *q, *xi, *TAIL]
+__all__ = ["Frame", "Simulation", "columns", "make_plant"]
 
 
 @dataclass(frozen=True, slots=True)

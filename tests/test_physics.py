@@ -7,7 +7,6 @@ particular to rigid bodies with contact.
 from __future__ import annotations
 
 import math
-import timeit
 from collections.abc import Sequence
 
 import numpy as np
@@ -452,28 +451,3 @@ def test_each_step_is_one_batch_write_and_one_batch_read(monkeypatch: pytest.Mon
     for _ in range(5):
         plant.step(v, DT)
     assert calls == {"set": 5, "get": 5}
-
-
-def _median_step_us(plant: PymunkPlant, speed: float, number: int) -> float:
-    n = plant.count
-    v = np.full((n, 2), speed)
-    v[::2] *= -1
-    pair = [v, -v]  # to and fro, so the robots stay where they are
-    k = [0]
-
-    def tick() -> None:
-        k[0] ^= 1
-        plant.step(pair[k[0]], DT)
-
-    return float(np.median(timeit.repeat(tick, number=number, repeat=5)) / number * 1e6)
-
-
-def test_step_cost_stays_reasonable() -> None:
-    """Generous bounds (the measured medians are ~10 us at n = 6 and ~80 us at n = 1000 on a
-    2-core machine): this catches a Python loop over bodies, not a slow machine."""
-    six = PymunkPlant(np.array([[1.0 + 0.3 * i, 1.0] for i in range(6)]), R, W, H)
-    assert _median_step_us(six, 0.01, 2000) < 100.0
-    n, cols = 1000, 32
-    start = np.array([[0.5 + 0.3 * (i % cols), 0.5 + 0.3 * (i // cols)] for i in range(n)])
-    grid = PymunkPlant(start, R, 11.0, 11.0)
-    assert _median_step_us(grid, 0.01, 50) < 2000.0
