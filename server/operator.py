@@ -104,22 +104,50 @@ class Proportional:
 class Waypoints(Proportional):
     """The proportional law aimed at ``points`` in turn, then at q_r.
 
-    A target counts as reached when the perceived z is within ``reach`` (m) of it.
+    A target counts as reached when the perceived z is within ``reach`` (m) of it; with
+    ``times``, point i becomes the target at times[i] (s) instead, and q_r once the last
+    point is reached. With ``velocities`` (rows [t, vx, vy]) the model plays that velocity
+    script instead (open loop, still capped at vmax, delayed and lagged like the law).
     """
 
     def __init__(
-        self, q_r: Sequence[float], points: Sequence[Sequence[float]], reach: float, **kw: Any
+        self,
+        q_r: Sequence[float],
+        points: Sequence[Sequence[float]],
+        reach: float,
+        times: Sequence[float] | None = None,
+        velocities: Sequence[Sequence[float]] = (),
+        **kw: Any,
     ) -> None:
         super().__init__(q_r, **kw)
         self.targets = [(float(p[0]), float(p[1])) for p in points] + [self.target]
+        self.times = None if times is None else [float(t) for t in times]
+        self.script = [(float(t), float(vx), float(vy)) for t, vx, vy in velocities]
         self.index = 0
         self.reach = float(reach)
+        self._t = 0.0
+
+    def command(self, t: float, z: FloatArray) -> tuple[float, float]:
+        self._t = t
+        return super().command(t, z)
 
     def law(self, z: tuple[float, float]) -> tuple[float, float]:
-        while self.index < len(self.targets) - 1:
-            tx, ty = self.targets[self.index]
-            if math.hypot(tx - z[0], ty - z[1]) > self.reach:
-                break
+        if self.script:
+            v = (0.0, 0.0)
+            for ts, vx, vy in self.script:
+                if ts > self._t + 1e-9:
+                    break
+                v = (vx, vy)
+            return v
+        last = len(self.targets) - 1
+        while self.index < last:
+            if self.times is not None and self.index + 1 < last:
+                if self._t + 1e-9 < self.times[self.index + 1]:
+                    break
+            else:
+                tx, ty = self.targets[self.index]
+                if math.hypot(tx - z[0], ty - z[1]) > self.reach:
+                    break
             self.index += 1
         tx, ty = self.targets[self.index]
         return self.gain * (tx - z[0]), self.gain * (ty - z[1])
@@ -182,7 +210,7 @@ def make_operator(scenario: Scenario) -> OperatorModel:
     if op.model == "proportional":
         return Proportional(q_r, **kw)
     if op.model == "waypoints":
-        return Waypoints(q_r, op.points, op.reach, **kw)
+        return Waypoints(q_r, op.points, op.reach, op.times, op.velocities, **kw)
     if op.model == "replay":
         assert op.file is not None  # checked by scenario.check
         return Replay(op.file)

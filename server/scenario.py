@@ -14,6 +14,7 @@ what is allowed.
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -120,6 +121,12 @@ class Operator(_Model):
     """waypoints: targets visited in order before q_r."""
     reach: Positive = 0.05
     """waypoints: distance (m) at which z counts as having reached a target."""
+    times: list[NonNegative] | None = None
+    """waypoints: the time (s) each point becomes the target, instead of on reaching the
+    previous one (q_r follows the last point on reach)."""
+    velocities: list[tuple[NonNegative, Finite, Finite]] = []
+    """waypoints: a velocity script instead of targets, rows [t, vx, vy]: u_h = (vx, vy)
+    (m/s, capped at vmax) from t (s) until the next row; open loop."""
     file: str | None = None
     """replay: a samples.csv whose uh_x, uh_y columns are played back."""
 
@@ -555,8 +562,38 @@ def check(s: Scenario) -> list[Problem]:
                 break
 
     # Operator.
-    if s.operator.model == "replay" and not s.operator.file:
+    op = s.operator
+    if op.model == "replay" and not op.file:
         add(Problem("operator.file", None, "model 'replay' needs operator.file (a samples.csv)"))
+    if op.times is not None:
+        if len(op.times) != len(op.points):
+            add(
+                Problem(
+                    "operator.times",
+                    op.times,
+                    f"one time per point: expected {len(op.points)} values",
+                )
+            )
+        elif any(b < a for a, b in itertools.pairwise(op.times)):
+            add(Problem("operator.times", op.times, "times must not decrease"))
+    if op.velocities:
+        if op.points:
+            add(
+                Problem(
+                    "operator.velocities",
+                    [list(v) for v in op.velocities],
+                    "give either points (targets) or velocities (a script), not both",
+                )
+            )
+        ts = [v[0] for v in op.velocities]
+        if any(b < a for a, b in itertools.pairwise(ts)):
+            add(
+                Problem(
+                    "operator.velocities",
+                    [list(v) for v in op.velocities],
+                    "rows [t, vx, vy] must be in time order",
+                )
+            )
 
     if s.driver is not None:
         problems.extend(_check_driver(s.driver, n))

@@ -114,3 +114,47 @@ def test_spec_is_validated_like_the_scenario() -> None:
         with_operator(s, "proportional:gian=1")
     op = make_operator(with_operator(s, "proportional:gain=0.25"))
     assert isinstance(op, Proportional) and op.gain == 0.25 and op.vmax == 0.2
+
+
+def test_waypoints_on_a_timetable() -> None:
+    op = Waypoints(
+        (0.0, 0.0),
+        [(1.0, 0.0), (2.0, 0.0)],
+        reach=0.1,
+        times=[0.0, 5.0],
+        gain=1.0,
+        vmax=10.0,
+        dt=0.01,
+    )
+    z = np.array([1.0, 0.0])  # at the first point, but its time is not up
+    assert op.command(1.0, z) == pytest.approx((0.0, 0.0))
+    assert op.command(5.0, z) == pytest.approx((1.0, 0.0))  # second point from t = 5
+    assert op.command(6.0, np.array([2.0, 0.0])) == pytest.approx((-2.0, 0.0))  # then q_r
+
+
+def test_velocity_script() -> None:
+    op = Waypoints(
+        (0.0, 0.0),
+        [],
+        reach=0.1,
+        velocities=[(0.0, 0.1, 0.0), (2.0, 0.0, -0.5)],
+        gain=1.0,
+        vmax=0.2,
+        dt=0.01,
+    )
+    z = np.zeros(2)
+    assert op.command(0.0, z) == pytest.approx((0.1, 0.0))
+    assert op.command(1.99, z) == pytest.approx((0.1, 0.0))
+    assert op.command(2.0, z) == pytest.approx((0.0, -0.2))  # capped at vmax
+
+
+def test_waypoint_options_are_validated() -> None:
+    s = Scenario()
+    with pytest.raises(ScenarioError, match="one time per point"):
+        with_operator(s, "waypoints:points=[[1,1]],times=[0,1]")
+    with pytest.raises(ScenarioError, match="not both"):
+        with_operator(s, "waypoints:points=[[1,1]],velocities=[[0,0.1,0]]")
+    with pytest.raises(ScenarioError, match="time order"):
+        with_operator(s, "waypoints:velocities=[[5,0.1,0],[1,0,0]]")
+    op = make_operator(with_operator(s, "waypoints:velocities=[[0,0.1,0]]"))
+    assert isinstance(op, Waypoints) and op.script == [(0.0, 0.1, 0.0)]
