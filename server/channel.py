@@ -145,7 +145,6 @@ class Channel:
         self.edge_ticks: IntArray = ticks
         self._ticks = np.concatenate([ticks, ticks])  # per half-edge
         line_h = self._ticks > 0
-        self._line_mask = line_h
         has_line = bool(line_h.any())
         rows = 2 * n + (2 * h if has_line else 0) + 1
         last = rows - 1
