@@ -34,12 +34,14 @@ def network_of(n: int, plant: str) -> Scenario:
         return Scenario.parse({"sim": {"plant": plant}})
     side = math.ceil(math.sqrt(n)) * 3 * 0.06 + 1.0
     size = max(3.5, 2 * side)
-    return Scenario.parse({
-        "field": {"width": size, "height": size},
-        "robots": {"count": n, "initial": [size / 2, size / 2], "accessible": [1, 2]},
-        "reference": {"position": [size / 4, size / 4]},
-        "sim": {"plant": plant},
-    })
+    return Scenario.parse(
+        {
+            "field": {"width": size, "height": size},
+            "robots": {"count": n, "initial": [size / 2, size / 2], "accessible": [1, 2]},
+            "reference": {"position": [size / 4, size / 4]},
+            "sim": {"plant": plant},
+        }
+    )
 
 
 def per_call(fn: object, number: int, repeat: int) -> float:
@@ -70,10 +72,21 @@ def bench_process(repeat: int) -> None:
             for _ in range(repeat):
                 t0 = time.perf_counter()
                 subprocess.run(
-                    [sys.executable, "-m", "server", "run",
-                     str(ROOT / "scenarios" / "paper-delay.toml"), "--duration", "600",
-                     "--set", f"sim.plant={plant}", "--out", tmp],
-                    check=True, capture_output=True,
+                    [
+                        sys.executable,
+                        "-m",
+                        "server",
+                        "run",
+                        str(ROOT / "scenarios" / "paper-delay.toml"),
+                        "--duration",
+                        "600",
+                        "--set",
+                        f"sim.plant={plant}",
+                        "--out",
+                        tmp,
+                    ],
+                    check=True,
+                    capture_output=True,
                 )
                 walls.append(time.perf_counter() - t0)
         wall = statistics.median(walls)
