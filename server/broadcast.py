@@ -1,0 +1,281 @@
+"""Websocket fan-out: frames at the display rate, encoded once, newest only to a slow client.
+
+Each connected client has a :class:`Client` with one *frame slot* and a queue of control
+messages (hello, status, error, pong). The :class:`Broadcaster` of a trial wakes at the
+display rate (deadlines on the event loop clock), takes the runner's newest tick, encodes one
+frame per role with orjson and drops it into every client's slot. A client's own task sends
+what its slot holds when the previous send has gone out: a slow client simply skips frames
+(the slot is overwritten), it never builds a queue and never delays the others. Control
+messages are never dropped and go before a pending frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+import numpy as np
+import orjson
+from numpy.typing import NDArray
+
+from server.protocol import VERSION, Role
+from server.runner import Latest
+from server.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+#: Most z points kept for the trail a (re)joining client gets.
+TRAIL_POINTS = 2000
+#: Trial seconds between trail points at the start (doubles each time the trail is halved).
+TRAIL_SPACING = 0.05
+
+_NUMPY = orjson.OPT_SERIALIZE_NUMPY
+
+Send = Callable[[str], Awaitable[None]]
+Close = Callable[[int, str], Awaitable[None]]
+
+
+class Client:
+    """One websocket connection's outgoing side.
+
+    Parameters
+    ----------
+    role : "participant" | "observer" | "experimenter"
+    send, close : coroutines
+        Send one text message; close with a code and reason.
+    """
+
+    def __init__(self, role: Role, send: Send, close: Close) -> None:
+        self.role: Role = role
+        self._send = send
+        self._close = close
+        self._frame: str | None = None
+        self._control: deque[str | tuple[int, str]] = deque()
+        self._ready = asyncio.Event()
+        self.frames_sent = 0
+        self.frames_dropped = 0
+
+    @property
+    def sees_all(self) -> bool:
+        return self.role != "participant"
+
+    def offer_frame(self, text: str) -> None:
+        """The newest frame; replaces one not sent yet."""
+        if self._frame is not None:
+            self.frames_dropped += 1
+        self._frame = text
+        self._ready.set()
+
+    def send(self, text: str) -> None:
+        """A control message: sent in order, never dropped."""
+        self._control.append(text)
+        self._ready.set()
+
+    def close(self, code: int, reason: str) -> None:
+        """Close after the control messages queued so far."""
+        self._control.append((code, reason))
+        self._ready.set()
+
+    async def pump(self) -> None:
+        """Send until closed (run as this connection's task)."""
+        while True:
+            await self._ready.wait()
+            self._ready.clear()
+            while self._control:
+                item = self._control.popleft()
+                if isinstance(item, tuple):
+                    with contextlib.suppress(Exception):  # already gone: nothing to tell
+                        await self._close(*item)
+                    return
+                await self._send(item)
+            frame, self._frame = self._frame, None
+            if frame is not None:
+                await self._send(frame)
+                self.frames_sent += 1
+
+
+class Frames:
+    """Builds the ``frame`` message of each role from a sample row (see ``protocol.Frame``).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        For the robot count, the offsets d_i (eta = q + d) and the ``[display]`` flags.
+    s0 : float
+        The storage S[0], sent with the energy terms.
+    """
+
+    def __init__(self, scenario: Scenario, s0: float) -> None:
+        self.n = n = scenario.robots.count
+        self.offsets = np.array(scenario.offset_list(), dtype=np.float64).reshape(n, 2)
+        self.display = scenario.display
+        self.s0 = s0
+
+    def participant(self, latest: Latest, ts: float) -> dict[str, Any]:
+        row, n = latest.row, self.n
+        msg: dict[str, Any] = {
+            "type": "frame",
+            "v": VERSION,
+            "t": float(row[0]),
+            "k": latest.k,
+            "ts": ts,
+            "u": row[3:5],
+            "seq": latest.seq,
+        }
+        if self.display.z:
+            msg["z"] = row[1:3]
+        if self.display.robots:
+            q = row[5 : 5 + 2 * n].reshape(n, 2)
+            msg["q"] = q
+            msg["eta"] = q + self.offsets
+        return msg
+
+    def observer(
+        self, latest: Latest, ts: float, metrics: dict[str, Any] | None, overruns: int
+    ) -> dict[str, Any]:
+        row, n = latest.row, self.n
+        q = row[5 : 5 + 2 * n].reshape(n, 2)
+        return {
+            "type": "frame",
+            "v": VERSION,
+            "t": float(row[0]),
+            "k": latest.k,
+            "ts": ts,
+            "u": row[3:5],
+            "seq": latest.seq,
+            "z": row[1:3],
+            "q": q,
+            "eta": q + self.offsets,
+            "xi": row[5 + 2 * n : 5 + 4 * n].reshape(n, 2),
+            "energy": {
+                "S_rob": float(row[-3]),
+                "S_ch": float(row[-2]),
+                "W": float(row[-1]),
+                "S0": self.s0,
+            },
+            "metrics": metrics,
+            "overruns": overruns,
+        }
+
+
+class Trail:
+    """z over the trial, evenly spaced in time, at most ``TRAIL_POINTS`` points: when full,
+    every other point goes and the spacing doubles."""
+
+    def __init__(self) -> None:
+        self.points: list[tuple[float, float]] = []
+        self.spacing = TRAIL_SPACING
+        self._next = 0.0
+
+    def add(self, t: float, z: FloatArray) -> None:
+        if t + 1e-12 < self._next:
+            return
+        self.points.append((float(z[0]), float(z[1])))
+        self._next = t + self.spacing
+        if len(self.points) >= TRAIL_POINTS:
+            self.points = self.points[::2]
+            self.spacing *= 2
+
+
+class Broadcaster:
+    """A trial's fan-out: its clients and the task that feeds them frames.
+
+    Parameters
+    ----------
+    frames : Frames
+    latest : callable () -> Latest
+        The runner's newest tick.
+    extras : callable () -> (metrics so far, overruns)
+        What observers get besides the sample.
+    rate : float
+        Frames per second.
+    """
+
+    def __init__(
+        self,
+        frames: Frames,
+        latest: Callable[[], Latest],
+        extras: Callable[[], tuple[dict[str, Any] | None, int]],
+        rate: float,
+    ) -> None:
+        self.frames = frames
+        self._latest = latest
+        self._extras = extras
+        self.period = 1.0 / rate
+        self.clients: set[Client] = set()
+        self.trail = Trail()
+        self._last_k: int | None = None
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._run(), name="broadcast")
+
+    async def aclose(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+    def add(self, client: Client) -> None:
+        """Register a client and give it the newest frame at once (a rejoin sees where
+        the trial is without waiting for the next tick)."""
+        self.clients.add(client)
+        client.offer_frame(self._encoded(client.sees_all, self._latest()))
+
+    def discard(self, client: Client) -> None:
+        self.clients.discard(client)
+
+    def send_all(self, build: Callable[[bool], dict[str, Any]]) -> None:
+        """A control message to every client; ``build(sees_all)`` makes each role's."""
+        texts = {sees: orjson.dumps(build(sees), option=_NUMPY).decode() for sees in (False, True)}
+        for c in list(self.clients):
+            c.send(texts[c.sees_all])
+
+    def close_all(self, code: int, reason: str) -> None:
+        for c in list(self.clients):
+            c.close(code, reason)
+
+    def _encoded(self, sees_all: bool, latest: Latest) -> str:
+        ts = time.time()
+        if sees_all:
+            metrics, overruns = self._extras()
+            msg = self.frames.observer(latest, ts, metrics, overruns)
+        else:
+            msg = self.frames.participant(latest, ts)
+        return orjson.dumps(msg, option=_NUMPY).decode()
+
+    def publish(self) -> None:
+        """One display frame: the newest tick, if it is new, to every client."""
+        latest = self._latest()
+        if latest.k == self._last_k:
+            return
+        self._last_k = latest.k
+        self.trail.add(float(latest.row[0]), latest.row[1:3])
+        if not self.clients:
+            return
+        texts: dict[bool, str] = {}
+        for c in list(self.clients):
+            sees = c.sees_all
+            text = texts.get(sees)
+            if text is None:
+                # One encoding per role per frame, whatever the number of clients.
+                text = texts[sees] = self._encoded(sees, latest)
+            c.offer_frame(text)
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time()
+        while True:
+            deadline += self.period
+            delay = deadline - loop.time()
+            if delay < -self.period:
+                deadline = loop.time()  # fell behind a whole frame: do not burst to catch up
+            elif delay > 0:
+                await asyncio.sleep(delay)
+            self.publish()

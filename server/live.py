@@ -1,0 +1,616 @@
+"""Live trials: a Simulation, its real-time runner, its clients and its recording.
+
+A :class:`LiveTrial` exists while a trial can still run (``created``, ``running``,
+``paused``); :class:`Trials` holds them and creates them. What flows where:
+
+- the participant's websocket handler calls :meth:`LiveTrial.command` (event loop): the
+  command is checked, clamped, rate-limited, recorded, and put in a slot the runner thread
+  reads before each tick (a tuple swap: no lock on the tick's path);
+- the runner thread steps the simulation, asks :meth:`_input` for u_h (the participant's
+  command unless older than the dead-man timeout, an operator model's, or zero), and hands
+  batches of sample rows to the recorder, whose writer thread also updates the live metrics;
+- the broadcaster (event loop) reads the runner's newest tick at the display rate.
+
+Lifecycle: created -> running <-> paused -> finished; a server that stops (or dies) while a
+trial runs leaves it ``interrupted``. Every change is recorded as an event at its trial time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import secrets
+import sqlite3
+import time
+import uuid
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server import headless
+from server.broadcast import Broadcaster, Client, Frames
+from server.metrics import Metrics
+from server.operator import OperatorModel, Proportional, make_operator, saturate, with_operator
+from server.protocol import Command, State
+from server.recorder import FloatArray, Recorder, TrialRecord
+from server.runner import EndReason, Runner
+from server.scenario import Problem, Scenario, ScenarioError
+from server.simulation import Simulation
+
+Control = Literal["human", "model", "zero"]
+
+#: Live parameters a trial accepts, and what each must be.
+PARAMS = {
+    "channel.delay": "a number >= 0 (s), or one per edge",
+    "operator.gain": "a number > 0 (1/s)",
+    "operator.vmax": "a number > 0 (m/s)",
+}
+#: Burst allowance of the command rate limit, in seconds of the steady rate.
+BURST_SECONDS = 0.1
+
+
+class Conflict(Exception):
+    """A request that the trial's state does not allow (HTTP 409)."""
+
+
+class LiveTrial:
+    """One trial that can still run.
+
+    Parameters
+    ----------
+    record : TrialRecord
+    scenario : Scenario
+        The resolved scenario (overrides applied).
+    recorder : Recorder
+    """
+
+    def __init__(self, record: TrialRecord, scenario: Scenario, recorder: Recorder) -> None:
+        self.id = record.id
+        self.record = record
+        self.scenario = scenario
+        self.recorder = recorder
+        self.loop = asyncio.get_running_loop()
+        self.sim = sim = Simulation(scenario)
+        self.n = sim.n
+        self.state: State = "created"
+        self.started: float | None = None
+        self.ended: float | None = None
+        self.pause_reason: str | None = None
+        self.display = scenario.display
+        self.deadman = scenario.display.deadman
+        self.gain = scenario.operator.gain
+        self.vmax = scenario.operator.vmax
+        self.model_spec = record.operator
+        self.model: OperatorModel | None = None
+        self.control: Control = "human"
+        if record.operator:
+            self.model = make_operator(with_operator(scenario, record.operator))
+            self.control = "model"
+        # (ux, uy, seq, receive time on time.monotonic): swapped whole, read by the runner.
+        self._cmd: tuple[float, float, int, float] = (0.0, 0.0, -1, -math.inf)
+        self._bucket = max(2.0, scenario.display.command_rate * BURST_SECONDS)
+        self._tokens = self._bucket
+        self._refill = time.monotonic()
+        self._rate_warned = -math.inf
+        self.metrics = Metrics(self.n, sim.q_r, scenario.reference.tolerance, sim.dt)
+        self.metrics_now: dict[str, Any] | None = None
+        self._interrupting = False
+        self.finished = asyncio.Event()
+        self.runner = Runner(
+            sim,
+            ticks=round(scenario.sim.duration / sim.dt),
+            input=self._input,
+            on_batch=self._on_batch,
+            on_end=self._on_end,
+        )
+        self.broadcaster = Broadcaster(
+            Frames(scenario, sim.s0),
+            latest=lambda: self.runner.latest,
+            extras=lambda: (self.metrics_now, self.runner.overruns),
+            rate=scenario.display.rate,
+        )
+        self.participant: Client | None = None
+        self.has_joined = False
+        self.finished_task: asyncio.Task[None] | None = None
+        self.broadcaster.start()
+
+    # -- what the runner calls (runner thread) -----------------------------------------------
+
+    def _input(self, t: float, z: FloatArray) -> tuple[float, float, int]:
+        control = self.control
+        if control == "human":
+            ux, uy, seq, received = self._cmd
+            if time.monotonic() - received > self.deadman:
+                return 0.0, 0.0, seq  # dead-man: no fresh command means zero
+            return ux, uy, seq
+        if control == "model" and self.model is not None:
+            ux, uy = self.model.command(t, z)
+            return ux, uy, -1
+        return 0.0, 0.0, -1
+
+    def _on_batch(self, k0: int, rows: FloatArray) -> None:
+        self.recorder.samples(self.id, k0, rows, then=self._measure)
+
+    def _measure(self, rows: FloatArray) -> None:
+        # Writer thread: the metrics so far, for observers and GET /api/trials/{id}.
+        self.metrics.update(rows)
+        self.metrics_now = self.metrics.result()
+
+    def _on_end(self, reason: EndReason) -> None:
+        sim = self.sim
+        contacts = sim.contacts().as_dict()
+        ticks, t, s0 = sim.k, sim.t, sim.s0
+        sim.plant.close()
+        now = time.time()
+        interrupted = self._interrupting
+        self.ended = now
+        scenario, tid, n = self.scenario, self.id, self.n
+        if interrupted:
+            self.state = "interrupted"
+            self.recorder.update_trial(tid, state="interrupted", ended=now, ticks=ticks)
+            self.recorder.event(tid, t, "interrupted", {"reason": "the server shut down"})
+        else:
+            self.state = "finished"
+
+            def finish(conn: sqlite3.Connection) -> None:
+                summary = _summary(conn, tid, n, scenario, contacts, s0, ticks)
+                conn.execute(
+                    "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ? "
+                    "WHERE id = ?",
+                    (now, ticks, summary, tid),
+                )
+
+            self.recorder.submit(finish)
+            self.recorder.event(tid, t, "finish", {"reason": reason})
+        self.loop.call_soon_threadsafe(self._ended_in_loop, reason)
+
+    def _ended_in_loop(self, reason: str) -> None:
+        self._status(reason)
+        self.broadcaster.close_all(1000, f"trial {self.state}")
+        self.finished.set()
+
+    # -- lifecycle (event loop) --------------------------------------------------------------
+
+    def _require(self, action: str, *allowed: State) -> None:
+        if self.state not in allowed:
+            raise Conflict(
+                f"cannot {action} trial {self.id}: it is {self.state}; "
+                f"{action} is allowed when it is {' or '.join(allowed)}"
+            )
+
+    def start(self) -> None:
+        self._require("start", "created")
+        self.state = "running"
+        self.started = time.time()
+        self.runner.start()
+        self.recorder.update_trial(self.id, state="running", started=self.started)
+        self.recorder.event(self.id, 0.0, "start", {"control": self.control})
+        self._status("start")
+
+    def pause(self, reason: str = "pause") -> None:
+        self._require("pause", "running")
+        t = self.runner.pause()
+        self.state = "paused"
+        self.pause_reason = reason
+        self.recorder.update_trial(self.id, state="paused")
+        self.recorder.event(self.id, t, "pause", {"reason": reason})
+        self._status(reason)
+
+    def resume(self, reason: str = "resume") -> None:
+        self._require("resume", "paused")
+        t = self.runner.resume()
+        self.state = "running"
+        self.pause_reason = None
+        self.recorder.update_trial(self.id, state="running")
+        self.recorder.event(self.id, t, "resume", {"reason": reason})
+        self._status(reason)
+
+    def stop(self) -> None:
+        """End the trial now; it is ``finished`` with the samples so far."""
+        self._require("stop", "created", "running", "paused")
+        self.recorder.event(self.id, self.runner.t, "stop", {})
+        if self.runner.started:
+            self.runner.stop()  # joins: on_end has run when this returns
+        else:
+            self._on_end("stop")
+
+    def interrupt(self) -> None:
+        """The server is shutting down: end a started trial as ``interrupted``."""
+        if self.runner.alive:
+            self._interrupting = True
+            self.runner.stop()
+
+    def estop(self) -> float:
+        """Emergency stop: no more ticks, every body's velocity zeroed at once, input zeroed;
+        the trial is paused (reason ``estop``) and can be resumed or stopped."""
+        self._require("emergency-stop", "running", "paused")
+        was_running = self.state == "running"
+        t = self.runner.pause()
+
+        def halt(sim: Simulation) -> None:
+            sim.plant.halt()
+
+        self.runner.apply(halt)
+        self._cmd = (0.0, 0.0, self._cmd[2], -math.inf)
+        self.state = "paused"
+        self.pause_reason = "estop"
+        self.recorder.update_trial(self.id, state="paused")
+        self.recorder.event(self.id, t, "estop", {"was": "running" if was_running else "paused"})
+        self._status("estop")
+        return t
+
+    # -- live parameters ---------------------------------------------------------------------
+
+    def set_params(self, changes: Mapping[str, Any]) -> list[dict[str, Any]]:
+        """Change live parameters now; each change is recorded as an event. Raises
+        ScenarioError naming every bad field (nothing is changed then)."""
+        self._require("change parameters of", "created", "running", "paused")
+        problems: list[Problem] = []
+        plan: list[tuple[str, Any]] = []
+        e = self.sim.network.n_edges
+        for key, value in changes.items():
+            if key not in PARAMS:
+                problems.append(
+                    Problem(key, value, f"not a live parameter; allowed: {', '.join(PARAMS)}")
+                )
+                continue
+            if key == "channel.delay":
+                delays = _delays(value, e)
+                if delays is None:
+                    problems.append(Problem(key, value, f"must be {PARAMS[key]} ({e} edges)"))
+                elif self.scenario.channel.kind == "direct" and bool((delays > 0).any()):
+                    problems.append(
+                        Problem(key, value, "kind 'direct' has no delay: only 0 is allowed")
+                    )
+                else:
+                    plan.append((key, delays))
+            elif not _positive(value):
+                problems.append(Problem(key, value, f"must be {PARAMS[key]}"))
+            else:
+                plan.append((key, float(value)))
+        if problems:
+            raise ScenarioError("params", problems)
+        applied = []
+        for key, v in plan:
+            if key == "channel.delay":
+                old = self.sim.channel.edge_ticks * self.sim.dt
+
+                def retime(sim: Simulation, d: FloatArray = v) -> None:
+                    sim.channel.retime(d)
+
+                _, t = self.runner.apply(retime)
+                previous: Any = _plain(old)
+                shown: Any = changes[key]
+            elif key == "operator.gain":
+                previous, self.gain = self.gain, v
+                t = self.runner.t
+                if isinstance(self.model, Proportional):
+                    self.model.gain = v
+                shown = v
+            else:
+                previous, self.vmax = self.vmax, v
+                t = self.runner.t
+                if isinstance(self.model, Proportional):
+                    self.model.vmax = v
+                shown = v
+            item = {"field": key, "value": shown, "previous": previous, "t": t}
+            self.recorder.event(
+                self.id, t, "param", {"field": key, "value": shown, "previous": previous}
+            )
+            applied.append(item)
+        return applied
+
+    # -- the participant (event loop) ----------------------------------------------------------
+
+    def command(self, cmd: Command) -> tuple[str, tuple[float, float]]:
+        """Take a participant command; return its status (``ok``, ``clamped``,
+        ``rate-limited``, ``ignored``) and the velocity accepted (m/s)."""
+        now = time.monotonic()
+        rate = self.display.command_rate
+        self._tokens = min(self._bucket, self._tokens + (now - self._refill) * rate)
+        self._refill = now
+        t = self.runner.t
+        if self._tokens < 1.0:
+            status, accepted = "rate-limited", (0.0, 0.0)
+        elif self.control != "human":
+            status, accepted = "ignored", (0.0, 0.0)
+        else:
+            self._tokens -= 1.0
+            accepted = saturate(cmd.vx, cmd.vy, self.vmax)
+            status = "ok" if accepted == (cmd.vx, cmd.vy) else "clamped"
+            self._cmd = (accepted[0], accepted[1], cmd.seq, now)
+        self.recorder.command(self.id, time.time(), t, cmd.seq, (cmd.vx, cmd.vy), accepted, status)
+        return status, accepted
+
+    def rate_warning_due(self) -> bool:
+        """Whether to tell the participant about dropped commands (once a second at most)."""
+        now = time.monotonic()
+        if now - self._rate_warned >= 1.0:
+            self._rate_warned = now
+            return True
+        return False
+
+    def join(self, client: Client) -> None:
+        """A participant connected (the caller checked there was none)."""
+        self.participant = client
+        rejoin, self.has_joined = self.has_joined, True
+        t = self.runner.t
+        self.recorder.event(self.id, t, "rejoin" if rejoin else "connect", {})
+        self._cmd = (0.0, 0.0, -1, -math.inf)
+        if self.control == "model" and not self.model_spec:
+            self.control = "human"
+            self.recorder.event(self.id, t, "human_takeover", {})
+        self._status("connect")
+        if self.state == "paused" and self.pause_reason == "disconnect":
+            self.resume("rejoin")
+        elif self.state == "created" and self.record.autostart:
+            self.start()
+
+    def leave(self, client: Client) -> None:
+        """The participant's connection dropped: follow ``display.on_disconnect``."""
+        if self.participant is not client:
+            return
+        self.participant = None
+        self._cmd = (0.0, 0.0, -1, -math.inf)
+        if self.state in ("finished", "interrupted"):
+            return
+        policy = self.display.on_disconnect
+        t = self.runner.t
+        self.recorder.event(self.id, t, "disconnect", {"policy": policy})
+        if policy == "pause" and self.state == "running":
+            self.pause("disconnect")
+        elif policy == "model":
+            self.model = make_operator(self.scenario)
+            if isinstance(self.model, Proportional):
+                self.model.gain, self.model.vmax = self.gain, self.vmax
+            self.control = "model"
+            self.recorder.event(
+                self.id,
+                t,
+                "model_takeover",
+                {"model": self.scenario.operator.model, "gain": self.gain, "vmax": self.vmax},
+            )
+            self._status("disconnect")
+        else:
+            self._status("disconnect")
+
+    # -- views -------------------------------------------------------------------------------
+
+    def _status(self, reason: str) -> None:
+        base = {
+            "type": "status",
+            "v": 1,
+            "state": self.state,
+            "t": self.runner.t,
+            "control": self.control,
+            "reason": reason,
+        }
+        connected = self.participant is not None
+        self.broadcaster.send_all(
+            lambda sees_all: {**base, "participant_connected": connected} if sees_all else base
+        )
+
+    def hello(self, role: str) -> dict[str, Any]:
+        s, d = self.scenario, self.display
+        sees_all = role != "participant"
+        show = {
+            k: (True if sees_all else bool(getattr(d, k)))
+            for k in ("z", "reference", "obstacles", "trail", "robots", "graph", "condition")
+        }
+        msg: dict[str, Any] = {
+            "type": "hello",
+            "v": 1,
+            "role": role,
+            "trial": self.id,
+            "state": self.state,
+            "t": self.runner.t,
+            "dt": s.sim.dt,
+            "rate": d.rate,
+            "field": {"width": s.field.width, "height": s.field.height},
+            "display": show,
+            "vmax": self.vmax,
+            "deadman": d.deadman,
+            "command_rate": d.command_rate,
+            "drag_gain": d.drag_gain,
+            "control": self.control,
+        }
+        if show["reference"]:
+            msg["reference"] = list(s.reference.position)
+            msg["tolerance"] = s.reference.tolerance
+        if show["obstacles"]:
+            msg["obstacles"] = [o.model_dump(mode="json") for o in s.obstacles]
+        if show["trail"]:
+            msg["trail"] = list(self.broadcaster.trail.points)
+        if show["robots"]:
+            msg["robots"] = {
+                "count": s.robots.count,
+                "radius": s.robots.radius,
+                "accessible": list(s.robots.accessible),
+                "offsets": [list(p) for p in s.offset_list()],
+            }
+        if show["graph"]:
+            msg["graph"] = [list(e) for e in s.edge_list()]
+        if show["condition"]:
+            msg["condition"] = self.record.condition
+        if sees_all:
+            msg["participant"] = self.record.participant
+            msg["scenario"] = self.record.scenario_name
+        return msg
+
+
+class Trials:
+    """The trials of one server: live ones in memory, all of them in the recorder.
+
+    Parameters
+    ----------
+    recorder : Recorder
+    """
+
+    def __init__(self, recorder: Recorder) -> None:
+        self.recorder = recorder
+        self._live: dict[str, LiveTrial] = {}
+
+    def create(
+        self,
+        scenario: Scenario,
+        scenario_name: str,
+        overrides: Mapping[str, Any],
+        participant: str | None,
+        condition: str | None,
+        operator: str | None,
+        autostart: bool,
+    ) -> LiveTrial:
+        if operator:
+            with_operator(scenario, operator)  # refuse a bad model spec now, not at start
+        record = TrialRecord(
+            id=uuid.uuid4().hex[:12],
+            created=time.time(),
+            scenario_name=scenario_name,
+            scenario=scenario.resolved().model_dump(mode="json"),
+            overrides=dict(overrides),
+            participant=participant,
+            condition=condition,
+            operator=operator,
+            autostart=autostart,
+            token=secrets.token_urlsafe(24),
+            observer_token=secrets.token_urlsafe(24),
+            n=scenario.robots.count,
+            state="created",
+        )
+        live = LiveTrial(record, scenario, self.recorder)
+        self.recorder.create_trial(record)
+        self.recorder.event(
+            record.id,
+            0.0,
+            "created",
+            {
+                "scenario": scenario_name,
+                "participant": participant,
+                "condition": condition,
+                "overrides": dict(overrides),
+                "operator": operator,
+            },
+        )
+        self._live[record.id] = live
+        live.finished_task = asyncio.get_running_loop().create_task(self._forget(live))
+        return live
+
+    async def _forget(self, live: LiveTrial) -> None:
+        await live.finished.wait()
+        # Let the last status and the closes go out before the fan-out stops.
+        await asyncio.sleep(0.5)
+        await live.broadcaster.aclose()
+        self._live.pop(live.id, None)
+
+    def live(self, trial: str) -> LiveTrial | None:
+        """The live trial, reviving a ``created`` one that a previous server process made."""
+        found = self._live.get(trial)
+        if found is not None:
+            return found
+        rec = self.recorder.trial(trial)
+        if rec is None or rec.state != "created":
+            return None
+        scenario = Scenario.parse(rec.scenario, source=f"trial {trial}")
+        live = LiveTrial(rec, scenario, self.recorder)
+        self._live[trial] = live
+        live.finished_task = asyncio.get_running_loop().create_task(self._forget(live))
+        return live
+
+    def all_live(self) -> list[LiveTrial]:
+        return list(self._live.values())
+
+    async def shutdown(self) -> None:
+        """Stop every runner (running trials become ``interrupted``) and commit."""
+        for live in list(self._live.values()):
+            await asyncio.to_thread(live.interrupt)
+            live.broadcaster.close_all(1001, "server shutting down")
+        await asyncio.sleep(0.05)
+        for live in list(self._live.values()):
+            await live.broadcaster.aclose()
+
+
+def _summary(
+    conn: sqlite3.Connection,
+    trial: str,
+    n: int,
+    scenario: Scenario,
+    contacts: dict[str, object] | None,
+    s0: float,
+    ticks: int,
+) -> str:
+    """summary.json of a trial from its stored rows, measured in the same chunks as
+    ``hrn run`` so that every float sums in the same order and the files are equal."""
+    from server import export
+
+    metrics = Metrics(
+        n, np.array(scenario.reference.position), scenario.reference.tolerance, scenario.sim.dt
+    )
+    pending: list[FloatArray] = []
+    have = 0
+    for count, data in conn.execute(
+        "SELECT rows, data FROM samples WHERE trial = ? ORDER BY k0", (trial,)
+    ):
+        pending.append(np.frombuffer(data, dtype="<f8").reshape(count, 8 + 4 * n))
+        have += count
+        while have >= headless.CHUNK:
+            block = np.concatenate(pending)
+            metrics.update(block[: headless.CHUNK])
+            rest = block[headless.CHUNK :]
+            pending, have = [rest], len(rest)
+    if have:
+        metrics.update(np.concatenate(pending))
+    return export.summary_json(headless.summarize(scenario, metrics, contacts, s0, ticks))
+
+
+def summary_of(recorder: Recorder, rec: TrialRecord) -> str:
+    """summary.json of a stored trial: the one written when it finished, else (running,
+    paused, interrupted) one measured now from the samples stored so far, with unknown
+    contacts."""
+    if rec.summary is not None:
+        return rec.summary
+    scenario = Scenario.parse(rec.scenario, source=f"trial {rec.id}")
+    s0 = Simulation(scenario).s0
+    conn = sqlite3.connect(recorder.path, timeout=30.0)
+    try:
+        ticks = int(
+            conn.execute(
+                "SELECT COALESCE(SUM(rows), 0) FROM samples WHERE trial = ?", (rec.id,)
+            ).fetchone()[0]
+        )
+        return _summary(conn, rec.id, rec.n, scenario, None, s0, ticks)
+    finally:
+        conn.close()
+
+
+def _delays(value: Any, edges: int) -> FloatArray | None:
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int | float):
+        arr = np.full(edges, float(value))
+    elif (
+        isinstance(value, list)
+        and len(value) == edges
+        and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+    ):
+        arr = np.array(value, dtype=np.float64)
+    else:
+        return None
+    if not bool(np.isfinite(arr).all()) or bool((arr < 0).any()):
+        return None
+    return arr
+
+
+def _positive(value: Any) -> bool:
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and value > 0
+    )
+
+
+def _plain(arr: NDArray[np.floating[Any]]) -> float | list[float]:
+    vals = [float(v) for v in arr]
+    return vals[0] if vals and all(v == vals[0] for v in vals) else vals
