@@ -99,10 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    try:
-        from server.api.commands import add_commands
-    except ImportError:  # the live server is optional at this layer
-        return
+    from server.api.commands import add_commands
+
     add_commands(sub)
 
 

@@ -1,0 +1,107 @@
+"""``hrn serve`` and ``hrn operate``: the subcommands of the live server."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``serve`` and ``operate`` to the ``hrn`` subcommands."""
+    p = sub.add_parser(
+        "serve",
+        help="run the live server (REST, websocket, web pages)",
+        description="Run the live server. Every option also has an environment variable; "
+        "the experimenter token comes from HRN_TOKEN or is generated and printed.",
+    )
+    p.add_argument("--host", help="interface to listen on (HRN_HOST; default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (HRN_PORT; default 8000)")
+    p.add_argument(
+        "--scenarios",
+        type=Path,
+        metavar="DIR",
+        help="writable folder for user scenarios (HRN_SCENARIOS; default "
+        "~/.local/share/hrn-testbed/scenarios)",
+    )
+    p.add_argument(
+        "--db",
+        type=Path,
+        metavar="FILE",
+        help="SQLite trial database (HRN_DB; default ~/.local/share/hrn-testbed/hrn.db)",
+    )
+    p.add_argument(
+        "--shipped",
+        type=Path,
+        metavar="DIR",
+        help="read-only folder of shipped scenarios (HRN_SHIPPED; default the repository's "
+        "scenarios/)",
+    )
+    p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser(
+        "operate",
+        help="drive a live trial with an operator model over the websocket",
+        description="Join a trial as its participant, answer every frame with an operator "
+        "model's command, and report the command-to-frame round trip.",
+    )
+    p.add_argument("url", help="the trial's participant_url (or its ws:// URL)")
+    p.add_argument(
+        "--operator",
+        default="proportional",
+        metavar="MODEL",
+        help="operator model, e.g. proportional:gain=0.5,vmax=0.2 (default proportional)",
+    )
+    p.add_argument("--duration", type=float, help="give up after this many seconds")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=cmd_operate)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.api.app import create_app
+    from server.api.deps import Settings
+
+    try:
+        settings = Settings.from_env(
+            host=args.host,
+            port=args.port,
+            scenarios=args.scenarios,
+            db=args.db,
+            shipped=args.shipped,
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    # The runner threads need the GIL within a fraction of a tick: the default 5 ms switch
+    # interval would let the event loop hold it for several 1 ms ticks when it is busy.
+    sys.setswitchinterval(0.0005)
+    config = uvicorn.Config(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        ws="websockets-sansio",
+        # Deflate multiplies the broadcast cost by 3-4 with many clients (architecture.md).
+        ws_per_message_deflate=False,
+        log_level=args.log_level,
+        lifespan="on",
+    )
+    server = uvicorn.Server(config)
+    base = f"http://{settings.host}:{settings.port}"
+    print(
+        f"hrn serve: {base}  (database {settings.db}, user scenarios {settings.scenarios})\n"
+        f"  experimenter page: {base}/experimenter?token={settings.token}\n"
+        f"  API docs:          {base}/docs\n"
+        f"  experimenter token (Authorization: Bearer ...): {settings.token}",
+        flush=True,
+    )
+    server.run()
+    return 0
+
+
+def cmd_operate(args: argparse.Namespace) -> int:
+    from server.client import main
+
+    return main(args.url, args.operator, args.duration, args.json)

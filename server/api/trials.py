@@ -1,0 +1,351 @@
+"""``/api/trials``: create, run and read trials; live parameter changes; emergency stops."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Iterator
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Body, HTTPException, Query, Request, Response, status
+from fastapi.responses import StreamingResponse
+from pydantic import BaseModel, ConfigDict, Field
+
+from server import export
+from server.api.auth import Experimenter
+from server.api.deps import Server, ServerDep
+from server.live import LiveTrial, summary_of
+from server.protocol import State
+from server.recorder import TrialRecord
+from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
+
+router = APIRouter(prefix="/api", tags=["trials"], dependencies=[Experimenter])
+
+
+class TrialCreate(BaseModel):
+    """A new trial."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "scenario": "paper-delay",
+                    "participant": "p01",
+                    "condition": "delay",
+                    "overrides": {"channel.delay": 1.0},
+                },
+                {
+                    "scenario": {"sim": {"plant": "kinematic", "duration": 20}},
+                    "operator": "proportional:gain=0.5",
+                    "autostart": False,
+                },
+            ]
+        },
+    )
+
+    scenario: str | dict[str, Any]
+    """A scenario name (GET /api/scenarios), or a whole scenario document inline."""
+    overrides: dict[str, Any] = {}
+    """Dotted fields to set, e.g. {"channel.delay": 1.0}."""
+    participant: str | None = Field(default=None, max_length=200)
+    condition: str | None = Field(default=None, max_length=200)
+    operator: str | None = None
+    """An operator model that drives the trial instead of a participant, e.g.
+    "proportional:gain=0.5" (as hrn run --operator)."""
+    autostart: bool = False
+    """Start when the participant first connects."""
+
+
+_PARAMS_EXAMPLE = {"channel.delay": 1.0, "operator.gain": 0.8}
+
+
+def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -> dict[str, Any]:
+    """A trial as the API shows it."""
+    view: dict[str, Any] = {
+        "id": rec.id,
+        "scenario": rec.scenario_name,
+        "participant": rec.participant,
+        "condition": rec.condition,
+        "operator": rec.operator,
+        "overrides": rec.overrides,
+        "created": rec.created,
+        "duration": rec.scenario["sim"]["duration"],
+        "dt": rec.scenario["sim"]["dt"],
+        "participant_url": f"{base}?trial={rec.id}&token={rec.token}",
+        "observer_url": (
+            f"{base}experimenter?trial={rec.id}&role=observer&token={rec.observer_token}"
+        ),
+        "websocket": f"/ws/trials/{rec.id}",
+    }
+    if live is not None:
+        view.update(
+            state=live.state,
+            started=live.started,
+            ended=live.ended,
+            t=live.runner.t,
+            ticks=live.sim.k,
+            control=live.control,
+            pause_reason=live.pause_reason,
+            participant_connected=live.participant is not None,
+            clients=len(live.broadcaster.clients),
+            timing=live.runner.timing().as_dict(),
+            metrics=live.metrics_now,
+            params={
+                "channel.delay": _plain(live.sim.channel.edge_ticks * live.sim.dt),
+                "operator.gain": live.gain,
+                "operator.vmax": live.vmax,
+            },
+        )
+    else:
+        metrics = None
+        if rec.summary is not None:
+            import json
+
+            metrics = json.loads(rec.summary)["metrics"]
+        view.update(
+            state=rec.state,
+            started=rec.started,
+            ended=rec.ended,
+            t=rec.ticks * rec.scenario["sim"]["dt"],
+            ticks=rec.ticks,
+            control=None,
+            pause_reason=None,
+            participant_connected=False,
+            clients=0,
+            timing=None,
+            metrics=metrics,
+            params=None,
+        )
+    return view
+
+
+def _plain(arr: Any) -> float | list[float]:
+    vals = [float(v) for v in arr]
+    return vals[0] if vals and all(v == vals[0] for v in vals) else vals
+
+
+def _base(request: Request) -> str:
+    return str(request.base_url)
+
+
+def _record(server: Server, trial: str) -> TrialRecord:
+    live = server.trials.live(trial)
+    if live is not None:
+        return live.record
+    rec = server.recorder.trial(trial)
+    if rec is None:
+        raise HTTPException(404, f"no trial with id {trial!r}")
+    return rec
+
+
+def _live(server: Server, trial: str) -> LiveTrial:
+    live = server.trials.live(trial)
+    if live is None:
+        rec = server.recorder.trial(trial)
+        if rec is None:
+            raise HTTPException(404, f"no trial with id {trial!r}")
+        raise HTTPException(409, f"trial {trial} is {rec.state}: it cannot run any more")
+    return live
+
+
+def _resolve(server: Server, body: TrialCreate) -> tuple[Scenario, str]:
+    if isinstance(body.scenario, str):
+        name = body.scenario
+        try:
+            entry, data = server.library.raw(name)
+        except KeyError:
+            names = ", ".join(e.name for e in server.library.entries()) or "none"
+            raise ScenarioError(
+                "scenario",
+                [Problem("scenario", name, f"no scenario of that name; available: {names}")],
+            ) from None
+        source = str(entry.path)
+    else:
+        data, source = body.scenario, "scenario"
+        name = str(data.get("name", "inline"))
+    return Scenario.parse(apply_overrides(data, body.overrides), source=source), name
+
+
+@router.post("/trials", status_code=status.HTTP_201_CREATED, summary="Create a trial")
+async def create_trial(body: TrialCreate, request: Request, server: ServerDep) -> dict[str, Any]:
+    """A trial of a scenario (by name or inline) with overrides, for a participant and a
+    condition. The answer's ``participant_url`` is the link to give the participant: it
+    carries the trial's participant token as ``token=...``."""
+    scenario, name = _resolve(server, body)
+    live = server.trials.create(
+        scenario,
+        name,
+        body.overrides,
+        body.participant,
+        body.condition,
+        body.operator,
+        body.autostart,
+    )
+    await asyncio.to_thread(server.recorder.flush)
+    return _view(server, live.record, live, _base(request))
+
+
+@router.get("/trials", summary="List trials")
+def list_trials(
+    request: Request,
+    server: ServerDep,
+    participant: Annotated[str | None, Query(description="exact participant id")] = None,
+    condition: Annotated[str | None, Query(description="exact condition label")] = None,
+    state: Annotated[State | None, Query(description="trial state")] = None,
+) -> list[dict[str, Any]]:
+    """Trials, oldest first. A live trial's state is its current one."""
+    out = []
+    live_by_id = {t.id: t for t in server.trials.all_live()}
+    for rec in server.recorder.trials(participant, condition):
+        live = live_by_id.get(rec.id)
+        view = _view(server, rec, live, _base(request))
+        if state is None or view["state"] == state:
+            out.append(view)
+    return out
+
+
+@router.get("/trials/{trial}", summary="Get a trial")
+async def get_trial(trial: str, request: Request, server: ServerDep) -> dict[str, Any]:
+    """State, time, timing of the real-time loop (ticks, overruns, lateness), metrics."""
+    rec = _record(server, trial)
+    return _view(server, rec, server.trials.live(trial), _base(request))
+
+
+Action = Literal["start", "pause", "resume", "stop"]
+
+
+async def _act(server: Server, trial: str, action: Action, request: Request) -> dict[str, Any]:
+    live = _live(server, trial)
+    if action == "start":
+        live.start()
+    elif action == "pause":
+        live.pause()
+    elif action == "resume":
+        live.resume()
+    else:
+        await asyncio.to_thread(live.stop)
+    await asyncio.to_thread(server.recorder.flush)
+    return _view(server, live.record, live, _base(request))
+
+
+@router.post("/trials/{trial}/start", summary="Start a trial")
+async def start_trial(trial: str, request: Request, server: ServerDep) -> dict[str, Any]:
+    """created -> running. 409 from any other state."""
+    return await _act(server, trial, "start", request)
+
+
+@router.post("/trials/{trial}/pause", summary="Pause a trial")
+async def pause_trial(trial: str, request: Request, server: ServerDep) -> dict[str, Any]:
+    """running -> paused: no more ticks until resumed."""
+    return await _act(server, trial, "pause", request)
+
+
+@router.post("/trials/{trial}/resume", summary="Resume a trial")
+async def resume_trial(trial: str, request: Request, server: ServerDep) -> dict[str, Any]:
+    """paused -> running."""
+    return await _act(server, trial, "resume", request)
+
+
+@router.post("/trials/{trial}/stop", summary="Stop a trial")
+async def stop_trial(trial: str, request: Request, server: ServerDep) -> dict[str, Any]:
+    """created, running or paused -> finished, with the samples so far and its summary."""
+    return await _act(server, trial, "stop", request)
+
+
+@router.post("/trials/{trial}/params", summary="Change live parameters")
+async def set_params(
+    trial: str,
+    server: ServerDep,
+    changes: Annotated[
+        dict[str, Any],
+        Body(openapi_examples={"delay and gain": {"value": _PARAMS_EXAMPLE}}),
+    ],
+) -> dict[str, Any]:
+    """Change ``channel.delay`` (s, one number or one per edge), ``operator.gain`` (1/s,
+    the operator model's K) or ``operator.vmax`` (m/s, the limit of commands and models)
+    now. Each change is recorded as a ``param`` event at its trial time."""
+    live = _live(server, trial)
+    applied = live.set_params(changes)
+    await asyncio.to_thread(server.recorder.flush)
+    return {"id": trial, "applied": applied}
+
+
+@router.post("/trials/{trial}/estop", summary="Emergency stop of a trial")
+async def estop_trial(trial: str, request: Request, server: ServerDep) -> dict[str, Any]:
+    """Every robot of the trial stops at once (no more ticks, every body's velocity zero,
+    input zero); the trial is paused with reason ``estop``."""
+    live = _live(server, trial)
+    live.estop()
+    await asyncio.to_thread(server.recorder.flush)
+    return _view(server, live.record, live, _base(request))
+
+
+@router.post("/estop", summary="Emergency stop of every trial")
+async def estop_all(server: ServerDep) -> dict[str, Any]:
+    """Emergency stop of every running or paused trial of this server, at once."""
+    stopped = []
+    for live in server.trials.all_live():
+        if live.state in ("running", "paused"):
+            live.estop()
+            stopped.append(live.id)
+    await asyncio.to_thread(server.recorder.flush)
+    return {"stopped": stopped}
+
+
+@router.get("/trials/{trial}/events", summary="A trial's events")
+def trial_events(trial: str, server: ServerDep) -> list[dict[str, Any]]:
+    """Start, pause, parameter changes, disconnects, emergency stops..., in order, each
+    with its trial time ``t`` (s) and wall clock ``wall`` (s since the epoch)."""
+    _record(server, trial)
+    return server.recorder.events(trial)
+
+
+@router.get("/trials/{trial}/commands", summary="A trial's received commands")
+def trial_commands(trial: str, server: ServerDep) -> list[dict[str, Any]]:
+    """Every participant command received: receive time, trial time, seq, as sent, as
+    accepted, and status (ok, clamped, rate-limited, ignored)."""
+    _record(server, trial)
+    return server.recorder.commands(trial)
+
+
+@router.get(
+    "/trials/{trial}/samples.csv",
+    summary="A trial's samples as CSV",
+    response_class=Response,
+    responses={200: {"content": {"text/csv": {}}, "description": "the columns of hrn run"}},
+)
+def trial_samples(trial: str, server: ServerDep) -> StreamingResponse:
+    """One row a tick, the columns of ``hrn run``'s samples.csv; of a live trial, the rows
+    stored so far (at most a fraction of a second behind)."""
+    rec = _record(server, trial)
+
+    def lines() -> Iterator[str]:
+        yield export.csv_header(rec.n)
+        for chunk in server.recorder.sample_chunks(trial, rec.n):
+            yield export.csv_rows(chunk)
+
+    return StreamingResponse(
+        lines(),
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="{trial}-samples.csv"'},
+    )
+
+
+@router.get(
+    "/trials/{trial}/summary.json",
+    summary="A trial's summary as JSON",
+    response_class=Response,
+    responses={200: {"content": {"application/json": {}}, "description": "as hrn run writes"}},
+)
+def trial_summary(trial: str, server: ServerDep) -> Response:
+    """The summary.json that ``hrn run`` writes (resolved scenario, operator, metrics): the
+    one written at the end for a finished trial, else measured now from the stored samples
+    (with ``contacts`` null)."""
+    rec = server.recorder.trial(trial)
+    if rec is None:
+        raise HTTPException(404, f"no trial with id {trial!r}")
+    return Response(
+        summary_of(server.recorder, rec),
+        media_type="application/json",
+        headers={"Content-Disposition": f'attachment; filename="{trial}-summary.json"'},
+    )
