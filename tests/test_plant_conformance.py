@@ -31,6 +31,7 @@ import pytest
 from server.physics import PymunkPlant
 from server.plant import Contacts, FloatArray, KinematicPlant, Plant
 from server.scenario import PAPER_OFFSETS, Box, Circle, Polygon, Segment
+from tests.peers.plants import FACTORIES as DRIVER_FACTORIES
 
 Obstacle = Box | Circle | Segment | Polygon
 PlantFactory = Callable[[FloatArray, Sequence[Obstacle]], Plant]
@@ -71,6 +72,9 @@ CASES: list[PlantCase] = [
     PlantCase("kinematic", _kinematic),
     PlantCase("pymunk", _pymunk),
     PlantCase("pymunk-capped", _pymunk_capped),
+    # Each real-robot driver against its protocol peer on 127.0.0.1 (tests/peers), paced in
+    # real time; the tolerance is the peers' pose lag at the suite's speeds (m).
+    *(PlantCase(f"driver-{name}", make, tolerance=3e-3) for name, make in DRIVER_FACTORIES.items()),
 ]
 
 
