@@ -35,13 +35,13 @@ class SerialPeer:
         wheel_radius: float,
         base_radius: float,
         rate: float = 50.0,
-        send_poses: bool = True,
+        publishing: bool = True,
     ) -> None:
         self.robots = robots
         self.path = Path(path)
         self.kin = (tuple(wheel_angles), wheel_radius, base_radius)
         self.period = 1.0 / rate
-        self.send_poses = send_poses
+        self.publishing = publishing
         self.frames: list[tuple[float, Frame]] = []
         self.decoder = FrameDecoder()
         self._lock = threading.Lock()
@@ -106,7 +106,7 @@ class SerialPeer:
                 self._apply(frame)
             if time.monotonic() >= next_t:
                 next_t += self.period
-                if self.send_poses:
+                if self.publishing:
                     self._write_poses(master)
 
     def _apply(self, frame: Frame) -> None:
