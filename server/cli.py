@@ -105,10 +105,8 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def _add_plot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    try:
-        from server.figures import add_command
-    except ImportError:
-        return
+    from server.figures import add_command
+
     add_command(sub)
 
 
