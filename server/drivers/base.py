@@ -308,6 +308,8 @@ class Driver(ABC):
         self._events: deque[DriverEvent] = deque(maxlen=EVENT_LOG_LENGTH)
 
         self._stopping = threading.Event()
+        # The filter belongs to the tick's thread; the I/O side only asks for a reset.
+        self._reset_filter = threading.Event()
         self._threads: list[threading.Thread] = []
         self._closed = False
 
@@ -381,6 +383,9 @@ class Driver(ABC):
 
     def limit(self, velocity: FloatArray, dt: float) -> FloatArray:
         """``velocity`` (shape (n, 2), m/s) through the safety filter; a new array."""
+        if self._reset_filter.is_set():
+            self._reset_filter.clear()
+            self.filter.reset()
         return self.filter.apply(check_command(velocity, self._n), dt)
 
     def send(self, command: FloatArray) -> FloatArray:
@@ -487,7 +492,7 @@ class Driver(ABC):
         if cmd.any() and not self.health().ok:  # e.g. poses went stale since the last tick
             cmd[:] = 0.0
         if message:
-            self.filter.reset()
+            self._reset_filter.set()
             self._event("dead-man", message)
             log.warning("%s driver: %s", self.kind, message)
         return seq, cmd
@@ -535,7 +540,7 @@ class Driver(ABC):
             was, self._link = self._link, False
             changed = was or reason != self._link_reason
             self._link_reason = reason
-        self.filter.reset()
+        self._reset_filter.set()
         with self._cmd_lock:
             self._cmd[:] = 0.0
             self._cmd_lock.notify_all()
