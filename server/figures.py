@@ -252,7 +252,8 @@ def fetch(url: str, token: str, trial: str, timeout: float = 60.0) -> Trial:
 
     def get(name: str) -> bytes:
         req = urllib.request.Request(
-            f"{base}/api/trials/{trial}/{name}", headers={"Authorization": f"Bearer {token}"}
+            f"{base}/api/trials/{trial}" + (f"/{name}" if name else ""),
+            headers={"Authorization": f"Bearer {token}"},
         )
         try:
             with urllib.request.urlopen(req, timeout=timeout) as resp:
@@ -262,12 +263,27 @@ def fetch(url: str, token: str, trial: str, timeout: float = 60.0) -> Trial:
             detail = exc.read().decode("utf-8", "replace")
             with contextlib.suppress(json.JSONDecodeError, AttributeError):
                 detail = str(json.loads(detail).get("detail", detail))
-            raise FigureError(f"{base}: trial {trial}: {name}: HTTP {exc.code}: {detail}") from None
+            what = name or "the trial"
+            raise FigureError(f"{base}: trial {trial}: {what}: HTTP {exc.code}: {detail}") from None
         except urllib.error.URLError as exc:
             raise FigureError(f"{base}: cannot reach the server: {exc.reason}") from None
 
+    view = json.loads(get(""))
     summary = json.loads(get("summary.json"))
-    return from_csv(get("samples.csv"), summary, _label(summary, trial))
+    label = trial_label(
+        str(view.get("scenario") or _label(summary, trial)),
+        view.get("participant"),
+        view.get("condition"),
+        trial,
+    )
+    return from_csv(get("samples.csv"), summary, label)
+
+
+def trial_label(scenario: str, participant: str | None, condition: str | None, trial: str) -> str:
+    """How a server's trial is named in figures: its condition and participant when it has
+    them (``delay, p01``), else its scenario and id."""
+    parts = [p for p in (condition, participant) if p]
+    return ", ".join(parts) if parts else f"{scenario} {trial}"
 
 
 def _label(summary: Mapping[str, Any], fallback: str) -> str:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import shutil
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -180,9 +181,9 @@ def test_trial_id_needs_a_token(monkeypatch: pytest.MonkeyPatch,
 
 
 def test_unreachable_server_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
-    from tests.servers import free_port
-
-    url = f"http://127.0.0.1:{free_port()}"
+    with socket.socket() as sock:  # a port nobody listens on
+        sock.bind(("127.0.0.1", 0))
+        url = f"http://127.0.0.1:{sock.getsockname()[1]}"
     assert main(["plot", "0123456789ab", "--server", url, "--token", "x"]) == 1
     assert "cannot reach the server" in capsys.readouterr().err
 

@@ -21,7 +21,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-from server.api import scenarios, stream, trials
+from server.api import figures, scenarios, stream, trials
 from server.api.deps import Server, Settings
 from server.library import Library
 from server.live import Conflict, Trials
@@ -69,6 +69,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(scenarios.router)
     app.include_router(trials.router)
     app.include_router(stream.router)
+    app.include_router(figures.router)
     _errors(app)
     _pages(app, settings)
     return app
