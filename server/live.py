@@ -86,7 +86,9 @@ class LiveTrial:
         self.model: OperatorModel | None = None
         self.control: Control = "human"
         if record.operator:
-            self.model = make_operator(with_operator(scenario, record.operator))
+            driven = with_operator(scenario, record.operator)
+            self.model = make_operator(driven)
+            self.gain, self.vmax = driven.operator.gain, driven.operator.vmax
             self.control = "model"
         # (ux, uy, seq, receive time on time.monotonic): swapped whole, read by the runner.
         self._cmd: tuple[float, float, int, float] = (0.0, 0.0, -1, -math.inf)
@@ -148,11 +150,9 @@ class LiveTrial:
         self.ended = now
         scenario, tid, n = self.scenario, self.id, self.n
         if interrupted:
-            self.state = "interrupted"
             self.recorder.update_trial(tid, state="interrupted", ended=now, ticks=ticks)
             self.recorder.event(tid, t, "interrupted", {"reason": "the server shut down"})
         else:
-            self.state = "finished"
 
             def finish(conn: sqlite3.Connection) -> None:
                 summary = _summary(conn, tid, n, scenario, contacts, s0, ticks)
@@ -164,7 +164,13 @@ class LiveTrial:
 
             self.recorder.submit(finish)
             self.recorder.event(tid, t, "finish", {"reason": reason})
-        self.loop.call_soon_threadsafe(self._ended_in_loop, reason)
+        # Never on the event loop (stop() runs in a worker thread): the state turns final
+        # only once it is on disk, so whoever sees "finished" finds every sample stored.
+        try:
+            self.recorder.flush()
+        finally:
+            self.state = "interrupted" if interrupted else "finished"
+            self.loop.call_soon_threadsafe(self._ended_in_loop, reason)
 
     def _ended_in_loop(self, reason: str) -> None:
         self._status(reason)

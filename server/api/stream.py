@@ -46,11 +46,12 @@ async def trial_stream(
         await _refuse(ws, "forbidden", why)
         return
     live = server.trials.live(trial)
-    if live is None:
+    if live is None or live.state in ("finished", "interrupted"):
+        state = rec.state if live is None else live.state
         await _refuse(
             ws,
             "not-found",
-            f"trial {trial} is {rec.state}: nothing to stream; its data is at "
+            f"trial {trial} is {state}: nothing to stream; its data is at "
             f"/api/trials/{trial}/samples.csv",
         )
         return

@@ -297,6 +297,7 @@ def trial_events(trial: str, server: ServerDep) -> list[dict[str, Any]]:
     """Start, pause, parameter changes, disconnects, emergency stops..., in order, each
     with its trial time ``t`` (s) and wall clock ``wall`` (s since the epoch)."""
     _record(server, trial)
+    server.recorder.flush()  # what happened before this request is in the answer
     return server.recorder.events(trial)
 
 
@@ -305,6 +306,7 @@ def trial_commands(trial: str, server: ServerDep) -> list[dict[str, Any]]:
     """Every participant command received: receive time, trial time, seq, as sent, as
     accepted, and status (ok, clamped, rate-limited, ignored)."""
     _record(server, trial)
+    server.recorder.flush()
     return server.recorder.commands(trial)
 
 

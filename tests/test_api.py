@@ -1,0 +1,283 @@
+"""REST against a real uvicorn server: scenarios, trials, live parameters, emergency stops,
+and tokens refused on every experimenter endpoint."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from fastapi.routing import APIRoute
+
+from server.api.app import create_app
+from server.simulation import columns
+from tests.servers import FAST, TOKEN, Live, settings, thread_server, trial_token
+
+
+@pytest.fixture
+def live(tmp_path: Path) -> Iterator[Live]:
+    with thread_server(tmp_path) as server:
+        yield server
+
+
+def fields(r: httpx.Response) -> set[str]:
+    assert r.status_code == 422, r.text
+    return {p["field"] for p in r.json()["detail"]}
+
+
+# -- scenarios -------------------------------------------------------------------------------
+
+
+def test_scenario_crud(live: Live) -> None:
+    http = live.http
+    names = {s["name"]: s for s in http.get("/api/scenarios").json()}
+    assert names["fast"]["read_only"] is True
+    mine = {**FAST, "name": "mine", "channel": {"delay": 0.2}}
+    r = http.post("/api/scenarios", json=mine)
+    assert r.status_code == 201 and r.json()["scenario"]["channel"]["delay"] == 0.2
+    assert (live.tmp / "user" / "mine.toml").is_file()
+    assert http.post("/api/scenarios", json=mine).status_code == 409
+    got = http.get("/api/scenarios/mine").json()
+    assert got["read_only"] is False and 'name = "mine"' in got["toml"]
+    mine["channel"] = {"delay": 0.3}
+    r = http.put("/api/scenarios/mine", json=mine)
+    assert r.status_code == 200 and r.json()["scenario"]["channel"]["delay"] == 0.3
+    r = http.put(
+        "/api/scenarios/other",
+        content='[sim]\nplant = "kinematic"\n',
+        headers={"content-type": "application/toml"},
+    )
+    assert r.status_code == 201 and r.json()["name"] == "other"
+    assert http.delete("/api/scenarios/mine").status_code == 204
+    assert http.get("/api/scenarios/mine").status_code == 404
+    assert http.delete("/api/scenarios/mine").status_code == 404
+
+
+def test_shipped_scenarios_are_read_only(live: Live) -> None:
+    http = live.http
+    r = http.put("/api/scenarios/fast", json=FAST)
+    assert r.status_code == 403 and "read-only" in r.json()["detail"]
+    assert http.delete("/api/scenarios/fast").status_code == 403
+    assert http.post("/api/scenarios", json=FAST).status_code == 409
+    assert (live.tmp / "shipped" / "fast.toml").is_file()
+
+
+def test_invalid_scenarios_are_422_with_field_value_and_message(live: Live) -> None:
+    http = live.http
+    bad = {"name": "bad", "channel": {"delay": -1}, "robots": {"count": 6, "colour": "red"}}
+    r = http.post("/api/scenarios", json=bad)
+    assert fields(r) == {"channel.delay", "robots.colour"}
+    detail = {p["field"]: p for p in r.json()["detail"]}
+    assert detail["channel.delay"]["value"] == -1 and ">=" in detail["channel.delay"]["message"]
+    assert "allowed" in detail["robots.colour"]["message"]
+    assert fields(http.post("/api/scenarios/validate", json={"graph": {"edges": [[1, 9]]}})) == {
+        "graph.edges[0]"
+    }
+    ok = http.post("/api/scenarios/validate", json={"sim": {"plant": "kinematic"}})
+    assert ok.status_code == 200 and ok.json()["scenario"]["graph"]["edges"][0] == [1, 2]
+    assert fields(http.post("/api/scenarios", json={**FAST, "name": "no spaces"})) == {"name"}
+    assert fields(
+        http.post("/api/scenarios", content="x = [", headers={"content-type": "application/toml"})
+    ) == {"body"}
+    assert fields(http.put("/api/scenarios/a", json={"name": "b"})) == {"name"}
+
+
+# -- trials ----------------------------------------------------------------------------------
+
+
+def test_create_answers_201_with_a_participant_link(live: Live) -> None:
+    r = live.http.post(
+        "/api/trials",
+        json={
+            "scenario": "fast",
+            "participant": "p01",
+            "condition": "delay",
+            "overrides": {"channel.delay": 1.0},
+        },
+    )
+    assert r.status_code == 201
+    body = r.json()
+    assert body["state"] == "created" and body["params"]["channel.delay"] == 1.0
+    assert body["participant_url"].startswith(live.base + "/?trial=" + body["id"])
+    assert "token=" in body["participant_url"] and trial_token(body) != TOKEN
+    inline = live.create(scenario={**FAST, "name": "inline-one"})
+    assert inline["scenario"] == "inline-one"
+
+
+def test_create_refuses_bad_input_naming_the_field(live: Live) -> None:
+    post = live.http.post
+    assert fields(
+        post("/api/trials", json={"scenario": "fast", "overrides": {"channel.delay": -2}})
+    ) == {"channel.delay"}
+    assert fields(post("/api/trials", json={"scenario": "nope"})) == {"scenario"}
+    assert fields(post("/api/trials", json={"scenario": "fast", "colour": 1})) == {"colour"}
+    assert fields(post("/api/trials", json={"scenario": "fast", "operator": "magic"})) == {
+        "operator.model"
+    }
+
+
+def test_lifecycle_and_conflicts(live: Live) -> None:
+    trial = live.create()
+    tid = trial["id"]
+    r = live.http.post(f"/api/trials/{tid}/pause")
+    assert r.status_code == 409 and "created" in r.json()["detail"]
+    assert live.act(tid, "start")["state"] == "running"
+    assert live.http.post(f"/api/trials/{tid}/start").status_code == 409
+    time.sleep(0.3)
+    paused = live.act(tid, "pause")
+    assert paused["state"] == "paused"
+    t = paused["t"]
+    time.sleep(0.3)
+    assert live.trial(tid)["t"] == t  # no time passes while paused
+    assert live.act(tid, "resume")["state"] == "running"
+    time.sleep(0.2)
+    stopped = live.act(tid, "stop")
+    assert stopped["state"] == "finished"
+    view = live.wait_state(tid, "finished")
+    assert view["ticks"] > t / 0.01 and view["metrics"]["samples"] == view["ticks"]
+    assert live.http.post(f"/api/trials/{tid}/resume").status_code == 409
+    kinds = [e["kind"] for e in live.events(tid)]
+    assert kinds == ["created", "start", "pause", "resume", "stop", "finish"]
+    csv = live.http.get(f"/api/trials/{tid}/samples.csv").text.splitlines()
+    assert csv[0].split(",") == columns(6)
+    assert len(csv) - 1 == view["ticks"]
+    summary = live.http.get(f"/api/trials/{tid}/summary.json").json()
+    assert summary["ticks"] == view["ticks"] and summary["metrics"]["contacts"] is not None
+    assert live.http.get("/api/trials/nope").status_code == 404
+
+
+def test_a_trial_runs_to_its_duration(live: Live) -> None:
+    trial = live.create(overrides={"sim.duration": 0.5})
+    live.act(trial["id"], "start")
+    view = live.wait_state(trial["id"], "finished", timeout=10)
+    assert view["ticks"] == 50
+    assert [e["kind"] for e in live.events(trial["id"])][-1] == "finish"
+
+
+def test_list_filters(live: Live) -> None:
+    a = live.create(participant="p01", condition="delay")
+    b = live.create(participant="p01", condition="none")
+    c = live.create(participant="p02", condition="delay")
+    live.act(c["id"], "stop")
+
+    def ids(**q: str) -> list[str]:
+        return [t["id"] for t in live.http.get("/api/trials", params=q).json()]
+
+    assert ids(participant="p01") == [a["id"], b["id"]]
+    assert ids(condition="delay") == [a["id"], c["id"]]
+    assert ids(state="finished") == [c["id"]]
+    assert ids(state="created", condition="delay") == [a["id"]]
+    assert fields(live.http.get("/api/trials", params={"state": "asleep"})) == {"state"}
+
+
+def test_live_delay_and_gain_changes_are_recorded(live: Live) -> None:
+    trial = live.create(operator="proportional:gain=1.0")
+    tid = trial["id"]
+    live.act(tid, "start")
+    time.sleep(0.3)
+    r = live.http.post(
+        f"/api/trials/{tid}/params", json={"channel.delay": 0.5, "operator.gain": 2.5}
+    )
+    assert r.status_code == 200, r.text
+    applied = {a["field"]: a for a in r.json()["applied"]}
+    assert applied["channel.delay"]["previous"] == 0.1
+    assert applied["operator.gain"]["previous"] == 1.0 and applied["operator.gain"]["t"] > 0.2
+    view = live.trial(tid)
+    assert view["params"]["channel.delay"] == 0.5 and view["params"]["operator.gain"] == 2.5
+    params = [e for e in live.events(tid) if e["kind"] == "param"]
+    assert [(e["field"], e["value"]) for e in params] == [
+        ("channel.delay", 0.5),
+        ("operator.gain", 2.5),
+    ]
+    assert all(e["t"] > 0.2 for e in params)
+    bad = live.http.post(
+        f"/api/trials/{tid}/params",
+        json={"channel.delay": [1, 2], "operator.gain": 0, "graph.a": 3},
+    )
+    assert fields(bad) == {"channel.delay", "operator.gain", "graph.a"}
+    live.act(tid, "stop")
+
+
+def test_emergency_stop_zeroes_every_robot_at_once(live: Live) -> None:
+    one = live.create(operator="proportional:gain=3")
+    two = live.create(operator="proportional:gain=3")
+    for t in (one, two):
+        live.act(t["id"], "start")
+    time.sleep(0.4)
+    r = live.http.post(f"/api/trials/{one['id']}/estop")
+    assert r.status_code == 200 and r.json()["state"] == "paused"
+    assert r.json()["pause_reason"] == "estop"
+    ticks = live.trial(one["id"])["ticks"]
+    time.sleep(0.3)
+    assert live.trial(one["id"])["ticks"] == ticks  # nothing moves any more
+    r = live.http.post("/api/estop")
+    assert r.status_code == 200 and sorted(r.json()["stopped"]) == sorted([one["id"], two["id"]])
+    assert live.trial(two["id"])["state"] == "paused"
+    for t in (one, two):
+        assert "estop" in [e["kind"] for e in live.events(t["id"])]
+        live.act(t["id"], "stop")
+    # After the stop, the last stored rows are the last ticks: the bodies never moved again.
+    rows = live.http.get(f"/api/trials/{one['id']}/samples.csv").text.splitlines()
+    assert len(rows) - 1 == ticks
+
+
+# -- access ----------------------------------------------------------------------------------
+
+
+def _walk(routes: list[Any]) -> Iterator[APIRoute]:
+    for route in routes:
+        if isinstance(route, APIRoute):
+            yield route
+        # FastAPI >= 0.16x keeps an included router as one entry wrapping the original.
+        inner = getattr(route, "original_router", None)
+        if inner is not None:
+            yield from _walk(inner.routes)
+
+
+def _experimenter_routes() -> list[tuple[str, str]]:
+    app = create_app(settings(Path("/nonexistent"), 1))
+    out = []
+    for route in _walk(app.routes):
+        if route.path.startswith("/api"):
+            for method in sorted(route.methods):
+                out.append((method, route.path))
+    return out
+
+
+def test_every_api_route_is_found_and_documented() -> None:
+    routes = _experimenter_routes()
+    app = create_app(settings(Path("/nonexistent"), 1))
+    documented = {
+        (m.upper(), path)
+        for path, ops in app.openapi()["paths"].items()
+        for m in ops
+        if path.startswith("/api")
+    }
+    assert set(routes) == documented
+    assert len(routes) >= 20
+    assert ("POST", "/api/trials/{trial}/params") in routes
+    assert ("POST", "/api/estop") in routes
+
+
+def test_no_token_and_a_participant_token_are_refused_everywhere(live: Live) -> None:
+    trial = live.create()
+    participant = trial_token(trial)
+    observer = trial["observer_url"].split("token=")[1]
+    checked = 0
+    with httpx.Client(base_url=live.base, timeout=10) as anon:
+        for method, path in _experimenter_routes():
+            url = path.replace("{trial}", trial["id"]).replace("{name}", "fast")
+            kw: dict[str, Any] = {"json": {}} if method in ("POST", "PUT") else {}
+            none = anon.request(method, url, **kw)
+            assert none.status_code == 401, (method, url, none.text)
+            assert none.headers["www-authenticate"] == "Bearer"
+            for tok in (participant, observer, "wrong"):
+                r = anon.request(method, url, headers={"Authorization": f"Bearer {tok}"}, **kw)
+                assert r.status_code == 403, (method, url, r.text)
+            checked += 1
+    assert checked == len(_experimenter_routes())
+    assert live.trial(trial["id"])["state"] == "created"  # nothing was done by anyone
+    assert live.http.get("/openapi.json").status_code == 200

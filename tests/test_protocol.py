@@ -1,0 +1,87 @@
+"""Websocket messages: what clients may send, and what the server's fast path builds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server import protocol
+from server.broadcast import Frames, Trail
+from server.protocol import BadMessage, Command, Ping, parse_client
+from server.runner import Latest
+from server.scenario import Scenario
+from server.simulation import Simulation
+
+
+def test_a_command_and_a_ping_parse() -> None:
+    cmd = parse_client('{"type": "command", "v": 1, "seq": 3, "vx": 0.1, "vy": -0.2}')
+    assert isinstance(cmd, Command) and (cmd.seq, cmd.vx, cmd.vy) == (3, 0.1, -0.2)
+    assert isinstance(parse_client(b'{"type": "ping", "v": 1, "id": 9}'), Ping)
+
+
+@pytest.mark.parametrize(
+    ("text", "code", "field"),
+    [
+        ('{"type": "command", "v": 1, "seq": 1, "vx": NaN, "vy": 0}', "bad-message", None),
+        ('{"type": "command", "v": 1, "seq": 1, "vx": 1e999, "vy": 0}', "bad-message", None),
+        ('{"type": "command", "v": 1, "seq": 1, "vx": "fast", "vy": 0}', "bad-message", "vx"),
+        ('{"type": "command", "v": 1, "seq": -1, "vx": 0, "vy": 0}', "bad-message", "seq"),
+        ('{"type": "command", "v": 1, "seq": 1, "vx": 0}', "bad-message", "vy"),
+        ('{"type": "command", "v": 1, "seq": 1, "vx": 0, "vy": 0, "w": 1}', "bad-message", "w"),
+        ('{"type": "command", "v": 2, "seq": 1, "vx": 0, "vy": 0}', "version", "v"),
+        ('{"type": "teleport", "v": 1}', "bad-message", "type"),
+        ("[1, 2]", "bad-message", None),
+        ("not json", "bad-message", None),
+    ],
+)
+def test_bad_messages_say_what_was_wrong(text: str, code: str, field: str | None) -> None:
+    with pytest.raises(BadMessage) as info:
+        parse_client(text)
+    err = info.value.error
+    assert err.code == code and err.field == field and err.message
+
+
+def _latest() -> tuple[Scenario, Latest, float]:
+    s = Scenario.parse({"sim": {"plant": "kinematic"}, "obstacles": []})
+    sim = Simulation(s)
+    row = sim.step((0.1, 0.0)).row.copy()
+    return s, Latest(0, row, 4), sim.s0
+
+
+def test_participant_frames_carry_only_what_display_allows() -> None:
+    s, latest, s0 = _latest()
+    frames = Frames(s, s0)
+    msg = frames.participant(latest, 1.0)
+    assert set(msg) == {"type", "v", "t", "k", "ts", "u", "seq", "z"}
+    parsed = protocol.parse_server(protocol.encode(msg))
+    assert isinstance(parsed, protocol.Frame) and parsed.seq == 4 and parsed.q is None
+    shown = Scenario.parse({"sim": {"plant": "kinematic"}, "display": {"robots": True, "z": False}})
+    msg = Frames(shown, s0).participant(latest, 1.0)
+    assert "z" not in msg and np.asarray(msg["q"]).shape == (6, 2)
+
+
+def test_observer_frames_carry_everything_and_validate() -> None:
+    s, latest, s0 = _latest()
+    msg = Frames(s, s0).observer(latest, 1.0, {"samples": 1}, 0)
+    parsed = protocol.parse_server(protocol.encode(msg))
+    assert isinstance(parsed, protocol.Frame)
+    assert parsed.q is not None and len(parsed.q) == 6 and parsed.energy is not None
+    assert parsed.eta is not None
+    d = np.array(s.offset_list())
+    assert np.allclose(np.array(parsed.eta) - np.array(parsed.q), d)
+    assert s0 == parsed.energy.S0 and parsed.metrics == {"samples": 1}
+
+
+def test_trail_stays_bounded_and_evenly_spaced() -> None:
+    trail = Trail()
+    for k in range(200_000):
+        trail.add(k * 0.01, np.array([k, 0.0]))
+    assert len(trail.points) < protocol_trail_limit()
+    xs = np.diff([p[0] for p in trail.points])
+    assert np.all(xs == xs[0])
+
+
+def protocol_trail_limit() -> int:
+    from server.broadcast import TRAIL_POINTS
+
+    return TRAIL_POINTS

@@ -1,0 +1,88 @@
+"""The real-time loop: deadlines, batches, pause, stop, changes between ticks."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from server.runner import BATCH_SECONDS, EndReason, Runner
+from server.scenario import Scenario
+from server.simulation import Simulation, columns
+from tests.servers import FAST
+
+FloatArray = np.ndarray
+
+
+def make(
+    ticks: int, dt: float = 0.01
+) -> tuple[Runner, list[tuple[int, FloatArray]], list[EndReason], threading.Event]:
+    scen = Scenario.parse({**FAST, "sim": {**FAST["sim"], "dt": dt}})
+    sim = Simulation(scen)
+    batches: list[tuple[int, FloatArray]] = []
+    ends: list[EndReason] = []
+    done = threading.Event()
+    calls = {"n": 0}
+
+    def inp(t: float, z: FloatArray) -> tuple[float, float, int]:
+        assert abs(t - calls["n"] * dt) < 1e-12 and z.shape == (2,)
+        calls["n"] += 1
+        return 0.1, 0.0, calls["n"]
+
+    def end(reason: EndReason) -> None:
+        ends.append(reason)
+        done.set()
+
+    runner = Runner(sim, ticks, inp, lambda k0, rows: batches.append((k0, rows.copy())), end)
+    return runner, batches, ends, done
+
+
+def test_runs_in_real_time_to_the_end_in_batches() -> None:
+    runner, batches, ends, done = make(ticks=60, dt=0.01)
+    t0 = time.monotonic()
+    runner.start()
+    assert done.wait(10)
+    elapsed = time.monotonic() - t0
+    assert ends == ["duration"]
+    assert elapsed >= 0.55  # 60 ticks of 10 ms: not faster than real time (generous margin)
+    rows = np.concatenate([r for _, r in batches])
+    assert rows.shape == (60, len(columns(6)))
+    assert np.allclose(rows[:, 0], np.arange(60) * 0.01)
+    assert [k0 for k0, _ in batches] == [0, 25, 50]  # every BATCH_SECONDS, then the rest
+    assert round(BATCH_SECONDS / 0.01) == 25
+    assert np.all(rows[:, 3] == 0.1)
+    assert runner.latest.k == 59 and runner.latest.seq == 60
+    timing = runner.timing()
+    assert timing.ticks == 60 and timing.lateness_p50 <= timing.lateness_p99
+
+
+def test_pause_holds_the_trial_time_and_resume_goes_on() -> None:
+    runner, batches, ends, done = make(ticks=10_000, dt=0.005)
+    runner.start()
+    time.sleep(0.1)
+    t = runner.pause()
+    k = runner.sim.k
+    assert abs(t - k * 0.005) < 1e-12
+    time.sleep(0.15)
+    assert runner.sim.k == k  # no tick while paused
+    value, t2 = runner.apply(lambda sim: sim.k)
+    assert value == k and t2 == t
+    runner.resume()
+    time.sleep(0.1)
+    assert runner.sim.k > k
+    runner.stop()
+    assert done.wait(5) and ends == ["stop"]
+    rows = np.concatenate([r for _, r in batches])
+    assert len(rows) == runner.sim.k  # the partial batch was handed over too
+    assert np.allclose(np.diff(rows[:, 0]), 0.005)  # contiguous in trial time across the pause
+
+
+def test_stop_before_the_first_deadline_of_a_slow_tick() -> None:
+    runner, _, ends, done = make(ticks=100, dt=1.0)
+    runner.start()
+    time.sleep(0.05)
+    t0 = time.monotonic()
+    runner.stop()  # wakes the 1 s wait at once
+    assert done.wait(5) and time.monotonic() - t0 < 0.9
+    assert ends == ["stop"]
