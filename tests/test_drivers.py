@@ -492,14 +492,14 @@ def test_rosbridge_ops_advertise_subscribe_publish_and_undo() -> None:
         np.testing.assert_allclose(r.driver.headings(), [0.3, -1.2], atol=1e-9)
         r.driver.step(np.array([[0.1, 0.0], [0.0, 0.2]]), 0.01)
         assert r.driver.flush(1.0)
-        assert wait_for(lambda: len(peer.received("publish")) >= 4)
+        assert wait_for(lambda: r.robots.state()[2][1, 1] == pytest.approx(0.2))
         last = {m["topic"]: m["msg"] for m in peer.received("publish")}
         # Body frame: the world command rotated by minus each robot's heading.
         lin1, lin2 = last["/robot1/cmd_vel"]["linear"], last["/robot2/cmd_vel"]["linear"]
         assert (lin1["x"], lin1["y"]) == pytest.approx((0.1 * math.cos(0.3), -0.1 * math.sin(0.3)))
         assert (lin2["x"], lin2["y"]) == pytest.approx((0.2 * math.sin(-1.2), 0.2 * math.cos(-1.2)))
-        assert wait_for(lambda: r.robots.state()[2][1, 1] == pytest.approx(0.2))
         r.driver.close()
+        assert wait_for(lambda: len(peer.received("unadvertise")) == 2)
         ops = peer.received()
         assert [m["op"] for m in ops[-6:]] == [
             "publish",

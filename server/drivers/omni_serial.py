@@ -415,7 +415,9 @@ class OmniSerialDriver(Driver):
                 try:
                     ser = self._open()
                 except (serial.SerialException, OSError, ValueError) as exc:
-                    self._link_down(f"cannot open {self.port}: {exc}")
+                    # pyserial's message already names the port.
+                    text = str(exc)
+                    self._link_down(text if self.port in text else f"{self.port}: {text}")
                     self._sleep(backoff.next())
                     continue
                 with self._port_lock:

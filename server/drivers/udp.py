@@ -197,6 +197,9 @@ class UdpDriver(Driver):
         )
         self._t0 = self._clock()
         self._sends = 0
+        # Connectionless: the link is up once the socket is bound; a failing send takes it
+        # down, the next good one brings it back.
+        self._link_up(f"sending to {host}:{send_port} from {self.address[0]}:{self.address[1]}")
         self._start(self._sender, self.listener.run)
 
     @property
@@ -207,11 +210,7 @@ class UdpDriver(Driver):
     def _sender(self) -> None:
         backoff = Backoff()
         sent = -1
-        if self._send(-1, self._zero):
-            self._link_up(
-                f"sending to {self.target[0]}:{self.target[1]} from "
-                f"{self.address[0]}:{self.address[1]}"
-            )
+        self._send(-1, self._zero)
         while not self._stopping.is_set():
             seq, cmd = self._wait_command(self.keepalive, sent)
             if self._stopping.is_set():
