@@ -69,8 +69,10 @@ class Timing:
     lateness_p50: float
     lateness_p99: float
     lateness_max: float
+    priority: str
+    """The runner thread's scheduling: ``fifo``, ``nice`` or ``normal`` (raise_priority)."""
 
-    def as_dict(self) -> dict[str, float | int]:
+    def as_dict(self) -> dict[str, float | int | str]:
         return {
             "ticks": self.ticks,
             "overruns": self.overruns,
@@ -78,6 +80,7 @@ class Timing:
             "lateness_p50": self.lateness_p50,
             "lateness_p99": self.lateness_p99,
             "lateness_max": self.lateness_max,
+            "priority": self.priority,
         }
 
 
@@ -99,6 +102,8 @@ class Runner:
     on_end : callable (reason)
         Called once in the runner's thread after the last tick, after the last batch, with
         ``"duration"`` or ``"stop"``.
+    realtime : bool
+        Ask the OS for a real-time priority for the runner's thread (``raise_priority``).
     """
 
     def __init__(
@@ -108,6 +113,7 @@ class Runner:
         input: Input,
         on_batch: Callable[[int, FloatArray], None],
         on_end: Callable[[EndReason], None],
+        realtime: bool = True,
     ) -> None:
         self.sim = sim
         self.ticks = ticks
@@ -128,6 +134,8 @@ class Runner:
         self._hist = [0] * LATENESS_BINS
         self._late_max = 0.0
         self._counted = 0
+        self.realtime = realtime
+        self.priority = "normal"
 
     # -- control (any thread) ----------------------------------------------------------------
 
@@ -194,11 +202,14 @@ class Runner:
             lateness_p50=_percentile(hist, total, 0.50),
             lateness_p99=_percentile(hist, total, 0.99),
             lateness_max=self._late_max,
+            priority=self.priority,
         )
 
     # -- the loop (runner thread) ------------------------------------------------------------
 
     def _loop(self) -> None:
+        if self.realtime:
+            self.priority = raise_priority()
         sim, dt, lock = self.sim, self.dt, self.lock
         step, inp = sim.step, self._input
         hist, nbins, width = self._hist, LATENESS_BINS - 1, LATENESS_BIN
@@ -255,6 +266,30 @@ class Runner:
         if i:
             self._on_batch(k0, buf[:i])
         self._on_end(reason)
+
+
+def raise_priority() -> str:
+    """Give the calling thread the scheduling priority a tick needs, as far as allowed.
+
+    SCHED_FIFO (priority 10) when the process may (root, CAP_SYS_NICE or an rtprio limit):
+    the woken runner then preempts ordinary work at once instead of waiting for a time
+    slice, which on a busy 2-core machine was the difference between ~5% and ~0% overruns
+    at dt = 1 ms. The thread sleeps between ticks and stops catching up after ``RESYNC``,
+    so it cannot hog a core. Otherwise a higher nice priority, otherwise nothing. Returns
+    what it got: ``"fifo"``, ``"nice"`` or ``"normal"``.
+    """
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))  # 0: this thread
+        return "fifo"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -10)
+        return "nice"
+    except (AttributeError, OSError):
+        return "normal"
 
 
 def _percentile(hist: list[int], total: int, p: float) -> float:
