@@ -17,6 +17,7 @@ from __future__ import annotations
 import itertools
 import math
 import tomllib
+import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -846,9 +847,17 @@ def _allowed_keys(loc: Sequence[Any]) -> list[str]:
         info = model.model_fields.get(str(part))
         if info is None:
             return []
-        ann = info.annotation
-        model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+        model = _model_of(info.annotation)
     return sorted(model.model_fields) if model is not None else []
+
+
+def _model_of(ann: Any) -> type[BaseModel] | None:
+    """The table model behind an annotation: ``Robots``, or ``Driver`` in ``Driver | None``;
+    for a list of obstacles, none (their keys depend on the kind)."""
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        return ann
+    members = [m for m in typing.get_args(ann) if isinstance(m, type) and issubclass(m, BaseModel)]
+    return members[0] if len(members) == 1 else None
 
 
 def _jsonable(value: Any) -> Any:

@@ -246,3 +246,12 @@ def test_large_networks_get_a_grid_formation() -> None:
     )
     offs = s.offset_list()
     assert len(offs) == 100 and len(set(offs)) == 100
+
+
+def test_unknown_key_in_an_optional_table_lists_the_allowed_keys() -> None:
+    refused(
+        {"driver": {"kind": "udp", "mode": "mirror", "bogus": 1}},
+        "driver.bogus",
+        "unknown key in driver",
+        "pose_timeout",
+    )
