@@ -260,7 +260,9 @@ class Broadcaster:
         if not self.clients:
             return
         texts: dict[bool, str] = {}
-        for c in list(self.clients):
+        # The participant first: its pump wakes first, so the one client whose latency is a
+        # closed loop (command -> frame) does not wait behind every observer's send.
+        for c in sorted(self.clients, key=lambda c: c.sees_all):
             sees = c.sees_all
             text = texts.get(sees)
             if text is None:
