@@ -149,3 +149,72 @@ def test_exports_equal_hrn_run_for_the_same_u_h(tmp_path: Path) -> None:
     assert (tmp_path / "run" / "summary.json").read_bytes() == summary
     u = result.rows[:, 3:5]
     assert (np.abs(u).sum(axis=1) > 0).sum() > 20  # the commands did drive the trial
+
+
+def test_a_graceful_shutdown_leaves_a_running_trial_interrupted(tmp_path: Path) -> None:
+    import httpx
+
+    headers = {"Authorization": "Bearer test-experimenter-token"}
+    proc = Process(tmp_path)
+    try:
+        with httpx.Client(base_url=proc.base, headers=headers, timeout=30) as http:
+            trial = http.post("/api/trials", json={"scenario": "fast"}).json()
+            http.post(f"/api/trials/{trial['id']}/start")
+            time.sleep(0.6)
+    finally:
+        proc.stop()  # SIGTERM: uvicorn's shutdown runs the lifespan's end
+    again = Process(tmp_path)
+    try:
+        with httpx.Client(base_url=again.base, headers=headers, timeout=30) as http:
+            view = http.get(f"/api/trials/{trial['id']}").json()
+            assert view["state"] == "interrupted" and view["ticks"] > 30
+            csv = http.get(f"/api/trials/{trial['id']}/samples.csv").text.splitlines()
+            assert len(csv) - 1 == view["ticks"]  # nothing lost on a graceful stop
+            events = http.get(f"/api/trials/{trial['id']}/events").json()
+            assert events[-1]["kind"] == "interrupted"
+            assert "shut down" in events[-1]["reason"]
+    finally:
+        again.stop()
+
+
+def test_serve_refuses_per_message_deflate(tmp_path: Path) -> None:
+    from websockets.sync.client import connect
+
+    with process_server(tmp_path) as (live, _):
+        trial = live.create()
+        url = f"{live.ws_base}/ws/trials/{trial['id']}?role=observer&token=test-experimenter-token"
+        with connect(url, compression="deflate") as ws:  # the client offers deflate
+            assert recv(ws, "hello")["role"] == "observer"
+            assert ws.response is not None
+            assert "Sec-WebSocket-Extensions" not in ws.response.headers
+
+
+def test_settings_come_from_the_environment(monkeypatch: object) -> None:
+    import pytest
+
+    from server.api.deps import Settings
+
+    mp = monkeypatch
+    assert isinstance(mp, pytest.MonkeyPatch)
+    for k, v in {
+        "HRN_HOST": "127.0.0.2",
+        "HRN_PORT": "8123",
+        "HRN_SCENARIOS": "/tmp/s",
+        "HRN_DB": "/tmp/x.db",
+        "HRN_TOKEN": "tok",
+    }.items():
+        mp.setenv(k, v)
+    s = Settings.from_env(port=9000)
+    assert (s.host, s.port, str(s.scenarios), str(s.db), s.token) == (
+        "127.0.0.2",
+        9000,
+        "/tmp/s",
+        "/tmp/x.db",
+        "tok",
+    )
+    mp.setenv("HRN_PORT", "eighty")
+    with pytest.raises(ValueError, match="HRN_PORT"):
+        Settings.from_env()
+    mp.setenv("HRN_PORT", "8123")
+    mp.delenv("HRN_TOKEN")
+    assert Settings.from_env().token != Settings.from_env().token  # fresh and random
