@@ -482,8 +482,8 @@ class ExperimenterApp {
       this.figuresFor = null;
       $("trial-id").textContent = id;
       for (const [rid, row] of this.rows) row.classList.toggle("selected", rid === id);
-      if (LIVE_STATES.has(view.state) || this.observer) this.openLive(id);
-      else this.note("This trial is over: its figures are on the right.");
+      if (this.observer) this.openLive(id);
+      else this.seed(id, view);
     }
     this.trialChanged(view);
   }
@@ -514,6 +514,65 @@ class ExperimenterApp {
   }
 
   // -- live view -----------------------------------------------------------------------------
+
+  /**
+   * What a trial recorded so far (its summary and samples): the live view's geometry and
+   * newest state, and the plots' history; then, if it can still run, its live stream.
+   */
+  async seed(id, view) {
+    this.note("Loading…");
+    let summary;
+    let csv;
+    try {
+      [summary, csv] = await Promise.all([
+        this.api.get(`/api/trials/${id}/summary.json`),
+        this.api.request("GET", `/api/trials/${id}/samples.csv`, { raw: true }).then((r) => r.text()),
+      ]);
+    } catch (err) {
+      if (this.selected === id) this.note(`cannot load the trial's samples: ${err.message}`);
+      return;
+    }
+    if (this.selected !== id) return;
+    const sc = summary.scenario;
+    const offsets = sc.robots.offsets;
+    this.onHello({
+      field: sc.field,
+      obstacles: sc.obstacles,
+      reference: sc.reference.position,
+      tolerance: sc.reference.tolerance,
+      robots: { radius: sc.robots.radius, accessible: sc.robots.accessible, offsets },
+      graph: sc.graph.edges,
+      trail: [],
+      t: 0,
+    });
+    const lines = csv.trim().split("\n");
+    const head = lines[0].split(",");
+    const n = sc.robots.count;
+    const s0 = summary.metrics?.s0 ?? 0;
+    const toFrame = (line) => {
+      const v = line.split(",").map(Number);
+      const q = [];
+      for (let i = 0; i < n; i++) q.push([v[5 + 2 * i], v[6 + 2 * i]]);
+      const k = head.length;
+      return {
+        t: v[0],
+        z: [v[1], v[2]],
+        u: [v[3], v[4]],
+        q,
+        eta: q.map((p, i) => [p[0] + offsets[i][0], p[1] + offsets[i][1]]),
+        energy: { S_rob: v[k - 3], S_ch: v[k - 2], W: v[k - 1], S0: s0 },
+      };
+    };
+    const rows = lines.length - 1;
+    if (rows > 0) {
+      const dt = sc.sim.dt;
+      const stride = Math.max(1, Math.round(this.plots.error.minDt / dt));
+      for (let r = 1; r <= rows; r += stride) this.onFrame(toFrame(lines[r]));
+      this.onFrame(toFrame(lines[rows]));
+    }
+    if (LIVE_STATES.has(view.state)) this.openLive(id);
+    else this.note(rows > 0 ? `The trial is ${view.state}: the last recorded state.` : "");
+  }
 
   openLive(id) {
     const role = this.observer ? "observer" : "experimenter";
@@ -624,15 +683,22 @@ class ExperimenterApp {
     const button = $("estop-all");
     button.classList.add("pressed");
     setTimeout(() => button.classList.remove("pressed"), 600);
+    const said = $("estop-status");
     try {
       const got = await this.api.post("/api/estop");
-      this.status(
-        got.stopped.length ? `emergency stop: ${got.stopped.join(", ")}` : "emergency stop: nothing was running",
-        got.stopped.length > 0,
-      );
+      said.textContent = got.stopped.length
+        ? `Emergency stop: ${got.stopped.join(", ")}`
+        : "Emergency stop: nothing was running";
+      said.classList.remove("bad");
     } catch (err) {
-      this.status(`EMERGENCY STOP FAILED: ${err.message}`, true);
+      said.textContent = `EMERGENCY STOP FAILED: ${err.message}`;
+      said.classList.add("bad");
     }
+    said.hidden = false;
+    clearTimeout(this.estopTimer);
+    this.estopTimer = setTimeout(() => {
+      said.hidden = true;
+    }, 15_000);
     this.refreshTrials();
   }
 

@@ -1,0 +1,300 @@
+"""The experimenter console in Chromium against a real server: the token asked once, a trial
+created from the form and driven from its participant link in a second page, the live view,
+controls and the Escape emergency stop, live parameters, a bad scenario edit shown at its
+field, and a finished trial's metrics, figures and downloads."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+from playwright.sync_api import BrowserContext, Page
+
+from tests.browser.conftest import FAST, TOKEN, Server
+from tests.browser.support import RED, ROBOT, count_near, field_pixel, near, pixel
+
+FIELD = (3.5, 2.5)
+Q_R = (0.55, 0.60)
+#: The live view's margin (web/js/experimenter.js).
+MARGIN = 12
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def console(page: Page, server: Server) -> Page:
+    """The console opened with the token in the link, as hrn serve prints it."""
+    page.goto(f"{server.url}/experimenter?token={server.token}")
+    page.wait_for_selector("#tf-scenario option[value='paper-delay']", state="attached")
+    return page
+
+
+def select(page: Page, trial: str) -> None:
+    page.wait_for_selector(f"tr[data-trial='{trial}'] button")
+    page.click(f"tr[data-trial='{trial}'] button")
+    page.wait_for_function(f"window.hrnExperimenter.selected === '{trial}'")
+
+
+def test_token_is_asked_once(server: Server, page: Page) -> None:
+    page.goto(f"{server.url}/experimenter")
+    dialog = page.locator("#token-dialog")
+    assert dialog.is_visible()
+    page.fill("#token-input", "wrong")
+    page.click("#token-form button[type=submit]")
+    page.wait_for_selector("#token-error:not([hidden])")
+    assert "not the experimenter token" in page.inner_text("#token-error")
+    page.fill("#token-input", TOKEN)
+    page.click("#token-form button[type=submit]")
+    page.wait_for_selector("#tf-scenario option[value='paper-delay']", state="attached")
+    assert not dialog.is_visible()
+    page.reload()  # kept in this browser: not asked again
+    page.wait_for_selector("#tf-scenario option[value='paper-delay']", state="attached")
+    assert not page.locator("#token-dialog").is_visible()
+
+
+def test_create_open_link_start_and_see_it_move(
+    server: Server, page: Page, context: BrowserContext
+) -> None:
+    console(page, server)
+    page.select_option("#tf-scenario", "paper-delay")
+    page.fill("#tf-participant", "p42")
+    page.fill("#tf-condition", "delay")
+    page.fill(
+        "#tf-overrides",
+        "sim.plant = kinematic\nsim.duration = 120\ngraph.a = 2\ngraph.b = 1\n"
+        "operator.vmax = 0.5\nchannel.delay = 0.8",
+    )
+    page.click("#tf-create")
+    page.wait_for_selector("#tf-link:not([hidden])")
+    link = page.input_value("#tf-url")
+    assert "token=" in link and "trial=" in link
+    tid = link.split("trial=")[1].split("&")[0]
+    view = server.trial(tid)
+    assert (view["participant"], view["condition"], view["state"]) == ("p42", "delay", "created")
+    assert view["overrides"]["channel.delay"] == 0.8
+    page.click("#tf-copy")
+    page.wait_for_function("document.getElementById('tf-copied').textContent !== ''")
+    # The participant opens the link in a second page.
+    participant = context.new_page()
+    participant.goto(link)
+    participant.wait_for_function("window.hrnParticipant && window.hrnParticipant.hello")
+    page.wait_for_function("window.hrnExperimenter.selected !== null")
+    page.wait_for_function(f"window.hrnExperimenter.selected === '{tid}'")
+    page.wait_for_function("!document.getElementById('act-start').disabled")
+    page.click("#act-start")
+    participant.wait_for_function("window.hrnParticipant.state === 'running'")
+    page.wait_for_function("document.getElementById('trial-state').textContent === 'running'")
+    # The experimenter sees every robot move as the participant drags.
+    page.wait_for_function("window.hrnExperimenter.frame && window.hrnExperimenter.frame.eta")
+    start = page.evaluate("window.hrnExperimenter.frame.z")
+    participant.mouse.move(640, 400)
+    participant.mouse.down()
+    participant.mouse.move(540, 460, steps=5)
+    page.wait_for_function(
+        f"Math.hypot(window.hrnExperimenter.frame.z[0] - {start[0]}, "
+        f"window.hrnExperimenter.frame.z[1] - {start[1]}) > 0.3"
+    )
+    frame: dict[str, Any] = page.evaluate("window.hrnExperimenter.frame")
+    assert len(frame["eta"]) == 6 and len(frame["q"]) == 6 and frame["energy"]["S0"] > 0
+    assert frame["z"][0] < start[0] and frame["z"][1] < start[1]
+    participant.mouse.up()
+    # The live view: q_r's red dot where the field's geometry puts it, and the robots drawn.
+    shot = page.screenshot()
+    box = page.locator("#live-view").bounding_box()
+    assert box is not None
+    inner = (box["x"] + 1, box["y"] + 1, box["width"] - 2, box["height"] - 2)  # its border
+    x, y = field_pixel(inner, FIELD, MARGIN, Q_R)
+    assert near(pixel(shot, x, y), RED), pixel(shot, x, y)
+    assert count_near(shot, ROBOT, tol=6) > 100
+    # The live plots have data, and the controls follow the state.
+    assert page.evaluate("window.hrnExperimenter.plots.error.t.length") > 3
+    assert page.is_disabled("#act-start") and page.is_enabled("#act-pause")
+    page.click("#act-pause")
+    page.wait_for_function(
+        "document.getElementById('trial-state').textContent.startsWith('paused')"
+    )
+    participant.wait_for_function("window.hrnParticipant.state === 'paused'")
+    assert "paused the trial" in participant.inner_text("#overlay")
+    page.click("#act-resume")
+    server.wait_state(tid, "running")
+    page.click("#act-stop")
+    server.wait_state(tid, "finished")
+    participant.wait_for_function("window.hrnParticipant.state === 'finished'")
+    participant.close()
+
+
+def test_escape_is_an_emergency_stop(server: Server, page: Page) -> None:
+    trial = server.create(operator="proportional:gain=1.0,vmax=0.5")
+    console(page, server)
+    server.act(trial["id"], "start")
+    select(page, trial["id"])
+    page.wait_for_function("window.hrnExperimenter.frame && window.hrnExperimenter.frame.t > 0.2")
+    page.locator("#tf-participant").focus()  # wherever the focus is
+    page.keyboard.press("Escape")
+    view = server.wait_state(trial["id"], "paused", timeout=5)
+    assert view["pause_reason"] == "estop"
+    page.wait_for_function(
+        "document.getElementById('trial-state').textContent === 'paused (estop)'"
+    )
+    page.wait_for_function(
+        f"document.getElementById('estop-status').textContent.includes('{trial['id']}')"
+    )
+    server.act(trial["id"], "stop")
+
+
+def test_live_delay_change_and_a_bad_one_at_its_field(server: Server, page: Page) -> None:
+    trial = server.create(operator="proportional:gain=1.0,vmax=0.5")
+    console(page, server)
+    server.act(trial["id"], "start")
+    select(page, trial["id"])
+    page.wait_for_function("document.getElementById('p-delay').value === '0.5'")
+    page.fill("#p-delay", "1.0")
+    page.click("button[data-param='channel.delay']")
+    page.wait_for_function("document.getElementById('p-delay-error').textContent.startsWith('set')")
+    assert server.trial(trial["id"])["params"]["channel.delay"] == 1.0
+    page.fill("#p-delay", "-1")
+    page.click("button[data-param='channel.delay']")
+    page.wait_for_function("document.getElementById('p-delay-error').textContent.includes('>= 0')")
+    assert page.get_attribute("#p-delay", "aria-invalid") == "true"
+    assert server.trial(trial["id"])["params"]["channel.delay"] == 1.0
+    page.fill("#p-gain", "fast")
+    page.click("button[data-param='operator.gain']")
+    assert "expected a number" in page.inner_text("#p-gain-error")
+    server.act(trial["id"], "stop")
+
+
+def test_bad_scenario_edit_shows_the_error_at_its_field(server: Server, page: Page) -> None:
+    console(page, server)
+    page.click("#scenario-list button:text-is('paper-delay')")
+    page.wait_for_selector("#editor:not([hidden])")
+    page.click("#editor summary:text-is('[channel]')")
+    page.fill("#sc-channel-delay", "-1")
+    page.click("#editor summary:text-is('[robots]')")
+    page.fill("#sc-robots-radius", "0")
+    page.click("#editor-validate")
+    error = page.locator("#sc-channel-delay-error")
+    error.wait_for()
+    assert "channel.delay: must be >= 0" in error.inner_text() and "(got -1)" in error.inner_text()
+    assert page.get_attribute("#sc-channel-delay", "aria-invalid") == "true"
+    assert "robots.radius: must be > 0" in page.inner_text("#sc-robots-radius-error")
+    assert page.locator("#sc-graph-a-error").is_hidden()  # only the bad fields
+    # A cross-field check (an accessible robot that does not exist) lands at its field too.
+    page.fill("#sc-channel-delay", "0.5")
+    page.fill("#sc-robots-radius", "0.06")
+    page.fill("#sc-robots-accessible", "[3, 9]")
+    page.click("#editor-validate")
+    page.locator("#sc-robots-accessible-error").wait_for()
+    assert "robots.accessible" in page.inner_text("#sc-robots-accessible-error")
+    assert page.locator("#sc-channel-delay-error").is_hidden()
+    # A field that is not JSON is refused before it is sent, at the field too.
+    page.fill("#sc-channel-delay", "[0.5,")
+    page.click("#editor-validate")
+    assert "expected a number" in page.inner_text("#sc-channel-delay-error")
+    # A shipped scenario is read-only: saving under its name says so at the name.
+    page.fill("#sc-channel-delay", "1.0")
+    page.fill("#sc-robots-accessible", "[3, 4]")
+    page.click("#editor-save")
+    page.wait_for_selector("#sc-name-error:not([hidden])")
+    assert "read-only" in page.inner_text("#sc-name-error")
+    # Under a new name it saves, and the trial form offers it.
+    page.fill("#sc-name", "slow-link")
+    page.click("#editor-save")
+    page.wait_for_function("document.getElementById('editor-status').textContent.includes('Saved')")
+    page.wait_for_selector("#tf-scenario option[value='slow-link']", state="attached")
+    got = server.http.get("/api/scenarios/slow-link").json()
+    assert got["scenario"]["channel"]["delay"] == 1.0 and got["read_only"] is False
+
+
+def test_a_bad_override_shows_at_the_overrides(server: Server, page: Page) -> None:
+    console(page, server)
+    page.fill("#tf-overrides", "channel.delay = -2")
+    page.click("#tf-create")
+    page.wait_for_selector("#tf-overrides-error:not([hidden])")
+    assert "channel.delay" in page.inner_text("#tf-overrides-error")
+    assert page.locator("#tf-link").is_hidden()
+    page.fill("#tf-overrides", "this is not an override")
+    page.click("#tf-create")
+    assert "expected field = value" in page.inner_text("#tf-overrides-error")
+
+
+def test_figures_and_downloads_of_a_finished_trial(
+    server: Server, page: Page, tmp_path: Path
+) -> None:
+    fast = {**dict(FAST), "sim.duration": 3.0}
+    a = server.create(operator="proportional:gain=1.0,vmax=0.5", overrides=fast,
+                      condition="delay")  # fmt: skip
+    b = server.create(scenario="paper-no-delay", operator="proportional:gain=1.0,vmax=0.5",
+                      overrides=fast, condition="no-delay")  # fmt: skip
+    for t in (a, b):
+        server.act(t["id"], "start")
+    for t in (a, b):
+        server.wait_state(t["id"], "finished")
+    console(page, server)
+    select(page, a["id"])
+    page.wait_for_selector("#figures figure[data-figure='energy'] img")
+    for name in ("trajectories", "positions", "input", "energy"):
+        img = page.locator(f"#figures figure[data-figure='{name}'] img")
+        assert img.evaluate("i => i.complete && i.naturalWidth > 400"), name
+    assert page.inner_text("#metrics").count("—") < 8  # metrics beside them
+    page.select_option("#compare-with", b["id"])
+    page.wait_for_selector("#figures figure[data-figure='compare'] img")
+    with page.expect_download() as dl:
+        page.click("#downloads button:text-is('samples.csv')")
+    path = tmp_path / "samples.csv"
+    dl.value.save_as(path)
+    lines = path.read_text().splitlines()
+    assert lines[0].startswith("t,z_x,z_y,uh_x,uh_y") and len(lines) == 301
+    with page.expect_download() as dl:
+        page.click("#downloads button:text-is('compare.png')")
+    dl.value.save_as(tmp_path / "compare.png")
+    assert (tmp_path / "compare.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_figures_rest_and_hrn_plot_of_a_server_trial(server: Server, tmp_path: Path) -> None:
+    trial = server.create(operator="proportional:gain=1.0,vmax=0.5",
+                          overrides={**dict(FAST), "sim.duration": 2.0})  # fmt: skip
+    tid = trial["id"]
+    r = server.http.get(f"/api/trials/{tid}/figures/trajectories.png")
+    assert r.status_code == 409 and "no samples yet" in r.json()["detail"]
+    server.act(tid, "start")
+    server.wait_state(tid, "finished")
+    r = server.http.get(f"/api/trials/{tid}/figures/trajectories.png")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    assert r.content[:8] == b"\x89PNG\r\n\x1a\n" and len(r.content) > 20_000
+    listed = server.http.get(f"/api/trials/{tid}/figures").json()
+    assert [f["name"] for f in listed] == ["trajectories", "positions", "input", "energy"]
+    r = server.http.get(f"/api/trials/{tid}/figures/nope.png")
+    assert r.status_code == 404 and "there are trajectories" in r.json()["detail"]
+    assert server.http.get("/api/trials/000000000000/figures/input.png").status_code == 404
+    r = server.http.get(f"/api/trials/{tid}/compare/{tid}.png")
+    assert r.status_code == 200 and r.content[:4] == b"\x89PNG"
+    assert httpx.get(f"{server.url}/api/trials/{tid}/figures/input.png").status_code == 401
+    bad = {"Authorization": "Bearer wrong"}
+    assert (
+        httpx.get(f"{server.url}/api/trials/{tid}/figures/input.png", headers=bad).status_code
+        == 403
+    )
+    # hrn plot with a trial id fetches it from the server.
+    out = tmp_path / "figs"
+    started = time.monotonic()
+    res = subprocess.run(
+        [sys.executable, "-m", "server", "plot", tid, "--compare", tid, "--out", str(out),
+         "--server", server.url, "--token", server.token],
+        cwd=ROOT, capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in out.iterdir()) == [
+        "compare.png",
+        "energy.png",
+        "input.png",
+        "positions.png",
+        "trajectories.png",
+    ]
+    assert time.monotonic() - started < 60
+    res = subprocess.run(
+        [sys.executable, "-m", "server", "plot", tid, "--server", server.url, "--token", "wrong"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert res.returncode == 1 and "HTTP 403" in res.stderr
