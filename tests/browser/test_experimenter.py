@@ -298,3 +298,65 @@ def test_figures_rest_and_hrn_plot_of_a_server_trial(server: Server, tmp_path: P
         cwd=ROOT, capture_output=True, text=True, timeout=60, check=False,
     )  # fmt: skip
     assert res.returncode == 1 and "HTTP 403" in res.stderr
+
+
+def test_a_person_drives_a_trial_to_q_r_and_downloads_its_figures(
+    server: Server, page: Page, context: BrowserContext, tmp_path: Path
+) -> None:
+    """The issue's "done when", end to end: the console creates and starts a trial, the
+    participant page drives it to q_r with the mouse (a hand closing the loop on z as a
+    person would: drag toward the red dot, less as it gets near), every robot arrives,
+    and the console downloads the figures."""
+    q_r = (2.1, 1.2)
+    console(page, server)
+    page.select_option("#tf-scenario", "paper-delay")
+    page.fill("#tf-participant", "p99")
+    page.fill("#tf-condition", "delay")
+    page.fill(
+        "#tf-overrides",
+        "sim.plant = kinematic\nsim.duration = 120\ngraph.a = 4\ngraph.b = 2\n"
+        f"operator.vmax = 0.5\nreference.position = [{q_r[0]}, {q_r[1]}]\n"
+        "reference.tolerance = 0.08",
+    )
+    page.click("#tf-create")
+    page.wait_for_selector("#tf-link:not([hidden])")
+    link = page.input_value("#tf-url")
+    tid = link.split("trial=")[1].split("&")[0]
+    hand = context.new_page()
+    hand.goto(link)
+    hand.wait_for_function("window.hrnParticipant && window.hrnParticipant.hello")
+    page.wait_for_function("!document.getElementById('act-start').disabled")
+    page.click("#act-start")
+    hand.wait_for_function("window.hrnParticipant.state === 'running'")
+    scale = min((1280 - 48) / FIELD[0], (800 - 48) / FIELD[1])  # px per m on the page
+    hand.mouse.move(640, 400)
+    hand.mouse.down()
+    end = time.monotonic() + 60
+    next_check = 0.0
+    while True:
+        z = hand.evaluate("window.hrnParticipant.frame.z")
+        dx, dy = 2.0 * (q_r[0] - z[0]), 2.0 * (q_r[1] - z[1])  # metres to drag, gain 1/s
+        s = (dx * dx + dy * dy) ** 0.5
+        if s > 0.5:
+            dx, dy = dx * 0.5 / s, dy * 0.5 / s
+        hand.mouse.move(640 + dx * scale, 400 - dy * scale)
+        if time.monotonic() > next_check:
+            next_check = time.monotonic() + 0.5
+            if (server.trial(tid)["metrics"] or {}).get("arrival_time") is not None:
+                break
+        assert time.monotonic() < end, f"not every robot reached q_r: {server.trial(tid)}"
+        hand.wait_for_timeout(50)
+    hand.mouse.up()
+    page.click("#act-stop")
+    view = server.wait_state(tid, "finished")
+    assert view["metrics"]["arrival_time"] is not None
+    assert view["metrics"]["final_max_error"] < 0.08
+    hand.wait_for_function("window.hrnParticipant.state === 'finished'")
+    hand.close()
+    page.wait_for_selector("#figures figure[data-figure='trajectories'] img")
+    for name in ("trajectories", "positions", "input", "energy"):
+        with page.expect_download() as dl:
+            page.click(f"#downloads button:text-is('{name}.png')")
+        path = tmp_path / f"{name}.png"
+        dl.value.save_as(path)
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 20_000
