@@ -17,10 +17,17 @@ time, and says so.
 Everything that changes the simulation from outside (a live parameter change, an emergency
 stop, pause) takes ``lock``, which the thread holds while it steps: changes land between two
 ticks, at a known trial time.
+
+On real robots a ``check`` runs after every tick (a plain read of what the driver judged the
+tick's command by): when it gives a reason, the runner pauses itself before the next tick and
+reports the reason with ``on_check``. An exception inside the loop (a tick, the input) ends
+the trial: the runner hands over the rows it has and calls ``on_end("error")``, and
+``error`` holds the exception; whoever owns the plant closes it there, which zeroes robots.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -35,6 +42,8 @@ from server.simulation import Simulation
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
 
+log = logging.getLogger(__name__)
+
 #: Seconds of samples the runner gathers before it hands them to the recorder.
 BATCH_SECONDS = 0.25
 #: Behind by more than this (s), the runner stops catching up and restarts its deadlines.
@@ -46,7 +55,9 @@ LATENESS_BINS = 10_000
 #: What the input function returns: u_h (m/s) and a tag the frames echo (the seq of the
 #: participant command applied, -1 for none).
 Input = Callable[[float, FloatArray], tuple[float, float, int]]
-EndReason = Literal["duration", "stop"]
+EndReason = Literal["duration", "stop", "error"]
+#: After each tick: None to go on, or why to pause (a sentence for the console).
+Check = Callable[[], "str | None"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,9 +112,15 @@ class Runner:
         thread; it must not block (hand them to a queue).
     on_end : callable (reason)
         Called once in the runner's thread after the last tick, after the last batch, with
-        ``"duration"`` or ``"stop"``.
+        ``"duration"``, ``"stop"`` or ``"error"`` (then :attr:`error` is the exception).
     realtime : bool
         Ask the OS for a real-time priority for the runner's thread (``raise_priority``).
+    check : callable () -> str or None, optional
+        Called in the runner's thread after every tick, under ``lock``; it must be cheap.
+        A reason (str) pauses the runner before the next tick.
+    on_check : callable (reason, t), optional
+        Called in the runner's thread, outside ``lock``, when ``check`` paused the runner,
+        with the reason and the trial time it paused at (s); it must not block.
     """
 
     def __init__(
@@ -114,6 +131,8 @@ class Runner:
         on_batch: Callable[[int, FloatArray], None],
         on_end: Callable[[EndReason], None],
         realtime: bool = True,
+        check: Check | None = None,
+        on_check: Callable[[str, float], None] | None = None,
     ) -> None:
         self.sim = sim
         self.ticks = ticks
@@ -121,6 +140,9 @@ class Runner:
         self._input = input
         self._on_batch = on_batch
         self._on_end = on_end
+        self._check = check
+        self._on_check = on_check
+        self.error: BaseException | None = None
         self.lock = threading.Lock()
         self._wake = threading.Event()
         self._paused = True
@@ -211,7 +233,7 @@ class Runner:
         if self.realtime:
             self.priority = raise_priority()
         sim, dt, lock = self.sim, self.dt, self.lock
-        step, inp = sim.step, self._input
+        step, inp, check = sim.step, self._input, self._check
         hist, nbins, width = self._hist, LATENESS_BINS - 1, LATENESS_BIN
         monotonic, wake = time.monotonic, self._wake
         buf = np.empty((self._batch, self._cols))
@@ -219,50 +241,66 @@ class Runner:
         deadline = monotonic()
         reason: EndReason = "stop"
         was_paused = False
-        while True:
-            wake.clear()
-            if self._stopping:
-                break
-            if self._paused:
-                was_paused = True
-                wake.wait()
-                continue
-            if was_paused:
-                # Deadlines restart from the resume: the pause is not time to catch up on.
-                deadline = monotonic()
-                was_paused = False
-            delay = deadline - monotonic()
-            if delay > 0:
-                wake.wait(delay)  # returns early on pause or stop; the flags are re-read
-                continue
-            with lock:
-                if self._paused or self._stopping:
+        try:
+            while True:
+                wake.clear()
+                if self._stopping:
+                    break
+                if self._paused:
+                    was_paused = True
+                    wake.wait()
                     continue
-                now = monotonic()
-                late = now - deadline
-                hist[min(int(late / width), nbins)] += 1
-                self._counted += 1
-                if late > self._late_max:
-                    self._late_max = late
-                if late > dt:
-                    self.overruns += 1
-                row = buf[i]
-                ux, uy, tag = inp(sim.k * dt, sim.z_view)
-                step((ux, uy), row)
-                self.latest = Latest(sim.k - 1, row, tag)
-                i += 1
-                done = sim.k >= self.ticks
-            if i == len(buf) or done:
-                self._on_batch(k0, buf[:i])
-                buf = np.empty((self._batch, self._cols))
-                k0, i = sim.k, 0
-            if done:
-                reason = "duration"
-                break
-            deadline += dt
-            if now - deadline > RESYNC:
-                self.resyncs += 1
-                deadline = now
+                if was_paused:
+                    # Deadlines restart from the resume: the pause is not time to catch up on.
+                    deadline = monotonic()
+                    was_paused = False
+                delay = deadline - monotonic()
+                if delay > 0:
+                    wake.wait(delay)  # returns early on pause or stop; the flags are re-read
+                    continue
+                why: str | None = None
+                paused_at = 0.0
+                with lock:
+                    if self._paused or self._stopping:
+                        continue
+                    now = monotonic()
+                    late = now - deadline
+                    hist[min(int(late / width), nbins)] += 1
+                    self._counted += 1
+                    if late > self._late_max:
+                        self._late_max = late
+                    if late > dt:
+                        self.overruns += 1
+                    row = buf[i]
+                    ux, uy, tag = inp(sim.k * dt, sim.z_view)
+                    step((ux, uy), row)
+                    self.latest = Latest(sim.k - 1, row, tag)
+                    i += 1
+                    done = sim.k >= self.ticks
+                    if check is not None and not done:
+                        why = check()
+                        if why is not None:
+                            self._paused = True
+                            paused_at = self.t
+                if i == len(buf) or done:
+                    self._on_batch(k0, buf[:i])
+                    buf = np.empty((self._batch, self._cols))
+                    k0, i = sim.k, 0
+                if done:
+                    reason = "duration"
+                    break
+                if why is not None and self._on_check is not None:
+                    self._on_check(why, paused_at)
+                deadline += dt
+                if now - deadline > RESYNC:
+                    self.resyncs += 1
+                    deadline = now
+        except Exception as exc:
+            # Whatever it was, the trial cannot go on: end it, so that its owner closes the
+            # plant (zeroing real robots) and records why.
+            self.error = exc
+            reason = "error"
+            log.exception("runner: tick %d failed", sim.k)
         if i:
             self._on_batch(k0, buf[:i])
         self._on_end(reason)

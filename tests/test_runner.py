@@ -86,3 +86,64 @@ def test_stop_before_the_first_deadline_of_a_slow_tick() -> None:
     runner.stop()  # wakes the 1 s wait at once
     assert done.wait(5) and time.monotonic() - t0 < 0.9
     assert ends == ["stop"]
+
+
+def test_a_check_that_gives_a_reason_pauses_after_that_tick() -> None:
+    scen = Scenario.parse(FAST)
+    sim = Simulation(scen)
+    paused: list[tuple[str, float, int]] = []
+    seen = threading.Event()
+    bad_from = {"k": 20}
+
+    def check() -> str | None:
+        return "link lost: cable pulled" if sim.k == bad_from["k"] else None
+
+    def on_check(reason: str, t: float) -> None:
+        paused.append((reason, t, sim.k))
+        seen.set()
+
+    ends: list[EndReason] = []
+    runner = Runner(
+        sim,
+        1000,
+        lambda t, z: (0.0, 0.0, -1),
+        lambda k0, rows: None,
+        ends.append,
+        check=check,
+        on_check=on_check,
+    )
+    runner.start()
+    assert seen.wait(5)
+    time.sleep(0.05)
+    assert paused == [("link lost: cable pulled", 0.2, 20)]
+    assert runner.paused and sim.k == 20  # no tick after the one the check refused
+    bad_from["k"] = -1
+    runner.resume()
+    time.sleep(0.05)
+    assert sim.k > 20
+    runner.stop()
+    assert ends == ["stop"]
+
+
+def test_an_error_in_the_loop_ends_the_trial_with_the_rows_so_far() -> None:
+    scen = Scenario.parse(FAST)
+    sim = Simulation(scen)
+    batches: list[FloatArray] = []
+    ends: list[EndReason] = []
+    done = threading.Event()
+
+    def inp(t: float, z: FloatArray) -> tuple[float, float, int]:
+        if sim.k == 7:
+            raise RuntimeError("operator model broke")
+        return 0.1, 0.0, -1
+
+    def end(reason: EndReason) -> None:
+        ends.append(reason)
+        done.set()
+
+    runner = Runner(sim, 1000, inp, lambda k0, rows: batches.append(rows.copy()), end)
+    runner.start()
+    assert done.wait(5)
+    assert ends == ["error"] and isinstance(runner.error, RuntimeError)
+    assert "operator model broke" in str(runner.error)
+    assert sum(len(b) for b in batches) == 7 and not runner.alive
