@@ -333,7 +333,11 @@ def test_a_person_drives_a_trial_to_q_r_and_downloads_its_figures(
     hand.mouse.down()
     end = time.monotonic() + 60
     next_check = 0.0
-    while True:
+    settled_until: float | None = None
+    # Keep closing the loop until every robot has stayed at q_r for 2 s, and stop the trial
+    # with the hand still on it: a release first would leave the network coasting, and
+    # arrival counts only if the robots are still inside at the end.
+    while settled_until is None or time.monotonic() < settled_until:
         z = hand.evaluate("window.hrnParticipant.frame.z")
         dx, dy = 2.0 * (q_r[0] - z[0]), 2.0 * (q_r[1] - z[1])  # metres to drag, gain 1/s
         s = (dx * dx + dy * dy) ** 0.5
@@ -342,12 +346,15 @@ def test_a_person_drives_a_trial_to_q_r_and_downloads_its_figures(
         hand.mouse.move(640 + dx * scale, 400 - dy * scale)
         if time.monotonic() > next_check:
             next_check = time.monotonic() + 0.5
-            if (server.trial(tid)["metrics"] or {}).get("arrival_time") is not None:
-                break
+            arrived = (server.trial(tid)["metrics"] or {}).get("arrival_time") is not None
+            if not arrived:
+                settled_until = None
+            elif settled_until is None:
+                settled_until = time.monotonic() + 2.0
         assert time.monotonic() < end, f"not every robot reached q_r: {server.trial(tid)}"
         hand.wait_for_timeout(50)
-    hand.mouse.up()
     page.click("#act-stop")
+    hand.mouse.up()
     view = server.wait_state(tid, "finished")
     assert view["metrics"]["arrival_time"] is not None
     assert view["metrics"]["final_max_error"] < 0.08
