@@ -305,6 +305,7 @@ class Driver(ABC):
         self._link_reason = "not connected yet"
         self._was_ok = True
         self._last_reason = ""
+        self._ever_ok = False
         self._events: deque[DriverEvent] = deque(maxlen=EVENT_LOG_LENGTH)
 
         self._stopping = threading.Event()
@@ -312,6 +313,8 @@ class Driver(ABC):
         self._reset_filter = threading.Event()
         self._threads: list[threading.Thread] = []
         self._closed = False
+        # What the latest send() judged by: read by a runner after each tick, for free.
+        self._tick_health = Health(ok=False, reason="no command sent yet", link=False)
 
     # -- Plant -----------------------------------------------------------------------------
 
@@ -394,12 +397,19 @@ class Driver(ABC):
         if self._closed:
             raise DriverError(f"{self.kind} driver is closed: it sends nothing more")
         command = check_command(command, self._n)
-        health = self.health()
+        health = self._tick_health = self.health()
         if not health.ok:
             self.filter.reset()
             command = self._zero
         self._queue(command)
         return command
+
+    @property
+    def tick_health(self) -> Health:
+        """The health the latest :meth:`send` (so the latest ``step``) judged by: whether
+        that tick's command reached the robots or was replaced by zero. A plain read, for
+        a runner to check after every tick without a second :meth:`health` (~7 us)."""
+        return self._tick_health
 
     def health(self) -> Health:
         """Link state and pose ages; not ok when the robots must not move, with the reason.
@@ -588,11 +598,14 @@ class Driver(ABC):
                 return
             self._was_ok = ok
             self._last_reason = reason.split(" is ")[0]
+            starting = not self._ever_ok  # not healthy yet since it started: no alarm
+            self._ever_ok = self._ever_ok or ok
         if ok:
-            self._event("healthy", f"{self.kind} driver healthy again")
+            self._event("healthy", f"{self.kind} driver healthy" + ("" if starting else " again"))
         else:
             self._event("unhealthy", f"robots stopped: {reason}")
-            log.warning("%s driver: robots stopped: %s", self.kind, reason)
+            level = logging.INFO if starting else logging.WARNING
+            log.log(level, "%s driver: robots stopped: %s", self.kind, reason)
 
 
 @dataclass
@@ -644,6 +657,11 @@ class MirrorPlant:
 
     def health(self) -> Health:
         return self.driver.health()
+
+    @property
+    def tick_health(self) -> Health:
+        """The driver's health as the latest ``step`` saw it (:attr:`Driver.tick_health`)."""
+        return self.driver.tick_health
 
     def events(self) -> list[DriverEvent]:
         return self.driver.events()
