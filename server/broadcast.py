@@ -222,6 +222,14 @@ class Broadcaster:
                 await self._task
             self._task = None
 
+    def reset(self, frames: Frames) -> None:
+        """Start over with ``frames`` (a new simulation of the same trial, e.g. one built
+        from the robots' measured poses at the start): an empty trail, and the next tick
+        is published even if its index was seen before."""
+        self.frames = frames
+        self.trail = Trail()
+        self._last_k = None
+
     def add(self, client: Client) -> None:
         """Register a client and give it the newest frame at once (a rejoin sees where
         the trial is without waiting for the next tick)."""

@@ -95,7 +95,9 @@ CREATE TABLE IF NOT EXISTS samples (
 """
 
 #: Columns of ``trials`` that ``update_trial`` may set.
-_UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary"})
+_UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary", "scenario"})
+#: Of those, the ones stored as JSON text.
+_JSON_COLUMNS = frozenset({"scenario"})
 
 Job = Callable[[sqlite3.Connection], object]
 
@@ -291,11 +293,16 @@ class Recorder:
         )
 
     def update_trial(self, trial: str, **fields: Any) -> None:
+        """Set columns of a trial's record (``scenario``: the resolved scenario as a dict,
+        e.g. with the initial positions measured on real robots at the start)."""
         bad = set(fields) - _UPDATABLE
         if bad:
             raise ValueError(f"cannot update {sorted(bad)}; allowed: {sorted(_UPDATABLE)}")
         cols = ", ".join(f"{k} = ?" for k in fields)
-        values = (*fields.values(), trial)
+        values = (
+            *(json.dumps(v) if k in _JSON_COLUMNS else v for k, v in fields.items()),
+            trial,
+        )
         self.submit(lambda c: c.execute(f"UPDATE trials SET {cols} WHERE id = ?", values))
 
     def event(self, trial: str, t: float, kind: str, data: Mapping[str, Any] | None = None) -> None:
