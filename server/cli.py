@@ -51,12 +51,22 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from server import headless
+    from server.drivers.session import DriverUnavailable
     from server.operator import with_operator
 
     s = with_operator(_load(args), args.operator)
-    result = headless.run_to(
-        s, args.out, duration=args.duration, progress=headless.progress_stream()
-    )
+    try:
+        result = headless.run_to(
+            s,
+            args.out,
+            duration=args.duration,
+            progress=headless.progress_stream(),
+            robots=not args.no_driver,
+            log=sys.stderr,
+        )
+    except DriverUnavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     m = result.summary["metrics"]
     arrival = m["arrival_time"]
     print(
@@ -91,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--duration", type=float, help="seconds to simulate (default sim.duration)")
     p.add_argument("--out", required=True, help="folder for samples.csv and summary.json")
+    p.add_argument(
+        "--no-driver",
+        action="store_true",
+        help="ignore the scenario's [driver] table: simulate only, as fast as possible "
+        "(by default a [driver] scenario runs on its robots, in real time)",
+    )
     p.set_defaults(func=cmd_run)
 
     for extra in _EXTRA_COMMANDS:

@@ -1,4 +1,13 @@
-"""Headless runs: a scenario and an operator model, as fast as the machine allows."""
+"""Headless runs: a scenario and an operator model, as fast as the machine allows.
+
+A scenario with a ``[driver]`` table runs on its real robots instead (:func:`run_on_robots`,
+what ``hrn run`` does unless told ``--no-driver``): there is no real-time runner here, so each
+tick is paced by ``server.drivers.base.Paced`` (it sends the command, sleeps until the tick's
+deadline on ``time.monotonic``, then reads the poses), and a tick whose command did not reach
+the robots stops them and holds the trial time until the driver is healthy again, as the
+live server pauses and resumes its trials. Every way out (the end, an error, Ctrl-C) zeroes
+the robots.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server import export
+from server.drivers.base import Paced
+from server.drivers.session import RobotSession
 from server.metrics import Metrics
 from server.operator import OperatorModel, make_operator
 from server.scenario import Scenario
@@ -22,6 +33,10 @@ FloatArray = NDArray[np.float64]
 
 #: Rows per chunk handed to the metrics and the CSV writer.
 CHUNK = 4096
+#: On robots: how often a stopped run asks the driver whether it is healthy again (s), and
+#: how long it must have been healthy before the run goes on (s).
+ROBOT_POLL = 0.01
+ROBOT_SETTLE = 0.1
 
 
 @dataclass
@@ -40,7 +55,8 @@ def run(
 ) -> RunResult:
     """Run a scenario for ``duration`` s (default ``sim.duration``) with an operator model
     (default the scenario's ``[operator]``). ``progress``: a terminal to draw a bar on;
-    ``sink``: called with each chunk of rows as soon as it is simulated."""
+    ``sink``: called with each chunk of rows as soon as it is simulated. The simulation
+    only: a ``[driver]`` table is ignored here (see :func:`run_on_robots`)."""
     sim = Simulation(scenario)
     op = operator if operator is not None else make_operator(scenario)
     total = round((duration if duration is not None else scenario.sim.duration) / sim.dt)
@@ -65,6 +81,76 @@ def run(
     summary = summarize(scenario, metrics, sim.contacts().as_dict(), sim.s0, total)
     sim.plant.close()
     return RunResult(rows, summary)
+
+
+def run_on_robots(
+    scenario: Scenario,
+    operator: OperatorModel | None = None,
+    duration: float | None = None,
+    log: IO[str] | None = None,
+    sink: Callable[[FloatArray], None] | None = None,
+    timeout: float | None = None,
+) -> RunResult:
+    """Run a scenario with a ``[driver]`` table on its robots, in real time.
+
+    Connects (at most ``timeout`` s, default ``session.READY_TIMEOUT``; raises
+    ``DriverUnavailable`` naming the driver, its address and why), takes the measured
+    poses as the initial positions in ``closed`` mode, then steps one tick every ``sim.dt``
+    of wall time. A tick whose command did not reach the robots (link lost, stale pose)
+    zeroes them and waits, with the trial time held, until the driver has been healthy for
+    ``ROBOT_SETTLE`` s; ``log`` (a text stream) hears about every stop and every restart.
+    The robots are zeroed and the link released on every way out, Ctrl-C included.
+    """
+    robots = RobotSession.open(scenario, timeout)
+    try:
+        scenario = robots.scenario
+        sim = Simulation(scenario, plant=Paced(robots.plant))
+        op = operator if operator is not None else make_operator(scenario)
+        total = round((duration if duration is not None else scenario.sim.duration) / sim.dt)
+        n = sim.n
+        rows = np.empty((total, 8 + 4 * n))
+        metrics = Metrics(n, sim.q_r, scenario.reference.tolerance, sim.dt)
+        _say(log, f"{robots.description}: ready; running {total} ticks in real time")
+        step, command, check = sim.step, op.command, robots.tick_check
+        done = 0
+        while done < total:
+            end = min(done + CHUNK, total)
+            for k in range(done, end):
+                step(command(k * sim.dt, sim.z_view), rows[k])
+                why = check()
+                if why is not None:
+                    robots.halt()
+                    _say(log, f"t = {sim.t:.2f} s: robots stopped: {why}; waiting for the driver")
+                    _wait_healthy(robots)
+                    _say(log, f"t = {sim.t:.2f} s: driver healthy again: going on")
+            metrics.update(rows[done:end])
+            if sink is not None:
+                sink(rows[done:end])
+            done = end
+        contacts = sim.contacts().as_dict()
+    finally:
+        robots.close()
+    _say(log, f"{robots.description}: robots zeroed, link closed")
+    return RunResult(rows, summarize(scenario, metrics, contacts, sim.s0, total))
+
+
+def _wait_healthy(robots: RobotSession) -> None:
+    """Block until the driver has been healthy for ``ROBOT_SETTLE`` s (Ctrl-C ends it)."""
+    since: float | None = None
+    while True:
+        now = time.monotonic()
+        if not robots.health().ok:
+            since = None
+        elif since is None:
+            since = now
+        elif now - since >= ROBOT_SETTLE:
+            return
+        time.sleep(ROBOT_POLL)
+
+
+def _say(log: IO[str] | None, text: str) -> None:
+    if log is not None:
+        print(f"hrn run: {text}", file=log, flush=True)
 
 
 def summarize(
@@ -112,14 +198,20 @@ def run_to(
     out: str | Path,
     duration: float | None = None,
     progress: IO[str] | None = None,
+    robots: bool = True,
+    log: IO[str] | None = None,
 ) -> RunResult:
     """``run`` with ``samples.csv`` written by a second process as the run goes, then
-    ``summary.json``: what ``hrn run`` does."""
+    ``summary.json``: what ``hrn run`` does. A scenario with a ``[driver]`` table runs on
+    its robots (:func:`run_on_robots`, telling ``log``) unless ``robots`` is False."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     writer = export.CsvWriter(out / "samples.csv", scenario.robots.count)
     try:
-        result = run(scenario, duration=duration, progress=progress, sink=writer.put)
+        if robots and scenario.driver is not None:
+            result = run_on_robots(scenario, duration=duration, log=log, sink=writer.put)
+        else:
+            result = run(scenario, duration=duration, progress=progress, sink=writer.put)
     finally:
         writer.close()
     write(result, out, samples=False)

@@ -12,18 +12,33 @@ A :class:`LiveTrial` exists while a trial can still run (``created``, ``running`
 - the broadcaster (event loop) reads the runner's newest tick at the display rate.
 
 Lifecycle: created -> running <-> paused -> finished; a server that stops (or dies) while a
-trial runs leaves it ``interrupted``. Every change is recorded as an event at its trial time.
+trial runs leaves it ``interrupted``, and so does an unhandled error in its tick. Every
+change is recorded as an event at its trial time.
+
+Real robots (a scenario with a ``[driver]`` table, docs/robots.md): :meth:`LiveTrial.begin`
+connects when the trial starts, not when it is created (a created trial holds no robots), in
+a worker thread and for at most ``READY_TIMEOUT`` s, and refuses while another live trial
+holds the same robots. In ``closed`` mode the simulation is then rebuilt from the measured
+poses (recorded in the trial's stored scenario). While it runs, the runner checks after each
+tick whether the tick's command reached the robots (a plain read) and pauses itself at once
+if not; a watcher task on the event loop moves the driver's events into the trial's events,
+the log and ``status`` messages, and resumes a trial that the driver paused once the driver
+has been healthy for ``RESUME_SETTLE`` s. Pause, stop, emergency stop, the end of the trial,
+server shutdown and an error in the tick all zero the robots.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import dataclasses
+import logging
 import math
 import secrets
 import sqlite3
 import time
 import uuid
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
 
 import numpy as np
@@ -31,6 +46,7 @@ from numpy.typing import NDArray
 
 from server import headless
 from server.broadcast import Broadcaster, Client, Frames
+from server.drivers.session import DriverUnavailable, RobotSession, describe, resources
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, saturate, with_operator
 from server.protocol import Command, State
@@ -40,6 +56,10 @@ from server.scenario import Problem, Scenario, ScenarioError
 from server.simulation import Simulation
 
 Control = Literal["human", "model", "zero"]
+#: Who paused a trial (recorded with the pause event).
+PausedBy = Literal["experimenter", "participant", "driver", "server"]
+
+log = logging.getLogger(__name__)
 
 #: Live parameters a trial accepts, and what each must be.
 PARAMS = {
@@ -49,6 +69,10 @@ PARAMS = {
 }
 #: Burst allowance of the command rate limit, in seconds of the steady rate.
 BURST_SECONDS = 0.1
+#: How often the watcher of a trial on real robots reads the driver's events and health (s).
+WATCH_PERIOD = 0.02
+#: A trial that the driver paused resumes once the driver has been healthy this long (s).
+RESUME_SETTLE = 0.1
 
 
 class Conflict(Exception):
@@ -64,14 +88,23 @@ class LiveTrial:
     scenario : Scenario
         The resolved scenario (overrides applied).
     recorder : Recorder
+    peers : callable () -> iterable of LiveTrial
+        The server's other live trials, so that two trials never drive the same robots.
     """
 
-    def __init__(self, record: TrialRecord, scenario: Scenario, recorder: Recorder) -> None:
+    def __init__(
+        self,
+        record: TrialRecord,
+        scenario: Scenario,
+        recorder: Recorder,
+        peers: Callable[[], Iterable[LiveTrial]] = tuple,
+    ) -> None:
         self.id = record.id
         self.record = record
         self.scenario = scenario
         self.recorder = recorder
         self.loop = asyncio.get_running_loop()
+        self._peers = peers
         self.sim = sim = Simulation(scenario)
         self.n = sim.n
         self.state: State = "created"
@@ -100,13 +133,13 @@ class LiveTrial:
         self.metrics_now: dict[str, Any] | None = None
         self._interrupting = False
         self.finished = asyncio.Event()
-        self.runner = Runner(
-            sim,
-            ticks=round(scenario.sim.duration / sim.dt),
-            input=self._input,
-            on_batch=self._on_batch,
-            on_end=self._on_end,
-        )
+        # Real robots: the session once started; who paused; connecting; shutting down.
+        self.robots: RobotSession | None = None
+        self.paused_by: PausedBy | None = None
+        self.connecting = False
+        self.closing = False
+        self._watch: asyncio.Task[None] | None = None
+        self.runner = self._make_runner(sim)
         self.broadcaster = Broadcaster(
             Frames(scenario, sim.s0),
             latest=lambda: self.runner.latest,
@@ -117,6 +150,17 @@ class LiveTrial:
         self.has_joined = False
         self.finished_task: asyncio.Task[None] | None = None
         self.broadcaster.start()
+
+    def _make_runner(self, sim: Simulation, robots: RobotSession | None = None) -> Runner:
+        return Runner(
+            sim,
+            ticks=round(self.scenario.sim.duration / sim.dt),
+            input=self._input,
+            on_batch=self._on_batch,
+            on_end=self._on_end,
+            check=None if robots is None else robots.tick_check,
+            on_check=None if robots is None else self._checked,
+        )
 
     # -- what the runner calls (runner thread) -----------------------------------------------
 
@@ -140,18 +184,30 @@ class LiveTrial:
         self.metrics.update(rows)
         self.metrics_now = self.metrics.result()
 
+    def _checked(self, reason: str, t: float) -> None:
+        # The runner paused itself after a tick whose command did not reach the robots.
+        with contextlib.suppress(RuntimeError):  # the loop is closing: shutdown zeroes them
+            self.loop.call_soon_threadsafe(self._driver_pause, reason)
+
     def _on_end(self, reason: EndReason) -> None:
         sim = self.sim
         contacts = sim.contacts().as_dict()
         ticks, t, s0 = sim.k, sim.t, sim.s0
-        sim.plant.close()
+        try:
+            sim.plant.close()  # real robots: zero, then release the link
+        except Exception:
+            log.exception("trial %s: closing the plant failed", self.id)
         now = time.time()
-        interrupted = self._interrupting
+        error = self.runner.error if reason == "error" else None
+        interrupted = self._interrupting or error is not None
         self.ended = now
         scenario, tid, n = self.scenario, self.id, self.n
         if interrupted:
+            why = "the server shut down" if error is None else f"error in the tick: {error!r}"
             self.recorder.update_trial(tid, state="interrupted", ended=now, ticks=ticks)
-            self.recorder.event(tid, t, "interrupted", {"reason": "the server shut down"})
+            self.recorder.event(tid, t, "interrupted", {"reason": why})
+            if error is not None:
+                log.error("trial %s interrupted at t = %.3f s: %s", tid, t, why)
         else:
 
             def finish(conn: sqlite3.Connection) -> None:
@@ -170,9 +226,13 @@ class LiveTrial:
             self.recorder.flush()
         finally:
             self.state = "interrupted" if interrupted else "finished"
-            self.loop.call_soon_threadsafe(self._ended_in_loop, reason)
+            shown = reason if error is None else f"error: {error!r}"
+            self.loop.call_soon_threadsafe(self._ended_in_loop, shown)
 
     def _ended_in_loop(self, reason: str) -> None:
+        self._drain_robot_events()
+        if self._watch is not None:
+            self._watch.cancel()
         self._status(reason)
         self.broadcaster.close_all(1000, f"trial {self.state}")
         self.finished.set()
@@ -186,29 +246,119 @@ class LiveTrial:
                 f"{action} is allowed when it is {' or '.join(allowed)}"
             )
 
-    def start(self) -> None:
+    async def begin(self) -> None:
+        """Start the trial. On real robots, first connect (in a worker thread, at most
+        ``READY_TIMEOUT`` s) and rebuild the simulation from the measured poses in
+        ``closed`` mode. Raises Conflict (another trial holds the same robots, or the trial
+        changed meanwhile), DriverUnavailable (naming the driver, its address and why),
+        ScenarioError (measured poses that are no valid start); the trial stays
+        ``created`` then, and a later start may succeed."""
         self._require("start", "created")
+        table = self.scenario.driver
+        if table is None:
+            self.start()
+            return
+        if self.connecting:
+            raise Conflict(f"cannot start trial {self.id}: it is connecting to its robots")
+        if self.closing:
+            raise Conflict(f"cannot start trial {self.id}: the server is shutting down")
+        self._claim()
+        self.connecting = True
+        what = describe(table)
+        self._status(f"driver: connecting to the {what}")
+        try:
+            session = await asyncio.to_thread(RobotSession.open, self.scenario)
+        except (DriverUnavailable, ScenarioError) as exc:
+            log.warning("trial %s: cannot start: %s", self.id, exc)
+            self.recorder.event(
+                self.id, 0.0, "driver", {"event": "unavailable", "message": str(exc)}
+            )
+            self._status(f"driver: {exc}")
+            raise
+        finally:
+            self.connecting = False
+        if self.state != "created" or self.closing:
+            await asyncio.to_thread(session.close)
+            why = "the server is shutting down" if self.closing else f"it is {self.state}"
+            raise Conflict(f"cannot start trial {self.id}: {why}")
+        self._attach(session)
+        self.start()
+
+    def _claim(self) -> None:
+        """Refuse (Conflict) if another live trial holds any of this trial's robots."""
+        assert self.scenario.driver is not None
+        mine = resources(self.scenario.driver, self.n)
+        for other in self._peers():
+            if other is self or other.scenario.driver is None:
+                continue
+            holds = other.robots is not None and other.state in ("running", "paused")
+            if not (holds or other.connecting):
+                continue
+            shared = mine & resources(other.scenario.driver, other.n)
+            if shared:
+                raise Conflict(
+                    f"cannot start trial {self.id}: trial {other.id} ({other.state}) drives "
+                    f"the same robots ({sorted(shared)[0]}); stop it first"
+                )
+
+    def _attach(self, robots: RobotSession) -> None:
+        """Swap in the simulation that steps the robots (before the runner ever started)."""
+        old = self.sim
+        self.robots = robots
+        self.scenario = robots.scenario
+        self.sim = sim = robots.simulation()
+        old.plant.close()
+        self.runner = self._make_runner(sim, robots)
+        self.broadcaster.reset(Frames(robots.scenario, sim.s0))
+        data: dict[str, Any] = {
+            "event": "ready",
+            "message": f"{robots.description}: ready ({robots.mode} mode)",
+            "mode": robots.mode,
+            "startup": list(robots.startup),
+        }
+        if robots.mode == "closed":
+            resolved = robots.scenario.resolved().model_dump(mode="json")
+            self.record = dataclasses.replace(self.record, scenario=resolved)
+            self.recorder.update_trial(self.id, scenario=resolved)
+            data["initial"] = resolved["robots"]["initial"]
+        self.recorder.event(self.id, 0.0, "driver", data)
+        log.info("trial %s: %s", self.id, data["message"])
+
+    def start(self) -> None:
+        """Start a trial now (created -> running). A trial on real robots starts through
+        :meth:`begin`, which connects first."""
+        self._require("start", "created")
+        if self.scenario.driver is not None and self.robots is None:
+            raise Conflict(f"trial {self.id} runs on real robots: it starts through begin()")
         self.state = "running"
         self.started = time.time()
         self.runner.start()
         self.recorder.update_trial(self.id, state="running", started=self.started)
         self.recorder.event(self.id, 0.0, "start", {"control": self.control})
         self._status("start")
+        if self.robots is not None and self._watch is None:
+            self._watch = self.loop.create_task(self._watch_robots(), name=f"robots-{self.id}")
 
-    def pause(self, reason: str = "pause") -> None:
+    def pause(self, reason: str = "pause", by: PausedBy = "experimenter") -> None:
+        """running -> paused: no more ticks (real robots get zero at once)."""
         self._require("pause", "running")
         t = self.runner.pause()
+        self._halt_robots()
         self.state = "paused"
         self.pause_reason = reason
+        self.paused_by = by
         self.recorder.update_trial(self.id, state="paused")
-        self.recorder.event(self.id, t, "pause", {"reason": reason})
+        self.recorder.event(self.id, t, "pause", {"reason": reason, "by": by})
         self._status(reason)
 
     def resume(self, reason: str = "resume") -> None:
+        """paused -> running. On robots whose driver is still unhealthy, the first tick
+        pauses the trial again (by the driver), and it resumes once the driver is well."""
         self._require("resume", "paused")
         t = self.runner.resume()
         self.state = "running"
         self.pause_reason = None
+        self.paused_by = None
         self.recorder.update_trial(self.id, state="running")
         self.recorder.event(self.id, t, "resume", {"reason": reason})
         self._status(reason)
@@ -224,6 +374,7 @@ class LiveTrial:
 
     def interrupt(self) -> None:
         """The server is shutting down: end a started trial as ``interrupted``."""
+        self.closing = True
         if self.runner.alive:
             self._interrupting = True
             self.runner.stop()
@@ -242,10 +393,87 @@ class LiveTrial:
         self._cmd = (0.0, 0.0, self._cmd[2], -math.inf)
         self.state = "paused"
         self.pause_reason = "estop"
+        self.paused_by = "experimenter"
         self.recorder.update_trial(self.id, state="paused")
         self.recorder.event(self.id, t, "estop", {"was": "running" if was_running else "paused"})
         self._status("estop")
         return t
+
+    # -- real robots (event loop) -------------------------------------------------------------
+
+    def _halt_robots(self) -> None:
+        """Zero the robots now, between two ticks (the tick's thread owns the filter)."""
+        if self.robots is None:
+            return
+
+        def halt(sim: Simulation) -> None:
+            sim.plant.halt()
+
+        self.runner.apply(halt)
+
+    def _driver_pause(self, reason: str) -> None:
+        """The driver cannot move the robots: pause (unless already paused: an
+        experimenter's pause stays the experimenter's)."""
+        if self.state == "running":
+            log.warning("trial %s paused at t = %.2f s: %s", self.id, self.runner.t, reason)
+            self.pause(f"driver: {reason}", by="driver")
+
+    async def _watch_robots(self) -> None:
+        """Events to the record, the log and the console; pause on bad health between
+        ticks; resume a trial the driver paused once it has been healthy a while."""
+        robots = self.robots
+        assert robots is not None
+        healthy_since: float | None = None
+        while not self.finished.is_set():
+            try:
+                # Health while paused too: its changes tell the console whether the robots
+                # could go on (as events), whoever paused.
+                health = robots.health()
+                self._drain_robot_events()
+                if self.state == "running":
+                    healthy_since = None
+                    if not health.ok:
+                        self._driver_pause(health.reason)
+                elif self.state == "paused" and self.paused_by == "driver" and not self.closing:
+                    now = time.monotonic()
+                    if not health.ok:
+                        healthy_since = None
+                    elif healthy_since is None:
+                        healthy_since = now
+                    elif now - healthy_since >= RESUME_SETTLE:
+                        healthy_since = None
+                        self.resume("driver: healthy again")
+            except Exception:  # keep watching: the tick's own check still pauses the trial
+                log.exception("trial %s: watching the robots failed", self.id)
+            await asyncio.sleep(WATCH_PERIOD)
+
+    def _drain_robot_events(self) -> None:
+        """The driver's events since the last call: recorded (kind ``driver``, with the
+        wall time ``at`` it happened), logged, and sent to every client as a ``status``."""
+        if self.robots is None:
+            return
+        events = self.robots.events()
+        if not events:
+            return
+        mono, wall, t = time.monotonic(), time.time(), self.runner.t
+        for e in events:
+            at = wall - (mono - e.t)
+            self.recorder.event(
+                self.id, t, "driver", {"event": e.kind, "message": e.message, "at": at}
+            )
+            well = e.kind in ("link-restored", "healthy")
+            log.log(logging.INFO if well else logging.WARNING, "trial %s: %s", self.id, e.message)
+            self._status(f"driver: {e.message}")
+
+    def robots_view(self) -> dict[str, Any] | None:
+        """The trial's robots for the API: kind, mode, address, health (None before start),
+        or None for a simulated trial."""
+        table = self.scenario.driver
+        if table is None:
+            return None
+        if self.robots is not None and self.state in ("running", "paused"):
+            return self.robots.view()
+        return {"kind": table.kind, "mode": table.mode, "address": describe(table), "health": None}
 
     # -- live parameters ---------------------------------------------------------------------
 
@@ -352,7 +580,16 @@ class LiveTrial:
         if self.state == "paused" and self.pause_reason == "disconnect":
             self.resume("rejoin")
         elif self.state == "created" and self.record.autostart:
-            self.start()
+            if self.scenario.driver is None:
+                self.start()
+            else:
+                self.loop.create_task(self._autostart(), name=f"autostart-{self.id}")
+
+    async def _autostart(self) -> None:
+        try:
+            await self.begin()
+        except (Conflict, DriverUnavailable, ScenarioError) as exc:
+            log.warning("trial %s: autostart failed: %s", self.id, exc)
 
     def leave(self, client: Client) -> None:
         """The participant's connection dropped: follow ``display.on_disconnect``."""
@@ -366,7 +603,12 @@ class LiveTrial:
         t = self.runner.t
         self.recorder.event(self.id, t, "disconnect", {"policy": policy})
         if policy == "pause" and self.state == "running":
-            self.pause("disconnect")
+            self.pause("disconnect", by="participant")
+        elif policy == "pause" and self.state == "paused" and self.paused_by == "driver":
+            # The driver's pause would resume by itself: it is the participant's now.
+            self.pause_reason, self.paused_by = "disconnect", "participant"
+            self.recorder.event(self.id, t, "pause", {"reason": "disconnect", "by": "participant"})
+            self._status("disconnect")
         elif policy == "model":
             self.model = make_operator(self.scenario)
             if isinstance(self.model, Proportional):
@@ -457,6 +699,10 @@ class Trials:
     def __init__(self, recorder: Recorder) -> None:
         self.recorder = recorder
         self._live: dict[str, LiveTrial] = {}
+        try:
+            self._loop: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
+        except RuntimeError:
+            self._loop = None
 
     def create(
         self,
@@ -485,7 +731,7 @@ class Trials:
             n=scenario.robots.count,
             state="created",
         )
-        live = LiveTrial(record, scenario, self.recorder)
+        live = LiveTrial(record, scenario, self.recorder, self.all_live)
         self.recorder.create_trial(record)
         self.recorder.event(
             record.id,
@@ -519,7 +765,7 @@ class Trials:
         if rec is None or rec.state != "created":
             return None
         scenario = Scenario.parse(rec.scenario, source=f"trial {trial}")
-        live = LiveTrial(rec, scenario, self.recorder)
+        live = LiveTrial(rec, scenario, self.recorder, self.all_live)
         self._live[trial] = live
         live.finished_task = asyncio.get_running_loop().create_task(self._forget(live))
         return live
@@ -527,8 +773,27 @@ class Trials:
     def all_live(self) -> list[LiveTrial]:
         return list(self._live.values())
 
+    def halt_robots(self, reason: str = "the server is shutting down") -> None:
+        """Pause every running trial on real robots (zero sent) and keep every trial that
+        a driver paused from resuming: the first thing a shutdown does (event loop)."""
+        for live in list(self._live.values()):
+            if live.scenario.driver is None:
+                continue
+            live.closing = True
+            if live.state == "running":
+                live.pause(reason, by="server")
+                log.warning("trial %s: robots zeroed, trial paused: %s", live.id, reason)
+
+    def halt_robots_threadsafe(self, reason: str = "the server is shutting down") -> None:
+        """:meth:`halt_robots` from any thread or a signal handler: scheduled on the loop."""
+        if self._loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop is gone already
+                self._loop.call_soon_threadsafe(self.halt_robots, reason)
+
     async def shutdown(self) -> None:
-        """Stop every runner (running trials become ``interrupted``) and commit."""
+        """Stop every runner (running trials become ``interrupted``; real robots get zero
+        first) and commit."""
+        self.halt_robots()
         for live in list(self._live.values()):
             await asyncio.to_thread(live.interrupt)
             live.broadcaster.close_all(1001, "server shutting down")

@@ -6,8 +6,8 @@ at ``/ws/trials/{id}``, OpenAPI at ``/docs``, and the web pages: ``/`` serves
 any file of ``web/`` (ES modules, styles), each when present.
 
 The lifespan opens the trial database (marking trials a previous process left running as
-``interrupted``) and, on shutdown, ends running trials as ``interrupted`` after committing
-their samples.
+``interrupted``) and, on shutdown, zeroes real robots, then ends running trials as
+``interrupted`` after committing their samples.
 """
 
 from __future__ import annotations
@@ -73,6 +73,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _errors(app)
     _pages(app, settings)
     return app
+
+
+def halt_robots_soon(app: FastAPI) -> None:
+    """Zero every real robot of ``app``'s trials as soon as the event loop can (pausing
+    their trials): safe to call from a signal handler or any thread."""
+    server: Server | None = getattr(app.state, "server", None)
+    if server is not None:
+        server.trials.halt_robots_threadsafe()
 
 
 def _errors(app: FastAPI) -> None:

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -58,11 +60,34 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.set_defaults(func=cmd_operate)
 
 
+def log_to_console(level: str) -> None:
+    """The testbed's own log (``server.*``: trials, drivers, runners) on stderr, formatted
+    as uvicorn's, at uvicorn's ``--log-level`` (``trace`` counts as debug)."""
+    from uvicorn.logging import DefaultFormatter
+
+    handler = logging.StreamHandler()
+    handler.setFormatter(DefaultFormatter("%(levelprefix)s %(name)s: %(message)s"))
+    logger = logging.getLogger("server")
+    logger.handlers = [handler]
+    logger.propagate = False
+    value = logging.getLevelName(level.upper())
+    logger.setLevel(value if isinstance(value, int) else logging.DEBUG)
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from server.api.app import create_app
+    from server.api.app import create_app, halt_robots_soon
     from server.api.deps import Settings
+
+    class Server(uvicorn.Server):
+        """uvicorn's server, except that the first SIGINT or SIGTERM zeroes every real
+        robot at once, before the graceful shutdown waits for connections to close."""
+
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            if not self.should_exit:
+                halt_robots_soon(app)
+            super().handle_exit(sig, frame)
 
     try:
         settings = Settings.from_env(
@@ -78,8 +103,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     # The runner threads need the GIL within a fraction of a tick: the default 5 ms switch
     # interval would let the event loop hold it for several 1 ms ticks when it is busy.
     sys.setswitchinterval(0.0005)
+    log_to_console(args.log_level)
+    app = create_app(settings)
     config = uvicorn.Config(
-        create_app(settings),
+        app,
         host=settings.host,
         port=settings.port,
         ws="websockets-sansio",
@@ -88,7 +115,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         log_level=args.log_level,
         lifespan="on",
     )
-    server = uvicorn.Server(config)
+    server = Server(config)
     base = f"http://{settings.host}:{settings.port}"
     print(
         f"hrn serve: {base}  (database {settings.db}, user scenarios {settings.scenarios})\n"

@@ -13,9 +13,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from server import export
 from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
+from server.drivers.session import DriverUnavailable, describe
 from server.live import LiveTrial, summary_of
 from server.protocol import State
 from server.recorder import TrialRecord
+from server.scenario import Driver as DriverTable
 from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
 
 router = APIRouter(prefix="/api", tags=["trials"], dependencies=[Experimenter])
@@ -87,6 +89,7 @@ def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -
             control=live.control,
             pause_reason=live.pause_reason,
             participant_connected=live.participant is not None,
+            driver=live.robots_view(),
             clients=len(live.broadcaster.clients),
             timing=live.runner.timing().as_dict(),
             metrics=live.metrics_now,
@@ -111,12 +114,22 @@ def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -
             control=None,
             pause_reason=None,
             participant_connected=False,
+            driver=_stored_driver(rec),
             clients=0,
             timing=None,
             metrics=metrics,
             params=None,
         )
     return view
+
+
+def _stored_driver(rec: TrialRecord) -> dict[str, Any] | None:
+    """The ``[driver]`` of a trial that is not live: kind, mode, address, no health."""
+    table = rec.scenario.get("driver")
+    if not table:
+        return None
+    d = DriverTable.model_validate(table)
+    return {"kind": d.kind, "mode": d.mode, "address": describe(d), "health": None}
 
 
 def _plain(arr: Any) -> float | list[float]:
@@ -217,7 +230,10 @@ Action = Literal["start", "pause", "resume", "stop"]
 async def _act(server: Server, trial: str, action: Action, request: Request) -> dict[str, Any]:
     live = _live(server, trial)
     if action == "start":
-        live.start()
+        try:
+            await live.begin()
+        except DriverUnavailable as exc:
+            raise HTTPException(503, f"cannot start trial {trial}: {exc}") from None
     elif action == "pause":
         live.pause()
     elif action == "resume":
@@ -230,13 +246,16 @@ async def _act(server: Server, trial: str, action: Action, request: Request) -> 
 
 @router.post("/trials/{trial}/start", summary="Start a trial")
 async def start_trial(trial: str, request: Request, server: ServerDep) -> dict[str, Any]:
-    """created -> running. 409 from any other state."""
+    """created -> running. 409 from any other state, or while another trial drives the
+    same robots. On real robots (a ``[driver]`` table) the server connects first and waits
+    at most 5 s for the driver to be healthy: 503 naming the driver, its address and why
+    if it is not; in ``closed`` mode the measured poses become the initial positions."""
     return await _act(server, trial, "start", request)
 
 
 @router.post("/trials/{trial}/pause", summary="Pause a trial")
 async def pause_trial(trial: str, request: Request, server: ServerDep) -> dict[str, Any]:
-    """running -> paused: no more ticks until resumed."""
+    """running -> paused: no more ticks until resumed; real robots get zero at once."""
     return await _act(server, trial, "pause", request)
 
 

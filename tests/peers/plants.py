@@ -5,6 +5,7 @@ lags the robot by at most 10 ms: under 1 mm at the suite's speeds (<= 0.07 m/s).
 
 from __future__ import annotations
 
+import math
 import shutil
 import tempfile
 from collections.abc import Callable, Sequence
@@ -136,3 +137,66 @@ def _factory(kind: str) -> Callable[[FloatArray, Sequence[object]], PeerPlant]:
 FACTORIES: dict[str, Callable[[FloatArray, Sequence[object]], PeerPlant]] = {
     kind: _factory(kind) for kind in KINDS
 }
+
+
+@dataclass
+class Lab:
+    """A peer and its simulated robots, for a server to reach: ``table`` is the scenario's
+    ``[driver]`` table that points at the peer (the server builds the driver itself)."""
+
+    peer: Any
+    robots: SimRobots
+    table: dict[str, Any]
+    tmp: str | None = None
+
+    def close(self) -> None:
+        try:
+            self.peer.close()
+        finally:
+            if self.tmp is not None:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self) -> Lab:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def lab(
+    kind: str,
+    initial: FloatArray,
+    mode: str = "closed",
+    headings: Sequence[float] | None = None,
+    rate: float = POSE_RATE,
+    **table: Any,
+) -> Lab:
+    """Start the peer of ``kind`` with robots at ``initial`` (shape (n, 2), m); ``table``
+    entries are added to the ``[driver]`` table (limits, timeouts)."""
+    n = len(initial)
+    if headings is None:
+        headings = HEADINGS[:n] if n <= len(HEADINGS) else [0.0] * n
+    robots = SimRobots(initial, np.array(headings, dtype=float))
+    tmp = None
+    peer: Any
+    out: dict[str, Any] = {"kind": kind, "mode": mode, **table}
+    if kind == "rosbridge":
+        peer = RosbridgePeer(robots, rate=rate)
+        out["url"] = peer.url
+    elif kind == "udp":
+        peer = UdpPeer(robots, rate=rate)
+        out.update(send_port=peer.port, listen_port=0)  # the peer answers where commands come from
+    elif kind == "omni-serial":
+        tmp = tempfile.mkdtemp(prefix="hrn-serial-")
+        path = Path(tmp) / "rfcomm0"
+        peer = SerialPeer(robots, path, *WHEELS, rate=rate)
+        angles, wheel_radius, base_radius = WHEELS
+        out.update(
+            port=str(path),
+            wheel_angles=[math.degrees(a) for a in angles],
+            wheel_radius=wheel_radius,
+            base_radius=base_radius,
+        )
+    else:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    return Lab(peer, robots, out, tmp)
