@@ -133,14 +133,17 @@ class Frame(_Message):
 
 
 class Status(_Message):
-    """A change of the trial's state, its control, or its participant's connection."""
+    """A change of the trial's state, its control, its participant's connection, or its
+    robots' driver."""
 
     type: Literal["status"] = "status"
     state: State
     t: float
     control: Literal["human", "model", "zero"]
     reason: str | None = None
-    """Why: e.g. ``start``, ``pause``, ``disconnect``, ``estop``, ``duration``, ``stop``."""
+    """Why: e.g. ``start``, ``pause``, ``disconnect``, ``estop``, ``duration``, ``stop``;
+    on real robots ``driver: ...`` with the driver's sentence (a pause, a resume, or an
+    event such as ``driver: rosbridge link lost: ...``, state unchanged)."""
     participant_connected: bool | None = None
     """Observers and the experimenter only."""
 

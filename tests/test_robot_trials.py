@@ -313,6 +313,21 @@ def test_a_start_on_unreachable_robots_is_503_naming_the_driver_and_the_address(
         taken.close()
 
 
+def test_measured_poses_outside_the_field_are_refused_naming_the_field(live: Live) -> None:
+    shifted = ETA0 + np.array([5.0, 0.0])  # a motion-capture frame that is not the field's
+    with lab("udp", shifted) as lb:
+        trial = live.create(scenario(lb.table))
+        r = live.http.post(f"/api/trials/{trial['id']}/start")
+        assert r.status_code == 422, r.text
+        problems = r.json()["detail"]
+        assert len(problems) == 3  # one per robot, each with the measured position
+        assert all(p["field"] == f"robots.initial (robot {i})" for i, p in enumerate(problems, 1))
+        assert "must start inside the field" in problems[0]["message"]
+        np.testing.assert_allclose(problems[0]["value"], [6.2, 1.0], atol=1e-3)
+        assert live.trial(trial["id"])["state"] == "created"
+        assert not lb.robots.state()[2].any()
+
+
 def test_two_trials_on_the_same_robots_cannot_run_at_once(live: Live) -> None:
     with lab("rosbridge", ETA0) as lb:
         first = live.create(scenario(lb.table), operator="proportional")

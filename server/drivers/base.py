@@ -433,7 +433,7 @@ class Driver(ABC):
                 )
         ok = not reason
         self._note_health(ok, reason)
-        return Health(ok=ok, reason=reason, link=link, pose_age=tuple(float(a) for a in ages))
+        return Health(ok=ok, reason=reason, link=link, pose_age=tuple(ages.tolist()))
 
     def events(self) -> list[DriverEvent]:
         """Events since the last call (link lost/restored, health changes, dead-man)."""
