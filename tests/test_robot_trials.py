@@ -15,6 +15,7 @@ table, as it would for a lab's robots.
 from __future__ import annotations
 
 import asyncio
+import io
 import json
 import socket
 import subprocess
@@ -29,6 +30,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import ClientConnection
 
+from server import headless
 from server.client import Report, operate
 from server.drivers import session
 from server.operator import Proportional
@@ -313,6 +315,18 @@ def test_a_start_on_unreachable_robots_is_503_naming_the_driver_and_the_address(
         taken.close()
 
 
+def test_autostart_connects_when_the_participant_arrives(live: Live) -> None:
+    with lab("omni-serial", ETA0) as lb:
+        trial = live.create(scenario(lb.table), autostart=True)
+        assert live.trial(trial["id"])["state"] == "created"
+        with live.ws(trial) as p:
+            assert recv(p, "hello")["state"] == "created"
+            assert status_until(p, "running")["reason"] == "start"
+            view = live.trial(trial["id"])
+            assert view["driver"]["health"]["ok"] and view["driver"]["mode"] == "closed"
+        live.act(trial["id"], "stop")
+
+
 def test_measured_poses_outside_the_field_are_refused_naming_the_field(live: Live) -> None:
     shifted = ETA0 + np.array([5.0, 0.0])  # a motion-capture frame that is not the field's
     with lab("udp", shifted) as lb:
@@ -456,6 +470,31 @@ def test_hrn_run_paces_a_driver_scenario_in_real_time_on_the_robots(tmp_path: Pa
             check=False,
         )
         assert sim.returncode == 0 and "real time" not in sim.stderr, sim.stderr
+
+
+def test_a_headless_run_holds_its_time_while_the_robots_are_stopped() -> None:
+    with lab("rosbridge", ETA0) as lb:
+        s = Scenario.parse(scenario(lb.table, duration=2.0))
+        log = io.StringIO()
+        out: dict[str, Any] = {}
+
+        def go() -> None:
+            out["result"] = headless.run_on_robots(s, log=log)
+
+        t0 = time.monotonic()
+        thread = threading.Thread(target=go, daemon=True)
+        thread.start()
+        assert wait_for(lambda: moving(lb), 10.0)
+        lb.peer.drop(0.5)
+        thread.join(20)
+        elapsed = time.monotonic() - t0
+        result = out["result"]
+        assert len(result.rows) == 100  # every tick, none skipped while stopped
+        np.testing.assert_allclose(np.diff(result.rows[:, 0]), 0.02)
+        text = log.getvalue()
+        assert "robots stopped: link lost: " in text and "driver healthy again: going on" in text
+        assert elapsed > 2.0 + 0.5  # the trial time stood still while the link was down
+        assert not lb.robots.state()[2].any()
 
 
 def test_hrn_run_on_unreachable_robots_says_which(tmp_path: Path) -> None:
