@@ -36,6 +36,7 @@ import logging
 import math
 import secrets
 import sqlite3
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping
@@ -266,8 +267,14 @@ class LiveTrial:
         self.connecting = True
         what = describe(table)
         self._status(f"driver: connecting to the {what}")
+        opening = asyncio.ensure_future(asyncio.to_thread(RobotSession.open, self.scenario))
         try:
-            session = await asyncio.to_thread(RobotSession.open, self.scenario)
+            # Shielded: if this request is cancelled, the thread still finishes, and a
+            # session it opened is closed rather than left sending to the robots.
+            session = await asyncio.shield(opening)
+        except asyncio.CancelledError:
+            opening.add_done_callback(_close_when_opened)
+            raise
         except (DriverUnavailable, ScenarioError) as exc:
             log.warning("trial %s: cannot start: %s", self.id, exc)
             self.recorder.event(
@@ -800,6 +807,15 @@ class Trials:
         await asyncio.sleep(0.05)
         for live in list(self._live.values()):
             await live.broadcaster.aclose()
+
+
+def _close_when_opened(opening: asyncio.Future[RobotSession]) -> None:
+    """Done-callback of an abandoned connection attempt: close what it opened (in a thread
+    of its own: closing waits for the final zero to leave)."""
+    if opening.cancelled() or opening.exception() is not None:
+        return
+    session = opening.result()
+    threading.Thread(target=session.close, name="hrn-close-robots", daemon=True).start()
 
 
 def _summary(

@@ -33,6 +33,7 @@ from websockets.sync.client import ClientConnection
 from server import headless
 from server.client import Report, operate
 from server.drivers import session
+from server.live import Trials
 from server.operator import Proportional
 from server.recorder import Recorder
 from server.scenario import Scenario
@@ -325,6 +326,34 @@ def test_autostart_connects_when_the_participant_arrives(live: Live) -> None:
             view = live.trial(trial["id"])
             assert view["driver"]["health"]["ok"] and view["driver"]["mode"] == "closed"
         live.act(trial["id"], "stop")
+
+
+def test_a_cancelled_start_closes_what_it_opened(tmp_path: Path) -> None:
+    with lab("rosbridge", ETA0) as lb:
+
+        async def main() -> None:
+            recorder = Recorder(tmp_path / "hrn.db")
+            trials = Trials(recorder)
+            try:
+                s = Scenario.parse(scenario(lb.table))
+                trial = trials.create(s, "robots", {}, None, None, "proportional", False)
+                start = asyncio.create_task(trial.begin())
+                await asyncio.sleep(0.001)  # connecting in its worker thread
+                start.cancel()
+                with pytest.raises(asyncio.CancelledError):
+                    await start
+                assert trial.state == "created" and trial.robots is None
+                for _ in range(500):  # the attempt ends, and what it opened is closed
+                    if len(lb.peer.received("unadvertise")) == 3:
+                        break
+                    await asyncio.sleep(0.01)
+                assert len(lb.peer.received("unadvertise")) == 3
+            finally:
+                await trials.shutdown()
+                recorder.close()
+
+        asyncio.run(main())
+        assert not lb.robots.state()[2].any()
 
 
 def test_measured_poses_outside_the_field_are_refused_naming_the_field(live: Live) -> None:
