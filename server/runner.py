@@ -28,6 +28,7 @@ the trial: the runner hands over the rows it has and calls ``on_end("error")``, 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -51,6 +52,8 @@ RESYNC = 0.25
 #: Lateness histogram: bins of this width (s) up to LATENESS_BINS bins, the last open-ended.
 LATENESS_BIN = 10e-6
 LATENESS_BINS = 10_000
+#: handoff(): how long the calling thread sleeps at a time (s).
+HANDOFF_SLEEP = 50e-6
 
 #: What the input function returns: u_h (m/s) and a tag the frames echo (the seq of the
 #: participant command applied, -1 for none).
@@ -156,6 +159,9 @@ class Runner:
         self._hist = [0] * LATENESS_BINS
         self._late_max = 0.0
         self._counted = 0
+        # time.monotonic() at which the next tick not yet started is due; inf while not
+        # running. Read by handoff() in other threads (a float: swapped whole).
+        self._due = math.inf
         self.realtime = realtime
         self.priority = "normal"
 
@@ -227,6 +233,24 @@ class Runner:
             priority=self.priority,
         )
 
+    def handoff(self) -> None:
+        """Sleep until a tick that is due has started, if one is (for at most a period).
+
+        For the event loop, before each websocket send. A frame goes to 50 sockets in a
+        row, and each write releases the GIL for the syscall and takes it straight back.
+        CPython's GIL passes to a waiting thread only once the holder kept it a whole
+        switch interval, and every release restarts that interval, so the runner woken
+        at its deadline waited for the end of the whole fan-out (1.5-3 ms measured, 80%
+        of the overruns). A sleep releases the GIL long enough for the runner to take it.
+        A runner more than a period behind (overloaded) gets no handoff: it would not
+        catch up by it, and every send would wait.
+        """
+        due = self._due
+        now = time.monotonic()
+        while due <= now < due + self.dt and self._due == due:
+            time.sleep(HANDOFF_SLEEP)
+            now = time.monotonic()
+
     # -- the loop (runner thread) ------------------------------------------------------------
 
     def _loop(self) -> None:
@@ -248,12 +272,14 @@ class Runner:
                     break
                 if self._paused:
                     was_paused = True
+                    self._due = math.inf
                     wake.wait()
                     continue
                 if was_paused:
                     # Deadlines restart from the resume: the pause is not time to catch up on.
                     deadline = monotonic()
                     was_paused = False
+                self._due = deadline
                 delay = deadline - monotonic()
                 if delay > 0:
                     wake.wait(delay)  # returns early on pause or stop; the flags are re-read
@@ -265,6 +291,7 @@ class Runner:
                         continue
                     now = monotonic()
                     late = now - deadline
+                    self._due = deadline + dt  # this one has started (handoff)
                     hist[min(int(late / width), nbins)] += 1
                     self._counted += 1
                     if late > self._late_max:
@@ -301,6 +328,7 @@ class Runner:
             self.error = exc
             reason = "error"
             log.exception("runner: tick %d failed", sim.k)
+        self._due = math.inf
         if i:
             self._on_batch(k0, buf[:i])
         self._on_end(reason)

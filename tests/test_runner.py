@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import Any
 
 import numpy as np
 
+import server.runner as runner_module
 from server.runner import BATCH_SECONDS, EndReason, Runner
 from server.scenario import Scenario
 from server.simulation import Simulation, columns
@@ -147,3 +149,37 @@ def test_an_error_in_the_loop_ends_the_trial_with_the_rows_so_far() -> None:
     assert ends == ["error"] and isinstance(runner.error, RuntimeError)
     assert "operator model broke" in str(runner.error)
     assert sum(len(b) for b in batches) == 7 and not runner.alive
+
+
+def test_handoff_waits_only_for_a_due_tick_that_has_not_started(monkeypatch: Any) -> None:
+    runner, _, _, _ = make(ticks=10)
+    sleeps: list[float] = []
+    started_after: dict[str, int] = {"sleeps": 1}
+
+    def sleep(s: float) -> None:
+        sleeps.append(s)
+        if len(sleeps) >= started_after["sleeps"]:
+            runner._due += runner.dt  # the runner took the tick
+
+    monkeypatch.setattr(runner_module.time, "sleep", sleep)
+    runner.handoff()  # not started: nothing is due
+    assert sleeps == []
+    runner._due = time.monotonic() + 60.0  # due later
+    runner.handoff()
+    assert sleeps == []
+    runner._due = time.monotonic() - 5 * runner.dt  # far behind: a handoff would not help
+    runner.handoff()
+    assert sleeps == []
+    started_after["sleeps"] = 3
+    runner._due = time.monotonic()  # due now: sleep until it has started
+    runner.handoff()
+    assert len(sleeps) == 3
+
+
+def test_handoff_from_another_thread_while_the_runner_runs() -> None:
+    runner, batches, ends, done = make(ticks=30)
+    runner.start()
+    while not done.is_set():
+        runner.handoff()  # returns: the tick starts, or it was not due
+    assert ends == ["duration"] and sum(len(r) for _, r in batches) == 30
+    runner.handoff()  # ended: nothing is due
