@@ -47,11 +47,17 @@ class Client:
     role : "participant" | "observer" | "experimenter"
     send, close : coroutines
         Send one text message; close with a code and reason.
+    handoff : callable, optional
+        Called (event loop) before each send: ``Runner.handoff``, which lets a tick that
+        is due take the GIL before the socket writes.
     """
 
-    def __init__(self, role: Role, send: Send, close: Close) -> None:
+    def __init__(
+        self, role: Role, send: Send, close: Close, handoff: Callable[[], None] | None = None
+    ) -> None:
         self.role: Role = role
         self._send = send
+        self._handoff = handoff
         self._close = close
         self._frame: str | None = None
         self._control: deque[str | tuple[int, str]] = deque()
@@ -91,11 +97,16 @@ class Client:
                     with contextlib.suppress(Exception):  # already gone: nothing to tell
                         await self._close(*item)
                     return
-                await self._send(item)
+                await self._send_now(item)
             frame, self._frame = self._frame, None
             if frame is not None:
-                await self._send(frame)
+                await self._send_now(frame)
                 self.frames_sent += 1
+
+    async def _send_now(self, text: str) -> None:
+        if self._handoff is not None:
+            self._handoff()
+        await self._send(text)
 
 
 class Frames:

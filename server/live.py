@@ -185,6 +185,10 @@ class LiveTrial:
         self.metrics.update(rows)
         self.metrics_now = self.metrics.result()
 
+    def handoff(self) -> None:
+        """Event loop, before each websocket send: let a due tick have the GIL first."""
+        self.runner.handoff()
+
     def _checked(self, reason: str, t: float) -> None:
         # The runner paused itself after a tick whose command did not reach the robots.
         with contextlib.suppress(RuntimeError):  # the loop is closing: shutdown zeroes them

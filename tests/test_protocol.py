@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
+import threading
+
 import numpy as np
 import pytest
 
@@ -85,3 +88,31 @@ def protocol_trail_limit() -> int:
     from server.broadcast import TRAIL_POINTS
 
     return TRAIL_POINTS
+
+
+def test_a_client_hands_off_to_the_runner_before_every_send() -> None:
+    from server.broadcast import Client
+
+    log: list[str] = []
+
+    async def send(text: str) -> None:
+        log.append(text)
+
+    async def close(code: int, reason: str) -> None:
+        log.append(f"close {code}")
+
+    async def run() -> None:
+        client = Client("observer", send, close, handoff=lambda: log.append("handoff"))
+        client.send("hello")
+        client.offer_frame("frame")
+        pump = asyncio.create_task(client.pump())
+        while "frame" not in log:
+            await asyncio.sleep(0)
+        client.close(1000, "done")
+        await pump
+
+    # A thread of its own: asyncio.run refuses where a loop runs (the browser tests' one).
+    thread = threading.Thread(target=lambda: asyncio.run(run()))
+    thread.start()
+    thread.join(30)
+    assert log == ["handoff", "hello", "handoff", "frame", "close 1000"]

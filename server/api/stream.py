@@ -65,7 +65,8 @@ async def trial_stream(
             await _refuse(ws, "busy", f"trial {trial} already has a participant connected")
             return
 
-    client = Client(role, ws.send_text, _closer(ws))  # type: ignore[arg-type]  # role checked
+    # role is checked above; live.handoff lets a due tick go first before each send.
+    client = Client(role, ws.send_text, _closer(ws), live.handoff)  # type: ignore[arg-type]
     client.send(encode(live.hello(role)))
     live.broadcaster.add(client)
     if role == "participant":
