@@ -24,6 +24,8 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, BrowserContext, Page, Playwright, sync_playwright
 
+from tests.servers import Live
+
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
     "--no-sandbox",
@@ -47,42 +49,19 @@ FAST = {
 
 
 @dataclass
-class Server:
-    """A running ``hrn serve``: where it is, its token, a REST client."""
+class Server(Live):
+    """A running ``hrn serve`` (see ``tests.servers.Live``) with its experimenter token."""
 
-    url: str
-    token: str
-    http: httpx.Client
-    tmp: Path
+    token: str = ""
 
-    def create(self, scenario: str = "paper-delay", **body: Any) -> dict[str, Any]:
+    @property
+    def url(self) -> str:
+        return self.base
+
+    def create(self, scenario: Any = "paper-delay", **body: Any) -> dict[str, Any]:
         """A new trial (POST /api/trials); overrides default to FAST."""
         body.setdefault("overrides", dict(FAST))
-        r = self.http.post("/api/trials", json={"scenario": scenario, **body})
-        assert r.status_code == 201, r.text
-        out: dict[str, Any] = r.json()
-        return out
-
-    def act(self, trial: str, action: str) -> dict[str, Any]:
-        r = self.http.post(f"/api/trials/{trial}/{action}")
-        assert r.status_code == 200, r.text
-        out: dict[str, Any] = r.json()
-        return out
-
-    def trial(self, trial: str) -> dict[str, Any]:
-        r = self.http.get(f"/api/trials/{trial}")
-        assert r.status_code == 200, r.text
-        out: dict[str, Any] = r.json()
-        return out
-
-    def wait_state(self, trial: str, state: str, timeout: float = 15.0) -> dict[str, Any]:
-        end = time.monotonic() + timeout
-        while True:
-            view = self.trial(trial)
-            if view["state"] == state:
-                return view
-            assert time.monotonic() < end, f"trial {trial} is {view['state']}, not {state}"
-            time.sleep(0.05)
+        return super().create(scenario, **body)
 
     def last_row(self, trial: str, after: float | None = None) -> dict[str, float]:
         """The newest stored sample of a trial, by column name (GET samples.csv); with
@@ -120,7 +99,7 @@ def _free_port() -> int:
         return port
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     """``hrn serve`` as a subprocess on a free port, with a tmp database and HRN_TOKEN."""
     tmp = tmp_path_factory.mktemp("serve")
@@ -153,7 +132,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         with httpx.Client(
             base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
         ) as http:
-            yield Server(url, TOKEN, http, tmp)
+            yield Server(url, tmp, http, TOKEN)
     finally:
         proc.terminate()
         try:
@@ -164,13 +143,15 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         log.close()
 
 
-@pytest.fixture(scope="session")
+# Package scope, not session: Playwright's sync API keeps an event loop running in this
+# thread while it is open, and the rest of the suite calls asyncio.run.
+@pytest.fixture(scope="package")
 def playwright() -> Iterator[Playwright]:
     with sync_playwright() as p:
         yield p
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")
 def browser(playwright: Playwright) -> Iterator[Browser]:
     """Debian's Chromium, headless and off the network."""
     if not CHROMIUM.exists():
