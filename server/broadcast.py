@@ -126,9 +126,11 @@ class Frames:
         self.display = scenario.display
         self.s0 = s0
 
-    def participant(self, latest: Latest, ts: float) -> dict[str, Any]:
-        row, n = latest.row, self.n
-        msg: dict[str, Any] = {
+    @staticmethod
+    def _head(latest: Latest, ts: float) -> dict[str, Any]:
+        """What every role's frame carries: the tick, its time, u_h and the command echoed."""
+        row = latest.row
+        return {
             "type": "frame",
             "v": VERSION,
             "t": float(row[0]),
@@ -137,6 +139,10 @@ class Frames:
             "u": row[3:5],
             "seq": latest.seq,
         }
+
+    def participant(self, latest: Latest, ts: float) -> dict[str, Any]:
+        row, n = latest.row, self.n
+        msg = self._head(latest, ts)
         if self.display.z:
             msg["z"] = row[1:3]
         if self.display.robots:
@@ -151,13 +157,7 @@ class Frames:
         row, n = latest.row, self.n
         q = row[5 : 5 + 2 * n].reshape(n, 2)
         return {
-            "type": "frame",
-            "v": VERSION,
-            "t": float(row[0]),
-            "k": latest.k,
-            "ts": ts,
-            "u": row[3:5],
-            "seq": latest.seq,
+            **self._head(latest, ts),
             "z": row[1:3],
             "q": q,
             "eta": q + self.offsets,
