@@ -35,7 +35,7 @@ from server.scenario import Scenario  # noqa: E402
 from server.simulation import Simulation  # noqa: E402
 from tests.peers.plants import KINDS, lab  # noqa: E402
 from tests.servers import thread_server  # noqa: E402
-from tests.test_robot_trials import ETA0, scenario  # noqa: E402
+from tests.test_robot_trials import ETA0, scenario, started_on  # noqa: E402
 
 
 def wait_for(cond: Any, timeout: float) -> bool:
@@ -53,10 +53,7 @@ def link_loss(kind: str, runs: int) -> tuple[list[float], list[float]]:
     with tempfile.TemporaryDirectory() as tmp, thread_server(Path(tmp)) as live:
         for _ in range(runs):
             with lab(kind, ETA0) as lb:
-                trial = live.create(scenario(lb.table), operator="proportional")
-                tid = trial["id"]
-                live.act(tid, "start")
-                wait_for(lambda: live.trial(tid)["t"] > 0.5, 10.0)  # noqa: B023
+                tid = started_on(live, lb)
                 wall0 = time.time()
                 lb.peer.drop(0.3)
                 wait_for(lambda: live.trial(tid)["state"] == "paused", 5.0)  # noqa: B023
@@ -79,10 +76,7 @@ def stale_poses(kind: str, runs: int) -> list[float]:
     with tempfile.TemporaryDirectory() as tmp, thread_server(Path(tmp)) as live:
         for _ in range(runs):
             with lab(kind, ETA0) as lb:
-                trial = live.create(scenario(lb.table), operator="proportional")
-                tid = trial["id"]
-                live.act(tid, "start")
-                wait_for(lambda: live.trial(tid)["t"] > 0.5, 10.0)  # noqa: B023
+                tid = started_on(live, lb)
                 since = time.monotonic()
                 lb.peer.publishing = False
                 wait_for(lambda: not lb.robots.state()[2].any(), 5.0)

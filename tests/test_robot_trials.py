@@ -93,6 +93,14 @@ def running_and_moving(live: Live, tid: str, lb: Lab) -> None:
     assert wait_for(lambda: live.trial(tid)["t"] > 0.4 and moving(lb), 10.0), live.trial(tid)
 
 
+def started_on(live: Live, lb: Lab) -> str:
+    """A trial on the lab's robots, driven by a proportional operator, started and moving."""
+    tid: str = live.create(scenario(lb.table), operator="proportional")["id"]
+    live.act(tid, "start")
+    running_and_moving(live, tid, lb)
+    return tid
+
+
 def zero_after(lb: Lab, since: float) -> bool:
     """Whether every robot got a zero command after ``since`` (time.monotonic) and moves
     no more."""
@@ -223,10 +231,7 @@ def test_peer_drop_zeroes_pauses_with_the_reason_and_reconnection_resumes(
 
 def test_an_experimenters_pause_stays_through_a_driver_drop(live: Live) -> None:
     with lab("rosbridge", ETA0) as lb:
-        trial = live.create(scenario(lb.table), operator="proportional")
-        tid = trial["id"]
-        live.act(tid, "start")
-        running_and_moving(live, tid, lb)
+        tid = started_on(live, lb)
         since, wall = time.monotonic(), time.time()
         view = live.act(tid, "pause")
         assert view["state"] == "paused" and view["pause_reason"] == "pause"
@@ -257,10 +262,7 @@ def test_an_experimenters_pause_stays_through_a_driver_drop(live: Live) -> None:
 
 def test_an_estop_zeroes_the_robots_and_the_driver_does_not_resume_it(live: Live) -> None:
     with lab("udp", ETA0) as lb:
-        trial = live.create(scenario(lb.table), operator="proportional")
-        tid = trial["id"]
-        live.act(tid, "start")
-        running_and_moving(live, tid, lb)
+        tid = started_on(live, lb)
         since = time.monotonic()
         assert live.act(tid, "estop")["pause_reason"] == "estop"
         assert wait_for(lambda: zero_after(lb, since), 1.0)
@@ -433,10 +435,7 @@ def test_sigterm_zeroes_the_robots(
 ) -> None:
     with lab("rosbridge", ETA0) as lb:
         with process_server(tmp_path) as (live, proc):
-            trial = live.create(scenario(lb.table), operator="proportional")
-            tid = trial["id"]
-            live.act(tid, "start")
-            running_and_moving(live, tid, lb)
+            tid = started_on(live, lb)
             sent = time.monotonic()
             proc.proc.terminate()
             proc.proc.wait(15)
