@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 from server import headless
 from server.broadcast import Broadcaster, Client, Frames
 from server.drivers.session import DriverUnavailable, RobotSession, describe, resources
+from server.errors import Conflict
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, saturate, with_operator
 from server.protocol import Command, State
@@ -74,10 +75,6 @@ BURST_SECONDS = 0.1
 WATCH_PERIOD = 0.02
 #: A trial that the driver paused resumes once the driver has been healthy this long (s).
 RESUME_SETTLE = 0.1
-
-
-class Conflict(Exception):
-    """A request that the trial's state does not allow (HTTP 409)."""
 
 
 class LiveTrial:

@@ -26,6 +26,8 @@ from typing import Annotated, Any, Literal
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from server.errors import Invalid
+
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -325,7 +327,7 @@ class Problem:
         return {"field": self.field, "value": _jsonable(self.value), "message": self.message}
 
 
-class ScenarioError(ValueError):
+class ScenarioError(Invalid):
     """A scenario that cannot be run; ``problems`` lists every reason."""
 
     def __init__(self, source: str, problems: Sequence[Problem]) -> None:
@@ -333,6 +335,10 @@ class ScenarioError(ValueError):
         self.problems = list(problems)
         lines = "\n".join(f"  - {p}" for p in self.problems)
         super().__init__(f"{source}: {len(self.problems)} problem(s)\n{lines}")
+
+    def detail(self) -> list[dict[str, Any]]:
+        """One ``{"field", "value", "message"}`` per problem (the 422 body's ``detail``)."""
+        return [p.as_dict() for p in self.problems]
 
 
 # -- loading, saving, overrides ------------------------------------------------------------

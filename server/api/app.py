@@ -23,10 +23,10 @@ from fastapi.staticfiles import StaticFiles
 
 from server.api import figures, scenarios, stream, trials
 from server.api.deps import Server, Settings
+from server.errors import HrnError
 from server.library import Library
-from server.live import Conflict, Trials
+from server.live import Trials
 from server.recorder import Recorder
-from server.scenario import ScenarioError
 
 _DESCRIPTION = """
 The live server of hrn-testbed: a person steers a network of mobile robots through
@@ -84,12 +84,6 @@ def halt_robots_soon(app: FastAPI) -> None:
 
 
 def _errors(app: FastAPI) -> None:
-    @app.exception_handler(ScenarioError)
-    async def scenario_error(request: Request, exc: ScenarioError) -> Response:
-        return JSONResponse(
-            status_code=422, content={"detail": [p.as_dict() for p in exc.problems]}
-        )
-
     @app.exception_handler(RequestValidationError)
     async def request_error(request: Request, exc: RequestValidationError) -> Response:
         detail = []
@@ -104,9 +98,9 @@ def _errors(app: FastAPI) -> None:
             )
         return JSONResponse(status_code=422, content={"detail": detail})
 
-    @app.exception_handler(Conflict)
-    async def conflict(request: Request, exc: Conflict) -> Response:
-        return JSONResponse(status_code=409, content={"detail": str(exc)})
+    @app.exception_handler(HrnError)
+    async def hrn_error(request: Request, exc: HrnError) -> Response:
+        return JSONResponse(status_code=exc.status, content={"detail": exc.detail()})
 
 
 def _pages(app: FastAPI, settings: Settings) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 
 from server.drivers import make_plant_for
 from server.drivers.base import Driver, DriverError, DriverEvent, Health, MirrorPlant
+from server.errors import Unavailable
 from server.plant import FloatArray, Plant
 from server.scenario import Driver as DriverTable
 from server.scenario import Scenario
@@ -32,7 +33,7 @@ log = logging.getLogger(__name__)
 READY_TIMEOUT = 5.0
 
 
-class DriverUnavailable(DriverError):
+class DriverUnavailable(DriverError, Unavailable):
     """The robots cannot be used now (no link, no fresh poses, a port that will not open):
     the message names the driver, its address and why. The live server answers 503."""
 
