@@ -1,4 +1,4 @@
-"""The inter-robot channel: delay lines and the three couplings of model.md.
+"""The inter-robot channel: delay lines and the three couplings of docs/model.md.
 
 Every coupling, whatever its kind, is one linear map per tick, and so is everything else in
 the tick that is linear. Stack into one array ``V`` of shape (R, 2) (columns x and y, since
@@ -13,7 +13,7 @@ Then ``B @ V`` gives, in the same layout: the velocity command mu_i^q + delta_i 
 robot (rows 0 .. n-1), xi_i + h mu_i^xi (rows n .. 2n-1), the messages each half-edge
 *emits* this tick filed under the half-edge that will receive them, and sum_i q_i (last row,
 for the storage S_rob). ``B`` is assembled once from each half-edge's 2x2 blocks (the
-closed-form solution of the scattering loop, model.md); a tick is then one matrix product
+closed-form solution of the scattering loop, docs/model.md); a tick is then one matrix product
 plus copies in and out of the delay line, with no Python loop over robots or edges. Small
 networks use a dense ``B``, large ones a sparse one.
 
@@ -94,7 +94,7 @@ class Channel:
     sigma : float
         Scattering impedance.
     history : "steady" | "zero"
-        What the delay lines hold before t = 0 (model.md).
+        What the delay lines hold before t = 0 (docs/model.md, "Delays and history").
     dt : float
         Tick period h (s).
     x0 : array with shape (2n, 2)

@@ -119,7 +119,7 @@ class Trial:
             raise FigureError(f"{self.label}: samples.csv has no rows: nothing to draw")
         object.__setattr__(self, "n", n)
 
-    # Columns, by name (model.md's symbols).
+    # Columns, by name (the symbols of docs/model.md, "The sample row").
 
     @property
     def scenario(self) -> Mapping[str, Any]:

@@ -5,7 +5,7 @@ much the operator's input fluctuates; the energy balance tells whether the netwo
 passive. All of it comes from the rows of ``samples.csv`` (see ``simulation.columns``), so a
 headless run, a live trial and a recorded one give the same numbers.
 
-Definitions (model.md):
+Definitions (docs/model.md, "Measures"):
 - ``arrival_time``: the first sample time after which every robot stays within the
   tolerance of q_r until the end; null if the last sample is outside.
 - ``z_arrival_time``: the same for z.

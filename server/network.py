@@ -2,7 +2,7 @@
 
 Robots are 0-based inside arrays (row i-1 is robot i) and 1-based wherever a person reads
 them. Each undirected edge e = (i, j) with i < j has two *half-edges*: side i (the lower id,
-index e) and side j (index E + e), as model.md fixes. ``partner`` maps a half-edge to the one
+index e) and side j (index E + e), as docs/model.md fixes. ``partner`` maps a half-edge to the one
 at the other end of its edge.
 """
 

@@ -1,6 +1,6 @@
 """Operator models: scripted stand-ins for the human in headless runs and tests.
 
-Every model sees only what the paper's operator sees, z and q_r (model.md), never the
+Every model sees only what the paper's operator sees, z and q_r (docs/model.md), never the
 individual robots. A model is called once per tick with the tick's time and z and returns
 u_h (m/s). Models are deterministic for a given seed.
 

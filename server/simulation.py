@@ -4,7 +4,7 @@ Sans-I/O, as the ``websockets`` protocol objects are: no clock, socket, file or 
 here. Headless runs, the real-time server, the tests and the benchmarks all drive this one
 object, so they all compute the same numbers.
 
-A tick k (model.md): the channel gives mu from x[k]; each robot's velocity is
+A tick k (docs/model.md): the channel gives mu from x[k]; each robot's velocity is
 mu_i^q + delta_i u_h[k] (capped at ``robots.max_speed``); the plant moves the bodies and
 q[k+1] is read back from them (q = eta - d); xi[k+1] = xi[k] + h mu^xi.
 ``step`` returns the *sample* of tick k: t_k, the state x[k] at which u_h[k] was applied,

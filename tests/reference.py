@@ -1,4 +1,4 @@
-"""A slow, obvious implementation of model.md, written from the paper's equations, to check
+"""A slow, obvious implementation of docs/model.md, written from the paper's equations, to check
 the vectorised core against. One Python loop over edges per tick; the scattering loop is
 solved from its implicit definitions (eqs. vij, s1, s2) with a linear solve, not from the
 closed form the core uses.

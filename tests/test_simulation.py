@@ -102,7 +102,7 @@ def test_delayed_fails_on_why_scattering() -> None:
         return float(np.linalg.norm(q - q_r, axis=1).max())
 
     assert err(ok.rows, 200) < 1e-5
-    assert err(bad.rows, 200) > 0.5  # model.md: still 0.8 m off after 200 s
+    assert err(bad.rows, 200) > 0.5  # docs/model.md: still 0.8 m off after 200 s
     assert bad.summary["metrics"]["arrival_time"] is None
 
 
