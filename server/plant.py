@@ -3,8 +3,9 @@
 The simulation hands a plant one world-frame velocity command per robot per tick and reads the
 bodies' positions back; it never knows whether the bodies are numbers (``KinematicPlant``),
 rigid bodies with contact (``server.physics.PymunkPlant``) or real robots (``server.drivers``).
-``tests/test_plant_conformance.py`` checks every implementation against the same contract, as
-Gymnasium's ``check_env`` checks any environment.
+:func:`check_plant` (``server.conformance``) checks any implementation against the same
+contract, as Gymnasium's ``check_env`` checks any environment: the tests run it on every plant
+of the testbed, and ``hrn check-driver`` on a lab's robots.
 
 Conventions: positions are body positions eta_i = q_i + d_i (m), arrays of shape (n, 2),
 float64, C-contiguous, row i-1 for robot i; velocities (m/s) likewise.
@@ -18,6 +19,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
+
+from server.conformance import check_plant as check_plant
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
