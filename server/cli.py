@@ -1,4 +1,4 @@
-"""``hrn``: the command line. ``hrn run | validate | serve | operate | plot``."""
+"""``hrn``: the command line. ``hrn run | validate | serve | operate | plot | check-driver``."""
 
 from __future__ import annotations
 
@@ -126,7 +126,13 @@ def _add_plot(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     add_command(sub)
 
 
-_EXTRA_COMMANDS = (_add_serve, _add_plot)
+def _add_check_driver(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from server.drivers.check import add_command
+
+    add_command(sub)
+
+
+_EXTRA_COMMANDS = (_add_serve, _add_plot, _add_check_driver)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

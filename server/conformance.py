@@ -338,8 +338,8 @@ class _Checker:
             if err.max() > self.tolerance:
                 robot = int(np.argmax(err)) + 1
                 raise _Broken(
-                    f"tick {k} (dt = {dt:g} s): robot {robot} is at {eta[robot - 1].tolist()}, "
-                    f"{err.max():.3g} m from eta + dt v = {expected[robot - 1].tolist()} "
+                    f"tick {k} (dt = {dt:g} s): robot {robot} is at {_xy(eta[robot - 1])}, "
+                    f"{err.max():.3g} m from eta + dt v = {_xy(expected[robot - 1])} "
                     f"(tolerance {self.tolerance:g} m)"
                 )
         self._still(self._poses(), eta, "poses() after the last step", exact=self.exact)
@@ -512,6 +512,10 @@ def _halt_quietly(plant: Plant) -> None:
     """Zero the plant after a failure; the failure, not a second error, is what to report."""
     with contextlib.suppress(Exception):  # the rule's error propagates, not this one
         plant.halt()
+
+
+def _xy(p: FloatArray) -> str:
+    return f"({p[0]:.4f}, {p[1]:.4f}) m"
 
 
 __all__ = ["RULES", "Outcome", "PlantCheckError", "PlantCheckWarning", "check_plant"]

@@ -7,10 +7,16 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
+from server.conformance import RULES
+from server.scenario import Scenario
 from server.simulation import columns
+from tests.peers.plants import Lab, lab
+from tests.servers import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -137,3 +143,85 @@ def test_progress_goes_to_a_terminal_only(monkeypatch: pytest.MonkeyPatch) -> No
 
     monkeypatch.setattr(headless.sys, "stderr", io.StringIO())
     assert headless.progress_stream() is None
+
+
+# -- hrn check-driver: the plant conformance check on a scenario's robots ---------------------
+
+OFFSETS = [[0.2, 0.0], [0.0, 0.2], [-0.2, 0.0]]
+ETA0 = np.add([1.0, 1.0], OFFSETS)
+
+
+def robots_scenario(folder: Path, table: dict[str, Any]) -> Path:
+    """Three robots at ETA0 whose ``[driver]`` is ``table``, as a TOML file."""
+    data = {
+        "name": "lab-robots",
+        "robots": {"count": 3, "initial": [1.0, 1.0], "accessible": [2], "offsets": OFFSETS},
+        "sim": {"dt": 0.02, "plant": "kinematic"},
+        "driver": table,
+    }
+    path = folder / "lab-robots.toml"
+    path.write_text(Scenario.parse(data).to_toml())
+    return path
+
+
+def last_command_is_zero(lb: Lab) -> bool:
+    commands = [m for m in lb.peer.received() if m.get("type") == "cmd"]
+    return bool(commands) and all(r["vx"] == 0.0 and r["vy"] == 0.0 for r in commands[-1]["robots"])
+
+
+def test_check_driver_passes_every_rule_on_the_udp_peer(tmp_path: Path) -> None:
+    with lab("udp", ETA0) as lb:
+        res = hrn("check-driver", str(robots_scenario(tmp_path, lb.table)))
+        print(res.stdout)
+        assert res.returncode == 0, res.stdout + res.stderr
+        for rule in RULES:
+            assert f"  pass  {rule} " in res.stdout, rule
+        assert "udp driver (commands to 127.0.0.1:" in res.stdout
+        assert "every rule passed" in res.stdout
+        assert "robots zeroed, link closed" in res.stdout
+        assert res.stderr == ""
+        # Zero on the way out, and the motions were small (a few mm).
+        assert last_command_is_zero(lb)
+        eta, _, vel = lb.robots.state()
+        assert not vel.any()
+        assert np.abs(eta - ETA0).max() < 0.02
+
+
+def test_check_driver_fails_on_robots_that_slip_naming_the_rule(tmp_path: Path) -> None:
+    with lab("udp", ETA0) as lb:
+        real = lb.robots.set_world
+
+        def slipping(i: int, vx: float, vy: float) -> None:
+            real(i, 0.5 * vx, 0.5 * vy)  # the wheels slip: half the commanded motion
+
+        lb.robots.set_world = slipping  # type: ignore[method-assign]
+        path = robots_scenario(tmp_path, lb.table)
+        res = hrn("check-driver", str(path), "--tolerance", "0.002")
+        print(res.stdout)
+        assert res.returncode == 1
+        assert "  pass  command-untouched " in res.stdout
+        assert "  FAIL  free-motion " in res.stdout and "m from eta + dt v" in res.stdout
+        assert "  ----  halt " in res.stdout and "not run" in res.stdout
+        assert "robots zeroed, link closed" in res.stdout
+        assert "error: udp driver (commands to 127.0.0.1:" in res.stderr
+        assert "rule 'free-motion' broken" in res.stderr
+        assert last_command_is_zero(lb)
+        assert not lb.robots.state()[2].any()
+
+
+def test_check_driver_with_no_robot_answering_names_the_driver_and_address(
+    tmp_path: Path,
+) -> None:
+    port = free_port()
+    table = {"kind": "udp", "mode": "closed", "send_port": port, "listen_port": 0}
+    res = hrn("check-driver", str(robots_scenario(tmp_path, table)), "--timeout", "1")
+    assert res.returncode == 1
+    assert f"error: udp driver (commands to 127.0.0.1:{port}, poses on 127.0.0.1:0)" in res.stderr
+    assert "not ready after 1 s" in res.stderr
+    assert "  pass " not in res.stdout
+
+
+def test_check_driver_needs_a_driver_table() -> None:
+    res = hrn("check-driver", str(SCENARIOS / "paper-delay.toml"))
+    assert res.returncode == 1
+    assert "has no [driver] table" in res.stderr
