@@ -38,7 +38,7 @@ Kind = Literal["direct", "delayed", "scattering"]
 History = Literal["steady", "zero"]
 
 #: Above this many rows of V, B is kept sparse (a dense product costs O(rows^2)).
-DENSE_LIMIT = 200  # measured crossover: ~180 rows (n = 30 on a ring), 2-core machine
+DENSE_LIMIT = 200  # a little above where sparse overtakes dense (docs/speed.md)
 
 
 def edge_blocks(

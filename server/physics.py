@@ -25,13 +25,10 @@ every robot is slow enough, which is the usual case. The force is applied in the
 only (Chipmunk clears forces after each step); in the others the bodies keep the velocity the
 contacts left them.
 
-Speed (2-core machine, pymunk 7.4, numpy 2.4; medians of ``timeit``). Setting forces and
-reading positions and velocities with ``pymunk.batch`` (one call each way) against a Python loop
-over the bodies' ``force``, ``position`` and ``velocity`` properties, a whole tick: n = 6, batch
-9.4 us, loop 17.9 us; n = 1000, batch 75 us, loop 2050 us. So the batch API is used for every
-n. This module's ``step``: n = 6, 9.7 us with one substep (speeds up to ~0.07 m/s at
-dt = 0.01 s), 14 us at 0.28 m/s (3 substeps), 14 us with six robots pressed on a wall; n = 1000
-in a grid without contacts, 82 us with one substep, 152 us with three.
+Speed: forces are set, and positions and velocities read, with ``pymunk.batch`` (one call
+each way) for every n, rather than a Python loop over the bodies' ``force``, ``position`` and
+``velocity`` properties: it is faster at six robots already, and by far at a thousand. What a
+tick costs, with one substep and with several, is in docs/speed.md.
 """
 
 from __future__ import annotations
@@ -433,7 +430,7 @@ class PymunkPlant:
 
 def _top_speed_squared(u: FloatArray) -> float:
     """max_i |u_i|^2 of velocities with shape (n, 2) ((m/s)^2)."""
-    if len(u) <= 32:  # plain Python beats numpy's per-call cost here (0.9 vs 2.2 us at n = 6)
+    if len(u) <= 32:  # plain Python beats numpy's per-call cost here (docs/speed.md)
         return float(max(x * x + y * y for x, y in u.tolist()))
     return float(np.einsum("ij,ij->i", u, u).max())
 

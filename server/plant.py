@@ -66,7 +66,7 @@ def check_velocity(velocity: FloatArray, shape: tuple[int, ...]) -> float:
     """Check a velocity command; return its sum of squares sum_i |v_i|^2 ((m/s)^2).
 
     Raises TypeError unless ``velocity`` is a numpy array, ValueError unless it has ``shape``
-    (n, 2) and finite entries. Cheap enough for every tick (~0.5 us at n = 6): a shape
+    (n, 2) and finite entries. Cheap enough for every tick (docs/speed.md): a shape
     comparison and one dot product, which is NaN or infinite exactly when an entry is (or when
     a speed exceeds ~1e154 m/s, which is refused too).
     """

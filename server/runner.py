@@ -4,7 +4,7 @@ Why a thread and not the event loop: asyncio's selector sleeps in whole millisec
 dt = 1 ms an event-loop tick is late by up to a period every time and the websocket fan-out
 (50 observers at 60 Hz) sits in the same queue as the ticks. A dedicated thread waiting on
 ``Event.wait(timeout)`` (a futex with a nanosecond timeout, no busy waiting) wakes within
-~0.1 ms on Linux (measured: p50 0.09 ms, p99 0.18 ms at 1 kHz), and the event loop only ever
+a small fraction of a tick on Linux (docs/speed.md), and the event loop only ever
 reads the newest tick (``latest``) when a display frame is due.
 
 Deadlines are absolute, on ``time.monotonic()``: tick k is due at start + k dt (shifted by
@@ -240,8 +240,8 @@ class Runner:
         row, and each write releases the GIL for the syscall and takes it straight back.
         CPython's GIL passes to a waiting thread only once the holder kept it a whole
         switch interval, and every release restarts that interval, so the runner woken
-        at its deadline waited for the end of the whole fan-out (1.5-3 ms measured, 80%
-        of the overruns). A sleep releases the GIL long enough for the runner to take it.
+        at its deadline waited for the end of the whole fan-out (most of the overruns:
+        docs/speed.md). A sleep releases the GIL long enough for the runner to take it.
         A runner more than a period behind (overloaded) gets no handoff: it would not
         catch up by it, and every send would wait.
         """
@@ -339,8 +339,8 @@ def raise_priority() -> str:
 
     SCHED_FIFO (priority 10) when the process may (root, CAP_SYS_NICE or an rtprio limit):
     the woken runner then preempts ordinary work at once instead of waiting for a time
-    slice, which on a busy 2-core machine was the difference between ~5% and ~0% overruns
-    at dt = 1 ms. The thread sleeps between ticks and stops catching up after ``RESYNC``,
+    slice, which on a busy machine removes nearly all the overruns at dt = 1 ms
+    (docs/speed.md). The thread sleeps between ticks and stops catching up after ``RESYNC``,
     so it cannot hog a core. Otherwise a higher nice priority, otherwise nothing. Returns
     what it got: ``"fifo"``, ``"nice"`` or ``"normal"``.
     """

@@ -408,7 +408,7 @@ class Driver(ABC):
     def tick_health(self) -> Health:
         """The health the latest :meth:`send` (so the latest ``step``) judged by: whether
         that tick's command reached the robots or was replaced by zero. A plain read, for
-        a runner to check after every tick without a second :meth:`health` (~7 us)."""
+        a runner to check after every tick without a second :meth:`health` (docs/robots.md)."""
         return self._tick_health
 
     def health(self) -> Health:

@@ -165,12 +165,12 @@ class RobotSession:
 
     def tick_check(self) -> str | None:
         """After a tick: None if its command reached the robots, else why the robots were
-        stopped (a runner pauses the trial). A plain attribute read (~0.1 us)."""
+        stopped (a runner pauses the trial). A plain attribute read, for every tick."""
         health = self.driver.tick_health
         return None if health.ok else health.reason
 
     def health(self) -> Health:
-        """The driver's health now (~7 us; thread-safe)."""
+        """The driver's health now (locks and a clock read, not for every tick; thread-safe)."""
         return self.driver.health()
 
     def events(self) -> list[DriverEvent]:
