@@ -184,7 +184,9 @@ class _Checker:
                 f"{type(self.plant).__name__} lacks {', '.join(missing)}: a Plant has count, "
                 "poses(), step(velocity, dt), contacts(), halt() and close()"
             )
-        return f"{type(self.plant).__name__} has every member of Plant"
+        inner = getattr(self.plant, "plant", None)  # a wrapper such as Paced: name both
+        name = type(self.plant).__name__ + (f"({type(inner).__name__})" if inner else "")
+        return f"{name} has every member of Plant"
 
     def count(self) -> str:
         n = self.plant.count
@@ -386,14 +388,9 @@ class _Checker:
                 "a few mm in free space, expected none"
             )
         d = c.as_dict()
-        robot_events = d["robot_events"]
-        if d["total_events"] != 0 or not isinstance(robot_events, list):
-            raise _Broken(f"contacts().as_dict() is {d}, expected no events, one per robot")
-        if len(robot_events) != self.n:
-            raise _Broken(
-                f"contacts().as_dict()['robot_events'] has {len(robot_events)} entries, "
-                f"expected {self.n}"
-            )
+        per_robot = d["robot_events"]
+        if d["total_events"] != 0 or not isinstance(per_robot, list) or len(per_robot) != self.n:
+            raise _Broken(f"contacts().as_dict() is {d}, expected no events, {self.n} robots")
         return "no contact counted"
 
     def close(self) -> str:
@@ -421,6 +418,13 @@ def check_plant(
 ) -> list[Outcome]:
     """Check that ``plant`` keeps the ``Plant`` contract; raise on the first broken rule.
 
+    Returns one :class:`Outcome` per rule of :data:`RULES`, in order, each ``pass`` or
+    ``skip``. Raises :class:`PlantCheckError` naming the first broken rule, after halting the
+    plant (zero velocity); ValueError for a parameter out of range or an unknown rule in
+    ``skip``. Warns :class:`PlantCheckWarning` for soft issues (a real plant's robots far from
+    ``initial``; a free motion shorter than the tolerance, which a plant that never moves
+    would pass).
+
     Parameters
     ----------
     plant : Plant
@@ -437,35 +441,16 @@ def check_plant(
         The robot and obstacle counts the plant must report (unchecked when None).
     initial : array with shape (n, 2), optional
         Where the bodies start (m): required of a simulated plant, a warning otherwise.
-    speed : float
-        Largest commanded speed of a robot (m/s).
-    accel : float, optional
-        Largest change of a robot's command between ticks, per second (m/s^2); set it below
-        a driver's ``max_accel`` so that its safety filter leaves the commands alone.
+    speed, accel : float
+        Largest commanded speed of a robot (m/s) and, unless None, largest change of its
+        command per second (m/s^2): below a driver's ``max_accel``, so that its safety
+        filter leaves the commands alone.
     seed : int
         Seed of the random commands.
     skip : collection of str
         Rules not to check (names of :data:`RULES`), reported as skipped.
     on_outcome : callable, optional
         Called with each rule's :class:`Outcome` as soon as it is known (a report).
-
-    Returns
-    -------
-    list of Outcome
-        One per rule, in the order of :data:`RULES`, each ``pass`` or ``skip``.
-
-    Raises
-    ------
-    PlantCheckError
-        Naming the first broken rule; the plant was halted (zero velocity) first.
-    ValueError
-        For a parameter out of range or an unknown rule in ``skip``.
-
-    Warns
-    -----
-    PlantCheckWarning
-        For soft issues (a real plant's robots far from ``initial``; a free motion shorter
-        than the tolerance, which a plant that never moves would pass).
     """
     unknown = sorted(set(skip) - set(RULES))
     if unknown:
@@ -493,8 +478,9 @@ def check_plant(
         else:
             try:
                 outcome = Outcome(rule, "pass", getattr(checker, rule.replace("-", "_"))())
-            except Warning:
-                raise  # a soft issue that the caller's filters made an error
+            except Warning:  # a soft issue that the caller's filters made an error
+                _halt_quietly(plant)
+                raise
             except Exception as exc:
                 message = str(exc) if isinstance(exc, _Broken) else f"raised {exc!r}"
                 if rule != "protocol":
