@@ -209,6 +209,20 @@ def test_check_driver_fails_on_robots_that_slip_naming_the_rule(tmp_path: Path) 
         assert not lb.robots.state()[2].any()
 
 
+def test_check_driver_skips_free_motion_when_a_mirror_driver_gets_no_poses(
+    tmp_path: Path,
+) -> None:
+    with lab("udp", ETA0, mode="mirror") as lb:
+        lb.peer.publishing = False  # a world-frame bridge that sends no poses back
+        res = hrn("check-driver", str(robots_scenario(tmp_path, lb.table)))
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert "free motion cannot be measured" in res.stdout
+        assert "  skip  free-motion " in res.stdout
+        assert "  pass  halt " in res.stdout
+        assert "every rule passed (free-motion skipped)" in res.stdout
+        assert last_command_is_zero(lb)
+
+
 def test_check_driver_with_no_robot_answering_names_the_driver_and_address(
     tmp_path: Path,
 ) -> None:

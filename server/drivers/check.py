@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 import warnings
 from typing import TextIO
 
@@ -26,6 +27,9 @@ from server.scenario import Scenario
 #: Defaults of the command's options: free-motion tolerance (m) and top speed (m/s).
 TOLERANCE = 0.01
 SPEED = 0.05
+
+#: How long to wait for every robot's first pose when the driver does not need poses (s).
+POSE_WAIT = 1.0
 
 _MARK = {"pass": "pass", "fail": "FAIL", "skip": "skip"}
 
@@ -120,7 +124,7 @@ def check_driver(
         for line in session.startup:
             print(f"  {line}", file=out)
         skip: tuple[str, ...] = ()
-        if not all(math.isfinite(a) for a in session.health().pose_age):
+        if not _poses_arrive(session, POSE_WAIT):
             skip = ("free-motion",)
             print(
                 "  no poses from every robot (this driver does not need them in "
@@ -164,3 +168,14 @@ def check_driver(
     skipped = f" ({', '.join(skip)} skipped)" if skip else ""
     print(f"{what}: every rule passed{skipped}", file=out)
     return 0
+
+
+def _poses_arrive(session: RobotSession, timeout: float) -> bool:
+    """Whether every robot's pose has arrived, waiting up to ``timeout`` s for them (a
+    driver that does not need poses is healthy before they come, if they come at all)."""
+    deadline = time.monotonic() + timeout
+    while not all(math.isfinite(a) for a in session.health().pose_age):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
