@@ -33,9 +33,9 @@ from websockets.sync.client import ClientConnection
 from server import headless
 from server.client import Report, operate
 from server.drivers import session
-from server.live import Trials
 from server.operator import Proportional
 from server.recorder import Recorder
+from server.registry import Trials
 from server.scenario import Scenario
 from tests.peers.plants import KINDS, Lab, lab
 from tests.servers import Live, free_port, process_server, recv, thread_server
@@ -209,7 +209,7 @@ def test_peer_drop_zeroes_pauses_with_the_reason_and_reconnection_resumes(
         assert all(vx == 0.0 and vy == 0.0 for _, _, vx, vy in between), between[:5]
         assert wait_for(lambda: moving(lb), 5.0)  # and they move again after it
         # The console (status above), the log and the trial's events said why.
-        logged = [r.getMessage() for r in caplog.records if r.name == "server.live"]
+        logged = [r.getMessage() for r in caplog.records if r.name == "server.drivers.watch"]
         assert any(f"trial {tid} paused at t = " in m for m in logged), logged
         bad = next(
             e for e in driver if e["event"] in ("link-lost", "unhealthy") and e["at"] >= wall0
@@ -454,7 +454,7 @@ def test_sigterm_zeroes_the_robots(
         pause = next(e for e in events if e["kind"] == "pause")
         assert pause["by"] == "server" and "shutting down" in pause["reason"]
         assert events[-1]["kind"] == "interrupted"
-        assert f"server.live: trial {tid}: robots zeroed, trial paused" in output, output
+        assert f"server.registry: trial {tid}: robots zeroed, trial paused" in output, output
         assert "Traceback" not in output, output
 
 

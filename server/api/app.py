@@ -25,8 +25,8 @@ from server.api import figures, scenarios, stream, trials
 from server.api.deps import Server, Settings
 from server.errors import HrnError
 from server.library import Library
-from server.live import Trials
 from server.recorder import Recorder
+from server.registry import Trials
 
 _DESCRIPTION = """
 The live server of hrn-testbed: a person steers a network of mobile robots through

@@ -16,8 +16,8 @@ from fastapi import Depends
 from starlette.requests import HTTPConnection
 
 from server.library import Library
-from server.live import Trials
 from server.recorder import Recorder
+from server.registry import Trials
 
 #: The repository's shipped scenarios (read-only through the server).
 SHIPPED = Path(__file__).resolve().parents[2] / "scenarios"

@@ -21,8 +21,8 @@ from starlette.requests import HTTPConnection
 from server import figures
 from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
-from server.live import summary_of
 from server.recorder import TrialRecord
+from server.summary import summary_of
 
 router = APIRouter(prefix="/api", tags=["figures"], dependencies=[Experimenter])
 

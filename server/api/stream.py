@@ -18,8 +18,8 @@ from fastapi import APIRouter, WebSocket
 from server.api.auth import websocket_refusal
 from server.api.deps import get_server
 from server.broadcast import Client, Close
-from server.live import LiveTrial
 from server.protocol import BadMessage, Command, Error, Ping, Pong, encode, parse_client
+from server.trial import LiveTrial
 
 router = APIRouter()
 

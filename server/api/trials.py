@@ -14,11 +14,12 @@ from server import export
 from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
 from server.drivers.session import DriverUnavailable, describe
-from server.live import LiveTrial, summary_of
 from server.protocol import State
 from server.recorder import TrialRecord
 from server.scenario import Driver as DriverTable
 from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
+from server.summary import summary_of
+from server.trial import LiveTrial
 
 router = APIRouter(prefix="/api", tags=["trials"], dependencies=[Experimenter])
 

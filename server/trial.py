@@ -1,7 +1,7 @@
-"""Live trials: a Simulation, its real-time runner, its clients and its recording.
+"""A live trial: a Simulation, its real-time runner, its clients and its recording.
 
 A :class:`LiveTrial` exists while a trial can still run (``created``, ``running``,
-``paused``); :class:`Trials` holds them and creates them. What flows where:
+``paused``); :class:`server.registry.Trials` holds them and creates them. What flows where:
 
 - the participant's websocket handler calls :meth:`LiveTrial.command` (event loop): the
   command is checked, clamped, rate-limited, recorded, and put in a slot the runner thread
@@ -19,62 +19,43 @@ Real robots (a scenario with a ``[driver]`` table, docs/robots.md): :meth:`LiveT
 connects when the trial starts, not when it is created (a created trial holds no robots), in
 a worker thread and for at most ``READY_TIMEOUT`` s, and refuses while another live trial
 holds the same robots. In ``closed`` mode the simulation is then rebuilt from the measured
-poses (recorded in the trial's stored scenario). While it runs, the runner checks after each
-tick whether the tick's command reached the robots (a plain read) and pauses itself at once
-if not; a watcher task on the event loop moves the driver's events into the trial's events,
-the log and ``status`` messages, and resumes a trial that the driver paused once the driver
-has been healthy for ``RESUME_SETTLE`` s. Pause, stop, emergency stop, the end of the trial,
-server shutdown and an error in the tick all zero the robots.
+poses (recorded in the trial's stored scenario). While it runs, a
+:class:`server.drivers.watch.RobotWatch` pauses and resumes it as the driver's health goes.
+Pause, stop, emergency stop, the end of the trial, server shutdown and an error in the tick
+all zero the robots.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import dataclasses
 import logging
 import math
-import secrets
 import sqlite3
-import threading
 import time
-import uuid
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
 
-import numpy as np
-from numpy.typing import NDArray
-
-from server import headless
 from server.broadcast import Broadcaster, Client, Frames
-from server.drivers.session import DriverUnavailable, RobotSession, describe, resources
+from server.drivers.session import DriverUnavailable, RobotSession, describe
+from server.drivers.watch import PausedBy, RobotWatch, claim, close_when_opened
 from server.errors import Conflict
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, saturate, with_operator
+from server.params import plain, plan
 from server.protocol import Command, State
 from server.recorder import FloatArray, Recorder, TrialRecord
 from server.runner import EndReason, Runner
-from server.scenario import Problem, Scenario, ScenarioError
+from server.scenario import Driver as DriverTable
+from server.scenario import Scenario, ScenarioError
 from server.simulation import Simulation
+from server.summary import measure
 
 Control = Literal["human", "model", "zero"]
-#: Who paused a trial (recorded with the pause event).
-PausedBy = Literal["experimenter", "participant", "driver", "server"]
-
 log = logging.getLogger(__name__)
 
-#: Live parameters a trial accepts, and what each must be.
-PARAMS = {
-    "channel.delay": "a number >= 0 (s), or one per edge",
-    "operator.gain": "a number > 0 (1/s)",
-    "operator.vmax": "a number > 0 (m/s)",
-}
 #: Burst allowance of the command rate limit, in seconds of the steady rate.
 BURST_SECONDS = 0.1
-#: How often the watcher of a trial on real robots reads the driver's events and health (s).
-WATCH_PERIOD = 0.02
-#: A trial that the driver paused resumes once the driver has been healthy this long (s).
-RESUME_SETTLE = 0.1
 
 
 class LiveTrial:
@@ -136,7 +117,7 @@ class LiveTrial:
         self.paused_by: PausedBy | None = None
         self.connecting = False
         self.closing = False
-        self._watch: asyncio.Task[None] | None = None
+        self.watch: RobotWatch | None = None
         self.runner = self._make_runner(sim)
         self.broadcaster = Broadcaster(
             Frames(scenario, sim.s0),
@@ -157,8 +138,18 @@ class LiveTrial:
             on_batch=self._on_batch,
             on_end=self._on_end,
             check=None if robots is None else robots.tick_check,
-            on_check=None if robots is None else self._checked,
+            on_check=None if self.watch is None else self.watch.checked,
         )
+
+    @property
+    def t(self) -> float:
+        """The trial time of the newest tick (s)."""
+        return self.runner.t
+
+    @property
+    def driver(self) -> DriverTable | None:
+        """The scenario's ``[driver]`` table (None: a simulated trial)."""
+        return self.scenario.driver
 
     # -- what the runner calls (runner thread) -----------------------------------------------
 
@@ -186,11 +177,6 @@ class LiveTrial:
         """Event loop, before each websocket send: let a due tick have the GIL first."""
         self.runner.handoff()
 
-    def _checked(self, reason: str, t: float) -> None:
-        # The runner paused itself after a tick whose command did not reach the robots.
-        with contextlib.suppress(RuntimeError):  # the loop is closing: shutdown zeroes them
-            self.loop.call_soon_threadsafe(self._driver_pause, reason)
-
     def _on_end(self, reason: EndReason) -> None:
         sim = self.sim
         contacts = sim.contacts().as_dict()
@@ -213,7 +199,7 @@ class LiveTrial:
         else:
 
             def finish(conn: sqlite3.Connection) -> None:
-                summary = _summary(conn, tid, n, scenario, contacts, s0, ticks)
+                summary = measure(conn, tid, n, scenario, contacts, s0, ticks)
                 conn.execute(
                     "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ? "
                     "WHERE id = ?",
@@ -232,10 +218,9 @@ class LiveTrial:
             self.loop.call_soon_threadsafe(self._ended_in_loop, shown)
 
     def _ended_in_loop(self, reason: str) -> None:
-        self._drain_robot_events()
-        if self._watch is not None:
-            self._watch.cancel()
-        self._status(reason)
+        if self.watch is not None:
+            self.watch.stop()
+        self.status(reason)
         self.broadcaster.close_all(1000, f"trial {self.state}")
         self.finished.set()
 
@@ -264,24 +249,24 @@ class LiveTrial:
             raise Conflict(f"cannot start trial {self.id}: it is connecting to its robots")
         if self.closing:
             raise Conflict(f"cannot start trial {self.id}: the server is shutting down")
-        self._claim()
+        claim(self, self._peers())
         self.connecting = True
         what = describe(table)
-        self._status(f"driver: connecting to the {what}")
+        self.status(f"driver: connecting to the {what}")
         opening = asyncio.ensure_future(asyncio.to_thread(RobotSession.open, self.scenario))
         try:
             # Shielded: if this request is cancelled, the thread still finishes, and a
             # session it opened is closed rather than left sending to the robots.
             session = await asyncio.shield(opening)
         except asyncio.CancelledError:
-            opening.add_done_callback(_close_when_opened)
+            opening.add_done_callback(close_when_opened)
             raise
         except (DriverUnavailable, ScenarioError) as exc:
             log.warning("trial %s: cannot start: %s", self.id, exc)
             self.recorder.event(
                 self.id, 0.0, "driver", {"event": "unavailable", "message": str(exc)}
             )
-            self._status(f"driver: {exc}")
+            self.status(f"driver: {exc}")
             raise
         finally:
             self.connecting = False
@@ -292,27 +277,11 @@ class LiveTrial:
         self._attach(session)
         self.start()
 
-    def _claim(self) -> None:
-        """Refuse (Conflict) if another live trial holds any of this trial's robots."""
-        assert self.scenario.driver is not None
-        mine = resources(self.scenario.driver, self.n)
-        for other in self._peers():
-            if other is self or other.scenario.driver is None:
-                continue
-            holds = other.robots is not None and other.state in ("running", "paused")
-            if not (holds or other.connecting):
-                continue
-            shared = mine & resources(other.scenario.driver, other.n)
-            if shared:
-                raise Conflict(
-                    f"cannot start trial {self.id}: trial {other.id} ({other.state}) drives "
-                    f"the same robots ({sorted(shared)[0]}); stop it first"
-                )
-
     def _attach(self, robots: RobotSession) -> None:
         """Swap in the simulation that steps the robots (before the runner ever started)."""
         old = self.sim
         self.robots = robots
+        self.watch = RobotWatch(self, robots)
         self.scenario = robots.scenario
         self.sim = sim = robots.simulation()
         old.plant.close()
@@ -343,9 +312,9 @@ class LiveTrial:
         self.runner.start()
         self.recorder.update_trial(self.id, state="running", started=self.started)
         self.recorder.event(self.id, 0.0, "start", {"control": self.control})
-        self._status("start")
-        if self.robots is not None and self._watch is None:
-            self._watch = self.loop.create_task(self._watch_robots(), name=f"robots-{self.id}")
+        self.status("start")
+        if self.watch is not None:
+            self.watch.start()
 
     def pause(self, reason: str = "pause", by: PausedBy = "experimenter") -> None:
         """running -> paused: no more ticks (real robots get zero at once)."""
@@ -357,7 +326,7 @@ class LiveTrial:
         self.paused_by = by
         self.recorder.update_trial(self.id, state="paused")
         self.recorder.event(self.id, t, "pause", {"reason": reason, "by": by})
-        self._status(reason)
+        self.status(reason)
 
     def resume(self, reason: str = "resume") -> None:
         """paused -> running. On robots whose driver is still unhealthy, the first tick
@@ -369,7 +338,7 @@ class LiveTrial:
         self.paused_by = None
         self.recorder.update_trial(self.id, state="running")
         self.recorder.event(self.id, t, "resume", {"reason": reason})
-        self._status(reason)
+        self.status(reason)
 
     def stop(self) -> None:
         """End the trial now; it is ``finished`` with the samples so far."""
@@ -404,7 +373,7 @@ class LiveTrial:
         self.paused_by = "experimenter"
         self.recorder.update_trial(self.id, state="paused")
         self.recorder.event(self.id, t, "estop", {"was": "running" if was_running else "paused"})
-        self._status("estop")
+        self.status("estop")
         return t
 
     # -- real robots (event loop) -------------------------------------------------------------
@@ -418,60 +387,6 @@ class LiveTrial:
             sim.plant.halt()
 
         self.runner.apply(halt)
-
-    def _driver_pause(self, reason: str) -> None:
-        """The driver cannot move the robots: pause (unless already paused: an
-        experimenter's pause stays the experimenter's)."""
-        if self.state == "running":
-            log.warning("trial %s paused at t = %.2f s: %s", self.id, self.runner.t, reason)
-            self.pause(f"driver: {reason}", by="driver")
-
-    async def _watch_robots(self) -> None:
-        """Events to the record, the log and the console; pause on bad health between
-        ticks; resume a trial the driver paused once it has been healthy a while."""
-        robots = self.robots
-        assert robots is not None
-        healthy_since: float | None = None
-        while not self.finished.is_set():
-            try:
-                # Health while paused too: its changes tell the console whether the robots
-                # could go on (as events), whoever paused.
-                health = robots.health()
-                self._drain_robot_events()
-                if self.state == "running":
-                    healthy_since = None
-                    if not health.ok:
-                        self._driver_pause(health.reason)
-                elif self.state == "paused" and self.paused_by == "driver" and not self.closing:
-                    now = time.monotonic()
-                    if not health.ok:
-                        healthy_since = None
-                    elif healthy_since is None:
-                        healthy_since = now
-                    elif now - healthy_since >= RESUME_SETTLE:
-                        healthy_since = None
-                        self.resume("driver: healthy again")
-            except Exception:  # keep watching: the tick's own check still pauses the trial
-                log.exception("trial %s: watching the robots failed", self.id)
-            await asyncio.sleep(WATCH_PERIOD)
-
-    def _drain_robot_events(self) -> None:
-        """The driver's events since the last call: recorded (kind ``driver``, with the
-        wall time ``at`` it happened), logged, and sent to every client as a ``status``."""
-        if self.robots is None:
-            return
-        events = self.robots.events()
-        if not events:
-            return
-        mono, wall, t = time.monotonic(), time.time(), self.runner.t
-        for e in events:
-            at = wall - (mono - e.t)
-            self.recorder.event(
-                self.id, t, "driver", {"event": e.kind, "message": e.message, "at": at}
-            )
-            well = e.kind in ("link-restored", "healthy")
-            log.log(logging.INFO if well else logging.WARNING, "trial %s: %s", self.id, e.message)
-            self._status(f"driver: {e.message}")
 
     def robots_view(self) -> dict[str, Any] | None:
         """The trial's robots for the API: kind, mode, address, health (None before start),
@@ -489,33 +404,9 @@ class LiveTrial:
         """Change live parameters now; each change is recorded as an event. Raises
         ScenarioError naming every bad field (nothing is changed then)."""
         self._require("change parameters of", "created", "running", "paused")
-        problems: list[Problem] = []
-        plan: list[tuple[str, Any]] = []
-        e = self.sim.network.n_edges
-        for key, value in changes.items():
-            if key not in PARAMS:
-                problems.append(
-                    Problem(key, value, f"not a live parameter; allowed: {', '.join(PARAMS)}")
-                )
-                continue
-            if key == "channel.delay":
-                delays = _delays(value, e)
-                if delays is None:
-                    problems.append(Problem(key, value, f"must be {PARAMS[key]} ({e} edges)"))
-                elif self.scenario.channel.kind == "direct" and bool((delays > 0).any()):
-                    problems.append(
-                        Problem(key, value, "kind 'direct' has no delay: only 0 is allowed")
-                    )
-                else:
-                    plan.append((key, delays))
-            elif not _positive(value):
-                problems.append(Problem(key, value, f"must be {PARAMS[key]}"))
-            else:
-                plan.append((key, float(value)))
-        if problems:
-            raise ScenarioError("params", problems)
+        planned = plan(self.scenario, self.sim.network.n_edges, changes)
         applied = []
-        for key, v in plan:
+        for key, v in planned:
             if key == "channel.delay":
                 old = self.sim.channel.edge_ticks * self.sim.dt
 
@@ -523,7 +414,7 @@ class LiveTrial:
                     sim.channel.retime(d)
 
                 _, t = self.runner.apply(retime)
-                previous: Any = _plain(old)
+                previous: Any = plain(old)
                 shown: Any = changes[key]
             elif key == "operator.gain":
                 previous, self.gain = self.gain, v
@@ -584,7 +475,7 @@ class LiveTrial:
         if self.control == "model" and not self.model_spec:
             self.control = "human"
             self.recorder.event(self.id, t, "human_takeover", {})
-        self._status("connect")
+        self.status("connect")
         if self.state == "paused" and self.pause_reason == "disconnect":
             self.resume("rejoin")
         elif self.state == "created" and self.record.autostart:
@@ -616,7 +507,7 @@ class LiveTrial:
             # The driver's pause would resume by itself: it is the participant's now.
             self.pause_reason, self.paused_by = "disconnect", "participant"
             self.recorder.event(self.id, t, "pause", {"reason": "disconnect", "by": "participant"})
-            self._status("disconnect")
+            self.status("disconnect")
         elif policy == "model":
             self.model = make_operator(self.scenario)
             if isinstance(self.model, Proportional):
@@ -628,13 +519,13 @@ class LiveTrial:
                 "model_takeover",
                 {"model": self.scenario.operator.model, "gain": self.gain, "vmax": self.vmax},
             )
-            self._status("disconnect")
+            self.status("disconnect")
         else:
-            self._status("disconnect")
+            self.status("disconnect")
 
     # -- views -------------------------------------------------------------------------------
 
-    def _status(self, reason: str) -> None:
+    def status(self, reason: str) -> None:
         base = {
             "type": "status",
             "v": 1,
@@ -694,211 +585,3 @@ class LiveTrial:
             msg["participant"] = self.record.participant
             msg["scenario"] = self.record.scenario_name
         return msg
-
-
-class Trials:
-    """The trials of one server: live ones in memory, all of them in the recorder.
-
-    Parameters
-    ----------
-    recorder : Recorder
-    """
-
-    def __init__(self, recorder: Recorder) -> None:
-        self.recorder = recorder
-        self._live: dict[str, LiveTrial] = {}
-        try:
-            self._loop: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
-        except RuntimeError:
-            self._loop = None
-
-    def create(
-        self,
-        scenario: Scenario,
-        scenario_name: str,
-        overrides: Mapping[str, Any],
-        participant: str | None,
-        condition: str | None,
-        operator: str | None,
-        autostart: bool,
-    ) -> LiveTrial:
-        if operator:
-            with_operator(scenario, operator)  # refuse a bad model spec now, not at start
-        record = TrialRecord(
-            id=uuid.uuid4().hex[:12],
-            created=time.time(),
-            scenario_name=scenario_name,
-            scenario=scenario.resolved().model_dump(mode="json"),
-            overrides=dict(overrides),
-            participant=participant,
-            condition=condition,
-            operator=operator,
-            autostart=autostart,
-            token=secrets.token_urlsafe(24),
-            observer_token=secrets.token_urlsafe(24),
-            n=scenario.robots.count,
-            state="created",
-        )
-        live = LiveTrial(record, scenario, self.recorder, self.all_live)
-        self.recorder.create_trial(record)
-        self.recorder.event(
-            record.id,
-            0.0,
-            "created",
-            {
-                "scenario": scenario_name,
-                "participant": participant,
-                "condition": condition,
-                "overrides": dict(overrides),
-                "operator": operator,
-            },
-        )
-        self._live[record.id] = live
-        live.finished_task = asyncio.get_running_loop().create_task(self._forget(live))
-        return live
-
-    async def _forget(self, live: LiveTrial) -> None:
-        await live.finished.wait()
-        # Let the last status and the closes go out before the fan-out stops.
-        await asyncio.sleep(0.5)
-        await live.broadcaster.aclose()
-        self._live.pop(live.id, None)
-
-    def live(self, trial: str) -> LiveTrial | None:
-        """The live trial, reviving a ``created`` one that a previous server process made."""
-        found = self._live.get(trial)
-        if found is not None:
-            return found
-        rec = self.recorder.trial(trial)
-        if rec is None or rec.state != "created":
-            return None
-        scenario = Scenario.parse(rec.scenario, source=f"trial {trial}")
-        live = LiveTrial(rec, scenario, self.recorder, self.all_live)
-        self._live[trial] = live
-        live.finished_task = asyncio.get_running_loop().create_task(self._forget(live))
-        return live
-
-    def all_live(self) -> list[LiveTrial]:
-        return list(self._live.values())
-
-    def halt_robots(self, reason: str = "the server is shutting down") -> None:
-        """Pause every running trial on real robots (zero sent) and keep every trial that
-        a driver paused from resuming: the first thing a shutdown does (event loop)."""
-        for live in list(self._live.values()):
-            if live.scenario.driver is None:
-                continue
-            live.closing = True
-            if live.state == "running":
-                live.pause(reason, by="server")
-                log.warning("trial %s: robots zeroed, trial paused: %s", live.id, reason)
-
-    def halt_robots_threadsafe(self, reason: str = "the server is shutting down") -> None:
-        """:meth:`halt_robots` from any thread or a signal handler: scheduled on the loop."""
-        if self._loop is not None:
-            with contextlib.suppress(RuntimeError):  # the loop is gone already
-                self._loop.call_soon_threadsafe(self.halt_robots, reason)
-
-    async def shutdown(self) -> None:
-        """Stop every runner (running trials become ``interrupted``; real robots get zero
-        first) and commit."""
-        self.halt_robots()
-        for live in list(self._live.values()):
-            await asyncio.to_thread(live.interrupt)
-            live.broadcaster.close_all(1001, "server shutting down")
-        await asyncio.sleep(0.05)
-        for live in list(self._live.values()):
-            await live.broadcaster.aclose()
-
-
-def _close_when_opened(opening: asyncio.Future[RobotSession]) -> None:
-    """Done-callback of an abandoned connection attempt: close what it opened (in a thread
-    of its own: closing waits for the final zero to leave)."""
-    if opening.cancelled() or opening.exception() is not None:
-        return
-    session = opening.result()
-    threading.Thread(target=session.close, name="hrn-close-robots", daemon=True).start()
-
-
-def _summary(
-    conn: sqlite3.Connection,
-    trial: str,
-    n: int,
-    scenario: Scenario,
-    contacts: dict[str, object] | None,
-    s0: float,
-    ticks: int,
-) -> str:
-    """summary.json of a trial from its stored rows, measured in the same chunks as
-    ``hrn run`` so that every float sums in the same order and the files are equal."""
-    from server import export
-
-    metrics = Metrics(
-        n, np.array(scenario.reference.position), scenario.reference.tolerance, scenario.sim.dt
-    )
-    pending: list[FloatArray] = []
-    have = 0
-    for count, data in conn.execute(
-        "SELECT rows, data FROM samples WHERE trial = ? ORDER BY k0", (trial,)
-    ):
-        pending.append(np.frombuffer(data, dtype="<f8").reshape(count, 8 + 4 * n))
-        have += count
-        while have >= headless.CHUNK:
-            block = np.concatenate(pending)
-            metrics.update(block[: headless.CHUNK])
-            rest = block[headless.CHUNK :]
-            pending, have = [rest], len(rest)
-    if have:
-        metrics.update(np.concatenate(pending))
-    return export.summary_json(headless.summarize(scenario, metrics, contacts, s0, ticks))
-
-
-def summary_of(recorder: Recorder, rec: TrialRecord) -> str:
-    """summary.json of a stored trial: the one written when it finished, else (running,
-    paused, interrupted) one measured now from the samples stored so far, with unknown
-    contacts."""
-    if rec.summary is not None:
-        return rec.summary
-    scenario = Scenario.parse(rec.scenario, source=f"trial {rec.id}")
-    s0 = Simulation(scenario).s0
-    conn = sqlite3.connect(recorder.path, timeout=30.0)
-    try:
-        ticks = int(
-            conn.execute(
-                "SELECT COALESCE(SUM(rows), 0) FROM samples WHERE trial = ?", (rec.id,)
-            ).fetchone()[0]
-        )
-        return _summary(conn, rec.id, rec.n, scenario, None, s0, ticks)
-    finally:
-        conn.close()
-
-
-def _delays(value: Any, edges: int) -> FloatArray | None:
-    if isinstance(value, bool):
-        return None
-    if isinstance(value, int | float):
-        arr = np.full(edges, float(value))
-    elif (
-        isinstance(value, list)
-        and len(value) == edges
-        and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-    ):
-        arr = np.array(value, dtype=np.float64)
-    else:
-        return None
-    if not bool(np.isfinite(arr).all()) or bool((arr < 0).any()):
-        return None
-    return arr
-
-
-def _positive(value: Any) -> bool:
-    return (
-        isinstance(value, int | float)
-        and not isinstance(value, bool)
-        and math.isfinite(value)
-        and value > 0
-    )
-
-
-def _plain(arr: NDArray[np.floating[Any]]) -> float | list[float]:
-    vals = [float(v) for v in arr]
-    return vals[0] if vals and all(v == vals[0] for v in vals) else vals
