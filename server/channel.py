@@ -24,6 +24,7 @@ which is the direct scheme at half gain (both sides meet at r = (x_i + x_j)/2).
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any, Literal
 
@@ -139,6 +140,8 @@ class Channel:
         net, n, h = self.network, self.network.n, self._h
         if delays.shape != (net.n_edges,):
             raise ValueError(f"delays: expected shape ({net.n_edges},), got {delays.shape}")
+        if not bool(np.isfinite(delays).all()) or bool((delays < 0).any()):
+            raise ValueError(f"delays: expected finite values >= 0 (s), got {delays.tolist()}")
         ticks = np.rint(delays / self.dt).astype(np.int64)
         if self.kind == "direct":
             ticks[:] = 0
@@ -261,18 +264,20 @@ class Channel:
         self.wave_energy = 0.0
         if self.kind != "scattering" or not self._depth:
             return
-        c = self._c
-        for s in range(self._depth):
-            m = self._line[s]
-            self._slot_energy[s] = float(np.vdot(m, m)) - 2.0 * float(np.vdot(c, m))
+        depth, c = self._depth, self._c
+        flat, cf = self._line.reshape(depth, -1), c.reshape(-1)
+        # One dot product a slot (as ``couple`` computes what enters), so the sums agree.
+        self._slot_energy[:] = np.fromiter(
+            (float(np.dot(m, m)) - 2.0 * float(np.dot(cf, m)) for m in flat), float, depth
+        )
+        # The message a receiver reads at tick k + s sits in slot (k + s - d) % D.
+        d = self._ticks_rows[None, :]
+        s = np.arange(depth)[:, None]
+        seg = self._line[(self._k + s - d) % depth, self._row_index[None, :]] - c[None]
+        seg[~(d > s)] = 0.0
         total = 0.0
-        d = self._ticks_rows
-        for s in range(self._depth):
-            # The message a receiver reads at tick k + s sits in slot (k + s - d) % D.
-            live = d > s
-            slot = (self._k + s - d) % self._depth
-            seg = self._line[slot, self._row_index][live] - self._c[live]
-            total += float((seg * seg).sum())
+        for v in (seg * seg).sum(axis=(1, 2)).tolist():
+            total += v
         self.wave_energy = 0.5 * self.dt * total
 
     # -- the tick ----------------------------------------------------------------------------
@@ -332,25 +337,31 @@ class Channel:
         line drops the oldest, a longer one repeats the oldest as if the channel had held it,
         and an edge that had no delay starts from the ``steady``/``zero`` history at the
         current state. S_ch is then recounted from what is in flight.
+
+        The new lines are built beside the old ones and swapped in whole at the end: if
+        building them fails (a bad shape, no memory), the channel is as it was.
         """
-        x = self.state.copy()
-        k = self._k
-        old_line, old_depth, old_d = self._line, self._depth, self._ticks_rows
-        self._build(np.asarray(delays, dtype=np.float64))
-        self.state[:] = x
-        self._k = k
-        new_d = self._ticks_rows
-        rows = self._row_index
-        fresh = self._history_messages(x)
-        line = np.zeros_like(self._line)
-        for s in range(self._depth):
+        new = copy.copy(self)  # shares the network; _build gives it arrays of its own
+        new._build(np.asarray(delays, dtype=np.float64))
+        x = self.state
+        new.state[:] = x
+        k = new._k = self._k
+        old_line, old_depth, old_d = self._line, self._depth, self._ticks_rows[None, :]
+        new_d = new._ticks_rows[None, :]
+        rows = self._row_index[None, :]
+        depth = new._depth
+        if depth:
+            s = np.arange(depth)[:, None]
             # Old in-flight message number i (0 = oldest, read next) was emitted at
             # k - old_d + i and sits in old slot (k - old_d + i) % old_depth.
-            i = np.clip(s + old_d - new_d, 0, np.maximum(old_d - 1, 0))
-            msg = old_line[(k - old_d + i) % old_depth, rows] if old_depth else np.zeros_like(fresh)
-            msg = np.where((old_d > 0)[:, None], msg, fresh)
-            line[(k + s - new_d) % self._depth, rows] = np.where(
-                (new_d > s)[:, None], msg, line[(k + s - new_d) % self._depth, rows]
-            )
-        self._line = line
-        self._recount_energy()
+            fresh = new._history_messages(x)[None]
+            if old_depth:
+                i = np.clip(s + old_d - new_d, 0, np.maximum(old_d - 1, 0))
+                msg = old_line[(k - old_d + i) % old_depth, rows]
+                msg = np.where((old_d > 0)[..., None], msg, fresh)
+            else:
+                msg = np.broadcast_to(fresh, (depth, *fresh.shape[1:]))
+            # Each receiver's row of slots is a permutation: every (slot, row) written once.
+            new._line[(k + s - new_d) % depth, rows] = np.where((new_d > s)[..., None], msg, 0.0)
+        new._recount_energy()
+        self.__dict__.update(new.__dict__)

@@ -42,7 +42,7 @@ from server.drivers.watch import PausedBy, RobotWatch, claim, close_when_opened
 from server.errors import Conflict
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, saturate, with_operator
-from server.params import plain, plan
+from server.params import Plan, plan
 from server.protocol import Command, State
 from server.recorder import FloatArray, Recorder, TrialRecord
 from server.runner import EndReason, Runner
@@ -102,6 +102,10 @@ class LiveTrial:
             self.model = make_operator(driven)
             self.gain, self.vmax = driven.operator.gain, driven.operator.vmax
             self.control = "model"
+        #: What the trial runs now: the scenario with its operator model and the live
+        #: parameter changes so far (the base of the next change; ``scenario`` stays the
+        #: one it was created with).
+        self.current = self._with_model(scenario)
         # (ux, uy, seq, receive time on time.monotonic): swapped whole, read by the runner.
         self._cmd: tuple[float, float, int, float] = (0.0, 0.0, -1, -math.inf)
         self._bucket = max(2.0, scenario.display.command_rate * BURST_SECONDS)
@@ -129,6 +133,9 @@ class LiveTrial:
         self.has_joined = False
         self.finished_task: asyncio.Task[None] | None = None
         self.broadcaster.start()
+
+    def _with_model(self, scenario: Scenario) -> Scenario:
+        return with_operator(scenario, self.record.operator) if self.record.operator else scenario
 
     def _make_runner(self, sim: Simulation, robots: RobotSession | None = None) -> Runner:
         return Runner(
@@ -283,6 +290,7 @@ class LiveTrial:
         self.robots = robots
         self.watch = RobotWatch(self, robots)
         self.scenario = robots.scenario
+        self.current = self._with_model(robots.scenario)
         self.sim = sim = robots.simulation()
         old.plant.close()
         self.runner = self._make_runner(sim, robots)
@@ -400,39 +408,35 @@ class LiveTrial:
 
     # -- live parameters ---------------------------------------------------------------------
 
-    def set_params(self, changes: Mapping[str, Any]) -> list[dict[str, Any]]:
-        """Change live parameters now; each change is recorded as an event. Raises
-        ScenarioError naming every bad field (nothing is changed then)."""
+    def plan_params(self, changes: Mapping[str, Any]) -> Plan:
+        """The plan of a live parameter change (any thread: it only reads). Raises
+        ScenarioError naming every bad field, Conflict once the trial has ended."""
         self._require("change parameters of", "created", "running", "paused")
-        planned = plan(self.scenario, self.sim.network.n_edges, changes)
+        return plan(self.current, changes)
+
+    def set_params(self, planned: Plan) -> list[dict[str, Any]]:
+        """Apply a planned change now (event loop); each change is recorded as an event.
+        A plan made on parameters that changed since is made again first."""
+        self._require("change parameters of", "created", "running", "paused")
+        if planned.base is not self.current:
+            planned = plan(self.current, planned.values())
+        t = self.runner.t
+        delays = planned.delays
+        if delays is not None:
+
+            def retime(sim: Simulation, d: FloatArray = delays) -> None:
+                sim.channel.retime(d)  # builds the new lines, then swaps: all or nothing
+
+            _, t = self.runner.apply(retime)
+        self.current = s = planned.scenario
+        self.gain, self.vmax = s.operator.gain, s.operator.vmax
+        if isinstance(self.model, Proportional):
+            self.model.gain, self.model.vmax = self.gain, self.vmax
         applied = []
-        for key, v in planned:
-            if key == "channel.delay":
-                old = self.sim.channel.edge_ticks * self.sim.dt
-
-                def retime(sim: Simulation, d: FloatArray = v) -> None:
-                    sim.channel.retime(d)
-
-                _, t = self.runner.apply(retime)
-                previous: Any = plain(old)
-                shown: Any = changes[key]
-            elif key == "operator.gain":
-                previous, self.gain = self.gain, v
-                t = self.runner.t
-                if isinstance(self.model, Proportional):
-                    self.model.gain = v
-                shown = v
-            else:
-                previous, self.vmax = self.vmax, v
-                t = self.runner.t
-                if isinstance(self.model, Proportional):
-                    self.model.vmax = v
-                shown = v
-            item = {"field": key, "value": shown, "previous": previous, "t": t}
-            self.recorder.event(
-                self.id, t, "param", {"field": key, "value": shown, "previous": previous}
-            )
-            applied.append(item)
+        for c in planned.changes:
+            data = {"field": c.field, "value": c.value, "previous": c.previous}
+            self.recorder.event(self.id, t, "param", data)
+            applied.append({**data, "t": t})
         return applied
 
     # -- the participant (event loop) ----------------------------------------------------------

@@ -195,3 +195,20 @@ def test_retime_to_a_longer_delay_holds_the_oldest_wave() -> None:
     for _ in range(100):
         sim.step((0.0, 0.0))
     np.testing.assert_allclose(sim.q, q0, atol=1e-14)
+
+
+@pytest.mark.parametrize("bad", [np.full(6, 1e9), np.full(5, 0.2), np.full(6, np.nan)])
+def test_a_retime_that_cannot_be_built_leaves_the_channel_as_it_was(bad: Any) -> None:
+    """Issue 8, repro 4: a delay of 1e9 s left the delay lines half-rebuilt (the next tick
+    died with an IndexError). The new lines are built first and swapped in whole."""
+    s = scenario(channel={"kind": "scattering", "delay": 0.3})
+    sim, twin = Simulation(s), Simulation(s)
+    u = wiggle(200)
+    for uk in u[:100]:
+        sim.step(tuple(uk))
+        twin.step(tuple(uk))
+    with pytest.raises((MemoryError, ValueError)):
+        sim.channel.retime(bad)
+    for uk in u[100:]:
+        np.testing.assert_array_equal(sim.step(tuple(uk)).row, twin.step(tuple(uk)).row)
+    assert sim.channel.wave_energy == twin.channel.wave_energy

@@ -285,7 +285,9 @@ async def set_params(
     the operator model's K) or ``operator.vmax`` (m/s, the limit of commands and models)
     now. Each change is recorded as a ``param`` event at its trial time."""
     live = _live(server, trial)
-    applied = live.set_params(changes)
+    # Planned in a worker thread (validating a large scenario takes a while), applied here.
+    planned = await asyncio.to_thread(live.plan_params, changes)
+    applied = live.set_params(planned)
     await asyncio.to_thread(server.recorder.flush)
     return {"id": trial, "applied": applied}
 

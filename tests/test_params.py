@@ -1,0 +1,251 @@
+"""Live parameters (server/params.py): the planner against the rules of a scenario file,
+without a server; then the reproductions of issue 8 (item 4) against a real ``hrn serve``."""
+
+from __future__ import annotations
+
+import math
+import time
+import tomllib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import tomli_w
+
+from server import scenario as scenario_mod
+from server.params import MAX_LIVE_DELAY_SLOTS, plan
+from server.scenario import Scenario, ScenarioError
+from tests.servers import FAST, Live, Process, process_server, recv
+
+PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper-delay.toml"
+
+
+def file_with(key: str, value: Any, base: dict[str, Any]) -> str:
+    """A scenario file: ``base`` with one field set, as someone would write it."""
+    table, name = key.split(".")
+    data = {**base, table: {**base.get(table, {}), name: value}}
+    return tomli_w.dumps(data)
+
+
+def problems(exc: ScenarioError) -> list[tuple[str, str]]:
+    return [(p.field, p.message) for p in exc.problems]
+
+
+#: Values that a scenario file refuses, for each live parameter.
+REFUSED = [
+    ("channel.delay", -0.1),
+    ("channel.delay", -1e9),
+    ("channel.delay", math.inf),
+    ("channel.delay", math.nan),
+    ("channel.delay", [0.1, 0.2]),
+    ("channel.delay", [0.1, -0.2, 0.3, 0.1, 0.1, 0.1]),
+    ("channel.delay", "long"),
+    ("channel.delay", [0.1, "x", 0.3, 0.1, 0.1, 0.1]),
+    ("operator.gain", 0),
+    ("operator.gain", -2.0),
+    ("operator.gain", math.inf),
+    ("operator.gain", "fast"),
+    ("operator.vmax", 0.0),
+    ("operator.vmax", -0.2),
+    ("operator.vmax", 1e308),  # pymunk: a tick would move a robot more than its radius
+    ("operator.vmax", 50.0),
+    ("operator.vmax", math.nan),
+    ("operator.vmax", [0.2]),
+]
+
+
+@pytest.mark.parametrize(("key", "value"), REFUSED, ids=[f"{k}={v!r}" for k, v in REFUSED])
+def test_the_planner_refuses_what_a_file_refuses_with_the_same_message(
+    key: str, value: Any
+) -> None:
+    base = tomllib.loads(PAPER.read_text(encoding="utf-8"))
+    with pytest.raises(ScenarioError) as from_file:
+        scenario_mod.loads(file_with(key, value, base), source="file")
+    current = scenario_mod.load(PAPER)
+    with pytest.raises(ScenarioError) as from_plan:
+        plan(current, {key: value})
+    assert problems(from_plan.value) == problems(from_file.value)
+    assert from_plan.value.source == "params"
+
+
+def test_a_direct_channel_refuses_a_live_delay_as_its_file_does() -> None:
+    base = {"channel": {"kind": "direct", "delay": 0.0}, "sim": {"plant": "kinematic"}}
+    with pytest.raises(ScenarioError) as from_file:
+        scenario_mod.loads(file_with("channel.delay", 0.3, base))
+    with pytest.raises(ScenarioError) as from_plan:
+        plan(Scenario.parse(base), {"channel.delay": 0.3})
+    assert problems(from_plan.value) == problems(from_file.value)
+
+
+ACCEPTED = [
+    ("channel.delay", 0.0),
+    ("channel.delay", 2.0),
+    ("channel.delay", [0.1, 0.0, 0.3, 0.2, 0.05, 0.4]),
+    ("operator.gain", 2.5),
+    ("operator.vmax", 0.5),
+]
+
+
+@pytest.mark.parametrize(("key", "value"), ACCEPTED, ids=[f"{k}={v!r}" for k, v in ACCEPTED])
+def test_the_planned_scenario_is_the_file_with_that_value(key: str, value: Any) -> None:
+    base = tomllib.loads(PAPER.read_text(encoding="utf-8"))
+    expected = scenario_mod.loads(file_with(key, value, base))
+    current = scenario_mod.load(PAPER)
+    planned = plan(current, {key: value})
+    assert planned.scenario == expected
+    assert planned.base is current
+    (change,) = planned.changes
+    table, name = key.split(".")
+    assert (change.field, change.value) == (key, value)
+    assert change.previous == getattr(getattr(current, table), name)
+
+
+def test_every_bad_field_is_named_at_once() -> None:
+    current = scenario_mod.load(PAPER)
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {"channel.delay": [1, 2], "operator.gain": 0, "graph.a": 3})
+    assert {p.field for p in exc.value.problems} == {"channel.delay", "operator.gain", "graph.a"}
+    graph = next(p for p in exc.value.problems if p.field == "graph.a")
+    assert graph.message.startswith("not a live parameter; allowed: channel.delay")
+
+
+def test_a_live_delay_over_the_budget_is_refused_naming_the_limit() -> None:
+    current = scenario_mod.load(PAPER)  # dt = 0.01 s, a ring of 6: 12 half-edges
+    ticks = MAX_LIVE_DELAY_SLOTS // 12
+    ok = plan(current, {"channel.delay": ticks * 0.01})
+    assert ok.delays is not None and float(ok.delays.max()) == pytest.approx(ticks * 0.01)
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {"channel.delay": 1000.0})
+    (p,) = exc.value.problems
+    assert p.field == "channel.delay" and p.value == 1000.0
+    assert "MAX_LIVE_DELAY_SLOTS = 12,000" in p.message and "1,200,000" in p.message
+    print(f"live delay 1000 s refused: {p.message}")
+
+
+def test_a_file_limit_comes_before_the_live_one() -> None:
+    """A delay the file itself refuses gets the file's message; one the file allows but a
+    live change may not build gets the live limit. Either way a MAX_ limit is named."""
+    current = scenario_mod.load(PAPER)
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {"channel.delay": 1e9})
+    (p,) = exc.value.problems
+    assert p.field == "channel.delay" and "MAX_" in p.message, p.message
+
+
+def test_a_refused_plan_changes_nothing() -> None:
+    current = scenario_mod.load(PAPER)
+    before = current.model_dump()
+    with pytest.raises(ScenarioError):
+        plan(current, {"operator.gain": 2.0, "channel.delay": -1})
+    assert current.model_dump() == before
+
+
+# -- against a real server -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Live, Process]]:
+    with process_server(tmp_path_factory.mktemp("params")) as both:
+        yield both
+
+
+def running(live: Live, **tables: Any) -> dict[str, Any]:
+    """A trial of FAST (tables merged over it) that runs for a while, started."""
+    data = {**FAST, "name": "params", "sim": {**FAST["sim"], "duration": 30.0}}
+    for k, v in tables.items():
+        data[k] = {**data.get(k, {}), **v}
+    trial = live.create(scenario=data, operator="proportional:gain=1.0")
+    live.act(trial["id"], "start")
+    return trial
+
+
+def frames_flow(live: Live, trial: dict[str, Any], count: int = 5) -> float:
+    """Receive ``count`` frames as an observer; return the trial time of the last."""
+    with live.ws(trial, role="observer") as ws:
+        recv(ws, "hello")
+        t = [recv(ws, "frame")["t"] for _ in range(count)]
+    assert t == sorted(t) and t[-1] > t[0], t
+    return float(t[-1])
+
+
+def still_running(live: Live, trial: dict[str, Any]) -> dict[str, Any]:
+    before = live.trial(trial["id"])
+    assert before["state"] == "running", before
+    frames_flow(live, trial)
+    after = live.trial(trial["id"])
+    assert after["state"] == "running" and after["t"] > before["t"], (before, after)
+    return after
+
+
+def test_a_delay_of_1e9_s_is_422_naming_the_limit_and_the_trial_runs_on(
+    served: tuple[Live, Process],
+) -> None:
+    live, proc = served
+    trial = running(live)
+    time.sleep(0.2)
+    r = live.http.post(f"/api/trials/{trial['id']}/params", json={"channel.delay": 1e9})
+    assert r.status_code == 422, r.text
+    (p,) = r.json()["detail"]
+    assert p["field"] == "channel.delay" and "MAX_" in p["message"], p
+    view = still_running(live, trial)
+    assert view["params"]["channel.delay"] == 0.1
+    assert "Traceback" not in proc.output()
+    live.act(trial["id"], "stop")
+
+
+def test_a_delay_of_1000_s_does_not_freeze_ticking(served: tuple[Live, Process]) -> None:
+    live, _ = served
+    trial = running(live)
+    time.sleep(0.3)
+    r = live.http.post(f"/api/trials/{trial['id']}/params", json={"channel.delay": 1000})
+    assert r.status_code == 422, r.text
+    assert "MAX_LIVE_DELAY_SLOTS" in r.json()["detail"][0]["message"]
+    # The largest delay a live change may build is applied between two ticks.
+    edges = 6
+    longest = (MAX_LIVE_DELAY_SLOTS // (2 * edges)) * FAST["sim"]["dt"]
+    r = live.http.post(f"/api/trials/{trial['id']}/params", json={"channel.delay": longest})
+    assert r.status_code == 200, r.text
+    view = still_running(live, trial)
+    assert view["params"]["channel.delay"] == pytest.approx(longest)
+    timing = view["timing"]
+    print(
+        f"live delay {longest:g} s applied: lateness max {timing['lateness_max'] * 1e3:.2f} ms, "
+        f"p99 {timing['lateness_p99'] * 1e3:.2f} ms, overruns {timing['overruns']}, "
+        f"resyncs {timing['resyncs']}"
+    )
+    assert timing["resyncs"] == 0  # never a stall of RESYNC (0.25 s)
+    live.act(trial["id"], "stop")
+
+
+def test_a_vmax_of_1e308_is_refused_as_the_file_refuses_it(
+    served: tuple[Live, Process],
+) -> None:
+    live, _ = served
+    trial = running(live, sim={"plant": "pymunk"})
+    time.sleep(0.2)
+    r = live.http.post(f"/api/trials/{trial['id']}/params", json={"operator.vmax": 1e308})
+    assert r.status_code == 422, r.text
+    data = {**FAST, "sim": {**FAST["sim"], "plant": "pymunk", "duration": 30.0}}
+    with pytest.raises(ScenarioError) as from_file:
+        Scenario.parse({**data, "operator": {**data["operator"], "vmax": 1e308}})
+    assert [(p["field"], p["message"]) for p in r.json()["detail"]] == problems(from_file.value)
+    view = still_running(live, trial)
+    assert view["params"]["operator.vmax"] == 1.0
+    live.act(trial["id"], "stop")
+
+
+def test_a_negative_live_delay_is_refused_and_nothing_changes(
+    served: tuple[Live, Process],
+) -> None:
+    live, _ = served
+    trial = running(live)
+    r = live.http.post(
+        f"/api/trials/{trial['id']}/params", json={"operator.gain": 2.0, "channel.delay": -0.5}
+    )
+    assert r.status_code == 422, r.text
+    assert [p["field"] for p in r.json()["detail"]] == ["channel.delay"]
+    view = still_running(live, trial)
+    assert view["params"]["operator.gain"] == 1.0 and view["params"]["channel.delay"] == 0.1
+    assert not [e for e in live.events(trial["id"]) if e["kind"] == "param"]
+    live.act(trial["id"], "stop")
