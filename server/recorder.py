@@ -58,7 +58,8 @@ CREATE TABLE IF NOT EXISTS trials (
     started REAL,
     ended REAL,
     ticks INTEGER NOT NULL DEFAULT 0,
-    summary TEXT                     -- summary.json text, once finished
+    summary TEXT,                    -- summary.json text, once finished
+    timing TEXT                      -- the real-time loop's timing (JSON), once ended
 );
 CREATE INDEX IF NOT EXISTS trials_participant ON trials (participant);
 CREATE INDEX IF NOT EXISTS trials_condition ON trials (condition);
@@ -95,9 +96,11 @@ CREATE TABLE IF NOT EXISTS samples (
 """
 
 #: Columns of ``trials`` that ``update_trial`` may set.
-_UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary", "scenario"})
+_UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary", "scenario", "timing"})
 #: Of those, the ones stored as JSON text.
-_JSON_COLUMNS = frozenset({"scenario"})
+_JSON_COLUMNS = frozenset({"scenario", "timing"})
+#: Columns added to ``trials`` since its first version: added to an older database on open.
+_ADDED_COLUMNS = {"timing": "TEXT"}
 
 Job = Callable[[sqlite3.Connection], object]
 
@@ -123,6 +126,8 @@ class TrialRecord:
     ended: float | None = None
     ticks: int = 0
     summary: str | None = None
+    timing: dict[str, Any] | None = None
+    """How the real-time loop kept its deadlines (``runner.Timing.as_dict``), once ended."""
 
 
 class Recorder:
@@ -142,6 +147,7 @@ class Recorder:
         conn = self._connect()
         try:
             conn.executescript(_SCHEMA)
+            _migrate(conn)
             self.interrupted = self._mark_interrupted(conn)
             conn.commit()
         finally:
@@ -472,7 +478,16 @@ def _record(row: sqlite3.Row) -> TrialRecord:
         ended=row["ended"],
         ticks=row["ticks"],
         summary=row["summary"],
+        timing=json.loads(row["timing"]) if row["timing"] else None,
     )
+
+
+def _migrate(conn: sqlite3.Connection) -> None:
+    """Add the columns a database made by an older version lacks."""
+    have = {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
+    for name, kind in _ADDED_COLUMNS.items():
+        if name not in have:
+            conn.execute(f"ALTER TABLE trials ADD COLUMN {name} {kind}")
 
 
 def _scenario_dt(conn: sqlite3.Connection, trial: str) -> float:

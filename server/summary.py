@@ -2,12 +2,16 @@
 
 The live server measures a trial's summary from the samples in the database, in the same
 chunks as ``hrn run`` (``headless.CHUNK``), so that every float sums in the same order and
-the two files are equal for the same scenario and inputs.
+the two files are equal for the same scenario and inputs, but for one key: the server's has
+``timing``, how its real-time loop kept the deadlines (``runner.Timing.as_dict``: ticks,
+overruns, resyncs, lateness p50/p99/max in s, the thread's priority; null while the trial
+has not ended), which ``hrn run`` does not write: it does not run in real time.
 """
 
 from __future__ import annotations
 
 import sqlite3
+from typing import Any
 
 import numpy as np
 
@@ -26,9 +30,11 @@ def measure(
     contacts: dict[str, object] | None,
     s0: float,
     ticks: int,
+    timing: dict[str, Any] | None,
 ) -> str:
     """summary.json of a trial from its stored rows, measured in the same chunks as
-    ``hrn run`` so that every float sums in the same order and the files are equal."""
+    ``hrn run`` so that every float sums in the same order and the files are equal, with
+    the trial's ``timing`` last."""
     metrics = Metrics(
         n, np.array(scenario.reference.position), scenario.reference.tolerance, scenario.sim.dt
     )
@@ -46,7 +52,9 @@ def measure(
             pending, have = [rest], len(rest)
     if have:
         metrics.update(np.concatenate(pending))
-    return export.summary_json(headless.summarize(scenario, metrics, contacts, s0, ticks))
+    summary = headless.summarize(scenario, metrics, contacts, s0, ticks)
+    summary["timing"] = timing
+    return export.summary_json(summary)
 
 
 def summary_of(recorder: Recorder, rec: TrialRecord) -> str:
@@ -64,6 +72,6 @@ def summary_of(recorder: Recorder, rec: TrialRecord) -> str:
                 "SELECT COALESCE(SUM(rows), 0) FROM samples WHERE trial = ?", (rec.id,)
             ).fetchone()[0]
         )
-        return measure(conn, rec.id, rec.n, scenario, None, s0, ticks)
+        return measure(conn, rec.id, rec.n, scenario, None, s0, ticks, rec.timing)
     finally:
         conn.close()

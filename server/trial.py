@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import logging
 import math
 import sqlite3
@@ -197,20 +198,23 @@ class LiveTrial:
         interrupted = self._interrupting or error is not None
         self.ended = now
         scenario, tid, n = self.scenario, self.id, self.n
+        timing = self.runner.timing().as_dict() if self.runner.started else None
         if interrupted:
             why = "the server shut down" if error is None else f"error in the tick: {error!r}"
-            self.recorder.update_trial(tid, state="interrupted", ended=now, ticks=ticks)
+            self.recorder.update_trial(
+                tid, state="interrupted", ended=now, ticks=ticks, timing=timing
+            )
             self.recorder.event(tid, t, "interrupted", {"reason": why})
             if error is not None:
                 log.error("trial %s interrupted at t = %.3f s: %s", tid, t, why)
         else:
 
             def finish(conn: sqlite3.Connection) -> None:
-                summary = measure(conn, tid, n, scenario, contacts, s0, ticks)
+                summary = measure(conn, tid, n, scenario, contacts, s0, ticks, timing)
                 conn.execute(
-                    "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ? "
-                    "WHERE id = ?",
-                    (now, ticks, summary, tid),
+                    "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ?, "
+                    "timing = ? WHERE id = ?",
+                    (now, ticks, summary, None if timing is None else json.dumps(timing), tid),
                 )
 
             self.recorder.submit(finish)

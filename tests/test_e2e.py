@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from server import headless
+from server import export, headless
 from server.operator import Replay
 from server.scenario import Scenario
 from tests.servers import FAST, Process, process_server, recv, send
@@ -146,7 +146,14 @@ def test_exports_equal_hrn_run_for_the_same_u_h(tmp_path: Path) -> None:
     )
     headless.write(result, tmp_path / "run")
     assert (tmp_path / "run" / "samples.csv").read_bytes() == csv
-    assert (tmp_path / "run" / "summary.json").read_bytes() == summary
+    # The server's summary is hrn run's plus how its real-time loop kept time (last).
+    served = json.loads(summary)
+    timing = served.pop("timing")
+    assert timing["ticks"] == ticks and timing["resyncs"] >= 0, timing
+    assert (tmp_path / "run" / "summary.json").read_bytes() == export.summary_json(served).encode(
+        "utf-8"
+    )
+    assert export.summary_json({**served, "timing": timing}).encode("utf-8") == summary
     u = result.rows[:, 3:5]
     assert (np.abs(u).sum(axis=1) > 0).sum() > 20  # the commands did drive the trial
 

@@ -117,7 +117,7 @@ def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -
             participant_connected=False,
             driver=_stored_driver(rec),
             clients=0,
-            timing=None,
+            timing=rec.timing,
             metrics=metrics,
             params=None,
         )
