@@ -23,6 +23,7 @@ import orjson
 from numpy.typing import NDArray
 
 from server.protocol import VERSION, Role
+from server.rows import RowLayout
 from server.runner import Latest
 from server.scenario import Scenario
 
@@ -122,31 +123,31 @@ class Frames:
 
     def __init__(self, scenario: Scenario, s0: float) -> None:
         self.n = n = scenario.robots.count
+        self.layout = RowLayout(n)
         self.offsets = np.array(scenario.offset_list(), dtype=np.float64).reshape(n, 2)
         self.display = scenario.display
         self.s0 = s0
 
-    @staticmethod
-    def _head(latest: Latest, ts: float) -> dict[str, Any]:
+    def _head(self, latest: Latest, ts: float) -> dict[str, Any]:
         """What every role's frame carries: the tick, its time, u_h and the command echoed."""
-        row = latest.row
+        row, rl = latest.row, self.layout
         return {
             "type": "frame",
             "v": VERSION,
-            "t": float(row[0]),
+            "t": float(row[rl.t]),
             "k": latest.k,
             "ts": ts,
-            "u": row[3:5],
+            "u": row[rl.u_h],
             "seq": latest.seq,
         }
 
     def participant(self, latest: Latest, ts: float) -> dict[str, Any]:
-        row, n = latest.row, self.n
+        row, rl = latest.row, self.layout
         msg = self._head(latest, ts)
         if self.display.z:
-            msg["z"] = row[1:3]
+            msg["z"] = row[rl.z]
         if self.display.robots:
-            q = row[5 : 5 + 2 * n].reshape(n, 2)
+            q = rl.positions(row)
             msg["q"] = q
             msg["eta"] = q + self.offsets
         return msg
@@ -154,18 +155,18 @@ class Frames:
     def observer(
         self, latest: Latest, ts: float, metrics: dict[str, Any] | None, overruns: int
     ) -> dict[str, Any]:
-        row, n = latest.row, self.n
-        q = row[5 : 5 + 2 * n].reshape(n, 2)
+        row, rl = latest.row, self.layout
+        q = rl.positions(row)
         return {
             **self._head(latest, ts),
-            "z": row[1:3],
+            "z": row[rl.z],
             "q": q,
             "eta": q + self.offsets,
-            "xi": row[5 + 2 * n : 5 + 4 * n].reshape(n, 2),
+            "xi": rl.integrals(row),
             "energy": {
-                "S_rob": float(row[-3]),
-                "S_ch": float(row[-2]),
-                "W": float(row[-1]),
+                "S_rob": float(row[rl.S_rob]),
+                "S_ch": float(row[rl.S_ch]),
+                "W": float(row[rl.W]),
                 "S0": self.s0,
             },
             "metrics": metrics,
@@ -275,7 +276,8 @@ class Broadcaster:
         if latest.k == self._last_k:
             return
         self._last_k = latest.k
-        self.trail.add(float(latest.row[0]), latest.row[1:3])
+        rl = self.frames.layout
+        self.trail.add(float(latest.row[rl.t]), latest.row[rl.z])
         if not self.clients:
             return
         texts: dict[bool, str] = {}

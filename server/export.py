@@ -1,10 +1,11 @@
-"""What a trial leaves as files: ``samples.csv`` and ``summary.json``, and the row layout.
+"""What a trial leaves as files: ``samples.csv`` and ``summary.json``.
 
 One writer for the headless run and the server's exports, so the two are byte-for-byte the
 same for the same rows. Numbers are written with 12 significant digits: far below a
 micrometre for positions, and enough for a replay to reproduce a command to 1e-12 m/s.
 
-This module imports only numpy, so that ``CsvWriter``'s second process starts fast.
+This module imports only numpy (and ``server.rows``, which does too), so that
+``CsvWriter``'s second process starts fast.
 """
 
 from __future__ import annotations
@@ -15,23 +16,15 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from server.rows import FloatArray, RowLayout
 
 FORMAT = "%.12g"
-#: Leading columns of a sample row, before q and xi.
-HEAD = ("t", "z_x", "z_y", "uh_x", "uh_y")
-#: Trailing columns: the energy balance.
-TAIL = ("S_rob", "S_ch", "W")
 
 
 def columns(n: int) -> list[str]:
-    """The CSV header of a sample row for n robots (ids 1-based): t, z, u_h, q_1..q_n,
-    xi_1..xi_n (x then y each), S_rob, S_ch, W."""
-    q = [f"q{i}_{a}" for i in range(1, n + 1) for a in "xy"]
-    xi = [f"xi{i}_{a}" for i in range(1, n + 1) for a in "xy"]
-    return [*HEAD, *q, *xi, *TAIL]
+    """The CSV header of a sample row for n robots (``RowLayout(n).columns()``)."""
+    return RowLayout(n).columns()
 
 
 def csv_header(n: int) -> str:
@@ -39,7 +32,7 @@ def csv_header(n: int) -> str:
 
 
 def csv_rows(rows: FloatArray) -> str:
-    """Rows of shape (k, 8 + 4n) as CSV lines (no header)."""
+    """Sample rows (k, RowLayout.width) as CSV lines (no header)."""
     if len(rows) == 0:
         return ""
     line = ",".join([FORMAT] * rows.shape[1]) + "\n"
@@ -47,7 +40,7 @@ def csv_rows(rows: FloatArray) -> str:
 
 
 def write_samples(target: str | Path | IO[str], chunks: Iterable[FloatArray], n: int) -> None:
-    """Write ``samples.csv`` from chunks of rows, each of shape (k, 8 + 4n)."""
+    """Write ``samples.csv`` from chunks of sample rows (k, RowLayout(n).width)."""
     if isinstance(target, str | Path):
         with Path(target).open("w", encoding="utf-8", newline="") as f:
             write_samples(f, chunks, n)
@@ -70,15 +63,14 @@ class CsvWriter:
 
         ctx = multiprocessing.get_context("spawn")  # no fork: the caller may have threads
         recv, self._send = ctx.Pipe(duplex=False)
-        self._cols = 8 + 4 * n
+        self._layout = RowLayout(n)
         self._proc = ctx.Process(target=_write_from_pipe, args=(str(path), n, recv), daemon=True)
         self._proc.start()
         recv.close()
 
     def put(self, rows: FloatArray) -> None:
-        """Queue rows of shape (k, 8 + 4n) for writing."""
-        if rows.ndim != 2 or rows.shape[1] != self._cols:
-            raise ValueError(f"rows: expected shape (k, {self._cols}), got {rows.shape}")
+        """Queue sample rows (k, RowLayout(n).width) for writing."""
+        self._layout.check(rows)
         if len(rows):
             self._send.send_bytes(np.ascontiguousarray(rows, dtype=np.float64).tobytes())
 
@@ -91,7 +83,7 @@ class CsvWriter:
 
 
 def _write_from_pipe(path: str, n: int, recv: Any) -> None:
-    cols = 8 + 4 * n
+    cols = RowLayout(n).width
     with open(path, "w", encoding="utf-8", newline="") as f:
         f.write(csv_header(n))
         while True:

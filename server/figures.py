@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 
 from server import export
 from server.metrics import from_rows
+from server.rows import RowLayout
 
 if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn: `hrn` starts faster
     from matplotlib.axes import Axes
@@ -86,8 +87,8 @@ class Trial:
 
     Parameters
     ----------
-    rows : array with shape (ticks, 8 + 4n)
-        One sample a tick, columns ``server.export.columns(n)``.
+    rows : array with shape (ticks, RowLayout(n).width)
+        One sample a tick, columns ``server.rows.RowLayout(n).columns()``.
     summary : dict
         The trial's summary.json: ``scenario`` (resolved), ``metrics``.
     label : str
@@ -98,6 +99,7 @@ class Trial:
     summary: Mapping[str, Any]
     label: str
     n: int = field(init=False)
+    layout: RowLayout = field(init=False)
 
     def __post_init__(self) -> None:
         scenario = self.summary.get("scenario")
@@ -110,14 +112,16 @@ class Trial:
             n = int(scenario["robots"]["count"])
         except (KeyError, TypeError, ValueError):
             raise FigureError(f"{self.label}: summary.json has no scenario.robots.count") from None
-        if self.rows.ndim != 2 or self.rows.shape[1] != 8 + 4 * n:
+        layout = RowLayout(n)
+        if self.rows.ndim != 2 or self.rows.shape[1] != layout.width:
             raise FigureError(
                 f"{self.label}: samples have {self.rows.shape[-1]} columns, but the scenario's "
-                f"{n} robots need {8 + 4 * n} (server.export.columns({n}))"
+                f"{n} robots need {layout.width} (server.export.columns({n}))"
             )
         if len(self.rows) == 0:
             raise FigureError(f"{self.label}: samples.csv has no rows: nothing to draw")
         object.__setattr__(self, "n", n)
+        object.__setattr__(self, "layout", layout)
 
     # Columns, by name (model.md's symbols).
 
@@ -130,32 +134,32 @@ class Trial:
     @property
     def t(self) -> FloatArray:
         """Sample times, shape (ticks,) (s)."""
-        return self.rows[:, 0]
+        return self.rows[:, self.layout.t]
 
     @property
     def z(self) -> FloatArray:
         """z, shape (ticks, 2) (m)."""
-        return self.rows[:, 1:3]
+        return self.rows[:, self.layout.z]
 
     @property
     def u(self) -> FloatArray:
         """u_h applied over each tick, shape (ticks, 2) (m/s)."""
-        return self.rows[:, 3:5]
+        return self.rows[:, self.layout.u_h]
 
     @property
     def q(self) -> FloatArray:
         """Biased positions q_i, shape (ticks, n, 2) (m)."""
-        return self.rows[:, 5 : 5 + 2 * self.n].reshape(len(self.rows), self.n, 2)
+        return self.layout.positions(self.rows)
 
     @property
     def storage(self) -> FloatArray:
         """S = S_rob + S_ch, shape (ticks,)."""
-        return self.rows[:, -3] + self.rows[:, -2]
+        return self.rows[:, self.layout.S_rob] + self.rows[:, self.layout.S_ch]
 
     @property
     def supply(self) -> FloatArray:
         """W, the operator's supply so far, shape (ticks,)."""
-        return self.rows[:, -1]
+        return self.rows[:, self.layout.W]
 
     @property
     def s0(self) -> float:

@@ -26,6 +26,7 @@ from server.drivers.base import Paced
 from server.drivers.session import RobotSession
 from server.metrics import Metrics
 from server.operator import OperatorModel, make_operator
+from server.rows import RowLayout
 from server.scenario import Scenario
 from server.simulation import Simulation
 
@@ -42,7 +43,7 @@ ROBOT_SETTLE = 0.1
 @dataclass
 class RunResult:
     rows: FloatArray
-    """Shape (ticks, 8 + 4n): every tick's sample (see simulation.columns)."""
+    """Shape (ticks, RowLayout(n).width): every tick's sample (see server.rows)."""
     summary: dict[str, Any]
 
 
@@ -61,7 +62,7 @@ def run(
     op = operator if operator is not None else make_operator(scenario)
     total = round((duration if duration is not None else scenario.sim.duration) / sim.dt)
     n = sim.n
-    rows = np.empty((total, 8 + 4 * n))
+    rows = sim.layout.empty(total)
     metrics = Metrics(n, sim.q_r, scenario.reference.tolerance, sim.dt)
     bar = _Bar(progress, total) if progress is not None else None
     step, command = sim.step, op.command
@@ -108,7 +109,7 @@ def run_on_robots(
         op = operator if operator is not None else make_operator(scenario)
         total = round((duration if duration is not None else scenario.sim.duration) / sim.dt)
         n = sim.n
-        rows = np.empty((total, 8 + 4 * n))
+        rows = sim.layout.empty(total)
         metrics = Metrics(n, sim.q_r, scenario.reference.tolerance, sim.dt)
         _say(log, f"{robots.description}: ready; running {total} ticks in real time")
         step, command, check = sim.step, op.command, robots.tick_check
@@ -184,7 +185,7 @@ def write(result: RunResult, out: str | Path, samples: bool = True) -> None:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if samples:
-        n = (result.rows.shape[1] - 8) // 4
+        n = RowLayout.of_width(result.rows.shape[1]).n
         export.write_samples(
             out / "samples.csv",
             (result.rows[i : i + 16384] for i in range(0, len(result.rows), 16384)),

@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from server.rows import RowLayout
+
 FloatArray = NDArray[np.float64]
 
 #: Commands slower than this (m/s) do not count for reversals (a hand at rest jitters).
@@ -48,6 +50,7 @@ class Metrics:
 
     def __init__(self, n: int, q_r: FloatArray, tolerance: float, dt: float) -> None:
         self.n = n
+        self.layout = RowLayout(n)
         self.q_r = np.asarray(q_r, dtype=np.float64)
         self.tol = float(tolerance)
         self.dt = float(dt)
@@ -70,18 +73,17 @@ class Metrics:
         self.passivity_excess = -math.inf
 
     def update(self, rows: FloatArray) -> None:
-        """Take a chunk of sample rows, shape (k, 8 + 4n), in time order."""
-        if rows.ndim != 2 or rows.shape[1] != 8 + 4 * self.n:
-            raise ValueError(f"rows: expected shape (k, {8 + 4 * self.n}), got {rows.shape}")
+        """Take a chunk of sample rows (k, RowLayout(n).width), in time order."""
+        rl = self.layout
+        rl.check(rows)
         if len(rows) == 0:
             return
-        n = self.n
-        t = rows[:, 0]
+        t = rows[:, rl.t]
         if self._t_first is None:
             self._t_first = float(t[0])
-        q = rows[:, 5 : 5 + 2 * n].reshape(len(rows), n, 2)
+        q = rl.positions(rows)
         err = np.sqrt(((q - self.q_r) ** 2).sum(axis=2)).max(axis=1)
-        zerr = np.sqrt(((rows[:, 1:3] - self.q_r) ** 2).sum(axis=1))
+        zerr = np.sqrt(((rows[:, rl.z] - self.q_r) ** 2).sum(axis=1))
         bad = np.flatnonzero(err > self.tol)
         if len(bad):
             self._last_bad = float(t[bad[-1]])
@@ -93,13 +95,13 @@ class Metrics:
         self._final_error = float(err[-1])
         self._final_z_error = float(zerr[-1])
 
-        u = rows[:, 3:5]
+        u = rows[:, rl.u_h]
         speed = np.sqrt((u * u).sum(axis=1))
         self.input_integral += float(speed.sum()) * self.dt
         full = rows if self._prev is None else np.vstack([self._prev[None], rows])
-        fu = full[:, 3:5]
+        fu = full[:, rl.u_h]
         self.input_variation += float(np.sqrt((np.diff(fu, axis=0) ** 2).sum(axis=1)).sum())
-        fq = full[:, 5 : 5 + 2 * n].reshape(len(full), n, 2)
+        fq = rl.positions(full)
         self.path += np.sqrt((np.diff(fq, axis=0) ** 2).sum(axis=2)).sum(axis=0)
 
         sig = u[speed > REVERSAL_SPEED]
@@ -109,11 +111,11 @@ class Metrics:
             self.input_reversals += int((dots < 0).sum())
             self._last_dir = sig[-1].copy()
 
-        s = rows[:, -3] + rows[:, -2]
+        s = rows[:, rl.S_rob] + rows[:, rl.S_ch]
         if self._s0 is None:
             self._s0 = float(s[0])
         self.passivity_excess = max(
-            self.passivity_excess, float((s - self._s0 - rows[:, -1]).max())
+            self.passivity_excess, float((s - self._s0 - rows[:, rl.W]).max())
         )
         self._prev = rows[-1].copy()
         self._t_last = float(t[-1])

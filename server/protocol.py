@@ -89,6 +89,9 @@ class Hello(_Message):
     """The participant id (observers and the experimenter only)."""
     scenario: str | None = None
     """The scenario's name (observers and the experimenter only)."""
+    columns: list[str] | None = None
+    """The columns of a sample row (``server.rows.RowLayout``), as in ``samples.csv``'s
+    header: read a row by these names, not by position (observers and the experimenter)."""
 
 
 class Energy(BaseModel):

@@ -35,6 +35,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from server.rows import RowLayout
+
 FloatArray = NDArray[np.float64]
 
 #: Most seconds the writer waits to gather work into one transaction.
@@ -444,7 +446,7 @@ class Recorder:
                 "SELECT rows, data FROM samples WHERE trial = ? ORDER BY k0", (trial,)
             )
             for count, data in cur:
-                yield np.frombuffer(data, dtype="<f8").reshape(count, 8 + 4 * n)
+                yield np.frombuffer(data, dtype="<f8").reshape(count, RowLayout(n).width)
         finally:
             conn.close()
 

@@ -65,7 +65,7 @@ Check = Callable[[], "str | None"]
 
 @dataclass(frozen=True, slots=True)
 class Latest:
-    """The newest tick: its index, its sample row (shape (8 + 4n,), never written again)
+    """The newest tick: its index, its sample row (``sim.layout``, never written again)
     and the tag of the input applied."""
 
     k: int
@@ -111,8 +111,8 @@ class Runner:
         Called in the runner's thread before each tick with the tick's time (s) and z (m,
         shape (2,), a view valid during the call).
     on_batch : callable (k0, rows)
-        Receives every ``BATCH_SECONDS`` the rows (k, 8 + 4n) of ticks k0.., in the runner's
-        thread; it must not block (hand them to a queue).
+        Receives every ``BATCH_SECONDS`` the sample rows (k, sim.layout.width) of ticks k0..,
+        in the runner's thread; it must not block (hand them to a queue).
     on_end : callable (reason)
         Called once in the runner's thread after the last tick, after the last batch, with
         ``"duration"``, ``"stop"`` or ``"error"`` (then :attr:`error` is the exception).
@@ -151,7 +151,7 @@ class Runner:
         self._paused = True
         self._stopping = False
         self._thread: threading.Thread | None = None
-        self._cols = 8 + 4 * sim.n
+        self._layout = sim.layout
         self._batch = max(1, round(BATCH_SECONDS / self.dt))
         self.latest = Latest(sim.k, sim.sample().row.copy(), -1)
         self.overruns = 0
@@ -260,7 +260,7 @@ class Runner:
         step, inp, check = sim.step, self._input, self._check
         hist, nbins, width = self._hist, LATENESS_BINS - 1, LATENESS_BIN
         monotonic, wake = time.monotonic, self._wake
-        buf = np.empty((self._batch, self._cols))
+        buf = self._layout.empty(self._batch)
         k0, i = sim.k, 0
         deadline = monotonic()
         reason: EndReason = "stop"
@@ -311,7 +311,7 @@ class Runner:
                             paused_at = self.t
                 if i == len(buf) or done:
                     self._on_batch(k0, buf[:i])
-                    buf = np.empty((self._batch, self._cols))
+                    buf = self._layout.empty(self._batch)
                     k0, i = sim.k, 0
                 if done:
                     reason = "duration"

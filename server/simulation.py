@@ -7,8 +7,9 @@ object, so they all compute the same numbers.
 A tick k (model.md): the channel gives mu from x[k]; each robot's velocity is
 mu_i^q + delta_i u_h[k] (capped at ``robots.max_speed``); the plant moves the bodies and
 q[k+1] is read back from them (q = eta - d); xi[k+1] = xi[k] + h mu^xi.
-``step`` returns the *sample* of tick k: t_k, the state x[k] at which u_h[k] was applied,
-u_h[k], and the energy S[k] with the supply W[k] = sum_{j<k} h zbar[j]^T u_h[j].
+``step`` returns the *sample* of tick k (a :class:`Sample`, one row laid out by
+``server.rows.RowLayout``): t_k, the state x[k] at which u_h[k] was applied, u_h[k], and the
+energy S[k] with the supply W[k] = sum_{j<k} h zbar[j]^T u_h[j].
 """
 
 from __future__ import annotations
@@ -23,59 +24,57 @@ from server.channel import Channel
 from server.export import columns
 from server.network import Network
 from server.plant import Contacts, KinematicPlant, Plant
+from server.rows import RowLayout
 from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["Frame", "Simulation", "columns", "make_plant"]
+__all__ = ["Sample", "Simulation", "columns", "make_plant"]
 
 
 @dataclass(frozen=True, slots=True)
-class Frame:
-    """One tick's sample, as one row of ``samples.csv``.
-
-    ``row`` has shape (8 + 4n,): t (s), z (m, 2), u_h (m/s, 2), q_1..q_n (m, 2 each),
-    xi_1..xi_n (2 each), S_rob, S_ch, W. The properties are views into it.
-    """
+class Sample:
+    """One tick's sample: one row of ``samples.csv``, laid out by ``layout``
+    (:class:`server.rows.RowLayout`). The properties are views into ``row``."""
 
     row: FloatArray
-    n: int
+    layout: RowLayout
 
     @property
     def t(self) -> float:
-        return float(self.row[0])
+        return float(self.row[self.layout.t])
 
     @property
     def z(self) -> FloatArray:
         """Shape (2,): mean position of the accessible robots (m)."""
-        return self.row[1:3]
+        return self.row[self.layout.z]
 
     @property
     def u_h(self) -> FloatArray:
         """Shape (2,): the operator command applied over this tick (m/s)."""
-        return self.row[3:5]
+        return self.row[self.layout.u_h]
 
     @property
     def q(self) -> FloatArray:
         """Shape (n, 2): biased positions q_i (m)."""
-        return self.row[5 : 5 + 2 * self.n].reshape(self.n, 2)
+        return self.layout.positions(self.row)
 
     @property
     def xi(self) -> FloatArray:
         """Shape (n, 2): integral states xi_i."""
-        return self.row[5 + 2 * self.n : 5 + 4 * self.n].reshape(self.n, 2)
+        return self.layout.integrals(self.row)
 
     @property
     def s_rob(self) -> float:
-        return float(self.row[-3])
+        return float(self.row[self.layout.S_rob])
 
     @property
     def s_ch(self) -> float:
-        return float(self.row[-2])
+        return float(self.row[self.layout.S_ch])
 
     @property
     def w(self) -> float:
-        return float(self.row[-1])
+        return float(self.row[self.layout.W])
 
 
 def make_plant(scenario: Scenario) -> Plant:
@@ -123,6 +122,9 @@ class Simulation:
         self.k = 0
         self.w = 0.0
         self._n = n
+        self.layout = rl = RowLayout(n)
+        # Where step() writes, as plain ints and one slice (the hot loop).
+        self._at = (rl.t, rl.z.start, rl.u_h.start, rl.x, rl.S_rob, rl.S_ch, rl.W)
         self._m = float(net.m)
         self._acc_w = net.delta / net.m  # z = acc_w @ q
         self._delta = net.delta[:, None]
@@ -190,48 +192,51 @@ class Simulation:
         """z without a copy, for a caller that reads it at once (the hot loop)."""
         return self._z
 
-    def sample(self, u_h: tuple[float, float] = (0.0, 0.0), out: FloatArray | None = None) -> Frame:
+    def sample(
+        self, u_h: tuple[float, float] = (0.0, 0.0), out: FloatArray | None = None
+    ) -> Sample:
         """The current tick's sample without stepping (u_h as it would be applied).
 
-        ``out``: a row of shape (8 + 4n,) to write into instead of a new array.
+        ``out``: a row (``layout.width`` floats) to write into instead of a new array.
         """
-        row = np.empty(8 + 4 * self._n) if out is None else out
-        row[0] = self.k * self.dt
-        row[1:3] = self._z
-        row[3] = u_h[0]
-        row[4] = u_h[1]
-        row[5:-3] = self.state.reshape(-1)
-        row[-3] = self.robot_storage()
-        row[-2] = self.channel.wave_energy / self._m
-        row[-1] = self.w
-        return Frame(row, self._n)
+        rl = self.layout
+        row = rl.empty() if out is None else out
+        row[rl.t] = self.k * self.dt
+        row[rl.z] = self._z
+        row[rl.u_h] = u_h
+        row[rl.x] = self.state.reshape(-1)
+        row[rl.S_rob] = self.robot_storage()
+        row[rl.S_ch] = self.channel.wave_energy / self._m
+        row[rl.W] = self.w
+        return Sample(row, rl)
 
     # -- the tick --------------------------------------------------------------------------
 
     def step(
         self, u_h: tuple[float, float] | FloatArray = (0.0, 0.0), out: FloatArray | None = None
-    ) -> Frame:
+    ) -> Sample:
         """Apply u_h (m/s, shape (2,)) for one tick; return the sample of the tick applied
-        (written into ``out``, shape (8 + 4n,), when given).
+        (written into ``out``, a row of ``layout.width`` floats, when given).
 
         Raises ValueError for a non-finite command: the core never integrates a NaN.
         """
         ux, uy = float(u_h[0]), float(u_h[1])
         if not (math.isfinite(ux) and math.isfinite(uy)):
             raise ValueError(f"u_h must be two finite numbers (m/s), got ({ux!r}, {uy!r})")
-        n, h = self._n, self.dt
+        h, rl = self.dt, self.layout
+        at_t, at_z, at_u, at_x, at_srob, at_sch, at_w = self._at
         ch = self.channel
-        row = np.empty(8 + 4 * n) if out is None else out
+        row = rl.empty() if out is None else out
         zx, zy = self._zxy
-        row[0] = self.k * h
-        row[1] = zx
-        row[2] = zy
-        row[3] = ux
-        row[4] = uy
+        row[at_t] = self.k * h
+        row[at_z] = zx
+        row[at_z + 1] = zy
+        row[at_u] = ux
+        row[at_u + 1] = uy
         flat = ch.flat
-        row[5:-3] = flat
-        row[-2] = ch.wave_energy / self._m
-        row[-1] = self.w
+        row[at_x] = flat
+        row[at_sch] = ch.wave_energy / self._m
+        row[at_w] = self.w
         sq = float(np.vdot(flat, flat))
         u = ch.u
         u[0] = ux
@@ -239,7 +244,7 @@ class Simulation:
         ch.couple()
         sx, sy = ch.sum_q.tolist()
         qrx, qry = self._qr
-        row[-3] = 0.5 * (sq - 2.0 * (sx * qrx + sy * qry) + self._n * self._qr_sq) / self._m
+        row[at_srob] = 0.5 * (sq - 2.0 * (sx * qrx + sy * qry) + self._n * self._qr_sq) / self._m
         self.w += h * ((zx - qrx) * ux + (zy - qry) * uy)
 
         vel = ch.velocity if self._max_speed is None else self._cap(ch.velocity)
@@ -250,7 +255,7 @@ class Simulation:
         self._z = z
         self._zxy = z.tolist()
         self.k += 1
-        return Frame(row, n)
+        return Sample(row, rl)
 
     def _cap(self, vel: FloatArray) -> FloatArray:
         speed = np.sqrt((vel * vel).sum(axis=1))

@@ -18,6 +18,7 @@ import numpy as np
 from server import export, headless
 from server.metrics import Metrics
 from server.recorder import FloatArray, Recorder, TrialRecord
+from server.rows import RowLayout
 from server.scenario import Scenario
 from server.simulation import Simulation
 
@@ -38,12 +39,13 @@ def measure(
     metrics = Metrics(
         n, np.array(scenario.reference.position), scenario.reference.tolerance, scenario.sim.dt
     )
+    layout = RowLayout(n)
     pending: list[FloatArray] = []
     have = 0
     for count, data in conn.execute(
         "SELECT rows, data FROM samples WHERE trial = ? ORDER BY k0", (trial,)
     ):
-        pending.append(np.frombuffer(data, dtype="<f8").reshape(count, 8 + 4 * n))
+        pending.append(np.frombuffer(data, dtype="<f8").reshape(count, layout.width))
         have += count
         while have >= headless.CHUNK:
             block = np.concatenate(pending)

@@ -592,4 +592,5 @@ class LiveTrial:
         if sees_all:
             msg["participant"] = self.record.participant
             msg["scenario"] = self.record.scenario_name
+            msg["columns"] = self.sim.layout.columns()
         return msg

@@ -546,21 +546,24 @@ class ExperimenterApp {
       t: 0,
     });
     const lines = csv.trim().split("\n");
-    const head = lines[0].split(",");
+    // Columns by name (the header is the server's row layout, as hello's `columns`).
+    const col = new Map(lines[0].split(",").map((name, i) => [name, i]));
+    const at = (name) => col.get(name);
     const n = sc.robots.count;
     const s0 = summary.metrics?.s0 ?? 0;
+    const qAt = Array.from({ length: n }, (_, i) => [at(`q${i + 1}_x`), at(`q${i + 1}_y`)]);
+    const [t, zx, zy, ux, uy] = ["t", "z_x", "z_y", "uh_x", "uh_y"].map(at);
+    const [sRob, sCh, w] = ["S_rob", "S_ch", "W"].map(at);
     const toFrame = (line) => {
       const v = line.split(",").map(Number);
-      const q = [];
-      for (let i = 0; i < n; i++) q.push([v[5 + 2 * i], v[6 + 2 * i]]);
-      const k = head.length;
+      const q = qAt.map(([x, y]) => [v[x], v[y]]);
       return {
-        t: v[0],
-        z: [v[1], v[2]],
-        u: [v[3], v[4]],
+        t: v[t],
+        z: [v[zx], v[zy]],
+        u: [v[ux], v[uy]],
         q,
         eta: q.map((p, i) => [p[0] + offsets[i][0], p[1] + offsets[i][1]]),
-        energy: { S_rob: v[k - 3], S_ch: v[k - 2], W: v[k - 1], S0: s0 },
+        energy: { S_rob: v[sRob], S_ch: v[sCh], W: v[w], S0: s0 },
       };
     };
     const rows = lines.length - 1;
