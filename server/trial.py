@@ -38,8 +38,8 @@ from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
 
 from server.broadcast import Broadcaster, Client, Frames
-from server.drivers.session import DriverUnavailable, RobotSession, describe
-from server.drivers.watch import PausedBy, RobotWatch, claim, close_when_opened
+from server.drivers.session import DriverUnavailable, RobotSession
+from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.errors import Conflict
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, saturate, with_operator
@@ -256,36 +256,7 @@ class LiveTrial:
         if table is None:
             self.start()
             return
-        if self.connecting:
-            raise Conflict(f"cannot start trial {self.id}: it is connecting to its robots")
-        if self.closing:
-            raise Conflict(f"cannot start trial {self.id}: the server is shutting down")
-        claim(self, self._peers())
-        self.connecting = True
-        what = describe(table)
-        self.status(f"driver: connecting to the {what}")
-        opening = asyncio.ensure_future(asyncio.to_thread(RobotSession.open, self.scenario))
-        try:
-            # Shielded: if this request is cancelled, the thread still finishes, and a
-            # session it opened is closed rather than left sending to the robots.
-            session = await asyncio.shield(opening)
-        except asyncio.CancelledError:
-            opening.add_done_callback(close_when_opened)
-            raise
-        except (DriverUnavailable, ScenarioError) as exc:
-            log.warning("trial %s: cannot start: %s", self.id, exc)
-            self.recorder.event(
-                self.id, 0.0, "driver", {"event": "unavailable", "message": str(exc)}
-            )
-            self.status(f"driver: {exc}")
-            raise
-        finally:
-            self.connecting = False
-        if self.state != "created" or self.closing:
-            await asyncio.to_thread(session.close)
-            why = "the server is shutting down" if self.closing else f"it is {self.state}"
-            raise Conflict(f"cannot start trial {self.id}: {why}")
-        self._attach(session)
+        self._attach(await connect(self, table, self._peers()))
         self.start()
 
     def _attach(self, robots: RobotSession) -> None:
@@ -299,12 +270,7 @@ class LiveTrial:
         old.plant.close()
         self.runner = self._make_runner(sim, robots)
         self.broadcaster.reset(Frames(robots.scenario, sim.s0))
-        data: dict[str, Any] = {
-            "event": "ready",
-            "message": f"{robots.description}: ready ({robots.mode} mode)",
-            "mode": robots.mode,
-            "startup": list(robots.startup),
-        }
+        data = ready_event(robots)
         if robots.mode == "closed":
             resolved = robots.scenario.resolved().model_dump(mode="json")
             self.record = dataclasses.replace(self.record, scenario=resolved)
@@ -403,12 +369,7 @@ class LiveTrial:
     def robots_view(self) -> dict[str, Any] | None:
         """The trial's robots for the API: kind, mode, address, health (None before start),
         or None for a simulated trial."""
-        table = self.scenario.driver
-        if table is None:
-            return None
-        if self.robots is not None and self.state in ("running", "paused"):
-            return self.robots.view()
-        return {"kind": table.kind, "mode": table.mode, "address": describe(table), "health": None}
+        return robots_view(self.scenario.driver, self.robots, self.state)
 
     # -- live parameters ---------------------------------------------------------------------
 

@@ -11,8 +11,9 @@ trial's events, the log and ``status`` messages, pauses a running trial whose dr
 unhealthy, and resumes a trial that the driver paused once the driver has been healthy for
 ``RESUME_SETTLE`` s.
 
-Two trials never drive the same robots: :func:`claim` refuses a start while another live
-trial holds (or is connecting to) any of them.
+A trial's start on real robots goes through :func:`connect`: it refuses while another live
+trial holds (or is connecting to) any of the same robots (:func:`claim`), then opens the
+session in a worker thread.
 """
 
 from __future__ import annotations
@@ -23,12 +24,13 @@ import logging
 import threading
 import time
 from collections.abc import Iterable
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
-from server.drivers.session import RobotSession, resources
+from server.drivers.session import DriverUnavailable, RobotSession, describe, resources
 from server.errors import Conflict
 from server.recorder import Recorder
 from server.scenario import Driver as DriverTable
+from server.scenario import Scenario, ScenarioError
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +188,78 @@ def claim(trial: Holder, peers: Iterable[Holder]) -> None:
                 f"cannot start trial {trial.id}: trial {other.id} ({other.state}) drives "
                 f"the same robots ({sorted(shared)[0]}); stop it first"
             )
+
+
+class Starting(Holder, Protocol):
+    """A live trial, as :func:`connect` sees it."""
+
+    connecting: bool
+
+    @property
+    def scenario(self) -> Scenario: ...
+    @property
+    def closing(self) -> bool: ...
+    @property
+    def recorder(self) -> Recorder: ...
+
+    def status(self, reason: str) -> None: ...
+
+
+async def connect(trial: Starting, table: DriverTable, peers: Iterable[Holder]) -> RobotSession:
+    """Open the robots of a ``created`` trial (event loop; the blocking part in a worker
+    thread, at most ``READY_TIMEOUT`` s). Raises Conflict (another trial holds the same
+    robots, the server is shutting down, or the trial changed meanwhile), DriverUnavailable
+    (naming the driver, its address and why) or ScenarioError (measured poses that are no
+    valid start), each also recorded as a ``driver`` event and told to the console."""
+    if trial.connecting:
+        raise Conflict(f"cannot start trial {trial.id}: it is connecting to its robots")
+    if trial.closing:
+        raise Conflict(f"cannot start trial {trial.id}: the server is shutting down")
+    claim(trial, peers)
+    trial.connecting = True
+    trial.status(f"driver: connecting to the {describe(table)}")
+    opening = asyncio.ensure_future(asyncio.to_thread(RobotSession.open, trial.scenario))
+    try:
+        # Shielded: if this request is cancelled, the thread still finishes, and a
+        # session it opened is closed rather than left sending to the robots.
+        session = await asyncio.shield(opening)
+    except asyncio.CancelledError:
+        opening.add_done_callback(close_when_opened)
+        raise
+    except (DriverUnavailable, ScenarioError) as exc:
+        log.warning("trial %s: cannot start: %s", trial.id, exc)
+        trial.recorder.event(trial.id, 0.0, "driver", {"event": "unavailable", "message": str(exc)})
+        trial.status(f"driver: {exc}")
+        raise
+    finally:
+        trial.connecting = False
+    if trial.state != "created" or trial.closing:
+        await asyncio.to_thread(session.close)
+        why = "the server is shutting down" if trial.closing else f"it is {trial.state}"
+        raise Conflict(f"cannot start trial {trial.id}: {why}")
+    return session
+
+
+def ready_event(robots: RobotSession) -> dict[str, Any]:
+    """The ``driver`` event of robots that are ready for the trial."""
+    return {
+        "event": "ready",
+        "message": f"{robots.description}: ready ({robots.mode} mode)",
+        "mode": robots.mode,
+        "startup": list(robots.startup),
+    }
+
+
+def robots_view(
+    table: DriverTable | None, robots: RobotSession | None, state: str
+) -> dict[str, Any] | None:
+    """A trial's robots for the API: kind, mode, address, health (None before the start),
+    or None for a simulated trial."""
+    if table is None:
+        return None
+    if robots is not None and state in ("running", "paused"):
+        return robots.view()
+    return {"kind": table.kind, "mode": table.mode, "address": describe(table), "health": None}
 
 
 def close_when_opened(opening: asyncio.Future[RobotSession]) -> None:
