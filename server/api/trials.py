@@ -283,7 +283,11 @@ async def set_params(
 ) -> dict[str, Any]:
     """Change ``channel.delay`` (s, one number or one per edge), ``operator.gain`` (1/s,
     the operator model's K) or ``operator.vmax`` (m/s, the limit of commands and models)
-    now. Each change is recorded as a ``param`` event at its trial time."""
+    now. The changed scenario is validated as a scenario file would be: a value the file
+    refuses is a 422 with the file's message for each bad field, and nothing changes; a
+    delay whose lines would not be rebuilt between two ticks is a 422 naming
+    ``MAX_LIVE_DELAY_SLOTS``. Each change is recorded as a ``param`` event at its trial
+    time."""
     live = _live(server, trial)
     # Planned in a worker thread (validating a large scenario takes a while), applied here.
     planned = await asyncio.to_thread(live.plan_params, changes)
