@@ -91,6 +91,10 @@ class LiveTrial:
         self.started: float | None = None
         self.ended: float | None = None
         self.pause_reason: str | None = None
+        #: What the trial runs now: the scenario with its operator model and the live
+        #: parameter changes so far (the base of the next change; ``scenario`` stays the
+        #: one it was created with).
+        self.current = self._with_model(scenario)
         self.display = scenario.display
         self.deadman = scenario.display.deadman
         self.gain = scenario.operator.gain
@@ -103,10 +107,6 @@ class LiveTrial:
             self.model = make_operator(driven)
             self.gain, self.vmax = driven.operator.gain, driven.operator.vmax
             self.control = "model"
-        #: What the trial runs now: the scenario with its operator model and the live
-        #: parameter changes so far (the base of the next change; ``scenario`` stays the
-        #: one it was created with).
-        self.current = self._with_model(scenario)
         # (ux, uy, seq, receive time on time.monotonic): swapped whole, read by the runner.
         self._cmd: tuple[float, float, int, float] = (0.0, 0.0, -1, -math.inf)
         self._bucket = max(2.0, scenario.display.command_rate * BURST_SECONDS)
