@@ -69,6 +69,42 @@ def test_the_planner_refuses_what_a_file_refuses_with_the_same_message(
     assert from_plan.value.source == "params"
 
 
+#: Values near or over the scenario's bounds, on a kinematic plant (no pymunk step rule):
+#: whatever the file says of each, the planner says the same.
+EDGES = [
+    ("operator.vmax", 1e308),
+    ("operator.vmax", 100.0),
+    ("operator.vmax", 100.5),
+    ("operator.gain", 1e308),
+    ("operator.gain", 10_000.0),
+    ("operator.gain", 1e5),
+    ("operator.gain", True),
+    ("operator.vmax", "0.3"),
+    ("channel.delay", 0),
+    ("channel.delay", 1e5),
+]
+
+
+@pytest.mark.parametrize(("key", "value"), EDGES, ids=[f"{k}={v!r}" for k, v in EDGES])
+def test_the_planner_agrees_with_the_file_on_every_bound(key: str, value: Any) -> None:
+    base = {**tomllib.loads(PAPER.read_text(encoding="utf-8")), "sim": {"plant": "kinematic"}}
+    current = Scenario.parse(base)
+    try:
+        expected = scenario_mod.loads(file_with(key, value, base))
+    except ScenarioError as exc:
+        with pytest.raises(ScenarioError) as from_plan:
+            plan(current, {key: value})
+        assert problems(from_plan.value) == problems(exc)
+        return
+    try:
+        planned = plan(current, {key: value})
+    except ScenarioError as exc:  # only the live rule may refuse what a file accepts
+        assert [p.field for p in exc.problems] == ["channel.delay"], problems(exc)
+        assert "MAX_LIVE_DELAY_SLOTS" in exc.problems[0].message
+        return
+    assert planned.scenario == expected
+
+
 def test_a_direct_channel_refuses_a_live_delay_as_its_file_does() -> None:
     base = {"channel": {"kind": "direct", "delay": 0.0}, "sim": {"plant": "kinematic"}}
     with pytest.raises(ScenarioError) as from_file:
