@@ -8,20 +8,37 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.recorder import Recorder
-from server.registry import Trials
+from server.recorder import Recorder, TrialRecord
 from server.scenario import Scenario, ScenarioError
+from server.trial import LiveTrial
 from tests.servers import FAST
+
+
+def record(scenario: Scenario, operator: str | None) -> TrialRecord:
+    return TrialRecord(
+        id="t1",
+        created=0.0,
+        scenario_name=scenario.name,
+        scenario=scenario.resolved().model_dump(mode="json"),
+        overrides={},
+        participant=None,
+        condition=None,
+        operator=operator,
+        autostart=False,
+        token="p",
+        observer_token="o",
+        n=scenario.robots.count,
+        state="created",
+    )
 
 
 def test_a_plan_applies_whole_and_a_refused_one_changes_nothing(tmp_path: Path) -> None:
     async def run() -> None:
         recorder = Recorder(tmp_path / "hrn.db")
-        trials = Trials(recorder, idle_evict=60.0)
+        s = Scenario.parse(FAST)
+        live = LiveTrial(record(s, "proportional:gain=1.0"), s, recorder)
+        recorder.create_trial(live.record)
         try:
-            live = trials.create(
-                Scenario.parse(FAST), "fast", {}, None, None, "proportional:gain=1.0", False
-            )
             before = live.current
             lines = live.sim.channel.edge_ticks.copy()
             with pytest.raises(ScenarioError):
@@ -45,7 +62,7 @@ def test_a_plan_applies_whole_and_a_refused_one_changes_nothing(tmp_path: Path) 
             assert change["previous"] == 1.0 and live.gain == 4.0 and live.vmax == 0.25
             live.stop()
         finally:
-            await trials.shutdown()
+            await live.broadcaster.aclose()
             recorder.close()
         stored = Recorder(tmp_path / "hrn.db")
         try:
