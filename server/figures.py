@@ -73,7 +73,7 @@ MAX_POINTS = 8000
 DPI = 150
 
 #: A trial id of the live server (``uuid4().hex[:12]``).
-TRIAL_ID = re.compile(r"^[0-9a-f]{12}$")
+TRIAL_ID = re.compile(r"[0-9a-f]{12}")
 
 
 class FigureError(ValueError):
@@ -247,7 +247,7 @@ def fetch(url: str, token: str, trial: str, timeout: float = 60.0) -> Trial:
     """A trial from a running server (``hrn serve``): its samples.csv and summary.json
     through the REST API, with the experimenter token."""
     base = url.rstrip("/")
-    if not TRIAL_ID.match(trial):
+    if not TRIAL_ID.fullmatch(trial):
         raise FigureError(f"trial id: expected 12 hex digits, got {trial!r}")
 
     def get(name: str) -> bytes:
@@ -766,7 +766,7 @@ def add_command(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
 
 def _open(spec: str, args: argparse.Namespace) -> Trial:
     path = Path(spec)
-    if path.exists() or not TRIAL_ID.match(spec):
+    if path.exists() or not TRIAL_ID.fullmatch(spec):
         return load(path)
     url = args.server or os.environ.get("HRN_URL") or "http://127.0.0.1:8000"
     token = args.token or os.environ.get("HRN_TOKEN")

@@ -4,7 +4,9 @@ Both are folders of ``NAME.toml`` files; the file's stem is the scenario's name 
 Shipped scenarios come with the project (``scenarios/`` in the repository) and cannot be
 replaced or deleted through the server; user scenarios live in a folder of their own
 (``hrn serve --scenarios DIR``), stored as the TOML that ``Scenario.to_toml`` writes. A user
-scenario cannot take a shipped one's name, so a name always means one file.
+scenario cannot take a shipped one's name, nor one that differs from an existing name only in
+case (``Paper-Delay`` beside ``paper-delay``), so a name always means one file, on any file
+system. Names are matched in full: ``"paper-delay\n"`` is no name.
 """
 
 from __future__ import annotations
@@ -15,18 +17,42 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from server.errors import Conflict, HrnError
 from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
 
-NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+#: A scenario name, matched in full (``NAME.fullmatch``).
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 NAME_RULE = "1-64 letters, digits, '_', '-' or '.', starting with a letter or digit"
 
 
-class ReadOnly(PermissionError):
-    """A shipped scenario cannot be changed."""
+class ReadOnly(HrnError):
+    """A shipped scenario cannot be changed (HTTP 403)."""
+
+    status = 403
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        super().__init__(
+            f"{name!r} is shipped with hrn-testbed and read-only; save it under another name"
+        )
 
 
-class Exists(FileExistsError):
-    """A scenario of that name exists already."""
+class Exists(Conflict):
+    """A scenario of that name, or of a name that differs only in case, exists (HTTP 409)."""
+
+    def __init__(self, name: str, existing: str, shipped: bool) -> None:
+        self.name, self.existing, self.shipped = name, existing, shipped
+        what = "a shipped scenario" if shipped else "a scenario"
+        if existing == name:
+            hint = "choose another name" if shipped else f"PUT /api/scenarios/{name} replaces it"
+            msg = f"{what} named {name!r} exists; {hint}"
+        else:
+            msg = (
+                f"{name!r} differs only in case from {what} named {existing!r}; names are "
+                "compared without case: choose another name"
+                + ("" if shipped else f", or use {existing!r}")
+            )
+        super().__init__(msg)
 
 
 @dataclass(frozen=True)
@@ -60,12 +86,23 @@ class Library:
         return [found[k] for k in sorted(found)]
 
     def find(self, name: str) -> Entry | None:
-        if not NAME.match(name):
+        """The scenario of exactly this name, or None."""
+        if not NAME.fullmatch(name):
             return None
         for folder, ro in ((self.shipped, True), (self.user, False)):
             p = folder / f"{name}.toml"
-            if p.is_file():
+            if p.is_file() and p.stem == name:  # the stem: a case-blind file system
                 return Entry(name, p, ro)
+        return None
+
+    def same_without_case(self, name: str) -> Entry | None:
+        """An existing scenario whose name equals ``name`` without case (shipped first)."""
+        key = name.casefold()
+        for folder, ro in ((self.shipped, True), (self.user, False)):
+            if folder.is_dir():
+                for p in sorted(folder.glob("*.toml")):
+                    if p.stem.casefold() == key:
+                        return Entry(p.stem, p, ro)
         return None
 
     def raw(self, name: str) -> tuple[Entry, dict[str, Any]]:
@@ -88,13 +125,17 @@ class Library:
 
     def save(self, name: str, scenario: Scenario, replace: bool) -> bool:
         """Write a user scenario; True if it replaced one. Raises ReadOnly for a shipped
-        name, Exists when ``replace`` is false and the name is taken."""
+        name when ``replace``, Exists when the name is taken (``replace`` false, or shipped),
+        or differs only in case from an existing one."""
         check_name(name)
         entry = self.find(name)
         if entry is not None and entry.read_only:
-            raise ReadOnly(name)
+            raise ReadOnly(name) if replace else Exists(name, name, shipped=True)
         if entry is not None and not replace:
-            raise Exists(name)
+            raise Exists(name, name, shipped=False)
+        other = self.same_without_case(name)
+        if other is not None and other.name != name:
+            raise Exists(name, other.name, shipped=other.read_only)
         self.user.mkdir(parents=True, exist_ok=True)
         path = self.user / f"{name}.toml"
         tmp = path.with_suffix(".toml.tmp")
@@ -112,5 +153,6 @@ class Library:
 
 
 def check_name(name: str) -> None:
-    if not NAME.match(name):
+    """Refuse a name that breaks NAME_RULE (422), the whole string checked."""
+    if not NAME.fullmatch(name):
         raise ScenarioError("name", [Problem("name", name, f"a scenario name is {NAME_RULE}")])

@@ -18,20 +18,57 @@ import itertools
 import math
 import tomllib
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic.fields import FieldInfo
 
 from server.errors import Invalid
+
+# -- limits: what a scenario may ask for ------------------------------------------------------
+# Each is far above what a study needs (the paper: dt = 0.01 s, T = 0.5 s, 600 s; a lab at
+# dt = 1 ms, T = 5 s, one hour) and far below what would exhaust a server. The error that
+# enforces one names it.
+
+#: Most delay-line slots a channel may hold: ticks of the longest delay x half-edges (each
+#: slot is one message, 2 floats: 16 bytes, so at most 160 MB).
+MAX_DELAY_SLOTS = 10_000_000
+#: Most ticks in a trial: sim.duration / sim.dt (10 h at dt = 1 ms, 100 h at dt = 0.01 s).
+MAX_TICKS = 36_000_000
+#: Most sample values a trial may produce: ticks x (8 + 4 x robots.count) (12 GB of float64;
+#: an hour at dt = 1 ms with up to 102 robots).
+MAX_SAMPLE_VALUES = 1_500_000_000
+#: Most ticks the operator model's reaction delay may span: operator.reaction_delay / sim.dt.
+MAX_REACTION_TICKS = 1_000_000
+#: Largest speed (m/s): operator.vmax, operator.noise, robots.max_speed, driver.max_speed.
+MAX_SPEED = 100.0
+#: Largest gain: operator.gain, display.drag_gain (1/s), graph.a, graph.b, channel.sigma.
+MAX_GAIN = 10_000.0
+#: Largest length (m): the field's sides, |coordinates|, radii, tolerances.
+MAX_LENGTH = 10_000.0
+#: Largest sim.seed: 2^53 - 1, so that it is exact in every JSON reader.
+MAX_SEED = 2**53 - 1
+
+
+def _limited(name: str, value: float) -> dict[str, Any]:
+    """Field arguments of an upper bound that the error message names (see _limit_name)."""
+    return {"le": value, "json_schema_extra": {"limit": name}}
+
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Point = tuple[Finite, Finite]
+Length = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_LENGTH", MAX_LENGTH))]
+Coordinate = Annotated[
+    float, Field(ge=-MAX_LENGTH, allow_inf_nan=False, **_limited("MAX_LENGTH", MAX_LENGTH))
+]
+Speed = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))]
+Gain = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_GAIN", MAX_GAIN))]
+Point = tuple[Coordinate, Coordinate]
 
 #: The paper's formation offsets d_1..d_6 (m), Section V-A.
 PAPER_OFFSETS: tuple[Point, ...] = (
@@ -51,13 +88,13 @@ class _Model(BaseModel):
 class FieldSize(_Model):
     """The rectangular arena [0, width] x [0, height] (m), walled on all four sides."""
 
-    width: Positive = 3.5
-    height: Positive = 2.5
+    width: Length = 3.5
+    height: Length = 2.5
 
 
 class Robots(_Model):
     count: Annotated[int, Field(ge=1, le=100_000)] = 6
-    radius: Positive = 0.06
+    radius: Length = 0.06
     """Body radius (m)."""
     initial: Point | list[Point] = (2.6, 1.6)
     """q_i(0) (m): one point for every robot, or one point per robot."""
@@ -66,7 +103,7 @@ class Robots(_Model):
     count = 6, a centred grid with spacing 3 radius otherwise."""
     accessible: list[int] = [3, 4]
     """V_h, 1-based ids of the robots the operator commands and sees."""
-    max_speed: Positive | None = None
+    max_speed: Speed | None = None
     """Cap on each robot's speed (m/s); none by default."""
 
 
@@ -74,9 +111,9 @@ class Graph(_Model):
     edges: list[tuple[int, int]] | None = None
     """Undirected edges, each pair once, 1-based. Default: the ring 1-2-...-n-1 (the paper's
     graph is only drawn in a lost figure; the ring is our stated assumption)."""
-    a: Positive | list[Positive] = 0.2
+    a: Gain | list[Gain] = 0.2
     """a_ij: scalar, or one per edge in the order of ``edges``."""
-    b: Positive | list[Positive] = 0.05
+    b: Gain | list[Gain] = 0.05
     """b_ij: scalar, or one per edge."""
 
 
@@ -84,7 +121,7 @@ class Channel(_Model):
     kind: Literal["direct", "delayed", "scattering"] = "scattering"
     delay: NonNegative | list[NonNegative] = 0.5
     """T (s): scalar, or one per edge. Must be 0 for ``direct``."""
-    sigma: Positive = 1.0
+    sigma: Gain = 1.0
     """Scattering impedance."""
     history: Literal["steady", "zero"] = "steady"
     """What the delay lines hold before t = 0."""
@@ -93,7 +130,7 @@ class Channel(_Model):
 class Reference(_Model):
     position: Point = (0.55, 0.60)
     """q_r (m)."""
-    tolerance: Positive = 0.05
+    tolerance: Length = 0.05
     """Arrival tolerance (m)."""
 
 
@@ -103,26 +140,28 @@ class Sim(_Model):
     duration: Positive = 600.0
     """Trial length (s)."""
     plant: Literal["pymunk", "kinematic"] = "pymunk"
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0, **_limited("MAX_SEED", MAX_SEED))] = 0
 
 
 class Operator(_Model):
     """The operator model of headless runs, and the speed limit of every operator."""
 
     model: Literal["proportional", "waypoints", "replay", "none"] = "proportional"
-    gain: Positive = 0.5
+    gain: Gain = 0.5
     """K in u_h = sat_vmax(K (target - z)) (1/s)."""
-    vmax: Positive = 0.2
+    vmax: Speed = 0.2
     """Operator speed limit (m/s): caps models and clamps human commands alike."""
     reaction_delay: NonNegative = 0.0
     """tau_h (s): the model sees z(t - tau_h)."""
     lag: NonNegative = 0.0
     """Time constant of a first-order lag on u_h (s); 0 means none."""
-    noise: NonNegative = 0.0
+    noise: Annotated[
+        float, Field(ge=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))
+    ] = 0.0
     """Standard deviation of white noise added to u_h per axis (m/s), seeded by sim.seed."""
     points: list[Point] = []
     """waypoints: targets visited in order before q_r."""
-    reach: Positive = 0.05
+    reach: Length = 0.05
     """waypoints: distance (m) at which z counts as having reached a target."""
     times: list[NonNegative] | None = None
     """waypoints: the time (s) each point becomes the target, instead of on reaching the
@@ -146,7 +185,7 @@ class Display(_Model):
     condition: bool = False
     rate: Annotated[float, Field(gt=0, le=240, allow_inf_nan=False)] = 60.0
     """Frames per second sent to browsers."""
-    drag_gain: Positive = 1.0
+    drag_gain: Gain = 1.0
     """Browser drag: u_h = drag_gain * (pointer - press point) (1/s), then clamped."""
     on_disconnect: Literal["pause", "continue", "model"] = "pause"
     """What a live trial does when its participant's connection drops: ``pause`` it,
@@ -166,7 +205,7 @@ class Driver(_Model):
     mode: Literal["mirror", "closed"] = "mirror"
     """``mirror``: the simulation stays the plant and the robots get the same velocities (a
     dry run); ``closed``: the robots are the plant, their measured poses are the positions."""
-    max_speed: Positive = 0.3
+    max_speed: Speed = 0.3
     """Speed limit per robot applied before a command leaves the process (m/s)."""
     max_accel: Positive = 1.0
     """Acceleration limit per robot (m/s^2): |v[k] - v[k-1]| <= max_accel * dt."""
@@ -217,14 +256,14 @@ class Box(_Model):
 class Circle(_Model):
     kind: Literal["circle"]
     center: Point
-    radius: Positive
+    radius: Length
 
 
 class Segment(_Model):
     kind: Literal["segment"]
     a: Point
     b: Point
-    thickness: Positive = 0.02
+    thickness: Length = 0.02
 
 
 class Polygon(_Model):
@@ -303,6 +342,8 @@ class Scenario(_Model):
             scenario = cls.model_validate(dict(data))
         except ValidationError as exc:
             raise ScenarioError(source, _problems_from_pydantic(exc)) from None
+        except RecursionError:
+            raise ScenarioError(source, [_too_deep("scenario")]) from None
         problems = check(scenario)
         if problems:
             raise ScenarioError(source, problems)
@@ -310,6 +351,10 @@ class Scenario(_Model):
 
     def to_toml(self) -> str:
         return tomli_w.dumps(_tomlable(self.model_dump(mode="json", exclude_none=True)))
+
+
+def _too_deep(field: str) -> Problem:
+    return Problem(field, None, "nested too deeply to read (a scenario is a few tables deep)")
 
 
 @dataclass(frozen=True)
@@ -361,6 +406,8 @@ def loads(text: str, source: str = "scenario", overrides: Sequence[str] = ()) ->
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(source, [Problem("toml", None, f"not valid TOML: {exc}")]) from None
+    except RecursionError:
+        raise ScenarioError(source, [_too_deep("toml")]) from None
     return Scenario.parse(apply_overrides(data, overrides, source), source=source)
 
 
@@ -616,6 +663,64 @@ def check(s: Scenario) -> list[Problem]:
                 f"dt x speed ({vtop} m/s) must stay below robots.radius = {s.robots.radius}",
             )
         )
+    problems.extend(_check_budgets(s, edges))
+    return problems
+
+
+def _check_budgets(s: Scenario, edges: Sequence[tuple[int, int]]) -> list[Problem]:
+    """What the trial would allocate, against the MAX_* limits, before anything is built."""
+    problems: list[Problem] = []
+    dt = s.sim.dt
+    ticks = s.sim.duration / dt
+    cols = 8 + 4 * s.robots.count
+    if ticks > MAX_TICKS:
+        problems.append(
+            Problem(
+                "sim.duration",
+                s.sim.duration,
+                f"{s.sim.duration:g} s at sim.dt = {dt:g} s is {ticks:.3g} ticks; the limit is "
+                f"MAX_TICKS = {MAX_TICKS:,}: shorten sim.duration or lengthen sim.dt",
+            )
+        )
+    elif ticks * cols > MAX_SAMPLE_VALUES:
+        problems.append(
+            Problem(
+                "sim.duration",
+                s.sim.duration,
+                f"{ticks:.3g} ticks of {cols} sample values each (8 + 4 x robots.count) is "
+                f"{ticks * cols:.3g} values; the limit is MAX_SAMPLE_VALUES = "
+                f"{MAX_SAMPLE_VALUES:,}: shorten sim.duration or lengthen sim.dt",
+            )
+        )
+    delays = s.per_edge(s.channel.delay)
+    if s.channel.kind != "direct" and delays and len(delays) == len(edges):
+        longest = max(delays)
+        depth, half = longest / dt, 2 * len(edges)
+        if depth < 2.0**62:  # as the channel rounds it
+            slots: float = round(depth) * half
+            count = f"{slots:,} delay-line slots ({round(depth):,} ticks x {half} half-edges)"
+        else:
+            slots = depth * half
+            count = f"{slots:.3g} delay-line slots ({depth:.3g} ticks x {half} half-edges)"
+        if slots > MAX_DELAY_SLOTS:
+            problems.append(
+                Problem(
+                    "channel.delay",
+                    s.channel.delay,
+                    f"a delay of {longest:g} s at sim.dt = {dt:g} s needs {count}; the limit "
+                    f"is MAX_DELAY_SLOTS = {MAX_DELAY_SLOTS:,}",
+                )
+            )
+    reaction = s.operator.reaction_delay / dt
+    if reaction > MAX_REACTION_TICKS:
+        problems.append(
+            Problem(
+                "operator.reaction_delay",
+                s.operator.reaction_delay,
+                f"{s.operator.reaction_delay:g} s at sim.dt = {dt:g} s is {reaction:.3g} ticks "
+                f"to remember; the limit is MAX_REACTION_TICKS = {MAX_REACTION_TICKS:,}",
+            )
+        )
     return problems
 
 
@@ -828,6 +933,9 @@ def _problem_from_pydantic(err: Mapping[str, Any]) -> Problem:
         }[kind]
         bound = next(iter(ctx.values()), "?")
         msg = f"must be {sym} {bound}"
+        limit = _limit_name(loc, bound)
+        if limit is not None:
+            msg += f" (the limit {limit})"
     elif kind == "literal_error":
         msg = f"must be one of {ctx.get('expected', '?')}"
     elif kind == "union_tag_invalid":
@@ -843,6 +951,39 @@ def _is_union_tag(part: Any) -> bool:
         part in {"float", "int", "box", "circle", "segment", "polygon", "constrained-float"}
         or part.startswith(("list[", "tuple[", "function-"))
     )
+
+
+def _limit_name(loc: Sequence[Any], bound: Any) -> str | None:
+    """The name of the limit constant (MAX_SPEED...) behind a bound that ``loc`` broke."""
+    model: type[BaseModel] | None = Scenario
+    info: FieldInfo | None = None
+    for part in loc:
+        if model is None or isinstance(part, int):
+            continue
+        info = model.model_fields.get(str(part))
+        if info is None:
+            return None
+        model = _model_of(info.annotation)
+    if info is None:
+        return None
+    names = {
+        f.json_schema_extra["limit"]
+        for f in _field_infos(info, depth=0)
+        if isinstance(f.json_schema_extra, dict)
+        and any(bound in (getattr(m, "le", None), getattr(m, "ge", None)) for m in f.metadata)
+    }
+    return ", ".join(sorted(map(str, names))) or None
+
+
+def _field_infos(ann: Any, depth: int) -> Iterator[FieldInfo]:
+    """Every FieldInfo in an annotation (through unions, lists, tuples and Annotated)."""
+    if depth > 8:
+        return
+    if isinstance(ann, FieldInfo):
+        yield ann
+        ann = ann.annotation
+    for arg in typing.get_args(ann):
+        yield from _field_infos(arg, depth + 1)
 
 
 def _allowed_keys(loc: Sequence[Any]) -> list[str]:

@@ -281,3 +281,39 @@ def test_no_token_and_a_participant_token_are_refused_everywhere(live: Live) -> 
     assert checked == len(_experimenter_routes())
     assert live.trial(trial["id"])["state"] == "created"  # nothing was done by anyone
     assert live.http.get("/openapi.json").status_code == 200
+
+
+# -- hostile input (issue 8: repros 4, 5, 6) -------------------------------------------------
+
+
+def test_a_trial_over_an_allocation_budget_is_422_naming_field_and_limit(live: Live) -> None:
+    # Repro 4: these overrides once tried to allocate 349 TiB; the client got a reset.
+    r = live.http.post(
+        "/api/trials",
+        json={"scenario": "fast", "overrides": {"sim.dt": 1e-6, "channel.delay": 1e6}},
+    )
+    assert "channel.delay" in fields(r)
+    detail = {p["field"]: p for p in r.json()["detail"]}
+    assert "MAX_DELAY_SLOTS" in detail["channel.delay"]["message"]
+    assert detail["channel.delay"]["value"] == 1e6
+    r = live.http.post(
+        "/api/trials", json={"scenario": "fast", "overrides": {"operator.vmax": 1e308}}
+    )
+    assert fields(r) == {"operator.vmax"} and "MAX_SPEED" in r.json()["detail"][0]["message"]
+    assert live.http.get("/api/trials").json() == []
+    live.create()  # the server goes on
+
+
+def test_scenario_names_are_matched_in_full_and_without_case(live: Live) -> None:
+    # Repro 5: "fast\n" was stored beside the shipped "fast"; "FAST" too.
+    http = live.http
+    assert fields(http.post("/api/scenarios", json={**FAST, "name": "fast\n"})) == {"name"}
+    for r in (
+        http.post("/api/scenarios", json={**FAST, "name": "FAST"}),
+        http.put("/api/scenarios/Fast", json={**FAST, "name": "Fast"}),
+    ):
+        assert r.status_code == 409, r.text
+        assert "'fast'" in r.json()["detail"] and "case" in r.json()["detail"]
+    assert http.get("/api/scenarios/fast%0A").status_code == 404
+    assert [s["name"] for s in http.get("/api/scenarios").json()] == ["fast"]
+    assert not (live.tmp / "user").exists()

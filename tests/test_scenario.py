@@ -255,3 +255,184 @@ def test_unknown_key_in_an_optional_table_lists_the_allowed_keys() -> None:
         "unknown key in driver",
         "pose_timeout",
     )
+
+
+# == budgets, bounds and the cross-field checks without a test (issue 8 repro 4, issue 9) =====
+#
+# Each budget is tested at its boundary: the largest scenario under the limit passes, one
+# step over is refused naming the field and the limit, so a loosened limit fails a test.
+
+
+KINEMATIC: dict[str, Any] = {"sim": {"plant": "kinematic"}}
+
+
+def _with(data: dict[str, Any], **tables: dict[str, Any]) -> dict[str, Any]:
+    out = {k: dict(v) for k, v in data.items()}
+    for k, v in tables.items():
+        out[k] = {**out.get(k, {}), **v}
+    return out
+
+
+class TestBudgets:
+    def test_the_349_tib_request_is_refused_naming_the_fields_and_limits(self) -> None:
+        # Issue 8 repro 4: dt = 1e-6 s with T = 1e6 s once tried to allocate 349 TiB.
+        found = {
+            p.field: p.message for p in problems({"sim": {"dt": 1e-6}, "channel": {"delay": 1e6}})
+        }
+        assert "MAX_DELAY_SLOTS = 10,000,000" in found["channel.delay"]
+        assert "12,000,000,000,000 delay-line slots" in found["channel.delay"]
+        assert "MAX_TICKS = 36,000,000" in found["sim.duration"]
+
+    def test_a_studys_scenarios_pass(self) -> None:
+        Scenario.parse({})  # the paper: dt 0.01 s, T 0.5 s, 600 s
+        Scenario.parse({"sim": {"dt": 0.001, "duration": 3600.0}, "channel": {"delay": 5.0}})
+
+    def test_delay_slots_at_the_limit(self) -> None:
+        # 6 robots on a ring: 12 half-edges; dt = 1e-3 s (kinematic: no pymunk dt bound).
+        depth = scenario.MAX_DELAY_SLOTS // 12  # ticks of delay that still fit
+        at = _with(KINEMATIC, sim={"plant": "kinematic", "dt": 1e-3, "duration": 10.0})
+        Scenario.parse(_with(at, channel={"delay": depth * 1e-3}))
+        refused(
+            _with(at, channel={"delay": (depth + 1) * 1e-3}),
+            "channel.delay",
+            "MAX_DELAY_SLOTS",
+            f"{depth + 1:,} ticks x 12 half-edges",
+        )
+
+    def test_the_longest_of_per_edge_delays_counts(self) -> None:
+        depth = scenario.MAX_DELAY_SLOTS // 12 + 1
+        data = _with(KINEMATIC, sim={"plant": "kinematic", "dt": 1e-3, "duration": 10.0})
+        data["channel"] = {"delay": [0.5] * 5 + [depth * 1e-3]}
+        refused(data, "channel.delay", "MAX_DELAY_SLOTS")
+
+    def test_a_direct_channel_allocates_no_delay_line(self) -> None:
+        Scenario.parse({"channel": {"kind": "direct", "delay": 0.0}, "sim": {"dt": 1e-4}})
+
+    def test_ticks_at_the_limit(self) -> None:
+        dt = 0.01
+        Scenario.parse({"sim": {"dt": dt, "duration": scenario.MAX_TICKS * dt}})
+        refused(
+            {"sim": {"dt": dt, "duration": scenario.MAX_TICKS * dt * 1.001}},
+            "sim.duration",
+            "MAX_TICKS = 36,000,000",
+        )
+
+    def test_sample_values_at_the_limit(self) -> None:
+        # 100 robots: 408 values a tick; the ticks that fit under MAX_SAMPLE_VALUES.
+        cols = 8 + 4 * 100
+        ticks = scenario.MAX_SAMPLE_VALUES // cols
+        base = {
+            "robots": {"count": 100, "radius": 0.01, "accessible": [1]},
+            "field": {"width": 50.0, "height": 50.0},
+            "reference": {"position": [10.0, 10.0]},
+            "sim": {"plant": "kinematic", "dt": 0.01},
+        }
+        Scenario.parse(_with(base, sim={"duration": ticks * 0.01}))
+        refused(
+            _with(base, sim={"duration": (ticks + 100) * 0.01}),
+            "sim.duration",
+            "MAX_SAMPLE_VALUES",
+            f"{cols} sample values",
+        )
+
+    def test_reaction_delay_ticks_at_the_limit(self) -> None:
+        dt = 0.01
+        Scenario.parse({"operator": {"reaction_delay": scenario.MAX_REACTION_TICKS * dt}})
+        refused(
+            {"operator": {"reaction_delay": (scenario.MAX_REACTION_TICKS + 1) * dt}},
+            "operator.reaction_delay",
+            "MAX_REACTION_TICKS",
+        )
+
+    def test_limits_apply_to_overrides_too(self) -> None:
+        with pytest.raises(ScenarioError) as info:
+            scenario.loads("", overrides=["sim.dt=1e-6", "channel.delay=1e6"])
+        assert "MAX_DELAY_SLOTS" in str(info.value)
+
+
+class TestBounds:
+    @pytest.mark.parametrize(
+        ("field", "value", "limit"),
+        [
+            ("operator.vmax", 1e308, "MAX_SPEED"),
+            ("operator.noise", 101.0, "MAX_SPEED"),
+            ("robots.max_speed", 1e9, "MAX_SPEED"),
+            ("operator.gain", 1e308, "MAX_GAIN"),
+            ("display.drag_gain", 1e5, "MAX_GAIN"),
+            ("graph.a", 1e5, "MAX_GAIN"),
+            ("graph.b", 1e5, "MAX_GAIN"),
+            ("channel.sigma", 1e300, "MAX_GAIN"),
+            ("field.width", 1e6, "MAX_LENGTH"),
+            ("robots.radius", 1e6, "MAX_LENGTH"),
+            ("reference.tolerance", 1e6, "MAX_LENGTH"),
+            ("operator.reach", 1e6, "MAX_LENGTH"),
+            ("sim.seed", 2**53, "MAX_SEED"),
+        ],
+    )
+    def test_a_value_over_its_bound_names_the_limit(
+        self, field: str, value: float, limit: str
+    ) -> None:
+        table, key = field.split(".")
+        refused({table: {key: value}}, field, f"(the limit {limit})")
+
+    def test_coordinates_are_bounded(self) -> None:
+        refused({"reference": {"position": [1e300, 0.5]}}, "reference.position", "MAX_LENGTH")
+        refused({"robots": {"initial": [-1e300, 0.5]}}, "robots.initial", "MAX_LENGTH")
+
+    def test_each_bound_is_inclusive(self) -> None:
+        Scenario.parse({"operator": {"vmax": scenario.MAX_SPEED}, "sim": {"plant": "kinematic"}})
+        Scenario.parse({"operator": {"gain": scenario.MAX_GAIN}})
+        Scenario.parse({"sim": {"seed": scenario.MAX_SEED}})
+
+
+class TestCrossFieldChecks:
+    """The cross-field checks of ``scenario.check`` that had no test of their own."""
+
+    @pytest.mark.parametrize("q_r", [[-0.01, 1.0], [3.51, 1.0], [1.0, -0.01], [1.0, 2.51]])
+    def test_q_r_outside_the_field_is_refused(self, q_r: list[float]) -> None:
+        refused({"reference": {"position": q_r}}, "reference.position", "inside the field")
+
+    @pytest.mark.parametrize("q_r", [[0.0, 0.0], [3.5, 2.5]])
+    def test_q_r_on_the_field_edge_is_accepted(self, q_r: list[float]) -> None:
+        Scenario.parse({"reference": {"position": q_r}})
+
+    def test_pymunk_step_bound_at_its_boundary(self) -> None:
+        # Default radius 0.06 m, speed max(1 m/s, vmax): dt x speed may reach the radius.
+        Scenario.parse({"sim": {"dt": 0.06}})
+        p = refused({"sim": {"dt": 0.0601}}, "sim.dt", "below robots.radius = 0.06")
+        assert p.value == 0.0601
+        # The kinematic plant cannot tunnel: no bound.
+        Scenario.parse({"sim": {"dt": 0.5, "plant": "kinematic"}})
+
+    def test_pymunk_step_bound_uses_the_robots_speed_cap(self) -> None:
+        # robots.max_speed = 4 m/s: 0.06 / 4 = 0.015 s is the longest step.
+        Scenario.parse({"robots": {"max_speed": 4.0}, "sim": {"dt": 0.015}})
+        refused({"robots": {"max_speed": 4.0}, "sim": {"dt": 0.0151}}, "sim.dt", "4.0 m/s")
+
+    def test_pymunk_step_bound_uses_a_fast_operator(self) -> None:
+        Scenario.parse({"operator": {"vmax": 3.0}, "sim": {"dt": 0.02}})
+        refused({"operator": {"vmax": 3.0}, "sim": {"dt": 0.0201}}, "sim.dt", "3.0 m/s")
+
+    def test_replay_needs_a_file(self) -> None:
+        refused({"operator": {"model": "replay"}}, "operator.file", "needs operator.file")
+
+    def test_waypoint_times_one_per_point_and_in_order(self) -> None:
+        pts = [[1.0, 1.0], [2.0, 1.0]]
+        refused({"operator": {"points": pts, "times": [1.0]}}, "operator.times", "expected 2")
+        refused(
+            {"operator": {"points": pts, "times": [2.0, 1.0]}}, "operator.times", "not decrease"
+        )
+        Scenario.parse({"operator": {"points": pts, "times": [1.0, 1.0]}})
+
+    def test_velocity_script_alone_and_in_time_order(self) -> None:
+        rows = [[0.0, 0.1, 0.0], [1.0, 0.0, 0.1]]
+        refused(
+            {"operator": {"points": [[1.0, 1.0]], "velocities": rows}},
+            "operator.velocities",
+            "not both",
+        )
+        refused({"operator": {"velocities": rows[::-1]}}, "operator.velocities", "in time order")
+        Scenario.parse({"operator": {"velocities": rows}})
+
+    def test_per_edge_delay_count(self) -> None:
+        refused({"channel": {"delay": [0.5, 0.5]}}, "channel.delay", "expected 6 values")

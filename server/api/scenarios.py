@@ -12,11 +12,12 @@ import tomllib
 from typing import Any
 
 import orjson
-from fastapi import APIRouter, HTTPException, Request, Response, status
+from fastapi import APIRouter, Request, Response, status
 
 from server.api.auth import Experimenter
 from server.api.deps import ServerDep
-from server.library import Exists, ReadOnly, check_name
+from server.errors import NotFound
+from server.library import check_name
 from server.scenario import Problem, Scenario, ScenarioError
 
 router = APIRouter(prefix="/api/scenarios", tags=["scenarios"], dependencies=[Experimenter])
@@ -96,7 +97,7 @@ def get_scenario(name: str, server: ServerDep) -> dict[str, Any]:
     """The scenario with every default spelled out, as JSON and as TOML."""
     entry = server.library.find(name)
     if entry is None:
-        raise HTTPException(404, f"no scenario named {name!r}")
+        raise NotFound(f"no scenario named {name!r}")
     return _view(name, entry.read_only, server.library.load(name))
 
 
@@ -111,14 +112,7 @@ async def create_scenario(request: Request, server: ServerDep) -> dict[str, Any]
         raise ScenarioError("name", [Problem("name", name, "a new scenario needs a name")])
     check_name(name)
     scenario = Scenario.parse(data, source=name)
-    try:
-        server.library.save(name, scenario, replace=False)
-    except ReadOnly:
-        raise HTTPException(409, f"{name!r} is a shipped scenario; choose another name") from None
-    except Exists:
-        raise HTTPException(
-            409, f"a scenario named {name!r} exists; PUT /api/scenarios/{name} replaces it"
-        ) from None
+    server.library.save(name, scenario, replace=False)
     return _view(name, False, scenario)
 
 
@@ -135,12 +129,7 @@ async def replace_scenario(
             "name", [Problem("name", data["name"], f"must match the URL's name {name!r}")]
         )
     scenario = Scenario.parse(data, source=name)
-    try:
-        replaced = server.library.save(name, scenario, replace=True)
-    except ReadOnly:
-        raise HTTPException(
-            403, f"{name!r} is shipped with hrn-testbed and read-only; save it under another name"
-        ) from None
+    replaced = server.library.save(name, scenario, replace=True)
     response.status_code = 200 if replaced else 201
     return _view(name, False, scenario)
 
@@ -151,9 +140,7 @@ def delete_scenario(name: str, server: ServerDep) -> Response:
     try:
         server.library.delete(name)
     except KeyError:
-        raise HTTPException(404, f"no scenario named {name!r}") from None
-    except ReadOnly:
-        raise HTTPException(403, f"{name!r} is shipped with hrn-testbed and read-only") from None
+        raise NotFound(f"no scenario named {name!r}") from None
     return Response(status_code=204)
 
 

@@ -1,0 +1,64 @@
+"""The scenario library: names matched in full, compared without case, shipped read-only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from server.errors import Conflict
+from server.library import Exists, Library, ReadOnly, check_name
+from server.scenario import Scenario, ScenarioError
+from tests.servers import write_fast
+
+
+@pytest.fixture
+def library(tmp_path: Path) -> Library:
+    write_fast(tmp_path / "shipped", "paper-delay")
+    return Library(tmp_path / "shipped", tmp_path / "user")
+
+
+@pytest.mark.parametrize("name", ["paper-delay\n", "mine\n", "a b", "-x", "", "x" * 65, "a/b"])
+def test_a_name_is_matched_in_full(name: str) -> None:
+    with pytest.raises(ScenarioError) as info:
+        check_name(name)
+    assert info.value.problems[0].field == "name"
+
+
+def test_a_name_with_a_trailing_newline_is_not_the_shipped_one(library: Library) -> None:
+    assert library.find("paper-delay") is not None
+    assert library.find("paper-delay\n") is None
+    with pytest.raises(ScenarioError):
+        library.save("paper-delay\n", Scenario(), replace=False)
+    assert not library.user.exists()
+
+
+def test_a_name_that_differs_only_in_case_from_a_shipped_one_is_refused(
+    library: Library,
+) -> None:
+    for replace in (False, True):
+        with pytest.raises(Exists) as info:
+            library.save("Paper-Delay", Scenario(), replace=replace)
+        assert isinstance(info.value, Conflict) and info.value.status == 409
+        assert "'paper-delay'" in str(info.value) and "only in case" in str(info.value)
+    assert not library.user.exists()
+
+
+def test_a_name_that_differs_only_in_case_from_a_user_one_is_refused(library: Library) -> None:
+    assert library.save("mine", Scenario(), replace=False) is False
+    with pytest.raises(Exists) as info:
+        library.save("MINE", Scenario(), replace=True)
+    assert "'mine'" in str(info.value)
+    assert library.save("mine", Scenario(), replace=True) is True  # the same name replaces
+    assert sorted(p.name for p in library.user.iterdir()) == ["mine.toml"]
+
+
+def test_shipped_names_are_read_only_or_taken(library: Library) -> None:
+    with pytest.raises(ReadOnly) as ro:
+        library.save("paper-delay", Scenario(), replace=True)
+    assert ro.value.status == 403
+    with pytest.raises(Exists) as taken:
+        library.save("paper-delay", Scenario(), replace=False)
+    assert taken.value.status == 409 and "shipped" in str(taken.value)
+    with pytest.raises(ReadOnly):
+        library.delete("paper-delay")
