@@ -317,3 +317,77 @@ def test_scenario_names_are_matched_in_full_and_without_case(live: Live) -> None
     assert http.get("/api/scenarios/fast%0A").status_code == 404
     assert [s["name"] for s in http.get("/api/scenarios").json()] == ["fast"]
     assert not (live.tmp / "user").exists()
+
+
+def _nested_json(depth: int) -> str:
+    return '{"sim": ' + "[" * depth + "]" * depth + "}"
+
+
+def _unknown_field_deep(depth: int) -> str:
+    return '{"sim": ' + '{"x": ' * depth + "1" + "}" * depth + "}"
+
+
+def test_deeply_nested_bodies_are_413_on_every_route_that_takes_one(live: Live) -> None:
+    # Repro 6: 20,000 nested arrays, or an unknown field 1,000 deep, reset the connection.
+    toml = {"content-type": "application/toml"}
+    json = {"content-type": "application/json"}
+    trial = live.create()
+    deep_toml = "x = " + "[" * 20_000 + "]" * 20_000
+    cases = [
+        ("POST", "/api/scenarios/validate", deep_toml, toml),
+        ("POST", "/api/scenarios/validate", _nested_json(20_000), json),
+        ("POST", "/api/scenarios/validate", _unknown_field_deep(1_000), json),
+        ("POST", "/api/scenarios", _unknown_field_deep(1_000), json),
+        ("PUT", "/api/scenarios/deep", deep_toml, toml),
+        (
+            "POST",
+            "/api/trials",
+            '{"scenario": "fast", "overrides": ' + _nested_json(5000) + "}",
+            json,
+        ),
+        ("POST", f"/api/trials/{trial['id']}/params", _unknown_field_deep(1_000), json),
+    ]
+    for method, path, body, headers in cases:
+        r = live.http.request(method, path, content=body, headers=headers)
+        assert r.status_code == 413, (method, path, r.status_code, r.text[:200])
+        assert "MAX_BODY_DEPTH = 32" in r.json()["detail"], r.text
+    assert live.trial(trial["id"])["state"] == "created"
+
+
+def test_a_scenario_a_few_levels_deep_with_brackets_in_its_strings_passes(live: Live) -> None:
+    doc = {
+        **FAST,
+        "description": "[" * 100 + "{" * 100 + ' " # ',
+        "obstacles": [{"kind": "polygon", "points": [[0.2, 0.2], [0.4, 0.2], [0.3, 0.4]]}],
+    }
+    r = live.http.post("/api/scenarios/validate", json=doc)
+    assert r.status_code == 200, r.text
+    text = (
+        'description = """'
+        + "[[[[{{{{ # '\n" * 20
+        + '"""\nname = \'[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[\'\n'
+        + "[sim] # [[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[\nplant = 'kinematic'\n"
+    )
+    r = live.http.post(
+        "/api/scenarios/validate", content=text, headers={"content-type": "application/toml"}
+    )
+    assert r.status_code == 200, r.text
+    assert r.json()["scenario"]["sim"]["plant"] == "kinematic"
+
+
+def test_a_body_over_the_size_limit_is_413_naming_it(live: Live) -> None:
+    big = '{"description": "' + "x" * (4 * 1024 * 1024) + '"}'
+    r = live.http.post("/api/scenarios/validate", content=big)
+    assert r.status_code == 413 and "MAX_BODY_BYTES = 4,194,304" in r.json()["detail"]
+
+    def chunks() -> Any:  # no content-length: counted as it arrives
+        yield b'{"description": "'
+        for _ in range(80):
+            yield b"x" * 65536
+        yield b'"}'
+
+    r = live.http.post(
+        "/api/scenarios/validate", content=chunks(), headers={"content-type": "application/json"}
+    )
+    assert r.status_code == 413 and "MAX_BODY_BYTES" in r.json()["detail"]
+    assert live.http.post("/api/scenarios/validate", json=FAST).status_code == 200

@@ -436,3 +436,10 @@ class TestCrossFieldChecks:
 
     def test_per_edge_delay_count(self) -> None:
         refused({"channel": {"delay": [0.5, 0.5]}}, "channel.delay", "expected 6 values")
+
+
+class TestNesting:
+    def test_a_deeply_nested_toml_file_is_a_scenario_error(self) -> None:
+        with pytest.raises(ScenarioError) as info:
+            scenario.loads("x = " + "[" * 20_000 + "]" * 20_000)
+        assert info.value.problems[0].field == "toml" and "deeply" in str(info.value)

@@ -23,6 +23,7 @@ from fastapi.staticfiles import StaticFiles
 
 from server.api import figures, scenarios, stream, trials
 from server.api.deps import Server, Settings
+from server.api.edge import BodyLimits, SecurityHeaders
 from server.errors import HrnError
 from server.library import Library
 from server.live import Trials
@@ -72,6 +73,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(figures.router)
     _errors(app)
     _pages(app, settings)
+    app.add_middleware(BodyLimits, render=error_response)
+    app.add_middleware(SecurityHeaders)  # outermost: every answer has the headers
     return app
 
 
@@ -100,7 +103,13 @@ def _errors(app: FastAPI) -> None:
 
     @app.exception_handler(HrnError)
     async def hrn_error(request: Request, exc: HrnError) -> Response:
-        return JSONResponse(status_code=exc.status, content={"detail": exc.detail()})
+        return error_response(exc)
+
+
+def error_response(exc: HrnError) -> Response:
+    """The one mapping of the server's errors to HTTP: ``exc.status`` with
+    ``{"detail": exc.detail()}`` (also used by the middleware that refuses bodies)."""
+    return JSONResponse(status_code=exc.status, content={"detail": exc.detail()})
 
 
 def _pages(app: FastAPI, settings: Settings) -> None:

@@ -61,6 +61,10 @@ async def _document(request: Request) -> dict[str, Any]:
         raise ScenarioError(
             "body", [Problem("body", None, f"expected a scenario as JSON or TOML ({kind}): {exc}")]
         ) from None
+    except RecursionError:  # BodyLimits refuses deep bodies first; this is the guard
+        raise ScenarioError(
+            "body", [Problem("body", None, "nested too deeply to read as a scenario")]
+        ) from None
     if not isinstance(data, dict):
         raise ScenarioError(
             "body", [Problem("body", type(data).__name__, "expected a JSON object (a scenario)")]
