@@ -279,6 +279,13 @@ def fetch(url: str, token: str, trial: str, timeout: float = 60.0) -> Trial:
     return from_csv(get("samples.csv"), summary, label)
 
 
+def plain(text: str) -> str:
+    """User text (a label, a scenario name) as matplotlib draws it literally: each ``$``
+    escaped, so that no part of it is read as mathtext (``$\\frac{$`` would break the
+    figure) and it sits safely beside the figure's own ``$z$``."""
+    return text.replace("$", r"\$")
+
+
 def trial_label(scenario: str, participant: str | None, condition: str | None, trial: str) -> str:
     """How a server's trial is named in figures: its condition and participant when it has
     them (``delay, p01``), else its scenario and id."""
@@ -473,7 +480,7 @@ def trajectories(trial: Trial) -> Figure:
     _reference(ax, trial.q_r)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"{trial.label}: trajectories of $q_i$ and $z$", fontsize=10)
+    ax.set_title(f"{plain(trial.label)}: trajectories of $q_i$ and $z$", fontsize=10)
     handles, _ = ax.get_legend_handles_labels()
     handles += [
         Line2D([], [], ls="none", marker="o", mfc="none", mec="black", label="start"),
@@ -519,7 +526,7 @@ def positions(trial: Trial) -> Figure:
         ax.set_title(f"{name}(t)", fontsize=10)
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside right upper", fontsize=7, frameon=False)
-    fig.suptitle(f"{trial.label}: positions", fontsize=10)
+    fig.suptitle(f"{plain(trial.label)}: positions", fontsize=10)
     return fig
 
 
@@ -535,7 +542,7 @@ def human_input(trial: Trial) -> Figure:
     _time_axis(ax, trial)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("$u_h$ [m/s]")
-    ax.set_title(f"{trial.label}: human input", fontsize=10)
+    ax.set_title(f"{plain(trial.label)}: human input", fontsize=10)
     ax.legend(**_LEGEND_RIGHT)
     return fig
 
@@ -567,7 +574,7 @@ def energy(trial: Trial) -> Figure:
     _time_axis(ax, trial)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("energy [m$^2$]")
-    ax.set_title(f"{trial.label}: energy balance", fontsize=10)
+    ax.set_title(f"{plain(trial.label)}: energy balance", fontsize=10)
     ax.legend(handles=handles, **_LEGEND_RIGHT)
     return fig
 
@@ -611,7 +618,7 @@ def comparison(a: Trial, b: Trial) -> Figure:
     _obstacles(ax_xy, sc.get("obstacles") or [])
     for tr, colour in zip(trials, TRIAL_COLOURS, strict=True):
         z = _thin(tr.z)
-        ax_xy.plot(z[:, 0], z[:, 1], color=colour, lw=1.5, label=f"$z$: {tr.label}")
+        ax_xy.plot(z[:, 0], z[:, 1], color=colour, lw=1.5, label=f"$z$: {plain(tr.label)}")
         ax_xy.plot([tr.z[0, 0]], [tr.z[0, 1]], "o", mfc="none", mec=colour, ms=7)
         ax_xy.plot([tr.z[-1, 0]], [tr.z[-1, 1]], "x", color=colour, ms=7, mew=1.5)
     _reference(ax_xy, a.q_r)
@@ -628,7 +635,7 @@ def comparison(a: Trial, b: Trial) -> Figure:
         ax.set_xlim(0.0, t_end)
     for tr, colour in zip(trials, TRIAL_COLOURS, strict=True):
         t = _thin(tr.t)
-        ax_e.plot(t, np.maximum(_thin(tr.error), 1e-4), color=colour, lw=1.2, label=tr.label)
+        ax_e.plot(t, np.maximum(_thin(tr.error), 1e-4), color=colour, lw=1.2, label=plain(tr.label))
         u = _thin(tr.u)
         ax_ux.plot(t, u[:, 0], color=colour, lw=1.0)
         ax_uy.plot(t, u[:, 1], color=colour, lw=1.0)
@@ -677,7 +684,7 @@ def comparison(a: Trial, b: Trial) -> Figure:
         )
     table = ax_tab.table(
         cellText=cells,
-        rowLabels=[tr.label for tr in trials],
+        rowLabels=[plain(tr.label) for tr in trials],
         colLabels=cols,
         loc="center",
         cellLoc="center",
@@ -689,7 +696,7 @@ def comparison(a: Trial, b: Trial) -> Figure:
         cell.set_edgecolor("#cccccc")
         if row > 0 and col == -1:
             cell.get_text().set_color(TRIAL_COLOURS[row - 1])
-    fig.suptitle(f"{a.label} vs {b.label}", fontsize=11)
+    fig.suptitle(f"{plain(a.label)} vs {plain(b.label)}", fontsize=11)
     return fig
 
 

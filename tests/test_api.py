@@ -391,3 +391,22 @@ def test_a_body_over_the_size_limit_is_413_naming_it(live: Live) -> None:
     )
     assert r.status_code == 413 and "MAX_BODY_BYTES" in r.json()["detail"]
     assert live.http.post("/api/scenarios/validate", json=FAST).status_code == 200
+
+
+def test_figures_of_a_trial_with_mathtext_labels_are_200_png(live: Live) -> None:
+    # Repro 7: a participant or condition label with $...$ broke every figure (500).
+    trial = live.create(
+        participant="$\\frac{$",
+        condition="$x^$",
+        operator="proportional",
+        overrides={"sim.duration": 0.5},
+    )
+    tid = trial["id"]
+    live.act(tid, "start")
+    live.wait_state(tid, "finished")
+    for name in ("trajectories", "positions", "input", "energy"):
+        r = live.http.get(f"/api/trials/{tid}/figures/{name}.png")
+        assert r.status_code == 200, (name, r.text[:300])
+        assert r.headers["content-type"] == "image/png" and r.content[:4] == b"\x89PNG"
+    r = live.http.get(f"/api/trials/{tid}/compare/{tid}.png")
+    assert r.status_code == 200 and r.content[:4] == b"\x89PNG", r.text[:300]

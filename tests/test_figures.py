@@ -192,3 +192,16 @@ def test_from_csv_matches_load(runs: tuple[Path, Path]) -> None:
     a = figures.load(runs[0])
     b = figures.from_csv((runs[0] / "samples.csv").read_bytes(), a.summary, "x")
     np.testing.assert_array_equal(a.rows, b.rows)
+
+
+@pytest.mark.parametrize("label", ["$\\frac{$", "$x^$, p$01", "a\\$b $", "$$", "\\"])
+def test_user_labels_are_drawn_as_plain_text(runs: tuple[Path, Path], label: str) -> None:
+    # Issue 8 repro 7: a label with $...$ was read as mathtext and broke every figure.
+    trial = figures.load(runs[0], label=label)
+    other = figures.load(runs[1], label=label + " 2")
+    for name, draw in figures.FIGURES.items():
+        fig = draw(trial)
+        _image(figures.png(fig))
+        shown = [t.get_text() for t in fig.findobj(lambda o: hasattr(o, "get_text"))]
+        assert any(figures.plain(label) in t for t in shown), name
+    _image(figures.png(figures.comparison(trial, other)))
