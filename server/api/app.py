@@ -17,14 +17,25 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.api import figures, scenarios, stream, trials
 from server.api.deps import Server, Settings
 from server.api.edge import BodyLimits, SecurityHeaders
-from server.errors import HrnError
+from server.errors import (
+    Conflict,
+    HrnError,
+    Invalid,
+    NotFound,
+    StorageFull,
+    TooLarge,
+    Unavailable,
+)
 from server.library import Library
 from server.live import Trials
 from server.recorder import Recorder
@@ -73,6 +84,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(figures.router)
     _errors(app)
     _pages(app, settings)
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     app.add_middleware(BodyLimits, render=error_response)
     app.add_middleware(SecurityHeaders)  # outermost: every answer has the headers
     return app
@@ -101,6 +113,13 @@ def _errors(app: FastAPI) -> None:
             )
         return JSONResponse(status_code=422, content={"detail": detail})
 
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 400:  # FastAPI could not decode the body (not UTF-8 JSON)
+            problem = {"field": "body", "value": None, "message": f"expected JSON: {exc.detail}"}
+            return JSONResponse(status_code=422, content={"detail": [problem]})
+        return await http_exception_handler(request, exc)
+
     @app.exception_handler(HrnError)
     async def hrn_error(request: Request, exc: HrnError) -> Response:
         return error_response(exc)
@@ -108,8 +127,97 @@ def _errors(app: FastAPI) -> None:
 
 def error_response(exc: HrnError) -> Response:
     """The one mapping of the server's errors to HTTP: ``exc.status`` with
-    ``{"detail": exc.detail()}`` (also used by the middleware that refuses bodies)."""
-    return JSONResponse(status_code=exc.status, content={"detail": exc.detail()})
+    ``{"detail": exc.detail()}`` (also used by the middleware that refuses bodies). A 422's
+    detail is always a list of ``{"field", "value", "message"}``, as the OpenAPI says."""
+    detail = exc.detail()
+    if exc.status == 422 and not isinstance(detail, list):
+        detail = [{"field": "body", "value": None, "message": str(detail)}]
+    return JSONResponse(status_code=exc.status, content={"detail": detail})
+
+
+# -- the OpenAPI document: the error bodies and status codes the server really answers ------
+
+_SCHEMAS: dict[str, Any] = {
+    "Problem": {
+        "type": "object",
+        "required": ["field", "value", "message"],
+        "properties": {
+            "field": {"type": "string", "description": "dotted path, e.g. channel.delay"},
+            "value": {"description": "what arrived (any JSON value, null when absent)"},
+            "message": {"type": "string", "description": "what is allowed"},
+        },
+    },
+    "Problems": {
+        "type": "object",
+        "required": ["detail"],
+        "properties": {
+            "detail": {"type": "array", "items": {"$ref": "#/components/schemas/Problem"}}
+        },
+        "description": "Invalid input: one problem per field.",
+    },
+    "Error": {
+        "type": "object",
+        "required": ["detail"],
+        "properties": {"detail": {"type": "string", "description": "what went wrong and why"}},
+    },
+}
+
+
+def _described(cls: type[HrnError]) -> str:
+    return (cls.__doc__ or "").strip().splitlines()[0]
+
+
+#: Every status an /api operation may answer besides its success, and when.
+_AUTH = {
+    "401": "No experimenter token (no `Authorization: Bearer`).",
+    "403": "A token that is not the experimenter's (a participant's, an observer's, a wrong "
+    "one); or a shipped scenario that is read-only.",
+}
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    """FastAPI's document, with the real error bodies (``Problems`` for 422, ``Error`` for
+    the rest) and every status of ``server.errors`` that an operation can answer."""
+    if app.openapi_schema is not None:
+        return app.openapi_schema
+    doc = get_openapi(
+        title=app.title, version=app.version, description=app.description, routes=app.routes
+    )
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    schemas.pop("HTTPValidationError", None)
+    schemas.pop("ValidationError", None)
+    schemas.update(_SCHEMAS)
+    for path, ops in doc["paths"].items():
+        if not path.startswith("/api"):
+            continue
+        for method, op in ops.items():
+            codes: dict[str, str] = dict(_AUTH)
+            codes["422"] = _described(Invalid)
+            if "{" in path:
+                codes["404"] = _described(NotFound)
+            if "requestBody" in op:
+                codes["413"] = _described(TooLarge) + " The limits: MAX_BODY_BYTES, MAX_BODY_DEPTH."
+            if method in ("post", "put", "delete") or path.endswith(".png"):
+                codes["409"] = _described(Conflict)
+            if method in ("post", "put", "delete"):
+                codes["503"] = _described(Unavailable)
+                codes["507"] = _described(StorageFull)
+            responses = op.setdefault("responses", {})
+            for code, text in codes.items():
+                ref = "Problems" if code == "422" else "Error"
+                given = responses.get(code, {})
+                responses[code] = {
+                    "description": (
+                        text
+                        if given.get("description") in (None, "Validation Error")
+                        else given["description"]
+                    ),
+                    "content": {
+                        "application/json": {"schema": {"$ref": f"#/components/schemas/{ref}"}}
+                    },
+                }
+    app.openapi_schema = doc
+    return doc
 
 
 def _pages(app: FastAPI, settings: Settings) -> None:

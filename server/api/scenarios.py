@@ -120,7 +120,12 @@ async def create_scenario(request: Request, server: ServerDep) -> dict[str, Any]
     return _view(name, False, scenario)
 
 
-@router.put("/{name}", summary="Create or replace a user scenario", openapi_extra=_BODY)
+@router.put(
+    "/{name}",
+    summary="Create or replace a user scenario",
+    openapi_extra=_BODY,
+    responses={200: {"description": "replaced"}, 201: {"description": "created"}},
+)
 async def replace_scenario(
     name: str, request: Request, response: Response, server: ServerDep
 ) -> dict[str, Any]:
