@@ -153,11 +153,12 @@ def settings(tmp: Path, port: int, **kw: Any) -> Settings:
 
 
 @contextlib.contextmanager
-def thread_server(tmp: Path) -> Iterator[Live]:
-    """uvicorn in a thread of this process (the app's state stays inspectable)."""
+def thread_server(tmp: Path, **kw: Any) -> Iterator[Live]:
+    """uvicorn in a thread of this process (the app's state stays inspectable); ``kw``:
+    more fields of its Settings."""
     port = free_port()
     config = uvicorn.Config(
-        create_app(settings(tmp, port)),
+        create_app(settings(tmp, port, **kw)),
         host="127.0.0.1",
         port=port,
         ws="websockets-sansio",

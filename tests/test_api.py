@@ -14,7 +14,7 @@ from fastapi.routing import APIRoute
 
 from server.api.app import create_app
 from server.simulation import columns
-from tests.servers import FAST, TOKEN, Live, settings, thread_server, trial_token
+from tests.servers import FAST, TOKEN, Live, recv, settings, thread_server, trial_token
 
 
 @pytest.fixture
@@ -410,3 +410,75 @@ def test_figures_of_a_trial_with_mathtext_labels_are_200_png(live: Live) -> None
         assert r.headers["content-type"] == "image/png" and r.content[:4] == b"\x89PNG"
     r = live.http.get(f"/api/trials/{tid}/compare/{tid}.png")
     assert r.status_code == 200 and r.content[:4] == b"\x89PNG", r.text[:300]
+
+
+# -- links, origins and headers (issue 8, 11) ------------------------------------------------
+
+
+def test_links_ignore_a_host_header_that_is_not_allowed(live: Live) -> None:
+    r = live.http.post("/api/trials", json={"scenario": "fast"}, headers={"Host": "evil.example"})
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["participant_url"].startswith(f"{live.base}/?trial={body['id']}&token=")
+    assert body["observer_url"].startswith(f"{live.base}/experimenter?trial={body['id']}")
+    port = live.base.rsplit(":", 1)[1]
+    r = live.http.get(f"/api/trials/{body['id']}", headers={"Host": f"localhost:{port}"})
+    assert r.json()["participant_url"].startswith(f"http://localhost:{port}/?trial=")
+
+
+def test_links_use_the_public_url_and_allowed_hosts(tmp_path: Path) -> None:
+    with thread_server(tmp_path / "a", public_url="https://lab.example/hrn") as live:
+        for host in (None, "evil.example", "127.0.0.1"):
+            headers = {"Host": host} if host else {}
+            r = live.http.post("/api/trials", json={"scenario": "fast"}, headers=headers)
+            assert r.json()["participant_url"].startswith("https://lab.example/hrn/?trial="), host
+    with thread_server(tmp_path / "b", allowed_hosts=("lab.local",)) as live:
+        r = live.http.post(
+            "/api/trials", json={"scenario": "fast"}, headers={"Host": "lab.local:8443"}
+        )
+        assert r.json()["participant_url"].startswith("http://lab.local:8443/?trial=")
+        r = live.http.post(
+            "/api/trials", json={"scenario": "fast"}, headers={"Host": "other.local"}
+        )
+        assert r.json()["participant_url"].startswith(live.base + "/?trial=")
+
+
+def test_a_websocket_from_a_foreign_origin_is_refused_with_1008(live: Live) -> None:
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    trial = live.create()
+    url = f"{live.ws_base}/ws/trials/{trial['id']}?role=participant&token={trial_token(trial)}"
+    for origin in (
+        "http://evil.example",
+        "null",
+        f"http://127.0.0.1:{live.base.rsplit(':', 1)[1]}0",
+    ):
+        with connect(url, origin=origin, open_timeout=10) as ws:
+            msg = recv(ws)
+            assert msg["type"] == "error" and "Origin" in msg["message"], msg
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=5)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+            assert "not allowed" in closed.value.rcvd.reason
+    # The server's own pages, and clients without an Origin (hrn operate), are let in.
+    with connect(url, origin=live.base, open_timeout=10) as ws:
+        assert recv(ws)["type"] == "hello"
+    with live.ws(trial, role="observer") as ws:
+        assert recv(ws)["type"] == "hello"
+
+
+def test_answers_carry_the_security_headers(live: Live) -> None:
+    (live.tmp / "web").mkdir(exist_ok=True)
+    (live.tmp / "web" / "participant.html").write_text("<!doctype html><title>p</title>")
+    page = live.http.get("/")
+    assert page.status_code == 200
+    api = live.http.get("/api/trials")
+    for r in (page, api, live.http.get("/api/nope"), live.http.get("/docs")):
+        assert r.headers["x-content-type-options"] == "nosniff"
+        assert r.headers["x-frame-options"] == "DENY"
+        assert r.headers["referrer-policy"] == "no-referrer"
+    csp = page.headers["content-security-policy"]
+    assert "default-src 'self'" in csp and "frame-ancestors 'none'" in csp
+    assert "unsafe-inline" not in csp
+    assert api.headers["content-security-policy"].startswith("default-src 'none'")

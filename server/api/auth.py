@@ -3,18 +3,23 @@ the participant link (and a per-trial observer link).
 
 REST calls send ``Authorization: Bearer TOKEN``: none (or not a Bearer one) is 401, a token
 that is not the experimenter's (a participant link's, a wrong one) is 403. Websockets carry
-the token as ``?token=`` because browsers cannot set headers on them.
+the token as ``?token=`` because browsers cannot set headers on them. A browser also sends
+``Origin`` with every websocket: one from a page that is not this server's (another site a
+participant has open) is refused (``origin_refusal``); clients that send none, such as
+``hrn operate``, are not browsers and pass.
 """
 
 from __future__ import annotations
 
 import secrets
+from collections.abc import Mapping
 from typing import Annotated
+from urllib.parse import urlsplit
 
 from fastapi import Depends, HTTPException
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from server.api.deps import ServerDep
+from server.api.deps import ServerDep, Settings
 from server.protocol import Role
 from server.recorder import TrialRecord
 
@@ -73,3 +78,42 @@ def websocket_refusal(
     if not allowed[role]:  # type: ignore[index]
         return f"the token does not open role {role} of trial {rec.id}: it needs {expected[role]}"
     return None
+
+
+_DEFAULT_PORTS = {"http": 80, "https": 443}
+
+
+def origin_refusal(settings: Settings, headers: Mapping[str, str]) -> str | None:
+    """Why a websocket with these request headers may not open, or None if it may.
+
+    No ``Origin``: not a browser, allowed. Otherwise the origin must be the public URL's,
+    or an allowed host's (``Settings.hosts``) on the port this server is reached at (its
+    bind port or the one of the request's ``Host``)."""
+    origin = headers.get("origin")
+    if origin is None:
+        return None
+    allowed = "this server's pages (hrn serve --public-url, --allowed-host)"
+    url = urlsplit(origin.strip())
+    try:
+        port = url.port or _DEFAULT_PORTS.get(url.scheme)
+    except ValueError:
+        port = None
+    if url.scheme not in _DEFAULT_PORTS or not url.hostname or port is None:
+        return f"Origin {origin[:60]!r} is not allowed: only {allowed} may open this websocket"
+    if settings.public_url is not None:
+        public = urlsplit(settings.public_url)
+        if (url.scheme, url.hostname, port) == (
+            public.scheme,
+            public.hostname,
+            public.port or _DEFAULT_PORTS[public.scheme],
+        ):
+            return None
+    ports = {settings.port}
+    host = headers.get("host", "")
+    if host.rsplit(":", 1)[-1].isdigit() and not host.endswith("]"):
+        ports.add(int(host.rsplit(":", 1)[-1]))
+    elif host:
+        ports.add(_DEFAULT_PORTS[url.scheme])
+    if url.hostname in settings.hosts() and port in ports:
+        return None
+    return f"Origin {origin[:60]!r} is not allowed: only {allowed} may open this websocket"

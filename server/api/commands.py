@@ -39,6 +39,22 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         help="read-only folder of shipped scenarios (HRN_SHIPPED; default the repository's "
         "scenarios/)",
     )
+    p.add_argument(
+        "--public-url",
+        metavar="URL",
+        help="where browsers reach the server, e.g. https://lab.example/hrn: every link "
+        "(participant_url...) is built on it (HRN_PUBLIC_URL; default: the request's Host "
+        "when allowed, else the bind address)",
+    )
+    p.add_argument(
+        "--allowed-host",
+        dest="allowed_hosts",
+        action="append",
+        metavar="HOST",
+        help="a host name whose Host header links may use and whose pages may open "
+        "websockets, beside the bind address, localhost and 127.0.0.1 (repeatable; "
+        "HRN_ALLOWED_HOSTS, comma-separated)",
+    )
     p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
     p.set_defaults(func=cmd_serve)
 
@@ -96,6 +112,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             scenarios=args.scenarios,
             db=args.db,
             shipped=args.shipped,
+            public_url=args.public_url,
+            allowed_hosts=tuple(args.allowed_hosts) if args.allowed_hosts else None,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -116,7 +134,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         lifespan="on",
     )
     server = Server(config)
-    base = f"http://{settings.host}:{settings.port}"
+    base = settings.link_base("http", None).rstrip("/")
     print(
         f"hrn serve: {base}  (database {settings.db}, user scenarios {settings.scenarios})\n"
         f"  experimenter page: {base}/experimenter?token={settings.token}\n"

@@ -11,6 +11,7 @@ import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
+from urllib.parse import urlsplit
 
 from fastapi import Depends
 from starlette.requests import HTTPConnection
@@ -43,12 +44,48 @@ class Settings:
     """Read-only folder of shipped scenarios (``HRN_SHIPPED``)."""
     web: Path = WEB
     """The web pages (``HRN_WEB``)."""
+    public_url: str | None = None
+    """Where browsers reach this server (``HRN_PUBLIC_URL``, e.g. ``https://lab.example/hrn``):
+    every link the server gives is built on it, and pages from it may open websockets."""
+    allowed_hosts: tuple[str, ...] = ()
+    """Host names (beside the bind address, localhost, 127.0.0.1 and ::1) whose ``Host``
+    header links may be built on and whose pages may open websockets
+    (``HRN_ALLOWED_HOSTS``, comma-separated)."""
+
+    def __post_init__(self) -> None:
+        if self.public_url is not None:
+            url = urlsplit(self.public_url)
+            if url.scheme not in ("http", "https") or not url.hostname or url.query:
+                raise ValueError(
+                    f"public URL {self.public_url!r}: expected http(s)://host[:port][/path]"
+                )
+
+    def hosts(self) -> frozenset[str]:
+        """Every allowed host name, lower case (see ``allowed_hosts``)."""
+        names = {"localhost", "127.0.0.1", "::1", *self.allowed_hosts}
+        if self.host not in WILDCARDS:
+            names.add(self.host)
+        if self.public_url is not None:
+            names.add(urlsplit(self.public_url).hostname or "")
+        return frozenset(n.strip().strip("[]").lower() for n in names if n.strip())
+
+    def link_base(self, scheme: str, host_header: str | None) -> str:
+        """The base (ending in ``/``) of every link the server gives: the public URL when
+        set; else the request's ``Host`` when its name is allowed; else the bind address."""
+        if self.public_url is not None:
+            return self.public_url.rstrip("/") + "/"
+        if host_header and host_name(host_header) in self.hosts():
+            return f"{scheme}://{host_header}/"
+        host = "127.0.0.1" if self.host in WILDCARDS else self.host
+        host = f"[{host}]" if ":" in host else host
+        return f"{scheme}://{host}:{self.port}/"
 
     @classmethod
     def from_env(cls, **given: object) -> Settings:
         """Settings from ``HRN_HOST``, ``HRN_PORT``, ``HRN_SCENARIOS``, ``HRN_DB``,
-        ``HRN_TOKEN``, ``HRN_SHIPPED``, ``HRN_WEB``; keyword arguments that are not None
-        win over the environment."""
+        ``HRN_TOKEN``, ``HRN_SHIPPED``, ``HRN_WEB``, ``HRN_PUBLIC_URL``,
+        ``HRN_ALLOWED_HOSTS``; keyword arguments that are not None win over the
+        environment."""
         env = os.environ
         values: dict[str, object] = {}
         for name, conv in (
@@ -59,6 +96,8 @@ class Settings:
             ("token", str),
             ("shipped", Path),
             ("web", Path),
+            ("public_url", str),
+            ("allowed_hosts", _names),
         ):
             raw = env.get(f"HRN_{name.upper()}")
             if raw:
@@ -70,6 +109,22 @@ class Settings:
                     ) from None
         values.update({k: v for k, v in given.items() if v is not None})
         return cls(**values)  # type: ignore[arg-type]
+
+
+#: Bind addresses that mean "every interface": never a host to put in a link.
+WILDCARDS = frozenset({"0.0.0.0", "::", ""})
+
+
+def host_name(host_header: str) -> str:
+    """The name part of a ``Host`` header (``[::1]:8000`` -> ``::1``), lower case."""
+    h = host_header.strip().lower()
+    if h.startswith("["):
+        return h[1 : h.find("]")] if "]" in h else h
+    return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+
+
+def _names(raw: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in raw.split(",") if n.strip())
 
 
 @dataclass

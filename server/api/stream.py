@@ -15,7 +15,7 @@ import time
 
 from fastapi import APIRouter, WebSocket
 
-from server.api.auth import websocket_refusal
+from server.api.auth import origin_refusal, websocket_refusal
 from server.api.deps import get_server
 from server.broadcast import Client, Close
 from server.live import LiveTrial
@@ -37,6 +37,9 @@ async def trial_stream(
     """The websocket of one trial (see the module docstring and ``server.protocol``)."""
     server = get_server(ws)
     await ws.accept()
+    if (why := origin_refusal(server.settings, ws.headers)) is not None:
+        await _refuse(ws, "forbidden", why)
+        return
     rec = server.recorder.trial(trial)
     if rec is None:
         await _refuse(ws, "not-found", f"no trial with id {trial!r}")

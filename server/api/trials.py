@@ -138,7 +138,9 @@ def _plain(arr: Any) -> float | list[float]:
 
 
 def _base(request: Request) -> str:
-    return str(request.base_url)
+    """Where links point: ``--public-url``, else an allowed ``Host``, else the bind address."""
+    server: Server = request.app.state.server
+    return server.settings.link_base(request.url.scheme, request.headers.get("host"))
 
 
 def _record(server: Server, trial: str) -> TrialRecord:
