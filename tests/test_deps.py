@@ -1,0 +1,59 @@
+"""Server settings: where links point (--public-url, allowed Host headers, the bind address)."""
+
+from __future__ import annotations
+
+import pytest
+
+from server.api.deps import Settings, host_name
+from server.cli import main
+
+
+@pytest.mark.parametrize(
+    ("header", "name"),
+    [("Lab.Example:8000", "lab.example"), ("[::1]:8000", "::1"), ("[::1]", "::1"), ("x", "x")],
+)
+def test_host_name_of_a_host_header(header: str, name: str) -> None:
+    assert host_name(header) == name
+
+
+def test_links_use_an_allowed_host_or_the_bind_address() -> None:
+    s = Settings(host="127.0.0.1", port=8123, token="t")
+    assert s.link_base("http", "localhost:8123") == "http://localhost:8123/"
+    assert s.link_base("http", "127.0.0.1:9") == "http://127.0.0.1:9/"
+    assert s.link_base("http", "evil.example") == "http://127.0.0.1:8123/"
+    assert s.link_base("http", None) == "http://127.0.0.1:8123/"
+    lab = Settings(host="0.0.0.0", port=80, token="t", allowed_hosts=("Lab.Local",))
+    assert lab.link_base("http", "lab.local") == "http://lab.local/"
+    assert lab.link_base("http", "0.0.0.0:80") == "http://127.0.0.1:80/"  # never a wildcard
+    assert "0.0.0.0" not in lab.hosts() and "lab.local" in lab.hosts()
+    v6 = Settings(host="::1", port=8000, token="t")
+    assert v6.link_base("http", "evil") == "http://[::1]:8000/"
+
+
+def test_the_public_url_wins_over_every_host() -> None:
+    s = Settings(public_url="https://lab.example/hrn/", token="t")
+    for header in (None, "localhost:8000", "evil.example"):
+        assert s.link_base("http", header) == "https://lab.example/hrn/"
+    assert "lab.example" in s.hosts()
+
+
+@pytest.mark.parametrize("url", ["ftp://x", "lab.example", "https://", "https://x/?a=1"])
+def test_a_public_url_that_is_no_http_url_is_refused(url: str) -> None:
+    with pytest.raises(ValueError, match="expected http"):
+        Settings(public_url=url, token="t")
+
+
+def test_public_url_and_allowed_hosts_from_the_environment(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("HRN_PUBLIC_URL", "https://lab.example")
+    monkeypatch.setenv("HRN_ALLOWED_HOSTS", "a.local, b.local")
+    s = Settings.from_env()
+    assert s.public_url == "https://lab.example"
+    assert s.allowed_hosts == ("a.local", "b.local")
+    assert Settings.from_env(allowed_hosts=("c",)).allowed_hosts == ("c",)
+
+
+def test_hrn_serve_refuses_a_bad_public_url(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["serve", "--public-url", "ftp://lab", "--allowed-host", "x"]) == 2
+    assert "expected http(s)://" in capsys.readouterr().err
