@@ -34,7 +34,7 @@ def console(page: Page, server: Server) -> Page:
 def select(page: Page, trial: str) -> None:
     page.wait_for_selector(f"tr[data-trial='{trial}'] button")
     page.click(f"tr[data-trial='{trial}'] button")
-    page.wait_for_function(f"window.hrnExperimenter.selected === '{trial}'")
+    page.wait_for_function(f"() => window.hrnExperimenter.selected === '{trial}'")
 
 
 def test_token_is_asked_once(server: Server, page: Page) -> None:
@@ -75,25 +75,25 @@ def test_create_open_link_start_and_see_it_move(
     assert (view["participant"], view["condition"], view["state"]) == ("p42", "delay", "created")
     assert view["overrides"]["channel.delay"] == 0.8
     page.click("#tf-copy")
-    page.wait_for_function("document.getElementById('tf-copied').textContent !== ''")
+    page.wait_for_function("() => document.getElementById('tf-copied').textContent !== ''")
     # The participant opens the link in a second page.
     participant = context.new_page()
     participant.goto(link)
-    participant.wait_for_function("window.hrnParticipant && window.hrnParticipant.hello")
-    page.wait_for_function("window.hrnExperimenter.selected !== null")
-    page.wait_for_function(f"window.hrnExperimenter.selected === '{tid}'")
-    page.wait_for_function("!document.getElementById('act-start').disabled")
+    participant.wait_for_function("() => window.hrnParticipant && window.hrnParticipant.hello")
+    page.wait_for_function("() => window.hrnExperimenter.selected !== null")
+    page.wait_for_function(f"() => window.hrnExperimenter.selected === '{tid}'")
+    page.wait_for_function("() => !document.getElementById('act-start').disabled")
     page.click("#act-start")
-    participant.wait_for_function("window.hrnParticipant.state === 'running'")
-    page.wait_for_function("document.getElementById('trial-state').textContent === 'running'")
+    participant.wait_for_function("() => window.hrnParticipant.state === 'running'")
+    page.wait_for_function("() => document.getElementById('trial-state').textContent === 'running'")
     # The experimenter sees every robot move as the participant drags.
-    page.wait_for_function("window.hrnExperimenter.frame && window.hrnExperimenter.frame.eta")
+    page.wait_for_function("() => window.hrnExperimenter.frame && window.hrnExperimenter.frame.eta")
     start = page.evaluate("window.hrnExperimenter.frame.z")
     participant.mouse.move(640, 400)
     participant.mouse.down()
     participant.mouse.move(540, 460, steps=5)
     page.wait_for_function(
-        f"Math.hypot(window.hrnExperimenter.frame.z[0] - {start[0]}, "
+        f"() => Math.hypot(window.hrnExperimenter.frame.z[0] - {start[0]}, "
         f"window.hrnExperimenter.frame.z[1] - {start[1]}) > 0.3"
     )
     frame: dict[str, Any] = page.evaluate("window.hrnExperimenter.frame")
@@ -113,15 +113,15 @@ def test_create_open_link_start_and_see_it_move(
     assert page.is_disabled("#act-start") and page.is_enabled("#act-pause")
     page.click("#act-pause")
     page.wait_for_function(
-        "document.getElementById('trial-state').textContent.startsWith('paused')"
+        "() => document.getElementById('trial-state').textContent.startsWith('paused')"
     )
-    participant.wait_for_function("window.hrnParticipant.state === 'paused'")
+    participant.wait_for_function("() => window.hrnParticipant.state === 'paused'")
     assert "paused the trial" in participant.inner_text("#overlay")
     page.click("#act-resume")
     server.wait_state(tid, "running")
     page.click("#act-stop")
     server.wait_state(tid, "finished")
-    participant.wait_for_function("window.hrnParticipant.state === 'finished'")
+    participant.wait_for_function("() => window.hrnParticipant.state === 'finished'")
     participant.close()
 
 
@@ -130,16 +130,18 @@ def test_escape_is_an_emergency_stop(server: Server, page: Page) -> None:
     console(page, server)
     server.act(trial["id"], "start")
     select(page, trial["id"])
-    page.wait_for_function("window.hrnExperimenter.frame && window.hrnExperimenter.frame.t > 0.2")
+    page.wait_for_function(
+        "() => window.hrnExperimenter.frame && window.hrnExperimenter.frame.t > 0.2"
+    )
     page.locator("#tf-participant").focus()  # wherever the focus is
     page.keyboard.press("Escape")
     view = server.wait_state(trial["id"], "paused", timeout=5)
     assert view["pause_reason"] == "estop"
     page.wait_for_function(
-        "document.getElementById('trial-state').textContent === 'paused (estop)'"
+        "() => document.getElementById('trial-state').textContent === 'paused (estop)'"
     )
     page.wait_for_function(
-        f"document.getElementById('estop-status').textContent.includes('{trial['id']}')"
+        f"() => document.getElementById('estop-status').textContent.includes('{trial['id']}')"
     )
     server.act(trial["id"], "stop")
 
@@ -149,14 +151,18 @@ def test_live_delay_change_and_a_bad_one_at_its_field(server: Server, page: Page
     console(page, server)
     server.act(trial["id"], "start")
     select(page, trial["id"])
-    page.wait_for_function("document.getElementById('p-delay').value === '0.5'")
+    page.wait_for_function("() => document.getElementById('p-delay').value === '0.5'")
     page.fill("#p-delay", "1.0")
     page.click("button[data-param='channel.delay']")
-    page.wait_for_function("document.getElementById('p-delay-error').textContent.startsWith('set')")
+    page.wait_for_function(
+        "() => document.getElementById('p-delay-error').textContent.startsWith('set')"
+    )
     assert server.trial(trial["id"])["params"]["channel.delay"] == 1.0
     page.fill("#p-delay", "-1")
     page.click("button[data-param='channel.delay']")
-    page.wait_for_function("document.getElementById('p-delay-error').textContent.includes('>= 0')")
+    page.wait_for_function(
+        "() => document.getElementById('p-delay-error').textContent.includes('>= 0')"
+    )
     assert page.get_attribute("#p-delay", "aria-invalid") == "true"
     assert server.trial(trial["id"])["params"]["channel.delay"] == 1.0
     page.fill("#p-gain", "fast")
@@ -201,7 +207,9 @@ def test_bad_scenario_edit_shows_the_error_at_its_field(server: Server, page: Pa
     # Under a new name it saves, and the trial form offers it.
     page.fill("#sc-name", "slow-link")
     page.click("#editor-save")
-    page.wait_for_function("document.getElementById('editor-status').textContent.includes('Saved')")
+    page.wait_for_function(
+        "() => document.getElementById('editor-status').textContent.includes('Saved')"
+    )
     page.wait_for_selector("#tf-scenario option[value='slow-link']", state="attached")
     got = server.http.get("/api/scenarios/slow-link").json()
     assert got["scenario"]["channel"]["delay"] == 1.0 and got["read_only"] is False
@@ -324,10 +332,10 @@ def test_a_person_drives_a_trial_to_q_r_and_downloads_its_figures(
     tid = link.split("trial=")[1].split("&")[0]
     hand = context.new_page()
     hand.goto(link)
-    hand.wait_for_function("window.hrnParticipant && window.hrnParticipant.hello")
-    page.wait_for_function("!document.getElementById('act-start').disabled")
+    hand.wait_for_function("() => window.hrnParticipant && window.hrnParticipant.hello")
+    page.wait_for_function("() => !document.getElementById('act-start').disabled")
     page.click("#act-start")
-    hand.wait_for_function("window.hrnParticipant.state === 'running'")
+    hand.wait_for_function("() => window.hrnParticipant.state === 'running'")
     scale = min((1280 - 48) / FIELD[0], (800 - 48) / FIELD[1])  # px per m on the page
     hand.mouse.move(640, 400)
     hand.mouse.down()
@@ -358,7 +366,7 @@ def test_a_person_drives_a_trial_to_q_r_and_downloads_its_figures(
     view = server.wait_state(tid, "finished")
     assert view["metrics"]["arrival_time"] is not None
     assert view["metrics"]["final_max_error"] < 0.08
-    hand.wait_for_function("window.hrnParticipant.state === 'finished'")
+    hand.wait_for_function("() => window.hrnParticipant.state === 'finished'")
     hand.close()
     page.wait_for_selector("#figures figure[data-figure='trajectories'] img")
     for name in ("trajectories", "positions", "input", "energy"):

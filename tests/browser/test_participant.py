@@ -27,9 +27,9 @@ def open_running(server: Server, page: Page, **body: Any) -> dict[str, Any]:
     """A trial opened on the participant page and started; returns its view."""
     trial = server.create(**body)
     page.goto(trial["participant_url"])
-    page.wait_for_function("window.hrnParticipant && window.hrnParticipant.hello !== null")
+    page.wait_for_function("() => window.hrnParticipant && window.hrnParticipant.hello !== null")
     server.act(trial["id"], "start")
-    page.wait_for_function("window.hrnParticipant.state === 'running'")
+    page.wait_for_function("() => window.hrnParticipant.state === 'running'")
     return trial
 
 
@@ -126,7 +126,9 @@ def test_reload_mid_trial_resumes_it(server: Server, page: Page) -> None:
     page.mouse.up()
     t_before = server.trial(tid)["t"]
     page.reload()
-    page.wait_for_function("window.hrnParticipant && window.hrnParticipant.state === 'running'")
+    page.wait_for_function(
+        "() => window.hrnParticipant && window.hrnParticipant.state === 'running'"
+    )
     view = server.wait_state(tid, "running")
     assert view["participant_connected"] is True
     assert view["t"] >= t_before
@@ -143,7 +145,7 @@ def test_reload_mid_trial_resumes_it(server: Server, page: Page) -> None:
     assert z2[1] > z1[1]
     page.mouse.up()
     server.act(tid, "stop")
-    page.wait_for_function("window.hrnParticipant.state === 'finished'")
+    page.wait_for_function("() => window.hrnParticipant.state === 'finished'")
     assert page.locator("#overlay-title").inner_text() == "Finished"
 
 
@@ -156,10 +158,12 @@ def test_no_robots_no_condition_and_the_red_dot_at_q_r(server: Server, page: Pag
     page.on("websocket", on_ws)
     trial = server.create(participant="p-secret", condition="delay-secret")
     page.goto(trial["participant_url"])
-    page.wait_for_function("window.hrnParticipant && window.hrnParticipant.hello !== null")
+    page.wait_for_function("() => window.hrnParticipant && window.hrnParticipant.hello !== null")
     assert "Waiting for the experimenter" in page.locator("#overlay").inner_text()
     server.act(trial["id"], "start")
-    page.wait_for_function("window.hrnParticipant.frame && window.hrnParticipant.frame.t > 0.3")
+    page.wait_for_function(
+        "() => window.hrnParticipant.frame && window.hrnParticipant.frame.t > 0.3"
+    )
     page.wait_for_timeout(2700)  # the brief "Running" card has faded
     shot = page.screenshot()
     # Nothing about the condition or the participant, anywhere on the page or the wire.
@@ -186,7 +190,7 @@ def test_a_wrong_link_says_so(server: Server, page: Page) -> None:
     trial = server.create()
     page.goto(f"{server.url}/?trial={trial['id']}&token=not-the-token")
     page.wait_for_function(
-        "document.getElementById('overlay-title').textContent === 'Cannot join this trial'"
+        "() => document.getElementById('overlay-title').textContent === 'Cannot join this trial'"
     )
     assert "token" in page.locator("#overlay-text").inner_text()
     page.goto(f"{server.url}/")
