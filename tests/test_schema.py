@@ -23,7 +23,8 @@ from schemathesis.specs.openapi.checks import (
 from server.api.app import create_app
 from tests.servers import TOKEN, Live, Process, process_server, settings
 
-#: Examples per operation: 50 x 23 operations, about 1,100 requests (about 20 s on 2 cores).
+#: Examples per operation: 50 x 23 operations, each with a path parameter sent twice (as
+#: generated, then naming the real trial or scenario): about 2,000 requests, 40 s on 2 cores.
 MAX_EXAMPLES = 50
 CHECKS = [
     not_a_server_error,
@@ -34,11 +35,10 @@ CHECKS = [
 
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Live, Process]]:
-    with process_server(tmp_path_factory.mktemp("schema")) as pair:
-        live, _ = pair
-        live.create()  # one trial and the shipped "fast" for the generator to meet
-        yield pair
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Live, Process, str]]:
+    """The server, and a trial of the shipped "fast" for the generated requests to meet."""
+    with process_server(tmp_path_factory.mktemp("schema")) as (live, proc):
+        yield live, proc, live.create()["id"]
 
 
 def _document() -> dict[str, Any]:
@@ -65,19 +65,30 @@ schema = schemathesis.openapi.from_dict(_document()).include(path_regex="^/api/"
     derandomize=True,
     suppress_health_check=list(HealthCheck),
 )
-def test_every_operation_answers_as_documented(case: Any, served: tuple[Live, Process]) -> None:
-    live, proc = served
-    case.call_and_validate(
-        base_url=live.base,
-        headers={"Authorization": f"Bearer {TOKEN}"},
-        checks=CHECKS,
-        timeout=30,
-    )
+def test_every_operation_answers_as_documented(
+    case: Any, served: tuple[Live, Process, str]
+) -> None:
+    live, proc, trial = served
+    kw: dict[str, Any] = {
+        "base_url": live.base,
+        "headers": {"Authorization": f"Bearer {TOKEN}"},
+        "checks": CHECKS,
+        "timeout": 30,
+    }
+    case.call_and_validate(**kw)
+    # The same request on things that exist: the generator cannot guess a trial's id.
+    params = case.path_parameters or {}
+    real = {"trial": trial, "other": trial, "name": "fast"}
+    if set(params) & set(real):
+        case.path_parameters = {**params, **{k: v for k, v in real.items() if k in params}}
+        case.call_and_validate(**kw)
     assert proc.proc.poll() is None, proc.output()[-2000:]
 
 
-def test_the_document_declares_the_real_error_bodies(served: tuple[Live, Process]) -> None:
-    live, _ = served
+def test_the_document_declares_the_real_error_bodies(
+    served: tuple[Live, Process, str],
+) -> None:
+    live, _, _ = served
     doc = live.http.get("/openapi.json").json()
     assert doc == _document()  # what the generator read is what the server serves
     schemas = doc["components"]["schemas"]
