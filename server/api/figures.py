@@ -15,12 +15,13 @@ from collections import OrderedDict
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException, Response
+from fastapi import APIRouter, Depends, Response
 from starlette.requests import HTTPConnection
 
 from server import figures
 from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
+from server.errors import Conflict, NotFound
 from server.live import summary_of
 from server.recorder import TrialRecord
 
@@ -74,7 +75,7 @@ def _record(server: Server, trial: str) -> TrialRecord:
     live = server.trials.live(trial)
     rec = live.record if live is not None else server.recorder.trial(trial)
     if rec is None:
-        raise HTTPException(404, f"no trial with id {trial!r}")
+        raise NotFound(f"no trial with id {trial!r}")
     return rec
 
 
@@ -86,14 +87,14 @@ def load_trial(server: Server, rec: TrialRecord) -> figures.Trial:
     """A stored trial as ``server.figures`` draws it (its rows so far and its summary)."""
     chunks = list(server.recorder.sample_chunks(rec.id, rec.n))
     if not chunks:
-        raise HTTPException(409, f"trial {rec.id} has no samples yet: start it first")
+        raise Conflict(f"trial {rec.id} has no samples yet: start it first")
     rows = np.concatenate(chunks)
     summary = json.loads(summary_of(server.recorder, rec))
     label = figures.trial_label(rec.scenario_name, rec.participant, rec.condition, rec.id)
     try:
         return figures.Trial(rows, summary, label)
     except figures.FigureError as exc:
-        raise HTTPException(409, str(exc)) from None
+        raise Conflict(str(exc)) from None
 
 
 def _png(data: bytes, filename: str) -> Response:
@@ -126,9 +127,7 @@ async def figure(trial: str, name: str, server: ServerDep, renderer: RendererDep
     """``trajectories`` (q_i and z in the plane, start circles, end crosses, q_r), ``positions``
     (x(t) and y(t)), ``input`` (u_h(t)) or ``energy`` (S - S(0) against W)."""
     if name not in figures.FIGURES:
-        raise HTTPException(
-            404, f"no figure named {name!r}; there are {', '.join(figures.FIGURES)}"
-        )
+        raise NotFound(f"no figure named {name!r}; there are {', '.join(figures.FIGURES)}")
     rec = _record(server, trial)
     key = (trial, name) if _finished(server, rec) else None
 
