@@ -443,3 +443,35 @@ class TestNesting:
         with pytest.raises(ScenarioError) as info:
             scenario.loads("x = " + "[" * 20_000 + "]" * 20_000)
         assert info.value.problems[0].field == "toml" and "deeply" in str(info.value)
+
+
+class TestDriverCrossFieldChecks:
+    """The [driver] checks of ``scenario._check_driver`` that had no test of their own."""
+
+    def test_each_wheel_at_its_own_angle(self) -> None:
+        refused(
+            {"driver": {"kind": "omni-serial", "wheel_angles": [90.0, 210.0, 450.0]}},
+            "driver.wheel_angles",
+            "each wheel at its own angle",
+        )
+
+    def test_omni_serial_carries_at_most_255_robot_ids(self) -> None:
+        data = {
+            "robots": {"count": 256, "radius": 0.01, "accessible": [1]},
+            "field": {"width": 20.0, "height": 20.0},
+            "reference": {"position": [1.0, 1.0]},
+            "sim": {"plant": "kinematic"},
+        }
+        Scenario.parse(data)
+        refused({**data, "driver": {"kind": "omni-serial"}}, "robots.count", "1..255")
+        Scenario.parse(
+            {**data, "robots": {**data["robots"], "count": 255}, "driver": {"kind": "omni-serial"}}
+        )
+
+    def test_body_frame_commands_need_poses_even_in_mirror_mode(self) -> None:
+        refused(
+            {"driver": {"kind": "rosbridge", "pose_topic": None}},
+            "driver.pose_topic",
+            "cmd_frame 'body'",
+        )
+        Scenario.parse({"driver": {"kind": "rosbridge", "pose_topic": None, "cmd_frame": "world"}})
