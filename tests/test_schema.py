@@ -63,6 +63,7 @@ schema = schemathesis.openapi.from_dict(_document()).include(path_regex="^/api/"
     max_examples=MAX_EXAMPLES,
     deadline=None,
     derandomize=True,
+    database=None,
     suppress_health_check=list(HealthCheck),
 )
 def test_every_operation_answers_as_documented(

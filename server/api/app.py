@@ -47,8 +47,14 @@ inter-robot communication delays.
 Every `/api` call needs the experimenter token (printed by `hrn serve` at start, or
 `HRN_TOKEN`) as `Authorization: Bearer TOKEN`. A participant joins through the
 `participant_url` of their trial; its token opens only that trial's websocket
-(`/ws/trials/{id}?role=participant&token=...`). Invalid input is 422 with one
-`{"field", "value", "message"}` per problem.
+(`/ws/trials/{id}?role=participant&token=...`).
+
+Every error body is `{"detail": ...}`: for 422 (invalid input) a list with one
+`{"field", "value", "message"}` per problem (schema `Problems`), for every other status a
+sentence saying what was expected and what arrived (schema `Error`). A request body over
+4 MiB or nested deeper than 32 levels is 413 (`MAX_BODY_BYTES`, `MAX_BODY_DEPTH`); a
+scenario that would allocate more than its budgets (`MAX_DELAY_SLOTS`, `MAX_TICKS`...) is
+422 naming the field and the limit.
 """
 
 
