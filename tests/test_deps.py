@@ -22,6 +22,8 @@ def test_links_use_an_allowed_host_or_the_bind_address() -> None:
     assert s.link_base("http", "127.0.0.1:9") == "http://127.0.0.1:9/"
     assert s.link_base("http", "evil.example") == "http://127.0.0.1:8123/"
     assert s.link_base("http", None) == "http://127.0.0.1:8123/"
+    for forged in ("localhost:8123/evil?x=", "localhost@evil.example", "localhost:80:80"):
+        assert s.link_base("http", forged) == "http://127.0.0.1:8123/", forged
     lab = Settings(host="0.0.0.0", port=80, token="t", allowed_hosts=("Lab.Local",))
     assert lab.link_base("http", "lab.local") == "http://lab.local/"
     assert lab.link_base("http", "0.0.0.0:80") == "http://127.0.0.1:80/"  # never a wildcard
