@@ -432,7 +432,10 @@ def apply_overrides(
 ) -> dict[str, Any]:
     """A copy of ``data`` with dotted-key overrides set. Unknown keys are left for the model
     to refuse, so the error names them like any other unknown key."""
-    out: dict[str, Any] = _deepcopy(dict(data))
+    try:
+        out: dict[str, Any] = _deepcopy(dict(data))
+    except RecursionError:
+        raise ScenarioError(source, [_too_deep("scenario")]) from None
     items = (
         list(overrides.items())
         if isinstance(overrides, Mapping)
@@ -942,7 +945,7 @@ def _problem_from_pydantic(err: Mapping[str, Any]) -> Problem:
         msg = f"obstacle kind must be one of {ctx.get('expected_tags', '?')}"
     else:
         msg = str(err.get("msg", "invalid"))
-    return Problem(field or "scenario", err.get("input"), msg)
+    return Problem(field or "scenario", _shallow(err.get("input")), msg)
 
 
 def _is_union_tag(part: Any) -> bool:
@@ -1005,6 +1008,22 @@ def _model_of(ann: Any) -> type[BaseModel] | None:
         return ann
     members = [m for m in typing.get_args(ann) if isinstance(m, type) and issubclass(m, BaseModel)]
     return members[0] if len(members) == 1 else None
+
+
+#: How deep a value that arrived is echoed in a problem; deeper parts become "...".
+ECHO_DEPTH = 8
+
+
+def _shallow(value: Any, depth: int = ECHO_DEPTH) -> Any:
+    """``value`` with what is nested deeper than ``depth`` replaced by ``"..."``, so that a
+    hostile document cannot make the error itself recurse without end."""
+    if isinstance(value, dict | list | tuple):
+        if depth <= 0:
+            return "..."
+        if isinstance(value, dict):
+            return {k: _shallow(v, depth - 1) for k, v in value.items()}
+        return [_shallow(v, depth - 1) for v in value]
+    return value
 
 
 def _jsonable(value: Any) -> Any:

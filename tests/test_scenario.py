@@ -475,3 +475,13 @@ class TestDriverCrossFieldChecks:
             "cmd_frame 'body'",
         )
         Scenario.parse({"driver": {"kind": "rosbridge", "pose_topic": None, "cmd_frame": "world"}})
+
+    def test_a_deeply_nested_document_is_a_scenario_error_and_echoed_shallow(self) -> None:
+        deep: Any = 1
+        for _ in range(5000):
+            deep = {"x": deep}
+        p = refused({"sim": deep}, "sim.x", "unknown key")
+        assert str(p).count("{") <= scenario.ECHO_DEPTH + 1
+        with pytest.raises(ScenarioError) as info:
+            scenario.apply_overrides({"sim": deep}, {"sim.dt": 0.01})
+        assert "deeply" in str(info.value)

@@ -113,7 +113,7 @@ def _errors(app: FastAPI) -> None:
             detail.append(
                 {
                     "field": ".".join(loc) or "body",
-                    "value": _jsonable(err.get("input")),
+                    "value": _jsonable(err.get("input"), depth=8),
                     "message": str(err.get("msg", "invalid")),
                 }
             )
@@ -254,14 +254,17 @@ def _pages(app: FastAPI, settings: Settings) -> None:
     app.mount("/web", StaticFiles(directory=web, check_dir=False), name="web")
 
 
-def _jsonable(value: Any) -> Any:
-    """A value for a JSON error body: as is when JSON can hold it, else its repr."""
+def _jsonable(value: Any, depth: int) -> Any:
+    """A value for a JSON error body: as is when JSON can hold it, else its repr; what is
+    nested deeper than ``depth`` becomes ``"..."``."""
     if value is None or isinstance(value, bool | int | str):
         return value
     if isinstance(value, float):
         return value if value == value and abs(value) != float("inf") else str(value)
+    if isinstance(value, list | tuple | dict) and depth <= 0:
+        return "..."
     if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
+        return [_jsonable(v, depth - 1) for v in value]
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    return repr(value)
+        return {str(k): _jsonable(v, depth - 1) for k, v in value.items()}
+    return repr(value)[:200]
