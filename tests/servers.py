@@ -12,7 +12,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -187,7 +187,7 @@ def thread_server(tmp: Path, **kw: Any) -> Iterator[Live]:
 class Process:
     """``python -m server serve`` as a subprocess."""
 
-    def __init__(self, tmp: Path, port: int | None = None) -> None:
+    def __init__(self, tmp: Path, port: int | None = None, args: Sequence[str] = ()) -> None:
         self.tmp = tmp
         self.port = port or free_port()
         s = settings(tmp, self.port)
@@ -214,6 +214,7 @@ class Process:
                 str(s.db),
                 "--log-level",
                 "warning",
+                *args,
             ],
             env=env,
             stdout=self.log,
@@ -252,8 +253,9 @@ class Process:
 
 
 @contextlib.contextmanager
-def process_server(tmp: Path) -> Iterator[tuple[Live, Process]]:
-    proc = Process(tmp)
+def process_server(tmp: Path, args: Sequence[str] = ()) -> Iterator[tuple[Live, Process]]:
+    """``hrn serve`` as a subprocess (``args``: more options of it) and a REST client."""
+    proc = Process(tmp, args=args)
     with httpx.Client(
         base_url=proc.base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
     ) as http:

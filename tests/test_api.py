@@ -11,10 +11,20 @@ from typing import Any
 import httpx
 import pytest
 from fastapi.routing import APIRoute
+from websockets.sync.client import connect
 
 from server.api.app import create_app
 from server.simulation import columns
-from tests.servers import FAST, TOKEN, Live, recv, settings, thread_server, trial_token
+from tests.servers import (
+    FAST,
+    TOKEN,
+    Live,
+    process_server,
+    recv,
+    settings,
+    thread_server,
+    trial_token,
+)
 
 
 @pytest.fixture
@@ -443,9 +453,24 @@ def test_links_use_the_public_url_and_allowed_hosts(tmp_path: Path) -> None:
         assert r.json()["participant_url"].startswith(live.base + "/?trial=")
 
 
+def test_hrn_serve_public_url_and_allowed_host_options(tmp_path: Path) -> None:
+    args = ["--public-url", "https://lab.example/hrn", "--allowed-host", "lab.local"]
+    with process_server(tmp_path, args) as (live, proc):
+        trial = live.create()
+        assert trial["participant_url"].startswith("https://lab.example/hrn/?trial=")
+        assert "https://lab.example/hrn/experimenter?token=" in proc.output()
+        url = f"{live.ws_base}/ws/trials/{trial['id']}?role=observer&token={TOKEN}"
+        for origin, allowed in (
+            ("https://lab.example", True),
+            (f"http://lab.local:{proc.port}", True),
+            ("http://lab.local:1", False),
+        ):
+            with connect(url, origin=origin, open_timeout=10) as ws:
+                assert (recv(ws)["type"] == "hello") is allowed, origin
+
+
 def test_a_websocket_from_a_foreign_origin_is_refused_with_1008(live: Live) -> None:
     from websockets.exceptions import ConnectionClosed
-    from websockets.sync.client import connect
 
     trial = live.create()
     url = f"{live.ws_base}/ws/trials/{trial['id']}?role=participant&token={trial_token(trial)}"
