@@ -485,3 +485,24 @@ class TestDriverCrossFieldChecks:
         with pytest.raises(ScenarioError) as info:
             scenario.apply_overrides({"sim": deep}, {"sim.dt": 0.01})
         assert "deeply" in str(info.value)
+
+
+class TestOverlapAtScale:
+    def test_overlapping_bodies_are_found_in_a_large_network_too(self) -> None:
+        # Once skipped above 2000 robots (the pairwise check was O(n^2)); now a k-d tree.
+        n = 2500
+        offsets = [[0.003 * (i % 50) - 0.075, 0.003 * (i // 50) - 0.075] for i in range(n)]
+        data = {
+            "robots": {"count": n, "radius": 0.001, "accessible": [1], "initial": [5.0, 5.0]},
+            "field": {"width": 10.0, "height": 10.0},
+            "reference": {"position": [1.0, 1.0]},
+            "sim": {"plant": "kinematic", "duration": 10.0},
+        }
+        Scenario.parse({**data, "robots": {**data["robots"], "offsets": offsets}})
+        offsets[2400] = [offsets[7][0] + 0.0015, offsets[7][1]]  # 1.5 mm from robot 8
+        p = refused(
+            {**data, "robots": {**data["robots"], "offsets": offsets}},
+            "robots.offsets",
+            "robots 8 and 2401 would start overlapping",
+        )
+        assert p.value == [8, 2401]

@@ -8,6 +8,7 @@ of a scenario file (``Content-Type: application/toml``). A scenario that does no
 
 from __future__ import annotations
 
+import asyncio
 import tomllib
 from typing import Any
 
@@ -72,6 +73,12 @@ async def _document(request: Request) -> dict[str, Any]:
     return data
 
 
+async def _parse(data: dict[str, Any], source: str) -> Scenario:
+    """``Scenario.parse`` in a worker thread: a large network's checks take a while, and the
+    event loop sends every running trial's frames meanwhile."""
+    return await asyncio.to_thread(Scenario.parse, data, source)
+
+
 def _view(name: str, read_only: bool, scenario: Scenario) -> dict[str, Any]:
     return {
         "name": name,
@@ -115,7 +122,7 @@ async def create_scenario(request: Request, server: ServerDep) -> dict[str, Any]
     if not isinstance(name, str):
         raise ScenarioError("name", [Problem("name", name, "a new scenario needs a name")])
     check_name(name)
-    scenario = Scenario.parse(data, source=name)
+    scenario = await _parse(data, name)
     server.library.save(name, scenario, replace=False)
     return _view(name, False, scenario)
 
@@ -137,7 +144,7 @@ async def replace_scenario(
         raise ScenarioError(
             "name", [Problem("name", data["name"], f"must match the URL's name {name!r}")]
         )
-    scenario = Scenario.parse(data, source=name)
+    scenario = await _parse(data, name)
     replaced = server.library.save(name, scenario, replace=True)
     response.status_code = 200 if replaced else 201
     return _view(name, False, scenario)
@@ -158,7 +165,7 @@ async def validate_scenario(request: Request) -> dict[str, Any]:
     """Check a scenario without storing it: 200 with the resolved scenario, or 422 listing
     every problem."""
     data = await _document(request)
-    scenario = Scenario.parse(data, source="body")
+    scenario = await _parse(data, "body")
     return {
         "valid": True,
         "scenario": scenario.resolved().model_dump(mode="json", exclude_none=True),
