@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
+import string
 import tomllib
 import typing
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -69,6 +71,10 @@ Coordinate = Annotated[
 Speed = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))]
 Gain = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_GAIN", MAX_GAIN))]
 Point = tuple[Coordinate, Coordinate]
+#: A topic template, made once per robot: short, and with a short field width.
+Topic = Annotated[str, Field(max_length=200)]
+#: Widest field a topic template may pad {i} to ({i:03d} is 3).
+MAX_TOPIC_WIDTH = 32
 
 #: The paper's formation offsets d_1..d_6 (m), Section V-A.
 PAPER_OFFSETS: tuple[Point, ...] = (
@@ -216,9 +222,9 @@ class Driver(_Model):
     # rosbridge
     url: str = "ws://127.0.0.1:9090"
     """rosbridge websocket, ``ws://host:port``."""
-    cmd_topic: str = "/robot{i}/cmd_vel"
+    cmd_topic: Topic = "/robot{i}/cmd_vel"
     """geometry_msgs/Twist topic per robot; ``{i}`` is the 1-based robot id."""
-    pose_topic: str | None = "/robot{i}/pose"
+    pose_topic: Topic | None = "/robot{i}/pose"
     """geometry_msgs/PoseStamped topic per robot; ``{i}`` is the 1-based robot id."""
     cmd_frame: Literal["body", "world"] = "body"
     """Frame of the Twist: ``body`` (the ROS convention for cmd_vel: rotated by the measured
@@ -771,6 +777,24 @@ def _check_driver(d: Driver, n: int) -> list[Problem]:
         for name, template in topics:
             if template is None:
                 continue
+            widths = [
+                int(w)
+                for _, _, spec, _ in _fields(template)
+                for w in re.findall(r"\d+", spec or "")
+            ]
+            if any("{" in (spec or "") for _, _, spec, _ in _fields(template)):
+                add(Problem(f"driver.{name}", template, "no field inside a field's format"))
+                continue
+            if any(w > MAX_TOPIC_WIDTH for w in widths):
+                add(
+                    Problem(
+                        f"driver.{name}",
+                        template,
+                        f"a field width of {max(widths)} in the template; the limit is "
+                        f"MAX_TOPIC_WIDTH = {MAX_TOPIC_WIDTH}",
+                    )
+                )
+                continue
             try:
                 names = {template.format(i=i) for i in range(1, n + 1)}
             except (KeyError, IndexError, ValueError) as exc:
@@ -839,6 +863,15 @@ def _first_overlap(bodies: Sequence[tuple[float, float]], r: float) -> tuple[int
         if dx * dx + dy * dy < limit:
             return i, j
     return None
+
+
+def _fields(template: str) -> list[tuple[str, str | None, str | None, str | None]]:
+    """The replacement fields of a format template, with their specs (none if malformed:
+    formatting it then says why)."""
+    try:
+        return list(string.Formatter().parse(template))
+    except ValueError:
+        return []
 
 
 def _components(n: int, edges: set[tuple[int, int]]) -> list[list[int]]:

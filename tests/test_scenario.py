@@ -506,3 +506,24 @@ class TestOverlapAtScale:
             "robots 8 and 2401 would start overlapping",
         )
         assert p.value == [8, 2401]
+
+
+class TestTopicTemplates:
+    """A topic template is formatted once per robot: it cannot be made to fill the memory."""
+
+    @pytest.mark.parametrize(
+        ("template", "words"),
+        [
+            ("/r{i:>1000000000}/cmd_vel", "MAX_TOPIC_WIDTH = 32"),
+            ("/r{i:{i}}/cmd_vel", "no field inside"),
+            ("/r{i}" + "x" * 300, "at most 200 characters"),
+        ],
+    )
+    def test_a_template_that_would_grow_without_bound_is_refused(
+        self, template: str, words: str
+    ) -> None:
+        refused({"driver": {"kind": "rosbridge", "cmd_topic": template}}, "driver.cmd_topic", words)
+
+    def test_a_padded_id_is_a_template(self) -> None:
+        Scenario.parse({"driver": {"kind": "rosbridge", "cmd_topic": "/robot{i:02d}/cmd_vel"}})
+        Scenario.parse({"driver": {"kind": "rosbridge", "cmd_topic": "/r{i:>32}"}})
