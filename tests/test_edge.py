@@ -51,3 +51,10 @@ def test_pages_api_and_docs_get_their_policy() -> None:
     assert policy_for("/api/trials") == API_CSP
     assert policy_for("/docs") is None  # Swagger UI loads its code from a CDN
     assert "frame-ancestors 'none'" in PAGE_CSP and "'unsafe-inline'" not in PAGE_CSP
+
+
+def test_a_page_may_connect_to_its_own_websocket_origin_only() -> None:
+    csp = policy_for("/", "lab.local:8000")
+    assert csp is not None
+    assert "connect-src 'self' ws://lab.local:8000 wss://lab.local:8000;" in csp
+    assert policy_for("/", "evil; script-src *") == PAGE_CSP  # not a host: not echoed

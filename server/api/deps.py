@@ -75,7 +75,7 @@ class Settings:
         set; else the request's ``Host`` when its name is allowed; else the bind address."""
         if self.public_url is not None:
             return self.public_url.rstrip("/") + "/"
-        if host_header and _HOST.fullmatch(host_header) and host_name(host_header) in self.hosts():
+        if host_header and HOST.fullmatch(host_header) and host_name(host_header) in self.hosts():
             return f"{scheme}://{host_header}/"
         host = "127.0.0.1" if self.host in WILDCARDS else self.host
         host = f"[{host}]" if ":" in host else host
@@ -113,7 +113,7 @@ class Settings:
 
 
 #: A Host header that may go into a link: a name or an IP address, and a port.
-_HOST = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+)(:[0-9]{1,5})?")
+HOST = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+)(:[0-9]{1,5})?")
 #: Bind addresses that mean "every interface": never a host to put in a link.
 WILDCARDS = frozenset({"0.0.0.0", "::", ""})
 

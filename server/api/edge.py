@@ -22,6 +22,7 @@ import anyio
 from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from server.api.deps import HOST
 from server.errors import HrnError, TooLarge
 
 #: Largest request body (bytes): a scenario of thousands of robots is far below it.
@@ -152,12 +153,18 @@ def _has_body(headers: Iterable[tuple[bytes, bytes]]) -> bool:
     return False
 
 
-def policy_for(path: str) -> str | None:
-    """The Content-Security-Policy of an answer at ``path`` (None for FastAPI's docs)."""
+def policy_for(path: str, host: str | None = None) -> str | None:
+    """The Content-Security-Policy of an answer at ``path`` (None for FastAPI's docs). A
+    page's ``connect-src`` also names its own websocket origin, ``ws(s)://HOST`` (CSP 3
+    lets ``'self'`` cover it; older browsers need it spelt out)."""
     if path.startswith("/api/") or path == "/openapi.json":
         return API_CSP
     if path.startswith(DOCS):
         return None
+    if host and HOST.fullmatch(host):
+        return PAGE_CSP.replace(
+            "connect-src 'self'", f"connect-src 'self' ws://{host} wss://{host}"
+        )
     return PAGE_CSP
 
 
@@ -171,7 +178,8 @@ class SecurityHeaders:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        csp = policy_for(scope["path"])
+        host = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"host"), None)
+        csp = policy_for(scope["path"], host)
 
         async def with_headers(msg: Message) -> None:
             if msg["type"] == "http.response.start":
