@@ -74,7 +74,7 @@ MAX_POINTS = 8000
 DPI = 150
 
 #: A trial id of the live server (``uuid4().hex[:12]``).
-TRIAL_ID = re.compile(r"^[0-9a-f]{12}$")
+TRIAL_ID = re.compile(r"[0-9a-f]{12}")
 
 
 class FigureError(ValueError):
@@ -251,7 +251,7 @@ def fetch(url: str, token: str, trial: str, timeout: float = 60.0) -> Trial:
     """A trial from a running server (``hrn serve``): its samples.csv and summary.json
     through the REST API, with the experimenter token."""
     base = url.rstrip("/")
-    if not TRIAL_ID.match(trial):
+    if not TRIAL_ID.fullmatch(trial):
         raise FigureError(f"trial id: expected 12 hex digits, got {trial!r}")
 
     def get(name: str) -> bytes:
@@ -281,6 +281,13 @@ def fetch(url: str, token: str, trial: str, timeout: float = 60.0) -> Trial:
         trial,
     )
     return from_csv(get("samples.csv"), summary, label)
+
+
+def plain(text: str) -> str:
+    """User text (a label, a scenario name) as matplotlib draws it literally: each ``$``
+    escaped, so that no part of it is read as mathtext (``$\\frac{$`` would break the
+    figure) and it sits safely beside the figure's own ``$z$``."""
+    return text.replace("$", r"\$")
 
 
 def trial_label(scenario: str, participant: str | None, condition: str | None, trial: str) -> str:
@@ -477,7 +484,7 @@ def trajectories(trial: Trial) -> Figure:
     _reference(ax, trial.q_r)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"{trial.label}: trajectories of $q_i$ and $z$", fontsize=10)
+    ax.set_title(f"{plain(trial.label)}: trajectories of $q_i$ and $z$", fontsize=10)
     handles, _ = ax.get_legend_handles_labels()
     handles += [
         Line2D([], [], ls="none", marker="o", mfc="none", mec="black", label="start"),
@@ -523,7 +530,7 @@ def positions(trial: Trial) -> Figure:
         ax.set_title(f"{name}(t)", fontsize=10)
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside right upper", fontsize=7, frameon=False)
-    fig.suptitle(f"{trial.label}: positions", fontsize=10)
+    fig.suptitle(f"{plain(trial.label)}: positions", fontsize=10)
     return fig
 
 
@@ -539,7 +546,7 @@ def human_input(trial: Trial) -> Figure:
     _time_axis(ax, trial)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("$u_h$ [m/s]")
-    ax.set_title(f"{trial.label}: human input", fontsize=10)
+    ax.set_title(f"{plain(trial.label)}: human input", fontsize=10)
     ax.legend(**_LEGEND_RIGHT)
     return fig
 
@@ -571,7 +578,7 @@ def energy(trial: Trial) -> Figure:
     _time_axis(ax, trial)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("energy [m$^2$]")
-    ax.set_title(f"{trial.label}: energy balance", fontsize=10)
+    ax.set_title(f"{plain(trial.label)}: energy balance", fontsize=10)
     ax.legend(handles=handles, **_LEGEND_RIGHT)
     return fig
 
@@ -615,7 +622,7 @@ def comparison(a: Trial, b: Trial) -> Figure:
     _obstacles(ax_xy, sc.get("obstacles") or [])
     for tr, colour in zip(trials, TRIAL_COLOURS, strict=True):
         z = _thin(tr.z)
-        ax_xy.plot(z[:, 0], z[:, 1], color=colour, lw=1.5, label=f"$z$: {tr.label}")
+        ax_xy.plot(z[:, 0], z[:, 1], color=colour, lw=1.5, label=f"$z$: {plain(tr.label)}")
         ax_xy.plot([tr.z[0, 0]], [tr.z[0, 1]], "o", mfc="none", mec=colour, ms=7)
         ax_xy.plot([tr.z[-1, 0]], [tr.z[-1, 1]], "x", color=colour, ms=7, mew=1.5)
     _reference(ax_xy, a.q_r)
@@ -632,7 +639,7 @@ def comparison(a: Trial, b: Trial) -> Figure:
         ax.set_xlim(0.0, t_end)
     for tr, colour in zip(trials, TRIAL_COLOURS, strict=True):
         t = _thin(tr.t)
-        ax_e.plot(t, np.maximum(_thin(tr.error), 1e-4), color=colour, lw=1.2, label=tr.label)
+        ax_e.plot(t, np.maximum(_thin(tr.error), 1e-4), color=colour, lw=1.2, label=plain(tr.label))
         u = _thin(tr.u)
         ax_ux.plot(t, u[:, 0], color=colour, lw=1.0)
         ax_uy.plot(t, u[:, 1], color=colour, lw=1.0)
@@ -681,7 +688,7 @@ def comparison(a: Trial, b: Trial) -> Figure:
         )
     table = ax_tab.table(
         cellText=cells,
-        rowLabels=[tr.label for tr in trials],
+        rowLabels=[plain(tr.label) for tr in trials],
         colLabels=cols,
         loc="center",
         cellLoc="center",
@@ -693,7 +700,7 @@ def comparison(a: Trial, b: Trial) -> Figure:
         cell.set_edgecolor("#cccccc")
         if row > 0 and col == -1:
             cell.get_text().set_color(TRIAL_COLOURS[row - 1])
-    fig.suptitle(f"{a.label} vs {b.label}", fontsize=11)
+    fig.suptitle(f"{plain(a.label)} vs {plain(b.label)}", fontsize=11)
     return fig
 
 
@@ -770,7 +777,7 @@ def add_command(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
 
 def _open(spec: str, args: argparse.Namespace) -> Trial:
     path = Path(spec)
-    if path.exists() or not TRIAL_ID.match(spec):
+    if path.exists() or not TRIAL_ID.fullmatch(spec):
         return load(path)
     url = args.server or os.environ.get("HRN_URL") or "http://127.0.0.1:8000"
     token = args.token or os.environ.get("HRN_TOKEN")

@@ -16,22 +16,65 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
+import string
 import tomllib
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic.fields import FieldInfo
 
 from server.errors import Invalid
+
+# -- limits: what a scenario may ask for ------------------------------------------------------
+# Each is far above what a study needs (the paper: dt = 0.01 s, T = 0.5 s, 600 s; a lab at
+# dt = 1 ms, T = 5 s, one hour) and far below what would exhaust a server. The error that
+# enforces one names it.
+
+#: Most delay-line slots a channel may hold: ticks of the longest delay x half-edges (each
+#: slot is one message, 2 floats: 16 bytes, so at most 160 MB).
+MAX_DELAY_SLOTS = 10_000_000
+#: Most ticks in a trial: sim.duration / sim.dt (10 h at dt = 1 ms, 100 h at dt = 0.01 s).
+MAX_TICKS = 36_000_000
+#: Most sample values a trial may produce: ticks x (8 + 4 x robots.count) (12 GB of float64;
+#: an hour at dt = 1 ms with up to 102 robots).
+MAX_SAMPLE_VALUES = 1_500_000_000
+#: Most ticks the operator model's reaction delay may span: operator.reaction_delay / sim.dt.
+MAX_REACTION_TICKS = 1_000_000
+#: Largest speed (m/s): operator.vmax, operator.noise, robots.max_speed, driver.max_speed.
+MAX_SPEED = 100.0
+#: Largest gain: operator.gain, display.drag_gain (1/s), graph.a, graph.b, channel.sigma.
+MAX_GAIN = 10_000.0
+#: Largest length (m): the field's sides, |coordinates|, radii, tolerances.
+MAX_LENGTH = 10_000.0
+#: Largest sim.seed: 2^53 - 1, so that it is exact in every JSON reader.
+MAX_SEED = 2**53 - 1
+
+
+def _limited(name: str, value: float) -> dict[str, Any]:
+    """Field arguments of an upper bound that the error message names (see _limit_name)."""
+    return {"le": value, "json_schema_extra": {"limit": name}}
+
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Point = tuple[Finite, Finite]
+Length = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_LENGTH", MAX_LENGTH))]
+Coordinate = Annotated[
+    float, Field(ge=-MAX_LENGTH, allow_inf_nan=False, **_limited("MAX_LENGTH", MAX_LENGTH))
+]
+Speed = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))]
+Gain = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_GAIN", MAX_GAIN))]
+Point = tuple[Coordinate, Coordinate]
+#: A topic template, made once per robot: short, and with a short field width.
+Topic = Annotated[str, Field(max_length=200)]
+#: Widest field a topic template may pad {i} to ({i:03d} is 3).
+MAX_TOPIC_WIDTH = 32
 
 #: The paper's formation offsets d_1..d_6 (m), Section V-A.
 PAPER_OFFSETS: tuple[Point, ...] = (
@@ -51,13 +94,13 @@ class _Model(BaseModel):
 class FieldSize(_Model):
     """The rectangular arena [0, width] x [0, height] (m), walled on all four sides."""
 
-    width: Positive = 3.5
-    height: Positive = 2.5
+    width: Length = 3.5
+    height: Length = 2.5
 
 
 class Robots(_Model):
     count: Annotated[int, Field(ge=1, le=100_000)] = 6
-    radius: Positive = 0.06
+    radius: Length = 0.06
     """Body radius (m)."""
     initial: Point | list[Point] = (2.6, 1.6)
     """q_i(0) (m): one point for every robot, or one point per robot."""
@@ -66,7 +109,7 @@ class Robots(_Model):
     count = 6, a centred grid with spacing 3 radius otherwise."""
     accessible: list[int] = [3, 4]
     """V_h, 1-based ids of the robots the operator commands and sees."""
-    max_speed: Positive | None = None
+    max_speed: Speed | None = None
     """Cap on each robot's speed (m/s); none by default."""
 
 
@@ -74,9 +117,9 @@ class Graph(_Model):
     edges: list[tuple[int, int]] | None = None
     """Undirected edges, each pair once, 1-based. Default: the ring 1-2-...-n-1 (the paper's
     graph is only drawn in a lost figure; the ring is our stated assumption)."""
-    a: Positive | list[Positive] = 0.2
+    a: Gain | list[Gain] = 0.2
     """a_ij: scalar, or one per edge in the order of ``edges``."""
-    b: Positive | list[Positive] = 0.05
+    b: Gain | list[Gain] = 0.05
     """b_ij: scalar, or one per edge."""
 
 
@@ -84,7 +127,7 @@ class Channel(_Model):
     kind: Literal["direct", "delayed", "scattering"] = "scattering"
     delay: NonNegative | list[NonNegative] = 0.5
     """T (s): scalar, or one per edge. Must be 0 for ``direct``."""
-    sigma: Positive = 1.0
+    sigma: Gain = 1.0
     """Scattering impedance."""
     history: Literal["steady", "zero"] = "steady"
     """What the delay lines hold before t = 0."""
@@ -93,7 +136,7 @@ class Channel(_Model):
 class Reference(_Model):
     position: Point = (0.55, 0.60)
     """q_r (m)."""
-    tolerance: Positive = 0.05
+    tolerance: Length = 0.05
     """Arrival tolerance (m)."""
 
 
@@ -103,26 +146,28 @@ class Sim(_Model):
     duration: Positive = 600.0
     """Trial length (s)."""
     plant: Literal["pymunk", "kinematic"] = "pymunk"
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0, **_limited("MAX_SEED", MAX_SEED))] = 0
 
 
 class Operator(_Model):
     """The operator model of headless runs, and the speed limit of every operator."""
 
     model: Literal["proportional", "waypoints", "replay", "none"] = "proportional"
-    gain: Positive = 0.5
+    gain: Gain = 0.5
     """K in u_h = sat_vmax(K (target - z)) (1/s)."""
-    vmax: Positive = 0.2
+    vmax: Speed = 0.2
     """Operator speed limit (m/s): caps models and clamps human commands alike."""
     reaction_delay: NonNegative = 0.0
     """tau_h (s): the model sees z(t - tau_h)."""
     lag: NonNegative = 0.0
     """Time constant of a first-order lag on u_h (s); 0 means none."""
-    noise: NonNegative = 0.0
+    noise: Annotated[
+        float, Field(ge=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))
+    ] = 0.0
     """Standard deviation of white noise added to u_h per axis (m/s), seeded by sim.seed."""
     points: list[Point] = []
     """waypoints: targets visited in order before q_r."""
-    reach: Positive = 0.05
+    reach: Length = 0.05
     """waypoints: distance (m) at which z counts as having reached a target."""
     times: list[NonNegative] | None = None
     """waypoints: the time (s) each point becomes the target, instead of on reaching the
@@ -146,7 +191,7 @@ class Display(_Model):
     condition: bool = False
     rate: Annotated[float, Field(gt=0, le=240, allow_inf_nan=False)] = 60.0
     """Frames per second sent to browsers."""
-    drag_gain: Positive = 1.0
+    drag_gain: Gain = 1.0
     """Browser drag: u_h = drag_gain * (pointer - press point) (1/s), then clamped."""
     on_disconnect: Literal["pause", "continue", "model"] = "pause"
     """What a live trial does when its participant's connection drops: ``pause`` it,
@@ -166,7 +211,7 @@ class Driver(_Model):
     mode: Literal["mirror", "closed"] = "mirror"
     """``mirror``: the simulation stays the plant and the robots get the same velocities (a
     dry run); ``closed``: the robots are the plant, their measured poses are the positions."""
-    max_speed: Positive = 0.3
+    max_speed: Speed = 0.3
     """Speed limit per robot applied before a command leaves the process (m/s)."""
     max_accel: Positive = 1.0
     """Acceleration limit per robot (m/s^2): |v[k] - v[k-1]| <= max_accel * dt."""
@@ -177,9 +222,9 @@ class Driver(_Model):
     # rosbridge
     url: str = "ws://127.0.0.1:9090"
     """rosbridge websocket, ``ws://host:port``."""
-    cmd_topic: str = "/robot{i}/cmd_vel"
+    cmd_topic: Topic = "/robot{i}/cmd_vel"
     """geometry_msgs/Twist topic per robot; ``{i}`` is the 1-based robot id."""
-    pose_topic: str | None = "/robot{i}/pose"
+    pose_topic: Topic | None = "/robot{i}/pose"
     """geometry_msgs/PoseStamped topic per robot; ``{i}`` is the 1-based robot id."""
     cmd_frame: Literal["body", "world"] = "body"
     """Frame of the Twist: ``body`` (the ROS convention for cmd_vel: rotated by the measured
@@ -217,14 +262,14 @@ class Box(_Model):
 class Circle(_Model):
     kind: Literal["circle"]
     center: Point
-    radius: Positive
+    radius: Length
 
 
 class Segment(_Model):
     kind: Literal["segment"]
     a: Point
     b: Point
-    thickness: Positive = 0.02
+    thickness: Length = 0.02
 
 
 class Polygon(_Model):
@@ -303,6 +348,8 @@ class Scenario(_Model):
             scenario = cls.model_validate(dict(data))
         except ValidationError as exc:
             raise ScenarioError(source, _problems_from_pydantic(exc)) from None
+        except RecursionError:
+            raise ScenarioError(source, [_too_deep("scenario")]) from None
         problems = check(scenario)
         if problems:
             raise ScenarioError(source, problems)
@@ -310,6 +357,10 @@ class Scenario(_Model):
 
     def to_toml(self) -> str:
         return tomli_w.dumps(_tomlable(self.model_dump(mode="json", exclude_none=True)))
+
+
+def _too_deep(field: str) -> Problem:
+    return Problem(field, None, "nested too deeply to read (a scenario is a few tables deep)")
 
 
 @dataclass(frozen=True)
@@ -361,6 +412,8 @@ def loads(text: str, source: str = "scenario", overrides: Sequence[str] = ()) ->
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(source, [Problem("toml", None, f"not valid TOML: {exc}")]) from None
+    except RecursionError:
+        raise ScenarioError(source, [_too_deep("toml")]) from None
     return Scenario.parse(apply_overrides(data, overrides, source), source=source)
 
 
@@ -385,7 +438,10 @@ def apply_overrides(
 ) -> dict[str, Any]:
     """A copy of ``data`` with dotted-key overrides set. Unknown keys are left for the model
     to refuse, so the error names them like any other unknown key."""
-    out: dict[str, Any] = _deepcopy(dict(data))
+    try:
+        out: dict[str, Any] = _deepcopy(dict(data))
+    except RecursionError:
+        raise ScenarioError(source, [_too_deep("scenario")]) from None
     items = (
         list(overrides.items())
         if isinstance(overrides, Mapping)
@@ -548,25 +604,18 @@ def check(s: Scenario) -> list[Problem]:
                             "move the robot or the obstacle",
                         )
                     )
-        if n <= 2000:
-            # Overlapping bodies at start would be pushed apart by the physics at t = 0.
-            for i in range(n):
-                for j in range(i + 1, n):
-                    dx = bodies[i][0] - bodies[j][0]
-                    dy = bodies[i][1] - bodies[j][1]
-                    if dx * dx + dy * dy < (2 * r) ** 2 * (1 - 1e-9):
-                        add(
-                            Problem(
-                                "robots.offsets",
-                                [i + 1, j + 1],
-                                f"robots {i + 1} and {j + 1} would start overlapping "
-                                f"(bodies closer than 2 x radius = {2 * r})",
-                            )
-                        )
-                        break
-                else:
-                    continue
-                break
+        # Overlapping bodies at start would be pushed apart by the physics at t = 0.
+        pair = _first_overlap(bodies, r)
+        if pair is not None:
+            i, j = pair
+            add(
+                Problem(
+                    "robots.offsets",
+                    [i + 1, j + 1],
+                    f"robots {i + 1} and {j + 1} would start overlapping "
+                    f"(bodies closer than 2 x radius = {2 * r})",
+                )
+            )
 
     # Operator.
     op = s.operator
@@ -614,6 +663,64 @@ def check(s: Scenario) -> list[Problem]:
                 s.sim.dt,
                 f"with the pymunk plant a tick must move a robot less than its radius: "
                 f"dt x speed ({vtop} m/s) must stay below robots.radius = {s.robots.radius}",
+            )
+        )
+    problems.extend(_check_budgets(s, edges))
+    return problems
+
+
+def _check_budgets(s: Scenario, edges: Sequence[tuple[int, int]]) -> list[Problem]:
+    """What the trial would allocate, against the MAX_* limits, before anything is built."""
+    problems: list[Problem] = []
+    dt = s.sim.dt
+    ticks = s.sim.duration / dt
+    cols = 8 + 4 * s.robots.count
+    if ticks > MAX_TICKS:
+        problems.append(
+            Problem(
+                "sim.duration",
+                s.sim.duration,
+                f"{s.sim.duration:g} s at sim.dt = {dt:g} s is {ticks:.3g} ticks; the limit is "
+                f"MAX_TICKS = {MAX_TICKS:,}: shorten sim.duration or lengthen sim.dt",
+            )
+        )
+    elif ticks * cols > MAX_SAMPLE_VALUES:
+        problems.append(
+            Problem(
+                "sim.duration",
+                s.sim.duration,
+                f"{ticks:.3g} ticks of {cols} sample values each (8 + 4 x robots.count) is "
+                f"{ticks * cols:.3g} values; the limit is MAX_SAMPLE_VALUES = "
+                f"{MAX_SAMPLE_VALUES:,}: shorten sim.duration or lengthen sim.dt",
+            )
+        )
+    delays = s.per_edge(s.channel.delay)
+    if s.channel.kind != "direct" and delays and len(delays) == len(edges):
+        longest = max(delays)
+        depth, half = longest / dt, 2 * len(edges)
+        if depth < 2.0**62:  # as the channel rounds it
+            slots: float = round(depth) * half
+            count = f"{slots:,} delay-line slots ({round(depth):,} ticks x {half} half-edges)"
+        else:
+            slots = depth * half
+            count = f"{slots:.3g} delay-line slots ({depth:.3g} ticks x {half} half-edges)"
+        if slots > MAX_DELAY_SLOTS:
+            problems.append(
+                Problem(
+                    "channel.delay",
+                    s.channel.delay,
+                    f"a delay of {longest:g} s at sim.dt = {dt:g} s needs {count}; the limit "
+                    f"is MAX_DELAY_SLOTS = {MAX_DELAY_SLOTS:,}",
+                )
+            )
+    reaction = s.operator.reaction_delay / dt
+    if reaction > MAX_REACTION_TICKS:
+        problems.append(
+            Problem(
+                "operator.reaction_delay",
+                s.operator.reaction_delay,
+                f"{s.operator.reaction_delay:g} s at sim.dt = {dt:g} s is {reaction:.3g} ticks "
+                f"to remember; the limit is MAX_REACTION_TICKS = {MAX_REACTION_TICKS:,}",
             )
         )
     return problems
@@ -670,6 +777,24 @@ def _check_driver(d: Driver, n: int) -> list[Problem]:
         for name, template in topics:
             if template is None:
                 continue
+            widths = [
+                int(w)
+                for _, _, spec, _ in _fields(template)
+                for w in re.findall(r"\d+", spec or "")
+            ]
+            if any("{" in (spec or "") for _, _, spec, _ in _fields(template)):
+                add(Problem(f"driver.{name}", template, "no field inside a field's format"))
+                continue
+            if any(w > MAX_TOPIC_WIDTH for w in widths):
+                add(
+                    Problem(
+                        f"driver.{name}",
+                        template,
+                        f"a field width of {max(widths)} in the template; the limit is "
+                        f"MAX_TOPIC_WIDTH = {MAX_TOPIC_WIDTH}",
+                    )
+                )
+                continue
             try:
                 names = {template.format(i=i) for i in range(1, n + 1)}
             except (KeyError, IndexError, ValueError) as exc:
@@ -716,6 +841,37 @@ def _check_driver(d: Driver, n: int) -> list[Problem]:
         if n > 255:
             add(Problem("robots.count", n, "omni-serial frames carry robot ids 1..255"))
     return problems
+
+
+def _first_overlap(bodies: Sequence[tuple[float, float]], r: float) -> tuple[int, int] | None:
+    """The first pair (i < j, 0-based, in order) of discs of radius r that overlap. Above
+    a few hundred bodies the candidates come from a k-d tree, so that validation stays
+    O(n log n) (100,000 robots: a tenth of a second) instead of O(n^2)."""
+    limit = (2 * r) ** 2 * (1 - 1e-9)
+    n = len(bodies)
+    if n <= 300:
+        candidates: Iterable[tuple[int, int]] = itertools.combinations(range(n), 2)
+    else:
+        import numpy as np
+        from scipy.spatial import cKDTree
+
+        found = cKDTree(np.asarray(bodies)).query_pairs(2 * r, output_type="ndarray")
+        candidates = sorted((int(a), int(b)) for a, b in found)
+    for i, j in candidates:
+        dx = bodies[i][0] - bodies[j][0]
+        dy = bodies[i][1] - bodies[j][1]
+        if dx * dx + dy * dy < limit:
+            return i, j
+    return None
+
+
+def _fields(template: str) -> list[tuple[str, str | None, str | None, str | None]]:
+    """The replacement fields of a format template, with their specs (none if malformed:
+    formatting it then says why)."""
+    try:
+        return list(string.Formatter().parse(template))
+    except ValueError:
+        return []
 
 
 def _components(n: int, edges: set[tuple[int, int]]) -> list[list[int]]:
@@ -828,13 +984,16 @@ def _problem_from_pydantic(err: Mapping[str, Any]) -> Problem:
         }[kind]
         bound = next(iter(ctx.values()), "?")
         msg = f"must be {sym} {bound}"
+        limit = _limit_name(loc, bound)
+        if limit is not None:
+            msg += f" (the limit {limit})"
     elif kind == "literal_error":
         msg = f"must be one of {ctx.get('expected', '?')}"
     elif kind == "union_tag_invalid":
         msg = f"obstacle kind must be one of {ctx.get('expected_tags', '?')}"
     else:
         msg = str(err.get("msg", "invalid"))
-    return Problem(field or "scenario", err.get("input"), msg)
+    return Problem(field or "scenario", _shallow(err.get("input")), msg)
 
 
 def _is_union_tag(part: Any) -> bool:
@@ -843,6 +1002,39 @@ def _is_union_tag(part: Any) -> bool:
         part in {"float", "int", "box", "circle", "segment", "polygon", "constrained-float"}
         or part.startswith(("list[", "tuple[", "function-"))
     )
+
+
+def _limit_name(loc: Sequence[Any], bound: Any) -> str | None:
+    """The name of the limit constant (MAX_SPEED...) behind a bound that ``loc`` broke."""
+    model: type[BaseModel] | None = Scenario
+    info: FieldInfo | None = None
+    for part in loc:
+        if model is None or isinstance(part, int):
+            continue
+        info = model.model_fields.get(str(part))
+        if info is None:
+            return None
+        model = _model_of(info.annotation)
+    if info is None:
+        return None
+    names = {
+        f.json_schema_extra["limit"]
+        for f in _field_infos(info, depth=0)
+        if isinstance(f.json_schema_extra, dict)
+        and any(bound in (getattr(m, "le", None), getattr(m, "ge", None)) for m in f.metadata)
+    }
+    return ", ".join(sorted(map(str, names))) or None
+
+
+def _field_infos(ann: Any, depth: int) -> Iterator[FieldInfo]:
+    """Every FieldInfo in an annotation (through unions, lists, tuples and Annotated)."""
+    if depth > 8:
+        return
+    if isinstance(ann, FieldInfo):
+        yield ann
+        ann = ann.annotation
+    for arg in typing.get_args(ann):
+        yield from _field_infos(arg, depth + 1)
 
 
 def _allowed_keys(loc: Sequence[Any]) -> list[str]:
@@ -864,6 +1056,22 @@ def _model_of(ann: Any) -> type[BaseModel] | None:
         return ann
     members = [m for m in typing.get_args(ann) if isinstance(m, type) and issubclass(m, BaseModel)]
     return members[0] if len(members) == 1 else None
+
+
+#: How deep a value that arrived is echoed in a problem; deeper parts become "...".
+ECHO_DEPTH = 8
+
+
+def _shallow(value: Any, depth: int = ECHO_DEPTH) -> Any:
+    """``value`` with what is nested deeper than ``depth`` replaced by ``"..."``, so that a
+    hostile document cannot make the error itself recurse without end."""
+    if isinstance(value, dict | list | tuple):
+        if depth <= 0:
+            return "..."
+        if isinstance(value, dict):
+            return {k: _shallow(v, depth - 1) for k, v in value.items()}
+        return [_shallow(v, depth - 1) for v in value]
+    return value
 
 
 def _jsonable(value: Any) -> Any:

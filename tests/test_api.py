@@ -11,10 +11,20 @@ from typing import Any
 import httpx
 import pytest
 from fastapi.routing import APIRoute
+from websockets.sync.client import connect
 
 from server.api.app import create_app
 from server.simulation import columns
-from tests.servers import FAST, TOKEN, Live, settings, thread_server, trial_token
+from tests.servers import (
+    FAST,
+    TOKEN,
+    Live,
+    process_server,
+    recv,
+    settings,
+    thread_server,
+    trial_token,
+)
 
 
 @pytest.fixture
@@ -281,3 +291,219 @@ def test_no_token_and_a_participant_token_are_refused_everywhere(live: Live) -> 
     assert checked == len(_experimenter_routes())
     assert live.trial(trial["id"])["state"] == "created"  # nothing was done by anyone
     assert live.http.get("/openapi.json").status_code == 200
+
+
+# -- hostile input (issue 8: repros 4, 5, 6) -------------------------------------------------
+
+
+def test_a_trial_over_an_allocation_budget_is_422_naming_field_and_limit(live: Live) -> None:
+    # Repro 4: these overrides once tried to allocate 349 TiB; the client got a reset.
+    r = live.http.post(
+        "/api/trials",
+        json={"scenario": "fast", "overrides": {"sim.dt": 1e-6, "channel.delay": 1e6}},
+    )
+    assert "channel.delay" in fields(r)
+    detail = {p["field"]: p for p in r.json()["detail"]}
+    assert "MAX_DELAY_SLOTS" in detail["channel.delay"]["message"]
+    assert detail["channel.delay"]["value"] == 1e6
+    r = live.http.post(
+        "/api/trials", json={"scenario": "fast", "overrides": {"operator.vmax": 1e308}}
+    )
+    assert fields(r) == {"operator.vmax"} and "MAX_SPEED" in r.json()["detail"][0]["message"]
+    assert live.http.get("/api/trials").json() == []
+    live.create()  # the server goes on
+
+
+def test_scenario_names_are_matched_in_full_and_without_case(live: Live) -> None:
+    # Repro 5: "fast\n" was stored beside the shipped "fast"; "FAST" too.
+    http = live.http
+    assert fields(http.post("/api/scenarios", json={**FAST, "name": "fast\n"})) == {"name"}
+    for r in (
+        http.post("/api/scenarios", json={**FAST, "name": "FAST"}),
+        http.put("/api/scenarios/Fast", json={**FAST, "name": "Fast"}),
+    ):
+        assert r.status_code == 409, r.text
+        assert "'fast'" in r.json()["detail"] and "case" in r.json()["detail"]
+    assert http.get("/api/scenarios/fast%0A").status_code == 404
+    assert [s["name"] for s in http.get("/api/scenarios").json()] == ["fast"]
+    assert not (live.tmp / "user").exists()
+
+
+def _nested_json(depth: int) -> str:
+    return '{"sim": ' + "[" * depth + "]" * depth + "}"
+
+
+def _unknown_field_deep(depth: int) -> str:
+    return '{"sim": ' + '{"x": ' * depth + "1" + "}" * depth + "}"
+
+
+def test_deeply_nested_bodies_are_413_on_every_route_that_takes_one(live: Live) -> None:
+    # Repro 6: 20,000 nested arrays, or an unknown field 1,000 deep, reset the connection.
+    toml = {"content-type": "application/toml"}
+    json = {"content-type": "application/json"}
+    trial = live.create()
+    deep_toml = "x = " + "[" * 20_000 + "]" * 20_000
+    cases = [
+        ("POST", "/api/scenarios/validate", deep_toml, toml),
+        ("POST", "/api/scenarios/validate", _nested_json(20_000), json),
+        ("POST", "/api/scenarios/validate", _unknown_field_deep(1_000), json),
+        ("POST", "/api/scenarios", _unknown_field_deep(1_000), json),
+        ("PUT", "/api/scenarios/deep", deep_toml, toml),
+        (
+            "POST",
+            "/api/trials",
+            '{"scenario": "fast", "overrides": ' + _nested_json(5000) + "}",
+            json,
+        ),
+        ("POST", f"/api/trials/{trial['id']}/params", _unknown_field_deep(1_000), json),
+    ]
+    for method, path, body, headers in cases:
+        r = live.http.request(method, path, content=body, headers=headers)
+        assert r.status_code == 413, (method, path, r.status_code, r.text[:200])
+        assert "MAX_BODY_DEPTH = 32" in r.json()["detail"], r.text
+    assert live.trial(trial["id"])["state"] == "created"
+
+
+def test_a_scenario_a_few_levels_deep_with_brackets_in_its_strings_passes(live: Live) -> None:
+    doc = {
+        **FAST,
+        "description": "[" * 100 + "{" * 100 + ' " # ',
+        "obstacles": [{"kind": "polygon", "points": [[0.2, 0.2], [0.4, 0.2], [0.3, 0.4]]}],
+    }
+    r = live.http.post("/api/scenarios/validate", json=doc)
+    assert r.status_code == 200, r.text
+    text = (
+        'description = """'
+        + "[[[[{{{{ # '\n" * 20
+        + '"""\nname = \'[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[\'\n'
+        + "[sim] # [[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[\nplant = 'kinematic'\n"
+    )
+    r = live.http.post(
+        "/api/scenarios/validate", content=text, headers={"content-type": "application/toml"}
+    )
+    assert r.status_code == 200, r.text
+    assert r.json()["scenario"]["sim"]["plant"] == "kinematic"
+
+
+def test_a_body_over_the_size_limit_is_413_naming_it(live: Live) -> None:
+    big = '{"description": "' + "x" * (4 * 1024 * 1024) + '"}'
+    r = live.http.post("/api/scenarios/validate", content=big)
+    assert r.status_code == 413 and "MAX_BODY_BYTES = 4,194,304" in r.json()["detail"]
+
+    def chunks() -> Any:  # no content-length: counted as it arrives
+        yield b'{"description": "'
+        for _ in range(80):
+            yield b"x" * 65536
+        yield b'"}'
+
+    r = live.http.post(
+        "/api/scenarios/validate", content=chunks(), headers={"content-type": "application/json"}
+    )
+    assert r.status_code == 413 and "MAX_BODY_BYTES" in r.json()["detail"]
+    assert live.http.post("/api/scenarios/validate", json=FAST).status_code == 200
+
+
+def test_figures_of_a_trial_with_mathtext_labels_are_200_png(live: Live) -> None:
+    # Repro 7: a participant or condition label with $...$ broke every figure (500).
+    trial = live.create(
+        participant="$\\frac{$",
+        condition="$x^$",
+        operator="proportional",
+        overrides={"sim.duration": 0.5},
+    )
+    tid = trial["id"]
+    live.act(tid, "start")
+    live.wait_state(tid, "finished")
+    for name in ("trajectories", "positions", "input", "energy"):
+        r = live.http.get(f"/api/trials/{tid}/figures/{name}.png")
+        assert r.status_code == 200, (name, r.text[:300])
+        assert r.headers["content-type"] == "image/png" and r.content[:4] == b"\x89PNG"
+    r = live.http.get(f"/api/trials/{tid}/compare/{tid}.png")
+    assert r.status_code == 200 and r.content[:4] == b"\x89PNG", r.text[:300]
+
+
+# -- links, origins and headers (issue 8, 11) ------------------------------------------------
+
+
+def test_links_ignore_a_host_header_that_is_not_allowed(live: Live) -> None:
+    r = live.http.post("/api/trials", json={"scenario": "fast"}, headers={"Host": "evil.example"})
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["participant_url"].startswith(f"{live.base}/?trial={body['id']}&token=")
+    assert body["observer_url"].startswith(f"{live.base}/experimenter?trial={body['id']}")
+    port = live.base.rsplit(":", 1)[1]
+    r = live.http.get(f"/api/trials/{body['id']}", headers={"Host": f"localhost:{port}"})
+    assert r.json()["participant_url"].startswith(f"http://localhost:{port}/?trial=")
+
+
+def test_links_use_the_public_url_and_allowed_hosts(tmp_path: Path) -> None:
+    with thread_server(tmp_path / "a", public_url="https://lab.example/hrn") as live:
+        for host in (None, "evil.example", "127.0.0.1"):
+            headers = {"Host": host} if host else {}
+            r = live.http.post("/api/trials", json={"scenario": "fast"}, headers=headers)
+            assert r.json()["participant_url"].startswith("https://lab.example/hrn/?trial="), host
+    with thread_server(tmp_path / "b", allowed_hosts=("lab.local",)) as live:
+        r = live.http.post(
+            "/api/trials", json={"scenario": "fast"}, headers={"Host": "lab.local:8443"}
+        )
+        assert r.json()["participant_url"].startswith("http://lab.local:8443/?trial=")
+        r = live.http.post(
+            "/api/trials", json={"scenario": "fast"}, headers={"Host": "other.local"}
+        )
+        assert r.json()["participant_url"].startswith(live.base + "/?trial=")
+
+
+def test_hrn_serve_public_url_and_allowed_host_options(tmp_path: Path) -> None:
+    args = ["--public-url", "https://lab.example/hrn", "--allowed-host", "lab.local"]
+    with process_server(tmp_path, args) as (live, proc):
+        trial = live.create()
+        assert trial["participant_url"].startswith("https://lab.example/hrn/?trial=")
+        assert "https://lab.example/hrn/experimenter?token=" in proc.output()
+        url = f"{live.ws_base}/ws/trials/{trial['id']}?role=observer&token={TOKEN}"
+        for origin, allowed in (
+            ("https://lab.example", True),
+            (f"http://lab.local:{proc.port}", True),
+            ("http://lab.local:1", False),
+        ):
+            with connect(url, origin=origin, open_timeout=10) as ws:
+                assert (recv(ws)["type"] == "hello") is allowed, origin
+
+
+def test_a_websocket_from_a_foreign_origin_is_refused_with_1008(live: Live) -> None:
+    from websockets.exceptions import ConnectionClosed
+
+    trial = live.create()
+    url = f"{live.ws_base}/ws/trials/{trial['id']}?role=participant&token={trial_token(trial)}"
+    for origin in (
+        "http://evil.example",
+        "null",
+        f"http://127.0.0.1:{live.base.rsplit(':', 1)[1]}0",
+    ):
+        with connect(url, origin=origin, open_timeout=10) as ws:
+            msg = recv(ws)
+            assert msg["type"] == "error" and "Origin" in msg["message"], msg
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=5)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+            assert "not allowed" in closed.value.rcvd.reason
+    # The server's own pages, and clients without an Origin (hrn operate), are let in.
+    with connect(url, origin=live.base, open_timeout=10) as ws:
+        assert recv(ws)["type"] == "hello"
+    with live.ws(trial, role="observer") as ws:
+        assert recv(ws)["type"] == "hello"
+
+
+def test_answers_carry_the_security_headers(live: Live) -> None:
+    (live.tmp / "web").mkdir(exist_ok=True)
+    (live.tmp / "web" / "participant.html").write_text("<!doctype html><title>p</title>")
+    page = live.http.get("/")
+    assert page.status_code == 200
+    api = live.http.get("/api/trials")
+    for r in (page, api, live.http.get("/api/nope"), live.http.get("/docs")):
+        assert r.headers["x-content-type-options"] == "nosniff"
+        assert r.headers["x-frame-options"] == "DENY"
+        assert r.headers["referrer-policy"] == "no-referrer"
+    csp = page.headers["content-security-policy"]
+    assert "default-src 'self'" in csp and "frame-ancestors 'none'" in csp
+    assert "unsafe-inline" not in csp
+    assert api.headers["content-security-policy"].startswith("default-src 'none'")

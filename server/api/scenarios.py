@@ -8,15 +8,17 @@ of a scenario file (``Content-Type: application/toml``). A scenario that does no
 
 from __future__ import annotations
 
+import asyncio
 import tomllib
 from typing import Any
 
 import orjson
-from fastapi import APIRouter, HTTPException, Request, Response, status
+from fastapi import APIRouter, Request, Response, status
 
 from server.api.auth import Experimenter
 from server.api.deps import ServerDep
-from server.library import Exists, ReadOnly, check_name
+from server.errors import NotFound
+from server.library import check_name
 from server.scenario import Problem, Scenario, ScenarioError
 
 router = APIRouter(prefix="/api/scenarios", tags=["scenarios"], dependencies=[Experimenter])
@@ -60,11 +62,21 @@ async def _document(request: Request) -> dict[str, Any]:
         raise ScenarioError(
             "body", [Problem("body", None, f"expected a scenario as JSON or TOML ({kind}): {exc}")]
         ) from None
+    except RecursionError:  # BodyLimits refuses deep bodies first; this is the guard
+        raise ScenarioError(
+            "body", [Problem("body", None, "nested too deeply to read as a scenario")]
+        ) from None
     if not isinstance(data, dict):
         raise ScenarioError(
             "body", [Problem("body", type(data).__name__, "expected a JSON object (a scenario)")]
         )
     return data
+
+
+async def _parse(data: dict[str, Any], source: str) -> Scenario:
+    """``Scenario.parse`` in a worker thread: a large network's checks take a while, and the
+    event loop sends every running trial's frames meanwhile."""
+    return await asyncio.to_thread(Scenario.parse, data, source)
 
 
 def _view(name: str, read_only: bool, scenario: Scenario) -> dict[str, Any]:
@@ -96,7 +108,7 @@ def get_scenario(name: str, server: ServerDep) -> dict[str, Any]:
     """The scenario with every default spelled out, as JSON and as TOML."""
     entry = server.library.find(name)
     if entry is None:
-        raise HTTPException(404, f"no scenario named {name!r}")
+        raise NotFound(f"no scenario named {name!r}")
     return _view(name, entry.read_only, server.library.load(name))
 
 
@@ -110,19 +122,17 @@ async def create_scenario(request: Request, server: ServerDep) -> dict[str, Any]
     if not isinstance(name, str):
         raise ScenarioError("name", [Problem("name", name, "a new scenario needs a name")])
     check_name(name)
-    scenario = Scenario.parse(data, source=name)
-    try:
-        server.library.save(name, scenario, replace=False)
-    except ReadOnly:
-        raise HTTPException(409, f"{name!r} is a shipped scenario; choose another name") from None
-    except Exists:
-        raise HTTPException(
-            409, f"a scenario named {name!r} exists; PUT /api/scenarios/{name} replaces it"
-        ) from None
+    scenario = await _parse(data, name)
+    server.library.save(name, scenario, replace=False)
     return _view(name, False, scenario)
 
 
-@router.put("/{name}", summary="Create or replace a user scenario", openapi_extra=_BODY)
+@router.put(
+    "/{name}",
+    summary="Create or replace a user scenario",
+    openapi_extra=_BODY,
+    responses={200: {"description": "replaced"}, 201: {"description": "created"}},
+)
 async def replace_scenario(
     name: str, request: Request, response: Response, server: ServerDep
 ) -> dict[str, Any]:
@@ -134,13 +144,8 @@ async def replace_scenario(
         raise ScenarioError(
             "name", [Problem("name", data["name"], f"must match the URL's name {name!r}")]
         )
-    scenario = Scenario.parse(data, source=name)
-    try:
-        replaced = server.library.save(name, scenario, replace=True)
-    except ReadOnly:
-        raise HTTPException(
-            403, f"{name!r} is shipped with hrn-testbed and read-only; save it under another name"
-        ) from None
+    scenario = await _parse(data, name)
+    replaced = server.library.save(name, scenario, replace=True)
     response.status_code = 200 if replaced else 201
     return _view(name, False, scenario)
 
@@ -151,9 +156,7 @@ def delete_scenario(name: str, server: ServerDep) -> Response:
     try:
         server.library.delete(name)
     except KeyError:
-        raise HTTPException(404, f"no scenario named {name!r}") from None
-    except ReadOnly:
-        raise HTTPException(403, f"{name!r} is shipped with hrn-testbed and read-only") from None
+        raise NotFound(f"no scenario named {name!r}") from None
     return Response(status_code=204)
 
 
@@ -162,7 +165,7 @@ async def validate_scenario(request: Request) -> dict[str, Any]:
     """Check a scenario without storing it: 200 with the resolved scenario, or 422 listing
     every problem."""
     data = await _document(request)
-    scenario = Scenario.parse(data, source="body")
+    scenario = await _parse(data, "body")
     return {
         "valid": True,
         "scenario": scenario.resolved().model_dump(mode="json", exclude_none=True),
