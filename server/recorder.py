@@ -22,7 +22,10 @@ marked ``interrupted``: their samples up to the last committed batch remain.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
+import logging
 import queue
 import sqlite3
 import threading
@@ -35,10 +38,23 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from server.errors import StorageFull, Unavailable
+
 FloatArray = NDArray[np.float64]
+
+log = logging.getLogger(__name__)
 
 #: Most seconds the writer waits to gather work into one transaction.
 COALESCE = 0.05
+#: Seconds between two tries to write while the storage fails (a flush tries at once).
+RETRY_SECONDS = 1.0
+#: Most writes kept in memory while the storage fails; later ones are dropped (and logged).
+PENDING_LIMIT = 100_000
+
+#: SQLite primary result codes that mean the file cannot take a write now: SQLITE_PERM,
+#: SQLITE_READONLY, SQLITE_IOERR, SQLITE_FULL, SQLITE_CANTOPEN, SQLITE_NOLFS.
+_SQLITE_FULL = 13
+_STORAGE_CODES = frozenset({3, 8, 10, _SQLITE_FULL, 14, 22})
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS trials (
@@ -92,6 +108,10 @@ CREATE TABLE IF NOT EXISTS samples (
     data BLOB NOT NULL,              -- float64 little-endian, rows x (8 + 4n)
     PRIMARY KEY (trial, k0)
 );
+CREATE TABLE IF NOT EXISTS server (
+    key TEXT PRIMARY KEY,            -- opened: when a server last opened the file to write
+    value TEXT NOT NULL
+);
 """
 
 #: Columns of ``trials`` that ``update_trial`` may set.
@@ -100,6 +120,34 @@ _UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary", "scenar
 _JSON_COLUMNS = frozenset({"scenario"})
 
 Job = Callable[[sqlite3.Connection], object]
+
+
+@dataclass(frozen=True, slots=True)
+class _Work:
+    job: Job
+    after: Callable[[], None] | None
+    retry: bool
+
+
+#: What the writer reads when it wakes to try again (no work of its own).
+_RETRY = "retry"
+_Item = _Work | threading.Event | str | None
+
+
+def _after(w: _Work) -> None:
+    if w.after is None:
+        return
+    try:
+        w.after()
+    except Exception:
+        log.exception("a callback after a committed write failed")
+
+
+def _is_storage(exc: BaseException) -> bool:
+    """True when ``exc`` says the file cannot take a write (full, I/O, read-only), not
+    that a job was wrong."""
+    code = getattr(exc, "sqlite_errorcode", None)
+    return isinstance(exc, sqlite3.Error) and code is not None and code & 0xFF in _STORAGE_CODES
 
 
 @dataclass(frozen=True)
@@ -132,21 +180,45 @@ class Recorder:
     ----------
     path : Path
         The SQLite file (created with its folder if missing).
+
+    When the database cannot be written (the disk or its quota is full, an I/O error, a
+    read-only file), the writer keeps what it could not store in memory (at most
+    ``PENDING_LIMIT`` jobs), sets :attr:`failure` to a message that names the file and the
+    error, logs it and tells the callbacks of :meth:`on_failure`; it tries again every
+    ``RETRY_SECONDS`` and at each :meth:`flush`, and once a transaction commits it is back
+    (``failure`` None, the callbacks told ``None``). A recorder that cannot write when it
+    opens starts that way: reads work, writes wait (``read_only`` says so).
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._queue: queue.SimpleQueue[Job | threading.Event | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[_Item] = queue.SimpleQueue()
         self._error: BaseException | None = None
-        conn = self._connect()
+        self._failure: str | None = None
+        self._failure_full = False
+        self._listeners: list[Callable[[str | None], None]] = []
+        self._lock = threading.Lock()
+        #: Trials a previous process left running or paused, marked ``interrupted`` now
+        #: (or, when the file cannot be written, shown so until they are).
+        self.interrupted: list[str] = []
+        self._unmarked: frozenset[str] = frozenset()
+        self._marked = False
+        conn: sqlite3.Connection | None = None
         try:
-            conn.executescript(_SCHEMA)
-            self.interrupted = self._mark_interrupted(conn)
-            conn.commit()
-        finally:
-            conn.close()
-        self._thread = threading.Thread(target=self._write_loop, name="hrn-recorder", daemon=True)
+            conn = self._open()
+        except sqlite3.Error as exc:
+            if not _is_storage(exc):
+                raise
+            self._fail(exc, at_open=True)
+            self.interrupted = self._left_running()
+            self._unmarked = frozenset(self.interrupted)
+        #: The failure the recorder opened with, if it could not write then (it serves reads
+        #: only until a write succeeds).
+        self.read_only: str | None = self._failure
+        self._thread = threading.Thread(
+            target=self._write_loop, args=(conn,), name="hrn-recorder", daemon=True
+        )
         self._thread.start()
 
     def _connect(self) -> sqlite3.Connection:
@@ -159,6 +231,44 @@ class Recorder:
         conn.execute("PRAGMA synchronous=NORMAL")
         return conn
 
+    def _open(self) -> sqlite3.Connection:
+        """The writer's connection, with the schema made and the trials a previous process
+        left running marked ``interrupted``."""
+        conn = self._connect()
+        try:
+            conn.executescript(_SCHEMA)
+            if not self._marked:
+                # Once per process: later reconnects (after a write failure) must not touch
+                # this process's own running trials.
+                marked = self._mark_interrupted(conn)
+                conn.commit()
+                self._marked = True
+                if self._unmarked:
+                    log.warning(
+                        "%s: %d trial(s) a previous process left running are marked "
+                        "interrupted now",
+                        self.path,
+                        len(marked),
+                    )
+                self.interrupted = marked
+                self._unmarked = frozenset()
+        except BaseException:
+            conn.close()
+            raise
+        return conn
+
+    def _left_running(self) -> list[str]:
+        conn = self._read()
+        try:
+            rows = conn.execute(
+                "SELECT id FROM trials WHERE state IN ('running', 'paused') ORDER BY created"
+            ).fetchall()
+        except sqlite3.Error:
+            return []
+        finally:
+            conn.close()
+        return [r[0] for r in rows]
+
     @staticmethod
     def _mark_interrupted(conn: sqlite3.Connection) -> list[str]:
         ids = [
@@ -169,6 +279,9 @@ class Recorder:
         ]
         now = time.time()
         conn.execute("BEGIN")
+        # A write even when no trial needs marking: a file that cannot take one makes the
+        # server start read-only rather than fail at the first trial.
+        conn.execute("INSERT OR REPLACE INTO server (key, value) VALUES ('opened', ?)", (now,))
         for tid in ids:
             ticks, last_t = conn.execute(
                 "SELECT COALESCE(SUM(rows), 0), COALESCE(MAX(k0 + rows), 0) FROM samples "
@@ -192,65 +305,219 @@ class Recorder:
             )
         return ids
 
+    # -- failure ---------------------------------------------------------------------------
+
+    @property
+    def failure(self) -> str | None:
+        """Why the database cannot be written now (``"storage: FILE: ERROR (CODE)"``), or
+        None while writes commit."""
+        return self._failure
+
+    def on_failure(self, callback: Callable[[str | None], None]) -> None:
+        """Call ``callback(message)`` (writer thread) when writes start failing, and
+        ``callback(None)`` when they commit again."""
+        with self._lock:
+            self._listeners.append(callback)
+
+    def require_writable(self, action: str) -> None:
+        """Raise StorageFull (the disk is full: 507) or Unavailable (any other write
+        failure, or a read-only start: 503) naming why ``action`` cannot be stored now."""
+        failure = self._failure
+        if failure is None:
+            return
+        if self._failure_full and self.read_only is None:
+            raise StorageFull(f"cannot {action}: {failure}")
+        mode = "the server is read-only: " if self.read_only is not None else ""
+        raise Unavailable(f"cannot {action}: {mode}{failure}")
+
+    def _fail(self, exc: BaseException, at_open: bool = False) -> None:
+        code = getattr(exc, "sqlite_errorname", None) or type(exc).__name__
+        message = f"storage: {self.path}: {exc} ({code})"
+        was, self._failure = self._failure, message
+        self._failure_full = getattr(exc, "sqlite_errorcode", 0) & 0xFF == _SQLITE_FULL
+        if was is not None:
+            return
+        if at_open:
+            log.error(
+                "%s; serving reads only, writes answer 503 until a write succeeds "
+                "(tried again every %g s)",
+                message,
+                RETRY_SECONDS,
+            )
+        else:
+            log.error(
+                "%s; what was not stored is kept in memory (at most PENDING_LIMIT = %d "
+                "writes) and tried again every %g s",
+                message,
+                PENDING_LIMIT,
+                RETRY_SECONDS,
+            )
+        self._tell(message)
+
+    def _recovered(self, stored: int) -> None:
+        if self._failure is None:
+            return
+        log.warning(
+            "%s: writable again (%d writes kept in memory are stored); it was: %s",
+            self.path,
+            stored,
+            self._failure,
+        )
+        self._failure = None
+        self._failure_full = False
+        self.read_only = None
+        self._tell(None)
+
+    def _tell(self, message: str | None) -> None:
+        with self._lock:
+            listeners = list(self._listeners)
+        for callback in listeners:
+            try:
+                callback(message)
+            except Exception:
+                log.exception("%s: a storage-failure callback failed", self.path)
+
     # -- the writer ------------------------------------------------------------------------
 
-    def _write_loop(self) -> None:
-        conn = self._connect()
+    def _write_loop(self, conn: sqlite3.Connection | None) -> None:
+        pending: list[_Work] = []
+        dropped = 0
+        stopping = False
         try:
             while True:
-                item = self._queue.get()
-                jobs: list[Job | threading.Event | None] = [item]
-                if item is not None and not isinstance(item, threading.Event):
+                try:
+                    wait = RETRY_SECONDS if pending or conn is None else None
+                    item = self._queue.get(timeout=wait)
+                except queue.Empty:
+                    item = _RETRY
+                items = [item]
+                if isinstance(item, _Work):
                     # Gather what arrives in the next moment into the same transaction,
                     # unless someone waits for a flush.
                     time.sleep(COALESCE)
                 while True:
                     try:
-                        jobs.append(self._queue.get_nowait())
+                        items.append(self._queue.get_nowait())
                     except queue.Empty:
                         break
-                done = self._run(conn, [j for j in jobs if callable(j)])
-                for j in jobs:
-                    if isinstance(j, threading.Event):
-                        j.set()
-                if not done or None in jobs:
+                waiters = []
+                for it in items:
+                    if isinstance(it, _Work):
+                        if len(pending) < PENDING_LIMIT:
+                            pending.append(it)
+                        else:
+                            dropped += 1
+                    elif isinstance(it, threading.Event):
+                        waiters.append(it)
+                    elif it is None:
+                        stopping = True
+                if dropped:
+                    log.error(
+                        "%s: %d writes dropped: more than PENDING_LIMIT = %d wait for the disk",
+                        self.path,
+                        dropped,
+                        PENDING_LIMIT,
+                    )
+                    dropped = 0
+                if conn is None and (pending or waiters or stopping or item is _RETRY):
+                    conn = self._reopen()
+                if conn is not None:
+                    if pending:
+                        pending = self._run(conn, pending)
+                    elif self._failure is not None:
+                        self._recovered(0)
+                    if pending:  # failed on storage: start again with a fresh connection
+                        with contextlib.suppress(sqlite3.Error):
+                            conn.close()
+                        conn = None
+                for w in waiters:
+                    w.set()
+                if stopping:
+                    if pending:
+                        log.error(
+                            "%s: closing with %d writes not stored: %s",
+                            self.path,
+                            len(pending),
+                            self._failure,
+                        )
                     return
         finally:
-            conn.close()
+            if conn is not None:
+                conn.close()
 
-    def _run(self, conn: sqlite3.Connection, jobs: list[Job]) -> bool:
-        if not jobs:
-            return True
+    def _reopen(self) -> sqlite3.Connection | None:
         try:
-            self._transaction(conn, jobs)
-        except Exception:
-            # One bad job must not take the others down with it: redo them one by one and
-            # keep the first failure for the next flush() to report.
-            for job in jobs:
-                try:
-                    self._transaction(conn, [job])
-                except Exception as exc:
-                    self._error = self._error or exc
-        return True
+            return self._open()
+        except sqlite3.Error as exc:
+            if not _is_storage(exc):
+                raise
+            self._fail(exc)
+            return None
+
+    def _run(self, conn: sqlite3.Connection, work: list[_Work]) -> list[_Work]:
+        """Commit ``work``; what is left when the storage fails (to try again later)."""
+        try:
+            self._transaction(conn, work)
+        except Exception as exc:
+            if _is_storage(exc):
+                self._fail(exc)
+                return self._kept(work)
+            return self._one_by_one(conn, work)
+        # Only now, once: a batch that failed and is tried again never counts twice.
+        for w in work:
+            _after(w)
+        self._recovered(len(work))
+        return []
+
+    def _one_by_one(self, conn: sqlite3.Connection, work: list[_Work]) -> list[_Work]:
+        # One bad job must not take the others down with it: redo them one by one and
+        # keep the first failure for the next flush() to report.
+        for i, w in enumerate(work):
+            try:
+                self._transaction(conn, [w])
+            except Exception as exc:
+                if _is_storage(exc):
+                    self._fail(exc)
+                    return self._kept(work[i:])
+                self._error = self._error or exc
+            else:
+                _after(w)
+        self._recovered(len(work))
+        return []
 
     @staticmethod
-    def _transaction(conn: sqlite3.Connection, jobs: list[Job]) -> None:
+    def _kept(work: list[_Work]) -> list[_Work]:
+        return [w for w in work if w.retry]
+
+    @staticmethod
+    def _transaction(conn: sqlite3.Connection, work: list[_Work]) -> None:
         conn.execute("BEGIN")
         try:
-            for job in jobs:
-                job(conn)
+            for w in work:
+                w.job(conn)
         except BaseException:
-            conn.execute("ROLLBACK")
+            # SQLite may have rolled back already (a full disk does): nothing to undo then.
+            with contextlib.suppress(sqlite3.Error):
+                conn.execute("ROLLBACK")
             raise
         conn.execute("COMMIT")
 
-    def submit(self, job: Job) -> None:
-        """Run ``job(connection)`` in the writer thread, in order, inside a transaction."""
-        self._queue.put(job)
+    def submit(
+        self,
+        job: Job,
+        after: Callable[[], None] | None = None,
+        retry: bool = True,
+    ) -> None:
+        """Run ``job(connection)`` in the writer thread, in order, inside a transaction;
+        ``after()`` runs in the writer thread once that transaction has committed (exactly
+        once, even when a failed batch is tried again). ``retry=False``: when the storage
+        fails, drop the job instead of keeping it for later (``after`` never runs then)."""
+        self._queue.put(_Work(job, after, retry))
 
     def flush(self, timeout: float = 10.0) -> None:
-        """Block until everything submitted so far is committed. Raises what the writer
-        met, if anything failed."""
+        """Block until everything submitted so far has been tried: committed, or (when the
+        storage fails, see :attr:`failure`) kept for later. Raises what the writer met
+        otherwise, if anything failed (a bad job)."""
         done = threading.Event()
         self._queue.put(done)
         if not done.wait(timeout):
@@ -340,7 +607,7 @@ class Recorder:
         then: Callable[[FloatArray], None] | None = None,
     ) -> None:
         """Append rows (shape (k, 8 + 4n)) starting at tick k0; ``then(rows)`` runs in the
-        writer thread once they are stored (the live metrics use it)."""
+        writer thread once they are committed, exactly once (the live metrics use it)."""
         blob = np.ascontiguousarray(rows, dtype="<f8").tobytes()
         count = len(rows)
 
@@ -350,17 +617,44 @@ class Recorder:
                 (trial, k0, count, blob),
             )
             c.execute("UPDATE trials SET ticks = ? WHERE id = ?", (k0 + count, trial))
-            if then is not None:
-                then(rows)
 
-        self.submit(job)
+        self.submit(job, after=None if then is None else lambda: then(rows))
 
     # -- reads (any thread) ----------------------------------------------------------------
 
     def _read(self) -> sqlite3.Connection:
         conn = sqlite3.connect(self.path, timeout=30.0, check_same_thread=False)
         conn.row_factory = sqlite3.Row
+        try:
+            conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+        except sqlite3.Error as exc:
+            conn.close()
+            if not _is_storage(exc):
+                raise
+            # A full disk has no room for the WAL index (-shm) a reader needs. With no
+            # write-ahead log to read (the last writer checkpointed it), the file alone is
+            # the whole database and reads open it as immutable; otherwise they must wait.
+            wal = self.path.with_name(self.path.name + "-wal")
+            if wal.exists() and wal.stat().st_size > 0:
+                raise Unavailable(
+                    f"cannot read the trial database: {self.path}: {exc}, and its "
+                    f"write-ahead log {wal} is not empty"
+                ) from exc
+            conn = sqlite3.connect(
+                f"{self.path.resolve().as_uri()}?mode=ro&immutable=1",
+                uri=True,
+                timeout=30.0,
+                check_same_thread=False,
+            )
+            conn.row_factory = sqlite3.Row
         return conn
+
+    def _shown(self, row: sqlite3.Row) -> TrialRecord:
+        rec = _record(row)
+        if rec.id in self._unmarked:
+            # Left running by a previous process, not marked yet (the file cannot be written).
+            return dataclasses.replace(rec, state="interrupted")
+        return rec
 
     def trial(self, trial: str) -> TrialRecord | None:
         conn = self._read()
@@ -368,7 +662,7 @@ class Recorder:
             row = conn.execute("SELECT * FROM trials WHERE id = ?", (trial,)).fetchone()
         finally:
             conn.close()
-        return None if row is None else _record(row)
+        return None if row is None else self._shown(row)
 
     def trial_by_token(self, token: str) -> TrialRecord | None:
         """The trial whose participant or observer link carries this token."""
@@ -379,7 +673,7 @@ class Recorder:
             ).fetchone()
         finally:
             conn.close()
-        return None if row is None else _record(row)
+        return None if row is None else self._shown(row)
 
     def trials(
         self,
@@ -403,7 +697,7 @@ class Recorder:
             rows = conn.execute(sql + " ORDER BY created, id", args).fetchall()
         finally:
             conn.close()
-        return [_record(r) for r in rows]
+        return [self._shown(r) for r in rows]
 
     def events(self, trial: str) -> list[dict[str, Any]]:
         conn = self._read()
