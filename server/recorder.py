@@ -6,29 +6,33 @@ each with the trial time and the wall clock), every command received with its re
 and every tick's sample row (``simulation.columns``), stored as float64 blobs of a batch of
 rows each, so that an export gives back the very floats the simulation computed.
 
-Nobody but the writer thread touches the database for writing: the tick thread and the event
-loop only put work into a queue (``SimpleQueue.put`` never blocks), and the writer commits
-whatever has arrived at most every ``COALESCE`` seconds. So a tick never waits for the disk,
-and a process killed with SIGKILL loses what had not been committed yet: the runner hands
-over samples every ``runner.BATCH_SECONDS``, so at most that plus ``COALESCE`` (well under
-1 s). A finished trial's last samples, summary and state go in one transaction.
+Nobody but the writer thread (:mod:`server.writer`) touches the database for writing: the
+tick thread and the event loop only put work into a queue (``SimpleQueue.put`` never
+blocks), and the writer commits whatever has arrived at most every ``writer.COALESCE``
+seconds. So a tick never waits for the disk, and a process killed with SIGKILL loses what
+had not been committed yet: the runner hands over samples every ``runner.BATCH_SECONDS``, so
+at most that plus ``COALESCE`` (well under 1 s). A finished trial's last samples, summary
+and state go in one transaction.
+
+When the disk fills up, what was committed stays; what was not is kept in memory and
+stored once there is space again (the writer's ``failure`` says why meanwhile, and its
+callbacks tell the trials, which end ``interrupted``).
 
 Reads (the REST endpoints) open their own short-lived connection: WAL lets them run beside
-the writer without blocking it.
+the writer without blocking it. On a disk too full for the WAL index a reader needs, they
+read the file as immutable when there is no write-ahead log left to read.
 
 On open, trials left ``running`` or ``paused`` by a previous process (a crash, a kill) are
-marked ``interrupted``: their samples up to the last committed batch remain.
+marked ``interrupted``: their samples up to the last committed batch remain. A file that
+cannot be written then opens read-only (``read_only``) until a write commits.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
-import queue
 import sqlite3
-import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -38,23 +42,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from server.errors import StorageFull, Unavailable
+from server.errors import Unavailable
+from server.writer import Writer, is_storage
 
 FloatArray = NDArray[np.float64]
 
 log = logging.getLogger(__name__)
-
-#: Most seconds the writer waits to gather work into one transaction.
-COALESCE = 0.05
-#: Seconds between two tries to write while the storage fails (a flush tries at once).
-RETRY_SECONDS = 1.0
-#: Most writes kept in memory while the storage fails; later ones are dropped (and logged).
-PENDING_LIMIT = 100_000
-
-#: SQLite primary result codes that mean the file cannot take a write now: SQLITE_PERM,
-#: SQLITE_READONLY, SQLITE_IOERR, SQLITE_FULL, SQLITE_CANTOPEN, SQLITE_NOLFS.
-_SQLITE_FULL = 13
-_STORAGE_CODES = frozenset({3, 8, 10, _SQLITE_FULL, 14, 22})
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS trials (
@@ -119,36 +112,6 @@ _UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary", "scenar
 #: Of those, the ones stored as JSON text.
 _JSON_COLUMNS = frozenset({"scenario"})
 
-Job = Callable[[sqlite3.Connection], object]
-
-
-@dataclass(frozen=True, slots=True)
-class _Work:
-    job: Job
-    after: Callable[[], None] | None
-    retry: bool
-
-
-#: What the writer reads when it wakes to try again (no work of its own).
-_RETRY = "retry"
-_Item = _Work | threading.Event | str | None
-
-
-def _after(w: _Work) -> None:
-    if w.after is None:
-        return
-    try:
-        w.after()
-    except Exception:
-        log.exception("a callback after a committed write failed")
-
-
-def _is_storage(exc: BaseException) -> bool:
-    """True when ``exc`` says the file cannot take a write (full, I/O, read-only), not
-    that a job was wrong."""
-    code = getattr(exc, "sqlite_errorcode", None)
-    return isinstance(exc, sqlite3.Error) and code is not None and code & 0xFF in _STORAGE_CODES
-
 
 @dataclass(frozen=True)
 class TrialRecord:
@@ -174,52 +137,49 @@ class TrialRecord:
 
 
 class Recorder:
-    """The trial database and its writer thread.
+    """The trial database and its writer thread (:class:`server.writer.Writer`:
+    ``submit``, ``flush``, ``close``, ``failure``, ``on_failure``, ``require_writable``).
 
     Parameters
     ----------
     path : Path
         The SQLite file (created with its folder if missing).
 
-    When the database cannot be written (the disk or its quota is full, an I/O error, a
-    read-only file), the writer keeps what it could not store in memory (at most
-    ``PENDING_LIMIT`` jobs), sets :attr:`failure` to a message that names the file and the
-    error, logs it and tells the callbacks of :meth:`on_failure`; it tries again every
-    ``RETRY_SECONDS`` and at each :meth:`flush`, and once a transaction commits it is back
-    (``failure`` None, the callbacks told ``None``). A recorder that cannot write when it
-    opens starts that way: reads work, writes wait (``read_only`` says so).
+    When the database cannot be written (the disk or its quota is full, an I/O error), the
+    writer keeps what it could not store and tries again (:mod:`server.writer`). A recorder
+    that cannot write when it opens starts read-only (:attr:`read_only` says why): reads
+    work, trials left running by a previous process are shown ``interrupted``, and they are
+    marked so once a write commits.
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._queue: queue.SimpleQueue[_Item] = queue.SimpleQueue()
-        self._error: BaseException | None = None
-        self._failure: str | None = None
-        self._failure_full = False
-        self._listeners: list[Callable[[str | None], None]] = []
-        self._lock = threading.Lock()
         #: Trials a previous process left running or paused, marked ``interrupted`` now
         #: (or, when the file cannot be written, shown so until they are).
         self.interrupted: list[str] = []
         self._unmarked: frozenset[str] = frozenset()
         self._marked = False
-        conn: sqlite3.Connection | None = None
-        try:
-            conn = self._open()
-        except sqlite3.Error as exc:
-            if not _is_storage(exc):
-                raise
-            self._fail(exc, at_open=True)
+        self._writer = Writer(self.path, self._open)
+        if self._writer.read_only is not None:
             self.interrupted = self._left_running()
             self._unmarked = frozenset(self.interrupted)
-        #: The failure the recorder opened with, if it could not write then (it serves reads
-        #: only until a write succeeds).
-        self.read_only: str | None = self._failure
-        self._thread = threading.Thread(
-            target=self._write_loop, args=(conn,), name="hrn-recorder", daemon=True
-        )
-        self._thread.start()
+        self.submit = self._writer.submit
+        self.flush = self._writer.flush
+        self.close = self._writer.close
+        self.on_failure = self._writer.on_failure
+        self.require_writable = self._writer.require_writable
+
+    @property
+    def failure(self) -> str | None:
+        """Why the database cannot be written now (``"storage: FILE: ERROR (CODE)"``), or
+        None while writes commit (:mod:`server.writer`)."""
+        return self._writer.failure
+
+    @property
+    def read_only(self) -> str | None:
+        """Why the database could not be written when it opened, until a write commits."""
+        return self._writer.read_only
 
     def _connect(self) -> sqlite3.Connection:
         conn = sqlite3.connect(
@@ -305,236 +265,17 @@ class Recorder:
             )
         return ids
 
-    # -- failure ---------------------------------------------------------------------------
+    # -- writes (any thread; never block) --------------------------------------------------
 
-    @property
-    def failure(self) -> str | None:
-        """Why the database cannot be written now (``"storage: FILE: ERROR (CODE)"``), or
-        None while writes commit."""
-        return self._failure
-
-    def on_failure(self, callback: Callable[[str | None], None]) -> None:
-        """Call ``callback(message)`` (writer thread) when writes start failing, and
-        ``callback(None)`` when they commit again."""
-        with self._lock:
-            self._listeners.append(callback)
-
-    def require_writable(self, action: str) -> None:
-        """Raise StorageFull (the disk is full: 507) or Unavailable (any other write
-        failure, or a read-only start: 503) naming why ``action`` cannot be stored now."""
-        failure = self._failure
-        if failure is None:
-            return
-        if self._failure_full and self.read_only is None:
-            raise StorageFull(f"cannot {action}: {failure}")
-        mode = "the server is read-only: " if self.read_only is not None else ""
-        raise Unavailable(f"cannot {action}: {mode}{failure}")
-
-    def _fail(self, exc: BaseException, at_open: bool = False) -> None:
-        code = getattr(exc, "sqlite_errorname", None) or type(exc).__name__
-        message = f"storage: {self.path}: {exc} ({code})"
-        was, self._failure = self._failure, message
-        self._failure_full = getattr(exc, "sqlite_errorcode", 0) & 0xFF == _SQLITE_FULL
-        if was is not None:
-            return
-        if at_open:
-            log.error(
-                "%s; serving reads only, writes answer 503 until a write succeeds "
-                "(tried again every %g s)",
-                message,
-                RETRY_SECONDS,
-            )
-        else:
-            log.error(
-                "%s; what was not stored is kept in memory (at most PENDING_LIMIT = %d "
-                "writes) and tried again every %g s",
-                message,
-                PENDING_LIMIT,
-                RETRY_SECONDS,
-            )
-        self._tell(message)
-
-    def _recovered(self, stored: int) -> None:
-        if self._failure is None:
-            return
-        log.warning(
-            "%s: writable again (%d writes kept in memory are stored); it was: %s",
-            self.path,
-            stored,
-            self._failure,
-        )
-        self._failure = None
-        self._failure_full = False
-        self.read_only = None
-        self._tell(None)
-
-    def _tell(self, message: str | None) -> None:
-        with self._lock:
-            listeners = list(self._listeners)
-        for callback in listeners:
-            try:
-                callback(message)
-            except Exception:
-                log.exception("%s: a storage-failure callback failed", self.path)
-
-    # -- the writer ------------------------------------------------------------------------
-
-    def _write_loop(self, conn: sqlite3.Connection | None) -> None:
-        pending: list[_Work] = []
-        dropped = 0
-        stopping = False
-        try:
-            while True:
-                try:
-                    wait = RETRY_SECONDS if pending or conn is None else None
-                    item = self._queue.get(timeout=wait)
-                except queue.Empty:
-                    item = _RETRY
-                items = [item]
-                if isinstance(item, _Work):
-                    # Gather what arrives in the next moment into the same transaction,
-                    # unless someone waits for a flush.
-                    time.sleep(COALESCE)
-                while True:
-                    try:
-                        items.append(self._queue.get_nowait())
-                    except queue.Empty:
-                        break
-                waiters = []
-                for it in items:
-                    if isinstance(it, _Work):
-                        if len(pending) < PENDING_LIMIT:
-                            pending.append(it)
-                        else:
-                            dropped += 1
-                    elif isinstance(it, threading.Event):
-                        waiters.append(it)
-                    elif it is None:
-                        stopping = True
-                if dropped:
-                    log.error(
-                        "%s: %d writes dropped: more than PENDING_LIMIT = %d wait for the disk",
-                        self.path,
-                        dropped,
-                        PENDING_LIMIT,
-                    )
-                    dropped = 0
-                if conn is None and (pending or waiters or stopping or item is _RETRY):
-                    conn = self._reopen()
-                if conn is not None:
-                    if pending:
-                        pending = self._run(conn, pending)
-                    elif self._failure is not None:
-                        self._recovered(0)
-                    if pending:  # failed on storage: start again with a fresh connection
-                        with contextlib.suppress(sqlite3.Error):
-                            conn.close()
-                        conn = None
-                for w in waiters:
-                    w.set()
-                if stopping:
-                    if pending:
-                        log.error(
-                            "%s: closing with %d writes not stored: %s",
-                            self.path,
-                            len(pending),
-                            self._failure,
-                        )
-                    return
-        finally:
-            if conn is not None:
-                conn.close()
-
-    def _reopen(self) -> sqlite3.Connection | None:
-        try:
-            return self._open()
-        except sqlite3.Error as exc:
-            if not _is_storage(exc):
-                raise
-            self._fail(exc)
-            return None
-
-    def _run(self, conn: sqlite3.Connection, work: list[_Work]) -> list[_Work]:
-        """Commit ``work``; what is left when the storage fails (to try again later)."""
-        try:
-            self._transaction(conn, work)
-        except Exception as exc:
-            if _is_storage(exc):
-                self._fail(exc)
-                return self._kept(work)
-            return self._one_by_one(conn, work)
-        # Only now, once: a batch that failed and is tried again never counts twice.
-        for w in work:
-            _after(w)
-        self._recovered(len(work))
-        return []
-
-    def _one_by_one(self, conn: sqlite3.Connection, work: list[_Work]) -> list[_Work]:
-        # One bad job must not take the others down with it: redo them one by one and
-        # keep the first failure for the next flush() to report.
-        for i, w in enumerate(work):
-            try:
-                self._transaction(conn, [w])
-            except Exception as exc:
-                if _is_storage(exc):
-                    self._fail(exc)
-                    return self._kept(work[i:])
-                self._error = self._error or exc
-            else:
-                _after(w)
-        self._recovered(len(work))
-        return []
-
-    @staticmethod
-    def _kept(work: list[_Work]) -> list[_Work]:
-        return [w for w in work if w.retry]
-
-    @staticmethod
-    def _transaction(conn: sqlite3.Connection, work: list[_Work]) -> None:
-        conn.execute("BEGIN")
-        try:
-            for w in work:
-                w.job(conn)
-        except BaseException:
-            # SQLite may have rolled back already (a full disk does): nothing to undo then.
-            with contextlib.suppress(sqlite3.Error):
-                conn.execute("ROLLBACK")
-            raise
-        conn.execute("COMMIT")
-
-    def submit(
+    def create_trial(
         self,
-        job: Job,
+        rec: TrialRecord,
+        created: Mapping[str, Any] | None = None,
         after: Callable[[], None] | None = None,
         retry: bool = True,
     ) -> None:
-        """Run ``job(connection)`` in the writer thread, in order, inside a transaction;
-        ``after()`` runs in the writer thread once that transaction has committed (exactly
-        once, even when a failed batch is tried again). ``retry=False``: when the storage
-        fails, drop the job instead of keeping it for later (``after`` never runs then)."""
-        self._queue.put(_Work(job, after, retry))
-
-    def flush(self, timeout: float = 10.0) -> None:
-        """Block until everything submitted so far has been tried: committed, or (when the
-        storage fails, see :attr:`failure`) kept for later. Raises what the writer met
-        otherwise, if anything failed (a bad job)."""
-        done = threading.Event()
-        self._queue.put(done)
-        if not done.wait(timeout):
-            raise TimeoutError(f"the trial database did not commit within {timeout} s")
-        if self._error is not None:
-            exc, self._error = self._error, None
-            raise RuntimeError(f"writing the trial database failed: {exc!r}") from exc
-
-    def close(self) -> None:
-        """Commit what is queued and stop the writer."""
-        if self._thread.is_alive():
-            self._queue.put(None)
-            self._thread.join(timeout=30.0)
-
-    # -- writes (any thread; never block) --------------------------------------------------
-
-    def create_trial(self, rec: TrialRecord) -> None:
+        """Insert a trial's record and, with ``created``, its ``created`` event (at t = 0,
+        with that data), in one transaction; ``after`` and ``retry`` as :meth:`submit`."""
         values = (
             rec.id,
             rec.created,
@@ -550,14 +291,23 @@ class Recorder:
             rec.n,
             rec.state,
         )
-        self.submit(
-            lambda c: c.execute(
+        event = None if created is None else (rec.id, time.time(), json.dumps(dict(created)))
+
+        def job(c: sqlite3.Connection) -> None:
+            c.execute(
                 "INSERT INTO trials (id, created, scenario_name, scenario, overrides, "
                 "participant, condition, operator, autostart, token, observer_token, n, state) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 values,
             )
-        )
+            if event is not None:
+                c.execute(
+                    "INSERT INTO events (trial, wall, t, kind, data) "
+                    "VALUES (?, ?, 0.0, 'created', ?)",
+                    event,
+                )
+
+        self.submit(job, after=after, retry=retry)
 
     def update_trial(self, trial: str, **fields: Any) -> None:
         """Set columns of a trial's record (``scenario``: the resolved scenario as a dict,
@@ -629,7 +379,7 @@ class Recorder:
             conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
         except sqlite3.Error as exc:
             conn.close()
-            if not _is_storage(exc):
+            if not is_storage(exc):
                 raise
             # A full disk has no room for the WAL index (-shm) a reader needs. With no
             # write-ahead log to read (the last writer checkpointed it), the file alone is

@@ -1,8 +1,10 @@
 """The trials of one server: the live ones in memory, every one in the recorder.
 
-:class:`Trials` creates trials (recorded at once, ``created``), revives a ``created`` trial
-that an earlier server process made (:meth:`Trials.live`), forgets a trial shortly after it
-ends, and on shutdown zeroes every trial's robots first, then interrupts every runner.
+:class:`Trials` creates trials (``created``, live once their record is stored), revives a
+``created`` trial that an earlier server process made (:meth:`Trials.live`), forgets a trial
+shortly after it ends (once its end is stored), interrupts every running trial when the
+database cannot be written (reason ``storage: ...``), and on shutdown zeroes every trial's
+robots first, then interrupts every runner.
 """
 
 from __future__ import annotations
@@ -11,15 +13,18 @@ import asyncio
 import contextlib
 import logging
 import secrets
+import threading
 import time
 import uuid
 from collections.abc import Mapping
 from typing import Any
 
+from server.errors import Unavailable
 from server.operator import with_operator
 from server.recorder import Recorder, TrialRecord
 from server.scenario import Scenario
 from server.trial import LiveTrial
+from server.writer import RETRY_SECONDS
 
 log = logging.getLogger(__name__)
 
@@ -35,12 +40,14 @@ class Trials:
     def __init__(self, recorder: Recorder) -> None:
         self.recorder = recorder
         self._live: dict[str, LiveTrial] = {}
+        self._tasks: set[asyncio.Task[None]] = set()
         try:
             self._loop: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
         except RuntimeError:
             self._loop = None
+        recorder.on_failure(self._storage_changed)
 
-    def create(
+    async def create(
         self,
         scenario: Scenario,
         scenario_name: str,
@@ -50,8 +57,12 @@ class Trials:
         operator: str | None,
         autostart: bool,
     ) -> LiveTrial:
+        """A new trial, ``created``: live only once its record is stored. StorageFull (507)
+        or Unavailable (503) when the database cannot store it, and nothing is left behind
+        (no record either: the write is dropped, not kept for later)."""
         if operator:
             with_operator(scenario, operator)  # refuse a bad model spec now, not at start
+        self.recorder.require_writable("create a trial")
         record = TrialRecord(
             id=uuid.uuid4().hex[:12],
             created=time.time(),
@@ -67,20 +78,26 @@ class Trials:
             n=scenario.robots.count,
             state="created",
         )
-        live = LiveTrial(record, scenario, self.recorder, self.all_live)
-        self.recorder.create_trial(record)
-        self.recorder.event(
-            record.id,
-            0.0,
-            "created",
-            {
+        stored = threading.Event()
+        self.recorder.create_trial(
+            record,
+            created={
                 "scenario": scenario_name,
                 "participant": participant,
                 "condition": condition,
                 "overrides": dict(overrides),
                 "operator": operator,
             },
+            after=stored.set,
+            retry=False,
         )
+        await asyncio.to_thread(self.recorder.flush)
+        if not stored.is_set():
+            self.recorder.require_writable("create a trial")
+            raise Unavailable(
+                f"cannot create a trial: its record was not stored in {self.recorder.path}"
+            )
+        live = LiveTrial(record, scenario, self.recorder, self.all_live)
         self._live[record.id] = live
         live.finished_task = asyncio.get_running_loop().create_task(self._forget(live))
         return live
@@ -90,7 +107,31 @@ class Trials:
         # Let the last status and the closes go out before the fan-out stops.
         await asyncio.sleep(0.5)
         await live.broadcaster.aclose()
+        # While the database cannot be written, the trial's end is not stored yet: the API
+        # shows it from memory until it is.
+        while self.recorder.failure is not None:
+            await asyncio.sleep(RETRY_SECONDS)
         self._live.pop(live.id, None)
+
+    def _storage_changed(self, failure: str | None) -> None:
+        # Writer thread: the database cannot be written (failure) or can again (None).
+        if failure is None or self._loop is None:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop is gone already
+            self._loop.call_soon_threadsafe(self._interrupt_all, failure)
+
+    def _interrupt_all(self, failure: str) -> None:
+        """End every running or paused trial as ``interrupted`` with the storage's failure
+        as the reason: a trial whose samples cannot be stored must not run on unrecorded
+        (event loop)."""
+        for live in list(self._live.values()):
+            if live.state in ("running", "paused"):
+                log.error("trial %s: interrupted: %s", live.id, failure)
+                task = asyncio.get_running_loop().create_task(
+                    asyncio.to_thread(live.interrupt, failure)
+                )
+                self._tasks.add(task)
+                task.add_done_callback(self._tasks.discard)
 
     def live(self, trial: str) -> LiveTrial | None:
         """The live trial, reviving a ``created`` one that a previous server process made."""

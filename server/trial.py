@@ -28,10 +28,13 @@ all zero the robots.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
+import json
 import logging
 import math
 import sqlite3
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
@@ -111,6 +114,7 @@ class LiveTrial:
         self.metrics = Metrics(self.n, sim.q_r, scenario.reference.tolerance, sim.dt)
         self.metrics_now: dict[str, Any] | None = None
         self._interrupting = False
+        self._interrupt_reason = "the server shut down"
         self.finished = asyncio.Event()
         # Real robots: the session once started; who paused; connecting; shutting down.
         self.robots: RobotSession | None = None
@@ -187,16 +191,15 @@ class LiveTrial:
             log.exception("trial %s: closing the plant failed", self.id)
         now = time.time()
         error = self.runner.error if reason == "error" else None
-        interrupted = self._interrupting or error is not None
-        self.ended = now
+        why: str | None = None
+        if error is not None:
+            why = f"error in the tick: {error!r}"
+        elif self._interrupting:
+            why = self._interrupt_reason
         scenario, tid, n = self.scenario, self.id, self.n
-        if interrupted:
-            why = "the server shut down" if error is None else f"error in the tick: {error!r}"
-            self.recorder.update_trial(tid, state="interrupted", ended=now, ticks=ticks)
-            self.recorder.event(tid, t, "interrupted", {"reason": why})
-            if error is not None:
-                log.error("trial %s interrupted at t = %.3f s: %s", tid, t, why)
-        else:
+        self.ended = now
+        if why is None:
+            finished = threading.Event()
 
             def finish(conn: sqlite3.Connection) -> None:
                 summary = measure(conn, tid, n, scenario, contacts, s0, ticks)
@@ -205,17 +208,36 @@ class LiveTrial:
                     "WHERE id = ?",
                     (now, ticks, summary, tid),
                 )
+                conn.execute(
+                    "INSERT INTO events (trial, wall, t, kind, data) VALUES (?, ?, ?, 'finish', ?)",
+                    (tid, now, t, json.dumps({"reason": reason})),
+                )
 
-            self.recorder.submit(finish)
-            self.recorder.event(tid, t, "finish", {"reason": reason})
-        # Never on the event loop (stop() runs in a worker thread): the state turns final
-        # only once it is on disk, so whoever sees "finished" finds every sample stored.
+            # Not kept for later when the storage fails: a trial whose samples are not all
+            # stored is never "finished"; it is interrupted below instead.
+            self.recorder.submit(finish, after=finished.set, retry=False)
+            # Never on the event loop (stop() runs in a worker thread): the state turns
+            # final only once it is on disk, so whoever sees "finished" finds every sample.
+            self._flush()
+            if not finished.is_set():
+                why = self.recorder.failure or "storage: the end of the trial was not stored"
+        if why is not None:
+            # Stored now, or (the storage failing) as soon as it can be, after the samples.
+            self.recorder.update_trial(tid, state="interrupted", ended=now, ticks=ticks)
+            self.recorder.event(tid, t, "interrupted", {"reason": why})
+            if error is not None or why.startswith("storage:"):
+                log.error("trial %s interrupted at t = %.3f s: %s", tid, t, why)
+            self._flush()
+        self.state = "finished" if why is None else "interrupted"
+        shown = reason if why is None else why
+        with contextlib.suppress(RuntimeError):  # the loop is closing
+            self.loop.call_soon_threadsafe(self._ended_in_loop, shown)
+
+    def _flush(self) -> None:
         try:
             self.recorder.flush()
-        finally:
-            self.state = "interrupted" if interrupted else "finished"
-            shown = reason if error is None else f"error: {error!r}"
-            self.loop.call_soon_threadsafe(self._ended_in_loop, shown)
+        except Exception:
+            log.exception("trial %s: writing its end failed", self.id)
 
     def _ended_in_loop(self, reason: str) -> None:
         if self.watch is not None:
@@ -241,6 +263,7 @@ class LiveTrial:
         ScenarioError (measured poses that are no valid start); the trial stays
         ``created`` then, and a later start may succeed."""
         self._require("start", "created")
+        self.recorder.require_writable(f"start trial {self.id}")
         table = self.scenario.driver
         if table is None:
             self.start()
@@ -349,10 +372,12 @@ class LiveTrial:
         else:
             self._on_end("stop")
 
-    def interrupt(self) -> None:
-        """The server is shutting down: end a started trial as ``interrupted``."""
+    def interrupt(self, reason: str = "the server shut down") -> None:
+        """End a started trial as ``interrupted`` with ``reason`` (the server is shutting
+        down, or the database cannot be written: ``storage: ...``)."""
         self.closing = True
         if self.runner.alive:
+            self._interrupt_reason = reason
             self._interrupting = True
             self.runner.stop()
 

@@ -338,7 +338,7 @@ def test_a_cancelled_start_closes_what_it_opened(tmp_path: Path) -> None:
             trials = Trials(recorder)
             try:
                 s = Scenario.parse(scenario(lb.table))
-                trial = trials.create(s, "robots", {}, None, None, "proportional", False)
+                trial = await trials.create(s, "robots", {}, None, None, "proportional", False)
                 start = asyncio.create_task(trial.begin())
                 await asyncio.sleep(0.001)  # connecting in its worker thread
                 start.cancel()

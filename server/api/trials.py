@@ -186,7 +186,7 @@ async def create_trial(body: TrialCreate, request: Request, server: ServerDep) -
     condition. The answer's ``participant_url`` is the link to give the participant: it
     carries the trial's participant token as ``token=...``."""
     scenario, name = _resolve(server, body)
-    live = server.trials.create(
+    live = await server.trials.create(
         scenario,
         name,
         body.overrides,
