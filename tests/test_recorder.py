@@ -1,4 +1,5 @@
-"""The trial database: batches in, the same floats out; crash recovery; a bad job alone fails."""
+"""The trial database: batches in, the same floats out; crash recovery; a bad job alone fails;
+a full disk (a real tmpfs) keeps the writes, counts nothing twice, and recovers."""
 
 from __future__ import annotations
 
@@ -9,7 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from server.errors import StorageFull, Unavailable
 from server.recorder import Recorder, TrialRecord
+from tests.disks import small_disk
 
 
 def record(tid: str = "t1", state: str = "created", n: int = 2) -> TrialRecord:
@@ -121,3 +124,99 @@ def test_a_failing_job_does_not_take_the_batch_down(tmp_path: Path) -> None:
             rec.update_trial("t1", token="x")
     finally:
         rec.close()
+
+
+def test_a_batch_that_is_redone_counts_its_samples_once(tmp_path: Path) -> None:
+    # A bad job in the same transaction makes the writer redo the batch one by one: the
+    # samples' callback (the live metrics) must still see them once, not twice.
+    rec = Recorder(tmp_path / "hrn.db")
+    try:
+        rec.create_trial(record())
+        rec.flush()
+        seen: list[int] = []
+        rec.samples("t1", 0, np.ones((10, 16)), then=lambda r: seen.append(len(r)))
+        rec.create_trial(record())  # the same id again: fails, alone
+        with pytest.raises(RuntimeError, match="UNIQUE"):
+            rec.flush()
+        print(f"callbacks for 1 stored batch: {len(seen)}")
+        assert seen == [10] and rec.sample_count("t1") == 10
+    finally:
+        rec.close()
+
+
+def test_a_full_disk_keeps_the_writes_and_stores_them_once_there_is_space(
+    tmp_path: Path,
+) -> None:
+    with small_disk(tmp_path) as disk:
+        rec = Recorder(disk.path / "hrn.db")
+        told: list[str | None] = []
+        rec.on_failure(told.append)
+        try:
+            rec.create_trial(record(state="running"))
+            rng = np.random.default_rng(2)
+            rows = rng.normal(size=(4, 4000, 16))  # 0.5 MiB a batch: more than the WAL holds
+            seen: list[int] = []
+            rec.samples("t1", 0, rows[0], then=lambda r: seen.append(len(r)))
+            rec.flush()
+            assert rec.failure is None and seen == [4000]
+            disk.fill()
+            for i in range(1, 4):
+                rec.samples("t1", 4000 * i, rows[i], then=lambda r: seen.append(len(r)))
+            rec.event("t1", 1.0, "param", {"field": "channel.delay"})
+            rec.flush()  # does not raise: the writes are kept
+            failure = rec.failure
+            assert failure is not None
+            assert "database or disk is full" in failure and str(disk.path) in failure
+            assert told == [failure]
+            # What was stored stays readable; nothing not stored was counted.
+            assert rec.sample_count("t1") == 4000 and seen == [4000]
+            assert [e["kind"] for e in rec.events("t1")] == []
+            with pytest.raises(StorageFull, match="cannot create a trial: storage: ") as err:
+                rec.require_writable("create a trial")
+            assert err.value.status == 507
+            lost = 3 * 4000
+            print(f"full disk: {lost} rows kept in memory, {rec.sample_count('t1')} stored")
+            disk.free()
+            rec.flush()  # tries again at once
+            assert rec.failure is None and told == [failure, None]
+            got = np.concatenate(list(rec.sample_chunks("t1", 2)))
+            assert np.array_equal(got, rows.reshape(-1, 16))  # nothing lost, in order
+            assert seen == [4000] * 4  # each batch counted once
+            assert [e["kind"] for e in rec.events("t1")] == ["param"]
+            rec.require_writable("create a trial")
+        finally:
+            rec.close()
+
+
+def test_a_full_disk_at_open_serves_reads_and_writes_once_there_is_space(
+    tmp_path: Path,
+) -> None:
+    with small_disk(tmp_path) as disk:
+        path = disk.path / "hrn.db"
+        first = Recorder(path)
+        first.create_trial(record("run", state="running"))
+        first.create_trial(record("fin", state="finished"))
+        first.samples("run", 0, np.ones((30, 16)))
+        first.flush()
+        first.close()  # as good as a kill: the trial stays running in the file
+        disk.fill()
+        rec = Recorder(path)
+        try:
+            assert rec.read_only is not None and rec.failure == rec.read_only
+            assert str(path) in rec.read_only
+            # Reads: the trial left running shows as interrupted, the others as they are.
+            states = {t.id: t.state for t in rec.trials()}
+            assert states == {"run": "interrupted", "fin": "finished"}
+            assert rec.sample_count("run") == 30 and rec.interrupted == ["run"]
+            with pytest.raises(Unavailable, match="read-only") as err:
+                rec.require_writable("create a trial")
+            assert err.value.status == 503
+            disk.free()
+            rec.flush()
+            assert rec.read_only is None and rec.failure is None
+            with sqlite3.connect(path) as c:
+                (state,) = c.execute("SELECT state FROM trials WHERE id = 'run'").fetchone()
+            assert state == "interrupted"
+            assert [e["kind"] for e in rec.events("run")] == ["interrupted"]
+        finally:
+            rec.close()

@@ -47,6 +47,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         recorder = Recorder(settings.db)
+        if recorder.read_only is not None:
+            # One of hrn serve's start-up lines (the log has it too, from the writer).
+            print(
+                f"hrn serve: READ-ONLY: {recorder.read_only}\n"
+                "  reads are served; creating or starting a trial answers 503 until the "
+                "database can be written (tried every second)",
+                flush=True,
+            )
         server = Server(
             settings=settings,
             recorder=recorder,
