@@ -33,6 +33,7 @@ import dataclasses
 import json
 import logging
 import sqlite3
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -160,6 +161,9 @@ class Recorder:
         self.interrupted: list[str] = []
         self._unmarked: frozenset[str] = frozenset()
         self._marked = False
+        self._lock = threading.Lock()
+        #: Events submitted and not committed yet, per trial (shown by ``events``).
+        self._unstored: dict[str, list[dict[str, Any]]] = {}
         self._writer = Writer(self.path, self._open)
         if self._writer.read_only is not None:
             self.interrupted = self._left_running()
@@ -323,11 +327,29 @@ class Recorder:
         self.submit(lambda c: c.execute(f"UPDATE trials SET {cols} WHERE id = ?", values))
 
     def event(self, trial: str, t: float, kind: str, data: Mapping[str, Any] | None = None) -> None:
-        values = (trial, time.time(), float(t), kind, json.dumps(dict(data or {})))
+        """Record an event; until it is committed, :meth:`events` shows it from memory (so
+        a trial's events say what happened while the disk is full)."""
+        wall, body = time.time(), dict(data or {})
+        values = (trial, wall, float(t), kind, json.dumps(body))
+        entry = {"wall": wall, "t": float(t), "kind": kind, **body}
+        with self._lock:
+            self._unstored.setdefault(trial, []).append(entry)
+
+        def stored() -> None:
+            with self._lock:
+                waiting = self._unstored.get(trial, [])
+                for i, e in enumerate(waiting):
+                    if e is entry:
+                        del waiting[i]
+                        break
+                if not waiting:
+                    self._unstored.pop(trial, None)
+
         self.submit(
             lambda c: c.execute(
                 "INSERT INTO events (trial, wall, t, kind, data) VALUES (?, ?, ?, ?, ?)", values
-            )
+            ),
+            after=stored,
         )
 
     def command(
@@ -457,10 +479,12 @@ class Recorder:
             ).fetchall()
         finally:
             conn.close()
+        with self._lock:
+            unstored = list(self._unstored.get(trial, ()))
         return [
             {"wall": r["wall"], "t": r["t"], "kind": r["kind"], **json.loads(r["data"])}
             for r in rows
-        ]
+        ] + [dict(e) for e in unstored]
 
     def commands(self, trial: str) -> list[dict[str, Any]]:
         conn = self._read()

@@ -5,6 +5,7 @@ file in a tmp dir, and small helpers for REST and websocket clients."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import signal
 import socket
@@ -186,10 +187,12 @@ def thread_server(tmp: Path) -> Iterator[Live]:
 class Process:
     """``python -m server serve`` as a subprocess."""
 
-    def __init__(self, tmp: Path, port: int | None = None) -> None:
+    def __init__(self, tmp: Path, port: int | None = None, db: Path | None = None) -> None:
         self.tmp = tmp
         self.port = port or free_port()
         s = settings(tmp, self.port)
+        if db is not None:  # e.g. on a small disk of its own
+            s = dataclasses.replace(s, db=db)
         env = {
             **os.environ,
             "HRN_TOKEN": TOKEN,
@@ -251,8 +254,8 @@ class Process:
 
 
 @contextlib.contextmanager
-def process_server(tmp: Path) -> Iterator[tuple[Live, Process]]:
-    proc = Process(tmp)
+def process_server(tmp: Path, db: Path | None = None) -> Iterator[tuple[Live, Process]]:
+    proc = Process(tmp, db=db)
     with httpx.Client(
         base_url=proc.base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
     ) as http:

@@ -170,7 +170,10 @@ def test_a_full_disk_keeps_the_writes_and_stores_them_once_there_is_space(
             assert told == [failure]
             # What was stored stays readable; nothing not stored was counted.
             assert rec.sample_count("t1") == 4000 and seen == [4000]
-            assert [e["kind"] for e in rec.events("t1")] == []
+            # The event is not stored yet, but the trial's events show it (from memory).
+            assert [e["kind"] for e in rec.events("t1")] == ["param"]
+            with sqlite3.connect(rec.path) as c:
+                assert c.execute("SELECT count(*) FROM events").fetchone()[0] == 0
             with pytest.raises(StorageFull, match="cannot create a trial: storage: ") as err:
                 rec.require_writable("create a trial")
             assert err.value.status == 507
