@@ -9,16 +9,24 @@ time: the figures are printed, the assertions are on what was stored and answere
 
 from __future__ import annotations
 
+import os
+import signal
 import sqlite3
+import subprocess
+import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
+import orjson
+from websockets.exceptions import ConnectionClosed
 
 from tests.disks import small_disk
-from tests.servers import Live, process_server, recv
+from tests.servers import TOKEN, Live, Process, process_server, recv, send
 
 #: A model-driven trial that runs until stopped (well past any test here).
 LONG = {"operator": "proportional", "overrides": {"sim.duration": 120.0}}
@@ -162,3 +170,281 @@ def _rss(pid: int) -> int:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) * 1024
     raise AssertionError(f"no VmRSS for process {pid}")
+
+
+# -- SIGKILL during writes -----------------------------------------------------------------
+
+
+def test_sigkill_during_writes_repeated(tmp_path: Path) -> None:
+    db = tmp_path / "hrn.db"
+    kept: dict[str, int] = {}  # trial -> rows stored, as found after its kill
+    for round_ in range(3):
+        proc = Process(tmp_path)
+        try:
+            with httpx.Client(
+                base_url=proc.base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
+            ) as http:
+                live = Live(proc.base, tmp_path, http)
+                # Earlier rounds' trials: as they were left.
+                for tid, count in kept.items():
+                    assert live.trial(tid)["state"] == "interrupted"
+                    assert len(stored_rows(live, tid)) == count
+                trials = [live.create(**LONG)["id"] for _ in range(2)]
+                for tid in trials:
+                    live.act(tid, "start")
+                # Kill at a different moment of the batches each round.
+                last, at = trials[-1], 0.6 + 0.13 * round_
+                until(lambda: live.trial(last)["t"] > at, "ticks")  # noqa: B023
+                seen = {tid: live.trial(tid)["ticks"] for tid in trials}
+                proc.kill()
+        finally:
+            proc.stop()
+        check = sqlite3.connect(db)
+        try:
+            (ok,) = check.execute("PRAGMA integrity_check").fetchone()
+        finally:
+            check.close()
+        assert ok == "ok"
+        again = Process(tmp_path)
+        try:
+            with httpx.Client(
+                base_url=again.base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
+            ) as http:
+                live = Live(again.base, tmp_path, http)
+                for tid in trials:
+                    view = live.trial(tid)
+                    rows = stored_rows(live, tid)
+                    assert view["state"] == "interrupted" and view["ticks"] == len(rows)
+                    assert np.allclose(rows[:, 0], np.arange(len(rows)) * 0.01)  # no hole
+                    assert live.events(tid)[-1]["kind"] == "interrupted"
+                    lost = seen[tid] - len(rows)
+                    print(
+                        f"\nSIGKILL {round_ + 1}: integrity {ok}; trial {tid}: {seen[tid]} "
+                        f"ticks seen before the kill, {len(rows)} stored ({lost} rows lost "
+                        "at most, the last batch)"
+                    )
+                    # At most the batch in flight and the writer's gathering: well under 1 s.
+                    assert lost < 100
+                    kept[tid] = len(rows)
+        finally:
+            again.stop()
+
+
+# -- a participant killed mid-trial, and the dead-man --------------------------------------
+
+
+def test_a_participant_killed_mid_trial_and_the_dead_man(tmp_path: Path) -> None:
+    with process_server(tmp_path) as (live, _):
+        trial = live.create(participant="p", overrides={"sim.duration": 120.0})
+        tid = trial["id"]
+        op = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "server",
+                "operate",
+                trial["participant_url"],
+                "--operator",
+                "proportional:gain=3",
+                "--duration",
+                "60",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            until(lambda: live.trial(tid)["participant_connected"], "the participant")
+            live.act(tid, "start")
+            until(lambda: live.trial(tid)["t"] > 1.0, "commands to flow")
+            # Frozen first (its socket stays open): only the dead-man can zero u_h.
+            op.send_signal(signal.SIGSTOP)
+            stopped = time.monotonic()
+            until(lambda: time.monotonic() - stopped > 0.6, "the dead-man", timeout=5)
+            op.send_signal(signal.SIGKILL)
+            op.wait(10)
+            view = live.wait_state(tid, "paused")  # the scenario's on_disconnect: pause
+            assert not view["participant_connected"]
+        finally:
+            if op.poll() is None:
+                op.kill()
+                op.wait(10)
+        events = live.events(tid)
+        assert [e["kind"] for e in events[-2:]] == ["disconnect", "pause"]
+        assert events[-1]["by"] == "participant"
+        commands = live.http.get(f"/api/trials/{tid}/commands").json()
+        last = max(c["t"] for c in commands if c["status"] != "ignored")
+        rows = stored_rows(live, tid)
+        t, uh = rows[:, 0], rows[:, 3:5]
+        assert np.abs(uh[t <= last]).max() > 0  # the participant did steer
+        after = t > last
+        zero = np.flatnonzero(after & ~np.any(uh != 0, axis=1))
+        assert zero.size, "u_h never went to zero after the last command"
+        first_zero = t[zero[0]]
+        assert not np.any(uh[t >= first_zero]), "u_h came back without a command"
+        ms = (first_zero - last) * 1000
+        print(
+            f"\ndead-man: u_h = 0 {ms:.0f} ms (trial time) after the last command "
+            "(display.deadman: 250 ms by default); "
+            f"trial paused on the kill, {len(rows)} rows stored"
+        )
+        live.act(tid, "stop")
+
+
+# -- reconnect storms and many observers ---------------------------------------------------
+
+
+def test_a_reconnect_storm(tmp_path: Path) -> None:
+    with process_server(tmp_path) as (live, _):
+        trial = live.create(participant="p", overrides={"sim.duration": 120.0})
+        tid = trial["id"]
+        with live.ws(trial) as p:
+            recv(p, "hello")
+            live.act(tid, "start")
+            recv(p, "frame")
+        storms = 40
+        refused = 0
+        for i in range(storms):
+            with live.ws(trial) as p, live.ws(trial, role="observer") as o:
+                assert recv(p, "hello")["role"] == "participant"
+                recv(o, "hello")
+                send(p, type="command", seq=i, vx=0.1, vy=0.0)
+                if i % 10 == 0:
+                    # The rule holds all along: one participant at a time.
+                    with live.ws(trial) as second:
+                        msg = recv(second, "error")
+                        assert msg["code"] == "busy", msg
+                        refused += 1
+        view = until(
+            lambda: (v := live.trial(tid))["clients"] == 0 and not v["participant_connected"] and v,
+            "every client to be gone",
+        )
+        kinds = [e["kind"] for e in live.events(tid)]
+        print(
+            f"\nreconnect storm: {storms} participant + observer reconnects, {refused} second "
+            f"participants refused; {view['clients']} clients left; "
+            f"{view['timing']['overruns']} overruns, lateness p99 "
+            f"{view['timing']['lateness_p99'] * 1000:.2f} ms"
+        )
+        assert kinds.count("rejoin") == storms and kinds.count("disconnect") == storms + 1
+        assert view["state"] == "paused"  # the last disconnect paused it, as the rule says
+        with live.ws(trial) as p:  # and the participant can still come back
+            recv(p, "hello")
+            live.wait_state(tid, "running")
+        live.act(tid, "stop")
+
+
+def test_many_observers(tmp_path: Path) -> None:
+    with process_server(tmp_path) as (live, _):
+        trial = live.create(participant="p", overrides={"sim.duration": 120.0})
+        tid = trial["id"]
+        observers = 50
+        seconds = 3.0
+        counts = [0] * observers
+        stop = threading.Event()
+
+        def watch(i: int) -> None:
+            with live.ws(trial, role="observer") as o:
+                while not stop.is_set():
+                    try:
+                        o.recv(timeout=1)
+                    except TimeoutError:
+                        continue
+                    counts[i] += 1
+
+        with live.ws(trial) as p:
+            recv(p, "hello")
+            live.act(tid, "start")
+            alone = _frames(p, 1.0)
+            threads = [threading.Thread(target=watch, args=(i,)) for i in range(observers)]
+            for th in threads:
+                th.start()
+            until(lambda: live.trial(tid)["clients"] == observers + 1, "the observers")
+            crowded = _frames(p, seconds)
+            stop.set()
+            for th in threads:
+                th.join(10)
+            view = live.trial(tid)
+        rate = display_rate = 60
+        print(
+            f"\n{observers} observers: participant frames {alone:.0f}/s alone, "
+            f"{crowded:.0f}/s among them (display rate {display_rate}); observers got "
+            f"{min(counts)}..{max(counts)} frames each; {view['timing']['overruns']} overruns, "
+            f"lateness p99 {view['timing']['lateness_p99'] * 1000:.2f} ms"
+        )
+        assert crowded > 0 and min(counts) > 0 and rate
+        live.act(tid, "stop")
+
+
+def _frames(ws: Any, seconds: float) -> float:
+    """Frames a second that ``ws`` receives over ``seconds`` (answering none)."""
+    end = time.monotonic() + seconds
+    n = 0
+    while time.monotonic() < end:
+        try:
+            msg = orjson.loads(ws.recv(timeout=max(0.01, end - time.monotonic())))
+        except TimeoutError:
+            break
+        n += msg["type"] == "frame"
+    return n / seconds
+
+
+# -- floods ---------------------------------------------------------------------------------
+
+
+def test_a_participant_flood(tmp_path: Path) -> None:
+    with process_server(tmp_path) as (live, _):
+        trial = live.create(
+            participant="p",
+            overrides={"sim.duration": 120.0, "display.on_disconnect": "continue"},
+        )
+        tid = trial["id"]
+        db = tmp_path / "hrn.db"
+        with live.ws(trial) as p, live.ws(trial, role="observer") as o:
+            recv(p, "hello")
+            recv(o, "hello")
+            live.act(tid, "start")
+            recv(o, "frame")
+            size0 = _db_bytes(db)
+            sent, closed = 0, None
+            got: list[float] = []
+            seconds = 3.0
+            t0 = time.monotonic()
+
+            def observe() -> None:
+                while time.monotonic() - t0 < seconds:
+                    try:
+                        msg = orjson.loads(o.recv(timeout=0.5))
+                    except (TimeoutError, ConnectionClosed):
+                        continue
+                    if msg["type"] == "frame":
+                        got.append(time.monotonic() - t0)
+
+            watcher = threading.Thread(target=observe)
+            watcher.start()
+            while time.monotonic() - t0 < seconds:
+                try:
+                    for _ in range(200):
+                        send(p, type="command", seq=sent, vx=0.1, vy=0.0)
+                        sent += 1
+                except ConnectionClosed as exc:
+                    closed = exc.rcvd.code if exc.rcvd is not None else None
+                    break
+            watcher.join(10)
+            live.http.post(f"/api/trials/{tid}/pause")  # flushes what was queued
+            grown = _db_bytes(db) - size0
+            view = live.trial(tid)
+        timing = view["timing"]
+        print(
+            f"\nflood: {sent} commands in {seconds:.0f} s ({sent / seconds:.0f}/s), closed with "
+            f"{closed}; database +{grown / 1e6:.2f} MB; observer frames "
+            f"{len(got) / seconds:.0f}/s, in the last second {sum(g > seconds - 1 for g in got)}; "
+            f"{timing['overruns']} overruns, lateness p99 {timing['lateness_p99'] * 1000:.2f} ms"
+        )
+        assert view["state"] == "paused"  # it was running until the pause above
+        assert closed in (None, 1008)
+        assert any(g > seconds - 1 for g in got)  # frames flowed to the end of the flood
+        assert grown < 1_000_000
+
+
+def _db_bytes(db: Path) -> int:
+    return sum(os.path.getsize(f) for f in (db, Path(f"{db}-wal")) if os.path.exists(f))
