@@ -222,15 +222,17 @@ class Recorder:
         return conn
 
     def _left_running(self) -> list[str]:
-        conn = self._read()
         try:
-            rows = conn.execute(
-                "SELECT id FROM trials WHERE state IN ('running', 'paused') ORDER BY created"
-            ).fetchall()
-        except sqlite3.Error:
+            conn = self._read()
+            try:
+                rows = conn.execute(
+                    "SELECT id FROM trials WHERE state IN ('running', 'paused') ORDER BY created"
+                ).fetchall()
+            finally:
+                conn.close()
+        except (sqlite3.Error, Unavailable) as exc:
+            log.error("%s: cannot read which trials were left running: %s", self.path, exc)
             return []
-        finally:
-            conn.close()
         return [r[0] for r in rows]
 
     @staticmethod

@@ -253,9 +253,7 @@ class Writer:
     def _reopen(self) -> sqlite3.Connection | None:
         try:
             return self._connect()
-        except sqlite3.Error as exc:
-            if not is_storage(exc):
-                raise
+        except sqlite3.Error as exc:  # any: the thread must live on to try again
             self._fail(exc)
             return None
 

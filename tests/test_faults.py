@@ -64,7 +64,8 @@ def test_the_disk_filling_up(tmp_path: Path) -> None:
             earlier_rows = stored_rows(live, earlier["id"])
             assert len(earlier_rows) == 50
 
-            # A trial running when the disk fills up.
+            # A trial created before the disk fills up, and one running when it does.
+            waiting = live.create(operator="proportional", overrides={"sim.duration": 0.3})
             trial = live.create(**LONG)
             tid = trial["id"]
             with live.ws(trial, role="observer") as obs:
@@ -99,6 +100,10 @@ def test_the_disk_filling_up(tmp_path: Path) -> None:
                 assert r.status_code == 507, r.text
                 assert r.json()["detail"].startswith("cannot create a trial: storage: ")
             grew = _rss(proc.proc.pid) - rss0
+            r = live.http.post(f"/api/trials/{waiting['id']}/start")
+            assert r.status_code == 507, r.text
+            assert r.json()["detail"].startswith(f"cannot start trial {waiting['id']}: storage: ")
+            assert live.trial(waiting["id"])["state"] == "created"
             print(f"disk full: 50 refused creates, server memory {grew / 2**20:+.1f} MiB")
             assert grew < 8 * 2**20  # each leaked trial held about 0.3 MiB and a fan-out
 
@@ -133,10 +138,9 @@ def test_the_disk_filling_up(tmp_path: Path) -> None:
             finally:
                 stored.close()
             assert state == "interrupted" and kinds[-1] == "interrupted"
-            assert count == 3  # earlier, interrupted, and the create after recovery: no other
-            again = live.create(operator="proportional", overrides={"sim.duration": 0.3})
-            live.act(again["id"], "start")
-            assert live.wait_state(again["id"], "finished")["ticks"] == 30
+            assert count == 4  # earlier, waiting, interrupted, and one created after recovery
+            live.act(waiting["id"], "start")
+            assert live.wait_state(waiting["id"], "finished")["ticks"] == 30
             assert "writable again" in proc.output()
 
             # Full again, and a restart: the server starts read-only and says so.
