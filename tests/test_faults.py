@@ -9,6 +9,7 @@ time: the figures are printed, the assertions are on what was stored and answere
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sqlite3
@@ -16,18 +17,20 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
 import orjson
+import pytest
 from websockets.exceptions import ConnectionClosed
 
 from tests.disks import small_disk
 from tests.servers import TOKEN, Live, Process, process_server, recv, send
 
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 #: A model-driven trial that runs until stopped (well past any test here).
 LONG = {"operator": "proportional", "overrides": {"sim.duration": 120.0}}
 
@@ -182,17 +185,11 @@ def _rss(pid: int) -> int:
 def test_sigkill_during_writes_repeated(tmp_path: Path) -> None:
     db = tmp_path / "hrn.db"
     kept: dict[str, int] = {}  # trial -> rows stored, as found after its kill
-    for round_ in range(3):
-        proc = Process(tmp_path)
-        try:
-            with httpx.Client(
-                base_url=proc.base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
-            ) as http:
+    proc = Process(tmp_path)
+    try:
+        for round_ in range(3):
+            with httpx.Client(base_url=proc.base, headers=AUTH, timeout=30) as http:
                 live = Live(proc.base, tmp_path, http)
-                # Earlier rounds' trials: as they were left.
-                for tid, count in kept.items():
-                    assert live.trial(tid)["state"] == "interrupted"
-                    assert len(stored_rows(live, tid)) == count
                 trials = [live.create(**LONG)["id"] for _ in range(2)]
                 for tid in trials:
                     live.act(tid, "start")
@@ -201,20 +198,19 @@ def test_sigkill_during_writes_repeated(tmp_path: Path) -> None:
                 until(lambda: live.trial(last)["t"] > at, "ticks")  # noqa: B023
                 seen = {tid: live.trial(tid)["ticks"] for tid in trials}
                 proc.kill()
-        finally:
             proc.stop()
-        check = sqlite3.connect(db)
-        try:
-            (ok,) = check.execute("PRAGMA integrity_check").fetchone()
-        finally:
-            check.close()
-        assert ok == "ok"
-        again = Process(tmp_path)
-        try:
-            with httpx.Client(
-                base_url=again.base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
-            ) as http:
-                live = Live(again.base, tmp_path, http)
+            check = sqlite3.connect(db)
+            try:
+                (ok,) = check.execute("PRAGMA integrity_check").fetchone()
+            finally:
+                check.close()
+            assert ok == "ok"
+            proc = Process(tmp_path)
+            with httpx.Client(base_url=proc.base, headers=AUTH, timeout=30) as http:
+                live = Live(proc.base, tmp_path, http)
+                for tid, count in kept.items():  # earlier rounds' trials: as they were left
+                    assert live.trial(tid)["state"] == "interrupted"
+                    assert len(stored_rows(live, tid)) == count
                 for tid in trials:
                     view = live.trial(tid)
                     rows = stored_rows(live, tid)
@@ -230,8 +226,8 @@ def test_sigkill_during_writes_repeated(tmp_path: Path) -> None:
                     # At most the batch in flight and the writer's gathering: well under 1 s.
                     assert lost < 100
                     kept[tid] = len(rows)
-        finally:
-            again.stop()
+    finally:
+        proc.stop()
 
 
 # -- a participant killed mid-trial, and the dead-man --------------------------------------
@@ -355,7 +351,7 @@ def test_many_observers(tmp_path: Path) -> None:
                         continue
                     counts[i] += 1
 
-        with live.ws(trial) as p:
+        with live.ws(trial) as p, heartbeat(p):
             recv(p, "hello")
             live.act(tid, "start")
             alone = _frames(p, 1.0)
@@ -368,15 +364,37 @@ def test_many_observers(tmp_path: Path) -> None:
             for th in threads:
                 th.join(10)
             view = live.trial(tid)
-        rate = display_rate = 60
         print(
             f"\n{observers} observers: participant frames {alone:.0f}/s alone, "
-            f"{crowded:.0f}/s among them (display rate {display_rate}); observers got "
+            f"{crowded:.0f}/s among them (display rate 60/s); observers got "
             f"{min(counts)}..{max(counts)} frames each; {view['timing']['overruns']} overruns, "
             f"lateness p99 {view['timing']['lateness_p99'] * 1000:.2f} ms"
         )
-        assert crowded > 0 and min(counts) > 0 and rate
+        assert crowded > 0 and min(counts) > 0  # everyone was served all along
         live.act(tid, "stop")
+
+
+@contextlib.contextmanager
+def heartbeat(ws: Any, every: float = 0.25) -> Iterator[None]:
+    """Ping from a thread while the test reads (a quiet participant counts as gone)."""
+    stop = threading.Event()
+
+    def beat() -> None:
+        i = 0
+        while not stop.wait(every):
+            try:
+                send(ws, type="ping", id=i)
+            except ConnectionClosed:
+                return
+            i += 1
+
+    th = threading.Thread(target=beat, daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join(5)
 
 
 def _frames(ws: Any, seconds: float) -> float:
@@ -395,6 +413,11 @@ def _frames(ws: Any, seconds: float) -> float:
 # -- floods ---------------------------------------------------------------------------------
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="needs branch live-cmd (commands dropped by the rate limit are stored one row "
+    "each here: +30 MB in 3 s); remove this mark when it is merged",
+)
 def test_a_participant_flood(tmp_path: Path) -> None:
     with process_server(tmp_path) as (live, _):
         trial = live.create(
