@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import queue
+import shutil
 import sqlite3
 import threading
 import time
@@ -108,8 +109,8 @@ class Writer:
 
     @property
     def failure(self) -> str | None:
-        """Why the file cannot be written now (``"storage: FILE: ERROR (CODE)"``), or None
-        while writes commit."""
+        """Why the file cannot be written now (``"storage: FILE: ERROR (CODE); N bytes free
+        on its disk"``), or None while writes commit."""
         return self._failure
 
     def on_failure(self, callback: Callable[[str | None], None]) -> None:
@@ -133,7 +134,7 @@ class Writer:
 
     def _fail(self, exc: BaseException, at_open: bool = False) -> None:
         code = getattr(exc, "sqlite_errorname", None) or type(exc).__name__
-        message = f"storage: {self.path}: {exc} ({code})"
+        message = f"storage: {self.path}: {exc} ({code}){_free(self.path)}"
         was, self._failure = self._failure, message
         self._full = getattr(exc, "sqlite_errorcode", 0) & 0xFF == _SQLITE_FULL
         if was is not None:
@@ -314,6 +315,15 @@ class Writer:
         if self._thread.is_alive():
             self._queue.put(None)
             self._thread.join(timeout=30.0)
+
+
+def _free(path: Path) -> str:
+    """``"; N bytes free on its disk"``, or nothing when that cannot be known."""
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        return ""
+    return f"; {free} bytes free on its disk"
 
 
 def _transaction(conn: sqlite3.Connection, work: list[_Work]) -> None:
