@@ -125,8 +125,7 @@ class Trials:
         as the reason: a trial whose samples cannot be stored must not run on unrecorded
         (event loop)."""
         for live in list(self._live.values()):
-            if live.state in ("running", "paused"):
-                log.error("trial %s: interrupted: %s", live.id, failure)
+            if live.state in ("running", "paused"):  # its end logs the reason
                 task = asyncio.get_running_loop().create_task(
                     asyncio.to_thread(live.interrupt, failure)
                 )
