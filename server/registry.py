@@ -57,9 +57,9 @@ class Trials:
         operator: str | None,
         autostart: bool,
     ) -> LiveTrial:
-        """A new trial, ``created``: live only once its record is stored. StorageFull (507)
-        or Unavailable (503) when the database cannot store it, and nothing is left behind
-        (no record either: the write is dropped, not kept for later)."""
+        """A new trial, ``created``, live once its record is stored. StorageFull (507) or
+        Unavailable (503) when the database cannot store it, and nothing is left behind: no
+        live trial, no fan-out, no record (the write is dropped, not kept for later)."""
         if operator:
             with_operator(scenario, operator)  # refuse a bad model spec now, not at start
         self.recorder.require_writable("create a trial")
@@ -78,6 +78,8 @@ class Trials:
             n=scenario.robots.count,
             state="created",
         )
+        # Built first, so that a scenario that cannot run stores nothing.
+        live = LiveTrial(record, scenario, self.recorder, self.all_live)
         stored = threading.Event()
         self.recorder.create_trial(
             record,
@@ -91,13 +93,16 @@ class Trials:
             after=stored.set,
             retry=False,
         )
-        await asyncio.to_thread(self.recorder.flush)
+        try:
+            await asyncio.to_thread(self.recorder.flush)
+        except RuntimeError:  # another write's failure, reported to whoever flushes next
+            log.exception("creating trial %s: an earlier write failed", record.id)
         if not stored.is_set():
+            await live.broadcaster.aclose()  # nothing live stays behind
             self.recorder.require_writable("create a trial")
             raise Unavailable(
                 f"cannot create a trial: its record was not stored in {self.recorder.path}"
             )
-        live = LiveTrial(record, scenario, self.recorder, self.all_live)
         self._live[record.id] = live
         live.finished_task = asyncio.get_running_loop().create_task(self._forget(live))
         return live
