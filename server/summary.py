@@ -2,18 +2,23 @@
 
 The live server measures a trial's summary from the samples in the database, in the same
 chunks as ``hrn run`` (``headless.CHUNK``), so that every float sums in the same order and
-the two files are equal for the same scenario and inputs.
+the two files are equal for the same scenario and inputs, but for one key: the server's has
+``timing``, how its real-time loop kept the deadlines (``runner.Timing.as_dict``: ticks,
+overruns, resyncs, lateness p50/p99/max in s, the thread's priority; null while the trial
+has not ended), which ``hrn run`` does not write: it does not run in real time.
 """
 
 from __future__ import annotations
 
 import sqlite3
+from typing import Any
 
 import numpy as np
 
 from server import export, headless
 from server.metrics import Metrics
 from server.recorder import FloatArray, Recorder, TrialRecord
+from server.rows import RowLayout
 from server.scenario import Scenario
 from server.simulation import Simulation
 
@@ -26,18 +31,21 @@ def measure(
     contacts: dict[str, object] | None,
     s0: float,
     ticks: int,
+    timing: dict[str, Any] | None,
 ) -> str:
     """summary.json of a trial from its stored rows, measured in the same chunks as
-    ``hrn run`` so that every float sums in the same order and the files are equal."""
+    ``hrn run`` so that every float sums in the same order and the files are equal, with
+    the trial's ``timing`` last."""
     metrics = Metrics(
         n, np.array(scenario.reference.position), scenario.reference.tolerance, scenario.sim.dt
     )
+    layout = RowLayout(n)
     pending: list[FloatArray] = []
     have = 0
     for count, data in conn.execute(
         "SELECT rows, data FROM samples WHERE trial = ? ORDER BY k0", (trial,)
     ):
-        pending.append(np.frombuffer(data, dtype="<f8").reshape(count, 8 + 4 * n))
+        pending.append(np.frombuffer(data, dtype="<f8").reshape(count, layout.width))
         have += count
         while have >= headless.CHUNK:
             block = np.concatenate(pending)
@@ -46,7 +54,9 @@ def measure(
             pending, have = [rest], len(rest)
     if have:
         metrics.update(np.concatenate(pending))
-    return export.summary_json(headless.summarize(scenario, metrics, contacts, s0, ticks))
+    summary = headless.summarize(scenario, metrics, contacts, s0, ticks)
+    summary["timing"] = timing
+    return export.summary_json(summary)
 
 
 def summary_of(recorder: Recorder, rec: TrialRecord) -> str:
@@ -64,6 +74,6 @@ def summary_of(recorder: Recorder, rec: TrialRecord) -> str:
                 "SELECT COALESCE(SUM(rows), 0) FROM samples WHERE trial = ?", (rec.id,)
             ).fetchone()[0]
         )
-        return measure(conn, rec.id, rec.n, scenario, None, s0, ticks)
+        return measure(conn, rec.id, rec.n, scenario, None, s0, ticks, rec.timing)
     finally:
         conn.close()

@@ -40,12 +40,12 @@ from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
 
 from server.broadcast import Broadcaster, Client, Frames
-from server.drivers.session import DriverUnavailable, RobotSession, describe
-from server.drivers.watch import PausedBy, RobotWatch, claim, close_when_opened
+from server.drivers.session import DriverUnavailable, RobotSession
+from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.errors import Conflict
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, saturate, with_operator
-from server.params import plain, plan
+from server.params import Plan, plan
 from server.protocol import Command, State
 from server.recorder import FloatArray, Recorder, TrialRecord
 from server.runner import EndReason, Runner
@@ -105,6 +105,10 @@ class LiveTrial:
             self.model = make_operator(driven)
             self.gain, self.vmax = driven.operator.gain, driven.operator.vmax
             self.control = "model"
+        #: What the trial runs now: the scenario with its operator model and the live
+        #: parameter changes so far (the base of the next change; ``scenario`` stays the
+        #: one it was created with).
+        self.current = self._with_model(scenario)
         # (ux, uy, seq, receive time on time.monotonic): swapped whole, read by the runner.
         self._cmd: tuple[float, float, int, float] = (0.0, 0.0, -1, -math.inf)
         self._bucket = max(2.0, scenario.display.command_rate * BURST_SECONDS)
@@ -133,6 +137,9 @@ class LiveTrial:
         self.has_joined = False
         self.finished_task: asyncio.Task[None] | None = None
         self.broadcaster.start()
+
+    def _with_model(self, scenario: Scenario) -> Scenario:
+        return with_operator(scenario, self.record.operator) if self.record.operator else scenario
 
     def _make_runner(self, sim: Simulation, robots: RobotSession | None = None) -> Runner:
         return Runner(
@@ -197,16 +204,17 @@ class LiveTrial:
         elif self._interrupting:
             why = self._interrupt_reason
         scenario, tid, n = self.scenario, self.id, self.n
+        timing = self.runner.timing().as_dict() if self.runner.started else None
         self.ended = now
         if why is None:
             finished = threading.Event()
 
             def finish(conn: sqlite3.Connection) -> None:
-                summary = measure(conn, tid, n, scenario, contacts, s0, ticks)
+                summary = measure(conn, tid, n, scenario, contacts, s0, ticks, timing)
                 conn.execute(
-                    "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ? "
-                    "WHERE id = ?",
-                    (now, ticks, summary, tid),
+                    "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ?, "
+                    "timing = ? WHERE id = ?",
+                    (now, ticks, summary, None if timing is None else json.dumps(timing), tid),
                 )
                 conn.execute(
                     "INSERT INTO events (trial, wall, t, kind, data) VALUES (?, ?, ?, 'finish', ?)",
@@ -223,7 +231,9 @@ class LiveTrial:
                 why = self.recorder.failure or "storage: the end of the trial was not stored"
         if why is not None:
             # Stored now, or (the storage failing) as soon as it can be, after the samples.
-            self.recorder.update_trial(tid, state="interrupted", ended=now, ticks=ticks)
+            self.recorder.update_trial(
+                tid, state="interrupted", ended=now, ticks=ticks, timing=timing
+            )
             self.recorder.event(tid, t, "interrupted", {"reason": why})
             if error is not None or why.startswith("storage:"):
                 log.error("trial %s interrupted at t = %.3f s: %s", tid, t, why)
@@ -268,36 +278,7 @@ class LiveTrial:
         if table is None:
             self.start()
             return
-        if self.connecting:
-            raise Conflict(f"cannot start trial {self.id}: it is connecting to its robots")
-        if self.closing:
-            raise Conflict(f"cannot start trial {self.id}: the server is shutting down")
-        claim(self, self._peers())
-        self.connecting = True
-        what = describe(table)
-        self.status(f"driver: connecting to the {what}")
-        opening = asyncio.ensure_future(asyncio.to_thread(RobotSession.open, self.scenario))
-        try:
-            # Shielded: if this request is cancelled, the thread still finishes, and a
-            # session it opened is closed rather than left sending to the robots.
-            session = await asyncio.shield(opening)
-        except asyncio.CancelledError:
-            opening.add_done_callback(close_when_opened)
-            raise
-        except (DriverUnavailable, ScenarioError) as exc:
-            log.warning("trial %s: cannot start: %s", self.id, exc)
-            self.recorder.event(
-                self.id, 0.0, "driver", {"event": "unavailable", "message": str(exc)}
-            )
-            self.status(f"driver: {exc}")
-            raise
-        finally:
-            self.connecting = False
-        if self.state != "created" or self.closing:
-            await asyncio.to_thread(session.close)
-            why = "the server is shutting down" if self.closing else f"it is {self.state}"
-            raise Conflict(f"cannot start trial {self.id}: {why}")
-        self._attach(session)
+        self._attach(await connect(self, table, self._peers()))
         self.start()
 
     def _attach(self, robots: RobotSession) -> None:
@@ -306,16 +287,12 @@ class LiveTrial:
         self.robots = robots
         self.watch = RobotWatch(self, robots)
         self.scenario = robots.scenario
+        self.current = self._with_model(robots.scenario)
         self.sim = sim = robots.simulation()
         old.plant.close()
         self.runner = self._make_runner(sim, robots)
         self.broadcaster.reset(Frames(robots.scenario, sim.s0))
-        data: dict[str, Any] = {
-            "event": "ready",
-            "message": f"{robots.description}: ready ({robots.mode} mode)",
-            "mode": robots.mode,
-            "startup": list(robots.startup),
-        }
+        data = ready_event(robots)
         if robots.mode == "closed":
             resolved = robots.scenario.resolved().model_dump(mode="json")
             self.record = dataclasses.replace(self.record, scenario=resolved)
@@ -416,48 +393,39 @@ class LiveTrial:
     def robots_view(self) -> dict[str, Any] | None:
         """The trial's robots for the API: kind, mode, address, health (None before start),
         or None for a simulated trial."""
-        table = self.scenario.driver
-        if table is None:
-            return None
-        if self.robots is not None and self.state in ("running", "paused"):
-            return self.robots.view()
-        return {"kind": table.kind, "mode": table.mode, "address": describe(table), "health": None}
+        return robots_view(self.scenario.driver, self.robots, self.state)
 
     # -- live parameters ---------------------------------------------------------------------
 
-    def set_params(self, changes: Mapping[str, Any]) -> list[dict[str, Any]]:
-        """Change live parameters now; each change is recorded as an event. Raises
-        ScenarioError naming every bad field (nothing is changed then)."""
+    def plan_params(self, changes: Mapping[str, Any]) -> Plan:
+        """The plan of a live parameter change (any thread: it only reads). Raises
+        ScenarioError naming every bad field, Conflict once the trial has ended."""
         self._require("change parameters of", "created", "running", "paused")
-        planned = plan(self.scenario, self.sim.network.n_edges, changes)
+        return plan(self.current, changes)
+
+    def set_params(self, planned: Plan) -> list[dict[str, Any]]:
+        """Apply a planned change now (event loop); each change is recorded as an event.
+        A plan made on parameters that changed since is made again first."""
+        self._require("change parameters of", "created", "running", "paused")
+        if planned.base is not self.current:
+            planned = plan(self.current, planned.values())
+        t = self.runner.t
+        delays = planned.delays
+        if delays is not None:
+
+            def retime(sim: Simulation, d: FloatArray = delays) -> None:
+                sim.channel.retime(d)  # builds the new lines, then swaps: all or nothing
+
+            _, t = self.runner.apply(retime)
+        self.current = s = planned.scenario
+        self.gain, self.vmax = s.operator.gain, s.operator.vmax
+        if isinstance(self.model, Proportional):
+            self.model.gain, self.model.vmax = self.gain, self.vmax
         applied = []
-        for key, v in planned:
-            if key == "channel.delay":
-                old = self.sim.channel.edge_ticks * self.sim.dt
-
-                def retime(sim: Simulation, d: FloatArray = v) -> None:
-                    sim.channel.retime(d)
-
-                _, t = self.runner.apply(retime)
-                previous: Any = plain(old)
-                shown: Any = changes[key]
-            elif key == "operator.gain":
-                previous, self.gain = self.gain, v
-                t = self.runner.t
-                if isinstance(self.model, Proportional):
-                    self.model.gain = v
-                shown = v
-            else:
-                previous, self.vmax = self.vmax, v
-                t = self.runner.t
-                if isinstance(self.model, Proportional):
-                    self.model.vmax = v
-                shown = v
-            item = {"field": key, "value": shown, "previous": previous, "t": t}
-            self.recorder.event(
-                self.id, t, "param", {"field": key, "value": shown, "previous": previous}
-            )
-            applied.append(item)
+        for c in planned.changes:
+            data = {"field": c.field, "value": c.value, "previous": c.previous}
+            self.recorder.event(self.id, t, "param", data)
+            applied.append({**data, "t": t})
         return applied
 
     # -- the participant (event loop) ----------------------------------------------------------
@@ -609,4 +577,5 @@ class LiveTrial:
         if sees_all:
             msg["participant"] = self.record.participant
             msg["scenario"] = self.record.scenario_name
+            msg["columns"] = self.sim.layout.columns()
         return msg
