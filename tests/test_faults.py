@@ -9,6 +9,7 @@ time: the figures are printed, the assertions are on what was stored and answere
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import os
 import signal
@@ -28,7 +29,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 
 from tests.disks import small_disk
-from tests.servers import TOKEN, Live, Process, process_server, recv, send
+from tests.servers import FAST, TOKEN, Live, Process, process_server, recv, send
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 #: A model-driven trial that runs until stopped (well past any test here).
@@ -161,6 +162,42 @@ def test_the_disk_filling_up(tmp_path: Path) -> None:
                 lambda: live.http.post("/api/trials", json={"scenario": "fast"}).status_code == 201,
                 "the read-only server to write again",
             )
+
+
+def test_a_create_that_meets_the_disk_filling_up_leaves_nothing_behind(tmp_path: Path) -> None:
+    # The disk fills between the check and the write: the store fails during the create.
+    from server.errors import StorageFull
+    from server.recorder import Recorder
+    from server.registry import Trials
+    from server.scenario import Scenario
+
+    with small_disk(tmp_path, "4m") as disk:
+        recorder = Recorder(disk.path / "hrn.db")
+
+        async def main() -> None:
+            trials = Trials(recorder)
+            try:
+                disk.fill()
+                assert recorder.failure is None  # it does not know yet
+                with pytest.raises(StorageFull, match="cannot create a trial: storage: "):
+                    await trials.create(Scenario.parse(FAST), "fast", {}, "p", None, None, False)
+                assert trials.all_live() == []
+                fanouts = [t for t in asyncio.all_tasks() if t.get_name() == "broadcast"]
+                assert fanouts == []  # no 60 Hz broadcaster left running
+                disk.free()
+                await asyncio.to_thread(recorder.flush)
+                assert recorder.failure is None
+                assert recorder.trials() == []  # the failed create was dropped, not kept
+                made = await trials.create(Scenario.parse(FAST), "fast", {}, "p", None, None, False)
+                assert [t.id for t in recorder.trials()] == [made.id]
+            finally:
+                await trials.shutdown()
+
+        try:
+            asyncio.run(main())
+        finally:
+            recorder.close()
+        print("\ncreate during the fill: 507, no live trial, no fan-out, no record")
 
 
 def _rows_when(live: Live, trial: str, count: int) -> np.ndarray:
