@@ -403,6 +403,11 @@ class Recorder:
 
     # -- reads (any thread) ----------------------------------------------------------------
 
+    def reader(self) -> sqlite3.Connection:
+        """A short-lived read connection (rows as ``sqlite3.Row``; the caller closes it),
+        that also reads a disk too full for the WAL index (see :meth:`_read`)."""
+        return self._read()
+
     def _read(self) -> sqlite3.Connection:
         conn = sqlite3.connect(self.path, timeout=30.0, check_same_thread=False)
         conn.row_factory = sqlite3.Row

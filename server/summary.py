@@ -67,7 +67,7 @@ def summary_of(recorder: Recorder, rec: TrialRecord) -> str:
         return rec.summary
     scenario = Scenario.parse(rec.scenario, source=f"trial {rec.id}")
     s0 = Simulation(scenario).s0
-    conn = sqlite3.connect(recorder.path, timeout=30.0)
+    conn = recorder.reader()  # also on a disk too full for the WAL index
     try:
         ticks = int(
             conn.execute(

@@ -162,6 +162,24 @@ def test_the_disk_filling_up(tmp_path: Path) -> None:
                 lambda: live.http.post("/api/trials", json={"scenario": "fast"}).status_code == 201,
                 "the read-only server to write again",
             )
+        # A clean stop (the write-ahead log goes), then the disk fills up and the server
+        # starts: no room even for the WAL index a reader needs, and still every read works.
+        assert not Path(f"{db}-wal").exists()
+        disk.fill()
+        with process_server(tmp_path, db=db) as (live, proc):
+            assert "READ-ONLY" in proc.output()
+            assert np.array_equal(stored_rows(live, earlier["id"]), earlier_rows)
+            assert len(stored_rows(live, tid)) == ran
+            summary = live.http.get(f"/api/trials/{tid}/summary.json")
+            assert summary.status_code == 200 and summary.json()["ticks"] == ran
+            assert live.events(tid)[-1]["reason"] == status["reason"]
+            r = live.http.post("/api/trials", json={"scenario": "fast"})
+            assert r.status_code == 503 and "read-only" in r.json()["detail"], r.text
+            disk.free()
+            until(
+                lambda: live.http.post("/api/trials", json={"scenario": "fast"}).status_code == 201,
+                "the read-only server to write again",
+            )
 
 
 def test_a_create_that_meets_the_disk_filling_up_leaves_nothing_behind(tmp_path: Path) -> None:
