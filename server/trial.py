@@ -57,6 +57,9 @@ from server.summary import measure
 Control = Literal["human", "model", "zero"]
 log = logging.getLogger(__name__)
 
+#: The reason of a trial that the server interrupted on its way out.
+SHUTDOWN = "the server shut down"
+
 #: Burst allowance of the command rate limit, in seconds of the steady rate.
 BURST_SECONDS = 0.1
 
@@ -118,7 +121,7 @@ class LiveTrial:
         self.metrics = Metrics(self.n, sim.q_r, scenario.reference.tolerance, sim.dt)
         self.metrics_now: dict[str, Any] | None = None
         self._interrupting = False
-        self._interrupt_reason = "the server shut down"
+        self._interrupt_reason = SHUTDOWN
         self.finished = asyncio.Event()
         # Real robots: the session once started; who paused; connecting; shutting down.
         self.robots: RobotSession | None = None
@@ -239,7 +242,12 @@ class LiveTrial:
                 log.error("trial %s interrupted at t = %.3f s: %s", tid, t, why)
             self._flush()
         self.state = "finished" if why is None else "interrupted"
-        shown = reason if why is None else why
+        # The status message's reason: the end's own, an error, or the storage's failure.
+        shown: str = reason
+        if error is not None:
+            shown = f"error: {error!r}"
+        elif why is not None and why != SHUTDOWN:
+            shown = why
         with contextlib.suppress(RuntimeError):  # the loop is closing
             self.loop.call_soon_threadsafe(self._ended_in_loop, shown)
 
@@ -349,7 +357,7 @@ class LiveTrial:
         else:
             self._on_end("stop")
 
-    def interrupt(self, reason: str = "the server shut down") -> None:
+    def interrupt(self, reason: str = SHUTDOWN) -> None:
         """End a started trial as ``interrupted`` with ``reason`` (the server is shutting
         down, or the database cannot be written: ``storage: ...``)."""
         self.closing = True
