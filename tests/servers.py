@@ -5,7 +5,6 @@ file in a tmp dir, and small helpers for REST and websocket clients."""
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import signal
 import socket
@@ -13,7 +12,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -154,11 +153,12 @@ def settings(tmp: Path, port: int, **kw: Any) -> Settings:
 
 
 @contextlib.contextmanager
-def thread_server(tmp: Path) -> Iterator[Live]:
-    """uvicorn in a thread of this process (the app's state stays inspectable)."""
+def thread_server(tmp: Path, **kw: Any) -> Iterator[Live]:
+    """uvicorn in a thread of this process (the app's state stays inspectable); ``kw``:
+    more fields of its Settings."""
     port = free_port()
     config = uvicorn.Config(
-        create_app(settings(tmp, port)),
+        create_app(settings(tmp, port, **kw)),
         host="127.0.0.1",
         port=port,
         ws="websockets-sansio",
@@ -187,12 +187,10 @@ def thread_server(tmp: Path) -> Iterator[Live]:
 class Process:
     """``python -m server serve`` as a subprocess."""
 
-    def __init__(self, tmp: Path, port: int | None = None, db: Path | None = None) -> None:
+    def __init__(self, tmp: Path, port: int | None = None, args: Sequence[str] = ()) -> None:
         self.tmp = tmp
         self.port = port or free_port()
         s = settings(tmp, self.port)
-        if db is not None:  # e.g. on a small disk of its own
-            s = dataclasses.replace(s, db=db)
         env = {
             **os.environ,
             "HRN_TOKEN": TOKEN,
@@ -216,6 +214,7 @@ class Process:
                 str(s.db),
                 "--log-level",
                 "warning",
+                *args,
             ],
             env=env,
             stdout=self.log,
@@ -254,8 +253,9 @@ class Process:
 
 
 @contextlib.contextmanager
-def process_server(tmp: Path, db: Path | None = None) -> Iterator[tuple[Live, Process]]:
-    proc = Process(tmp, db=db)
+def process_server(tmp: Path, args: Sequence[str] = ()) -> Iterator[tuple[Live, Process]]:
+    """``hrn serve`` as a subprocess (``args``: more options of it) and a REST client."""
+    proc = Process(tmp, args=args)
     with httpx.Client(
         base_url=proc.base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
     ) as http:

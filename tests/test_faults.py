@@ -60,7 +60,7 @@ def stored_rows(live: Live, trial: str) -> np.ndarray:
 def test_the_disk_filling_up(tmp_path: Path) -> None:
     with small_disk(tmp_path, "4m") as disk:
         db = disk.path / "hrn.db"
-        with process_server(tmp_path, db=db) as (live, proc):
+        with process_server(tmp_path, args=["--db", str(db)]) as (live, proc):
             # An earlier trial, finished and stored.
             earlier = live.create(operator="proportional", overrides={"sim.duration": 0.5})
             live.act(earlier["id"], "start")
@@ -149,7 +149,7 @@ def test_the_disk_filling_up(tmp_path: Path) -> None:
 
             # Full again, and a restart: the server starts read-only and says so.
             disk.fill()
-        with process_server(tmp_path, db=db) as (live, proc):
+        with process_server(tmp_path, args=["--db", str(db)]) as (live, proc):
             out = proc.output()
             assert "READ-ONLY" in out and "storage: " in out
             assert live.trial(earlier["id"])["state"] == "finished"
@@ -166,7 +166,7 @@ def test_the_disk_filling_up(tmp_path: Path) -> None:
         # starts: no room even for the WAL index a reader needs, and still every read works.
         assert not Path(f"{db}-wal").exists()
         disk.fill()
-        with process_server(tmp_path, db=db) as (live, proc):
+        with process_server(tmp_path, args=["--db", str(db)]) as (live, proc):
             assert "READ-ONLY" in proc.output()
             assert np.array_equal(stored_rows(live, earlier["id"]), earlier_rows)
             assert len(stored_rows(live, tid)) == ran
