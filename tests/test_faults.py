@@ -111,6 +111,13 @@ def test_the_disk_filling_up(tmp_path: Path) -> None:
             print(f"disk full: 50 refused creates, server memory {grew / 2**20:+.1f} MiB")
             assert grew < 8 * 2**20  # each leaked trial held about 0.3 MiB and a fan-out
 
+            # Still interrupted, well after the end (its state is not stored yet: the
+            # server keeps showing it from memory), in the list too.
+            time.sleep(0.6)
+            assert live.trial(tid)["state"] == "interrupted"
+            listed = {t["id"]: t["state"] for t in live.http.get("/api/trials").json()}
+            assert listed[tid] == "interrupted" and listed[earlier["id"]] == "finished"
+
             # The earlier trial stays readable, bit for bit.
             assert live.trial(earlier["id"])["state"] == "finished"
             assert np.array_equal(stored_rows(live, earlier["id"]), earlier_rows)
