@@ -6,24 +6,32 @@ each with the trial time and the wall clock), every command received with its re
 and every tick's sample row (``simulation.columns``), stored as float64 blobs of a batch of
 rows each, so that an export gives back the very floats the simulation computed.
 
-Nobody but the writer thread touches the database for writing: the tick thread and the event
-loop only put work into a queue (``SimpleQueue.put`` never blocks), and the writer commits
-whatever has arrived at most every ``COALESCE`` seconds. So a tick never waits for the disk,
-and a process killed with SIGKILL loses what had not been committed yet: the runner hands
-over samples every ``runner.BATCH_SECONDS``, so at most that plus ``COALESCE`` (well under
-1 s). A finished trial's last samples, summary and state go in one transaction.
+Nobody but the writer thread (:mod:`server.writer`) touches the database for writing: the
+tick thread and the event loop only put work into a queue (``SimpleQueue.put`` never
+blocks), and the writer commits whatever has arrived at most every ``writer.COALESCE``
+seconds. So a tick never waits for the disk, and a process killed with SIGKILL loses what
+had not been committed yet: the runner hands over samples every ``runner.BATCH_SECONDS``, so
+at most that plus ``COALESCE`` (well under 1 s). A finished trial's last samples, summary
+and state go in one transaction.
+
+When the disk fills up, what was committed stays; what was not is kept in memory and
+stored once there is space again (the writer's ``failure`` says why meanwhile, and its
+callbacks tell the trials, which end ``interrupted``).
 
 Reads (the REST endpoints) open their own short-lived connection: WAL lets them run beside
-the writer without blocking it.
+the writer without blocking it. On a disk too full for the WAL index a reader needs, they
+read the file as immutable when there is no write-ahead log left to read.
 
 On open, trials left ``running`` or ``paused`` by a previous process (a crash, a kill) are
-marked ``interrupted``: their samples up to the last committed batch remain.
+marked ``interrupted``: their samples up to the last committed batch remain. A file that
+cannot be written then opens read-only (``read_only``) until a write commits.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import queue
+import logging
 import sqlite3
 import threading
 import time
@@ -35,12 +43,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from server.errors import Unavailable
 from server.rows import RowLayout
+from server.writer import Writer, is_storage
 
 FloatArray = NDArray[np.float64]
 
-#: Most seconds the writer waits to gather work into one transaction.
-COALESCE = 0.05
+log = logging.getLogger(__name__)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS trials (
@@ -95,6 +104,10 @@ CREATE TABLE IF NOT EXISTS samples (
     data BLOB NOT NULL,              -- float64 little-endian, rows x (8 + 4n)
     PRIMARY KEY (trial, k0)
 );
+CREATE TABLE IF NOT EXISTS server (
+    key TEXT PRIMARY KEY,            -- opened: when a server last opened the file to write
+    value TEXT NOT NULL
+);
 """
 
 #: Columns of ``trials`` that ``update_trial`` may set.
@@ -103,8 +116,6 @@ _UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary", "scenar
 _JSON_COLUMNS = frozenset({"scenario", "timing"})
 #: Columns added to ``trials`` since its first version: added to an older database on open.
 _ADDED_COLUMNS = {"timing": "TEXT"}
-
-Job = Callable[[sqlite3.Connection], object]
 
 
 @dataclass(frozen=True)
@@ -133,29 +144,52 @@ class TrialRecord:
 
 
 class Recorder:
-    """The trial database and its writer thread.
+    """The trial database and its writer thread (:class:`server.writer.Writer`:
+    ``submit``, ``flush``, ``close``, ``failure``, ``on_failure``, ``require_writable``).
 
     Parameters
     ----------
     path : Path
         The SQLite file (created with its folder if missing).
+
+    When the database cannot be written (the disk or its quota is full, an I/O error), the
+    writer keeps what it could not store and tries again (:mod:`server.writer`). A recorder
+    that cannot write when it opens starts read-only (:attr:`read_only` says why): reads
+    work, trials left running by a previous process are shown ``interrupted``, and they are
+    marked so once a write commits.
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._queue: queue.SimpleQueue[Job | threading.Event | None] = queue.SimpleQueue()
-        self._error: BaseException | None = None
-        conn = self._connect()
-        try:
-            conn.executescript(_SCHEMA)
-            _migrate(conn)
-            self.interrupted = self._mark_interrupted(conn)
-            conn.commit()
-        finally:
-            conn.close()
-        self._thread = threading.Thread(target=self._write_loop, name="hrn-recorder", daemon=True)
-        self._thread.start()
+        #: Trials a previous process left running or paused, marked ``interrupted`` now
+        #: (or, when the file cannot be written, shown so until they are).
+        self.interrupted: list[str] = []
+        self._unmarked: frozenset[str] = frozenset()
+        self._marked = False
+        self._lock = threading.Lock()
+        #: Events submitted and not committed yet, per trial (shown by ``events``).
+        self._unstored: dict[str, list[dict[str, Any]]] = {}
+        self._writer = Writer(self.path, self._open)
+        if self._writer.read_only is not None:
+            self.interrupted = self._left_running()
+            self._unmarked = frozenset(self.interrupted)
+        self.submit = self._writer.submit
+        self.flush = self._writer.flush
+        self.close = self._writer.close
+        self.on_failure = self._writer.on_failure
+        self.require_writable = self._writer.require_writable
+
+    @property
+    def failure(self) -> str | None:
+        """Why the database cannot be written now (``"storage: FILE: ERROR (CODE)"``), or
+        None while writes commit (:mod:`server.writer`)."""
+        return self._writer.failure
+
+    @property
+    def read_only(self) -> str | None:
+        """Why the database could not be written when it opened, until a write commits."""
+        return self._writer.read_only
 
     def _connect(self) -> sqlite3.Connection:
         conn = sqlite3.connect(
@@ -167,6 +201,47 @@ class Recorder:
         conn.execute("PRAGMA synchronous=NORMAL")
         return conn
 
+    def _open(self) -> sqlite3.Connection:
+        """The writer's connection, with the schema made and the trials a previous process
+        left running marked ``interrupted``."""
+        conn = self._connect()
+        try:
+            conn.executescript(_SCHEMA)
+            _migrate(conn)
+            if not self._marked:
+                # Once per process: later reconnects (after a write failure) must not touch
+                # this process's own running trials.
+                marked = self._mark_interrupted(conn)
+                conn.commit()
+                self._marked = True
+                if self._unmarked:
+                    log.warning(
+                        "%s: %d trial(s) a previous process left running are marked "
+                        "interrupted now",
+                        self.path,
+                        len(marked),
+                    )
+                self.interrupted = marked
+                self._unmarked = frozenset()
+        except BaseException:
+            conn.close()
+            raise
+        return conn
+
+    def _left_running(self) -> list[str]:
+        try:
+            conn = self._read()
+            try:
+                rows = conn.execute(
+                    "SELECT id FROM trials WHERE state IN ('running', 'paused') ORDER BY created"
+                ).fetchall()
+            finally:
+                conn.close()
+        except (sqlite3.Error, Unavailable) as exc:
+            log.error("%s: cannot read which trials were left running: %s", self.path, exc)
+            return []
+        return [r[0] for r in rows]
+
     @staticmethod
     def _mark_interrupted(conn: sqlite3.Connection) -> list[str]:
         ids = [
@@ -177,6 +252,9 @@ class Recorder:
         ]
         now = time.time()
         conn.execute("BEGIN")
+        # A write even when no trial needs marking: a file that cannot take one makes the
+        # server start read-only rather than fail at the first trial.
+        conn.execute("INSERT OR REPLACE INTO server (key, value) VALUES ('opened', ?)", (now,))
         for tid in ids:
             ticks, last_t = conn.execute(
                 "SELECT COALESCE(SUM(rows), 0), COALESCE(MAX(k0 + rows), 0) FROM samples "
@@ -200,82 +278,17 @@ class Recorder:
             )
         return ids
 
-    # -- the writer ------------------------------------------------------------------------
-
-    def _write_loop(self) -> None:
-        conn = self._connect()
-        try:
-            while True:
-                item = self._queue.get()
-                jobs: list[Job | threading.Event | None] = [item]
-                if item is not None and not isinstance(item, threading.Event):
-                    # Gather what arrives in the next moment into the same transaction,
-                    # unless someone waits for a flush.
-                    time.sleep(COALESCE)
-                while True:
-                    try:
-                        jobs.append(self._queue.get_nowait())
-                    except queue.Empty:
-                        break
-                done = self._run(conn, [j for j in jobs if callable(j)])
-                for j in jobs:
-                    if isinstance(j, threading.Event):
-                        j.set()
-                if not done or None in jobs:
-                    return
-        finally:
-            conn.close()
-
-    def _run(self, conn: sqlite3.Connection, jobs: list[Job]) -> bool:
-        if not jobs:
-            return True
-        try:
-            self._transaction(conn, jobs)
-        except Exception:
-            # One bad job must not take the others down with it: redo them one by one and
-            # keep the first failure for the next flush() to report.
-            for job in jobs:
-                try:
-                    self._transaction(conn, [job])
-                except Exception as exc:
-                    self._error = self._error or exc
-        return True
-
-    @staticmethod
-    def _transaction(conn: sqlite3.Connection, jobs: list[Job]) -> None:
-        conn.execute("BEGIN")
-        try:
-            for job in jobs:
-                job(conn)
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-        conn.execute("COMMIT")
-
-    def submit(self, job: Job) -> None:
-        """Run ``job(connection)`` in the writer thread, in order, inside a transaction."""
-        self._queue.put(job)
-
-    def flush(self, timeout: float = 10.0) -> None:
-        """Block until everything submitted so far is committed. Raises what the writer
-        met, if anything failed."""
-        done = threading.Event()
-        self._queue.put(done)
-        if not done.wait(timeout):
-            raise TimeoutError(f"the trial database did not commit within {timeout} s")
-        if self._error is not None:
-            exc, self._error = self._error, None
-            raise RuntimeError(f"writing the trial database failed: {exc!r}") from exc
-
-    def close(self) -> None:
-        """Commit what is queued and stop the writer."""
-        if self._thread.is_alive():
-            self._queue.put(None)
-            self._thread.join(timeout=30.0)
-
     # -- writes (any thread; never block) --------------------------------------------------
 
-    def create_trial(self, rec: TrialRecord) -> None:
+    def create_trial(
+        self,
+        rec: TrialRecord,
+        created: Mapping[str, Any] | None = None,
+        after: Callable[[], None] | None = None,
+        retry: bool = True,
+    ) -> None:
+        """Insert a trial's record and, with ``created``, its ``created`` event (at t = 0,
+        with that data), in one transaction; ``after`` and ``retry`` as :meth:`submit`."""
         values = (
             rec.id,
             rec.created,
@@ -291,14 +304,23 @@ class Recorder:
             rec.n,
             rec.state,
         )
-        self.submit(
-            lambda c: c.execute(
+        event = None if created is None else (rec.id, time.time(), json.dumps(dict(created)))
+
+        def job(c: sqlite3.Connection) -> None:
+            c.execute(
                 "INSERT INTO trials (id, created, scenario_name, scenario, overrides, "
                 "participant, condition, operator, autostart, token, observer_token, n, state) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 values,
             )
-        )
+            if event is not None:
+                c.execute(
+                    "INSERT INTO events (trial, wall, t, kind, data) "
+                    "VALUES (?, ?, 0.0, 'created', ?)",
+                    event,
+                )
+
+        self.submit(job, after=after, retry=retry)
 
     def update_trial(self, trial: str, **fields: Any) -> None:
         """Set columns of a trial's record (``scenario``: the resolved scenario as a dict,
@@ -314,11 +336,29 @@ class Recorder:
         self.submit(lambda c: c.execute(f"UPDATE trials SET {cols} WHERE id = ?", values))
 
     def event(self, trial: str, t: float, kind: str, data: Mapping[str, Any] | None = None) -> None:
-        values = (trial, time.time(), float(t), kind, json.dumps(dict(data or {})))
+        """Record an event; until it is committed, :meth:`events` shows it from memory (so
+        a trial's events say what happened while the disk is full)."""
+        wall, body = time.time(), dict(data or {})
+        values = (trial, wall, float(t), kind, json.dumps(body))
+        entry = {"wall": wall, "t": float(t), "kind": kind, **body}
+        with self._lock:
+            self._unstored.setdefault(trial, []).append(entry)
+
+        def stored() -> None:
+            with self._lock:
+                waiting = self._unstored.get(trial, [])
+                for i, e in enumerate(waiting):
+                    if e is entry:
+                        del waiting[i]
+                        break
+                if not waiting:
+                    self._unstored.pop(trial, None)
+
         self.submit(
             lambda c: c.execute(
                 "INSERT INTO events (trial, wall, t, kind, data) VALUES (?, ?, ?, ?, ?)", values
-            )
+            ),
+            after=stored,
         )
 
     def command(
@@ -348,7 +388,7 @@ class Recorder:
         then: Callable[[FloatArray], None] | None = None,
     ) -> None:
         """Append rows (shape (k, 8 + 4n)) starting at tick k0; ``then(rows)`` runs in the
-        writer thread once they are stored (the live metrics use it)."""
+        writer thread once they are committed, exactly once (the live metrics use it)."""
         blob = np.ascontiguousarray(rows, dtype="<f8").tobytes()
         count = len(rows)
 
@@ -358,17 +398,49 @@ class Recorder:
                 (trial, k0, count, blob),
             )
             c.execute("UPDATE trials SET ticks = ? WHERE id = ?", (k0 + count, trial))
-            if then is not None:
-                then(rows)
 
-        self.submit(job)
+        self.submit(job, after=None if then is None else lambda: then(rows))
 
     # -- reads (any thread) ----------------------------------------------------------------
+
+    def reader(self) -> sqlite3.Connection:
+        """A short-lived read connection (rows as ``sqlite3.Row``; the caller closes it),
+        that also reads a disk too full for the WAL index (see :meth:`_read`)."""
+        return self._read()
 
     def _read(self) -> sqlite3.Connection:
         conn = sqlite3.connect(self.path, timeout=30.0, check_same_thread=False)
         conn.row_factory = sqlite3.Row
+        try:
+            conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+        except sqlite3.Error as exc:
+            conn.close()
+            if not is_storage(exc):
+                raise
+            # A full disk has no room for the WAL index (-shm) a reader needs. With no
+            # write-ahead log to read (the last writer checkpointed it), the file alone is
+            # the whole database and reads open it as immutable; otherwise they must wait.
+            wal = self.path.with_name(self.path.name + "-wal")
+            if wal.exists() and wal.stat().st_size > 0:
+                raise Unavailable(
+                    f"cannot read the trial database: {self.path}: {exc}, and its "
+                    f"write-ahead log {wal} is not empty"
+                ) from exc
+            conn = sqlite3.connect(
+                f"{self.path.resolve().as_uri()}?mode=ro&immutable=1",
+                uri=True,
+                timeout=30.0,
+                check_same_thread=False,
+            )
+            conn.row_factory = sqlite3.Row
         return conn
+
+    def _shown(self, row: sqlite3.Row) -> TrialRecord:
+        rec = _record(row)
+        if rec.id in self._unmarked:
+            # Left running by a previous process, not marked yet (the file cannot be written).
+            return dataclasses.replace(rec, state="interrupted")
+        return rec
 
     def trial(self, trial: str) -> TrialRecord | None:
         conn = self._read()
@@ -376,7 +448,7 @@ class Recorder:
             row = conn.execute("SELECT * FROM trials WHERE id = ?", (trial,)).fetchone()
         finally:
             conn.close()
-        return None if row is None else _record(row)
+        return None if row is None else self._shown(row)
 
     def trial_by_token(self, token: str) -> TrialRecord | None:
         """The trial whose participant or observer link carries this token."""
@@ -387,7 +459,7 @@ class Recorder:
             ).fetchone()
         finally:
             conn.close()
-        return None if row is None else _record(row)
+        return None if row is None else self._shown(row)
 
     def trials(
         self,
@@ -411,7 +483,7 @@ class Recorder:
             rows = conn.execute(sql + " ORDER BY created, id", args).fetchall()
         finally:
             conn.close()
-        return [_record(r) for r in rows]
+        return [self._shown(r) for r in rows]
 
     def events(self, trial: str) -> list[dict[str, Any]]:
         conn = self._read()
@@ -421,10 +493,12 @@ class Recorder:
             ).fetchall()
         finally:
             conn.close()
+        with self._lock:
+            unstored = list(self._unstored.get(trial, ()))
         return [
             {"wall": r["wall"], "t": r["t"], "kind": r["kind"], **json.loads(r["data"])}
             for r in rows
-        ]
+        ] + [dict(e) for e in unstored]
 
     def commands(self, trial: str) -> list[dict[str, Any]]:
         conn = self._read()

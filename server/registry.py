@@ -1,9 +1,11 @@
 """The trials of one server: the live ones in memory, every one in the recorder.
 
-:class:`Trials` creates trials (recorded at once, ``created``), revives a ``created`` trial
-that is not in memory (an earlier server process made it, or it was evicted) when it is
-asked for (:meth:`Trials.live`), forgets a trial shortly after it ends, and on shutdown
-zeroes every trial's robots first, then interrupts every runner.
+:class:`Trials` creates trials (``created``, live once their record is stored), revives a
+``created`` trial that is not in memory (an earlier server process made it, or it was
+evicted) when it is asked for (:meth:`Trials.live`), forgets a trial shortly after it ends
+(once its end is stored), interrupts every running trial when the database cannot be
+written (reason ``storage: ...``), and on shutdown zeroes every trial's robots first, then
+interrupts every runner.
 
 A trial that was created and has not started stays in memory (its simulation, its
 broadcaster) only while it is wanted: once it has had no client for ``HRN_IDLE_EVICT``
@@ -19,15 +21,18 @@ import logging
 import math
 import os
 import secrets
+import threading
 import time
 import uuid
 from collections.abc import Mapping
 from typing import Any
 
+from server.errors import Unavailable
 from server.operator import with_operator
 from server.recorder import Recorder, TrialRecord
 from server.scenario import Scenario
 from server.trial import LiveTrial
+from server.writer import RETRY_SECONDS
 
 log = logging.getLogger(__name__)
 
@@ -64,13 +69,15 @@ class Trials:
         self.recorder = recorder
         self.idle_evict = idle_evict_from_env() if idle_evict is None else idle_evict
         self._live: dict[str, LiveTrial] = {}
+        self._tasks: set[asyncio.Task[None]] = set()
         self._idle_watch: set[asyncio.Task[None]] = set()
         try:
             self._loop: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
         except RuntimeError:
             self._loop = None
+        recorder.on_failure(self._storage_changed)
 
-    def create(
+    async def create(
         self,
         scenario: Scenario,
         scenario_name: str,
@@ -80,8 +87,12 @@ class Trials:
         operator: str | None,
         autostart: bool,
     ) -> LiveTrial:
+        """A new trial, ``created``, live once its record is stored. StorageFull (507) or
+        Unavailable (503) when the database cannot store it, and nothing is left behind: no
+        live trial, no fan-out, no record (the write is dropped, not kept for later)."""
         if operator:
             with_operator(scenario, operator)  # refuse a bad model spec now, not at start
+        self.recorder.require_writable("create a trial")
         record = TrialRecord(
             id=uuid.uuid4().hex[:12],
             created=time.time(),
@@ -97,20 +108,31 @@ class Trials:
             n=scenario.robots.count,
             state="created",
         )
+        # Built first, so that a scenario that cannot run stores nothing.
         live = LiveTrial(record, scenario, self.recorder, self.all_live)
-        self.recorder.create_trial(record)
-        self.recorder.event(
-            record.id,
-            0.0,
-            "created",
-            {
+        stored = threading.Event()
+        self.recorder.create_trial(
+            record,
+            created={
                 "scenario": scenario_name,
                 "participant": participant,
                 "condition": condition,
                 "overrides": dict(overrides),
                 "operator": operator,
             },
+            after=stored.set,
+            retry=False,
         )
+        try:
+            await asyncio.to_thread(self.recorder.flush)
+        except RuntimeError:  # another write's failure, reported to whoever flushes next
+            log.exception("creating trial %s: an earlier write failed", record.id)
+        if not stored.is_set():
+            await live.broadcaster.aclose()  # nothing live stays behind
+            self.recorder.require_writable("create a trial")
+            raise Unavailable(
+                f"cannot create a trial: its record was not stored in {self.recorder.path}"
+            )
         self._keep(live)
         return live
 
@@ -128,7 +150,30 @@ class Trials:
         # Let the last status and the closes go out before the fan-out stops.
         await asyncio.sleep(0.5)
         await live.broadcaster.aclose()
+        # While the database cannot be written, the trial's end is not stored yet: the API
+        # shows it from memory until it is.
+        while self.recorder.failure is not None:
+            await asyncio.sleep(RETRY_SECONDS)
         self._live.pop(live.id, None)
+
+    def _storage_changed(self, failure: str | None) -> None:
+        # Writer thread: the database cannot be written (failure) or can again (None).
+        if failure is None or self._loop is None:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop is gone already
+            self._loop.call_soon_threadsafe(self._interrupt_all, failure)
+
+    def _interrupt_all(self, failure: str) -> None:
+        """End every running or paused trial as ``interrupted`` with the storage's failure
+        as the reason: a trial whose samples cannot be stored must not run on unrecorded
+        (event loop)."""
+        for live in list(self._live.values()):
+            if live.state in ("running", "paused"):  # its end logs the reason
+                task = asyncio.get_running_loop().create_task(
+                    asyncio.to_thread(live.interrupt, failure)
+                )
+                self._tasks.add(task)
+                task.add_done_callback(self._tasks.discard)
 
     async def _evict_when_idle(self, live: LiveTrial) -> None:
         """Evict ``live`` once it has been ``created`` with no client for ``idle_evict`` s."""
