@@ -212,7 +212,7 @@ def make_operator(scenario: Scenario) -> OperatorModel:
     if op.model == "waypoints":
         return Waypoints(q_r, op.points, op.reach, op.times, op.velocities, **kw)
     if op.model == "replay":
-        assert op.file is not None  # checked by scenario.check
+        assert op.file is not None  # checked by server.checks.check
         return Replay(op.file)
     return Idle()
 
