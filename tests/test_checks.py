@@ -1,0 +1,50 @@
+"""Cross-field checks (server/checks.py), called directly on a scenario that passed the
+model's field checks. The refusals through ``Scenario.parse`` are in tests/test_scenario.py."""
+
+from __future__ import annotations
+
+import itertools
+import random
+
+from server.checks import _first_overlap, check
+from server.scenario import Scenario
+
+
+def test_the_default_scenario_has_no_cross_field_problem() -> None:
+    assert check(Scenario()) == []
+
+
+def test_check_lists_every_problem_of_a_scenario_that_passed_its_field_checks() -> None:
+    # Each field is valid on its own; together they are not.
+    s = Scenario.model_validate(
+        {
+            "robots": {"count": 3, "accessible": [4, 4], "initial": [[1.0, 1.0]]},
+            "graph": {"edges": [[1, 2], [1, 2]]},
+            "operator": {"model": "replay"},
+        }
+    )
+    fields = [p.field for p in check(s)]
+    assert fields == [
+        "graph.edges[1]",
+        "robots.accessible[0]",
+        "robots.accessible[1]",
+        "robots.accessible",
+        "robots.initial",
+        "operator.file",
+    ], fields
+
+
+def _first_overlap_pairwise(bodies: list[tuple[float, float]], r: float) -> tuple[int, int] | None:
+    limit = (2 * r) ** 2 * (1 - 1e-9)
+    for i, j in itertools.combinations(range(len(bodies)), 2):
+        dx, dy = bodies[i][0] - bodies[j][0], bodies[i][1] - bodies[j][1]
+        if dx * dx + dy * dy < limit:
+            return i, j
+    return None
+
+
+def test_the_k_d_tree_finds_the_same_first_pair_as_every_pair_in_order() -> None:
+    rng = random.Random(7)
+    for n, r in [(301, 0.004), (400, 0.002), (800, 0.001), (350, 0.0001)]:
+        bodies = [(rng.uniform(0, 1), rng.uniform(0, 1)) for _ in range(n)]
+        assert _first_overlap(bodies, r) == _first_overlap_pairwise(bodies, r), (n, r)
