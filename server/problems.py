@@ -22,6 +22,7 @@ from server.errors import Invalid
 
 
 def too_deep(field: str) -> Problem:
+    """The problem of a document nested deeper than Python can read (a RecursionError)."""
     return Problem(field, None, "nested too deeply to read (a scenario is a few tables deep)")
 
 
