@@ -430,7 +430,7 @@ def check_plant(
     plant : Plant
         Any plant, at rest in free space (the check moves each body a few mm at most). A
         real-robot plant must move in real time as ``step`` asks: wrap a driver in
-        ``server.drivers.base.Paced``.
+        ``server.drivers.paced.Paced``.
     dt : float
         Tick length (s) of the check's steps.
     tolerance : float

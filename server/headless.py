@@ -2,7 +2,7 @@
 
 A scenario with a ``[driver]`` table runs on its real robots instead (:func:`run_on_robots`,
 what ``hrn run`` does unless told ``--no-driver``): there is no real-time runner here, so each
-tick is paced by ``server.drivers.base.Paced`` (it sends the command, sleeps until the tick's
+tick is paced by ``server.drivers.paced.Paced`` (it sends the command, sleeps until the tick's
 deadline on ``time.monotonic``, then reads the poses), and a tick whose command did not reach
 the robots stops them and holds the trial time until the driver is healthy again, as the
 live server pauses and resumes its trials. Every way out (the end, an error, Ctrl-C) zeroes
@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server import export
-from server.drivers.base import Paced
+from server.drivers.paced import Paced
 from server.drivers.session import RobotSession
 from server.metrics import Metrics
 from server.operator import OperatorModel, make_operator

@@ -1,7 +1,11 @@
 """Real robots behind the ``Plant`` interface (issue 5), and the factory that picks a plant.
 
-- :mod:`server.drivers.base`: the :class:`Driver` base (a ``Plant`` for ``closed`` mode), the
-  :class:`MirrorPlant` wrapper (``mirror`` mode), the :class:`SafetyFilter`, :class:`Health`.
+- :mod:`server.drivers.base`: the :class:`Driver` base (a ``Plant`` for ``closed`` mode): its
+  command slot, pose cache, I/O threads and link lifecycle.
+- :mod:`server.drivers.safety`: the :class:`SafetyFilter` every command passes through.
+- :mod:`server.drivers.health`: what a driver reports (:class:`Health`, events, errors).
+- :mod:`server.drivers.mirror`: the :class:`MirrorPlant` wrapper (``mirror`` mode).
+- :mod:`server.drivers.paced`: :class:`Paced`, a plant stepped in real time.
 - :mod:`server.drivers.rosbridge`: ROS 1 and ROS 2 robots through rosbridge's websocket.
 - :mod:`server.drivers.omni_serial`: omnidirectional bases over a serial (Bluetooth) link.
 - :mod:`server.drivers.udp`: one JSON datagram a tick, for a lab's own bridge.
@@ -17,14 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from server.drivers.base import (
-    Driver,
-    DriverError,
-    DriverEvent,
-    Health,
-    MirrorPlant,
-    SafetyFilter,
-)
+from server.drivers.base import Driver
+from server.drivers.health import DriverError, DriverEvent, Health
+from server.drivers.mirror import MirrorPlant
+from server.drivers.paced import Paced
+from server.drivers.safety import SafetyFilter
 from server.plant import Plant
 from server.scenario import Scenario
 
@@ -129,6 +130,7 @@ __all__ = [
     "DriverEvent",
     "Health",
     "MirrorPlant",
+    "Paced",
     "SafetyFilter",
     "initial_poses",
     "make_driver",

@@ -1,9 +1,16 @@
-"""The driver base: real robots behind the ``Plant`` interface, and what keeps them safe.
+"""The driver base: real robots behind the ``Plant`` interface, and the thread and link
+lifecycle that every driver shares.
 
 A :class:`Driver` is a ``Plant`` whose bodies are real robots (``closed`` mode): ``step``
 queues the tick's velocities for the driver's own I/O thread and returns the latest measured
-body positions at once, never waiting on the network. :class:`MirrorPlant` keeps a simulated
-plant as the plant and sends the same velocities to a driver (``mirror`` mode, a dry run).
+body positions at once, never waiting on the network. What flows through it: commands from
+the tick to the I/O thread (a command slot), poses from the I/O thread to the tick (a pose
+cache), and the link's state, health and events to whoever runs it. Subclasses
+(:mod:`server.drivers.rosbridge`, :mod:`server.drivers.omni_serial`,
+:mod:`server.drivers.udp`) add the link itself. Next to it:
+:mod:`server.drivers.safety` (the safety filter), :mod:`server.drivers.health` (what a
+driver reports), :mod:`server.drivers.mirror` (``mirror`` mode) and
+:mod:`server.drivers.paced` (real-time pacing).
 
 Safety, in the order a command meets it:
 
@@ -32,12 +39,18 @@ import time
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import ClassVar, Literal
+from typing import ClassVar
 
 import numpy as np
 
-from server.plant import Contacts, FloatArray, Plant
+from server.drivers.health import DriverError, DriverEvent, EventKind, Health
+from server.drivers.safety import (
+    DEFAULT_MAX_ACCEL,
+    DEFAULT_MAX_SPEED,
+    SafetyFilter,
+    check_command,
+)
+from server.plant import Contacts, FloatArray
 
 log = logging.getLogger(__name__)
 
@@ -45,10 +58,6 @@ log = logging.getLogger(__name__)
 DEFAULT_POSE_TIMEOUT = 0.2
 #: Dead-man: with no new command for this long the driver sends zero by itself (s).
 DEFAULT_COMMAND_TIMEOUT = 0.5
-#: Speed limit applied before a command leaves the process (m/s).
-DEFAULT_MAX_SPEED = 0.3
-#: Acceleration limit: |v[k] - v[k-1]| <= max_accel * dt (m/s^2).
-DEFAULT_MAX_ACCEL = 1.0
 #: The latest command is sent again this often, for robots whose own watchdog wants a
 #: steady stream (s).
 KEEPALIVE_PERIOD = 0.1
@@ -62,141 +71,19 @@ JOIN_TIMEOUT = 2.0
 #: Events kept for ``events()`` between two reads.
 EVENT_LOG_LENGTH = 1000
 
-EventKind = Literal["link-lost", "link-restored", "unhealthy", "healthy", "dead-man", "error"]
-
-
-class DriverError(RuntimeError):
-    """A driver that cannot do what was asked (bad configuration, closed, failed I/O)."""
-
-
-@dataclass(frozen=True, slots=True)
-class Health:
-    """Whether the robots may move, and if not why.
-
-    Attributes
-    ----------
-    ok : bool
-        True when commands reach the robots as given.
-    reason : str
-        Empty when ok; else a sentence for the console and the trial's events, e.g.
-        ``"pose from robot 3 is 0.41 s old (limit 0.2 s)"`` or ``"link lost: ..."``.
-    link : bool
-        Whether the link to the robots is up.
-    pose_age : tuple of float, length n
-        Seconds since each robot's latest pose arrived; ``inf`` before the first.
-    """
-
-    ok: bool
-    reason: str = ""
-    link: bool = True
-    pose_age: tuple[float, ...] = ()
-
-    def as_dict(self) -> dict[str, object]:
-        return {
-            "ok": self.ok,
-            "reason": self.reason,
-            "link": self.link,
-            "pose_age": [a if math.isfinite(a) else None for a in self.pose_age],
-        }
-
-
-@dataclass(frozen=True, slots=True)
-class DriverEvent:
-    """Something a trial's event log should record: when (``time.monotonic()`` s), what
-    kind, and a sentence."""
-
-    t: float
-    kind: EventKind
-    message: str
-
-
-class SafetyFilter:
-    """Per-robot speed and acceleration limits on world-frame velocity commands.
-
-    The target is first capped to ``max_speed`` (direction kept), then the step from the
-    previous output is capped to ``max_accel * dt``; the result stays within the speed disc
-    because the disc is convex.
-
-    Parameters
-    ----------
-    count : int
-        Number of robots n.
-    max_speed : float
-        m/s, > 0.
-    max_accel : float
-        m/s^2, > 0.
-    """
-
-    def __init__(self, count: int, max_speed: float, max_accel: float) -> None:
-        if not (max_speed > 0 and math.isfinite(max_speed)):
-            raise ValueError(f"max_speed must be a finite number > 0 (m/s), got {max_speed!r}")
-        if not (max_accel > 0 and math.isfinite(max_accel)):
-            raise ValueError(f"max_accel must be a finite number > 0 (m/s^2), got {max_accel!r}")
-        self.count = count
-        self.max_speed = float(max_speed)
-        self.max_accel = float(max_accel)
-        self._last = np.zeros((count, 2))
-
-    @property
-    def last(self) -> FloatArray:
-        """The previous output, shape (n, 2), m/s (a copy)."""
-        return self._last.copy()
-
-    def apply(self, velocity: FloatArray, dt: float) -> FloatArray:
-        """The limited command for a tick of ``dt`` seconds.
-
-        Parameters
-        ----------
-        velocity : array with shape (n, 2)
-            Wanted world-frame velocities (m/s), finite.
-        dt : float
-            Tick period (s), > 0.
-
-        Returns
-        -------
-        array with shape (n, 2)
-            A new array (m/s); also the filter's new state.
-        """
-        if not (dt > 0 and math.isfinite(dt)):
-            raise ValueError(f"dt must be a finite number > 0 (s), got {dt!r}")
-        out = _cap_norm(np.array(velocity, dtype=np.float64), self.max_speed)
-        step = _cap_norm(out - self._last, self.max_accel * dt)
-        out = self._last + step
-        self._last = out.copy()
-        return out
-
-    def reset(self) -> None:
-        """Forget the previous output: the robots were stopped."""
-        self._last[:] = 0.0
-
-
-def _cap_norm(v: FloatArray, limit: float) -> FloatArray:
-    """Scale each row of ``v`` (shape (n, 2)) down to length ``limit`` where longer."""
-    norm = np.sqrt((v * v).sum(axis=1))
-    over = norm > limit
-    if over.any():
-        v[over] *= (limit / norm[over])[:, None]
-    return v
-
-
-def check_command(velocity: object, count: int) -> FloatArray:
-    """``velocity`` as a float64 array of shape (count, 2), m/s, or a ValueError/TypeError
-    saying what arrived."""
-    if not isinstance(velocity, np.ndarray):
-        raise TypeError(
-            f"velocity must be a numpy array with shape ({count}, 2) (m/s), "
-            f"got {type(velocity).__name__}"
-        )
-    if velocity.shape != (count, 2):
-        raise ValueError(
-            f"velocity must have shape ({count}, 2) (one (vx, vy) row per robot, m/s), "
-            f"got {velocity.shape}"
-        )
-    v = np.asarray(velocity, dtype=np.float64)
-    if not np.isfinite(v).all():
-        bad = int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0]) + 1
-        raise ValueError(f"velocity must be finite (m/s): robot {bad} got {v[bad - 1].tolist()}")
-    return v
+#: Names kept importable from here (the drivers and tests import them from the base).
+__all__ = [
+    "DEFAULT_MAX_ACCEL",
+    "DEFAULT_MAX_SPEED",
+    "Backoff",
+    "Driver",
+    "DriverError",
+    "DriverEvent",
+    "EventKind",
+    "Health",
+    "SafetyFilter",
+    "check_command",
+]
 
 
 class Backoff:
@@ -606,129 +493,3 @@ class Driver(ABC):
             self._event("unhealthy", f"robots stopped: {reason}")
             level = logging.INFO if starting else logging.WARNING
             log.log(level, "%s driver: robots stopped: %s", self.kind, reason)
-
-
-@dataclass
-class MirrorPlant:
-    """``mirror`` mode: the simulated plant stays the plant; each tick's velocities, limited
-    by the driver's safety filter, drive the simulation and go to the robots too.
-
-    Parameters
-    ----------
-    sim : Plant
-        The simulated plant (kinematic or pymunk); its positions are the positions.
-    driver : Driver
-        Where the same velocities go. Owned: ``close()`` closes it.
-    """
-
-    sim: Plant
-    driver: Driver
-    _closed: bool = field(default=False, init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        if self.sim.count != self.driver.count:
-            raise ValueError(
-                f"the simulated plant has {self.sim.count} robots, the driver "
-                f"{self.driver.count}: they must match"
-            )
-
-    @property
-    def count(self) -> int:
-        return self.sim.count
-
-    def poses(self) -> FloatArray:
-        return self.sim.poses()
-
-    def step(self, velocity: FloatArray, dt: float) -> FloatArray:
-        """Limit ``velocity`` (shape (n, 2), m/s), step the simulation with it and send it
-        to the robots (zero while the driver is unhealthy); return the simulated body
-        positions (shape (n, 2), m). Zeroes the robots before any exception propagates."""
-        try:
-            command = self.driver.limit(velocity, dt)
-            eta = self.sim.step(command, dt)
-            self.driver.send(command)
-        except BaseException:
-            self.driver.halt()
-            raise
-        return eta
-
-    def contacts(self) -> Contacts:
-        return self.sim.contacts()
-
-    def health(self) -> Health:
-        return self.driver.health()
-
-    @property
-    def tick_health(self) -> Health:
-        """The driver's health as the latest ``step`` saw it (:attr:`Driver.tick_health`)."""
-        return self.driver.tick_health
-
-    def events(self) -> list[DriverEvent]:
-        return self.driver.events()
-
-    def halt(self) -> None:
-        self.driver.halt()
-        self.sim.halt()
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self.driver.close()
-        finally:
-            self.sim.close()
-
-
-class Paced:
-    """A plant stepped no faster than real time: ``step(v, dt)`` sends ``v`` (to a driver,
-    or a simulated plant), waits until ``dt`` seconds of wall time have passed since the
-    previous tick's deadline (sleeping on ``time.monotonic`` deadlines, no busy wait; a late
-    tick starts its deadline afresh), and returns the poses measured then.
-
-    For a headless run or a test on real robots, which has no real-time runner: with it
-    ``step`` moves the bodies for ``dt`` seconds, as the ``Plant`` contract says. The live
-    server's runner paces its own ticks and must not use it.
-
-    Parameters
-    ----------
-    plant : Plant
-        Usually a :class:`Driver` or :class:`MirrorPlant`. Owned: ``close()`` closes it.
-    """
-
-    def __init__(self, plant: Plant) -> None:
-        self.plant = plant
-        self._deadline: float | None = None
-        self.late_ticks = 0
-
-    @property
-    def count(self) -> int:
-        return self.plant.count
-
-    def poses(self) -> FloatArray:
-        return self.plant.poses()
-
-    def step(self, velocity: FloatArray, dt: float) -> FloatArray:
-        """Send ``velocity`` (shape (n, 2), m/s), let ``dt`` s pass, return the poses
-        (shape (n, 2), m)."""
-        now = time.monotonic()
-        if self._deadline is None or now > self._deadline + dt:
-            if self._deadline is not None:
-                self.late_ticks += 1
-            self._deadline = now
-        self.plant.step(velocity, dt)
-        self._deadline += dt
-        left = self._deadline - time.monotonic()
-        if left > 0:
-            time.sleep(left)
-        return self.plant.poses()
-
-    def contacts(self) -> Contacts:
-        return self.plant.contacts()
-
-    def halt(self) -> None:
-        self.plant.halt()
-
-    def close(self) -> None:
-        self._deadline = None
-        self.plant.close()

@@ -20,7 +20,7 @@ import warnings
 from typing import TextIO
 
 from server.conformance import RULES, Outcome, PlantCheckError, PlantCheckWarning, check_plant
-from server.drivers.base import Paced
+from server.drivers.paced import Paced
 from server.drivers.session import READY_TIMEOUT, DriverUnavailable, RobotSession, describe
 from server.scenario import Scenario
 

@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from server.drivers import make_plant_for
-from server.drivers.base import Driver, DriverError, DriverEvent, Health, MirrorPlant
+from server.drivers.base import Driver, DriverError, DriverEvent, Health
+from server.drivers.mirror import MirrorPlant
 from server.errors import Unavailable
 from server.plant import FloatArray, Plant
 from server.scenario import Driver as DriverTable

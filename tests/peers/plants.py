@@ -1,5 +1,5 @@
 """Each driver wired to its peer (a *rig*), and plant factories for the shared conformance
-suite: the rigs paced in real time (``server.drivers.base.Paced``) so that ``step(v, dt)``
+suite: the rigs paced in real time (``server.drivers.paced.Paced``) so that ``step(v, dt)``
 moves the robots for ``dt`` seconds. The peers publish poses at 100 Hz, so a measured pose
 lags the robot by at most 10 ms: under 1 mm at the suite's speeds (<= 0.07 m/s)."""
 
@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from server.drivers.base import Driver, Paced
+from server.drivers.base import Driver
 from server.drivers.omni_serial import DEFAULT_WHEEL_ANGLES, OmniSerialDriver
+from server.drivers.paced import Paced
 from server.drivers.rosbridge import RosbridgeDriver
 from server.drivers.udp import UdpDriver
 from server.plant import FloatArray
