@@ -83,7 +83,7 @@ def _finished(server: Server, rec: TrialRecord) -> bool:
     return server.trials.live(rec.id) is None and rec.summary is not None
 
 
-def load_trial(server: Server, rec: TrialRecord) -> figures.Trial:
+def load_trial(server: Server, rec: TrialRecord) -> figures.Recorded:
     """A stored trial as ``server.figures`` draws it (its rows so far and its summary)."""
     chunks = list(server.recorder.sample_chunks(rec.id, rec.n))
     if not chunks:
@@ -92,7 +92,7 @@ def load_trial(server: Server, rec: TrialRecord) -> figures.Trial:
     summary = json.loads(summary_of(server.recorder, rec))
     label = figures.trial_label(rec.scenario_name, rec.participant, rec.condition, rec.id)
     try:
-        return figures.Trial(rows, summary, label)
+        return figures.Recorded(rows, summary, label)
     except figures.FigureError as exc:
         raise Conflict(str(exc)) from None
 

@@ -2,7 +2,7 @@
 // geometry (field, obstacles, q_r) on its own canvas layer, and what moves (trail, z, the
 // command arrow, robots) on a second layer redrawn from the newest frame.
 
-/** Colours shared with the figures (server/figures.py). */
+/** Colours shared with the figures (server/figures/canvas.py). */
 export const COLOURS = Object.freeze({
   z: "#1f4fd1",
   reference: "#d62728",
