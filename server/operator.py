@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.scenario import Operator, Problem, Scenario, ScenarioError, apply_overrides
+from server.speed import cap as saturate
 
 FloatArray = NDArray[np.float64]
 
@@ -31,15 +32,6 @@ class OperatorModel(Protocol):
     def command(self, t: float, z: FloatArray) -> tuple[float, float]:
         """u_h (m/s) for the tick at time t (s), given z (m, shape (2,))."""
         ...
-
-
-def saturate(vx: float, vy: float, vmax: float) -> tuple[float, float]:
-    """Cap the vector's length (the speed) at vmax, keeping its direction."""
-    speed = math.hypot(vx, vy)
-    if speed > vmax:
-        f = vmax / speed
-        return vx * f, vy * f
-    return vx, vy
 
 
 class Proportional:

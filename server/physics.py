@@ -47,6 +47,7 @@ import pymunk.batch as batch
 
 from server.plant import Contacts, FloatArray, check_velocity
 from server.scenario import Box, Circle, Polygon, Scenario, Segment
+from server.speed import cap_rows
 
 Obstacle = Box | Circle | Segment | Polygon
 
@@ -274,7 +275,7 @@ class PymunkPlant:
         if sumsq * dt * dt > travel * travel or (ms is not None and sumsq > ms * ms):
             top2 = _top_speed_squared(u)
             if ms is not None and top2 > ms * ms:
-                u = _capped(u, ms)
+                u = cap_rows(u, ms)
                 top2 = ms * ms
             substeps = min(self._max_substeps, max(1, math.ceil(math.sqrt(top2) * dt / travel)))
         h = dt / substeps
@@ -436,16 +437,6 @@ def _top_speed_squared(u: FloatArray) -> float:
     if len(u) <= 32:  # plain Python beats numpy's per-call cost here (0.9 vs 2.2 us at n = 6)
         return float(max(x * x + y * y for x, y in u.tolist()))
     return float(np.einsum("ij,ij->i", u, u).max())
-
-
-def _capped(u: FloatArray, max_speed: float) -> FloatArray:
-    """A copy of the velocities u (shape (n, 2), m/s) with every speed above ``max_speed``
-    scaled down to it, its direction kept."""
-    speed = np.sqrt(np.einsum("ij,ij->i", u, u))
-    over = speed > max_speed
-    out = np.array(u, dtype=np.float64)
-    out[over] *= (max_speed / speed[over])[:, None]
-    return out
 
 
 def _robot_shape(arbiter: pymunk.Arbiter, robots: dict[pymunk.Shape, int]) -> pymunk.Shape:

@@ -24,6 +24,7 @@ from server.export import columns
 from server.network import Network
 from server.plant import Contacts, KinematicPlant, Plant
 from server.scenario import Scenario
+from server.speed import cap_rows
 
 FloatArray = NDArray[np.float64]
 
@@ -242,7 +243,7 @@ class Simulation:
         row[-3] = 0.5 * (sq - 2.0 * (sx * qrx + sy * qry) + self._n * self._qr_sq) / self._m
         self.w += h * ((zx - qrx) * ux + (zy - qry) * uy)
 
-        vel = ch.velocity if self._max_speed is None else self._cap(ch.velocity)
+        vel = ch.velocity if self._max_speed is None else cap_rows(ch.velocity, self._max_speed)
         ch.xi[:] = ch.xi_next
         q = ch.q
         np.subtract(self.plant.step(vel, h), self._offsets, out=q)
@@ -251,12 +252,3 @@ class Simulation:
         self._zxy = z.tolist()
         self.k += 1
         return Frame(row, n)
-
-    def _cap(self, vel: FloatArray) -> FloatArray:
-        speed = np.sqrt((vel * vel).sum(axis=1))
-        over = speed > self._max_speed
-        if not over.any():
-            return vel
-        capped = vel.copy()
-        capped[over] *= (self._max_speed / speed[over])[:, None]
-        return capped

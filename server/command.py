@@ -1,0 +1,216 @@
+"""The participant's command path, sans I/O: clamp, rate limit, dead-man, flood.
+
+Nothing here reads a clock, a socket or the database: every call gets the time ``now`` (s, on
+any monotonic clock), so the rules are tested exactly with an injected clock
+(tests/test_command.py). The websocket layer parses a message (``server.protocol``, the one
+place where client numbers are checked) and hands the command to the trial, which asks its
+:class:`CommandGate`; the runner thread asks the same gate for u_h before each tick.
+
+- **Rate limit**: a token bucket of ``rate`` tokens per second holding at most ``burst``
+  tokens (``max(BURST_MIN, rate * BURST_SECONDS)``), full at the start: a command takes one
+  token or is dropped. Dropped commands are counted, not stored one by one: the trial records
+  one ``rate-limited`` event per ``REPORT_PERIOD`` with the count.
+- **Clamp**: a command faster than vmax is scaled down to it (``server.speed.cap``).
+- **Dead-man**: a command older than ``deadman`` s counts as zero (a command exactly
+  ``deadman`` s old still applies).
+- **Flood** (:class:`Flood`, one per connection): a client that sends more than ``limit``
+  messages a second for ``FLOOD_SECONDS`` seconds in a row is closed with code 1008.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from server.speed import cap
+
+#: Burst allowance of the command rate limit, in seconds of the steady rate.
+BURST_SECONDS = 0.1
+#: The smallest burst allowance (commands), whatever the rate.
+BURST_MIN = 2.0
+#: Counts of dropped commands are reported at most this often (s).
+REPORT_PERIOD = 1.0
+#: A connection is closed after this many seconds in a row over its message limit.
+FLOOD_SECONDS = 3
+#: A connection's message limit, as a multiple of the command rate (at least FLOOD_MIN).
+FLOOD_FACTOR = 4.0
+#: The smallest message limit of a connection (messages/s).
+FLOOD_MIN = 200.0
+#: Tolerance of the token count, so that a refill summed from inexact float steps
+#: (0.2 + 0.2 + ... ) still makes a whole token when it should.
+_EPS = 1e-9
+
+Status = Literal["ok", "clamped", "rate-limited", "ignored"]
+#: u_h (m/s, 2) and the seq of the command it came from (-1: none).
+Input = tuple[float, float, int]
+
+_NONE: tuple[float, float, int, float] = (0.0, 0.0, -1, -math.inf)
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """What became of one command."""
+
+    status: Status
+    u_h: tuple[float, float]
+    """As accepted (m/s): clamped to vmax; (0, 0) if dropped or ignored."""
+
+
+class TokenBucket:
+    """``rate`` tokens a second, at most ``burst`` held, full at the start.
+
+    Parameters
+    ----------
+    rate : float
+        Tokens per second, > 0.
+    burst : float
+        Most tokens held, >= 1.
+    """
+
+    def __init__(self, rate: float, burst: float) -> None:
+        if not (0.0 < rate < math.inf and 1.0 <= burst < math.inf):
+            raise ValueError(f"a token bucket needs rate > 0 and burst >= 1, got {rate}, {burst}")
+        self.rate = rate
+        self.burst = burst
+        self._tokens = burst
+        self._at: float | None = None
+
+    def take(self, now: float) -> bool:
+        """Take one token at time ``now`` (s); False (and nothing taken) if there is none."""
+        at = self._at
+        tokens = self._tokens
+        if at is not None and now > at:
+            tokens = min(self.burst, tokens + (now - at) * self.rate)
+        if at is None or now > at:
+            self._at = now
+        if tokens >= 1.0 - _EPS:
+            self._tokens = tokens - 1.0
+            return True
+        self._tokens = tokens
+        return False
+
+
+class CommandGate:
+    """The rules of a trial's participant commands (see the module docstring).
+
+    Parameters
+    ----------
+    rate : float
+        Most commands accepted per second (``display.command_rate``).
+    deadman : float
+        A command older than this (s) counts as zero (``display.deadman``).
+
+    The accepted command is one tuple, swapped whole, so the runner thread reads it without
+    a lock while the event loop writes it.
+    """
+
+    def __init__(self, rate: float, deadman: float) -> None:
+        self.rate = rate
+        self.deadman = deadman
+        self.burst = max(BURST_MIN, rate * BURST_SECONDS)
+        self._bucket = TokenBucket(rate, self.burst)
+        # (ux, uy, seq, receive time): the accepted command.
+        self._cmd = _NONE
+        self._dropped = 0
+        self._reported: float | None = None
+        self.dropped_total = 0
+
+    def offer(
+        self, seq: int, u_h: tuple[float, float], now: float, vmax: float, human: bool = True
+    ) -> Verdict:
+        """A command received at ``now``: rate-limit it, then (if a human drives) clamp it
+        to vmax and make it the command applied. ``seq`` is echoed by the frames."""
+        if not self._bucket.take(now):
+            self._dropped += 1
+            self.dropped_total += 1
+            if self._reported is None:
+                self._reported = now  # the first drop opens a report period
+            return Verdict("rate-limited", (0.0, 0.0))
+        if not human:
+            return Verdict("ignored", (0.0, 0.0))
+        accepted = cap(u_h[0], u_h[1], vmax)
+        self._cmd = (accepted[0], accepted[1], seq, now)
+        return Verdict("ok" if accepted == u_h else "clamped", accepted)
+
+    def drops_due(self, now: float) -> int:
+        """Commands dropped since the last report, if a report is due at ``now`` (at most
+        once per ``REPORT_PERIOD`` after the first drop), else 0."""
+        if self._dropped and self._reported is not None and now - self._reported >= REPORT_PERIOD:
+            return self._take_drops(now)
+        return 0
+
+    def drops(self, now: float) -> int:
+        """Commands dropped since the last report, reported now (a disconnect, the end)."""
+        return self._take_drops(now) if self._dropped else 0
+
+    def _take_drops(self, now: float) -> int:
+        n, self._dropped = self._dropped, 0
+        self._reported = now
+        return n
+
+    def current(self, now: float) -> Input:
+        """u_h to apply at ``now`` and its seq: the accepted command, or zero once it is
+        older than the dead-man timeout (the seq stays that of the last command)."""
+        ux, uy, seq, received = self._cmd
+        if now - received > self.deadman:
+            return 0.0, 0.0, seq
+        return ux, uy, seq
+
+    def reset(self) -> None:
+        """Forget the command (a participant joined or left)."""
+        self._cmd = _NONE
+
+    def zero(self) -> None:
+        """Zero the command now, keeping its seq (an emergency stop)."""
+        self._cmd = (0.0, 0.0, self._cmd[2], -math.inf)
+
+
+class Flood:
+    """One connection's message count per second: :meth:`arrive` turns True once the client
+    has sent more than ``limit`` messages in each of ``seconds`` one-second windows in a row.
+
+    Parameters
+    ----------
+    limit : float
+        Messages per second allowed (``flood_limit(command_rate)``).
+    seconds : int
+        Windows in a row over the limit before the connection is closed.
+    """
+
+    def __init__(self, limit: float, seconds: int = FLOOD_SECONDS) -> None:
+        self.limit = limit
+        self.seconds = seconds
+        self._start: float | None = None
+        self._count = 0
+        self._over = 0
+
+    def arrive(self, now: float) -> bool:
+        """One message at ``now`` (s); whether the connection is now flooding."""
+        start = self._start
+        if start is None:
+            self._start = now
+        elif now - start >= 1.0:
+            over = self._count > self.limit
+            if now - start < 2.0:  # the next window, which holds this message
+                self._over = self._over + 1 if over else 0
+                self._start = start + 1.0
+            else:  # a whole window without a message breaks the run
+                self._over = 0
+                self._start = now
+            self._count = 0
+        self._count += 1
+        return self._over >= self.seconds
+
+    def reason(self) -> str:
+        """The close reason (at most 123 bytes)."""
+        return (
+            f"message flood: over {self.limit:g} messages/s for {self.seconds} s "
+            "(limit FLOOD_FACTOR x command_rate)"
+        )
+
+
+def flood_limit(command_rate: float) -> float:
+    """Messages per second a connection may send: FLOOD_FACTOR x the command rate, at least
+    FLOOD_MIN (pings and commands alike)."""
+    return max(FLOOD_MIN, FLOOD_FACTOR * command_rate)

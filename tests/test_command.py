@@ -1,0 +1,155 @@
+"""The participant's command rules without a server: rate limit (exact counts with an
+injected clock), burst, clamp (diagonals by the Euclidean norm), dead-man (exact at the
+boundary), drop counts and the flood detector."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from server.command import (
+    BURST_MIN,
+    BURST_SECONDS,
+    FLOOD_SECONDS,
+    REPORT_PERIOD,
+    CommandGate,
+    Flood,
+    TokenBucket,
+    flood_limit,
+)
+from server.speed import cap, cap_rows
+
+
+def _send(gate: CommandGate, rate_hz: float, seconds: float) -> list[int]:
+    """Send at rate_hz for seconds (injected clock); accepted commands per whole second."""
+    per_second = [0] * math.ceil(seconds)
+    n = round(rate_hz * seconds)
+    for i in range(n):
+        now = i / rate_hz
+        if gate.offer(i, (0.01, 0.0), now, vmax=1.0).status == "ok":
+            per_second[int(now)] += 1
+    return per_second
+
+
+@pytest.mark.parametrize(("rate", "send_hz"), [(20.0, 100.0), (100.0, 1000.0), (30.0, 60.0)])
+def test_the_rate_limit_accepts_exactly_the_rate(rate: float, send_hz: float) -> None:
+    gate = CommandGate(rate, deadman=0.25)
+    burst = max(BURST_MIN, rate * BURST_SECONDS)
+    per_second = _send(gate, send_hz, 10.0)
+    # The first second: the full bucket, then one token every 1/rate s after the burst is
+    # spent; every later second: exactly the rate.
+    first = int(burst) + int(rate) - 1
+    assert per_second == [first] + [int(rate)] * 9, per_second
+    assert gate.dropped_total == round(send_hz * 10) - sum(per_second)
+
+
+def test_a_burst_is_exactly_the_allowance() -> None:
+    for rate, expected in [(100.0, 10), (20.0, 2), (1000.0, 100), (1.0, 2)]:
+        gate = CommandGate(rate, deadman=0.25)
+        took = [gate.offer(i, (0.1, 0.0), 5.0, vmax=1.0).status for i in range(500)]
+        assert took.count("ok") == expected, (rate, took.count("ok"))
+        assert set(took[expected:]) == {"rate-limited"}
+
+
+def test_a_slow_sender_is_never_limited() -> None:
+    gate = CommandGate(20.0, deadman=0.25)
+    assert _send(gate, 20.0, 5.0) == [20] * 5
+    assert gate.dropped_total == 0
+
+
+def test_the_bucket_refills_at_its_rate_not_faster() -> None:
+    bucket = TokenBucket(rate=10.0, burst=1.0)
+    assert bucket.take(0.0)
+    assert not bucket.take(0.0999)
+    assert bucket.take(0.1)
+    assert not bucket.take(0.1)
+    # A clock that steps back (never on a monotonic clock) refills nothing.
+    assert not bucket.take(0.05)
+    with pytest.raises(ValueError, match="rate > 0 and burst >= 1"):
+        TokenBucket(0.0, 1.0)
+
+
+def test_clamp_is_by_the_euclidean_norm() -> None:
+    gate = CommandGate(100.0, deadman=0.25)
+    v = gate.offer(1, (1.0, 1.0), 0.0, vmax=0.2)
+    assert v.status == "clamped"
+    assert math.hypot(*v.u_h) == pytest.approx(0.2, rel=1e-15)
+    assert v.u_h[0] == v.u_h[1] == pytest.approx(0.2 / math.sqrt(2), rel=1e-15)
+    # Not L1 (0.1, 0.1), not per component (0.2, 0.2).
+    assert v.u_h[0] > 0.14
+    ok = gate.offer(2, (0.1, 0.1), 1.0, vmax=0.2)
+    assert ok.status == "ok" and ok.u_h == (0.1, 0.1)
+    assert gate.offer(3, (0.12, -0.16), 2.0, vmax=0.2).status == "ok"  # exactly 0.2
+
+
+def test_one_speed_cap_for_commands_and_robots() -> None:
+    u = np.array([[1.0, 1.0], [0.1, 0.0], [-3.0, 4.0]])
+    capped = cap_rows(u, 0.5)
+    for row, out in zip(u, capped, strict=True):
+        assert tuple(out) == pytest.approx(cap(float(row[0]), float(row[1]), 0.5), rel=1e-15)
+    assert np.hypot(capped[0, 0], capped[0, 1]) == pytest.approx(0.5)
+    slow = np.array([[0.1, 0.1]])
+    assert cap_rows(slow, 0.5) is slow  # nothing over: no copy
+
+
+def test_the_dead_man_is_exact_at_its_boundary() -> None:
+    gate = CommandGate(100.0, deadman=0.25)
+    assert gate.current(0.0) == (0.0, 0.0, -1)
+    gate.offer(7, (0.1, -0.05), 1.0, vmax=1.0)
+    assert gate.current(1.0) == (0.1, -0.05, 7)
+    assert gate.current(1.25) == (0.1, -0.05, 7)  # exactly deadman old: still applied
+    assert gate.current(math.nextafter(1.25, 2.0)) == (0.0, 0.0, 7)
+    gate.zero()
+    assert gate.current(1.0) == (0.0, 0.0, 7)
+    gate.reset()
+    assert gate.current(1.0) == (0.0, 0.0, -1)
+
+
+def test_ignored_commands_change_nothing() -> None:
+    gate = CommandGate(100.0, deadman=0.25)
+    v = gate.offer(1, (0.1, 0.0), 0.0, vmax=1.0, human=False)
+    assert v.status == "ignored" and v.u_h == (0.0, 0.0)
+    assert gate.current(0.0) == (0.0, 0.0, -1)
+
+
+def test_drops_are_counted_and_reported_once_a_period() -> None:
+    gate = CommandGate(20.0, deadman=0.25)
+    reports: list[tuple[float, int]] = []
+    for i in range(1000):  # 100 Hz for 10 s
+        now = i / 100
+        gate.offer(i, (0.01, 0.0), now, vmax=1.0)
+        n = gate.drops_due(now)
+        if n:
+            reports.append((now, n))
+    last = gate.drops(10.0)
+    assert sum(n for _, n in reports) + last == gate.dropped_total == 1000 - 201
+    gaps = [b[0] - a[0] for a, b in zip(reports, reports[1:], strict=False)]
+    assert all(g >= REPORT_PERIOD - 1e-9 for g in gaps), gaps
+    assert len(reports) == 9
+    assert gate.drops(10.0) == 0
+
+
+def test_a_flood_is_closed_after_its_seconds_in_a_row() -> None:
+    limit = flood_limit(100.0)
+    assert limit == 400.0 and flood_limit(1.0) == 200.0
+    flood = Flood(limit)
+    hz = 1000.0
+    flooded_at = None
+    for i in range(int(10 * hz)):
+        if flood.arrive(i / hz):
+            flooded_at = i / hz
+            break
+    assert flooded_at == FLOOD_SECONDS  # the first message after three full windows
+    assert "400 messages/s for 3 s" in flood.reason()
+
+
+def test_a_flood_that_pauses_starts_over_and_a_steady_client_is_never_closed() -> None:
+    flood = Flood(100.0, seconds=2)
+    for i in range(200):  # one second over the limit
+        assert not flood.arrive(i / 200)
+    for i in range(5):  # then two seconds of silence, a few messages
+        assert not flood.arrive(3.0 + i * 0.1)
+    steady = Flood(100.0)
+    assert not any(steady.arrive(i / 100) for i in range(6000))  # exactly the limit
