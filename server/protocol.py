@@ -11,6 +11,18 @@ Server -> client: ``hello`` (once, on join: geometry, role, what to show, where 
 queued), ``status`` (state changes), ``error``, ``pong``.
 Client -> server: ``command`` {seq, vx, vy} in m/s (participant only), ``ping``.
 
+Numbers from clients are strict JSON numbers (a string such as ``"0.1"`` or ``true`` is
+refused), finite and in range: ``seq`` an integer 0 <= seq < ``SEQ_LIMIT`` (2^53, the
+integers a JavaScript number and a float64 hold exactly), ``vx``/``vy`` within
++-``COMMAND_LIMIT`` m/s. :func:`parse_client` is the one place that checks them: the layers
+behind it (the trial, the gate, the runner, the recorder) take them as they come. A refused
+message gets an ``error`` naming the field, the value and the rule; the connection stays.
+
+Heartbeat: a participant sends something (a ``command`` or a ``ping``) at least every
+``heartbeat`` s (announced in ``hello``); the server treats a participant silent for longer
+as gone (its trial's ``display.on_disconnect`` policy applies) and closes the socket with
+code ``HEARTBEAT_CLOSE``. Clients ping when they have sent nothing for ``heartbeat / 4``.
+
 What a participant's frame carries is set by the scenario's ``[display]``: by default z, the
 applied command and the echo of the last command applied (the paper's information structure:
 the operator sees z and q_r, never the robots). Observers and the experimenter also get every
@@ -19,16 +31,32 @@ robot (q, xi and the bodies eta), the energy terms and the metrics so far.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
 import orjson
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
 #: The protocol version this server speaks.
 VERSION = 1
+#: ``seq`` is an integer below this: 2^53, exact in a JavaScript number, a float64 and SQLite.
+SEQ_LIMIT = 2**53
+#: Largest magnitude of a command component (m/s); faster commands are clamped to vmax
+#: anyway, so this only refuses numbers that cannot be a hand's command.
+COMMAND_LIMIT = 1000.0
+#: Longest ``id`` of a ping (characters, if a string): the pong echoes it.
+PING_ID_LIMIT = 64
+#: Most seconds a participant may stay silent (no command, no ping) before it counts as gone.
+HEARTBEAT = 1.0
+#: Close code for a participant whose heartbeat lapsed (4000-4999: the application's own;
+#: 4408 as HTTP's 408 Request Timeout).
+HEARTBEAT_CLOSE = 4408
+#: Close code for a refusal or a message flood (policy violation).
+POLICY_CLOSE = 1008
 
 Role = Literal["participant", "observer", "experimenter"]
 State = Literal["created", "running", "paused", "finished", "interrupted"]
+Control = Literal["human", "model", "zero"]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Point = tuple[float, float]
 
@@ -67,6 +95,8 @@ class Hello(_Message):
     """A command older than this (s) counts as zero: send one at least this often."""
     command_rate: float
     """Most commands per second accepted."""
+    heartbeat: float = HEARTBEAT
+    """A participant silent for longer than this (s) counts as gone: ping when idle."""
     drag_gain: float
     """Browser drag gain (1/s): u_h = drag_gain * (pointer - press point)."""
     control: Literal["human", "model", "zero"]
@@ -175,14 +205,19 @@ ServerMessage = Annotated[Hello | Frame | Status | Error | Pong, Field(discrimin
 # -- client -> server ------------------------------------------------------------------------
 
 
+Component = Annotated[
+    float, Field(strict=True, allow_inf_nan=False, ge=-COMMAND_LIMIT, le=COMMAND_LIMIT)
+]
+
+
 class Command(_Message):
     """A velocity command u_h (m/s), world frame. ``seq`` increases per command; frames
     echo the seq of the command they applied."""
 
     type: Literal["command"]
-    seq: Annotated[int, Field(ge=0)]
-    vx: Finite
-    vy: Finite
+    seq: Annotated[int, Field(strict=True, ge=0, lt=SEQ_LIMIT)]
+    vx: Component
+    vy: Component
 
     model_config = ConfigDict(
         extra="forbid",
@@ -192,9 +227,19 @@ class Command(_Message):
     )
 
 
+PingId = (
+    Annotated[int, Field(strict=True, gt=-SEQ_LIMIT, lt=SEQ_LIMIT)]
+    | Annotated[float, Field(strict=True, allow_inf_nan=False)]
+    | Annotated[str, Field(max_length=PING_ID_LIMIT)]
+    | None
+)
+
+
 class Ping(_Message):
+    """Anything to say that the client is alive; answered with a ``pong``."""
+
     type: Literal["ping"]
-    id: int | float | str | None = None
+    id: PingId = None
 
 
 ClientMessage = Annotated[Command | Ping, Field(discriminator="type")]
@@ -211,61 +256,180 @@ class BadMessage(ValueError):
         super().__init__(error.message)
 
 
-_COMMAND_SHAPE = " (a command is {type, v, seq >= 0, vx, vy} in m/s)"
+_COMMAND_KEYS = frozenset(("type", "v", "seq", "vx", "vy"))
+_PING_KEYS = frozenset(("type", "v", "id"))
+_COMMAND_SHAPE = "a command is {type, v, seq, vx, vy}"
+
+
+def _bad(field: str | None, value: Any, message: str, code: str = "bad-message") -> BadMessage:
+    return BadMessage(Error(code=code, field=field, value=_jsonable(value), message=message))
+
+
+def _kind(value: Any) -> str:
+    """What a JSON value is, in JSON's words."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, int | float):
+        return "a number"
+    if isinstance(value, list):
+        return "an array"
+    return "an object"
+
+
+def _shown(value: Any) -> str:
+    text = orjson.dumps(_jsonable(value)).decode()
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _component(raw: dict[str, Any], key: str) -> float:
+    value = raw[key]
+    kind = type(value)
+    if kind is float or kind is int:
+        v = float(value)
+        if -COMMAND_LIMIT <= v <= COMMAND_LIMIT:  # NaN fails too (orjson never makes one)
+            return v
+        rule = f"within +-COMMAND_LIMIT = {COMMAND_LIMIT:g} m/s"
+    else:
+        rule = f"a JSON number (m/s), not {_kind(value)}"
+    raise _bad(key, value, f"command.{key}: expected {rule}; got {_shown(value)}")
+
+
+def _command(raw: dict[str, Any]) -> Command:
+    if raw.keys() != _COMMAND_KEYS and (raw.keys() | {"v"}) != _COMMAND_KEYS:
+        extra = sorted(raw.keys() - _COMMAND_KEYS)
+        if extra:
+            raise _bad(
+                extra[0], raw[extra[0]], f"command: unknown field {extra[0]!r}; {_COMMAND_SHAPE}"
+            )
+        missing = sorted(_COMMAND_KEYS - raw.keys() - {"v"})
+        raise _bad(missing[0], None, f"command: field {missing[0]!r} is missing; {_COMMAND_SHAPE}")
+    seq = raw["seq"]
+    if type(seq) is not int or not 0 <= seq < SEQ_LIMIT:
+        rule = (
+            f"an integer, 0 <= seq < SEQ_LIMIT = 2^53, not {_kind(seq)}"
+            if type(seq) is not int
+            else "0 <= seq < SEQ_LIMIT = 2^53"
+        )
+        raise _bad("seq", seq, f"command.seq: expected {rule}; got {_shown(seq)}")
+    vx = _component(raw, "vx")
+    vy = _component(raw, "vy")
+    return Command.model_construct(type="command", v=VERSION, seq=seq, vx=vx, vy=vy)
+
+
+def _ping(raw: dict[str, Any]) -> Ping:
+    extra = sorted(raw.keys() - _PING_KEYS)
+    if extra:
+        raise _bad(
+            extra[0], raw[extra[0]], f"ping: unknown field {extra[0]!r}; a ping is {{type, v, id}}"
+        )
+    pid = raw.get("id")
+    kind = type(pid)
+    ok = (
+        pid is None
+        or (kind is int and -SEQ_LIMIT < pid < SEQ_LIMIT)
+        or (kind is float and math.isfinite(pid))
+        or (kind is str and len(pid) <= PING_ID_LIMIT)
+    )
+    if not ok:
+        raise _bad(
+            "id",
+            pid,
+            "ping.id: expected null, a number (|id| < 2^53) or a string of at most "
+            f"PING_ID_LIMIT = {PING_ID_LIMIT} characters; got {_shown(pid)}",
+        )
+    return Ping.model_construct(type="ping", v=VERSION, id=pid)
 
 
 def parse_client(data: str | bytes) -> Command | Ping:
-    """Validate one message from a client; raise BadMessage saying what was wrong."""
+    """Check one message from a client; raise BadMessage saying what was wrong.
+
+    The one check of client numbers (see the module docstring); O(1) and cheap, without a
+    pydantic round trip, so that a flood of messages costs the event loop little. The
+    pydantic models above state the same rules (tests check that both agree)."""
     try:
         raw = orjson.loads(data)
     except orjson.JSONDecodeError as exc:
-        raise BadMessage(
-            Error(code="bad-message", message=f"expected a JSON object, got invalid JSON: {exc}")
-        ) from None
-    if not isinstance(raw, dict):
-        raise BadMessage(
-            Error(
-                code="bad-message",
-                message=f"expected a JSON object with 'type' and 'v', got {type(raw).__name__}",
-            )
-        )
-    if raw.get("v", VERSION) != VERSION:
-        raise BadMessage(
-            Error(
-                code="version",
-                field="v",
-                value=raw.get("v"),
-                message=f"this server speaks protocol v = {VERSION}",
-            )
+        raise _bad(None, None, f"expected a JSON object, got invalid JSON: {exc}") from None
+    if type(raw) is not dict:
+        raise _bad(None, None, f"expected a JSON object with 'type' and 'v', got {_kind(raw)}")
+    v = raw.get("v", VERSION)
+    if type(v) is not int or v != VERSION:
+        raise _bad(
+            "v",
+            v,
+            f"this server speaks protocol v = {VERSION}; got v = {_shown(v)}",
+            code="version",
         )
     kind = raw.get("type")
-    if kind not in ("command", "ping"):
-        raise BadMessage(
-            Error(
-                code="bad-message",
-                field="type",
-                value=kind,
-                message="expected type 'command' or 'ping'",
-            )
-        )
-    try:
-        return _client_adapter.validate_python(raw)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"][1:]) or None
-        raise BadMessage(
-            Error(
-                code="bad-message",
-                field=field,
-                value=_jsonable(err.get("input")),
-                message=f"{kind}: {err['msg']}" + (_COMMAND_SHAPE if kind == "command" else ""),
-            )
-        ) from None
+    if kind == "command":
+        return _command(raw)
+    if kind == "ping":
+        return _ping(raw)
+    raise _bad("type", kind, f"expected type 'command' or 'ping', got {_shown(kind)}")
 
 
 def parse_server(data: str | bytes) -> Hello | Frame | Status | Error | Pong:
     """Validate one message from the server (clients and tests)."""
     return _server_adapter.validate_json(data)
+
+
+def validate_client(raw: Any) -> Command | Ping:
+    """The pydantic models' verdict on a client message (tests: the same rules as
+    :func:`parse_client`)."""
+    return _client_adapter.validate_python(raw)
+
+
+# -- builders: every message the server sends is made here -----------------------------------
+
+
+def status(
+    state: State,
+    t: float,
+    control: Control,
+    reason: str | None,
+    participant_connected: bool | None = None,
+) -> dict[str, Any]:
+    """A ``status`` message (see :class:`Status`); ``participant_connected`` only for the
+    roles that see everything."""
+    msg: dict[str, Any] = {
+        "type": "status",
+        "v": VERSION,
+        "state": state,
+        "t": t,
+        "control": control,
+        "reason": reason,
+    }
+    if participant_connected is not None:
+        msg["participant_connected"] = participant_connected
+    return msg
+
+
+def error(code: str, message: str, field: str | None = None, value: Any = None) -> str:
+    """An ``error`` message, encoded (see :class:`Error`)."""
+    msg: dict[str, Any] = {"type": "error", "v": VERSION, "code": code, "message": message}
+    if field is not None:
+        msg["field"] = field
+    if value is not None:
+        msg["value"] = _jsonable(value)
+    return encode(msg)
+
+
+def pong(ping: Ping, ts: float) -> str:
+    """The ``pong`` answering ``ping``, encoded, with the server's wall clock ``ts``."""
+    msg: dict[str, Any] = {"type": "pong", "v": VERSION, "ts": ts}
+    if ping.id is not None:
+        msg["id"] = ping.id
+    return encode(msg)
+
+
+def hello(**fields: Any) -> dict[str, Any]:
+    """A ``hello`` message (see :class:`Hello` for the fields; the optional ones are left
+    out when None)."""
+    return {"type": "hello", "v": VERSION, **{k: v for k, v in fields.items() if v is not None}}
 
 
 def encode(message: BaseModel | dict[str, Any]) -> str:

@@ -2,9 +2,11 @@
 
 What is kept, per trial: the trial's record (its resolved scenario, participant, condition,
 state, summary), its events (start, pause, parameter changes, disconnects, emergency stops,
-each with the trial time and the wall clock), every command received with its receive time,
-and every tick's sample row (``simulation.columns``), stored as float64 blobs of a batch of
-rows each, so that an export gives back the very floats the simulation computed.
+each with the trial time and the wall clock), every command accepted or ignored with its
+receive time (commands the rate limit dropped are counted in ``rate-limited`` events, not
+stored one by one: a flood cannot fill the disk), and every tick's sample row
+(``simulation.columns``), stored as float64 blobs of a batch of rows each, so that an export
+gives back the very floats the simulation computed.
 
 Nobody but the writer thread touches the database for writing: the tick thread and the event
 loop only put work into a queue (``SimpleQueue.put`` never blocks), and the writer commits
@@ -39,6 +41,8 @@ FloatArray = NDArray[np.float64]
 
 #: Most seconds the writer waits to gather work into one transaction.
 COALESCE = 0.05
+#: Most commands one read of ``commands()`` returns (``GET .../commands?limit=``).
+COMMANDS_PAGE_MAX = 10_000
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS trials (
@@ -82,7 +86,8 @@ CREATE TABLE IF NOT EXISTS commands (
     vy REAL NOT NULL,
     ux REAL NOT NULL,                -- as accepted, after clamping (m/s); 0 if dropped
     uy REAL NOT NULL,
-    status TEXT NOT NULL             -- ok | clamped | rate-limited | ignored
+    status TEXT NOT NULL             -- ok | clamped | ignored (rate-limited ones are counted
+                                     -- in events; older databases may hold such rows)
 );
 CREATE INDEX IF NOT EXISTS commands_trial ON commands (trial, id);
 CREATE TABLE IF NOT EXISTS samples (
@@ -418,13 +423,18 @@ class Recorder:
             for r in rows
         ]
 
-    def commands(self, trial: str) -> list[dict[str, Any]]:
+    def commands(
+        self, trial: str, offset: int = 0, limit: int = COMMANDS_PAGE_MAX
+    ) -> list[dict[str, Any]]:
+        """The trial's stored commands in the order received, ``limit`` of them from the
+        ``offset``-th (0-based). Commands dropped by the rate limit are not stored one by
+        one: the trial's ``rate-limited`` events count them."""
         conn = self._read()
         try:
             rows = conn.execute(
                 "SELECT wall, t, seq, vx, vy, ux, uy, status FROM commands WHERE trial = ? "
-                "ORDER BY id",
-                (trial,),
+                "ORDER BY id LIMIT ? OFFSET ?",
+                (trial, limit, offset),
             ).fetchall()
         finally:
             conn.close()

@@ -3,9 +3,11 @@
 A :class:`LiveTrial` exists while a trial can still run (``created``, ``running``,
 ``paused``); :class:`server.registry.Trials` holds them and creates them. What flows where:
 
-- the participant's websocket handler calls :meth:`LiveTrial.command` (event loop): the
-  command is checked, clamped, rate-limited, recorded, and put in a slot the runner thread
-  reads before each tick (a tuple swap: no lock on the tick's path);
+- the participant's websocket handler (``server.api.stream``) parses a message
+  (``server.protocol``: strict, finite numbers) and calls :meth:`LiveTrial.command` (event
+  loop): the trial's :class:`server.command.CommandGate` rate-limits and clamps it and puts
+  it in a slot the runner thread reads before each tick (a tuple swap: no lock on the tick's
+  path); accepted commands are recorded one row each, dropped ones as counts;
 - the runner thread steps the simulation, asks :meth:`_input` for u_h (the participant's
   command unless older than the dead-man timeout, an operator model's, or zero), and hands
   batches of sample rows to the recorder, whose writer thread also updates the live metrics;
@@ -36,14 +38,16 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
 
+from server import protocol
 from server.broadcast import Broadcaster, Client, Frames
+from server.command import CommandGate, Verdict
 from server.drivers.session import DriverUnavailable, RobotSession, describe
 from server.drivers.watch import PausedBy, RobotWatch, claim, close_when_opened
 from server.errors import Conflict
 from server.metrics import Metrics
-from server.operator import OperatorModel, Proportional, make_operator, saturate, with_operator
+from server.operator import OperatorModel, Proportional, make_operator, with_operator
 from server.params import plain, plan
-from server.protocol import Command, State
+from server.protocol import HEARTBEAT, Command, State
 from server.recorder import FloatArray, Recorder, TrialRecord
 from server.runner import EndReason, Runner
 from server.scenario import Driver as DriverTable
@@ -54,8 +58,8 @@ from server.summary import measure
 Control = Literal["human", "model", "zero"]
 log = logging.getLogger(__name__)
 
-#: Burst allowance of the command rate limit, in seconds of the steady rate.
-BURST_SECONDS = 0.1
+#: The participant is told of dropped commands at most this often (s).
+RATE_WARNING_PERIOD = 1.0
 
 
 class LiveTrial:
@@ -102,11 +106,8 @@ class LiveTrial:
             self.model = make_operator(driven)
             self.gain, self.vmax = driven.operator.gain, driven.operator.vmax
             self.control = "model"
-        # (ux, uy, seq, receive time on time.monotonic): swapped whole, read by the runner.
-        self._cmd: tuple[float, float, int, float] = (0.0, 0.0, -1, -math.inf)
-        self._bucket = max(2.0, scenario.display.command_rate * BURST_SECONDS)
-        self._tokens = self._bucket
-        self._refill = time.monotonic()
+        # The participant's commands (clock: time.monotonic); the runner reads its slot.
+        self._cmd = CommandGate(scenario.display.command_rate, scenario.display.deadman)
         self._rate_warned = -math.inf
         self.metrics = Metrics(self.n, sim.q_r, scenario.reference.tolerance, sim.dt)
         self.metrics_now: dict[str, Any] | None = None
@@ -156,10 +157,7 @@ class LiveTrial:
     def _input(self, t: float, z: FloatArray) -> tuple[float, float, int]:
         control = self.control
         if control == "human":
-            ux, uy, seq, received = self._cmd
-            if time.monotonic() - received > self.deadman:
-                return 0.0, 0.0, seq  # dead-man: no fresh command means zero
-            return ux, uy, seq
+            return self._cmd.current(time.monotonic())  # zero once older than the dead-man
         if control == "model" and self.model is not None:
             ux, uy = self.model.command(t, z)
             return ux, uy, -1
@@ -367,7 +365,7 @@ class LiveTrial:
             sim.plant.halt()
 
         self.runner.apply(halt)
-        self._cmd = (0.0, 0.0, self._cmd[2], -math.inf)
+        self._cmd.zero()
         self.state = "paused"
         self.pause_reason = "estop"
         self.paused_by = "experimenter"
@@ -437,30 +435,40 @@ class LiveTrial:
 
     # -- the participant (event loop) ----------------------------------------------------------
 
-    def command(self, cmd: Command) -> tuple[str, tuple[float, float]]:
-        """Take a participant command; return its status (``ok``, ``clamped``,
-        ``rate-limited``, ``ignored``) and the velocity accepted (m/s)."""
-        now = time.monotonic()
-        rate = self.display.command_rate
-        self._tokens = min(self._bucket, self._tokens + (now - self._refill) * rate)
-        self._refill = now
+    def command(self, cmd: Command, now: float) -> Verdict:
+        """Take a participant command received at ``now`` (``time.monotonic``); return what
+        became of it (``ok``, ``clamped``, ``rate-limited``, ``ignored``, and u_h as
+        accepted). Accepted and ignored commands are recorded one row each; dropped ones are
+        counted, and the count recorded as a ``rate-limited`` event once a second."""
+        gate = self._cmd
+        u_h = (cmd.vx, cmd.vy)
+        verdict = gate.offer(cmd.seq, u_h, now, self.vmax, human=self.control == "human")
+        if verdict.status == "rate-limited":
+            dropped = gate.drops_due(now)
+            if dropped:
+                self._dropped(dropped)
+            return verdict
         t = self.runner.t
-        if self._tokens < 1.0:
-            status, accepted = "rate-limited", (0.0, 0.0)
-        elif self.control != "human":
-            status, accepted = "ignored", (0.0, 0.0)
-        else:
-            self._tokens -= 1.0
-            accepted = saturate(cmd.vx, cmd.vy, self.vmax)
-            status = "ok" if accepted == (cmd.vx, cmd.vy) else "clamped"
-            self._cmd = (accepted[0], accepted[1], cmd.seq, now)
-        self.recorder.command(self.id, time.time(), t, cmd.seq, (cmd.vx, cmd.vy), accepted, status)
-        return status, accepted
+        wall = time.time()
+        self.recorder.command(self.id, wall, t, cmd.seq, u_h, verdict.u_h, verdict.status)
+        dropped = gate.drops_due(now)
+        if dropped:
+            self._dropped(dropped)
+        return verdict
 
-    def rate_warning_due(self) -> bool:
-        """Whether to tell the participant about dropped commands (once a second at most)."""
-        now = time.monotonic()
-        if now - self._rate_warned >= 1.0:
+    def _dropped(self, count: int) -> None:
+        """Record ``count`` commands dropped by the rate limit since the last report."""
+        self.recorder.event(
+            self.id,
+            self.runner.t,
+            "rate-limited",
+            {"dropped": count, "command_rate": self.display.command_rate},
+        )
+
+    def rate_warning_due(self, now: float) -> bool:
+        """Whether to tell the participant about dropped commands (at most once per
+        ``RATE_WARNING_PERIOD``); ``now`` on ``time.monotonic``."""
+        if now - self._rate_warned >= RATE_WARNING_PERIOD:
             self._rate_warned = now
             return True
         return False
@@ -471,7 +479,7 @@ class LiveTrial:
         rejoin, self.has_joined = self.has_joined, True
         t = self.runner.t
         self.recorder.event(self.id, t, "rejoin" if rejoin else "connect", {})
-        self._cmd = (0.0, 0.0, -1, -math.inf)
+        self._cmd.reset()
         if self.control == "model" and not self.model_spec:
             self.control = "human"
             self.recorder.event(self.id, t, "human_takeover", {})
@@ -490,17 +498,24 @@ class LiveTrial:
         except (Conflict, DriverUnavailable, ScenarioError) as exc:
             log.warning("trial %s: autostart failed: %s", self.id, exc)
 
-    def leave(self, client: Client) -> None:
-        """The participant's connection dropped: follow ``display.on_disconnect``."""
+    def leave(self, client: Client, why: str | None = None) -> None:
+        """The participant's connection dropped (or its heartbeat lapsed: ``why``): follow
+        ``display.on_disconnect``."""
         if self.participant is not client:
             return
         self.participant = None
-        self._cmd = (0.0, 0.0, -1, -math.inf)
+        self._cmd.reset()
+        dropped = self._cmd.drops(time.monotonic())
+        if dropped:
+            self._dropped(dropped)
         if self.state in ("finished", "interrupted"):
             return
         policy = self.display.on_disconnect
         t = self.runner.t
-        self.recorder.event(self.id, t, "disconnect", {"policy": policy})
+        data: dict[str, Any] = {"policy": policy}
+        if why is not None:
+            data["reason"] = why
+        self.recorder.event(self.id, t, "disconnect", data)
         if policy == "pause" and self.state == "running":
             self.pause("disconnect", by="participant")
         elif policy == "pause" and self.state == "paused" and self.paused_by == "driver":
@@ -526,18 +541,10 @@ class LiveTrial:
     # -- views -------------------------------------------------------------------------------
 
     def status(self, reason: str) -> None:
-        base = {
-            "type": "status",
-            "v": 1,
-            "state": self.state,
-            "t": self.runner.t,
-            "control": self.control,
-            "reason": reason,
-        }
-        connected = self.participant is not None
-        self.broadcaster.send_all(
-            lambda sees_all: {**base, "participant_connected": connected} if sees_all else base
-        )
+        state, t, control = self.state, self.runner.t, self.control
+        base = protocol.status(state, t, control, reason)
+        full = protocol.status(state, t, control, reason, self.participant is not None)
+        self.broadcaster.send_all(lambda sees_all: full if sees_all else base)
 
     def hello(self, role: str) -> dict[str, Any]:
         s, d = self.scenario, self.display
@@ -546,23 +553,22 @@ class LiveTrial:
             k: (True if sees_all else bool(getattr(d, k)))
             for k in ("z", "reference", "obstacles", "trail", "robots", "graph", "condition")
         }
-        msg: dict[str, Any] = {
-            "type": "hello",
-            "v": 1,
-            "role": role,
-            "trial": self.id,
-            "state": self.state,
-            "t": self.runner.t,
-            "dt": s.sim.dt,
-            "rate": d.rate,
-            "field": {"width": s.field.width, "height": s.field.height},
-            "display": show,
-            "vmax": self.vmax,
-            "deadman": d.deadman,
-            "command_rate": d.command_rate,
-            "drag_gain": d.drag_gain,
-            "control": self.control,
-        }
+        msg: dict[str, Any] = protocol.hello(
+            role=role,
+            trial=self.id,
+            state=self.state,
+            t=self.runner.t,
+            dt=s.sim.dt,
+            rate=d.rate,
+            field={"width": s.field.width, "height": s.field.height},
+            display=show,
+            vmax=self.vmax,
+            deadman=d.deadman,
+            command_rate=d.command_rate,
+            heartbeat=HEARTBEAT,
+            drag_gain=d.drag_gain,
+            control=self.control,
+        )
         if show["reference"]:
             msg["reference"] = list(s.reference.position)
             msg["tolerance"] = s.reference.tolerance

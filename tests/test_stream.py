@@ -141,11 +141,20 @@ def test_commands_are_rate_limited(live: Live) -> None:
             send(p, type="command", seq=seq, vx=0.01, vy=0.0)
         elapsed = time.monotonic() - t0
         err = recv(p, "error")
-        assert err["code"] == "rate-limit" and "20 commands/s" in err["message"]
+        assert err["code"] == "rate-limit" and "command_rate = 20 commands/s" in err["message"]
+    # Dropped commands are counted in rate-limited events, not stored one row each (the
+    # last count is recorded when the participant leaves).
+    end = time.monotonic() + 10
+    while True:
+        events = live.events(trial["id"])
+        dropped = sum(e["dropped"] for e in events if e["kind"] == "rate-limited")
+        if any(e["kind"] == "disconnect" for e in events) or time.monotonic() > end:
+            break
+        time.sleep(0.05)
     live.act(trial["id"], "stop")
     cmds = live.http.get(f"/api/trials/{trial['id']}/commands").json()
     ok = [c for c in cmds if c["status"] == "ok"]
-    assert len(cmds) == 100
+    assert len(ok) == len(cmds) and dropped == 100 - len(ok)
     assert 2 <= len(ok) <= 2 + 20 * (elapsed + 0.5)  # burst of 0.1 s (min 2) + 20/s
 
 

@@ -5,6 +5,19 @@ close with code 1008 (policy violation). Otherwise the client gets ``hello``, th
 frame at once, then frames at the display rate and a ``status`` on every change. A
 participant sends ``command`` messages; anyone may ``ping``. A bad message gets an ``error``
 and the connection stays open.
+
+What one message costs the event loop is O(1) and small (a parse without pydantic, a token
+bucket, a counter): a flood of them cannot stall the trial. Replies to a client (``error``,
+``pong``) are limited to ``REPLY_RATE`` a second, so a flood cannot grow the client's queue;
+a client that sends more than ``command.flood_limit(command_rate)`` messages a second for
+``FLOOD_SECONDS`` s is closed with 1008. uvicorn reads the next message only once this
+handler has taken the previous one, so what a client sends beyond that waits in its own
+socket buffers, not in the server's memory.
+
+Heartbeat: a participant silent for more than ``protocol.HEARTBEAT`` s (no command, no ping:
+a frozen page, a stopped process with its socket open) counts as gone: its trial's
+``display.on_disconnect`` policy applies at once, and the socket is closed with
+``HEARTBEAT_CLOSE``.
 """
 
 from __future__ import annotations
@@ -15,19 +28,32 @@ import time
 
 from fastapi import APIRouter, WebSocket
 
+from server import protocol
 from server.api.auth import websocket_refusal
 from server.api.deps import get_server
 from server.broadcast import Client, Close
-from server.protocol import BadMessage, Command, Error, Ping, Pong, encode, parse_client
+from server.command import FLOOD_SECONDS, Flood, TokenBucket, flood_limit
+from server.protocol import HEARTBEAT, HEARTBEAT_CLOSE, POLICY_CLOSE, BadMessage, Command
 from server.trial import LiveTrial
 
 router = APIRouter()
 
+#: Most replies (error, pong) a second to one client; more are not sent.
+REPLY_RATE = 20.0
+#: How often the heartbeat of a participant is checked (s).
+HEARTBEAT_CHECK = 0.05
+
+__all__ = ["FLOOD_SECONDS", "HEARTBEAT_CHECK", "REPLY_RATE", "router"]
+
 
 async def _refuse(ws: WebSocket, code: str, message: str) -> None:
-    await ws.send_text(encode(Error(code=code, message=message)))
-    # A close reason is at most 123 bytes; the error message above carries the whole text.
-    await ws.close(code=1008, reason=message.encode()[:123].decode(errors="ignore"))
+    await ws.send_text(protocol.error(code, message))
+    await ws.close(code=POLICY_CLOSE, reason=_reason(message))
+
+
+def _reason(message: str) -> str:
+    """A close reason: at most 123 bytes (the error message before it has the whole text)."""
+    return message.encode()[:123].decode(errors="ignore")
 
 
 @router.websocket("/ws/trials/{trial}")
@@ -67,17 +93,23 @@ async def trial_stream(
 
     # role is checked above; live.handoff lets a due tick go first before each send.
     client = Client(role, ws.send_text, _closer(ws), live.handoff)  # type: ignore[arg-type]
-    client.send(encode(live.hello(role)))
+    client.send(protocol.encode(live.hello(role)))
     live.broadcaster.add(client)
     if role == "participant":
         live.join(client)
     pump = asyncio.create_task(client.pump(), name=f"ws-{trial}-{role}")
+    conn = _Connection(ws, client, live, role)
     try:
-        await _receive(ws, client, live, role)
+        if role == "participant":
+            await conn.run_with_heartbeat()
+        else:
+            await conn.receive()
     finally:
         live.broadcaster.discard(client)
         if role == "participant":
             live.leave(client)
+        if conn.closing:  # let the close queued (flood, heartbeat) go out first
+            await asyncio.wait({pump}, timeout=0.5)
         pump.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await pump
@@ -90,36 +122,84 @@ def _closer(ws: WebSocket) -> Close:
     return close
 
 
-async def _receive(ws: WebSocket, client: Client, live: LiveTrial, role: str) -> None:
-    while True:
-        msg = await ws.receive()
-        if msg["type"] == "websocket.disconnect":
-            return
-        data = msg.get("text")
-        if data is None:
-            data = msg.get("bytes") or b""
+class _Connection:
+    """What one websocket sends in: read, check, hand on; the heartbeat and the flood."""
+
+    def __init__(self, ws: WebSocket, client: Client, live: LiveTrial, role: str) -> None:
+        self.ws = ws
+        self.client = client
+        self.live = live
+        self.role = role
+        self.last = time.monotonic()  # when the latest message arrived
+        self.flood = Flood(flood_limit(live.display.command_rate))
+        self.replies = TokenBucket(REPLY_RATE, REPLY_RATE)
+        self.closing = False
+
+    def reply(self, text: str, now: float) -> None:
+        if self.replies.take(now):
+            self.client.send(text)
+
+    def close(self, code: int, reason: str) -> None:
+        self.closing = True
+        self.client.close(code, _reason(reason))
+
+    async def run_with_heartbeat(self) -> None:
+        """Receive until the client goes, or stays silent for more than HEARTBEAT s."""
+        receiving = asyncio.ensure_future(self.receive())
         try:
-            parsed = parse_client(data)
-        except BadMessage as exc:
-            client.send(encode(exc.error))
-            continue
-        if isinstance(parsed, Ping):
-            client.send(encode(Pong(id=parsed.id, ts=time.time())))
-        elif isinstance(parsed, Command):
-            if role != "participant":
-                why = f"role {role} is read-only: only the participant sends commands"
-                client.send(encode(Error(code="read-only", message=why)))
+            while True:
+                done, _ = await asyncio.wait({receiving}, timeout=HEARTBEAT_CHECK)
+                if done:
+                    receiving.result()
+                    return
+                silent = time.monotonic() - self.last
+                if silent > HEARTBEAT:
+                    self.live.leave(self.client, f"heartbeat: silent for {silent:.2f} s")
+                    self.close(
+                        HEARTBEAT_CLOSE,
+                        f"heartbeat lapsed: no message for {silent:.2f} s; the limit is "
+                        f"HEARTBEAT = {HEARTBEAT:g} s (send a ping when idle)",
+                    )
+                    return
+        finally:
+            receiving.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await receiving
+
+    async def receive(self) -> None:
+        ws, live, client = self.ws, self.live, self.client
+        participant = self.role == "participant"
+        monotonic = time.monotonic
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                return
+            now = self.last = monotonic()
+            if self.flood.arrive(now):
+                self.close(POLICY_CLOSE, self.flood.reason())
+                return
+            live.handoff()  # a tick that is due goes first
+            data = msg.get("text")
+            if data is None:
+                data = msg.get("bytes") or b""
+            try:
+                parsed = protocol.parse_client(data)
+            except BadMessage as exc:
+                e = exc.error
+                self.reply(protocol.error(e.code, e.message, e.field, e.value), now)
                 continue
-            status, _ = live.command(parsed)
-            if status == "rate-limited" and live.rate_warning_due():
+            if not isinstance(parsed, Command):
+                self.reply(protocol.pong(parsed, time.time()), now)
+            elif not participant:
+                why = f"role {self.role} is read-only: only the participant sends commands"
+                self.reply(protocol.error("read-only", why), now)
+            elif live.command(parsed, now).status == "rate-limited" and live.rate_warning_due(now):
                 client.send(
-                    encode(
-                        Error(
-                            code="rate-limit",
-                            field="seq",
-                            value=parsed.seq,
-                            message=f"at most {live.display.command_rate:g} commands/s "
-                            "are accepted; the excess is dropped",
-                        )
+                    protocol.error(
+                        "rate-limit",
+                        f"at most display.command_rate = {live.display.command_rate:g} "
+                        "commands/s are accepted; the excess is dropped (and counted)",
+                        "seq",
+                        parsed.seq,
                     )
                 )

@@ -15,7 +15,7 @@ from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
 from server.drivers.session import DriverUnavailable, describe
 from server.protocol import State
-from server.recorder import TrialRecord
+from server.recorder import COMMANDS_PAGE_MAX, TrialRecord
 from server.scenario import Driver as DriverTable
 from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
 from server.summary import summary_of
@@ -321,13 +321,34 @@ def trial_events(trial: str, server: ServerDep) -> list[dict[str, Any]]:
     return server.recorder.events(trial)
 
 
-@router.get("/trials/{trial}/commands", summary="A trial's received commands")
-def trial_commands(trial: str, server: ServerDep) -> list[dict[str, Any]]:
-    """Every participant command received: receive time, trial time, seq, as sent, as
-    accepted, and status (ok, clamped, rate-limited, ignored)."""
+@router.get("/trials/{trial}/commands", summary="A trial's received commands, a page at a time")
+def trial_commands(
+    trial: str,
+    server: ServerDep,
+    response: Response,
+    request: Request,
+    offset: Annotated[int, Query(ge=0, description="rows to skip (0-based)")] = 0,
+    limit: Annotated[
+        int,
+        Query(
+            ge=1,
+            le=COMMANDS_PAGE_MAX,
+            description=f"most rows in the page (at most COMMANDS_PAGE_MAX = {COMMANDS_PAGE_MAX})",
+        ),
+    ] = COMMANDS_PAGE_MAX,
+) -> list[dict[str, Any]]:
+    """The participant commands received, in order, from the ``offset``-th, at most
+    ``limit`` (``COMMANDS_PAGE_MAX``) a page: receive time, trial time, seq, as sent, as
+    accepted, and status (ok, clamped, ignored). A full page has a ``Link: <...>;
+    rel="next"`` header to the next one. Commands dropped by the rate limit are counted in
+    the trial's ``rate-limited`` events (``dropped`` per report), not listed here."""
     _record(server, trial)
     server.recorder.flush()
-    return server.recorder.commands(trial)
+    rows = server.recorder.commands(trial, offset, limit)
+    if len(rows) == limit:
+        nxt = request.url.include_query_params(offset=offset + limit, limit=limit)
+        response.headers["Link"] = f'<{nxt}>; rel="next"'
+    return rows
 
 
 @router.get(
