@@ -6,6 +6,10 @@ from an operator model (``server.operator``) evaluated on that frame's z. It mea
 latencies: the *round trip* from sending command ``seq`` to receiving the first frame that
 applied it (frames echo the seq of the command applied), and the websocket *ping* time.
 
+It keeps the server's heartbeat (``heartbeat`` in ``hello``): when it has sent nothing for a
+quarter of it (a created or paused trial sends no frames to answer), it sends a ``ping``. A
+process that stops (SIGSTOP) stops pinging, and the server treats it as gone.
+
 URL is the ``participant_url`` a trial was created with (``http://HOST:PORT/?trial=ID&
 token=T``) or the websocket URL itself (``ws://HOST:PORT/ws/trials/ID?role=participant&
 token=T``).
@@ -27,11 +31,13 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
 from server.operator import Idle, OperatorModel, Proportional, Replay, Waypoints, parse_spec
-from server.protocol import VERSION
+from server.protocol import HEARTBEAT, VERSION
 from server.scenario import Operator, Problem, ScenarioError
 
-#: Seconds between pings.
+#: Seconds between pings measured for the report (more are sent to keep the heartbeat).
 PING_EVERY = 1.0
+#: A ping goes out when nothing was sent for this fraction of the server's heartbeat.
+IDLE_FRACTION = 0.25
 
 
 class OperateError(RuntimeError):
@@ -178,17 +184,25 @@ async def operate(
         seq = 0
         pending: dict[int, float] = {}
         pings: dict[int, float] = {}
+        idle = IDLE_FRACTION * float(hello.get("heartbeat", HEARTBEAT))
         next_ping = time.monotonic()
+        sent = time.monotonic()
+        measured = 0
         while True:
-            if duration is not None and time.monotonic() - start >= duration:
+            now = time.monotonic()
+            if duration is not None and now - start >= duration:
                 break
-            if time.monotonic() >= next_ping:
-                pid = len(pings)
-                pings[pid] = time.perf_counter()
-                await ws.send(orjson.dumps({"type": "ping", "v": VERSION, "id": pid}).decode())
-                next_ping += PING_EVERY
+            if now >= next_ping or now - sent >= idle:
+                ping: dict[str, Any] = {"type": "ping", "v": VERSION}
+                if now >= next_ping:  # a measured one
+                    ping["id"] = measured
+                    pings[measured] = time.perf_counter()
+                    measured += 1
+                    next_ping += PING_EVERY
+                await ws.send(orjson.dumps(ping).decode())
+                sent = now
             try:
-                raw = await asyncio.wait_for(ws.recv(), timeout=PING_EVERY)
+                raw = await asyncio.wait_for(ws.recv(), timeout=idle)
             except TimeoutError:
                 continue
             except ConnectionClosed:
@@ -208,13 +222,14 @@ async def operate(
                 report.z = (float(z[0]), float(z[1]))
                 if report.state != "running":
                     continue
-                ux, uy = model.command(msg["t"], np.array(z, dtype=np.float64))
+                u_h = model.command(msg["t"], np.array(z, dtype=np.float64))
                 await ws.send(
                     orjson.dumps(
-                        {"type": "command", "v": VERSION, "seq": seq, "vx": ux, "vy": uy}
+                        {"type": "command", "v": VERSION, "seq": seq, "vx": u_h[0], "vy": u_h[1]}
                     ).decode()
                 )
                 pending[seq] = time.perf_counter()
+                sent = time.monotonic()
                 seq += 1
                 report.commands += 1
             elif kind == "status":

@@ -4,6 +4,7 @@ boundary), drop counts and the flood detector."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -125,7 +126,7 @@ def test_drops_are_counted_and_reported_once_a_period() -> None:
             reports.append((now, n))
     last = gate.drops(10.0)
     assert sum(n for _, n in reports) + last == gate.dropped_total == 1000 - 201
-    gaps = [b[0] - a[0] for a, b in zip(reports, reports[1:], strict=False)]
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(reports)]
     assert all(g >= REPORT_PERIOD - 1e-9 for g in gaps), gaps
     assert len(reports) == 9
     assert gate.drops(10.0) == 0

@@ -3,6 +3,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -255,3 +260,202 @@ def test_autostart_and_finish_close_the_socket(live: Live) -> None:
         assert states[-1] == "finished" and "running" in states
     with live.ws(trial, "observer") as o:
         assert refused(o)["code"] == "not-found"  # finished: read it over REST
+
+
+# -- hostile input, floods and a frozen client (issue 8: repros 1, 2, 3, 9, 11) --------------
+
+
+def still_live(live: Live, trial: dict[str, Any], p: ClientConnection) -> None:
+    """The trial runs on: frames keep coming to the participant and to a new observer,
+    its time moves, and REST answers."""
+    t0 = recv(p, "frame")["t"]
+    assert frames_until(p, lambda m: m["t"] >= t0 + 0.2)["t"] >= t0 + 0.2
+    with live.ws(trial, "observer") as o:
+        assert recv(o, "hello")["role"] == "observer"
+        first = recv(o, "frame")
+        assert frames_until(o, lambda m: m["k"] >= first["k"] + 10)
+    view = live.trial(trial["id"])
+    assert view["state"] == "running", view
+    assert live.http.get(f"/api/trials/{trial['id']}/commands").status_code == 200
+
+
+@pytest.mark.parametrize(
+    ("raw", "field", "rule"),
+    [
+        # repro 1: a string of digits was coerced to an int the frame encoder cannot encode
+        ('"seq": "99999999999999999999999999", "vx": 0.1, "vy": 0', "seq", "an integer"),
+        ('"seq": 99999999999999999999999999, "vx": 0.1, "vy": 0', "seq", "an integer"),
+        # repro 2: 2^63 was applied, but SQLite cannot store it
+        ('"seq": 9223372036854775808, "vx": 0.1, "vy": 0', "seq", "SEQ_LIMIT = 2^53"),
+        ('"seq": 9007199254740992, "vx": 0.1, "vy": 0', "seq", "SEQ_LIMIT = 2^53"),
+        ('"seq": true, "vx": 0.1, "vy": 0', "seq", "not a boolean"),
+        ('"seq": 1.0, "vx": 0.1, "vy": 0', "seq", "an integer"),
+        # issue 11: strings and booleans are not numbers
+        ('"seq": 1, "vx": "0.1", "vy": 0', "vx", "not a string"),
+        ('"seq": 1, "vx": 0.1, "vy": true', "vy", "not a boolean"),
+        ('"seq": 1, "vx": 1e308, "vy": 0', "vx", "COMMAND_LIMIT"),
+    ],
+)
+def test_a_bad_number_is_refused_and_the_trial_runs_on(
+    live: Live, raw: str, field: str, rule: str
+) -> None:
+    trial = live.create()
+    tid = trial["id"]
+    live.act(tid, "start")
+    with live.ws(trial) as p:
+        recv(p, "hello")
+        p.send('{"type": "command", "v": 1, ' + raw + "}")
+        err = recv(p, "error")
+        assert err["code"] == "bad-message" and err["field"] == field, err
+        assert rule in err["message"] and f"command.{field}" in err["message"], err
+        assert "value" in err  # the value as sent (or its repr)
+        send(p, type="command", seq=2**53 - 1, vx=0.1, vy=0.0)  # the largest seq allowed
+        echoed = frames_until(p, lambda m: m["seq"] == 2**53 - 1)
+        assert echoed["u"] == [0.1, 0.0]
+        still_live(live, trial, p)
+        assert live.http.post(f"/api/trials/{tid}/pause").status_code == 200
+        assert live.http.post("/api/trials", json={"scenario": "fast"}).status_code == 201
+    cmds = live.http.get(f"/api/trials/{tid}/commands")
+    assert cmds.status_code == 200
+    assert [c["seq"] for c in cmds.json()] == [2**53 - 1]
+    live.act(tid, "stop")
+
+
+def _db_bytes(tmp: Path) -> int:
+    """The database's size once its WAL is checkpointed (the WAL file itself only grows
+    until a checkpoint, whatever is stored)."""
+    conn = sqlite3.connect(tmp / "hrn.db", timeout=30)
+    try:
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        pages, size = (
+            conn.execute(f"PRAGMA {p}").fetchone()[0] for p in ("page_count", "page_size")
+        )
+    finally:
+        conn.close()
+    return int(pages) * int(size)
+
+
+def test_a_flood_costs_the_disk_nothing_and_is_closed_with_1008(live: Live) -> None:
+    """repro 3: dropped commands were stored one row each (10 s: +50 MB)."""
+    trial = live.create(overrides={"display.on_disconnect": "continue", "sim.duration": 60})
+    tid = trial["id"]
+    live.act(tid, "start")
+    live.http.get(f"/api/trials/{tid}/events")  # flushes: the baseline is on disk
+    before = _db_bytes(live.tmp)
+    sent = 0
+    msg = b'{"type":"command","v":1,"seq":%d,"vx":0.05,"vy":0.0}'
+    t0 = time.monotonic()
+    with live.ws(trial) as p:
+        recv(p, "hello")
+        with pytest.raises(ConnectionClosed) as info:
+            while sent < 400_000 and time.monotonic() - t0 < 5:  # bounded either way
+                p.send((msg % sent).decode())
+                sent += 1
+            while time.monotonic() - t0 < 40:  # not closed yet: wait for it
+                p.recv(timeout=5)
+        closed_after = time.monotonic() - t0
+    rcvd = info.value.rcvd
+    assert rcvd is not None and rcvd.code == 1008, rcvd
+    assert "message flood" in rcvd.reason and "FLOOD_FACTOR" in rcvd.reason
+    with live.ws(trial) as p:  # the participant may come back; the trial ran on
+        recv(p, "hello")
+        send(p, type="ping", id=1)
+        still_live(live, trial, p)
+    live.act(tid, "stop")
+    events = live.events(tid)
+    dropped = sum(e["dropped"] for e in events if e["kind"] == "rate-limited")
+    cmds = live.http.get(f"/api/trials/{tid}/commands").json()
+    growth = _db_bytes(live.tmp) - before  # samples included (about 25 kB a second here)
+    print(
+        f"\nflood: {sent} commands in {closed_after:.2f} s until the 1008 close; "
+        f"{len(cmds)} stored, {dropped} counted as dropped; DB +{growth / 1e3:.0f} kB"
+    )
+    assert dropped > 0 and len(cmds) + dropped <= sent
+    assert all(c["status"] != "rate-limited" for c in cmds)
+    assert growth < 1_000_000  # done-when: the database grows by less than 1 MB
+
+
+def test_the_commands_route_pages(live: Live) -> None:
+    trial = live.create()
+    tid = trial["id"]
+    live.act(tid, "start")
+    with live.ws(trial) as p:
+        recv(p, "hello")
+        for seq in range(6):
+            send(p, type="command", seq=seq, vx=0.01, vy=0.0)
+            time.sleep(0.02)  # under the rate
+        frames_until(p, lambda m: m["seq"] == 5)
+    live.act(tid, "stop")
+    url = f"/api/trials/{tid}/commands"
+    page = live.http.get(url, params={"limit": 4})
+    assert [c["seq"] for c in page.json()] == [0, 1, 2, 3]
+    assert 'rel="next"' in page.headers["link"] and "offset=4" in page.headers["link"]
+    rest = live.http.get(url, params={"limit": 4, "offset": 4})
+    assert [c["seq"] for c in rest.json()] == [4, 5] and "link" not in rest.headers
+    assert set(rest.json()[0]) == {"wall", "t", "seq", "vx", "vy", "ux", "uy", "status"}
+    too_many = live.http.get(url, params={"limit": 10**6})
+    assert too_many.status_code == 422
+
+
+def test_a_frozen_participant_is_disconnected_by_its_heartbeat(live: Live) -> None:
+    """repro 9: a SIGSTOPped client with its socket open ran on for 37 s."""
+    trial = live.create(overrides={"sim.duration": 60})
+    tid = trial["id"]
+    live.act(tid, "start")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server", "operate", trial["participant_url"], "--duration", "60"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        end = time.monotonic() + 20
+        while "connect" not in [e["kind"] for e in live.events(tid)]:
+            assert time.monotonic() < end and proc.poll() is None, "hrn operate did not join"
+            time.sleep(0.05)
+        time.sleep(0.5)  # it drives for a while
+        assert live.trial(tid)["state"] == "running"
+        proc.send_signal(signal.SIGSTOP)
+        stopped = time.time()
+        end = time.monotonic() + 15  # well under uvicorn's ping timeout (20 s + 20 s)
+        while True:
+            events = live.events(tid)
+            gone = [e for e in events if e["kind"] == "disconnect"]
+            if gone or time.monotonic() > end:
+                break
+            time.sleep(0.02)
+        assert gone, "no disconnect event within 15 s of SIGSTOP"
+        print(f"\nheartbeat: disconnect {1e3 * (gone[0]['wall'] - stopped):.0f} ms after SIGSTOP")
+        assert gone[0]["policy"] == "pause" and gone[0]["reason"].startswith("heartbeat")
+        view = live.trial(tid)
+        assert view["state"] == "paused" and view["pause_reason"] == "disconnect"
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        proc.kill()
+        proc.wait(10)
+    live.act(tid, "stop")
+
+
+def test_hello_announces_the_heartbeat_and_an_idle_pinging_participant_stays(
+    live: Live,
+) -> None:
+    trial = live.create()
+    with live.ws(trial) as p:
+        hello = recv(p, "hello")
+        assert hello["heartbeat"] == protocol.HEARTBEAT
+        end = time.monotonic() + 3 * protocol.HEARTBEAT
+        n = 0
+        while time.monotonic() < end:
+            send(p, type="ping", id=n)
+            assert recv(p, "pong")["id"] == n
+            n += 1
+            time.sleep(protocol.HEARTBEAT / 4)
+        assert live.trial(trial["id"])["participant_connected"] is True
+    with live.ws(trial) as p:  # silent: closed with the heartbeat's code, the reason named
+        recv(p, "hello")
+        with pytest.raises(ConnectionClosed) as info:
+            while True:
+                p.recv(timeout=10)
+        assert info.value.rcvd is not None and info.value.rcvd.code == protocol.HEARTBEAT_CLOSE
+        assert "HEARTBEAT = 1 s" in info.value.rcvd.reason
