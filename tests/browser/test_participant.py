@@ -191,3 +191,24 @@ def test_a_wrong_link_says_so(server: Server, page: Page) -> None:
     assert "token" in page.locator("#overlay-text").inner_text()
     page.goto(f"{server.url}/")
     assert "trial link" in page.locator("#overlay-title").inner_text()
+
+
+def test_an_idle_page_keeps_the_heartbeat(server: Server, page: Page) -> None:
+    """No input for several heartbeats: the page pings, so the trial does not take it for a
+    frozen page (which the server disconnects after ``heartbeat`` s of silence)."""
+    sent: list[dict[str, Any]] = []
+
+    def on_socket(ws: WebSocket) -> None:
+        ws.on("framesent", lambda payload: sent.append(json.loads(payload)))
+
+    page.on("websocket", on_socket)
+    trial = open_running(server, page)
+    heartbeat = page.evaluate("window.hrnParticipant.hello.heartbeat")
+    assert heartbeat == 1.0
+    page.wait_for_timeout(4000 * heartbeat)  # (Playwright delivers the socket events meanwhile)
+    view = server.http.get(f"/api/trials/{trial['id']}").json()
+    assert view["state"] == "running" and view["participant_connected"] is True, view
+    assert sum(m["type"] == "ping" for m in sent) >= 8, sent[-5:]
+    kinds = [e["kind"] for e in server.http.get(f"/api/trials/{trial['id']}/events").json()]
+    assert "disconnect" not in kinds, kinds
+    server.act(trial["id"], "stop")

@@ -5,6 +5,12 @@
 /** The protocol version this client speaks. */
 export const VERSION = 1;
 
+/** Seconds of silence after which the server counts a participant as gone, until `hello`
+ * says otherwise (server/protocol.py HEARTBEAT). */
+const DEFAULT_HEARTBEAT = 1.0;
+/** A ping goes out when nothing was sent for this fraction of the heartbeat. */
+const IDLE_FRACTION = 0.25;
+
 /** Error codes after which reconnecting cannot help. */
 const FINAL_ERRORS = new Set(["forbidden", "not-found", "model-driven", "version"]);
 
@@ -62,6 +68,11 @@ export function dispatch(msg, handlers) {
  *
  * Handlers: `hello`, `frame`, `status`, `error` (as `dispatch`), and
  * `connection({open, final, retryIn, reason})` on every change of the connection.
+ *
+ * Heartbeat: while open, a `ping` goes out whenever nothing was sent for a quarter of the
+ * server's `heartbeat` (from `hello`), so that a page that stops running (a frozen tab, a
+ * stopped process) is told from an idle one. A hidden tab whose timers the browser slows
+ * below that may be counted as gone; it rejoins when it runs again.
  */
 export class TrialSocket {
   /**
@@ -77,6 +88,9 @@ export class TrialSocket {
     this.lastError = null;
     this.attempt = 0;
     this.timer = null;
+    this.heartbeat = DEFAULT_HEARTBEAT; // s
+    this.sentAt = 0; // performance.now() of the last message sent
+    this.pinger = null;
   }
 
   /** Whether messages can be sent now. */
@@ -92,11 +106,15 @@ export class TrialSocket {
     this.ws = ws;
     ws.addEventListener("open", () => {
       this.attempt = 0;
+      this.sentAt = performance.now();
+      clearInterval(this.pinger);
+      this.pinger = setInterval(() => this.keepAlive(), 50);
       this.handlers.connection({ open: true, final: false, retryIn: 0, reason: "" });
     });
     ws.addEventListener("message", ({ data }) => {
       const msg = JSON.parse(data);
       if (msg.type === "error") this.lastError = msg;
+      if (msg.type === "hello" && typeof msg.heartbeat === "number") this.heartbeat = msg.heartbeat;
       dispatch(msg, this.handlers);
     });
     ws.addEventListener("close", (event) => this.closed(ws, event));
@@ -105,6 +123,7 @@ export class TrialSocket {
   closed(ws, event) {
     if (ws !== this.ws) return;
     this.ws = null;
+    clearInterval(this.pinger);
     const code = this.lastError?.code;
     const over = event.code === 1000 && /finished|interrupted/.test(event.reason);
     this.final = this.final || over || FINAL_ERRORS.has(code);
@@ -133,18 +152,28 @@ export class TrialSocket {
     if (!this.open) return -1;
     const seq = this.seq++;
     this.ws.send(JSON.stringify({ type: "command", v: VERSION, seq, vx, vy }));
+    this.sentAt = performance.now();
     return seq;
   }
 
   /** Send a ping; the server answers with a pong carrying the same id. */
   ping(id) {
-    if (this.open) this.ws.send(JSON.stringify({ type: "ping", v: VERSION, id }));
+    if (!this.open) return;
+    const msg = id === undefined ? { type: "ping", v: VERSION } : { type: "ping", v: VERSION, id };
+    this.ws.send(JSON.stringify(msg));
+    this.sentAt = performance.now();
+  }
+
+  /** Ping if nothing was sent for a quarter of the heartbeat (runs every 50 ms). */
+  keepAlive() {
+    if (performance.now() - this.sentAt >= IDLE_FRACTION * this.heartbeat * 1000) this.ping();
   }
 
   /** Close for good (no reconnect). */
   close() {
     this.final = true;
     clearTimeout(this.timer);
+    clearInterval(this.pinger);
     if (this.ws) this.ws.close(1000, "page closed");
   }
 }
