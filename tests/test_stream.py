@@ -18,7 +18,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection
 
 from server import protocol
-from tests.servers import Live, recv, send, thread_server
+from tests.servers import Live, recv, send, thread_server, trial_token
 
 ROBOT_KEYS = {"q", "eta", "xi", "energy", "metrics", "overruns"}
 
@@ -459,3 +459,20 @@ def test_hello_announces_the_heartbeat_and_an_idle_pinging_participant_stays(
                 p.recv(timeout=10)
         assert info.value.rcvd is not None and info.value.rcvd.code == protocol.HEARTBEAT_CLOSE
         assert "HEARTBEAT = 1 s" in info.value.rcvd.reason
+
+
+def test_refusals_do_not_tell_a_valid_link_token_from_a_wrong_one(live: Live) -> None:
+    trial = live.create()
+    other = live.create()
+    link = trial_token(other)  # a valid token, of another trial
+    wrong = "x" * len(link)
+    texts = []
+    for token in (link, wrong):
+        r = live.http.get("/api/trials", headers={"Authorization": f"Bearer {token}"})
+        assert r.status_code == 403
+        texts.append(r.json()["detail"])
+        with live.ws(trial, token=token) as ws:
+            texts.append(refused(ws)["message"])
+        with live.ws(trial, "observer", token=token) as ws:
+            texts.append(refused(ws)["message"])
+    assert texts[:3] == texts[3:], texts

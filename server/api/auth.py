@@ -39,13 +39,13 @@ def require_experimenter(
     token = credentials.credentials
     if secrets.compare_digest(token.encode(), server.settings.token.encode()):
         return
-    if server.recorder.trial_by_token(token) is not None:
-        raise HTTPException(
-            403,
-            "this is a participant or observer link's token: it opens only its own trial's "
-            "websocket; this endpoint needs the experimenter token",
-        )
-    raise HTTPException(403, "the token sent is not the experimenter token")
+    # One text whatever the token is: the answer must not tell a valid link token from a
+    # wrong one.
+    raise HTTPException(
+        403,
+        "the token sent is not the experimenter token (a participant or observer link's "
+        "token opens only its own trial's websocket)",
+    )
 
 
 Experimenter = Depends(require_experimenter)
