@@ -186,13 +186,13 @@ async def operate(
         pings: dict[int, float] = {}
         idle = IDLE_FRACTION * float(hello.get("heartbeat", HEARTBEAT))
         next_ping = time.monotonic()
-        sent = time.monotonic()
+        last_sent = time.monotonic()
         measured = 0
         while True:
             now = time.monotonic()
             if duration is not None and now - start >= duration:
                 break
-            if now >= next_ping or now - sent >= idle:
+            if now >= next_ping or now - last_sent >= idle:
                 ping: dict[str, Any] = {"type": "ping", "v": VERSION}
                 if now >= next_ping:  # a measured one
                     ping["id"] = measured
@@ -200,7 +200,7 @@ async def operate(
                     measured += 1
                     next_ping += PING_EVERY
                 await ws.send(orjson.dumps(ping).decode())
-                sent = now
+                last_sent = now
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=idle)
             except TimeoutError:
@@ -229,7 +229,7 @@ async def operate(
                     ).decode()
                 )
                 pending[seq] = time.perf_counter()
-                sent = time.monotonic()
+                last_sent = time.monotonic()
                 seq += 1
                 report.commands += 1
             elif kind == "status":

@@ -13,8 +13,9 @@ place where client numbers are checked) and hands the command to the trial, whic
 - **Clamp**: a command faster than vmax is scaled down to it (``server.speed.cap``).
 - **Dead-man**: a command older than ``deadman`` s counts as zero (a command exactly
   ``deadman`` s old still applies).
-- **Flood** (:class:`Flood`, one per connection): a client that sends more than ``limit``
-  messages a second for ``FLOOD_SECONDS`` seconds in a row is closed with code 1008.
+- **Flood** (:class:`Flood`, one per connection): at most ``limit`` messages a second are
+  read from a client (the rest waits in its socket); one that keeps the reader at that limit
+  for ``FLOOD_SECONDS`` seconds in a row is closed with code 1008.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ BURST_SECONDS = 0.1
 BURST_MIN = 2.0
 #: Counts of dropped commands are reported at most this often (s).
 REPORT_PERIOD = 1.0
-#: A connection is closed after this many seconds in a row over its message limit.
+#: A connection is closed after this many seconds in a row at its message limit.
 FLOOD_SECONDS = 3
 #: A connection's message limit, as a multiple of the command rate (at least FLOOD_MIN).
 FLOOD_FACTOR = 4.0
@@ -167,15 +168,20 @@ class CommandGate:
 
 
 class Flood:
-    """One connection's message count per second: :meth:`arrive` turns True once the client
-    has sent more than ``limit`` messages in each of ``seconds`` one-second windows in a row.
+    """One connection's read budget: at most ``limit`` messages a second are read.
+
+    :meth:`arrive` counts a message and says how long to wait before reading the next: 0
+    under the limit, else until the current one-second window ends. The websocket layer
+    waits, so a flood costs the event loop at most ``limit`` messages a second; the rest
+    waits in the client's socket buffers (TCP pushes back on the sender). A client that
+    fills ``seconds`` windows in a row is :attr:`flooding`, and is closed with 1008.
 
     Parameters
     ----------
     limit : float
-        Messages per second allowed (``flood_limit(command_rate)``).
+        Messages per second read (``flood_limit(command_rate)``).
     seconds : int
-        Windows in a row over the limit before the connection is closed.
+        Full windows in a row before the connection counts as a flood.
     """
 
     def __init__(self, limit: float, seconds: int = FLOOD_SECONDS) -> None:
@@ -183,29 +189,35 @@ class Flood:
         self.seconds = seconds
         self._start: float | None = None
         self._count = 0
-        self._over = 0
+        self._full = 0
 
-    def arrive(self, now: float) -> bool:
-        """One message at ``now`` (s); whether the connection is now flooding."""
+    @property
+    def flooding(self) -> bool:
+        return self._full >= self.seconds
+
+    def arrive(self, now: float) -> float:
+        """Count one message at ``now`` (s); return the seconds to wait before the next."""
         start = self._start
         if start is None:
-            self._start = now
+            start = self._start = now
         elif now - start >= 1.0:
-            over = self._count > self.limit
+            full = self._count >= self.limit
             if now - start < 2.0:  # the next window, which holds this message
-                self._over = self._over + 1 if over else 0
-                self._start = start + 1.0
+                self._full = self._full + 1 if full else 0
+                start = self._start = start + 1.0
             else:  # a whole window without a message breaks the run
-                self._over = 0
-                self._start = now
+                self._full = 0
+                start = self._start = now
             self._count = 0
         self._count += 1
-        return self._over >= self.seconds
+        if self._count >= self.limit:
+            return max(0.0, start + 1.0 - now)
+        return 0.0
 
     def reason(self) -> str:
         """The close reason (at most 123 bytes)."""
         return (
-            f"message flood: over {self.limit:g} messages/s for {self.seconds} s "
+            f"message flood: {self.limit:g} messages/s or more for {self.seconds} s "
             "(limit FLOOD_FACTOR x command_rate)"
         )
 

@@ -132,25 +132,46 @@ def test_drops_are_counted_and_reported_once_a_period() -> None:
     assert gate.drops(10.0) == 0
 
 
-def test_a_flood_is_closed_after_its_seconds_in_a_row() -> None:
+def _reader(flood: Flood, send_hz: float, seconds: float) -> tuple[int, float | None]:
+    """A client that would send at send_hz, read as the websocket layer reads it (waiting
+    when told): messages read, and when the flood was found (None: never)."""
+    now, read = 0.0, 0
+    while now < seconds:
+        wait = flood.arrive(now)
+        if flood.flooding:
+            return read, now
+        read += 1
+        now += max(wait, 1.0 / send_hz)
+    return read, None
+
+
+def test_a_flood_is_read_at_the_limit_then_closed() -> None:
     limit = flood_limit(100.0)
     assert limit == 400.0 and flood_limit(1.0) == 200.0
-    flood = Flood(limit)
-    hz = 1000.0
-    flooded_at = None
-    for i in range(int(10 * hz)):
-        if flood.arrive(i / hz):
-            flooded_at = i / hz
-            break
-    assert flooded_at == FLOOD_SECONDS  # the first message after three full windows
-    assert "400 messages/s for 3 s" in flood.reason()
+    read, found = _reader(Flood(limit), send_hz=1e6, seconds=10.0)
+    # Exactly the limit read in each full window, then found at the start of the next.
+    assert found == pytest.approx(float(FLOOD_SECONDS))
+    assert read == FLOOD_SECONDS * 400
+    assert "400 messages/s or more for 3 s" in Flood(limit).reason()
+
+
+def test_the_read_budget_waits_until_the_window_ends() -> None:
+    flood = Flood(4.0, seconds=2)
+    assert [flood.arrive(0.1 * i) for i in range(3)] == [0.0, 0.0, 0.0]
+    assert flood.arrive(0.3) == pytest.approx(0.7)  # the 4th of the window
+    assert flood.arrive(1.0) == 0.0 and not flood.flooding  # one full window so far
+    for i in range(3):
+        flood.arrive(1.0 + 0.01 * i)
+    assert flood.arrive(2.0) == 0.0 and flood.flooding  # two full windows in a row
 
 
 def test_a_flood_that_pauses_starts_over_and_a_steady_client_is_never_closed() -> None:
     flood = Flood(100.0, seconds=2)
-    for i in range(200):  # one second over the limit
-        assert not flood.arrive(i / 200)
-    for i in range(5):  # then two seconds of silence, a few messages
-        assert not flood.arrive(3.0 + i * 0.1)
-    steady = Flood(100.0)
-    assert not any(steady.arrive(i / 100) for i in range(6000))  # exactly the limit
+    for i in range(100):  # one full window
+        flood.arrive(i / 100)
+    for i in range(5):  # then a silent window, a few messages
+        flood.arrive(2.5 + i * 0.1)
+        assert not flood.flooding
+    # Just under the limit for a minute: never waits, never closed.
+    read, found = _reader(Flood(400.0), send_hz=399.0, seconds=60.0)
+    assert found is None and read >= 399 * 60

@@ -7,12 +7,12 @@ participant sends ``command`` messages; anyone may ``ping``. A bad message gets 
 and the connection stays open.
 
 What one message costs the event loop is O(1) and small (a parse without pydantic, a token
-bucket, a counter): a flood of them cannot stall the trial. Replies to a client (``error``,
-``pong``) are limited to ``REPLY_RATE`` a second, so a flood cannot grow the client's queue;
-a client that sends more than ``command.flood_limit(command_rate)`` messages a second for
-``FLOOD_SECONDS`` s is closed with 1008. uvicorn reads the next message only once this
-handler has taken the previous one, so what a client sends beyond that waits in its own
-socket buffers, not in the server's memory.
+bucket, a counter), and the handler yields to the loop after each one. At most
+``command.flood_limit(command_rate)`` messages a second are read from one client: uvicorn
+reads the socket only once this handler has taken what it holds, so the rest waits in the
+client's socket buffers (TCP slows the sender), not in the server's memory or time. A client
+kept at that limit for ``FLOOD_SECONDS`` s is closed with 1008. Replies (``error``,
+``pong``) are limited to ``REPLY_RATE`` a second, so a flood cannot grow a client's queue.
 
 Heartbeat: a participant silent for more than ``protocol.HEARTBEAT`` s (no command, no ping:
 a frozen page, a stopped process with its socket open) counts as gone: its trial's
@@ -27,6 +27,7 @@ import contextlib
 import time
 
 from fastapi import APIRouter, WebSocket
+from starlette.types import Message
 
 from server import protocol
 from server.api.auth import websocket_refusal
@@ -167,39 +168,48 @@ class _Connection:
                 await receiving
 
     async def receive(self) -> None:
-        ws, live, client = self.ws, self.live, self.client
-        participant = self.role == "participant"
-        monotonic = time.monotonic
+        ws, monotonic = self.ws, time.monotonic
         while True:
             msg = await ws.receive()
             if msg["type"] == "websocket.disconnect":
                 return
             now = self.last = monotonic()
-            if self.flood.arrive(now):
+            wait = self.flood.arrive(now)
+            if self.flood.flooding:
                 self.close(POLICY_CLOSE, self.flood.reason())
                 return
-            live.handoff()  # a tick that is due goes first
-            data = msg.get("text")
-            if data is None:
-                data = msg.get("bytes") or b""
-            try:
-                parsed = protocol.parse_client(data)
-            except BadMessage as exc:
-                e = exc.error
-                self.reply(protocol.error(e.code, e.message, e.field, e.value), now)
-                continue
-            if not isinstance(parsed, Command):
-                self.reply(protocol.pong(parsed, time.time()), now)
-            elif not participant:
-                why = f"role {self.role} is read-only: only the participant sends commands"
-                self.reply(protocol.error("read-only", why), now)
-            elif live.command(parsed, now).status == "rate-limited" and live.rate_warning_due(now):
-                client.send(
-                    protocol.error(
-                        "rate-limit",
-                        f"at most display.command_rate = {live.display.command_rate:g} "
-                        "commands/s are accepted; the excess is dropped (and counted)",
-                        "seq",
-                        parsed.seq,
-                    )
+            self._take(msg, now)
+            # Let the frames and the other clients go before the next message (uvicorn may
+            # hold many already read), and read no more than the budget allows: the client
+            # is not silent while it waits for us.
+            if wait:
+                self.last = now + wait
+            await asyncio.sleep(wait)
+
+    def _take(self, msg: Message, now: float) -> None:
+        live, client = self.live, self.client
+        live.handoff()  # a tick that is due goes first
+        data = msg.get("text")
+        if data is None:
+            data = msg.get("bytes") or b""
+        try:
+            parsed = protocol.parse_client(data)
+        except BadMessage as exc:
+            e = exc.error
+            self.reply(protocol.error(e.code, e.message, e.field, e.value), now)
+            return
+        if not isinstance(parsed, Command):
+            self.reply(protocol.pong(parsed, time.time()), now)
+        elif self.role != "participant":
+            why = f"role {self.role} is read-only: only the participant sends commands"
+            self.reply(protocol.error("read-only", why), now)
+        elif live.command(parsed, now).status == "rate-limited" and live.rate_warning_due(now):
+            client.send(
+                protocol.error(
+                    "rate-limit",
+                    f"at most display.command_rate = {live.display.command_rate:g} "
+                    "commands/s are accepted; the excess is dropped (and counted)",
+                    "seq",
+                    parsed.seq,
                 )
+            )
