@@ -11,7 +11,9 @@ Prints, per run and as the median of RUNS runs:
 - commands sent, stored (``GET .../commands``), counted as dropped (``rate-limited``
   events), and the 1008 closes,
 - the database's growth (checkpointed: the WAL only grows until a checkpoint),
-- frames per second the observer got (the display rate is 60).
+- frames per second the observer got (the display rate is 60), and the server's CPU use.
+
+``--hz 60`` runs the same with a participant that sends 60 commands a second (the baseline).
 
 Targets (issue 8, done-when): lateness p99 < 2 ms on an otherwise idle machine, the database
 grows by less than 1 MB. Not collected by pytest (outside tests/).
@@ -61,6 +63,12 @@ def db_bytes(path: Path) -> int:
     return int(pages) * int(size)
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (s), from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def flood_process(url: str, seconds: float, hz: float, conn: Connection) -> None:
     """Send commands as fast as the socket takes them (or at ``hz``, if > 0: the baseline)
     for ``seconds``; reconnect after a close. Sends back (commands sent, closes with 1008)."""
@@ -108,7 +116,7 @@ async def observe(url: str, until: float) -> int:
     return frames
 
 
-async def one_run(base: str, db: Path, seconds: float, hz: float) -> dict[str, Any]:
+async def one_run(base: str, db: Path, seconds: float, hz: float, pid: int) -> dict[str, Any]:
     headers = {"Authorization": f"Bearer {TOKEN}"}
     async with httpx.AsyncClient(base_url=base, headers=headers, timeout=30) as http:
         r = await http.post(
@@ -133,10 +141,12 @@ async def one_run(base: str, db: Path, seconds: float, hz: float) -> dict[str, A
             args=(f"{ws}?role=participant&token={ptoken}", seconds, hz, child),
         )
         proc.start()
+        cpu0, wall0 = cpu_seconds(pid), time.monotonic()
         frames = await observe(f"{ws}?role=observer&token={TOKEN}", time.monotonic() + seconds)
+        view = (await http.get(f"/api/trials/{tid}")).json()  # timing over the flood
+        cpu = (cpu_seconds(pid) - cpu0) / (time.monotonic() - wall0)
         sent, closes = await asyncio.to_thread(parent.recv)
         proc.join(30)
-        view = (await http.get(f"/api/trials/{tid}")).json()
         await http.post(f"/api/trials/{tid}/stop")
         events = (await http.get(f"/api/trials/{tid}/events")).json()
         stored = len((await http.get(f"/api/trials/{tid}/commands")).json())
@@ -155,6 +165,7 @@ async def one_run(base: str, db: Path, seconds: float, hz: float) -> dict[str, A
         "closes": closes,
         "growth_kb": growth / 1e3,
         "fps": frames / seconds,
+        "cpu": 100 * cpu,
     }
 
 
@@ -163,7 +174,8 @@ def show(name: str, r: dict[str, Any]) -> None:
         f"{name}: lateness p50 {r['p50']:.3f} ms, p99 {r['p99']:.3f} ms, max {r['max']:.2f} ms, "
         f"overruns {r['overruns']:.0f} of {r['ticks']:.0f} ticks; sent {r['sent']:.0f}, "
         f"stored {r['stored']:.0f}, dropped {r['dropped']:.0f}, 1008 closes {r['closes']:.0f}; "
-        f"DB +{r['growth_kb']:.0f} kB; observer {r['fps']:.1f} frames/s"
+        f"DB +{r['growth_kb']:.0f} kB; observer {r['fps']:.1f} frames/s; server CPU "
+        f"{r['cpu']:.0f}%"
     )
 
 
@@ -223,7 +235,7 @@ def main() -> int:
                 for i in range(args.runs):
                     r = asyncio.run(
                         asyncio.wait_for(
-                            one_run(base, db, args.seconds, args.hz), args.seconds + 90
+                            one_run(base, db, args.seconds, args.hz, proc.pid), args.seconds + 90
                         )
                     )
                     show(f"  run {i + 1}", r)

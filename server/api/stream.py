@@ -43,6 +43,8 @@ router = APIRouter()
 REPLY_RATE = 20.0
 #: How often the heartbeat of a participant is checked (s).
 HEARTBEAT_CHECK = 0.05
+#: A flooding client's connection is dropped this long after its close frame went out (s).
+FLOOD_DROP_AFTER = 1.0
 
 __all__ = ["FLOOD_SECONDS", "HEARTBEAT_CHECK", "REPLY_RATE", "router"]
 
@@ -111,9 +113,26 @@ async def trial_stream(
             live.leave(client)
         if conn.closing:  # let the close queued (flood, heartbeat) go out first
             await asyncio.wait({pump}, timeout=0.5)
+            if conn.flooded:
+                _stop_reading(ws)
         pump.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await pump
+
+
+def _stop_reading(ws: WebSocket) -> None:
+    """Read nothing more from a flooding client, and drop its connection FLOOD_DROP_AFTER s
+    after the close frame.
+
+    After a close, uvicorn reads (and parses, and discards) everything the client sent
+    before its close reply: after a flood, megabytes held in the socket buffers, a second of
+    the event loop's time. The transport is uvicorn's (reached through the ASGI receive
+    callable it hands to the app); with another server, this does nothing and the close
+    is the server's ordinary one."""
+    transport = getattr(getattr(ws._receive, "__self__", None), "transport", None)
+    if isinstance(transport, asyncio.Transport) and not transport.is_closing():
+        transport.pause_reading()
+        asyncio.get_running_loop().call_later(FLOOD_DROP_AFTER, transport.close)
 
 
 def _closer(ws: WebSocket) -> Close:
@@ -135,6 +154,7 @@ class _Connection:
         self.flood = Flood(flood_limit(live.display.command_rate))
         self.replies = TokenBucket(REPLY_RATE, REPLY_RATE)
         self.closing = False
+        self.flooded = False
 
     def reply(self, text: str, now: float) -> None:
         if self.replies.take(now):
@@ -176,6 +196,7 @@ class _Connection:
             now = self.last = monotonic()
             wait = self.flood.arrive(now)
             if self.flood.flooding:
+                self.flooded = True
                 self.close(POLICY_CLOSE, self.flood.reason())
                 return
             self._take(msg, now)
