@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import ClientConnection
+from websockets.sync.client import ClientConnection, connect
 
 from server import protocol
 from tests.servers import Live, recv, send, thread_server, trial_token
@@ -345,7 +345,9 @@ def test_a_flood_costs_the_disk_nothing_and_is_closed_with_1008(live: Live) -> N
     sent = 0
     msg = b'{"type":"command","v":1,"seq":%d,"vx":0.05,"vy":0.0}'
     t0 = time.monotonic()
-    with live.ws(trial) as p:
+    url = f"{live.ws_base}/ws/trials/{tid}?role=participant&token={trial_token(trial)}"
+    # max_queue=None: the frames it does not read meanwhile do not stop it reading the close.
+    with connect(url, compression=None, max_queue=None, close_timeout=2) as p:
         recv(p, "hello")
         with pytest.raises(ConnectionClosed) as info:
             while sent < 400_000 and time.monotonic() - t0 < 5:  # bounded either way

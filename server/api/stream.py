@@ -121,14 +121,15 @@ async def trial_stream(
 
 
 def _stop_reading(ws: WebSocket) -> None:
-    """Read nothing more from a flooding client, and drop its connection FLOOD_DROP_AFTER s
-    after the close frame.
+    """Read nothing more from a flooding client, and drop its connection FLOOD_DROP_AFTER
+    s after the close frame.
 
-    After a close, uvicorn reads (and parses, and discards) everything the client sent
-    before its close reply: after a flood, megabytes held in the socket buffers, a second of
-    the event loop's time. The transport is uvicorn's (reached through the ASGI receive
-    callable it hands to the app); with another server, this does nothing and the close
-    is the server's ordinary one."""
+    After a close, uvicorn reads, parses and discards everything the client sent before its
+    close reply: after a flood, megabytes held in the socket buffers, a second of the event
+    loop's time. Instead, reading stops (the client still reads the close frame) and the
+    connection is dropped. The transport is uvicorn's (reached through the ASGI receive
+    callable it hands to the app); with another server, this does nothing and the close is
+    the server's ordinary one."""
     transport = getattr(getattr(ws._receive, "__self__", None), "transport", None)
     if isinstance(transport, asyncio.Transport) and not transport.is_closing():
         transport.pause_reading()
