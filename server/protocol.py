@@ -31,7 +31,6 @@ robot (q, xi and the bodies eta), the energy terms and the metrics so far.
 
 from __future__ import annotations
 
-import math
 from typing import Annotated, Any, Literal
 
 import orjson
@@ -229,7 +228,7 @@ class Command(_Message):
 
 PingId = (
     Annotated[int, Field(strict=True, gt=-SEQ_LIMIT, lt=SEQ_LIMIT)]
-    | Annotated[float, Field(strict=True, allow_inf_nan=False)]
+    | Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-SEQ_LIMIT, le=SEQ_LIMIT)]
     | Annotated[str, Field(max_length=PING_ID_LIMIT)]
     | None
 )
@@ -331,7 +330,7 @@ def _ping(raw: dict[str, Any]) -> Ping:
     ok = (
         pid is None
         or (kind is int and -SEQ_LIMIT < pid < SEQ_LIMIT)
-        or (kind is float and math.isfinite(pid))
+        or (kind is float and -SEQ_LIMIT <= pid <= SEQ_LIMIT)
         or (kind is str and len(pid) <= PING_ID_LIMIT)
     )
     if not ok:
@@ -361,7 +360,7 @@ def parse_client(data: str | bytes) -> Command | Ping:
         raise _bad(
             "v",
             v,
-            f"this server speaks protocol v = {VERSION}; got v = {_shown(v)}",
+            f"expected protocol v = {VERSION} (the one this server speaks), got v = {_shown(v)}",
             code="version",
         )
     kind = raw.get("type")

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from typing import Any
 
 import numpy as np
+import orjson
 import pytest
+from pydantic import ValidationError
 
 from server import protocol
 from server.broadcast import Frames, Trail
@@ -116,3 +119,101 @@ def test_a_client_hands_off_to_the_runner_before_every_send() -> None:
     thread.start()
     thread.join(30)
     assert log == ["handoff", "hello", "handoff", "frame", "close 1000"]
+
+
+# -- strict client numbers: the fast check and the models agree ------------------------------
+
+_MESSAGES = [
+    {"type": "command", "v": 1, "seq": 0, "vx": 0.0, "vy": 0},
+    {"type": "command", "seq": 2**53 - 1, "vx": -1000.0, "vy": 1000},
+    {"type": "command", "v": 1, "seq": 2**53, "vx": 0.1, "vy": 0.0},
+    {"type": "command", "v": 1, "seq": 2**63, "vx": 0.1, "vy": 0.0},
+    {"type": "command", "v": 1, "seq": "99999999999999999999999999", "vx": 0.1, "vy": 0},
+    {"type": "command", "v": 1, "seq": "7", "vx": 0.1, "vy": 0},
+    {"type": "command", "v": 1, "seq": 7.0, "vx": 0.1, "vy": 0},
+    {"type": "command", "v": 1, "seq": True, "vx": 0.1, "vy": 0},
+    {"type": "command", "v": 1, "seq": -1, "vx": 0.1, "vy": 0},
+    {"type": "command", "v": 1, "seq": 1, "vx": "0.1", "vy": 0},
+    {"type": "command", "v": 1, "seq": 1, "vx": True, "vy": 0},
+    {"type": "command", "v": 1, "seq": 1, "vx": 0.1, "vy": None},
+    {"type": "command", "v": 1, "seq": 1, "vx": 1000.5, "vy": 0},
+    {"type": "command", "v": 1, "seq": 1, "vx": [0.1], "vy": 0},
+    {"type": "command", "v": True, "seq": 1, "vx": 0.1, "vy": 0},
+    {"type": "ping", "v": 1},
+    {"type": "ping", "v": 1, "id": 3},
+    {"type": "ping", "v": 1, "id": "a" * 64},
+    {"type": "ping", "v": 1, "id": "a" * 65},
+    {"type": "ping", "v": 1, "id": True},
+    {"type": "ping", "v": 1, "id": 2**60},
+    {"type": "ping", "v": 1, "id": {"x": 1}},
+]
+
+
+@pytest.mark.parametrize("raw", _MESSAGES, ids=lambda m: orjson.dumps(m).decode()[:60])
+def test_the_fast_check_and_the_models_agree(raw: dict[str, Any]) -> None:
+    text = orjson.dumps(raw)
+    try:
+        fast: Command | Ping | None = parse_client(text)
+    except BadMessage as exc:
+        fast = None
+        err = exc.error
+        assert err.message and (err.field is not None or err.code != "bad-message"), err
+        if err.field is not None:
+            # The error names the field, the value sent, and the rule.
+            assert err.field in err.message and "expected" in err.message, err.message
+    if raw.get("v") is True:
+        assert fast is None  # the models take True for 1; the protocol does not
+        return
+    try:
+        model: Command | Ping | None = protocol.validate_client(raw)
+    except ValidationError:
+        model = None
+    assert (fast is None) == (model is None), (fast, model)
+    if fast is not None:
+        assert fast.model_dump() == model.model_dump()  # type: ignore[union-attr]
+
+
+def test_a_refusal_names_the_field_the_value_and_the_rule() -> None:
+    with pytest.raises(BadMessage) as info:
+        parse_client(b'{"type":"command","v":1,"seq":"99999999999999999999999999","vx":0,"vy":0}')
+    err = info.value.error
+    assert err.field == "seq" and err.value == "99999999999999999999999999"
+    assert "SEQ_LIMIT = 2^53" in err.message and "not a string" in err.message
+    with pytest.raises(BadMessage) as info:
+        parse_client(b'{"type":"command","v":1,"seq":1,"vx":"0.1","vy":0}')
+    assert info.value.error.message == (
+        'command.vx: expected a JSON number (m/s), not a string; got "0.1"'
+    )
+
+
+def test_the_builders_make_valid_messages() -> None:
+    status = protocol.status("running", 1.5, "human", "start", True)
+    assert isinstance(protocol.parse_server(protocol.encode(status)), protocol.Status)
+    bare = protocol.status("paused", 2.0, "zero", "estop")
+    assert "participant_connected" not in bare
+    err = protocol.parse_server(protocol.error("bad-message", "why", "vx", "0.1"))
+    assert isinstance(err, protocol.Error) and (err.field, err.value) == ("vx", "0.1")
+    ping = parse_client('{"type": "ping", "v": 1, "id": "abc"}')
+    assert isinstance(ping, Ping)
+    pong = protocol.parse_server(protocol.pong(ping, 12.5))
+    assert isinstance(pong, protocol.Pong) and (pong.id, pong.ts) == ("abc", 12.5)
+
+
+def test_parsing_a_command_is_cheap() -> None:
+    """O(1) and without a pydantic round trip: counted in calls, not timed."""
+    text = b'{"type":"command","v":1,"seq":12,"vx":0.1,"vy":-0.05}'
+    calls = 0
+    real = protocol._client_adapter.validate_python
+
+    def counting(*a: Any, **k: Any) -> Any:
+        nonlocal calls
+        calls += 1
+        return real(*a, **k)
+
+    protocol._client_adapter.validate_python = counting  # type: ignore[method-assign]
+    try:
+        for _ in range(100):
+            parse_client(text)
+    finally:
+        protocol._client_adapter.validate_python = real  # type: ignore[method-assign]
+    assert calls == 0
