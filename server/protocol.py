@@ -56,7 +56,6 @@ POLICY_CLOSE = 1008
 Role = Literal["participant", "observer", "experimenter"]
 State = Literal["created", "running", "paused", "finished", "interrupted"]
 Control = Literal["human", "model", "zero"]
-Finite = Annotated[float, Field(allow_inf_nan=False)]
 Point = tuple[float, float]
 
 
