@@ -44,7 +44,7 @@ REPLY_RATE = 20.0
 #: How often the heartbeat of a participant is checked (s).
 HEARTBEAT_CHECK = 0.05
 #: A flooding client's connection is dropped this long after its close frame went out (s).
-FLOOD_DROP_AFTER = 1.0
+FLOOD_DROP_AFTER = 0.5
 
 __all__ = ["FLOOD_SECONDS", "HEARTBEAT_CHECK", "REPLY_RATE", "router"]
 
@@ -121,19 +121,48 @@ async def trial_stream(
 
 
 def _stop_reading(ws: WebSocket) -> None:
-    """Read nothing more from a flooding client, and drop its connection FLOOD_DROP_AFTER
+    """Parse nothing more from a flooding client, and drop its connection FLOOD_DROP_AFTER
     s after the close frame.
 
     After a close, uvicorn reads, parses and discards everything the client sent before its
     close reply: after a flood, megabytes held in the socket buffers, a second of the event
-    loop's time. Instead, reading stops (the client still reads the close frame) and the
-    connection is dropped. The transport is uvicorn's (reached through the ASGI receive
-    callable it hands to the app); with another server, this does nothing and the close is
-    the server's ordinary one."""
-    transport = getattr(getattr(ws._receive, "__self__", None), "transport", None)
-    if isinstance(transport, asyncio.Transport) and not transport.is_closing():
-        transport.pause_reading()
-        asyncio.get_running_loop().call_later(FLOOD_DROP_AFTER, transport.close)
+    loop's time. Instead, what arrives is now discarded unparsed (so a sender blocked on
+    full buffers moves on and reads the close frame), and the connection is closed. The
+    transport is uvicorn's (reached through the ASGI receive callable it hands to the app);
+    with another server, this does nothing and the close is the server's ordinary one."""
+    inner = getattr(ws._receive, "__self__", None)
+    transport = getattr(inner, "transport", None)
+    if not isinstance(transport, asyncio.Transport) or not isinstance(inner, asyncio.Protocol):
+        return
+    if transport.is_closing():
+        return
+    transport.set_protocol(_Discard(inner))
+    if not transport.is_reading():
+        transport.resume_reading()
+    asyncio.get_running_loop().call_later(FLOOD_DROP_AFTER, transport.close)
+
+
+class _Discard(asyncio.Protocol):
+    """A connection being dropped: what arrives is discarded unparsed; the server's own
+    protocol still learns when the connection is lost."""
+
+    def __init__(self, inner: asyncio.Protocol) -> None:
+        self._inner = inner
+
+    def data_received(self, data: bytes) -> None:
+        pass
+
+    def eof_received(self) -> bool | None:
+        return None  # close
+
+    def pause_writing(self) -> None:
+        self._inner.pause_writing()
+
+    def resume_writing(self) -> None:
+        self._inner.resume_writing()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._inner.connection_lost(exc)
 
 
 def _closer(ws: WebSocket) -> Close:
