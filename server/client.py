@@ -30,8 +30,9 @@ import orjson
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
+from server import protocol
 from server.operator import Idle, OperatorModel, Proportional, Replay, Waypoints, parse_spec
-from server.protocol import HEARTBEAT, VERSION
+from server.protocol import HEARTBEAT
 from server.scenario import Operator, Problem, ScenarioError
 
 #: Seconds between pings measured for the report (more are sent to keep the heartbeat).
@@ -193,13 +194,13 @@ async def operate(
             if duration is not None and now - start >= duration:
                 break
             if now >= next_ping or now - last_sent >= idle:
-                ping: dict[str, Any] = {"type": "ping", "v": VERSION}
+                pid: int | None = None
                 if now >= next_ping:  # a measured one
-                    ping["id"] = measured
+                    pid = measured
                     pings[measured] = time.perf_counter()
                     measured += 1
                     next_ping += PING_EVERY
-                await ws.send(orjson.dumps(ping).decode())
+                await ws.send(protocol.ping(pid))
                 last_sent = now
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=idle)
@@ -223,11 +224,7 @@ async def operate(
                 if report.state != "running":
                     continue
                 u_h = model.command(msg["t"], np.array(z, dtype=np.float64))
-                await ws.send(
-                    orjson.dumps(
-                        {"type": "command", "v": VERSION, "seq": seq, "vx": u_h[0], "vy": u_h[1]}
-                    ).decode()
-                )
+                await ws.send(protocol.command(seq, u_h))
                 pending[seq] = time.perf_counter()
                 last_sent = time.monotonic()
                 seq += 1

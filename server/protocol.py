@@ -424,6 +424,19 @@ def pong(ping: Ping, ts: float) -> str:
     return encode(msg)
 
 
+def command(seq: int, u_h: tuple[float, float]) -> str:
+    """A ``command`` message (clients), encoded: u_h (m/s) and its ``seq``."""
+    return encode({"type": "command", "v": VERSION, "seq": seq, "vx": u_h[0], "vy": u_h[1]})
+
+
+def ping(id: int | str | None = None) -> str:
+    """A ``ping`` message (clients), encoded."""
+    msg: dict[str, Any] = {"type": "ping", "v": VERSION}
+    if id is not None:
+        msg["id"] = id
+    return encode(msg)
+
+
 def hello(**fields: Any) -> dict[str, Any]:
     """A ``hello`` message (see :class:`Hello` for the fields; the optional ones are left
     out when None)."""
