@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import logging
 import math
 import sqlite3
@@ -41,12 +42,12 @@ from typing import Any, Literal
 from server import protocol
 from server.broadcast import Broadcaster, Client, Frames
 from server.command import CommandGate, Verdict
-from server.drivers.session import DriverUnavailable, RobotSession, describe
-from server.drivers.watch import PausedBy, RobotWatch, claim, close_when_opened
+from server.drivers.session import DriverUnavailable, RobotSession
+from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.errors import Conflict
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, with_operator
-from server.params import plain, plan
+from server.params import Plan, plan
 from server.protocol import HEARTBEAT, Command, State
 from server.recorder import FloatArray, Recorder, TrialRecord
 from server.runner import EndReason, Runner
@@ -94,6 +95,10 @@ class LiveTrial:
         self.started: float | None = None
         self.ended: float | None = None
         self.pause_reason: str | None = None
+        #: What the trial runs now: the scenario with its operator model and the live
+        #: parameter changes so far (the base of the next change; ``scenario`` stays the
+        #: one it was created with).
+        self.current = self._with_model(scenario)
         self.display = scenario.display
         self.deadman = scenario.display.deadman
         self.gain = scenario.operator.gain
@@ -130,6 +135,9 @@ class LiveTrial:
         self.has_joined = False
         self.finished_task: asyncio.Task[None] | None = None
         self.broadcaster.start()
+
+    def _with_model(self, scenario: Scenario) -> Scenario:
+        return with_operator(scenario, self.record.operator) if self.record.operator else scenario
 
     def _make_runner(self, sim: Simulation, robots: RobotSession | None = None) -> Runner:
         return Runner(
@@ -188,20 +196,23 @@ class LiveTrial:
         interrupted = self._interrupting or error is not None
         self.ended = now
         scenario, tid, n = self.scenario, self.id, self.n
+        timing = self.runner.timing().as_dict() if self.runner.started else None
         if interrupted:
             why = "the server shut down" if error is None else f"error in the tick: {error!r}"
-            self.recorder.update_trial(tid, state="interrupted", ended=now, ticks=ticks)
+            self.recorder.update_trial(
+                tid, state="interrupted", ended=now, ticks=ticks, timing=timing
+            )
             self.recorder.event(tid, t, "interrupted", {"reason": why})
             if error is not None:
                 log.error("trial %s interrupted at t = %.3f s: %s", tid, t, why)
         else:
 
             def finish(conn: sqlite3.Connection) -> None:
-                summary = measure(conn, tid, n, scenario, contacts, s0, ticks)
+                summary = measure(conn, tid, n, scenario, contacts, s0, ticks, timing)
                 conn.execute(
-                    "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ? "
-                    "WHERE id = ?",
-                    (now, ticks, summary, tid),
+                    "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ?, "
+                    "timing = ? WHERE id = ?",
+                    (now, ticks, summary, None if timing is None else json.dumps(timing), tid),
                 )
 
             self.recorder.submit(finish)
@@ -243,36 +254,7 @@ class LiveTrial:
         if table is None:
             self.start()
             return
-        if self.connecting:
-            raise Conflict(f"cannot start trial {self.id}: it is connecting to its robots")
-        if self.closing:
-            raise Conflict(f"cannot start trial {self.id}: the server is shutting down")
-        claim(self, self._peers())
-        self.connecting = True
-        what = describe(table)
-        self.status(f"driver: connecting to the {what}")
-        opening = asyncio.ensure_future(asyncio.to_thread(RobotSession.open, self.scenario))
-        try:
-            # Shielded: if this request is cancelled, the thread still finishes, and a
-            # session it opened is closed rather than left sending to the robots.
-            session = await asyncio.shield(opening)
-        except asyncio.CancelledError:
-            opening.add_done_callback(close_when_opened)
-            raise
-        except (DriverUnavailable, ScenarioError) as exc:
-            log.warning("trial %s: cannot start: %s", self.id, exc)
-            self.recorder.event(
-                self.id, 0.0, "driver", {"event": "unavailable", "message": str(exc)}
-            )
-            self.status(f"driver: {exc}")
-            raise
-        finally:
-            self.connecting = False
-        if self.state != "created" or self.closing:
-            await asyncio.to_thread(session.close)
-            why = "the server is shutting down" if self.closing else f"it is {self.state}"
-            raise Conflict(f"cannot start trial {self.id}: {why}")
-        self._attach(session)
+        self._attach(await connect(self, table, self._peers()))
         self.start()
 
     def _attach(self, robots: RobotSession) -> None:
@@ -281,16 +263,12 @@ class LiveTrial:
         self.robots = robots
         self.watch = RobotWatch(self, robots)
         self.scenario = robots.scenario
+        self.current = self._with_model(robots.scenario)
         self.sim = sim = robots.simulation()
         old.plant.close()
         self.runner = self._make_runner(sim, robots)
         self.broadcaster.reset(Frames(robots.scenario, sim.s0))
-        data: dict[str, Any] = {
-            "event": "ready",
-            "message": f"{robots.description}: ready ({robots.mode} mode)",
-            "mode": robots.mode,
-            "startup": list(robots.startup),
-        }
+        data = ready_event(robots)
         if robots.mode == "closed":
             resolved = robots.scenario.resolved().model_dump(mode="json")
             self.record = dataclasses.replace(self.record, scenario=resolved)
@@ -389,48 +367,39 @@ class LiveTrial:
     def robots_view(self) -> dict[str, Any] | None:
         """The trial's robots for the API: kind, mode, address, health (None before start),
         or None for a simulated trial."""
-        table = self.scenario.driver
-        if table is None:
-            return None
-        if self.robots is not None and self.state in ("running", "paused"):
-            return self.robots.view()
-        return {"kind": table.kind, "mode": table.mode, "address": describe(table), "health": None}
+        return robots_view(self.scenario.driver, self.robots, self.state)
 
     # -- live parameters ---------------------------------------------------------------------
 
-    def set_params(self, changes: Mapping[str, Any]) -> list[dict[str, Any]]:
-        """Change live parameters now; each change is recorded as an event. Raises
-        ScenarioError naming every bad field (nothing is changed then)."""
+    def plan_params(self, changes: Mapping[str, Any]) -> Plan:
+        """The plan of a live parameter change (any thread: it only reads). Raises
+        ScenarioError naming every bad field, Conflict once the trial has ended."""
         self._require("change parameters of", "created", "running", "paused")
-        planned = plan(self.scenario, self.sim.network.n_edges, changes)
+        return plan(self.current, changes)
+
+    def set_params(self, planned: Plan) -> list[dict[str, Any]]:
+        """Apply a planned change now (event loop); each change is recorded as an event.
+        A plan made on parameters that changed since is made again first."""
+        self._require("change parameters of", "created", "running", "paused")
+        if planned.base is not self.current:
+            planned = plan(self.current, planned.values())
+        t = self.runner.t
+        delays = planned.delays
+        if delays is not None:
+
+            def retime(sim: Simulation, d: FloatArray = delays) -> None:
+                sim.channel.retime(d)  # builds the new lines, then swaps: all or nothing
+
+            _, t = self.runner.apply(retime)
+        self.current = s = planned.scenario
+        self.gain, self.vmax = s.operator.gain, s.operator.vmax
+        if isinstance(self.model, Proportional):
+            self.model.gain, self.model.vmax = self.gain, self.vmax
         applied = []
-        for key, v in planned:
-            if key == "channel.delay":
-                old = self.sim.channel.edge_ticks * self.sim.dt
-
-                def retime(sim: Simulation, d: FloatArray = v) -> None:
-                    sim.channel.retime(d)
-
-                _, t = self.runner.apply(retime)
-                previous: Any = plain(old)
-                shown: Any = changes[key]
-            elif key == "operator.gain":
-                previous, self.gain = self.gain, v
-                t = self.runner.t
-                if isinstance(self.model, Proportional):
-                    self.model.gain = v
-                shown = v
-            else:
-                previous, self.vmax = self.vmax, v
-                t = self.runner.t
-                if isinstance(self.model, Proportional):
-                    self.model.vmax = v
-                shown = v
-            item = {"field": key, "value": shown, "previous": previous, "t": t}
-            self.recorder.event(
-                self.id, t, "param", {"field": key, "value": shown, "previous": previous}
-            )
-            applied.append(item)
+        for c in planned.changes:
+            data = {"field": c.field, "value": c.value, "previous": c.previous}
+            self.recorder.event(self.id, t, "param", data)
+            applied.append({**data, "t": t})
         return applied
 
     # -- the participant (event loop) ----------------------------------------------------------
@@ -590,4 +559,5 @@ class LiveTrial:
         if sees_all:
             msg["participant"] = self.record.participant
             msg["scenario"] = self.record.scenario_name
+            msg["columns"] = self.sim.layout.columns()
         return msg
