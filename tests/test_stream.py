@@ -478,3 +478,30 @@ def test_refusals_do_not_tell_a_valid_link_token_from_a_wrong_one(live: Live) ->
         with live.ws(trial, "observer", token=token) as ws:
             texts.append(refused(ws)["message"])
     assert texts[:3] == texts[3:], texts
+
+
+def test_replies_to_a_burst_of_bad_messages_are_limited(live: Live) -> None:
+    """A client that sends garbage gets at most REPLY_RATE errors a second (plus the
+    burst), so its queue of replies cannot grow with what it sends; the trial runs on."""
+    from server.api.stream import REPLY_RATE
+
+    trial = live.create()
+    live.act(trial["id"], "start")
+    with live.ws(trial) as p:
+        recv(p, "hello")
+        t0 = time.monotonic()
+        for i in range(300):
+            p.send(f'{{"type": "command", "v": 1, "seq": "{i}", "vx": 0, "vy": 0}}')
+        send(p, type="ping", id="last")
+        errors = 0
+        while True:  # everything sent is answered (or not) before the pong of the last ping
+            msg = recv(p)
+            if msg["type"] == "error":
+                errors += 1
+            if msg["type"] == "pong":
+                break
+        elapsed = time.monotonic() - t0
+        print(f"\n300 bad messages in {elapsed:.2f} s: {errors} errors sent back")
+        assert 1 <= errors <= REPLY_RATE * (1 + elapsed)
+        still_live(live, trial, p)
+    live.act(trial["id"], "stop")

@@ -11,8 +11,9 @@ bucket, a counter), and the handler yields to the loop after each one. At most
 ``command.flood_limit(command_rate)`` messages a second are read from one client: uvicorn
 reads the socket only once this handler has taken what it holds, so the rest waits in the
 client's socket buffers (TCP slows the sender), not in the server's memory or time. A client
-kept at that limit for ``FLOOD_SECONDS`` s is closed with 1008. Replies (``error``,
-``pong``) are limited to ``REPLY_RATE`` a second, so a flood cannot grow a client's queue.
+kept at that limit for ``FLOOD_SECONDS`` s is closed with 1008. Replies are limited to
+``REPLY_RATE`` a second (``error`` and ``pong`` each), so a flood cannot grow a client's
+queue.
 
 Heartbeat: a participant silent for more than ``protocol.HEARTBEAT`` s (no command, no ping:
 a frozen page, a stopped process with its socket open) counts as gone: its trial's
@@ -39,7 +40,8 @@ from server.trial import LiveTrial
 
 router = APIRouter()
 
-#: Most replies (error, pong) a second to one client; more are not sent.
+#: Most ``error`` replies a second to one client, and apart from them most ``pong``
+#: replies; more are not sent.
 REPLY_RATE = 20.0
 #: How often the heartbeat of a participant is checked (s).
 HEARTBEAT_CHECK = 0.05
@@ -182,12 +184,13 @@ class _Connection:
         self.role = role
         self.last = time.monotonic()  # when the latest message arrived
         self.flood = Flood(flood_limit(live.display.command_rate))
-        self.replies = TokenBucket(REPLY_RATE, REPLY_RATE)
+        self.errors = TokenBucket(REPLY_RATE, REPLY_RATE)
+        self.pongs = TokenBucket(REPLY_RATE, REPLY_RATE)
         self.closing = False
         self.flooded = False
 
-    def reply(self, text: str, now: float) -> None:
-        if self.replies.take(now):
+    def reply(self, text: str, now: float, bucket: TokenBucket) -> None:
+        if bucket.take(now):
             self.client.send(text)
 
     def close(self, code: int, reason: str) -> None:
@@ -247,13 +250,13 @@ class _Connection:
             parsed = protocol.parse_client(data)
         except BadMessage as exc:
             e = exc.error
-            self.reply(protocol.error(e.code, e.message, e.field, e.value), now)
+            self.reply(protocol.error(e.code, e.message, e.field, e.value), now, self.errors)
             return
         if not isinstance(parsed, Command):
-            self.reply(protocol.pong(parsed, time.time()), now)
+            self.reply(protocol.pong(parsed, time.time()), now, self.pongs)
         elif self.role != "participant":
             why = f"role {self.role} is read-only: only the participant sends commands"
-            self.reply(protocol.error("read-only", why), now)
+            self.reply(protocol.error("read-only", why), now, self.errors)
         elif live.command(parsed, now).status == "rate-limited" and live.rate_warning_due(now):
             client.send(
                 protocol.error(
