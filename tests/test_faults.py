@@ -475,11 +475,6 @@ def _frames(ws: Any, seconds: float) -> float:
 # -- floods ---------------------------------------------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="needs branch live-cmd (commands dropped by the rate limit are stored one row "
-    "each here: +30 MB in 3 s); remove this mark when it is merged",
-)
 def test_a_participant_flood(tmp_path: Path) -> None:
     with process_server(tmp_path) as (live, _):
         trial = live.create(

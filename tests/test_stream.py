@@ -3,6 +3,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -10,10 +15,10 @@ from typing import Any
 
 import pytest
 from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import ClientConnection
+from websockets.sync.client import ClientConnection, connect
 
 from server import protocol
-from tests.servers import Live, recv, send, thread_server
+from tests.servers import Live, recv, send, thread_server, trial_token
 
 ROBOT_KEYS = {"q", "eta", "xi", "energy", "metrics", "overruns"}
 
@@ -141,11 +146,20 @@ def test_commands_are_rate_limited(live: Live) -> None:
             send(p, type="command", seq=seq, vx=0.01, vy=0.0)
         elapsed = time.monotonic() - t0
         err = recv(p, "error")
-        assert err["code"] == "rate-limit" and "20 commands/s" in err["message"]
+        assert err["code"] == "rate-limit" and "command_rate = 20 commands/s" in err["message"]
+    # Dropped commands are counted in rate-limited events, not stored one row each (the
+    # last count is recorded when the participant leaves).
+    end = time.monotonic() + 10
+    while True:
+        events = live.events(trial["id"])
+        dropped = sum(e["dropped"] for e in events if e["kind"] == "rate-limited")
+        if any(e["kind"] == "disconnect" for e in events) or time.monotonic() > end:
+            break
+        time.sleep(0.05)
     live.act(trial["id"], "stop")
     cmds = live.http.get(f"/api/trials/{trial['id']}/commands").json()
     ok = [c for c in cmds if c["status"] == "ok"]
-    assert len(cmds) == 100
+    assert len(ok) == len(cmds) and dropped == 100 - len(ok)
     assert 2 <= len(ok) <= 2 + 20 * (elapsed + 0.5)  # burst of 0.1 s (min 2) + 20/s
 
 
@@ -246,3 +260,248 @@ def test_autostart_and_finish_close_the_socket(live: Live) -> None:
         assert states[-1] == "finished" and "running" in states
     with live.ws(trial, "observer") as o:
         assert refused(o)["code"] == "not-found"  # finished: read it over REST
+
+
+# -- hostile input, floods and a frozen client (issue 8: repros 1, 2, 3, 9, 11) --------------
+
+
+def still_live(live: Live, trial: dict[str, Any], p: ClientConnection) -> None:
+    """The trial runs on: frames keep coming to the participant and to a new observer,
+    its time moves, and REST answers."""
+    t0 = recv(p, "frame")["t"]
+    assert frames_until(p, lambda m: m["t"] >= t0 + 0.2)["t"] >= t0 + 0.2
+    with live.ws(trial, "observer") as o:
+        assert recv(o, "hello")["role"] == "observer"
+        first = recv(o, "frame")
+        assert frames_until(o, lambda m: m["k"] >= first["k"] + 10)
+    view = live.trial(trial["id"])
+    assert view["state"] == "running", view
+    assert live.http.get(f"/api/trials/{trial['id']}/commands").status_code == 200
+
+
+@pytest.mark.parametrize(
+    ("raw", "field", "rule"),
+    [
+        # repro 1: a string of digits was coerced to an int the frame encoder cannot encode
+        ('"seq": "99999999999999999999999999", "vx": 0.1, "vy": 0', "seq", "an integer"),
+        ('"seq": 99999999999999999999999999, "vx": 0.1, "vy": 0', "seq", "an integer"),
+        # repro 2: 2^63 was applied, but SQLite cannot store it
+        ('"seq": 9223372036854775808, "vx": 0.1, "vy": 0', "seq", "SEQ_LIMIT = 2^53"),
+        ('"seq": 9007199254740992, "vx": 0.1, "vy": 0', "seq", "SEQ_LIMIT = 2^53"),
+        ('"seq": true, "vx": 0.1, "vy": 0', "seq", "not a boolean"),
+        ('"seq": 1.0, "vx": 0.1, "vy": 0', "seq", "an integer"),
+        # issue 11: strings and booleans are not numbers
+        ('"seq": 1, "vx": "0.1", "vy": 0', "vx", "not a string"),
+        ('"seq": 1, "vx": 0.1, "vy": true', "vy", "not a boolean"),
+        ('"seq": 1, "vx": 1e308, "vy": 0', "vx", "COMMAND_LIMIT"),
+    ],
+)
+def test_a_bad_number_is_refused_and_the_trial_runs_on(
+    live: Live, raw: str, field: str, rule: str
+) -> None:
+    trial = live.create()
+    tid = trial["id"]
+    live.act(tid, "start")
+    with live.ws(trial) as p:
+        recv(p, "hello")
+        p.send('{"type": "command", "v": 1, ' + raw + "}")
+        err = recv(p, "error")
+        assert err["code"] == "bad-message" and err["field"] == field, err
+        assert rule in err["message"] and f"command.{field}" in err["message"], err
+        assert "value" in err  # the value as sent (or its repr)
+        send(p, type="command", seq=2**53 - 1, vx=0.1, vy=0.0)  # the largest seq allowed
+        echoed = frames_until(p, lambda m: m["seq"] == 2**53 - 1)
+        assert echoed["u"] == [0.1, 0.0]
+        still_live(live, trial, p)
+        assert live.http.post(f"/api/trials/{tid}/pause").status_code == 200
+        assert live.http.post("/api/trials", json={"scenario": "fast"}).status_code == 201
+    cmds = live.http.get(f"/api/trials/{tid}/commands")
+    assert cmds.status_code == 200
+    assert [c["seq"] for c in cmds.json()] == [2**53 - 1]
+    live.act(tid, "stop")
+
+
+def _db_bytes(tmp: Path) -> int:
+    """The database's size once its WAL is checkpointed (the WAL file itself only grows
+    until a checkpoint, whatever is stored)."""
+    conn = sqlite3.connect(tmp / "hrn.db", timeout=30)
+    try:
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        pages, size = (
+            conn.execute(f"PRAGMA {p}").fetchone()[0] for p in ("page_count", "page_size")
+        )
+    finally:
+        conn.close()
+    return int(pages) * int(size)
+
+
+def test_a_flood_costs_the_disk_nothing_and_is_closed_with_1008(live: Live) -> None:
+    """repro 3: dropped commands were stored one row each (10 s: +50 MB)."""
+    trial = live.create(overrides={"display.on_disconnect": "continue", "sim.duration": 60})
+    tid = trial["id"]
+    live.act(tid, "start")
+    live.http.get(f"/api/trials/{tid}/events")  # flushes: the baseline is on disk
+    before = _db_bytes(live.tmp)
+    sent = 0
+    msg = b'{"type":"command","v":1,"seq":%d,"vx":0.05,"vy":0.0}'
+    t0 = time.monotonic()
+    url = f"{live.ws_base}/ws/trials/{tid}?role=participant&token={trial_token(trial)}"
+    # max_queue=None: the frames it does not read meanwhile do not stop it reading the close.
+    with connect(url, compression=None, max_queue=None, close_timeout=2) as p:
+        recv(p, "hello")
+        with pytest.raises(ConnectionClosed) as info:
+            while sent < 400_000 and time.monotonic() - t0 < 5:  # bounded either way
+                p.send((msg % sent).decode())
+                sent += 1
+            while time.monotonic() - t0 < 40:  # not closed yet: wait for it
+                p.recv(timeout=5)
+        closed_after = time.monotonic() - t0
+    rcvd = info.value.rcvd
+    assert rcvd is not None and rcvd.code == 1008, rcvd
+    assert "message flood" in rcvd.reason and "FLOOD_FACTOR" in rcvd.reason
+    with live.ws(trial) as p:  # the participant may come back; the trial ran on
+        recv(p, "hello")
+        send(p, type="ping", id=1)
+        still_live(live, trial, p)
+    live.act(tid, "stop")
+    events = live.events(tid)
+    dropped = sum(e["dropped"] for e in events if e["kind"] == "rate-limited")
+    cmds = live.http.get(f"/api/trials/{tid}/commands").json()
+    growth = _db_bytes(live.tmp) - before  # samples included (about 25 kB a second here)
+    print(
+        f"\nflood: {sent} commands in {closed_after:.2f} s until the 1008 close; "
+        f"{len(cmds)} stored, {dropped} counted as dropped; DB +{growth / 1e3:.0f} kB"
+    )
+    assert dropped > 0 and len(cmds) + dropped <= sent
+    assert all(c["status"] != "rate-limited" for c in cmds)
+    assert growth < 1_000_000  # done-when: the database grows by less than 1 MB
+
+
+def test_the_commands_route_pages(live: Live) -> None:
+    trial = live.create()
+    tid = trial["id"]
+    live.act(tid, "start")
+    with live.ws(trial) as p:
+        recv(p, "hello")
+        for seq in range(6):
+            send(p, type="command", seq=seq, vx=0.01, vy=0.0)
+            time.sleep(0.02)  # under the rate
+        frames_until(p, lambda m: m["seq"] == 5)
+    live.act(tid, "stop")
+    url = f"/api/trials/{tid}/commands"
+    page = live.http.get(url, params={"limit": 4})
+    assert [c["seq"] for c in page.json()] == [0, 1, 2, 3]
+    assert 'rel="next"' in page.headers["link"] and "offset=4" in page.headers["link"]
+    rest = live.http.get(url, params={"limit": 4, "offset": 4})
+    assert [c["seq"] for c in rest.json()] == [4, 5] and "link" not in rest.headers
+    assert set(rest.json()[0]) == {"wall", "t", "seq", "vx", "vy", "ux", "uy", "status"}
+    too_many = live.http.get(url, params={"limit": 10**6})
+    assert too_many.status_code == 422
+
+
+def test_a_frozen_participant_is_disconnected_by_its_heartbeat(live: Live) -> None:
+    """repro 9: a SIGSTOPped client with its socket open ran on for 37 s."""
+    trial = live.create(overrides={"sim.duration": 60})
+    tid = trial["id"]
+    live.act(tid, "start")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server", "operate", trial["participant_url"], "--duration", "60"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        end = time.monotonic() + 20
+        while "connect" not in [e["kind"] for e in live.events(tid)]:
+            assert time.monotonic() < end and proc.poll() is None, "hrn operate did not join"
+            time.sleep(0.05)
+        time.sleep(0.5)  # it drives for a while
+        assert live.trial(tid)["state"] == "running"
+        proc.send_signal(signal.SIGSTOP)
+        stopped = time.time()
+        end = time.monotonic() + 15  # well under uvicorn's ping timeout (20 s + 20 s)
+        while True:
+            events = live.events(tid)
+            gone = [e for e in events if e["kind"] == "disconnect"]
+            if gone or time.monotonic() > end:
+                break
+            time.sleep(0.02)
+        assert gone, "no disconnect event within 15 s of SIGSTOP"
+        print(f"\nheartbeat: disconnect {1e3 * (gone[0]['wall'] - stopped):.0f} ms after SIGSTOP")
+        assert gone[0]["policy"] == "pause" and gone[0]["reason"].startswith("heartbeat")
+        view = live.trial(tid)
+        assert view["state"] == "paused" and view["pause_reason"] == "disconnect"
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        proc.kill()
+        proc.wait(10)
+    live.act(tid, "stop")
+
+
+def test_hello_announces_the_heartbeat_and_an_idle_pinging_participant_stays(
+    live: Live,
+) -> None:
+    trial = live.create()
+    with live.ws(trial) as p:
+        hello = recv(p, "hello")
+        assert hello["heartbeat"] == protocol.HEARTBEAT
+        end = time.monotonic() + 3 * protocol.HEARTBEAT
+        n = 0
+        while time.monotonic() < end:
+            send(p, type="ping", id=n)
+            assert recv(p, "pong")["id"] == n
+            n += 1
+            time.sleep(protocol.HEARTBEAT / 4)
+        assert live.trial(trial["id"])["participant_connected"] is True
+    with live.ws(trial) as p:  # silent: closed with the heartbeat's code, the reason named
+        recv(p, "hello")
+        with pytest.raises(ConnectionClosed) as info:
+            while True:
+                p.recv(timeout=10)
+        assert info.value.rcvd is not None and info.value.rcvd.code == protocol.HEARTBEAT_CLOSE
+        assert "HEARTBEAT = 1 s" in info.value.rcvd.reason
+
+
+def test_refusals_do_not_tell_a_valid_link_token_from_a_wrong_one(live: Live) -> None:
+    trial = live.create()
+    other = live.create()
+    link = trial_token(other)  # a valid token, of another trial
+    wrong = "x" * len(link)
+    texts = []
+    for token in (link, wrong):
+        r = live.http.get("/api/trials", headers={"Authorization": f"Bearer {token}"})
+        assert r.status_code == 403
+        texts.append(r.json()["detail"])
+        with live.ws(trial, token=token) as ws:
+            texts.append(refused(ws)["message"])
+        with live.ws(trial, "observer", token=token) as ws:
+            texts.append(refused(ws)["message"])
+    assert texts[:3] == texts[3:], texts
+
+
+def test_replies_to_a_burst_of_bad_messages_are_limited(live: Live) -> None:
+    """A client that sends garbage gets at most REPLY_RATE errors a second (plus the
+    burst), so its queue of replies cannot grow with what it sends; the trial runs on."""
+    from server.api.stream import REPLY_RATE
+
+    trial = live.create()
+    live.act(trial["id"], "start")
+    with live.ws(trial) as p:
+        recv(p, "hello")
+        t0 = time.monotonic()
+        for i in range(300):
+            p.send(f'{{"type": "command", "v": 1, "seq": "{i}", "vx": 0, "vy": 0}}')
+        send(p, type="ping", id="last")
+        errors = 0
+        while True:  # everything sent is answered (or not) before the pong of the last ping
+            msg = recv(p)
+            if msg["type"] == "error":
+                errors += 1
+            if msg["type"] == "pong":
+                break
+        elapsed = time.monotonic() - t0
+        print(f"\n300 bad messages in {elapsed:.2f} s: {errors} errors sent back")
+        assert 1 <= errors <= REPLY_RATE * (1 + elapsed)
+        still_live(live, trial, p)
+    live.act(trial["id"], "stop")

@@ -5,6 +5,20 @@ close with code 1008 (policy violation). Otherwise the client gets ``hello``, th
 frame at once, then frames at the display rate and a ``status`` on every change. A
 participant sends ``command`` messages; anyone may ``ping``. A bad message gets an ``error``
 and the connection stays open.
+
+What one message costs the event loop is O(1) and small (a parse without pydantic, a token
+bucket, a counter), and the handler yields to the loop after each one. At most
+``command.flood_limit(command_rate)`` messages a second are read from one client: uvicorn
+reads the socket only once this handler has taken what it holds, so the rest waits in the
+client's socket buffers (TCP slows the sender), not in the server's memory or time. A client
+kept at that limit for ``FLOOD_SECONDS`` s is closed with 1008. Replies are limited to
+``REPLY_RATE`` a second (``error`` and ``pong`` each), so a flood cannot grow a client's
+queue.
+
+Heartbeat: a participant silent for more than ``protocol.HEARTBEAT`` s (no command, no ping:
+a frozen page, a stopped process with its socket open) counts as gone: its trial's
+``display.on_disconnect`` policy applies at once, and the socket is closed with
+``HEARTBEAT_CLOSE``.
 """
 
 from __future__ import annotations
@@ -14,20 +28,37 @@ import contextlib
 import time
 
 from fastapi import APIRouter, WebSocket
+from starlette.types import Message
 
+from server import protocol
 from server.api.auth import origin_refusal, websocket_refusal
 from server.api.deps import get_server
 from server.broadcast import Client, Close
-from server.protocol import BadMessage, Command, Error, Ping, Pong, encode, parse_client
+from server.command import FLOOD_SECONDS, Flood, TokenBucket, flood_limit
+from server.protocol import HEARTBEAT, HEARTBEAT_CLOSE, POLICY_CLOSE, BadMessage, Command
 from server.trial import LiveTrial
 
 router = APIRouter()
 
+#: Most ``error`` replies a second to one client, and apart from them most ``pong``
+#: replies; more are not sent.
+REPLY_RATE = 20.0
+#: How often the heartbeat of a participant is checked (s).
+HEARTBEAT_CHECK = 0.05
+#: A flooding client's connection is dropped this long after its close frame went out (s).
+FLOOD_DROP_AFTER = 0.5
+
+__all__ = ["FLOOD_SECONDS", "HEARTBEAT_CHECK", "REPLY_RATE", "router"]
+
 
 async def _refuse(ws: WebSocket, code: str, message: str) -> None:
-    await ws.send_text(encode(Error(code=code, message=message)))
-    # A close reason is at most 123 bytes; the error message above carries the whole text.
-    await ws.close(code=1008, reason=message.encode()[:123].decode(errors="ignore"))
+    await ws.send_text(protocol.error(code, message))
+    await ws.close(code=POLICY_CLOSE, reason=_reason(message))
+
+
+def _reason(message: str) -> str:
+    """A close reason: at most 123 bytes (the error message before it has the whole text)."""
+    return message.encode()[:123].decode(errors="ignore")
 
 
 @router.websocket("/ws/trials/{trial}")
@@ -70,20 +101,73 @@ async def trial_stream(
 
     # role is checked above; live.handoff lets a due tick go first before each send.
     client = Client(role, ws.send_text, _closer(ws), live.handoff)  # type: ignore[arg-type]
-    client.send(encode(live.hello(role)))
+    client.send(protocol.encode(live.hello(role)))
     live.broadcaster.add(client)
     if role == "participant":
         live.join(client)
     pump = asyncio.create_task(client.pump(), name=f"ws-{trial}-{role}")
+    conn = _Connection(ws, client, live, role)
     try:
-        await _receive(ws, client, live, role)
+        if role == "participant":
+            await conn.run_with_heartbeat()
+        else:
+            await conn.receive()
     finally:
         live.broadcaster.discard(client)
         if role == "participant":
             live.leave(client)
+        if conn.closing:  # let the close queued (flood, heartbeat) go out first
+            await asyncio.wait({pump}, timeout=0.5)
+            if conn.flooded:
+                _stop_reading(ws)
         pump.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await pump
+
+
+def _stop_reading(ws: WebSocket) -> None:
+    """Parse nothing more from a flooding client, and drop its connection FLOOD_DROP_AFTER
+    s after the close frame.
+
+    After a close, uvicorn reads, parses and discards everything the client sent before its
+    close reply: after a flood, megabytes held in the socket buffers, a second of the event
+    loop's time. Instead, what arrives is now discarded unparsed (so a sender blocked on
+    full buffers moves on and reads the close frame), and the connection is closed. The
+    transport is uvicorn's (reached through the ASGI receive callable it hands to the app);
+    with another server, this does nothing and the close is the server's ordinary one."""
+    inner = getattr(ws._receive, "__self__", None)
+    transport = getattr(inner, "transport", None)
+    if not isinstance(transport, asyncio.Transport) or not isinstance(inner, asyncio.Protocol):
+        return
+    if transport.is_closing():
+        return
+    transport.set_protocol(_Discard(inner))
+    if not transport.is_reading():
+        transport.resume_reading()
+    asyncio.get_running_loop().call_later(FLOOD_DROP_AFTER, transport.close)
+
+
+class _Discard(asyncio.Protocol):
+    """A connection being dropped: what arrives is discarded unparsed; the server's own
+    protocol still learns when the connection is lost."""
+
+    def __init__(self, inner: asyncio.Protocol) -> None:
+        self._inner = inner
+
+    def data_received(self, data: bytes) -> None:
+        pass
+
+    def eof_received(self) -> bool | None:
+        return None  # close
+
+    def pause_writing(self) -> None:
+        self._inner.pause_writing()
+
+    def resume_writing(self) -> None:
+        self._inner.resume_writing()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._inner.connection_lost(exc)
 
 
 def _closer(ws: WebSocket) -> Close:
@@ -93,36 +177,96 @@ def _closer(ws: WebSocket) -> Close:
     return close
 
 
-async def _receive(ws: WebSocket, client: Client, live: LiveTrial, role: str) -> None:
-    while True:
-        msg = await ws.receive()
-        if msg["type"] == "websocket.disconnect":
-            return
+class _Connection:
+    """What one websocket sends in: read, check, hand on; the heartbeat and the flood."""
+
+    def __init__(self, ws: WebSocket, client: Client, live: LiveTrial, role: str) -> None:
+        self.ws = ws
+        self.client = client
+        self.live = live
+        self.role = role
+        self.last = time.monotonic()  # when the latest message arrived
+        self.flood = Flood(flood_limit(live.display.command_rate))
+        self.errors = TokenBucket(REPLY_RATE, REPLY_RATE)
+        self.pongs = TokenBucket(REPLY_RATE, REPLY_RATE)
+        self.closing = False
+        self.flooded = False
+
+    def reply(self, text: str, now: float, bucket: TokenBucket) -> None:
+        if bucket.take(now):
+            self.client.send(text)
+
+    def close(self, code: int, reason: str) -> None:
+        self.closing = True
+        self.client.close(code, _reason(reason))
+
+    async def run_with_heartbeat(self) -> None:
+        """Receive until the client goes, or stays silent for more than HEARTBEAT s."""
+        receiving = asyncio.ensure_future(self.receive())
+        try:
+            while True:
+                done, _ = await asyncio.wait({receiving}, timeout=HEARTBEAT_CHECK)
+                if done:
+                    receiving.result()
+                    return
+                silent = time.monotonic() - self.last
+                if silent > HEARTBEAT:
+                    self.live.leave(self.client, f"heartbeat: silent for {silent:.2f} s")
+                    self.close(
+                        HEARTBEAT_CLOSE,
+                        f"heartbeat lapsed: no message for {silent:.2f} s; the limit is "
+                        f"HEARTBEAT = {HEARTBEAT:g} s (send a ping when idle)",
+                    )
+                    return
+        finally:
+            receiving.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await receiving
+
+    async def receive(self) -> None:
+        ws, monotonic = self.ws, time.monotonic
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                return
+            now = self.last = monotonic()
+            wait = self.flood.arrive(now)
+            if self.flood.flooding:
+                self.flooded = True
+                self.close(POLICY_CLOSE, self.flood.reason())
+                return
+            self._take(msg, now)
+            # Let the frames and the other clients go before the next message (uvicorn may
+            # hold many already read), and read no more than the budget allows: the client
+            # is not silent while it waits for us.
+            if wait:
+                self.last = now + wait
+            await asyncio.sleep(wait)
+
+    def _take(self, msg: Message, now: float) -> None:
+        live, client = self.live, self.client
+        live.handoff()  # a tick that is due goes first
         data = msg.get("text")
         if data is None:
             data = msg.get("bytes") or b""
         try:
-            parsed = parse_client(data)
+            parsed = protocol.parse_client(data)
         except BadMessage as exc:
-            client.send(encode(exc.error))
-            continue
-        if isinstance(parsed, Ping):
-            client.send(encode(Pong(id=parsed.id, ts=time.time())))
-        elif isinstance(parsed, Command):
-            if role != "participant":
-                why = f"role {role} is read-only: only the participant sends commands"
-                client.send(encode(Error(code="read-only", message=why)))
-                continue
-            status, _ = live.command(parsed)
-            if status == "rate-limited" and live.rate_warning_due():
-                client.send(
-                    encode(
-                        Error(
-                            code="rate-limit",
-                            field="seq",
-                            value=parsed.seq,
-                            message=f"at most {live.display.command_rate:g} commands/s "
-                            "are accepted; the excess is dropped",
-                        )
-                    )
+            e = exc.error
+            self.reply(protocol.error(e.code, e.message, e.field, e.value), now, self.errors)
+            return
+        if not isinstance(parsed, Command):
+            self.reply(protocol.pong(parsed, time.time()), now, self.pongs)
+        elif self.role != "participant":
+            why = f"role {self.role} is read-only: only the participant sends commands"
+            self.reply(protocol.error("read-only", why), now, self.errors)
+        elif live.command(parsed, now).status == "rate-limited" and live.rate_warning_due(now):
+            client.send(
+                protocol.error(
+                    "rate-limit",
+                    f"at most display.command_rate = {live.display.command_rate:g} "
+                    "commands/s are accepted; the excess is dropped (and counted)",
+                    "seq",
+                    parsed.seq,
                 )
+            )
