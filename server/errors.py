@@ -8,13 +8,17 @@ rules stay testable without a server and the status codes live here.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any, ClassVar
 
 
 class HrnError(Exception):
-    """Base of the server's errors: ``status`` is the HTTP status code it answers with."""
+    """Base of the server's errors: ``status`` is the HTTP status code it answers with,
+    ``headers`` any HTTP headers the answer carries besides."""
 
     status: ClassVar[int] = 500
+    headers: ClassVar[Mapping[str, str]] = MappingProxyType({})
 
     def detail(self) -> Any:
         """The JSON ``detail`` of the error body: the message, unless a subclass has more."""
@@ -25,6 +29,19 @@ class Invalid(HrnError, ValueError):
     """Input that breaks a rule (HTTP 422)."""
 
     status = 422
+
+
+class Unauthorized(HrnError):
+    """No credentials, or not the kind asked for (HTTP 401, ``WWW-Authenticate: Bearer``)."""
+
+    status = 401
+    headers = MappingProxyType({"WWW-Authenticate": "Bearer"})
+
+
+class Forbidden(HrnError):
+    """Credentials that do not allow the request (HTTP 403)."""
+
+    status = 403
 
 
 class NotFound(HrnError, LookupError):

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from server.errors import Conflict, HrnError
+from server.errors import Conflict, Forbidden
 from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
 
 #: A scenario name, matched in full (``NAME.fullmatch``).
@@ -25,10 +25,8 @@ NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 NAME_RULE = "1-64 letters, digits, '_', '-' or '.', starting with a letter or digit"
 
 
-class ReadOnly(HrnError):
+class ReadOnly(Forbidden):
     """A shipped scenario cannot be changed (HTTP 403)."""
-
-    status = 403
 
     def __init__(self, name: str) -> None:
         self.name = name

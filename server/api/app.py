@@ -146,7 +146,9 @@ def error_response(exc: HrnError) -> Response:
     detail = exc.detail()
     if exc.status == 422 and not isinstance(detail, list):
         detail = [{"field": "body", "value": None, "message": str(detail)}]
-    return JSONResponse(status_code=exc.status, content={"detail": detail})
+    return JSONResponse(
+        status_code=exc.status, content={"detail": detail}, headers=dict(exc.headers) or None
+    )
 
 
 # -- the OpenAPI document: the error bodies and status codes the server really answers ------

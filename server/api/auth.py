@@ -16,10 +16,11 @@ from collections.abc import Mapping
 from typing import Annotated
 from urllib.parse import urlsplit
 
-from fastapi import Depends, HTTPException
+from fastapi import Depends
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from server.api.deps import ServerDep, Settings
+from server.errors import Forbidden, Unauthorized
 from server.protocol import Role
 from server.recorder import TrialRecord
 
@@ -35,19 +36,16 @@ def require_experimenter(
 ) -> None:
     """Refuse a request without the experimenter token (401 without one, 403 with another)."""
     if credentials is None or credentials.scheme.lower() != "bearer":
-        raise HTTPException(
-            401,
+        raise Unauthorized(
             "this endpoint needs the experimenter token: send 'Authorization: Bearer TOKEN' "
-            "(hrn serve prints it at start; HRN_TOKEN sets it)",
-            headers={"WWW-Authenticate": "Bearer"},
+            "(hrn serve prints it at start; HRN_TOKEN sets it)"
         )
     token = credentials.credentials
     if secrets.compare_digest(token.encode(), server.settings.token.encode()):
         return
     # One text whatever the token is: the answer must not tell a valid link token from a
     # wrong one.
-    raise HTTPException(
-        403,
+    raise Forbidden(
         "the token sent is not the experimenter token (a participant or observer link's "
         "token opens only its own trial's websocket)",
     )
