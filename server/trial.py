@@ -104,7 +104,6 @@ class LiveTrial:
         #: one it was created with).
         self.current = self._with_model(scenario)
         self.display = scenario.display
-        self.deadman = scenario.display.deadman
         self.gain = scenario.operator.gain
         self.vmax = scenario.operator.vmax
         self.model_spec = record.operator
