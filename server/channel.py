@@ -158,7 +158,7 @@ class Channel:
         self.q: FloatArray = self._v[:n]
         self.xi: FloatArray = self._v[n : 2 * n]
         self.flat: FloatArray = self._v[: 2 * n].reshape(-1)
-        self.u: FloatArray = self._v[last]
+        self.u_h: FloatArray = self._v[last]
         self.velocity: FloatArray = self._out[:n]
         self.xi_next: FloatArray = self._out[n : 2 * n]
         self.sum_q: FloatArray = self._out[last]
@@ -289,7 +289,7 @@ class Channel:
         return state
 
     def couple(self) -> FloatArray:
-        """Run one tick of the channel on the current ``state`` and ``u`` (u_h, m/s).
+        """Run one tick of the channel on the current ``state`` and ``u_h`` (m/s).
 
         Reads the messages arriving now, applies B, files the messages emitted now and
         updates ``wave_energy``. Returns B V, shape (R, 2), a view valid until the next call:

@@ -111,7 +111,7 @@ class CommandGate:
         self.deadman = deadman
         self.burst = max(BURST_MIN, rate * BURST_SECONDS)
         self._bucket = TokenBucket(rate, self.burst)
-        # (ux, uy, seq, receive time): the accepted command.
+        # (uh_x, uh_y, seq, receive time): the accepted command.
         self._cmd = _NONE
         self._dropped = 0
         self._reported: float | None = None
@@ -153,10 +153,10 @@ class CommandGate:
     def current(self, now: float) -> Input:
         """u_h to apply at ``now`` and its seq: the accepted command, or zero once it is
         older than the dead-man timeout (the seq stays that of the last command)."""
-        ux, uy, seq, received = self._cmd
+        uh_x, uh_y, seq, received = self._cmd
         if now - received > self.deadman:
             return 0.0, 0.0, seq
-        return ux, uy, seq
+        return uh_x, uh_y, seq
 
     def reset(self) -> None:
         """Forget the command (a participant joined or left)."""

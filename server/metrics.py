@@ -95,8 +95,8 @@ class Metrics:
         self._final_error = float(err[-1])
         self._final_z_error = float(zerr[-1])
 
-        u = rows[:, rl.u_h]
-        speed = np.sqrt((u * u).sum(axis=1))
+        u_h = rows[:, rl.u_h]
+        speed = np.sqrt((u_h * u_h).sum(axis=1))
         self.input_integral += float(speed.sum()) * self.dt
         full = rows if self._prev is None else np.vstack([self._prev[None], rows])
         fu = full[:, rl.u_h]
@@ -104,7 +104,7 @@ class Metrics:
         fq = rl.positions(full)
         self.path += np.sqrt((np.diff(fq, axis=0) ** 2).sum(axis=2)).sum(axis=0)
 
-        sig = u[speed > REVERSAL_SPEED]
+        sig = u_h[speed > REVERSAL_SPEED]
         if len(sig):
             seq = sig if self._last_dir is None else np.vstack([self._last_dir[None], sig])
             dots = (seq[1:] * seq[:-1]).sum(axis=1)

@@ -55,7 +55,7 @@ LATENESS_BINS = 10_000
 #: handoff(): how long the calling thread sleeps at a time (s).
 HANDOFF_SLEEP = 50e-6
 
-#: What the input function returns: u_h (m/s) and a tag the frames echo (the seq of the
+#: What the input function returns: u_h (m/s) and the seq the frames echo (that of the
 #: participant command applied, -1 for none).
 Input = Callable[[float, FloatArray], tuple[float, float, int]]
 EndReason = Literal["duration", "stop", "error"]
@@ -66,7 +66,7 @@ Check = Callable[[], "str | None"]
 @dataclass(frozen=True, slots=True)
 class Latest:
     """The newest tick: its index, its sample row (``sim.layout``, never written again)
-    and the tag of the input applied."""
+    and the seq of the participant command applied."""
 
     k: int
     row: FloatArray
@@ -107,7 +107,7 @@ class Runner:
         Stepped only by this runner's thread once started.
     ticks : int
         Ticks until the trial ends by itself.
-    input : callable (t, z) -> (ux, uy, tag)
+    input : callable (t, z) -> (uh_x, uh_y, seq)
         Called in the runner's thread before each tick with the tick's time (s) and z (m,
         shape (2,), a view valid during the call).
     on_batch : callable (k0, rows)
@@ -299,9 +299,9 @@ class Runner:
                     if late > dt:
                         self.overruns += 1
                     row = buf[i]
-                    ux, uy, tag = inp(sim.k * dt, sim.z_view)
-                    step((ux, uy), row)
-                    self.latest = Latest(sim.k - 1, row, tag)
+                    uh_x, uh_y, seq = inp(sim.k * dt, sim.z_view)
+                    step((uh_x, uh_y), row)
+                    self.latest = Latest(sim.k - 1, row, seq)
                     i += 1
                     done = sim.k >= self.ticks
                     if check is not None and not done:

@@ -221,32 +221,32 @@ class Simulation:
 
         Raises ValueError for a non-finite command: the core never integrates a NaN.
         """
-        ux, uy = float(u_h[0]), float(u_h[1])
-        if not (math.isfinite(ux) and math.isfinite(uy)):
-            raise ValueError(f"u_h must be two finite numbers (m/s), got ({ux!r}, {uy!r})")
+        uh_x, uh_y = float(u_h[0]), float(u_h[1])
+        if not (math.isfinite(uh_x) and math.isfinite(uh_y)):
+            raise ValueError(f"u_h must be two finite numbers (m/s), got ({uh_x!r}, {uh_y!r})")
         h, rl = self.dt, self.layout
-        at_t, at_z, at_u, at_x, at_srob, at_sch, at_w = self._at
+        at_t, at_z, at_uh, at_x, at_srob, at_sch, at_w = self._at
         ch = self.channel
         row = rl.empty() if out is None else out
         zx, zy = self._zxy
         row[at_t] = self.k * h
         row[at_z] = zx
         row[at_z + 1] = zy
-        row[at_u] = ux
-        row[at_u + 1] = uy
+        row[at_uh] = uh_x
+        row[at_uh + 1] = uh_y
         flat = ch.flat
         row[at_x] = flat
         row[at_sch] = ch.wave_energy / self._m
         row[at_w] = self.w
         sq = float(np.vdot(flat, flat))
-        u = ch.u
-        u[0] = ux
-        u[1] = uy
+        ch_u_h = ch.u_h
+        ch_u_h[0] = uh_x
+        ch_u_h[1] = uh_y
         ch.couple()
         sx, sy = ch.sum_q.tolist()
         qrx, qry = self._qr
         row[at_srob] = 0.5 * (sq - 2.0 * (sx * qrx + sy * qry) + self._n * self._qr_sq) / self._m
-        self.w += h * ((zx - qrx) * ux + (zy - qry) * uy)
+        self.w += h * ((zx - qrx) * uh_x + (zy - qry) * uh_y)
 
         vel = ch.velocity if self._max_speed is None else cap_rows(ch.velocity, self._max_speed)
         ch.xi[:] = ch.xi_next

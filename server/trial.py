@@ -171,8 +171,8 @@ class LiveTrial:
         if control == "human":
             return self._cmd.current(time.monotonic())  # zero once older than the dead-man
         if control == "model" and self.model is not None:
-            ux, uy = self.model.command(t, z)
-            return ux, uy, -1
+            uh_x, uh_y = self.model.command(t, z)
+            return uh_x, uh_y, -1
         return 0.0, 0.0, -1
 
     def _on_batch(self, k0: int, rows: FloatArray) -> None:
