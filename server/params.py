@@ -27,9 +27,10 @@ PARAMS = {
     "operator.vmax": "the speed limit of commands and models (m/s)",
 }
 #: Most delay-line slots (ticks of the longest delay x half-edges) that a live change may
-#: build: the lines are rebuilt between two ticks, on the tick's thread, at ~0.35 us a slot
-#: (measured on a 2-core machine: 12,000 slots, a 10 s delay on the paper's ring at
-#: dt = 0.01 s, take ~4 ms). A longer delay is set in the scenario, before the trial starts.
+#: build: the lines are rebuilt between two ticks, on the tick's thread, so a long rebuild
+#: makes ticks late (its cost: docs/server.md, live parameters). 12,000 slots hold a 10 s
+#: delay on the paper's ring at dt = 0.01 s. A longer delay is set in the scenario, before
+#: the trial starts.
 MAX_LIVE_DELAY_SLOTS = 12_000
 #: The source named in the errors of a live change.
 SOURCE = "params"
