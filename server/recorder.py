@@ -38,15 +38,16 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from server import tables
 from server.errors import Unavailable
 from server.rows import RowLayout
+from server.tables import TrialRecord as TrialRecord
 from server.writer import Writer, is_storage
 
 FloatArray = NDArray[np.float64]
@@ -54,98 +55,6 @@ FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
 #: Most commands one read of ``commands()`` returns (``GET .../commands?limit=``).
 COMMANDS_PAGE_MAX = 10_000
-
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS trials (
-    id TEXT PRIMARY KEY,
-    created REAL NOT NULL,
-    scenario_name TEXT NOT NULL,
-    scenario TEXT NOT NULL,          -- the resolved scenario, JSON
-    overrides TEXT NOT NULL,         -- JSON object
-    participant TEXT,
-    condition TEXT,
-    operator TEXT,                   -- model spec when a model drives the trial
-    autostart INTEGER NOT NULL DEFAULT 0,
-    token TEXT NOT NULL,             -- the participant link's token
-    observer_token TEXT NOT NULL,
-    n INTEGER NOT NULL,              -- robots
-    state TEXT NOT NULL,
-    started REAL,
-    ended REAL,
-    ticks INTEGER NOT NULL DEFAULT 0,
-    summary TEXT,                    -- summary.json text, once finished
-    timing TEXT                      -- the real-time loop's timing (JSON), once ended
-);
-CREATE INDEX IF NOT EXISTS trials_participant ON trials (participant);
-CREATE INDEX IF NOT EXISTS trials_condition ON trials (condition);
-CREATE INDEX IF NOT EXISTS trials_state ON trials (state);
-CREATE TABLE IF NOT EXISTS events (
-    id INTEGER PRIMARY KEY,
-    trial TEXT NOT NULL,
-    wall REAL NOT NULL,              -- s since the epoch
-    t REAL NOT NULL,                 -- trial time (s)
-    kind TEXT NOT NULL,
-    data TEXT NOT NULL               -- JSON object
-);
-CREATE INDEX IF NOT EXISTS events_trial ON events (trial, id);
-CREATE TABLE IF NOT EXISTS commands (
-    id INTEGER PRIMARY KEY,
-    trial TEXT NOT NULL,
-    wall REAL NOT NULL,              -- receive time, s since the epoch
-    t REAL NOT NULL,                 -- trial time at receipt (s)
-    seq INTEGER NOT NULL,
-    vx REAL NOT NULL,                -- as sent (m/s)
-    vy REAL NOT NULL,
-    ux REAL NOT NULL,                -- as accepted, after clamping (m/s); 0 if dropped
-    uy REAL NOT NULL,
-    status TEXT NOT NULL             -- ok | clamped | ignored (rate-limited ones are counted
-                                     -- in events; older databases may hold such rows)
-);
-CREATE INDEX IF NOT EXISTS commands_trial ON commands (trial, id);
-CREATE TABLE IF NOT EXISTS samples (
-    trial TEXT NOT NULL,
-    k0 INTEGER NOT NULL,             -- tick of the first row
-    rows INTEGER NOT NULL,
-    data BLOB NOT NULL,              -- float64 little-endian, rows x (8 + 4n)
-    PRIMARY KEY (trial, k0)
-);
-CREATE TABLE IF NOT EXISTS server (
-    key TEXT PRIMARY KEY,            -- opened: when a server last opened the file to write
-    value TEXT NOT NULL
-);
-"""
-
-#: Columns of ``trials`` that ``update_trial`` may set.
-_UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary", "scenario", "timing"})
-#: Of those, the ones stored as JSON text.
-_JSON_COLUMNS = frozenset({"scenario", "timing"})
-#: Columns added to ``trials`` since its first version: added to an older database on open.
-_ADDED_COLUMNS = {"timing": "TEXT"}
-
-
-@dataclass(frozen=True)
-class TrialRecord:
-    """One row of ``trials``, as stored."""
-
-    id: str
-    created: float
-    scenario_name: str
-    scenario: dict[str, Any]
-    overrides: dict[str, Any]
-    participant: str | None
-    condition: str | None
-    operator: str | None
-    autostart: bool
-    token: str
-    observer_token: str
-    n: int
-    state: str
-    started: float | None = None
-    ended: float | None = None
-    ticks: int = 0
-    summary: str | None = None
-    timing: dict[str, Any] | None = None
-    """How the real-time loop kept its deadlines (``runner.Timing.as_dict``), once ended."""
 
 
 class Recorder:
@@ -211,8 +120,7 @@ class Recorder:
         left running marked ``interrupted``."""
         conn = self._connect()
         try:
-            conn.executescript(_SCHEMA)
-            _migrate(conn)
+            tables.create(conn)
             if not self._marked:
                 # Once per process: later reconnects (after a write failure) must not touch
                 # this process's own running trials.
@@ -330,12 +238,12 @@ class Recorder:
     def update_trial(self, trial: str, **fields: Any) -> None:
         """Set columns of a trial's record (``scenario``: the resolved scenario as a dict,
         e.g. with the initial positions measured on real robots at the start)."""
-        bad = set(fields) - _UPDATABLE
+        bad = set(fields) - tables.UPDATABLE
         if bad:
-            raise ValueError(f"cannot update {sorted(bad)}; allowed: {sorted(_UPDATABLE)}")
+            raise ValueError(f"cannot update {sorted(bad)}; allowed: {sorted(tables.UPDATABLE)}")
         cols = ", ".join(f"{k} = ?" for k in fields)
         values = (
-            *(json.dumps(v) if k in _JSON_COLUMNS else v for k, v in fields.items()),
+            *(json.dumps(v) if k in tables.JSON_COLUMNS else v for k, v in fields.items()),
             trial,
         )
         self.submit(lambda c: c.execute(f"UPDATE trials SET {cols} WHERE id = ?", values))
@@ -441,7 +349,7 @@ class Recorder:
         return conn
 
     def _shown(self, row: sqlite3.Row) -> TrialRecord:
-        rec = _record(row)
+        rec = tables.record(row)
         if rec.id in self._unmarked:
             # Left running by a previous process, not marked yet (the file cannot be written).
             return dataclasses.replace(rec, state="interrupted")
@@ -543,37 +451,6 @@ class Recorder:
         finally:
             conn.close()
         return int(count)
-
-
-def _record(row: sqlite3.Row) -> TrialRecord:
-    return TrialRecord(
-        id=row["id"],
-        created=row["created"],
-        scenario_name=row["scenario_name"],
-        scenario=json.loads(row["scenario"]),
-        overrides=json.loads(row["overrides"]),
-        participant=row["participant"],
-        condition=row["condition"],
-        operator=row["operator"],
-        autostart=bool(row["autostart"]),
-        token=row["token"],
-        observer_token=row["observer_token"],
-        n=row["n"],
-        state=row["state"],
-        started=row["started"],
-        ended=row["ended"],
-        ticks=row["ticks"],
-        summary=row["summary"],
-        timing=json.loads(row["timing"]) if row["timing"] else None,
-    )
-
-
-def _migrate(conn: sqlite3.Connection) -> None:
-    """Add the columns a database made by an older version lacks."""
-    have = {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
-    for name, kind in _ADDED_COLUMNS.items():
-        if name not in have:
-            conn.execute(f"ALTER TABLE trials ADD COLUMN {name} {kind}")
 
 
 def _scenario_dt(conn: sqlite3.Connection, trial: str) -> float:

@@ -10,7 +10,7 @@ import sqlite3
 import time
 from pathlib import Path
 
-from server import recorder as recorder_mod
+from server import tables
 from server.recorder import Recorder, TrialRecord
 from tests.servers import process_server
 
@@ -55,7 +55,7 @@ def test_a_trial_stopped_before_it_started_has_no_timing(tmp_path: Path) -> None
 def test_an_older_database_gains_the_timing_column(tmp_path: Path) -> None:
     db = tmp_path / "old.db"
     old_schema, count = re.subn(
-        r"summary TEXT,([^\n]*)\n\s*timing TEXT[^\n]*", r"summary TEXT \1", recorder_mod._SCHEMA
+        r"summary TEXT,([^\n]*)\n\s*timing TEXT[^\n]*", r"summary TEXT \1", tables.SCHEMA
     )
     assert count == 1
     conn = sqlite3.connect(db)

@@ -1,0 +1,143 @@
+"""The trial database's tables: their SQL, a ``trials`` row as a :class:`TrialRecord`,
+and the columns an older file gains on open (``create``).
+
+:mod:`server.recorder` writes and reads them.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from dataclasses import dataclass
+from typing import Any
+
+#: Every table and index, made if missing (``create``).
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS trials (
+    id TEXT PRIMARY KEY,
+    created REAL NOT NULL,
+    scenario_name TEXT NOT NULL,
+    scenario TEXT NOT NULL,          -- the resolved scenario, JSON
+    overrides TEXT NOT NULL,         -- JSON object
+    participant TEXT,
+    condition TEXT,
+    operator TEXT,                   -- model spec when a model drives the trial
+    autostart INTEGER NOT NULL DEFAULT 0,
+    token TEXT NOT NULL,             -- the participant link's token
+    observer_token TEXT NOT NULL,
+    n INTEGER NOT NULL,              -- robots
+    state TEXT NOT NULL,
+    started REAL,
+    ended REAL,
+    ticks INTEGER NOT NULL DEFAULT 0,
+    summary TEXT,                    -- summary.json text, once finished
+    timing TEXT                      -- the real-time loop's timing (JSON), once ended
+);
+CREATE INDEX IF NOT EXISTS trials_participant ON trials (participant);
+CREATE INDEX IF NOT EXISTS trials_condition ON trials (condition);
+CREATE INDEX IF NOT EXISTS trials_state ON trials (state);
+CREATE TABLE IF NOT EXISTS events (
+    id INTEGER PRIMARY KEY,
+    trial TEXT NOT NULL,
+    wall REAL NOT NULL,              -- s since the epoch
+    t REAL NOT NULL,                 -- trial time (s)
+    kind TEXT NOT NULL,
+    data TEXT NOT NULL               -- JSON object
+);
+CREATE INDEX IF NOT EXISTS events_trial ON events (trial, id);
+CREATE TABLE IF NOT EXISTS commands (
+    id INTEGER PRIMARY KEY,
+    trial TEXT NOT NULL,
+    wall REAL NOT NULL,              -- receive time, s since the epoch
+    t REAL NOT NULL,                 -- trial time at receipt (s)
+    seq INTEGER NOT NULL,
+    vx REAL NOT NULL,                -- as sent (m/s)
+    vy REAL NOT NULL,
+    ux REAL NOT NULL,                -- as accepted, after clamping (m/s); 0 if dropped
+    uy REAL NOT NULL,
+    status TEXT NOT NULL             -- ok | clamped | ignored (rate-limited ones are counted
+                                     -- in events; older databases may hold such rows)
+);
+CREATE INDEX IF NOT EXISTS commands_trial ON commands (trial, id);
+CREATE TABLE IF NOT EXISTS samples (
+    trial TEXT NOT NULL,
+    k0 INTEGER NOT NULL,             -- tick of the first row
+    rows INTEGER NOT NULL,
+    data BLOB NOT NULL,              -- float64 little-endian, rows x (8 + 4n)
+    PRIMARY KEY (trial, k0)
+);
+CREATE TABLE IF NOT EXISTS server (
+    key TEXT PRIMARY KEY,            -- opened: when a server last opened the file to write
+    value TEXT NOT NULL
+);
+"""
+
+#: Columns of ``trials`` that ``update_trial`` may set.
+UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary", "scenario", "timing"})
+#: Of those, the ones stored as JSON text.
+JSON_COLUMNS = frozenset({"scenario", "timing"})
+#: Columns added to ``trials`` since its first version: added to an older database on open.
+ADDED_COLUMNS = {"timing": "TEXT"}
+
+
+@dataclass(frozen=True)
+class TrialRecord:
+    """One row of ``trials``, as stored."""
+
+    id: str
+    created: float
+    scenario_name: str
+    scenario: dict[str, Any]
+    overrides: dict[str, Any]
+    participant: str | None
+    condition: str | None
+    operator: str | None
+    autostart: bool
+    token: str
+    observer_token: str
+    n: int
+    state: str
+    started: float | None = None
+    ended: float | None = None
+    ticks: int = 0
+    summary: str | None = None
+    timing: dict[str, Any] | None = None
+    """How the real-time loop kept its deadlines (``runner.Timing.as_dict``), once ended."""
+
+
+def record(row: sqlite3.Row) -> TrialRecord:
+    """A ``trials`` row (``sqlite3.Row``) as its record."""
+    return TrialRecord(
+        id=row["id"],
+        created=row["created"],
+        scenario_name=row["scenario_name"],
+        scenario=json.loads(row["scenario"]),
+        overrides=json.loads(row["overrides"]),
+        participant=row["participant"],
+        condition=row["condition"],
+        operator=row["operator"],
+        autostart=bool(row["autostart"]),
+        token=row["token"],
+        observer_token=row["observer_token"],
+        n=row["n"],
+        state=row["state"],
+        started=row["started"],
+        ended=row["ended"],
+        ticks=row["ticks"],
+        summary=row["summary"],
+        timing=json.loads(row["timing"]) if row["timing"] else None,
+    )
+
+
+def create(conn: sqlite3.Connection) -> None:
+    """Make the tables a file lacks, and add the columns a file of an older version lacks."""
+    conn.executescript(SCHEMA)
+    migrate(conn)
+
+
+def migrate(conn: sqlite3.Connection) -> None:
+    """Add the columns a database made by an older version lacks."""
+    have = {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
+    for name, kind in ADDED_COLUMNS.items():
+        if name not in have:
+            conn.execute(f"ALTER TABLE trials ADD COLUMN {name} {kind}")
