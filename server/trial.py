@@ -5,9 +5,11 @@ A :class:`LiveTrial` exists while a trial can still run (``created``, ``running`
 
 - the participant's websocket handler (``server.api.stream``) parses a message
   (``server.protocol``: strict, finite numbers) and calls :meth:`LiveTrial.command` (event
-  loop): the trial's :class:`server.command.CommandGate` rate-limits and clamps it and puts
-  it in a slot the runner thread reads before each tick (a tuple swap: no lock on the tick's
-  path); accepted commands are recorded one row each, dropped ones as counts;
+  loop), which is the trial's :class:`server.participant.Seat`'s (the seat also takes the
+  participant's joins and leaves, and follows the disconnect policy): the trial's
+  :class:`server.command.CommandGate` rate-limits and clamps the command and puts it in a
+  slot the runner thread reads before each tick (a tuple swap: no lock on the tick's path);
+  accepted commands are recorded one row each, dropped ones as counts;
 - the runner thread steps the simulation, asks :meth:`_input` for u_h (the participant's
   command unless older than the dead-man timeout, an operator model's, or zero), and hands
   batches of sample rows to the recorder, whose writer thread also updates the live metrics;
@@ -34,7 +36,6 @@ import contextlib
 import dataclasses
 import json
 import logging
-import math
 import sqlite3
 import threading
 import time
@@ -43,18 +44,18 @@ from typing import Any, Literal
 
 from server import protocol
 from server.broadcast import Broadcaster, Client, Frames
-from server.command import CommandGate, Verdict
-from server.drivers.session import DriverUnavailable, RobotSession
+from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.errors import Conflict
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, with_operator
 from server.params import Plan, plan
-from server.protocol import HEARTBEAT, Command, State
+from server.participant import Seat
+from server.protocol import HEARTBEAT, State
 from server.recorder import FloatArray, Recorder, TrialRecord
 from server.runner import EndReason, Runner
 from server.scenario import Driver as DriverTable
-from server.scenario import Scenario, ScenarioError
+from server.scenario import Scenario
 from server.simulation import Simulation
 from server.summary import measure
 
@@ -63,8 +64,6 @@ log = logging.getLogger(__name__)
 
 #: The reason of a trial that the server interrupted on its way out.
 SHUTDOWN = "the server shut down"
-#: The participant is told of dropped commands at most this often (s).
-RATE_WARNING_PERIOD = 1.0
 
 
 class LiveTrial:
@@ -114,9 +113,10 @@ class LiveTrial:
             self.model = make_operator(driven)
             self.gain, self.vmax = driven.operator.gain, driven.operator.vmax
             self.control = "model"
-        # The participant's commands (clock: time.monotonic); the runner reads its slot.
-        self._cmd = CommandGate(scenario.display.command_rate, scenario.display.deadman)
-        self._rate_warned = -math.inf
+        #: The participant: its connection and commands (the runner reads their slot).
+        self.seat = seat = Seat(self)
+        self.join, self.leave = seat.join, seat.leave
+        self.command, self.rate_warning_due = seat.command, seat.rate_warning_due
         self.metrics = Metrics(self.n, sim.q_r, scenario.reference.tolerance, sim.dt)
         self.metrics_now: dict[str, Any] | None = None
         self._interrupting = False
@@ -135,8 +135,6 @@ class LiveTrial:
             extras=lambda: (self.metrics_now, self.runner.overruns),
             rate=scenario.display.rate,
         )
-        self.participant: Client | None = None
-        self.has_joined = False
         self.finished_task: asyncio.Task[None] | None = None
         self.broadcaster.start()
 
@@ -160,6 +158,11 @@ class LiveTrial:
         return self.runner.t
 
     @property
+    def participant(self) -> Client | None:
+        """The participant's connection, if one is open."""
+        return self.seat.client
+
+    @property
     def driver(self) -> DriverTable | None:
         """The scenario's ``[driver]`` table (None: a simulated trial)."""
         return self.scenario.driver
@@ -169,7 +172,7 @@ class LiveTrial:
     def _input(self, t: float, z: FloatArray) -> tuple[float, float, int]:
         control = self.control
         if control == "human":
-            return self._cmd.current(time.monotonic())  # zero once older than the dead-man
+            return self.seat.input()  # zero once older than the dead-man
         if control == "model" and self.model is not None:
             uh_x, uh_y = self.model.command(t, z)
             return uh_x, uh_y, -1
@@ -373,7 +376,7 @@ class LiveTrial:
             sim.plant.halt()
 
         self.runner.apply(halt)
-        self._cmd.zero()
+        self.seat.gate.zero()
         self.state = "paused"
         self.pause_reason = "estop"
         self.paused_by = "experimenter"
@@ -431,111 +434,6 @@ class LiveTrial:
             self.recorder.event(self.id, t, "param", data)
             applied.append({**data, "t": t})
         return applied
-
-    # -- the participant (event loop) ----------------------------------------------------------
-
-    def command(self, cmd: Command, now: float) -> Verdict:
-        """Take a participant command received at ``now`` (``time.monotonic``); return what
-        became of it (``ok``, ``clamped``, ``rate-limited``, ``ignored``, and u_h as
-        accepted). Accepted and ignored commands are recorded one row each; dropped ones are
-        counted, and the count recorded as a ``rate-limited`` event once a second."""
-        gate = self._cmd
-        u_h = (cmd.vx, cmd.vy)
-        verdict = gate.offer(cmd.seq, u_h, now, self.vmax, human=self.control == "human")
-        if verdict.status == "rate-limited":
-            dropped = gate.drops_due(now)
-            if dropped:
-                self._dropped(dropped)
-            return verdict
-        t = self.runner.t
-        wall = time.time()
-        self.recorder.command(self.id, wall, t, cmd.seq, u_h, verdict.u_h, verdict.status)
-        dropped = gate.drops_due(now)
-        if dropped:
-            self._dropped(dropped)
-        return verdict
-
-    def _dropped(self, count: int) -> None:
-        """Record ``count`` commands dropped by the rate limit since the last report."""
-        self.recorder.event(
-            self.id,
-            self.runner.t,
-            "rate-limited",
-            {"dropped": count, "command_rate": self.display.command_rate},
-        )
-
-    def rate_warning_due(self, now: float) -> bool:
-        """Whether to tell the participant about dropped commands (at most once per
-        ``RATE_WARNING_PERIOD``); ``now`` on ``time.monotonic``."""
-        if now - self._rate_warned >= RATE_WARNING_PERIOD:
-            self._rate_warned = now
-            return True
-        return False
-
-    def join(self, client: Client) -> None:
-        """A participant connected (the caller checked there was none)."""
-        self.participant = client
-        rejoin, self.has_joined = self.has_joined, True
-        t = self.runner.t
-        self.recorder.event(self.id, t, "rejoin" if rejoin else "connect", {})
-        self._cmd.reset()
-        if self.control == "model" and not self.model_spec:
-            self.control = "human"
-            self.recorder.event(self.id, t, "human_takeover", {})
-        self.status("connect")
-        if self.state == "paused" and self.pause_reason == "disconnect":
-            self.resume("rejoin")
-        elif self.state == "created" and self.record.autostart:
-            if self.scenario.driver is None:
-                self.start()
-            else:
-                self.loop.create_task(self._autostart(), name=f"autostart-{self.id}")
-
-    async def _autostart(self) -> None:
-        try:
-            await self.begin()
-        except (Conflict, DriverUnavailable, ScenarioError) as exc:
-            log.warning("trial %s: autostart failed: %s", self.id, exc)
-
-    def leave(self, client: Client, why: str | None = None) -> None:
-        """The participant's connection dropped (or its heartbeat lapsed: ``why``): follow
-        ``display.on_disconnect``."""
-        if self.participant is not client:
-            return
-        self.participant = None
-        self._cmd.reset()
-        dropped = self._cmd.drops(time.monotonic())
-        if dropped:
-            self._dropped(dropped)
-        if self.state in ("finished", "interrupted"):
-            return
-        policy = self.display.on_disconnect
-        t = self.runner.t
-        data: dict[str, Any] = {"policy": policy}
-        if why is not None:
-            data["reason"] = why
-        self.recorder.event(self.id, t, "disconnect", data)
-        if policy == "pause" and self.state == "running":
-            self.pause("disconnect", by="participant")
-        elif policy == "pause" and self.state == "paused" and self.paused_by == "driver":
-            # The driver's pause would resume by itself: it is the participant's now.
-            self.pause_reason, self.paused_by = "disconnect", "participant"
-            self.recorder.event(self.id, t, "pause", {"reason": "disconnect", "by": "participant"})
-            self.status("disconnect")
-        elif policy == "model":
-            self.model = make_operator(self.scenario)
-            if isinstance(self.model, Proportional):
-                self.model.gain, self.model.vmax = self.gain, self.vmax
-            self.control = "model"
-            self.recorder.event(
-                self.id,
-                t,
-                "model_takeover",
-                {"model": self.scenario.operator.model, "gain": self.gain, "vmax": self.vmax},
-            )
-            self.status("disconnect")
-        else:
-            self.status("disconnect")
 
     # -- views -------------------------------------------------------------------------------
 
