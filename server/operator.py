@@ -70,7 +70,7 @@ class Proportional:
         self._delay = round(reaction_delay / dt)
         self._seen: deque[tuple[float, float]] = deque(maxlen=self._delay + 1)
         self._alpha = 1.0 if lag <= 0 else 1.0 - math.exp(-dt / lag)
-        self._u = (0.0, 0.0)
+        self._u_h = (0.0, 0.0)
         self._noise = float(noise)
         self._rng = np.random.default_rng(seed)
 
@@ -89,8 +89,8 @@ class Proportional:
             vx, vy = vx + float(nx), vy + float(ny)
         vx, vy = saturate(vx, vy, self.vmax)
         a = self._alpha
-        self._u = (self._u[0] + a * (vx - self._u[0]), self._u[1] + a * (vy - self._u[1]))
-        return self._u
+        self._u_h = (self._u_h[0] + a * (vx - self._u_h[0]), self._u_h[1] + a * (vy - self._u_h[1]))
+        return self._u_h
 
 
 class Waypoints(Proportional):
@@ -170,13 +170,13 @@ class Replay:
             ) from None
         if data.size == 0:
             data = np.zeros((0, 3))
-        self._t, self._u = data[:, 0], data[:, 1:3]
+        self._t, self._u_h = data[:, 0], data[:, 1:3]
 
     def command(self, t: float, z: FloatArray) -> tuple[float, float]:
         i = int(np.searchsorted(self._t, t + 1e-9, side="right")) - 1
         if i < 0 or i >= len(self._t) or t > self._t[-1] + 1e-9:
             return 0.0, 0.0
-        return float(self._u[i, 0]), float(self._u[i, 1])
+        return float(self._u_h[i, 0]), float(self._u_h[i, 1])
 
 
 class Idle:
