@@ -6,7 +6,7 @@ import asyncio
 from collections.abc import Iterator
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Body, HTTPException, Query, Request, Response, status
+from fastapi import APIRouter, Body, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -14,6 +14,7 @@ from server import export
 from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
 from server.drivers.session import DriverUnavailable, describe
+from server.errors import Conflict, NotFound, Unavailable
 from server.protocol import State
 from server.recorder import COMMANDS_PAGE_MAX, TrialRecord
 from server.scenario import Driver as DriverTable
@@ -150,7 +151,7 @@ def _record(server: Server, trial: str) -> TrialRecord:
         return live.record
     rec = server.recorder.trial(trial)
     if rec is None:
-        raise HTTPException(404, f"no trial with id {trial!r}")
+        raise NotFound(f"no trial with id {trial!r}")
     return rec
 
 
@@ -159,8 +160,8 @@ def _live(server: Server, trial: str) -> LiveTrial:
     if live is None:
         rec = server.recorder.trial(trial)
         if rec is None:
-            raise HTTPException(404, f"no trial with id {trial!r}")
-        raise HTTPException(409, f"trial {trial} is {rec.state}: it cannot run any more")
+            raise NotFound(f"no trial with id {trial!r}")
+        raise Conflict(f"trial {trial} is {rec.state}: it cannot run any more")
     return live
 
 
@@ -236,7 +237,7 @@ async def _act(server: Server, trial: str, action: Action, request: Request) -> 
         try:
             await live.begin()
         except DriverUnavailable as exc:
-            raise HTTPException(503, f"cannot start trial {trial}: {exc}") from None
+            raise Unavailable(f"cannot start trial {trial}: {exc}") from None
     elif action == "pause":
         live.pause()
     elif action == "resume":
@@ -394,7 +395,7 @@ def trial_summary(trial: str, server: ServerDep) -> Response:
     (with ``contacts`` null)."""
     rec = server.recorder.trial(trial)
     if rec is None:
-        raise HTTPException(404, f"no trial with id {trial!r}")
+        raise NotFound(f"no trial with id {trial!r}")
     return Response(
         summary_of(server.recorder, rec),
         media_type="application/json",
