@@ -7,6 +7,7 @@ closed form the core uses.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 from numpy.typing import NDArray
@@ -101,3 +102,144 @@ def run_reference(s: Scenario, u: FloatArray) -> tuple[FloatArray, FloatArray, F
         xis.append(x[:, 1].copy())
         energy[k + 1] = channel_energy(k + 1)
     return np.array(states), np.array(xis), energy
+
+
+# -- whole runs, every column of samples.csv -------------------------------------------------
+#
+# The same equations again, written a second way: each half-edge's waves in flight are a
+# FIFO queue (oldest first), not a ring buffer; the operator's law, the speed cap and the
+# energy terms are computed here from their definitions in model.md, so that every column of
+# a sample row (t, z, u_h, q, xi, S_rob, S_ch, W) is checked against something the core did
+# not compute.
+
+
+def sat(v: FloatArray, vmax: float) -> FloatArray:
+    """Cap a vector's length at vmax, keeping its direction (model.md, sat_vmax)."""
+    speed = math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2)
+    return v * (vmax / speed) if speed > vmax else v
+
+
+def run_rows(
+    s: Scenario,
+    ticks: int,
+    u: FloatArray | None = None,
+    retimes: dict[int, list[float]] | None = None,
+) -> FloatArray:
+    """The sample rows of ``ticks`` ticks of scenario ``s`` on the kinematic plant, shape
+    (ticks, 8 + 4n), in the layout of samples.csv.
+
+    ``u``: the operator input, shape (ticks, 2); by default the scenario's ``proportional``
+    operator, u_h = sat_vmax(K (q_r - z)) (no reaction delay, lag or noise). ``retimes``:
+    {tick k: per-edge delays (s)}, a live delay change made before tick k is applied; each
+    half-edge keeps the waves already in flight to it, newest last: a shorter line drops the
+    oldest, a longer one holds the oldest for the extra ticks, and an edge that had no delay
+    starts from the channel's history at the current state (Channel.retime's documented
+    semantics).
+    """
+    op = s.operator
+    if u is None and (op.model != "proportional" or op.reaction_delay or op.lag or op.noise):
+        raise ValueError("run_rows models only the plain proportional operator")
+    n, h = s.robots.count, s.sim.dt
+    kind, sigma = s.channel.kind, s.channel.sigma
+    kappa = math.sqrt(2 * sigma)
+    edges = [(min(a, b) - 1, max(a, b) - 1) for a, b in s.edge_list()]
+    gains = list(zip(s.per_edge(s.graph.a), s.per_edge(s.graph.b), strict=True))
+    acc = [i - 1 for i in s.robots.accessible]
+    m = len(acc)
+    q_r = np.array(s.reference.position, dtype=float)
+    s_q = np.array([math.sqrt(sigma / 2) * q_r, np.zeros(2)])
+    vcap = s.robots.max_speed
+    x = np.zeros((n, 2, 2))  # robot, part (q, xi), axis
+    x[:, 0, :] = s.initial_list()
+    steady = s.channel.history == "steady"
+
+    def ticks_of(delays: list[float]) -> list[int]:
+        return [0 if kind == "direct" else round(t / h) for t in delays]
+
+    def history(e: int, to_i: bool) -> FloatArray:
+        """The message a half-edge would hear from a channel at rest at the current x."""
+        i, j = edges[e]
+        if not steady:
+            return np.zeros((2, 2))
+        if kind == "scattering":  # s-_ji = -sigma x_j / kappa to side i, s+_ij to side j
+            return -sigma * x[j] / kappa if to_i else sigma * x[i] / kappa
+        return x[j].copy() if to_i else x[i].copy()
+
+    d = ticks_of(s.per_edge(s.channel.delay))
+    # flight[e] = (waves to side i, waves to side j), oldest first
+    flight = [
+        (
+            deque(history(e, True) for _ in range(d[e])),
+            deque(history(e, False) for _ in range(d[e])),
+        )
+        for e in range(len(edges))
+    ]
+
+    def channel_storage() -> float:
+        if kind != "scattering":
+            return 0.0
+        total = 0.0
+        for to_i, to_j in flight:
+            total += sum(float(((w + s_q) ** 2).sum()) for w in to_i)  # s- waves
+            total += sum(float(((w - s_q) ** 2).sum()) for w in to_j)  # s+ waves
+        return 0.5 * h * total / m
+
+    rows = np.zeros((ticks, 8 + 4 * n))
+    w_supply = 0.0
+    for k in range(ticks):
+        if retimes and k in retimes:
+            new = ticks_of(retimes[k])
+            for e, (to_i, to_j) in enumerate(flight):
+                for line, side_i in ((to_i, True), (to_j, False)):
+                    if d[e] == 0:
+                        line.extend(history(e, side_i) for _ in range(new[e]))
+                    while len(line) > new[e]:
+                        line.popleft()  # the oldest leave first
+                    while 0 < len(line) < new[e]:
+                        line.appendleft(line[0].copy())  # the oldest is held longer
+            d = new
+        z = x[acc, 0].mean(axis=0)
+        uk = sat(op.gain * (q_r - z), op.vmax) if u is None else np.asarray(u[k], dtype=float)
+        qbar = x[:, 0] - q_r
+        rows[k, 0] = k * h
+        rows[k, 1:3] = z
+        rows[k, 3:5] = uk
+        rows[k, 5 : 5 + 2 * n] = x[:, 0].reshape(-1)
+        rows[k, 5 + 2 * n : 5 + 4 * n] = x[:, 1].reshape(-1)
+        rows[k, -3] = sum(float(qbar[i] @ qbar[i] + x[i, 1] @ x[i, 1]) / 2 for i in range(n)) / m
+        rows[k, -2] = channel_storage()
+        rows[k, -1] = w_supply
+        w_supply += h * float((z - q_r) @ uk)
+
+        mu = np.zeros((n, 2, 2))
+        for e, (i, j) in enumerate(edges):
+            a, b = gains[e]
+            mm = np.array([[a, -b], [b, 0.0]])
+            to_i, to_j = flight[e]
+            if d[e] > 0 and kind == "scattering":
+                eye = np.eye(2)
+                r_i = np.linalg.solve(mm + sigma * eye, mm @ x[i] - kappa * to_i.popleft())
+                p_i = mm @ (r_i - x[i])
+                r_j = np.linalg.solve(mm + sigma * eye, kappa * to_j.popleft() + mm @ x[j])
+                p_j = mm @ (r_j - x[j])
+                to_j.append((-p_i + sigma * r_i) / kappa)  # s+_ij, heard by j in d ticks
+                to_i.append((p_j - sigma * r_j) / kappa)  # s-_ji
+            elif d[e] > 0:  # delayed: the neighbour's state, d ticks old
+                p_i = mm @ (to_i.popleft() - x[i])
+                p_j = mm @ (to_j.popleft() - x[j])
+                to_i.append(x[j].copy())
+                to_j.append(x[i].copy())
+            else:
+                gain = 0.5 if kind == "scattering" else 1.0
+                p_i = gain * mm @ (x[j] - x[i])
+                p_j = gain * mm @ (x[i] - x[j])
+            mu[i] += p_i
+            mu[j] += p_j
+        vel = mu[:, 0].copy()
+        for i in acc:
+            vel[i] += uk
+        if vcap is not None:
+            vel = np.array([sat(v, vcap) for v in vel])
+        x[:, 0] += h * vel
+        x[:, 1] += h * mu[:, 1]
+    return rows

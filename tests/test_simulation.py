@@ -13,6 +13,7 @@ from server.network import Network
 from server.operator import Proportional
 from server.scenario import Scenario
 from server.simulation import Simulation, columns
+from tests import reference
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -157,3 +158,88 @@ def test_operator_sees_only_z() -> None:
     """The operator model's interface carries z and time, nothing about single robots."""
     op = Proportional((0.0, 0.0), gain=1.0, vmax=10.0, dt=0.01)
     assert op.command(0.0, np.array([1.0, -2.0])) == (-1.0, 2.0)
+
+
+# -- whole runs against the reference, column by column ---------------------------------------
+
+RING5 = {
+    "robots": {
+        "count": 5,
+        "initial": [[1.0, 1.0], [1.3, 0.8], [1.6, 1.2], [0.8, 1.6], [1.2, 1.5]],
+        "offsets": [[0, 0]] * 5,
+        "accessible": [2, 5],
+        "radius": 0.01,
+    },
+    "graph": {
+        "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [2, 5], [3, 5]],
+        "a": [0.5, 1.0, 0.3, 2.0, 0.7, 1.1],
+        "b": [0.2, 0.4, 1.0, 0.3, 0.5, 0.05],
+    },
+    "reference": {"position": [0.4, 0.5]},
+    "operator": {"model": "proportional", "gain": 2.0, "vmax": 0.3},
+    "sim": {"plant": "kinematic", "dt": 0.01},
+}
+
+
+def assert_rows_equal(rows: np.ndarray, ref: np.ndarray, n: int) -> None:
+    """Every column of samples.csv, by name, to rounding error."""
+    for c, name in enumerate(columns(n)):
+        np.testing.assert_allclose(rows[:, c], ref[:, c], atol=1e-11, rtol=1e-11, err_msg=name)
+
+
+@pytest.mark.parametrize(
+    "name", ["paper-no-delay", "paper-delay", "paper-delay-naive", "why-scattering"]
+)
+def test_shipped_scenarios_match_the_reference_in_every_column(name: str) -> None:
+    s = scenario.load(SCENARIOS / f"{name}.toml", ["sim.plant=kinematic"])
+    ticks = 300
+    rows = headless.run(s, duration=ticks * s.sim.dt).rows
+    assert_rows_equal(rows, reference.run_rows(s, ticks), s.robots.count)
+    # The operator saturates early (vmax): u_h is capped, not proportional, there.
+    assert np.hypot(rows[0, 3], rows[0, 4]) == pytest.approx(s.operator.vmax)
+
+
+@pytest.mark.parametrize("kind", ["delayed", "scattering"])
+@pytest.mark.parametrize("history", ["steady", "zero"])
+@pytest.mark.parametrize("max_speed", [None, 0.12])
+def test_per_edge_delays_match_the_reference_in_every_column(
+    kind: str, history: str, max_speed: float | None
+) -> None:
+    data = {
+        **RING5,
+        "robots": {**RING5["robots"], "max_speed": max_speed},
+        "channel": {
+            "kind": kind,
+            "history": history,
+            "sigma": 0.7,
+            "delay": [0.01, 0.05, 0.0, 0.02, 0.04, 0.03],
+        },
+    }
+    s = Scenario.parse(data)
+    rows = headless.run(s, duration=3.0).rows
+    assert_rows_equal(rows, reference.run_rows(s, len(rows)), s.robots.count)
+    if max_speed is not None:  # the cap really bit, on more than one robot
+        speeds = np.linalg.norm(np.diff(rows[:, 5:15].reshape(-1, 5, 2), axis=0), axis=2) / 0.01
+        assert (speeds.max(axis=0) > max_speed - 1e-9).sum() >= 2
+
+
+def test_speed_cap_keeps_the_direction_of_a_diagonal_command() -> None:
+    """A diagonal command on one free robot is capped by its length (the L2 norm)."""
+    s = Scenario.parse(
+        {
+            "robots": {
+                "count": 2,
+                "initial": [[1.0, 1.0], [1.0, 1.0]],
+                "offsets": [[0, 0], [0.3, 0]],
+                "accessible": [1, 2],
+                "max_speed": 0.1,
+            },
+            "graph": {"edges": [[1, 2]]},
+            "channel": {"kind": "direct", "delay": 0.0},
+            "sim": {"plant": "kinematic", "dt": 0.01},
+        }
+    )
+    sim = Simulation(s)
+    sim.step((0.3, 0.3))
+    step = (sim.q - np.array([[1.0, 1.0]] * 2)) / 0.01
+    np.testing.assert_allclose(step, [[0.1 / np.sqrt(2)] * 2] * 2, rtol=1e-12)
