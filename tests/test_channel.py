@@ -13,7 +13,7 @@ from server import channel as channel_mod
 from server.channel import edge_blocks
 from server.scenario import Scenario
 from server.simulation import Simulation
-from tests.reference import run_reference
+from tests.reference import run_reference, run_rows
 
 
 def scenario(**tables: Any) -> Scenario:
@@ -153,16 +153,17 @@ def test_sparse_operator_equals_dense(monkeypatch: pytest.MonkeyPatch) -> None:
     np.testing.assert_allclose(rows_sparse, rows_dense, atol=1e-13, rtol=1e-13)
 
 
-def test_energy_bookkeeping_matches_a_recount() -> None:
+def test_energy_bookkeeping_matches_the_reference_over_many_laps() -> None:
+    """The running S_ch (what enters minus what leaves, per tick) stays equal to the
+    reference's sum over the waves in flight, over many laps of the delay lines."""
     s = scenario(
         **SMALL, channel={"kind": "scattering", "delay": [0.01, 0.05, 0.0, 0.02, 0.04, 0.03]}
     )
-    sim = Simulation(s)
-    for uk in wiggle(500):
-        sim.step(tuple(uk))
-    tracked = sim.channel.wave_energy
-    sim.channel._recount_energy()
-    assert tracked == pytest.approx(sim.channel.wave_energy, rel=1e-10, abs=1e-14)
+    u = wiggle(500)
+    _, rows = simulate(s, u)
+    _, _, e_ref = run_reference(s, u)
+    np.testing.assert_allclose(rows[:, -2], e_ref, rtol=1e-10, atol=1e-14)
+    assert e_ref.max() - e_ref.min() > 5e-3  # the storage really moves
 
 
 @pytest.mark.parametrize("new", [0.0, 0.2, 1.0, [0.1, 0.0, 0.3, 0.2, 0.05, 0.4]])
@@ -185,13 +186,53 @@ def test_retime_keeps_the_state_and_recounts_energy(new: Any) -> None:
 
 
 def test_retime_to_a_longer_delay_holds_the_oldest_wave() -> None:
-    """A robot pair at rest stays at rest through a longer-delay switch (steady waves)."""
-    s = scenario(channel={"kind": "scattering", "delay": 0.1})
+    """Robots in motion, the delay goes from 0.1 s to 0.4 s: each half-edge hears the oldest
+    wave in flight for the 30 extra ticks, then the others in the order they were sent."""
+    s = scenario(**SMALL, channel={"kind": "scattering", "delay": 0.1})
     sim = Simulation(s)
-    for _ in range(20):
-        sim.step((0.0, 0.0))
-    sim.channel.retime(np.full(6, 0.4))
-    q0 = sim.q
-    for _ in range(100):
-        sim.step((0.0, 0.0))
-    np.testing.assert_allclose(sim.q, q0, atol=1e-14)
+    ch = sim.channel
+    u = wiggle(200)
+    for uk in u[:100]:
+        sim.step(tuple(uk))
+    # slot k % 10 holds what is heard at tick k: the waves in flight, oldest first
+    in_flight = [ch._line[(ch._k + i) % 10].copy() for i in range(10)]
+    assert np.abs(in_flight[1] - in_flight[0]).max() > 1e-4  # they differ: robots move
+    ch.retime(np.full(6, 0.4))
+    heard = []
+    for uk in u[100:140]:
+        sim.step(tuple(uk))
+        heard.append(ch._v[ch._msg_rows].copy())
+    expected = [in_flight[0]] * 31 + in_flight[1:]
+    np.testing.assert_array_equal(np.array(heard), np.array(expected))
+
+
+@pytest.mark.parametrize("kind", ["delayed", "scattering"])
+@pytest.mark.parametrize("history", ["steady", "zero"])
+@pytest.mark.parametrize(
+    "new",
+    [
+        [0.2, 0.03, 0.0, 0.1, 0.45, 0.3],  # shorter, longer, to zero, from zero, ...
+        [0.6, 0.6, 0.6, 0.6, 0.6, 0.6],  # every line longer (uniform)
+        [0.1, 0.1, 0.1, 0.1, 0.1, 0.1],  # every line shorter (uniform)
+    ],
+)
+def test_live_retime_with_robots_in_motion_matches_the_reference(
+    kind: str, history: str, new: list[float]
+) -> None:
+    """A delay change mid-run keeps the waves in flight, newest last (Channel.retime), the
+    same as the reference's queues; every column of the rows after it agrees."""
+    old = [0.3, 0.5, 0.2, 0.0, 0.25, 0.4]
+    s = scenario(**SMALL, channel={"kind": kind, "history": history, "delay": old})
+    u = wiggle(300)
+    sim = Simulation(s)
+    rows = []
+    for k, uk in enumerate(u):
+        if k == 150:
+            sim.channel.retime(np.array(new))
+        rows.append(sim.step(tuple(uk)).row.copy())
+    ref = run_rows(s, len(u), u, retimes={150: new})
+    got = np.array(rows)
+    for c in range(got.shape[1]):
+        np.testing.assert_allclose(got[:, c], ref[:, c], atol=1e-11, rtol=1e-11, err_msg=f"col {c}")
+    # the robots were moving when the delays changed
+    assert np.abs(got[150, 5:15] - got[140, 5:15]).max() > 1e-3
