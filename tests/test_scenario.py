@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import pytest
 
@@ -255,3 +255,227 @@ def test_unknown_key_in_an_optional_table_lists_the_allowed_keys() -> None:
         "unknown key in driver",
         "pose_timeout",
     )
+
+
+# -- every cross-field check of scenario.check, at its boundary --------------------------------
+
+
+def merged(base: dict[str, Any], patch: dict[str, Any]) -> dict[str, Any]:
+    """base with patch's tables merged in (one level deep)."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+    for key, value in patch.items():
+        if isinstance(value, dict):
+            out.setdefault(key, {}).update(value)
+        else:
+            out[key] = value
+    return out
+
+
+class TestCrossFieldChecksAtTheirBoundaries:
+    """Each check of ``scenario.check``: the value just inside its bound passes and the value
+    just outside is refused at the field named, so a loosened or removed check fails here.
+    A three-robot line on a 3.5 x 2.5 field, bodies of radius 0.1, kinematic plant."""
+
+    BASE: ClassVar[dict[str, Any]] = {
+        "robots": {
+            "count": 3,
+            "radius": 0.1,
+            "initial": [[1.0, 1.0], [2.0, 1.0], [1.0, 2.0]],
+            "offsets": [[0.0, 0.0]] * 3,
+            "accessible": [1],
+        },
+        "graph": {"edges": [[1, 2], [2, 3]]},
+        "channel": {"kind": "scattering", "delay": 0.1},
+        "sim": {"plant": "kinematic"},
+    }
+
+    def ok(self, patch: dict[str, Any]) -> Scenario:
+        return Scenario.parse(merged(self.BASE, patch))
+
+    def bad(self, patch: dict[str, Any], field: str, *words: str) -> scenario.Problem:
+        return refused(merged(self.BASE, patch), field, *words)
+
+    def robot(self, i: int, x: float, y: float) -> dict[str, Any]:
+        initial = [list(p) for p in self.BASE["robots"]["initial"]]
+        initial[i - 1] = [x, y]
+        return {"robots": {"initial": initial}}
+
+    def test_edge_ids_between_1_and_count(self) -> None:
+        self.ok({"graph": {"edges": [[1, 2], [2, 3]]}})
+        self.bad({"graph": {"edges": [[1, 2], [2, 4]]}}, "graph.edges[1]", "robots.count = 3")
+        self.bad({"graph": {"edges": [[0, 2], [2, 3]]}}, "graph.edges[0]", "between 1 and")
+
+    def test_self_loop(self) -> None:
+        self.bad({"graph": {"edges": [[1, 2], [2, 3], [3, 3]]}}, "graph.edges[2]", "self-loop")
+
+    def test_duplicate_edge(self) -> None:
+        self.ok({"graph": {"edges": [[1, 2], [2, 3], [3, 1]]}})
+        self.bad({"graph": {"edges": [[1, 2], [2, 3], [3, 2]]}}, "graph.edges[2]", "duplicate")
+
+    def test_connected(self) -> None:
+        self.bad({"graph": {"edges": [[1, 2]]}}, "graph.edges", "connected", "{3}")
+        self.ok(
+            {
+                "robots": {"count": 1, "initial": [1.0, 1.0], "offsets": [[0, 0]]},
+                "graph": {"edges": []},
+            }
+        )
+
+    @pytest.mark.parametrize("gain", ["a", "b"])
+    def test_one_gain_per_edge(self, gain: str) -> None:
+        self.ok({"graph": {gain: [0.5, 0.7]}})
+        self.bad({"graph": {gain: [0.5, 0.7, 0.9]}}, f"graph.{gain}", "expected 2 values")
+        self.bad({"graph": {gain: [0.5]}}, f"graph.{gain}", "expected 2 values")
+
+    def test_one_delay_per_edge(self) -> None:
+        assert self.ok({"channel": {"delay": [0.1, 0.2]}}).per_edge(0.0) == [0.0, 0.0]
+        self.bad({"channel": {"delay": [0.1, 0.2, 0.3]}}, "channel.delay", "expected 2 values")
+        self.bad({"channel": {"delay": [0.1]}}, "channel.delay", "expected 2 values")
+
+    def test_direct_has_no_delay(self) -> None:
+        self.ok({"channel": {"kind": "direct", "delay": [0.0, 0.0]}})
+        self.bad({"channel": {"kind": "direct", "delay": [0.0, 1e-9]}}, "channel.delay", "direct")
+
+    def test_accessible(self) -> None:
+        self.ok({"robots": {"accessible": [1, 3]}})
+        self.bad({"robots": {"accessible": []}}, "robots.accessible", "at least one")
+        self.bad({"robots": {"accessible": [1, 4]}}, "robots.accessible[1]", "between 1 and 3")
+        self.bad({"robots": {"accessible": [0]}}, "robots.accessible[0]", "between 1 and 3")
+        self.bad({"robots": {"accessible": [2, 2]}}, "robots.accessible", "once")
+
+    def test_one_initial_point_or_one_per_robot(self) -> None:
+        self.ok({"robots": {"initial": [1.0, 1.0], "offsets": [[0, 0], [0.5, 0], [1.0, 0]]}})
+        self.bad({"robots": {"initial": [[1, 1], [2, 1]]}}, "robots.initial", "expected 3")
+        self.bad({"robots": {"initial": [[1, 1], [2, 1], [1, 2], [2, 2]]}}, "robots.initial")
+
+    def test_one_offset_per_robot(self) -> None:
+        self.bad({"robots": {"offsets": [[0, 0]] * 2}}, "robots.offsets", "expected 3")
+        self.bad({"robots": {"offsets": [[0, 0]] * 4}}, "robots.offsets", "expected 3")
+
+    @pytest.mark.parametrize(
+        ("lo", "hi"),
+        [
+            ([3.0, 2.0], [3.5, 2.5]),  # touching the top right corner: inside
+            ([0.0, 0.0], [0.5, 0.5]),  # touching the bottom left corner: inside
+        ],
+    )
+    def test_obstacle_inside_the_field(self, lo: list[float], hi: list[float]) -> None:
+        self.ok({"obstacles": [{"kind": "box", "min": lo, "max": hi}]})
+        for axis in (0, 1):
+            for corner, step in ((lo, -1e-9), (hi, 1e-9)):
+                if corner[axis] in (0.0, 3.5, 2.5):
+                    moved = [list(lo), list(hi)]
+                    moved[0 if corner is lo else 1][axis] += step
+                    self.bad(
+                        {"obstacles": [{"kind": "box", "min": moved[0], "max": moved[1]}]},
+                        "obstacles[0]",
+                        "inside the field",
+                    )
+
+    def test_box_max_exceeds_min_on_both_axes(self) -> None:
+        self.ok({"obstacles": [{"kind": "box", "min": [3.0, 2.0], "max": [3.01, 2.01]}]})
+        for hi in ([3.0, 2.1], [3.1, 2.0]):
+            self.bad(
+                {"obstacles": [{"kind": "box", "min": [3.0, 2.0], "max": hi}]},
+                "obstacles[0].max",
+                "exceed",
+            )
+
+    @pytest.mark.parametrize(
+        ("inside", "outside"),
+        [
+            ([0.0, 1.0], [-1e-9, 1.0]),
+            ([3.5, 1.0], [3.5 + 1e-9, 1.0]),
+            ([1.0, 0.0], [1.0, -1e-9]),
+            ([1.0, 2.5], [1.0, 2.5 + 1e-9]),
+        ],
+    )
+    def test_q_r_inside_the_field(self, inside: list[float], outside: list[float]) -> None:
+        self.ok({"reference": {"position": inside}})
+        self.bad({"reference": {"position": outside}}, "reference.position", "q_r", "inside")
+
+    @pytest.mark.parametrize(
+        ("inside", "outside"),
+        [
+            ([0.1, 1.0], [0.1 - 1e-9, 1.0]),
+            ([3.4, 1.0], [3.4 + 1e-9, 1.0]),
+            ([1.5, 0.1], [1.5, 0.1 - 1e-9]),
+            ([1.5, 2.4], [1.5, 2.4 + 1e-9]),
+        ],
+    )
+    def test_bodies_start_inside_the_field(self, inside: list[float], outside: list[float]) -> None:
+        self.ok(self.robot(2, *inside))
+        self.bad(self.robot(2, *outside), "robots.initial (robot 2)", "inside the field")
+
+    def test_the_body_is_q_plus_d(self) -> None:
+        """q_i(0) is inside, but the body at q_i(0) + d_i is not."""
+        self.ok({"robots": {"offsets": [[-0.875, 0.0], [0, 0], [0, 0]]}})  # body at x = 0.125
+        self.bad(
+            {"robots": {"offsets": [[-0.90625, 0.0], [0, 0], [0, 0]]}},  # x = 0.09375
+            "robots.initial (robot 1)",
+            "inside the field",
+        )
+
+    def test_bodies_start_clear_of_obstacles(self) -> None:
+        # robot 1's body reaches x = 1.1; a box from x = 1.1 only touches it
+        self.ok({"obstacles": [{"kind": "box", "min": [1.1, 0.5], "max": [1.5, 1.5]}]})
+        self.bad(
+            {"obstacles": [{"kind": "box", "min": [1.1 - 1e-6, 0.5], "max": [1.5, 1.5]}]},
+            "robots.initial (robot 1)",
+            "inside obstacles[0]",
+        )
+
+    def test_bodies_start_apart(self) -> None:
+        """Two bodies exactly 2 radii apart touch and pass; a hair closer they overlap."""
+        self.ok(self.robot(3, 1.2, 1.0) | {"graph": {"edges": [[1, 2], [2, 3]]}})
+        p = self.bad(self.robot(3, 1.2 - 1e-6, 1.0), "robots.offsets", "overlapping")
+        assert p.value == [1, 3]
+
+    def test_replay_needs_a_file(self) -> None:
+        self.bad({"operator": {"model": "replay"}}, "operator.file", "replay")
+
+    def test_waypoint_times(self) -> None:
+        points = [[1.0, 1.0], [2.0, 2.0]]
+        self.ok({"operator": {"model": "waypoints", "points": points, "times": [1.0, 1.0]}})
+        self.bad(
+            {"operator": {"model": "waypoints", "points": points, "times": [1.0]}},
+            "operator.times",
+            "expected 2 values",
+        )
+        self.bad(
+            {"operator": {"model": "waypoints", "points": points, "times": [1.0, 0.999]}},
+            "operator.times",
+            "not decrease",
+        )
+
+    def test_velocity_script(self) -> None:
+        rows = [[0.0, 0.1, 0.0], [0.0, 0.0, 0.1]]
+        self.ok({"operator": {"model": "waypoints", "velocities": rows}})
+        self.bad(
+            {"operator": {"model": "waypoints", "velocities": rows, "points": [[1.0, 1.0]]}},
+            "operator.velocities",
+            "not both",
+        )
+        self.bad(
+            {"operator": {"model": "waypoints", "velocities": [[1.0, 0, 0], [0.5, 0, 0]]}},
+            "operator.velocities",
+            "time order",
+        )
+
+    @pytest.mark.parametrize(
+        ("speeds", "top"),
+        [
+            ({"robots": {"max_speed": 2.0}}, 2.0),  # the robots' own cap
+            ({"operator": {"vmax": 0.5}}, 1.0),  # at least 1 m/s without one
+            ({"operator": {"vmax": 4.0}}, 4.0),  # else the operator's limit
+        ],
+    )
+    def test_pymunk_tick_moves_a_robot_less_than_its_radius(
+        self, speeds: dict[str, Any], top: float
+    ) -> None:
+        dt = 0.1 / top  # dt x speed = radius: the bound itself passes
+        pymunk = {"sim": {"plant": "pymunk", "dt": dt}}
+        self.ok(merged(speeds, pymunk))
+        p = self.bad(merged(speeds, {"sim": {"plant": "pymunk", "dt": dt * 1.001}}), "sim.dt")
+        assert f"({top} m/s)" in p.message and "robots.radius = 0.1" in p.message
+        self.ok(merged(speeds, {"sim": {"plant": "kinematic", "dt": dt * 1.001}}))
