@@ -247,8 +247,39 @@ def _experimenter_routes() -> list[tuple[str, str]]:
     return out
 
 
+#: The REST API's routes as docs/server.md describes them: the contract. A route added or
+#: lost must change this list (and the docs) on purpose.
+API_ROUTES = {
+    ("POST", "/api/estop"),
+    ("GET", "/api/scenarios"),
+    ("POST", "/api/scenarios"),
+    ("POST", "/api/scenarios/validate"),
+    ("GET", "/api/scenarios/{name}"),
+    ("PUT", "/api/scenarios/{name}"),
+    ("DELETE", "/api/scenarios/{name}"),
+    ("GET", "/api/trials"),
+    ("POST", "/api/trials"),
+    ("GET", "/api/trials/{trial}"),
+    ("GET", "/api/trials/{trial}/commands"),
+    ("GET", "/api/trials/{trial}/compare/{other}.png"),
+    ("POST", "/api/trials/{trial}/estop"),
+    ("GET", "/api/trials/{trial}/events"),
+    ("GET", "/api/trials/{trial}/figures"),
+    ("GET", "/api/trials/{trial}/figures/{name}.png"),
+    ("POST", "/api/trials/{trial}/params"),
+    ("POST", "/api/trials/{trial}/pause"),
+    ("POST", "/api/trials/{trial}/resume"),
+    ("GET", "/api/trials/{trial}/samples.csv"),
+    ("POST", "/api/trials/{trial}/start"),
+    ("POST", "/api/trials/{trial}/stop"),
+    ("GET", "/api/trials/{trial}/summary.json"),
+}
+
+
 def test_every_api_route_is_found_and_documented() -> None:
     routes = _experimenter_routes()
+    assert len(routes) == len(set(routes))
+    assert set(routes) == API_ROUTES  # the app serves exactly the contract
     app = create_app(settings(Path("/nonexistent"), 1))
     documented = {
         (m.upper(), path)
@@ -256,17 +287,14 @@ def test_every_api_route_is_found_and_documented() -> None:
         for m in ops
         if path.startswith("/api")
     }
-    assert set(routes) == documented
-    assert len(routes) >= 20
-    assert ("POST", "/api/trials/{trial}/params") in routes
-    assert ("POST", "/api/estop") in routes
+    assert documented == API_ROUTES  # and its OpenAPI document lists each of them
 
 
 def test_no_token_and_a_participant_token_are_refused_everywhere(live: Live) -> None:
     trial = live.create()
     participant = trial_token(trial)
     observer = trial["observer_url"].split("token=")[1]
-    checked = 0
+    checked: set[tuple[str, str]] = set()
     with httpx.Client(base_url=live.base, timeout=10) as anon:
         for method, path in _experimenter_routes():
             url = path.replace("{trial}", trial["id"]).replace("{name}", "fast")
@@ -277,7 +305,7 @@ def test_no_token_and_a_participant_token_are_refused_everywhere(live: Live) -> 
             for tok in (participant, observer, "wrong"):
                 r = anon.request(method, url, headers={"Authorization": f"Bearer {tok}"}, **kw)
                 assert r.status_code == 403, (method, url, r.text)
-            checked += 1
-    assert checked == len(_experimenter_routes())
+            checked.add((method, path))
+    assert checked == API_ROUTES  # every route of the contract was tried
     assert live.trial(trial["id"])["state"] == "created"  # nothing was done by anyone
     assert live.http.get("/openapi.json").status_code == 200
