@@ -18,8 +18,10 @@ FloatArray = np.ndarray
 
 
 def make(
-    ticks: int, dt: float = 0.01
+    ticks: int, dt: float = 0.01, stall: tuple[int, float] | None = None
 ) -> tuple[Runner, list[tuple[int, FloatArray]], list[EndReason], threading.Event]:
+    """A runner of ``ticks`` ticks with u_h = (0.1, 0); ``stall`` = (k, s): the input of
+    tick k takes s seconds more."""
     scen = Scenario.parse({**FAST, "sim": {**FAST["sim"], "dt": dt}})
     sim = Simulation(scen)
     batches: list[tuple[int, FloatArray]] = []
@@ -29,6 +31,8 @@ def make(
 
     def inp(t: float, z: FloatArray) -> tuple[float, float, int]:
         assert abs(t - calls["n"] * dt) < 1e-12 and z.shape == (2,)
+        if stall is not None and calls["n"] == stall[0]:
+            time.sleep(stall[1])
         calls["n"] += 1
         return 0.1, 0.0, calls["n"]
 
@@ -41,7 +45,7 @@ def make(
 
 
 def test_runs_in_real_time_to_the_end_in_batches() -> None:
-    runner, batches, ends, done = make(ticks=60, dt=0.01)
+    runner, batches, ends, done = make(ticks=60, dt=0.01, stall=(10, 0.03))
     t0 = time.monotonic()
     runner.start()
     assert done.wait(10)
@@ -56,7 +60,16 @@ def test_runs_in_real_time_to_the_end_in_batches() -> None:
     assert np.all(rows[:, 3] == 0.1)
     assert runner.latest.k == 59 and runner.latest.seq == 60
     timing = runner.timing()
-    assert timing.ticks == 60 and timing.lateness_p50 <= timing.lateness_p99
+    assert timing.ticks == 60
+    # Tick 10 took 30 ms more than its 10 ms: tick 11 started at least 20 ms late, however
+    # fast the machine (lower bounds only), and that is an overrun (late by more than dt).
+    assert timing.overruns >= 1
+    assert timing.lateness_max >= 0.02
+    # p99 of 60 ticks is the latest tick's bin, at its upper edge (the histogram ends at
+    # LATENESS_BINS bins, the last one open)
+    top = runner_module.LATENESS_BIN * runner_module.LATENESS_BINS
+    assert min(timing.lateness_max, top) <= timing.lateness_p99
+    assert timing.lateness_p99 <= min(timing.lateness_max + runner_module.LATENESS_BIN, top)
 
 
 def test_pause_holds_the_trial_time_and_resume_goes_on() -> None:
