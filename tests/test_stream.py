@@ -188,13 +188,11 @@ def test_a_reloaded_page_rejoins_where_it_was(live: Live) -> None:
         assert first[1]["reason"] == "rejoin"
         assert first[2]["t"] == pytest.approx(t - 0.01)  # the sample of the last tick
         frames_until(p, lambda m: m["t"] > t + 0.1)
+    expected = ["created", "start", "connect", "disconnect", "pause", "rejoin", "resume"]
+    expected.append("disconnect")
+    live.wait_state(tid, "paused")  # the second disconnect is recorded, then the pause
     kinds = [e["kind"] for e in live.events(tid)]
-    assert (
-        kinds[:8]
-        == ["created", "start", "connect", "disconnect", "pause", "rejoin", "resume", "disconnect"][
-            : len(kinds[:8])
-        ]
-    )
+    assert kinds[:8] == expected
     live.act(tid, "stop")
 
 
@@ -226,7 +224,7 @@ def test_disconnect_policies_continue_and_model(live: Live, policy: str) -> None
     if policy == "model":
         with live.ws(trial) as p:  # the participant comes back and takes over again
             hello = recv(p, "hello")
-            assert hello["control"] in ("human", "model")
+            assert hello["control"] == "model"  # the hello is sent before the takeover
             assert recv(p, "status")["control"] == "human"
         assert "human_takeover" in [e["kind"] for e in live.events(tid)]
     live.act(tid, "stop")
