@@ -71,3 +71,103 @@ def test_chunks_give_the_same_answers_as_one_pass() -> None:
 def test_wrong_row_width_is_refused() -> None:
     with pytest.raises(ValueError, match=r"expected shape \(k, 20\)"):
         Metrics(3, np.zeros(2), 0.05, 0.1).update(np.zeros((4, 19)))
+
+
+# -- z, boundaries, chunk edges, the empty trial, the energy balance --------------------------
+
+Q_R = np.array([1.0, 2.0])
+
+
+def test_z_arrival_and_final_errors_away_from_the_origin() -> None:
+    """z (columns 1-2) and the robots (q) arrive at different times; q_r is not 0."""
+    dt = 0.25
+    z_off = np.array([3.0, 0.5, 0.0, 0.0, 0.0, 0.0])  # z in from t = 0.5
+    q_off = np.array([3.0, 3.0, 3.0, 0.25, 0.0, 0.125])  # robots in from t = 0.75
+    rows = np.zeros((6, 16))
+    rows[:, 0] = np.arange(6) * dt
+    rows[:, 1:3] = Q_R + np.stack([np.zeros(6), z_off], axis=1)  # z off along y
+    rows[:, 5:7] = Q_R  # robot 1 at q_r throughout
+    rows[:, 7:9] = Q_R + np.stack([q_off, np.zeros(6)], axis=1)  # robot 2 off along x
+    m = from_rows(rows, 2, Q_R, 0.25, dt)
+    assert m["z_arrival_time"] == 0.5
+    assert m["arrival_time"] == 0.75  # robot 2 exactly on the tolerance at 0.75 is inside
+    assert m["final_max_error"] == 0.125 and m["final_z_error"] == 0.0
+    assert m["samples"] == 6 and m["duration"] == 1.5
+    # ... and the same when the trial does not start at t = 0 (a resumed recording)
+    later = rows.copy()
+    later[:, 0] += 10.0
+    m = from_rows(later, 2, Q_R, 0.25, dt)
+    assert (m["arrival_time"], m["z_arrival_time"], m["duration"]) == (10.75, 10.5, 1.5)
+
+
+def test_outside_at_the_end_by_z_or_by_a_robot() -> None:
+    rows = np.zeros((3, 12))
+    rows[:, 0] = [0.0, 0.5, 1.0]
+    rows[:, 1:3] = rows[:, 5:7] = Q_R
+    rows[2, 1] += 0.5  # z leaves in the last row only
+    m = from_rows(rows, 1, Q_R, 0.25, 0.5)
+    assert m["z_arrival_time"] is None and m["arrival_time"] == 0.0
+    assert m["final_z_error"] == 0.5 and m["final_max_error"] == 0.0
+    rows[2, 1] -= 0.5
+    rows[1, 5] += 0.5  # a robot out in the middle row only
+    m = from_rows(rows, 1, Q_R, 0.25, 0.5)
+    assert m["arrival_time"] == 1.0 and m["z_arrival_time"] == 0.0
+
+
+def test_chunk_edges_keep_the_last_row_and_the_last_direction() -> None:
+    """Split so the last chunk has one row: its z and its command decide."""
+    rows = np.zeros((4, 12))
+    rows[:, 0] = np.arange(4) * 0.5
+    rows[:, 1:3] = rows[:, 5:7] = Q_R
+    rows[:, 3:5] = [[0.1, 0.0], [0.1, 0.0], [0.2, 0.0], [-0.1, 0.0]]
+    rows[3, 2] += 1.0  # z out in the very last row
+    rows[2, 1] += 1.0  # and out in the row before it
+    m = Metrics(1, Q_R, 0.25, 0.5)
+    m.update(rows[:2])
+    m.update(rows[2:3])
+    m.update(rows[3:])
+    got = m.result()
+    assert got["input_reversals"] == 1  # +x ... -x across the chunk edge
+    assert got["z_arrival_time"] is None and got["final_z_error"] == 1.0
+    assert got["samples"] == 4 and got["duration"] == 2.0
+    m.update(rows[:0])  # an empty chunk changes nothing
+    assert m.result() == got
+
+
+def test_reversals_count_a_right_angle_once_and_ignore_slow_commands() -> None:
+    u = np.array([[0.1, 0.0], [0.0, 0.1], [-0.1, 0.0], [0.001, 0.0], [0.0011, 0.0]])
+    q = np.zeros((5, 1, 2))
+    m = from_rows(rows_for(q, u), 1, np.zeros(2), 0.05, 0.1)
+    # +x -> +y: 90 degrees, not more; +y -> -x: 90; -x -> (0.001: too slow) -> +0.0011: reversal
+    assert m["input_reversals"] == 1
+
+
+def test_path_length_is_per_robot() -> None:
+    q = np.zeros((3, 2, 2))
+    q[1, 0] = [0.3, 0.4]  # robot 1 moves 0.5 and back
+    q[2, 1] = [0.0, 2.0]  # robot 2 moves 2 at the end
+    m = from_rows(rows_for(q, np.zeros((3, 2))), 2, np.zeros(2), 0.05, 0.1)
+    assert m["path_length"] == pytest.approx([1.0, 2.0])
+
+
+def test_passivity_excess_is_s_minus_s0_minus_w() -> None:
+    """S = S_rob + S_ch (columns -3, -2); W is column -1; S[0] is the first row's."""
+    rows = np.zeros((4, 12))
+    rows[:, -3] = [1.0, 0.5, 0.75, 0.25]
+    rows[:, -2] = [0.5, 0.5, 0.25, 2.0]
+    rows[:, -1] = [0.0, -0.25, 0.0, 0.5]
+    m = Metrics(1, Q_R, 0.25, 0.1)
+    m.update(rows[:2])
+    m.update(rows[2:])
+    # S = 1.5, 1, 1, 2.25, so S - S0 - W = 0, -0.25, -0.5, 0.25 (S0 from the first chunk)
+    assert m.result()["passivity_excess"] == 0.25
+
+
+def test_an_empty_trial_has_no_measures() -> None:
+    got = Metrics(2, Q_R, 0.25, 0.1).result()
+    assert got["samples"] == 0 and got["duration"] == 0.0
+    assert got["arrival_time"] is None and got["z_arrival_time"] is None
+    assert got["final_max_error"] is None and got["final_z_error"] is None
+    assert got["passivity_excess"] is None
+    assert got["path_length"] == [0.0, 0.0]
+    assert (got["input_integral"], got["input_variation"], got["input_reversals"]) == (0, 0, 0)
