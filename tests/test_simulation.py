@@ -243,3 +243,68 @@ def test_speed_cap_keeps_the_direction_of_a_diagonal_command() -> None:
     sim.step((0.3, 0.3))
     step = (sim.q - np.array([[1.0, 1.0]] * 2)) / 0.01
     np.testing.assert_allclose(step, [[0.1 / np.sqrt(2)] * 2] * 2, rtol=1e-12)
+
+
+# -- the core's other faces: sample(), storage(), s0, the plant it is given --------------------
+
+
+def test_sample_is_the_row_the_next_step_returns() -> None:
+    s = Scenario.parse({**RING5, "channel": {"kind": "scattering", "delay": 0.05}})
+    sim = Simulation(s)
+    for _ in range(37):
+        sim.step((0.05, -0.02))
+    out = np.full(len(columns(5)), np.nan)
+    peek = sim.sample((0.2, -0.1), out=out)
+    assert peek.row is out
+    stepped = sim.step((0.2, -0.1)).row
+    np.testing.assert_allclose(out, stepped, rtol=1e-14, atol=0)  # S_rob: two roundings
+    ref = reference.run_rows(s, 38, np.array([[0.05, -0.02]] * 37 + [[0.2, -0.1]]))
+    assert_rows_equal(out[None], ref[-1:], 5)
+    assert (peek.t, peek.s_rob, peek.s_ch, peek.w) == (out[0], out[-3], out[-2], out[-1])
+    np.testing.assert_array_equal(peek.xi, out[15:25].reshape(5, 2))
+
+
+def test_storage_and_s0_are_the_references() -> None:
+    s = Scenario.parse({**RING5, "channel": {"kind": "scattering", "delay": 0.2}})
+    u = np.tile([0.1, 0.05], (60, 1))
+    ref = reference.run_rows(s, 60, u)
+    sim = Simulation(s)
+    assert sim.s0 == pytest.approx(ref[0, -3] + ref[0, -2], rel=1e-12)
+    for uk in u[:59]:
+        sim.step(tuple(uk))
+    assert sim.robot_storage() == pytest.approx(ref[-1, -3], rel=1e-12)
+    assert sim.storage() == pytest.approx(ref[-1, -3] + ref[-1, -2], rel=1e-12)
+    assert ref[-1, -2] > 0.1 * ref[-1, -3] > 0  # both terms count
+
+
+@pytest.mark.parametrize("bad", [(float("nan"), 0.0), (0.0, float("nan")), (0.0, float("inf"))])
+def test_either_component_non_finite_is_refused(bad: tuple[float, float]) -> None:
+    sim = Simulation(Scenario.parse({"sim": {"plant": "kinematic"}}))
+    with pytest.raises(ValueError, match="finite"):
+        sim.step(bad)
+    assert sim.k == 0
+
+
+def test_the_plant_given_is_the_plant_used() -> None:
+    from server.plant import KinematicPlant
+
+    s = Scenario.parse({"sim": {"plant": "kinematic"}})
+    eta = np.array(s.initial_list()) + np.array(s.offset_list())
+    plant = KinematicPlant(eta + 0.5, n_obstacles=0)  # bodies elsewhere than the scenario's
+    sim = Simulation(s, plant=plant)
+    assert sim.plant is plant and sim.scenario is s
+    sim.step((0.0, 0.0))
+    np.testing.assert_allclose(sim.eta, eta + 0.5, atol=1e-12)
+    with pytest.raises(ValueError, match="plant has 2 robots, the scenario 6"):
+        Simulation(s, plant=KinematicPlant(eta[:2], n_obstacles=0))
+
+
+def test_default_plants_count_the_obstacles_and_agree_free_of_contact() -> None:
+    data = {"obstacles": [{"kind": "circle", "center": [0.5, 2.0], "radius": 0.1}] * 2}
+    kin = Simulation(Scenario.parse({**data, "sim": {"plant": "kinematic"}}))
+    phys = Simulation(Scenario.parse({**data, "sim": {"plant": "pymunk"}}))
+    for sim in (kin, phys):
+        assert sim.contacts().as_dict()["obstacle_events"] == [0, 0]
+        for _ in range(30):
+            sim.step((0.1, 0.0))
+    np.testing.assert_allclose(phys.q, kin.q, atol=1e-9)
