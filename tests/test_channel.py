@@ -236,3 +236,43 @@ def test_live_retime_with_robots_in_motion_matches_the_reference(
         np.testing.assert_allclose(got[:, c], ref[:, c], atol=1e-11, rtol=1e-11, err_msg=f"col {c}")
     # the robots were moving when the delays changed
     assert np.abs(got[150, 5:15] - got[140, 5:15]).max() > 1e-3
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ([0.0] * 6, [0.2, 0.03, 0.0, 0.1, 0.45, 0.01]),  # no line at all, then lines
+        ([0.01, 0.02, 0.01, 0.03, 0.01, 0.05], [0.2, 0.0, 0.04, 0.01, 0.3, 0.1]),  # 1-tick lines
+        ([0.2, 0.05, 0.3, 0.1, 0.15, 0.25], [0.0] * 6),  # every line, all different, then none
+    ],
+)
+def test_retime_from_and_to_no_line_and_one_tick_lines(old: list[float], new: list[float]) -> None:
+    s = scenario(**SMALL, channel={"kind": "scattering", "delay": old})
+    u = wiggle(240)
+    sim = Simulation(s)
+    rows = []
+    for k, uk in enumerate(u):
+        if k == 120:
+            sim.channel.retime(np.array(new))
+        rows.append(sim.step(tuple(uk)).row.copy())
+    ref = run_rows(s, len(u), u, retimes={120: new})
+    np.testing.assert_allclose(np.array(rows), ref, atol=1e-11, rtol=1e-11)
+    np.testing.assert_array_equal(sim.channel.edge_ticks, np.rint(np.array(new) / 0.01))
+
+
+def test_direct_channel_ignores_delays_and_reports_no_ticks() -> None:
+    """kind 'direct' has no delay lines, whatever delays it is handed."""
+    s = scenario(**SMALL, channel={"kind": "direct", "delay": 0.0})
+    sim = Simulation(s)
+    ch = sim.channel
+    ch.retime(np.full(6, 0.5))
+    assert ch.edge_ticks.tolist() == [0] * 6
+    u = wiggle(100)
+    rows = np.array([sim.step(tuple(uk)).row for uk in u])
+    np.testing.assert_allclose(rows, run_rows(s, 100, u), atol=1e-12, rtol=1e-12)
+
+
+def test_wrong_number_of_delays_is_named() -> None:
+    sim = Simulation(scenario(**SMALL, channel={"kind": "scattering", "delay": 0.1}))
+    with pytest.raises(ValueError, match=r"delays: expected shape \(6,\), got \(5,\)"):
+        sim.channel.retime(np.zeros(5))
