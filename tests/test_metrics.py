@@ -171,3 +171,28 @@ def test_an_empty_trial_has_no_measures() -> None:
     assert got["passivity_excess"] is None
     assert got["path_length"] == [0.0, 0.0]
     assert (got["input_integral"], got["input_variation"], got["input_reversals"]) == (0, 0, 0)
+
+
+def test_exactly_on_the_tolerance_is_inside_for_z_and_for_the_last_row() -> None:
+    rows = np.zeros((3, 12))
+    rows[:, 0] = [0.0, 0.5, 1.0]
+    rows[:, 1:3] = rows[:, 5:7] = Q_R
+    rows[1, 1] += 0.25  # z on the tolerance in the middle
+    rows[2, 2] += 0.25  # z and the robot on it in the last row
+    rows[2, 6] += 0.25
+    m = from_rows(rows, 1, Q_R, 0.25, 0.5)
+    assert (m["arrival_time"], m["z_arrival_time"]) == (0.0, 0.0)
+
+
+def test_a_one_sample_trial_inside_has_arrived() -> None:
+    rows = np.zeros((1, 12))
+    rows[0, 0] = 2.0
+    rows[0, 1:3] = rows[0, 5:7] = Q_R
+    m = from_rows(rows, 1, Q_R, 0.25, 0.5)
+    assert (m["arrival_time"], m["z_arrival_time"], m["samples"]) == (2.0, 2.0, 1)
+
+
+def test_a_command_exactly_at_the_reversal_speed_does_not_count() -> None:
+    u = np.array([[0.1, 0.0], [-0.001, 0.0], [0.1, 0.0]])
+    m = from_rows(rows_for(np.zeros((3, 1, 2)), u), 1, np.zeros(2), 0.05, 0.1)
+    assert m["input_reversals"] == 0
