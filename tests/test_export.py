@@ -86,9 +86,29 @@ def test_the_writer_process_writes_the_same_bytes(tmp_path: Path) -> None:
         writer.put(np.zeros((2, 15)))
     with pytest.raises(ValueError, match="expected shape"):
         writer.put(np.zeros(16))
+    writer.put(np.arange(32).reshape(2, 16))  # integers and float32 are numbers too
+    writer.put(np.full((1, 16), 0.5, dtype=np.float32))
     writer.close()
-    export.write_samples(tmp_path / "fg.csv", chunks(n), n)
+    more = [np.arange(32.0).reshape(2, 16), np.full((1, 16), 0.5)]
+    export.write_samples(tmp_path / "fg.csv", [*chunks(n), *more], n)
     assert (tmp_path / "bg.csv").read_bytes() == (tmp_path / "fg.csv").read_bytes()
+
+
+def test_the_writers_loop_in_this_process(tmp_path: Path) -> None:
+    """What the writer's process runs, run here (so mutation testing sees it run): chunks
+    until an empty message, each as CSV lines under the header."""
+    import multiprocessing
+
+    n = 1
+    recv, send = multiprocessing.Pipe(duplex=False)
+    data = chunks(n)
+    for chunk in data:
+        if len(chunk):
+            send.send_bytes(chunk.tobytes())
+    send.send_bytes(b"")
+    export._write_from_pipe(str(tmp_path / "loop.csv"), n, recv)
+    export.write_samples(tmp_path / "ref.csv", data, n)
+    assert (tmp_path / "loop.csv").read_bytes() == (tmp_path / "ref.csv").read_bytes()
 
 
 def test_the_writer_says_when_its_process_failed(tmp_path: Path) -> None:
