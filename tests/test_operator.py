@@ -158,3 +158,149 @@ def test_waypoint_options_are_validated() -> None:
         with_operator(s, "waypoints:velocities=[[5,0.1,0],[1,0,0]]")
     op = make_operator(with_operator(s, "waypoints:velocities=[[0,0.1,0]]"))
     assert isinstance(op, Waypoints) and op.script == [(0.0, 0.1, 0.0)]
+
+
+# -- what make_operator passes on, the spec's edges, replay's ends, waypoint boundaries -------
+
+
+def test_make_operator_passes_every_option_of_the_scenario() -> None:
+    s = Scenario.parse(
+        {
+            "operator": {"gain": 0.8, "vmax": 0.3, "reaction_delay": 0.03, "lag": 0.2},
+            "sim": {"seed": 7},
+        }
+    )
+    s = s.model_copy(update={"operator": s.operator.model_copy(update={"noise": 0.05})})
+    made = make_operator(s)
+    direct = Proportional(
+        s.reference.position, 0.8, 0.3, 0.01, reaction_delay=0.03, lag=0.2, noise=0.05, seed=7
+    )
+    other_seed = Proportional(
+        s.reference.position, 0.8, 0.3, 0.01, reaction_delay=0.03, lag=0.2, noise=0.05, seed=0
+    )
+    zs = [np.array([2.0 - 0.01 * k, 1.5]) for k in range(40)]
+    got = [made.command(k * 0.01, z) for k, z in enumerate(zs)]
+    assert got == [direct.command(k * 0.01, z) for k, z in enumerate(zs)]
+    assert got != [other_seed.command(k * 0.01, z) for k, z in enumerate(zs)]
+
+
+def test_make_operator_passes_the_timetable_and_none_is_idle() -> None:
+    s = Scenario.parse(
+        {"operator": {"model": "waypoints", "points": [[1.0, 1.0], [2.0, 1.0]], "times": [0, 5]}}
+    )
+    op = make_operator(s)
+    assert isinstance(op, Waypoints) and op.times == [0.0, 5.0]
+    idle = make_operator(Scenario.parse({"operator": {"model": "none"}}))
+    assert idle.command(3.0, np.array([0.0, 0.0])) == (0.0, 0.0)
+
+
+def test_noise_is_added_to_the_law_from_the_seeded_generator() -> None:
+    """u_h = law + N(0, noise^2) per axis, the draws of numpy's default_rng(seed)."""
+    op = Proportional((1.0, 0.5), gain=0.5, vmax=10.0, dt=0.01, noise=0.05)  # seed 0
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        nx, ny = rng.normal(0.0, 0.05, 2)
+        assert op.command(0.0, np.zeros(2)) == pytest.approx((0.5 + nx, 0.25 + ny), abs=1e-15)
+
+
+def test_lag_starts_from_rest_on_both_axes() -> None:
+    op = Proportional((1.0, 0.0), gain=1.0, vmax=10.0, dt=0.01, lag=0.5)
+    first = op.command(0.0, np.zeros(2))
+    assert first[1] == 0.0 and first[0] == pytest.approx(1.0 - math.exp(-0.01 / 0.5))
+
+
+def test_spec_splits_at_the_first_colon_and_equals_sign() -> None:
+    assert parse_spec("replay:file=C:/runs/a=b.csv") == {
+        "model": "replay",
+        "file": "C:/runs/a=b.csv",
+    }
+    assert parse_spec("waypoints:points=[[1,2]],reach=0.1,file=X.csv,vmax={}") == {
+        "model": "waypoints",
+        "points": [[1, 2]],
+        "reach": 0.1,
+        "file": "X.csv",
+        "vmax": {},
+    }
+
+
+def test_a_bad_spec_names_the_option_and_the_spec() -> None:
+    with pytest.raises(ScenarioError) as info:
+        parse_spec("proportional:gain")
+    p = info.value.problems[0]
+    assert (info.value.source, p.field, p.value) == (
+        "--operator",
+        "--operator",
+        "proportional:gain",
+    )
+    with pytest.raises(ScenarioError) as info:
+        with_operator(Scenario(), "proportional:gain=-1")
+    assert info.value.source == "--operator"
+
+
+def test_a_spec_keeps_the_scenarios_gain_and_vmax_and_nothing_else() -> None:
+    s = Scenario.parse({"operator": {"gain": 0.7, "vmax": 0.3, "lag": 0.4, "reach": 0.2}})
+    w = with_operator(s, "waypoints:points=[[1.0,1.0]]")
+    assert (w.operator.model, w.operator.gain, w.operator.vmax) == ("waypoints", 0.7, 0.3)
+    assert (w.operator.lag, w.operator.reach) == (0.0, 0.05)  # back to the defaults
+    p = with_operator(s, "proportional:gain=0.2")
+    assert (p.operator.gain, p.operator.vmax) == (0.2, 0.3)
+    assert with_operator(s, "proportional:vmax=0.1").operator.gain == 0.7
+    assert with_operator(s, None) is s
+
+
+def write_csv(path: Path, rows: list[list[float]]) -> Path:
+    lines = ["t,z_x,z_y,uh_x,uh_y"] + [f"{t},0,0,{ux},{uy}" for t, ux, uy in rows]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_replay_is_zero_before_the_first_sample_and_after_the_last(tmp_path: Path) -> None:
+    op = Replay(write_csv(tmp_path / "r.csv", [[1.0, 0.1, 0.2], [1.5, -0.1, 0.3]]))
+    assert op.command(0.5, np.zeros(2)) == (0.0, 0.0)
+    assert op.command(1.0, np.zeros(2)) == (0.1, 0.2)
+    assert op.command(1.49, np.zeros(2)) == (0.1, 0.2)
+    assert op.command(1.5, np.zeros(2)) == (-0.1, 0.3)
+    assert op.command(1.8, np.zeros(2)) == (0.0, 0.0)
+    empty = Replay(write_csv(tmp_path / "e.csv", []))
+    assert empty.command(0.0, np.zeros(2)) == (0.0, 0.0)
+
+
+def test_replay_error_names_the_field_and_the_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n")
+    with pytest.raises(ScenarioError) as info:
+        Replay(bad)
+    p = info.value.problems[0]
+    assert (info.value.source, p.field, p.value) == ("operator.file", "operator.file", str(bad))
+
+
+def test_velocity_script_is_zero_before_its_first_row() -> None:
+    op = Waypoints(
+        (0.0, 0.0), [], reach=0.1, velocities=[(1.0, 0.1, 0.05)], gain=1.0, vmax=1.0, dt=0.01
+    )
+    assert op.command(0.5, np.zeros(2)) == (0.0, 0.0)
+    assert op.command(1.0, np.zeros(2)) == pytest.approx((0.1, 0.05))
+
+
+def test_waypoints_reach_is_inclusive_and_q_r_is_the_last_target() -> None:
+    op = Waypoints((0.0, 0.0), [(1.0, 0.0)], reach=0.25, gain=1.0, vmax=10.0, dt=0.01)
+    assert op.command(0.0, np.array([0.75, 0.0])) == pytest.approx((-0.75, 0.0))  # reached
+    assert op.index == 1
+    assert op.command(0.0, np.array([0.0, 0.0])) == (0.0, 0.0)  # at q_r: stays there
+    assert op.index == 1
+
+
+def test_timetable_with_three_points() -> None:
+    op = Waypoints(
+        (0.0, 0.0),
+        [(1.0, 0.0), (2.0, 0.0), (3.0, 0.0)],
+        reach=0.1,
+        times=[0.0, 5.0, 10.0],
+        gain=1.0,
+        vmax=10.0,
+        dt=0.01,
+    )
+    z = np.zeros(2)
+    assert op.command(4.5, z) == pytest.approx((1.0, 0.0))  # first point until t = 5
+    assert op.command(6.0, z) == pytest.approx((2.0, 0.0))  # second from 5
+    assert op.command(10.0, z) == pytest.approx((3.0, 0.0))  # third from 10
