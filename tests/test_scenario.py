@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -479,3 +480,274 @@ class TestCrossFieldChecksAtTheirBoundaries:
         p = self.bad(merged(speeds, {"sim": {"plant": "pymunk", "dt": dt * 1.001}}), "sim.dt")
         assert f"({top} m/s)" in p.message and "robots.radius = 0.1" in p.message
         self.ok(merged(speeds, {"sim": {"plant": "kinematic", "dt": dt * 1.001}}))
+
+
+B = TestCrossFieldChecksAtTheirBoundaries
+_t = B()
+FIELD = "[0, 3.5] x [0, 2.5]"
+#: (patch of B.BASE, field, the value that arrived, the whole message): what each
+#: cross-field refusal says, word for word.
+REFUSALS: list[tuple[dict[str, Any], str, Any, str]] = [
+    (
+        {"graph": {"edges": [[1, 2], [2, 4]]}},
+        "graph.edges[1]",
+        [2, 4],
+        "robot ids must be between 1 and robots.count = 3",
+    ),
+    (
+        {"graph": {"edges": [[1, 2], [2, 3], [3, 3]]}},
+        "graph.edges[2]",
+        [3, 3],
+        "self-loops are not allowed: an edge joins two robots",
+    ),
+    (
+        {"graph": {"edges": [[1, 2], [2, 3], [3, 2]]}},
+        "graph.edges[2]",
+        [3, 2],
+        "duplicate edge: each pair is listed once",
+    ),
+    (
+        {"graph": {"edges": [[1, 2]]}},
+        "graph.edges",
+        [[1, 2]],
+        "the graph must be connected; separate groups of robots: {1, 2}; {3}",
+    ),
+    (
+        {
+            "robots": {"count": 2, "initial": [[1, 1], [2, 1]], "offsets": [[0, 0]] * 2},
+            "graph": {"edges": []},
+        },
+        "graph.edges",
+        [],
+        "the graph must be connected; separate groups of robots: {1}; {2}",
+    ),
+    (
+        {"graph": {"a": [0.5, 0.7, 0.9]}},
+        "graph.a",
+        [0.5, 0.7, 0.9],
+        "one gain per edge: expected 2 values, or a single number",
+    ),
+    (
+        {"channel": {"delay": [0.1, 0.2, 0.3]}},
+        "channel.delay",
+        [0.1, 0.2, 0.3],
+        "one delay per edge: expected 2 values, or a single number",
+    ),
+    (
+        {"channel": {"kind": "direct", "delay": [0.0, 1e-9]}},
+        "channel.delay",
+        [0.0, 1e-9],
+        "kind 'direct' has no delay: set channel.delay = 0, or kind 'scattering' or 'delayed'",
+    ),
+    (
+        {"robots": {"accessible": []}},
+        "robots.accessible",
+        [],
+        "at least one robot must be accessible",
+    ),
+    (
+        {"robots": {"accessible": [1, 4]}},
+        "robots.accessible[1]",
+        4,
+        "robot ids must be between 1 and 3",
+    ),
+    ({"robots": {"accessible": [2, 2]}}, "robots.accessible", [2, 2], "each robot is listed once"),
+    (
+        {"robots": {"initial": [[1, 1], [2, 1]]}},
+        "robots.initial",
+        [(1.0, 1.0), (2.0, 1.0)],
+        "one point for all robots, or one per robot: expected 3 points",
+    ),
+    (
+        {"robots": {"offsets": [[0, 0]] * 2}},
+        "robots.offsets",
+        [(0.0, 0.0), (0.0, 0.0)],
+        "one offset per robot: expected 3 points",
+    ),
+    (
+        {"obstacles": [{"kind": "box", "min": [3.0, 2.0], "max": [3.6, 2.5]}]},
+        "obstacles[0]",
+        {"kind": "box", "min": [3.0, 2.0], "max": [3.6, 2.5]},
+        f"obstacles must lie inside the field {FIELD}",
+    ),
+    (
+        {"obstacles": [{"kind": "box", "min": [3.0, 2.0], "max": [3.1, 2.0]}]},
+        "obstacles[0].max",
+        [3.1, 2.0],
+        "max must exceed min on both axes",
+    ),
+    (
+        {"reference": {"position": [3.6, 1.0]}},
+        "reference.position",
+        [3.6, 1.0],
+        f"q_r must lie inside the field {FIELD}",
+    ),
+    (
+        _t.robot(2, 3.45, 1.0),
+        "robots.initial (robot 2)",
+        [3.45, 1.0],
+        f"robot 2's body (q_i(0) + d_i, radius 0.1) must start inside the field {FIELD}",
+    ),
+    (
+        {"robots": {"offsets": [[0.0, -0.9375], [0, 0], [0, 0]]}},
+        "robots.initial (robot 1)",
+        [1.0, 0.0625],
+        f"robot 1's body (q_i(0) + d_i, radius 0.1) must start inside the field {FIELD}",
+    ),
+    (
+        {"obstacles": [{"kind": "box", "min": [1.05, 0.5], "max": [1.5, 1.5]}]},
+        "robots.initial (robot 1)",
+        [1.0, 1.0],
+        "robot 1 would start inside obstacles[0] (box); move the robot or the obstacle",
+    ),
+    (
+        _t.robot(3, 1.1, 1.0),
+        "robots.offsets",
+        [1, 3],
+        "robots 1 and 3 would start overlapping (bodies closer than 2 x radius = 0.2)",
+    ),
+    (
+        _t.robot(2, 1.0, 1.125),
+        "robots.offsets",
+        [1, 2],
+        "robots 1 and 2 would start overlapping (bodies closer than 2 x radius = 0.2)",
+    ),
+    (
+        {"operator": {"model": "replay"}},
+        "operator.file",
+        None,
+        "model 'replay' needs operator.file (a samples.csv)",
+    ),
+    (
+        {"operator": {"model": "waypoints", "points": [[1, 1], [2, 2]], "times": [1.0]}},
+        "operator.times",
+        [1.0],
+        "one time per point: expected 2 values",
+    ),
+    (
+        {"operator": {"model": "waypoints", "points": [[1, 1], [2, 2]], "times": [1.0, 0.5]}},
+        "operator.times",
+        [1.0, 0.5],
+        "times must not decrease",
+    ),
+    (
+        {"operator": {"model": "waypoints", "velocities": [[0, 0.1, 0]], "points": [[1, 1]]}},
+        "operator.velocities",
+        [[0.0, 0.1, 0.0]],
+        "give either points (targets) or velocities (a script), not both",
+    ),
+    (
+        {"operator": {"model": "waypoints", "velocities": [[1.0, 0, 0], [0.5, 0, 0]]}},
+        "operator.velocities",
+        [[1.0, 0.0, 0.0], [0.5, 0.0, 0.0]],
+        "rows [t, vx, vy] must be in time order",
+    ),
+    (
+        {"sim": {"plant": "pymunk", "dt": 0.2}},
+        "sim.dt",
+        0.2,
+        "with the pymunk plant a tick must move a robot less than its radius: dt x speed "
+        "(1.0 m/s) must stay below robots.radius = 0.1",
+    ),
+]
+
+
+@pytest.mark.parametrize(("patch", "field", "value", "message"), REFUSALS)
+def test_each_cross_field_refusal_says_what_arrived_and_what_is_allowed(
+    patch: dict[str, Any], field: str, value: Any, message: str
+) -> None:
+    found = problems(merged(B.BASE, patch))
+    assert [(p.field, p.value, p.message) for p in found] == [(field, value, message)]
+
+
+class TestFieldErrorsWordForWord:
+    """What the model's own checks say, as the 422 body and the CLI show it: the field (table
+    path, list indices, no pydantic union member names), the value that arrived, the rule."""
+
+    @pytest.mark.parametrize(
+        ("data", "field", "value", "message"),
+        [
+            (
+                {"robot": {}},
+                "robot",
+                {},
+                "unknown key in the top level; allowed: channel, description, display, driver, "
+                "field, graph, name, obstacles, operator, reference, robots, sim",
+            ),
+            (
+                {"robots": {"cont": 3}},
+                "robots.cont",
+                3,
+                "unknown key in robots; allowed: accessible, count, initial, max_speed, offsets, "
+                "radius",
+            ),
+            (
+                {"obstacles": [{"kind": "box", "min": [1, 1], "max": [2, 2], "colour": "red"}]},
+                "obstacles[0].colour",
+                "red",
+                "unknown key in obstacles[0]",
+            ),
+            (
+                {"graph": {"a": math.inf}},
+                "graph.a",
+                "inf",
+                "must be a finite number (no inf or nan)",
+            ),
+            ({"sim": {"dt": 0}}, "sim.dt", 0, "must be > 0.0"),
+            ({"sim": {"dt": 2.0}}, "sim.dt", 2.0, "must be <= 1.0"),
+            ({"channel": {"delay": -1}}, "channel.delay", -1, "must be >= 0.0"),
+            (
+                {"channel": {"kind": "wireless"}},
+                "channel.kind",
+                "wireless",
+                "must be one of 'direct', 'delayed' or 'scattering'",
+            ),
+            (
+                {"obstacles": [{"kind": "star"}]},
+                "obstacles[0]",
+                {"kind": "star"},
+                "obstacle kind must be one of 'box', 'circle', 'segment', 'polygon'",
+            ),
+        ],
+    )
+    def test_model_errors(self, data: dict[str, Any], field: str, value: Any, message: str) -> None:
+        found = problems(data)
+        assert [(p.field, p.as_dict()["value"], p.message) for p in found] == [
+            (field, value, message)
+        ]
+
+    def test_positions_in_nested_lists_and_union_members_are_dropped(self) -> None:
+        found = problems({"graph": {"edges": [[1, 2], [2, "x"]]}})
+        assert [(p.field, p.value) for p in found] == [("graph.edges[1][1]", "x")]
+        found = problems({"channel": {"delay": [0.1, -1, 0, 0, 0, 0]}})
+        assert [(p.field, p.value) for p in found][-1] == ("channel.delay[1]", -1)
+        assert found[-1].message == "must be >= 0.0"
+
+    def test_driver_keys_are_listed(self) -> None:
+        (p,) = problems({"driver": {"kind": "udp", "hots": "x"}})
+        assert p.field == "driver.hots" and p.value == "x"
+        assert p.message.startswith("unknown key in driver; allowed: base_radius, baud, ")
+
+    def test_overrides_say_what_is_wrong(self) -> None:
+        with pytest.raises(ScenarioError) as info:
+            scenario.loads("[graph]\na = 0.2\n", overrides=["graph.a.x=1"])
+        assert info.value.source == "scenario"
+        assert [(p.field, p.value, p.message) for p in info.value.problems] == [
+            ("graph.a.x", 1, "'a' is not a table, cannot set 'graph.a.x'")
+        ]
+        for bad in ("name", "=1", " = 2"):
+            with pytest.raises(ScenarioError) as info:
+                scenario.parse_override(bad)
+            (p,) = info.value.problems
+            assert (info.value.source, p.field, p.value) == ("--set", "--set", bad)
+            assert p.message == "expected key=value, e.g. channel.delay=1.0"
+
+    def test_a_file_that_cannot_be_read_is_named(self, tmp_path: Path) -> None:
+        path = tmp_path / "none.toml"
+        with pytest.raises(ScenarioError) as info:
+            scenario.load(path)
+        (p,) = info.value.problems
+        assert (info.value.source, p.field, p.value) == (str(path), "file", str(path))
+        assert p.message.startswith("cannot read: ") and "No such file" in p.message
+        path.write_text("[sim]\ndt = 0.5\n")
+        assert scenario.load(path, ["sim.plant=kinematic"]).sim.dt == 0.5
