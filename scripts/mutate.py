@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import json
 import shutil
 import subprocess
 import sys
@@ -102,11 +103,37 @@ def function_of(name: str) -> str:
     return func.removeprefix("x_")
 
 
-def show(mutmut: Path, work: Path, name: str, source: Path) -> str:
+#: Prints the diff of every mutant named on stdin, in one process (``mutmut show`` per
+#: mutant costs a second each): {name: diff} as JSON.
+DIFFS = """
+import json, sys
+from mutmut.mutation.diff_apply import get_diff_for_mutant
+names, path = json.load(sys.stdin)
+print(json.dumps({n: get_diff_for_mutant(n, path=path) for n in names}))
+"""
+
+
+def diffs(mutmut: Path, work: Path, names: list[str], module: str) -> dict[str, str]:
+    """name -> diff of each mutant, in one process if mutmut's API allows, else one
+    ``mutmut show`` each."""
+    run = subprocess.run(
+        [sys.executable, "-c", DIFFS],
+        cwd=work,
+        input=json.dumps([names, module]),
+        capture_output=True,
+        text=True,
+    )
+    if run.returncode == 0:
+        found: dict[str, str] = json.loads(run.stdout.strip().splitlines()[-1])
+        return found
+    return {
+        n: subprocess.run([str(mutmut), "show", n], cwd=work, capture_output=True, text=True).stdout
+        for n in names
+    }
+
+
+def show(diff: str, name: str, source: Path) -> str:
     """The lines a mutant changes, as ``line N: - old`` / ``+ new`` (N in the module)."""
-    diff = subprocess.run(
-        [str(mutmut), "show", name], cwd=work, capture_output=True, text=True
-    ).stdout
     lines = source.read_text().splitlines()
     first, last = spans(source).get(function_of(name), (1, len(lines)))
     out = []
@@ -148,10 +175,11 @@ def main() -> int:
         survivors = sorted(k for k, v in counted.items() if v not in KILLED)
         killed = len(counted) - len(survivors)
         print(f"\n== {module}: {len(survivors)} survivors")
+        shown = {} if args.quiet else diffs(mutmut, work, survivors, module)
         for name in survivors:
             print(f"    {name}: {counted[name]}")
-            if not args.quiet:
-                print(show(mutmut, work, name, ROOT / module))
+            if name in shown:
+                print(show(shown[name], name, ROOT / module))
         scores.append((module, killed, len(counted)))
     print("\n== scores (killed / tested)")
     for module, killed, total in scores:
