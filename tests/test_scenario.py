@@ -751,3 +751,110 @@ class TestFieldErrorsWordForWord:
         assert p.message.startswith("cannot read: ") and "No such file" in p.message
         path.write_text("[sim]\ndt = 0.5\n")
         assert scenario.load(path, ["sim.plant=kinematic"]).sim.dt == 0.5
+
+
+#: (driver table, field, the value that arrived, the whole message) on the default six robots
+DRIVER_REFUSALS: list[tuple[dict[str, Any], str, Any, str]] = [
+    (
+        {"kind": "udp", "baud": 9600},
+        "driver.baud",
+        9600,
+        "not used by kind 'udp' (only by omni-serial); kind 'udp' takes: command_timeout, host, "
+        "kind, listen_host, listen_port, max_accel, max_speed, mode, pose_timeout, send_port",
+    ),
+    (
+        {"kind": "rosbridge", "url": "http://x:9090"},
+        "driver.url",
+        "http://x:9090",
+        "a websocket URL: ws://host:port or wss://...",
+    ),
+    (
+        {"kind": "rosbridge", "cmd_topic": "/r{j}/cmd"},
+        "driver.cmd_topic",
+        "/r{j}/cmd",
+        "a topic template whose only placeholder is {i}, the 1-based robot id, e.g. "
+        "'/robot{i}/cmd_vel' (KeyError('j'))",
+    ),
+    (
+        {"kind": "rosbridge", "pose_topic": "/pose"},
+        "driver.pose_topic",
+        "/pose",
+        "the 6 robots need one topic each: put {i} (the 1-based robot id) in the template, "
+        "e.g. '/robot{i}/cmd_vel'",
+    ),
+    (
+        {"kind": "rosbridge", "mode": "closed", "pose_topic": None},
+        "driver.pose_topic",
+        None,
+        "mode 'closed' needs a pose topic per robot",
+    ),
+    (
+        {"kind": "rosbridge", "cmd_frame": "body", "pose_topic": None},
+        "driver.pose_topic",
+        None,
+        "cmd_frame 'body' (needs headings) needs a pose topic per robot",
+    ),
+    (
+        {"kind": "omni-serial", "wheel_angles": [0, 90]},
+        "driver.wheel_angles",
+        [0.0, 90.0],
+        "3 or 4 wheel angles (degrees from the body x axis)",
+    ),
+    (
+        {"kind": "omni-serial", "wheel_angles": [0, 72, 144, 216, 288]},
+        "driver.wheel_angles",
+        [0.0, 72.0, 144.0, 216.0, 288.0],
+        "3 or 4 wheel angles (degrees from the body x axis)",
+    ),
+    (
+        {"kind": "omni-serial", "wheel_angles": [0, 120, 360]},
+        "driver.wheel_angles",
+        [0.0, 120.0, 360.0],
+        "each wheel at its own angle",
+    ),
+    (
+        {"kind": "omni-serial", "mode": "closed", "pose_source": "none"},
+        "driver.pose_source",
+        "none",
+        "mode 'closed' needs poses: 'serial' or 'udp'",
+    ),
+]
+
+
+@pytest.mark.parametrize(("driver", "field", "value", "message"), DRIVER_REFUSALS)
+def test_each_driver_refusal_says_what_arrived_and_what_is_allowed(
+    driver: dict[str, Any], field: str, value: Any, message: str
+) -> None:
+    found = problems({"driver": driver})
+    assert [(p.field, p.value, p.message) for p in found] == [(field, value, message)]
+
+
+@pytest.mark.parametrize(
+    "driver",
+    [
+        {"kind": "rosbridge", "url": "wss://lab:9090", "mode": "closed", "cmd_frame": "body"},
+        {"kind": "rosbridge", "url": "ws://lab:9090", "pose_topic": None, "cmd_frame": "world"},
+        {"kind": "omni-serial", "wheel_angles": [0, 90, 180, 270], "mode": "closed"},
+        {"kind": "omni-serial", "wheel_angles": [30, 150, 270]},
+        {"kind": "udp", "mode": "closed"},
+    ],
+)
+def test_driver_tables_that_pass(driver: dict[str, Any]) -> None:
+    s = Scenario.parse({"driver": driver})
+    assert s.driver is not None and s.driver.kind == driver["kind"]
+
+
+def test_omni_serial_carries_at_most_255_robots() -> None:
+    def table(n: int) -> dict[str, Any]:
+        return {
+            "field": {"width": 40.0, "height": 40.0},
+            "robots": {"count": n, "radius": 0.05, "initial": [20.0, 20.0], "accessible": [1]},
+            "driver": {"kind": "omni-serial"},
+            "sim": {"plant": "kinematic"},
+        }
+
+    Scenario.parse(table(255))
+    found = problems(table(256))
+    assert [(p.field, p.value, p.message) for p in found] == [
+        ("robots.count", 256, "omni-serial frames carry robot ids 1..255")
+    ]
