@@ -308,3 +308,16 @@ def test_default_plants_count_the_obstacles_and_agree_free_of_contact() -> None:
         for _ in range(30):
             sim.step((0.1, 0.0))
     np.testing.assert_allclose(phys.q, kin.q, atol=1e-9)
+
+
+def test_a_single_robot_without_edges_follows_the_operator() -> None:
+    s = Scenario.parse(
+        {
+            "robots": {"count": 1, "initial": [1.0, 1.0], "offsets": [[0, 0]], "accessible": [1]},
+            "graph": {"edges": []},
+            "sim": {"plant": "kinematic"},
+        }
+    )
+    rows = headless.run(s, duration=0.5).rows
+    assert_rows_equal(rows, reference.run_rows(s, len(rows)), 1)
+    assert rows[-1, 5] < 1.0 and rows[-1, 6] < 1.0  # toward q_r = (0.55, 0.6)
