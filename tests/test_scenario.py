@@ -858,3 +858,179 @@ def test_omni_serial_carries_at_most_255_robots() -> None:
     assert [(p.field, p.value, p.message) for p in found] == [
         ("robots.count", 256, "omni-serial frames carry robot ids 1..255")
     ]
+
+
+class TestGeometryAndDefaults:
+    """Obstacle geometry at the touching distance (one robot of radius 0.125 at (1, 1):
+    exactly representable numbers, so touching is exact), obstacles poking out of each wall,
+    and the defaults a scenario spells out when resolved."""
+
+    @staticmethod
+    def one(obstacle: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "robots": {"count": 1, "radius": 0.125, "initial": [1.0, 1.0], "offsets": [[0, 0]]},
+            "robots_accessible": None,
+            "obstacles": [obstacle],
+            "sim": {"plant": "kinematic"},
+        }
+
+    def hits(self, obstacle: dict[str, Any]) -> bool:
+        data = self.one(obstacle)
+        data.pop("robots_accessible")
+        data["robots"]["accessible"] = [1]
+        try:
+            Scenario.parse(data)
+        except ScenarioError as exc:
+            fields = {p.field for p in exc.problems}
+            assert fields == {"robots.initial (robot 1)"}, exc
+            return True
+        return False
+
+    @pytest.mark.parametrize(
+        ("touching", "overlapping"),
+        [
+            (
+                {"kind": "box", "min": [1.125, 0.5], "max": [1.5, 1.5]},
+                {"kind": "box", "min": [1.124, 0.5], "max": [1.5, 1.5]},
+            ),
+            (
+                {"kind": "box", "min": [0.5, 1.125], "max": [1.5, 1.5]},
+                {"kind": "box", "min": [0.5, 1.124], "max": [1.5, 1.5]},
+            ),
+            (
+                {"kind": "circle", "center": [1.25, 1.0], "radius": 0.125},
+                {"kind": "circle", "center": [1.2499, 1.0], "radius": 0.125},
+            ),
+            (
+                {
+                    "kind": "circle",
+                    "center": [1.078, 1.104],
+                    "radius": 0.0001,
+                },  # 0.13 away, diagonal
+                {"kind": "circle", "center": [1.072, 1.096], "radius": 0.0001},  # 0.12 away
+            ),
+            (
+                {"kind": "segment", "a": [1.25, 0.5], "b": [1.25, 1.5], "thickness": 0.25},
+                {"kind": "segment", "a": [1.2499, 0.5], "b": [1.2499, 1.5], "thickness": 0.25},
+            ),
+            (  # x + y = 2.5: 0.354 from (1, 1); reach 0.125 + 0.2 = 0.325 clears it
+                {"kind": "segment", "a": [1.0, 1.5], "b": [1.5, 1.0], "thickness": 0.4},
+                {"kind": "segment", "a": [1.0, 1.5], "b": [1.5, 1.0], "thickness": 0.5},
+            ),
+            (  # the nearest point is the end (1.3, 0.85), 0.335 away, not the line's (1.3, 1)
+                {"kind": "segment", "a": [1.3, 0.5], "b": [1.3, 0.85], "thickness": 0.4},
+                {"kind": "segment", "a": [1.3, 0.5], "b": [1.3, 0.85], "thickness": 0.44},
+            ),
+            (  # a segment that is a point
+                {"kind": "segment", "a": [1.25, 1.0], "b": [1.25, 1.0], "thickness": 0.25},
+                {"kind": "segment", "a": [1.2, 1.0], "b": [1.2, 1.0], "thickness": 0.25},
+            ),
+            (
+                {"kind": "polygon", "points": [[1.125, 0.5], [1.5, 0.5], [1.5, 1.5], [1.125, 1.5]]},
+                {"kind": "polygon", "points": [[1.124, 0.5], [1.5, 0.5], [1.5, 1.5], [1.124, 1.5]]},
+            ),
+            (  # robot well inside a quadrilateral, far from every edge
+                {"kind": "polygon", "points": [[2.0, 0.2], [3.0, 0.3], [3.2, 2.2], [2.0, 2.3]]},
+                {"kind": "polygon", "points": [[0.2, 0.2], [3.0, 0.3], [3.2, 2.2], [0.4, 2.3]]},
+            ),
+            (  # inside a triangle, far from its edges
+                {"kind": "polygon", "points": [[0.2, 1.5], [3.0, 1.6], [0.5, 2.3]]},
+                {"kind": "polygon", "points": [[0.2, 0.2], [3.0, 0.3], [0.5, 2.3]]},
+            ),
+        ],
+    )
+    def test_touching_passes_and_overlapping_is_refused(
+        self, touching: dict[str, Any], overlapping: dict[str, Any]
+    ) -> None:
+        assert not self.hits(touching)
+        assert self.hits(overlapping)
+
+    @pytest.mark.parametrize(
+        ("inside", "outside"),
+        [
+            (
+                {"kind": "circle", "center": [0.125, 2.0], "radius": 0.125},
+                {"kind": "circle", "center": [0.1249, 2.0], "radius": 0.125},
+            ),
+            (
+                {"kind": "circle", "center": [3.375, 2.0], "radius": 0.125},
+                {"kind": "circle", "center": [3.3751, 2.0], "radius": 0.125},
+            ),
+            (
+                {"kind": "circle", "center": [2.0, 0.125], "radius": 0.125},
+                {"kind": "circle", "center": [2.0, 0.1249], "radius": 0.125},
+            ),
+            (
+                {"kind": "circle", "center": [2.0, 2.375], "radius": 0.125},
+                {"kind": "circle", "center": [2.0, 2.3751], "radius": 0.125},
+            ),
+            (
+                {"kind": "segment", "a": [0.25, 2.0], "b": [1.5, 2.0], "thickness": 0.5},
+                {"kind": "segment", "a": [0.25, 2.0], "b": [1.5, 2.0], "thickness": 0.5001},
+            ),
+            (
+                {"kind": "segment", "a": [2.0, 2.0], "b": [3.25, 2.0], "thickness": 0.5},
+                {"kind": "segment", "a": [2.0, 2.0], "b": [3.25, 2.0], "thickness": 0.5001},
+            ),
+            (
+                {"kind": "segment", "a": [2.5, 0.25], "b": [2.5, 1.0], "thickness": 0.5},
+                {"kind": "segment", "a": [2.5, 0.25], "b": [2.5, 1.0], "thickness": 0.5001},
+            ),
+            (
+                {"kind": "segment", "a": [2.5, 1.5], "b": [2.5, 2.25], "thickness": 0.5},
+                {"kind": "segment", "a": [2.5, 1.5], "b": [2.5, 2.25], "thickness": 0.5001},
+            ),
+        ],
+    )
+    def test_obstacles_touching_a_wall_pass_and_poking_out_are_refused(
+        self, inside: dict[str, Any], outside: dict[str, Any]
+    ) -> None:
+        data = self.one(inside)
+        data.pop("robots_accessible")
+        data["robots"]["accessible"] = [1]
+        Scenario.parse(data)
+        data["obstacles"] = [outside]
+        (p,) = problems(data)
+        assert p.field == "obstacles[0]" and "inside the field" in p.message
+
+    @pytest.mark.parametrize(
+        ("n", "edges"),
+        [
+            (1, []),
+            (2, [(1, 2)]),
+            (3, [(1, 2), (2, 3), (3, 1)]),
+            (4, [(1, 2), (2, 3), (3, 4), (4, 1)]),
+        ],
+    )
+    def test_the_default_graph_is_the_ring(self, n: int, edges: list[tuple[int, int]]) -> None:
+        s = Scenario.parse(
+            {
+                "robots": {"count": n, "radius": 0.05, "accessible": [1]},
+                "sim": {"plant": "kinematic"},
+            }
+        )
+        assert s.edge_list() == edges
+
+    def test_other_counts_get_a_centred_grid_three_radii_apart(self) -> None:
+        s = Scenario.parse({"robots": {"count": 5, "radius": 0.1, "accessible": [1]}})
+        # 5 robots: 3 columns, 2 rows, spacing 0.3 m, centred on q_i(0)
+        expected = [(-0.3, 0.15), (0.0, 0.15), (0.3, 0.15), (-0.3, -0.15), (0.0, -0.15)]
+        got = [c for p in s.offset_list() for c in p]
+        assert got == pytest.approx([c for p in expected for c in p])
+
+    def test_resolved_spells_out_the_defaults(self) -> None:
+        s = Scenario.parse({"robots": {"count": 5, "radius": 0.1, "accessible": [1]}})
+        r = s.resolved()
+        assert r.robots.offsets == s.offset_list() and r.graph.edges is not None
+        assert [tuple(e) for e in r.graph.edges] == s.edge_list()
+        assert s.robots.offsets is None and s.graph.edges is None  # the original is unchanged
+
+    def test_bad_toml_is_named_with_its_source(self) -> None:
+        with pytest.raises(ScenarioError) as info:
+            scenario.loads("[sim\n", source="mine.toml")
+        (p,) = info.value.problems
+        assert (info.value.source, p.field, p.value) == ("mine.toml", "toml", None)
+        assert p.message.startswith("not valid TOML: ")
+        with pytest.raises(ScenarioError) as info:
+            scenario.loads("[sim]\ndt = 0\n", source="mine.toml")
+        assert info.value.source == "mine.toml"
