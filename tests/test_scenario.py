@@ -1034,3 +1034,58 @@ class TestGeometryAndDefaults:
         with pytest.raises(ScenarioError) as info:
             scenario.loads("[sim]\ndt = 0\n", source="mine.toml")
         assert info.value.source == "mine.toml"
+
+
+class TestWhereAnErrorIs:
+    """pydantic's union members ("circle", "float", "tuple[...]") never show in a field path;
+    its own message is kept for type errors; the source names the file or the caller."""
+
+    @pytest.mark.parametrize(
+        ("data", "field"),
+        [
+            (
+                {"obstacles": [{"kind": "circle", "center": [1, 1], "radius": -1}]},
+                "obstacles[0].radius",
+            ),
+            (
+                {"obstacles": [{"kind": "segment", "a": [1, 1], "b": [2, 2], "thickness": -1}]},
+                "obstacles[0].thickness",
+            ),
+            (
+                {"obstacles": [{"kind": "polygon", "points": [[1, 1], [2, "x"], [1, 2]]}]},
+                "obstacles[0].points[1][1]",
+            ),
+            (
+                {"obstacles": [{"kind": "box", "min": [1, 1], "max": [2, "y"]}]},
+                "obstacles[0].max[1]",
+            ),
+            ({"graph": {"a": "x"}}, "graph.a"),
+            ({"robots": {"initial": [1.0, "x"]}}, "robots.initial[1]"),
+        ],
+    )
+    def test_union_members_are_not_in_the_path(self, data: dict[str, Any], field: str) -> None:
+        assert problems(data)[0].field == field
+
+    def test_type_errors_keep_pydantics_words(self) -> None:
+        (p,) = problems({"robots": {"count": "six"}})
+        assert (p.field, p.value) == ("robots.count", "six")
+        assert p.message.startswith("Input should be a valid integer")
+
+    def test_the_source_is_named_in_every_error(self, tmp_path: Path) -> None:
+        path = tmp_path / "mine.toml"
+        path.write_text("[reference]\nposition = [9.0, 1.0]\n")  # a cross-field problem
+        for call, source in (
+            (lambda: scenario.load(path), str(path)),
+            (lambda: scenario.loads(path.read_text(), source="text"), "text"),
+            (lambda: scenario.load(tmp_path / "missing.toml"), str(tmp_path / "missing.toml")),
+        ):
+            with pytest.raises(ScenarioError) as info:
+                call()
+            assert info.value.source == source
+        path.write_text("[sim]\ndt = 0\n")  # a field problem
+        with pytest.raises(ScenarioError) as info:
+            scenario.load(path)
+        assert info.value.source == str(path)
+        two = problems({"sim": {"dt": 0}, "channel": {"kind": "x"}})
+        text = str(ScenarioError("here", two))
+        assert text.splitlines() == ["here: 2 problem(s)", *(f"  - {p}" for p in two)]
