@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import pytest
 
@@ -527,3 +528,834 @@ class TestTopicTemplates:
     def test_a_padded_id_is_a_template(self) -> None:
         Scenario.parse({"driver": {"kind": "rosbridge", "cmd_topic": "/robot{i:02d}/cmd_vel"}})
         Scenario.parse({"driver": {"kind": "rosbridge", "cmd_topic": "/r{i:>32}"}})
+# -- every cross-field check of scenario.check, at its boundary --------------------------------
+
+
+def merged(base: dict[str, Any], patch: dict[str, Any]) -> dict[str, Any]:
+    """base with patch's tables merged in (one level deep)."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+    for key, value in patch.items():
+        if isinstance(value, dict):
+            out.setdefault(key, {}).update(value)
+        else:
+            out[key] = value
+    return out
+
+
+class TestCrossFieldChecksAtTheirBoundaries:
+    """Each check of ``scenario.check``: the value just inside its bound passes and the value
+    just outside is refused at the field named, so a loosened or removed check fails here.
+    A three-robot line on a 3.5 x 2.5 field, bodies of radius 0.1, kinematic plant."""
+
+    BASE: ClassVar[dict[str, Any]] = {
+        "robots": {
+            "count": 3,
+            "radius": 0.1,
+            "initial": [[1.0, 1.0], [2.0, 1.0], [1.0, 2.0]],
+            "offsets": [[0.0, 0.0]] * 3,
+            "accessible": [1],
+        },
+        "graph": {"edges": [[1, 2], [2, 3]]},
+        "channel": {"kind": "scattering", "delay": 0.1},
+        "sim": {"plant": "kinematic"},
+    }
+
+    def ok(self, patch: dict[str, Any]) -> Scenario:
+        return Scenario.parse(merged(self.BASE, patch))
+
+    def bad(self, patch: dict[str, Any], field: str, *words: str) -> scenario.Problem:
+        return refused(merged(self.BASE, patch), field, *words)
+
+    def robot(self, i: int, x: float, y: float) -> dict[str, Any]:
+        initial = [list(p) for p in self.BASE["robots"]["initial"]]
+        initial[i - 1] = [x, y]
+        return {"robots": {"initial": initial}}
+
+    def test_edge_ids_between_1_and_count(self) -> None:
+        self.ok({"graph": {"edges": [[1, 2], [2, 3]]}})
+        self.bad({"graph": {"edges": [[1, 2], [2, 4]]}}, "graph.edges[1]", "robots.count = 3")
+        self.bad({"graph": {"edges": [[0, 2], [2, 3]]}}, "graph.edges[0]", "between 1 and")
+
+    def test_self_loop(self) -> None:
+        self.bad({"graph": {"edges": [[1, 2], [2, 3], [3, 3]]}}, "graph.edges[2]", "self-loop")
+
+    def test_duplicate_edge(self) -> None:
+        self.ok({"graph": {"edges": [[1, 2], [2, 3], [3, 1]]}})
+        self.bad({"graph": {"edges": [[1, 2], [2, 3], [3, 2]]}}, "graph.edges[2]", "duplicate")
+
+    def test_connected(self) -> None:
+        self.bad({"graph": {"edges": [[1, 2]]}}, "graph.edges", "connected", "{3}")
+        self.ok(
+            {
+                "robots": {"count": 1, "initial": [1.0, 1.0], "offsets": [[0, 0]]},
+                "graph": {"edges": []},
+            }
+        )
+
+    @pytest.mark.parametrize("gain", ["a", "b"])
+    def test_one_gain_per_edge(self, gain: str) -> None:
+        self.ok({"graph": {gain: [0.5, 0.7]}})
+        self.bad({"graph": {gain: [0.5, 0.7, 0.9]}}, f"graph.{gain}", "expected 2 values")
+        self.bad({"graph": {gain: [0.5]}}, f"graph.{gain}", "expected 2 values")
+
+    def test_one_delay_per_edge(self) -> None:
+        assert self.ok({"channel": {"delay": [0.1, 0.2]}}).per_edge(0.0) == [0.0, 0.0]
+        self.bad({"channel": {"delay": [0.1, 0.2, 0.3]}}, "channel.delay", "expected 2 values")
+        self.bad({"channel": {"delay": [0.1]}}, "channel.delay", "expected 2 values")
+
+    def test_direct_has_no_delay(self) -> None:
+        self.ok({"channel": {"kind": "direct", "delay": [0.0, 0.0]}})
+        self.bad({"channel": {"kind": "direct", "delay": [0.0, 1e-9]}}, "channel.delay", "direct")
+
+    def test_accessible(self) -> None:
+        self.ok({"robots": {"accessible": [1, 3]}})
+        self.bad({"robots": {"accessible": []}}, "robots.accessible", "at least one")
+        self.bad({"robots": {"accessible": [1, 4]}}, "robots.accessible[1]", "between 1 and 3")
+        self.bad({"robots": {"accessible": [0]}}, "robots.accessible[0]", "between 1 and 3")
+        self.bad({"robots": {"accessible": [2, 2]}}, "robots.accessible", "once")
+
+    def test_one_initial_point_or_one_per_robot(self) -> None:
+        self.ok({"robots": {"initial": [1.0, 1.0], "offsets": [[0, 0], [0.5, 0], [1.0, 0]]}})
+        self.bad({"robots": {"initial": [[1, 1], [2, 1]]}}, "robots.initial", "expected 3")
+        self.bad({"robots": {"initial": [[1, 1], [2, 1], [1, 2], [2, 2]]}}, "robots.initial")
+
+    def test_one_offset_per_robot(self) -> None:
+        self.bad({"robots": {"offsets": [[0, 0]] * 2}}, "robots.offsets", "expected 3")
+        self.bad({"robots": {"offsets": [[0, 0]] * 4}}, "robots.offsets", "expected 3")
+
+    @pytest.mark.parametrize(
+        ("lo", "hi"),
+        [
+            ([3.0, 2.0], [3.5, 2.5]),  # touching the top right corner: inside
+            ([0.0, 0.0], [0.5, 0.5]),  # touching the bottom left corner: inside
+        ],
+    )
+    def test_obstacle_inside_the_field(self, lo: list[float], hi: list[float]) -> None:
+        self.ok({"obstacles": [{"kind": "box", "min": lo, "max": hi}]})
+        for axis in (0, 1):
+            for corner, step in ((lo, -1e-9), (hi, 1e-9)):
+                if corner[axis] in (0.0, 3.5, 2.5):
+                    moved = [list(lo), list(hi)]
+                    moved[0 if corner is lo else 1][axis] += step
+                    self.bad(
+                        {"obstacles": [{"kind": "box", "min": moved[0], "max": moved[1]}]},
+                        "obstacles[0]",
+                        "inside the field",
+                    )
+
+    def test_box_max_exceeds_min_on_both_axes(self) -> None:
+        self.ok({"obstacles": [{"kind": "box", "min": [3.0, 2.0], "max": [3.01, 2.01]}]})
+        for hi in ([3.0, 2.1], [3.1, 2.0]):
+            self.bad(
+                {"obstacles": [{"kind": "box", "min": [3.0, 2.0], "max": hi}]},
+                "obstacles[0].max",
+                "exceed",
+            )
+
+    @pytest.mark.parametrize(
+        ("inside", "outside"),
+        [
+            ([0.0, 1.0], [-1e-9, 1.0]),
+            ([3.5, 1.0], [3.5 + 1e-9, 1.0]),
+            ([1.0, 0.0], [1.0, -1e-9]),
+            ([1.0, 2.5], [1.0, 2.5 + 1e-9]),
+        ],
+    )
+    def test_q_r_inside_the_field(self, inside: list[float], outside: list[float]) -> None:
+        self.ok({"reference": {"position": inside}})
+        self.bad({"reference": {"position": outside}}, "reference.position", "q_r", "inside")
+
+    @pytest.mark.parametrize(
+        ("inside", "outside"),
+        [
+            ([0.1, 1.0], [0.1 - 1e-9, 1.0]),
+            ([3.4, 1.0], [3.4 + 1e-9, 1.0]),
+            ([1.5, 0.1], [1.5, 0.1 - 1e-9]),
+            ([1.5, 2.4], [1.5, 2.4 + 1e-9]),
+        ],
+    )
+    def test_bodies_start_inside_the_field(self, inside: list[float], outside: list[float]) -> None:
+        self.ok(self.robot(2, *inside))
+        self.bad(self.robot(2, *outside), "robots.initial (robot 2)", "inside the field")
+
+    def test_the_body_is_q_plus_d(self) -> None:
+        """q_i(0) is inside, but the body at q_i(0) + d_i is not."""
+        self.ok({"robots": {"offsets": [[-0.875, 0.0], [0, 0], [0, 0]]}})  # body at x = 0.125
+        self.bad(
+            {"robots": {"offsets": [[-0.90625, 0.0], [0, 0], [0, 0]]}},  # x = 0.09375
+            "robots.initial (robot 1)",
+            "inside the field",
+        )
+
+    def test_bodies_start_clear_of_obstacles(self) -> None:
+        # robot 1's body reaches x = 1.1; a box from x = 1.1 only touches it
+        self.ok({"obstacles": [{"kind": "box", "min": [1.1, 0.5], "max": [1.5, 1.5]}]})
+        self.bad(
+            {"obstacles": [{"kind": "box", "min": [1.1 - 1e-6, 0.5], "max": [1.5, 1.5]}]},
+            "robots.initial (robot 1)",
+            "inside obstacles[0]",
+        )
+
+    def test_bodies_start_apart(self) -> None:
+        """Two bodies exactly 2 radii apart touch and pass; a hair closer they overlap."""
+        self.ok(self.robot(3, 1.2, 1.0) | {"graph": {"edges": [[1, 2], [2, 3]]}})
+        p = self.bad(self.robot(3, 1.2 - 1e-6, 1.0), "robots.offsets", "overlapping")
+        assert p.value == [1, 3]
+
+    def test_replay_needs_a_file(self) -> None:
+        self.bad({"operator": {"model": "replay"}}, "operator.file", "replay")
+
+    def test_waypoint_times(self) -> None:
+        points = [[1.0, 1.0], [2.0, 2.0]]
+        self.ok({"operator": {"model": "waypoints", "points": points, "times": [1.0, 1.0]}})
+        self.bad(
+            {"operator": {"model": "waypoints", "points": points, "times": [1.0]}},
+            "operator.times",
+            "expected 2 values",
+        )
+        self.bad(
+            {"operator": {"model": "waypoints", "points": points, "times": [1.0, 0.999]}},
+            "operator.times",
+            "not decrease",
+        )
+
+    def test_velocity_script(self) -> None:
+        rows = [[0.0, 0.1, 0.0], [0.0, 0.0, 0.1]]
+        self.ok({"operator": {"model": "waypoints", "velocities": rows}})
+        self.bad(
+            {"operator": {"model": "waypoints", "velocities": rows, "points": [[1.0, 1.0]]}},
+            "operator.velocities",
+            "not both",
+        )
+        self.bad(
+            {"operator": {"model": "waypoints", "velocities": [[1.0, 0, 0], [0.5, 0, 0]]}},
+            "operator.velocities",
+            "time order",
+        )
+
+    @pytest.mark.parametrize(
+        ("speeds", "top"),
+        [
+            ({"robots": {"max_speed": 2.0}}, 2.0),  # the robots' own cap
+            ({"operator": {"vmax": 0.5}}, 1.0),  # at least 1 m/s without one
+            ({"operator": {"vmax": 4.0}}, 4.0),  # else the operator's limit
+        ],
+    )
+    def test_pymunk_tick_moves_a_robot_less_than_its_radius(
+        self, speeds: dict[str, Any], top: float
+    ) -> None:
+        dt = 0.1 / top  # dt x speed = radius: the bound itself passes
+        pymunk = {"sim": {"plant": "pymunk", "dt": dt}}
+        self.ok(merged(speeds, pymunk))
+        p = self.bad(merged(speeds, {"sim": {"plant": "pymunk", "dt": dt * 1.001}}), "sim.dt")
+        assert f"({top} m/s)" in p.message and "robots.radius = 0.1" in p.message
+        self.ok(merged(speeds, {"sim": {"plant": "kinematic", "dt": dt * 1.001}}))
+
+
+B = TestCrossFieldChecksAtTheirBoundaries
+_t = B()
+FIELD = "[0, 3.5] x [0, 2.5]"
+#: (patch of B.BASE, field, the value that arrived, the whole message): what each
+#: cross-field refusal says, word for word.
+REFUSALS: list[tuple[dict[str, Any], str, Any, str]] = [
+    (
+        {"graph": {"edges": [[1, 2], [2, 4]]}},
+        "graph.edges[1]",
+        [2, 4],
+        "robot ids must be between 1 and robots.count = 3",
+    ),
+    (
+        {"graph": {"edges": [[1, 2], [2, 3], [3, 3]]}},
+        "graph.edges[2]",
+        [3, 3],
+        "self-loops are not allowed: an edge joins two robots",
+    ),
+    (
+        {"graph": {"edges": [[1, 2], [2, 3], [3, 2]]}},
+        "graph.edges[2]",
+        [3, 2],
+        "duplicate edge: each pair is listed once",
+    ),
+    (
+        {"graph": {"edges": [[1, 2]]}},
+        "graph.edges",
+        [[1, 2]],
+        "the graph must be connected; separate groups of robots: {1, 2}; {3}",
+    ),
+    (
+        {
+            "robots": {"count": 2, "initial": [[1, 1], [2, 1]], "offsets": [[0, 0]] * 2},
+            "graph": {"edges": []},
+        },
+        "graph.edges",
+        [],
+        "the graph must be connected; separate groups of robots: {1}; {2}",
+    ),
+    (
+        {"graph": {"a": [0.5, 0.7, 0.9]}},
+        "graph.a",
+        [0.5, 0.7, 0.9],
+        "one gain per edge: expected 2 values, or a single number",
+    ),
+    (
+        {"channel": {"delay": [0.1, 0.2, 0.3]}},
+        "channel.delay",
+        [0.1, 0.2, 0.3],
+        "one delay per edge: expected 2 values, or a single number",
+    ),
+    (
+        {"channel": {"kind": "direct", "delay": [0.0, 1e-9]}},
+        "channel.delay",
+        [0.0, 1e-9],
+        "kind 'direct' has no delay: set channel.delay = 0, or kind 'scattering' or 'delayed'",
+    ),
+    (
+        {"robots": {"accessible": []}},
+        "robots.accessible",
+        [],
+        "at least one robot must be accessible",
+    ),
+    (
+        {"robots": {"accessible": [1, 4]}},
+        "robots.accessible[1]",
+        4,
+        "robot ids must be between 1 and 3",
+    ),
+    ({"robots": {"accessible": [2, 2]}}, "robots.accessible", [2, 2], "each robot is listed once"),
+    (
+        {"robots": {"initial": [[1, 1], [2, 1]]}},
+        "robots.initial",
+        [(1.0, 1.0), (2.0, 1.0)],
+        "one point for all robots, or one per robot: expected 3 points",
+    ),
+    (
+        {"robots": {"offsets": [[0, 0]] * 2}},
+        "robots.offsets",
+        [(0.0, 0.0), (0.0, 0.0)],
+        "one offset per robot: expected 3 points",
+    ),
+    (
+        {"obstacles": [{"kind": "box", "min": [3.0, 2.0], "max": [3.6, 2.5]}]},
+        "obstacles[0]",
+        {"kind": "box", "min": [3.0, 2.0], "max": [3.6, 2.5]},
+        f"obstacles must lie inside the field {FIELD}",
+    ),
+    (
+        {"obstacles": [{"kind": "box", "min": [3.0, 2.0], "max": [3.1, 2.0]}]},
+        "obstacles[0].max",
+        [3.1, 2.0],
+        "max must exceed min on both axes",
+    ),
+    (
+        {"reference": {"position": [3.6, 1.0]}},
+        "reference.position",
+        [3.6, 1.0],
+        f"q_r must lie inside the field {FIELD}",
+    ),
+    (
+        _t.robot(2, 3.45, 1.0),
+        "robots.initial (robot 2)",
+        [3.45, 1.0],
+        f"robot 2's body (q_i(0) + d_i, radius 0.1) must start inside the field {FIELD}",
+    ),
+    (
+        {"robots": {"offsets": [[0.0, -0.9375], [0, 0], [0, 0]]}},
+        "robots.initial (robot 1)",
+        [1.0, 0.0625],
+        f"robot 1's body (q_i(0) + d_i, radius 0.1) must start inside the field {FIELD}",
+    ),
+    (
+        {"obstacles": [{"kind": "box", "min": [1.05, 0.5], "max": [1.5, 1.5]}]},
+        "robots.initial (robot 1)",
+        [1.0, 1.0],
+        "robot 1 would start inside obstacles[0] (box); move the robot or the obstacle",
+    ),
+    (
+        _t.robot(3, 1.1, 1.0),
+        "robots.offsets",
+        [1, 3],
+        "robots 1 and 3 would start overlapping (bodies closer than 2 x radius = 0.2)",
+    ),
+    (
+        _t.robot(2, 1.0, 1.125),
+        "robots.offsets",
+        [1, 2],
+        "robots 1 and 2 would start overlapping (bodies closer than 2 x radius = 0.2)",
+    ),
+    (
+        {"operator": {"model": "replay"}},
+        "operator.file",
+        None,
+        "model 'replay' needs operator.file (a samples.csv)",
+    ),
+    (
+        {"operator": {"model": "waypoints", "points": [[1, 1], [2, 2]], "times": [1.0]}},
+        "operator.times",
+        [1.0],
+        "one time per point: expected 2 values",
+    ),
+    (
+        {"operator": {"model": "waypoints", "points": [[1, 1], [2, 2]], "times": [1.0, 0.5]}},
+        "operator.times",
+        [1.0, 0.5],
+        "times must not decrease",
+    ),
+    (
+        {"operator": {"model": "waypoints", "velocities": [[0, 0.1, 0]], "points": [[1, 1]]}},
+        "operator.velocities",
+        [[0.0, 0.1, 0.0]],
+        "give either points (targets) or velocities (a script), not both",
+    ),
+    (
+        {"operator": {"model": "waypoints", "velocities": [[1.0, 0, 0], [0.5, 0, 0]]}},
+        "operator.velocities",
+        [[1.0, 0.0, 0.0], [0.5, 0.0, 0.0]],
+        "rows [t, vx, vy] must be in time order",
+    ),
+    (
+        {"sim": {"plant": "pymunk", "dt": 0.2}},
+        "sim.dt",
+        0.2,
+        "with the pymunk plant a tick must move a robot less than its radius: dt x speed "
+        "(1.0 m/s) must stay below robots.radius = 0.1",
+    ),
+]
+
+
+@pytest.mark.parametrize(("patch", "field", "value", "message"), REFUSALS)
+def test_each_cross_field_refusal_says_what_arrived_and_what_is_allowed(
+    patch: dict[str, Any], field: str, value: Any, message: str
+) -> None:
+    found = problems(merged(B.BASE, patch))
+    assert [(p.field, p.value, p.message) for p in found] == [(field, value, message)]
+
+
+class TestFieldErrorsWordForWord:
+    """What the model's own checks say, as the 422 body and the CLI show it: the field (table
+    path, list indices, no pydantic union member names), the value that arrived, the rule."""
+
+    @pytest.mark.parametrize(
+        ("data", "field", "value", "message"),
+        [
+            (
+                {"robot": {}},
+                "robot",
+                {},
+                "unknown key in the top level; allowed: channel, description, display, driver, "
+                "field, graph, name, obstacles, operator, reference, robots, sim",
+            ),
+            (
+                {"robots": {"cont": 3}},
+                "robots.cont",
+                3,
+                "unknown key in robots; allowed: accessible, count, initial, max_speed, offsets, "
+                "radius",
+            ),
+            (
+                {"obstacles": [{"kind": "box", "min": [1, 1], "max": [2, 2], "colour": "red"}]},
+                "obstacles[0].colour",
+                "red",
+                "unknown key in obstacles[0]",
+            ),
+            (
+                {"graph": {"a": math.inf}},
+                "graph.a",
+                "inf",
+                "must be a finite number (no inf or nan)",
+            ),
+            ({"sim": {"dt": 0}}, "sim.dt", 0, "must be > 0.0"),
+            ({"sim": {"dt": 2.0}}, "sim.dt", 2.0, "must be <= 1.0"),
+            ({"channel": {"delay": -1}}, "channel.delay", -1, "must be >= 0.0"),
+            (
+                {"channel": {"kind": "wireless"}},
+                "channel.kind",
+                "wireless",
+                "must be one of 'direct', 'delayed' or 'scattering'",
+            ),
+            (
+                {"obstacles": [{"kind": "star"}]},
+                "obstacles[0]",
+                {"kind": "star"},
+                "obstacle kind must be one of 'box', 'circle', 'segment', 'polygon'",
+            ),
+        ],
+    )
+    def test_model_errors(self, data: dict[str, Any], field: str, value: Any, message: str) -> None:
+        found = problems(data)
+        assert [(p.field, p.as_dict()["value"], p.message) for p in found] == [
+            (field, value, message)
+        ]
+
+    def test_positions_in_nested_lists_and_union_members_are_dropped(self) -> None:
+        found = problems({"graph": {"edges": [[1, 2], [2, "x"]]}})
+        assert [(p.field, p.value) for p in found] == [("graph.edges[1][1]", "x")]
+        found = problems({"channel": {"delay": [0.1, -1, 0, 0, 0, 0]}})
+        assert [(p.field, p.value) for p in found][-1] == ("channel.delay[1]", -1)
+        assert found[-1].message == "must be >= 0.0"
+
+    def test_driver_keys_are_listed(self) -> None:
+        (p,) = problems({"driver": {"kind": "udp", "hots": "x"}})
+        assert p.field == "driver.hots" and p.value == "x"
+        assert p.message.startswith("unknown key in driver; allowed: base_radius, baud, ")
+
+    def test_overrides_say_what_is_wrong(self) -> None:
+        with pytest.raises(ScenarioError) as info:
+            scenario.loads("[graph]\na = 0.2\n", overrides=["graph.a.x=1"])
+        assert info.value.source == "scenario"
+        assert [(p.field, p.value, p.message) for p in info.value.problems] == [
+            ("graph.a.x", 1, "'a' is not a table, cannot set 'graph.a.x'")
+        ]
+        for bad in ("name", "=1", " = 2"):
+            with pytest.raises(ScenarioError) as info:
+                scenario.parse_override(bad)
+            (p,) = info.value.problems
+            assert (info.value.source, p.field, p.value) == ("--set", "--set", bad)
+            assert p.message == "expected key=value, e.g. channel.delay=1.0"
+
+    def test_a_file_that_cannot_be_read_is_named(self, tmp_path: Path) -> None:
+        path = tmp_path / "none.toml"
+        with pytest.raises(ScenarioError) as info:
+            scenario.load(path)
+        (p,) = info.value.problems
+        assert (info.value.source, p.field, p.value) == (str(path), "file", str(path))
+        assert p.message.startswith("cannot read: ") and "No such file" in p.message
+        path.write_text("[sim]\ndt = 0.5\n")
+        assert scenario.load(path, ["sim.plant=kinematic"]).sim.dt == 0.5
+
+
+#: (driver table, field, the value that arrived, the whole message) on the default six robots
+DRIVER_REFUSALS: list[tuple[dict[str, Any], str, Any, str]] = [
+    (
+        {"kind": "udp", "baud": 9600},
+        "driver.baud",
+        9600,
+        "not used by kind 'udp' (only by omni-serial); kind 'udp' takes: command_timeout, host, "
+        "kind, listen_host, listen_port, max_accel, max_speed, mode, pose_timeout, send_port",
+    ),
+    (
+        {"kind": "rosbridge", "url": "http://x:9090"},
+        "driver.url",
+        "http://x:9090",
+        "a websocket URL: ws://host:port or wss://...",
+    ),
+    (
+        {"kind": "rosbridge", "cmd_topic": "/r{j}/cmd"},
+        "driver.cmd_topic",
+        "/r{j}/cmd",
+        "a topic template whose only placeholder is {i}, the 1-based robot id, e.g. "
+        "'/robot{i}/cmd_vel' (KeyError('j'))",
+    ),
+    (
+        {"kind": "rosbridge", "pose_topic": "/pose"},
+        "driver.pose_topic",
+        "/pose",
+        "the 6 robots need one topic each: put {i} (the 1-based robot id) in the template, "
+        "e.g. '/robot{i}/cmd_vel'",
+    ),
+    (
+        {"kind": "rosbridge", "mode": "closed", "pose_topic": None},
+        "driver.pose_topic",
+        None,
+        "mode 'closed' needs a pose topic per robot",
+    ),
+    (
+        {"kind": "rosbridge", "cmd_frame": "body", "pose_topic": None},
+        "driver.pose_topic",
+        None,
+        "cmd_frame 'body' (needs headings) needs a pose topic per robot",
+    ),
+    (
+        {"kind": "omni-serial", "wheel_angles": [0, 90]},
+        "driver.wheel_angles",
+        [0.0, 90.0],
+        "3 or 4 wheel angles (degrees from the body x axis)",
+    ),
+    (
+        {"kind": "omni-serial", "wheel_angles": [0, 72, 144, 216, 288]},
+        "driver.wheel_angles",
+        [0.0, 72.0, 144.0, 216.0, 288.0],
+        "3 or 4 wheel angles (degrees from the body x axis)",
+    ),
+    (
+        {"kind": "omni-serial", "wheel_angles": [0, 120, 360]},
+        "driver.wheel_angles",
+        [0.0, 120.0, 360.0],
+        "each wheel at its own angle",
+    ),
+    (
+        {"kind": "omni-serial", "mode": "closed", "pose_source": "none"},
+        "driver.pose_source",
+        "none",
+        "mode 'closed' needs poses: 'serial' or 'udp'",
+    ),
+]
+
+
+@pytest.mark.parametrize(("driver", "field", "value", "message"), DRIVER_REFUSALS)
+def test_each_driver_refusal_says_what_arrived_and_what_is_allowed(
+    driver: dict[str, Any], field: str, value: Any, message: str
+) -> None:
+    found = problems({"driver": driver})
+    assert [(p.field, p.value, p.message) for p in found] == [(field, value, message)]
+
+
+@pytest.mark.parametrize(
+    "driver",
+    [
+        {"kind": "rosbridge", "url": "wss://lab:9090", "mode": "closed", "cmd_frame": "body"},
+        {"kind": "rosbridge", "url": "ws://lab:9090", "pose_topic": None, "cmd_frame": "world"},
+        {"kind": "omni-serial", "wheel_angles": [0, 90, 180, 270], "mode": "closed"},
+        {"kind": "omni-serial", "wheel_angles": [30, 150, 270]},
+        {"kind": "udp", "mode": "closed"},
+    ],
+)
+def test_driver_tables_that_pass(driver: dict[str, Any]) -> None:
+    s = Scenario.parse({"driver": driver})
+    assert s.driver is not None and s.driver.kind == driver["kind"]
+
+
+def test_omni_serial_carries_at_most_255_robots() -> None:
+    def table(n: int) -> dict[str, Any]:
+        return {
+            "field": {"width": 40.0, "height": 40.0},
+            "robots": {"count": n, "radius": 0.05, "initial": [20.0, 20.0], "accessible": [1]},
+            "driver": {"kind": "omni-serial"},
+            "sim": {"plant": "kinematic"},
+        }
+
+    Scenario.parse(table(255))
+    found = problems(table(256))
+    assert [(p.field, p.value, p.message) for p in found] == [
+        ("robots.count", 256, "omni-serial frames carry robot ids 1..255")
+    ]
+
+
+class TestGeometryAndDefaults:
+    """Obstacle geometry at the touching distance (one robot of radius 0.125 at (1, 1):
+    exactly representable numbers, so touching is exact), obstacles poking out of each wall,
+    and the defaults a scenario spells out when resolved."""
+
+    @staticmethod
+    def one(obstacle: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "robots": {"count": 1, "radius": 0.125, "initial": [1.0, 1.0], "offsets": [[0, 0]]},
+            "robots_accessible": None,
+            "obstacles": [obstacle],
+            "sim": {"plant": "kinematic"},
+        }
+
+    def hits(self, obstacle: dict[str, Any]) -> bool:
+        data = self.one(obstacle)
+        data.pop("robots_accessible")
+        data["robots"]["accessible"] = [1]
+        try:
+            Scenario.parse(data)
+        except ScenarioError as exc:
+            fields = {p.field for p in exc.problems}
+            assert fields == {"robots.initial (robot 1)"}, exc
+            return True
+        return False
+
+    @pytest.mark.parametrize(
+        ("touching", "overlapping"),
+        [
+            (
+                {"kind": "box", "min": [1.125, 0.5], "max": [1.5, 1.5]},
+                {"kind": "box", "min": [1.124, 0.5], "max": [1.5, 1.5]},
+            ),
+            (
+                {"kind": "box", "min": [0.5, 1.125], "max": [1.5, 1.5]},
+                {"kind": "box", "min": [0.5, 1.124], "max": [1.5, 1.5]},
+            ),
+            (
+                {"kind": "circle", "center": [1.25, 1.0], "radius": 0.125},
+                {"kind": "circle", "center": [1.2499, 1.0], "radius": 0.125},
+            ),
+            (
+                {
+                    "kind": "circle",
+                    "center": [1.078, 1.104],
+                    "radius": 0.0001,
+                },  # 0.13 away, diagonal
+                {"kind": "circle", "center": [1.072, 1.096], "radius": 0.0001},  # 0.12 away
+            ),
+            (
+                {"kind": "segment", "a": [1.25, 0.5], "b": [1.25, 1.5], "thickness": 0.25},
+                {"kind": "segment", "a": [1.2499, 0.5], "b": [1.2499, 1.5], "thickness": 0.25},
+            ),
+            (  # x + y = 2.5: 0.354 from (1, 1); reach 0.125 + 0.2 = 0.325 clears it
+                {"kind": "segment", "a": [1.0, 1.5], "b": [1.5, 1.0], "thickness": 0.4},
+                {"kind": "segment", "a": [1.0, 1.5], "b": [1.5, 1.0], "thickness": 0.5},
+            ),
+            (  # the nearest point is the end (1.3, 0.85), 0.335 away, not the line's (1.3, 1)
+                {"kind": "segment", "a": [1.3, 0.5], "b": [1.3, 0.85], "thickness": 0.4},
+                {"kind": "segment", "a": [1.3, 0.5], "b": [1.3, 0.85], "thickness": 0.44},
+            ),
+            (  # a segment that is a point
+                {"kind": "segment", "a": [1.25, 1.0], "b": [1.25, 1.0], "thickness": 0.25},
+                {"kind": "segment", "a": [1.2, 1.0], "b": [1.2, 1.0], "thickness": 0.25},
+            ),
+            (
+                {"kind": "polygon", "points": [[1.125, 0.5], [1.5, 0.5], [1.5, 1.5], [1.125, 1.5]]},
+                {"kind": "polygon", "points": [[1.124, 0.5], [1.5, 0.5], [1.5, 1.5], [1.124, 1.5]]},
+            ),
+            (  # robot well inside a quadrilateral, far from every edge
+                {"kind": "polygon", "points": [[2.0, 0.2], [3.0, 0.3], [3.2, 2.2], [2.0, 2.3]]},
+                {"kind": "polygon", "points": [[0.2, 0.2], [3.0, 0.3], [3.2, 2.2], [0.4, 2.3]]},
+            ),
+            (  # inside a triangle, far from its edges
+                {"kind": "polygon", "points": [[0.2, 1.5], [3.0, 1.6], [0.5, 2.3]]},
+                {"kind": "polygon", "points": [[0.2, 0.2], [3.0, 0.3], [0.5, 2.3]]},
+            ),
+        ],
+    )
+    def test_touching_passes_and_overlapping_is_refused(
+        self, touching: dict[str, Any], overlapping: dict[str, Any]
+    ) -> None:
+        assert not self.hits(touching)
+        assert self.hits(overlapping)
+
+    @pytest.mark.parametrize(
+        ("inside", "outside"),
+        [
+            (
+                {"kind": "circle", "center": [0.125, 2.0], "radius": 0.125},
+                {"kind": "circle", "center": [0.1249, 2.0], "radius": 0.125},
+            ),
+            (
+                {"kind": "circle", "center": [3.375, 2.0], "radius": 0.125},
+                {"kind": "circle", "center": [3.3751, 2.0], "radius": 0.125},
+            ),
+            (
+                {"kind": "circle", "center": [2.0, 0.125], "radius": 0.125},
+                {"kind": "circle", "center": [2.0, 0.1249], "radius": 0.125},
+            ),
+            (
+                {"kind": "circle", "center": [2.0, 2.375], "radius": 0.125},
+                {"kind": "circle", "center": [2.0, 2.3751], "radius": 0.125},
+            ),
+            (
+                {"kind": "segment", "a": [0.25, 2.0], "b": [1.5, 2.0], "thickness": 0.5},
+                {"kind": "segment", "a": [0.25, 2.0], "b": [1.5, 2.0], "thickness": 0.5001},
+            ),
+            (
+                {"kind": "segment", "a": [2.0, 2.0], "b": [3.25, 2.0], "thickness": 0.5},
+                {"kind": "segment", "a": [2.0, 2.0], "b": [3.25, 2.0], "thickness": 0.5001},
+            ),
+            (
+                {"kind": "segment", "a": [2.5, 0.25], "b": [2.5, 1.0], "thickness": 0.5},
+                {"kind": "segment", "a": [2.5, 0.25], "b": [2.5, 1.0], "thickness": 0.5001},
+            ),
+            (
+                {"kind": "segment", "a": [2.5, 1.5], "b": [2.5, 2.25], "thickness": 0.5},
+                {"kind": "segment", "a": [2.5, 1.5], "b": [2.5, 2.25], "thickness": 0.5001},
+            ),
+        ],
+    )
+    def test_obstacles_touching_a_wall_pass_and_poking_out_are_refused(
+        self, inside: dict[str, Any], outside: dict[str, Any]
+    ) -> None:
+        data = self.one(inside)
+        data.pop("robots_accessible")
+        data["robots"]["accessible"] = [1]
+        Scenario.parse(data)
+        data["obstacles"] = [outside]
+        (p,) = problems(data)
+        assert p.field == "obstacles[0]" and "inside the field" in p.message
+
+    @pytest.mark.parametrize(
+        ("n", "edges"),
+        [
+            (1, []),
+            (2, [(1, 2)]),
+            (3, [(1, 2), (2, 3), (3, 1)]),
+            (4, [(1, 2), (2, 3), (3, 4), (4, 1)]),
+        ],
+    )
+    def test_the_default_graph_is_the_ring(self, n: int, edges: list[tuple[int, int]]) -> None:
+        s = Scenario.parse(
+            {
+                "robots": {"count": n, "radius": 0.05, "accessible": [1]},
+                "sim": {"plant": "kinematic"},
+            }
+        )
+        assert s.edge_list() == edges
+
+    def test_other_counts_get_a_centred_grid_three_radii_apart(self) -> None:
+        s = Scenario.parse({"robots": {"count": 5, "radius": 0.1, "accessible": [1]}})
+        # 5 robots: 3 columns, 2 rows, spacing 0.3 m, centred on q_i(0)
+        expected = [(-0.3, 0.15), (0.0, 0.15), (0.3, 0.15), (-0.3, -0.15), (0.0, -0.15)]
+        got = [c for p in s.offset_list() for c in p]
+        assert got == pytest.approx([c for p in expected for c in p])
+
+    def test_resolved_spells_out_the_defaults(self) -> None:
+        s = Scenario.parse({"robots": {"count": 5, "radius": 0.1, "accessible": [1]}})
+        r = s.resolved()
+        assert r.robots.offsets == s.offset_list() and r.graph.edges is not None
+        assert [tuple(e) for e in r.graph.edges] == s.edge_list()
+        assert s.robots.offsets is None and s.graph.edges is None  # the original is unchanged
+
+    def test_bad_toml_is_named_with_its_source(self) -> None:
+        with pytest.raises(ScenarioError) as info:
+            scenario.loads("[sim\n", source="mine.toml")
+        (p,) = info.value.problems
+        assert (info.value.source, p.field, p.value) == ("mine.toml", "toml", None)
+        assert p.message.startswith("not valid TOML: ")
+        with pytest.raises(ScenarioError) as info:
+            scenario.loads("[sim]\ndt = 0\n", source="mine.toml")
+        assert info.value.source == "mine.toml"
+
+
+class TestWhereAnErrorIs:
+    """pydantic's union members ("circle", "float", "tuple[...]") never show in a field path;
+    its own message is kept for type errors; the source names the file or the caller."""
+
+    @pytest.mark.parametrize(
+        ("data", "field"),
+        [
+            (
+                {"obstacles": [{"kind": "circle", "center": [1, 1], "radius": -1}]},
+                "obstacles[0].radius",
+            ),
+            (
+                {"obstacles": [{"kind": "segment", "a": [1, 1], "b": [2, 2], "thickness": -1}]},
+                "obstacles[0].thickness",
+            ),
+            (
+                {"obstacles": [{"kind": "polygon", "points": [[1, 1], [2, "x"], [1, 2]]}]},
+                "obstacles[0].points[1][1]",
+            ),
+            (
+                {"obstacles": [{"kind": "box", "min": [1, 1], "max": [2, "y"]}]},
+                "obstacles[0].max[1]",
+            ),
+            ({"graph": {"a": "x"}}, "graph.a"),
+            ({"robots": {"initial": [1.0, "x"]}}, "robots.initial[1]"),
+        ],
+    )
+    def test_union_members_are_not_in_the_path(self, data: dict[str, Any], field: str) -> None:
+        assert problems(data)[0].field == field
+
+    def test_type_errors_keep_pydantics_words(self) -> None:
+        (p,) = problems({"robots": {"count": "six"}})
+        assert (p.field, p.value) == ("robots.count", "six")
+        assert p.message.startswith("Input should be a valid integer")
+
+    def test_the_source_is_named_in_every_error(self, tmp_path: Path) -> None:
+        path = tmp_path / "mine.toml"
+        path.write_text("[reference]\nposition = [9.0, 1.0]\n")  # a cross-field problem
+        for call, source in (
+            (lambda: scenario.load(path), str(path)),
+            (lambda: scenario.loads(path.read_text(), source="text"), "text"),
+            (lambda: scenario.load(tmp_path / "missing.toml"), str(tmp_path / "missing.toml")),
+        ):
+            with pytest.raises(ScenarioError) as info:
+                call()
+            assert info.value.source == source
+        path.write_text("[sim]\ndt = 0\n")  # a field problem
+        with pytest.raises(ScenarioError) as info:
+            scenario.load(path)
+        assert info.value.source == str(path)
+        two = problems({"sim": {"dt": 0}, "channel": {"kind": "x"}})
+        text = str(ScenarioError("here", two))
+        assert text.splitlines() == ["here: 2 problem(s)", *(f"  - {p}" for p in two)]

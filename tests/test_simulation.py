@@ -13,6 +13,7 @@ from server.network import Network
 from server.operator import Proportional
 from server.scenario import Scenario
 from server.simulation import Simulation, columns
+from tests import reference
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -157,3 +158,166 @@ def test_operator_sees_only_z() -> None:
     """The operator model's interface carries z and time, nothing about single robots."""
     op = Proportional((0.0, 0.0), gain=1.0, vmax=10.0, dt=0.01)
     assert op.command(0.0, np.array([1.0, -2.0])) == (-1.0, 2.0)
+
+
+# -- whole runs against the reference, column by column ---------------------------------------
+
+RING5 = {
+    "robots": {
+        "count": 5,
+        "initial": [[1.0, 1.0], [1.3, 0.8], [1.6, 1.2], [0.8, 1.6], [1.2, 1.5]],
+        "offsets": [[0, 0]] * 5,
+        "accessible": [2, 5],
+        "radius": 0.01,
+    },
+    "graph": {
+        "edges": [[1, 2], [2, 3], [3, 4], [4, 1], [2, 5], [3, 5]],
+        "a": [0.5, 1.0, 0.3, 2.0, 0.7, 1.1],
+        "b": [0.2, 0.4, 1.0, 0.3, 0.5, 0.05],
+    },
+    "reference": {"position": [0.4, 0.5]},
+    "operator": {"model": "proportional", "gain": 2.0, "vmax": 0.3},
+    "sim": {"plant": "kinematic", "dt": 0.01},
+}
+
+
+def assert_rows_equal(rows: np.ndarray, ref: np.ndarray, n: int) -> None:
+    """Every column of samples.csv, by name, to rounding error."""
+    for c, name in enumerate(columns(n)):
+        np.testing.assert_allclose(rows[:, c], ref[:, c], atol=1e-11, rtol=1e-11, err_msg=name)
+
+
+@pytest.mark.parametrize(
+    "name", ["paper-no-delay", "paper-delay", "paper-delay-naive", "why-scattering"]
+)
+def test_shipped_scenarios_match_the_reference_in_every_column(name: str) -> None:
+    s = scenario.load(SCENARIOS / f"{name}.toml", ["sim.plant=kinematic"])
+    ticks = 300
+    rows = headless.run(s, duration=ticks * s.sim.dt).rows
+    assert_rows_equal(rows, reference.run_rows(s, ticks), s.robots.count)
+    # The operator saturates early (vmax): u_h is capped, not proportional, there.
+    assert np.hypot(rows[0, 3], rows[0, 4]) == pytest.approx(s.operator.vmax)
+
+
+@pytest.mark.parametrize("kind", ["delayed", "scattering"])
+@pytest.mark.parametrize("history", ["steady", "zero"])
+@pytest.mark.parametrize("max_speed", [None, 0.12])
+def test_per_edge_delays_match_the_reference_in_every_column(
+    kind: str, history: str, max_speed: float | None
+) -> None:
+    data = {
+        **RING5,
+        "robots": {**RING5["robots"], "max_speed": max_speed},
+        "channel": {
+            "kind": kind,
+            "history": history,
+            "sigma": 0.7,
+            "delay": [0.01, 0.05, 0.0, 0.02, 0.04, 0.03],
+        },
+    }
+    s = Scenario.parse(data)
+    rows = headless.run(s, duration=3.0).rows
+    assert_rows_equal(rows, reference.run_rows(s, len(rows)), s.robots.count)
+    if max_speed is not None:  # the cap really bit, on more than one robot
+        speeds = np.linalg.norm(np.diff(rows[:, 5:15].reshape(-1, 5, 2), axis=0), axis=2) / 0.01
+        assert (speeds.max(axis=0) > max_speed - 1e-9).sum() >= 2
+
+
+def test_speed_cap_keeps_the_direction_of_a_diagonal_command() -> None:
+    """A diagonal command on one free robot is capped by its length (the L2 norm)."""
+    s = Scenario.parse(
+        {
+            "robots": {
+                "count": 2,
+                "initial": [[1.0, 1.0], [1.0, 1.0]],
+                "offsets": [[0, 0], [0.3, 0]],
+                "accessible": [1, 2],
+                "max_speed": 0.1,
+            },
+            "graph": {"edges": [[1, 2]]},
+            "channel": {"kind": "direct", "delay": 0.0},
+            "sim": {"plant": "kinematic", "dt": 0.01},
+        }
+    )
+    sim = Simulation(s)
+    sim.step((0.3, 0.3))
+    step = (sim.q - np.array([[1.0, 1.0]] * 2)) / 0.01
+    np.testing.assert_allclose(step, [[0.1 / np.sqrt(2)] * 2] * 2, rtol=1e-12)
+
+
+# -- the core's other faces: sample(), storage(), s0, the plant it is given --------------------
+
+
+def test_sample_is_the_row_the_next_step_returns() -> None:
+    s = Scenario.parse({**RING5, "channel": {"kind": "scattering", "delay": 0.05}})
+    sim = Simulation(s)
+    for _ in range(37):
+        sim.step((0.05, -0.02))
+    out = np.full(len(columns(5)), np.nan)
+    peek = sim.sample((0.2, -0.1), out=out)
+    assert peek.row is out
+    stepped = sim.step((0.2, -0.1)).row
+    np.testing.assert_allclose(out, stepped, rtol=1e-14, atol=0)  # S_rob: two roundings
+    ref = reference.run_rows(s, 38, np.array([[0.05, -0.02]] * 37 + [[0.2, -0.1]]))
+    assert_rows_equal(out[None], ref[-1:], 5)
+    assert (peek.t, peek.s_rob, peek.s_ch, peek.w) == (out[0], out[-3], out[-2], out[-1])
+    np.testing.assert_array_equal(peek.xi, out[15:25].reshape(5, 2))
+
+
+def test_storage_and_s0_are_the_references() -> None:
+    s = Scenario.parse({**RING5, "channel": {"kind": "scattering", "delay": 0.2}})
+    u = np.tile([0.1, 0.05], (60, 1))
+    ref = reference.run_rows(s, 60, u)
+    sim = Simulation(s)
+    assert sim.s0 == pytest.approx(ref[0, -3] + ref[0, -2], rel=1e-12)
+    for uk in u[:59]:
+        sim.step(tuple(uk))
+    assert sim.robot_storage() == pytest.approx(ref[-1, -3], rel=1e-12)
+    assert sim.storage() == pytest.approx(ref[-1, -3] + ref[-1, -2], rel=1e-12)
+    assert ref[-1, -2] > 0.1 * ref[-1, -3] > 0  # both terms count
+
+
+@pytest.mark.parametrize("bad", [(float("nan"), 0.0), (0.0, float("nan")), (0.0, float("inf"))])
+def test_either_component_non_finite_is_refused(bad: tuple[float, float]) -> None:
+    sim = Simulation(Scenario.parse({"sim": {"plant": "kinematic"}}))
+    with pytest.raises(ValueError, match="finite"):
+        sim.step(bad)
+    assert sim.k == 0
+
+
+def test_the_plant_given_is_the_plant_used() -> None:
+    from server.plant import KinematicPlant
+
+    s = Scenario.parse({"sim": {"plant": "kinematic"}})
+    eta = np.array(s.initial_list()) + np.array(s.offset_list())
+    plant = KinematicPlant(eta + 0.5, n_obstacles=0)  # bodies elsewhere than the scenario's
+    sim = Simulation(s, plant=plant)
+    assert sim.plant is plant and sim.scenario is s
+    sim.step((0.0, 0.0))
+    np.testing.assert_allclose(sim.eta, eta + 0.5, atol=1e-12)
+    with pytest.raises(ValueError, match="plant has 2 robots, the scenario 6"):
+        Simulation(s, plant=KinematicPlant(eta[:2], n_obstacles=0))
+
+
+def test_default_plants_count_the_obstacles_and_agree_free_of_contact() -> None:
+    data = {"obstacles": [{"kind": "circle", "center": [0.5, 2.0], "radius": 0.1}] * 2}
+    kin = Simulation(Scenario.parse({**data, "sim": {"plant": "kinematic"}}))
+    phys = Simulation(Scenario.parse({**data, "sim": {"plant": "pymunk"}}))
+    for sim in (kin, phys):
+        assert sim.contacts().as_dict()["obstacle_events"] == [0, 0]
+        for _ in range(30):
+            sim.step((0.1, 0.0))
+    np.testing.assert_allclose(phys.q, kin.q, atol=1e-9)
+
+
+def test_a_single_robot_without_edges_follows_the_operator() -> None:
+    s = Scenario.parse(
+        {
+            "robots": {"count": 1, "initial": [1.0, 1.0], "offsets": [[0, 0]], "accessible": [1]},
+            "graph": {"edges": []},
+            "sim": {"plant": "kinematic"},
+        }
+    )
+    rows = headless.run(s, duration=0.5).rows
+    assert_rows_equal(rows, reference.run_rows(s, len(rows)), 1)
+    assert rows[-1, 5] < 1.0 and rows[-1, 6] < 1.0  # toward q_r = (0.55, 0.6)
