@@ -190,13 +190,20 @@ def test_retime_to_a_longer_delay_holds_the_oldest_wave() -> None:
     wave in flight for the 30 extra ticks, then the others in the order they were sent."""
     s = scenario(**SMALL, channel={"kind": "scattering", "delay": 0.1})
     sim = Simulation(s)
-    for _ in range(20):
-        sim.step((0.0, 0.0))
-    sim.channel.retime(np.full(6, 0.4))
-    q0 = sim.q
-    for _ in range(100):
-        sim.step((0.0, 0.0))
-    np.testing.assert_allclose(sim.q, q0, atol=1e-14)
+    ch = sim.channel
+    u = wiggle(200)
+    for uk in u[:100]:
+        sim.step(tuple(uk))
+    # slot k % 10 holds what is heard at tick k: the waves in flight, oldest first
+    in_flight = [ch._line[(ch._k + i) % 10].copy() for i in range(10)]
+    assert np.abs(in_flight[1] - in_flight[0]).max() > 1e-4  # they differ: robots move
+    ch.retime(np.full(6, 0.4))
+    heard = []
+    for uk in u[100:140]:
+        sim.step(tuple(uk))
+        heard.append(ch._v[ch._msg_rows].copy())
+    expected = [in_flight[0]] * 31 + in_flight[1:]
+    np.testing.assert_array_equal(np.array(heard), np.array(expected))
 
 
 @pytest.mark.parametrize("bad", [np.full(6, 1e9), np.full(5, 0.2), np.full(6, np.nan)])
@@ -214,20 +221,6 @@ def test_a_retime_that_cannot_be_built_leaves_the_channel_as_it_was(bad: Any) ->
     for uk in u[100:]:
         np.testing.assert_array_equal(sim.step(tuple(uk)).row, twin.step(tuple(uk)).row)
     assert sim.channel.wave_energy == twin.channel.wave_energy
-    ch = sim.channel
-    u = wiggle(200)
-    for uk in u[:100]:
-        sim.step(tuple(uk))
-    # slot k % 10 holds what is heard at tick k: the waves in flight, oldest first
-    in_flight = [ch._line[(ch._k + i) % 10].copy() for i in range(10)]
-    assert np.abs(in_flight[1] - in_flight[0]).max() > 1e-4  # they differ: robots move
-    ch.retime(np.full(6, 0.4))
-    heard = []
-    for uk in u[100:140]:
-        sim.step(tuple(uk))
-        heard.append(ch._v[ch._msg_rows].copy())
-    expected = [in_flight[0]] * 31 + in_flight[1:]
-    np.testing.assert_array_equal(np.array(heard), np.array(expected))
 
 
 @pytest.mark.parametrize("kind", ["delayed", "scattering"])

@@ -82,7 +82,7 @@ def test_the_writer_process_writes_the_same_bytes(tmp_path: Path) -> None:
     writer = export.CsvWriter(tmp_path / "bg.csv", n)
     for chunk in chunks(n):
         writer.put(chunk)
-    with pytest.raises(ValueError, match=r"expected shape \(k, 16\), got \(2, 15\)"):
+    with pytest.raises(ValueError, match=r"expected shape \(k, 16\) .*got \(2, 15\)"):
         writer.put(np.zeros((2, 15)))
     with pytest.raises(ValueError, match="expected shape"):
         writer.put(np.zeros(16))

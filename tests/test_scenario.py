@@ -528,6 +528,8 @@ class TestTopicTemplates:
     def test_a_padded_id_is_a_template(self) -> None:
         Scenario.parse({"driver": {"kind": "rosbridge", "cmd_topic": "/robot{i:02d}/cmd_vel"}})
         Scenario.parse({"driver": {"kind": "rosbridge", "cmd_topic": "/r{i:>32}"}})
+
+
 # -- every cross-field check of scenario.check, at its boundary --------------------------------
 
 
