@@ -75,7 +75,8 @@ def plan(current: Scenario, changes: Mapping[str, Any]) -> Plan:
     all of them together. Raises ScenarioError (source ``params``) naming every bad field,
     with the messages a scenario file gets for the same values; nothing applies then.
     """
-    base = current.model_dump(mode="json", exclude_none=True)
+    # Every field as it is, None included: a field left out would come back as its default.
+    base = current.model_dump()
     problems: list[Problem] = []
     for key, value in changes.items():
         if key not in PARAMS:
@@ -95,12 +96,11 @@ def plan(current: Scenario, changes: Mapping[str, Any]) -> Plan:
     if problems:
         raise ScenarioError(SOURCE, problems)
     changed = _build(base, changes)
-    before = current.model_dump(mode="json")
     return Plan(
         current,
         changed,
         tuple(
-            Change(key, value, _plain(before[key.split(".")[0]][key.split(".")[1]]))
+            Change(key, value, _plain(base[key.split(".")[0]][key.split(".")[1]]))
             for key, value in changes.items()
         ),
     )
@@ -111,9 +111,8 @@ def _build(base: dict[str, Any], changes: Mapping[str, Any]) -> Scenario:
 
 
 def _live_delay_budget(s: Scenario, value: Any) -> Problem | None:
-    """The live rule: the rebuilt delay lines stay within MAX_LIVE_DELAY_SLOTS."""
-    if s.channel.kind == "direct":
-        return None
+    """The live rule: the rebuilt delay lines stay within MAX_LIVE_DELAY_SLOTS. (A direct
+    channel has no delay lines: the file's rule has already held its delay at 0.)"""
     delays = s.per_edge(s.channel.delay)
     depth = max((round(d / s.sim.dt) for d in delays), default=0)
     slots = depth * 2 * len(delays)

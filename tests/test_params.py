@@ -156,6 +156,8 @@ def test_a_live_delay_over_the_budget_is_refused_naming_the_limit() -> None:
     (p,) = exc.value.problems
     assert p.field == "channel.delay" and p.value == 1000.0
     assert "MAX_LIVE_DELAY_SLOTS = 12,000" in p.message and "1,200,000" in p.message
+    assert "(100,000 ticks x 12 half-edges)" in p.message
+    assert "longer delay in the scenario before the trial starts" in p.message
     print(f"live delay 1000 s refused: {p.message}")
 
 
@@ -175,6 +177,66 @@ def test_a_refused_plan_changes_nothing() -> None:
     with pytest.raises(ScenarioError):
         plan(current, {"operator.gain": 2.0, "channel.delay": -1})
     assert current.model_dump() == before
+
+
+def test_a_live_change_leaves_every_other_field_as_it_was() -> None:
+    """A field that is None where its default is not (a rosbridge driver without poses, as a
+    JSON scenario can say) stays None in the planned scenario."""
+    data = {
+        "sim": {"plant": "kinematic"},
+        "driver": {"kind": "rosbridge", "pose_topic": None, "cmd_frame": "world"},
+    }
+    current = Scenario.parse(data)
+    planned = plan(current, {"operator.gain": 2.0})
+    assert planned.scenario.driver is not None and planned.scenario.driver.pose_topic is None
+    operator = current.operator.model_copy(update={"gain": 2.0})
+    assert planned.scenario == current.model_copy(update={"operator": operator})
+
+
+def test_an_unknown_key_is_named_with_its_value_and_every_live_parameter() -> None:
+    current = scenario_mod.load(PAPER)
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {"graph.a": 3, "operator.gain": 0})  # the unknown key first
+    assert [p.field for p in exc.value.problems] == ["graph.a", "operator.gain"]
+    unknown = exc.value.problems[0]
+    assert unknown.value == 3
+    assert unknown.message == (
+        "not a live parameter; allowed: channel.delay, operator.gain, operator.vmax"
+    )
+
+
+def small(count: int, **channel: Any) -> Scenario:
+    """A kinematic scenario of ``count`` robots (one edge for 2, none for 1)."""
+    return Scenario.parse(
+        {
+            "robots": {"count": count, "accessible": [1]},
+            "channel": channel,
+            "sim": {"plant": "kinematic"},
+        }
+    )
+
+
+@pytest.mark.parametrize(
+    ("current", "previous"),
+    [
+        (small(2, delay=[0.3]), 0.3),  # one edge
+        (small(3, delay=[0.2, 0.2, 0.2]), 0.2),
+        (small(3, delay=[0.1, 0.2, 0.2]), [0.1, 0.2, 0.2]),
+        (small(3, delay=0.4), 0.4),
+    ],
+    ids=["one-edge", "all-equal", "differing", "scalar"],
+)
+def test_the_previous_delay_is_one_number_when_every_edge_had_it(
+    current: Scenario, previous: Any
+) -> None:
+    (change,) = plan(current, {"channel.delay": 0.5}).changes
+    assert change.previous == previous
+
+
+def test_a_live_delay_on_robots_without_edges_builds_no_lines() -> None:
+    planned = plan(small(1), {"channel.delay": 0.4})
+    assert planned.delays is not None and planned.delays.shape == (0,)
+    assert planned.scenario.channel.delay == 0.4
 
 
 # -- against a real server -------------------------------------------------------------------
