@@ -107,7 +107,6 @@ class CommandGate:
     """
 
     def __init__(self, rate: float, deadman: float) -> None:
-        self.rate = rate
         self.deadman = deadman
         self.burst = max(BURST_MIN, rate * BURST_SECONDS)
         self._bucket = TokenBucket(rate, self.burst)

@@ -175,3 +175,91 @@ def test_a_flood_that_pauses_starts_over_and_a_steady_client_is_never_closed() -
     # Just under the limit for a minute: never waits, never closed.
     read, found = _reader(Flood(400.0), send_hz=399.0, seconds=60.0)
     assert found is None and read >= 399 * 60
+
+
+def test_a_dropped_command_is_zero() -> None:
+    gate = CommandGate(1.0, deadman=0.25)
+    assert [gate.offer(i, (0.1, 0.2), 0.0, vmax=1.0).status for i in range(2)] == ["ok"] * 2
+    dropped = gate.offer(2, (0.3, -0.4), 0.0, vmax=1.0)
+    assert (dropped.status, dropped.u_h) == ("rate-limited", (0.0, 0.0))
+    assert gate.current(0.0) == (0.1, 0.2, 1)  # the last accepted command still applies
+
+
+def test_a_report_is_due_exactly_a_period_after_the_first_drop() -> None:
+    gate = CommandGate(1.0, deadman=0.25)
+    assert gate.drops(0.0) == 0  # a report with nothing dropped opens no period
+    for i in range(3):  # burst of 2, then one drop at t = 5
+        gate.offer(i, (0.1, 0.0), 5.0, vmax=1.0)
+    assert gate.drops_due(5.0) == 0
+    assert gate.drops_due(5.0 + REPORT_PERIOD / 2) == 0
+    assert gate.drops_due(5.0 + REPORT_PERIOD) == 1  # exactly one period: due
+    assert gate.drops_due(5.0 + 2 * REPORT_PERIOD) == 0  # nothing new
+
+
+@pytest.mark.parametrize("last", ["drops_due", "drops"])
+def test_the_next_report_is_a_period_after_the_last_report(last: str) -> None:
+    """A sustained flood is reported once a period, counted from the last report (a
+    disconnect's report too), not from the next drop after it."""
+    gate = CommandGate(1.0, deadman=0.25)
+    for i in range(3):
+        gate.offer(i, (0.1, 0.0), 0.0, vmax=1.0)
+    assert getattr(gate, last)(1.0) == 1
+    gate.offer(3, (0.1, 0.0), 1.0, vmax=1.0)  # the refilled token
+    gate.offer(4, (0.1, 0.0), 1.5, vmax=1.0)  # dropped half a period after the report
+    assert gate.drops_due(1.5) == 0
+    assert gate.drops_due(2.0) == 1
+
+
+def test_an_emergency_stop_zeroes_the_command_at_once() -> None:
+    gate = CommandGate(100.0, deadman=0.25)
+    gate.offer(3, (0.2, -0.1), 1.0, vmax=1.0)
+    gate.zero()
+    assert gate.current(1.0) == (0.0, 0.0, 3)
+    gate.offer(4, (0.05, 0.0), 1.1, vmax=1.0)  # the next command applies again
+    assert gate.current(1.1) == (0.05, 0.0, 4)
+
+
+def test_a_bucket_needs_a_finite_rate_and_burst() -> None:
+    for rate, burst in [(math.inf, 2.0), (1.0, math.inf), (1.0, 0.5), (-1.0, 2.0)]:
+        with pytest.raises(ValueError, match="rate > 0 and burst >= 1"):
+            TokenBucket(rate, burst)
+
+
+def test_a_window_after_a_silent_one_starts_at_its_first_message() -> None:
+    """After a whole second without a message, the next message opens a new one-second
+    window: its budget waits until that window ends."""
+    for first in (2.0, 2.5):  # exactly two windows after the start, and within the third
+        flood = Flood(4.0, seconds=2)
+        for i in range(4):  # a full window [0, 1)
+            flood.arrive(0.1 * i)
+        waits = [flood.arrive(first + 0.1 * i) for i in range(4)]
+        assert waits[:3] == [0.0, 0.0, 0.0]
+        assert waits[3] == pytest.approx(0.7), (first, waits)
+
+
+def test_a_run_of_full_windows_is_broken_by_one_that_is_not_full() -> None:
+    flood = Flood(4.0, seconds=2)
+    for start, count in [(0.0, 4), (1.0, 2), (2.0, 4)]:  # full, not full, full
+        for i in range(count):
+            flood.arrive(start + 0.1 * i)
+    flood.arrive(3.0)
+    assert not flood.flooding  # one full window in a row, not two
+    for i in range(1, 4):
+        flood.arrive(3.0 + 0.1 * i)
+    flood.arrive(4.0)
+    assert flood.flooding  # [2, 3) and [3, 4) full
+
+
+def test_a_run_of_full_windows_is_broken_by_a_silent_one() -> None:
+    flood = Flood(4.0, seconds=2)
+    for start in (0.0, 2.5):  # full, silent [1, 2), full from 2.5
+        for i in range(4):
+            flood.arrive(start + 0.1 * i)
+    flood.arrive(3.5)
+    assert not flood.flooding
+
+
+def test_the_close_reason_names_the_limit_and_fits_a_close_frame() -> None:
+    reason = Flood(flood_limit(1e6), FLOOD_SECONDS).reason()
+    assert "FLOOD_FACTOR x command_rate" in reason
+    assert len(reason.encode()) <= 123
