@@ -1089,3 +1089,10 @@ class TestWhereAnErrorIs:
         two = problems({"sim": {"dt": 0}, "channel": {"kind": "x"}})
         text = str(ScenarioError("here", two))
         assert text.splitlines() == ["here: 2 problem(s)", *(f"  - {p}" for p in two)]
+
+
+def test_every_bad_edge_and_every_bad_topic_is_reported_at_once() -> None:
+    found = problems({"graph": {"edges": [[1, 2], [2, 9], [0, 3], [3, 4], [4, 5], [5, 6]]}})
+    assert [p.field for p in found] == ["graph.edges[1]", "graph.edges[2]"]
+    found = problems({"driver": {"kind": "rosbridge", "cmd_topic": "/c{x}", "pose_topic": "/p{y}"}})
+    assert [p.field for p in found] == ["driver.cmd_topic", "driver.pose_topic"]
