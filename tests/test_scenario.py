@@ -789,6 +789,20 @@ DRIVER_REFUSALS: list[tuple[dict[str, Any], str, Any, str]] = [
         "mode 'closed' needs a pose topic per robot",
     ),
     (
+        {"kind": "rosbridge", "listen_port": 5000},
+        "driver.listen_port",
+        5000,
+        "not used by kind 'rosbridge' (only by udp, omni-serial); kind 'rosbridge' takes: "
+        "cmd_frame, cmd_topic, command_timeout, kind, max_accel, max_speed, mode, pose_timeout, "
+        "pose_topic, url",
+    ),
+    (
+        {"kind": "rosbridge", "mode": "closed", "cmd_frame": "world", "pose_topic": None},
+        "driver.pose_topic",
+        None,
+        "mode 'closed' needs a pose topic per robot",
+    ),
+    (
         {"kind": "rosbridge", "cmd_frame": "body", "pose_topic": None},
         "driver.pose_topic",
         None,
@@ -1096,3 +1110,14 @@ def test_every_bad_edge_and_every_bad_topic_is_reported_at_once() -> None:
     assert [p.field for p in found] == ["graph.edges[1]", "graph.edges[2]"]
     found = problems({"driver": {"kind": "rosbridge", "cmd_topic": "/c{x}", "pose_topic": "/p{y}"}})
     assert [p.field for p in found] == ["driver.cmd_topic", "driver.pose_topic"]
+
+
+def test_set_splits_at_the_first_equals_sign_and_parse_names_its_default_source() -> None:
+    assert scenario.parse_override('name="a=b"') == ("name", "a=b")
+    assert scenario.parse_override("description=x=y") == ("description", "x=y")
+    with pytest.raises(ScenarioError) as info:
+        Scenario.parse({"sim": {"dt": 0}})
+    assert info.value.source == "scenario"
+    with pytest.raises(ScenarioError) as info:
+        Scenario.parse({"reference": {"position": [9.0, 1.0]}})
+    assert info.value.source == "scenario"
