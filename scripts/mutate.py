@@ -133,19 +133,35 @@ def diffs(mutmut: Path, work: Path, names: list[str], module: str) -> dict[str, 
 
 
 def show(diff: str, name: str, source: Path) -> str:
-    """The lines a mutant changes, as ``line N: - old`` / ``+ new`` (N in the module)."""
+    """The lines a mutant changes, as ``line N: - old`` / ``+ new`` (N in the module).
+
+    mutmut's diff is of the function alone (as libcst prints it): the hunk headers give
+    where in the function, and the line with the same text nearest to that place is the
+    one reported (a line that appears twice, such as ``continue``, is not always the
+    first)."""
     lines = source.read_text().splitlines()
     first, last = spans(source).get(function_of(name), (1, len(lines)))
     out = []
+    old = first
     for line in diff.splitlines():
-        if line.startswith(("---", "+++")) or not line.startswith(("-", "+")):
+        if line.startswith(("---", "+++")):
+            continue
+        if line.startswith("@@"):
+            start = int(line.split()[1].lstrip("-").split(",")[0])
+            old = first + start - 1
             continue
         if line.startswith("-"):
             text = line[1:].strip()
-            at = next((i for i in range(first, last + 1) if lines[i - 1].strip() == text), first)
+            at = old
+            same = [i for i in range(first, last + 1) if lines[i - 1].strip() == text]
+            if same:  # the line with that text nearest to where the header puts it
+                at = min(same, key=lambda i: abs(i - at))
             out.append(f"        line {at}: - {text}")
-        else:
+            old += 1
+        elif line.startswith("+"):
             out.append(f"        {' ' * len(str(first))}       + {line[1:].strip()}")
+        else:
+            old += 1
     return "\n".join(out)
 
 

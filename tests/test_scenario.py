@@ -1121,3 +1121,15 @@ def test_set_splits_at_the_first_equals_sign_and_parse_names_its_default_source(
     with pytest.raises(ScenarioError) as info:
         Scenario.parse({"reference": {"position": [9.0, 1.0]}})
     assert info.value.source == "scenario"
+
+
+def test_every_robot_and_every_pair_is_checked() -> None:
+    """Two robots outside the field are both named; two self-loops too; an overlap that
+    does not involve robot 1 is found."""
+    b = TestCrossFieldChecksAtTheirBoundaries
+    found = problems(merged(b.BASE, {"robots": {"initial": [[5.0, 1.0], [6.0, 1.0], [1.0, 2.0]]}}))
+    assert [p.field for p in found] == ["robots.initial (robot 1)", "robots.initial (robot 2)"]
+    found = problems(merged(b.BASE, {"graph": {"edges": [[1, 1], [2, 2], [1, 2], [2, 3]]}}))
+    assert [p.field for p in found] == ["graph.edges[0]", "graph.edges[1]"]
+    found = problems(merged(b.BASE, {"robots": {"initial": [[1.0, 1.0], [2.0, 1.0], [2.1, 1.0]]}}))
+    assert [(p.field, p.value) for p in found] == [("robots.offsets", [2, 3])]
