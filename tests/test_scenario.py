@@ -1061,6 +1061,20 @@ DRIVER_REFUSALS: list[tuple[dict[str, Any], str, Any, str]] = [
         "mode 'closed' needs a pose topic per robot",
     ),
     (
+        {"kind": "rosbridge", "listen_port": 5000},
+        "driver.listen_port",
+        5000,
+        "not used by kind 'rosbridge' (only by udp, omni-serial); kind 'rosbridge' takes: "
+        "cmd_frame, cmd_topic, command_timeout, kind, max_accel, max_speed, mode, pose_timeout, "
+        "pose_topic, url",
+    ),
+    (
+        {"kind": "rosbridge", "mode": "closed", "cmd_frame": "world", "pose_topic": None},
+        "driver.pose_topic",
+        None,
+        "mode 'closed' needs a pose topic per robot",
+    ),
+    (
         {"kind": "rosbridge", "cmd_frame": "body", "pose_topic": None},
         "driver.pose_topic",
         None,
@@ -1361,3 +1375,33 @@ class TestWhereAnErrorIs:
         two = problems({"sim": {"dt": 0}, "channel": {"kind": "x"}})
         text = str(ScenarioError("here", two))
         assert text.splitlines() == ["here: 2 problem(s)", *(f"  - {p}" for p in two)]
+
+
+def test_every_bad_edge_and_every_bad_topic_is_reported_at_once() -> None:
+    found = problems({"graph": {"edges": [[1, 2], [2, 9], [0, 3], [3, 4], [4, 5], [5, 6]]}})
+    assert [p.field for p in found] == ["graph.edges[1]", "graph.edges[2]"]
+    found = problems({"driver": {"kind": "rosbridge", "cmd_topic": "/c{x}", "pose_topic": "/p{y}"}})
+    assert [p.field for p in found] == ["driver.cmd_topic", "driver.pose_topic"]
+
+
+def test_set_splits_at_the_first_equals_sign_and_parse_names_its_default_source() -> None:
+    assert scenario.parse_override('name="a=b"') == ("name", "a=b")
+    assert scenario.parse_override("description=x=y") == ("description", "x=y")
+    with pytest.raises(ScenarioError) as info:
+        Scenario.parse({"sim": {"dt": 0}})
+    assert info.value.source == "scenario"
+    with pytest.raises(ScenarioError) as info:
+        Scenario.parse({"reference": {"position": [9.0, 1.0]}})
+    assert info.value.source == "scenario"
+
+
+def test_every_robot_and_every_pair_is_checked() -> None:
+    """Two robots outside the field are both named; two self-loops too; an overlap that
+    does not involve robot 1 is found."""
+    b = TestCrossFieldChecksAtTheirBoundaries
+    found = problems(merged(b.BASE, {"robots": {"initial": [[5.0, 1.0], [6.0, 1.0], [1.0, 2.0]]}}))
+    assert [p.field for p in found] == ["robots.initial (robot 1)", "robots.initial (robot 2)"]
+    found = problems(merged(b.BASE, {"graph": {"edges": [[1, 1], [2, 2], [1, 2], [2, 3]]}}))
+    assert [p.field for p in found] == ["graph.edges[0]", "graph.edges[1]"]
+    found = problems(merged(b.BASE, {"robots": {"initial": [[1.0, 1.0], [2.0, 1.0], [2.1, 1.0]]}}))
+    assert [(p.field, p.value) for p in found] == [("robots.offsets", [2, 3])]
