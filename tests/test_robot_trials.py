@@ -185,8 +185,9 @@ def test_peer_drop_zeroes_pauses_with_the_reason_and_reconnection_resumes(
             recv(ws, "hello")
             live.act(tid, "start")
             running_and_moving(live, tid, lb)
+            lb.peer.drop(0.6)  # returns once the link is down
+            # From here on: a command sent just before the drop may still land before it.
             wall0, mono0 = time.time(), time.monotonic()
-            lb.peer.drop(0.6)
             paused = status_until(ws, "paused")
             reason = paused["reason"]
             assert reason.startswith("driver: "), reason
