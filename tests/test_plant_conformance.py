@@ -76,8 +76,9 @@ CASES: list[PlantCase] = [
     PlantCase("pymunk", _pymunk),
     PlantCase("pymunk-capped", _pymunk_capped),
     # Each real-robot driver against its protocol peer on 127.0.0.1 (tests/peers), paced in
-    # real time; the tolerance is the peers' pose lag at the suite's speeds (m).
-    *(PlantCase(f"driver-{name}", make, tolerance=3e-3) for name, make in DRIVER_FACTORIES.items()),
+    # real time; the tolerance is the peers' pose lag at the suite's speeds (m): 0.2 s of
+    # lag at 0.05 m/s, since a busy machine delays a pose by a few ticks (seen: 5.8 mm).
+    *(PlantCase(f"driver-{name}", make, tolerance=1e-2) for name, make in DRIVER_FACTORIES.items()),
 ]
 
 
