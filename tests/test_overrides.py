@@ -46,3 +46,34 @@ def test_an_override_through_a_value_names_the_part_that_is_not_a_table() -> Non
         apply_overrides({"sim": {"dt": 0.01}}, ["sim.dt.x=1"])
     p = info.value.problems[0]
     assert (p.field, p.value) == ("sim.dt.x", 1) and "'dt' is not a table" in p.message
+
+
+def test_the_sources_default_to_scenario_for_a_file_and_to_set_for_an_override() -> None:
+    with pytest.raises(ScenarioError) as info:
+        read_toml("dt = = 1\n")
+    assert info.value.source == "scenario"
+    with pytest.raises(ScenarioError) as info:
+        apply_overrides({"sim": {"dt": 0.01}}, {"sim.dt.x": 1})
+    assert info.value.source == "--set"
+
+
+def test_a_document_too_deep_to_read_is_a_scenario_error_naming_where() -> None:
+    deep = 100_000
+    with pytest.raises(ScenarioError) as info:
+        read_toml("v = " + "[" * deep + "]" * deep, source="deep.toml")
+    assert info.value.source == "deep.toml"
+    assert [(p.field, p.value) for p in info.value.problems] == [("toml", None)]
+    assert "nested too deeply" in info.value.problems[0].message
+    nested: list[object] = []
+    for _ in range(deep):
+        nested = [nested]
+    with pytest.raises(ScenarioError) as info:
+        apply_overrides({"robots": {"initial": nested}}, [], source="api")
+    assert info.value.source == "api"
+    assert [(p.field, p.value) for p in info.value.problems] == [("scenario", None)]
+    assert "nested too deeply" in info.value.problems[0].message
+
+
+def test_an_override_sets_the_last_part_of_its_key_at_any_depth() -> None:
+    assert apply_overrides({}, ["name=x"]) == {"name": "x"}
+    assert apply_overrides({"a": {"b": {"d": 2}}}, ["a.b.c=1"]) == {"a": {"b": {"c": 1, "d": 2}}}
