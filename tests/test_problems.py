@@ -3,6 +3,8 @@ translated against the model they came from."""
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -49,3 +51,44 @@ def test_server_scenario_re_exports_the_same_classes() -> None:
     assert scenario.ECHO_DEPTH == problems.ECHO_DEPTH
     for name in scenario.__all__:
         assert hasattr(scenario, name), name
+
+
+def _stack_depth() -> int:
+    frame, depth = sys._getframe(), 0
+    while frame is not None:
+        frame, depth = frame.f_back, depth + 1
+    return depth
+
+
+def test_a_scenario_parsed_with_no_stack_left_is_a_too_deep_problem_naming_its_source() -> None:
+    # Whichever frame runs out first, parse gives a RecursionError from before its guard, a
+    # ScenarioError (the document too deep to validate), or the scenario: never anything else.
+    seen: list[object] = []
+    limit = sys.getrecursionlimit()
+    for headroom in range(1, 120):
+        try:
+            sys.setrecursionlimit(_stack_depth() + headroom)
+        except RecursionError:  # below the depth already in use
+            continue
+        try:
+            scenario.Scenario.parse({}, source="deep.toml")
+            seen.append("parsed")
+        except ScenarioError as exc:
+            seen.append((exc.source, exc.problems))
+        except RecursionError:
+            seen.append("recursion")
+        finally:
+            sys.setrecursionlimit(limit)
+    assert ("deep.toml", [problems.too_deep("scenario")]) in seen, seen
+    assert seen[-1] == "parsed"
+    assert set(map(str, seen)) <= {
+        "parsed",
+        "recursion",
+        str(("deep.toml", [problems.too_deep("scenario")])),
+    }
+
+
+def test_too_deep_names_the_field_and_no_value() -> None:
+    assert problems.too_deep("toml") == Problem(
+        "toml", None, "nested too deeply to read (a scenario is a few tables deep)"
+    )
