@@ -48,3 +48,33 @@ def test_the_k_d_tree_finds_the_same_first_pair_as_every_pair_in_order() -> None
     for n, r in [(301, 0.004), (400, 0.002), (800, 0.001), (350, 0.0001)]:
         bodies = [(rng.uniform(0, 1), rng.uniform(0, 1)) for _ in range(n)]
         assert _first_overlap(bodies, r) == _first_overlap_pairwise(bodies, r), (n, r)
+
+
+def _graph_problems(count: int, edges: list[list[int]]) -> list[tuple[object, str]]:
+    s = Scenario.model_validate({"robots": {"count": count}, "graph": {"edges": edges}})
+    return [(p.value, p.message) for p in check(s) if p.field == "graph.edges"]
+
+
+def test_a_disconnected_graph_echoes_up_to_20_edges_then_their_count() -> None:
+    chain20 = [[i, i + 1] for i in range(1, 21)]  # robots 1..21 joined, 22 alone
+    groups = "{" + ", ".join(map(str, range(1, 22))) + "}; {22}"
+    message = "the graph must be connected; separate groups of robots: "
+    assert _graph_problems(22, chain20) == [(chain20, message + groups)]
+    chain21 = [[i, i + 1] for i in range(1, 22)]  # robots 1..22 joined, 23 alone
+    groups = "{" + ", ".join(map(str, range(1, 23))) + "}; {23}"
+    assert _graph_problems(23, chain21) == [("21 edges", message + groups)]
+
+
+def test_a_disconnected_graph_names_its_first_five_groups() -> None:
+    assert _graph_problems(7, [[1, 2]]) == [
+        (
+            [[1, 2]],
+            "the graph must be connected; separate groups of robots: {1, 2}; {3}; {4}; {5}; {6}",
+        )
+    ]
+    assert _graph_problems(6, [[1, 2]]) == [
+        (
+            [[1, 2]],
+            "the graph must be connected; separate groups of robots: {1, 2}; {3}; {4}; {5}; {6}",
+        )
+    ]
