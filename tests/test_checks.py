@@ -78,3 +78,24 @@ def test_a_disconnected_graph_names_its_first_five_groups() -> None:
             "the graph must be connected; separate groups of robots: {1, 2}; {3}; {4}; {5}; {6}",
         )
     ]
+
+
+def _topic_problems(cmd: str, pose: str) -> list[tuple[str, object, str]]:
+    s = Scenario.model_validate(
+        {"driver": {"kind": "rosbridge", "cmd_topic": cmd, "pose_topic": pose}}
+    )
+    return [(p.field, p.value, p.message) for p in check(s) if p.field.endswith("_topic")]
+
+
+def test_each_bad_topic_template_is_named_with_its_template_and_the_other_still_checked() -> None:
+    nested, wide = "/r{i:{i}}/cmd_vel", "/r{i:>33}/pose"
+    width = "a field width of 33 in the template; the limit is MAX_TOPIC_WIDTH = 32"
+    assert _topic_problems(nested, wide) == [
+        ("driver.cmd_topic", nested, "no field inside a field's format"),
+        ("driver.pose_topic", wide, width),
+    ]
+    assert _topic_problems(wide, nested) == [
+        ("driver.cmd_topic", wide, width),
+        ("driver.pose_topic", nested, "no field inside a field's format"),
+    ]
+    assert _topic_problems("/r{i:>32}/cmd_vel", "/r{i:032d}/pose") == []
