@@ -6,7 +6,7 @@ from __future__ import annotations
 import itertools
 import random
 
-from server.checks import _first_overlap, check
+from server.checks import _first_overlap, _point_in_polygon, check
 from server.scenario import Scenario
 
 
@@ -99,3 +99,20 @@ def test_each_bad_topic_template_is_named_with_its_template_and_the_other_still_
         ("driver.pose_topic", nested, "no field inside a field's format"),
     ]
     assert _topic_problems("/r{i:>32}/cmd_vel", "/r{i:032d}/pose") == []
+
+
+def test_a_point_is_inside_a_slanted_polygon_as_its_geometry_says() -> None:
+    # A triangle x > 0, y > 0, x + y < 4 and a diamond |x - 2| + |y - 2| < 2, both moved off
+    # the origin, on a grid of points that includes the heights of their vertices.
+    ox, oy = 10.0, 20.0
+    triangle = [(ox, oy), (ox + 4, oy), (ox, oy + 4)]
+    diamond = [(ox + 2, oy), (ox + 4, oy + 2), (ox + 2, oy + 4), (ox, oy + 2)]
+    checked = 0
+    for i, j in itertools.product(range(-3, 28), repeat=2):
+        x, y = -0.5 + i * 0.17, -0.5 + j * 0.25
+        if min(abs(x), abs(y), abs(x + y - 4)) > 1e-6:
+            assert _point_in_polygon(ox + x, oy + y, triangle) == (x > 0 and y > 0 and x + y < 4)
+        if abs(abs(x - 2) + abs(y - 2) - 2) > 1e-6:
+            assert _point_in_polygon(ox + x, oy + y, diamond) == (abs(x - 2) + abs(y - 2) < 2)
+        checked += 1
+    assert checked == 31 * 31
