@@ -7,19 +7,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from server.overrides import add_scenario_args
 from server.scenario import Scenario, ScenarioError
-
-
-def _scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", help="a scenario TOML file (see scenarios/)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario field, e.g. --set channel.delay=1.0 (repeatable)",
-    )
 
 
 def _load(args: argparse.Namespace) -> Scenario:
@@ -88,11 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("validate", help="check a scenario file and print a summary")
-    _scenario_args(p)
+    add_scenario_args(p)
     p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("run", help="run a scenario headless with an operator model")
-    _scenario_args(p)
+    add_scenario_args(p)
     p.add_argument(
         "--operator",
         metavar="MODEL",

@@ -8,6 +8,7 @@ The model (server/scenario.py) then validates the result.
 
 from __future__ import annotations
 
+import argparse
 import tomllib
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -75,3 +76,21 @@ def _deepcopy(value: Any) -> Any:
     if isinstance(value, list):
         return [_deepcopy(v) for v in value]
     return value
+
+
+def add_scenario_args(
+    p: argparse.ArgumentParser,
+    what: str = "a scenario TOML file (see scenarios/)",
+    example: str = "channel.delay=1.0",
+) -> None:
+    """The ``SCENARIO`` argument and the repeatable ``--set KEY=VALUE`` of every command that
+    loads a scenario (``args.scenario``, ``args.overrides``)."""
+    p.add_argument("scenario", help=what)
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"override a scenario field, e.g. --set {example} (repeatable)",
+    )

@@ -22,6 +22,7 @@ from typing import TextIO
 from server.conformance import RULES, Outcome, PlantCheckError, PlantCheckWarning, check_plant
 from server.drivers.paced import Paced
 from server.drivers.session import READY_TIMEOUT, DriverUnavailable, RobotSession, describe
+from server.overrides import add_scenario_args
 from server.scenario import Scenario
 
 #: Defaults of the command's options: free-motion tolerance (m) and top speed (m/s).
@@ -42,15 +43,7 @@ def add_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "driver keeps the Plant contract (server.plant.check_plant): shapes, refusals, "
         "free motion, halt, close. Exit 0 if every rule passes, 1 otherwise.",
     )
-    p.add_argument("scenario", help="a scenario TOML file with a [driver] table")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scenario field, e.g. --set driver.host=10.0.0.5 (repeatable)",
-    )
+    add_scenario_args(p, "a scenario TOML file with a [driver] table", "driver.host=10.0.0.5")
     p.add_argument(
         "--tolerance",
         type=float,
