@@ -25,9 +25,7 @@ import argparse
 import asyncio
 import multiprocessing
 import os
-import socket
 import sqlite3
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,18 +36,9 @@ from typing import Any
 import httpx
 import numpy as np
 import orjson
+from serving import TOKEN, served
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
-
-TOKEN = "bench-token"
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def db_bytes(path: Path) -> int:
@@ -190,61 +179,21 @@ def main() -> int:
         help="send at this rate instead of flooding (the baseline: 60 as the page does)",
     )
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        port = free_port()
-        env = {**os.environ, "HRN_TOKEN": TOKEN}
-        log = Path(tmp) / "serve.log"
+    with tempfile.TemporaryDirectory() as tmp, served(tmp) as (base, proc):
         db = Path(tmp) / "hrn.db"
-        with log.open("wb") as out:
-            proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "server",
-                    "serve",
-                    "--port",
-                    str(port),
-                    "--db",
-                    str(db),
-                    "--scenarios",
-                    f"{tmp}/user",
-                    "--log-level",
-                    "warning",
-                ],
-                env=env,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                cwd=ROOT,
+        what = "a participant flood" if args.hz <= 0 else f"a participant at {args.hz:g} Hz"
+        print(f"paper-delay, {what} for {args.seconds:g} s, {args.runs} runs")
+        results = []
+        for i in range(args.runs):
+            r = asyncio.run(
+                asyncio.wait_for(
+                    one_run(base, db, args.seconds, args.hz, proc.pid), args.seconds + 90
+                )
             )
-            try:
-                base = f"http://127.0.0.1:{port}"
-                end = time.monotonic() + 30
-                while True:
-                    try:
-                        if httpx.get(f"{base}/openapi.json", timeout=1).status_code == 200:
-                            break
-                    except httpx.TransportError:
-                        pass
-                    if proc.poll() is not None or time.monotonic() > end:
-                        print(log.read_text(), file=sys.stderr)
-                        return 1
-                    time.sleep(0.1)
-                what = "a participant flood" if args.hz <= 0 else f"a participant at {args.hz:g} Hz"
-                print(f"paper-delay, {what} for {args.seconds:g} s, {args.runs} runs")
-                results = []
-                for i in range(args.runs):
-                    r = asyncio.run(
-                        asyncio.wait_for(
-                            one_run(base, db, args.seconds, args.hz, proc.pid), args.seconds + 90
-                        )
-                    )
-                    show(f"  run {i + 1}", r)
-                    results.append(r)
-                med = {k: float(np.median([r[k] for r in results])) for k in results[0]}
-                show("  median", med)
-            finally:
-                proc.terminate()
-                proc.wait(20)
+            show(f"  run {i + 1}", r)
+            results.append(r)
+        med = {k: float(np.median([r[k] for r in results])) for k in results[0]}
+        show("  median", med)
     return 0
 
 

@@ -20,29 +20,16 @@ from __future__ import annotations
 import argparse
 import asyncio
 import multiprocessing
-import os
-import socket
-import subprocess
 import sys
 import tempfile
 import time
 from multiprocessing.connection import Connection
-from pathlib import Path
 
 import httpx
 import numpy as np
 import orjson
+from serving import TOKEN, served
 from websockets.asyncio.client import connect
-
-TOKEN = "bench-token"
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 async def observer(url: str, until: float, latencies: list[float], counts: list[int]) -> None:
@@ -181,50 +168,8 @@ def main() -> int:
     ap.add_argument("--observers", type=int, default=50)
     ap.add_argument("--seconds", type=float, default=20.0)
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        port = free_port()
-        env = {**os.environ, "HRN_TOKEN": TOKEN}
-        log = Path(tmp) / "serve.log"
-        with log.open("wb") as out:
-            proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "server",
-                    "serve",
-                    "--port",
-                    str(port),
-                    "--db",
-                    f"{tmp}/hrn.db",
-                    "--scenarios",
-                    f"{tmp}/user",
-                    "--log-level",
-                    "warning",
-                ],
-                env=env,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                cwd=ROOT,
-            )
-            try:
-                base = f"http://127.0.0.1:{port}"
-                end = time.monotonic() + 30
-                while True:
-                    try:
-                        if httpx.get(f"{base}/openapi.json", timeout=1).status_code == 200:
-                            break
-                    except httpx.TransportError:
-                        pass
-                    if proc.poll() is not None or time.monotonic() > end:
-                        print(log.read_text(), file=sys.stderr)
-                        return 1
-                    time.sleep(0.1)
-                asyncio.run(
-                    asyncio.wait_for(bench(base, args.observers, args.seconds), args.seconds + 60)
-                )
-            finally:
-                proc.terminate()
-                proc.wait(20)
+    with tempfile.TemporaryDirectory() as tmp, served(tmp) as (base, _):
+        asyncio.run(asyncio.wait_for(bench(base, args.observers, args.seconds), args.seconds + 60))
     return 0
 
 
