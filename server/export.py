@@ -10,6 +10,7 @@ This module imports only numpy (and ``server.rows``, which does too), so that
 
 from __future__ import annotations
 
+
 import json
 from collections.abc import Iterable
 from pathlib import Path
@@ -102,5 +103,8 @@ def read_samples(path: str | Path) -> tuple[list[str], FloatArray]:
     path = Path(path)
     with path.open(encoding="utf-8") as f:
         header = f.readline().strip().split(",")
+        empty = not f.readline().strip()
+    if empty:  # a header-only file (a trial with no ticks): no rows, and no numpy warning
+        return header, np.empty((0, len(header)))
     rows = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     return header, rows.reshape(-1, len(header))

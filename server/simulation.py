@@ -128,7 +128,6 @@ class Simulation:
         self._at = (rl.t, rl.z.start, rl.u_h.start, rl.x, rl.S_rob, rl.S_ch, rl.W)
         self._m = float(net.m)
         self._acc_w = net.delta / net.m  # z = acc_w @ q
-        self._delta = net.delta[:, None]
         self._offsets = net.offsets
         self._max_speed = scenario.robots.max_speed
         self._qr = (float(self.q_r[0]), float(self.q_r[1]))

@@ -124,3 +124,12 @@ def test_summary_json_is_indented_ordered_and_strict() -> None:
     assert json.loads(text) == {"b": 1, "a": [1.5, None]}
     with pytest.raises(ValueError):
         export.summary_json({"x": math.nan})
+
+
+def test_read_samples_of_a_header_only_file_is_no_rows(tmp_path: Path) -> None:
+    # A trial stopped before its first tick leaves a header and no rows: read back as
+    # (0, columns), with no numpy warning (warnings are errors here).
+    path = tmp_path / "empty.csv"
+    export.write_samples(path, [], 1)
+    header, rows = export.read_samples(path)
+    assert header == export.columns(1) and rows.shape == (0, 12)
