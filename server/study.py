@@ -1,0 +1,510 @@
+"""Study files: the pydantic model of a study, and reading one from TOML or JSON.
+
+A study is what a lab runs with each participant: consent, instructions, the conditions (a
+scenario each, with overrides), the design that orders them (server/design.py), and the
+questionnaires (server/questionnaires.py). In: a parsed document (a dict) or TOML text, and
+a function that resolves scenario names. Out: a validated, frozen :class:`Study`, or one
+:class:`StudyError` (422) listing every problem, each naming its field as scenarios do
+(``conditions[1].scenario``, ``conditions[0].overrides.sim.duration``, ``design.practice``,
+``questionnaires[0].items[2].name``; indices 0-based). No I/O: scenarios arrive through the
+``scenarios`` callable. Validation happens in two passes, reported together: the model's own
+field checks (types, ranges, unknown keys), then, when they pass, the cross checks below.
+
+The file (TOML; JSON over REST has the same shape). ``*`` marks a required key.
+
+Top level:
+  ``name`` *      the study's name: 1-64 letters, digits, '_', '-' or '.', starting with a
+                  letter or digit (the scenario NAME rule; server/library.py).
+  ``title`` *     shown to participants; not empty.
+  ``description`` for the experimenter; default "".
+  ``consent`` *   Markdown, shown before anything else; not empty. Declining ends the session.
+  ``instructions`` Markdown pages shown in order, one step; default [] (no step). Each page
+                  not empty.
+  Every text above (and each label) is at most MAX_STUDY_TEXT characters.
+``[[conditions]]`` * (1..MAX_CONDITIONS):
+  ``name`` *      the condition's name in the data (trials.csv ``condition``): the NAME
+                  rule; unique, compared without case.
+  ``scenario`` *  a scenario's name (shipped or user); it must exist and validate.
+  ``overrides``   dotted scenario fields to set, as a trial's overrides (``{"sim.duration" =
+                  300}``); the result is validated with the scenario's own rules, its
+                  problems named ``conditions[i].overrides.FIELD``. Default {}.
+  ``operator``    the operator model ``hrn operate`` drives this condition with when given no
+                  ``--operator`` (``"proportional:gain=0.5"``, as ``hrn run --operator``);
+                  checked against the scenario. Default none.
+``[design]`` (every key has a default):
+  ``order``       ``"fixed"`` (the file's order; default), ``"latin-square"`` (a Williams
+                  design: k rows for even k conditions, 2k for odd k) or ``"random"`` (a
+                  permutation per session, seeded by ``[seed, session number]``).
+  ``repetitions`` each condition this many times: the order repeated (A B A B); 1 to
+                  MAX_REPETITIONS, default 1.
+  ``practice``    a condition's name, or an inline condition table (``{name, scenario,
+                  overrides, operator}``, its name apart from the conditions'), run first and
+                  marked as practice; default none.
+  ``seed``        0 to MAX_SEED, default 0 (the ``random`` order's seed).
+  ``assignment``  ``"balanced"`` (the only one, default): the next participant gets the order
+                  row used least among the sessions that count.
+  ``stale_after`` seconds > 0, default 3600: an active session idle this long stops counting.
+``[[questionnaires]]`` (0..MAX_QUESTIONNAIRES):
+  ``name``        default ``q1``, ``q2`` ... by position (1-based); the NAME rule, unique,
+                  not ``tlx-weights`` (the weighted TLX's comparisons step).
+  ``after``       ``"trial"`` (after every trial, practice included; default) or ``"study"``
+                  (once, after the last trial).
+  ``nasa_tlx``    the six NASA-TLX ratings first; default false. At most one questionnaire
+                  of a study has it (its items become the tlx_* columns).
+  ``weighted``    the weighted TLX: adds the 15 pairwise comparisons once per session
+                  (needs ``nasa_tlx``); default false.
+  ``[[questionnaires.items]]`` (0..MAX_ITEMS; a questionnaire needs nasa_tlx or items):
+    ``kind`` *    ``"likert"`` or ``"text"``.
+    ``name`` *    an identifier (a letter, then letters, digits or '_'; at most 64), unique
+                  across the study without case, and not a TLX item or a trials.csv column
+                  (RESERVED_NAMES, or starting with one of RESERVED_PREFIXES).
+    ``label`` *   the question; not empty.
+    ``points``    likert only: 2 to MAX_POINTS, default 7 (answers 1..points).
+    ``anchors``   likert only: [low end, high end] labels; default none.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Mapping
+from typing import Annotated, Any, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from server.errors import NotFound
+from server.limits import MAX_SEED
+from server.operator import with_operator
+from server.overrides import apply_overrides, read_toml
+from server.problems import Problem, ScenarioError, problems_from_pydantic, too_deep
+from server.questionnaires import TLX_ITEMS, TLX_WEIGHTS
+from server.scenario import Scenario
+
+#: Most conditions a study may have (a Williams square of 16 has 16 rows).
+MAX_CONDITIONS = 16
+#: Most times a study may repeat each condition.
+MAX_REPETITIONS = 20
+#: Most questionnaires a study may have, and items one questionnaire may have.
+MAX_QUESTIONNAIRES = 20
+MAX_ITEMS = 100
+#: Most points of a likert item.
+MAX_POINTS = 11
+#: Most characters of the consent text, an instruction page, a title or a label.
+MAX_STUDY_TEXT = 100_000
+
+#: A study, condition or questionnaire name (the scenario NAME rule), and an item name (an
+#: identifier: it becomes a column of trials.csv).
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+NAME_RULE = "1-64 letters, digits, '_', '-' or '.', starting with a letter or digit"
+ITEM_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
+ITEM_NAME_RULE = "an identifier: a letter, then up to 63 letters, digits or '_'"
+
+#: The columns of trials.csv an item name cannot take (compared without case), and the
+#: prefixes of its generated columns (tlx_mental, path_length_1, contacts_total_events).
+RESERVED_NAMES = (
+    *TLX_ITEMS,
+    "session",
+    "participant",
+    "condition",
+    "position",
+    "repetition",
+    "practice",
+    "trial",
+    "state",
+    "attempt",
+    "repeat_of",
+    "scripted",
+    "samples",
+    "duration",
+    "arrival_time",
+    "z_arrival_time",
+    "final_max_error",
+    "final_z_error",
+    "input_integral",
+    "input_variation",
+    "input_reversals",
+    "path_length",
+    "passivity_excess",
+    "contacts",
+    "s0",
+)
+RESERVED_PREFIXES = ("tlx_", "path_length_", "contacts_")
+
+#: Resolves a scenario name to the scenario; raises KeyError, NotFound or ScenarioError.
+Scenarios = Callable[[str], Scenario]
+
+
+def _limited(name: str, value: float) -> dict[str, Any]:
+    """Field arguments of an upper bound that the error message names."""
+    return {"le": value, "json_schema_extra": {"limit": name}}
+
+
+class StudyError(ScenarioError):
+    """A study file that cannot be used; ``problems`` lists every reason (HTTP 422, the
+    same body as a scenario's: one ``{"field", "value", "message"}`` per problem)."""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Condition(_Model):
+    name: str
+    scenario: str
+    overrides: dict[str, Any] = {}
+    operator: str | None = None
+
+
+class Design(_Model):
+    order: Literal["fixed", "latin-square", "random"] = "fixed"
+    repetitions: Annotated[int, Field(ge=1, **_limited("MAX_REPETITIONS", MAX_REPETITIONS))] = 1
+    practice: str | Condition | None = None
+    seed: Annotated[int, Field(ge=0, **_limited("MAX_SEED", MAX_SEED))] = 0
+    assignment: Literal["balanced"] = "balanced"
+    stale_after: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 3600.0
+
+
+class Item(_Model):
+    kind: Literal["likert", "text"]
+    name: str
+    label: str
+    points: Annotated[int, Field(ge=2, **_limited("MAX_POINTS", MAX_POINTS))] = 7
+    anchors: tuple[str, str] | None = None
+
+
+class Questionnaire(_Model):
+    name: str
+    after: Literal["trial", "study"] = "trial"
+    nasa_tlx: bool = False
+    weighted: bool = False
+    items: list[Item] = []
+
+
+class Study(_Model):
+    name: str
+    title: str
+    description: str = ""
+    consent: str
+    instructions: list[str] = []
+    conditions: list[Condition]
+    design: Design = Design()
+    questionnaires: list[Questionnaire] = []
+
+    def condition(self, name: str) -> Condition:
+        """The condition of that name, the inline practice included; NotFound if none."""
+        for c in self.conditions:
+            if c.name == name:
+                return c
+        practice = self.design.practice
+        if isinstance(practice, Condition) and practice.name == name:
+            return practice
+        names = ", ".join(c.name for c in self.conditions)
+        raise NotFound(f"study {self.name!r} has no condition {name!r}; its conditions: {names}")
+
+    def practice_condition(self) -> Condition | None:
+        """The practice trial's condition (a named or an inline one), or None."""
+        practice = self.design.practice
+        if isinstance(practice, str):
+            return self.condition(practice)
+        return practice
+
+    def scenario_for(
+        self, condition: Condition, scenarios: Scenarios
+    ) -> tuple[Scenario, dict[str, Any]]:
+        """What a trial of ``condition`` runs: its scenario with the overrides applied,
+        and the overrides (for the trial's record)."""
+        return _with_overrides(scenarios(condition.scenario), condition.overrides), dict(
+            condition.overrides
+        )
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(self.model_dump(mode="json", exclude_none=True))
+
+
+def _with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario:
+    data = scenario.model_dump(mode="json", exclude_none=True)
+    return Scenario.parse(apply_overrides(data, overrides, "overrides"), source="overrides")
+
+
+# -- loading ---------------------------------------------------------------------------------
+
+
+def load_study(doc: Mapping[str, Any] | str, source: str, scenarios: Scenarios) -> Study:
+    """A study from a parsed document or TOML text, validated; StudyError listing every
+    problem (see the module's docstring for the rules)."""
+    try:
+        data = read_toml(doc, source) if isinstance(doc, str) else doc
+    except ScenarioError as exc:
+        raise StudyError(source, exc.problems) from None
+    if not isinstance(data, Mapping):
+        raise StudyError(
+            source, [Problem("study", type(data).__name__, "expected a table (a study)")]
+        )
+    try:
+        data, problems = _inline_practice(_named_questionnaires(dict(data)))
+        study = Study.model_validate(data)
+    except ValidationError as exc:
+        raise StudyError(source, problems + problems_from_pydantic(exc, Study)) from None
+    except RecursionError:
+        raise StudyError(source, [too_deep("study")]) from None
+    if problems:
+        raise StudyError(source, problems)
+    problems = check_study(study, scenarios)
+    if problems:
+        raise StudyError(source, problems)
+    return study
+
+
+def _named_questionnaires(data: dict[str, Any]) -> dict[str, Any]:
+    """The document with every questionnaire table that has no name named q1, q2 ..."""
+    qs = data.get("questionnaires")
+    if isinstance(qs, list):
+        data["questionnaires"] = [
+            {"name": f"q{i + 1}", **q} if isinstance(q, dict) else q for i, q in enumerate(qs)
+        ]
+    return data
+
+
+def _inline_practice(data: dict[str, Any]) -> tuple[dict[str, Any], list[Problem]]:
+    """The document with an inline practice table validated as a Condition on its own, so
+    that its problems are named ``design.practice.KEY`` (a union's members would otherwise
+    each report), and the problems found; a practice that is neither a name nor a table is
+    one problem."""
+    design = data.get("design")
+    if not isinstance(design, dict) or design.get("practice") is None:
+        return data, []
+    practice = design["practice"]
+    if isinstance(practice, str):
+        return data, []
+    rest = {k: v for k, v in design.items() if k != "practice"}
+    data = {**data, "design": rest}
+    if not isinstance(practice, dict):
+        msg = "must be a condition's name or an inline condition table"
+        return data, [Problem("design.practice", practice, msg)]
+    try:
+        rest["practice"] = Condition.model_validate(practice)
+    except ValidationError as exc:
+        return data, [
+            Problem(
+                f"design.practice.{p.field}",
+                p.value,
+                p.message.replace("in the top level", "in design.practice"),
+            )
+            for p in problems_from_pydantic(exc, Condition)
+        ]
+    return data, []
+
+
+def check_study(study: Study, scenarios: Scenarios) -> list[Problem]:
+    """The cross checks of a study that passed its field checks: names, counts, texts,
+    each condition's scenario, the practice, the questionnaires' items."""
+    problems: list[Problem] = []
+    if not NAME.fullmatch(study.name):
+        problems.append(Problem("name", study.name, f"a study name is {NAME_RULE}"))
+    for field, text in (("title", study.title), ("consent", study.consent)):
+        problems += _text(field, text)
+    problems += _text("description", study.description, empty=True)
+    for i, page in enumerate(study.instructions):
+        problems += _text(f"instructions[{i}]", page)
+    problems += _check_conditions(study, scenarios)
+    problems += _check_practice(study, scenarios)
+    problems += _check_questionnaires(study)
+    return problems
+
+
+def _text(field: str, text: str, empty: bool = False) -> list[Problem]:
+    if not empty and not text.strip():
+        return [Problem(field, text, "must not be empty")]
+    if len(text) > MAX_STUDY_TEXT:
+        return [
+            Problem(
+                field,
+                f"{len(text)} characters",
+                f"at most {MAX_STUDY_TEXT} characters (the limit MAX_STUDY_TEXT)",
+            )
+        ]
+    return []
+
+
+def _check_conditions(study: Study, scenarios: Scenarios) -> list[Problem]:
+    problems: list[Problem] = []
+    if not study.conditions:
+        problems.append(Problem("conditions", [], "a study needs at least one condition"))
+    if len(study.conditions) > MAX_CONDITIONS:
+        problems.append(
+            Problem(
+                "conditions",
+                f"{len(study.conditions)} conditions",
+                f"at most {MAX_CONDITIONS} conditions (the limit MAX_CONDITIONS)",
+            )
+        )
+    seen: dict[str, int] = {}
+    for i, c in enumerate(study.conditions):
+        problems += _check_condition(f"conditions[{i}]", c, scenarios)
+        key = c.name.casefold()
+        if key in seen:
+            j = seen[key]
+            problems.append(
+                Problem(
+                    f"conditions[{i}].name",
+                    c.name,
+                    f"repeats conditions[{j}].name {study.conditions[j].name!r} "
+                    "(condition names are unique, compared without case)",
+                )
+            )
+        seen.setdefault(key, i)
+    return problems
+
+
+def _check_condition(field: str, c: Condition, scenarios: Scenarios) -> list[Problem]:
+    """The condition's name, its scenario, its overrides and its operator."""
+    problems: list[Problem] = []
+    if not NAME.fullmatch(c.name):
+        problems.append(Problem(f"{field}.name", c.name, f"a condition name is {NAME_RULE}"))
+    try:
+        base = scenarios(c.scenario)
+    except (KeyError, NotFound):
+        return [*problems, Problem(f"{field}.scenario", c.scenario, "no scenario of that name")]
+    except ScenarioError as exc:
+        msg = "the scenario does not validate: " + "; ".join(map(str, exc.problems))
+        return [*problems, Problem(f"{field}.scenario", c.scenario, msg)]
+    try:
+        scenario = _with_overrides(base, c.overrides)
+    except ScenarioError as exc:
+        return problems + [
+            Problem(f"{field}.overrides.{p.field}", p.value, p.message) for p in exc.problems
+        ]
+    if c.operator is not None:
+        try:
+            with_operator(scenario, c.operator)
+        except ScenarioError as exc:
+            msg = "not a valid operator model: " + "; ".join(map(str, exc.problems))
+            problems.append(Problem(f"{field}.operator", c.operator, msg))
+    return problems
+
+
+def _check_practice(study: Study, scenarios: Scenarios) -> list[Problem]:
+    practice = study.design.practice
+    names = [c.name for c in study.conditions]
+    if isinstance(practice, str):
+        if practice not in names:
+            return [
+                Problem(
+                    "design.practice",
+                    practice,
+                    f"must name a condition ({', '.join(names)}) or be an inline condition table",
+                )
+            ]
+        return []
+    if practice is None:
+        return []
+    problems = _check_condition("design.practice", practice, scenarios)
+    if practice.name.casefold() in (n.casefold() for n in names):
+        problems.append(
+            Problem(
+                "design.practice.name",
+                practice.name,
+                "an inline practice takes a name apart from the conditions' (or give the "
+                'condition\'s name alone: practice = "NAME")',
+            )
+        )
+    return problems
+
+
+def _check_questionnaires(study: Study) -> list[Problem]:
+    problems: list[Problem] = []
+    qs = study.questionnaires
+    if len(qs) > MAX_QUESTIONNAIRES:
+        problems.append(
+            Problem(
+                "questionnaires",
+                f"{len(qs)} questionnaires",
+                f"at most {MAX_QUESTIONNAIRES} questionnaires (the limit MAX_QUESTIONNAIRES)",
+            )
+        )
+    names: dict[str, int] = {}
+    items: dict[str, str] = {}
+    tlx: int | None = None
+    for i, q in enumerate(qs):
+        field = f"questionnaires[{i}]"
+        if not NAME.fullmatch(q.name):
+            problems.append(
+                Problem(f"{field}.name", q.name, f"a questionnaire name is {NAME_RULE}")
+            )
+        elif q.name.casefold() == TLX_WEIGHTS:
+            problems.append(
+                Problem(
+                    f"{field}.name",
+                    q.name,
+                    f"{TLX_WEIGHTS!r} is the weighted TLX's comparisons step: choose another",
+                )
+            )
+        key = q.name.casefold()
+        if key in names:
+            problems.append(
+                Problem(f"{field}.name", q.name, f"repeats questionnaires[{names[key]}].name")
+            )
+        names.setdefault(key, i)
+        if q.nasa_tlx:
+            if tlx is not None:
+                problems.append(
+                    Problem(
+                        f"{field}.nasa_tlx",
+                        True,
+                        f"questionnaires[{tlx}] has the NASA-TLX already: one per study (its "
+                        "items become the tlx_* columns)",
+                    )
+                )
+            tlx = i if tlx is None else tlx
+        elif q.weighted:
+            problems.append(
+                Problem(f"{field}.weighted", True, "the weighted TLX needs nasa_tlx = true")
+            )
+        if not q.nasa_tlx and not q.items:
+            problems.append(
+                Problem(field, q.name, "an empty questionnaire: set nasa_tlx = true or add items")
+            )
+        if len(q.items) > MAX_ITEMS:
+            problems.append(
+                Problem(
+                    f"{field}.items",
+                    f"{len(q.items)} items",
+                    f"at most {MAX_ITEMS} items (the limit MAX_ITEMS)",
+                )
+            )
+        for j, item in enumerate(q.items):
+            problems += _check_item(f"{field}.items[{j}]", item, items)
+    return problems
+
+
+def _check_item(field: str, item: Item, seen: dict[str, str]) -> list[Problem]:
+    problems = _text(f"{field}.label", item.label)
+    key = item.name.casefold()
+    if not ITEM_NAME.fullmatch(item.name):
+        problems.append(Problem(f"{field}.name", item.name, f"an item name is {ITEM_NAME_RULE}"))
+    elif key in RESERVED_NAMES or key.startswith(RESERVED_PREFIXES):
+        problems.append(
+            Problem(
+                f"{field}.name",
+                item.name,
+                "a TLX item or a trials.csv column takes that name (reserved: "
+                f"{', '.join(RESERVED_NAMES)} and names starting with "
+                f"{', '.join(RESERVED_PREFIXES)})",
+            )
+        )
+    if key in seen:
+        problems.append(
+            Problem(
+                f"{field}.name",
+                item.name,
+                f"repeats {seen[key]} (item names are unique in a study, compared without case)",
+            )
+        )
+    seen.setdefault(key, f"{field}.name")
+    if item.kind == "text":
+        for key_ in ("points", "anchors"):
+            if key_ in item.model_fields_set:
+                problems.append(
+                    Problem(f"{field}.{key_}", getattr(item, key_), "only likert items have it")
+                )
+    return problems
