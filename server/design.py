@@ -59,7 +59,7 @@ STEP_KINDS: tuple[StepKind, ...] = (
 def williams(k: int) -> list[list[int]]:
     """A Williams design for k conditions: k rows for even k, 2k for odd k (the rows and
     their mirror images), each a permutation of range(k), every ordered pair of distinct
-    conditions adjacent equally often. ``williams(1) == [[0]]``."""
+    conditions adjacent equally often. ``williams(1) == [[0]]``: one row."""
     if k < 1:
         raise Invalid(f"a Williams design needs at least 1 condition, got k = {k}")
     # The first row 0, 1, k-1, 2, k-2, ...; row r adds r to each (mod k).
@@ -71,7 +71,7 @@ def williams(k: int) -> list[list[int]]:
             first.append(high)
             high -= 1
     rows = [[(c + r) % k for c in first] for r in range(k)]
-    if k % 2:
+    if k % 2 and k > 1:  # one condition: its mirror is itself
         rows += [row[::-1] for row in rows]
     return rows
 

@@ -219,7 +219,7 @@ def check_answers(items: Sequence[Mapping[str, Any]], answers: Any) -> dict[str,
             out[name] = good[0]
     for key in answers:
         if key not in names:
-            msg = f"unknown item; the items are {', '.join(names) or 'none'}"
+            msg = f"unknown item (the items: {', '.join(names) or 'none'})"
             problems.append(Problem(str(key), answers[key], msg))
             lines.append(f"{key}: {msg}")
     if problems:

@@ -501,9 +501,9 @@ def _check_item(field: str, item: Item, seen: dict[str, str]) -> list[Problem]:
             )
         )
     seen.setdefault(key, f"{field}.name")
-    if item.kind == "text":
-        for key_ in ("points", "anchors"):
-            if key_ in item.model_fields_set:
+    if item.kind == "text":  # by value: a dumped text item carries the default points
+        for key_, default in (("points", Item.model_fields["points"].default), ("anchors", None)):
+            if getattr(item, key_) != default:
                 problems.append(
                     Problem(f"{field}.{key_}", getattr(item, key_), "only likert items have it")
                 )
