@@ -159,7 +159,7 @@ def test_balanced_assignment_evens_out_any_start(start: list[int], more: int) ->
 
 
 def test_row_counts_ignores_random_sessions_and_rows_out_of_range() -> None:
-    assert row_counts(3, [0, 2, 2, None, 5, -1]) == [1, 0, 2]
+    assert row_counts(3, [0, 2, 2, None, 3, 5, -1]) == [1, 0, 2]
     assert row_counts(1, []) == [0]
 
 
