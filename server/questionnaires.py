@@ -312,3 +312,17 @@ def midpoint_answers(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         else:
             out[item["name"]] = item["options"][0]
     return out
+
+
+def answer_columns(questionnaires: Sequence[Questionnaire]) -> list[str]:
+    """The answer columns of trials.csv for a study's questionnaires: ``tlx_mental`` ...
+    ``tlx_frustration``, ``tlx_raw`` when a questionnaire after each trial has the TLX (and
+    ``tlx_weighted`` when it is weighted), then the own items of the ``after = "trial"``
+    questionnaires by their names, in the file's order."""
+    after_trial = [q for q in questionnaires if q.after == "trial"]
+    out: list[str] = []
+    for q in after_trial:
+        if q.nasa_tlx:
+            out += [f"tlx_{name}" for name in TLX_ITEMS] + ["tlx_raw"]
+            out += ["tlx_weighted"] if q.weighted else []
+    return out + [item.name for q in after_trial for item in q.items]

@@ -15,6 +15,7 @@ from server.questionnaires import (
     TLX_PAIRS,
     TLX_SCALES,
     AnswersInvalid,
+    answer_columns,
     check_answers,
     items_of,
     midpoint_answers,
@@ -260,3 +261,19 @@ def test_midpoint_answers_fit_every_item() -> None:
     assert (mid["ease"], mid["fun"], mid["comments"]) == (3, 4, "")
     assert mid["mental-physical"] == "mental"
     assert midpoint_answers([{"name": "e", "kind": "likert", "points": 2}]) == {"e": 1}
+
+
+def test_the_answer_columns_of_trials_csv() -> None:
+    tlx = [f"tlx_{n}" for n in TLX_ITEMS] + ["tlx_raw"]
+    end = Questionnaire(name="end", after="study", nasa_tlx=True, items=OWN.items[:1])
+    assert answer_columns([OWN, end]) == [*tlx, "ease", "fun", "comments"]
+    weighted = OWN.model_copy(update={"weighted": True, "items": []})
+    assert answer_columns([weighted]) == [*tlx, "tlx_weighted"]
+    assert answer_columns([end]) == []
+    plain = Questionnaire(name="p", items=OWN.items[2:])
+    assert answer_columns([plain, OWN.model_copy(update={"nasa_tlx": False})]) == [
+        "comments",
+        "ease",
+        "fun",
+        "comments",
+    ]
