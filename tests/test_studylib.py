@@ -40,7 +40,7 @@ def test_the_shipped_studies_are_the_repositorys_and_every_one_loads(
 ) -> None:
     assert SHIPPED_STUDIES == ROOT / "studies"
     names = [e.name for e in studies.entries()]
-    assert "paper-replication" in names
+    assert {"paper-replication", "delay-levels"} <= set(names)
     for e in studies.entries():
         assert e.read_only and e.path.parent == SHIPPED_STUDIES
         study = studies.load(e.name)
@@ -54,7 +54,8 @@ def test_a_user_study_is_saved_as_toml_and_loads_back(studies: StudyLibrary, min
     assert studies.load("mine") == mine
     entry = studies.find("mine")
     assert entry is not None and not entry.read_only
-    assert [e.name for e in studies.entries()] == ["mine", "paper-replication"]
+    shipped = sorted(p.stem for p in SHIPPED_STUDIES.glob("*.toml"))
+    assert [e.name for e in studies.entries()] == sorted(["mine", *shipped])
     found, raw = studies.raw("mine")
     assert found.path == path and raw["title"] == "Mine"
     assert studies.save("mine", mine, replace=True) is True
