@@ -331,3 +331,22 @@ def test_a_step_round_trips_through_json() -> None:
 def test_an_order_naming_no_condition_is_refused() -> None:
     with pytest.raises(LookupError, match="no condition 'c9'; its conditions: c0, c1"):
         session_steps(study(k=2), ["c0", "c9"])
+
+
+def test_enrolling_6_in_delay_levels_gives_each_of_its_6_orders_once(tmp_path: Path) -> None:
+    text = (ROOT / "studies" / "delay-levels.toml").read_text(encoding="utf-8")
+    s = load_study(text, "delay-levels.toml", scenarios(tmp_path).load)
+    rows = order_rows(s)
+    used = [0] * len(rows)
+    orders = []
+    for number in range(1, 13):
+        row, order = next_order(s, used, number)
+        assert row is not None
+        used[row] += 1
+        orders.append(tuple(order))
+    assert len(rows) == 6 and used == [2] * 6
+    assert Counter(orders[:6]) == Counter(tuple(r) for r in rows)
+    as_ints = [[["short", "medium", "long"].index(c) for c in o] for o in orders[:6]]
+    assert set(adjacent_pairs(as_ints).values()) == {2} and len(adjacent_pairs(as_ints)) == 6
+    steps = session_steps(s, list(orders[0]))
+    assert kinds(steps)[-3:] == ["q:debrief", "q:tlx-weights", "done"]
