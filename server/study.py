@@ -354,7 +354,9 @@ def _check_condition(field: str, c: Condition, scenarios: Scenarios) -> list[Pro
         return problems + [
             Problem(f"{field}.overrides.{p.field}", p.value, p.message) for p in exc.problems
         ]
-    if c.operator is not None:
+    if c.operator is not None and not c.operator.strip():
+        problems.append(Problem(f"{field}.operator", c.operator, "must not be empty"))
+    elif c.operator is not None:
         try:
             with_operator(scenario, c.operator)
         except ScenarioError as exc:

@@ -274,6 +274,8 @@ def test_every_problem_is_named_at_once(scenarios: Library) -> None:
         "are unique in a study, compared without case)",
     }
     assert got["conditions[2].operator"].startswith("not a valid operator model: operator.gain")
+    got = problems(with_(conditions__0__operator=" "), scenarios)
+    assert got == {"conditions[0].operator": "must not be empty"}
 
 
 def test_field_errors_are_named_with_what_is_allowed(scenarios: Library) -> None:
