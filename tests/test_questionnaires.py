@@ -90,6 +90,7 @@ def test_the_15_pairs_name_the_earlier_item_first() -> None:
         assert TLX_ITEMS.index(a) < TLX_ITEMS.index(b)
         assert item["name"] == pair and item["kind"] == "pair" and item["options"] == [a, b]
         assert item["option_labels"] == [TLX_SCALES[a]["label"], TLX_SCALES[b]["label"]]
+        assert item["label"] == "Which of the two contributed more to the workload of the task?"
 
 
 def test_items_of_a_questionnaire_are_the_tlx_then_its_own() -> None:
@@ -192,12 +193,15 @@ def test_every_bad_item_is_named_at_once() -> None:
     assert lines[3] == "likert: fun: expected an integer from 1 to 7, got 0"
     assert lines[5].startswith("extra: unknown item (the items: mental, physical, ")
     assert err.problems[5].value == 1 and err.problems[1].value is None
+    assert err.problems[1].message == "missing: expected a multiple of 5 from 0 to 100"
+    assert err.problems[5].message.startswith("unknown item (the items: mental, physical, ")
 
 
 @pytest.mark.parametrize("bad", [[1, 2], "mental=5", None, 3])
 def test_answers_that_are_not_an_object_are_refused(bad: Any) -> None:
     err = invalid(tlx_items(), bad)
-    assert err.problems[0].field == "answers"
+    assert err.problems[0].field == "answers" and err.problems[0].value == bad
+    assert err.problems[0].message.startswith("expected an object from item name to value")
     assert str(err) == (
         f"answers: expected an object from item name to value, got {type(bad).__name__}"
     )
@@ -258,6 +262,7 @@ def test_midpoint_answers_fit_every_item() -> None:
     mid = midpoint_answers(items)
     assert check_answers(items, mid) == mid
     assert [mid[n] for n in TLX_ITEMS] == [50] * 6
+    assert all(type(mid[n]) is int for n in TLX_ITEMS)
     assert (mid["ease"], mid["fun"], mid["comments"]) == (3, 4, "")
     assert mid["mental-physical"] == "mental"
     assert midpoint_answers([{"name": "e", "kind": "likert", "points": 2}]) == {"e": 1}
