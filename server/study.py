@@ -76,7 +76,7 @@ from server.errors import NotFound
 from server.limits import MAX_SEED
 from server.operator import with_operator
 from server.overrides import apply_overrides, read_toml
-from server.problems import Problem, ScenarioError, problems_from_pydantic, too_deep
+from server.problems import Problem, ScenarioError, problems_from_pydantic
 from server.questionnaires import TLX_ITEMS, TLX_WEIGHTS
 from server.scenario import Scenario
 
@@ -193,17 +193,17 @@ class Study(_Model):
     ) -> tuple[Scenario, dict[str, Any]]:
         """What a trial of ``condition`` runs: its scenario with the overrides applied,
         and the overrides (for the trial's record)."""
-        return _with_overrides(scenarios(condition.scenario), condition.overrides), dict(
-            condition.overrides
-        )
+        source = f"study {self.name}: condition {condition.name}"
+        scenario = _with_overrides(scenarios(condition.scenario), condition.overrides, source)
+        return scenario, dict(condition.overrides)
 
     def to_toml(self) -> str:
-        return tomli_w.dumps(self.model_dump(mode="json", exclude_none=True))
+        return tomli_w.dumps(self.model_dump(exclude_none=True))
 
 
-def _with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario:
-    data = scenario.model_dump(mode="json", exclude_none=True)
-    return Scenario.parse(apply_overrides(data, overrides, "overrides"), source="overrides")
+def _with_overrides(scenario: Scenario, overrides: Mapping[str, Any], source: str) -> Scenario:
+    """The scenario with the overrides set, validated (ScenarioError from ``source``)."""
+    return Scenario.parse(apply_overrides(scenario.model_dump(), overrides, source), source)
 
 
 # -- loading ---------------------------------------------------------------------------------
@@ -213,7 +213,7 @@ def load_study(doc: Mapping[str, Any] | str, source: str, scenarios: Scenarios) 
     """A study from a parsed document or TOML text, validated; StudyError listing every
     problem (see the module's docstring for the rules)."""
     try:
-        data = read_toml(doc, source) if isinstance(doc, str) else doc
+        data = read_toml(doc) if isinstance(doc, str) else doc
     except ScenarioError as exc:
         raise StudyError(source, exc.problems) from None
     if not isinstance(data, Mapping):
@@ -225,8 +225,6 @@ def load_study(doc: Mapping[str, Any] | str, source: str, scenarios: Scenarios) 
         study = Study.model_validate(data)
     except ValidationError as exc:
         raise StudyError(source, problems + problems_from_pydantic(exc, Study)) from None
-    except RecursionError:
-        raise StudyError(source, [too_deep("study")]) from None
     if problems:
         raise StudyError(source, problems)
     problems = check_study(study, scenarios)
@@ -349,10 +347,15 @@ def _check_condition(field: str, c: Condition, scenarios: Scenarios) -> list[Pro
         msg = "the scenario does not validate: " + "; ".join(map(str, exc.problems))
         return [*problems, Problem(f"{field}.scenario", c.scenario, msg)]
     try:
-        scenario = _with_overrides(base, c.overrides)
+        scenario = _with_overrides(base, c.overrides, field)
     except ScenarioError as exc:
         return problems + [
-            Problem(f"{field}.overrides.{p.field}", p.value, p.message) for p in exc.problems
+            Problem(
+                f"{field}.overrides.{p.field}",
+                p.value,
+                p.message.replace("in the top level", "at the scenario's top level"),
+            )
+            for p in exc.problems
         ]
     if c.operator is not None and not c.operator.strip():
         problems.append(Problem(f"{field}.operator", c.operator, "must not be empty"))

@@ -60,6 +60,13 @@ def problems(doc: Any, scenarios: Library) -> dict[str, str]:
     return out
 
 
+def values(doc: Any, scenarios: Library) -> dict[str, Any]:
+    """field -> the value that arrived, of every problem of a document that must not load."""
+    with pytest.raises(StudyError) as info:
+        load_study(doc, "test", scenarios.load)
+    return {p.field: p.value for p in info.value.problems}
+
+
 def with_(**changes: Any) -> dict[str, Any]:
     doc = copy.deepcopy(GOOD)
     for key, value in changes.items():
@@ -361,7 +368,12 @@ def test_counts_over_their_limits_name_them(scenarios: Library) -> None:
         "questionnaires": "at most 20 questionnaires (the limit MAX_QUESTIONNAIRES)",
         "questionnaires[0].items": "at most 100 items (the limit MAX_ITEMS)",
     }
-    ok = with_(conditions=many[:MAX_CONDITIONS], questionnaires=qs[1:], design__practice=...)
+    full = {"items": [{**item, "name": f"i{j}"} for j in range(MAX_ITEMS)]}
+    ok = with_(
+        conditions=many[:MAX_CONDITIONS],
+        questionnaires=[full, *qs[2:]],
+        design__practice=...,
+    )
     assert len(load_study(ok, "t", scenarios.load).conditions) == MAX_CONDITIONS
 
 
@@ -499,6 +511,9 @@ def test_an_item_cannot_take_a_tlx_or_column_name(scenarios: Library, name: str)
     assert got["questionnaires[0].items[0].name"].startswith(
         "a TLX item or a trials.csv column takes that name (reserved: mental, physical"
     )
+    assert got["questionnaires[0].items[0].name"].endswith(
+        ", contacts, s0 and names starting with tlx_, path_length_, contacts_)"
+    )
 
 
 def test_every_reserved_name_is_refused_and_its_neighbours_taken(scenarios: Library) -> None:
@@ -591,4 +606,119 @@ def test_a_document_nested_too_deeply_is_a_problem_not_a_crash(scenarios: Librar
     for _ in range(5000):
         deep = [deep]
     got = problems(with_(description=deep), scenarios)
-    assert list(got) in (["study"], ["description"])
+    assert got == {"description": "Input should be a valid string"}
+    got = problems(with_(conditions__0__overrides={"x": deep}), scenarios)
+    assert list(got) == ["conditions[0].overrides.x"]
+    assert got["conditions[0].overrides.x"].startswith(
+        "unknown key at the scenario's top level; allowed: channel, description, display"
+    )
+
+
+def test_every_problem_echoes_the_value_that_arrived(scenarios: Library) -> None:
+    text = {"kind": "text", "label": "?"}
+    got = values(
+        with_(
+            name="a b",
+            consent="",
+            description="x" * (MAX_STUDY_TEXT + 1),
+            conditions=[
+                {"name": "-a", "scenario": "gone", "operator": "proportional:gain=-1"},
+                {"name": "b", "scenario": "paper-delay", "overrides": {"sim.dt": -2}},
+                {"name": "c", "scenario": "paper-delay", "operator": ""},
+                {"name": "B", "scenario": "paper-delay", "operator": "proportional:gain=-1"},
+            ],
+            design__practice={"name": "c", "scenario": "paper-delay"},
+            questionnaires=[
+                {"name": "x y", "nasa_tlx": True},
+                {"name": "tlx-weights", "nasa_tlx": True},
+                {"name": "e"},
+                {"name": "e", "weighted": True, "items": [{**text, "name": "_a"}]},
+                {"items": [{**text, "name": "mental"}, {**text, "name": "z", "points": 3}]},
+                {"items": [{**text, "name": "z"}]},
+            ],
+        ),
+        scenarios,
+    )
+    assert got == {
+        "name": "a b",
+        "consent": "",
+        "description": f"{MAX_STUDY_TEXT + 1} characters",
+        "conditions[0].name": "-a",
+        "conditions[0].scenario": "gone",
+        "conditions[1].overrides.sim.dt": -2,
+        "conditions[2].operator": "",
+        "conditions[3].operator": "proportional:gain=-1",
+        "conditions[3].name": "B",
+        "design.practice.name": "c",
+        "questionnaires[0].name": "x y",
+        "questionnaires[1].name": "tlx-weights",
+        "questionnaires[1].nasa_tlx": True,
+        "questionnaires[2]": "e",
+        "questionnaires[3].name": "e",
+        "questionnaires[3].weighted": True,
+        "questionnaires[3].items[0].name": "_a",
+        "questionnaires[4].items[0].name": "mental",
+        "questionnaires[4].items[1].points": 3,
+        "questionnaires[5].items[0].name": "z",
+    }
+    many = [{"name": f"c{i}", "scenario": "paper-delay"} for i in range(MAX_CONDITIONS + 1)]
+    qs = [{"items": [{**text, "name": f"i{j}"} for j in range(MAX_ITEMS + 1)]}]
+    qs += [{"nasa_tlx": True, "name": f"q{i}x"} for i in range(MAX_QUESTIONNAIRES)]
+    got = values(with_(conditions=many, questionnaires=qs, design__practice=...), scenarios)
+    assert got["conditions"] == "17 conditions"
+    assert got["questionnaires"] == "21 questionnaires"
+    assert got["questionnaires[0].items"] == "101 items"
+    assert values(with_(conditions=[], design__practice=...), scenarios) == {"conditions": []}
+    assert values(with_(design__practice="none"), scenarios) == {"design.practice": "none"}
+    assert values(with_(design__practice=3), scenarios) == {"design.practice": 3}
+    inline = {"name": 5, "scenario": "paper-delay"}
+    assert values(with_(design__practice=inline), scenarios) == {"design.practice.name": 5}
+    assert values([1], scenarios) == {"study": "list"}
+
+
+def test_the_first_tlx_questionnaire_is_the_one_named(scenarios: Library) -> None:
+    got = problems(with_(questionnaires=[{"nasa_tlx": True}] * 3), scenarios)
+    assert got["questionnaires[2].nasa_tlx"].startswith("questionnaires[0] has the NASA-TLX")
+    assert got["questionnaires[1].nasa_tlx"].startswith("questionnaires[0] has the NASA-TLX")
+
+
+def test_a_questionnaire_that_is_not_a_table_is_named(scenarios: Library) -> None:
+    got = problems(with_(questionnaires=[5, {"nasa_tlx": True}]), scenarios)
+    assert list(got) == ["questionnaires[0]"]
+
+
+def test_every_problem_of_a_scenario_or_operator_is_joined_into_one(
+    scenarios: Library, tmp_path: Path
+) -> None:
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "broken.toml").write_text("[sim]\ndt = -1\nduration = -1\n", encoding="utf-8")
+    got = problems(
+        with_(
+            conditions=[
+                {"name": "a", "scenario": "broken"},
+                {"name": "b", "scenario": "paper-delay", "operator": "proportional:gain=-1,lag=-1"},
+            ],
+            design__practice=...,
+        ),
+        scenarios,
+    )
+    assert got["conditions[0].scenario"] == (
+        "the scenario does not validate: sim.dt: must be > 0.0 (got -1); "
+        "sim.duration: must be > 0.0 (got -1)"
+    )
+    assert got["conditions[1].operator"] == (
+        "not a valid operator model: operator.gain: must be > 0.0 (got -1); "
+        "operator.lag: must be >= 0.0 (got -1)"
+    )
+
+
+def test_a_trial_of_a_condition_whose_scenario_changed_names_the_condition(
+    scenarios: Library, tmp_path: Path
+) -> None:
+    s = load_study(with_(conditions__1__overrides={"robots.accessible": [5]}), "t", scenarios.load)
+    changed = Scenario.parse({"robots": {"count": 4, "accessible": [1]}})
+    with pytest.raises(ScenarioError) as info:
+        s.scenario_for(s.condition("delay"), lambda name: changed)
+    assert info.value.source == "study mine: condition delay"
+    assert [p.field for p in info.value.problems] == ["robots.accessible[0]"]
