@@ -62,3 +62,48 @@ def test_shipped_names_are_read_only_or_taken(library: Library) -> None:
     assert taken.value.status == 409 and "shipped" in str(taken.value)
     with pytest.raises(ReadOnly):
         library.delete("paper-delay")
+
+
+def test_a_bad_name_is_named_with_its_value_and_the_rule() -> None:
+    with pytest.raises(ScenarioError) as info:
+        check_name("a b")
+    assert info.value.source == "name" and info.value.problems[0].value == "a b"
+    assert info.value.problems[0].message.startswith("a scenario name is 1-64 letters")
+
+
+def test_the_errors_name_scenarios_by_default() -> None:
+    assert str(Exists("x", "x", shipped=False)) == (
+        "a scenario named 'x' exists; PUT /api/scenarios/x replaces it"
+    )
+    assert ReadOnly("paper-delay").name == "paper-delay"
+
+
+def test_user_scenarios_are_writable_entries_and_load_with_their_path(
+    tmp_path: Path, library: Library
+) -> None:
+    nested = Library(library.shipped, tmp_path / "deep" / "er" / "user")
+    assert nested.save("mine", Scenario(), replace=False) is False  # parents made
+    assert [(e.name, e.read_only) for e in nested.entries()] == [
+        ("mine", False),
+        ("paper-delay", True),
+    ]
+    with pytest.raises(Exists) as info:
+        nested.save("mine", Scenario(), replace=False)
+    assert info.value.shipped is False and info.value.existing == "mine"
+    broken = nested.user / "broken.toml"
+    broken.write_text("[sim]\ndt = -1\n", encoding="utf-8")
+    for load in (nested.load, lambda n: nested.parse(nested.raw(n)[1], str(broken))):
+        with pytest.raises(ScenarioError) as err:
+            load("broken")
+        assert err.value.source == str(broken)
+    broken.write_text("[sim\n", encoding="utf-8")
+    with pytest.raises(ScenarioError) as err:
+        nested.raw("broken")
+    assert err.value.problems[0].value == str(broken)
+    for missing in (nested.raw, nested.delete, nested.load):
+        with pytest.raises(KeyError) as gone:
+            missing("nobody")
+        assert gone.value.args == ("nobody",)
+    with pytest.raises(ReadOnly) as ro:
+        nested.delete("paper-delay")
+    assert ro.value.name == "paper-delay"

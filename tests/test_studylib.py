@@ -112,6 +112,7 @@ def test_a_bad_name_is_a_study_error(studies: StudyLibrary, mine: Study, name: s
     with pytest.raises(StudyError) as info:
         studies.save(name, mine, replace=False)
     assert [p.field for p in info.value.problems] == ["name"]
+    assert info.value.source == "name" and info.value.problems[0].value == name
     assert info.value.problems[0].message.startswith("a study name is 1-64 letters")
     assert studies.find(name) is None
     assert not studies.user.exists()
@@ -129,6 +130,7 @@ def test_a_broken_user_file_is_a_study_error_naming_it(studies: StudyLibrary) ->
     with pytest.raises(StudyError) as info:
         studies.load("wrong")
     assert {"title", "consent", "conditions"} <= {p.field for p in info.value.problems}
+    assert info.value.source == str(studies.user / "wrong.toml")
 
 
 def test_a_study_is_checked_against_the_librarys_scenarios(
