@@ -722,3 +722,19 @@ def test_a_trial_of_a_condition_whose_scenario_changed_names_the_condition(
         s.scenario_for(s.condition("delay"), lambda name: changed)
     assert info.value.source == "study mine: condition delay"
     assert [p.field for p in info.value.problems] == ["robots.accessible[0]"]
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "scenarios").glob("*.toml")))
+def test_a_condition_runs_what_a_trial_with_those_overrides_runs(
+    scenarios: Library, name: str
+) -> None:
+    """For every shipped scenario, a condition's scenario is the library's with the same
+    overrides (what POST /api/trials makes of a name and overrides)."""
+    overrides = {"sim.duration": 7.0, "reference.tolerance": 0.07}
+    doc = with_(
+        conditions=[{"name": "c", "scenario": name, "overrides": overrides}],
+        design__practice=...,
+    )
+    s = load_study(doc, "t", scenarios.load)
+    scenario, got = s.scenario_for(s.conditions[0], scenarios.load)
+    assert got == overrides and scenario == scenarios.load(name, overrides)
