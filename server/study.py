@@ -8,7 +8,9 @@ a function that resolves scenario names. Out: a validated, frozen :class:`Study`
 (``conditions[1].scenario``, ``conditions[0].overrides.sim.duration``, ``design.practice``,
 ``questionnaires[0].items[2].name``; indices 0-based). No I/O: scenarios arrive through the
 ``scenarios`` callable. Validation happens in two passes, reported together: the model's own
-field checks (types, ranges, unknown keys), then, when they pass, the cross checks below.
+field checks (types, ranges, unknown keys), then, when they pass, the cross checks of
+server/studychecks.py (names, counts, texts, scenarios, items), whose docstring lists every
+error message.
 
 The file (TOML; JSON over REST has the same shape). ``*`` marks a required key.
 
@@ -74,10 +76,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from server.errors import NotFound
 from server.limits import MAX_SEED
-from server.operator import with_operator
 from server.overrides import apply_overrides, read_toml
 from server.problems import Problem, ScenarioError, problems_from_pydantic
-from server.questionnaires import TLX_ITEMS, TLX_WEIGHTS
+from server.questionnaires import TLX_ITEMS
 from server.scenario import Scenario
 
 #: Most conditions a study may have (a Williams square of 16 has 16 rows).
@@ -194,14 +195,14 @@ class Study(_Model):
         """What a trial of ``condition`` runs: its scenario with the overrides applied,
         and the overrides (for the trial's record)."""
         source = f"study {self.name}: condition {condition.name}"
-        scenario = _with_overrides(scenarios(condition.scenario), condition.overrides, source)
+        scenario = with_overrides(scenarios(condition.scenario), condition.overrides, source)
         return scenario, dict(condition.overrides)
 
     def to_toml(self) -> str:
         return tomli_w.dumps(self.model_dump(exclude_none=True))
 
 
-def _with_overrides(scenario: Scenario, overrides: Mapping[str, Any], source: str) -> Scenario:
+def with_overrides(scenario: Scenario, overrides: Mapping[str, Any], source: str) -> Scenario:
     """The scenario with the overrides set, validated (ScenarioError from ``source``)."""
     return Scenario.parse(apply_overrides(scenario.model_dump(), overrides, source), source)
 
@@ -227,6 +228,9 @@ def load_study(doc: Mapping[str, Any] | str, source: str, scenarios: Scenarios) 
         raise StudyError(source, problems + problems_from_pydantic(exc, Study)) from None
     if problems:
         raise StudyError(source, problems)
+    # Imported here, not at the top: the checks read these models (as scenario.py does).
+    from server.studychecks import check_study
+
     problems = check_study(study, scenarios)
     if problems:
         raise StudyError(source, problems)
@@ -271,225 +275,3 @@ def _inline_practice(data: dict[str, Any]) -> tuple[dict[str, Any], list[Problem
             for p in problems_from_pydantic(exc, Condition)
         ]
     return data, []
-
-
-def check_study(study: Study, scenarios: Scenarios) -> list[Problem]:
-    """The cross checks of a study that passed its field checks: names, counts, texts,
-    each condition's scenario, the practice, the questionnaires' items."""
-    problems: list[Problem] = []
-    if not NAME.fullmatch(study.name):
-        problems.append(Problem("name", study.name, f"a study name is {NAME_RULE}"))
-    for field, text in (("title", study.title), ("consent", study.consent)):
-        problems += _text(field, text)
-    problems += _text("description", study.description, empty=True)
-    for i, page in enumerate(study.instructions):
-        problems += _text(f"instructions[{i}]", page)
-    problems += _check_conditions(study, scenarios)
-    problems += _check_practice(study, scenarios)
-    problems += _check_questionnaires(study)
-    return problems
-
-
-def _text(field: str, text: str, empty: bool = False) -> list[Problem]:
-    if not empty and not text.strip():
-        return [Problem(field, text, "must not be empty")]
-    if len(text) > MAX_STUDY_TEXT:
-        return [
-            Problem(
-                field,
-                f"{len(text)} characters",
-                f"at most {MAX_STUDY_TEXT} characters (the limit MAX_STUDY_TEXT)",
-            )
-        ]
-    return []
-
-
-def _check_conditions(study: Study, scenarios: Scenarios) -> list[Problem]:
-    problems: list[Problem] = []
-    if not study.conditions:
-        problems.append(Problem("conditions", [], "a study needs at least one condition"))
-    if len(study.conditions) > MAX_CONDITIONS:
-        problems.append(
-            Problem(
-                "conditions",
-                f"{len(study.conditions)} conditions",
-                f"at most {MAX_CONDITIONS} conditions (the limit MAX_CONDITIONS)",
-            )
-        )
-    seen: dict[str, int] = {}
-    for i, c in enumerate(study.conditions):
-        problems += _check_condition(f"conditions[{i}]", c, scenarios)
-        key = c.name.casefold()
-        if key in seen:
-            j = seen[key]
-            problems.append(
-                Problem(
-                    f"conditions[{i}].name",
-                    c.name,
-                    f"repeats conditions[{j}].name {study.conditions[j].name!r} "
-                    "(condition names are unique, compared without case)",
-                )
-            )
-        seen.setdefault(key, i)
-    return problems
-
-
-def _check_condition(field: str, c: Condition, scenarios: Scenarios) -> list[Problem]:
-    """The condition's name, its scenario, its overrides and its operator."""
-    problems: list[Problem] = []
-    if not NAME.fullmatch(c.name):
-        problems.append(Problem(f"{field}.name", c.name, f"a condition name is {NAME_RULE}"))
-    try:
-        base = scenarios(c.scenario)
-    except (KeyError, NotFound):
-        return [*problems, Problem(f"{field}.scenario", c.scenario, "no scenario of that name")]
-    except ScenarioError as exc:
-        msg = "the scenario does not validate: " + "; ".join(map(str, exc.problems))
-        return [*problems, Problem(f"{field}.scenario", c.scenario, msg)]
-    try:
-        scenario = _with_overrides(base, c.overrides, field)
-    except ScenarioError as exc:
-        return problems + [
-            Problem(
-                f"{field}.overrides.{p.field}",
-                p.value,
-                p.message.replace("in the top level", "at the scenario's top level"),
-            )
-            for p in exc.problems
-        ]
-    if c.operator is not None and not c.operator.strip():
-        problems.append(Problem(f"{field}.operator", c.operator, "must not be empty"))
-    elif c.operator is not None:
-        try:
-            with_operator(scenario, c.operator)
-        except ScenarioError as exc:
-            msg = "not a valid operator model: " + "; ".join(map(str, exc.problems))
-            problems.append(Problem(f"{field}.operator", c.operator, msg))
-    return problems
-
-
-def _check_practice(study: Study, scenarios: Scenarios) -> list[Problem]:
-    practice = study.design.practice
-    names = [c.name for c in study.conditions]
-    if isinstance(practice, str):
-        if practice not in names:
-            return [
-                Problem(
-                    "design.practice",
-                    practice,
-                    f"must name a condition ({', '.join(names)}) or be an inline condition table",
-                )
-            ]
-        return []
-    if practice is None:
-        return []
-    problems = _check_condition("design.practice", practice, scenarios)
-    if practice.name.casefold() in (n.casefold() for n in names):
-        problems.append(
-            Problem(
-                "design.practice.name",
-                practice.name,
-                "an inline practice takes a name apart from the conditions' (or give the "
-                'condition\'s name alone: practice = "NAME")',
-            )
-        )
-    return problems
-
-
-def _check_questionnaires(study: Study) -> list[Problem]:
-    problems: list[Problem] = []
-    qs = study.questionnaires
-    if len(qs) > MAX_QUESTIONNAIRES:
-        problems.append(
-            Problem(
-                "questionnaires",
-                f"{len(qs)} questionnaires",
-                f"at most {MAX_QUESTIONNAIRES} questionnaires (the limit MAX_QUESTIONNAIRES)",
-            )
-        )
-    names: dict[str, int] = {}
-    items: dict[str, str] = {}
-    tlx: int | None = None
-    for i, q in enumerate(qs):
-        field = f"questionnaires[{i}]"
-        if not NAME.fullmatch(q.name):
-            problems.append(
-                Problem(f"{field}.name", q.name, f"a questionnaire name is {NAME_RULE}")
-            )
-        elif q.name.casefold() == TLX_WEIGHTS:
-            problems.append(
-                Problem(
-                    f"{field}.name",
-                    q.name,
-                    f"{TLX_WEIGHTS!r} is the weighted TLX's comparisons step: choose another",
-                )
-            )
-        key = q.name.casefold()
-        if key in names:
-            problems.append(
-                Problem(f"{field}.name", q.name, f"repeats questionnaires[{names[key]}].name")
-            )
-        names.setdefault(key, i)
-        if q.nasa_tlx:
-            if tlx is not None:
-                problems.append(
-                    Problem(
-                        f"{field}.nasa_tlx",
-                        True,
-                        f"questionnaires[{tlx}] has the NASA-TLX already: one per study (its "
-                        "items become the tlx_* columns)",
-                    )
-                )
-            tlx = i if tlx is None else tlx
-        elif q.weighted:
-            problems.append(
-                Problem(f"{field}.weighted", True, "the weighted TLX needs nasa_tlx = true")
-            )
-        if not q.nasa_tlx and not q.items:
-            problems.append(
-                Problem(field, q.name, "an empty questionnaire: set nasa_tlx = true or add items")
-            )
-        if len(q.items) > MAX_ITEMS:
-            problems.append(
-                Problem(
-                    f"{field}.items",
-                    f"{len(q.items)} items",
-                    f"at most {MAX_ITEMS} items (the limit MAX_ITEMS)",
-                )
-            )
-        for j, item in enumerate(q.items):
-            problems += _check_item(f"{field}.items[{j}]", item, items)
-    return problems
-
-
-def _check_item(field: str, item: Item, seen: dict[str, str]) -> list[Problem]:
-    problems = _text(f"{field}.label", item.label)
-    key = item.name.casefold()
-    if not ITEM_NAME.fullmatch(item.name):
-        problems.append(Problem(f"{field}.name", item.name, f"an item name is {ITEM_NAME_RULE}"))
-    elif key in RESERVED_NAMES or key.startswith(RESERVED_PREFIXES):
-        problems.append(
-            Problem(
-                f"{field}.name",
-                item.name,
-                "a TLX item or a trials.csv column takes that name (reserved: "
-                f"{', '.join(RESERVED_NAMES)} and names starting with "
-                f"{', '.join(RESERVED_PREFIXES)})",
-            )
-        )
-    if key in seen:
-        problems.append(
-            Problem(
-                f"{field}.name",
-                item.name,
-                f"repeats {seen[key]} (item names are unique in a study, compared without case)",
-            )
-        )
-    seen.setdefault(key, f"{field}.name")
-    if item.kind == "text":  # by value: a dumped text item carries the default points
-        for key_, default in (("points", Item.model_fields["points"].default), ("anchors", None)):
-            if getattr(item, key_) != default:
-                problems.append(
-                    Problem(f"{field}.{key_}", getattr(item, key_), "only likert items have it")
-                )
-    return problems
