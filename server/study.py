@@ -115,11 +115,6 @@ RESERVED_PREFIXES = ("tlx_", "path_length_", "contacts_")
 Scenarios = Callable[[str], Scenario]
 
 
-def _limited(name: str, value: float) -> dict[str, Any]:
-    """Field arguments of an upper bound that the error message names."""
-    return {"le": value, "json_schema_extra": {"limit": name}}
-
-
 class StudyError(ScenarioError):
     """A study file that cannot be used; ``problems`` lists every reason (HTTP 422, the
     same body as a scenario's: one ``{"field", "value", "message"}`` per problem)."""
@@ -138,9 +133,11 @@ class Condition(_Model):
 
 class Design(_Model):
     order: Literal["fixed", "latin-square", "random"] = "fixed"
-    repetitions: Annotated[int, Field(ge=1, **_limited("MAX_REPETITIONS", MAX_REPETITIONS))] = 1
+    repetitions: Annotated[
+        int, Field(ge=1, le=MAX_REPETITIONS, json_schema_extra={"limit": "MAX_REPETITIONS"})
+    ] = 1
     practice: str | Condition | None = None
-    seed: Annotated[int, Field(ge=0, **_limited("MAX_SEED", MAX_SEED))] = 0
+    seed: Annotated[int, Field(ge=0, le=MAX_SEED, json_schema_extra={"limit": "MAX_SEED"})] = 0
     assignment: Literal["balanced"] = "balanced"
     stale_after: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 3600.0
 
@@ -149,7 +146,9 @@ class Item(_Model):
     kind: Literal["likert", "text"]
     name: str
     label: str
-    points: Annotated[int, Field(ge=2, **_limited("MAX_POINTS", MAX_POINTS))] = 7
+    points: Annotated[
+        int, Field(ge=2, le=MAX_POINTS, json_schema_extra={"limit": "MAX_POINTS"})
+    ] = 7
     anchors: tuple[str, str] | None = None
 
 

@@ -365,6 +365,13 @@ def test_a_trial_of_a_condition_whose_scenario_changed_names_the_condition(
         s.scenario_for(s.condition("delay"), lambda name: changed)
     assert info.value.source == "study mine: condition delay"
     assert [p.field for p in info.value.problems] == ["robots.accessible[0]"]
+    unchecked = Study.model_validate(  # a study that skipped load_study's checks
+        with_(conditions__1__overrides={"sim.duration.x": 1}, questionnaires__0__name="q1")
+    )
+    with pytest.raises(ScenarioError) as info:
+        unchecked.scenario_for(unchecked.condition("delay"), scenarios.load)
+    assert info.value.source == "study mine: condition delay"
+    assert str(info.value.problems[0]).startswith("sim.duration.x: 'duration' is not a table")
 
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "scenarios").glob("*.toml")))
