@@ -134,6 +134,8 @@ def test_a_scenario_that_does_not_validate_is_named_at_the_condition(
         "the scenario does not validate: sim.dt: must be > 0.0 (got -1)"
     )
     assert got["conditions[1].scenario"].startswith("the scenario does not validate: toml: ")
+    doc = with_(conditions=[{"name": "a", "scenario": "broken"}], design__practice=...)
+    assert values(doc, scenarios) == {"conditions[0].scenario": "broken"}
 
 
 def test_a_lookup_that_answers_not_found_is_no_scenario(scenarios: Library) -> None:
