@@ -198,7 +198,7 @@ class Study(_Model):
         return scenario, dict(condition.overrides)
 
     def to_toml(self) -> str:
-        return tomli_w.dumps(self.model_dump(exclude_none=True))
+        return tomli_w.dumps(self.model_dump(exclude_none=True), multiline_strings=True)
 
 
 def with_overrides(scenario: Scenario, overrides: Mapping[str, Any], source: str) -> Scenario:

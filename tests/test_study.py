@@ -186,8 +186,10 @@ def test_a_study_round_trips_through_toml_and_json(scenarios: Library) -> None:
             },
         ],
     )
+    doc["consent"] = "## Consent\n\nYou agree to:\n\n- steer\n- answer\n"
     s = load_study(doc, "test", scenarios.load)
     assert load_study(s.to_toml(), "again", scenarios.load) == s
+    assert 'consent = """\n## Consent\n\nYou agree to:\n' in s.to_toml()  # readable Markdown
     dumped = json.loads(json.dumps(s.model_dump(mode="json")))
     assert Study.model_validate(dumped) == s
     assert load_study(dumped, "json", scenarios.load) == s
