@@ -217,3 +217,242 @@ def test_parsing_a_command_is_cheap() -> None:
     finally:
         protocol._client_adapter.validate_python = real  # type: ignore[method-assign]
     assert calls == 0
+
+
+# -- every refusal: the field, the value sent and the rule, word for word --------------------
+
+_SEQ_RULE = "0 <= seq < SEQ_LIMIT = 2^53"
+_NOT_INT = f"an integer, {_SEQ_RULE}, not"
+_PING_RULE = (
+    "ping.id: expected null, a number (|id| < 2^53) or a string of at most "
+    "PING_ID_LIMIT = 64 characters; got"
+)
+_SHAPE = "a command is {type, v, seq, vx, vy}"
+_REFUSALS = [
+    (
+        b'{"type":"command","v":1,"seq":1,"vx":0,"vy":0,"w":[1]}',
+        "w",
+        [1],
+        f"command: unknown field 'w'; {_SHAPE}",
+    ),
+    (b'{"type":"command","seq":1,"vx":0}', "vy", None, f"command: field 'vy' is missing; {_SHAPE}"),
+    (
+        b'{"type":"command","v":1,"vx":0,"vy":0}',
+        "seq",
+        None,
+        f"command: field 'seq' is missing; {_SHAPE}",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":-1,"vx":0,"vy":0}',
+        "seq",
+        -1,
+        f"command.seq: expected {_SEQ_RULE}; got -1",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":9007199254740992,"vx":0,"vy":0}',
+        "seq",
+        2**53,
+        f"command.seq: expected {_SEQ_RULE}; got 9007199254740992",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":7.0,"vx":0,"vy":0}',
+        "seq",
+        7.0,
+        f"command.seq: expected {_NOT_INT} a number; got 7.0",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":null,"vx":0,"vy":0}',
+        "seq",
+        None,
+        f"command.seq: expected {_NOT_INT} null; got null",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":true,"vx":0,"vy":0}',
+        "seq",
+        True,
+        f"command.seq: expected {_NOT_INT} a boolean; got true",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":[1],"vx":0,"vy":0}',
+        "seq",
+        [1],
+        f"command.seq: expected {_NOT_INT} an array; got [1]",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":{},"vx":0,"vy":0}',
+        "seq",
+        {},
+        f"command.seq: expected {_NOT_INT} an object; got {{}}",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":1,"vx":1000.5,"vy":0}',
+        "vx",
+        1000.5,
+        "command.vx: expected within +-COMMAND_LIMIT = 1000 m/s; got 1000.5",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":1,"vx":0,"vy":-2000}',
+        "vy",
+        -2000,
+        "command.vy: expected within +-COMMAND_LIMIT = 1000 m/s; got -2000",
+    ),
+    (
+        b'{"type":"command","v":1,"seq":1,"vx":0,"vy":[0]}',
+        "vy",
+        [0],
+        "command.vy: expected a JSON number (m/s), not an array; got [0]",
+    ),
+    (
+        b'{"type":"ping","v":1,"id":3,"b":2,"a":1}',
+        "a",
+        1,
+        "ping: unknown field 'a'; a ping is {type, v, id}",
+    ),
+    (b'{"type":"ping","v":1,"id":true}', "id", True, f"{_PING_RULE} true"),
+    (
+        b'{"type":"ping","v":1,"id":-9007199254740992}',
+        "id",
+        -(2**53),
+        f"{_PING_RULE} -9007199254740992",
+    ),
+    (b'{"type":"ping","v":1,"id":9007199254740992}', "id", 2**53, f"{_PING_RULE} 9007199254740992"),
+    (b'{"type":"ping","v":1,"id":1e16}', "id", 1e16, f"{_PING_RULE} 1e+16"),
+    (
+        b'{"type":"command","v":2,"seq":1,"vx":0,"vy":0}',
+        "v",
+        2,
+        "expected protocol v = 1 (the one this server speaks), got v = 2",
+    ),
+    (
+        b'{"type":"teleport","v":1}',
+        "type",
+        "teleport",
+        "expected type 'command' or 'ping', got \"teleport\"",
+    ),
+    (b'{"v":1}', "type", None, "expected type 'command' or 'ping', got null"),
+    (b"[1]", None, None, "expected a JSON object with 'type' and 'v', got an array"),
+    (b"null", None, None, "expected a JSON object with 'type' and 'v', got null"),
+    (b"true", None, None, "expected a JSON object with 'type' and 'v', got a boolean"),
+    (b"3", None, None, "expected a JSON object with 'type' and 'v', got a number"),
+    (b'"s"', None, None, "expected a JSON object with 'type' and 'v', got a string"),
+]
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "value", "message"), _REFUSALS, ids=lambda x: str(x)[:40]
+)
+def test_each_refusal_names_the_field_the_value_and_the_rule(
+    text: bytes, field: str | None, value: Any, message: str
+) -> None:
+    with pytest.raises(BadMessage) as info:
+        parse_client(text)
+    err = info.value.error
+    assert (err.field, err.value, err.message) == (field, value, message)
+    assert str(info.value) == message
+    # As sent to the client: the same error, valid against the model.
+    sent = protocol.parse_server(protocol.encode(err))
+    assert isinstance(sent, protocol.Error) and sent.value == value
+
+
+def test_a_long_value_is_shown_cut_to_sixty_characters() -> None:
+    # JSON text of 60 characters is shown whole; of 61, as its first 57 and "...".
+    whole = "x" * 58
+    with pytest.raises(BadMessage) as info:
+        parse_client(orjson.dumps({"type": whole, "v": 1}))
+    assert info.value.error.message.endswith(f'got "{whole}"')
+    cut = "y" * 59
+    with pytest.raises(BadMessage) as info:
+        parse_client(orjson.dumps({"type": cut, "v": 1}))
+    err = info.value.error
+    assert err.message.endswith('got "' + "y" * 56 + "...") and err.value == cut
+
+
+@pytest.mark.parametrize(
+    "pid", [-(2**53) + 1, 2**53 - 1, -9007199254740992.0, 9007199254740992.0, 1.5, -0.5, ""]
+)
+def test_a_ping_id_within_the_bounds_is_echoed(pid: Any) -> None:
+    ping = parse_client(orjson.dumps({"type": "ping", "v": 1, "id": pid}))
+    assert isinstance(ping, Ping) and ping.id == pid and type(ping.id) is type(pid)
+    assert protocol.validate_client({"type": "ping", "v": 1, "id": pid}).model_dump() == (
+        ping.model_dump()
+    )
+    pong = orjson.loads(protocol.pong(ping, 3.0))
+    assert pong == {"type": "pong", "v": 1, "ts": 3.0, "id": pid}
+
+
+def test_the_client_builders_send_what_the_server_parses() -> None:
+    text = protocol.command(7, (0.25, -0.5))
+    assert orjson.loads(text) == {"type": "command", "v": 1, "seq": 7, "vx": 0.25, "vy": -0.5}
+    cmd = parse_client(text)
+    assert isinstance(cmd, Command) and (cmd.seq, cmd.vx, cmd.vy, cmd.v) == (7, 0.25, -0.5, 1)
+    assert orjson.loads(protocol.ping()) == {"type": "ping", "v": 1}
+    assert orjson.loads(protocol.ping("a")) == {"type": "ping", "v": 1, "id": "a"}
+    assert orjson.loads(protocol.ping(0)) == {"type": "ping", "v": 1, "id": 0}
+    ping = parse_client(protocol.ping(5))
+    assert isinstance(ping, Ping) and ping.id == 5
+    assert orjson.loads(protocol.pong(parse_client(protocol.ping()), 1.0)) == {  # type: ignore[arg-type]
+        "type": "pong",
+        "v": 1,
+        "ts": 1.0,
+    }
+
+
+def test_a_hello_leaves_out_what_is_not_shown_and_validates() -> None:
+    fields: dict[str, Any] = {
+        "role": "participant",
+        "trial": "t1",
+        "state": "created",
+        "t": 0.0,
+        "dt": 0.01,
+        "rate": 30.0,
+        "field": {"width": 4.0, "height": 3.0},
+        "display": {"z": True},
+        "vmax": 1.0,
+        "deadman": 0.5,
+        "command_rate": 60.0,
+        "heartbeat": 1.0,
+        "drag_gain": 2.0,
+        "control": "human",
+    }
+    msg = protocol.hello(**fields, reference=None, trail=[(0.0, 1.0)])
+    assert msg == {"type": "hello", "v": 1, **fields, "trail": [(0.0, 1.0)]}
+    hello = protocol.parse_server(protocol.encode(msg))
+    assert isinstance(hello, protocol.Hello) and hello.reference is None
+    assert hello.trail == [(0.0, 1.0)]
+
+
+def test_an_encoded_model_leaves_out_its_empty_fields() -> None:
+    status = protocol.Status(state="running", t=1.0, control="human")
+    assert orjson.loads(protocol.encode(status)) == {
+        "v": 1,
+        "type": "status",
+        "state": "running",
+        "t": 1.0,
+        "control": "human",
+    }
+    connected = protocol.parse_server(
+        protocol.encode(protocol.status("paused", 2.0, "zero", "x", False))
+    )
+    assert isinstance(connected, protocol.Status) and connected.participant_connected is False
+    connected = protocol.parse_server(
+        protocol.encode(protocol.status("paused", 2.0, "zero", "x", True))
+    )
+    assert isinstance(connected, protocol.Status) and connected.participant_connected is True
+
+
+def test_an_error_value_json_cannot_hold_is_sent_as_its_repr() -> None:
+    sent = orjson.loads(protocol.error("bad-message", "why", "vx", {1, 2}))
+    assert sent == {
+        "type": "error",
+        "v": 1,
+        "code": "bad-message",
+        "message": "why",
+        "field": "vx",
+        "value": "{1, 2}",
+    }
+    assert orjson.loads(protocol.error("busy", "why")) == {
+        "type": "error",
+        "v": 1,
+        "code": "busy",
+        "message": "why",
+    }
