@@ -4,15 +4,19 @@ end, also from a later server process."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import sqlite3
 import time
 from pathlib import Path
 
-from server import tables
+import pytest
+
+from server import export, headless, summary, tables
 from server.recorder import Recorder, TrialRecord
-from tests.servers import process_server
+from server.scenario import Scenario, ScenarioError
+from tests.servers import FAST, process_server
 
 TIMING_KEYS = {"ticks", "overruns", "resyncs", "lateness_p50", "lateness_p99", "lateness_max"}
 
@@ -87,3 +91,100 @@ def test_an_older_database_gains_the_timing_column(tmp_path: Path) -> None:
         assert json.loads(stored) == {"ticks": 3, "overruns": 0}
     finally:
         conn.close()
+
+
+# -- in process: the stored rows measured as hrn run measures them ---------------------------
+
+
+SLOW = {**FAST, "operator": {"gain": 0.05, "vmax": 1.0}}
+
+
+def _stored(tmp_path: Path, sizes: list[int]) -> tuple[Recorder, TrialRecord, headless.RunResult]:
+    """A trial of FAST (gain 3 toward q_r) recorded in blocks of ``sizes`` rows, as the
+    runner hands them over, and hrn run's result for the same ticks. A slow operator (gain
+    0.05 /s): z still moves at the end, so that every chunk adds to the path lengths."""
+    s = Scenario.parse(SLOW)
+    ticks = sum(sizes)
+    result = headless.run(s, duration=ticks * s.sim.dt)
+    rec = TrialRecord(
+        "t1",
+        0.0,
+        s.name,
+        s.resolved().model_dump(mode="json"),
+        {},
+        None,
+        None,
+        None,
+        False,
+        "p",
+        "o",
+        s.robots.count,
+        "created",
+    )
+    recorder = Recorder(tmp_path / "hrn.db")
+    recorder.create_trial(rec)
+    k0 = 0
+    for size in sizes:
+        recorder.samples("t1", k0, result.rows[k0 : k0 + size])
+        k0 += size
+    recorder.flush()
+    return recorder, rec, result
+
+
+def test_a_running_trial_is_measured_as_hrn_run_measures_it(tmp_path: Path) -> None:
+    # Blocks that do not line up with headless.CHUNK (4096): the measure regroups them.
+    sizes = [1000, 3000, 97, 4096, 1, 4095, 711]
+    recorder, rec, result = _stored(tmp_path, sizes)
+    try:
+        timing = {"ticks": sum(sizes), "overruns": 0}
+        measured = summary.summary_of(recorder, dataclasses.replace(rec, timing=timing))
+    finally:
+        recorder.close()
+    # A trial still running has no contact counts yet; the rest is hrn run's, to the bit.
+    expected = {**result.summary, "metrics": {**result.summary["metrics"], "contacts": None}}
+    assert measured == export.summary_json({**expected, "timing": timing})
+    assert json.loads(measured)["ticks"] == sum(sizes) == len(result.rows)
+
+
+def test_a_measure_with_its_contacts_equals_hrn_runs_file(tmp_path: Path) -> None:
+    sizes = [4096, 4096, 5]
+    recorder, rec, result = _stored(tmp_path, sizes)
+    s = Scenario.parse(SLOW)
+    contacts = result.summary["metrics"]["contacts"]
+    conn = recorder.reader()
+    try:
+        measured = summary.measure(
+            conn, "t1", rec.n, s, contacts, result.summary["metrics"]["s0"], 8197, None
+        )
+    finally:
+        conn.close()
+        recorder.close()
+    assert measured == export.summary_json({**result.summary, "timing": None})
+
+
+def test_a_finished_trial_keeps_the_summary_it_was_stored_with(tmp_path: Path) -> None:
+    recorder, rec, _ = _stored(tmp_path, [10])
+    try:
+        assert summary.summary_of(recorder, dataclasses.replace(rec, summary="{}")) == "{}"
+    finally:
+        recorder.close()
+
+
+def test_a_trial_without_samples_is_measured_empty(tmp_path: Path) -> None:
+    recorder, rec, _ = _stored(tmp_path, [])
+    try:
+        measured = json.loads(summary.summary_of(recorder, rec))
+    finally:
+        recorder.close()
+    assert measured["ticks"] == 0 and measured["timing"] is None
+    assert measured["metrics"]["samples"] == 0
+
+
+def test_a_stored_scenario_that_no_longer_parses_names_its_trial(tmp_path: Path) -> None:
+    recorder, rec, _ = _stored(tmp_path, [10])
+    broken = {**rec.scenario, "sim": {**rec.scenario["sim"], "dt": -1.0}}
+    try:
+        with pytest.raises(ScenarioError, match="trial t1"):
+            summary.summary_of(recorder, dataclasses.replace(rec, scenario=broken))
+    finally:
+        recorder.close()
