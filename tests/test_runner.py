@@ -7,6 +7,7 @@ import time
 from typing import Any
 
 import numpy as np
+import pytest
 
 import server.runner as runner_module
 from server.runner import BATCH_SECONDS, EndReason, Runner
@@ -196,3 +197,359 @@ def test_handoff_from_another_thread_while_the_runner_runs() -> None:
         runner.handoff()  # returns: the tick starts, or it was not due
     assert ends == ["duration"] and sum(len(r) for _, r in batches) == 30
     runner.handoff()  # ended: nothing is due
+
+
+# -- on a clock of our own: the deadlines, the lateness and the counts, exactly ---------------
+
+
+class Clock:
+    """``time.monotonic`` and ``time.sleep`` for the runner: time passes only when the
+    runner waits (``Wake.wait``), sleeps, or a tick is made to take long (``cost``)."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.now += s
+
+
+class Wake:
+    """The runner's ``_wake`` on that clock: a timed wait passes its time at once (unless
+    set); an untimed one (paused) waits for ``set`` in real time."""
+
+    def __init__(self, clock: Clock, runner: Runner) -> None:
+        self.clock, self.event, self.runner = clock, threading.Event(), runner
+        self.dues: list[float] = []  # what handoff() saw as due, at each timed wait
+
+    def set(self) -> None:
+        self.event.set()
+
+    def clear(self) -> None:
+        self.event.clear()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        if timeout is None:
+            return self.event.wait(10)
+        if self.event.is_set():
+            return True
+        self.dues.append(self.runner._due)
+        self.clock.now += timeout
+        return False
+
+
+def clocked(
+    monkeypatch: Any,
+    ticks: int,
+    dt: float = 0.01,
+    cost: dict[int, float] | None = None,
+    check: Any = None,
+    on_check: Any = None,
+    realtime: bool = False,
+) -> tuple[Runner, Clock, list[tuple[int, FloatArray]], list[EndReason], threading.Event]:
+    """A runner of FAST on a Clock; ``cost``: tick k takes that many seconds."""
+    clock = Clock()
+    monkeypatch.setattr(runner_module, "time", clock)
+    sim = Simulation(Scenario.parse({**FAST, "sim": {**FAST["sim"], "dt": dt}}))
+    batches: list[tuple[int, FloatArray]] = []
+    ends: list[EndReason] = []
+    done = threading.Event()
+    costs = cost or {}
+    seen: list[tuple[float, float, float, str, float]] = []
+
+    def inp(t: float, z: FloatArray) -> tuple[float, float, int]:
+        # What the runner hands over: the tick's time and z now; and what a handoff from
+        # another thread sees as due while the tick runs.
+        seen.append((t, z[0], z[1], threading.current_thread().name, runner._due))
+        clock.now += costs.get(sim.k, 0.0)
+        return 0.1, -0.05, 100 + sim.k
+
+    def end(reason: EndReason) -> None:
+        ends.append(reason)
+        done.set()
+
+    runner = Runner(
+        sim,
+        ticks,
+        inp,
+        lambda k0, rows: batches.append((k0, rows.copy())),
+        end,
+        realtime=realtime,
+        check=check,
+        on_check=on_check,
+    )
+    runner._wake = Wake(clock, runner)  # type: ignore[assignment]
+    runner.seen = seen  # type: ignore[attr-defined]
+    return runner, clock, batches, ends, done
+
+
+def test_ticks_on_time_are_never_late(monkeypatch: Any) -> None:
+    runner, clock, batches, ends, done = clocked(monkeypatch, 60)
+    assert runner.latest.k == 0 and runner.latest.seq == -1 and not runner.started
+    first = runner.sim.sample().row
+    np.testing.assert_array_equal(runner.latest.row, first)  # a frame before the start
+    assert runner.paused is True and runner.error is None and not runner.alive
+    t0 = clock.now
+    runner.start()
+    assert done.wait(10) and ends == ["duration"]
+    assert clock.now - t0 == pytest.approx(59 * 0.01)  # tick k starts at start + k dt
+    timing = runner.timing()
+    assert timing.as_dict() == {
+        "ticks": 60,
+        "overruns": 0,
+        "resyncs": 0,
+        "lateness_p50": runner_module.LATENESS_BIN,  # the upper edge of the first bin
+        "lateness_p99": runner_module.LATENESS_BIN,
+        "lateness_max": 0.0,
+        "priority": "normal",
+    }
+    assert [k0 for k0, _ in batches] == [0, 25, 50] and [len(r) for _, r in batches] == [25, 25, 10]
+    rows = np.concatenate([r for _, r in batches])
+    np.testing.assert_allclose(rows[:, 0], np.arange(60) * 0.01, atol=1e-12)
+    assert np.all(rows[:, 3:5] == (0.1, -0.05))
+    assert runner.latest.k == 59 and runner.latest.seq == 159
+    np.testing.assert_array_equal(runner.latest.row, rows[-1])
+    assert runner.t == pytest.approx(0.6) and not runner.alive and runner.started
+    seen = runner.seen  # type: ignore[attr-defined]
+    assert [k for k in range(60) if seen[k][0] != pytest.approx(k * 0.01, abs=1e-12)] == []
+    np.testing.assert_array_equal([s[1:3] for s in seen], rows[:, 1:3])  # z of each tick
+    assert {s[3] for s in seen} == {"hrn-runner"}
+    # While tick k runs, the next one is due; while it waits, the one it waits for.
+    np.testing.assert_allclose([s[4] - t0 for s in seen], np.arange(1, 61) * 0.01, atol=1e-9)
+    dues = runner._wake.dues  # type: ignore[attr-defined]
+    np.testing.assert_allclose(np.array(dues) - t0, np.arange(1, 60) * 0.01, atol=1e-9)
+
+
+def test_a_slow_tick_makes_the_next_ones_late_and_they_catch_up(monkeypatch: Any) -> None:
+    # Tick 10 takes 35.3 ms of a 10 ms period: ticks 11, 12, 13 start 25.3, 15.3 and 5.3 ms
+    # late (no wait between them), tick 14 is on time again. Late by more than dt: overrun.
+    runner, clock, batches, ends, done = clocked(monkeypatch, 100, cost={10: 0.0353})
+    t0 = clock.now
+    runner.start()
+    assert done.wait(10) and ends == ["duration"]
+    timing = runner.timing()
+    assert (timing.ticks, timing.overruns, timing.resyncs) == (100, 2, 0)
+    assert timing.lateness_max == pytest.approx(0.0253, abs=1e-9)
+    bin_ = runner_module.LATENESS_BIN
+    assert timing.lateness_p50 == bin_
+    # 97 ticks on time, then the 5.3 ms one (98 of 100), then the 15.3 ms one (99 of 100).
+    assert timing.lateness_p99 == pytest.approx(1531 * bin_)
+    assert clock.now - t0 == pytest.approx(99 * 0.01)  # caught up: it ends on time
+    assert sum(len(r) for _, r in batches) == 100
+
+
+def test_a_stall_past_resync_restarts_the_deadlines(monkeypatch: Any) -> None:
+    # Tick 10 takes 0.5 s: tick 11 starts 0.49 s late, and then the runner is still more than
+    # RESYNC behind, so it restarts its deadlines from there instead of catching up.
+    runner, clock, _, ends, done = clocked(monkeypatch, 50, cost={10: 0.5})
+    t0 = clock.now
+    runner.start()
+    assert done.wait(10) and ends == ["duration"]
+    timing = runner.timing()
+    assert (timing.overruns, timing.resyncs) == (1, 1)
+    assert timing.lateness_max == pytest.approx(0.49)
+    # 48 of 50 on time: the 99th percentile is the late tick's, in the open last bin.
+    top = runner_module.LATENESS_BIN * runner_module.LATENESS_BINS
+    assert timing.lateness_p99 == pytest.approx(top) and timing.lateness_p50 == pytest.approx(
+        runner_module.LATENESS_BIN
+    )
+    # Ticks 11 and 12 both start at the end of the stall, then one a period: 0.5 s is lost.
+    assert clock.now - t0 == pytest.approx(10 * 0.01 + 0.5 + 37 * 0.01)
+
+
+def test_each_stall_past_resync_is_counted(monkeypatch: Any) -> None:
+    runner, _, _, _, done = clocked(monkeypatch, 60, cost={10: 0.5, 30: 0.6})
+    runner.start()
+    assert done.wait(10)
+    assert (runner.timing().overruns, runner.timing().resyncs) == (2, 2)
+
+
+def test_a_batch_holds_at_least_one_tick(monkeypatch: Any) -> None:
+    runner, _, batches, _, done = clocked(monkeypatch, 4, dt=0.5)  # BATCH_SECONDS < dt
+    runner.start()
+    assert done.wait(10)
+    assert [(k0, len(r)) for k0, r in batches] == [(0, 1), (1, 1), (2, 1), (3, 1)]
+
+
+def test_a_stall_just_under_resync_is_caught_up(monkeypatch: Any) -> None:
+    runner, clock, _, _, done = clocked(monkeypatch, 80, cost={10: 0.2053})
+    t0 = clock.now
+    runner.start()
+    assert done.wait(10)
+    timing = runner.timing()
+    assert timing.resyncs == 0 and timing.overruns == 19  # 20 late ticks, the last by 5.3 ms
+    assert clock.now - t0 == pytest.approx(79 * 0.01)
+
+
+def test_a_pause_is_not_time_to_catch_up_on(monkeypatch: Any) -> None:
+    paused = threading.Event()
+    seen: list[tuple[str, float]] = []
+
+    def check() -> str | None:
+        return "driver: stop" if runner.sim.k == 20 else None
+
+    def on_check(reason: str, t: float) -> None:
+        seen.append((reason, t))
+        paused.set()
+
+    runner, clock, batches, ends, done = clocked(monkeypatch, 40, check=check, on_check=on_check)
+    runner.start()
+    assert paused.wait(10)
+    assert seen == [("driver: stop", pytest.approx(0.2))] and runner.paused
+    assert runner.sim.k == 20
+    clock.now += 5.0  # five seconds paused
+    resumed = clock.now
+    assert runner.resume() == pytest.approx(0.2)
+    assert done.wait(10) and ends == ["duration"]
+    assert clock.now - resumed == pytest.approx(19 * 0.01)  # ticks 20..39, one a period
+    timing = runner.timing()
+    assert (timing.overruns, timing.resyncs, timing.lateness_max) == (0, 0, 0.0)
+    rows = np.concatenate([r for _, r in batches])
+    np.testing.assert_allclose(rows[:, 0], np.arange(40) * 0.01, atol=1e-12)
+    assert [k0 for k0, _ in batches] == [0, 25]
+
+
+def test_a_check_after_the_last_tick_does_not_pause(monkeypatch: Any) -> None:
+    calls: list[int] = []
+
+    def check() -> str | None:
+        calls.append(runner.sim.k)
+        return "driver: gone" if runner.sim.k == 5 else None
+
+    on_check: list[str] = []
+    runner, _, _, ends, done = clocked(
+        monkeypatch, 5, check=check, on_check=lambda r, t: on_check.append(r)
+    )
+    runner.start()
+    assert done.wait(10) and ends == ["duration"]
+    assert calls == [1, 2, 3, 4] and on_check == []
+
+
+def test_nothing_is_told_without_a_check(monkeypatch: Any) -> None:
+    told: list[str] = []
+    runner, _, _, ends, done = clocked(monkeypatch, 10, on_check=lambda r, t: told.append(r))
+    runner.start()
+    assert done.wait(10) and ends == ["duration"] and told == []
+
+
+def test_a_check_pauses_without_anyone_to_tell(monkeypatch: Any) -> None:
+    runner, _, _, ends, done = clocked(
+        monkeypatch, 50, check=lambda: "driver: stop" if runner.sim.k == 3 else None
+    )
+    runner.start()
+    deadline = time.monotonic() + 10
+    while not (runner.paused and runner._due == np.inf):
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    assert runner.sim.k == 3
+    runner.stop()
+    assert done.wait(10) and ends == ["stop"]
+
+
+def test_stop_hands_over_the_rows_so_far_and_joins(monkeypatch: Any) -> None:
+    paused = threading.Event()
+    runner, _, batches, ends, done = clocked(
+        monkeypatch,
+        1000,
+        check=lambda: "x" if runner.sim.k == 30 else None,
+        on_check=lambda r, t: paused.set(),
+    )
+    runner.start()
+    assert paused.wait(10)
+    runner.stop()
+    assert done.is_set() and ends == ["stop"] and not runner.alive  # joined: on_end ran
+    assert [(k0, len(r)) for k0, r in batches] == [(0, 25), (25, 5)]
+    runner.stop()  # again: nothing more
+    assert ends == ["stop"]
+
+
+def test_a_runner_starts_once() -> None:
+    runner, _, ends, done = make(ticks=3)  # the real clock: 30 ms
+    assert runner.realtime is True  # a live trial asks for a real-time priority
+    runner.stop()  # before the start: nothing to join
+    runner._stopping = False
+    runner.start()
+    with pytest.raises(RuntimeError) as info:
+        runner.start()
+    assert str(info.value) == "a runner starts once"
+    assert done.wait(10) and ends == ["duration"]
+    assert runner._thread is not None and runner._thread.daemon
+
+
+def test_a_change_lands_between_ticks_at_a_known_time(monkeypatch: Any) -> None:
+    runner, _, _, _, _ = clocked(monkeypatch, 10)
+    assert runner.apply(lambda sim: sim.k + 7) == (7, 0.0)
+    assert runner.pause() == 0.0 and runner.paused
+
+
+def test_an_error_ends_the_trial_on_the_clock(
+    monkeypatch: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    runner, _, batches, ends, done = clocked(monkeypatch, 100)
+
+    def broken(t: float, z: FloatArray) -> tuple[float, float, int]:
+        if runner.sim.k == 30:
+            raise ValueError("bad input")
+        return 0.0, 0.0, -1
+
+    runner._input = broken
+    runner.start()
+    assert done.wait(10) and ends == ["error"] and isinstance(runner.error, ValueError)
+    assert [(k0, len(r)) for k0, r in batches] == [(0, 25), (25, 5)]
+    assert runner._due == np.inf  # nothing is due any more: a handoff returns at once
+    assert "runner: tick 30 failed" in caplog.text and "bad input" in caplog.text
+
+
+def test_a_handoff_sleeps_until_the_due_tick_would_have_started(monkeypatch: Any) -> None:
+    runner, clock, _, _, _ = clocked(monkeypatch, 10)
+    runner._due = due = clock.now  # due exactly now, and nothing takes it
+    runner.handoff()
+    # Sleeps of HANDOFF_SLEEP until a period has passed: it never waits longer.
+    assert 0.01 <= clock.now - due < 0.01 + 2 * runner_module.HANDOFF_SLEEP
+
+
+def test_realtime_asks_for_a_priority(monkeypatch: Any) -> None:
+    monkeypatch.setattr(runner_module, "raise_priority", lambda: "fifo")
+    runner, _, _, _, done = clocked(monkeypatch, 3, realtime=True)
+    runner.start()
+    assert done.wait(10) and runner.timing().priority == "fifo"
+
+
+def test_raise_priority_takes_the_best_it_may(monkeypatch: Any) -> None:
+    import os
+
+    calls: list[tuple[Any, ...]] = []
+
+    def fifo(pid: int, policy: int, param: Any) -> None:
+        calls.append(("fifo", pid, policy, param.sched_priority))
+
+    def refuse(*a: Any) -> None:
+        raise PermissionError("not allowed")
+
+    def nice(which: int, who: int, prio: int) -> None:
+        calls.append(("nice", which, who, prio))
+
+    monkeypatch.setattr(os, "sched_setscheduler", fifo)
+    assert runner_module.raise_priority() == "fifo"
+    assert calls == [("fifo", 0, os.SCHED_FIFO, 10)]
+    calls.clear()
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "setpriority", nice)
+    assert runner_module.raise_priority() == "nice"
+    assert calls == [("nice", os.PRIO_PROCESS, threading.get_native_id(), -10)]
+    monkeypatch.setattr(os, "setpriority", refuse)
+    assert runner_module.raise_priority() == "normal"
+
+
+def test_percentiles_of_a_histogram() -> None:
+    bin_ = runner_module.LATENESS_BIN
+    hist = [0] * runner_module.LATENESS_BINS
+    assert runner_module._percentile(hist, 0, 0.5) == 0.0
+    hist[0], hist[3], hist[7] = 5, 4, 1  # 10 ticks
+    assert runner_module._percentile(hist, 10, 0.5) == 1 * bin_
+    assert runner_module._percentile(hist, 10, 0.51) == 4 * bin_
+    assert runner_module._percentile(hist, 10, 0.9) == 4 * bin_
+    assert runner_module._percentile(hist, 10, 0.91) == 8 * bin_
+    assert runner_module._percentile(hist, 10, 1.0) == 8 * bin_

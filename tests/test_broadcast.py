@@ -1,0 +1,356 @@
+"""The websocket fan-out (server/broadcast.py) without a server: a client's slot and queue,
+each role's frame from a sample row, the trail, and the broadcaster's display clock."""
+
+from __future__ import annotations
+
+import asyncio
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import orjson
+import pytest
+
+from server import broadcast, protocol
+from server.broadcast import TRAIL_POINTS, TRAIL_SPACING, Broadcaster, Client, Frames, Trail
+from server.runner import Latest
+from server.scenario import Scenario
+from server.simulation import Simulation
+from tests.servers import FAST
+
+OFFSETS = [[0.3, 0.2], [0.0, 0.15], [-0.35, 0.175], [-0.4, -0.2], [0.0, -0.175], [0.35, -0.1]]
+
+
+def scenario(**display: Any) -> Scenario:
+    return Scenario.parse({**FAST, "robots": {"offsets": OFFSETS}, "display": display})
+
+
+def tick(s: Scenario, k: int = 3, seq: int = 41) -> Latest:
+    """The runner's newest tick after k + 1 ticks of u_h = (0.2, -0.1)."""
+    sim = Simulation(s)
+    for _ in range(k):
+        sim.step((0.2, -0.1))
+    return Latest(k, sim.step((0.2, -0.1)).row.copy(), seq)
+
+
+def named(s: Scenario, row: np.ndarray) -> dict[str, float]:
+    return dict(zip(Simulation(s).layout.columns(), row.tolist(), strict=True))
+
+
+# -- Client ----------------------------------------------------------------------------------
+
+
+class Socket:
+    def __init__(self, fail_close: bool = False) -> None:
+        self.log: list[str] = []
+        self.fail_close = fail_close
+
+    async def send(self, text: str) -> None:
+        self.log.append(text)
+        await asyncio.sleep(0)
+
+    async def close(self, code: int, reason: str) -> None:
+        if self.fail_close:
+            raise ConnectionError("gone")
+        self.log.append(f"close {code} {reason}")
+
+
+def test_control_messages_go_in_order_before_the_newest_frame() -> None:
+    async def run() -> tuple[Socket, Client]:
+        sock = Socket()
+        client = Client("participant", sock.send, sock.close)
+        assert not client.sees_all
+        client.offer_frame("f1")
+        client.send("hello")
+        client.offer_frame("f2")  # f1 never went out: dropped for f2
+        client.send("status")
+        pump = asyncio.create_task(client.pump())
+        while "f2" not in sock.log:
+            await asyncio.sleep(0)
+        client.offer_frame("f3")
+        while "f3" not in sock.log:
+            await asyncio.sleep(0)
+        client.send("bye")
+        client.close(1000, "done")
+        client.send("after the close")
+        client.offer_frame("f4")
+        await asyncio.wait_for(pump, 5)
+        return sock, client
+
+    sock, client = asyncio.run(run())
+    assert sock.log == ["hello", "status", "f2", "f3", "bye", "close 1000 done"]
+    assert (client.frames_sent, client.frames_dropped) == (2, 1)
+
+
+def test_a_close_on_a_gone_socket_ends_the_pump_quietly() -> None:
+    async def run() -> Socket:
+        sock = Socket(fail_close=True)
+        client = Client("observer", sock.send, sock.close)
+        assert client.sees_all and Client("experimenter", sock.send, sock.close).sees_all
+        client.send("last")
+        client.close(1011, "x")
+        await asyncio.wait_for(client.pump(), 5)
+        return sock
+
+    assert asyncio.run(run()).log == ["last"]
+
+
+# -- Frames ----------------------------------------------------------------------------------
+
+
+def test_a_participant_frame_shows_z_and_the_echo_by_default() -> None:
+    s = scenario()
+    latest = tick(s)
+    msg = Frames(s, 1.25).participant(latest, 99.5)
+    cols = named(s, latest.row)
+    parsed = protocol.parse_server(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
+    assert isinstance(parsed, protocol.Frame)
+    assert parsed.model_dump(exclude_none=True) == {
+        "v": 1,
+        "type": "frame",
+        "t": cols["t"],
+        "k": 3,
+        "ts": 99.5,
+        "u": (cols["uh_x"], cols["uh_y"]),
+        "seq": 41,
+        "z": (cols["z_x"], cols["z_y"]),
+    }
+    assert cols["t"] == pytest.approx(0.03) and cols["uh_x"] == 0.2
+
+
+def test_a_participant_frame_shows_the_robots_when_the_display_says() -> None:
+    s = scenario(z=False, robots=True)
+    latest = tick(s)
+    msg = Frames(s, 0.0).participant(latest, 1.0)
+    cols = named(s, latest.row)
+    assert "z" not in msg
+    q = np.array([[cols[f"q{i}_x"], cols[f"q{i}_y"]] for i in range(1, 7)])
+    np.testing.assert_array_equal(msg["q"], q)
+    np.testing.assert_allclose(msg["eta"], q + np.array(OFFSETS), rtol=0, atol=1e-15)
+
+
+def test_an_observer_frame_carries_every_robot_the_energy_and_the_metrics() -> None:
+    s = scenario(z=False)  # the display flags are the participant's: observers see all
+    latest = tick(s)
+    frames = Frames(s, 2.5)
+    msg = frames.observer(latest, 7.0, {"samples": 4}, 3)
+    cols = named(s, latest.row)
+    parsed = protocol.parse_server(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
+    assert isinstance(parsed, protocol.Frame)
+    assert (parsed.t, parsed.k, parsed.ts, parsed.seq) == (cols["t"], 3, 7.0, 41)
+    assert parsed.u == (cols["uh_x"], cols["uh_y"]) and parsed.z == (cols["z_x"], cols["z_y"])
+    q = [(cols[f"q{i}_x"], cols[f"q{i}_y"]) for i in range(1, 7)]
+    xi = [(cols[f"xi{i}_x"], cols[f"xi{i}_y"]) for i in range(1, 7)]
+    assert parsed.q == q and parsed.xi == xi
+    np.testing.assert_allclose(parsed.eta, np.array(q) + OFFSETS, rtol=0, atol=1e-15)
+    assert parsed.energy is not None and parsed.energy.model_dump() == {
+        "S_rob": cols["S_rob"],
+        "S_ch": cols["S_ch"],
+        "W": cols["W"],
+        "S0": 2.5,
+    }
+    assert parsed.metrics == {"samples": 4} and parsed.overruns == 3
+    assert cols["W"] != 0.0 and cols["S_ch"] != cols["S_rob"]
+
+
+# -- Trail -----------------------------------------------------------------------------------
+
+
+def test_the_trail_keeps_a_point_every_spacing() -> None:
+    trail = Trail()
+    for k in range(25):
+        trail.add(k * 0.01, np.array([k, -k]))
+    # t = 0, 0.05, 0.10, 0.15, 0.20 (a point is due at t, give or take 1e-12).
+    assert trail.points == [(0.0, 0.0), (5.0, -5.0), (10.0, -10.0), (15.0, -15.0), (20.0, -20.0)]
+    assert trail.spacing == TRAIL_SPACING == 0.05
+
+
+def test_a_full_trail_drops_every_other_point_and_doubles_its_spacing() -> None:
+    trail = Trail()
+    for k in range(TRAIL_POINTS - 1):
+        trail.add(k * TRAIL_SPACING, np.array([k, 0.0]))
+    assert len(trail.points) == TRAIL_POINTS - 1 and trail.spacing == TRAIL_SPACING
+    trail.add((TRAIL_POINTS - 1) * TRAIL_SPACING, np.array([TRAIL_POINTS - 1, 0.0]))
+    assert len(trail.points) == TRAIL_POINTS // 2 and trail.spacing == 2 * TRAIL_SPACING
+    assert [p[0] for p in trail.points[:3]] == [0.0, 2.0, 4.0]
+    # The next point was due the old spacing after the last one; then every new spacing.
+    t_last = (TRAIL_POINTS - 1) * TRAIL_SPACING
+    for dt, kept in [(0.5, False), (1.0, True), (2.0, False), (2.9, False), (3.0, True)]:
+        before = len(trail.points)
+        trail.add(t_last + dt * TRAIL_SPACING, np.array([-dt, 0.0]))
+        assert len(trail.points) == before + kept, dt
+    assert trail.points[-2:] == [(-1.0, 0.0), (-3.0, 0.0)]
+
+
+# -- Broadcaster -----------------------------------------------------------------------------
+
+
+class Counting(Frames):
+    def __init__(self, s: Scenario) -> None:
+        super().__init__(s, 0.5)
+        self.built: list[str] = []
+
+    def participant(self, latest: Latest, ts: float) -> dict[str, Any]:
+        self.built.append("participant")
+        return super().participant(latest, ts)
+
+    def observer(
+        self, latest: Latest, ts: float, metrics: dict[str, Any] | None, overruns: int
+    ) -> dict[str, Any]:
+        self.built.append("observer")
+        return super().observer(latest, ts, metrics, overruns)
+
+
+class Slot(Client):
+    """A client that only records what it is offered (no socket, no pump)."""
+
+    def __init__(self, role: Any, log: list[tuple[str, str]]) -> None:
+        super().__init__(role, Socket().send, Socket().close)
+        self.log = log
+
+    def offer_frame(self, text: str) -> None:
+        self.log.append((self.role, text))
+
+    def send(self, text: str) -> None:
+        self.log.append((f"{self.role} control", text))
+
+    def close(self, code: int, reason: str) -> None:
+        self.log.append((f"{self.role} close", f"{code} {reason}"))
+
+
+def fan_out(s: Scenario) -> tuple[Broadcaster, Counting, list[Latest]]:
+    frames = Counting(s)
+    now = [tick(s, 0, -1)]
+    b = Broadcaster(frames, lambda: now[0], lambda: ({"samples": 1}, 2), rate=50.0)
+    assert b.period == 1.0 / 50.0
+    return b, frames, now
+
+
+def test_one_encoding_per_role_and_the_participant_first() -> None:
+    async def run() -> None:
+        s = scenario()
+        b, frames, now = fan_out(s)
+        log: list[tuple[str, str]] = []
+        observers = [Slot("observer", log) for _ in range(3)]
+        participant = Slot("participant", log)
+        for c in [*observers, participant]:
+            b.add(c)
+        # Each joining client got the newest frame at once.
+        assert [r for r, _ in log] == ["observer"] * 3 + ["participant"]
+        log.clear()
+        frames.built.clear()
+        now[0] = tick(s, 5, 9)
+        b.publish()
+        assert frames.built.count("participant") == 1 and frames.built.count("observer") == 1
+        assert [r for r, _ in log] == ["participant"] + ["observer"] * 3
+        texts = {r: t for r, t in log}
+        seen = protocol.parse_server(texts["participant"])
+        full = protocol.parse_server(texts["observer"])
+        assert isinstance(seen, protocol.Frame) and seen.k == 5 and seen.q is None
+        assert isinstance(full, protocol.Frame) and full.k == 5 and full.overruns == 2
+        assert full.metrics == {"samples": 1}
+        b.publish()  # the same tick again: nothing new to send
+        assert len(log) == 4
+        b.discard(observers[0])
+        now[0] = tick(s, 6, 10)
+        b.publish()
+        assert len(log) == 7
+
+    asyncio.run(run())
+
+
+def test_the_trail_grows_with_no_one_watching_and_starts_over_on_reset() -> None:
+    async def run() -> None:
+        s = scenario()
+        b, _, now = fan_out(s)
+        for k in (0, 1, 5, 10):
+            now[0] = tick(s, k, -1)
+            b.publish()
+        z = [named(s, tick(s, k).row) for k in (0, 5, 10)]
+        assert b.trail.points == [(c["z_x"], c["z_y"]) for c in z]
+        log: list[tuple[str, str]] = []
+        b.add(Slot("observer", log))
+        b.reset(Counting(s))
+        assert b.trail.points == []
+        b.publish()  # k = 10 again, but a new simulation: published
+        assert len(log) == 2 and len(b.trail.points) == 1
+
+    asyncio.run(run())
+
+
+def test_control_messages_reach_every_client_as_its_role_sees_them() -> None:
+    async def run() -> None:
+        s = scenario()
+        b, _, _ = fan_out(s)
+        log: list[tuple[str, str]] = []
+        b.add(Slot("participant", log))
+        b.add(Slot("experimenter", log))
+        log.clear()
+        b.send_all(lambda sees_all: {"type": "status", "all": sees_all, "x": np.float64(1.5)})
+        assert sorted(log) == [
+            ("experimenter control", '{"type":"status","all":true,"x":1.5}'),
+            ("participant control", '{"type":"status","all":false,"x":1.5}'),
+        ]
+        log.clear()
+        b.close_all(1000, "trial finished")
+        assert sorted(log) == [
+            ("experimenter close", "1000 trial finished"),
+            ("participant close", "1000 trial finished"),
+        ]
+
+    asyncio.run(run())
+
+
+def test_the_task_starts_once_and_stops() -> None:
+    async def run() -> None:
+        b, _, _ = fan_out(scenario())
+        b.start()
+        task = b._task
+        assert task is not None and task.get_name() == "broadcast"
+        b.start()
+        assert b._task is task
+        await asyncio.sleep(0)
+        await b.aclose()
+        assert task.cancelled() and b._task is None
+        await b.aclose()  # again: nothing to do
+
+    asyncio.run(run())
+
+
+class Stop(Exception):
+    pass
+
+
+def test_frames_leave_on_display_deadlines_and_never_burst(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The broadcaster's loop on a clock of our own: a frame every period; a publish that
+    takes long makes the next one go at once; one that falls behind by more than a whole
+    period restarts the deadlines instead of sending the missed frames in a burst."""
+    clock = [100.0]
+    sleeps: list[float] = []
+    published: list[float] = []
+    costs = {2: 0.015, 5: 0.05, 7: 0.03}  # s spent in publish number 2, 5 and 7
+
+    async def sleep(delay: float) -> None:
+        sleeps.append(round(delay, 9))
+        clock[0] += delay
+
+    loop = SimpleNamespace(time=lambda: clock[0])
+    monkeypatch.setattr(
+        broadcast, "asyncio", SimpleNamespace(get_running_loop=lambda: loop, sleep=sleep)
+    )
+    b, _, _ = fan_out(scenario())  # 50 Hz: period 20 ms
+
+    def publish() -> None:
+        published.append(round(clock[0] - 100.0, 9))
+        clock[0] += costs.get(len(published), 0.0)
+        if len(published) == 9:
+            raise Stop
+
+    monkeypatch.setattr(b, "publish", publish)
+    with pytest.raises(Stop):
+        asyncio.run(b._run())
+    # 2 took 15 ms: 3 waits only 5 ms. 5 took 50 ms: 6 goes at once, late by 30 ms (more than
+    # a period): the deadlines restart from there, 7 comes a period after 6. 7 took 30 ms:
+    # 8 goes at once, 10 ms late (less than a period), and 9 keeps its deadline.
+    assert published == [0.02, 0.04, 0.06, 0.08, 0.10, 0.15, 0.17, 0.20, 0.21]
+    assert sleeps == [0.02, 0.02, 0.005, 0.02, 0.02, 0.02, 0.01]
