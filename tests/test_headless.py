@@ -66,27 +66,17 @@ def test_the_summary_is_the_scenario_the_operator_and_the_measures() -> None:
 
 def test_write_gives_the_csv_and_the_json_of_a_run(tmp_path: Path) -> None:
     # More rows than one slice of the CSV (16384): the file is the same as one write.
-    rows = np.random.default_rng(3).normal(size=(16390, RowLayout(2).width))
+    rows = np.random.default_rng(3).normal(size=(16390, RowLayout(1).width))
     result = headless.RunResult(rows, {"ticks": 16390, "x": [1.5]})
     out = tmp_path / "a" / "b"
     headless.write(result, out)
-    export.write_samples(tmp_path / "whole.csv", [rows], 2)
+    export.write_samples(tmp_path / "whole.csv", [rows], 1)
     assert (out / "samples.csv").read_bytes() == (tmp_path / "whole.csv").read_bytes()
     text = (out / "summary.json").read_text(encoding="utf-8")
     assert text == export.summary_json(result.summary)
     headless.write(result, tmp_path / "c", samples=False)
     assert not (tmp_path / "c" / "samples.csv").exists()
     assert json.loads((tmp_path / "c" / "summary.json").read_text()) == result.summary
-
-
-def test_run_to_writes_what_write_writes(tmp_path: Path) -> None:
-    s = fast(duration=0.5)
-    result = headless.run_to(s, tmp_path / "live" / "out")
-    headless.write(headless.run(s), tmp_path / "ref")
-    for name in ("samples.csv", "summary.json"):
-        got = (tmp_path / "live" / "out" / name).read_bytes()
-        assert got == (tmp_path / "ref" / name).read_bytes(), name
-    assert len(result.rows) == 50
 
 
 def test_progress_goes_to_stderr_when_it_is_a_terminal(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -256,23 +246,6 @@ def test_the_robots_are_released_when_a_run_on_them_fails(monkeypatch: pytest.Mo
     assert robots.calls == ["close"]
 
 
-def test_run_to_runs_on_the_robots_unless_told_not_to(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
-) -> None:
-    table = {"kind": "rosbridge", "mode": "closed", "url": "ws://127.0.0.1:9"}
-    s = Scenario.parse({**FAST, "sim": {**FAST["sim"], "duration": 0.05}, "driver": table})
-    robots = Robots(s)
-    monkeypatch.setattr(headless.RobotSession, "open", lambda scenario, timeout=None: robots)
-    log = io.StringIO()
-    headless.run_to(s, tmp_path / "robots", log=log)
-    assert robots.calls == ["close"] and "5 ticks in real time" in log.getvalue()
-    robots.calls.clear()
-    headless.run_to(s, tmp_path / "sim", robots=False, log=log)
-    assert robots.calls == []
-    for name in ("samples.csv", "summary.json"):
-        assert (tmp_path / "sim" / name).read_bytes() == (tmp_path / "robots" / name).read_bytes()
-
-
 class Clocked:
     """An operator whose command is a function of the time it is given: u_h = (0.01 t, 0)."""
 
@@ -351,21 +324,36 @@ def test_a_bar_of_one_tick_and_a_bar_at_exactly_one_second(
     assert "100.0%" in out.getvalue()
 
 
-def test_run_to_fills_a_folder_that_exists_for_the_duration_asked(
+def test_run_to_writes_what_write_writes_on_the_robots_or_not(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    out = tmp_path / "out"
+    """hrn run: samples.csv from a second process as the run goes, then summary.json, into
+    a folder that may exist; on the robots unless told not to; for the duration asked."""
+    table = {"kind": "rosbridge", "mode": "closed", "url": "ws://127.0.0.1:9"}
+    s = Scenario.parse({**FAST, "sim": {**FAST["sim"], "duration": 0.5}, "driver": table})
+    robots = Robots(s)
+    opened: list[Scenario] = []
+
+    def open_(scenario: Scenario, timeout: float | None = None) -> Robots:
+        opened.append(scenario)
+        return robots
+
+    monkeypatch.setattr(headless.RobotSession, "open", open_)
+    log = io.StringIO()
+    on = headless.run_to(s, tmp_path / "robots" / "out", duration=0.03, log=log)
+    assert robots.calls == ["close"] and "3 ticks in real time" in log.getvalue()
+    assert len(on.rows) == 3 and opened == [s]
+    robots.calls.clear()
+    out = tmp_path / "sim"
     out.mkdir()
     clock = iter(np.arange(0.0, 1000.0, 1.5))
     monkeypatch.setattr(headless.time, "monotonic", lambda: float(next(clock)))
     bar = io.StringIO()
-    result = headless.run_to(fast(duration=0.5), out, duration=0.03, progress=bar)
-    assert len(result.rows) == 3 and result.summary["ticks"] == 3
-    assert len((out / "samples.csv").read_text().splitlines()) == 1 + 3
-    assert "100.0%" in bar.getvalue()
-    # On robots too: the duration asked, not the file's.
-    table = {"kind": "rosbridge", "mode": "closed", "url": "ws://127.0.0.1:9"}
-    s = Scenario.parse({**FAST, "sim": {**FAST["sim"], "duration": 0.5}, "driver": table})
-    robots = Robots(s)
-    monkeypatch.setattr(headless.RobotSession, "open", lambda scenario, timeout=None: robots)
-    assert len(headless.run_to(s, out, duration=0.02).rows) == 2
+    sim = headless.run_to(s, out, duration=0.03, progress=bar, robots=False, log=log)
+    assert robots.calls == [] and "100.0%" in bar.getvalue()
+    headless.write(headless.run(s, duration=0.03), tmp_path / "ref")
+    for name in ("samples.csv", "summary.json"):
+        expected = (tmp_path / "ref" / name).read_bytes()
+        assert (out / name).read_bytes() == expected, name
+        assert (tmp_path / "robots" / "out" / name).read_bytes() == expected, name
+    assert len(sim.rows) == 3
