@@ -82,6 +82,29 @@ def test_control_messages_go_in_order_before_the_newest_frame() -> None:
     assert (client.frames_sent, client.frames_dropped) == (2, 1)
 
 
+def test_each_send_hands_off_first_and_each_dropped_frame_is_counted() -> None:
+    async def run() -> tuple[list[str], Client]:
+        log: list[str] = []
+
+        async def send(text: str) -> None:
+            log.append(text)
+
+        client = Client("observer", send, Socket().close, handoff=lambda: log.append("handoff"))
+        for k in range(4):
+            client.offer_frame(f"f{k}")  # three never went out
+        client.send("hello")
+        pump = asyncio.create_task(client.pump())
+        while "f3" not in log:
+            await asyncio.sleep(0)
+        client.close(1000, "done")
+        await asyncio.wait_for(pump, 5)
+        return log, client
+
+    log, client = asyncio.run(run())
+    assert log == ["handoff", "hello", "handoff", "f3"]
+    assert client.frames_dropped == 3
+
+
 def test_a_close_on_a_gone_socket_ends_the_pump_quietly() -> None:
     async def run() -> Socket:
         sock = Socket(fail_close=True)
@@ -102,6 +125,7 @@ def test_a_participant_frame_shows_z_and_the_echo_by_default() -> None:
     s = scenario()
     latest = tick(s)
     msg = Frames(s, 1.25).participant(latest, 99.5)
+    assert (msg["type"], msg["v"]) == ("frame", 1)  # as sent: the model would default v
     cols = named(s, latest.row)
     parsed = protocol.parse_server(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
     assert isinstance(parsed, protocol.Frame)
@@ -134,6 +158,7 @@ def test_an_observer_frame_carries_every_robot_the_energy_and_the_metrics() -> N
     latest = tick(s)
     frames = Frames(s, 2.5)
     msg = frames.observer(latest, 7.0, {"samples": 4}, 3)
+    assert (msg["type"], msg["v"]) == ("frame", 1)
     cols = named(s, latest.row)
     parsed = protocol.parse_server(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
     assert isinstance(parsed, protocol.Frame)
@@ -235,8 +260,12 @@ def test_one_encoding_per_role_and_the_participant_first() -> None:
         participant = Slot("participant", log)
         for c in [*observers, participant]:
             b.add(c)
-        # Each joining client got the newest frame at once.
+        # Each joining client got the newest frame at once, as its role sees it.
         assert [r for r, _ in log] == ["observer"] * 3 + ["participant"]
+        joined = {r: protocol.parse_server(t) for r, t in log}
+        assert isinstance(joined["observer"], protocol.Frame) and joined["observer"].q
+        assert isinstance(joined["participant"], protocol.Frame)
+        assert joined["participant"].q is None and joined["participant"].k == 0
         log.clear()
         frames.built.clear()
         now[0] = tick(s, 5, 9)
@@ -286,10 +315,10 @@ def test_control_messages_reach_every_client_as_its_role_sees_them() -> None:
         b.add(Slot("participant", log))
         b.add(Slot("experimenter", log))
         log.clear()
-        b.send_all(lambda sees_all: {"type": "status", "all": sees_all, "x": np.float64(1.5)})
+        b.send_all(lambda sees_all: {"type": "status", "all": sees_all, "x": np.array([1.5])})
         assert sorted(log) == [
-            ("experimenter control", '{"type":"status","all":true,"x":1.5}'),
-            ("participant control", '{"type":"status","all":false,"x":1.5}'),
+            ("experimenter control", '{"type":"status","all":true,"x":[1.5]}'),
+            ("participant control", '{"type":"status","all":false,"x":[1.5]}'),
         ]
         log.clear()
         b.close_all(1000, "trial finished")
