@@ -227,13 +227,18 @@ def test_the_statuses_tell_observers_who_is_connected(tmp_path: Path) -> None:
     seen: list[tuple[str, str, bool]] = []
 
     def body(live: LiveTrial, watcher: Watcher) -> None:
+        live.status("before")  # nobody has joined yet
         client = _client()
         live.join(client)
         live.leave(client)
         seen.extend((m["reason"], m["state"], m["participant_connected"]) for m in watcher.statuses)
 
     events, _ = seated(tmp_path, body)
-    assert seen == [("connect", "created", True), ("disconnect", "created", False)]
+    assert seen == [
+        ("before", "created", False),
+        ("connect", "created", True),
+        ("disconnect", "created", False),
+    ]
     disconnect = next(e for e in events if e["kind"] == "disconnect")
     assert disconnect["policy"] == "pause" and "reason" not in disconnect
 
@@ -250,6 +255,34 @@ def test_the_continue_policy_lets_the_trial_run_on(tmp_path: Path) -> None:
     events, _ = seated(tmp_path, body, **{"display.on_disconnect": "continue"})
     assert [e["kind"] for e in events][:3] == ["connect", "start", "disconnect"]
     assert events[2]["policy"] == "continue"
+
+
+def test_a_leave_after_an_interruption_records_nothing(tmp_path: Path) -> None:
+    async def run() -> str:
+        recorder = Recorder(tmp_path / "hrn.db")
+        s = Scenario.parse(apply_overrides(FAST, {"sim.duration": 60.0}))
+        live = LiveTrial(record(s, None), s, recorder)
+        recorder.create_trial(live.record)
+        try:
+            client = _client()
+            live.join(client)
+            live.start()
+            await asyncio.to_thread(live.interrupt)
+            await asyncio.wait_for(live.finished.wait(), 10)
+            assert live.state == "interrupted"
+            live.leave(client)
+        finally:
+            await live.broadcaster.aclose()
+            recorder.close()
+        return live.id
+
+    tid = asyncio.run(run())
+    stored = Recorder(tmp_path / "hrn.db")
+    try:
+        kinds = [e["kind"] for e in stored.events(tid)]
+    finally:
+        stored.close()
+    assert "disconnect" not in kinds and kinds[-1] == "interrupted"
 
 
 def test_a_leave_after_the_end_records_nothing(tmp_path: Path) -> None:
@@ -310,6 +343,7 @@ def test_the_model_that_takes_over_drives_with_the_live_gain_and_vmax(tmp_path: 
         assert (live.model.gain, live.model.vmax) == (2.0, 0.5)
         assert live._input(0.0, np.zeros(2))[2] == -1
         assert watcher.statuses[-1]["control"] == "model"
+        assert watcher.statuses[-1]["reason"] == "disconnect"
 
     events, _ = seated(tmp_path, body, **{"display.on_disconnect": "model"})
     takeover = next(e for e in events if e["kind"] == "model_takeover")
@@ -374,6 +408,6 @@ def test_an_autostart_on_robots_that_fails_leaves_the_trial_created(
     with caplog.at_level(logging.WARNING, logger="server.participant"):
         asyncio.run(run())
     assert calls == ["begin"]
-    assert "trial t1: autostart failed: rosbridge driver at ws://127.0.0.1:9: not ready" in (
-        caplog.text
-    )
+    assert caplog.messages == [
+        "trial t1: autostart failed: rosbridge driver at ws://127.0.0.1:9: not ready"
+    ]
