@@ -156,3 +156,90 @@ def test_a_trial_compared_with_itself_is_named_twice(pair: tuple[Recorded, Recor
     labels = [t.get_text() for t in fig.axes[1].get_legend().get_texts()]
     assert labels[:2] == ["no delay", "no delay (2)"]
     assert fig.get_suptitle() == "no delay vs no delay (2)"
+
+
+def test_the_layout_two_rows_of_plots_over_the_table(pair: tuple[Recorded, Recorded]) -> None:
+    a, b = pair
+    fig = comparison(a, b)
+    ax_xy, ax_e, ax_ux, ax_uy, _ = fig.axes
+    spec = ax_xy.get_subplotspec().get_gridspec()
+    assert (spec.nrows, spec.ncols) == (3, 2) and spec.get_height_ratios() == [1.25, 1.0, 0.42]
+    where = {
+        name: (list(ax.get_subplotspec().rowspan), list(ax.get_subplotspec().colspan))
+        for name, ax in zip(("xy", "e", "ux", "uy", "tab"), fig.axes, strict=True)
+    }
+    assert where == {
+        "xy": ([0], [0]),
+        "e": ([0], [1]),
+        "ux": ([1], [0]),
+        "uy": ([1], [1]),
+        "tab": ([2], [0, 1]),
+    }
+    assert ax_uy.get_shared_x_axes().joined(ax_ux, ax_uy)
+    assert ax_uy.get_shared_y_axes().joined(ax_ux, ax_uy)
+    assert (
+        ax_xy.title.get_fontsize() == ax_e.title.get_fontsize() == ax_ux.title.get_fontsize() == 10
+    )
+    assert fig._suptitle.get_fontsize() == 11
+    legend = ax_xy.get_legend()
+    assert legend.get_texts()[0].get_fontsize() == 7 and legend.get_frame().get_alpha() == 0.9
+    assert legend.get_frame().get_edgecolor()[3] == 0.0
+    legend_e = ax_e.get_legend()
+    assert legend_e._loc == 3 and legend_e.get_texts()[0].get_fontsize() == 7  # lower left
+    assert legend_e.get_frame().get_alpha() == 0.9
+
+
+def test_each_trials_curves_are_in_its_colour_over_its_time(
+    pair: tuple[Recorded, Recorded],
+) -> None:
+    a, b = pair
+    _, ax_e, ax_ux, ax_uy, _ = comparison(a, b).axes
+    for ax, col in ((ax_ux, 0), (ax_uy, 1)):
+        curves = [ln for ln in ax.lines if len(ln.get_xdata()) > 2]
+        assert [(to_hex(ln.get_color()), ln.get_linewidth()) for ln in curves] == [
+            (TRIAL_COLOURS[0], 1.0),
+            (TRIAL_COLOURS[1], 1.0),
+        ]
+        for ln, tr in zip(curves, pair, strict=True):
+            np.testing.assert_array_equal(ln.get_xydata(), np.column_stack([tr.t, tr.u[:, col]]))
+        zero = [ln for ln in ax.lines if to_hex(ln.get_color()) == "#bbbbbb"]
+        assert zero[0].get_linewidth() == 0.6
+    errors = [ln for ln in ax_e.lines if len(ln.get_xdata()) > 2]
+    assert [(to_hex(ln.get_color()), ln.get_linewidth()) for ln in errors] == [
+        (TRIAL_COLOURS[0], 1.2),
+        (TRIAL_COLOURS[1], 1.2),
+    ]
+    marks = [ln for ln in ax_e.lines if ln.get_linestyle() == ":"]
+    assert {ln.get_linewidth() for ln in marks} == {0.9}
+    tolerance = next(ln for ln in ax_e.lines if ln.get_label() == "tolerance")
+    assert to_hex(tolerance.get_color()) == "#777777" and tolerance.get_linewidth() == 0.8
+    assert ax_e.get_ylabel() == "max$_i\\,|q_i - q_r|$ [m]" and ax_e.yaxis.label.get_fontsize() == 8
+    note = ax_e.texts[0]
+    assert note.get_fontsize() == 7 and (note.get_ha(), note.get_va()) == ("left", "top")
+    assert note.xy == (pytest.approx(3.56), 1.0)
+
+
+def test_the_longer_trial_sets_the_time_axes_and_both_set_the_field(
+    pair: tuple[Recorded, Recorded],
+) -> None:
+    a, _ = pair  # 5 s
+    short = recorded("short", duration=0.2)
+    fig = comparison(a, short)
+    assert fig.axes[2].get_xlim() == (0.0, pytest.approx(4.99))
+    # The other trial's q_r, off the first trial's field (3.5 x 2.5 m), is in view too.
+    far = recorded(
+        "far",
+        duration=0.2,
+        field={"width": 5.0, "height": 4.0},
+        reference={"position": [4.5, 3.6], "tolerance": 0.05},
+    )
+    ax_xy = comparison(short, far).axes[0]
+    assert ax_xy.get_xlim()[1] > 4.5 and ax_xy.get_ylim()[1] > 3.6
+
+
+def test_the_obstacles_of_the_first_trial_are_drawn() -> None:
+    box = {"kind": "box", "min": [0.2, 0.2], "max": [0.5, 0.5]}
+    a = recorded("a", duration=0.1, obstacles=[box])
+    b = recorded("b", duration=0.1)
+    assert len(comparison(a, b).axes[0].patches) == 2  # the field's frame and the box
+    assert len(comparison(b, a).axes[0].patches) == 1

@@ -46,16 +46,48 @@ def test_the_command_line(folder: Path) -> None:
     assert (args.compare, args.out, args.server, args.token) == ("x", "o", "u", "t")
 
 
+def test_the_help_says_what_each_argument_is(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COLUMNS", "100")
+    parser = argparse.ArgumentParser(prog="hrn")
+    sub = parser.add_subparsers(dest="command")
+    plot.add_command(sub)
+    assert "    plot      draw the paper's figures of a trial (PNG)" in parser.format_help()
+    text = " ".join(sub.choices["plot"].format_help().split())
+    for said in (
+        "usage: hrn plot [-h] [--compare OTHER] [--out OUT] [--server URL] [--token TOKEN] "
+        "DIR_OR_TRIAL",
+        "Draw the paper's figures of a recorded trial: trajectories, x(t) and y(t), u_h(t), "
+        "the energy balance; with --compare, both trials overlaid. A trial is a folder written "
+        "by hrn run, or the id of a trial on a running server.",
+        "DIR_OR_TRIAL a folder with samples.csv and summary.json, or a server's trial id",
+        "--compare OTHER a second trial to compare with",
+        "--out OUT folder for the PNGs (default: the trial's folder, or ./TRIAL-figures for a "
+        "server's trial)",
+        "--server URL the server of a trial id (default HRN_URL, else http://127.0.0.1:8000)",
+        "--token TOKEN the experimenter token (default HRN_TOKEN)",
+    ):
+        assert said in text, said
+
+
 def test_write_draws_every_figure_and_the_comparison(
     folder: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Small figures of our own stand in for the paper's (test_figures draws those): one of
     # a pixel wide per figure, so that each file can be told from the others.
     widths = {"trajectories": 1.0, "positions": 2.0, "input": 3.0, "energy": 4.0}
-    figures = {name: (lambda tr, w=w: new_figure(w / DPI, 1 / DPI)) for name, w in widths.items()}
-    monkeypatch.setattr(plot, "FIGURES", figures)
-    monkeypatch.setattr(plot, "comparison", lambda a, b: new_figure(5 / DPI, 1 / DPI))
     trial = plot.load(folder)
+
+    def draw(tr: Recorded, w: float) -> Any:
+        assert tr is trial
+        return new_figure(w / DPI, 1 / DPI)
+
+    def compare(a: Recorded, b: Recorded) -> Any:
+        assert a is trial and b is trial
+        return new_figure(5 / DPI, 1 / DPI)
+
+    figures = {name: (lambda tr, w=w: draw(tr, w)) for name, w in widths.items()}
+    monkeypatch.setattr(plot, "FIGURES", figures)
+    monkeypatch.setattr(plot, "comparison", compare)
     written = plot.write(trial, tmp_path / "a" / "b", other=trial)
     names = [*widths, "compare"]
     assert written == [tmp_path / "a" / "b" / f"{n}.png" for n in names]
@@ -97,6 +129,7 @@ def test_the_pngs_go_beside_the_trial_unless_told(
     ]
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("fast: 2 figures in ") and out[0].endswith(" s")
+    assert 0.0 <= float(out[0].split(" in ")[1][:-2]) < 600  # seconds it took, not a clock
     assert out[1:3] == [f"  wrote {folder / 'one.png'}", f"  wrote {folder / 'two.png'}"]
     # A server's trial: into TRIAL-figures here.
     monkeypatch.chdir(tmp_path)
@@ -124,10 +157,14 @@ def test_a_trial_id_is_fetched_from_the_server_with_the_token(
     monkeypatch.setenv("HRN_TOKEN", "env-token")
     assert plot.cmd_plot(parse("0123456789ab")) == 0
     assert plot.cmd_plot(parse("0123456789ab", "--server", "http://x:1", "--token", "t2")) == 0
+    argv = ("0123456789ab", "--compare", "ba9876543210", "--server", "http://y:2")
+    assert plot.cmd_plot(parse(*argv)) == 0
     assert fetched == [
         ("http://127.0.0.1:8000", "t1", "0123456789ab"),
         ("http://lab:9000", "env-token", "0123456789ab"),
         ("http://x:1", "t2", "0123456789ab"),
+        ("http://y:2", "env-token", "0123456789ab"),
+        ("http://y:2", "env-token", "ba9876543210"),
     ]
 
 
