@@ -4,6 +4,7 @@ stay in the database (issue 8, item 11), against a real ``hrn serve``."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
@@ -36,6 +37,9 @@ def test_the_eviction_time_comes_from_the_environment(monkeypatch: pytest.Monkey
     assert idle_evict_from_env() == IDLE_EVICT == 600.0
     monkeypatch.setenv("HRN_IDLE_EVICT", "2.5")
     assert idle_evict_from_env() == 2.5
+    for fine in ("0", "0.5"):  # zero: evict at once
+        monkeypatch.setenv("HRN_IDLE_EVICT", fine)
+        assert idle_evict_from_env() == float(fine)
     for bad in ("soon", "-1", "inf", "nan"):
         monkeypatch.setenv("HRN_IDLE_EVICT", bad)
         with pytest.raises(ValueError, match=r"HRN_IDLE_EVICT=.*expected a number of seconds"):
@@ -170,7 +174,7 @@ def test_a_created_trial_is_stored_and_live(tmp_path: Path) -> None:
         assert live.state == "created" and live.control == "model"
         assert len(live.id) == 12 and int(live.id, 16) >= 0
         rec = live.record
-        assert len(rec.token) >= 32 and len(rec.observer_token) >= 32
+        assert len(rec.token) == len(rec.observer_token) == 32  # 24 random bytes each
         assert rec.token != rec.observer_token
         other = await create(trials)
         assert other.id != live.id and other.record.token != rec.token
@@ -217,6 +221,9 @@ def test_a_trial_the_database_cannot_store_leaves_nothing_behind(tmp_path: Path)
         with pytest.raises(Unavailable, match=r"cannot create a trial: storage: .*readonly"):
             await create(trials)
         assert trials.all_live() == []
+        with pytest.raises(Unavailable) as info:  # failing already: refused before building
+            await create(trials)
+        assert str(info.value).startswith("cannot create a trial: storage: ")
         await spin()
         assert [t for t in asyncio.all_tasks() if t.get_name() == "broadcast"] == []
         recorder.submit(lambda c: c.execute("PRAGMA query_only = OFF"))
@@ -231,14 +238,18 @@ def test_a_trial_the_database_cannot_store_leaves_nothing_behind(tmp_path: Path)
         stored.close()
 
 
-def test_an_earlier_bad_write_does_not_stop_a_creation(tmp_path: Path) -> None:
+def test_an_earlier_bad_write_does_not_stop_a_creation(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     async def body(trials: Trials, recorder: Recorder) -> None:
         def bad(c: Any) -> None:
             raise ValueError("a bad job")
 
         recorder.submit(bad)
-        live = await create(trials)
+        with caplog.at_level(logging.ERROR, logger="server.registry"):
+            live = await create(trials)
         assert trials.all_live() == [live]
+        assert caplog.messages == [f"creating trial {live.id}: an earlier write failed"]
 
     stored = in_loop(tmp_path, body)
     try:
@@ -248,8 +259,10 @@ def test_an_earlier_bad_write_does_not_stop_a_creation(tmp_path: Path) -> None:
 
 
 def test_an_idle_created_trial_is_evicted_after_exactly_its_time(
-    tmp_path: Path, clock: Clock
+    tmp_path: Path, clock: Clock, caplog: pytest.LogCaptureFixture
 ) -> None:
+    ids: list[str] = []
+
     async def body(trials: Trials, recorder: Recorder) -> None:
         live = await create(trials)
         closed: list[str] = []
@@ -260,8 +273,10 @@ def test_an_idle_created_trial_is_evicted_after_exactly_its_time(
         assert trials.all_live() == [live]
         assert clock.sleeps and set(clock.sleeps) == {2.5}  # a quarter of HRN_IDLE_EVICT
         clock.now = 10.0
-        await spin()
+        with caplog.at_level(logging.INFO, logger="server.registry"):
+            await spin()
         assert trials.all_live() == [] and closed == ["plant"]
+        assert caplog.messages == [f"trial {live.id}: evicted from memory after 10 s unused"]
         assert live.broadcaster._task is None and live.finished_task is not None
         await spin()
         assert live.finished_task.cancelled()
@@ -269,14 +284,21 @@ def test_an_idle_created_trial_is_evicted_after_exactly_its_time(
         again = trials.live(live.id)
         assert again is not None and again is not live and again.state == "created"
         assert trials.all_live() == [again] and trials.live(live.id) is again
+        await asyncio.to_thread(again.stop)  # it records as any trial does
+        ids.append(live.id)
 
-    in_loop(tmp_path, body).close()
+    stored = in_loop(tmp_path, body)
+    try:
+        assert [e["kind"] for e in stored.events(ids[0])][-2:] == ["stop", "finish"]
+    finally:
+        stored.close()
 
 
 @pytest.mark.parametrize("busy", ["client", "participant", "connecting"])
 def test_a_created_trial_in_use_stays(tmp_path: Path, clock: Clock, busy: str) -> None:
     async def body(trials: Trials, recorder: Recorder) -> None:
         live = await create(trials)
+        await spin()  # the watch starts: idle since 0 s
         client = Client("participant" if busy == "participant" else "observer", nothing, nothing)
         if busy == "client":
             live.broadcaster.add(client)
@@ -404,6 +426,20 @@ def test_a_registry_made_outside_a_loop_ignores_storage_news(tmp_path: Path) -> 
         recorder.close()
 
 
+def test_news_after_the_loop_has_closed_is_ignored(tmp_path: Path) -> None:
+    recorder = Recorder(tmp_path / "hrn.db")
+    try:
+
+        async def make() -> Trials:
+            return Trials(recorder, idle_evict=1.0)
+
+        trials = asyncio.run(make())  # its loop is closed when this returns
+        trials._storage_changed("storage: x")
+        trials.halt_robots_threadsafe()
+    finally:
+        recorder.close()
+
+
 def test_the_idle_time_defaults_to_the_environment(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -429,7 +465,9 @@ def test_a_stored_trial_whose_scenario_no_longer_parses_names_it(tmp_path: Path)
     in_loop(tmp_path, body).close()
 
 
-def test_a_shutdown_zeroes_robots_first_then_interrupts_and_closes(tmp_path: Path) -> None:
+def test_a_shutdown_zeroes_robots_first_then_interrupts_and_closes(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     views: dict[str, str] = {}
     closes: dict[str, tuple[int, str]] = {}
 
@@ -441,8 +479,9 @@ def test_a_shutdown_zeroes_robots_first_then_interrupts_and_closes(tmp_path: Pat
 
     async def body(trials: Trials, recorder: Recorder) -> None:
         table = {"kind": "rosbridge", "mode": "closed", "url": "ws://127.0.0.1:9"}
-        robots = await create(trials, **{"driver": table})
         sim = await create(trials, "proportional:gain=1.0", **{"sim.duration": 60.0})
+        robots = await create(trials, **{"driver": table})
+        other = await create(trials, **{"driver": table})
         # On robots, as if started (the runner is not: nothing connects in this test).
         robots.state = "running"
         sim.start()
@@ -453,16 +492,26 @@ def test_a_shutdown_zeroes_robots_first_then_interrupts_and_closes(tmp_path: Pat
             live.broadcaster.add(client)
             pumps.append(asyncio.create_task(client.pump()))
         views.update(robots=robots.id, sim=sim.id)
-        trials.halt_robots_threadsafe("test: halt")
-        await spin()
+        with caplog.at_level(logging.WARNING, logger="server.registry"):
+            trials.halt_robots_threadsafe("test: halt")
+            await spin()
         assert robots.closing and not sim.closing
         assert (robots.state, robots.pause_reason, robots.paused_by) == (
             "paused",
             "test: halt",
             "server",
         )
+        assert caplog.messages == [f"trial {robots.id}: robots zeroed, trial paused: test: halt"]
         trials.halt_robots()  # paused already: stays as it is
         assert robots.pause_reason == "test: halt"
+        other.state = "running"
+        trials.halt_robots_threadsafe()
+        await spin()
+        assert other.pause_reason == "the server is shutting down"
+        other.state = "paused"
+        other.pause_reason = None
+        trials.halt_robots()
+        assert other.pause_reason is None
         await trials.shutdown()
         await asyncio.wait_for(asyncio.gather(*pumps), 10)
         assert sim.state == "interrupted" and sim.broadcaster._task is None

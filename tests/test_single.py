@@ -73,9 +73,13 @@ def test_the_trajectories_of_every_robot_z_and_q_r(trial: Recorded) -> None:
     np.testing.assert_allclose(start.get_edgecolors(), colours)
     assert len(start.get_facecolors()) == 0 and list(start.get_sizes()) == [36]
     np.testing.assert_allclose(end.get_facecolors(), colours)
+    assert list(end.get_sizes()) == [36] and list(start.get_linewidths()) == [1.0]
+    assert list(end.get_linewidths()) == [1.2]
+    assert len(end.get_paths()[0].vertices) == 4  # an x: two strokes; a circle has more
     assert start.get_zorder() == end.get_zorder() == 6
     assert ax.get_xlabel() == "x [m]" and ax.get_ylabel() == "y [m]"
     assert ax.get_title() == r"fast \$1: trajectories of $q_i$ and $z$"
+    assert ax.title.get_fontsize() == 10
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert legend == [*names, "$z$ (mean of accessible)", "$q_r$", "start", "end", "obstacle"]
     assert len(ax.patches) == 2  # the field's frame and the obstacle
@@ -87,6 +91,14 @@ def test_without_obstacles_the_legend_has_none(trial: Recorded) -> None:
     assert legend[-2:] == ["start", "end"] and len(ax.patches) == 1
 
 
+def test_eight_robots_still_have_a_colour_each() -> None:
+    eight = recorded(robots={"count": 8, "accessible": [1, 2]})
+    ax = trajectories(eight).axes[0]
+    assert [to_hex(ln.get_color()) for ln in ax.lines[:8]] == [robot_colour(i, 8) for i in range(8)]
+    assert not [c for c in ax.collections if isinstance(c, LineCollection)]
+    assert len(positions(eight).axes[0].lines) == 8 + 2
+
+
 def test_many_robots_are_drawn_grey_with_one_legend_entry() -> None:
     many = recorded(robots={"count": 9, "accessible": [1, 2]})
     ax = trajectories(many).axes[0]
@@ -96,6 +108,8 @@ def test_many_robots_are_drawn_grey_with_one_legend_entry() -> None:
     assert to_hex(grey.get_colors()[0]) == "#9a9a9a" and list(grey.get_linewidths()) == [0.5]
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert legend[0] == "robots 1-9" and not any(t.startswith("robot ") for t in legend)
+    entry = ax.lines[0]
+    assert to_hex(entry.get_color()) == "#9a9a9a" and entry.get_linewidth() == 0.8
     xy = positions(many).axes
     for c, ax in enumerate(xy):
         (col,) = [k for k in ax.collections if isinstance(k, LineCollection)]
@@ -117,7 +131,9 @@ def test_x_and_y_over_time_with_q_r_dashed(trial: Recorded) -> None:
         for i in range(6):
             np.testing.assert_array_equal(ax.lines[i].get_xydata()[:, 1], trial.q[:, i, c])
             np.testing.assert_array_equal(ax.lines[i].get_xydata()[:, 0], trial.t)
-        np.testing.assert_array_equal(ax.lines[6].get_xydata()[:, 1], trial.z[:, c])
+        np.testing.assert_array_equal(
+            ax.lines[6].get_xydata(), np.column_stack([trial.t, trial.z[:, c]])
+        )
         assert list(ax.lines[7].get_ydata()) == [trial.q_r[c]] * 2
         assert ax.get_xlim() == (0.0, pytest.approx(0.29))
         assert (ax.get_xlabel(), ax.get_ylabel(), ax.get_title()) == (
@@ -127,7 +143,9 @@ def test_x_and_y_over_time_with_q_r_dashed(trial: Recorded) -> None:
         )
     (legend,) = fig.legends
     assert [t.get_text() for t in legend.get_texts()][-2:] == ["$z$", "$q_r$"]
-    assert fig.get_suptitle() == r"fast \$1: positions"
+    assert fig.get_suptitle() == r"fast \$1: positions" and fig._suptitle.get_fontsize() == 10
+    assert all(ax.title.get_fontsize() == 10 for ax in fig.axes)
+    assert legend.get_frame_on() is False and legend.get_texts()[0].get_fontsize() == 7
 
 
 def test_the_human_input_per_axis(trial: Recorded) -> None:
@@ -147,7 +165,7 @@ def test_the_human_input_per_axis(trial: Recorded) -> None:
     )
     assert list(ax.lines[2].get_ydata()) == [0.0, 0.0]
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("t [s]", "$u_h$ [m/s]")
-    assert ax.get_title() == r"fast \$1: human input"
+    assert ax.get_title() == r"fast \$1: human input" and ax.title.get_fontsize() == 10
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["$u_{h,x}$", "$u_{h,y}$"]
 
 
@@ -160,11 +178,19 @@ def test_the_energy_balance_and_its_largest_excess(trial: Recorded) -> None:
         ("$S - S(0)$ (stored)", "#2ca02c", 1.2, "-"),
     ]
     stored = trial.storage - trial.s0
-    np.testing.assert_array_equal(ax.lines[0].get_ydata(), trial.supply)
+    np.testing.assert_array_equal(
+        ax.lines[0].get_xydata(), np.column_stack([trial.t, trial.supply])
+    )
     np.testing.assert_array_equal(ax.lines[1].get_ydata(), stored)
     np.testing.assert_array_equal(ax.lines[1].get_xdata(), trial.t)
     (band,) = [c for c in ax.collections if isinstance(c, PolyCollection)]
     assert band.get_alpha() == 0.12 and band.get_label() == "$W - (S - S(0))$"
+    # Between S - S(0) and W, over t: its outline runs along both curves.
+    outline = band.get_paths()[0].vertices
+    assert outline[:, 0].min() == 0.0 and outline[:, 0].max() == pytest.approx(0.29)
+    assert outline[:, 1].max() == pytest.approx(max(stored.max(), trial.supply.max()))
+    assert outline[:, 1].min() == pytest.approx(min(stored.min(), trial.supply.min()))
+    assert to_hex(band.get_facecolor()[0]) == "#2ca02c" and list(band.get_linewidths()) == [0]
     excess = float((stored - trial.supply).max())
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
     assert legend == [
@@ -175,6 +201,7 @@ def test_the_energy_balance_and_its_largest_excess(trial: Recorded) -> None:
     ]
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("t [s]", "energy [m$^2$]")
     assert ax.get_title() == r"fast \$1: energy balance" and ax.get_xlim()[1] == pytest.approx(0.29)
+    assert ax.title.get_fontsize() == 10
 
 
 def test_each_figure_renders_by_its_name(trial: Recorded) -> None:
