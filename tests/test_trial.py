@@ -334,6 +334,42 @@ def test_an_error_in_the_tick_interrupts_the_trial_and_says_what(tmp_path: Path)
     assert rec is not None and rec.state == "interrupted" and rec.ticks == 6
 
 
+def test_only_observers_hear_whether_the_participant_is_connected(tmp_path: Path) -> None:
+    async def body(live: LiveTrial, watcher: Watcher) -> None:
+        seated = Watcher("participant")
+        live.broadcaster.clients.add(seated)
+        live.seat.client = seated
+        live.status("x")
+        assert watcher.statuses[-1]["participant_connected"] is True
+        assert "participant_connected" not in seated.statuses[-1]
+        assert seated.statuses[-1] == {
+            "type": "status",
+            "v": 1,
+            "state": "created",
+            "t": 0.0,
+            "control": "human",
+            "reason": "x",
+        }
+
+    lived(tmp_path, body)
+
+
+def test_a_plant_that_fails_to_close_does_not_stop_the_end(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    async def body(live: LiveTrial, watcher: Watcher) -> None:
+        def broken() -> None:
+            raise OSError("port gone")
+
+        live.sim.plant.close = broken  # type: ignore[method-assign]
+        await asyncio.to_thread(live.stop)
+        await ended(live)
+        assert live.state == "finished"
+
+    lived(tmp_path, body)
+    assert "trial t1: closing the plant failed" in caplog.text
+
+
 def test_no_model_and_zero_control_give_zero_input(tmp_path: Path) -> None:
     async def body(live: LiveTrial, watcher: Watcher) -> None:
         z = np.array([1.0, 2.0])
@@ -374,7 +410,8 @@ def test_a_simulated_trial_begins_at_once_and_a_robot_one_only_through_begin(
 def test_a_read_only_database_refuses_a_start(tmp_path: Path) -> None:
     async def body(live: LiveTrial, watcher: Watcher) -> None:
         live.recorder.submit(lambda c: c.execute("PRAGMA query_only = ON"))
-        live.recorder.submit(lambda c: c.execute("INSERT INTO events VALUES (1)"))
+        # A write that fails (and is dropped, not kept for later): the storage fails.
+        live.recorder.create_trial(dataclasses.replace(live.record, id="t2"), retry=False)
         live.recorder.flush()
         with pytest.raises(Unavailable, match="cannot start trial t1: storage"):
             await live.begin()
@@ -485,7 +522,8 @@ class Hardware(KinematicPlant):
 
 
 class Driver:
-    tick_health = Health(True)
+    def __init__(self) -> None:
+        self.tick_health = Health(True)
 
     def health(self) -> Health:
         return Health(True)
@@ -518,8 +556,12 @@ def test_a_closed_trial_starts_from_the_measured_poses_and_zeroes_the_robots(
 ) -> None:
     async def body(live: LiveTrial, watcher: Watcher) -> None:
         first = live.sim
+        closed: list[str] = []
+        first.plant.close = lambda: closed.append("simulated")  # type: ignore[method-assign]
         await live.begin()
         assert live.state == "running" and live.robots is not None and live.sim is not first
+        assert closed == ["simulated"]  # the simulated plant is let go for the robots'
+        assert live.broadcaster.frames.s0 == live.sim.s0 and live.broadcaster.trail.points == []
         assert live.scenario.robots.initial == (2.65, 1.6)
         assert live.current.robots.initial == (2.65, 1.6)
         assert live.record.scenario["robots"]["initial"] == [2.65, 1.6]
@@ -530,10 +572,22 @@ def test_a_closed_trial_starts_from_the_measured_poses_and_zeroes_the_robots(
         assert live.robots.plant.log == ["halt"]  # type: ignore[attr-defined]
         live.resume()
         live.estop()
+        live.resume()
+        # A tick whose command did not reach the robots: the trial pauses, by the driver.
+        live.robots.driver.tick_health = Health(False, "link lost: test")  # type: ignore[attr-defined]
+        for _ in range(500):
+            if live.state == "paused":
+                break
+            await asyncio.sleep(0.01)
+        assert (live.state, live.pause_reason, live.paused_by) == (
+            "paused",
+            "driver: link lost: test",
+            "driver",
+        )
         await asyncio.to_thread(live.stop)
 
     live, events, rec, log = robot_trial(tmp_path, monkeypatch, "closed", body)
-    assert log == ["halt", "halt", "close"]
+    assert log[:2] == ["halt", "halt"] and log[-1] == "close"
     driver = events[0]
     assert driver["kind"] == "driver" and driver["event"] == "ready"
     assert driver["message"] == "test robots: ready (closed mode)"
