@@ -1,0 +1,88 @@
+"""The app in the test process, without a socket: ``create_app`` of a tmp-folder Settings
+behind Starlette's TestClient (an ``httpx.Client`` whose transport calls the ASGI app, with
+the lifespan run and websockets through ``websocket_connect``). For the fast tests of the
+api modules, which mutation testing runs (docs/testing.md); the live-server tests that need
+a real socket or process use ``tests/servers.py``."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fastapi.testclient import TestClient
+from starlette.testclient import WebSocketTestSession
+
+from server.api.app import create_app
+from server.api.deps import Server
+from tests.servers import TOKEN, settings, trial_token
+
+#: The address the in-process app says it is bound to; TestClient sends it as ``Host``.
+BASE = "http://127.0.0.1:8000"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@dataclass
+class App:
+    """An app running in this process: its REST client, its folders, its state."""
+
+    http: TestClient
+    tmp: Path
+
+    @property
+    def server(self) -> Server:
+        server: Server = self.http.app.state.server  # type: ignore[attr-defined]
+        return server
+
+    def create(self, scenario: Any = "fast", **body: Any) -> dict[str, Any]:
+        r = self.http.post("/api/trials", json={"scenario": scenario, **body})
+        assert r.status_code == 201, r.text
+        out: dict[str, Any] = r.json()
+        return out
+
+    def act(self, trial: str, action: str) -> dict[str, Any]:
+        r = self.http.post(f"/api/trials/{trial}/{action}")
+        assert r.status_code == 200, r.text
+        out: dict[str, Any] = r.json()
+        return out
+
+    def trial(self, trial: str) -> dict[str, Any]:
+        r = self.http.get(f"/api/trials/{trial}")
+        assert r.status_code == 200, r.text
+        out: dict[str, Any] = r.json()
+        return out
+
+    def wait_state(self, trial: str, state: str, timeout: float = 20.0) -> dict[str, Any]:
+        end = time.monotonic() + timeout
+        while True:
+            view = self.trial(trial)
+            if view["state"] == state:
+                return view
+            assert time.monotonic() < end, f"trial {trial} is {view['state']}, not {state}"
+            time.sleep(0.02)
+
+    def ws(
+        self,
+        trial: dict[str, Any],
+        role: str = "participant",
+        token: str | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> WebSocketTestSession:
+        tok = (
+            token if token is not None else (trial_token(trial) if role == "participant" else TOKEN)
+        )
+        return self.http.websocket_connect(
+            f"/ws/trials/{trial['id']}?role={role}&token={tok}", headers=dict(headers or {})
+        )
+
+
+@contextlib.contextmanager
+def in_process(tmp: Path, auth: bool = True, **kw: Any) -> Iterator[App]:
+    """The app of ``settings(tmp, 8000, **kw)`` with its lifespan running; its client sends
+    the experimenter token unless ``auth`` is false."""
+    app = create_app(settings(tmp, 8000, **kw))
+    with TestClient(app, base_url=BASE, headers=AUTH if auth else None) as http:
+        yield App(http, tmp)
