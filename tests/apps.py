@@ -7,14 +7,17 @@ a real socket or process use ``tests/servers.py``."""
 from __future__ import annotations
 
 import contextlib
+import json
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import anyio
 from fastapi.testclient import TestClient
 from starlette.testclient import WebSocketTestSession
+from starlette.websockets import WebSocketDisconnect
 
 from server.api.app import create_app
 from server.api.deps import Server
@@ -86,3 +89,33 @@ def in_process(tmp: Path, auth: bool = True, **kw: Any) -> Iterator[App]:
     app = create_app(settings(tmp, 8000, **kw))
     with TestClient(app, base_url=BASE, headers=AUTH if auth else None) as http:
         yield App(http, tmp)
+
+
+def message(ws: WebSocketTestSession, kind: str | None = None, timeout: float = 5.0) -> Any:
+    """The next message the server sent on ``ws`` (of ``kind``, skipping others), parsed;
+    ``WebSocketDisconnect`` (with its code and reason) once the server closed it; an
+    assertion error after ``timeout`` s without one."""
+    end = time.monotonic() + timeout
+
+    async def get() -> Any:
+        with anyio.fail_after(max(0.01, end - time.monotonic())):
+            return await ws._send_rx.receive()
+
+    while True:
+        try:
+            msg = ws.portal.call(get)
+        except TimeoutError:
+            raise AssertionError(f"no {kind or 'message'} within {timeout} s") from None
+        ws._raise_on_close(msg)
+        data = json.loads(msg["text"])
+        if kind is None or data["type"] == kind:
+            return data
+
+
+def closed(ws: WebSocketTestSession, timeout: float = 5.0) -> WebSocketDisconnect:
+    """Read until the server closes ``ws``; the close (``.code``, ``.reason``)."""
+    try:
+        while True:
+            message(ws, timeout=timeout)
+    except WebSocketDisconnect as close:
+        return close

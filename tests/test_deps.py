@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from server.api.deps import Settings, host_name
 from server.cli import main
+from tests.apps import in_process
 
 
 @pytest.mark.parametrize(
@@ -59,3 +62,85 @@ def test_public_url_and_allowed_hosts_from_the_environment(
 def test_hrn_serve_refuses_a_bad_public_url(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["serve", "--public-url", "ftp://lab", "--allowed-host", "x"]) == 2
     assert "expected http(s)://" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("header", ["::1", "fe80::1", "[::1", "LAB.local"])
+def test_a_host_header_without_a_port_is_its_name(header: str) -> None:
+    assert host_name(header) == header.lower()
+
+
+def test_the_allowed_hosts_are_the_loopback_names_the_bind_address_and_the_given_ones() -> None:
+    assert Settings(host="127.0.0.1", token="t").hosts() == {"localhost", "127.0.0.1", "::1"}
+    s = Settings(
+        host="10.0.0.5",
+        token="t",
+        allowed_hosts=(" Lab.Local ", "[fe80::1]", " ", "Xen.lab"),
+        public_url="http://Proxy.Example:8080/hrn",
+    )
+    assert s.hosts() == {
+        "localhost",
+        "127.0.0.1",
+        "::1",
+        "10.0.0.5",
+        "lab.local",
+        "fe80::1",
+        "proxy.example",
+        "xen.lab",
+    }
+
+
+def test_a_public_url_keeps_its_path_and_gets_one_slash() -> None:
+    for url in ("http://lab.example/LAB-X", "http://lab.example/LAB-X/"):
+        assert Settings(public_url=url, token="t").link_base("http", None) == (
+            "http://lab.example/LAB-X/"
+        )
+
+
+def test_every_setting_comes_from_its_environment_variable(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    env = {
+        "HRN_HOST": "10.0.0.5",
+        "HRN_PORT": "8123",
+        "HRN_SCENARIOS": str(tmp_path / "user"),
+        "HRN_DB": str(tmp_path / "x.db"),
+        "HRN_TOKEN": "from-env",
+        "HRN_SHIPPED": str(tmp_path / "shipped"),
+        "HRN_WEB": str(tmp_path / "web"),
+        "HRN_PUBLIC_URL": "http://lab.example",
+        "HRN_ALLOWED_HOSTS": "a,b",
+    }
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    assert Settings.from_env() == Settings(
+        host="10.0.0.5",
+        port=8123,
+        scenarios=tmp_path / "user",
+        db=tmp_path / "x.db",
+        token="from-env",
+        shipped=tmp_path / "shipped",
+        web=tmp_path / "web",
+        public_url="http://lab.example",
+        allowed_hosts=("a", "b"),
+    )
+    # what the command line gives wins; None means "not given"
+    given = Settings.from_env(port=9000, token=None)
+    assert given.port == 9000 and given.token == "from-env"
+
+
+def test_a_setting_that_does_not_convert_is_named_with_what_was_expected(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("HRN_PORT", "eighty")
+    with pytest.raises(ValueError) as err:
+        Settings.from_env()
+    assert str(err.value) == "HRN_PORT='eighty': expected int"
+    assert err.value.__cause__ is None
+
+
+def test_two_apps_in_one_process_never_share_a_trial(tmp_path: Path) -> None:
+    with in_process(tmp_path / "a") as a, in_process(tmp_path / "b") as b:
+        trial = a.create()
+        assert [t["id"] for t in a.http.get("/api/trials").json()] == [trial["id"]]
+        assert b.http.get("/api/trials").json() == []
+        assert a.server is not b.server and a.server.settings.db != b.server.settings.db

@@ -3,7 +3,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -14,10 +17,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from starlette.testclient import WebSocketTestSession
+from starlette.websockets import WebSocketDisconnect
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 from server import protocol
+from server.api import stream
+from server.api.stream import REPLY_RATE, _reason
+from server.command import Flood
+from tests.apps import App, closed, in_process, message
 from tests.servers import Live, recv, send, thread_server, trial_token
 
 ROBOT_KEYS = {"q", "eta", "xi", "energy", "metrics", "overruns"}
@@ -503,3 +512,267 @@ def test_replies_to_a_burst_of_bad_messages_are_limited(live: Live) -> None:
         assert 1 <= errors <= REPLY_RATE * (1 + elapsed)
         still_live(live, trial, p)
     live.act(trial["id"], "stop")
+
+
+# -- the same websocket in the test process (tests/apps.py): fast, for mutation testing --
+
+
+@pytest.fixture
+def app(tmp_path: Path) -> Iterator[App]:
+    with in_process(tmp_path) as running:
+        yield running
+
+
+def _refusal(ws: WebSocketTestSession) -> tuple[dict[str, Any], WebSocketDisconnect]:
+    err = message(ws)
+    assert err["type"] == "error"
+    return err, closed(ws)
+
+
+def _cmd(seq: int, vx: float = 0.1, vy: float = 0.0) -> str:
+    return protocol.command(seq, (vx, vy))
+
+
+def test_in_process_each_refusal_says_why_then_closes_with_1008(app: App) -> None:
+    trial = app.create()
+    cases: list[tuple[dict[str, Any], str, str | None, str, str]] = [
+        ({**trial, "id": "nope"}, "observer", None, "not-found", "no trial with id 'nope'"),
+        (trial, "participant", "", "forbidden", "role participant needs ?token=: the trial's"),
+        (trial, "admin", None, "forbidden", "role must be participant, observer or exp"),
+        (trial, "experimenter", "wrong", "forbidden", "the token does not open role exp"),
+    ]
+    for target, role, token, code, start in cases:
+        with app.ws(target, role, token=token) as ws:
+            err, close = _refusal(ws)
+        assert (err["code"], close.code) == (code, 1008), (role, err)
+        assert err["message"].startswith(start), err
+        assert close.reason == err["message"][:123]
+
+
+def test_in_process_a_long_refusal_is_cut_to_123_bytes_in_the_close(app: App) -> None:
+    trial = app.create()
+    with app.ws(trial, headers={"origin": "http://" + "e" * 200 + ".example"}) as ws:
+        err, close = _refusal(ws)
+    assert len(err["message"].encode()) > 123
+    assert close.reason == err["message"].encode()[:123].decode()
+
+
+def test_a_close_reason_never_splits_a_character() -> None:
+    assert _reason("é" * 100) == "é" * 61  # 122 bytes: the 62nd would need 124
+    assert _reason("short") == "short"
+
+
+def test_in_process_a_trial_that_ended_points_to_its_data(app: App) -> None:
+    tid = app.create()["id"]
+    app.act(tid, "stop")
+    trial = {"id": tid}
+    with app.ws(trial, "observer") as ws:
+        err, _ = _refusal(ws)
+    assert err == {
+        "type": "error",
+        "v": 1,
+        "code": "not-found",
+        "message": f"trial {tid} is finished: nothing to stream; its data is at "
+        f"/api/trials/{tid}/samples.csv",
+    }
+    rec = app.server.recorder.trial(app.create()["id"])
+    assert rec is not None
+    old = dataclasses.replace(rec, id="old", state="interrupted", token="a", observer_token="b")
+    app.server.recorder.create_trial(old)
+    app.server.recorder.flush()
+    with app.ws({"id": "old"}, "observer") as ws:
+        err, _ = _refusal(ws)
+    assert err["message"].startswith("trial old is interrupted: nothing to stream")
+
+
+def test_in_process_a_model_driven_trial_and_a_second_participant_are_refused(
+    app: App,
+) -> None:
+    driven = app.create(operator="proportional")
+    with app.ws(driven) as ws:
+        err, _ = _refusal(ws)
+    assert (err["code"], err["message"]) == (
+        "model-driven",
+        f"trial {driven['id']} is driven by operator model 'proportional'",
+    )
+    with app.ws(driven, "observer") as ws:  # watching it is fine
+        assert message(ws)["type"] == "hello"
+    trial = app.create()
+    with app.ws(trial) as first:
+        assert message(first, "hello")["role"] == "participant"
+        with app.ws(trial) as second:
+            err, _ = _refusal(second)
+        assert (err["code"], err["message"]) == (
+            "busy",
+            f"trial {trial['id']} already has a participant connected",
+        )
+        with app.ws(trial, "observer") as o:  # observers are not participants
+            assert message(o)["type"] == "hello"
+
+
+def test_in_process_each_role_gets_its_hello_then_frames(app: App) -> None:
+    trial = app.create()
+    for role in ("participant", "observer", "experimenter"):
+        with app.ws(trial, role) as ws:
+            hello = message(ws)
+            assert (hello["type"], hello["role"]) == ("hello", role)
+            assert message(ws, "frame")["k"] == 0  # the newest frame at once
+
+
+def test_in_process_a_participant_joins_and_leaves_its_trial(app: App) -> None:
+    trial = app.create()
+    tid = trial["id"]
+    with app.ws(trial, "observer") as o:
+        message(o, "hello")
+        with app.ws(trial) as p:
+            message(p, "hello")
+            assert app.trial(tid)["participant_connected"] is True
+            assert app.trial(tid)["clients"] == 2
+        status = message(o, "status")
+        assert status["participant_connected"] is True  # the join
+        status = message(o, "status")
+        assert status["participant_connected"] is False  # the leave
+        assert app.trial(tid)["clients"] == 1
+    kinds = [e["kind"] for e in app.http.get(f"/api/trials/{tid}/events").json()]
+    assert kinds == ["created", "connect", "disconnect"]
+    assert app.trial(tid)["clients"] == 0
+
+
+def test_in_process_commands_are_applied_and_echoed_and_others_are_read_only(
+    app: App,
+) -> None:
+    trial = app.create()
+    tid = trial["id"]
+    app.act(tid, "start")
+    with app.ws(trial) as p, app.ws(trial, "observer") as o:
+        message(p, "hello")
+        message(o, "hello")
+        p.send_text(_cmd(3, 3.0, 4.0))  # 5 m/s: clamped to vmax = 1
+        frame = message(p, "frame")
+        while frame["seq"] != 3:
+            frame = message(p, "frame")
+        assert frame["u"] == pytest.approx([0.6, 0.8])
+        p.send_bytes(_cmd(4, 0.1, -0.05).encode())  # a binary message is read the same
+        while frame["seq"] != 4:
+            frame = message(p, "frame")
+        assert frame["u"] == [0.1, -0.05]
+        o.send_text(_cmd(5))
+        assert message(o, "error") == {
+            "type": "error",
+            "v": 1,
+            "code": "read-only",
+            "message": "role observer is read-only: only the participant sends commands",
+        }
+    app.act(tid, "stop")
+    cmds = app.http.get(f"/api/trials/{tid}/commands").json()
+    assert [(c["seq"], c["status"]) for c in cmds] == [(3, "clamped"), (4, "ok")]
+
+
+def test_in_process_pings_are_answered_and_bad_messages_named(app: App) -> None:
+    trial = app.create()
+    with app.ws(trial) as p:
+        message(p, "hello")
+        before = time.time()
+        p.send_text(protocol.encode({"type": "ping", "v": 1, "id": 42}))
+        pong = message(p, "pong")
+        assert pong["id"] == 42 and before <= pong["ts"] <= time.time()
+        p.send_text(protocol.encode({"type": "ping", "v": 1}))
+        assert "id" not in message(p, "pong")
+        p.send_bytes(b"")
+        assert message(p, "error")["code"] == "bad-message"
+        p.send_text('{"type": "command", "v": 1, "seq": 1, "vx": "fast", "vy": 0}')
+        err = message(p, "error")
+        assert (err["code"], err["field"], err["value"]) == ("bad-message", "vx", "fast")
+
+
+def test_in_process_a_participant_over_the_command_rate_is_told_once(app: App) -> None:
+    trial = app.create(overrides={"display.command_rate": 20})
+    tid = trial["id"]
+    app.act(tid, "start")
+    with app.ws(trial) as p:
+        message(p, "hello")
+        for seq in range(40):
+            p.send_text(_cmd(seq, 0.01))
+        err = message(p, "error")
+        assert err["code"] == "rate-limit" and err["field"] == "seq"
+        assert err["message"] == (
+            "at most display.command_rate = 20 commands/s are accepted; the excess is "
+            "dropped (and counted)"
+        )
+        assert isinstance(err["value"], int) and err["value"] > 0
+        p.send_text(protocol.encode({"type": "ping", "v": 1, "id": "end"}))
+        while (msg := message(p))["type"] != "pong":  # everything before the ping is read
+            assert msg["type"] != "error", msg  # told once, not once per command
+    app.act(tid, "stop")
+
+
+def test_in_process_replies_to_a_burst_are_limited(app: App) -> None:
+    trial = app.create()
+    with app.ws(trial) as p:
+        message(p, "hello")
+        t0 = time.monotonic()
+        for i in range(100):
+            p.send_text(f'{{"type": "command", "v": 1, "seq": "{i}", "vx": 0, "vy": 0}}')
+        for i in range(100):
+            p.send_text(protocol.encode({"type": "ping", "v": 1, "id": i}))
+        p.send_text(_cmd(1))  # not a participant's trial running: a command, no reply
+        errors = pongs = 0
+        while pongs < 100:
+            try:
+                msg = message(p, timeout=0.5)
+            except AssertionError:
+                break  # the rest of the replies was not sent
+            errors += msg["type"] == "error"
+            pongs += msg["type"] == "pong"
+        elapsed = time.monotonic() - t0
+        print(f"\n100 bad messages, 100 pings in {elapsed:.2f} s: {errors} errors, {pongs} pongs")
+        assert REPLY_RATE <= errors <= REPLY_RATE * (1 + elapsed)
+        assert REPLY_RATE <= pongs <= REPLY_RATE * (1 + elapsed)
+
+
+def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(app: App) -> None:
+    trial = app.create()
+    tid = trial["id"]
+    app.act(tid, "start")
+    with app.ws(trial, "observer") as o, app.ws(trial) as p:
+        message(o, "hello")
+        assert message(p, "hello")["heartbeat"] == protocol.HEARTBEAT
+        close = closed(p, timeout=3 * protocol.HEARTBEAT)
+        assert close.code == protocol.HEARTBEAT_CLOSE
+        assert re.fullmatch(
+            r"heartbeat lapsed: no message for 1\.\d\d s; the limit is HEARTBEAT = 1 s "
+            r"\(send a ping when idle\)",
+            close.reason,
+        ), close.reason
+        status = message(o, "status")  # the observer stays, and sees the pause
+        while status["state"] != "paused":
+            status = message(o, "status")
+        assert status["reason"] == "disconnect"
+    gone = [
+        e for e in app.http.get(f"/api/trials/{tid}/events").json() if e["kind"] == "disconnect"
+    ]
+    assert len(gone) == 1 and re.fullmatch(r"heartbeat: silent for 1\.\d\d s", gone[0]["reason"])
+    app.act(tid, "stop")
+
+
+def test_in_process_a_flooding_client_is_closed_with_1008(
+    app: App, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The flood rule of server.command, at 5 messages a second for one window (the server
+    # runs 200/s for FLOOD_SECONDS = 3 s): what the websocket does with a flood.
+    monkeypatch.setattr(stream, "flood_limit", lambda rate: 5.0)
+    monkeypatch.setattr(stream, "Flood", functools.partial(Flood, seconds=1))
+    trial = app.create(overrides={"display.on_disconnect": "continue"})
+    tid = trial["id"]
+    app.act(tid, "start")
+    with app.ws(trial) as p:
+        message(p, "hello")
+        for i in range(12):
+            p.send_text(protocol.encode({"type": "ping", "v": 1, "id": i}))
+        close = closed(p, timeout=5)
+    assert close.code == 1008
+    assert close.reason == Flood(5.0, seconds=1).reason()
+    assert app.trial(tid)["state"] == "running"  # the trial runs on
+    with app.ws(trial) as p:  # and the participant may come back
+        assert message(p, "hello")["type"] == "hello"
+    app.act(tid, "stop")
