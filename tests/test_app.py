@@ -1,0 +1,246 @@
+"""The application in the test process (tests/apps.py): the one mapping of errors to HTTP,
+the 422 bodies of requests FastAPI refuses, the OpenAPI document's error bodies and codes,
+the pages, the lifespan, and the emergency halt of real robots."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi import FastAPI
+
+from server.api.app import _jsonable, create_app, halt_robots_soon
+from tests.apps import App, in_process
+from tests.disks import small_disk
+from tests.servers import settings
+
+
+@pytest.fixture
+def app(tmp_path: Path) -> Iterator[App]:
+    with in_process(tmp_path) as running:
+        yield running
+
+
+def test_a_request_fastapi_refuses_is_422_naming_each_field(app: App) -> None:
+    r = app.http.post("/api/trials", json={"scenario": "fast", "autostart": "sometimes"})
+    assert r.status_code == 422
+    assert r.json() == {
+        "detail": [
+            {
+                "field": "autostart",
+                "value": "sometimes",
+                "message": "Input should be a valid boolean, unable to interpret input",
+            }
+        ]
+    }
+    r = app.http.get("/api/trials/x/commands", params={"limit": "many"})
+    (problem,) = r.json()["detail"]
+    assert (problem["field"], problem["value"]) == ("limit", "many")
+    r = app.http.post("/api/trials", json=[1, 2])  # the whole body is wrong: "body"
+    (problem,) = r.json()["detail"]
+    assert problem["field"] == "body" and problem["value"] == [1, 2]
+    r = app.http.post("/api/trials", json={"scenario": {"a": [[[[[[[[[[1]]]]]]]]]]}, "x": 1})
+    (problem,) = r.json()["detail"]
+    assert problem["field"] == "x" and problem["message"] == "Extra inputs are not permitted"
+
+
+def test_a_body_that_is_no_json_is_422_saying_so(app: App) -> None:
+    headers = {"content-type": "application/json"}
+    r = app.http.post("/api/trials", content=b'{"scenario": ', headers=headers)
+    assert r.status_code == 422
+    (problem,) = r.json()["detail"]
+    assert problem["message"] == "JSON decode error", problem  # "field": where it stopped
+    r = app.http.post("/api/trials/x/params", content=b"\xff", headers=headers)  # no UTF-8
+    assert r.status_code == 422
+    (problem,) = r.json()["detail"]
+    assert problem["field"] == "body" and problem["value"] is None
+    assert problem["message"].startswith("expected JSON: "), problem
+
+
+def test_other_http_errors_keep_their_status(app: App) -> None:
+    r = app.http.get("/api/nothing-here")
+    assert (r.status_code, r.json()) == (404, {"detail": "Not Found"})
+    r = app.http.delete("/api/trials")
+    assert (r.status_code, r.json()) == (405, {"detail": "Method Not Allowed"})
+
+
+def test_a_value_in_an_error_body_is_json_whatever_arrived() -> None:
+    assert [_jsonable(v, 8) for v in (None, True, 3, "s", 1.5)] == [None, True, 3, "s", 1.5]
+    assert [_jsonable(v, 8) for v in (math.nan, math.inf, -math.inf)] == ["nan", "inf", "-inf"]
+    assert _jsonable((1, [2.0, {"k": (3,)}]), 8) == [1, [2.0, {"k": [3]}]]
+    assert _jsonable({1: "one"}, 8) == {"1": "one"}
+    assert _jsonable([[1], {"a": 1}, 2], 1) == ["...", "...", 2]
+    assert _jsonable([1], 0) == "..." and _jsonable(5, 0) == 5
+    assert _jsonable(b"raw", 8) == "b'raw'"
+    assert _jsonable(object.__new__(_Long), 8) == "x" * 200
+
+
+class _Long:
+    def __repr__(self) -> str:
+        return "x" * 300
+
+
+# -- the OpenAPI document --------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def doc() -> dict[str, Any]:
+    document: dict[str, Any] = create_app(settings(Path("/nonexistent"), 1)).openapi()
+    return document
+
+
+def _codes(doc: dict[str, Any], path: str, method: str) -> dict[str, str]:
+    responses = doc["paths"][path][method]["responses"]
+    return {code: r["description"] for code, r in responses.items()}
+
+
+AUTH = {
+    "401": "No experimenter token (no `Authorization: Bearer`).",
+    "403": "A token that is not the experimenter's (a participant's, an observer's, a wrong "
+    "one); or a shipped scenario that is read-only.",
+    "422": "Input that breaks a rule (HTTP 422).",
+}
+MUTATES = {
+    "409": "A request that the current state does not allow (HTTP 409).",
+    "503": "Something the request needs cannot be had now: robots, a read-only store (HTTP 503).",
+    "507": "The database cannot store more: the disk (or its quota) is full (HTTP 507).",
+}
+NOT_FOUND = {"404": "No such trial, scenario or figure (HTTP 404)."}
+BODY = {
+    "413": "A body, a nesting or an allocation over a named limit (HTTP 413). The limits: "
+    "MAX_BODY_BYTES, MAX_BODY_DEPTH."
+}
+
+
+def test_each_operation_declares_every_status_it_can_answer(doc: dict[str, Any]) -> None:
+    assert _codes(doc, "/api/trials", "get") == {"200": "Successful Response", **AUTH}
+    assert _codes(doc, "/api/trials", "post") == {
+        "201": "Successful Response",
+        **AUTH,
+        **BODY,
+        **MUTATES,
+    }
+    assert _codes(doc, "/api/trials/{trial}", "get") == {
+        "200": "Successful Response",
+        **AUTH,
+        **NOT_FOUND,
+    }
+    assert _codes(doc, "/api/scenarios/{name}", "delete") == {
+        "204": "Successful Response",
+        **AUTH,
+        **NOT_FOUND,
+        **MUTATES,
+    }
+    assert _codes(doc, "/api/trials/{trial}/start", "post") == {
+        "200": "Successful Response",
+        **AUTH,
+        **NOT_FOUND,
+        **MUTATES,
+    }
+    # a route's own description of a status is kept
+    assert _codes(doc, "/api/trials/{trial}/figures/{name}.png", "get") == {
+        "200": "a PNG image",
+        **AUTH,
+        "404": "no such trial or figure",
+        "409": "the trial has no samples yet",
+    }
+    assert _codes(doc, "/api/scenarios/{name}", "put")["201"] == "created"
+
+
+def test_every_error_body_is_problems_for_422_and_error_for_the_rest(
+    doc: dict[str, Any],
+) -> None:
+    for path, ops in doc["paths"].items():
+        for op in ops.values():
+            for code, r in op["responses"].items():
+                if code.startswith("2"):
+                    continue
+                ref = r["content"]["application/json"]["schema"]["$ref"]
+                expected = "Problems" if code == "422" else "Error"
+                assert ref == f"#/components/schemas/{expected}", (path, code)
+    schemas = doc["components"]["schemas"]
+    assert "HTTPValidationError" not in schemas and "ValidationError" not in schemas
+    assert schemas["Problem"]["required"] == ["field", "value", "message"]
+    assert schemas["Problems"]["properties"]["detail"]["items"] == {
+        "$ref": "#/components/schemas/Problem"
+    }
+    assert schemas["Error"]["properties"]["detail"]["type"] == "string"
+    assert doc["info"] == {
+        "title": "hrn-testbed",
+        "version": "1",
+        "description": doc["info"]["description"],
+    }
+    assert "MAX_BODY_BYTES" in doc["info"]["description"]
+
+
+def test_the_document_is_built_once_and_served(app: App) -> None:
+    fastapi: FastAPI = app.http.app  # type: ignore[assignment]
+    first = fastapi.openapi()
+    assert fastapi.openapi() is first
+    r = app.http.get("/openapi.json")
+    assert r.json() == first
+    assert "/ws/trials/{trial}" not in first["paths"] and "/" not in first["paths"]
+
+
+# -- pages, the lifespan, the halt -----------------------------------------------------------
+
+
+def test_the_pages_are_served_when_installed(app: App) -> None:
+    for path, title in (("/", "participant page"), ("/experimenter", "experimenter page")):
+        r = app.http.get(path)
+        assert r.status_code == 404 and r.headers["content-type"].startswith("text/html")
+        assert f"<title>{title}</title>" in r.text and "is not installed yet" in r.text
+    web = app.tmp / "web"
+    web.mkdir()
+    (web / "participant.html").write_text("<!doctype html><title>P</title>", encoding="utf-8")
+    (web / "experimenter.html").write_text("<!doctype html><title>E</title>", encoding="utf-8")
+    (web / "app.js").write_text("export {};\n", encoding="utf-8")
+    r = app.http.get("/")
+    assert r.status_code == 200 and r.text.endswith("<title>P</title>")
+    assert r.headers["content-type"].startswith("text/html")
+    assert app.http.get("/experimenter").text.endswith("<title>E</title>")
+    r = app.http.get("/web/app.js")
+    assert r.status_code == 200 and r.text == "export {};\n"
+    assert app.http.get("/web/none.js").status_code == 404
+
+
+def test_a_server_that_stops_ends_its_running_trials_as_interrupted(tmp_path: Path) -> None:
+    with in_process(tmp_path) as app:
+        running = app.create(overrides={"sim.duration": 60})["id"]
+        app.act(running, "start")
+        idle = app.create()["id"]
+    with in_process(tmp_path) as again:
+        assert again.trial(running)["state"] == "interrupted"
+        assert again.trial(idle)["state"] == "created"
+        assert again.server.recorder.sample_count(running) > 0
+
+
+def test_a_database_that_cannot_be_written_is_said_at_start(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with small_disk(tmp_path) as disk:
+        with in_process(disk.path) as app:
+            app.create()
+        disk.fill()
+        capsys.readouterr()
+        with in_process(disk.path) as app:
+            why = app.server.recorder.read_only
+            assert why is not None
+            assert capsys.readouterr().out == (
+                f"hrn serve: READ-ONLY: {why}\n  reads are served; creating or starting a "
+                "trial answers 503 until the database can be written (tried every second)\n"
+            )
+            assert len(app.http.get("/api/trials").json()) == 1
+            assert app.http.post("/api/trials", json={"scenario": "fast"}).status_code == 503
+        disk.free()
+
+
+def test_halt_robots_soon_reaches_the_trials_of_a_running_app(app: App) -> None:
+    halted: list[str] = []
+    app.server.trials.halt_robots_threadsafe = lambda reason="": halted.append(reason)  # type: ignore[method-assign]
+    halt_robots_soon(app.http.app)  # type: ignore[arg-type]
+    assert halted == [""]
+    halt_robots_soon(create_app(settings(app.tmp / "other", 1)))  # not started: nothing

@@ -1,0 +1,196 @@
+"""``hrn serve`` and ``hrn operate`` in the test process: the options reach the server's
+settings and uvicorn's configuration, the start-up lines, the first signal's halt of real
+robots, the testbed's console log, and ``operate``'s arguments."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import uvicorn
+
+from server.api import app as app_module
+from server.api import commands
+from server.api.deps import Settings
+from server.cli import main
+
+
+@pytest.fixture
+def console() -> Iterator[logging.Logger]:
+    """The ``server`` logger, put back as it was (log_to_console changes it)."""
+    logger = logging.getLogger("server")
+    saved = (list(logger.handlers), logger.propagate, logger.level)
+    interval = sys.getswitchinterval()
+    try:
+        yield logger
+    finally:
+        logger.handlers, logger.propagate = saved[0], saved[1]
+        logger.setLevel(saved[2])
+        sys.setswitchinterval(interval)
+
+
+@pytest.fixture
+def made(monkeypatch: pytest.MonkeyPatch) -> list[Settings]:
+    """The Settings of each app ``hrn serve`` makes."""
+    settings: list[Settings] = []
+    create = app_module.create_app
+
+    def recording(s: Settings | None = None) -> Any:
+        assert s is not None
+        settings.append(s)
+        return create(s)
+
+    monkeypatch.setattr(app_module, "create_app", recording)
+    return settings
+
+
+@pytest.fixture
+def served(monkeypatch: pytest.MonkeyPatch) -> list[uvicorn.Server]:
+    """``hrn serve``'s uvicorn servers, which record instead of serving."""
+    started: list[uvicorn.Server] = []
+    monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets=None: started.append(self))
+    for name in ("HRN_TOKEN", "HRN_HOST", "HRN_PORT", "HRN_PUBLIC_URL", "HRN_ALLOWED_HOSTS"):
+        monkeypatch.delenv(name, raising=False)
+    return started
+
+
+def test_serve_builds_the_server_its_options_describe(
+    tmp_path: Path,
+    served: list[uvicorn.Server],
+    made: list[Settings],
+    console: logging.Logger,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("HRN_TOKEN", "tok")
+    args = [
+        "serve",
+        "--host",
+        "127.0.0.2",
+        "--port",
+        "8123",
+        "--scenarios",
+        str(tmp_path / "user"),
+        "--db",
+        str(tmp_path / "x.db"),
+        "--shipped",
+        str(tmp_path / "shipped"),
+        "--allowed-host",
+        "lab.local",
+        "--allowed-host",
+        "lab2.local",
+        "--log-level",
+        "warning",
+    ]
+    assert main(args) == 0
+    (server,) = served
+    config: Any = server.config
+    assert (config.host, config.port, config.ws, config.lifespan) == (
+        "127.0.0.2",
+        8123,
+        "websockets-sansio",
+        "on",
+    )
+    assert config.ws_per_message_deflate is False and config.log_level == "warning"
+    (s,) = made
+    assert (s.host, s.port, s.db, s.scenarios, s.shipped, s.token) == (
+        "127.0.0.2",
+        8123,
+        tmp_path / "x.db",
+        tmp_path / "user",
+        tmp_path / "shipped",
+        "tok",
+    )
+    assert s.allowed_hosts == ("lab.local", "lab2.local") and s.public_url is None
+    out = capsys.readouterr().out
+    assert out == (
+        f"hrn serve: http://127.0.0.2:8123  (database {tmp_path / 'x.db'}, user scenarios "
+        f"{tmp_path / 'user'})\n"
+        "  experimenter page: http://127.0.0.2:8123/experimenter?token=tok\n"
+        "  API docs:          http://127.0.0.2:8123/docs\n"
+        "  experimenter token (Authorization: Bearer ...): tok\n"
+    )
+    assert sys.getswitchinterval() == pytest.approx(0.0005)
+
+
+def test_serve_links_start_at_the_public_url(
+    served: list[uvicorn.Server],
+    made: list[Settings],
+    console: logging.Logger,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["serve", "--public-url", "https://lab.example/hrn/"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("hrn serve: https://lab.example/hrn  (database ")
+    assert "  experimenter page: https://lab.example/hrn/experimenter?token=" in out
+    (s,) = made
+    assert s.public_url == "https://lab.example/hrn/" and s.allowed_hosts == ()
+    assert len(s.token) == 48  # a fresh random one: 24 bytes, hex
+
+
+def test_serve_refuses_a_bad_setting_before_it_starts(
+    served: list[uvicorn.Server],
+    console: logging.Logger,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("HRN_PORT", "eighty")
+    assert main(["serve"]) == 2
+    assert capsys.readouterr().err == "error: HRN_PORT='eighty': expected int\n"
+    assert served == []
+    with pytest.raises(SystemExit) as usage:
+        main(["serve", "--port", "eighty"])
+    assert usage.value.code == 2
+
+
+def test_the_first_signal_halts_the_robots_and_the_second_does_not_again(
+    served: list[uvicorn.Server], console: logging.Logger, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    halted: list[Any] = []
+    monkeypatch.setattr(app_module, "halt_robots_soon", halted.append)
+    assert main(["serve"]) == 0
+    (server,) = served
+    server.handle_exit(signal.SIGINT, None)
+    assert halted == [server.config.app] and server.should_exit
+    server.handle_exit(signal.SIGTERM, None)
+    assert halted == [server.config.app]  # once: the shutdown is under way
+
+
+@pytest.mark.parametrize(
+    ("level", "expected"),
+    [
+        ("info", logging.INFO),
+        ("warning", logging.WARNING),
+        ("trace", 5),  # uvicorn's TRACE, below DEBUG
+        ("verbose", logging.DEBUG),  # a name logging does not know: everything
+    ],
+)
+def test_the_testbed_logs_to_the_console_at_uvicorns_level(
+    console: logging.Logger, level: str, expected: int, capsys: pytest.CaptureFixture[str]
+) -> None:
+    commands.log_to_console(level)
+    assert console.level == expected and console.propagate is False
+    (handler,) = console.handlers
+    assert isinstance(handler, logging.StreamHandler)
+    logging.getLogger("server.trial").warning("trial %s: paused", "t1")
+    err = capsys.readouterr().err
+    assert err.endswith("server.trial: trial t1: paused\n") and "WARNING" in err
+
+
+def test_operate_hands_its_arguments_to_the_client(monkeypatch: pytest.MonkeyPatch) -> None:
+    from server import client
+
+    got: list[tuple[Any, ...]] = []
+    monkeypatch.setattr(client, "main", lambda *a: got.append(a) or 3)
+    url = "http://127.0.0.1:8000/?trial=t&token=x"
+    assert main(["operate", url]) == 3
+    assert (
+        main(["operate", url, "--operator", "proportional:gain=0.5", "--duration", "2.5", "--json"])
+        == 3
+    )
+    assert got == [(url, "proportional", None, False), (url, "proportional:gain=0.5", 2.5, True)]
