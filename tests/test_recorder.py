@@ -192,7 +192,7 @@ def test_a_full_disk_keeps_the_writes_and_stores_them_once_there_is_space(
 
 
 def test_a_full_disk_at_open_serves_reads_and_writes_once_there_is_space(
-    tmp_path: Path,
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     with small_disk(tmp_path) as disk:
         path = disk.path / "hrn.db"
@@ -217,9 +217,96 @@ def test_a_full_disk_at_open_serves_reads_and_writes_once_there_is_space(
             disk.free()
             rec.flush()
             assert rec.read_only is None and rec.failure is None
+            assert (
+                f"{path}: 1 trial(s) a previous process left running are marked interrupted now"
+                in caplog.text
+            )
             with sqlite3.connect(path) as c:
                 (state,) = c.execute("SELECT state FROM trials WHERE id = 'run'").fetchone()
             assert state == "interrupted"
             assert [e["kind"] for e in rec.events("run")] == ["interrupted"]
+        finally:
+            rec.close()
+
+
+def test_a_record_reads_back_as_it_was_created_and_updated(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "a" / "b" / "hrn.db")  # its folders are made
+    try:
+        made: list[str] = []
+        original = record()
+        rec.create_trial(original, created={"by": "test"}, after=lambda: made.append("t1"))
+        rec.flush()
+        assert made == ["t1"] and rec.trial("t1") == original
+        assert rec.trial("nope") is None
+        rec.update_trial("t1", scenario={"sim": {"dt": 0.02}}, timing={"ticks": 3}, ticks=3)
+        rec.flush()
+        got = rec.trial("t1")
+        assert got is not None
+        assert (got.scenario, got.timing, got.ticks) == ({"sim": {"dt": 0.02}}, {"ticks": 3}, 3)
+        [ev] = rec.events("t1")
+        assert set(ev) == {"wall", "t", "kind", "by"}
+        assert (ev["t"], ev["kind"], ev["by"]) == (0.0, "created", "test")
+        assert abs(ev["wall"] - time.time()) < 60
+        rec.create_trial(record("t2"))  # no created event
+        rec.event("t2", 0.5, "start", {"who": "p"})
+        rec.flush()
+        assert [(e["kind"], e["t"]) for e in rec.events("t2")] == [("start", 0.5)]
+    finally:
+        rec.close()
+
+
+def test_samples_without_a_callback_are_stored_quietly(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    rec = Recorder(tmp_path / "hrn.db")
+    try:
+        rec.create_trial(record())
+        rec.samples("t1", 0, np.ones((3, 16)))
+        rec.flush()
+        assert rec.sample_count("t1") == 3 and "failed" not in caplog.text
+    finally:
+        rec.close()
+
+
+def test_a_trial_left_running_without_a_dt_is_interrupted_at_t_zero(tmp_path: Path) -> None:
+    path = tmp_path / "hrn.db"
+    rec = Recorder(path)
+    odd = TrialRecord(**{**record("odd", state="running").__dict__, "scenario": {}})
+    rec.create_trial(odd)
+    rec.samples("odd", 0, np.ones((5, 16)))
+    rec.close()
+    again = Recorder(path)
+    try:
+        [ev] = again.events("odd")
+        assert (ev["kind"], ev["t"]) == ("interrupted", 0.0)
+        assert ev["reason"] == "the server stopped without ending the trial"
+        interrupted = again.trial("odd")
+        assert interrupted is not None and interrupted.ended is not None
+        assert interrupted.ticks == 5
+    finally:
+        again.close()
+
+
+def test_what_a_full_disk_holds_back_shows_as_it_will_be_stored(tmp_path: Path) -> None:
+    with small_disk(tmp_path) as disk:
+        rec = Recorder(disk.path / "hrn.db")
+        try:
+            rec.create_trial(record())
+            rec.flush()
+            disk.fill()
+            rec.samples("t1", 0, np.ones((20000, 16)))  # more than the WAL can take
+            rec.create_trial(record("t2"), created={"by": "full"})
+            rec.event("t1", 0.25, "param", {"field": "operator.gain"})
+            rec.flush()
+            assert rec.failure is not None
+            [shown] = rec.events("t1")
+            assert set(shown) == {"wall", "t", "kind", "field"}
+            assert (shown["t"], shown["kind"], shown["field"]) == (0.25, "param", "operator.gain")
+            disk.free()
+            rec.flush()
+            assert rec.failure is None
+            assert rec.events("t1") == [shown]  # stored now: once, the same
+            assert rec.trial("t2") is not None  # the create was kept, not dropped
+            assert [e["kind"] for e in rec.events("t2")] == ["created"]
         finally:
             rec.close()
