@@ -12,11 +12,12 @@ from typing import Any
 import numpy as np
 import pytest
 
+from server.cli import main
 from server.conformance import RULES
 from server.scenario import Scenario
 from server.simulation import columns
 from tests.peers.plants import Lab, lab
-from tests.servers import free_port
+from tests.servers import free_port, write_fast
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -239,3 +240,140 @@ def test_check_driver_needs_a_driver_table() -> None:
     res = hrn("check-driver", str(SCENARIOS / "paper-delay.toml"))
     assert res.returncode == 1
     assert "has no [driver] table" in res.stderr
+
+
+# -- the same commands called in the test process (``main``), for mutation testing -------
+
+
+def test_in_process_validate_prints_each_table(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write_fast(tmp_path)
+    assert main(["validate", str(path)]) == 0
+    assert capsys.readouterr().out == (
+        f"{path}: ok\n"
+        "  name        fast\n"
+        "  description kinematic ring, a = 2, b = 1, q_r 0.36 m from the start\n"
+        "  robots      6, accessible [3, 4]\n"
+        "  graph       6 edges, a = 2.0, b = 1.0\n"
+        "  channel     scattering, T = 0.1 s, sigma = 1.0, history steady\n"
+        "  reference   q_r = [2.3, 1.4], tolerance 0.05 m\n"
+        "  sim         dt = 0.01 s, duration 4.0 s, plant kinematic\n"
+        "  operator    proportional (gain 3.0, vmax 1.0)\n"
+        "  obstacles   0\n"
+    )
+
+
+def test_in_process_validate_shows_the_first_line_of_a_description_or_none(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    long = tmp_path / "long.toml"
+    long.write_text('description = """\nfirst line\nsecond line\n"""\n', encoding="utf-8")
+    assert main(["validate", str(long)]) == 0
+    assert "  description first line\n  robots" in capsys.readouterr().out
+    bare = tmp_path / "bare.toml"
+    bare.write_text("[sim]\ndt = 0.01\n", encoding="utf-8")
+    assert main(["validate", str(bare), "--set", "channel.delay=0.25"]) == 0
+    out = capsys.readouterr().out
+    assert "description" not in out and "T = 0.25 s" in out
+
+
+def test_in_process_a_bad_scenario_is_an_error_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[graph]\na = -1\n", encoding="utf-8")
+    assert main(["validate", str(bad)]) == 1
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.startswith("error: ")
+    assert "graph.a: must be > 0" in captured.err
+
+
+def test_in_process_run_writes_its_files_and_says_when_every_robot_arrived(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write_fast(tmp_path)
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out), "--set", "reference.tolerance=0.1"]) == 0
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    arrival = summary["metrics"]["arrival_time"]
+    assert arrival is not None
+    assert capsys.readouterr().out == (
+        f"fast: {summary['ticks']} ticks; every robot within 0.1 m of q_r from "
+        f"t = {arrival:.2f} s\n"
+        f"  wrote {out / 'samples.csv'} and {out / 'summary.json'}\n"
+    )
+    assert summary["ticks"] == 400
+
+
+def test_in_process_run_says_how_far_off_robots_that_did_not_arrive_are(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write_fast(tmp_path)
+    out = tmp_path / "out"
+    args = ["run", str(path), "--out", str(out), "--duration", "0.2"]
+    assert main([*args, "--operator", "proportional:gain=0.1"]) == 0
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    m = summary["metrics"]
+    assert summary["ticks"] == 20 and summary["operator"]["gain"] == 0.1
+    assert capsys.readouterr().out.startswith(
+        f"fast: 20 ticks; not every robot reached q_r (max error at the end "
+        f"{m['final_max_error']:.3f} m)\n"
+    )
+
+
+def test_in_process_run_of_a_driver_scenario_without_its_robots(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A [driver] scenario runs on its robots unless --no-driver: then it is simulated.
+    path = write_fast(tmp_path, driver={"kind": "udp", "mode": "closed"})
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out), "--duration", "0.1", "--no-driver"]) == 0
+    assert "fast: 10 ticks" in capsys.readouterr().out
+    assert (out / "samples.csv").is_file()
+
+
+def test_in_process_run_reports_robots_that_do_not_answer(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from server import headless
+    from server.drivers.session import DriverUnavailable
+
+    def unreachable(*args: object, **kw: object) -> None:
+        assert kw["robots"] is True and kw["duration"] == 0.1
+        raise DriverUnavailable("udp driver (commands to 127.0.0.1:9870): no pose in 5 s")
+
+    monkeypatch.setattr(headless, "run_to", unreachable)
+    path = write_fast(tmp_path, driver={"kind": "udp", "mode": "closed"})
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--duration", "0.1"]) == 1
+    assert capsys.readouterr().err == (
+        "error: udp driver (commands to 127.0.0.1:9870): no pose in 5 s\n"
+    )
+
+
+def test_in_process_an_interrupted_run_exits_130(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from server import headless
+
+    def interrupted(*args: object, **kw: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(headless, "run_to", interrupted)
+    assert main(["run", str(write_fast(tmp_path)), "--out", str(tmp_path / "o")]) == 130
+
+
+def test_in_process_every_command_is_offered(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as usage:
+        main(["--help"])
+    assert usage.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: hrn ")
+    for name in ("validate", "run", "serve", "operate", "plot", "check-driver"):
+        assert name in out
+    with pytest.raises(SystemExit) as usage:
+        main([])
+    assert usage.value.code == 2
+    with pytest.raises(SystemExit) as usage:
+        main(["run", str(SCENARIOS / "paper-delay.toml")])
+    assert usage.value.code == 2 and "--out" in capsys.readouterr().err
