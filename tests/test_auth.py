@@ -226,3 +226,7 @@ def test_an_origin_that_is_no_web_page_is_refused_whatever_its_host() -> None:
 def test_an_ipv6_host_header_gives_its_port() -> None:
     head = {"origin": "http://[::1]:9000", "host": "[::1]:9000"}
     assert origin_refusal(LOCAL, head) is None
+
+
+def test_a_host_header_that_is_a_bare_number_is_no_crash() -> None:
+    assert origin_refusal(LOCAL, {"origin": "http://evil.example", "host": "8080"}) is not None
