@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import functools
 import os
@@ -776,3 +777,92 @@ def test_in_process_a_flooding_client_is_closed_with_1008(
     with app.ws(trial) as p:  # and the participant may come back
         assert message(p, "hello")["type"] == "hello"
     app.act(tid, "stop")
+
+
+class _Inner(asyncio.Protocol):
+    """A server connection as uvicorn's protocol holds it: its transport, what it read,
+    and the ASGI ``receive`` that the websocket reaches it through."""
+
+    def __init__(self) -> None:
+        self.transport: asyncio.Transport | None = None
+        self.read: list[bytes] = []
+        self.lost = asyncio.Event()
+        self.paused = 0
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+
+    def data_received(self, data: bytes) -> None:
+        self.read.append(data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.lost.set()
+
+    def pause_writing(self) -> None:
+        self.paused += 1
+
+    def resume_writing(self) -> None:
+        self.paused -= 1
+
+    async def receive(self) -> dict[str, Any]:
+        return {"type": "websocket.disconnect"}
+
+
+def test_a_flooding_connection_is_read_no_more_and_dropped_soon_after() -> None:
+    async def scenario() -> tuple[list[bytes], bool, float, int]:
+        loop = asyncio.get_running_loop()
+        inner = _Inner()
+        server = await loop.create_server(lambda: inner, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        while inner.transport is None:
+            await asyncio.sleep(0.01)
+        writer.write(b"before")
+        while not inner.read:
+            await asyncio.sleep(0.01)
+        inner.transport.pause_reading()  # as uvicorn does while the app is busy
+        ws = type("WS", (), {"_receive": inner.receive})()
+        t0 = time.monotonic()
+        stream._stop_reading(ws)  # type: ignore[arg-type]
+        assert inner.transport.is_reading()  # what arrives is read, and dropped
+        protocol_now = inner.transport.get_protocol()
+        protocol_now.pause_writing()  # the server's own protocol still hears of these
+        protocol_now.resume_writing()
+        protocol_now.pause_writing()
+        assert protocol_now.eof_received() is None
+        writer.write(b"after" * 1000)  # discarded unparsed
+        await asyncio.wait_for(inner.lost.wait(), 5)
+        dropped = time.monotonic() - t0
+        eof = await asyncio.wait_for(reader.read(), 5) == b""
+        writer.close()
+        await writer.wait_closed()
+        server.close()
+        await server.wait_closed()
+        return inner.read, eof, dropped, inner.paused
+
+    read, eof, dropped, paused = asyncio.run(scenario())
+    assert read == [b"before"] and eof and paused == 1
+    assert stream.FLOOD_DROP_AFTER * 0.9 <= dropped < 5
+
+
+def test_without_uvicorns_transport_a_flood_close_is_the_ordinary_one() -> None:
+    async def scenario() -> None:
+        loop = asyncio.get_running_loop()
+        inner = _Inner()
+        server = await loop.create_server(lambda: inner, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        _, writer = await asyncio.open_connection("127.0.0.1", port)
+        while inner.transport is None:
+            await asyncio.sleep(0.01)
+        inner.transport.close()
+        ws = type("WS", (), {"_receive": inner.receive})()
+        stream._stop_reading(ws)  # type: ignore[arg-type]
+        assert inner.transport.get_protocol() is inner  # closing already: left alone
+        stream._stop_reading(type("WS", (), {"_receive": lambda: None})())  # type: ignore[arg-type]
+        writer.close()
+        await writer.wait_closed()
+        server.close()
+        await server.wait_closed()
+
+    asyncio.run(scenario())
