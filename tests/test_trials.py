@@ -142,8 +142,11 @@ def test_an_unknown_trial_is_404_everywhere(app: App) -> None:
 
 
 def test_the_lifecycle_and_what_each_state_allows(app: App) -> None:
-    tid = app.create()["id"]
-    assert app.act(tid, "start")["state"] == "running"
+    created = app.create()
+    tid = created["id"]
+    running = app.act(tid, "start")
+    assert running["state"] == "running" and running["started"] is not None
+    assert running["participant_url"] == created["participant_url"]  # every answer links
     paused = app.act(tid, "pause")
     assert paused["state"] == "paused" and paused["pause_reason"] is not None
     assert app.act(tid, "resume")["state"] == "running"
@@ -162,6 +165,7 @@ def test_a_finished_trial_reads_back_from_the_database(app: App) -> None:
     tid = app.create(overrides=SHORT, operator="proportional")["id"]
     app.act(tid, "start")
     live = app.wait_state(tid, "finished")
+    assert live["metrics"]["samples"] == 30  # measured as it ran
     _gone(app, tid)
     view = app.trial(tid)
     rec = app.server.recorder.trial(tid)
@@ -206,13 +210,16 @@ def test_a_stored_trial_that_never_finished_has_no_metrics(app: App) -> None:
 
 def test_a_stored_trial_on_robots_shows_its_driver_without_health(app: App) -> None:
     doc = {**FAST, "driver": {"kind": "udp", "mode": "mirror"}}
-    old = _stored_copy(app, app.create(doc)["id"])
-    assert app.trial(old)["driver"] == {
+    created = app.create(doc)
+    robots = {
         "kind": "udp",
         "mode": "mirror",
         "address": "udp driver (commands to 127.0.0.1:9870, poses on 127.0.0.1:9871)",
         "health": None,
     }
+    assert created["driver"] == robots  # live, not started: no health yet
+    old = _stored_copy(app, created["id"])
+    assert app.trial(old)["driver"] == robots
 
 
 def test_the_list_filters_by_participant_condition_and_live_state(app: App) -> None:
@@ -331,3 +338,23 @@ def test_the_summary_is_the_one_hrn_run_writes(app: App) -> None:
     assert r.headers["content-disposition"] == f'attachment; filename="{tid}-summary.json"'
     rec = app.server.recorder.trial(tid)
     assert rec is not None and r.json() == json.loads(str(rec.summary))
+
+
+def test_links_follow_an_allowed_host_header(app: App) -> None:
+    r = app.http.post("/api/trials", json={"scenario": "fast"}, headers={"host": "localhost:9"})
+    assert r.json()["participant_url"].startswith("http://localhost:9/?trial=")
+    tid = r.json()["id"]
+    r = app.http.post(f"/api/trials/{tid}/pause", headers={"host": "localhost:9"})
+    assert r.status_code == 409  # created: not running, so not paused
+    r = app.http.post(f"/api/trials/{tid}/start", headers={"host": "localhost:9"})
+    assert r.json()["observer_url"].startswith("http://localhost:9/experimenter?trial=")
+    app.act(tid, "stop")
+
+
+def test_one_edge_has_one_delay(app: App) -> None:
+    doc = {
+        **FAST,
+        "robots": {"count": 2, "accessible": [1]},
+        "graph": {"a": 2.0, "b": 1.0, "edges": [[1, 2]]},
+    }
+    assert app.create(doc)["params"]["channel.delay"] == 0.1
