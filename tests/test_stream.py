@@ -680,10 +680,13 @@ def test_in_process_pings_are_answered_and_bad_messages_named(app: App) -> None:
         p.send_text(protocol.encode({"type": "ping", "v": 1}))
         assert "id" not in message(p, "pong")
         p.send_bytes(b"")
-        assert message(p, "error")["code"] == "bad-message"
+        err = message(p, "error")
+        assert err["code"] == "bad-message"
+        assert err["message"].startswith("expected a JSON object, got invalid JSON: Input is a")
         p.send_text('{"type": "command", "v": 1, "seq": 1, "vx": "fast", "vy": 0}')
         err = message(p, "error")
         assert (err["code"], err["field"], err["value"]) == ("bad-message", "vx", "fast")
+        assert "command.vx" in err["message"]
 
 
 def test_in_process_a_participant_over_the_command_rate_is_told_once(app: App) -> None:
@@ -763,6 +766,8 @@ def test_in_process_a_flooding_client_is_closed_with_1008(
     # runs 200/s for FLOOD_SECONDS = 3 s): what the websocket does with a flood.
     monkeypatch.setattr(stream, "flood_limit", lambda rate: 5.0)
     monkeypatch.setattr(stream, "Flood", functools.partial(Flood, seconds=1))
+    dropped: list[object] = []  # the flooding connection is dropped, an ordinary one not
+    monkeypatch.setattr(stream, "_stop_reading", dropped.append)
     trial = app.create(overrides={"display.on_disconnect": "continue"})
     tid = trial["id"]
     app.act(tid, "start")
@@ -774,8 +779,12 @@ def test_in_process_a_flooding_client_is_closed_with_1008(
     assert close.code == 1008
     assert close.reason == Flood(5.0, seconds=1).reason()
     assert app.trial(tid)["state"] == "running"  # the trial runs on
+    assert len(dropped) == 1
     with app.ws(trial) as p:  # and the participant may come back
         assert message(p, "hello")["type"] == "hello"
+    with app.ws(trial, "observer") as o:
+        assert message(o, "hello")["type"] == "hello"
+    assert len(dropped) == 1
     app.act(tid, "stop")
 
 
@@ -859,10 +868,43 @@ def test_without_uvicorns_transport_a_flood_close_is_the_ordinary_one() -> None:
         ws = type("WS", (), {"_receive": inner.receive})()
         stream._stop_reading(ws)  # type: ignore[arg-type]
         assert inner.transport.get_protocol() is inner  # closing already: left alone
-        stream._stop_reading(type("WS", (), {"_receive": lambda: None})())  # type: ignore[arg-type]
+        plain = type("WS", (), {})()
+        plain._receive = lambda: None  # a function, not a protocol's method
+        stream._stop_reading(plain)
         writer.close()
         await writer.wait_closed()
         server.close()
         await server.wait_closed()
 
     asyncio.run(scenario())
+
+
+def _replies(ws: WebSocketTestSession) -> dict[str, int]:
+    """The replies that come within 0.3 s of each other, by type (frames left out)."""
+    seen: dict[str, int] = {}
+    while True:
+        try:
+            msg = message(ws, timeout=0.3)
+        except AssertionError:
+            return seen
+        if msg["type"] != "frame":
+            seen[msg["type"]] = seen.get(msg["type"], 0) + 1
+
+
+def test_in_process_reply_budgets_refill_with_time(app: App) -> None:
+    # REPLY_RATE errors and REPLY_RATE pongs a second, each budget on its own.
+    trial = app.create()
+    bad = '{"type": "command", "v": 1, "seq": "x", "vx": 0, "vy": 0}'
+    with app.ws(trial, "observer") as o:
+        message(o, "hello")
+        for i in range(30):
+            o.send_text(bad)
+            o.send_text(protocol.encode({"type": "ping", "v": 1, "id": i}))
+        burst = _replies(o)
+        assert REPLY_RATE <= burst["error"] <= REPLY_RATE + 10
+        assert REPLY_RATE <= burst["pong"] <= REPLY_RATE + 10
+        time.sleep(0.3)  # 6 of each come back (REPLY_RATE = 20/s), more if the wait is longer
+        o.send_text(_cmd(1))  # an observer's command: a read-only error
+        o.send_text(bad)
+        o.send_text(protocol.encode({"type": "ping", "v": 1, "id": "later"}))
+        assert _replies(o) == {"error": 2, "pong": 1}
