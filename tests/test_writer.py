@@ -174,7 +174,8 @@ def test_a_full_file_keeps_the_writes_and_stores_them_once_when_it_has_room(
             caplog.text
         )
         writer.flush()  # still full: tried again, told nothing new
-        assert told == [failure] and writer.failure == failure
+        assert told == [failure] and writer.failure is not None
+        assert writer.failure.split("; ")[0] == failure.split("; ")[0]  # the free bytes vary
         file.free()
         writer.flush()  # tries again at once, on a fresh connection
         assert writer.failure is None and told == [failure, None]
