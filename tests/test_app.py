@@ -5,7 +5,6 @@ the pages, the lifespan, and the emergency halt of real robots."""
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -13,58 +12,55 @@ import pytest
 from fastapi import FastAPI
 
 from server.api.app import _jsonable, create_app, halt_robots_soon
-from tests.apps import App, in_process
+from tests.apps import in_process
 from tests.disks import small_disk
 from tests.servers import settings
 
 
-@pytest.fixture
-def app(tmp_path: Path) -> Iterator[App]:
-    with in_process(tmp_path) as running:
-        yield running
+def test_a_request_fastapi_refuses_is_422_naming_each_field(tmp_path: Path) -> None:
+    with in_process(tmp_path) as app:
+        r = app.http.post("/api/trials", json={"scenario": "fast", "autostart": "sometimes"})
+        assert r.status_code == 422
+        assert r.json() == {
+            "detail": [
+                {
+                    "field": "autostart",
+                    "value": "sometimes",
+                    "message": "Input should be a valid boolean, unable to interpret input",
+                }
+            ]
+        }
+        r = app.http.get("/api/trials/x/commands", params={"limit": "many"})
+        (problem,) = r.json()["detail"]
+        assert (problem["field"], problem["value"]) == ("limit", "many")
+        r = app.http.post("/api/trials", json=[1, 2])  # the whole body is wrong: "body"
+        (problem,) = r.json()["detail"]
+        assert problem["field"] == "body" and problem["value"] == [1, 2]
+        r = app.http.post("/api/trials", json={"scenario": {"a": [[[[[[[[[[1]]]]]]]]]]}, "x": 1})
+        (problem,) = r.json()["detail"]
+        assert problem["field"] == "x" and problem["message"] == "Extra inputs are not permitted"
 
 
-def test_a_request_fastapi_refuses_is_422_naming_each_field(app: App) -> None:
-    r = app.http.post("/api/trials", json={"scenario": "fast", "autostart": "sometimes"})
-    assert r.status_code == 422
-    assert r.json() == {
-        "detail": [
-            {
-                "field": "autostart",
-                "value": "sometimes",
-                "message": "Input should be a valid boolean, unable to interpret input",
-            }
-        ]
-    }
-    r = app.http.get("/api/trials/x/commands", params={"limit": "many"})
-    (problem,) = r.json()["detail"]
-    assert (problem["field"], problem["value"]) == ("limit", "many")
-    r = app.http.post("/api/trials", json=[1, 2])  # the whole body is wrong: "body"
-    (problem,) = r.json()["detail"]
-    assert problem["field"] == "body" and problem["value"] == [1, 2]
-    r = app.http.post("/api/trials", json={"scenario": {"a": [[[[[[[[[[1]]]]]]]]]]}, "x": 1})
-    (problem,) = r.json()["detail"]
-    assert problem["field"] == "x" and problem["message"] == "Extra inputs are not permitted"
+def test_a_body_that_is_no_json_is_422_saying_so(tmp_path: Path) -> None:
+    with in_process(tmp_path) as app:
+        headers = {"content-type": "application/json"}
+        r = app.http.post("/api/trials", content=b'{"scenario": ', headers=headers)
+        assert r.status_code == 422
+        (problem,) = r.json()["detail"]
+        assert problem["message"] == "JSON decode error", problem  # "field": where it stopped
+        r = app.http.post("/api/trials/x/params", content=b"\xff", headers=headers)  # no UTF-8
+        assert r.status_code == 422
+        (problem,) = r.json()["detail"]
+        assert problem["field"] == "body" and problem["value"] is None
+        assert problem["message"].startswith("expected JSON: "), problem
 
 
-def test_a_body_that_is_no_json_is_422_saying_so(app: App) -> None:
-    headers = {"content-type": "application/json"}
-    r = app.http.post("/api/trials", content=b'{"scenario": ', headers=headers)
-    assert r.status_code == 422
-    (problem,) = r.json()["detail"]
-    assert problem["message"] == "JSON decode error", problem  # "field": where it stopped
-    r = app.http.post("/api/trials/x/params", content=b"\xff", headers=headers)  # no UTF-8
-    assert r.status_code == 422
-    (problem,) = r.json()["detail"]
-    assert problem["field"] == "body" and problem["value"] is None
-    assert problem["message"].startswith("expected JSON: "), problem
-
-
-def test_other_http_errors_keep_their_status(app: App) -> None:
-    r = app.http.get("/api/nothing-here")
-    assert (r.status_code, r.json()) == (404, {"detail": "Not Found"})
-    r = app.http.delete("/api/trials")
-    assert (r.status_code, r.json()) == (405, {"detail": "Method Not Allowed"})
+def test_other_http_errors_keep_their_status(tmp_path: Path) -> None:
+    with in_process(tmp_path) as app:
+        r = app.http.get("/api/nothing-here")
+        assert (r.status_code, r.json()) == (404, {"detail": "Not Found"})
+        r = app.http.delete("/api/trials")
+        assert (r.status_code, r.json()) == (405, {"detail": "Method Not Allowed"})
 
 
 def test_a_value_in_an_error_body_is_json_whatever_arrived() -> None:
@@ -74,6 +70,8 @@ def test_a_value_in_an_error_body_is_json_whatever_arrived() -> None:
     assert _jsonable({1: "one"}, 8) == {"1": "one"}
     assert _jsonable([[1], {"a": 1}, 2], 1) == ["...", "...", 2]
     assert _jsonable([1], 0) == "..." and _jsonable(5, 0) == 5
+    assert _jsonable([[1]], 2) == [[1]] and _jsonable({"a": {"b": 1}}, 2) == {"a": {"b": 1}}
+    assert _jsonable({"a": {"b": 1}}, 1) == {"a": "..."}
     assert _jsonable(b"raw", 8) == "b'raw'"
     assert _jsonable(object.__new__(_Long), 8) == "x" * 200
 
@@ -86,8 +84,9 @@ class _Long:
 # -- the OpenAPI document --------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def doc() -> dict[str, Any]:
+def _doc() -> dict[str, Any]:
+    """The OpenAPI document, built in the test (mutation testing sees only what a test's
+    own body runs, not its fixtures)."""
     document: dict[str, Any] = create_app(settings(Path("/nonexistent"), 1)).openapi()
     return document
 
@@ -115,7 +114,8 @@ BODY = {
 }
 
 
-def test_each_operation_declares_every_status_it_can_answer(doc: dict[str, Any]) -> None:
+def test_each_operation_declares_every_status_it_can_answer() -> None:
+    doc = _doc()
     assert _codes(doc, "/api/trials", "get") == {"200": "Successful Response", **AUTH}
     assert _codes(doc, "/api/trials", "post") == {
         "201": "Successful Response",
@@ -150,9 +150,8 @@ def test_each_operation_declares_every_status_it_can_answer(doc: dict[str, Any])
     assert _codes(doc, "/api/scenarios/{name}", "put")["201"] == "created"
 
 
-def test_every_error_body_is_problems_for_422_and_error_for_the_rest(
-    doc: dict[str, Any],
-) -> None:
+def test_every_error_body_is_problems_for_422_and_error_for_the_rest() -> None:
+    doc = _doc()
     for path, ops in doc["paths"].items():
         for op in ops.values():
             for code, r in op["responses"].items():
@@ -176,35 +175,37 @@ def test_every_error_body_is_problems_for_422_and_error_for_the_rest(
     assert "MAX_BODY_BYTES" in doc["info"]["description"]
 
 
-def test_the_document_is_built_once_and_served(app: App) -> None:
-    fastapi: FastAPI = app.http.app  # type: ignore[assignment]
-    first = fastapi.openapi()
-    assert fastapi.openapi() is first
-    r = app.http.get("/openapi.json")
-    assert r.json() == first
-    assert "/ws/trials/{trial}" not in first["paths"] and "/" not in first["paths"]
+def test_the_document_is_built_once_and_served(tmp_path: Path) -> None:
+    with in_process(tmp_path) as app:
+        fastapi: FastAPI = app.http.app  # type: ignore[assignment]
+        first = fastapi.openapi()
+        assert fastapi.openapi() is first
+        r = app.http.get("/openapi.json")
+        assert r.json() == first
+        assert "/ws/trials/{trial}" not in first["paths"] and "/" not in first["paths"]
 
 
 # -- pages, the lifespan, the halt -----------------------------------------------------------
 
 
-def test_the_pages_are_served_when_installed(app: App) -> None:
-    for path, title in (("/", "participant page"), ("/experimenter", "experimenter page")):
-        r = app.http.get(path)
-        assert r.status_code == 404 and r.headers["content-type"].startswith("text/html")
-        assert f"<title>{title}</title>" in r.text and "is not installed yet" in r.text
-    web = app.tmp / "web"
-    web.mkdir()
-    (web / "participant.html").write_text("<!doctype html><title>P</title>", encoding="utf-8")
-    (web / "experimenter.html").write_text("<!doctype html><title>E</title>", encoding="utf-8")
-    (web / "app.js").write_text("export {};\n", encoding="utf-8")
-    r = app.http.get("/")
-    assert r.status_code == 200 and r.text.endswith("<title>P</title>")
-    assert r.headers["content-type"].startswith("text/html")
-    assert app.http.get("/experimenter").text.endswith("<title>E</title>")
-    r = app.http.get("/web/app.js")
-    assert r.status_code == 200 and r.text == "export {};\n"
-    assert app.http.get("/web/none.js").status_code == 404
+def test_the_pages_are_served_when_installed(tmp_path: Path) -> None:
+    with in_process(tmp_path) as app:
+        for path, title in (("/", "participant page"), ("/experimenter", "experimenter page")):
+            r = app.http.get(path)
+            assert r.status_code == 404 and r.headers["content-type"].startswith("text/html")
+            assert f"<title>{title}</title>" in r.text and "is not installed yet" in r.text
+        web = app.tmp / "web"
+        web.mkdir()
+        (web / "participant.html").write_text("<!doctype html><title>P</title>", encoding="utf-8")
+        (web / "experimenter.html").write_text("<!doctype html><title>E</title>", encoding="utf-8")
+        (web / "app.js").write_text("export {};\n", encoding="utf-8")
+        r = app.http.get("/")
+        assert r.status_code == 200 and r.text.endswith("<title>P</title>")
+        assert r.headers["content-type"].startswith("text/html")
+        assert app.http.get("/experimenter").text.endswith("<title>E</title>")
+        r = app.http.get("/web/app.js")
+        assert r.status_code == 200 and r.text == "export {};\n"
+        assert app.http.get("/web/none.js").status_code == 404
 
 
 def test_a_server_that_stops_ends_its_running_trials_as_interrupted(tmp_path: Path) -> None:
@@ -238,9 +239,11 @@ def test_a_database_that_cannot_be_written_is_said_at_start(
         disk.free()
 
 
-def test_halt_robots_soon_reaches_the_trials_of_a_running_app(app: App) -> None:
-    halted: list[str] = []
-    app.server.trials.halt_robots_threadsafe = lambda reason="": halted.append(reason)  # type: ignore[method-assign]
-    halt_robots_soon(app.http.app)  # type: ignore[arg-type]
-    assert halted == [""]
-    halt_robots_soon(create_app(settings(app.tmp / "other", 1)))  # not started: nothing
+def test_halt_robots_soon_reaches_the_trials_of_a_running_app(tmp_path: Path) -> None:
+    with in_process(tmp_path) as app:
+        halted: list[str] = []
+        trials = app.server.trials
+        trials.halt_robots_threadsafe = lambda reason="": halted.append(reason)  # type: ignore[method-assign]
+        halt_robots_soon(app.http.app)  # type: ignore[arg-type]
+        assert halted == [""]
+    halt_robots_soon(create_app(settings(tmp_path / "other", 1)))  # not started: nothing

@@ -40,7 +40,10 @@ def test_each_error_answers_its_status_with_its_sentence(cls: type[HrnError], st
     assert r.status_code == status
     body = r.body.decode()
     if status == 422:  # a 422's detail is always a list of problems
-        assert '"field":"body"' in body and "expected a finished trial" in body
+        assert body == (
+            '{"detail":[{"field":"body","value":null,'
+            '"message":"expected a finished trial, got one that is running"}]}'
+        )
     else:
         assert body == '{"detail":"expected a finished trial, got one that is running"}'
 
