@@ -358,3 +358,19 @@ def test_one_edge_has_one_delay(app: App) -> None:
         "graph": {"a": 2.0, "b": 1.0, "edges": [[1, 2]]},
     }
     assert app.create(doc)["params"]["channel.delay"] == 0.1
+
+
+def test_a_start_on_robots_that_are_not_ready_is_503_naming_them(
+    app: App, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from server.drivers import session
+
+    monkeypatch.setattr(session, "READY_TIMEOUT", 0.2)
+    doc = {**FAST, "driver": {"kind": "omni-serial", "port": "/nonexistent/rfcomm7"}}
+    tid = app.create(doc)["id"]
+    r = app.http.post(f"/api/trials/{tid}/start")
+    assert r.status_code == 503
+    assert r.json()["detail"].startswith(
+        f"cannot start trial {tid}: omni-serial driver on /nonexistent/rfcomm7: "
+    )
+    assert app.trial(tid)["state"] == "created"
