@@ -734,7 +734,11 @@ def test_in_process_replies_to_a_burst_are_limited(app: App) -> None:
         assert REPLY_RATE <= pongs <= REPLY_RATE * (1 + elapsed)
 
 
-def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(app: App) -> None:
+def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(
+    app: App, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    dropped: list[object] = []  # only a flood's connection is dropped unread
+    monkeypatch.setattr(stream, "_stop_reading", dropped.append)
     trial = app.create()
     tid = trial["id"]
     app.act(tid, "start")
@@ -752,6 +756,7 @@ def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(app: App) ->
         while status["state"] != "paused":
             status = message(o, "status")
         assert status["reason"] == "disconnect"
+    assert dropped == []
     gone = [
         e for e in app.http.get(f"/api/trials/{tid}/events").json() if e["kind"] == "disconnect"
     ]
