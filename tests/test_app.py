@@ -147,7 +147,14 @@ def test_each_operation_declares_every_status_it_can_answer() -> None:
         "404": "no such trial or figure",
         "409": "the trial has no samples yet",
     }
-    assert _codes(doc, "/api/scenarios/{name}", "put")["201"] == "created"
+    assert _codes(doc, "/api/scenarios/{name}", "put") == {
+        "200": "replaced",
+        "201": "created",
+        **AUTH,
+        **NOT_FOUND,
+        **BODY,
+        **MUTATES,
+    }
 
 
 def test_every_error_body_is_problems_for_422_and_error_for_the_rest() -> None:
@@ -182,7 +189,9 @@ def test_the_document_is_built_once_and_served(tmp_path: Path) -> None:
         assert fastapi.openapi() is first
         r = app.http.get("/openapi.json")
         assert r.json() == first
-        assert "/ws/trials/{trial}" not in first["paths"] and "/" not in first["paths"]
+        # the pages, the websocket and /web are not in it: only the REST API
+        assert all(p.startswith("/api/") for p in first["paths"]), sorted(first["paths"])
+        assert "/api/trials" in first["paths"]
 
 
 # -- pages, the lifespan, the halt -----------------------------------------------------------
@@ -194,6 +203,7 @@ def test_the_pages_are_served_when_installed(tmp_path: Path) -> None:
             r = app.http.get(path)
             assert r.status_code == 404 and r.headers["content-type"].startswith("text/html")
             assert f"<title>{title}</title>" in r.text and "is not installed yet" in r.text
+        assert r.text.endswith("The REST API is at <a href='/docs'>/docs</a>.</p>")
         web = app.tmp / "web"
         web.mkdir()
         (web / "participant.html").write_text("<!doctype html><title>P</title>", encoding="utf-8")
@@ -247,3 +257,17 @@ def test_halt_robots_soon_reaches_the_trials_of_a_running_app(tmp_path: Path) ->
         halt_robots_soon(app.http.app)  # type: ignore[arg-type]
         assert halted == [""]
     halt_robots_soon(create_app(settings(tmp_path / "other", 1)))  # not started: nothing
+
+
+def test_a_body_the_edge_refuses_gets_the_one_error_body(tmp_path: Path) -> None:
+    with in_process(tmp_path) as app:
+        deep = "[" * 40 + "]" * 40
+        r = app.http.post(
+            "/api/scenarios/validate", content=deep, headers={"content-type": "application/json"}
+        )
+        assert r.status_code == 413
+        assert r.json() == {
+            "detail": "the request body nests arrays or tables deeper than MAX_BODY_DEPTH = 32 "
+            "levels (a scenario needs 5)"
+        }
+        assert r.headers["x-frame-options"] == "DENY"  # the headers wrap even a refusal
