@@ -310,3 +310,73 @@ def test_what_a_full_disk_holds_back_shows_as_it_will_be_stored(tmp_path: Path) 
             assert [e["kind"] for e in rec.events("t2")] == ["created"]
         finally:
             rec.close()
+
+
+def _crash_image(disk_path: Path, checkpointed: bool) -> Path:
+    """``hrn.db`` as a process killed mid-trial leaves it: a trial running, its last
+    transaction still in the write-ahead log (unless ``checkpointed``), no -shm index."""
+    from server import tables
+
+    live = disk_path / "live.db"
+    conn = sqlite3.connect(live, isolation_level=None)
+    conn.execute("PRAGMA journal_mode=WAL")
+    conn.execute("PRAGMA wal_autocheckpoint=0")
+    tables.create(conn)
+    if checkpointed:
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    r = record("run", state="running")
+    conn.execute(
+        "INSERT INTO trials (id, created, scenario_name, scenario, overrides, token, "
+        "observer_token, n, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        (r.id, r.created, r.scenario_name, "{}", "{}", r.token, r.observer_token, r.n, r.state),
+    )
+    if checkpointed:
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    path = disk_path / "hrn.db"
+    path.write_bytes(live.read_bytes())
+    wal = Path(f"{live}-wal")
+    if wal.exists() and wal.stat().st_size:
+        Path(f"{path}-wal").write_bytes(wal.read_bytes())
+    conn.close()
+    for leftover in disk_path.glob("live.db*"):
+        leftover.unlink()
+    return path
+
+
+def test_a_full_disk_with_a_write_ahead_log_to_read_refuses_reads_saying_why(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with small_disk(tmp_path) as disk:
+        path = _crash_image(disk.path, checkpointed=False)
+        disk.fill()
+        rec = Recorder(path)
+        try:
+            assert rec.read_only is not None and rec.interrupted == []
+            assert f"{path}: cannot read which trials were left running: cannot read " in (
+                caplog.text
+            )
+            with pytest.raises(Unavailable) as err:
+                rec.trial("run")
+            text = str(err.value)
+            assert text.startswith(f"cannot read the trial database: {path}: ")
+            assert text.endswith(f", and its write-ahead log {path}-wal is not empty")
+            disk.free()
+            rec.flush()
+            got = rec.trial("run")
+            assert rec.read_only is None and got is not None and got.state == "interrupted"
+        finally:
+            rec.close()
+
+
+def test_a_full_disk_without_a_log_to_read_is_read_as_it_is(tmp_path: Path) -> None:
+    with small_disk(tmp_path) as disk:
+        path = _crash_image(disk.path, checkpointed=True)
+        disk.fill()
+        rec = Recorder(path)
+        try:
+            assert rec.read_only is not None and rec.interrupted == ["run"]
+            got = rec.trial("run")
+            assert got is not None and got.state == "interrupted"  # shown so, not yet marked
+            assert [t.id for t in rec.trials()] == ["run"]
+        finally:
+            rec.close()
