@@ -352,9 +352,11 @@ def test_a_full_disk_with_a_write_ahead_log_to_read_refuses_reads_saying_why(
         rec = Recorder(path)
         try:
             assert rec.read_only is not None and rec.interrupted == []
-            assert f"{path}: cannot read which trials were left running: cannot read " in (
-                caplog.text
-            )
+            logged = [r.getMessage() for r in caplog.records if r.name == "server.recorder"]
+            assert any(
+                m.startswith(f"{path}: cannot read which trials were left running: cannot read ")
+                for m in logged
+            ), logged
             with pytest.raises(Unavailable) as err:
                 rec.trial("run")
             text = str(err.value)
