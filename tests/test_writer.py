@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 import sqlite3
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -366,3 +367,132 @@ def test_a_bad_job_is_reported_once(file: File) -> None:
         writer.flush()  # reported: the next flush is clean
     finally:
         writer.close()
+
+
+def _logged(caplog: pytest.LogCaptureFixture) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.name == "server.writer"]
+
+
+def test_each_storage_event_is_logged_once_with_what_it_means(
+    file: File, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(writer_module, "PENDING_LIMIT", 2)
+    writer = Writer(file.path, file.connect)
+    file.fill(writer)
+    writer.submit(big(1))
+    writer.flush()
+    failure = str(writer.failure)
+    writer.submit(big(2))
+    writer.submit(big(3))  # over the limit of 2 kept
+    writer.flush()
+    file.free()
+    writer.flush()
+    writer.close()
+    first, dropped, back = _logged(caplog)[:3]
+    assert first == (
+        f"{failure}; what was not stored is kept in memory (at most PENDING_LIMIT = 2 writes) "
+        "and tried again every 1 s"
+    )
+    assert dropped.startswith(f"{file.path}: 1 writes dropped: more than PENDING_LIMIT = 2 ")
+    assert dropped.endswith(")") and f"wait for the storage ({failure.split('; ')[0]}" in dropped
+    assert back.startswith(f"{file.path}: writable again (2 writes stored, kept in memory ")
+    assert f"; it was: {failure.split('; ')[0]}" in back
+
+
+def test_a_read_only_start_is_logged_and_its_recovery_too(
+    file: File, caplog: pytest.LogCaptureFixture
+) -> None:
+    file.read_only = True
+    writer = Writer(file.path, file.connect)
+    try:
+        failure = str(writer.read_only)
+        file.read_only = False
+        writer.flush()
+    finally:
+        writer.close()
+    opened, back = _logged(caplog)[:2]
+    assert opened == (
+        f"{failure}; the server is read-only: it serves reads, and writes answer 503 until "
+        "one succeeds (tried every 1 s)"
+    )
+    assert back.startswith(f"{file.path}: writable again (0 writes stored, kept in memory ")
+    assert back.endswith(f"; it was: {failure}")
+
+
+def test_the_writer_tries_again_by_itself_every_second(file: File) -> None:
+    # No flush: the writer's own timer (RETRY_SECONDS = 1 s) stores what it kept.
+    writer = Writer(file.path, file.connect)
+    try:
+        file.fill(writer)
+        writer.submit(big(1))
+        writer.flush()
+        assert writer.failure is not None
+        file.free()
+        end = time.monotonic() + 10
+        while count(file.path) == 0:
+            assert time.monotonic() < end, "nothing stored 10 s after the disk had room"
+            time.sleep(0.05)
+        waited = 10 - (end - time.monotonic())
+        print(f"\nstored {waited:.2f} s after the storage had room again (no flush)")
+        assert writer.failure is None
+    finally:
+        writer.close()
+
+
+def test_a_read_only_start_recovers_by_itself(file: File) -> None:
+    file.read_only = True
+    writer = Writer(file.path, file.connect)
+    try:
+        file.read_only = False
+        end = time.monotonic() + 10
+        while writer.read_only is not None:
+            assert time.monotonic() < end, "still read-only 10 s after the file could be written"
+            time.sleep(0.05)
+    finally:
+        writer.close()
+
+
+def test_a_bad_job_met_while_recovering_fails_alone_and_the_rest_is_stored(
+    file: File, caplog: pytest.LogCaptureFixture
+) -> None:
+    writer = Writer(file.path, file.connect)
+    try:
+        writer.submit(insert(1))
+        writer.flush()
+        file.fill(writer)
+        writer.submit(big(2))
+        writer.submit(insert(1))  # a duplicate: wrong by itself
+        writer.submit(big(3))
+        writer.flush()
+        assert writer.failure is not None
+        file.free()
+        with pytest.raises(RuntimeError, match="UNIQUE"):
+            writer.flush()
+        assert count(file.path) == 3 and writer.failure is None
+        assert any(
+            m.startswith(f"{file.path}: writable again (3 writes stored") for m in _logged(caplog)
+        )
+    finally:
+        writer.close()
+
+
+def test_callbacks_that_fail_are_logged_naming_what_failed(
+    file: File, caplog: pytest.LogCaptureFixture
+) -> None:
+    writer = Writer(file.path, file.connect)
+
+    def boom(*args: object) -> None:
+        raise ValueError("a callback that fails")
+
+    writer.on_failure(boom)
+    try:
+        writer.submit(insert(1), after=boom)
+        writer.flush()
+        file.fill(writer)
+        writer.submit(big(2))
+        writer.flush()
+    finally:
+        writer.close()
+    logged = _logged(caplog)
+    assert "a callback after a committed write failed" in logged
+    assert f"{file.path}: a storage-failure callback failed" in logged
