@@ -339,7 +339,10 @@ def test_close_commits_what_is_queued_and_says_what_it_could_not_store(
     writer.submit(big(3))
     writer.close()
     assert count(file.path) == 1
-    assert f"{file.path}: closing with 2 writes not stored: storage: " in caplog.text
+    assert any(
+        m.startswith(f"{file.path}: closing with 2 writes not stored: storage: ")
+        for m in _logged(caplog)
+    )
 
 
 def test_flush_says_when_the_writer_did_not_get_to_it_in_time(file: File) -> None:
@@ -435,6 +438,9 @@ def test_the_writer_tries_again_by_itself_every_second(file: File) -> None:
         waited = 10 - (end - time.monotonic())
         print(f"\nstored {waited:.2f} s after the storage had room again (no flush)")
         assert writer.failure is None
+        writer.submit(insert(9))  # and the writer lives on
+        writer.flush(timeout=5)
+        assert count(file.path) == 2
     finally:
         writer.close()
 
@@ -496,3 +502,24 @@ def test_callbacks_that_fail_are_logged_naming_what_failed(
     logged = _logged(caplog)
     assert "a callback after a committed write failed" in logged
     assert f"{file.path}: a storage-failure callback failed" in logged
+
+
+def test_a_bad_job_and_a_full_file_in_one_batch(file: File) -> None:
+    # The batch fails on the bad job; redone one by one, the next job meets the full file:
+    # the bad job fails alone, the other is kept for later, as when the file is full.
+    writer = Writer(file.path, file.connect)
+    try:
+        writer.submit(insert(1))
+        writer.flush()
+        file.fill(writer)
+        writer.submit(insert(1))
+        writer.submit(big(2))
+        with pytest.raises(RuntimeError, match="UNIQUE"):
+            writer.flush()
+        failure = writer.failure
+        assert failure is not None and "(SQLITE_FULL)" in failure
+        file.free()
+        writer.flush()
+        assert count(file.path) == 2 and writer.failure is None
+    finally:
+        writer.close()
