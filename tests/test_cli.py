@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import subprocess
@@ -377,3 +378,35 @@ def test_in_process_every_command_is_offered(capsys: pytest.CaptureFixture[str])
     with pytest.raises(SystemExit) as usage:
         main(["run", str(SCENARIOS / "paper-delay.toml")])
     assert usage.value.code == 2 and "--out" in capsys.readouterr().err
+
+
+def test_in_process_help_describes_each_command_and_option(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from server.cli import build_parser
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "hrn-testbed: human-robot networks with communication delays" in out
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    helps = {c.dest: c.help for c in sub._choices_actions}
+    assert set(helps) == {"validate", "run", "serve", "operate", "plot", "check-driver"}
+    assert all(helps.values()), helps
+    for name in ("validate", "run"):
+        for action in sub.choices[name]._actions:
+            assert action.help, (name, action.dest)
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--operator MODEL operator model, e.g. proportional:gain=0.5" in out
+
+
+def test_in_process_no_command_is_a_usage_error_naming_what_is_missing(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as usage:
+        main([])
+    assert usage.value.code == 2
+    assert "the following arguments are required: command" in capsys.readouterr().err

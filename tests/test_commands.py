@@ -4,6 +4,7 @@ robots, the testbed's console log, and ``operate``'s arguments."""
 
 from __future__ import annotations
 
+import argparse
 import logging
 import signal
 import sys
@@ -124,12 +125,13 @@ def test_serve_links_start_at_the_public_url(
     console: logging.Logger,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    assert main(["serve", "--public-url", "https://lab.example/hrn/"]) == 0
+    assert main(["serve", "--public-url", "https://lab.example/HRNX/"]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("hrn serve: https://lab.example/hrn  (database ")
-    assert "  experimenter page: https://lab.example/hrn/experimenter?token=" in out
+    assert out.startswith("hrn serve: https://lab.example/HRNX  (database ")
+    assert "  experimenter page: https://lab.example/HRNX/experimenter?token=" in out
     (s,) = made
-    assert s.public_url == "https://lab.example/hrn/" and s.allowed_hosts == ()
+    assert s.public_url == "https://lab.example/HRNX/" and s.allowed_hosts == ()
+    assert served[0].config.log_level == "info"  # the default
     assert len(s.token) == 48  # a fresh random one: 24 bytes, hex
 
 
@@ -194,3 +196,83 @@ def test_operate_hands_its_arguments_to_the_client(monkeypatch: pytest.MonkeyPat
         == 3
     )
     assert got == [(url, "proportional", None, False), (url, "proportional:gain=0.5", 2.5, True)]
+
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "server.md"
+
+
+def _options_table() -> list[tuple[str, str, str, str]]:
+    """docs/server.md's table of ``hrn serve`` options: (option, placeholder, environment
+    variable, default) for each row that names an option."""
+    rows = []
+    for line in DOCS.read_text(encoding="utf-8").splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 3 and cells[0].startswith("`--"):
+            option, _, placeholder = cells[0].split("`")[1].partition(" ")
+            env = cells[1].split("`")[1]
+            default = cells[2].replace("`", "")
+            rows.append((option, placeholder, env, default))
+    return rows
+
+
+def _help(args: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    with pytest.raises(SystemExit) as done:
+        main([*args, "--help"])
+    assert done.value.code == 0
+    return " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+
+
+def test_serve_help_says_what_the_docs_table_says(capsys: pytest.CaptureFixture[str]) -> None:
+    table = _options_table()
+    assert [row[0] for row in table] == [
+        "--host",
+        "--port",
+        "--scenarios",
+        "--db",
+        "--shipped",
+        "--public-url",
+        "--allowed-host",
+    ]
+    text = _help(["serve"], capsys)
+    for option, placeholder, env, default in table:
+        assert option in text and env in text, option
+        if len(placeholder) > 1:  # the docs spell out DIR, FILE, URL, HOST; H and P stand in
+            assert f"{option} {placeholder}" in text, option
+        if default != "none":
+            assert f"default {default}" in text, (option, default)
+    assert "the experimenter token comes from HRN_TOKEN" in text
+    assert "--log-level LOG_LEVEL uvicorn log level (default info)" in text
+
+
+def test_every_option_of_serve_and_operate_says_what_it_is() -> None:
+    from server.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name in ("serve", "operate"):
+        command = sub.choices[name]
+        assert command.description, name
+        for action in command._actions:
+            assert action.help, (name, action.dest)
+    helps = {c.dest: c.help for c in sub._choices_actions}
+    assert helps["serve"] and helps["operate"]
+
+
+def test_operate_help_names_its_url_and_model(capsys: pytest.CaptureFixture[str]) -> None:
+    text = _help(["operate"], capsys)
+    assert "url the trial's participant_url (or its ws:// URL)" in text
+    assert "--operator MODEL operator model, e.g. proportional:gain=0.5" in text
+    assert "(default proportional)" in text
+    assert "--duration DURATION" in text and "--json" in text
+
+
+def test_a_second_sigint_forces_the_exit(
+    served: list[uvicorn.Server], console: logging.Logger, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(app_module, "halt_robots_soon", lambda app: None)
+    assert main(["serve"]) == 0
+    (server,) = served
+    server.handle_exit(signal.SIGINT, None)
+    assert not server.force_exit
+    server.handle_exit(signal.SIGINT, None)
+    assert server.force_exit  # uvicorn's rule, kept: the second Ctrl-C does not wait
