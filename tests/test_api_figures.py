@@ -3,10 +3,12 @@ a finished and of a live trial, the comparison, and the cache of finished trials
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from server.api.figures import Renderer, get_renderer
@@ -126,3 +128,39 @@ def test_each_app_has_its_own_renderer(tmp_path: Path) -> None:
         assert _renderer(a) is not _renderer(b)
         conn = type("Conn", (), {"app": a.http.app})()
         assert get_renderer(conn) is _renderer(a)  # type: ignore[arg-type]
+
+
+def _stored(app: App, tid: str, **fields: object) -> str:
+    """A finished trial of the database whose summary.json lost its scenario table, with
+    rows stored (as a file from another version, or edited by hand, would be)."""
+    rec = app.server.recorder.trial(tid)
+    assert rec is not None
+    old = dataclasses.replace(
+        rec,
+        id=f"old-{tid}",
+        state="finished",
+        token=f"t-{tid}",
+        observer_token=f"o-{tid}",
+        summary='{"metrics": {}}',
+        **fields,  # type: ignore[arg-type]
+    )
+    app.server.recorder.create_trial(old)
+    app.server.recorder.update_trial(old.id, summary=old.summary)
+    app.server.recorder.samples(old.id, 0, np.zeros((3, 8 + 4 * rec.n)))
+    app.server.recorder.flush()
+    return old.id
+
+
+def test_a_summary_that_cannot_be_drawn_is_409_naming_the_trial(app: App) -> None:
+    tid = app.create()["id"]
+    named = _stored(app, tid, participant="p01", condition="delay")
+    r = app.http.get(f"/api/trials/{named}/figures/input.png")
+    assert r.status_code == 409
+    assert r.json()["detail"] == (
+        "delay, p01: summary.json has no 'scenario' table (the resolved scenario that hrn run "
+        "and the server write)"
+    )
+    bare = _stored(app, app.create()["id"], participant=None, condition=None)
+    r = app.http.get(f"/api/trials/{bare}/figures/input.png")
+    assert r.status_code == 409
+    assert r.json()["detail"].startswith(f"fast {bare}: summary.json has no 'scenario' table")
