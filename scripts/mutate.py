@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 KILLED = {"killed", "timeout", "caught by type check", "segfault"}
 #: Statuses that say nothing about the tests (the run was stopped before them).
 UNCOUNTED = {"not checked", "skipped", "check was interrupted by user"}
-COPIED = ("server", "tests", "scenarios")
+COPIED = ("server", "tests", "scenarios", "docs")
 
 
 def tests_for(module: str, table: dict[str, Any]) -> list[str]:
