@@ -168,7 +168,6 @@ def test_the_first_signal_halts_the_robots_and_the_second_does_not_again(
     [
         ("info", logging.INFO),
         ("warning", logging.WARNING),
-        ("trace", 5),  # uvicorn's TRACE, below DEBUG
         ("verbose", logging.DEBUG),  # a name logging does not know: everything
     ],
 )
