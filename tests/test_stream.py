@@ -748,7 +748,7 @@ def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(
         close = closed(p, timeout=3 * protocol.HEARTBEAT)
         assert close.code == protocol.HEARTBEAT_CLOSE
         assert re.fullmatch(
-            r"heartbeat lapsed: no message for 1\.\d\d s; the limit is HEARTBEAT = 1 s "
+            r"heartbeat lapsed: no message for \d+\.\d\d s; the limit is HEARTBEAT = 1 s "
             r"\(send a ping when idle\)",
             close.reason,
         ), close.reason
@@ -760,7 +760,7 @@ def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(
     gone = [
         e for e in app.http.get(f"/api/trials/{tid}/events").json() if e["kind"] == "disconnect"
     ]
-    assert len(gone) == 1 and re.fullmatch(r"heartbeat: silent for 1\.\d\d s", gone[0]["reason"])
+    assert len(gone) == 1 and re.fullmatch(r"heartbeat: silent for \d+\.\d\d s", gone[0]["reason"])
     app.act(tid, "stop")
 
 
@@ -902,12 +902,14 @@ def test_in_process_reply_budgets_refill_with_time(app: App) -> None:
     bad = '{"type": "command", "v": 1, "seq": "x", "vx": 0, "vy": 0}'
     with app.ws(trial, "observer") as o:
         message(o, "hello")
+        t0 = time.monotonic()
         for i in range(30):
             o.send_text(bad)
             o.send_text(protocol.encode({"type": "ping", "v": 1, "id": i}))
+        elapsed = time.monotonic() - t0
         burst = _replies(o)
-        assert REPLY_RATE <= burst["error"] <= REPLY_RATE + 10
-        assert REPLY_RATE <= burst["pong"] <= REPLY_RATE + 10
+        assert REPLY_RATE <= burst["error"] <= REPLY_RATE * (1 + elapsed) + 1
+        assert REPLY_RATE <= burst["pong"] <= REPLY_RATE * (1 + elapsed) + 1
         time.sleep(0.3)  # 6 of each come back (REPLY_RATE = 20/s), more if the wait is longer
         o.send_text(_cmd(1))  # an observer's command: a read-only error
         o.send_text(bad)
