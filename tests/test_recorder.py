@@ -192,7 +192,7 @@ def test_a_full_disk_keeps_the_writes_and_stores_them_once_there_is_space(
 
 
 def test_a_full_disk_at_open_serves_reads_and_writes_once_there_is_space(
-    tmp_path: Path,
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     with small_disk(tmp_path) as disk:
         path = disk.path / "hrn.db"
@@ -217,9 +217,168 @@ def test_a_full_disk_at_open_serves_reads_and_writes_once_there_is_space(
             disk.free()
             rec.flush()
             assert rec.read_only is None and rec.failure is None
+            assert (
+                f"{path}: 1 trial(s) a previous process left running are marked interrupted now"
+                in caplog.text
+            )
             with sqlite3.connect(path) as c:
                 (state,) = c.execute("SELECT state FROM trials WHERE id = 'run'").fetchone()
             assert state == "interrupted"
             assert [e["kind"] for e in rec.events("run")] == ["interrupted"]
+        finally:
+            rec.close()
+
+
+def test_a_record_reads_back_as_it_was_created_and_updated(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "a" / "b" / "hrn.db")  # its folders are made
+    try:
+        made: list[str] = []
+        original = record()
+        rec.create_trial(original, created={"by": "test"}, after=lambda: made.append("t1"))
+        rec.flush()
+        assert made == ["t1"] and rec.trial("t1") == original
+        assert rec.trial("nope") is None
+        rec.update_trial("t1", scenario={"sim": {"dt": 0.02}}, timing={"ticks": 3}, ticks=3)
+        rec.flush()
+        got = rec.trial("t1")
+        assert got is not None
+        assert (got.scenario, got.timing, got.ticks) == ({"sim": {"dt": 0.02}}, {"ticks": 3}, 3)
+        [ev] = rec.events("t1")
+        assert set(ev) == {"wall", "t", "kind", "by"}
+        assert (ev["t"], ev["kind"], ev["by"]) == (0.0, "created", "test")
+        assert abs(ev["wall"] - time.time()) < 60
+        rec.create_trial(record("t2"))  # no created event
+        rec.event("t2", 0.5, "start", {"who": "p"})
+        rec.flush()
+        assert [(e["kind"], e["t"]) for e in rec.events("t2")] == [("start", 0.5)]
+    finally:
+        rec.close()
+
+
+def test_samples_without_a_callback_are_stored_quietly(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    rec = Recorder(tmp_path / "hrn.db")
+    try:
+        rec.create_trial(record())
+        rec.samples("t1", 0, np.ones((3, 16)))
+        rec.flush()
+        assert rec.sample_count("t1") == 3 and "failed" not in caplog.text
+    finally:
+        rec.close()
+
+
+def test_a_trial_left_running_without_a_dt_is_interrupted_at_t_zero(tmp_path: Path) -> None:
+    path = tmp_path / "hrn.db"
+    rec = Recorder(path)
+    odd = TrialRecord(**{**record("odd", state="running").__dict__, "scenario": {}})
+    rec.create_trial(odd)
+    rec.samples("odd", 0, np.ones((5, 16)))
+    rec.close()
+    again = Recorder(path)
+    try:
+        [ev] = again.events("odd")
+        assert (ev["kind"], ev["t"]) == ("interrupted", 0.0)
+        assert ev["reason"] == "the server stopped without ending the trial"
+        interrupted = again.trial("odd")
+        assert interrupted is not None and interrupted.ended is not None
+        assert interrupted.ticks == 5
+    finally:
+        again.close()
+
+
+def test_what_a_full_disk_holds_back_shows_as_it_will_be_stored(tmp_path: Path) -> None:
+    with small_disk(tmp_path) as disk:
+        rec = Recorder(disk.path / "hrn.db")
+        try:
+            rec.create_trial(record())
+            rec.flush()
+            disk.fill()
+            rec.samples("t1", 0, np.ones((20000, 16)))  # more than the WAL can take
+            rec.create_trial(record("t2"), created={"by": "full"})
+            rec.event("t1", 0.25, "param", {"field": "operator.gain"})
+            rec.flush()
+            assert rec.failure is not None
+            [shown] = rec.events("t1")
+            assert set(shown) == {"wall", "t", "kind", "field"}
+            assert (shown["t"], shown["kind"], shown["field"]) == (0.25, "param", "operator.gain")
+            disk.free()
+            rec.flush()
+            assert rec.failure is None
+            assert rec.events("t1") == [shown]  # stored now: once, the same
+            assert rec.trial("t2") is not None  # the create was kept, not dropped
+            assert [e["kind"] for e in rec.events("t2")] == ["created"]
+        finally:
+            rec.close()
+
+
+def _crash_image(disk_path: Path, checkpointed: bool) -> Path:
+    """``hrn.db`` as a process killed mid-trial leaves it: a trial running, its last
+    transaction still in the write-ahead log (unless ``checkpointed``), no -shm index."""
+    from server import tables
+
+    live = disk_path / "live.db"
+    conn = sqlite3.connect(live, isolation_level=None)
+    conn.execute("PRAGMA journal_mode=WAL")
+    conn.execute("PRAGMA wal_autocheckpoint=0")
+    tables.create(conn)
+    if checkpointed:
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    r = record("run", state="running")
+    conn.execute(
+        "INSERT INTO trials (id, created, scenario_name, scenario, overrides, token, "
+        "observer_token, n, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        (r.id, r.created, r.scenario_name, "{}", "{}", r.token, r.observer_token, r.n, r.state),
+    )
+    if checkpointed:
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    path = disk_path / "hrn.db"
+    path.write_bytes(live.read_bytes())
+    wal = Path(f"{live}-wal")
+    if wal.exists() and wal.stat().st_size:
+        Path(f"{path}-wal").write_bytes(wal.read_bytes())
+    conn.close()
+    for leftover in disk_path.glob("live.db*"):
+        leftover.unlink()
+    return path
+
+
+def test_a_full_disk_with_a_write_ahead_log_to_read_refuses_reads_saying_why(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with small_disk(tmp_path) as disk:
+        path = _crash_image(disk.path, checkpointed=False)
+        disk.fill()
+        rec = Recorder(path)
+        try:
+            assert rec.read_only is not None and rec.interrupted == []
+            logged = [r.getMessage() for r in caplog.records if r.name == "server.recorder"]
+            assert any(
+                m.startswith(f"{path}: cannot read which trials were left running: cannot read ")
+                for m in logged
+            ), logged
+            with pytest.raises(Unavailable) as err:
+                rec.trial("run")
+            text = str(err.value)
+            assert text.startswith(f"cannot read the trial database: {path}: ")
+            assert text.endswith(f", and its write-ahead log {path}-wal is not empty")
+            disk.free()
+            rec.flush()
+            got = rec.trial("run")
+            assert rec.read_only is None and got is not None and got.state == "interrupted"
+        finally:
+            rec.close()
+
+
+def test_a_full_disk_without_a_log_to_read_is_read_as_it_is(tmp_path: Path) -> None:
+    with small_disk(tmp_path) as disk:
+        path = _crash_image(disk.path, checkpointed=True)
+        disk.fill()
+        rec = Recorder(path)
+        try:
+            assert rec.read_only is not None and rec.interrupted == ["run"]
+            got = rec.trial("run")
+            assert got is not None and got.state == "interrupted"  # shown so, not yet marked
+            assert [t.id for t in rec.trials()] == ["run"]
         finally:
             rec.close()
