@@ -1,15 +1,17 @@
 // Renders and reads the scenario editor: one input per scenario field, grouped by table,
-// and every validation problem the server reports shown at its field.
+// and every validation problem the server reports shown at its field. The console's study
+// editor (studies.js) is the same form with its own options.
 
 /** Tables whose fields get inputs; `obstacles` and `driver` are edited as JSON. */
 const JSON_FIELDS = new Set(["obstacles", "driver"]);
 
 /**
  * The id of the input for a dotted field.
+ * @param {string} prefix
  * @param {string} path
  */
-function inputId(path) {
-  return `sc-${path.replace(/[^a-zA-Z0-9_]/g, "-")}`;
+function inputId(prefix, path) {
+  return `${prefix}-${path.replace(/[^a-zA-Z0-9_]/g, "-")}`;
 }
 
 /**
@@ -34,8 +36,19 @@ export function candidates(field) {
 export class ScenarioEditor {
   /**
    * @param {HTMLFormElement} form  its fields go into `form.querySelector(".fields")`
+   * @param {{prefix?: string, jsonFields?: Iterable<string>, longFields?: Iterable<string>,
+   *          extra?: string[], loose?: Iterable<string>, pretty?: boolean}} [options]
+   *   the input ids' prefix; the fields edited as JSON in a text box; the long text fields;
+   *   fields shown even when the document lacks them; fields read as JSON when they parse,
+   *   else as text; JSON boxes indented. The defaults are the scenario editor's.
    */
-  constructor(form) {
+  constructor(form, options = {}) {
+    this.prefix = options.prefix ?? "sc";
+    this.jsonFields = new Set(options.jsonFields ?? JSON_FIELDS);
+    this.longFields = new Set(options.longFields ?? ["description"]);
+    this.extra = options.extra ?? ["driver"];
+    this.loose = new Set(options.loose ?? []);
+    this.pretty = options.pretty ?? false;
     this.form = form;
     this.box = form.querySelector(".fields");
     this.general = form.querySelector(".form-error");
@@ -60,7 +73,7 @@ export class ScenarioEditor {
     for (const key of Object.keys(resolved)) {
       const value = doc[key];
       const shown = resolved[key];
-      if (JSON_FIELDS.has(key) || Array.isArray(shown)) {
+      if (this.jsonFields.has(key) || Array.isArray(shown)) {
         top.append(this.field(key, key, value, shown, "json"));
       } else if (shown !== null && typeof shown === "object") {
         const details = document.createElement("details");
@@ -69,21 +82,30 @@ export class ScenarioEditor {
         summary.textContent = `[${key}]`;
         const error = document.createElement("p");
         error.className = "field-error";
-        error.id = `${inputId(key)}-error`;
+        error.id = `${inputId(this.prefix, key)}-error`;
         error.hidden = true;
         details.append(summary, error);
         for (const sub of Object.keys(shown)) {
-          const kind = typeof shown[sub] === "boolean" ? "bool" : typeof shown[sub] === "string" ? "text" : "json";
-          details.append(this.field(`${key}.${sub}`, sub, value?.[sub], shown[sub], kind));
+          const path = `${key}.${sub}`;
+          const kind = this.loose.has(path)
+            ? "loose"
+            : typeof shown[sub] === "boolean"
+              ? "bool"
+              : typeof shown[sub] === "string"
+                ? "text"
+                : "json";
+          details.append(this.field(path, sub, value?.[sub], shown[sub], kind));
         }
         this.groups.set(key, { details, error });
         this.box.append(details);
       } else {
-        const kind = typeof shown === "string" ? (key === "description" ? "long" : "text") : "json";
+        const kind = typeof shown === "string" ? (this.longFields.has(key) ? "long" : "text") : "json";
         top.append(this.field(key, key, value, shown, kind));
       }
     }
-    if (!("driver" in resolved)) top.append(this.field("driver", "driver", doc.driver, null, "json"));
+    for (const key of this.extra) {
+      if (!(key in resolved)) top.append(this.field(key, key, doc[key], null, "json"));
+    }
     this.readOnly = readOnly;
   }
 
@@ -91,7 +113,7 @@ export class ScenarioEditor {
   field(path, name, value, shown, kind) {
     const wrap = document.createElement("div");
     wrap.className = `field field-${kind}`;
-    const id = inputId(path);
+    const id = inputId(this.prefix, path);
     const label = document.createElement("label");
     label.htmlFor = id;
     label.textContent = name;
@@ -100,9 +122,10 @@ export class ScenarioEditor {
       input = document.createElement("input");
       input.type = "checkbox";
       input.checked = Boolean(value ?? shown);
-    } else if (kind === "long" || (kind === "json" && JSON_FIELDS.has(path))) {
+    } else if (kind === "long" || (kind === "json" && this.jsonFields.has(path))) {
       input = document.createElement("textarea");
       input.rows = kind === "long" ? 2 : 3;
+      if (this.pretty) input.rows = kind === "long" ? 4 : 8;
     } else {
       input = document.createElement("input");
       input.type = "text";
@@ -110,9 +133,15 @@ export class ScenarioEditor {
     if (kind !== "bool") {
       input.spellcheck = false;
       if (value === undefined || value === null) input.value = "";
-      else input.value = kind === "json" ? JSON.stringify(value) : String(value);
+      else if (kind === "json" || (kind === "loose" && typeof value !== "string")) {
+        input.value = this.pretty && input.tagName === "TEXTAREA" ? JSON.stringify(value, null, 2) : JSON.stringify(value);
+      } else input.value = String(value);
       input.placeholder =
-        shown === undefined || shown === null ? "none (default)" : kind === "json" ? JSON.stringify(shown) : String(shown);
+        shown === undefined || shown === null
+          ? "none (default)"
+          : kind === "json"
+            ? JSON.stringify(shown)
+            : String(shown);
     }
     input.id = id;
     input.name = path;
@@ -150,6 +179,12 @@ export class ScenarioEditor {
               message: "expected a number, true/false, or JSON such as [0.5, 1.0] or {\"kind\": \"box\", ...}",
             });
             continue;
+          }
+        } else if (kind === "loose") {
+          try {
+            v = JSON.parse(raw);
+          } catch {
+            v = raw; // plain text: a name
           }
         } else v = input.value;
       }
