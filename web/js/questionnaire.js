@@ -84,9 +84,10 @@ export class QuestionnaireForm {
     );
     input.setAttribute("aria-valuetext", "not answered");
     input.setAttribute("aria-label", `${item.label ?? item.name}: ${low} (${min}) to ${high} (${max})`);
-    const shown = make("output", { class: "value", htmlFor: id, text: "not set" });
+    const shown = make("output", { class: "value unset", htmlFor: id, text: "not set" });
     const set = () => {
       input.classList.remove("untouched");
+      shown.classList.remove("unset");
       shown.textContent = input.value;
       input.setAttribute("aria-valuetext", input.value);
       this.clearOne(item.name);

@@ -110,7 +110,10 @@ export class SessionApp {
   currentStep() {
     const s = this.session;
     if (!s) return null;
-    const step = s.steps.find((x) => x.index === s.current) ?? s.steps[s.current] ?? null;
+    // `current` is the current step (or, in a list, its index)
+    const index = typeof s.current === "object" && s.current !== null ? s.current.index : s.current;
+    const listed = s.steps.find((x) => x.index === index) ?? null;
+    const step = typeof s.current === "object" && s.current !== null ? { ...listed, ...s.current } : listed;
     return step ? specOf(step) : null;
   }
 
@@ -131,7 +134,7 @@ export class SessionApp {
     const key =
       s.state !== "active" ? `session:${s.state}` : `${step.index}:${step.kind}:${step.state}:${step.trial ?? ""}`;
     document.body.dataset.step = s.state === "active" ? step.kind : s.state;
-    document.body.dataset.index = String(s.current);
+    document.body.dataset.index = String(step?.index ?? "");
     if (key === this.shown) {
       if (this.trialView) this.trialChanged();
       return;
@@ -189,16 +192,15 @@ export class SessionApp {
   }
 
   consent(step) {
-    const text = step.data.consent ?? step.data.text ?? "";
-    const agree = make("button", { type: "button", class: "primary", id: "consent-accept", text: "I agree to take part" });
+    const text = step.data.text ?? step.data.consent ?? "";
+    const agree = make("button", { type: "button", class: "primary", id: "consent-accept", text: "I agree" });
     const decline = make("button", { type: "button", id: "consent-decline", text: "I do not agree" });
     agree.addEventListener("click", () => this.post(step, { accept: true }));
     decline.addEventListener("click", () => this.post(step, { accept: false }));
     this.sheetOf(
-      "Consent",
+      step.data.title || "Consent",
       null,
       make("div", { class: "markdown" }, renderMarkdown(text)),
-      make("p", { class: "hint", text: "If you do not agree, the session ends and nothing is recorded beyond your choice." }),
       this.error(),
       this.actions(decline, agree),
     );
