@@ -12,7 +12,10 @@ process that stops (SIGSTOP) stops pinging, and the server treats it as gone.
 
 URL is the ``participant_url`` a trial was created with (``http://HOST:PORT/?trial=ID&
 token=T``) or the websocket URL itself (``ws://HOST:PORT/ws/trials/ID?role=participant&
-token=T``).
+token=T``). A study session's link (``http://HOST:PORT/?session=ID&token=T``) is walked
+step by step (:func:`walk`): consent (marked scripted), instructions, each trial driven
+through :func:`operate` after posting "ready" once connected, each questionnaire answered
+(``--answers``, else every item's midpoint), until the ``done`` step.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+from collections.abc import Awaitable, Callable
 from typing import IO, Any
 from urllib.parse import parse_qs, urlencode, urlsplit, urlunsplit
 
@@ -161,9 +165,12 @@ async def operate(
     spec: str = "proportional",
     duration: float | None = None,
     log: IO[str] | None = None,
+    ready: Callable[[], Awaitable[None]] | None = None,
 ) -> Report:
     """Drive a trial with an operator model until it ends (or ``duration`` s of wall time
-    have passed); return what was seen."""
+    have passed); return what was seen. ``ready`` is awaited once the trial's ``hello``
+    arrived while it is ``created`` (a session's "I'm ready": the participant is connected
+    by then)."""
     report = Report()
     start = time.monotonic()
     async with connect(websocket_url(url), compression=None, open_timeout=10, max_size=2**24) as ws:
@@ -177,7 +184,9 @@ async def operate(
         ref = hello.get("reference")
         report.reference = (float(ref[0]), float(ref[1])) if ref else None
         model = model_from_hello(spec, hello)
-        if log is not None and report.state == "created":
+        if ready is not None and report.state == "created":
+            await ready()
+        elif log is not None and report.state == "created":
             print(
                 f"trial {report.trial} is created: waiting for the experimenter to start it",
                 file=log,
@@ -247,10 +256,22 @@ async def operate(
     return report
 
 
-def main(url: str, spec: str, duration: float | None, as_json: bool) -> int:
-    """``hrn operate``: run, print the report; 1 if refused."""
+def main(
+    url: str,
+    spec: str | None,
+    duration: float | None,
+    as_json: bool,
+    answers: str | None = None,
+) -> int:
+    """``hrn operate``: run, print the report; 1 if refused. A session link (``?session=``)
+    walks the whole session (``server.walk``), a trial link drives that trial."""
+    if "session=" in urlsplit(url).query:
+        return walk_main(url, spec, duration, answers)
+    if answers is not None:
+        print("error: --answers is for a session link (?session=ID&token=T)", file=sys.stderr)
+        return 2
     try:
-        report = asyncio.run(operate(url, spec, duration, log=sys.stderr))
+        report = asyncio.run(operate(url, spec or "proportional", duration, log=sys.stderr))
     except OperateError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -262,3 +283,180 @@ def main(url: str, spec: str, duration: float | None, as_json: bool) -> int:
     else:
         print(report.text())
     return 0
+
+
+# -- a whole study session: hrn operate SESSION_URL ---------------------------------------------
+
+#: Seconds a walk keeps asking a server that does not answer (a restart) before giving up.
+RECONNECT_SECONDS = 30.0
+
+
+def session_link(url: str) -> tuple[str, str, str]:
+    """``(base, session, token)`` of a session link ``http(s)://HOST/?session=ID&token=T``."""
+    parts = urlsplit(url)
+    query = parse_qs(parts.query)
+    session, token = query.get("session", [""])[0], query.get("token", [""])[0]
+    if parts.scheme not in ("http", "https") or not session or not token:
+        raise OperateError(
+            "expected a session link http(s)://HOST/?session=ID&token=T (the session_url "
+            f"of an enrolment), got {url!r}"
+        )
+    base = urlunsplit((parts.scheme, parts.netloc, parts.path.rstrip("/"), "", ""))
+    return base, session, token
+
+
+def read_answers(given: str | None) -> dict[str, Any]:
+    """``--answers``: a JSON object, given inline or as the name of a file holding one."""
+    if given is None:
+        return {}
+    text = given
+    if not given.lstrip().startswith("{"):
+        try:
+            with open(given, encoding="utf-8") as f:
+                text = f.read()
+        except OSError as exc:
+            raise OperateError(
+                f"--answers: expected a JSON object or a file holding one, got {given!r} "
+                f"({exc.strerror})"
+            ) from None
+    try:
+        value = orjson.loads(text)
+    except orjson.JSONDecodeError as exc:
+        raise OperateError(f"--answers: not JSON: {exc}") from None
+    if not isinstance(value, dict):
+        raise OperateError(
+            f"--answers: expected a JSON object from item name to value, got "
+            f"{type(value).__name__}"
+        )
+    return value
+
+
+def answers_for(items: list[dict[str, Any]], given: dict[str, Any]) -> dict[str, Any]:
+    """The answers a scripted participant gives a questionnaire: ``given``'s for its items,
+    every other item at its midpoint."""
+    from server.questionnaires import midpoint_answers
+
+    out = midpoint_answers(items)
+    out.update({k: v for k, v in given.items() if k in out})
+    return out
+
+
+class _Http:
+    """The session's REST calls, with its token; a server restarting is waited for."""
+
+    def __init__(self, base: str, session: str, token: str) -> None:
+        import httpx
+
+        self.session = session
+        self.http = httpx.AsyncClient(
+            base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=30
+        )
+
+    async def call(self, method: str, path: str, body: Any = None) -> dict[str, Any]:
+        import httpx
+
+        end = time.monotonic() + RECONNECT_SECONDS
+        while True:
+            try:
+                r = await self.http.request(method, path, json=body)
+                break
+            except httpx.TransportError as exc:
+                if time.monotonic() > end:
+                    raise OperateError(f"{method} {path}: the server does not answer: {exc}")
+                await asyncio.sleep(0.5)
+        if r.status_code >= 400:
+            try:
+                detail = r.json().get("detail")
+            except ValueError:
+                detail = r.text
+            raise OperateError(f"{method} {path}: {r.status_code}: {detail}")
+        out: dict[str, Any] = r.json()
+        return out
+
+    async def get(self) -> dict[str, Any]:
+        return await self.call("GET", f"/api/sessions/{self.session}")
+
+    async def post(self, index: int, body: dict[str, Any]) -> dict[str, Any]:
+        return await self.call("POST", f"/api/sessions/{self.session}/steps/{index}", body)
+
+
+async def walk(
+    url: str,
+    spec: str | None = None,
+    answers: dict[str, Any] | None = None,
+    duration: float | None = None,
+    out: IO[str] | None = None,
+    log: IO[str] | None = None,
+) -> dict[str, Any]:
+    """Walk a study session as its participant would, to its end; one JSON line per step
+    on ``out``. Returns the session as the server shows it at the end."""
+    base, session, token = session_link(url)
+    given = answers or {}
+    start = time.monotonic()
+    client = _Http(base, session, token)
+    ws_base = base.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
+    try:
+        view = await client.get()
+        while view["state"] == "active":
+            step = view["current"]
+            index, kind = step["index"], step["kind"]
+            line: dict[str, Any] = {"step": index, "kind": kind}
+            if duration is not None and time.monotonic() - start > duration:
+                raise OperateError(f"gave up after {duration} s at step {index} ({kind})")
+            if kind == "consent":
+                view = await client.post(index, {"accept": True, "scripted": True})
+            elif kind == "instructions":
+                view = await client.post(index, {})
+            elif kind == "questionnaire":
+                sent = answers_for(step["data"]["items"], given)
+                view = await client.post(index, {"answers": sent})
+                line["answers"] = sent
+            elif kind in ("practice", "trial") and step["state"] == "interrupted":
+                view = await client.post(index, {"repeat": True})
+                line["repeat"] = step["trial"]
+            elif kind in ("practice", "trial"):
+                model = spec or step.get("operator")
+                if not model:
+                    raise OperateError(
+                        f"step {index} ({kind}, condition {step.get('condition')!r}): no "
+                        "operator model: give --operator, or an operator to the study's "
+                        "condition"
+                    )
+                ws = (
+                    f"{ws_base}{step['websocket']}?"
+                    + urlencode({"role": "participant", "token": step["participant_token"]})
+                )
+
+                async def ready(i: int = index) -> None:
+                    await client.post(i, {"ready": True})
+
+                left = None if duration is None else duration - (time.monotonic() - start)
+                report = await operate(ws, model, left, log=log, ready=ready)
+                line.update(condition=step.get("condition"), operator=model,
+                            **report.as_dict())
+                view = await client.get()
+            else:
+                raise OperateError(f"step {index}: a {kind} step while the session is active")
+            if out is not None:
+                print(orjson.dumps(line).decode(), file=out, flush=True)
+        if out is not None:
+            end = {"session": session, "state": view["state"], "progress": view["progress"]}
+            print(orjson.dumps(end).decode(), file=out, flush=True)
+        return view
+    finally:
+        await client.http.aclose()
+
+
+def walk_main(url: str, spec: str | None, duration: float | None, answers: str | None) -> int:
+    """``hrn operate SESSION_URL``: walk the session; 1 if refused or not finished."""
+    try:
+        view = asyncio.run(
+            walk(url, spec, read_answers(answers), duration, out=sys.stdout, log=sys.stderr)
+        )
+    except OperateError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"error: cannot connect to {url}: {exc}", file=sys.stderr)
+        return 1
+    return 0 if view["state"] == "finished" else 1

@@ -1,7 +1,9 @@
 """The trial database's tables: their SQL, a ``trials`` row as a :class:`TrialRecord`,
 and the columns an older file gains on open (``create``).
 
-:mod:`server.recorder` writes and reads them.
+:mod:`server.recorder` writes and reads the trials' tables; :mod:`server.sessions` the
+studies' (``sessions``, ``steps``, ``session_trials``, ``answers``), made if missing, so an
+older file gains them on open.
 """
 
 from __future__ import annotations
@@ -69,6 +71,52 @@ CREATE TABLE IF NOT EXISTS samples (
 CREATE TABLE IF NOT EXISTS server (
     key TEXT PRIMARY KEY,            -- opened: when a server last opened the file to write
     value TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS sessions (   -- a participant's whole session of a study
+    id TEXT PRIMARY KEY,
+    study TEXT NOT NULL,              -- the study's name
+    study_doc TEXT NOT NULL,          -- the study as it was at enrolment (JSON)
+    participant TEXT NOT NULL,
+    token TEXT NOT NULL,              -- the session link's token
+    row INTEGER,                      -- the design's order row (NULL for order = "random")
+    number INTEGER NOT NULL,          -- 1-based enrolment number within the study
+    conditions TEXT NOT NULL,         -- JSON list: the condition order, repetitions included
+    state TEXT NOT NULL,              -- active | finished | declined | abandoned
+    current INTEGER NOT NULL,         -- index of the current step
+    scripted INTEGER NOT NULL DEFAULT 0,
+    created REAL NOT NULL,
+    updated REAL NOT NULL             -- last activity (any step, any poll), s since the epoch
+);
+CREATE INDEX IF NOT EXISTS sessions_study ON sessions (study, state);
+CREATE TABLE IF NOT EXISTS steps (
+    session TEXT NOT NULL,
+    idx INTEGER NOT NULL,
+    kind TEXT NOT NULL,               -- consent | instructions | practice | trial | questionnaire
+                                      -- | done
+    state TEXT NOT NULL,              -- pending | current | done | interrupted | declined
+                                      -- | skipped
+    spec TEXT NOT NULL,               -- StepSpec.as_dict() JSON
+    trial TEXT,                       -- the trial of this step's latest attempt
+    completed REAL,
+    PRIMARY KEY (session, idx)
+);
+CREATE TABLE IF NOT EXISTS session_trials (   -- every trial a session made, repeats included
+    trial TEXT PRIMARY KEY,
+    session TEXT NOT NULL,
+    step INTEGER NOT NULL,
+    attempt INTEGER NOT NULL,         -- 1 for the first, 2 for the first repeat ...
+    repeat_of TEXT                    -- the interrupted trial this one repeats
+);
+CREATE INDEX IF NOT EXISTS session_trials_session ON session_trials (session, step);
+CREATE TABLE IF NOT EXISTS answers (
+    session TEXT NOT NULL,
+    step INTEGER NOT NULL,
+    questionnaire TEXT NOT NULL,
+    trial TEXT,                       -- the trial the answers are about (NULL after="study")
+    item TEXT NOT NULL,
+    value TEXT NOT NULL,              -- JSON
+    wall REAL NOT NULL,
+    PRIMARY KEY (session, step, item)
 );
 """
 

@@ -6,7 +6,7 @@ at ``/ws/trials/{id}``, OpenAPI at ``/docs``, and the web pages: ``/`` serves
 any file of ``web/`` (ES modules, styles), each when present.
 
 The lifespan opens the trial database (marking trials a previous process left running as
-``interrupted``) and, on shutdown, zeroes real robots, then ends running trials as
+``interrupted``, and settling the study sessions they belong to) and, on shutdown, zeroes real robots, then ends running trials as
 ``interrupted`` after committing their samples.
 """
 
@@ -24,8 +24,8 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.api import figures, scenarios, stream, trials
-from server.api.deps import Server, Settings
+from server.api import figures, scenarios, sessions, stream, studies, trials
+from server.api.deps import Server, Settings, scenario_resolver
 from server.api.edge import BodyLimits, SecurityHeaders
 from server.errors import (
     Conflict,
@@ -39,6 +39,8 @@ from server.errors import (
 from server.library import Library
 from server.recorder import Recorder
 from server.registry import Trials
+from server.sessions import Sessions
+from server.studylib import SHIPPED_STUDIES, StudyLibrary
 
 _DESCRIPTION = """
 The live server of hrn-testbed: a person steers a network of mobile robots through
@@ -73,16 +75,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "database can be written (tried every second)",
                 flush=True,
             )
+        library = Library(settings.shipped, settings.scenarios)
+        trials = Trials(recorder)
+        resolve = scenario_resolver(library)
         server = Server(
             settings=settings,
             recorder=recorder,
-            trials=Trials(recorder),
-            library=Library(settings.shipped, settings.scenarios),
+            trials=trials,
+            library=library,
+            studies=StudyLibrary(SHIPPED_STUDIES, settings.studies, resolve),
+            sessions=Sessions(recorder, trials, resolve),
         )
         app.state.server = server
+        # A session whose trial the previous process left running offers its repeat now.
+        await server.sessions.resume()
         try:
             yield
         finally:
+            await server.sessions.close()
             await server.trials.shutdown()
             recorder.close()
 
@@ -96,6 +106,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(trials.router)
     app.include_router(stream.router)
     app.include_router(figures.router)
+    app.include_router(studies.router)
+    app.include_router(sessions.router)
     _errors(app)
     _pages(app, settings)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]

@@ -1,5 +1,6 @@
 """Access: one experimenter token for REST and the experimenter role, per-trial tokens for
-the participant link (and a per-trial observer link).
+the participant link (and a per-trial observer link), and per-session tokens for a study
+session's link (its own routes only: ``require_session``).
 
 REST calls send ``Authorization: Bearer TOKEN``: none (or not a Bearer one) is 401, a token
 that is not the experimenter's (a participant link's, a wrong one) is 403. Websockets carry
@@ -13,10 +14,10 @@ from __future__ import annotations
 
 import secrets
 from collections.abc import Mapping
-from typing import Annotated
+from typing import Annotated, Literal
 from urllib.parse import urlsplit
 
-from fastapi import Depends
+from fastapi import Depends, Query
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from server.api.deps import ServerDep, Settings
@@ -52,6 +53,42 @@ def require_experimenter(
 
 
 Experimenter = Depends(require_experimenter)
+
+SessionAccess = Literal["experimenter", "participant"]
+
+
+def require_session(
+    session: str,
+    server: ServerDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    token: Annotated[
+        str | None,
+        Query(description="the session link's token (or send it as Authorization: Bearer)"),
+    ] = None,
+) -> SessionAccess:
+    """Who may use a session's routes: the session link's token (``Authorization: Bearer``
+    or ``?token=`` from the link) or the experimenter token. None is 401, another is 403
+    (one text whatever the token: the answer must not tell which sessions exist)."""
+    given = credentials.credentials if credentials is not None else token
+    if credentials is not None and credentials.scheme.lower() != "bearer":
+        given = token
+    if not given:
+        raise Unauthorized(
+            "this endpoint needs the session link's token (?token= from the link, or "
+            "'Authorization: Bearer TOKEN') or the experimenter token"
+        )
+    if secrets.compare_digest(given.encode(), server.settings.token.encode()):
+        return "experimenter"
+    expected = server.sessions.token_of(session)
+    if expected is not None and secrets.compare_digest(given.encode(), expected.encode()):
+        return "participant"
+    raise Forbidden(
+        f"the token sent opens neither session {session[:40]!r} nor the experimenter's "
+        "routes: a session's routes take its link's token or the experimenter token"
+    )
+
+
+SessionToken = Annotated[SessionAccess, Depends(require_session)]
 
 
 def websocket_refusal(

@@ -27,6 +27,13 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "~/.local/share/hrn-testbed/scenarios)",
     )
     p.add_argument(
+        "--studies",
+        type=Path,
+        metavar="DIR",
+        help="writable folder for user studies (HRN_STUDIES; default "
+        "~/.local/share/hrn-testbed/studies)",
+    )
+    p.add_argument(
         "--db",
         type=Path,
         metavar="FILE",
@@ -62,14 +69,26 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "operate",
         help="drive a live trial with an operator model over the websocket",
         description="Join a trial as its participant, answer every frame with an operator "
-        "model's command, and report the command-to-frame round trip.",
+        "model's command, and report the command-to-frame round trip. With a study "
+        "session's link, walk the whole session as a participant would (consent, every "
+        "step, each trial, the answers), marked scripted; one JSON line per step.",
     )
-    p.add_argument("url", help="the trial's participant_url (or its ws:// URL)")
+    p.add_argument(
+        "url",
+        help="the trial's participant_url (or its ws:// URL), or a study session's link "
+        "(?session=ID&token=T): then the whole session is walked",
+    )
     p.add_argument(
         "--operator",
-        default="proportional",
         metavar="MODEL",
-        help="operator model, e.g. proportional:gain=0.5,vmax=0.2 (default proportional)",
+        help="operator model, e.g. proportional:gain=0.5,vmax=0.2 (default: for a trial "
+        "proportional; for a session each condition's operator)",
+    )
+    p.add_argument(
+        "--answers",
+        metavar="FILE_OR_JSON",
+        help="a session's questionnaire answers: a JSON object from item name to value, or "
+        "a file holding one (default: every item at its midpoint)",
     )
     p.add_argument("--duration", type=float, help="give up after this many seconds")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -110,6 +129,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             host=args.host,
             port=args.port,
             scenarios=args.scenarios,
+            studies=args.studies,
             db=args.db,
             shipped=args.shipped,
             public_url=args.public_url,
@@ -149,4 +169,4 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_operate(args: argparse.Namespace) -> int:
     from server.client import main
 
-    return main(args.url, args.operator, args.duration, args.json)
+    return main(args.url, args.operator, args.duration, args.json, args.answers)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import re
 import secrets
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
@@ -17,9 +18,13 @@ from urllib.parse import urlsplit
 from fastapi import Depends
 from starlette.requests import HTTPConnection
 
+from server.errors import NotFound
 from server.library import Library
 from server.recorder import Recorder
 from server.registry import Trials
+from server.scenario import Scenario
+from server.sessions import Sessions
+from server.studylib import StudyLibrary
 
 #: The repository's shipped scenarios (read-only through the server).
 SHIPPED = Path(__file__).resolve().parents[2] / "scenarios"
@@ -37,6 +42,9 @@ class Settings:
     port: int = 8000
     scenarios: Path = DATA / "scenarios"
     """Writable folder for user scenarios (``HRN_SCENARIOS``)."""
+    studies: Path = DATA / "studies"
+    """Writable folder for user studies (``HRN_STUDIES``); the shipped ones are the
+    repository's ``studies/``."""
     db: Path = DATA / "hrn.db"
     """The SQLite trial database (``HRN_DB``)."""
     token: str = field(default_factory=lambda: secrets.token_hex(24))
@@ -83,7 +91,8 @@ class Settings:
 
     @classmethod
     def from_env(cls, **given: object) -> Settings:
-        """Settings from ``HRN_HOST``, ``HRN_PORT``, ``HRN_SCENARIOS``, ``HRN_DB``,
+        """Settings from ``HRN_HOST``, ``HRN_PORT``, ``HRN_SCENARIOS``, ``HRN_STUDIES``,
+        ``HRN_DB``,
         ``HRN_TOKEN``, ``HRN_SHIPPED``, ``HRN_WEB``, ``HRN_PUBLIC_URL``,
         ``HRN_ALLOWED_HOSTS``; keyword arguments that are not None win over the
         environment."""
@@ -93,6 +102,7 @@ class Settings:
             ("host", str),
             ("port", int),
             ("scenarios", Path),
+            ("studies", Path),
             ("db", Path),
             ("token", str),
             ("shipped", Path),
@@ -138,6 +148,22 @@ class Server:
     recorder: Recorder
     trials: Trials
     library: Library
+    studies: StudyLibrary
+    sessions: Sessions
+
+
+def scenario_resolver(library: Library) -> Callable[[str], Scenario]:
+    """``name -> Scenario`` from ``library`` (NotFound naming the scenarios on offer), as
+    studies resolve their conditions' scenarios."""
+
+    def resolve(name: str) -> Scenario:
+        try:
+            return library.load(name)
+        except KeyError:
+            names = ", ".join(e.name for e in library.entries()) or "none"
+            raise NotFound(f"no scenario named {name!r}; available: {names}") from None
+
+    return resolve
 
 
 def get_server(conn: HTTPConnection) -> Server:

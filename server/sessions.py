@@ -1,0 +1,581 @@
+"""Sessions: one participant's walk through a study, step by step, stored with the trials.
+
+A session is made at enrolment (:meth:`Sessions.enrol`): the design's order row the
+balanced assignment gives (the row used least among the study's sessions that count:
+finished ones, and active ones updated within ``design.stale_after`` s), the condition
+order of that row, and every step (``server.design.session_steps``), the first one current.
+Its state is ``active`` until the ``done`` step is reached (``finished``), the consent is
+declined (``declined``: nothing else is recorded) or the experimenter abandons it
+(``abandoned``).
+
+A post to the current step (:meth:`Sessions.post`) completes it and moves on; a trial
+step's trial is created when the step is reached (never autostarted), starts when the
+participant is connected and ready (or when the experimenter starts it), and when it ends
+``finished`` the session moves on by itself: a task awaits the trial's end, and the same
+reconciliation (:meth:`Sessions.settle`) runs on every read and at startup, so a missed
+event or a restart cannot lose a step. A trial that ends ``interrupted`` (the server
+stopped, the storage failed) leaves its step ``interrupted`` and current: a post of
+``{"repeat": true}`` makes a new attempt, recorded in ``session_trials`` with the trial it
+repeats.
+
+Everything is stored through the recorder's writer thread, one transaction per change
+(:meth:`Sessions._commit`): what a post answers is on disk.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import secrets
+import sqlite3
+import threading
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from server.design import next_order, order_rows, session_steps
+from server.drivers.session import DriverUnavailable
+from server.errors import Conflict, HrnError, NotFound, Unavailable
+from server.questionnaires import check_answers
+from server.recorder import Recorder
+from server.registry import Trials
+from server.scenario import Scenario
+from server.steps import SessionRecord, StepRecord, counts, plan, session_record, step_view
+from server.steps import progress as progress_of
+from server.study import Condition, Study
+from server.trial import LiveTrial
+
+log = logging.getLogger(__name__)
+
+#: A participant's reads refresh the session's ``updated`` at most this often (s).
+TOUCH_EVERY = 5.0
+#: Trial states after which a trial never runs again.
+ENDED = frozenset({"finished", "interrupted"})
+
+Job = Callable[[sqlite3.Connection], None]
+
+
+class Sessions:
+    """The sessions of one server.
+
+    Parameters
+    ----------
+    recorder : Recorder
+        The trial database: sessions are stored beside the trials.
+    trials : Trials
+        The server's trials: a session's trials are made and started through it.
+    scenarios : callable (name) -> Scenario
+        Resolves a condition's scenario name (NotFound or ScenarioError when it cannot).
+    """
+
+    def __init__(
+        self, recorder: Recorder, trials: Trials, scenarios: Callable[[str], Scenario]
+    ) -> None:
+        self.recorder = recorder
+        self.trials = trials
+        self.scenarios = scenarios
+        self._locks: dict[str, asyncio.Lock] = {}
+        self._watching: dict[str, LiveTrial] = {}
+        self._tasks: set[asyncio.Task[None]] = set()
+
+    # -- reads ------------------------------------------------------------------------------
+
+    def get(self, session: str) -> SessionRecord:
+        """The session as stored; NotFound when there is none of that id."""
+        conn = self.recorder.reader()
+        try:
+            found = _read(conn, session)
+        finally:
+            conn.close()
+        if found is None:
+            raise NotFound(f"no session with id {session!r}")
+        return found
+
+    def token_of(self, session: str) -> str | None:
+        """The token of the session's link, or None when there is no such session."""
+        conn = self.recorder.reader()
+        try:
+            row = conn.execute("SELECT token FROM sessions WHERE id = ?", (session,)).fetchone()
+        finally:
+            conn.close()
+        return None if row is None else str(row["token"])
+
+    def ids(self, study: str | None = None, state: str | None = None) -> list[str]:
+        """Session ids, by study then enrolment number, filtered by study and state."""
+        where, args = [], []
+        for col, value in (("study", study), ("state", state)):
+            if value is not None:
+                where.append(f"{col} = ?")
+                args.append(value)
+        sql = "SELECT id FROM sessions" + (" WHERE " + " AND ".join(where) if where else "")
+        conn = self.recorder.reader()
+        try:
+            rows = conn.execute(sql + " ORDER BY study, number, id", args).fetchall()
+        finally:
+            conn.close()
+        return [str(r["id"]) for r in rows]
+
+    def attempts(self, session: str) -> dict[str, dict[str, Any]]:
+        """Every trial the session made: its step, attempt and the trial it repeats."""
+        conn = self.recorder.reader()
+        try:
+            rows = conn.execute(
+                "SELECT trial, step, attempt, repeat_of FROM session_trials WHERE session = ? "
+                "ORDER BY step, attempt",
+                (session,),
+            ).fetchall()
+        finally:
+            conn.close()
+        return {
+            r["trial"]: {"step": r["step"], "attempt": r["attempt"], "repeat_of": r["repeat_of"]}
+            for r in rows
+        }
+
+    def view(self, session: SessionRecord) -> dict[str, Any]:
+        """The session as the API shows it (``GET /api/sessions/{id}``)."""
+        attempts = self.attempts(session.id)
+        study = Study.model_validate(session.study_doc)
+        steps = []
+        for step in session.steps:
+            extra: dict[str, Any] = {}
+            if step.runs_trial:
+                extra["operator"] = _condition(study, step).operator
+                if step.trial is not None:
+                    made = attempts.get(step.trial, {})
+                    extra["attempt"] = made.get("attempt", 1)
+                    extra["repeat_of"] = made.get("repeat_of")
+                    if step.index == session.current and session.state == "active":
+                        extra.update(self._trial_link(step.trial))
+            steps.append(step_view(step, extra))
+        return {
+            "id": session.id,
+            "study": session.study,
+            "participant": session.participant,
+            "number": session.number,
+            "row": session.row,
+            "order": session.conditions,
+            "state": session.state,
+            "current": steps[session.current] if steps else None,
+            "steps": steps,
+            "progress": progress_of(session),
+            "scripted": session.scripted,
+            "created": session.created,
+            "updated": session.updated,
+        }
+
+    def _trial_link(self, trial: str) -> dict[str, Any]:
+        """What the participant's page needs to join the current step's trial."""
+        live = self._in_memory(trial)
+        rec = live.record if live is not None else self.recorder.trial(trial)
+        if rec is None:
+            return {"trial_state": None}
+        return {
+            "trial_state": live.state if live is not None else rec.state,
+            "participant_token": rec.token,
+            "websocket": f"/ws/trials/{trial}",
+            "participant_connected": live is not None and live.participant is not None,
+        }
+
+    # -- enrolment --------------------------------------------------------------------------
+
+    async def enrol(self, study: Study, participant: str) -> SessionRecord:
+        """A new session of ``study`` for ``participant``, its order row given by balanced
+        assignment (in the writer's transaction, so two enrolments at once never take the
+        same count). Conflict when the participant has a session that counts already."""
+        sid, token, now = uuid.uuid4().hex[:12], secrets.token_urlsafe(24), time.time()
+        doc = json.dumps(study.model_dump(mode="json"))
+        outcome: dict[str, Any] = {}
+
+        def job(c: sqlite3.Connection) -> None:
+            rows = c.execute(
+                "SELECT id, row, state, updated, participant FROM sessions WHERE study = ?",
+                (study.name,),
+            ).fetchall()
+            stale_after = study.design.stale_after
+            for r in rows:
+                if r[4] == participant and counts(1, [(0, r[2], r[3])], now, stale_after)[0]:
+                    outcome["taken"] = (r[0], r[2])
+                    return
+            number = len(rows) + 1
+            try:
+                n_rows = 0 if study.design.order == "random" else len(order_rows(study))
+                used = counts(n_rows, [(r[1], r[2], r[3]) for r in rows], now, stale_after)
+                row, order = next_order(study, used, number)
+                specs = session_steps(study, order)
+            except Exception as exc:  # reported to the caller, nothing stored
+                outcome["error"] = exc
+                return
+            c.execute(
+                "INSERT INTO sessions (id, study, study_doc, participant, token, row, number, "
+                "conditions, state, current, scripted, created, updated) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'active', 0, 0, ?, ?)",
+                (sid, study.name, doc, participant, token, row, number, json.dumps(order), now,
+                 now),
+            )
+            c.executemany(
+                "INSERT INTO steps (session, idx, kind, state, spec) VALUES (?, ?, ?, ?, ?)",
+                [
+                    (sid, i, spec.kind, "current" if i == 0 else "pending",
+                     json.dumps(spec.as_dict()))
+                    for i, spec in enumerate(specs)
+                ],
+            )
+
+        await self._commit(job, f"enrol {participant!r} in study {study.name!r}")
+        if "taken" in outcome:
+            other, state = outcome["taken"]
+            raise Conflict(
+                f"participant {participant!r} has a session of study {study.name!r} that "
+                f"counts already: {other} ({state}); abandon it first to enrol them again"
+            )
+        if "error" in outcome:
+            raise outcome["error"]
+        return await self.settle(sid)
+
+    # -- the state machine ------------------------------------------------------------------
+
+    def _lock(self, session: str) -> asyncio.Lock:
+        return self._locks.setdefault(session, asyncio.Lock())
+
+    async def settle(self, session: str) -> SessionRecord:
+        """Bring the session up to date with its trials (the reconciliation every read and
+        the startup run): a current trial step with no trial gets one, a trial that ended
+        ``finished`` completes its step and the session moves on, one that ended
+        ``interrupted`` leaves its step ``interrupted``."""
+        async with self._lock(session):
+            return await self._settle(session)
+
+    async def _settle(self, session: str) -> SessionRecord:
+        s = self.get(session)
+        for _ in range(len(s.steps) + 1):  # each turn completes a step or returns
+            if s.state != "active":
+                return s
+            step = s.step
+            if step.kind == "done":
+                await self._commit(_finish(s.id, step.index, time.time()), "finish a session")
+            elif not step.runs_trial:
+                return s
+            elif step.trial is None:
+                await self._attempt(s, step, repeat_of=None)
+            else:
+                state = self._trial_state(step.trial)
+                if state == "finished":
+                    await self._commit(_advance(s, time.time()), "complete a trial step")
+                elif state == "interrupted" and step.state != "interrupted":
+                    await self._commit(
+                        _set_step(s.id, step.index, "interrupted"), "mark a trial interrupted"
+                    )
+                else:
+                    if state not in ENDED:
+                        self._watch(s.id, step.trial)
+                    return s
+            s = self.get(session)
+        return s
+
+    async def post(self, session: str, index: int, body: Mapping[str, Any]) -> SessionRecord:
+        """Complete step ``index`` of the session with ``body`` (see :func:`server.steps.plan`
+        for what each kind of step takes)."""
+        async with self._lock(session):
+            s = await self._settle(session)
+            action = plan(s, index, body)
+            step, now = s.step, time.time()
+            if action.kind == "accept":
+                await self._commit(_advance(s, now, scripted=action.scripted), "accept consent")
+            elif action.kind == "decline":
+                await self._commit(_decline(s, now), "decline consent")
+            elif action.kind == "next":
+                await self._commit(_advance(s, now), "complete the instructions")
+            elif action.kind == "answer":
+                answers = check_answers(step.spec["data"]["items"], action.answers)
+                await self._commit(_answer(s, answers, now), "store the answers")
+            elif action.kind == "ready":
+                await self._ready(s, step)
+            else:
+                if step.state != "interrupted":
+                    raise Conflict(
+                        f"step {step.index} ({step.kind}): trial {step.trial} is "
+                        f"{self._trial_state(step.trial or '')}, not interrupted; only an "
+                        "interrupted trial is repeated"
+                    )
+                await self._attempt(s, step, repeat_of=step.trial)
+            return await self._settle(session)
+
+    async def _ready(self, s: SessionRecord, step: StepRecord) -> None:
+        """The participant is ready: start the step's trial (its socket must be open)."""
+        trial = step.trial or ""
+        if step.state == "interrupted":
+            raise Conflict(
+                f"trial {trial} was interrupted: post {{\"repeat\": true}} to step "
+                f"{step.index} to run it again"
+            )
+        live = self.trials.live(trial)
+        state = live.state if live is not None else self._trial_state(trial)
+        if live is None or state != "created":
+            raise Conflict(f"trial {trial} is {state}: only a created trial is started")
+        if live.participant is None:
+            raise Conflict(
+                f"connect to the trial first: trial {trial} has no participant connected "
+                f"(/ws/trials/{trial}?role=participant&token=...); 'ready' starts it then"
+            )
+        try:
+            await live.begin()
+        except DriverUnavailable as exc:
+            raise Unavailable(f"cannot start trial {trial}: {exc}") from None
+        self._watch(s.id, trial)
+        self.touch(s.id, force=True)
+
+    async def _attempt(self, s: SessionRecord, step: StepRecord, repeat_of: str | None) -> None:
+        """Create the trial of a trial step (a first attempt, or a repeat of ``repeat_of``)."""
+        study = Study.model_validate(s.study_doc)
+        cond = _condition(study, step)
+        scenario, overrides = study.scenario_for(cond, self.scenarios)
+        live = await self.trials.create(
+            scenario, cond.scenario, overrides, s.participant, cond.name, None, False
+        )
+        sid, idx, trial, now = s.id, step.index, live.id, time.time()
+
+        def job(c: sqlite3.Connection) -> None:
+            (made,) = c.execute(
+                "SELECT COUNT(*) FROM session_trials WHERE session = ? AND step = ?", (sid, idx)
+            ).fetchone()
+            c.execute(
+                "INSERT INTO session_trials (trial, session, step, attempt, repeat_of) "
+                "VALUES (?, ?, ?, ?, ?)",
+                (trial, sid, idx, made + 1, repeat_of),
+            )
+            c.execute(
+                "UPDATE steps SET trial = ?, state = 'current' WHERE session = ? AND idx = ?",
+                (trial, sid, idx),
+            )
+            c.execute("UPDATE sessions SET updated = ? WHERE id = ?", (now, sid))
+
+        await self._commit(job, "record a session's trial")
+
+    async def abandon(self, session: str) -> SessionRecord:
+        """The experimenter gives the session up: ``abandoned`` (it stops counting for
+        assignment), and its trial, if one is live, is stopped."""
+        async with self._lock(session):
+            s = self.get(session)
+            if s.state != "active":
+                raise Conflict(
+                    f"session {session} is {s.state}: only an active session is abandoned"
+                )
+            sid, now = s.id, time.time()
+
+            def job(c: sqlite3.Connection) -> None:
+                c.execute(
+                    "UPDATE sessions SET state = 'abandoned', updated = ? WHERE id = ?",
+                    (now, sid),
+                )
+
+            await self._commit(job, "abandon a session")
+            trial = s.step.trial if s.step.runs_trial else None
+            live = self.trials.live(trial) if trial is not None else None
+            if live is not None and live.state not in ENDED:
+                await asyncio.to_thread(live.stop)
+            return self.get(session)
+
+    def touch(self, session: str, force: bool = False) -> None:
+        """The participant was active: refresh ``updated`` (at most every TOUCH_EVERY s
+        unless ``force``), so an active session keeps counting for assignment."""
+        now = time.time()
+        if not force:
+            with contextlib.suppress(NotFound):
+                if now - self.get(session).updated < TOUCH_EVERY:
+                    return
+        self.recorder.submit(
+            lambda c: c.execute(
+                "UPDATE sessions SET updated = ? WHERE id = ? AND state = 'active'",
+                (now, session),
+            )
+        )
+
+    async def resume(self) -> None:
+        """At startup: settle every active session (a trial the previous process left
+        running is ``interrupted`` now, and its step offers a repeat)."""
+        for sid in self.ids(state="active"):
+            try:
+                await self.settle(sid)
+            except HrnError as exc:
+                log.error("session %s: cannot resume: %s", sid, exc)
+
+    async def close(self) -> None:
+        """Stop waiting for trials (before the server interrupts them on its way out: the
+        next start settles those sessions)."""
+        for task in list(self._tasks):
+            task.cancel()
+        for task in list(self._tasks):
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    # -- trials -----------------------------------------------------------------------------
+
+    def _in_memory(self, trial: str) -> LiveTrial | None:
+        for live in self.trials.all_live():
+            if live.id == trial:
+                return live
+        return None
+
+    def _trial_state(self, trial: str) -> str | None:
+        live = self._in_memory(trial)
+        if live is not None:
+            return live.state
+        rec = self.recorder.trial(trial)
+        return None if rec is None else rec.state
+
+    def _watch(self, session: str, trial: str) -> None:
+        """Settle the session when its live trial ends (once per live trial object)."""
+        live = self._in_memory(trial)
+        if live is None or self._watching.get(trial) is live:
+            return
+        self._watching[trial] = live
+        task = asyncio.get_running_loop().create_task(
+            self._await_end(session, live), name=f"session-{session}-{trial}"
+        )
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _await_end(self, session: str, live: LiveTrial) -> None:
+        ended = asyncio.ensure_future(live.finished.wait())
+        waits: set[asyncio.Future[Any]] = {ended}
+        if live.finished_task is not None:  # cancelled when an idle trial is evicted
+            waits.add(live.finished_task)
+        try:
+            await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            ended.cancel()
+            if self._watching.get(live.id) is live:
+                del self._watching[live.id]
+        if live.finished.is_set():
+            try:
+                await self.settle(session)
+            except HrnError as exc:
+                log.error("session %s: after trial %s ended: %s", session, live.id, exc)
+
+    # -- storing ----------------------------------------------------------------------------
+
+    async def _commit(self, job: Job, what: str) -> None:
+        """Run ``job`` in the writer's transaction and wait until it is on disk: 503/507
+        when the database cannot store it (and nothing of it is kept for later)."""
+        self.recorder.require_writable(what)
+        stored = threading.Event()
+        self.recorder.submit(job, after=stored.set, retry=False)
+        try:
+            await asyncio.to_thread(self.recorder.flush)
+        except RuntimeError:  # this job's failure (or another's), reported to the next flush
+            log.exception("%s: a write failed", what)
+        if not stored.is_set():
+            self.recorder.require_writable(what)
+            raise Unavailable(f"cannot {what}: it was not stored in {self.recorder.path}")
+
+
+def _read(conn: sqlite3.Connection, session: str) -> SessionRecord | None:
+    row = conn.execute("SELECT * FROM sessions WHERE id = ?", (session,)).fetchone()
+    if row is None:
+        return None
+    steps = conn.execute("SELECT * FROM steps WHERE session = ?", (session,)).fetchall()
+    return session_record(row, steps)
+
+
+def _condition(study: Study, step: StepRecord) -> Condition:
+    """The condition a trial step runs: the practice one, or the step's condition."""
+    if step.kind == "practice":
+        cond = study.practice_condition()
+        if cond is not None:
+            return cond
+    return study.condition(step.spec["condition"])
+
+
+# -- the writes (each one transaction in the writer thread) -------------------------------------
+
+
+def _set_step(session: str, index: int, state: str) -> Job:
+    def job(c: sqlite3.Connection) -> None:
+        c.execute(
+            "UPDATE steps SET state = ? WHERE session = ? AND idx = ?", (state, session, index)
+        )
+
+    return job
+
+
+def _finish(session: str, index: int, now: float) -> Job:
+    def job(c: sqlite3.Connection) -> None:
+        c.execute(
+            "UPDATE steps SET state = 'done', completed = ? WHERE session = ? AND idx = ?",
+            (now, session, index),
+        )
+        c.execute(
+            "UPDATE sessions SET state = 'finished', updated = ? WHERE id = ? AND state = "
+            "'active'",
+            (now, session),
+        )
+
+    return job
+
+
+def _advance(s: SessionRecord, now: float, scripted: bool = False) -> Job:
+    """The current step done, the next one current (the done step: the session finished)."""
+    sid, index = s.id, s.current
+    nxt = index + 1
+
+    def job(c: sqlite3.Connection) -> None:
+        moved = c.execute(
+            "UPDATE sessions SET current = ?, updated = ?, scripted = MAX(scripted, ?) "
+            "WHERE id = ? AND current = ? AND state = 'active'",
+            (nxt, now, int(scripted), sid, index),
+        ).rowcount
+        if not moved:  # someone else moved it already
+            return
+        c.execute(
+            "UPDATE steps SET state = 'done', completed = ? WHERE session = ? AND idx = ?",
+            (now, sid, index),
+        )
+        c.execute(
+            "UPDATE steps SET state = 'current' WHERE session = ? AND idx = ?", (sid, nxt)
+        )
+
+    return job
+
+
+def _decline(s: SessionRecord, now: float) -> Job:
+    sid, index = s.id, s.current
+
+    def job(c: sqlite3.Connection) -> None:
+        c.execute(
+            "UPDATE steps SET state = 'declined', completed = ? WHERE session = ? AND idx = ?",
+            (now, sid, index),
+        )
+        c.execute(
+            "UPDATE steps SET state = 'skipped' WHERE session = ? AND idx > ?", (sid, index)
+        )
+        c.execute(
+            "UPDATE sessions SET state = 'declined', updated = ? WHERE id = ?", (now, sid)
+        )
+
+    return job
+
+
+def _answer(s: SessionRecord, answers: Mapping[str, Any], now: float) -> Job:
+    """The answers of the current (questionnaire) step, stored with the step's completion."""
+    step = s.step
+    about = step.spec.get("for_step")
+    trial = s.steps[about].trial if isinstance(about, int) else None
+    name = str(step.spec.get("questionnaire") or f"step-{step.index}")
+    rows = [
+        (s.id, step.index, name, trial, item, json.dumps(value), now)
+        for item, value in answers.items()
+    ]
+    advance = _advance(s, now)
+
+    def job(c: sqlite3.Connection) -> None:
+        c.executemany(
+            "INSERT OR REPLACE INTO answers (session, step, questionnaire, trial, item, value, "
+            "wall) VALUES (?, ?, ?, ?, ?, ?, ?)",
+            rows,
+        )
+        advance(c)
+
+    return job
