@@ -24,8 +24,8 @@ import asyncio
 import math
 import sys
 import time
-from dataclasses import dataclass, field
 from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
 from typing import IO, Any
 from urllib.parse import parse_qs, urlencode, urlsplit, urlunsplit
 
@@ -325,8 +325,7 @@ def read_answers(given: str | None) -> dict[str, Any]:
         raise OperateError(f"--answers: not JSON: {exc}") from None
     if not isinstance(value, dict):
         raise OperateError(
-            f"--answers: expected a JSON object from item name to value, got "
-            f"{type(value).__name__}"
+            f"--answers: expected a JSON object from item name to value, got {type(value).__name__}"
         )
     return value
 
@@ -362,7 +361,9 @@ class _Http:
                 break
             except httpx.TransportError as exc:
                 if time.monotonic() > end:
-                    raise OperateError(f"{method} {path}: the server does not answer: {exc}")
+                    raise OperateError(
+                        f"{method} {path}: the server does not answer: {exc}"
+                    ) from None
                 await asyncio.sleep(0.5)
         if r.status_code >= 400:
             try:
@@ -422,9 +423,8 @@ async def walk(
                         "operator model: give --operator, or an operator to the study's "
                         "condition"
                     )
-                ws = (
-                    f"{ws_base}{step['websocket']}?"
-                    + urlencode({"role": "participant", "token": step["participant_token"]})
+                ws = f"{ws_base}{step['websocket']}?" + urlencode(
+                    {"role": "participant", "token": step["participant_token"]}
                 )
 
                 async def ready(i: int = index) -> None:
@@ -432,8 +432,7 @@ async def walk(
 
                 left = None if duration is None else duration - (time.monotonic() - start)
                 report = await operate(ws, model, left, log=log, ready=ready)
-                line.update(condition=step.get("condition"), operator=model,
-                            **report.as_dict())
+                line.update(condition=step.get("condition"), operator=model, **report.as_dict())
                 view = await client.get()
             else:
                 raise OperateError(f"step {index}: a {kind} step while the session is active")

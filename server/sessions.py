@@ -212,14 +212,29 @@ class Sessions:
                 "INSERT INTO sessions (id, study, study_doc, participant, token, row, number, "
                 "conditions, state, current, scripted, created, updated) "
                 "VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'active', 0, 0, ?, ?)",
-                (sid, study.name, doc, participant, token, row, number, json.dumps(order), now,
-                 now),
+                (
+                    sid,
+                    study.name,
+                    doc,
+                    participant,
+                    token,
+                    row,
+                    number,
+                    json.dumps(order),
+                    now,
+                    now,
+                ),
             )
             c.executemany(
                 "INSERT INTO steps (session, idx, kind, state, spec) VALUES (?, ?, ?, ?, ?)",
                 [
-                    (sid, i, spec.kind, "current" if i == 0 else "pending",
-                     json.dumps(spec.as_dict()))
+                    (
+                        sid,
+                        i,
+                        spec.kind,
+                        "current" if i == 0 else "pending",
+                        json.dumps(spec.as_dict()),
+                    )
                     for i, spec in enumerate(specs)
                 ],
             )
@@ -308,7 +323,7 @@ class Sessions:
         trial = step.trial or ""
         if step.state == "interrupted":
             raise Conflict(
-                f"trial {trial} was interrupted: post {{\"repeat\": true}} to step "
+                f'trial {trial} was interrupted: post {{"repeat": true}} to step '
                 f"{step.index} to run it again"
             )
         live = self.trials.live(trial)
@@ -508,8 +523,7 @@ def _finish(session: str, index: int, now: float) -> Job:
             (now, session, index),
         )
         c.execute(
-            "UPDATE sessions SET state = 'finished', updated = ? WHERE id = ? AND state = "
-            "'active'",
+            "UPDATE sessions SET state = 'finished', updated = ? WHERE id = ? AND state = 'active'",
             (now, session),
         )
 
@@ -533,9 +547,7 @@ def _advance(s: SessionRecord, now: float, scripted: bool = False) -> Job:
             "UPDATE steps SET state = 'done', completed = ? WHERE session = ? AND idx = ?",
             (now, sid, index),
         )
-        c.execute(
-            "UPDATE steps SET state = 'current' WHERE session = ? AND idx = ?", (sid, nxt)
-        )
+        c.execute("UPDATE steps SET state = 'current' WHERE session = ? AND idx = ?", (sid, nxt))
 
     return job
 
@@ -548,12 +560,8 @@ def _decline(s: SessionRecord, now: float) -> Job:
             "UPDATE steps SET state = 'declined', completed = ? WHERE session = ? AND idx = ?",
             (now, sid, index),
         )
-        c.execute(
-            "UPDATE steps SET state = 'skipped' WHERE session = ? AND idx > ?", (sid, index)
-        )
-        c.execute(
-            "UPDATE sessions SET state = 'declined', updated = ? WHERE id = ?", (now, sid)
-        )
+        c.execute("UPDATE steps SET state = 'skipped' WHERE session = ? AND idx > ?", (sid, index))
+        c.execute("UPDATE sessions SET state = 'declined', updated = ? WHERE id = ?", (now, sid))
 
     return job
 

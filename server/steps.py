@@ -215,8 +215,9 @@ def plan(session: SessionRecord, index: int, body: Mapping[str, Any]) -> Action:
 # -- balanced assignment ----------------------------------------------------------------------
 
 
-def counts(n_rows: int, sessions: Sequence[tuple[int | None, str, float]], now: float,
-           stale_after: float) -> list[int]:
+def counts(
+    n_rows: int, sessions: Sequence[tuple[int | None, str, float]], now: float, stale_after: float
+) -> list[int]:
     """Sessions per order row that count for balanced assignment: ``sessions`` as (row,
     state, updated) triples; finished ones count, active ones while updated within
     ``stale_after`` s of ``now``; declined and abandoned ones never. Rows outside
@@ -247,8 +248,12 @@ def step_view(step: StepRecord, extra: Mapping[str, Any] | None = None) -> dict[
     """A step as the API shows it: its spec's fields, then ``index``, ``kind``, ``state``
     and ``trial`` (a trial step's latest attempt), then ``extra`` (attempt, repeat_of,
     participant_token, trial_state...)."""
-    view: dict[str, Any] = {**step.spec, "index": step.index, "kind": step.kind,
-                            "state": step.state}
+    view: dict[str, Any] = {
+        **step.spec,
+        "index": step.index,
+        "kind": step.kind,
+        "state": step.state,
+    }
     if step.runs_trial:
         view["trial"] = step.trial
     view.update(extra or {})

@@ -6,8 +6,8 @@ at ``/ws/trials/{id}``, OpenAPI at ``/docs``, and the web pages: ``/`` serves
 any file of ``web/`` (ES modules, styles), each when present.
 
 The lifespan opens the trial database (marking trials a previous process left running as
-``interrupted``, and settling the study sessions they belong to) and, on shutdown, zeroes real robots, then ends running trials as
-``interrupted`` after committing their samples.
+``interrupted``, and settling the study sessions they belong to) and, on shutdown, zeroes
+real robots, then ends running trials as ``interrupted`` after committing their samples.
 """
 
 from __future__ import annotations

@@ -25,7 +25,9 @@ router = APIRouter(prefix="/api", tags=["sessions"])
 class Enrol(BaseModel):
     """A participant to enrol."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"participant": "p01"}]})
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra={"examples": [{"participant": "p01"}]}
+    )
 
     participant: str = Field(min_length=1, max_length=200)
     """The participant's label (free text, at most 200 characters), as trials carry it."""

@@ -16,7 +16,6 @@ import tomllib
 from typing import Any
 
 import orjson
-
 from fastapi import APIRouter, Request, Response, status
 
 from server.api.auth import Experimenter
@@ -73,7 +72,9 @@ async def _document(request: Request) -> dict[str, Any]:
             "body", [Problem("body", None, f"expected a study as JSON or TOML ({kind}): {exc}")]
         ) from None
     except RecursionError:  # BodyLimits refuses deep bodies first; this is the guard
-        raise StudyError("body", [Problem("body", None, "nested too deeply to read as a study")]) from None
+        raise StudyError(
+            "body", [Problem("body", None, "nested too deeply to read as a study")]
+        ) from None
     if not isinstance(data, dict):
         raise StudyError(
             "body", [Problem("body", type(data).__name__, "expected a JSON object (a study)")]
@@ -108,8 +109,13 @@ def list_studies(server: ServerDep) -> list[dict[str, Any]]:
             study = server.studies.load(e.name)
         except (ScenarioError, NotFound, KeyError):
             out.append(
-                {"name": e.name, "read_only": e.read_only, "title": "", "conditions": [],
-                 "valid": False}
+                {
+                    "name": e.name,
+                    "read_only": e.read_only,
+                    "title": "",
+                    "conditions": [],
+                    "valid": False,
+                }
             )
             continue
         out.append(
@@ -133,9 +139,7 @@ def get_study(name: str, server: ServerDep) -> dict[str, Any]:
     return _view(name, entry.read_only, server.studies.load(name))
 
 
-@router.post(
-    "", status_code=status.HTTP_201_CREATED, summary="Create a study", openapi_extra=_BODY
-)
+@router.post("", status_code=status.HTTP_201_CREATED, summary="Create a study", openapi_extra=_BODY)
 async def create_study(request: Request, server: ServerDep) -> dict[str, Any]:
     """Store a new user study under its ``name``. 409 if the name is taken."""
     data = await _document(request)
@@ -163,7 +167,9 @@ async def replace_study(
     data = await _document(request)
     server.studies.check_name(name)
     if data.setdefault("name", name) != name:
-        raise StudyError("name", [Problem("name", data["name"], f"must match the URL's name {name!r}")])
+        raise StudyError(
+            "name", [Problem("name", data["name"], f"must match the URL's name {name!r}")]
+        )
     study = await _parse(server, data, name)
     replaced = server.studies.save(name, study, replace=True)
     response.status_code = 200 if replaced else 201
