@@ -1,8 +1,8 @@
 """Browser tests: a real ``hrn serve`` subprocess and Debian's Chromium driven by Playwright.
 
-The server runs on 127.0.0.1 with a free port, a fresh SQLite database, a tmp folder for user
-scenarios and a known experimenter token; it serves the repository's ``web/`` and shipped
-scenarios, exactly as a user runs it. Chromium is ``/usr/bin/chromium`` (``scripts/test``
+The server runs on 127.0.0.1 with a free port, a fresh SQLite database, tmp folders for user
+scenarios and studies and a known experimenter token; it serves the repository's ``web/`` and
+shipped scenarios and studies, exactly as a user runs it. Chromium is ``/usr/bin/chromium`` (``scripts/test``
 installs it when missing), headless, with the flags that keep it off the network. These
 tests never skip: without Chromium they fail and say how to install it.
 """
@@ -112,7 +112,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         [
             sys.executable, "-m", "server", "serve", "--host", "127.0.0.1", "--port", str(port),
             "--db", str(tmp / "hrn.db"), "--scenarios", str(tmp / "user"),
-            "--log-level", "warning",
+            "--studies", str(tmp / "studies"), "--log-level", "warning",
         ],
         env=env, stdout=log, stderr=subprocess.STDOUT,
     )  # fmt: skip

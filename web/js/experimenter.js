@@ -75,7 +75,7 @@ class ExperimenterApp {
       localStorage.setItem(TOKEN_KEY, given);
       params.delete("token");
       const rest = params.toString();
-      history.replaceState(null, "", `${location.pathname}${rest ? `?${rest}` : ""}`);
+      history.replaceState(null, "", `${location.pathname}${rest ? `?${rest}` : ""}${location.hash}`);
     }
     this.token = this.observer ? given : localStorage.getItem(TOKEN_KEY);
     this.api = new Api(this.token ?? "");

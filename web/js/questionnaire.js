@@ -94,6 +94,7 @@ export class QuestionnaireForm {
     };
     input.addEventListener("input", set);
     input.addEventListener("change", set);
+    input.addEventListener("click", set); // a click where the hidden thumb already is
     const scale = make("div", { class: "scale" }, input);
     const anchors = make(
       "div",

@@ -133,7 +133,7 @@ export class SessionApp {
     const step = this.currentStep();
     const key =
       s.state !== "active" ? `session:${s.state}` : `${step.index}:${step.kind}:${step.state}:${step.trial ?? ""}`;
-    document.body.dataset.step = s.state === "active" ? step.kind : s.state;
+    document.body.dataset.step = s.state !== "active" ? s.state : step.kind === "done" ? "finished" : step.kind;
     document.body.dataset.index = String(step?.index ?? "");
     if (key === this.shown) {
       if (this.trialView) this.trialChanged();
