@@ -1,0 +1,219 @@
+"""The study report: its numbers recomputed here from the rows by other means (statistics,
+the t quantile, the Wilcoxon test on hand-made differences), the limits it states, and a
+page that needs nothing from elsewhere."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import io
+import json
+import re
+import statistics
+from collections.abc import Sequence
+from typing import Any
+
+import pytest
+from scipy import stats
+
+from server import report
+
+COLUMNS = [
+    "session", "participant", "condition", "position", "repetition", "practice", "trial",
+    "state", "attempt", "repeat_of", "scripted", "arrival_time", "input_variation", "tlx_raw",
+    "sure", "note",
+]  # fmt: skip
+
+
+def table(rows: Sequence[dict[str, Any]]) -> str:
+    out = io.StringIO()
+    w = csv.DictWriter(out, COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for i, r in enumerate(rows):
+        full = {
+            "repetition": 1, "practice": "false", "trial": f"t{i}", "state": "finished",
+            "attempt": 1, "repeat_of": "", "scripted": "false", "note": "x", **r,
+        }  # fmt: skip
+        w.writerow({k: "" if full.get(k) is None else full.get(k, "") for k in COLUMNS})
+    return out.getvalue()
+
+
+#: arrival times of 7 participants without (a) and with (b) the delay.
+A = [100.0, 120.5, 98.25, 130.0, 111.0, 104.0, 125.0]
+B = [150.0, 171.0, 140.0, 129.0, 160.5, 149.0, 190.0]
+
+
+def crossover(a: Sequence[float], b: Sequence[float]) -> list[dict[str, Any]]:
+    """Participant i did a then b when i is even, b then a when odd; a practice trial first."""
+    rows: list[dict[str, Any]] = []
+    for i, (va, vb) in enumerate(zip(a, b, strict=True)):
+        s, p = f"s{i}", f"p{i:02d}"
+        rows.append({"session": s, "participant": p, "condition": "a", "position": None,
+                     "practice": "true", "arrival_time": 999.0})  # fmt: skip
+        first, second = (("a", va), ("b", vb)) if i % 2 == 0 else (("b", vb), ("a", va))
+        for pos, (c, v) in enumerate((first, second), start=1):
+            rows.append({"session": s, "participant": p, "condition": c, "position": pos,
+                         "arrival_time": v, "input_variation": v / 100, "tlx_raw": 40 + pos,
+                         "sure": 3 + pos})  # fmt: skip
+    return rows
+
+
+def t_interval(values: Sequence[float]) -> list[float]:
+    m, n = statistics.fmean(values), len(values)
+    half = stats.t.ppf(0.975, n - 1) * statistics.stdev(values) / n**0.5
+    return [m - half, m + half]
+
+
+def test_every_number_is_recomputed_from_the_rows() -> None:
+    nums = report.analyse(table(crossover(A, B)), ["a", "b"], [["a", "b"], ["b", "a"]])
+    m = nums["measures"]["arrival_time"]
+    assert m["unit"] == "s"
+    for cond, values in (("a", A), ("b", B)):
+        d = m["conditions"][cond]
+        assert d["n"] == 7
+        assert d["mean"] == pytest.approx(statistics.fmean(values), rel=1e-14)
+        assert d["median"] == statistics.median(values)
+        assert d["sd"] == pytest.approx(statistics.stdev(values), rel=1e-12)
+        assert d["ci"] == pytest.approx(t_interval(values), rel=1e-12)
+    (pair,) = m["paired"]
+    diffs = [b - a for a, b in zip(A, B, strict=True)]
+    assert (pair["a"], pair["b"]) == ("a", "b")
+    assert [p["difference"] for p in pair["pairs"]] == diffs
+    assert pair["difference"]["mean"] == pytest.approx(statistics.fmean(diffs), rel=1e-14)
+    assert pair["difference"]["ci"] == pytest.approx(t_interval(diffs), rel=1e-12)
+    assert pair["difference"]["median"] == statistics.median(diffs)
+    # 7 pairs, one negative difference (129 - 130): W = its rank, 1; exact p = 2 * 2/128.
+    assert pair["wilcoxon"]["statistic"] == 1.0
+    assert pair["wilcoxon"]["p"] == pytest.approx(4 / 128, rel=1e-12)
+    assert pair["note"] is None
+    # The practice trial (999 s) is left out everywhere.
+    assert max(m["values"]["a"]) < 999
+    assert nums["practice"] == 7 and nums["analysed"] == 14 and nums["participants"] == 7
+
+
+def test_order_effects_are_the_measure_by_position() -> None:
+    nums = report.analyse(table(crossover(A, B)), ["a", "b"], [["a", "b"], ["b", "a"]])
+    first = [A[i] if i % 2 == 0 else B[i] for i in range(7)]
+    second = [B[i] if i % 2 == 0 else A[i] for i in range(7)]
+    pos = nums["measures"]["arrival_time"]["positions"]
+    assert [p["position"] for p in pos] == [1, 2]
+    assert pos[0]["mean"] == pytest.approx(statistics.fmean(first), rel=1e-14)
+    assert pos[1]["ci"] == pytest.approx(t_interval(second), rel=1e-12)
+    assert pos[0]["conditions"]["a"] == pytest.approx(statistics.fmean(A[0::2]), rel=1e-14)
+    assert pos[0]["conditions"]["b"] == pytest.approx(statistics.fmean(B[1::2]), rel=1e-14)
+    tlx = nums["measures"]["tlx_raw"]["positions"]
+    assert [p["mean"] for p in tlx] == [41.0, 42.0]
+
+
+def test_the_measures_are_the_known_ones_then_the_studys_numeric_items() -> None:
+    nums = report.analyse(table(crossover(A, B)), items=["sure", "missing"])
+    assert list(nums["measures"]) == ["arrival_time", "input_variation", "tlx_raw", "sure"]
+    assert nums["conditions"] == ["a", "b"]  # as they first appear (the practice's is a)
+    assert nums["measures"]["sure"]["unit"] is None
+
+
+def test_fewer_than_six_pairs_get_no_wilcoxon_and_say_so() -> None:
+    nums = report.analyse(table(crossover(A[:5], B[:5])), ["a", "b"], [["a", "b"], ["b", "a"]])
+    (pair,) = nums["measures"]["arrival_time"]["paired"]
+    assert pair["wilcoxon"] is None and "MIN_PAIRS = 6" in pair["note"]
+    assert any("fewer than 6 participants" in s and "5 pairs" in s for s in nums["limits"])
+    six = report.analyse(table(crossover(A[:6], B[:6])), ["a", "b"], [["a", "b"], ["b", "a"]])
+    (pair6,) = six["measures"]["arrival_time"]["paired"]
+    diffs = [b - a for a, b in zip(A[:6], B[:6], strict=True)]
+    assert pair6["wilcoxon"]["p"] == pytest.approx(float(stats.wilcoxon(diffs).pvalue), rel=1e-12)
+    # 5 participants on two orders (3 and 2): not balanced.
+    assert nums["orders"]["counts"] == {"a b": 3, "b a": 2}
+    assert nums["orders"]["balanced"] is False
+    assert any("not balanced" in s for s in nums["limits"])
+    assert six["orders"]["balanced"] is True
+    assert not any("not balanced" in s for s in six["limits"])
+
+
+def test_a_design_row_no_one_got_is_unbalanced() -> None:
+    rows = [r for r in crossover(A, B) if r["session"] in ("s0", "s2", "s4")]
+    nums = report.analyse(table(rows), ["a", "b"], [["a", "b"], ["b", "a"]])
+    assert nums["orders"]["counts"] == {"a b": 3, "b a": 0}
+    assert nums["orders"]["balanced"] is False
+    random = report.analyse(table(rows), ["a", "b"], None)
+    assert random["orders"]["balanced"] is None
+    assert any("at random" in s for s in random["limits"])
+
+
+def test_only_the_latest_finished_attempt_of_each_step_is_analysed() -> None:
+    rows = crossover(A, B)
+    # p00's first trial was interrupted at 50 s and repeated (the 100 s row).
+    cut = {**rows[1], "trial": "cut", "state": "interrupted", "arrival_time": 50.0}
+    rows[1] = {**rows[1], "attempt": 2, "repeat_of": "cut"}
+    rows.insert(1, cut)
+    # p01's second trial is still running.
+    rows[6] = {**rows[6], "state": "running"}
+    nums = report.analyse(table(rows), ["a", "b"], [["a", "b"], ["b", "a"]])
+    m = nums["measures"]["arrival_time"]
+    assert sorted(m["values"]["a"]) == sorted(A[:1] + A[2:])  # p01's a (running) left out
+    assert m["conditions"]["b"]["n"] == 7
+    assert len(m["paired"][0]["pairs"]) == 6
+    assert nums["interrupted"] == 1 and nums["repeated"] == 1
+    assert any("1 trial(s) were interrupted" in s for s in nums["limits"])
+    assert any("repeats of interrupted" in s for s in nums["limits"])
+
+
+def test_repetitions_are_averaged_per_participant_and_missing_values_named() -> None:
+    rows = []
+    for i in range(6):
+        s, p = f"s{i}", f"p{i}"
+        for pos, (c, v) in enumerate((("a", 10.0 + i), ("b", 20.0), ("a", 12.0 + i),
+                                      ("b", None if i == 0 else 30.0)), start=1):  # fmt: skip
+            rows.append({"session": s, "participant": p, "condition": c, "position": pos,
+                         "repetition": 1 + (pos > 2), "arrival_time": v})  # fmt: skip
+    nums = report.analyse(table(rows), ["a", "b"], [["a", "b", "a", "b"]])
+    m = nums["measures"]["arrival_time"]
+    pairs = {p["participant"]: p for p in m["paired"][0]["pairs"]}
+    assert pairs["p1"]["a"] == 12.0 and pairs["p1"]["b"] == 25.0
+    assert pairs["p0"]["b"] == 20.0  # the one value it has
+    assert m["missing"] == 1 and m["conditions"]["b"]["n"] == 11
+    assert any("no value for arrival_time" in s for s in nums["limits"])
+
+
+def test_nothing_to_analyse_and_all_zero_differences() -> None:
+    nums = report.analyse(table([]), ["a", "b"], [["a", "b"]])
+    assert nums["analysed"] == 0 and nums["measures"]["arrival_time"]["conditions"]["a"]["n"] == 0
+    assert any("nothing can be concluded" in s for s in nums["limits"])
+    same = report.analyse(table(crossover([5.0] * 6, [5.0] * 6)), ["a", "b"])
+    (pair,) = same["measures"]["arrival_time"]["paired"]
+    assert pair["wilcoxon"] is None and "zero" in pair["note"]
+
+
+def test_the_page_is_self_contained_and_carries_its_numbers() -> None:
+    rows = [{**r, "condition": "<b>a&b</b>" if r["condition"] == "a" else "b"}
+            for r in crossover(A, B)]  # fmt: skip
+    page = report.report(table(rows), title="Delay </script> & me", items=["sure"])
+    assert page.startswith("<!doctype html>")
+    # Nothing from elsewhere: no external script, style, image or link.
+    assert not re.search(r"""(src|href)\s*=\s*["']?(https?:|//)""", page)
+    assert "<link" not in page and "<script src" not in page
+    imgs = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
+    assert len(imgs) == 4  # one figure per measure
+    assert all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in imgs)
+    # User text is escaped, and cannot end the JSON block early.
+    assert "<b>a&b</b>" not in page and "&lt;b&gt;a&amp;b&lt;/b&gt;" in page
+    assert page.count("</script>") == 1
+    block = re.search(
+        r'<script type="application/json" id="report-data">(.*?)</script>', page, re.S
+    )
+    assert block is not None
+    data = json.loads(block.group(1))
+    assert data == json.loads(json.dumps(report.analyse(
+        table(rows), title="Delay </script> & me", items=["sure"])))  # fmt: skip
+    assert data["title"] == "Delay </script> & me"
+    for limit in data["limits"]:
+        assert limit.replace("&", "&amp;").replace("'", "&#x27;") in page
+
+
+def test_numbers_on_the_page() -> None:
+    assert [report.fmt(v) for v in (None, 3, 0.123456, 1234567.0, 2.0)] == [
+        "-", "3", "0.1235", "1.235e+06", "2"]  # fmt: skip
+    page = report.report(table(crossover(A, B)), ["a", "b"], figures=False)
+    assert "<img" not in page
+    mean_a = f"{statistics.fmean(A):.4g}"
+    assert f"<td>a</td><td>7</td><td>{mean_a}</td>" in page
+    assert "<td>b - a</td><td>7</td>" in page
