@@ -24,7 +24,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.api import figures, scenarios, sessions, stream, studies, trials
+from server.api import datasets, figures, scenarios, sessions, stream, studies, trials
 from server.api.deps import Server, Settings, scenario_resolver
 from server.api.edge import BodyLimits, SecurityHeaders
 from server.errors import (
@@ -108,6 +108,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(figures.router)
     app.include_router(studies.router)
     app.include_router(sessions.router)
+    app.include_router(datasets.router)
     _errors(app)
     _pages(app, settings)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
