@@ -27,10 +27,13 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from itertools import combinations
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import stats
+
+if TYPE_CHECKING:
+    from server.study import Study
 
 #: The measures a report analyses, in order, when trials.csv has them.
 MEASURES = (
@@ -502,3 +505,23 @@ def report(
 
         drawn = {m: measure_png(m, v) for m, v in numbers["measures"].items()}
     return render(numbers, drawn)
+
+
+def of_study(text: str, study: Study, figures: bool = True) -> str:
+    """The page of a study's trials.csv ``text``: its conditions in the file's order, the
+    design's order rows (repetitions included; none for a random order), its Likert items,
+    its title."""
+    from server.design import order_for, order_rows
+
+    rows = None
+    if study.design.order != "random":
+        rows = [order_for(study, r, 0) for r in range(len(order_rows(study)))]
+    likert = [
+        item.name
+        for q in study.questionnaires
+        if q.after == "trial"
+        for item in q.items
+        if item.kind == "likert"
+    ]
+    names = [c.name for c in study.conditions]
+    return report(text, names, rows, likert, study.title, figures)
