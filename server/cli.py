@@ -1,4 +1,5 @@
-"""``hrn``: the command line. ``hrn run | validate | serve | operate | plot | check-driver``."""
+"""``hrn``: the command line. ``hrn run | validate | serve | operate | plot | check-driver |
+study``."""
 
 from __future__ import annotations
 
@@ -121,7 +122,13 @@ def _add_check_driver(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     add_command(sub)
 
 
-_EXTRA_COMMANDS = (_add_serve, _add_plot, _add_check_driver)
+def _add_study(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from server.studycli import add_command
+
+    add_command(sub)
+
+
+_EXTRA_COMMANDS = (_add_serve, _add_plot, _add_check_driver, _add_study)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
