@@ -307,7 +307,7 @@ def test_a_whole_session_with_reloads_a_restart_and_the_experimenters_data(
         assert got_tlx == {k: float(v) for k, v in answers[said].items()}, trial
         raw = sum(answers[said].values()) / 6
         assert float(by_trial[trial]["tlx_raw"]) == pytest.approx(raw, abs=1e-9)
-    with page.expect_download() as got:
+    with page.expect_download(timeout=90_000) as got:  # the report draws its figures
         page.click('#study-downloads [data-download="report"]')
     report = Path(got.value.path()).read_text(encoding="utf-8")
     assert report.lstrip().lower().startswith("<!doctype html")
@@ -355,9 +355,9 @@ def test_weighted_tlx_pairs_and_a_studys_own_items(
     )
     r = server.http.post("/api/studies", json=doc)
     assert r.status_code == 201, r.text
-    enrolled = server.http.post(
-        "/api/studies/items-quick/sessions", json={"participant": "p-items"}
-    ).json()
+    r = server.http.post("/api/studies/items-quick/sessions", json={"participant": "p-items"})
+    assert r.status_code == 201, r.text
+    enrolled = r.json()
     sid = enrolled["id"]
     page.goto(enrolled["session_url"])
     wait_step(page, "consent")

@@ -396,9 +396,13 @@ export class StudiesView {
 
   async download(path, filename) {
     setError($("downloads-error"), "");
+    const said = $("downloads-status");
+    said.textContent = `Preparing ${filename}…`;
     try {
       await this.api().download(`/api/studies/${encodeURIComponent(this.selected)}/${path}`, `${this.selected}-${filename}`);
+      said.textContent = `Downloaded ${this.selected}-${filename}.`;
     } catch (err) {
+      said.textContent = "";
       setError($("downloads-error"), err.message);
     }
   }
