@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 import tomllib
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -131,6 +132,16 @@ def wait_step(page: Page, kind: str, timeout: float = 30_000) -> int:
         "(kind) => document.body.dataset.step === kind", arg=kind, timeout=timeout
     )
     return step_of(page)[1]
+
+
+def wait_past(page: Page, index: int, timeout: float = 30_000) -> tuple[str, int]:
+    """Wait until the page shows a step after ``index``; returns it."""
+    page.wait_for_function(
+        "(i) => Number(document.body.dataset.index) > i || document.body.dataset.step === 'finished'",
+        arg=index,
+        timeout=timeout,
+    )
+    return step_of(page)
 
 
 def accept_and_read(page: Page) -> None:
@@ -373,10 +384,11 @@ def test_weighted_tlx_pairs_and_a_studys_own_items(
     perf = page.locator('fieldset[data-item="performance"] .anchors').inner_text()
     assert perf.split() == ["Good", "Poor"]
     rate(page, dict.fromkeys(TLX, 50))
+    at = step_of(page)[1]
     page.click("#questionnaire-submit")
 
     # The study's own items: a likert left unanswered is named at its item, not sent.
-    wait_step(page, "questionnaire")
+    assert wait_past(page, at)[0] == "questionnaire"
     page.fill('fieldset[data-item="remarks"] textarea', "steady")
     page.click("#questionnaire-submit")
     assert page.locator('fieldset[data-item="fun"].invalid').count() == 1
@@ -387,7 +399,7 @@ def test_weighted_tlx_pairs_and_a_studys_own_items(
     page.click("#questionnaire-submit")
 
     # The 15 pairwise comparisons: two buttons each; choosing the first of every pair.
-    wait_step(page, "questionnaire")
+    assert wait_past(page, at)[0] == "questionnaire"
     pairs = page.locator(".q-pair")
     assert pairs.count() == 15
     first_choice = {}
@@ -402,3 +414,11 @@ def test_weighted_tlx_pairs_and_a_studys_own_items(
     page.click("#questionnaire-submit")
     wait_step(page, "finished")
     assert set(first_choice) == {f"{a}-{b}" for i, a in enumerate(TLX) for b in TLX[i + 1 :]}
+
+    # What the page sent is what the dataset holds.
+    r = server.http.get("/api/studies/items-quick/dataset.zip")
+    assert r.status_code == 200, r.text
+    with zipfile.ZipFile(io.BytesIO(r.content)) as z:
+        stored = csv_rows(z.read("answers.csv").decode("utf-8"))
+    said = {row["item"]: row["value"] for row in stored if row["session"] == sid}
+    assert said == {**dict.fromkeys(TLX, "50"), "fun": "4", "remarks": "steady", **first_choice}

@@ -234,7 +234,8 @@ export class SessionApp {
     let lead = "Please answer every question.";
     if (pairs) {
       title = "Which mattered more?";
-      lead = "For each pair, click the one that contributed more to the workload of the trials you did.";
+      lead = `${items[0].label ?? "Which of the two contributed more to the workload of the task?"} For each of the ${items.length} pairs, click one.`;
+      form.element.classList.add("pairs");
     } else if (tlx) {
       title = "Workload";
       lead = "Rate the trial you just did on each scale: click the scale at the point that matches your experience.";
