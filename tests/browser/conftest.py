@@ -2,9 +2,9 @@
 
 The server runs on 127.0.0.1 with a free port, a fresh SQLite database, tmp folders for user
 scenarios and studies and a known experimenter token; it serves the repository's ``web/`` and
-shipped scenarios and studies, exactly as a user runs it. Chromium is ``/usr/bin/chromium`` (``scripts/test``
-installs it when missing), headless, with the flags that keep it off the network. These
-tests never skip: without Chromium they fail and say how to install it.
+shipped scenarios and studies, exactly as a user runs it. Chromium is ``/usr/bin/chromium``
+(``scripts/test`` installs it when missing), headless, with the flags that keep it off the
+network. These tests never skip: without Chromium they fail and say how to install it.
 """
 
 from __future__ import annotations

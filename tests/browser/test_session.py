@@ -137,7 +137,8 @@ def wait_step(page: Page, kind: str, timeout: float = 30_000) -> int:
 def wait_past(page: Page, index: int, timeout: float = 30_000) -> tuple[str, int]:
     """Wait until the page shows a step after ``index``; returns it."""
     page.wait_for_function(
-        "(i) => Number(document.body.dataset.index) > i || document.body.dataset.step === 'finished'",
+        "(i) => Number(document.body.dataset.index) > i"
+        " || document.body.dataset.step === 'finished'",
         arg=index,
         timeout=timeout,
     )

@@ -138,7 +138,8 @@ def test_enrol_copy_the_link_follow_the_sessions_and_abandon_one(
         arg=sid,
     )
     assert server.http.get(f"/api/sessions/{sid}").json()["state"] == "abandoned"
-    assert page.locator(f'#session-rows tr[data-session="{sid}"] [data-action="abandon"]').is_disabled()
+    abandon = page.locator(f'#session-rows tr[data-session="{sid}"] [data-action="abandon"]')
+    assert abandon.is_disabled()
     # The state filter shows only the sessions in that state.
     page.select_option("#session-filter", "active")
     page.wait_for_selector(f'#session-rows tr[data-session="{sid}"]', state="detached")
