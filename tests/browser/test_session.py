@@ -399,22 +399,30 @@ def test_weighted_tlx_pairs_and_a_studys_own_items(
     page.screenshot(path=str(tmp_path / "items.png"))
     page.click("#questionnaire-submit")
 
-    # The 15 pairwise comparisons: two buttons each; choosing the first of every pair.
+    # The 15 pairwise comparisons: two buttons each; the first of one pair, the second of
+    # the next, and one changed mind (the last click counts).
     assert wait_past(page, at)[0] == "questionnaire"
     pairs = page.locator(".q-pair")
     assert pairs.count() == 15
-    first_choice = {}
+    chosen: dict[str, str] = {}
     for i in range(15):
         box = pairs.nth(i)
         name = box.get_attribute("data-item")
-        button = box.locator("button").first
-        first_choice[name] = button.get_attribute("data-option")
+        buttons = box.locator("button")
+        if i == 0:
+            buttons.nth(1).click()  # then changed to the first
+        button = buttons.nth(i % 2)
+        option = button.get_attribute("data-option")
+        assert name is not None and option is not None
+        chosen[name] = option
         button.click()
         assert button.get_attribute("aria-checked") == "true"
-    page.screenshot(path=str(tmp_path / "pairs.png"), full_page=True)
+        assert buttons.nth(1 - i % 2).get_attribute("aria-checked") == "false"
+    page.screenshot(path=str(tmp_path / "pairs.png"))
     page.click("#questionnaire-submit")
     wait_step(page, "finished")
-    assert set(first_choice) == {f"{a}-{b}" for i, a in enumerate(TLX) for b in TLX[i + 1 :]}
+    assert set(chosen) == {f"{a}-{b}" for i, a in enumerate(TLX) for b in TLX[i + 1 :]}
+    assert [chosen[p] for p in ("mental-physical", "mental-temporal")] == ["mental", "temporal"]
 
     # What the page sent is what the dataset holds.
     r = server.http.get("/api/studies/items-quick/dataset.zip")
@@ -422,4 +430,4 @@ def test_weighted_tlx_pairs_and_a_studys_own_items(
     with zipfile.ZipFile(io.BytesIO(r.content)) as z:
         stored = csv_rows(z.read("answers.csv").decode("utf-8"))
     said = {row["item"]: row["value"] for row in stored if row["session"] == sid}
-    assert said == {**dict.fromkeys(TLX, "50"), "fun": "4", "remarks": "steady", **first_choice}
+    assert said == {**dict.fromkeys(TLX, "50"), "fun": "4", "remarks": "steady", **chosen}
