@@ -327,13 +327,25 @@ def test_a_whole_session_with_reloads_a_restart_and_the_experimenters_data(
 
 
 def test_declining_ends_the_session_and_records_nothing(server: Server, page: Page) -> None:
-    r = server.http.post("/api/studies", json=quick_study("decline-quick"))
+    # The consent is Markdown, shown as text: markup in it never becomes elements.
+    consent = (
+        "## Before you start\n\nYou will **steer** robots.\n\n- one\n- two\n\n"
+        '<img src=x onerror="window.pwned = 1"> <script>window.pwned = 2</script>'
+    )
+    r = server.http.post("/api/studies", json=quick_study("decline-quick", consent=consent))
     assert r.status_code == 201, r.text
     enrolled = server.http.post(
         "/api/studies/decline-quick/sessions", json={"participant": "p-declines"}
     ).json()
     page.goto(enrolled["session_url"])
     wait_step(page, "consent")
+    body = page.locator("#session-body .markdown")
+    assert body.locator("h3").inner_text() == "Before you start"  # under the page's h1
+    assert body.locator("strong").inner_text() == "steer"
+    assert body.locator("li").all_inner_texts() == ["one", "two"]
+    assert body.locator("img, script").count() == 0
+    assert "<img src=x" in body.inner_text()
+    assert page.evaluate("window.pwned === undefined")
     page.click("#consent-decline")
     wait_step(page, "declined")
     assert page.inner_text("#step-title") == "You declined"
@@ -396,6 +408,15 @@ def test_weighted_tlx_pairs_and_a_studys_own_items(
     at = step_of(page)[1]
     assert server.http.get(f"/api/sessions/{sid}").json()["current"]["index"] == at
     page.click('fieldset[data-item="fun"] label:nth-child(4)')
+    # A text over the server's limit: its 422 is shown at the item, and the step stays.
+    page.fill('fieldset[data-item="remarks"] textarea', "x" * 10_001)
+    page.click("#questionnaire-submit")
+    page.wait_for_selector('fieldset[data-item="remarks"].invalid')
+    said = page.inner_text('fieldset[data-item="remarks"] .item-error')
+    assert "10000" in said.replace(",", "") or "10 000" in said, said
+    assert page.locator('fieldset[data-item="fun"].invalid').count() == 0
+    assert server.http.get(f"/api/sessions/{sid}").json()["current"]["index"] == at
+    page.fill('fieldset[data-item="remarks"] textarea', "steady")
     page.screenshot(path=str(tmp_path / "items.png"))
     page.click("#questionnaire-submit")
 
