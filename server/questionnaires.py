@@ -219,7 +219,7 @@ def check_answers(items: Sequence[Mapping[str, Any]], answers: Any) -> dict[str,
             out[name] = good[0]
     for key in answers:
         if key not in names:
-            msg = f"unknown item; the items are {', '.join(names) or 'none'}"
+            msg = f"unknown item (the items: {', '.join(names) or 'none'})"
             problems.append(Problem(str(key), answers[key], msg))
             lines.append(f"{key}: {msg}")
     if problems:
@@ -312,3 +312,17 @@ def midpoint_answers(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         else:
             out[item["name"]] = item["options"][0]
     return out
+
+
+def answer_columns(questionnaires: Sequence[Questionnaire]) -> list[str]:
+    """The answer columns of trials.csv for a study's questionnaires: ``tlx_mental`` ...
+    ``tlx_frustration``, ``tlx_raw`` when a questionnaire after each trial has the TLX (and
+    ``tlx_weighted`` when it is weighted), then the own items of the ``after = "trial"``
+    questionnaires by their names, in the file's order."""
+    after_trial = [q for q in questionnaires if q.after == "trial"]
+    out: list[str] = []
+    for q in after_trial:
+        if q.nasa_tlx:
+            out += [f"tlx_{name}" for name in TLX_ITEMS] + ["tlx_raw"]
+            out += ["tlx_weighted"] if q.weighted else []
+    return out + [item.name for q in after_trial for item in q.items]
