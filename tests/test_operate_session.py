@@ -169,29 +169,44 @@ def test_a_restart_mid_session_resumes_at_the_same_step_with_the_trial_offered(
     finally:
         first.stop()
 
-    with process_server(tmp_path) as (live, _):
-        view = live.http.get(f"/api/sessions/{sid}").json()
-        assert view["state"] == "active"
-        step = view["current"]
-        assert (step["index"], step["kind"], step["state"]) == (2, "practice", "interrupted")
-        assert step["trial"] == practice["trial"] and step["attempt"] == 1
-        assert live.trial(practice["trial"])["state"] == "interrupted"
-        assert [s["state"] for s in view["steps"][:2]] == ["done", "done"]
-        # The headless participant repeats it and goes on to the end.
-        done = operate(e["session_url"])
-        assert done.returncode == 0, done.stderr
-        lines = [json.loads(line) for line in done.stdout.splitlines()]
-        assert lines[0] == {"step": 2, "kind": "practice", "repeat": practice["trial"]}
-        view = live.http.get(f"/api/sessions/{sid}").json()
-        assert view["state"] == "finished"
-        again = view["steps"][2]
-        assert again["attempt"] == 2 and again["repeat_of"] == practice["trial"]
-        assert live.trial(again["trial"])["state"] == "finished"
-        made = rows(
-            tmp_path / "hrn.db",
-            "SELECT step, attempt, repeat_of FROM session_trials WHERE session = ? "
-            "ORDER BY step, attempt",
-            sid,
-        )
-        assert made[:2] == [(2, 1, None), (2, 2, practice["trial"])]
-        assert [m[0] for m in made[2:]] == [4, 6]
+    # The same database, the same port: the participant's link works again.
+    again = Process(tmp_path, port=first.port)
+    try:
+        with httpx.Client(
+            base_url=again.base,
+            headers={"Authorization": "Bearer test-experimenter-token"},
+            timeout=30,
+        ) as http:
+            resumed(Live(again.base, tmp_path, http), e, practice)
+    finally:
+        again.stop()
+
+
+def resumed(live: Live, e: dict[str, Any], practice: dict[str, Any]) -> None:
+    """After the restart: the session where it was, its trial interrupted and repeated."""
+    sid, tmp_path = e["id"], live.tmp
+    view = live.http.get(f"/api/sessions/{sid}").json()
+    assert view["state"] == "active"
+    step = view["current"]
+    assert (step["index"], step["kind"], step["state"]) == (2, "practice", "interrupted")
+    assert step["trial"] == practice["trial"] and step["attempt"] == 1
+    assert live.trial(practice["trial"])["state"] == "interrupted"
+    assert [s["state"] for s in view["steps"][:2]] == ["done", "done"]
+    # The headless participant repeats it and goes on to the end.
+    done = operate(e["session_url"])
+    assert done.returncode == 0, done.stderr
+    lines = [json.loads(line) for line in done.stdout.splitlines()]
+    assert lines[0] == {"step": 2, "kind": "practice", "repeat": practice["trial"]}
+    view = live.http.get(f"/api/sessions/{sid}").json()
+    assert view["state"] == "finished"
+    again = view["steps"][2]
+    assert again["attempt"] == 2 and again["repeat_of"] == practice["trial"]
+    assert live.trial(again["trial"])["state"] == "finished"
+    made = rows(
+        tmp_path / "hrn.db",
+        "SELECT step, attempt, repeat_of FROM session_trials WHERE session = ? "
+        "ORDER BY step, attempt",
+        sid,
+    )
+    assert made[:2] == [(2, 1, None), (2, 2, practice["trial"])]
+    assert [m[0] for m in made[2:]] == [4, 6]
