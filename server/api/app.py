@@ -201,6 +201,13 @@ _AUTH = {
     "403": "A token that is not the experimenter's (a participant's, an observer's, a wrong "
     "one); or a shipped scenario that is read-only.",
 }
+#: The routes a session's link opens (``auth.require_session``), and their statuses.
+_SESSION_ROUTES = frozenset({"/api/sessions/{session}", "/api/sessions/{session}/steps/{index}"})
+_SESSION_AUTH = {
+    "401": "No token: neither the session link's (`?token=` or `Authorization: Bearer`) nor "
+    "the experimenter's.",
+    "403": "A token that opens neither this session nor the experimenter's routes.",
+}
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:
@@ -219,7 +226,7 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
         if not path.startswith("/api"):
             continue
         for method, op in ops.items():
-            codes: dict[str, str] = dict(_AUTH)
+            codes: dict[str, str] = dict(_SESSION_AUTH if path in _SESSION_ROUTES else _AUTH)
             codes["422"] = _described(Invalid)
             if "{" in path:
                 codes["404"] = _described(NotFound)
