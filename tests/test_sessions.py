@@ -539,3 +539,116 @@ def test_plan_refuses_a_step_that_takes_no_post() -> None:
     )
     with pytest.raises(Conflict, match="step 0 \\(done\\): there is nothing to post"):
         plan(done, 0, {})
+
+
+def test_the_view_has_what_the_participant_page_needs(tmp_path: Path) -> None:
+    driven = {
+        "conditions": [
+            {"name": "a", "scenario": "fast", "overrides": SHORT, "operator": "proportional"},
+            {"name": "b", "scenario": "fast", "overrides": SHORT},
+        ]
+    }
+
+    async def body(h: Harness) -> None:
+        s = await h.sessions.enrol(study(**driven), "p1")
+        view = h.sessions.view(s)
+        assert {k: view[k] for k in ("id", "study", "participant", "number", "row")} == {
+            "id": s.id,
+            "study": "quick",
+            "participant": "p1",
+            "number": 1,
+            "row": 0,
+        }
+        assert view["order"] == ["a", "b"] and view["state"] == "active"
+        assert view["scripted"] is False and view["progress"] == {"trial": 0, "trials": 2}
+        assert view["current"] == view["steps"][0]
+        assert view["current"]["data"] == {"title": "Quick", "text": "Do you agree?"}
+        s = await h.sessions.post(s.id, 0, {"accept": True, "scripted": True})
+        s = await h.sessions.post(s.id, 1, {})
+        view = h.sessions.view(s)
+        assert view["scripted"] is True
+        step = view["current"]
+        rec = h.recorder.trial(s.step.trial or "")
+        assert rec is not None
+        assert {k: step[k] for k in ("index", "kind", "state", "condition", "practice")} == {
+            "index": 2,
+            "kind": "practice",
+            "state": "current",
+            "condition": "a",
+            "practice": True,
+        }
+        assert (step["trial"], step["attempt"], step["repeat_of"]) == (rec.id, 1, None)
+        assert step["operator"] == "proportional"
+        assert step["trial_state"] == "created" and step["participant_token"] == rec.token
+        assert step["websocket"] == f"/ws/trials/{rec.id}"
+        assert step["participant_connected"] is False
+        later = view["steps"][6]
+        assert later["kind"] == "trial" and later["trial"] is None and later["operator"] is None
+        assert "participant_token" not in later and "attempt" not in later
+        assert "trial" not in view["steps"][3]  # a questionnaire has no trial of its own
+        live = h.trials.live(rec.id)
+        assert live is not None
+        live.join(participant())
+        assert h.sessions.view(s)["current"]["participant_connected"] is True
+
+    run(tmp_path, body)
+
+
+def test_an_evicted_trial_is_brought_back_when_the_participant_is_ready(tmp_path: Path) -> None:
+    async def body(h: Harness) -> None:
+        h.trials.idle_evict = 0.05
+        s = await h.walk_to((await h.sessions.enrol(study(), "p1")).id, "practice")
+        trial = s.step.trial or ""
+        end = time.monotonic() + 10
+        while any(t.id == trial for t in h.trials.all_live()):
+            assert time.monotonic() < end, "the idle trial was not evicted"
+            await asyncio.sleep(0.02)
+        s = await h.sessions.settle(s.id)  # created, not in memory: nothing to wait for
+        assert s.step.trial == trial and s.step.state == "current"
+        live = h.trials.live(trial)  # the participant's socket revives it
+        assert live is not None
+        live.join(participant())
+        s = await h.sessions.post(s.id, 2, {"ready": True})
+        assert live.state == "running"
+        s = await h.until(s.id, lambda n: n.current == 3)
+        assert s.steps[2].state == "done"
+
+    run(tmp_path, body)
+
+
+def test_abandoning_stops_a_created_trial_that_left_memory(tmp_path: Path) -> None:
+    async def body(h: Harness) -> None:
+        h.trials.idle_evict = 0.05
+        s = await h.walk_to((await h.sessions.enrol(study(), "p1")).id, "practice")
+        trial = s.step.trial or ""
+        end = time.monotonic() + 10
+        while any(t.id == trial for t in h.trials.all_live()):
+            assert time.monotonic() < end
+            await asyncio.sleep(0.02)
+        await h.sessions.abandon(s.id)
+        rec = h.recorder.trial(trial)
+        assert rec is not None and rec.state == "finished"
+
+    run(tmp_path, body)
+
+
+def test_a_session_with_a_scenario_gone_says_so_and_resume_goes_on(tmp_path: Path) -> None:
+    async def body(h: Harness) -> None:
+        a = await h.walk_to((await h.sessions.enrol(study(), "p1")).id, "instructions")
+        b = await h.sessions.enrol(study(), "p2")
+
+        def gone(name: str) -> Scenario:
+            raise NotFound(f"no scenario named {name!r}")
+
+        h.sessions.scenarios = gone
+        with pytest.raises(NotFound, match="no scenario named 'fast'"):
+            await h.sessions.post(a.id, 1, {})
+        assert h.sessions.get(a.id).current == 2  # moved on; its trial could not be made
+        await h.sessions.resume()  # logs a's problem, settles b
+        assert h.sessions.get(b.id).current == 0
+        h.sessions.scenarios = resolve
+        await h.sessions.resume()
+        fixed = h.sessions.get(a.id)
+        assert fixed.step.trial is not None and fixed.step.state == "current"
+
+    run(tmp_path, body)
