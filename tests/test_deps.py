@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
+from pathlib import Path
+
 import pytest
 
 from server.api.deps import Settings, host_name
@@ -59,3 +62,19 @@ def test_public_url_and_allowed_hosts_from_the_environment(
 def test_hrn_serve_refuses_a_bad_public_url(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["serve", "--public-url", "ftp://lab", "--allowed-host", "x"]) == 2
     assert "expected http(s)://" in capsys.readouterr().err
+
+
+def test_the_studies_folder_from_the_environment_and_the_command_line(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from server.api.commands import add_commands
+
+    monkeypatch.setenv("HRN_STUDIES", str(tmp_path / "env"))
+    assert Settings.from_env(token="t").studies == tmp_path / "env"
+    assert Settings.from_env(token="t", studies=tmp_path / "cli").studies == tmp_path / "cli"
+    monkeypatch.delenv("HRN_STUDIES")
+    assert Settings.from_env(token="t").studies.name == "studies"
+    parser = argparse.ArgumentParser()
+    add_commands(parser.add_subparsers())
+    args = parser.parse_args(["serve", "--studies", str(tmp_path / "s")])
+    assert args.studies == tmp_path / "s"
