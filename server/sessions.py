@@ -37,7 +37,6 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from server.design import next_order, order_rows, session_steps
-from server.drivers.session import DriverUnavailable
 from server.errors import Conflict, HrnError, NotFound, Unavailable
 from server.questionnaires import check_answers
 from server.recorder import Recorder
@@ -56,6 +55,44 @@ TOUCH_EVERY = 5.0
 ENDED = frozenset({"finished", "interrupted"})
 
 Job = Callable[[sqlite3.Connection], None]
+
+# -- the SQL: one statement each (tables in server/tables.py) -----------------------------------
+
+SQL_SESSION = "SELECT * FROM sessions WHERE id = ?"
+SQL_STEPS = "SELECT * FROM steps WHERE session = ?"
+SQL_TOKEN = "SELECT token FROM sessions WHERE id = ?"
+SQL_IDS = (
+    "SELECT id FROM sessions WHERE (?1 IS NULL OR study = ?1) AND (?2 IS NULL OR state = ?2) "
+    "ORDER BY study, number, id"
+)
+SQL_ATTEMPTS = (
+    "SELECT trial, step, attempt, repeat_of FROM session_trials WHERE session = ? "
+    "ORDER BY step, attempt"
+)
+SQL_OF_STUDY = "SELECT id, row, state, updated, participant FROM sessions WHERE study = ?"
+SQL_NEW_SESSION = (
+    "INSERT INTO sessions (id, study, study_doc, participant, token, row, number, conditions, "
+    "state, current, scripted, created, updated) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'active', 0, 0, ?, ?)"
+)
+SQL_NEW_STEP = "INSERT INTO steps (session, idx, kind, state, spec) VALUES (?, ?, ?, ?, ?)"
+SQL_MADE = "SELECT COUNT(*) FROM session_trials WHERE session = ? AND step = ?"
+SQL_NEW_ATTEMPT = (
+    "INSERT INTO session_trials (trial, session, step, attempt, repeat_of) VALUES (?, ?, ?, ?, ?)"
+)
+SQL_STEP_TRIAL = "UPDATE steps SET trial = ?, state = 'current' WHERE session = ? AND idx = ?"
+SQL_STEP_STATE = "UPDATE steps SET state = ?, completed = ? WHERE session = ? AND idx = ?"
+SQL_SKIP_REST = "UPDATE steps SET state = 'skipped' WHERE session = ? AND idx > ?"
+SQL_TOUCH = "UPDATE sessions SET updated = ? WHERE id = ? AND state = 'active'"
+SQL_SESSION_STATE = "UPDATE sessions SET state = ?, updated = ? WHERE id = ? AND state = 'active'"
+SQL_MOVE = (
+    "UPDATE sessions SET current = ?, updated = ?, scripted = MAX(scripted, ?) "
+    "WHERE id = ? AND current = ? AND state = 'active'"
+)
+SQL_ANSWER = (
+    "INSERT OR REPLACE INTO answers (session, step, questionnaire, trial, item, value, wall) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?)"
+)
 
 
 class Sessions:
@@ -98,41 +135,28 @@ class Sessions:
         """The token of the session's link, or None when there is no such session."""
         conn = self.recorder.reader()
         try:
-            row = conn.execute("SELECT token FROM sessions WHERE id = ?", (session,)).fetchone()
+            row = conn.execute(SQL_TOKEN, (session,)).fetchone()
         finally:
             conn.close()
-        return None if row is None else str(row["token"])
+        return None if row is None else str(row[0])
 
     def ids(self, study: str | None = None, state: str | None = None) -> list[str]:
         """Session ids, by study then enrolment number, filtered by study and state."""
-        where, args = [], []
-        for col, value in (("study", study), ("state", state)):
-            if value is not None:
-                where.append(f"{col} = ?")
-                args.append(value)
-        sql = "SELECT id FROM sessions" + (" WHERE " + " AND ".join(where) if where else "")
         conn = self.recorder.reader()
         try:
-            rows = conn.execute(sql + " ORDER BY study, number, id", args).fetchall()
+            rows = conn.execute(SQL_IDS, (study, state)).fetchall()
         finally:
             conn.close()
-        return [str(r["id"]) for r in rows]
+        return [str(r[0]) for r in rows]
 
     def attempts(self, session: str) -> dict[str, dict[str, Any]]:
         """Every trial the session made: its step, attempt and the trial it repeats."""
         conn = self.recorder.reader()
         try:
-            rows = conn.execute(
-                "SELECT trial, step, attempt, repeat_of FROM session_trials WHERE session = ? "
-                "ORDER BY step, attempt",
-                (session,),
-            ).fetchall()
+            rows = conn.execute(SQL_ATTEMPTS, (session,)).fetchall()
         finally:
             conn.close()
-        return {
-            r["trial"]: {"step": r["step"], "attempt": r["attempt"], "repeat_of": r["repeat_of"]}
-            for r in rows
-        }
+        return {r[0]: {"step": r[1], "attempt": r[2], "repeat_of": r[3]} for r in rows}
 
     def view(self, session: SessionRecord) -> dict[str, Any]:
         """The session as the API shows it (``GET /api/sessions/{id}``)."""
@@ -170,11 +194,9 @@ class Sessions:
         """What the participant's page needs to join the current step's trial."""
         live = self._in_memory(trial)
         rec = live.record if live is not None else self.recorder.trial(trial)
-        if rec is None:
-            return {"trial_state": None}
         return {
-            "trial_state": live.state if live is not None else rec.state,
-            "participant_token": rec.token,
+            "trial_state": self._trial_state(trial),
+            "participant_token": None if rec is None else rec.token,
             "websocket": f"/ws/trials/{trial}",
             "participant_connected": live is not None and live.participant is not None,
         }
@@ -190,10 +212,7 @@ class Sessions:
         outcome: dict[str, Any] = {}
 
         def job(c: sqlite3.Connection) -> None:
-            rows = c.execute(
-                "SELECT id, row, state, updated, participant FROM sessions WHERE study = ?",
-                (study.name,),
-            ).fetchall()
+            rows = c.execute(SQL_OF_STUDY, (study.name,)).fetchall()
             stale_after = study.design.stale_after
             for r in rows:
                 if r[4] == participant and counts(1, [(0, r[2], r[3])], now, stale_after)[0]:
@@ -209,9 +228,7 @@ class Sessions:
                 outcome["error"] = exc
                 return
             c.execute(
-                "INSERT INTO sessions (id, study, study_doc, participant, token, row, number, "
-                "conditions, state, current, scripted, created, updated) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'active', 0, 0, ?, ?)",
+                SQL_NEW_SESSION,
                 (
                     sid,
                     study.name,
@@ -226,15 +243,9 @@ class Sessions:
                 ),
             )
             c.executemany(
-                "INSERT INTO steps (session, idx, kind, state, spec) VALUES (?, ?, ?, ?, ?)",
+                SQL_NEW_STEP,
                 [
-                    (
-                        sid,
-                        i,
-                        spec.kind,
-                        "current" if i == 0 else "pending",
-                        json.dumps(spec.as_dict()),
-                    )
+                    (sid, i, spec.kind, "pending" if i else "current", json.dumps(spec.as_dict()))
                     for i, spec in enumerate(specs)
                 ],
             )
@@ -327,7 +338,7 @@ class Sessions:
                 f"{step.index} to run it again"
             )
         live = self.trials.live(trial)
-        state = live.state if live is not None else self._trial_state(trial)
+        state = self._trial_state(trial)
         if live is None or state != "created":
             raise Conflict(f"trial {trial} is {state}: only a created trial is started")
         if live.participant is None:
@@ -335,10 +346,7 @@ class Sessions:
                 f"connect to the trial first: trial {trial} has no participant connected "
                 f"(/ws/trials/{trial}?role=participant&token=...); 'ready' starts it then"
             )
-        try:
-            await live.begin()
-        except DriverUnavailable as exc:
-            raise Unavailable(f"cannot start trial {trial}: {exc}") from None
+        await live.begin()  # on robots: DriverUnavailable (503) names the driver and why
         self._watch(s.id, trial)
         self.touch(s.id, force=True)
 
@@ -353,19 +361,10 @@ class Sessions:
         sid, idx, trial, now = s.id, step.index, live.id, time.time()
 
         def job(c: sqlite3.Connection) -> None:
-            (made,) = c.execute(
-                "SELECT COUNT(*) FROM session_trials WHERE session = ? AND step = ?", (sid, idx)
-            ).fetchone()
-            c.execute(
-                "INSERT INTO session_trials (trial, session, step, attempt, repeat_of) "
-                "VALUES (?, ?, ?, ?, ?)",
-                (trial, sid, idx, made + 1, repeat_of),
-            )
-            c.execute(
-                "UPDATE steps SET trial = ?, state = 'current' WHERE session = ? AND idx = ?",
-                (trial, sid, idx),
-            )
-            c.execute("UPDATE sessions SET updated = ? WHERE id = ?", (now, sid))
+            (made,) = c.execute(SQL_MADE, (sid, idx)).fetchone()
+            c.execute(SQL_NEW_ATTEMPT, (trial, sid, idx, made + 1, repeat_of))
+            c.execute(SQL_STEP_TRIAL, (trial, sid, idx))
+            c.execute(SQL_TOUCH, (now, sid))
 
         await self._commit(job, "record a session's trial")
 
@@ -381,10 +380,7 @@ class Sessions:
             sid, now = s.id, time.time()
 
             def job(c: sqlite3.Connection) -> None:
-                c.execute(
-                    "UPDATE sessions SET state = 'abandoned', updated = ? WHERE id = ?",
-                    (now, sid),
-                )
+                c.execute(SQL_SESSION_STATE, ("abandoned", now, sid))
 
             await self._commit(job, "abandon a session")
             trial = s.step.trial if s.step.runs_trial else None
@@ -401,12 +397,7 @@ class Sessions:
             with contextlib.suppress(NotFound):
                 if now - self.get(session).updated < TOUCH_EVERY:
                     return
-        self.recorder.submit(
-            lambda c: c.execute(
-                "UPDATE sessions SET updated = ? WHERE id = ? AND state = 'active'",
-                (now, session),
-            )
-        )
+        self.recorder.submit(lambda c: c.execute(SQL_TOUCH, (now, session)))
 
     async def resume(self) -> None:
         """At startup: settle every active session (a trial the previous process left
@@ -488,10 +479,10 @@ class Sessions:
 
 
 def _read(conn: sqlite3.Connection, session: str) -> SessionRecord | None:
-    row = conn.execute("SELECT * FROM sessions WHERE id = ?", (session,)).fetchone()
+    row = conn.execute(SQL_SESSION, (session,)).fetchone()
     if row is None:
         return None
-    steps = conn.execute("SELECT * FROM steps WHERE session = ?", (session,)).fetchall()
+    steps = conn.execute(SQL_STEPS, (session,)).fetchall()
     return session_record(row, steps)
 
 
@@ -509,23 +500,15 @@ def _condition(study: Study, step: StepRecord) -> Condition:
 
 def _set_step(session: str, index: int, state: str) -> Job:
     def job(c: sqlite3.Connection) -> None:
-        c.execute(
-            "UPDATE steps SET state = ? WHERE session = ? AND idx = ?", (state, session, index)
-        )
+        c.execute(SQL_STEP_STATE, (state, None, session, index))
 
     return job
 
 
 def _finish(session: str, index: int, now: float) -> Job:
     def job(c: sqlite3.Connection) -> None:
-        c.execute(
-            "UPDATE steps SET state = 'done', completed = ? WHERE session = ? AND idx = ?",
-            (now, session, index),
-        )
-        c.execute(
-            "UPDATE sessions SET state = 'finished', updated = ? WHERE id = ? AND state = 'active'",
-            (now, session),
-        )
+        c.execute(SQL_STEP_STATE, ("done", now, session, index))
+        c.execute(SQL_SESSION_STATE, ("finished", now, session))
 
     return job
 
@@ -536,18 +519,10 @@ def _advance(s: SessionRecord, now: float, scripted: bool = False) -> Job:
     nxt = index + 1
 
     def job(c: sqlite3.Connection) -> None:
-        moved = c.execute(
-            "UPDATE sessions SET current = ?, updated = ?, scripted = MAX(scripted, ?) "
-            "WHERE id = ? AND current = ? AND state = 'active'",
-            (nxt, now, int(scripted), sid, index),
-        ).rowcount
-        if not moved:  # someone else moved it already
-            return
-        c.execute(
-            "UPDATE steps SET state = 'done', completed = ? WHERE session = ? AND idx = ?",
-            (now, sid, index),
-        )
-        c.execute("UPDATE steps SET state = 'current' WHERE session = ? AND idx = ?", (sid, nxt))
+        if not c.execute(SQL_MOVE, (nxt, now, int(scripted), sid, index)).rowcount:
+            return  # moved on already
+        c.execute(SQL_STEP_STATE, ("done", now, sid, index))
+        c.execute(SQL_STEP_STATE, ("current", None, sid, nxt))
 
     return job
 
@@ -556,12 +531,9 @@ def _decline(s: SessionRecord, now: float) -> Job:
     sid, index = s.id, s.current
 
     def job(c: sqlite3.Connection) -> None:
-        c.execute(
-            "UPDATE steps SET state = 'declined', completed = ? WHERE session = ? AND idx = ?",
-            (now, sid, index),
-        )
-        c.execute("UPDATE steps SET state = 'skipped' WHERE session = ? AND idx > ?", (sid, index))
-        c.execute("UPDATE sessions SET state = 'declined', updated = ? WHERE id = ?", (now, sid))
+        c.execute(SQL_STEP_STATE, ("declined", now, sid, index))
+        c.execute(SQL_SKIP_REST, (sid, index))
+        c.execute(SQL_SESSION_STATE, ("declined", now, sid))
 
     return job
 
@@ -579,11 +551,7 @@ def _answer(s: SessionRecord, answers: Mapping[str, Any], now: float) -> Job:
     advance = _advance(s, now)
 
     def job(c: sqlite3.Connection) -> None:
-        c.executemany(
-            "INSERT OR REPLACE INTO answers (session, step, questionnaire, trial, item, value, "
-            "wall) VALUES (?, ?, ?, ?, ?, ?, ?)",
-            rows,
-        )
+        c.executemany(SQL_ANSWER, rows)
         advance(c)
 
     return job

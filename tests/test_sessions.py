@@ -514,6 +514,12 @@ def test_touch_refreshes_updated_at_most_every_few_seconds(tmp_path: Path) -> No
         h.sessions.touch(s.id, force=True)
         h.recorder.flush()
         assert h.sessions.get(s.id).updated > s.updated
+        h.sessions.touch("nope")  # a session that is not there: nothing to refresh
+        await h.sessions.abandon(s.id)
+        gone = h.sessions.get(s.id).updated
+        h.sessions.touch(s.id, force=True)
+        h.recorder.flush()
+        assert h.sessions.get(s.id).updated == gone  # an abandoned session stays as it was
 
     run(tmp_path, body)
 
@@ -632,7 +638,9 @@ def test_abandoning_stops_a_created_trial_that_left_memory(tmp_path: Path) -> No
     run(tmp_path, body)
 
 
-def test_a_session_with_a_scenario_gone_says_so_and_resume_goes_on(tmp_path: Path) -> None:
+def test_a_session_with_a_scenario_gone_says_so_and_resume_goes_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     async def body(h: Harness) -> None:
         a = await h.walk_to((await h.sessions.enrol(study(), "p1")).id, "instructions")
         b = await h.sessions.enrol(study(), "p2")
@@ -646,6 +654,7 @@ def test_a_session_with_a_scenario_gone_says_so_and_resume_goes_on(tmp_path: Pat
         assert h.sessions.get(a.id).current == 2  # moved on; its trial could not be made
         await h.sessions.resume()  # logs a's problem, settles b
         assert h.sessions.get(b.id).current == 0
+        assert f"session {a.id}: cannot resume: no scenario named 'fast'" in caplog.messages
         h.sessions.scenarios = resolve
         await h.sessions.resume()
         fixed = h.sessions.get(a.id)
