@@ -202,10 +202,10 @@ def test_a_declined_session_stops_counting(tmp_path: Path) -> None:
 
 def test_a_stale_active_session_stops_counting(tmp_path: Path) -> None:
     async def body(h: Harness) -> None:
-        quick = study(design={"stale_after": 0.3})
+        quick = study(design={"stale_after": 1.0})
         p1 = await h.sessions.enrol(quick, "p1")
         assert (await h.sessions.enrol(quick, "p2")).row == 1
-        await asyncio.sleep(0.4)
+        await asyncio.sleep(1.2)
         h.sessions.touch(p1.id, force=True)  # p1 is still there; p2 went quiet
         p3 = await h.sessions.enrol(quick, "p3")
         assert p3.row == 1
