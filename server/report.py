@@ -503,7 +503,11 @@ def report(
     if figures:
         from server.figures.study import measure_png
 
-        drawn = {m: measure_png(m, v) for m, v in numbers["measures"].items()}
+        drawn = {
+            m: measure_png(m, v)
+            for m, v in numbers["measures"].items()
+            if any(v["values"].values())  # nothing to draw without a value
+        }
     return render(numbers, drawn)
 
 

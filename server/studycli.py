@@ -149,7 +149,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def local_report(path: Path) -> tuple[str, str]:
+def local_report(path: Path, figures: bool = True) -> tuple[str, str]:
     """(name, page) of an exported dataset: its zip, or the folder ``export`` wrote."""
     try:
         if path.is_dir():
@@ -165,7 +165,7 @@ def local_report(path: Path) -> tuple[str, str]:
             f"trials.csv and study.toml): {exc}"
         ) from None
     study = Study.model_validate(tomllib.loads(toml))
-    return study.name, report.of_study(trials, study)
+    return study.name, report.of_study(trials, study, figures)
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -173,10 +173,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     server."""
     path = Path(args.study)
     if path.exists():
-        name, page = local_report(path)
+        name, page = local_report(path, not args.no_figures)
     else:
         name = args.study
-        page = Api.of(args).call("GET", f"/api/studies/{_quote(name)}/report").decode("utf-8")
+        query = "?figures=false" if args.no_figures else ""
+        page = Api.of(args).call("GET", f"/api/studies/{_quote(name)}/report{query}")
+        page = page.decode("utf-8")
     out = Path(args.out) if args.out else Path(f"{name}-report.html")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(page, encoding="utf-8")
@@ -238,5 +240,8 @@ def add_command(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
         help="a study's name on the server, or a dataset: its dataset.zip or export folder",
     )
     q.add_argument("--out", metavar="FILE", help="the page (default ./NAME-report.html)")
+    q.add_argument(
+        "--no-figures", action="store_true", help="numbers and tables only (faster to make)"
+    )
     server_args(q)
     q.set_defaults(study_func=cmd_report)

@@ -129,14 +129,15 @@ def _chunks(f: IO[bytes]) -> Iterator[bytes]:
         404: {"description": "no such study"},
     },
 )
-def study_report(name: str, server: ServerDep) -> Response:
+def study_report(name: str, server: ServerDep, figures: bool = True) -> Response:
     """The conditions compared across participants, as one HTML page that needs nothing
     else: per measure and condition n, mean with 95% interval, median; paired differences
     with a Wilcoxon test from 6 pairs; per-participant lines, box plots, order effects; what
     the data cannot support. The numbers are also in the page as JSON
-    (``<script type="application/json" id="report-data">``)."""
+    (``<script type="application/json" id="report-data">``). ``figures=false``: the numbers
+    and tables only, made in a fraction of the time."""
     study = study_of(server, name)
-    page = report.of_study(_trials_csv(server, study), study)
+    page = report.of_study(_trials_csv(server, study), study, figures)
     return Response(
         page,
         media_type="text/html",

@@ -13,7 +13,7 @@ import base64
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
-from server.figures.canvas import TRIAL_COLOURS, Z_COLOUR, new_figure, plain, png, style_axes
+from server.figures.canvas import TRIAL_COLOURS, Z_COLOUR, plain, png, style_axes
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -28,8 +28,11 @@ def measure_figure(name: str, m: Mapping[str, Any]) -> Figure:
     """Three panels: per participant (one grey line each across the conditions, their mean
     in blue), per condition (box plots of every trial's value), by position (mean and 95%
     interval at each position of the session)."""
-    fig = new_figure(10.0, 3.0)
-    fig.set_dpi(REPORT_DPI)
+    from matplotlib.figure import Figure
+
+    # A fixed layout: constrained layout costs as much again as drawing, per figure.
+    fig = Figure(figsize=(10.0, 3.0), dpi=REPORT_DPI)
+    fig.subplots_adjust(left=0.07, right=0.99, bottom=0.16, top=0.9, wspace=0.28)
     ax_p, ax_b, ax_o = fig.subplots(1, 3)
     conditions = list(m["conditions"])
     xs = list(range(len(conditions)))

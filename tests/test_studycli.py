@@ -1,0 +1,263 @@
+"""``hrn study`` and the dataset routes against a real server, with the issue's test:
+headless sessions through ``hrn operate SESSION_URL`` for 6 participants, whose report's
+numbers are recomputed here from trials.csv alone."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+import statistics
+import subprocess
+import sys
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+from scipy import stats
+
+from server.cli import main
+from tests.servers import TOKEN, Live, thread_server
+
+#: A quick study on the test servers' kinematic ``fast`` scenario: a direct coupling
+#: against a 0.5 s delay, 1 s trials, a practice, NASA-TLX after each trial, one Likert item.
+STUDY: dict[str, Any] = {
+    "name": "pilot",
+    "title": "Delay pilot",
+    "consent": "You will steer simulated robots.",
+    "instructions": ["Drag the blue dot onto the red one."],
+    "conditions": [
+        {
+            "name": "no-delay",
+            "scenario": "fast",
+            "overrides": {"channel.kind": "direct", "channel.delay": 0.0, "sim.duration": 1.0},
+        },
+        {
+            "name": "delay",
+            "scenario": "fast",
+            "overrides": {"channel.delay": 0.5, "sim.duration": 1.0},
+        },
+    ],
+    "design": {"order": "latin-square", "practice": "no-delay", "seed": 1},
+    "questionnaires": [
+        {
+            "after": "trial",
+            "nasa_tlx": True,
+            "items": [{"kind": "likert", "name": "sure", "label": "How sure?", "points": 5}],
+        }
+    ],
+}
+PARTICIPANTS = 6
+
+
+@dataclass
+class Ran:
+    live: Live
+    sessions: list[dict[str, Any]]
+    trials_csv: str
+
+
+def report_data(page: str) -> dict[str, Any]:
+    m = re.search(r'<script type="application/json" id="report-data">(.*?)</script>', page, re.S)
+    assert m is not None, "no report-data block"
+    data: dict[str, Any] = json.loads(m.group(1))
+    return data
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Ran]:
+    """A server with the pilot study and 6 sessions walked by ``hrn operate`` processes,
+    in parallel, each with its own operator gain and TLX answers."""
+    tmp = tmp_path_factory.mktemp("studycli")
+    with thread_server(tmp) as live:
+        r = live.http.post("/api/studies", json=STUDY)
+        assert r.status_code == 201, r.text
+        sessions, procs = [], []
+        for i in range(PARTICIPANTS):
+            r = live.http.post("/api/studies/pilot/sessions", json={"participant": f"p{i:02d}"})
+            assert r.status_code == 201, r.text
+            sessions.append(r.json())
+            answers = {"mental": 5 * i, "effort": 90 - 5 * i, "sure": 1 + i % 5}
+            procs.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "server",
+                        "operate",
+                        r.json()["session_url"],
+                        "--operator",
+                        f"proportional:gain={0.5 + 0.5 * i}",
+                        "--answers",
+                        json.dumps(answers),
+                    ],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    text=True,
+                )
+            )
+        try:
+            for p in procs:
+                out, _ = p.communicate(timeout=180)
+                assert p.returncode == 0, out
+                assert '"state":"finished"' in out.splitlines()[-1], out
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.communicate()
+        r = live.http.get("/api/studies/pilot/trials.csv")
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+        yield Ran(live, sessions, r.text)
+
+
+def test_six_operated_sessions_give_a_report_whose_numbers_trials_csv_gives(ran: Ran) -> None:
+    rows = list(csv.DictReader(io.StringIO(ran.trials_csv)))
+    assert len(rows) == PARTICIPANTS * 3  # a practice and two trials each
+    assert all(r["scripted"] == "true" and r["state"] == "finished" for r in rows)
+    assert sum(r["practice"] == "true" for r in rows) == PARTICIPANTS
+    r = ran.live.http.get("/api/studies/pilot/report")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert "img-src data:" in r.headers["content-security-policy"]
+    data = report_data(r.text)
+    assert data["title"] == "Delay pilot" and data["conditions"] == ["no-delay", "delay"]
+    assert data["analysed"] == 2 * PARTICIPANTS and data["scripted_sessions"] == PARTICIPANTS
+    # Balanced assignment: the two Williams rows 3 times each.
+    assert data["orders"] == {
+        "counts": {"no-delay delay": 3, "delay no-delay": 3},
+        "design": ["no-delay delay", "delay no-delay"],
+        "balanced": True,
+    }
+    trials = [r for r in rows if r["practice"] == "false"]
+    checked = 0
+    for measure in ("input_integral", "input_variation", "final_max_error", "final_z_error",
+                    "passivity_excess", "tlx_mental", "tlx_effort", "tlx_raw", "sure"):  # fmt: skip
+        got = data["measures"][measure]
+        value = {(r["participant"], r["condition"]): float(r[measure]) for r in trials}
+        for cond in ("no-delay", "delay"):
+            vs = [v for (_, c), v in value.items() if c == cond]
+            assert got["conditions"][cond]["n"] == PARTICIPANTS
+            assert got["conditions"][cond]["mean"] == pytest.approx(statistics.fmean(vs), rel=1e-12)
+            assert got["conditions"][cond]["median"] == pytest.approx(statistics.median(vs))
+        people = sorted({p for p, _ in value})
+        diffs = [value[p, "delay"] - value[p, "no-delay"] for p in people]
+        (pair,) = got["paired"]
+        assert (pair["a"], pair["b"]) == ("no-delay", "delay")
+        assert [x["participant"] for x in pair["pairs"]] == people
+        assert [x["difference"] for x in pair["pairs"]] == pytest.approx(diffs, rel=1e-12)
+        assert pair["difference"]["mean"] == pytest.approx(statistics.fmean(diffs), rel=1e-12)
+        if any(diffs):
+            p = float(stats.wilcoxon(diffs).pvalue)
+            assert pair["wilcoxon"]["p"] == pytest.approx(p, rel=1e-12), measure
+            checked += 1
+        else:  # the same answers after both trials of a session
+            assert pair["wilcoxon"] is None
+    assert checked >= 5
+    print(f"\n{checked} Wilcoxon tests recomputed from trials.csv; report {len(r.text)} bytes")
+
+
+def test_the_dataset_zip_of_the_operated_sessions(ran: Ran) -> None:
+    r = ran.live.http.get("/api/studies/pilot/dataset.zip")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
+    z = zipfile.ZipFile(io.BytesIO(r.content))
+    names = z.namelist()
+    assert z.read("trials.csv").decode() == ran.trials_csv
+    assert len([n for n in names if n.endswith("/samples.csv")]) == PARTICIPANTS * 3
+    sessions = list(csv.DictReader(io.StringIO(z.read("sessions.csv").decode())))
+    assert sorted(s["id"] for s in sessions) == sorted(s["id"] for s in ran.sessions)
+    assert {s["state"] for s in sessions} == {"finished"}
+    answers = list(csv.DictReader(io.StringIO(z.read("answers.csv").decode())))
+    assert len(answers) == PARTICIPANTS * 3 * 7
+    assert "pilot" in z.read("study.toml").decode()
+    pkg = json.loads(z.read("datapackage.json"))
+    fields = [f["name"] for f in pkg["resources"][0]["schema"]["fields"]]
+    assert fields == ran.trials_csv.splitlines()[0].split(",")
+
+
+def test_a_study_with_no_file_and_no_session_is_404(ran: Ran) -> None:
+    for route in ("trials.csv", "dataset.zip", "report"):
+        r = ran.live.http.get(f"/api/studies/nothing/{route}")
+        assert r.status_code == 404 and "no study named 'nothing'" in r.json()["detail"]
+    r = ran.live.http.get("/api/studies/pilot/report", headers={"Authorization": "Bearer x"})
+    assert r.status_code == 403
+
+
+def cli(capsys: pytest.CaptureFixture[str], ran: Ran, *argv: str) -> tuple[int, str, str]:
+    code = main(["study", *argv, "--server", ran.live.base, "--token", TOKEN])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_hrn_study_validate(ran: Ran, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import tomli_w
+
+    good = tmp_path / "good.toml"
+    good.write_text(tomli_w.dumps({**STUDY, "name": "other"}), encoding="utf-8")
+    code, out, _ = cli(capsys, ran, "validate", str(good))
+    assert code == 0 and "good.toml: ok" in out and "no-delay, delay" in out
+    bad = tmp_path / "bad.toml"
+    doc = {**STUDY, "conditions": [{"name": "x", "scenario": "missing"}],
+           "design": {"practice": "nope"}}  # fmt: skip
+    bad.write_text(tomli_w.dumps(doc), encoding="utf-8")
+    code, _, err = cli(capsys, ran, "validate", str(bad))
+    assert code == 1
+    assert "conditions[0].scenario:" in err and "design.practice:" in err
+    code, _, err = cli(capsys, ran, "validate", str(tmp_path / "absent.toml"))
+    assert code == 1 and "absent.toml: cannot read" in err
+
+
+def test_hrn_study_enrol_prints_the_link(ran: Ran, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = cli(capsys, ran, "enrol", "pilot", "p99")
+    assert code == 0
+    (link,) = out.splitlines()
+    assert link.startswith(ran.live.base + "/?session=") and "&token=" in link
+    assert err.startswith("order: ")
+    code, _, err = cli(capsys, ran, "enrol", "pilot", "p99")
+    assert code == 1 and "HTTP 409" in err
+    code, _, err = cli(capsys, ran, "enrol", "nothing", "p1")
+    assert code == 1 and "HTTP 404" in err and "nothing" in err
+
+
+def test_hrn_study_export_and_report(
+    ran: Ran, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out_dir = tmp_path / "export"
+    code, out, _ = cli(capsys, ran, "export", "pilot", "--out", str(out_dir))
+    assert code == 0 and f"into {out_dir}" in out
+    for name in ("trials.csv", "sessions.csv", "answers.csv", "datapackage.json", "study.toml"):
+        assert (out_dir / name).is_file(), name
+    code, out, _ = cli(
+        capsys, ran, "report", "pilot", "--no-figures", "--out", str(tmp_path / "server.html")
+    )
+    assert code == 0 and "server.html" in out
+    page = (tmp_path / "server.html").read_text(encoding="utf-8")
+    assert "<img" not in page
+    server = report_data(page)
+    # The same numbers from the exported folder and from its zip, without the server.
+    for source, more in ((out_dir, ["--no-figures"]), (out_dir / "dataset.zip", [])):
+        target = tmp_path / f"{source.name}.html"
+        assert main(["study", "report", str(source), "--out", str(target), *more]) == 0
+        page = target.read_text(encoding="utf-8")
+        assert ("<img" in page) == (not more)
+        local = report_data(page)
+        assert local["measures"] == server["measures"]
+        assert local["orders"] == server["orders"]
+    bad = tmp_path / "not-a-dataset.zip"
+    bad.write_bytes(b"nope")
+    assert main(["study", "report", str(bad)]) == 1
+    assert "expected a dataset" in capsys.readouterr().err
+
+
+def test_no_token_and_no_server_are_named(
+    ran: Ran, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.delenv("HRN_TOKEN", raising=False)
+    assert main(["study", "enrol", "pilot", "p5", "--server", ran.live.base]) == 1
+    assert "--token T or HRN_TOKEN" in capsys.readouterr().err
+    assert main(["study", "enrol", "pilot", "p5", "--server", "http://127.0.0.1:9",
+                 "--token", TOKEN]) == 1  # fmt: skip
+    assert "cannot reach the server" in capsys.readouterr().err
