@@ -177,8 +177,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     else:
         name = args.study
         query = "?figures=false" if args.no_figures else ""
-        page = Api.of(args).call("GET", f"/api/studies/{_quote(name)}/report{query}")
-        page = page.decode("utf-8")
+        data = Api.of(args).call("GET", f"/api/studies/{_quote(name)}/report{query}")
+        page = data.decode("utf-8")
     out = Path(args.out) if args.out else Path(f"{name}-report.html")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(page, encoding="utf-8")
