@@ -103,30 +103,10 @@ ITEM_NAME_RULE = "an identifier: a letter, then up to 63 letters, digits or '_'"
 #: prefixes of its generated columns (tlx_mental, path_length_1, contacts_total_events).
 RESERVED_NAMES = (
     *TLX_ITEMS,
-    "session",
-    "participant",
-    "condition",
-    "position",
-    "repetition",
-    "practice",
-    "trial",
-    "state",
-    "attempt",
-    "repeat_of",
-    "scripted",
-    "samples",
-    "duration",
-    "arrival_time",
-    "z_arrival_time",
-    "final_max_error",
-    "final_z_error",
-    "input_integral",
-    "input_variation",
-    "input_reversals",
-    "path_length",
-    "passivity_excess",
-    "contacts",
-    "s0",
+    *("session", "participant", "condition", "position", "repetition", "practice", "trial"),
+    *("state", "attempt", "repeat_of", "scripted", "samples", "duration", "arrival_time"),
+    *("z_arrival_time", "final_max_error", "final_z_error", "input_integral"),
+    *("input_variation", "input_reversals", "path_length", "passivity_excess", "contacts", "s0"),
 )
 RESERVED_PREFIXES = ("tlx_", "path_length_", "contacts_")
 
@@ -374,7 +354,9 @@ def _check_condition(field: str, c: Condition, scenarios: Scenarios) -> list[Pro
         return problems + [
             Problem(f"{field}.overrides.{p.field}", p.value, p.message) for p in exc.problems
         ]
-    if c.operator is not None:
+    if c.operator is not None and not c.operator.strip():
+        problems.append(Problem(f"{field}.operator", c.operator, "must not be empty"))
+    elif c.operator is not None:
         try:
             with_operator(scenario, c.operator)
         except ScenarioError as exc:
@@ -501,9 +483,9 @@ def _check_item(field: str, item: Item, seen: dict[str, str]) -> list[Problem]:
             )
         )
     seen.setdefault(key, f"{field}.name")
-    if item.kind == "text":
-        for key_ in ("points", "anchors"):
-            if key_ in item.model_fields_set:
+    if item.kind == "text":  # by value: a dumped text item carries the default points
+        for key_, default in (("points", Item.model_fields["points"].default), ("anchors", None)):
+            if getattr(item, key_) != default:
                 problems.append(
                     Problem(f"{field}.{key_}", getattr(item, key_), "only likert items have it")
                 )
