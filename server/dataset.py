@@ -13,9 +13,10 @@ included, ordered by session number, then step, then attempt. Its columns, in or
 :data:`ID_COLUMNS`; every measure of ``summary.json``'s ``metrics`` in that file's order,
 lists and tables flattened (``path_length`` -> ``path_length_1`` .. ``path_length_n``,
 ``contacts.total_events`` -> ``contacts_total_events``); the NASA-TLX scores of the trial
-(:data:`TLX_COLUMNS`, plus ``tlx_weighted`` when the study weights); the study's own items of
-``after = "trial"`` questionnaires, by their names. Missing values are empty cells, booleans
-``true``/``false``, floats written so that they read back exactly (``repr``).
+(:data:`TLX_COLUMNS` when the study has the TLX, plus ``tlx_weighted`` when it weights); the
+study's own items of ``after = "trial"`` questionnaires, by their names. Missing values are
+empty cells, booleans ``true``/``false``, floats written so that they read back exactly
+(``repr``).
 """
 
 from __future__ import annotations
@@ -34,10 +35,11 @@ import tomli_w
 
 from server import datapackage, export, summary
 from server.errors import Invalid
-from server.questionnaires import TLX_ITEMS, TLX_PAIRS, tlx_scores, tlx_weights
+from server.questionnaires import TLX_ITEMS, TLX_PAIRS, answer_columns, tlx_scores, tlx_weights
 from server.rows import RowLayout
 from server.scenario import Scenario
 from server.simulation import Simulation
+from server.study import Questionnaire
 
 #: A cell of a table: empty (None), a boolean, a number or text.
 Cell = str | int | float | bool | None
@@ -56,7 +58,7 @@ ID_COLUMNS = (
     "repeat_of",
     "scripted",
 )
-#: The NASA-TLX columns of ``trials.csv`` (raw scores), always present.
+#: The NASA-TLX columns of ``trials.csv`` (raw scores), when the study has the TLX.
 TLX_COLUMNS = (*(f"tlx_{item}" for item in TLX_ITEMS), "tlx_raw")
 #: The column added when a questionnaire of the study is weighted.
 TLX_WEIGHTED = "tlx_weighted"
@@ -154,31 +156,39 @@ def _cursor(conn: sqlite3.Connection) -> sqlite3.Cursor:
 
 @dataclass(frozen=True)
 class Items:
-    """What a study asks after each trial: whether it weights the TLX, its own items."""
+    """What a study asks after each trial: its answer columns of trials.csv (the TLX scores
+    when it has the TLX, ``tlx_weighted`` when weighted, then its own items) and its own
+    items' labels and kinds."""
 
-    weighted: bool
-    names: tuple[str, ...]
+    columns: tuple[str, ...]
     labels: Mapping[str, str]
     kinds: Mapping[str, str]
 
+    @property
+    def weighted(self) -> bool:
+        return TLX_WEIGHTED in self.columns
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The study's own items (the columns that are not TLX scores)."""
+        return tuple(c for c in self.columns if c not in TLX_COLUMNS and c != TLX_WEIGHTED)
+
 
 def items_of(docs: Iterable[Mapping[str, Any]]) -> Items:
-    """The after-trial items of one or more versions of a study (``Study.model_dump``
-    dicts, as the ``sessions.study_doc`` column holds them), in their order."""
-    weighted = False
-    names: dict[str, None] = {}
+    """The after-trial answer columns of one or more versions of a study
+    (``Study.model_dump`` dicts, as the ``sessions.study_doc`` column holds them), each once
+    in the order they first come (``questionnaires.answer_columns``)."""
+    columns: dict[str, None] = {}
     labels: dict[str, str] = {}
     kinds: dict[str, str] = {}
     for doc in docs:
-        for q in doc.get("questionnaires") or ():
-            weighted = weighted or bool(q.get("weighted"))
-            if q.get("after", "trial") != "trial":
-                continue
-            for item in q.get("items") or ():
-                names.setdefault(item["name"])
-                labels.setdefault(item["name"], str(item.get("label", "")))
-                kinds.setdefault(item["name"], str(item.get("kind", "likert")))
-    return Items(weighted, tuple(names), labels, kinds)
+        qs = [Questionnaire.model_validate(q) for q in doc.get("questionnaires") or ()]
+        for c in answer_columns(qs):
+            columns.setdefault(c)
+        for item in (i for q in qs if q.after == "trial" for i in q.items):
+            labels.setdefault(item.name, item.label)
+            kinds.setdefault(item.name, item.kind)
+    return Items(tuple(columns), labels, kinds)
 
 
 def study_docs(conn: sqlite3.Connection, study: str) -> list[dict[str, Any]]:
@@ -283,13 +293,7 @@ def trials_table(
         for name in items.names:
             row[name] = given.get(name)
         rows.append(row)
-    columns = (
-        *ID_COLUMNS,
-        *_union(metric_orders),
-        *TLX_COLUMNS,
-        *((TLX_WEIGHTED,) if items.weighted else ()),
-        *items.names,
-    )
+    columns = (*ID_COLUMNS, *_union(metric_orders), *items.columns)
     return Table(tuple(columns), tuple(rows))
 
 

@@ -1,7 +1,7 @@
 """A trial database with study sessions in it, for the dataset and report tests: real trials
 (simulated headless, stored through the recorder as the server stores them) tied to sessions,
-steps and answers written with SQL into the session tables of the contract
-(/work/coord/STUDIES.md, ``server.tables``)."""
+steps and answers written with SQL into the session tables (``server.tables``), as
+``server.sessions`` writes them."""
 
 from __future__ import annotations
 
@@ -20,26 +20,6 @@ from server.operator import with_operator
 from server.recorder import Recorder, TrialRecord
 from server.scenario import Scenario
 from tests.servers import FAST
-
-#: The session tables as the contract gives them (also made by ``tables.create`` once the
-#: sessions branch is in; IF NOT EXISTS either way).
-SESSION_SCHEMA = """
-CREATE TABLE IF NOT EXISTS sessions (
-    id TEXT PRIMARY KEY, study TEXT NOT NULL, study_doc TEXT NOT NULL,
-    participant TEXT NOT NULL, token TEXT NOT NULL, row INTEGER, number INTEGER NOT NULL,
-    conditions TEXT NOT NULL, state TEXT NOT NULL, current INTEGER NOT NULL,
-    scripted INTEGER NOT NULL DEFAULT 0, created REAL NOT NULL, updated REAL NOT NULL);
-CREATE TABLE IF NOT EXISTS steps (
-    session TEXT NOT NULL, idx INTEGER NOT NULL, kind TEXT NOT NULL, state TEXT NOT NULL,
-    spec TEXT NOT NULL, trial TEXT, completed REAL, PRIMARY KEY (session, idx));
-CREATE TABLE IF NOT EXISTS session_trials (
-    trial TEXT PRIMARY KEY, session TEXT NOT NULL, step INTEGER NOT NULL,
-    attempt INTEGER NOT NULL, repeat_of TEXT);
-CREATE TABLE IF NOT EXISTS answers (
-    session TEXT NOT NULL, step INTEGER NOT NULL, questionnaire TEXT NOT NULL, trial TEXT,
-    item TEXT NOT NULL, value TEXT NOT NULL, wall REAL NOT NULL,
-    PRIMARY KEY (session, step, item));
-"""
 
 #: A study as ``Study.model_dump(mode="json")`` gives it: two conditions, a practice,
 #: NASA-TLX and a Likert item after each trial.
@@ -98,7 +78,6 @@ class StudyDb:
         self.recorder.flush()
         with self.connect() as c:
             tables.create(c)
-            c.executescript(SESSION_SCHEMA)
 
     def connect(self) -> sqlite3.Connection:
         return sqlite3.connect(self.path, isolation_level=None)

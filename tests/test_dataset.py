@@ -298,3 +298,15 @@ def test_dataset_zip_holds_the_tables_every_trials_files_and_the_study(db: Study
     assert tomllib.loads(z.read("study.toml").decode())["conditions"][1]["name"] == "quick"
     pkg = json.loads(z.read("datapackage.json"))
     assert [r["path"] for r in pkg["resources"]] == ["trials.csv", "sessions.csv", "answers.csv"]
+
+
+def test_a_study_without_the_tlx_has_no_tlx_columns(db: StudyDb) -> None:
+    doc = {**DOC, "questionnaires": [{**DOC["questionnaires"][0], "nasa_tlx": False}]}
+    sid = db.session("p01", ["slow"], doc=doc)
+    db.step(sid, 0, "trial", {"condition": "slow", "position": 1, "repetition": 1})
+    made = db.trial(sid, 0, "slow")
+    db.answer(sid, 1, made.id, {"sure": 2})
+    with db.connect() as c:
+        table = dataset.trials_table(c, "demo")
+    assert not any(col.startswith("tlx_") for col in table.columns)
+    assert table.columns[-1] == "sure" and table.rows[0]["sure"] == 2
