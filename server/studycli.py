@@ -24,6 +24,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from server import report
 from server.study import Study
 
@@ -164,7 +166,12 @@ def local_report(path: Path, figures: bool = True) -> tuple[str, str]:
             f"{path}: expected a dataset (dataset.zip or the folder of hrn study export, with "
             f"trials.csv and study.toml): {exc}"
         ) from None
-    study = Study.model_validate(tomllib.loads(toml))
+    try:
+        study = Study.model_validate(tomllib.loads(toml))
+    except (tomllib.TOMLDecodeError, ValidationError) as exc:
+        raise StudyCliError(
+            f"{path}: study.toml is not a study as the server writes it: {exc}"
+        ) from None
     return study.name, report.of_study(trials, study, figures)
 
 

@@ -217,3 +217,38 @@ def test_numbers_on_the_page() -> None:
     mean_a = f"{statistics.fmean(A):.4g}"
     assert f"<td>a</td><td>7</td><td>{mean_a}</td>" in page
     assert "<td>b - a</td><td>7</td>" in page
+
+
+def test_a_studys_report_takes_its_conditions_design_rows_items_and_title() -> None:
+    from server.study import Study
+
+    doc = {
+        "name": "s",
+        "title": "Two gains",
+        "consent": "ok",
+        "conditions": [{"name": "b", "scenario": "fast"}, {"name": "a", "scenario": "fast"}],
+        "design": {"order": "latin-square", "repetitions": 1},
+        "questionnaires": [
+            {"name": "q1", "after": "trial", "nasa_tlx": True, "items": [
+                {"kind": "likert", "name": "sure", "label": "Sure?"},
+                {"kind": "text", "name": "note", "label": "Anything?"}]},
+            {"name": "q2", "after": "study", "items": [
+                {"kind": "likert", "name": "late", "label": "?"}]},
+        ],
+    }  # fmt: skip
+    page = report.of_study(table(crossover(A, B)), Study.model_validate(doc), figures=False)
+    data = json.loads(page.split('id="report-data">')[1].split("</script>")[0])
+    assert data["title"] == "Two gains" and data["conditions"] == ["b", "a"]
+    assert data["orders"]["design"] == ["b a", "a b"] and data["orders"]["balanced"] is False
+    assert list(data["measures"]) == ["arrival_time", "input_variation", "tlx_raw", "sure"]
+    (pair,) = data["measures"]["arrival_time"]["paired"]
+    assert (pair["a"], pair["b"]) == ("b", "a")
+    assert pair["difference"]["mean"] == pytest.approx(
+        statistics.fmean([a - b for a, b in zip(A, B, strict=True)]), rel=1e-14
+    )
+    twice = {**doc, "design": {"order": "fixed", "repetitions": 2}}
+    page = report.of_study(table(crossover(A, B)), Study.model_validate(twice), figures=False)
+    assert '"design": ["b a b a"]' in page
+    rand = {**doc, "design": {"order": "random"}}
+    page = report.of_study(table(crossover(A, B)), Study.model_validate(rand), figures=False)
+    assert '"design": null' in page and "at random" in page
