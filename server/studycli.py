@@ -111,9 +111,12 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"  name        {doc.get('name')}")
     print(f"  conditions  {', '.join(c.get('name', '?') for c in doc.get('conditions', []))}")
     design = doc.get("design", {})
+    practice = design.get("practice")
+    if isinstance(practice, dict):
+        practice = f"{practice.get('name')} ({practice.get('scenario')}, inline)"
     print(
         f"  design      order {design.get('order', 'fixed')}, "
-        f"repetitions {design.get('repetitions', 1)}, practice {design.get('practice')}"
+        f"repetitions {design.get('repetitions', 1)}, practice {practice or 'none'}"
     )
     print(f"  questionnaires {len(doc.get('questionnaires', []))}")
     return 0
