@@ -3,8 +3,9 @@ HTML page (``hrn study report``, ``GET /api/studies/{name}/report``).
 
 What flows through it: ``trials.csv`` (:mod:`server.dataset`) as text, the study's condition
 names and the design's order rows in; :func:`analyse` makes the numbers (a JSON-ready dict),
-:mod:`server.figures.study` draws them, :func:`render` writes the page, which carries the
-same numbers in a ``<script type="application/json" id="report-data">`` block.
+:mod:`server.figures.study` draws them, :func:`server.reportpage.render` writes the page,
+which carries the same numbers in a ``<script type="application/json" id="report-data">``
+block.
 
 What is analysed: the finished, non-practice trials, the latest attempt of each step (a
 session's trial at one position). Per measure (:data:`MEASURES` present in the table, then
@@ -21,9 +22,7 @@ missing values.
 from __future__ import annotations
 
 import csv
-import html
 import io
-import json
 import math
 from collections.abc import Mapping, Sequence
 from itertools import combinations
@@ -31,6 +30,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import stats
+
+from server import reportpage
 
 if TYPE_CHECKING:
     from server.study import Study
@@ -84,8 +85,6 @@ NOT_MEASURES = frozenset(
 MIN_PAIRS = 6
 #: Level of every confidence interval.
 CONFIDENCE = 0.95
-#: What a table shows for an undefined number.
-DASH = "-"
 
 Row = dict[str, str]
 
@@ -346,149 +345,6 @@ def limits(numbers: Mapping[str, Any]) -> list[str]:
     return out
 
 
-# -- the page --------------------------------------------------------------------------------
-
-STYLE = """
-body { font: 14px/1.45 system-ui, sans-serif; margin: 2em auto; max-width: 62em; color: #222;
-       padding: 0 1em; }
-h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 2em; border-bottom: 1px solid #ddd; }
-table { border-collapse: collapse; margin: 0.6em 0 1em; }
-th, td { padding: 0.2em 0.7em; border-bottom: 1px solid #eee; text-align: right; }
-th:first-child, td:first-child { text-align: left; }
-.limits { background: #fff6e0; border-left: 4px solid #e6a700; padding: 0.5em 1em; }
-img { max-width: 100%; }
-.muted { color: #777; }
-"""
-
-
-def fmt(v: Any, digits: int = 4) -> str:
-    """A number for the page: 4 significant digits, a dash when undefined."""
-    if v is None:
-        return DASH
-    if isinstance(v, int) and not isinstance(v, bool):
-        return str(v)
-    return f"{float(v):.{digits}g}"
-
-
-def _ci(d: Mapping[str, Any]) -> str:
-    return DASH if d["ci"] is None else f"[{fmt(d['ci'][0])}, {fmt(d['ci'][1])}]"
-
-
-def _table(head: Sequence[str], body: Sequence[Sequence[str]]) -> str:
-    h = "".join(f"<th>{html.escape(c)}</th>" for c in head)
-    rows = "".join(
-        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body
-    )
-    return f"<table><thead><tr>{h}</tr></thead><tbody>{rows}</tbody></table>"
-
-
-def _measure(name: str, m: Mapping[str, Any], figure: str | None) -> str:
-    unit = f" [{m['unit']}]" if m["unit"] else ""
-    parts = [f'<h2 id="m-{html.escape(name)}">{html.escape(name)}{html.escape(unit)}</h2>']
-    parts.append(
-        _table(
-            ["condition", "n", "mean", f"{CONFIDENCE:.0%} CI", "median"],
-            [
-                [c, str(d["n"]), fmt(d["mean"]), _ci(d), fmt(d["median"])]
-                for c, d in m["conditions"].items()
-            ],
-        )
-    )
-    if m["paired"]:
-        parts.append("<h3>Within participants</h3>")
-        parts.append(
-            _table(
-                [
-                    "difference",
-                    "pairs",
-                    "mean",
-                    f"{CONFIDENCE:.0%} CI",
-                    "median",
-                    "Wilcoxon W",
-                    "p",
-                ],
-                [
-                    [
-                        f"{p['b']} - {p['a']}",
-                        str(p["difference"]["n"]),
-                        fmt(p["difference"]["mean"]),
-                        _ci(p["difference"]),
-                        fmt(p["difference"]["median"]),
-                        fmt(p["wilcoxon"]["statistic"]) if p["wilcoxon"] else DASH,
-                        fmt(p["wilcoxon"]["p"], 3) if p["wilcoxon"] else (p["note"] or DASH),
-                    ]
-                    for p in m["paired"]
-                ],
-            )
-        )
-    if m["positions"]:
-        conds = list(m["conditions"])
-        parts.append("<h3>By position in the session (order effects)</h3>")
-        parts.append(
-            _table(
-                ["position", "n", "mean", f"{CONFIDENCE:.0%} CI", *(f"mean, {c}" for c in conds)],
-                [
-                    [
-                        str(p["position"]),
-                        str(p["n"]),
-                        fmt(p["mean"]),
-                        _ci(p),
-                        *(fmt(p["conditions"][c]) for c in conds),
-                    ]
-                    for p in m["positions"]
-                ],
-            )
-        )
-    if figure:
-        parts.append(
-            f'<img alt="{html.escape(name)}: per participant, per condition, by position" '
-            f'src="data:image/png;base64,{figure}">'
-        )
-    return "\n".join(parts)
-
-
-def render(numbers: Mapping[str, Any], figures: Mapping[str, str] | None = None) -> str:
-    """The report page: ``numbers`` from :func:`analyse`, ``figures`` a base64 PNG per
-    measure. Self-contained: no script, style sheet or image from anywhere else."""
-    figures = figures or {}
-    title = numbers["title"] or "Study report"
-    data = json.dumps(numbers, allow_nan=False).replace("<", "\\u003c")
-    lim = "".join(f"<li>{html.escape(t)}</li>" for t in numbers["limits"])
-    orders = numbers["orders"]
-    overview = _table(
-        ["", ""],
-        [
-            ["conditions", ", ".join(numbers["conditions"])],
-            ["sessions", str(numbers["sessions"])],
-            ["participants analysed", str(numbers["participants"])],
-            ["trials (practice, interrupted, repeats included)", str(numbers["trials"])],
-            ["trials analysed (finished, not practice, latest attempt)", str(numbers["analysed"])],
-            ["practice trials", str(numbers["practice"])],
-            ["interrupted trials", str(numbers["interrupted"])],
-            ["repeats", str(numbers["repeated"])],
-            ["scripted sessions", str(numbers["scripted_sessions"])],
-            *([f"order {k or '(none)'}", str(v)] for k, v in orders["counts"].items()),
-        ],
-    )
-    body = "\n".join(_measure(k, v, figures.get(k)) for k, v in numbers["measures"].items())
-    return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8">
-<title>{html.escape(title)}</title>
-<style>{STYLE}</style></head>
-<body>
-<h1>{html.escape(title)}</h1>
-<p class="muted">Finished, non-practice trials; each participant's mean over repetitions in the
-paired comparisons; {CONFIDENCE:.0%} intervals of the mean (Student's t); two-sided Wilcoxon
-signed-rank tests (scipy.stats.wilcoxon) from {MIN_PAIRS} pairs.</p>
-{overview}
-<h2>What this report cannot conclude</h2>
-<ul class="limits">{lim or "<li>Nothing the checks found.</li>"}</ul>
-{body}
-<script type="application/json" id="report-data">{data}</script>
-</body></html>
-"""
-
-
 def report(
     text: str,
     conditions: Sequence[str] | None = None,
@@ -508,7 +364,7 @@ def report(
             for m, v in numbers["measures"].items()
             if any(v["values"].values())  # nothing to draw without a value
         }
-    return render(numbers, drawn)
+    return reportpage.render(numbers, drawn)
 
 
 def of_study(text: str, study: Study, figures: bool = True) -> str:

@@ -4,11 +4,9 @@ page that needs nothing from elsewhere."""
 
 from __future__ import annotations
 
-import base64
 import csv
 import io
 import json
-import re
 import statistics
 from collections.abc import Sequence
 from typing import Any
@@ -183,42 +181,6 @@ def test_nothing_to_analyse_and_all_zero_differences() -> None:
     assert pair["wilcoxon"] is None and "zero" in pair["note"]
 
 
-def test_the_page_is_self_contained_and_carries_its_numbers() -> None:
-    rows = [{**r, "condition": "<b>a&b</b>" if r["condition"] == "a" else "b"}
-            for r in crossover(A, B)]  # fmt: skip
-    page = report.report(table(rows), title="Delay </script> & me", items=["sure"])
-    assert page.startswith("<!doctype html>")
-    # Nothing from elsewhere: no external script, style, image or link.
-    assert not re.search(r"""(src|href)\s*=\s*["']?(https?:|//)""", page)
-    assert "<link" not in page and "<script src" not in page
-    imgs = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
-    assert len(imgs) == 4  # one figure per measure
-    assert all(base64.b64decode(i)[:8] == b"\x89PNG\r\n\x1a\n" for i in imgs)
-    # User text is escaped, and cannot end the JSON block early.
-    assert "<b>a&b</b>" not in page and "&lt;b&gt;a&amp;b&lt;/b&gt;" in page
-    assert page.count("</script>") == 1
-    block = re.search(
-        r'<script type="application/json" id="report-data">(.*?)</script>', page, re.S
-    )
-    assert block is not None
-    data = json.loads(block.group(1))
-    assert data == json.loads(json.dumps(report.analyse(
-        table(rows), title="Delay </script> & me", items=["sure"])))  # fmt: skip
-    assert data["title"] == "Delay </script> & me"
-    for limit in data["limits"]:
-        assert limit.replace("&", "&amp;").replace("'", "&#x27;") in page
-
-
-def test_numbers_on_the_page() -> None:
-    assert [report.fmt(v) for v in (None, 3, 0.123456, 1234567.0, 2.0)] == [
-        "-", "3", "0.1235", "1.235e+06", "2"]  # fmt: skip
-    page = report.report(table(crossover(A, B)), ["a", "b"], figures=False)
-    assert "<img" not in page
-    mean_a = f"{statistics.fmean(A):.4g}"
-    assert f"<td>a</td><td>7</td><td>{mean_a}</td>" in page
-    assert "<td>b - a</td><td>7</td>" in page
-
-
 def test_a_studys_report_takes_its_conditions_design_rows_items_and_title() -> None:
     from server.study import Study
 
@@ -252,3 +214,28 @@ def test_a_studys_report_takes_its_conditions_design_rows_items_and_title() -> N
     rand = {**doc, "design": {"order": "random"}}
     page = report.of_study(table(crossover(A, B)), Study.model_validate(rand), figures=False)
     assert '"design": null' in page and "at random" in page
+
+
+def test_describe_of_no_one_and_two_values() -> None:
+    assert report.describe([]) == {"n": 0, "mean": None, "sd": None, "ci": None, "median": None}
+    assert report.describe([2.5]) == {"n": 1, "mean": 2.5, "sd": None, "ci": None, "median": 2.5}
+    two = report.describe([1.0, 3.0])
+    # t(0.975, 1) = 12.706...: the interval of two values is wide.
+    assert two["sd"] == pytest.approx(2**0.5) and two["median"] == 2.0
+    assert two["ci"] == pytest.approx([2.0 - 12.7062047361747, 2.0 + 12.7062047361747])
+    assert report.number("") is None and report.number(None) is None
+    assert report.number("1e-3") == 0.001
+
+
+def test_scripted_sessions_and_attempts_left_empty() -> None:
+    rows = crossover(A[:6], B[:6])
+    for r in rows:
+        if r["session"] in ("s1", "s2"):
+            r["scripted"] = "true"
+    rows[1] = {**rows[1], "attempt": None}  # an older export: no attempt column value
+    nums = report.analyse(table(rows), ["a", "b"], [["a", "b"], ["b", "a"]])
+    assert nums["scripted_sessions"] == 2
+    assert any("2 session(s) were scripted" in s for s in nums["limits"])
+    assert nums["analysed"] == 12
+    clean = report.analyse(table(crossover(A[:6], B[:6])), ["a", "b"], [["a", "b"], ["b", "a"]])
+    assert clean["limits"] == [] and clean["scripted_sessions"] == 0
