@@ -24,6 +24,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from server import report
 from server.study import Study
 
@@ -109,9 +111,12 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"  name        {doc.get('name')}")
     print(f"  conditions  {', '.join(c.get('name', '?') for c in doc.get('conditions', []))}")
     design = doc.get("design", {})
+    practice = design.get("practice")
+    if isinstance(practice, dict):
+        practice = f"{practice.get('name')} ({practice.get('scenario')}, inline)"
     print(
         f"  design      order {design.get('order', 'fixed')}, "
-        f"repetitions {design.get('repetitions', 1)}, practice {design.get('practice')}"
+        f"repetitions {design.get('repetitions', 1)}, practice {practice or 'none'}"
     )
     print(f"  questionnaires {len(doc.get('questionnaires', []))}")
     return 0
@@ -149,7 +154,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def local_report(path: Path) -> tuple[str, str]:
+def local_report(path: Path, figures: bool = True) -> tuple[str, str]:
     """(name, page) of an exported dataset: its zip, or the folder ``export`` wrote."""
     try:
         if path.is_dir():
@@ -164,8 +169,13 @@ def local_report(path: Path) -> tuple[str, str]:
             f"{path}: expected a dataset (dataset.zip or the folder of hrn study export, with "
             f"trials.csv and study.toml): {exc}"
         ) from None
-    study = Study.model_validate(tomllib.loads(toml))
-    return study.name, report.of_study(trials, study)
+    try:
+        study = Study.model_validate(tomllib.loads(toml))
+    except (tomllib.TOMLDecodeError, ValidationError) as exc:
+        raise StudyCliError(
+            f"{path}: study.toml is not a study as the server writes it: {exc}"
+        ) from None
+    return study.name, report.of_study(trials, study, figures)
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -173,10 +183,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     server."""
     path = Path(args.study)
     if path.exists():
-        name, page = local_report(path)
+        name, page = local_report(path, not args.no_figures)
     else:
         name = args.study
-        page = Api.of(args).call("GET", f"/api/studies/{_quote(name)}/report").decode("utf-8")
+        query = "?figures=false" if args.no_figures else ""
+        data = Api.of(args).call("GET", f"/api/studies/{_quote(name)}/report{query}")
+        page = data.decode("utf-8")
     out = Path(args.out) if args.out else Path(f"{name}-report.html")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(page, encoding="utf-8")
@@ -238,5 +250,8 @@ def add_command(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
         help="a study's name on the server, or a dataset: its dataset.zip or export folder",
     )
     q.add_argument("--out", metavar="FILE", help="the page (default ./NAME-report.html)")
+    q.add_argument(
+        "--no-figures", action="store_true", help="numbers and tables only (faster to make)"
+    )
     server_args(q)
     q.set_defaults(study_func=cmd_report)
