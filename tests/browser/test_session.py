@@ -258,6 +258,7 @@ def test_a_whole_session_with_reloads_a_restart_and_the_experimenters_data(
     page.reload()
     assert wait_step(page, "trial") == at
     page.wait_for_function("() => window.hrnParticipant.state === 'running'")
+    page.screenshot(path=str(srv.tmp / "after-reload.png"))
     assert page.evaluate("window.hrnParticipant.trial") == first
     assert "rejoin" in [e["kind"] for e in http.get(f"/api/trials/{first}/events").json()]
     drive_to_end(page, "trial")
@@ -275,6 +276,7 @@ def test_a_whole_session_with_reloads_a_restart_and_the_experimenters_data(
     page.mouse.up()
     srv.kill()
     page.wait_for_selector("#session-banner", state="visible", timeout=15_000)
+    page.screenshot(path=str(srv.tmp / "server-away.png"))
     srv.start()
     page.wait_for_selector("#trial-repeat", timeout=20_000)
     assert step_of(page) == ("trial", at)

@@ -314,7 +314,9 @@ export class SessionApp {
     $("trial-card-text").textContent = text;
     const ready = $("ready");
     ready.hidden = !withButton;
+    const was = ready.disabled;
     ready.disabled = !enabled;
+    if (enabled && was) ready.focus({ preventScroll: true }); // Enter or Space starts it
   }
 
   trialChanged() {
