@@ -74,6 +74,10 @@ def test_a_bad_study_edit_shows_the_error_at_its_field(server: Server, page: Pag
     page.click("#study-save")
     page.wait_for_selector("#st-name-error:not([hidden])")
     assert "read-only" in page.inner_text("#st-name-error")
+    # The instructions are pages separated by a line ---: a third one added.
+    pages = page.input_value("#st-instructions")
+    assert pages.count("\n---\n") == 1 and pages.startswith("## The task")
+    page.fill("#st-instructions", pages + "\n\n---\n\n## Ready?\n\nPress *Begin*.")
     # Under a new name it saves, and the list has it as yours.
     page.fill("#st-name", "my-replication")
     page.click("#study-save")
@@ -82,6 +86,9 @@ def test_a_bad_study_edit_shows_the_error_at_its_field(server: Server, page: Pag
     got = server.http.get("/api/studies/my-replication").json()
     assert got["read_only"] is False
     assert [c["scenario"] for c in got["study"]["conditions"]] == ["paper-no-delay", "paper-delay"]
+    instructions = got["study"]["instructions"]
+    assert len(instructions) == 3 and instructions[0].startswith("## The task")
+    assert instructions[2] == "## Ready?\n\nPress *Begin*."
 
 
 def session_row(page: Page, sid: str, column: int) -> str:

@@ -2,6 +2,9 @@
 // and every validation problem the server reports shown at its field. The console's study
 // editor (studies.js) is the same form with its own options.
 
+/** Between two pages of a list of texts (the study's instructions). */
+const PAGE_BREAK = "\n\n---\n\n";
+
 /** Tables whose fields get inputs; `obstacles` and `driver` are edited as JSON. */
 const JSON_FIELDS = new Set(["obstacles", "driver"]);
 
@@ -37,10 +40,12 @@ export class ScenarioEditor {
   /**
    * @param {HTMLFormElement} form  its fields go into `form.querySelector(".fields")`
    * @param {{prefix?: string, jsonFields?: Iterable<string>, longFields?: Iterable<string>,
-   *          extra?: string[], loose?: Iterable<string>, pretty?: boolean}} [options]
+   *          extra?: string[], loose?: Iterable<string>, pages?: Iterable<string>,
+   *          pretty?: boolean}} [options]
    *   the input ids' prefix; the fields edited as JSON in a text box; the long text fields;
    *   fields shown even when the document lacks them; fields read as JSON when they parse,
-   *   else as text; JSON boxes indented. The defaults are the scenario editor's.
+   *   else as text; lists of texts edited as pages separated by a line `---`; JSON boxes
+   *   indented. The defaults are the scenario editor's.
    */
   constructor(form, options = {}) {
     this.prefix = options.prefix ?? "sc";
@@ -48,6 +53,7 @@ export class ScenarioEditor {
     this.longFields = new Set(options.longFields ?? ["description"]);
     this.extra = options.extra ?? ["driver"];
     this.loose = new Set(options.loose ?? []);
+    this.pages = new Set(options.pages ?? []);
     this.pretty = options.pretty ?? false;
     this.form = form;
     this.box = form.querySelector(".fields");
@@ -73,7 +79,9 @@ export class ScenarioEditor {
     for (const key of Object.keys(resolved)) {
       const value = doc[key];
       const shown = resolved[key];
-      if (this.jsonFields.has(key) || Array.isArray(shown)) {
+      if (this.pages.has(key)) {
+        top.append(this.field(key, key, value, shown, "pages"));
+      } else if (this.jsonFields.has(key) || Array.isArray(shown)) {
         top.append(this.field(key, key, value, shown, "json"));
       } else if (shown !== null && typeof shown === "object") {
         const details = document.createElement("details");
@@ -122,10 +130,10 @@ export class ScenarioEditor {
       input = document.createElement("input");
       input.type = "checkbox";
       input.checked = Boolean(value ?? shown);
-    } else if (kind === "long" || (kind === "json" && this.jsonFields.has(path))) {
+    } else if (kind === "long" || kind === "pages" || (kind === "json" && this.jsonFields.has(path))) {
       input = document.createElement("textarea");
       input.rows = kind === "long" ? 2 : 3;
-      if (this.pretty) input.rows = kind === "long" ? 4 : 8;
+      if (this.pretty || kind === "pages") input.rows = kind === "long" ? 4 : 8;
     } else {
       input = document.createElement("input");
       input.type = "text";
@@ -133,11 +141,14 @@ export class ScenarioEditor {
     if (kind !== "bool") {
       input.spellcheck = false;
       if (value === undefined || value === null) input.value = "";
+      else if (kind === "pages") input.value = value.map((page) => String(page).trim()).join(PAGE_BREAK);
       else if (kind === "json" || (kind === "loose" && typeof value !== "string")) {
         input.value = this.pretty && input.tagName === "TEXTAREA" ? JSON.stringify(value, null, 2) : JSON.stringify(value);
       } else input.value = String(value);
       input.placeholder =
-        shown === undefined || shown === null
+        kind === "pages"
+          ? "Markdown; pages separated by a line ---"
+          : shown === undefined || shown === null
           ? "none (default)"
           : kind === "json"
             ? JSON.stringify(shown)
@@ -180,6 +191,8 @@ export class ScenarioEditor {
             });
             continue;
           }
+        } else if (kind === "pages") {
+          v = raw.split(/^[ \t]*---[ \t]*$/m).map((page) => page.trim());
         } else if (kind === "loose") {
           try {
             v = JSON.parse(raw);

@@ -68,7 +68,8 @@ export class StudiesView {
     this.api = api;
     this.editor = new ScenarioEditor($("study-editor"), {
       prefix: "st",
-      jsonFields: ["instructions", "conditions", "questionnaires"],
+      jsonFields: ["conditions", "questionnaires"],
+      pages: ["instructions"],
       longFields: ["description", "consent"],
       extra: [],
       loose: ["design.practice"],
@@ -196,7 +197,7 @@ export class StudiesView {
     $("study-editor-title").textContent = name ? `Edit ${name}` : "New study";
     $("study-editor-note").textContent = readOnly
       ? "Shipped and read-only: change its name to save a copy."
-      : "Empty fields take their default (shown greyed). Lists and tables are JSON.";
+      : "Empty fields take their default (shown greyed). Instructions: pages separated by a line ---; conditions and questionnaires are JSON.";
     $("study-editor-status").textContent = "";
     $("study-delete").hidden = !name || readOnly;
     $("study-editor").hidden = false;
