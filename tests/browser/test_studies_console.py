@@ -2,7 +2,7 @@
 study edit shown at its field (and a cross check at its condition), a copy saved under a new
 name, enrolling a participant (the copyable link opens that session; the same participant
 twice is refused at the field), the sessions of the study with their step and state, live,
-and abandoning one."""
+starting a session's waiting trial, and abandoning one."""
 
 from __future__ import annotations
 
@@ -136,6 +136,23 @@ def test_enrol_copy_the_link_follow_the_sessions_and_abandon_one(
         ".textContent.startsWith('1: instructions')",
         arg=sid,
     )
+    # On a trial step, the row shows the trial waiting, and "Start trial" starts it for the
+    # participant; when it has run, the session has moved on by itself.
+    r = server.http.post(f"/api/sessions/{sid}/steps/1", json={})
+    assert r.status_code == 200, r.text
+    start = page.locator(f'#session-rows tr[data-session="{sid}"] [data-action="start"]')
+    start.wait_for(state="visible")
+    assert "2: practice (created)" in session_row(page, sid, 5)
+    trial = page.get_attribute(f'#session-rows tr[data-session="{sid}"]', "data-trial")
+    assert trial is not None
+    start.click()
+    server.wait_state(trial, "finished", timeout=30)
+    page.wait_for_function(
+        "(sid) => document.querySelector(`#session-rows tr[data-session='${sid}'] td:nth-child(5)`)"
+        ".textContent.startsWith('3: questionnaire')",
+        arg=sid,
+    )
+    assert start.is_hidden()
     # Abandoning it (after the confirmation) stops it counting.
     page.once("dialog", lambda d: d.accept())
     page.click(f'#session-rows tr[data-session="{sid}"] [data-action="abandon"]')

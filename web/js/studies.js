@@ -360,6 +360,15 @@ export class StudiesView {
     const row = document.createElement("tr");
     row.dataset.session = s.id;
     for (let i = 0; i < 7; i++) row.append(document.createElement("td"));
+    const start = document.createElement("button");
+    start.type = "button";
+    start.className = "small";
+    start.textContent = "Start trial";
+    start.title = "Start the trial waiting for the participant's \"I'm ready\"";
+    start.dataset.action = "start";
+    start.hidden = true;
+    start.addEventListener("click", () => this.startTrial(row));
+    row.cells[6].append(start, " ");
     const abandon = document.createElement("button");
     abandon.type = "button";
     abandon.className = "small";
@@ -379,10 +388,49 @@ export class StudiesView {
     c[3].dataset.state = s.state;
     const p = s.progress;
     const where = s.state === "active" ? `${s.current}: ${s.current_kind ?? "?"}` : s.current_kind ?? "";
-    c[4].textContent = p && p.trials ? `${where} · trial ${p.trial}/${p.trials}` : where;
+    const onTrial = s.state === "active" && (s.current_kind === "trial" || s.current_kind === "practice");
+    // on a trial step, keep the trial's state shown until the next answer about it
+    const cached = onTrial && row.stepText?.where === where ? row.stepText.text : null;
+    c[4].textContent = cached ?? (p && p.trials ? `${where} · trial ${p.trial}/${p.trials}` : where);
     c[5].textContent = ago(s.updated);
     c[5].title = s.updated ? new Date(s.updated * 1000).toISOString() : "";
     row.querySelector('[data-action="abandon"]').disabled = s.state !== "active";
+    if (onTrial) this.trialOf(row, s, where);
+    else {
+      row.querySelector('[data-action="start"]').hidden = true;
+      delete row.dataset.trial;
+    }
+  }
+
+  /** A session on a trial step: its trial's state in the row, and "Start trial" while it waits. */
+  async trialOf(row, s, where) {
+    let step;
+    try {
+      const view = await this.api().get(`/api/sessions/${encodeURIComponent(s.id)}`);
+      step = view.current;
+    } catch {
+      return; // the next poll tries again
+    }
+    if (!step || !step.trial) return;
+    row.dataset.trial = step.trial;
+    const state = step.state === "interrupted" ? "interrupted" : step.trial_state ?? "";
+    const p = s.progress;
+    const text = `${where}${state ? ` (${state})` : ""}${p && p.trials ? ` · trial ${p.trial}/${p.trials}` : ""}`;
+    row.stepText = { where, text };
+    row.cells[4].textContent = text;
+    row.querySelector('[data-action="start"]').hidden = state !== "created";
+  }
+
+  async startTrial(row) {
+    const trial = row.dataset.trial;
+    if (!trial) return;
+    setError($("sessions-error"), "");
+    try {
+      await this.api().post(`/api/trials/${encodeURIComponent(trial)}/start`);
+    } catch (err) {
+      setError($("sessions-error"), err.message);
+    }
+    await this.refreshSessions();
   }
 
   async abandon(id, participant) {
