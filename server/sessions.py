@@ -65,10 +65,7 @@ SQL_IDS = (
     "SELECT id FROM sessions WHERE (?1 IS NULL OR study = ?1) AND (?2 IS NULL OR state = ?2) "
     "ORDER BY study, number, id"
 )
-SQL_ATTEMPTS = (
-    "SELECT trial, step, attempt, repeat_of FROM session_trials WHERE session = ? "
-    "ORDER BY step, attempt"
-)
+SQL_ATTEMPTS = "SELECT trial, attempt, repeat_of FROM session_trials WHERE session = ?"
 SQL_OF_STUDY = "SELECT id, row, state, updated, participant FROM sessions WHERE study = ?"
 SQL_NEW_SESSION = (
     "INSERT INTO sessions (id, study, study_doc, participant, token, row, number, conditions, "
@@ -149,14 +146,14 @@ class Sessions:
             conn.close()
         return [str(r[0]) for r in rows]
 
-    def attempts(self, session: str) -> dict[str, dict[str, Any]]:
-        """Every trial the session made: its step, attempt and the trial it repeats."""
+    def attempts(self, session: str) -> dict[str, tuple[int, str | None]]:
+        """Every trial the session made: its attempt (1, 2 ...) and the trial it repeats."""
         conn = self.recorder.reader()
         try:
             rows = conn.execute(SQL_ATTEMPTS, (session,)).fetchall()
         finally:
             conn.close()
-        return {r[0]: {"step": r[1], "attempt": r[2], "repeat_of": r[3]} for r in rows}
+        return {r[0]: (r[1], r[2]) for r in rows}
 
     def view(self, session: SessionRecord) -> dict[str, Any]:
         """The session as the API shows it (``GET /api/sessions/{id}``)."""
@@ -167,10 +164,8 @@ class Sessions:
             extra: dict[str, Any] = {}
             if step.runs_trial:
                 extra["operator"] = _condition(study, step).operator
-                if step.trial is not None:
-                    made = attempts.get(step.trial, {})
-                    extra["attempt"] = made.get("attempt", 1)
-                    extra["repeat_of"] = made.get("repeat_of")
+                if step.trial is not None:  # stored with its session_trials row
+                    extra["attempt"], extra["repeat_of"] = attempts[step.trial]
                     if step.index == session.current and session.state == "active":
                         extra.update(self._trial_link(step.trial))
             steps.append(step_view(step, extra))
@@ -182,7 +177,7 @@ class Sessions:
             "row": session.row,
             "order": session.conditions,
             "state": session.state,
-            "current": steps[session.current] if steps else None,
+            "current": steps[session.current],
             "steps": steps,
             "progress": progress_of(session),
             "scripted": session.scripted,
@@ -347,7 +342,6 @@ class Sessions:
                 f"(/ws/trials/{trial}?role=participant&token=...); 'ready' starts it then"
             )
         await live.begin()  # on robots: DriverUnavailable (503) names the driver and why
-        self._watch(s.id, trial)
         self.touch(s.id, force=True)
 
     async def _attempt(self, s: SessionRecord, step: StepRecord, repeat_of: str | None) -> None:
@@ -383,7 +377,7 @@ class Sessions:
                 c.execute(SQL_SESSION_STATE, ("abandoned", now, sid))
 
             await self._commit(job, "abandon a session")
-            trial = s.step.trial if s.step.runs_trial else None
+            trial = s.step.trial
             live = self.trials.live(trial) if trial is not None else None
             if live is not None and live.state not in ENDED:
                 await asyncio.to_thread(live.stop)

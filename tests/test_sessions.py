@@ -342,8 +342,11 @@ def test_ready_starts_the_trial_once_the_participant_is_connected(tmp_path: Path
         live = h.trials.live(trial)
         assert live is not None and live.state == "created"
         live.join(participant())
+        before = s.updated
         s = await h.sessions.post(s.id, 2, {"ready": True})
         assert live.state == "running" and s.current == 2
+        h.recorder.flush()
+        assert h.sessions.get(s.id).updated > before  # ready is activity too
         with pytest.raises(Conflict, match=f"trial {trial} is running: only a created"):
             await h.sessions.post(s.id, 2, {"ready": True})
         # The trial ends: the session moves on by itself, no read needed.
@@ -568,6 +571,7 @@ def test_the_view_has_what_the_participant_page_needs(tmp_path: Path) -> None:
         assert view["order"] == ["a", "b"] and view["state"] == "active"
         assert view["scripted"] is False and view["progress"] == {"trial": 0, "trials": 2}
         assert view["current"] == view["steps"][0]
+        assert (view["created"], view["updated"]) == (s.created, s.updated)
         assert view["current"]["data"] == {"title": "Quick", "text": "Do you agree?"}
         s = await h.sessions.post(s.id, 0, {"accept": True, "scripted": True})
         s = await h.sessions.post(s.id, 1, {})
@@ -596,6 +600,13 @@ def test_the_view_has_what_the_participant_page_needs(tmp_path: Path) -> None:
         assert live is not None
         live.join(participant())
         assert h.sessions.view(s)["current"]["participant_connected"] is True
+        s = await h.run_trial(s)
+        done = h.sessions.view(s)["steps"][2]
+        assert done["state"] == "done" and done["attempt"] == 1
+        assert "participant_token" not in done and "trial_state" not in done
+        s = await h.walk_to(s.id, "trial")
+        s = await h.sessions.abandon(s.id)
+        assert "participant_token" not in h.sessions.view(s)["current"]  # not active
 
     run(tmp_path, body)
 
