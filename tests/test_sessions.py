@@ -329,6 +329,7 @@ def test_reaching_a_trial_step_creates_its_trial_not_started(tmp_path: Path) -> 
         ]
         again = await h.sessions.settle(s.id)  # settling again makes no second trial
         assert again.step.trial == trial and len(h.rows("SELECT id FROM trials")) == 1
+        assert len(h.sessions._tasks) == 1  # and one wait for its end, not two
 
     run(tmp_path, body)
 
@@ -620,8 +621,13 @@ def test_an_evicted_trial_is_brought_back_when_the_participant_is_ready(tmp_path
         while any(t.id == trial for t in h.trials.all_live()):
             assert time.monotonic() < end, "the idle trial was not evicted"
             await asyncio.sleep(0.02)
+        end = time.monotonic() + 10
+        while h.sessions._tasks:  # the wait for its end stopped with it
+            assert time.monotonic() < end, "a task still waits for an evicted trial"
+            await asyncio.sleep(0.02)
         s = await h.sessions.settle(s.id)  # created, not in memory: nothing to wait for
         assert s.step.trial == trial and s.step.state == "current"
+        assert not h.sessions._tasks
         live = h.trials.live(trial)  # the participant's socket revives it
         assert live is not None
         live.join(participant())
@@ -670,5 +676,30 @@ def test_a_session_with_a_scenario_gone_says_so_and_resume_goes_on(
         await h.sessions.resume()
         fixed = h.sessions.get(a.id)
         assert fixed.step.trial is not None and fixed.step.state == "current"
+
+    run(tmp_path, body)
+
+
+def test_a_failure_after_a_trial_ended_is_logged(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    async def body(h: Harness) -> None:
+        bare = study(questionnaires=[], instructions=[])
+        s = await h.walk_to((await h.sessions.enrol(bare, "p1")).id, "practice")
+        live = h.trials.live(s.step.trial or "")
+        assert live is not None
+
+        def gone(name: str) -> Scenario:
+            raise NotFound(f"no scenario named {name!r}")
+
+        h.sessions.scenarios = gone  # the next trial cannot be made
+        live.start()
+        expected = f"session {s.id}: after trial {live.id} ended: no scenario named 'fast'"
+        end = time.monotonic() + 20
+        while expected not in caplog.messages:
+            assert time.monotonic() < end, caplog.messages
+            await asyncio.sleep(0.02)
+        moved = h.sessions.get(s.id)
+        assert moved.current == 2 and moved.step.kind == "trial" and moved.step.trial is None
 
     run(tmp_path, body)
