@@ -703,3 +703,33 @@ def test_a_failure_after_a_trial_ended_is_logged(
         assert moved.current == 2 and moved.step.kind == "trial" and moved.step.trial is None
 
     run(tmp_path, body)
+
+
+def test_a_post_that_meets_a_full_disk_is_refused_and_nothing_of_it_is_kept(
+    tmp_path: Path,
+) -> None:
+    from server.errors import StorageFull
+    from tests.disks import small_disk
+
+    with small_disk(tmp_path, "4m") as disk:
+
+        async def main() -> None:
+            async with harness(disk.path) as h:
+                s = await h.sessions.enrol(study(), "p1")
+                disk.fill()
+                assert h.recorder.failure is None  # it does not know yet
+                with pytest.raises(StorageFull, match=r"^cannot accept consent: storage: "):
+                    await h.sessions.post(s.id, 0, {"accept": True})
+                with pytest.raises(
+                    StorageFull, match=r"^cannot enrol 'p2' in study 'quick': storage: "
+                ):
+                    await h.sessions.enrol(study(), "p2")  # known now: refused at once
+                disk.free()
+                await asyncio.to_thread(h.recorder.flush)
+                assert h.recorder.failure is None
+                assert h.sessions.get(s.id).current == 0  # the refused post was dropped
+                assert h.sessions.ids() == [s.id]
+                s = await h.sessions.post(s.id, 0, {"accept": True})
+                assert s.current == 1
+
+        asyncio.run(main())
