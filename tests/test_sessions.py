@@ -329,6 +329,7 @@ def test_reaching_a_trial_step_creates_its_trial_not_started(tmp_path: Path) -> 
         ]
         again = await h.sessions.settle(s.id)  # settling again makes no second trial
         assert again.step.trial == trial and len(h.rows("SELECT id FROM trials")) == 1
+        assert len(h.sessions._tasks) == 1  # and one wait for its end, not two
 
     run(tmp_path, body)
 
@@ -342,8 +343,11 @@ def test_ready_starts_the_trial_once_the_participant_is_connected(tmp_path: Path
         live = h.trials.live(trial)
         assert live is not None and live.state == "created"
         live.join(participant())
+        before = s.updated
         s = await h.sessions.post(s.id, 2, {"ready": True})
         assert live.state == "running" and s.current == 2
+        h.recorder.flush()
+        assert h.sessions.get(s.id).updated > before  # ready is activity too
         with pytest.raises(Conflict, match=f"trial {trial} is running: only a created"):
             await h.sessions.post(s.id, 2, {"ready": True})
         # The trial ends: the session moves on by itself, no read needed.
@@ -568,6 +572,7 @@ def test_the_view_has_what_the_participant_page_needs(tmp_path: Path) -> None:
         assert view["order"] == ["a", "b"] and view["state"] == "active"
         assert view["scripted"] is False and view["progress"] == {"trial": 0, "trials": 2}
         assert view["current"] == view["steps"][0]
+        assert (view["created"], view["updated"]) == (s.created, s.updated)
         assert view["current"]["data"] == {"title": "Quick", "text": "Do you agree?"}
         s = await h.sessions.post(s.id, 0, {"accept": True, "scripted": True})
         s = await h.sessions.post(s.id, 1, {})
@@ -596,6 +601,13 @@ def test_the_view_has_what_the_participant_page_needs(tmp_path: Path) -> None:
         assert live is not None
         live.join(participant())
         assert h.sessions.view(s)["current"]["participant_connected"] is True
+        s = await h.run_trial(s)
+        done = h.sessions.view(s)["steps"][2]
+        assert done["state"] == "done" and done["attempt"] == 1
+        assert "participant_token" not in done and "trial_state" not in done
+        s = await h.walk_to(s.id, "trial")
+        s = await h.sessions.abandon(s.id)
+        assert "participant_token" not in h.sessions.view(s)["current"]  # not active
 
     run(tmp_path, body)
 
@@ -609,8 +621,13 @@ def test_an_evicted_trial_is_brought_back_when_the_participant_is_ready(tmp_path
         while any(t.id == trial for t in h.trials.all_live()):
             assert time.monotonic() < end, "the idle trial was not evicted"
             await asyncio.sleep(0.02)
+        end = time.monotonic() + 10
+        while h.sessions._tasks:  # the wait for its end stopped with it
+            assert time.monotonic() < end, "a task still waits for an evicted trial"
+            await asyncio.sleep(0.02)
         s = await h.sessions.settle(s.id)  # created, not in memory: nothing to wait for
         assert s.step.trial == trial and s.step.state == "current"
+        assert not h.sessions._tasks
         live = h.trials.live(trial)  # the participant's socket revives it
         assert live is not None
         live.join(participant())
@@ -661,3 +678,58 @@ def test_a_session_with_a_scenario_gone_says_so_and_resume_goes_on(
         assert fixed.step.trial is not None and fixed.step.state == "current"
 
     run(tmp_path, body)
+
+
+def test_a_failure_after_a_trial_ended_is_logged(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    async def body(h: Harness) -> None:
+        bare = study(questionnaires=[], instructions=[])
+        s = await h.walk_to((await h.sessions.enrol(bare, "p1")).id, "practice")
+        live = h.trials.live(s.step.trial or "")
+        assert live is not None
+
+        def gone(name: str) -> Scenario:
+            raise NotFound(f"no scenario named {name!r}")
+
+        h.sessions.scenarios = gone  # the next trial cannot be made
+        live.start()
+        expected = f"session {s.id}: after trial {live.id} ended: no scenario named 'fast'"
+        end = time.monotonic() + 20
+        while expected not in caplog.messages:
+            assert time.monotonic() < end, caplog.messages
+            await asyncio.sleep(0.02)
+        moved = h.sessions.get(s.id)
+        assert moved.current == 2 and moved.step.kind == "trial" and moved.step.trial is None
+
+    run(tmp_path, body)
+
+
+def test_a_post_that_meets_a_full_disk_is_refused_and_nothing_of_it_is_kept(
+    tmp_path: Path,
+) -> None:
+    from server.errors import StorageFull
+    from tests.disks import small_disk
+
+    with small_disk(tmp_path, "4m") as disk:
+
+        async def main() -> None:
+            async with harness(disk.path) as h:
+                s = await h.sessions.enrol(study(), "p1")
+                disk.fill()
+                assert h.recorder.failure is None  # it does not know yet
+                with pytest.raises(StorageFull, match=r"^cannot accept consent: storage: "):
+                    await h.sessions.post(s.id, 0, {"accept": True})
+                with pytest.raises(
+                    StorageFull, match=r"^cannot enrol 'p2' in study 'quick': storage: "
+                ):
+                    await h.sessions.enrol(study(), "p2")  # known now: refused at once
+                disk.free()
+                await asyncio.to_thread(h.recorder.flush)
+                assert h.recorder.failure is None
+                assert h.sessions.get(s.id).current == 0  # the refused post was dropped
+                assert h.sessions.ids() == [s.id]
+                s = await h.sessions.post(s.id, 0, {"accept": True})
+                assert s.current == 1
+
+        asyncio.run(main())
