@@ -225,7 +225,7 @@ def trial_summary(conn: sqlite3.Connection, row: Mapping[str, Any]) -> dict[str,
 
 _TRIALS_SQL = """
 SELECT s.id AS session, s.participant, s.number, s.scripted, st.trial, st.step, st.attempt,
-       st.repeat_of, sp.spec, t.condition, t.state, t.summary, t.scenario, t.n, t.timing
+       st.repeat_of, sp.spec, t.state, t.summary, t.scenario, t.n, t.timing
 FROM session_trials st
 JOIN sessions s ON s.id = st.session
 JOIN steps sp ON sp.session = st.session AND sp.idx = st.step
@@ -266,14 +266,13 @@ def trials_table(
     metric_orders: list[list[str]] = [list(METRIC_COLUMNS)]
     for r in _cursor(conn).execute(_TRIALS_SQL, (study,)):
         spec = json.loads(r["spec"])
-        practice = bool(spec.get("practice")) or spec.get("kind") == "practice"
         row: dict[str, Cell] = {
             "session": r["session"],
             "participant": r["participant"],
-            "condition": spec.get("condition") or r["condition"],
+            "condition": spec.get("condition"),
             "position": spec.get("position"),
             "repetition": spec.get("repetition"),
-            "practice": practice,
+            "practice": spec.get("kind") == "practice",
             "trial": r["trial"],
             "state": r["state"],
             "attempt": r["attempt"],

@@ -257,6 +257,28 @@ def test_datapackage_describes_every_column_with_its_unit(db: StudyDb) -> None:
     assert f["practice"]["type"] == "boolean" and f["practice"]["trueValues"] == ["true"]
     assert f["input_reversals"]["type"] == f["samples"]["type"] == "integer"
     assert f["contacts_robot_events_1"]["type"] == "integer"
+    assert f["contacts_total_events"]["type"] == f["contacts_wall_events"]["type"] == "integer"
+    assert units["contacts_robot_time_1"] == "s" and f["contacts_robot_time_1"]["type"] == "number"
+    assert f["s0"]["unit"] == "m^2" and f["tlx_raw"].get("unit") is None
+    head = {k: v for k, v in res["trials"].items() if k != "schema"}
+    assert head == {
+        "name": "trials",
+        "path": "trials.csv",
+        "profile": "tabular-data-resource",
+        "format": "csv",
+        "mediatype": "text/csv",
+        "encoding": "utf-8",
+        "description": "one row per trial, practice and repeats included",
+    }
+    assert res["trials"]["schema"]["missingValues"] == [""]
+    assert (pkg["title"], pkg["description"]) == ("Demo study", "two gains")
+    assert dataset.datapackage.datapackage({"name": "My Study!"}, t, s, a, None)["name"] == (
+        "my-study-"
+    )
+    s_fields = {x["name"]: x for x in res["sessions"]["schema"]["fields"]}
+    assert s_fields["created"]["unit"] == "s" and s_fields["row"]["type"] == "integer"
+    a_fields = {x["name"]: x for x in res["answers"]["schema"]["fields"]}
+    assert a_fields["value"]["type"] == "string" and a_fields["step"]["type"] == "integer"
     assert f["tlx_mental"]["type"] == "integer" and f["tlx_raw"]["type"] == "number"
     assert "poor" in f["tlx_performance"]["description"]
     assert f["sure"] == {"name": "sure", "type": "integer", "description": "How sure were you?"}
