@@ -2,8 +2,9 @@
 when" walk of ``paper-replication`` (with short kinematic trials), reloads mid-trial and
 mid-questionnaire, a server killed and started again mid-trial (the interrupted trial offered
 and repeated), every trial driven with the mouse, then the experimenter's trials.csv and
-report; declining consent; the weighted TLX's pairwise comparisons and a study's own items;
-an answer the page cannot send shown at its item."""
+report; declining consent (the consent's markup stays text); the weighted TLX's pairwise
+comparisons and a study's own items, answers refused by the page or the server shown at their
+item; a wrong link and a session the experimenter abandoned."""
 
 from __future__ import annotations
 
@@ -454,3 +455,22 @@ def test_weighted_tlx_pairs_and_a_studys_own_items(
         stored = csv_rows(z.read("answers.csv").decode("utf-8"))
     said = {row["item"]: row["value"] for row in stored if row["session"] == sid}
     assert said == {**dict.fromkeys(TLX, "50"), "fun": "4", "remarks": "steady", **chosen}
+
+
+def test_a_wrong_link_and_an_abandoned_session_say_so(server: Server, page: Page) -> None:
+    r = server.http.post("/api/studies", json=quick_study("abandon-quick"))
+    assert r.status_code == 201, r.text
+    enrolled = server.http.post(
+        "/api/studies/abandon-quick/sessions", json={"participant": "p-abandoned"}
+    ).json()
+    page.goto(enrolled["session_url"].replace("token=", "token=wrong"))
+    page.wait_for_selector("#step-title")
+    assert page.inner_text("#step-title") == "This link does not open a session"
+    page.goto(enrolled["session_url"])
+    wait_step(page, "consent")
+    page.click("#consent-accept")
+    wait_step(page, "instructions")
+    r = server.http.post(f"/api/sessions/{enrolled['id']}/abandon")
+    assert r.status_code == 200, r.text
+    wait_step(page, "abandoned")  # the page's next look at the session
+    assert page.inner_text("#step-title") == "This session has ended"
