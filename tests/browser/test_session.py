@@ -415,8 +415,8 @@ def test_weighted_tlx_pairs_and_a_studys_own_items(
     page.fill('fieldset[data-item="remarks"] textarea', "x" * 10_001)
     page.click("#questionnaire-submit")
     page.wait_for_selector('fieldset[data-item="remarks"].invalid')
-    said = page.inner_text('fieldset[data-item="remarks"] .item-error')
-    assert "10000" in said.replace(",", "") or "10 000" in said, said
+    message = page.inner_text('fieldset[data-item="remarks"] .item-error')
+    assert "10000" in message.replace(",", "") or "10 000" in message, message
     assert page.locator('fieldset[data-item="fun"].invalid').count() == 0
     assert server.http.get(f"/api/sessions/{sid}").json()["current"]["index"] == at
     page.fill('fieldset[data-item="remarks"] textarea', "steady")
