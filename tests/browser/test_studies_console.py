@@ -127,6 +127,10 @@ def test_enrol_copy_the_link_follow_the_sessions_and_abandon_one(
     # The sessions table follows the session live: consent, then instructions.
     page.wait_for_selector(f'#session-rows tr[data-session="{sid}"]')
     assert session_row(page, sid, 2) == "c01"
+    # Its order row counts in the balance line (the row as the server assigned it).
+    row = server.http.get("/api/sessions", params={"study": "console-quick"}).json()[0]["row"]
+    assert f"row {row + 1}: " in page.inner_text("#session-balance")
+    assert page.inner_text("#session-balance").endswith(": 1 session")
     assert session_row(page, sid, 4) == "active"
     assert session_row(page, sid, 5).startswith("0: consent")
     r = server.http.post(f"/api/sessions/{sid}/steps/0", json={"accept": True})
@@ -162,6 +166,7 @@ def test_enrol_copy_the_link_follow_the_sessions_and_abandon_one(
         arg=sid,
     )
     assert server.http.get(f"/api/sessions/{sid}").json()["state"] == "abandoned"
+    assert page.inner_text("#session-balance") == ""  # an abandoned session stops counting
     abandon = page.locator(f'#session-rows tr[data-session="{sid}"] [data-action="abandon"]')
     assert abandon.is_disabled()
     # The state filter shows only the sessions in that state.

@@ -354,6 +354,22 @@ export class StudiesView {
       }
     }
     $("sessions-empty").hidden = list.length > 0;
+    if (!state) this.showRows(list);
+  }
+
+  /** How many sessions each order row has among those that count (finished or active). */
+  showRows(list) {
+    const used = new Map();
+    for (const s of list) {
+      if (s.row === null || s.row === undefined) continue;
+      if (s.state !== "finished" && s.state !== "active") continue;
+      const key = `${s.row + 1}: ${(s.order ?? []).join(" → ")}`;
+      used.set(key, (used.get(key) ?? 0) + 1);
+    }
+    const parts = [...used].sort().map(([key, n]) => `row ${key}: ${n} session${n === 1 ? "" : "s"}`);
+    $("session-balance").textContent = parts.length
+      ? `Order rows among finished and active sessions: ${parts.join("; ")}`
+      : "";
   }
 
   makeRow(s) {
