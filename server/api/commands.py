@@ -156,7 +156,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     server = Server(config)
     base = settings.link_base("http", None).rstrip("/")
     print(
-        f"hrn serve: {base}  (database {settings.db}, user scenarios {settings.scenarios})\n"
+        f"hrn serve: {base}  (database {settings.db}, user scenarios {settings.scenarios}, "
+        f"user studies {settings.studies})\n"
         f"  experimenter page: {base}/experimenter?token={settings.token}\n"
         f"  API docs:          {base}/docs\n"
         f"  experimenter token (Authorization: Bearer ...): {settings.token}",
