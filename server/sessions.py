@@ -481,11 +481,7 @@ def _read(conn: sqlite3.Connection, session: str) -> SessionRecord | None:
 
 
 def _condition(study: Study, step: StepRecord) -> Condition:
-    """The condition a trial step runs: the practice one, or the step's condition."""
-    if step.kind == "practice":
-        cond = study.practice_condition()
-        if cond is not None:
-            return cond
+    """The condition a trial step runs (``Study.condition`` finds an inline practice too)."""
     return study.condition(step.spec["condition"])
 
 

@@ -398,7 +398,7 @@ def test_a_whole_session_finishes_at_its_done_step(tmp_path: Path) -> None:
         s = await h.walk_to(s.id, "trial")
         assert progress(s) == {"trial": 1, "trials": 2}
         s = await h.walk_to(s.id, "done")
-        assert s.state == "finished" and s.current == 8
+        assert s.state == "finished" and s.current == 8 and s.scripted is False
         assert all(st.state == "done" for st in s.steps)
         assert progress(s) == {"trial": 2, "trials": 2}
         made = h.rows("SELECT condition, state FROM trials ORDER BY created")
@@ -733,3 +733,17 @@ def test_a_post_that_meets_a_full_disk_is_refused_and_nothing_of_it_is_kept(
                 assert s.current == 1
 
         asyncio.run(main())
+
+
+def test_an_inline_practice_runs_its_own_scenario(tmp_path: Path) -> None:
+    warm_up = {"name": "warm-up", "scenario": "fast", "overrides": {"sim.duration": 0.1}}
+
+    async def body(h: Harness) -> None:
+        s = await h.walk_to(
+            (await h.sessions.enrol(study(design={"practice": warm_up}), "p1")).id, "practice"
+        )
+        rec = h.recorder.trial(s.step.trial or "")
+        assert rec is not None and rec.condition == "warm-up"
+        assert rec.overrides == {"sim.duration": 0.1} and rec.scenario["sim"]["duration"] == 0.1
+
+    run(tmp_path, body)
