@@ -239,3 +239,41 @@ def test_scripted_sessions_and_attempts_left_empty() -> None:
     assert nums["analysed"] == 12
     clean = report.analyse(table(crossover(A[:6], B[:6])), ["a", "b"], [["a", "b"], ["b", "a"]])
     assert clean["limits"] == [] and clean["scripted_sessions"] == 0
+
+
+def test_an_order_outside_the_design_and_attempts_in_any_row_order() -> None:
+    rows = crossover(A[:6], B[:6])
+    # s0 repeated its first trial: the repeat (attempt 2) comes first in the file.
+    first = rows[1]
+    rows[1] = {**first, "attempt": 2, "repeat_of": "cut", "arrival_time": 101.0}
+    rows.append({**first, "trial": "cut", "state": "finished", "arrival_time": 1.0})
+    nums = report.analyse(table(rows), ["a", "b"], [["a", "b"], ["b", "a"]])
+    assert 1.0 not in nums["measures"]["arrival_time"]["values"]["a"]
+    assert 101.0 in nums["measures"]["arrival_time"]["values"]["a"]
+    # Three sessions on each design row, but a fourth order no row has: not balanced.
+    odd = [
+        *crossover(A[:6], B[:6]),
+        {"session": "x", "participant": "px", "condition": "a", "position": 1},
+        {"session": "x", "participant": "px", "condition": "a", "position": 2},
+    ]
+    nums = report.analyse(table(odd), ["a", "b"], [["a", "b"], ["b", "a"]])
+    assert nums["orders"]["counts"] == {"a b": 3, "b a": 3, "a a": 1}
+    assert nums["orders"]["balanced"] is False
+
+
+def test_per_participant_values_the_title_and_a_practice_condition_of_its_own() -> None:
+    rows = crossover(A[:6], B[:6])
+    for r in rows:
+        if r.get("practice") == "true":
+            r["condition"] = "practice"
+    nums = report.analyse(table(rows))
+    assert nums["conditions"] == ["a", "b"] and nums["title"] == ""
+    m = nums["measures"]["arrival_time"]
+    assert m["participants"] == {
+        "a": {f"p{i:02d}": A[i] for i in range(6)},
+        "b": {f"p{i:02d}": B[i] for i in range(6)},
+    }
+    zero = report.analyse(table(crossover([5.0] * 6, [5.0] * 6)))
+    assert zero["measures"]["arrival_time"]["paired"][0]["note"] == (
+        "every difference is zero: no Wilcoxon test"
+    )

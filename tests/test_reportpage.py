@@ -46,3 +46,18 @@ def test_numbers_on_the_page() -> None:
     mean_a = f"{statistics.fmean(A):.4g}"
     assert f"<td>a</td><td>7</td><td>{mean_a}</td>" in page
     assert "<td>b - a</td><td>7</td>" in page
+
+
+def test_a_studys_page_has_its_figures() -> None:
+    from server.study import Study
+
+    doc = {
+        "name": "s",
+        "title": "T",
+        "consent": "ok",
+        "conditions": [{"name": "a", "scenario": "fast"}, {"name": "b", "scenario": "fast"}],
+        "design": {"order": "latin-square"},
+    }
+    page = report.of_study(table(crossover(A, B)), Study.model_validate(doc))
+    # arrival_time, input_variation, tlx_raw (the study has no item "sure" of its own).
+    assert page.count('src="data:image/png;base64,') == 3
