@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import pytest
@@ -144,3 +145,17 @@ def test_two_apps_in_one_process_never_share_a_trial(tmp_path: Path) -> None:
         assert [t["id"] for t in a.http.get("/api/trials").json()] == [trial["id"]]
         assert b.http.get("/api/trials").json() == []
         assert a.server is not b.server and a.server.settings.db != b.server.settings.db
+def test_the_studies_folder_from_the_environment_and_the_command_line(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from server.api.commands import add_commands
+
+    monkeypatch.setenv("HRN_STUDIES", str(tmp_path / "env"))
+    assert Settings.from_env(token="t").studies == tmp_path / "env"
+    assert Settings.from_env(token="t", studies=tmp_path / "cli").studies == tmp_path / "cli"
+    monkeypatch.delenv("HRN_STUDIES")
+    assert Settings.from_env(token="t").studies.name == "studies"
+    parser = argparse.ArgumentParser()
+    add_commands(parser.add_subparsers())
+    args = parser.parse_args(["serve", "--studies", str(tmp_path / "s")])
+    assert args.studies == tmp_path / "s"
