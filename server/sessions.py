@@ -42,7 +42,15 @@ from server.questionnaires import check_answers
 from server.recorder import Recorder
 from server.registry import Trials
 from server.scenario import Scenario
-from server.steps import SessionRecord, StepRecord, counts, plan, session_record, step_view
+from server.steps import (
+    SessionRecord,
+    StepRecord,
+    counting,
+    counts,
+    plan,
+    session_record,
+    step_view,
+)
 from server.steps import progress as progress_of
 from server.study import Condition, Study
 from server.trial import LiveTrial
@@ -55,6 +63,16 @@ TOUCH_EVERY = 5.0
 ENDED = frozenset({"finished", "interrupted"})
 
 Job = Callable[[sqlite3.Connection], None]
+#: What a post of each kind stores, for the error that says it could not.
+WHAT = {
+    "accept": "accept consent",
+    "decline": "decline consent",
+    "next": "complete the instructions",
+    "answer": "store the answers",
+}
+#: A session id's length (hex digits), and the random bytes of a session link's token.
+ID_DIGITS = 12
+TOKEN_BYTES = 24
 
 # -- the SQL: one statement each (tables in server/tables.py) -----------------------------------
 
@@ -202,26 +220,23 @@ class Sessions:
         """A new session of ``study`` for ``participant``, its order row given by balanced
         assignment (in the writer's transaction, so two enrolments at once never take the
         same count). Conflict when the participant has a session that counts already."""
-        sid, token, now = uuid.uuid4().hex[:12], secrets.token_urlsafe(24), time.time()
-        doc = json.dumps(study.model_dump(mode="json"))
+        sid, token = uuid.uuid4().hex[:ID_DIGITS], secrets.token_urlsafe(TOKEN_BYTES)
+        now, doc = time.time(), study.model_dump_json()
         outcome: dict[str, Any] = {}
 
         def job(c: sqlite3.Connection) -> None:
             rows = c.execute(SQL_OF_STUDY, (study.name,)).fetchall()
             stale_after = study.design.stale_after
             for r in rows:
-                if r[4] == participant and counts(1, [(0, r[2], r[3])], now, stale_after)[0]:
+                if r[4] == participant and counting(r[2], r[3], now, stale_after):
                     outcome["taken"] = (r[0], r[2])
                     return
             number = len(rows) + 1
-            try:
-                n_rows = 0 if study.design.order == "random" else len(order_rows(study))
-                used = counts(n_rows, [(r[1], r[2], r[3]) for r in rows], now, stale_after)
-                row, order = next_order(study, used, number)
-                specs = session_steps(study, order)
-            except Exception as exc:  # reported to the caller, nothing stored
-                outcome["error"] = exc
-                return
+            used = counts(
+                len(order_rows(study)), [(r[1], r[2], r[3]) for r in rows], now, stale_after
+            )
+            row, order = next_order(study, used, number)
+            specs = session_steps(study, order)
             c.execute(
                 SQL_NEW_SESSION,
                 (
@@ -252,8 +267,6 @@ class Sessions:
                 f"participant {participant!r} has a session of study {study.name!r} that "
                 f"counts already: {other} ({state}); abandon it first to enrol them again"
             )
-        if "error" in outcome:
-            raise outcome["error"]
         return await self.settle(sid)
 
     # -- the state machine ------------------------------------------------------------------
@@ -303,18 +316,9 @@ class Sessions:
             s = await self._settle(session)
             action = plan(s, index, body)
             step, now = s.step, time.time()
-            if action.kind == "accept":
-                await self._commit(_advance(s, now, scripted=action.scripted), "accept consent")
-            elif action.kind == "decline":
-                await self._commit(_decline(s, now), "decline consent")
-            elif action.kind == "next":
-                await self._commit(_advance(s, now), "complete the instructions")
-            elif action.kind == "answer":
-                answers = check_answers(step.spec["data"]["items"], action.answers)
-                await self._commit(_answer(s, answers, now), "store the answers")
-            elif action.kind == "ready":
+            if action.kind == "ready":
                 await self._ready(s, step)
-            else:
+            elif action.kind == "repeat":
                 if step.state != "interrupted":
                     raise Conflict(
                         f"step {step.index} ({step.kind}): trial {step.trial} is "
@@ -322,6 +326,14 @@ class Sessions:
                         "interrupted trial is repeated"
                     )
                 await self._attempt(s, step, repeat_of=step.trial)
+            else:
+                if action.kind == "decline":
+                    job = _decline(s, now)
+                elif action.kind == "answer":
+                    job = _answer(s, check_answers(step.spec["data"]["items"], action.answers), now)
+                else:  # accept, next
+                    job = _advance(s, now, scripted=action.scripted)
+                await self._commit(job, f"{WHAT[action.kind]} (step {index} of session {s.id})")
             return await self._settle(session)
 
     async def _ready(self, s: SessionRecord, step: StepRecord) -> None:

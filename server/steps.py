@@ -215,18 +215,21 @@ def plan(session: SessionRecord, index: int, body: Mapping[str, Any]) -> Action:
 # -- balanced assignment ----------------------------------------------------------------------
 
 
+def counting(state: str, updated: float, now: float, stale_after: float) -> bool:
+    """Whether a session counts for balanced assignment: finished ones do, active ones
+    while updated within ``stale_after`` s of ``now``; declined and abandoned ones never."""
+    return state == "finished" or (state == "active" and now - updated <= stale_after)
+
+
 def counts(
     n_rows: int, sessions: Sequence[tuple[int | None, str, float]], now: float, stale_after: float
 ) -> list[int]:
-    """Sessions per order row that count for balanced assignment: ``sessions`` as (row,
-    state, updated) triples; finished ones count, active ones while updated within
-    ``stale_after`` s of ``now``; declined and abandoned ones never. Rows outside
-    ``range(n_rows)`` (a study edited since) are left out."""
+    """Sessions per order row that count (:func:`counting`), of ``sessions`` as (row, state,
+    updated) triples. Rows outside ``range(n_rows)`` (a random order's None, a study edited
+    since) are left out."""
     used = [0] * n_rows
     for row, state, updated in sessions:
-        if row is None or not 0 <= row < n_rows:
-            continue
-        if state == "finished" or (state == "active" and now - updated <= stale_after):
+        if row is not None and 0 <= row < n_rows and counting(state, updated, now, stale_after):
             used[row] += 1
     return used
 

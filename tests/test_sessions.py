@@ -419,8 +419,12 @@ def test_an_interrupted_trial_is_offered_for_repeat_recorded_as_such(tmp_path: P
         first = s.step.trial or ""
         live = h.trials.live(first)
         assert live is not None
-        with pytest.raises(Conflict, match="only an interrupted trial is repeated"):
+        with pytest.raises(Conflict) as err:
             await h.sessions.post(s.id, 4, {"repeat": True})
+        assert str(err.value) == (
+            f"step 4 (trial): trial {first} is created, not interrupted; only an interrupted "
+            "trial is repeated"
+        )
         live.start()
         await asyncio.to_thread(live.interrupt, "test: the server went away")
         s = await h.until(s.id, lambda n: n.step.state == "interrupted")
@@ -718,7 +722,9 @@ def test_a_post_that_meets_a_full_disk_is_refused_and_nothing_of_it_is_kept(
                 s = await h.sessions.enrol(study(), "p1")
                 disk.fill()
                 assert h.recorder.failure is None  # it does not know yet
-                with pytest.raises(StorageFull, match=r"^cannot accept consent: storage: "):
+                with pytest.raises(
+                    StorageFull, match=rf"^cannot accept consent \(step 0 of session {s.id}\): st"
+                ):
                     await h.sessions.post(s.id, 0, {"accept": True})
                 with pytest.raises(
                     StorageFull, match=r"^cannot enrol 'p2' in study 'quick': storage: "
