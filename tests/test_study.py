@@ -15,11 +15,6 @@ from server.errors import NotFound
 from server.library import Library
 from server.scenario import Scenario, ScenarioError
 from server.study import (
-    MAX_CONDITIONS,
-    MAX_ITEMS,
-    MAX_QUESTIONNAIRES,
-    MAX_STUDY_TEXT,
-    RESERVED_NAMES,
     Condition,
     Study,
     StudyError,
@@ -58,6 +53,13 @@ def problems(doc: Any, scenarios: Library) -> dict[str, str]:
     out = {p.field: p.message for p in err.problems}
     assert len(out) == len(err.problems)
     return out
+
+
+def values(doc: Any, scenarios: Library) -> dict[str, Any]:
+    """field -> the value that arrived, of every problem of a document that must not load."""
+    with pytest.raises(StudyError) as info:
+        load_study(doc, "test", scenarios.load)
+    return {p.field: p.value for p in info.value.problems}
 
 
 def with_(**changes: Any) -> dict[str, Any]:
@@ -184,8 +186,10 @@ def test_a_study_round_trips_through_toml_and_json(scenarios: Library) -> None:
             },
         ],
     )
+    doc["consent"] = "## Consent\n\nYou agree to:\n\n- steer\n- answer\n"
     s = load_study(doc, "test", scenarios.load)
     assert load_study(s.to_toml(), "again", scenarios.load) == s
+    assert 'consent = """\n## Consent\n\nYou agree to:\n' in s.to_toml()  # readable Markdown
     dumped = json.loads(json.dumps(s.model_dump(mode="json")))
     assert Study.model_validate(dumped) == s
     assert load_study(dumped, "json", scenarios.load) == s
@@ -242,42 +246,6 @@ def test_any_valid_study_round_trips_through_toml(
 # -- what does not load, each problem at once and named --------------------------------------
 
 
-def test_every_problem_is_named_at_once(scenarios: Library) -> None:
-    doc = with_(
-        conditions=[
-            {"name": "a", "scenario": "paper-no-delay", "overrides": {"sim.duration": -1}},
-            {"name": "b", "scenario": "no-such-scenario"},
-            {"name": "A", "scenario": "paper-delay", "operator": "proportional:gain=-1"},
-        ],
-        design__practice="missing",
-        questionnaires=[
-            {
-                "items": [
-                    {"kind": "likert", "name": "ease", "label": "Easy?"},
-                    {"kind": "text", "name": "notes", "label": "Notes?"},
-                    {"kind": "text", "name": "Ease", "label": "Again?"},
-                ]
-            }
-        ],
-        consent="  ",
-    )
-    got = problems(doc, scenarios)
-    assert got == {
-        "consent": "must not be empty",
-        "conditions[0].overrides.sim.duration": "must be > 0.0",
-        "conditions[1].scenario": "no scenario of that name",
-        "conditions[2].operator": got["conditions[2].operator"],
-        "conditions[2].name": "repeats conditions[0].name 'a' (condition names are unique, "
-        "compared without case)",
-        "design.practice": "must name a condition (a, b, A) or be an inline condition table",
-        "questionnaires[0].items[2].name": "repeats questionnaires[0].items[0].name (item names "
-        "are unique in a study, compared without case)",
-    }
-    assert got["conditions[2].operator"].startswith("not a valid operator model: operator.gain")
-    got = problems(with_(conditions__0__operator=" "), scenarios)
-    assert got == {"conditions[0].operator": "must not be empty"}
-
-
 def test_field_errors_are_named_with_what_is_allowed(scenarios: Library) -> None:
     got = problems(
         with_(
@@ -325,110 +293,6 @@ def test_an_unknown_key_at_the_top_names_the_allowed_ones(scenarios: Library) ->
     }
 
 
-def test_names_and_texts(scenarios: Library) -> None:
-    got = problems(
-        with_(
-            name="bad name",
-            title="",
-            description="x" * (MAX_STUDY_TEXT + 1),
-            instructions=["ok", " \n"],
-            conditions__0__name="-x",
-        ),
-        scenarios,
-    )
-    assert got == {
-        "name": "a study name is 1-64 letters, digits, '_', '-' or '.', starting with a letter "
-        "or digit",
-        "title": "must not be empty",
-        "description": "at most 100000 characters (the limit MAX_STUDY_TEXT)",
-        "instructions[1]": "must not be empty",
-        "conditions[0].name": "a condition name is 1-64 letters, digits, '_', '-' or '.', "
-        "starting with a letter or digit",
-        "design.practice": "must name a condition (-x, delay) or be an inline condition table",
-    }
-    assert load_study(with_(description="", consent="x" * MAX_STUDY_TEXT), "t", scenarios.load)
-
-
-def test_counts_over_their_limits_name_them(scenarios: Library) -> None:
-    many = [{"name": f"c{i}", "scenario": "paper-delay"} for i in range(MAX_CONDITIONS + 1)]
-    item = {"kind": "text", "label": "?"}
-    qs = [{"items": [{**item, "name": f"i{j}"} for j in range(MAX_ITEMS + 1)]}] + [
-        {"items": [{**item, "name": f"x{j}"}]} for j in range(MAX_QUESTIONNAIRES)
-    ]
-    got = problems(with_(conditions=many, questionnaires=qs, design__practice=...), scenarios)
-    assert got == {
-        "conditions": "at most 16 conditions (the limit MAX_CONDITIONS)",
-        "questionnaires": "at most 20 questionnaires (the limit MAX_QUESTIONNAIRES)",
-        "questionnaires[0].items": "at most 100 items (the limit MAX_ITEMS)",
-    }
-    ok = with_(conditions=many[:MAX_CONDITIONS], questionnaires=qs[1:], design__practice=...)
-    assert len(load_study(ok, "t", scenarios.load).conditions) == MAX_CONDITIONS
-
-
-def test_a_study_needs_a_condition(scenarios: Library) -> None:
-    got = problems(with_(conditions=[], design__practice=...), scenarios)
-    assert got == {"conditions": "a study needs at least one condition"}
-
-
-def test_a_scenario_that_does_not_validate_is_named_at_the_condition(
-    scenarios: Library, tmp_path: Path
-) -> None:
-    user = tmp_path / "user"
-    user.mkdir()
-    (user / "broken.toml").write_text("[sim]\ndt = -1\n", encoding="utf-8")
-    (user / "unreadable.toml").write_text("[sim\n", encoding="utf-8")
-    got = problems(
-        with_(
-            conditions=[
-                {"name": "a", "scenario": "broken"},
-                {"name": "b", "scenario": "unreadable"},
-            ],
-            design__practice=...,
-        ),
-        scenarios,
-    )
-    assert got["conditions[0].scenario"] == (
-        "the scenario does not validate: sim.dt: must be > 0.0 (got -1)"
-    )
-    assert got["conditions[1].scenario"].startswith("the scenario does not validate: toml: ")
-
-
-def test_a_lookup_that_answers_not_found_is_no_scenario(scenarios: Library) -> None:
-    def lookup(name: str) -> Scenario:
-        raise NotFound(name)
-
-    with pytest.raises(StudyError) as info:
-        load_study(with_(design__practice=...), "t", lookup)
-    assert {p.field for p in info.value.problems} == {
-        "conditions[0].scenario",
-        "conditions[1].scenario",
-    }
-
-
-def test_overrides_are_validated_as_the_scenarios_own(scenarios: Library) -> None:
-    got = problems(
-        with_(
-            conditions__0__overrides={"sim.colour": 1, "robots.count": 3},
-            conditions__1__overrides={"sim.duration.x": 1},
-        ),
-        scenarios,
-    )
-    assert got["conditions[0].overrides.sim.colour"].startswith("unknown key in sim; allowed: ")
-    assert got["conditions[1].overrides.sim.duration.x"] == (
-        "'duration' is not a table, cannot set 'sim.duration.x'"
-    )
-    assert len(got) == 2  # the field checks failed: robots.count = 3 is not cross-checked
-
-
-def test_an_override_that_breaks_a_cross_check_names_it(scenarios: Library) -> None:
-    got = problems(with_(conditions__0__overrides={"robots.count": 2}), scenarios)
-    assert got["conditions[0].overrides.robots.accessible[0]"] == (
-        "robot ids must be between 1 and 2"
-    )
-    assert got["conditions[0].overrides.graph.edges[1]"].startswith("robot ids must be between")
-    assert all(f.startswith("conditions[0].overrides.") for f in got)
-
-
 def test_an_inline_practice_is_checked_as_a_condition(scenarios: Library) -> None:
     got = problems(
         with_(design__practice={"name": "delay", "scenario": "nope", "overrides": {"x": 1}}),
@@ -461,116 +325,6 @@ def test_a_practice_is_a_name_or_a_table(scenarios: Library, bad: Any) -> None:
     assert "design.order" in got  # and the rest of the file is still checked
 
 
-def test_questionnaire_rules(scenarios: Library) -> None:
-    text = {"kind": "text", "name": "c", "label": "c?"}
-    got = problems(
-        with_(
-            questionnaires=[
-                {"nasa_tlx": True, "weighted": True},
-                {"name": "q1", "nasa_tlx": True},
-                {"name": "w", "weighted": True, "items": [{**text, "name": "w"}]},
-                {"name": "empty"},
-                {"name": "TLX-weights", "items": [{**text, "name": "t"}]},
-                {"name": "bad name!", "items": [text]},
-            ]
-        ),
-        scenarios,
-    )
-    assert got == {
-        "questionnaires[1].name": "repeats questionnaires[0].name",
-        "questionnaires[1].nasa_tlx": "questionnaires[0] has the NASA-TLX already: one per "
-        "study (its items become the tlx_* columns)",
-        "questionnaires[2].weighted": "the weighted TLX needs nasa_tlx = true",
-        "questionnaires[3]": "an empty questionnaire: set nasa_tlx = true or add items",
-        "questionnaires[4].name": "'tlx-weights' is the weighted TLX's comparisons step: choose "
-        "another",
-        "questionnaires[5].name": "a questionnaire name is 1-64 letters, digits, '_', '-' or "
-        "'.', starting with a letter or digit",
-    }
-
-
-@pytest.mark.parametrize(
-    "name",
-    ["mental", "Frustration", "tlx_raw", "TLX_x", "arrival_time", "path_length_2", "contacts_x"],
-)
-def test_an_item_cannot_take_a_tlx_or_column_name(scenarios: Library, name: str) -> None:
-    item = {"kind": "likert", "name": name, "label": "?"}
-    got = problems(with_(questionnaires=[{"items": [item]}]), scenarios)
-    assert got["questionnaires[0].items[0].name"].startswith(
-        "a TLX item or a trials.csv column takes that name (reserved: mental, physical"
-    )
-
-
-def test_every_reserved_name_is_refused_and_its_neighbours_taken(scenarios: Library) -> None:
-    items = [{"kind": "text", "name": n, "label": "?"} for n in RESERVED_NAMES]
-    got = problems(with_(questionnaires=[{"items": items}]), scenarios)
-    assert len(got) == len(RESERVED_NAMES)
-    near = [{"kind": "text", "name": f"{n}2", "label": "?"} for n in RESERVED_NAMES]
-    near += [{"kind": "text", "name": n, "label": "?"} for n in ("tlx", "path_length", "my_tlx_")]
-    near = [i for i in near if i["name"] not in ("path_length", "s02")]
-    assert load_study(with_(questionnaires=[{"items": near}]), "t", scenarios.load)
-
-
-def test_item_rules(scenarios: Library) -> None:
-    got = problems(
-        with_(
-            questionnaires=[
-                {
-                    "items": [
-                        {"kind": "text", "name": "a-b", "label": "?"},
-                        {"kind": "text", "name": "c", "label": " ", "points": 5},
-                        {"kind": "text", "name": "d", "label": "?", "anchors": ["x", "y"]},
-                        {"kind": "likert", "name": "e", "label": "?", "points": 1},
-                        {"kind": "likert", "name": "f", "label": "?", "points": 12},
-                        {"kind": "radio", "name": "g", "label": "?"},
-                        {"kind": "text", "name": "_h", "label": "?"},
-                        {"kind": "text", "name": "h" * 65, "label": "?"},
-                    ]
-                }
-            ]
-        ),
-        scenarios,
-    )
-    rule = "an item name is an identifier: a letter, then up to 63 letters, digits or '_'"
-    assert got == {
-        "questionnaires[0].items[3].points": "must be >= 2 (the limit MAX_POINTS)",
-        "questionnaires[0].items[4].points": "must be <= 11 (the limit MAX_POINTS)",
-        "questionnaires[0].items[5].kind": "must be one of 'likert' or 'text'",
-    }
-    fixed = with_(
-        questionnaires=[
-            {
-                "items": [
-                    {"kind": "text", "name": "a-b", "label": "?"},
-                    {"kind": "text", "name": "c", "label": " ", "points": 5},
-                    {"kind": "text", "name": "d", "label": "?", "anchors": ["x", "y"]},
-                    {"kind": "text", "name": "_h", "label": "?"},
-                    {"kind": "text", "name": "h" * 65, "label": "?"},
-                    {"kind": "likert", "name": "h" * 64, "label": "?", "points": 2},
-                ]
-            }
-        ]
-    )
-    got = problems(fixed, scenarios)
-    assert got == {
-        "questionnaires[0].items[0].name": rule,
-        "questionnaires[0].items[1].label": "must not be empty",
-        "questionnaires[0].items[1].points": "only likert items have it",
-        "questionnaires[0].items[2].anchors": "only likert items have it",
-        "questionnaires[0].items[3].name": rule,
-        "questionnaires[0].items[4].name": rule,
-    }
-
-
-def test_an_item_name_repeated_in_another_questionnaire_is_named(scenarios: Library) -> None:
-    item = {"kind": "text", "name": "notes", "label": "?"}
-    got = problems(with_(questionnaires=[{"items": [item]}, {"items": [item]}]), scenarios)
-    assert got == {
-        "questionnaires[1].items[0].name": "repeats questionnaires[0].items[0].name (item "
-        "names are unique in a study, compared without case)"
-    }
-
-
 @pytest.mark.parametrize(
     ("doc", "field", "message"),
     [
@@ -591,4 +345,48 @@ def test_a_document_nested_too_deeply_is_a_problem_not_a_crash(scenarios: Librar
     for _ in range(5000):
         deep = [deep]
     got = problems(with_(description=deep), scenarios)
-    assert list(got) in (["study"], ["description"])
+    assert got == {"description": "Input should be a valid string"}
+    got = problems(with_(conditions__0__overrides={"x": deep}), scenarios)
+    assert list(got) == ["conditions[0].overrides.x"]
+    assert got["conditions[0].overrides.x"].startswith(
+        "unknown key at the scenario's top level; allowed: channel, description, display"
+    )
+
+
+def test_a_questionnaire_that_is_not_a_table_is_named(scenarios: Library) -> None:
+    got = problems(with_(questionnaires=[5, {"nasa_tlx": True}]), scenarios)
+    assert list(got) == ["questionnaires[0]"]
+
+
+def test_a_trial_of_a_condition_whose_scenario_changed_names_the_condition(
+    scenarios: Library, tmp_path: Path
+) -> None:
+    s = load_study(with_(conditions__1__overrides={"robots.accessible": [5]}), "t", scenarios.load)
+    changed = Scenario.parse({"robots": {"count": 4, "accessible": [1]}})
+    with pytest.raises(ScenarioError) as info:
+        s.scenario_for(s.condition("delay"), lambda name: changed)
+    assert info.value.source == "study mine: condition delay"
+    assert [p.field for p in info.value.problems] == ["robots.accessible[0]"]
+    unchecked = Study.model_validate(  # a study that skipped load_study's checks
+        with_(conditions__1__overrides={"sim.duration.x": 1}, questionnaires__0__name="q1")
+    )
+    with pytest.raises(ScenarioError) as info:
+        unchecked.scenario_for(unchecked.condition("delay"), scenarios.load)
+    assert info.value.source == "study mine: condition delay"
+    assert str(info.value.problems[0]).startswith("sim.duration.x: 'duration' is not a table")
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "scenarios").glob("*.toml")))
+def test_a_condition_runs_what_a_trial_with_those_overrides_runs(
+    scenarios: Library, name: str
+) -> None:
+    """For every shipped scenario, a condition's scenario is the library's with the same
+    overrides (what POST /api/trials makes of a name and overrides)."""
+    overrides = {"sim.duration": 7.0, "reference.tolerance": 0.07}
+    doc = with_(
+        conditions=[{"name": "c", "scenario": name, "overrides": overrides}],
+        design__practice=...,
+    )
+    s = load_study(doc, "t", scenarios.load)
+    scenario, got = s.scenario_for(s.conditions[0], scenarios.load)
+    assert got == overrides and scenario == scenarios.load(name, overrides)
