@@ -205,8 +205,7 @@ class Sessions:
 
     def _trial_link(self, trial: str) -> dict[str, Any]:
         """What the participant's page needs to join the current step's trial."""
-        live = self._in_memory(trial)
-        rec = live.record if live is not None else self.recorder.trial(trial)
+        live, rec = self._in_memory(trial), self.recorder.trial(trial)
         return {
             "trial_state": self._trial_state(trial),
             "participant_token": None if rec is None else rec.token,
@@ -322,7 +321,7 @@ class Sessions:
                 if step.state != "interrupted":
                     raise Conflict(
                         f"step {step.index} ({step.kind}): trial {step.trial} is "
-                        f"{self._trial_state(step.trial or '')}, not interrupted; only an "
+                        f"{self._trial_state(str(step.trial))}, not interrupted; only an "
                         "interrupted trial is repeated"
                     )
                 await self._attempt(s, step, repeat_of=step.trial)
@@ -338,7 +337,7 @@ class Sessions:
 
     async def _ready(self, s: SessionRecord, step: StepRecord) -> None:
         """The participant is ready: start the step's trial (its socket must be open)."""
-        trial = step.trial or ""
+        trial = str(step.trial)  # set: the settle before made it
         if step.state == "interrupted":
             raise Conflict(
                 f'trial {trial} was interrupted: post {{"repeat": true}} to step '
@@ -388,7 +387,7 @@ class Sessions:
             def job(c: sqlite3.Connection) -> None:
                 c.execute(SQL_SESSION_STATE, ("abandoned", now, sid))
 
-            await self._commit(job, "abandon a session")
+            await self._commit(job, f"abandon session {sid}")
             trial = s.step.trial
             live = self.trials.live(trial) if trial is not None else None
             if live is not None and live.state not in ENDED:

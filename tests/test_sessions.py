@@ -354,6 +354,7 @@ def test_ready_starts_the_trial_once_the_participant_is_connected(tmp_path: Path
         await live.finished.wait()
         s = await h.until(s.id, lambda n: n.current == 3)
         assert s.steps[2].state == "done" and s.steps[2].completed is not None
+        assert live.id not in h.sessions._watching  # its end was seen: nothing kept
         assert s.step.kind == "questionnaire" and s.step.state == "current"
 
     run(tmp_path, body)
@@ -730,6 +731,8 @@ def test_a_post_that_meets_a_full_disk_is_refused_and_nothing_of_it_is_kept(
                     StorageFull, match=r"^cannot enrol 'p2' in study 'quick': storage: "
                 ):
                     await h.sessions.enrol(study(), "p2")  # known now: refused at once
+                with pytest.raises(StorageFull, match=rf"^cannot abandon session {s.id}: st"):
+                    await h.sessions.abandon(s.id)
                 disk.free()
                 await asyncio.to_thread(h.recorder.flush)
                 assert h.recorder.failure is None
