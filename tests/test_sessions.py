@@ -354,6 +354,7 @@ def test_ready_starts_the_trial_once_the_participant_is_connected(tmp_path: Path
         await live.finished.wait()
         s = await h.until(s.id, lambda n: n.current == 3)
         assert s.steps[2].state == "done" and s.steps[2].completed is not None
+        assert live.id not in h.sessions._watching  # its end was seen: nothing kept
         assert s.step.kind == "questionnaire" and s.step.state == "current"
 
     run(tmp_path, body)
@@ -419,8 +420,12 @@ def test_an_interrupted_trial_is_offered_for_repeat_recorded_as_such(tmp_path: P
         first = s.step.trial or ""
         live = h.trials.live(first)
         assert live is not None
-        with pytest.raises(Conflict, match="only an interrupted trial is repeated"):
+        with pytest.raises(Conflict) as err:
             await h.sessions.post(s.id, 4, {"repeat": True})
+        assert str(err.value) == (
+            f"step 4 (trial): trial {first} is created, not interrupted; only an interrupted "
+            "trial is repeated"
+        )
         live.start()
         await asyncio.to_thread(live.interrupt, "test: the server went away")
         s = await h.until(s.id, lambda n: n.step.state == "interrupted")
@@ -718,12 +723,16 @@ def test_a_post_that_meets_a_full_disk_is_refused_and_nothing_of_it_is_kept(
                 s = await h.sessions.enrol(study(), "p1")
                 disk.fill()
                 assert h.recorder.failure is None  # it does not know yet
-                with pytest.raises(StorageFull, match=r"^cannot accept consent: storage: "):
+                with pytest.raises(
+                    StorageFull, match=rf"^cannot accept consent \(step 0 of session {s.id}\): st"
+                ):
                     await h.sessions.post(s.id, 0, {"accept": True})
                 with pytest.raises(
                     StorageFull, match=r"^cannot enrol 'p2' in study 'quick': storage: "
                 ):
                     await h.sessions.enrol(study(), "p2")  # known now: refused at once
+                with pytest.raises(StorageFull, match=rf"^cannot abandon session {s.id}: st"):
+                    await h.sessions.abandon(s.id)
                 disk.free()
                 await asyncio.to_thread(h.recorder.flush)
                 assert h.recorder.failure is None
