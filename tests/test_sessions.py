@@ -202,10 +202,10 @@ def test_a_declined_session_stops_counting(tmp_path: Path) -> None:
 
 def test_a_stale_active_session_stops_counting(tmp_path: Path) -> None:
     async def body(h: Harness) -> None:
-        quick = study(design={"stale_after": 0.3})
+        quick = study(design={"stale_after": 1.0})
         p1 = await h.sessions.enrol(quick, "p1")
         assert (await h.sessions.enrol(quick, "p2")).row == 1
-        await asyncio.sleep(0.4)
+        await asyncio.sleep(1.2)
         h.sessions.touch(p1.id, force=True)  # p1 is still there; p2 went quiet
         p3 = await h.sessions.enrol(quick, "p3")
         assert p3.row == 1
@@ -329,6 +329,7 @@ def test_reaching_a_trial_step_creates_its_trial_not_started(tmp_path: Path) -> 
         ]
         again = await h.sessions.settle(s.id)  # settling again makes no second trial
         assert again.step.trial == trial and len(h.rows("SELECT id FROM trials")) == 1
+        assert len(h.sessions._tasks) == 1  # and one wait for its end, not two
 
     run(tmp_path, body)
 
@@ -342,8 +343,11 @@ def test_ready_starts_the_trial_once_the_participant_is_connected(tmp_path: Path
         live = h.trials.live(trial)
         assert live is not None and live.state == "created"
         live.join(participant())
+        before = s.updated
         s = await h.sessions.post(s.id, 2, {"ready": True})
         assert live.state == "running" and s.current == 2
+        h.recorder.flush()
+        assert h.sessions.get(s.id).updated > before  # ready is activity too
         with pytest.raises(Conflict, match=f"trial {trial} is running: only a created"):
             await h.sessions.post(s.id, 2, {"ready": True})
         # The trial ends: the session moves on by itself, no read needed.
@@ -394,7 +398,7 @@ def test_a_whole_session_finishes_at_its_done_step(tmp_path: Path) -> None:
         s = await h.walk_to(s.id, "trial")
         assert progress(s) == {"trial": 1, "trials": 2}
         s = await h.walk_to(s.id, "done")
-        assert s.state == "finished" and s.current == 8
+        assert s.state == "finished" and s.current == 8 and s.scripted is False
         assert all(st.state == "done" for st in s.steps)
         assert progress(s) == {"trial": 2, "trials": 2}
         made = h.rows("SELECT condition, state FROM trials ORDER BY created")
@@ -514,6 +518,12 @@ def test_touch_refreshes_updated_at_most_every_few_seconds(tmp_path: Path) -> No
         h.sessions.touch(s.id, force=True)
         h.recorder.flush()
         assert h.sessions.get(s.id).updated > s.updated
+        h.sessions.touch("nope")  # a session that is not there: nothing to refresh
+        await h.sessions.abandon(s.id)
+        gone = h.sessions.get(s.id).updated
+        h.sessions.touch(s.id, force=True)
+        h.recorder.flush()
+        assert h.sessions.get(s.id).updated == gone  # an abandoned session stays as it was
 
     run(tmp_path, body)
 
@@ -539,3 +549,201 @@ def test_plan_refuses_a_step_that_takes_no_post() -> None:
     )
     with pytest.raises(Conflict, match="step 0 \\(done\\): there is nothing to post"):
         plan(done, 0, {})
+
+
+def test_the_view_has_what_the_participant_page_needs(tmp_path: Path) -> None:
+    driven = {
+        "conditions": [
+            {"name": "a", "scenario": "fast", "overrides": SHORT, "operator": "proportional"},
+            {"name": "b", "scenario": "fast", "overrides": SHORT},
+        ]
+    }
+
+    async def body(h: Harness) -> None:
+        s = await h.sessions.enrol(study(**driven), "p1")
+        view = h.sessions.view(s)
+        assert {k: view[k] for k in ("id", "study", "participant", "number", "row")} == {
+            "id": s.id,
+            "study": "quick",
+            "participant": "p1",
+            "number": 1,
+            "row": 0,
+        }
+        assert view["order"] == ["a", "b"] and view["state"] == "active"
+        assert view["scripted"] is False and view["progress"] == {"trial": 0, "trials": 2}
+        assert view["current"] == view["steps"][0]
+        assert (view["created"], view["updated"]) == (s.created, s.updated)
+        assert view["current"]["data"] == {"title": "Quick", "text": "Do you agree?"}
+        s = await h.sessions.post(s.id, 0, {"accept": True, "scripted": True})
+        s = await h.sessions.post(s.id, 1, {})
+        view = h.sessions.view(s)
+        assert view["scripted"] is True
+        step = view["current"]
+        rec = h.recorder.trial(s.step.trial or "")
+        assert rec is not None
+        assert {k: step[k] for k in ("index", "kind", "state", "condition", "practice")} == {
+            "index": 2,
+            "kind": "practice",
+            "state": "current",
+            "condition": "a",
+            "practice": True,
+        }
+        assert (step["trial"], step["attempt"], step["repeat_of"]) == (rec.id, 1, None)
+        assert step["operator"] == "proportional"
+        assert step["trial_state"] == "created" and step["participant_token"] == rec.token
+        assert step["websocket"] == f"/ws/trials/{rec.id}"
+        assert step["participant_connected"] is False
+        later = view["steps"][6]
+        assert later["kind"] == "trial" and later["trial"] is None and later["operator"] is None
+        assert "participant_token" not in later and "attempt" not in later
+        assert "trial" not in view["steps"][3]  # a questionnaire has no trial of its own
+        live = h.trials.live(rec.id)
+        assert live is not None
+        live.join(participant())
+        assert h.sessions.view(s)["current"]["participant_connected"] is True
+        s = await h.run_trial(s)
+        done = h.sessions.view(s)["steps"][2]
+        assert done["state"] == "done" and done["attempt"] == 1
+        assert "participant_token" not in done and "trial_state" not in done
+        s = await h.walk_to(s.id, "trial")
+        s = await h.sessions.abandon(s.id)
+        assert "participant_token" not in h.sessions.view(s)["current"]  # not active
+
+    run(tmp_path, body)
+
+
+def test_an_evicted_trial_is_brought_back_when_the_participant_is_ready(tmp_path: Path) -> None:
+    async def body(h: Harness) -> None:
+        h.trials.idle_evict = 0.05
+        s = await h.walk_to((await h.sessions.enrol(study(), "p1")).id, "practice")
+        trial = s.step.trial or ""
+        end = time.monotonic() + 10
+        while any(t.id == trial for t in h.trials.all_live()):
+            assert time.monotonic() < end, "the idle trial was not evicted"
+            await asyncio.sleep(0.02)
+        end = time.monotonic() + 10
+        while h.sessions._tasks:  # the wait for its end stopped with it
+            assert time.monotonic() < end, "a task still waits for an evicted trial"
+            await asyncio.sleep(0.02)
+        s = await h.sessions.settle(s.id)  # created, not in memory: nothing to wait for
+        assert s.step.trial == trial and s.step.state == "current"
+        assert not h.sessions._tasks
+        live = h.trials.live(trial)  # the participant's socket revives it
+        assert live is not None
+        live.join(participant())
+        s = await h.sessions.post(s.id, 2, {"ready": True})
+        assert live.state == "running"
+        s = await h.until(s.id, lambda n: n.current == 3)
+        assert s.steps[2].state == "done"
+
+    run(tmp_path, body)
+
+
+def test_abandoning_stops_a_created_trial_that_left_memory(tmp_path: Path) -> None:
+    async def body(h: Harness) -> None:
+        h.trials.idle_evict = 0.05
+        s = await h.walk_to((await h.sessions.enrol(study(), "p1")).id, "practice")
+        trial = s.step.trial or ""
+        end = time.monotonic() + 10
+        while any(t.id == trial for t in h.trials.all_live()):
+            assert time.monotonic() < end
+            await asyncio.sleep(0.02)
+        await h.sessions.abandon(s.id)
+        rec = h.recorder.trial(trial)
+        assert rec is not None and rec.state == "finished"
+
+    run(tmp_path, body)
+
+
+def test_a_session_with_a_scenario_gone_says_so_and_resume_goes_on(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    async def body(h: Harness) -> None:
+        a = await h.walk_to((await h.sessions.enrol(study(), "p1")).id, "instructions")
+        b = await h.sessions.enrol(study(), "p2")
+
+        def gone(name: str) -> Scenario:
+            raise NotFound(f"no scenario named {name!r}")
+
+        h.sessions.scenarios = gone
+        with pytest.raises(NotFound, match="no scenario named 'fast'"):
+            await h.sessions.post(a.id, 1, {})
+        assert h.sessions.get(a.id).current == 2  # moved on; its trial could not be made
+        await h.sessions.resume()  # logs a's problem, settles b
+        assert h.sessions.get(b.id).current == 0
+        assert f"session {a.id}: cannot resume: no scenario named 'fast'" in caplog.messages
+        h.sessions.scenarios = resolve
+        await h.sessions.resume()
+        fixed = h.sessions.get(a.id)
+        assert fixed.step.trial is not None and fixed.step.state == "current"
+
+    run(tmp_path, body)
+
+
+def test_a_failure_after_a_trial_ended_is_logged(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    async def body(h: Harness) -> None:
+        bare = study(questionnaires=[], instructions=[])
+        s = await h.walk_to((await h.sessions.enrol(bare, "p1")).id, "practice")
+        live = h.trials.live(s.step.trial or "")
+        assert live is not None
+
+        def gone(name: str) -> Scenario:
+            raise NotFound(f"no scenario named {name!r}")
+
+        h.sessions.scenarios = gone  # the next trial cannot be made
+        live.start()
+        expected = f"session {s.id}: after trial {live.id} ended: no scenario named 'fast'"
+        end = time.monotonic() + 20
+        while expected not in caplog.messages:
+            assert time.monotonic() < end, caplog.messages
+            await asyncio.sleep(0.02)
+        moved = h.sessions.get(s.id)
+        assert moved.current == 2 and moved.step.kind == "trial" and moved.step.trial is None
+
+    run(tmp_path, body)
+
+
+def test_a_post_that_meets_a_full_disk_is_refused_and_nothing_of_it_is_kept(
+    tmp_path: Path,
+) -> None:
+    from server.errors import StorageFull
+    from tests.disks import small_disk
+
+    with small_disk(tmp_path, "4m") as disk:
+
+        async def main() -> None:
+            async with harness(disk.path) as h:
+                s = await h.sessions.enrol(study(), "p1")
+                disk.fill()
+                assert h.recorder.failure is None  # it does not know yet
+                with pytest.raises(StorageFull, match=r"^cannot accept consent: storage: "):
+                    await h.sessions.post(s.id, 0, {"accept": True})
+                with pytest.raises(
+                    StorageFull, match=r"^cannot enrol 'p2' in study 'quick': storage: "
+                ):
+                    await h.sessions.enrol(study(), "p2")  # known now: refused at once
+                disk.free()
+                await asyncio.to_thread(h.recorder.flush)
+                assert h.recorder.failure is None
+                assert h.sessions.get(s.id).current == 0  # the refused post was dropped
+                assert h.sessions.ids() == [s.id]
+                s = await h.sessions.post(s.id, 0, {"accept": True})
+                assert s.current == 1
+
+        asyncio.run(main())
+
+
+def test_an_inline_practice_runs_its_own_scenario(tmp_path: Path) -> None:
+    warm_up = {"name": "warm-up", "scenario": "fast", "overrides": {"sim.duration": 0.1}}
+
+    async def body(h: Harness) -> None:
+        s = await h.walk_to(
+            (await h.sessions.enrol(study(design={"practice": warm_up}), "p1")).id, "practice"
+        )
+        rec = h.recorder.trial(s.step.trial or "")
+        assert rec is not None and rec.condition == "warm-up"
+        assert rec.overrides == {"sim.duration": 0.1} and rec.scenario["sim"]["duration"] == 0.1
+
+    run(tmp_path, body)
