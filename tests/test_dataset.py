@@ -115,7 +115,9 @@ def test_trials_csv_has_a_row_per_trial_with_its_measures_and_answers(db: StudyD
         r = by_trial[made.id]
         m = made.summary["metrics"]
         assert r["state"] == "finished" and r["attempt"] == "1" and r["repeat_of"] == ""
-        assert r["scripted"] == "false" and r["repetition"] in ("1", "")
+        assert r["scripted"] == "false"
+        assert r["repetition"] == ("" if r["practice"] == "true" else "1")
+        assert r["participant"] == ("p01" if r["session"] == s1 else "p02")
         # Every measure reads back exactly as summary.json has it.
         for key in (
             "final_max_error",
@@ -160,7 +162,7 @@ def test_repeats_interrupted_and_unstarted_trials_have_rows(db: StudyDb) -> None
     ]
     assert all(r["scripted"] == "true" for r in rows)
     # Measured now from the samples: the same numbers as the run that made them.
-    for key in ("final_max_error", "input_integral", "input_variation"):
+    for key in ("final_max_error", "input_integral", "input_variation", "s0", "samples"):
         assert float(rows[0][key]) == cut.summary["metrics"][key]
     assert rows[0]["contacts_total_events"] == ""  # unknown after a crash
     assert rows[2]["samples"] == rows[2]["input_integral"] == rows[2]["tlx_raw"] == ""
@@ -206,10 +208,14 @@ def test_sessions_and_answers_tables(db: StudyDb) -> None:
     with db.connect() as c:
         sessions = rows_of(dataset.sessions_table(c, "demo").csv())
         answers = rows_of(dataset.answers_table(c, "demo").csv())
-    assert [(r["id"], r["number"], r["row"], r["conditions"], r["state"]) for r in sessions] == [
-        (s1, "1", "0", "slow quick", "finished"),
-        (s2, "2", "1", "quick slow", "declined"),
-    ]
+    assert [
+        (r["id"], r["participant"], r["number"], r["row"], r["conditions"], r["state"],
+         r["scripted"], r["current"])
+        for r in sessions
+    ] == [
+        (s1, "p01", "1", "0", "slow quick", "finished", "false", "0"),
+        (s2, "p02", "2", "1", "quick slow", "declined", "false", "0"),
+    ]  # fmt: skip
     assert float(sessions[0]["updated"]) - float(sessions[0]["created"]) == 1.5
     assert len(answers) == 3 * 7
     first = answers[0]
@@ -298,28 +304,52 @@ def test_datapackage_describes_every_column_with_its_unit(db: StudyDb) -> None:
 
 
 def test_dataset_zip_holds_the_tables_every_trials_files_and_the_study(db: StudyDb) -> None:
-    _, made = full_session(db, "p01", ["slow", "quick"], {"slow": 0.5, "quick": 2.0})
-    sid = db.session("p02", ["quick", "slow"], row=1, state="active")
+    # p00's session comes first and made a trial that never started, then one cut by a crash.
+    sid = db.session("p00", ["quick", "slow"], row=1, state="active")
     db.step(sid, 0, "trial", {"condition": "quick", "position": 1, "repetition": 1})
     unstarted = db.trial(sid, 0, "quick", state="created")
+    db.step(sid, 1, "trial", {"condition": "slow", "position": 2, "repetition": 1})
+    cut = db.trial(sid, 1, "slow", state="interrupted", participant="p00")
+    _, made = full_session(db, "p01", ["slow", "quick"], {"slow": 0.5, "quick": 2.0})
     buf = io.BytesIO()
     with db.connect() as c:
         dataset.write_zip(buf, c, DOC)
-        expected_trials = dataset.trials_table(c, "demo", [DOC]).csv()
+        tables = {
+            "trials.csv": dataset.trials_table(c, "demo", [DOC]).csv(),
+            "sessions.csv": dataset.sessions_table(c, "demo").csv(),
+            "answers.csv": dataset.answers_table(c, "demo").csv(),
+        }
     z = zipfile.ZipFile(io.BytesIO(buf.getvalue()))
     names = set(z.namelist())
-    for m in made.values():
+    for m in (*made.values(), cut):
         assert f"trials/{m.id}/samples.csv" in names
         samples = z.read(f"trials/{m.id}/samples.csv").decode()
         assert samples == export.csv_header(m.n) + export.csv_rows(m.rows)
+    for m in made.values():
         assert json.loads(z.read(f"trials/{m.id}/summary.json")) == m.summary
+    # The interrupted trial's summary is measured from its samples: contacts unknown.
+    measured = json.loads(z.read(f"trials/{cut.id}/summary.json"))
+    assert measured["ticks"] == cut.summary["ticks"] == 50 and measured["timing"] is None
+    assert measured["metrics"] == {**cut.summary["metrics"], "contacts": None}
     assert not any(unstarted.id in n for n in names)
-    assert {"trials.csv", "sessions.csv", "answers.csv", "study.toml", "datapackage.json"} <= names
-    assert len(names) == 5 + 2 * len(made)
-    assert z.read("trials.csv").decode() == expected_trials
+    assert len(names) == 5 + 2 * (len(made) + 1)
+    for name, text in tables.items():
+        assert z.read(name).decode() == text, name
+    assert len(tables["sessions.csv"].splitlines()) == 3
     assert tomllib.loads(z.read("study.toml").decode())["conditions"][1]["name"] == "quick"
-    pkg = json.loads(z.read("datapackage.json"))
+    text = z.read("datapackage.json").decode()
+    pkg = json.loads(text)
+    assert text == json.dumps(pkg, indent=2) + "\n"
     assert [r["path"] for r in pkg["resources"]] == ["trials.csv", "sessions.csv", "answers.csv"]
+    fields = {f["name"]: f for f in pkg["resources"][0]["schema"]["fields"]}
+    assert fields["sure"]["description"] == "How sure were you?"
+    # A study no one is enrolled in yet: its columns, and the study file given.
+    empty = io.BytesIO()
+    with db.connect() as c:
+        dataset.write_zip(empty, c, {**DOC, "name": "later"}, toml="# as written\n")
+    z = zipfile.ZipFile(io.BytesIO(empty.getvalue()))
+    assert z.read("trials.csv").decode().splitlines()[0].endswith(",tlx_raw,sure")
+    assert z.read("study.toml") == b"# as written\n"
 
 
 def test_a_study_without_the_tlx_has_no_tlx_columns(db: StudyDb) -> None:
