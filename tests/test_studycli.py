@@ -261,3 +261,20 @@ def test_no_token_and_no_server_are_named(
     assert main(["study", "enrol", "pilot", "p5", "--server", "http://127.0.0.1:9",
                  "--token", TOKEN]) == 1  # fmt: skip
     assert "cannot reach the server" in capsys.readouterr().err
+
+
+def test_a_deleted_study_is_read_from_its_sessions(ran: Ran) -> None:
+    gone = {**STUDY, "name": "gone", "title": "Gone"}
+    assert ran.live.http.post("/api/studies", json=gone).status_code == 201
+    r = ran.live.http.post("/api/studies/gone/sessions", json={"participant": "p1"})
+    assert r.status_code == 201
+    assert ran.live.http.delete("/api/studies/gone").status_code == 204
+    assert ran.live.http.get("/api/studies/gone").status_code == 404
+    r = ran.live.http.get("/api/studies/gone/trials.csv")
+    assert r.status_code == 200 and r.text.splitlines()[0].endswith(",tlx_raw,sure")
+    assert 'filename="gone-trials.csv"' in r.headers["content-disposition"]
+    r = ran.live.http.get("/api/studies/gone/report", params={"figures": "false"})
+    assert r.status_code == 200 and report_data(r.text)["title"] == "Gone"
+    z = zipfile.ZipFile(io.BytesIO(ran.live.http.get("/api/studies/gone/dataset.zip").content))
+    assert 'title = "Gone"' in z.read("study.toml").decode()
+    assert len(z.read("sessions.csv").decode().splitlines()) == 2
