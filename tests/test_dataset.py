@@ -362,3 +362,33 @@ def test_a_study_without_the_tlx_has_no_tlx_columns(db: StudyDb) -> None:
         table = dataset.trials_table(c, "demo")
     assert not any(col.startswith("tlx_") for col in table.columns)
     assert table.columns[-1] == "sure" and table.rows[0]["sure"] == 2
+
+
+def test_each_kind_of_column_has_its_descriptor() -> None:
+    items = dataset.items_of(
+        [{**DOC, "questionnaires": [{**DOC["questionnaires"][0], "items": [
+            {"kind": "likert", "name": "sure", "label": "How sure?", "points": 5},
+            {"kind": "text", "name": "note", "label": ""}]}]}]
+    )  # fmt: skip
+    field = dataset.datapackage.field
+    assert field("note", items) == {"name": "note", "type": "string", "description": "note"}
+    assert field("sure", items)["type"] == "integer"
+    assert field("tlx_mental")["description"] == (
+        "NASA-TLX mental: 0 to 100 in steps of 5 (0 low, 100 high)"
+    )
+    assert field("tlx_performance")["description"].endswith("(0 good, 100 poor)")
+    assert field("tlx_raw")["type"] == "number" and field("tlx_x")["type"] == "number"
+    assert field("something_new") == {
+        "name": "something_new", "type": "number", "description": "a measure of summary.json"
+    }  # fmt: skip
+    flag = field("practice")
+    assert (flag["trueValues"], flag["falseValues"]) == (["true"], ["false"])
+    assert "unit" not in flag
+    empty = dataset.Table((), ())
+    pkg = dataset.datapackage.datapackage({}, empty, empty, empty, None)
+    assert (pkg["name"], pkg["title"], pkg["description"]) == ("study", "study", "")
+    assert [r["description"] for r in pkg["resources"]] == [
+        "one row per trial, practice and repeats included",
+        "one row per session (participant)",
+        "every questionnaire answer, one row per item",
+    ]
