@@ -392,3 +392,7 @@ def test_each_kind_of_column_has_its_descriptor() -> None:
         "one row per session (participant)",
         "every questionnaire answer, one row per item",
     ]
+
+
+def test_the_columns_of_trials_of_different_sizes_come_longest_first() -> None:
+    assert dataset._union([["b"], ["a", "c"], []]) == ["a", "c", "b"]
