@@ -277,3 +277,37 @@ def test_per_participant_values_the_title_and_a_practice_condition_of_its_own() 
     assert zero["measures"]["arrival_time"]["paired"][0]["note"] == (
         "every difference is zero: no Wilcoxon test"
     )
+
+
+def test_the_limits_are_stated_in_these_words() -> None:
+    """Every limit at once, its counts read off the rows: 5 participants on rows of 3 and 2,
+    one of them without an arrival (4 pairs), one trial interrupted and repeated in a
+    scripted session."""
+    rows = crossover(A[:5], B[:5])
+    cut = {**rows[1], "trial": "cut", "state": "interrupted"}
+    rows[1] = {**rows[1], "attempt": 2, "repeat_of": "cut", "scripted": "true"}
+    rows.insert(1, cut)
+    rows[3] = {**rows[3], "arrival_time": None}
+    nums = report.analyse(table(rows), ["a", "b"], [["a", "b"], ["b", "a"]])
+    assert nums["limits"] == [
+        "The orders are not balanced (sessions with finished trials per order: a b: 3, "
+        "b a: 2): a difference between conditions may be an effect of their order.",
+        "Some comparisons have fewer than 6 participants with both conditions (4, 5 pairs): "
+        "they get no Wilcoxon test, and their intervals are wide.",
+        "1 trial(s) were interrupted (a server restart or a storage failure): they are not "
+        "analysed, and a participant who repeated one saw the condition twice.",
+        "1 trial(s) are repeats of interrupted ones: the repeat is analysed, with whatever "
+        "the participant learned the first time.",
+        "Some finished trials have no value for arrival_time (an arrival never reached, a "
+        "questionnaire not answered): those means leave them out, which favours the trials "
+        "that did arrive.",
+        "1 session(s) were scripted (hrn operate): their numbers come from an operator "
+        "model, not a person.",
+    ]
+    assert report.analyse(table([]), ["a"], None)["limits"] == [
+        "No finished trial to analyse yet: nothing can be concluded.",
+        "The orders were drawn at random, not balanced by design: read the order effects "
+        "below before the differences.",
+    ]
+    none = report.analyse(table([]), ["a"], [["a"]])
+    assert none["limits"] == ["No finished trial to analyse yet: nothing can be concluded."]
