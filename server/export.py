@@ -10,7 +10,6 @@ This module imports only numpy (and ``server.rows``, which does too), so that
 
 from __future__ import annotations
 
-
 import json
 from collections.abc import Iterable
 from pathlib import Path

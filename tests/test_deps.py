@@ -145,6 +145,8 @@ def test_two_apps_in_one_process_never_share_a_trial(tmp_path: Path) -> None:
         assert [t["id"] for t in a.http.get("/api/trials").json()] == [trial["id"]]
         assert b.http.get("/api/trials").json() == []
         assert a.server is not b.server and a.server.settings.db != b.server.settings.db
+
+
 def test_the_studies_folder_from_the_environment_and_the_command_line(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
