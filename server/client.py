@@ -31,7 +31,7 @@ from urllib.parse import parse_qs, urlencode, urlsplit, urlunsplit
 
 import numpy as np
 import orjson
-from websockets.asyncio.client import connect
+from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
 from server import protocol
@@ -160,6 +160,16 @@ def model_from_hello(spec: str, hello: dict[str, Any]) -> OperatorModel:
     return Idle()
 
 
+async def _send(ws: ClientConnection, text: str) -> bool:
+    """Send ``text``; False when the server has closed the socket (a trial that ended
+    between its last frame and our answer to it)."""
+    try:
+        await ws.send(text)
+    except ConnectionClosed:
+        return False
+    return True
+
+
 async def operate(
     url: str,
     spec: str = "proportional",
@@ -198,18 +208,19 @@ async def operate(
         next_ping = time.monotonic()
         last_sent = time.monotonic()
         measured = 0
+        closed = False  # the server closed the socket: read what is left, send nothing
         while True:
             now = time.monotonic()
             if duration is not None and now - start >= duration:
                 break
-            if now >= next_ping or now - last_sent >= idle:
+            if not closed and (now >= next_ping or now - last_sent >= idle):
                 pid: int | None = None
                 if now >= next_ping:  # a measured one
                     pid = measured
                     pings[measured] = time.perf_counter()
                     measured += 1
                     next_ping += PING_EVERY
-                await ws.send(protocol.ping(pid))
+                closed = not await _send(ws, protocol.ping(pid))
                 last_sent = now
             try:
                 raw = await asyncio.wait_for(ws.recv(), timeout=idle)
@@ -230,10 +241,12 @@ async def operate(
                 if z is None:
                     raise OperateError("this trial does not show z to participants")
                 report.z = (float(z[0]), float(z[1]))
-                if report.state != "running":
+                if report.state != "running" or closed:
                     continue
                 u_h = model.command(msg["t"], np.array(z, dtype=np.float64))
-                await ws.send(protocol.command(seq, u_h))
+                if not await _send(ws, protocol.command(seq, u_h)):
+                    closed = True  # read on: what arrived before the close says how it ended
+                    continue
                 pending[seq] = time.perf_counter()
                 last_sent = time.monotonic()
                 seq += 1

@@ -68,12 +68,6 @@ def report_data(page: str) -> dict[str, Any]:
     return data
 
 
-#: The error of server/client.py's race between a command and the server's close.
-SEND_AFTER_CLOSE = "ConnectionClosedOK: received 1000 (OK) trial finished"
-#: Times a session's walk is started again after that race, at most.
-MAX_RESTARTS = 3
-
-
 def answers_of(i: int) -> dict[str, int]:
     return {"mental": 5 * i, "effort": 90 - 5 * i, "sure": 1 + i % 5}
 
@@ -104,26 +98,16 @@ def ran(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Ran]:
             sessions.append(r.json())
             answers = answers_of(i)
             procs.append(operate(r.json()["session_url"], 0.5 + 0.5 * i, answers))
-        restarts = 0
         try:
-            for i in range(PARTICIPANTS):
-                for _ in range(1 + MAX_RESTARTS):
-                    out, _ = procs[i].communicate(timeout=180)
-                    if procs[i].returncode == 0 or SEND_AFTER_CLOSE not in out:
-                        break
-                    # server/client.py's known race (reported to its owner): a command sent
-                    # in answer to a trial's last frame meets the socket the server closed.
-                    # The walk resumes at the session's current step, as a reload does.
-                    restarts += 1
-                    procs[i] = operate(sessions[i]["session_url"], 0.5 + 0.5 * i, answers_of(i))
-                assert procs[i].returncode == 0, out
+            for p in procs:
+                out, _ = p.communicate(timeout=180)
+                assert p.returncode == 0, out
                 assert '"state":"finished"' in out.splitlines()[-1], out
         finally:
             for p in procs:
                 if p.poll() is None:
                     p.kill()
                     p.communicate()
-        print(f"\nhrn operate restarted after the send-after-close race: {restarts} time(s)")
         r = live.http.get("/api/studies/pilot/trials.csv")
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
         yield Ran(live, sessions, r.text)
