@@ -305,7 +305,8 @@ def test_a_server_that_never_answers_is_given_up_on() -> None:
         sock.bind(("127.0.0.1", 0))
         sock.listen(1)
         url = f"http://127.0.0.1:{sock.getsockname()[1]}"
-        with pytest.raises((TimeoutError, FigureError)):
+        # a FigureError, which hrn plot prints as its error, never a traceback
+        with pytest.raises(FigureError, match=r"did not answer within 0.2 s \(the trial\)"):
             fetch(url, "x", "0123456789ab", timeout=0.2)
 
 

@@ -232,6 +232,10 @@ def fetch(url: str, token: str, trial: str, timeout: float = 60.0) -> Recorded:
             raise FigureError(f"{base}: trial {trial}: {what}: HTTP {exc.code}: {detail}") from None
         except urllib.error.URLError as exc:
             raise FigureError(f"{base}: cannot reach the server: {exc.reason}") from None
+        except TimeoutError:  # connected, but no answer (urlopen's timeout while reading)
+            raise FigureError(
+                f"{base}: the server did not answer within {timeout:g} s ({name or 'the trial'})"
+            ) from None
 
     view = json.loads(get(""))
     summary = json.loads(get("summary.json"))
