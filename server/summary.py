@@ -17,6 +17,7 @@ import numpy as np
 
 from server import export, headless
 from server.metrics import Metrics
+from server.operator import with_operator
 from server.recorder import FloatArray, Recorder, TrialRecord
 from server.rows import RowLayout
 from server.scenario import Scenario
@@ -66,6 +67,8 @@ def summary_of(recorder: Recorder, rec: TrialRecord) -> str:
     if rec.summary is not None:
         return rec.summary
     scenario = Scenario.parse(rec.scenario, source=f"trial {rec.id}")
+    if rec.operator:  # the model that drives it, as the finished trial's summary says
+        scenario = with_operator(scenario, rec.operator)
     s0 = Simulation(scenario).s0
     conn = recorder.reader()  # also on a disk too full for the WAL index
     try:

@@ -205,7 +205,8 @@ class LiveTrial:
             why = f"error in the tick: {error!r}"
         elif self._interrupting:
             why = self._interrupt_reason
-        scenario, tid, n = self.scenario, self.id, self.n
+        # As hrn run --operator writes it: the scenario with the model that drove the trial.
+        scenario, tid, n = self._with_model(self.scenario), self.id, self.n
         timing = self.runner.timing().as_dict() if self.runner.started else None
         self.ended = now
         if why is None:

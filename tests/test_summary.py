@@ -188,3 +188,18 @@ def test_a_stored_scenario_that_no_longer_parses_names_its_trial(tmp_path: Path)
             summary.summary_of(recorder, dataclasses.replace(rec, scenario=broken))
     finally:
         recorder.close()
+
+
+def test_a_running_trial_driven_by_a_model_names_that_model(tmp_path: Path) -> None:
+    # As hrn run --operator writes it, and as the trial's summary will say when it finishes:
+    # the model that drives the trial, not the [operator] table it was created with.
+    recorder, rec, _ = _stored(tmp_path, [10])
+    try:
+        driven = dataclasses.replace(rec, operator="proportional:gain=1.5,vmax=0.3")
+        measured = json.loads(summary.summary_of(recorder, driven))
+        plain = json.loads(summary.summary_of(recorder, rec))
+    finally:
+        recorder.close()
+    assert (measured["operator"]["gain"], measured["operator"]["vmax"]) == (1.5, 0.3)
+    assert measured["scenario"]["operator"]["gain"] == 1.5
+    assert plain["operator"]["gain"] != 1.5

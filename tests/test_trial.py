@@ -18,7 +18,7 @@ from server.broadcast import Client
 from server.drivers.health import Health
 from server.drivers.session import RobotSession, describe
 from server.errors import Conflict, Unavailable
-from server.operator import make_operator, with_operator
+from server.operator import with_operator
 from server.overrides import apply_overrides
 from server.plant import KinematicPlant
 from server.recorder import Recorder, TrialRecord
@@ -176,8 +176,8 @@ def test_a_trial_runs_to_its_end_and_stores_hrn_runs_summary(tmp_path: Path) -> 
     assert rec is not None and rec.state == "finished" and rec.ticks == 20
     assert rec.timing is not None and rec.timing["ticks"] == 20
     s = Scenario.parse(apply_overrides(FAST, {"sim.duration": 0.2}))
-    # The model drives; the summary names the trial's scenario (its [operator] as created).
-    result = headless.run(s, operator=make_operator(with_operator(s, SPEC)))
+    # The model drives; the summary is hrn run --operator's: the scenario with that model.
+    result = headless.run(with_operator(s, SPEC))
     assert rec.summary == export.summary_json({**result.summary, "timing": rec.timing})
 
 
