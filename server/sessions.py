@@ -36,6 +36,7 @@ import uuid
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from server import sessionstore as store
 from server.design import next_order, order_rows, session_steps
 from server.errors import Conflict, HrnError, NotFound, Unavailable
 from server.questionnaires import check_answers
@@ -48,7 +49,6 @@ from server.steps import (
     counting,
     counts,
     plan,
-    session_record,
     step_view,
 )
 from server.steps import progress as progress_of
@@ -62,7 +62,7 @@ TOUCH_EVERY = 5.0
 #: Trial states after which a trial never runs again.
 ENDED = frozenset({"finished", "interrupted"})
 
-Job = Callable[[sqlite3.Connection], None]
+Job = store.Job
 #: What a post of each kind stores, for the error that says it could not.
 WHAT = {
     "accept": "accept consent",
@@ -73,41 +73,6 @@ WHAT = {
 #: A session id's length (hex digits), and the random bytes of a session link's token.
 ID_DIGITS = 12
 TOKEN_BYTES = 24
-
-# -- the SQL: one statement each (tables in server/tables.py) -----------------------------------
-
-SQL_SESSION = "SELECT * FROM sessions WHERE id = ?"
-SQL_STEPS = "SELECT * FROM steps WHERE session = ?"
-SQL_TOKEN = "SELECT token FROM sessions WHERE id = ?"
-SQL_IDS = (
-    "SELECT id FROM sessions WHERE (?1 IS NULL OR study = ?1) AND (?2 IS NULL OR state = ?2) "
-    "ORDER BY study, number, id"
-)
-SQL_ATTEMPTS = "SELECT trial, attempt, repeat_of FROM session_trials WHERE session = ?"
-SQL_OF_STUDY = "SELECT id, row, state, updated, participant FROM sessions WHERE study = ?"
-SQL_NEW_SESSION = (
-    "INSERT INTO sessions (id, study, study_doc, participant, token, row, number, conditions, "
-    "state, current, scripted, created, updated) "
-    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, 'active', 0, 0, ?, ?)"
-)
-SQL_NEW_STEP = "INSERT INTO steps (session, idx, kind, state, spec) VALUES (?, ?, ?, ?, ?)"
-SQL_MADE = "SELECT COUNT(*) FROM session_trials WHERE session = ? AND step = ?"
-SQL_NEW_ATTEMPT = (
-    "INSERT INTO session_trials (trial, session, step, attempt, repeat_of) VALUES (?, ?, ?, ?, ?)"
-)
-SQL_STEP_TRIAL = "UPDATE steps SET trial = ?, state = 'current' WHERE session = ? AND idx = ?"
-SQL_STEP_STATE = "UPDATE steps SET state = ?, completed = ? WHERE session = ? AND idx = ?"
-SQL_SKIP_REST = "UPDATE steps SET state = 'skipped' WHERE session = ? AND idx > ?"
-SQL_TOUCH = "UPDATE sessions SET updated = ? WHERE id = ? AND state = 'active'"
-SQL_SESSION_STATE = "UPDATE sessions SET state = ?, updated = ? WHERE id = ? AND state = 'active'"
-SQL_MOVE = (
-    "UPDATE sessions SET current = ?, updated = ?, scripted = MAX(scripted, ?) "
-    "WHERE id = ? AND current = ? AND state = 'active'"
-)
-SQL_ANSWER = (
-    "INSERT OR REPLACE INTO answers (session, step, questionnaire, trial, item, value, wall) "
-    "VALUES (?, ?, ?, ?, ?, ?, ?)"
-)
 
 
 class Sessions:
@@ -139,7 +104,7 @@ class Sessions:
         """The session as stored; NotFound when there is none of that id."""
         conn = self.recorder.reader()
         try:
-            found = _read(conn, session)
+            found = store.read(conn, session)
         finally:
             conn.close()
         if found is None:
@@ -150,7 +115,7 @@ class Sessions:
         """The token of the session's link, or None when there is no such session."""
         conn = self.recorder.reader()
         try:
-            row = conn.execute(SQL_TOKEN, (session,)).fetchone()
+            row = conn.execute(store.SQL_TOKEN, (session,)).fetchone()
         finally:
             conn.close()
         return None if row is None else str(row[0])
@@ -159,7 +124,7 @@ class Sessions:
         """Session ids, by study then enrolment number, filtered by study and state."""
         conn = self.recorder.reader()
         try:
-            rows = conn.execute(SQL_IDS, (study, state)).fetchall()
+            rows = conn.execute(store.SQL_IDS, (study, state)).fetchall()
         finally:
             conn.close()
         return [str(r[0]) for r in rows]
@@ -168,7 +133,7 @@ class Sessions:
         """Every trial the session made: its attempt (1, 2 ...) and the trial it repeats."""
         conn = self.recorder.reader()
         try:
-            rows = conn.execute(SQL_ATTEMPTS, (session,)).fetchall()
+            rows = conn.execute(store.SQL_ATTEMPTS, (session,)).fetchall()
         finally:
             conn.close()
         return {r[0]: (r[1], r[2]) for r in rows}
@@ -224,7 +189,7 @@ class Sessions:
         outcome: dict[str, Any] = {}
 
         def job(c: sqlite3.Connection) -> None:
-            rows = c.execute(SQL_OF_STUDY, (study.name,)).fetchall()
+            rows = c.execute(store.SQL_OF_STUDY, (study.name,)).fetchall()
             stale_after = study.design.stale_after
             for r in rows:
                 if r[4] == participant and counting(r[2], r[3], now, stale_after):
@@ -237,7 +202,7 @@ class Sessions:
             row, order = next_order(study, used, number)
             specs = session_steps(study, order)
             c.execute(
-                SQL_NEW_SESSION,
+                store.SQL_NEW_SESSION,
                 (
                     sid,
                     study.name,
@@ -252,7 +217,7 @@ class Sessions:
                 ),
             )
             c.executemany(
-                SQL_NEW_STEP,
+                store.SQL_NEW_STEP,
                 [
                     (sid, i, spec.kind, "pending" if i else "current", json.dumps(spec.as_dict()))
                     for i, spec in enumerate(specs)
@@ -288,7 +253,7 @@ class Sessions:
                 return s
             step = s.step
             if step.kind == "done":
-                await self._commit(_finish(s.id, step.index, time.time()), "finish a session")
+                await self._commit(store.finish(s.id, step.index, time.time()), "finish a session")
             elif not step.runs_trial:
                 return s
             elif step.trial is None:
@@ -296,10 +261,10 @@ class Sessions:
             else:
                 state = self._trial_state(step.trial)
                 if state == "finished":
-                    await self._commit(_advance(s, time.time()), "complete a trial step")
+                    await self._commit(store.advance(s, time.time()), "complete a trial step")
                 elif state == "interrupted" and step.state != "interrupted":
                     await self._commit(
-                        _set_step(s.id, step.index, "interrupted"), "mark a trial interrupted"
+                        store.set_step(s.id, step.index, "interrupted"), "mark a trial interrupted"
                     )
                 else:
                     if state not in ENDED:
@@ -327,11 +292,13 @@ class Sessions:
                 await self._attempt(s, step, repeat_of=step.trial)
             else:
                 if action.kind == "decline":
-                    job = _decline(s, now)
+                    job = store.decline(s, now)
                 elif action.kind == "answer":
-                    job = _answer(s, check_answers(step.spec["data"]["items"], action.answers), now)
+                    job = store.answer(
+                        s, check_answers(step.spec["data"]["items"], action.answers), now
+                    )
                 else:  # accept, next
-                    job = _advance(s, now, scripted=action.scripted)
+                    job = store.advance(s, now, scripted=action.scripted)
                 await self._commit(job, f"{WHAT[action.kind]} (step {index} of session {s.id})")
             return await self._settle(session)
 
@@ -366,10 +333,10 @@ class Sessions:
         sid, idx, trial, now = s.id, step.index, live.id, time.time()
 
         def job(c: sqlite3.Connection) -> None:
-            (made,) = c.execute(SQL_MADE, (sid, idx)).fetchone()
-            c.execute(SQL_NEW_ATTEMPT, (trial, sid, idx, made + 1, repeat_of))
-            c.execute(SQL_STEP_TRIAL, (trial, sid, idx))
-            c.execute(SQL_TOUCH, (now, sid))
+            (made,) = c.execute(store.SQL_MADE, (sid, idx)).fetchone()
+            c.execute(store.SQL_NEW_ATTEMPT, (trial, sid, idx, made + 1, repeat_of))
+            c.execute(store.SQL_STEP_TRIAL, (trial, sid, idx))
+            c.execute(store.SQL_TOUCH, (now, sid))
 
         await self._commit(job, "record a session's trial")
 
@@ -385,7 +352,7 @@ class Sessions:
             sid, now = s.id, time.time()
 
             def job(c: sqlite3.Connection) -> None:
-                c.execute(SQL_SESSION_STATE, ("abandoned", now, sid))
+                c.execute(store.SQL_SESSION_STATE, ("abandoned", now, sid))
 
             await self._commit(job, f"abandon session {sid}")
             trial = s.step.trial
@@ -402,7 +369,7 @@ class Sessions:
             with contextlib.suppress(NotFound):
                 if now - self.get(session).updated < TOUCH_EVERY:
                     return
-        self.recorder.submit(lambda c: c.execute(SQL_TOUCH, (now, session)))
+        self.recorder.submit(lambda c: c.execute(store.SQL_TOUCH, (now, session)))
 
     async def resume(self) -> None:
         """At startup: settle every active session (a trial the previous process left
@@ -483,76 +450,6 @@ class Sessions:
             raise Unavailable(f"cannot {what}: it was not stored in {self.recorder.path}")
 
 
-def _read(conn: sqlite3.Connection, session: str) -> SessionRecord | None:
-    row = conn.execute(SQL_SESSION, (session,)).fetchone()
-    if row is None:
-        return None
-    steps = conn.execute(SQL_STEPS, (session,)).fetchall()
-    return session_record(row, steps)
-
-
 def _condition(study: Study, step: StepRecord) -> Condition:
     """The condition a trial step runs (``Study.condition`` finds an inline practice too)."""
     return study.condition(step.spec["condition"])
-
-
-# -- the writes (each one transaction in the writer thread) -------------------------------------
-
-
-def _set_step(session: str, index: int, state: str) -> Job:
-    def job(c: sqlite3.Connection) -> None:
-        c.execute(SQL_STEP_STATE, (state, None, session, index))
-
-    return job
-
-
-def _finish(session: str, index: int, now: float) -> Job:
-    def job(c: sqlite3.Connection) -> None:
-        c.execute(SQL_STEP_STATE, ("done", now, session, index))
-        c.execute(SQL_SESSION_STATE, ("finished", now, session))
-
-    return job
-
-
-def _advance(s: SessionRecord, now: float, scripted: bool = False) -> Job:
-    """The current step done, the next one current (the done step: the session finished)."""
-    sid, index = s.id, s.current
-    nxt = index + 1
-
-    def job(c: sqlite3.Connection) -> None:
-        if not c.execute(SQL_MOVE, (nxt, now, int(scripted), sid, index)).rowcount:
-            return  # moved on already
-        c.execute(SQL_STEP_STATE, ("done", now, sid, index))
-        c.execute(SQL_STEP_STATE, ("current", None, sid, nxt))
-
-    return job
-
-
-def _decline(s: SessionRecord, now: float) -> Job:
-    sid, index = s.id, s.current
-
-    def job(c: sqlite3.Connection) -> None:
-        c.execute(SQL_STEP_STATE, ("declined", now, sid, index))
-        c.execute(SQL_SKIP_REST, (sid, index))
-        c.execute(SQL_SESSION_STATE, ("declined", now, sid))
-
-    return job
-
-
-def _answer(s: SessionRecord, answers: Mapping[str, Any], now: float) -> Job:
-    """The answers of the current (questionnaire) step, stored with the step's completion."""
-    step = s.step
-    about = step.spec.get("for_step")
-    trial = s.steps[about].trial if isinstance(about, int) else None
-    name = str(step.spec.get("questionnaire") or f"step-{step.index}")
-    rows = [
-        (s.id, step.index, name, trial, item, json.dumps(value), now)
-        for item, value in answers.items()
-    ]
-    advance = _advance(s, now)
-
-    def job(c: sqlite3.Connection) -> None:
-        c.executemany(SQL_ANSWER, rows)
-        advance(c)
-
-    return job
