@@ -58,3 +58,24 @@ def test_a_late_tick_is_counted_and_starts_afresh(clock: FakeTime) -> None:
     clock.now += 0.5
     plant.step(v, 0.02)  # after close the next step starts afresh: not late
     assert plant.late_ticks == 1
+
+
+def test_every_late_tick_is_counted(clock: FakeTime) -> None:
+    plant = Paced(KinematicPlant(np.zeros((1, 2))))
+    v = np.zeros((1, 2))
+    plant.step(v, 0.02)
+    for _ in range(3):
+        clock.now += 0.5
+        plant.step(v, 0.02)
+    assert plant.late_ticks == 3
+
+
+def test_a_tick_whose_work_fills_its_period_does_not_sleep(clock: FakeTime) -> None:
+    class Busy(KinematicPlant):
+        def step(self, velocity: np.ndarray, dt: float) -> np.ndarray:  # type: ignore[type-arg]
+            clock.now += dt  # sending takes the whole tick
+            return super().step(velocity, dt)
+
+    plant = Paced(Busy(np.zeros((1, 2))))
+    plant.step(np.zeros((1, 2)), 0.25)
+    assert clock.sleeps == []

@@ -52,3 +52,16 @@ def test_reset_starts_the_acceleration_limit_from_rest() -> None:
     assert f.last.tolist() == [[0.0, 0.0]]
     # From rest, one tick of 0.02 s allows 1.0 m/s^2 * 0.02 s = 0.02 m/s.
     assert f.apply(np.array([[0.3, 0.0]]), 0.02)[0, 0] == pytest.approx(0.02)
+
+
+def test_filter_refuses_a_zero_acceleration_limit() -> None:
+    with pytest.raises(ValueError, match=r"max_accel must be a finite number > 0 \(m/s\^2\)"):
+        SafetyFilter(1, max_speed=0.3, max_accel=0.0)
+
+
+def test_apply_caps_whole_numbers_and_leaves_the_callers_array_alone() -> None:
+    f = SafetyFilter(2, max_speed=0.3, max_accel=1e6)
+    wanted = np.array([[3, 4], [0, 0]])  # integers, 5 m/s for robot 1
+    out = f.apply(wanted, 0.02)
+    np.testing.assert_allclose(out, [[0.18, 0.24], [0.0, 0.0]])
+    assert wanted.tolist() == [[3, 4], [0, 0]]
