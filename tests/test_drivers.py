@@ -722,3 +722,190 @@ def test_closed_trial_reaches_the_reference_with_the_peers_robots(kind: str) -> 
         assert np.linalg.norm(true_q - q_r, axis=1).max() < 2 * s.reference.tolerance
         assert sum(not x.ok for x in health) <= 2, [x.reason for x in health if not x.ok]
         print(f"{kind}: closed trial reached q_r at t = {inside_since:.2f} s")
+
+
+# -- the factory (server.drivers.make_driver): what each [driver] table builds ----------------
+
+
+class Built:
+    """Stands in for a driver class: records what the factory passed it."""
+
+    def __init__(self, count: int, *args: Any, **kwargs: Any) -> None:
+        self.count, self.args, self.kwargs = count, args, kwargs
+
+
+def _built(monkeypatch: pytest.MonkeyPatch, table: dict[str, Any], **extra: Any) -> Built:
+    from server.drivers import make_driver, omni_serial, rosbridge, udp
+
+    for module, name in (
+        (rosbridge, "RosbridgeDriver"),
+        (udp, "UdpDriver"),
+        (omni_serial, "OmniSerialDriver"),
+    ):
+        monkeypatch.setattr(module, name, Built)
+    built = make_driver(_scenario(table, **extra))
+    assert isinstance(built, Built)
+    return built
+
+
+LIMITS = {"max_speed": 0.25, "max_accel": 0.75, "pose_timeout": 0.3, "command_timeout": 0.4}
+ROBOTS3 = {
+    "count": 3,
+    "initial": [1.0, 1.0],
+    "accessible": [1],
+    "offsets": [[0.2, 0.0], [0.0, 0.2], [-0.2, 0.0]],
+}
+ETA3 = [[1.2, 1.0], [1.0, 1.2], [0.8, 1.0]]
+
+
+@pytest.mark.parametrize(
+    ("table", "require"),
+    [
+        ({"mode": "closed", "cmd_frame": "world"}, True),
+        ({"mode": "mirror", "cmd_frame": "body"}, True),  # headings come from the poses
+        ({"mode": "mirror", "cmd_frame": "world", "pose_topic": None}, False),
+    ],
+)
+def test_make_driver_builds_a_rosbridge_driver_from_its_table(
+    monkeypatch: pytest.MonkeyPatch, table: dict[str, Any], require: bool
+) -> None:
+    full = {
+        "kind": "rosbridge",
+        "url": "ws://10.0.0.2:9090",
+        "cmd_topic": "/r{i}/cmd",
+        **LIMITS,
+        **table,
+    }
+    b = _built(
+        monkeypatch,
+        full,
+        robots=ROBOTS3,
+        obstacles=[{"kind": "circle", "center": [3.0, 2.0], "radius": 0.1}],
+    )
+    initial = b.kwargs.pop("initial")
+    np.testing.assert_array_equal(initial, ETA3)
+    assert initial.dtype == np.float64
+    assert (b.count, b.args) == (3, ())
+    assert b.kwargs == {
+        "url": "ws://10.0.0.2:9090",
+        "cmd_topic": "/r{i}/cmd",
+        "pose_topic": table.get("pose_topic", "/robot{i}/pose"),
+        "cmd_frame": table["cmd_frame"],
+        "require_poses": require,
+        "n_obstacles": 1,
+        **LIMITS,
+    }
+
+
+@pytest.mark.parametrize(("mode", "require"), [("closed", True), ("mirror", False)])
+def test_make_driver_builds_a_udp_driver_from_its_table(
+    monkeypatch: pytest.MonkeyPatch, mode: str, require: bool
+) -> None:
+    table = {
+        "kind": "udp",
+        "mode": mode,
+        "host": "10.0.0.5",
+        "send_port": 7000,
+        "listen_host": "0.0.0.0",
+        "listen_port": 7001,
+        **LIMITS,
+    }
+    b = _built(monkeypatch, table, robots=ROBOTS3)
+    assert (b.count, b.args) == (3, ())
+    np.testing.assert_array_equal(b.kwargs.pop("initial"), ETA3)
+    assert b.kwargs == {
+        "host": "10.0.0.5",
+        "send_port": 7000,
+        "listen_host": "0.0.0.0",
+        "listen_port": 7001,
+        "require_poses": require,
+        "n_obstacles": 0,
+        **LIMITS,
+    }
+
+
+@pytest.mark.parametrize(
+    ("mode", "source", "require"),
+    [("closed", "serial", True), ("mirror", "udp", True), ("mirror", "none", False)],
+)
+def test_make_driver_builds_an_omni_serial_driver_from_its_table(
+    monkeypatch: pytest.MonkeyPatch, mode: str, source: str, require: bool
+) -> None:
+    table = {
+        "kind": "omni-serial",
+        "mode": mode,
+        "pose_source": source,
+        "port": "/dev/rfcomm3",
+        "baud": 57600,
+        "wheel_angles": [0.0, 90.0, 180.0, 270.0],
+        "wheel_radius": 0.03,
+        "base_radius": 0.08,
+        "listen_host": "0.0.0.0",
+        "listen_port": 7002,
+        **LIMITS,
+    }
+    b = _built(monkeypatch, table, robots=ROBOTS3)
+    assert (b.count, b.args) == (3, ())
+    np.testing.assert_array_equal(b.kwargs.pop("initial"), ETA3)
+    angles = b.kwargs.pop("wheel_angles")
+    np.testing.assert_allclose(angles, [0.0, math.pi / 2, math.pi, 3 * math.pi / 2], rtol=1e-15)
+    assert b.kwargs == {
+        "port": "/dev/rfcomm3",
+        "baud": 57600,
+        "wheel_radius": 0.03,
+        "base_radius": 0.08,
+        "pose_source": source,
+        "listen_host": "0.0.0.0",
+        "listen_port": 7002,
+        "require_poses": require,
+        "n_obstacles": 0,
+        **LIMITS,
+    }
+
+
+def test_make_driver_needs_a_driver_table() -> None:
+    from server.drivers import make_driver
+
+    with pytest.raises(
+        ValueError, match=r"^the scenario has no \[driver\] table: add one, e.g. kind = 'udp'$"
+    ):
+        make_driver(_scenario(None))
+
+
+def test_initial_poses_are_the_start_plus_the_offsets() -> None:
+    from server.drivers import initial_poses
+
+    s = _scenario(
+        None,
+        robots={
+            "count": 2,
+            "initial": [[1.0, 2.0], [3.0, 1.5]],
+            "accessible": [1],
+            "offsets": [[0.25, 0.0], [0.0, -0.5]],
+        },
+    )
+    eta = initial_poses(s)
+    assert eta.dtype == np.float64
+    assert eta.tolist() == [[1.25, 2.0], [3.0, 1.0]]
+
+
+def test_a_mirror_whose_driver_fails_to_start_closes_its_simulation(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import server.drivers as drivers
+    import server.simulation as simulation
+
+    closed: list[str] = []
+
+    class Sim(KinematicPlant):
+        def close(self) -> None:
+            closed.append("sim")
+
+    def no_driver(s: Scenario) -> Driver:
+        raise OSError("udp listen port 9871 is in use")
+
+    monkeypatch.setattr(simulation, "make_plant", lambda s: Sim(np.zeros((6, 2))))
+    monkeypatch.setattr(drivers, "make_driver", no_driver)
+    with pytest.raises(OSError, match="in use"):
+        make_plant_for(_scenario({"kind": "udp", "mode": "mirror"}))
+    assert closed == ["sim"]
