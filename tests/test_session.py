@@ -5,6 +5,7 @@ second). tests/test_robot_trials.py runs the same session through real servers."
 
 from __future__ import annotations
 
+import logging
 import socket
 from collections.abc import Iterator
 from typing import Any, cast
@@ -96,6 +97,9 @@ def test_rosbridge_robots_are_held_one_command_topic_each() -> None:
     assert held == resources(_table(kind="rosbridge", url="ws://10.0.0.2:9090"), 2)
     other = resources(_table(kind="rosbridge", url="ws://10.0.0.2:9090", cmd_topic="/b{i}/c"), 2)
     assert not held & other
+    assert resources(_table(kind="rosbridge", url="ws://lab-X"), 1) == {
+        "ws://lab-X /robot1/cmd_vel"
+    }
 
 
 def test_udp_robots_are_held_by_their_command_and_pose_addresses() -> None:
@@ -149,9 +153,15 @@ def udp_lab() -> Iterator[Lab]:
         yield lb
 
 
-def test_a_closed_session_starts_where_the_robots_are(udp_lab: Lab) -> None:
+def test_a_closed_session_starts_where_the_robots_are(
+    udp_lab: Lab, caplog: pytest.LogCaptureFixture
+) -> None:
     s = _scenario(udp_lab.table)  # the file says 1.5, 1.25; the robots stand at 1.0, 1.0
-    live = RobotSession.open(s, timeout=3.0)
+    with caplog.at_level(logging.INFO, logger="server.drivers.session"):
+        live = RobotSession.open(s, timeout=3.0)
+    assert [r.getMessage() for r in caplog.records] == [
+        f"{describe(cast(DriverTable, s.driver))}: ready (closed mode)"
+    ]
     try:
         assert live.mode == "closed" and live.plant is live.driver
         assert isinstance(live.driver, UdpDriver)
@@ -242,5 +252,7 @@ def test_robots_standing_outside_the_field_are_refused_and_released() -> None:
 
 
 def test_a_scenario_without_robots_has_nothing_to_connect_to() -> None:
-    with pytest.raises(ValueError, match=r"no \[driver\] table: nothing to connect to"):
+    with pytest.raises(
+        ValueError, match=r"^the scenario has no \[driver\] table: nothing to connect to$"
+    ):
         RobotSession.open(_scenario(None))

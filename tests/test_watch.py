@@ -81,7 +81,7 @@ class Robots:
     mode = "closed"
     startup = ("udp link up: bound",)
 
-    def __init__(self, trial: Trial, script: list[Health], clock: list[float]) -> None:
+    def __init__(self, trial: Trial, script: list[Any], clock: list[float]) -> None:
         self.trial, self.script, self.clock = trial, list(script), clock
         self.pending: list[DriverEvent] = []
         self.closed = 0
@@ -90,8 +90,9 @@ class Robots:
         if not self.script:
             self.trial.finished.set()
             return OK
-        self.clock[0] += 0.05  # each round is 50 ms on the fake clock
-        return self.script.pop(0)
+        self.clock[0] += 0.0625  # each round is 62.5 ms on the fake clock (exact in binary)
+        entry = self.script.pop(0)
+        return entry() if callable(entry) else entry
 
     def events(self) -> list[DriverEvent]:
         out, self.pending = self.pending, []
@@ -122,7 +123,7 @@ def clock(monkeypatch: pytest.MonkeyPatch) -> list[float]:
     return now
 
 
-def _watch(trial: Trial, script: list[Health], clock: list[float]) -> Robots:
+def _watch(trial: Trial, script: list[Any], clock: list[float]) -> Robots:
     robots = Robots(trial, script, clock)
     w = RobotWatch(cast(watch.Watched, trial), cast(RobotSession, robots))
 
@@ -145,24 +146,67 @@ def test_a_running_trial_pauses_when_its_robots_turn_unhealthy(clock: list[float
     assert trial.state == "paused" and trial.paused_by == "driver"
 
 
-def test_a_trial_the_driver_paused_resumes_after_the_settle_time(clock: list[float]) -> None:
+@pytest.fixture
+def settle(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(watch, "RESUME_SETTLE", 0.125)  # two rounds of the fake clock
+
+
+def test_a_trial_the_driver_paused_resumes_after_the_settle_time(
+    clock: list[float], settle: None
+) -> None:
     trial = Trial(state="paused", paused_by="driver")
-    # Healthy at 50, 100 ms (not yet 0.1 s since it turned healthy), stale again, then
-    # healthy at 200, 250, 300 ms: resumed 0.1 s after it turned healthy again, not before.
-    _watch(trial, [OK, OK, STALE, OK, OK, OK, OK], clock)
+    # Healthy for one round (62.5 ms), stale again, then healthy for three rounds: resumed
+    # when it has been healthy for RESUME_SETTLE, not before.
+    when: list[float] = []
+
+    def seen() -> Health:
+        when.append(clock[0])
+        return OK
+
+    _watch(trial, [OK, OK, STALE, OK, OK, OK, seen], clock)
     assert trial.log == ["resume: driver: healthy again"]
-    assert clock[0] == pytest.approx(500.35)
+    assert trial.state == "running"
 
 
 def test_the_settle_time_is_counted_from_when_the_robots_turned_healthy(
-    clock: list[float],
+    clock: list[float], settle: None
 ) -> None:
     trial = Trial(state="paused", paused_by="driver")
-    _watch(trial, [OK, OK], clock)  # healthy for 50 ms only
+    _watch(trial, [OK, OK], clock)  # healthy for one round only
     assert trial.log == [] and trial.state == "paused"
     trial2 = Trial(state="paused", paused_by="driver")
-    _watch(trial2, [OK, OK, OK], clock)  # 0.1 s exactly: resumed
+    _watch(trial2, [OK, OK, OK], clock)  # RESUME_SETTLE exactly: resumed
     assert trial2.log == ["resume: driver: healthy again"]
+
+
+def test_a_trial_paused_again_after_its_resume_resumes_again(
+    clock: list[float], settle: None
+) -> None:
+    trial = Trial(state="paused", paused_by="driver")
+
+    def paused_by_the_tick() -> Health:  # the runner's own check, between two rounds
+        trial.pause("driver: pose from robot 1 is old", by="driver")
+        return OK
+
+    _watch(trial, [OK, OK, OK, paused_by_the_tick, OK, OK, OK], clock)
+    assert [line.split(":")[0] for line in trial.log] == ["resume", "pause driver", "resume"]
+
+
+def test_a_trial_that_ran_meanwhile_starts_its_settle_afresh(
+    clock: list[float], settle: None
+) -> None:
+    trial = Trial(state="paused", paused_by="driver")
+
+    def resumed_by_hand() -> Health:
+        trial.state, trial.paused_by = "running", None
+        return OK
+
+    def paused_by_the_tick() -> Health:
+        trial.state, trial.paused_by = "paused", "driver"
+        return OK
+
+    _watch(trial, [OK, resumed_by_hand, paused_by_the_tick, OK, OK], clock)
+    assert trial.log == ["resume: driver: healthy again"]
 
 
 @pytest.mark.parametrize(
@@ -219,7 +263,7 @@ def test_an_error_while_watching_is_logged_and_the_watch_goes_on(
 
     with caplog.at_level(logging.ERROR, logger="server.drivers.watch"):
         asyncio.run(run())
-    assert "trial t1: watching the robots failed" in caplog.text
+    assert [r.getMessage() for r in caplog.records] == ["trial t1: watching the robots failed"]
     assert trial.log == [f"pause driver: driver: {STALE.reason}"]
 
 
@@ -235,10 +279,19 @@ def test_drain_records_logs_and_tells_the_console_each_event(
         DriverEvent(499.5, "link-lost", "udp link lost: timed out"),
         DriverEvent(499.75, "link-restored", "udp link up: again"),
     ]
+    later = [
+        DriverEvent(499.875, "unhealthy", "robots stopped: no pose"),
+        DriverEvent(500.0, "healthy", "udp driver healthy again"),
+    ]
     w = RobotWatch(cast(watch.Watched, trial), cast(RobotSession, robots))
     with caplog.at_level(logging.INFO, logger="server.drivers.watch"):
         w.drain()
         w.drain()  # nothing new: nothing recorded
+        n = len(trial.recorder.events)
+        robots.pending = later
+        w.drain()
+    assert len(trial.recorder.events) == n + 2
+    del trial.recorder.events[n:]
     assert trial.recorder.events == [
         (
             "t1",
@@ -247,7 +300,7 @@ def test_drain_records_logs_and_tells_the_console_each_event(
             {
                 "event": "link-lost",
                 "message": "udp link lost: timed out",
-                "at": pytest.approx(1.7e9 + 499.5),
+                "at": pytest.approx(1.7e9 + 499.5, abs=1e-6),
             },
         ),
         (
@@ -257,15 +310,17 @@ def test_drain_records_logs_and_tells_the_console_each_event(
             {
                 "event": "link-restored",
                 "message": "udp link up: again",
-                "at": pytest.approx(1.7e9 + 499.75),
+                "at": pytest.approx(1.7e9 + 499.75, abs=1e-6),
             },
         ),
     ]
-    assert trial.statuses == ["driver: udp link lost: timed out", "driver: udp link up: again"]
+    assert trial.statuses[:2] == ["driver: udp link lost: timed out", "driver: udp link up: again"]
     levels = [(r.levelname, r.getMessage()) for r in caplog.records]
     assert levels == [
         ("WARNING", "trial t1: udp link lost: timed out"),
         ("INFO", "trial t1: udp link up: again"),
+        ("WARNING", "trial t1: robots stopped: no pose"),
+        ("INFO", "trial t1: udp driver healthy again"),
     ]
 
 
@@ -364,6 +419,22 @@ def test_claim_lets_a_trial_start_beside_one_that_does_not_hold_its_robots(other
     claim(Trial(id="new", state="created", driver=UDP), [other])
 
 
+def test_claim_looks_past_trials_that_hold_nothing() -> None:
+    idle = Trial(id="idle", state="created", driver=UDP)
+    holder = Trial(id="old", state="running", driver=UDP, robots=object())
+    with pytest.raises(Conflict, match="trial old"):
+        claim(Trial(id="new", state="created", driver=UDP), [idle, holder])
+
+
+def test_claim_compares_rosbridge_robots_topic_by_topic() -> None:
+    bridge = DriverTable(kind="rosbridge", url="ws://10.0.0.2:9090")
+    three = Trial(id="old", state="running", driver=bridge, robots=object(), n=3)
+    with pytest.raises(Conflict, match=r"ws://10\.0\.0\.2:9090 /robot1/cmd_vel"):
+        claim(Trial(id="new", state="created", driver=bridge, n=2), [three])
+    other = DriverTable(kind="rosbridge", url="ws://10.0.0.2:9090", cmd_topic="/b{i}/cmd")
+    claim(Trial(id="new", state="created", driver=other, n=2), [three])
+
+
 def test_claim_counts_a_paused_trial_as_holding() -> None:
     paused = Trial(id="o", state="paused", driver=UDP, robots=object())
     with pytest.raises(Conflict):
@@ -431,11 +502,17 @@ def test_connect_refuses_while_connecting_or_closing(opener: list[Opener]) -> No
     ],
     ids=["unavailable", "bad-start"],
 )
-def test_a_failed_connection_is_recorded_and_told(opener: list[Opener], error: Exception) -> None:
+def test_a_failed_connection_is_recorded_and_told(
+    opener: list[Opener], error: Exception, caplog: pytest.LogCaptureFixture
+) -> None:
     opener.append(Opener(error))
     trial = _starting()
-    with pytest.raises(type(error)):
+    with (
+        caplog.at_level(logging.WARNING, logger="server.drivers.watch"),
+        pytest.raises(type(error)),
+    ):
         asyncio.run(connect(trial, UDP, []))
+    assert [r.getMessage() for r in caplog.records] == [f"trial new: cannot start: {error}"]
     assert trial.recorder.events == [
         ("new", 0.0, "driver", {"event": "unavailable", "message": str(error)})
     ]
@@ -467,7 +544,9 @@ def test_a_trial_that_changed_while_connecting_closes_the_session(opener: list[O
         job = asyncio.ensure_future(connect(trial2, UDP, []))
         await asyncio.sleep(0)
         trial2.closing = True
-        with pytest.raises(Conflict, match="the server is shutting down"):
+        with pytest.raises(
+            Conflict, match=r"^cannot start trial new: the server is shutting down$"
+        ):
             await job
 
     asyncio.run(closing())

@@ -114,7 +114,7 @@ def wheel_matrix(
     """
     a = np.asarray(wheel_angles, dtype=np.float64)
     if a.ndim != 1 or len(a) not in (3, 4):
-        raise ValueError(f"wheel_angles: 3 or 4 angles (rad), got {list(np.ravel(a))}")
+        raise ValueError(f"wheel_angles: 3 or 4 angles (rad), got {np.ravel(a).tolist()}")
     if not (wheel_radius > 0 and base_radius > 0):
         raise ValueError(
             f"wheel_radius and base_radius must be > 0 (m), got {wheel_radius!r}, {base_radius!r}"
