@@ -217,12 +217,18 @@ def test_the_driver_zeroes_first_sends_each_command_and_zeroes_last(bridge: Brid
             first["seq"] == 1 and [(r["vx"], r["vy"]) for r in first["robots"]] == [(0.0, 0.0)] * 2
         )
         d.step(np.array([[0.1, 0.0], [0.0, -0.1]]), 0.02)
+        before = []
         msg, _ = bridge.next()
-        assert msg["seq"] == 2 and msg["t"] >= 0.0 and msg["frame"] == "world"
+        while msg["robots"][0]["vx"] == 0.0 and len(before) < 5:  # the start's zeroes
+            before.append(msg)
+            msg, _ = bridge.next()
+        assert all(r["vx"] == r["vy"] == 0.0 for m in before for r in m["robots"])
+        assert msg["seq"] == 2 + len(before) and msg["t"] >= 0.0 and msg["frame"] == "world"
         assert [(r["id"], r["vx"], r["vy"]) for r in msg["robots"]] == [
             (1, 0.1, 0.0),
             (2, 0.0, -0.1),
         ]
+        sent = msg["seq"]
         assert d.flush(1.0)
         assert (
             repr(d)
@@ -240,7 +246,7 @@ def test_the_driver_zeroes_first_sends_each_command_and_zeroes_last(bridge: Brid
         last = msg
         bridge.sock.settimeout(0.2)
     assert all(r["vx"] == r["vy"] == 0.0 for r in last["robots"])
-    assert seqs == sorted(seqs) and seqs[0] == 3
+    assert seqs == sorted(seqs) and seqs[0] == sent + 1
 
 
 def test_the_latest_command_is_sent_again_every_keepalive(bridge: Bridge) -> None:
