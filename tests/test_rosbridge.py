@@ -154,10 +154,12 @@ def test_world_frame_commands_are_published_as_they_are(peer: RosbridgePeer) -> 
         assert d.wait_ready(3.0).ok
         d.step(np.array([[0.1, -0.05], [0.0, 0.2]]), 0.01)
         assert d.flush(1.0)
-        assert wait_for(lambda: len(peer.received("publish")) >= 4)
-        last = {m["topic"]: m["msg"] for m in peer.received("publish")}
-        assert last["/robot1/cmd_vel"] == twist(0.1, -0.05)
-        assert last["/robot2/cmd_vel"] == twist(0.0, 0.2)
+        want = {"/robot1/cmd_vel": twist(0.1, -0.05), "/robot2/cmd_vel": twist(0.0, 0.2)}
+
+        def last() -> dict[str, Any]:
+            return {m["topic"]: m["msg"] for m in peer.received("publish")}
+
+        assert wait_for(lambda: last() == want), last()
         np.testing.assert_allclose(d.headings(), [0.5, -1.0], atol=1e-9)
 
 

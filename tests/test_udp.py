@@ -159,14 +159,34 @@ def test_the_listener_stores_good_poses_and_counts_bad_datagrams(
 ) -> None:
     pl, got, _ = listener
     assert pl.address[0] == "127.0.0.1" and pl.address[1] > 0
+    assert (pl.bad_datagrams, pl.last_error) == (0, "")
+    time.sleep(0.12)  # a few read timeouts: the listener keeps listening through them
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        tx.sendto(b"[1]", pl.address)
         tx.sendto(b"garbage", pl.address)
         tx.sendto(
             b'{"type": "poses", "robots": [{"id": 2, "x": 1, "y": 2, "theta": 3}]}', pl.address
         )
         assert wait_for(lambda: bool(got))
     assert got == [(1, 1.0, 2.0, 3.0)]
-    assert pl.bad_datagrams == 1 and pl.last_error.startswith("a pose datagram is JSON")
+    assert pl.bad_datagrams == 2 and pl.last_error.startswith("a pose datagram is JSON")
+
+
+def test_the_listener_survives_a_failing_socket(
+    listener: tuple[PoseListener, list[tuple[Any, ...]], threading.Event],
+) -> None:
+    pl, got, _ = listener
+    address = pl.address
+    pl.sock.close()  # every read now fails
+    assert wait_for(lambda: pl.last_error.startswith("receiving poses failed: "))
+    fresh = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    fresh.bind(address)
+    fresh.settimeout(0.05)
+    pl.sock = fresh  # the link comes back: the listener reads again
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        tx.sendto(b'{"type": "poses", "robots": [{"id": 1, "x": 1, "y": 1}]}', address)
+        assert wait_for(lambda: bool(got))
+    assert got == [(0, 1.0, 1.0, None)]
 
 
 def test_a_port_in_use_is_named_with_its_errno() -> None:
@@ -223,7 +243,8 @@ def test_the_driver_zeroes_first_sends_each_command_and_zeroes_last(bridge: Brid
             before.append(msg)
             msg, _ = bridge.next()
         assert all(r["vx"] == r["vy"] == 0.0 for m in before for r in m["robots"])
-        assert msg["seq"] == 2 + len(before) and msg["t"] >= 0.0 and msg["frame"] == "world"
+        assert msg["seq"] == 2 + len(before) and msg["frame"] == "world"
+        assert 0.0 <= msg["t"] < 5.0  # seconds since the driver started
         assert [(r["id"], r["vx"], r["vy"]) for r in msg["robots"]] == [
             (1, 0.1, 0.0),
             (2, 0.0, -0.1),
@@ -247,6 +268,7 @@ def test_the_driver_zeroes_first_sends_each_command_and_zeroes_last(bridge: Brid
         bridge.sock.settimeout(0.2)
     assert all(r["vx"] == r["vy"] == 0.0 for r in last["robots"])
     assert seqs == sorted(seqs) and seqs[0] == sent + 1
+    assert [e for e in d.events() if e.kind == "error"] == []  # the last zero left cleanly
 
 
 def test_the_latest_command_is_sent_again_every_keepalive(bridge: Bridge) -> None:
@@ -280,16 +302,40 @@ def test_poses_sent_to_the_driver_are_its_measured_positions(bridge: Bridge) -> 
 
 def test_a_failing_send_takes_the_link_down_and_a_good_one_brings_it_back() -> None:
     with UdpDriver(1, send_port=1, listen_port=0, require_poses=False, keepalive=0.01) as d:
+        d.events()
         d.target = ("127.0.0.1", 0)  # port 0: every sendto fails (EINVAL)
         assert wait_for(lambda: not d.health().link)
         assert d.health().reason == (
             "link lost: sending to 127.0.0.1:0 failed: [Errno 22] Invalid argument"
         )
+        time.sleep(0.1)  # retried with backoff meanwhile: still down
+        assert not d.health().link
         d.target = ("127.0.0.1", 9)
         assert wait_for(lambda: d.health().link)
-        kinds = [e.kind for e in d.events()]
-        assert kinds.count("link-lost") == 1 and kinds[-1] in ("link-restored", "healthy")
-        assert any(e for e in kinds if e == "link-restored")
+        events = [(e.kind, e.message) for e in d.events()]
+        assert [k for k, _ in events].count("link-lost") == 1
+        assert ("link-restored", "udp link up: sending to 127.0.0.1:9") in events
+
+
+def test_commands_go_to_the_documented_port_by_default() -> None:
+    import inspect
+
+    with UdpDriver(1, listen_port=0) as d:
+        assert d.target == ("127.0.0.1", 9870)
+    assert inspect.signature(UdpDriver).parameters["listen_port"].default == 9871
+
+
+def test_a_bridge_that_is_not_there_yet_does_not_deafen_the_driver() -> None:
+    # Sending to a closed port on this host makes the kernel report "connection refused" on
+    # the driver's socket; the listener must go on receiving poses.
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as closed:
+        closed.bind(("127.0.0.1", 0))
+        port = closed.getsockname()[1]
+    with UdpDriver(1, send_port=port, listen_port=0, keepalive=0.005) as d:
+        time.sleep(0.1)  # many refused sends meanwhile
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            tx.sendto(b'{"type": "poses", "robots": [{"id": 1, "x": 1, "y": 1}]}', d.address)
+            assert wait_for(lambda: d.health().ok)
 
 
 def test_the_link_is_up_once_the_socket_is_bound() -> None:
