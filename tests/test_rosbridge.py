@@ -150,7 +150,9 @@ def _inject(peer: RosbridgePeer, *messages: Any) -> None:
 
 
 def test_world_frame_commands_are_published_as_they_are(peer: RosbridgePeer) -> None:
-    with RosbridgeDriver(2, url=peer.url, cmd_frame="world", max_accel=1e6) as d:
+    # A keepalive far longer than the test: the command goes out because the tick wakes the
+    # sender, not because the keepalive came round.
+    with RosbridgeDriver(2, url=peer.url, cmd_frame="world", max_accel=1e6, keepalive=30.0) as d:
         assert d.wait_ready(3.0).ok
         d.step(np.array([[0.1, -0.05], [0.0, 0.2]]), 0.01)
         assert d.flush(1.0)
@@ -159,7 +161,7 @@ def test_world_frame_commands_are_published_as_they_are(peer: RosbridgePeer) -> 
         def last() -> dict[str, Any]:
             return {m["topic"]: m["msg"] for m in peer.received("publish")}
 
-        assert wait_for(lambda: last() == want), last()
+        assert wait_for(lambda: last() == want, 1.0), last()
         np.testing.assert_allclose(d.headings(), [0.5, -1.0], atol=1e-9)
 
 
@@ -174,11 +176,12 @@ def test_the_link_up_event_says_what_was_set_up(peer: RosbridgePeer) -> None:
         assert [(m["id"], m["queue_length"]) for m in subs] == [("hrn-sub-1", 1), ("hrn-sub-2", 1)]
         assert [m["id"] for m in peer.received("advertise")] == ["hrn-adv-1", "hrn-adv-2"]
     ops = peer.received()
-    assert [(m["op"], m["id"]) for m in ops if m["op"] in ("unsubscribe", "unadvertise")] == [
-        ("unsubscribe", "hrn-sub-1"),
-        ("unsubscribe", "hrn-sub-2"),
-        ("unadvertise", "hrn-adv-1"),
-        ("unadvertise", "hrn-adv-2"),
+    undo = [m for m in ops if m["op"] in ("unsubscribe", "unadvertise")]
+    assert undo == [
+        {"op": "unsubscribe", "id": "hrn-sub-1", "topic": "/robot1/pose"},
+        {"op": "unsubscribe", "id": "hrn-sub-2", "topic": "/robot2/pose"},
+        {"op": "unadvertise", "id": "hrn-adv-1", "topic": "/robot1/cmd_vel"},
+        {"op": "unadvertise", "id": "hrn-adv-2", "topic": "/robot2/cmd_vel"},
     ]
 
 
@@ -189,12 +192,15 @@ def test_bad_messages_are_counted_and_the_latest_problem_kept(peer: RosbridgePee
         _inject(
             peer,
             "not json",
+            "{nor this",
             "[1, 2]",
             {"op": "publish", "topic": "/elsewhere", "msg": {}},  # not ours: ignored
-            {"op": "status", "level": "info", "msg": "fine"},  # not a problem
             {"op": "publish", "topic": "/robot2/pose", "msg": {"pose": {}}},
+            {"op": "status", "level": "info", "msg": "fine"},  # not a problem
+            {"op": "other", "level": "error", "msg": "not a status"},
         )
-        assert wait_for(lambda: d.bad_messages == 3)
+        assert wait_for(lambda: d.bad_messages == 4)
+        time.sleep(0.02)
         assert d.last_error.startswith("expected a geometry_msgs/PoseStamped")
         _inject(peer, {"op": "status", "level": "warning", "msg": "topic gone"})
         assert wait_for(lambda: d.last_error == "rosbridge warning: topic gone")
@@ -205,7 +211,11 @@ def test_bad_messages_are_counted_and_the_latest_problem_kept(peer: RosbridgePee
             {"op": "publish", "topic": "/robot2/pose", "msg": pose_stamped(3.0, 2.0, 0.1, 0.0)},
         )
         assert wait_for(lambda: d.poses()[1].tolist() == [3.0, 2.0])
-        assert d.bad_messages == 3 and d.poses()[0].tolist() == pytest.approx([1.0, 1.0])
+        assert d.bad_messages == 4 and d.poses()[0].tolist() == pytest.approx([1.0, 1.0])
+        big = {"op": "status", "level": "warning", "msg": "x" * 2_000_000}  # 2 MB: accepted
+        _inject(peer, big)
+        assert wait_for(lambda: d.last_error.startswith("rosbridge warning: xxx"))
+        assert d.health().link
 
 
 def test_robots_that_cannot_be_reached_are_a_lost_link_naming_the_url() -> None:
@@ -234,6 +244,35 @@ def test_a_closed_connection_is_lost_then_found_again(peer: RosbridgePeer) -> No
         assert peer.connections == 2
         kinds = [e.kind for e in d.events()]
         assert "link-lost" in kinds and "link-restored" in kinds
+
+
+def test_the_latest_command_is_published_again_every_keepalive(peer: RosbridgePeer) -> None:
+    with RosbridgeDriver(2, url=peer.url, cmd_frame="world", max_accel=1e6, keepalive=0.01) as d:
+        assert d.wait_ready(3.0).ok
+        d.step(np.array([[0.05, 0.0], [0.0, 0.05]]), 0.01)
+        assert d.flush(1.0)
+
+        def repeats() -> int:
+            mine = [m for m in peer.received("publish") if m["msg"] == twist(0.05, 0.0)]
+            return len(mine)
+
+        assert wait_for(lambda: repeats() >= 5, 2.0)  # one step, many publishes
+        assert d.health().link
+
+
+def test_the_default_url_is_rosbridges_own_port() -> None:
+    with RosbridgeDriver(1, require_poses=False, pose_topic=None, cmd_frame="world") as d:
+        assert d.url == "ws://127.0.0.1:9090"
+
+
+def test_a_bridge_that_never_answers_times_out_naming_the_url() -> None:
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        url = f"ws://127.0.0.1:{silent.getsockname()[1]}"
+        with RosbridgeDriver(1, url=url, require_poses=False, connect_timeout=0.05) as d:
+            assert wait_for(lambda: d.last_error != "")
+            assert d.last_error == f"{url}: timed out connecting"
 
 
 def test_close_while_connecting_returns_at_once() -> None:

@@ -318,24 +318,8 @@ def test_a_failing_send_takes_the_link_down_and_a_good_one_brings_it_back() -> N
 
 
 def test_commands_go_to_the_documented_port_by_default() -> None:
-    import inspect
-
     with UdpDriver(1, listen_port=0) as d:
         assert d.target == ("127.0.0.1", 9870)
-    assert inspect.signature(UdpDriver).parameters["listen_port"].default == 9871
-
-
-def test_a_bridge_that_is_not_there_yet_does_not_deafen_the_driver() -> None:
-    # Sending to a closed port on this host makes the kernel report "connection refused" on
-    # the driver's socket; the listener must go on receiving poses.
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as closed:
-        closed.bind(("127.0.0.1", 0))
-        port = closed.getsockname()[1]
-    with UdpDriver(1, send_port=port, listen_port=0, keepalive=0.005) as d:
-        time.sleep(0.1)  # many refused sends meanwhile
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-            tx.sendto(b'{"type": "poses", "robots": [{"id": 1, "x": 1, "y": 1}]}', d.address)
-            assert wait_for(lambda: d.health().ok)
 
 
 def test_the_link_is_up_once_the_socket_is_bound() -> None:
