@@ -19,6 +19,8 @@ from server.drivers.omni_serial import (
     DEFAULT_WHEEL_ANGLES,
     KIND_POSE,
     KIND_WHEELS,
+    READ_TIMEOUT,
+    WRITE_TIMEOUT,
     FrameDecoder,
     FrameError,
     OmniSerialDriver,
@@ -69,6 +71,14 @@ def test_the_wheel_matrix_rows_are_minus_sine_cosine_and_the_base_radius() -> No
         (((0.0, 1.0, 2.0),), 0.02, 0.05, "wheel_angles: 3 or 4 angles (rad), got [0.0, 1.0, 2.0]"),
         (THREE, 0.0, 0.05, "wheel_radius and base_radius must be > 0 (m), got 0.0, 0.05"),
         (THREE, 0.02, -1.0, "wheel_radius and base_radius must be > 0 (m), got 0.02, -1.0"),
+        (THREE, 0.02, 0.0, "wheel_radius and base_radius must be > 0 (m), got 0.02, 0.0"),
+        (
+            (0.1, 0.1 + math.pi, 0.1 + 2 * math.pi),
+            0.02,
+            0.05,
+            "wheels at [5.73, 185.73, 365.73] degrees cannot move the base in every direction "
+            "(the wheel matrix has rank < 3)",
+        ),
         (
             (0.0, math.pi, 2 * math.pi),
             0.02,
@@ -187,6 +197,8 @@ def test_decode_checks_the_crc_naming_both() -> None:
     with pytest.raises(FrameError) as err:
         decode(bytes(f))
     assert str(err.value) == f"bad checksum: expected {want:#04x}, got {f[-1]:#04x}"
+    full = decode(encode(KIND_WHEELS, 9, [float(k) for k in range(16)]))
+    assert full.values == tuple(float(k) for k in range(16))  # MAX_VALUES values fit
     frame = decode(encode_wheels(255, [0.5, -0.25, 16.0]))
     assert (frame.kind, frame.robot, frame.values) == (KIND_WHEELS, 255, (0.5, -0.25, 16.0))
     assert all(type(v) is float for v in frame.values)
@@ -200,6 +212,20 @@ def test_the_stream_decoder_keeps_a_frame_split_over_reads() -> None:
     assert frame.robot == 4 and frame.values == (1.0, 2.0, 0.5)
     (again,) = d.feed(f[1:])
     assert again == frame and d.errors == 0
+
+
+def test_the_stream_decoder_takes_the_longest_frame() -> None:
+    d = FrameDecoder()
+    (frame,) = d.feed(encode(KIND_POSE, 2, [0.5] * 16))
+    assert len(frame.values) == 16 and d.errors == 0
+
+
+def test_a_header_with_a_bad_kind_does_not_hold_back_the_next_frame() -> None:
+    d = FrameDecoder()
+    # 0xa5, an unknown kind, and a length byte that would mean 5 values (25 bytes): not a
+    # frame, so the valid frame right after it comes out at once.
+    frames = d.feed(b"\xa5\x41\x01\x05" + encode_wheels(3, [1.0]))
+    assert [f.robot for f in frames] == [3] and d.errors == 1
 
 
 def test_the_stream_decoder_drops_noise_and_counts_each_refused_frame() -> None:
@@ -268,6 +294,10 @@ def test_the_driver_writes_zero_first_then_each_command_as_wheel_speeds() -> Non
             encode_wheels(i + 1, row) for i, row in enumerate(want.tolist())
         )
         assert repr(d) == "OmniSerialDriver(count=2, port='loop://', baud=57600)"
+        ser = d._ser
+        assert ser is not None and ser.baudrate == 57600
+        assert (ser.timeout, ser.write_timeout) == (READ_TIMEOUT, WRITE_TIMEOUT)
+        assert d.bad_frames == 0
         assert d.pose_address is None
         assert d.wheel_angles == THREE and d.pose_source == "none"
 
@@ -300,9 +330,10 @@ def test_pose_frames_on_the_port_are_the_measured_poses_and_headings() -> None:
 
 
 def test_poses_can_come_by_udp_from_a_tracker() -> None:
-    with OmniSerialDriver(1, "loop://", pose_source="udp", listen_port=0) as d:
+    with OmniSerialDriver(1, "loop://", pose_source="udp") as d:
         addr = d.pose_address
         assert addr is not None and addr[0] == "127.0.0.1"
+        assert addr[1] >= 1024  # by default any free port
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
             poses = {
                 "type": "poses",
@@ -354,3 +385,17 @@ def test_close_writes_zero_last_and_closes_the_port() -> None:
         ser = d._ser
         assert ser is not None
     assert d._ser is None and not ser.is_open
+
+
+def test_the_crc_table_gives_the_published_check_value() -> None:
+    # The table is built at import; build it again here, where a test can see it, and run
+    # CRC-8/SMBUS's published check ("123456789" -> 0xF4) and its first entries through it.
+    from server.drivers.omni_serial import _crc8_table
+
+    table = _crc8_table()
+    assert len(table) == 256 and all(0 <= v <= 0xFF for v in table)
+    crc = 0
+    for byte in b"123456789":
+        crc = table[crc ^ byte]
+    assert crc == 0xF4
+    assert table[:4] == (0x00, 0x07, 0x0E, 0x09) and table[0x80] == 0x89 and table[0xFF] == 0xF3
