@@ -299,6 +299,18 @@ def test_a_start_away_from_initial_fails_a_simulated_plant_and_warns_for_a_real_
             "obstacle in both",
         ),
     ],
+    ids=[
+        "not-contacts",
+        "2-d",
+        "a-list",
+        "float-events",
+        "int-time",
+        "short-time",
+        "obstacles",
+        "float-obstacle-events",
+        "int-obstacle-time",
+        "obstacle-lengths",
+    ],
 )
 def test_bad_contacts_are_named(
     contacts: Callable[[], Any], n_obstacles: int | None, message: str

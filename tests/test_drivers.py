@@ -294,7 +294,9 @@ def test_close_sends_zero_last_and_refuses_more(memory: tuple[MemoryDriver, Cloc
 
 
 @pytest.mark.parametrize(
-    "bad", [np.full((3, 2), math.nan), np.zeros((2, 2)), [[0.1, 0.0]] * 3], ids=str
+    "bad",
+    [np.full((3, 2), math.nan), np.zeros((2, 2)), [[0.1, 0.0]] * 3],
+    ids=["nan", "wrong-shape", "a-list"],
 )
 def test_an_exception_in_step_zeroes_the_robots_first(
     memory: tuple[MemoryDriver, Clock], bad: Any
