@@ -5,6 +5,7 @@ real I/O thread (MemoryDriver) and with each protocol's peer."""
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
@@ -73,6 +74,7 @@ def test_backoff_doubles_up_to_its_top_and_starts_again_after_a_reset() -> None:
         (0, {}, "count must be >= 1 robot, got 0"),
         (1, {"pose_timeout": 0.0}, "pose_timeout must be > 0 (s), got 0.0"),
         (1, {"command_timeout": -1.0}, "command_timeout must be > 0 (s), got -1.0"),
+        (1, {"command_timeout": 0.0}, "command_timeout must be > 0 (s), got 0.0"),
         (1, {"pose_timeout": math.nan}, "pose_timeout must be > 0 (s), got nan"),
     ],
 )
@@ -89,6 +91,13 @@ def test_settings_are_kept_as_given() -> None:
     c = ClockRobots(ETA, FakeTime(), n_obstacles=2).contacts()
     assert c.robot_events.shape == (3,) and c.obstacle_events.shape == (2,)
     assert not c.robot_events.any()
+
+
+def test_a_driver_senses_no_obstacle_unless_told_how_many_there_are() -> None:
+    with Silent() as d:
+        assert d.contacts().obstacle_events.shape == (0,)
+        h = d.health()
+        assert h.link is False and h.as_dict()["link"] is False
 
 
 def test_poses_start_at_zero_or_at_the_initial_positions() -> None:
@@ -194,6 +203,22 @@ def test_health_changes_are_events_once_each(caplog: pytest.LogCaptureFixture) -
     assert levels[1][0] == "WARNING"  # after it was healthy: an alarm
 
 
+def test_a_driver_healthy_from_the_start_reports_no_health_change() -> None:
+    d, _ = robots()
+    assert d.health().ok
+    assert [e.kind for e in d.events()] == ["link-restored"]
+
+
+def test_the_event_log_keeps_the_newest_thousand_events() -> None:
+    d, clock = robots()
+    d.events()
+    for k in range(1200):
+        d._event("error", f"event {k}")
+    events = d.events()
+    assert len(events) == 1000
+    assert (events[0].message, events[-1].message) == ("event 200", "event 1199")
+
+
 def test_events_carry_the_clock_time() -> None:
     d, clock = robots()
     d.events()
@@ -211,15 +236,21 @@ def test_a_link_lost_is_one_event_and_a_link_restored_another(
     with caplog.at_level(logging.DEBUG, logger="server.drivers.base"):
         d._link_down("timed out")
         d._link_down("connection refused")  # still down: logged, not an event
-        d._link_down("connection refused")
+        d._link_down("connection refused")  # the same again: not even logged
+        d._link_down("connection reset")
         d._link_up("again")
         d._link_up("again")  # already up: nothing
     assert [(e.kind, e.message) for e in d.events()] == [
         ("link-lost", "clocked link lost: timed out"),
         ("link-restored", "clocked link up: again"),
     ]
-    debug = [r.getMessage() for r in caplog.records if r.levelname == "DEBUG"]
-    assert debug == ["clocked driver: still down: connection refused"]
+    logged = [(r.levelname, r.getMessage()) for r in caplog.records]
+    assert logged == [
+        ("WARNING", "clocked driver: link lost: timed out"),
+        ("DEBUG", "clocked driver: still down: connection refused"),
+        ("DEBUG", "clocked driver: still down: connection reset"),
+        ("INFO", "clocked driver: link up: again"),
+    ]
 
 
 # -- commands ----------------------------------------------------------------------------------
@@ -307,6 +338,8 @@ def test_a_lost_link_zeroes_the_slot_so_a_reconnection_starts_from_rest() -> Non
     d._link_down("gone")
     assert not d._take_command()[1].any()
     d._link_up("back")
+    _, cmd = d._take_command()  # before the next tick: zero, not what was sent before
+    assert cmd.tolist() == [[0.0, 0.0]] * 3
     d.step(V, 0.01)
     np.testing.assert_allclose(np.abs(d.received[-1]).max(), 0.01)
 
@@ -331,8 +364,21 @@ def test_flush_says_whether_the_command_left() -> None:
         s.send(np.zeros((2, 2)))
         assert not s.flush(0.02)  # nothing takes it: False after the timeout
         s._link_down("gone")
-        assert not s.flush(5.0)  # the link is down: False at once
+        # The link is down: False at once, though the command is marked sent a moment later.
+        late = threading.Timer(0.3, s._mark_sent, args=(s._cmd_seq,))
+        late.start()
+        assert not s.flush(5.0)
+        late.join()
         s.take = True
+
+
+def test_wait_ready_waits_for_the_robots_to_turn_healthy() -> None:
+    with Silent() as s:
+        later = threading.Timer(0.05, s._link_up, args=("late",))
+        later.start()
+        h = s.wait_ready(5.0)
+        later.join()
+        assert h.ok
 
 
 def test_wait_ready_returns_the_health_healthy_or_not() -> None:
@@ -371,6 +417,32 @@ def test_close_stops_and_joins_the_io_threads() -> None:
     assert ended.is_set() and not s._threads[0].is_alive() and s.released == 1
 
 
+def test_a_thread_that_will_not_stop_is_logged_and_left(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    from server.drivers import base
+
+    monkeypatch.setattr(base, "JOIN_TIMEOUT", 0.05)
+    release = threading.Event()
+    s = Silent()
+    s._start(functools.partial(release.wait, 5.0))  # ignores the stop: no __name__ either
+    assert s._threads[0].name == "silent-driver-io"
+    with caplog.at_level(logging.ERROR, logger="server.drivers.base"):
+        s.close()
+    release.set()
+    s._threads[0].join(2.0)
+    assert [r.getMessage() for r in caplog.records] == [
+        "silent driver: I/O thread silent-driver-io did not stop"
+    ]
+    assert s.released == 1
+
+
+def test_sleep_says_whether_the_driver_is_stopping() -> None:
+    with Silent() as s:
+        assert s._sleep(0.001) is False
+    assert s._sleep(5.0) is True  # closed: at once
+
+
 def test_an_io_thread_that_fails_takes_the_link_down_and_says_why(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
@@ -390,7 +462,7 @@ def test_an_io_thread_that_fails_takes_the_link_down_and_says_why(
         ]
         h = s.health()
         assert not h.ok and h.reason == "link lost: I/O thread failed: RuntimeError('boom')"
-        assert "silent driver: I/O thread failed" in caplog.text
+        assert [r.getMessage() for r in caplog.records] == ["silent driver: I/O thread failed"]
 
 
 def test_wait_command_returns_at_once_when_a_newer_command_is_there() -> None:
