@@ -210,7 +210,7 @@ def test_a_driver_healthy_from_the_start_reports_no_health_change() -> None:
 
 
 def test_the_event_log_keeps_the_newest_thousand_events() -> None:
-    d, clock = robots()
+    d, _ = robots()
     d.events()
     for k in range(1200):
         d._event("error", f"event {k}")
