@@ -176,6 +176,18 @@ def test_robot_driven_into_a_wall_stops_at_it(
     assert plant.contacts().wall_events == 1
 
 
+@pytest.mark.parametrize(
+    ("start", "direction"),
+    [((0.5, 0.5), (-1, 0)), ((3.0, 0.5), (1, 0)), ((0.5, 0.5), (0, -1)), ((0.5, 2.0), (0, 1))],
+)
+def test_the_walls_close_the_field_near_its_corners(
+    start: tuple[float, float], direction: tuple[int, int]
+) -> None:
+    track = drive(one(*start), [direction], 3.0)[:, 0]
+    x, y = track[:, 0], track[:, 1]
+    assert (x > 0).all() and (x < W).all() and (y > 0).all() and (y < H).all()
+
+
 @pytest.mark.parametrize("x0", [1.0, 1.0037])
 def test_robot_driven_into_a_thin_segment_stops_at_it(x0: float) -> None:
     wall = Segment(kind="segment", a=(1.75, 0.5), b=(1.75, 2.0), thickness=0.02)
@@ -406,6 +418,38 @@ def test_bad_dt_is_refused(dt: float) -> None:
     with pytest.raises(ValueError, match="dt"):
         plant.step(np.zeros((1, 2)), dt)
     np.testing.assert_array_equal(plant.poses(), [[1.0, 1.0]])
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"radius": math.inf}, "radius must be a positive finite number (m), got inf"),
+        ({"width": math.inf}, "width must be a positive finite number (m), got inf"),
+        ({"height": 0.0}, "height must be a positive finite number (m), got 0.0"),
+        ({"max_speed": math.inf}, "max_speed must be positive and finite (m/s), got inf"),
+        ({"travel": 0.0}, "travel must be positive and finite (m), got 0.0"),
+        ({"travel": math.inf}, "travel must be positive and finite (m), got inf"),
+        ({"max_substeps": 0}, "max_substeps must be >= 1, got 0"),
+        ({"grace": -0.1}, "grace must be >= 0 and finite (s), got -0.1"),
+        ({"grace": math.inf}, "grace must be >= 0 and finite (s), got inf"),
+    ],
+)
+def test_each_bad_setting_is_refused_with_its_limit(kw: dict[str, float], message: str) -> None:
+    args: dict[str, float] = {"radius": R, "width": W, "height": H, **kw}
+    with pytest.raises(ValueError) as err:
+        PymunkPlant(np.ones((1, 2)), **args)  # type: ignore[arg-type]
+    assert str(err.value) == message
+
+
+def test_the_smallest_settings_are_allowed() -> None:
+    plant = PymunkPlant(np.ones((1, 2)), R, W, H, max_substeps=1, grace=0.0)
+    np.testing.assert_allclose(plant.step(np.array([[0.05, 0.0]]), DT), [[1.0005, 1.0]])
+
+
+def test_non_finite_starts_are_refused_saying_so() -> None:
+    with pytest.raises(ValueError) as err:
+        PymunkPlant(np.array([[1.0, math.inf]]), R, W, H)
+    assert str(err.value) == "initial positions must be finite numbers (m)"
 
 
 @pytest.mark.parametrize(
