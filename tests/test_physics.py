@@ -360,6 +360,35 @@ def test_obstacle_and_robot_contacts_are_attributed() -> None:
     assert c.as_dict()["total_events"] == 3
 
 
+def test_an_obstacle_counts_its_time_while_any_robot_touches_it() -> None:
+    box = Box(kind="box", min=(1.5, 1.0), max=(2.0, 1.5))
+    start = np.array([[1.3, 1.25], [2.2, 1.25]])  # 0.14 m from the box on either side
+    plant = PymunkPlant(start, R, W, H, [Circle(kind="circle", center=(3.0, 2.0), radius=0.1), box])
+    drive(plant, [[0.2, 0.0], [-0.2, 0.0]], 1.0)  # both pressed on the box from t ~ 0.7 s
+    c = plant.contacts()
+    assert c.obstacle_events.tolist() == [0, 2]
+    np.testing.assert_allclose(c.obstacle_time, [0.0, 0.3], atol=0.02)
+    drive(plant, [[-0.2, 0.0], [-0.2, 0.0]], 1.0)  # robot 1 leaves, robot 2 keeps pushing
+    np.testing.assert_allclose(c.obstacle_time, [0.0, 1.3], atol=0.02)
+    np.testing.assert_allclose(c.robot_time, [0.3, 1.3], atol=0.02)
+    drive(plant, [[0.0, 0.0], [0.2, 0.0]], 1.0)  # robot 2 leaves too: the clock stops
+    np.testing.assert_allclose(c.obstacle_time, [0.0, 1.3], atol=0.02)
+    assert c.wall_events == 0 and c.robot_robot_events == 0
+
+
+def test_the_walls_count_their_time_while_any_robot_touches_them() -> None:
+    start = np.array([[0.2, 1.0], [0.2, 2.0]])  # 0.14 m from the left wall
+    plant = PymunkPlant(start, R, W, H)
+    drive(plant, [[-0.2, 0.0], [-0.2, 0.0]], 1.0)
+    c = plant.contacts()
+    assert c.wall_events == 2
+    np.testing.assert_allclose(c.wall_time, 0.3, atol=0.02)
+    drive(plant, [[0.2, 0.0], [-0.2, 0.0]], 1.0)  # robot 1 leaves, robot 2 stays
+    np.testing.assert_allclose(c.wall_time, 1.3, atol=0.02)
+    drive(plant, [[0.0, 0.0], [0.2, 0.0]], 1.0)
+    np.testing.assert_allclose(c.wall_time, 1.3, atol=0.02)
+
+
 # -- halt and close ------------------------------------------------------------------------
 
 
