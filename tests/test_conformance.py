@@ -75,6 +75,11 @@ def test_a_wrapper_is_named_with_what_it_wraps() -> None:
     assert protocol.detail == "Paced(Plant) has every member of Plant"
 
 
+def test_a_single_robot_plant_keeps_the_contract() -> None:
+    outcomes = check_plant(KinematicPlant(np.array([[1.0, 1.0]])), count=1)
+    assert {o.rule: o.detail for o in outcomes}["count"] == "1 robots"
+
+
 def test_two_robots_have_five_wrong_shapes() -> None:
     plant = KinematicPlant(np.array([[1.0, 1.0], [2.0, 1.0]]))
     outcomes = {o.rule: o.detail for o in check_plant(plant)}
@@ -95,7 +100,7 @@ def test_the_free_motion_changes_tick_length_and_follows_dt_v() -> None:
 
 
 def test_the_check_is_the_same_for_the_same_seed_and_differs_for_another() -> None:
-    def commands(seed: int) -> list[list[list[float]]]:
+    def commands(seed: int | None = None) -> list[list[list[float]]]:
         got: list[list[list[float]]] = []
 
         class Recording(Plant):
@@ -104,10 +109,17 @@ def test_the_check_is_the_same_for_the_same_seed_and_differs_for_another() -> No
                     got.append(velocity.tolist())
                 return super().step(velocity, dt)
 
-        check_plant(Recording(), seed=seed)
+        if seed is None:
+            check_plant(Recording())
+        else:
+            check_plant(Recording(), seed=seed)
         return got
 
+    def commands_default() -> list[list[list[float]]]:
+        return commands(None)
+
     assert commands(3) == commands(3) != commands(4)
+    assert commands(0) == commands_default()
     v = np.array(commands(0))
     s = 0.05 / math.sqrt(2)
     assert np.abs(v).max() <= s and np.abs(v).max() > 0.9 * s  # each axis uniform in [-s, s]
@@ -169,6 +181,15 @@ def test_poses_that_raise_are_named() -> None:
 
     plant.poses = fail  # type: ignore[method-assign]
     assert broken(plant, "poses") == "poses() raised OSError('no fix')"
+
+
+def test_the_plants_own_array_is_not_fresh() -> None:
+    plant = Plant()
+    plant.poses = lambda: plant._eta  # type: ignore[method-assign]
+    assert broken(plant, "poses") == (
+        "poses() returned the plant's own array: writing into it changed the plant; expected "
+        "a fresh array the caller may keep"
+    )
 
 
 def test_the_same_array_twice_is_not_fresh() -> None:
@@ -276,6 +297,13 @@ def test_a_start_away_from_initial_fails_a_simulated_plant_and_warns_for_a_real_
             "contacts().obstacle_events has shape (1,), expected (2,)",
         ),
         (
+            lambda: Contacts(
+                np.zeros(3, dtype=np.int64), np.zeros(3), np.zeros(2, dtype=np.int64), np.zeros(1)
+            ),
+            2,
+            "contacts().obstacle_time has shape (1,), expected (2,)",
+        ),
+        (
             lambda: Contacts(np.zeros(3, dtype=np.int64), np.zeros(3), np.zeros(2), np.zeros(2)),
             None,
             "contacts().obstacle_events has dtype float64, expected integer",
@@ -307,6 +335,7 @@ def test_a_start_away_from_initial_fails_a_simulated_plant_and_warns_for_a_real_
         "int-time",
         "short-time",
         "obstacles",
+        "obstacle-time",
         "float-obstacle-events",
         "int-obstacle-time",
         "obstacle-lengths",
@@ -535,6 +564,41 @@ def test_free_motion_off_course_names_the_tick_the_robot_and_both_positions() ->
     assert float(m[5]) > 1e-4
 
 
+def test_free_motion_names_the_robot_that_is_off_and_where_it_is() -> None:
+    def robot2_slips(p: Plant, v: FloatArray, dt: float) -> FloatArray:
+        if v.shape == (N, 2) and np.isfinite(v).all():
+            v = v.copy()
+            v[1] *= 0.5
+        return KinematicPlant.step(p, v, dt)
+
+    plant = _stepping(robot2_slips)
+    reason = broken(plant, "free-motion", tolerance=1e-4)
+    m = re.match(r"tick \d+ \(dt = 0\.01 s\): robot 2 is at \((\S+), (\S+)\) m, ", reason)
+    assert m, reason
+    x, y = plant.poses()[1]  # halted where it was
+    assert (m[1], m[2]) == (f"{x:.4f}", f"{y:.4f}")
+
+
+def test_free_motion_judges_each_robot_by_its_own_error() -> None:
+    # Every robot 0.6 x tolerance off its course: within the tolerance each, not in sum.
+    def biased(p: Plant, v: FloatArray, dt: float) -> FloatArray:
+        out = KinematicPlant.step(p, v, dt)
+        if v.shape == (N, 2) and np.isfinite(v).all() and v.any() and not hasattr(p, "biased"):
+            p._eta += 0.6e-3 / math.sqrt(2)
+            p.biased = True  # type: ignore[attr-defined]
+        return out
+
+    outcomes = check_plant(_stepping(biased), tolerance=1e-3, skip={"command-untouched"})
+    detail = {o.rule: o.detail for o in outcomes}["free-motion"]
+    assert "within 0.0006 m" in detail, detail
+
+
+def test_an_exact_plant_reports_a_tiny_worst_error() -> None:
+    detail = {o.rule: o.detail for o in check_plant(Plant())}["free-motion"]
+    worst = float(re.search(r"within (\S+) m", detail)[1])  # type: ignore[index]
+    assert worst < 1e-12
+
+
 def test_a_plant_that_ignores_the_tick_length_fails_when_it_changes() -> None:
     def fixed_dt(p: Plant, v: FloatArray, dt: float) -> FloatArray:
         return KinematicPlant.step(p, v, 0.01)
@@ -578,6 +642,9 @@ def test_a_short_motion_warns_that_it_proves_nothing() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check_plant(Plant(), tolerance=0.005, speed=0.01)  # 0.01 m/s for 0.8 s: 5.7 mm
+    # The travel is the fastest robot's per tick, not the robots' sum: 7 mm would warn.
+    with pytest.warns(PlantCheckWarning):
+        check_plant(Plant(), tolerance=0.007, speed=0.01)
 
 
 # -- halt, contact, close -----------------------------------------------------------------------
@@ -726,6 +793,12 @@ def test_missing_and_uncallable_members_are_named_together() -> None:
     )
 
 
+def test_a_plant_whose_poses_is_not_callable_lacks_poses() -> None:
+    plant = Plant()
+    plant.poses = 5  # type: ignore[assignment]
+    assert broken(plant, "protocol").startswith("Plant lacks poses: a Plant has count")
+
+
 def test_a_plant_that_is_not_a_plant_is_not_halted() -> None:
     halted: list[int] = []
 
@@ -814,4 +887,10 @@ def test_with_an_acceleration_limit_the_motion_ramps_from_rest() -> None:
     check_plant(_stepping(record), dt=0.01, speed=0.1, accel=0.5)
     first = next(v for v in sent if v.any())
     # From rest, one tick may reach accel * dt = 5 mm/s, 3.5 mm/s per axis.
-    assert 0.0 < np.abs(first).max() <= 0.5 * 0.01 / math.sqrt(2) + 1e-15
+    per_axis = 0.5 * 0.01 / math.sqrt(2)
+    assert 0.0 < np.abs(first).max() <= per_axis + 1e-15
+    v = np.array(sent)
+    moving = v.any(axis=(1, 2))
+    both = moving[1:] & moving[:-1]  # two commands in a row, neither of them a stop
+    steps = np.abs(np.diff(v, axis=0))[both]
+    assert steps.max() == pytest.approx(per_axis, rel=1e-9)  # the limit is reached, not passed
