@@ -367,7 +367,7 @@ def test_flush_says_whether_the_command_left() -> None:
         # The link is down: False at once, though the command is marked sent a moment later.
         late = threading.Timer(0.3, s._mark_sent, args=(s._cmd_seq,))
         late.start()
-        assert not s.flush(5.0)
+        assert not s.flush(1.0)
         late.join()
         s.take = True
 
@@ -376,7 +376,7 @@ def test_wait_ready_waits_for_the_robots_to_turn_healthy() -> None:
     with Silent() as s:
         later = threading.Timer(0.05, s._link_up, args=("late",))
         later.start()
-        h = s.wait_ready(5.0)
+        h = s.wait_ready(1.0)
         later.join()
         assert h.ok
 
@@ -425,7 +425,7 @@ def test_a_thread_that_will_not_stop_is_logged_and_left(
     monkeypatch.setattr(base, "JOIN_TIMEOUT", 0.05)
     release = threading.Event()
     s = Silent()
-    s._start(functools.partial(release.wait, 5.0))  # ignores the stop: no __name__ either
+    s._start(functools.partial(release.wait, 1.0))  # ignores the stop: no __name__ either
     assert s._threads[0].name == "silent-driver-io"
     with caplog.at_level(logging.ERROR, logger="server.drivers.base"):
         s.close()
