@@ -8,6 +8,7 @@ older file gains them on open.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sqlite3
 from dataclasses import dataclass
@@ -153,28 +154,20 @@ class TrialRecord:
     """How the real-time loop kept its deadlines (``runner.Timing.as_dict``), once ended."""
 
 
+#: The ``trials`` columns a record reads: TrialRecord's fields, by name, so the record and
+#: the table cannot drift apart.
+RECORD_COLUMNS = tuple(f.name for f in dataclasses.fields(TrialRecord))
+
+
 def record(row: sqlite3.Row) -> TrialRecord:
-    """A ``trials`` row (``sqlite3.Row``) as its record."""
-    return TrialRecord(
-        id=row["id"],
-        created=row["created"],
-        scenario_name=row["scenario_name"],
-        scenario=json.loads(row["scenario"]),
-        overrides=json.loads(row["overrides"]),
-        participant=row["participant"],
-        condition=row["condition"],
-        operator=row["operator"],
-        autostart=bool(row["autostart"]),
-        token=row["token"],
-        observer_token=row["observer_token"],
-        n=row["n"],
-        state=row["state"],
-        started=row["started"],
-        ended=row["ended"],
-        ticks=row["ticks"],
-        summary=row["summary"],
-        timing=json.loads(row["timing"]) if row["timing"] else None,
-    )
+    """A ``trials`` row (``sqlite3.Row``) as its record: the JSON columns parsed,
+    ``autostart`` a bool."""
+    values: dict[str, Any] = {name: row[name] for name in RECORD_COLUMNS}
+    values["scenario"] = json.loads(values["scenario"])
+    values["overrides"] = json.loads(values["overrides"])
+    values["autostart"] = bool(values["autostart"])
+    values["timing"] = json.loads(values["timing"]) if values["timing"] else None
+    return TrialRecord(**values)
 
 
 def create(conn: sqlite3.Connection) -> None:

@@ -117,4 +117,6 @@ def test_every_table_is_made_in_a_new_file() -> None:
     conn = _conn()
     tables.create(conn)
     made = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-    assert made == {"trials", "events", "commands", "samples", "server"}
+    trial_tables = {"trials", "events", "commands", "samples", "server"}
+    session_tables = {"sessions", "steps", "session_trials", "answers"}  # docs/server.md
+    assert made == trial_tables | session_tables
