@@ -364,13 +364,17 @@ def test_in_process_an_interrupted_run_exits_130(
     assert main(["run", str(write_fast(tmp_path)), "--out", str(tmp_path / "o")]) == 130
 
 
+#: Every hrn command (the README's and docs/server.md's list).
+COMMANDS = ("validate", "run", "serve", "operate", "plot", "check-driver", "study")
+
+
 def test_in_process_every_command_is_offered(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as usage:
         main(["--help"])
     assert usage.value.code == 0
     out = capsys.readouterr().out
     assert out.startswith("usage: hrn ")
-    for name in ("validate", "run", "serve", "operate", "plot", "check-driver"):
+    for name in COMMANDS:
         assert name in out
     with pytest.raises(SystemExit) as usage:
         main([])
@@ -392,7 +396,7 @@ def test_in_process_help_describes_each_command_and_option(
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     helps = {c.dest: c.help for c in sub._choices_actions}
-    assert set(helps) == {"validate", "run", "serve", "operate", "plot", "check-driver"}
+    assert set(helps) == set(COMMANDS)
     assert all(helps.values()), helps
     for name in ("validate", "run"):
         for action in sub.choices[name]._actions:
