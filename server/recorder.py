@@ -55,6 +55,9 @@ FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
 #: Most commands one read of ``commands()`` returns (``GET .../commands?limit=``).
 COMMANDS_PAGE_MAX = 10_000
+#: The largest ``offset`` into a trial's commands: SQLite's integers are 64-bit, and
+#: offset + limit (the next page's link) must be one.
+COMMANDS_OFFSET_MAX = 2**62
 
 
 class Recorder:

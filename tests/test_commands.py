@@ -77,6 +77,8 @@ def test_serve_builds_the_server_its_options_describe(
         "8123",
         "--scenarios",
         str(tmp_path / "user"),
+        "--studies",
+        str(tmp_path / "studies"),
         "--db",
         str(tmp_path / "x.db"),
         "--shipped",
@@ -108,10 +110,11 @@ def test_serve_builds_the_server_its_options_describe(
         "tok",
     )
     assert s.allowed_hosts == ("lab.local", "lab2.local") and s.public_url is None
+    assert s.studies == tmp_path / "studies"
     out = capsys.readouterr().out
     assert out == (
         f"hrn serve: http://127.0.0.2:8123  (database {tmp_path / 'x.db'}, user scenarios "
-        f"{tmp_path / 'user'})\n"
+        f"{tmp_path / 'user'}, user studies {tmp_path / 'studies'})\n"
         "  experimenter page: http://127.0.0.2:8123/experimenter?token=tok\n"
         "  API docs:          http://127.0.0.2:8123/docs\n"
         "  experimenter token (Authorization: Bearer ...): tok\n"
@@ -190,11 +193,13 @@ def test_operate_hands_its_arguments_to_the_client(monkeypatch: pytest.MonkeyPat
     monkeypatch.setattr(client, "main", lambda *a: got.append(a) or 3)
     url = "http://127.0.0.1:8000/?trial=t&token=x"
     assert main(["operate", url]) == 3
-    assert (
-        main(["operate", url, "--operator", "proportional:gain=0.5", "--duration", "2.5", "--json"])
-        == 3
-    )
-    assert got == [(url, "proportional", None, False), (url, "proportional:gain=0.5", 2.5, True)]
+    given = ["--operator", "proportional:gain=0.5", "--duration", "2.5", "--json"]
+    assert main(["operate", url, *given, "--answers", '{"mental": 30}']) == 3
+    # No --operator: the client picks (a trial: proportional; a session: each condition's).
+    assert got == [
+        (url, None, None, False, None),
+        (url, "proportional:gain=0.5", 2.5, True, '{"mental": 30}'),
+    ]
 
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "server.md"
@@ -227,6 +232,7 @@ def test_serve_help_says_what_the_docs_table_says(capsys: pytest.CaptureFixture[
         "--host",
         "--port",
         "--scenarios",
+        "--studies",
         "--db",
         "--shipped",
         "--public-url",
@@ -259,9 +265,10 @@ def test_every_option_of_serve_and_operate_says_what_it_is() -> None:
 
 def test_operate_help_names_its_url_and_model(capsys: pytest.CaptureFixture[str]) -> None:
     text = _help(["operate"], capsys)
-    assert "url the trial's participant_url (or its ws:// URL)" in text
+    assert "url the trial's participant_url (or its ws:// URL), or a study session's link" in text
     assert "--operator MODEL operator model, e.g. proportional:gain=0.5" in text
-    assert "(default proportional)" in text
+    assert "(default: for a trial proportional; for a session each condition's operator)" in text
+    assert "--answers FILE_OR_JSON" in text
     assert "--duration DURATION" in text and "--json" in text
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from server.export import csv_header
-from server.recorder import COMMANDS_PAGE_MAX
+from server.recorder import COMMANDS_OFFSET_MAX, COMMANDS_PAGE_MAX
 from tests.apps import BASE, App, in_process
 from tests.servers import FAST, write_fast
 
@@ -306,6 +306,12 @@ def test_commands_come_a_page_at_a_time_with_a_link_to_the_next(app: App) -> Non
     }
     for bad in ({"limit": COMMANDS_PAGE_MAX + 1}, {"limit": 0}, {"offset": -1}):
         assert app.http.get(f"/api/trials/{tid}/commands", params=bad).status_code == 422
+    # An offset past SQLite's 64-bit integers (schemathesis found it: it was a 500).
+    for offset in (COMMANDS_OFFSET_MAX + 1, 2**64):
+        r = app.http.get(f"/api/trials/{tid}/commands", params={"offset": offset})
+        assert r.status_code == 422 and "offset" in r.text
+    r = app.http.get(f"/api/trials/{tid}/commands", params={"offset": COMMANDS_OFFSET_MAX})
+    assert r.status_code == 200 and r.json() == []
 
 
 def test_a_full_page_of_the_default_size_links_on(app: App) -> None:

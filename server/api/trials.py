@@ -16,7 +16,7 @@ from server.api.deps import Server, ServerDep
 from server.drivers.session import DriverUnavailable, describe
 from server.errors import Conflict, NotFound, Unavailable
 from server.protocol import State
-from server.recorder import COMMANDS_PAGE_MAX, TrialRecord
+from server.recorder import COMMANDS_OFFSET_MAX, COMMANDS_PAGE_MAX, TrialRecord
 from server.scenario import Driver as DriverTable
 from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
 from server.summary import summary_of
@@ -336,7 +336,15 @@ def trial_commands(
     server: ServerDep,
     response: Response,
     request: Request,
-    offset: Annotated[int, Query(ge=0, description="rows to skip (0-based)")] = 0,
+    offset: Annotated[
+        int,
+        Query(
+            ge=0,
+            le=COMMANDS_OFFSET_MAX,
+            description="rows to skip (0-based; at most "
+            f"COMMANDS_OFFSET_MAX = {COMMANDS_OFFSET_MAX})",
+        ),
+    ] = 0,
     limit: Annotated[
         int,
         Query(
