@@ -276,3 +276,280 @@ def test_a_deleted_study_is_read_from_its_sessions(ran: Ran) -> None:
     z = zipfile.ZipFile(io.BytesIO(ran.live.http.get("/api/studies/gone/dataset.zip").content))
     assert 'title = "Gone"' in z.read("study.toml").decode()
     assert len(z.read("sessions.csv").decode().splitlines()) == 2
+
+
+# -- in-process: hrn study against a fake REST server of the test's own ----------------------
+# (fast: no hrn serve, no sessions walked; they check what the CLI sends and prints)
+
+
+@dataclass
+class Fake:
+    base: str
+    #: (method, path) -> (status, body); what the server answers.
+    answers: dict[tuple[str, str], tuple[int, bytes]]
+    #: every request: (method, path, headers, body)
+    seen: list[tuple[str, str, dict[str, str], bytes]]
+
+
+@pytest.fixture
+def fake() -> Iterator[Fake]:
+    import http.server
+    import threading
+
+    answers: dict[tuple[str, str], tuple[int, bytes]] = {}
+    seen: list[tuple[str, str, dict[str, str], bytes]] = []
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def answer(self) -> None:
+            size = int(self.headers.get("Content-Length") or 0)
+            body = self.rfile.read(size) if size else b""
+            seen.append((self.command, self.path, dict(self.headers.items()), body))
+            status, data = answers.get((self.command, self.path), (404, b'{"detail":"none"}'))
+            self.send_response(status)
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+
+        do_GET = do_POST = answer
+
+        def log_message(self, *args: Any) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    thread = threading.Thread(target=server.serve_forever, args=(0.02,), daemon=True)
+    thread.start()
+    try:
+        yield Fake(f"http://127.0.0.1:{server.server_address[1]}", answers, seen)
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(10)
+
+
+def study_cli(capsys: pytest.CaptureFixture[str], fake: Fake, *argv: str) -> tuple[int, str, str]:
+    code = main(["study", *argv, "--server", fake.base + "/", "--token", "tok"])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def study_toml(**over: Any) -> str:
+    import tomli_w
+
+    return tomli_w.dumps({**STUDY, **over})
+
+
+def test_in_process_validate_prints_the_studys_shape(
+    fake: Fake, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text(study_toml(), encoding="utf-8")
+    fake.answers["POST", "/api/studies/validate"] = (200, b'{"valid": true, "problems": []}')
+    code, out, err = study_cli(capsys, fake, "validate", str(f))
+    assert (code, err) == (0, "")
+    assert out.splitlines() == [
+        f"{f}: ok",
+        "  name        pilot",
+        "  conditions  no-delay, delay",
+        "  design      order latin-square, repetitions 1, practice no-delay",
+        "  questionnaires 1",
+    ]
+    ((method, path, headers, body),) = fake.seen
+    assert (method, path, body.decode()) == ("POST", "/api/studies/validate", f.read_text())
+    assert headers["Authorization"] == "Bearer tok"
+    assert headers["Content-Type"] == "application/toml"
+
+
+def test_in_process_validate_defaults_and_an_inline_practice(
+    fake: Fake, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text('name = "bare"\n[[conditions]]\nscenario = "fast"\n', encoding="utf-8")
+    fake.answers["POST", "/api/studies/validate"] = (200, b'{"valid": true}')
+    code, out, _ = study_cli(capsys, fake, "validate", str(f))
+    assert code == 0
+    assert out.splitlines()[2:] == [
+        "  conditions  ?",
+        "  design      order fixed, repetitions 1, practice none",
+        "  questionnaires 0",
+    ]
+    design = {"order": "fixed", "repetitions": 2, "practice": {"name": "warm", "scenario": "fast"}}
+    f.write_text(study_toml(design=design), encoding="utf-8")
+    code, out, _ = study_cli(capsys, fake, "validate", str(f))
+    assert (
+        out.splitlines()[3]
+        == "  design      order fixed, repetitions 2, practice warm (fast, inline)"
+    )
+
+
+def test_in_process_validate_names_every_problem(
+    fake: Fake, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text(study_toml(), encoding="utf-8")
+    problems = [{"field": "conditions[0].scenario", "message": "no scenario 'x'"},
+                {"field": "design.practice", "message": "not a condition"}]  # fmt: skip
+    fake.answers["POST", "/api/studies/validate"] = (
+        200, json.dumps({"valid": False, "problems": problems}).encode())  # fmt: skip
+    code, out, err = study_cli(capsys, fake, "validate", str(f))
+    assert (code, out) == (1, "")
+    assert err.splitlines() == [
+        f"{f}: 2 problem(s)",
+        "  conditions[0].scenario: no scenario 'x'",
+        "  design.practice: not a condition",
+    ]
+
+
+def test_in_process_an_http_error_names_the_call_its_status_and_detail(
+    fake: Fake, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text(study_toml(), encoding="utf-8")
+    detail = {"detail": [{"field": "name", "message": "too long"}, {"field": "x", "message": "y"}]}
+    fake.answers["POST", "/api/studies/validate"] = (422, json.dumps(detail).encode())
+    code, out, err = study_cli(capsys, fake, "validate", str(f))
+    assert (code, out) == (1, "")
+    assert err == ("error: POST /api/studies/validate: HTTP 422: \n  name: too long\n  x: y\n")
+    fake.answers["POST", "/api/studies/validate"] = (409, b'{"detail": "taken"}')
+    assert study_cli(capsys, fake, "validate", str(f))[2] == (
+        "error: POST /api/studies/validate: HTTP 409: taken\n"
+    )
+    fake.answers["POST", "/api/studies/validate"] = (500, b"not json \xff")
+    assert study_cli(capsys, fake, "validate", str(f))[2] == (
+        "error: POST /api/studies/validate: HTTP 500: not json \ufffd\n"
+    )
+    fake.answers["POST", "/api/studies/validate"] = (500, b"[1]")  # JSON, no detail
+    assert study_cli(capsys, fake, "validate", str(f))[2] == (
+        "error: POST /api/studies/validate: HTTP 500: [1]\n"
+    )
+
+
+def test_in_process_an_unreadable_file_is_named_before_any_call(
+    fake: Fake, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = study_cli(capsys, fake, "validate", str(tmp_path / "absent.toml"))
+    assert (code, out) == (1, "")
+    assert err == f"error: {tmp_path / 'absent.toml'}: cannot read: No such file or directory\n"
+    assert fake.seen == []
+
+
+def test_in_process_enrol_posts_the_participant_and_prints_the_link(
+    fake: Fake, capsys: pytest.CaptureFixture[str]
+) -> None:
+    answer = {"session_url": "http://x/?session=s1&token=t", "order": ["delay", "no-delay"]}
+    fake.answers["POST", "/api/studies/a%2Fb%20c/sessions"] = (201, json.dumps(answer).encode())
+    code, out, err = study_cli(capsys, fake, "enrol", "a/b c", "p 1")
+    assert (code, out, err) == (0, "http://x/?session=s1&token=t\n", "order: delay no-delay\n")
+    ((method, _, headers, body),) = fake.seen
+    assert method == "POST" and json.loads(body) == {"participant": "p 1"}
+    assert headers["Content-Type"] == "application/json"
+    code, out, err = study_cli(capsys, fake, "enrol", "a/b c", "p 1", "--json")
+    assert (code, err) == (0, "") and out == json.dumps(answer, indent=2) + "\n"
+
+
+def test_in_process_the_server_and_token_come_from_the_environment(
+    fake: Fake, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    answer = {"session_url": "link", "order": []}
+    fake.answers["POST", "/api/studies/s/sessions"] = (201, json.dumps(answer).encode())
+    monkeypatch.setenv("HRN_URL", fake.base)
+    monkeypatch.setenv("HRN_TOKEN", "envtok")
+    assert main(["study", "enrol", "s", "p"]) == 0
+    assert capsys.readouterr().out == "link\n"
+    assert fake.seen[-1][2]["Authorization"] == "Bearer envtok"
+    monkeypatch.delenv("HRN_TOKEN")
+    assert main(["study", "enrol", "s", "p"]) == 1
+    assert capsys.readouterr().err == (
+        f"error: {fake.base}: the experimenter token: --token T or HRN_TOKEN\n"
+    )
+    assert len(fake.seen) == 1  # nothing sent without a token
+    monkeypatch.delenv("HRN_URL")
+    assert main(["study", "enrol", "s", "p", "--token", "t"]) == 1
+    assert capsys.readouterr().err.startswith("error: http://127.0.0.1:8000: ")
+
+
+def dataset_zip(**extra: bytes) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("trials.csv", "a,b\n")
+        z.writestr("study.toml", study_toml())
+        z.writestr("t1/summary.json", "{}")
+        z.writestr("t2/summary.json", "{}")
+        z.writestr("t2/samples.csv", "x\n")
+        for name, data in extra.items():
+            z.writestr(name, data)
+    return buf.getvalue()
+
+
+def test_in_process_export_unpacks_the_dataset_and_keeps_the_zip(
+    fake: Fake, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = dataset_zip()
+    fake.answers["GET", "/api/studies/pilot/dataset.zip"] = (200, data)
+    out_dir = tmp_path / "new" / "dir"
+    code, out, _ = study_cli(capsys, fake, "export", "pilot", "--out", str(out_dir))
+    assert code == 0
+    assert out.splitlines() == [
+        f"pilot: 2 trials with samples into {out_dir}",
+        *[f"  wrote {out_dir / n}" for n in
+          ("trials.csv", "sessions.csv", "answers.csv", "datapackage.json", "dataset.zip")],
+    ]  # fmt: skip
+    assert (out_dir / "dataset.zip").read_bytes() == data
+    assert (out_dir / "t2" / "samples.csv").read_text() == "x\n"
+    # again into the same folder: it exists already, and is written over
+    assert study_cli(capsys, fake, "export", "pilot", "--out", str(out_dir))[0] == 0
+
+
+@pytest.mark.parametrize("member", ["../evil.txt", "/abs.txt", "a/../../evil.txt"])
+def test_in_process_export_refuses_an_entry_outside_the_folder(
+    fake: Fake, tmp_path: Path, capsys: pytest.CaptureFixture[str], member: str
+) -> None:
+    fake.answers["GET", "/api/studies/pilot/dataset.zip"] = (200, dataset_zip(**{member: b"x"}))
+    code, _, err = study_cli(capsys, fake, "export", "pilot", "--out", str(tmp_path / "o"))
+    assert code == 1
+    assert err == f"error: dataset.zip: refusing the entry {member!r} (outside DIR)\n"
+    assert not (tmp_path / "evil.txt").exists() and not (tmp_path / "o" / "trials.csv").exists()
+
+
+def test_in_process_report_of_a_name_asks_the_server(
+    fake: Fake, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    fake.answers["GET", "/api/studies/pilot/report"] = (200, "<p>é</p>".encode())
+    fake.answers["GET", "/api/studies/pilot/report?figures=false"] = (200, b"<p>no</p>")
+    monkeypatch.chdir(tmp_path)
+    code, out, _ = study_cli(capsys, fake, "report", "pilot")
+    assert (code, out) == (0, "pilot: wrote pilot-report.html\n")
+    assert (tmp_path / "pilot-report.html").read_text(encoding="utf-8") == "<p>é</p>"
+    target = tmp_path / "deep" / "r.html"
+    code, out, _ = study_cli(capsys, fake, "report", "pilot", "--no-figures", "--out", str(target))
+    assert (code, out) == (0, f"pilot: wrote {target}\n")
+    assert target.read_text() == "<p>no</p>"
+
+
+def test_in_process_a_local_report_needs_a_dataset_with_a_study(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.zip"
+    bad.write_bytes(b"nope")
+    assert main(["study", "report", str(bad)]) == 1
+    assert capsys.readouterr().err.startswith(
+        f"error: {bad}: expected a dataset (dataset.zip or the folder of hrn study export, "
+        "with trials.csv and study.toml): "
+    )
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    (folder / "trials.csv").write_text("a\n")
+    assert main(["study", "report", str(folder)]) == 1
+    assert "expected a dataset" in capsys.readouterr().err
+    (folder / "study.toml").write_text("name = [")
+    assert main(["study", "report", str(folder)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {folder}: study.toml is not a study as the server writes it: ")
+    (folder / "study.toml").write_text('name = "x"\n')
+    assert main(["study", "report", str(folder)]) == 1
+    assert "is not a study as the server writes it" in capsys.readouterr().err
+    nostudy = tmp_path / "n.zip"
+    with zipfile.ZipFile(nostudy, "w") as z:
+        z.writestr("trials.csv", "a\n")
+    assert main(["study", "report", str(nostudy)]) == 1
+    assert "expected a dataset" in capsys.readouterr().err
