@@ -138,7 +138,10 @@ def test_answers_are_json_inline_or_in_a_file(tmp_path: Path) -> None:
 
 
 def test_a_questionnaire_is_answered_as_given_and_the_rest_at_the_midpoint() -> None:
-    items = [{"kind": "tlx", "name": "mental"}, {"kind": "likert", "name": "sure", "points": 5}]
+    items: list[dict[str, Any]] = [
+        {"kind": "tlx", "name": "mental"},
+        {"kind": "likert", "name": "sure", "points": 5},
+    ]
     assert client.answers_for(items, {}) == {"mental": 50, "sure": 3}
     assert client.answers_for(items, {"sure": 1, "other": 9}) == {"mental": 50, "sure": 1}
 

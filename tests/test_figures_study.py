@@ -8,6 +8,7 @@ import base64
 from typing import Any
 
 import numpy as np
+from matplotlib.collections import LineCollection
 from matplotlib.colors import to_hex
 
 from server.figures.canvas import TRIAL_COLOURS, Z_COLOUR
@@ -85,10 +86,11 @@ def test_a_condition_without_a_mean_is_left_out_of_the_mean_line() -> None:
 def test_a_box_per_condition_of_every_trials_value() -> None:
     ax_b = measure_figure("time", block()).axes[1]
     medians = [ln for ln in ax_b.lines if to_hex(ln.get_color()) == TRIAL_COLOURS[1]]
-    assert [float(np.mean(ln.get_ydata())) for ln in medians] == [2.0, 4.0]
-    assert [float(np.mean(ln.get_xdata())) for ln in medians] == [0.0, 1.0]
+    xy = [np.asarray(ln.get_xydata()) for ln in medians]
+    assert [float(d[:, 1].mean()) for d in xy] == [2.0, 4.0]
+    assert [float(d[:, 0].mean()) for d in xy] == [0.0, 1.0]
     # the box is 0.5 wide around its position
-    assert [float(np.ptp(ln.get_xdata())) for ln in medians] == [0.5, 0.5]
+    assert [float(np.ptp(d[:, 0])) for d in xy] == [0.5, 0.5]
 
 
 def test_no_values_draw_no_boxes() -> None:
@@ -110,6 +112,7 @@ def test_the_mean_by_position_with_its_interval() -> None:
     assert to_hex(line.get_color()) == Z_COLOUR
     assert list(ax_o.get_xticks()) == [1, 2]
     (bars,) = ax_o.collections
+    assert isinstance(bars, LineCollection)
     segs = [s.tolist() for s in bars.get_segments()]
     assert segs == [[[1.0, 1.0], [1.0, 3.5]], [[2.0, 3.0], [2.0, 3.0]]]  # no CI: no bar
     caps = ax_o.lines[1:]
