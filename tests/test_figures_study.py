@@ -130,3 +130,25 @@ def test_the_png_is_the_figure_as_base64() -> None:
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
     assert (w, h) == (10 * REPORT_DPI, 3 * REPORT_DPI)
+
+
+def test_the_fixed_layout_puts_the_panels_side_by_side_in_small_type() -> None:
+    fig = measure_figure("time", block())
+    sp = fig.subplotpars
+    assert (sp.left, sp.right, sp.bottom, sp.top, sp.wspace) == (0.07, 0.99, 0.16, 0.9, 0.28)
+    ax_p, _, ax_o = fig.axes
+    boxes = [a.get_position() for a in fig.axes]
+    assert boxes[0].x1 < boxes[1].x0 and boxes[1].x1 < boxes[2].x0  # one row, left to right
+    assert [round(b.y0, 9) for b in boxes] == [0.16] * 3
+    assert [a.title.get_fontsize() for a in fig.axes] == [9, 9, 9]
+    assert ax_p.yaxis.label.get_fontsize() == 8 and ax_o.xaxis.label.get_fontsize() == 8
+    legend = ax_p.get_legend()
+    assert legend is not None and legend.get_texts()[0].get_fontsize() == 7
+    assert not legend.get_frame_on() and getattr(legend, "_loc") == 0  # noqa: B009 (loc "best")
+    assert ax_p.lines[-1].get_linestyle() == "-"
+
+
+def test_the_position_line_is_drawn_with_its_markers() -> None:
+    line = measure_figure("time", block()).axes[2].lines[0]
+    assert (line.get_linestyle(), line.get_marker()) == ("-", "o")
+    assert (line.get_linewidth(), line.get_markersize()) == (1.2, 4)
