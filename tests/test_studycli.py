@@ -553,3 +553,27 @@ def test_in_process_a_local_report_needs_a_dataset_with_a_study(
         z.writestr("trials.csv", "a\n")
     assert main(["study", "report", str(nostudy)]) == 1
     assert "expected a dataset" in capsys.readouterr().err
+
+
+def test_in_process_a_local_report_of_a_folder_or_its_zip_is_the_servers_page(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from server import report
+    from server.dataset import ID_COLUMNS, METRIC_COLUMNS
+    from server.study import Study
+
+    study = {**STUDY, "questionnaires": [{**STUDY["questionnaires"][0], "name": "after"}]}
+    trials = ",".join((*ID_COLUMNS, *METRIC_COLUMNS)) + "\n"
+    folder = tmp_path / "export"
+    folder.mkdir()
+    (folder / "trials.csv").write_text(trials, encoding="utf-8")
+    (folder / "study.toml").write_text(study_toml(**study), encoding="utf-8")
+    with zipfile.ZipFile(folder / "dataset.zip", "w") as z:
+        z.writestr("trials.csv", trials)
+        z.writestr("study.toml", study_toml(**study))
+    expected = report.of_study(trials, Study.model_validate(study), False)
+    monkeypatch.chdir(tmp_path)
+    for source in (folder, folder / "dataset.zip"):
+        assert main(["study", "report", str(source), "--no-figures"]) == 0
+        assert capsys.readouterr().out == "pilot: wrote pilot-report.html\n"
+        assert (tmp_path / "pilot-report.html").read_text(encoding="utf-8") == expected
