@@ -64,6 +64,7 @@ def test_a_grey_line_per_participant_across_the_conditions_then_the_mean() -> No
         )
         assert ln.get_markersize() == 3
     np.testing.assert_array_equal(mean.get_xydata(), [[0, 2.0], [1, 3.5]])
+    assert (mean.get_marker(), mean.get_linestyle()) == ("o", "-")
     assert (to_hex(mean.get_color()), mean.get_linewidth(), mean.get_label()) == (
         Z_COLOUR,
         2.0,

@@ -577,3 +577,60 @@ def test_in_process_a_local_report_of_a_folder_or_its_zip_is_the_servers_page(
         assert main(["study", "report", str(source), "--no-figures"]) == 0
         assert capsys.readouterr().out == "pilot: wrote pilot-report.html\n"
         assert (tmp_path / "pilot-report.html").read_text(encoding="utf-8") == expected
+
+
+def study_help(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
+    with pytest.raises(SystemExit) as done:
+        main(["study", *argv, "--help"])
+    assert done.value.code == 0
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_in_process_help_describes_each_subcommand_and_option(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = study_help(capsys)
+    assert "usage: hrn study [-h] {validate,enrol,export,report} ..." in out
+    assert (
+        "Studies on a running hrn serve: check a study file, enrol a participant (prints the "
+        "session link), export the dataset, write the report."
+    ) in out
+    for line in (
+        "validate check a study file (TOML) against the server",
+        "enrol enrol a participant; print the session link",
+        "export download the dataset and unpack it",
+        "report write the report (HTML)",
+    ):
+        assert line in out
+    server = (
+        "--server URL the server (default HRN_URL, else http://127.0.0.1:8000) "
+        "--token TOKEN the experimenter token (default HRN_TOKEN)"
+    )
+    assert "hrn study validate [-h] [--server URL] [--token TOKEN] FILE" in study_help(
+        capsys, "validate"
+    )
+    out = study_help(capsys, "enrol")
+    assert "hrn study enrol [-h] [--json] [--server URL] [--token TOKEN] NAME PARTICIPANT" in out
+    assert "NAME the study's name PARTICIPANT the participant's label" in out
+    assert "--json print the whole answer as JSON " + server in out
+    out = study_help(capsys, "export")
+    assert "hrn study export [-h] --out DIR [--server URL] [--token TOKEN] NAME" in out
+    assert "--out DIR folder to write it into " + server in out
+    out = study_help(capsys, "report")
+    assert "[--out FILE] [--no-figures] [--server URL] [--token TOKEN] NAME_OR_ZIP" in out
+    assert "NAME_OR_ZIP a study's name on the server, or a dataset: its dataset.zip or " \
+        "export folder" in out  # fmt: skip
+    assert (
+        "--out FILE the page (default ./NAME-report.html) --no-figures numbers and tables only "
+        "(faster to make) " + server
+    ) in out
+
+
+def test_in_process_a_subcommand_is_required(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as usage:
+        main(["study"])
+    assert usage.value.code == 2
+    assert "the following arguments are required: study_command" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["study", "export", "x"])
+    assert "the following arguments are required: --out" in capsys.readouterr().err
