@@ -536,3 +536,40 @@ def test_hrn_operate_of_a_session_link_walks_it(
     assert client.main("http://h/?session=S&token=k", None, None, False) == 1  # not finished
     assert client.main("http://h/?session=S&token=k", None, None, False, answers="{") == 1
     assert capsys.readouterr().err.startswith("error: --answers: not JSON")
+
+
+def test_hrn_operate_of_a_trial_link_prints_its_report(capsys: pytest.CaptureFixture[str]) -> None:
+    import threading
+
+    from websockets.sync.server import ServerConnection as SyncConnection
+    from websockets.sync.server import serve as sync_serve
+
+    def handler(ws: SyncConnection) -> None:
+        ws.send(orjson.dumps(HELLO).decode())
+        ws.send(orjson.dumps({"type": "frame", "t": 0.5, "seq": -1, "z": [0.7, 0.6]}).decode())
+        status = {"type": "status", "state": "finished", "t": 0.5, "reason": "duration"}
+        ws.send(orjson.dumps(status).decode())
+
+    with sync_serve(handler, "127.0.0.1", 0) as server:
+        thread = threading.Thread(target=server.serve_forever, daemon=True)
+        thread.start()
+        url = f"http://127.0.0.1:{server.socket.getsockname()[1]}/?trial=t1&token=x"
+        try:
+            assert client.main(url, None, None, True) == 0
+            d = json.loads(capsys.readouterr().out)
+            assert (d["trial"], d["state"], d["z"], d["frames"]) == (
+                "t1",
+                "finished",
+                [0.7, 0.6],
+                1,
+            )
+            assert d["distance"] == pytest.approx(0.5)
+            assert client.main(url, "none", None, False) == 0
+            out, err = capsys.readouterr()
+            assert out.splitlines()[0] == (
+                "trial t1: finished at t = 0.50 s; z = (0.700, 0.600), 0.500 m from q_r"
+            )
+            assert err == "t = 0.50 s: finished (duration)\n"
+        finally:
+            server.shutdown()
+            thread.join(10)
