@@ -563,7 +563,13 @@ def test_in_process_a_local_report_of_a_folder_or_its_zip_is_the_servers_page(
     from server.study import Study
 
     study = {**STUDY, "questionnaires": [{**STUDY["questionnaires"][0], "name": "after"}]}
-    trials = ",".join((*ID_COLUMNS, *METRIC_COLUMNS)) + "\n"
+    rows = [",".join((*ID_COLUMNS, *METRIC_COLUMNS))]
+    for i, p in enumerate(("p1", "p2")):
+        for pos, c in enumerate(("no-delay", "delay")):
+            cells = [f"s{i}", p, c, pos + 1, 1, "false", f"t{i}{pos}", "finished", 1, "",
+                     "true", 100, 1.0, 0.5 + i, 0.4, 0.01, 0.02, 0.3, 0.1, 2, 0.0, 0.0]  # fmt: skip
+            rows.append(",".join(map(str, cells)))
+    trials = "\n".join(rows) + "\n"
     folder = tmp_path / "export"
     folder.mkdir()
     (folder / "trials.csv").write_text(trials, encoding="utf-8")
@@ -572,11 +578,16 @@ def test_in_process_a_local_report_of_a_folder_or_its_zip_is_the_servers_page(
         z.writestr("trials.csv", trials)
         z.writestr("study.toml", study_toml(**study))
     expected = report.of_study(trials, Study.model_validate(study), False)
+    assert "<img" not in expected
     monkeypatch.chdir(tmp_path)
     for source in (folder, folder / "dataset.zip"):
         assert main(["study", "report", str(source), "--no-figures"]) == 0
         assert capsys.readouterr().out == "pilot: wrote pilot-report.html\n"
         assert (tmp_path / "pilot-report.html").read_text(encoding="utf-8") == expected
+    # with its figures by default (the page of the same numbers, one figure per measure)
+    assert main(["study", "report", str(folder / "dataset.zip")]) == 0
+    page = (tmp_path / "pilot-report.html").read_text(encoding="utf-8")
+    assert "<img" in page and report_data(page) == report_data(expected)
 
 
 def study_help(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
