@@ -1,0 +1,225 @@
+"""Studies, sessions and a study's dataset over REST against the in-process app
+(tests/apps.py): the fast tests of server/api/studies.py, sessions.py and datasets.py."""
+
+from __future__ import annotations
+
+import csv
+import io
+import shutil
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from server.api.deps import SHIPPED
+from tests.apps import App, in_process
+from tests.servers import write_fast
+from tests.test_api_studies import QUICK
+
+
+@pytest.fixture
+def app(tmp_path: Path) -> Iterator[App]:
+    """The in-process app with the repository's shipped studies, ``fast`` and ``quick``."""
+    shutil.copytree(SHIPPED, tmp_path / "shipped")
+    write_fast(tmp_path / "shipped")
+    with in_process(tmp_path) as a:
+        r = a.http.post("/api/studies", json=QUICK)
+        assert r.status_code == 201, r.text
+        yield a
+
+
+def enrol(app: App, participant: str, study: str = "quick") -> dict[str, Any]:
+    r = app.http.post(f"/api/studies/{study}/sessions", json={"participant": participant})
+    assert r.status_code == 201, r.text
+    out: dict[str, Any] = r.json()
+    return out
+
+
+# -- the dataset routes -------------------------------------------------------------------------
+
+
+def test_trials_csv_is_an_attachment_with_a_row_per_trial_of_the_study(app: App) -> None:
+    enrol(app, "p1")
+    r = app.http.get("/api/studies/quick/trials.csv")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"].startswith("text/csv")
+    assert r.headers["content-disposition"] == 'attachment; filename="quick-trials.csv"'
+    header = r.text.splitlines()[0].split(",")
+    assert header[:3] == ["session", "participant", "condition"], header
+
+
+def test_dataset_zip_holds_the_tables_the_study_and_its_datapackage(app: App) -> None:
+    enrol(app, "p1")
+    r = app.http.get("/api/studies/quick/dataset.zip")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/zip"
+    assert r.headers["content-disposition"] == 'attachment; filename="quick-dataset.zip"'
+    with zipfile.ZipFile(io.BytesIO(r.content)) as z:
+        names = set(z.namelist())
+        assert {"trials.csv", "sessions.csv", "answers.csv", "datapackage.json"} <= names
+        assert 'name = "quick"' in z.read("study.toml").decode()
+        sessions = list(csv.DictReader(io.StringIO(z.read("sessions.csv").decode())))
+        assert [s["participant"] for s in sessions] == ["p1"]
+
+
+def test_the_report_is_a_page_with_its_own_policy(app: App) -> None:
+    r = app.http.get("/api/studies/quick/report", params={"figures": "false"})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"].startswith("text/html")
+    assert r.headers["content-security-policy"] == (
+        "default-src 'none'; img-src data:; style-src 'unsafe-inline'; frame-ancestors 'none'"
+    )
+    assert r.headers["content-disposition"] == 'inline; filename="quick-report.html"'
+    assert 'id="report-data"' in r.text
+
+
+def test_an_unknown_study_is_404_naming_the_studies_there_are(app: App) -> None:
+    for route in ("trials.csv", "dataset.zip", "report"):
+        r = app.http.get(f"/api/studies/nowhere/{route}")
+        assert r.status_code == 404, r.text
+        detail = r.json()["detail"]
+        assert detail.startswith("no study named 'nowhere' and no session of one; studies: ")
+        assert "quick" in detail and "paper-replication" in detail
+
+
+def test_a_deleted_study_with_sessions_is_served_as_its_sessions_hold_it(app: App) -> None:
+    enrol(app, "p1")
+    assert app.http.delete("/api/studies/quick").status_code == 204
+    r = app.http.get("/api/studies/quick/dataset.zip")
+    assert r.status_code == 200, r.text
+    with zipfile.ZipFile(io.BytesIO(r.content)) as z:
+        assert 'title = "A quick study"' in z.read("study.toml").decode()
+    assert app.http.get("/api/studies/quick/trials.csv").status_code == 200
+
+
+def test_a_study_whose_scenario_is_gone_is_served_from_its_sessions(app: App) -> None:
+    enrol(app, "p1")
+    (app.tmp / "shipped" / "fast.toml").unlink()
+    r = app.http.get("/api/studies/quick/trials.csv")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-disposition"] == 'attachment; filename="quick-trials.csv"'
+
+
+def test_the_dataset_routes_are_the_experimenters_only(app: App) -> None:
+    e = enrol(app, "p1")
+    for route in ("trials.csv", "dataset.zip", "report"):
+        url = f"/api/studies/quick/{route}"
+        assert app.http.get(url, headers={"Authorization": ""}).status_code == 401
+        r = app.http.get(url, headers={"Authorization": f"Bearer {e['token']}"})
+        assert r.status_code == 403
+
+
+# -- the study routes ---------------------------------------------------------------------------
+
+
+def problems(r: Any) -> list[dict[str, Any]]:
+    assert r.status_code == 422, r.text
+    out: list[dict[str, Any]] = r.json()["detail"]
+    return out
+
+
+def test_a_study_is_shown_with_its_title_description_conditions_json_and_toml(app: App) -> None:
+    got = app.http.get("/api/studies/quick").json()
+    assert set(got) == {
+        "name",
+        "read_only",
+        "title",
+        "description",
+        "conditions",
+        "study",
+        "toml",
+    }
+    assert (got["name"], got["read_only"], got["title"]) == ("quick", False, "A quick study")
+    assert got["conditions"] == ["a", "b"] and got["description"] == got["study"]["description"]
+    assert got["study"]["name"] == "quick" and got["toml"].startswith('name = "quick"')
+    shipped = app.http.get("/api/studies/paper-replication").json()
+    assert shipped["read_only"] is True and shipped["conditions"] == ["no-delay", "delay"]
+    r = app.http.get("/api/studies/nowhere")
+    assert r.status_code == 404 and r.json() == {"detail": "no study named 'nowhere'"}
+
+
+def test_a_created_study_answers_as_get_shows_it(app: App) -> None:
+    r = app.http.post("/api/studies", json={**QUICK, "name": "second", "title": "Second"})
+    assert r.status_code == 201, r.text
+    assert r.json() == app.http.get("/api/studies/second").json()
+    assert r.json()["read_only"] is False and r.json()["title"] == "Second"
+
+
+def test_a_study_whose_scenario_is_gone_is_listed_as_invalid(app: App) -> None:
+    (app.tmp / "shipped" / "fast.toml").unlink()
+    listed = {s["name"]: s for s in app.http.get("/api/studies").json()}
+    assert listed["quick"] == {
+        "name": "quick",
+        "read_only": False,
+        "title": "",
+        "conditions": [],
+        "valid": False,
+    }
+    assert listed["paper-replication"]["valid"] is True
+
+
+def test_a_study_may_come_as_toml_under_each_of_its_types(app: App) -> None:
+    toml = app.http.get("/api/studies/quick").json()["toml"]
+    for i, kind in enumerate(("application/toml", "text/toml; charset=utf-8", "text/plain")):
+        name = f"t{i}"
+        r = app.http.post(
+            "/api/studies",
+            content=toml.replace('name = "quick"', f'name = "{name}"'),
+            headers={"content-type": kind},
+        )
+        assert r.status_code == 201, (kind, r.text)
+        assert r.json()["name"] == name and r.json()["conditions"] == ["a", "b"]
+
+
+def test_a_body_that_is_no_study_is_422_on_body_saying_what_was_expected(app: App) -> None:
+    (p,) = problems(app.http.post("/api/studies/validate", content=b"{nope"))
+    assert p["field"] == "body"
+    assert p["message"].startswith("expected a study as JSON or TOML (application/json): ")
+    (p,) = problems(
+        app.http.post(
+            "/api/studies/validate", content=b"= x", headers={"content-type": "application/toml"}
+        )
+    )
+    assert p["message"].startswith("expected a study as JSON or TOML (application/toml): ")
+    (p,) = problems(app.http.post("/api/studies/validate", content=b"[1]"))
+    assert (p["field"], p["message"]) == ("body", "expected a JSON object (a study)")
+    assert p["value"] == "list"
+    (p,) = problems(
+        app.http.post(
+            "/api/studies/validate", content=b"\xff", headers={"content-type": "text/toml"}
+        )
+    )
+    assert p["field"] == "body" and "(text/toml)" in p["message"]
+
+
+def test_a_new_study_needs_a_name_and_a_put_one_matching_its_url(app: App) -> None:
+    body = {k: v for k, v in QUICK.items() if k != "name"}
+    (p,) = problems(app.http.post("/api/studies", json=body))
+    assert (p["field"], p["message"]) == ("name", "a new study needs a name")
+    (p,) = problems(app.http.post("/api/studies", json={**body, "name": 3}))
+    assert (p["field"], p["value"]) == ("name", 3)
+    r = app.http.put("/api/studies/named-by-url", json=body)
+    assert r.status_code == 201 and r.json()["name"] == "named-by-url"
+    r = app.http.put("/api/studies/named-by-url", json=body)
+    assert r.status_code == 200
+    (p,) = problems(app.http.put("/api/studies/quick", json={**QUICK, "name": "other"}))
+    assert (p["field"], p["value"]) == ("name", "other")
+    assert p["message"] == "must match the URL's name 'quick'"
+
+
+def test_deleting_a_study_that_is_not_there_is_404_naming_it(app: App) -> None:
+    r = app.http.delete("/api/studies/nowhere")
+    assert r.status_code == 404 and r.json() == {"detail": "no study named 'nowhere'"}
+    r = app.http.delete("/api/studies/quick")
+    assert r.status_code == 204 and r.content == b""
+
+
+def test_validate_answers_the_study_as_it_would_be_stored(app: App) -> None:
+    r = app.http.post("/api/studies/validate", json={**QUICK, "name": "unsaved"})
+    assert r.status_code == 200, r.text
+    got = r.json()
+    assert (got["valid"], got["problems"]) == (True, [])
+    assert got["study"] == {**app.http.get("/api/studies/quick").json()["study"], "name": "unsaved"}
+    assert app.http.get("/api/studies/unsaved").status_code == 404
