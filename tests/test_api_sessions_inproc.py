@@ -223,3 +223,118 @@ def test_validate_answers_the_study_as_it_would_be_stored(app: App) -> None:
     assert (got["valid"], got["problems"]) == (True, [])
     assert got["study"] == {**app.http.get("/api/studies/quick").json()["study"], "name": "unsaved"}
     assert app.http.get("/api/studies/unsaved").status_code == 404
+
+
+# -- the session routes -------------------------------------------------------------------------
+
+
+def as_token(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def test_enrolment_answers_the_session_with_its_link(app: App) -> None:
+    e = enrol(app, "p1")
+    assert set(e) == {
+        "id",
+        "study",
+        "participant",
+        "number",
+        "order",
+        "row",
+        "session_url",
+        "token",
+    }
+    assert (e["study"], e["participant"], e["number"], e["row"]) == ("quick", "p1", 1, 0)
+    assert sorted(e["order"]) == ["a", "b"]
+    assert e["session_url"] == f"http://127.0.0.1:8000/?session={e['id']}&token={e['token']}"
+    second = enrol(app, "p2")
+    assert (second["number"], second["row"]) == (2, 1) and second["order"] != e["order"]
+    assert second["token"] != e["token"] and second["id"] != e["id"]
+
+
+def test_enrolment_refusals_name_the_study_or_the_field(app: App) -> None:
+    r = app.http.post("/api/studies/nowhere/sessions", json={"participant": "p1"})
+    assert r.status_code == 404 and r.json() == {"detail": "no study named 'nowhere'"}
+    for body in ({"participant": ""}, {"participant": "x" * 201}, {}):
+        r = app.http.post("/api/studies/quick/sessions", json=body)
+        assert r.status_code == 422, body
+        assert [p["field"] for p in r.json()["detail"]] == ["participant"], r.text
+    assert enrol(app, "x" * 200)["participant"] == "x" * 200
+    r = app.http.post("/api/studies/quick/sessions", json={"participant": "p1", "age": 3})
+    assert r.status_code == 422
+    first = enrol(app, "p1")
+    r = app.http.post("/api/studies/quick/sessions", json={"participant": "p1"})
+    assert r.status_code == 409 and first["id"] in r.json()["detail"]
+    e = enrol(app, "p9")
+    r = app.http.post(
+        "/api/studies/quick/sessions", json={"participant": "p2"}, headers=as_token(e["token"])
+    )
+    assert r.status_code == 403
+
+
+def test_sessions_are_listed_by_study_and_state(app: App) -> None:
+    a, b = enrol(app, "p1"), enrol(app, "p2")
+    other = enrol(app, "q1", "paper-replication")
+    listed = app.http.get("/api/sessions").json()
+    assert [s["id"] for s in listed if s["study"] == "quick"] == [a["id"], b["id"]]
+    assert other["id"] in [s["id"] for s in listed]
+    quick = app.http.get("/api/sessions", params={"study": "quick"}).json()
+    assert [s["participant"] for s in quick] == ["p1", "p2"]
+    assert app.http.post(f"/api/sessions/{b['id']}/abandon").json()["state"] == "abandoned"
+    active = app.http.get("/api/sessions", params={"study": "quick", "state": "active"}).json()
+    assert [s["id"] for s in active] == [a["id"]]
+    gone = app.http.get("/api/sessions", params={"state": "abandoned"}).json()
+    assert [s["id"] for s in gone] == [b["id"]]
+    assert app.http.get("/api/sessions", params={"study": "nowhere"}).json() == []
+    r = app.http.get("/api/sessions", params={"state": "lost"})
+    assert r.status_code == 422 and r.json()["detail"][0]["field"] == "state"
+
+
+def test_a_session_token_opens_its_own_session_and_steps_only(app: App) -> None:
+    mine, other = enrol(app, "p1"), enrol(app, "p2")
+    sid, tok = mine["id"], mine["token"]
+    for auth in (
+        {"params": {"token": tok}, "headers": {"Authorization": ""}},
+        {"headers": as_token(tok)},
+    ):
+        r = app.http.get(f"/api/sessions/{sid}", **auth)  # type: ignore[arg-type]
+        assert r.status_code == 200 and r.json()["current"]["kind"] == "consent"
+        assert tok not in r.text.replace(f"token={tok}", "")
+    assert app.http.get(f"/api/sessions/{other['id']}", headers=as_token(tok)).status_code == 403
+    assert app.http.get("/api/sessions", headers=as_token(tok)).status_code == 403
+    assert app.http.post(f"/api/sessions/{sid}/abandon", headers=as_token(tok)).status_code == 403
+    r = app.http.post(f"/api/sessions/{sid}/steps/0", json={"accept": True}, headers=as_token(tok))
+    assert r.status_code == 200 and r.json()["current"]["kind"] == "instructions"
+    r = app.http.post(
+        f"/api/sessions/{other['id']}/steps/0", json={"accept": True}, headers=as_token(tok)
+    )
+    assert r.status_code == 403
+    assert app.http.get(f"/api/sessions/{sid}", headers={"Authorization": ""}).status_code == 401
+    assert app.http.get("/api/sessions/nope").status_code == 404
+
+
+def test_a_step_answers_the_session_as_get_shows_it(app: App) -> None:
+    e = enrol(app, "p1")
+    sid = e["id"]
+    r = app.http.post(
+        f"/api/sessions/{sid}/steps/0", json={"accept": True}, headers=as_token(e["token"])
+    )
+    assert r.status_code == 200
+    got = app.http.get(f"/api/sessions/{sid}", headers=as_token(e["token"])).json()
+    assert r.json() == got and got["current"]["index"] == 1
+    r = app.http.post(f"/api/sessions/{sid}/steps/3", json={})
+    assert r.status_code == 409 and r.json() == {
+        "detail": "step 3 is not the current step; the current step is 1 (instructions)"
+    }
+    r = app.http.post(f"/api/sessions/{sid}/steps/1", content=b"[1]")
+    assert r.status_code == 422
+
+
+def test_abandoning_answers_the_session_and_only_once(app: App) -> None:
+    e = enrol(app, "p1")
+    r = app.http.post(f"/api/sessions/{e['id']}/abandon")
+    assert r.status_code == 200
+    view = r.json()
+    assert view["state"] == "abandoned" and view == app.http.get(f"/api/sessions/{e['id']}").json()
+    assert app.http.post(f"/api/sessions/{e['id']}/abandon").status_code == 409
+    assert app.http.post("/api/sessions/nope/abandon").status_code == 404
