@@ -297,7 +297,7 @@ def test_a_session_token_opens_its_own_session_and_steps_only(app: App) -> None:
         {"params": {"token": tok}, "headers": {"Authorization": ""}},
         {"headers": as_token(tok)},
     ):
-        r = app.http.get(f"/api/sessions/{sid}", **auth)  # type: ignore[arg-type]
+        r = app.http.get(f"/api/sessions/{sid}", **auth)
         assert r.status_code == 200 and r.json()["current"]["kind"] == "consent"
         assert tok not in r.text.replace(f"token={tok}", "")
     assert app.http.get(f"/api/sessions/{other['id']}", headers=as_token(tok)).status_code == 403
