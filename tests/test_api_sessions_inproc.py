@@ -338,3 +338,40 @@ def test_abandoning_answers_the_session_and_only_once(app: App) -> None:
     assert view["state"] == "abandoned" and view == app.http.get(f"/api/sessions/{e['id']}").json()
     assert app.http.post(f"/api/sessions/{e['id']}/abandon").status_code == 409
     assert app.http.post("/api/sessions/nope/abandon").status_code == 404
+
+
+def test_trials_csv_has_the_row_of_a_session_trial(app: App) -> None:
+    e = enrol(app, "p1")
+    sid = e["id"]
+    assert app.http.post(f"/api/sessions/{sid}/steps/0", json={"accept": True}).is_success
+    view = app.http.post(f"/api/sessions/{sid}/steps/1", json={}).json()
+    trial = view["current"]["trial"]
+    rows = list(csv.DictReader(io.StringIO(app.http.get("/api/studies/quick/trials.csv").text)))
+    assert [(r["session"], r["participant"], r["trial"]) for r in rows] == [(sid, "p1", trial)]
+    assert rows[0]["condition"] == "a" and rows[0]["practice"] == "true"
+
+
+def test_trials_csv_has_the_items_of_the_study_file_before_any_session(app: App) -> None:
+    rated = {
+        **QUICK,
+        "name": "rated",
+        "questionnaires": [
+            {"after": "trial", "items": [{"kind": "likert", "name": "trust", "label": "Trust"}]}
+        ],
+    }
+    assert app.http.post("/api/studies", json=rated).status_code == 201
+    header = app.http.get("/api/studies/rated/trials.csv").text.splitlines()[0].split(",")
+    assert header[-1] == "trust", header
+
+
+def test_the_404_lists_every_study_by_name_or_says_none(
+    app: App, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    names = ", ".join(s["name"] for s in app.http.get("/api/studies").json())
+    r = app.http.get("/api/studies/nowhere/trials.csv")
+    assert r.json() == {
+        "detail": f"no study named 'nowhere' and no session of one; studies: {names}"
+    }
+    monkeypatch.setattr(app.server.studies, "entries", lambda: [])
+    r = app.http.get("/api/studies/nowhere/report")
+    assert r.status_code == 404 and r.json()["detail"].endswith("; studies: none")
