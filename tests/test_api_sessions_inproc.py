@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import shutil
+import time
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -375,3 +376,28 @@ def test_the_404_lists_every_study_by_name_or_says_none(
     monkeypatch.setattr(app.server.studies, "entries", lambda: [])
     r = app.http.get("/api/studies/nowhere/report")
     assert r.status_code == 404 and r.json()["detail"].endswith("; studies: none")
+
+
+def test_a_listed_session_says_who_where_and_how_far(app: App) -> None:
+    before = time.time()
+    e = enrol(app, "p1")
+    enrol(app, "p2")
+    assert app.http.post(f"/api/sessions/{e['id']}/steps/0", json={"accept": True}).is_success
+    first, second = app.http.get("/api/sessions", params={"study": "quick"}).json()
+    created, updated = first.pop("created"), first.pop("updated")
+    assert before <= created <= updated <= time.time()
+    assert first == {
+        "id": e["id"],
+        "study": "quick",
+        "participant": "p1",
+        "number": 1,
+        "row": 0,
+        "order": e["order"],
+        "state": "active",
+        "current": 1,
+        "current_kind": "instructions",
+        "progress": {"trial": 0, "trials": 2},
+        "scripted": False,
+    }
+    assert (second["number"], second["row"], second["current"]) == (2, 1, 0)
+    assert second["current_kind"] == "consent" and second["updated"] >= second["created"]
