@@ -401,3 +401,14 @@ def test_a_listed_session_says_who_where_and_how_far(app: App) -> None:
     }
     assert (second["number"], second["row"], second["current"]) == (2, 1, 0)
     assert second["current_kind"] == "consent" and second["updated"] >= second["created"]
+
+
+def test_the_session_link_is_on_the_host_the_experimenter_asked_by(app: App) -> None:
+    r = app.http.post(
+        "/api/studies/quick/sessions",
+        json={"participant": "p1"},
+        headers={"Host": "localhost:8000"},
+    )
+    assert r.status_code == 201, r.text
+    e = r.json()
+    assert e["session_url"] == f"http://localhost:8000/?session={e['id']}&token={e['token']}"
