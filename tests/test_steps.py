@@ -96,3 +96,33 @@ def test_consent_takes_true_or_false_and_scripted_a_boolean() -> None:
 def test_a_step_error_says_each_problem_in_its_message() -> None:
     e = StepError([Problem("a", 1, "expected 2"), Problem("b", "x", "expected y")])
     assert str(e) == "a: expected 2 (got 1); b: expected y (got 'x')"
+
+
+def test_a_trial_step_takes_ready_or_repeat_naming_the_field_that_does_not_fit() -> None:
+    expected = (
+        'expected {"ready": true} (start the trial) or {"repeat": true} (repeat an '
+        "interrupted trial)"
+    )
+    s = session(current=4)
+    assert plan(s, 4, {"ready": True}) == Action("ready")
+    assert plan(s, 4, {"repeat": True}) == Action("repeat")
+    for body, name in (
+        ({"ready": False}, "ready"),
+        ({"ready": True, "repeat": True}, "ready"),
+        ({"repeat": 1}, "repeat"),
+        ({}, "body"),
+    ):
+        assert problems(s, body) == [{"field": name, "value": body, "message": expected}]
+
+
+def test_a_questionnaire_takes_an_object_of_answers() -> None:
+    assert problems(session(current=3), {"answers": [50]}) == [
+        {
+            "field": "answers",
+            "value": [50],
+            "message": "expected an object from item name to answer",
+        }
+    ]
+    assert plan(session(current=3), 3, {"answers": {"mental": 50}}) == Action(
+        "answer", answers={"mental": 50}
+    )
