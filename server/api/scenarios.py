@@ -9,14 +9,13 @@ of a scenario file (``Content-Type: application/toml``). A scenario that does no
 from __future__ import annotations
 
 import asyncio
-import tomllib
 from typing import Any
 
-import orjson
 from fastapi import APIRouter, Request, Response, status
 
 from server.api.auth import Experimenter
 from server.api.deps import ServerDep
+from server.api.documents import read_document
 from server.errors import NotFound
 from server.library import check_name
 from server.scenario import Problem, Scenario, ScenarioError
@@ -51,26 +50,7 @@ _BODY: dict[str, Any] = {
 
 async def _document(request: Request) -> dict[str, Any]:
     """The request body as a scenario document (a dict), JSON or TOML."""
-    body = await request.body()
-    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
-    try:
-        if kind in ("application/toml", "text/toml", "text/plain"):
-            data: Any = tomllib.loads(body.decode("utf-8"))
-        else:
-            data = orjson.loads(body)
-    except (orjson.JSONDecodeError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ScenarioError(
-            "body", [Problem("body", None, f"expected a scenario as JSON or TOML ({kind}): {exc}")]
-        ) from None
-    except RecursionError:  # BodyLimits refuses deep bodies first; this is the guard
-        raise ScenarioError(
-            "body", [Problem("body", None, "nested too deeply to read as a scenario")]
-        ) from None
-    if not isinstance(data, dict):
-        raise ScenarioError(
-            "body", [Problem("body", type(data).__name__, "expected a JSON object (a scenario)")]
-        )
-    return data
+    return await read_document(request, "scenario", ScenarioError)
 
 
 async def _parse(data: dict[str, Any], source: str) -> Scenario:

@@ -12,14 +12,13 @@ replace or delete). Enrolling a participant is ``POST /api/studies/{name}/sessio
 from __future__ import annotations
 
 import asyncio
-import tomllib
 from typing import Any
 
-import orjson
 from fastapi import APIRouter, Request, Response, status
 
 from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
+from server.api.documents import read_document
 from server.errors import NotFound
 from server.problems import Problem
 from server.scenario import ScenarioError
@@ -60,26 +59,7 @@ _BODY: dict[str, Any] = {
 
 async def _document(request: Request) -> dict[str, Any]:
     """The request body as a study document (a dict), JSON or TOML."""
-    body = await request.body()
-    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
-    try:
-        if kind in ("application/toml", "text/toml", "text/plain"):
-            data: Any = tomllib.loads(body.decode("utf-8"))
-        else:
-            data = orjson.loads(body)
-    except (orjson.JSONDecodeError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise StudyError(
-            "body", [Problem("body", None, f"expected a study as JSON or TOML ({kind}): {exc}")]
-        ) from None
-    except RecursionError:  # BodyLimits refuses deep bodies first; this is the guard
-        raise StudyError(
-            "body", [Problem("body", None, "nested too deeply to read as a study")]
-        ) from None
-    if not isinstance(data, dict):
-        raise StudyError(
-            "body", [Problem("body", type(data).__name__, "expected a JSON object (a study)")]
-        )
-    return data
+    return await read_document(request, "study", StudyError)
 
 
 async def _parse(server: Server, data: dict[str, Any], source: str) -> Study:

@@ -1,0 +1,70 @@
+"""server/api/documents.py: the one reader of scenario and study bodies, called directly
+(the deep-body guard sits behind api/edge.py's MAX_BODY_DEPTH over HTTP)."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import pytest
+from starlette.requests import Request
+
+from server.api.documents import read_document
+from server.problems import ScenarioError
+from server.study import StudyError
+
+
+def _request(body: bytes, content_type: str | None) -> Request:
+    headers = [] if content_type is None else [(b"content-type", content_type.encode())]
+
+    async def receive() -> dict[str, Any]:
+        return {"type": "http.request", "body": body, "more_body": False}
+
+    return Request({"type": "http", "method": "POST", "headers": headers}, receive)
+
+
+def _read(body: bytes, content_type: str | None, error: type[ScenarioError] = ScenarioError) -> Any:
+    return asyncio.run(read_document(_request(body, content_type), "scenario", error))
+
+
+@pytest.mark.parametrize(
+    ("body", "content_type"),
+    [
+        (b'{"sim": {"duration": 5}}', None),  # JSON without a content type
+        (b'{"sim": {"duration": 5}}', "application/json; charset=utf-8"),
+        (b"[sim]\nduration = 5\n", "application/toml"),
+        (b"[sim]\nduration = 5\n", "text/toml"),
+        (b"[sim]\nduration = 5\n", "text/plain; charset=utf-8"),
+    ],
+)
+def test_json_or_toml_by_content_type(body: bytes, content_type: str | None) -> None:
+    assert _read(body, content_type) == {"sim": {"duration": 5}}
+
+
+def test_what_is_no_document_names_the_body_and_what_was_expected() -> None:
+    with pytest.raises(ScenarioError) as bad:
+        _read(b"[sim]\nduration = 5\n", "application/json")
+    (p,) = bad.value.problems
+    assert p.field == "body" and p.message.startswith(
+        "expected a scenario as JSON or TOML (application/json): "
+    )
+    with pytest.raises(ScenarioError) as bad:
+        _read(b"\xff", "text/toml")
+    assert "(text/toml)" in bad.value.problems[0].message
+    with pytest.raises(ScenarioError) as bad:
+        _read(b"[1, 2]", None)
+    (p,) = bad.value.problems
+    assert (p.field, p.value, p.message) == ("body", "list", "expected a JSON object (a scenario)")
+
+
+def test_a_study_route_gets_its_own_error_and_noun() -> None:
+    with pytest.raises(StudyError) as bad:
+        asyncio.run(read_document(_request(b'"x"', None), "study", StudyError))
+    assert bad.value.problems[0].message == "expected a JSON object (a study)"
+
+
+def test_a_body_too_deep_for_the_parser_is_a_422_not_a_crash() -> None:
+    deep = b"x = " + b"[" * 100_000 + b"]" * 100_000  # tomllib recurses per level
+    with pytest.raises(ScenarioError) as bad:
+        _read(deep, "application/toml")
+    assert bad.value.problems[0].message == "nested too deeply to read as a scenario"
