@@ -48,13 +48,18 @@ def test_what_is_no_document_names_the_body_and_what_was_expected() -> None:
     assert p.field == "body" and p.message.startswith(
         "expected a scenario as JSON or TOML (application/json): "
     )
+    assert str(bad.value).startswith("body: 1 problem(s)")  # what a log or the CLI shows
     with pytest.raises(ScenarioError) as bad:
         _read(b"\xff", "text/toml")
     assert "(text/toml)" in bad.value.problems[0].message
     with pytest.raises(ScenarioError) as bad:
+        _read(b"not json", None)  # no content type: read as JSON, and said so
+    assert "JSON or TOML (application/json): " in bad.value.problems[0].message
+    with pytest.raises(ScenarioError) as bad:
         _read(b"[1, 2]", None)
     (p,) = bad.value.problems
     assert (p.field, p.value, p.message) == ("body", "list", "expected a JSON object (a scenario)")
+    assert bad.value.source == "body"
 
 
 def test_a_study_route_gets_its_own_error_and_noun() -> None:
@@ -67,4 +72,10 @@ def test_a_body_too_deep_for_the_parser_is_a_422_not_a_crash() -> None:
     deep = b"x = " + b"[" * 100_000 + b"]" * 100_000  # tomllib recurses per level
     with pytest.raises(ScenarioError) as bad:
         _read(deep, "application/toml")
-    assert bad.value.problems[0].message == "nested too deeply to read as a scenario"
+    (p,) = bad.value.problems
+    assert (p.field, p.value, p.message) == (
+        "body",
+        None,
+        "nested too deeply to read as a scenario",
+    )
+    assert bad.value.source == "body"
