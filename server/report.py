@@ -32,6 +32,7 @@ import numpy as np
 from scipy import stats
 
 from server import reportpage
+from server.dataset import ID_COLUMNS
 
 if TYPE_CHECKING:
     from server.study import Study
@@ -65,22 +66,8 @@ UNITS = {
     "input_variation": "m/s",
     "passivity_excess": "m^2",
 }
-#: Columns of trials.csv that are not measures (besides MEASURES and the metrics).
-NOT_MEASURES = frozenset(
-    {
-        "session",
-        "participant",
-        "condition",
-        "position",
-        "repetition",
-        "practice",
-        "trial",
-        "state",
-        "attempt",
-        "repeat_of",
-        "scripted",
-    }
-)
+#: Columns of trials.csv that are not measures: which trial of which session a row is.
+NOT_MEASURES = frozenset(ID_COLUMNS)
 #: Fewest within-participant pairs for a Wilcoxon signed-rank test.
 MIN_PAIRS = 6
 #: Level of every confidence interval.
