@@ -21,7 +21,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from server.api.app import create_app
 from server.api.deps import Server
-from tests.servers import TOKEN, settings, trial_token
+from tests.servers import TOKEN, TrialCalls, settings, trial_token
 
 #: The address the in-process app says it is bound to; TestClient sends it as ``Host``.
 BASE = "http://127.0.0.1:8000"
@@ -29,43 +29,17 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 @dataclass
-class App:
+class App(TrialCalls):
     """An app running in this process: its REST client, its folders, its state."""
 
     http: TestClient
     tmp: Path
+    poll = 0.02  # no socket between: read the state more often
 
     @property
     def server(self) -> Server:
         server: Server = self.http.app.state.server  # type: ignore[attr-defined]
         return server
-
-    def create(self, scenario: Any = "fast", **body: Any) -> dict[str, Any]:
-        r = self.http.post("/api/trials", json={"scenario": scenario, **body})
-        assert r.status_code == 201, r.text
-        out: dict[str, Any] = r.json()
-        return out
-
-    def act(self, trial: str, action: str) -> dict[str, Any]:
-        r = self.http.post(f"/api/trials/{trial}/{action}")
-        assert r.status_code == 200, r.text
-        out: dict[str, Any] = r.json()
-        return out
-
-    def trial(self, trial: str) -> dict[str, Any]:
-        r = self.http.get(f"/api/trials/{trial}")
-        assert r.status_code == 200, r.text
-        out: dict[str, Any] = r.json()
-        return out
-
-    def wait_state(self, trial: str, state: str, timeout: float = 20.0) -> dict[str, Any]:
-        end = time.monotonic() + timeout
-        while True:
-            view = self.trial(trial)
-            if view["state"] == state:
-                return view
-            assert time.monotonic() < end, f"trial {trial} is {view['state']}, not {state}"
-            time.sleep(0.02)
 
     def ws(
         self,

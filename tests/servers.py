@@ -59,17 +59,13 @@ def write_fast(folder: Path, name: str = "fast", **tables: Any) -> Path:
     return path
 
 
-@dataclass
-class Live:
-    """A running server: its address, its folders, a REST client."""
+class TrialCalls:
+    """The REST calls trial tests make, on any client of a server (``Live``'s socket, or
+    ``tests/apps.py``'s app in this process)."""
 
-    base: str
-    tmp: Path
-    http: httpx.Client
-
-    @property
-    def ws_base(self) -> str:
-        return self.base.replace("http://", "ws://")
+    http: Any
+    #: Seconds between two reads of a trial's state while waiting for one.
+    poll = 0.05
 
     def create(self, scenario: Any = "fast", **body: Any) -> dict[str, Any]:
         r = self.http.post("/api/trials", json={"scenario": scenario, **body})
@@ -96,7 +92,20 @@ class Live:
             if view["state"] == state:
                 return view
             assert time.monotonic() < end, f"trial {trial} is {view['state']}, not {state}"
-            time.sleep(0.05)
+            time.sleep(self.poll)
+
+
+@dataclass
+class Live(TrialCalls):
+    """A running server: its address, its folders, a REST client."""
+
+    base: str
+    tmp: Path
+    http: httpx.Client
+
+    @property
+    def ws_base(self) -> str:
+        return self.base.replace("http://", "ws://")
 
     def events(self, trial: str) -> list[dict[str, Any]]:
         r = self.http.get(f"/api/trials/{trial}/events")
