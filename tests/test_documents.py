@@ -79,3 +79,28 @@ def test_a_body_too_deep_for_the_parser_is_a_422_not_a_crash() -> None:
         "nested too deeply to read as a scenario",
     )
     assert bad.value.source == "body"
+
+
+def test_a_new_document_names_itself_and_a_url_name_must_agree() -> None:
+    from server.api.documents import agree_with_url, name_of_new
+
+    assert name_of_new({"name": "ring"}, "scenario", ScenarioError) == "ring"
+    for data in ({}, {"name": 3}):
+        with pytest.raises(StudyError) as bad:
+            name_of_new(data, "study", StudyError)
+        (p,) = bad.value.problems
+        assert (p.field, p.value, p.message) == (
+            "name",
+            data.get("name"),
+            "a new study needs a name",
+        )
+        assert bad.value.source == "name"
+    data: dict[str, Any] = {}
+    agree_with_url(data, "ring", ScenarioError)
+    assert data == {"name": "ring"}  # the URL's name, given to a document without one
+    agree_with_url(data, "ring", ScenarioError)
+    with pytest.raises(ScenarioError) as bad:
+        agree_with_url({"name": "other"}, "ring", ScenarioError)
+    (p,) = bad.value.problems
+    assert (p.field, p.value, p.message) == ("name", "other", "must match the URL's name 'ring'")
+    assert bad.value.source == "name"

@@ -37,3 +37,17 @@ async def read_document(request: Request, noun: str, error: type[ScenarioError])
             "body", [Problem("body", type(data).__name__, f"expected a JSON object (a {noun})")]
         )
     return data
+
+
+def name_of_new(data: dict[str, Any], noun: str, error: type[ScenarioError]) -> str:
+    """The ``name`` a document to create gives itself, or ``error`` (422) naming ``name``."""
+    name = data.get("name")
+    if not isinstance(name, str):
+        raise error("name", [Problem("name", name, f"a new {noun} needs a name")])
+    return name
+
+
+def agree_with_url(data: dict[str, Any], name: str, error: type[ScenarioError]) -> None:
+    """Give a document without a ``name`` the URL's; ``error`` (422) if its own differs."""
+    if data.setdefault("name", name) != name:
+        raise error("name", [Problem("name", data["name"], f"must match the URL's name {name!r}")])

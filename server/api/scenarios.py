@@ -15,10 +15,10 @@ from fastapi import APIRouter, Request, Response, status
 
 from server.api.auth import Experimenter
 from server.api.deps import ServerDep
-from server.api.documents import read_document
+from server.api.documents import agree_with_url, name_of_new, read_document
 from server.errors import NotFound
 from server.library import check_name
-from server.scenario import Problem, Scenario, ScenarioError
+from server.scenario import Scenario, ScenarioError
 
 router = APIRouter(prefix="/api/scenarios", tags=["scenarios"], dependencies=[Experimenter])
 
@@ -98,9 +98,7 @@ def get_scenario(name: str, server: ServerDep) -> dict[str, Any]:
 async def create_scenario(request: Request, server: ServerDep) -> dict[str, Any]:
     """Store a new user scenario under its ``name``. 409 if the name is taken."""
     data = await _document(request)
-    name = data.get("name")
-    if not isinstance(name, str):
-        raise ScenarioError("name", [Problem("name", name, "a new scenario needs a name")])
+    name = name_of_new(data, "scenario", ScenarioError)
     check_name(name)
     scenario = await _parse(data, name)
     server.library.save(name, scenario, replace=False)
@@ -120,10 +118,7 @@ async def replace_scenario(
     it replaced one, 201 when new, 403 for a shipped one."""
     data = await _document(request)
     check_name(name)
-    if data.setdefault("name", name) != name:
-        raise ScenarioError(
-            "name", [Problem("name", data["name"], f"must match the URL's name {name!r}")]
-        )
+    agree_with_url(data, name, ScenarioError)
     scenario = await _parse(data, name)
     replaced = server.library.save(name, scenario, replace=True)
     response.status_code = 200 if replaced else 201

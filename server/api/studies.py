@@ -18,9 +18,8 @@ from fastapi import APIRouter, Request, Response, status
 
 from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
-from server.api.documents import read_document
+from server.api.documents import agree_with_url, name_of_new, read_document
 from server.errors import NotFound
-from server.problems import Problem
 from server.scenario import ScenarioError
 from server.study import Study, StudyError
 
@@ -123,9 +122,7 @@ def get_study(name: str, server: ServerDep) -> dict[str, Any]:
 async def create_study(request: Request, server: ServerDep) -> dict[str, Any]:
     """Store a new user study under its ``name``. 409 if the name is taken."""
     data = await _document(request)
-    name = data.get("name")
-    if not isinstance(name, str):
-        raise StudyError("name", [Problem("name", name, "a new study needs a name")])
+    name = name_of_new(data, "study", StudyError)
     server.studies.check_name(name)
     study = await _parse(server, data, name)
     server.studies.save(name, study, replace=False)
@@ -146,10 +143,7 @@ async def replace_study(
     study as it was at their enrolment."""
     data = await _document(request)
     server.studies.check_name(name)
-    if data.setdefault("name", name) != name:
-        raise StudyError(
-            "name", [Problem("name", data["name"], f"must match the URL's name {name!r}")]
-        )
+    agree_with_url(data, name, StudyError)
     study = await _parse(server, data, name)
     replaced = server.studies.save(name, study, replace=True)
     response.status_code = 200 if replaced else 201
