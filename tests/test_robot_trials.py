@@ -185,6 +185,8 @@ def test_peer_drop_zeroes_pauses_with_the_reason_and_reconnection_resumes(
             recv(ws, "hello")
             live.act(tid, "start")
             running_and_moving(live, tid, lb)
+            # The driver may notice the drop before drop() returns: time it from before.
+            wall_drop = time.time()
             lb.peer.drop(0.6)  # returns once the link is down
             # From here on: a command sent just before the drop may still land before it.
             wall0, mono0 = time.time(), time.monotonic()
@@ -213,10 +215,10 @@ def test_peer_drop_zeroes_pauses_with_the_reason_and_reconnection_resumes(
         logged = [r.getMessage() for r in caplog.records if r.name == "server.drivers.watch"]
         assert any(f"trial {tid} paused at t = " in m for m in logged), logged
         bad = next(
-            e for e in driver if e["event"] in ("link-lost", "unhealthy") and e["at"] >= wall0
+            e for e in driver if e["event"] in ("link-lost", "unhealthy") and e["at"] >= wall_drop
         )
-        zeroed = bad["at"] - wall0
-        paused_after = pause["wall"] - wall0
+        zeroed = bad["at"] - wall_drop
+        paused_after = pause["wall"] - wall_drop
         record_property("link_loss_to_zeroed_ms", round(zeroed * 1e3, 1))
         record_property("link_loss_to_paused_ms", round(paused_after * 1e3, 1))
         print(
