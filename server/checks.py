@@ -5,7 +5,7 @@ cross-field problem, each naming its field: the graph (ids, self-loops, duplicat
 connectivity), per-edge and per-robot counts, obstacles and robots inside the field, robots
 clear of obstacles and of each other (a k-d tree above a few hundred robots), the operator
 model's script, the [driver] table (fields of another kind, topic templates), the time step,
-and the allocation budgets of server/limits.py.
+the link keys (server/linkchecks.py) and the allocation budgets of server/limits.py.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import string
 from collections.abc import Iterable, Sequence
 
 from server.limits import MAX_TOPIC_WIDTH, check_budgets
+from server.linkchecks import check_links
 from server.problems import Problem
 from server.scenario import Box, Circle, Driver, Point, Polygon, Scenario, Segment
 
@@ -222,6 +223,8 @@ def check(s: Scenario) -> list[Problem]:
                 f"dt x speed ({vtop} m/s) must stay below robots.radius = {s.robots.radius}",
             )
         )
+    if not any(p.field.startswith("graph.") for p in problems):
+        problems.extend(check_links(s, edges))
     problems.extend(check_budgets(s, edges))
     return problems
 

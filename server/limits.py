@@ -38,6 +38,9 @@ MAX_LENGTH = 10_000.0
 MAX_SEED = 2**53 - 1
 #: Widest field a topic template may pad {i} to ({i:03d} is 3).
 MAX_TOPIC_WIDTH = 32
+#: Most rows of a delay trace or of delay_steps (a trace sampled every 10 ms for 2.7 hours;
+#: inlined in the scenario, so every trial that runs it stores them).
+MAX_TRACE_ROWS = 1_000_000
 
 
 def check_budgets(s: Scenario, edges: Sequence[tuple[int, int]]) -> list[Problem]:

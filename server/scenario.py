@@ -24,10 +24,18 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializationInfo,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    model_serializer,
+)
 
 from server.limits import (
     MAX_DELAY_SLOTS,
@@ -42,8 +50,11 @@ from server.limits import (
 )
 from server.overrides import apply_overrides, parse_override, read_toml
 from server.problems import ECHO_DEPTH, Problem, ScenarioError, problems_from_pydantic, too_deep
+from server.traces import inline_trace
 
 __all__ = [
+    "CHANNEL_LINK_KEYS",
+    "DISPLAY_LINK_KEYS",
     "ECHO_DEPTH",
     "MAX_DELAY_SLOTS",
     "MAX_GAIN",
@@ -58,6 +69,7 @@ __all__ = [
     "Box",
     "Channel",
     "Circle",
+    "DelayModel",
     "Display",
     "Driver",
     "FieldSize",
@@ -65,6 +77,7 @@ __all__ = [
     "Obstacle",
     "Operator",
     "Point",
+    "Policy",
     "Polygon",
     "Problem",
     "Reference",
@@ -86,6 +99,7 @@ def _limited(name: str, value: float) -> dict[str, Any]:
     return {"le": value, "json_schema_extra": {"limit": name}}
 
 
+X = TypeVar("X")
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -96,6 +110,18 @@ Coordinate = Annotated[
 Speed = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))]
 Gain = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_GAIN", MAX_GAIN))]
 Point = tuple[Coordinate, Coordinate]
+#: A probability below 1 (a link that loses every message is no link).
+Probability = Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)]
+#: A mean burst length of losses, in messages.
+Burst = Annotated[float, Field(ge=1, allow_inf_nan=False, **_limited("MAX_TICKS", MAX_TICKS))]
+#: A count of ticks between two messages.
+Every = Annotated[int, Field(ge=1, **_limited("MAX_TICKS", MAX_TICKS))]
+DelayModel = Literal["constant", "uniform", "steps", "random-walk", "trace"]
+Policy = Literal["hold", "zero", "passive-hold"]
+#: A row [t, T] of delay_steps: from t (s) on, messages are sent with delay T (s).
+Step = tuple[NonNegative, NonNegative]
+#: A row of a delay trace: [t, delay] for every edge, or [t, "i-j", delay] for one edge.
+TraceRow = tuple[NonNegative, NonNegative] | tuple[NonNegative, str, NonNegative]
 #: A topic template, made once per robot: short, and with a short field width.
 Topic = Annotated[str, Field(max_length=200)]
 
@@ -154,6 +180,43 @@ class Channel(_Model):
     """Scattering impedance."""
     history: Literal["steady", "zero"] = "steady"
     """What the delay lines hold before t = 0."""
+    # The link layer (issue 11; docs/model.md, "Link models"): each key one value, or one
+    # per edge. At their defaults the layer is off and the channel is exactly as before.
+    delay_model: DelayModel | list[DelayModel] = "constant"
+    """How T(sigma), the delay of a message sent at sigma, is drawn."""
+    delay_min: NonNegative | list[NonNegative] | None = None
+    """uniform and random-walk: the smallest delay (s)."""
+    delay_max: NonNegative | list[NonNegative] | None = None
+    """uniform and random-walk: the largest delay (s)."""
+    delay_walk: NonNegative | list[NonNegative] | None = None
+    """random-walk: std of the change per knot (s); default (delay_max - delay_min) / 4."""
+    delay_period: Positive | list[Positive] = 1.0
+    """random-walk: time between knots (s); T is linear between knots."""
+    delay_steps: list[Step] | list[list[Step]] | None = None
+    """steps: rows [t, T], for every edge or one list per edge; ``delay`` before the first."""
+    trace: str | list[TraceRow] | None = None
+    """trace: a CSV file next to the scenario file (inlined when loaded), or its rows."""
+    jitter: NonNegative | list[NonNegative] = 0.0
+    """Std of each message's own extra delay (s), truncated at +-JITTER_SPAN std."""
+    loss: Probability | list[Probability] = 0.0
+    """Stationary probability that a message is lost."""
+    loss_burst: Burst | list[Burst] = 1.0
+    """Mean burst length of losses (messages); 1 = independent losses."""
+    send_every: Every | list[Every] = 1
+    """A message is sent on ticks k with k % send_every == 0 only."""
+    policy: Policy | list[Policy] = "zero"
+    """What the receiver gives when no fresh wave arrived."""
+    scaling: bool | list[bool] = False
+    """The time-varying-delay correction (scale by f, f^2 = (sigma_k - sigma_k-1) / h)."""
+    tdpa: bool | list[bool] = False
+    """The passivity controller on each half-edge (the observer always runs)."""
+
+    @model_serializer(mode="wrap")
+    def _dump(
+        self, handler: SerializerFunctionWrapHandler, info: SerializationInfo
+    ) -> dict[str, Any]:
+        out: dict[str, Any] = _without_unused(self, handler(self), info, CHANNEL_LINK_KEYS)
+        return out
 
 
 class Reference(_Model):
@@ -223,6 +286,68 @@ class Display(_Model):
     """Dead-man timeout (s): a participant command older than this counts as zero."""
     command_rate: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 100.0
     """Most participant commands per second the server accepts; the excess is dropped."""
+    # The human links (issue 11): constant delay, jitter, independent losses.
+    delay: NonNegative = 0.0
+    """Delay of the frames the participant sees (s)."""
+    jitter: NonNegative = 0.0
+    """Std of each frame's own extra delay (s)."""
+    loss: Probability = 0.0
+    """Probability that a frame is lost."""
+    command_delay: NonNegative = 0.0
+    """Delay of the participant's commands on their way to the robots (s)."""
+    command_jitter: NonNegative = 0.0
+    """Std of each command's own extra delay (s)."""
+    command_loss: Probability = 0.0
+    """Probability that a command is lost."""
+
+    @model_serializer(mode="wrap")
+    def _dump(
+        self, handler: SerializerFunctionWrapHandler, info: SerializationInfo
+    ) -> dict[str, Any]:
+        out: dict[str, Any] = _without_unused(self, handler(self), info, DISPLAY_LINK_KEYS)
+        return out
+
+
+#: The link keys of [channel] and [display] (issue 11). Written out (files, summaries, the
+#: API's JSON) only when they differ from their defaults, so that a scenario without links
+#: reads exactly as it did before them.
+CHANNEL_LINK_KEYS = (
+    "delay_model",
+    "delay_min",
+    "delay_max",
+    "delay_walk",
+    "delay_period",
+    "delay_steps",
+    "trace",
+    "jitter",
+    "loss",
+    "loss_burst",
+    "send_every",
+    "policy",
+    "scaling",
+    "tdpa",
+)
+DISPLAY_LINK_KEYS = (
+    "delay",
+    "jitter",
+    "loss",
+    "command_delay",
+    "command_jitter",
+    "command_loss",
+)
+
+
+def _without_unused(
+    model: BaseModel, data: Any, info: SerializationInfo, keys: Sequence[str]
+) -> Any:
+    """``data`` (a model's JSON dump) without the link keys at their defaults. Python dumps
+    keep every key, so that a copy rebuilt from one (server/params.py) is complete."""
+    if not info.mode_is_json() or not isinstance(data, dict):
+        return data
+    fields = type(model).model_fields
+    return {
+        k: v for k, v in data.items() if k not in keys or getattr(model, k) != fields[k].default
+    }
 
 
 class Driver(_Model):
@@ -354,6 +479,12 @@ class Scenario(_Model):
             return [float(v) for v in value]
         return [float(value)] * len(self.edge_list())
 
+    def edge_values(self, value: X | list[X]) -> list[X]:
+        """One value per edge, of any type: the list as given, or the value repeated."""
+        if isinstance(value, list):
+            return list(value)
+        return [value] * len(self.edge_list())
+
     def resolved(self) -> Scenario:
         """The same scenario with every default spelled out (what a summary records)."""
         return self.model_copy(
@@ -390,15 +521,16 @@ class Scenario(_Model):
 
 
 def load(path: str | Path, overrides: Sequence[str] = ()) -> Scenario:
-    """Read a scenario TOML file, apply ``key=value`` overrides, validate."""
+    """Read a scenario TOML file, apply ``key=value`` overrides, validate. A trace file it
+    names (``channel.trace``) is read from the file's folder and inlined as rows."""
     path = Path(path)
+    source = str(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ScenarioError(
-            str(path), [Problem("file", str(path), f"cannot read: {exc}")]
-        ) from None
-    return loads(text, source=str(path), overrides=overrides)
+        raise ScenarioError(source, [Problem("file", source, f"cannot read: {exc}")]) from None
+    data = apply_overrides(read_toml(text, source), overrides, source)
+    return Scenario.parse(inline_trace(data, path.parent, source), source=source)
 
 
 def loads(text: str, source: str = "scenario", overrides: Sequence[str] = ()) -> Scenario:
