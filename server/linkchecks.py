@@ -191,26 +191,29 @@ def _models(s: Scenario, n_edges: int) -> list[Problem]:
     c = s.channel
     models: list[DelayModel] = s.edge_values(c.delay_model)
     delays = s.per_edge(c.delay)
-    for e, model in enumerate(models):
-        if model not in ("uniform", "random-walk"):
-            continue
-        missing = [k for k in ("delay_min", "delay_max") if getattr(c, k) is None]
-        for key in missing:
-            add(
-                Problem(
-                    f"channel.{key}",
-                    None,
-                    f"delay_model '{model}' needs channel.delay_min and channel.delay_max (s)",
-                )
+    walks = [e for e, m in enumerate(models) if m in ("uniform", "random-walk")]
+    if not walks:
+        return problems
+    missing = [k for k in ("delay_min", "delay_max") if getattr(c, k) is None]
+    for key in missing:
+        model = models[walks[0]]
+        add(
+            Problem(
+                f"channel.{key}",
+                None,
+                f"delay_model '{model}' needs channel.delay_min and channel.delay_max (s)",
             )
-        if missing:
-            return problems
-        assert c.delay_min is not None and c.delay_max is not None
-        lo, hi = s.per_edge(c.delay_min)[e], s.per_edge(c.delay_max)[e]
+        )
+    if c.delay_min is None or c.delay_max is None:
+        return problems
+    lows, highs = s.per_edge(c.delay_min), s.per_edge(c.delay_max)
+    periods = s.per_edge(c.delay_period)
+    for e in walks:
+        lo, hi = lows[e], highs[e]
         if lo > hi:
             field, value = _where("delay_max", c.delay_max, e)
             add(Problem(field, value, f"must be >= channel.delay_min = {lo:g}"))
-        elif model == "random-walk" and not lo <= delays[e] <= hi:
+        elif models[e] == "random-walk" and not lo <= delays[e] <= hi:
             field, value = _where("delay", c.delay, e)
             add(
                 Problem(
@@ -220,17 +223,15 @@ def _models(s: Scenario, n_edges: int) -> list[Problem]:
                     f"[delay_min, delay_max] = [{lo:g}, {hi:g}]",
                 )
             )
-        if model == "random-walk":
-            period = s.per_edge(c.delay_period)[e]
-            if period < s.sim.dt:
-                field, value = _where("delay_period", c.delay_period, e)
-                add(
-                    Problem(
-                        field,
-                        value,
-                        f"knots at least a tick apart: must be >= sim.dt = {s.sim.dt:g}",
-                    )
+        if models[e] == "random-walk" and periods[e] < s.sim.dt:
+            field, value = _where("delay_period", c.delay_period, e)
+            add(
+                Problem(
+                    field,
+                    value,
+                    f"knots at least a tick apart: must be >= sim.dt = {s.sim.dt:g}",
                 )
+            )
     return _unique(problems)
 
 
@@ -394,9 +395,12 @@ def _rows(field: str, rows: Sequence[Sequence[float]], edge: str = "") -> list[P
 
 
 def _unique(problems: list[Problem]) -> list[Problem]:
+    """Each problem once (a single value breaks its rule on every edge alike)."""
+    seen: set[tuple[str, str]] = set()
     out: list[Problem] = []
     for p in problems:
-        if p not in out:
+        if (p.field, p.message) not in seen:
+            seen.add((p.field, p.message))
             out.append(p)
     return out
 

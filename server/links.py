@@ -40,8 +40,10 @@ JITTER_SPAN = 4.0
 LOST = -1
 #: The arrival offset of a message not sent (``send_every``); it takes precedence over LOST.
 UNSENT = 0
-#: Ticks per chunk of draws.
+#: Most ticks per chunk of draws (fewer for many lanes: chunk_ticks).
 CHUNK = 1024
+#: Numbers per chunk array that chunk_ticks aims at (512 kB of float64: the cache).
+CHUNK_VALUES = 65_536
 #: Knots per block of the random walk's increments.
 WALK_BLOCK = 256
 #: The seed streams of the links (docs/model.md, "Seeds"): SeedSequence([sim.seed, id]).
@@ -242,6 +244,13 @@ def parse_edge(name: str) -> tuple[int, int]:
     return int(left), int(right)
 
 
+def chunk_ticks(lanes: int) -> int:
+    """Ticks per chunk of draws for L lanes: CHUNK, or fewer for many lanes, so that a
+    chunk's arrays (CHUNK_VALUES numbers each) stay in the cache (a power of two >= 16)."""
+    fit = max(1, CHUNK_VALUES // max(1, lanes))
+    return int(min(CHUNK, max(16, 2 ** (fit.bit_length() - 1))))
+
+
 class Schedule:
     """When each lane's message sent at tick k arrives; seeded, reproducible.
 
@@ -267,29 +276,49 @@ class Schedule:
             raise ValueError(f"start: expected a tick >= 0, got {start}")
         self.spec = spec
         self.dt = float(dt)
+        self.chunk = chunk_ticks(spec.lanes)
         self._seed = seed
-        self._walk = _Walk(spec, seed)
-        self._chunk = -1
-        self._offsets: IntArray = np.zeros((0, spec.lanes), dtype=np.int64)
-        self._within: FloatArray = np.zeros((0, spec.lanes))
-        self._loss_end: BoolArray | None = None
         s = spec
+        uniform = np.array([m == "uniform" for m in s.model], dtype=bool)
+        self._uniform_any = bool(uniform.any())
+        self._uniform = _select(uniform)
+        self._tables = _table_groups(s)
+        self._walk = _Walk(spec, seed)
+        self._jitter = bool((s.jitter > 0).any())
+        self._static = not (self._uniform_any or self._tables or self._walk.groups or self._jitter)
+        self._top = math.nextafter(self.dt, 0.0)  # within-tick times stay below h
+        base = s.delay / self.dt
+        offsets = np.maximum(1.0, np.rint(base))
+        self._base_offsets = offsets.astype(np.int64)
+        self._base_within = np.clip((base - offsets + 0.5) * self.dt, 0.0, self._top)
+        # Lanes grouped by send_every > 1: (every, lanes), to mark whole rows unsent.
+        self._sending = [
+            (int(e), _select(s.send_every == e)) for e in np.unique(s.send_every) if e > 1
+        ]
         # The loss chain (docs/model.md): P(good->bad) = a, P(bad->good) = b; Bernoulli
-        # lanes are the chain with a + b = 1. Each step either draws the state afresh, with
-        # P(bad) = rho, or keeps it (lam >= 0) or flips it (lam < 0).
+        # lanes are the chain with a + b = 1. Each step draws the state afresh, with
+        # P(bad) = rho, with probability `refresh`; otherwise it keeps the state (lam >= 0)
+        # or flips it (lam < 0).
         burst = s.loss_burst > 1
         b = np.where(burst, 1.0 / s.loss_burst, 1.0 - s.loss)
         a = np.where(burst, s.loss / ((1.0 - s.loss) * s.loss_burst), s.loss)
         lam = 1.0 - a - b
-        self._refresh = 1.0 - np.abs(lam)
-        self._flip = lam < 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            self._rho = np.where(lam >= 0, a / (a + b), (1.0 - b) / (1.0 + lam))
-        self._stationary = np.where(a + b > 0, a / np.where(a + b > 0, a + b, 1.0), 0.0)
+        self._rho = np.where(lam >= 0, a / (a + b), (1.0 - b) / (1.0 + lam))
         self._lossy = bool((s.loss > 0).any())
-        self._uniform = np.array([m == "uniform" for m in s.model])
-        self._tables = _table_groups(s)
-        self._load(start // CHUNK)
+        chain = (s.loss > 0) & burst
+        self._chained = bool(chain.any())
+        cols = self._chain_cols = _select(chain)
+        self._refresh = (1.0 - np.abs(lam))[cols]
+        self._flip = (lam < 0)[cols]
+        self._flips = bool(self._flip.any())
+        self._every = s.send_every[cols]
+        self._every_one = bool((self._every == 1).all())
+        self._stationary = (a / (a + b))[cols]
+        self._loss_end: BoolArray | None = None
+        self._index = -1
+        self._offsets: IntArray = np.zeros((0, spec.lanes), dtype=np.int64)
+        self._within: FloatArray = np.zeros((0, spec.lanes))
+        self._load(start // self.chunk)
 
     def emit(self, k: int) -> tuple[IntArray, FloatArray]:
         """For the messages sent at tick k: arrival offsets in ticks, shape (L,), int64: >= 1,
@@ -299,10 +328,10 @@ class Schedule:
         the same answer whenever it is asked."""
         if k < 0:
             raise ValueError(f"k: expected a tick >= 0, got {k}")
-        c = k // CHUNK
-        if c != self._chunk:
+        c = k // self.chunk
+        if c != self._index:
             self._load(c)
-        i = k - c * CHUNK
+        i = k - c * self.chunk
         return self._offsets[i], self._within[i]
 
     # -- one chunk -------------------------------------------------------------------------
@@ -312,94 +341,157 @@ class Schedule:
         child = np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, part, index))
         return np.random.Generator(np.random.PCG64(child))
 
+    def _ticks(self, c: int) -> IntArray:
+        """The ticks of chunk c, shape (C, 1)."""
+        k0 = c * self.chunk
+        return np.arange(k0, k0 + self.chunk, dtype=np.int64)[:, None]
+
     def _load(self, c: int) -> None:
-        s, lanes = self.spec, self.spec.lanes
-        k0 = c * CHUNK
-        ks = np.arange(k0, k0 + CHUNK, dtype=np.int64)
-        sigma = ks.astype(np.float64) * self.dt
-        delay = np.broadcast_to(s.delay, (CHUNK, lanes)).copy()
-        if self._uniform.any():
-            u = self._rng(_DELAY, c).random((CHUNK, lanes))
-            lo, hi = s.delay_min, s.delay_max
-            delay[:, self._uniform] = (lo + (hi - lo) * u)[:, self._uniform]
-        for rows, nominal, cols in self._tables:
+        shape = (self.chunk, self.spec.lanes)
+        within: FloatArray
+        if self._static:
+            offsets = np.empty(shape, dtype=np.int64)
+            offsets[...] = self._base_offsets
+            within = np.broadcast_to(self._base_within, shape)
+        else:
+            ticks = self._delays(c)
+            np.divide(ticks, self.dt, out=ticks)
+            rounded = np.rint(ticks)
+            np.maximum(rounded, 1.0, out=rounded)
+            offsets = rounded.astype(np.int64)
+            # The arrival time within the arrival tick: (T + J)/h - d + 1/2 ticks.
+            ticks -= rounded
+            ticks += 0.5
+            ticks *= self.dt
+            within = np.clip(ticks, 0.0, self._top, out=ticks)
+        if self._lossy:
+            np.copyto(offsets, LOST, where=self._lost(c))
+        ks = self._ticks(c)[:, 0]
+        for every, lanes in self._sending:  # unsent comes last: it takes precedence
+            rows = np.flatnonzero(ks % every != 0)
+            if isinstance(lanes, slice):
+                offsets[rows] = UNSENT
+            else:
+                offsets[np.ix_(rows, lanes)] = UNSENT
+        offsets.flags.writeable = False
+        if within.flags.writeable:
+            within.flags.writeable = False
+        self._index, self._offsets, self._within = c, offsets, within
+
+    def _delays(self, c: int) -> FloatArray:
+        """T(sigma) + J of every message of chunk c (s), shape (C, L), a new array."""
+        s, shape = self.spec, (self.chunk, self.spec.lanes)
+        sigma = self._ticks(c)[:, 0].astype(np.float64) * self.dt
+        delay = np.empty(shape)
+        delay[...] = s.delay
+        cols = self._uniform
+        if self._uniform_any:
+            u = self._rng(_DELAY, c).random(shape)
+            lo, hi = s.delay_min[cols], s.delay_max[cols]
+            delay[:, cols] = lo + (hi - lo) * u[:, cols]
+        for rows, nominal, lanes in self._tables:
             at = np.searchsorted(rows[:, 0], sigma, side="right") - 1
             col = np.where(at >= 0, rows[np.maximum(at, 0), 1], nominal)
-            delay[:, cols] = col[:, None]
+            delay[:, lanes] = col[:, None]
         self._walk.fill(delay, sigma)
-        if (s.jitter > 0).any():
-            delay += _truncated_normal(self._rng(_JITTER, c), (CHUNK, lanes)) * s.jitter
-        ticks = delay / self.dt
-        offsets = np.maximum(1, np.rint(ticks)).astype(np.int64)
-        within = np.clip((ticks - offsets + 0.5) * self.dt, 0.0, math.nextafter(self.dt, 0.0))
-        sent = ks[:, None] % s.send_every == 0
-        if self._lossy:
-            carry = self._loss_end if c == self._chunk + 1 else None
+        if self._jitter:
+            z = _truncated_normal(self._rng(_JITTER, c), shape)
+            z *= s.jitter
+            delay += z
+        return delay
+
+    # -- losses ----------------------------------------------------------------------------
+
+    def _lost(self, c: int) -> BoolArray:
+        """Which messages of chunk c are lost, shape (C, L) (unsent ones included)."""
+        fresh_u, refresh_u = self._loss_draws(c)
+        lost: BoolArray = fresh_u < self._rho  # the Bernoulli lanes, and every fresh state
+        if self._chained:
+            assert refresh_u is not None
+            carry = self._loss_end if c == self._index + 1 else None
             if carry is None:
                 carry = self._loss_into(c)
-            lost = self._loss_chunk(c, carry)
-            self._loss_end = lost[-1].copy()
-            offsets[lost & sent] = LOST
-        offsets[~sent] = UNSENT
-        offsets.flags.writeable = False
-        within.flags.writeable = False
-        self._chunk, self._offsets, self._within = c, offsets, within
+            cols = self._chain_cols
+            state = self._chain(c, refresh_u[:, cols], lost[:, cols], carry)
+            lost[:, cols] = state
+            self._loss_end = state[-1].copy()
+        return lost
 
-    # -- the loss chain --------------------------------------------------------------------
-
-    def _loss_draws(self, c: int) -> tuple[BoolArray, BoolArray, IntArray]:
-        """Chunk c's steps of the chain: where it draws afresh (only on sent ticks: the
-        chain steps once a message), the fresh states (True = bad), and each tick's
-        message count floor(k / send_every), all shape (CHUNK, L)."""
-        lanes = self.spec.lanes
+    def _loss_draws(self, c: int) -> tuple[FloatArray, FloatArray | None]:
+        """Chunk c's uniforms for the losses, shape (C, L): the fresh states first, then
+        (only if some lane is a chain) whether each step draws afresh."""
+        shape = (self.chunk, self.spec.lanes)
         rng = self._rng(_LOSS, c)
-        u = rng.random((CHUNK, lanes))
-        v = rng.random((CHUNK, lanes))
-        ks = np.arange(c * CHUNK, (c + 1) * CHUNK, dtype=np.int64)[:, None]
-        every = self.spec.send_every
-        refresh = (u < self._refresh) & (ks % every == 0)
-        return refresh, v < self._rho, ks // every
+        fresh = rng.random(shape)
+        return fresh, rng.random(shape) if self._chained else None
 
-    def _loss_chunk(self, c: int, carry: BoolArray) -> BoolArray:
-        """The chain's state at each tick of chunk c (True = bad), shape (CHUNK, L), given
-        its state at the tick before the chunk."""
-        refresh, fresh, count = self._loss_draws(c)
-        rows = np.arange(CHUNK)[:, None]
+    def _refreshes(self, c: int, refresh_u: FloatArray) -> BoolArray:
+        """Where chunk c's chain lanes draw afresh, shape (C, Lc): only on sent ticks (the
+        chain steps once a message)."""
+        refresh: BoolArray = refresh_u < self._refresh
+        if not self._every_one:
+            refresh &= self._ticks(c) % self._every == 0
+        return refresh
+
+    def _flipped(self, state: BoolArray, ks: IntArray, since: IntArray) -> BoolArray:
+        """``state`` flipped once a message sent after tick ``since`` up to tick ``ks``, on
+        the lanes that flip (lam < 0)."""
+        if not self._flips:
+            return state
+        steps = ks - since if self._every_one else ks // self._every - since // self._every
+        out: BoolArray = state ^ (self._flip & (steps % 2 == 1))
+        return out
+
+    def _chain(
+        self, c: int, refresh_u: FloatArray, fresh: BoolArray, carry: BoolArray
+    ) -> BoolArray:
+        """The chain lanes' states at each tick of chunk c (True = bad), shape (C, Lc), given
+        their fresh states and their states at the tick before the chunk."""
+        refresh = self._refreshes(c, refresh_u)
+        rows = np.arange(self.chunk)[:, None]
         last = np.maximum.accumulate(np.where(refresh, rows, -1), axis=0)
-        cols = np.arange(self.spec.lanes)
-        base = np.where(last >= 0, fresh[np.maximum(last, 0), cols], carry)
-        before = (c * CHUNK - 1) // self.spec.send_every
-        steps = count - np.where(last >= 0, count[np.maximum(last, 0), cols], before)
-        state: BoolArray = base ^ (self._flip & (steps % 2 == 1))
-        return state
+        drawn = last >= 0
+        base = np.where(drawn, np.take_along_axis(fresh, np.maximum(last, 0), axis=0), carry)
+        k0 = c * self.chunk
+        return self._flipped(base, self._ticks(c), k0 + np.where(drawn, last, -1))
 
     def _loss_into(self, c: int) -> BoolArray:
-        """The chain's state at tick c * CHUNK - 1 without the chunks before it: each lane's
-        state is set by its last fresh draw, found by looking back chunk by chunk (almost
-        always in chunk c - 1), and the flips since; before tick 0, a stationary draw."""
-        lanes = self.spec.lanes
-        every = self.spec.send_every
-        end = c * CHUNK - 1
-        start = self._rng(_LOSS_START, 0).random(lanes) < self._stationary
-        state: BoolArray = start ^ (self._flip & ((end // every + 1) % 2 == 1))
-        open_ = np.ones(lanes, dtype=bool)
+        """The chain lanes' states at tick c * C - 1 without the chunks before it: each is
+        set by its last fresh draw, found by looking back chunk by chunk (almost always in
+        chunk c - 1), and the flips since; before tick 0, a stationary draw."""
+        cols = self._chain_cols
+        every = self._every
+        end = np.array(c * self.chunk - 1)
+        start = self._rng(_LOSS_START, 0).random(self.spec.lanes)[cols] < self._stationary
+        state = self._flipped(start, end, np.array(-1))
+        open_ = np.ones(len(start), dtype=bool)
         for b in range(c - 1, -1, -1):
-            k0 = b * CHUNK
+            k0 = b * self.chunk
             # Lanes that send nothing in chunk b cannot be settled by it.
-            sends = (k0 + CHUNK - 1) // every - (k0 - 1) // every > 0
+            sends = (k0 + self.chunk - 1) // every - (k0 - 1) // every > 0
             if not (open_ & sends).any():
                 continue
-            refresh, fresh, count = self._loss_draws(b)
+            fresh_u, refresh_u = self._loss_draws(b)
+            assert refresh_u is not None
+            refresh = self._refreshes(b, refresh_u[:, cols])
             hit = refresh.any(axis=0) & open_
             if hit.any():
-                last = CHUNK - 1 - np.argmax(refresh[::-1], axis=0)
-                cols = np.arange(lanes)
-                flips = (end // every - count[last, cols]) % 2 == 1
-                state = np.where(hit, fresh[last, cols] ^ (self._flip & flips), state)
+                last = self.chunk - 1 - np.argmax(refresh[::-1], axis=0)
+                fresh = np.take_along_axis(fresh_u[:, cols], last[None, :], axis=0)[0]
+                fresh = fresh < self._rho[cols]
+                state = np.where(hit, self._flipped(fresh, end, k0 + last), state)
                 open_ &= ~hit
             if not open_.any():
                 break
         return state
+
+
+def _select(mask: BoolArray) -> slice | IntArray:
+    """The lanes where ``mask`` holds: all of them as a slice (a view, no copy), else their
+    indices."""
+    if bool(mask.all()):
+        return slice(None)
+    return np.flatnonzero(mask)
 
 
 def _truncated_normal(rng: np.random.Generator, shape: tuple[int, int]) -> FloatArray:
@@ -443,7 +535,7 @@ class _Walk:
         self._seed = seed
         lanes = [i for i, m in enumerate(spec.model) if m == "random-walk"]
         periods = sorted({float(spec.delay_period[i]) for i in lanes})
-        self._groups = [
+        self.groups = [
             (p, np.array([i for i in lanes if spec.delay_period[i] == p], dtype=np.int64))
             for p in periods
         ]
@@ -457,22 +549,22 @@ class _Walk:
 
     def fill(self, delay: FloatArray, sigma: FloatArray) -> None:
         """Set the random-walk lanes of ``delay`` (shape (C, L), s) at send times sigma
-        (shape (C,), s)."""
+        (shape (C,), s, increasing)."""
         s = self.spec
-        for period, cols in self._groups:
+        for period, cols in self.groups:
             pos = sigma / period
             knot = np.floor(pos).astype(np.int64)
             frac = (pos - knot)[:, None]
-            z0 = self._z(knot)[:, cols]
-            z1 = self._z(knot + 1)[:, cols]
+            first = int(knot[0])
+            knots = np.arange(first, int(knot[-1]) + 2, dtype=np.int64)
+            z = self._z(knots)[:, cols]
             lo, hi = s.delay_min[cols], s.delay_max[cols]
-            base, step = s.delay[cols], s.delay_walk[cols]
-            t0 = _fold(base + step * z0, lo, hi)
-            t1 = _fold(base + step * z1, lo, hi)
-            delay[:, cols] = (1.0 - frac) * t0 + frac * t1
+            value = _fold(s.delay[cols] + s.delay_walk[cols] * z, lo, hi)
+            at = knot - first
+            delay[:, cols] = (1.0 - frac) * value[at] + frac * value[at + 1]
 
     def _z(self, knots: IntArray) -> FloatArray:
-        """Z at the knots (shape (C,)), shape (C, L)."""
+        """Z at the knots (shape (M,)), shape (M, L)."""
         out = np.empty((len(knots), self.spec.lanes))
         block = knots // WALK_BLOCK
         for b in np.unique(block):

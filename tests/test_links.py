@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from server import links
 from server.links import CHUNK, JITTER_SPAN, LOST, UNSENT, LinkSpec, Schedule
@@ -122,9 +123,10 @@ def test_human_links_have_one_lane_each() -> None:
     frames, commands = LinkSpec.for_display(s), LinkSpec.for_commands(s)
     assert (frames.lanes, commands.lanes) == (1, 1)
     assert (frames.max_ticks, commands.max_ticks) == (20, 5)
-    d = np.array([schedule(s, stream="display").emit(k)[0][0] for k in range(1000)])
+    frames_at, commands_at = schedule(s, stream="display"), schedule(s, stream="commands")
+    d = np.array([frames_at.emit(k)[0][0] for k in range(1000)])
     assert (d == 20).all()
-    c = np.array([schedule(s, stream="commands").emit(k)[0][0] for k in range(20_000)])
+    c = np.array([commands_at.emit(k)[0][0] for k in range(20_000)])
     assert set(np.unique(c)) == {LOST, 5}
     assert abs((c == LOST).mean() - 0.5) < 0.02
 
@@ -206,3 +208,237 @@ def test_send_every_sends_exactly_on_its_ticks_and_unsent_beats_lost() -> None:
     every = np.array([1, 2, 3, 7, 1000, 1] * 2)
     assert np.array_equal(offsets == UNSENT, ks % every != 0)
     assert set(np.unique(offsets[ks % every == 0])) == {LOST, 20}
+
+
+# -- statistics over long runs -----------------------------------------------------------
+
+
+def bursts(lost: np.ndarray) -> np.ndarray:
+    """The lengths of the runs of True in each column of ``lost`` (shape (N, L)), all
+    columns together; runs cut by the ends are left out."""
+    out: list[np.ndarray] = []
+    for col in lost.T:
+        edges = np.flatnonzero(np.diff(col.astype(np.int8)))
+        starts, ends = edges[col[edges + 1]] + 1, edges[~col[edges + 1]] + 1
+        if len(ends) and len(starts) and ends[0] < starts[0]:
+            ends = ends[1:]
+        m = min(len(starts), len(ends))
+        out.append(ends[:m] - starts[:m])
+    return np.concatenate(out)
+
+
+def sent_losses(s: Scenario, ticks: int) -> np.ndarray:
+    """Whether each sent message was lost, per lane, shape (messages, L)."""
+    offsets, _ = run(s, ticks)
+    every = np.array(s.edge_values(s.channel.send_every) * 2)
+    assert (every == every[0]).all()
+    return offsets[:: every[0]] == LOST
+
+
+def test_independent_losses_have_the_rate_and_no_memory() -> None:
+    lost = sent_losses(scenario({"loss": 0.2}), 20_000)  # 240,000 messages
+    n, k = lost.size, int(lost.sum())
+    assert stats.binomtest(k, n, 0.2).pvalue > 1e-3
+    # No memory: a loss is as likely after a loss as after a delivery.
+    before, after = lost[:-1].ravel(), lost[1:].ravel()
+    table = [[np.sum(~before & ~after), np.sum(~before & after)]]
+    table.append([np.sum(before & ~after), np.sum(before & after)])
+    assert stats.chi2_contingency(table).pvalue > 1e-3
+    # Runs of independent losses are geometric: mean 1 / (1 - loss).
+    assert abs(bursts(lost).mean() - 1 / 0.8) < 0.01
+
+
+@pytest.mark.parametrize(
+    ("loss", "burst", "every"), [(0.2, 3.0, 1), (0.05, 8.0, 1), (0.2, 4.0, 3), (0.5, 1.5, 1)]
+)
+def test_bursty_losses_have_the_rate_and_the_mean_burst(
+    loss: float, burst: float, every: int
+) -> None:
+    s = scenario({"loss": loss, "loss_burst": burst, "send_every": every})
+    lost = sent_losses(s, 60_000 * every)  # 720,000 messages
+    # The chain's samples are correlated: the rate's variance grows by (1 + lam)/(1 - lam).
+    b = 1 / burst
+    a = loss * b / (1 - loss)
+    lam = 1 - a - b
+    sd = np.sqrt(loss * (1 - loss) / lost.size * (1 + lam) / (1 - lam))
+    assert abs(lost.mean() - loss) < 4 * sd
+    runs = bursts(lost)
+    assert abs(runs.mean() - burst) < 4 * np.sqrt(burst * (burst - 1) / len(runs)) + 1e-9
+    # Bursts are geometric with mean burst: P(length = m) = b (1 - b)^(m - 1).
+    top = 6
+    observed = [np.sum(runs == m) for m in range(1, top)] + [np.sum(runs >= top)]
+    p = [b * (1 - b) ** (m - 1) for m in range(1, top)] + [(1 - b) ** (top - 1)]
+    assert stats.chisquare(observed, np.array(p) * len(runs)).pvalue > 1e-3
+
+
+def arrival(offsets: np.ndarray, within: np.ndarray) -> np.ndarray:
+    """(T + J) of each message (s), from its offset and its time within the arrival tick."""
+    return (offsets - 0.5) * DT + within
+
+
+def test_uniform_delays_are_uniform_between_their_bounds() -> None:
+    s = scenario({"delay_model": "uniform", "delay_min": 0.1, "delay_max": 0.35, "delay": 1})
+    offsets, within = run(s, 20_000)
+    t = arrival(offsets, within).ravel()
+    assert t.min() >= 0.1 - 1e-12 and t.max() < 0.35 + 1e-12
+    assert offsets.min() == 10 and offsets.max() == 35
+    assert stats.kstest(t, "uniform", args=(0.1, 0.25)).pvalue > 1e-3
+    # Independent from message to message.
+    assert abs(stats.pearsonr(t[:-12], t[12:]).statistic) < 0.01
+
+
+def test_a_random_walk_stays_in_its_bounds_starts_at_delay_and_is_linear_between_knots() -> None:
+    period = 0.2
+    s = scenario(
+        {
+            "delay_model": "random-walk",
+            "delay_min": 0.1,
+            "delay_max": 0.6,
+            "delay": 0.5,
+            "delay_walk": 0.1,
+            "delay_period": period,
+        }
+    )
+    offsets, within = run(s, 100_000)
+    t = arrival(offsets, within)
+    assert t.min() >= 0.1 - 1e-12 and t.max() <= 0.6 + 1e-12
+    assert np.allclose(t[0], 0.5)
+    knots = t[:: round(period / DT)]
+    # Between knots, T is the straight line (the midpoints are the knots' means).
+    mid = t[round(period / DT) // 2 :: round(period / DT)][: len(knots) - 1]
+    assert np.allclose(mid, (knots[:-1] + knots[1:]) / 2, atol=1e-12)
+    # It wanders over the whole band, and reflects at both ends.
+    assert knots.min() < 0.12 and knots.max() > 0.58
+
+
+def test_a_random_walks_steps_have_the_std_it_was_given() -> None:
+    # Bounds far away: the steps are the free walk's, N(0, walk^2) per knot.
+    s = scenario(
+        {
+            "delay_model": "random-walk",
+            "delay_min": 0.0,
+            "delay_max": 1000.0,
+            "delay": 500.0,
+            "delay_walk": 0.05,
+            "delay_period": 0.01,
+        },
+        sim={"plant": "kinematic", "dt": DT, "seed": 7, "duration": 1000.0},
+    )
+    offsets, within = run(s, 40_000)
+    steps = np.diff(arrival(offsets, within), axis=0).ravel()
+    assert abs(steps.std() / 0.05 - 1) < 0.01
+    assert abs(steps.mean()) < 4 * 0.05 / np.sqrt(len(steps))
+    assert stats.normaltest(steps[:5000]).pvalue > 1e-3
+
+
+def test_the_default_walk_step_is_a_quarter_of_the_band() -> None:
+    s = scenario({"delay_model": "random-walk", "delay_min": 0.2, "delay_max": 1.0})
+    assert LinkSpec.for_channel(s).delay_walk.tolist() == [0.2] * 12
+
+
+TRUNCATED = stats.truncnorm(-JITTER_SPAN, JITTER_SPAN)
+
+
+def test_jitter_has_its_std_and_is_truncated() -> None:
+    s = scenario({"delay": 1.0, "jitter": 0.02})
+    offsets, within = run(s, 20_000)
+    j = (arrival(offsets, within) - 1.0).ravel()
+    assert abs(j.std() / (0.02 * TRUNCATED.std()) - 1) < 0.01
+    assert abs(j).max() <= JITTER_SPAN * 0.02 + 1e-12
+    assert stats.kstest(j / 0.02, TRUNCATED.cdf).pvalue > 1e-3
+
+
+def order(offsets: np.ndarray, within: np.ndarray) -> np.ndarray:
+    """Whether each lane's messages arrive in the order they were sent, shape (L,)."""
+    ks = np.arange(len(offsets))[:, None]
+    key = (ks + offsets) + within / DT
+    sent = offsets >= 1
+    return np.array(
+        [bool((np.diff(key[sent[:, h], h]) > 0).all()) for h in range(offsets.shape[1])]
+    )
+
+
+def test_jitter_reorders_messages_and_nothing_else_does() -> None:
+    offsets, within = run(scenario({"delay": 0.3, "jitter": 0.02}), 5_000)
+    assert not order(offsets, within).any()
+    calm = scenario({"delay": [0.0, 0.3, 0.5, 1.0, 0.2, 0.01], "loss": 0.3, "send_every": 2})
+    offsets, within = run(calm, 5_000)
+    assert order(offsets, within).all()
+
+
+def test_steps_are_replayed_exactly() -> None:
+    steps = [[0.5, 0.2], [1.234, 0.9], [3.0, 0.05], [7.77, 0.333]]
+    s = scenario({"delay_model": "steps", "delay": 0.4, "delay_steps": steps})
+    offsets, within = run(s, 1_000)
+    t = np.arange(1_000) * DT
+    expected = np.full(1_000, 0.4)
+    for t0, value in steps:
+        expected[t >= t0] = value
+    assert np.array_equal(offsets, np.repeat(np.rint(expected / DT)[:, None], 12, axis=1))
+    assert np.allclose(arrival(offsets, within), expected[:, None])
+
+
+def test_per_edge_steps_apply_to_their_own_edge() -> None:
+    steps = [[[0.0, 0.1]], [[0.0, 0.2]], [[0.0, 0.3]], [[0.0, 0.4]], [[0.0, 0.5]], [[1.0, 0.6]]]
+    s = scenario({"delay_model": "steps", "delay": 0.05, "delay_steps": steps})
+    offsets, _ = run(s, 200)
+    assert offsets[0].tolist() == [10, 20, 30, 40, 50, 5] * 2
+    assert offsets[150].tolist() == [10, 20, 30, 40, 50, 60] * 2
+
+
+def test_a_trace_is_replayed_exactly() -> None:
+    rng = np.random.default_rng(5)
+    t = np.cumsum(rng.uniform(0.001, 0.05, 2_000))
+    delays = rng.uniform(0.0, 0.8, 2_000)
+    rows = [[float(a), float(b)] for a, b in zip(t, delays, strict=True)]
+    s = scenario({"delay_model": "trace", "delay": 0.25, "trace": rows})
+    ticks = int(t[-1] / DT) + 100
+    offsets, _ = run(s, ticks)
+    sigma = np.arange(ticks) * DT
+    at = np.searchsorted(t, sigma, side="right") - 1
+    expected = np.where(at >= 0, delays[np.maximum(at, 0)], 0.25)
+    want = np.maximum(1, np.rint(expected / DT)).astype(np.int64)
+    assert np.array_equal(offsets, np.repeat(want[:, None], 12, axis=1))
+
+
+def test_a_per_edge_trace_names_its_edges_either_way_round() -> None:
+    rows = [[0.0, "1-2", 0.1], [0.0, "3-2", 0.2], [0.5, "1-2", 0.3]]
+    rows += [[0.0, f"{i}-{i % 6 + 1}", 0.05 * i] for i in range(3, 7)]
+    s = scenario({"delay_model": "trace", "trace": rows})
+    offsets, _ = run(s, 100)
+    assert offsets[0].tolist() == [10, 20, 15, 20, 25, 30] * 2
+    assert offsets[60].tolist() == [30, 20, 15, 20, 25, 30] * 2
+
+
+def test_delays_below_half_a_tick_still_take_one() -> None:
+    offsets, within = run(scenario({"delay": 0.0, "loss": 0.1}), 100)
+    assert set(np.unique(offsets)) == {LOST, 1}
+    assert (within == 0).all()
+
+
+# -- independence of the draws -------------------------------------------------------------
+
+
+def test_changing_the_jitter_leaves_the_losses_and_the_delays_alone() -> None:
+    base = {"delay_model": "uniform", "delay_min": 0.1, "delay_max": 0.5, "loss": 0.3}
+    a, _ = run(scenario({**base, "loss_burst": 2.0, "jitter": 0.01}), 3_000)
+    b, _ = run(scenario({**base, "loss_burst": 2.0, "jitter": 0.05}), 3_000)
+    assert np.array_equal(a == LOST, b == LOST)
+    c, wc = run(scenario({**base, "loss": 0.0}), 3_000)
+    d, wd = run(scenario({**base, "loss": 0.0, "jitter": 0.0, "send_every": 2}), 3_000)
+    sent = d != UNSENT
+    assert np.array_equal(c[sent], d[sent]) and np.array_equal(wc[sent], wd[sent])
+
+
+def test_changing_the_delay_leaves_the_jitter_and_the_losses_alone() -> None:
+    a, wa = run(scenario({"delay": 0.5, "jitter": 0.02, "loss": 0.2}), 3_000)
+    b, wb = run(scenario({"delay": 1.0, "jitter": 0.02, "loss": 0.2}), 3_000)
+    assert np.array_equal(a == LOST, b == LOST)
+    kept = a != LOST
+    assert np.allclose(arrival(a, wa)[kept] - 0.5, arrival(b, wb)[kept] - 1.0)
+
+
+def test_a_higher_loss_loses_what_a_lower_one_lost_and_more() -> None:
+    a, _ = run(scenario({"loss": 0.1}), 3_000)
+    b, _ = run(scenario({"loss": 0.3}), 3_000)
+    assert ((a == LOST) <= (b == LOST)).all() and (b == LOST).sum() > (a == LOST).sum()
