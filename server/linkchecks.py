@@ -321,13 +321,19 @@ def _trace(
                 'rows of one shape: all [t, delay] (every edge) or all [t, "i-j", delay]',
             )
         ]
+    if len(trace) > MAX_TRACE_ROWS:
+        return [
+            Problem(
+                "channel.trace",
+                f"{len(trace)} rows",
+                f"at most MAX_TRACE_ROWS = {MAX_TRACE_ROWS:,} rows (the limit)",
+            )
+        ]
+    if widths == {2}:  # the same rows for every edge: checked once
+        return _rows("channel.trace", [(r[0], r[1]) for r in trace])
     index = {(min(a, b), max(a, b)): e for e, (a, b) in enumerate(edges)}
     per_edge: dict[int, list[tuple[float, float]]] = {}
     for k, row in enumerate(trace):
-        if len(row) == 2:
-            for e in range(len(edges)):
-                per_edge.setdefault(e, []).append((row[0], row[1]))
-            continue
         try:
             i, j = parse_edge(str(row[1]))
         except ValueError as exc:
@@ -344,29 +350,24 @@ def _trace(
             )
             continue
         per_edge.setdefault(e_, []).append((row[0], row[2]))
-    if len(trace) > MAX_TRACE_ROWS:
-        add(
-            Problem(
-                "channel.trace",
-                f"{len(trace)} rows",
-                f"at most MAX_TRACE_ROWS = {MAX_TRACE_ROWS:,} rows (the limit)",
-            )
-        )
     if problems:
         return problems
     for e, rows in sorted(per_edge.items()):
         a, b = edges[e]
-        problems += _rows("channel.trace", rows, f" (edge {a}-{b})" if 3 in widths else "")
-    for e, model in enumerate(models):
-        if model == "trace" and e not in per_edge:
-            a, b = edges[e]
-            add(
-                Problem(
-                    "channel.trace",
-                    f"{len(trace)} rows",
-                    f"edge {a}-{b} has delay_model 'trace' but no row in the trace",
-                )
+        problems += _rows("channel.trace", rows, f" (edge {a}-{b})")
+    bare = [
+        f"{a}-{b}" for e, (a, b) in enumerate(edges) if models[e] == "trace" and e not in per_edge
+    ]
+    if bare:
+        named = ", ".join(bare[:10]) + (f" and {len(bare) - 10} more" if len(bare) > 10 else "")
+        add(
+            Problem(
+                "channel.trace",
+                f"{len(trace)} rows",
+                f"edge{'s' if len(bare) > 1 else ''} {named} of delay_model 'trace' "
+                f"{'have' if len(bare) > 1 else 'has'} no row in the trace",
             )
+        )
     return problems
 
 

@@ -212,27 +212,37 @@ class LinkSpec:
 def _tables(
     s: Scenario, edges: Sequence[tuple[int, int]], models: Sequence[str]
 ) -> list[FloatArray]:
-    """Each edge's rows [t, T] (shape (R, 2)) for the steps and trace models."""
+    """Each edge's rows [t, T] (shape (R, 2)) for the steps and trace models; edges that
+    share rows share one array (a trace for every edge is stored once)."""
     c = s.channel
-    out = [np.zeros((0, 2)) for _ in edges]
-    steps = c.delay_steps or []
+    empty = np.zeros((0, 2))
+    out = [empty] * len(edges)
+    steps: Any = c.delay_steps or []
     per_edge_steps = bool(steps) and isinstance(steps[0], list)
-    index = {(min(a, b), max(a, b)): e for e, (a, b) in enumerate(edges)}
-    traced: list[list[tuple[float, float]]] = [[] for _ in edges]
-    if isinstance(c.trace, list):
-        for row in c.trace:
-            if len(row) == 2:
-                for each in traced:
-                    each.append((float(row[0]), float(row[1])))
-            else:
-                i, j = parse_edge(str(row[1]))
-                traced[index[(min(i, j), max(i, j))]].append((float(row[0]), float(row[2])))
+    shared_steps = np.array(steps, dtype=np.float64).reshape(-1, 2) if not per_edge_steps else None
+    trace: Any = c.trace if isinstance(c.trace, list) else []
+    shared_trace: FloatArray | None = None
+    traced: dict[int, list[tuple[float, float]]] = {}
+    if trace and len(trace[0]) == 2:
+        shared_trace = np.array(trace, dtype=np.float64).reshape(-1, 2)
+    else:
+        index = {(min(a, b), max(a, b)): e for e, (a, b) in enumerate(edges)}
+        for row in trace:
+            i, j = parse_edge(str(row[1]))
+            traced.setdefault(index[(min(i, j), max(i, j))], []).append((row[0], row[2]))
     for e, model in enumerate(models):
         if model == "steps":
-            rows: Any = steps[e] if per_edge_steps else steps
-            out[e] = np.array(rows, dtype=np.float64).reshape(-1, 2)
+            out[e] = (
+                shared_steps
+                if shared_steps is not None
+                else np.array(steps[e], dtype=np.float64).reshape(-1, 2)
+            )
         elif model == "trace":
-            out[e] = np.array(traced[e], dtype=np.float64).reshape(-1, 2)
+            out[e] = (
+                shared_trace
+                if shared_trace is not None
+                else np.array(traced.get(e, []), dtype=np.float64).reshape(-1, 2)
+            )
     return out
 
 
@@ -506,13 +516,13 @@ def _truncated_normal(rng: np.random.Generator, shape: tuple[int, int]) -> Float
 
 
 def _table_groups(s: LinkSpec) -> list[tuple[FloatArray, float, IntArray]]:
-    """The steps and trace lanes grouped by identical rows and nominal delay, so that a
-    chunk looks each table up once: (rows, delay before the first row, lanes)."""
-    groups: dict[tuple[bytes, float], list[int]] = {}
-    rows_of: dict[tuple[bytes, float], FloatArray] = {}
+    """The steps and trace lanes grouped by their rows (the same array) and nominal delay,
+    so that a chunk looks each table up once: (rows, delay before the first row, lanes)."""
+    groups: dict[tuple[int, float], list[int]] = {}
+    rows_of: dict[tuple[int, float], FloatArray] = {}
     for lane, (model, rows) in enumerate(zip(s.model, s.table, strict=True)):
         if model in ("steps", "trace"):
-            key = (rows.tobytes(), float(s.delay[lane]))
+            key = (id(rows), float(s.delay[lane]))
             groups.setdefault(key, []).append(lane)
             rows_of[key] = rows
     return [(rows_of[k], k[1], np.array(v, dtype=np.int64)) for k, v in groups.items()]

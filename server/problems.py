@@ -109,8 +109,20 @@ def _problem_from_pydantic(err: Mapping[str, Any], root: type[BaseModel]) -> Pro
 def _is_union_tag(part: Any) -> bool:
     # pydantic puts the union member's name into loc ("float", "list[...]", "box"...).
     return isinstance(part, str) and (
-        part in {"float", "int", "box", "circle", "segment", "polygon", "constrained-float"}
-        or part.startswith(("list[", "tuple[", "function-"))
+        part
+        in {
+            "float",
+            "int",
+            "str",
+            "bool",
+            "box",
+            "circle",
+            "segment",
+            "polygon",
+            "constrained-float",
+            "constrained-int",
+        }
+        or part.startswith(("list[", "tuple[", "function-", "literal["))
     )
 
 

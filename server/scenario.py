@@ -30,9 +30,11 @@ import tomli_w
 from pydantic import (
     BaseModel,
     ConfigDict,
+    Discriminator,
     Field,
     SerializationInfo,
     SerializerFunctionWrapHandler,
+    Tag,
     ValidationError,
     model_serializer,
 )
@@ -120,8 +122,47 @@ DelayModel = Literal["constant", "uniform", "steps", "random-walk", "trace"]
 Policy = Literal["hold", "zero", "passive-hold"]
 #: A row [t, T] of delay_steps: from t (s) on, messages are sent with delay T (s).
 Step = tuple[NonNegative, NonNegative]
+
+
+# The unions below pick their member by the value's shape, so that a bad value is told
+# what is wrong with it as what it looks like, not as every member; the tags look like the
+# member names that server/problems.py leaves out of a field's path.
+
+
+def _rows_or_edges(value: Any) -> str:
+    nested = isinstance(value, list) and value and isinstance(value[0], list | tuple)
+    per_edge = nested and value[0] and isinstance(value[0][0], list | tuple)
+    return "list[per edge]" if per_edge else "list[rows]"
+
+
+def _row_width(value: Any) -> str:
+    return (
+        "tuple[t, edge, delay]"
+        if isinstance(value, list | tuple) and len(value) == 3
+        else ("tuple[t, delay]")
+    )
+
+
+def _file_or_rows(value: Any) -> str:
+    return "str" if isinstance(value, str) else "list[rows]"
+
+
+#: delay_steps: rows for every edge, or one list of rows per edge.
+Steps = Annotated[
+    Annotated[list[Step], Tag("list[rows]")] | Annotated[list[list[Step]], Tag("list[per edge]")],
+    Discriminator(_rows_or_edges),
+]
 #: A row of a delay trace: [t, delay] for every edge, or [t, "i-j", delay] for one edge.
-TraceRow = tuple[NonNegative, NonNegative] | tuple[NonNegative, str, NonNegative]
+TraceRow = Annotated[
+    Annotated[tuple[NonNegative, NonNegative], Tag("tuple[t, delay]")]
+    | Annotated[tuple[NonNegative, str, NonNegative], Tag("tuple[t, edge, delay]")],
+    Discriminator(_row_width),
+]
+#: A trace: a file name (read by load), or its rows.
+Trace = Annotated[
+    Annotated[str, Tag("str")] | Annotated[list[TraceRow], Tag("list[rows]")],
+    Discriminator(_file_or_rows),
+]
 #: A topic template, made once per robot: short, and with a short field width.
 Topic = Annotated[str, Field(max_length=200)]
 
@@ -192,9 +233,9 @@ class Channel(_Model):
     """random-walk: std of the change per knot (s); default (delay_max - delay_min) / 4."""
     delay_period: Positive | list[Positive] = 1.0
     """random-walk: time between knots (s); T is linear between knots."""
-    delay_steps: list[Step] | list[list[Step]] | None = None
+    delay_steps: Steps | None = None
     """steps: rows [t, T], for every edge or one list per edge; ``delay`` before the first."""
-    trace: str | list[TraceRow] | None = None
+    trace: Trace | None = None
     """trace: a CSV file next to the scenario file (inlined when loaded), or its rows."""
     jitter: NonNegative | list[NonNegative] = 0.0
     """Std of each message's own extra delay (s), truncated at +-JITTER_SPAN std."""
