@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import stats
 
 from server import links
@@ -442,3 +444,57 @@ def test_a_higher_loss_loses_what_a_lower_one_lost_and_more() -> None:
     a, _ = run(scenario({"loss": 0.1}), 3_000)
     b, _ = run(scenario({"loss": 0.3}), 3_000)
     assert ((a == LOST) <= (b == LOST)).all() and (b == LOST).sum() > (a == LOST).sum()
+
+
+# -- properties over random links ----------------------------------------------------------
+
+FEW = settings(max_examples=25, deadline=None, derandomize=True, database=None)
+
+
+@st.composite
+def channels(draw: st.DrawFn) -> dict[str, Any]:
+    """A random [channel] of the six-robot ring: per-edge models, jitter, loss, bursts."""
+    models = draw(
+        st.lists(
+            st.sampled_from(["constant", "uniform", "steps", "random-walk", "trace"]),
+            min_size=6,
+            max_size=6,
+        )
+    )
+    lo = draw(st.floats(0.0, 0.3))
+    hi = lo + draw(st.floats(0.0, 0.5))
+    times = sorted(set(draw(st.lists(st.floats(0.0, 30.0), min_size=1, max_size=5))))
+    rows = [[t, draw(st.floats(0.0, 0.8))] for t in times]
+    loss = draw(st.floats(0.0, 0.6))
+    burst = draw(st.sampled_from([1.0, 2.0, 5.0]))
+    burst = max(burst, loss / (1 - loss)) if burst > 1 else burst
+    return {
+        "delay_model": models,
+        "delay": (lo + hi) / 2,
+        "delay_min": lo,
+        "delay_max": hi,
+        "delay_period": draw(st.sampled_from([0.01, 0.13, 1.0])),
+        "delay_steps": rows,
+        "trace": rows,
+        "jitter": draw(st.sampled_from([0.0, 0.003, 0.05])),
+        "loss": loss,
+        "loss_burst": burst,
+        "send_every": draw(st.sampled_from([1, 2, 5])),
+    }
+
+
+@FEW
+@given(channels(), st.integers(0, 2**32), st.integers(0, 5_000), st.integers(1, 3_000))
+def test_any_link_gives_valid_offsets_whatever_tick_it_starts_from(
+    channel: dict[str, Any], seed: int, start: int, ticks: int
+) -> None:
+    s = Scenario.parse({"sim": {"plant": "kinematic", "dt": DT, "seed": seed}, "channel": channel})
+    spec = LinkSpec.for_channel(s)
+    whole, within = run(s, start + ticks)
+    late, late_within = run(s, ticks, start=start)
+    assert np.array_equal(whole[start:], late) and np.array_equal(within[start:], late_within)
+    sent = (whole != LOST) & (whole != UNSENT)
+    assert (whole[sent] >= 1).all() and (whole[sent] <= spec.max_ticks).all()
+    assert ((within >= 0) & (within < DT)).all()
+    every = np.array(s.edge_values(s.channel.send_every) * 2)
+    assert np.array_equal(whole == UNSENT, np.arange(start + ticks)[:, None] % every != 0)
