@@ -24,6 +24,7 @@ from typing import Any, ClassVar, Generic, Protocol, TypeVar
 
 from server.errors import Conflict, Forbidden
 from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
+from server.traces import inline_trace
 
 #: A scenario name, matched in full (``NAME.fullmatch``).
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
@@ -191,12 +192,18 @@ class Library(Shelf[Scenario]):
     """Scenario files by name (see :class:`Shelf`)."""
 
     def parse(self, data: Mapping[str, Any], source: str) -> Scenario:
-        return Scenario.parse(data, source=source)
+        """A scenario file's document (``source`` its path): a trace file it names is read
+        from the file's folder, as server.scenario.load reads it."""
+        return Scenario.parse(inline_trace(dict(data), Path(source).parent, source), source)
 
     def load(self, name: str, overrides: Mapping[str, Any] | None = None) -> Scenario:
-        """A scenario by name, with overrides, validated. KeyError if missing."""
+        """A scenario by name, with overrides, validated. KeyError if missing. The file's own
+        trace file is inlined before the overrides, which come over the API: one naming a
+        file is refused (channel.trace), as any API body naming one is."""
         entry, data = self.raw(name)
-        return Scenario.parse(apply_overrides(data, overrides or {}), source=str(entry.path))
+        source = str(entry.path)
+        data = inline_trace(data, entry.path.parent, source)
+        return Scenario.parse(apply_overrides(data, overrides or {}), source=source)
 
 
 def check_name(

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from server.errors import Conflict
-from server.library import Exists, Library, ReadOnly, check_name
+from server.library import Exists, Library, ReadOnly, Shelf, check_name
 from server.scenario import Scenario, ScenarioError
 from tests.servers import write_fast
 
@@ -107,3 +107,18 @@ def test_user_scenarios_are_writable_entries_and_load_with_their_path(
     with pytest.raises(ReadOnly) as ro:
         nested.delete("paper-delay")
     assert ro.value.name == "paper-delay"
+
+
+def test_a_scenario_file_reads_its_trace_file_and_an_override_cannot(library: Library) -> None:
+    library.user.mkdir(parents=True)
+    (library.user / "lab.csv").write_text("t,delay\n0,0.2\n")
+    (library.user / "traced.toml").write_text(
+        '[channel]\ndelay_model = "trace"\ntrace = "lab.csv"\n'
+    )
+    want = [(0.0, 0.2)]
+    assert library.load("traced").channel.trace == want
+    assert Shelf.load(library, "traced").channel.trace == want
+    with pytest.raises(ScenarioError) as exc:
+        library.load("traced", {"channel.trace": "lab.csv"})
+    assert [p.field for p in exc.value.problems] == ["channel.trace"]
+    assert "give the rows inline" in exc.value.problems[0].message

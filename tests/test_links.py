@@ -251,7 +251,8 @@ def test_independent_losses_have_the_rate_and_no_memory() -> None:
 
 
 @pytest.mark.parametrize(
-    ("loss", "burst", "every"), [(0.2, 3.0, 1), (0.05, 8.0, 1), (0.2, 4.0, 3), (0.5, 1.5, 1)]
+    ("loss", "burst", "every"),
+    [(0.2, 3.0, 1), (0.05, 8.0, 1), (0.2, 4.0, 3), (0.5, 1.5, 1), (0.4, 1.2, 1), (0.4, 1.2, 2)],
 )
 def test_bursty_losses_have_the_rate_and_the_mean_burst(
     loss: float, burst: float, every: int
@@ -305,6 +306,10 @@ def test_a_random_walk_stays_in_its_bounds_starts_at_delay_and_is_linear_between
     t = arrival(offsets, within)
     assert t.min() >= 0.1 - 1e-12 and t.max() <= 0.6 + 1e-12
     assert np.allclose(t[0], 0.5)
+    for start in (0.15, 0.2, 0.35, 0.6):
+        moved = scenario({**s.channel.model_dump(), "delay": start})
+        first, first_within = run(moved, 1)
+        assert np.allclose(arrival(first, first_within), start), start
     knots = t[:: round(period / DT)]
     # Between knots, T is the straight line (the midpoints are the knots' means).
     mid = t[round(period / DT) // 2 :: round(period / DT)][: len(knots) - 1]
@@ -327,8 +332,13 @@ def test_a_random_walks_steps_have_the_std_it_was_given() -> None:
         sim={"plant": "kinematic", "dt": DT, "seed": 7, "duration": 1000.0},
     )
     offsets, within = run(s, 40_000)
-    steps = np.diff(arrival(offsets, within), axis=0).ravel()
+    t = arrival(offsets, within)
+    steps = np.diff(t, axis=0).ravel()
     assert abs(steps.std() / 0.05 - 1) < 0.01
+    assert abs(steps).max() < 7 * 0.05  # no jump where one block of knots meets the next
+    # Over 1000 knots (blocks of 256 and their sums) the walk spreads as sqrt(1000) steps.
+    far = (t[1000::1000] - t[:-1000:1000]).ravel()
+    assert abs(np.sqrt(np.mean(far**2)) / (0.05 * np.sqrt(1000)) - 1) < 0.15
     assert abs(steps.mean()) < 4 * 0.05 / np.sqrt(len(steps))
     assert stats.normaltest(steps[:5000]).pvalue > 1e-3
 
@@ -498,3 +508,151 @@ def test_any_link_gives_valid_offsets_whatever_tick_it_starts_from(
     assert ((within >= 0) & (within < DT)).all()
     every = np.array(s.edge_values(s.channel.send_every) * 2)
     assert np.array_equal(whole == UNSENT, np.arange(start + ticks)[:, None] % every != 0)
+
+
+# -- corners -------------------------------------------------------------------------------
+
+
+def test_chunks_shrink_for_many_lanes_to_a_power_of_two() -> None:
+    assert [links.chunk_ticks(n) for n in (0, 1, 12, 64, 65, 2000, 4096, 10**6)] == [
+        1024,
+        1024,
+        1024,
+        1024,
+        512,
+        32,
+        16,
+        16,
+    ]
+
+
+def test_unused_bounds_are_the_nominal_delay() -> None:
+    s = scenario(
+        {
+            "delay_model": ["uniform", "constant", "random-walk", "steps", "trace", "constant"],
+            "delay": [0.3, 0.4, 0.5, 0.6, 0.7, 0.8],
+            "delay_min": 0.1,
+            "delay_max": 0.9,
+            "delay_walk": 0.05,
+            "delay_steps": [[0.0, 0.2]],
+            "trace": [[0.0, 0.25]],
+        }
+    )
+    spec = LinkSpec.for_channel(s)
+    assert spec.delay_min.tolist() == [0.1, 0.4, 0.1, 0.6, 0.7, 0.8] * 2
+    assert spec.delay_max.tolist() == [0.9, 0.4, 0.9, 0.6, 0.7, 0.8] * 2
+    assert spec.delay_walk.tolist() == [0.0, 0.0, 0.05, 0.0, 0.0, 0.0] * 2
+    assert spec.model == ("uniform", "constant", "random-walk", "steps", "trace", "constant") * 2
+    assert [len(t) for t in spec.table] == [0, 0, 0, 1, 1, 0] * 2
+    # The longest delay of a table counts the nominal delay before its first row.
+    assert spec.longest.tolist() == [0.9, 0.4, 0.9, 0.6, 0.7, 0.8] * 2
+
+
+def test_before_the_first_step_each_edge_has_its_own_delay() -> None:
+    delays = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]
+    s = scenario({"delay_model": "steps", "delay": delays, "delay_steps": [[1.0, 0.05]]})
+    offsets, _ = run(s, 200)
+    assert offsets[99].tolist() == [10, 20, 30, 40, 50, 60] * 2
+    assert offsets[100].tolist() == [5] * 12
+
+
+def test_a_walk_between_equal_bounds_stays_put() -> None:
+    s = scenario({"delay_model": "random-walk", "delay_min": 0.3, "delay_max": 0.3, "delay": 0.3})
+    offsets, within = run(s, 3_000)
+    assert np.allclose(arrival(offsets, within), 0.3)
+
+
+def test_robots_without_edges_have_no_lanes() -> None:
+    s = Scenario.parse({"robots": {"count": 1, "accessible": [1]}, "sim": {"plant": "kinematic"}})
+    spec = LinkSpec.for_channel(s)
+    assert (spec.lanes, spec.max_ticks) == (0, 1)
+    d, w = Schedule(spec, s.sim.dt, links.seed(s, "channel")).emit(5)
+    assert d.shape == w.shape == (0,)
+
+
+LONG = {
+    "delay_model": ["random-walk"] * 3 + ["constant"] * 3,
+    "delay_min": 0.1,
+    "delay_max": 0.4,
+    "delay": 0.2,
+    "delay_period": 0.01,
+    "loss": [0.3, 0.3, 0.5, 0.3, 0.2, 0.0],
+    "loss_burst": [400.0, 3.0, 1.5, 2000.0, 1.0, 1.0],
+    "send_every": [1, 2000, 3, 1, 1, 5],
+}
+
+
+@pytest.mark.parametrize("start", [5 * CHUNK, 20 * CHUNK + 1, 70 * CHUNK + 9])
+def test_long_bursts_rare_messages_and_far_walks_start_anywhere(start: int) -> None:
+    # Bursts far longer than a chunk (the chain's last fresh draw lies chunks back), a
+    # message every 2000 ticks (chunks that send nothing), and walks past 64 blocks of knots.
+    s = scenario(LONG, sim={"plant": "kinematic", "dt": DT, "seed": 11, "duration": 1000.0})
+    ticks = 2 * CHUNK
+    whole, within = run(s, start + ticks)
+    late, late_within = run(s, ticks, start=start)
+    assert np.array_equal(whole[start:], late)
+    assert np.array_equal(within[start:], late_within)
+    assert (whole[:, [0, 3]] == LOST).any() and (whole[:, [0, 3]] != LOST).any()
+
+
+def test_the_human_links_specs_are_one_constant_lane() -> None:
+    s = scenario(display={"delay": 0.2, "jitter": 0.01, "loss": 0.3, "command_delay": 0.05})
+    frames = LinkSpec.for_display(s)
+    assert frames.model == ("constant",)
+    assert [frames.delay.tolist(), frames.jitter.tolist(), frames.loss.tolist()] == [
+        [0.2],
+        [0.01],
+        [0.3],
+    ]
+    assert frames.delay_min.tolist() == frames.delay_max.tolist() == [0.2]
+    assert frames.delay_walk.tolist() == [0.0] and frames.delay_period.tolist() == [1.0]
+    assert frames.loss_burst.tolist() == [1.0] and frames.send_every.tolist() == [1]
+    assert [t.shape for t in frames.table] == [(0, 2)]
+    sch = schedule(s, stream="display")
+    got = np.array([sch.emit(k)[0][0] for k in range(20_000)])
+    assert abs((got == LOST).mean() - 0.3) < 0.02
+    commands = LinkSpec.for_commands(s)
+    assert commands.delay.tolist() == [0.05] and commands.loss.tolist() == [0.0]
+
+
+def test_mixed_models_leave_the_other_lanes_alone() -> None:
+    models = ["uniform", "constant", "uniform", "constant", "constant", "constant"]
+    s = scenario({"delay_model": models, "delay": 0.2, "delay_min": 0.5, "delay_max": 0.9})
+    offsets, _ = run(s, 500)
+    constant = np.array([m == "constant" for m in models] * 2)
+    assert (offsets[:, constant] == 20).all()
+    assert (offsets[:, ~constant] >= 50).all() and (offsets[:, ~constant] <= 90).all()
+
+
+def test_parse_edge_takes_two_ids_joined_by_a_dash() -> None:
+    assert links.parse_edge(" 12 - 3 ") == (12, 3)
+    for bad in ("1-x", "x-2", "12", "1-2-3", "-2", "a"):
+        with pytest.raises(ValueError) as exc:
+            links.parse_edge(bad)
+        assert str(exc.value) == f"an edge is written 'i-j' with 1-based robot ids, got {bad!r}"
+
+
+@pytest.mark.parametrize(("loss", "burst"), [(0.4, 1.2), (0.3, 5.0)])
+def test_the_chain_steps_alike_inside_a_chunk_and_across_chunks(loss: float, burst: float) -> None:
+    # A chunk picks up the state of the one before it: its transition probabilities
+    # at chunk boundaries are the chain's, P(bad -> bad) = 1 - b and P(good -> bad) = a.
+    data = {
+        "field": {"width": 30.0, "height": 30.0},
+        "reference": {"position": [1.0, 1.0]},
+        "robots": {"count": 60, "initial": [15.0, 15.0]},
+        "sim": {"plant": "kinematic", "dt": DT, "seed": 3},
+        "channel": {"loss": loss, "loss_burst": burst},
+    }
+    s = Scenario.parse(data)
+    sch = schedule(s)
+    size = sch.chunk
+    assert size == 512
+    chunks = 120
+    lost = np.array([sch.emit(k)[0] == LOST for k in range(chunks * size)])
+    before, after = lost[size - 1 : -1 : size], lost[size::size]
+    b = 1 / burst
+    a = loss * b / (1 - loss)
+    for prior, p in ((before, 1 - b), (~before, a)):
+        n = int(prior.sum())
+        k = int((after & prior).sum())
+        assert stats.binomtest(k, n, p).pvalue > 1e-3, (n, k, p)
