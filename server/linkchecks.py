@@ -15,8 +15,9 @@ import itertools
 from collections.abc import Sequence
 from typing import Any
 
+from server.delays import JITTER_SPAN, parse_edge
 from server.limits import MAX_DELAY_SLOTS, MAX_TRACE_ROWS
-from server.links import JITTER_SPAN, LinkSpec, active, human_active, parse_edge
+from server.links import LinkSpec, active, human_active
 from server.problems import Problem
 from server.scenario import DelayModel, Scenario
 

@@ -14,8 +14,9 @@ seed (one for the delay model, one for the jitter, one for the losses), so that 
 draws depend only on the seed and the chunk's index: what ``emit(k)`` gives depends on k
 alone, not on when the schedule was built or how it was called. The two things that carry
 over from chunk to chunk (the random walk's position, the loss chain's state) are built so
-that any chunk can be reached without drawing the ones before it (see ``_Walk`` and
-``_loss_into``).
+that any chunk can be reached without drawing the ones before it (see
+``server.delays.Walk`` and ``Schedule._loss_into``). The delay models' own draws (T and J)
+are server/delays.py's.
 """
 
 from __future__ import annotations
@@ -28,14 +29,15 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from server.delays import DELAY_PART, JITTER_PART, Walk, edge_tables, table_groups, truncated_normal
+from server.delays import JITTER_SPAN as JITTER_SPAN
+from server.delays import parse_edge as parse_edge
 from server.scenario import Channel, DelayModel, Display, Scenario
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-#: Jitter is truncated at +-JITTER_SPAN standard deviations (so every delay is bounded).
-JITTER_SPAN = 4.0
 #: The arrival offset of a lost message.
 LOST = -1
 #: The arrival offset of a message not sent (``send_every``); it takes precedence over LOST.
@@ -44,14 +46,13 @@ UNSENT = 0
 CHUNK = 1024
 #: Numbers per chunk array that chunk_ticks aims at (512 kB of float64: the cache).
 CHUNK_VALUES = 65_536
-#: Knots per block of the random walk's increments.
-WALK_BLOCK = 256
 #: The seed streams of the links (docs/model.md, "Seeds"): SeedSequence([sim.seed, id]).
 STREAMS = {"channel": 110_001, "display": 110_002, "commands": 110_003}
 Stream = Literal["channel", "display", "commands"]
 
-# Child streams of a schedule's seed: spawn key (part, chunk or block).
-_DELAY, _WALK, _WALK_TOTALS, _JITTER, _LOSS, _LOSS_START = range(6)
+# Child streams of a schedule's seed, spawn key (part, chunk): the delays' parts are
+# server/delays.py's, 0 to 3.
+_LOSS, _LOSS_START = 4, 5
 
 
 def seed(scenario: Scenario, stream: Stream) -> np.random.SeedSequence:
@@ -154,7 +155,7 @@ class LinkSpec:
             if c.delay_walk is not None
             else [(b - a) / 4 for a, b in zip(lo, hi, strict=True)]
         )
-        tables = _tables(s, edges, models)
+        tables = edge_tables(s, edges, models)
         used = [m in ("uniform", "random-walk") for m in models]
         lo = [a if u else d for a, d, u in zip(lo, delay, used, strict=True)]
         hi = [b if u else d for b, d, u in zip(hi, delay, used, strict=True)]
@@ -209,51 +210,6 @@ class LinkSpec:
         )
 
 
-def _tables(
-    s: Scenario, edges: Sequence[tuple[int, int]], models: Sequence[str]
-) -> list[FloatArray]:
-    """Each edge's rows [t, T] (shape (R, 2)) for the steps and trace models; edges that
-    share rows share one array (a trace for every edge is stored once)."""
-    c = s.channel
-    empty = np.zeros((0, 2))
-    out = [empty] * len(edges)
-    steps: Any = c.delay_steps or []
-    per_edge_steps = bool(steps) and isinstance(steps[0], list)
-    shared_steps = np.array(steps, dtype=np.float64).reshape(-1, 2) if not per_edge_steps else None
-    trace: Any = c.trace if isinstance(c.trace, list) else []
-    shared_trace: FloatArray | None = None
-    traced: dict[int, list[tuple[float, float]]] = {}
-    if trace and len(trace[0]) == 2:
-        shared_trace = np.array(trace, dtype=np.float64).reshape(-1, 2)
-    else:
-        index = {(min(a, b), max(a, b)): e for e, (a, b) in enumerate(edges)}
-        for row in trace:
-            i, j = parse_edge(str(row[1]))
-            traced.setdefault(index[(min(i, j), max(i, j))], []).append((row[0], row[2]))
-    for e, model in enumerate(models):
-        if model == "steps":
-            out[e] = (
-                shared_steps
-                if shared_steps is not None
-                else np.array(steps[e], dtype=np.float64).reshape(-1, 2)
-            )
-        elif model == "trace":
-            out[e] = (
-                shared_trace
-                if shared_trace is not None
-                else np.array(traced.get(e, []), dtype=np.float64).reshape(-1, 2)
-            )
-    return out
-
-
-def parse_edge(name: str) -> tuple[int, int]:
-    """``"2-5"`` -> (2, 5); ValueError if it is not two 1-based ids joined by '-'."""
-    left, sep, right = name.strip().partition("-")
-    if not sep or not left.strip().isdigit() or not right.strip().isdigit():
-        raise ValueError(f"an edge is written 'i-j' with 1-based robot ids, got {name!r}")
-    return int(left), int(right)
-
-
 def chunk_ticks(lanes: int) -> int:
     """Ticks per chunk of draws for L lanes: CHUNK, or fewer for many lanes, so that a
     chunk's arrays (CHUNK_VALUES numbers each) stay in the cache (a power of two >= 16)."""
@@ -292,8 +248,8 @@ class Schedule:
         uniform = np.array([m == "uniform" for m in s.model], dtype=bool)
         self._uniform_any = bool(uniform.any())
         self._uniform = _select(uniform)
-        self._tables = _table_groups(s)
-        self._walk = _Walk(spec, seed)
+        self._tables = table_groups(s)
+        self._walk = Walk(spec, seed)
         self._jitter = bool((s.jitter > 0).any())
         self._static = not (self._uniform_any or self._tables or self._walk.groups or self._jitter)
         self._top = math.nextafter(self.dt, 0.0)  # within-tick times stay below h
@@ -396,7 +352,7 @@ class Schedule:
         delay[...] = s.delay
         cols = self._uniform
         if self._uniform_any:
-            u = self._rng(_DELAY, c).random(shape)
+            u = self._rng(DELAY_PART, c).random(shape)
             lo, hi = s.delay_min[cols], s.delay_max[cols]
             delay[:, cols] = lo + (hi - lo) * u[:, cols]
         for rows, nominal, lanes in self._tables:
@@ -405,7 +361,7 @@ class Schedule:
             delay[:, lanes] = col[:, None]
         self._walk.fill(delay, sigma)
         if self._jitter:
-            z = _truncated_normal(self._rng(_JITTER, c), shape)
+            z = truncated_normal(self._rng(JITTER_PART, c), shape)
             z *= s.jitter
             delay += z
         return delay
@@ -502,116 +458,3 @@ def _select(mask: BoolArray) -> slice | IntArray:
     if bool(mask.all()):
         return slice(None)
     return np.flatnonzero(mask)
-
-
-def _truncated_normal(rng: np.random.Generator, shape: tuple[int, int]) -> FloatArray:
-    """Standard normal draws truncated at +-JITTER_SPAN: the few outside are drawn again
-    (about 6 in 100,000), from the same stream, so a chunk's draws are still its own."""
-    z = rng.standard_normal(shape)
-    out = np.abs(z) > JITTER_SPAN
-    while out.any():
-        z[out] = rng.standard_normal(int(out.sum()))
-        out = np.abs(z) > JITTER_SPAN
-    return z
-
-
-def _table_groups(s: LinkSpec) -> list[tuple[FloatArray, float, IntArray]]:
-    """The steps and trace lanes grouped by their rows (the same array) and nominal delay,
-    so that a chunk looks each table up once: (rows, delay before the first row, lanes)."""
-    groups: dict[tuple[int, float], list[int]] = {}
-    rows_of: dict[tuple[int, float], FloatArray] = {}
-    for lane, (model, rows) in enumerate(zip(s.model, s.table, strict=True)):
-        if model in ("steps", "trace"):
-            key = (id(rows), float(s.delay[lane]))
-            groups.setdefault(key, []).append(lane)
-            rows_of[key] = rows
-    return [(rows_of[k], k[1], np.array(v, dtype=np.int64)) for k, v in groups.items()]
-
-
-class _Walk:
-    """The random-walk lanes' T(sigma) (docs/model.md): knots every delay_period, the knot
-    values a Gaussian walk from ``delay`` folded into [delay_min, delay_max] (folding the
-    free walk is a reflected walk), linear between knots.
-
-    The free walk at knot j is delay + delay_walk * Z_j, Z a standard Gaussian walk. Its
-    increments come in blocks of WALK_BLOCK knots; each block's sum is drawn first, from one
-    stream for all blocks (so the walk's position at any block is a cumulative sum of
-    cheap draws), and the increments inside a block are drawn from the block's own stream
-    conditioned on that sum (a Gaussian bridge: eta - mean(eta) + sum / WALK_BLOCK).
-    """
-
-    def __init__(self, spec: LinkSpec, seed: np.random.SeedSequence) -> None:
-        self.spec = spec
-        self._seed = seed
-        lanes = [i for i, m in enumerate(spec.model) if m == "random-walk"]
-        periods = sorted({float(spec.delay_period[i]) for i in lanes})
-        self.groups = [
-            (p, np.array([i for i in lanes if spec.delay_period[i] == p], dtype=np.int64))
-            for p in periods
-        ]
-        totals_seed = np.random.SeedSequence(
-            seed.entropy, spawn_key=(*seed.spawn_key, _WALK_TOTALS)
-        )
-        self._totals_rng = np.random.Generator(np.random.PCG64(totals_seed))
-        # Z at the start of each block drawn so far, shape (blocks + 1, L).
-        self._prefix = np.zeros((1, spec.lanes))
-        self._blocks: dict[int, FloatArray] = {}
-
-    def fill(self, delay: FloatArray, sigma: FloatArray) -> None:
-        """Set the random-walk lanes of ``delay`` (shape (C, L), s) at send times sigma
-        (shape (C,), s, increasing)."""
-        s = self.spec
-        for period, cols in self.groups:
-            pos = sigma / period
-            knot = np.floor(pos).astype(np.int64)
-            frac = (pos - knot)[:, None]
-            first = int(knot[0])
-            knots = np.arange(first, int(knot[-1]) + 2, dtype=np.int64)
-            z = self._z(knots)[:, cols]
-            lo, hi = s.delay_min[cols], s.delay_max[cols]
-            value = _fold(s.delay[cols] + s.delay_walk[cols] * z, lo, hi)
-            at = knot - first
-            delay[:, cols] = (1.0 - frac) * value[at] + frac * value[at + 1]
-
-    def _z(self, knots: IntArray) -> FloatArray:
-        """Z at the knots (shape (M,)), shape (M, L)."""
-        out = np.empty((len(knots), self.spec.lanes))
-        block = knots // WALK_BLOCK
-        for b in np.unique(block):
-            at = block == b
-            out[at] = self._block(int(b))[knots[at] - b * WALK_BLOCK]
-        return out
-
-    def _block(self, b: int) -> FloatArray:
-        """Z at the knots b * WALK_BLOCK ... (b + 1) * WALK_BLOCK, shape (WALK_BLOCK + 1, L)."""
-        if b in self._blocks:
-            return self._blocks[b]
-        lanes = self.spec.lanes
-        if len(self._prefix) <= b + 1:
-            # Drawn and summed 64 blocks at a time, in order, from one stream: row r is the
-            # same number however far the schedule has gone or how it got there.
-            parts, last = [self._prefix], self._prefix[-1]
-            while sum(len(p) for p in parts) <= b + 1:
-                sums = self._totals_rng.standard_normal((64, lanes)) * math.sqrt(WALK_BLOCK)
-                parts.append(last + np.cumsum(sums, axis=0))
-                last = parts[-1][-1]
-            self._prefix = np.vstack(parts)
-        s = self._seed
-        child = np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, _WALK, b))
-        eta = np.random.Generator(np.random.PCG64(child)).standard_normal((WALK_BLOCK, lanes))
-        total = self._prefix[b + 1] - self._prefix[b]
-        steps = eta - eta.mean(axis=0) + total / WALK_BLOCK
-        z = np.vstack([self._prefix[b], self._prefix[b] + np.cumsum(steps, axis=0)])
-        if len(self._blocks) >= 4:
-            self._blocks.pop(min(self._blocks))
-        self._blocks[b] = z
-        return z
-
-
-def _fold(x: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
-    """x folded into [lo, hi] by reflecting at both ends (lo where lo = hi)."""
-    width = hi - lo
-    safe = np.where(width > 0, width, 1.0)
-    y = np.mod(x - lo, 2.0 * safe)
-    folded = lo + np.where(y > safe, 2.0 * safe - y, y)
-    return np.where(width > 0, folded, lo)

@@ -392,10 +392,12 @@ def test_steps_are_replayed_exactly() -> None:
 
 def test_per_edge_steps_apply_to_their_own_edge() -> None:
     steps = [[[0.0, 0.1]], [[0.0, 0.2]], [[0.0, 0.3]], [[0.0, 0.4]], [[0.0, 0.5]], [[1.0, 0.6]]]
+    steps[0] = [[0.0, 0.1], [0.5, 0.9], [2.0, 0.1]]
     s = scenario({"delay_model": "steps", "delay": 0.05, "delay_steps": steps})
     offsets, _ = run(s, 200)
     assert offsets[0].tolist() == [10, 20, 30, 40, 50, 5] * 2
-    assert offsets[150].tolist() == [10, 20, 30, 40, 50, 60] * 2
+    assert offsets[150].tolist() == [90, 20, 30, 40, 50, 60] * 2
+    assert offsets[199].tolist() == [90, 20, 30, 40, 50, 60] * 2
 
 
 def test_a_trace_is_replayed_exactly() -> None:
@@ -543,7 +545,9 @@ def test_unused_bounds_are_the_nominal_delay() -> None:
     assert spec.delay_max.tolist() == [0.9, 0.4, 0.9, 0.6, 0.7, 0.8] * 2
     assert spec.delay_walk.tolist() == [0.0, 0.0, 0.05, 0.0, 0.0, 0.0] * 2
     assert spec.model == ("uniform", "constant", "random-walk", "steps", "trace", "constant") * 2
-    assert [len(t) for t in spec.table] == [0, 0, 0, 1, 1, 0] * 2
+    assert [t.shape for t in spec.table] == [(0, 2)] * 3 + [(1, 2), (1, 2), (0, 2)] * 1 + (
+        [(0, 2)] * 3 + [(1, 2), (1, 2), (0, 2)]
+    )
     # The longest delay of a table counts the nominal delay before its first row.
     assert spec.longest.tolist() == [0.9, 0.4, 0.9, 0.6, 0.7, 0.8] * 2
 
@@ -656,3 +660,32 @@ def test_the_chain_steps_alike_inside_a_chunk_and_across_chunks(loss: float, bur
         n = int(prior.sum())
         k = int((after & prior).sum())
         assert stats.binomtest(k, n, p).pvalue > 1e-3, (n, k, p)
+
+
+def test_the_time_within_the_tick_is_where_the_message_lands() -> None:
+    # A constant delay of 0.3 s lands in the middle of its arrival tick's window.
+    offsets, within = run(scenario({"delay": 0.3, "loss": 0.1}), 50)
+    assert np.allclose(within, 0.005) and (offsets[offsets != LOST] == 30).all()
+    # A delay of exactly 2.5 ticks rounds to 2 (halves to even) and lands at the very end
+    # of the window, still inside [0, h).
+    for channel in (
+        {"delay": 0.625, "loss": 0.1},
+        {"delay_model": "steps", "delay_steps": [[0.0, 0.625]]},
+    ):
+        s = Scenario.parse({"sim": {"plant": "kinematic", "dt": 0.25}, "channel": channel})
+        sch = Schedule(LinkSpec.for_channel(s), 0.25, links.seed(s, "channel"))
+        d, w = sch.emit(0)
+        assert (d[d != LOST] == 2).all()
+        assert (w < 0.25).all() and (w > 0.2499).all(), channel
+
+
+def test_the_chain_starts_in_its_stationary_state() -> None:
+    bad = 0
+    for seed in range(400):
+        s = scenario({"loss": 0.3, "loss_burst": 50.0}, sim={"plant": "kinematic", "seed": seed})
+        bad += int(
+            (
+                Schedule(LinkSpec.for_channel(s), DT, links.seed(s, "channel")).emit(0)[0] == LOST
+            ).sum()
+        )
+    assert stats.binomtest(bad, 400 * 12, 0.3).pvalue > 1e-3
