@@ -44,8 +44,9 @@ LOST = -1
 UNSENT = 0
 #: Most ticks per chunk of draws (fewer for many lanes: chunk_ticks).
 CHUNK = 1024
-#: Numbers per chunk array that chunk_ticks aims at (512 kB of float64: the cache).
-CHUNK_VALUES = 65_536
+#: Most numbers per chunk array (chunk_ticks): 1024 ticks up to 2048 lanes (n = 1000 on a
+#: ring), fewer beyond, so that a chunk's arrays stay within a few tens of MB.
+CHUNK_VALUES = 2**21
 #: The seed streams of the links (docs/model.md, "Seeds"): SeedSequence([sim.seed, id]).
 STREAMS = {"channel": 110_001, "display": 110_002, "commands": 110_003}
 Stream = Literal["channel", "display", "commands"]
@@ -211,8 +212,8 @@ class LinkSpec:
 
 
 def chunk_ticks(lanes: int) -> int:
-    """Ticks per chunk of draws for L lanes: CHUNK, or fewer for many lanes, so that a
-    chunk's arrays (CHUNK_VALUES numbers each) stay in the cache (a power of two >= 16)."""
+    """Ticks per chunk of draws for L lanes: CHUNK, or fewer for very many lanes, so that a
+    chunk's arrays hold at most CHUNK_VALUES numbers each (a power of two >= 16)."""
     fit = max(1, CHUNK_VALUES // max(1, lanes))
     return int(min(CHUNK, max(16, 2 ** (fit.bit_length() - 1))))
 

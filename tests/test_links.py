@@ -516,16 +516,8 @@ def test_any_link_gives_valid_offsets_whatever_tick_it_starts_from(
 
 
 def test_chunks_shrink_for_many_lanes_to_a_power_of_two() -> None:
-    assert [links.chunk_ticks(n) for n in (0, 1, 12, 64, 65, 2000, 4096, 10**6)] == [
-        1024,
-        1024,
-        1024,
-        1024,
-        512,
-        32,
-        16,
-        16,
-    ]
+    lanes = (0, 1, 12, 2000, 2048, 2049, 4096, 100_000, 10**7)
+    assert [links.chunk_ticks(n) for n in lanes] == [1024] * 5 + [512, 512, 16, 16]
 
 
 def test_unused_bounds_are_the_nominal_delay() -> None:
@@ -650,8 +642,8 @@ def test_the_chain_steps_alike_inside_a_chunk_and_across_chunks(loss: float, bur
     s = Scenario.parse(data)
     sch = schedule(s)
     size = sch.chunk
-    assert size == 512
-    chunks = 120
+    assert size == 1024
+    chunks = 60
     lost = np.array([sch.emit(k)[0] == LOST for k in range(chunks * size)])
     before, after = lost[size - 1 : -1 : size], lost[size::size]
     b = 1 / burst
