@@ -1,0 +1,461 @@
+"""Link schedules: when each message sent over a link arrives, if it arrives at all.
+
+A *lane* is one direction of one link: for the inter-robot channel, lane h is half-edge h
+(the message half-edge h *receives*; edge h % E, docs/model.md "Robots, ids and the graph"),
+so a channel has L = 2E lanes; the participant's display and command links have one each.
+In: a validated scenario (:class:`LinkSpec` reads its ``[channel]`` or ``[display]`` link
+keys), the tick period h and a seed. Out, per tick k (:meth:`Schedule.emit`): for the message
+each lane sends at k, its arrival offset in ticks (>= 1, or LOST, or UNSENT) and its arrival
+time within the arrival tick (s, for ordering). The equations are docs/model.md, "Link
+models"; this module draws them.
+
+Draws come in chunks of CHUNK ticks x L lanes, each chunk from its own child streams of the
+seed (one for the delay model, one for the jitter, one for the losses), so that a chunk's
+draws depend only on the seed and the chunk's index: what ``emit(k)`` gives depends on k
+alone, not on when the schedule was built or how it was called. The two things that carry
+over from chunk to chunk (the random walk's position, the loss chain's state) are built so
+that any chunk can be reached without drawing the ones before it (see
+``server.delays.Walk`` and ``Schedule._loss_into``). The delay models' own draws (T and J)
+are server/delays.py's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.delays import DELAY_PART, JITTER_PART, Walk, edge_tables, table_groups, truncated_normal
+from server.delays import JITTER_SPAN as JITTER_SPAN
+from server.delays import parse_edge as parse_edge
+from server.scenario import Channel, DelayModel, Display, Scenario
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+#: The arrival offset of a lost message.
+LOST = -1
+#: The arrival offset of a message not sent (``send_every``); it takes precedence over LOST.
+UNSENT = 0
+#: Most ticks per chunk of draws (fewer for many lanes: chunk_ticks).
+CHUNK = 1024
+#: Most numbers per chunk array (chunk_ticks): 1024 ticks up to 2048 lanes (n = 1000 on a
+#: ring), fewer beyond, so that a chunk's arrays stay within a few tens of MB.
+CHUNK_VALUES = 2**21
+#: The seed streams of the links (docs/model.md, "Seeds"): SeedSequence([sim.seed, id]).
+STREAMS = {"channel": 110_001, "display": 110_002, "commands": 110_003}
+Stream = Literal["channel", "display", "commands"]
+
+# Child streams of a schedule's seed, spawn key (part, chunk): the delays' parts are
+# server/delays.py's, 0 to 3.
+_LOSS, _LOSS_START = 4, 5
+
+
+def seed(scenario: Scenario, stream: Stream) -> np.random.SeedSequence:
+    """The seed of one link stream of a scenario: ``SeedSequence([sim.seed, STREAMS[stream]])``
+    (the operator model's noise keeps its own, ``default_rng(sim.seed)``)."""
+    return np.random.SeedSequence([scenario.sim.seed, STREAMS[stream]])
+
+
+def active(channel: Channel) -> bool:
+    """Whether the link layer runs on a channel: a delay model other than constant, jitter,
+    loss, send_every > 1, scaling or tdpa on any edge. (``policy`` alone does not: with one
+    message a tick, each on time, there is nothing for it to act on.)"""
+
+    def listed(value: Any) -> list[Any]:
+        return list(value) if isinstance(value, list) else [value]
+
+    return (
+        any(m != "constant" for m in listed(channel.delay_model))
+        or any(j > 0 for j in listed(channel.jitter))
+        or any(p > 0 for p in listed(channel.loss))
+        or any(s > 1 for s in listed(channel.send_every))
+        or any(listed(channel.scaling))
+        or any(listed(channel.tdpa))
+    )
+
+
+def human_active(display: Display) -> bool:
+    """Whether the participant's display or command link delays or loses anything."""
+    return any(
+        v > 0
+        for v in (
+            display.delay,
+            display.jitter,
+            display.loss,
+            display.command_delay,
+            display.command_jitter,
+            display.command_loss,
+        )
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class LinkSpec:
+    """The parameters of L lanes; every array has shape (L,), times in s.
+
+    ``table[l]`` holds lane l's rows [t, T] (shape (R, 2), t increasing) for the ``steps``
+    and ``trace`` models, both a zero-order hold of their rows; it is empty for the others.
+    ``delay_min``, ``delay_max`` and ``delay_walk`` are ``delay``, ``delay`` and 0 on lanes
+    that do not use them.
+    """
+
+    dt: float
+    model: tuple[DelayModel, ...]
+    delay: FloatArray
+    delay_min: FloatArray
+    delay_max: FloatArray
+    delay_walk: FloatArray
+    delay_period: FloatArray
+    table: tuple[FloatArray, ...]
+    jitter: FloatArray
+    loss: FloatArray
+    loss_burst: FloatArray
+    send_every: IntArray
+
+    @property
+    def lanes(self) -> int:
+        """L, the number of lanes."""
+        return len(self.model)
+
+    @property
+    def longest(self) -> FloatArray:
+        """The largest delay T(sigma) each lane can draw before jitter (s), shape (L,)."""
+        top = self.delay.copy()
+        for lane, (model, rows) in enumerate(zip(self.model, self.table, strict=True)):
+            if model in ("uniform", "random-walk"):
+                top[lane] = self.delay_max[lane]
+            elif model in ("steps", "trace") and len(rows):
+                top[lane] = max(top[lane], float(rows[:, 1].max()))
+        return top
+
+    @property
+    def max_ticks(self) -> int:
+        """The largest arrival offset any message can get, in ticks (>= 1)."""
+        if not self.lanes:
+            return 1
+        top = (self.longest + JITTER_SPAN * self.jitter) / self.dt
+        return max(1, int(np.rint(top).max()))
+
+    @classmethod
+    def for_channel(cls, s: Scenario) -> LinkSpec:
+        """The inter-robot channel: L = 2E, lane h = half-edge h (edge h % E)."""
+        c = s.channel
+        edges = s.edge_list()
+        delay = s.per_edge(c.delay)
+        lo = s.per_edge(c.delay_min) if c.delay_min is not None else delay
+        hi = s.per_edge(c.delay_max) if c.delay_max is not None else delay
+        models: list[DelayModel] = s.edge_values(c.delay_model)
+        walk = (
+            s.per_edge(c.delay_walk)
+            if c.delay_walk is not None
+            else [(b - a) / 4 for a, b in zip(lo, hi, strict=True)]
+        )
+        tables = edge_tables(s, edges, models)
+        used = [m in ("uniform", "random-walk") for m in models]
+        lo = [a if u else d for a, d, u in zip(lo, delay, used, strict=True)]
+        hi = [b if u else d for b, d, u in zip(hi, delay, used, strict=True)]
+        walk = [w if m == "random-walk" else 0.0 for w, m in zip(walk, models, strict=True)]
+
+        def lanes(values: Sequence[float]) -> FloatArray:
+            return np.array(list(values) * 2, dtype=np.float64)
+
+        return cls(
+            dt=s.sim.dt,
+            model=tuple(models) * 2,
+            delay=lanes(delay),
+            delay_min=lanes(lo),
+            delay_max=lanes(hi),
+            delay_walk=lanes(walk),
+            delay_period=lanes(s.per_edge(c.delay_period)),
+            table=tuple(tables) * 2,
+            jitter=lanes(s.per_edge(c.jitter)),
+            loss=lanes(s.per_edge(c.loss)),
+            loss_burst=lanes(s.per_edge(c.loss_burst)),
+            send_every=np.array([int(v) for v in s.edge_values(c.send_every)] * 2, np.int64),
+        )
+
+    @classmethod
+    def for_display(cls, s: Scenario) -> LinkSpec:
+        """The frames the participant sees: one lane."""
+        d = s.display
+        return cls._human(s.sim.dt, d.delay, d.jitter, d.loss)
+
+    @classmethod
+    def for_commands(cls, s: Scenario) -> LinkSpec:
+        """The participant's commands on their way to the robots: one lane."""
+        d = s.display
+        return cls._human(s.sim.dt, d.command_delay, d.command_jitter, d.command_loss)
+
+    @classmethod
+    def _human(cls, dt: float, delay: float, jitter: float, loss: float) -> LinkSpec:
+        one = np.array([delay], dtype=np.float64)
+        return cls(
+            dt=dt,
+            model=("constant",),
+            delay=one,
+            delay_min=one.copy(),
+            delay_max=one.copy(),
+            delay_walk=np.zeros(1),
+            delay_period=np.ones(1),
+            table=(np.zeros((0, 2)),),
+            jitter=np.array([jitter], dtype=np.float64),
+            loss=np.array([loss], dtype=np.float64),
+            loss_burst=np.ones(1),
+            send_every=np.ones(1, dtype=np.int64),
+        )
+
+
+def chunk_ticks(lanes: int) -> int:
+    """Ticks per chunk of draws for L lanes: CHUNK, or fewer for very many lanes, so that a
+    chunk's arrays hold at most CHUNK_VALUES numbers each (a power of two >= 16)."""
+    fit = max(1, CHUNK_VALUES // max(1, lanes))
+    return int(min(CHUNK, max(16, 2 ** (fit.bit_length() - 1))))
+
+
+class Schedule:
+    """When each lane's message sent at tick k arrives; seeded, reproducible.
+
+    Parameters
+    ----------
+    spec : LinkSpec
+        The lanes.
+    dt : float
+        Tick period h (s); must be the spec's.
+    seed : SeedSequence
+        The stream (:func:`seed`); the same seed gives the same schedule.
+    start : int
+        The first tick that will be asked for (a live change builds a schedule from the
+        current tick; what it gives for tick k is what a schedule from 0 gives).
+    """
+
+    def __init__(
+        self, spec: LinkSpec, dt: float, seed: np.random.SeedSequence, start: int = 0
+    ) -> None:
+        if dt != spec.dt:
+            raise ValueError(f"dt: expected the spec's tick period {spec.dt}, got {dt}")
+        if start < 0:
+            raise ValueError(f"start: expected a tick >= 0, got {start}")
+        self.spec = spec
+        self.dt = float(dt)
+        self.chunk = chunk_ticks(spec.lanes)
+        self._seed = seed
+        s = spec
+        uniform = np.array([m == "uniform" for m in s.model], dtype=bool)
+        self._uniform_any = bool(uniform.any())
+        self._uniform = _select(uniform)
+        self._tables = table_groups(s)
+        self._walk = Walk(spec, seed)
+        self._jitter = bool((s.jitter > 0).any())
+        self._static = not (self._uniform_any or self._tables or self._walk.groups or self._jitter)
+        self._top = math.nextafter(self.dt, 0.0)  # within-tick times stay below h
+        base = s.delay / self.dt
+        offsets = np.maximum(1.0, np.rint(base))
+        self._base_offsets = offsets.astype(np.int64)
+        self._base_within = np.clip((base - offsets + 0.5) * self.dt, 0.0, self._top)
+        # Lanes grouped by send_every > 1: (every, lanes), to mark whole rows unsent.
+        self._sending = [
+            (int(e), _select(s.send_every == e)) for e in np.unique(s.send_every) if e > 1
+        ]
+        # The loss chain (docs/model.md): P(good->bad) = a, P(bad->good) = b; Bernoulli
+        # lanes are the chain with a + b = 1. Each step draws the state afresh, with
+        # P(bad) = rho, with probability `refresh`; otherwise it keeps the state (lam >= 0)
+        # or flips it (lam < 0).
+        burst = s.loss_burst > 1
+        b = np.where(burst, 1.0 / s.loss_burst, 1.0 - s.loss)
+        a = np.where(burst, s.loss / ((1.0 - s.loss) * s.loss_burst), s.loss)
+        lam = 1.0 - a - b
+        self._rho = np.where(lam >= 0, a / (a + b), (1.0 - b) / (1.0 + lam))
+        self._lossy = bool((s.loss > 0).any())
+        chain = (s.loss > 0) & burst
+        self._chained = bool(chain.any())
+        cols = self._chain_cols = _select(chain)
+        self._refresh = (1.0 - np.abs(lam))[cols]
+        self._flip = (lam < 0)[cols]
+        self._flips = bool(self._flip.any())
+        self._every = s.send_every[cols]
+        self._every_one = bool((self._every == 1).all())
+        self._stationary = (a / (a + b))[cols]
+        self._loss_end: BoolArray | None = None
+        self._index = -1
+        self._offsets: IntArray = np.zeros((0, spec.lanes), dtype=np.int64)
+        self._within: FloatArray = np.zeros((0, spec.lanes))
+        self._load(start // self.chunk)
+
+    def emit(self, k: int) -> tuple[IntArray, FloatArray]:
+        """For the messages sent at tick k: arrival offsets in ticks, shape (L,), int64: >= 1,
+        or LOST, or UNSENT; and each message's arrival time within its arrival tick, shape
+        (L,), in [0, h) s (of two messages arriving in the same tick, the later arrived
+        last). Read-only views; called once a tick with k increasing, but any k >= 0 gives
+        the same answer whenever it is asked."""
+        if k < 0:
+            raise ValueError(f"k: expected a tick >= 0, got {k}")
+        c = k // self.chunk
+        if c != self._index:
+            self._load(c)
+        i = k - c * self.chunk
+        return self._offsets[i], self._within[i]
+
+    # -- one chunk -------------------------------------------------------------------------
+
+    def _rng(self, part: int, index: int) -> np.random.Generator:
+        s = self._seed
+        child = np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, part, index))
+        return np.random.Generator(np.random.PCG64(child))
+
+    def _ticks(self, c: int) -> IntArray:
+        """The ticks of chunk c, shape (C, 1)."""
+        k0 = c * self.chunk
+        return np.arange(k0, k0 + self.chunk, dtype=np.int64)[:, None]
+
+    def _load(self, c: int) -> None:
+        shape = (self.chunk, self.spec.lanes)
+        within: FloatArray
+        if self._static:
+            offsets = np.empty(shape, dtype=np.int64)
+            offsets[...] = self._base_offsets
+            within = np.broadcast_to(self._base_within, shape)
+        else:
+            ticks = self._delays(c)
+            np.divide(ticks, self.dt, out=ticks)
+            rounded = np.rint(ticks)
+            np.maximum(rounded, 1.0, out=rounded)
+            offsets = rounded.astype(np.int64)
+            # The arrival time within the arrival tick: (T + J)/h - d + 1/2 ticks.
+            ticks -= rounded
+            ticks += 0.5
+            ticks *= self.dt
+            within = np.clip(ticks, 0.0, self._top, out=ticks)
+        if self._lossy:
+            np.copyto(offsets, LOST, where=self._lost(c))
+        ks = self._ticks(c)[:, 0]
+        for every, lanes in self._sending:  # unsent comes last: it takes precedence
+            rows = np.flatnonzero(ks % every != 0)
+            if isinstance(lanes, slice):
+                offsets[rows] = UNSENT
+            else:
+                offsets[np.ix_(rows, lanes)] = UNSENT
+        offsets.flags.writeable = False
+        if within.flags.writeable:
+            within.flags.writeable = False
+        self._index, self._offsets, self._within = c, offsets, within
+
+    def _delays(self, c: int) -> FloatArray:
+        """T(sigma) + J of every message of chunk c (s), shape (C, L), a new array."""
+        s, shape = self.spec, (self.chunk, self.spec.lanes)
+        sigma = self._ticks(c)[:, 0].astype(np.float64) * self.dt
+        delay = np.empty(shape)
+        delay[...] = s.delay
+        cols = self._uniform
+        if self._uniform_any:
+            u = self._rng(DELAY_PART, c).random(shape)
+            lo, hi = s.delay_min[cols], s.delay_max[cols]
+            delay[:, cols] = lo + (hi - lo) * u[:, cols]
+        for rows, nominal, lanes in self._tables:
+            at = np.searchsorted(rows[:, 0], sigma, side="right") - 1
+            col = np.where(at >= 0, rows[np.maximum(at, 0), 1], nominal)
+            delay[:, lanes] = col[:, None]
+        self._walk.fill(delay, sigma)
+        if self._jitter:
+            z = truncated_normal(self._rng(JITTER_PART, c), shape)
+            z *= s.jitter
+            delay += z
+        return delay
+
+    # -- losses ----------------------------------------------------------------------------
+
+    def _lost(self, c: int) -> BoolArray:
+        """Which messages of chunk c are lost, shape (C, L) (unsent ones included)."""
+        fresh_u, refresh_u = self._loss_draws(c)
+        lost: BoolArray = fresh_u < self._rho  # the Bernoulli lanes, and every fresh state
+        if self._chained:
+            assert refresh_u is not None
+            carry = self._loss_end if c == self._index + 1 else None
+            if carry is None:
+                carry = self._loss_into(c)
+            cols = self._chain_cols
+            state = self._chain(c, refresh_u[:, cols], lost[:, cols], carry)
+            lost[:, cols] = state
+            self._loss_end = state[-1].copy()
+        return lost
+
+    def _loss_draws(self, c: int) -> tuple[FloatArray, FloatArray | None]:
+        """Chunk c's uniforms for the losses, shape (C, L): the fresh states first, then
+        (only if some lane is a chain) whether each step draws afresh."""
+        shape = (self.chunk, self.spec.lanes)
+        rng = self._rng(_LOSS, c)
+        fresh = rng.random(shape)
+        return fresh, rng.random(shape) if self._chained else None
+
+    def _refreshes(self, c: int, refresh_u: FloatArray) -> BoolArray:
+        """Where chunk c's chain lanes draw afresh, shape (C, Lc): only on sent ticks (the
+        chain steps once a message)."""
+        refresh: BoolArray = refresh_u < self._refresh
+        if not self._every_one:
+            refresh &= self._ticks(c) % self._every == 0
+        return refresh
+
+    def _flipped(self, state: BoolArray, ks: IntArray, since: IntArray) -> BoolArray:
+        """``state`` flipped once a message sent after tick ``since`` up to tick ``ks``, on
+        the lanes that flip (lam < 0)."""
+        if not self._flips:
+            return state
+        steps = ks - since if self._every_one else ks // self._every - since // self._every
+        out: BoolArray = state ^ (self._flip & (steps % 2 == 1))
+        return out
+
+    def _chain(
+        self, c: int, refresh_u: FloatArray, fresh: BoolArray, carry: BoolArray
+    ) -> BoolArray:
+        """The chain lanes' states at each tick of chunk c (True = bad), shape (C, Lc), given
+        their fresh states and their states at the tick before the chunk."""
+        refresh = self._refreshes(c, refresh_u)
+        rows = np.arange(self.chunk)[:, None]
+        last = np.maximum.accumulate(np.where(refresh, rows, -1), axis=0)
+        drawn = last >= 0
+        base = np.where(drawn, np.take_along_axis(fresh, np.maximum(last, 0), axis=0), carry)
+        k0 = c * self.chunk
+        return self._flipped(base, self._ticks(c), k0 + np.where(drawn, last, -1))
+
+    def _loss_into(self, c: int) -> BoolArray:
+        """The chain lanes' states at tick c * C - 1 without the chunks before it: each is
+        set by its last fresh draw, found by looking back chunk by chunk (almost always in
+        chunk c - 1), and the flips since; before tick 0, a stationary draw."""
+        cols = self._chain_cols
+        every = self._every
+        end = np.array(c * self.chunk - 1)
+        start = self._rng(_LOSS_START, 0).random(self.spec.lanes)[cols] < self._stationary
+        state = self._flipped(start, end, np.array(-1))
+        open_ = np.ones(len(start), dtype=bool)
+        for b in range(c - 1, -1, -1):
+            k0 = b * self.chunk
+            # Lanes that send nothing in chunk b cannot be settled by it.
+            sends = (k0 + self.chunk - 1) // every - (k0 - 1) // every > 0
+            if not (open_ & sends).any():
+                continue
+            fresh_u, refresh_u = self._loss_draws(b)
+            assert refresh_u is not None
+            refresh = self._refreshes(b, refresh_u[:, cols])
+            hit = refresh.any(axis=0) & open_
+            if hit.any():
+                last = self.chunk - 1 - np.argmax(refresh[::-1], axis=0)
+                fresh = np.take_along_axis(fresh_u[:, cols], last[None, :], axis=0)[0]
+                fresh = fresh < self._rho[cols]
+                state = np.where(hit, self._flipped(fresh, end, k0 + last), state)
+                open_ &= ~hit
+            if not open_.any():
+                break
+        return state
+
+
+def _select(mask: BoolArray) -> slice | IntArray:
+    """The lanes where ``mask`` holds: all of them as a slice (a view, no copy), else their
+    indices."""
+    if bool(mask.all()):
+        return slice(None)
+    return np.flatnonzero(mask)
