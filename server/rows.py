@@ -6,23 +6,34 @@ the runner hands to the recorder in batches, what the database stores (float64 b
 only what goes over the websocket (``server.broadcast``, ``server.protocol.Frame``).
 
 :class:`RowLayout` is the one place that knows where each quantity sits in a row of a trial
-with n robots, ``8 + 4n`` floats::
+with n robots. Without extras a row is ``8 + 4n`` floats::
 
     t | z_x z_y | uh_x uh_y | q1_x q1_y .. qn_x qn_y | xi1_x xi1_y .. xin_x xin_y | S_rob S_ch W
 
+Optional groups (``extras``, in the order of :data:`EXTRAS`) go between xi and S_rob, so that
+t, z, uh, q and xi keep their places and the energy balance stays the last three columns::
+
+    ... | xi.. | [D] | [zshown_x zshown_y] | [qr_x qr_y] | S_rob S_ch W
+
 Every field is an index or a slice that reads one row (``row[L.z]``) and a block of rows
 alike (``rows[..., L.z]``). The browser gets the same layout as column names (``hello``'s
-``columns``, and the header of ``samples.csv``).
+``columns``, and the header of ``samples.csv``); :meth:`RowLayout.of_columns` reads a layout
+back from them, and a trial stores its columns so that its blobs are read by its own layout.
 
 Imports only numpy, so that ``export.CsvWriter``'s second process starts fast.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 
@@ -32,9 +43,26 @@ HEAD = ("t", "z_x", "z_y", "uh_x", "uh_y")
 TAIL = ("S_rob", "S_ch", "W")
 
 
+#: The optional column groups, in the order they take in a row: the energy the links
+#: removed (``D``, issue 11), the z the participant was shown (``zshown_x``, ``zshown_y``),
+#: the reference at the tick (``qr_x``, ``qr_y``; issue 12).
+EXTRAS = ("D", "zshown", "qr")
+#: The columns of each optional group.
+EXTRA_COLUMNS: dict[str, tuple[str, ...]] = {
+    "D": ("D",),
+    "zshown": ("zshown_x", "zshown_y"),
+    "qr": ("qr_x", "qr_y"),
+}
+
+
 @dataclass(frozen=True)
 class RowLayout:
     """Where each quantity sits in a sample row of a trial with ``n`` robots.
+
+    Parameters
+    ----------
+    n : number of robots (>= 1).
+    extras : the optional groups the rows carry, a subset of :data:`EXTRAS` in that order.
 
     Attributes (indices and slices into a row)
     ------------------------------------------
@@ -44,10 +72,14 @@ class RowLayout:
     q : q_1..q_n, x then y each (m).
     xi : xi_1..xi_n, x then y each.
     x : the robot state x = [q; xi], flattened as ``Simulation.state`` is.
+    D : the energy the channel's links removed so far, in the units of S_ch, or None.
+    zshown : (zshown_x, zshown_y), the z the participant was shown at the tick (m), or None.
+    qr : (qr_x, qr_y), the reference at the tick (m), or None.
     S_rob, S_ch : the storages; W : the supply so far.
     """
 
     n: int
+    extras: tuple[str, ...] = ()
     width: int = field(init=False)
     t: int = field(init=False)
     z: slice = field(init=False)
@@ -55,6 +87,9 @@ class RowLayout:
     q: slice = field(init=False)
     xi: slice = field(init=False)
     x: slice = field(init=False)
+    D: int | None = field(init=False)
+    zshown: slice | None = field(init=False)
+    qr: slice | None = field(init=False)
     S_rob: int = field(init=False)
     S_ch: int = field(init=False)
     W: int = field(init=False)
@@ -63,8 +98,27 @@ class RowLayout:
         n = self.n
         if n < 1:
             raise ValueError(f"a sample row needs at least one robot, got n = {n}")
+        extras = tuple(self.extras)
+        object.__setattr__(self, "extras", extras)
+        if any(e not in EXTRAS for e in extras) or list(extras) != sorted(
+            set(extras), key=EXTRAS.index
+        ):
+            raise ValueError(
+                f"a sample row's extras are a subset of {list(EXTRAS)} in that order, "
+                f"each at most once, got {list(extras)}"
+            )
         head = len(HEAD)
-        width = head + 4 * n + len(TAIL)
+        at = head + 4 * n
+        placed: dict[str, slice | None] = {}
+        for group in EXTRAS:
+            if group in extras:
+                size = len(EXTRA_COLUMNS[group])
+                placed[group] = slice(at, at + size)
+                at += size
+            else:
+                placed[group] = None
+        width = at + len(TAIL)
+        d = placed["D"]
         for name, value in (
             ("width", width),
             ("t", 0),
@@ -73,6 +127,9 @@ class RowLayout:
             ("q", slice(head, head + 2 * n)),
             ("xi", slice(head + 2 * n, head + 4 * n)),
             ("x", slice(head, head + 4 * n)),
+            ("D", None if d is None else d.start),
+            ("zshown", placed["zshown"]),
+            ("qr", placed["qr"]),
             ("S_rob", width - 3),
             ("S_ch", width - 2),
             ("W", width - 1),
@@ -81,8 +138,9 @@ class RowLayout:
 
     @classmethod
     def of_width(cls, width: int) -> RowLayout:
-        """The layout of rows that are ``width`` floats wide. Raises ValueError if no robot
-        count gives that width."""
+        """The layout without extras of rows that are ``width`` floats wide (a file or a
+        trial from before the extras, which did not store its columns). Raises ValueError
+        if no robot count gives that width."""
         n, rest = divmod(width - len(HEAD) - len(TAIL), 4)
         if rest or n < 1:
             raise ValueError(
@@ -90,11 +148,59 @@ class RowLayout:
             )
         return cls(n)
 
+    @classmethod
+    def of_columns(cls, names: Sequence[str]) -> RowLayout:
+        """The layout whose :meth:`columns` are ``names`` (a samples.csv header, a trial's
+        stored columns, ``hello.columns``). Raises ValueError naming the first column that
+        differs from the nearest layout when no layout has these columns."""
+        names = list(names)
+        fixed = len(HEAD) + len(TAIL)
+        nearest: RowLayout | None = None
+        for k in range(1 << len(EXTRAS)):
+            extras = tuple(e for i, e in enumerate(EXTRAS) if k >> i & 1)
+            size = sum(len(EXTRA_COLUMNS[e]) for e in extras)
+            n, rest = divmod(len(names) - fixed - size, 4)
+            if rest or n < 1:
+                continue
+            layout = cls(n, extras)
+            if layout.columns() == names:
+                return layout
+            if nearest is None or _agree(layout, names) > _agree(nearest, names):
+                nearest = layout
+        if nearest is None:
+            raise ValueError(
+                f"sample columns: expected {list(HEAD)}, q1_x .. qn_y, xi1_x .. xin_y, the "
+                f"extras among {list(EXTRAS)} in that order, then {list(TAIL)} "
+                f"({fixed} + 4n columns plus the extras'), got {len(names)} columns"
+            )
+        want = nearest.columns()
+        i = _agree(nearest, names)
+        raise ValueError(
+            f"sample columns: column {i + 1} is {names[i]!r}, expected {want[i]!r} "
+            f"(the layout of {nearest.n} robots with extras {list(nearest.extras)}: "
+            "t, z, uh, q, xi, the extras among "
+            f"{list(EXTRAS)} in that order, then {list(TAIL)})"
+        )
+
+    @classmethod
+    def for_scenario(cls, s: Scenario, live: bool = False) -> RowLayout:
+        """The layout of a trial of scenario ``s``: ``D`` when its channel's link layer is
+        active, ``zshown`` when its human links are; a live trial (``live``) carries both
+        always, since any link can be switched on while it runs. Today's scenarios, run
+        headless, keep the ``8 + 4n`` columns."""
+        extras = []
+        if live or _channel_links(s):
+            extras.append("D")
+        if live or _human_links(s):
+            extras.append("zshown")
+        return cls(s.robots.count, tuple(extras))
+
     def columns(self) -> list[str]:
         """The names of the columns (the header of ``samples.csv``; ids 1-based)."""
         q = [f"q{i}_{a}" for i in range(1, self.n + 1) for a in "xy"]
         xi = [f"xi{i}_{a}" for i in range(1, self.n + 1) for a in "xy"]
-        return [*HEAD, *q, *xi, *TAIL]
+        extra = [c for e in self.extras for c in EXTRA_COLUMNS[e]]
+        return [*HEAD, *q, *xi, *extra, *TAIL]
 
     def empty(self, ticks: int | None = None) -> FloatArray:
         """An uninitialised row, or block of ``ticks`` rows."""
@@ -104,9 +210,15 @@ class RowLayout:
         """Raise ValueError unless ``rows`` is a block of rows of this layout."""
         if rows.ndim != 2 or rows.shape[1] != self.width:
             raise ValueError(
-                f"{what}: expected shape (k, {self.width}) for {self.n} robots "
-                f"(RowLayout({self.n}).columns()), got {rows.shape}"
+                f"{what}: expected shape (k, {self.width}) for {self.n} robots"
+                f"{self._with()} ({self._call()}.columns()), got {rows.shape}"
             )
+
+    def _with(self) -> str:
+        return f" with {', '.join(self.extras)}" if self.extras else ""
+
+    def _call(self) -> str:
+        return f"RowLayout({self.n}, {self.extras!r})" if self.extras else f"RowLayout({self.n})"
 
     def positions(self, rows: FloatArray) -> FloatArray:
         """q of each row, shape (..., n, 2) (m): a view."""
@@ -117,3 +229,38 @@ class RowLayout:
         """xi of each row, shape (..., n, 2): a view."""
         out: FloatArray = rows[..., self.xi].reshape(*rows.shape[:-1], self.n, 2)
         return out
+
+
+def _agree(layout: RowLayout, names: list[str]) -> int:
+    """How many leading columns of ``names`` are ``layout``'s."""
+    i = 0
+    for a, b in zip(layout.columns(), names, strict=False):
+        if a != b:
+            break
+        i += 1
+    return i
+
+
+# Until server.links (issue 11, helper A) is merged: the same rules, read from the keys.
+def _channel_links(s: Scenario) -> bool:
+    ch = s.channel
+    on = (
+        getattr(ch, "delay_model", "constant") != "constant",
+        getattr(ch, "jitter", 0) != 0,
+        getattr(ch, "loss", 0) != 0,
+        getattr(ch, "send_every", 1) != 1,
+        getattr(ch, "scaling", False),
+        getattr(ch, "tdpa", False),
+    )
+    return any(_any(v) for v in on)
+
+
+def _human_links(s: Scenario) -> bool:
+    keys = ("delay", "jitter", "loss", "command_delay", "command_jitter", "command_loss")
+    return any(getattr(s.display, k, 0) != 0 for k in keys)
+
+
+def _any(v: object) -> bool:
+    if isinstance(v, list | tuple):
+        return any(_any(x) for x in v)
+    return bool(v)

@@ -80,3 +80,97 @@ def test_observers_get_the_layout_in_hello_as_the_csv_header(tmp_path: Path) -> 
     assert isinstance(hello, Hello) and isinstance(mine, Hello)
     assert hello.columns == header.split(",") == RowLayout(6).columns()
     assert mine.columns is None  # a participant is not told how many robots there are
+
+
+EXTRA_SETS = [(), ("D",), ("zshown",), ("qr",), ("D", "zshown"), ("D", "qr"), ("zshown", "qr")]
+EXTRA_SETS.append(("D", "zshown", "qr"))
+
+
+@pytest.mark.parametrize("extras", EXTRA_SETS)
+@pytest.mark.parametrize("n", [1, 3])
+def test_extras_go_between_xi_and_the_energy_balance_in_their_order(
+    n: int, extras: tuple[str, ...]
+) -> None:
+    rl, plain = RowLayout(n, extras), RowLayout(n)
+    names = rl.columns()
+    sizes = {"D": 1, "zshown": 2, "qr": 2}
+    assert len(names) == rl.width == len(set(names)) == 8 + 4 * n + sum(sizes[e] for e in extras)
+    # t, z, uh, q and xi keep their places; S_rob, S_ch, W stay the last three
+    assert names[: plain.x.stop] == plain.columns()[: plain.x.stop]
+    assert names[-3:] == ["S_rob", "S_ch", "W"]
+    assert (rl.S_rob, rl.S_ch, rl.W) == (rl.width - 3, rl.width - 2, rl.width - 1)
+    assert (rl.t, rl.z, rl.u_h, rl.q, rl.xi, rl.x) == (
+        plain.t,
+        plain.z,
+        plain.u_h,
+        plain.q,
+        plain.xi,
+        plain.x,
+    )
+    between = names[plain.x.stop : rl.S_rob]
+    want = [
+        c
+        for e in extras
+        for c in {"D": ["D"], "zshown": ["zshown_x", "zshown_y"], "qr": ["qr_x", "qr_y"]}[e]
+    ]
+    assert between == want
+    assert (rl.D is None) == ("D" not in extras)
+    assert (rl.zshown is None) == ("zshown" not in extras)
+    assert (rl.qr is None) == ("qr" not in extras)
+    if rl.D is not None:
+        assert names[rl.D] == "D"
+    if rl.zshown is not None:
+        assert names[rl.zshown] == ["zshown_x", "zshown_y"]
+    if rl.qr is not None:
+        assert names[rl.qr] == ["qr_x", "qr_y"]
+    assert RowLayout.of_columns(names) == rl
+    assert RowLayout(n, list(extras)) == rl  # type: ignore[arg-type]  # any sequence
+
+
+@pytest.mark.parametrize("extras", [("zshown", "D"), ("D", "D"), ("qr", "zshown"), ("S",), ("d",)])
+def test_extras_out_of_order_twice_or_unknown_are_refused(extras: tuple[str, ...]) -> None:
+    with pytest.raises(ValueError, match=r"subset of \['D', 'zshown', 'qr'\] in that order"):
+        RowLayout(2, extras)
+
+
+def test_unknown_columns_are_refused_naming_the_first_that_differs() -> None:
+    names = RowLayout(2, ("D", "zshown")).columns()
+    swapped = names.copy()
+    swapped[13], swapped[14] = swapped[14], swapped[13]
+    with pytest.raises(ValueError, match=r"column 14 is 'zshown_x', expected 'D'"):
+        RowLayout.of_columns(swapped)
+    typo = [*names[:-1], "w"]
+    with pytest.raises(ValueError, match=r"column 19 is 'w', expected 'W'"):
+        RowLayout.of_columns(typo)
+    with pytest.raises(ValueError, match=r"got 7 columns"):
+        RowLayout.of_columns(names[:7])
+    with pytest.raises(ValueError, match=r"got 0 columns"):
+        RowLayout.of_columns([])
+
+
+def test_the_check_names_the_extras() -> None:
+    rl = RowLayout(1, ("zshown",))
+    with pytest.raises(
+        ValueError, match=r"\(k, 14\) for 1 robots with zshown \(RowLayout\(1, \('zshown',\)\)"
+    ):
+        rl.check(np.zeros((2, 12)))
+    rl.check(np.zeros((2, 14)))
+
+
+def test_a_scenario_without_links_keeps_its_columns_but_live_trials_get_d_and_zshown() -> None:
+    plain = Scenario.parse({})
+    assert RowLayout.for_scenario(plain) == RowLayout(6)
+    assert RowLayout.for_scenario(plain, live=True) == RowLayout(6, ("D", "zshown"))
+
+
+def test_a_scenario_gets_extras_for_its_links() -> None:
+    pytest.importorskip("server.links")  # the link keys (helper A's branch), until merged
+    shown = Scenario.parse({"display": {"delay": 0.2}})
+    assert RowLayout.for_scenario(shown) == RowLayout(6, ("zshown",))
+    commands = Scenario.parse({"display": {"command_loss": 0.1}})
+    assert RowLayout.for_scenario(commands) == RowLayout(6, ("zshown",))
+    lossy = Scenario.parse({"channel": {"kind": "scattering", "loss": 0.1}})
+    assert RowLayout.for_scenario(lossy) == RowLayout(6, ("D",))
+    # policy alone does not activate the link layer (LINKS.md section 1)
+    policy = Scenario.parse({"channel": {"kind": "scattering", "policy": "hold"}})
+    assert RowLayout.for_scenario(policy) == RowLayout(6)
