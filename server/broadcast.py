@@ -119,11 +119,13 @@ class Frames:
         For the robot count, the offsets d_i (eta = q + d) and the ``[display]`` flags.
     s0 : float
         The storage S[0], sent with the energy terms.
+    layout : RowLayout, optional
+        The rows' layout (``Simulation.layout``); by default ``RowLayout.for_scenario``.
     """
 
-    def __init__(self, scenario: Scenario, s0: float) -> None:
+    def __init__(self, scenario: Scenario, s0: float, layout: RowLayout | None = None) -> None:
         self.n = n = scenario.robots.count
-        self.layout = RowLayout(n)
+        self.layout = RowLayout.for_scenario(scenario) if layout is None else layout
         self.offsets = np.array(scenario.offset_list(), dtype=np.float64).reshape(n, 2)
         self.display = scenario.display
         self.s0 = s0

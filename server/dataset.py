@@ -33,7 +33,7 @@ from typing import IO, Any
 import numpy as np
 import tomli_w
 
-from server import datapackage, export, summary
+from server import datapackage, export, summary, tables
 from server.errors import Invalid
 from server.questionnaires import TLX_ITEMS, TLX_PAIRS, answer_columns, tlx_scores, tlx_weights
 from server.rows import RowLayout
@@ -218,7 +218,8 @@ def trial_summary(conn: sqlite3.Connection, row: Mapping[str, Any]) -> dict[str,
     scenario = Scenario.parse(json.loads(row["scenario"]), source=f"trial {row['trial']}")
     s0 = Simulation(scenario).s0
     timing = json.loads(row["timing"]) if row["timing"] else None
-    text = summary.measure(conn, row["trial"], row["n"], scenario, None, s0, int(ticks), timing)
+    layout = tables.trial_layout(conn, row["trial"])
+    text = summary.measure(conn, row["trial"], layout, scenario, None, s0, int(ticks), timing)
     measured: dict[str, Any] = json.loads(text)
     return measured
 
@@ -395,17 +396,17 @@ def write_zip(
             if summ is None:
                 continue
             with z.open(f"trials/{r['trial']}/samples.csv", "w") as f:
-                _write_samples(f, conn, r["trial"], r["n"])
+                _write_samples(f, conn, r["trial"], tables.trial_layout(conn, r["trial"]))
             z.writestr(f"trials/{r['trial']}/summary.json", export.summary_json(summ))
         z.writestr("study.toml", toml if toml is not None else study_toml(study))
         package = datapackage.datapackage(study, trials, sessions, answers, items)
         z.writestr("datapackage.json", json.dumps(package, indent=2) + "\n")
 
 
-def _write_samples(f: IO[bytes], conn: sqlite3.Connection, trial: str, n: int) -> None:
-    """A trial's stored rows as the samples.csv that ``hrn run`` writes."""
-    width = RowLayout(n).width
-    f.write(export.csv_header(n).encode())
+def _write_samples(f: IO[bytes], conn: sqlite3.Connection, trial: str, layout: RowLayout) -> None:
+    """A trial's stored rows (of ``layout``) as the samples.csv that ``hrn run`` writes."""
+    width = layout.width
+    f.write(export.csv_header(layout).encode())
     for count, data in conn.execute(
         "SELECT rows, data FROM samples WHERE trial = ? ORDER BY k0", (trial,)
     ):

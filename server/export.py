@@ -17,18 +17,19 @@ from typing import IO, Any
 
 import numpy as np
 
-from server.rows import FloatArray, RowLayout
+from server.rows import FloatArray, RowLayout, layout_of
 
 FORMAT = "%.12g"
 
 
-def columns(n: int) -> list[str]:
-    """The CSV header of a sample row for n robots (``RowLayout(n).columns()``)."""
-    return RowLayout(n).columns()
+def columns(layout: RowLayout | int) -> list[str]:
+    """The CSV header of a sample row of ``layout`` (an int n: ``RowLayout(n)``, no
+    extras)."""
+    return layout_of(layout).columns()
 
 
-def csv_header(n: int) -> str:
-    return ",".join(columns(n)) + "\n"
+def csv_header(layout: RowLayout | int) -> str:
+    return ",".join(columns(layout)) + "\n"
 
 
 def csv_rows(rows: FloatArray) -> str:
@@ -39,13 +40,15 @@ def csv_rows(rows: FloatArray) -> str:
     return "".join([line % tuple(r) for r in rows.tolist()])
 
 
-def write_samples(target: str | Path | IO[str], chunks: Iterable[FloatArray], n: int) -> None:
-    """Write ``samples.csv`` from chunks of sample rows (k, RowLayout(n).width)."""
+def write_samples(
+    target: str | Path | IO[str], chunks: Iterable[FloatArray], layout: RowLayout | int
+) -> None:
+    """Write ``samples.csv`` from chunks of sample rows (k, layout.width)."""
     if isinstance(target, str | Path):
         with Path(target).open("w", encoding="utf-8", newline="") as f:
-            write_samples(f, chunks, n)
+            write_samples(f, chunks, layout)
         return
-    target.write(csv_header(n))
+    target.write(csv_header(layout))
     for chunk in chunks:
         target.write(csv_rows(chunk))
 
@@ -58,18 +61,18 @@ class CsvWriter:
     the file to be complete and raises if the writer failed.
     """
 
-    def __init__(self, path: str | Path, n: int) -> None:
+    def __init__(self, path: str | Path, layout: RowLayout | int) -> None:
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")  # no fork: the caller may have threads
         recv, self._send = ctx.Pipe(duplex=False)
-        self._layout = RowLayout(n)
-        self._proc = ctx.Process(target=_write_from_pipe, args=(str(path), n, recv), daemon=True)
+        self._layout = rl = layout_of(layout)
+        self._proc = ctx.Process(target=_write_from_pipe, args=(str(path), rl, recv), daemon=True)
         self._proc.start()
         recv.close()
 
     def put(self, rows: FloatArray) -> None:
-        """Queue sample rows (k, RowLayout(n).width) for writing."""
+        """Queue sample rows (k, layout.width) for writing."""
         self._layout.check(rows)
         if len(rows):
             self._send.send_bytes(np.ascontiguousarray(rows, dtype=np.float64).tobytes())
@@ -82,10 +85,11 @@ class CsvWriter:
             raise OSError(f"the CSV writer process failed (exit code {self._proc.exitcode})")
 
 
-def _write_from_pipe(path: str, n: int, recv: Any) -> None:
-    cols = RowLayout(n).width
+def _write_from_pipe(path: str, layout: RowLayout | int, recv: Any) -> None:
+    layout = layout_of(layout)
+    cols = layout.width
     with open(path, "w", encoding="utf-8", newline="") as f:
-        f.write(csv_header(n))
+        f.write(csv_header(layout))
         while True:
             data = recv.recv_bytes()
             if not data:

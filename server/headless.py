@@ -43,8 +43,11 @@ ROBOT_SETTLE = 0.1
 @dataclass
 class RunResult:
     rows: FloatArray
-    """Shape (ticks, RowLayout(n).width): every tick's sample (see server.rows)."""
+    """Shape (ticks, layout.width): every tick's sample (see server.rows)."""
     summary: dict[str, Any]
+    layout: RowLayout | None = None
+    """The rows' layout (``Simulation.layout``); None: rows without extras, read by their
+    width."""
 
 
 def run(
@@ -61,16 +64,16 @@ def run(
     sim = Simulation(scenario)
     op = operator if operator is not None else make_operator(scenario)
     total = round((duration if duration is not None else scenario.sim.duration) / sim.dt)
-    n = sim.n
     rows = sim.layout.empty(total)
-    metrics = Metrics(n, sim.q_r, scenario.reference.tolerance, sim.dt)
+    metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt)
     bar = _Bar(progress, total) if progress is not None else None
     step, command = sim.step, op.command
+    shown = _shown(sim)
     done = 0
     while done < total:
         end = min(done + CHUNK, total)
         for k in range(done, end):
-            step(command(k * sim.dt, sim.z_view), rows[k])
+            step(command(k * sim.dt, shown()), rows[k])
         metrics.update(rows[done:end])
         if sink is not None:
             sink(rows[done:end])
@@ -81,7 +84,7 @@ def run(
         bar.close()
     summary = summarize(scenario, metrics, sim.contacts().as_dict(), sim.s0, total)
     sim.plant.close()
-    return RunResult(rows, summary)
+    return RunResult(rows, summary, sim.layout)
 
 
 def run_on_robots(
@@ -108,16 +111,16 @@ def run_on_robots(
         sim = Simulation(scenario, plant=Paced(robots.plant))
         op = operator if operator is not None else make_operator(scenario)
         total = round((duration if duration is not None else scenario.sim.duration) / sim.dt)
-        n = sim.n
         rows = sim.layout.empty(total)
-        metrics = Metrics(n, sim.q_r, scenario.reference.tolerance, sim.dt)
+        metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt)
         _say(log, f"{robots.description}: ready; running {total} ticks in real time")
         step, command, check = sim.step, op.command, robots.tick_check
+        shown = _shown(sim)
         done = 0
         while done < total:
             end = min(done + CHUNK, total)
             for k in range(done, end):
-                step(command(k * sim.dt, sim.z_view), rows[k])
+                step(command(k * sim.dt, shown()), rows[k])
                 why = check()
                 if why is not None:
                     robots.halt()
@@ -132,7 +135,16 @@ def run_on_robots(
     finally:
         robots.close()
     _say(log, f"{robots.description}: robots zeroed, link closed")
-    return RunResult(rows, summarize(scenario, metrics, contacts, sim.s0, total))
+    return RunResult(rows, summarize(scenario, metrics, contacts, sim.s0, total), sim.layout)
+
+
+def _shown(sim: Simulation) -> Callable[[], FloatArray]:
+    """What the operator model reads each tick: the z it is shown (``Simulation.shown_z``,
+    through the display link), without a copy. Without human links, z itself, read as
+    before (no extra cost in the hot loop)."""
+    if sim.human is None:
+        return lambda: sim.z_view
+    return lambda: sim.shown_view
 
 
 def _wait_healthy(robots: RobotSession) -> None:
@@ -185,11 +197,10 @@ def write(result: RunResult, out: str | Path, samples: bool = True) -> None:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if samples:
-        n = RowLayout.of_width(result.rows.shape[1]).n
         export.write_samples(
             out / "samples.csv",
             (result.rows[i : i + 16384] for i in range(0, len(result.rows), 16384)),
-            n,
+            result.layout or RowLayout.of_width(result.rows.shape[1]),
         )
     (out / "summary.json").write_text(export.summary_json(result.summary), encoding="utf-8")
 
@@ -207,7 +218,7 @@ def run_to(
     its robots (:func:`run_on_robots`, telling ``log``) unless ``robots`` is False."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    writer = export.CsvWriter(out / "samples.csv", scenario.robots.count)
+    writer = export.CsvWriter(out / "samples.csv", RowLayout.for_scenario(scenario))
     try:
         if robots and scenario.driver is not None:
             result = run_on_robots(scenario, duration=duration, log=log, sink=writer.put)

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from server.rows import RowLayout
+from server.rows import RowLayout, layout_of
 
 FloatArray = NDArray[np.float64]
 
@@ -38,8 +38,8 @@ class Metrics:
 
     Parameters
     ----------
-    n : int
-        Number of robots.
+    layout : RowLayout or int
+        The rows' layout (an int n: ``RowLayout(n)``, rows without extras).
     q_r : array with shape (2,)
         Reference (m).
     tolerance : float
@@ -48,9 +48,11 @@ class Metrics:
         Tick period (s).
     """
 
-    def __init__(self, n: int, q_r: FloatArray, tolerance: float, dt: float) -> None:
-        self.n = n
-        self.layout = RowLayout(n)
+    def __init__(
+        self, layout: RowLayout | int, q_r: FloatArray, tolerance: float, dt: float
+    ) -> None:
+        self.layout = rl = layout_of(layout)
+        self.n = n = rl.n
         self.q_r = np.asarray(q_r, dtype=np.float64)
         self.tol = float(tolerance)
         self.dt = float(dt)
@@ -73,7 +75,7 @@ class Metrics:
         self.passivity_excess = -math.inf
 
     def update(self, rows: FloatArray) -> None:
-        """Take a chunk of sample rows (k, RowLayout(n).width), in time order."""
+        """Take a chunk of sample rows (k, layout.width), in time order."""
         rl = self.layout
         rl.check(rows)
         if len(rows) == 0:
@@ -146,10 +148,10 @@ class Metrics:
 
 
 def from_rows(
-    rows: FloatArray, n: int, q_r: FloatArray, tolerance: float, dt: float
+    rows: FloatArray, layout: RowLayout | int, q_r: FloatArray, tolerance: float, dt: float
 ) -> dict[str, Any]:
-    """The measures of a whole recorded trial."""
-    m = Metrics(n, q_r, tolerance, dt)
+    """The measures of a whole recorded trial (rows of ``layout``; an int n: no extras)."""
+    m = Metrics(layout, q_r, tolerance, dt)
     m.update(rows)
     return m.result()
 

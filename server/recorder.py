@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 
 from server import tables
 from server.errors import Unavailable
-from server.rows import RowLayout
+from server.rows import RowLayout, layout_of
 from server.tables import TrialRecord as TrialRecord
 from server.writer import Writer, is_storage
 
@@ -219,14 +219,15 @@ class Recorder:
             rec.observer_token,
             rec.n,
             rec.state,
+            None if rec.columns is None else json.dumps(list(rec.columns)),
         )
         event = None if created is None else (rec.id, time.time(), json.dumps(dict(created)))
 
         def job(c: sqlite3.Connection) -> None:
             c.execute(
                 "INSERT INTO trials (id, created, scenario_name, scenario, overrides, "
-                "participant, condition, operator, autostart, token, observer_token, n, state) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "participant, condition, operator, autostart, token, observer_token, n, state, "
+                "columns) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 values,
             )
             if event is not None:
@@ -303,8 +304,9 @@ class Recorder:
         rows: FloatArray,
         then: Callable[[FloatArray], None] | None = None,
     ) -> None:
-        """Append rows (shape (k, 8 + 4n)) starting at tick k0; ``then(rows)`` runs in the
-        writer thread once they are committed, exactly once (the live metrics use it)."""
+        """Append rows (shape (k, the trial's layout.width)) starting at tick k0;
+        ``then(rows)`` runs in the writer thread once they are committed, exactly once (the
+        live metrics use it)."""
         blob = np.ascontiguousarray(rows, dtype="<f8").tobytes()
         count = len(rows)
 
@@ -433,15 +435,18 @@ class Recorder:
             conn.close()
         return [dict(r) for r in rows]
 
-    def sample_chunks(self, trial: str, n: int) -> Iterator[FloatArray]:
-        """The stored rows of a trial in tick order, one array (k, 8 + 4n) per batch."""
+    def sample_chunks(self, trial: str, layout: RowLayout | int) -> Iterator[FloatArray]:
+        """The stored rows of a trial in tick order, one array (k, layout.width) per batch.
+        ``layout``: the trial's (``TrialRecord.layout``); an int n reads rows without
+        extras."""
+        width = layout_of(layout).width
         conn = self._read()
         try:
             cur = conn.execute(
                 "SELECT rows, data FROM samples WHERE trial = ? ORDER BY k0", (trial,)
             )
             for count, data in cur:
-                yield np.frombuffer(data, dtype="<f8").reshape(count, RowLayout(n).width)
+                yield np.frombuffer(data, dtype="<f8").reshape(count, width)
         finally:
             conn.close()
 

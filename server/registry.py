@@ -30,6 +30,7 @@ from typing import Any
 from server.errors import Unavailable
 from server.operator import with_operator
 from server.recorder import Recorder, TrialRecord
+from server.rows import RowLayout
 from server.scenario import Scenario
 from server.trial import LiveTrial
 from server.writer import RETRY_SECONDS
@@ -107,6 +108,8 @@ class Trials:
             observer_token=secrets.token_urlsafe(24),
             n=scenario.robots.count,
             state="created",
+            # Live trials carry D and zshown: any link can be switched on while they run.
+            columns=tuple(RowLayout.for_scenario(scenario, live=True).columns()),
         )
         # Built first, so that a scenario that cannot run stores nothing.
         live = LiveTrial(record, scenario, self.recorder, self.all_live)

@@ -231,6 +231,12 @@ class RowLayout:
         return out
 
 
+def layout_of(rows: RowLayout | int) -> RowLayout:
+    """A layout, or the layout without extras of ``rows`` robots (what readers of rows
+    from before the extras, and callers that never have any, pass)."""
+    return rows if isinstance(rows, RowLayout) else RowLayout(rows)
+
+
 def _agree(layout: RowLayout, names: list[str]) -> int:
     """How many leading columns of ``names`` are ``layout``'s."""
     i = 0

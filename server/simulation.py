@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,7 +25,10 @@ from server.channel import Channel
 from server.export import columns
 from server.network import Network
 from server.plant import Contacts, KinematicPlant, Plant
-from server.rows import RowLayout
+from server.rows import RowLayout, _human_links
+
+if TYPE_CHECKING:
+    from server.humanlinks import HumanLinks
 from server.scenario import Scenario
 from server.speed import cap_rows
 
@@ -97,9 +101,12 @@ class Simulation:
         A validated scenario.
     plant : Plant, optional
         What moves the bodies; by default the one ``scenario.sim.plant`` names.
+    live : bool
+        A live (server) trial: its rows carry ``D`` and ``zshown`` whatever the scenario,
+        since any link can be switched on while it runs (``RowLayout.for_scenario``).
     """
 
-    def __init__(self, scenario: Scenario, plant: Plant | None = None) -> None:
+    def __init__(self, scenario: Scenario, plant: Plant | None = None, live: bool = False) -> None:
         self.scenario = scenario
         self.network = net = Network.from_scenario(scenario)
         self.dt = scenario.sim.dt
@@ -123,7 +130,7 @@ class Simulation:
         self.k = 0
         self.w = 0.0
         self._n = n
-        self.layout = rl = RowLayout(n)
+        self.layout = rl = RowLayout.for_scenario(scenario, live=live)
         # Where step() writes, as plain ints and one slice (the hot loop).
         self._at = (rl.t, rl.z.start, rl.u_h.start, rl.x, rl.S_rob, rl.S_ch, rl.W)
         self._m = float(net.m)
@@ -135,6 +142,16 @@ class Simulation:
         self._z = self._acc_w @ self.state[:n]
         self._zxy: list[float] = self._z.tolist()
         self.s0 = self.storage()
+        # The optional columns (None when the layout has none of them).
+        self._extra = (rl.D, None if rl.zshown is None else rl.zshown.start)
+        self._has_extra = self._extra != (None, None)
+        #: The human's links (server.humanlinks), None when no [display] link key is set:
+        #: then step() takes today's path and the participant is shown z at once.
+        self.human: HumanLinks | None = None
+        if _human_links(scenario):  # TEMPORARY until links-schedule is merged
+            from server.humanlinks import HumanLinks
+
+            self.human = HumanLinks.of(scenario, 0, self._z, np.zeros(2))
 
     # -- state -----------------------------------------------------------------------------
 
@@ -192,6 +209,42 @@ class Simulation:
         """z without a copy, for a caller that reads it at once (the hot loop)."""
         return self._z
 
+    # -- what the participant is shown ---------------------------------------------------
+
+    @property
+    def shown_z(self) -> FloatArray:
+        """Shape (2,): the z the participant is shown at the current tick (m), a copy: the
+        newest-sent frame that has arrived over the display link, held (z itself without
+        a display link)."""
+        return self.shown_view.copy()
+
+    @property
+    def shown_view(self) -> FloatArray:
+        """``shown_z`` without a copy, for a caller that reads it at once (the hot loop)."""
+        link = None if self.human is None else self.human.display
+        return self._z if link is None else link.value
+
+    @property
+    def shown_tick(self) -> int:
+        """The tick whose state the participant is shown (``shown_z`` is z of that tick):
+        the current tick without a display link; 0 until the first frame arrives."""
+        link = None if self.human is None else self.human.display
+        return self.k if link is None else link.tick
+
+    def set_human_links(self, scenario: Scenario) -> None:
+        """Apply the ``[display]`` link keys (``delay``, ``jitter``, ``loss``,
+        ``command_*``) of a validated scenario from the current tick on, between two
+        steps: messages in flight keep their arrival ticks, a link switched on starts from
+        what was shown and what the robots got, a link switched off delivers at once."""
+        from server.humanlinks import HumanLinks
+
+        if self.human is None:
+            self.human = HumanLinks.of(scenario, self.k, self._z, self.channel.u_h.copy())
+            return
+        self.human.update(scenario, self.k, self._z, self.channel.u_h.copy())
+        if self.human.display is None and self.human.commands is None:
+            self.human = None
+
     def sample(
         self, u_h: tuple[float, float] = (0.0, 0.0), out: FloatArray | None = None
     ) -> Sample:
@@ -205,24 +258,45 @@ class Simulation:
         row[rl.z] = self._z
         row[rl.u_h] = u_h
         row[rl.x] = self.state.reshape(-1)
+        self._write_extra(row)
         row[rl.S_rob] = self.robot_storage()
         row[rl.S_ch] = self.channel.wave_energy / self._m
         row[rl.W] = self.w
         return Sample(row, rl)
+
+    def _write_extra(self, row: FloatArray) -> None:
+        """The optional columns of the current tick: D, and the z shown."""
+        at_d, at_zs = self._extra
+        if at_d is not None:
+            row[at_d] = float(getattr(self.channel, "dissipated", 0.0)) / self._m
+        if at_zs is not None:
+            shown = self.shown_view
+            row[at_zs] = shown[0]
+            row[at_zs + 1] = shown[1]
 
     # -- the tick --------------------------------------------------------------------------
 
     def step(
         self, u_h: tuple[float, float] | FloatArray = (0.0, 0.0), out: FloatArray | None = None
     ) -> Sample:
-        """Apply u_h (m/s, shape (2,)) for one tick; return the sample of the tick applied
+        """Send u_h (m/s, shape (2,)) for one tick; return the sample of the tick applied
         (written into ``out``, a row of ``layout.width`` floats, when given).
+
+        Without a command link the robots get u_h at once; with one (``display.command_*``)
+        they get the newest-sent command that has arrived, held, zero until one arrives,
+        and the row's u_h is what they got (so W is measured at the robots' port).
 
         Raises ValueError for a non-finite command: the core never integrates a NaN.
         """
         uh_x, uh_y = float(u_h[0]), float(u_h[1])
         if not (math.isfinite(uh_x) and math.isfinite(uh_y)):
             raise ValueError(f"u_h must be two finite numbers (m/s), got ({uh_x!r}, {uh_y!r})")
+        human = self.human
+        if human is not None and human.commands is not None:
+            link = human.commands
+            link.send(self.k, uh_x, uh_y)
+            link.receive(self.k)
+            uh_x, uh_y = float(link.value[0]), float(link.value[1])
         h, rl = self.dt, self.layout
         at_t, at_z, at_uh, at_x, at_srob, at_sch, at_w = self._at
         ch = self.channel
@@ -237,6 +311,8 @@ class Simulation:
         row[at_x] = flat
         row[at_sch] = ch.wave_energy / self._m
         row[at_w] = self.w
+        if self._has_extra:
+            self._write_extra(row)
         sq = float(np.vdot(flat, flat))
         ch_u_h = ch.u_h
         ch_u_h[0] = uh_x
@@ -255,4 +331,8 @@ class Simulation:
         self._z = z
         self._zxy = z.tolist()
         self.k += 1
+        if human is not None and human.display is not None:
+            # The frame of the new tick leaves now; what has arrived is shown.
+            human.display.send(self.k, self._zxy[0], self._zxy[1])
+            human.display.receive(self.k)
         return Sample(row, rl)

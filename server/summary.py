@@ -19,7 +19,7 @@ from server import export, headless
 from server.metrics import Metrics
 from server.operator import with_operator
 from server.recorder import FloatArray, Recorder, TrialRecord
-from server.rows import RowLayout
+from server.rows import RowLayout, layout_of
 from server.scenario import Scenario
 from server.simulation import Simulation
 
@@ -27,7 +27,7 @@ from server.simulation import Simulation
 def measure(
     conn: sqlite3.Connection,
     trial: str,
-    n: int,
+    layout: RowLayout | int,
     scenario: Scenario,
     contacts: dict[str, object] | None,
     s0: float,
@@ -36,11 +36,12 @@ def measure(
 ) -> str:
     """summary.json of a trial from its stored rows, measured in the same chunks as
     ``hrn run`` so that every float sums in the same order and the files are equal, with
-    the trial's ``timing`` last."""
+    the trial's ``timing`` last. ``layout``: the trial's rows' (``TrialRecord.layout``; an
+    int n for rows without extras)."""
+    layout = layout_of(layout)
     metrics = Metrics(
-        n, np.array(scenario.reference.position), scenario.reference.tolerance, scenario.sim.dt
+        layout, np.array(scenario.reference.position), scenario.reference.tolerance, scenario.sim.dt
     )
-    layout = RowLayout(n)
     pending: list[FloatArray] = []
     have = 0
     for count, data in conn.execute(
@@ -77,6 +78,6 @@ def summary_of(recorder: Recorder, rec: TrialRecord) -> str:
                 "SELECT COALESCE(SUM(rows), 0) FROM samples WHERE trial = ?", (rec.id,)
             ).fetchone()[0]
         )
-        return measure(conn, rec.id, rec.n, scenario, None, s0, ticks, rec.timing)
+        return measure(conn, rec.id, rec.layout, scenario, None, s0, ticks, rec.timing)
     finally:
         conn.close()

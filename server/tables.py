@@ -14,6 +14,8 @@ import sqlite3
 from dataclasses import dataclass
 from typing import Any
 
+from server.rows import RowLayout
+
 #: Every table and index, made if missing (``create``).
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS trials (
@@ -34,7 +36,9 @@ CREATE TABLE IF NOT EXISTS trials (
     ended REAL,
     ticks INTEGER NOT NULL DEFAULT 0,
     summary TEXT,                    -- summary.json text, once finished
-    timing TEXT                      -- the real-time loop's timing (JSON), once ended
+    timing TEXT,                     -- the real-time loop's timing (JSON), once ended
+    columns TEXT                     -- the sample rows' column names (JSON list); NULL:
+                                     -- a trial from before them, rows of RowLayout(n)
 );
 CREATE INDEX IF NOT EXISTS trials_participant ON trials (participant);
 CREATE INDEX IF NOT EXISTS trials_condition ON trials (condition);
@@ -66,7 +70,7 @@ CREATE TABLE IF NOT EXISTS samples (
     trial TEXT NOT NULL,
     k0 INTEGER NOT NULL,             -- tick of the first row
     rows INTEGER NOT NULL,
-    data BLOB NOT NULL,              -- float64 little-endian, rows x (8 + 4n)
+    data BLOB NOT NULL,              -- float64 little-endian, rows x the trial's columns
     PRIMARY KEY (trial, k0)
 );
 CREATE TABLE IF NOT EXISTS server (
@@ -126,7 +130,7 @@ UPDATABLE = frozenset({"state", "started", "ended", "ticks", "summary", "scenari
 #: Of those, the ones stored as JSON text.
 JSON_COLUMNS = frozenset({"scenario", "timing"})
 #: Columns added to ``trials`` since its first version: added to an older database on open.
-ADDED_COLUMNS = {"timing": "TEXT"}
+ADDED_COLUMNS = {"timing": "TEXT", "columns": "TEXT"}
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,16 @@ class TrialRecord:
     summary: str | None = None
     timing: dict[str, Any] | None = None
     """How the real-time loop kept its deadlines (``runner.Timing.as_dict``), once ended."""
+    columns: tuple[str, ...] | None = None
+    """The column names of the trial's sample rows (``RowLayout.columns``); None for a
+    trial stored before they were (its rows are ``RowLayout(n)``'s)."""
+
+    @property
+    def layout(self) -> RowLayout:
+        """The layout the trial's stored rows are read by."""
+        if self.columns is None:
+            return RowLayout(self.n)
+        return RowLayout.of_columns(self.columns)
 
 
 #: The ``trials`` columns a record reads: TrialRecord's fields, by name, so the record and
@@ -162,12 +176,31 @@ RECORD_COLUMNS = tuple(f.name for f in dataclasses.fields(TrialRecord))
 def record(row: sqlite3.Row) -> TrialRecord:
     """A ``trials`` row (``sqlite3.Row``) as its record: the JSON columns parsed,
     ``autostart`` a bool."""
-    values: dict[str, Any] = {name: row[name] for name in RECORD_COLUMNS}
+    have = row.keys()
+    # A file opened read-only is not migrated: a column added since reads as NULL.
+    values: dict[str, Any] = {
+        name: row[name] if name in have or name not in ADDED_COLUMNS else None
+        for name in RECORD_COLUMNS
+    }
     values["scenario"] = json.loads(values["scenario"])
     values["overrides"] = json.loads(values["overrides"])
     values["autostart"] = bool(values["autostart"])
     values["timing"] = json.loads(values["timing"]) if values["timing"] else None
+    values["columns"] = tuple(json.loads(values["columns"])) if values["columns"] else None
     return TrialRecord(**values)
+
+
+def trial_layout(conn: sqlite3.Connection, trial: str) -> RowLayout:
+    """The layout of a stored trial's rows (``TrialRecord.layout``), read from its record:
+    ``RowLayout(n)`` for a trial stored before its columns were, also in a file too old to
+    have the column and opened without migrating it (read-only)."""
+    have = {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
+    cols = "n, columns" if "columns" in have else "n, NULL"
+    found = conn.execute(f"SELECT {cols} FROM trials WHERE id = ?", (trial,)).fetchone()
+    if found is None:
+        raise KeyError(f"no trial with id {trial!r}")
+    n, columns = found[0], found[1]
+    return RowLayout(int(n)) if not columns else RowLayout.of_columns(json.loads(columns))
 
 
 def create(conn: sqlite3.Connection) -> None:

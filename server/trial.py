@@ -92,7 +92,7 @@ class LiveTrial:
         self.recorder = recorder
         self.loop = asyncio.get_running_loop()
         self._peers = peers
-        self.sim = sim = Simulation(scenario)
+        self.sim = sim = Simulation(scenario, live=True)
         self.n = sim.n
         self.state: State = "created"
         self.started: float | None = None
@@ -117,7 +117,7 @@ class LiveTrial:
         self.seat = seat = Seat(self)
         self.join, self.leave = seat.join, seat.leave
         self.command, self.rate_warning_due = seat.command, seat.rate_warning_due
-        self.metrics = Metrics(self.n, sim.q_r, scenario.reference.tolerance, sim.dt)
+        self.metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt)
         self.metrics_now: dict[str, Any] | None = None
         self._interrupting = False
         self._interrupt_reason = SHUTDOWN
@@ -130,7 +130,7 @@ class LiveTrial:
         self.watch: RobotWatch | None = None
         self.runner = self._make_runner(sim)
         self.broadcaster = Broadcaster(
-            Frames(scenario, sim.s0),
+            Frames(scenario, sim.s0, sim.layout),
             latest=lambda: self.runner.latest,
             extras=lambda: (self.metrics_now, self.runner.overruns),
             rate=scenario.display.rate,
@@ -206,14 +206,14 @@ class LiveTrial:
         elif self._interrupting:
             why = self._interrupt_reason
         # As hrn run --operator writes it: the scenario with the model that drove the trial.
-        scenario, tid, n = self._with_model(self.scenario), self.id, self.n
+        scenario, tid, layout = self._with_model(self.scenario), self.id, self.sim.layout
         timing = self.runner.timing().as_dict() if self.runner.started else None
         self.ended = now
         if why is None:
             finished = threading.Event()
 
             def finish(conn: sqlite3.Connection) -> None:
-                summary = measure(conn, tid, n, scenario, contacts, s0, ticks, timing)
+                summary = measure(conn, tid, layout, scenario, contacts, s0, ticks, timing)
                 conn.execute(
                     "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ?, "
                     "timing = ? WHERE id = ?",
@@ -296,10 +296,10 @@ class LiveTrial:
         self.watch = RobotWatch(self, robots)
         self.scenario = robots.scenario
         self.current = self._with_model(robots.scenario)
-        self.sim = sim = robots.simulation()
+        self.sim = sim = robots.simulation(live=True)
         old.plant.close()
         self.runner = self._make_runner(sim, robots)
-        self.broadcaster.reset(Frames(robots.scenario, sim.s0))
+        self.broadcaster.reset(Frames(robots.scenario, sim.s0, sim.layout))
         data = ready_event(robots)
         if robots.mode == "closed":
             resolved = robots.scenario.resolved().model_dump(mode="json")

@@ -142,6 +142,7 @@ def _stored(app: App, tid: str, **fields: object) -> str:
         token=f"t-{tid}",
         observer_token=f"o-{tid}",
         summary='{"metrics": {}}',
+        columns=None,  # a trial from before the columns were stored: rows of RowLayout(n)
         **fields,  # type: ignore[arg-type]
     )
     app.server.recorder.create_trial(old)

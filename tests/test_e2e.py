@@ -14,6 +14,7 @@ import numpy as np
 
 from server import export, headless
 from server.operator import Replay
+from server.rows import RowLayout
 from server.scenario import Scenario
 from tests.servers import FAST, Process, process_server, recv, send
 
@@ -145,7 +146,19 @@ def test_exports_equal_hrn_run_for_the_same_u_h(tmp_path: Path) -> None:
         duration=ticks * scenario.sim.dt,
     )
     headless.write(result, tmp_path / "run")
-    assert (tmp_path / "run" / "samples.csv").read_bytes() == csv
+    # A live trial's rows also carry D and zshown (any link could have been switched on):
+    # without links, D is 0 and the participant was shown z; every other column is hrn
+    # run's, to the digit.
+    header, rows = export.read_samples(tmp_path / "live" / "samples.csv")
+    assert header == RowLayout(6, ("D", "zshown")).columns()
+    rl = RowLayout.of_columns(header)
+    assert rl.D is not None and rl.zshown is not None
+    assert (rows[:, rl.D] == 0).all() and (rows[:, rl.zshown] == rows[:, rl.z]).all()
+    plain = [c for c in header if c not in ("D", "zshown_x", "zshown_y")]
+    lines = [line.split(",") for line in csv.decode().splitlines()]
+    keep = [header.index(c) for c in plain]
+    trimmed = "".join(",".join(cells[i] for i in keep) + "\n" for cells in lines)
+    assert (tmp_path / "run" / "samples.csv").read_text() == trimmed
     # The server's summary is hrn run's plus how its real-time loop kept time (last).
     served = json.loads(summary)
     timing = served.pop("timing")

@@ -78,7 +78,8 @@ def test_observers_get_the_layout_in_hello_as_the_csv_header(tmp_path: Path) -> 
         live.wait_state(trial["id"], "finished")
         header = live.http.get(f"/api/trials/{trial['id']}/samples.csv").text.split("\n")[0]
     assert isinstance(hello, Hello) and isinstance(mine, Hello)
-    assert hello.columns == header.split(",") == RowLayout(6).columns()
+    # a live trial carries D and zshown: any link can be switched on while it runs
+    assert hello.columns == header.split(",") == RowLayout(6, ("D", "zshown")).columns()
     assert mine.columns is None  # a participant is not told how many robots there are
 
 

@@ -17,6 +17,7 @@ import pytest
 
 from server.export import csv_header
 from server.recorder import COMMANDS_OFFSET_MAX, COMMANDS_PAGE_MAX
+from server.rows import RowLayout
 from tests.apps import BASE, App, in_process
 from tests.servers import FAST, write_fast
 
@@ -328,10 +329,11 @@ def test_the_samples_of_a_finished_trial_are_its_csv(app: App) -> None:
     r = app.http.get(f"/api/trials/{tid}/samples.csv")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
     assert r.headers["content-disposition"] == f'attachment; filename="{tid}-samples.csv"'
-    assert r.text.startswith(csv_header(6))
+    live = RowLayout(6, ("D", "zshown"))  # a live trial's rows carry D and zshown
+    assert r.text.startswith(csv_header(live))
     rows = list(csv.reader(io.StringIO(r.text)))
     assert [float(r[0]) for r in rows[1:]] == pytest.approx([0.01 * k for k in range(30)])
-    stored = np.concatenate(list(app.server.recorder.sample_chunks(tid, 6)))
+    stored = np.concatenate(list(app.server.recorder.sample_chunks(tid, live)))
     assert np.allclose(np.array(rows[1:], dtype=float), stored[:, : len(rows[0])], rtol=1e-11)
 
 

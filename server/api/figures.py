@@ -85,14 +85,15 @@ def _finished(server: Server, rec: TrialRecord) -> bool:
 
 def load_trial(server: Server, rec: TrialRecord) -> figures.Recorded:
     """A stored trial as ``server.figures`` draws it (its rows so far and its summary)."""
-    chunks = list(server.recorder.sample_chunks(rec.id, rec.n))
+    layout = rec.layout
+    chunks = list(server.recorder.sample_chunks(rec.id, layout))
     if not chunks:
         raise Conflict(f"trial {rec.id} has no samples yet: start it first")
     rows = np.concatenate(chunks)
     summary = json.loads(summary_of(server.recorder, rec))
     label = figures.trial_label(rec.scenario_name, rec.participant, rec.condition, rec.id)
     try:
-        return figures.Recorded(rows, summary, label)
+        return figures.Recorded(rows, summary, label, layout.columns())
     except figures.FigureError as exc:
         raise Conflict(str(exc)) from None
 

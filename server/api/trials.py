@@ -380,8 +380,9 @@ def trial_samples(trial: str, server: ServerDep) -> StreamingResponse:
     rec = _record(server, trial)
 
     def lines() -> Iterator[str]:
-        yield export.csv_header(rec.n)
-        for chunk in server.recorder.sample_chunks(trial, rec.n):
+        layout = rec.layout
+        yield export.csv_header(layout)
+        for chunk in server.recorder.sample_chunks(trial, layout):
             yield export.csv_rows(chunk)
 
     return StreamingResponse(

@@ -160,9 +160,10 @@ class RobotSession:
         assert self.scenario.driver is not None  # open() refuses a scenario without one
         return self.scenario.driver.mode
 
-    def simulation(self) -> Simulation:
-        """The trial's simulation, stepping this session's plant."""
-        return Simulation(self.scenario, plant=self.plant)
+    def simulation(self, live: bool = False) -> Simulation:
+        """The trial's simulation, stepping this session's plant (``live``: a server
+        trial's, whose rows carry the live columns, see ``Simulation``)."""
+        return Simulation(self.scenario, plant=self.plant, live=live)
 
     def tick_check(self) -> str | None:
         """After a tick: None if its command reached the robots, else why the robots were

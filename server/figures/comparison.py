@@ -43,7 +43,7 @@ def comparison(a: Recorded, b: Recorded) -> Figure:
     robot error and u_h over time with each arrival time marked, and a table of arrival time,
     input variation and reversals."""
     if a.label == b.label:
-        b = Recorded(b.rows, b.summary, b.label + " (2)")
+        b = Recorded(b.rows, b.summary, b.label + " (2)", b.layout.columns())
     fig = new_figure(10.0, 7.2)
     grid = fig.add_gridspec(3, 2, height_ratios=[1.25, 1.0, 0.42])
     ax_xy = fig.add_subplot(grid[0, 0])

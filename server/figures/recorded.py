@@ -1,12 +1,13 @@
 """A recorded trial, as the figures read it: samples.csv and summary.json, or stored rows,
 into a typed :class:`Recorded`.
 
-What flows in: the text of a trial's ``samples.csv`` (columns ``server.export.columns(n)``)
+What flows in: the text of a trial's ``samples.csv`` (columns ``server.rows.RowLayout``'s)
 and its ``summary.json`` (the resolved scenario and the metrics), from a folder written by
 ``hrn run`` (:func:`load`), from a running server's REST API (:func:`fetch`), or rows handed
-over by the server itself (``Recorded(rows, summary, label)``). What flows out: a
-:class:`Recorded` whose rows have been checked against the scenario's robot count (the
-columns of ``server.rows.RowLayout(n)``) and whose quantities are read by name (``t``,
+over by the server itself (``Recorded(rows, summary, label, columns)``). What flows out: a
+:class:`Recorded` whose rows have been checked against the scenario's robot count and their
+columns (``server.rows.RowLayout``: a file from before the optional columns has those of
+``RowLayout(n)``) and whose quantities are read by name (``t``,
 ``z``, ``u``, ``q``, ``storage``, ``supply``, ``q_r``, ``metrics``...). Anything else is a
 :class:`FigureError` saying what was expected and what was found.
 """
@@ -48,17 +49,20 @@ class Recorded:
 
     Parameters
     ----------
-    rows : array with shape (ticks, RowLayout(n).width)
-        One sample a tick, columns ``server.rows.RowLayout(n).columns()``.
+    rows : array with shape (ticks, layout.width)
+        One sample a tick, in the columns ``columns`` names.
     summary : dict
         The trial's summary.json: ``scenario`` (resolved), ``metrics``.
     label : str
         How legends and tables name the trial.
+    columns : sequence of str, optional
+        The rows' column names (``RowLayout.columns``); by default ``RowLayout(n)``'s.
     """
 
     rows: FloatArray
     summary: Mapping[str, Any]
     label: str
+    columns: Sequence[str] | None = None
     n: int = field(init=False)
     layout: RowLayout = field(init=False)
 
@@ -73,11 +77,17 @@ class Recorded:
             n = int(scenario["robots"]["count"])
         except (KeyError, TypeError, ValueError):
             raise FigureError(f"{self.label}: summary.json has no scenario.robots.count") from None
-        layout = RowLayout(n)
+        try:
+            layout = RowLayout(n) if self.columns is None else RowLayout.of_columns(self.columns)
+        except ValueError as exc:
+            raise FigureError(f"{self.label}: {exc}") from None
+        if layout.n != n:  # said as for rows without their columns: by the width
+            layout = RowLayout(n, layout.extras)
         if self.rows.ndim != 2 or self.rows.shape[1] != layout.width:
+            need = f"server.export.columns({n})" if self.columns is None else "their columns"
             raise FigureError(
                 f"{self.label}: samples have {self.rows.shape[-1]} columns, but the scenario's "
-                f"{n} robots need {layout.width} (server.export.columns({n}))"
+                f"{n} robots need {layout.width} ({need})"
             )
         if len(self.rows) == 0:
             raise FigureError(f"{self.label}: samples.csv has no rows: nothing to draw")
@@ -149,7 +159,7 @@ class Recorded:
         if isinstance(m, Mapping):
             return m
         dt = float(self.scenario["sim"]["dt"])
-        return from_rows(self.rows, self.n, self.q_r, self.tolerance, dt)
+        return from_rows(self.rows, self.layout, self.q_r, self.tolerance, dt)
 
     @property
     def error(self) -> FloatArray:
@@ -265,8 +275,12 @@ def _checked(
     header: Sequence[str], rows: FloatArray, summary: Mapping[str, Any], label: str
 ) -> Recorded:
     trial_rows = np.asarray(rows, dtype=np.float64).reshape(-1, len(header))
-    trial = Recorded(trial_rows, summary, label)
-    expected = export.columns(trial.n)
+    try:
+        columns: list[str] | None = RowLayout.of_columns(header).columns()
+    except ValueError:  # not a layout at all: said below against the scenario's robots
+        columns = None
+    trial = Recorded(trial_rows, summary, label, columns)
+    expected = trial.layout.columns()
     if list(header) != expected:
         diff = next(
             (
