@@ -188,10 +188,12 @@ class RowLayout:
         active, ``zshown`` when its human links are; a live trial (``live``) carries both
         always, since any link can be switched on while it runs. Today's scenarios, run
         headless, keep the ``8 + 4n`` columns."""
+        from server.links import active, human_active  # here: CsvWriter's process is numpy-only
+
         extras = []
-        if live or _channel_links(s):
+        if live or active(s.channel):
             extras.append("D")
-        if live or _human_links(s):
+        if live or human_active(s.display):
             extras.append("zshown")
         return cls(s.robots.count, tuple(extras))
 
@@ -245,28 +247,3 @@ def _agree(layout: RowLayout, names: list[str]) -> int:
             break
         i += 1
     return i
-
-
-# Until server.links (issue 11, helper A) is merged: the same rules, read from the keys.
-def _channel_links(s: Scenario) -> bool:
-    ch = s.channel
-    on = (
-        getattr(ch, "delay_model", "constant") != "constant",
-        getattr(ch, "jitter", 0) != 0,
-        getattr(ch, "loss", 0) != 0,
-        getattr(ch, "send_every", 1) != 1,
-        getattr(ch, "scaling", False),
-        getattr(ch, "tdpa", False),
-    )
-    return any(_any(v) for v in on)
-
-
-def _human_links(s: Scenario) -> bool:
-    keys = ("delay", "jitter", "loss", "command_delay", "command_jitter", "command_loss")
-    return any(getattr(s.display, k, 0) != 0 for k in keys)
-
-
-def _any(v: object) -> bool:
-    if isinstance(v, list | tuple):
-        return any(_any(x) for x in v)
-    return bool(v)

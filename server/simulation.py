@@ -16,19 +16,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from server.channel import Channel
 from server.export import columns
+from server.humanlinks import HumanLinks
 from server.network import Network
 from server.plant import Contacts, KinematicPlant, Plant
-from server.rows import RowLayout, _human_links
-
-if TYPE_CHECKING:
-    from server.humanlinks import HumanLinks
+from server.rows import RowLayout
 from server.scenario import Scenario
 from server.speed import cap_rows
 
@@ -147,11 +144,7 @@ class Simulation:
         self._has_extra = self._extra != (None, None)
         #: The human's links (server.humanlinks), None when no [display] link key is set:
         #: then step() takes today's path and the participant is shown z at once.
-        self.human: HumanLinks | None = None
-        if _human_links(scenario):  # TEMPORARY until links-schedule is merged
-            from server.humanlinks import HumanLinks
-
-            self.human = HumanLinks.of(scenario, 0, self._z, np.zeros(2))
+        self.human = HumanLinks.of(scenario, 0, self._z, np.zeros(2))
 
     # -- state -----------------------------------------------------------------------------
 
@@ -236,8 +229,6 @@ class Simulation:
         ``command_*``) of a validated scenario from the current tick on, between two
         steps: messages in flight keep their arrival ticks, a link switched on starts from
         what was shown and what the robots got, a link switched off delivers at once."""
-        from server.humanlinks import HumanLinks
-
         if self.human is None:
             self.human = HumanLinks.of(scenario, self.k, self._z, self.channel.u_h.copy())
             return

@@ -165,7 +165,6 @@ def test_a_scenario_without_links_keeps_its_columns_but_live_trials_get_d_and_zs
 
 
 def test_a_scenario_gets_extras_for_its_links() -> None:
-    pytest.importorskip("server.links")  # the link keys (helper A's branch), until merged
     shown = Scenario.parse({"display": {"delay": 0.2}})
     assert RowLayout.for_scenario(shown) == RowLayout(6, ("zshown",))
     commands = Scenario.parse({"display": {"command_loss": 0.1}})
