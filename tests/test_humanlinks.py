@@ -131,7 +131,7 @@ def test_the_display_shows_the_newest_sent_frame_arrived_held(keys: dict[str, fl
     s = scenario(**keys)
     ticks = 400
     off, _ = arrivals(s, "display", ticks)
-    sim, out = run(s, ticks)
+    _, out = run(s, ticks)
     for m in range(ticks):
         j = newest_arrived(off, m, first=1)
         want = 0 if j is None else j

@@ -119,7 +119,9 @@ def wheel_matrix(
         raise ValueError(
             f"wheel_radius and base_radius must be > 0 (m), got {wheel_radius!r}, {base_radius!r}"
         )
-    j = np.column_stack([-np.sin(a), np.cos(a), np.full(len(a), base_radius)]) / wheel_radius
+    j: FloatArray = (
+        np.column_stack([-np.sin(a), np.cos(a), np.full(len(a), base_radius)]) / wheel_radius
+    )
     if np.linalg.matrix_rank(j) < 3:
         raise ValueError(
             f"wheels at {np.degrees(a).round(3).tolist()} degrees cannot move the base in "
