@@ -133,3 +133,18 @@ def test_read_samples_of_a_header_only_file_is_no_rows(tmp_path: Path) -> None:
     export.write_samples(path, [], 1)
     header, rows = export.read_samples(path)
     assert header == export.columns(1) and rows.shape == (0, 12)
+
+
+def test_the_writer_process_writes_the_columns_of_its_layout(tmp_path: Path) -> None:
+    from server.rows import RowLayout
+
+    rl = RowLayout(2, ("D", "zshown"))
+    rows = np.random.default_rng(2).normal(size=(5, rl.width))
+    writer = export.CsvWriter(tmp_path / "x.csv", rl)
+    writer.put(rows)
+    with pytest.raises(ValueError, match=r"\(k, 19\) for 2 robots with D, zshown"):
+        writer.put(np.zeros((1, 16)))
+    writer.close()
+    header, back = export.read_samples(tmp_path / "x.csv")
+    assert header == rl.columns() and RowLayout.of_columns(header) == rl
+    np.testing.assert_allclose(back, rows, rtol=1e-11)

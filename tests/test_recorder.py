@@ -3,6 +3,8 @@ a full disk (a real tmpfs) keeps the writes, counts nothing twice, and recovers.
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import sqlite3
 import time
 from pathlib import Path
@@ -382,3 +384,72 @@ def test_a_full_disk_without_a_log_to_read_is_read_as_it_is(tmp_path: Path) -> N
             assert [t.id for t in rec.trials()] == ["run"]
         finally:
             rec.close()
+
+
+def test_a_trial_with_extra_columns_reads_back_by_its_stored_layout(tmp_path: Path) -> None:
+    from server import export
+    from server.rows import RowLayout
+
+    live = RowLayout(2, ("D", "zshown"))
+    rec = Recorder(tmp_path / "hrn.db")
+    try:
+        rec.create_trial(dataclasses.replace(record(), columns=tuple(live.columns())))
+        rows = np.random.default_rng(4).normal(size=(7, live.width))
+        rec.samples("t1", 0, rows)
+        rec.flush()
+        t = rec.trial("t1")
+        assert t is not None and t.layout == live and t.columns == tuple(live.columns())
+        got = np.concatenate(list(rec.sample_chunks("t1", t.layout)))
+        assert np.array_equal(got, rows)
+        out = io.StringIO()
+        export.write_samples(out, [got], t.layout)
+        out.seek(0)
+        header = out.readline().strip().split(",")
+        assert header == live.columns() and RowLayout.of_columns(header) == live
+        back = np.loadtxt(out, delimiter=",", ndmin=2)
+        np.testing.assert_allclose(back, rows, rtol=1e-11)
+    finally:
+        rec.close()
+
+
+def test_an_old_database_opens_migrated_and_its_trials_read_as_before(tmp_path: Path) -> None:
+    """A file written before the rows' columns were stored: no ``columns`` column, rows of
+    8 + 4n floats. It gains the column on open; its trials read as RowLayout(n)."""
+    from server import tables
+    from server.rows import RowLayout
+
+    path = tmp_path / "old.db"
+    old_schema = tables.SCHEMA.replace(
+        "    timing TEXT,                     -- the real-time loop's timing (JSON), once ended\n"
+        "    columns TEXT                     -- the sample rows' column names (JSON list); NULL:\n"
+        "                                     -- a trial from before them, rows of RowLayout(n)\n",
+        "    timing TEXT\n",
+    )
+    assert old_schema != tables.SCHEMA
+    rows = np.random.default_rng(5).normal(size=(4, 16))
+    with sqlite3.connect(path) as c:
+        c.executescript(old_schema)
+        c.execute(
+            "INSERT INTO trials (id, created, scenario_name, scenario, overrides, token, "
+            "observer_token, n, state) VALUES ('old', 1.0, 'fast', '{}', '{}', 'a', 'b', 2, "
+            "'finished')"
+        )
+        c.execute(
+            "INSERT INTO samples (trial, k0, rows, data) VALUES ('old', 0, 4, ?)",
+            (rows.astype("<f8").tobytes(),),
+        )
+    c.close()
+    rec = Recorder(path)
+    try:
+        t = rec.trial("old")
+        assert t is not None and t.columns is None and t.layout == RowLayout(2)
+        assert np.array_equal(np.concatenate(list(rec.sample_chunks("old", t.layout))), rows)
+        # the new column is there for new trials, next to the old one
+        rec.create_trial(record("new"))
+        rec.flush()
+        with sqlite3.connect(path) as c:
+            have = {r[1] for r in c.execute("PRAGMA table_info(trials)")}
+        c.close()
+        assert "columns" in have
+    finally:
+        rec.close()

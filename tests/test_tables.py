@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 import sqlite3
 
+import pytest
+
 from server import tables
+from server.rows import RowLayout
 
 
 def _conn() -> sqlite3.Connection:
@@ -120,3 +123,53 @@ def test_every_table_is_made_in_a_new_file() -> None:
     trial_tables = {"trials", "events", "commands", "samples", "server"}
     session_tables = {"sessions", "steps", "session_trials", "answers"}  # docs/server.md
     assert made == trial_tables | session_tables
+
+
+def _without_columns(conn: sqlite3.Connection) -> None:
+    """The trials table as a file from before the rows' columns were stored."""
+    old = tables.SCHEMA.replace(
+        "    timing TEXT,                     -- the real-time loop's timing (JSON), once ended\n"
+        "    columns TEXT                     -- the sample rows' column names (JSON list); NULL:\n"
+        "                                     -- a trial from before them, rows of RowLayout(n)\n",
+        "    timing TEXT\n",
+    )
+    assert old != tables.SCHEMA
+    conn.executescript(old)
+    assert "columns" not in {r[1] for r in conn.execute("PRAGMA table_info(trials)")}
+
+
+def test_a_trial_stores_its_columns_and_is_read_by_its_layout() -> None:
+    conn = _conn()
+    tables.create(conn)
+    live = RowLayout(6, ("D", "zshown"))
+    rec = tables.record(_insert(conn, columns=json.dumps(live.columns())))
+    assert rec.columns == tuple(live.columns()) and rec.layout == live
+    assert tables.trial_layout(conn, "t1") == live
+    plain = tables.record(_insert(conn, id="t2", columns=None))
+    assert plain.columns is None and plain.layout == RowLayout(6)
+    assert tables.trial_layout(conn, "t2") == RowLayout(6)
+    with pytest.raises(KeyError, match="no trial with id 'nope'"):
+        tables.trial_layout(conn, "nope")
+
+
+def test_an_older_file_gains_the_columns_column_and_its_trials_read_as_rows_of_n() -> None:
+    conn = _conn()
+    _without_columns(conn)
+    row = _insert(conn, id="old", n=3)
+    # read before migrating (a file opened read-only): the column reads as NULL
+    assert tables.record(row).columns is None and tables.record(row).layout == RowLayout(3)
+    assert tables.trial_layout(conn, "old") == RowLayout(3)
+    tables.create(conn)
+    assert {r[1]: r[2] for r in conn.execute("PRAGMA table_info(trials)")}["columns"] == "TEXT"
+    rec = tables.record(conn.execute("SELECT * FROM trials").fetchone())
+    assert rec.id == "old" and rec.columns is None and rec.layout == RowLayout(3)
+    assert tables.trial_layout(conn, "old") == RowLayout(3)
+
+
+def test_a_stored_layout_no_layout_has_is_refused_naming_the_column() -> None:
+    conn = _conn()
+    tables.create(conn)
+    bad = [*RowLayout(2).columns()[:-1], "w"]
+    rec = tables.record(_insert(conn, columns=json.dumps(bad), n=2))
+    with pytest.raises(ValueError, match=r"column 16 is 'w', expected 'W'"):
+        _ = rec.layout
