@@ -55,6 +55,12 @@ EXTRA_COLUMNS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: Every subset of EXTRAS, each in EXTRAS' order (the layouts ``of_columns`` tries).
+_SUBSETS = tuple(
+    tuple(e for i, e in enumerate(EXTRAS) if k >> i & 1) for k in range(1 << len(EXTRAS))
+)
+
+
 @dataclass(frozen=True)
 class RowLayout:
     """Where each quantity sits in a sample row of a trial with ``n`` robots.
@@ -156,8 +162,7 @@ class RowLayout:
         names = list(names)
         fixed = len(HEAD) + len(TAIL)
         nearest: RowLayout | None = None
-        for k in range(1 << len(EXTRAS)):
-            extras = tuple(e for i, e in enumerate(EXTRAS) if k >> i & 1)
+        for extras in _SUBSETS:
             size = sum(len(EXTRA_COLUMNS[e]) for e in extras)
             n, rest = divmod(len(names) - fixed - size, 4)
             if rest or n < 1:
@@ -240,10 +245,6 @@ def layout_of(rows: RowLayout | int) -> RowLayout:
 
 
 def _agree(layout: RowLayout, names: list[str]) -> int:
-    """How many leading columns of ``names`` are ``layout``'s."""
-    i = 0
-    for a, b in zip(layout.columns(), names, strict=False):
-        if a != b:
-            break
-        i += 1
-    return i
+    """How many leading columns of ``names`` (as many as ``layout`` has) are ``layout``'s."""
+    want = layout.columns()
+    return next((i for i, name in enumerate(want) if names[i] != name), len(want))

@@ -138,7 +138,13 @@ def test_unknown_columns_are_refused_naming_the_first_that_differs() -> None:
     names = RowLayout(2, ("D", "zshown")).columns()
     swapped = names.copy()
     swapped[13], swapped[14] = swapped[14], swapped[13]
-    with pytest.raises(ValueError, match=r"column 14 is 'zshown_x', expected 'D'"):
+    # (D, zshown) and (D, qr) agree as far: the first in EXTRAS' order is named
+    with pytest.raises(
+        ValueError,
+        match=r"^sample columns: column 14 is 'zshown_x', expected 'D' \(the layout of 2 robots "
+        r"with extras \['D', 'zshown'\]: t, z, uh, q, xi, the extras among \['D', 'zshown', "
+        r"'qr'\] in that order, then \['S_rob', 'S_ch', 'W'\]\)$",
+    ):
         RowLayout.of_columns(swapped)
     typo = [*names[:-1], "w"]
     with pytest.raises(ValueError, match=r"column 19 is 'w', expected 'W'"):
@@ -149,6 +155,20 @@ def test_unknown_columns_are_refused_naming_the_first_that_differs() -> None:
         RowLayout.of_columns([])
 
 
+def test_a_row_needs_a_robot() -> None:
+    with pytest.raises(ValueError, match=r"^a sample row needs at least one robot, got n = 0$"):
+        RowLayout(0)
+
+
+def test_blocks_of_rows_read_through_the_layout() -> None:
+    rl = RowLayout(2, ("zshown",))
+    assert rl.empty().shape == (rl.width,) and rl.empty(3).shape == (3, rl.width)
+    block = np.arange(3 * rl.width, dtype=np.float64).reshape(3, rl.width)
+    assert rl.integrals(block).shape == (3, 2, 2)
+    np.testing.assert_array_equal(rl.integrals(block)[2], block[2, rl.xi].reshape(2, 2))
+    assert rl.positions(block[0]).shape == (2, 2)
+
+
 def test_the_check_names_the_extras() -> None:
     rl = RowLayout(1, ("zshown",))
     with pytest.raises(
@@ -156,6 +176,10 @@ def test_the_check_names_the_extras() -> None:
     ):
         rl.check(np.zeros((2, 12)))
     rl.check(np.zeros((2, 14)))
+    with pytest.raises(
+        ValueError, match=r"^rows: expected shape \(k, 12\) for 1 robots \(RowLayout\(1\)\.columns"
+    ):
+        RowLayout(1).check(np.zeros((2, 14)))
 
 
 def test_a_scenario_without_links_keeps_its_columns_but_live_trials_get_d_and_zshown() -> None:
