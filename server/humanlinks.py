@@ -67,7 +67,7 @@ class Link:
         #: The send tick of the value held.
         self.tick = tick
         #: The value held, shape (2,): written in place (callers may keep a view).
-        self.value = np.array(value, dtype=np.float64).reshape(2)
+        self.value = np.array(value, dtype=np.float64)
         # In flight: (arrival tick, send tick, x, y); at most max_ticks entries.
         self._flight: list[tuple[int, int, float, float]] = []
 

@@ -229,6 +229,20 @@ def test_a_live_change_keeps_the_messages_in_flight_and_switching_off_shows_z() 
     np.testing.assert_array_equal(sim.shown_z, sim.z)
 
 
+def test_a_live_change_of_the_command_link_keeps_the_commands_in_flight() -> None:
+    sim = Simulation(scenario(command_delay=0.1))
+    for k in range(30):
+        sim.step(moving(k))
+    sim.set_human_links(scenario(command_delay=0.03))  # commands 20..29 still 10 ticks late
+    got = [tuple(sim.step(moving(k)).u_h) for k in range(30, 45)]
+    # command 30 arrives at 33, before 23..29: the robots skip those
+    assert got[:3] == [moving(20), moving(21), moving(22)]
+    assert got[3:] == [moving(k) for k in range(30, 42)]
+    sim.set_human_links(scenario())
+    assert sim.human is None
+    assert tuple(sim.step(moving(45)).u_h) == moving(45)  # at once again
+
+
 def test_the_human_links_of_a_scenario_without_them_are_none() -> None:
     assert HumanLinks.of(scenario(), 0, np.zeros(2), np.zeros(2)) is None
     links_ = HumanLinks.of(scenario(command_loss=0.1), 0, np.zeros(2), np.zeros(2))
