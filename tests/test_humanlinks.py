@@ -263,8 +263,7 @@ def test_a_link_counts_what_is_in_flight() -> None:
 
 def test_a_headless_run_shows_the_operator_the_delayed_z_and_records_it(tmp_path: Path) -> None:
     s = Scenario.parse({**FAST, "display": {"delay": 0.2}, "sim": {**FAST["sim"], "duration": 1}})
-    result = headless.run(s)
-    headless.write(result, tmp_path)
+    result = headless.run_to(s, tmp_path)  # samples.csv written by the second process
     header, rows = export.read_samples(tmp_path / "samples.csv")
     rl = RowLayout.of_columns(header)
     assert rl == RowLayout(6, ("zshown",)) and rl.zshown is not None
