@@ -140,8 +140,8 @@ def run_on_robots(
 
 def _shown(sim: Simulation) -> Callable[[], FloatArray]:
     """What the operator model reads each tick: the z it is shown (``Simulation.shown_z``,
-    through the display link), without a copy. Without human links, z itself, read as
-    before (no extra cost in the hot loop)."""
+    through the display link), without a copy. Without human links, z itself (one property
+    read, as before)."""
     if sim.human is None:
         return lambda: sim.z_view
     return lambda: sim.shown_view
