@@ -274,3 +274,43 @@ def test_a_headless_run_shows_the_operator_the_delayed_z_and_records_it(tmp_path
     op = make_operator(s)
     want = [op.command(k * DT, result.rows[k, rl.zshown]) for k in range(len(result.rows))]
     np.testing.assert_array_equal(result.rows[:, rl.u_h], want)
+
+
+def test_a_live_simulation_carries_d_and_zshown_and_its_sample_writes_them() -> None:
+    sim = Simulation(scenario(), live=True)
+    rl = sim.layout
+    assert rl == RowLayout(6, ("D", "zshown")) and rl.D is not None and rl.zshown is not None
+    assert sim.human is None  # the columns, not the links: none is set
+    for k in range(10):
+        row = sim.step(moving(k)).row
+        assert row[rl.D] == 0.0  # no link layer on the channel: nothing removed
+        np.testing.assert_array_equal(row[rl.zshown], row[rl.z])
+    peek = sim.sample().row
+    assert peek[rl.D] == 0.0
+    np.testing.assert_array_equal(peek[rl.zshown], sim.z)
+
+
+def test_the_second_link_switched_on_starts_from_what_was_shown_and_got() -> None:
+    sim = Simulation(scenario(command_delay=0.02))
+    for k in range(10):
+        sim.step(moving(k))
+    z10 = sim.z
+    sim.set_human_links(scenario(command_delay=0.02, delay=0.05))
+    assert sim.shown_tick == 10
+    np.testing.assert_array_equal(sim.shown_z, z10)
+    other = Simulation(scenario(delay=0.05))
+    for k in range(10):
+        other.step(moving(k))
+    other.set_human_links(scenario(delay=0.05, command_delay=0.02))
+    got = [tuple(other.step(moving(k)).u_h) for k in range(10, 14)]
+    assert got == [moving(9), moving(9), moving(10), moving(11)]
+    assert other.human is not None and other.human.commands is not None
+    assert other.human.commands.value.shape == (2,)
+
+
+def test_the_command_link_holds_a_pair() -> None:
+    sim = Simulation(scenario(command_delay=0.02))
+    assert sim.human is not None and sim.human.commands is not None
+    assert sim.human.commands.value.shape == (2,)
+    sim.step(moving(0))
+    assert sim.human.commands.value.shape == (2,)
