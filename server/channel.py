@@ -26,12 +26,14 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from server.network import Network
+from server.receiver import Links, Receiver
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -102,12 +104,19 @@ class Channel:
         Initial robot state [q; xi] (m), to fill the ``steady`` history.
     q_r : array with shape (2,)
         Reference (m), for the wave storage S_ch.
+    links : Links, optional
+        The link layer (docs/model.md, "Receiving over a link"): when given, every edge has a
+        line of at least one tick and each message goes through ``server.receiver``; when
+        None, the constant delay lines below, exactly as without links.
 
     Attributes
     ----------
     wave_energy : float
         The channels' storage before the paper's 1/m factor: sum over edges of
-        (h/2) sum over the waves in flight of |s+ - s_q|^2 + |s- + s_q|^2 (``scattering``).
+        (h/2) sum over the waves in flight of |s+ - s_q|^2 + |s- + s_q|^2 (``scattering``),
+        plus what the receivers' reservoirs hold.
+    links_active : bool
+        Whether the link layer runs (``links`` given, or ``set_links`` called).
     """
 
     def __init__(
@@ -120,6 +129,7 @@ class Channel:
         dt: float,
         x0: FloatArray,
         q_r: FloatArray,
+        links: Links | None = None,
     ) -> None:
         self.network = network
         self.kind: Kind = kind
@@ -130,9 +140,16 @@ class Channel:
         n, e = network.n, network.n_edges
         self._h = 2 * e
         self._rows = 2 * n
+        self._links = links
+        self._rx: Receiver | None = None
+        self.links_active = False
         self._build(np.asarray(delays, dtype=np.float64))
         self.state[:] = np.asarray(x0, dtype=np.float64)
         self._fill(self.state)
+        if links is not None:
+            count = self._ticks[: self._h].copy()  # the nominal delay, >= 1 tick
+            rest = self._lanes(self._history_messages(self.state)[None])
+            self._start_links(links, np.repeat(rest, int(count.max()), axis=0), count)
 
     # -- construction ----------------------------------------------------------------------
 
@@ -146,6 +163,8 @@ class Channel:
         if self.kind == "direct":
             ticks[:] = 0
         self.edge_ticks: IntArray = ticks
+        if self._links is not None:
+            ticks = np.maximum(ticks, 1)  # under the link layer every edge has a line
         self._ticks = np.concatenate([ticks, ticks])  # per half-edge
         line_h = self._ticks > 0
         has_line = bool(line_h.any())
@@ -340,7 +359,10 @@ class Channel:
 
         The new lines are built beside the old ones and swapped in whole at the end: if
         building them fails (a bad shape, no memory), the channel is as it was.
+        Under the link layer a delay is the schedule's: use ``set_links``.
         """
+        if self._rx is not None:
+            raise ValueError("retime: the link layer is on; change the delay with set_links")
         new = copy.copy(self)  # shares the network; _build gives it arrays of its own
         new._build(np.asarray(delays, dtype=np.float64))
         x = self.state
@@ -365,3 +387,133 @@ class Channel:
             new._line[(k + s - new_d) % depth, rows] = np.where((new_d > s)[..., None], msg, 0.0)
         new._recount_energy()
         self.__dict__.update(new.__dict__)
+
+    # -- the link layer (server/receiver.py) ---------------------------------------------------
+
+    def _lanes(self, rows: FloatArray) -> FloatArray:
+        """Messages in V's layout, shape (S, 2H, 2), as the receiver's lanes (S, H, 2, 2)."""
+        s = rows.shape[0]
+        lanes: FloatArray = rows.reshape(s, 2, self._h, 2).transpose(0, 2, 1, 3).copy()
+        return lanes
+
+    def _start_links(self, links: Links, msgs: FloatArray, count: IntArray) -> None:
+        """Hand the messages in flight (``Receiver.preload``) to a new receiver and run
+        every tick through it from now on."""
+        h = self._h
+        rx = Receiver(
+            links.rules,
+            max(links.max_ticks, int(count.max())),
+            self.dt,
+            self._lanes(self._c[None])[0],
+            self.kind == "scattering",
+            self._k,
+        )
+        rx.preload(msgs, count)
+        self._rx, self._schedule = rx, links.schedule
+        self.links_active = True
+        self._v_msg = self._v[self._msg_rows].reshape(2, h, 2).transpose(1, 0, 2)
+        self._out_msg = self._out[self._msg_rows].reshape(2, h, 2).transpose(1, 0, 2)
+        self.wave_energy = rx.stored
+        self.couple = self._couple_links  # type: ignore[method-assign]
+
+    def _couple_links(self) -> FloatArray:
+        """``couple`` under the link layer: the receivers give this tick's waves, B is
+        applied, and the waves emitted now are filed by when they arrive."""
+        rx, v, out = self._rx, self._v, self._out
+        assert rx is not None
+        rx.receive(self._v_msg)
+        if self._op_dense is not None:
+            np.matmul(self._op_dense, v, out=out)
+        else:
+            out[:] = self._op_sparse @ v
+        offsets, arrival = self._schedule.emit(self._k)
+        rx.send(self._out_msg, offsets, arrival)
+        self.wave_energy = rx.stored
+        self._k += 1
+        return out
+
+    @property
+    def dissipated(self) -> float:
+        """D: the energy the links removed so far (before 1/m); 0 without the link layer."""
+        return 0.0 if self._rx is None else self._rx.dissipated
+
+    def link_state(self) -> LinkState:
+        """Each edge's link counters, arrays of shape (E, 2) (column 0: what side i
+        receives, column 1: what side j receives); zeros without the link layer."""
+        e, rx = self.network.n_edges, self._rx
+        if rx is None:
+            z, zi = np.zeros((e, 2)), np.zeros((e, 2), dtype=np.int64)
+            return LinkState(z, z, z, z, z, zi, zi, zi, zi, zi)
+
+        def cols(a: NDArray[Any]) -> NDArray[Any]:
+            return a.reshape(2, e).T.copy()
+
+        return LinkState(
+            cols(rx.observer),
+            cols(rx.observer_min),
+            cols(rx.emitted),
+            cols(rx.given),
+            cols(rx.reservoir),
+            cols(rx.sent),
+            cols(rx.lost),
+            cols(rx.dropped),
+            cols(rx.held),
+            cols(rx.actions),
+        )
+
+    def set_links(self, links: Links) -> None:
+        """Switch the link layer on, or change it, now (a live change); what is in flight
+        stays: each message keeps its arrival tick, the schedule decides only for the
+        messages sent from now on (build it with ``start`` = the current tick).
+
+        Switching on turns each constant line into the receiver's ring (an edge that had no
+        line gets one tick of the ``steady``/``zero`` history at the current state); the
+        counters and D count from then.
+        """
+        if self.kind == "direct":
+            raise ValueError("set_links: a direct channel has no links (kind = 'direct')")
+        if links.rules.lanes != self._h:
+            raise ValueError(f"set_links: expected rules for {self._h} lanes, got {links.rules.lanes}")
+        if self._rx is not None:
+            self._rx.set_rules(links.rules, links.max_ticks)
+            self._schedule = links.schedule
+            return
+        old_line, old_depth = self._line, self._depth
+        old_d = self._ticks_rows[None, :]
+        new = copy.copy(self)
+        new._links = links
+        new._build(self.edge_ticks * self.dt)
+        x = self.state
+        new.state[:] = x
+        k = new._k = self._k
+        count = np.maximum(self._ticks[: self._h], 1)
+        s = np.arange(int(count.max()))[:, None]
+        rows = self._row_index[None, :]
+        msg = np.broadcast_to(new._history_messages(x)[None], (len(s), 2 * self._h, 2))
+        if old_depth:
+            flying = old_line[(k + s - old_d) % old_depth, rows]
+            msg = np.where((old_d > s)[..., None], flying, msg)
+        new._start_links(links, new._lanes(np.ascontiguousarray(msg)), count)
+        self.__dict__.update(new.__dict__)
+        self.couple = self._couple_links  # type: ignore[method-assign]
+
+
+@dataclass(frozen=True)
+class LinkState:
+    """Each edge's link counters now (``Channel.link_state``), shape (E, 2) each: column 0
+    the direction side i receives (from j), column 1 the one side j receives. Energies in
+    m^2 before the paper's 1/m."""
+
+    observer: FloatArray
+    """W_h: E_sent of the newest wave received minus the energy given out."""
+    observer_min: FloatArray
+    emitted: FloatArray
+    """Energy of every wave the sender emitted (sent or not), since the layer started."""
+    given: FloatArray
+    reservoir: FloatArray
+    sent: IntArray
+    lost: IntArray
+    dropped: IntArray
+    held: IntArray
+    actions: IntArray
+    """How often the passivity controller damped a wave."""

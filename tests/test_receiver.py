@@ -1,0 +1,138 @@
+"""The vectorised receiver against the slow one of tests/reference_links.py, lane by lane,
+and the energy identity of docs/model.md, "Receiving over a link"."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.receiver import POLICIES, LaneRules, Receiver
+from tests.reference_links import Lane, random_arrivals
+
+DT = 0.01
+
+
+def rules_of(rng: np.random.Generator, lanes: int, mix: bool, policy: str, scaling: bool, tdpa: bool) -> LaneRules:
+    e = lanes // 2
+    if not mix:
+        return LaneRules.for_edges([policy] * e, [scaling] * e, [tdpa] * e)
+    return LaneRules.for_edges(
+        [POLICIES[i] for i in rng.integers(0, 3, e)],
+        list(rng.integers(0, 2, e).astype(bool)),
+        list(rng.integers(0, 2, e).astype(bool)),
+    )
+
+
+def run_both(
+    seed: int,
+    lanes: int = 6,
+    ticks: int = 300,
+    policy: str = "zero",
+    scaling: bool = False,
+    tdpa: bool = False,
+    mix: bool = False,
+    jitter: float = 0.0,
+    loss: float = 0.0,
+    burst: float = 1.0,
+    send_every: int = 1,
+    energetic: bool = True,
+    base: int = 4,
+) -> tuple[Receiver, list[Lane], list[tuple[np.ndarray, np.ndarray, float, float]]]:
+    """Run the vectorised and the slow receiver on the same random waves; return both and,
+    per tick, (u vectorised, u slow, stored, dissipated) of the vectorised one."""
+    rng = np.random.default_rng(seed)
+    rules = rules_of(rng, lanes, mix, policy, scaling, tdpa)
+    c = np.zeros((lanes, 2, 2))
+    c[:, 0, :] = rng.normal(0, 0.3, (lanes, 2))
+    d0 = rng.integers(1, base + 1, lanes)
+    sched = random_arrivals(rng, ticks, lanes, d0, jitter, loss, burst, send_every)
+    depth = max(sched.max_ticks, int(d0.max()))
+    rx = Receiver(rules, depth, DT, c, energetic, 0)
+    hist = rng.normal(0, 1, (int(d0.max()), lanes, 2, 2))
+    rx.preload(hist, d0.astype(np.int64))
+    slow = [
+        Lane(POLICIES[int(rules.policy[h])], bool(rules.scaling[h]), bool(rules.tdpa[h]), c[h], DT, energetic)
+        for h in range(lanes)
+    ]
+    for h, lane in enumerate(slow):
+        lane.preload(0, [hist[i, h] for i in range(int(d0[h]))])
+    out = np.zeros((lanes, 2, 2))
+    trace = []
+    for k in range(ticks):
+        rx.receive(out)
+        u_slow = np.array([lane.receive(k) for lane in slow])
+        trace.append((out.copy(), u_slow, rx.stored, rx.dissipated))
+        # waves that depend on what was received, as the coupling's do
+        msgs = 0.5 * out[::-1] + rng.normal(0, 0.5, (lanes, 2, 2))
+        offsets, times = sched.emit(k)
+        rx.send(msgs, offsets, times)
+        for h, lane in enumerate(slow):
+            lane.send(k, msgs[h], int(offsets[h]), float(times[h]))
+    return rx, slow, trace
+
+
+CASES = [
+    {"policy": p, "scaling": s, "tdpa": t, "jitter": j, "loss": lo, "burst": b, "send_every": se}
+    for p in POLICIES
+    for s in (False, True)
+    for t in (False, True)
+    for (j, lo, b, se) in ((1.5, 0.0, 1.0, 1), (0.0, 0.3, 3.0, 1), (2.0, 0.2, 2.0, 3))
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(str(v) for v in c.values()))
+def test_matches_the_slow_receiver(case: dict[str, object]) -> None:
+    for seed in (1, 2):
+        rx, slow, trace = run_both(seed, **case)  # type: ignore[arg-type]
+        check_same(rx, slow, trace)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_matches_the_slow_receiver_with_a_rule_per_edge(seed: int) -> None:
+    rx, slow, trace = run_both(
+        seed, lanes=10, mix=True, jitter=1.5, loss=0.25, burst=2.0, send_every=1 + seed % 3
+    )
+    check_same(rx, slow, trace)
+
+
+def test_states_are_held_when_missing() -> None:
+    rx, slow, trace = run_both(3, jitter=1.0, loss=0.3, burst=3.0, policy="hold", energetic=False)
+    check_same(rx, slow, trace)
+    assert rx.dissipated == 0.0 and rx.stored == 0.0
+    assert int(rx.held.sum()) > 0
+
+
+def check_same(rx: Receiver, slow: list[Lane], trace: list[tuple[np.ndarray, np.ndarray, float, float]]) -> None:
+    for k, (u, u_slow, _, _) in enumerate(trace):
+        np.testing.assert_allclose(u, u_slow, rtol=0, atol=1e-12, err_msg=f"tick {k}")
+    for name in ("emitted", "given", "reservoir", "observer", "observer_min"):
+        np.testing.assert_allclose(
+            getattr(rx, name), [getattr(lane, name) for lane in slow], rtol=1e-12, atol=1e-12, err_msg=name
+        )
+    for name in ("sent", "lost", "dropped", "held", "actions"):
+        assert getattr(rx, name).tolist() == [getattr(lane, name) for lane in slow], name
+    assert rx.dissipated == pytest.approx(sum(lane.dissipated for lane in slow), rel=1e-12, abs=1e-12)
+    assert rx.flight == pytest.approx(sum(lane.in_flight for lane in slow), rel=1e-12, abs=1e-12)
+
+
+@pytest.mark.parametrize("case", CASES[::5], ids=lambda c: "-".join(str(v) for v in c.values()))
+def test_energy_identity_holds_every_tick(case: dict[str, object]) -> None:
+    """stored[k] - stored[0] = Emitted[k] - Given[k] - D[k], tick by tick."""
+    rng = np.random.default_rng(7)
+    lanes, ticks = 8, 400
+    rules = rules_of(rng, lanes, False, str(case["policy"]), bool(case["scaling"]), bool(case["tdpa"]))
+    c = np.zeros((lanes, 2, 2))
+    c[:, 0, :] = 0.4
+    sched = random_arrivals(
+        rng, ticks, lanes, 5, float(case["jitter"]), float(case["loss"]), float(case["burst"]), int(case["send_every"])  # type: ignore[arg-type]
+    )
+    rx = Receiver(rules, sched.max_ticks + 5, DT, c, True, 0)
+    rx.preload(rng.normal(0, 1, (5, lanes, 2, 2)), np.full(lanes, 5, dtype=np.int64))
+    s0 = rx.stored
+    out = np.zeros((lanes, 2, 2))
+    for k in range(ticks):
+        rx.receive(out)
+        lhs = rx.stored - s0
+        rhs = float(rx.emitted.sum() - rx.given.sum()) - rx.dissipated
+        assert lhs == pytest.approx(rhs, abs=1e-11), k
+        rx.send(out + rng.normal(0, 0.3, out.shape), *sched.emit(k))
