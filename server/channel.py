@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from server.network import Network
 from server.receiver import Links, Receiver
+from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -461,19 +462,24 @@ class Channel:
             cols(rx.actions),
         )
 
-    def set_links(self, links: Links) -> None:
+    def set_links(self, links: Links | Scenario) -> None:
         """Switch the link layer on, or change it, now (a live change); what is in flight
         stays: each message keeps its arrival tick, the schedule decides only for the
         messages sent from now on (build it with ``start`` = the current tick).
 
         Switching on turns each constant line into the receiver's ring (an edge that had no
         line gets one tick of the ``steady``/``zero`` history at the current state); the
-        counters and D count from then.
+        counters and D count from then. ``links``: the new link layer, or a scenario to
+        build it from (``Links.for_scenario`` from the current tick).
         """
+        if not isinstance(links, Links):
+            links = Links.for_scenario(links, start=self._k)
         if self.kind == "direct":
             raise ValueError("set_links: a direct channel has no links (kind = 'direct')")
         if links.rules.lanes != self._h:
-            raise ValueError(f"set_links: expected rules for {self._h} lanes, got {links.rules.lanes}")
+            raise ValueError(
+                f"set_links: expected rules for {self._h} lanes, got {links.rules.lanes}"
+            )
         if self._rx is not None:
             self._rx.set_rules(links.rules, links.max_ticks)
             self._schedule = links.schedule
@@ -482,7 +488,7 @@ class Channel:
         old_d = self._ticks_rows[None, :]
         new = copy.copy(self)
         new._links = links
-        new._build(self.edge_ticks * self.dt)
+        new._build(np.asarray(self.edge_ticks * self.dt, dtype=np.float64))
         x = self.state
         new.state[:] = x
         k = new._k = self._k

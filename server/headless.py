@@ -79,7 +79,9 @@ def run(
             bar.update(done)
     if bar is not None:
         bar.close()
-    summary = summarize(scenario, metrics, sim.contacts().as_dict(), sim.s0, total)
+    summary = summarize(
+        scenario, metrics, sim.contacts().as_dict(), sim.s0, total, sim.link_summary()
+    )
     sim.plant.close()
     return RunResult(rows, summary)
 
@@ -132,7 +134,9 @@ def run_on_robots(
     finally:
         robots.close()
     _say(log, f"{robots.description}: robots zeroed, link closed")
-    return RunResult(rows, summarize(scenario, metrics, contacts, sim.s0, total))
+    return RunResult(
+        rows, summarize(scenario, metrics, contacts, sim.s0, total, sim.link_summary())
+    )
 
 
 def _wait_healthy(robots: RobotSession) -> None:
@@ -160,23 +164,29 @@ def summarize(
     contacts: dict[str, object] | None,
     s0: float,
     ticks: int,
+    links: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``summary.json`` of a trial: the resolved scenario, the operator model, the
     measures. One construction for ``hrn run`` and the live server, so their files agree.
 
     ``contacts``: the plant's counts (``Contacts.as_dict``), None when unknown (a trial
-    interrupted by a crash); ``s0``: the storage S[0].
+    interrupted by a crash); ``s0``: the storage S[0]; ``links``: the channel's link
+    counters (``Simulation.link_summary``), a ``links`` key only when given (the link layer
+    ran).
     """
     result = metrics.result()
     result["contacts"] = contacts
     result["s0"] = s0
-    return {
+    summary = {
         "scenario": scenario.resolved().model_dump(mode="json"),
         "operator": scenario.operator.model_dump(mode="json", exclude_none=True),
         "dt": scenario.sim.dt,
         "ticks": ticks,
         "metrics": result,
     }
+    if links is not None:
+        summary["links"] = links
+    return summary
 
 
 def write(result: RunResult, out: str | Path, samples: bool = True) -> None:

@@ -18,10 +18,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -76,8 +79,12 @@ class LaneRules:
         return cls(np.tile(codes, 2), np.tile(sc, 2), np.tile(td, 2))
 
     @classmethod
-    def uniform(cls, lanes: int, policy: str = "zero", scaling: bool = False, tdpa: bool = False) -> LaneRules:
-        return cls.for_edges([policy] * (lanes // 2), [scaling] * (lanes // 2), [tdpa] * (lanes // 2))
+    def uniform(
+        cls, lanes: int, policy: str = "zero", scaling: bool = False, tdpa: bool = False
+    ) -> LaneRules:
+        return cls.for_edges(
+            [policy] * (lanes // 2), [scaling] * (lanes // 2), [tdpa] * (lanes // 2)
+        )
 
     @property
     def lanes(self) -> int:
@@ -92,6 +99,22 @@ class Links:
     schedule: Emitter
     max_ticks: int
     rules: LaneRules
+
+    @classmethod
+    def for_scenario(cls, s: Scenario, start: int = 0) -> Links:
+        """The link layer of scenario ``s``'s channel, its schedule starting at tick
+        ``start`` (a live change builds it from the current tick)."""
+        from server import links
+
+        spec = links.LinkSpec.for_channel(s)
+        schedule = links.Schedule(spec, s.sim.dt, links.seed(s, "channel"), start=start)
+        ch, e = s.channel, len(s.edge_list())
+
+        def per_edge(value: object) -> list[Any]:
+            return list(value) if isinstance(value, list) else [value] * e
+
+        rules = LaneRules.for_edges(per_edge(ch.policy), per_edge(ch.scaling), per_edge(ch.tdpa))
+        return cls(schedule, spec.max_ticks, rules)
 
 
 class Receiver:
@@ -141,6 +164,10 @@ class Receiver:
         self._k = k
         self._lane = np.arange(h)
         self.depth = 0
+        self._msg: FloatArray = np.zeros((0, h, 2, 2))
+        self._sig: IntArray = np.zeros((0, h), dtype=np.int64)
+        self._xn: IntArray = np.zeros((0, h), dtype=np.int64)
+        self._fl: FloatArray = np.zeros((0, h, 4))
         self._alloc(max(int(depth), 1))
         self.sigma_used = np.full(h, EMPTY, dtype=np.int64)
         self.m_prev = self._c.copy()
@@ -159,6 +186,7 @@ class Receiver:
         self.actions = np.zeros(h, dtype=np.int64)
         self.flight = 0.0
         self.dissipated = 0.0
+        self._ph: BoolArray = np.zeros(h, dtype=np.bool_)
         self.set_rules(rules)
 
     # -- set-up ------------------------------------------------------------------------------
@@ -192,10 +220,9 @@ class Receiver:
         if depth > self.depth:
             self._alloc(depth)
         ph = rules.policy == PASSIVE_HOLD
-        if hasattr(self, "_ph"):
-            left = ~ph & self._ph
-            self.dissipated += float(self.reservoir[left].sum())
-            self.reservoir[left] = 0.0
+        left = ~ph & self._ph
+        self.dissipated += float(self.reservoir[left].sum())
+        self.reservoir[left] = 0.0
         self.rules = rules
         self._ph = ph
         self._scal = rules.scaling.copy()
@@ -266,10 +293,7 @@ class Receiver:
         any_scal, any_repeat, any_hold, any_phrep, any_amp, any_tdpa, any_ph = self._any
         sig = self._sig[s]
         occ = sig != EMPTY
-        if any_scal:
-            fresh = occ & (~self._scal | (sig > self.sigma_used))
-        else:
-            fresh = occ
+        fresh = occ & (~self._scal | (sig > self.sigma_used)) if any_scal else occ
         cand = self._msg[s]
         fl = self._fl[s]
         not_fresh = ~fresh

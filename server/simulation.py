@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,6 +25,7 @@ from server.channel import Channel
 from server.export import columns
 from server.network import Network
 from server.plant import Contacts, KinematicPlant, Plant
+from server.receiver import Links
 from server.rows import RowLayout
 from server.scenario import Scenario
 from server.speed import cap_rows
@@ -78,6 +80,16 @@ class Sample:
         return float(self.row[self.layout.W])
 
 
+def _links_of(scenario: Scenario) -> Links | None:
+    """The channel's link layer, None when it is off (today's constant lines)."""
+    try:  # TEMPORARY until links-schedule is merged
+        from server import links
+    except ImportError:
+        return None
+
+    return Links.for_scenario(scenario) if links.active(scenario.channel) else None
+
+
 def make_plant(scenario: Scenario) -> Plant:
     """The plant that ``sim.plant`` names, at the scenario's initial body positions."""
     if scenario.sim.plant == "kinematic":
@@ -116,6 +128,7 @@ class Simulation:
             self.dt,
             x0,
             self.q_r,
+            _links_of(scenario),
         )
         self.plant = plant if plant is not None else make_plant(scenario)
         if self.plant.count != n:
@@ -256,3 +269,30 @@ class Simulation:
         self._zxy = z.tolist()
         self.k += 1
         return Sample(row, rl)
+
+    # -- links -------------------------------------------------------------------------------
+
+    def link_summary(self) -> dict[str, Any] | None:
+        """The summary's ``links`` block (docs/model.md, "Receiving over a link"): D and
+        each edge's observer minimum and counts, energies after 1/m as S is; None when the
+        channel's link layer is off."""
+        ch = self.channel
+        if not ch.links_active:
+            return None
+        st, m = ch.link_state(), self._m
+        names = [f"{i + 1}-{j + 1}" for i, j in self.network.edges.tolist()]
+        return {
+            "dissipated": ch.dissipated / m,
+            "edges": [
+                {
+                    "edge": name,
+                    "observer_min": (st.observer_min[e] / m).tolist(),
+                    "actions": st.actions[e].tolist(),
+                    "sent": st.sent[e].tolist(),
+                    "lost": st.lost[e].tolist(),
+                    "dropped": st.dropped[e].tolist(),
+                    "held": st.held[e].tolist(),
+                }
+                for e, name in enumerate(names)
+            ],
+        }

@@ -33,10 +33,12 @@ def measure(
     s0: float,
     ticks: int,
     timing: dict[str, Any] | None,
+    links: dict[str, Any] | None = None,
 ) -> str:
     """summary.json of a trial from its stored rows, measured in the same chunks as
     ``hrn run`` so that every float sums in the same order and the files are equal, with
-    the trial's ``timing`` last."""
+    the trial's ``timing`` last. ``links``: the channel's link counters at the end
+    (``Simulation.link_summary``; they are not in the rows), None when unknown."""
     metrics = Metrics(
         n, np.array(scenario.reference.position), scenario.reference.tolerance, scenario.sim.dt
     )
@@ -55,7 +57,7 @@ def measure(
             pending, have = [rest], len(rest)
     if have:
         metrics.update(np.concatenate(pending))
-    summary = headless.summarize(scenario, metrics, contacts, s0, ticks)
+    summary = headless.summarize(scenario, metrics, contacts, s0, ticks, links)
     summary["timing"] = timing
     return export.summary_json(summary)
 

@@ -194,6 +194,7 @@ class LiveTrial:
         sim = self.sim
         contacts = sim.contacts().as_dict()
         ticks, t, s0 = sim.k, sim.t, sim.s0
+        link_summary = sim.link_summary()
         try:
             sim.plant.close()  # real robots: zero, then release the link
         except Exception:
@@ -213,7 +214,7 @@ class LiveTrial:
             finished = threading.Event()
 
             def finish(conn: sqlite3.Connection) -> None:
-                summary = measure(conn, tid, n, scenario, contacts, s0, ticks, timing)
+                summary = measure(conn, tid, n, scenario, contacts, s0, ticks, timing, link_summary)
                 conn.execute(
                     "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ?, "
                     "timing = ? WHERE id = ?",

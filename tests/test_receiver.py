@@ -12,7 +12,9 @@ from tests.reference_links import Lane, random_arrivals
 DT = 0.01
 
 
-def rules_of(rng: np.random.Generator, lanes: int, mix: bool, policy: str, scaling: bool, tdpa: bool) -> LaneRules:
+def rules_of(
+    rng: np.random.Generator, lanes: int, mix: bool, policy: str, scaling: bool, tdpa: bool
+) -> LaneRules:
     e = lanes // 2
     if not mix:
         return LaneRules.for_edges([policy] * e, [scaling] * e, [tdpa] * e)
@@ -51,7 +53,14 @@ def run_both(
     hist = rng.normal(0, 1, (int(d0.max()), lanes, 2, 2))
     rx.preload(hist, d0.astype(np.int64))
     slow = [
-        Lane(POLICIES[int(rules.policy[h])], bool(rules.scaling[h]), bool(rules.tdpa[h]), c[h], DT, energetic)
+        Lane(
+            POLICIES[int(rules.policy[h])],
+            bool(rules.scaling[h]),
+            bool(rules.tdpa[h]),
+            c[h],
+            DT,
+            energetic,
+        )
         for h in range(lanes)
     ]
     for h, lane in enumerate(slow):
@@ -102,16 +111,24 @@ def test_states_are_held_when_missing() -> None:
     assert int(rx.held.sum()) > 0
 
 
-def check_same(rx: Receiver, slow: list[Lane], trace: list[tuple[np.ndarray, np.ndarray, float, float]]) -> None:
+def check_same(
+    rx: Receiver, slow: list[Lane], trace: list[tuple[np.ndarray, np.ndarray, float, float]]
+) -> None:
     for k, (u, u_slow, _, _) in enumerate(trace):
         np.testing.assert_allclose(u, u_slow, rtol=0, atol=1e-12, err_msg=f"tick {k}")
     for name in ("emitted", "given", "reservoir", "observer", "observer_min"):
         np.testing.assert_allclose(
-            getattr(rx, name), [getattr(lane, name) for lane in slow], rtol=1e-12, atol=1e-12, err_msg=name
+            getattr(rx, name),
+            [getattr(lane, name) for lane in slow],
+            rtol=1e-12,
+            atol=1e-12,
+            err_msg=name,
         )
     for name in ("sent", "lost", "dropped", "held", "actions"):
         assert getattr(rx, name).tolist() == [getattr(lane, name) for lane in slow], name
-    assert rx.dissipated == pytest.approx(sum(lane.dissipated for lane in slow), rel=1e-12, abs=1e-12)
+    assert rx.dissipated == pytest.approx(
+        sum(lane.dissipated for lane in slow), rel=1e-12, abs=1e-12
+    )
     assert rx.flight == pytest.approx(sum(lane.in_flight for lane in slow), rel=1e-12, abs=1e-12)
 
 
@@ -120,11 +137,20 @@ def test_energy_identity_holds_every_tick(case: dict[str, object]) -> None:
     """stored[k] - stored[0] = Emitted[k] - Given[k] - D[k], tick by tick."""
     rng = np.random.default_rng(7)
     lanes, ticks = 8, 400
-    rules = rules_of(rng, lanes, False, str(case["policy"]), bool(case["scaling"]), bool(case["tdpa"]))
+    rules = rules_of(
+        rng, lanes, False, str(case["policy"]), bool(case["scaling"]), bool(case["tdpa"])
+    )
     c = np.zeros((lanes, 2, 2))
     c[:, 0, :] = 0.4
     sched = random_arrivals(
-        rng, ticks, lanes, 5, float(case["jitter"]), float(case["loss"]), float(case["burst"]), int(case["send_every"])  # type: ignore[arg-type]
+        rng,
+        ticks,
+        lanes,
+        5,
+        float(case["jitter"]),
+        float(case["loss"]),
+        float(case["burst"]),
+        int(case["send_every"]),  # type: ignore[arg-type]
     )
     rx = Receiver(rules, sched.max_ticks + 5, DT, c, True, 0)
     rx.preload(rng.normal(0, 1, (5, lanes, 2, 2)), np.full(lanes, 5, dtype=np.int64))
