@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from server import links
 from server.channel import Channel
 from server.export import columns
 from server.network import Network
@@ -82,11 +83,6 @@ class Sample:
 
 def _links_of(scenario: Scenario) -> Links | None:
     """The channel's link layer, None when it is off (today's constant lines)."""
-    try:  # TEMPORARY until links-schedule is merged
-        from server import links
-    except ImportError:
-        return None
-
     return Links.for_scenario(scenario) if links.active(scenario.channel) else None
 
 

@@ -8,8 +8,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from server import headless
 from server.channel import Channel
+from server.operator import make_operator
 from server.receiver import POLICIES, LaneRules, Links
 from server.scenario import Scenario
 from server.simulation import Simulation
@@ -185,3 +189,151 @@ def test_a_direct_channel_refuses_links() -> None:
     sim = Simulation(s)
     with pytest.raises(ValueError, match="direct"):
         sim.channel.set_links(Links(constant(sim, 10), 5, LaneRules.uniform(12)))
+
+
+# -- passivity over link models (hypothesis; scenario keys, kinematic plant) --------------
+
+SOME = settings(max_examples=12, deadline=None, derandomize=True, database=None)
+
+
+@st.composite
+def link_keys(draw: st.DrawFn) -> dict[str, Any]:
+    """A channel with a random delay model, jitter, bursty loss and send_every."""
+    model = draw(st.sampled_from(["constant", "uniform", "steps", "random-walk"]))
+    ch: dict[str, Any] = {"delay": draw(st.sampled_from([0.0, 0.05, 0.2]))}
+    if model in ("uniform", "random-walk"):
+        lo = draw(st.sampled_from([0.0, 0.03, 0.1]))
+        ch |= {
+            "delay": lo,
+            "delay_model": model,
+            "delay_min": lo,
+            "delay_max": lo + draw(st.sampled_from([0.05, 0.3])),
+        }
+    elif model == "steps":
+        ch |= {
+            "delay_model": "steps",
+            "delay_steps": [[1.0, 0.3], [2.5, 0.02], [4.0, 0.25], [6.0, 0.0]],
+        }
+    ch["jitter"] = draw(st.sampled_from([0.0, 0.005, 0.03]))
+    ch["loss"] = draw(st.sampled_from([0.0, 0.1, 0.3]))
+    ch["loss_burst"] = draw(st.sampled_from([1, 3]))
+    ch["send_every"] = draw(st.sampled_from([1, 1, 3]))
+    ch["jitter"] = (
+        ch["jitter"]
+        if (ch["jitter"] or ch["loss"] or ch["send_every"] > 1 or model != "constant")
+        else 0.01
+    )
+    return ch
+
+
+def run_linked(
+    channel: dict[str, Any], seed: int, seconds: float = 8.0, **graph: Any
+) -> tuple[np.ndarray, Simulation]:
+    s = scenario(
+        sim={"seed": seed, "duration": seconds},
+        graph={"a": 2.0, "b": 1.0, **graph},
+        channel=channel,
+        operator={"gain": 0.5, "vmax": 0.2},
+    )
+    sim = Simulation(s)
+    assert sim.channel.links_active
+    op = make_operator(s)
+    out = np.array(
+        [
+            sim.step(op.command(k * sim.dt, sim.z_view)).row.copy()
+            for k in range(round(seconds / sim.dt))
+        ]
+    )
+    return out, sim
+
+
+def excess(rows: np.ndarray, sim: Simulation) -> float:
+    rl = sim.layout
+    return float((rows[:, rl.S_rob] + rows[:, rl.S_ch] - sim.s0 - rows[:, rl.W]).max())
+
+
+@SOME
+@given(link_keys(), st.sampled_from(["zero", "passive-hold"]), st.booleans(), st.integers(0, 1000))
+def test_zero_and_passive_hold_keep_the_network_passive(
+    ch: dict[str, Any], policy: str, scaling: bool, seed: int
+) -> None:
+    rows_, sim = run_linked({**ch, "policy": policy, "scaling": scaling}, seed)
+    assert excess(rows_, sim) <= 1e-3
+    assert sim.channel.link_state().observer_min.min() >= -1e-9  # passive per lane too
+
+
+@SOME
+@given(link_keys(), st.integers(0, 1000))
+def test_the_controller_keeps_every_observer_non_negative(ch: dict[str, Any], seed: int) -> None:
+    # Only the observer: a hold may spend the energy of a wave that jitter made late while
+    # it still counts in flight (S_ch), so the network's S - S0 <= W can dip (docs/model.md).
+    _, sim = run_linked({**ch, "policy": "hold", "tdpa": True}, seed)
+    assert sim.channel.link_state().observer_min.min() >= -1e-9
+
+
+def test_hold_breaks_the_observer_on_a_lossy_link() -> None:
+    """lossy-link's case (a = 2, b = 1, 0.5 s, 20% loss in bursts of 3): holding creates
+    energy on the links (observers below zero), which zero and the controller do not."""
+    lossy = {"delay": 0.5, "loss": 0.2, "loss_burst": 3}
+    _, held = run_linked({**lossy, "policy": "hold"}, 1, seconds=20.0)
+    _, zeroed = run_linked({**lossy, "policy": "zero"}, 1, seconds=20.0)
+    assert held.channel.link_state().observer_min.min() < -1e-3
+    assert zeroed.channel.link_state().observer_min.min() >= -1e-9
+
+
+def test_hold_breaks_passivity_when_the_delay_steps_up_and_down() -> None:
+    steps = [[t, 0.1 if i % 2 == 0 else 1.5] for i, t in enumerate(range(0, 20, 5))]
+    ch = {"delay": 0.1, "delay_model": "steps", "delay_steps": steps}
+    held, sim_h = run_linked({**ch, "policy": "hold"}, 1, seconds=20.0, a=0.2, b=0.05)
+    zeroed, sim_z = run_linked({**ch, "policy": "zero"}, 1, seconds=20.0, a=0.2, b=0.05)
+    assert excess(held, sim_h) > 0.1
+    assert excess(zeroed, sim_z) <= 1e-3
+
+
+def test_a_held_out_link_stays_passive_under_passive_hold_with_scaling() -> None:
+    """Not a shipped scenario: per-edge random-walk and uniform delays, jitter that
+    reorders, bursty loss and a slow sender, on the SMALL network."""
+    ch = {
+        "delay": [0.2, 0.05, 0.4, 0.1, 0.3, 0.0],
+        "delay_model": [
+            "random-walk",
+            "uniform",
+            "random-walk",
+            "uniform",
+            "random-walk",
+            "uniform",
+        ],
+        "delay_min": [0.05, 0.0, 0.1, 0.02, 0.1, 0.0],
+        "delay_max": [0.8, 0.3, 1.2, 0.5, 0.9, 0.2],
+        "jitter": [0.03, 0.05, 0.02, 0.04, 0.0, 0.05],
+        "loss": [0.2, 0.1, 0.3, 0.05, 0.15, 0.25],
+        "loss_burst": [4, 1, 2, 3, 5, 2],
+        "send_every": [1, 2, 1, 1, 3, 1],
+        "policy": "passive-hold",
+        "scaling": True,
+    }
+    s = scenario(**SMALL, sim={"seed": 11}, channel=ch)
+    sim = Simulation(s)
+    op_u = wiggle(3000, 5)
+    out = np.array([sim.step(tuple(uk)).row.copy() for uk in op_u])
+    assert excess(out, sim) <= 1e-3
+    st_ = sim.channel.link_state()
+    assert st_.observer_min.min() >= -1e-9
+    assert st_.lost.sum() > 0 and st_.dropped.sum() > 0 and st_.held.sum() > 0
+
+
+def test_the_summary_has_links_only_when_the_layer_is_on() -> None:
+    on = scenario(sim={"duration": 2.0}, channel={"delay": 0.1, "loss": 0.2})
+    off = scenario(sim={"duration": 2.0}, channel={"delay": 0.1})
+    res = headless.run(on)
+    assert "links" not in headless.run(off).summary
+    links_ = res.summary["links"]
+    assert [e["edge"] for e in links_["edges"]] == ["1-2", "2-3", "3-4", "4-5", "5-6", "1-6"]
+    assert sum(sum(e["lost"]) for e in links_["edges"]) > 0
+    sim = Simulation(on)
+    layout = sim.layout
+    assert layout.D is not None
+    # D in the row is the channel's D / m of that tick; the last row's is the summary's
+    # before the last tick
+    assert res.rows[-1, layout.D] <= links_["dissipated"] + 1e-12
+    assert res.rows[0, layout.D] == 0.0
