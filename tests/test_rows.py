@@ -78,7 +78,8 @@ def test_observers_get_the_layout_in_hello_as_the_csv_header(tmp_path: Path) -> 
         live.wait_state(trial["id"], "finished")
         header = live.http.get(f"/api/trials/{trial['id']}/samples.csv").text.split("\n")[0]
     assert isinstance(hello, Hello) and isinstance(mine, Hello)
-    assert hello.columns == header.split(",") == RowLayout(6).columns()
+    # a live trial carries D and zshown: any link can be switched on while it runs
+    assert hello.columns == header.split(",") == RowLayout(6, ("D", "zshown")).columns()
     assert mine.columns is None  # a participant is not told how many robots there are
 
 
@@ -164,7 +165,6 @@ def test_a_scenario_without_links_keeps_its_columns_but_live_trials_get_d_and_zs
 
 
 def test_a_scenario_gets_extras_for_its_links() -> None:
-    pytest.importorskip("server.links")  # the link keys (helper A's branch), until merged
     shown = Scenario.parse({"display": {"delay": 0.2}})
     assert RowLayout.for_scenario(shown) == RowLayout(6, ("zshown",))
     commands = Scenario.parse({"display": {"command_loss": 0.1}})
