@@ -53,16 +53,15 @@ def rows(sim: Simulation, u: np.ndarray) -> np.ndarray:
     return np.array([sim.step(tuple(uk)).row.copy() for uk in u])
 
 
-@pytest.mark.parametrize("policy", POLICIES)
-@pytest.mark.parametrize(
-    ("scaling", "tdpa"), [(False, False), (True, False), (False, True), (True, True)]
-)
-@pytest.mark.parametrize("kind", ["scattering", "delayed"])
+LOSSLESS = [
+    ("scattering", p, sc, td) for p in POLICIES for sc in (False, True) for td in (False, True)
+] + [("delayed", "hold", False, False)]  # delayed: states, held; no scaling, no tdpa
+
+
+@pytest.mark.parametrize(("kind", "policy", "scaling", "tdpa"), LOSSLESS)
 def test_a_link_that_loses_nothing_gives_todays_numbers(
-    policy: str, scaling: bool, tdpa: bool, kind: str
+    kind: str, policy: str, scaling: bool, tdpa: bool
 ) -> None:
-    if kind == "delayed" and (scaling or tdpa or policy != "hold"):
-        pytest.skip("delayed: states are held, no scaling or tdpa")
     u = wiggle(400)
     s = small(kind=kind, history="zero" if scaling else "steady")
     today = rows(Simulation(s), u)
