@@ -163,11 +163,13 @@ class Receiver:
         self._half = 0.5 * self.dt
         self._k = k
         self._lane = np.arange(h)
+        self._zeros = np.zeros(h)
         self.depth = 0
         self._msg: FloatArray = np.zeros((0, h, 2, 2))
         self._sig: IntArray = np.zeros((0, h), dtype=np.int64)
         self._xn: IntArray = np.zeros((0, h), dtype=np.int64)
-        self._fl: FloatArray = np.zeros((0, h, 4))
+        self._fl: FloatArray = np.zeros((4, 0, h))
+        self._dirty: BoolArray = np.zeros(0, dtype=np.bool_)
         self._alloc(max(int(depth), 1))
         self.sigma_used = np.full(h, EMPTY, dtype=np.int64)
         self.m_prev = self._c.copy()
@@ -197,20 +199,29 @@ class Receiver:
         msg = np.zeros((depth, h, 2, 2))
         sig = np.full((depth, h), EMPTY, dtype=np.int64)
         extra_n = np.zeros((depth, h), dtype=np.int64)
-        # per slot and lane: candidate's arrival time, energy; extras' energy; newest E_sent
-        fl = np.zeros((depth, h, 4))
+        # per field, slot and lane: the candidate's arrival time, its energy; the extras'
+        # energy; the newest E_sent that arrived
+        fl = np.zeros((4, depth, h))
+        dirty = np.zeros(depth, dtype=np.bool_)  # a slot with extras filed
         if self.depth:
             # Every message in flight arrives within the old depth: move each to its tick.
             ticks = self._k + np.arange(self.depth)
             old, new = ticks % self.depth, ticks % depth
-            msg[new], sig[new], extra_n[new], fl[new] = (
+            msg[new], sig[new], extra_n[new], fl[:, new], dirty[new] = (
                 self._msg[old],
                 self._sig[old],
                 self._xn[old],
-                self._fl[old],
+                self._fl[:, old],
+                self._dirty[old],
             )
         self.depth = depth
         self._msg, self._sig, self._xn, self._fl = msg, sig, extra_n, fl
+        self._dirty = dirty
+        # Flat views, for filing by slot * H + lane (1-d indexing is the cheap kind).
+        self._msg_f = msg.reshape(-1, 2, 2)
+        self._sig_f = sig.reshape(-1)
+        self._xn_f = extra_n.reshape(-1)
+        self._frac_f, self._e_f, self._xe_f, self._es_f = (f.reshape(-1) for f in fl)
 
     def set_rules(self, rules: LaneRules, depth: int = 0) -> None:
         """New rules (a live change), with at least ``depth`` ring slots; what is in flight
@@ -231,6 +242,8 @@ class Receiver:
         # With scaling a repeat has f = 0: no policy repeats.
         self._repeat = (self._hold | ph) & ~self._scal
         self._amp = ph & self._scal
+        self._plain = not bool(self._amp.any() or self._tdpa.any())
+        self._keep_prev = bool(self._repeat.any()) or not self.energetic
         self._any = (
             bool(self._scal.any()),
             bool(self._repeat.any()),
@@ -262,8 +275,8 @@ class Receiver:
         at = slot[si, 0]
         self._msg[at, li] = msgs[si, li]
         self._sig[at, li] = k + si - count[li]
-        self._fl[at, li, 1] = e[si, li]
-        self._fl[at, li, 3] = cum[si, li]
+        self._fl[1, at, li] = e[si, li]
+        self._fl[3, at, li] = cum[si, li]
         self.esent = np.where(count > 0, cum[np.maximum(count - 1, 0), lane], 0.0) + self.esent
         self.flight += float(e.sum())
         first = count > 0
@@ -295,7 +308,17 @@ class Receiver:
         occ = sig != EMPTY
         fresh = occ & (~self._scal | (sig > self.sigma_used)) if any_scal else occ
         cand = self._msg[s]
-        fl = self._fl[s]
+        fl = self._fl[:, s]
+        if self._plain and not self._dirty[s]:
+            # The common ticks, in fewer steps: one fresh wave on every lane, or none at all
+            # on lanes that then give c (what the general rules below give in these cases).
+            if fresh.all():
+                self._all_fresh(out, sig, cand, fl)
+                return
+            if self.energetic and not any_repeat and not occ.any():
+                out[:] = self._c
+                self.held += 1
+                return
         not_fresh = ~fresh
         self.held += not_fresh
         self.dropped += self._xn[s] + (occ & not_fresh)
@@ -304,11 +327,11 @@ class Receiver:
             out[:] = base
         else:
             c = self._c
-            e_c = fl[:, 1]
-            arrived = e_c + fl[:, 2]
+            e_c = fl[1]
+            arrived = e_c + fl[2]
             used = np.where(fresh, e_c, 0.0)
             waste = arrived - used
-            np.maximum(self.seen, fl[:, 3], out=self.seen)
+            np.maximum(self.seen, fl[3], out=self.seen)
             self.flight -= float(arrived.sum())
             res = self.reservoir
             if any_ph:
@@ -369,47 +392,70 @@ class Receiver:
         sig.fill(EMPTY)
         fl.fill(0.0)
         self._xn[s].fill(0)
+        self._dirty[s] = False
+
+    def _all_fresh(self, out: FloatArray, sig: IntArray, cand: FloatArray, fl: FloatArray) -> None:
+        """``receive`` when every lane got exactly one fresh wave, used as it came."""
+        out[:] = cand
+        if self.energetic:
+            e_c = fl[1]
+            np.maximum(self.seen, fl[3], out=self.seen)
+            self.flight -= float(e_c.sum())
+            self.given += e_c
+            np.subtract(self.seen, self.given, out=self.observer)
+            np.minimum(self.observer_min, self.observer, out=self.observer_min)
+            if self._keep_prev:
+                self.e_prev[:] = e_c
+        if self._keep_prev:
+            self.m_prev[:] = cand
+        self.sigma_used[:] = sig
+        sig.fill(EMPTY)
+        fl.fill(0.0)
 
     def send(self, msgs: FloatArray, offsets: IntArray, arrival: FloatArray) -> None:
         """File the messages emitted this tick, shape (H, 2, 2), with ``Schedule.emit``'s
         arrival offsets (ticks, or LOST, UNSENT) and arrival times within their tick (s);
         then the next tick begins."""
         k = self._k
-        e = self._energy(msgs)
+        if self.energetic:
+            d = msgs - self._c
+            e = self._half * np.einsum("hij,hij->h", d, d)
+        else:
+            e = self._zeros
         self.esent += e
         self.emitted += e
-        self.sent += offsets != UNSENT
-        self.lost += offsets == LOST
-        ok = offsets >= 1
-        if bool(ok.all()):
+        if int(offsets.min()) >= 1:  # every message sent, none lost
+            self.sent += 1
             lanes, off, e_ok, fr = self._lane, offsets, e, arrival
         else:
+            self.sent += offsets != UNSENT
+            self.lost += offsets == LOST
+            ok = offsets >= 1
             lanes = self._lane[ok]
             off, e_ok, fr = offsets[ok], e[ok], arrival[ok]
             self.dissipated += float(e.sum() - e_ok.sum())  # lost and unsent waves
         self.flight += float(e_ok.sum())
-        if bool((off > self.depth).any()):
+        if len(off) and int(off.max()) > self.depth:
             raise ValueError(
                 f"arrival offset {int(off.max())} ticks beyond the ring of {self.depth}"
             )
-        slot = (k + off) % self.depth
-        old = self._sig[slot, lanes]
-        taken = old != EMPTY
+        at = (k + off) % self.depth * len(self._lane) + lanes
+        taken = self._sig_f[at] != EMPTY
         if bool(taken.any()):
-            fl = self._fl[slot, lanes]
             # The candidate: the newest sent with scaling, else the one that arrived last
             # (a later arrival time; the later sent on a tie). The other becomes an extra.
-            wins = ~taken | self._scal[lanes] | (fr >= fl[:, 0])
-            lose = np.where(wins, fl[:, 1], e_ok)
-            self._fl[slot, lanes, 2] += np.where(taken, lose, 0.0)
-            self._xn[slot, lanes] += taken
+            wins = ~taken | self._scal[lanes] | (fr >= self._frac_f[at])
+            lose = np.where(wins, self._e_f[at], e_ok)
+            self._xe_f[at] += np.where(taken, lose, 0.0)
+            self._xn_f[at] += taken
+            self._dirty[at[taken] // len(self._lane)] = True
             # the newest E_sent that arrives in the slot is this one's (E_sent only grows)
-            self._fl[slot, lanes, 3] = self.esent[lanes]
-            slot, lanes, e_ok, fr = slot[wins], lanes[wins], e_ok[wins], fr[wins]
+            self._es_f[at] = self.esent[lanes]
+            at, lanes, e_ok, fr = at[wins], lanes[wins], e_ok[wins], fr[wins]
         else:
-            self._fl[slot, lanes, 3] = self.esent[lanes]
-        self._msg[slot, lanes] = msgs[lanes]
-        self._sig[slot, lanes] = k
-        self._fl[slot, lanes, 0] = fr
-        self._fl[slot, lanes, 1] = e_ok
+            self._es_f[at] = self.esent[lanes]
+        self._msg_f[at] = msgs[lanes]
+        self._sig_f[at] = k
+        self._frac_f[at] = fr
+        self._e_f[at] = e_ok
         self._k = k + 1
