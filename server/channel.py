@@ -412,8 +412,11 @@ class Channel:
         rx.preload(msgs, count)
         self._rx, self._schedule = rx, links.schedule
         self.links_active = True
+        # V's message rows, part-major (the module docstring), seen lane by lane: strided
+        # views, copied once a tick to and from the receiver's contiguous (H, 2, 2) arrays.
         self._v_msg = self._v[self._msg_rows].reshape(2, h, 2).transpose(1, 0, 2)
         self._out_msg = self._out[self._msg_rows].reshape(2, h, 2).transpose(1, 0, 2)
+        self._u_lanes = np.zeros((h, 2, 2))
         self.wave_energy = rx.stored
         self.couple = self._couple_links  # type: ignore[method-assign]
 
@@ -422,13 +425,15 @@ class Channel:
         applied, and the waves emitted now are filed by when they arrive."""
         rx, v, out = self._rx, self._v, self._out
         assert rx is not None
-        rx.receive(self._v_msg)
+        u = self._u_lanes
+        rx.receive(u)
+        self._v_msg[:] = u
         if self._op_dense is not None:
             np.matmul(self._op_dense, v, out=out)
         else:
             out[:] = self._op_sparse @ v
         offsets, arrival = self._schedule.emit(self._k)
-        rx.send(self._out_msg, offsets, arrival)
+        rx.send(np.ascontiguousarray(self._out_msg), offsets, arrival)
         self.wave_energy = rx.stored
         self._k += 1
         return out

@@ -176,12 +176,14 @@ class Receiver:
         self.e_prev = np.zeros(h)
         self.esent = np.zeros(h)  # what the next message carries: E_sent so far
         self.seen = np.zeros(h)  # E_sent of the newest message received
-        self.emitted = np.zeros(h)
+        self._esent0 = np.zeros(h)  # E_sent of the messages preloaded
         self.given = np.zeros(h)
         self.reservoir = np.zeros(h)
         self.observer = np.zeros(h)
         self.observer_min = np.zeros(h)
-        self.sent = np.zeros(h, dtype=np.int64)
+        self._sent = np.zeros(h, dtype=np.int64)
+        self._sent_all = 0  # ticks on which every lane sent (counted once, not per lane)
+        self._at = np.zeros(h, dtype=np.int64)
         self.lost = np.zeros(h, dtype=np.int64)
         self.dropped = np.zeros(h, dtype=np.int64)
         self.held = np.zeros(h, dtype=np.int64)
@@ -278,6 +280,7 @@ class Receiver:
         self._fl[1, at, li] = e[si, li]
         self._fl[3, at, li] = cum[si, li]
         self.esent = np.where(count > 0, cum[np.maximum(count - 1, 0), lane], 0.0) + self.esent
+        self._esent0 = self.esent.copy()
         self.flight += float(e.sum())
         first = count > 0
         self.sigma_used = np.where(first, k - count - 1, self.sigma_used)
@@ -290,6 +293,18 @@ class Receiver:
             return np.zeros(m.shape[:-2])
         d = m - self._c
         out: FloatArray = self._half * (d * d).sum(axis=(-2, -1))
+        return out
+
+    @property
+    def emitted(self) -> FloatArray:
+        """Shape (H,): the energy each lane's sender emitted since the receiver was built."""
+        out: FloatArray = self.esent - self._esent0
+        return out
+
+    @property
+    def sent(self) -> IntArray:
+        """Shape (H,): messages sent on each lane (lost or not)."""
+        out: IntArray = self._sent + self._sent_all
         return out
 
     @property
@@ -423,25 +438,29 @@ class Receiver:
         else:
             e = self._zeros
         self.esent += e
-        self.emitted += e
-        if int(offsets.min()) >= 1:  # every message sent, none lost
-            self.sent += 1
+        if offsets.min() >= 1:  # every message sent, none lost
+            self._sent_all += 1
             lanes, off, e_ok, fr = self._lane, offsets, e, arrival
         else:
-            self.sent += offsets != UNSENT
+            self._sent += offsets != UNSENT
             self.lost += offsets == LOST
             ok = offsets >= 1
             lanes = self._lane[ok]
             off, e_ok, fr = offsets[ok], e[ok], arrival[ok]
             self.dissipated += float(e.sum() - e_ok.sum())  # lost and unsent waves
         self.flight += float(e_ok.sum())
-        if len(off) and int(off.max()) > self.depth:
-            raise ValueError(
-                f"arrival offset {int(off.max())} ticks beyond the ring of {self.depth}"
-            )
-        at = (k + off) % self.depth * len(self._lane) + lanes
-        taken = self._sig_f[at] != EMPTY
-        if bool(taken.any()):
+        # Offsets never exceed the ring (``Links.max_ticks`` <= depth): not checked here.
+        if len(lanes) == len(self._lane):
+            at = self._at
+            np.add(off, k, out=at)
+            np.remainder(at, self.depth, out=at)
+            at *= len(lanes)
+            at += lanes
+        else:
+            at = (k + off) % self.depth * len(self._lane) + lanes
+        filed = self._sig_f[at]
+        if filed.max(initial=EMPTY) > EMPTY:
+            taken = filed != EMPTY
             # The candidate: the newest sent with scaling, else the one that arrived last
             # (a later arrival time; the later sent on a tie). The other becomes an extra.
             wins = ~taken | self._scal[lanes] | (fr >= self._frac_f[at])
