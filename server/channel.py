@@ -20,20 +20,25 @@ networks use a dense ``B``, large ones a sparse one.
 Half-edges whose delay rounds to zero ticks take their neighbour's current state instead of a
 message: ``direct`` (eq. uriorig), ``delayed`` with T = 0, and ``scattering`` with T = 0,
 which is the direct scheme at half gain (both sides meet at r = (x_i + x_j)/2).
+
+Under the link layer (``links`` given, or ``set_links``; docs/model.md, "Receiving over a
+link") every half-edge has a line, and the message rows of V are filled each tick by
+``server.receiver`` instead of the delay lines: the tick is the same matrix product, with the
+receiver's rules before it and the filing of what was emitted after it. Without it, the code
+below runs as it always did.
 """
 
 from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from server.network import Network
-from server.receiver import Links, Receiver
+from server.receiver import Links, LinkState, Receiver
 from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -446,26 +451,7 @@ class Channel:
     def link_state(self) -> LinkState:
         """Each edge's link counters, arrays of shape (E, 2) (column 0: what side i
         receives, column 1: what side j receives); zeros without the link layer."""
-        e, rx = self.network.n_edges, self._rx
-        if rx is None:
-            z, zi = np.zeros((e, 2)), np.zeros((e, 2), dtype=np.int64)
-            return LinkState(z, z, z, z, z, zi, zi, zi, zi, zi)
-
-        def cols(a: NDArray[Any]) -> NDArray[Any]:
-            return a.reshape(2, e).T.copy()
-
-        return LinkState(
-            cols(rx.observer),
-            cols(rx.observer_min),
-            cols(rx.emitted),
-            cols(rx.given),
-            cols(rx.reservoir),
-            cols(rx.sent),
-            cols(rx.lost),
-            cols(rx.dropped),
-            cols(rx.held),
-            cols(rx.actions),
-        )
+        return LinkState.of(self._rx, self.network.n_edges)
 
     def set_links(self, links: Links | Scenario) -> None:
         """Switch the link layer on, or change it, now (a live change); what is in flight
@@ -507,24 +493,3 @@ class Channel:
         new._start_links(links, new._lanes(np.ascontiguousarray(msg)), count)
         self.__dict__.update(new.__dict__)
         self.couple = self._couple_links  # type: ignore[method-assign]
-
-
-@dataclass(frozen=True)
-class LinkState:
-    """Each edge's link counters now (``Channel.link_state``), shape (E, 2) each: column 0
-    the direction side i receives (from j), column 1 the one side j receives. Energies in
-    m^2 before the paper's 1/m."""
-
-    observer: FloatArray
-    """W_h: E_sent of the newest wave received minus the energy given out."""
-    observer_min: FloatArray
-    emitted: FloatArray
-    """Energy of every wave the sender emitted (sent or not), since the layer started."""
-    given: FloatArray
-    reservoir: FloatArray
-    sent: IntArray
-    lost: IntArray
-    dropped: IntArray
-    held: IntArray
-    actions: IntArray
-    """How often the passivity controller damped a wave."""

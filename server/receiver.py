@@ -79,12 +79,10 @@ class LaneRules:
         return cls(np.tile(codes, 2), np.tile(sc, 2), np.tile(td, 2))
 
     @classmethod
-    def uniform(
-        cls, lanes: int, policy: str = "zero", scaling: bool = False, tdpa: bool = False
-    ) -> LaneRules:
-        return cls.for_edges(
-            [policy] * (lanes // 2), [scaling] * (lanes // 2), [tdpa] * (lanes // 2)
-        )
+    def uniform(cls, lanes: int, policy: str, scaling: bool, tdpa: bool) -> LaneRules:
+        """The same rules on every lane of ``lanes`` (two per edge)."""
+        e = lanes // 2
+        return cls.for_edges([policy] * e, [scaling] * e, [tdpa] * e)
 
     @property
     def lanes(self) -> int:
@@ -478,3 +476,47 @@ class Receiver:
         self._frac_f[at] = fr
         self._e_f[at] = e_ok
         self._k = k + 1
+
+
+@dataclass(frozen=True)
+class LinkState:
+    """Each edge's link counters now (``Channel.link_state``), shape (E, 2) each: column 0
+    the direction side i receives (from j), column 1 the one side j receives. Energies in
+    m^2 before the paper's 1/m."""
+
+    observer: FloatArray
+    """W_h: E_sent of the newest wave received minus the energy given out."""
+    observer_min: FloatArray
+    emitted: FloatArray
+    """Energy of every wave the sender emitted (sent or not), since the layer started."""
+    given: FloatArray
+    reservoir: FloatArray
+    sent: IntArray
+    lost: IntArray
+    dropped: IntArray
+    held: IntArray
+    actions: IntArray
+    """How often the passivity controller damped a wave."""
+
+    @classmethod
+    def of(cls, rx: Receiver | None, edges: int) -> LinkState:
+        """The counters of a receiver of 2 * ``edges`` lanes, or zeros for None."""
+        if rx is None:
+            z, zi = np.zeros((edges, 2)), np.zeros((edges, 2), dtype=np.int64)
+            return cls(z, z, z, z, z, zi, zi, zi, zi, zi)
+
+        def cols(a: NDArray[Any]) -> NDArray[Any]:
+            return a.reshape(2, edges).T.copy()
+
+        return cls(
+            cols(rx.observer),
+            cols(rx.observer_min),
+            cols(rx.emitted),
+            cols(rx.given),
+            cols(rx.reservoir),
+            cols(rx.sent),
+            cols(rx.lost),
+            cols(rx.dropped),
+            cols(rx.held),
+            cols(rx.actions),
+        )

@@ -100,6 +100,7 @@ class Lane:
         if not self.energetic:
             if fresh:
                 assert cand is not None
+                self.sigma_used = cand.sigma
                 self.m_prev = cand.m.copy()
                 return cand.m.copy()
             self.held += 1

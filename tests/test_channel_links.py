@@ -104,8 +104,14 @@ def test_switching_the_links_on_keeps_what_is_in_flight() -> None:
 def test_a_live_change_of_rules_keeps_the_messages_in_flight() -> None:
     u = wiggle(300)
     s = small()
-    sim = with_links(Simulation(s), Links(constant(Simulation(s), 300), 5, LaneRules.uniform(12)))
-    ref = with_links(Simulation(s), Links(constant(Simulation(s), 300), 5, LaneRules.uniform(12)))
+    sim = with_links(
+        Simulation(s),
+        Links(constant(Simulation(s), 300), 5, LaneRules.uniform(12, "zero", False, False)),
+    )
+    ref = with_links(
+        Simulation(s),
+        Links(constant(Simulation(s), 300), 5, LaneRules.uniform(12, "zero", False, False)),
+    )
     a = rows(sim, u[:100])
     sim.channel.set_links(
         Links(constant(sim, 200, start=100), 40, LaneRules.uniform(12, "passive-hold", True, True))
@@ -177,7 +183,8 @@ def test_an_inactive_channel_reports_zeros() -> None:
 
 def test_retime_under_the_link_layer_says_to_use_set_links() -> None:
     sim = with_links(
-        Simulation(small()), Links(constant(Simulation(small()), 10), 5, LaneRules.uniform(12))
+        Simulation(small()),
+        Links(constant(Simulation(small()), 10), 5, LaneRules.uniform(12, "zero", False, False)),
     )
     with pytest.raises(ValueError, match="set_links"):
         sim.channel.retime(np.zeros(6))
@@ -187,7 +194,9 @@ def test_a_direct_channel_refuses_links() -> None:
     s = scenario(**SMALL, channel={"kind": "direct", "delay": 0.0})
     sim = Simulation(s)
     with pytest.raises(ValueError, match="direct"):
-        sim.channel.set_links(Links(constant(sim, 10), 5, LaneRules.uniform(12)))
+        sim.channel.set_links(
+            Links(constant(sim, 10), 5, LaneRules.uniform(12, "zero", False, False))
+        )
 
 
 # -- passivity over link models (hypothesis; scenario keys, kinematic plant) --------------
@@ -336,3 +345,76 @@ def test_the_summary_has_links_only_when_the_layer_is_on() -> None:
     # before the last tick
     assert res.rows[-1, layout.D] <= links_["dissipated"] + 1e-12
     assert res.rows[0, layout.D] == 0.0
+
+
+def test_a_live_change_to_the_same_scenario_changes_nothing() -> None:
+    """set_links(scenario) from the current tick: the new schedule draws what the old one
+    would have, the messages in flight stay, the counters go on."""
+    s = scenario(**SMALL, sim={"seed": 3}, channel={"delay": 0.05, "jitter": 0.02, "loss": 0.2})
+    u = wiggle(400)
+    ref = Simulation(s)
+    want = rows(ref, u)
+    sim = Simulation(s)
+    first = rows(sim, u[:170])
+    sim.channel.set_links(s)
+    got = np.concatenate([first, rows(sim, u[170:])])
+    np.testing.assert_array_equal(got, want)
+    a, b = sim.channel.link_state(), ref.channel.link_state()
+    assert a.sent.tolist() == b.sent.tolist() and a.lost.tolist() == b.lost.tolist()
+
+
+def test_a_deeper_ring_keeps_every_message_where_it_arrives() -> None:
+    """A live change that needs a deeper ring moves what is in flight to its arrival tick."""
+    s = small(delay=0.04)
+    rng = np.random.default_rng(9)
+    sched = random_arrivals(rng, 600, 12, 4, jitter=2.0, loss=0.1, burst=2.0)
+    rules = LaneRules.uniform(12, "passive-hold", False, False)
+    deep = with_links(Simulation(s), Links(sched, 40, rules))
+    shallow = with_links(Simulation(s), Links(sched, sched.max_ticks, rules))
+    u = wiggle(600)
+    want = rows(deep, u)
+    first = rows(shallow, u[:250])
+    shallow.channel.set_links(Links(sched, 40, rules))
+    np.testing.assert_array_equal(np.concatenate([first, rows(shallow, u[250:])]), want)
+
+
+def test_a_lane_that_leaves_passive_hold_gives_its_reservoir_to_d() -> None:
+    s = small(delay=0.04)
+    rng = np.random.default_rng(2)
+    sched = random_arrivals(rng, 400, 12, 4, jitter=2.0)
+    sim = with_links(
+        Simulation(s),
+        Links(sched, sched.max_ticks, LaneRules.uniform(12, "passive-hold", False, False)),
+    )
+    s_ch0 = sim.channel.wave_energy
+    rows(sim, wiggle(200))
+    kept = float(sim.channel.link_state().reservoir.sum())
+    before = sim.channel.dissipated
+    assert kept > 0
+    sim.channel.set_links(
+        Links(sched, sched.max_ticks, LaneRules.uniform(12, "zero", False, False))
+    )
+    assert sim.channel.dissipated == pytest.approx(before + kept, rel=1e-12)
+    assert sim.channel.link_state().reservoir.sum() == 0.0
+    rows(sim, wiggle(200, 2))
+    st_ = sim.channel.link_state()
+    lhs = sim.channel.wave_energy - s_ch0
+    rhs = float(st_.emitted.sum() - st_.given.sum()) - sim.channel.dissipated
+    assert lhs == pytest.approx(rhs, abs=1e-11)
+
+
+def test_the_scenario_s_rules_reach_each_lane() -> None:
+    """Per-edge policy, scaling and tdpa lists: both lanes of edge e get edge e's."""
+    pol = ["zero", "hold", "passive-hold", "zero", "hold", "passive-hold"]
+    sc = [True, False, True, False, False, True]
+    td = [False, True, True, False, True, False]
+    s = small(policy=pol, scaling=sc, tdpa=td, loss=0.1)
+    rx = Simulation(s).channel._rx
+    assert rx is not None
+    assert [POLICIES[p] for p in rx.rules.policy] == pol + pol
+    assert rx.rules.scaling.tolist() == sc + sc and rx.rules.tdpa.tolist() == td + td
+    one = Simulation(small(policy="hold", scaling=True, tdpa=True, loss=0.1)).channel._rx
+    assert one is not None
+    assert (
+        set(one.rules.policy.tolist()) == {1} and one.rules.scaling.all() and one.rules.tdpa.all()
+    )

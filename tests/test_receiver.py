@@ -71,6 +71,19 @@ def run_both(
         rx.receive(out)
         u_slow = np.array([lane.receive(k) for lane in slow])
         trace.append((out.copy(), u_slow, rx.stored, rx.dissipated))
+        for name in ("given", "reservoir", "observer", "observer_min"):
+            np.testing.assert_allclose(
+                getattr(rx, name),
+                [getattr(lane, name) for lane in slow],
+                rtol=1e-12,
+                atol=1e-12,
+                err_msg=f"{name} at tick {k}",
+            )
+        assert rx.held.tolist() == [lane.held for lane in slow], k
+        assert rx.dropped.tolist() == [lane.dropped for lane in slow], k
+        assert rx.sigma_used.tolist() == [
+            lane.sigma_used if lane.sigma_used > -1e18 else -(2**62) for lane in slow
+        ], k
         # waves that depend on what was received, as the coupling's do
         msgs = 0.5 * out[::-1] + rng.normal(0, 0.5, (lanes, 2, 2))
         offsets, times = sched.emit(k)
