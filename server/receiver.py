@@ -490,6 +490,9 @@ class LinkState:
     emitted: FloatArray
     """Energy of every wave the sender emitted (sent or not), since the layer started."""
     given: FloatArray
+    """Energy the receiver gave out since the layer started, the waves in flight then (the
+    history) included: they count in each message's E_sent, not in ``emitted``, so that
+    S_ch[k] m - S_ch[0] m = sum(emitted) - sum(given) - D."""
     reservoir: FloatArray
     sent: IntArray
     lost: IntArray

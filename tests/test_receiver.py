@@ -175,3 +175,20 @@ def test_energy_identity_holds_every_tick(case: dict[str, object]) -> None:
         rhs = float(rx.emitted.sum() - rx.given.sum()) - rx.dissipated
         assert lhs == pytest.approx(rhs, abs=1e-11), k
         rx.send(out + rng.normal(0, 0.3, out.shape), *sched.emit(k))
+
+
+def test_bad_rules_are_named() -> None:
+    with pytest.raises(
+        ValueError, match=r"channel.policy: expected one of .*'zero'.*got 'sometimes'"
+    ):
+        LaneRules.for_edges(["zero", "sometimes"], [False, False], [False, False])
+    with pytest.raises(ValueError, match="one value per edge each, got 2, 1, 2"):
+        LaneRules.for_edges(["zero", "hold"], [False], [False, True])
+    rx = Receiver(LaneRules.uniform(4, "zero", False, False), 3, DT, np.zeros((4, 2, 2)), True, 0)
+    with pytest.raises(ValueError, match="rules: expected 4 lanes, got 6"):
+        rx.set_rules(LaneRules.uniform(6, "zero", False, False))
+    with pytest.raises(ValueError, match=r"offset: expected shape \(4, 2, 2\), got \(4, 2\)"):
+        Receiver(LaneRules.uniform(4, "zero", False, False), 3, DT, np.zeros((4, 2)), True, 0)
+    with pytest.raises(ValueError, match="preload: 5 messages for a ring of 3"):
+        rx.preload(np.zeros((5, 4, 2, 2)), np.full(4, 5, dtype=np.int64))
+    assert LaneRules.uniform(4, "hold", True, False).lanes == 4
