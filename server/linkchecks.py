@@ -191,26 +191,29 @@ def _models(s: Scenario, n_edges: int) -> list[Problem]:
     c = s.channel
     models: list[DelayModel] = s.edge_values(c.delay_model)
     delays = s.per_edge(c.delay)
-    for e, model in enumerate(models):
-        if model not in ("uniform", "random-walk"):
-            continue
-        missing = [k for k in ("delay_min", "delay_max") if getattr(c, k) is None]
-        for key in missing:
-            add(
-                Problem(
-                    f"channel.{key}",
-                    None,
-                    f"delay_model '{model}' needs channel.delay_min and channel.delay_max (s)",
-                )
+    walks = [e for e, m in enumerate(models) if m in ("uniform", "random-walk")]
+    if not walks:
+        return problems
+    missing = [k for k in ("delay_min", "delay_max") if getattr(c, k) is None]
+    for key in missing:
+        model = models[walks[0]]
+        add(
+            Problem(
+                f"channel.{key}",
+                None,
+                f"delay_model '{model}' needs channel.delay_min and channel.delay_max (s)",
             )
-        if missing:
-            return problems
-        assert c.delay_min is not None and c.delay_max is not None
-        lo, hi = s.per_edge(c.delay_min)[e], s.per_edge(c.delay_max)[e]
+        )
+    if c.delay_min is None or c.delay_max is None:
+        return problems
+    lows, highs = s.per_edge(c.delay_min), s.per_edge(c.delay_max)
+    periods = s.per_edge(c.delay_period)
+    for e in walks:
+        lo, hi = lows[e], highs[e]
         if lo > hi:
             field, value = _where("delay_max", c.delay_max, e)
             add(Problem(field, value, f"must be >= channel.delay_min = {lo:g}"))
-        elif model == "random-walk" and not lo <= delays[e] <= hi:
+        elif models[e] == "random-walk" and not lo <= delays[e] <= hi:
             field, value = _where("delay", c.delay, e)
             add(
                 Problem(
@@ -220,17 +223,15 @@ def _models(s: Scenario, n_edges: int) -> list[Problem]:
                     f"[delay_min, delay_max] = [{lo:g}, {hi:g}]",
                 )
             )
-        if model == "random-walk":
-            period = s.per_edge(c.delay_period)[e]
-            if period < s.sim.dt:
-                field, value = _where("delay_period", c.delay_period, e)
-                add(
-                    Problem(
-                        field,
-                        value,
-                        f"knots at least a tick apart: must be >= sim.dt = {s.sim.dt:g}",
-                    )
+        if models[e] == "random-walk" and periods[e] < s.sim.dt:
+            field, value = _where("delay_period", c.delay_period, e)
+            add(
+                Problem(
+                    field,
+                    value,
+                    f"knots at least a tick apart: must be >= sim.dt = {s.sim.dt:g}",
                 )
+            )
     return _unique(problems)
 
 
@@ -320,13 +321,19 @@ def _trace(
                 'rows of one shape: all [t, delay] (every edge) or all [t, "i-j", delay]',
             )
         ]
+    if len(trace) > MAX_TRACE_ROWS:
+        return [
+            Problem(
+                "channel.trace",
+                f"{len(trace)} rows",
+                f"at most MAX_TRACE_ROWS = {MAX_TRACE_ROWS:,} rows (the limit)",
+            )
+        ]
+    if widths == {2}:  # the same rows for every edge: checked once
+        return _rows("channel.trace", [(r[0], r[1]) for r in trace])
     index = {(min(a, b), max(a, b)): e for e, (a, b) in enumerate(edges)}
     per_edge: dict[int, list[tuple[float, float]]] = {}
     for k, row in enumerate(trace):
-        if len(row) == 2:
-            for e in range(len(edges)):
-                per_edge.setdefault(e, []).append((row[0], row[1]))
-            continue
         try:
             i, j = parse_edge(str(row[1]))
         except ValueError as exc:
@@ -343,29 +350,24 @@ def _trace(
             )
             continue
         per_edge.setdefault(e_, []).append((row[0], row[2]))
-    if len(trace) > MAX_TRACE_ROWS:
-        add(
-            Problem(
-                "channel.trace",
-                f"{len(trace)} rows",
-                f"at most MAX_TRACE_ROWS = {MAX_TRACE_ROWS:,} rows (the limit)",
-            )
-        )
     if problems:
         return problems
     for e, rows in sorted(per_edge.items()):
         a, b = edges[e]
-        problems += _rows("channel.trace", rows, f" (edge {a}-{b})" if 3 in widths else "")
-    for e, model in enumerate(models):
-        if model == "trace" and e not in per_edge:
-            a, b = edges[e]
-            add(
-                Problem(
-                    "channel.trace",
-                    f"{len(trace)} rows",
-                    f"edge {a}-{b} has delay_model 'trace' but no row in the trace",
-                )
+        problems += _rows("channel.trace", rows, f" (edge {a}-{b})")
+    bare = [
+        f"{a}-{b}" for e, (a, b) in enumerate(edges) if models[e] == "trace" and e not in per_edge
+    ]
+    if bare:
+        named = ", ".join(bare[:10]) + (f" and {len(bare) - 10} more" if len(bare) > 10 else "")
+        add(
+            Problem(
+                "channel.trace",
+                f"{len(trace)} rows",
+                f"edge{'s' if len(bare) > 1 else ''} {named} of delay_model 'trace' "
+                f"{'have' if len(bare) > 1 else 'has'} no row in the trace",
             )
+        )
     return problems
 
 
@@ -394,9 +396,12 @@ def _rows(field: str, rows: Sequence[Sequence[float]], edge: str = "") -> list[P
 
 
 def _unique(problems: list[Problem]) -> list[Problem]:
+    """Each problem once (a single value breaks its rule on every edge alike)."""
+    seen: set[tuple[str, str]] = set()
     out: list[Problem] = []
     for p in problems:
-        if p not in out:
+        if (p.field, p.message) not in seen:
+            seen.add((p.field, p.message))
             out.append(p)
     return out
 
