@@ -22,6 +22,7 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 
+from server.linkwatch import LINKS_RATE
 from server.protocol import VERSION, Role
 from server.rows import RowLayout
 from server.runner import Latest
@@ -119,14 +120,27 @@ class Frames:
         For the robot count, the offsets d_i (eta = q + d) and the ``[display]`` flags.
     s0 : float
         The storage S[0], sent with the energy terms.
+    layout : RowLayout, optional
+        The rows' layout (``Simulation.layout``); ``RowLayout(n)`` by default.
+    shown : callable (k) -> row or None, optional
+        The row of an earlier tick k (``ShownRing.get``), for the participant's frame under a
+        display link; None when it is no longer held.
     """
 
-    def __init__(self, scenario: Scenario, s0: float) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        s0: float,
+        layout: RowLayout | None = None,
+        shown: Callable[[int], FloatArray | None] | None = None,
+    ) -> None:
         self.n = n = scenario.robots.count
-        self.layout = RowLayout(n)
+        self.layout = RowLayout(n) if layout is None else layout
         self.offsets = np.array(scenario.offset_list(), dtype=np.float64).reshape(n, 2)
         self.display = scenario.display
         self.s0 = s0
+        self.dt = scenario.sim.dt
+        self._shown = shown
 
     def _head(self, latest: Latest, ts: float) -> dict[str, Any]:
         """What every role's frame carries: the tick, its time, u_h and the command echoed."""
@@ -142,6 +156,23 @@ class Frames:
         }
 
     def participant(self, latest: Latest, ts: float) -> dict[str, Any]:
+        """The participant's frame: the tick it is shown (under a display link an earlier
+        one, ``latest.shown``), never the newer state."""
+        shown = latest.shown
+        if shown is None or shown == latest.k:
+            return self._participant(latest, ts)
+        earlier = None if self._shown is None else self._shown(shown)
+        if earlier is not None:
+            return self._participant(Latest(shown, earlier, latest.seq), ts)
+        # Older than the ring: the newest row's zshown is still that tick's z; the robots of
+        # that tick are gone, so none are sent (rather than newer ones).
+        row, rl = latest.row, self.layout
+        msg = {**self._head(latest, ts), "t": shown * self.dt, "k": shown}
+        if self.display.z and rl.zshown is not None:
+            msg["z"] = row[rl.zshown]
+        return msg
+
+    def _participant(self, latest: Latest, ts: float) -> dict[str, Any]:
         row, rl = latest.row, self.layout
         msg = self._head(latest, ts)
         if self.display.z:
@@ -153,11 +184,16 @@ class Frames:
         return msg
 
     def observer(
-        self, latest: Latest, ts: float, metrics: dict[str, Any] | None, overruns: int
+        self,
+        latest: Latest,
+        ts: float,
+        metrics: dict[str, Any] | None,
+        overruns: int,
+        links: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
         row, rl = latest.row, self.layout
         q = rl.positions(row)
-        return {
+        msg = {
             **self._head(latest, ts),
             "z": row[rl.z],
             "q": q,
@@ -172,6 +208,9 @@ class Frames:
             "metrics": metrics,
             "overruns": overruns,
         }
+        if links is not None:
+            msg["links"] = links
+        return msg
 
 
 class Trail:
@@ -205,6 +244,10 @@ class Broadcaster:
         What observers get besides the sample.
     rate : float
         Frames per second.
+    links : callable () -> dict or None, optional
+        The links block of the observers' frames (``protocol.Links``), asked about
+        ``LINKS_RATE`` times a second whether or not anyone watches (it also stores the
+        trial's passivity events); the frames in between go without one.
     """
 
     def __init__(
@@ -213,11 +256,16 @@ class Broadcaster:
         latest: Callable[[], Latest],
         extras: Callable[[], tuple[dict[str, Any] | None, int]],
         rate: float,
+        links: Callable[[], dict[str, Any] | None] | None = None,
     ) -> None:
         self.frames = frames
         self._latest = latest
         self._extras = extras
+        self._links = links
         self.period = 1.0 / rate
+        # Every how many published frames the links are looked at (at least once a frame).
+        self._links_every = max(1, round(rate / LINKS_RATE))
+        self._links_due = 0
         self.clients: set[Client] = set()
         self.trail = Trail()
         self._last_k: int | None = None
@@ -261,11 +309,11 @@ class Broadcaster:
         for c in list(self.clients):
             c.close(code, reason)
 
-    def _encoded(self, sees_all: bool, latest: Latest) -> str:
+    def _encoded(self, sees_all: bool, latest: Latest, links: dict[str, Any] | None = None) -> str:
         ts = time.time()
         if sees_all:
             metrics, overruns = self._extras()
-            msg = self.frames.observer(latest, ts, metrics, overruns)
+            msg = self.frames.observer(latest, ts, metrics, overruns, links)
         else:
             msg = self.frames.participant(latest, ts)
         return orjson.dumps(msg, option=_NUMPY).decode()
@@ -278,6 +326,12 @@ class Broadcaster:
         self._last_k = latest.k
         rl = self.frames.layout
         self.trail.add(float(latest.row[rl.t]), latest.row[rl.z])
+        links = None
+        if self._links is not None:
+            self._links_due -= 1
+            if self._links_due <= 0:
+                self._links_due = self._links_every
+                links = self._links()
         if not self.clients:
             return
         texts: dict[bool, str] = {}
@@ -288,7 +342,7 @@ class Broadcaster:
             text = texts.get(sees)
             if text is None:
                 # One encoding per role per frame, whatever the number of clients.
-                text = texts[sees] = self._encoded(sees, latest)
+                text = texts[sees] = self._encoded(sees, latest, links if sees else None)
             c.offer_frame(text)
 
     async def _run(self) -> None:

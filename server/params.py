@@ -17,15 +17,46 @@ from typing import Any
 
 import numpy as np
 
+from server import links
 from server.recorder import FloatArray
 from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
 
+#: The link keys of ``[channel]`` (docs/links.md), each one value or one per edge.
+CHANNEL_LINKS = {
+    "channel.delay": "T (s): the constant delay, the nominal one of the other models",
+    "channel.delay_model": "constant | uniform | steps | random-walk | trace",
+    "channel.delay_min": "lower bound of uniform and random-walk (s)",
+    "channel.delay_max": "upper bound of uniform and random-walk (s)",
+    "channel.delay_walk": "random-walk: std of the change per knot (s)",
+    "channel.delay_period": "random-walk: time between knots (s)",
+    "channel.delay_steps": "steps: [[t, T], ...]",
+    "channel.trace": 'trace: the rows inline, [[t, delay], ...] or [[t, "i-j", delay], ...]',
+    "channel.jitter": "std of a message's own extra delay (s)",
+    "channel.loss": "probability that a message is lost, 0 <= loss < 1",
+    "channel.loss_burst": "mean burst length of losses (1: independent)",
+    "channel.send_every": "a message every k ticks",
+    "channel.policy": "hold | zero | passive-hold: what a receiver gives without a fresh wave",
+    "channel.scaling": "the time-varying delay correction (bool)",
+    "channel.tdpa": "the passivity controller on each half-edge (bool)",
+}
+#: The participant's own links (``[display]``): frames shown, commands sent.
+DISPLAY_LINKS = {
+    "display.delay": "delay of the frames the participant sees (s)",
+    "display.jitter": "std of a frame's own extra delay (s)",
+    "display.loss": "probability that a frame is lost",
+    "display.command_delay": "delay of the participant's commands to the robots (s)",
+    "display.command_jitter": "std of a command's own extra delay (s)",
+    "display.command_loss": "probability that a command is lost",
+}
 #: Live parameters a trial accepts (dotted keys of the scenario), and what each is.
 PARAMS = {
-    "channel.delay": "T (s): one number, or one per edge",
+    **CHANNEL_LINKS,
+    **DISPLAY_LINKS,
     "operator.gain": "K of the operator model (1/s)",
     "operator.vmax": "the speed limit of commands and models (m/s)",
 }
+#: The keys a change applies through ``Simulation.apply_links``.
+LINKS = frozenset(CHANNEL_LINKS) | frozenset(DISPLAY_LINKS)
 #: Most delay-line slots (ticks of the longest delay x half-edges) that a live change may
 #: build: the lines are rebuilt between two ticks, on the tick's thread, so a long rebuild
 #: makes ticks late (its cost: docs/server.md, live parameters). 12,000 slots hold a 10 s
@@ -53,6 +84,11 @@ class Plan:
     base: Scenario
     scenario: Scenario
     changes: tuple[Change, ...]
+
+    @property
+    def links(self) -> bool:
+        """Whether a link key changes (the trial then applies ``Simulation.apply_links``)."""
+        return any(c.field in LINKS for c in self.changes)
 
     def values(self) -> dict[str, Any]:
         """The changes as sent (dotted keys -> values)."""
@@ -89,13 +125,20 @@ def plan(current: Scenario, changes: Mapping[str, Any]) -> Plan:
         except ScenarioError as exc:
             problems.extend(p for p in exc.problems if p not in problems)
             continue
-        if key == "channel.delay":
-            problem = _live_delay_budget(alone, value)
+        if key in CHANNEL_LINKS:
+            problem = _live_delay_budget(alone, key, value)
             if problem is not None:
                 problems.append(problem)
     if problems:
         raise ScenarioError(SOURCE, problems)
     changed = _build(base, changes)
+    # Keys that each fit the budget may not together (a longer delay and more jitter).
+    for key, value in changes.items():
+        if key in CHANNEL_LINKS:
+            problem = _live_delay_budget(changed, key, value)
+            if problem is not None:
+                raise ScenarioError(SOURCE, [problem])
+            break
     return Plan(
         current,
         changed,
@@ -106,23 +149,41 @@ def plan(current: Scenario, changes: Mapping[str, Any]) -> Plan:
     )
 
 
+def link_values(s: Scenario) -> dict[str, Any]:
+    """Every link key's value in ``s`` as shown to clients (None: not set)."""
+    data = s.model_dump(mode="json")
+    out = {}
+    for key in (*CHANNEL_LINKS, *DISPLAY_LINKS):
+        table, name = key.split(".")
+        out[key] = _plain(data[table].get(name))
+    return out
+
+
 def _build(base: dict[str, Any], changes: Mapping[str, Any]) -> Scenario:
     return Scenario.parse(apply_overrides(base, changes, SOURCE), source=SOURCE)
 
 
-def _live_delay_budget(s: Scenario, value: Any) -> Problem | None:
-    """The live rule: the rebuilt delay lines stay within MAX_LIVE_DELAY_SLOTS. (A direct
-    channel has no delay lines: the file's rule has already held its delay at 0.)"""
-    delays = s.per_edge(s.channel.delay)
-    depth = max((round(d / s.sim.dt) for d in delays), default=0)
-    slots = depth * 2 * len(delays)
+def _live_delay_budget(s: Scenario, key: str, value: Any) -> Problem | None:
+    """The live rule: the rebuilt delay lines stay within MAX_LIVE_DELAY_SLOTS. Under the
+    link layer a line is as deep as the longest delay any message can get
+    (``LinkSpec.max_ticks``); otherwise as the longest constant delay. (A direct channel has
+    no delay lines: the file's rule has already held its delay at 0.)"""
+    edges = len(s.edge_list())
+    if links.active(s.channel):
+        depth = links.LinkSpec.for_channel(s).max_ticks
+        what = f"a live link whose longest delay is {depth:,} ticks"
+    else:
+        delays = s.per_edge(s.channel.delay)
+        depth = max((round(d / s.sim.dt) for d in delays), default=0)
+        what = f"a live delay of {max(delays, default=0.0):g} s"
+    slots = depth * 2 * edges
     if slots <= MAX_LIVE_DELAY_SLOTS:
         return None
     return Problem(
-        "channel.delay",
+        key,
         value,
-        f"a live delay of {max(delays):g} s at sim.dt = {s.sim.dt:g} s needs {slots:,} "
-        f"delay-line slots ({depth:,} ticks x {2 * len(delays)} half-edges), rebuilt between "
+        f"{what} at sim.dt = {s.sim.dt:g} s needs {slots:,} "
+        f"delay-line slots ({depth:,} ticks x {2 * edges} half-edges), rebuilt between "
         f"two ticks; the limit is MAX_LIVE_DELAY_SLOTS = {MAX_LIVE_DELAY_SLOTS:,}: set a "
         "longer delay in the scenario before the trial starts",
     )

@@ -133,8 +133,34 @@ class Energy(BaseModel):
     """S at t = 0: passivity is S_rob + S_ch - S0 <= W."""
 
 
+class Links(BaseModel):
+    """Each edge's energy balance over its link (``Channel.link_state()``): arrays of shape
+    (E, 2), edges in the order of ``graph.edges``, column 0 the direction side i receives,
+    column 1 the one side j receives; energies after the paper's 1/m, as S."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    active: bool
+    """Whether the channel's link layer is on (off: every number is 0)."""
+    observer: list[Point]
+    """W_h, the passivity observer: energy sent to the direction minus energy given out."""
+    emitted: list[Point]
+    """Energy the sender emitted on the direction so far."""
+    given: list[Point]
+    """Energy the receiver gave out so far."""
+    lost: list[tuple[int, int]]
+    """Messages lost so far."""
+    actions: list[tuple[int, int]]
+    """Ticks the passivity controller acted (``channel.tdpa``)."""
+    broken: list[bool]
+    """Per edge: an observer is below -1e-9 (a ``passivity`` event), until both are >= 0."""
+    dissipated: float
+    """D, the energy the links removed so far."""
+
+
 class Frame(_Message):
-    """One display frame: the newest tick when the frame left."""
+    """One display frame: the newest tick when the frame left (for the participant under a
+    display link: the tick it is shown, ``Simulation.shown_tick``)."""
 
     type: Literal["frame"] = "frame"
     t: float
@@ -161,6 +187,8 @@ class Frame(_Message):
     """The measures so far (observers only)."""
     overruns: int | None = None
     """Ticks that started more than one period late so far (observers only)."""
+    links: Links | None = None
+    """Each edge's energy balance (observers only, ``LINKS_RATE`` times a second)."""
 
 
 class Status(_Message):

@@ -38,6 +38,7 @@ from typing import Literal, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from server.shown import ShownRing
 from server.simulation import Simulation
 
 FloatArray = NDArray[np.float64]
@@ -65,12 +66,14 @@ Check = Callable[[], "str | None"]
 
 @dataclass(frozen=True, slots=True)
 class Latest:
-    """The newest tick: its index, its sample row (``sim.layout``, never written again)
-    and the seq of the participant command applied."""
+    """The newest tick: its index, its sample row (``sim.layout``, never written again),
+    the seq of the participant command applied and, under a display link, the tick the
+    participant is shown (``Simulation.shown_tick``; None: this one)."""
 
     k: int
     row: FloatArray
     seq: int
+    shown: int | None = None
 
 
 @dataclass(frozen=True)
@@ -124,6 +127,9 @@ class Runner:
     on_check : callable (reason, t), optional
         Called in the runner's thread, outside ``lock``, when ``check`` paused the runner,
         with the reason and the trial time it paused at (s); it must not block.
+    shown : ShownRing, optional
+        Where every tick's row goes too, for the participant's frame under a display link
+        (``server.shown``); swapped only under ``lock``.
     """
 
     def __init__(
@@ -136,8 +142,10 @@ class Runner:
         realtime: bool = True,
         check: Check | None = None,
         on_check: Callable[[str, float], None] | None = None,
+        shown: ShownRing | None = None,
     ) -> None:
         self.sim = sim
+        self.shown = shown
         self.ticks = ticks
         self.dt = sim.dt
         self._input = input
@@ -300,8 +308,13 @@ class Runner:
                         self.overruns += 1
                     row = buf[i]
                     uh_x, uh_y, seq = inp(sim.k * dt, sim.z_view)
-                    step((uh_x, uh_y), row)
-                    self.latest = Latest(sim.k - 1, row, seq)
+                    step((uh_x, uh_y), row)  # the command as sent (the command link is in it)
+                    shown = self.shown
+                    if shown is None:
+                        self.latest = Latest(sim.k - 1, row, seq)
+                    else:
+                        shown.put(sim.k - 1, row)
+                        self.latest = Latest(sim.k - 1, row, seq, sim.shown_tick)
                     i += 1
                     done = sim.k >= self.ticks
                     if check is not None and not done:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from server import links
 from server.channel import Channel
 from server.export import columns
 from server.network import Network
@@ -256,3 +257,26 @@ class Simulation:
         self._zxy = z.tolist()
         self.k += 1
         return Sample(row, rl)
+
+    # -- live changes ----------------------------------------------------------------------
+
+    def apply_links(self, scenario: Scenario) -> None:
+        """Apply a live change of any link key (``[channel]`` and ``[display]``, docs/links.md)
+        from ``scenario``, validated (``server.params``), between two ticks.
+
+        The one place a live link change lands. A channel whose link layer is off before and
+        after only changes its constant delays (``Channel.retime``: today's path, today's
+        numbers); otherwise the channel's links are rebuilt (``Channel.set_links``), keeping
+        the messages in flight. The human links (display, commands) are set when
+        ``[display]`` changed. Each part builds the new state beside the old one and swaps it
+        in whole, so a failure leaves that part as it was.
+        """
+        old = self.scenario
+        if scenario.channel != old.channel:
+            if links.active(old.channel) or links.active(scenario.channel):
+                self.channel.set_links(scenario)
+            else:
+                self.channel.retime(np.array(scenario.per_edge(scenario.channel.delay)))
+        if scenario.display != old.display:
+            self.set_human_links(scenario)
+        self.scenario = scenario

@@ -42,11 +42,13 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal
 
-from server import protocol
+from server import links, protocol
 from server.broadcast import Broadcaster, Client, Frames
+from server.channel import LinkState
 from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.errors import Conflict
+from server.linkwatch import LinkWatch
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, with_operator
 from server.params import Plan, plan
@@ -56,6 +58,7 @@ from server.recorder import FloatArray, Recorder, TrialRecord
 from server.runner import EndReason, Runner
 from server.scenario import Driver as DriverTable
 from server.scenario import Scenario
+from server.shown import ShownRing
 from server.simulation import Simulation
 from server.summary import measure
 
@@ -128,12 +131,14 @@ class LiveTrial:
         self.connecting = False
         self.closing = False
         self.watch: RobotWatch | None = None
+        self.watch_links = LinkWatch(scenario.edge_list())
         self.runner = self._make_runner(sim)
         self.broadcaster = Broadcaster(
-            Frames(scenario, sim.s0),
+            self._frames(scenario, sim),
             latest=lambda: self.runner.latest,
             extras=lambda: (self.metrics_now, self.runner.overruns),
             rate=scenario.display.rate,
+            links=self._links,
         )
         self.finished_task: asyncio.Task[None] | None = None
         self.broadcaster.start()
@@ -150,7 +155,16 @@ class LiveTrial:
             on_end=self._on_end,
             check=None if robots is None else robots.tick_check,
             on_check=None if self.watch is None else self.watch.checked,
+            shown=ShownRing(sim.layout.width, display_lag(self.current), sim.dt),
         )
+
+    def _frames(self, scenario: Scenario, sim: Simulation) -> Frames:
+        # The ring is looked up at each frame: a live display change swaps it.
+        return Frames(scenario, sim.s0, sim.layout, shown=lambda k: self._shown_row(k))
+
+    def _shown_row(self, k: int) -> FloatArray | None:
+        ring = self.runner.shown
+        return None if ring is None else ring.get(k)
 
     @property
     def t(self) -> float:
@@ -299,7 +313,7 @@ class LiveTrial:
         self.sim = sim = robots.simulation()
         old.plant.close()
         self.runner = self._make_runner(sim, robots)
-        self.broadcaster.reset(Frames(robots.scenario, sim.s0))
+        self.broadcaster.reset(self._frames(robots.scenario, sim))
         data = ready_event(robots)
         if robots.mode == "closed":
             resolved = robots.scenario.resolved().model_dump(mode="json")
@@ -418,13 +432,15 @@ class LiveTrial:
         if planned.base is not self.current:
             planned = plan(self.current, planned.values())
         t = self.runner.t
-        delays = planned.delays
-        if delays is not None:
+        if planned.links:
+            runner, changed = self.runner, planned.scenario
 
-            def retime(sim: Simulation, d: FloatArray = delays) -> None:
-                sim.channel.retime(d)  # builds the new lines, then swaps: all or nothing
+            def relink(sim: Simulation) -> None:
+                sim.apply_links(changed)  # builds the new links, then swaps: all or nothing
+                if runner.shown is not None:
+                    runner.shown = runner.shown.resized(display_lag(changed), sim.dt)
 
-            _, t = self.runner.apply(retime)
+            _, t = self.runner.apply(relink)
         self.current = s = planned.scenario
         self.gain, self.vmax = s.operator.gain, s.operator.vmax
         if isinstance(self.model, Proportional):
@@ -435,6 +451,28 @@ class LiveTrial:
             self.recorder.event(self.id, t, "param", data)
             applied.append({**data, "t": t})
         return applied
+
+    # -- links (event loop) ------------------------------------------------------------------
+
+    def _links(self) -> dict[str, Any] | None:
+        """The links block of the observers' frames (``protocol.Links``), and the passivity
+        events since the last look (stored at once); at ``LINKS_RATE`` by the broadcaster."""
+        if self.runner.error is not None:
+            return None
+        (state, active, dissipated, m), t = self.runner.apply(_link_state)
+        events = self.watch_links.update(state.observer / m, state.observer_min / m, t)
+        for e in events:
+            self.recorder.event(self.id, e.t, e.kind, e.data())
+        return {
+            "active": active,
+            "observer": state.observer / m,
+            "emitted": state.emitted / m,
+            "given": state.given / m,
+            "lost": state.lost,
+            "actions": state.actions,
+            "broken": self.watch_links.broken.tolist(),
+            "dissipated": dissipated / m,
+        }
 
     # -- views -------------------------------------------------------------------------------
 
@@ -490,3 +528,14 @@ class LiveTrial:
             msg["scenario"] = self.record.scenario_name
             msg["columns"] = self.sim.layout.columns()
         return msg
+
+
+def display_lag(s: Scenario) -> int:
+    """The longest delay of the participant's display link, in ticks (0 without one)."""
+    return links.LinkSpec.for_display(s).max_ticks if links.human_active(s.display) else 0
+
+
+def _link_state(sim: Simulation) -> tuple[LinkState, bool, float, float]:
+    """Between two ticks: the channel's link state, whether its layer is on, D and m."""
+    ch = sim.channel
+    return ch.link_state(), ch.links_active, ch.dissipated, float(sim.network.m)

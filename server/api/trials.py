@@ -15,6 +15,7 @@ from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
 from server.drivers.session import DriverUnavailable, describe
 from server.errors import Conflict, NotFound, Unavailable
+from server.params import link_values
 from server.protocol import State
 from server.recorder import COMMANDS_OFFSET_MAX, COMMANDS_PAGE_MAX, TrialRecord
 from server.scenario import Driver as DriverTable
@@ -61,6 +62,7 @@ class TrialCreate(BaseModel):
 
 
 _PARAMS_EXAMPLE = {"channel.delay": 1.0, "operator.gain": 0.8}
+_LINKS_EXAMPLE = {"channel.loss": 0.2, "channel.loss_burst": 3, "channel.policy": "hold"}
 
 
 def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -> dict[str, Any]:
@@ -96,6 +98,7 @@ def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -
             timing=live.runner.timing().as_dict(),
             metrics=live.metrics_now,
             params={
+                **link_values(live.current),
                 "channel.delay": _plain(live.sim.channel.edge_ticks * live.sim.dt),
                 "operator.gain": live.gain,
                 "operator.vmax": live.vmax,
@@ -281,16 +284,25 @@ async def set_params(
     server: ServerDep,
     changes: Annotated[
         dict[str, Any],
-        Body(openapi_examples={"delay and gain": {"value": _PARAMS_EXAMPLE}}),
+        Body(
+            openapi_examples={
+                "delay and gain": {"value": _PARAMS_EXAMPLE},
+                "a lossy link": {"value": _LINKS_EXAMPLE},
+            }
+        ),
     ],
 ) -> dict[str, Any]:
-    """Change ``channel.delay`` (s, one number or one per edge), ``operator.gain`` (1/s,
-    the operator model's K) or ``operator.vmax`` (m/s, the limit of commands and models)
-    now. The changed scenario is validated as a scenario file would be: a value the file
-    refuses is a 422 with the file's message for each bad field, and nothing changes; a
-    delay whose lines would not be rebuilt between two ticks is a 422 naming
-    ``MAX_LIVE_DELAY_SLOTS``. Each change is recorded as a ``param`` event at its trial
-    time."""
+    """Change now every link key of ``[channel]`` (``delay`` and ``delay_model``,
+    ``delay_min``, ``delay_max``, ``delay_walk``, ``delay_period``, ``delay_steps``,
+    ``trace`` as inline rows, ``jitter``, ``loss``, ``loss_burst``, ``send_every``,
+    ``policy``, ``scaling``, ``tdpa``: one value or one per edge) and of ``[display]``
+    (``delay``, ``jitter``, ``loss``, ``command_delay``, ``command_jitter``,
+    ``command_loss``), ``operator.gain`` (1/s, the operator model's K) or ``operator.vmax``
+    (m/s, the limit of commands and models), as dotted keys. The changed scenario is
+    validated as a scenario file would be: a value the file refuses is a 422 with the
+    file's message for each bad field, and nothing changes; a link whose lines would not be
+    rebuilt between two ticks is a 422 naming ``MAX_LIVE_DELAY_SLOTS``. Each change is
+    recorded as a ``param`` event at its trial time."""
     live = _live(server, trial)
     # Planned in a worker thread (validating a large scenario takes a while), applied here.
     planned = await asyncio.to_thread(live.plan_params, changes)

@@ -7,6 +7,7 @@
 import { Api, ApiError } from "./api.js";
 import { ScenarioEditor } from "./editor.js";
 import { FieldView, Trail } from "./field.js";
+import { LinksPanel } from "./links.js";
 import { StripChart } from "./plot.js";
 import { TrialSocket, socketUrl } from "./protocol.js";
 
@@ -120,6 +121,9 @@ class ExperimenterApp {
     this.figureUrls = [];
     this.figuresFor = null; // "id:state:compare" the figures shown were drawn for
     this.rows = new Map(); // id -> table row
+    this.links = new LinksPanel($("links-panel"), (changes) =>
+      this.api.post(`/api/trials/${this.selected}/params`, changes),
+    );
   }
 
   start() {
@@ -480,6 +484,7 @@ class ExperimenterApp {
       this.hello = null;
       this.liveMetrics = null;
       this.figuresFor = null;
+      this.links.clear();
       $("trial-id").textContent = id;
       for (const [rid, row] of this.rows) row.classList.toggle("selected", rid === id);
       if (this.observer) this.openLive(id);
@@ -502,6 +507,7 @@ class ExperimenterApp {
     $("act-resume").disabled = state !== "paused";
     $("act-stop").disabled = !LIVE_STATES.has(state);
     $("act-estop").disabled = !(state === "running" || state === "paused");
+    this.links.setTrial(view, LIVE_STATES.has(state));
     const params = view.params;
     for (const [id, key] of [["p-delay", "channel.delay"], ["p-gain", "operator.gain"]]) {
       const input = $(id);
@@ -616,6 +622,7 @@ class ExperimenterApp {
       showTolerance: true,
     });
     this.trail.reset(m.trail ?? [], m.t);
+    this.links.setGraph(m.graph);
     this.dirty = true;
   }
 
@@ -635,6 +642,7 @@ class ExperimenterApp {
       this.plots.energy.push(m.t, [e.S_rob + e.S_ch - e.S0, e.W]);
     }
     if (m.metrics) this.liveMetrics = m.metrics;
+    if (m.links) this.links.update(m.links);
     this.dirty = true;
   }
 
@@ -660,7 +668,9 @@ class ExperimenterApp {
       z: f?.z ?? null,
       trail: this.trail.points,
       arrow: null,
-      robots: f?.eta && r ? { eta: f.eta, q: f.q, radius: r.radius, accessible: r.accessible } : null,
+      robots: f?.eta && r
+        ? { eta: f.eta, q: f.q, radius: r.radius, accessible: r.accessible, broken: this.links.broken }
+        : null,
       edges: this.hello.graph,
     });
     if (f) $("trial-info").dataset.t = f.t.toFixed(2);

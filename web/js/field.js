@@ -14,6 +14,7 @@ export const COLOURS = Object.freeze({
   accessible: "#c3c8cf",
   edge: "#9fb3c8",
   arrow: "#1f4fd1",
+  broken: "#d62728",
 });
 
 /**
@@ -249,6 +250,20 @@ export class FieldView {
         ctx.lineTo(bx, by);
       }
       ctx.stroke();
+      // Edges whose link broke passivity (the console's links panel): thick and red.
+      if (robots.broken?.some(Boolean)) {
+        ctx.strokeStyle = COLOURS.broken;
+        ctx.lineWidth = 3;
+        ctx.beginPath();
+        edges.forEach(([i, j], h) => {
+          if (!robots.broken[h]) return;
+          const [ax, ay] = this.toPixel(eta[i - 1]);
+          const [bx, by] = this.toPixel(eta[j - 1]);
+          ctx.moveTo(ax, ay);
+          ctx.lineTo(bx, by);
+        });
+        ctx.stroke();
+      }
     }
     const r = Math.max(3, radius * this.scale);
     ctx.font = `${Math.max(9, Math.min(13, r))}px system-ui, sans-serif`;
