@@ -40,11 +40,10 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from server import links, protocol
 from server.broadcast import Broadcaster, Client, Frames
-from server.channel import LinkState
 from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.errors import Conflict
@@ -61,6 +60,9 @@ from server.scenario import Scenario
 from server.shown import ShownRing
 from server.simulation import Simulation
 from server.summary import measure
+
+if TYPE_CHECKING:
+    from server.channel import LinkState
 
 Control = Literal["human", "model", "zero"]
 log = logging.getLogger(__name__)

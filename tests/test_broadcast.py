@@ -13,8 +13,11 @@ import pytest
 
 from server import broadcast, protocol
 from server.broadcast import TRAIL_POINTS, TRAIL_SPACING, Broadcaster, Client, Frames, Trail
+from server.linkwatch import LINKS_RATE
+from server.rows import RowLayout
 from server.runner import Latest
 from server.scenario import Scenario
+from server.shown import ShownRing
 from server.simulation import Simulation
 from tests.servers import FAST
 
@@ -220,10 +223,15 @@ class Counting(Frames):
         return super().participant(latest, ts)
 
     def observer(
-        self, latest: Latest, ts: float, metrics: dict[str, Any] | None, overruns: int
+        self,
+        latest: Latest,
+        ts: float,
+        metrics: dict[str, Any] | None,
+        overruns: int,
+        links: dict[str, Any] | None = None,
     ) -> dict[str, Any]:
         self.built.append("observer")
-        return super().observer(latest, ts, metrics, overruns)
+        return super().observer(latest, ts, metrics, overruns, links)
 
 
 class Slot(Client):
@@ -383,3 +391,111 @@ def test_frames_leave_on_display_deadlines_and_never_burst(monkeypatch: pytest.M
     # 8 goes at once, 10 ms late (less than a period), and 9 keeps its deadline.
     assert published == [0.02, 0.04, 0.06, 0.08, 0.10, 0.15, 0.17, 0.20, 0.21]
     assert sleeps == [0.02, 0.02, 0.005, 0.02, 0.02, 0.02, 0.01]
+
+
+# -- the participant's display link and the observers' links block ----------------------------
+
+
+def rows_of(layout: RowLayout, ticks: int, dt: float) -> np.ndarray:
+    """Rows whose every column says its tick (t = k dt, the rest k + column / 100), with
+    zshown of tick k = z of tick k - 3 (what a 3-tick display link shows)."""
+    rows = np.empty((ticks, layout.width))
+    for k in range(ticks):
+        rows[k] = k + np.arange(layout.width) / 100
+        rows[k, layout.t] = k * dt
+    assert layout.zshown is not None
+    for k in range(ticks):
+        rows[k, layout.zshown] = rows[max(0, k - 3), layout.z]
+    return rows
+
+
+def test_a_delayed_participant_frame_is_the_shown_ticks_state() -> None:
+    s = scenario(robots=True)
+    layout = RowLayout(6, ("D", "zshown"))
+    rows = rows_of(layout, 12, s.sim.dt)
+    ring = ShownRing(layout.width, lag=3, dt=s.sim.dt)
+    for k in range(12):
+        ring.put(k, rows[k])
+    frames = Frames(s, 0.0, layout, shown=ring.get)
+    msg = frames.participant(Latest(11, rows[11], 5, shown=8), 2.0)
+    assert (msg["t"], msg["k"], msg["seq"], msg["ts"]) == (8 * s.sim.dt, 8, 5, 2.0)
+    np.testing.assert_array_equal(msg["z"], rows[8, layout.z])
+    np.testing.assert_array_equal(msg["u"], rows[8, layout.u_h])
+    np.testing.assert_array_equal(msg["q"], layout.positions(rows[8]))
+    assert protocol.parse_server(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
+    # Observers see the newest tick.
+    seen = frames.observer(Latest(11, rows[11], 5, shown=8), 2.0, None, 0)
+    assert seen["k"] == 11 and seen["t"] == 11 * s.sim.dt
+
+
+def test_a_shown_tick_older_than_the_ring_falls_back_to_zshown_without_robots() -> None:
+    s = scenario(robots=True)
+    layout = RowLayout(6, ("D", "zshown"))
+    rows = rows_of(layout, 12, s.sim.dt)
+    frames = Frames(s, 0.0, layout, shown=lambda k: None)
+    msg = frames.participant(Latest(11, rows[11], 5, shown=8), 2.0)
+    assert (msg["t"], msg["k"]) == (8 * s.sim.dt, 8)
+    np.testing.assert_array_equal(msg["z"], rows[8, layout.z])  # the row's zshown
+    assert "q" not in msg and "eta" not in msg
+    # No display link (shown None or the tick itself): the newest tick, as before.
+    for shown in (None, 11):
+        plain = frames.participant(Latest(11, rows[11], 5, shown=shown), 2.0)
+        assert plain["k"] == 11
+        np.testing.assert_array_equal(plain["z"], rows[11, layout.z])
+
+
+LINKS_BLOCK = {
+    "active": True,
+    "observer": np.array([[0.1, -0.2], [0.0, 0.3]]),
+    "emitted": np.array([[1.0, 2.0], [3.0, 4.0]]),
+    "given": np.array([[0.9, 2.2], [3.0, 3.7]]),
+    "lost": np.array([[1, 2], [0, 0]]),
+    "actions": np.array([[0, 0], [0, 0]]),
+    "broken": [True, False],
+    "dissipated": 0.5,
+}
+
+
+def test_an_observer_frame_with_links_is_a_protocol_frame() -> None:
+    s = scenario()
+    msg = Frames(s, 0.0).observer(tick(s), 1.0, None, 0, LINKS_BLOCK)
+    parsed = protocol.parse_server(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
+    assert isinstance(parsed, protocol.Frame) and parsed.links is not None
+    assert parsed.links.observer == [(0.1, -0.2), (0.0, 0.3)]
+    assert parsed.links.broken == [True, False] and parsed.links.lost == [(1, 2), (0, 0)]
+    assert "links" not in Frames(s, 0.0).observer(tick(s), 1.0, None, 0)
+
+
+def test_the_links_are_looked_at_at_links_rate_and_only_observers_get_them() -> None:
+    s = scenario()
+    ticks = iter(range(10_000))
+    looked: list[int] = []
+
+    def links() -> dict[str, Any]:
+        looked.append(1)
+        return LINKS_BLOCK
+
+    def latest() -> Latest:
+        return Latest(next(ticks), tick(s).row, -1)
+
+    async def run() -> tuple[list[str], list[str]]:
+        b = Broadcaster(Frames(s, 0.0), latest, lambda: (None, 0), rate=60.0, links=links)
+        seen: dict[str, list[str]] = {"participant": [], "observer": []}
+        for role in seen:
+            c = Client(role, Socket().send, Socket().close)  # type: ignore[arg-type]
+            c.offer_frame = seen[role].append  # type: ignore[method-assign]
+            b.clients.add(c)
+        for _ in range(60):
+            b.publish()
+        return seen["participant"], seen["observer"]
+
+    part, obs = asyncio.run(run())
+    assert len(looked) == LINKS_RATE  # 60 frames at 60 Hz: a second, every sixth frame
+    assert sum('"links"' in t for t in obs) == len(looked)
+    assert not any('"links"' in t for t in part)
+    # Without clients the links are still looked at (the passivity events are stored).
+    looked.clear()
+    b = Broadcaster(Frames(s, 0.0), latest, lambda: (None, 0), rate=60.0, links=links)
+    for _ in range(12):
+        b.publish()
+    assert len(looked) == 2
