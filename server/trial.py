@@ -134,6 +134,7 @@ class LiveTrial:
         self.closing = False
         self.watch: RobotWatch | None = None
         self.watch_links = LinkWatch(scenario.edge_list())
+        self._links_failed = False
         self.runner = self._make_runner(sim)
         self.broadcaster = Broadcaster(
             self._frames(scenario, sim),
@@ -459,10 +460,16 @@ class LiveTrial:
     def _links(self) -> dict[str, Any] | None:
         """The links block of the observers' frames (``protocol.Links``), and the passivity
         events since the last look (stored at once); at ``LINKS_RATE`` by the broadcaster."""
-        if self.runner.error is not None:
+        if self.runner.error is not None or self._links_failed:
             return None
-        (state, active, dissipated, m), t = self.runner.apply(_link_state)
-        events = self.watch_links.update(state.observer / m, state.observer_min / m, t)
+        try:
+            (state, active, dissipated, m), t = self.runner.apply(_link_state)
+            events = self.watch_links.update(state.observer / m, state.observer_min / m, t)
+        except Exception:
+            # The frames go on without the block (the broadcaster must not die of it).
+            self._links_failed = True
+            log.exception("trial %s: reading the links failed; the console gets none", self.id)
+            return None
         for e in events:
             self.recorder.event(self.id, e.t, e.kind, e.data())
         return {
