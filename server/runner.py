@@ -308,13 +308,16 @@ class Runner:
                         self.overruns += 1
                     row = buf[i]
                     uh_x, uh_y, seq = inp(sim.k * dt, sim.z_view)
-                    step((uh_x, uh_y), row)  # the command as sent (the command link is in it)
                     shown = self.shown
                     if shown is None:
+                        step((uh_x, uh_y), row)  # the command as sent (the command link is in it)
                         self.latest = Latest(sim.k - 1, row, seq)
                     else:
+                        # The tick shown at this row's tick (as its zshown), read before the step.
+                        seen = sim.shown_tick
+                        step((uh_x, uh_y), row)
                         shown.put(sim.k - 1, row)
-                        self.latest = Latest(sim.k - 1, row, seq, sim.shown_tick)
+                        self.latest = Latest(sim.k - 1, row, seq, seen)
                     i += 1
                     done = sim.k >= self.ticks
                     if check is not None and not done:
