@@ -14,7 +14,7 @@ import pytest
 import tomli_w
 
 from server import scenario as scenario_mod
-from server.params import MAX_LIVE_DELAY_SLOTS, plan
+from server.params import MAX_LIVE_DELAY_SLOTS, PARAMS, plan
 from server.scenario import Scenario, ScenarioError
 from tests.servers import FAST, Live, Process, process_server, recv
 
@@ -200,9 +200,9 @@ def test_an_unknown_key_is_named_with_its_value_and_every_live_parameter() -> No
     assert [p.field for p in exc.value.problems] == ["graph.a", "operator.gain"]
     unknown = exc.value.problems[0]
     assert unknown.value == 3
-    assert unknown.message == (
-        "not a live parameter; allowed: channel.delay, operator.gain, operator.vmax"
-    )
+    assert unknown.message == f"not a live parameter; allowed: {', '.join(PARAMS)}"
+    assert unknown.message.startswith("not a live parameter; allowed: channel.delay, ")
+    assert unknown.message.endswith(", display.command_loss, operator.gain, operator.vmax")
 
 
 def small(count: int, **channel: Any) -> Scenario:
