@@ -321,3 +321,69 @@ def test_a_single_robot_without_edges_follows_the_operator() -> None:
     rows = headless.run(s, duration=0.5).rows
     assert_rows_equal(rows, reference.run_rows(s, len(rows)), 1)
     assert rows[-1, 5] < 1.0 and rows[-1, 6] < 1.0  # toward q_r = (0.55, 0.6)
+
+
+# -- live link changes (Simulation.apply_links) ------------------------------------------------
+
+
+def _fast(**channel: object) -> Scenario:
+    return Scenario.parse(
+        {
+            "sim": {"plant": "kinematic", "dt": 0.01, "duration": 10.0},
+            "graph": {"a": 2.0, "b": 1.0},
+            "channel": {"delay": 0.2, **channel},
+        }
+    )
+
+
+def _changed(s: Scenario, **channel: object) -> Scenario:
+    return Scenario.parse({**s.model_dump(), "channel": {**s.channel.model_dump(), **channel}})
+
+
+def test_apply_links_without_the_layer_is_a_retime_with_todays_numbers() -> None:
+    s = _fast()
+    a, b = Simulation(s), Simulation(s)
+    for _ in range(30):
+        a.step((0.1, 0.0))
+        b.step((0.1, 0.0))
+    new = _changed(s, delay=0.5)
+    a.apply_links(new)
+    b.channel.retime(np.full(6, 0.5))
+    assert not a.channel.links_active and a.scenario is new
+    for _ in range(80):
+        np.testing.assert_array_equal(a.step((0.1, 0.0)).row, b.step((0.1, 0.0)).row)
+
+
+def test_apply_links_switches_the_layer_on_and_keeps_it_on() -> None:
+    s = _fast()
+    sim = Simulation(s)
+    for _ in range(30):
+        sim.step((0.1, 0.0))
+    lossy = _changed(s, loss=0.3, policy="hold")
+    sim.apply_links(lossy)
+    assert sim.channel.links_active
+    for _ in range(300):
+        sim.step((0.1, 0.0))
+    lost = sim.channel.link_state().lost
+    assert lost.sum() > 0  # messages sent after the change are lost at 30 %
+    # Back to a lossless constant delay: the layer stays on (what is in flight stays), and
+    # a later delay change goes through it, not through retime (which would refuse).
+    calm = _changed(lossy, loss=0.0)
+    sim.apply_links(calm)
+    sim.apply_links(_changed(calm, delay=0.4))
+    assert sim.channel.links_active
+    before = sim.channel.link_state().lost.sum()
+    for _ in range(200):
+        sim.step((0.1, 0.0))
+    assert sim.channel.link_state().lost.sum() == before
+
+
+def test_apply_links_leaves_an_unchanged_channel_alone() -> None:
+    s = _fast(loss=0.2)
+    sim = Simulation(s)
+    for _ in range(10):
+        sim.step()
+    rx = sim.channel._rx
+    same = Scenario.parse(s.model_dump())
+    sim.apply_links(same)
+    assert sim.channel._rx is rx and sim.scenario is same
