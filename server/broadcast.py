@@ -121,7 +121,7 @@ class Frames:
     s0 : float
         The storage S[0], sent with the energy terms.
     layout : RowLayout, optional
-        The rows' layout (``Simulation.layout``); ``RowLayout(n)`` by default.
+        The rows' layout (``Simulation.layout``); by default ``RowLayout.for_scenario``.
     shown : callable (k) -> row or None, optional
         The row of an earlier tick k (``ShownRing.get``), for the participant's frame under a
         display link; None when it is no longer held.
@@ -135,7 +135,7 @@ class Frames:
         shown: Callable[[int], FloatArray | None] | None = None,
     ) -> None:
         self.n = n = scenario.robots.count
-        self.layout = RowLayout(n) if layout is None else layout
+        self.layout = RowLayout.for_scenario(scenario) if layout is None else layout
         self.offsets = np.array(scenario.offset_list(), dtype=np.float64).reshape(n, 2)
         self.display = scenario.display
         self.s0 = s0
