@@ -151,7 +151,7 @@ def plan(current: Scenario, changes: Mapping[str, Any]) -> Plan:
 
 def link_values(s: Scenario) -> dict[str, Any]:
     """Every link key's value in ``s`` as shown to clients (None: not set)."""
-    data = s.model_dump(mode="json")
+    data = s.model_dump()  # python mode: JSON mode leaves defaulted link keys out
     out = {}
     for key in (*CHANNEL_LINKS, *DISPLAY_LINKS):
         table, name = key.split(".")

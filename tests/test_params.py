@@ -347,3 +347,114 @@ def test_a_negative_live_delay_is_refused_and_nothing_changes(
     assert view["params"]["operator.gain"] == 1.0 and view["params"]["channel.delay"] == 0.1
     assert not [e for e in live.events(trial["id"]) if e["kind"] == "param"]
     live.act(trial["id"], "stop")
+
+
+# -- every link key, live (issue 11) -----------------------------------------------------------
+
+
+def links_frames(live: Live, trial: dict[str, Any], count: int) -> list[dict[str, Any]]:
+    """``count`` experimenter frames that carry the links block (10 a second)."""
+    out: list[dict[str, Any]] = []
+    with live.ws(trial, role="experimenter") as ws:
+        recv(ws, "hello")
+        while len(out) < count:
+            frame = recv(ws, "frame")
+            if "links" in frame:
+                out.append(frame)
+    return out
+
+
+def test_a_live_loss_and_policy_change_is_applied_and_evented(
+    served: tuple[Live, Process],
+) -> None:
+    live, _ = served
+    trial = running(live)
+    tid = trial["id"]
+    (before,) = links_frames(live, trial, 1)
+    assert before["links"]["active"] is False and before["links"]["broken"] == [False] * 6
+    change = {"channel.loss": 0.3, "channel.loss_burst": 2, "channel.policy": "passive-hold"}
+    r = live.http.post(f"/api/trials/{tid}/params", json=change)
+    assert r.status_code == 200, r.text
+    applied = r.json()["applied"]
+    assert [(a["field"], a["value"], a["previous"]) for a in applied] == [
+        ("channel.loss", 0.3, 0.0),
+        ("channel.loss_burst", 2, 1.0),
+        ("channel.policy", "passive-hold", "zero"),
+    ]
+    assert len({a["t"] for a in applied}) == 1 and applied[0]["t"] > 0
+    params = live.trial(tid)["params"]
+    assert (params["channel.loss"], params["channel.loss_burst"]) == (0.3, 2.0)
+    assert params["channel.policy"] == "passive-hold"
+    events = [e for e in live.events(tid) if e["kind"] == "param"]
+    assert [e["field"] for e in events] == list(change)
+    assert all(e["t"] == applied[0]["t"] for e in events)
+    # The channel runs the link layer now: messages are lost, counted per edge.
+    frames = links_frames(live, trial, 8)
+    last = frames[-1]["links"]
+    assert last["active"] is True and sum(map(sum, last["lost"])) > 0, last
+    assert len(last["observer"]) == 6 and all(len(p) == 2 for p in last["observer"])
+    assert not any(last["broken"]), last  # passive-hold keeps every edge passive
+    live.act(tid, "stop")
+
+
+#: Link values a live change refuses, and the key each error names.
+BAD_LINKS = [
+    ({"channel.loss": 1.0}, "channel.loss"),
+    ({"channel.policy": "magic"}, "channel.policy"),
+    ({"channel.trace": "delays.csv"}, "channel.trace"),
+    ({"channel.jitter": -0.1}, "channel.jitter"),
+    ({"display.delay": -1.0}, "display.delay"),
+    ({"channel.delay_model": "uniform"}, "channel.delay_min"),  # needs its bounds
+]
+
+
+def test_a_bad_link_value_is_422_naming_the_key_and_the_trial_runs_on(
+    served: tuple[Live, Process],
+) -> None:
+    live, proc = served
+    trial = running(live)
+    tid = trial["id"]
+    for change, key in BAD_LINKS:
+        r = live.http.post(f"/api/trials/{tid}/params", json=change)
+        assert r.status_code == 422, (change, r.text)
+        fields = [p["field"] for p in r.json()["detail"]]
+        assert key in fields, (change, r.json())
+    assert not [e for e in live.events(tid) if e["kind"] == "param"]
+    view = still_running(live, trial)
+    assert view["params"]["channel.loss"] == 0.0 and view["params"]["channel.policy"] == "zero"
+    assert "Traceback" not in proc.output()
+    live.act(tid, "stop")
+
+
+def test_a_lossy_link_under_hold_gives_a_passivity_event(served: tuple[Live, Process]) -> None:
+    live, _ = served
+    trial = running(live, channel={"loss": 0.2, "loss_burst": 3, "policy": "hold"})
+    tid = trial["id"]
+    end = time.monotonic() + 20
+    while True:
+        found = [e for e in live.events(tid) if e["kind"] == "passivity"]
+        if found:
+            break
+        assert time.monotonic() < end, "no passivity event in 20 s of a lossy hold"
+        time.sleep(0.1)
+    event = found[0]  # {wall, kind, **data}: the data is {"edge", "observer", "t"}
+    assert set(event) == {"wall", "kind", "edge", "observer", "t"}
+    assert event["observer"] < -1e-9 and event["t"] > 0
+    i, j = map(int, event["edge"].split("-"))
+    assert (i, j) in [(1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (1, 6)]
+    # Once per crossing: an edge's passivity and restored events alternate.
+    events = live.events(tid)
+    for edge in {e["edge"] for e in events if e["kind"].startswith("passivity")}:
+        kinds = [
+            e["kind"] for e in events if e["kind"].startswith("passivity") and e["edge"] == edge
+        ]
+        assert kinds[::2] == ["passivity"] * len(kinds[::2]), kinds
+        assert kinds[1::2] == ["passivity-restored"] * len(kinds[1::2]), kinds
+    # The console sees it: some edge flagged broken in the links block, its observer < 0.
+    flagged = [f for f in links_frames(live, trial, 10) if any(f["links"]["broken"])]
+    assert flagged, "no frame flagged a broken edge"
+    links = flagged[-1]["links"]
+    for h, bad in enumerate(links["broken"]):
+        if bad:
+            assert min(links["observer"][h]) < 0, links
+    live.act(tid, "stop")
