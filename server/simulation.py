@@ -385,10 +385,11 @@ class Simulation:
 
         The one place a live link change lands. A channel whose link layer is off before and
         after only changes its constant delays (``Channel.retime``: today's path, today's
-        numbers); otherwise the channel's links are rebuilt (``Channel.set_links``, a schedule
-        from the current tick), keeping the messages in flight. The human links (display, commands) are set when
-        ``[display]`` changed. Each part builds the new state beside the old one and swaps it
-        in whole, so a failure leaves that part as it was.
+        numbers); otherwise the channel's links are rebuilt (``Channel.set_links``, a
+        schedule from the current tick), keeping the messages in flight. The human links
+        (display, commands) are set when ``[display]`` changed. Each part builds the new
+        state beside the old one and swaps it in whole, so a failure leaves that part as it
+        was.
         """
         old = self.scenario
         if scenario.channel != old.channel:
