@@ -77,7 +77,7 @@ class ShownRing:
         slot = k % self.depth
         if self._ticks[slot] != k:
             return None
-        row = self._rows[slot].copy()
+        row: FloatArray = self._rows[slot].copy()
         if self._ticks[slot] != k:  # overwritten while copying
             return None
         return row
