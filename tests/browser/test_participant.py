@@ -10,9 +10,10 @@ import math
 import time
 from typing import Any
 
-from playwright.sync_api import Page, WebSocket
+import numpy as np
+from playwright.sync_api import BrowserContext, Page, WebSocket
 
-from tests.browser.conftest import VIEWPORT, Server
+from tests.browser.conftest import FAST, VIEWPORT, Server
 from tests.browser.support import BLUE, RED, ROBOT, count_near, field_pixel, near, pixel
 
 #: The paper's field, q_r and start (scenarios/paper-delay.toml), and the page's margin.
@@ -216,3 +217,56 @@ def test_an_idle_page_keeps_the_heartbeat(server: Server, page: Page) -> None:
     kinds = [e["kind"] for e in server.http.get(f"/api/trials/{trial['id']}/events").json()]
     assert "disconnect" not in kinds, kinds
     server.act(trial["id"], "stop")
+
+
+def test_frames_arrive_late_by_the_display_delay(
+    server: Server, page: Page, context: BrowserContext
+) -> None:
+    """Under ``display.delay`` the participant's page gets (and draws) the state of a tick
+    that is late by the delay: each participant frame's trial time, against the server's
+    current tick when it left (the observers' frames, which always carry the newest tick,
+    interpolated at the frame's send time), is late by the delay to within a tick plus a
+    frame period."""
+    delay, dt, rate = 0.5, 0.01, 60.0  # paper-delay: dt = 0.01 s; display.rate 60 Hz
+    seen: dict[str, list[dict[str, Any]]] = {"participant": [], "observer": []}
+
+    def recorder(role: str) -> Any:
+        def on_ws(ws: WebSocket) -> None:
+            def got(payload: str | bytes) -> None:
+                msg = json.loads(payload)
+                if msg["type"] == "frame":
+                    seen[role].append(msg)
+
+            ws.on("framereceived", got)
+
+        return on_ws
+
+    trial = server.create(overrides={**FAST, "display.delay": delay})
+    watcher = context.new_page()
+    watcher.on("websocket", recorder("observer"))
+    watcher.goto(trial["observer_url"])
+    page.on("websocket", recorder("participant"))
+    page.goto(trial["participant_url"])
+    page.wait_for_function("() => window.hrnParticipant && window.hrnParticipant.hello !== null")
+    server.act(trial["id"], "start")
+    page.wait_for_function(
+        "() => window.hrnParticipant.frame && window.hrnParticipant.frame.t > 1.5"
+    )
+    watcher.wait_for_timeout(300)
+    server.act(trial["id"], "stop")
+    ts = np.array([f["ts"] for f in seen["observer"]])
+    now = np.array([f["t"] for f in seen["observer"]])
+    assert len(ts) > 60 and bool(np.all(np.diff(ts) > 0)), len(ts)
+    late = [
+        float(np.interp(f["ts"], ts, now)) - f["t"]
+        for f in seen["participant"]
+        if ts[0] <= f["ts"] <= ts[-1] and f["t"] > 0.2  # shown tick 0 until a frame arrives
+    ]
+    assert len(late) > 30, len(late)
+    tol = dt + 1 / rate
+    assert all(abs(x - delay) <= tol for x in late), (min(late), max(late))
+    # What the page drew last is such a late frame, never a newer state.
+    drawn = page.evaluate("window.hrnParticipant.frame.t")
+    assert drawn in [f["t"] for f in seen["participant"]]
+    print(f"display delay {delay} s: frames late by {min(late):.3f}..{max(late):.3f} s")
+    watcher.close()
