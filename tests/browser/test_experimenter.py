@@ -375,3 +375,56 @@ def test_a_person_drives_a_trial_to_q_r_and_downloads_its_figures(
         path = tmp_path / f"{name}.png"
         dl.value.save_as(path)
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 20_000
+
+
+def test_the_links_panel_flags_a_broken_edge_and_sets_the_links(server: Server, page: Page) -> None:
+    """A lossy link under ``hold``: the console's links panel turns an edge red (with the
+    server's passivity event), its controls switch the policy live, and a bad value is shown
+    at its control with nothing changed."""
+    lossy = {**FAST, "channel.loss": 0.2, "channel.loss_burst": 3, "channel.policy": "hold"}
+    trial = server.create(operator="proportional:gain=1.0,vmax=0.5", overrides=lossy)
+    tid = trial["id"]
+    console(page, server)
+    server.act(tid, "start")
+    select(page, tid)
+    page.wait_for_selector("#links-table tbody tr[data-edge='1-2']")
+    assert page.locator("#links-table tbody tr").count() == 6
+    page.wait_for_selector("#links-table tr.broken", timeout=20_000)
+    broken = page.locator("#links-table tr.broken th").first.inner_text()
+    assert page.locator("#links-alarm").is_visible()
+    assert broken in page.inner_text("#links-alarm")
+    assert "link layer on" in page.inner_text("#links-state")
+    events = server.http.get(f"/api/trials/{tid}/events").json()
+    assert any(e["kind"] == "passivity" for e in events), events
+    row = page.locator("#links-table tr.broken").first
+    observer = row.locator("td").first.inner_text()  # "w_i / w_j"
+    assert "-" in observer, observer
+    page.screenshot(path=str(server.tmp / "links-panel.png"))
+    # The controls show the live values; a bad one is refused at its control.
+    page.click("#links-controls summary")
+    assert page.input_value("#l-channel-policy") == "hold"
+    assert page.input_value("#l-channel-loss") == "0.2"
+    page.fill("#l-channel-loss", "2")
+    page.click("#links-apply")
+    page.wait_for_function(
+        "() => document.getElementById('l-channel-loss-error').textContent"
+        ".startsWith('channel.loss:')"
+    )
+    assert page.get_attribute("#l-channel-loss", "aria-invalid") == "true"
+    assert server.trial(tid)["params"]["channel.loss"] == 0.2
+    # Policy passive-hold, loss back to 0.2: applied live, one param event each.
+    page.fill("#l-channel-loss", "0.2")
+    page.select_option("#l-channel-policy", "passive-hold")
+    page.click("#links-apply")
+    page.wait_for_function(
+        "() => document.getElementById('links-said').textContent.startsWith('set at t =')"
+    )
+    assert server.trial(tid)["params"]["channel.policy"] == "passive-hold"
+    params = [
+        e for e in server.http.get(f"/api/trials/{tid}/events").json() if e["kind"] == "param"
+    ]
+    assert [(e["field"], e["value"], e["previous"]) for e in params] == [
+        ("channel.policy", "passive-hold", "hold"),  # in the panel's order
+        ("channel.loss", 0.2, 0.2),
+    ]
+    server.act(tid, "stop")
