@@ -38,7 +38,7 @@ def measure(
     """summary.json of a trial from its stored rows, measured in the same chunks as
     ``hrn run`` so that every float sums in the same order and the files are equal, with
     the trial's ``timing`` last. ``layout``: the trial's rows' (``TrialRecord.layout``; an
-    int n for rows without extras). ``links``: the channel's link counters at the end
+    int n for rows without extras); ``links``: the channel's link counters at the end
     (``Simulation.link_summary``; they are not in the rows), None when unknown."""
     layout = layout_of(layout)
     metrics = Metrics(
