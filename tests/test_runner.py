@@ -12,6 +12,7 @@ import pytest
 import server.runner as runner_module
 from server.runner import BATCH_SECONDS, EndReason, Runner
 from server.scenario import Scenario
+from server.shown import ShownRing
 from server.simulation import Simulation, columns
 from tests.servers import FAST
 
@@ -553,3 +554,44 @@ def test_percentiles_of_a_histogram() -> None:
     assert runner_module._percentile(hist, 10, 0.9) == 4 * bin_
     assert runner_module._percentile(hist, 10, 0.91) == 8 * bin_
     assert runner_module._percentile(hist, 10, 1.0) == 8 * bin_
+
+
+def test_the_runner_sends_the_command_and_keeps_the_shown_rows(monkeypatch: Any) -> None:
+    """Under the human links the runner hands each command as sent to ``Simulation.step``
+    (the command link delays it: the rows' u_h is what the robots got, 20 ticks later), and
+    every row goes into the shown ring, ``latest.shown`` naming the tick the participant is
+    shown at the latest row's tick (the display link: 10 ticks back)."""
+    clock = Clock()
+    monkeypatch.setattr(runner_module, "time", clock)
+    display = {"delay": 0.1, "command_delay": 0.2}  # dt = 0.01 s: 10 and 20 ticks
+    sim = Simulation(Scenario.parse({**FAST, "display": display}), live=True)
+    batches: list[FloatArray] = []
+    done = threading.Event()
+    ring = ShownRing(sim.layout.width, lag=10, dt=sim.dt)
+    shown: list[int | None] = []
+
+    def inp(t: float, z: FloatArray) -> tuple[float, float, int]:
+        shown.append(runner.latest.shown)
+        return 0.1, -0.05, sim.k
+
+    runner = Runner(
+        sim, 60, inp, lambda k0, rows: batches.append(rows.copy()), lambda r: done.set(),
+        realtime=False, shown=ring,
+    )  # fmt: skip
+    runner._wake = Wake(clock, runner)  # type: ignore[assignment]
+    runner.start()
+    assert done.wait(10)
+    rows = np.concatenate(batches)
+    rl = sim.layout
+    uh = rows[:, rl.u_h]
+    assert np.all(uh[:20] == 0.0) and np.all(uh[20:] == [0.1, -0.05]), uh[18:22]
+    # The ring holds every row; latest.shown is 10 ticks back once the first frame arrived.
+    for k in (0, 30, 59):
+        got = ring.get(k)
+        assert got is not None
+        np.testing.assert_array_equal(got, rows[k])
+    assert shown[1:12] == [0] * 11  # tick 0's state until the first frame arrives
+    assert shown[40] == 39 - 10, shown[35:45]
+    assert runner.latest.k == 59 and runner.latest.shown == 59 - 10
+    assert rl.zshown is not None
+    np.testing.assert_array_equal(rows[59, rl.zshown], rows[49, rl.z])
