@@ -44,6 +44,8 @@ def test_one_event_per_crossing_and_one_when_restored() -> None:
         ("passivity", "2-3", -2.0, pytest.approx(0.4)),
     ]
     assert watch.broken.tolist() == [False, True]
+    # Plain bools for the frames' ``broken`` (JSON true/false, not 0.0/1.0).
+    assert all(type(b) is bool for b in watch.broken.tolist())
 
 
 def test_rounding_near_zero_breaks_nothing_and_the_band_keeps_the_flag() -> None:
@@ -63,9 +65,9 @@ def test_a_dip_between_two_snapshots_is_caught_through_the_minimum() -> None:
     watch = LinkWatch(EDGES)
     feed(watch, snap((0.1, 0.1), (0.1, 0.1)), 0.0, snap((0, 0), (0, 0)))
     events = watch.update(snap((0.1, 0.2), (0.1, 0.1)), snap((-0.4, 0.0), (0.0, 0.0)), 0.1)
-    assert [(e.kind, e.edge, e.observer) for e in events] == [
-        ("passivity", "1-2", -0.4),
-        ("passivity-restored", "1-2", 0.1),
+    assert [(e.kind, e.edge, e.observer, e.t) for e in events] == [
+        ("passivity", "1-2", -0.4, 0.1),
+        ("passivity-restored", "1-2", 0.1, 0.1),
     ]
     # The same minimum again is no new dip.
     assert watch.update(snap((0.1, 0.2), (0.1, 0.1)), snap((-0.4, 0.0), (0, 0)), 0.2) == []

@@ -74,3 +74,10 @@ def test_resized_keeps_the_newest_rows_that_fit() -> None:
 def test_a_bad_ring_says_what_it_needs(width: int, lag: int, dt: float) -> None:
     with pytest.raises(ValueError, match="width >= 1, lag >= 0 ticks and dt > 0 s"):
         ShownRing(width, lag, dt)
+
+
+def test_a_ring_of_one_float_rows_and_no_lag_works() -> None:
+    ring = ShownRing(1, lag=0, dt=1.0)
+    ring.put(0, np.array([7.0]))
+    got = ring.get(0)
+    assert got is not None and got.tolist() == [7.0]
