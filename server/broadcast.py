@@ -268,6 +268,8 @@ class Broadcaster:
         self._links_due = 0
         self.clients: set[Client] = set()
         self.trail = Trail()
+        #: z as the participant was shown it (under a display link: late), for its hello.
+        self.shown_trail = Trail()
         self._last_k: int | None = None
         self._task: asyncio.Task[None] | None = None
 
@@ -288,6 +290,7 @@ class Broadcaster:
         is published even if its index was seen before."""
         self.frames = frames
         self.trail = Trail()
+        self.shown_trail = Trail()
         self._last_k = None
 
     def add(self, client: Client) -> None:
@@ -326,6 +329,10 @@ class Broadcaster:
         self._last_k = latest.k
         rl = self.frames.layout
         self.trail.add(float(latest.row[rl.t]), latest.row[rl.z])
+        if latest.shown is not None and rl.zshown is not None:
+            self.shown_trail.add(latest.shown * self.frames.dt, latest.row[rl.zshown])
+        else:
+            self.shown_trail.add(float(latest.row[rl.t]), latest.row[rl.z])
         links = None
         if self._links is not None:
             self._links_due -= 1

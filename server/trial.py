@@ -490,9 +490,17 @@ class LiveTrial:
 
     def status(self, reason: str) -> None:
         state, t, control = self.state, self.runner.t, self.control
-        base = protocol.status(state, t, control, reason)
+        base = protocol.status(state, self.shown_t(), control, reason)
         full = protocol.status(state, t, control, reason, self.participant is not None)
         self.broadcaster.send_all(lambda sees_all: full if sees_all else base)
+
+    def shown_t(self) -> float:
+        """The trial time the participant is shown (s): under a display link the shown
+        tick's, so that nothing the participant gets says how late its frames are."""
+        latest = self.runner.latest
+        if latest.shown is None or latest.shown == latest.k:
+            return self.runner.t
+        return latest.shown * self.sim.dt
 
     def hello(self, role: str) -> dict[str, Any]:
         s, d = self.scenario, self.display
@@ -505,7 +513,7 @@ class LiveTrial:
             role=role,
             trial=self.id,
             state=self.state,
-            t=self.runner.t,
+            t=self.runner.t if sees_all else self.shown_t(),
             dt=s.sim.dt,
             rate=d.rate,
             field={"width": s.field.width, "height": s.field.height},
@@ -523,7 +531,8 @@ class LiveTrial:
         if show["obstacles"]:
             msg["obstacles"] = [o.model_dump(mode="json") for o in s.obstacles]
         if show["trail"]:
-            msg["trail"] = list(self.broadcaster.trail.points)
+            trail = self.broadcaster.trail if sees_all else self.broadcaster.shown_trail
+            msg["trail"] = list(trail.points)
         if show["robots"]:
             msg["robots"] = {
                 "count": s.robots.count,

@@ -499,3 +499,23 @@ def test_the_links_are_looked_at_at_links_rate_and_only_observers_get_them() -> 
     for _ in range(12):
         b.publish()
     assert len(looked) == 2
+
+
+def test_the_shown_trail_is_the_z_the_participant_was_shown() -> None:
+    s = scenario()
+    layout = RowLayout(6, ("D", "zshown"))
+    rows = rows_of(layout, 40, s.sim.dt)  # zshown of tick k: z of tick k - 3
+    at = iter(range(40))
+
+    def latest() -> Latest:
+        k = next(at)
+        return Latest(k, rows[k], -1, max(0, k - 3))
+
+    b = Broadcaster(Frames(s, 0.0, layout), latest, lambda: (None, 0), rate=60.0)
+    for _ in range(38):  # ticks 0..37, shown up to 34
+        b.publish()
+    # A point every 0.05 s = 5 ticks: the same z at the same times, the shown trail's
+    # reached 3 ticks later (z of tick 35 is not shown yet).
+    assert len(b.trail.points) == 8 and len(b.shown_trail.points) == 7
+    assert b.shown_trail.points == b.trail.points[:7]
+    assert b.trail.points[1] == tuple(rows[5, layout.z].tolist())

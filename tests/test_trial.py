@@ -22,6 +22,7 @@ from server.operator import with_operator
 from server.overrides import apply_overrides
 from server.plant import KinematicPlant
 from server.recorder import Recorder, TrialRecord
+from server.runner import Latest
 from server.scenario import Driver as DriverTable
 from server.scenario import Scenario, ScenarioError
 from server.trial import SHUTDOWN, LiveTrial
@@ -606,3 +607,54 @@ def test_a_mirror_trial_keeps_its_scenario(tmp_path: Path, monkeypatch: pytest.M
     assert log == ["close"]
     assert events[0]["event"] == "ready" and "initial" not in events[0]
     assert rec is not None and rec.scenario["robots"]["initial"] == [2.6, 1.6]
+
+
+def test_live_links_on_a_created_trial_and_what_the_participant_is_told(tmp_path: Path) -> None:
+    """A link change on a trial lands through Simulation.apply_links (the channel's link
+    layer, the display link and the shown ring); the links block reports the layer; the
+    participant's hello and status carry the shown tick's time, observers the newest."""
+
+    async def run() -> None:
+        recorder = Recorder(tmp_path / "hrn.db")
+        s = Scenario.parse(FAST)
+        live = LiveTrial(record(s, "proportional:gain=1.0"), s, recorder)
+        recorder.create_trial(live.record)
+        try:
+            assert live.runner.shown is not None
+            depth = live.runner.shown.depth
+            block = live._links()
+            assert block is not None and block["active"] is False
+            assert block["broken"] == [False] * 6 and block["dissipated"] == 0.0
+            change = {"channel.loss": 0.1, "channel.policy": "hold", "display.delay": 2.0}
+            applied = live.set_params(live.plan_params(change))
+            assert [a["field"] for a in applied] == list(change)
+            assert live.sim.channel.links_active and live.sim.human is not None
+            assert live.sim.scenario is live.current and live.current.display.delay == 2.0
+            assert live.runner.shown.depth == depth + 200  # 2 s of ticks more
+            block = live._links()
+            assert block is not None and block["active"] is True
+            assert np.asarray(block["observer"]).shape == (6, 2)
+            # What the participant is told of the time: the shown tick's.
+            row = live.runner.latest.row
+            live.runner.latest = Latest(300, row, -1, 100)
+            assert live.hello("participant")["t"] == pytest.approx(1.0)
+            assert live.hello("observer")["t"] == live.runner.t
+            assert live.shown_t() == pytest.approx(1.0)
+            live.runner.latest = Latest(300, row, -1, None)
+            assert live.shown_t() == live.runner.t
+            live.stop()
+        finally:
+            await live.broadcaster.aclose()
+            recorder.close()
+        stored = Recorder(tmp_path / "hrn.db")
+        try:
+            params = [e for e in stored.events(live.id) if e["kind"] == "param"]
+        finally:
+            stored.close()
+        assert [(e["field"], e["previous"]) for e in params] == [
+            ("channel.loss", 0.0),
+            ("channel.policy", "zero"),
+            ("display.delay", 0.0),
+        ]
+
+    asyncio.run(run())
