@@ -106,14 +106,25 @@ class Plan:
 def plan(current: Scenario, changes: Mapping[str, Any]) -> Plan:
     """The plan of ``changes`` (dotted keys -> values) to a trial that runs ``current``.
 
-    Each change is checked on its own first, so that every bad field is named at once (a
-    file's second pass, the cross-field checks, runs only once its fields are right), then
-    all of them together. Raises ScenarioError (source ``params``) naming every bad field,
-    with the messages a scenario file gets for the same values; nothing applies then.
+    The changed scenario is validated as a file with those values would be. When it is
+    refused, each change is also checked on its own, so that every bad field is named at
+    once (a file's second pass, the cross-field checks, runs only once its fields are
+    right): a change refused alone adds the problems that name its own key (what it needs
+    from another key, such as ``delay_model = "uniform"`` its bounds, is said by the whole
+    scenario's check, only if the other key did not come with it). Raises ScenarioError
+    (source ``params``) naming every bad field, with the messages a scenario file gets for
+    the same values; nothing applies then.
     """
     # Every field as it is, None included: a field left out would come back as its default.
     base = current.model_dump()
     problems: list[Problem] = []
+    known = {k: v for k, v in changes.items() if k in PARAMS}
+    changed: Scenario | None = None
+    whole: list[Problem] = []
+    try:
+        changed = _build(base, known)
+    except ScenarioError as exc:
+        whole = list(exc.problems)
     for key, value in changes.items():
         if key not in PARAMS:
             problems.append(
@@ -123,15 +134,18 @@ def plan(current: Scenario, changes: Mapping[str, Any]) -> Plan:
         try:
             alone = _build(base, {key: value})
         except ScenarioError as exc:
-            problems.extend(p for p in exc.problems if p not in problems)
+            if changed is None:  # the whole's problems of this key first, in the file's order
+                own = [p for p in whole if _names(p, key)]
+                own += [p for p in exc.problems if _names(p, key)]
+                problems.extend(p for p in own if p not in problems)
             continue
         if key in CHANNEL_LINKS:
             problem = _live_delay_budget(alone, key, value)
             if problem is not None:
                 problems.append(problem)
-    if problems:
+    problems.extend(p for p in whole if p not in problems)
+    if problems or changed is None:
         raise ScenarioError(SOURCE, problems)
-    changed = _build(base, changes)
     # Keys that each fit the budget may not together (a longer delay and more jitter).
     for key, value in changes.items():
         if key in CHANNEL_LINKS:
@@ -147,6 +161,12 @@ def plan(current: Scenario, changes: Mapping[str, Any]) -> Plan:
             for key, value in changes.items()
         ),
     )
+
+
+def _names(problem: Problem, key: str) -> bool:
+    """Whether a problem is about ``key`` (itself, an item ``key[2]``, a branch ``key.bool``)."""
+    f = problem.field
+    return f == key or f.startswith((key + "[", key + "."))
 
 
 def link_values(s: Scenario) -> dict[str, Any]:

@@ -14,7 +14,7 @@ import pytest
 import tomli_w
 
 from server import scenario as scenario_mod
-from server.params import MAX_LIVE_DELAY_SLOTS, PARAMS, plan
+from server.params import LINKS, MAX_LIVE_DELAY_SLOTS, PARAMS, link_values, plan
 from server.scenario import Scenario, ScenarioError
 from tests.servers import FAST, Live, Process, process_server, recv
 
@@ -458,3 +458,130 @@ def test_a_lossy_link_under_hold_gives_a_passivity_event(served: tuple[Live, Pro
         if bad:
             assert min(links["observer"][h]) < 0, links
     live.act(tid, "stop")
+
+
+# -- the link keys (issue 11), without a server ------------------------------------------------
+
+#: Link values a scenario file refuses: the planner gives the file's messages.
+REFUSED_LINKS = [
+    ("channel.loss", 1.0),
+    ("channel.loss", -0.1),
+    ("channel.loss_burst", 0.5),
+    ("channel.jitter", -0.01),
+    ("channel.policy", "magic"),
+    ("channel.delay_model", "uniform"),  # without its bounds
+    ("channel.send_every", 0),
+    ("channel.scaling", "maybe"),
+    ("display.delay", -1.0),
+    ("display.command_loss", 1.5),
+    ("display.jitter", math.nan),
+]
+
+
+@pytest.mark.parametrize(
+    ("key", "value"), REFUSED_LINKS, ids=[f"{k}={v!r}" for k, v in REFUSED_LINKS]
+)
+def test_the_planner_refuses_a_link_value_as_a_file_does(key: str, value: Any) -> None:
+    base = tomllib.loads(PAPER.read_text(encoding="utf-8"))
+    with pytest.raises(ScenarioError) as from_file:
+        scenario_mod.loads(file_with(key, value, base), source="file")
+    with pytest.raises(ScenarioError) as from_plan:
+        plan(scenario_mod.load(PAPER), {key: value})
+    assert problems(from_plan.value) == problems(from_file.value)
+
+
+ACCEPTED_LINKS = [
+    ("channel.loss", 0.2),
+    ("channel.loss_burst", 3),
+    ("channel.policy", "passive-hold"),
+    ("channel.policy", ["hold", "zero", "zero", "zero", "zero", "passive-hold"]),
+    ("channel.jitter", 0.05),
+    ("channel.tdpa", True),
+    ("channel.scaling", True),
+    ("channel.send_every", 3),
+    ("channel.delay_steps", [[0.0, 0.1], [2.0, 1.5]]),
+    ("display.delay", 0.3),
+    ("display.command_delay", 0.2),
+    ("display.loss", 0.1),
+]
+
+
+@pytest.mark.parametrize(
+    ("key", "value"), ACCEPTED_LINKS, ids=[f"{k}={v!r}" for k, v in ACCEPTED_LINKS]
+)
+def test_a_link_change_plans_the_file_with_that_value(key: str, value: Any) -> None:
+    base = tomllib.loads(PAPER.read_text(encoding="utf-8"))
+    expected = scenario_mod.loads(file_with(key, value, base))
+    current = scenario_mod.load(PAPER)
+    planned = plan(current, {key: value})
+    assert planned.scenario == expected and planned.links
+    (change,) = planned.changes
+    table, name = key.split(".")
+    previous = getattr(getattr(current, table), name)
+    assert change.previous == previous
+
+
+def test_a_model_and_its_bounds_change_together() -> None:
+    current = scenario_mod.load(PAPER)
+    change = {"channel.delay_model": "uniform", "channel.delay_min": 0.1, "channel.delay_max": 0.9}
+    planned = plan(current, change)
+    assert planned.scenario.channel.delay_model == "uniform"
+    assert [c.previous for c in planned.changes] == ["constant", None, None]
+    assert planned.links
+
+
+def test_only_link_keys_make_a_plan_touch_the_links() -> None:
+    current = scenario_mod.load(PAPER)
+    assert not plan(current, {"operator.gain": 2.0}).links
+    assert plan(current, {"operator.gain": 2.0, "channel.delay": 0.4}).links
+    assert {k for k in PARAMS if k.split(".")[0] in ("channel", "display")} == LINKS
+
+
+def test_a_trace_file_name_over_the_api_says_to_give_the_rows_inline() -> None:
+    current = scenario_mod.load(PAPER)
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {"channel.delay_model": "trace", "channel.trace": "delays.csv"})
+    fields = [p.field for p in exc.value.problems]
+    assert "channel.trace" in fields
+    trace = next(p for p in exc.value.problems if p.field == "channel.trace")
+    assert "inline" in trace.message, trace.message
+    # Not also "delay_model 'trace' needs channel.trace": the trace came with the model.
+    assert [p.field for p in exc.value.problems] == ["channel.trace"], problems(exc.value)
+    rows = [[0.0, 0.2], [1.0, 0.6]]
+    planned = plan(current, {"channel.delay_model": "trace", "channel.trace": rows})
+    assert planned.scenario.channel.delay_model == "trace"
+
+
+def test_a_link_whose_longest_delay_is_over_the_live_budget_names_the_key() -> None:
+    """Under the link layer the budget is the longest delay any message can get: a jitter
+    alone can break it (delay + 4 std), and it names the jitter."""
+    current = scenario_mod.load(PAPER)  # dt = 0.01 s, 12 half-edges: 1,000 ticks at most
+    ok = plan(current, {"channel.jitter": 0.1})  # 0.5 + 0.4 s: 90 ticks
+    assert ok.scenario.channel.jitter == 0.1
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {"channel.jitter": 3.0})  # 0.5 + 12 s: 1,250 ticks
+    (p,) = exc.value.problems
+    assert p.field == "channel.jitter" and p.value == 3.0
+    assert "a live link whose longest delay is 1,250 ticks" in p.message
+    assert "15,000 delay-line slots (1,250 ticks x 12 half-edges)" in p.message
+    assert "MAX_LIVE_DELAY_SLOTS = 12,000" in p.message
+
+
+def test_keys_that_fit_alone_may_not_together() -> None:
+    current = scenario_mod.load(PAPER)
+    alone = {"channel.delay": 5.0}  # 500 ticks, constant: 6,000 slots
+    assert plan(current, alone).scenario.channel.delay == 5.0
+    assert plan(current, {"channel.jitter": 1.0}).scenario.channel.jitter == 1.0  # 450 ticks
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {**alone, "channel.jitter": 1.5})  # 5 + 6 s: 1,100 ticks
+    (p,) = exc.value.problems
+    assert p.field == "channel.delay" and "1,100 ticks" in p.message, p.message
+
+
+def test_link_values_show_every_link_key() -> None:
+    s = plan(scenario_mod.load(PAPER), {"channel.loss": 0.2, "display.delay": 0.3}).scenario
+    values = link_values(s)
+    assert list(values) == sorted(LINKS, key=list(PARAMS).index)
+    assert values["channel.loss"] == 0.2 and values["display.delay"] == 0.3
+    assert values["channel.policy"] == "zero" and values["channel.delay_min"] is None
+    assert values["channel.delay"] == 0.5  # one number for equal per-edge values
