@@ -574,8 +574,10 @@ def test_keys_that_fit_alone_may_not_together() -> None:
     assert plan(current, {"channel.jitter": 1.0}).scenario.channel.jitter == 1.0  # 450 ticks
     with pytest.raises(ScenarioError) as exc:
         plan(current, {**alone, "channel.jitter": 1.5})  # 5 + 6 s: 1,100 ticks
+    assert exc.value.source == "params"
     (p,) = exc.value.problems
-    assert p.field == "channel.delay" and "1,100 ticks" in p.message, p.message
+    assert (p.field, p.value) == ("channel.delay", 5.0)
+    assert "1,100 ticks" in p.message, p.message
 
 
 def test_link_values_show_every_link_key() -> None:
@@ -585,3 +587,40 @@ def test_link_values_show_every_link_key() -> None:
     assert values["channel.loss"] == 0.2 and values["display.delay"] == 0.3
     assert values["channel.policy"] == "zero" and values["channel.delay_min"] is None
     assert values["channel.delay"] == 0.5  # one number for equal per-edge values
+
+
+def test_problems_come_in_the_order_of_the_keys_sent() -> None:
+    current = scenario_mod.load(PAPER)
+    with pytest.raises(ScenarioError) as exc:
+        plan(
+            current,
+            {
+                "channel.delay": [0.1, -0.2, 0.3, 0.1, 0.1, 0.1],
+                "operator.gain": 0,
+                "channel.loss": 2,
+            },
+        )
+    fields = [p.field for p in exc.value.problems]
+    assert fields == ["channel.delay", "channel.delay[1]", "operator.gain", "channel.loss"]
+
+
+def test_an_unknown_key_beside_good_ones_refuses_the_whole_change() -> None:
+    current = scenario_mod.load(PAPER)
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {"graph.a": 3, "operator.gain": 2.0})
+    assert [p.field for p in exc.value.problems] == ["graph.a"]
+    # ... and the keys after it are still checked on their own.
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {"graph.a": 3, "channel.delay": 1000.0})
+    assert [p.field for p in exc.value.problems] == ["graph.a", "channel.delay"]
+
+
+def test_the_budget_names_the_key_over_it_alone() -> None:
+    """Of two channel keys, the one that breaks the budget alone is named (not the first)."""
+    current = scenario_mod.load(PAPER)
+    with pytest.raises(ScenarioError) as exc:
+        plan(current, {"channel.jitter": 0.1, "channel.delay": 1000.0})
+    (p,) = exc.value.problems
+    assert (p.field, p.value) == ("channel.delay", 1000.0)
+    # Named by its own check (a constant delay alone), not the whole's (a link, with jitter).
+    assert p.message.startswith("a live delay of 1000 s at sim.dt = 0.01 s"), p.message
