@@ -96,17 +96,19 @@ class LinkWatch:
         # reset by a live change of the links: it is the new baseline.)
         dipped = (low < -BROKEN) & (low < self._last_min)
         self._last_min = low
+        was = self.broken
+        # Breaks now: below the threshold, or a dip since the last snapshot.
+        breaks = ~was & ((now < -BROKEN) | dipped)
+        broken = was | breaks
+        restored = broken & (now >= 0.0)
+        self.broken = broken & ~restored
         events: list[LinkEvent] = []
-        for h in range(e):
-            w = float(now[h])
-            if not self.broken[h]:
-                if w < -BROKEN:
-                    events.append(LinkEvent("passivity", self.names[h], w, t))
-                    self.broken[h] = True
-                elif dipped[h]:
-                    events.append(LinkEvent("passivity", self.names[h], float(low[h]), t))
-                    self.broken[h] = True
-            if self.broken[h] and w >= 0.0:
-                events.append(LinkEvent("passivity-restored", self.names[h], w, t))
-                self.broken[h] = False
+        # Only the edges that changed are visited (a big network: a few of thousands).
+        for h in np.flatnonzero(breaks | restored).tolist():
+            name, w = self.names[h], float(now[h])
+            if breaks[h]:
+                value = w if w < -BROKEN else float(low[h])
+                events.append(LinkEvent("passivity", name, value, t))
+            if restored[h]:
+                events.append(LinkEvent("passivity-restored", name, w, t))
         return events

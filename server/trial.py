@@ -47,6 +47,7 @@ from server.broadcast import Broadcaster, Client, Frames
 from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.errors import Conflict
+from server.humanlinks import display_active
 from server.linkwatch import LinkWatch
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, with_operator
@@ -158,7 +159,7 @@ class LiveTrial:
             on_end=self._on_end,
             check=None if robots is None else robots.tick_check,
             on_check=None if self.watch is None else self.watch.checked,
-            shown=ShownRing(sim.layout.width, display_lag(self.current), sim.dt),
+            shown=shown_ring(self.current, sim),
         )
 
     def _frames(self, scenario: Scenario, sim: Simulation) -> Frames:
@@ -443,8 +444,7 @@ class LiveTrial:
 
             def relink(sim: Simulation) -> None:
                 sim.apply_links(changed)  # builds the new links, then swaps: all or nothing
-                if runner.shown is not None:
-                    runner.shown = runner.shown.resized(display_lag(changed), sim.dt)
+                runner.shown = shown_ring(changed, sim, runner.shown)
 
             _, t = self.runner.apply(relink)
         self.current = s = planned.scenario
@@ -551,9 +551,18 @@ class LiveTrial:
         return msg
 
 
-def display_lag(s: Scenario) -> int:
-    """The longest delay of the participant's display link, in ticks (0 without one)."""
-    return links.LinkSpec.for_display(s).max_ticks if links.human_active(s.display) else 0
+def shown_ring(s: Scenario, sim: Simulation, old: ShownRing | None = None) -> ShownRing | None:
+    """The ring of rows the participant's delayed frames come from, while ``s`` has a
+    display link (None without one: the frames are the newest tick's, and the tick pays
+    nothing). A ring kept across a live change keeps the rows that fit; one switched on
+    live starts empty, and holds the shown tick's row from the next tick on (the display
+    link starts by showing the current tick)."""
+    if not display_active(s.display):
+        return None
+    lag = links.LinkSpec.for_display(s).max_ticks
+    if old is None:
+        return ShownRing(sim.layout.width, lag, sim.dt)
+    return old.resized(lag, sim.dt)
 
 
 def _link_state(sim: Simulation) -> tuple[LinkState, bool, float, float]:

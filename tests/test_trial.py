@@ -620,8 +620,7 @@ def test_live_links_on_a_created_trial_and_what_the_participant_is_told(tmp_path
         live = LiveTrial(record(s, "proportional:gain=1.0"), s, recorder)
         recorder.create_trial(live.record)
         try:
-            assert live.runner.shown is not None
-            depth = live.runner.shown.depth
+            assert live.runner.shown is None  # no display link: the tick keeps no ring
             block = live._links()
             assert block is not None and block["active"] is False
             assert block["broken"] == [False] * 6 and block["dissipated"] == 0.0
@@ -630,7 +629,11 @@ def test_live_links_on_a_created_trial_and_what_the_participant_is_told(tmp_path
             assert [a["field"] for a in applied] == list(change)
             assert live.sim.channel.links_active and live.sim.human is not None
             assert live.sim.scenario is live.current and live.current.display.delay == 2.0
-            assert live.runner.shown.depth == depth + 200  # 2 s of ticks more
+            ring = live.runner.shown
+            assert ring is not None and ring.depth == 200 + 100 + 1  # 2 s, the 1 s margin
+            live.set_params(live.plan_params({"display.delay": 0.5}))
+            assert live.runner.shown is not None and live.runner.shown.depth == 50 + 100 + 1
+            live.set_params(live.plan_params({"display.delay": 2.0}))
             block = live._links()
             assert block is not None and block["active"] is True
             assert np.asarray(block["observer"]).shape == (6, 2)
@@ -642,6 +645,9 @@ def test_live_links_on_a_created_trial_and_what_the_participant_is_told(tmp_path
             assert live.shown_t() == pytest.approx(1.0)
             live.runner.latest = Latest(300, row, -1, None)
             assert live.shown_t() == live.runner.t
+            # The display link off: no ring, the frames the newest tick's again.
+            live.set_params(live.plan_params({"display.delay": 0.0}))
+            assert live.runner.shown is None
             live.stop()
         finally:
             await live.broadcaster.aclose()
@@ -655,6 +661,9 @@ def test_live_links_on_a_created_trial_and_what_the_participant_is_told(tmp_path
             ("channel.loss", 0.0),
             ("channel.policy", "zero"),
             ("display.delay", 0.0),
+            ("display.delay", 2.0),
+            ("display.delay", 0.5),
+            ("display.delay", 2.0),
         ]
 
     asyncio.run(run())
