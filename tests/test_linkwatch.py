@@ -98,3 +98,12 @@ def test_a_snapshot_of_the_wrong_shape_says_what_was_expected() -> None:
         watch.update(np.zeros((3, 2)), np.zeros((2, 2)), 0.0)
     with pytest.raises(ValueError, match=r"got \(2, 2\) and \(2,\)"):
         watch.update(np.zeros((2, 2)), np.zeros(2), 0.0)
+
+
+def test_a_crossing_seen_says_the_observer_now_not_an_older_deeper_minimum() -> None:
+    watch = LinkWatch(EDGES)
+    # A deep dip between two snapshots, caught and restored at once ...
+    watch.update(snap((0.0, 0.0), (0.0, 0.0)), snap((-0.4, 0.0), (0.0, 0.0)), 0.1)
+    # ... then a shallow crossing seen as it happens: its value is the observer now.
+    (e,) = watch.update(snap((-0.1, 0.0), (0.0, 0.0)), snap((-0.4, 0.0), (0.0, 0.0)), 0.2)
+    assert (e.kind, e.observer) == ("passivity", -0.1)
