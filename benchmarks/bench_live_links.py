@@ -3,9 +3,10 @@
 
 Without a server, in one thread, medians of ``--repeats`` runs of ``--ticks`` ticks each:
 
-- the runner's tick: ``Simulation.step`` alone, and with what the runner adds for the
-  participant's display link (``sim.shown_tick`` read, the row put into the ``ShownRing``),
-  on ``paper-delay`` at dt = 1 ms (pymunk) and on a kinematic ring of ``--robots`` robots;
+- the runner's tick: ``Simulation.step``, and what the runner adds to it while the
+  participant has a display link (``sim.shown_tick`` read, the row put into the
+  ``ShownRing``), on ``paper-delay`` at dt = 1 ms (pymunk) and on a kinematic ring of
+  ``--robots`` robots;
 - one look at the links (``LiveTrial._links`` at ``LINKS_RATE``: the link state taken,
   the passivity watch, the block built), on the lossy ``hold`` link, for 6 and for the big ring;
 - the experimenter's frame encoded with and without the links block (orjson), the
@@ -75,28 +76,27 @@ def with_tables(s: Scenario, **tables: dict[str, object]) -> Scenario:
 
 
 def tick_costs(s: Scenario, ticks: int, repeats: int) -> tuple[float, float]:
-    """(us a tick) of step alone and of step + shown_tick + ring.put, on a live layout;
-    the two alternate run by run, so that a machine busy with other work slows both."""
+    """(us) of a tick (``Simulation.step`` on a live layout with a 0.5 s display link) and
+    of what the runner adds to it under a display link: ``shown_tick`` read, the row put
+    into the ring, ``Latest`` with the shown tick. Measured apart: two simulations stepped
+    side by side drift apart in cost (their plants' contacts), by more than the ring costs."""
     live = with_tables(s, display={"delay": 0.5})
-    plain_sim, ring_sim = Simulation(live, live=True), Simulation(live, live=True)
-    rl = plain_sim.layout
-    row, row2 = rl.empty(), rl.empty()
-    ring = ShownRing(rl.width, 600, plain_sim.dt)
+    sim = Simulation(live, live=True)
+    rl = sim.layout
+    row = rl.empty()
+    ring = ShownRing(rl.width, 600, sim.dt)
+    at = [0]
 
-    def plain() -> None:
-        plain_sim.step((0.01, 0.0), row)
+    def tick() -> None:
+        sim.step((0.01, 0.0), row)
 
-    def shown() -> None:
-        seen = ring_sim.shown_tick
-        ring_sim.step((0.01, 0.0), row2)
-        ring.put(ring_sim.k - 1, row2)
-        Latest(ring_sim.k - 1, row2, -1, seen)
+    def extra() -> None:
+        seen = sim.shown_tick
+        at[0] += 1
+        ring.put(at[0], row)
+        Latest(at[0], row, -1, seen)
 
-    a, b = [], []
-    for _ in range(repeats):
-        a.append(median_us(plain, ticks, 1))
-        b.append(median_us(shown, ticks, 1))
-    return statistics.median(a), statistics.median(b)
+    return median_us(tick, ticks, repeats), median_us(extra, 20 * ticks, repeats)
 
 
 def look_cost(s: Scenario, looks: int, repeats: int) -> float:
@@ -183,9 +183,9 @@ def main() -> None:
     for name, s in scenarios(args.robots).items():
         big = s.robots.count > 100
         ticks = max(50, args.ticks // 20) if big else args.ticks
-        plain, shown = tick_costs(s, ticks, args.repeats)
-        print(f"{name}: tick {plain:.1f} us, with the shown ring {shown:.1f} us "
-              f"(+{shown - plain:.2f} us, {100 * (shown - plain) / plain:+.1f} %)")  # fmt: skip
+        tick, extra = tick_costs(s, ticks, args.repeats)
+        print(f"{name}: tick {tick:.1f} us; the runner's shown ring adds {extra:.2f} us "
+              f"({100 * extra / tick:.1f} %)")  # fmt: skip
         look = look_cost(s, max(20, ticks // 10), args.repeats)
         print(f"  one look at the links (10 a second): {look:.1f} us")
         for what, us in frame_costs(s, max(20, ticks // 10), args.repeats).items():
