@@ -79,7 +79,32 @@ def test_a_new_trial_is_201_with_its_links_and_its_live_view(app: App) -> None:
         "clients": 0,
         "timing": view["timing"],
         "metrics": view["metrics"],
-        "params": {"channel.delay": 0.1, "operator.gain": 3.0, "operator.vmax": 1.0},
+        "params": {
+            "channel.delay": 0.1,
+            # Every link key is live (issue 11): each at its default.
+            "channel.delay_model": "constant",
+            "channel.delay_min": None,
+            "channel.delay_max": None,
+            "channel.delay_walk": None,
+            "channel.delay_period": 1.0,
+            "channel.delay_steps": None,
+            "channel.trace": None,
+            "channel.jitter": 0.0,
+            "channel.loss": 0.0,
+            "channel.loss_burst": 1.0,
+            "channel.send_every": 1,
+            "channel.policy": "zero",
+            "channel.scaling": False,
+            "channel.tdpa": False,
+            "display.delay": 0.0,
+            "display.jitter": 0.0,
+            "display.loss": 0.0,
+            "display.command_delay": 0.0,
+            "display.command_jitter": 0.0,
+            "display.command_loss": 0.0,
+            "operator.gain": 3.0,
+            "operator.vmax": 1.0,
+        },
     }
     assert view["timing"]["ticks"] == 0
     assert app.trial(rec.id) == {**view, "timing": app.trial(rec.id)["timing"]}
