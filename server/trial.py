@@ -63,7 +63,7 @@ from server.simulation import Simulation
 from server.summary import measure
 
 if TYPE_CHECKING:
-    from server.channel import LinkState
+    from server.receiver import LinkState
 
 Control = Literal["human", "model", "zero"]
 log = logging.getLogger(__name__)
