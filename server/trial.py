@@ -40,13 +40,15 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-from server import protocol
+from server import links, protocol
 from server.broadcast import Broadcaster, Client, Frames
 from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.errors import Conflict
+from server.humanlinks import display_active
+from server.linkwatch import LinkWatch
 from server.metrics import Metrics
 from server.operator import OperatorModel, Proportional, make_operator, with_operator
 from server.params import Plan, plan
@@ -56,8 +58,12 @@ from server.recorder import FloatArray, Recorder, TrialRecord
 from server.runner import EndReason, Runner
 from server.scenario import Driver as DriverTable
 from server.scenario import Scenario
+from server.shown import ShownRing
 from server.simulation import Simulation
 from server.summary import measure
+
+if TYPE_CHECKING:
+    from server.receiver import LinkState
 
 Control = Literal["human", "model", "zero"]
 log = logging.getLogger(__name__)
@@ -128,12 +134,15 @@ class LiveTrial:
         self.connecting = False
         self.closing = False
         self.watch: RobotWatch | None = None
+        self.watch_links = LinkWatch(scenario.edge_list())
+        self._links_failed = False
         self.runner = self._make_runner(sim)
         self.broadcaster = Broadcaster(
-            Frames(scenario, sim.s0, sim.layout),
+            self._frames(scenario, sim),
             latest=lambda: self.runner.latest,
             extras=lambda: (self.metrics_now, self.runner.overruns),
             rate=scenario.display.rate,
+            links=self._links,
         )
         self.finished_task: asyncio.Task[None] | None = None
         self.broadcaster.start()
@@ -150,7 +159,16 @@ class LiveTrial:
             on_end=self._on_end,
             check=None if robots is None else robots.tick_check,
             on_check=None if self.watch is None else self.watch.checked,
+            shown=shown_ring(self.current, sim),
         )
+
+    def _frames(self, scenario: Scenario, sim: Simulation) -> Frames:
+        # The ring is looked up at each frame: a live display change swaps it.
+        return Frames(scenario, sim.s0, sim.layout, shown=lambda k: self._shown_row(k))
+
+    def _shown_row(self, k: int) -> FloatArray | None:
+        ring = self.runner.shown
+        return None if ring is None else ring.get(k)
 
     @property
     def t(self) -> float:
@@ -302,7 +320,7 @@ class LiveTrial:
         self.sim = sim = robots.simulation(live=True)
         old.plant.close()
         self.runner = self._make_runner(sim, robots)
-        self.broadcaster.reset(Frames(robots.scenario, sim.s0, sim.layout))
+        self.broadcaster.reset(self._frames(robots.scenario, sim))
         data = ready_event(robots)
         if robots.mode == "closed":
             resolved = robots.scenario.resolved().model_dump(mode="json")
@@ -421,13 +439,14 @@ class LiveTrial:
         if planned.base is not self.current:
             planned = plan(self.current, planned.values())
         t = self.runner.t
-        delays = planned.delays
-        if delays is not None:
+        if planned.links:
+            runner, changed = self.runner, planned.scenario
 
-            def retime(sim: Simulation, d: FloatArray = delays) -> None:
-                sim.channel.retime(d)  # builds the new lines, then swaps: all or nothing
+            def relink(sim: Simulation) -> None:
+                sim.apply_links(changed)  # builds the new links, then swaps: all or nothing
+                runner.shown = shown_ring(changed, sim, runner.shown)
 
-            _, t = self.runner.apply(retime)
+            _, t = self.runner.apply(relink)
         self.current = s = planned.scenario
         self.gain, self.vmax = s.operator.gain, s.operator.vmax
         if isinstance(self.model, Proportional):
@@ -439,13 +458,49 @@ class LiveTrial:
             applied.append({**data, "t": t})
         return applied
 
+    # -- links (event loop) ------------------------------------------------------------------
+
+    def _links(self) -> dict[str, Any] | None:
+        """The links block of the observers' frames (``protocol.Links``), and the passivity
+        events since the last look (stored at once); at ``LINKS_RATE`` by the broadcaster."""
+        if self.runner.error is not None or self._links_failed:
+            return None
+        try:
+            (state, active, dissipated, m), t = self.runner.apply(_link_state)
+            events = self.watch_links.update(state.observer / m, state.observer_min / m, t)
+        except Exception:
+            # The frames go on without the block (the broadcaster must not die of it).
+            self._links_failed = True
+            log.exception("trial %s: reading the links failed; the console gets none", self.id)
+            return None
+        for e in events:
+            self.recorder.event(self.id, e.t, e.kind, e.data())
+        return {
+            "active": active,
+            "observer": state.observer / m,
+            "emitted": state.emitted / m,
+            "given": state.given / m,
+            "lost": state.lost,
+            "actions": state.actions,
+            "broken": self.watch_links.broken.tolist(),
+            "dissipated": dissipated / m,
+        }
+
     # -- views -------------------------------------------------------------------------------
 
     def status(self, reason: str) -> None:
         state, t, control = self.state, self.runner.t, self.control
-        base = protocol.status(state, t, control, reason)
+        base = protocol.status(state, self.shown_t(), control, reason)
         full = protocol.status(state, t, control, reason, self.participant is not None)
         self.broadcaster.send_all(lambda sees_all: full if sees_all else base)
+
+    def shown_t(self) -> float:
+        """The trial time the participant is shown (s): under a display link the shown
+        tick's, so that nothing the participant gets says how late its frames are."""
+        latest = self.runner.latest
+        if latest.shown is None or latest.shown == latest.k:
+            return self.runner.t
+        return latest.shown * self.sim.dt
 
     def hello(self, role: str) -> dict[str, Any]:
         s, d = self.scenario, self.display
@@ -458,7 +513,7 @@ class LiveTrial:
             role=role,
             trial=self.id,
             state=self.state,
-            t=self.runner.t,
+            t=self.runner.t if sees_all else self.shown_t(),
             dt=s.sim.dt,
             rate=d.rate,
             field={"width": s.field.width, "height": s.field.height},
@@ -476,7 +531,8 @@ class LiveTrial:
         if show["obstacles"]:
             msg["obstacles"] = [o.model_dump(mode="json") for o in s.obstacles]
         if show["trail"]:
-            msg["trail"] = list(self.broadcaster.trail.points)
+            trail = self.broadcaster.trail if sees_all else self.broadcaster.shown_trail
+            msg["trail"] = list(trail.points)
         if show["robots"]:
             msg["robots"] = {
                 "count": s.robots.count,
@@ -493,3 +549,23 @@ class LiveTrial:
             msg["scenario"] = self.record.scenario_name
             msg["columns"] = self.sim.layout.columns()
         return msg
+
+
+def shown_ring(s: Scenario, sim: Simulation, old: ShownRing | None = None) -> ShownRing | None:
+    """The ring of rows the participant's delayed frames come from, while ``s`` has a
+    display link (None without one: the frames are the newest tick's, and the tick pays
+    nothing). A ring kept across a live change keeps the rows that fit; one switched on
+    live starts empty, and holds the shown tick's row from the next tick on (the display
+    link starts by showing the current tick)."""
+    if not display_active(s.display):
+        return None
+    lag = links.LinkSpec.for_display(s).max_ticks
+    if old is None:
+        return ShownRing(sim.layout.width, lag, sim.dt)
+    return old.resized(lag, sim.dt)
+
+
+def _link_state(sim: Simulation) -> tuple[LinkState, bool, float, float]:
+    """Between two ticks: the channel's link state, whether its layer is on, D and m."""
+    ch = sim.channel
+    return ch.link_state(), ch.links_active, ch.dissipated, float(sim.network.m)
