@@ -363,3 +363,28 @@ class Simulation:
                 for e, name in enumerate(names)
             ],
         }
+
+    # -- live changes ----------------------------------------------------------------------
+
+    def apply_links(self, scenario: Scenario) -> None:
+        """Apply a live change of any link key (``[channel]`` and ``[display]``, docs/links.md)
+        from ``scenario``, validated (``server.params``), between two ticks.
+
+        The one place a live link change lands. A channel whose link layer is off before and
+        after only changes its constant delays (``Channel.retime``: today's path, today's
+        numbers); otherwise the channel's links are rebuilt (``Channel.set_links``, a
+        schedule from the current tick), keeping the messages in flight. The human links
+        (display, commands) are set when ``[display]`` changed. Each part builds the new
+        state beside the old one and swaps it in whole, so a failure leaves that part as it
+        was.
+        """
+        old = self.scenario
+        if scenario.channel != old.channel:
+            # Once on, the layer stays on (its rings hold what is in flight).
+            if self.channel.links_active or links.active(scenario.channel):
+                self.channel.set_links(Links.for_scenario(scenario, start=self.k))
+            else:
+                self.channel.retime(np.array(scenario.per_edge(scenario.channel.delay)))
+        if scenario.display != old.display:
+            self.set_human_links(scenario)
+        self.scenario = scenario
