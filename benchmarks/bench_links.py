@@ -1,0 +1,126 @@
+"""Cost of one tick with each link feature on (issue 11), against the constant-delay tick.
+Run by hand:
+
+    .venv/bin/python benchmarks/bench_links.py [--repeat 7] [--only n6|n1000]
+
+Prints medians. For n = 6 and n = 1000 robots on a ring with scattering at T = 0.5 s
+(the kinematic plant), each feature alone on top of that baseline, then all together: the
+network part (``Channel.couple``: the receivers, B, the schedule, the wave energy) and a
+whole ``Simulation.step``, each as a median over repeats, and the ratio to the
+constant-delay tick (the issue's target: at most 2x). A policy needs something missing to
+act on, so the policy rows add 20% bursty loss and are compared with the loss row too.
+Each repeat runs a whole number of the schedule's chunks (1024 ticks), so drawing them is
+counted as often as a long trial draws them. Compare ratios within one run, not absolute
+times across machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import timeit
+from typing import Any
+
+from server.scenario import Scenario
+from server.simulation import Simulation
+
+#: A steps profile and a trace that keep the delay between 0.3 s and 0.7 s, like the
+#: uniform and random-walk rows, so that every row's lines are about as deep.
+STEPS = [[0.0, 0.5], [2.0, 0.3], [4.0, 0.7], [6.0, 0.4], [8.0, 0.6]]
+TRACE = [[0.1 * i, 0.5 + 0.2 * math.sin(0.7 * i)] for i in range(400)]
+
+LOSSY: dict[str, Any] = {"loss": 0.2, "loss_burst": 3.0}
+
+#: (label, the [channel] keys on top of scattering at T = 0.5 s)
+FEATURES: list[tuple[str, dict[str, Any]]] = [
+    ("constant delay (baseline)", {}),
+    ("jitter 0.02 s", {"jitter": 0.02}),
+    ("loss 0.2", {"loss": 0.2}),
+    ("loss 0.2, bursts of 3", LOSSY),
+    ("send_every 2", {"send_every": 2}),
+    ("uniform 0.3-0.7 s", {"delay_model": "uniform", "delay_min": 0.3, "delay_max": 0.7}),
+    (
+        "random-walk 0.3-0.7 s",
+        {"delay_model": "random-walk", "delay_min": 0.3, "delay_max": 0.7},
+    ),
+    ("steps", {"delay_model": "steps", "delay_steps": STEPS}),
+    ("trace (inline rows)", {"delay_model": "trace", "trace": TRACE}),
+    ("bursty loss + hold", {**LOSSY, "policy": "hold"}),
+    ("bursty loss + zero", {**LOSSY, "policy": "zero"}),
+    ("bursty loss + passive-hold", {**LOSSY, "policy": "passive-hold"}),
+    ("scaling", {"scaling": True}),
+    ("tdpa", {"tdpa": True}),
+    (
+        "all together",
+        {
+            "delay_model": "random-walk",
+            "delay_min": 0.3,
+            "delay_max": 0.7,
+            "jitter": 0.02,
+            **LOSSY,
+            "send_every": 2,
+            "policy": "passive-hold",
+            "scaling": True,
+            "tdpa": True,
+        },
+    ),
+]
+
+
+def network_of(n: int, channel: dict[str, Any]) -> Scenario:
+    """bench_core's networks (the paper's set-up at n = 6, a square field at n = 1000)."""
+    ch = {"kind": "scattering", "delay": 0.5, **channel}
+    if n == 6:
+        return Scenario.parse({"channel": ch, "sim": {"plant": "kinematic"}})
+    side = math.ceil(math.sqrt(n)) * 3 * 0.06 + 1.0
+    size = max(3.5, 2 * side)
+    return Scenario.parse(
+        {
+            "field": {"width": size, "height": size},
+            "robots": {"count": n, "initial": [size / 2, size / 2], "accessible": [1, 2]},
+            "reference": {"position": [size / 4, size / 4]},
+            "channel": ch,
+            "sim": {"plant": "kinematic"},
+        }
+    )
+
+
+def per_call(fn: object, number: int, repeat: int) -> float:
+    times = timeit.repeat(fn, number=number, repeat=repeat)  # type: ignore[arg-type]
+    return statistics.median(times) / number
+
+
+def bench(n: int, repeat: int) -> None:
+    number = 10 * 1024 if n == 6 else 2 * 1024
+    print(f"\nn = {n}: one tick, median of {repeat} x {number} ticks (us; ratio to constant)")
+    print(f"{'feature':<28} {'network':>9} {'ratio':>6} {'tick':>9} {'ratio':>6}")
+    base_net = base_tick = 0.0
+    for label, channel in FEATURES:
+        s = network_of(n, channel)
+        sim = Simulation(s)
+        net = per_call(sim.channel.couple, number, repeat)
+        sim = Simulation(s)
+        row = sim.layout.empty()
+        tick = per_call(lambda s_=sim, r=row: s_.step((0.05, 0.02), r), number, repeat)
+        if not channel:
+            base_net, base_tick = net, tick
+        print(
+            f"{label:<28} {net * 1e6:>9.1f} {net / base_net:>6.2f} "
+            f"{tick * 1e6:>9.1f} {tick / base_tick:>6.2f}",
+            flush=True,
+        )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeat", type=int, default=7)
+    p.add_argument("--only", choices=("n6", "n1000"), default=None)
+    args = p.parse_args()
+    for n in (6, 1000):
+        if args.only in (None, f"n{n}"):
+            bench(n, args.repeat)
+
+
+if __name__ == "__main__":
+    main()
