@@ -107,3 +107,29 @@ def test_user_scenarios_are_writable_entries_and_load_with_their_path(
     with pytest.raises(ReadOnly) as ro:
         nested.delete("paper-delay")
     assert ro.value.name == "paper-delay"
+
+
+def test_every_shipped_scenario_is_offered_valid_by_the_servers_library(tmp_path: Path) -> None:
+    shipped = Path(__file__).resolve().parent.parent / "scenarios"
+    lib = Library(shipped, tmp_path / "user")
+    names = [e.name for e in lib.entries()]
+    assert {"lossy-link", "varying-delay"} <= set(names)
+    for name in names:
+        assert lib.load(name).name == name
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 11 gap: Library.load parses without the file's folder, so a library "
+    "scenario naming a trace file beside it is refused; hrn run (scenario.load) inlines it",
+)
+def test_a_library_scenario_may_name_a_trace_file_beside_it(tmp_path: Path) -> None:
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    (shipped / "tr.csv").write_text("t,delay\n0,0.2\n1,0.4\n", encoding="utf-8")
+    (shipped / "tr.toml").write_text(
+        '[channel]\nkind = "scattering"\ndelay = 0.2\ndelay_model = "trace"\ntrace = "tr.csv"\n',
+        encoding="utf-8",
+    )
+    lib = Library(shipped, tmp_path / "user")
+    assert lib.load("tr").channel.trace == [(0.0, 0.2), (1.0, 0.4)]
