@@ -8,7 +8,7 @@ Prints medians. For n = 6 and n = 1000 robots on a ring with scattering at T = 0
 network part (``Channel.couple``: the receivers, B, the schedule, the wave energy) and a
 whole ``Simulation.step``, each as a median over repeats, and the ratio to the
 constant-delay tick (the issue's target: at most 2x). A policy needs something missing to
-act on, so the policy rows add 20% bursty loss and are compared with the loss row too.
+act on, so the policy rows add 20% loss in bursts of 3 (compare them with that row too).
 Each repeat runs a whole number of the schedule's chunks (1024 ticks), so drawing them is
 counted as often as a long trial draws them. Compare ratios within one run, not absolute
 times across machines.
@@ -92,7 +92,7 @@ def per_call(fn: object, number: int, repeat: int) -> float:
 
 
 def bench(n: int, repeat: int) -> None:
-    number = 10 * 1024 if n == 6 else 2 * 1024
+    number = 4 * 1024 if n == 6 else 1024
     print(f"\nn = {n}: one tick, median of {repeat} x {number} ticks (us; ratio to constant)")
     print(f"{'feature':<28} {'network':>9} {'ratio':>6} {'tick':>9} {'ratio':>6}")
     base_net = base_tick = 0.0
