@@ -9,9 +9,9 @@ network part (``Channel.couple``: the receivers, B, the schedule, the wave energ
 whole ``Simulation.step``, each as a median over repeats, and the ratio to the
 constant-delay tick (the issue's target: at most 2x). A policy needs something missing to
 act on, so the policy rows add 20% loss in bursts of 3 (compare them with that row too).
-Each repeat runs a whole number of the schedule's chunks (1024 ticks), so drawing them is
-counted as often as a long trial draws them. Compare ratios within one run, not absolute
-times across machines.
+Each repeat runs a whole number of the schedule's chunks (1024 ticks, fewer for many lanes), so
+drawing them is counted as often as a long trial draws them. Compare ratios within one run,
+not absolute times across machines.
 """
 
 from __future__ import annotations
