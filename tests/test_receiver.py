@@ -71,6 +71,19 @@ def run_both(
         rx.receive(out)
         u_slow = np.array([lane.receive(k) for lane in slow])
         trace.append((out.copy(), u_slow, rx.stored, rx.dissipated))
+        for name in ("given", "reservoir", "observer", "observer_min"):
+            np.testing.assert_allclose(
+                getattr(rx, name),
+                [getattr(lane, name) for lane in slow],
+                rtol=1e-12,
+                atol=1e-12,
+                err_msg=f"{name} at tick {k}",
+            )
+        assert rx.held.tolist() == [lane.held for lane in slow], k
+        assert rx.dropped.tolist() == [lane.dropped for lane in slow], k
+        assert rx.sigma_used.tolist() == [
+            lane.sigma_used if lane.sigma_used > -1e18 else -(2**62) for lane in slow
+        ], k
         # waves that depend on what was received, as the coupling's do
         msgs = 0.5 * out[::-1] + rng.normal(0, 0.5, (lanes, 2, 2))
         offsets, times = sched.emit(k)
@@ -162,3 +175,20 @@ def test_energy_identity_holds_every_tick(case: dict[str, object]) -> None:
         rhs = float(rx.emitted.sum() - rx.given.sum()) - rx.dissipated
         assert lhs == pytest.approx(rhs, abs=1e-11), k
         rx.send(out + rng.normal(0, 0.3, out.shape), *sched.emit(k))
+
+
+def test_bad_rules_are_named() -> None:
+    with pytest.raises(
+        ValueError, match=r"channel.policy: expected one of .*'zero'.*got 'sometimes'"
+    ):
+        LaneRules.for_edges(["zero", "sometimes"], [False, False], [False, False])
+    with pytest.raises(ValueError, match="one value per edge each, got 2, 1, 2"):
+        LaneRules.for_edges(["zero", "hold"], [False], [False, True])
+    rx = Receiver(LaneRules.uniform(4, "zero", False, False), 3, DT, np.zeros((4, 2, 2)), True, 0)
+    with pytest.raises(ValueError, match="rules: expected 4 lanes, got 6"):
+        rx.set_rules(LaneRules.uniform(6, "zero", False, False))
+    with pytest.raises(ValueError, match=r"offset: expected shape \(4, 2, 2\), got \(4, 2\)"):
+        Receiver(LaneRules.uniform(4, "zero", False, False), 3, DT, np.zeros((4, 2)), True, 0)
+    with pytest.raises(ValueError, match="preload: 5 messages for a ring of 3"):
+        rx.preload(np.zeros((5, 4, 2, 2)), np.full(4, 5, dtype=np.int64))
+    assert LaneRules.uniform(4, "hold", True, False).lanes == 4
