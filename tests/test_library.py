@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from server.errors import Conflict
-from server.library import Exists, Library, ReadOnly, check_name
+from server.library import Exists, Library, ReadOnly, Shelf, check_name
 from server.scenario import Scenario, ScenarioError
 from tests.servers import write_fast
 
@@ -118,18 +118,16 @@ def test_every_shipped_scenario_is_offered_valid_by_the_servers_library(tmp_path
         assert lib.load(name).name == name
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 11 gap: Library.load parses without the file's folder, so a library "
-    "scenario naming a trace file beside it is refused; hrn run (scenario.load) inlines it",
-)
-def test_a_library_scenario_may_name_a_trace_file_beside_it(tmp_path: Path) -> None:
-    shipped = tmp_path / "shipped"
-    shipped.mkdir()
-    (shipped / "tr.csv").write_text("t,delay\n0,0.2\n1,0.4\n", encoding="utf-8")
-    (shipped / "tr.toml").write_text(
-        '[channel]\nkind = "scattering"\ndelay = 0.2\ndelay_model = "trace"\ntrace = "tr.csv"\n',
-        encoding="utf-8",
+def test_a_scenario_file_reads_its_trace_file_and_an_override_cannot(library: Library) -> None:
+    library.user.mkdir(parents=True)
+    (library.user / "lab.csv").write_text("t,delay\n0,0.2\n")
+    (library.user / "traced.toml").write_text(
+        '[channel]\ndelay_model = "trace"\ntrace = "lab.csv"\n'
     )
-    lib = Library(shipped, tmp_path / "user")
-    assert lib.load("tr").channel.trace == [(0.0, 0.2), (1.0, 0.4)]
+    want = [(0.0, 0.2)]
+    assert library.load("traced").channel.trace == want
+    assert Shelf.load(library, "traced").channel.trace == want
+    with pytest.raises(ScenarioError) as exc:
+        library.load("traced", {"channel.trace": "lab.csv"})
+    assert [p.field for p in exc.value.problems] == ["channel.trace"]
+    assert "give the rows inline" in exc.value.problems[0].message
