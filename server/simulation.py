@@ -268,7 +268,7 @@ class Simulation:
         """The optional columns of the current tick: D, and the z shown."""
         at_d, at_zs = self._extra
         if at_d is not None:
-            row[at_d] = float(getattr(self.channel, "dissipated", 0.0)) / self._m
+            row[at_d] = self.channel.dissipated / self._m
         if at_zs is not None:
             shown = self.shown_view
             row[at_zs] = shown[0]

@@ -109,6 +109,15 @@ def test_user_scenarios_are_writable_entries_and_load_with_their_path(
     assert ro.value.name == "paper-delay"
 
 
+def test_every_shipped_scenario_is_offered_valid_by_the_servers_library(tmp_path: Path) -> None:
+    shipped = Path(__file__).resolve().parent.parent / "scenarios"
+    lib = Library(shipped, tmp_path / "user")
+    names = [e.name for e in lib.entries()]
+    assert {"lossy-link", "varying-delay"} <= set(names)
+    for name in names:
+        assert lib.load(name).name == name
+
+
 def test_a_scenario_file_reads_its_trace_file_and_an_override_cannot(library: Library) -> None:
     library.user.mkdir(parents=True)
     (library.user / "lab.csv").write_text("t,delay\n0,0.2\n")
