@@ -19,23 +19,10 @@ from server.delays import JITTER_SPAN, parse_edge
 from server.limits import MAX_DELAY_SLOTS, MAX_TRACE_ROWS
 from server.links import LinkSpec, active, human_active
 from server.problems import Problem
-from server.scenario import DelayModel, Scenario
+from server.scenario import CHANNEL_LINK_KEYS, DelayModel, Scenario
 
 #: The [channel] keys that take one value or one per edge (delay's own checks are older).
-PER_EDGE = (
-    "delay_model",
-    "delay_min",
-    "delay_max",
-    "delay_walk",
-    "delay_period",
-    "jitter",
-    "loss",
-    "loss_burst",
-    "send_every",
-    "policy",
-    "scaling",
-    "tdpa",
-)
+PER_EDGE = tuple(k for k in CHANNEL_LINK_KEYS if k not in ("delay_steps", "trace"))
 #: Each key that switches the link layer on, with its value that leaves it off.
 ACTIVATING = (
     ("delay_model", "constant"),
