@@ -70,7 +70,18 @@ def test_an_override_can_name_the_file(tmp_path: Path) -> None:
     assert s.channel.trace == [(0.0, 0.4)]
 
 
-@pytest.mark.parametrize("name", ["../delays.csv", "/etc/passwd", "a/../../b.csv", "", "C:\\x"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "../delays.csv",
+        "/etc/passwd",
+        "a/../../b.csv",
+        "",
+        "C:\\x",
+        "..\\delays.csv",
+        "a\\..\\..\\b",
+    ],
+)
 def test_the_file_stays_inside_the_scenarios_folder(tmp_path: Path, name: str) -> None:
     folder = tmp_path / "inner"
     folder.mkdir()
@@ -141,3 +152,22 @@ def test_a_document_without_a_trace_file_is_left_as_it_is(tmp_path: Path) -> Non
     assert traces.inline_trace(data, tmp_path, "x") is data
     assert traces.inline_trace({"channel": 3}, tmp_path, "x") == {"channel": 3}
     assert traces.inline_trace({}, tmp_path, "x") == {}
+
+
+def test_the_error_names_the_scenario_file(tmp_path: Path) -> None:
+    path = write(tmp_path, "t,delay\n0,x\n")
+    with pytest.raises(ScenarioError) as exc:
+        scenario.load(path)
+    assert exc.value.source == str(path)
+    assert str(exc.value).startswith(f"{path}: 1 problem(s)")
+
+
+def test_a_trace_read_directly_names_a_scenario_by_default(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError) as exc:
+        traces.read_trace("missing.csv", tmp_path)
+    assert exc.value.source == "scenario"
+
+
+def test_a_line_of_blanks_is_skipped_like_an_empty_one(tmp_path: Path) -> None:
+    s = scenario.load(write(tmp_path, "t,delay\n0,0.2\n   \n , \n1,0.3\n"))
+    assert s.channel.trace == [(0.0, 0.2), (1.0, 0.3)]
