@@ -109,7 +109,10 @@ def test_a_link_out_of_the_folder_is_refused(tmp_path: Path) -> None:
     ("csv", "message"),
     [
         ("", "the trace file is empty: expected a header 't,delay' or 't,edge,delay'"),
-        ("time,delay\n0,1\n", "line 1: the header must be 't,delay' or 't,edge,delay', got "),
+        (
+            "time,delay\n0,1\n",
+            "line 1: the header must be 't,delay' or 't,edge,delay', got 'time,delay'",
+        ),
         ("t,delay\n0,0.1\n1\n", "line 3: expected 2 columns (t,delay), got 1"),
         ("t,edge,delay\n0,1-2\n", "line 2: expected 3 columns (t,edge,delay), got 2"),
         ("t,delay\n0,fast\n", "line 2: delay must be a finite number, got 'fast'"),
