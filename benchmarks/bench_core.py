@@ -20,6 +20,7 @@ import tempfile
 import time
 import timeit
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,9 +30,11 @@ from server.simulation import Simulation
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def network_of(n: int, plant: str) -> Scenario:
+def network_of(n: int, plant: str, channel: dict[str, Any] | None = None) -> Scenario:
+    """The paper's set-up at n = 6, a square field at larger n; ``channel`` keys on top."""
+    ch = {"channel": channel} if channel else {}
     if n == 6:
-        return Scenario.parse({"sim": {"plant": plant}})
+        return Scenario.parse({**ch, "sim": {"plant": plant}})
     side = math.ceil(math.sqrt(n)) * 3 * 0.06 + 1.0
     size = max(3.5, 2 * side)
     return Scenario.parse(
@@ -39,6 +42,7 @@ def network_of(n: int, plant: str) -> Scenario:
             "field": {"width": size, "height": size},
             "robots": {"count": n, "initial": [size / 2, size / 2], "accessible": [1, 2]},
             "reference": {"position": [size / 4, size / 4]},
+            **ch,
             "sim": {"plant": plant},
         }
     )

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
-import timeit
 from typing import Any
+
+from bench_core import network_of as core_network
+from bench_core import per_call
 
 from server.scenario import Scenario
 from server.simulation import Simulation
@@ -69,26 +70,8 @@ FEATURES: list[tuple[str, dict[str, Any]]] = [
 
 
 def network_of(n: int, channel: dict[str, Any]) -> Scenario:
-    """bench_core's networks (the paper's set-up at n = 6, a square field at n = 1000)."""
-    ch = {"kind": "scattering", "delay": 0.5, **channel}
-    if n == 6:
-        return Scenario.parse({"channel": ch, "sim": {"plant": "kinematic"}})
-    side = math.ceil(math.sqrt(n)) * 3 * 0.06 + 1.0
-    size = max(3.5, 2 * side)
-    return Scenario.parse(
-        {
-            "field": {"width": size, "height": size},
-            "robots": {"count": n, "initial": [size / 2, size / 2], "accessible": [1, 2]},
-            "reference": {"position": [size / 4, size / 4]},
-            "channel": ch,
-            "sim": {"plant": "kinematic"},
-        }
-    )
-
-
-def per_call(fn: object, number: int, repeat: int) -> float:
-    times = timeit.repeat(fn, number=number, repeat=repeat)  # type: ignore[arg-type]
-    return statistics.median(times) / number
+    """bench_core's networks, scattering at T = 0.5 s with ``channel`` on top."""
+    return core_network(n, "kinematic", {"kind": "scattering", "delay": 0.5, **channel})
 
 
 def bench(n: int, repeat: int) -> None:
