@@ -21,6 +21,9 @@ from server.linkchecks import check_links
 from server.problems import Problem
 from server.scenario import Box, Circle, Driver, Point, Polygon, Scenario, Segment
 
+#: The [operator] keys only model 'precision' has (each refused, when set, for another).
+PRECISION_ONLY = ("lead", "neuromuscular", "remnant")
+
 
 def check(s: Scenario) -> list[Problem]:
     """Every cross-field problem of a scenario that passed the model's field checks."""
@@ -179,6 +182,24 @@ def check(s: Scenario) -> list[Problem]:
     op = s.operator
     if op.model == "replay" and not op.file:
         add(Problem("operator.file", None, "model 'replay' needs operator.file (a samples.csv)"))
+    if op.model != "precision":
+        for name in PRECISION_ONLY:
+            if getattr(op, name):
+                add(
+                    Problem(
+                        f"operator.{name}",
+                        getattr(op, name),
+                        f"{name} belongs to model 'precision' only (the model is {op.model!r})",
+                    )
+                )
+    elif op.noise:
+        add(
+            Problem(
+                "operator.noise",
+                op.noise,
+                "model 'precision' has no noise key: its noise is the remnant (operator.remnant)",
+            )
+        )
     if op.times is not None:
         if len(op.times) != len(op.points):
             add(

@@ -35,7 +35,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
 
 from server import protocol
-from server.operator import Idle, OperatorModel, Proportional, Replay, Waypoints, parse_spec
+from server.operator import OperatorModel, model_of, parse_spec
 from server.protocol import HEARTBEAT
 from server.scenario import Operator, Problem, ScenarioError
 
@@ -136,28 +136,15 @@ def model_from_hello(spec: str, hello: dict[str, Any]) -> OperatorModel:
             "--operator", [Problem("--operator", spec, f"not a valid operator model: {exc}")]
         ) from None
     ref: list[float] | None = hello.get("reference")
-    if op.model in ("proportional", "waypoints") and ref is None:
+    if op.model in ("proportional", "precision", "waypoints") and ref is None:
         raise OperateError("this trial does not show q_r to participants: a model cannot aim")
+    if op.model == "replay" and not op.file:
+        raise OperateError("replay needs a file: replay:file=out/samples.csv")
     dt = 1.0 / float(hello["rate"])
     vmax = op.vmax if "vmax" in fields else float(hello["vmax"])  # default: the trial's limit
-    kw: dict[str, Any] = dict(
-        gain=op.gain,
-        vmax=vmax,
-        dt=dt,
-        reaction_delay=op.reaction_delay,
-        lag=op.lag,
-        noise=op.noise,
-        seed=0,
-    )
-    if op.model == "proportional" and ref is not None:
-        return Proportional(ref, **kw)
-    if op.model == "waypoints" and ref is not None:
-        return Waypoints(ref, op.points, op.reach, **kw)
-    if op.model == "replay":
-        if not op.file:
-            raise OperateError("replay needs a file: replay:file=out/samples.csv")
-        return Replay(op.file)
-    return Idle()
+    if op.model == "waypoints":  # as it always was here: targets on reach, no scripts
+        op = op.model_copy(update={"times": None, "velocities": []})
+    return model_of(op, dt, vmax, seed=0)
 
 
 async def _send(ws: ClientConnection, text: str) -> bool:
@@ -243,7 +230,12 @@ async def operate(
                 report.z = (float(z[0]), float(z[1]))
                 if report.state != "running" or closed:
                     continue
-                u_h = model.command(msg["t"], np.array(z, dtype=np.float64))
+                # q_r(t) as the frame shows it, else the trial's (fixed) reference; the
+                # models that aim refused to start without one, the others ignore it.
+                qr = msg.get("qr") or ref or (0.0, 0.0)
+                u_h = model.command(
+                    msg["t"], np.array(z, dtype=np.float64), np.array(qr, dtype=np.float64)
+                )
                 if not await _send(ws, protocol.command(seq, u_h)):
                     closed = True  # read on: what arrived before the close says how it ended
                     continue

@@ -68,12 +68,12 @@ def run(
     metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt)
     bar = _Bar(progress, total) if progress is not None else None
     step, command = sim.step, op.command
-    shown = _shown(sim)
+    shown, reference = _shown(sim), _reference(sim)
     done = 0
     while done < total:
         end = min(done + CHUNK, total)
         for k in range(done, end):
-            step(command(k * sim.dt, shown()), rows[k])
+            step(command(k * sim.dt, shown(), reference()), rows[k])
         metrics.update(rows[done:end])
         if sink is not None:
             sink(rows[done:end])
@@ -117,12 +117,12 @@ def run_on_robots(
         metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt)
         _say(log, f"{robots.description}: ready; running {total} ticks in real time")
         step, command, check = sim.step, op.command, robots.tick_check
-        shown = _shown(sim)
+        shown, reference = _shown(sim), _reference(sim)
         done = 0
         while done < total:
             end = min(done + CHUNK, total)
             for k in range(done, end):
-                step(command(k * sim.dt, shown()), rows[k])
+                step(command(k * sim.dt, shown(), reference()), rows[k])
                 why = check()
                 if why is not None:
                     robots.halt()
@@ -142,6 +142,11 @@ def run_on_robots(
         summarize(scenario, metrics, contacts, sim.s0, total, sim.link_summary()),
         sim.layout,
     )
+
+
+def _reference(sim: Simulation) -> Callable[[], FloatArray]:
+    """What the operator model reads each tick as q_r(t), without a copy."""
+    return lambda: sim.q_r
 
 
 def _shown(sim: Simulation) -> Callable[[], FloatArray]:

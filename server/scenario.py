@@ -279,15 +279,24 @@ class Sim(_Model):
 class Operator(_Model):
     """The operator model of headless runs, and the speed limit of every operator."""
 
-    model: Literal["proportional", "waypoints", "replay", "none"] = "proportional"
+    model: Literal["proportional", "precision", "waypoints", "replay", "none"] = "proportional"
     gain: Gain = 0.5
     """K in u_h = sat_vmax(K (target - z)) (1/s)."""
     vmax: Speed = 0.2
     """Operator speed limit (m/s): caps models and clamps human commands alike."""
     reaction_delay: NonNegative = 0.0
-    """tau_h (s): the model sees z(t - tau_h)."""
+    """tau_h (s): the model sees e = q_r - z as it was tau_h ago."""
     lag: NonNegative = 0.0
-    """Time constant of a first-order lag on u_h (s); 0 means none."""
+    """Time constant of a first-order lag on u_h (s); 0 means none (precision: T_I)."""
+    lead: NonNegative = 0.0
+    """precision: T_L (s), the lead (T_L s + 1); 0 means none."""
+    neuromuscular: NonNegative = 0.0
+    """precision: T_N (s), the neuromuscular lag 1/(T_N s + 1); 0 means none."""
+    remnant: Annotated[
+        float, Field(ge=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))
+    ] = 0.0
+    """precision: stationary RMS per axis (m/s) of the remnant, white noise through
+    1/(T_N s + 1) added before the speed limit, seeded by sim.seed."""
     noise: Annotated[
         float, Field(ge=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))
     ] = 0.0

@@ -248,7 +248,7 @@ def run_linked(
     op = make_operator(s)
     out = np.array(
         [
-            sim.step(op.command(k * sim.dt, sim.z_view)).row.copy()
+            sim.step(op.command(k * sim.dt, sim.z_view, sim.q_r)).row.copy()
             for k in range(round(seconds / sim.dt))
         ]
     )

@@ -181,10 +181,11 @@ def test_the_model_is_built_from_what_hello_shows() -> None:
     m = client.model_from_hello("proportional:gain=2", HELLO)
     assert isinstance(m, Proportional)
     # u_h = sat_vmax(K (q_r - z)) with the trial's vmax 0.2, on the frame period 1/rate
-    np.testing.assert_allclose(m.command(0.0, np.array([0.95, 1.0])), [0.1, 0.0])
-    np.testing.assert_allclose(m.command(0.01, np.array([0.0, 1.0])), [0.2, 0.0])
+    qr = np.array(HELLO["reference"])
+    np.testing.assert_allclose(m.command(0.0, np.array([0.95, 1.0]), qr), [0.1, 0.0])
+    np.testing.assert_allclose(m.command(0.01, np.array([0.0, 1.0]), qr), [0.2, 0.0])
     fast = client.model_from_hello("proportional:gain=2,vmax=0.5", HELLO)
-    np.testing.assert_allclose(fast.command(0.0, np.array([0.0, 1.0])), [0.5, 0.0])
+    np.testing.assert_allclose(fast.command(0.0, np.array([0.0, 1.0]), qr), [0.5, 0.0])
     assert isinstance(client.model_from_hello("waypoints:points=[[0,0]]", HELLO), Waypoints)
     assert isinstance(client.model_from_hello("none", {**HELLO, "reference": None}), Idle)
     with pytest.raises(client.OperateError) as e:

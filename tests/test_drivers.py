@@ -698,14 +698,14 @@ def test_closed_trial_reaches_the_reference_with_the_peers_robots(kind: str) -> 
         kind, eta0, max_speed=d.max_speed, max_accel=d.max_accel, pose_timeout=d.pose_timeout
     ) as r:
         sim = Simulation(s, plant=r.driver)
-        op = Proportional(s.reference.position, s.operator.gain, s.operator.vmax, s.sim.dt)
+        op = Proportional(s.operator.gain, s.operator.vmax, s.sim.dt)
         q_r = np.array(s.reference.position)
         h = s.sim.dt
         deadline = time.monotonic()
         inside_since: float | None = None
         health: list[Health] = []
         for _ in range(int(15.0 / h)):
-            sim.step(op.command(sim.t, sim.z_view))
+            sim.step(op.command(sim.t, sim.z_view, q_r))
             health.append(r.driver.health())
             far = np.linalg.norm(sim.q - q_r, axis=1).max()
             if far < s.reference.tolerance:

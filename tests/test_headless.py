@@ -235,7 +235,7 @@ def test_the_robots_are_released_when_a_run_on_them_fails(monkeypatch: pytest.Mo
     s = fast(duration=0.1)
     robots = Robots(s)
 
-    def broken(t: float, z: Any) -> tuple[float, float]:
+    def broken(t: float, z: Any, q_r: Any) -> tuple[float, float]:
         raise RuntimeError("operator broke")
 
     class Broken:
@@ -249,7 +249,7 @@ def test_the_robots_are_released_when_a_run_on_them_fails(monkeypatch: pytest.Mo
 class Clocked:
     """An operator whose command is a function of the time it is given: u_h = (0.01 t, 0)."""
 
-    def command(self, t: float, z: Any) -> tuple[float, float]:
+    def command(self, t: float, z: Any, q_r: Any) -> tuple[float, float]:
         return 0.01 * t, 0.0
 
 

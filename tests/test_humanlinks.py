@@ -272,7 +272,8 @@ def test_a_headless_run_shows_the_operator_the_delayed_z_and_records_it(tmp_path
     np.testing.assert_allclose(rows[:d, rl.zshown], np.tile(rows[0, rl.z], (d, 1)), atol=1e-11)
     # the operator model acted on what it was shown, not on z
     op = make_operator(s)
-    want = [op.command(k * DT, result.rows[k, rl.zshown]) for k in range(len(result.rows))]
+    q_r = np.array(s.reference.position)
+    want = [op.command(k * DT, result.rows[k, rl.zshown], q_r) for k in range(len(result.rows))]
     np.testing.assert_array_equal(result.rows[:, rl.u_h], want)
 
 

@@ -30,32 +30,37 @@ def test_saturate_caps_speed_and_keeps_direction() -> None:
 
 
 def test_proportional_law() -> None:
-    op = Proportional((1.0, 1.0), gain=0.5, vmax=0.2, dt=0.01)
-    assert op.command(0.0, np.array([0.9, 1.2])) == pytest.approx((0.05, -0.1))
-    far = op.command(0.01, np.array([-5.0, 1.0]))
+    QR = np.array([1.0, 1.0])
+    op = Proportional(gain=0.5, vmax=0.2, dt=0.01)
+    assert op.command(0.0, np.array([0.9, 1.2]), QR) == pytest.approx((0.05, -0.1))
+    far = op.command(0.01, np.array([-5.0, 1.0]), QR)
     assert math.hypot(*far) == pytest.approx(0.2) and far[0] > 0
 
 
 def test_reaction_delay_sees_old_z() -> None:
-    op = Proportional((0.0, 0.0), gain=1.0, vmax=10.0, dt=0.01, reaction_delay=0.05)
-    out = [op.command(k * 0.01, np.array([float(k), 0.0]))[0] for k in range(10)]
+    QR = np.array([0.0, 0.0])
+    op = Proportional(gain=1.0, vmax=10.0, dt=0.01, reaction_delay=0.05)
+    out = [op.command(k * 0.01, np.array([float(k), 0.0]), QR)[0] for k in range(10)]
     # For the first 5 ticks it still sees z(0) = 0; then z five ticks old.
     assert out[:6] == [0.0] * 6
     assert out[6:] == [-1.0, -2.0, -3.0, -4.0]
 
 
 def test_lag_is_first_order() -> None:
-    op = Proportional((1.0, 0.0), gain=1.0, vmax=10.0, dt=0.01, lag=0.5)
+    QR = np.array([1.0, 0.0])
+    op = Proportional(gain=1.0, vmax=10.0, dt=0.01, lag=0.5)
     z = np.zeros(2)
-    u = [op.command(k * 0.01, z)[0] for k in range(50)]
+    u = [op.command(k * 0.01, z, QR)[0] for k in range(50)]
     assert u[-1] == pytest.approx(1.0 - math.exp(-50 * 0.01 / 0.5), rel=1e-9)
     assert all(a < b for a, b in itertools.pairwise(u))
 
 
 def test_noise_is_seeded() -> None:
+    QR = np.array([1.0, 0.0])
+
     def run(seed: int) -> list[tuple[float, float]]:
-        op = Proportional((1.0, 0.0), gain=0.1, vmax=10.0, dt=0.01, noise=0.05, seed=seed)
-        return [op.command(0.0, np.zeros(2)) for _ in range(20)]
+        op = Proportional(gain=0.1, vmax=10.0, dt=0.01, noise=0.05, seed=seed)
+        return [op.command(0.0, np.zeros(2), QR) for _ in range(20)]
 
     assert run(3) == run(3)
     assert run(3) != run(4)
@@ -63,11 +68,12 @@ def test_noise_is_seeded() -> None:
 
 
 def test_waypoints_visit_targets_in_order_then_q_r() -> None:
-    op = Waypoints((0.0, 0.0), [(1.0, 0.0), (1.0, 1.0)], reach=0.1, gain=1.0, vmax=10.0, dt=0.01)
-    assert op.command(0, np.array([0.0, 0.0])) == pytest.approx((1.0, 0.0))
-    assert op.command(0, np.array([0.95, 0.0])) == pytest.approx((0.05, 1.0))
+    QR = np.array([0.0, 0.0])
+    op = Waypoints([(1.0, 0.0), (1.0, 1.0)], reach=0.1, gain=1.0, vmax=10.0, dt=0.01)
+    assert op.command(0, np.array([0.0, 0.0]), QR) == pytest.approx((1.0, 0.0))
+    assert op.command(0, np.array([0.95, 0.0]), QR) == pytest.approx((0.05, 1.0))
     assert op.index == 1
-    assert op.command(0, np.array([1.0, 0.95])) == pytest.approx((-1.0, -0.95))
+    assert op.command(0, np.array([1.0, 0.95]), QR) == pytest.approx((-1.0, -0.95))
     assert op.index == 2
 
 
@@ -117,8 +123,8 @@ def test_spec_is_validated_like_the_scenario() -> None:
 
 
 def test_waypoints_on_a_timetable() -> None:
+    QR = np.array([0.0, 0.0])
     op = Waypoints(
-        (0.0, 0.0),
         [(1.0, 0.0), (2.0, 0.0)],
         reach=0.1,
         times=[0.0, 5.0],
@@ -127,14 +133,14 @@ def test_waypoints_on_a_timetable() -> None:
         dt=0.01,
     )
     z = np.array([1.0, 0.0])  # at the first point, but its time is not up
-    assert op.command(1.0, z) == pytest.approx((0.0, 0.0))
-    assert op.command(5.0, z) == pytest.approx((1.0, 0.0))  # second point from t = 5
-    assert op.command(6.0, np.array([2.0, 0.0])) == pytest.approx((-2.0, 0.0))  # then q_r
+    assert op.command(1.0, z, QR) == pytest.approx((0.0, 0.0))
+    assert op.command(5.0, z, QR) == pytest.approx((1.0, 0.0))  # second point from t = 5
+    assert op.command(6.0, np.array([2.0, 0.0]), QR) == pytest.approx((-2.0, 0.0))  # then q_r
 
 
 def test_velocity_script() -> None:
+    QR = np.array([0.0, 0.0])
     op = Waypoints(
-        (0.0, 0.0),
         [],
         reach=0.1,
         velocities=[(0.0, 0.1, 0.0), (2.0, 0.0, -0.5)],
@@ -143,9 +149,9 @@ def test_velocity_script() -> None:
         dt=0.01,
     )
     z = np.zeros(2)
-    assert op.command(0.0, z) == pytest.approx((0.1, 0.0))
-    assert op.command(1.99, z) == pytest.approx((0.1, 0.0))
-    assert op.command(2.0, z) == pytest.approx((0.0, -0.2))  # capped at vmax
+    assert op.command(0.0, z, QR) == pytest.approx((0.1, 0.0))
+    assert op.command(1.99, z, QR) == pytest.approx((0.1, 0.0))
+    assert op.command(2.0, z, QR) == pytest.approx((0.0, -0.2))  # capped at vmax
 
 
 def test_waypoint_options_are_validated() -> None:
@@ -172,16 +178,13 @@ def test_make_operator_passes_every_option_of_the_scenario() -> None:
     )
     s = s.model_copy(update={"operator": s.operator.model_copy(update={"noise": 0.05})})
     made = make_operator(s)
-    direct = Proportional(
-        s.reference.position, 0.8, 0.3, 0.01, reaction_delay=0.03, lag=0.2, noise=0.05, seed=7
-    )
-    other_seed = Proportional(
-        s.reference.position, 0.8, 0.3, 0.01, reaction_delay=0.03, lag=0.2, noise=0.05, seed=0
-    )
+    QR = np.array(s.reference.position)
+    direct = Proportional(0.8, 0.3, 0.01, reaction_delay=0.03, lag=0.2, noise=0.05, seed=7)
+    other_seed = Proportional(0.8, 0.3, 0.01, reaction_delay=0.03, lag=0.2, noise=0.05, seed=0)
     zs = [np.array([2.0 - 0.01 * k, 1.5]) for k in range(40)]
-    got = [made.command(k * 0.01, z) for k, z in enumerate(zs)]
-    assert got == [direct.command(k * 0.01, z) for k, z in enumerate(zs)]
-    assert got != [other_seed.command(k * 0.01, z) for k, z in enumerate(zs)]
+    got = [made.command(k * 0.01, z, QR) for k, z in enumerate(zs)]
+    assert got == [direct.command(k * 0.01, z, QR) for k, z in enumerate(zs)]
+    assert got != [other_seed.command(k * 0.01, z, QR) for k, z in enumerate(zs)]
 
 
 def test_make_operator_passes_the_timetable_and_none_is_idle() -> None:
@@ -191,21 +194,23 @@ def test_make_operator_passes_the_timetable_and_none_is_idle() -> None:
     op = make_operator(s)
     assert isinstance(op, Waypoints) and op.times == [0.0, 5.0]
     idle = make_operator(Scenario.parse({"operator": {"model": "none"}}))
-    assert idle.command(3.0, np.array([0.0, 0.0])) == (0.0, 0.0)
+    assert idle.command(3.0, np.array([0.0, 0.0]), np.ones(2)) == (0.0, 0.0)
 
 
 def test_noise_is_added_to_the_law_from_the_seeded_generator() -> None:
     """u_h = law + N(0, noise^2) per axis, the draws of numpy's default_rng(seed)."""
-    op = Proportional((1.0, 0.5), gain=0.5, vmax=10.0, dt=0.01, noise=0.05)  # seed 0
+    QR = np.array([1.0, 0.5])
+    op = Proportional(gain=0.5, vmax=10.0, dt=0.01, noise=0.05)  # seed 0
     rng = np.random.default_rng(0)
     for _ in range(5):
         nx, ny = rng.normal(0.0, 0.05, 2)
-        assert op.command(0.0, np.zeros(2)) == pytest.approx((0.5 + nx, 0.25 + ny), abs=1e-15)
+        assert op.command(0.0, np.zeros(2), QR) == pytest.approx((0.5 + nx, 0.25 + ny), abs=1e-15)
 
 
 def test_lag_starts_from_rest_on_both_axes() -> None:
-    op = Proportional((1.0, 0.0), gain=1.0, vmax=10.0, dt=0.01, lag=0.5)
-    first = op.command(0.0, np.zeros(2))
+    QR = np.array([1.0, 0.0])
+    op = Proportional(gain=1.0, vmax=10.0, dt=0.01, lag=0.5)
+    first = op.command(0.0, np.zeros(2), QR)
     assert first[1] == 0.0 and first[0] == pytest.approx(1.0 - math.exp(-0.01 / 0.5))
 
 
@@ -256,13 +261,13 @@ def write_csv(path: Path, rows: list[list[float]]) -> Path:
 
 def test_replay_is_zero_before_the_first_sample_and_after_the_last(tmp_path: Path) -> None:
     op = Replay(write_csv(tmp_path / "r.csv", [[1.0, 0.1, 0.2], [1.5, -0.1, 0.3]]))
-    assert op.command(0.5, np.zeros(2)) == (0.0, 0.0)
-    assert op.command(1.0, np.zeros(2)) == (0.1, 0.2)
-    assert op.command(1.49, np.zeros(2)) == (0.1, 0.2)
-    assert op.command(1.5, np.zeros(2)) == (-0.1, 0.3)
-    assert op.command(1.8, np.zeros(2)) == (0.0, 0.0)
+    assert op.command(0.5, np.zeros(2), np.zeros(2)) == (0.0, 0.0)
+    assert op.command(1.0, np.zeros(2), np.zeros(2)) == (0.1, 0.2)
+    assert op.command(1.49, np.zeros(2), np.zeros(2)) == (0.1, 0.2)
+    assert op.command(1.5, np.zeros(2), np.zeros(2)) == (-0.1, 0.3)
+    assert op.command(1.8, np.zeros(2), np.zeros(2)) == (0.0, 0.0)
     empty = Replay(write_csv(tmp_path / "e.csv", []))
-    assert empty.command(0.0, np.zeros(2)) == (0.0, 0.0)
+    assert empty.command(0.0, np.zeros(2), np.zeros(2)) == (0.0, 0.0)
 
 
 def test_replay_error_names_the_field_and_the_file(tmp_path: Path) -> None:
@@ -275,24 +280,24 @@ def test_replay_error_names_the_field_and_the_file(tmp_path: Path) -> None:
 
 
 def test_velocity_script_is_zero_before_its_first_row() -> None:
-    op = Waypoints(
-        (0.0, 0.0), [], reach=0.1, velocities=[(1.0, 0.1, 0.05)], gain=1.0, vmax=1.0, dt=0.01
-    )
-    assert op.command(0.5, np.zeros(2)) == (0.0, 0.0)
-    assert op.command(1.0, np.zeros(2)) == pytest.approx((0.1, 0.05))
+    QR = np.array([0.0, 0.0])
+    op = Waypoints([], reach=0.1, velocities=[(1.0, 0.1, 0.05)], gain=1.0, vmax=1.0, dt=0.01)
+    assert op.command(0.5, np.zeros(2), QR) == (0.0, 0.0)
+    assert op.command(1.0, np.zeros(2), QR) == pytest.approx((0.1, 0.05))
 
 
 def test_waypoints_reach_is_inclusive_and_q_r_is_the_last_target() -> None:
-    op = Waypoints((0.0, 0.0), [(1.0, 0.0)], reach=0.25, gain=1.0, vmax=10.0, dt=0.01)
-    assert op.command(0.0, np.array([0.75, 0.0])) == pytest.approx((-0.75, 0.0))  # reached
+    QR = np.array([0.0, 0.0])
+    op = Waypoints([(1.0, 0.0)], reach=0.25, gain=1.0, vmax=10.0, dt=0.01)
+    assert op.command(0.0, np.array([0.75, 0.0]), QR) == pytest.approx((-0.75, 0.0))  # reached
     assert op.index == 1
-    assert op.command(0.0, np.array([0.0, 0.0])) == (0.0, 0.0)  # at q_r: stays there
+    assert op.command(0.0, np.array([0.0, 0.0]), QR) == (0.0, 0.0)  # at q_r: stays there
     assert op.index == 1
 
 
 def test_timetable_with_three_points() -> None:
+    QR = np.array([0.0, 0.0])
     op = Waypoints(
-        (0.0, 0.0),
         [(1.0, 0.0), (2.0, 0.0), (3.0, 0.0)],
         reach=0.1,
         times=[0.0, 5.0, 10.0],
@@ -301,6 +306,6 @@ def test_timetable_with_three_points() -> None:
         dt=0.01,
     )
     z = np.zeros(2)
-    assert op.command(4.5, z) == pytest.approx((1.0, 0.0))  # first point until t = 5
-    assert op.command(6.0, z) == pytest.approx((2.0, 0.0))  # second from 5
-    assert op.command(10.0, z) == pytest.approx((3.0, 0.0))  # third from 10
+    assert op.command(4.5, z, QR) == pytest.approx((1.0, 0.0))  # first point until t = 5
+    assert op.command(6.0, z, QR) == pytest.approx((2.0, 0.0))  # second from 5
+    assert op.command(10.0, z, QR) == pytest.approx((3.0, 0.0))  # third from 10

@@ -413,11 +413,11 @@ def test_an_error_in_the_tick_zeroes_the_robots_and_interrupts_the_trial(
     calls = {"n": 0}
     command = Proportional.command
 
-    def broken(self: Proportional, t: float, z: Any) -> tuple[float, float]:
+    def broken(self: Proportional, t: float, z: Any, q_r: Any) -> tuple[float, float]:
         calls["n"] += 1
         if calls["n"] > 40:
             raise RuntimeError("operator model broke")
-        return command(self, t, z)
+        return command(self, t, z, q_r)
 
     monkeypatch.setattr(Proportional, "command", broken)
     with lab("udp", ETA0) as lb:

@@ -155,9 +155,9 @@ def test_deterministic_for_a_seed() -> None:
 
 
 def test_operator_sees_only_z() -> None:
-    """The operator model's interface carries z and time, nothing about single robots."""
-    op = Proportional((0.0, 0.0), gain=1.0, vmax=10.0, dt=0.01)
-    assert op.command(0.0, np.array([1.0, -2.0])) == (-1.0, 2.0)
+    """The operator model's interface carries time, z and q_r, nothing about single robots."""
+    op = Proportional(gain=1.0, vmax=10.0, dt=0.01)
+    assert op.command(0.0, np.array([1.0, -2.0]), np.zeros(2)) == (-1.0, 2.0)
 
 
 # -- whole runs against the reference, column by column ---------------------------------------

@@ -317,7 +317,7 @@ def test_an_error_in_the_tick_interrupts_the_trial_and_says_what(tmp_path: Path)
     seen: list[dict[str, Any]] = []
 
     class Broken:
-        def command(self, t: float, z: Any) -> tuple[float, float]:
+        def command(self, t: float, z: Any, q_r: Any) -> tuple[float, float]:
             if t > 0.05:
                 raise ValueError("the model broke")
             return 0.0, 0.0
