@@ -19,6 +19,7 @@ from collections.abc import Iterable, Sequence
 from server.limits import MAX_TOPIC_WIDTH, check_budgets
 from server.linkchecks import check_links
 from server.problems import Problem
+from server.referencechecks import check_reference
 from server.scenario import Box, Circle, Driver, Point, Polygon, Scenario, Segment
 
 
@@ -135,6 +136,7 @@ def check(s: Scenario) -> list[Problem]:
                 f"q_r must lie inside the field [0, {w}] x [0, {h}]",
             )
         )
+    problems += check_reference(s)
     if not any(p.field.startswith("robots.") for p in problems):
         r = s.robots.radius
         bodies = [

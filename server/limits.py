@@ -41,6 +41,12 @@ MAX_TOPIC_WIDTH = 32
 #: Most rows of a delay trace or of delay_steps (a trace sampled every 10 ms for 2.7 hours;
 #: inlined in the scenario, so every trial that runs it stores them).
 MAX_TRACE_ROWS = 1_000_000
+#: Most jumps of a steps reference (reference.moves; each is drawn when the trial starts).
+MAX_REFERENCE_MOVES = 1_000_000
+#: Most knots of a path reference (reference.points, reference.times; inlined as a trace is).
+MAX_REFERENCE_POINTS = 1_000_000
+#: Most frequencies of a multisine reference (each costs a sine per axis and tick).
+MAX_FREQUENCIES = 1_000
 
 
 def check_budgets(s: Scenario, edges: Sequence[tuple[int, int]]) -> list[Problem]:

@@ -191,8 +191,10 @@ class RowLayout:
     def for_scenario(cls, s: Scenario, live: bool = False) -> RowLayout:
         """The layout of a trial of scenario ``s``: ``D`` when its channel's link layer is
         active, ``zshown`` when its human links are; a live trial (``live``) carries both
-        always, since any link can be switched on while it runs. Today's scenarios, run
-        headless, keep the ``8 + 4n`` columns."""
+        always, since any link can be switched on while it runs. ``qr`` when its reference
+        moves (``reference.motion`` is not ``"none"``; a live trial cannot start moving it,
+        so live or not alike). Today's scenarios, run headless, keep the ``8 + 4n``
+        columns."""
         from server.links import active, human_active  # here: CsvWriter's process is numpy-only
 
         extras = []
@@ -200,6 +202,8 @@ class RowLayout:
             extras.append("D")
         if live or human_active(s.display):
             extras.append("zshown")
+        if s.reference.motion != "none":
+            extras.append("qr")
         return cls(s.robots.count, tuple(extras))
 
     def columns(self) -> list[str]:

@@ -44,6 +44,7 @@ from server.limits import (
     MAX_GAIN,
     MAX_LENGTH,
     MAX_REACTION_TICKS,
+    MAX_REFERENCE_MOVES,
     MAX_SAMPLE_VALUES,
     MAX_SEED,
     MAX_SPEED,
@@ -68,6 +69,8 @@ __all__ = [
     "MAX_TICKS",
     "MAX_TOPIC_WIDTH",
     "PAPER_OFFSETS",
+    "REFERENCE_KEYS",
+    "REFERENCE_MOTION_KEYS",
     "Box",
     "Channel",
     "Circle",
@@ -83,6 +86,7 @@ __all__ = [
     "Polygon",
     "Problem",
     "Reference",
+    "ReferenceMotion",
     "Robots",
     "Scenario",
     "ScenarioError",
@@ -122,6 +126,26 @@ DelayModel = Literal["constant", "uniform", "steps", "random-walk", "trace"]
 Policy = Literal["hold", "zero", "passive-hold"]
 #: A row [t, T] of delay_steps: from t (s) on, messages are sent with delay T (s).
 Step = tuple[NonNegative, NonNegative]
+#: How the reference moves (issue 12).
+ReferenceMotion = Literal["none", "steps", "multisine", "path"]
+#: A jump length of a steps reference (m).
+JumpLength = Annotated[
+    float, Field(ge=0, allow_inf_nan=False, **_limited("MAX_LENGTH", MAX_LENGTH))
+]
+#: A multisine's amplitude (m): one for both axes, or [ax, ay].
+Amplitude = Annotated[
+    Annotated[Length, Tag("float")] | Annotated[tuple[Length, Length], Tag("tuple[ax, ay]")],
+    Discriminator(lambda v: "tuple[ax, ay]" if isinstance(v, list | tuple) else "float"),
+]
+#: The keys of [reference] that belong to each motion (the others are refused with it).
+REFERENCE_MOTION_KEYS: dict[str, tuple[str, ...]] = {
+    "none": (),
+    "steps": ("interval", "jump", "moves"),
+    "multisine": ("amplitude", "frequencies"),
+    "path": ("points", "times"),
+}
+#: Every motion key of [reference].
+REFERENCE_KEYS = tuple(k for keys in REFERENCE_MOTION_KEYS.values() for k in keys)
 
 
 # The unions below pick their member by the value's shape, so that a bad value is told
@@ -261,10 +285,48 @@ class Channel(_Model):
 
 
 class Reference(_Model):
+    """q_r(t), the operator's desired position: constant, or moving (issue 12; docs/model.md,
+    "A moving reference"). Keys of another ``motion`` are refused (server/referencechecks.py)."""
+
     position: Point = (0.55, 0.60)
-    """q_r (m)."""
+    """q_r at t = 0 (m): the constant when ``motion = "none"``, the centre of a multisine."""
     tolerance: Length = 0.05
     """Arrival tolerance (m)."""
+    motion: ReferenceMotion = "none"
+    """How q_r moves: not at all, in ``steps``, as a ``multisine``, along a ``path``."""
+    interval: Positive = 15.0
+    """steps: a jump at t = interval, 2 interval, ..., moves interval (s)."""
+    jump: tuple[JumpLength, JumpLength] = (0.3, 0.5)
+    """steps: [min, max] of the jump length (m), drawn uniformly; the direction uniformly."""
+    moves: Annotated[int, Field(ge=0, **_limited("MAX_REFERENCE_MOVES", MAX_REFERENCE_MOVES))] = 10
+    """steps: the number of jumps."""
+    amplitude: Amplitude = 0.05
+    """multisine: the amplitude of each sine (m), one for both axes or [ax, ay]."""
+    frequencies: list[Positive] = []
+    """multisine: the frequencies (Hz), distinct; each sine has its own seeded phase per axis."""
+    points: list[Point] = []
+    """path: the knots' positions (m), reached at ``times``; linear in between."""
+    times: list[Positive] = []
+    """path: the time (s) of each point, strictly increasing; the last point is held after."""
+
+    @model_serializer(mode="wrap")
+    def _dump(
+        self, handler: SerializerFunctionWrapHandler, info: SerializationInfo
+    ) -> dict[str, Any]:
+        data = handler(self)
+        if not info.mode_is_json() or not isinstance(data, dict):
+            return data  # type: ignore[no-any-return]
+        # Files and summaries carry the keys of their motion only: motion = "none" reads
+        # exactly as a reference did before it could move.
+        own = REFERENCE_MOTION_KEYS[self.motion]
+        out: dict[str, Any] = {}
+        for k, v in data.items():
+            if k == "motion" and self.motion == "none":
+                continue
+            if k in REFERENCE_KEYS and k not in own:
+                continue
+            out[k] = v
+        return out
 
 
 class Sim(_Model):

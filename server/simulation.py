@@ -10,6 +10,10 @@ q[k+1] is read back from them (q = eta - d); xi[k+1] = xi[k] + h mu^xi.
 ``step`` returns the *sample* of tick k (a :class:`Sample`, one row laid out by
 ``server.rows.RowLayout``): t_k, the state x[k] at which u_h[k] was applied, u_h[k], and the
 energy S[k] with the supply W[k] = sum_{j<k} h zbar[j]^T u_h[j].
+
+A moving reference (``reference.motion``, server/reference.py) gives q_r[k] = q_r(k h): S_rob
+is measured against it, and its move between ticks, which changes S at a fixed state, is
+supply from outside, added to W (docs/model.md, "A moving reference").
 """
 
 from __future__ import annotations
@@ -28,11 +32,15 @@ from server.humanlinks import HumanLinks
 from server.network import Network
 from server.plant import Contacts, KinematicPlant, Plant
 from server.receiver import Links
+from server.reference import Motion
 from server.rows import RowLayout
 from server.scenario import Scenario
 from server.speed import cap_rows
 
 FloatArray = NDArray[np.float64]
+
+#: Ticks of q_r(t) computed at once (the hot loop reads them one by one).
+QR_BLOCK = 1024
 
 __all__ = ["Sample", "Simulation", "columns", "make_plant"]
 
@@ -115,7 +123,11 @@ class Simulation:
         self.scenario = scenario
         self.network = net = Network.from_scenario(scenario)
         self.dt = scenario.sim.dt
+        #: The starting reference, ``reference.position``, shape (2,) (m); the channel's
+        #: rest waves keep it. q_r at the current tick is ``qr_view``.
         self.q_r = np.array(scenario.reference.position, dtype=np.float64)
+        #: q_r(t) (server/reference.py).
+        self.motion = Motion.of(scenario)
         n = net.n
         x0 = np.zeros((2 * n, 2))
         x0[:n] = scenario.initial_list()
@@ -143,14 +155,23 @@ class Simulation:
         self._acc_w = net.delta / net.m  # z = acc_w @ q
         self._offsets = net.offsets
         self._max_speed = scenario.robots.max_speed
-        self._qr = (float(self.q_r[0]), float(self.q_r[1]))
-        self._qr_sq = float(self.q_r @ self.q_r)
+        # q_r at the current tick: the array qr_view gives, and its floats (the hot loop).
+        self._moving = self.motion.moving
+        self._qr_now = self.q_r if not self._moving else np.array(self.motion.at(0))
+        self._qr_block: list[list[float]] = []
+        self._qr_k0 = 0
+        self._qr = (float(self._qr_now[0]), float(self._qr_now[1]))
+        self._qr_sq = float(self._qr_now @ self._qr_now)
         self._z = self._acc_w @ self.state[:n]
         self._zxy: list[float] = self._z.tolist()
         self.s0 = self.storage()
         # The optional columns (None when the layout has none of them).
-        self._extra = (rl.D, None if rl.zshown is None else rl.zshown.start)
-        self._has_extra = self._extra != (None, None)
+        self._extra = (
+            rl.D,
+            None if rl.zshown is None else rl.zshown.start,
+            None if rl.qr is None else rl.qr.start,
+        )
+        self._has_extra = self._extra != (None, None, None)
         #: The human's links (server.humanlinks), None when no [display] link key is set:
         #: then step() takes today's path and the participant is shown z at once.
         self.human = HumanLinks.of(scenario, 0, self._z, np.zeros(2))
@@ -189,10 +210,22 @@ class Simulation:
         """Shape (2,): z, mean of q_i over the accessible robots (m), a copy."""
         return self._z.copy()
 
+    @property
+    def qr_view(self) -> FloatArray:
+        """Shape (2,): q_r at the current tick (m), without a copy, for a caller that reads
+        it at once (the hot loop, the operator models): ``q_r`` itself when the reference
+        does not move."""
+        return self._qr_now
+
+    @property
+    def qr(self) -> FloatArray:
+        """Shape (2,): q_r at the current tick (m), a copy."""
+        return self._qr_now.copy()
+
     def robot_storage(self) -> float:
-        """S_rob = (1/m) sum_i (|q_i - q_r|^2 + |xi_i|^2) / 2."""
+        """S_rob = (1/m) sum_i (|q_i - q_r|^2 + |xi_i|^2) / 2, q_r at the current tick."""
         x = self.state
-        qbar = x[: self._n] - self.q_r
+        qbar = x[: self._n] - self._qr_now
         return (
             0.5
             * (float(np.vdot(qbar, qbar)) + float(np.vdot(x[self._n :], x[self._n :])))
@@ -265,14 +298,17 @@ class Simulation:
         return Sample(row, rl)
 
     def _write_extra(self, row: FloatArray) -> None:
-        """The optional columns of the current tick: D, and the z shown."""
-        at_d, at_zs = self._extra
+        """The optional columns of the current tick: D, the z shown, and q_r."""
+        at_d, at_zs, at_qr = self._extra
         if at_d is not None:
             row[at_d] = self.channel.dissipated / self._m
         if at_zs is not None:
             shown = self.shown_view
             row[at_zs] = shown[0]
             row[at_zs + 1] = shown[1]
+        if at_qr is not None:
+            row[at_qr] = self._qr[0]
+            row[at_qr + 1] = self._qr[1]
 
     # -- the tick --------------------------------------------------------------------------
 
@@ -331,11 +367,35 @@ class Simulation:
         self._z = z
         self._zxy = z.tolist()
         self.k += 1
+        if self._moving:
+            self._move_reference(q)
         if human is not None and human.display is not None:
             # The frame of the new tick leaves now; what has arrived is shown.
             human.display.send(self.k, self._zxy[0], self._zxy[1])
             human.display.receive(self.k)
         return Sample(row, rl)
+
+    def _move_reference(self, q: FloatArray) -> None:
+        """q_r of the new tick, and its supply: W += (1/m) sum_i (|q_i[k+1] - q_r[k+1]|^2 -
+        |q_i[k+1] - q_r[k]|^2) / 2, what the move adds to S_rob at the fixed state q[k+1]
+        (docs/model.md, "A moving reference")."""
+        i = self.k - self._qr_k0
+        if not 0 <= i < len(self._qr_block):
+            self._qr_k0, i = self.k, 0
+            self._qr_block = self.motion.block(self.k, QR_BLOCK).tolist()
+        ax, ay = self._qr_block[i]
+        bx, by = self._qr
+        if ax == bx and ay == by:
+            return
+        sx, sy = q.sum(axis=0).tolist()
+        a_sq = ax * ax + ay * ay
+        self.w += (
+            0.5 * (self._n * (a_sq - self._qr_sq)) - ((ax - bx) * sx + (ay - by) * sy)
+        ) / self._m
+        self._qr = (ax, ay)
+        self._qr_sq = a_sq
+        self._qr_now[0] = ax
+        self._qr_now[1] = ay
 
     # -- links -------------------------------------------------------------------------------
 
