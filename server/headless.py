@@ -146,7 +146,7 @@ def run_on_robots(
 
 def _reference(sim: Simulation) -> Callable[[], FloatArray]:
     """What the operator model reads each tick as q_r(t), without a copy."""
-    return lambda: sim.q_r
+    return lambda: sim.qr_view
 
 
 def _shown(sim: Simulation) -> Callable[[], FloatArray]:

@@ -13,7 +13,7 @@ with n robots. Without extras a row is ``8 + 4n`` floats::
 Optional groups (``extras``, in the order of :data:`EXTRAS`) go between xi and S_rob, so that
 t, z, uh, q and xi keep their places and the energy balance stays the last three columns::
 
-    ... | xi.. | [D] | [zshown_x zshown_y] | [qr_x qr_y] | S_rob S_ch W
+    ... | xi.. | [D] | [zshown_x zshown_y] | [uhsent_x uhsent_y] | [qr_x qr_y] | S_rob S_ch W
 
 Every field is an index or a slice that reads one row (``row[L.z]``) and a block of rows
 alike (``rows[..., L.z]``). The browser gets the same layout as column names (``hello``'s
@@ -45,12 +45,14 @@ TAIL = ("S_rob", "S_ch", "W")
 
 #: The optional column groups, in the order they take in a row: the energy the links
 #: removed (``D``, issue 11), the z the participant was shown (``zshown_x``, ``zshown_y``),
-#: the reference at the tick (``qr_x``, ``qr_y``; issue 12).
-EXTRAS = ("D", "zshown", "qr")
+#: the command as the operator sent it, before the command link (``uhsent_x``,
+#: ``uhsent_y``), the reference at the tick (``qr_x``, ``qr_y``; issue 12).
+EXTRAS = ("D", "zshown", "uhsent", "qr")
 #: The columns of each optional group.
 EXTRA_COLUMNS: dict[str, tuple[str, ...]] = {
     "D": ("D",),
     "zshown": ("zshown_x", "zshown_y"),
+    "uhsent": ("uhsent_x", "uhsent_y"),
     "qr": ("qr_x", "qr_y"),
 }
 
@@ -80,6 +82,8 @@ class RowLayout:
     x : the robot state x = [q; xi], flattened as ``Simulation.state`` is.
     D : the energy the channel's links removed so far, in the units of S_ch, or None.
     zshown : (zshown_x, zshown_y), the z the participant was shown at the tick (m), or None.
+    uhsent : (uhsent_x, uhsent_y), the command as the operator sent it at the tick, before
+        the command link (m/s; u_h is what the robots got), or None.
     qr : (qr_x, qr_y), the reference at the tick (m), or None.
     S_rob, S_ch : the storages; W : the supply so far.
     """
@@ -95,6 +99,7 @@ class RowLayout:
     x: slice = field(init=False)
     D: int | None = field(init=False)
     zshown: slice | None = field(init=False)
+    uhsent: slice | None = field(init=False)
     qr: slice | None = field(init=False)
     S_rob: int = field(init=False)
     S_ch: int = field(init=False)
@@ -135,6 +140,7 @@ class RowLayout:
             ("x", slice(head, head + 4 * n)),
             ("D", None if d is None else d.start),
             ("zshown", placed["zshown"]),
+            ("uhsent", placed["uhsent"]),
             ("qr", placed["qr"]),
             ("S_rob", width - 3),
             ("S_ch", width - 2),
@@ -190,18 +196,22 @@ class RowLayout:
     @classmethod
     def for_scenario(cls, s: Scenario, live: bool = False) -> RowLayout:
         """The layout of a trial of scenario ``s``: ``D`` when its channel's link layer is
-        active, ``zshown`` when its human links are; a live trial (``live``) carries both
-        always, since any link can be switched on while it runs. ``qr`` when its reference
-        moves (``reference.motion`` is not ``"none"``; a live trial cannot start moving it,
-        so live or not alike). Today's scenarios, run headless, keep the ``8 + 4n``
-        columns."""
-        from server.links import active, human_active  # here: CsvWriter's process is numpy-only
+        active, ``zshown`` when its human links are, ``uhsent`` when its command link is; a
+        live trial (``live``) carries the three always, since any link can be switched on
+        while it runs. ``qr`` when its reference moves (``reference.motion`` is not
+        ``"none"``; a live trial cannot start moving it, so live or not alike). Today's
+        scenarios, run headless, keep the ``8 + 4n`` columns."""
+        # Imported here: CsvWriter's process is numpy-only.
+        from server.humanlinks import commands_active
+        from server.links import active, human_active
 
         extras = []
         if live or active(s.channel):
             extras.append("D")
         if live or human_active(s.display):
             extras.append("zshown")
+        if live or commands_active(s.display):
+            extras.append("uhsent")
         if s.reference.motion != "none":
             extras.append("qr")
         return cls(s.robots.count, tuple(extras))

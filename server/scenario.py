@@ -374,7 +374,8 @@ class Operator(_Model):
     """waypoints: a velocity script instead of targets, rows [t, vx, vy]: u_h = (vx, vy)
     (m/s, capped at vmax) from t (s) until the next row; open loop."""
     file: str | None = None
-    """replay: a samples.csv whose uh_x, uh_y columns are played back."""
+    """replay: a samples.csv whose uhsent_x, uhsent_y columns (the command as sent), else
+    uh_x, uh_y, are played back."""
 
 
 class Display(_Model):

@@ -170,8 +170,9 @@ class Simulation:
             rl.D,
             None if rl.zshown is None else rl.zshown.start,
             None if rl.qr is None else rl.qr.start,
+            None if rl.uhsent is None else rl.uhsent.start,
         )
-        self._has_extra = self._extra != (None, None, None)
+        self._has_extra = self._extra != (None, None, None, None)
         #: The human's links (server.humanlinks), None when no [display] link key is set:
         #: then step() takes today's path and the participant is shown z at once.
         self.human = HumanLinks.of(scenario, 0, self._z, np.zeros(2))
@@ -291,15 +292,16 @@ class Simulation:
         row[rl.z] = self._z
         row[rl.u_h] = u_h
         row[rl.x] = self.state.reshape(-1)
-        self._write_extra(row)
+        self._write_extra(row, float(u_h[0]), float(u_h[1]))
         row[rl.S_rob] = self.robot_storage()
         row[rl.S_ch] = self.channel.wave_energy / self._m
         row[rl.W] = self.w
         return Sample(row, rl)
 
-    def _write_extra(self, row: FloatArray) -> None:
-        """The optional columns of the current tick: D, the z shown, and q_r."""
-        at_d, at_zs, at_qr = self._extra
+    def _write_extra(self, row: FloatArray, sent_x: float, sent_y: float) -> None:
+        """The optional columns of the current tick: D, the z shown, the command as sent
+        (``sent_x``, ``sent_y``, m/s), and q_r."""
+        at_d, at_zs, at_qr, at_sent = self._extra
         if at_d is not None:
             row[at_d] = self.channel.dissipated / self._m
         if at_zs is not None:
@@ -309,6 +311,9 @@ class Simulation:
         if at_qr is not None:
             row[at_qr] = self._qr[0]
             row[at_qr + 1] = self._qr[1]
+        if at_sent is not None:
+            row[at_sent] = sent_x
+            row[at_sent + 1] = sent_y
 
     # -- the tick --------------------------------------------------------------------------
 
@@ -320,11 +325,12 @@ class Simulation:
 
         Without a command link the robots get u_h at once; with one (``display.command_*``)
         they get the newest-sent command that has arrived, held, zero until one arrives,
-        and the row's u_h is what they got (so W is measured at the robots' port).
+        and the row's u_h is what they got (so W is measured at the robots' port); the
+        row's ``uhsent`` (when the layout has it) is u_h as sent.
 
         Raises ValueError for a non-finite command: the core never integrates a NaN.
         """
-        uh_x, uh_y = float(u_h[0]), float(u_h[1])
+        uh_x, uh_y = sent_x, sent_y = float(u_h[0]), float(u_h[1])
         if not (math.isfinite(uh_x) and math.isfinite(uh_y)):
             raise ValueError(f"u_h must be two finite numbers (m/s), got ({uh_x!r}, {uh_y!r})")
         human = self.human
@@ -348,7 +354,7 @@ class Simulation:
         row[at_sch] = ch.wave_energy / self._m
         row[at_w] = self.w
         if self._has_extra:
-            self._write_extra(row)
+            self._write_extra(row, sent_x, sent_y)
         sq = float(np.vdot(flat, flat))
         ch_u_h = ch.u_h
         ch_u_h[0] = uh_x

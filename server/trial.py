@@ -192,7 +192,7 @@ class LiveTrial:
         if control == "human":
             return self.seat.input()  # zero once older than the dead-man
         if control == "model" and self.model is not None:
-            uh_x, uh_y = self.model.command(t, z, self.runner.sim.q_r)
+            uh_x, uh_y = self.model.command(t, z, self.runner.sim.qr_view)
             return uh_x, uh_y, -1
         return 0.0, 0.0, -1
 

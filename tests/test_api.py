@@ -153,7 +153,7 @@ def test_lifecycle_and_conflicts(live: Live) -> None:
     kinds = [e["kind"] for e in live.events(tid)]
     assert kinds == ["created", "start", "pause", "resume", "stop", "finish"]
     csv = live.http.get(f"/api/trials/{tid}/samples.csv").text.splitlines()
-    assert csv[0].split(",") == columns(RowLayout(6, ("D", "zshown")))  # a live trial's
+    assert csv[0].split(",") == columns(RowLayout(6, ("D", "zshown", "uhsent")))  # a live trial's
     assert len(csv) - 1 == view["ticks"]
     summary = live.http.get(f"/api/trials/{tid}/summary.json").json()
     assert summary["ticks"] == view["ticks"] and summary["metrics"]["contacts"] is not None

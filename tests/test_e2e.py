@@ -146,15 +146,17 @@ def test_exports_equal_hrn_run_for_the_same_u_h(tmp_path: Path) -> None:
         duration=ticks * scenario.sim.dt,
     )
     headless.write(result, tmp_path / "run")
-    # A live trial's rows also carry D and zshown (any link could have been switched on):
-    # without links, D is 0 and the participant was shown z; every other column is hrn
-    # run's, to the digit.
+    # A live trial's rows also carry D, zshown and uhsent (any link could have been switched
+    # on): without links, D is 0, the participant was shown z and the robots got the
+    # command as sent; every other column is hrn run's, to the digit.
     header, rows = export.read_samples(tmp_path / "live" / "samples.csv")
-    assert header == RowLayout(6, ("D", "zshown")).columns()
+    assert header == RowLayout(6, ("D", "zshown", "uhsent")).columns()
     rl = RowLayout.of_columns(header)
-    assert rl.D is not None and rl.zshown is not None
+    assert rl.D is not None and rl.zshown is not None and rl.uhsent is not None
     assert (rows[:, rl.D] == 0).all() and (rows[:, rl.zshown] == rows[:, rl.z]).all()
-    plain = [c for c in header if c not in ("D", "zshown_x", "zshown_y")]
+    assert (rows[:, rl.uhsent] == rows[:, rl.u_h]).all()
+    extra = ("D", "zshown_x", "zshown_y", "uhsent_x", "uhsent_y")
+    plain = [c for c in header if c not in extra]
     lines = [line.split(",") for line in csv.decode().splitlines()]
     keep = [header.index(c) for c in plain]
     trimmed = "".join(",".join(cells[i] for i in keep) + "\n" for cells in lines)

@@ -104,6 +104,9 @@ def test_the_robots_get_the_command_of_tick_k_from_tick_k_plus_d(delay: float) -
     got = out["rows"][:, sim.layout.u_h]
     np.testing.assert_array_equal(got[:d], 0.0)  # zero until the first arrives
     np.testing.assert_array_equal(got[d:], sent[: 100 - d])
+    # the row keeps the command as sent beside it (uhsent), exactly
+    assert sim.layout.uhsent is not None
+    np.testing.assert_array_equal(out["rows"][:, sim.layout.uhsent], sent)
     # the display is not delayed; the row carries zshown (a human link is set) = z
     np.testing.assert_array_equal(out["tick"], np.arange(100))
     assert sim.layout.zshown is not None
@@ -277,18 +280,21 @@ def test_a_headless_run_shows_the_operator_the_delayed_z_and_records_it(tmp_path
     np.testing.assert_array_equal(result.rows[:, rl.u_h], want)
 
 
-def test_a_live_simulation_carries_d_and_zshown_and_its_sample_writes_them() -> None:
+def test_a_live_simulation_carries_the_link_extras_and_its_sample_writes_them() -> None:
     sim = Simulation(scenario(), live=True)
     rl = sim.layout
-    assert rl == RowLayout(6, ("D", "zshown")) and rl.D is not None and rl.zshown is not None
+    assert rl == RowLayout(6, ("D", "zshown", "uhsent"))
+    assert rl.D is not None and rl.zshown is not None and rl.uhsent is not None
     assert sim.human is None  # the columns, not the links: none is set
     for k in range(10):
         row = sim.step(moving(k)).row
         assert row[rl.D] == 0.0  # no link layer on the channel: nothing removed
         np.testing.assert_array_equal(row[rl.zshown], row[rl.z])
-    peek = sim.sample().row
+        assert tuple(row[rl.uhsent]) == tuple(row[rl.u_h]) == moving(k)  # no command link
+    peek = sim.sample((0.25, -0.5)).row
     assert peek[rl.D] == 0.0
     np.testing.assert_array_equal(peek[rl.zshown], sim.z)
+    assert tuple(peek[rl.uhsent]) == (0.25, -0.5)
 
 
 def test_the_second_link_switched_on_starts_from_what_was_shown_and_got() -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server import headless
+from server import export, headless
 from server.operator import (
     Proportional,
     Replay,
@@ -85,6 +85,43 @@ def test_replay_reproduces_a_recorded_run(tmp_path: Path) -> None:
     second = headless.run(replayed, duration=30)
     np.testing.assert_allclose(second.rows[:, 3:5], first.rows[:, 3:5], atol=1e-12)
     np.testing.assert_allclose(second.rows[:, 5:-3], first.rows[:, 5:-3], atol=1e-10)
+
+
+def test_replay_through_a_command_link_is_delayed_once_not_twice(tmp_path: Path) -> None:
+    """With a command link the robots' uh lags the operator by d ticks; the file keeps the
+    command as sent (uhsent), and a replay sends that through the same link, so the robots
+    get exactly what they got the first time."""
+    s = Scenario.parse(
+        {
+            "sim": {"plant": "kinematic"},
+            "operator": {"noise": 0.02},
+            "display": {"command_delay": 0.2},
+        }
+    )
+    d = 20
+    first = headless.run(s, duration=30)
+    rl = first.layout
+    assert rl is not None and rl.uhsent is not None
+    sent, got = first.rows[:, rl.uhsent], first.rows[:, rl.u_h]
+    np.testing.assert_array_equal(got[d:], sent[:-d])  # the link delays by d ticks
+    headless.write(first, tmp_path / "a")
+    played = Replay(tmp_path / "a" / "samples.csv")
+    assert played.columns == ("uhsent_x", "uhsent_y")
+    replayed = with_operator(s, f"replay:file={tmp_path / 'a' / 'samples.csv'}")
+    second = headless.run(replayed, duration=30)
+    np.testing.assert_allclose(second.rows[:, rl.u_h], got, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(second.rows[:, rl.uhsent], sent, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(second.rows[:, rl.q], first.rows[:, rl.q], rtol=0, atol=1e-10)
+    # A file without uhsent (before it existed) plays uh: delayed by the link again.
+    header, rows = export.read_samples(tmp_path / "a" / "samples.csv")
+    old = tmp_path / "old.csv"
+    old.write_text(
+        "t,uh_x,uh_y\n" + "".join(f"{r[0]!r},{r[3]!r},{r[4]!r}\n" for r in rows.tolist())
+    )
+    assert Replay(old).columns == ("uh_x", "uh_y")
+    twice = headless.run(with_operator(s, f"replay:file={old}"), duration=30)
+    np.testing.assert_allclose(twice.rows[2 * d :, rl.u_h], sent[: -2 * d], rtol=0, atol=1e-12)
+    assert np.abs(twice.rows[:, rl.u_h] - got).max() > 1e-3
 
 
 def test_replay_refuses_a_file_without_the_columns(tmp_path: Path) -> None:

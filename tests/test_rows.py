@@ -79,12 +79,20 @@ def test_observers_get_the_layout_in_hello_as_the_csv_header(tmp_path: Path) -> 
         header = live.http.get(f"/api/trials/{trial['id']}/samples.csv").text.split("\n")[0]
     assert isinstance(hello, Hello) and isinstance(mine, Hello)
     # a live trial carries D and zshown: any link can be switched on while it runs
-    assert hello.columns == header.split(",") == RowLayout(6, ("D", "zshown")).columns()
+    live = RowLayout(6, ("D", "zshown", "uhsent")).columns()
+    assert hello.columns == header.split(",") == live
     assert mine.columns is None  # a participant is not told how many robots there are
 
 
-EXTRA_SETS = [(), ("D",), ("zshown",), ("qr",), ("D", "zshown"), ("D", "qr"), ("zshown", "qr")]
-EXTRA_SETS.append(("D", "zshown", "qr"))
+EXTRA_SETS = [
+    tuple(e for i, e in enumerate(("D", "zshown", "uhsent", "qr")) if k >> i & 1) for k in range(16)
+]
+GROUP_COLUMNS = {
+    "D": ["D"],
+    "zshown": ["zshown_x", "zshown_y"],
+    "uhsent": ["uhsent_x", "uhsent_y"],
+    "qr": ["qr_x", "qr_y"],
+}
 
 
 @pytest.mark.parametrize("extras", EXTRA_SETS)
@@ -94,7 +102,7 @@ def test_extras_go_between_xi_and_the_energy_balance_in_their_order(
 ) -> None:
     rl, plain = RowLayout(n, extras), RowLayout(n)
     names = rl.columns()
-    sizes = {"D": 1, "zshown": 2, "qr": 2}
+    sizes = {"D": 1, "zshown": 2, "uhsent": 2, "qr": 2}
     assert len(names) == rl.width == len(set(names)) == 8 + 4 * n + sum(sizes[e] for e in extras)
     # t, z, uh, q and xi keep their places; S_rob, S_ch, W stay the last three
     assert names[: plain.x.stop] == plain.columns()[: plain.x.stop]
@@ -109,28 +117,31 @@ def test_extras_go_between_xi_and_the_energy_balance_in_their_order(
         plain.x,
     )
     between = names[plain.x.stop : rl.S_rob]
-    want = [
-        c
-        for e in extras
-        for c in {"D": ["D"], "zshown": ["zshown_x", "zshown_y"], "qr": ["qr_x", "qr_y"]}[e]
-    ]
+    want = [c for e in extras for c in GROUP_COLUMNS[e]]
     assert between == want
     assert (rl.D is None) == ("D" not in extras)
     assert (rl.zshown is None) == ("zshown" not in extras)
+    assert (rl.uhsent is None) == ("uhsent" not in extras)
     assert (rl.qr is None) == ("qr" not in extras)
     if rl.D is not None:
         assert names[rl.D] == "D"
     if rl.zshown is not None:
         assert names[rl.zshown] == ["zshown_x", "zshown_y"]
+    if rl.uhsent is not None:
+        assert names[rl.uhsent] == ["uhsent_x", "uhsent_y"]
     if rl.qr is not None:
         assert names[rl.qr] == ["qr_x", "qr_y"]
     assert RowLayout.of_columns(names) == rl
     assert RowLayout(n, list(extras)) == rl  # type: ignore[arg-type]  # any sequence
 
 
-@pytest.mark.parametrize("extras", [("zshown", "D"), ("D", "D"), ("qr", "zshown"), ("S",), ("d",)])
+@pytest.mark.parametrize(
+    "extras", [("zshown", "D"), ("D", "D"), ("qr", "zshown"), ("qr", "uhsent"), ("S",), ("d",)]
+)
 def test_extras_out_of_order_twice_or_unknown_are_refused(extras: tuple[str, ...]) -> None:
-    with pytest.raises(ValueError, match=r"subset of \['D', 'zshown', 'qr'\] in that order"):
+    with pytest.raises(
+        ValueError, match=r"subset of \['D', 'zshown', 'uhsent', 'qr'\] in that order"
+    ):
         RowLayout(2, extras)
 
 
@@ -143,7 +154,7 @@ def test_unknown_columns_are_refused_naming_the_first_that_differs() -> None:
         ValueError,
         match=r"^sample columns: column 14 is 'zshown_x', expected 'D' \(the layout of 2 robots "
         r"with extras \['D', 'zshown'\]: t, z, uh, q, xi, the extras among \['D', 'zshown', "
-        r"'qr'\] in that order, then \['S_rob', 'S_ch', 'W'\]\)$",
+        r"'uhsent', 'qr'\] in that order, then \['S_rob', 'S_ch', 'W'\]\)$",
     ):
         RowLayout.of_columns(swapped)
     typo = [*names[:-1], "w"]
@@ -182,17 +193,23 @@ def test_the_check_names_the_extras() -> None:
         RowLayout(1).check(np.zeros((2, 14)))
 
 
-def test_a_scenario_without_links_keeps_its_columns_but_live_trials_get_d_and_zshown() -> None:
+def test_a_scenario_without_links_keeps_its_columns_but_live_trials_get_the_link_extras() -> None:
     plain = Scenario.parse({})
     assert RowLayout.for_scenario(plain) == RowLayout(6)
-    assert RowLayout.for_scenario(plain, live=True) == RowLayout(6, ("D", "zshown"))
+    assert RowLayout.for_scenario(plain, live=True) == RowLayout(6, ("D", "zshown", "uhsent"))
 
 
 def test_a_scenario_gets_extras_for_its_links() -> None:
     shown = Scenario.parse({"display": {"delay": 0.2}})
     assert RowLayout.for_scenario(shown) == RowLayout(6, ("zshown",))
     commands = Scenario.parse({"display": {"command_loss": 0.1}})
-    assert RowLayout.for_scenario(commands) == RowLayout(6, ("zshown",))
+    assert RowLayout.for_scenario(commands) == RowLayout(6, ("zshown", "uhsent"))
+    for key in ("command_delay", "command_jitter"):
+        s = Scenario.parse({"display": {key: 0.05}})
+        assert RowLayout.for_scenario(s) == RowLayout(6, ("zshown", "uhsent")), key
+    for key in ("delay", "jitter", "loss"):  # the display link alone: no uhsent
+        s = Scenario.parse({"display": {key: 0.05}})
+        assert RowLayout.for_scenario(s) == RowLayout(6, ("zshown",)), key
     lossy = Scenario.parse({"channel": {"kind": "scattering", "loss": 0.1}})
     assert RowLayout.for_scenario(lossy) == RowLayout(6, ("D",))
     # policy alone does not activate the link layer (LINKS.md section 1)

@@ -354,7 +354,7 @@ def test_the_samples_of_a_finished_trial_are_its_csv(app: App) -> None:
     r = app.http.get(f"/api/trials/{tid}/samples.csv")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
     assert r.headers["content-disposition"] == f'attachment; filename="{tid}-samples.csv"'
-    live = RowLayout(6, ("D", "zshown"))  # a live trial's rows carry D and zshown
+    live = RowLayout(6, ("D", "zshown", "uhsent"))  # a live trial's rows carry the link extras
     assert r.text.startswith(csv_header(live))
     rows = list(csv.reader(io.StringIO(r.text)))
     assert [float(r[0]) for r in rows[1:]] == pytest.approx([0.01 * k for k in range(30)])
