@@ -220,15 +220,17 @@ REPLAYED = (("uhsent_x", "uhsent_y"), ("uh_x", "uh_y"))
 
 
 class Replay:
-    """u_h from a recorded samples.csv, held until the next sample; zero after the
-    recording ends. Open loop: z and q_r are ignored.
+    """u_h from a recorded samples.csv, held until the next sample, capped at ``vmax``
+    (m/s; a file recorded under a higher limit is not played faster than this one's); zero
+    after the recording ends. Open loop: z and q_r are ignored.
 
     It plays ``uhsent_x, uhsent_y`` (the command as sent) when the file has them, else
     ``uh_x, uh_y``: a trial recorded through a command link then replays through the same
     link delayed once, not twice."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, vmax: float = math.inf) -> None:
         path = Path(path)
+        self.vmax = float(vmax)
         try:
             with path.open(newline="") as f:
                 reader = csv.reader(f)
@@ -257,7 +259,7 @@ class Replay:
         i = int(np.searchsorted(self._t, t + 1e-9, side="right")) - 1
         if i < 0 or i >= len(self._t) or t > self._t[-1] + 1e-9:
             return 0.0, 0.0
-        return float(self._u_h[i, 0]), float(self._u_h[i, 1])
+        return saturate(float(self._u_h[i, 0]), float(self._u_h[i, 1]), self.vmax)
 
 
 class Idle:
@@ -281,7 +283,7 @@ def model_of(op: Operator, dt: float, vmax: float, seed: int) -> OperatorModel:
         return Waypoints(op.points, op.reach, op.times, op.velocities, noise=op.noise, **kw)
     if op.model == "replay":
         assert op.file is not None  # checked by server.checks.check
-        return Replay(op.file)
+        return Replay(op.file, vmax)
     return Idle()
 
 

@@ -18,7 +18,8 @@ import pytest
 from websockets.asyncio.server import ServerConnection, serve
 
 from server import client
-from server.operator import Idle, Proportional, Replay, Waypoints
+from server.operator import Idle, Precision, Proportional, Replay, Waypoints
+from server.transfer import transfer
 from server.scenario import ScenarioError
 
 HELLO = {
@@ -187,6 +188,9 @@ def test_the_model_is_built_from_what_hello_shows() -> None:
     fast = client.model_from_hello("proportional:gain=2,vmax=0.5", HELLO)
     np.testing.assert_allclose(fast.command(0.0, np.array([0.0, 1.0]), qr), [0.5, 0.0])
     assert isinstance(client.model_from_hello("waypoints:points=[[0,0]]", HELLO), Waypoints)
+    mcruer = client.model_from_hello("precision:gain=2,lead=0.5,neuromuscular=0.1", HELLO)
+    assert isinstance(mcruer, Precision) and mcruer.vmax == 0.2  # the trial's limit
+    assert mcruer.unit == transfer("precision", 0.01, 1.0, 0.0, 0.0, 0.5, 0.1)  # 1/rate
     assert isinstance(client.model_from_hello("none", {**HELLO, "reference": None}), Idle)
     with pytest.raises(client.OperateError) as e:
         client.model_from_hello("proportional", {**HELLO, "reference": None})

@@ -5,12 +5,16 @@ from __future__ import annotations
 import itertools
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from server import export, headless
 from server.operator import (
+    Idle,
+    OperatorModel,
+    Precision,
     Proportional,
     Replay,
     Waypoints,
@@ -20,6 +24,7 @@ from server.operator import (
     with_operator,
 )
 from server.scenario import Scenario, ScenarioError
+from server.transfer import transfer
 
 
 def test_saturate_caps_speed_and_keeps_direction() -> None:
@@ -115,8 +120,9 @@ def test_replay_through_a_command_link_is_delayed_once_not_twice(tmp_path: Path)
     # A file without uhsent (before it existed) plays uh: delayed by the link again.
     header, rows = export.read_samples(tmp_path / "a" / "samples.csv")
     old = tmp_path / "old.csv"
+    t, ux, uy = (header.index(c) for c in ("t", "uh_x", "uh_y"))
     old.write_text(
-        "t,uh_x,uh_y\n" + "".join(f"{r[0]!r},{r[3]!r},{r[4]!r}\n" for r in rows.tolist())
+        "t,uh_x,uh_y\n" + "".join(f"{r[t]!r},{r[ux]!r},{r[uy]!r}\n" for r in rows.tolist())
     )
     assert Replay(old).columns == ("uh_x", "uh_y")
     twice = headless.run(with_operator(s, f"replay:file={old}"), duration=30)
@@ -346,3 +352,130 @@ def test_timetable_with_three_points() -> None:
     assert op.command(4.5, z, QR) == pytest.approx((1.0, 0.0))  # first point until t = 5
     assert op.command(6.0, z, QR) == pytest.approx((2.0, 0.0))  # second from 5
     assert op.command(10.0, z, QR) == pytest.approx((3.0, 0.0))  # third from 10
+
+
+# -- precision: McRuer's model, its keys, its remnant; vmax for every model -------------------
+
+
+def test_precision_is_built_from_its_keys_and_a_spec() -> None:
+    s = with_operator(
+        Scenario(),
+        "precision:gain=1.5,reaction_delay=0.2,lead=0.6,lag=0.1,neuromuscular=0.12,remnant=0.01",
+    )
+    op = make_operator(s)
+    assert isinstance(op, Precision) and (op.gain, op.vmax) == (1.5, 0.2)
+    assert op.unit == transfer("precision", 0.01, 1.0, 0.2, 0.1, 0.6, 0.12)
+    assert op._remnant == 0.01 and op._beta == pytest.approx(math.exp(-0.01 / 0.12))
+
+
+@pytest.mark.parametrize("key", ["lead", "neuromuscular", "remnant"])
+@pytest.mark.parametrize("model", ["proportional", "waypoints", "none"])
+def test_precision_keys_are_refused_for_other_models(key: str, model: str) -> None:
+    with pytest.raises(ScenarioError) as info:
+        with_operator(Scenario(), f"{model}:{key}=0.3")
+    p = info.value.problems[0]
+    assert (p.field, p.value) == (f"operator.{key}", 0.3)
+    assert p.message == f"{key} belongs to model 'precision' only (the model is {model!r})"
+
+
+def test_precision_has_a_remnant_not_a_noise() -> None:
+    with pytest.raises(ScenarioError) as info:
+        with_operator(Scenario(), "precision:noise=0.01")
+    p = info.value.problems[0]
+    assert (p.field, p.value) == ("operator.noise", 0.01) and "operator.remnant" in p.message
+    with pytest.raises(ScenarioError, match=r"operator\.remnant"):
+        with_operator(Scenario(), "precision:remnant=-0.1")
+
+
+def test_a_precision_model_without_time_constants_is_k_e_delayed_and_capped() -> None:
+    """No lead, lags or remnant: u_h = sat(K e(t - tau)), proportional without its lag."""
+    op = Precision(2.0, 10.0, 0.01, reaction_delay=0.02)
+    qr = np.array([1.0, 2.0])
+    out = [op.command(k * 0.01, np.array([0.01 * k, 2.0]), qr) for k in range(5)]
+    assert out[:3] == [(2.0, 0.0)] * 3  # e(0) until the two-tick delay line fills
+    assert out[3:] == [(2.0 * (1.0 - 0.01), 0.0), (2.0 * (1.0 - 0.02), 0.0)]
+    op = Precision(0.5, 0.5, 0.01)
+    assert op.command(0.0, np.zeros(2), qr) == pytest.approx((0.5 / math.sqrt(5), 1 / math.sqrt(5)))
+
+
+def remnant_of(tn: float, ticks: int, seed: int = 5) -> np.ndarray:
+    """The remnant alone: e = 0 (z = q_r), no speed limit in reach."""
+    op = Precision(1.0, 1e9, 0.01, lead=0.5, lag=0.1, neuromuscular=tn, remnant=0.02, seed=seed)
+    z = np.array([0.3, 0.7])
+    return np.array([op.command(k * 0.01, z, z) for k in range(ticks)])
+
+
+@pytest.mark.parametrize("tn", [0.0, 0.1])
+def test_the_remnants_rms_is_remnant_and_it_is_filtered_by_the_neuromuscular_lag(
+    tn: float,
+) -> None:
+    """N = 100 000 ticks, two axes. The remnant is AR(1) with beta = exp(-h/T_N) (0 for
+    white); mean(r^2) then has relative standard deviation sqrt(2 (1 + b^2)/((1 - b^2) 2N)),
+    0.71% for beta = 0.905 (0.22% white), so the RMS has half of that: 5 sigma is 1.8%
+    (0.6%). The lag-1 autocorrelation's standard deviation is about sqrt((1 - b^2)/2N),
+    at most 0.0023: 5 sigma is 0.012."""
+    n = 100_000
+    r = remnant_of(tn, n)
+    beta = math.exp(-0.01 / tn) if tn > 0 else 0.0
+    sd = math.sqrt(2 * (1 + beta**2) / ((1 - beta**2) * 2 * n)) / 2
+    assert np.sqrt((r**2).mean()) == pytest.approx(0.02, rel=5 * sd)
+    rho = float((r[1:] * r[:-1]).sum() / (r**2).sum())
+    assert rho == pytest.approx(beta, abs=5 * math.sqrt(1 / (2 * n)))
+    assert abs(r.mean()) < 5 * 0.02 * math.sqrt((1 + beta) / ((1 - beta) * 2 * n))
+
+
+def test_the_remnant_is_stationary_from_the_first_tick_and_seeded() -> None:
+    """The first tick's remnant over 2000 seeds (4000 values): its RMS has relative standard
+    deviation sqrt(2/4000)/2 = 1.1%, so within 5.6% of remnant (5 sigma)."""
+    first = np.array([remnant_of(0.1, 1, seed)[0] for seed in range(2000)])
+    assert np.sqrt((first**2).mean()) == pytest.approx(0.02, rel=0.056)
+    np.testing.assert_array_equal(remnant_of(0.1, 50, 3), remnant_of(0.1, 50, 3))
+    assert not np.array_equal(remnant_of(0.1, 50, 3), remnant_of(0.1, 50, 4))
+
+
+def models_of_every_kind(tmp_path: Path, vmax: float) -> dict[str, OperatorModel]:
+    fast = write_csv(tmp_path / "fast.csv", [[0.0, 3.0, -4.0], [0.5, 0.1, 0.0], [1.0, -9, 9]])
+    kw: dict[str, Any] = dict(gain=5.0, vmax=vmax, dt=0.01, reaction_delay=0.05)
+    return {
+        "proportional": Proportional(lag=0.1, noise=0.5, **kw),
+        "precision": Precision(lead=1.0, lag=0.05, neuromuscular=0.1, remnant=0.5, **kw),
+        "precision-lead-only": Precision(lead=2.0, **kw),
+        "waypoints": Waypoints([(5.0, 5.0)], 0.1, noise=0.5, **kw),
+        "script": Waypoints([], 0.1, velocities=[(0.0, 3.0, 3.0)], **kw),
+        "replay": Replay(fast, vmax),
+        "none": Idle(),
+    }
+
+
+def test_vmax_holds_for_every_model(tmp_path: Path) -> None:
+    vmax = 0.2
+    rng = np.random.default_rng(2)
+    for name, op in models_of_every_kind(tmp_path, vmax).items():
+        speeds = []
+        z = np.zeros(2)
+        for k in range(400):
+            if k % 50 == 0:  # far off for long enough for the lags to reach the limit
+                z = rng.normal(0.0, 3.0, 2)
+            u = op.command(k * 0.01, z, np.array([1.0, -1.0]))
+            speeds.append(math.hypot(*u))
+        assert max(speeds) <= vmax * (1 + 1e-12), name
+        if name != "none":
+            assert max(speeds) > 0.99 * vmax, name  # the limit was reached, so it was tested
+
+
+def test_make_operator_caps_a_replay_at_the_scenarios_vmax(tmp_path: Path) -> None:
+    fast = write_csv(tmp_path / "fast.csv", [[0.0, 3.0, -4.0]])
+    op = make_operator(with_operator(Scenario(), f"replay:file={fast},vmax=0.5"))
+    assert op.command(0.0, np.zeros(2), np.zeros(2)) == pytest.approx((0.3, -0.4))
+
+
+def test_every_model_aims_at_the_moving_reference() -> None:
+    """q_r(t) is what each aiming model sees (and the reaction delay delays it with z)."""
+    kw: dict[str, Any] = dict(gain=1.0, vmax=10.0, dt=0.01, reaction_delay=0.03)
+    for op in (Proportional(**kw), Precision(**kw), Waypoints([], 0.1, **kw)):
+        z = np.array([0.5, 0.5])
+        out = [op.command(k * 0.01, z, np.array([0.5 + 0.1 * k, 0.5])) for k in range(8)]
+        # e(t - 3 ticks) = 0.1 (k - 3), the first sample before that
+        want = [0.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3, 0.4]
+        np.testing.assert_allclose([u[0] for u in out], want, rtol=0, atol=1e-12)
+        assert all(u[1] == 0.0 for u in out)
