@@ -19,8 +19,8 @@ from websockets.asyncio.server import ServerConnection, serve
 
 from server import client
 from server.operator import Idle, Precision, Proportional, Replay, Waypoints
-from server.transfer import transfer
 from server.scenario import ScenarioError
+from server.transfer import transfer
 
 HELLO = {
     "type": "hello",
