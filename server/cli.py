@@ -86,7 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--operator",
         metavar="MODEL",
-        help="operator model, e.g. proportional:gain=0.5,vmax=0.2 or "
+        help="operator model, e.g. proportional:gain=0.5,vmax=0.2 (keys gain, vmax, "
+        "reaction_delay, lag, noise) or precision:gain=1,lead=0.5,neuromuscular=0.1 (keys "
+        "gain, vmax, reaction_delay, lead, lag, neuromuscular, remnant) or "
         "waypoints:points=[[1.6,2.0]] or replay:file=out/samples.csv (default: [operator])",
     )
     p.add_argument("--duration", type=float, help="seconds to simulate (default sim.duration)")

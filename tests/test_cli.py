@@ -323,6 +323,17 @@ def test_in_process_run_says_how_far_off_robots_that_did_not_arrive_are(
     )
 
 
+def test_in_process_run_with_the_precision_model(tmp_path: Path) -> None:
+    path = write_fast(tmp_path)
+    out = tmp_path / "out"
+    spec = "precision:gain=1.5,reaction_delay=0.1,lead=0.5,lag=0.05,neuromuscular=0.1,remnant=0.01"
+    args = ["run", str(path), "--out", str(out), "--duration", "0.5", "--operator", spec]
+    assert main(args) == 0
+    op = json.loads((out / "summary.json").read_text(encoding="utf-8"))["operator"]
+    assert (op["model"], op["gain"], op["lead"], op["lag"]) == ("precision", 1.5, 0.5, 0.05)
+    assert (op["neuromuscular"], op["remnant"], op["reaction_delay"]) == (0.1, 0.01, 0.1)
+
+
 def test_in_process_run_of_a_driver_scenario_without_its_robots(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -405,6 +416,8 @@ def test_in_process_help_describes_each_command_and_option(
         main(["run", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert "--operator MODEL operator model, e.g. proportional:gain=0.5" in out
+    for key in ("reaction_delay", "lead", "lag", "neuromuscular", "remnant", "noise"):
+        assert key in out
 
 
 def test_in_process_no_command_is_a_usage_error_naming_what_is_missing(
