@@ -114,3 +114,55 @@ def test_transfer_refuses_what_it_cannot_build() -> None:
         respond(transfer("proportional", DT, 1.0, 0.0, 0.0), np.zeros(5))
     with pytest.raises(ValueError, match="a\\[0\\] == 1"):
         Discrete((1.0,), (2.0,), 0)
+
+
+def test_tustins_coefficients_for_one_lag_and_for_a_lead_with_lags() -> None:
+    """1/(T s + 1) with c = 2T/h = 20: b = (1, 1)/21, a = (1, -19/21); the lead's section
+    (c_L + 1) + (1 - c_L) z^-1 over two lags keeps one (1 + z^-1) in the numerator."""
+    d = transfer("precision", DT, 2.0, 0.05, 0.1, 0.0, 0.0)
+    assert d.delay == 5 and len(d.b) == 2 and len(d.a) == 2
+    np.testing.assert_allclose(d.b, (2 / 21, 2 / 21), rtol=1e-15)
+    np.testing.assert_allclose(d.a, (1.0, -19 / 21), rtol=1e-15)
+    both = transfer("precision", DT, 1.0, 0.0, 0.1, 0.5, 0.05)  # c = 20, c_L = 100, c_N = 10
+    num = np.polymul((101, -99), (1, 1))
+    den = np.polymul((21, -19), (11, -9))
+    assert len(both.b) == len(both.a) == 3
+    np.testing.assert_allclose(both.b, num / den[0], rtol=1e-14)
+    np.testing.assert_allclose(both.a, den / den[0], rtol=1e-14)
+
+
+def test_no_time_constant_is_the_gain_and_a_pure_lead_the_backward_difference() -> None:
+    assert transfer("precision", DT, 1.5, 0.1, 0.0, 0.0, 0.0) == Discrete((1.5,), (1.0,), 10)
+    lead = transfer("precision", DT, 2.0, 0.0, 0.0, 0.4, 0.0)
+    assert lead == Discrete((2.0 * (1 + 40.0), -2.0 * 40.0), (1.0,), 0)
+    # K (e + T_L de/dt) on a ramp e = 0.5 t: K (0.5 t + 0.4 * 0.5), past the first tick
+    t = np.arange(200) * DT
+    e = np.stack([0.5 * t, -t], axis=1)
+    u = respond(lead, e)
+    np.testing.assert_allclose(u[1:, 0], 2.0 * (0.5 * t[1:] + 0.2), rtol=1e-12)
+    np.testing.assert_allclose(u[1:, 1], 2.0 * (-t[1:] - 0.4), rtol=1e-12)
+    assert tuple(u[0]) == (0.0, 0.0)  # e held at e[0] = 0 before the first tick
+
+
+@pytest.mark.parametrize("name", ["gain", "reaction_delay", "lag", "lead", "neuromuscular"])
+@pytest.mark.parametrize("bad", [-0.5, math.nan, math.inf])
+def test_every_parameter_is_checked_by_name(name: str, bad: float) -> None:
+    kw = dict(gain=1.0, reaction_delay=0.0, lag=0.0, lead=0.0, neuromuscular=0.0)
+    kw[name] = bad
+    with pytest.raises(ValueError) as info:
+        transfer("precision", DT, **kw)
+    assert str(info.value) == f"transfer: {name} must be finite and >= 0, got {bad!r}"
+
+
+def test_an_empty_series_and_a_bad_discrete() -> None:
+    d = transfer("precision", DT, 1.0, 0.1, 0.2, 0.3, 0.1)
+    out = respond(d, np.zeros((0, 2)))
+    assert out.shape == (0, 2)
+    one = respond(d, np.ones((1, 2)))
+    # e[0] held before the first tick: every b sees it, and u starts from rest
+    assert one.shape == (1, 2) and one[0, 0] == pytest.approx(sum(d.b), rel=1e-12)
+    for b, a in (((), (1.0,)), ((1.0,), ())):
+        with pytest.raises(ValueError, match="non-empty"):
+            Discrete(b, a, 0)
+    with pytest.raises(ValueError, match="delay >= 0"):
+        Discrete((1.0,), (1.0,), -1)
