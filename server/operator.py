@@ -69,7 +69,6 @@ class Proportional:
         seed: int = 0,
     ) -> None:
         self.gain, self.vmax = float(gain), float(vmax)
-        self.dt = float(dt)
         self._delay = round(reaction_delay / dt)
         # The delay delays what is perceived, z and q_r together, so it delays e.
         self._seen: deque[_Seen] = deque(maxlen=self._delay + 1)

@@ -479,3 +479,48 @@ def test_every_model_aims_at_the_moving_reference() -> None:
         want = [0.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3, 0.4]
         np.testing.assert_allclose([u[0] for u in out], want, rtol=0, atol=1e-12)
         assert all(u[1] == 0.0 for u in out)
+
+
+def test_the_remnant_is_the_ar1_of_the_seeded_draws() -> None:
+    """r[-1] ~ N(0, remnant^2), then r[k] = beta r[k-1] + remnant sqrt(1 - beta^2) w[k], the
+    draws of default_rng(seed) in that order (seed 0 by default), added to each axis."""
+    sigma, tn, h = 0.03, 0.1, 0.01
+    beta = math.exp(-h / tn)
+    op = Precision(1.0, 1e9, h, neuromuscular=tn, remnant=sigma)  # seed 0
+    rng = np.random.default_rng(0)
+    r = rng.normal(0.0, sigma, 2)
+    z = np.array([0.2, -0.1])
+    for k in range(20):
+        r = beta * r + rng.normal(0.0, sigma * math.sqrt(1 - beta**2), 2)
+        got = op.command(k * h, z, z)
+        np.testing.assert_allclose(got, r, rtol=1e-13, atol=1e-16)
+
+
+def test_precision_has_no_reaction_delay_by_default() -> None:
+    op = Precision(1.0, 10.0, 0.01)
+    qr = np.zeros(2)
+    assert op.command(0.0, np.array([1.0, 0.0]), qr) == (-1.0, 0.0)
+    assert op.command(0.01, np.array([2.0, -1.0]), qr) == (-2.0, 1.0)
+
+
+def test_a_waypoint_is_aimed_at_on_both_axes() -> None:
+    op = Waypoints([(1.0, 2.0)], reach=0.1, gain=1.0, vmax=10.0, dt=0.01)
+    assert op.command(0.0, np.array([0.0, 0.5]), np.zeros(2)) == pytest.approx((1.0, 1.5))
+
+
+def test_make_operator_gives_waypoints_their_noise() -> None:
+    s = Scenario.parse({"operator": {"model": "waypoints", "points": [[1.0, 1.0]], "noise": 0.05}})
+    op, quiet = make_operator(s), Waypoints([(1.0, 1.0)], 0.05, gain=0.5, vmax=0.2, dt=0.01)
+    z, qr = np.array([0.95, 1.0]), np.zeros(2)
+    assert op.command(0.0, z, qr) != quiet.command(0.0, z, qr)
+
+
+def test_replay_says_which_column_it_missed(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,uhsent_x,uh_y\n1,2,3\n")
+    with pytest.raises(ScenarioError) as info:
+        Replay(bad)
+    assert info.value.problems[0].message == (
+        "cannot replay: expected a samples.csv with t and uhsent_x, uhsent_y or uh_x, uh_y "
+        "('uh_x' is not in list)"
+    )
