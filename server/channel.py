@@ -250,10 +250,13 @@ class Channel:
         self._slot_energy = np.zeros(max(self._depth, 1))
         # Energy offsets: the wave's emitter is side i (s+, offset +s_q) or side j (-s_q).
         s_q = np.zeros((2 * h, 2))
+        # s_q per unit of q_r, shape (2H, 1): how the offsets follow a moving reference.
+        self._c_dir = np.zeros((2 * h, 1))
         if self.kind == "scattering" and has_line:
             emitter_is_i = side_i[partner]  # the receiver's partner emitted it
             sign = np.where(emitter_is_i, 1.0, -1.0) * line_h
-            s_q[:h] = sign[:, None] * (math.sqrt(self.sigma / 2) * self.q_r)[None, :]
+            self._c_dir[:h, 0] = sign * math.sqrt(self.sigma / 2)
+            s_q[:] = self._c_dir * self.q_r[None, :]
         self._c = s_q
         self._ticks_rows = np.concatenate([self._ticks, self._ticks])
         self._row_index = np.arange(2 * h)
@@ -352,6 +355,42 @@ class Channel:
                 self.wave_energy += 0.5 * self.dt * (e_in - e_out)
         self._k += 1
         return out
+
+    def move_reference(self, q_r: FloatArray) -> float:
+        """Measure S_ch against a new reference q_r, shape (2,) (m), from now on (a moving
+        reference, docs/model.md "A moving reference"): the offsets s_q of the waves' energy
+        follow q_r; the waves themselves do not change. Returns how much that changes
+        ``wave_energy`` at the waves in flight (before 1/m), which the simulation counts as
+        supply from outside.
+
+        Under the link layer the receivers keep the starting offsets, since there they are
+        also the rest waves a receiver gives (its dynamics): nothing changes, and 0.
+        """
+        if self._rx is not None or self.kind != "scattering" or not self._depth:
+            return 0.0
+        new_q = np.array(q_r, dtype=np.float64)  # its own array: q_r may be the caller's
+        dc = self._c_dir * (new_q - self.q_r)[None, :]  # (2H, 2)
+        c = self._c
+        depth, d = self._depth, self._ticks_rows
+        line = self._line
+        if self._uniform:
+            held = line.sum(axis=0)  # every slot of every row is in flight
+        else:
+            # Row r's waves in flight sit in slots (k + s - d_r) % D, s < d_r.
+            slot = np.arange(depth)[:, None]
+            flying = (slot - self._k + d[None, :]) % depth < d[None, :]
+            held = (line * flying[..., None]).sum(axis=0)
+        new_c = c + dc
+        change = -2.0 * float(np.vdot(dc, held)) + float(
+            (d * ((new_c * new_c).sum(axis=1) - (c * c).sum(axis=1))).sum()
+        )
+        # Each slot's |m|^2 - 2 c.m, which couple() subtracts when its waves leave.
+        self._slot_energy -= 2.0 * np.einsum("srj,rj->s", line, dc)
+        self._c = new_c
+        self.q_r = new_q
+        delta = 0.5 * self.dt * change
+        self.wave_energy += delta
+        return delta
 
     # -- live changes ------------------------------------------------------------------------
 

@@ -42,8 +42,8 @@ FIELDS: Mapping[str, tuple[str, str | None, str]] = {
     "arrival_time": (
         "number",
         "s",
-        "first time after which every robot stays within the "
-        "tolerance of q_r; empty if the last sample is outside",
+        "first time, at or after the reference's final rest, after which every robot stays "
+        "within the tolerance of q_r; empty if the last sample is outside",
     ),
     "z_arrival_time": ("number", "s", "the same for z, the mean of the accessible robots"),
     "final_max_error": ("number", "m", "largest distance of a robot from q_r at the end"),
@@ -52,6 +52,7 @@ FIELDS: Mapping[str, tuple[str, str | None, str]] = {
     "input_variation": ("number", "m/s", "sum over ticks of |u_h[k] - u_h[k-1]|"),
     "input_reversals": ("integer", None, "times the command turned more than 90 degrees"),
     "passivity_excess": ("number", "m^2", "max over k of S[k] - S[0] - W[k]"),
+    "tracking_rms": ("number", "m", "sqrt of the mean over ticks of |z - q_r(t)|^2"),
     "s0": ("number", "m^2", "the storage S[0] at the start"),
     "tlx_raw": ("number", None, "raw NASA-TLX: the mean of the six subscales, 0 to 100"),
     "tlx_weighted": ("number", None, "weighted NASA-TLX: sum of weight x rating / 15, 0 to 100"),

@@ -74,6 +74,7 @@ METRIC_COLUMNS = (
     "input_variation",
     "input_reversals",
     "passivity_excess",
+    "tracking_rms",
     "s0",
 )
 #: Measures that are tables or lists: a null one (contacts of a trial cut by a crash) adds no

@@ -65,7 +65,7 @@ def run(
     op = operator if operator is not None else make_operator(scenario)
     total = round((duration if duration is not None else scenario.sim.duration) / sim.dt)
     rows = sim.layout.empty(total)
-    metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt)
+    metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt, sim.motion.rest)
     bar = _Bar(progress, total) if progress is not None else None
     step, command = sim.step, op.command
     shown = _shown(sim)
@@ -114,7 +114,9 @@ def run_on_robots(
         op = operator if operator is not None else make_operator(scenario)
         total = round((duration if duration is not None else scenario.sim.duration) / sim.dt)
         rows = sim.layout.empty(total)
-        metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt)
+        metrics = Metrics(
+            sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt, sim.motion.rest
+        )
         _say(log, f"{robots.description}: ready; running {total} ticks in real time")
         step, command, check = sim.step, op.command, robots.tick_check
         shown = _shown(sim)

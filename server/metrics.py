@@ -5,10 +5,14 @@ much the operator's input fluctuates; the energy balance tells whether the netwo
 passive. All of it comes from the rows of ``samples.csv`` (see ``simulation.columns``), so a
 headless run, a live trial and a recorded one give the same numbers.
 
-Definitions (docs/model.md, "Measures"):
-- ``arrival_time``: the first sample time after which every robot stays within the
-  tolerance of q_r until the end; null if the last sample is outside.
+Definitions (docs/model.md, "Measures"); q_r is q_r(t), the rows' ``qr`` columns when they
+have them (a moving reference), else the constant:
+- ``arrival_time``: the first sample time at or after the reference's final rest
+  (``Motion.rest``: 0 for a fixed reference) from which every robot stays within the
+  tolerance of q_r until the end; null if the last sample is outside, or no sample is at
+  rest (always for a multisine).
 - ``z_arrival_time``: the same for z.
+- ``tracking_rms``: sqrt(mean over samples of |z - q_r|^2) (m).
 - ``input_integral``: sum of |u_h| h (m); ``input_variation``: sum of |u_h[k] - u_h[k-1]|
   (m/s); ``input_reversals``: times a command points more than 90 degrees away from the
   last command faster than ``REVERSAL_SPEED``.
@@ -25,6 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from server.reference import STEP_SLACK
 from server.rows import RowLayout, layout_of
 
 FloatArray = NDArray[np.float64]
@@ -41,21 +46,32 @@ class Metrics:
     layout : RowLayout or int
         The rows' layout (an int n: ``RowLayout(n)``, rows without extras).
     q_r : array with shape (2,)
-        Reference (m).
+        Reference (m), for rows without the ``qr`` columns (a fixed reference).
     tolerance : float
         Arrival tolerance (m).
     dt : float
         Tick period (s).
+    rest : float
+        When the reference comes to its final rest (s), ``Motion.rest``: arrival is
+        measured from the first sample at or after it (0: a fixed reference).
     """
 
     def __init__(
-        self, layout: RowLayout | int, q_r: FloatArray, tolerance: float, dt: float
+        self,
+        layout: RowLayout | int,
+        q_r: FloatArray,
+        tolerance: float,
+        dt: float,
+        rest: float = 0.0,
     ) -> None:
         self.layout = rl = layout_of(layout)
         self.n = n = rl.n
         self.q_r = np.asarray(q_r, dtype=np.float64)
         self.tol = float(tolerance)
         self.dt = float(dt)
+        self.rest = float(rest)
+        self._t_rest: float | None = None  # time of the first sample at rest
+        self._track_sq = 0.0  # sum of |z - q_r|^2
         self.samples = 0
         self._t_first: float | None = None
         self._t_last = 0.0
@@ -83,9 +99,14 @@ class Metrics:
         t = rows[:, rl.t]
         if self._t_first is None:
             self._t_first = float(t[0])
+        if self._t_rest is None and t[-1] >= self.rest - STEP_SLACK:
+            self._t_rest = float(t[np.argmax(t >= self.rest - STEP_SLACK)])
         q = rl.positions(rows)
-        err = np.sqrt(((q - self.q_r) ** 2).sum(axis=2)).max(axis=1)
-        zerr = np.sqrt(((rows[:, rl.z] - self.q_r) ** 2).sum(axis=1))
+        q_r = self.q_r if rl.qr is None else rows[:, rl.qr]
+        err = np.sqrt(((q - q_r[..., None, :]) ** 2).sum(axis=2)).max(axis=1)
+        zsq = ((rows[:, rl.z] - q_r) ** 2).sum(axis=1)
+        self._track_sq += float(zsq.sum())
+        zerr = np.sqrt(zsq)
         bad = np.flatnonzero(err > self.tol)
         if len(bad):
             self._last_bad = float(t[bad[-1]])
@@ -124,11 +145,11 @@ class Metrics:
         self.samples += len(rows)
 
     def _arrival(self, last_bad: float | None, bad_last_row: bool) -> float | None:
-        if self.samples == 0 or bad_last_row:
+        if self.samples == 0 or bad_last_row or self._t_rest is None:
             return None
-        if last_bad is None:
-            return self._t_first
-        return last_bad + self.dt
+        since = self._t_first if last_bad is None else last_bad + self.dt
+        assert since is not None  # samples > 0
+        return since if since >= self._t_rest else self._t_rest
 
     def result(self) -> dict[str, Any]:
         """The measures so far, JSON-ready (None where undefined)."""
@@ -144,14 +165,20 @@ class Metrics:
             "input_reversals": self.input_reversals,
             "path_length": self.path.tolist(),
             "passivity_excess": _finite_or_none(self.passivity_excess),
+            "tracking_rms": math.sqrt(self._track_sq / self.samples) if self.samples else None,
         }
 
 
 def from_rows(
-    rows: FloatArray, layout: RowLayout | int, q_r: FloatArray, tolerance: float, dt: float
+    rows: FloatArray,
+    layout: RowLayout | int,
+    q_r: FloatArray,
+    tolerance: float,
+    dt: float,
+    rest: float = 0.0,
 ) -> dict[str, Any]:
     """The measures of a whole recorded trial (rows of ``layout``; an int n: no extras)."""
-    m = Metrics(layout, q_r, tolerance, dt)
+    m = Metrics(layout, q_r, tolerance, dt, rest)
     m.update(rows)
     return m.result()
 

@@ -19,12 +19,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from server.scenario import Scenario
+from server.scenario import Reference, Scenario
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-__all__ = ["STEP_SLACK", "STREAM", "TRIES", "FloatArray", "Motion"]
+__all__ = ["STEP_SLACK", "STREAM", "TRIES", "FloatArray", "Motion", "rest_of"]
 
 #: The reference's numpy stream key, beside sim.seed (``default_rng([seed, STREAM])``).
 STREAM = 0x5EF
@@ -84,7 +84,7 @@ class Motion:
             phase = rng.uniform(0.0, 2.0 * math.pi, size=(2, len(f)))
             return cls(
                 True,
-                math.inf,
+                rest_of(r),
                 "multisine",
                 dt,
                 _points=start,
@@ -94,7 +94,7 @@ class Motion:
             )
         times = np.concatenate([[0.0], np.array(r.times, dtype=np.float64)])
         points = np.concatenate([start, np.array(r.points, dtype=np.float64).reshape(-1, 2)])
-        return cls(True, float(times[-1]), "path", dt, _points=points, _times=times)
+        return cls(True, rest_of(r), "path", dt, _points=points, _times=times)
 
     @classmethod
     def _steps(cls, scenario: Scenario, rng: np.random.Generator, start: FloatArray) -> Motion:
@@ -126,7 +126,7 @@ class Motion:
         when = r.interval * np.arange(1, r.moves + 1, dtype=np.float64) - STEP_SLACK
         return cls(
             True,
-            r.moves * r.interval,
+            rest_of(r),
             "steps",
             dt,
             _ticks=_first_ticks(when, dt),
@@ -156,6 +156,16 @@ class Motion:
         angle = t[:, None, None] * self._omega[None, None, :] + self._phase[None]  # (c, 2, F)
         out: FloatArray = self._points[0] + self._amp * np.sin(angle).sum(axis=2)
         return out
+
+
+def rest_of(r: Reference) -> float:
+    """When q_r comes to its final rest (s): 0 for none, ``moves * interval`` for steps,
+    ``times[-1]`` for path, ``math.inf`` for multisine (it never rests)."""
+    if r.motion == "steps":
+        return r.moves * r.interval
+    if r.motion == "path":
+        return float(r.times[-1]) if r.times else 0.0
+    return math.inf if r.motion == "multisine" else 0.0
 
 
 def _first_ticks(when: FloatArray, dt: float) -> IntArray:

@@ -47,6 +47,7 @@ MEASURES = (
     "input_variation",
     "input_reversals",
     "passivity_excess",
+    "tracking_rms",
     "tlx_mental",
     "tlx_physical",
     "tlx_temporal",
@@ -65,6 +66,7 @@ UNITS = {
     "input_integral": "m",
     "input_variation": "m/s",
     "passivity_excess": "m^2",
+    "tracking_rms": "m",
 }
 #: Columns of trials.csv that are not measures: which trial of which session a row is.
 NOT_MEASURES = frozenset(ID_COLUMNS)

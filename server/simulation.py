@@ -123,11 +123,12 @@ class Simulation:
         self.scenario = scenario
         self.network = net = Network.from_scenario(scenario)
         self.dt = scenario.sim.dt
-        #: The starting reference, ``reference.position``, shape (2,) (m); the channel's
-        #: rest waves keep it. q_r at the current tick is ``qr_view``.
-        self.q_r = np.array(scenario.reference.position, dtype=np.float64)
         #: q_r(t) (server/reference.py).
         self.motion = Motion.of(scenario)
+        #: The starting reference q_r(0), shape (2,) (m): ``reference.position`` but for a
+        #: multisine (its centre); the channel's rest waves keep it. q_r at the current
+        #: tick is ``qr_view``.
+        self.q_r = np.array(self.motion.at(0), dtype=np.float64)
         n = net.n
         x0 = np.zeros((2 * n, 2))
         x0[:n] = scenario.initial_list()
@@ -157,7 +158,7 @@ class Simulation:
         self._max_speed = scenario.robots.max_speed
         # q_r at the current tick: the array qr_view gives, and its floats (the hot loop).
         self._moving = self.motion.moving
-        self._qr_now = self.q_r if not self._moving else np.array(self.motion.at(0))
+        self._qr_now = self.q_r if not self._moving else self.q_r.copy()
         self._qr_block: list[list[float]] = []
         self._qr_k0 = 0
         self._qr = (float(self._qr_now[0]), float(self._qr_now[1]))
@@ -396,6 +397,8 @@ class Simulation:
         self._qr_sq = a_sq
         self._qr_now[0] = ax
         self._qr_now[1] = ay
+        # S_ch's offsets follow q_r too (waves in flight fixed): the same kind of supply.
+        self.w += self.channel.move_reference(self._qr_now) / self._m
 
     # -- links -------------------------------------------------------------------------------
 

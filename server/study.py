@@ -108,6 +108,7 @@ RESERVED_NAMES = (
     *("state", "attempt", "repeat_of", "scripted", "samples", "duration", "arrival_time"),
     *("z_arrival_time", "final_max_error", "final_z_error", "input_integral"),
     *("input_variation", "input_reversals", "path_length", "passivity_excess", "contacts", "s0"),
+    "tracking_rms",
 )
 RESERVED_PREFIXES = ("tlx_", "path_length_", "contacts_")
 

@@ -19,6 +19,7 @@ from server import export, headless
 from server.metrics import Metrics
 from server.operator import with_operator
 from server.recorder import FloatArray, Recorder, TrialRecord
+from server.reference import rest_of
 from server.rows import RowLayout, layout_of
 from server.scenario import Scenario
 from server.simulation import Simulation
@@ -41,9 +42,8 @@ def measure(
     int n for rows without extras); ``links``: the channel's link counters at the end
     (``Simulation.link_summary``; they are not in the rows), None when unknown."""
     layout = layout_of(layout)
-    metrics = Metrics(
-        layout, np.array(scenario.reference.position), scenario.reference.tolerance, scenario.sim.dt
-    )
+    ref = scenario.reference
+    metrics = Metrics(layout, np.array(ref.position), ref.tolerance, scenario.sim.dt, rest_of(ref))
     pending: list[FloatArray] = []
     have = 0
     for count, data in conn.execute(

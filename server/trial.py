@@ -123,7 +123,9 @@ class LiveTrial:
         self.seat = seat = Seat(self)
         self.join, self.leave = seat.join, seat.leave
         self.command, self.rate_warning_due = seat.command, seat.rate_warning_due
-        self.metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt)
+        self.metrics = Metrics(
+            sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt, sim.motion.rest
+        )
         self.metrics_now: dict[str, Any] | None = None
         self._interrupting = False
         self._interrupt_reason = SHUTDOWN

@@ -42,15 +42,25 @@ def run(s: Scenario, gain: float = 0.5, ticks: int | None = None) -> tuple[Simul
     return sim, rows
 
 
-def old_excess(rows: Any, layout: RowLayout, q_r: Any, m: float, dt: float) -> Any:
-    """S[k] - S[0] - W[k] measured against the fixed starting q_r, as before the reference
-    could move: S_rob and W recomputed from the rows' q, xi, z and u_h."""
-    q, xi = layout.positions(rows), layout.integrals(rows)
-    s = 0.5 * (((q - q_r) ** 2).sum(axis=(1, 2)) + (xi**2).sum(axis=(1, 2))) / m
-    s = s + rows[:, layout.S_ch]
-    supply = dt * ((rows[:, layout.z] - q_r) * rows[:, layout.u_h]).sum(axis=1)
-    w = np.concatenate([[0.0], np.cumsum(supply)[:-1]])
-    return s - s[0] - w
+def excess(rows: Any, layout: RowLayout) -> Any:
+    """S[k] - S[0] - W[k] of every row."""
+    s = rows[:, layout.S_rob] + rows[:, layout.S_ch]
+    return s - s[0] - rows[:, layout.W]
+
+
+def fixed_excess(s: Scenario, rows: Any, layout: RowLayout, q_r: Any) -> Any:
+    """S[k] - S[0] - W[k] against the fixed starting q_r, as before the reference could move:
+    the same commands replayed on the same network with q_r fixed there (the robots'
+    motion does not depend on q_r)."""
+    still = s.model_copy(
+        update={"reference": s.reference.model_copy(update={"motion": "none", "position": q_r})}
+    )
+    sim = Simulation(still)
+    out = sim.layout.empty(len(rows))
+    for k, u in enumerate(rows[:, layout.u_h]):
+        sim.step(u, out[k])
+    np.testing.assert_array_equal(out[:, sim.layout.x], rows[:, layout.x])
+    return excess(out, sim.layout)
 
 
 def test_a_fixed_reference_has_no_qr_columns_and_its_view_is_q_r() -> None:
@@ -97,33 +107,41 @@ def test_s_rob_is_measured_against_the_reference_of_its_tick() -> None:
     )
 
 
-@pytest.mark.parametrize(
-    "reference",
-    [
-        STEPS,
-        {"motion": "path", "points": [[1.2, 1.0], [0.8, 1.4]], "times": [3.0, 9.0]},
-        {"motion": "multisine", "frequencies": [0.05, 0.2, 0.7], "amplitude": 0.05},
-    ],
-)
-def test_w_carries_the_reference_supply_so_the_direct_balance_is_the_old_one(
-    reference: dict[str, Any],
+MOTIONS = [
+    STEPS,
+    {"motion": "path", "points": [[1.2, 1.0], [0.8, 1.4]], "times": [3.0, 9.0]},
+    {"motion": "multisine", "frequencies": [0.05, 0.2, 0.7], "amplitude": 0.05},
+]
+CHANNELS = [
+    {"kind": "direct", "delay": 0.0},
+    {"kind": "scattering", "delay": 0.5},
+    {"kind": "scattering", "delay": [0.5, 0.2, 0.0, 0.31, 0.5, 0.05]},
+    {"kind": "scattering", "delay": 0.3, "history": "zero"},
+]
+
+
+@pytest.mark.parametrize("reference", MOTIONS)
+@pytest.mark.parametrize("channel", CHANNELS)
+def test_w_carries_the_reference_supply_so_the_balance_is_the_old_one(
+    reference: dict[str, Any], channel: dict[str, Any]
 ) -> None:
-    # Without delay the network conserves sum_i q_i but for the operator's input, so S - S0
-    # - W against q_r(t) is exactly the old quantity against the starting q_r.
-    s = make(reference, {"kind": "direct", "delay": 0.0}, seed=2)
+    # The move of q_r changes S at a fixed state (S_rob, and S_ch through the waves'
+    # offsets); counted as supply, S - S0 - W against q_r(t) is exactly the old quantity
+    # against the starting q_r, whose bound the network's passivity gives.
+    s = make(reference, channel, seed=2)
     sim, rows = run(s)
     rl = sim.layout
-    new = rows[:, rl.S_rob] + rows[:, rl.S_ch] - rows[0, rl.S_rob] - rows[0, rl.S_ch]
-    new = new - rows[:, rl.W]
-    old = old_excess(rows, rl, sim.q_r, 2.0, s.sim.dt)
-    np.testing.assert_allclose(new, old, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        excess(rows, rl), fixed_excess(s, rows, rl, tuple(sim.q_r)), rtol=0, atol=1e-11
+    )
     # and q_r moved enough for a wrong W to show
     moved = np.abs(rows[:, rl.qr] - sim.q_r).max()
     assert moved > 0.05
 
 
 def test_the_reference_supply_is_the_jump_of_s_rob_at_a_fixed_state() -> None:
-    s = make({**STEPS, "interval": 0.5, "moves": 1})
+    # Direct coupling: no waves, so the jump of S is the jump of S_rob.
+    s = make({**STEPS, "interval": 0.5, "moves": 1}, {"kind": "direct", "delay": 0.0})
     sim = Simulation(s)
     for _ in range(49):
         sim.step((0.03, -0.01))
@@ -187,3 +205,37 @@ def test_the_reference_does_not_shift_the_links_or_the_noise() -> None:
         a.step((0.0, 0.0))
         b.step((0.0, 0.0))
     np.testing.assert_array_equal(a.state, b.state)
+
+
+@pytest.mark.parametrize("channel", CHANNELS[1:])
+def test_moving_the_channels_reference_is_its_energy_counted_afresh(
+    channel: dict[str, Any],
+) -> None:
+    sim = Simulation(make({}, channel))
+    for k in range(173):
+        sim.step((0.05 * np.sin(k / 9), 0.03))
+    ch = sim.channel
+    before = ch.wave_energy
+    delta = ch.move_reference(np.array([1.4, 0.9]))
+    moved = ch.wave_energy
+    ch._recount_energy()
+    assert moved == pytest.approx(ch.wave_energy, rel=1e-12)
+    assert delta == pytest.approx(moved - before, rel=1e-12) and abs(delta) > 1e-4
+    np.testing.assert_array_equal(sim.q_r, [0.55, 0.60])  # not the simulation's array
+    # and the next ticks go on counting against it as a channel built there would
+    for _ in range(120):
+        sim.step((0.02, -0.04))
+    running = ch.wave_energy
+    ch._recount_energy()
+    assert running == pytest.approx(ch.wave_energy, rel=1e-9)
+
+
+def test_a_channel_without_waves_has_no_reference_to_move() -> None:
+    for channel in (
+        {"kind": "direct", "delay": 0.0},
+        {"kind": "delayed", "delay": 0.2},
+        {"kind": "scattering", "delay": 0.0},
+    ):
+        sim = Simulation(make({}, channel))
+        sim.step((0.1, 0.0))
+        assert sim.channel.move_reference(np.array([1.0, 1.0])) == 0.0

@@ -130,7 +130,7 @@ def draw_field(ax: Axes, width: float, height: float) -> None:
 def set_limits(ax: Axes, trial: Recorded, extra: Sequence[FloatArray] = ()) -> None:
     """Axes limits: the field and every curve, with a margin; equal aspect."""
     f = trial.scenario["field"]
-    pts = [trial.q.reshape(-1, 2), trial.z, trial.q_r[None], *extra]
+    pts = [trial.q.reshape(-1, 2), trial.z, trial.q_r[None], trial.reference, *extra]
     allp = np.concatenate([*pts, np.array([[0.0, 0.0], [f["width"], f["height"]]])])
     lo, hi = allp.min(axis=0), allp.max(axis=0)
     pad = 0.04 * float((hi - lo).max())
@@ -139,7 +139,13 @@ def set_limits(ax: Axes, trial: Recorded, extra: Sequence[FloatArray] = ()) -> N
     ax.set_aspect("equal", adjustable="box")
 
 
-def draw_reference(ax: Axes, q_r: FloatArray) -> None:
+def draw_reference(ax: Axes, q_r: FloatArray, path: FloatArray | None = None) -> None:
+    """q_r as the paper's red dot; a moving one (``path``, q_r(t) per sample, shape
+    (ticks, 2)) as a thin red trail ending in the dot at its last position."""
+    if path is not None:
+        trail = thin(path)
+        ax.plot(trail[:, 0], trail[:, 1], color=REF_COLOUR, lw=0.9, alpha=0.7, zorder=9)
+        q_r = path[-1]
     ax.plot(
         [q_r[0]],
         [q_r[1]],

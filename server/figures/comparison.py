@@ -54,7 +54,7 @@ def comparison(a: Recorded, b: Recorded) -> Figure:
     trials = (a, b)
 
     style_axes(ax_xy)
-    set_limits(ax_xy, a, extra=[b.z, b.q_r[None]])
+    set_limits(ax_xy, a, extra=[b.z, b.q_r[None], b.reference])
     sc = a.scenario
     draw_field(ax_xy, sc["field"]["width"], sc["field"]["height"])
     draw_obstacles(ax_xy, sc.get("obstacles") or [])
@@ -63,9 +63,9 @@ def comparison(a: Recorded, b: Recorded) -> Figure:
         ax_xy.plot(z[:, 0], z[:, 1], color=colour, lw=1.5, label=f"$z$: {plain(tr.label)}")
         ax_xy.plot([tr.z[0, 0]], [tr.z[0, 1]], "o", mfc="none", mec=colour, ms=7)
         ax_xy.plot([tr.z[-1, 0]], [tr.z[-1, 1]], "x", color=colour, ms=7, mew=1.5)
-    draw_reference(ax_xy, a.q_r)
-    if not np.allclose(a.q_r, b.q_r):
-        draw_reference(ax_xy, b.q_r)
+    draw_reference(ax_xy, a.q_r, a.reference if a.moving else None)
+    if b.moving or not np.allclose(a.q_r, b.q_r):
+        draw_reference(ax_xy, b.q_r, b.reference if b.moving else None)
     ax_xy.set_xlabel("x [m]")
     ax_xy.set_ylabel("y [m]")
     ax_xy.set_title("trajectories of $z$", fontsize=10)

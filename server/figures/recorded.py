@@ -8,7 +8,8 @@ over by the server itself (``Recorded(rows, summary, label, columns)``). What fl
 :class:`Recorded` whose rows have been checked against the scenario's robot count and their
 columns (``server.rows.RowLayout``: a file from before the optional columns has those of
 ``RowLayout(n)``) and whose quantities are read by name (``t``,
-``z``, ``u``, ``q``, ``storage``, ``supply``, ``q_r``, ``metrics``...). Anything else is a
+``z``, ``u``, ``q``, ``storage``, ``supply``, ``q_r``, ``reference`` (q_r(t)),
+``metrics``...). Anything else is a
 :class:`FigureError` saying what was expected and what was found.
 """
 
@@ -28,10 +29,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import ValidationError
 
 from server import export
 from server.metrics import from_rows
+from server.reference import rest_of
 from server.rows import RowLayout
+from server.scenario import Reference
 
 FloatArray = NDArray[np.float64]
 
@@ -140,8 +144,21 @@ class Recorded:
 
     @property
     def q_r(self) -> FloatArray:
-        """The reference q_r, shape (2,) (m)."""
+        """The reference's starting position ``reference.position``, shape (2,) (m): q_r
+        itself when it does not move."""
         return np.asarray(self.scenario["reference"]["position"], dtype=np.float64)
+
+    @property
+    def moving(self) -> bool:
+        """Whether the rows carry q_r(t) (``qr_x``, ``qr_y``: a moving reference)."""
+        return self.layout.qr is not None
+
+    @property
+    def reference(self) -> FloatArray:
+        """q_r(t) per sample, shape (ticks, 2) (m): the ``qr`` columns, else q_r repeated."""
+        if self.layout.qr is not None:
+            return self.rows[:, self.layout.qr]
+        return np.broadcast_to(self.q_r, (len(self.rows), 2))
 
     @property
     def tolerance(self) -> float:
@@ -159,12 +176,16 @@ class Recorded:
         if isinstance(m, Mapping):
             return m
         dt = float(self.scenario["sim"]["dt"])
-        return from_rows(self.rows, self.layout, self.q_r, self.tolerance, dt)
+        try:
+            rest = rest_of(Reference.model_validate(self.scenario["reference"]))
+        except ValidationError as exc:
+            raise FigureError(f"{self.label}: summary.json's scenario.reference: {exc}") from None
+        return from_rows(self.rows, self.layout, self.q_r, self.tolerance, dt, rest)
 
     @property
     def error(self) -> FloatArray:
-        """max_i |q_i - q_r| per sample, shape (ticks,) (m)."""
-        d = self.q - self.q_r
+        """max_i |q_i - q_r(t)| per sample, shape (ticks,) (m)."""
+        d = self.q - self.reference[:, None, :]
         return np.asarray(np.sqrt((d * d).sum(axis=2)).max(axis=1))
 
 

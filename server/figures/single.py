@@ -40,7 +40,8 @@ if TYPE_CHECKING:
 
 def trajectories(trial: Recorded) -> Figure:
     """Top of the paper's result figures: every robot's q_i and z in the plane, start
-    circles, end crosses, q_r as a red dot, the field and its obstacles."""
+    circles, end crosses, q_r as a red dot (a moving one as a red trail to the dot), the
+    field and its obstacles."""
     from matplotlib.collections import LineCollection
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
@@ -80,7 +81,7 @@ def trajectories(trial: Recorded) -> Figure:
     ax.scatter(end[:, 0], end[:, 1], s=36, marker="x", c=colours, lw=1.2, zorder=6)
     ax.plot([trial.z[0, 0]], [trial.z[0, 1]], "o", mfc="none", mec=Z_COLOUR, ms=7, zorder=7)
     ax.plot([trial.z[-1, 0]], [trial.z[-1, 1]], "x", color=Z_COLOUR, ms=7, mew=1.5, zorder=7)
-    draw_reference(ax, trial.q_r)
+    draw_reference(ax, trial.q_r, trial.reference if trial.moving else None)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(f"{plain(trial.label)}: trajectories of $q_i$ and $z$", fontsize=10)
@@ -97,7 +98,7 @@ def trajectories(trial: Recorded) -> Figure:
 
 def positions(trial: Recorded) -> Figure:
     """Middle of the paper's result figures: x(t) and y(t) of every robot and of z, with
-    q_r's coordinates dashed."""
+    q_r's coordinates (q_r(t) when it moves) dashed."""
     from matplotlib.collections import LineCollection
 
     n = trial.n
@@ -122,7 +123,12 @@ def positions(trial: Recorded) -> Figure:
             )
             ax.autoscale_view()
         ax.plot(t, z[:, c], color=Z_COLOUR, lw=1.8, label="$z$")
-        ax.axhline(float(trial.q_r[c]), color=REF_COLOUR, lw=1.0, ls="--", label="$q_r$")
+        if trial.moving:
+            ax.plot(
+                t, thin(trial.reference)[:, c], color=REF_COLOUR, lw=1.0, ls="--", label="$q_r$"
+            )
+        else:
+            ax.axhline(float(trial.q_r[c]), color=REF_COLOUR, lw=1.0, ls="--", label="$q_r$")
         time_axis(ax, trial)
         ax.set_xlabel("t [s]")
         ax.set_ylabel(f"{name} [m]")
