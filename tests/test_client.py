@@ -18,8 +18,9 @@ import pytest
 from websockets.asyncio.server import ServerConnection, serve
 
 from server import client
-from server.operator import Idle, Proportional, Replay, Waypoints
+from server.operator import Idle, Precision, Proportional, Replay, Waypoints
 from server.scenario import ScenarioError
+from server.transfer import transfer
 
 HELLO = {
     "type": "hello",
@@ -181,11 +182,15 @@ def test_the_model_is_built_from_what_hello_shows() -> None:
     m = client.model_from_hello("proportional:gain=2", HELLO)
     assert isinstance(m, Proportional)
     # u_h = sat_vmax(K (q_r - z)) with the trial's vmax 0.2, on the frame period 1/rate
-    np.testing.assert_allclose(m.command(0.0, np.array([0.95, 1.0])), [0.1, 0.0])
-    np.testing.assert_allclose(m.command(0.01, np.array([0.0, 1.0])), [0.2, 0.0])
+    qr = np.array(HELLO["reference"])
+    np.testing.assert_allclose(m.command(0.0, np.array([0.95, 1.0]), qr), [0.1, 0.0])
+    np.testing.assert_allclose(m.command(0.01, np.array([0.0, 1.0]), qr), [0.2, 0.0])
     fast = client.model_from_hello("proportional:gain=2,vmax=0.5", HELLO)
-    np.testing.assert_allclose(fast.command(0.0, np.array([0.0, 1.0])), [0.5, 0.0])
+    np.testing.assert_allclose(fast.command(0.0, np.array([0.0, 1.0]), qr), [0.5, 0.0])
     assert isinstance(client.model_from_hello("waypoints:points=[[0,0]]", HELLO), Waypoints)
+    mcruer = client.model_from_hello("precision:gain=2,lead=0.5,neuromuscular=0.1", HELLO)
+    assert isinstance(mcruer, Precision) and mcruer.vmax == 0.2  # the trial's limit
+    assert mcruer.unit == transfer("precision", 0.01, 1.0, 0.0, 0.0, 0.5, 0.1)  # 1/rate
     assert isinstance(client.model_from_hello("none", {**HELLO, "reference": None}), Idle)
     with pytest.raises(client.OperateError) as e:
         client.model_from_hello("proportional", {**HELLO, "reference": None})
