@@ -196,3 +196,82 @@ def test_a_command_exactly_at_the_reversal_speed_does_not_count() -> None:
     u = np.array([[0.1, 0.0], [-0.001, 0.0], [0.1, 0.0]])
     m = from_rows(rows_for(np.zeros((3, 1, 2)), u), 1, np.zeros(2), 0.05, 0.1)
     assert m["input_reversals"] == 0
+
+
+# -- a moving reference (issue 12): q_r(t) from the rows' qr columns -----------------------
+
+
+def moving_rows(x: np.ndarray, qr_x: np.ndarray, dt: float = 0.1) -> np.ndarray:
+    """Rows of one robot at (x, 0) with the reference at (qr_x, 0), laid out with qr."""
+    from server.rows import RowLayout
+
+    rl = RowLayout(1, ("qr",))
+    k = len(x)
+    rows = np.zeros((k, rl.width))
+    rows[:, rl.t] = np.arange(k) * dt
+    rows[:, rl.z] = np.stack([x, np.zeros(k)], axis=1)
+    rows[:, rl.q] = rows[:, rl.z]
+    rows[:, rl.qr] = np.stack([qr_x, np.zeros(k)], axis=1)
+    return rows
+
+
+def test_errors_are_against_the_reference_of_each_row() -> None:
+    from server.rows import RowLayout
+
+    x = np.array([0.0, 0.0, 0.5, 1.0, 1.0])
+    qr = np.array([0.0, 1.0, 1.0, 1.0, 1.0])  # a jump at t = 0.1
+    m = from_rows(moving_rows(x, qr), RowLayout(1, ("qr",)), np.zeros(2), 0.05, 0.1, rest=0.1)
+    assert m["arrival_time"] == pytest.approx(0.3)
+    assert m["final_max_error"] == 0.0 and m["final_z_error"] == 0.0
+    assert m["tracking_rms"] == pytest.approx(np.sqrt((1.0 + 0.25) / 5))
+    # against the fixed q_r = 0 the same robot never arrives
+    qr_cols = RowLayout(1, ("qr",)).qr
+    assert qr_cols is not None
+    plain = np.delete(moving_rows(x, qr), np.r_[qr_cols], axis=1)
+    fixed = from_rows(plain, 1, np.zeros(2), 0.05, 0.1)
+    assert fixed["arrival_time"] is None
+
+
+def test_arrival_is_measured_from_the_final_rest() -> None:
+    from server.rows import RowLayout
+
+    rl = RowLayout(1, ("qr",))
+    x = np.zeros(10)
+    rows = moving_rows(x, np.zeros(10))  # at q_r all along
+    assert from_rows(rows, rl, np.zeros(2), 0.05, 0.1, rest=0.0)["arrival_time"] == 0.0
+    assert from_rows(rows, rl, np.zeros(2), 0.05, 0.1, rest=0.5)["arrival_time"] == 0.5
+    # a rest time a hair past a tick is that tick (the steps' rule, STEP_SLACK)
+    assert from_rows(rows, rl, np.zeros(2), 0.05, 0.1, rest=0.3 + 1e-10)["arrival_time"] == (
+        pytest.approx(0.3)
+    )
+    # later arrivals win over the rest
+    late = moving_rows(np.r_[np.ones(7), np.zeros(3)], np.zeros(10))
+    assert from_rows(late, rl, np.zeros(2), 0.05, 0.1, rest=0.2)["arrival_time"] == (
+        pytest.approx(0.7)
+    )
+    # no sample at rest: no arrival (a multisine never rests)
+    for rest in (0.95, float("inf")):
+        got = from_rows(rows, rl, np.zeros(2), 0.05, 0.1, rest=rest)
+        assert got["arrival_time"] is None and got["z_arrival_time"] is None
+
+
+def test_the_rest_is_found_across_chunks() -> None:
+    from server.rows import RowLayout
+
+    rl = RowLayout(1, ("qr",))
+    x = np.r_[np.ones(4), np.zeros(26)]
+    rows = moving_rows(x, np.zeros(30))
+    whole = from_rows(rows, rl, np.zeros(2), 0.05, 0.1, rest=1.75)
+    m = Metrics(rl, np.zeros(2), 0.05, 0.1, rest=1.75)
+    for a in range(0, 30, 7):
+        m.update(rows[a : a + 7])
+    assert m.result() == whole
+    assert whole["arrival_time"] == pytest.approx(1.8)
+
+
+def test_tracking_rms_of_a_fixed_reference_is_the_rms_of_z_minus_q_r() -> None:
+    q = np.zeros((4, 1, 2))
+    q[:, 0, 0] = [0.0, 0.3, 0.4, 0.0]
+    m = from_rows(rows_for(q, np.zeros((4, 2))), 1, np.array([0.0, 0.0]), 0.05, 0.1)
+    assert m["tracking_rms"] == pytest.approx(np.sqrt((0.09 + 0.16) / 4))
+    assert Metrics(1, np.zeros(2), 0.05, 0.1).result()["tracking_rms"] is None
