@@ -144,7 +144,7 @@ def draw_reference(ax: Axes, q_r: FloatArray, path: FloatArray | None = None) ->
     (ticks, 2)) as a thin red trail ending in the dot at its last position."""
     if path is not None:
         trail = thin(path)
-        ax.plot(trail[:, 0], trail[:, 1], color=REF_COLOUR, lw=0.9, alpha=0.7, zorder=9)
+        ax.plot(trail[:, 0], trail[:, 1], color=REF_COLOUR, lw=1.1, alpha=0.8, zorder=9)
         q_r = path[-1]
     ax.plot(
         [q_r[0]],
