@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -102,9 +103,9 @@ def test_a_trial_with_q_r_t_writes_reads_back_and_draws_its_trail(tmp_path: Path
 
 
 @pytest.fixture
-def app(tmp_path: Path) -> App:
+def app(tmp_path: Path) -> Iterator[App]:
     with in_process(tmp_path) as running:
-        yield running  # type: ignore[misc]
+        yield running
 
 
 def test_a_live_trial_with_a_moving_reference_records_exports_and_draws(app: App) -> None:
