@@ -125,6 +125,10 @@ class Channel:
         Whether the link layer runs (``links`` given, or ``set_links`` called).
     """
 
+    # move_reference's sums of the slots' waves, and the tick they are good up to.
+    _offset_sums: FloatArray | None
+    _offset_tick: int
+
     def __init__(
         self,
         network: Network,
@@ -259,6 +263,9 @@ class Channel:
             s_q[:] = self._c_dir * self.q_r[None, :]
         self._c = s_q
         self._ticks_rows = np.concatenate([self._ticks, self._ticks])
+        # sum_r d_r |s_q,r|^2 / |q_r|^2: the offsets' own energy per unit |q_r|^2.
+        self._c_weight = float((self._ticks_rows * self._c_dir[:, 0] ** 2).sum())
+        self._forget_offsets()
         self._row_index = np.arange(2 * h)
 
     def _fill(self, x0: FloatArray) -> None:
@@ -267,6 +274,7 @@ class Channel:
         self._line[:] = 0.0
         if self._depth:
             self._line[:] = self._history_messages(x0)[None]
+        self._forget_offsets()
         self._recount_energy()
 
     def _history_messages(self, x: FloatArray) -> FloatArray:
@@ -368,29 +376,47 @@ class Channel:
         """
         if self._rx is not None or self.kind != "scattering" or not self._depth:
             return 0.0
-        new_q = np.array(q_r, dtype=np.float64)  # its own array: q_r may be the caller's
-        dc = self._c_dir * (new_q - self.q_r)[None, :]  # (2H, 2)
-        c = self._c
-        depth, d = self._depth, self._ticks_rows
-        line = self._line
+        nx, ny = float(q_r[0]), float(q_r[1])
+        ox, oy = float(self.q_r[0]), float(self.q_r[1])
+        dq = np.array((nx - ox, ny - oy))
+        depth, d, line = self._depth, self._ticks_rows, self._line
         if self._uniform:
-            held = line.sum(axis=0)  # every slot of every row is in flight
+            # Each slot's waves against the offset's change, (D,); all are in flight. The
+            # slots' offset-weighted sums P (D, 2) are kept, each redone once rewritten.
+            p, done, k = self._offset_sums, self._offset_tick, self._k
+            if p is None or k - done >= depth:
+                p = self._offset_sums = np.einsum("srj,r->sj", line, self._c_dir[:, 0])
+            else:
+                unit = self._c_dir[:, 0]
+                for tick in range(done, k):
+                    slot = tick % depth
+                    p[slot] = unit @ line[slot]
+            self._offset_tick = k
+            per_slot = p @ dq
         else:
+            per_row = np.einsum("srj,rj->sr", line, self._c_dir * dq[None, :])  # (D, 2H)
+            per_slot = per_row.sum(axis=1)
             # Row r's waves in flight sit in slots (k + s - d_r) % D, s < d_r.
-            slot = np.arange(depth)[:, None]
-            flying = (slot - self._k + d[None, :]) % depth < d[None, :]
-            held = (line * flying[..., None]).sum(axis=0)
-        new_c = c + dc
-        change = -2.0 * float(np.vdot(dc, held)) + float(
-            (d * ((new_c * new_c).sum(axis=1) - (c * c).sum(axis=1))).sum()
-        )
+            slot_no = np.arange(depth)[:, None]
+            flying = (slot_no - self._k + d[None, :]) % depth < d[None, :]
+            per_slot_flying = float(per_row[flying].sum())
+        cross = float(per_slot.sum()) if self._uniform else per_slot_flying
+        # |m - c'|^2 - |m - c|^2 = -2 (c' - c).m + |c'|^2 - |c|^2 for each wave in flight, and
+        # row r holds d_r of them with |c_r|^2 = c_dir_r^2 |q_r|^2.
+        change = -2.0 * cross + self._c_weight * (nx * nx + ny * ny - ox * ox - oy * oy)
         # Each slot's |m|^2 - 2 c.m, which couple() subtracts when its waves leave.
-        self._slot_energy -= 2.0 * np.einsum("srj,rj->s", line, dc)
-        self._c = new_c
-        self.q_r = new_q
+        per_slot *= 2.0
+        self._slot_energy -= per_slot
+        self.q_r = new_q = np.array((nx, ny))  # its own array: q_r may be the caller's
+        self._c = self._c_dir * new_q[None, :]
         delta = 0.5 * self.dt * change
         self.wave_energy += delta
         return delta
+
+    def _forget_offsets(self) -> None:
+        """Drop ``move_reference``'s sums of the slots (the lines were rebuilt or refilled)."""
+        self._offset_sums = None
+        self._offset_tick = 0
 
     # -- live changes ------------------------------------------------------------------------
 

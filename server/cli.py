@@ -33,10 +33,26 @@ def cmd_validate(args: argparse.Namespace) -> int:
         f"history {s.channel.history}"
     )
     print(f"  reference   q_r = {list(s.reference.position)}, tolerance {s.reference.tolerance} m")
+    if s.reference.motion != "none":
+        print(f"              moves: {_motion(s)}")
     print(f"  sim         dt = {s.sim.dt} s, duration {s.sim.duration} s, plant {s.sim.plant}")
     print(f"  operator    {s.operator.model} (gain {s.operator.gain}, vmax {s.operator.vmax})")
     print(f"  obstacles   {len(s.obstacles)}")
     return 0
+
+
+def _motion(s: Scenario) -> str:
+    """One line on how the reference moves (``hrn validate``)."""
+    from server.reference import rest_of
+
+    r = s.reference
+    if r.motion == "multisine":
+        return f"multisine, amplitude {r.amplitude} m at {len(r.frequencies)} frequencies, no rest"
+    if r.motion == "steps":
+        how = f"steps, {r.moves} jumps of {r.jump[0]}-{r.jump[1]} m every {r.interval} s"
+    else:
+        how = f"path through {len(r.points)} points"
+    return f"{how} (at rest from {rest_of(r):g} s)"
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -265,6 +265,33 @@ def test_in_process_validate_prints_each_table(
     )
 
 
+@pytest.mark.parametrize(
+    ("sets", "line"),
+    [
+        (
+            ["reference.motion='steps'", "reference.moves=4", "reference.interval=2.5"],
+            "steps, 4 jumps of 0.3-0.5 m every 2.5 s (at rest from 10 s)",
+        ),
+        (
+            ["reference.motion='path'", "reference.points=[[1,1],[2,1]]", "reference.times=[2,7]"],
+            "path through 2 points (at rest from 7 s)",
+        ),
+        (
+            ["reference.motion='multisine'", "reference.frequencies=[0.1,0.3]"],
+            "multisine, amplitude 0.05 m at 2 frequencies, no rest",
+        ),
+    ],
+)
+def test_in_process_validate_says_how_the_reference_moves(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], sets: list[str], line: str
+) -> None:
+    path = write_fast(tmp_path)
+    args = [a for kv in sets for a in ("--set", kv)]
+    assert main(["validate", str(path), *args]) == 0
+    out = capsys.readouterr().out
+    assert f"tolerance 0.05 m\n              moves: {line}\n  sim" in out
+
+
 def test_in_process_validate_shows_the_first_line_of_a_description_or_none(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

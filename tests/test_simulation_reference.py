@@ -239,3 +239,18 @@ def test_a_channel_without_waves_has_no_reference_to_move() -> None:
         sim = Simulation(make({}, channel))
         sim.step((0.1, 0.0))
         assert sim.channel.move_reference(np.array([1.0, 1.0])) == 0.0
+
+
+@pytest.mark.parametrize("delays", [[0.3] * 6, [0.5, 0.2, 0.0, 0.31, 0.5, 0.05]])
+def test_a_live_delay_change_keeps_the_moving_offsets_counted(delays: list[float]) -> None:
+    s = make(MOTIONS[1], {"kind": "scattering", "delay": 0.5})
+    sim = Simulation(s)
+    for k in range(400):
+        sim.step((0.05 * np.sin(k / 7), -0.02))
+        if k == 150:
+            sim.channel.retime(np.array(delays))
+    ch = sim.channel
+    running = ch.wave_energy
+    ch._recount_energy()
+    assert running == pytest.approx(ch.wave_energy, rel=1e-9)
+    np.testing.assert_array_equal(ch.q_r, sim.qr)
