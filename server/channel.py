@@ -147,6 +147,8 @@ class Channel:
         self.history: History = history
         self.dt = float(dt)
         self.q_r = np.asarray(q_r, dtype=np.float64)
+        # The starting reference: a receiver's rest waves keep it when q_r moves.
+        self._q_r0 = self.q_r.copy()
         n, e = network.n, network.n_edges
         self._h = 2 * e
         self._rows = 2 * n
@@ -475,7 +477,8 @@ class Channel:
             links.rules,
             max(links.max_ticks, int(count.max())),
             self.dt,
-            self._lanes(self._c[None])[0],
+            # The rest waves at the starting q_r, also when it has moved since.
+            self._lanes((self._c_dir * self._q_r0[None, :])[None])[0],
             self.kind == "scattering",
             self._k,
         )

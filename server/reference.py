@@ -54,8 +54,8 @@ class Motion:
 
     moving: bool
     rest: float
-    kind: str = "none"
-    dt: float = 0.01
+    kind: str
+    dt: float
     # steps: the tick of each jump, shape (moves,), increasing, and the position held from
     # each, shape (moves + 1, 2) (m): row 0 before the first jump. path: the knots' times
     # (s), shape (K + 1,), and positions, shape (K + 1, 2). multisine: the centre, shape
@@ -74,7 +74,7 @@ class Motion:
         r, dt = scenario.reference, scenario.sim.dt
         start = np.array([r.position], dtype=np.float64)
         if r.motion == "none":
-            return cls(False, 0.0, "none", dt, _points=start)
+            return cls(False, rest_of(r), "none", dt, _points=start)
         rng = np.random.default_rng([scenario.sim.seed, STREAM])
         if r.motion == "steps":
             return cls._steps(scenario, rng, start[0])

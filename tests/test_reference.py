@@ -232,3 +232,76 @@ def test_a_path_stays_in_the_hull_of_its_knots(
     assert (q >= every.min(axis=0) - 1e-12).all() and (q <= every.max(axis=0) + 1e-12).all()
     assert m.rest == times[-1]
     assert m.at(k0 + 299) == tuple(q[299])
+
+
+# -- the rules' corners (mutation testing's survivors) -----------------------------------
+
+
+@pytest.mark.parametrize(
+    ("interval", "tick"),
+    [
+        # 0.070000001 - 1e-9 is 0.07 and 0.07 / 0.01 is 7.000000000000001: ceil says 8, but
+        # tick 7 (7 x 0.01 = 0.07) is already at the step time.
+        (0.070000001, 7),
+        # 0.09000000100000001 - 1e-9 is 0.09000000000000001, / 0.01 is 9.0: ceil says 9, but
+        # 9 x 0.01 = 0.09 is before it.
+        (0.09000000100000001, 10),
+        # a step before the first tick (t - STEP_SLACK < 0) applies from tick 0
+        (5e-10, 0),
+    ],
+)
+def test_a_step_is_at_the_first_tick_whose_row_time_reaches_it_whatever_the_rounding(
+    interval: float, tick: int
+) -> None:
+    m = steps(interval=interval, moves=1)
+    assert (tick - 1) * 0.01 < interval - STEP_SLACK <= tick * 0.01
+    assert m._ticks.tolist() == [tick]
+    assert m.at(tick) != (0.55, 0.60)
+    if tick:
+        assert m.at(tick - 1) == (0.55, 0.60)
+
+
+def test_the_rest_of_each_motion() -> None:
+    from server.reference import rest_of
+    from server.scenario import Reference
+
+    assert rest_of(Reference()) == 0.0 == Motion.of(scenario({})).rest
+    assert rest_of(Reference(motion="steps", interval=2.5, moves=4)) == 10.0
+    assert rest_of(Reference(motion="path", points=[(1, 1), (2, 2)], times=[3, 8.5])) == 8.5
+    assert rest_of(Reference(motion="path")) == 0.0  # not validated: no knots, at rest
+    assert rest_of(Reference(motion="multisine", frequencies=[0.1])) == math.inf
+
+
+def test_a_jump_toward_the_centre_goes_by_its_length_when_that_is_shorter() -> None:
+    # A 0.4 x 0.2 field shrunk by 0.05 is [0.05, 0.35] x [0.05, 0.15]; from the corner (0, 0)
+    # no jump of 0.06 lands in it (x, y >= 0.05 needs a length >= 0.0707), so it goes 0.06
+    # toward the centre (0.2, 0.1).
+    s = Scenario.parse(
+        {
+            "field": {"width": 0.4, "height": 0.2},
+            "robots": {"count": 1, "initial": [0.2, 0.1], "radius": 0.05, "accessible": [1]},
+            "reference": {
+                "position": [0.0, 0.0],
+                "motion": "steps",
+                "moves": 1,
+                "jump": [0.06, 0.06],
+            },
+            "sim": {"plant": "kinematic"},
+        }
+    )
+    want = 0.06 * np.array([0.2, 0.1]) / math.hypot(0.2, 0.1)
+    np.testing.assert_allclose(Motion.of(s).at(1500), want, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "reference",
+    [
+        {"motion": "path", "points": [[1.0, 1.0]], "times": [2.0]},
+        {"motion": "multisine", "frequencies": [0.3], "amplitude": 0.1},
+    ],
+)
+def test_a_motion_is_sampled_at_its_own_tick_period(reference: dict[str, Any]) -> None:
+    fine = Motion.of(scenario(reference, dt=0.01))
+    coarse = Motion.of(scenario(reference, dt=0.04))
+    assert coarse.dt == 0.04
+    np.testing.assert_allclose(coarse.block(0, 40), fine.block(0, 160)[::4], atol=1e-12)
