@@ -357,3 +357,25 @@ def test_run_to_writes_what_write_writes_on_the_robots_or_not(
         assert (out / name).read_bytes() == expected, name
         assert (tmp_path / "robots" / "out" / name).read_bytes() == expected, name
     assert len(sim.rows) == 3
+
+
+@pytest.mark.parametrize("model", ["proportional", "precision"])
+def test_a_headless_operator_aims_at_q_r_of_each_tick_through_its_reaction_delay(
+    model: str,
+) -> None:
+    """On a steps reference the rows' u_h is the model's law on the rows' own qr and z,
+    d = reaction_delay / h ticks old: the model saw q_r(t), not the starting position."""
+    from server.scenario import load
+    from server.transfer import respond, transfer
+
+    path = Path(__file__).resolve().parent.parent / "scenarios" / "identify-operator.toml"
+    s = load(path, ['sim.plant="kinematic"', "sim.duration=40"])
+    s = with_operator(s, f"{model}:gain=0.8,vmax=50,reaction_delay=0.3,lag=0.2")
+    result = headless.run(s)
+    rl = result.layout
+    assert rl is not None and rl.qr is not None
+    rows = result.rows
+    e = rows[:, rl.qr] - rows[:, rl.z]
+    assert np.ptp(rows[:, rl.qr], axis=0).max() > 0.2  # the reference did jump
+    want = respond(transfer(model, s.sim.dt, 0.8, 0.3, 0.2), e)
+    np.testing.assert_allclose(rows[:, rl.u_h], want, rtol=0, atol=1e-12)

@@ -108,8 +108,12 @@ def test_transfer_refuses_what_it_cannot_build() -> None:
         transfer("precision", 0.0, 1.0, 0.0, 0.0)
     with pytest.raises(ValueError, match=r"lead must be finite and >= 0, got -1"):
         transfer("precision", DT, 1.0, 0.0, 0.0, lead=-1.0)
-    with pytest.raises(ValueError, match="proportional has no lead"):
+    with pytest.raises(ValueError) as info:
         transfer("proportional", DT, 1.0, 0.0, 0.0, lead=0.5)
+    assert str(info.value) == (
+        "transfer: proportional has no lead or neuromuscular time constant, got "
+        "lead = 0.5, neuromuscular = 0.0"
+    )
     with pytest.raises(ValueError, match=r"shape \(N, 2\)"):
         respond(transfer("proportional", DT, 1.0, 0.0, 0.0), np.zeros(5))
     with pytest.raises(ValueError, match="a\\[0\\] == 1"):
