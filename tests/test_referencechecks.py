@@ -202,3 +202,124 @@ def test_a_path_point_outside_the_field_is_named() -> None:
     )
     assert (field, value) == ("reference.points[1]", [3.6, 2.0])
     assert "inside the field [0, 3.5] x [0, 2.5]" in message
+
+
+# -- every message in full, and the bounds at their edges --------------------------------
+
+
+def test_the_foreign_key_message_says_what_the_motion_takes() -> None:
+    assert one({"motion": "steps", "times": [1.0]})[2] == (
+        "not used by motion 'steps' (only by path); motion 'steps' takes interval, jump, moves"
+    )
+    assert one({"interval": 3.0})[2] == (
+        "not used by motion 'none' (only by steps); motion 'none' takes no other key"
+    )
+
+
+def test_every_foreign_key_is_named_past_own_and_default_ones() -> None:
+    got = problems(
+        {
+            "motion": "path",
+            "points": [[1, 1]],
+            "times": [1.0],
+            "jump": [0.3, 0.5],  # another motion's, at its default: passes
+            "moves": 3,
+            "amplitude": 0.2,
+        }
+    )
+    assert [f for f, _, _ in got] == ["reference.moves", "reference.amplitude"]
+
+
+def test_an_equal_jump_range_is_one_length() -> None:
+    Scenario.parse({"reference": {"motion": "steps", "jump": [0.4, 0.4]}})
+    assert one({"motion": "steps", "jump": [0.5, 0.3]}) == (
+        "reference.jump",
+        [0.5, 0.3],
+        "[min, max] with min <= max (m)",
+    )
+
+
+def test_repeated_and_too_fast_frequencies_are_named_with_their_values() -> None:
+    assert one({"motion": "multisine", "frequencies": [0.1, 0.2, 0.1]}) == (
+        "reference.frequencies",
+        [0.1, 0.2, 0.1],
+        "each frequency is listed once",
+    )
+    assert one({"motion": "multisine", "frequencies": [0.1, 60.0]}, sim={"dt": 0.01}) == (
+        "reference.frequencies[1]",
+        60.0,
+        "must be below the Nyquist frequency 1 / (2 sim.dt) = 50 Hz",
+    )
+
+
+@pytest.mark.parametrize(
+    ("position", "amplitude"),
+    [([3.3, 1.25], 0.1), ([0.25, 1.25], 0.1), ([1.75, 2.3], 0.1), ([1.75, 0.25], 0.1)],
+)
+def test_the_worst_case_is_checked_on_every_side(position: list[float], amplitude: float) -> None:
+    field, value, _ = one(
+        {
+            "motion": "multisine",
+            "position": position,
+            "frequencies": [0.1, 0.2, 0.3],
+            "amplitude": amplitude,
+        }
+    )
+    assert (field, value) == ("reference.amplitude", amplitude)
+
+
+def test_points_on_the_fields_edges_are_inside() -> None:
+    Scenario.parse(
+        {
+            "reference": {
+                "motion": "path",
+                "points": [[0, 0], [3.5, 2.5], [0, 2.5], [3.5, 0]],
+                "times": [1, 2, 3, 4],
+            }
+        }
+    )
+    for bad in ([3.5 + 1e-6, 1.0], [1.0, 2.5 + 1e-6], [-1e-6, 1.0], [1.0, -1e-6]):
+        field, _, _ = one({"motion": "path", "points": [[1, 1], bad], "times": [1, 2]})
+        assert field == "reference.points[1]"
+
+
+def test_the_first_pair_of_times_is_checked_too() -> None:
+    field, value, message = one({"motion": "path", "points": [[1, 1], [2, 2]], "times": [2, 1]})
+    assert (field, value) == ("reference.times[1]", 1.0)
+    assert message == "times must increase strictly: reference.times[0] = 2.0"
+
+
+def test_an_empty_path_says_it_needs_a_point() -> None:
+    assert one({"motion": "path"}) == (
+        "reference.points",
+        [],
+        "motion 'path' needs at least one point",
+    )
+
+
+def test_a_long_list_of_times_is_echoed_by_its_count() -> None:
+    pts = [[1.0, 1.0]] * 24
+    assert one({"motion": "path", "points": pts, "times": list(range(1, 21))})[1] == [
+        float(t) for t in range(1, 21)
+    ]
+    field, value, _ = one({"motion": "path", "points": pts, "times": list(range(1, 26))})
+    assert (field, value) == ("reference.times", "25 times")
+
+
+def test_the_counts_are_limited_naming_the_limit(monkeypatch: pytest.MonkeyPatch) -> None:
+    from server import referencechecks
+
+    monkeypatch.setattr(referencechecks, "MAX_FREQUENCIES", 3)
+    monkeypatch.setattr(referencechecks, "MAX_REFERENCE_POINTS", 2)
+    Scenario.parse({"reference": {"motion": "multisine", "frequencies": [0.1, 0.2, 0.3]}})
+    assert one({"motion": "multisine", "frequencies": [0.1, 0.2, 0.3, 0.4]}) == (
+        "reference.frequencies",
+        "4 frequencies",
+        "at most MAX_FREQUENCIES = 3 frequencies",
+    )
+    Scenario.parse({"reference": {"motion": "path", "points": [[1, 1]] * 2, "times": [1, 2]}})
+    assert one({"motion": "path", "points": [[1, 1]] * 3, "times": [1, 2, 3]}) == (
+        "reference.points",
+        "3 points",
+        "at most MAX_REFERENCE_POINTS = 2 points",
+    )
