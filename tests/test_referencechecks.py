@@ -302,8 +302,8 @@ def test_a_long_list_of_times_is_echoed_by_its_count() -> None:
     assert one({"motion": "path", "points": pts, "times": list(range(1, 21))})[1] == [
         float(t) for t in range(1, 21)
     ]
-    field, value, _ = one({"motion": "path", "points": pts, "times": list(range(1, 26))})
-    assert (field, value) == ("reference.times", "25 times")
+    field, value, _ = one({"motion": "path", "points": pts, "times": list(range(1, 22))})
+    assert (field, value) == ("reference.times", "21 times")
 
 
 def test_the_counts_are_limited_naming_the_limit(monkeypatch: pytest.MonkeyPatch) -> None:
