@@ -107,8 +107,8 @@ RESERVED_NAMES = (
     *("session", "participant", "condition", "position", "repetition", "practice", "trial"),
     *("state", "attempt", "repeat_of", "scripted", "samples", "duration", "arrival_time"),
     *("z_arrival_time", "final_max_error", "final_z_error", "input_integral"),
-    *("input_variation", "input_reversals", "path_length", "passivity_excess", "contacts", "s0"),
-    "tracking_rms",
+    *("input_variation", "input_reversals", "path_length", "passivity_excess", "tracking_rms"),
+    *("contacts", "s0"),
 )
 RESERVED_PREFIXES = ("tlx_", "path_length_", "contacts_")
 

@@ -254,3 +254,22 @@ def test_a_live_delay_change_keeps_the_moving_offsets_counted(delays: list[float
     ch._recount_energy()
     assert running == pytest.approx(ch.wave_energy, rel=1e-9)
     np.testing.assert_array_equal(ch.q_r, sim.qr)
+
+
+def test_a_receiver_keeps_the_starting_reference_as_its_rest_waves() -> None:
+    # Under the link layer the offsets are also what a receiver gives when no wave came
+    # (the dynamics): they stay at the start, also for links switched on after q_r moved.
+    steps = {**STEPS, "interval": 0.5, "moves": 2}
+    lossy = {"kind": "scattering", "delay": 0.3, "loss": 0.2}
+    plain = make(steps, {"kind": "scattering", "delay": 0.3})
+    for sim, switch in ((Simulation(make(steps, lossy)), False), (Simulation(plain), True)):
+        for k in range(160):
+            sim.step((0.02, 0.01))
+            if switch and k == 120:
+                sim.apply_links(make(steps, lossy))
+        assert np.abs(sim.qr - sim.q_r).max() > 0.1  # q_r has moved twice
+        fresh = Simulation(make({"position": list(sim.q_r)}, lossy)).channel
+        rx, want = sim.channel._rx, fresh._rx
+        assert rx is not None and want is not None
+        np.testing.assert_array_equal(rx._c, want._c)
+        assert sim.channel.move_reference(np.array([2.0, 2.0])) == 0.0
