@@ -141,6 +141,9 @@ class Frames:
         self.s0 = s0
         self.dt = scenario.sim.dt
         self._shown = shown
+        # q_r's columns when it moves (the rows carry it only then), for the roles shown it.
+        self._qr = self.layout.qr
+        self._qr_shown = self._qr if self.display.reference else None
 
     def _head(self, latest: Latest, ts: float) -> dict[str, Any]:
         """What every role's frame carries: the tick, its time, u_h and the command echoed."""
@@ -157,13 +160,22 @@ class Frames:
 
     def participant(self, latest: Latest, ts: float) -> dict[str, Any]:
         """The participant's frame: the tick it is shown (under a display link an earlier
-        one, ``latest.shown``), never the newer state."""
+        one, ``latest.shown``), never the newer state; q_r, when it moves, always the
+        newest tick's (the task is not delayed by the display link)."""
         shown = latest.shown
         if shown is None or shown == latest.k:
-            return self._participant(latest, ts)
-        earlier = None if self._shown is None else self._shown(shown)
-        if earlier is not None:
-            return self._participant(Latest(shown, earlier, latest.seq), ts)
+            msg = self._participant(latest, ts)
+        else:
+            earlier = None if self._shown is None else self._shown(shown)
+            if earlier is not None:
+                msg = self._participant(Latest(shown, earlier, latest.seq), ts)
+            else:
+                msg = self._older(latest, shown, ts)
+        if self._qr_shown is not None:
+            msg["qr"] = latest.row[self._qr_shown]
+        return msg
+
+    def _older(self, latest: Latest, shown: int, ts: float) -> dict[str, Any]:
         # Older than the ring: the newest row's zshown is still that tick's z; the robots of
         # that tick are gone, so none are sent (rather than newer ones).
         row, rl = latest.row, self.layout
@@ -208,6 +220,8 @@ class Frames:
             "metrics": metrics,
             "overruns": overruns,
         }
+        if self._qr is not None:
+            msg["qr"] = row[self._qr]
         if links is not None:
             msg["links"] = links
         return msg

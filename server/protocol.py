@@ -25,8 +25,10 @@ code ``HEARTBEAT_CLOSE``. Clients ping when they have sent nothing for ``heartbe
 
 What a participant's frame carries is set by the scenario's ``[display]``: by default z, the
 applied command and the echo of the last command applied (the paper's information structure:
-the operator sees z and q_r, never the robots). Observers and the experimenter also get every
-robot (q, xi and the bodies eta), the energy terms and the metrics so far.
+the operator sees z and q_r, never the robots), and q_r itself when it moves
+(``[reference] motion``; ``hello`` says so with ``reference_moves``). Observers and the
+experimenter also get every robot (q, xi and the bodies eta), the energy terms and the
+metrics so far.
 """
 
 from __future__ import annotations
@@ -100,7 +102,10 @@ class Hello(_Message):
     control: Literal["human", "model", "zero"]
     """Who drives u_h now."""
     reference: Point | None = None
-    """q_r (m), if shown."""
+    """q_r (m) when the client joined, if shown (the constant q_r when it does not move)."""
+    reference_moves: bool | None = None
+    """Whether q_r moves (``[reference] motion`` is not ``none``), if q_r is shown: when it
+    does, every frame carries ``qr``, the q_r to draw and aim at."""
     tolerance: float | None = None
     """Arrival tolerance (m), if q_r is shown."""
     obstacles: list[dict[str, Any]] | None = None
@@ -175,6 +180,10 @@ class Frame(_Message):
     """seq of the participant command applied over this tick, -1 if none (a model, zero)."""
     z: Point | None = None
     """z (m), if shown."""
+    qr: Point | None = None
+    """q_r (m) now, if the role is shown q_r and it moves (absent otherwise): the newest
+    tick's, also in a participant frame that a display link delays, since q_r is the task,
+    shown by the participant's own machine, not something the network carries."""
     q: list[Point] | None = None
     """Every robot's q_i (m), if shown (observers: always)."""
     eta: list[Point] | None = None

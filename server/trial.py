@@ -526,7 +526,12 @@ class LiveTrial:
             control=self.control,
         )
         if show["reference"]:
-            msg["reference"] = list(s.reference.position)
+            qr = self.sim.layout.qr  # the rows carry q_r iff it moves
+            moving = qr is not None
+            # q_r at join: the newest tick's, never delayed (as the frames' qr).
+            at = self.runner.latest.row[qr].tolist() if qr is not None else s.reference.position
+            msg["reference"] = list(at)
+            msg["reference_moves"] = moving
             msg["tolerance"] = s.reference.tolerance
         if show["obstacles"]:
             msg["obstacles"] = [o.model_dump(mode="json") for o in s.obstacles]

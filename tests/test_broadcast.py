@@ -519,3 +519,65 @@ def test_the_shown_trail_is_the_z_the_participant_was_shown() -> None:
     assert len(b.trail.points) == 8 and len(b.shown_trail.points) == 7
     assert b.shown_trail.points == b.trail.points[:7]
     assert b.trail.points[1] == tuple(rows[5, layout.z].tolist())
+
+
+# -- a moving reference (issue 12): q_r rides the frames ------------------------------------
+
+
+def qr_rows(layout: RowLayout, ticks: int, dt: float) -> np.ndarray:
+    """Rows as ``rows_of``'s, with q_r of tick k = (1 + k / 100, 2 - k / 100)."""
+    rows = rows_of(layout, ticks, dt)
+    assert layout.qr is not None
+    for k in range(ticks):
+        rows[k, layout.qr] = (1.0 + k / 100, 2.0 - k / 100)
+    return rows
+
+
+def test_a_moving_reference_rides_the_frames_of_every_role_shown_it() -> None:
+    layout = RowLayout(6, ("D", "zshown", "qr"))
+    rows = qr_rows(layout, 5, 0.01)
+    latest = Latest(4, rows[4], 2)
+    for s in (scenario(), scenario(reference=True)):
+        frames = Frames(s, 0.0, layout)
+        for msg in (frames.participant(latest, 1.0), frames.observer(latest, 1.0, None, 0)):
+            parsed = protocol.parse_server(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
+            assert isinstance(parsed, protocol.Frame) and parsed.qr == (1.04, 1.96), msg
+    # A participant not shown q_r gets none of it; observers see everything.
+    hidden = Frames(scenario(reference=False), 0.0, layout)
+    assert "qr" not in hidden.participant(latest, 1.0)
+    np.testing.assert_array_equal(hidden.observer(latest, 1.0, None, 0)["qr"], (1.04, 1.96))
+
+
+def test_a_delayed_participant_frame_carries_the_current_q_r() -> None:
+    """The display link delays z and the robots, never the task: the frame of shown tick 8
+    sent at tick 11 carries tick 11's q_r, also when the ring no longer holds tick 8."""
+    s = scenario(robots=True)
+    layout = RowLayout(6, ("D", "zshown", "qr"))
+    rows = qr_rows(layout, 12, s.sim.dt)
+    ring = ShownRing(layout.width, lag=3, dt=s.sim.dt)
+    for k in range(12):
+        ring.put(k, rows[k])
+    latest = Latest(11, rows[11], 5, shown=8)
+    for got in (ring.get, lambda k: None):
+        msg = Frames(s, 0.0, layout, shown=got).participant(latest, 2.0)
+        assert msg["k"] == 8
+        np.testing.assert_array_equal(msg["z"], rows[8, layout.z])
+        np.testing.assert_array_equal(msg["qr"], rows[11, layout.qr])
+        assert tuple(msg["qr"]) == (1.11, 1.89)
+        assert protocol.parse_server(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
+
+
+def test_a_still_reference_leaves_every_frame_as_it_was() -> None:
+    """motion = "none": the rows carry no q_r and no frame a ``qr`` key (today's bytes)."""
+    s = scenario(robots=True)
+    latest = tick(s)
+    frames = Frames(s, 0.0)
+    assert frames.layout.qr is None
+    part = frames.participant(latest, 1.0)
+    assert list(part) == ["type", "v", "t", "k", "ts", "u", "seq", "z", "q", "eta"]
+    seen = frames.observer(latest, 1.0, None, 0)
+    assert list(seen) == [
+        *("type", "v", "t", "k", "ts", "u", "seq", "z", "q", "eta", "xi", "energy"),
+        *("metrics", "overruns"),
+    ]
+    assert b"qr" not in orjson.dumps(part, option=orjson.OPT_SERIALIZE_NUMPY)

@@ -456,3 +456,38 @@ def test_an_error_value_json_cannot_hold_is_sent_as_its_repr() -> None:
         "code": "busy",
         "message": "why",
     }
+
+
+def test_a_moving_reference_is_announced_in_hello_and_carried_by_frames() -> None:
+    hello = protocol.parse_server(
+        orjson.dumps(
+            {
+                **protocol.hello(
+                    role="participant", trial="t1", state="running", t=3.0, dt=0.01,
+                    rate=60.0, field={"width": 3.5, "height": 2.5}, display={"reference": True},
+                    vmax=0.2, deadman=0.25, command_rate=100.0, drag_gain=1.0,
+                    control="human", reference=[1.0, 2.0], reference_moves=True,
+                    tolerance=0.05,
+                )
+            }
+        )
+    )  # fmt: skip
+    assert isinstance(hello, protocol.Hello)
+    assert hello.reference == (1.0, 2.0) and hello.reference_moves is True
+    frame = protocol.parse_server(
+        '{"type": "frame", "v": 1, "t": 0.5, "k": 50, "ts": 1.0, "u": [0, 0], "seq": -1,'
+        ' "qr": [1.5, 0.25]}'
+    )
+    assert isinstance(frame, protocol.Frame) and frame.qr == (1.5, 0.25)
+    # A q_r is a point: two numbers, nothing else.
+    for bad in ("[1.5]", "[1.5, 0.25, 0]", '"here"'):
+        with pytest.raises(ValidationError, match="qr"):
+            protocol.parse_server(
+                '{"type": "frame", "v": 1, "t": 0.5, "k": 50, "ts": 1.0, "u": [0, 0],'
+                f' "seq": -1, "qr": {bad}}}'
+            )
+    # Absent, as in every frame of a reference that does not move.
+    still = protocol.parse_server(
+        '{"type": "frame", "v": 1, "t": 0.5, "k": 50, "ts": 1.0, "u": [0, 0], "seq": -1}'
+    )
+    assert isinstance(still, protocol.Frame) and still.qr is None

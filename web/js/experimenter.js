@@ -1,5 +1,5 @@
 // The experimenter console: scenarios and their editor, creating trials and their
-// participant links, a live view of the selected trial (every robot, the graph, z, q_r),
+// participant links, a live view of the selected trial (every robot, the graph, z, q_r(t)),
 // live plots, controls (start, pause, resume, stop, emergency stop: also Escape), live
 // parameters, and the trials with their metrics, downloads and figures.
 // One app object; drawing on requestAnimationFrame from the newest frame.
@@ -10,6 +10,7 @@ import { FieldView, Trail } from "./field.js";
 import { LinksPanel } from "./links.js";
 import { StripChart } from "./plot.js";
 import { TrialSocket, socketUrl } from "./protocol.js";
+import { errors, recordedFrames } from "./recorded.js";
 
 const TOKEN_KEY = "hrn-experimenter-token";
 const FIGURES = [
@@ -540,47 +541,21 @@ class ExperimenterApp {
     }
     if (this.selected !== id) return;
     const sc = summary.scenario;
-    const offsets = sc.robots.offsets;
     this.onHello({
       field: sc.field,
       obstacles: sc.obstacles,
       reference: sc.reference.position,
       tolerance: sc.reference.tolerance,
-      robots: { radius: sc.robots.radius, accessible: sc.robots.accessible, offsets },
+      robots: { radius: sc.robots.radius, accessible: sc.robots.accessible, offsets: sc.robots.offsets },
       graph: sc.graph.edges,
       trail: [],
       t: 0,
     });
-    const lines = csv.trim().split("\n");
-    // Columns by name (the header is the server's row layout, as hello's `columns`).
-    const col = new Map(lines[0].split(",").map((name, i) => [name, i]));
-    const at = (name) => col.get(name);
-    const n = sc.robots.count;
-    const s0 = summary.metrics?.s0 ?? 0;
-    const qAt = Array.from({ length: n }, (_, i) => [at(`q${i + 1}_x`), at(`q${i + 1}_y`)]);
-    const [t, zx, zy, ux, uy] = ["t", "z_x", "z_y", "uh_x", "uh_y"].map(at);
-    const [sRob, sCh, w] = ["S_rob", "S_ch", "W"].map(at);
-    const toFrame = (line) => {
-      const v = line.split(",").map(Number);
-      const q = qAt.map(([x, y]) => [v[x], v[y]]);
-      return {
-        t: v[t],
-        z: [v[zx], v[zy]],
-        u: [v[ux], v[uy]],
-        q,
-        eta: q.map((p, i) => [p[0] + offsets[i][0], p[1] + offsets[i][1]]),
-        energy: { S_rob: v[sRob], S_ch: v[sCh], W: v[w], S0: s0 },
-      };
-    };
-    const rows = lines.length - 1;
-    if (rows > 0) {
-      const dt = sc.sim.dt;
-      const stride = Math.max(1, Math.round(this.plots.error.minDt / dt));
-      for (let r = 1; r <= rows; r += stride) this.onFrame(toFrame(lines[r]));
-      this.onFrame(toFrame(lines[rows]));
-    }
+    const stride = Math.max(1, Math.round(this.plots.error.minDt / sc.sim.dt));
+    const frames = recordedFrames(summary, csv, stride);
+    for (const f of frames) this.onFrame(f);
     if (LIVE_STATES.has(view.state)) this.openLive(id);
-    else this.note(rows > 0 ? `The trial is ${view.state}: the last recorded state.` : "");
+    else this.note(frames.length ? `The trial is ${view.state}: the last recorded state.` : "");
   }
 
   openLive(id) {
@@ -629,13 +604,8 @@ class ExperimenterApp {
   onFrame(m) {
     this.frame = m;
     if (m.z) this.trail.push(m.t, m.z);
-    const ref = this.hello?.reference;
-    if (ref && m.z && m.q) {
-      const ez = Math.hypot(m.z[0] - ref[0], m.z[1] - ref[1]);
-      let eq = 0;
-      for (const p of m.q) eq = Math.max(eq, Math.hypot(p[0] - ref[0], p[1] - ref[1]));
-      this.plots.error.push(m.t, [ez, eq]);
-    }
+    const err = errors(m, this.hello?.reference); // against q_r(t) when it moves
+    if (err) this.plots.error.push(m.t, err);
     this.plots.input.push(m.t, [m.u[0], m.u[1]]);
     if (m.energy) {
       const e = m.energy;
@@ -666,6 +636,7 @@ class ExperimenterApp {
     const r = this.hello.robots;
     this.view.drawDynamic({
       z: f?.z ?? null,
+      qr: f?.qr ?? null,
       trail: this.trail.points,
       arrow: null,
       robots: f?.eta && r

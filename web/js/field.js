@@ -1,6 +1,8 @@
 // Renders the field: metres to pixels (y up, as in the paper's figures), the static
-// geometry (field, obstacles, q_r) on its own canvas layer, and what moves (trail, z, the
-// command arrow, robots) on a second layer redrawn from the newest frame.
+// geometry (field, obstacles) on its own canvas layer, and what moves (q_r with its
+// tolerance ring, the trail, z, the command arrow, robots) on a second layer redrawn from the
+// newest frame. q_r is on the moving layer because a `[reference] motion` moves it: the
+// static layer is redrawn only on resize.
 
 /** Colours shared with the figures (server/figures/canvas.py). */
 export const COLOURS = Object.freeze({
@@ -40,10 +42,13 @@ export class FieldView {
     this.y0 = 0; // CSS px of y = 0 (the field's bottom edge)
     this.cssWidth = 0;
     this.cssHeight = 0;
+    this.referenceAt = null; // CSS px where q_r was last drawn
   }
 
   /**
    * Set what the field holds (from a `hello` message) and redraw the static layer.
+   * `reference` is q_r when it does not move (or where it was at join): `drawDynamic`
+   * draws it there unless its state gives a newer one.
    * @param {{field: {width: number, height: number}, obstacles?: object[]|null,
    *          reference?: number[]|null, tolerance?: number|null, showTolerance?: boolean}} scene
    */
@@ -96,7 +101,7 @@ export class FieldView {
     return [dx / this.scale, -dy / this.scale];
   }
 
-  /** Draw the static layer: the field, its obstacles and q_r. */
+  /** Draw the static layer: the field and its obstacles. */
   drawStatic() {
     const ctx = this.staticCanvas.getContext("2d");
     const { width, height } = this.scene.field;
@@ -110,13 +115,19 @@ export class FieldView {
     ctx.lineWidth = 1;
     ctx.strokeRect(fx + 0.5, fy + 0.5, width * this.scale - 1, height * this.scale - 1);
     for (const ob of this.scene.obstacles ?? []) this.drawObstacle(ctx, ob);
-    const ref = this.scene.reference;
-    if (ref) {
-      if (this.scene.showTolerance && this.scene.tolerance) {
-        this.disc(ctx, ref, this.scene.tolerance * this.scale, null, "rgba(214,39,40,0.35)");
-      }
-      this.disc(ctx, ref, 8, COLOURS.reference);
+  }
+
+  /**
+   * q_r as the red dot, with its tolerance ring when the scene shows it (`drawDynamic` keeps
+   * where it drew it last, in CSS px, as `referenceAt`: null when it drew none).
+   * @param {CanvasRenderingContext2D} ctx
+   * @param {number[]} ref  [x, y] in metres
+   */
+  drawReference(ctx, ref) {
+    if (this.scene.showTolerance && this.scene.tolerance) {
+      this.disc(ctx, ref, this.scene.tolerance * this.scale, null, "rgba(214,39,40,0.35)");
     }
+    this.disc(ctx, ref, 8, COLOURS.reference);
   }
 
   /**
@@ -198,15 +209,22 @@ export class FieldView {
 
   /**
    * Redraw the moving layer.
-   * @param {{z?: number[]|null, trail?: number[][], arrow?: number[]|null,
+   * @param {{z?: number[]|null, qr?: number[]|null, trail?: number[][], arrow?: number[]|null,
    *          robots?: {eta: number[][], q?: number[][]|null, radius: number,
    *                    accessible: number[]}|null, edges?: number[][]|null}} state
-   *   arrow: a displacement in metres drawn from z; robot ids in `accessible` are 1-based.
+   *   qr: q_r now (a frame's `qr`), else the scene's `reference`; arrow: a displacement in
+   *   metres drawn from z; robot ids in `accessible` are 1-based.
    */
   drawDynamic(state) {
     const ctx = this.dynamicCanvas.getContext("2d");
     ctx.clearRect(0, 0, this.cssWidth, this.cssHeight);
+    this.referenceAt = null;
     if (!this.scene) return;
+    const ref = this.scene.reference ? (state.qr ?? this.scene.reference) : null;
+    if (ref) {
+      this.drawReference(ctx, ref);
+      this.referenceAt = this.toPixel(ref);
+    }
     if (state.robots) this.drawRobots(ctx, state.robots, state.edges);
     const trail = state.trail ?? [];
     if (trail.length > 1) {

@@ -1,7 +1,8 @@
-// One trial on the participant page: the field, z and q_r, and nothing the participant should
-// not see (the scenario's [display] may turn on more). Mounted by the plain trial link
-// (participant.js) and by each trial step of a session (session.js); drawing on
-// requestAnimationFrame from the newest frame, never inside the socket handler.
+// One trial on the participant page: the field, z and q_r (moving with the frames' `qr` when
+// the scenario's reference moves), and nothing the participant should not see (the
+// scenario's [display] may turn on more). Mounted by the plain trial link (participant.js)
+// and by each trial step of a session (session.js); drawing on requestAnimationFrame from
+// the newest frame, never inside the socket handler.
 
 import { FieldView, Trail } from "./field.js";
 import { OperatorInput } from "./input.js";
@@ -249,6 +250,7 @@ export class TrialView {
         : null;
     this.view.drawDynamic({
       z: show.z && f ? f.z : null,
+      qr: f?.qr ?? null, // present only when q_r moves: q_r now, never delayed
       trail: this.trail.points,
       arrow: this.command.arrow,
       robots,
