@@ -57,9 +57,7 @@ def main() -> int:
             args.repeat,
         )
         obs = per_call(
-            lambda f=frames, x=latest: orjson.dumps(
-                f.observer(x, 1.0, metrics, 0), option=NUMPY
-            ),
+            lambda f=frames, x=latest: orjson.dumps(f.observer(x, 1.0, metrics, 0), option=NUMPY),
             args.number,
             args.repeat,
         )

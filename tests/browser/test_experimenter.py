@@ -5,6 +5,7 @@ field, and a finished trial's metrics, figures and downloads."""
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import time
@@ -428,3 +429,79 @@ def test_the_links_panel_flags_a_broken_edge_and_sets_the_links(server: Server, 
         ("channel.loss", 0.2, 0.2),
     ]
     server.act(tid, "stop")
+
+
+def test_the_live_view_and_a_replay_follow_a_moving_reference(server: Server, page: Page) -> None:
+    """A ``steps`` reference: the console's red dot (and its tolerance ring) is where the
+    frame's q_r puts it after the jump; a finished trial's replay (its samples.csv) ends with
+    the recorded last q_r."""
+    steps = {"reference.motion": "steps", "reference.interval": 1.0, "reference.moves": 1}
+    trial = server.create(overrides={**FAST, **steps, "sim.duration": 2.0})
+    tid = trial["id"]
+    console(page, server)
+    select(page, tid)
+    server.act(tid, "start")
+    page.wait_for_function(
+        "() => window.hrnExperimenter.frame && window.hrnExperimenter.frame.t > 1.2"
+    )
+    box = page.locator("#live-view").bounding_box()
+    assert box is not None
+    inner = (box["x"] + 1, box["y"] + 1, box["width"] - 2, box["height"] - 2)  # its border
+    drawn = page.evaluate(
+        "() => { const a = window.hrnExperimenter; a.dirty = true;"
+        " return new Promise((ok) => requestAnimationFrame(() => requestAnimationFrame("
+        " () => ok({f: a.frame, at: a.view.referenceAt}))));"
+        " }"
+    )
+    frame = drawn["f"]
+    assert frame["qr"] is not None and 0.3 - 1e-9 <= math.dist(frame["qr"], Q_R) <= 0.5 + 1e-9
+    x, y = field_pixel(inner, FIELD, MARGIN, tuple(frame["qr"]))
+    canvas = page.locator("#ex-dynamic").bounding_box()
+    assert canvas is not None
+    assert math.dist((canvas["x"] + drawn["at"][0], canvas["y"] + drawn["at"][1]), (x, y)) < 1.0
+    shot = page.screenshot()
+    assert near(pixel(shot, x, y), RED), pixel(shot, x, y)
+    server.wait_state(tid, "finished")
+    last = server.last_row(tid)
+    page.reload()
+    select(page, tid)
+    page.wait_for_function(
+        f"() => window.hrnExperimenter.frame && window.hrnExperimenter.frame.t >= {last['t']}"
+    )
+    replayed = page.evaluate("window.hrnExperimenter.frame.qr")
+    assert tuple(replayed) == (last["qr_x"], last["qr_y"])
+
+
+def test_recorded_rows_become_frames_with_q_r_and_errors_are_against_it(
+    server: Server, page: Page
+) -> None:
+    """web/js/recorded.js in the page: rows read by column name, ``qr`` only from qr
+    columns, every stride-th row and the last; the error against the frame's q_r, else the
+    reference given."""
+    console(page, server)
+    got = page.evaluate(
+        """async () => {
+        const m = await import("/web/js/recorded.js");
+        const summary = {scenario: {robots: {count: 1, offsets: [[0.5, 0]]}}, metrics: {s0: 2}};
+        const head = "t,z_x,z_y,uh_x,uh_y,q1_x,q1_y,xi1_x,xi1_y";
+        const moving = [head + ",qr_x,qr_y,S_rob,S_ch,W", "0,1,1,0,0,1,2,0,0,3,4,5,6,7",
+                        "0.1,1,1,0,0,1,2,0,0,8,9,5,6,7", "0.2,1,1,0,0,1,2,0,0,10,11,5,6,7"];
+        const still = [head + ",S_rob,S_ch,W", "0,1,1,0,0,1,2,0,0,5,6,7"];
+        return {
+            moving: m.recordedFrames(summary, moving.join("\\n"), 2),
+            still: m.recordedFrames(summary, still.join("\\n"), 1),
+            empty: m.recordedFrames(summary, head, 1),
+            against: m.errors({z: [1, 1], q: [[1, 2]], qr: [0, 1]}, [5, 5]),
+            fixed: m.errors({z: [1, 1], q: [[4, 6]]}, [1, 2]),
+            none: m.errors({z: [1, 1], q: [[4, 5]]}, null),
+        };
+    }"""
+    )
+    assert [f["t"] for f in got["moving"]] == [0, 0.2, 0.2]  # rows 1, 3, then the last
+    assert [f["qr"] for f in got["moving"]] == [[3, 4], [10, 11], [10, 11]]
+    first = got["moving"][0]
+    assert first["q"] == [[1, 2]] and first["eta"] == [[1.5, 2]] and first["z"] == [1, 1]
+    assert first["energy"] == {"S_rob": 5, "S_ch": 6, "W": 7, "S0": 2}
+    assert "qr" not in got["still"][0] and got["empty"] == []
+    assert got["against"] == [1, math.sqrt(2)] and got["fixed"] == [1, 5]
+    assert got["none"] is None

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -270,3 +271,60 @@ def test_frames_arrive_late_by_the_display_delay(
     assert drawn in [f["t"] for f in seen["participant"]]
     print(f"display delay {delay} s: frames late by {min(late):.3f}..{max(late):.3f} s")
     watcher.close()
+
+
+#: A steps reference that jumps at t = 3.5 s and 7 s (after the "Running" card has faded).
+STEPS = {"reference.motion": "steps", "reference.interval": 3.5, "reference.moves": 2}
+
+
+def test_the_red_dot_moves_with_a_steps_reference(
+    server: Server, page: Page, tmp_path: Path
+) -> None:
+    """A ``steps`` reference: hello says q_r moves, the frames carry it, and the red dot is
+    drawn where the server's recorded q_r puts it, before the first jump and after it (read
+    from the page's drawing and from the screenshot's pixels), the old place then empty."""
+    received: list[dict[str, Any]] = []
+
+    def on_ws(ws: WebSocket) -> None:
+        ws.on("framereceived", lambda payload: received.append(json.loads(payload)))
+
+    page.on("websocket", on_ws)
+    trial = open_running(server, page, overrides={**FAST, **STEPS})
+    tid = trial["id"]
+    hello = next(m for m in received if m["type"] == "hello")
+    assert hello["reference_moves"] is True and tuple(hello["reference"]) == Q_R
+    shots: list[tuple[tuple[float, float], bytes, list[float]]] = []
+    for after in (2.8, 4.0):  # before the jump at 3.5 s, then after it
+        page.wait_for_function(
+            f"() => window.hrnParticipant.frame && window.hrnParticipant.frame.t > {after}"
+        )
+        # What the page drew last, and the q_r its frame carried, in one evaluation.
+        drawn = page.evaluate(
+            "() => { const a = window.hrnParticipant; a.dirty = true;"
+            " return new Promise((ok) => requestAnimationFrame(() => requestAnimationFrame("
+            " () => ok({t: a.frame.t, qr: a.frame.qr, at: a.view.referenceAt}))));"
+            " }"
+        )
+        shot = page.screenshot(path=tmp_path / f"after-{after}.png")
+        assert (drawn["t"] < 3.5) == (after < 3.5), drawn  # either side of the jump
+        shots.append((tuple(drawn["qr"]), shot, drawn["at"]))
+    (before, shot0, at0), (after_jump, shot1, at1) = shots
+    # The frames' q_r is the server's: the recorded qr columns at the jump.
+    rows = server.rows(tid, 3.3, 3.7)
+    recorded = {(r["qr_x"], r["qr_y"]) for r in rows}
+    assert recorded == {before, after_jump}, recorded
+    jump = math.dist(before, after_jump)
+    assert 0.3 - 1e-9 <= jump <= 0.5 + 1e-9, jump  # the default jump = [0.3, 0.5] m
+    # Drawn where the field's geometry puts q_r (computed here, not by the page).
+    for qr, shot, at in ((before, shot0, at0), (after_jump, shot1, at1)):
+        x, y = field_pixel(SCREEN, FIELD, MARGIN, qr)
+        assert math.dist((x, y), at) < 1e-6, (qr, at, (x, y))
+        assert near(pixel(shot, x, y), RED), (qr, pixel(shot, x, y))
+    # After the jump the old place is empty (no red there) and the new one red.
+    x0, y0 = field_pixel(SCREEN, FIELD, MARGIN, before)
+    assert not near(pixel(shot1, x0, y0), RED, tol=60), pixel(shot1, x0, y0)
+    x1, y1 = field_pixel(SCREEN, FIELD, MARGIN, after_jump)
+    assert not near(pixel(shot0, x1, y1), RED, tol=60), pixel(shot0, x1, y1)
+    frames = [m for m in received if m["type"] == "frame"]
+    assert all("qr" in f for f in frames)
+    server.act(tid, "stop")
