@@ -2,7 +2,8 @@
 
 It joins a trial exactly as the participant page does (the participant link, role
 participant), sees what a participant sees (z and q_r), and answers every frame with a command
-from an operator model (``server.operator``) evaluated on that frame's z. It measures two
+from an operator model (``server.operator``) evaluated on that frame's z and q_r: the frame's
+``qr`` when the reference moves, else ``hello``'s ``reference``. It measures two
 latencies: the *round trip* from sending command ``seq`` to receiving the first frame that
 applied it (frames echo the seq of the command applied), and the websocket *ping* time.
 
@@ -57,6 +58,7 @@ class Report:
     state: str = ""
     t: float = 0.0
     z: tuple[float, float] | None = None
+    #: q_r last seen: hello's, then the newest frame's `qr` when the reference moves.
     reference: tuple[float, float] | None = None
     frames: int = 0
     commands: int = 0
@@ -181,6 +183,10 @@ async def operate(
         ref = hello.get("reference")
         report.reference = (float(ref[0]), float(ref[1])) if ref else None
         model = model_from_hello(spec, hello)
+        # q_r as the model sees it: hello's (at join), then each frame's ``qr`` when the
+        # reference moves. The models that aim refused to start without one (above); the
+        # others ignore it.
+        q_r = np.array(report.reference or (0.0, 0.0), dtype=np.float64)
         if ready is not None and report.state == "created":
             await ready()
         elif log is not None and report.state == "created":
@@ -228,14 +234,13 @@ async def operate(
                 if z is None:
                     raise OperateError("this trial does not show z to participants")
                 report.z = (float(z[0]), float(z[1]))
+                qr = msg.get("qr")
+                if qr is not None:
+                    report.reference = (float(qr[0]), float(qr[1]))
+                    q_r = np.array(report.reference, dtype=np.float64)
                 if report.state != "running" or closed:
                     continue
-                # q_r(t) as the frame shows it, else the trial's (fixed) reference; the
-                # models that aim refused to start without one, the others ignore it.
-                qr = msg.get("qr") or ref or (0.0, 0.0)
-                u_h = model.command(
-                    msg["t"], np.array(z, dtype=np.float64), np.array(qr, dtype=np.float64)
-                )
+                u_h = model.command(msg["t"], np.array(z, dtype=np.float64), q_r)
                 if not await _send(ws, protocol.command(seq, u_h)):
                     closed = True  # read on: what arrived before the close says how it ended
                     continue

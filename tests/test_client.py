@@ -288,6 +288,44 @@ def test_every_frame_is_answered_with_the_models_command_and_round_trips_measure
     assert log.getvalue().splitlines() == ["server: slow", "t = 0.03 s: finished (d)"]
 
 
+def test_the_model_aims_at_each_frames_q_r_when_the_reference_moves() -> None:
+    """Frames with ``qr`` (a moving reference): each command aims at that frame's q_r, not
+    at hello's (nor at that of a frame before the start); the report's distance is to the
+    last q_r seen."""
+    got: list[dict[str, Any]] = []
+    # (frame qr, the command the proportional model at gain 2, vmax 0.2 sends from z)
+    z = [1.0, 1.0]
+    plan = [([1.05, 1.0], (0.1, 0.0)), ([1.0, 0.97], (0.0, -0.06)), ([0.0, 1.0], (-0.2, 0.0))]
+
+    async def handler(ws: ServerConnection) -> None:
+        await ws.send(orjson.dumps({**HELLO, "state": "created", "reference": [3, 3]}).decode())
+        early = {"type": "frame", "t": 0.0, "seq": -1, "z": z, "qr": [2.0, 2.0]}
+        await ws.send(orjson.dumps(early).decode())
+        status = {"type": "status", "state": "running", "t": 0.0, "reason": "start"}
+        await ws.send(orjson.dumps(status).decode())
+        for i, (qr, _) in enumerate(plan):
+            frame = {"type": "frame", "t": 0.01 * (i + 1), "seq": i - 1, "z": z, "qr": qr}
+            await ws.send(orjson.dumps(frame).decode())
+            while True:
+                msg = orjson.loads(await ws.recv())
+                if msg["type"] == "command":
+                    got.append(msg)
+                    break
+        done = {"type": "status", "state": "finished", "t": 0.04, "reason": "d"}
+        await ws.send(orjson.dumps(done).decode())
+
+    async def run() -> client.Report:
+        async with serve(handler, "127.0.0.1", 0) as server:
+            port = next(iter(server.sockets)).getsockname()[1]
+            url = f"http://127.0.0.1:{port}/?trial=t1&token=x"
+            return await asyncio.wait_for(client.operate(url, "proportional:gain=2"), 10)
+
+    report = asyncio.run(run())
+    assert [(m["vx"], m["vy"]) for m in got] == [pytest.approx(u) for _, u in plan]
+    assert report.reference == (0.0, 1.0)
+    assert report.as_dict()["distance"] == pytest.approx(1.0)
+
+
 def test_a_created_trial_says_it_waits_or_calls_ready_and_frames_are_not_answered() -> None:
     got: list[str] = []
 
