@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 import dataclasses
 import functools
 import os
@@ -915,3 +916,86 @@ def test_in_process_reply_budgets_refill_with_time(app: App) -> None:
         o.send_text(bad)
         o.send_text(protocol.encode({"type": "ping", "v": 1, "id": "later"}))
         assert _replies(o) == {"error": 2, "pong": 1}
+
+
+# -- a moving reference (issue 12) -----------------------------------------------------------
+
+#: FAST with a reference that jumps at t = 1 s and 2 s.
+STEPS = {"reference.motion": "steps", "reference.interval": 1.0, "reference.moves": 2}
+
+
+def collect(ws: ClientConnection, done: Any, ping: bool = True) -> list[dict[str, Any]]:
+    """Every frame until ``done(message)`` (the message that is done is not kept); with
+    ``ping``, a ping every tenth frame (a participant keeps its heartbeat)."""
+    out: list[dict[str, Any]] = []
+    while True:
+        msg = recv(ws, timeout=10)
+        if done(msg):
+            return out
+        if msg["type"] == "frame":
+            out.append(msg)
+            if ping and len(out) % 10 == 0:
+                send(ws, type="ping")
+
+
+def until_finished(ws: ClientConnection, ping: bool = True) -> list[dict[str, Any]]:
+    """Every frame up to the trial's end (its ``finished`` status)."""
+    return collect(ws, lambda m: m["type"] == "status" and m["state"] == "finished", ping)
+
+
+def recorded_qr(live: Live, tid: str) -> dict[int, tuple[float, float]]:
+    """q_r of each recorded tick (samples.csv's qr columns), by tick index."""
+    lines = live.http.get(f"/api/trials/{tid}/samples.csv").text.strip().splitlines()
+    head = lines[0].split(",")
+    at = head.index("qr_x"), head.index("qr_y")
+    rows = [list(map(float, line.split(","))) for line in lines[1:]]
+    return {k: (r[at[0]], r[at[1]]) for k, r in enumerate(rows)}
+
+
+def test_a_client_sees_q_r_move_on_a_steps_reference(live: Live) -> None:
+    """Every frame of the participant and the observers carries q_r, which jumps twice, as
+    the recorded qr columns say, at the tick of the frame; hello says it moves and, to a
+    client joining after a jump, where q_r is then."""
+    trial = live.create(overrides={**STEPS, "sim.duration": 2.5})
+    tid = trial["id"]
+    with live.ws(trial) as p, live.ws(trial, "observer") as o:
+        hello = protocol.parse_server(p.recv(timeout=5))
+        assert isinstance(hello, protocol.Hello) and hello.reference_moves is True
+        assert hello.reference == (2.3, 1.4)
+        assert recv(o, "hello")["reference_moves"] is True
+        live.act(tid, "start")
+        seen = collect(p, lambda m: m["type"] == "frame" and m["t"] > 1.2)
+        with live.ws(trial, "observer") as late:
+            moved = recv(late, "hello")
+            assert tuple(moved["reference"]) != (2.3, 1.4)
+            assert 0.3 - 1e-9 <= math.dist(moved["reference"], (2.3, 1.4)) <= 0.5 + 1e-9
+        seen += until_finished(p)
+        watched = until_finished(o, ping=False)  # read after the end: the socket closed
+    recorded = recorded_qr(live, tid)
+    for frames in (seen, watched):
+        assert frames and all("qr" in f for f in frames)
+        for f in frames:  # the tick's q_r (samples.csv: 12 significant digits)
+            assert math.dist(f["qr"], recorded[f["k"]]) < 1e-9, (f["k"], f["qr"])
+    values = {tuple(f["qr"]) for f in watched}
+    assert len(values) == 3, values  # the start, then two jumps
+    jumps = [f["t"] for a, f in zip(watched, watched[1:], strict=False) if a["qr"] != f["qr"]]
+    assert len(jumps) == 2 and 1.0 <= jumps[0] < 2.0 <= jumps[1], jumps
+    assert moved["reference"] in [list(v) for v in values]
+
+
+def test_a_display_delay_leaves_q_r_on_time(live: Live) -> None:
+    """Under display.delay = 0.5 s the participant's frames are 0.5 s late, q_r in them is
+    not: frames showing a tick before the jump (k < 100) already carry the jumped q_r."""
+    overrides = {**STEPS, "reference.moves": 1, "sim.duration": 1.8, "display.delay": 0.5}
+    trial = live.create(overrides=overrides)
+    with live.ws(trial) as p:
+        assert recv(p, "hello")["reference_moves"] is True
+        live.act(trial["id"], "start")
+        seen = until_finished(p)
+    recorded = recorded_qr(live, trial["id"])
+    start, jumped = recorded[0], recorded[100]
+    assert start != jumped and recorded[99] == start  # the jump at t = 1.0 s, tick 100
+    early = [f for f in seen if 50 <= f["k"] < 100 and math.dist(f["qr"], jumped) < 1e-9]
+    assert early, [(f["k"], f["qr"]) for f in seen if f["k"] >= 40][:10]
+    # Their z is the shown tick's (late), not the newest one's.
+    assert all(f["t"] == pytest.approx(f["k"] * 0.01) for f in early)

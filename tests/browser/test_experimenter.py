@@ -444,9 +444,6 @@ def test_the_live_view_and_a_replay_follow_a_moving_reference(server: Server, pa
     page.wait_for_function(
         "() => window.hrnExperimenter.frame && window.hrnExperimenter.frame.t > 1.2"
     )
-    box = page.locator("#live-view").bounding_box()
-    assert box is not None
-    inner = (box["x"] + 1, box["y"] + 1, box["width"] - 2, box["height"] - 2)  # its border
     drawn = page.evaluate(
         "() => { const a = window.hrnExperimenter; a.dirty = true;"
         " return new Promise((ok) => requestAnimationFrame(() => requestAnimationFrame("
@@ -455,12 +452,15 @@ def test_the_live_view_and_a_replay_follow_a_moving_reference(server: Server, pa
     )
     frame = drawn["f"]
     assert frame["qr"] is not None and 0.3 - 1e-9 <= math.dist(frame["qr"], Q_R) <= 0.5 + 1e-9
-    x, y = field_pixel(inner, FIELD, MARGIN, tuple(frame["qr"]))
-    canvas = page.locator("#ex-dynamic").bounding_box()
-    assert canvas is not None
-    assert math.dist((canvas["x"] + drawn["at"][0], canvas["y"] + drawn["at"][1]), (x, y)) < 1.0
+    # Where the field's geometry puts the moved q_r on the live view's canvas.
+    c = page.locator("#ex-dynamic").bounding_box()
+    assert c is not None
+    x, y = field_pixel((0.0, 0.0, c["width"], c["height"]), FIELD, MARGIN, tuple(frame["qr"]))
+    assert math.dist(drawn["at"], (x, y)) < 1e-6, (drawn["at"], (x, y))
     shot = page.screenshot()
-    assert near(pixel(shot, x, y), RED), pixel(shot, x, y)
+    assert near(pixel(shot, c["x"] + x, c["y"] + y), RED), pixel(shot, c["x"] + x, c["y"] + y)
+    x0, y0 = field_pixel((c["x"], c["y"], c["width"], c["height"]), FIELD, MARGIN, Q_R)
+    assert not near(pixel(shot, x0, y0), RED, tol=60)  # not at the start any more
     server.wait_state(tid, "finished")
     last = server.last_row(tid)
     page.reload()

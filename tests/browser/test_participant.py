@@ -311,8 +311,9 @@ def test_the_red_dot_moves_with_a_steps_reference(
     (before, shot0, at0), (after_jump, shot1, at1) = shots
     # The frames' q_r is the server's: the recorded qr columns at the jump.
     rows = server.rows(tid, 3.3, 3.7)
-    recorded = {(r["qr_x"], r["qr_y"]) for r in rows}
-    assert recorded == {before, after_jump}, recorded
+    recorded = sorted({(r["qr_x"], r["qr_y"]) for r in rows}, key=lambda p: p != Q_R)
+    assert len(recorded) == 2 and recorded[0] == before, recorded  # (samples.csv: 12 digits)
+    assert math.dist(recorded[1], after_jump) < 1e-9, (recorded, after_jump)
     jump = math.dist(before, after_jump)
     assert 0.3 - 1e-9 <= jump <= 0.5 + 1e-9, jump  # the default jump = [0.3, 0.5] m
     # Drawn where the field's geometry puts q_r (computed here, not by the page).
