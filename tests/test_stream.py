@@ -4,9 +4,10 @@
 from __future__ import annotations
 
 import asyncio
-import math
 import dataclasses
 import functools
+import itertools
+import math
 import os
 import re
 import signal
@@ -978,7 +979,7 @@ def test_a_client_sees_q_r_move_on_a_steps_reference(live: Live) -> None:
             assert math.dist(f["qr"], recorded[f["k"]]) < 1e-9, (f["k"], f["qr"])
     values = {tuple(f["qr"]) for f in watched}
     assert len(values) == 3, values  # the start, then two jumps
-    jumps = [f["t"] for a, f in zip(watched, watched[1:], strict=False) if a["qr"] != f["qr"]]
+    jumps = [f["t"] for a, f in itertools.pairwise(watched) if a["qr"] != f["qr"]]
     assert len(jumps) == 2 and 1.0 <= jumps[0] < 2.0 <= jumps[1], jumps
     assert moved["reference"] in [list(v) for v in values]
 
