@@ -238,3 +238,38 @@ def test_settings_come_from_the_environment(monkeypatch: object) -> None:
     mp.setenv("HRN_PORT", "8123")
     mp.delenv("HRN_TOKEN")
     assert Settings.from_env().token != Settings.from_env().token  # fresh and random
+
+
+def test_operate_follows_a_steps_reference_to_its_last_q_r(tmp_path: Path) -> None:
+    """``hrn operate`` against a served trial whose q_r jumps at t = 2 s: the model aims at
+    the frames' q_r, so z ends at the jumped q_r (the recorded last qr columns), not at
+    hello's."""
+    steps = {"reference.motion": "steps", "reference.interval": 2.0, "reference.moves": 1}
+    with process_server(tmp_path) as (live, _):
+        trial = live.create(overrides={**steps, "sim.duration": 8.0})
+        op = subprocess.Popen(
+            [
+                sys.executable, "-m", "server", "operate", trial["participant_url"],
+                "--operator", "proportional:gain=3", "--json", "--duration", "60",
+            ],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        end = time.monotonic() + 20
+        while not live.trial(trial["id"])["participant_connected"]:
+            assert time.monotonic() < end and op.poll() is None, (
+                op.stderr.read() if op.stderr else ""
+            )
+            time.sleep(0.05)
+        live.act(trial["id"], "start")
+        out, err = op.communicate(timeout=60)
+        assert op.returncode == 0, err
+        report = json.loads(out)
+        lines = live.http.get(f"/api/trials/{trial['id']}/samples.csv").text.split()
+    head, last = lines[0].split(","), dict(zip(lines[0].split(","), lines[-1].split(",")))
+    assert "qr_x" in head
+    final = (float(last["qr_x"]), float(last["qr_y"]))
+    assert 0.3 - 1e-9 <= np.hypot(final[0] - 2.3, final[1] - 1.4) <= 0.5 + 1e-9
+    assert report["state"] == "finished" and report["distance"] < 0.05, report
+    z = report["z"]
+    assert np.hypot(z[0] - final[0], z[1] - final[1]) < 0.05  # at the jumped q_r,
+    assert np.hypot(z[0] - 2.3, z[1] - 1.4) > 0.25  # far from hello's

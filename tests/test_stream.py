@@ -1000,3 +1000,23 @@ def test_a_display_delay_leaves_q_r_on_time(live: Live) -> None:
     assert early, [(f["k"], f["qr"]) for f in seen if f["k"] >= 40][:10]
     # Their z is the shown tick's (late), not the newest one's.
     assert all(f["t"] == pytest.approx(f["k"] * 0.01) for f in early)
+
+
+def test_a_still_reference_is_said_to_stay_and_no_frame_carries_it(live: Live) -> None:
+    trial = live.create()
+    with live.ws(trial) as p, live.ws(trial, "observer") as o:
+        hello = recv(p, "hello")
+        assert hello["reference_moves"] is False and hello["reference"] == [2.3, 1.4]
+        assert recv(o, "hello")["reference_moves"] is False
+        live.act(trial["id"], "start")
+        for ws in (p, o):
+            assert not any("qr" in f for f in collect(ws, lambda m: m.get("k", 0) > 20))
+    live.act(trial["id"], "stop")
+    # A participant not shown q_r is not told whether it moves.
+    hidden = live.create(overrides={**STEPS, "display.reference": False})
+    with live.ws(hidden) as p:
+        hello = recv(p, "hello")
+        assert "reference" not in hello and "reference_moves" not in hello
+        live.act(hidden["id"], "start")
+        assert not any("qr" in f for f in collect(p, lambda m: m.get("k", 0) > 20))
+    live.act(hidden["id"], "stop")
