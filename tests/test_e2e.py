@@ -265,7 +265,8 @@ def test_operate_follows_a_steps_reference_to_its_last_q_r(tmp_path: Path) -> No
         assert op.returncode == 0, err
         report = json.loads(out)
         lines = live.http.get(f"/api/trials/{trial['id']}/samples.csv").text.split()
-    head, last = lines[0].split(","), dict(zip(lines[0].split(","), lines[-1].split(",")))
+    head = lines[0].split(",")
+    last = dict(zip(head, lines[-1].split(","), strict=True))
     assert "qr_x" in head
     final = (float(last["qr_x"]), float(last["qr_y"]))
     assert 0.3 - 1e-9 <= np.hypot(final[0] - 2.3, final[1] - 1.4) <= 0.5 + 1e-9
