@@ -119,7 +119,8 @@ export class TrialView {
     this.input.setEnabled(false);
     for (const [name, fn] of this.listeners) window.removeEventListener(name, fn);
     clearTimeout(this.flashTimer);
-    this.view.drawDynamic({ z: null, trail: [], arrow: null, robots: null, edges: null });
+    const qr = this.frame?.qr ?? null; // q_r stays where it was last
+    this.view.drawDynamic({ z: null, qr, trail: [], arrow: null, robots: null, edges: null });
   }
 
   release() {
