@@ -581,3 +581,49 @@ def test_a_still_reference_leaves_every_frame_as_it_was() -> None:
         *("metrics", "overruns"),
     ]
     assert b"qr" not in orjson.dumps(part, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def test_without_a_ring_or_z_shown_a_delayed_frame_falls_back_to_what_it_may_show() -> None:
+    layout = RowLayout(6, ("D", "zshown"))
+    rows = rows_of(layout, 12, 0.01)
+    late = Latest(11, rows[11], 5, shown=8)
+    # No ring at all (a display link switched on live): the shown tick's zshown, no robots.
+    msg = Frames(scenario(robots=True), 0.0, layout).participant(late, 2.0)
+    assert msg["k"] == 8 and "q" not in msg
+    np.testing.assert_array_equal(msg["z"], rows[11, layout.zshown])
+    # A display that hides z hides it in the fallback too.
+    hidden = Frames(scenario(z=False), 0.0, layout, shown=lambda k: None).participant(late, 2.0)
+    assert hidden["k"] == 8 and "z" not in hidden
+
+
+def test_a_live_layout_without_a_shown_tick_trails_the_newest_z() -> None:
+    """Rows with zshown (every live trial's) but no display link: the shown trail is z."""
+    s = scenario()
+    layout = RowLayout(6, ("D", "zshown"))
+    rows = rows_of(layout, 12, s.sim.dt)
+    at = iter(range(12))
+
+    def latest() -> Latest:
+        k = next(at)
+        return Latest(k, rows[k], -1)
+
+    b = Broadcaster(Frames(s, 0.0, layout), latest, lambda: (None, 0), 60.0)
+    for _ in range(12):
+        b.publish()
+    assert b.shown_trail.points == b.trail.points and len(b.trail.points) == 3
+
+
+def test_below_links_rate_frames_every_frame_looks_at_the_links() -> None:
+    s = scenario()
+    ticks = iter(range(100))
+    looked: list[int] = []
+    b = Broadcaster(
+        Frames(s, 0.0),
+        lambda: Latest(next(ticks), tick(s).row, -1),
+        lambda: (None, 0),
+        rate=12.0,  # round(12 / LINKS_RATE) = 1
+        links=lambda: looked.append(1) or LINKS_BLOCK,  # type: ignore[func-returns-value]
+    )
+    for _ in range(4):
+        b.publish()
+    assert len(looked) == 4
