@@ -927,16 +927,19 @@ STEPS = {"reference.motion": "steps", "reference.interval": 1.0, "reference.move
 
 def collect(ws: ClientConnection, done: Any, ping: bool = True) -> list[dict[str, Any]]:
     """Every frame until ``done(message)`` (the message that is done is not kept); with
-    ``ping``, a ping every tenth frame (a participant keeps its heartbeat)."""
+    ``ping``, a ping at once and then every quarter of the heartbeat (a participant keeps
+    its heartbeat; at most 4 a second, far under the reply limit)."""
     out: list[dict[str, Any]] = []
+    pinged = -1.0
     while True:
+        if ping and time.monotonic() - pinged >= protocol.HEARTBEAT / 4:
+            send(ws, type="ping")
+            pinged = time.monotonic()
         msg = recv(ws, timeout=10)
         if done(msg):
             return out
         if msg["type"] == "frame":
             out.append(msg)
-            if ping and len(out) % 10 == 0:
-                send(ws, type="ping")
 
 
 def until_finished(ws: ClientConnection, ping: bool = True) -> list[dict[str, Any]]:
@@ -964,6 +967,7 @@ def test_a_client_sees_q_r_move_on_a_steps_reference(live: Live) -> None:
         assert isinstance(hello, protocol.Hello) and hello.reference_moves is True
         assert hello.reference == (2.3, 1.4)
         assert recv(o, "hello")["reference_moves"] is True
+        send(p, type="ping")
         live.act(tid, "start")
         seen = collect(p, lambda m: m["type"] == "frame" and m["t"] > 1.2)
         with live.ws(trial, "observer") as late:
@@ -991,6 +995,7 @@ def test_a_display_delay_leaves_q_r_on_time(live: Live) -> None:
     trial = live.create(overrides=overrides)
     with live.ws(trial) as p:
         assert recv(p, "hello")["reference_moves"] is True
+        send(p, type="ping")
         live.act(trial["id"], "start")
         seen = until_finished(p)
     recorded = recorded_qr(live, trial["id"])
@@ -1008,15 +1013,19 @@ def test_a_still_reference_is_said_to_stay_and_no_frame_carries_it(live: Live) -
         hello = recv(p, "hello")
         assert hello["reference_moves"] is False and hello["reference"] == [2.3, 1.4]
         assert recv(o, "hello")["reference_moves"] is False
+        send(p, type="ping")
         live.act(trial["id"], "start")
-        for ws in (p, o):
-            assert not any("qr" in f for f in collect(ws, lambda m: m.get("k", 0) > 20))
+        for ws, ping in ((p, True), (o, False)):
+            frames = collect(ws, lambda m: m.get("k", 0) > 20, ping)
+            assert frames and not any("qr" in f for f in frames)
     live.act(trial["id"], "stop")
     # A participant not shown q_r is not told whether it moves.
     hidden = live.create(overrides={**STEPS, "display.reference": False})
     with live.ws(hidden) as p:
         hello = recv(p, "hello")
         assert "reference" not in hello and "reference_moves" not in hello
+        send(p, type="ping")
         live.act(hidden["id"], "start")
-        assert not any("qr" in f for f in collect(p, lambda m: m.get("k", 0) > 20))
+        frames = collect(p, lambda m: m.get("k", 0) > 20)
+        assert frames and not any("qr" in f for f in frames)
     live.act(hidden["id"], "stop")
