@@ -123,7 +123,9 @@ class LiveTrial:
         self.seat = seat = Seat(self)
         self.join, self.leave = seat.join, seat.leave
         self.command, self.rate_warning_due = seat.command, seat.rate_warning_due
-        self.metrics = Metrics(sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt)
+        self.metrics = Metrics(
+            sim.layout, sim.q_r, scenario.reference.tolerance, sim.dt, sim.motion.rest
+        )
         self.metrics_now: dict[str, Any] | None = None
         self._interrupting = False
         self._interrupt_reason = SHUTDOWN
@@ -192,7 +194,7 @@ class LiveTrial:
         if control == "human":
             return self.seat.input()  # zero once older than the dead-man
         if control == "model" and self.model is not None:
-            uh_x, uh_y = self.model.command(t, z, self.runner.sim.q_r)
+            uh_x, uh_y = self.model.command(t, z, self.runner.sim.qr_view)
             return uh_x, uh_y, -1
         return 0.0, 0.0, -1
 

@@ -265,6 +265,33 @@ def test_in_process_validate_prints_each_table(
     )
 
 
+@pytest.mark.parametrize(
+    ("sets", "line"),
+    [
+        (
+            ["reference.motion='steps'", "reference.moves=4", "reference.interval=2.5"],
+            "steps, 4 jumps of 0.3-0.5 m every 2.5 s (at rest from 10 s)",
+        ),
+        (
+            ["reference.motion='path'", "reference.points=[[1,1],[2,1]]", "reference.times=[2,7]"],
+            "path through 2 points (at rest from 7 s)",
+        ),
+        (
+            ["reference.motion='multisine'", "reference.frequencies=[0.1,0.3]"],
+            "multisine, amplitude 0.05 m at 2 frequencies, no rest",
+        ),
+    ],
+)
+def test_in_process_validate_says_how_the_reference_moves(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], sets: list[str], line: str
+) -> None:
+    path = write_fast(tmp_path)
+    args = [a for kv in sets for a in ("--set", kv)]
+    assert main(["validate", str(path), *args]) == 0
+    out = capsys.readouterr().out
+    assert f"tolerance 0.05 m\n              moves: {line}\n  sim" in out
+
+
 def test_in_process_validate_shows_the_first_line_of_a_description_or_none(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -321,6 +348,17 @@ def test_in_process_run_says_how_far_off_robots_that_did_not_arrive_are(
         f"fast: 20 ticks; not every robot reached q_r (max error at the end "
         f"{m['final_max_error']:.3f} m)\n"
     )
+
+
+def test_in_process_run_with_the_precision_model(tmp_path: Path) -> None:
+    path = write_fast(tmp_path)
+    out = tmp_path / "out"
+    spec = "precision:gain=1.5,reaction_delay=0.1,lead=0.5,lag=0.05,neuromuscular=0.1,remnant=0.01"
+    args = ["run", str(path), "--out", str(out), "--duration", "0.5", "--operator", spec]
+    assert main(args) == 0
+    op = json.loads((out / "summary.json").read_text(encoding="utf-8"))["operator"]
+    assert (op["model"], op["gain"], op["lead"], op["lag"]) == ("precision", 1.5, 0.5, 0.05)
+    assert (op["neuromuscular"], op["remnant"], op["reaction_delay"]) == (0.1, 0.01, 0.1)
 
 
 def test_in_process_run_of_a_driver_scenario_without_its_robots(
@@ -405,6 +443,8 @@ def test_in_process_help_describes_each_command_and_option(
         main(["run", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert "--operator MODEL operator model, e.g. proportional:gain=0.5" in out
+    for key in ("reaction_delay", "lead", "lag", "neuromuscular", "remnant", "noise"):
+        assert key in out
 
 
 def test_in_process_no_command_is_a_usage_error_naming_what_is_missing(
