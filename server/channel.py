@@ -413,15 +413,15 @@ class Channel:
             self._lanes(self._c[None])[0],
             self.kind == "scattering",
             self._k,
+            links.schedule,
         )
         rx.preload(msgs, count)
-        self._rx, self._schedule = rx, links.schedule
+        self._rx = rx
         self.links_active = True
-        # V's message rows, part-major (the module docstring), seen lane by lane: strided
-        # views, copied once a tick to and from the receiver's contiguous (H, 2, 2) arrays.
-        self._v_msg = self._v[self._msg_rows].reshape(2, h, 2).transpose(1, 0, 2)
-        self._out_msg = self._out[self._msg_rows].reshape(2, h, 2).transpose(1, 0, 2)
-        self._u_lanes = np.zeros((h, 2, 2))
+        # V's message rows, in the receiver's row order (part-major, the module docstring)
+        self._v_msg = self._v[self._msg_rows]
+        self._out_msg = self._out[self._msg_rows]
+        assert self._v_msg.shape == (2 * h, 2)
         self.wave_energy = rx.stored
         self.couple = self._couple_links  # type: ignore[method-assign]
 
@@ -430,15 +430,12 @@ class Channel:
         applied, and the waves emitted now are filed by when they arrive."""
         rx, v, out = self._rx, self._v, self._out
         assert rx is not None
-        u = self._u_lanes
-        rx.receive(u)
-        self._v_msg[:] = u
+        rx.receive_rows(self._v_msg)
         if self._op_dense is not None:
             np.matmul(self._op_dense, v, out=out)
         else:
             out[:] = self._op_sparse @ v
-        offsets, arrival = self._schedule.emit(self._k)
-        rx.send(np.ascontiguousarray(self._out_msg), offsets, arrival)
+        rx.send_rows(self._out_msg)
         self.wave_energy = rx.stored
         self._k += 1
         return out
@@ -473,7 +470,7 @@ class Channel:
             )
         if self._rx is not None:
             self._rx.set_rules(links.rules, links.max_ticks)
-            self._schedule = links.schedule
+            self._rx.set_schedule(links.schedule)
             return
         old_line, old_depth = self._line, self._depth
         old_d = self._ticks_rows[None, :]

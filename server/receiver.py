@@ -3,116 +3,71 @@
 
 A *lane* is one direction of one edge: lane h carries the messages that half-edge h receives
 (H = 2E lanes, half-edges as ``server.network`` numbers them). Each message sent on a lane is
-filed in a ring under the tick it arrives (``Schedule.emit`` says when, or that it is lost or
-not sent). At each tick the receiver picks what it feeds into the coupling: the fresh
-*candidate* of the tick, or what its policy gives when there is none, scaled (``scaling``),
-and damped by the passivity controller (``tdpa``). Every joule is accounted for: what is in
-flight, what the reservoirs hold, what was given out and what the link removed (``D``).
+kept in a ring under the tick it was sent; ``Schedule.emit`` says when it arrives, or that it
+is lost or not sent. At each tick the receiver gives what it feeds into the coupling: the
+fresh *candidate* of the tick, or what its policy gives when there is none, scaled
+(``scaling``), and damped by the passivity controller (``tdpa``). Every joule is accounted
+for: what is in flight, what the reservoirs hold, what was given out and what the link
+removed (``D``).
 
-Arrays are lane-major: a message is shape (2, 2) (rows: q and xi parts; columns: x, y), a
-lane's scalars shape (H,). Energies are before the paper's 1/m, in m^2 as ``S_ch`` is.
-No Python loop over lanes: every rule is a mask over all lanes at once.
+What each lane uses at each tick depends on when messages arrive, not on what they carry:
+server/arrivals.py plans a block of ticks at once (BLOCK ticks when the receiver reads the
+schedule itself, one tick when the arrivals come with ``send``), and a tick is then a gather
+from the ring and a few energy sums. Only the passive-hold reservoirs and the controller need
+per-tick arithmetic on the energies, on their own lanes. Counters, the energy given out and
+the observers are summed from the plan when they are read.
+
+Arrays: a message is shape (2, 2) (rows: q and xi parts; columns: x, y); lane-major arrays
+(H, 2, 2) in ``receive``/``send``, V's row order (2H, 2) (part-major) in ``receive_rows``/
+``send_rows``. A lane's scalars shape (H,). Energies are before the paper's 1/m, in m^2 as
+``S_ch`` is.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
-
 import numpy as np
 from numpy.typing import NDArray
 
-if TYPE_CHECKING:
-    from server.scenario import Scenario
+from server import arrivals
+from server.arrivals import LaneKinds, Messages, Plan, Slots
+from server.lanes import (
+    EMPTY,
+    HOLD,
+    LOST,
+    PASSIVE_HOLD,
+    POLICIES,
+    TDPA_SLACK,
+    UNSENT,
+    ZERO,
+    Emitter,
+    LaneRules,
+    Links,
+    LinkState,
+)
+
+__all__ = [
+    "BLOCK",
+    "EMPTY",
+    "HOLD",
+    "LOST",
+    "PASSIVE_HOLD",
+    "POLICIES",
+    "TDPA_SLACK",
+    "UNSENT",
+    "ZERO",
+    "Emitter",
+    "LaneRules",
+    "LinkState",
+    "Links",
+    "Receiver",
+]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-#: The receiver policies, by code (``LaneRules.policy``).
-POLICIES = ("zero", "hold", "passive-hold")
-ZERO, HOLD, PASSIVE_HOLD = 0, 1, 2
-#: Arrival offsets of ``Schedule.emit`` (server.links): a lost message, a message not sent.
-LOST, UNSENT = -1, 0
-#: The controller acts only when a wave would overdraw the observer by more than this share
-#: of what the lane has received: the sender's and the receiver's running sums of the same
-#: energies differ by rounding, and a lossless link must be left untouched.
-TDPA_SLACK = 1e-12
-#: The send tick of an empty ring slot (below any real send tick).
-EMPTY = -(2**62)
-
-
-class Emitter(Protocol):
-    """What the receiver needs of ``server.links.Schedule``."""
-
-    def emit(self, k: int) -> tuple[IntArray, FloatArray]: ...
-
-
-@dataclass(frozen=True)
-class LaneRules:
-    """What each lane's receiver does, shape (H,) each.
-
-    policy : int codes into ``POLICIES``; scaling, tdpa : bool.
-    """
-
-    policy: IntArray
-    scaling: BoolArray
-    tdpa: BoolArray
-
-    @classmethod
-    def for_edges(
-        cls, policy: Sequence[str], scaling: Sequence[bool], tdpa: Sequence[bool]
-    ) -> LaneRules:
-        """Rules from one value per edge; both lanes of an edge get its value."""
-        bad = [p for p in policy if p not in POLICIES]
-        if bad:
-            raise ValueError(f"channel.policy: expected one of {POLICIES}, got {bad[0]!r}")
-        if not len(policy) == len(scaling) == len(tdpa):
-            raise ValueError(
-                "channel.policy/scaling/tdpa: expected one value per edge each, got "
-                f"{len(policy)}, {len(scaling)}, {len(tdpa)}"
-            )
-        codes = np.array([POLICIES.index(p) for p in policy], dtype=np.int64)
-        sc = np.array(scaling, dtype=np.bool_)
-        td = np.array(tdpa, dtype=np.bool_)
-        return cls(np.tile(codes, 2), np.tile(sc, 2), np.tile(td, 2))
-
-    @classmethod
-    def uniform(cls, lanes: int, policy: str, scaling: bool, tdpa: bool) -> LaneRules:
-        """The same rules on every lane of ``lanes`` (two per edge)."""
-        e = lanes // 2
-        return cls.for_edges([policy] * e, [scaling] * e, [tdpa] * e)
-
-    @property
-    def lanes(self) -> int:
-        return len(self.policy)
-
-
-@dataclass(frozen=True)
-class Links:
-    """A channel's link layer: when messages arrive (``schedule``, whose offsets never
-    exceed ``max_ticks``) and what each lane's receiver does (``rules``)."""
-
-    schedule: Emitter
-    max_ticks: int
-    rules: LaneRules
-
-    @classmethod
-    def for_scenario(cls, s: Scenario, start: int = 0) -> Links:
-        """The link layer of scenario ``s``'s channel, its schedule starting at tick
-        ``start`` (a live change builds it from the current tick)."""
-        from server import links
-
-        spec = links.LinkSpec.for_channel(s)
-        schedule = links.Schedule(spec, s.sim.dt, links.seed(s, "channel"), start=start)
-        ch, e = s.channel, len(s.edge_list())
-
-        def per_edge(value: object) -> list[Any]:
-            return list(value) if isinstance(value, list) else [value] * e
-
-        rules = LaneRules.for_edges(per_edge(ch.policy), per_edge(ch.scaling), per_edge(ch.tdpa))
-        return cls(schedule, spec.max_ticks, rules)
+#: Ticks planned at once when the receiver reads the schedule itself.
+BLOCK = 64
 
 
 class Receiver:
@@ -122,7 +77,7 @@ class Receiver:
     ----------
     rules : LaneRules
     depth : int
-        Ring slots: at least the largest arrival offset of any message (ticks).
+        At least the largest arrival offset of any message (ticks).
     dt : float
         Tick period h (s).
     offset : array with shape (H, 2, 2)
@@ -132,6 +87,9 @@ class Receiver:
         (``delayed``), which are held when missing, with no energy kept.
     k : int
         The tick of the next ``receive``.
+    schedule : Emitter, optional
+        When given, the receiver reads each tick's arrival offsets from it, BLOCK ticks
+        ahead, and ``send``/``send_rows`` take the messages alone; else ``send`` takes them.
 
     Attributes (lane arrays, shape (H,))
     ------------------------------------
@@ -139,7 +97,7 @@ class Receiver:
         and given out by the receiver, since the receiver was built.
     observer, observer_min : W_h now and its minimum: E_sent(newest received) - given.
     reservoir : R_h (passive-hold lanes).
-    sent, lost, dropped, held, actions : counts.
+    sent, lost, dropped, held, actions : counts. sigma_used : send tick of the last used.
     flight : float, energy in flight; dissipated : float, D.
     """
 
@@ -151,108 +109,119 @@ class Receiver:
         offset: FloatArray,
         energetic: bool,
         k: int,
+        schedule: Emitter | None = None,
     ) -> None:
         h = rules.lanes
         if offset.shape != (h, 2, 2):
             raise ValueError(f"offset: expected shape ({h}, 2, 2), got {offset.shape}")
         self.dt = float(dt)
         self.energetic = energetic
-        self._c = np.asarray(offset, dtype=np.float64)
+        self._h = h
+        self._lane = np.arange(h)
+        self._c_rows = np.ascontiguousarray(np.asarray(offset, np.float64).transpose(1, 0, 2))
         self._half = 0.5 * self.dt
         self._k = k
-        self._lane = np.arange(h)
-        self._zeros = np.zeros(h)
+        self._schedule = schedule
+        self._block = BLOCK if schedule is not None else 1
         self.depth = 0
-        self._msg: FloatArray = np.zeros((0, h, 2, 2))
-        self._sig: IntArray = np.zeros((0, h), dtype=np.int64)
-        self._xn: IntArray = np.zeros((0, h), dtype=np.int64)
-        self._fl: FloatArray = np.zeros((4, 0, h))
-        self._dirty: BoolArray = np.zeros(0, dtype=np.bool_)
+        self._slots = Slots(1, h)
+        self._pool: FloatArray = np.zeros((3, 2, h, 2))
+        self._epool: FloatArray = np.zeros((3, h))
+        self._espool: FloatArray = np.zeros((3, h))
         self._alloc(max(int(depth), 1))
-        self.sigma_used = np.full(h, EMPTY, dtype=np.int64)
-        self.m_prev = self._c.copy()
-        self.e_prev = np.zeros(h)
-        self.esent = np.zeros(h)  # what the next message carries: E_sent so far
-        self.seen = np.zeros(h)  # E_sent of the newest message received
+        self._su = np.full(h, EMPTY, dtype=np.int64)
+        self._newest = np.full(h, EMPTY, dtype=np.int64)
+        self._esent = np.zeros(h)  # E_sent so far: what the next message adds to
         self._esent0 = np.zeros(h)  # E_sent of the messages preloaded
-        self.given = np.zeros(h)
-        self.reservoir = np.zeros(h)
-        self.observer = np.zeros(h)
-        self.observer_min = np.zeros(h)
+        self._given = np.zeros(h)
+        self._seen = np.zeros(h)
+        self._observer = np.zeros(h)
+        self._observer_min = np.zeros(h)
+        self._res = np.zeros(h)
         self._sent = np.zeros(h, dtype=np.int64)
-        self._sent_all = 0  # ticks on which every lane sent (counted once, not per lane)
-        self._at = np.zeros(h, dtype=np.int64)
-        self.lost = np.zeros(h, dtype=np.int64)
-        self.dropped = np.zeros(h, dtype=np.int64)
-        self.held = np.zeros(h, dtype=np.int64)
+        self._lost = np.zeros(h, dtype=np.int64)
+        self._dropped = np.zeros(h, dtype=np.int64)
+        self._held = np.zeros(h, dtype=np.int64)
         self.actions = np.zeros(h, dtype=np.int64)
         self.flight = 0.0
         self.dissipated = 0.0
+        self._rsum = 0.0
+        self._tmp = np.zeros((2, h, 2))
+        self._out_tmp = np.zeros((2 * h, 2))
+        self._pending = Messages.none()
+        self._plan: Plan | None = None
+        self._ri = self._si = self._ci = self._cs = 0  # ticks of the block received, sent, summed
+        self._rows_off: IntArray = np.zeros((0, h), dtype=np.int64)
+        self._ok: FloatArray = np.zeros((0, h))
+        self._all_ok: list[bool] = []
         self._ph: BoolArray = np.zeros(h, dtype=np.bool_)
         self.set_rules(rules)
 
     # -- set-up ------------------------------------------------------------------------------
 
     def _alloc(self, depth: int) -> None:
-        """A ring of ``depth`` slots, keeping what is filed in the current one (a resize)."""
-        h = len(self._lane)
-        msg = np.zeros((depth, h, 2, 2))
-        sig = np.full((depth, h), EMPTY, dtype=np.int64)
-        extra_n = np.zeros((depth, h), dtype=np.int64)
-        # per field, slot and lane: the candidate's arrival time, its energy; the extras'
-        # energy; the newest E_sent that arrived
-        fl = np.zeros((4, depth, h))
-        dirty = np.zeros(depth, dtype=np.bool_)  # a slot with extras filed
+        """Pools for ``depth`` (the largest arrival offset), keeping what they hold: every
+        message sent in the last ring's span moves to its slot in the new ring."""
+        h = self._h
+        ring = depth + self._block + 2  # what a block can reach back to, and more
+        slots = Slots(ring, h)
+        pool = np.zeros((ring + 2, 2, h, 2))
+        epool = np.zeros((ring + 2, h))
+        espool = np.zeros((ring + 2, h))
+        pool[slots.zero] = self._c_rows
         if self.depth:
-            # Every message in flight arrives within the old depth: move each to its tick.
-            ticks = self._k + np.arange(self.depth)
-            old, new = ticks % self.depth, ticks % depth
-            msg[new], sig[new], extra_n[new], fl[:, new], dirty[new] = (
-                self._msg[old],
-                self._sig[old],
-                self._xn[old],
-                self._fl[:, old],
-                self._dirty[old],
-            )
-        self.depth = depth
-        self._msg, self._sig, self._xn, self._fl = msg, sig, extra_n, fl
-        self._dirty = dirty
-        # Flat views, for filing by slot * H + lane (1-d indexing is the cheap kind).
-        self._msg_f = msg.reshape(-1, 2, 2)
-        self._sig_f = sig.reshape(-1)
-        self._xn_f = extra_n.reshape(-1)
-        self._frac_f, self._e_f, self._xe_f, self._es_f = (f.reshape(-1) for f in fl)
+            old = self._slots
+            sig = np.arange(self._k - old.ring, self._k)
+            pool[sig % ring] = self._pool[sig % old.ring]
+            epool[sig % ring] = self._epool[sig % old.ring]
+            espool[sig % ring] = self._espool[sig % old.ring]
+            pool[slots.held] = self._pool[old.held]
+            epool[slots.held] = self._epool[old.held]
+            espool[slots.held] = self._espool[old.held]
+        self.depth, self._slots = depth, slots
+        self._pool, self._epool, self._espool = pool, epool, espool
+        self._pool_rows = pool.reshape(-1, 2)
+        self._epool_flat = epool.reshape(-1)
+        self._espool_flat = espool.reshape(-1)
 
     def set_rules(self, rules: LaneRules, depth: int = 0) -> None:
         """New rules (a live change), with at least ``depth`` ring slots; what is in flight
         stays. A lane that leaves ``passive-hold`` gives its reservoir to D."""
-        if rules.lanes != len(self._lane):
-            raise ValueError(f"rules: expected {len(self._lane)} lanes, got {rules.lanes}")
+        if rules.lanes != self._h:
+            raise ValueError(f"rules: expected {self._h} lanes, got {rules.lanes}")
+        self._rewind()
         if depth > self.depth:
             self._alloc(depth)
+        res = self.reservoir
         ph = rules.policy == PASSIVE_HOLD
+        if not self.energetic:
+            ph = np.zeros(self._h, dtype=np.bool_)
         left = ~ph & self._ph
-        self.dissipated += float(self.reservoir[left].sum())
-        self.reservoir[left] = 0.0
+        self.dissipated += float(res[left].sum())
+        res[left] = 0.0
         self.rules = rules
         self._ph = ph
-        self._scal = rules.scaling.copy()
-        self._tdpa = rules.tdpa.copy()
-        self._hold = rules.policy == HOLD
-        # With scaling a repeat has f = 0: no policy repeats.
-        self._repeat = (self._hold | ph) & ~self._scal
-        self._amp = ph & self._scal
-        self._plain = not bool(self._amp.any() or self._tdpa.any())
-        self._keep_prev = bool(self._repeat.any()) or not self.energetic
-        self._any = (
-            bool(self._scal.any()),
-            bool(self._repeat.any()),
-            bool((self._hold & ~self._scal).any()),
-            bool((ph & ~self._scal).any()),
-            bool(self._amp.any()),
-            bool(self._tdpa.any()),
-            bool(ph.any()),
-        )
+        scal = rules.scaling.copy()
+        hold = (rules.policy == HOLD) & ~scal
+        every = np.ones(self._h, dtype=np.bool_)
+        none = ~every
+        if self.energetic:
+            self._kinds = LaneKinds(scal, hold, hold, ph, ph & ~scal)
+        else:
+            self._kinds = LaneKinds(scal, every, none, none, none)
+        tdpa = rules.tdpa & self.energetic
+        special = ph | tdpa
+        self._tdpa_any = bool(tdpa.any())
+        self._sp = np.flatnonzero(special)
+        self._sp_tdpa = tdpa[self._sp]
+        self._sp_ph = ph[self._sp]
+        self._sp_all = bool(special.all())
+        self._sp_pos = np.cumsum(special) - 1  # a lane's place among the special ones
+        self._res = res
+        self._rsum = float(res.sum())
+        self._res_sp = res[self._sp].copy()
+        self._given_sp = self._given[self._sp].copy()
+        self._seen_sp = self._seen[self._sp].copy()
 
     def preload(self, msgs: FloatArray, count: IntArray) -> None:
         """Put messages in flight as if sent before now: message i (0 = the oldest) of lane
@@ -265,261 +234,338 @@ class Receiver:
         s = msgs.shape[0]
         if s > self.depth or bool((count > s).any()):
             raise ValueError(f"preload: {s} messages for a ring of {self.depth}")
-        k, lane = self._k, self._lane
+        self._rewind()
+        k, lane, slots = self._k, self._lane, self._slots
         i = np.arange(s)[:, None]
         live = i < count[None, :]
         e = self._energy(msgs) * live  # (S, H)
         cum = np.cumsum(e, axis=0)
-        slot = (k + i) % self.depth
         si, li = np.nonzero(live)
-        at = slot[si, 0]
-        self._msg[at, li] = msgs[si, li]
-        self._sig[at, li] = k + si - count[li]
-        self._fl[1, at, li] = e[si, li]
-        self._fl[3, at, li] = cum[si, li]
-        self.esent = np.where(count > 0, cum[np.maximum(count - 1, 0), lane], 0.0) + self.esent
-        self._esent0 = self.esent.copy()
+        sig = k + si - count[li]
+        slot = sig % slots.ring
+        self._pool[slot, :, li] = msgs[si, li]
+        self._epool[slot, li] = e[si, li]
+        self._espool[slot, li] = cum[si, li] + self._esent[li]
+        self._pending = self._pending + Messages(sig, li, k + si, np.zeros(len(si)))
+        last = cum[np.maximum(count - 1, 0), lane]
+        self._esent = np.where(count > 0, last, 0.0) + self._esent
+        self._esent0 = self._esent.copy()
         self.flight += float(e.sum())
         first = count > 0
-        self.sigma_used = np.where(first, k - count - 1, self.sigma_used)
-        self.m_prev[first] = msgs[0, first]
-        self.e_prev[first] = e[0, first]
+        self._su = np.where(first, k - count - 1, self._su)
+        self._pool[slots.held, :, first] = msgs[0, first]
+        self._epool[slots.held, first] = e[0, first]
 
     def _energy(self, m: FloatArray) -> FloatArray:
         """e(m) = (h/2)|m - c|^2 per lane of messages shape (..., H, 2, 2); 0 for states."""
         if not self.energetic:
             return np.zeros(m.shape[:-2])
-        d = m - self._c
+        d = m - self._c_rows.transpose(1, 0, 2)
         out: FloatArray = self._half * (d * d).sum(axis=(-2, -1))
         return out
+
+    def set_schedule(self, schedule: Emitter) -> None:
+        """Read the arrivals of the messages sent from now on from ``schedule`` (a live
+        change); what is in flight keeps its arrival tick."""
+        self._rewind()
+        self._schedule = schedule
+        if self._block != BLOCK:
+            self._block = BLOCK
+            self._alloc(self.depth)
+
+    # -- blocks ------------------------------------------------------------------------------
+
+    def _rewind(self) -> None:
+        """Sum up the ticks done and drop the rest of the plan (between ticks): what has
+        not arrived goes back in flight, and what the schedule gave for ticks not yet sent
+        is forgotten (it is read again, from the schedule then in force)."""
+        pl = self._plan
+        if pl is None:
+            return
+        self._sync()
+        k = self._k
+        back = pl.messages.where(pl.messages.at >= k)
+        pending = self._pending + back
+        self._pending = pending.where(pending.sig < k) if self._schedule else pending
+        self._plan = None
+
+    def _next_block(self) -> None:
+        """Plan the ticks from now (BLOCK of them with a schedule, else this one)."""
+        self._rewind()
+        k0, p = self._k, self._block
+        if self._schedule is not None:
+            off = np.empty((p, self._h), dtype=np.int64)
+            fr = np.empty((p, self._h))
+            for i in range(p):
+                try:
+                    off[i], fr[i] = self._schedule.emit(k0 + i)
+                except IndexError:  # a schedule of given rows (tests) that ends: plan less
+                    if i == 0:
+                        raise
+                    p, off, fr = i, off[:i], fr[:i]
+                    break
+            ok = off >= 1
+            si, li = np.nonzero(ok)
+            sig = k0 + si
+            self._pending = self._pending + Messages(sig, li, sig + off[si, li], fr[si, li])
+            self._rows_off, self._ok = off, ok.astype(np.float64)
+            self._all_ok = [bool(v) for v in ok.all(axis=1)]
+        pend = self._pending
+        inside = pend.at < k0 + p
+        msgs = pend.where(inside)
+        self._pending = pend.where(~inside)
+        live = bool((self._res[self._ph] != 0).any())
+        pl = arrivals.plan(k0, p, msgs, self._kinds, self._su, self._newest, self._slots, live)
+        self._plan = pl
+        self._ri = self._si = self._ci = self._cs = 0
+        self._eager = self._tdpa_any or pl.live
+        if self._eager:
+            sp = self._sp
+            self._e_planned = pl.planned[:, sp]
+            self._e_used = pl.used[:, sp]
+            self._e_prev = pl.prev[:, sp]
+            self._e_newest = pl.newest[:, sp]
+            ph = self._sp_ph
+            self._e_gap = np.where(ph, pl.gap[:, sp], 0.0)
+            self._e_gap_any = (self._e_gap > 0).any(axis=1).tolist()
+            self._e_phrep = ~pl.fresh[:, sp] & (ph & ~self._kinds.scaling[sp])
+            self._e_phrep_any = self._e_phrep.any(axis=1).tolist()
+            self._e_waste = [(ix, self._sp_pos[ln]) for ix, ln in pl.waste]
+            self._e_plan_rows = np.zeros((p, len(sp)))
+
+    # -- the tick ------------------------------------------------------------------------------
+
+    def receive_rows(self, out: FloatArray) -> None:
+        """Write each lane's message for this tick into ``out``, shape (2H, 2) in V's row
+        order (row c * H + h: part c of lane h), and account for everything that arrived."""
+        pl = self._plan
+        if pl is None or self._ri == pl.ticks:
+            self._next_block()
+            pl = self._plan
+            assert pl is not None
+        i = self._ri
+        np.take(self._pool_rows, pl.rows[i], axis=0, out=out, mode="clip")
+        if self.energetic:
+            idx, w = pl.energy[i]
+            if len(idx):
+                df, dd = (self._epool_flat[idx] @ w).tolist()
+                self.flight += df
+                self.dissipated += dd
+            if self._eager:
+                self._special(i, out.reshape(2, self._h, 2))
+        self._ri = i + 1
+
+    def receive(self, out: FloatArray) -> None:
+        """``receive_rows`` into ``out`` of shape (H, 2, 2), lane-major."""
+        self.receive_rows(self._out_tmp)
+        out[:] = self._out_tmp.reshape(2, self._h, 2).transpose(1, 0, 2)
+
+    def _special(self, i: int, out: FloatArray) -> None:
+        """The energy arithmetic of the passive-hold and controlled lanes at block tick i:
+        their reservoirs, what they pay, the controller; scales their waves in ``out``
+        (shape (2, H, 2))."""
+        ef = self._epool_flat
+        plan_e = ef[self._e_planned[i]]
+        g2: FloatArray | None = None
+        pl = self._plan
+        assert pl is not None
+        if pl.live:
+            res = self._res_sp
+            widx, wpos = self._e_waste[i]
+            if len(widx):
+                res += np.bincount(wpos, weights=ef[widx], minlength=len(res))
+            if self._e_gap_any[i]:
+                e_c = ef[self._e_used[i]]
+                # f^2 = sigma_k - sigma_{k-1} in ticks; above 1 only what the reservoir pays
+                pay = np.minimum(self._e_gap[i] * e_c, res)
+                res -= pay
+                g2 = np.where(pay > 0, 1.0 + pay / np.where(e_c > 0, e_c, 1.0), 1.0)
+                plan_e = plan_e + pay
+            if self._e_phrep_any[i]:
+                ph = self._e_phrep[i]
+                e_prev = ef[self._e_prev[i]]
+                # all of the last wave if the reservoir holds it, else all it holds
+                give = np.where(ph, np.minimum(e_prev, res), 0.0)
+                a2 = np.where(e_prev > 0, give / np.where(e_prev > 0, e_prev, 1.0), 1.0)
+                res -= give
+                plan_e = plan_e + give
+                g2 = np.where(ph, a2, 1.0 if g2 is None else g2)
+            self._rsum = float(res.sum())
+        if self._tdpa_any:
+            seen = self._seen_sp
+            np.maximum(seen, self._espool_flat[self._e_newest[i]], out=seen)
+            avail = seen - self._given_sp
+            act = self._sp_tdpa & (plan_e > avail + TDPA_SLACK * seen)
+            if act.any():
+                b2 = np.where(act, np.maximum(avail, 0.0) / np.where(act, plan_e, 1.0), 1.0)
+                self.dissipated += float(((1.0 - b2) * plan_e).sum())
+                plan_e = b2 * plan_e
+                g2 = b2 if g2 is None else g2 * b2
+                self.actions[self._sp[act]] += 1
+        self._given_sp += plan_e
+        self._e_plan_rows[i] = plan_e
+        if g2 is not None:
+            scaled = g2 != 1.0
+            if scaled.any():
+                lanes = self._sp[scaled]
+                f = np.sqrt(g2[scaled])[None, :, None]
+                c = self._c_rows[:, lanes]
+                # u = c + f (m - c); exactly m where f = 1, so an untouched link changes nothing
+                out[:, lanes] = c + f * (out[:, lanes] - c)
+
+    def send_rows(self, msgs: FloatArray) -> None:
+        """File the messages emitted this tick, shape (2H, 2) in V's row order (or any
+        array of shape (2, H, 2)), the arrivals read from the schedule; then the next tick
+        begins."""
+        if self._schedule is None:
+            raise ValueError("send_rows: the receiver has no schedule; use send with offsets")
+        i = self._si
+        self._file(msgs.reshape(2, self._h, 2), self._all_ok[i], self._ok[i])
+        self._si = i + 1
+
+    def send(
+        self,
+        msgs: FloatArray,
+        offsets: IntArray | None = None,
+        arrival: FloatArray | None = None,
+    ) -> None:
+        """File the messages emitted this tick, shape (H, 2, 2), with ``Schedule.emit``'s
+        arrival offsets (ticks, or LOST, UNSENT) and arrival times within their tick (s),
+        or with none when the receiver reads its schedule; then the next tick begins."""
+        if self._schedule is not None:
+            if offsets is not None:
+                raise ValueError("send: the receiver reads its schedule; give no offsets")
+            self.send_rows(msgs.transpose(1, 0, 2))
+            return
+        if offsets is None or arrival is None:
+            raise ValueError("send: expected the arrival offsets and times of this tick")
+        k = self._k
+        self._sent += offsets != UNSENT
+        self._lost += offsets == LOST
+        ok = offsets >= 1
+        lanes = self._lane[ok]
+        sig = np.full(len(lanes), k, dtype=np.int64)
+        self._pending = self._pending + Messages(sig, lanes, k + offsets[ok], arrival[ok])
+        self._file(msgs.transpose(1, 0, 2), bool(ok.all()), ok.astype(np.float64))
+        self._si += 1
+
+    def _file(self, msgs: FloatArray, all_ok: bool, ok: FloatArray) -> None:
+        """Keep this tick's messages (shape (2, H, 2)) and their energies; ``ok``: which
+        are sent and not lost (shape (H,), 0 or 1)."""
+        k = self._k
+        slot = k % self._slots.ring
+        self._pool[slot] = msgs
+        if self.energetic:
+            d = np.subtract(msgs, self._c_rows, out=self._tmp)
+            e = self._epool[slot]
+            np.einsum("phc,phc->h", d, d, out=e)
+            e *= self._half
+            es = self._espool[slot]
+            np.add(self._esent, e, out=es)
+            self._esent = es
+            total = float(e.sum())
+            if all_ok:
+                self.flight += total
+            else:
+                flying = float(e @ ok)
+                self.flight += flying
+                self.dissipated += total - flying  # lost and unsent waves
+        self._k = k + 1
+
+    # -- what was summed up ----------------------------------------------------------------
+
+    def _sync(self) -> None:
+        """Sum the counters, the energy given and the observers over the ticks of the block
+        done since the last sum."""
+        pl = self._plan
+        if pl is None:
+            return
+        a, b = self._ci, self._ri
+        if self._schedule is not None and self._si > self._cs:
+            off = self._rows_off[self._cs : self._si]
+            self._sent += (off != UNSENT).sum(axis=0)
+            self._lost += (off == LOST).sum(axis=0)
+            self._cs = self._si
+        if b <= a:
+            return
+        fresh = pl.fresh[a:b]
+        self._held += b - a - fresh.sum(axis=0)
+        self._dropped += pl.dropped[a:b].sum(axis=0)
+        self._su = pl.sigma_used[b - 1].copy()
+        self._newest = pl.newest_sig[b - 1].copy()
+        slots = self._slots
+        if self.energetic:
+            planned = self._epool_flat[pl.planned[a:b]]
+            if self._eager:
+                planned[:, self._sp] = self._e_plan_rows[a:b]
+            given = np.cumsum(np.vstack([self._given[None, :], planned]), axis=0)[1:]
+            seen = self._espool_flat[pl.newest[a:b]]
+            obs = seen - given
+            np.minimum(self._observer_min, obs.min(axis=0), out=self._observer_min)
+            self._given, self._seen, self._observer = given[-1], seen[-1], obs[-1]
+            self._espool[slots.held] = self._seen
+            if self._eager:
+                self._res[self._sp] = self._res_sp
+        got = np.flatnonzero(fresh.any(axis=0))
+        if len(got):
+            slot = self._su[got] % slots.ring
+            self._pool[slots.held, :, got] = self._pool[slot, :, got]
+            self._epool[slots.held, got] = self._epool[slot, got]
+        self._ci = b
 
     @property
     def emitted(self) -> FloatArray:
         """Shape (H,): the energy each lane's sender emitted since the receiver was built."""
-        out: FloatArray = self.esent - self._esent0
+        out: FloatArray = self._esent - self._esent0
         return out
+
+    @property
+    def given(self) -> FloatArray:
+        self._sync()
+        return self._given.copy()
+
+    @property
+    def observer(self) -> FloatArray:
+        self._sync()
+        return self._observer.copy()
+
+    @property
+    def observer_min(self) -> FloatArray:
+        self._sync()
+        return self._observer_min.copy()
+
+    @property
+    def reservoir(self) -> FloatArray:
+        self._sync()
+        return self._res.copy()
+
+    @property
+    def sigma_used(self) -> IntArray:
+        self._sync()
+        return self._su.copy()
 
     @property
     def sent(self) -> IntArray:
         """Shape (H,): messages sent on each lane (lost or not)."""
-        out: IntArray = self._sent + self._sent_all
-        return out
+        self._sync()
+        return self._sent.copy()
+
+    @property
+    def lost(self) -> IntArray:
+        self._sync()
+        return self._lost.copy()
+
+    @property
+    def dropped(self) -> IntArray:
+        self._sync()
+        return self._dropped.copy()
+
+    @property
+    def held(self) -> IntArray:
+        self._sync()
+        return self._held.copy()
 
     @property
     def stored(self) -> float:
         """What the channel stores: in flight plus the reservoirs (before 1/m)."""
-        return self.flight + float(self.reservoir.sum())
-
-    # -- the tick ------------------------------------------------------------------------------
-
-    def receive(self, out: FloatArray) -> None:
-        """Write each lane's wave for this tick into ``out``, shape (H, 2, 2) (a view of
-        the channel's V), and account for everything that arrived now."""
-        s = self._k % self.depth
-        any_scal, any_repeat, any_hold, any_phrep, any_amp, any_tdpa, any_ph = self._any
-        sig = self._sig[s]
-        occ = sig != EMPTY
-        fresh = occ & (~self._scal | (sig > self.sigma_used)) if any_scal else occ
-        cand = self._msg[s]
-        fl = self._fl[:, s]
-        if self._plain and not self._dirty[s]:
-            # The common ticks, in fewer steps: one fresh wave on every lane, or none at all
-            # on lanes that then give c (what the general rules below give in these cases).
-            if fresh.all():
-                self._all_fresh(out, sig, cand, fl)
-                return
-            if self.energetic and not any_repeat and not occ.any():
-                out[:] = self._c
-                self.held += 1
-                return
-        not_fresh = ~fresh
-        self.held += not_fresh
-        self.dropped += self._xn[s] + (occ & not_fresh)
-        if not self.energetic:
-            base = np.where(fresh[:, None, None], cand, self.m_prev)
-            out[:] = base
-        else:
-            c = self._c
-            e_c = fl[1]
-            arrived = e_c + fl[2]
-            used = np.where(fresh, e_c, 0.0)
-            waste = arrived - used
-            np.maximum(self.seen, fl[3], out=self.seen)
-            self.flight -= float(arrived.sum())
-            res = self.reservoir
-            if any_ph:
-                res += np.where(self._ph, waste, 0.0)
-                self.dissipated += float(np.where(self._ph, 0.0, waste).sum())
-            else:
-                self.dissipated += float(waste.sum())
-            fresh3 = fresh[:, None, None]
-            base = np.where(fresh3, cand, c)
-            g2 = np.ones(len(sig))
-            plan = used
-            if any_amp:
-                amp = fresh & self._amp
-                # f^2 = sigma_k - sigma_{k-1} in ticks; above 1 only what the reservoir pays
-                need = np.where(amp, (sig - self.sigma_used - 1).astype(np.float64) * e_c, 0.0)
-                pay = np.minimum(need, res)
-                res -= pay
-                g2 = np.where(pay > 0, 1.0 + pay / np.where(e_c > 0, e_c, 1.0), 1.0)
-                plan = plan + pay
-            if any_repeat:
-                rep = not_fresh & self._repeat
-                base = np.where(rep[:, None, None], self.m_prev, base)
-                e_prev = self.e_prev
-                if any_hold:
-                    hold = rep & self._hold
-                    made = np.where(hold, e_prev, 0.0)
-                    plan = plan + made  # a hold gives energy that was never in flight
-                    self.dissipated -= float(made.sum())
-                if any_phrep:
-                    ph = rep & self._ph
-                    # all of the last wave if the reservoir holds it, else all it holds
-                    give = np.where(ph, np.minimum(e_prev, res), 0.0)
-                    a2 = np.where(e_prev > 0, give / np.where(e_prev > 0, e_prev, 1.0), 1.0)
-                    res -= give
-                    plan = plan + give
-                    g2 = np.where(ph, a2, g2)
-            if any_tdpa:
-                avail = self.seen - self.given
-                act = self._tdpa & (plan > avail + TDPA_SLACK * self.seen)
-                if act.any():
-                    b2 = np.where(act, np.maximum(avail, 0.0) / np.where(act, plan, 1.0), 1.0)
-                    self.dissipated += float(((1.0 - b2) * plan).sum())
-                    plan = b2 * plan
-                    g2 = g2 * b2
-                    self.actions += act
-            self.given += plan
-            np.subtract(self.seen, self.given, out=self.observer)
-            np.minimum(self.observer_min, self.observer, out=self.observer_min)
-            # u = c + f (m - c); exactly m where f = 1, so an untouched link changes nothing.
-            scaled = g2 != 1.0
-            if scaled.any():
-                f = np.sqrt(g2)[:, None, None]
-                base = np.where(scaled[:, None, None], c + f * (base - c), base)
-            out[:] = base
-            self.e_prev = np.where(fresh, e_c, self.e_prev)
-        self.m_prev = np.where(fresh[:, None, None], cand, self.m_prev)
-        self.sigma_used = np.where(fresh, sig, self.sigma_used)
-        sig.fill(EMPTY)
-        fl.fill(0.0)
-        self._xn[s].fill(0)
-        self._dirty[s] = False
-
-    def _all_fresh(self, out: FloatArray, sig: IntArray, cand: FloatArray, fl: FloatArray) -> None:
-        """``receive`` when every lane got exactly one fresh wave, used as it came."""
-        out[:] = cand
-        if self.energetic:
-            e_c = fl[1]
-            np.maximum(self.seen, fl[3], out=self.seen)
-            self.flight -= float(e_c.sum())
-            self.given += e_c
-            np.subtract(self.seen, self.given, out=self.observer)
-            np.minimum(self.observer_min, self.observer, out=self.observer_min)
-            if self._keep_prev:
-                self.e_prev[:] = e_c
-        if self._keep_prev:
-            self.m_prev[:] = cand
-        self.sigma_used[:] = sig
-        sig.fill(EMPTY)
-        fl.fill(0.0)
-
-    def send(self, msgs: FloatArray, offsets: IntArray, arrival: FloatArray) -> None:
-        """File the messages emitted this tick, shape (H, 2, 2), with ``Schedule.emit``'s
-        arrival offsets (ticks, or LOST, UNSENT) and arrival times within their tick (s);
-        then the next tick begins."""
-        k = self._k
-        if self.energetic:
-            d = msgs - self._c
-            e = self._half * np.einsum("hij,hij->h", d, d)
-        else:
-            e = self._zeros
-        self.esent += e
-        if offsets.min() >= 1:  # every message sent, none lost
-            self._sent_all += 1
-            lanes, off, e_ok, fr = self._lane, offsets, e, arrival
-        else:
-            self._sent += offsets != UNSENT
-            self.lost += offsets == LOST
-            ok = offsets >= 1
-            lanes = self._lane[ok]
-            off, e_ok, fr = offsets[ok], e[ok], arrival[ok]
-            self.dissipated += float(e.sum() - e_ok.sum())  # lost and unsent waves
-        self.flight += float(e_ok.sum())
-        # Offsets never exceed the ring (``Links.max_ticks`` <= depth): not checked here.
-        if len(lanes) == len(self._lane):
-            at = self._at
-            np.add(off, k, out=at)
-            np.remainder(at, self.depth, out=at)
-            at *= len(lanes)
-            at += lanes
-        else:
-            at = (k + off) % self.depth * len(self._lane) + lanes
-        filed = self._sig_f[at]
-        if filed.max(initial=EMPTY) > EMPTY:
-            taken = filed != EMPTY
-            # The candidate: the newest sent with scaling, else the one that arrived last
-            # (a later arrival time; the later sent on a tie). The other becomes an extra.
-            wins = ~taken | self._scal[lanes] | (fr >= self._frac_f[at])
-            lose = np.where(wins, self._e_f[at], e_ok)
-            self._xe_f[at] += np.where(taken, lose, 0.0)
-            self._xn_f[at] += taken
-            self._dirty[at[taken] // len(self._lane)] = True
-            # the newest E_sent that arrives in the slot is this one's (E_sent only grows)
-            self._es_f[at] = self.esent[lanes]
-            at, lanes, e_ok, fr = at[wins], lanes[wins], e_ok[wins], fr[wins]
-        else:
-            self._es_f[at] = self.esent[lanes]
-        self._msg_f[at] = msgs[lanes]
-        self._sig_f[at] = k
-        self._frac_f[at] = fr
-        self._e_f[at] = e_ok
-        self._k = k + 1
-
-
-@dataclass(frozen=True)
-class LinkState:
-    """Each edge's link counters now (``Channel.link_state``), shape (E, 2) each: column 0
-    the direction side i receives (from j), column 1 the one side j receives. Energies in
-    m^2 before the paper's 1/m."""
-
-    observer: FloatArray
-    """W_h: E_sent of the newest wave received minus the energy given out."""
-    observer_min: FloatArray
-    emitted: FloatArray
-    """Energy of every wave the sender emitted (sent or not), since the layer started."""
-    given: FloatArray
-    """Energy the receiver gave out since the layer started, the waves in flight then (the
-    history) included: they count in each message's E_sent, not in ``emitted``, so that
-    S_ch[k] m - S_ch[0] m = sum(emitted) - sum(given) - D."""
-    reservoir: FloatArray
-    sent: IntArray
-    lost: IntArray
-    dropped: IntArray
-    held: IntArray
-    actions: IntArray
-    """How often the passivity controller damped a wave."""
-
-    @classmethod
-    def of(cls, rx: Receiver | None, edges: int) -> LinkState:
-        """The counters of a receiver of 2 * ``edges`` lanes, or zeros for None."""
-        if rx is None:
-            z, zi = np.zeros((edges, 2)), np.zeros((edges, 2), dtype=np.int64)
-            return cls(z, z, z, z, z, zi, zi, zi, zi, zi)
-
-        def cols(a: NDArray[Any]) -> NDArray[Any]:
-            return a.reshape(2, edges).T.copy()
-
-        return cls(
-            cols(rx.observer),
-            cols(rx.observer_min),
-            cols(rx.emitted),
-            cols(rx.given),
-            cols(rx.reservoir),
-            cols(rx.sent),
-            cols(rx.lost),
-            cols(rx.dropped),
-            cols(rx.held),
-            cols(rx.actions),
-        )
+        return self.flight + self._rsum

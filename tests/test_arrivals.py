@@ -1,0 +1,208 @@
+"""The receiver planning blocks of ticks from its schedule (server/arrivals.py), against the
+slow receiver of tests/reference_links.py, lane by lane and tick by tick: the same waves, the
+same counters and energies, whether they are read every tick (in the middle of a block) or
+only at the end (summed a block at a time)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.arrivals import Messages
+from server.receiver import BLOCK, POLICIES, LaneRules, Receiver
+from tests.reference_links import Arrivals, Lane, random_arrivals
+
+DT = 0.01
+NAMES = ("emitted", "given", "reservoir", "observer", "observer_min")
+COUNTS = ("sent", "lost", "dropped", "held", "actions")
+
+
+def rules_of(
+    rng: np.random.Generator, lanes: int, mix: bool, policy: str, scaling: bool, tdpa: bool
+) -> LaneRules:
+    e = lanes // 2
+    if not mix:
+        return LaneRules.for_edges([policy] * e, [scaling] * e, [tdpa] * e)
+    return LaneRules.for_edges(
+        [POLICIES[i] for i in rng.integers(0, 3, e)],
+        list(rng.integers(0, 2, e).astype(bool)),
+        list(rng.integers(0, 2, e).astype(bool)),
+    )
+
+
+def compare(
+    seed: int,
+    every_tick: bool,
+    lanes: int = 6,
+    ticks: int = 3 * BLOCK + 17,
+    policy: str = "zero",
+    scaling: bool = False,
+    tdpa: bool = False,
+    mix: bool = False,
+    jitter: float = 0.0,
+    loss: float = 0.0,
+    burst: float = 1.0,
+    send_every: int = 1,
+    energetic: bool = True,
+    base: int = 4,
+) -> Receiver:
+    """Run a scheduled receiver and the slow one on the same waves; compare each tick's
+    waves, and the counters every tick (``every_tick``) or at the end."""
+    rng = np.random.default_rng(seed)
+    rules = rules_of(rng, lanes, mix, policy, scaling, tdpa)
+    c = np.zeros((lanes, 2, 2))
+    c[:, 0, :] = rng.normal(0, 0.3, (lanes, 2))
+    d0 = rng.integers(1, base + 1, lanes)
+    sched = random_arrivals(rng, ticks, lanes, d0, jitter, loss, burst, send_every)
+    depth = max(sched.max_ticks, int(d0.max()))
+    rx = Receiver(rules, depth, DT, c, energetic, 0, sched)
+    hist = rng.normal(0, 1, (int(d0.max()), lanes, 2, 2))
+    rx.preload(hist, d0.astype(np.int64))
+    slow = [
+        Lane(
+            POLICIES[int(rules.policy[h])],
+            bool(rules.scaling[h]),
+            bool(rules.tdpa[h]),
+            c[h],
+            DT,
+            energetic,
+        )
+        for h in range(lanes)
+    ]
+    for h, lane in enumerate(slow):
+        lane.preload(0, [hist[i, h] for i in range(int(d0[h]))])
+    out = np.zeros((lanes, 2, 2))
+    for k in range(ticks):
+        rx.receive(out)
+        u_slow = np.array([lane.receive(k) for lane in slow])
+        np.testing.assert_allclose(out, u_slow, rtol=0, atol=1e-12, err_msg=f"tick {k}")
+        if every_tick:
+            check(rx, slow, f"tick {k}")
+        msgs = 0.5 * out[::-1] + rng.normal(0, 0.5, (lanes, 2, 2))
+        offsets, times = sched.emit(k)
+        rx.send(msgs)
+        for h, lane in enumerate(slow):
+            lane.send(k, msgs[h], int(offsets[h]), float(times[h]))
+    check(rx, slow, "the end")
+    return rx
+
+
+def check(rx: Receiver, slow: list[Lane], when: str) -> None:
+    for name in NAMES:
+        np.testing.assert_allclose(
+            getattr(rx, name),
+            [getattr(lane, name) for lane in slow],
+            rtol=1e-12,
+            atol=1e-12,
+            err_msg=f"{name} at {when}",
+        )
+    for name in COUNTS:
+        assert getattr(rx, name).tolist() == [getattr(lane, name) for lane in slow], (name, when)
+    assert rx.sigma_used.tolist() == [
+        lane.sigma_used if lane.sigma_used > -1e18 else -(2**62) for lane in slow
+    ], when
+    assert rx.dissipated == pytest.approx(
+        sum(lane.dissipated for lane in slow), rel=1e-12, abs=1e-12
+    ), when
+    assert rx.flight == pytest.approx(sum(lane.in_flight for lane in slow), rel=1e-12, abs=1e-12)
+    assert rx.stored == pytest.approx(
+        sum(lane.in_flight + lane.reservoir for lane in slow), rel=1e-12, abs=1e-12
+    )
+
+
+CASES = [
+    {"policy": p, "scaling": s, "tdpa": t, "jitter": j, "loss": lo, "burst": b, "send_every": se}
+    for p in POLICIES
+    for s in (False, True)
+    for t in (False, True)
+    for (j, lo, b, se) in ((1.5, 0.0, 1.0, 1), (0.0, 0.3, 3.0, 1), (2.0, 0.2, 2.0, 3))
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(str(v) for v in c.values()))
+def test_a_scheduled_receiver_matches_the_slow_one(case: dict[str, object]) -> None:
+    compare(1, True, **case)  # type: ignore[arg-type]
+    compare(2, False, **case)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_scheduled_receiver_matches_with_a_rule_per_edge(seed: int) -> None:
+    compare(
+        seed,
+        seed % 2 == 0,
+        lanes=10,
+        mix=True,
+        jitter=1.5,
+        loss=0.25,
+        burst=2.0,
+        send_every=1 + seed % 3,
+    )
+
+
+def test_a_scheduled_receiver_holds_states() -> None:
+    rx = compare(3, True, jitter=1.0, loss=0.3, burst=3.0, policy="hold", energetic=False)
+    assert rx.dissipated == 0.0 and rx.stored == 0.0
+    assert int(rx.held.sum()) > 0
+
+
+def test_long_silences_repeat_the_last_wave_from_before_the_block() -> None:
+    """A hold through more ticks than the ring keeps: the wave comes from the held slot."""
+    lanes, ticks = 4, 6 * BLOCK
+    off = np.ones((ticks, lanes), dtype=np.int64)
+    off[5 : 5 + 3 * BLOCK] = -1  # lost for three blocks
+    sched = Arrivals(off, np.zeros((ticks, lanes)))
+    rules = LaneRules.uniform(lanes, "hold", False, False)
+    rx = Receiver(rules, 1, DT, np.zeros((lanes, 2, 2)), True, 0, sched)
+    rx.preload(np.ones((1, lanes, 2, 2)), np.ones(lanes, dtype=np.int64))
+    out = np.zeros((lanes, 2, 2))
+    sent = []
+    for k in range(ticks):
+        rx.receive(out)
+        if 6 <= k < 5 + 3 * BLOCK:
+            np.testing.assert_array_equal(out, sent[4])  # the last one that arrived
+        m = np.full((lanes, 2, 2), float(k + 2))
+        sent.append(m)
+        rx.send(m)
+    assert rx.held.tolist() == [3 * BLOCK] * lanes
+
+
+def test_a_schedule_of_rows_that_ends_plans_only_what_it_has() -> None:
+    sched = random_arrivals(np.random.default_rng(0), 10, 4, 2)
+    rx = Receiver(LaneRules.uniform(4, "zero", False, False), 3, DT, np.zeros((4, 2, 2)), True, 0)
+    rx.set_schedule(sched)
+    out = np.zeros((4, 2, 2))
+    for _ in range(10):
+        rx.receive(out)
+        rx.send(out + 1.0)
+    assert rx.sent.tolist() == [10] * 4
+    with pytest.raises(IndexError):
+        rx.receive(out)
+
+
+def test_send_says_what_it_expects() -> None:
+    sched = random_arrivals(np.random.default_rng(0), 10, 4, 2)
+    rules = LaneRules.uniform(4, "zero", False, False)
+    rx = Receiver(rules, 3, DT, np.zeros((4, 2, 2)), True, 0, sched)
+    out = np.zeros((4, 2, 2))
+    rx.receive(out)
+    with pytest.raises(ValueError, match="reads its schedule; give no offsets"):
+        rx.send(out, *sched.emit(0))
+    plain = Receiver(rules, 3, DT, np.zeros((4, 2, 2)), True, 0)
+    plain.receive(out)
+    with pytest.raises(ValueError, match="expected the arrival offsets and times"):
+        plain.send(out)
+    with pytest.raises(ValueError, match="send_rows: the receiver has no schedule"):
+        plain.send_rows(np.zeros((8, 2)))
+
+
+def test_messages_join_and_filter() -> None:
+    a = Messages(np.array([1, 2]), np.array([0, 1]), np.array([3, 4]), np.array([0.1, 0.2]))
+    both = a + Messages.none()
+    assert both.sig.tolist() == [1, 2]
+    kept = both.where(np.array([False, True]))
+    assert (kept.sig.tolist(), kept.lane.tolist(), kept.at.tolist(), kept.fr.tolist()) == (
+        [2],
+        [1],
+        [4],
+        [0.2],
+    )
