@@ -18,7 +18,6 @@ parts), lane h of part p at row (slot * 2 + p) * H + h; an energy at slot * H + 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -91,52 +90,65 @@ class LaneKinds:
 
 
 @dataclass(frozen=True)
+class Special:
+    """What the passive-hold and controlled lanes need at each tick, shape (P, H) each:
+    energy pool indices of the fresh candidate (else zero) and of the last message used
+    before the tick (what a repeat gives again); the gap sigma_k - sigma_{k-1} - 1 of a
+    fresh candidate after the last used (ticks), 0 elsewhere; where a passive-hold repeat
+    is due."""
+
+    used: IntArray
+    prev: IntArray
+    gap: FloatArray
+    ph_repeat: BoolArray
+
+
+@dataclass(frozen=True)
 class Plan:
     """The block of ticks k0 .. k0 + P - 1, arrays of shape (P, ...) indexed by tick.
 
     rows : (P, 2H) pool rows of each lane's message, unscaled (V's message rows' order).
     fresh : (P, H) whether the lane used a fresh candidate.
     cand : (P, H) the candidate's send tick (EMPTY when none arrived).
-    gap : (P, H) sigma_k - sigma_{k-1} - 1 of a fresh candidate after the last used (ticks;
-        what a scaled wave may be paid for above f = 1), 0 elsewhere.
-    sigma_used : (P, H) the send tick of the last message used, after each tick.
-    dropped : (P, H) messages that arrived and were not used (extras, stale candidates).
+    last : (P, H) the block tick of the last fresh candidate so far (-1: none in the block).
+    count : (P, H) messages that arrived.
     planned : (P, H) energy pool index of what each lane gives before the reservoir and the
         controller: its fresh candidate, its last message again on a made repeat, else zero.
-    used, prev : (P, H) energy pool index of the fresh candidate (else zero), and of the last
-        message used before the tick (what a repeat gives again).
+    made : per tick, whether a made repeat happens (then ``made_ix`` (P, H) indexes its
+        energy, else zero).
     newest_sig, newest : (P, H) the send tick of the newest message received so far, and its
         index in the pool of E_sent (the held slot there: the lane's ``seen`` at the block's
         start, when nothing newer came in the block).
-    energy : per tick, (indices into the energy pool, weights shape (K, 2)): the tick's
-        change of the energy in flight and of D is energies[indices] @ weights.
-    waste : per tick, (energy pool indices, lane) of what arrived unused on a passive-hold
-        lane (into its reservoir).
+    waste_ix, waste_lane, waste_ph : what arrived unused, ordered by tick (energy pool index,
+        lane, whether the lane is passive-hold: then it goes to the reservoir, else to D);
+        tick i's are ``cuts[i]:cuts[i + 1]``.
+    sigma_used0 : (H,) the lanes' sigma_used before k0.
+    special : the arrays of the lanes whose energies need arithmetic, or None.
     messages : what arrives in the block.
     live : whether a passive-hold reservoir may hold energy in the block (its repeats then
         follow the reservoir; else they give c).
     """
 
     k0: int
+    ticks: int
     rows: IntArray
     fresh: BoolArray
     cand: IntArray
-    gap: FloatArray
-    sigma_used: IntArray
-    dropped: IntArray
+    last: IntArray
+    count: IntArray
     planned: IntArray
-    used: IntArray
-    prev: IntArray
+    made: list[bool]
+    made_ix: IntArray
     newest_sig: IntArray
     newest: IntArray
-    energy: list[tuple[IntArray, FloatArray]]
-    waste: list[tuple[IntArray, IntArray]]
+    waste_ix: IntArray
+    waste_lane: IntArray
+    waste_ph: BoolArray
+    cuts: list[int]
+    sigma_used0: IntArray
+    special: Special | None
     messages: Messages
     live: bool
-
-    @property
-    def ticks(self) -> int:
-        return len(self.fresh)
 
 
 def plan(
@@ -148,47 +160,57 @@ def plan(
     newest: IntArray,
     slots: Slots,
     live: bool,
+    tdpa: bool,
 ) -> Plan:
     """The plan of ticks k0 .. k0 + ticks - 1 for ``msgs``, every message arriving in them.
 
     ``sigma_used`` and ``newest`` (shape (H,)): each lane's send tick of the last message
     used and of the newest one received, before k0 (EMPTY for none). ``live``: whether a
-    passive-hold reservoir holds energy now (else the plan's ``live`` says whether one gets
-    some in the block).
+    passive-hold reservoir holds energy now (the plan's ``live`` says too whether one gets
+    some in the block); ``tdpa``: whether a lane is controlled (the plan then has
+    ``special``, as it has when live).
     """
     h, p, r = slots.lanes, ticks, slots.ring
     lane_ix = np.arange(h)
     t = msgs.at - k0
     cell = t * h + msgs.lane
     size = p * h
-    scal_m = kinds.scaling[msgs.lane]
-    # The candidate: the newest sent with scaling, else the last to arrive (the later
-    # sent on a tie).
-    key = np.where(scal_m, 0.0, msgs.fr)
-    best = np.full(size, -np.inf)
-    np.maximum.at(best, cell, key)
-    top = key == best[cell]
+    count_f = np.bincount(cell, minlength=size)
     cand_f = np.full(size, EMPTY, dtype=np.int64)
-    np.maximum.at(cand_f, cell[top], msgs.sig[top])
-    is_cand = top & (msgs.sig == cand_f[cell])
-    newest_f = np.full(size, EMPTY, dtype=np.int64)
-    np.maximum.at(newest_f, cell, msgs.sig)
-    count = np.bincount(cell, minlength=size).reshape(p, h)
+    if len(cell) == 0 or count_f.max() <= 1:  # one message a cell at most: it is the one
+        cand_f[cell] = msgs.sig
+        newest_f = cand_f
+        is_cand = np.ones(len(cell), dtype=np.bool_)
+    else:
+        newest_f = cand_f.copy()
+        np.maximum.at(newest_f, cell, msgs.sig)
+        # The candidate: the newest sent with scaling, else the last to arrive (the later
+        # sent on a tie).
+        key = np.where(kinds.scaling[msgs.lane], 0.0, msgs.fr)
+        best = np.full(size, -np.inf)
+        np.maximum.at(best, cell, key)
+        top = key == best[cell]
+        if np.bincount(cell[top], minlength=size).max() <= 1:
+            cand_f[cell[top]] = msgs.sig[top]
+        else:
+            np.maximum.at(cand_f, cell[top], msgs.sig[top])
+        is_cand = top & (msgs.sig == cand_f[cell])
     cand = cand_f.reshape(p, h)
     has = cand != EMPTY
 
     # Fresh: any candidate, or with scaling one newer than every one used before.
-    running = np.maximum.accumulate(np.vstack([sigma_used[None, :], cand]), axis=0)
-    before = running[:-1]
-    fresh = has & (~kinds.scaling | (cand > before))
+    if kinds.scaling.any():
+        running = np.maximum.accumulate(np.vstack([sigma_used[None, :], cand]), axis=0)
+        before = running[:-1]
+        fresh = has & (~kinds.scaling | (cand > before))
+    else:
+        fresh = has
     used_m = is_cand & fresh.reshape(-1)[cell]
+    wmask = ~used_m
     ph_m = kinds.ph[msgs.lane]
-    wmask = ~used_m & ph_m
-    live = live or bool(wmask.any())
+    live = live or bool((wmask & ph_m).any())
 
-    rows_ix = np.where(fresh, np.arange(p)[:, None], -1)
-    last = np.maximum.accumulate(rows_ix, axis=0)
-    su = np.where(last >= 0, np.take_along_axis(cand, np.maximum(last, 0), axis=0), sigma_used)
+    last = np.maximum.accumulate(np.where(fresh, np.arange(p)[:, None], -1), axis=0)
     # the last message used before each tick (at a fresh tick, the one before it)
     last_before = np.vstack([np.full((1, h), -1), last[:-1]])
     prev_sig = np.take_along_axis(cand, np.maximum(last_before, 0), axis=0)
@@ -197,54 +219,51 @@ def plan(
     not_fresh = ~fresh
     repeats = kinds.repeat | kinds.ph_repeat if live else kinds.repeat
     slot = np.where(fresh, cand_slot, np.where(not_fresh & repeats, prev_slot, slots.zero))
-    rows = ((slot[:, None, :] * 2 + np.array([[0], [1]])) * h + lane_ix).reshape(p, 2 * h)
-    made = not_fresh & kinds.made
+    base = slot * (2 * h) + lane_ix
+    rows = np.empty((p, 2, h), dtype=np.int64)
+    rows[:, 0] = base
+    np.add(base, h, out=rows[:, 1])
     used = np.where(fresh, cand_slot, slots.zero) * h + lane_ix
     prev = prev_slot * h + lane_ix
-    planned = np.where(made, prev, used)
-    gap = np.where(fresh & kinds.scaling, cand - before - 1, 0).astype(np.float64)
+    made = not_fresh & kinds.made
+    made_any = made.any(axis=1)
+    planned = np.where(made, prev, used) if made_any.any() else used
+    made_ix = np.where(made, prev, slots.zero * h + lane_ix)
     newest_run = np.maximum.accumulate(
         np.vstack([newest[None, :], newest_f.reshape(p, h)]), axis=0
     )[1:]
     newest_ix = np.where(newest_run > newest, newest_run % r, slots.held) * h + lane_ix
 
-    # Energies by tick: every arrival leaves the flight; what is not used goes to D (or to
-    # a passive-hold reservoir); a made repeat takes its energy out of D.
-    eix = (msgs.sig % r) * h + msgs.lane
-    mt, ml = np.nonzero(made)
-    n = len(t)
-    weights = np.zeros((n + len(mt), 2))
-    weights[:n, 0] = -1.0
-    weights[:n, 1] = ~used_m & ~ph_m
-    weights[n:, 1] = -1.0
-    energy = _by_tick(np.concatenate([t, mt]), p, np.concatenate([eix, prev[mt, ml]]), weights)
-    waste = _by_tick(t[wmask], p, eix[wmask], msgs.lane[wmask])
+    # What arrived unused, by tick (few: extras and stale candidates).
+    wt = t[wmask]
+    order = np.argsort(wt.astype(np.int16 if p < 2**15 else np.int64), kind="stable")
+    wsel = np.flatnonzero(wmask)[order]
+    cuts = np.concatenate([[0], np.cumsum(np.bincount(wt, minlength=p))]).tolist()
+    special = None
+    if tdpa or live:
+        gap = np.zeros((p, h))
+        if kinds.scaling.any():
+            gap = np.where(fresh & kinds.scaling, cand - before - 1, 0).astype(np.float64)
+        special = Special(used, prev, gap, not_fresh & kinds.ph_repeat)
     return Plan(
         k0,
-        rows,
+        p,
+        rows.reshape(p, 2 * h),
         fresh,
         cand,
-        gap,
-        su,
-        count - fresh,
+        last,
+        count_f.reshape(p, h),
         planned,
-        used,
-        prev,
+        made_any.tolist(),
+        made_ix,
         newest_run,
         newest_ix,
-        energy,
-        waste,
+        (msgs.sig[wsel] % r) * h + msgs.lane[wsel],
+        msgs.lane[wsel],
+        ph_m[wsel],
+        cuts,
+        sigma_used,
+        special,
         msgs,
         live,
     )
-
-
-def _by_tick(
-    tick: IntArray, ticks: int, index: IntArray, values: NDArray[Any]
-) -> list[tuple[IntArray, NDArray[Any]]]:
-    """(index, values) split by tick, ticks 0 .. ticks - 1, each in its original order."""
-    if ticks == 1:
-        return [(index, values)]
-    order = np.argsort(tick.astype(np.int32), kind="stable")
-    cuts = np.cumsum(np.bincount(tick, minlength=ticks))[:-1]
-    return list(zip(np.split(index[order], cuts), np.split(values[order], cuts), strict=True))

@@ -66,8 +66,19 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-#: Ticks planned at once when the receiver reads the schedule itself.
-BLOCK = 64
+#: Most ticks planned at once when the receiver reads the schedule itself (fewer for many
+#: lanes: ``block_ticks``), and the fewest.
+BLOCK = 256
+BLOCK_MIN = 32
+#: Most lanes x ticks in a block's plan arrays.
+BLOCK_VALUES = 2**18
+
+
+def block_ticks(lanes: int) -> int:
+    """Ticks a block plans for ``lanes`` lanes: BLOCK, fewer for many lanes (a power of two
+    >= BLOCK_MIN), so that a plan's arrays hold at most BLOCK_VALUES numbers each."""
+    fit = max(1, BLOCK_VALUES // max(1, lanes))
+    return int(min(BLOCK, max(BLOCK_MIN, 2 ** (fit.bit_length() - 1))))
 
 
 class Receiver:
@@ -90,6 +101,8 @@ class Receiver:
     schedule : Emitter, optional
         When given, the receiver reads each tick's arrival offsets from it, BLOCK ticks
         ahead, and ``send``/``send_rows`` take the messages alone; else ``send`` takes them.
+    block : int, optional
+        Ticks planned at once with a schedule (default ``block_ticks(H)``).
 
     Attributes (lane arrays, shape (H,))
     ------------------------------------
@@ -110,6 +123,7 @@ class Receiver:
         energetic: bool,
         k: int,
         schedule: Emitter | None = None,
+        block: int = 0,
     ) -> None:
         h = rules.lanes
         if offset.shape != (h, 2, 2):
@@ -120,9 +134,12 @@ class Receiver:
         self._lane = np.arange(h)
         self._c_rows = np.ascontiguousarray(np.asarray(offset, np.float64).transpose(1, 0, 2))
         self._half = 0.5 * self.dt
+        self._half_a = np.array(self._half)
+        self._es_done = k  # E_sent is summed for the messages sent before this tick
         self._k = k
         self._schedule = schedule
-        self._block = BLOCK if schedule is not None else 1
+        self._block_set = int(block) or block_ticks(h)
+        self._block = self._block_set if schedule is not None else 1
         self.depth = 0
         self._slots = Slots(1, h)
         self._pool: FloatArray = np.zeros((3, 2, h, 2))
@@ -162,6 +179,7 @@ class Receiver:
     def _alloc(self, depth: int) -> None:
         """Pools for ``depth`` (the largest arrival offset), keeping what they hold: every
         message sent in the last ring's span moves to its slot in the new ring."""
+        self._sum_esent()
         h = self._h
         ring = depth + self._block + 2  # what a block can reach back to, and more
         slots = Slots(ring, h)
@@ -269,8 +287,8 @@ class Receiver:
         change); what is in flight keeps its arrival tick."""
         self._rewind()
         self._schedule = schedule
-        if self._block != BLOCK:
-            self._block = BLOCK
+        if self._block != self._block_set:
+            self._block = self._block_set
             self._alloc(self.depth)
 
     # -- blocks ------------------------------------------------------------------------------
@@ -290,7 +308,7 @@ class Receiver:
         self._plan = None
 
     def _next_block(self) -> None:
-        """Plan the ticks from now (BLOCK of them with a schedule, else this one)."""
+        """Plan the ticks from now (``block_ticks`` of them with a schedule, else this one)."""
         self._rewind()
         k0, p = self._k, self._block
         if self._schedule is not None:
@@ -304,33 +322,35 @@ class Receiver:
                         raise
                     p, off, fr = i, off[:i], fr[:i]
                     break
-            ok = off >= 1
+            ok: BoolArray = off >= 1
             si, li = np.nonzero(ok)
             sig = k0 + si
             self._pending = self._pending + Messages(sig, li, sig + off[si, li], fr[si, li])
             self._rows_off, self._ok = off, ok.astype(np.float64)
-            self._all_ok = [bool(v) for v in ok.all(axis=1)]
+            self._all_ok = _rows(np.all(ok, axis=1))
         pend = self._pending
         inside = pend.at < k0 + p
         msgs = pend.where(inside)
         self._pending = pend.where(~inside)
         live = bool((self._res[self._ph] != 0).any())
-        pl = arrivals.plan(k0, p, msgs, self._kinds, self._su, self._newest, self._slots, live)
+        pl = arrivals.plan(
+            k0, p, msgs, self._kinds, self._su, self._newest, self._slots, live, self._tdpa_any
+        )
         self._plan = pl
         self._ri = self._si = self._ci = self._cs = 0
-        self._eager = self._tdpa_any or pl.live
-        if self._eager:
-            sp = self._sp
+        sp, spec = self._sp, pl.special
+        self._eager = spec is not None
+        if spec is not None:
             self._e_planned = pl.planned[:, sp]
-            self._e_used = pl.used[:, sp]
-            self._e_prev = pl.prev[:, sp]
+            self._e_used = spec.used[:, sp]
+            self._e_prev = spec.prev[:, sp]
             self._e_newest = pl.newest[:, sp]
             ph = self._sp_ph
-            self._e_gap = np.where(ph, pl.gap[:, sp], 0.0)
-            self._e_gap_any = (self._e_gap > 0).any(axis=1).tolist()
-            self._e_phrep = ~pl.fresh[:, sp] & (ph & ~self._kinds.scaling[sp])
-            self._e_phrep_any = self._e_phrep.any(axis=1).tolist()
-            self._e_waste = [(ix, self._sp_pos[ln]) for ix, ln in pl.waste]
+            self._e_gap = np.where(ph, spec.gap[:, sp], 0.0)
+            self._e_gap_any = _rows(np.any(self._e_gap > 0, axis=1))
+            self._e_phrep = spec.ph_repeat[:, sp]
+            self._e_phrep_any = _rows(np.any(self._e_phrep, axis=1))
+            self._e_wpos = self._sp_pos[pl.waste_lane]
             self._e_plan_rows = np.zeros((p, len(sp)))
 
     # -- the tick ------------------------------------------------------------------------------
@@ -346,13 +366,23 @@ class Receiver:
         i = self._ri
         np.take(self._pool_rows, pl.rows[i], axis=0, out=out, mode="clip")
         if self.energetic:
-            idx, w = pl.energy[i]
-            if len(idx):
-                df, dd = (self._epool_flat[idx] @ w).tolist()
-                self.flight += df
-                self.dissipated += dd
+            ef = self._epool_flat
+            # given (before the reservoirs and the controller): the fresh waves and the
+            # made repeats; what arrived unused goes to D or to a reservoir
+            given = float(ef[pl.planned[i]].sum())
+            made = float(ef[pl.made_ix[i]].sum()) if pl.made[i] else 0.0
+            a, b = pl.cuts[i], pl.cuts[i + 1]
+            to_d = to_r = 0.0
+            if b > a:
+                we = ef[pl.waste_ix[a:b]]
+                to_d = float(we.sum())
+                if pl.live:
+                    to_r = float(we[pl.waste_ph[a:b]].sum())
+                    to_d -= to_r
+            self.flight -= given - made + to_d + to_r
+            self.dissipated += to_d - made
             if self._eager:
-                self._special(i, out.reshape(2, self._h, 2))
+                self._special(i, a, b, out.reshape(2, self._h, 2))
         self._ri = i + 1
 
     def receive(self, out: FloatArray) -> None:
@@ -360,7 +390,7 @@ class Receiver:
         self.receive_rows(self._out_tmp)
         out[:] = self._out_tmp.reshape(2, self._h, 2).transpose(1, 0, 2)
 
-    def _special(self, i: int, out: FloatArray) -> None:
+    def _special(self, i: int, a: int, b: int, out: FloatArray) -> None:
         """The energy arithmetic of the passive-hold and controlled lanes at block tick i:
         their reservoirs, what they pay, the controller; scales their waves in ``out``
         (shape (2, H, 2))."""
@@ -371,9 +401,10 @@ class Receiver:
         assert pl is not None
         if pl.live:
             res = self._res_sp
-            widx, wpos = self._e_waste[i]
-            if len(widx):
-                res += np.bincount(wpos, weights=ef[widx], minlength=len(res))
+            if b > a:
+                ph = pl.waste_ph[a:b]
+                w = ef[pl.waste_ix[a:b][ph]]
+                res += np.bincount(self._e_wpos[a:b][ph], weights=w, minlength=len(res))
             if self._e_gap_any[i]:
                 e_c = ef[self._e_used[i]]
                 # f^2 = sigma_k - sigma_{k-1} in ticks; above 1 only what the reservoir pays
@@ -458,11 +489,12 @@ class Receiver:
         if self.energetic:
             d = np.subtract(msgs, self._c_rows, out=self._tmp)
             e = self._epool[slot]
-            np.einsum("phc,phc->h", d, d, out=e)
-            e *= self._half
-            es = self._espool[slot]
-            np.add(self._esent, e, out=es)
-            self._esent = es
+            np.einsum("phc,phc,->h", d, d, self._half_a, out=e)
+            if self._tdpa_any:  # the controller reads E_sent every tick; else summed later
+                es = self._espool[slot]
+                np.add(self._esent, e, out=es)
+                self._esent = es
+                self._es_done = k + 1
             total = float(e.sum())
             if all_ok:
                 self.flight += total
@@ -472,11 +504,23 @@ class Receiver:
                 self.dissipated += total - flying  # lost and unsent waves
         self._k = k + 1
 
+    def _sum_esent(self) -> None:
+        """E_sent of every message sent since it was last summed (the ring's E_sent pool)."""
+        a, k = self._es_done, self._k
+        if k <= a or not self.energetic:
+            return
+        slots = np.arange(a, k) % self._slots.ring
+        cum = np.cumsum(np.vstack([self._esent[None, :], self._epool[slots]]), axis=0)[1:]
+        self._espool[slots] = cum
+        self._esent = cum[-1].copy()
+        self._es_done = k
+
     # -- what was summed up ----------------------------------------------------------------
 
     def _sync(self) -> None:
         """Sum the counters, the energy given and the observers over the ticks of the block
         done since the last sum."""
+        self._sum_esent()
         pl = self._plan
         if pl is None:
             return
@@ -488,10 +532,12 @@ class Receiver:
             self._cs = self._si
         if b <= a:
             return
-        fresh = pl.fresh[a:b]
-        self._held += b - a - fresh.sum(axis=0)
-        self._dropped += pl.dropped[a:b].sum(axis=0)
-        self._su = pl.sigma_used[b - 1].copy()
+        fresh = pl.fresh[a:b].sum(axis=0)
+        self._held += b - a - fresh
+        self._dropped += pl.count[a:b].sum(axis=0) - fresh
+        last = pl.last[b - 1]
+        at = np.maximum(last, 0)
+        self._su = np.where(last >= 0, pl.cand[at, self._lane], pl.sigma_used0)
         self._newest = pl.newest_sig[b - 1].copy()
         slots = self._slots
         if self.energetic:
@@ -506,7 +552,7 @@ class Receiver:
             self._espool[slots.held] = self._seen
             if self._eager:
                 self._res[self._sp] = self._res_sp
-        got = np.flatnonzero(fresh.any(axis=0))
+        got = np.flatnonzero(last >= a)
         if len(got):
             slot = self._su[got] % slots.ring
             self._pool[slots.held, :, got] = self._pool[slot, :, got]
@@ -516,6 +562,7 @@ class Receiver:
     @property
     def emitted(self) -> FloatArray:
         """Shape (H,): the energy each lane's sender emitted since the receiver was built."""
+        self._sum_esent()
         out: FloatArray = self._esent - self._esent0
         return out
 
@@ -569,3 +616,8 @@ class Receiver:
     def stored(self) -> float:
         """What the channel stores: in flight plus the reservoirs (before 1/m)."""
         return self.flight + self._rsum
+
+
+def _rows(flags: BoolArray) -> list[bool]:
+    """A row's flags as Python bools (read once a tick, cheaper than numpy's)."""
+    return [bool(v) for v in flags.tolist()]

@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 
 from server.arrivals import Messages
-from server.receiver import BLOCK, POLICIES, LaneRules, Receiver
+from server.receiver import BLOCK, POLICIES, LaneRules, Receiver, block_ticks
 from tests.reference_links import Arrivals, Lane, random_arrivals
 
 DT = 0.01
 NAMES = ("emitted", "given", "reservoir", "observer", "observer_min")
 COUNTS = ("sent", "lost", "dropped", "held", "actions")
+#: Blocks of this many ticks in most tests (the slow receiver is slow); the last block short.
+SMALL = 40
 
 
 def rules_of(
@@ -34,7 +36,7 @@ def compare(
     seed: int,
     every_tick: bool,
     lanes: int = 6,
-    ticks: int = 3 * BLOCK + 17,
+    ticks: int = 3 * SMALL + 17,
     policy: str = "zero",
     scaling: bool = False,
     tdpa: bool = False,
@@ -45,6 +47,7 @@ def compare(
     send_every: int = 1,
     energetic: bool = True,
     base: int = 4,
+    block: int = SMALL,
 ) -> Receiver:
     """Run a scheduled receiver and the slow one on the same waves; compare each tick's
     waves, and the counters every tick (``every_tick``) or at the end."""
@@ -55,7 +58,7 @@ def compare(
     d0 = rng.integers(1, base + 1, lanes)
     sched = random_arrivals(rng, ticks, lanes, d0, jitter, loss, burst, send_every)
     depth = max(sched.max_ticks, int(d0.max()))
-    rx = Receiver(rules, depth, DT, c, energetic, 0, sched)
+    rx = Receiver(rules, depth, DT, c, energetic, 0, sched, block)
     hist = rng.normal(0, 1, (int(d0.max()), lanes, 2, 2))
     rx.preload(hist, d0.astype(np.int64))
     slow = [
@@ -193,6 +196,16 @@ def test_send_says_what_it_expects() -> None:
         plain.send(out)
     with pytest.raises(ValueError, match="send_rows: the receiver has no schedule"):
         plain.send_rows(np.zeros((8, 2)))
+
+
+def test_blocks_are_shorter_for_many_lanes() -> None:
+    assert block_ticks(12) == BLOCK
+    assert block_ticks(2000) == 128
+    assert block_ticks(10**7) == 32
+
+
+def test_a_default_block_matches_too() -> None:
+    compare(5, False, ticks=BLOCK + 50, jitter=1.5, loss=0.2, burst=2.0, mix=True, lanes=8, block=0)
 
 
 def test_messages_join_and_filter() -> None:
