@@ -31,11 +31,20 @@ BoolArray = NDArray[np.bool_]
 
 @dataclass(frozen=True)
 class Slots:
-    """The pools' layout: ``ring`` slots of messages by send tick, then the held slot and the
-    zero slot; H lanes."""
+    """The pools' layout: ``ring`` slots of messages by send tick (a power of two), then the
+    held slot and the zero slot; H lanes."""
 
     ring: int
     lanes: int
+
+    def __post_init__(self) -> None:
+        if self.ring & (self.ring - 1):
+            raise ValueError(f"ring: expected a power of two, got {self.ring}")
+
+    @property
+    def mask(self) -> int:
+        """sigma & mask is sigma's ring slot (the ring is a power of two: no division)."""
+        return self.ring - 1
 
     @property
     def held(self) -> int:
@@ -170,7 +179,7 @@ def plan(
     some in the block); ``tdpa``: whether a lane is controlled (the plan then has
     ``special``, as it has when live).
     """
-    h, p, r = slots.lanes, ticks, slots.ring
+    h, p, r = slots.lanes, ticks, slots.mask
     lane_ix = np.arange(h)
     t = msgs.at - k0
     cell = t * h + msgs.lane
@@ -200,8 +209,8 @@ def plan(
 
     # Fresh: any candidate, or with scaling one newer than every one used before.
     if kinds.scaling.any():
-        running = np.maximum.accumulate(np.vstack([sigma_used[None, :], cand]), axis=0)
-        before = running[:-1]
+        running = np.maximum(np.maximum.accumulate(cand, axis=0), sigma_used)
+        before = np.vstack([sigma_used[None, :], running[:-1]])
         fresh = has & (~kinds.scaling | (cand > before))
     else:
         fresh = has
@@ -214,8 +223,8 @@ def plan(
     # the last message used before each tick (at a fresh tick, the one before it)
     last_before = np.vstack([np.full((1, h), -1), last[:-1]])
     prev_sig = np.take_along_axis(cand, np.maximum(last_before, 0), axis=0)
-    prev_slot = np.where(last_before >= 0, prev_sig % r, slots.held)
-    cand_slot = cand % r
+    prev_slot = np.where(last_before >= 0, prev_sig & r, slots.held)
+    cand_slot = cand & r
     not_fresh = ~fresh
     repeats = kinds.repeat | kinds.ph_repeat if live else kinds.repeat
     slot = np.where(fresh, cand_slot, np.where(not_fresh & repeats, prev_slot, slots.zero))
@@ -229,10 +238,8 @@ def plan(
     made_any = made.any(axis=1)
     planned = np.where(made, prev, used) if made_any.any() else used
     made_ix = np.where(made, prev, slots.zero * h + lane_ix)
-    newest_run = np.maximum.accumulate(
-        np.vstack([newest[None, :], newest_f.reshape(p, h)]), axis=0
-    )[1:]
-    newest_ix = np.where(newest_run > newest, newest_run % r, slots.held) * h + lane_ix
+    newest_run = np.maximum(np.maximum.accumulate(newest_f.reshape(p, h), axis=0), newest)
+    newest_ix = np.where(newest_run > newest, newest_run & r, slots.held) * h + lane_ix
 
     # What arrived unused, by tick (few: extras and stale candidates).
     wt = t[wmask]
@@ -258,7 +265,7 @@ def plan(
         made_ix,
         newest_run,
         newest_ix,
-        (msgs.sig[wsel] % r) * h + msgs.lane[wsel],
+        (msgs.sig[wsel] & r) * h + msgs.lane[wsel],
         msgs.lane[wsel],
         ph_m[wsel],
         cuts,

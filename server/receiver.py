@@ -181,7 +181,8 @@ class Receiver:
         message sent in the last ring's span moves to its slot in the new ring."""
         self._sum_esent()
         h = self._h
-        ring = depth + self._block + 2  # what a block can reach back to, and more
+        # what a block can reach back to, and more, as a power of two
+        ring = 1 << (depth + self._block + 1).bit_length()
         slots = Slots(ring, h)
         pool = np.zeros((ring + 2, 2, h, 2))
         epool = np.zeros((ring + 2, h))
