@@ -301,6 +301,25 @@ class Schedule:
         i = k - c * self.chunk
         return self._offsets[i], self._within[i]
 
+    def block(self, k0: int, count: int) -> tuple[IntArray, FloatArray]:
+        """``emit`` of ticks k0 .. k0 + count - 1 at once: arrival offsets and times, shape
+        (count, L) each (new arrays)."""
+        if k0 < 0 or count < 1:
+            raise ValueError(f"k0, count: expected a tick >= 0 and >= 1 ticks, got {k0}, {count}")
+        off = np.empty((count, self.spec.lanes), dtype=np.int64)
+        within = np.empty((count, self.spec.lanes))
+        i = 0
+        while i < count:
+            c = (k0 + i) // self.chunk
+            if c != self._index:
+                self._load(c)
+            at = k0 + i - c * self.chunk
+            n = min(count - i, self.chunk - at)
+            off[i : i + n] = self._offsets[at : at + n]
+            within[i : i + n] = self._within[at : at + n]
+            i += n
+        return off, within
+
     # -- one chunk -------------------------------------------------------------------------
 
     def _rng(self, part: int, index: int) -> np.random.Generator:

@@ -70,6 +70,8 @@ BoolArray = NDArray[np.bool_]
 #: lanes: ``block_ticks``), and the fewest.
 BLOCK = 256
 BLOCK_MIN = 32
+#: A sum without numpy's Python wrapper (called a few times a tick).
+_SUM = np.add.reduce
 #: Most lanes x ticks in a block's plan arrays.
 BLOCK_VALUES = 2**18
 
@@ -197,7 +199,7 @@ class Receiver:
             pool[slots.held] = self._pool[old.held]
             epool[slots.held] = self._epool[old.held]
             espool[slots.held] = self._espool[old.held]
-        self.depth, self._slots = depth, slots
+        self.depth, self._slots, self._mask = depth, slots, slots.mask
         self._pool, self._epool, self._espool = pool, epool, espool
         self._pool_rows = pool.reshape(-1, 2)
         self._epool_flat = epool.reshape(-1)
@@ -313,16 +315,8 @@ class Receiver:
         self._rewind()
         k0, p = self._k, self._block
         if self._schedule is not None:
-            off = np.empty((p, self._h), dtype=np.int64)
-            fr = np.empty((p, self._h))
-            for i in range(p):
-                try:
-                    off[i], fr[i] = self._schedule.emit(k0 + i)
-                except IndexError:  # a schedule of given rows (tests) that ends: plan less
-                    if i == 0:
-                        raise
-                    p, off, fr = i, off[:i], fr[:i]
-                    break
+            off, fr = self._read(k0, p)
+            p = len(off)
             ok: BoolArray = off >= 1
             si, li = np.nonzero(ok)
             sig = k0 + si
@@ -354,6 +348,26 @@ class Receiver:
             self._e_wpos = self._sp_pos[pl.waste_lane]
             self._e_plan_rows = np.zeros((p, len(sp)))
 
+    def _read(self, k0: int, p: int) -> tuple[IntArray, FloatArray]:
+        """The schedule's arrivals for the messages sent at ticks k0 .. k0 + p - 1, shape
+        (p, H) each (``Schedule.block`` when it has one, else ``emit`` tick by tick)."""
+        sched = self._schedule
+        assert sched is not None
+        block = getattr(sched, "block", None)
+        if block is not None:
+            got: tuple[IntArray, FloatArray] = block(k0, p)
+            return got
+        off = np.empty((p, self._h), dtype=np.int64)
+        fr = np.empty((p, self._h))
+        for i in range(p):
+            try:
+                off[i], fr[i] = sched.emit(k0 + i)
+            except IndexError:  # a schedule of given rows (tests) that ends: plan less
+                if i == 0:
+                    raise
+                return off[:i], fr[:i]
+        return off, fr
+
     # -- the tick ------------------------------------------------------------------------------
 
     def receive_rows(self, out: FloatArray) -> None:
@@ -365,20 +379,20 @@ class Receiver:
             pl = self._plan
             assert pl is not None
         i = self._ri
-        np.take(self._pool_rows, pl.rows[i], axis=0, out=out, mode="clip")
+        self._pool_rows.take(pl.rows[i], 0, out, "clip")
         if self.energetic:
-            ef = self._epool_flat
+            ef, total = self._epool_flat, _SUM
             # given (before the reservoirs and the controller): the fresh waves and the
             # made repeats; what arrived unused goes to D or to a reservoir
-            given = float(ef[pl.planned[i]].sum())
-            made = float(ef[pl.made_ix[i]].sum()) if pl.made[i] else 0.0
+            given = float(total(ef.take(pl.planned[i])))
+            made = float(total(ef.take(pl.made_ix[i]))) if pl.made[i] else 0.0
             a, b = pl.cuts[i], pl.cuts[i + 1]
             to_d = to_r = 0.0
             if b > a:
-                we = ef[pl.waste_ix[a:b]]
-                to_d = float(we.sum())
+                we = ef.take(pl.waste_ix[a:b])
+                to_d = float(total(we))
                 if pl.live:
-                    to_r = float(we[pl.waste_ph[a:b]].sum())
+                    to_r = float(total(we[pl.waste_ph[a:b]]))
                     to_d -= to_r
             self.flight -= given - made + to_d + to_r
             self.dissipated += to_d - made
@@ -485,7 +499,7 @@ class Receiver:
         """Keep this tick's messages (shape (2, H, 2)) and their energies; ``ok``: which
         are sent and not lost (shape (H,), 0 or 1)."""
         k = self._k
-        slot = k % self._slots.ring
+        slot = k & self._mask
         self._pool[slot] = msgs
         if self.energetic:
             d = np.subtract(msgs, self._c_rows, out=self._tmp)
@@ -496,7 +510,7 @@ class Receiver:
                 np.add(self._esent, e, out=es)
                 self._esent = es
                 self._es_done = k + 1
-            total = float(e.sum())
+            total = float(_SUM(e))
             if all_ok:
                 self.flight += total
             else:

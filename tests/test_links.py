@@ -681,3 +681,20 @@ def test_the_chain_starts_in_its_stationary_state() -> None:
             ).sum()
         )
     assert stats.binomtest(bad, 400 * 12, 0.3).pvalue > 1e-3
+
+
+def test_a_block_is_emit_tick_by_tick_across_chunks() -> None:
+    s = scenario({"jitter": 0.02, "loss": 0.2, "loss_burst": 3.0, "send_every": 2})
+    ahead, ticks = schedule(s), schedule(s)
+    off, within = ahead.block(CHUNK - 5, 12)
+    assert off.shape == within.shape == (12, 12)
+    for i in range(12):
+        o, w = ticks.emit(CHUNK - 5 + i)
+        assert off[i].tolist() == o.tolist()
+        assert within[i].tolist() == w.tolist()
+    off2, _ = ahead.block(3, 1)
+    assert off2[0].tolist() == ticks.emit(3)[0].tolist()
+    with pytest.raises(ValueError, match="expected a tick >= 0 and >= 1 ticks, got -1, 3"):
+        ahead.block(-1, 3)
+    with pytest.raises(ValueError, match="got 0, 0"):
+        ahead.block(0, 0)
