@@ -28,6 +28,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+try:  # numpy's einsum without its Python wrapper (called twice a tick)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - another numpy layout
+    _einsum = np.einsum
+
 from server import arrivals
 from server.arrivals import LaneKinds, Messages, Plan, Slots
 from server.lanes import (
@@ -166,6 +171,8 @@ class Receiver:
         self.dissipated = 0.0
         self._rsum = 0.0
         self._tmp = np.zeros((2, h, 2))
+        self._tmp_flat = self._tmp.reshape(2 * h, 2)
+        self._c_flat = self._c_rows.reshape(2 * h, 2)
         self._out_tmp = np.zeros((2 * h, 2))
         self._pending = Messages.none()
         self._plan: Plan | None = None
@@ -202,6 +209,8 @@ class Receiver:
         self.depth, self._slots, self._mask = depth, slots, slots.mask
         self._pool, self._epool, self._espool = pool, epool, espool
         self._pool_rows = pool.reshape(-1, 2)
+        self._slot_rows = [pool[i].reshape(2 * h, 2) for i in range(ring)]
+        self._e_rows = [epool[i] for i in range(ring)]
         self._epool_flat = epool.reshape(-1)
         self._espool_flat = espool.reshape(-1)
 
@@ -235,6 +244,7 @@ class Receiver:
         self._tdpa_any = bool(tdpa.any())
         self._sp = np.flatnonzero(special)
         self._sp_tdpa = tdpa[self._sp]
+        self._sp_all_tdpa = bool(self._sp_tdpa.all())
         self._sp_ph = ph[self._sp]
         self._sp_all = bool(special.all())
         self._sp_pos = np.cumsum(special) - 1  # a lane's place among the special ones
@@ -346,7 +356,11 @@ class Receiver:
             self._e_phrep = spec.ph_repeat[:, sp]
             self._e_phrep_any = _rows(np.any(self._e_phrep, axis=1))
             self._e_wpos = self._sp_pos[pl.waste_lane]
-            self._e_plan_rows = np.zeros((p, len(sp)))
+            # from the sums so far (a block without the arithmetic left them there)
+            self._e_given = np.empty((p + 1, len(sp)))
+            self._e_given[0] = self._given[sp]
+            self._given_sp = self._e_given[0]
+            self._seen_sp = self._seen[sp]
 
     def _read(self, k0: int, p: int) -> tuple[IntArray, FloatArray]:
         """The schedule's arrivals for the messages sent at ticks k0 .. k0 + p - 1, shape
@@ -441,15 +455,19 @@ class Receiver:
             seen = self._seen_sp
             np.maximum(seen, self._espool_flat[self._e_newest[i]], out=seen)
             avail = seen - self._given_sp
-            act = self._sp_tdpa & (plan_e > avail + TDPA_SLACK * seen)
+            act = plan_e > avail + TDPA_SLACK * seen
+            if not self._sp_all_tdpa:
+                act &= self._sp_tdpa
             if act.any():
                 b2 = np.where(act, np.maximum(avail, 0.0) / np.where(act, plan_e, 1.0), 1.0)
                 self.dissipated += float(((1.0 - b2) * plan_e).sum())
                 plan_e = b2 * plan_e
                 g2 = b2 if g2 is None else g2 * b2
                 self.actions[self._sp[act]] += 1
-        self._given_sp += plan_e
-        self._e_plan_rows[i] = plan_e
+        # given after the tick, kept by tick for the sums (``_sync``)
+        given = self._e_given[i + 1]
+        np.add(self._given_sp, plan_e, out=given)
+        self._given_sp = given
         if g2 is not None:
             scaled = g2 != 1.0
             if scaled.any():
@@ -460,13 +478,12 @@ class Receiver:
                 out[:, lanes] = c + f * (out[:, lanes] - c)
 
     def send_rows(self, msgs: FloatArray) -> None:
-        """File the messages emitted this tick, shape (2H, 2) in V's row order (or any
-        array of shape (2, H, 2)), the arrivals read from the schedule; then the next tick
-        begins."""
+        """File the messages emitted this tick, shape (2H, 2) in V's row order, the
+        arrivals read from the schedule; then the next tick begins."""
         if self._schedule is None:
             raise ValueError("send_rows: the receiver has no schedule; use send with offsets")
         i = self._si
-        self._file(msgs.reshape(2, self._h, 2), self._all_ok[i], self._ok[i])
+        self._file(msgs, self._all_ok[i], self._ok[i])
         self._si = i + 1
 
     def send(
@@ -481,7 +498,7 @@ class Receiver:
         if self._schedule is not None:
             if offsets is not None:
                 raise ValueError("send: the receiver reads its schedule; give no offsets")
-            self.send_rows(msgs.transpose(1, 0, 2))
+            self.send_rows(msgs.transpose(1, 0, 2).reshape(2 * self._h, 2))
             return
         if offsets is None or arrival is None:
             raise ValueError("send: expected the arrival offsets and times of this tick")
@@ -492,19 +509,21 @@ class Receiver:
         lanes = self._lane[ok]
         sig = np.full(len(lanes), k, dtype=np.int64)
         self._pending = self._pending + Messages(sig, lanes, k + offsets[ok], arrival[ok])
-        self._file(msgs.transpose(1, 0, 2), bool(ok.all()), ok.astype(np.float64))
+        rows = msgs.transpose(1, 0, 2).reshape(2 * self._h, 2)
+        self._file(rows, bool(ok.all()), ok.astype(np.float64))
         self._si += 1
 
     def _file(self, msgs: FloatArray, all_ok: bool, ok: FloatArray) -> None:
-        """Keep this tick's messages (shape (2, H, 2)) and their energies; ``ok``: which
-        are sent and not lost (shape (H,), 0 or 1)."""
+        """Keep this tick's messages (shape (2H, 2), V's row order) and their energies;
+        ``ok``: which are sent and not lost (shape (H,), 0 or 1)."""
         k = self._k
         slot = k & self._mask
-        self._pool[slot] = msgs
+        self._slot_rows[slot][...] = msgs
         if self.energetic:
-            d = np.subtract(msgs, self._c_rows, out=self._tmp)
-            e = self._epool[slot]
-            np.einsum("phc,phc,->h", d, d, self._half_a, out=e)
+            np.subtract(msgs, self._c_flat, out=self._tmp_flat)
+            d = self._tmp
+            e = self._e_rows[slot]
+            _einsum("phc,phc,->h", d, d, self._half_a, out=e)
             if self._tdpa_any:  # the controller reads E_sent every tick; else summed later
                 es = self._espool[slot]
                 np.add(self._esent, e, out=es)
@@ -557,9 +576,9 @@ class Receiver:
         slots = self._slots
         if self.energetic:
             planned = self._epool_flat[pl.planned[a:b]]
-            if self._eager:
-                planned[:, self._sp] = self._e_plan_rows[a:b]
             given = np.cumsum(np.vstack([self._given[None, :], planned]), axis=0)[1:]
+            if self._eager:  # the special lanes' own sums (the reservoirs, the controller)
+                given[:, self._sp] = self._e_given[a + 1 : b + 1]
             seen = self._espool_flat[pl.newest[a:b]]
             obs = seen - given
             np.minimum(self._observer_min, obs.min(axis=0), out=self._observer_min)
