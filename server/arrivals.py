@@ -274,3 +274,63 @@ def plan(
         msgs,
         live,
     )
+
+
+class InFlight:
+    """The messages sent and not yet planned, kept by arrival block (ticks b * P to
+    b * P + P - 1 for block b), so that taking a block's arrivals touches only them."""
+
+    def __init__(self, ticks: int) -> None:
+        self.ticks = ticks
+        self._by_block: dict[int, list[Messages]] = {}
+
+    def add(self, msgs: Messages) -> None:
+        if not len(msgs.sig):
+            return
+        block = msgs.at // self.ticks
+        lo, hi = int(block.min()), int(block.max())
+        if lo == hi:
+            self._by_block.setdefault(lo, []).append(msgs)
+            return
+        rel = block - lo
+        order = np.argsort(rel.astype(np.int16 if hi - lo < 2**15 else np.int64), kind="stable")
+        cuts = np.cumsum(np.bincount(rel, minlength=hi - lo + 1))
+        start = 0
+        for b, end in enumerate(cuts.tolist()):
+            if end > start:
+                part = order[start:end]
+                self._by_block.setdefault(lo + b, []).append(
+                    Messages(msgs.sig[part], msgs.lane[part], msgs.at[part], msgs.fr[part])
+                )
+            start = end
+
+    def take(self, k0: int, ticks: int) -> Messages:
+        """Every message arriving at ticks k0 .. k0 + ticks - 1 (they leave)."""
+        parts: list[Messages] = []
+        for b in range(k0 // self.ticks, (k0 + ticks - 1) // self.ticks + 1):
+            parts.extend(self._by_block.pop(b, []))
+        got = _joined(parts)
+        inside = got.at < k0 + ticks
+        if bool(inside.all()):
+            return got
+        self.add(got.where(~inside))
+        return got.where(inside)
+
+    def all(self) -> Messages:
+        """Every message (they leave)."""
+        parts = [m for b in sorted(self._by_block) for m in self._by_block[b]]
+        self._by_block = {}
+        return _joined(parts)
+
+
+def _joined(parts: list[Messages]) -> Messages:
+    if not parts:
+        return Messages.none()
+    if len(parts) == 1:
+        return parts[0]
+    return Messages(
+        np.concatenate([m.sig for m in parts]),
+        np.concatenate([m.lane for m in parts]),
+        np.concatenate([m.at for m in parts]),
+        np.concatenate([m.fr for m in parts]),
+    )

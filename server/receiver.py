@@ -34,7 +34,7 @@ except ImportError:  # pragma: no cover - another numpy layout
     _einsum = np.einsum
 
 from server import arrivals
-from server.arrivals import LaneKinds, Messages, Plan, Slots
+from server.arrivals import InFlight, LaneKinds, Messages, Plan, Slots
 from server.lanes import (
     EMPTY,
     HOLD,
@@ -73,12 +73,12 @@ BoolArray = NDArray[np.bool_]
 
 #: Most ticks planned at once when the receiver reads the schedule itself (fewer for many
 #: lanes: ``block_ticks``), and the fewest.
-BLOCK = 256
-BLOCK_MIN = 32
+BLOCK = 1024
+BLOCK_MIN = 4
 #: A sum without numpy's Python wrapper (called a few times a tick).
 _SUM = np.add.reduce
 #: Most lanes x ticks in a block's plan arrays.
-BLOCK_VALUES = 2**18
+BLOCK_VALUES = 2**15
 
 
 def block_ticks(lanes: int) -> int:
@@ -174,7 +174,7 @@ class Receiver:
         self._tmp_flat = self._tmp.reshape(2 * h, 2)
         self._c_flat = self._c_rows.reshape(2 * h, 2)
         self._out_tmp = np.zeros((2 * h, 2))
-        self._pending = Messages.none()
+        self._flight = InFlight(self._block)
         self._plan: Plan | None = None
         self._ri = self._si = self._ci = self._cs = 0  # ticks of the block received, sent, summed
         self._rows_off: IntArray = np.zeros((0, h), dtype=np.int64)
@@ -277,7 +277,7 @@ class Receiver:
         self._pool[slot, :, li] = msgs[si, li]
         self._epool[slot, li] = e[si, li]
         self._espool[slot, li] = cum[si, li] + self._esent[li]
-        self._pending = self._pending + Messages(sig, li, k + si, np.zeros(len(si)))
+        self._flight.add(Messages(sig, li, k + si, np.zeros(len(si))))
         last = cum[np.maximum(count - 1, 0), lane]
         self._esent = np.where(count > 0, last, 0.0) + self._esent
         self._esent0 = self._esent.copy()
@@ -303,6 +303,9 @@ class Receiver:
         if self._block != self._block_set:
             self._block = self._block_set
             self._alloc(self.depth)
+            flying = self._flight.all()
+            self._flight = InFlight(self._block)
+            self._flight.add(flying)
 
     # -- blocks ------------------------------------------------------------------------------
 
@@ -315,9 +318,11 @@ class Receiver:
             return
         self._sync()
         k = self._k
-        back = pl.messages.where(pl.messages.at >= k)
-        pending = self._pending + back
-        self._pending = pending.where(pending.sig < k) if self._schedule else pending
+        if k < pl.k0 + pl.ticks:  # in the middle of the block (a live change)
+            back = pl.messages.where(pl.messages.at >= k)
+            flying = self._flight.all() + back
+            self._flight = InFlight(self._block)
+            self._flight.add(flying.where(flying.sig < k) if self._schedule else flying)
         self._plan = None
 
     def _next_block(self) -> None:
@@ -330,13 +335,10 @@ class Receiver:
             ok: BoolArray = off >= 1
             si, li = np.nonzero(ok)
             sig = k0 + si
-            self._pending = self._pending + Messages(sig, li, sig + off[si, li], fr[si, li])
+            self._flight.add(Messages(sig, li, sig + off[si, li], fr[si, li]))
             self._rows_off, self._ok = off, ok.astype(np.float64)
             self._all_ok = _rows(np.all(ok, axis=1))
-        pend = self._pending
-        inside = pend.at < k0 + p
-        msgs = pend.where(inside)
-        self._pending = pend.where(~inside)
+        msgs = self._flight.take(k0, p)
         live = bool((self._res[self._ph] != 0).any())
         pl = arrivals.plan(
             k0, p, msgs, self._kinds, self._su, self._newest, self._slots, live, self._tdpa_any
@@ -508,7 +510,7 @@ class Receiver:
         ok = offsets >= 1
         lanes = self._lane[ok]
         sig = np.full(len(lanes), k, dtype=np.int64)
-        self._pending = self._pending + Messages(sig, lanes, k + offsets[ok], arrival[ok])
+        self._flight.add(Messages(sig, lanes, k + offsets[ok], arrival[ok]))
         rows = msgs.transpose(1, 0, 2).reshape(2 * self._h, 2)
         self._file(rows, bool(ok.all()), ok.astype(np.float64))
         self._si += 1

@@ -200,8 +200,8 @@ def test_send_says_what_it_expects() -> None:
 
 def test_blocks_are_shorter_for_many_lanes() -> None:
     assert block_ticks(12) == BLOCK
-    assert block_ticks(2000) == 128
-    assert block_ticks(10**7) == 32
+    assert block_ticks(2000) == 16
+    assert block_ticks(10**7) == 4
 
 
 def test_a_default_block_matches_too() -> None:
