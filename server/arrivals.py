@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from server.lanes import EMPTY
+from server.lanes import EMPTY, Emitter
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -334,3 +334,23 @@ def _joined(parts: list[Messages]) -> Messages:
         np.concatenate([m.at for m in parts]),
         np.concatenate([m.fr for m in parts]),
     )
+
+
+def read(schedule: Emitter, k0: int, ticks: int, lanes: int) -> tuple[IntArray, FloatArray]:
+    """The schedule's arrivals for the messages sent at ticks k0 .. k0 + ticks - 1, shape
+    (ticks, lanes) each (``Schedule.block`` when it has one, else ``emit`` tick by tick; a
+    schedule of given rows that ends gives fewer ticks, at least one)."""
+    block = getattr(schedule, "block", None)
+    if block is not None:
+        got: tuple[IntArray, FloatArray] = block(k0, ticks)
+        return got
+    off = np.empty((ticks, lanes), dtype=np.int64)
+    fr = np.empty((ticks, lanes))
+    for i in range(ticks):
+        try:
+            off[i], fr[i] = schedule.emit(k0 + i)
+        except IndexError:  # rows that end (tests): plan fewer ticks
+            if i == 0:
+                raise
+            return off[:i], fr[:i]
+    return off, fr

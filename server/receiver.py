@@ -11,7 +11,7 @@ for: what is in flight, what the reservoirs hold, what was given out and what th
 removed (``D``).
 
 What each lane uses at each tick depends on when messages arrive, not on what they carry:
-server/arrivals.py plans a block of ticks at once (BLOCK ticks when the receiver reads the
+server/arrivals.py plans a block of ticks at once (``block_ticks`` when the receiver reads the
 schedule itself, one tick when the arrivals come with ``send``), and a tick is then a gather
 from the ring and a few energy sums. Only the passive-hold reservoirs and the controller need
 per-tick arithmetic on the energies, on their own lanes. Counters, the energy given out and
@@ -49,6 +49,7 @@ from server.lanes import (
     Links,
     LinkState,
 )
+from server.passivity import Passivity, rows_of
 
 __all__ = [
     "BLOCK",
@@ -240,19 +241,10 @@ class Receiver:
         else:
             self._kinds = LaneKinds(scal, every, none, none, none)
         tdpa = rules.tdpa & self.energetic
-        special = ph | tdpa
         self._tdpa_any = bool(tdpa.any())
-        self._sp = np.flatnonzero(special)
-        self._sp_tdpa = tdpa[self._sp]
-        self._sp_all_tdpa = bool(self._sp_tdpa.all())
-        self._sp_ph = ph[self._sp]
-        self._sp_all = bool(special.all())
-        self._sp_pos = np.cumsum(special) - 1  # a lane's place among the special ones
         self._res = res
         self._rsum = float(res.sum())
-        self._res_sp = res[self._sp].copy()
-        self._given_sp = self._given[self._sp].copy()
-        self._seen_sp = self._seen[self._sp].copy()
+        self._pas = Passivity(ph, tdpa, res, self._c_rows, self.actions)
 
     def preload(self, msgs: FloatArray, count: IntArray) -> None:
         """Put messages in flight as if sent before now: message i (0 = the oldest) of lane
@@ -330,14 +322,14 @@ class Receiver:
         self._rewind()
         k0, p = self._k, self._block
         if self._schedule is not None:
-            off, fr = self._read(k0, p)
+            off, fr = arrivals.read(self._schedule, k0, p, self._h)
             p = len(off)
             ok: BoolArray = off >= 1
             si, li = np.nonzero(ok)
             sig = k0 + si
             self._flight.add(Messages(sig, li, sig + off[si, li], fr[si, li]))
             self._rows_off, self._ok = off, ok.astype(np.float64)
-            self._all_ok = _rows(np.all(ok, axis=1))
+            self._all_ok = rows_of(np.all(ok, axis=1))
         msgs = self._flight.take(k0, p)
         live = bool((self._res[self._ph] != 0).any())
         pl = arrivals.plan(
@@ -345,44 +337,9 @@ class Receiver:
         )
         self._plan = pl
         self._ri = self._si = self._ci = self._cs = 0
-        sp, spec = self._sp, pl.special
-        self._eager = spec is not None
-        if spec is not None:
-            self._e_planned = pl.planned[:, sp]
-            self._e_used = spec.used[:, sp]
-            self._e_prev = spec.prev[:, sp]
-            self._e_newest = pl.newest[:, sp]
-            ph = self._sp_ph
-            self._e_gap = np.where(ph, spec.gap[:, sp], 0.0)
-            self._e_gap_any = _rows(np.any(self._e_gap > 0, axis=1))
-            self._e_phrep = spec.ph_repeat[:, sp]
-            self._e_phrep_any = _rows(np.any(self._e_phrep, axis=1))
-            self._e_wpos = self._sp_pos[pl.waste_lane]
-            # from the sums so far (a block without the arithmetic left them there)
-            self._e_given = np.empty((p + 1, len(sp)))
-            self._e_given[0] = self._given[sp]
-            self._given_sp = self._e_given[0]
-            self._seen_sp = self._seen[sp]
-
-    def _read(self, k0: int, p: int) -> tuple[IntArray, FloatArray]:
-        """The schedule's arrivals for the messages sent at ticks k0 .. k0 + p - 1, shape
-        (p, H) each (``Schedule.block`` when it has one, else ``emit`` tick by tick)."""
-        sched = self._schedule
-        assert sched is not None
-        block = getattr(sched, "block", None)
-        if block is not None:
-            got: tuple[IntArray, FloatArray] = block(k0, p)
-            return got
-        off = np.empty((p, self._h), dtype=np.int64)
-        fr = np.empty((p, self._h))
-        for i in range(p):
-            try:
-                off[i], fr[i] = sched.emit(k0 + i)
-            except IndexError:  # a schedule of given rows (tests) that ends: plan less
-                if i == 0:
-                    raise
-                return off[:i], fr[:i]
-        return off, fr
+        self._eager = pl.special is not None
+        if self._eager:
+            self._pas.start(pl, self._given, self._seen)
 
     # -- the tick ------------------------------------------------------------------------------
 
@@ -413,71 +370,17 @@ class Receiver:
             self.flight -= given - made + to_d + to_r
             self.dissipated += to_d - made
             if self._eager:
-                self._special(i, a, b, out.reshape(2, self._h, 2))
+                pas = self._pas
+                out3 = out.reshape(2, self._h, 2)
+                self.dissipated += pas.tick(pl, i, a, b, ef, self._espool_flat, out3)
+                if pl.live:
+                    self._rsum = pas.rsum
         self._ri = i + 1
 
     def receive(self, out: FloatArray) -> None:
         """``receive_rows`` into ``out`` of shape (H, 2, 2), lane-major."""
         self.receive_rows(self._out_tmp)
         out[:] = self._out_tmp.reshape(2, self._h, 2).transpose(1, 0, 2)
-
-    def _special(self, i: int, a: int, b: int, out: FloatArray) -> None:
-        """The energy arithmetic of the passive-hold and controlled lanes at block tick i:
-        their reservoirs, what they pay, the controller; scales their waves in ``out``
-        (shape (2, H, 2))."""
-        ef = self._epool_flat
-        plan_e = ef[self._e_planned[i]]
-        g2: FloatArray | None = None
-        pl = self._plan
-        assert pl is not None
-        if pl.live:
-            res = self._res_sp
-            if b > a:
-                ph = pl.waste_ph[a:b]
-                w = ef[pl.waste_ix[a:b][ph]]
-                res += np.bincount(self._e_wpos[a:b][ph], weights=w, minlength=len(res))
-            if self._e_gap_any[i]:
-                e_c = ef[self._e_used[i]]
-                # f^2 = sigma_k - sigma_{k-1} in ticks; above 1 only what the reservoir pays
-                pay = np.minimum(self._e_gap[i] * e_c, res)
-                res -= pay
-                g2 = np.where(pay > 0, 1.0 + pay / np.where(e_c > 0, e_c, 1.0), 1.0)
-                plan_e = plan_e + pay
-            if self._e_phrep_any[i]:
-                ph = self._e_phrep[i]
-                e_prev = ef[self._e_prev[i]]
-                # all of the last wave if the reservoir holds it, else all it holds
-                give = np.where(ph, np.minimum(e_prev, res), 0.0)
-                a2 = np.where(e_prev > 0, give / np.where(e_prev > 0, e_prev, 1.0), 1.0)
-                res -= give
-                plan_e = plan_e + give
-                g2 = np.where(ph, a2, 1.0 if g2 is None else g2)
-            self._rsum = float(res.sum())
-        if self._tdpa_any:
-            seen = self._seen_sp
-            np.maximum(seen, self._espool_flat[self._e_newest[i]], out=seen)
-            avail = seen - self._given_sp
-            act = plan_e > avail + TDPA_SLACK * seen
-            if not self._sp_all_tdpa:
-                act &= self._sp_tdpa
-            if act.any():
-                b2 = np.where(act, np.maximum(avail, 0.0) / np.where(act, plan_e, 1.0), 1.0)
-                self.dissipated += float(((1.0 - b2) * plan_e).sum())
-                plan_e = b2 * plan_e
-                g2 = b2 if g2 is None else g2 * b2
-                self.actions[self._sp[act]] += 1
-        # given after the tick, kept by tick for the sums (``_sync``)
-        given = self._e_given[i + 1]
-        np.add(self._given_sp, plan_e, out=given)
-        self._given_sp = given
-        if g2 is not None:
-            scaled = g2 != 1.0
-            if scaled.any():
-                lanes = self._sp[scaled]
-                f = np.sqrt(g2[scaled])[None, :, None]
-                c = self._c_rows[:, lanes]
-                # u = c + f (m - c); exactly m where f = 1, so an untouched link changes nothing
-                out[:, lanes] = c + f * (out[:, lanes] - c)
 
     def send_rows(self, msgs: FloatArray) -> None:
         """File the messages emitted this tick, shape (2H, 2) in V's row order, the
@@ -580,14 +483,14 @@ class Receiver:
             planned = self._epool_flat[pl.planned[a:b]]
             given = np.cumsum(np.vstack([self._given[None, :], planned]), axis=0)[1:]
             if self._eager:  # the special lanes' own sums (the reservoirs, the controller)
-                given[:, self._sp] = self._e_given[a + 1 : b + 1]
+                given[:, self._pas.lanes] = self._pas.given[a + 1 : b + 1]
             seen = self._espool_flat[pl.newest[a:b]]
             obs = seen - given
             np.minimum(self._observer_min, obs.min(axis=0), out=self._observer_min)
             self._given, self._seen, self._observer = given[-1], seen[-1], obs[-1]
             self._espool[slots.held] = self._seen
             if self._eager:
-                self._res[self._sp] = self._res_sp
+                self._res[self._pas.lanes] = self._pas.res
         got = np.flatnonzero(last >= a)
         if len(got):
             slot = self._su[got] % slots.ring
@@ -652,8 +555,3 @@ class Receiver:
     def stored(self) -> float:
         """What the channel stores: in flight plus the reservoirs (before 1/m)."""
         return self.flight + self._rsum
-
-
-def _rows(flags: BoolArray) -> list[bool]:
-    """A row's flags as Python bools (read once a tick, cheaper than numpy's)."""
-    return [bool(v) for v in flags.tolist()]
