@@ -1,0 +1,356 @@
+"""What each lane of a receiver uses at each tick of a block, decided from the arrivals alone
+(docs/model.md, "Receiving over a link").
+
+Which message a lane feeds into the coupling at tick k (the fresh candidate, the last one
+used again, or the zero wave c), which messages it drops and how many ticks it holds depend
+only on when messages arrive, never on what they carry. So ``plan`` decides a block of P ticks
+at once, vectorised over the block's messages, and the receiver's tick (server/receiver.py)
+is a gather from its ring with these indices plus a few energy sums. Only the reservoir of
+``passive-hold`` and the passivity controller depend on the energies; the plan gives the
+receiver what it needs to do that arithmetic tick by tick on those lanes alone.
+
+Indices are into the receiver's pools (``Slots``): the ring of messages by send tick
+(slot sigma % R), then the held slot (each lane's last used message as of the block's start,
+and its energy) and the zero slot (c, energy 0). A message is 2 rows of V's layout (q and xi
+parts), lane h of part p at row (slot * 2 + p) * H + h; an energy at slot * H + h.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.lanes import EMPTY, Emitter
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class Slots:
+    """The pools' layout: ``ring`` slots of messages by send tick (a power of two), then the
+    held slot and the zero slot; H lanes."""
+
+    ring: int
+    lanes: int
+
+    def __post_init__(self) -> None:
+        if self.ring & (self.ring - 1):
+            raise ValueError(f"ring: expected a power of two, got {self.ring}")
+
+    @property
+    def mask(self) -> int:
+        """sigma & mask is sigma's ring slot (the ring is a power of two: no division)."""
+        return self.ring - 1
+
+    @property
+    def held(self) -> int:
+        return self.ring
+
+    @property
+    def zero(self) -> int:
+        return self.ring + 1
+
+
+@dataclass(frozen=True)
+class Messages:
+    """Messages in flight, shape (N,) each: send tick, lane, arrival tick, arrival time within
+    the arrival tick (s)."""
+
+    sig: IntArray
+    lane: IntArray
+    at: IntArray
+    fr: FloatArray
+
+    @classmethod
+    def none(cls) -> Messages:
+        z = np.zeros(0, dtype=np.int64)
+        return cls(z, z, z, np.zeros(0))
+
+    def where(self, keep: BoolArray) -> Messages:
+        return Messages(self.sig[keep], self.lane[keep], self.at[keep], self.fr[keep])
+
+    def __add__(self, other: Messages) -> Messages:
+        return Messages(
+            np.concatenate([self.sig, other.sig]),
+            np.concatenate([self.lane, other.lane]),
+            np.concatenate([self.at, other.at]),
+            np.concatenate([self.fr, other.fr]),
+        )
+
+
+@dataclass(frozen=True)
+class LaneKinds:
+    """Which lanes do what, shape (H,) each: ``scaling``; ``repeat``, the lanes that give
+    their last message again when nothing fresh came (hold without scaling; every lane for
+    states); ``made``, the repeats whose energy is made (hold on waves); ``ph``, passive-hold
+    lanes, whose unused arrivals go to their reservoir, not to D; ``ph_repeat``, the
+    passive-hold lanes without scaling, which repeat (scaled by what their reservoir pays)
+    when it may hold energy, and else give c (an empty reservoir pays nothing)."""
+
+    scaling: BoolArray
+    repeat: BoolArray
+    made: BoolArray
+    ph: BoolArray
+    ph_repeat: BoolArray
+
+
+@dataclass(frozen=True)
+class Special:
+    """What the passive-hold and controlled lanes need at each tick, shape (P, H) each:
+    energy pool indices of the fresh candidate (else zero) and of the last message used
+    before the tick (what a repeat gives again); the gap sigma_k - sigma_{k-1} - 1 of a
+    fresh candidate after the last used (ticks), 0 elsewhere; where a passive-hold repeat
+    is due."""
+
+    used: IntArray
+    prev: IntArray
+    gap: FloatArray
+    ph_repeat: BoolArray
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The block of ticks k0 .. k0 + P - 1, arrays of shape (P, ...) indexed by tick.
+
+    rows : (P, 2H) pool rows of each lane's message, unscaled (V's message rows' order).
+    fresh : (P, H) whether the lane used a fresh candidate.
+    cand : (P, H) the candidate's send tick (EMPTY when none arrived).
+    last : (P, H) the block tick of the last fresh candidate so far (-1: none in the block).
+    count : (P, H) messages that arrived.
+    planned : (P, H) energy pool index of what each lane gives before the reservoir and the
+        controller: its fresh candidate, its last message again on a made repeat, else zero.
+    made : per tick, whether a made repeat happens (then ``made_ix`` (P, H) indexes its
+        energy, else zero).
+    newest_sig, newest : (P, H) the send tick of the newest message received so far, and its
+        index in the pool of E_sent (the held slot there: the lane's ``seen`` at the block's
+        start, when nothing newer came in the block).
+    waste_ix, waste_lane, waste_ph : what arrived unused, ordered by tick (energy pool index,
+        lane, whether the lane is passive-hold: then it goes to the reservoir, else to D);
+        tick i's are ``cuts[i]:cuts[i + 1]``.
+    sigma_used0 : (H,) the lanes' sigma_used before k0.
+    special : the arrays of the lanes whose energies need arithmetic, or None.
+    messages : what arrives in the block.
+    live : whether a passive-hold reservoir may hold energy in the block (its repeats then
+        follow the reservoir; else they give c).
+    """
+
+    k0: int
+    ticks: int
+    rows: IntArray
+    fresh: BoolArray
+    cand: IntArray
+    last: IntArray
+    count: IntArray
+    planned: IntArray
+    made: list[bool]
+    made_ix: IntArray
+    newest_sig: IntArray
+    newest: IntArray
+    waste_ix: IntArray
+    waste_lane: IntArray
+    waste_ph: BoolArray
+    cuts: list[int]
+    sigma_used0: IntArray
+    special: Special | None
+    messages: Messages
+    live: bool
+
+
+def plan(
+    k0: int,
+    ticks: int,
+    msgs: Messages,
+    kinds: LaneKinds,
+    sigma_used: IntArray,
+    newest: IntArray,
+    slots: Slots,
+    live: bool,
+    tdpa: bool,
+) -> Plan:
+    """The plan of ticks k0 .. k0 + ticks - 1 for ``msgs``, every message arriving in them.
+
+    ``sigma_used`` and ``newest`` (shape (H,)): each lane's send tick of the last message
+    used and of the newest one received, before k0 (EMPTY for none). ``live``: whether a
+    passive-hold reservoir holds energy now (the plan's ``live`` says too whether one gets
+    some in the block); ``tdpa``: whether a lane is controlled (the plan then has
+    ``special``, as it has when live).
+    """
+    h, p, r = slots.lanes, ticks, slots.mask
+    lane_ix = np.arange(h)
+    t = msgs.at - k0
+    cell = t * h + msgs.lane
+    size = p * h
+    count_f = np.bincount(cell, minlength=size)
+    cand_f = np.full(size, EMPTY, dtype=np.int64)
+    if len(cell) == 0 or count_f.max() <= 1:  # one message a cell at most: it is the one
+        cand_f[cell] = msgs.sig
+        newest_f = cand_f
+        is_cand = np.ones(len(cell), dtype=np.bool_)
+    else:
+        newest_f = cand_f.copy()
+        np.maximum.at(newest_f, cell, msgs.sig)
+        # The candidate: the newest sent with scaling, else the last to arrive (the later
+        # sent on a tie).
+        key = np.where(kinds.scaling[msgs.lane], 0.0, msgs.fr)
+        best = np.full(size, -np.inf)
+        np.maximum.at(best, cell, key)
+        top = key == best[cell]
+        if np.bincount(cell[top], minlength=size).max() <= 1:
+            cand_f[cell[top]] = msgs.sig[top]
+        else:
+            np.maximum.at(cand_f, cell[top], msgs.sig[top])
+        is_cand = top & (msgs.sig == cand_f[cell])
+    cand = cand_f.reshape(p, h)
+    has = cand != EMPTY
+
+    # Fresh: any candidate, or with scaling one newer than every one used before.
+    if kinds.scaling.any():
+        running = np.maximum(np.maximum.accumulate(cand, axis=0), sigma_used)
+        before = np.vstack([sigma_used[None, :], running[:-1]])
+        fresh = has & (~kinds.scaling | (cand > before))
+    else:
+        fresh = has
+    used_m = is_cand & fresh.reshape(-1)[cell]
+    wmask = ~used_m
+    ph_m = kinds.ph[msgs.lane]
+    live = live or bool((wmask & ph_m).any())
+
+    last = np.maximum.accumulate(np.where(fresh, np.arange(p)[:, None], -1), axis=0)
+    # the last message used before each tick (at a fresh tick, the one before it)
+    last_before = np.vstack([np.full((1, h), -1), last[:-1]])
+    prev_sig = np.take_along_axis(cand, np.maximum(last_before, 0), axis=0)
+    prev_slot = np.where(last_before >= 0, prev_sig & r, slots.held)
+    cand_slot = cand & r
+    not_fresh = ~fresh
+    repeats = kinds.repeat | kinds.ph_repeat if live else kinds.repeat
+    slot = np.where(fresh, cand_slot, np.where(not_fresh & repeats, prev_slot, slots.zero))
+    base = slot * (2 * h) + lane_ix
+    rows = np.empty((p, 2, h), dtype=np.int64)
+    rows[:, 0] = base
+    np.add(base, h, out=rows[:, 1])
+    used = np.where(fresh, cand_slot, slots.zero) * h + lane_ix
+    prev = prev_slot * h + lane_ix
+    made = not_fresh & kinds.made
+    made_any = made.any(axis=1)
+    planned = np.where(made, prev, used) if made_any.any() else used
+    made_ix = np.where(made, prev, slots.zero * h + lane_ix)
+    newest_run = np.maximum(np.maximum.accumulate(newest_f.reshape(p, h), axis=0), newest)
+    newest_ix = np.where(newest_run > newest, newest_run & r, slots.held) * h + lane_ix
+
+    # What arrived unused, by tick (few: extras and stale candidates).
+    wt = t[wmask]
+    order = np.argsort(wt.astype(np.int16 if p < 2**15 else np.int64), kind="stable")
+    wsel = np.flatnonzero(wmask)[order]
+    cuts = np.concatenate([[0], np.cumsum(np.bincount(wt, minlength=p))]).tolist()
+    special = None
+    if tdpa or live:
+        gap = np.zeros((p, h))
+        if kinds.scaling.any():
+            gap = np.where(fresh & kinds.scaling, cand - before - 1, 0).astype(np.float64)
+        special = Special(used, prev, gap, not_fresh & kinds.ph_repeat)
+    return Plan(
+        k0,
+        p,
+        rows.reshape(p, 2 * h),
+        fresh,
+        cand,
+        last,
+        count_f.reshape(p, h),
+        planned,
+        made_any.tolist(),
+        made_ix,
+        newest_run,
+        newest_ix,
+        (msgs.sig[wsel] & r) * h + msgs.lane[wsel],
+        msgs.lane[wsel],
+        ph_m[wsel],
+        cuts,
+        sigma_used,
+        special,
+        msgs,
+        live,
+    )
+
+
+class InFlight:
+    """The messages sent and not yet planned, kept by arrival block (ticks b * P to
+    b * P + P - 1 for block b), so that taking a block's arrivals touches only them."""
+
+    def __init__(self, ticks: int) -> None:
+        self.ticks = ticks
+        self._by_block: dict[int, list[Messages]] = {}
+
+    def add(self, msgs: Messages) -> None:
+        if not len(msgs.sig):
+            return
+        block = msgs.at // self.ticks
+        lo, hi = int(block.min()), int(block.max())
+        if lo == hi:
+            self._by_block.setdefault(lo, []).append(msgs)
+            return
+        rel = block - lo
+        order = np.argsort(rel.astype(np.int16 if hi - lo < 2**15 else np.int64), kind="stable")
+        cuts = np.cumsum(np.bincount(rel, minlength=hi - lo + 1))
+        start = 0
+        for b, end in enumerate(cuts.tolist()):
+            if end > start:
+                part = order[start:end]
+                self._by_block.setdefault(lo + b, []).append(
+                    Messages(msgs.sig[part], msgs.lane[part], msgs.at[part], msgs.fr[part])
+                )
+            start = end
+
+    def take(self, k0: int, ticks: int) -> Messages:
+        """Every message arriving at ticks k0 .. k0 + ticks - 1 (they leave)."""
+        parts: list[Messages] = []
+        for b in range(k0 // self.ticks, (k0 + ticks - 1) // self.ticks + 1):
+            parts.extend(self._by_block.pop(b, []))
+        got = _joined(parts)
+        inside = got.at < k0 + ticks
+        if bool(inside.all()):
+            return got
+        self.add(got.where(~inside))
+        return got.where(inside)
+
+    def all(self) -> Messages:
+        """Every message (they leave)."""
+        parts = [m for b in sorted(self._by_block) for m in self._by_block[b]]
+        self._by_block = {}
+        return _joined(parts)
+
+
+def _joined(parts: list[Messages]) -> Messages:
+    if not parts:
+        return Messages.none()
+    if len(parts) == 1:
+        return parts[0]
+    return Messages(
+        np.concatenate([m.sig for m in parts]),
+        np.concatenate([m.lane for m in parts]),
+        np.concatenate([m.at for m in parts]),
+        np.concatenate([m.fr for m in parts]),
+    )
+
+
+def read(schedule: Emitter, k0: int, ticks: int, lanes: int) -> tuple[IntArray, FloatArray]:
+    """The schedule's arrivals for the messages sent at ticks k0 .. k0 + ticks - 1, shape
+    (ticks, lanes) each (``Schedule.block`` when it has one, else ``emit`` tick by tick; a
+    schedule of given rows that ends gives fewer ticks, at least one)."""
+    block = getattr(schedule, "block", None)
+    if block is not None:
+        got: tuple[IntArray, FloatArray] = block(k0, ticks)
+        return got
+    off = np.empty((ticks, lanes), dtype=np.int64)
+    fr = np.empty((ticks, lanes))
+    for i in range(ticks):
+        try:
+            off[i], fr[i] = schedule.emit(k0 + i)
+        except IndexError:  # rows that end (tests): plan fewer ticks
+            if i == 0:
+                raise
+            return off[:i], fr[:i]
+    return off, fr
