@@ -271,5 +271,5 @@ def test_a_receiver_keeps_the_starting_reference_as_its_rest_waves() -> None:
         fresh = Simulation(make({"position": list(sim.q_r)}, lossy)).channel
         rx, want = sim.channel._rx, fresh._rx
         assert rx is not None and want is not None
-        np.testing.assert_array_equal(rx._c, want._c)
+        np.testing.assert_array_equal(rx._c_rows, want._c_rows)
         assert sim.channel.move_reference(np.array([2.0, 2.0])) == 0.0
