@@ -8,8 +8,16 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from pydantic import BaseModel
+
 from server.overrides import add_scenario_args
-from server.scenario import Scenario, ScenarioError
+from server.scenario import (
+    CHANNEL_LINK_KEYS,
+    DISPLAY_LINK_KEYS,
+    Channel,
+    Scenario,
+    ScenarioError,
+)
 
 
 def _load(args: argparse.Namespace) -> Scenario:
@@ -32,11 +40,33 @@ def cmd_validate(args: argparse.Namespace) -> int:
         f"  channel     {s.channel.kind}, T = {delay} s, sigma = {s.channel.sigma}, "
         f"history {s.channel.history}"
     )
+    for label, table in (("links", s.channel), ("human links", s.display)):
+        if line := _link_keys(table):
+            print(f"  {label:<11} {line}")
     print(f"  reference   q_r = {list(s.reference.position)}, tolerance {s.reference.tolerance} m")
     print(f"  sim         dt = {s.sim.dt} s, duration {s.sim.duration} s, plant {s.sim.plant}")
     print(f"  operator    {s.operator.model} (gain {s.operator.gain}, vmax {s.operator.vmax})")
     print(f"  obstacles   {len(s.obstacles)}")
     return 0
+
+
+#: The longest list ``hrn validate`` prints in full.
+VALIDATE_LIST_ITEMS = 4
+
+
+def _link_keys(table: BaseModel) -> str:
+    """The link keys a ``[channel]`` or ``[display]`` table sets, as ``key = value`` pairs;
+    empty when it sets none (its JSON dump keeps only the link keys off their defaults)."""
+    keys = CHANNEL_LINK_KEYS if isinstance(table, Channel) else DISPLAY_LINK_KEYS
+    dump = table.model_dump(mode="json")
+    return ", ".join(f"{k} = {_brief(dump[k])}" for k in keys if k in dump)
+
+
+def _brief(value: object) -> str:
+    """A key's value for one line: a long list (steps, trace rows) as its length."""
+    if isinstance(value, list) and len(value) > VALIDATE_LIST_ITEMS:
+        return f"[{len(value)} rows]"
+    return str(value)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -414,3 +414,31 @@ def test_in_process_no_command_is_a_usage_error_naming_what_is_missing(
         main([])
     assert usage.value.code == 2
     assert "the following arguments are required: command" in capsys.readouterr().err
+
+
+def test_in_process_validate_lists_the_link_keys_a_scenario_sets(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "links.toml"
+    path.write_text(
+        '[channel]\nkind = "scattering"\nloss = 0.1\npolicy = "passive-hold"\n'
+        'delay_model = "steps"\ndelay_steps = [[0, 0.1], [1, 0.2], [2, 0.1], [3, 0.2], [4, 0.1]]\n'
+        "[display]\ncommand_delay = 0.2\n",
+        encoding="utf-8",
+    )
+    assert main(["validate", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "  links       delay_model = steps, delay_steps = [5 rows], loss = 0.1, "
+        "policy = passive-hold\n  human links command_delay = 0.2\n  reference" in out
+    )
+    short = tmp_path / "short.toml"
+    short.write_text(
+        '[channel]\nkind = "scattering"\ndelay_model = "steps"\n'
+        "delay_steps = [[0, 0.1], [1, 0.2], [2, 0.1], [3, 0.2]]\n",
+        encoding="utf-8",
+    )
+    assert main(["validate", str(short)]) == 0
+    out = capsys.readouterr().out
+    assert "delay_steps = [[0.0, 0.1], [1.0, 0.2], [2.0, 0.1], [3.0, 0.2]]\n  reference" in out
+    assert "human links" not in out
