@@ -194,6 +194,10 @@ def thread_server(tmp: Path, **kw: Any) -> Iterator[Live]:
             thread.join(30)
 
 
+#: Seconds ``Process`` waits for ``hrn serve`` to answer.
+START_TIMEOUT = 90.0
+
+
 class Process:
     """``python -m server serve`` as a subprocess."""
 
@@ -233,19 +237,25 @@ class Process:
             stderr=subprocess.STDOUT,
         )
         self.base = f"http://127.0.0.1:{self.port}"
-        end = time.monotonic() + 30
+        # Generous: on a loaded 2-core machine the imports alone can take tens of seconds.
+        end = time.monotonic() + START_TIMEOUT
         while True:
             try:
-                if httpx.get(f"{self.base}/openapi.json", timeout=1).status_code == 200:
+                if httpx.get(f"{self.base}/openapi.json", timeout=5).status_code == 200:
                     break
             except httpx.TransportError:
                 pass
             if self.proc.poll() is not None or time.monotonic() > end:
-                raise RuntimeError(f"hrn serve did not start: {self.output()}")
+                self.stop()  # no process or log left behind for a later test to trip on
+                raise RuntimeError(
+                    f"hrn serve did not start within START_TIMEOUT = {START_TIMEOUT} s: "
+                    f"{self.output()}"
+                )
             time.sleep(0.05)
 
     def output(self) -> str:
-        self.log.flush()
+        if not self.log.closed:
+            self.log.flush()
         return (self.tmp / f"serve-{self.port}.log").read_text(errors="replace")
 
     def kill(self) -> None:
