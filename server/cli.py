@@ -8,8 +8,16 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from pydantic import BaseModel
+
 from server.overrides import add_scenario_args
-from server.scenario import Scenario, ScenarioError
+from server.scenario import (
+    CHANNEL_LINK_KEYS,
+    DISPLAY_LINK_KEYS,
+    Channel,
+    Scenario,
+    ScenarioError,
+)
 
 
 def _load(args: argparse.Namespace) -> Scenario:
@@ -32,6 +40,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
         f"  channel     {s.channel.kind}, T = {delay} s, sigma = {s.channel.sigma}, "
         f"history {s.channel.history}"
     )
+    for label, table in (("links", s.channel), ("human links", s.display)):
+        if line := _link_keys(table):
+            print(f"  {label:<11} {line}")
     print(f"  reference   q_r = {list(s.reference.position)}, tolerance {s.reference.tolerance} m")
     if s.reference.motion != "none":
         print(f"              moves: {_motion(s)}")
@@ -53,6 +64,25 @@ def _motion(s: Scenario) -> str:
     else:
         how = f"path through {len(r.points)} points"
     return f"{how} (at rest from {rest_of(r):g} s)"
+
+
+#: The longest list ``hrn validate`` prints in full.
+VALIDATE_LIST_ITEMS = 4
+
+
+def _link_keys(table: BaseModel) -> str:
+    """The link keys a ``[channel]`` or ``[display]`` table sets, as ``key = value`` pairs;
+    empty when it sets none (its JSON dump keeps only the link keys off their defaults)."""
+    keys = CHANNEL_LINK_KEYS if isinstance(table, Channel) else DISPLAY_LINK_KEYS
+    dump = table.model_dump(mode="json")
+    return ", ".join(f"{k} = {_brief(dump[k])}" for k in keys if k in dump)
+
+
+def _brief(value: object) -> str:
+    """A key's value for one line: a long list (steps, trace rows) as its length."""
+    if isinstance(value, list) and len(value) > VALIDATE_LIST_ITEMS:
+        return f"[{len(value)} rows]"
+    return str(value)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
