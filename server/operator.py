@@ -286,3 +286,54 @@ __all__ = [
     "saturate",
     "with_operator",
 ]
+
+
+# -- stand-in for helper O's shared discrete transfer (op-models); replaced at the merge ----
+
+
+from dataclasses import dataclass as _dataclass  # noqa: E402
+
+
+@_dataclass(frozen=True)
+class Discrete:
+    """u[k] = sum b[i] e[k-d-i] - sum_{i>=1} a[i] u[k-i], per axis."""
+
+    b: tuple[float, ...]
+    a: tuple[float, ...]
+    delay: int
+
+
+def transfer(
+    model: str,
+    dt: float,
+    gain: float,
+    reaction_delay: float,
+    lag: float,
+    lead: float = 0.0,
+    neuromuscular: float = 0.0,
+) -> Discrete:
+    """The discrete transfer of an operator model (stand-in: lag and neuromuscular poles
+    by exp(-h/T), the lead as a first difference)."""
+    d = round(reaction_delay / dt)
+    al = 1.0 if lag <= 0 else 1.0 - math.exp(-dt / lag)
+    an = 1.0 if neuromuscular <= 0 else 1.0 - math.exp(-dt / neuromuscular)
+    b = np.array([gain * al])
+    if model == "precision":
+        b = np.convolve(b, [1.0 + lead / dt, -lead / dt])
+        b = b * an
+        a = np.convolve([1.0, -(1.0 - al)], [1.0, -(1.0 - an)])
+    else:
+        a = np.array([1.0, -(1.0 - al)])
+    return Discrete(tuple(float(x) for x in b), tuple(float(x) for x in a), d)
+
+
+def respond(d: Discrete, e: FloatArray) -> FloatArray:
+    """u (N, 2) of the transfer to e (N, 2), zero initial state."""
+    from scipy.signal import lfilter
+
+    e = np.asarray(e, dtype=np.float64)
+    shifted = np.zeros_like(e)
+    if d.delay < len(e):
+        shifted[d.delay :] = e[: len(e) - d.delay]
+    out: FloatArray = lfilter(np.asarray(d.b), np.asarray(d.a), shifted, axis=0)
+    return out
