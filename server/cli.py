@@ -1,5 +1,5 @@
-"""``hrn``: the command line. ``hrn run | validate | serve | operate | plot | check-driver |
-study``."""
+"""``hrn``: the command line. ``hrn run | validate | serve | operate | plot | analyze |
+check-driver | study``."""
 
 from __future__ import annotations
 
@@ -128,7 +128,13 @@ def _add_study(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     add_command(sub)
 
 
-_EXTRA_COMMANDS = (_add_serve, _add_plot, _add_check_driver, _add_study)
+def _add_analyze(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from server.analyze import add_command
+
+    add_command(sub)
+
+
+_EXTRA_COMMANDS = (_add_serve, _add_plot, _add_analyze, _add_check_driver, _add_study)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

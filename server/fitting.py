@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq, least_squares
 
-from server.operator import Discrete, respond, transfer
+from server.transfer import Discrete, respond, transfer
 
 FloatArray = NDArray[np.float64]
 ComplexArray = NDArray[np.complex128]

@@ -13,6 +13,11 @@ axis were one more record of the same operator.
 - The reference moving: the instrumental estimate G = S_ru / S_re. q_r is independent of
   the operator's noise, so the noise averages out of both spectra and G is unbiased in the
   closed loop; its coherence is the smaller of q_r's with e and with u_h.
+
+The coherent band is the lowest run of coherent bins: the operator's input lives at low
+frequencies, and above them a closed loop's coherence may come back from the operator's
+noise alone (e then follows u_h through the plant: the direct estimate shows the inverse
+plant there, not the operator).
 """
 
 from __future__ import annotations
@@ -46,9 +51,9 @@ class Estimate:
     G : shape (F,), complex, (m/s)/m = 1/s.
     coherence : shape (F,), in [0, 1].
     instrumental : True when G = S_ru / S_re (the reference moved).
-    band : the bins of the coherent band (the longest run of contiguous bins with coherence
-        > COHERENCE, at least ``min_bins`` of them), or None.
-    coherent_bins : the length of that longest run (however short).
+    band : the bins of the coherent band (the lowest run of at least ``min_bins``
+        contiguous bins with coherence > COHERENCE), or None.
+    coherent_bins : the length of that run, or of the longest shorter one.
     min_bins : the run length that makes a band.
     segment : Welch's segment length (ticks).
     """
@@ -123,19 +128,21 @@ def estimate(
     w = 2 * np.pi * f[keep]
     G = np.asarray(g[keep], dtype=np.complex128)
     coh = coh[keep]
-    start, length = longest_run(coh > COHERENCE)
+    start, length = first_run(coh > COHERENCE, min_bins)
     band = slice(start, start + length) if length >= min_bins else None
     return Estimate(w, G, coh, r is not None, band, length, min_bins, seg)
 
 
-def longest_run(mask: NDArray[np.bool_]) -> tuple[int, int]:
-    """(start, length) of the longest run of True in ``mask`` (the first of equal ones);
-    (0, 0) when there is none."""
+def first_run(mask: NDArray[np.bool_], least: int) -> tuple[int, int]:
+    """(start, length) of the lowest run of at least ``least`` True in ``mask``; when none
+    is that long, the longest run (the first of equal ones), (0, 0) when there is none."""
     best, best_len, start = 0, 0, -1
     for i, m in enumerate([*mask.tolist(), False]):
         if m and start < 0:
             start = i
         elif not m and start >= 0:
+            if i - start >= least:
+                return start, i - start
             if i - start > best_len:
                 best, best_len = start, i - start
             start = -1
@@ -150,6 +157,6 @@ __all__ = [
     "SEGMENT_MIN",
     "Estimate",
     "estimate",
-    "longest_run",
+    "first_run",
     "segment_length",
 ]
