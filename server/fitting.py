@@ -12,8 +12,9 @@ are those of the model that ``[operator]`` would run:
 2. the output error: ``scipy.optimize.least_squares`` on the continuous parameters (K, T,
    and T_L, T_N for ``precision``) at that d, then at its neighbours while they do better.
 
-The first ``MAX_DELAY`` of the record are left out of every residual: the model starts from
-rest and its delay line from e[0], which the transfer's zero initial state cannot know.
+``respond`` starts as the models start (e held at e[0] before the first tick, u at rest),
+so the output error counts every tick; the equation error starts at MAX_DELAY (it needs
+e[k-d] recorded).
 """
 
 from __future__ import annotations
@@ -35,9 +36,6 @@ ComplexArray = NDArray[np.complex128]
 MODELS = ("proportional", "precision")
 #: The longest reaction delay searched (s).
 MAX_DELAY = 1.5
-#: Bounds of the fitted parameters: |K| (1/s) and each time constant (s).
-MAX_GAIN = 50.0
-MAX_TIME = 20.0
 #: Frequencies the fit's passive band is searched over: from W_LOW (rad/s) to Nyquist.
 W_LOW = 1e-3
 W_POINTS = 4000
@@ -153,31 +151,33 @@ def fit_model(e: FloatArray, u: FloatArray, dt: float, model: str) -> Fit:
     d0, a, c = arx_delay(e, u, dmax, skip)
     gain0 = c / (1 - a) if abs(1 - a) > 1e-9 else c
     lag0 = -dt / math.log(a) if 0 < a < 1 else 0.0
-    e2, target = _two(e), u[skip:]
+    e2, target = _two(e), u
     centred = target - target.mean(axis=0)
     total = float((centred * centred).sum())
 
-    # Time constants enter as the squares of the unknowns: unbounded, so that MINPACK's
-    # Levenberg-Marquardt (far cheaper than the bounded solvers on N x p Jacobians) applies.
+    # Every parameter (>= 0, as transfer requires) enters as the square of an unknown:
+    # unbounded, so that MINPACK's Levenberg-Marquardt (far cheaper than the bounded solvers
+    # on N x p Jacobians) applies.
     def params(theta: FloatArray) -> tuple[float, float, float, float]:
+        sq = [float(x) ** 2 for x in theta]
         if model == "precision":
-            return float(theta[0]), float(theta[2] ** 2), float(theta[1] ** 2), float(theta[3] ** 2)
-        return float(theta[0]), float(theta[1] ** 2), 0.0, 0.0
+            return sq[0], sq[2], sq[1], sq[3]
+        return sq[0], sq[1], 0.0, 0.0
 
     def residual(theta: FloatArray, d: int) -> FloatArray:
         gain, lag, lead, nm = params(theta)
-        sim = respond(transfer(model, dt, gain, d * dt, lag, lead, nm), e2)[skip:, :axes]
+        sim = respond(transfer(model, dt, gain, d * dt, lag, lead, nm), e2)[:, :axes]
         out: FloatArray = (sim - target).ravel()
         return out
 
-    root = math.sqrt(max(lag0, dt))
+    root, k0 = math.sqrt(max(lag0, dt)), math.sqrt(max(gain0, 1e-3))
     if model == "precision":
         starts = [
-            np.array([gain0, math.sqrt(dt), root, math.sqrt(dt)]),
-            np.array([gain0, math.sqrt(0.1), math.sqrt(lag0 + 0.1), math.sqrt(0.05)]),
+            np.array([k0, math.sqrt(dt), root, math.sqrt(dt)]),
+            np.array([k0, math.sqrt(0.1), math.sqrt(lag0 + 0.1), math.sqrt(0.05)]),
         ]
     else:
-        starts = [np.array([gain0, root])]
+        starts = [np.array([k0, root])]
 
     def solve(d: int, guesses: list[FloatArray]) -> tuple[float, FloatArray]:
         best: tuple[float, FloatArray] | None = None

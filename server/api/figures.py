@@ -1,4 +1,6 @@
-"""``/api/trials/{id}/figures``: the paper's figures of a trial, as PNG (``server.figures``).
+"""``/api/trials/{id}/figures``: the paper's figures of a trial, as PNG (``server.figures``),
+with the operator's analysis (``server.identify``): the figure ``operator`` and
+``/api/trials/{id}/operator.json``.
 
 Drawn from the trial's stored samples and its summary: a finished trial's figures are drawn
 once and kept (a few, least recently used first out); a live trial's are drawn from the rows
@@ -12,10 +14,10 @@ import asyncio
 import json
 import threading
 from collections import OrderedDict
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Depends, Query, Response
 from starlette.requests import HTTPConnection
 
 from server import figures
@@ -26,6 +28,15 @@ from server.recorder import TrialRecord
 from server.summary import summary_of
 
 router = APIRouter(prefix="/api", tags=["figures"], dependencies=[Experimenter])
+
+#: The operator analysis' figure, beside ``figures.FIGURES`` (not drawn by ``hrn plot``:
+#: ``hrn analyze`` writes it).
+OPERATOR = "operator"
+#: The models the analysis fits (``server.fitting.MODELS``).
+ModelQuery = Annotated[
+    Literal["proportional", "precision"],
+    Query(description="the operator model fitted (server.identify)"),
+]
 
 #: Finished trials' PNGs kept in memory.
 CACHE_SIZE = 64
@@ -114,7 +125,8 @@ def list_figures(trial: str, server: ServerDep) -> list[dict[str, str]]:
     """The names of the figures of a trial and where each is."""
     _record(server, trial)
     return [
-        {"name": name, "url": f"/api/trials/{trial}/figures/{name}.png"} for name in figures.FIGURES
+        {"name": name, "url": f"/api/trials/{trial}/figures/{name}.png"}
+        for name in (*figures.FIGURES, OPERATOR)
     ]
 
 
@@ -124,15 +136,27 @@ def list_figures(trial: str, server: ServerDep) -> list[dict[str, str]]:
     response_class=Response,
     responses=_PNG,
 )
-async def figure(trial: str, name: str, server: ServerDep, renderer: RendererDep) -> Response:
+async def figure(
+    trial: str,
+    name: str,
+    server: ServerDep,
+    renderer: RendererDep,
+    model: ModelQuery = "proportional",
+) -> Response:
     """``trajectories`` (q_i and z in the plane, start circles, end crosses, q_r), ``positions``
-    (x(t) and y(t)), ``input`` (u_h(t)) or ``energy`` (S - S(0) against W)."""
-    if name not in figures.FIGURES:
-        raise NotFound(f"no figure named {name!r}; there are {', '.join(figures.FIGURES)}")
+    (x(t) and y(t)), ``input`` (u_h(t)), ``energy`` (S - S(0) against W) or ``operator``
+    (the operator's G(jw), its fit (``model``), the passive band, the running supply)."""
+    names = (*figures.FIGURES, OPERATOR)
+    if name not in names:
+        raise NotFound(f"no figure named {name!r}; there are {', '.join(names)}")
     rec = _record(server, trial)
-    key = (trial, name) if _finished(server, rec) else None
+    key = (trial, name, model) if _finished(server, rec) else None
 
     def draw() -> bytes:
+        if name == OPERATOR:
+            from server.figures.operator import operator
+
+            return figures.png(operator(load_trial(server, rec), model))
         return figures.png(figures.FIGURES[name](load_trial(server, rec)))
 
     data = await asyncio.to_thread(renderer.get, key, draw)
@@ -156,3 +180,39 @@ async def compare(trial: str, other: str, server: ServerDep, renderer: RendererD
 
     data = await asyncio.to_thread(renderer.get, key, draw)
     return _png(data, f"{trial}-vs-{other}.png")
+
+
+@router.get(
+    "/trials/{trial}/operator.json",
+    summary="The operator of a trial, measured",
+    response_class=Response,
+    responses={
+        200: {"content": {"application/json": {}}, "description": "as hrn analyze writes"},
+        404: {"description": "no such trial"},
+        409: {"description": "the trial has no samples yet"},
+    },
+)
+async def operator_json(
+    trial: str, server: ServerDep, renderer: RendererDep, model: ModelQuery = "proportional"
+) -> Response:
+    """The ``operator.json`` that ``hrn analyze`` writes: G(jw) from e to u_h, the ``model``
+    fitted, the passivity indices, per axis and pooled, and why it cannot conclude when it
+    cannot; of a live trial, from the samples stored so far."""
+    from server.analyze import of_trial
+    from server.analyze import operator_json as text
+
+    rec = _record(server, trial)
+    key = ("operator.json", trial, model) if _finished(server, rec) else None
+
+    def measure() -> bytes:
+        return text(of_trial(load_trial(server, rec), model)).encode()
+
+    data = await asyncio.to_thread(renderer.get, key, measure)
+    return Response(
+        data,
+        media_type="application/json",
+        headers={
+            "Content-Disposition": f'inline; filename="{trial}-operator.json"',
+            "Cache-Control": "no-store",
+        },
+    )
