@@ -36,7 +36,7 @@ COHERENCE = 0.5
 #: Fewest contiguous coherent bins that make a band.
 MIN_BINS = 4
 #: Welch's segments: the longest, the shortest (ticks), and how many at least fit the record.
-SEGMENT_MAX = 4096
+SEGMENT_MAX = 8192
 SEGMENT_MIN = 64
 SEGMENTS = 8
 
@@ -69,12 +69,12 @@ class Estimate:
 
 
 def segment_length(n: int) -> int:
-    """Welch's segment for a record of n ticks: the largest power of two with at least
-    SEGMENTS of them in the record, within [SEGMENT_MIN, SEGMENT_MAX]."""
+    """Welch's segment for a record of n ticks: n / SEGMENTS, within [SEGMENT_MIN,
+    SEGMENT_MAX] (the finest frequency step that still averages SEGMENTS segments, 2
+    SEGMENTS - 1 with the overlap)."""
     if n < SEGMENT_MIN:
         raise ValueError(f"a spectrum needs at least {SEGMENT_MIN} ticks, got {n}")
-    k = max(SEGMENT_MIN, n // SEGMENTS)
-    return int(min(SEGMENT_MAX, 1 << (k.bit_length() - 1)))
+    return int(min(SEGMENT_MAX, max(SEGMENT_MIN, n // SEGMENTS)))
 
 
 def _cross(x: FloatArray, y: FloatArray, fs: float, seg: int) -> tuple[FloatArray, ComplexArray]:

@@ -14,7 +14,7 @@ import pytest
 from server.api.figures import Renderer, get_renderer
 from tests.apps import App, in_process
 
-NAMES = ["trajectories", "positions", "input", "energy"]
+NAMES = ["trajectories", "positions", "input", "energy", "operator"]
 SHORT = {"sim.duration": 0.3}
 
 
@@ -53,7 +53,8 @@ def test_an_unknown_figure_is_404_naming_the_known_ones(app: App) -> None:
     r = app.http.get(f"/api/trials/{tid}/figures/pie.png")
     assert r.status_code == 404
     assert r.json() == {
-        "detail": "no figure named 'pie'; there are trajectories, positions, input, energy"
+        "detail": "no figure named 'pie'; there are trajectories, positions, input, energy, "
+        "operator"
     }
     r = app.http.get("/api/trials/nope/figures/input.png")
     assert (r.status_code, r.json()) == (404, {"detail": "no trial with id 'nope'"})

@@ -150,7 +150,8 @@ async def figure(
     if name not in names:
         raise NotFound(f"no figure named {name!r}; there are {', '.join(names)}")
     rec = _record(server, trial)
-    key = (trial, name, model) if _finished(server, rec) else None
+    which = (trial, name, model) if name == OPERATOR else (trial, name)
+    key = which if _finished(server, rec) else None
 
     def draw() -> bytes:
         if name == OPERATOR:
