@@ -12,11 +12,12 @@ these, ``server.studycli`` writes them.
 included, ordered by session number, then step, then attempt. Its columns, in order:
 :data:`ID_COLUMNS`; every measure of ``summary.json``'s ``metrics`` in that file's order,
 lists and tables flattened (``path_length`` -> ``path_length_1`` .. ``path_length_n``,
-``contacts.total_events`` -> ``contacts_total_events``); the NASA-TLX scores of the trial
-(:data:`TLX_COLUMNS` when the study has the TLX, plus ``tlx_weighted`` when it weights); the
-study's own items of ``after = "trial"`` questionnaires, by their names. Missing values are
-empty cells, booleans ``true``/``false``, floats written so that they read back exactly
-(``repr``).
+``contacts.total_events`` -> ``contacts_total_events``); the operator analysis' numbers
+(``server.identify.STUDY_COLUMNS``, empty where it cannot back them); the NASA-TLX scores of
+the trial (:data:`TLX_COLUMNS` when the study has the TLX, plus ``tlx_weighted`` when it
+weights); the study's own items of ``after = "trial"`` questionnaires, by their names.
+Missing values are empty cells, booleans ``true``/``false``, floats written so that they
+read back exactly (``repr``).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from typing import IO, Any
 import numpy as np
 import tomli_w
 
-from server import datapackage, export, summary, tables
+from server import datapackage, export, identify, summary, tables
 from server.errors import Invalid
 from server.questionnaires import TLX_ITEMS, TLX_PAIRS, answer_columns, tlx_scores, tlx_weights
 from server.rows import RowLayout
@@ -285,6 +286,7 @@ def trials_table(
             flat = dict(flatten(summ.get("metrics") or {}))
             metric_orders.append(list(flat))
             row.update(flat)
+            row.update(operator_row(conn, r["trial"], json.loads(r["scenario"])))
         given = by_trial.get(r["trial"], {})
         scores = {k: v for k, v in given.items() if k in tlx}
         if len(scores) == len(TLX_ITEMS):
@@ -293,8 +295,27 @@ def trials_table(
         for name in items.names:
             row[name] = given.get(name)
         rows.append(row)
-    columns = (*ID_COLUMNS, *_union(metric_orders), *items.columns)
+    columns = (*ID_COLUMNS, *_union(metric_orders), *identify.STUDY_COLUMNS, *items.columns)
     return Table(tuple(columns), tuple(rows))
+
+
+def operator_row(
+    conn: sqlite3.Connection, trial: str, scenario: Mapping[str, Any]
+) -> dict[str, Cell]:
+    """The operator analysis' columns of a trial with samples (``identify.study_row``)."""
+    layout = tables.trial_layout(conn, trial)
+    chunks = [
+        np.frombuffer(data, dtype="<f8").reshape(count, layout.width)
+        for count, data in conn.execute(
+            "SELECT rows, data FROM samples WHERE trial = ? ORDER BY k0", (trial,)
+        )
+    ]
+    rows = np.concatenate(chunks) if chunks else layout.empty(0)
+    sim = scenario["sim"]
+    signals = identify.Signals.of_rows(
+        rows, layout, scenario["reference"]["position"], float(sim.get("dt", 0.01))
+    )
+    return dict(identify.study_row(signals))
 
 
 def _weights(pair_answers: Mapping[str, str] | None) -> dict[str, int] | None:

@@ -183,6 +183,40 @@ def analyze(signals: Signals, model: str = "proportional") -> Analysis:
     return Analysis(model, signals, x, y, both)
 
 
+#: The analysis' columns of a study's trials.csv (``server.dataset``): the pooled numbers of
+#: the proportional fit, ``passive_band_upper`` the estimate's (model-free, as ``shortage``
+#: and ``strict_index`` are).
+STUDY_COLUMNS = (
+    "op_gain",
+    "op_delay",
+    "op_lag",
+    "op_vaf",
+    "passive_band_upper",
+    "shortage",
+    "strict_index",
+    "time_domain_index",
+    "min_supply",
+)
+
+
+def study_row(signals: Signals) -> dict[str, float | None]:
+    """The :data:`STUDY_COLUMNS` of a trial (None where the analysis cannot back a number);
+    only the pooled analysis is made (a third of the full one's time)."""
+    r = _analyze(signals, "proportional", (0, 1), "both")
+    f = r.fit
+    return {
+        "op_gain": None if f is None else f.gain,
+        "op_delay": None if f is None else f.delay,
+        "op_lag": None if f is None else f.lag,
+        "op_vaf": None if f is None else f.vaf,
+        "passive_band_upper": r.passive_band_estimate,
+        "shortage": r.shortage,
+        "strict_index": r.strict_index,
+        "time_domain_index": r.time_domain_index,
+        "min_supply": r.min_supply,
+    }
+
+
 def _analyze(s: Signals, model: str, axes: tuple[int, ...], name: str) -> Result:
     e, u = s.e[:, axes], s.u[:, axes]
     power = (e * u).sum(axis=1)
@@ -299,10 +333,12 @@ __all__ = [
     "MIN_RESPONSE",
     "MIN_SAMPLES",
     "MIN_VAF",
+    "STUDY_COLUMNS",
     "Analysis",
     "Result",
     "Signals",
     "analyze",
     "passive_upper_estimate",
     "proportional_passive_band",
+    "study_row",
 ]

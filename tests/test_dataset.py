@@ -396,3 +396,26 @@ def test_each_kind_of_column_has_its_descriptor() -> None:
 
 def test_the_columns_of_trials_of_different_sizes_come_longest_first() -> None:
     assert dataset._union([["b"], ["a", "c"], []]) == ["a", "c", "b"]
+
+
+def test_trials_csv_has_the_operator_analysis_after_the_measures(db: StudyDb) -> None:
+    """identify.STUDY_COLUMNS follow the measures; a trial long enough is analysed (its
+    operator's gain recovered), a short one has empty cells."""
+    from server import identify
+
+    sid = db.session("p01", ["slow", "quick"])
+    db.step(sid, 0, "trial", {"condition": "slow", "position": 1, "repetition": 1})
+    db.step(sid, 1, "trial", {"condition": "quick", "position": 2, "repetition": 1})
+    long = db.trial(sid, 0, "slow", gain=2.0, duration=8.0)
+    short = db.trial(sid, 1, "quick", gain=2.0)
+    text = trials_csv(db)
+    header = text.splitlines()[0].split(",")
+    at = header.index("s0") + 1
+    assert header[at : at + len(identify.STUDY_COLUMNS)] == list(identify.STUDY_COLUMNS)
+    by_trial = {r["trial"]: r for r in rows_of(text)}
+    analysed = by_trial[long.id]
+    assert float(analysed["op_gain"]) == pytest.approx(2.0, rel=0.02)
+    assert float(analysed["op_delay"]) == 0.0 and float(analysed["op_vaf"]) > 99
+    assert float(analysed["time_domain_index"]) == pytest.approx(2.0, rel=0.02)
+    assert float(analysed["min_supply"]) == 0.0
+    assert [by_trial[short.id][c] for c in identify.STUDY_COLUMNS] == [""] * 9
