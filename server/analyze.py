@@ -81,7 +81,7 @@ def from_db(db: str | Path, trial: str) -> Recorded:
 def write(analysis: Analysis, label: str, out: str | Path) -> list[Path]:
     """Write ``operator.json`` and ``operator.png`` into ``out``; return their paths."""
     from server.figures.canvas import png
-    from server.figures.operator import draw
+    from server.figures.identified import draw
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

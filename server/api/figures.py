@@ -155,7 +155,7 @@ async def figure(
 
     def draw() -> bytes:
         if name == OPERATOR:
-            from server.figures.operator import operator
+            from server.figures.identified import operator
 
             return figures.png(operator(load_trial(server, rec), model))
         return figures.png(figures.FIGURES[name](load_trial(server, rec)))

@@ -12,6 +12,7 @@ here) in, a ``matplotlib.figure.Figure`` out, drawn on the figures' canvas. Four
 
 from __future__ import annotations
 
+import textwrap
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -32,6 +33,8 @@ FIT_COLOUR = "#1b1b1b"
 PASSIVE_COLOUR = "#2ca02c"
 #: The highest frequency drawn (rad/s): people act well below it.
 W_TOP = 50.0
+#: Characters a line of the verdict under the figure holds.
+VERDICT_WIDTH = 110
 #: The phase axis (degrees): enough for a delay's first half turns.
 PHASE_LIMITS = (-360.0, 30.0)
 
@@ -144,7 +147,7 @@ def _verdict(analysis: Analysis) -> str:
     """One line (or a few) under the figure's last panel: the passive band, or why not."""
     b = analysis.both
     if b.reasons:
-        return "not conclusive: " + "; ".join(b.reasons)
+        return textwrap.fill("not conclusive: " + "; ".join(b.reasons), VERDICT_WIDTH)
     parts = []
     if b.passive_band_fit is not None:
         parts.append(f"passive up to {b.passive_band_fit:.3g} rad/s (fit)")
