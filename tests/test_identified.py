@@ -17,14 +17,10 @@ DT = 0.01
 def test_a_conclusive_analysis_has_its_band_shaded_and_its_fit_drawn() -> None:
     a = analyze(proportional_loop(steps(9000, DT, seed=3, interval=8.0), DT))
     fig = draw(a, "demo $x$")
-    mag, phase, coh, supply = fig.axes
+    mag, _, _, supply = fig.axes
     assert mag.get_title() == r"demo \$x\$: the operator, proportional"
     assert a.both.passive_band_fit is not None
-    spans = [
-        p
-        for p in mag.patches
-        if p.get_facecolor()[:3] == (0.17254901960784313, 0.6274509803921569, 0.17254901960784313)
-    ]
+    spans = [p for p in mag.patches if p.get_facecolor()[:3] == to_rgb(PASSIVE_COLOUR)]
     assert len(spans) == 1
     x0, x1 = spans[0].get_x(), spans[0].get_x() + spans[0].get_width()
     assert (x0, x1) == (0.0, a.both.passive_band_fit)
