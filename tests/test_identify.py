@@ -99,13 +99,14 @@ def test_the_time_domain_indices_are_their_sums() -> None:
 
 
 def test_operator_json_has_the_contracts_keys_per_axis_and_pooled() -> None:
-    s = proportional_loop(steps(N, DT, seed=3), DT)
+    n = 4000
+    s = proportional_loop(steps(n, DT, seed=3, interval=5.0), DT)
     out = analyze(s).as_json()
     assert set(out) == TOP
     assert set(out["x"]) == set(out["y"]) == AXIS
     assert set(out["fit"]) == {"gain", "delay", "lag", "vaf"}
     assert set(out["passive_band_upper"]) == {"fit", "estimate"}
-    assert (out["model"], out["samples"], out["duration"]) == ("proportional", N, N * DT)
+    assert (out["model"], out["samples"], out["duration"]) == ("proportional", n, n * DT)
     prec = analyze(s, "precision").as_json()
     assert set(prec["fit"]) == {"gain", "delay", "lag", "lead", "neuromuscular", "vaf"}
     with pytest.raises(ValueError, match="model: expected one of proportional, precision"):
@@ -195,3 +196,91 @@ def test_signals_read_what_the_operator_saw_and_sent() -> None:
     assert np.array_equal(s.u[0], [7.0, 8.0] if "uhsent" in extras else [3.0, 4.0])
     one = Signals.of_rows(rows[:1], full, (10.0, 20.0), 0.01)
     assert one.dt == 0.01
+
+
+# -- issue 12's Done-when: the shipped scenarios, the kinematic plant ----------------------
+
+ISSUE = "proportional:gain=0.8,vmax=2,reaction_delay=0.3,lag=0.2,noise=0.005"
+PRECISION = (
+    "precision:gain=0.8,vmax=2,reaction_delay=0.3,lead=0.4,lag=0.6,neuromuscular=0.1,remnant=0.005"
+)
+
+
+def shipped(
+    name: str, operator: str, duration: float | None = None, **overrides: object
+) -> Signals:
+    """The operator's signals of a shipped scenario run headless on the kinematic plant."""
+    from server import headless, scenario
+    from server.operator import with_operator
+
+    path = f"scenarios/{name}.toml"
+    sc = with_operator(scenario.load(path, {"sim.plant": "kinematic", **overrides}), operator)
+    res = headless.run(sc, duration=duration)
+    assert res.layout is not None
+    return Signals.of_rows(res.rows, res.layout, sc.reference.position, sc.sim.dt)
+
+
+@pytest.mark.parametrize(
+    ("delay", "lag"), [(0.3, 0.2), (0.5, 0.5), (0.15, 0.1)], ids=["issue", "slow", "quick"]
+)
+def test_identify_operator_recovers_the_proportional_operator(delay: float, lag: float) -> None:
+    op = f"proportional:gain=0.8,vmax=2,reaction_delay={delay},lag={lag},noise=0.005"
+    out = analyze(shipped("identify-operator", op)).as_json()
+    assert out["conclusive"], out["reasons"]
+    fit, band = out["fit"], out["passive_band_upper"]
+    assert near(fit["gain"], 0.8, 0.10) and near(fit["delay"], delay, 0.10)
+    assert near(fit["lag"], lag, 0.10)
+    truth = proportional_passive_band(delay, lag)
+    assert near(band["fit"], truth, 0.10) and near(band["estimate"], truth, 0.10)
+    if (delay, lag) == (0.3, 0.2):
+        assert truth == pytest.approx(3.29, abs=0.005)
+
+
+def test_identify_operator_recovers_the_precision_model() -> None:
+    from server.fitting import Fit
+
+    out = analyze(shipped("identify-operator", PRECISION), "precision").as_json()
+    assert out["conclusive"], out["reasons"]
+    fit = out["fit"]
+    for key, truth in (
+        ("gain", 0.8),
+        ("delay", 0.3),
+        ("lead", 0.4),
+        ("lag", 0.6),
+        ("neuromuscular", 0.1),
+    ):
+        assert near(fit[key], truth, 0.10), key
+    truth_band = Fit("precision", 0.8, 0.3, 0.6, 0.4, 0.1, 100.0).passive_band_upper(0.01)
+    assert near(out["passive_band_upper"]["fit"], truth_band, 0.10)
+    assert near(out["passive_band_upper"]["estimate"], truth_band, 0.10)
+
+
+def test_the_delayed_network_does_not_change_the_operator_measured() -> None:
+    """Through the 0.5 s scattering delay the same operator is measured the same: the
+    analysis sees e and u_h, not the network between them."""
+    out = analyze(shipped("identify-operator-delay", ISSUE)).as_json()
+    assert out["conclusive"], out["reasons"]
+    assert near(out["fit"]["gain"], 0.8, 0.10) and near(out["fit"]["delay"], 0.3, 0.10)
+    assert near(out["passive_band_upper"]["estimate"], 3.29, 0.10)
+
+
+def test_bad_and_short_shipped_trials_say_why_they_cannot_conclude() -> None:
+    short = analyze(shipped("identify-operator", ISSUE, duration=3.0)).as_json()
+    assert short["reasons"] == ["too few samples: 300 ticks < MIN_SAMPLES = 512"]
+    # The reference fixed where the robots start: nothing moves the operator.
+    still = shipped(
+        "identify-operator",
+        ISSUE,
+        duration=60.0,
+        **{"reference.motion": "none", "reference.position": [2.6, 1.6]},
+    )
+    out = analyze(still).as_json()
+    assert [r.split(":")[0] for r in out["reasons"]] == ["no excitation"]
+    assert out["fit"] is None and out["shortage"] is None and out["time_domain_index"] is None
+    # An operator who hardly follows and mostly shakes: low coherence, a poor fit.
+    noisy = analyze(
+        shipped("identify-operator", "proportional:gain=0.02,vmax=2,noise=0.5", duration=60.0)
+    ).as_json()
+    assert [r.split(":")[0] for r in noisy["reasons"]] == ["low coherence", "poor fit"]
+    assert noisy["fit"] is None and noisy["passive_band_upper"] == {"fit": None, "estimate": None}
+    assert noisy["shortage"] is None and noisy["coherent_band"] is None
