@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,6 +30,9 @@ from numpy.typing import NDArray
 from server.fitting import MODELS, Fit, fit_model
 from server.rows import RowLayout
 from server.spectra import COHERENCE, Estimate, estimate
+
+if TYPE_CHECKING:  # the figures import this module: no cycle at run time
+    from server.figures.recorded import Recorded
 
 FloatArray = NDArray[np.float64]
 
@@ -86,7 +89,7 @@ class Signals:
         return cls(t, np.asarray(qr - zs), np.asarray(u), np.asarray(qr) if moving else None, h)
 
     @classmethod
-    def of_trial(cls, trial: Any) -> Signals:
+    def of_trial(cls, trial: Recorded) -> Signals:
         """From a ``server.figures.Recorded`` (rows, layout, its scenario)."""
         sc: Mapping[str, Any] = trial.scenario
         return cls.of_rows(
