@@ -229,6 +229,10 @@ def _analyze(s: Signals, model: str, axes: tuple[int, ...], name: str) -> Result
     if n < MIN_SAMPLES:
         why = f"{prefix}too few samples: {n} ticks < MIN_SAMPLES = {MIN_SAMPLES}"
         return _empty(name, supply, (why,))
+    bad = int(n * len(axes) * 2 - np.isfinite(e).sum() - np.isfinite(u).sum())
+    if bad:
+        why = f"{prefix}bad samples: {bad} values of e or u_h are not finite (NaN or inf)"
+        return _empty(name, supply, (why,))
     min_supply = float(min(0.0, supply.min()))
     e_rms = float(np.sqrt((e * e).sum(axis=1).mean()))
     u_rms = float(np.sqrt((u * u).sum(axis=1).mean()))

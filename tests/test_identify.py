@@ -138,6 +138,16 @@ def test_no_excitation_says_so_and_keeps_only_the_supply() -> None:
     assert out["fit"] is None and out["time_domain_index"] is None and out["shortage"] is None
 
 
+def test_samples_that_are_not_numbers_give_no_numbers() -> None:
+    s = proportional_loop(steps(2000, DT, seed=3, interval=5.0), DT)
+    u = s.u.copy()
+    u[10, 1], u[20, 1] = np.nan, np.inf
+    out = analyze(Signals(s.t, s.e, u, s.r, DT)).as_json()
+    assert out["reasons"] == ["bad samples: 2 values of e or u_h are not finite (NaN or inf)"]
+    assert out["x"]["conclusive"] and out["y"]["reasons"][0].startswith("y: bad samples: 2 ")
+    assert out["min_supply"] is None and out["time_domain_index"] is None
+
+
 def test_an_operator_that_does_nothing_gives_no_response() -> None:
     s = proportional_loop(steps(2000, DT, seed=3, interval=5.0), DT)
     idle = Signals(s.t, s.e, np.zeros_like(s.u), s.r, DT)
