@@ -233,7 +233,7 @@ def _analyze(s: Signals, model: str, axes: tuple[int, ...], name: str) -> Result
     if bad:
         why = f"{prefix}bad samples: {bad} values of e or u_h are not finite (NaN or inf)"
         return _empty(name, supply, (why,))
-    min_supply = float(min(0.0, supply.min()))
+    min_supply = float(supply.min())  # <= 0: the running supply starts at 0
     e_rms = float(np.sqrt((e * e).sum(axis=1).mean()))
     u_rms = float(np.sqrt((u * u).sum(axis=1).mean()))
     if e_rms < MIN_EXCITATION:

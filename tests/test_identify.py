@@ -47,6 +47,7 @@ def test_the_analytic_passive_band_solves_its_equation() -> None:
     assert w * 0.3 + math.atan(w * 0.2) == pytest.approx(math.pi / 2, abs=1e-12)
     assert proportional_passive_band(0.5, 0.0) == pytest.approx(math.pi, rel=1e-12)
     assert proportional_passive_band(0.0, 0.2) == math.inf
+    assert proportional_passive_band(2.0, 0.0) == pytest.approx(math.pi / 4, rel=1e-12)
 
 
 @pytest.mark.parametrize(("delay", "lag"), [(0.3, 0.2), (0.5, 0.5), (0.1, 0.05)])
@@ -120,6 +121,7 @@ def test_too_few_samples_say_so_and_give_no_numbers() -> None:
     assert not out["conclusive"]
     assert out["reasons"] == [f"too few samples: {n} ticks < MIN_SAMPLES = 512"]
     assert out["x"]["reasons"] == [f"x: too few samples: {n} ticks < MIN_SAMPLES = 512"]
+    assert out["y"]["reasons"] == [f"y: too few samples: {n} ticks < MIN_SAMPLES = 512"]
     for part in (out, out["x"], out["y"]):
         assert part["fit"] is None and part["passive_band_upper"] == {"fit": None, "estimate": None}
         for key in ("shortage", "strict_index", "time_domain_index", "min_supply"):
@@ -166,6 +168,12 @@ def test_noise_unrelated_to_e_is_low_coherence_and_a_poor_fit() -> None:
     assert not out["conclusive"]
     assert [r.split(":")[0] for r in out["reasons"]] == ["low coherence", "poor fit"]
     assert out["x"]["reasons"][0].startswith("x: low coherence: coherence > 0.5 in ")
+    assert a.both.estimate is not None
+    best = float(a.both.estimate.coherence.max())
+    assert out["reasons"][0] == (
+        f"low coherence: coherence > 0.5 in {a.both.estimate.coherent_bins} contiguous bins, "
+        f"fewer than the 4 the estimate needs (best {best:.2f})"
+    )
     assert out["fit"] is None and out["passive_band_upper"] == {"fit": None, "estimate": None}
     assert out["shortage"] is None and out["strict_index"] is None
     assert out["coherent_band"] is None
@@ -176,6 +184,7 @@ def test_noise_unrelated_to_e_is_low_coherence_and_a_poor_fit() -> None:
 def test_the_estimates_passive_band_is_interpolated_where_re_g_turns() -> None:
     w = np.array([1.0, 2.0, 3.0, 4.0])
     assert passive_upper_estimate(w, np.array([1.0, 0.5, -0.5, 1.0])) == pytest.approx(2.5)
+    assert passive_upper_estimate(w, np.array([1.0, 0.5, -1.5, 1.0])) == pytest.approx(2.25)
     assert passive_upper_estimate(w, np.array([1.0, 1.0, 1.0, 0.0])) == 4.0
     assert passive_upper_estimate(w, np.array([-1.0, 1.0, 1.0, 1.0])) == 1.0
     assert passive_upper_estimate(w, np.array([3.0, 0.0, -1.0, 1.0])) == pytest.approx(2.0)
@@ -206,6 +215,88 @@ def test_signals_read_what_the_operator_saw_and_sent() -> None:
     assert np.array_equal(s.u[0], [7.0, 8.0] if "uhsent" in extras else [3.0, 4.0])
     one = Signals.of_rows(rows[:1], full, (10.0, 20.0), 0.01)
     assert one.dt == 0.01
+    assert Signals.of_rows(rows[:2], full, (10.0, 20.0), 0.01).dt == pytest.approx(0.05)
+    # A qr column that stays put is a fixed reference: the direct estimate.
+    rows[:, full.columns().index("qr_x")] = 3.0
+    assert Signals.of_rows(rows, full, (10.0, 20.0), 0.01).r is None
+    rows[5, full.columns().index("qr_y")] = 3.5
+    assert Signals.of_rows(rows, full, (10.0, 20.0), 0.01).r is not None
+
+
+def test_signals_of_a_recorded_trial() -> None:
+    from server.figures.recorded import Recorded
+
+    layout, rows = _layout_rows((), ["z_x", "z_y", "uh_x", "uh_y"])
+    summary = {
+        "scenario": {
+            "robots": {"count": 1},
+            "reference": {"position": [10.0, 20.0]},
+            "sim": {"dt": 0.05},
+        }
+    }
+    s = Signals.of_trial(Recorded(rows, summary, "t", layout.columns()))
+    assert np.array_equal(s.e[0], [9.0, 18.0]) and np.array_equal(s.u[-1], [3.0, 4.0])
+    assert s.dt == pytest.approx(0.05)
+    one = Signals.of_trial(Recorded(rows[:1], summary, "t", layout.columns()))
+    assert one.dt == 0.05
+
+
+def test_the_study_row_is_the_pooled_analysis() -> None:
+    s = proportional_loop(steps(4000, DT, seed=3, interval=5.0), DT)
+    both = analyze(s).both
+    row = identify.study_row(s)
+    assert list(row) == list(identify.STUDY_COLUMNS)
+    assert both.fit is not None
+    assert row == {
+        "op_gain": both.fit.gain,
+        "op_delay": both.fit.delay,
+        "op_lag": both.fit.lag,
+        "op_vaf": both.fit.vaf,
+        "passive_band_upper": both.passive_band_estimate,
+        "shortage": both.shortage,
+        "strict_index": both.strict_index,
+        "time_domain_index": both.time_domain_index,
+        "min_supply": both.min_supply,
+    }
+    short = identify.study_row(
+        Signals(s.t[:100], s.e[:100], s.u[:100], s.r[:100] if s.r is not None else None, DT)
+    )
+    assert short == dict.fromkeys(identify.STUDY_COLUMNS)
+
+
+def test_every_result_is_named_and_keeps_its_supply() -> None:
+    s = proportional_loop(steps(4000, DT, seed=3, interval=5.0), DT)
+    cases = [
+        s,
+        Signals(s.t[:100], s.e[:100], s.u[:100], None, DT),  # too few
+        Signals(s.t, np.zeros_like(s.e), s.u, None, DT),  # no excitation
+        Signals(s.t, s.e, np.zeros_like(s.u), None, DT),  # no response
+    ]
+    for signals in cases:
+        a = analyze(signals)
+        assert (a.x.name, a.y.name, a.both.name) == ("x", "y", "both")
+        for result in (a.x, a.y, a.both):
+            assert result.supply.shape == (len(signals.t),)
+    a = analyze(s)
+    assert a.x.estimate is not None and a.x.estimate.instrumental
+    assert a.both.estimate is not None and a.both.estimate.band is not None
+    band = a.both.estimate.w[a.both.estimate.band]
+    assert a.both.coherent_band == (float(band[0]), float(band[-1]))
+    empty = analyze(Signals(s.t[:0], s.e[:0], s.u[:0], None, DT))
+    assert empty.both.supply.shape == (0,) and empty.as_json()["samples"] == 0
+
+
+def test_the_fewest_samples_are_enough_and_rms_is_per_tick() -> None:
+    n = identify.MIN_SAMPLES
+    s = proportional_loop(steps(n, DT, seed=3, interval=1.0), DT)
+    assert not any("too few" in r for r in analyze(s).both.reasons)
+    # 0.9 mm of error on every tick is below MIN_EXCITATION, however long the record.
+    e = np.full((20000, 2), 0.0009 / math.sqrt(2))
+    out = analyze(Signals(np.arange(20000) * DT, e, e, None, DT)).as_json()
+    assert out["reasons"][0].startswith("no excitation: RMS of e = 0.0009 m")
+    u = np.full((20000, 2), 0.00009 / math.sqrt(2))
+    out = analyze(Signals(np.arange(20000) * DT, e * 10, u, None, DT)).as_json()
+    assert out["reasons"][0].startswith("no response: RMS of u_h = 9e-05 m/s")
 
 
 # -- issue 12's Done-when: the shipped scenarios, the kinematic plant ----------------------

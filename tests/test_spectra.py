@@ -75,3 +75,33 @@ def test_segments_and_the_coherent_run() -> None:
     assert first_run(m, 2) == (1, 2)
     assert first_run(np.zeros(5, dtype=bool), 1) == (0, 0)
     assert first_run(np.ones(3, dtype=bool), 3) == (0, 3)
+
+
+def test_silent_signals_give_a_zero_estimate_with_no_coherence() -> None:
+    """Where a spectrum is zero, G is 0 and so is the coherence: no division by zero (the
+    tests run with warnings as errors), no NaN."""
+    rng = np.random.default_rng(4)
+    u = rng.normal(0.0, 1.0, (2000, 1))
+    zero = np.zeros((2000, 1))
+    for est in (estimate(zero, u, None, DT), estimate(u, u, zero, DT)):
+        assert np.array_equal(est.G, np.zeros(len(est.w)))
+        assert np.array_equal(est.coherence, np.zeros(len(est.w)))
+        assert est.band is None and est.coherent_bins == 0 and est.min_bins == spectra.MIN_BINS
+    silent_u = estimate(u, zero, None, DT)
+    assert np.array_equal(silent_u.G, np.zeros(len(silent_u.w)))
+    assert np.array_equal(silent_u.coherence, np.zeros(len(silent_u.w)))
+
+
+def test_a_band_of_exactly_the_fewest_bins_counts() -> None:
+    e, u = _filtered(4000, 5)
+    full = estimate(e, u, None, DT)
+    assert full.coherent_bins == len(full.w)
+    tight = estimate(e, u, None, DT, min_bins=len(full.w))
+    assert tight.band == slice(0, len(full.w)) and tight.min_bins == len(full.w)
+    assert estimate(e, u, None, DT, min_bins=len(full.w) + 1).band is None
+    assert full.G.dtype == np.complex128 and full.w.dtype == np.float64
+
+
+def test_the_first_long_run_wins_and_ties_go_to_the_first() -> None:
+    assert first_run(np.array([1, 1, 1, 0, 1, 0], dtype=bool), 5) == (0, 3)
+    assert first_run(np.array([1, 1, 0, 1, 1], dtype=bool), 3) == (0, 2)
