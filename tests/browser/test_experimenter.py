@@ -272,7 +272,8 @@ def test_figures_rest_and_hrn_plot_of_a_server_trial(server: Server, tmp_path: P
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     assert r.content[:8] == b"\x89PNG\r\n\x1a\n" and len(r.content) > 20_000
     listed = server.http.get(f"/api/trials/{tid}/figures").json()
-    assert [f["name"] for f in listed] == ["trajectories", "positions", "input", "energy"]
+    names = ["trajectories", "positions", "input", "energy", "operator"]
+    assert [f["name"] for f in listed] == names
     r = server.http.get(f"/api/trials/{tid}/figures/nope.png")
     assert r.status_code == 404 and "there are trajectories" in r.json()["detail"]
     assert server.http.get("/api/trials/000000000000/figures/input.png").status_code == 404
