@@ -298,6 +298,7 @@ API_ROUTES = {
     ("POST", "/api/trials/{trial}/start"),
     ("POST", "/api/trials/{trial}/stop"),
     ("GET", "/api/trials/{trial}/summary.json"),
+    ("GET", "/api/trials/{trial}/operator.json"),
 }
 
 
