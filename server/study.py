@@ -107,8 +107,11 @@ RESERVED_NAMES = (
     *("session", "participant", "condition", "position", "repetition", "practice", "trial"),
     *("state", "attempt", "repeat_of", "scripted", "samples", "duration", "arrival_time"),
     *("z_arrival_time", "final_max_error", "final_z_error", "input_integral"),
-    *("input_variation", "input_reversals", "path_length", "passivity_excess", "contacts", "s0"),
-    "tracking_rms",
+    *("input_variation", "input_reversals", "path_length", "passivity_excess", "tracking_rms"),
+    # The operator analysis' columns (server.identify.STUDY_COLUMNS; a test keeps them equal).
+    *("op_gain", "op_delay", "op_lag", "op_vaf", "passive_band_upper", "shortage"),
+    *("strict_index", "time_domain_index", "min_supply"),
+    *("contacts", "s0"),
 )
 RESERVED_PREFIXES = ("tlx_", "path_length_", "contacts_")
 

@@ -385,3 +385,9 @@ def test_bad_and_short_shipped_trials_say_why_they_cannot_conclude() -> None:
     assert [r.split(":")[0] for r in noisy["reasons"]] == ["low coherence", "poor fit"]
     assert noisy["fit"] is None and noisy["passive_band_upper"] == {"fit": None, "estimate": None}
     assert noisy["shortage"] is None and noisy["coherent_band"] is None
+
+
+def test_the_study_columns_are_reserved_item_names() -> None:
+    from server.study import RESERVED_NAMES
+
+    assert set(identify.STUDY_COLUMNS) <= set(RESERVED_NAMES)
