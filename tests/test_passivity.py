@@ -1,0 +1,93 @@
+"""The passive-hold reservoirs and the passivity controller (server/passivity.py) at their
+edges, on schedules chosen here (docs/model.md, "Receiving over a link"): what a controlled
+lane does before anything arrived and on a lossless link, and a passive-hold lane repeating
+a wave at rest. The lane-by-lane comparison with the slow receiver is in test_arrivals and
+test_receiver."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.receiver import LaneRules, Receiver
+from tests.reference_links import Arrivals
+
+DT = 0.01
+LANES = 4
+
+
+def rest_waves(value: float) -> np.ndarray:
+    """c_h, shape (H, 2, 2): lane h at rest at value + h in its q part."""
+    c = np.zeros((LANES, 2, 2))
+    c[:, 0, :] = value + np.arange(LANES)[:, None]
+    return c
+
+
+def test_a_controlled_lane_that_has_received_nothing_gives_c_and_damps_nothing() -> None:
+    ticks, delay = 8, 3
+    sched = Arrivals(np.full((ticks, LANES), delay, dtype=np.int64), np.zeros((ticks, LANES)))
+    c = rest_waves(0.5)
+    rx = Receiver(LaneRules.uniform(LANES, "zero", False, True), delay, DT, c, True, 0, sched)
+    out = np.zeros((LANES, 2, 2))
+    sent: list[np.ndarray] = []
+    for k in range(ticks):
+        rx.receive(out)
+        # nothing until the first wave arrives (zero energy given, none seen: nothing to damp)
+        np.testing.assert_array_equal(out, c if k < delay else sent[k - delay])
+        m = c + 0.1 * (k + 1)
+        sent.append(m)
+        rx.send(m)
+    assert rx.actions.tolist() == [0] * LANES
+    assert rx.dissipated == 0.0
+
+
+def test_a_lossless_controlled_link_leaves_large_waves_untouched() -> None:
+    """The sender's E_sent and the receiver's given are running sums of the same energies;
+    with large waves they differ by more than 1e-12 / E_sent, never by 1e-12 E_sent."""
+    ticks, delay = 300, 2
+    rng = np.random.default_rng(4)
+    sched = Arrivals(np.full((ticks, LANES), delay, dtype=np.int64), np.zeros((ticks, LANES)))
+    c = rest_waves(0.0)
+    rx = Receiver(LaneRules.uniform(LANES, "hold", False, True), delay, DT, c, True, 0, sched)
+    hist = rng.normal(0, 1e3, (delay, LANES, 2, 2))
+    rx.preload(hist, np.full(LANES, delay, dtype=np.int64))
+    sent = list(hist)
+    out = np.zeros((LANES, 2, 2))
+    for k in range(ticks):
+        rx.receive(out)
+        np.testing.assert_array_equal(out, sent[k], err_msg=f"tick {k}")
+        m = rng.normal(0, 1e3, (LANES, 2, 2))
+        sent.append(m)
+        rx.send(m)
+    assert rx.actions.tolist() == [0] * LANES
+    assert rx.dissipated == 0.0
+    assert float(rx.observer_min.min()) > -1e-12 * float(rx.emitted.min())
+
+
+def test_passive_hold_repeating_a_wave_at_rest_gives_c_and_pays_nothing() -> None:
+    """Lane by lane: a wave c + 1 is in flight; at tick 2 a wave c + 2 (sent at 0) and c
+    itself (sent at 1, arriving later in the tick) arrive: c is used, c + 2 goes to the
+    reservoir; then nothing more comes and c (energy 0) is repeated."""
+    ticks = 8
+    off = np.full((ticks, LANES), -1, dtype=np.int64)  # lost from tick 2 on
+    off[0], off[1] = 2, 1
+    times = np.zeros((ticks, LANES))
+    times[0], times[1] = 0.001, 0.005
+    c = rest_waves(0.25)
+    rules = LaneRules.uniform(LANES, "passive-hold", False, False)
+    rx = Receiver(rules, 2, DT, c, True, 0, Arrivals(off, times))
+    rx.preload((c + 1.0)[None], np.ones(LANES, dtype=np.int64))
+    out = np.zeros((LANES, 2, 2))
+    got = []
+    for k in range(ticks):
+        rx.receive(out)
+        got.append(out.copy())
+        rx.send(c + 2.0 if k == 0 else c)
+    np.testing.assert_array_equal(got[0], c + 1.0)
+    for k in range(1, ticks):  # tick 1: an empty reservoir pays nothing; from 2 on: c itself
+        np.testing.assert_array_equal(got[k], c, err_msg=f"tick {k}")
+    e2 = 0.5 * DT * 16.0  # (h/2)|2 (1, 1, 1, 1)|^2
+    np.testing.assert_allclose(rx.reservoir, [e2] * LANES, rtol=1e-15)
+    assert rx.dropped.tolist() == [1] * LANES
+    assert rx.held.tolist() == [ticks - 2] * LANES
+    assert rx.given.tolist() == pytest.approx([0.5 * DT * 4.0] * LANES, rel=1e-15)
