@@ -8,8 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.arrivals import Messages
+from server import arrivals, links
+from server.arrivals import InFlight, LaneKinds, Messages, Slots
+from server.lanes import EMPTY
 from server.receiver import BLOCK, POLICIES, LaneRules, Receiver, block_ticks
+from server.scenario import Scenario
 from tests.reference_links import Arrivals, Lane, random_arrivals
 
 DT = 0.01
@@ -158,7 +161,7 @@ def test_long_silences_repeat_the_last_wave_from_before_the_block() -> None:
     rx = Receiver(rules, 1, DT, np.zeros((lanes, 2, 2)), True, 0, sched)
     rx.preload(np.ones((1, lanes, 2, 2)), np.ones(lanes, dtype=np.int64))
     out = np.zeros((lanes, 2, 2))
-    sent = []
+    sent: list[np.ndarray] = []
     for k in range(ticks):
         rx.receive(out)
         if 6 <= k < 5 + 3 * BLOCK:
@@ -219,3 +222,137 @@ def test_messages_join_and_filter() -> None:
         [4],
         [0.2],
     )
+
+
+def test_a_ring_that_is_not_a_power_of_two_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"^ring: expected a power of two, got 12$"):
+        Slots(12, 4)
+
+
+def test_read_gives_what_emit_gives_tick_by_tick() -> None:
+    s = Scenario.parse(
+        {
+            "sim": {"plant": "kinematic", "dt": DT, "seed": 7},
+            "channel": {"delay": 0.05, "jitter": 0.02, "loss": 0.2},
+        }
+    )
+    spec = links.LinkSpec.for_channel(s)
+    sched = links.Schedule(spec, DT, links.seed(s, "channel"))
+    k0, ticks = 37, 90
+    off, fr = arrivals.read(sched, k0, ticks, spec.lanes)
+    emitted = [
+        links.Schedule(spec, DT, links.seed(s, "channel")).emit(k) for k in range(k0, k0 + ticks)
+    ]
+    np.testing.assert_array_equal(off, [e[0] for e in emitted])
+    np.testing.assert_array_equal(fr, [e[1] for e in emitted])
+    assert off.shape == (ticks, spec.lanes)
+
+
+def test_read_of_rows_that_end_gives_what_there_is_and_refuses_none() -> None:
+    sched = random_arrivals(np.random.default_rng(0), 10, 4, 2)
+    off, fr = arrivals.read(sched, 7, 8, 4)
+    np.testing.assert_array_equal(off, sched.offsets[7:])
+    np.testing.assert_array_equal(fr, sched.times[7:])
+    with pytest.raises(IndexError):
+        arrivals.read(sched, 10, 8, 4)
+
+
+def test_messages_in_flight_leave_once_by_arrival_tick() -> None:
+    fl = InFlight(4)  # blocks of 4 ticks
+    at = np.array([9, 2, 5, 3, 6, 12, 4])
+    n = len(at)
+    fl.add(Messages(np.arange(n), np.arange(n) % 2, at, np.zeros(n)))
+    got = fl.take(2, 3)  # ticks 2, 3, 4: across blocks 0 and 1
+    assert sorted(zip(got.at.tolist(), got.sig.tolist(), strict=True)) == [(2, 1), (3, 3), (4, 6)]
+    assert fl.take(2, 3).sig.tolist() == []
+    rest = fl.all()
+    assert sorted(zip(rest.at.tolist(), rest.sig.tolist(), strict=True)) == [
+        (5, 2),
+        (6, 4),
+        (9, 0),
+        (12, 5),
+    ]
+    assert fl.all().sig.tolist() == []
+    fl.add(Messages(np.array([20]), np.array([1]), np.array([21]), np.array([0.5])))
+    assert fl.take(20, 4).at.tolist() == [21]
+
+
+def test_the_candidate_does_not_depend_on_the_order_of_the_messages() -> None:
+    """Lane 0 (scaling): the newest sent; lane 1: the last to arrive, the later sent on a
+    tie; in whatever order the messages are listed."""
+    h, slots = 2, Slots(16, 2)
+    scal = np.array([True, False])
+    no = np.zeros(h, dtype=np.bool_)
+    kinds = LaneKinds(scal, no, no, no, no)
+    sig = np.array([5, 3, 7, 6, 2])
+    lane = np.array([0, 0, 1, 1, 1])
+    fr = np.array([0.001, 0.009, 0.002, 0.002, 0.001])
+    empty = np.full(h, EMPTY, dtype=np.int64)
+    for order in ([0, 1, 2, 3, 4], [1, 0, 3, 2, 4], [0, 1, 4, 2, 3]):
+        o = np.array(order)
+        msgs = Messages(sig[o], lane[o], np.full(5, 10), fr[o])
+        pl = arrivals.plan(10, 2, msgs, kinds, empty, empty, slots, False, False)
+        assert pl.cand[0].tolist() == [5, 7], order
+        assert pl.cand[1].tolist() == [EMPTY, EMPTY], order
+        assert pl.count[0].tolist() == [2, 3], order
+        assert sorted(pl.waste_lane.tolist()) == [0, 1, 1], order
+
+
+def test_a_hold_repeats_the_wave_used_at_the_first_tick_of_a_block() -> None:
+    """Messages arrive at even ticks only; a block starts at an even tick, so its tick 1
+    repeats what its tick 0 used (not what was used before the block)."""
+    lanes, ticks = 4, 3 * SMALL
+    off = np.ones((ticks, lanes), dtype=np.int64)
+    off[::2] = -1  # sent at even ticks: lost; at odd ticks: arrive at the next (even) tick
+    sched = Arrivals(off, np.zeros((ticks, lanes)))
+    rules = LaneRules.uniform(lanes, "hold", False, False)
+    rx = Receiver(rules, 1, DT, np.zeros((lanes, 2, 2)), True, 0, sched, SMALL)
+    rx.preload(np.ones((1, lanes, 2, 2)), np.ones(lanes, dtype=np.int64))
+    out = np.zeros((lanes, 2, 2))
+    sent: list[np.ndarray] = []
+    for k in range(ticks):
+        rx.receive(out)
+        if k >= 2:
+            last = k - 1 if k % 2 == 0 else k - 2  # sent at an odd tick, arrived at the next
+            np.testing.assert_array_equal(out, sent[last], err_msg=f"tick {k}")
+        m = np.full((lanes, 2, 2), float(k + 2))
+        sent.append(m)
+        rx.send(m)
+    assert rx.held.tolist() == [ticks // 2] * lanes
+
+
+@pytest.mark.parametrize("change", ["rules", "schedule"])
+def test_a_live_change_in_the_middle_of_a_block_to_the_same_link_changes_nothing(
+    change: str,
+) -> None:
+    rng = np.random.default_rng(11)
+    lanes, ticks = 6, 3 * SMALL
+    rules = LaneRules.for_edges(["passive-hold", "hold", "zero"], [True, False, False], [True] * 3)
+    sched = random_arrivals(rng, ticks, lanes, 3, jitter=1.5, loss=0.2, burst=2.0)
+    c = np.zeros((lanes, 2, 2))
+    c[:, 0, :] = 0.3
+    hist = rng.normal(0, 1, (3, lanes, 2, 2))
+    both = []
+    for _ in range(2):
+        rx = Receiver(rules, sched.max_ticks + 3, DT, c, True, 0, sched, SMALL)
+        rx.preload(hist, np.full(lanes, 3, dtype=np.int64))
+        both.append(rx)
+    changed, kept = both
+    msgs = rng.normal(0, 1, (ticks, lanes, 2, 2))
+    out_a, out_b = np.zeros((lanes, 2, 2)), np.zeros((lanes, 2, 2))
+    for k in range(ticks):
+        if k == SMALL + 13:
+            if change == "rules":
+                changed.set_rules(rules)
+            else:
+                changed.set_schedule(sched)
+        changed.receive(out_a)
+        kept.receive(out_b)
+        np.testing.assert_array_equal(out_a, out_b, err_msg=f"tick {k}")
+        changed.send(msgs[k] + 0.5 * out_a)
+        kept.send(msgs[k] + 0.5 * out_b)
+    for name in (*NAMES, *COUNTS):
+        np.testing.assert_allclose(
+            getattr(changed, name), getattr(kept, name), rtol=1e-13, atol=1e-13, err_msg=name
+        )
+    assert changed.dissipated == pytest.approx(kept.dissipated, rel=1e-13, abs=1e-13)
