@@ -192,3 +192,30 @@ def test_bad_rules_are_named() -> None:
     with pytest.raises(ValueError, match="preload: 5 messages for a ring of 3"):
         rx.preload(np.zeros((5, 4, 2, 2)), np.full(4, 5, dtype=np.int64))
     assert LaneRules.uniform(4, "hold", True, False).lanes == 4
+
+
+def test_preload_refuses_more_messages_in_flight_than_it_is_given() -> None:
+    rx = Receiver(LaneRules.uniform(4, "zero", False, False), 3, DT, np.zeros((4, 2, 2)), True, 0)
+    with pytest.raises(ValueError, match=r"^preload: 2 messages for a ring of 3$"):
+        rx.preload(np.zeros((2, 4, 2, 2)), np.full(4, 3, dtype=np.int64))
+
+
+def test_a_lane_with_nothing_preloaded_counts_from_zero() -> None:
+    """No history: on a lossless link of one tick, each lane gives out exactly what its
+    sender emitted before, and its observer stays at 0."""
+    rng = np.random.default_rng(5)
+    lanes, ticks = 4, 50
+    c = np.zeros((lanes, 2, 2))
+    c[:, 0, :] = 0.2
+    rx = Receiver(LaneRules.uniform(lanes, "zero", False, True), 1, DT, c, True, 0)
+    rx.preload(np.zeros((1, lanes, 2, 2)), np.zeros(lanes, dtype=np.int64))
+    out = np.zeros((lanes, 2, 2))
+    last = np.zeros(lanes)
+    for _ in range(ticks):
+        rx.receive(out)
+        m = rng.normal(0, 1, (lanes, 2, 2))
+        last = 0.5 * DT * ((m - c) ** 2).sum(axis=(1, 2))
+        rx.send(m, np.ones(lanes, dtype=np.int64), np.zeros(lanes))
+    np.testing.assert_allclose(rx.given, rx.emitted - last, rtol=1e-14)
+    np.testing.assert_allclose(rx.observer, 0.0, atol=1e-14)
+    assert rx.actions.tolist() == [0] * lanes and rx.dissipated == 0.0
