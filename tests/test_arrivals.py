@@ -191,13 +191,19 @@ def test_send_says_what_it_expects() -> None:
     rx = Receiver(rules, 3, DT, np.zeros((4, 2, 2)), True, 0, sched)
     out = np.zeros((4, 2, 2))
     rx.receive(out)
-    with pytest.raises(ValueError, match="reads its schedule; give no offsets"):
+    with pytest.raises(
+        ValueError, match=r"^send: the receiver reads its schedule; give no offsets$"
+    ):
         rx.send(out, *sched.emit(0))
     plain = Receiver(rules, 3, DT, np.zeros((4, 2, 2)), True, 0)
     plain.receive(out)
-    with pytest.raises(ValueError, match="expected the arrival offsets and times"):
+    with pytest.raises(
+        ValueError, match=r"^send: expected the arrival offsets and times of this tick$"
+    ):
         plain.send(out)
-    with pytest.raises(ValueError, match="send_rows: the receiver has no schedule"):
+    with pytest.raises(
+        ValueError, match=r"^send_rows: the receiver has no schedule; use send with offsets$"
+    ):
         plain.send_rows(np.zeros((8, 2)))
 
 
