@@ -201,6 +201,8 @@ def test_send_says_what_it_expects() -> None:
         ValueError, match=r"^send: expected the arrival offsets and times of this tick$"
     ):
         plain.send(out)
+    with pytest.raises(ValueError, match=r"^send: expected the arrival offsets and times"):
+        plain.send(out, np.ones(4, dtype=np.int64))
     with pytest.raises(
         ValueError, match=r"^send_rows: the receiver has no schedule; use send with offsets$"
     ):

@@ -219,3 +219,23 @@ def test_a_lane_with_nothing_preloaded_counts_from_zero() -> None:
     np.testing.assert_allclose(rx.given, rx.emitted - last, rtol=1e-14)
     np.testing.assert_allclose(rx.observer, 0.0, atol=1e-14)
     assert rx.actions.tolist() == [0] * lanes and rx.dissipated == 0.0
+
+
+def test_emitted_counts_every_wave_across_a_change_of_the_controller() -> None:
+    """E_sent is summed every tick under the controller, later without it: switching it off
+    between two ticks loses no wave."""
+    rng = np.random.default_rng(9)
+    lanes = 4
+    c = np.zeros((lanes, 2, 2))
+    rx = Receiver(LaneRules.uniform(lanes, "zero", False, True), 2, DT, c, True, 0)
+    rx.preload(np.zeros((1, lanes, 2, 2)), np.ones(lanes, dtype=np.int64))
+    out = np.zeros((lanes, 2, 2))
+    total = np.zeros(lanes)
+    for k in range(12):
+        if k == 5:
+            rx.set_rules(LaneRules.uniform(lanes, "zero", False, False))
+        rx.receive(out)
+        m = rng.normal(0, 1, (lanes, 2, 2))
+        total += 0.5 * DT * (m**2).sum(axis=(1, 2))
+        rx.send(m, np.ones(lanes, dtype=np.int64), np.zeros(lanes))
+    np.testing.assert_allclose(rx.emitted, total, rtol=1e-14)
