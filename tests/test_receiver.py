@@ -239,3 +239,11 @@ def test_emitted_counts_every_wave_across_a_change_of_the_controller() -> None:
         total += 0.5 * DT * (m**2).sum(axis=(1, 2))
         rx.send(m, np.ones(lanes, dtype=np.int64), np.zeros(lanes))
     np.testing.assert_allclose(rx.emitted, total, rtol=1e-14)
+
+
+def test_the_counts_are_integers() -> None:
+    rx, slow, _ = run_both(4, lanes=4, ticks=30, loss=0.3, burst=2.0)
+    for name in ("sent", "lost", "dropped", "held", "actions", "sigma_used"):
+        a = getattr(rx, name)
+        assert (a.dtype, a.shape) == (np.dtype(np.int64), (4,)), name
+    assert rx.sent.tolist() == [lane.sent for lane in slow]
