@@ -192,3 +192,58 @@ def test_bad_rules_are_named() -> None:
     with pytest.raises(ValueError, match="preload: 5 messages for a ring of 3"):
         rx.preload(np.zeros((5, 4, 2, 2)), np.full(4, 5, dtype=np.int64))
     assert LaneRules.uniform(4, "hold", True, False).lanes == 4
+
+
+def test_preload_refuses_more_messages_in_flight_than_it_is_given() -> None:
+    rx = Receiver(LaneRules.uniform(4, "zero", False, False), 3, DT, np.zeros((4, 2, 2)), True, 0)
+    with pytest.raises(ValueError, match=r"^preload: 2 messages for a ring of 3$"):
+        rx.preload(np.zeros((2, 4, 2, 2)), np.full(4, 3, dtype=np.int64))
+
+
+def test_a_lane_with_nothing_preloaded_counts_from_zero() -> None:
+    """No history: on a lossless link of one tick, each lane gives out exactly what its
+    sender emitted before, and its observer stays at 0."""
+    rng = np.random.default_rng(5)
+    lanes, ticks = 4, 50
+    c = np.zeros((lanes, 2, 2))
+    c[:, 0, :] = 0.2
+    rx = Receiver(LaneRules.uniform(lanes, "zero", False, True), 1, DT, c, True, 0)
+    rx.preload(np.zeros((1, lanes, 2, 2)), np.zeros(lanes, dtype=np.int64))
+    out = np.zeros((lanes, 2, 2))
+    last = np.zeros(lanes)
+    for _ in range(ticks):
+        rx.receive(out)
+        m = rng.normal(0, 1, (lanes, 2, 2))
+        last = 0.5 * DT * ((m - c) ** 2).sum(axis=(1, 2))
+        rx.send(m, np.ones(lanes, dtype=np.int64), np.zeros(lanes))
+    np.testing.assert_allclose(rx.given, rx.emitted - last, rtol=1e-14)
+    np.testing.assert_allclose(rx.observer, 0.0, atol=1e-14)
+    assert rx.actions.tolist() == [0] * lanes and rx.dissipated == 0.0
+
+
+def test_emitted_counts_every_wave_across_a_change_of_the_controller() -> None:
+    """E_sent is summed every tick under the controller, later without it: switching it off
+    between two ticks loses no wave."""
+    rng = np.random.default_rng(9)
+    lanes = 4
+    c = np.zeros((lanes, 2, 2))
+    rx = Receiver(LaneRules.uniform(lanes, "zero", False, True), 2, DT, c, True, 0)
+    rx.preload(np.zeros((1, lanes, 2, 2)), np.ones(lanes, dtype=np.int64))
+    out = np.zeros((lanes, 2, 2))
+    total = np.zeros(lanes)
+    for k in range(12):
+        if k == 5:
+            rx.set_rules(LaneRules.uniform(lanes, "zero", False, False))
+        rx.receive(out)
+        m = rng.normal(0, 1, (lanes, 2, 2))
+        total += 0.5 * DT * (m**2).sum(axis=(1, 2))
+        rx.send(m, np.ones(lanes, dtype=np.int64), np.zeros(lanes))
+    np.testing.assert_allclose(rx.emitted, total, rtol=1e-14)
+
+
+def test_the_counts_are_integers() -> None:
+    rx, slow, _ = run_both(4, lanes=4, ticks=30, loss=0.3, burst=2.0)
+    for name in ("sent", "lost", "dropped", "held", "actions", "sigma_used"):
+        a = getattr(rx, name)
+        assert (a.dtype, a.shape) == (np.dtype(np.int64), (4,)), name
+    assert rx.sent.tolist() == [lane.sent for lane in slow]
