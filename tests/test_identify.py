@@ -157,6 +157,7 @@ def test_an_operator_that_does_nothing_gives_no_response() -> None:
     assert out["reasons"][0].startswith("no response: RMS of u_h = 0 m/s < MIN_RESPONSE")
     assert out["time_domain_index"] == 0.0 and out["fit"] is None
     assert out["passive_band_upper"] == {"fit": None, "estimate": None}
+    assert out["min_supply"] == 0.0  # no u_h: the running supply stays at 0, and says so
 
 
 def test_noise_unrelated_to_e_is_low_coherence_and_a_poor_fit() -> None:
@@ -188,6 +189,9 @@ def test_the_estimates_passive_band_is_interpolated_where_re_g_turns() -> None:
     assert passive_upper_estimate(w, np.array([1.0, 1.0, 1.0, 0.0])) == 4.0
     assert passive_upper_estimate(w, np.array([-1.0, 1.0, 1.0, 1.0])) == 1.0
     assert passive_upper_estimate(w, np.array([3.0, 0.0, -1.0, 1.0])) == pytest.approx(2.0)
+    # Re G = 0 is passive (>= 0): the band runs on through it.
+    assert passive_upper_estimate(w, np.array([1.0, 0.0, 0.0, -1.0])) == 3.0
+    assert passive_upper_estimate(w, np.zeros(4)) == 4.0
 
 
 def _layout_rows(extras: tuple[str, ...], names: list[str]) -> tuple[RowLayout, np.ndarray]:
@@ -204,6 +208,11 @@ def test_signals_read_what_the_operator_saw_and_sent() -> None:
     plain, rows = _layout_rows((), ["z_x", "z_y", "uh_x", "uh_y"])
     s = Signals.of_rows(rows, plain, (10.0, 20.0), 0.01)
     assert s.dt == pytest.approx(0.05) and s.r is None
+    assert np.array_equal(s.t, rows[:, plain.t])
+    # Whole numbers (a record of integers) are read as float64 m, m/s.
+    whole = Signals.of_rows(rows.astype(np.int64), plain, (10, 20), 0.01)
+    assert whole.e.dtype == whole.u.dtype == whole.t.dtype == np.float64
+    assert np.array_equal(whole.e[0], [9.0, 18.0])
     assert np.array_equal(s.e[0], [9.0, 18.0]) and np.array_equal(s.u[0], [3.0, 4.0])
     extras = tuple(e for e in ("zshown", "uhsent", "qr") if e in EXTRAS)
     names = ["z_x", "z_y", "uh_x", "uh_y", "zshown_x", "zshown_y", "uhsent_x", "uhsent_y"]
@@ -271,6 +280,7 @@ def test_every_result_is_named_and_keeps_its_supply() -> None:
         Signals(s.t[:100], s.e[:100], s.u[:100], None, DT),  # too few
         Signals(s.t, np.zeros_like(s.e), s.u, None, DT),  # no excitation
         Signals(s.t, s.e, np.zeros_like(s.u), None, DT),  # no response
+        Signals(s.t, np.where(s.t[:, None] == s.t[7], np.nan, s.e), s.u, None, DT),  # bad
     ]
     for signals in cases:
         a = analyze(signals)
@@ -297,6 +307,20 @@ def test_the_fewest_samples_are_enough_and_rms_is_per_tick() -> None:
     u = np.full((20000, 2), 0.00009 / math.sqrt(2))
     out = analyze(Signals(np.arange(20000) * DT, e * 10, u, None, DT)).as_json()
     assert out["reasons"][0].startswith("no response: RMS of u_h = 9e-05 m/s")
+
+
+def test_each_limit_is_met_at_exactly_its_value(monkeypatch: pytest.MonkeyPatch) -> None:
+    s = proportional_loop(steps(4000, DT, seed=3, interval=5.0), DT)
+    e_rms = float(np.sqrt((s.e * s.e).sum(axis=1).mean()))
+    u_rms = float(np.sqrt((s.u * s.u).sum(axis=1).mean()))
+    fit = analyze(s).both.fit
+    assert fit is not None
+    vaf = fit.vaf
+    monkeypatch.setattr(identify, "MIN_EXCITATION", e_rms)
+    monkeypatch.setattr(identify, "MIN_RESPONSE", u_rms)
+    monkeypatch.setattr(identify, "MIN_VAF", vaf)
+    both = analyze(s).both
+    assert both.reasons == () and both.fit is not None and both.fit.vaf == vaf
 
 
 # -- issue 12's Done-when: the shipped scenarios, the kinematic plant ----------------------

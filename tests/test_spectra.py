@@ -105,3 +105,45 @@ def test_a_band_of_exactly_the_fewest_bins_counts() -> None:
 def test_the_first_long_run_wins_and_ties_go_to_the_first() -> None:
     assert first_run(np.array([1, 1, 1, 0, 1, 0], dtype=bool), 5) == (0, 3)
     assert first_run(np.array([1, 1, 0, 1, 1], dtype=bool), 3) == (0, 2)
+
+
+def test_a_coherence_is_never_above_one() -> None:
+    """u = 3 e: Cauchy-Schwarz makes the coherence 1, which rounding may pass by an ulp."""
+    e = np.random.default_rng(6).normal(0.0, 1.0, (4000, 1))
+    est = estimate(e, 3.0 * e, None, DT)
+    assert est.coherence.max() == 1.0 and est.coherence.min() > 0.999
+
+
+def test_a_pooled_instrumental_estimate_adds_the_axes_spectra() -> None:
+    """Two axes that are copies of one: the sums double every spectrum, G stays."""
+    rng = np.random.default_rng(7)
+    r = np.cumsum(rng.normal(0.0, 0.01, (3000, 1)), axis=0)
+    e, u = _filtered(3000, 7)
+    e, u = e[:, :1] + r, u[:, :1]
+    one = estimate(e, u, r, DT)
+    two = estimate(np.hstack([e, e]), np.hstack([u, u]), np.hstack([r, r]), DT)
+    assert two.instrumental
+    np.testing.assert_allclose(two.G, one.G, rtol=1e-12)
+    np.testing.assert_allclose(two.coherence, one.coherence, rtol=1e-12)
+
+
+def test_an_instrumental_estimate_of_a_silent_e_is_zero() -> None:
+    """S_re = 0 (e never moves) while S_ru is not: G is 0 there, not S_ru."""
+    r = np.random.default_rng(8).normal(0.0, 1.0, (2000, 1))
+    est = estimate(np.zeros((2000, 1)), r, r, DT)
+    assert np.array_equal(est.G, np.zeros(len(est.w)))
+    assert np.array_equal(est.coherence, np.zeros(len(est.w)))
+
+
+def test_a_bin_at_exactly_the_coherence_limit_does_not_count(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Coherent means above COHERENCE: the weakest bin set as the limit drops out."""
+    e, u = _filtered(4000, 5)
+    full = estimate(e, u, None, DT)
+    k = int(np.argmin(full.coherence))
+    monkeypatch.setattr(spectra, "COHERENCE", float(full.coherence[k]))
+    cut = estimate(e, u, None, DT)
+    assert cut.band is not None and full.band == slice(0, len(full.w))
+    assert not cut.band.start <= k < cut.band.stop
+    assert cut.coherent_bins < full.coherent_bins
