@@ -163,3 +163,16 @@ def test_the_fits_response_and_passive_band_at_their_edges() -> None:
     # Re G < 0 already at the lowest frequency searched: that frequency.
     slow = Fit("proportional", 0.8, 2000.0, 0.0, 0.0, 0.0, 99.0)
     assert slow.passive_band_upper(DT) == 1e-3
+
+
+def test_a_quick_precision_operator_is_recovered() -> None:
+    """Lags of 50 and 20 ms: the equation error's lag (24 ms) starts the second guess below
+    0.1 s."""
+    e = _drive(3000, 2)
+    u = respond(transfer("precision", DT, 0.8, 0.1, 0.05, 0.1, 0.02), e)
+    a = arx_delay(e, u, 150, 151)[1]
+    assert -DT / math.log(a) < 0.1
+    fit = fit_model(e, u, DT, "precision")
+    assert fit.delay == pytest.approx(0.1, abs=1e-9) and fit.gain == pytest.approx(0.8, rel=1e-6)
+    assert fit.lead == pytest.approx(0.1, rel=1e-4)
+    assert sorted([fit.lag, fit.neuromuscular]) == pytest.approx([0.02, 0.05], rel=1e-4)
