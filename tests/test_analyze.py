@@ -5,6 +5,7 @@ operator.json and operator.png out; the same analysis served by the API
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 
@@ -116,3 +117,25 @@ def test_a_server_trial_read_from_its_database_and_served(
             from_db(db, other)
         with pytest.raises(FigureError, match="no trial with id 'ffffffffffff'"):
             from_db(db, "ffffffffffff")
+
+
+def test_a_samples_file_writes_beside_it_and_out_may_be_deep(
+    folder: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (folder / "operator.json").unlink(missing_ok=True)
+    assert main(["analyze", str(folder / "samples.csv")]) == 0
+    assert (folder / "operator.json").is_file() and (folder / "operator.png").is_file()
+    deep = tmp_path / "a" / "b"
+    assert main(["analyze", str(folder), "--out", str(deep)]) == 0
+    text = (deep / "operator.json").read_text(encoding="utf-8")
+    assert text.endswith("}\n") and text.splitlines()[1].startswith('  "model": ')
+    assert json.loads(text) == of_trial(load(folder)).as_json()
+    capsys.readouterr()
+
+
+def test_a_file_that_is_not_a_database_is_a_one_line_error(tmp_path: Path) -> None:
+    db = tmp_path / "garbage.db"
+    db.write_bytes(b"not a database, " * 64)
+    said = re.escape(f"{db}: cannot read trial 0123456789ab: file is not a database")
+    with pytest.raises(FigureError, match="^" + said):
+        from_db(db, "0123456789ab")
