@@ -33,6 +33,7 @@ from scipy import stats
 
 from server import reportpage
 from server.dataset import ID_COLUMNS
+from server.identify import STUDY_COLUMNS
 
 if TYPE_CHECKING:
     from server.study import Study
@@ -48,15 +49,7 @@ MEASURES = (
     "input_reversals",
     "passivity_excess",
     "tracking_rms",
-    "op_gain",
-    "op_delay",
-    "op_lag",
-    "op_vaf",
-    "passive_band_upper",
-    "shortage",
-    "strict_index",
-    "time_domain_index",
-    "min_supply",
+    *STUDY_COLUMNS,
     "tlx_mental",
     "tlx_physical",
     "tlx_temporal",
