@@ -14,25 +14,13 @@ from server.lanes import EMPTY
 from server.receiver import BLOCK, POLICIES, LaneRules, Receiver, block_ticks
 from server.scenario import Scenario
 from tests.reference_links import Arrivals, Lane, random_arrivals
+from tests.test_receiver import rules_of
 
 DT = 0.01
 NAMES = ("emitted", "given", "reservoir", "observer", "observer_min")
 COUNTS = ("sent", "lost", "dropped", "held", "actions")
 #: Blocks of this many ticks in most tests (the slow receiver is slow); the last block short.
 SMALL = 40
-
-
-def rules_of(
-    rng: np.random.Generator, lanes: int, mix: bool, policy: str, scaling: bool, tdpa: bool
-) -> LaneRules:
-    e = lanes // 2
-    if not mix:
-        return LaneRules.for_edges([policy] * e, [scaling] * e, [tdpa] * e)
-    return LaneRules.for_edges(
-        [POLICIES[i] for i in rng.integers(0, 3, e)],
-        list(rng.integers(0, 2, e).astype(bool)),
-        list(rng.integers(0, 2, e).astype(bool)),
-    )
 
 
 def compare(
