@@ -175,14 +175,18 @@ def test_the_link_up_event_says_what_was_set_up(peer: RosbridgePeer) -> None:
         subs = peer.received("subscribe")
         assert [(m["id"], m["queue_length"]) for m in subs] == [("hrn-sub-1", 1), ("hrn-sub-2", 1)]
         assert [m["id"] for m in peer.received("advertise")] == ["hrn-adv-1", "hrn-adv-2"]
-    ops = peer.received()
-    undo = [m for m in ops if m["op"] in ("unsubscribe", "unadvertise")]
-    assert undo == [
+    want = [
         {"op": "unsubscribe", "id": "hrn-sub-1", "topic": "/robot1/pose"},
         {"op": "unsubscribe", "id": "hrn-sub-2", "topic": "/robot2/pose"},
         {"op": "unadvertise", "id": "hrn-adv-1", "topic": "/robot1/cmd_vel"},
         {"op": "unadvertise", "id": "hrn-adv-2", "topic": "/robot2/cmd_vel"},
     ]
+
+    def undo() -> list[dict[str, Any]]:
+        return [m for m in peer.received() if m["op"] in ("unsubscribe", "unadvertise")]
+
+    # The peer reads on its own thread: the goodbye may still be in flight when close returns.
+    assert wait_for(lambda: undo() == want, 2.0), undo()
 
 
 def test_bad_messages_are_counted_and_the_latest_problem_kept(peer: RosbridgePeer) -> None:
