@@ -275,3 +275,39 @@ def test_tracking_rms_of_a_fixed_reference_is_the_rms_of_z_minus_q_r() -> None:
     m = from_rows(rows_for(q, np.zeros((4, 2))), 1, np.array([0.0, 0.0]), 0.05, 0.1)
     assert m["tracking_rms"] == pytest.approx(np.sqrt((0.09 + 0.16) / 4))
     assert Metrics(1, np.zeros(2), 0.05, 0.1).result()["tracking_rms"] is None
+
+
+def test_a_fixed_reference_is_at_rest_from_the_first_sample() -> None:
+    # The default rest is 0: inside from the start arrives at the first sample, not later.
+    q = np.zeros((30, 1, 2))
+    m = Metrics(1, np.zeros(2), 0.05, 0.1)
+    m.update(rows_for(q, np.zeros((30, 2))))
+    assert m.result()["arrival_time"] == 0.0
+
+
+def test_a_sample_exactly_at_the_rest_less_the_slack_is_at_rest() -> None:
+    from server.reference import STEP_SLACK
+    from server.rows import RowLayout
+
+    rl = RowLayout(1, ("qr",))
+    rest = 1.0
+    at = rest - STEP_SLACK  # the first time that counts as at rest
+    rows = moving_rows(np.zeros(6), np.zeros(6))
+    rows[:, 0] = [0.8, 0.9, at, 1.1, 1.2, 1.3]
+    # ... as the last row of a chunk, and inside a chunk
+    for cut in (3, 6):
+        m = Metrics(rl, np.zeros(2), 0.05, 0.1, rest=rest)
+        m.update(rows[:cut])
+        m.update(rows[cut:])
+        assert m.result()["arrival_time"] == at, cut
+
+
+def test_a_chunk_that_ends_at_the_rest_finds_it() -> None:
+    from server.rows import RowLayout
+
+    rl = RowLayout(1, ("qr",))
+    rows = moving_rows(np.zeros(20), np.zeros(20))  # t = 0, 0.1, ... all inside
+    m = Metrics(rl, np.zeros(2), 0.05, 0.1, rest=float(rows[10, 0]))
+    m.update(rows[:11])  # ends exactly at the rest
+    m.update(rows[11:])
+    assert m.result()["arrival_time"] == rows[10, 0]
