@@ -1,22 +1,36 @@
-"""K scenario variants stepped as one array: ``BatchSimulation.step(u_h)`` with u_h (K, 2).
+"""K scenario variants stepped as one array: ``BatchSimulation.step(u_h)``, u_h (K, 2).
 
-Each row i of a batch equals what ``Simulation(scenarios[i]).step(u_h[i])`` returns, to
-1e-12 (docs/model.md, "A batch of variants"). This first version steps K single
-simulations behind the batch interface (correct, not fast); the vectorized core replaces
-it behind the same names.
+Row i of each step equals what ``Simulation(scenarios[i]).step(u_h[i])`` returns, to
+1e-12 (docs/model.md, "A batch of variants"): the same tick, in the same order, with the
+variants on the last axis of every array so that one numpy call serves all K. The channel
+is server/batchchannel.py; the kinematic plant, the speed cap, z, the storages and the
+supply W (with a moving reference's) are here. What cannot be batched runs per variant
+behind the same arrays: the link layer's receivers (the arithmetic around them stays
+batched) and the human links. The pymunk plant is refused (``refusal``).
+
+Arrays: the state x (2, n, 2, K) (part q/xi, robot, column x/y, variant); per-variant
+vectors (K,) or (2, K); the views ``state`` (K, 2n, 2), ``z``, ``shown``, ``qr`` (K, 2).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from server import links
+from server.batchchannel import BatchChannel, VariantChannel
+from server.humanlinks import HumanLinks
+from server.network import Network
+from server.plant import Contacts
+from server.receiver import Receiver
+from server.reference import Motion
 from server.rows import RowLayout
 from server.scenario import Scenario
-from server.simulation import Simulation
+from server.simulation import QR_BLOCK, Simulation
 
 FloatArray = NDArray[np.float64]
 
@@ -40,7 +54,8 @@ def refusal(scenario: Scenario) -> str | None:
 
 def batch_key(scenario: Scenario) -> tuple[object, ...]:
     """Scenarios with equal keys can share one BatchSimulation: the robot count, the tick
-    period, the edge list and the row layout's extras."""
+    period, the edge list and the row layout's extras (so the link layer, the human links
+    and a moving reference are on for all of a batch or for none)."""
     return tuple(_key_parts(scenario))
 
 
@@ -55,91 +70,242 @@ def _key_parts(scenario: Scenario) -> list[tuple[str, object]]:
     ]
 
 
-class BatchSimulation:
-    """K kinematic scenarios that share a ``batch_key``, stepped one tick at a time."""
-
-    def __init__(self, scenarios: Sequence[Scenario]) -> None:
-        scenarios = tuple(scenarios)
-        if not scenarios:
-            raise BatchRefused("scenarios: expected at least one scenario, got none")
-        for i, s in enumerate(scenarios):
-            why = refusal(s)
-            if why is not None:
-                raise BatchRefused(f"variant {i}: {why}")
-        key0 = _key_parts(scenarios[0])
-        for i, s in enumerate(scenarios[1:], start=1):
-            key = _key_parts(s)
-            if key != key0:
-                name, want, got = next(
-                    (a[0], a[1], b[1]) for a, b in zip(key0, key, strict=True) if a != b
-                )
+def _check(scenarios: tuple[Scenario, ...]) -> None:
+    """Raise BatchRefused unless every scenario can run and all share one batch key."""
+    if not scenarios:
+        raise BatchRefused("scenarios: expected at least one scenario, got none")
+    for i, s in enumerate(scenarios):
+        why = refusal(s)
+        if why is not None:
+            raise BatchRefused(f"variant {i}: {why}")
+    key0 = _key_parts(scenarios[0])
+    for i, s in enumerate(scenarios[1:], start=1):
+        for (name, want), (_, got) in zip(key0, _key_parts(s), strict=True):
+            if want != got:
                 raise BatchRefused(
                     f"variant {i}: {name} = {got!r}, variant 0 has {want!r}: one batch "
-                    "shares the robot count, dt, the edges and the row layout"
+                    "shares the robot count, sim.dt, the edges and the row layout"
                 )
-        self.scenarios = scenarios
-        self._sims = [Simulation(s) for s in scenarios]
-        first = self._sims[0]
-        self.K = len(scenarios)
-        self.n = first.n
-        self.dt = first.dt
-        self.k = 0
-        self.layout: RowLayout = first.layout
-        self.s0: FloatArray = np.array([sim.s0 for sim in self._sims])
-        self._state = np.zeros((self.K, 2 * self.n, 2))
-        self._z = np.zeros((self.K, 2))
-        self._shown = np.zeros((self.K, 2))
-        self._qr = np.zeros((self.K, 2))
-        self._refresh()
 
-    def _refresh(self) -> None:
-        for i, sim in enumerate(self._sims):
-            self._state[i] = sim.state
-            self._z[i] = sim.z_view
-            self._shown[i] = sim.shown_view
-            self._qr[i] = sim.qr_view
+
+class BatchSimulation:
+    """K kinematic scenarios that share a ``batch_key``, stepped one tick at a time.
+
+    Attributes
+    ----------
+    K, n, dt, k : variants, robots, tick period (s), ticks stepped so far.
+    scenarios : the K scenarios, in order.
+    layout : the row layout of every variant.
+    s0 : (K,): S[0] of each variant.
+    """
+
+    def __init__(self, scenarios: Sequence[Scenario]) -> None:
+        self.scenarios = tuple(scenarios)
+        _check(self.scenarios)
+        first = self.scenarios[0]
+        self.K = kk = len(self.scenarios)
+        self.n = n = first.robots.count
+        self.dt = dt = first.sim.dt
+        self.k = 0
+        self.layout = RowLayout.for_scenario(first)
+        nets = [Network.from_scenario(s) for s in self.scenarios]
+        self._motions = [Motion.of(s) for s in self.scenarios]
+        x = np.zeros((2, n, 2, kk))
+        x[0] = np.stack([np.array(s.initial_list(), dtype=np.float64) for s in self.scenarios], -1)
+        self._x = x
+        self._offsets = np.stack([net.offsets for net in nets], axis=-1)  # (n, 2, K)
+        self._eta = x[0] + self._offsets
+        self._m = np.array([float(net.m) for net in nets])
+        delta = np.stack([net.delta for net in nets], axis=-1)  # (n, K)
+        self._delta = delta[:, None, :]
+        self._acc_w = (delta / self._m)[:, None, :]
+        cap = [s.robots.max_speed for s in self.scenarios]
+        self._cap = np.array([math.inf if c is None else c for c in cap])
+        self._capped = any(c is not None for c in cap)
+        self._qr = np.stack([np.array(m.at(0), dtype=np.float64) for m in self._motions], -1)
+        self._moving = bool(any(m.moving for m in self._motions))
+        self._qr_block = np.zeros((0, 2, kk))
+        self._qr_k0 = 0
+        # The link layer: a shadow Simulation per linked variant owns its receiver (and
+        # its link summary); this batch drives the receiver.
+        self._shadows: list[Simulation | None] = [
+            Simulation(s) if links.active(s.channel) else None for s in self.scenarios
+        ]
+        receivers: list[Receiver | None] = [
+            None if sh is None else sh.channel._rx for sh in self._shadows
+        ]
+        x_each = [x[:, :, :, i].reshape(2 * n, 2) for i in range(kk)]
+        variants = [
+            VariantChannel.of(s, net, xi, links.active(s.channel))
+            for s, net, xi in zip(self.scenarios, nets, x_each, strict=True)
+        ]
+        self.channel = BatchChannel(nets[0], variants, x, self._qr, dt, receivers)
+        self._w = np.zeros(kk)
+        self._z = np.einsum("ick->ck", self._acc_w * x[0])
+        self._shown = self._z.copy()
+        self._sent = np.zeros((2, kk))
+        self._u = np.zeros((2, kk))
+        self._vel = np.zeros((n, 2, kk))
+        self._tmp = np.zeros((n, 2, kk))
+        self._humans = [
+            (i, hl)
+            for i, s in enumerate(self.scenarios)
+            if (hl := HumanLinks.of(s, 0, self._z[:, i].copy(), np.zeros(2))) is not None
+        ]
+        self._obstacles = [len(s.obstacles) for s in self.scenarios]
+        self.s0: FloatArray = self._robot_storage() + self.channel.wave / self._m
+        rl = self.layout
+        self._extra = (rl.D, rl.zshown, rl.uhsent, rl.qr)
+
+    # -- views -------------------------------------------------------------------------------
 
     @property
     def state(self) -> FloatArray:
-        """x = [q; xi] of each variant, shape (K, 2n, 2) (m)."""
-        return self._state
+        """x = [q; xi] of each variant, shape (K, 2n, 2) (m): a view."""
+        out: FloatArray = self._x.reshape(2 * self.n, 2, self.K).transpose(2, 0, 1)
+        return out
 
     @property
     def z(self) -> FloatArray:
-        """z of each variant, shape (K, 2) (m), read at once."""
-        return self._z
+        """z of each variant, shape (K, 2) (m): a view, to read at once."""
+        out: FloatArray = self._z.T
+        return out
 
     @property
     def shown(self) -> FloatArray:
-        """The z each variant's operator is shown, shape (K, 2) (m)."""
-        return self._shown
+        """The z each variant's operator is shown, shape (K, 2) (m): z itself without a
+        display link, else what arrived over it (``Simulation.shown_view``)."""
+        out: FloatArray = self._shown.T
+        return out
 
     @property
     def qr(self) -> FloatArray:
-        """q_r of each variant at the current tick, shape (K, 2) (m)."""
-        return self._qr
+        """q_r of each variant at the current tick, shape (K, 2) (m): a view."""
+        out: FloatArray = self._qr.T
+        return out
+
+    def _robot_storage(self) -> FloatArray:
+        """S_rob of each variant (K,), q_r at the current tick."""
+        qbar = self._x[0] - self._qr[None]
+        xi = self._x[1]
+        out: FloatArray = (
+            0.5 * (np.einsum("ick,ick->k", qbar, qbar) + np.einsum("ick,ick->k", xi, xi)) / self._m
+        )
+        return out
+
+    # -- the tick ----------------------------------------------------------------------------
 
     def step(self, u_h: FloatArray, out: FloatArray | None = None) -> FloatArray:
-        """Send u_h (K, 2) m/s for one tick; return the K rows of the tick applied, shape
-        (K, layout.width) (written into ``out`` when given)."""
-        u = np.asarray(u_h, dtype=np.float64)
-        if u.shape != (self.K, 2):
-            raise ValueError(f"u_h: expected shape ({self.K}, 2) (m/s), got {u.shape}")
-        bad = np.flatnonzero(~np.isfinite(u).all(axis=1))
-        if len(bad):
-            i = int(bad[0])
+        """Send u_h (K, 2) m/s for one tick; return each variant's sample of the tick
+        applied, rows (K, layout.width) (written into ``out`` when given), row i as
+        ``Simulation(scenarios[i]).step(u_h[i])`` gives it.
+
+        Raises ValueError naming the first variant whose command is not finite, before
+        anything moves.
+        """
+        kk, n, h, rl = self.K, self.n, self.dt, self.layout
+        u_in = np.asarray(u_h, dtype=np.float64)
+        if u_in.shape != (kk, 2):
+            raise ValueError(f"u_h: expected shape ({kk}, 2) (m/s), got {u_in.shape}")
+        ok = np.isfinite(u_in).all(axis=1)
+        if not ok.all():
+            i = int(np.flatnonzero(~ok)[0])
             raise ValueError(
-                f"u_h of variant {i} must be two finite numbers (m/s), got {u[i].tolist()}"
+                f"u_h of variant {i} must be two finite numbers (m/s), got {u_in[i].tolist()}"
             )
-        rows = np.empty((self.K, self.layout.width)) if out is None else out
-        for i, sim in enumerate(self._sims):
-            sim.step(u[i], rows[i])
+        sent, u, x, ch = self._sent, self._u, self._x, self.channel
+        np.copyto(sent, u_in.T)
+        np.copyto(u, sent)
+        for i, hl in self._humans:
+            link = hl.commands
+            if link is not None:
+                link.send(self.k, float(sent[0, i]), float(sent[1, i]))
+                link.receive(self.k)
+                u[:, i] = link.value
+        rows = rl.empty(kk) if out is None else out
+        rows[:, rl.t] = self.k * h
+        rows[:, rl.z] = self._z.T
+        rows[:, rl.u_h] = u.T
+        rows[:, rl.x] = x.reshape(4 * n, kk).T
+        m = self._m
+        rows[:, rl.S_ch] = ch.wave / m
+        rows[:, rl.W] = self._w
+        at_d, at_zs, at_sent, at_qr = self._extra
+        if at_d is not None:
+            rows[:, at_d] = ch.dissipated / m
+        if at_zs is not None:
+            rows[:, at_zs] = self._shown.T
+        if at_sent is not None:
+            rows[:, at_sent] = sent.T
+        if at_qr is not None:
+            rows[:, at_qr] = self._qr.T
+        flat = x.reshape(4 * n, kk)
+        sq = np.einsum("ek,ek->k", flat, flat)
+        sum_q = x[0].sum(axis=0)  # (2, K)
+        ch.couple()
+        qr = self._qr
+        qr_sq = qr[0] * qr[0] + qr[1] * qr[1]
+        cross = sum_q[0] * qr[0] + sum_q[1] * qr[1]
+        rows[:, rl.S_rob] = 0.5 * (sq - 2.0 * cross + n * qr_sq) / m
+        z = self._z
+        self._w += h * ((z[0] - qr[0]) * u[0] + (z[1] - qr[1]) * u[1])
+
+        mu, vel = ch.mu, self._vel
+        np.multiply(self._delta, u[None], out=vel)
+        np.add(mu[0], vel, out=vel)
+        if self._capped:
+            self._cap_speed(vel)
+        np.add(x[1], mu[1], out=x[1])
+        np.multiply(vel, h, out=self._tmp)
+        np.add(self._eta, self._tmp, out=self._eta)
+        np.subtract(self._eta, self._offsets, out=x[0])
+        np.multiply(self._acc_w, x[0], out=self._tmp)
+        self._tmp.sum(axis=0, out=z)
         self.k += 1
-        self._refresh()
+        if self._moving:
+            self._move_reference()
+        np.copyto(self._shown, z)
+        for i, hl in self._humans:
+            link = hl.display
+            if link is not None:
+                link.send(self.k, float(z[0, i]), float(z[1, i]))
+                link.receive(self.k)
+                self._shown[:, i] = link.value
         return rows
 
+    def _cap_speed(self, vel: FloatArray) -> None:
+        """Each robot's speed capped at its variant's ``robots.max_speed`` (``cap_rows``)."""
+        speed = np.sqrt(vel[:, 0] * vel[:, 0] + vel[:, 1] * vel[:, 1])  # (n, K)
+        over = speed > self._cap[None, :]
+        if over.any():
+            f = np.where(over, self._cap[None, :] / np.where(over, speed, 1.0), 1.0)
+            vel *= f[:, None, :]
+
+    def _move_reference(self) -> None:
+        """q_r of the new tick and its supply (``Simulation._move_reference``): W +=
+        (1/m) sum_i (|q_i - q_r[k+1]|^2 - |q_i - q_r[k]|^2) / 2 at the new state, and the
+        change of S_ch's offsets."""
+        i = self.k - self._qr_k0
+        if not 0 <= i < len(self._qr_block):
+            self._qr_k0, i = self.k, 0
+            self._qr_block = np.stack([mo.block(self.k, QR_BLOCK) for mo in self._motions], axis=-1)
+        new = self._qr_block[i]  # (2, K)
+        old = self._qr
+        s = self._x[0].sum(axis=0)
+        a_sq = new[0] * new[0] + new[1] * new[1]
+        b_sq = old[0] * old[0] + old[1] * old[1]
+        self._w += (
+            0.5 * (self.n * (a_sq - b_sq)) - ((new[0] - old[0]) * s[0] + (new[1] - old[1]) * s[1])
+        ) / self._m
+        self._qr = np.array(new)
+        self._w += self.channel.move_reference(self._qr) / self._m
+
+    # -- what the runs report ----------------------------------------------------------------
+
     def contacts(self) -> list[dict[str, object]]:
-        return [sim.contacts().as_dict() for sim in self._sims]
+        """Each variant's contact counts (``Contacts.as_dict``): none on the kinematic plant."""
+        return [Contacts.zeros(self.n, nob).as_dict() for nob in self._obstacles]
 
     def link_summaries(self) -> list[dict[str, Any] | None]:
-        return [sim.link_summary() for sim in self._sims]
+        """Each variant's ``Simulation.link_summary()``: None where the link layer is off."""
+        return [None if sh is None else sh.link_summary() for sh in self._shadows]

@@ -1,0 +1,370 @@
+"""The channel of K variants at once: ``server.channel.Channel``'s tick, the variants on the
+last (contiguous) axis of every array.
+
+A variant's channel is a linear map per tick (server/channel.py), but one dense R x R
+product per variant would cost far more than the few hundred flops a tick needs. So the map
+is applied through its structure: each half-edge's 2x2 blocks (``channel.edge_blocks``),
+one coefficient array of shape (H, 1, K) per block entry, times the state gathered by
+owner and the messages received, summed into the robots by one small incidence product.
+
+Arrays (K variants last, so that every operation runs along K):
+
+- the state ``x``: (2, n, 2, K): part (0 = q, 1 = xi), robot, column (x, y), variant;
+- messages: (2, H, 2, K): part, half-edge, column, variant; what half-edge h *receives*
+  (a wave, or a neighbour's delayed state), or what it *emits* (filed under its partner);
+- the delay lines: one ring of D slots (D the longest line of the batch), slot ``t % D``
+  read at tick t, so every variant's messages are read as one slice; a message emitted at
+  t on a line of d ticks is written to slot ``(t + d) % D``, so each variant and each
+  half-edge keeps its own line length (one write index per element, moved a slot a tick).
+
+Under the link layer a variant's messages come from and go to its own
+``server.receiver.Receiver`` (a per-variant Python call) instead of the ring; the
+arithmetic stays batched. Energies are before the paper's 1/m, as ``Channel``'s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.channel import edge_blocks
+from server.network import Network
+from server.receiver import Receiver
+from server.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+__all__ = ["BatchChannel", "VariantChannel"]
+
+
+@dataclass(frozen=True)
+class VariantChannel:
+    """One variant's channel as ``Channel._build`` makes it, by half-edge.
+
+    gx, gs, mx, ms : (H, 2, 2): p = gx x_own + gs incoming, emitted = mx x_own + ms incoming
+        (``edge_blocks``), the xi rows of gx and gs scaled by h as B's are.
+    ticks : (H,) int: the line of what half-edge h receives (0: the neighbour's state now).
+    c_dir : (H,): s_q per unit q_r of what half-edge h receives (``Channel._c_dir``).
+    history : (2, H, 2): what each line holds before t = 0 (``Channel._history_messages``).
+    energetic : whether the messages are waves with an energy (``scattering``).
+    """
+
+    gx: FloatArray
+    gs: FloatArray
+    mx: FloatArray
+    ms: FloatArray
+    ticks: IntArray
+    c_dir: FloatArray
+    history: FloatArray
+    energetic: bool
+
+    @classmethod
+    def of(cls, scenario: Scenario, net: Network, x0: FloatArray, linked: bool) -> VariantChannel:
+        """The channel of ``scenario`` (network ``net``, initial state ``x0`` (2n, 2));
+        ``linked``: its link layer is on (every edge has a line of at least one tick)."""
+        ch, dt, n, e = scenario.channel, scenario.sim.dt, net.n, net.n_edges
+        h = 2 * e
+        delays = np.array(scenario.per_edge(ch.delay), dtype=np.float64)
+        ticks = np.rint(delays / dt).astype(np.int64)
+        if ch.kind == "direct":
+            ticks[:] = 0
+        if linked:
+            ticks = np.maximum(ticks, 1)
+        ticks = np.concatenate([ticks, ticks])
+        line = ticks > 0
+        a2, b2 = np.concatenate([net.a, net.a]), np.concatenate([net.b, net.b])
+        side_i = np.arange(h) < e
+        gx = np.zeros((h, 2, 2))
+        gs, mx, ms = gx.copy(), gx.copy(), gx.copy()
+        for si in (True, False):
+            for dl in (True, False):
+                sel = (side_i == si) & (line == dl)
+                if sel.any():
+                    gx[sel], gs[sel], mx[sel], ms[sel] = edge_blocks(
+                        ch.kind, a2[sel], b2[sel], ch.sigma, si, dl
+                    )
+        scale = np.array([1.0, dt])[None, :, None]  # q rows give mu^q, xi rows h mu^xi
+        energetic = ch.kind == "scattering" and bool(line.any())
+        c_dir = np.zeros(h)
+        history = np.zeros((2, h, 2))
+        partner = net.partner
+        if energetic:
+            sign = np.where(side_i[partner], 1.0, -1.0) * line
+            c_dir = sign * math.sqrt(ch.sigma / 2)
+        if ch.history == "steady" and bool(line.any()):
+            emitter = net.owner[partner]
+            x_em = np.stack([x0[emitter], x0[n + emitter]])
+            if ch.kind == "scattering":
+                sign3 = np.where(partner < e, 1.0, -1.0)[None, :, None]
+                x_em = sign3 * ch.sigma * x_em / math.sqrt(2 * ch.sigma)
+            history = x_em * line[None, :, None]
+        return cls(gx * scale, gs * scale, mx, ms, ticks, c_dir, history, energetic)
+
+
+def _stack(values: Sequence[FloatArray]) -> FloatArray:
+    """Per-variant arrays of shape (H, ...) as one array (..., H, 1, K): variants last."""
+    a = np.stack(values, axis=-1)  # (H, 2, 2, K)
+    return np.ascontiguousarray(np.moveaxis(a, 0, -2))[..., :, None, :]  # (2, 2, H, 1, K)
+
+
+class BatchChannel:
+    """The channels of K variants that share a graph, stepped by ``couple``.
+
+    Parameters
+    ----------
+    network : Network
+        The graph of the batch (its edges; each variant's gains are in ``variants``).
+    variants : K VariantChannel
+    x : array (2, n, 2, K)
+        The state, which the caller updates in place between ticks.
+    dt : float
+    receivers : K Receivers or None
+        Each variant's link layer (its own ``Receiver``), None where it is off.
+
+    Attributes
+    ----------
+    mu : (2, n, 2, K): after ``couple``, mu^q (m/s) and h mu^xi of each robot.
+    wave : (K,): S_ch before 1/m (``Channel.wave_energy``).
+    """
+
+    def __init__(
+        self,
+        network: Network,
+        variants: Sequence[VariantChannel],
+        x: FloatArray,
+        q_r: FloatArray,
+        dt: float,
+        receivers: Sequence[Receiver | None],
+    ) -> None:
+        n, e, kk = network.n, network.n_edges, len(variants)
+        h = 2 * e
+        self._h, self._k_count, self.dt = h, kk, float(dt)
+        self.x = x
+        self._owner = network.owner
+        self._other = network.other
+        self._partner = network.partner
+        own = np.zeros((n, h))
+        own[network.owner, np.arange(h)] = 1.0
+        self._own = own
+        # The gx blocks summed per robot: sum_h gx_h x_owner(h) = (sum over i's h) x_i.
+        gx = _stack([v.gx for v in variants])  # (2, 2, H, 1, K)
+        self._gxr = np.einsum("ih,rjhck->rjick", own, gx)  # (2, 2, n, 1, K)
+        self._gs = _stack([v.gs for v in variants])
+        self._mx = _stack([v.mx for v in variants])
+        self._ms = _stack([v.ms for v in variants])
+        self._p_terms = _terms(self._gs)
+        self._gxr_terms = _terms(self._gxr)
+        # mx acts on x_own (inputs 0, 1), ms on what was received (inputs 2, 3).
+        mx_t, ms_t = _terms(self._mx), _terms(self._ms)
+        self._m_terms = [mx_t[r] + [(2 + j, c) for j, c in ms_t[r]] for r in range(2)]
+        linked = np.array([rx is not None for rx in receivers])
+        self._receivers = [(k, rx) for k, rx in enumerate(receivers) if rx is not None]
+        ticks = np.stack([v.ticks for v in variants], axis=-1)  # (H, K)
+        ticks = np.where(linked[None, :], 0, ticks)  # linked variants do not use the ring
+        self._depth = depth = int(ticks.max()) if ticks.size else 0
+        line = ticks > 0
+        # Rows that read the neighbour's state now: no line, not under the link layer.
+        direct = ~line & ~linked[None, :]
+        self._direct = direct[None, :, None, :] if bool(direct.any()) else None
+        shape = (2, h, 2, kk)
+        self._xo = np.zeros(shape)
+        self._xother = np.zeros(shape)
+        self.inc = np.zeros(shape)
+        self.msg = np.zeros(shape)
+        self._p = np.zeros(shape)
+        self._t0 = np.zeros((h, 2, kk))
+        self._t1 = np.zeros((h, 2, kk))
+        self._r0 = np.zeros((n, 2, kk))
+        self._r1 = np.zeros((n, 2, kk))
+        self.mu = np.zeros((2, n, 2, kk))
+        self._k = 0
+        # The ring, every slot filled with the history (a line of d ticks reads slots
+        # 0 .. d - 1 before anything it was sent arrives).
+        hist = np.stack([v.history for v in variants], axis=-1)  # (2, H, 2, K)
+        size = hist.size
+        self._ring = np.empty((max(depth, 1), *shape))
+        self._ring[:] = hist[None]
+        self._ring_flat = self._ring.reshape(-1)
+        # Where each emitted element goes: element (c, h, a, k) is received by partner[h]
+        # on a line of d = ticks[partner[h], k] ticks, slot (t + d) % D.
+        d_emit = ticks[self._partner]  # (H, K), by emitting half-edge
+        dest = np.arange(size).reshape(shape)[:, self._partner]  # receiving element
+        d_el = np.broadcast_to(d_emit[None, :, None, :], shape)
+        self._span = max(depth, 1) * size
+        self._widx = (dest + (d_el % max(depth, 1)) * size).reshape(-1).astype(np.int64)
+        self._wmask = np.zeros(size, dtype=np.bool_)
+        self._slot_size = size
+        self._uniform = bool(depth and (ticks == depth).all())
+        # Energy: weights of what each element carries (rows with a line of a
+        # scattering variant off the link layer), by receiving row and by emitting row.
+        energetic = np.array([v.energetic for v in variants]) & ~linked
+        self._energetic = bool(energetic.any())
+        c_dir = np.stack([v.c_dir for v in variants], axis=-1) * energetic[None, :]  # (H, K)
+        c_dir = np.where(line, c_dir, 0.0)
+        weight = (line & energetic[None, :]).astype(np.float64)
+        self._w_all = bool((weight == 1.0).all())
+        self._w_recv = _flat(weight, shape)
+        self._w_emit = _flat(weight[self._partner], shape)
+        self._c_recv = c_dir[:, None, :]  # (H, 1, K)
+        self._c_emit = c_dir[self._partner][:, None, :]
+        #: sum_r d_r |c_dir,r|^2 per variant: the offsets' own energy per unit |q_r|^2.
+        self._c_weight = (ticks * c_dir**2).sum(axis=0)
+        self.q_r = np.array(q_r, dtype=np.float64)  # (2, K)
+        # S_ch, and G = sum over waves in flight of c_dir * (q part), (2, K).
+        seg = hist[0] - c_dir[:, None, :] * self.q_r[None, :, :]
+        flight = (ticks[:, None, :] * (seg * seg)).sum(axis=(0, 1)) + (
+            ticks[:, None, :] * hist[1] ** 2
+        ).sum(axis=(0, 1))
+        self.wave = np.where(energetic, 0.5 * self.dt * flight, 0.0)
+        self._g = (ticks[:, None, :] * c_dir[:, None, :] * hist[0]).sum(axis=0)
+        for k, rx in self._receivers:
+            self.wave[k] = rx.stored
+        self._buf_in = np.zeros((2 * h, 2))
+
+    @property
+    def dissipated(self) -> FloatArray:
+        """D per variant (before 1/m): 0 off the link layer."""
+        out = np.zeros(self._k_count)
+        for k, rx in self._receivers:
+            out[k] = rx.dissipated
+        return out
+
+    def couple(self) -> None:
+        """One tick of every variant's channel at the state ``x`` (mu into ``mu``)."""
+        x, inc, msg, h = self.x, self.inc, self.msg, self._h
+        np.take(x, self._owner, axis=1, out=self._xo)
+        depth = self._depth
+        if depth:
+            slot = self._k % depth
+            np.copyto(inc, self._ring[slot])
+        if self._direct is not None:
+            np.take(x, self._other, axis=1, out=self._xother)
+            np.copyto(inc, self._xother, where=self._direct)
+        for k, rx in self._receivers:
+            rx.receive_rows(self._buf_in)
+            inc[..., k] = self._buf_in.reshape(2, h, 2)
+        # p by half-edge from what arrived, summed into the robots; then gx x per robot.
+        p, t0, mu = self._p, self._t0, self.mu
+        for r in range(2):
+            _apply(self._p_terms[r], (inc[0], inc[1]), p[r], t0)
+        np.matmul(self._own, p.reshape(2, h, -1), out=mu.reshape(2, mu.shape[1], -1))
+        for r in range(2):
+            _accumulate(self._gxr_terms[r], (x[0], x[1]), mu[r], self._r0)
+        # What each half-edge emits (mx x_own + ms incoming).
+        xo = self._xo
+        for r in range(2):
+            _apply(self._m_terms[r], (xo[0], xo[1], inc[0], inc[1]), msg[r], t0)
+        if self._energetic:
+            self._count_energy()
+        if depth:
+            if self._uniform:
+                np.take(msg, self._partner, axis=1, out=self._ring[slot])
+            else:
+                self._ring_flat.put(self._widx, msg)
+                self._widx += self._slot_size
+                np.greater_equal(self._widx, self._span, out=self._wmask)
+                np.subtract(self._widx, self._span, out=self._widx, where=self._wmask)
+        for k, rx in self._receivers:
+            rx.send_rows(msg[..., k][:, self._partner].reshape(2 * h, 2))
+            self.wave[k] = rx.stored
+        self._k += 1
+
+    def _count_energy(self) -> None:
+        """S_ch += (h/2) (|emitted - c|^2 - |received - c|^2) over the lines, and the sum
+        G of the waves in flight against c_dir (for ``move_reference``)."""
+        msg, inc, t0 = self.msg, self.inc, self._t0
+        flat_m, flat_i = msg.reshape(-1, self._k_count), inc.reshape(-1, self._k_count)
+        if self._w_all:
+            e_in = np.einsum("ek,ek->k", flat_m, flat_m)
+            e_out = np.einsum("ek,ek->k", flat_i, flat_i)
+        else:
+            e_in = np.einsum("ek,ek,ek->k", flat_m, flat_m, self._w_emit)
+            e_out = np.einsum("ek,ek,ek->k", flat_i, flat_i, self._w_recv)
+        np.multiply(self._c_emit, msg[0], out=t0)
+        dg = t0.sum(axis=0)
+        np.multiply(self._c_recv, inc[0], out=t0)
+        dg -= t0.sum(axis=0)
+        cross = dg[0] * self.q_r[0] + dg[1] * self.q_r[1]
+        self.wave += 0.5 * self.dt * (e_in - e_out - 2.0 * cross)
+        self._g += dg
+
+    def move_reference(self, q_r: FloatArray) -> FloatArray:
+        """Measure S_ch against new references q_r (2, K) from now on
+        (``Channel.move_reference`` per variant); returns each variant's change of S_ch
+        (before 1/m), 0 under the link layer and without waves."""
+        old = self.q_r
+        dq = q_r - old
+        cross = self._g[0] * dq[0] + self._g[1] * dq[1]
+        change = -2.0 * cross + self._c_weight * (
+            q_r[0] * q_r[0] + q_r[1] * q_r[1] - old[0] * old[0] - old[1] * old[1]
+        )
+        delta: FloatArray = 0.5 * self.dt * change
+        self.wave += delta
+        self.q_r = np.array(q_r, dtype=np.float64)
+        return delta
+
+
+def _flat(weights: FloatArray, shape: tuple[int, ...]) -> FloatArray:
+    """Weights by (half-edge, variant), shape (H, K), spread over the message elements
+    (2, H, 2, K) and flattened to (2 * H * 2, K)."""
+    out = np.broadcast_to(weights[None, :, None, :], shape)
+    return np.ascontiguousarray(out).reshape(-1, shape[-1])
+
+
+Term = tuple[int, FloatArray | None]
+
+
+def _terms(blocks: FloatArray) -> list[list[Term]]:
+    """For each output row r of 2x2 blocks (2, 2, ..., K), the inputs j it takes with
+    their coefficients: None for a coefficient of 1 everywhere, no term for 0."""
+    out: list[list[Term]] = []
+    for r in range(2):
+        row: list[Term] = []
+        for j in range(2):
+            c = np.ascontiguousarray(blocks[r, j])
+            if not c.any():
+                continue
+            row.append((j, None if bool((c == 1.0).all()) else c))
+        out.append(row)
+    return out
+
+
+def _apply(
+    terms: list[Term], inputs: tuple[FloatArray, ...], out: FloatArray, tmp: FloatArray
+) -> None:
+    """out = sum of coefficient * input over ``terms`` (input index j into ``inputs``)."""
+    if not terms:
+        out[...] = 0.0
+        return
+    first = True
+    for j, c in terms:
+        src = inputs[j]
+        if first:
+            if c is None:
+                np.copyto(out, src)
+            else:
+                np.multiply(c, src, out=out)
+            first = False
+        elif c is None:
+            np.add(out, src, out=out)
+        else:
+            np.multiply(c, src, out=tmp)
+            np.add(out, tmp, out=out)
+
+
+def _accumulate(
+    terms: list[Term], inputs: tuple[FloatArray, ...], out: FloatArray, tmp: FloatArray
+) -> None:
+    """out += sum of coefficient * input over ``terms``."""
+    for j, c in terms:
+        if c is None:
+            np.add(out, inputs[j], out=out)
+        else:
+            np.multiply(c, inputs[j], out=tmp)
+            np.add(out, tmp, out=out)
