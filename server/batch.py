@@ -32,6 +32,11 @@ from server.rows import RowLayout
 from server.scenario import Scenario
 from server.simulation import QR_BLOCK, Simulation
 
+try:  # numpy's einsum without its Python wrapper (called every tick)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - another numpy layout
+    _einsum = np.einsum
+
 FloatArray = NDArray[np.float64]
 
 __all__ = ["BatchRefused", "BatchSimulation", "batch_key", "refusal"]
@@ -142,20 +147,25 @@ class BatchSimulation:
         self.channel = BatchChannel(nets[0], variants, x, self._qr, dt, receivers)
         self._w = np.zeros(kk)
         self._z = np.einsum("ick->ck", self._acc_w * x[0])
-        self._shown = self._z.copy()
-        self._sent = np.zeros((2, kk))
-        self._u = np.zeros((2, kk))
         self._vel = np.zeros((n, 2, kk))
-        self._tmp = np.zeros((n, 2, kk))
-        self._humans = [
-            (i, hl)
+        self._tmp2 = np.zeros((2, kk))
+        self._half_m = 0.5 / self._m
+        self._qr_sq = self._qr[0] * self._qr[0] + self._qr[1] * self._qr[1]
+        humans = [
+            HumanLinks.of(s, 0, self._z[:, i].copy(), np.zeros(2))
             for i, s in enumerate(self.scenarios)
-            if (hl := HumanLinks.of(s, 0, self._z[:, i].copy(), np.zeros(2))) is not None
         ]
+        self._commands = [(i, hl.commands) for i, hl in enumerate(humans) if hl and hl.commands]
+        self._displays = [(i, hl.display) for i, hl in enumerate(humans) if hl and hl.display]
         self._obstacles = [len(s.obstacles) for s in self.scenarios]
         self.s0: FloatArray = self._robot_storage() + self.channel.wave / self._m
         rl = self.layout
-        self._extra = (rl.D, rl.zshown, rl.uhsent, rl.qr)
+        # The rows by column, (width, K).
+        self._cols = np.zeros((rl.width, kk))
+        self._cols[rl.z] = self._z
+        if rl.qr is not None:
+            self._cols[rl.qr] = self._qr
+        self._shown = self._z.copy() if self._displays else self._cols[rl.z]
 
     # -- views -------------------------------------------------------------------------------
 
@@ -213,64 +223,72 @@ class BatchSimulation:
             raise ValueError(
                 f"u_h of variant {i} must be two finite numbers (m/s), got {u_in[i].tolist()}"
             )
-        sent, u, x, ch = self._sent, self._u, self._x, self.channel
-        np.copyto(sent, u_in.T)
-        np.copyto(u, sent)
-        for i, hl in self._humans:
-            link = hl.commands
-            if link is not None:
-                link.send(self.k, float(sent[0, i]), float(sent[1, i]))
+        x, ch, cols = self._x, self.channel, self._cols
+        u = cols[rl.u_h]
+        np.copyto(u, u_in.T)
+        if rl.uhsent is not None:
+            np.copyto(cols[rl.uhsent], u)  # as sent, before the command link
+        if self._commands:
+            for i, link in self._commands:
+                link.send(self.k, float(u[0, i]), float(u[1, i]))
                 link.receive(self.k)
                 u[:, i] = link.value
-        rows = rl.empty(kk) if out is None else out
-        rows[:, rl.t] = self.k * h
-        rows[:, rl.z] = self._z.T
-        rows[:, rl.u_h] = u.T
-        rows[:, rl.x] = x.reshape(4 * n, kk).T
+        # The row of this tick, assembled by column (one contiguous row of K per column)
+        # and handed out transposed at the end.
+        cols[rl.t] = self.k * h
+        np.copyto(cols[rl.x], x.reshape(4 * n, kk))
         m = self._m
-        rows[:, rl.S_ch] = ch.wave / m
-        rows[:, rl.W] = self._w
-        at_d, at_zs, at_sent, at_qr = self._extra
-        if at_d is not None:
-            rows[:, at_d] = ch.dissipated / m
-        if at_zs is not None:
-            rows[:, at_zs] = self._shown.T
-        if at_sent is not None:
-            rows[:, at_sent] = sent.T
-        if at_qr is not None:
-            rows[:, at_qr] = self._qr.T
-        flat = x.reshape(4 * n, kk)
-        sq = np.einsum("ek,ek->k", flat, flat)
+        np.divide(ch.wave, m, out=cols[rl.S_ch])
+        np.copyto(cols[rl.W], self._w)
+        if rl.D is not None:
+            np.divide(ch.dissipated, m, out=cols[rl.D])
+        if rl.zshown is not None:
+            np.copyto(cols[rl.zshown], self._shown)
+        z, qr = cols[rl.z], self._qr  # z of this tick, before the step
+        flat = cols[rl.x]
+        srob = cols[rl.S_rob]
+        _einsum("ek,ek->k", flat, flat, out=srob)
         sum_q = x[0].sum(axis=0)  # (2, K)
         ch.couple()
-        qr = self._qr
-        qr_sq = qr[0] * qr[0] + qr[1] * qr[1]
-        cross = sum_q[0] * qr[0] + sum_q[1] * qr[1]
-        rows[:, rl.S_rob] = 0.5 * (sq - 2.0 * cross + n * qr_sq) / m
-        z = self._z
-        self._w += h * ((z[0] - qr[0]) * u[0] + (z[1] - qr[1]) * u[1])
+        # S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2 m), as Simulation.step has it.
+        tmp2 = self._tmp2
+        np.multiply(sum_q, qr, out=tmp2)
+        srob -= 2.0 * (tmp2[0] + tmp2[1])
+        srob += n * self._qr_sq
+        srob *= self._half_m
+        # W += h (z - q_r) . u_h
+        np.subtract(z, qr, out=tmp2)
+        tmp2 *= u
+        tmp2 *= h
+        self._w += tmp2[0]
+        self._w += tmp2[1]
 
         mu, vel = ch.mu, self._vel
-        np.multiply(self._delta, u[None], out=vel)
+        np.multiply(self._delta, u, out=vel)
         np.add(mu[0], vel, out=vel)
         if self._capped:
             self._cap_speed(vel)
         np.add(x[1], mu[1], out=x[1])
-        np.multiply(vel, h, out=self._tmp)
-        np.add(self._eta, self._tmp, out=self._eta)
+        vel *= h
+        self._eta += vel
         np.subtract(self._eta, self._offsets, out=x[0])
-        np.multiply(self._acc_w, x[0], out=self._tmp)
-        self._tmp.sum(axis=0, out=z)
+        np.multiply(self._acc_w, x[0], out=vel)
+        z_new = self._z
+        vel.sum(axis=0, out=z_new)
         self.k += 1
         if self._moving:
             self._move_reference()
-        np.copyto(self._shown, z)
-        for i, hl in self._humans:
-            link = hl.display
-            if link is not None:
-                link.send(self.k, float(z[0, i]), float(z[1, i]))
+        if self._displays:
+            np.copyto(self._shown, z_new)
+            for i, link in self._displays:
+                link.send(self.k, float(z_new[0, i]), float(z_new[1, i]))
                 link.receive(self.k)
                 self._shown[:, i] = link.value
+        rows = rl.empty(kk) if out is None else out
+        np.copyto(rows, cols.T)
+        np.copyto(cols[rl.z], z_new)  # the next row's z
+        if rl.qr is not None:
+            np.copyto(cols[rl.qr], self._qr)
         return rows
 
     def _cap_speed(self, vel: FloatArray) -> None:
@@ -298,6 +316,7 @@ class BatchSimulation:
             0.5 * (self.n * (a_sq - b_sq)) - ((new[0] - old[0]) * s[0] + (new[1] - old[1]) * s[1])
         ) / self._m
         self._qr = np.array(new)
+        self._qr_sq = a_sq
         self._w += self.channel.move_reference(self._qr) / self._m
 
     # -- what the runs report ----------------------------------------------------------------

@@ -31,6 +31,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+try:  # numpy's einsum without its Python wrapper (called a few times a tick)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - another numpy layout
+    _einsum = np.einsum
+
 from server.channel import edge_blocks
 from server.network import Network
 from server.receiver import Receiver
@@ -184,23 +189,20 @@ class BatchChannel:
         self._r1 = np.zeros((n, 2, kk))
         self.mu = np.zeros((2, n, 2, kk))
         self._k = 0
-        # The ring, every slot filled with the history (a line of d ticks reads slots
-        # 0 .. d - 1 before anything it was sent arrives).
         hist = np.stack([v.history for v in variants], axis=-1)  # (2, H, 2, K)
-        size = hist.size
-        self._ring = np.empty((max(depth, 1), *shape))
-        self._ring[:] = hist[None]
-        self._ring_flat = self._ring.reshape(-1)
-        # Where each emitted element goes: element (c, h, a, k) is received by partner[h]
-        # on a line of d = ticks[partner[h], k] ticks, slot (t + d) % D.
-        d_emit = ticks[self._partner]  # (H, K), by emitting half-edge
-        dest = np.arange(size).reshape(shape)[:, self._partner]  # receiving element
-        d_el = np.broadcast_to(d_emit[None, :, None, :], shape)
-        self._span = max(depth, 1) * size
-        self._widx = (dest + (d_el % max(depth, 1)) * size).reshape(-1).astype(np.int64)
-        self._wmask = np.zeros(size, dtype=np.bool_)
-        self._slot_size = size
-        self._uniform = bool(depth and (ticks == depth).all())
+        # Each element's line length, by receiving element (0: no line; a linked variant
+        # reads its receiver instead).
+        d_el = np.broadcast_to(ticks[None, :, None, :], shape).reshape(-1)
+        self._lines = Lines(d_el, hist.reshape(-1), shape) if depth else None
+        # Read the messages in place from the ring's slot: one length for every line,
+        # and nothing else fills them.
+        self._in_place = bool(
+            self._lines is not None
+            and self._lines.uniform
+            and self._direct is None
+            and not self._receivers
+        )
+        self._recv = np.zeros(shape)  # what was emitted, filed under the receiving row
         # Energy: weights of what each element carries (rows with a line of a
         # scattering variant off the link layer), by receiving row and by emitting row.
         energetic = np.array([v.energetic for v in variants]) & ~linked
@@ -211,8 +213,9 @@ class BatchChannel:
         self._w_all = bool((weight == 1.0).all())
         self._w_recv = _flat(weight, shape)
         self._w_emit = _flat(weight[self._partner], shape)
-        self._c_recv = c_dir[:, None, :]  # (H, 1, K)
-        self._c_emit = c_dir[self._partner][:, None, :]
+        self._c_recv = np.ascontiguousarray(c_dir)  # (H, K)
+        self._c_emit = np.ascontiguousarray(c_dir[self._partner])
+        self._half_dt = 0.5 * self.dt
         #: sum_r d_r |c_dir,r|^2 per variant: the offsets' own energy per unit |q_r|^2.
         self._c_weight = (ticks * c_dir**2).sum(axis=0)
         self.q_r = np.array(q_r, dtype=np.float64)  # (2, K)
@@ -237,12 +240,16 @@ class BatchChannel:
 
     def couple(self) -> None:
         """One tick of every variant's channel at the state ``x`` (mu into ``mu``)."""
-        x, inc, msg, h = self.x, self.inc, self.msg, self._h
+        x, msg, h = self.x, self.msg, self._h
         np.take(x, self._owner, axis=1, out=self._xo)
-        depth = self._depth
-        if depth:
-            slot = self._k % depth
-            np.copyto(inc, self._ring[slot])
+        lines = self._lines
+        if self._in_place:
+            assert lines is not None
+            inc = lines.slot()
+        else:
+            inc = self.inc
+            if lines is not None:
+                lines.read(inc.reshape(-1))
         if self._direct is not None:
             np.take(x, self._other, axis=1, out=self._xother)
             np.copyto(inc, self._xother, where=self._direct)
@@ -261,37 +268,37 @@ class BatchChannel:
         for r in range(2):
             _apply(self._m_terms[r], (xo[0], xo[1], inc[0], inc[1]), msg[r], t0)
         if self._energetic:
-            self._count_energy()
-        if depth:
-            if self._uniform:
-                np.take(msg, self._partner, axis=1, out=self._ring[slot])
-            else:
-                self._ring_flat.put(self._widx, msg)
-                self._widx += self._slot_size
-                np.greater_equal(self._widx, self._span, out=self._wmask)
-                np.subtract(self._widx, self._span, out=self._widx, where=self._wmask)
+            self._count_energy(inc)
+        if self._in_place:
+            assert lines is not None
+            np.take(msg, self._partner, axis=1, out=inc)  # the slot just read
+            lines.advance()
+        elif lines is not None:
+            np.take(msg, self._partner, axis=1, out=self._recv)
+            lines.write(self._recv.reshape(-1))
         for k, rx in self._receivers:
             rx.send_rows(msg[..., k][:, self._partner].reshape(2 * h, 2))
             self.wave[k] = rx.stored
         self._k += 1
 
-    def _count_energy(self) -> None:
-        """S_ch += (h/2) (|emitted - c|^2 - |received - c|^2) over the lines, and the sum
-        G of the waves in flight against c_dir (for ``move_reference``)."""
-        msg, inc, t0 = self.msg, self.inc, self._t0
-        flat_m, flat_i = msg.reshape(-1, self._k_count), inc.reshape(-1, self._k_count)
+    def _count_energy(self, inc: FloatArray) -> None:
+        """S_ch += (h/2) (|emitted - c|^2 - |received - c|^2) over the lines, with
+        c = c_dir q_r, and G, the sum of the waves in flight against c_dir (for
+        ``move_reference``), += emitted - received."""
+        msg, kk = self.msg, self._k_count
+        flat_m, flat_i = msg.reshape(-1, kk), inc.reshape(-1, kk)
         if self._w_all:
-            e_in = np.einsum("ek,ek->k", flat_m, flat_m)
-            e_out = np.einsum("ek,ek->k", flat_i, flat_i)
+            e = _einsum("ek,ek->k", flat_m, flat_m)
+            e -= _einsum("ek,ek->k", flat_i, flat_i)
         else:
-            e_in = np.einsum("ek,ek,ek->k", flat_m, flat_m, self._w_emit)
-            e_out = np.einsum("ek,ek,ek->k", flat_i, flat_i, self._w_recv)
-        np.multiply(self._c_emit, msg[0], out=t0)
-        dg = t0.sum(axis=0)
-        np.multiply(self._c_recv, inc[0], out=t0)
-        dg -= t0.sum(axis=0)
-        cross = dg[0] * self.q_r[0] + dg[1] * self.q_r[1]
-        self.wave += 0.5 * self.dt * (e_in - e_out - 2.0 * cross)
+            e = _einsum("ek,ek,ek->k", flat_m, flat_m, self._w_emit)
+            e -= _einsum("ek,ek,ek->k", flat_i, flat_i, self._w_recv)
+        dg = _einsum("hk,hck->ck", self._c_emit, msg[0])
+        dg -= _einsum("hk,hck->ck", self._c_recv, inc[0])
+        q_r = self.q_r
+        e -= 2.0 * (dg[0] * q_r[0] + dg[1] * q_r[1])
+        e *= self._half_dt
+        self.wave += e
         self._g += dg
 
     def move_reference(self, q_r: FloatArray) -> FloatArray:
@@ -308,6 +315,83 @@ class BatchChannel:
         self.wave += delta
         self.q_r = np.array(q_r, dtype=np.float64)
         return delta
+
+
+class Lines:
+    """The delay lines of every message element: element e (of the flat (2, H, 2, K)
+    messages, by receiving row) has a line of d_e ticks, a ring of d_e slots read and
+    then rewritten at slot t % d_e, so each variant and row keeps its own length.
+
+    The elements of one length share one block of the store, slot-major, so that a tick
+    reads and writes each block's slot as one run of memory (one gather and one scatter
+    for the whole batch, each element's index moved a slot a tick). Elements without a
+    line (d = 0) get a line of one slot nobody reads. When every element has the same
+    length the store is a plain ring of slices.
+
+    Parameters
+    ----------
+    ticks : (S,) int: d_e.
+    history : (S,): what each line holds before t = 0 (every slot).
+    """
+
+    def __init__(self, ticks: IntArray, history: FloatArray, shape: tuple[int, ...]) -> None:
+        d = np.maximum(ticks, 1)
+        size = len(d)
+        self._t = 0
+        #: Whether every line has the same length (then ``slot`` and ``advance``).
+        self.uniform = bool((d == d[0]).all())
+        if self.uniform:
+            self._depth = int(d[0])
+            self._ring = np.empty((self._depth, *shape))
+            self._ring[:] = history.reshape(shape)[None]
+            return
+        values, group, count = np.unique(d, return_inverse=True, return_counts=True)
+        order = np.argsort(group, kind="stable")
+        rank = np.empty(size, dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(count)[:-1]])
+        rank[order] = np.arange(size) - np.repeat(starts, count)
+        block = values * count
+        offset = np.concatenate([[0], np.cumsum(block)[:-1]])
+        self._store = np.empty(int(block.sum()))
+        for g in range(len(values)):
+            members = order[starts[g] : starts[g] + count[g]]
+            lo, hi = int(offset[g]), int(offset[g] + block[g])
+            self._store[lo:hi].reshape(int(values[g]), int(count[g]))[:] = history[members]
+        self._idx = (offset[group] + rank).astype(np.int64)
+        self._step = count[group].astype(np.int64)
+        self._end = (offset + block)[group].astype(np.int64)
+        self._span = block[group].astype(np.int64)
+        self._wrap = np.zeros(size, dtype=np.bool_)
+
+    def slot(self) -> FloatArray:
+        """Uniform lines: the ring's slot of this tick, the messages sent D ticks ago
+        (a view, shape ``shape``), to be overwritten with this tick's (then ``advance``)."""
+        out: FloatArray = self._ring[self._t % self._depth]
+        return out
+
+    def advance(self) -> None:
+        """The next tick (after the slot was rewritten)."""
+        self._t += 1
+
+    def read(self, out: FloatArray) -> None:
+        """What every line gives at this tick (the message sent d_e ticks ago), into
+        ``out`` (S,)."""
+        if self.uniform:
+            np.copyto(out, self.slot().reshape(-1))
+        else:
+            self._store.take(self._idx, out=out, mode="clip")
+
+    def write(self, msgs: FloatArray) -> None:
+        """File this tick's messages (S,), by receiving element; then the next tick."""
+        if self.uniform:
+            np.copyto(self.slot().reshape(-1), msgs)
+        else:
+            idx = self._idx
+            self._store[idx] = msgs
+            np.add(idx, self._step, out=idx)
+            np.greater_equal(idx, self._end, out=self._wrap)
+            np.subtract(idx, self._span, out=idx, where=self._wrap)
+        self._t += 1
 
 
 def _flat(weights: FloatArray, shape: tuple[int, ...]) -> FloatArray:
