@@ -22,10 +22,14 @@ from server.problems import ScenarioError
 from server.scenario import Scenario
 from server.simulation import Simulation
 
-TOL = {"rtol": 1e-12, "atol": 1e-12}
 SOME = settings(max_examples=15, deadline=None, derandomize=True, database=None)
 FAMILIES = ("fixed", "steps", "multisine", "path", "links", "display", "commands")
 DT = 0.01
+
+
+def close(got: Any, want: Any, msg: str = "") -> None:
+    """Equal to 1e-12, relative and absolute (the batch's contract)."""
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12, err_msg=msg)
 
 
 def scenario(**over: Any) -> Scenario:
@@ -39,20 +43,20 @@ def compare(scenarios: list[Scenario], ticks: int, seed: int = 0, scale: float =
     batch = BatchSimulation(scenarios)
     sims = [Simulation(s) for s in scenarios]
     assert batch.layout == sims[0].layout
-    np.testing.assert_allclose(batch.s0, [s.s0 for s in sims], **TOL)
+    close(batch.s0, [s.s0 for s in sims])
     rng = np.random.default_rng(seed)
     out = batch.layout.empty(batch.K)
     for k in range(ticks):
         for i, sim in enumerate(sims):
-            np.testing.assert_allclose(batch.shown[i], sim.shown_view, **TOL)
-            np.testing.assert_allclose(batch.qr[i], sim.qr_view, **TOL)
+            close(batch.shown[i], sim.shown_view)
+            close(batch.qr[i], sim.qr_view)
         u = rng.normal(0.0, scale, (batch.K, 2))
         rows = batch.step(u, out)
         assert rows is out and batch.k == k + 1
         for i, sim in enumerate(sims):
-            np.testing.assert_allclose(rows[i], sim.step(u[i]).row, err_msg=f"tick {k}", **TOL)
-            np.testing.assert_allclose(batch.state[i], sim.state, **TOL)
-            np.testing.assert_allclose(batch.z[i], sim.z_view, **TOL)
+            close(rows[i], sim.step(u[i]).row, f"tick {k}")
+            close(batch.state[i], sim.state)
+            close(batch.z[i], sim.z_view)
     summaries = batch.link_summaries()
     for got, sim in zip(summaries, sims, strict=True):
         want = sim.link_summary()
@@ -63,7 +67,7 @@ def compare(scenarios: list[Scenario], ticks: int, seed: int = 0, scale: float =
                 assert {k: v for k, v in a.items() if k != "observer_min"} == {
                     k: v for k, v in b.items() if k != "observer_min"
                 }
-                np.testing.assert_allclose(a["observer_min"], b["observer_min"], **TOL)
+                close(a["observer_min"], b["observer_min"])
     assert batch.contacts() == [s.contacts().as_dict() for s in sims]
 
 
@@ -294,7 +298,7 @@ def test_a_non_finite_command_names_the_variant_and_moves_nothing() -> None:
         sim.step((0.01, 0.01))
     rows = batch.step(np.full((3, 2), 0.02))
     for i, sim in enumerate(sims):
-        np.testing.assert_allclose(rows[i], sim.step((0.02, 0.02)).row, **TOL)
+        close(rows[i], sim.step((0.02, 0.02)).row)
 
 
 def test_the_views_follow_the_steps() -> None:
