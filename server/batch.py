@@ -122,8 +122,9 @@ class BatchSimulation:
         self._eta = x[0] + self._offsets
         self._m = np.array([float(net.m) for net in nets])
         delta = np.stack([net.delta for net in nets], axis=-1)  # (n, K)
-        self._delta = delta[:, None, :]
-        self._acc_w = (delta / self._m)[:, None, :]
+        # Spread over the columns (a multiply of equal shapes is faster than a broadcast).
+        self._delta = np.repeat(delta[:, None, :], 2, axis=1)
+        self._acc_w = np.repeat((delta / self._m)[:, None, :], 2, axis=1)
         cap = [s.robots.max_speed for s in self.scenarios]
         self._cap = np.array([math.inf if c is None else c for c in cap])
         self._capped = any(c is not None for c in cap)
@@ -264,7 +265,7 @@ class BatchSimulation:
         self._w += tmp2[1]
 
         mu, vel = ch.mu, self._vel
-        np.multiply(self._delta, u, out=vel)
+        np.multiply(self._delta, u[None], out=vel)
         np.add(mu[0], vel, out=vel)
         if self._capped:
             self._cap_speed(vel)

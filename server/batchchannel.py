@@ -404,6 +404,11 @@ def _flat(weights: FloatArray, shape: tuple[int, ...]) -> FloatArray:
 Term = tuple[int, FloatArray | None]
 
 
+def _spread(c: FloatArray) -> tuple[int, ...]:
+    """The shape (rows, 2, K) of coefficients (rows, 1, K) spread over the columns."""
+    return (c.shape[0], 2, c.shape[2])
+
+
 def _terms(blocks: FloatArray) -> list[list[Term]]:
     """For each output row r of 2x2 blocks (2, 2, ..., K), the inputs j it takes with
     their coefficients: None for a coefficient of 1 everywhere, no term for 0."""
@@ -411,7 +416,9 @@ def _terms(blocks: FloatArray) -> list[list[Term]]:
     for r in range(2):
         row: list[Term] = []
         for j in range(2):
-            c = np.ascontiguousarray(blocks[r, j])
+            # Spread over the columns x, y: numpy multiplies two arrays of one shape about
+            # twice as fast as it broadcasts over a middle axis (docs/speed.md).
+            c = np.ascontiguousarray(np.broadcast_to(blocks[r, j], _spread(blocks[r, j])))
             if not c.any():
                 continue
             row.append((j, None if bool((c == 1.0).all()) else c))
