@@ -145,7 +145,26 @@ class BatchSimulation:
             VariantChannel.of(s, net, xi, links.active(s.channel))
             for s, net, xi in zip(self.scenarios, nets, x_each, strict=True)
         ]
-        self.channel = BatchChannel(nets[0], variants, x, self._qr, dt, receivers)
+        # The channel sees the variants sorted by their lines' lengths, so that lines of
+        # one length sit side by side in memory (docs/speed.md); the order is undone at
+        # its boundary (the state in, mu, S_ch, D and q_r's supply out).
+        order = sorted(range(kk), key=lambda i: variants[i].ticks.tolist())
+        self._perm: NDArray[np.int64] | None = None
+        self._inv = np.arange(kk)
+        x_ch = x
+        if order != list(range(kk)):
+            self._perm = np.array(order, dtype=np.int64)
+            self._inv = np.argsort(self._perm)
+            x_ch = np.take(x, self._perm, axis=3)
+            self._mu = np.zeros_like(x)
+        self.channel = BatchChannel(
+            nets[0],
+            [variants[i] for i in order],
+            x_ch,
+            self._qr[:, order],
+            dt,
+            [receivers[i] for i in order],
+        )
         self._w = np.zeros(kk)
         self._z = np.einsum("ick->ck", self._acc_w * x[0])
         self._vel = np.zeros((n, 2, kk))
@@ -159,7 +178,7 @@ class BatchSimulation:
         self._commands = [(i, hl.commands) for i, hl in enumerate(humans) if hl and hl.commands]
         self._displays = [(i, hl.display) for i, hl in enumerate(humans) if hl and hl.display]
         self._obstacles = [len(s.obstacles) for s in self.scenarios]
-        self.s0: FloatArray = self._robot_storage() + self.channel.wave / self._m
+        self.s0: FloatArray = self._robot_storage() + self._wave() / self._m
         rl = self.layout
         # The rows by column, (width, K).
         self._cols = np.zeros((rl.width, kk))
@@ -194,6 +213,11 @@ class BatchSimulation:
         """q_r of each variant at the current tick, shape (K, 2) (m): a view."""
         out: FloatArray = self._qr.T
         return out
+
+    def _wave(self) -> FloatArray:
+        """S_ch of each variant before 1/m, (K,), in the variants' order."""
+        wave = self.channel.wave
+        return wave if self._perm is None else wave[self._inv]
 
     def _robot_storage(self) -> FloatArray:
         """S_rob of each variant (K,), q_r at the current tick."""
@@ -239,10 +263,10 @@ class BatchSimulation:
         cols[rl.t] = self.k * h
         np.copyto(cols[rl.x], x.reshape(4 * n, kk))
         m = self._m
-        np.divide(ch.wave, m, out=cols[rl.S_ch])
+        np.divide(self._wave(), m, out=cols[rl.S_ch])
         np.copyto(cols[rl.W], self._w)
         if rl.D is not None:
-            np.divide(ch.dissipated, m, out=cols[rl.D])
+            np.divide(ch.dissipated[self._inv], m, out=cols[rl.D])
         if rl.zshown is not None:
             np.copyto(cols[rl.zshown], self._shown)
         z, qr = cols[rl.z], self._qr  # z of this tick, before the step
@@ -250,7 +274,15 @@ class BatchSimulation:
         srob = cols[rl.S_rob]
         _einsum("ek,ek->k", flat, flat, out=srob)
         sum_q = x[0].sum(axis=0)  # (2, K)
-        ch.couple()
+        perm = self._perm
+        if perm is None:
+            ch.couple()
+            mu = ch.mu
+        else:
+            np.take(x, perm, axis=3, out=ch.x)
+            ch.couple()
+            mu = self._mu
+            np.take(ch.mu, self._inv, axis=3, out=mu)
         # S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2 m), as Simulation.step has it.
         tmp2 = self._tmp2
         np.multiply(sum_q, qr, out=tmp2)
@@ -264,7 +296,7 @@ class BatchSimulation:
         self._w += tmp2[0]
         self._w += tmp2[1]
 
-        mu, vel = ch.mu, self._vel
+        vel = self._vel
         np.multiply(self._delta, u[None], out=vel)
         np.add(mu[0], vel, out=vel)
         if self._capped:
@@ -318,7 +350,11 @@ class BatchSimulation:
         ) / self._m
         self._qr = np.array(new)
         self._qr_sq = a_sq
-        self._w += self.channel.move_reference(self._qr) / self._m
+        if self._perm is None:
+            self._w += self.channel.move_reference(self._qr) / self._m
+        else:
+            supply = self.channel.move_reference(self._qr[:, self._perm])
+            self._w += supply[self._inv] / self._m
 
     # -- what the runs report ----------------------------------------------------------------
 

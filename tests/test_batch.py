@@ -222,12 +222,14 @@ def test_paper_delay_variants_over_many_ticks() -> None:
     scenarios = [
         scenario(graph={"a": a}, channel={"delay": d}) for a, d in [(0.2, 0.5), (2.0, 0.2)]
     ] + [scenario(channel={"delay": 0.5})]
+    assert BatchSimulation(scenarios)._perm is not None  # the channel sees them sorted
     compare(scenarios, ticks=130, scale=0.02)
 
 
 def test_one_delay_for_all_reads_the_ring_in_place() -> None:
     scenarios = [scenario(graph={"a": a}, channel={"delay": 0.05}) for a in (0.2, 1.0, 2.5)]
-    assert BatchSimulation(scenarios).channel._in_place
+    batch = BatchSimulation(scenarios)
+    assert batch.channel._in_place and batch._perm is None
     compare(scenarios, ticks=25)
 
 
