@@ -260,7 +260,8 @@ class BatchChannel:
         p, t0, mu = self._p, self._t0, self.mu
         for r in range(2):
             _apply(self._p_terms[r], (inc[0], inc[1]), p[r], t0)
-        np.matmul(self._own, p.reshape(2, h, -1), out=mu.reshape(2, mu.shape[1], -1))
+        cols = 2 * self._k_count
+        np.matmul(self._own, p.reshape(2, h, cols), out=mu.reshape(2, mu.shape[1], cols))
         for r in range(2):
             _accumulate(self._gxr_terms[r], (x[0], x[1]), mu[r], self._r0)
         # What each half-edge emits (mx x_own + ms incoming).

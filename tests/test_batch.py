@@ -226,6 +226,25 @@ def test_paper_delay_variants_over_many_ticks() -> None:
     compare(scenarios, ticks=130, scale=0.02)
 
 
+def test_robots_without_edges_and_a_single_edge() -> None:
+    one = {"count": 1, "accessible": [1]}
+    compare(
+        [
+            scenario(robots=one, channel={"delay": 0}),
+            scenario(robots={**one, "max_speed": 0.01}, channel={"delay": 0}),
+        ],
+        ticks=10,
+    )
+    two = {"count": 2, "accessible": [2]}
+    compare(
+        [
+            scenario(robots=two, channel={"delay": 0.03}),
+            scenario(robots={**two, "accessible": [1, 2]}, channel={"delay": 0.01}),
+        ],
+        ticks=10,
+    )
+
+
 def test_one_delay_for_all_reads_the_ring_in_place() -> None:
     scenarios = [scenario(graph={"a": a}, channel={"delay": 0.05}) for a in (0.2, 1.0, 2.5)]
     batch = BatchSimulation(scenarios)
