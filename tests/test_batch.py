@@ -10,6 +10,7 @@ ticks than the longest delay.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,7 @@ from hypothesis import strategies as st
 
 from server.batch import BatchRefused, BatchSimulation, batch_key, refusal
 from server.problems import ScenarioError
+from server.rows import RowLayout
 from server.scenario import Scenario
 from server.simulation import Simulation
 
@@ -258,7 +260,10 @@ def test_one_delay_for_all_reads_the_ring_in_place() -> None:
 def test_the_pymunk_plant_is_refused_naming_the_key() -> None:
     s = Scenario.parse({})
     why = refusal(s)
-    assert why is not None and "sim.plant = 'pymunk'" in why
+    assert why == (
+        "sim.plant = 'pymunk': the contact plant steps one variant at a time "
+        "(the batch core is kinematic only)"
+    )
     assert refusal(scenario()) is None
     with pytest.raises(BatchRefused, match=r"variant 1: sim\.plant = 'pymunk'"):
         BatchSimulation([scenario(), s])
@@ -270,9 +275,9 @@ def test_the_pymunk_plant_is_refused_naming_the_key() -> None:
         ({"robots": {"count": 4, "accessible": [1]}}, "robots.count"),
         ({"sim": {"plant": "kinematic", "dt": 0.02}}, "sim.dt"),
         ({"graph": {"edges": [[1, 2], [2, 3], [3, 4], [4, 5], [5, 6]]}}, "graph.edges"),
-        ({"reference": {"motion": "steps"}}, "extras"),
-        ({"channel": {"jitter": 0.01}}, "extras"),
-        ({"display": {"delay": 0.1}}, "extras"),
+        ({"reference": {"motion": "steps"}}, "the row layout's extras"),
+        ({"channel": {"jitter": 0.01}}, "the row layout's extras"),
+        ({"display": {"delay": 0.1}}, "the row layout's extras"),
     ],
 )
 def test_variants_that_differ_in_the_key_are_refused_naming_it(
@@ -280,8 +285,19 @@ def test_variants_that_differ_in_the_key_are_refused_naming_it(
 ) -> None:
     a, b = scenario(), scenario(**other)
     assert batch_key(a) != batch_key(b)
-    with pytest.raises(BatchRefused, match=rf"variant 1: .*{key}.* variant 0 has"):
+    with pytest.raises(BatchRefused) as err:
         BatchSimulation([a, b])
+    value: Callable[[Scenario], object] = {
+        "robots.count": lambda s: s.robots.count,
+        "sim.dt": lambda s: s.sim.dt,
+        "graph.edges": lambda s: tuple(s.edge_list()),
+        "the row layout's extras": lambda s: RowLayout.for_scenario(s).extras,
+    }[key]
+    want, got = value(a), value(b)
+    assert str(err.value) == (
+        f"variant 1: {key} = {got!r}, variant 0 has {want!r}: one batch shares the robot "
+        "count, sim.dt, the edges and the row layout"
+    )
 
 
 def test_equal_keys_for_variants_that_differ_elsewhere() -> None:
@@ -294,8 +310,9 @@ def test_equal_keys_for_variants_that_differ_elsewhere() -> None:
 
 
 def test_no_scenarios_is_refused() -> None:
-    with pytest.raises(BatchRefused, match="at least one scenario"):
+    with pytest.raises(BatchRefused) as err:
         BatchSimulation([])
+    assert str(err.value) == "scenarios: expected at least one scenario, got none"
 
 
 def test_a_non_finite_command_names_the_variant_and_moves_nothing() -> None:
@@ -306,13 +323,17 @@ def test_a_non_finite_command_names_the_variant_and_moves_nothing() -> None:
     for bad in (np.nan, np.inf):
         u = np.full((3, 2), 0.01)
         u[2, 1] = bad
-        with pytest.raises(ValueError, match=r"u_h of variant 2 must be two finite numbers"):
+        with pytest.raises(ValueError) as err:
             batch.step(u)
+        assert str(err.value) == (
+            f"u_h of variant 2 must be two finite numbers (m/s), got [0.01, {bad}]"
+        )
         assert batch.k == 1
         np.testing.assert_array_equal(batch.state, before)
         np.testing.assert_array_equal(batch._w, w_before)
-    with pytest.raises(ValueError, match=r"u_h: expected shape \(3, 2\)"):
+    with pytest.raises(ValueError) as err:
         batch.step(np.zeros((2, 2)))
+    assert str(err.value) == "u_h: expected shape (3, 2) (m/s), got (2, 2)"
     # and it goes on as the single runs do
     sims = [Simulation(s) for s in scenarios]
     for sim in sims:
