@@ -22,7 +22,7 @@ from server.batch import BatchRefused, BatchSimulation, batch_key, refusal
 from server.problems import ScenarioError
 from server.rows import RowLayout
 from server.scenario import Scenario
-from server.simulation import Simulation
+from server.simulation import QR_BLOCK, Simulation
 
 SOME = settings(max_examples=15, deadline=None, derandomize=True, database=None)
 FAMILIES = ("fixed", "steps", "multisine", "path", "links", "display", "commands")
@@ -245,6 +245,24 @@ def test_robots_without_edges_and_a_single_edge() -> None:
         ],
         ticks=10,
     )
+
+
+def test_a_moving_reference_past_its_first_block_of_ticks() -> None:
+    """q_r is read QR_BLOCK ticks at a time: the batch goes on across the block's end."""
+    two = {"count": 2, "accessible": [2]}
+    ref = {
+        "motion": "multisine",
+        "frequencies": [0.7, 3.0],
+        "amplitude": 0.1,
+        "position": [1.7, 1.2],
+    }
+    scenarios = [
+        scenario(
+            robots=two, reference=ref, channel={"delay": d}, sim={"plant": "kinematic", "seed": s}
+        )
+        for d, s in ((0.03, 1), (0.0, 2))
+    ]
+    compare(scenarios, ticks=QR_BLOCK + 30, scale=0.01)
 
 
 def test_one_delay_for_all_reads_the_ring_in_place() -> None:
