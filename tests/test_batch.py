@@ -192,30 +192,56 @@ def batch_of(draw: st.DrawFn, families: tuple[str, ...]) -> list[Scenario]:
         raise
 
 
-@SOME
-@given(batch_of(("fixed",)), st.integers(0, 1000))
-def test_variants_with_a_fixed_reference_equal_single_runs(
-    scenarios: list[Scenario], seed: int
-) -> None:
-    compare(scenarios, ticks=20, seed=seed)
+FAMILY_CASES: dict[str, list[dict[str, Any]]] = {
+    "fixed": [
+        {
+            "channel": {"kind": "delayed", "delay": [0, 0.03, 0.01, 0, 0.02, 0.01]},
+            "robots": {"max_speed": 0.02, "accessible": [1, 2]},
+        },
+        {
+            "channel": {"kind": "direct", "delay": 0},
+            "robots": {"offsets": [[0.15 * i - 0.4, -0.1 * i] for i in range(6)]},
+        },
+        {
+            "channel": {"history": "zero", "delay": 0.02, "sigma": 2.0},
+            "graph": {"a": [0.2, 1, 2, 0.5, 0.3, 3], "b": 0.7},
+        },
+    ],
+    "moving": [
+        {
+            "reference": {"motion": "steps", "interval": 0.05, "moves": 3},
+            "channel": {"delay": 0.02},
+        },
+        {
+            "reference": {
+                "motion": "path",
+                "points": [[1.0, 1.0], [2.0, 1.5]],
+                "times": [0.04, 0.1],
+            },
+            "channel": {"kind": "delayed", "delay": 0.01},
+        },
+        {
+            "reference": {"motion": "multisine", "frequencies": [0.7, 4.0], "amplitude": 0.1},
+            "channel": {"delay": [0.0, 0.01, 0.03, 0.02, 0.0, 0.01]},
+        },
+    ],
+    "links": [
+        {"channel": {"jitter": 0.01, "delay": 0.02, "policy": "passive-hold", "scaling": True}},
+        {"channel": {"loss": 0.2, "delay": 0.01, "tdpa": True, "policy": "hold"}},
+        {"channel": {"kind": "delayed", "send_every": 2, "delay": 0.02}},
+    ],
+    "human": [
+        {"display": {"delay": 0.03, "command_delay": 0.02}},
+        {"display": {"command_jitter": 0.01, "command_loss": 0.2}},
+    ],
+}
 
 
-@SOME
-@given(batch_of(("steps", "multisine", "path")), st.integers(0, 1000))
-def test_moving_references_equal_single_runs(scenarios: list[Scenario], seed: int) -> None:
-    compare(scenarios, ticks=60, seed=seed)
-
-
-@SOME
-@given(batch_of(("links",)), st.integers(0, 1000))
-def test_the_link_layer_equals_single_runs(scenarios: list[Scenario], seed: int) -> None:
-    compare(scenarios, ticks=40, seed=seed)
-
-
-@SOME
-@given(batch_of(("display", "commands")), st.integers(0, 1000))
-def test_the_human_links_equal_single_runs(scenarios: list[Scenario], seed: int) -> None:
-    compare(scenarios, ticks=30, seed=seed)
+@pytest.mark.parametrize("family", FAMILY_CASES)
+def test_each_family_equals_single_runs(family: str) -> None:
+    """One batch of each family, a few ticks past its longest line (the quick check; the
+    randomized ones are below)."""
+    compare([scenario(**c) for c in FAMILY_CASES[family]], ticks=16)
 
 
 def test_paper_delay_variants_over_many_ticks() -> None:
@@ -245,24 +271,6 @@ def test_robots_without_edges_and_a_single_edge() -> None:
         ],
         ticks=10,
     )
-
-
-def test_a_moving_reference_past_its_first_block_of_ticks() -> None:
-    """q_r is read QR_BLOCK ticks at a time: the batch goes on across the block's end."""
-    two = {"count": 2, "accessible": [2]}
-    ref = {
-        "motion": "multisine",
-        "frequencies": [0.7, 3.0],
-        "amplitude": 0.1,
-        "position": [1.7, 1.2],
-    }
-    scenarios = [
-        scenario(
-            robots=two, reference=ref, channel={"delay": d}, sim={"plant": "kinematic", "seed": s}
-        )
-        for d, s in ((0.03, 1), (0.0, 2))
-    ]
-    compare(scenarios, ticks=QR_BLOCK + 30, scale=0.01)
 
 
 def test_one_delay_for_all_reads_the_ring_in_place() -> None:
@@ -380,3 +388,50 @@ def test_contacts_are_zero_counts_of_each_variants_size() -> None:
     got = batch.contacts()
     assert got[0]["obstacle_events"] == [] and got[1]["obstacle_events"] == [0]
     assert got[0]["robot_events"] == [0] * 6 and got[1]["total_events"] == 0
+
+
+# -- randomized (hypothesis) and long runs, last: the quick checks above fail first ------
+
+
+@SOME
+@given(batch_of(("fixed",)), st.integers(0, 1000))
+def test_variants_with_a_fixed_reference_equal_single_runs(
+    scenarios: list[Scenario], seed: int
+) -> None:
+    compare(scenarios, ticks=20, seed=seed)
+
+
+@SOME
+@given(batch_of(("steps", "multisine", "path")), st.integers(0, 1000))
+def test_moving_references_equal_single_runs(scenarios: list[Scenario], seed: int) -> None:
+    compare(scenarios, ticks=60, seed=seed)
+
+
+@SOME
+@given(batch_of(("links",)), st.integers(0, 1000))
+def test_the_link_layer_equals_single_runs(scenarios: list[Scenario], seed: int) -> None:
+    compare(scenarios, ticks=40, seed=seed)
+
+
+@SOME
+@given(batch_of(("display", "commands")), st.integers(0, 1000))
+def test_the_human_links_equal_single_runs(scenarios: list[Scenario], seed: int) -> None:
+    compare(scenarios, ticks=30, seed=seed)
+
+
+def test_a_moving_reference_past_its_first_block_of_ticks() -> None:
+    """q_r is read QR_BLOCK ticks at a time: the batch goes on across the block's end."""
+    two = {"count": 2, "accessible": [2]}
+    ref = {
+        "motion": "multisine",
+        "frequencies": [0.7, 3.0],
+        "amplitude": 0.1,
+        "position": [1.7, 1.2],
+    }
+    scenarios = [
+        scenario(
+            robots=two, reference=ref, channel={"delay": d}, sim={"plant": "kinematic", "seed": s}
+        )
+        for d, s in ((0.03, 1), (0.0, 2))
+    ]
+    compare(scenarios, ticks=QR_BLOCK + 30, scale=0.01)
