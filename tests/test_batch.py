@@ -227,9 +227,29 @@ FAMILY_CASES: dict[str, list[dict[str, Any]]] = {
     ],
     "links": [
         {"channel": {"jitter": 0.01, "delay": 0.02, "policy": "passive-hold", "scaling": True}},
-        {"channel": {"loss": 0.2, "delay": 0.01, "tdpa": True, "policy": "hold"}},
+        {"channel": {"loss": 0.2, "delay": 0.0, "tdpa": True, "policy": "hold"}},
         {"channel": {"kind": "delayed", "send_every": 2, "delay": 0.02}},
     ],
+    # Lines of one length: the channel sees the variants in their own order.
+    "links, one delay": [
+        {"channel": {"jitter": 0.01, "delay": 0.02}},
+        {"channel": {"loss": 0.2, "delay": 0.02, "policy": "hold"}},
+    ],
+    "moving, one delay": [
+        {
+            "reference": {"motion": "steps", "interval": 0.05, "moves": 3},
+            "channel": {"delay": 0.02},
+        },
+        {
+            "reference": {
+                "motion": "path",
+                "points": [[1.0, 1.0], [2.0, 1.5]],
+                "times": [0.04, 0.1],
+            },
+            "channel": {"delay": 0.02, "sigma": 3.0},
+        },
+    ],
+    "one variant": [{"robots": {"max_speed": 0.01}, "channel": {"delay": 0.02}}],
     "human": [
         {"display": {"delay": 0.03, "command_delay": 0.02}},
         {"display": {"command_jitter": 0.01, "command_loss": 0.2}},
@@ -241,7 +261,10 @@ FAMILY_CASES: dict[str, list[dict[str, Any]]] = {
 def test_each_family_equals_single_runs(family: str) -> None:
     """One batch of each family, a few ticks past its longest line (the quick check; the
     randomized ones are below)."""
-    compare([scenario(**c) for c in FAMILY_CASES[family]], ticks=16)
+    scenarios = [scenario(**c) for c in FAMILY_CASES[family]]
+    one_length = "one delay" in family or family == "one variant"
+    assert (BatchSimulation(scenarios)._perm is None) == one_length
+    compare(scenarios, ticks=16)
 
 
 def test_paper_delay_variants_over_many_ticks() -> None:
