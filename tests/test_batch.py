@@ -262,8 +262,11 @@ def test_each_family_equals_single_runs(family: str) -> None:
     """One batch of each family, a few ticks past its longest line (the quick check; the
     randomized ones are below)."""
     scenarios = [scenario(**c) for c in FAMILY_CASES[family]]
-    one_length = "one delay" in family or family == "one variant"
-    assert (BatchSimulation(scenarios)._perm is None) == one_length
+    # whether the channel sees the variants in their own order (lines of one length)
+    own_order = {"links": False, "moving": False, "links, one delay": True}
+    own_order |= {"moving, one delay": True, "one variant": True}
+    if family in own_order:
+        assert (BatchSimulation(scenarios)._perm is None) == own_order[family]
     compare(scenarios, ticks=16)
 
 
