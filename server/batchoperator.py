@@ -81,13 +81,12 @@ class Delay:
         j, L = self._j, self.length
         self._ring[j % L] = e
         self._j = j + 1
-        out: FloatArray
         if self._equal:
-            out = self._ring[(j - min(j, int(self.delays[0]))) % L]
-        elif j >= L - 1:
-            out = self._ring[self._table[j % L], self._cols]
-        else:  # before the longest delay has filled: the first sample stands in
-            out = self._ring[(j - np.minimum(j, self.delays)) % L, self._cols]
+            same: FloatArray = self._ring[(j - min(j, int(self.delays[0]))) % L]
+            return same
+        # Before the longest delay has filled, the first sample stands in for older ones.
+        rows = self._table[j % L] if j >= L - 1 else (j - np.minimum(j, self.delays)) % L
+        out: FloatArray = self._ring[rows, self._cols]
         return out
 
 
