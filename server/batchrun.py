@@ -1,0 +1,145 @@
+"""Many headless runs at once: ``run_many(scenarios)``, what a sweep computes.
+
+Scenarios that the batch core takes (``server.batch.refusal`` is None) are grouped by
+``batch_key`` and their tick count, cut into batches of at most ``max_batch`` variants, and
+each batch runs as one ``BatchSimulation`` driven by one ``BatchOperator``. Every variant's
+rows go to its own ``server.metrics.Metrics`` a chunk at a time (the chunk buffer is at most
+``CHUNK_BYTES``), and its summary is ``server.headless.summarize``'s, so that it equals what
+``headless.run`` gives for the same scenario: to 1e-9 in floats (the core agrees to 1e-12 per
+tick), ints and None exactly. A scenario the batch core refuses runs ``headless.run`` on its
+own; its ``Outcome`` says so and why.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server import headless
+from server.batch import BatchRefused, BatchSimulation, batch_key, refusal
+from server.batchoperator import BatchOperator
+from server.metrics import Metrics
+from server.reference import Motion
+from server.rows import RowLayout
+from server.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+#: Variants per BatchSimulation: the batch size that ran fastest per variant-tick
+#: (docs/speed.md, "Sweeps").
+BATCH_SIZE = 256
+#: Most bytes of rows held at once for a batch's metrics (ticks x K x width floats); rows
+#: of every tick of every variant are kept only with ``keep_rows``.
+CHUNK_BYTES = 32 * 2**20
+#: Most ticks per chunk (as ``headless.CHUNK``), however small the batch.
+CHUNK_TICKS = headless.CHUNK
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One run of ``run_many``."""
+
+    summary: dict[str, Any]
+    """Exactly ``headless.run(...).summary``'s structure (``summary.json``)."""
+    path: Literal["batch", "single"]
+    """How it ran: in a ``BatchSimulation``, or alone by ``headless.run``."""
+    reason: str | None
+    """Why it ran alone (the batch core's refusal), None on the batch path."""
+    rows: FloatArray | None
+    """Shape (ticks, layout.width): every tick's sample when ``keep_rows``, else None."""
+    layout: RowLayout
+    """The rows' layout."""
+
+
+def ticks_of(scenario: Scenario) -> int:
+    """The ticks ``headless.run`` steps for a scenario: its duration over its tick."""
+    return round(scenario.sim.duration / scenario.sim.dt)
+
+
+def run_many(
+    scenarios: Sequence[Scenario], keep_rows: bool = False, max_batch: int = BATCH_SIZE
+) -> list[Outcome]:
+    """Run every scenario for its ``sim.duration`` with its ``[operator]``, as
+    ``headless.run`` does; the outcomes in input order. ``max_batch``: most variants per
+    ``BatchSimulation`` (>= 1)."""
+    if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
+        raise ValueError(f"run_many: max_batch must be an int >= 1, got {max_batch!r}")
+    out: list[Outcome | None] = [None] * len(scenarios)
+    groups: list[tuple[tuple[object, ...], list[int]]] = []
+    for i, s in enumerate(scenarios):
+        why = refusal(s)
+        if why is not None:
+            out[i] = _single(s, why, keep_rows)
+            continue
+        key = (batch_key(s), ticks_of(s))
+        for known, members in groups:  # keys compare by value, hashable or not
+            if known == key:
+                members.append(i)
+                break
+        else:
+            groups.append((key, [i]))
+    for _, members in groups:
+        for start in range(0, len(members), max_batch):
+            part = members[start : start + max_batch]
+            done = _batch([scenarios[i] for i in part], keep_rows)
+            for i, outcome in zip(part, done, strict=True):
+                out[i] = outcome
+    assert all(o is not None for o in out)  # every index is in one group or ran alone
+    return [o for o in out if o is not None]
+
+
+def _single(scenario: Scenario, reason: str, keep_rows: bool) -> Outcome:
+    result = headless.run(scenario)
+    layout = result.layout or RowLayout.for_scenario(scenario)
+    rows = result.rows if keep_rows else None
+    return Outcome(result.summary, "single", reason, rows, layout)
+
+
+def _batch(scenarios: list[Scenario], keep_rows: bool) -> list[Outcome]:
+    """One BatchSimulation of scenarios that share a batch key and a tick count."""
+    try:
+        sim = BatchSimulation(scenarios)
+    except BatchRefused as exc:  # a refusal of the set, not of one: each runs alone
+        return [_single(s, f"the batch refused it: {exc}", keep_rows) for s in scenarios]
+    op = BatchOperator.of(scenarios)
+    layout, dt, K = sim.layout, sim.dt, sim.K
+    ticks = ticks_of(scenarios[0])
+    metrics = []
+    for s in scenarios:
+        motion = Motion.of(s)
+        q_r = np.array(motion.at(0), dtype=np.float64)
+        metrics.append(Metrics(layout, q_r, s.reference.tolerance, dt, motion.rest))
+    kept = [layout.empty(ticks) for _ in scenarios] if keep_rows else []
+    chunk = max(1, min(CHUNK_TICKS, CHUNK_BYTES // (8 * K * layout.width)))
+    buf = np.empty((chunk, K, layout.width))
+    step, command = sim.step, op.command
+    done = 0
+    while done < ticks:
+        end = min(done + chunk, ticks)
+        for k in range(done, end):
+            step(command(k * dt, sim.shown, sim.qr), buf[k - done])
+        # One copy per chunk puts each variant's rows together for its metrics.
+        per = np.ascontiguousarray(buf[: end - done].transpose(1, 0, 2))
+        for i, m in enumerate(metrics):
+            m.update(per[i])
+            if keep_rows:
+                kept[i][done:end] = per[i]
+        done = end
+    contacts, links = sim.contacts(), sim.link_summaries()
+    return [
+        Outcome(
+            headless.summarize(s, metrics[i], contacts[i], float(sim.s0[i]), ticks, links[i]),
+            "batch",
+            None,
+            kept[i] if keep_rows else None,
+            layout,
+        )
+        for i, s in enumerate(scenarios)
+    ]
+
+
+__all__ = ["BATCH_SIZE", "CHUNK_BYTES", "Outcome", "run_many", "ticks_of"]
