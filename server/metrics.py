@@ -103,8 +103,14 @@ class Metrics:
             self._t_rest = float(t[np.argmax(t >= self.rest - STEP_SLACK)])
         q = rl.positions(rows)
         q_r = self.q_r if rl.qr is None else rows[:, rl.qr]
-        err = np.sqrt(((q - q_r[..., None, :]) ** 2).sum(axis=2)).max(axis=1)
-        zsq = ((rows[:, rl.z] - q_r) ** 2).sum(axis=1)
+        # Sums of two squares spelled out: numpy's reduction over an axis of length 2 is
+        # x0 + x1 too (the same bits), at a fraction of the cost; and the max of square
+        # roots is the square root of the max (sqrt is monotonic and correctly rounded).
+        qr_x, qr_y = q_r[..., 0, None], q_r[..., 1, None]
+        dx, dy = q[..., 0] - qr_x, q[..., 1] - qr_y
+        err = np.sqrt((dx * dx + dy * dy).max(axis=1))
+        zx, zy = rows[:, rl.z.start] - q_r[..., 0], rows[:, rl.z.start + 1] - q_r[..., 1]
+        zsq = zx * zx + zy * zy
         self._track_sq += float(zsq.sum())
         zerr = np.sqrt(zsq)
         bad = np.flatnonzero(err > self.tol)
@@ -119,18 +125,22 @@ class Metrics:
         self._final_z_error = float(zerr[-1])
 
         u_h = rows[:, rl.u_h]
-        speed = np.sqrt((u_h * u_h).sum(axis=1))
+        ux, uy = u_h[:, 0], u_h[:, 1]
+        speed = np.sqrt(ux * ux + uy * uy)
         self.input_integral += float(speed.sum()) * self.dt
         full = rows if self._prev is None else np.vstack([self._prev[None], rows])
         fu = full[:, rl.u_h]
-        self.input_variation += float(np.sqrt((np.diff(fu, axis=0) ** 2).sum(axis=1)).sum())
+        du = fu[1:] - fu[:-1]
+        self.input_variation += float(np.sqrt(du[:, 0] * du[:, 0] + du[:, 1] * du[:, 1]).sum())
         fq = rl.positions(full)
-        self.path += np.sqrt((np.diff(fq, axis=0) ** 2).sum(axis=2)).sum(axis=0)
+        dq = fq[1:] - fq[:-1]
+        self.path += np.sqrt(dq[..., 0] * dq[..., 0] + dq[..., 1] * dq[..., 1]).sum(axis=0)
 
         sig = u_h[speed > REVERSAL_SPEED]
         if len(sig):
             seq = sig if self._last_dir is None else np.vstack([self._last_dir[None], sig])
-            dots = (seq[1:] * seq[:-1]).sum(axis=1)
+            a, b = seq[1:], seq[:-1]
+            dots = a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]
             self.input_reversals += int((dots < 0).sum())
             self._last_dir = sig[-1].copy()
 

@@ -275,3 +275,40 @@ def test_tracking_rms_of_a_fixed_reference_is_the_rms_of_z_minus_q_r() -> None:
     m = from_rows(rows_for(q, np.zeros((4, 2))), 1, np.array([0.0, 0.0]), 0.05, 0.1)
     assert m["tracking_rms"] == pytest.approx(np.sqrt((0.09 + 0.16) / 4))
     assert Metrics(1, np.zeros(2), 0.05, 0.1).result()["tracking_rms"] is None
+
+
+def _by_reductions(rows: np.ndarray, n: int, q_r: np.ndarray, dt: float) -> dict[str, object]:
+    """The measures that sum squares, as numpy's reductions over the x, y axis give them
+    (how Metrics computed them before it spelled the sums out)."""
+    from server.rows import RowLayout
+
+    rl = RowLayout(n, ("qr",))
+    q, qr = rl.positions(rows), rows[:, rl.qr]
+    err = np.sqrt(((q - qr[:, None, :]) ** 2).sum(axis=2)).max(axis=1)
+    zsq = ((rows[:, rl.z] - qr) ** 2).sum(axis=1)
+    u = rows[:, rl.u_h]
+    speed = np.sqrt((u * u).sum(axis=1))
+    sig = u[speed > 1e-3]
+    return {
+        "final_max_error": float(err[-1]),
+        "tracking_rms": float(np.sqrt(float(zsq.sum()) / len(rows))),
+        "input_integral": float(speed.sum()) * dt,
+        "input_variation": float(np.sqrt((np.diff(u, axis=0) ** 2).sum(axis=1)).sum()),
+        "path_length": np.sqrt((np.diff(q, axis=0) ** 2).sum(axis=2)).sum(axis=0).tolist(),
+        "input_reversals": int(((sig[1:] * sig[:-1]).sum(axis=1) < 0).sum()),
+    }
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_sums_of_squares_are_the_reductions_to_the_bit(seed: int) -> None:
+    from server.rows import RowLayout
+
+    rng = np.random.default_rng(seed)
+    n, k = int(rng.integers(1, 8)), int(rng.integers(2, 400))
+    rl = RowLayout(n, ("qr",))
+    rows = rng.normal(0.0, 1.0, (k, rl.width)) * 10.0 ** rng.integers(-4, 2)
+    rows[:, rl.t] = np.arange(k) * 0.01
+    m = Metrics(rl, np.zeros(2), 0.05, 0.01)
+    m.update(rows)
+    got, want = m.result(), _by_reductions(rows, n, np.zeros(2), 0.01)
+    assert {key: got[key] for key in want} == want
