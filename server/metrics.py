@@ -91,25 +91,31 @@ class Metrics:
         self.passivity_excess = -math.inf
 
     def update(self, rows: FloatArray) -> None:
-        """Take a chunk of sample rows (k, layout.width), in time order."""
+        """Take a chunk of sample rows (k, layout.width), in time order (any strides: rows
+        that lie column by column, as ``server.batchrun`` hands them, are read in place)."""
         rl = self.layout
         rl.check(rows)
         if len(rows) == 0:
             return
-        t = rows[:, rl.t]
+        # Column by column, each contiguous: the passes below then run on contiguous
+        # memory, several times faster than on a row's strided fields.
+        c = rows.T if rows.strides[0] == rows.itemsize else np.ascontiguousarray(rows.T)
+        t = c[rl.t]
         if self._t_first is None:
             self._t_first = float(t[0])
         if self._t_rest is None and t[-1] >= self.rest - STEP_SLACK:
             self._t_rest = float(t[np.argmax(t >= self.rest - STEP_SLACK)])
-        q = rl.positions(rows)
-        q_r = self.q_r if rl.qr is None else rows[:, rl.qr]
         # Sums of two squares spelled out: numpy's reduction over an axis of length 2 is
-        # x0 + x1 too (the same bits), at a fraction of the cost; and the max of square
-        # roots is the square root of the max (sqrt is monotonic and correctly rounded).
-        qr_x, qr_y = q_r[..., 0, None], q_r[..., 1, None]
-        dx, dy = q[..., 0] - qr_x, q[..., 1] - qr_y
-        err = np.sqrt((dx * dx + dy * dy).max(axis=1))
-        zx, zy = rows[:, rl.z.start] - q_r[..., 0], rows[:, rl.z.start + 1] - q_r[..., 1]
+        # x0 + x1 too (the same bits); and the max of square roots is the square root of
+        # the max (sqrt is monotonic and correctly rounded).
+        qx, qy = c[rl.q][0::2], c[rl.q][1::2]  # (n, k)
+        if rl.qr is None:
+            qr_x, qr_y = self.q_r[0], self.q_r[1]
+        else:
+            qr_x, qr_y = c[rl.qr.start], c[rl.qr.start + 1]
+        dx, dy = qx - qr_x, qy - qr_y
+        err = np.sqrt((dx * dx + dy * dy).max(axis=0))
+        zx, zy = c[rl.z.start] - qr_x, c[rl.z.start + 1] - qr_y
         zsq = zx * zx + zy * zy
         self._track_sq += float(zsq.sum())
         zerr = np.sqrt(zsq)
@@ -124,32 +130,34 @@ class Metrics:
         self._final_error = float(err[-1])
         self._final_z_error = float(zerr[-1])
 
-        u_h = rows[:, rl.u_h]
-        ux, uy = u_h[:, 0], u_h[:, 1]
+        ux, uy = c[rl.u_h.start], c[rl.u_h.start + 1]
         speed = np.sqrt(ux * ux + uy * uy)
         self.input_integral += float(speed.sum()) * self.dt
-        full = rows if self._prev is None else np.vstack([self._prev[None], rows])
-        fu = full[:, rl.u_h]
-        du = fu[1:] - fu[:-1]
-        self.input_variation += float(np.sqrt(du[:, 0] * du[:, 0] + du[:, 1] * du[:, 1]).sum())
-        fq = rl.positions(full)
-        dq = fq[1:] - fq[:-1]
-        self.path += np.sqrt(dq[..., 0] * dq[..., 0] + dq[..., 1] * dq[..., 1]).sum(axis=0)
+        fu, fq = c[rl.u_h], c[rl.q]
+        if self._prev is not None:  # the differences start from the last row seen
+            fu = np.concatenate([self._prev[rl.u_h, None], fu], axis=1)
+            fq = np.concatenate([self._prev[rl.q, None], fq], axis=1)
+        du = fu[:, 1:] - fu[:, :-1]
+        self.input_variation += float(np.sqrt(du[0] * du[0] + du[1] * du[1]).sum())
+        dq = fq[:, 1:] - fq[:, :-1]
+        step = np.sqrt(dq[0::2] * dq[0::2] + dq[1::2] * dq[1::2])  # (n, k)
+        # Summed as the (k, n) block it used to be, so that every bit stays as it was.
+        self.path += np.ascontiguousarray(step.T).sum(axis=0)
 
-        sig = u_h[speed > REVERSAL_SPEED]
-        if len(sig):
-            seq = sig if self._last_dir is None else np.vstack([self._last_dir[None], sig])
-            a, b = seq[1:], seq[:-1]
-            dots = a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]
+        fast = speed > REVERSAL_SPEED
+        if fast.any():
+            sx, sy = ux[fast], uy[fast]
+            if self._last_dir is not None:
+                sx = np.concatenate([self._last_dir[:1], sx])
+                sy = np.concatenate([self._last_dir[1:], sy])
+            dots = sx[1:] * sx[:-1] + sy[1:] * sy[:-1]
             self.input_reversals += int((dots < 0).sum())
-            self._last_dir = sig[-1].copy()
+            self._last_dir = np.array([sx[-1], sy[-1]])
 
-        s = rows[:, rl.S_rob] + rows[:, rl.S_ch]
+        s = c[rl.S_rob] + c[rl.S_ch]
         if self._s0 is None:
             self._s0 = float(s[0])
-        self.passivity_excess = max(
-            self.passivity_excess, float((s - self._s0 - rows[:, rl.W]).max())
-        )
+        self.passivity_excess = max(self.passivity_excess, float((s - self._s0 - c[rl.W]).max()))
         self._prev = rows[-1].copy()
         self._t_last = float(t[-1])
         self.samples += len(rows)
