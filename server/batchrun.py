@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from server import headless
 from server.batch import BatchRefused, BatchSimulation, batch_key, refusal
 from server.batchoperator import BatchOperator
-from server.metrics import Metrics
+from server.metrics import BatchMetrics, Metrics
 from server.reference import Motion
 from server.rows import RowLayout
 from server.scenario import Scenario
@@ -32,9 +32,11 @@ FloatArray = NDArray[np.float64]
 #: Variants per BatchSimulation: the batch size that ran fastest per variant-tick
 #: (docs/speed.md, "Sweeps").
 BATCH_SIZE = 256
-#: Most bytes of rows held at once for a batch's metrics (ticks x K x width floats); rows
-#: of every tick of every variant are kept only with ``keep_rows``.
-CHUNK_BYTES = 32 * 2**20
+#: Most bytes of the metrics' largest temporary, one float per tick, robot and variant of
+#: a chunk: past about 1 MB each numpy pass faults its memory in anew and the measures
+#: cost three times as much (measured). Rows of every tick of every variant are kept only
+#: with ``keep_rows``.
+CHUNK_BYTES = 2**19
 #: Most ticks per chunk (as ``headless.CHUNK``), however small the batch.
 CHUNK_TICKS = headless.CHUNK
 
@@ -108,31 +110,37 @@ def _batch(scenarios: list[Scenario], keep_rows: bool) -> list[Outcome]:
     op = BatchOperator.of(scenarios)
     layout, dt, K = sim.layout, sim.dt, sim.K
     ticks = ticks_of(scenarios[0])
-    metrics = []
-    for s in scenarios:
-        motion = Motion.of(s)
-        q_r = np.array(motion.at(0), dtype=np.float64)
-        metrics.append(Metrics(layout, q_r, s.reference.tolerance, dt, motion.rest))
+    motions = [Motion.of(s) for s in scenarios]
+    metrics = BatchMetrics(
+        layout,
+        np.array([m.at(0) for m in motions], dtype=np.float64),
+        np.array([s.reference.tolerance for s in scenarios]),
+        dt,
+        np.array([m.rest for m in motions]),
+    )
     kept = [layout.empty(ticks) for _ in scenarios] if keep_rows else []
-    chunk = max(1, min(CHUNK_TICKS, CHUNK_BYTES // (8 * K * layout.width)))
-    buf = np.empty((chunk, K, layout.width))
+    chunk = max(1, min(CHUNK_TICKS, CHUNK_BYTES // (8 * layout.n * K)))
+    # Variants on the last axis: each tick's rows (K, width) are buf[j].T, and every
+    # column of a chunk is one contiguous (ticks, K) block for the metrics.
+    buf = np.empty((chunk, layout.width, K))
+    outs = [buf[j].T for j in range(chunk)]
     step, command = sim.step, op.command
     done = 0
     while done < ticks:
         end = min(done + chunk, ticks)
         for k in range(done, end):
-            step(command(k * dt, sim.shown, sim.qr), buf[k - done])
-        # One copy per chunk puts each variant's rows together for its metrics.
-        per = np.ascontiguousarray(buf[: end - done].transpose(1, 0, 2))
-        for i, m in enumerate(metrics):
-            m.update(per[i])
-            if keep_rows:
-                kept[i][done:end] = per[i]
+            step(command(k * dt, sim.shown, sim.qr), outs[k - done])
+        block = buf[: end - done]
+        metrics.update(block)
+        for i, rows in enumerate(kept):
+            rows[done:end] = block[:, :, i]
         done = end
     contacts, links = sim.contacts(), sim.link_summaries()
     return [
         Outcome(
-            headless.summarize(s, metrics[i], contacts[i], float(sim.s0[i]), ticks, links[i]),
+            headless.summarize(
+                s, Metrics.trial(metrics, i), contacts[i], float(sim.s0[i]), ticks, links[i]
+            ),
             "batch",
             None,
             kept[i] if keep_rows else None,

@@ -90,8 +90,8 @@ def test_the_batch_size_and_the_chunks_do_not_change_a_number(
         for j, (a, d) in enumerate([(0.5, 0.1), (2.0, 0.3), (1.0, 0.0), (3.0, 0.25), (0.2, 0.5)])
     ]
     whole = run_many(scenarios)
-    # A chunk buffer of a few ticks: the metrics take many short chunks, not one.
-    monkeypatch.setattr(batchrun, "CHUNK_BYTES", 8 * 5 * scenarios[0].robots.count * 40)
+    # Chunks of 7 ticks (batches of 2, n = 6): the metrics take many short chunks.
+    monkeypatch.setattr(batchrun, "CHUNK_BYTES", 8 * 6 * 2 * 7)
     pieces = run_many(scenarios, max_batch=2)
     for a, b in zip(whole, pieces, strict=True):
         assert_same(a.summary, b.summary)

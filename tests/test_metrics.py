@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
-from server.metrics import Metrics, from_rows
+from server.metrics import BatchMetrics, Metrics, from_rows
+from server.rows import RowLayout
 
 
 def rows_for(q: np.ndarray, u: np.ndarray, dt: float = 0.1) -> np.ndarray:
@@ -203,8 +206,6 @@ def test_a_command_exactly_at_the_reversal_speed_does_not_count() -> None:
 
 def moving_rows(x: np.ndarray, qr_x: np.ndarray, dt: float = 0.1) -> np.ndarray:
     """Rows of one robot at (x, 0) with the reference at (qr_x, 0), laid out with qr."""
-    from server.rows import RowLayout
-
     rl = RowLayout(1, ("qr",))
     k = len(x)
     rows = np.zeros((k, rl.width))
@@ -216,8 +217,6 @@ def moving_rows(x: np.ndarray, qr_x: np.ndarray, dt: float = 0.1) -> np.ndarray:
 
 
 def test_errors_are_against_the_reference_of_each_row() -> None:
-    from server.rows import RowLayout
-
     x = np.array([0.0, 0.0, 0.5, 1.0, 1.0])
     qr = np.array([0.0, 1.0, 1.0, 1.0, 1.0])  # a jump at t = 0.1
     m = from_rows(moving_rows(x, qr), RowLayout(1, ("qr",)), np.zeros(2), 0.05, 0.1, rest=0.1)
@@ -233,8 +232,6 @@ def test_errors_are_against_the_reference_of_each_row() -> None:
 
 
 def test_arrival_is_measured_from_the_final_rest() -> None:
-    from server.rows import RowLayout
-
     rl = RowLayout(1, ("qr",))
     x = np.zeros(10)
     rows = moving_rows(x, np.zeros(10))  # at q_r all along
@@ -256,8 +253,6 @@ def test_arrival_is_measured_from_the_final_rest() -> None:
 
 
 def test_the_rest_is_found_across_chunks() -> None:
-    from server.rows import RowLayout
-
     rl = RowLayout(1, ("qr",))
     x = np.r_[np.ones(4), np.zeros(26)]
     rows = moving_rows(x, np.zeros(30))
@@ -280,8 +275,6 @@ def test_tracking_rms_of_a_fixed_reference_is_the_rms_of_z_minus_q_r() -> None:
 def _by_reductions(rows: np.ndarray, n: int, q_r: np.ndarray, dt: float) -> dict[str, object]:
     """The measures that sum squares, as numpy's reductions over the x, y axis give them
     (how Metrics computed them before it spelled the sums out)."""
-    from server.rows import RowLayout
-
     rl = RowLayout(n, ("qr",))
     q, qr = rl.positions(rows), rows[:, rl.qr]
     err = np.sqrt(((q - qr[:, None, :]) ** 2).sum(axis=2)).max(axis=1)
@@ -301,8 +294,6 @@ def _by_reductions(rows: np.ndarray, n: int, q_r: np.ndarray, dt: float) -> dict
 
 @pytest.mark.parametrize("seed", range(6))
 def test_sums_of_squares_are_the_reductions_to_the_bit(seed: int) -> None:
-    from server.rows import RowLayout
-
     rng = np.random.default_rng(seed)
     n, k = int(rng.integers(1, 8)), int(rng.integers(2, 400))
     rl = RowLayout(n, ("qr",))
@@ -312,3 +303,56 @@ def test_sums_of_squares_are_the_reductions_to_the_bit(seed: int) -> None:
     m.update(rows)
     got, want = m.result(), _by_reductions(rows, n, np.zeros(2), 0.01)
     assert {key: got[key] for key in want} == want
+
+
+def _batch_rows(rng: np.random.Generator, n: int, k: int, trials: int) -> np.ndarray:
+    rl = RowLayout(n, ("qr",))
+    rows = rng.normal(0.0, 0.5, (k, rl.width, trials))
+    rows[:, rl.t] = (np.arange(k) * 0.01)[:, None]
+    rows[:, rl.u_h] *= rng.random((k, 2, trials)) < 0.4  # some commands at rest
+    rows[: k // 2, rl.q] = 0.3  # some trials inside the tolerance, then not
+    return rows
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_batch_of_trials_measures_each_as_it_would_alone(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n, k, trials = int(rng.integers(1, 7)), int(rng.integers(2, 300)), int(rng.integers(2, 6))
+    rl = RowLayout(n, ("qr",))
+    rows = _batch_rows(rng, n, k, trials)
+    tol, rest = rng.choice([0.05, 0.5, 2.0], trials), rng.choice([0.0, 0.3, 9.0], trials)
+    batch = BatchMetrics(rl, np.zeros((trials, 2)), tol, 0.01, rest)
+    alone = [Metrics(rl, np.zeros(2), float(tol[i]), 0.01, float(rest[i])) for i in range(trials)]
+    cuts = sorted({0, k, *rng.integers(0, k, 3).tolist()})
+    for a, b in itertools.pairwise(cuts):
+        batch.update(rows[a:b])
+        for i, m in enumerate(alone):
+            m.update(np.ascontiguousarray(rows[a:b, :, i]))
+    for i, m in enumerate(alone):
+        want, got = m.result(), batch.result(i)
+        assert list(got) == list(want)
+        for key, w in want.items():
+            if isinstance(w, float):
+                assert got[key] == pytest.approx(w, rel=1e-12, abs=1e-15), key
+            elif isinstance(w, list):
+                assert got[key] == pytest.approx(w, rel=1e-12), key
+            else:
+                assert got[key] == w, key
+    assert batch.results() == [batch.result(i) for i in range(trials)]
+    assert Metrics.trial(batch, trials - 1).result() == batch.result(trials - 1)
+
+
+def test_a_batch_names_the_shape_it_expects_and_a_trial_of_it_takes_no_rows() -> None:
+    batch = BatchMetrics(2, np.zeros((3, 2)), 0.05, 0.1)
+    with pytest.raises(ValueError, match=r"expected shape \(k, 16, 3\) for 2 robots and 3 trials"):
+        batch.update(np.zeros((4, 16, 2)))
+    with pytest.raises(ValueError, match=r"expected shape \(k, 16, 3\).*got \(4, 16\)"):
+        batch.update(np.zeros((4, 16)))
+    view = Metrics.trial(batch, 1)
+    with pytest.raises(ValueError, match="trial 1 of a batch of 3 takes its rows through"):
+        view.update(np.zeros((4, 16)))
+    for bad in (-1, 3):
+        with pytest.raises(IndexError, match=rf"i must be in \[0, 3\), got {bad}"):
+            Metrics.trial(batch, bad)
+    batch.update(np.zeros((0, 16, 3)))
+    assert batch.result(0)["samples"] == 0 and batch.result(2)["arrival_time"] is None
