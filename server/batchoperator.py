@@ -96,13 +96,13 @@ class Draws:
     would give at this tick."""
 
     def __init__(self, rngs: Sequence[np.random.Generator], scales: Sequence[float]) -> None:
-        self.rngs, self.scales = list(rngs), [float(s) for s in scales]
-        self._block = np.zeros((DRAW_BLOCK, len(self.rngs), 2))
+        self._pairs = [(rng, float(s)) for rng, s in zip(rngs, scales, strict=True)]
+        self._block = np.zeros((DRAW_BLOCK, len(self._pairs), 2))
         self._j = DRAW_BLOCK
 
     def next(self) -> FloatArray:
         if self._j == DRAW_BLOCK:
-            for i, (rng, s) in enumerate(zip(self.rngs, self.scales, strict=True)):
+            for i, (rng, s) in enumerate(self._pairs):
                 self._block[:, i, :] = rng.normal(0.0, s, (DRAW_BLOCK, 2))
             self._j = 0
         out: FloatArray = self._block[self._j]
@@ -112,7 +112,7 @@ class Draws:
 
 def _subset(mask: Sequence[bool]) -> IntArray | slice | None:
     """Index of the True entries: None for none, a whole slice for all, else an array."""
-    m = np.asarray(mask, dtype=bool)
+    m = np.asarray(mask)
     if not m.any():
         return None
     if m.all():
@@ -125,15 +125,11 @@ class Proportionals:
 
     def __init__(self, scenarios: Sequence[Scenario]) -> None:
         ops = [s.operator for s in scenarios]
+        pairs = [(s.operator, s) for s in scenarios]
         self.gain = np.array([[o.gain] for o in ops])
         self.vmax = np.array([o.vmax for o in ops])
-        self.delay = Delay(
-            [round(o.reaction_delay / s.sim.dt) for o, s in zip(ops, scenarios, strict=True)]
-        )
-        alpha = [
-            1.0 if o.lag <= 0 else 1.0 - math.exp(-s.sim.dt / o.lag)
-            for o, s in zip(ops, scenarios, strict=True)
-        ]
+        self.delay = Delay([round(o.reaction_delay / s.sim.dt) for o, s in pairs])
+        alpha = [1.0 if o.lag <= 0 else 1.0 - math.exp(-s.sim.dt / o.lag) for o, s in pairs]
         self.alpha = np.array(alpha)[:, None]
         self.u = np.zeros((len(ops), 2))
         self.noisy = _subset([o.noise > 0 for o in ops])
@@ -158,16 +154,15 @@ class Precisions:
 
     def __init__(self, scenarios: Sequence[Scenario]) -> None:
         ops = [s.operator for s in scenarios]
+        pairs = [(s.operator, s) for s in scenarios]
         K = len(ops)
         units = [
             transfer("precision", s.sim.dt, 1.0, o.reaction_delay, o.lag, o.lead, o.neuromuscular)
-            for o, s in zip(ops, scenarios, strict=True)
+            for o, s in pairs
         ]
         self.gain = np.array([[o.gain] for o in ops])
         self.vmax = np.array([o.vmax for o in ops])
-        self.delay = Delay(
-            [round(o.reaction_delay / s.sim.dt) for o, s in zip(ops, scenarios, strict=True)]
-        )
+        self.delay = Delay([round(o.reaction_delay / s.sim.dt) for o, s in pairs])
         nb = max(len(u.b) for u in units)
         na = max(len(u.a) for u in units) - 1
         self.b = np.zeros((nb, K, 1))
@@ -187,8 +182,7 @@ class Precisions:
         for i in keep:
             self.r[i] = rngs[i].normal(0.0, ops[i].remnant, 2)
         beta = [
-            math.exp(-s.sim.dt / o.neuromuscular) if o.neuromuscular > 0 else 0.0
-            for o, s in zip(ops, scenarios, strict=True)
+            math.exp(-s.sim.dt / o.neuromuscular) if o.neuromuscular > 0 else 0.0 for o, s in pairs
         ]
         self.beta = np.array(beta)[:, None]
         self.noisy = _subset([o.remnant > 0 for o in ops])

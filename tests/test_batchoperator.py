@@ -56,6 +56,11 @@ def test_block_draws_are_the_per_tick_draws_exactly() -> None:
             assert row[i].tolist() == rng.normal(0.0, scales[i], 2).tolist()
 
 
+def test_draws_need_a_scale_per_generator() -> None:
+    with pytest.raises(ValueError, match="zip"):
+        Draws([np.random.default_rng(0)], [1.0, 2.0])
+
+
 def test_the_cap_is_the_single_rule_per_row() -> None:
     v = np.array([[0.3, 0.4], [3.0, 4.0], [0.0, 0.0], [-0.6, 0.8], [0.12, -0.16]])
     vmax = np.array([0.5, 0.2, 0.1, 1.0, 0.1])
@@ -168,9 +173,15 @@ def test_what_the_batch_returns_is_its_own() -> None:
 
 
 def test_bad_batches_and_shapes_are_named() -> None:
-    with pytest.raises(ValueError, match="at least one scenario, got none"):
+    with pytest.raises(
+        ValueError, match=r"^BatchOperator: expected at least one scenario, got none$"
+    ):
         BatchOperator.of([])
-    with pytest.raises(ValueError, match=r"same sim\.dt .*0\.005, 0\.01"):
+    with pytest.raises(
+        ValueError,
+        match=r"^BatchOperator: every variant needs the same sim\.dt \(t is one number for "
+        r"all\), got sim\.dt = \[0\.005, 0\.01\]$",
+    ):
         BatchOperator.of([_scenario(), _scenario(dt=0.005)])
     op = BatchOperator.of([_scenario(), _scenario()])
     with pytest.raises(ValueError, match=r"shape \(2, 2\), got z \(3, 2\) and q_r \(2, 2\)"):
