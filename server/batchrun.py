@@ -96,9 +96,9 @@ def run_many(
 
 def _single(scenario: Scenario, reason: str, keep_rows: bool) -> Outcome:
     result = headless.run(scenario)
-    layout = result.layout or RowLayout.for_scenario(scenario)
+    assert result.layout is not None  # headless.run always says its rows' layout
     rows = result.rows if keep_rows else None
-    return Outcome(result.summary, "single", reason, rows, layout)
+    return Outcome(result.summary, "single", reason, rows, result.layout)
 
 
 def _batch(scenarios: list[Scenario], keep_rows: bool) -> list[Outcome]:

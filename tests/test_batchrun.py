@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from server import batchrun, headless
+from server.batch import BatchSimulation, refusal
 from server.batchrun import Outcome, run_many, ticks_of
 from server.scenario import Scenario
 from tests.servers import FAST
@@ -56,6 +57,21 @@ def _variants() -> list[Scenario]:
         _scenario(sim={"duration": 1.5}, graph={"b": 0.3}),
         _scenario(operator={"model": "waypoints", "points": [[2.4, 1.5]], "reach": 0.1}),
         _scenario(operator={"model": "none"}, channel={"kind": "direct", "delay": 0.0}),
+        _scenario(
+            operator={"model": "waypoints", "points": [[2.5, 1.6], [2.4, 1.5]], "times": [0.0, 0.7]}
+        ),
+        _scenario(channel={"loss": 0.2, "jitter": 0.03}, sim={"seed": 3}),
+        _scenario(channel={"loss": 0.1, "delay": 0.2}, graph={"a": 1.0}),
+        _scenario(reference={"motion": "steps", "interval": 0.6, "jump": [0.1, 0.2], "moves": 2}),
+        _scenario(
+            reference={
+                "motion": "steps",
+                "interval": 0.4,
+                "jump": [0.05, 0.1],
+                "moves": 3,
+                "tolerance": 0.3,
+            }
+        ),
     ]
 
 
@@ -72,13 +88,15 @@ def test_summaries_and_rows_equal_single_runs_in_a_mixed_batch() -> None:
         )
         np.testing.assert_allclose(o.rows, want.rows, rtol=1e-12, atol=1e-12)
         assert o.layout == want.layout
-    assert [o.path for o in got] == ["batch"] * 2 + ["single"] + ["batch"] * 7
+    assert [o.path for o in got] == ["batch"] * 2 + ["single"] + ["batch"] * 12
+    assert "links" in got[11].summary and "links" not in got[0].summary
     assert [o.reason is None for o in got] == [o.path == "batch" for o in got]
 
 
 def test_a_refused_scenario_runs_alone_and_says_why() -> None:
-    (o,) = run_many([_scenario(sim={"plant": "pymunk", "duration": 0.5})])
-    assert o.path == "single" and o.reason is not None and "sim.plant = 'pymunk'" in o.reason
+    s = _scenario(sim={"plant": "pymunk", "duration": 0.5})
+    (o,) = run_many([s])
+    assert o.path == "single" and o.reason == refusal(s) and "sim.plant = 'pymunk'" in o.reason
     assert o.rows is None and o.summary["ticks"] == 50 and o.summary["metrics"]["samples"] == 50
 
 
@@ -138,3 +156,29 @@ def test_the_checker_tells_floats_from_ints() -> None:
     ):
         with pytest.raises(AssertionError):
             assert_same(got, want)
+
+
+def test_batches_hold_at_most_max_batch_variants_of_one_key(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    sizes: list[int] = []
+
+    def counted(scenarios: Any) -> BatchSimulation:
+        sizes.append(len(scenarios))
+        return BatchSimulation(scenarios)
+
+    monkeypatch.setattr(batchrun, "BatchSimulation", counted)
+    short = {"duration": 0.2}
+    five = [_scenario(graph={"a": 0.5 + j}, sim=short) for j in range(5)]
+    other = [
+        _scenario(sim={"duration": 0.3}),
+        _scenario(robots={"count": 4}, graph={"edges": [[1, 2], [2, 3], [3, 4]]}, sim=short),
+    ]
+    got = run_many([five[0], other[0], *five[1:], other[1]], max_batch=2)
+    assert sizes == [2, 2, 1, 1, 1]
+    assert [o.summary["ticks"] for o in got] == [20, 30, 20, 20, 20, 20, 20]
+    sizes.clear()
+    alone = run_many(five[:2], max_batch=1)
+    assert sizes == [1, 1]
+    for a, b in zip(alone, got[::2], strict=False):
+        assert_same(a.summary, b.summary)
