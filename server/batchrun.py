@@ -31,7 +31,7 @@ FloatArray = NDArray[np.float64]
 
 #: Variants per BatchSimulation: the batch size that ran fastest per variant-tick
 #: (docs/speed.md, "Sweeps").
-BATCH_SIZE = 256
+BATCH_SIZE = 512
 #: Most bytes of the metrics' largest temporary, one float per tick, robot and variant of
 #: a chunk: past about 1 MB each numpy pass faults its memory in anew and the measures
 #: cost three times as much (measured). Rows of every tick of every variant are kept only
