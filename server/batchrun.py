@@ -33,9 +33,9 @@ FloatArray = NDArray[np.float64]
 #: (docs/speed.md, "Sweeps").
 BATCH_SIZE = 512
 #: Most bytes of the metrics' largest temporary, one float per tick, robot and variant of
-#: a chunk: past about 1 MB each numpy pass faults its memory in anew and the measures
-#: cost three times as much (measured). Rows of every tick of every variant are kept only
-#: with ``keep_rows``.
+#: a chunk: larger fresh arrays have their pages faulted in anew on every pass, smaller
+#: chunks pay the metrics' numpy calls more often (docs/speed.md, "Sweeps"). Rows of every
+#: tick of every variant are kept only with ``keep_rows``.
 CHUNK_BYTES = 2**19
 #: Most ticks per chunk (as ``headless.CHUNK``), however small the batch.
 CHUNK_TICKS = headless.CHUNK
