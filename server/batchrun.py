@@ -2,12 +2,14 @@
 
 Scenarios that the batch core takes (``server.batch.refusal`` is None) are grouped by
 ``batch_key`` and their tick count, cut into batches of at most ``max_batch`` variants, and
-each batch runs as one ``BatchSimulation`` driven by one ``BatchOperator``. Every variant's
-rows go to its own ``server.metrics.Metrics`` a chunk at a time (the chunk buffer is at most
-``CHUNK_BYTES``), and its summary is ``server.headless.summarize``'s, so that it equals what
+each batch runs as one ``BatchSimulation`` driven by one ``BatchOperator``. The core writes
+each tick's rows straight into a chunk laid out variant-last, (ticks, width, K), and the
+chunk goes to the batch's ``server.metrics.BatchMetrics``: each variant's own measures (the
+code of ``Metrics``, which is its one-trial case), so that no more than a chunk of rows is
+held unless ``keep_rows``. Summaries are ``server.headless.summarize``'s, equal to what
 ``headless.run`` gives for the same scenario: to 1e-9 in floats (the core agrees to 1e-12 per
-tick), ints and None exactly. A scenario the batch core refuses runs ``headless.run`` on its
-own; its ``Outcome`` says so and why.
+tick, the sums differ in order), ints and None exactly. A scenario the batch core refuses
+runs ``headless.run`` on its own; its ``Outcome`` says so and why.
 """
 
 from __future__ import annotations
