@@ -41,6 +41,11 @@ BATCH_SIZE = 512
 CHUNK_BYTES = 2**19
 #: Most ticks per chunk (as ``headless.CHUNK``), however small the batch.
 CHUNK_TICKS = headless.CHUNK
+#: A chunk's ticks come from n and these constants alone, never from how many variants
+#: share the batch: the metrics add up chunk by chunk, so a chunk that depended on K would
+#: give a variant other last bits beside other batch mates (a sweep's cache and both
+#: engines rely on a run's numbers being its own).
+CHUNK_BYTES_PER_VARIANT = CHUNK_BYTES // BATCH_SIZE
 
 
 @dataclass(frozen=True)
@@ -105,6 +110,11 @@ def _single(scenario: Scenario, reason: str, keep_rows: bool) -> Outcome:
 
 def _batch(scenarios: list[Scenario], keep_rows: bool) -> list[Outcome]:
     """One BatchSimulation of scenarios that share a batch key and a tick count."""
+    if len(scenarios) == 1:
+        # numpy sums a lone variant's axis pairwise but K >= 2 variants one tick after
+        # another: a batch of one runs beside a copy of itself, so that its numbers are
+        # bit for bit those it gets in any batch.
+        return _batch(scenarios * 2, keep_rows)[:1]
     try:
         sim = BatchSimulation(scenarios)
     except BatchRefused as exc:  # a refusal of the set, not of one: each runs alone
@@ -121,7 +131,7 @@ def _batch(scenarios: list[Scenario], keep_rows: bool) -> list[Outcome]:
         np.array([m.rest for m in motions]),
     )
     kept = [layout.empty(ticks) for _ in scenarios] if keep_rows else []
-    chunk = max(1, min(CHUNK_TICKS, CHUNK_BYTES // (8 * layout.n * K)))
+    chunk = max(1, min(CHUNK_TICKS, CHUNK_BYTES_PER_VARIANT // (8 * layout.n)))
     # Variants on the last axis: each tick's rows (K, width) are buf[j].T, and every
     # column of a chunk is one contiguous (ticks, K) block for the metrics.
     buf = np.empty((chunk, layout.width, K))
@@ -152,4 +162,11 @@ def _batch(scenarios: list[Scenario], keep_rows: bool) -> list[Outcome]:
     ]
 
 
-__all__ = ["BATCH_SIZE", "CHUNK_BYTES", "Outcome", "run_many", "ticks_of"]
+__all__ = [
+    "BATCH_SIZE",
+    "CHUNK_BYTES",
+    "CHUNK_BYTES_PER_VARIANT",
+    "Outcome",
+    "run_many",
+    "ticks_of",
+]

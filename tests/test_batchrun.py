@@ -108,8 +108,8 @@ def test_the_batch_size_and_the_chunks_do_not_change_a_number(
         for j, (a, d) in enumerate([(0.5, 0.1), (2.0, 0.3), (1.0, 0.0), (3.0, 0.25), (0.2, 0.5)])
     ]
     whole = run_many(scenarios)
-    # Chunks of 7 ticks (batches of 2, n = 6): the metrics take many short chunks.
-    monkeypatch.setattr(batchrun, "CHUNK_BYTES", 8 * 6 * 2 * 7)
+    # Chunks of 7 ticks (n = 6): the metrics take many short chunks.
+    monkeypatch.setattr(batchrun, "CHUNK_BYTES_PER_VARIANT", 8 * 6 * 7)
     pieces = run_many(scenarios, max_batch=2)
     for a, b in zip(whole, pieces, strict=True):
         assert_same(a.summary, b.summary)
@@ -164,7 +164,9 @@ def test_batches_hold_at_most_max_batch_variants_of_one_key(
     sizes: list[int] = []
 
     def counted(scenarios: Any) -> BatchSimulation:
-        sizes.append(len(scenarios))
+        # distinct variants: a lone one runs beside a copy of itself (run_many's _batch)
+        sizes.append(len({id(s) for s in scenarios}))
+        assert len(scenarios) >= 2
         return BatchSimulation(scenarios)
 
     monkeypatch.setattr(batchrun, "BatchSimulation", counted)
@@ -182,3 +184,36 @@ def test_batches_hold_at_most_max_batch_variants_of_one_key(
     assert sizes == [1, 1]
     for a, b in zip(alone, got[::2], strict=False):
         assert_same(a.summary, b.summary)
+
+
+def test_a_runs_numbers_are_its_own_bit_for_bit_whatever_its_batch_mates() -> None:
+    # A sweep caches a run by its scenario alone, and its engines cut batches differently
+    # after a resume: alone, beside others, first or last, it must give the same bits.
+    import json
+
+    family = [
+        [
+            _scenario(graph={"a": a}, channel={"delay": d}, operator={"noise": 0.01})
+            for a, d in [(0.5, 0.1), (2.0, 0.3), (1.0, 0.0), (3.0, 0.25), (0.2, 0.5)]
+        ],
+        [
+            _scenario(channel={"loss": p, "delay": d}, sim={"seed": j})
+            for j, (p, d) in enumerate([(0.1, 0.2), (0.3, 0.05), (0.0, 0.1)])
+        ],
+        [
+            _scenario(
+                reference={"motion": "steps", "interval": 0.5, "jump": [0.1, 0.2], "moves": 2},
+                channel={"delay": d},
+                sim={"seed": j},
+            )
+            for j, d in enumerate([0.2, 0.05, 0.4])
+        ],
+    ]
+    for mates in family:
+        alone = run_many(mates[:1], keep_rows=True)[0]
+        among = run_many(mates, keep_rows=True)[0]
+        last = run_many(mates[::-1], keep_rows=True)[-1]
+        want = json.dumps(alone.summary)
+        assert json.dumps(among.summary) == want and json.dumps(last.summary) == want
+        assert alone.rows is not None and among.rows is not None and last.rows is not None
+        assert np.array_equal(among.rows, alone.rows) and np.array_equal(last.rows, alone.rows)
