@@ -1,5 +1,5 @@
 """``hrn``: the command line. ``hrn run | validate | serve | operate | plot | analyze |
-check-driver | study``."""
+sweep | check-driver | study``."""
 
 from __future__ import annotations
 
@@ -176,13 +176,26 @@ def _add_study(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     add_command(sub)
 
 
+def _add_sweep(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from server.sweepcli import add_command
+
+    add_command(sub)
+
+
 def _add_analyze(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from server.analyze import add_command
 
     add_command(sub)
 
 
-_EXTRA_COMMANDS = (_add_serve, _add_plot, _add_analyze, _add_check_driver, _add_study)
+_EXTRA_COMMANDS = (
+    _add_serve,
+    _add_plot,
+    _add_analyze,
+    _add_sweep,
+    _add_check_driver,
+    _add_study,
+)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
