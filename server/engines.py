@@ -10,8 +10,12 @@ a batch runs: ``serial`` (this process), ``local`` (a process pool), ``dask`` (a
 
 from __future__ import annotations
 
+import logging
+import multiprocessing
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -79,11 +83,18 @@ def default_workers() -> int:
     return os.cpu_count() or 1
 
 
-def batches(jobs: Sequence[Job], workers: int, most: int) -> list[list[Job]]:
-    """``jobs`` cut into batches of at most ``most``, and small enough that every worker
-    gets at least two (so progress moves and a kill loses little), in order."""
+def batches(
+    jobs: Sequence[Job], workers: int, most: int, groups: Sequence[Hashable] | None = None
+) -> list[list[Job]]:
+    """``jobs`` cut into batches of at most ``most``, small enough that every worker gets at
+    least two (so progress moves and a kill loses little). Jobs of one group (``groups[i]``
+    is job i's: runs that can share a batch) are cut apart from the others; the order of
+    the jobs is kept within each group, groups in the order they first appear."""
     size = max(1, min(most, -(-len(jobs) // (2 * max(workers, 1)))))
-    return [list(jobs[i : i + size]) for i in range(0, len(jobs), size)]
+    by_group: dict[Hashable, list[Job]] = {}
+    for i, job in enumerate(jobs):
+        by_group.setdefault(groups[i] if groups is not None else None, []).append(job)
+    return [group[i : i + size] for group in by_group.values() for i in range(0, len(group), size)]
 
 
 def run_serial(
@@ -92,3 +103,78 @@ def run_serial(
     """Every batch in this process, one after another."""
     for chunk in chunks:
         done(run_batch(chunk, keep_rows))
+
+
+def run_local(
+    chunks: Sequence[Sequence[Job]],
+    keep_rows: bool,
+    done: Callable[[list[Finished]], None],
+    workers: int,
+) -> None:
+    """Every batch in a pool of ``workers`` processes, ``done`` told of each as it finishes.
+    The processes are spawned, not forked: a fork of a process with threads (a progress
+    bar's, a server's) may deadlock. On an error or Ctrl-C the batches not started are
+    dropped."""
+    if workers <= 1 or len(chunks) <= 1:
+        run_serial(chunks, keep_rows, done)
+        return
+    context = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=context)
+    try:
+        futures = [pool.submit(run_batch, chunk, keep_rows) for chunk in chunks]
+        for future in as_completed(futures):
+            done(future.result())
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+@contextmanager
+def dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
+    """A ``distributed.Client`` of the scheduler at ``scheduler``, or of a LocalCluster of
+    ``workers`` single-threaded processes listening on loopback only (no dashboard)."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise RuntimeError(
+            "--engine dask needs dask and distributed: pip install -e '.[dask]'"
+        ) from None
+    if scheduler is not None:
+        with Client(scheduler) as client:  # type: ignore[no-untyped-call]
+            yield client
+        return
+    with (
+        LocalCluster(  # type: ignore[no-untyped-call]
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as client,  # type: ignore[no-untyped-call]
+    ):
+        yield client
+
+
+def dask_workers(client: Any) -> int:
+    """How many workers the cluster behind ``client`` has now (at least 1)."""
+    return max(1, len(client.scheduler_info().get("workers", {})))
+
+
+def run_dask(
+    chunks: Sequence[Sequence[Job]],
+    keep_rows: bool,
+    done: Callable[[list[Finished]], None],
+    client: Any,
+) -> None:
+    """Every batch as a Dask task of ``run_batch`` on ``client``'s cluster (its workers
+    import hrn-testbed), ``done`` told of each as it finishes."""
+    from distributed import as_completed as dask_completed
+
+    futures = [client.submit(run_batch, list(chunk), keep_rows, pure=False) for chunk in chunks]
+    try:
+        for future in dask_completed(futures):  # type: ignore[no-untyped-call]
+            done(future.result())
+            future.release()
+    finally:
+        client.cancel(futures)

@@ -95,8 +95,13 @@ def run_sweep(
         progress(state)
     jobs = [(h, by_hash[h][0].document()) for h in missing]
     n = workers if workers is not None else engines.default_workers()
-    chunks = engines.batches(jobs, n, MAX_BATCH)
-    engines.run_serial(chunks, keep_samples, done)
+    if engine == "local":
+        engines.run_local(engines.batches(jobs, n, MAX_BATCH), keep_samples, done, n)
+    elif jobs:
+        with engines.dask_client(scheduler, n) as client:
+            if scheduler is not None and workers is None:
+                n = engines.dask_workers(client)
+            engines.run_dask(engines.batches(jobs, n, MAX_BATCH), keep_samples, done, client)
     items = {h: sweepcache.load(cache, h) for h in by_hash}
     lost = [h for h, item in items.items() if item is None]
     if lost:

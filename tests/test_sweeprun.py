@@ -1,0 +1,194 @@
+"""Running a sweep: the cache, results.csv, sweep.json, --keep-samples (server/sweeprun.py)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from server import headless
+from server.sweep import Progress, Sweep, run_sweep, sweep_of
+from server.sweepcache import CACHE_VERSION, cell, flatten
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST = {"sim.plant": "kinematic", "sim.duration": 5}
+
+
+def make(grid: dict[str, Any], **more: Any) -> Sweep:
+    return sweep_of({"scenario": "paper-delay", "fixed": FAST, "grid": grid, **more}, "t", ROOT)
+
+
+def rows_of(out: Path) -> list[dict[str, str]]:
+    with (out / "results.csv").open(encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def header_of(out: Path) -> list[str]:
+    return (out / "results.csv").read_text(encoding="utf-8").splitlines()[0].split(",")
+
+
+def test_results_csv_columns_are_run_hash_keys_measures_path_reason(tmp_path: Path) -> None:
+    s = make({"graph.a": [0.2, 2.0]}, seeds=2)
+    run_sweep(s, tmp_path, workers=1)
+    summary = headless.run(s.runs()[0].scenario).summary
+    flat: dict[str, Any] = {}
+    for name, value in summary["metrics"].items():
+        flatten(name, value, flat)
+    header = header_of(tmp_path)
+    assert header == ["run", "hash", "graph.a", "sim.seed", *flat, "path", "reason"]
+    assert "path_length_6" in header and "contacts.wall_events" in header
+    assert "obstacle_events" not in " ".join(header)  # an empty list has no column
+    first = rows_of(tmp_path)[0]
+    assert first["graph.a"] == "0.2" and first["sim.seed"] == "0"
+    for name, value in flat.items():
+        assert first[name] == cell(value)
+    assert first["arrival_time"] == ""  # None: empty, not "None"
+    assert float(first["final_max_error"]) == summary["metrics"]["final_max_error"]
+
+
+def test_a_rerun_computes_nothing_and_more_points_only_the_new_ones(tmp_path: Path) -> None:
+    first = run_sweep(make({"graph.a": [0.2, 2.0]}), tmp_path, workers=1)
+    assert (first["computed"], first["cached"]) == (2, 0)
+    before = (tmp_path / "results.csv").read_bytes()
+    again = run_sweep(make({"graph.a": [0.2, 2.0]}), tmp_path, workers=1)
+    assert (again["computed"], again["cached"]) == (2 - 2, 2)
+    assert (tmp_path / "results.csv").read_bytes() == before
+    more = run_sweep(make({"graph.a": [0.1, 0.2, 1.0, 2.0]}), tmp_path, workers=1)
+    assert (more["computed"], more["cached"]) == (2, 2)
+    rows = rows_of(tmp_path)
+    assert [r["graph.a"] for r in rows] == ["0.1", "0.2", "1.0", "2.0"]
+    assert [r["run"] for r in rows] == ["0", "1", "2", "3"]
+    old = {r["graph.a"]: r for r in csv.DictReader(before.decode().splitlines())}
+    for r in rows:
+        if r["graph.a"] in old:
+            assert {k: v for k, v in r.items() if k != "run"} == {
+                k: v for k, v in old[r["graph.a"]].items() if k != "run"
+            }
+    assert len(list((tmp_path / "cache").glob("*.json"))) == 4
+
+
+def test_a_changed_fixed_value_or_duration_is_a_new_run(tmp_path: Path) -> None:
+    run_sweep(make({"graph.a": [0.2]}), tmp_path, workers=1)
+    other = sweep_of(
+        {
+            "scenario": "paper-delay",
+            "fixed": {**FAST, "sim.duration": 4},
+            "grid": {"graph.a": [0.2]},
+        },
+        "t",
+        ROOT,
+    )
+    meta = run_sweep(other, tmp_path, workers=1)
+    assert (meta["computed"], meta["cached"]) == (1, 0)
+    assert rows_of(tmp_path)[0]["duration"] == "4.0"
+
+
+def test_a_broken_or_foreign_cache_file_is_computed_again(tmp_path: Path) -> None:
+    s = make({"graph.a": [0.2, 2.0, 3.0]})
+    run_sweep(s, tmp_path, workers=1)
+    good = (tmp_path / "results.csv").read_bytes()
+    h0, h1, h2 = (r.hash for r in s.runs())
+    (tmp_path / "cache" / f"{h0}.json").write_text('{"hash": "', encoding="utf-8")
+    item = json.loads((tmp_path / "cache" / f"{h1}.json").read_text(encoding="utf-8"))
+    (tmp_path / "cache" / f"{h1}.json").write_text(
+        json.dumps({**item, "cache_version": CACHE_VERSION + 1}), encoding="utf-8"
+    )
+    (tmp_path / "cache" / f"{h2}.json").write_text(json.dumps({**item}), encoding="utf-8")
+    meta = run_sweep(s, tmp_path, workers=1)
+    assert (meta["computed"], meta["cached"]) == (3, 0)
+    assert (tmp_path / "results.csv").read_bytes() == good
+
+
+def test_runs_with_the_same_scenario_are_computed_once(tmp_path: Path) -> None:
+    meta = run_sweep(make({"graph.a": [0.2, 0.2, 2.0]}), tmp_path, workers=1)
+    assert meta["runs"] == 3 and meta["computed"] == 3 and meta["cached"] == 0
+    assert len(list((tmp_path / "cache").glob("*.json"))) == 2
+    rows = rows_of(tmp_path)
+    assert rows[0]["hash"] == rows[1]["hash"] != rows[2]["hash"]
+
+
+def test_sweep_json_records_the_sweep_and_its_timing(tmp_path: Path) -> None:
+    s = make({"graph.a": [0.2, 2.0]}, operator="proportional:gain=0.4")
+    meta = run_sweep(s, tmp_path, workers=1)
+    assert list(meta) == [
+        "version",
+        "sweep",
+        "runs",
+        "computed",
+        "cached",
+        "fallbacks",
+        "engine",
+        "workers",
+        "started",
+        "elapsed_s",
+        "runs_per_second",
+    ]
+    assert meta["sweep"] == {
+        "scenario": "paper-delay",
+        "operator": "proportional:gain=0.4",
+        "seeds": 1,
+        "grid": {"graph.a": [0.2, 2.0]},
+        "random": {},
+        "fixed": FAST,
+    }
+    assert meta["version"] == 1 and meta["engine"] == "local" and meta["workers"] == 1
+    assert meta["started"].endswith("+00:00")
+    assert meta["elapsed_s"] > 0 and meta["runs_per_second"] > 0
+    paths = [r["path"] for r in rows_of(tmp_path)]
+    reasons = [r["reason"] for r in rows_of(tmp_path)]
+    expected: dict[str, int] = {}
+    for p, r in zip(paths, reasons, strict=True):
+        if p != "batch":
+            expected[r] = expected.get(r, 0) + 1
+    assert meta["fallbacks"] == expected
+
+
+def test_progress_is_told_from_the_cached_count_to_the_end(tmp_path: Path) -> None:
+    run_sweep(make({"graph.a": [0.2]}), tmp_path, workers=1)
+    seen: list[Progress] = []
+
+    def tell(p: Progress) -> None:
+        seen.append(Progress(p.done, p.total, p.cached, p.elapsed, p.rate))
+
+    run_sweep(make({"graph.a": [0.2, 1.0, 2.0, 3.0, 4.0]}), tmp_path, workers=1, progress=tell)
+    assert seen[0].done == 1 and seen[0].cached == 1 and seen[0].total == 5
+    assert seen[0].eta is None
+    assert seen[-1].done == 5 and seen[-1].eta == 0.0
+    assert [p.done for p in seen] == sorted(p.done for p in seen)
+    assert len(seen) >= 3  # the cached count, then each batch
+    assert all(p.rate > 0 for p in seen[1:])
+    mid = seen[1]
+    assert mid.eta == pytest.approx((mid.total - mid.done) / mid.rate)
+
+
+def test_keep_samples_writes_each_runs_samples_and_summary(tmp_path: Path) -> None:
+    s = make({"graph.a": [0.2, 2.0]})
+    run_sweep(s, tmp_path, workers=1)
+    assert not (tmp_path / "runs").exists()
+    meta = run_sweep(s, tmp_path, workers=1, keep_samples=True)
+    assert meta["computed"] == 2  # the cache held no samples
+    for run in s.runs():
+        single = headless.run(run.scenario)
+        folder = tmp_path / "runs" / run.id
+        headless.write(single, tmp_path / "single" / run.id)
+        for name in ("samples.csv", "summary.json"):
+            assert (folder / name).read_bytes() == (
+                tmp_path / "single" / run.id / name
+            ).read_bytes()
+    again = run_sweep(s, tmp_path, workers=1, keep_samples=True)
+    assert again["computed"] == 0
+    # a folder left by another sweep, holding another run, is not this run's
+    swapped = make({"graph.a": [2.0, 0.2]})
+    meta = run_sweep(swapped, tmp_path, workers=1, keep_samples=True)
+    assert meta["computed"] == 2
+    for run in swapped.runs():
+        kept = json.loads((tmp_path / "runs" / run.id / "summary.json").read_text("utf-8"))
+        assert kept["scenario"]["graph"]["a"] == run.values["graph.a"]
+
+
+def test_an_unknown_engine_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="engine must be one of"):
+        run_sweep(make({"graph.a": [0.2]}), tmp_path, engine="slurm")  # type: ignore[arg-type]
