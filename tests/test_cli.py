@@ -403,7 +403,17 @@ def test_in_process_an_interrupted_run_exits_130(
 
 
 #: Every hrn command (the README's and docs/server.md's list).
-COMMANDS = ("validate", "run", "serve", "operate", "plot", "analyze", "check-driver", "study")
+COMMANDS = (
+    "validate",
+    "run",
+    "serve",
+    "operate",
+    "plot",
+    "analyze",
+    "sweep",
+    "check-driver",
+    "study",
+)
 
 
 def test_in_process_every_command_is_offered(capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,0 +1,141 @@
+"""``hrn sweep`` as a user runs it, killed mid-run and resumed (server/sweepcli.py)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from server.cli import main
+from server.sweep import Progress, load_sweep
+from server.sweepcli import _bar
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SWEEP = """\
+scenario = "paper-delay"
+operator = "proportional:gain=0.5,vmax=0.2"
+[fixed]
+"sim.plant" = "kinematic"
+"sim.duration" = {duration}
+[grid]
+"channel.kind" = ["delayed", "scattering"]
+"graph.a" = {a}
+"""
+
+
+def write(tmp_path: Path, a: str = "[0.2, 2.0]", duration: float = 5) -> Path:
+    path = tmp_path / "s.toml"
+    path.write_text(SWEEP.format(a=a, duration=duration), encoding="utf-8")
+    return path
+
+
+def test_in_process_sweep_prints_a_last_line_and_writes_its_files(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write(tmp_path)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+    falls = sum(meta["fallbacks"].values())
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith(f"4 runs: 4 computed, 0 cached, {falls} single-run fallbacks")
+    assert last.endswith(f"results in {out / 'results.csv'}")
+    assert (out / "results.csv").read_text(encoding="utf-8").count("\n") == 5
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    assert "4 runs: 0 computed, 4 cached" in capsys.readouterr().out
+    assert not (out / "runs").exists()
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--keep-samples"]) == 0
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["00000", "00001", "00002", "00003"]
+
+
+def test_in_process_bad_options_and_files_are_errors_naming_them(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write(tmp_path)
+    out = str(tmp_path / "out")
+    assert main(["sweep", str(path), "--out", out, "--workers", "0"]) == 2
+    assert "--workers must be at least 1 (got 0)" in capsys.readouterr().err
+    assert main(["sweep", str(path), "--out", out, "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    assert "--scheduler needs --engine dask" in capsys.readouterr().err
+    bad = write(tmp_path, a="[]")
+    assert main(["sweep", str(bad), "--out", out]) == 1
+    err = capsys.readouterr().err
+    assert "grid.graph.a" in err and "a non-empty list" in err and "(got [])" in err
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(SystemExit) as usage:
+        main(["sweep", str(path), "--engine", "slurm", "--out", out])
+    assert usage.value.code == 2
+
+
+def test_the_progress_bar_shows_runs_rate_and_time_left(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    err = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", err)
+    with _bar(True) as update:
+        assert update is not None
+        update(Progress(done=3, total=12, cached=1, elapsed=2.0, rate=1.0))
+    text = err.getvalue()
+    assert "3/12" in text and "1.0 runs/s" in text and "9 s left" in text
+    with _bar(False) as none:
+        assert none is None
+
+
+def cached(out: Path) -> int:
+    return len(list((out / "cache").glob("*.json"))) if (out / "cache").is_dir() else 0
+
+
+@pytest.mark.timeout(240)
+def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -> None:
+    # 8 runs of 60 s in two batches (one worker): killed as soon as the first run is in
+    # the cache, while the second batch is still running
+    path = write(tmp_path, a="[0.2, 0.5, 1.0, 2.0]", duration=60)
+    out = tmp_path / "out"
+    total = len(load_sweep(path).runs())
+    args = [sys.executable, "-m", "server", "sweep", str(path), "--out", str(out)]
+    proc = subprocess.Popen(
+        [*args, "--workers", "1", "--quiet"],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,  # its own group: the kill reaches any worker it started
+    )
+    try:
+        deadline = time.monotonic() + 180
+        while cached(out) == 0 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+        assert proc.stderr is not None
+        err = proc.stderr.read().decode()
+        proc.stderr.close()
+    assert proc.returncode == -signal.SIGKILL, err
+    assert not (out / "results.csv").exists()
+    kept = cached(out)
+    assert 0 < kept < total
+    again = subprocess.run(
+        [*args, "--workers", "1", "--quiet"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+    )
+    assert again.returncode == 0, again.stderr
+    meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+    assert (meta["runs"], meta["computed"], meta["cached"]) == (total, total - kept, kept)
+    assert f"{total - kept} computed, {kept} cached" in again.stdout
+    assert cached(out) == total
+    # what it resumed to is what an uninterrupted sweep gives
+    fresh = tmp_path / "fresh"
+    assert main(["sweep", str(path), "--out", str(fresh), "--workers", "1", "--quiet"]) == 0
+    assert (out / "results.csv").read_bytes() == (fresh / "results.csv").read_bytes()
