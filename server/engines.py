@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
-from collections.abc import Callable, Hashable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -22,6 +22,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from server.batch import batch_key, refusal
+from server.batchrun import BATCH_SIZE, run_many, ticks_of
 from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -48,33 +50,28 @@ def run_batch(jobs: Sequence[Job], keep_rows: bool = False) -> list[Finished]:
     """Run one batch (in whatever process this is): each document parsed, then all of them
     through ``run_many``, results in the order of ``jobs``."""
     scenarios = [Scenario.model_validate(doc) for _, doc in jobs]
-    outcomes = _run_many(scenarios, keep_rows=keep_rows)
+    outcomes = run_many(scenarios, keep_rows=keep_rows)
     return [
         Finished(h, o.summary, o.path, o.reason, o.rows)
         for (h, _), o in zip(jobs, outcomes, strict=True)
     ]
 
 
-@dataclass(frozen=True)
-class _Outcome:
-    summary: dict[str, Any]
-    path: str
-    reason: str | None
-    rows: FloatArray | None
-
-
-def _run_many(scenarios: Sequence[Scenario], keep_rows: bool = False) -> list[_Outcome]:
-    """A stand-in for server.batchrun.run_many until it is merged: one headless run each."""
-    from server import headless
-
+def groups_of(scenarios: Sequence[Scenario]) -> list[int]:
+    """Which runs can share a batch: one number per scenario, equal for equal
+    ``(batch_key, ticks)``; every scenario the batch core refuses in one group (each runs
+    alone anyway). Keys are compared by value, as ``run_many`` compares them."""
+    keys: list[object] = []
     out = []
     for s in scenarios:
-        result = headless.run(s)
-        out.append(
-            _Outcome(
-                result.summary, "single", "no batch core yet", result.rows if keep_rows else None
-            )
-        )
+        key: object = None if refusal(s) is not None else (batch_key(s), ticks_of(s))
+        for i, known in enumerate(keys):
+            if known == key:
+                out.append(i)
+                break
+        else:
+            keys.append(key)
+            out.append(len(keys) - 1)
     return out
 
 
@@ -84,14 +81,14 @@ def default_workers() -> int:
 
 
 def batches(
-    jobs: Sequence[Job], workers: int, most: int, groups: Sequence[Hashable] | None = None
+    jobs: Sequence[Job], workers: int, most: int = BATCH_SIZE, groups: Sequence[int] | None = None
 ) -> list[list[Job]]:
     """``jobs`` cut into batches of at most ``most``, small enough that every worker gets at
     least two (so progress moves and a kill loses little). Jobs of one group (``groups[i]``
     is job i's: runs that can share a batch) are cut apart from the others; the order of
     the jobs is kept within each group, groups in the order they first appear."""
     size = max(1, min(most, -(-len(jobs) // (2 * max(workers, 1)))))
-    by_group: dict[Hashable, list[Job]] = {}
+    by_group: dict[int | None, list[Job]] = {}
     for i, job in enumerate(jobs):
         by_group.setdefault(groups[i] if groups is not None else None, []).append(job)
     return [group[i : i + size] for group in by_group.values() for i in range(0, len(group), size)]

@@ -7,7 +7,9 @@ from typing import Any
 
 import pytest
 
-from server import engines, headless
+from server import engines
+from server.batch import batch_key, refusal
+from server.batchrun import run_many, ticks_of
 from server.sweep import run_sweep, sweep_of
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,21 +44,43 @@ def test_batches_keep_the_order_and_give_every_worker_two() -> None:
 
 
 def test_batches_do_not_mix_groups() -> None:
-    groups = ["a", "b", "a", "b", "a", "c"]
+    groups = [0, 1, 0, 1, 0, 2]
     cut = engines.batches(jobs(6), workers=1, most=2, groups=groups)
     assert [[h for h, _ in b] for b in cut] == [["h0", "h2"], ["h4"], ["h1", "h3"], ["h5"]]
 
 
-def test_a_batch_gives_what_headless_run_gives() -> None:
+def test_a_batch_gives_what_run_many_gives_for_its_documents() -> None:
     runs = small_sweep(1).runs()
     finished = engines.run_batch([(r.hash, r.document()) for r in runs], keep_rows=True)
     assert [f.hash for f in finished] == [r.hash for r in runs]
-    for run, f in zip(runs, finished, strict=True):
-        single = headless.run(run.scenario)
-        assert f.summary == single.summary
-        assert f.rows is not None and (f.rows == single.rows).all()
+    outcomes = run_many([r.scenario for r in runs], keep_rows=True)
+    for f, o in zip(finished, outcomes, strict=True):
+        assert (f.summary, f.path, f.reason) == (o.summary, o.path, o.reason)
+        assert f.rows is not None and o.rows is not None and (f.rows == o.rows).all()
     without = engines.run_batch([(runs[0].hash, runs[0].document())])
     assert without[0].rows is None
+    assert without[0].summary == finished[0].summary
+
+
+def test_groups_are_equal_for_runs_that_can_share_a_batch() -> None:
+    runs = small_sweep(2).runs()
+    scenarios = [r.scenario for r in runs]
+    groups = engines.groups_of(scenarios)
+    for i, a in enumerate(scenarios):
+        for j, b in enumerate(scenarios):
+            same = (batch_key(a), ticks_of(a)) == (batch_key(b), ticks_of(b))
+            assert (groups[i] == groups[j]) == same
+    assert groups[0] == 0
+    pymunk = [
+        s.model_copy(update={"sim": s.sim.model_copy(update={"plant": "pymunk"})})
+        for s in scenarios[:2]
+    ]
+    assert refusal(pymunk[0]) is not None
+    assert engines.groups_of([*pymunk, scenarios[0]]) == [0, 0, 1]
+    longer = scenarios[0].model_copy(
+        update={"sim": scenarios[0].sim.model_copy(update={"duration": 6.0})}
+    )
+    assert engines.groups_of([scenarios[0], longer]) == [0, 1]
 
 
 @pytest.mark.timeout(240)

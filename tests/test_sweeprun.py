@@ -10,6 +10,7 @@ from typing import Any
 import pytest
 
 from server import headless
+from server.batchrun import run_many
 from server.sweep import Progress, Sweep, run_sweep, sweep_of
 from server.sweepcache import CACHE_VERSION, cell, flatten
 
@@ -33,7 +34,7 @@ def header_of(out: Path) -> list[str]:
 def test_results_csv_columns_are_run_hash_keys_measures_path_reason(tmp_path: Path) -> None:
     s = make({"graph.a": [0.2, 2.0]}, seeds=2)
     run_sweep(s, tmp_path, workers=1)
-    summary = headless.run(s.runs()[0].scenario).summary
+    summary = run_many([s.runs()[0].scenario])[0].summary
     flat: dict[str, Any] = {}
     for name, value in summary["metrics"].items():
         flatten(name, value, flat)
@@ -170,14 +171,13 @@ def test_keep_samples_writes_each_runs_samples_and_summary(tmp_path: Path) -> No
     assert not (tmp_path / "runs").exists()
     meta = run_sweep(s, tmp_path, workers=1, keep_samples=True)
     assert meta["computed"] == 2  # the cache held no samples
-    for run in s.runs():
-        single = headless.run(run.scenario)
+    outcomes = run_many([r.scenario for r in s.runs()], keep_rows=True)
+    for run, o in zip(s.runs(), outcomes, strict=True):
         folder = tmp_path / "runs" / run.id
-        headless.write(single, tmp_path / "single" / run.id)
+        assert o.rows is not None
+        headless.write(headless.RunResult(o.rows, o.summary, o.layout), tmp_path / "one" / run.id)
         for name in ("samples.csv", "summary.json"):
-            assert (folder / name).read_bytes() == (
-                tmp_path / "single" / run.id / name
-            ).read_bytes()
+            assert (folder / name).read_bytes() == (tmp_path / "one" / run.id / name).read_bytes()
     again = run_sweep(s, tmp_path, workers=1, keep_samples=True)
     assert again["computed"] == 0
     # a folder left by another sweep, holding another run, is not this run's
