@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -102,6 +103,33 @@ def test_local_and_dask_give_the_same_results_csv_byte_for_byte(tmp_path: Path) 
     # the cache files are the same too, whoever wrote them
     for f in (tmp_path / "serial" / "cache").iterdir():
         assert (tmp_path / "dask" / "cache" / f.name).read_bytes() == f.read_bytes()
+
+
+@pytest.mark.timeout(240)
+def test_dask_on_a_running_schedulers_address_counts_its_workers(tmp_path: Path) -> None:
+    from distributed import LocalCluster
+
+    sweep = small_sweep(2)
+    serial = tmp_path / "serial"
+    run_sweep(sweep, serial, workers=1)
+    with LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    ) as cluster:
+        address = cluster.scheduler_address
+        assert address.startswith("tcp://127.0.0.1:")
+        meta = run_sweep(sweep, tmp_path / "remote", engine="dask", scheduler=address)
+        assert (meta["engine"], meta["workers"], meta["computed"]) == ("dask", 2, 4)
+        told = run_sweep(sweep, tmp_path / "told", engine="dask", scheduler=address, workers=5)
+        assert told["workers"] == 5
+    for name in ("remote", "told"):
+        assert (tmp_path / name / "results.csv").read_bytes() == (
+            serial / "results.csv"
+        ).read_bytes()
 
 
 def test_dask_without_distributed_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -> None:
