@@ -31,6 +31,11 @@ Engine = Literal["local", "dask"]
 #: The engines ``run_sweep`` and ``hrn sweep --engine`` accept.
 ENGINES: tuple[Engine, ...] = ("local", "dask")
 
+#: The smallest batch cut while there are jobs enough for every worker: below it the
+#: per-tick cost of a batch is mostly overhead (docs/sweeps.md, "The sweep file and its
+#: outputs").
+MIN_BATCH = 64
+
 Job = tuple[str, dict[str, Any]]
 """A run to compute: its hash and its scenario's document."""
 
@@ -81,13 +86,20 @@ def default_workers() -> int:
 
 
 def batches(
-    jobs: Sequence[Job], workers: int, most: int = BATCH_SIZE, groups: Sequence[int] | None = None
+    jobs: Sequence[Job],
+    workers: int,
+    most: int = BATCH_SIZE,
+    groups: Sequence[int] | None = None,
+    least: int = MIN_BATCH,
 ) -> list[list[Job]]:
-    """``jobs`` cut into batches of at most ``most``, small enough that every worker gets at
-    least two (so progress moves and a kill loses little). Jobs of one group (``groups[i]``
-    is job i's: runs that can share a batch) are cut apart from the others; the order of
-    the jobs is kept within each group, groups in the order they first appear."""
-    size = max(1, min(most, -(-len(jobs) // (2 * max(workers, 1)))))
+    """``jobs`` cut into batches, in order. A batch is at most ``most``; it is cut small
+    enough that every worker gets two (so progress moves and a kill loses little), but not
+    below ``least`` unless that would leave a worker idle: a small batch pays the per-tick
+    overhead of a big one. Jobs of one group (``groups[i]`` is job i's: runs that can share
+    a batch) are cut apart from the others, groups in the order they first appear."""
+    n, w = len(jobs), max(workers, 1)
+    size = max(-(-n // (2 * w)), min(least, -(-n // w)))
+    size = max(1, min(most, size))
     by_group: dict[int | None, list[Job]] = {}
     for i, job in enumerate(jobs):
         by_group.setdefault(groups[i] if groups is not None else None, []).append(job)

@@ -36,17 +36,32 @@ def jobs(n: int) -> list[engines.Job]:
 
 
 def test_batches_keep_the_order_and_give_every_worker_two() -> None:
-    cut = engines.batches(jobs(10), workers=2, most=100)
+    cut = engines.batches(jobs(10), workers=2, most=100, least=1)
     assert [len(b) for b in cut] == [3, 3, 3, 1]
     assert [j for b in cut for j in b] == jobs(10)
-    assert [len(b) for b in engines.batches(jobs(10), workers=1, most=4)] == [4, 4, 2]
+    assert [len(b) for b in engines.batches(jobs(10), workers=1, most=4, least=1)] == [4, 4, 2]
     assert [len(b) for b in engines.batches(jobs(3), workers=8, most=4)] == [1, 1, 1]
     assert engines.batches([], workers=2, most=4) == []
 
 
+def test_batches_are_not_cut_below_the_least_unless_a_worker_would_idle() -> None:
+    def sizes(n: int, workers: int, least: int = 64, most: int = 256) -> list[int]:
+        return [len(b) for b in engines.batches(jobs(n), workers, most=most, least=least)]
+
+    assert engines.MIN_BATCH == 64
+    assert sizes(128, 2) == [64, 64]  # two each would be 32
+    assert sizes(100, 2) == [50, 50]  # 64 would leave a worker idle
+    assert sizes(1000, 2) == [250, 250, 250, 250]
+    assert sizes(3000, 2) == [256] * 11 + [184]
+    assert sizes(300, 2) == [75, 75, 75, 75]
+    assert sizes(8, 1) == [8]
+    assert sizes(8, 1, least=1) == [4, 4]
+    assert sizes(5, 3, least=2) == [2, 2, 1]
+
+
 def test_batches_do_not_mix_groups() -> None:
     groups = [0, 1, 0, 1, 0, 2]
-    cut = engines.batches(jobs(6), workers=1, most=2, groups=groups)
+    cut = engines.batches(jobs(6), workers=1, most=2, groups=groups, least=1)
     assert [[h for h, _ in b] for b in cut] == [["h0", "h2"], ["h4"], ["h1", "h3"], ["h5"]]
 
 

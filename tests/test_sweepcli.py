@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from server import engines
 from server.cli import main
 from server.sweep import Progress, load_sweep
 from server.sweepcli import _bar
@@ -95,11 +96,15 @@ def cached(out: Path) -> int:
 
 @pytest.mark.timeout(240)
 def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -> None:
-    # 8 runs of 60 s in two batches (one worker): killed as soon as the first run is in
+    # 130 runs of 10 s in two batches (one worker): killed as soon as the first run is in
     # the cache, while the second batch is still running
-    path = write(tmp_path, a="[0.2, 0.5, 1.0, 2.0]", duration=60)
+    a = [round(0.1 + 0.05 * i, 2) for i in range(65)]
+    path = write(tmp_path, a=str(a), duration=10)
     out = tmp_path / "out"
-    total = len(load_sweep(path).runs())
+    runs = load_sweep(path).runs()
+    total = len(runs)
+    cut = engines.batches([(r.hash, {}) for r in runs], workers=1)
+    assert [len(b) for b in cut] == [65, 65]
     args = [sys.executable, "-m", "server", "sweep", str(path), "--out", str(out)]
     proc = subprocess.Popen(
         [*args, "--workers", "1", "--quiet"],
