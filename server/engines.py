@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from server.batch import batch_key, refusal
 from server.batchrun import BATCH_SIZE, run_many, ticks_of
+from server.errors import Unavailable
 from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -31,6 +32,8 @@ Engine = Literal["local", "dask"]
 #: The engines ``run_sweep`` and ``hrn sweep --engine`` accept.
 ENGINES: tuple[Engine, ...] = ("local", "dask")
 
+#: Seconds to wait for a Dask scheduler named by ``--scheduler`` to answer.
+CONNECT_TIMEOUT = 10.0
 #: The smallest batch cut while there are jobs enough for every worker: below it the
 #: per-tick cost of a batch is mostly overhead (docs/sweeps.md, "The sweep file and its
 #: outputs").
@@ -38,6 +41,11 @@ MIN_BATCH = 64
 
 Job = tuple[str, dict[str, Any]]
 """A run to compute: its hash and its scenario's document."""
+
+
+class EngineUnavailable(Unavailable):
+    """An engine that cannot run here: a missing package, a scheduler that does not
+    answer; the message says which and what to do."""
 
 
 @dataclass(frozen=True)
@@ -144,11 +152,18 @@ def dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
     try:
         from distributed import Client, LocalCluster
     except ImportError:
-        raise RuntimeError(
+        raise EngineUnavailable(
             "--engine dask needs dask and distributed: pip install -e '.[dask]'"
         ) from None
     if scheduler is not None:
-        with Client(scheduler) as client:  # type: ignore[no-untyped-call]
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT)  # type: ignore[no-untyped-call]
+        except (OSError, ValueError, TypeError) as exc:
+            raise EngineUnavailable(
+                f"--scheduler {scheduler!r}: no Dask scheduler answered within "
+                f"{CONNECT_TIMEOUT} s (CONNECT_TIMEOUT): {exc}"
+            ) from None
+        with client:
             yield client
         return
     with (

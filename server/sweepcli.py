@@ -44,6 +44,7 @@ def add_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    from server.engines import EngineUnavailable
     from server.sweep import load_sweep, run_sweep
 
     if args.workers is not None and args.workers < 1:
@@ -54,16 +55,20 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return 2
     sweep = load_sweep(args.sweep)
     out = Path(args.out)
-    with _bar(not args.quiet and sys.stderr.isatty()) as progress:
-        meta = run_sweep(
-            sweep,
-            out,
-            engine=args.engine,
-            workers=args.workers,
-            scheduler=args.scheduler,
-            keep_samples=args.keep_samples,
-            progress=progress,
-        )
+    try:
+        with _bar(not args.quiet and sys.stderr.isatty()) as progress:
+            meta = run_sweep(
+                sweep,
+                out,
+                engine=args.engine,
+                workers=args.workers,
+                scheduler=args.scheduler,
+                keep_samples=args.keep_samples,
+                progress=progress,
+            )
+    except EngineUnavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     print(summary_line(meta, out))
     return 0
 

@@ -61,12 +61,12 @@ def run_sweep(
     of ``workers`` processes on loopback); ``progress``: told after every batch."""
     if engine not in engines.ENGINES:
         raise ValueError(f"engine must be one of {engines.ENGINES}, got {engine!r}")
+    started = datetime.now(UTC).isoformat(timespec="seconds")
+    start = time.monotonic()
+    runs = sweep.runs()  # before any file: a sweep with a bad run writes nothing
     out = Path(out)
     cache = out / "cache"
     cache.mkdir(parents=True, exist_ok=True)
-    started = datetime.now(UTC).isoformat(timespec="seconds")
-    start = time.monotonic()
-    runs = sweep.runs()
     by_hash: dict[str, list[Run]] = {}
     for run in runs:
         by_hash.setdefault(run.hash, []).append(run)

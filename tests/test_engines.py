@@ -152,7 +152,23 @@ def test_dask_without_distributed_says_how_to_install_it(monkeypatch: pytest.Mon
 
     monkeypatch.setitem(sys.modules, "distributed", None)
     with (
-        pytest.raises(RuntimeError, match=r"pip install -e '\.\[dask\]'"),
+        pytest.raises(engines.EngineUnavailable, match=r"pip install -e '\.\[dask\]'"),
         engines.dask_client(None, 1),
     ):
         pass
+
+
+def test_a_scheduler_that_does_not_answer_is_named(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import socket
+
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    monkeypatch.setattr(engines, "CONNECT_TIMEOUT", 1.0)
+    address = f"tcp://127.0.0.1:{port}"
+    with pytest.raises(engines.EngineUnavailable) as exc:
+        run_sweep(small_sweep(1), tmp_path, engine="dask", scheduler=address)
+    assert f"--scheduler {address!r}: no Dask scheduler answered within 1.0 s" in str(exc.value)
+    assert "CONNECT_TIMEOUT" in str(exc.value)

@@ -76,6 +76,21 @@ def test_in_process_bad_options_and_files_are_errors_naming_them(
     assert usage.value.code == 2
 
 
+def test_in_process_a_scheduler_that_does_not_answer_is_an_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{sock.getsockname()[1]}"
+    monkeypatch.setattr(engines, "CONNECT_TIMEOUT", 0.5)
+    args = ["sweep", str(write(tmp_path)), "--out", str(tmp_path / "out"), "--quiet"]
+    assert main([*args, "--engine", "dask", "--scheduler", address]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --scheduler {address!r}: no Dask scheduler answered")
+
+
 def test_the_progress_bar_shows_runs_rate_and_time_left(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

@@ -192,3 +192,11 @@ def test_keep_samples_writes_each_runs_samples_and_summary(tmp_path: Path) -> No
 def test_an_unknown_engine_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="engine must be one of"):
         run_sweep(make({"graph.a": [0.2]}), tmp_path, engine="slurm")  # type: ignore[arg-type]
+
+
+def test_a_sweep_with_a_bad_run_writes_nothing(tmp_path: Path) -> None:
+    from server.sweep import SweepError
+
+    with pytest.raises(SweepError, match="in run 1"):
+        run_sweep(make({"graph.a": [0.2, -1.0]}), tmp_path / "out", workers=1)
+    assert not (tmp_path / "out").exists()
