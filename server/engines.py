@@ -32,12 +32,16 @@ Engine = Literal["local", "dask"]
 #: The engines ``run_sweep`` and ``hrn sweep --engine`` accept.
 ENGINES: tuple[Engine, ...] = ("local", "dask")
 
+#: Where a LocalCluster of ``--engine dask`` listens: this machine only.
+LOOPBACK = "127.0.0.1"
 #: Seconds to wait for a Dask scheduler named by ``--scheduler`` to answer.
 CONNECT_TIMEOUT = 10.0
-#: The smallest batch cut while there are jobs enough for every worker: below it the
-#: per-tick cost of a batch is mostly overhead (docs/sweeps.md, "The sweep file and its
-#: outputs").
+#: The smallest batch cut (unless there are fewer runs): below it the per-tick cost of a
+#: batch is mostly overhead (docs/sweeps.md, "Engines and batches").
 MIN_BATCH = 64
+#: How many batches the runs are cut into, between MIN_BATCH and BATCH_SIZE runs each:
+#: two per worker on a two-core machine, so that progress moves and a kill loses little.
+SPREAD = 4
 
 Job = tuple[str, dict[str, Any]]
 """A run to compute: its hash and its scenario's document."""
@@ -95,19 +99,21 @@ def default_workers() -> int:
 
 def batches(
     jobs: Sequence[Job],
-    workers: int,
-    most: int = BATCH_SIZE,
     groups: Sequence[int] | None = None,
+    most: int = BATCH_SIZE,
     least: int = MIN_BATCH,
+    spread: int = SPREAD,
 ) -> list[list[Job]]:
-    """``jobs`` cut into batches, in order. A batch is at most ``most``; it is cut small
-    enough that every worker gets two (so progress moves and a kill loses little), but not
-    below ``least`` unless that would leave a worker idle: a small batch pays the per-tick
-    overhead of a big one. Jobs of one group (``groups[i]`` is job i's: runs that can share
-    a batch) are cut apart from the others, groups in the order they first appear."""
-    n, w = len(jobs), max(workers, 1)
-    size = max(-(-n // (2 * w)), min(least, -(-n // w)))
-    size = max(1, min(most, size))
+    """``jobs`` cut into batches, in order: ``spread`` batches of equal size, but none
+    bigger than ``most`` nor (unless there are fewer jobs) smaller than ``least``. Jobs of
+    one group (``groups[i]`` is job i's: runs that can share a batch) are cut apart from
+    the others, groups in the order they first appear.
+
+    The cut depends on the jobs alone, not on the engine or the workers: the batch core
+    agrees with single runs to 1e-12, not to the last bit, and a run's last bits may depend
+    on the batch it ran in; so the same jobs must make the same batches wherever they run
+    for results.csv to be the same file."""
+    size = max(1, min(most, max(least, -(-len(jobs) // max(spread, 1)))))
     by_group: dict[int | None, list[Job]] = {}
     for i, job in enumerate(jobs):
         by_group.setdefault(groups[i] if groups is not None else None, []).append(job)
@@ -171,8 +177,12 @@ def dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
             n_workers=workers,
             threads_per_worker=1,
             processes=True,
-            host="127.0.0.1",
+            host=LOOPBACK,
             dashboard_address=None,
+            # without a dashboard the scheduler still serves its HTTP routes (health,
+            # metrics), on port 8787 unless told: a second cluster would warn that the
+            # port is taken. Any free port on loopback instead.
+            scheduler_kwargs={"dashboard_address": f"{LOOPBACK}:0"},
             silence_logs=logging.ERROR,
         ) as cluster,
         Client(cluster) as client,  # type: ignore[no-untyped-call]

@@ -46,8 +46,6 @@ from server.traces import inline_trace
 SWEEP_LIMIT = 100_000
 #: The keys a sweep document may have at its top level.
 TOP_KEYS = ("scenario", "operator", "seeds", "grid", "random", "fixed")
-#: The keys of ``[random]`` that are options, not scenario keys.
-RANDOM_OPTIONS = ("samples", "seed")
 #: The most seeds (``seeds = N``) and the largest ``[random] seed``.
 MAX_SEEDS = SWEEP_LIMIT
 MAX_RANDOM_SEED = 2**63 - 1
@@ -129,7 +127,7 @@ def load_sweep(path: str | Path) -> Sweep:
     source = str(path)
     try:
         text = path.read_text(encoding="utf-8")
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise SweepError(source, [Problem("file", source, f"cannot read: {exc}")]) from None
     try:
         doc = read_toml(text, source)
@@ -162,7 +160,6 @@ def sweep_of(doc: Mapping[str, Any], source: str, base: Path) -> Sweep:
         problems.append(
             Problem("seeds", seeds, f"an integer from 1 to {MAX_SEEDS} (the limit MAX_SEEDS)")
         )
-        seeds = 1
     grid = _table(doc, "grid", problems)
     random = _table(doc, "random", problems)
     fixed = _table(doc, "fixed", problems)
@@ -172,28 +169,33 @@ def sweep_of(doc: Mapping[str, Any], source: str, base: Path) -> Sweep:
             problems.append(Problem(f"grid.{key}", values, "a non-empty list of values"))
     ranges = {k: _range(k, v, problems) for k, v in random.items()}
     _check_overlaps({"grid": grid, "random": random, "fixed": fixed}, problems)
-    if seeds > 1 and "sim.seed" in {*grid, *random}:
+    if _is_int(seeds) and seeds > 1 and "sim.seed" in {*grid, *random}:
         problems.append(
             Problem("seeds", seeds, "seeds > 1 sets sim.seed itself; do not also sweep sim.seed")
         )
-    if ranges and samples is None:
-        problems.append(Problem("random.samples", None, "how many draws: an integer >= 1"))
-    count = math.prod(len(v) if isinstance(v, list) else 1 for v in grid.values())
-    count *= (samples or 1) if ranges else 1
-    count *= seeds
-    if count > SWEEP_LIMIT:
-        problems.append(
-            Problem(
-                "runs",
-                count,
-                f"a sweep has at most {SWEEP_LIMIT} runs (the limit SWEEP_LIMIT): "
-                "grid product x samples x seeds",
-            )
-        )
     if problems:
         raise SweepError(source, problems)
-    assert isinstance(scenario, str)
-    data = _base(scenario, operator, source, base)
+    draws = samples if ranges else 1
+    count = math.prod(len(v) for v in grid.values()) * draws * seeds
+    if count > SWEEP_LIMIT:
+        raise SweepError(
+            source,
+            [
+                Problem(
+                    "runs",
+                    count,
+                    f"a sweep has at most {SWEEP_LIMIT} runs (the limit SWEEP_LIMIT): "
+                    "grid product x samples x seeds",
+                )
+            ],
+        )
+    data = _base(str(scenario), operator, source, base)
+    base_seed = fixed.get("sim.seed", data["sim"]["seed"])
+    if seeds > 1 and (not _is_int(base_seed) or base_seed < 0):
+        raise SweepError(
+            source,
+            [Problem("fixed.sim.seed", base_seed, "seeds = N counts from it: an integer >= 0")],
+        )
     document: dict[str, Any] = {"scenario": scenario}
     if operator is not None:
         document["operator"] = operator
@@ -201,7 +203,7 @@ def sweep_of(doc: Mapping[str, Any], source: str, base: Path) -> Sweep:
     if ranges:
         document["random"] = {**random, "samples": samples, "seed": rseed}
     keys = [*grid, *ranges] + (["sim.seed"] if seeds > 1 else [])
-    points = _points(grid, ranges, samples or 1, rseed, seeds, data, fixed)
+    points = _points(grid, ranges, draws, rseed, seeds, base_seed)
     return Sweep(source, document, keys, data, points)
 
 
@@ -211,18 +213,16 @@ def _points(
     samples: int,
     rseed: int,
     seeds: int,
-    base: dict[str, Any],
-    fixed: dict[str, Any],
+    base_seed: int,
 ) -> list[dict[str, Any]]:
     """Each run's swept values, in run order (grid product, then sample j, then seed s)."""
     draws = [
         np.random.default_rng([rseed, i]).uniform(lo, hi, samples).tolist()
         for i, (lo, hi) in enumerate(ranges.values())
     ]
-    base_seed = _seed_of(base, fixed)
     points: list[dict[str, Any]] = []
     for combo in itertools.product(*grid.values()):
-        for j in range(samples if ranges else 1):
+        for j in range(samples):
             values = dict(zip(grid, combo, strict=True))
             values |= {k: draws[i][j] for i, k in enumerate(ranges)}
             for s in range(seeds):
@@ -233,16 +233,11 @@ def _points(
     return points
 
 
-def _seed_of(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> int:
-    """The base seed of a run: ``sim.seed`` as the overrides leave it (default 0)."""
-    value = overrides.get("sim.seed", base.get("sim", {}).get("seed", 0))
-    return value if _is_int(value) else 0
-
-
 def _base(scenario: str, operator: str | None, source: str, base: Path) -> dict[str, Any]:
     """The base scenario's document (trace inlined, the operator spec applied), validated:
     a SweepError names ``scenario`` or ``operator`` and the problem."""
-    path = _scenario_path(scenario, base)
+    candidates = _candidates(scenario, base)
+    path = next((p for p in candidates if p.is_file()), None)
     if path is None:
         raise SweepError(
             source,
@@ -250,8 +245,7 @@ def _base(scenario: str, operator: str | None, source: str, base: Path) -> dict[
                 Problem(
                     "scenario",
                     scenario,
-                    f"no such scenario file: looked for {base / scenario} and "
-                    f"{SHIPPED_SCENARIOS / (scenario + '.toml')}",
+                    "no such scenario file: looked for " + ", ".join(map(str, candidates)),
                 )
             ],
         )
@@ -259,7 +253,7 @@ def _base(scenario: str, operator: str | None, source: str, base: Path) -> dict[
     try:
         data = inline_trace(read_toml(path.read_text(encoding="utf-8"), where), path.parent, where)
         parsed = Scenario.parse(data, source=where)
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise SweepError(source, [Problem("scenario", scenario, f"cannot read: {exc}")]) from None
     except ScenarioError as exc:
         raise SweepError(
@@ -274,13 +268,10 @@ def _base(scenario: str, operator: str | None, source: str, base: Path) -> dict[
     return parsed.model_dump(mode="json", exclude_none=True)
 
 
-def _scenario_path(scenario: str, base: Path) -> Path | None:
-    """A path relative to the sweep's folder, else a name in it (``NAME.toml``), else a
-    shipped scenario's name; None when none exists."""
-    candidates = [base / scenario]
-    if not scenario.endswith(".toml"):
-        candidates += [base / f"{scenario}.toml", SHIPPED_SCENARIOS / f"{scenario}.toml"]
-    return next((p for p in candidates if p.is_file()), None)
+def _candidates(scenario: str, base: Path) -> list[Path]:
+    """Where a scenario is looked for, in order: a path relative to the sweep's folder, a
+    name in it (``NAME.toml``), a shipped scenario's name."""
+    return [base / scenario, base / f"{scenario}.toml", SHIPPED_SCENARIOS / f"{scenario}.toml"]
 
 
 def _table(doc: Mapping[str, Any], name: str, problems: list[Problem]) -> dict[str, Any]:
@@ -290,56 +281,56 @@ def _table(doc: Mapping[str, Any], name: str, problems: list[Problem]) -> dict[s
         problems.append(Problem(name, table, "a table of dotted key = value"))
         return {}
     out: dict[str, Any] = {}
-    _flatten(table, "", out, name == "random")
+    _flatten(table, "", out)
     return out
 
 
-def _flatten(table: Mapping[str, Any], prefix: str, out: dict[str, Any], options: bool) -> None:
+def _flatten(table: Mapping[str, Any], prefix: str, out: dict[str, Any]) -> None:
     for key, value in table.items():
-        dotted = f"{prefix}{key}"
         if isinstance(value, dict) and value:
-            _flatten(value, f"{dotted}.", out, False)
-        elif options and not prefix and key in RANDOM_OPTIONS:
-            out[key] = value
+            _flatten(value, f"{prefix}{key}.", out)
         else:
-            out[dotted] = value
+            out[f"{prefix}{key}"] = value
 
 
-def _random_options(random: dict[str, Any], problems: list[Problem]) -> tuple[int | None, int]:
-    """``samples`` and ``seed`` taken out of ``[random]`` (seed default 0)."""
+def _random_options(random: dict[str, Any], problems: list[Problem]) -> tuple[Any, Any]:
+    """``samples`` and ``seed`` (default 0) taken out of ``[random]``, checked."""
     samples = random.pop("samples", None)
     rseed = random.pop("seed", 0)
-    if samples is not None and (not _is_int(samples) or not 1 <= samples <= SWEEP_LIMIT):
+    if samples is None:
+        if random:
+            problems.append(
+                Problem(
+                    "random.samples", None, f"how many draws: an integer from 1 to {SWEEP_LIMIT}"
+                )
+            )
+    elif not _is_int(samples) or not 1 <= samples <= SWEEP_LIMIT:
         problems.append(
             Problem("random.samples", samples, f"an integer from 1 to {SWEEP_LIMIT} (SWEEP_LIMIT)")
         )
-        samples = None
+    elif not random:
+        problems.append(Problem("random.samples", samples, "[random] has no key to draw"))
     if not _is_int(rseed) or not 0 <= rseed <= MAX_RANDOM_SEED:
         problems.append(
             Problem(
                 "random.seed", rseed, f"an integer from 0 to {MAX_RANDOM_SEED} (MAX_RANDOM_SEED)"
             )
         )
-        rseed = 0
-    if samples is not None and not random:
-        problems.append(Problem("random.samples", samples, "[random] has no key to draw"))
     return samples, rseed
 
 
 def _range(key: str, value: Any, problems: list[Problem]) -> tuple[float, float]:
-    """A ``[lo, hi]`` of finite numbers with lo < hi."""
-    if (
+    """A ``[lo, hi]`` of finite numbers with lo < hi (its problem recorded, else)."""
+    ok = (
         isinstance(value, list)
         and len(value) == 2
         and all(_is_number(v) and math.isfinite(v) for v in value)
-    ):
-        lo, hi = float(value[0]), float(value[1])
-        if lo < hi:
-            return lo, hi
-        problems.append(Problem(f"random.{key}", value, "a range [lo, hi] needs lo < hi"))
-    else:
+    )
+    if not ok:
         problems.append(Problem(f"random.{key}", value, "a range [lo, hi] of two finite numbers"))
-    return 0.0, 1.0
+    elif not value[0] < value[1]:
+        problems.append(Problem(f"random.{key}", value, "a range [lo, hi] needs lo < hi"))
+    return (float(value[0]), float(value[1])) if ok else (math.nan, math.nan)
 
 
 def _check_overlaps(tables: dict[str, dict[str, Any]], problems: list[Problem]) -> None:

@@ -95,12 +95,12 @@ def run_sweep(
     groups = engines.groups_of([by_hash[h][0].scenario for h in missing])
     n = workers if workers is not None else engines.default_workers()
     if engine == "local":
-        engines.run_local(engines.batches(jobs, n, groups=groups), keep_samples, done, n)
+        engines.run_local(engines.batches(jobs, groups), keep_samples, done, n)
     elif jobs:
         with engines.dask_client(scheduler, n) as client:
             if scheduler is not None and workers is None:
                 n = engines.dask_workers(client)
-            engines.run_dask(engines.batches(jobs, n, groups=groups), keep_samples, done, client)
+            engines.run_dask(engines.batches(jobs, groups), keep_samples, done, client)
     items = {h: sweepcache.load(cache, h) for h in by_hash}
     lost = [h for h, item in items.items() if item is None]
     if lost:

@@ -35,33 +35,33 @@ def jobs(n: int) -> list[engines.Job]:
     return [(f"h{i}", {"i": i}) for i in range(n)]
 
 
-def test_batches_keep_the_order_and_give_every_worker_two() -> None:
-    cut = engines.batches(jobs(10), workers=2, most=100, least=1)
+def test_batches_keep_the_order_in_spread_batches() -> None:
+    cut = engines.batches(jobs(10), most=100, least=1)
     assert [len(b) for b in cut] == [3, 3, 3, 1]
     assert [j for b in cut for j in b] == jobs(10)
-    assert [len(b) for b in engines.batches(jobs(10), workers=1, most=4, least=1)] == [4, 4, 2]
-    assert [len(b) for b in engines.batches(jobs(3), workers=8, most=4)] == [1, 1, 1]
-    assert engines.batches([], workers=2, most=4) == []
+    assert [len(b) for b in engines.batches(jobs(10), most=2, least=1)] == [2] * 5
+    assert [len(b) for b in engines.batches(jobs(10), least=1, spread=2)] == [5, 5]
+    assert engines.batches([]) == []
 
 
-def test_batches_are_not_cut_below_the_least_unless_a_worker_would_idle() -> None:
-    def sizes(n: int, workers: int, least: int = 64, most: int = 256) -> list[int]:
-        return [len(b) for b in engines.batches(jobs(n), workers, most=most, least=least)]
+def test_batches_are_between_the_least_and_the_most() -> None:
+    def sizes(n: int) -> list[int]:
+        return [len(b) for b in engines.batches(jobs(n))]
 
-    assert engines.MIN_BATCH == 64
-    assert sizes(128, 2) == [64, 64]  # two each would be 32
-    assert sizes(100, 2) == [50, 50]  # 64 would leave a worker idle
-    assert sizes(1000, 2) == [250, 250, 250, 250]
-    assert sizes(3000, 2) == [256] * 11 + [184]
-    assert sizes(300, 2) == [75, 75, 75, 75]
-    assert sizes(8, 1) == [8]
-    assert sizes(8, 1, least=1) == [4, 4]
-    assert sizes(5, 3, least=2) == [2, 2, 1]
+    assert (engines.MIN_BATCH, engines.SPREAD, engines.BATCH_SIZE) == (64, 4, 256)
+    assert sizes(3) == [3]
+    assert sizes(64) == [64]
+    assert sizes(100) == [64, 36]
+    assert sizes(128) == [64, 64]  # four would be 32 each
+    assert sizes(300) == [75, 75, 75, 75]
+    assert sizes(1000) == [250, 250, 250, 250]
+    assert sizes(1025) == [256, 256, 256, 256, 1]
+    assert sizes(3000) == [256] * 11 + [184]
 
 
 def test_batches_do_not_mix_groups() -> None:
     groups = [0, 1, 0, 1, 0, 2]
-    cut = engines.batches(jobs(6), workers=1, most=2, groups=groups, least=1)
+    cut = engines.batches(jobs(6), groups, most=2, least=1)
     assert [[h for h, _ in b] for b in cut] == [["h0", "h2"], ["h4"], ["h1", "h3"], ["h5"]]
 
 
@@ -73,9 +73,9 @@ def test_a_batch_gives_what_run_many_gives_for_its_documents() -> None:
     for f, o in zip(finished, outcomes, strict=True):
         assert (f.summary, f.path, f.reason) == (o.summary, o.path, o.reason)
         assert f.rows is not None and o.rows is not None and (f.rows == o.rows).all()
-    without = engines.run_batch([(runs[0].hash, runs[0].document())])
-    assert without[0].rows is None
-    assert without[0].summary == finished[0].summary
+    without = engines.run_batch([(r.hash, r.document()) for r in runs])
+    assert [f.rows for f in without] == [None] * len(runs)
+    assert [f.summary for f in without] == [f.summary for f in finished]
 
 
 def test_groups_are_equal_for_runs_that_can_share_a_batch() -> None:
@@ -133,6 +133,7 @@ def test_dask_on_a_running_schedulers_address_counts_its_workers(tmp_path: Path)
         processes=True,
         host="127.0.0.1",
         dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
         silence_logs=logging.ERROR,
     ) as cluster:
         address = cluster.scheduler_address

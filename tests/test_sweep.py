@@ -224,13 +224,15 @@ def test_a_bad_range_is_named(bad: Any) -> None:
         ({"graph.a": [0.1, 1.0], "samples": True}, "random.samples", True),
         ({"graph.a": [0.1, 1.0], "samples": 2, "seed": -1}, "random.seed", -1),
         ({"graph.a": [0.1, 1.0], "samples": 2, "seed": "x"}, "random.seed", "x"),
+        ({"graph.a": [0.1, 1.0], "samples": 2, "seed": 2**63}, "random.seed", 2**63),
+        ({"graph.a": [0.1, 1.0], "samples": SWEEP_LIMIT + 1}, "random.samples", SWEEP_LIMIT + 1),
         ({"samples": 2}, "random.samples", 2),
     ],
 )
 def test_bad_random_options_are_named(random: dict[str, Any], field: str, value: Any) -> None:
     with pytest.raises(SweepError) as exc:
         make(doc(random=random))
-    assert (field, value) in problems(exc)
+    assert problems(exc) == [(field, value)]
 
 
 @pytest.mark.parametrize("seeds", [0, -1, 1.5, "3", True, SWEEP_LIMIT + 1])
@@ -317,3 +319,217 @@ def test_run_sweep_writes_results_and_sweep_json(tmp_path: Path) -> None:
     assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == sorted(
         f"{r.hash}.json" for r in runs
     )
+
+
+# -- every message in full -----------------------------------------------------------------
+
+
+def message(d: dict[str, Any], base: Path = ROOT) -> str:
+    with pytest.raises(SweepError) as exc:
+        make(d, base).runs()
+    assert exc.value.source == "test.toml"
+    return str(exc.value)
+
+
+def one(line: str) -> str:
+    return f"test.toml: 1 problem(s)\n  - {line}"
+
+
+@pytest.mark.parametrize(
+    ("d", "line"),
+    [
+        (
+            {**doc(), "grdi": 1},
+            "grdi: unknown key in a sweep; allowed: scenario, operator, seeds, grid, random, "
+            "fixed (got 1)",
+        ),
+        ({}, "scenario: the base scenario: a name in scenarios/ or a path (got None)"),
+        (
+            {**doc(), "operator": ""},
+            "operator: an operator spec, e.g. proportional:gain=0.5 (got '')",
+        ),
+        (doc(seeds=0), "seeds: an integer from 1 to 100000 (the limit MAX_SEEDS) (got 0)"),
+        (doc(grid=[1]), "grid: a table of dotted key = value (got [1])"),
+        (doc(grid={"graph.a": []}), "grid.graph.a: a non-empty list of values (got [])"),
+        (
+            doc(random={"graph.a": [1, 0], "samples": 2}),
+            "random.graph.a: a range [lo, hi] needs lo < hi (got [1, 0])",
+        ),
+        (
+            doc(random={"graph.a": [1], "samples": 2}),
+            "random.graph.a: a range [lo, hi] of two finite numbers (got [1])",
+        ),
+        (
+            doc(random={"graph.a": [0, 1]}),
+            "random.samples: how many draws: an integer from 1 to 100000 (got None)",
+        ),
+        (
+            doc(random={"graph.a": [0, 1], "samples": 0}),
+            "random.samples: an integer from 1 to 100000 (SWEEP_LIMIT) (got 0)",
+        ),
+        (doc(random={"samples": 3}), "random.samples: [random] has no key to draw (got 3)"),
+        (
+            doc(random={"graph.a": [0, 1], "samples": 1, "seed": -1}),
+            "random.seed: an integer from 0 to 9223372036854775807 (MAX_RANDOM_SEED) (got -1)",
+        ),
+        (
+            doc(grid={"sim.seed": [1]}, seeds=2),
+            "seeds: seeds > 1 sets sim.seed itself; do not also sweep sim.seed (got 2)",
+        ),
+        (
+            doc(grid={"graph.a": [1.0]}, random={"graph.a": [0, 1], "samples": 1}),
+            "random.graph.a: 'graph.a' is also set in [grid] as 'graph.a'; a key belongs to "
+            "one table (got [0, 1])",
+        ),
+        (
+            {**doc(grid={"channel.delay": [1.0]}), "fixed": {"channel": 5}},
+            "fixed.channel: 'channel' is also set in [grid] as 'channel.delay'; a key belongs "
+            "to one table (got 5)",
+        ),
+        (
+            doc(grid={"sim.seed": list(range(SWEEP_LIMIT // 2 + 1))}, seeds=1)
+            | {"random": {"graph.a": [0, 1], "samples": 2}},
+            "runs: a sweep has at most 100000 runs (the limit SWEEP_LIMIT): grid product x "
+            "samples x seeds (got 100002)",
+        ),
+        (
+            {**doc(seeds=2), "fixed": {**FAST, "sim.seed": "x"}},
+            "fixed.sim.seed: seeds = N counts from it: an integer >= 0 (got 'x')",
+        ),
+        (
+            {**doc(seeds=2), "fixed": {**FAST, "sim.seed": -1}},
+            "fixed.sim.seed: seeds = N counts from it: an integer >= 0 (got -1)",
+        ),
+        (
+            {**doc(), "operator": "proportional:gain"},
+            "operator: --operator: expected MODEL:key=value,key=value, e.g. "
+            "proportional:gain=0.5 (bad item 'gain') (got 'proportional:gain') "
+            "(got 'proportional:gain')",
+        ),
+    ],
+)
+def test_each_message_in_full(d: dict[str, Any], line: str) -> None:
+    assert message(d) == one(line)
+
+
+def test_a_missing_scenario_names_every_place_looked_in(tmp_path: Path) -> None:
+    looked = [tmp_path / "nope", tmp_path / "nope.toml", ROOT / "scenarios" / "nope.toml"]
+    assert message({"scenario": "nope"}, tmp_path) == one(
+        "scenario: no such scenario file: looked for "
+        + ", ".join(map(str, looked))
+        + " (got 'nope')"
+    )
+
+
+def test_an_unreadable_scenario_says_so(tmp_path: Path) -> None:
+    (tmp_path / "bad.toml").write_bytes(b"\xff\xfe")
+    text = message({"scenario": "bad.toml"}, tmp_path)
+    assert text.startswith("test.toml: 1 problem(s)\n  - scenario: cannot read: ")
+    assert text.endswith("(got 'bad.toml')")
+
+
+def test_an_invalid_base_scenario_names_its_file_and_problem(tmp_path: Path) -> None:
+    (tmp_path / "bad.toml").write_text("[graph]\na = -1\n", encoding="utf-8")
+    text = message({"scenario": "bad.toml"}, tmp_path)
+    assert text.startswith(
+        f"test.toml: 1 problem(s)\n  - scenario: the base scenario is invalid: "
+        f"{tmp_path / 'bad.toml'}: 1 problem(s)\n  - graph.a: must be > 0"
+    )
+
+
+def test_an_invalid_run_names_the_sweep_and_the_runs_values_in_full() -> None:
+    text = message(doc(grid={"graph.a": [0.2, -1.0, -2.0]}))
+    assert text == (
+        "test.toml: 2 problem(s)\n"
+        "  - graph.a: must be > 0.0; in run 1 (graph.a = -1.0) (got -1.0)\n"
+        "  - runs: 2 of 3 runs are invalid (got 2)"
+    )
+    text = message({**doc(), "fixed": {**FAST, "sim.dt": -1}})
+    assert "in run 0 (no swept values)" in text
+
+
+def test_load_sweep_names_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text("scenario = 'paper-delay'\ngrdi = 1\n", encoding="utf-8")
+    with pytest.raises(SweepError) as exc:
+        load_sweep(path)
+    assert exc.value.source == str(path)
+    assert str(exc.value).startswith(f"{path}: 1 problem(s)\n  - grdi: unknown key")
+    path.write_text("scenario = \n", encoding="utf-8")
+    with pytest.raises(SweepError) as exc:
+        load_sweep(path)
+    assert exc.value.source == str(path) and exc.value.problems[0].field == "toml"
+    path.with_name("latin.toml").write_bytes(b"scenario = '\xe9'\n")
+    with pytest.raises(SweepError, match="cannot read"):
+        load_sweep(path.with_name("latin.toml"))
+    with pytest.raises(SweepError) as exc:
+        load_sweep(tmp_path / "none.toml")
+    assert exc.value.problems[0].field == "file"
+    assert exc.value.problems[0].value == str(tmp_path / "none.toml")
+    assert exc.value.source == str(tmp_path / "none.toml")
+    path.write_text("scenario = 'paper-delay'\n[grid]\n'graph.a' = [-1.0]\n", encoding="utf-8")
+    with pytest.raises(SweepError) as exc:
+        load_sweep(path).runs()
+    assert exc.value.source == str(path)
+
+
+def test_the_document_spells_out_every_default() -> None:
+    s = make(doc(random={"graph.a": [0, 1], "samples": 2}, grid={"channel.delay": [0.1]}))
+    assert s.document == {
+        "scenario": "paper-delay",
+        "seeds": 1,
+        "grid": {"channel.delay": [0.1]},
+        "random": {"graph.a": [0, 1], "samples": 2, "seed": 0},
+        "fixed": FAST,
+    }
+    assert s.source == "test.toml"
+    s = make({**doc(), "operator": "precision:gain=1"})
+    assert s.document == {
+        "scenario": "paper-delay",
+        "operator": "precision:gain=1",
+        "seeds": 1,
+        "grid": {},
+        "random": {},
+        "fixed": FAST,
+    }
+    assert len(s) == 1 and s.keys == []
+
+
+def test_the_default_random_seed_is_zero() -> None:
+    s = make(doc(random={"graph.a": [0.0, 1.0], "samples": 3}))
+    assert [r.values["graph.a"] for r in s.runs()] == (
+        np.random.default_rng([0, 0]).uniform(0.0, 1.0, 3).tolist()
+    )
+
+
+def test_the_edges_of_every_limit_are_allowed() -> None:
+    s = make(doc(random={"graph.a": [0.1, 1.0], "samples": 1, "seed": 2**63 - 1}))
+    assert len(s) == 1
+    assert len(make(doc(random={"graph.a": [0.1, 1.0], "samples": SWEEP_LIMIT}))) == SWEEP_LIMIT
+    assert len(make(doc(seeds=SWEEP_LIMIT))) == SWEEP_LIMIT
+    assert make(doc(seeds=2, fixed={**FAST, "sim.seed": 0})).points[1]["sim.seed"] == 1
+
+
+def test_a_random_range_of_ints_draws_floats() -> None:
+    (run,) = make(doc(random={"graph.a": [1, 2], "samples": 1})).runs()
+    assert isinstance(run.values["graph.a"], float) and 1 <= run.values["graph.a"] < 2
+
+
+def test_a_runs_document_is_a_scenario_files_document() -> None:
+    import tomli_w
+
+    (run,) = make(doc(grid={"channel.delay": [0.3]})).runs()
+    d = run.document()
+    assert json.loads(json.dumps(d)) == d  # plain JSON types: lists, not tuples
+    assert scenario_mod.loads(tomli_w.dumps(d)) == run.scenario  # no None: TOML has none
+
+
+def test_a_base_scenarios_trace_file_is_read_from_its_own_folder(tmp_path: Path) -> None:
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "delays.csv").write_text("t,delay\n0,0.1\n5,0.3\n", encoding="utf-8")
+    (tmp_path / "sub" / "s.toml").write_text(
+        '[sim]\nplant = "kinematic"\n[channel]\ndelay_model = "trace"\ntrace = "delays.csv"\n',
+        encoding="utf-8",
+    )
+    (run,) = make({"scenario": "sub/s.toml"}, tmp_path).runs()
+    assert run.scenario.channel.trace == [(0.0, 0.1), (5.0, 0.3)]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import io
 import json
 import os
@@ -111,15 +112,15 @@ def cached(out: Path) -> int:
 
 @pytest.mark.timeout(240)
 def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -> None:
-    # 130 runs of 10 s in two batches (one worker): killed as soon as the first run is in
-    # the cache, while the second batch is still running
+    # 130 runs of 10 s in three batches (one worker): killed as soon as the first run is
+    # in the cache, while the second batch is running
     a = [round(0.1 + 0.05 * i, 2) for i in range(65)]
     path = write(tmp_path, a=str(a), duration=10)
     out = tmp_path / "out"
     runs = load_sweep(path).runs()
     total = len(runs)
-    cut = engines.batches([(r.hash, {}) for r in runs], workers=1)
-    assert [len(b) for b in cut] == [65, 65]
+    cut = engines.batches([(r.hash, {}) for r in runs])
+    assert [len(b) for b in cut] == [64, 64, 2]
     args = [sys.executable, "-m", "server", "sweep", str(path), "--out", str(out)]
     proc = subprocess.Popen(
         [*args, "--workers", "1", "--quiet"],
@@ -142,6 +143,7 @@ def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -
     assert not (out / "results.csv").exists()
     kept = cached(out)
     assert 0 < kept < total
+    before = {p.name: p.read_bytes() for p in (out / "cache").glob("*.json")}.items()
     again = subprocess.run(
         [*args, "--workers", "1", "--quiet"],
         cwd=ROOT,
@@ -155,7 +157,29 @@ def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -
     assert (meta["runs"], meta["computed"], meta["cached"]) == (total, total - kept, kept)
     assert f"{total - kept} computed, {kept} cached" in again.stdout
     assert cached(out) == total
-    # what it resumed to is what an uninterrupted sweep gives
+    # the runs cached before the kill were not touched; the others came from other
+    # batches, so they agree with an uninterrupted sweep to the batch core's precision
+    assert {p.name: p.read_bytes() for p in (out / "cache").glob("*.json")}.items() >= before
     fresh = tmp_path / "fresh"
     assert main(["sweep", str(path), "--out", str(fresh), "--workers", "1", "--quiet"]) == 0
-    assert (out / "results.csv").read_bytes() == (fresh / "results.csv").read_bytes()
+    resumed, whole = table(out), table(fresh)
+    assert [r.keys() for r in resumed] == [r.keys() for r in whole]
+    for a, b in zip(resumed, whole, strict=True):
+        for key in a:
+            if not _is_float(a[key]):
+                assert a[key] == b[key], key
+            else:
+                assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-9, abs=1e-12), key
+
+
+def table(out: Path) -> list[dict[str, str]]:
+    with (out / "results.csv").open(encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

@@ -34,7 +34,7 @@ def header_of(out: Path) -> list[str]:
 def test_results_csv_columns_are_run_hash_keys_measures_path_reason(tmp_path: Path) -> None:
     s = make({"graph.a": [0.2, 2.0]}, seeds=2)
     run_sweep(s, tmp_path, workers=1)
-    summary = run_many([s.runs()[0].scenario])[0].summary
+    summary = run_many([r.scenario for r in s.runs()])[0].summary  # the one batch it ran
     flat: dict[str, Any] = {}
     for name, value in summary["metrics"].items():
         flatten(name, value, flat)
@@ -148,20 +148,31 @@ def test_sweep_json_records_the_sweep_and_its_timing(tmp_path: Path) -> None:
 
 
 def test_progress_is_told_from_the_cached_count_to_the_end(tmp_path: Path) -> None:
-    run_sweep(make({"graph.a": [0.2]}), tmp_path, workers=1)
+    def short(values: list[float]) -> Sweep:
+        fixed = {**FAST, "sim.duration": 0.5}
+        return sweep_of(
+            {"scenario": "paper-delay", "fixed": fixed, "grid": {"graph.a": values}}, "t", ROOT
+        )
+
+    run_sweep(short([0.2]), tmp_path, workers=1)
     seen: list[Progress] = []
 
     def tell(p: Progress) -> None:
         seen.append(Progress(p.done, p.total, p.cached, p.elapsed, p.rate))
 
-    run_sweep(make({"graph.a": [0.2, 1.0, 2.0, 3.0, 4.0]}), tmp_path, workers=1, progress=tell)
-    assert seen[0].done == 1 and seen[0].cached == 1 and seen[0].total == 5
-    assert seen[0].eta is None
-    assert seen[-1].done == 5 and seen[-1].eta == 0.0
-    assert [p.done for p in seen] == sorted(p.done for p in seen)
-    assert len(seen) >= 3  # the cached count, then each batch
-    assert all(p.rate > 0 for p in seen[1:])
+    values = [0.2 + 0.01 * i for i in range(1, 130)] + [0.2]  # 129 to compute: 64, 64, 1
+    run_sweep(short(values), tmp_path, workers=1, progress=tell)
+    assert [(p.done, p.cached, p.total) for p in seen] == [
+        (1, 1, 130),
+        (65, 1, 130),
+        (129, 1, 130),
+        (130, 1, 130),
+    ]
+    assert seen[0].eta is None and seen[0].rate == 0.0
+    assert seen[-1].eta == 0.0
+    assert all(p.rate > 0 and p.elapsed > 0 for p in seen[1:])
     mid = seen[1]
+    assert mid.rate == pytest.approx(64 / mid.elapsed)
     assert mid.eta == pytest.approx((mid.total - mid.done) / mid.rate)
 
 
