@@ -39,9 +39,9 @@ CONNECT_TIMEOUT = 10.0
 #: The smallest batch cut (unless there are fewer runs): below it the per-tick cost of a
 #: batch is mostly overhead (docs/sweeps.md, "Engines and batches").
 MIN_BATCH = 64
-#: How many batches the runs are cut into, between MIN_BATCH and BATCH_SIZE runs each:
-#: two per worker on a two-core machine, so that progress moves and a kill loses little.
-SPREAD = 4
+#: Batches per core of the machine that cuts them (between MIN_BATCH and BATCH_SIZE runs
+#: each): two, so that every core has work, progress moves and a kill loses little.
+SPREAD_PER_CORE = 2
 
 Job = tuple[str, dict[str, Any]]
 """A run to compute: its hash and its scenario's document."""
@@ -102,17 +102,20 @@ def batches(
     groups: Sequence[int] | None = None,
     most: int = BATCH_SIZE,
     least: int = MIN_BATCH,
-    spread: int = SPREAD,
+    spread: int | None = None,
 ) -> list[list[Job]]:
-    """``jobs`` cut into batches, in order: ``spread`` batches of equal size, but none
-    bigger than ``most`` nor (unless there are fewer jobs) smaller than ``least``. Jobs of
-    one group (``groups[i]`` is job i's: runs that can share a batch) are cut apart from
-    the others, groups in the order they first appear.
+    """``jobs`` cut into batches, in order: ``spread`` batches of equal size (default
+    SPREAD_PER_CORE per core of this machine), but none bigger than ``most`` nor (unless
+    there are fewer jobs) smaller than ``least``. Jobs of one group (``groups[i]`` is job
+    i's: runs that can share a batch) are cut apart from the others, groups in the order
+    they first appear.
 
-    The cut depends on the jobs alone, not on the engine or the workers: the batch core
-    agrees with single runs to 1e-12, not to the last bit, and a run's last bits may depend
-    on the batch it ran in; so the same jobs must make the same batches wherever they run
-    for results.csv to be the same file."""
+    The cut depends on the jobs (and this machine), never on the engine or the workers:
+    the batch core agrees with single runs to 1e-12, not to the last bit, and a run's last
+    bits may depend on the batch it ran in; so the same jobs must make the same batches
+    wherever they run for results.csv to be the same file."""
+    if spread is None:
+        spread = SPREAD_PER_CORE * default_workers()
     size = max(1, min(most, max(least, -(-len(jobs) // max(spread, 1)))))
     by_group: dict[int | None, list[Job]] = {}
     for i, job in enumerate(jobs):

@@ -36,19 +36,19 @@ def jobs(n: int) -> list[engines.Job]:
 
 
 def test_batches_keep_the_order_in_spread_batches() -> None:
-    cut = engines.batches(jobs(10), most=100, least=1)
+    cut = engines.batches(jobs(10), most=100, least=1, spread=4)
     assert [len(b) for b in cut] == [3, 3, 3, 1]
     assert [j for b in cut for j in b] == jobs(10)
-    assert [len(b) for b in engines.batches(jobs(10), most=2, least=1)] == [2] * 5
+    assert [len(b) for b in engines.batches(jobs(10), most=2, least=1, spread=4)] == [2] * 5
     assert [len(b) for b in engines.batches(jobs(10), least=1, spread=2)] == [5, 5]
     assert engines.batches([]) == []
 
 
 def test_batches_are_between_the_least_and_the_most() -> None:
     def sizes(n: int) -> list[int]:
-        return [len(b) for b in engines.batches(jobs(n))]
+        return [len(b) for b in engines.batches(jobs(n), spread=4)]
 
-    assert (engines.MIN_BATCH, engines.SPREAD, engines.BATCH_SIZE) == (64, 4, 256)
+    assert (engines.MIN_BATCH, engines.BATCH_SIZE) == (64, 256)
     assert sizes(3) == [3]
     assert sizes(64) == [64]
     assert sizes(100) == [64, 36]
@@ -57,6 +57,14 @@ def test_batches_are_between_the_least_and_the_most() -> None:
     assert sizes(1000) == [250, 250, 250, 250]
     assert sizes(1025) == [256, 256, 256, 256, 1]
     assert sizes(3000) == [256] * 11 + [184]
+
+
+def test_the_default_spread_is_two_batches_per_core(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(engines.os, "cpu_count", lambda: 3)
+    assert engines.SPREAD_PER_CORE == 2
+    assert [len(b) for b in engines.batches(jobs(600))] == [100] * 6
+    monkeypatch.setattr(engines.os, "cpu_count", lambda: None)
+    assert [len(b) for b in engines.batches(jobs(600))] == [256, 256, 88]
 
 
 def test_batches_do_not_mix_groups() -> None:

@@ -112,15 +112,15 @@ def cached(out: Path) -> int:
 
 @pytest.mark.timeout(240)
 def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -> None:
-    # 130 runs of 10 s in three batches (one worker): killed as soon as the first run is
-    # in the cache, while the second batch is running
+    # 130 runs of 10 s in batches of 64 or more (one worker): killed as soon as the first
+    # run is in the cache, while the second batch is running
     a = [round(0.1 + 0.05 * i, 2) for i in range(65)]
     path = write(tmp_path, a=str(a), duration=10)
     out = tmp_path / "out"
     runs = load_sweep(path).runs()
     total = len(runs)
     cut = engines.batches([(r.hash, {}) for r in runs])
-    assert [len(b) for b in cut] == [64, 64, 2]
+    assert len(cut) >= 2  # [64, 64, 2] on two cores
     args = [sys.executable, "-m", "server", "sweep", str(path), "--out", str(out)]
     proc = subprocess.Popen(
         [*args, "--workers", "1", "--quiet"],

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from server import headless
+from server import engines, headless
 from server.batchrun import run_many
 from server.sweep import Progress, Sweep, run_sweep, sweep_of
 from server.sweepcache import CACHE_VERSION, cell, flatten
@@ -160,19 +160,17 @@ def test_progress_is_told_from_the_cached_count_to_the_end(tmp_path: Path) -> No
     def tell(p: Progress) -> None:
         seen.append(Progress(p.done, p.total, p.cached, p.elapsed, p.rate))
 
-    values = [0.2 + 0.01 * i for i in range(1, 130)] + [0.2]  # 129 to compute: 64, 64, 1
+    values = [0.2 + 0.01 * i for i in range(1, 130)] + [0.2]  # 129 to compute
+    cut = engines.batches([(f"h{i}", {}) for i in range(129)])
+    assert len(cut) >= 2  # 64, 64, 1 on two cores
     run_sweep(short(values), tmp_path, workers=1, progress=tell)
-    assert [(p.done, p.cached, p.total) for p in seen] == [
-        (1, 1, 130),
-        (65, 1, 130),
-        (129, 1, 130),
-        (130, 1, 130),
-    ]
+    dones = [1 + sum(len(b) for b in cut[:i]) for i in range(len(cut) + 1)]
+    assert [(p.done, p.cached, p.total) for p in seen] == [(d, 1, 130) for d in dones]
     assert seen[0].eta is None and seen[0].rate == 0.0
     assert seen[-1].eta == 0.0
     assert all(p.rate > 0 and p.elapsed > 0 for p in seen[1:])
     mid = seen[1]
-    assert mid.rate == pytest.approx(64 / mid.elapsed)
+    assert mid.rate == pytest.approx(len(cut[0]) / mid.elapsed)
     assert mid.eta == pytest.approx((mid.total - mid.done) / mid.rate)
 
 
