@@ -100,8 +100,8 @@ class Sweep:
         bad: list[tuple[int, dict[str, Any], ScenarioError]] = []
         for index, values in enumerate(self.points):
             try:
-                data = apply_overrides(self.base, {**fixed, **values}, self.source)
-                scenario = Scenario.parse(data, source=self.source)
+                # their problems are named below, with the sweep's source and the run
+                scenario = Scenario.parse(apply_overrides(self.base, {**fixed, **values}))
             except ScenarioError as exc:
                 bad.append((index, values, exc))
                 continue
@@ -130,7 +130,7 @@ def load_sweep(path: str | Path) -> Sweep:
     except (OSError, UnicodeDecodeError) as exc:
         raise SweepError(source, [Problem("file", source, f"cannot read: {exc}")]) from None
     try:
-        doc = read_toml(text, source)
+        doc = read_toml(text)
     except ScenarioError as exc:
         raise SweepError(source, exc.problems) from None
     return sweep_of(doc, source, path.parent)

@@ -12,7 +12,7 @@ import json
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -56,11 +56,14 @@ def run_sweep(
     progress: Callable[[Progress], None] | None = None,
 ) -> dict[str, Any]:
     """Run every run of ``sweep`` not in ``out/cache`` on ``engine``, then write
-    results.csv and sweep.json (returned). ``workers``: processes (default every core);
-    ``scheduler``: a Dask scheduler's address (``engine="dask"``; without it a LocalCluster
-    of ``workers`` processes on loopback); ``progress``: told after every batch."""
+        results.csv and sweep.json (returned). ``workers``: processes (default every core);
+        ``scheduler``: a Dask scheduler's address (``engine="dask"``; without it a LocalCluster
+        of ``workers`` processes on loopback); ``progress``: told after every batch (a new
+    Progress each time, so a listener may keep it)."""
     if engine not in engines.ENGINES:
         raise ValueError(f"engine must be one of {engines.ENGINES}, got {engine!r}")
+    if workers is not None and (type(workers) is not int or workers < 1):
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     started = datetime.now(UTC).isoformat(timespec="seconds")
     start = time.monotonic()
     runs = sweep.runs()  # before any file: a sweep with a bad run writes nothing
@@ -87,10 +90,10 @@ def run_sweep(
         state.elapsed = time.monotonic() - start
         state.rate = computed / state.elapsed if state.elapsed > 0 else 0.0
         if progress is not None:
-            progress(state)
+            progress(replace(state))
 
     if progress is not None:
-        progress(state)
+        progress(replace(state))
     jobs = [(h, by_hash[h][0].document()) for h in missing]
     groups = engines.groups_of([by_hash[h][0].scenario for h in missing])
     n = workers if workers is not None else engines.default_workers()

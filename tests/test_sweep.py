@@ -344,6 +344,19 @@ def one(line: str) -> str:
             "fixed (got 1)",
         ),
         ({}, "scenario: the base scenario: a name in scenarios/ or a path (got None)"),
+        ({"scenario": ""}, "scenario: the base scenario: a name in scenarios/ or a path (got '')"),
+        ({"scenario": 3}, "scenario: the base scenario: a name in scenarios/ or a path (got 3)"),
+        (doc(random=5), "random: a table of dotted key = value (got 5)"),
+        (
+            {**doc(), "fixed": {**FAST, "sim.seed": "x"}},
+            "sim.seed: Input should be a valid integer, unable to parse string as an integer; "
+            "in run 0 (no swept values) (got 'x')",
+        ),
+        (
+            {**doc(), "operator": "proportional:gain=-1,vmax=-1"},
+            "operator: operator.gain: must be > 0.0 (got -1); operator.vmax: must be > 0.0 "
+            "(got -1) (got 'proportional:gain=-1,vmax=-1')",
+        ),
         (
             {**doc(), "operator": ""},
             "operator: an operator spec, e.g. proportional:gain=0.5 (got '')",
@@ -533,3 +546,18 @@ def test_a_base_scenarios_trace_file_is_read_from_its_own_folder(tmp_path: Path)
     )
     (run,) = make({"scenario": "sub/s.toml"}, tmp_path).runs()
     assert run.scenario.channel.trace == [(0.0, 0.1), (5.0, 0.3)]
+
+
+def test_a_base_scenario_that_is_not_toml_or_names_a_missing_trace_names_its_file(
+    tmp_path: Path,
+) -> None:
+    (tmp_path / "bad.toml").write_text("[graph\n", encoding="utf-8")
+    text = message({"scenario": "bad.toml"}, tmp_path)
+    assert f"the base scenario is invalid: {tmp_path / 'bad.toml'}: 1 problem(s)" in text
+    assert "toml: not valid TOML" in text
+    (tmp_path / "t.toml").write_text(
+        '[channel]\ndelay_model = "trace"\ntrace = "gone.csv"\n', encoding="utf-8"
+    )
+    text = message({"scenario": "t.toml"}, tmp_path)
+    assert f"the base scenario is invalid: {tmp_path / 't.toml'}: 1 problem(s)" in text
+    assert "channel.trace" in text and "gone.csv" in text

@@ -155,3 +155,38 @@ def test_results_csv_columns_are_the_union_in_order_of_first_appearance() -> Non
 
 def test_results_csv_of_no_rows_is_its_header() -> None:
     assert results_csv(["k", "j"], []) == "run,hash,k,j,path,reason\n"
+
+
+def test_the_hash_of_a_scenario_with_non_ascii_text_is_of_ascii_json() -> None:
+    s = base("description='Kraftfahrzeug-Haftpflicht: e = 0.5 \u00b1 0.1 m, \u00e9'")
+    doc = {
+        "cache_version": sweepcache.CACHE_VERSION,
+        "duration": s.sim.duration,
+        "scenario": s.resolved().model_dump(mode="json"),
+    }
+    text = json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    assert "\\u00e9" in text
+    assert run_hash(s) == hashlib.sha256(text.encode("ascii")).hexdigest()[:20]
+
+
+def test_store_makes_the_cache_folder_and_its_parents(tmp_path: Path) -> None:
+    store(tmp_path / "a" / "b" / "cache", entry("abc", summary(), "batch", None))
+    assert load(tmp_path / "a" / "b" / "cache", "abc") is not None
+
+
+def test_the_temporary_file_is_beside_the_target_hidden_and_not_json(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    moves: list[tuple[str, str]] = []
+    real = sweepcache.os.replace
+
+    def replace(src: str, dst: str) -> None:
+        moves.append((src, str(dst)))
+        real(src, dst)
+
+    monkeypatch.setattr(sweepcache.os, "replace", replace)
+    store(tmp_path, entry("abc", summary(), "batch", None))
+    ((src, dst),) = moves
+    assert Path(dst) == tmp_path / "abc.json"
+    assert Path(src).parent == tmp_path  # one file system: the rename is atomic
+    assert Path(src).name.startswith(".abc.json.") and Path(src).name.endswith(".tmp")

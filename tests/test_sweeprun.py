@@ -158,7 +158,7 @@ def test_progress_is_told_from_the_cached_count_to_the_end(tmp_path: Path) -> No
     seen: list[Progress] = []
 
     def tell(p: Progress) -> None:
-        seen.append(Progress(p.done, p.total, p.cached, p.elapsed, p.rate))
+        seen.append(p)
 
     values = [0.2 + 0.01 * i for i in range(1, 130)] + [0.2]  # 129 to compute
     cut = engines.batches([(f"h{i}", {}) for i in range(129)])
@@ -209,3 +209,9 @@ def test_a_sweep_with_a_bad_run_writes_nothing(tmp_path: Path) -> None:
     with pytest.raises(SweepError, match="in run 1"):
         run_sweep(make({"graph.a": [0.2, -1.0]}), tmp_path / "out", workers=1)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True])
+def test_workers_must_be_a_positive_integer(tmp_path: Path, workers: Any) -> None:
+    with pytest.raises(ValueError, match=f"workers must be an integer >= 1, got {workers!r}"):
+        run_sweep(make({"graph.a": [0.2]}), tmp_path, workers=workers)
