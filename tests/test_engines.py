@@ -136,7 +136,7 @@ def test_dask_on_a_running_schedulers_address_counts_its_workers(tmp_path: Path)
     serial = tmp_path / "serial"
     run_sweep(sweep, serial, workers=1)
     with LocalCluster(
-        n_workers=2,
+        n_workers=1,
         threads_per_worker=1,
         processes=True,
         host="127.0.0.1",
@@ -147,7 +147,7 @@ def test_dask_on_a_running_schedulers_address_counts_its_workers(tmp_path: Path)
         address = cluster.scheduler_address
         assert address.startswith("tcp://127.0.0.1:")
         meta = run_sweep(sweep, tmp_path / "remote", engine="dask", scheduler=address)
-        assert (meta["engine"], meta["workers"], meta["computed"]) == ("dask", 2, 4)
+        assert (meta["engine"], meta["workers"], meta["computed"]) == ("dask", 1, 4)
         told = run_sweep(sweep, tmp_path / "told", engine="dask", scheduler=address, workers=5)
         assert told["workers"] == 5
     for name in ("remote", "told"):

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from server import engines, headless
+from server import engines, headless, sweeprun
+from server.batch import refusal
 from server.batchrun import run_many
 from server.sweep import Progress, Sweep, run_sweep, sweep_of
 from server.sweepcache import CACHE_VERSION, cell, flatten
@@ -160,13 +163,15 @@ def test_progress_is_told_from_the_cached_count_to_the_end(tmp_path: Path) -> No
     def tell(p: Progress) -> None:
         seen.append(p)
 
+    began = time.monotonic()
     values = [0.2 + 0.01 * i for i in range(1, 130)] + [0.2]  # 129 to compute
     cut = engines.batches([(f"h{i}", {}) for i in range(129)])
     assert len(cut) >= 2  # 64, 64, 1 on two cores
     run_sweep(short(values), tmp_path, workers=1, progress=tell)
     dones = [1 + sum(len(b) for b in cut[:i]) for i in range(len(cut) + 1)]
     assert [(p.done, p.cached, p.total) for p in seen] == [(d, 1, 130) for d in dones]
-    assert seen[0].eta is None and seen[0].rate == 0.0
+    assert seen[0].eta is None and seen[0].rate == 0.0 and seen[0].elapsed == 0.0
+    assert all(p.elapsed <= time.monotonic() - began for p in seen)
     assert seen[-1].eta == 0.0
     assert all(p.rate > 0 and p.elapsed > 0 for p in seen[1:])
     mid = seen[1]
@@ -215,3 +220,45 @@ def test_a_sweep_with_a_bad_run_writes_nothing(tmp_path: Path) -> None:
 def test_workers_must_be_a_positive_integer(tmp_path: Path, workers: Any) -> None:
     with pytest.raises(ValueError, match=f"workers must be an integer >= 1, got {workers!r}"):
         run_sweep(make({"graph.a": [0.2]}), tmp_path, workers=workers)
+
+
+def test_a_run_the_batch_core_refuses_runs_single_and_says_why(tmp_path: Path) -> None:
+    s = sweep_of(
+        {
+            "scenario": "paper-delay",
+            "fixed": {"sim.duration": 1},
+            "grid": {"sim.plant": ["pymunk", "kinematic"]},
+        },
+        "t",
+        ROOT,
+    )
+    meta = run_sweep(s, tmp_path / "a" / "b", workers=1)  # parents made too
+    pymunk, kinematic = rows_of(tmp_path / "a" / "b")
+    why = refusal(s.runs()[0].scenario)
+    assert why is not None and why.startswith("sim.plant = 'pymunk'")
+    assert (pymunk["path"], pymunk["reason"]) == ("single", why)
+    assert (kinematic["path"], kinematic["reason"]) == ("batch", "")
+    assert meta["fallbacks"] == {why: 1}
+    cached = json.loads((tmp_path / "a/b/cache" / f"{s.runs()[0].hash}.json").read_text("utf-8"))
+    assert (cached["path"], cached["reason"]) == ("single", why)
+
+
+def test_the_default_workers_are_every_core(tmp_path: Path) -> None:
+    meta = run_sweep(make({"graph.a": [0.2]}), tmp_path)
+    assert meta["workers"] == (os.cpu_count() or 1)
+
+
+def test_a_run_folder_being_rewritten_has_no_summary(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    run_sweep(make({"graph.a": [0.2]}), tmp_path, workers=1, keep_samples=True)
+    folder = tmp_path / "runs" / "00000"
+    assert (folder / "summary.json").is_file()
+
+    def broken(*args: Any, **kwargs: Any) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(sweeprun.export, "write_samples", broken)
+    with pytest.raises(OSError, match="disk full"):
+        run_sweep(make({"graph.a": [0.3]}), tmp_path, workers=1, keep_samples=True)
+    assert not (folder / "summary.json").exists()  # so the next run computes it again
