@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import os
@@ -157,29 +156,9 @@ def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -
     assert (meta["runs"], meta["computed"], meta["cached"]) == (total, total - kept, kept)
     assert f"{total - kept} computed, {kept} cached" in again.stdout
     assert cached(out) == total
-    # the runs cached before the kill were not touched; the others came from other
-    # batches, so they agree with an uninterrupted sweep to the batch core's precision
+    # the runs cached before the kill were not touched, and a run's numbers are its own
+    # whatever batch it ran in: the resumed sweep is the uninterrupted one, byte for byte
     assert {p.name: p.read_bytes() for p in (out / "cache").glob("*.json")}.items() >= before
     fresh = tmp_path / "fresh"
     assert main(["sweep", str(path), "--out", str(fresh), "--workers", "1", "--quiet"]) == 0
-    resumed, whole = table(out), table(fresh)
-    assert [r.keys() for r in resumed] == [r.keys() for r in whole]
-    for a, b in zip(resumed, whole, strict=True):
-        for key in a:
-            if not _is_float(a[key]):
-                assert a[key] == b[key], key
-            else:
-                assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-9, abs=1e-12), key
-
-
-def table(out: Path) -> list[dict[str, str]]:
-    with (out / "results.csv").open(encoding="utf-8", newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+    assert (out / "results.csv").read_bytes() == (fresh / "results.csv").read_bytes()
