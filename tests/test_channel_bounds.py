@@ -15,7 +15,7 @@ def test_a_half_edge_without_a_line_sends_nothing(kind: str) -> None:
     a, b = np.array([0.5, 2.0]), np.array([0.2, 0.3])
     gx, gs, mx, ms = edge_blocks(kind, a, b, 1.5, True, False)  # type: ignore[arg-type]
     gain = 0.5 if kind == "scattering" else 1.0
-    m = np.array([[[0.5, -0.2], [0.2, 0.5]], [[2.0, -0.3], [0.3, 2.0]]])
+    m = np.array([[[0.5, -0.2], [0.2, 0.0]], [[2.0, -0.3], [0.3, 0.0]]])  # [[a, -b], [b, 0]]
     np.testing.assert_array_equal(gx, -gain * m)
     np.testing.assert_array_equal(gs, gain * m)
     np.testing.assert_array_equal(mx, np.zeros((2, 2, 2)))
