@@ -373,12 +373,19 @@ class Channel:
         ``wave_energy`` at the waves in flight (before 1/m), which the simulation counts as
         supply from outside.
 
-        Under the link layer the receivers keep the starting offsets, since there they are
-        also the rest waves a receiver gives (its dynamics): nothing changes, and 0.
+        Without waves (no line, or not ``scattering``) it only keeps q_r, for the lines a
+        live ``retime`` may build, and returns 0. Under the link layer the receivers keep the
+        starting offsets, since there they are also the rest waves a receiver gives (its
+        dynamics): nothing changes, and 0.
         """
-        if self._rx is not None or self.kind != "scattering" or not self._depth:
+        if self._rx is not None:
             return 0.0
         nx, ny = float(q_r[0]), float(q_r[1])
+        if self.kind != "scattering" or not self._depth:
+            # No waves to measure now, but the lines a live retime builds take their
+            # offsets from q_r: it must be the reference now, not the starting one.
+            self.q_r = np.array((nx, ny))
+            return 0.0
         ox, oy = float(self.q_r[0]), float(self.q_r[1])
         dq = np.array((nx - ox, ny - oy))
         depth, d, line = self._depth, self._ticks_rows, self._line

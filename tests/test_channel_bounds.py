@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from server import channel as channel_mod
-from server.channel import edge_blocks
+from server.channel import Channel, edge_blocks
 from server.receiver import LaneRules, Links
 from server.scenario import Scenario
 from server.simulation import Simulation
@@ -161,6 +161,37 @@ def test_moving_the_reference_is_the_energy_counted_afresh_at_any_tick(
             assert delta == pytest.approx(ch.wave_energy - before, rel=1e-12, abs=1e-15)
             assert abs(delta) > 1e-6
             np.testing.assert_array_equal(ch.q_r, q)
+        sim.step(tuple(u[k]))
+    running = ch.wave_energy
+    ch._recount_energy()
+    assert running == pytest.approx(ch.wave_energy, rel=1e-10)
+
+
+@pytest.mark.parametrize("delay", [0.0, MIXED])
+def test_a_retime_after_the_reference_moved_measures_against_the_reference_now(
+    delay: Any,
+) -> None:
+    """A channel that had no waves when q_r moved (no line, here or on some edges) still
+    keeps q_r: the lines a retime builds then measure S_ch against the reference now, as a
+    channel built there would."""
+    sim = Simulation(small(delay=delay))
+    ch = sim.channel
+    u = wiggle(40)
+    for k in range(20):
+        sim.step(tuple(u[k]))
+    q = np.array([1.4, 0.9])
+    ch.move_reference(q)
+    np.testing.assert_array_equal(ch.q_r, q)
+    ch.retime(np.array([0.03] * 6))
+    running = ch.wave_energy
+    fresh = Channel(
+        sim.network, ch.kind, np.array([0.03] * 6), ch.sigma, ch.history, sim.dt, sim.state, q
+    )
+    fresh._line[:] = ch._line
+    fresh._k = ch._k
+    fresh._recount_energy()
+    assert running == pytest.approx(fresh.wave_energy, rel=1e-12)
+    for k in range(20, 40):
         sim.step(tuple(u[k]))
     running = ch.wave_energy
     ch._recount_energy()
