@@ -51,18 +51,26 @@ def test_the_help_says_what_each_argument_is(monkeypatch: pytest.MonkeyPatch) ->
     parser = argparse.ArgumentParser(prog="hrn")
     sub = parser.add_subparsers(dest="command")
     plot.add_command(sub)
-    assert "    plot      draw the paper's figures of a trial (PNG)" in parser.format_help()
+    assert "    plot      draw the paper's figures of a trial, or a sweep's map (PNG)" in parser.format_help()
     text = " ".join(sub.choices["plot"].format_help().split())
     for said in (
-        "usage: hrn plot [-h] [--compare OTHER] [--out OUT] [--server URL] [--token TOKEN] "
-        "DIR_OR_TRIAL",
+        "usage: hrn plot [-h] [--compare OTHER] [--out OUT] [--x KEY] [--y KEY] "
+        "[--measure NAME] [--facet KEY] [--server URL] [--token TOKEN] DIR_OR_TRIAL",
         "Draw the paper's figures of a recorded trial: trajectories, x(t) and y(t), u_h(t), "
         "the energy balance; with --compare, both trials overlaid. A trial is a folder written "
-        "by hrn run, or the id of a trial on a running server.",
-        "DIR_OR_TRIAL a folder with samples.csv and summary.json, or a server's trial id",
+        "by hrn run, or the id of a trial on a running server. On a sweep's folder (written "
+        "by hrn sweep, with sweep.json): the map of one measure over --x (and --y), the median "
+        "over every other swept key (seeds), one panel per value of --facet; runs that never "
+        "arrived and runs that broke passivity marked.",
+        "DIR_OR_TRIAL a folder with samples.csv and summary.json, a server's trial id, or a "
+        "sweep's folder",
         "--compare OTHER a second trial to compare with",
         "--out OUT folder for the PNGs (default: the trial's folder, or ./TRIAL-figures for a "
-        "server's trial)",
+        "server's trial); for a sweep, the PNG file (default DIR/map-MEASURE.png)",
+        "--x KEY a sweep's map: the swept key across",
+        "--y KEY a sweep's map: the swept key up (a heat map; none: lines)",
+        "--measure NAME a sweep's map: the measure (a results.csv column)",
+        "--facet KEY a sweep's map: one panel per value of KEY",
         "--server URL the server of a trial id (default HRN_URL, else http://127.0.0.1:8000)",
         "--token TOKEN the experimenter token (default HRN_TOKEN)",
     ):

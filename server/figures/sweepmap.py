@@ -426,11 +426,7 @@ def _lines(
         ax.plot(at, p.median[0], "-o", color=colour, ms=3, lw=1.2, label=plain(p.title) or None)
         mark = p.never[0] > 0
         # A run that never arrived may have no value: mark it on the axis' floor.
-        floor = np.where(
-            np.isnan(p.median[0]),
-            np.nanmin(p.median) if np.isfinite(p.median).any() else 0.0,
-            p.median[0],
-        )
+        floor = _floored(p.median[0], p.median)
         ax.scatter(at[mark], floor[mark], s=40, zorder=4, **NEVER_MARK)
         brk = p.broke[0] > 0
         ax.scatter(at[brk], floor[brk], s=90, zorder=3, **BROKE_MARK)
@@ -447,6 +443,13 @@ def _lines(
     return fig
 
 
+def _floored(values: FloatArray, among: FloatArray) -> FloatArray:
+    """``values`` with each NaN (a run without a value) at the least finite value of
+    ``among`` (0 when none), so that its mark sits on the panel's floor."""
+    finite = among[np.isfinite(among)]
+    return np.where(np.isnan(values), float(finite.min()) if finite.size else 0.0, values)
+
+
 def _points(
     results: SweepResults, x: str, y: str | None, measure: str, facet: str | None
 ) -> Figure:
@@ -461,7 +464,7 @@ def _points(
         pick = np.array([facet is None or row[facet] == f for row in results.rows])
         px = _axis(results, x)[pick]
         if y is None:
-            py = value[pick]
+            py = _floored(value[pick], value[pick])
             ax.scatter(px, py, s=10, color="C0")
         else:
             py = _axis(results, y)[pick]

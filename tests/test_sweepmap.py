@@ -1,0 +1,498 @@
+"""A sweep's map (server/figures/sweepmap.py) from small synthetic sweep folders: what it
+reads, which choices it refuses and how it says so, the medians and marks of every cell, and
+``hrn plot DIR`` on a sweep's folder (server/figures/plot.py)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from matplotlib.collections import PathCollection, QuadMesh
+from matplotlib.colors import LogNorm
+from matplotlib.image import imread
+
+from server.figures import plot, sweepmap
+from server.figures.recorded import FigureError
+from server.figures.sweepmap import PASSIVITY_TOLERANCE, SweepResults
+
+KINDS = ["scattering", "delayed"]
+DELAYS = [0.25, 1.0, 4.0]
+GAINS = [0.2, 2.0]
+
+
+def arrival(kind: str, delay: float, a: float, seed: int) -> str:
+    """The synthetic arrival time: none when the delayed scheme's a x T > 1 (and, to leave
+    one cell half arrived, for seed 1 of delayed at T = 1, a = 0.2)."""
+    if kind == "delayed" and (a * delay > 1 or (delay == 1.0 and a == 0.2 and seed == 1)):
+        return ""
+    return repr(50.0 + 10 * a * delay + seed)
+
+
+def excess(kind: str, a: float) -> float:
+    return 1e-5 if kind == "scattering" else 0.3 * a
+
+
+def write_sweep(
+    folder: Path,
+    grid: dict[str, list[Any]] | None = None,
+    seeds: int = 2,
+    rows: Sequence[dict[str, Any]] | None = None,
+    random: dict[str, Any] | None = None,
+) -> Path:
+    """A sweep's folder as ``hrn sweep`` writes it: its sweep.json and results.csv (rows of
+    :func:`arrival` and :func:`excess` over KINDS x DELAYS x GAINS x seeds unless given)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    grid = (
+        grid
+        if grid is not None
+        else {"channel.kind": KINDS, "channel.delay": DELAYS, "graph.a": GAINS}
+    )
+    doc = {
+        "scenario": "paper-delay",
+        "seeds": seeds,
+        "grid": grid,
+        "random": random or {},
+        "fixed": {},
+    }
+    (folder / "sweep.json").write_text(json.dumps({"version": 1, "sweep": doc, "runs": 0}))
+    if rows is None:
+        made = []
+        for k, (kind, delay, a) in enumerate(itertools.product(KINDS, DELAYS, GAINS)):
+            for s in range(seeds):
+                made.append(
+                    {
+                        "run": len(made),
+                        "hash": f"h{k}{s}",
+                        "channel.kind": kind,
+                        "channel.delay": repr(delay),
+                        "graph.a": repr(a),
+                        "sim.seed": s,
+                        "arrival_time": arrival(kind, delay, a, s),
+                        "final_max_error": repr(
+                            1e-6 * (1 + s) if kind == "scattering" else a * delay
+                        ),
+                        "path_length_1": repr(1.0 + s),
+                        "contacts.total_events": 0,
+                        "passivity_excess": repr(excess(kind, a)),
+                        "path": "batch",
+                        "reason": "",
+                    }
+                )
+        rows = made
+    with (folder / "results.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return folder
+
+
+@pytest.fixture
+def swept(tmp_path: Path) -> Path:
+    return write_sweep(tmp_path / "sweep")
+
+
+def test_it_reads_the_swept_keys_and_the_measures(swept: Path) -> None:
+    r = sweepmap.load(swept)
+    assert r.keys == ("channel.kind", "channel.delay", "graph.a", "sim.seed")
+    assert r.measures == (
+        "arrival_time",
+        "final_max_error",
+        "path_length_1",
+        "contacts.total_events",
+        "passivity_excess",
+    )
+    assert r.random == frozenset()
+    assert len(r.rows) == 24 and r.rows[3]["graph.a"] == "2.0"
+    assert r.label == "paper-delay"
+    assert sweepmap.is_sweep(swept) and not sweepmap.is_sweep(swept.parent)
+
+
+def test_a_scenario_path_labels_it_by_its_stem_and_no_name_by_the_folder(tmp_path: Path) -> None:
+    a = write_sweep(tmp_path / "a")
+    doc = json.loads((a / "sweep.json").read_text())
+    doc["sweep"]["scenario"] = "../scenarios/why-scattering.toml"
+    (a / "sweep.json").write_text(json.dumps(doc))
+    assert sweepmap.load(a).label == "why-scattering"
+    del doc["sweep"]["scenario"]
+    (a / "sweep.json").write_text(json.dumps(doc))
+    assert sweepmap.load(a).label == "a"
+
+
+def test_a_random_key_is_a_swept_key_drawn_not_gridded(tmp_path: Path) -> None:
+    rows = [
+        {
+            "run": i,
+            "hash": str(i),
+            "graph.a": repr(0.1 + i / 7),
+            "channel.delay": repr(i / 3),
+            "arrival_time": repr(10.0 + i),
+            "passivity_excess": "0.0",
+            "path": "batch",
+            "reason": "",
+        }
+        for i in range(6)
+    ]
+    folder = write_sweep(
+        tmp_path / "r",
+        grid={},
+        seeds=1,
+        rows=rows,
+        random={"graph.a": [0.1, 1.0], "channel.delay": [0, 2], "samples": 6, "seed": 3},
+    )
+    r = sweepmap.load(folder)
+    assert r.keys == ("graph.a", "channel.delay")
+    assert r.random == frozenset({"graph.a", "channel.delay"})
+    assert r.measures == ("arrival_time", "passivity_excess")
+
+
+@pytest.mark.parametrize(
+    ("change", "said"),
+    [
+        (lambda d: (d / "sweep.json").unlink(), "no sweep.json: not a sweep's folder"),
+        (lambda d: (d / "sweep.json").write_text("{"), "sweep.json: not JSON"),
+        (
+            lambda d: (d / "sweep.json").write_text("[1]"),
+            "expected an object with a 'sweep' object",
+        ),
+        (lambda d: (d / "sweep.json").write_text('{"sweep": 3}'), "with a 'sweep' object"),
+        (lambda d: (d / "results.csv").unlink(), "no results.csv yet"),
+        (lambda d: (d / "results.csv").write_text(""), "expected a header starting with 'run'"),
+        (lambda d: (d / "results.csv").write_text("hash,run\n1,2\n"), "starting with 'run'"),
+        (lambda d: (d / "results.csv").write_text("run,a\n"), "results.csv: no runs yet"),
+        (lambda d: (d / "results.csv").write_text("run,a\n0,1,2\n"), "run 0: expected 2 cells"),
+        (lambda d: (d / "results.csv").write_text("run,a,b\n0,1\n"), "run 0: expected 3 cells"),
+    ],
+)
+def test_a_folder_that_is_not_a_sweeps_says_what_is_wrong(
+    swept: Path, change: Any, said: str
+) -> None:
+    change(swept)
+    with pytest.raises(FigureError, match="^" + str(swept).replace(".", r"\.")) as err:
+        sweepmap.load(swept)
+    assert said in str(err.value)
+
+
+def test_a_measure_that_is_not_a_number_names_the_run_and_the_value(tmp_path: Path) -> None:
+    rows = [{"run": 0, "hash": "h", "graph.a": "1", "arrival_time": "soon"}]
+    r = sweepmap.load(write_sweep(tmp_path / "s", grid={"graph.a": [1]}, seeds=1, rows=rows))
+    with pytest.raises(FigureError, match=r"^results.csv: run 0: arrival_time = 'soon' is not"):
+        r.column("arrival_time")
+
+
+def test_values_are_ascending_numbers_or_in_the_grids_order(swept: Path) -> None:
+    r = sweepmap.load(swept)
+    assert r.values("channel.kind") == ["scattering", "delayed"]
+    assert r.values("channel.delay") == ["0.25", "1.0", "4.0"]
+    backwards = SweepResults(
+        ("k",), frozenset(), (), tuple({"k": v} for v in ["10", "9", "1e-3", "9"]), "x"
+    )
+    assert backwards.values("k") == ["1e-3", "9", "10"]
+    mixed = SweepResults(("k",), frozenset(), (), tuple({"k": v} for v in ["b", "1", "a"]), "x")
+    assert mixed.values("k") == ["b", "1", "a"]
+
+
+def test_a_column_is_nan_where_null(swept: Path) -> None:
+    r = sweepmap.load(swept)
+    col = r.column("arrival_time")
+    assert col.shape == (24,)
+    assert np.isnan(col).sum() == 5  # delayed: (1.0, 2.0) x 2, (4.0, 2.0) x 2, (1.0, 0.2) seed 1
+    assert col[0] == 50.0 + 10 * 0.25 * 0.2 and col[1] == col[0] + 1
+
+
+KEYS = "keys: channel.kind, channel.delay, graph.a, sim.seed"
+MEASURES = (
+    "measures: arrival_time, final_max_error, path_length_1, contacts.total_events, "
+    "passivity_excess"
+)
+
+
+@pytest.mark.parametrize(
+    ("x", "y", "measure", "facet", "said"),
+    [
+        (
+            None,
+            None,
+            "arrival_time",
+            None,
+            f"a sweep's map needs --x KEY and --measure NAME; {KEYS}; {MEASURES}",
+        ),
+        ("graph.a", None, None, None, "a sweep's map needs --x KEY and --measure NAME"),
+        (
+            "graph.b",
+            None,
+            "arrival_time",
+            None,
+            f"--x graph.b: not a swept key of this sweep; {KEYS}",
+        ),
+        ("graph.a", "a", "arrival_time", None, f"--y a: not a swept key of this sweep; {KEYS}"),
+        (
+            "graph.a",
+            None,
+            "arrival_time",
+            "arrival_time",
+            f"--facet arrival_time: not a swept key of this sweep; {KEYS}",
+        ),
+        (
+            "graph.a",
+            "graph.a",
+            "arrival_time",
+            None,
+            "--y graph.a: already on another axis; give each key once",
+        ),
+        (
+            "graph.a",
+            "sim.seed",
+            "arrival_time",
+            "graph.a",
+            "--facet graph.a: already on another axis",
+        ),
+        (
+            "graph.a",
+            None,
+            "graph.a",
+            None,
+            f"--measure graph.a: not a measure of this sweep; {MEASURES}",
+        ),
+        ("graph.a", None, "run", None, "--measure run: not a measure"),
+        ("graph.a", None, "path", None, "--measure path: not a measure"),
+    ],
+)
+def test_a_bad_choice_names_the_option_and_lists_the_valid_ones(
+    swept: Path, x: Any, y: Any, measure: Any, facet: Any, said: str
+) -> None:
+    r = sweepmap.load(swept)
+    with pytest.raises(FigureError) as err:
+        sweepmap.check(r, x, y, measure, facet)
+    assert str(err.value) == said or str(err.value).startswith(said)
+    with pytest.raises(FigureError):
+        sweepmap.draw(r, x, y, measure, facet)
+
+
+def test_a_facet_has_at_most_max_panels_values(tmp_path: Path) -> None:
+    n = sweepmap.MAX_PANELS
+    rows = [
+        {"run": i, "hash": "h", "sim.seed": i, "graph.a": "1", "arrival_time": "1"}
+        for i in range(n + 1)
+    ]
+    r = sweepmap.load(write_sweep(tmp_path / "s", grid={"graph.a": [1]}, rows=rows))
+    assert sweepmap.check(r, "graph.a", None, "arrival_time", None)[0] == "graph.a"
+    with pytest.raises(
+        FigureError, match=rf"^--facet sim.seed: {n + 1} values, more panels than MAX_PANELS = {n}$"
+    ):
+        sweepmap.check(r, "graph.a", None, "arrival_time", "sim.seed")
+    r2 = sweepmap.load(write_sweep(tmp_path / "t", grid={"graph.a": [1]}, rows=rows[:n]))
+    assert sweepmap.check(r2, "graph.a", None, "arrival_time", "sim.seed")[3] == "sim.seed"
+
+
+def test_flags_say_which_runs_never_arrived_and_which_broke_passivity(tmp_path: Path) -> None:
+    t = PASSIVITY_TOLERANCE
+    cells = [("1", "0.5", repr(t)), ("", "0.5", repr(t * 1.001)), ("2", "", ""), ("3", "0.1", "0")]
+    rows = [
+        {
+            "run": i,
+            "hash": "h",
+            "graph.a": str(i),
+            "arrival_time": a,
+            "tracking_rms": m,
+            "passivity_excess": p,
+        }
+        for i, (a, m, p) in enumerate(cells)
+    ]
+    r = sweepmap.load(
+        write_sweep(tmp_path / "s", grid={"graph.a": [0, 1, 2, 3]}, seeds=1, rows=rows)
+    )
+    value, never, broke = sweepmap.flags(r, "tracking_rms")
+    assert np.isnan(value[2]) and list(value[[0, 1, 3]]) == [0.5, 0.5, 0.1]
+    assert never.tolist() == [False, True, True, False]  # arrival null, or the measure null
+    assert broke.tolist() == [False, True, False, False]  # above the tolerance, not at it
+    _, never, broke = sweepmap.flags(r, "arrival_time")
+    assert never.tolist() == [False, True, False, False]
+    # Without those columns nothing is marked but a null measure.
+    rows = [{"run": 0, "hash": "h", "graph.a": "0", "tracking_rms": ""}]
+    r = sweepmap.load(write_sweep(tmp_path / "t", grid={"graph.a": [0]}, seeds=1, rows=rows))
+    _, never, broke = sweepmap.flags(r, "tracking_rms")
+    assert never.tolist() == [True] and broke.tolist() == [False]
+
+
+def test_each_cell_is_the_median_over_the_other_keys_with_its_counts(swept: Path) -> None:
+    r = sweepmap.load(swept)
+    scat, dela = sweepmap.panels(r, "channel.delay", "graph.a", "arrival_time", "channel.kind")
+    assert (scat.title, dela.title) == ("channel.kind = scattering", "channel.kind = delayed")
+    assert scat.xs == ("0.25", "1.0", "4.0") and scat.ys == ("0.2", "2.0")
+    expect = np.array([[50 + 10 * a * d + 0.5 for d in DELAYS] for a in GAINS])
+    np.testing.assert_allclose(scat.median, expect, rtol=0, atol=1e-12)
+    assert scat.runs.tolist() == [[2, 2, 2], [2, 2, 2]]
+    assert scat.never.tolist() == [[0, 0, 0], [0, 0, 0]] and not scat.broke.any()
+    # delayed: a x T > 1 never arrives; (1.0, 0.2) only seed 0 arrived: its median is that run.
+    assert dela.never.tolist() == [[0, 1, 0], [0, 2, 2]]
+    assert dela.median[0, 1] == 50 + 10 * 0.2 * 1.0
+    assert np.isnan(dela.median[1, 1:]).all() and dela.median[1, 0] == 50 + 10 * 2.0 * 0.25 + 0.5
+    assert dela.broke.tolist() == [[2, 2, 2], [2, 2, 2]]  # 0.3 a > 0.01 everywhere
+    # No facet: one panel, over both kinds and both seeds.
+    (one,) = sweepmap.panels(r, "channel.delay", "graph.a", "arrival_time", None)
+    assert one.title == "" and one.runs.tolist() == [[4, 4, 4], [4, 4, 4]]
+    assert one.median[0, 0] == np.median([50.5, 51.5, 50.5, 51.5])
+    assert one.broke.tolist() == [[2, 2, 2], [2, 2, 2]]
+    # A line: one row.
+    (line,) = sweepmap.panels(r, "graph.a", None, "final_max_error", None)
+    assert line.ys == ("",) and line.runs.tolist() == [[12, 12]]
+    assert line.median[0, 1] == np.median([1e-6, 2e-6] * 3 + [0.5, 0.5, 2.0, 2.0, 8.0, 8.0])
+
+
+def test_the_scale_is_logarithmic_only_over_a_wide_positive_span() -> None:
+    span = sweepmap.LOG_SPAN
+    log = sweepmap.norm(np.array([1e-3, np.nan, 1e-3 * span]))
+    assert isinstance(log, LogNorm) and (log.vmin, log.vmax) == (1e-3, 1e-3 * span)
+    lin = sweepmap.norm(np.array([1e-3, 1e-3 * span * 0.99]))
+    assert not isinstance(lin, LogNorm) and (lin.vmin, lin.vmax) == (1e-3, 1e-3 * span * 0.99)
+    assert not isinstance(sweepmap.norm(np.array([0.0, 5.0])), LogNorm)
+    assert not isinstance(sweepmap.norm(np.array([-1.0, 500.0])), LogNorm)
+    flat = sweepmap.norm(np.array([2.0, 2.0]))
+    assert flat.vmin < 2.0 < flat.vmax
+    zero = sweepmap.norm(np.array([0.0]))
+    assert (zero.vmin, zero.vmax) == (-0.5, 0.5)
+    empty = sweepmap.norm(np.array([np.nan]))
+    assert (empty.vmin, empty.vmax) == (0.0, 1.0)
+
+
+def _marks(ax: Any) -> tuple[set[tuple[float, float]], set[tuple[float, float]]]:
+    """The (x, y) of the never-arrived crosses and of the broke-passivity rings of ``ax``."""
+    never: set[tuple[float, float]] = set()
+    broke: set[tuple[float, float]] = set()
+    for c in ax.collections:
+        if not isinstance(c, PathCollection) or c.get_zorder() not in (3, 4):
+            continue
+        at = {(float(x), float(y)) for x, y in c.get_offsets()}
+        if c.get_zorder() == 3:
+            broke |= at
+        elif c.get_zorder() == 4:
+            never |= at
+    return never, broke
+
+
+def test_a_heat_map_has_a_panel_per_facet_with_its_cells_and_marks(swept: Path) -> None:
+    r = sweepmap.load(swept)
+    fig = sweepmap.draw(r, "channel.delay", "graph.a", "arrival_time", "channel.kind")
+    maps = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
+    assert len(maps) == 2 and len(fig.axes) == 3  # and the colour bar
+    scat, dela = maps
+    assert scat.get_title() == "channel.kind = scattering"
+    assert [t.get_text() for t in scat.get_xticklabels()] == ["0.25", "1.0", "4.0"]
+    assert [t.get_text() for t in scat.get_yticklabels()] == ["0.2", "2.0"]
+    assert (scat.get_xlabel(), scat.get_ylabel()) == ("channel.delay", "graph.a")
+    (mesh,) = [c for c in dela.collections if isinstance(c, QuadMesh)]
+    data = mesh.get_array()
+    assert data is not None and np.ma.count_masked(data) == 2
+    assert _marks(scat) == (set(), set())
+    never, broke = _marks(dela)
+    assert never == {(1.0, 0.0), (1.0, 1.0), (2.0, 1.0)}
+    assert broke == {(float(j), float(i)) for i in range(2) for j in range(3)}
+    assert len(dela.patches) == 2  # the two cells no run has a value in, hatched
+    assert fig.get_suptitle() == "paper-delay: arrival_time, median over sim.seed"
+    # Both panels share one colour scale.
+    (m2,) = [c for c in scat.collections if isinstance(c, QuadMesh)]
+    assert m2.norm is mesh.norm
+
+
+def test_a_line_per_facet_value_when_there_is_one_axis(swept: Path) -> None:
+    fig = sweepmap.draw(sweepmap.load(swept), "channel.delay", None, "arrival_time", "channel.kind")
+    (ax,) = fig.axes
+    lines = ax.get_lines()
+    assert [ln.get_label() for ln in lines] == [
+        "channel.kind = scattering",
+        "channel.kind = delayed",
+    ]
+    np.testing.assert_allclose(lines[0].get_xdata(), DELAYS)
+    assert ax.get_yscale() == "linear"
+    never, broke = _marks(ax)
+    assert {x for x, _ in never} == {1.0, 4.0} and {x for x, _ in broke} == set(DELAYS)
+    assert fig.get_suptitle() == "paper-delay: arrival_time, median over graph.a, sim.seed"
+    # A measure over a wide span: a log axis; a key of words: one tick per word.
+    fig = sweepmap.draw(sweepmap.load(swept), "channel.kind", None, "final_max_error")
+    (ax,) = fig.axes
+    assert ax.get_yscale() == "log"
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["scattering", "delayed"]
+
+
+def test_a_random_key_draws_every_run_as_a_point(tmp_path: Path) -> None:
+    rows = [
+        {
+            "run": i,
+            "hash": str(i),
+            "graph.a": repr(0.1 + i / 7),
+            "channel.kind": k,
+            "arrival_time": "" if i == 2 else repr(10.0 + i),
+            "passivity_excess": "1" if i == 4 else "0",
+        }
+        for i, k in enumerate(["delayed", "scattering"] * 3)
+    ]
+    folder = write_sweep(
+        tmp_path / "r",
+        grid={"channel.kind": KINDS},
+        seeds=1,
+        rows=rows,
+        random={"graph.a": [0.1, 1.0], "samples": 3, "seed": 3},
+    )
+    r = sweepmap.load(folder)
+    fig = sweepmap.draw(r, "graph.a", "channel.kind", "arrival_time")
+    ax = fig.axes[0]
+    never, broke = _marks(ax)
+    # Runs 2 and 4 are delayed, the first kind in the rows: rank 0 up.
+    assert never == {(0.1 + 2 / 7, 0.0)} and broke == {(0.1 + 4 / 7, 0.0)}
+    assert fig.get_suptitle() == "paper-delay: arrival_time, every run"
+    fig = sweepmap.draw(r, "graph.a", None, "arrival_time", "channel.kind")
+    titles = [ax.get_title() for ax in fig.axes]
+    assert titles == ["channel.kind = delayed", "channel.kind = scattering"]
+    # A run without a value sits on the floor of its panel (the least value drawn).
+    never, broke = _marks(fig.axes[0])
+    assert never == {(0.1 + 2 / 7, 10.0)} and broke == {(0.1 + 4 / 7, 14.0)}
+
+
+def parse(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="hrn")
+    plot.add_command(parser.add_subparsers(dest="command"))
+    return parser.parse_args(["plot", *argv])
+
+
+def test_hrn_plot_writes_the_map_beside_the_sweep_unless_told(
+    swept: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ("--x", "channel.delay", "--y", "graph.a", "--measure", "arrival_time")
+    assert plot.cmd_plot(parse(str(swept), *argv, "--facet", "channel.kind")) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith(f"{swept}: map of arrival_time in ")
+    assert out[1] == f"  wrote {swept / 'map-arrival_time.png'}"
+    h, w = imread(swept / "map-arrival_time.png").shape[:2]
+    assert w > h > 100
+    there = tmp_path / "figs" / "m.png"
+    assert plot.cmd_plot(parse(str(swept), *argv, "--out", str(there))) == 0
+    assert there.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sweepmap.default_out(swept, "x") == swept / "map-x.png"
+
+
+def test_hrn_plot_errors_on_a_sweep_are_one_line(
+    swept: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert plot.cmd_plot(parse(str(swept), "--x", "graph.b", "--measure", "arrival_time")) == 1
+    assert capsys.readouterr().err == f"error: --x graph.b: not a swept key of this sweep; {KEYS}\n"
+    assert plot.cmd_plot(parse(str(swept), "--compare", str(swept))) == 1
+    assert capsys.readouterr().err == "error: --compare: only for trials, not a sweep's folder\n"
+    assert not list(swept.glob("*.png"))
+    trial = tmp_path / "trial"
+    trial.mkdir()
+    assert plot.cmd_plot(parse(str(trial), "--x", "a", "--facet", "b")) == 1
+    assert capsys.readouterr().err == (
+        f"error: --x, --facet: only for a sweep's folder (one with sweep.json); {trial} is a trial\n"
+    )
+
+
+def test_render_is_the_pngs_bytes(swept: Path) -> None:
+    data = sweepmap.render(swept, "graph.a", None, "arrival_time")
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
