@@ -51,7 +51,8 @@ def test_the_help_says_what_each_argument_is(monkeypatch: pytest.MonkeyPatch) ->
     parser = argparse.ArgumentParser(prog="hrn")
     sub = parser.add_subparsers(dest="command")
     plot.add_command(sub)
-    assert "    plot      draw the paper's figures of a trial, or a sweep's map (PNG)" in parser.format_help()
+    said = "    plot      draw the paper's figures of a trial, or a sweep's map (PNG)"
+    assert said in parser.format_help()
     text = " ".join(sub.choices["plot"].format_help().split())
     for said in (
         "usage: hrn plot [-h] [--compare OTHER] [--out OUT] [--x KEY] [--y KEY] "

@@ -489,7 +489,8 @@ def test_hrn_plot_errors_on_a_sweep_are_one_line(
     trial.mkdir()
     assert plot.cmd_plot(parse(str(trial), "--x", "a", "--facet", "b")) == 1
     assert capsys.readouterr().err == (
-        f"error: --x, --facet: only for a sweep's folder (one with sweep.json); {trial} is a trial\n"
+        "error: --x, --facet: only for a sweep's folder (one with sweep.json); "
+        f"{trial} is a trial\n"
     )
 
 
