@@ -497,3 +497,27 @@ def test_hrn_plot_errors_on_a_sweep_are_one_line(
 def test_render_is_the_pngs_bytes(swept: Path) -> None:
     data = sweepmap.render(swept, "graph.a", None, "arrival_time")
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_real_sweeps_folder_draws_its_map(tmp_path: Path) -> None:
+    """hrn sweep's own output (server.sweep), not a synthetic one: its keys and measures
+    are read, and the delayed scheme's runs are marked as breaking passivity."""
+    from server.sweep import run_sweep, sweep_of
+
+    doc = {
+        "scenario": "why-scattering",
+        "fixed": {"sim.duration": 20.0},
+        "grid": {"channel.kind": ["scattering", "delayed"], "channel.delay": [0.5, 1.0]},
+    }
+    run_sweep(sweep_of(doc, "test", tmp_path), tmp_path / "out", workers=1)
+    r = sweepmap.load(tmp_path / "out")
+    assert r.keys == ("channel.kind", "channel.delay") and r.label == "why-scattering"
+    assert {"arrival_time", "final_max_error", "passivity_excess", "path_length_6"} <= set(
+        r.measures
+    )
+    assert not {"run", "hash", "path", "reason"} & set(r.measures)
+    (scat, dela) = sweepmap.panels(r, "channel.delay", None, "final_max_error", "channel.kind")
+    assert scat.broke.sum() == 0 and dela.broke.tolist() == [[1, 1]]
+    assert scat.never.tolist() == [[1, 1]]  # 20 s is too short for anyone to arrive
+    fig = sweepmap.draw(r, "channel.delay", "channel.kind", "passivity_excess")
+    assert fig.axes[0].get_ylabel() == "channel.kind"
