@@ -6,12 +6,14 @@ at ``/ws/trials/{id}``, OpenAPI at ``/docs``, and the web pages: ``/`` serves
 any file of ``web/`` (ES modules, styles), each when present.
 
 The lifespan opens the trial database (marking trials a previous process left running as
-``interrupted``, and settling the study sessions they belong to) and, on shutdown, zeroes
-real robots, then ends running trials as ``interrupted`` after committing their samples.
+``interrupted``, and settling the study sessions they belong to) and, on shutdown, stops a
+running sweep's process, zeroes real robots, then ends running trials as ``interrupted``
+after committing their samples.
 """
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -24,7 +26,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.api import datasets, figures, scenarios, sessions, stream, studies, trials
+from server.api import datasets, figures, scenarios, sessions, stream, studies, sweeps, trials
 from server.api.deps import Server, Settings, scenario_resolver
 from server.api.edge import BodyLimits, SecurityHeaders
 from server.errors import (
@@ -92,6 +94,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            jobs = getattr(app.state, "sweeps", None)
+            if jobs is not None:  # a running sweep's child process ends with the server
+                await asyncio.to_thread(jobs.close)
             await server.sessions.close()
             await server.trials.shutdown()
             recorder.close()
@@ -109,6 +114,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(studies.router)
     app.include_router(sessions.router)
     app.include_router(datasets.router)
+    app.include_router(sweeps.router)
     _errors(app)
     _pages(app, settings)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]

@@ -56,6 +56,9 @@ class Settings:
     public_url: str | None = None
     """Where browsers reach this server (``HRN_PUBLIC_URL``, e.g. ``https://lab.example/hrn``):
     every link the server gives is built on it, and pages from it may open websockets."""
+    sweeps: Path | None = None
+    """Folder of the sweeps run on the server (``HRN_SWEEPS``); None: ``sweeps/`` beside
+    the database (see ``sweeps_folder``)."""
     allowed_hosts: tuple[str, ...] = ()
     """Host names (beside the bind address, localhost, 127.0.0.1 and ::1) whose ``Host``
     header links may be built on and whose pages may open websockets
@@ -68,6 +71,10 @@ class Settings:
                 raise ValueError(
                     f"public URL {self.public_url!r}: expected http(s)://host[:port][/path]"
                 )
+
+    def sweeps_folder(self) -> Path:
+        """Where the server's sweeps go: ``sweeps``, else ``sweeps/`` beside the database."""
+        return self.sweeps if self.sweeps is not None else self.db.parent / "sweeps"
 
     def hosts(self) -> frozenset[str]:
         """Every allowed host name, lower case (see ``allowed_hosts``)."""
@@ -92,7 +99,7 @@ class Settings:
     @classmethod
     def from_env(cls, **given: object) -> Settings:
         """Settings from ``HRN_HOST``, ``HRN_PORT``, ``HRN_SCENARIOS``, ``HRN_STUDIES``,
-        ``HRN_DB``,
+        ``HRN_DB``, ``HRN_SWEEPS``,
         ``HRN_TOKEN``, ``HRN_SHIPPED``, ``HRN_WEB``, ``HRN_PUBLIC_URL``,
         ``HRN_ALLOWED_HOSTS``; keyword arguments that are not None win over the
         environment."""
@@ -108,6 +115,7 @@ class Settings:
             ("shipped", Path),
             ("web", Path),
             ("public_url", str),
+            ("sweeps", Path),
             ("allowed_hosts", _names),
         ):
             raw = env.get(f"HRN_{name.upper()}")

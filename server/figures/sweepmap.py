@@ -78,6 +78,16 @@ BROKE_MARK: Mapping[str, Any] = MappingProxyType(
 )
 
 
+class ChoiceError(FigureError):
+    """A bad --x, --y, --measure or --facet: ``option`` (``"x"``...), the ``value`` given
+    (None: missing) and the message, which lists the valid ones."""
+
+    def __init__(self, option: str, value: str | None, message: str) -> None:
+        super().__init__(message)
+        self.option = option
+        self.value = value
+
+
 @dataclass(frozen=True)
 class SweepResults:
     """A sweep's results, as its folder holds them.
@@ -181,28 +191,38 @@ def check(
     FigureError naming the option and its value, and listing the valid ones."""
     keys = ", ".join(results.keys) or "none"
     if x is None or measure is None:
-        raise FigureError(
+        raise ChoiceError(
+            "x" if x is None else "measure",
+            None,
             "a sweep's map needs --x KEY and --measure NAME; "
-            f"keys: {keys}; measures: {', '.join(results.measures)}"
+            f"keys: {keys}; measures: {', '.join(results.measures)}",
         )
     chosen: list[str] = []
     for option, key in (("--x", x), ("--y", y), ("--facet", facet)):
         if key is None:
             continue
         if key not in results.keys:
-            raise FigureError(f"{option} {key}: not a swept key of this sweep; keys: {keys}")
+            raise ChoiceError(
+                option[2:], key, f"{option} {key}: not a swept key of this sweep; keys: {keys}"
+            )
         if key in chosen:
-            raise FigureError(f"{option} {key}: already on another axis; give each key once")
+            raise ChoiceError(
+                option[2:], key, f"{option} {key}: already on another axis; give each key once"
+            )
         chosen.append(key)
     if measure not in results.measures:
-        raise FigureError(
+        raise ChoiceError(
+            "measure",
+            measure,
             f"--measure {measure}: not a measure of this sweep; "
-            f"measures: {', '.join(results.measures)}"
+            f"measures: {', '.join(results.measures)}",
         )
     if facet is not None and len(results.values(facet)) > MAX_PANELS:
-        raise FigureError(
+        raise ChoiceError(
+            "facet",
+            facet,
             f"--facet {facet}: {len(results.values(facet))} values, more panels than "
-            f"MAX_PANELS = {MAX_PANELS}"
+            f"MAX_PANELS = {MAX_PANELS}",
         )
     return x, y, measure, facet
 
