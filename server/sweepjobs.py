@@ -26,7 +26,7 @@ import queue
 import secrets
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -59,6 +59,8 @@ ERROR = "error.txt"
 STOP_GRACE = 5.0
 
 State = Literal["running", "done", "failed"]
+#: A child process' function: (document, base, out, workers, reports).
+Child = Callable[[Mapping[str, Any], str, str, int, "multiprocessing.Queue[tuple[str, Any]]"], None]
 
 
 @dataclass
@@ -120,9 +122,13 @@ def check_size(sweep: Sweep) -> None:
 class SweepJobs:
     """The sweeps of one server, in ``folder`` (one sub-folder each)."""
 
-    def __init__(self, folder: Path, workers: int = SWEEP_WORKERS) -> None:
+    def __init__(
+        self, folder: Path, workers: int = SWEEP_WORKERS, target: Child | None = None
+    ) -> None:
         self.folder = Path(folder)
         self.workers = workers
+        #: What the child process runs (a module-level function, for ``spawn``).
+        self.target: Child = target or run_child
         self._lock = threading.Lock()
         self._live: dict[str, Status] = {}
         self._children: dict[str, BaseProcess] = {}
@@ -220,7 +226,7 @@ class SweepJobs:
             ctx = multiprocessing.get_context("spawn")
             reports: multiprocessing.Queue[tuple[str, Any]] = ctx.Queue()
             child = ctx.Process(
-                target=_child,
+                target=self.target,
                 args=(sweep.document, str(base), str(path), self.workers, reports),
                 name=f"hrn-sweep-{sweep_id}",
                 daemon=False,
@@ -290,7 +296,7 @@ class SweepJobs:
             reader.join(STOP_GRACE)
 
 
-def _child(
+def run_child(
     document: Mapping[str, Any],
     base: str,
     out: str,

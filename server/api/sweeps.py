@@ -28,7 +28,7 @@ from server.errors import Conflict
 from server.figures import sweepmap
 from server.figures.recorded import FigureError
 from server.problems import Problem
-from server.sweepjobs import SweepJobs
+from server.sweepjobs import SweepJobs, check_size
 
 router = APIRouter(prefix="/api/sweeps", tags=["sweeps"], dependencies=[Experimenter])
 
@@ -103,6 +103,7 @@ async def start_sweep(request: Request, server: ServerDep, jobs: JobsDep) -> dic
 
     def validate() -> Any:
         sweep = sweep_of(data, "sweep", base)
+        check_size(sweep)  # before building every run's scenario
         sweep.runs()  # every run's scenario, or a SweepError naming the run
         return sweep
 
