@@ -1,0 +1,143 @@
+"""The engines: batches, a process pool, a real Dask LocalCluster (server/engines.py)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from server import engines
+from server.batch import batch_key, refusal
+from server.batchrun import run_many, ticks_of
+from server.sweep import run_sweep, sweep_of
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def small_sweep(runs_per_kind: int = 3) -> Any:
+    return sweep_of(
+        {
+            "scenario": "paper-delay",
+            "seeds": 1,
+            "fixed": {"sim.plant": "kinematic", "sim.duration": 5},
+            "grid": {"channel.kind": ["delayed", "scattering"]},
+            "random": {"channel.delay": [0.0, 1.0], "graph.a": [0.1, 2.0]}
+            | {"samples": runs_per_kind, "seed": 11},
+        },
+        "engines.toml",
+        ROOT,
+    )
+
+
+def jobs(n: int) -> list[engines.Job]:
+    return [(f"h{i}", {"i": i}) for i in range(n)]
+
+
+def test_batches_keep_the_order_and_give_every_worker_two() -> None:
+    cut = engines.batches(jobs(10), workers=2, most=100)
+    assert [len(b) for b in cut] == [3, 3, 3, 1]
+    assert [j for b in cut for j in b] == jobs(10)
+    assert [len(b) for b in engines.batches(jobs(10), workers=1, most=4)] == [4, 4, 2]
+    assert [len(b) for b in engines.batches(jobs(3), workers=8, most=4)] == [1, 1, 1]
+    assert engines.batches([], workers=2, most=4) == []
+
+
+def test_batches_do_not_mix_groups() -> None:
+    groups = [0, 1, 0, 1, 0, 2]
+    cut = engines.batches(jobs(6), workers=1, most=2, groups=groups)
+    assert [[h for h, _ in b] for b in cut] == [["h0", "h2"], ["h4"], ["h1", "h3"], ["h5"]]
+
+
+def test_a_batch_gives_what_run_many_gives_for_its_documents() -> None:
+    runs = small_sweep(1).runs()
+    finished = engines.run_batch([(r.hash, r.document()) for r in runs], keep_rows=True)
+    assert [f.hash for f in finished] == [r.hash for r in runs]
+    outcomes = run_many([r.scenario for r in runs], keep_rows=True)
+    for f, o in zip(finished, outcomes, strict=True):
+        assert (f.summary, f.path, f.reason) == (o.summary, o.path, o.reason)
+        assert f.rows is not None and o.rows is not None and (f.rows == o.rows).all()
+    without = engines.run_batch([(runs[0].hash, runs[0].document())])
+    assert without[0].rows is None
+    assert without[0].summary == finished[0].summary
+
+
+def test_groups_are_equal_for_runs_that_can_share_a_batch() -> None:
+    runs = small_sweep(2).runs()
+    scenarios = [r.scenario for r in runs]
+    groups = engines.groups_of(scenarios)
+    for i, a in enumerate(scenarios):
+        for j, b in enumerate(scenarios):
+            same = (batch_key(a), ticks_of(a)) == (batch_key(b), ticks_of(b))
+            assert (groups[i] == groups[j]) == same
+    assert groups[0] == 0
+    pymunk = [
+        s.model_copy(update={"sim": s.sim.model_copy(update={"plant": "pymunk"})})
+        for s in scenarios[:2]
+    ]
+    assert refusal(pymunk[0]) is not None
+    assert engines.groups_of([*pymunk, scenarios[0]]) == [0, 0, 1]
+    longer = scenarios[0].model_copy(
+        update={"sim": scenarios[0].sim.model_copy(update={"duration": 6.0})}
+    )
+    assert engines.groups_of([scenarios[0], longer]) == [0, 1]
+
+
+@pytest.mark.timeout(240)
+def test_local_and_dask_give_the_same_results_csv_byte_for_byte(tmp_path: Path) -> None:
+    sweep = small_sweep()
+    serial = run_sweep(sweep, tmp_path / "serial", workers=1)
+    local = run_sweep(sweep, tmp_path / "local", engine="local", workers=2)
+    dask = run_sweep(sweep, tmp_path / "dask", engine="dask", workers=2)
+    texts = {
+        name: (tmp_path / name / "results.csv").read_bytes() for name in ("serial", "local", "dask")
+    }
+    assert texts["local"] == texts["serial"]
+    assert texts["dask"] == texts["serial"]
+    assert texts["serial"].count(b"\n") == 1 + 6
+    for meta, engine in ((serial, "local"), (local, "local"), (dask, "dask")):
+        assert meta["engine"] == engine
+        assert meta["computed"] == 6 and meta["cached"] == 0
+    assert (local["workers"], dask["workers"]) == (2, 2)
+    # the cache files are the same too, whoever wrote them
+    for f in (tmp_path / "serial" / "cache").iterdir():
+        assert (tmp_path / "dask" / "cache" / f.name).read_bytes() == f.read_bytes()
+
+
+@pytest.mark.timeout(240)
+def test_dask_on_a_running_schedulers_address_counts_its_workers(tmp_path: Path) -> None:
+    from distributed import LocalCluster
+
+    sweep = small_sweep(2)
+    serial = tmp_path / "serial"
+    run_sweep(sweep, serial, workers=1)
+    with LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    ) as cluster:
+        address = cluster.scheduler_address
+        assert address.startswith("tcp://127.0.0.1:")
+        meta = run_sweep(sweep, tmp_path / "remote", engine="dask", scheduler=address)
+        assert (meta["engine"], meta["workers"], meta["computed"]) == ("dask", 2, 4)
+        told = run_sweep(sweep, tmp_path / "told", engine="dask", scheduler=address, workers=5)
+        assert told["workers"] == 5
+    for name in ("remote", "told"):
+        assert (tmp_path / name / "results.csv").read_bytes() == (
+            serial / "results.csv"
+        ).read_bytes()
+
+
+def test_dask_without_distributed_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    with (
+        pytest.raises(RuntimeError, match=r"pip install -e '\.\[dask\]'"),
+        engines.dask_client(None, 1),
+    ):
+        pass
