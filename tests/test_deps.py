@@ -161,3 +161,14 @@ def test_the_studies_folder_from_the_environment_and_the_command_line(
     add_commands(parser.add_subparsers())
     args = parser.parse_args(["serve", "--studies", str(tmp_path / "s")])
     assert args.studies == tmp_path / "s"
+
+
+def test_the_sweeps_folder_is_beside_the_database_unless_set(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.delenv("HRN_SWEEPS", raising=False)
+    s = Settings.from_env(token="t", db=tmp_path / "d" / "hrn.db")
+    assert s.sweeps is None and s.sweeps_folder() == tmp_path / "d" / "sweeps"
+    monkeypatch.setenv("HRN_SWEEPS", str(tmp_path / "env"))
+    s = Settings.from_env(token="t", db=tmp_path / "d" / "hrn.db")
+    assert s.sweeps == s.sweeps_folder() == tmp_path / "env"
