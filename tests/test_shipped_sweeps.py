@@ -70,14 +70,24 @@ def test_prop1s_corners_show_the_proposition() -> None:
     assert float(naive["passivity_excess"]) > 1.0  # type: ignore[arg-type]
 
 
-def test_operator_delay_sweeps_the_reaction_delay_by_the_channel_delay_over_seeds() -> None:
+def test_operator_delay_sweeps_the_reaction_delay_by_the_channel_delay() -> None:
     sweep = load_sweep(SWEEPS / "operator-delay.toml")
-    assert sweep.keys == ["operator.reaction_delay", "channel.delay", "sim.seed"]
+    assert sweep.keys == ["operator.reaction_delay", "channel.delay"]
     runs = sweep.runs()
-    seeds = {r.values["sim.seed"] for r in runs}
-    assert len(seeds) == sweep.document["seeds"] > 1
     for run in runs:
         s = run.scenario
-        assert s.operator.model == "proportional" and s.operator.noise > 0
+        assert s.operator.model == "proportional" and s.operator.gain == 1.0
         assert s.channel.kind == "scattering" and s.graph.edges == RING
-    assert {r.scenario.operator.reaction_delay for r in runs} >= {0.0, 1.0}
+    assert {r.scenario.operator.reaction_delay for r in runs} >= {0.0, 1.0, 2.0}
+    assert {r.scenario.channel.delay for r in runs} >= {0.1, 4.0}
+
+
+def test_operator_delays_far_corner_never_settles_and_its_near_one_arrives() -> None:
+    runs = {
+        (r.values["operator.reaction_delay"], r.values["channel.delay"]): r
+        for r in load_sweep(SWEEPS / "operator-delay.toml").runs()
+    }
+    near = headless.run(runs[0.0, 0.1].scenario).summary["metrics"]
+    far = headless.run(runs[2.0, 4.0].scenario).summary["metrics"]
+    assert near["arrival_time"] is not None and far["arrival_time"] is None
+    assert far["input_reversals"] > 10 * max(1, near["input_reversals"])
