@@ -57,6 +57,8 @@ REQUEST = "request.json"
 ERROR = "error.txt"
 #: Seconds a stopping child is given before it is killed.
 STOP_GRACE = 5.0
+#: The error of a sweep whose server stopped while it ran (and of a folder left so).
+INTERRUPTED = "interrupted: the server stopped before the sweep finished"
 
 State = Literal["running", "done", "failed"]
 #: A child process' function: (document, base, out, workers, reports).
@@ -133,6 +135,7 @@ class SweepJobs:
         self._live: dict[str, Status] = {}
         self._children: dict[str, BaseProcess] = {}
         self._readers: dict[str, threading.Thread] = {}
+        self._stopping = False
 
     # -- what is there ---------------------------------------------------------------------
 
@@ -196,7 +199,7 @@ class SweepJobs:
         elif (path / ERROR).is_file():
             base.error = (path / ERROR).read_text().strip()
         else:
-            base.error = "interrupted: the server stopped before the sweep finished"
+            base.error = INTERRUPTED
         return base
 
     # -- running one -----------------------------------------------------------------------
@@ -251,7 +254,14 @@ class SweepJobs:
             except queue.Empty:
                 if child.is_alive():
                     continue
-                kind, body = "failed", f"the sweep's process ended with exit code {child.exitcode}"
+                kind = "failed"
+                with self._lock:
+                    stopped = self._stopping
+                body = (
+                    INTERRUPTED
+                    if stopped
+                    else f"the sweep's process ended with exit code {child.exitcode}"
+                )
             with self._lock:
                 status = self._live[sweep_id]
                 if kind == "progress":
@@ -271,6 +281,7 @@ class SweepJobs:
         with self._lock:
             self._children.pop(sweep_id, None)
             self._live.pop(sweep_id, None)
+            self._readers.pop(sweep_id, None)
 
     def wait(self, sweep_id: str, timeout: float) -> Status:
         """The sweep's status once it is no longer running (or after ``timeout`` s)."""
@@ -283,6 +294,7 @@ class SweepJobs:
     def close(self) -> None:
         """Stop every running sweep (the server is stopping): terminate, then kill."""
         with self._lock:
+            self._stopping = True
             children = dict(self._children)
         for child in children.values():
             child.terminate()
@@ -292,7 +304,9 @@ class SweepJobs:
             if child.is_alive():
                 child.kill()
                 child.join()
-        for reader in list(self._readers.values()):
+        with self._lock:
+            readers = list(self._readers.values())
+        for reader in readers:
             reader.join(STOP_GRACE)
 
 

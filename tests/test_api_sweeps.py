@@ -268,16 +268,20 @@ def test_a_restarted_server_lists_its_sweeps_from_their_folders(tmp_path: Path) 
         assert wait_done(app, done)["state"] == "done"
         _gated_app(app)
         held = post(app, SMALL)["id"]
-    # The lifespan stopped the held one: its folder has neither sweep.json nor error.txt.
+    # The lifespan stopped the held one: it says so.
     assert not (tmp_path / "sweeps" / held / "sweep.json").exists()
-    (tmp_path / "sweeps" / held / "error.txt").unlink(missing_ok=True)
+    error = (tmp_path / "sweeps" / held / "error.txt").read_text()
+    assert error == sweepjobs.INTERRUPTED + "\n"
+    # A folder a killed server left (no error.txt) says the same; other folders are no sweep.
+    (tmp_path / "sweeps" / held / "error.txt").unlink()
     (tmp_path / "sweeps" / "not-a-sweep").mkdir()
+    (tmp_path / "sweeps" / "0123456789ab").mkdir()  # no request.json
     with in_process(tmp_path) as app:
         listed = {s["id"]: s for s in app.http.get("/api/sweeps").json()}
         assert set(listed) == {done, held}
         assert listed[done]["state"] == "done" and listed[done]["done"] == 4
         assert listed[held]["state"] == "failed"
-        assert listed[held]["error"] == "interrupted: the server stopped before the sweep finished"
+        assert listed[held]["error"] == sweepjobs.INTERRUPTED
         assert app.http.get(f"/api/sweeps/{done}/results.csv").status_code == 200
 
 

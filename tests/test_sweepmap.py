@@ -521,3 +521,177 @@ def test_a_real_sweeps_folder_draws_its_map(tmp_path: Path) -> None:
     assert scat.never.tolist() == [[1, 1]]  # 20 s is too short for anyone to arrive
     fig = sweepmap.draw(r, "channel.delay", "channel.kind", "passivity_excess")
     assert fig.axes[0].get_ylabel() == "channel.kind"
+
+
+def test_choice_errors_carry_the_option_and_the_value(swept: Path) -> None:
+    r = sweepmap.load(swept)
+    cases = [
+        ((None, None, "arrival_time", None), ("x", None)),
+        (("graph.a", None, None, None), ("measure", None)),
+        (("graph.b", None, "arrival_time", None), ("x", "graph.b")),
+        (("graph.a", "nope", "arrival_time", None), ("y", "nope")),
+        (("graph.a", None, "arrival_time", "nope"), ("facet", "nope")),
+        (("graph.a", "graph.a", "arrival_time", None), ("y", "graph.a")),
+        (("graph.a", None, "arrival_time", "graph.a"), ("facet", "graph.a")),
+        (("graph.a", None, "run", None), ("measure", "run")),
+    ]
+    for args, (option, value) in cases:
+        with pytest.raises(sweepmap.ChoiceError) as err:
+            sweepmap.check(r, *args)
+        assert (err.value.option, err.value.value) == (option, value), args
+    rows = [{"run": i, "hash": "h", "sim.seed": i, "arrival_time": "1"} for i in range(13)]
+    many = sweepmap.load(write_sweep(tmp := swept.parent / "many", grid={}, rows=rows))
+    with pytest.raises(sweepmap.ChoiceError) as err:
+        sweepmap.check(many, "sim.seed", None, "arrival_time", "sim.seed")
+    assert (err.value.option, err.value.value) == ("facet", "sim.seed")
+    assert tmp.is_dir()
+
+
+def test_a_sweep_without_keys_says_none(tmp_path: Path) -> None:
+    rows = [{"run": 0, "hash": "h", "arrival_time": "1"}]
+    r = sweepmap.load(write_sweep(tmp_path / "s", grid={}, seeds=1, rows=rows))
+    assert r.keys == ()
+    with pytest.raises(FigureError, match=r"^--x a: not a swept key of this sweep; keys: none$"):
+        sweepmap.check(r, "a", None, "arrival_time", None)
+
+
+def test_a_title_names_only_the_keys_a_median_is_over(tmp_path: Path) -> None:
+    rows = [
+        {"run": i, "hash": "h", "graph.a": a, "graph.b": "1", "sim.seed": s, "arrival_time": "1"}
+        for i, (a, s) in enumerate(itertools.product(["1", "2"], ["0", "1"]))
+    ]
+    grid = {"graph.a": [1, 2], "graph.b": [1]}
+    r = sweepmap.load(write_sweep(tmp_path / "s", grid=grid, rows=rows))
+    fig = sweepmap.draw(r, "graph.a", None, "arrival_time")
+    assert fig.get_suptitle() == "paper-delay: arrival_time, median over sim.seed"  # not graph.b
+    fig = sweepmap.draw(r, "graph.a", "sim.seed", "arrival_time")
+    assert fig.get_suptitle() == "paper-delay: arrival_time, one run per cell"
+
+
+def test_long_numbers_are_shortened_on_the_ticks_and_many_thinned() -> None:
+    assert sweepmap._short("0.30000000000000004") == "0.3"
+    assert sweepmap._short("0.1234") == "0.1234"  # six characters: as written
+    assert sweepmap._short("0.12345") == "0.1235"
+    assert sweepmap._short("scattering") == "scattering"
+    at: list[list[int]] = []
+    labels: list[list[str]] = []
+    sweepmap._ticks(at.append, labels.append, [str(k) for k in range(25)])
+    assert at == [list(range(0, 25, 3))] and labels[0][:3] == ["0", "3", "6"]
+    sweepmap._ticks(at.append, labels.append, [str(k) for k in range(12)])
+    assert at[1] == list(range(12))
+
+
+def test_a_run_without_a_value_sits_on_the_floor_or_at_zero() -> None:
+    got = sweepmap._floored(np.array([np.nan, 3.0]), np.array([2.0, np.nan, 5.0]))
+    assert got.tolist() == [2.0, 3.0]
+    assert sweepmap._floored(np.array([np.nan]), np.array([np.nan])).tolist() == [0.0]
+
+
+def test_a_flat_scale_is_centred_on_its_value() -> None:
+    flat = sweepmap.norm(np.array([2.0, 2.0]))
+    assert (flat.vmin, flat.vmax) == (2.0 - 1.0 - 0.5, 2.0 + 1.0 + 0.5)
+    neg = sweepmap.norm(np.array([-4.0]))
+    assert (neg.vmin, neg.vmax) == (-4.0 - 2.0 - 0.5, -4.0 + 2.0 + 0.5)
+
+
+def test_counts_are_integers_and_passivity_flags_booleans(swept: Path, tmp_path: Path) -> None:
+    r = sweepmap.load(swept)
+    (one,) = sweepmap.panels(r, "channel.delay", "graph.a", "arrival_time", None)
+    assert one.runs.dtype == one.never.dtype == one.broke.dtype == np.int64
+    rows = [{"run": 0, "hash": "h", "graph.a": "1", "arrival_time": "1"}]
+    bare = sweepmap.load(write_sweep(tmp_path / "b", grid={"graph.a": [1]}, seeds=1, rows=rows))
+    _, never, broke = sweepmap.flags(bare, "arrival_time")
+    assert never.dtype == broke.dtype == np.bool_
+
+
+def _one_run_cells(folder: Path) -> SweepResults:
+    """Two delays x two gains, one run each: (0.1, 1) never arrived, (1.0, 2) broke."""
+    rows = []
+    for i, (d, a) in enumerate(itertools.product(["0.1", "1.0"], ["1", "2"])):
+        rows.append(
+            {
+                "run": i,
+                "hash": "h",
+                "channel.delay": d,
+                "graph.a": a,
+                "arrival_time": "" if (d, a) == ("0.1", "1") else repr(10.0 + i),
+                "passivity_excess": "0.5" if (d, a) == ("1.0", "2") else "0",
+            }
+        )
+    grid = {"channel.delay": [0.1, 1.0], "graph.a": [1, 2]}
+    return sweepmap.load(write_sweep(folder, grid=grid, seeds=1, rows=rows))
+
+
+def test_a_heat_maps_cells_sit_on_their_values_with_a_colour_bar(tmp_path: Path) -> None:
+    r = _one_run_cells(tmp_path / "s")
+    fig = sweepmap.draw(r, "channel.delay", "graph.a", "arrival_time")
+    ax, bar = fig.axes
+    assert ax.get_xlim() == (-0.5, 1.5) and ax.get_ylim() == (-0.5, 1.5)
+    (mesh,) = [c for c in ax.collections if isinstance(c, QuadMesh)]
+    corners = mesh.get_coordinates()
+    assert corners[0, 0].tolist() == [-0.5, -0.5] and corners[-1, -1].tolist() == [1.5, 1.5]
+    assert mesh.get_cmap().name == sweepmap.CMAP
+    assert bar.get_label() == "<colorbar>" and bar.get_ylabel() == "arrival_time"
+    never, broke = _marks(ax)  # one run each is enough to mark a cell
+    assert never == {(0.0, 0.0)} and broke == {(1.0, 1.0)}
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == [
+        "a run never arrived",
+        f"a run broke passivity (passivity_excess > {PASSIVITY_TOLERANCE:g})",
+        "no run has a value",
+    ]
+    lines = sweepmap.draw(r, "channel.delay", None, "arrival_time", "graph.a")
+    (ax,) = lines.axes
+    assert [ln.get_marker() for ln in ax.get_lines()] == ["o", "o"]
+    assert len({ln.get_color() for ln in ax.get_lines()}) == 2
+    never, broke = _marks(ax)
+    assert never == {(0.1, 12.0)} and broke == {(1.0, 13.0)}  # on the floor of its line
+    assert len(lines.legends[0].get_texts()) == 2
+
+
+def test_marks_are_drawn_up_to_max_marked_cells_an_axis(tmp_path: Path) -> None:
+    def sweep(n: int) -> SweepResults:
+        rows = [
+            {"run": i, "hash": "h", "graph.a": str(i), "graph.b": "1", "arrival_time": ""}
+            for i in range(n)
+        ]
+        grid = {"graph.a": list(range(n)), "graph.b": [1]}
+        return sweepmap.load(write_sweep(tmp_path / str(n), grid=grid, seeds=1, rows=rows))
+
+    n = sweepmap.MAX_MARKED
+    never, _ = _marks(sweepmap.draw(sweep(n), "graph.a", "graph.b", "arrival_time").axes[0])
+    assert len(never) == n
+    never, _ = _marks(sweepmap.draw(sweep(n + 1), "graph.a", "graph.b", "arrival_time").axes[0])
+    assert never == set()
+
+
+def test_points_share_one_colour_scale_over_every_run(tmp_path: Path) -> None:
+    rows = [
+        {"run": i, "hash": str(i), "graph.a": repr(0.1 + i / 7), "channel.kind": k,
+         "arrival_time": repr(10.0 + i)}
+        for i, k in enumerate(["delayed", "scattering"] * 2)
+    ]  # fmt: skip
+    folder = write_sweep(
+        tmp_path / "r",
+        grid={"channel.kind": KINDS},
+        seeds=1,
+        rows=rows,
+        random={"graph.a": [0.1, 1.0], "samples": 2, "seed": 3},
+    )
+    r = sweepmap.load(folder)
+    fig = sweepmap.draw(r, "channel.kind", "graph.a", "arrival_time")  # the random key up
+    assert fig.get_suptitle() == "paper-delay: arrival_time, every run"
+    ax, bar = fig.axes
+    (shown,) = [c for c in ax.collections if c.get_zorder() not in (3, 4)]
+    assert shown.get_cmap().name == sweepmap.CMAP
+    assert (shown.norm.vmin, shown.norm.vmax) == (10.0, 13.0)
+    assert len(shown.get_offsets()) == 4 and bar.get_ylabel() == "arrival_time"
+
+
+def test_render_draws_what_it_is_asked(swept: Path) -> None:
+    args = ("channel.delay", "graph.a", "arrival_time", "channel.kind")
+    from server.figures.canvas import png
+
+    assert sweepmap.render(swept, *args) == png(sweepmap.draw(sweepmap.load(swept), *args))
+    assert sweepmap.render(swept, *args[:3]) != sweepmap.render(swept, *args)
+    assert sweepmap.render(swept, args[0], None, args[2]) != sweepmap.render(swept, *args[:3])

@@ -254,8 +254,7 @@ def flags(results: SweepResults, measure: str) -> tuple[FloatArray, BoolArray, B
         never = never | np.isnan(results.column(ARRIVAL))
     broke = np.zeros(len(results.rows), dtype=bool)
     if PASSIVITY in results.measures:
-        with np.errstate(invalid="ignore"):
-            broke = results.column(PASSIVITY) > PASSIVITY_TOLERANCE
+        broke = results.column(PASSIVITY) > PASSIVITY_TOLERANCE  # NaN > t is False
     return value, never, broke
 
 
