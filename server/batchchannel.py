@@ -260,7 +260,8 @@ class BatchChannel:
         p, t0, mu = self._p, self._t0, self.mu
         for r in range(2):
             _apply(self._p_terms[r], (inc[0], inc[1]), p[r], t0)
-        np.matmul(self._own, p.reshape(2, h, -1), out=mu.reshape(2, mu.shape[1], -1))
+        cols = 2 * self._k_count
+        np.matmul(self._own, p.reshape(2, h, cols), out=mu.reshape(2, mu.shape[1], cols))
         for r in range(2):
             _accumulate(self._gxr_terms[r], (x[0], x[1]), mu[r], self._r0)
         # What each half-edge emits (mx x_own + ms incoming).
@@ -404,6 +405,11 @@ def _flat(weights: FloatArray, shape: tuple[int, ...]) -> FloatArray:
 Term = tuple[int, FloatArray | None]
 
 
+def _spread(c: FloatArray) -> tuple[int, ...]:
+    """The shape (rows, 2, K) of coefficients (rows, 1, K) spread over the columns."""
+    return (c.shape[0], 2, c.shape[2])
+
+
 def _terms(blocks: FloatArray) -> list[list[Term]]:
     """For each output row r of 2x2 blocks (2, 2, ..., K), the inputs j it takes with
     their coefficients: None for a coefficient of 1 everywhere, no term for 0."""
@@ -411,7 +417,9 @@ def _terms(blocks: FloatArray) -> list[list[Term]]:
     for r in range(2):
         row: list[Term] = []
         for j in range(2):
-            c = np.ascontiguousarray(blocks[r, j])
+            # Spread over the columns x, y: numpy multiplies two arrays of one shape about
+            # twice as fast as it broadcasts over a middle axis (docs/speed.md).
+            c = np.ascontiguousarray(np.broadcast_to(blocks[r, j], _spread(blocks[r, j])))
             if not c.any():
                 continue
             row.append((j, None if bool((c == 1.0).all()) else c))

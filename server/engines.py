@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from server.batch import batch_key, refusal
 from server.batchrun import BATCH_SIZE, run_many, ticks_of
+from server.errors import Unavailable
 from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -31,8 +32,24 @@ Engine = Literal["local", "dask"]
 #: The engines ``run_sweep`` and ``hrn sweep --engine`` accept.
 ENGINES: tuple[Engine, ...] = ("local", "dask")
 
+#: Where a LocalCluster of ``--engine dask`` listens: this machine only.
+LOOPBACK = "127.0.0.1"
+#: Seconds to wait for a Dask scheduler named by ``--scheduler`` to answer.
+CONNECT_TIMEOUT = 10.0
+#: The smallest batch cut (unless there are fewer runs): below it the per-tick cost of a
+#: batch is mostly overhead (docs/sweeps.md, "Engines and batches").
+MIN_BATCH = 64
+#: Batches per core of the machine that cuts them (between MIN_BATCH and BATCH_SIZE runs
+#: each): two, so that every core has work, progress moves and a kill loses little.
+SPREAD_PER_CORE = 2
+
 Job = tuple[str, dict[str, Any]]
 """A run to compute: its hash and its scenario's document."""
+
+
+class EngineUnavailable(Unavailable):
+    """An engine that cannot run here: a missing package, a scheduler that does not
+    answer; the message says which and what to do."""
 
 
 @dataclass(frozen=True)
@@ -81,13 +98,25 @@ def default_workers() -> int:
 
 
 def batches(
-    jobs: Sequence[Job], workers: int, most: int = BATCH_SIZE, groups: Sequence[int] | None = None
+    jobs: Sequence[Job],
+    groups: Sequence[int] | None = None,
+    most: int = BATCH_SIZE,
+    least: int = MIN_BATCH,
+    spread: int | None = None,
 ) -> list[list[Job]]:
-    """``jobs`` cut into batches of at most ``most``, small enough that every worker gets at
-    least two (so progress moves and a kill loses little). Jobs of one group (``groups[i]``
-    is job i's: runs that can share a batch) are cut apart from the others; the order of
-    the jobs is kept within each group, groups in the order they first appear."""
-    size = max(1, min(most, -(-len(jobs) // (2 * max(workers, 1)))))
+    """``jobs`` cut into batches, in order: ``spread`` batches of equal size (default
+    SPREAD_PER_CORE per core of this machine), but none bigger than ``most`` nor (unless
+    there are fewer jobs) smaller than ``least``. Jobs of one group (``groups[i]`` is job
+    i's: runs that can share a batch) are cut apart from the others, groups in the order
+    they first appear.
+
+    The cut depends on the jobs (and this machine), never on the engine or the workers:
+    the batch core agrees with single runs to 1e-12, not to the last bit, and a run's last
+    bits may depend on the batch it ran in; so the same jobs must make the same batches
+    wherever they run for results.csv to be the same file."""
+    if spread is None:
+        spread = SPREAD_PER_CORE * default_workers()
+    size = max(1, min(most, max(least, -(-len(jobs) // max(spread, 1)))))
     by_group: dict[int | None, list[Job]] = {}
     for i, job in enumerate(jobs):
         by_group.setdefault(groups[i] if groups is not None else None, []).append(job)
@@ -132,11 +161,18 @@ def dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
     try:
         from distributed import Client, LocalCluster
     except ImportError:
-        raise RuntimeError(
+        raise EngineUnavailable(
             "--engine dask needs dask and distributed: pip install -e '.[dask]'"
         ) from None
     if scheduler is not None:
-        with Client(scheduler) as client:  # type: ignore[no-untyped-call]
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT)  # type: ignore[no-untyped-call]
+        except (OSError, ValueError, TypeError) as exc:
+            raise EngineUnavailable(
+                f"--scheduler {scheduler!r}: no Dask scheduler answered within "
+                f"{CONNECT_TIMEOUT} s (CONNECT_TIMEOUT): {exc}"
+            ) from None
+        with client:
             yield client
         return
     with (
@@ -144,8 +180,12 @@ def dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
             n_workers=workers,
             threads_per_worker=1,
             processes=True,
-            host="127.0.0.1",
+            host=LOOPBACK,
             dashboard_address=None,
+            # without a dashboard the scheduler still serves its HTTP routes (health,
+            # metrics), on port 8787 unless told: a second cluster would warn that the
+            # port is taken. Any free port on loopback instead.
+            scheduler_kwargs={"dashboard_address": f"{LOOPBACK}:0"},
             silence_logs=logging.ERROR,
         ) as cluster,
         Client(cluster) as client,  # type: ignore[no-untyped-call]

@@ -35,18 +35,41 @@ def jobs(n: int) -> list[engines.Job]:
     return [(f"h{i}", {"i": i}) for i in range(n)]
 
 
-def test_batches_keep_the_order_and_give_every_worker_two() -> None:
-    cut = engines.batches(jobs(10), workers=2, most=100)
+def test_batches_keep_the_order_in_spread_batches() -> None:
+    cut = engines.batches(jobs(10), most=100, least=1, spread=4)
     assert [len(b) for b in cut] == [3, 3, 3, 1]
     assert [j for b in cut for j in b] == jobs(10)
-    assert [len(b) for b in engines.batches(jobs(10), workers=1, most=4)] == [4, 4, 2]
-    assert [len(b) for b in engines.batches(jobs(3), workers=8, most=4)] == [1, 1, 1]
-    assert engines.batches([], workers=2, most=4) == []
+    assert [len(b) for b in engines.batches(jobs(10), most=2, least=1, spread=4)] == [2] * 5
+    assert [len(b) for b in engines.batches(jobs(10), least=1, spread=2)] == [5, 5]
+    assert engines.batches([]) == []
+
+
+def test_batches_are_between_the_least_and_the_most() -> None:
+    def sizes(n: int) -> list[int]:
+        return [len(b) for b in engines.batches(jobs(n), spread=4)]
+
+    assert (engines.MIN_BATCH, engines.BATCH_SIZE) == (64, 256)
+    assert sizes(3) == [3]
+    assert sizes(64) == [64]
+    assert sizes(100) == [64, 36]
+    assert sizes(128) == [64, 64]  # four would be 32 each
+    assert sizes(300) == [75, 75, 75, 75]
+    assert sizes(1000) == [250, 250, 250, 250]
+    assert sizes(1025) == [256, 256, 256, 256, 1]
+    assert sizes(3000) == [256] * 11 + [184]
+
+
+def test_the_default_spread_is_two_batches_per_core(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(engines.os, "cpu_count", lambda: 3)
+    assert engines.SPREAD_PER_CORE == 2
+    assert [len(b) for b in engines.batches(jobs(600))] == [100] * 6
+    monkeypatch.setattr(engines.os, "cpu_count", lambda: None)
+    assert [len(b) for b in engines.batches(jobs(600))] == [256, 256, 88]
 
 
 def test_batches_do_not_mix_groups() -> None:
     groups = [0, 1, 0, 1, 0, 2]
-    cut = engines.batches(jobs(6), workers=1, most=2, groups=groups)
+    cut = engines.batches(jobs(6), groups, most=2, least=1)
     assert [[h for h, _ in b] for b in cut] == [["h0", "h2"], ["h4"], ["h1", "h3"], ["h5"]]
 
 
@@ -58,9 +81,9 @@ def test_a_batch_gives_what_run_many_gives_for_its_documents() -> None:
     for f, o in zip(finished, outcomes, strict=True):
         assert (f.summary, f.path, f.reason) == (o.summary, o.path, o.reason)
         assert f.rows is not None and o.rows is not None and (f.rows == o.rows).all()
-    without = engines.run_batch([(runs[0].hash, runs[0].document())])
-    assert without[0].rows is None
-    assert without[0].summary == finished[0].summary
+    without = engines.run_batch([(r.hash, r.document()) for r in runs])
+    assert [f.rows for f in without] == [None] * len(runs)
+    assert [f.summary for f in without] == [f.summary for f in finished]
 
 
 def test_groups_are_equal_for_runs_that_can_share_a_batch() -> None:
@@ -118,6 +141,7 @@ def test_dask_on_a_running_schedulers_address_counts_its_workers(tmp_path: Path)
         processes=True,
         host="127.0.0.1",
         dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
         silence_logs=logging.ERROR,
     ) as cluster:
         address = cluster.scheduler_address
@@ -137,7 +161,23 @@ def test_dask_without_distributed_says_how_to_install_it(monkeypatch: pytest.Mon
 
     monkeypatch.setitem(sys.modules, "distributed", None)
     with (
-        pytest.raises(RuntimeError, match=r"pip install -e '\.\[dask\]'"),
+        pytest.raises(engines.EngineUnavailable, match=r"pip install -e '\.\[dask\]'"),
         engines.dask_client(None, 1),
     ):
         pass
+
+
+def test_a_scheduler_that_does_not_answer_is_named(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import socket
+
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    monkeypatch.setattr(engines, "CONNECT_TIMEOUT", 1.0)
+    address = f"tcp://127.0.0.1:{port}"
+    with pytest.raises(engines.EngineUnavailable) as exc:
+        run_sweep(small_sweep(1), tmp_path, engine="dask", scheduler=address)
+    assert f"--scheduler {address!r}: no Dask scheduler answered within 1.0 s" in str(exc.value)
+    assert "CONNECT_TIMEOUT" in str(exc.value)

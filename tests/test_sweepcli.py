@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import io
 import json
 import os
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from server import engines
 from server.cli import main
 from server.sweep import Progress, load_sweep
 from server.sweepcli import _bar
@@ -75,6 +77,21 @@ def test_in_process_bad_options_and_files_are_errors_naming_them(
     assert usage.value.code == 2
 
 
+def test_in_process_a_scheduler_that_does_not_answer_is_an_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{sock.getsockname()[1]}"
+    monkeypatch.setattr(engines, "CONNECT_TIMEOUT", 0.5)
+    args = ["sweep", str(write(tmp_path)), "--out", str(tmp_path / "out"), "--quiet"]
+    assert main([*args, "--engine", "dask", "--scheduler", address]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --scheduler {address!r}: no Dask scheduler answered")
+
+
 def test_the_progress_bar_shows_runs_rate_and_time_left(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -95,11 +112,15 @@ def cached(out: Path) -> int:
 
 @pytest.mark.timeout(240)
 def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -> None:
-    # 8 runs of 60 s in two batches (one worker): killed as soon as the first run is in
-    # the cache, while the second batch is still running
-    path = write(tmp_path, a="[0.2, 0.5, 1.0, 2.0]", duration=60)
+    # 130 runs of 10 s in batches of 64 or more (one worker): killed as soon as the first
+    # run is in the cache, while the second batch is running
+    a = [round(0.1 + 0.05 * i, 2) for i in range(65)]
+    path = write(tmp_path, a=str(a), duration=10)
     out = tmp_path / "out"
-    total = len(load_sweep(path).runs())
+    runs = load_sweep(path).runs()
+    total = len(runs)
+    cut = engines.batches([(r.hash, {}) for r in runs])
+    assert len(cut) >= 2  # [64, 64, 2] on two cores
     args = [sys.executable, "-m", "server", "sweep", str(path), "--out", str(out)]
     proc = subprocess.Popen(
         [*args, "--workers", "1", "--quiet"],
@@ -122,6 +143,7 @@ def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -
     assert not (out / "results.csv").exists()
     kept = cached(out)
     assert 0 < kept < total
+    before = {p.name: p.read_bytes() for p in (out / "cache").glob("*.json")}.items()
     again = subprocess.run(
         [*args, "--workers", "1", "--quiet"],
         cwd=ROOT,
@@ -135,7 +157,29 @@ def test_a_killed_sweep_resumes_computing_only_what_is_missing(tmp_path: Path) -
     assert (meta["runs"], meta["computed"], meta["cached"]) == (total, total - kept, kept)
     assert f"{total - kept} computed, {kept} cached" in again.stdout
     assert cached(out) == total
-    # what it resumed to is what an uninterrupted sweep gives
+    # the runs cached before the kill were not touched; the others came from other
+    # batches, so they agree with an uninterrupted sweep to the batch core's precision
+    assert {p.name: p.read_bytes() for p in (out / "cache").glob("*.json")}.items() >= before
     fresh = tmp_path / "fresh"
     assert main(["sweep", str(path), "--out", str(fresh), "--workers", "1", "--quiet"]) == 0
-    assert (out / "results.csv").read_bytes() == (fresh / "results.csv").read_bytes()
+    resumed, whole = table(out), table(fresh)
+    assert [r.keys() for r in resumed] == [r.keys() for r in whole]
+    for a, b in zip(resumed, whole, strict=True):
+        for key in a:
+            if not _is_float(a[key]):
+                assert a[key] == b[key], key
+            else:
+                assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-9, abs=1e-12), key
+
+
+def table(out: Path) -> list[dict[str, str]]:
+    with (out / "results.csv").open(encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from server import headless
+from server import engines, headless
 from server.batchrun import run_many
 from server.sweep import Progress, Sweep, run_sweep, sweep_of
 from server.sweepcache import CACHE_VERSION, cell, flatten
@@ -34,7 +34,7 @@ def header_of(out: Path) -> list[str]:
 def test_results_csv_columns_are_run_hash_keys_measures_path_reason(tmp_path: Path) -> None:
     s = make({"graph.a": [0.2, 2.0]}, seeds=2)
     run_sweep(s, tmp_path, workers=1)
-    summary = run_many([s.runs()[0].scenario])[0].summary
+    summary = run_many([r.scenario for r in s.runs()])[0].summary  # the one batch it ran
     flat: dict[str, Any] = {}
     for name, value in summary["metrics"].items():
         flatten(name, value, flat)
@@ -148,20 +148,29 @@ def test_sweep_json_records_the_sweep_and_its_timing(tmp_path: Path) -> None:
 
 
 def test_progress_is_told_from_the_cached_count_to_the_end(tmp_path: Path) -> None:
-    run_sweep(make({"graph.a": [0.2]}), tmp_path, workers=1)
+    def short(values: list[float]) -> Sweep:
+        fixed = {**FAST, "sim.duration": 0.5}
+        return sweep_of(
+            {"scenario": "paper-delay", "fixed": fixed, "grid": {"graph.a": values}}, "t", ROOT
+        )
+
+    run_sweep(short([0.2]), tmp_path, workers=1)
     seen: list[Progress] = []
 
     def tell(p: Progress) -> None:
         seen.append(Progress(p.done, p.total, p.cached, p.elapsed, p.rate))
 
-    run_sweep(make({"graph.a": [0.2, 1.0, 2.0, 3.0, 4.0]}), tmp_path, workers=1, progress=tell)
-    assert seen[0].done == 1 and seen[0].cached == 1 and seen[0].total == 5
-    assert seen[0].eta is None
-    assert seen[-1].done == 5 and seen[-1].eta == 0.0
-    assert [p.done for p in seen] == sorted(p.done for p in seen)
-    assert len(seen) >= 3  # the cached count, then each batch
-    assert all(p.rate > 0 for p in seen[1:])
+    values = [0.2 + 0.01 * i for i in range(1, 130)] + [0.2]  # 129 to compute
+    cut = engines.batches([(f"h{i}", {}) for i in range(129)])
+    assert len(cut) >= 2  # 64, 64, 1 on two cores
+    run_sweep(short(values), tmp_path, workers=1, progress=tell)
+    dones = [1 + sum(len(b) for b in cut[:i]) for i in range(len(cut) + 1)]
+    assert [(p.done, p.cached, p.total) for p in seen] == [(d, 1, 130) for d in dones]
+    assert seen[0].eta is None and seen[0].rate == 0.0
+    assert seen[-1].eta == 0.0
+    assert all(p.rate > 0 and p.elapsed > 0 for p in seen[1:])
     mid = seen[1]
+    assert mid.rate == pytest.approx(len(cut[0]) / mid.elapsed)
     assert mid.eta == pytest.approx((mid.total - mid.done) / mid.rate)
 
 
@@ -192,3 +201,11 @@ def test_keep_samples_writes_each_runs_samples_and_summary(tmp_path: Path) -> No
 def test_an_unknown_engine_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="engine must be one of"):
         run_sweep(make({"graph.a": [0.2]}), tmp_path, engine="slurm")  # type: ignore[arg-type]
+
+
+def test_a_sweep_with_a_bad_run_writes_nothing(tmp_path: Path) -> None:
+    from server.sweep import SweepError
+
+    with pytest.raises(SweepError, match="in run 1"):
+        run_sweep(make({"graph.a": [0.2, -1.0]}), tmp_path / "out", workers=1)
+    assert not (tmp_path / "out").exists()
