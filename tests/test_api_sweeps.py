@@ -313,3 +313,22 @@ def test_end_to_end_against_hrn_serve(tmp_path: Path) -> None:
         assert r.status_code == 200 and r.content[:8] == b"\x89PNG\r\n\x1a\n"
         r = live.http.get("/api/sweeps", headers={"Authorization": f"Bearer {TOKEN}x"})
         assert r.status_code == 403
+
+
+def test_a_scenario_not_in_the_library_lists_the_library(app: App, tmp_path: Path) -> None:
+    from tests.servers import write_fast
+
+    write_fast(tmp_path / "user", name="other")
+    r = app.http.post("/api/sweeps", json={**SMALL, "scenario": "nowhere"})
+    assert r.status_code == 422
+    assert r.json()["detail"] == [
+        {
+            "field": "scenario",
+            "value": "nowhere",
+            "message": "a scenario of the server's library: one of fast, other",
+        }
+    ]
+    (tmp_path / "shipped" / "fast.toml").unlink()
+    (tmp_path / "user" / "other.toml").unlink()
+    r = app.http.post("/api/sweeps", json=SMALL)
+    assert r.json()["detail"][0]["message"] == "a scenario of the server's library: one of none"
