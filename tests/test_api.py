@@ -299,6 +299,11 @@ API_ROUTES = {
     ("POST", "/api/trials/{trial}/stop"),
     ("GET", "/api/trials/{trial}/summary.json"),
     ("GET", "/api/trials/{trial}/operator.json"),
+    ("GET", "/api/sweeps"),
+    ("POST", "/api/sweeps"),
+    ("GET", "/api/sweeps/{sweep_id}"),
+    ("GET", "/api/sweeps/{sweep_id}/results.csv"),
+    ("GET", "/api/sweeps/{sweep_id}/map.png"),
 }
 
 

@@ -419,6 +419,7 @@ def test_a_line_per_facet_value_when_there_is_one_axis(swept: Path) -> None:
     (ax,) = fig.axes
     assert ax.get_yscale() == "log"
     assert [t.get_text() for t in ax.get_xticklabels()] == ["scattering", "delayed"]
+    assert [ln.get_xdata().tolist() for ln in ax.get_lines()] == [[0.0, 1.0]]  # by rank
 
 
 def test_a_random_key_draws_every_run_as_a_point(tmp_path: Path) -> None:
@@ -450,6 +451,7 @@ def test_a_random_key_draws_every_run_as_a_point(tmp_path: Path) -> None:
     fig = sweepmap.draw(r, "graph.a", None, "arrival_time", "channel.kind")
     titles = [ax.get_title() for ax in fig.axes]
     assert titles == ["channel.kind = delayed", "channel.kind = scattering"]
+    assert [len(ax.collections[0].get_offsets()) for ax in fig.axes] == [3, 3]  # its own runs
     # A run without a value sits on the floor of its panel (the least value drawn).
     never, broke = _marks(fig.axes[0])
     assert never == {(0.1 + 2 / 7, 10.0)} and broke == {(0.1 + 4 / 7, 14.0)}
