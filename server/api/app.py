@@ -239,8 +239,11 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
                 codes["404"] = _described(NotFound)
             if "requestBody" in op:
                 codes["413"] = _described(TooLarge) + " The limits: MAX_BODY_BYTES, MAX_BODY_DEPTH."
-            # A figure, or the operator measured, needs samples: 409 before there are any.
-            if method in ("post", "put", "delete") or path.endswith((".png", "/operator.json")):
+            # A figure, or the operator measured, needs samples: 409 before there are any
+            # (a sweep's results.csv and map: before it is done).
+            if method in ("post", "put", "delete") or path.endswith(
+                (".png", "/operator.json", "/results.csv")
+            ):
                 codes["409"] = _described(Conflict)
             if method in ("post", "put", "delete"):
                 codes["503"] = _described(Unavailable)
