@@ -110,10 +110,9 @@ def batches(
     i's: runs that can share a batch) are cut apart from the others, groups in the order
     they first appear.
 
-    The cut depends on the jobs (and this machine), never on the engine or the workers:
-    the batch core agrees with single runs to 1e-12, not to the last bit, and a run's last
-    bits may depend on the batch it ran in; so the same jobs must make the same batches
-    wherever they run for results.csv to be the same file."""
+    The cut depends on the jobs (and this machine), never on the engine or the workers;
+    a run's numbers do not depend on its batch anyway (``run_many`` gives each run the same
+    bits in any batch), so the cut is only about keeping every core busy."""
     if spread is None:
         spread = SPREAD_PER_CORE * default_workers()
     size = max(1, min(most, max(least, -(-len(jobs) // max(spread, 1)))))

@@ -48,15 +48,15 @@ def test_batches_are_between_the_least_and_the_most() -> None:
     def sizes(n: int) -> list[int]:
         return [len(b) for b in engines.batches(jobs(n), spread=4)]
 
-    assert (engines.MIN_BATCH, engines.BATCH_SIZE) == (64, 256)
+    assert (engines.MIN_BATCH, engines.BATCH_SIZE) == (64, 512)
     assert sizes(3) == [3]
     assert sizes(64) == [64]
     assert sizes(100) == [64, 36]
     assert sizes(128) == [64, 64]  # four would be 32 each
     assert sizes(300) == [75, 75, 75, 75]
     assert sizes(1000) == [250, 250, 250, 250]
-    assert sizes(1025) == [256, 256, 256, 256, 1]
-    assert sizes(3000) == [256] * 11 + [184]
+    assert sizes(1025) == [257, 257, 257, 254]
+    assert sizes(3000) == [512] * 5 + [440]
 
 
 def test_the_default_spread_is_two_batches_per_core(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -64,7 +64,8 @@ def test_the_default_spread_is_two_batches_per_core(monkeypatch: pytest.MonkeyPa
     assert engines.SPREAD_PER_CORE == 2
     assert [len(b) for b in engines.batches(jobs(600))] == [100] * 6
     monkeypatch.setattr(engines.os, "cpu_count", lambda: None)
-    assert [len(b) for b in engines.batches(jobs(600))] == [256, 256, 88]
+    assert [len(b) for b in engines.batches(jobs(600))] == [300, 300]
+    assert [len(b) for b in engines.batches(jobs(1500))] == [512, 512, 476]
 
 
 def test_batches_do_not_mix_groups() -> None:
