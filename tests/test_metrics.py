@@ -392,3 +392,47 @@ def test_a_chunk_that_ends_at_the_rest_finds_it() -> None:
     m.update(rows[:11])  # ends exactly at the rest
     m.update(rows[11:])
     assert m.result()["arrival_time"] == rows[10, 0]
+
+
+def test_a_batch_without_a_rest_is_at_rest_from_the_first_sample() -> None:
+    q = np.zeros((30, 1, 2))
+    rows = rows_for(q, np.zeros((30, 2)))
+    b = BatchMetrics(1, np.zeros((2, 2)), 0.05, 0.1)
+    b.update(np.stack([rows, rows], axis=2))
+    assert b.result(0)["arrival_time"] == 0.0 and b.result(1)["arrival_time"] == 0.0
+
+
+def test_a_trial_of_a_batch_is_that_trial_and_its_index_is_checked() -> None:
+    u = np.zeros((5, 2))
+    inside = rows_for(np.zeros((5, 1, 2)), u)
+    outside = rows_for(np.ones((5, 1, 2)), u)
+    b = BatchMetrics(1, np.zeros((2, 2)), 0.05, 0.1)
+    b.update(np.stack([inside, outside], axis=2))
+    assert Metrics.trial(b, 0).result()["arrival_time"] == 0.0
+    assert Metrics.trial(b, 1).result()["arrival_time"] is None
+    for i in (-1, 2):
+        with pytest.raises(IndexError) as err:
+            Metrics.trial(b, i)
+        assert str(err.value) == f"Metrics.trial: i must be in [0, 2), got {i}"
+    with pytest.raises(ValueError) as wrong:
+        Metrics.trial(b, 1).update(inside)
+    assert str(wrong.value) == (
+        "Metrics.update: trial 1 of a batch of 2 takes its rows through BatchMetrics.update"
+    )
+
+
+def test_the_last_direction_carries_over_chunks_from_their_first_row_and_past_quiet_ones() -> None:
+    # Trial 0: the only fast command of chunk 1 is its first row; trial 1: fast, then a
+    # chunk without any (while trial 0 has one); both then reverse: one reversal each.
+    fwd, back, rest = [1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]
+    u0 = np.array([fwd, rest, rest, rest, fwd, rest, back, back])
+    u1 = np.array([fwd, fwd, rest, rest, rest, rest, back, back])
+    q = np.zeros((8, 1, 2))
+    rows = np.stack([rows_for(q, u0), rows_for(q, u1)], axis=2)
+    b = BatchMetrics(1, np.zeros((2, 2)), 0.05, 0.1)
+    for a, z in ((0, 3), (3, 6), (6, 8)):
+        b.update(rows[a:z])
+    assert [b.result(i)["input_reversals"] for i in (0, 1)] == [1, 1]
+    whole = BatchMetrics(1, np.zeros((2, 2)), 0.05, 0.1)
+    whole.update(rows)
+    assert [whole.result(i)["input_reversals"] for i in (0, 1)] == [1, 1]
