@@ -423,16 +423,17 @@ def test_a_trial_of_a_batch_is_that_trial_and_its_index_is_checked() -> None:
 
 def test_the_last_direction_carries_over_chunks_from_their_first_row_and_past_quiet_ones() -> None:
     # Trial 0: the only fast command of chunk 1 is its first row; trial 1: fast, then a
-    # chunk without any (while trial 0 has one); both then reverse: one reversal each.
+    # chunk without any while trial 2 has one; 0 and 1 then reverse: one reversal each.
     fwd, back, rest = [1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]
-    u0 = np.array([fwd, rest, rest, rest, fwd, rest, back, back])
+    u0 = np.array([fwd, rest, rest, rest, rest, rest, back, back])
     u1 = np.array([fwd, fwd, rest, rest, rest, rest, back, back])
+    u2 = np.array([rest, rest, rest, rest, fwd, rest, rest, rest])
     q = np.zeros((8, 1, 2))
-    rows = np.stack([rows_for(q, u0), rows_for(q, u1)], axis=2)
-    b = BatchMetrics(1, np.zeros((2, 2)), 0.05, 0.1)
+    rows = np.stack([rows_for(q, u) for u in (u0, u1, u2)], axis=2)
+    b = BatchMetrics(1, np.zeros((3, 2)), 0.05, 0.1)
     for a, z in ((0, 3), (3, 6), (6, 8)):
         b.update(rows[a:z])
-    assert [b.result(i)["input_reversals"] for i in (0, 1)] == [1, 1]
-    whole = BatchMetrics(1, np.zeros((2, 2)), 0.05, 0.1)
+    assert [b.result(i)["input_reversals"] for i in range(3)] == [1, 1, 0]
+    whole = BatchMetrics(1, np.zeros((3, 2)), 0.05, 0.1)
     whole.update(rows)
-    assert [whole.result(i)["input_reversals"] for i in (0, 1)] == [1, 1]
+    assert [whole.result(i)["input_reversals"] for i in range(3)] == [1, 1, 0]
