@@ -11,6 +11,7 @@ import { LinksPanel } from "./links.js";
 import { StripChart } from "./plot.js";
 import { TrialSocket, socketUrl } from "./protocol.js";
 import { errors, recordedFrames } from "./recorded.js";
+import { $, setError } from "./dom.js";
 
 const TOKEN_KEY = "hrn-experimenter-token";
 const FIGURES = [
@@ -21,22 +22,10 @@ const FIGURES = [
 ];
 const LIVE_STATES = new Set(["created", "running", "paused"]);
 
-const $ = (id) => {
-  const el = document.getElementById(id);
-  if (!el) throw new Error(`the page has no element #${id}`);
-  return el;
-};
-
 function fmt(v, digits = 1) {
   if (v === null || v === undefined) return "—";
   if (typeof v === "number") return Number.isInteger(v) ? String(v) : v.toFixed(digits);
   return String(v);
-}
-
-/** Show (or hide, for an empty text) an error line next to what it is about. */
-function setError(el, text) {
-  el.hidden = !text;
-  el.textContent = text || "";
 }
 
 /**

@@ -7,18 +7,13 @@ import { Api, ApiError } from "./api.js";
 import { renderMarkdown } from "./markdown.js";
 import { QuestionnaireForm } from "./questionnaire.js";
 import { TrialView, stageElements } from "./trialview.js";
+import { $, setError } from "./dom.js";
 
 /** How often the page asks the server for the session (ms): on a trial step, elsewhere. */
 const POLL_TRIAL = 1000;
 const POLL_PAGE = 3000;
 /** The longest wait between retries while the server does not answer (ms). */
 const RETRY_MAX = 5000;
-
-const $ = (id) => {
-  const el = document.getElementById(id);
-  if (!el) throw new Error(`the page has no element #${id}`);
-  return el;
-};
 
 function make(tag, props = {}, ...children) {
   const el = document.createElement(tag);
@@ -392,7 +387,3 @@ function isTrial(step) {
   return step.kind === "trial" || step.kind === "practice";
 }
 
-function setError(el, text) {
-  el.hidden = !text;
-  el.textContent = text || "";
-}

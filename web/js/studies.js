@@ -6,6 +6,7 @@
 
 import { ApiError } from "./api.js";
 import { ScenarioEditor } from "./editor.js";
+import { $, setError } from "./dom.js";
 
 /** How often the sessions of the selected study are refreshed (ms). */
 const SESSIONS_POLL = 2000;
@@ -41,17 +42,6 @@ const DOWNLOADS = [
   ["dataset.zip", "dataset.zip"],
   ["report", "report.html"],
 ];
-
-const $ = (id) => {
-  const el = document.getElementById(id);
-  if (!el) throw new Error(`the page has no element #${id}`);
-  return el;
-};
-
-function setError(el, text) {
-  el.hidden = !text;
-  el.textContent = text || "";
-}
 
 function ago(t) {
   if (!t) return "—";

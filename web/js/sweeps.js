@@ -5,23 +5,14 @@
 // choose, and its results.csv. Its own module beside experimenter.js (REST: server/api/
 // sweeps.py); it borrows that page's REST client (the token).
 
+import { $, setError } from "./dom.js";
+
 /** How often the sweeps are refreshed while one runs (ms). */
 const SWEEPS_POLL = 1000;
 /** results.csv's columns that are neither a swept key nor a measure. */
 const BOOKKEEPING = ["run", "hash", "path", "reason"];
 /** The measure a done sweep's map opens on (it falls back to the first when missing). */
 const FIRST_MEASURE = "arrival_time";
-
-const $ = (id) => {
-  const el = document.getElementById(id);
-  if (!el) throw new Error(`the page has no element #${id}`);
-  return el;
-};
-
-function setError(el, text) {
-  el.hidden = !text;
-  el.textContent = text || "";
-}
 
 /**
  * A value typed in the form: a number, true/false or null as JSON reads them, else the
