@@ -36,6 +36,7 @@ import tomli_w
 
 from server import datapackage, export, identify, summary, tables
 from server.errors import Invalid
+from server.export import cell
 from server.questionnaires import TLX_ITEMS, TLX_PAIRS, answer_columns, tlx_scores, tlx_weights
 from server.rows import RowLayout
 from server.scenario import Scenario
@@ -94,17 +95,6 @@ SESSION_COLUMNS = (
     "current",
 )
 ANSWER_COLUMNS = ("session", "participant", "step", "questionnaire", "trial", "item", "value")
-
-
-def cell(value: Cell) -> str:
-    """A value as a CSV cell: None empty, booleans ``true``/``false``, floats exact."""
-    if value is None:
-        return ""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
 
 
 @dataclass(frozen=True)

@@ -97,6 +97,21 @@ def _write_from_pipe(path: str, layout: RowLayout | int, recv: Any) -> None:
             f.write(csv_rows(np.frombuffer(data, dtype=np.float64).reshape(-1, cols)))
 
 
+def cell(value: Any) -> str:
+    """A value as a CSV cell (trials.csv, a study's tables, a sweep's results.csv): None
+    empty, booleans ``true``/``false``, floats by ``repr`` (they read back exactly), a list
+    or table as compact JSON."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, list | tuple | dict):
+        return json.dumps(value, separators=(",", ":"))
+    return str(value)
+
+
 def summary_json(summary: dict[str, Any]) -> str:
     return json.dumps(summary, indent=2, sort_keys=False, allow_nan=False) + "\n"
 

@@ -19,6 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from server.export import cell
 from server.scenario import Scenario
 
 #: Bumped when a cached result would no longer be what a run gives (a changed measure).
@@ -107,20 +108,6 @@ def flatten(prefix: str, value: Any, out: dict[str, Any]) -> None:
             flatten(f"{prefix}_{i}", item, out)
     else:
         out[prefix] = value
-
-
-def cell(value: Any) -> str:
-    """One value of results.csv: floats by ``repr`` (they read back exactly), None empty,
-    booleans as JSON spells them, a list or table (a swept value) as JSON."""
-    if value is None:
-        return ""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, int | str):
-        return str(value)
-    return json.dumps(value, separators=(",", ":"))
 
 
 def results_csv(
