@@ -172,3 +172,22 @@ def test_the_sweeps_folder_is_beside_the_database_unless_set(
     monkeypatch.setenv("HRN_SWEEPS", str(tmp_path / "env"))
     s = Settings.from_env(token="t", db=tmp_path / "d" / "hrn.db")
     assert s.sweeps == s.sweeps_folder() == tmp_path / "env"
+
+
+def test_the_scenario_resolver_loads_by_name_or_names_what_is_on_offer(tmp_path: Path) -> None:
+    from server.api.deps import scenario_resolver
+    from server.errors import NotFound
+    from server.library import Library
+
+    root = Path(__file__).resolve().parents[1]
+    resolve = scenario_resolver(Library(root / "scenarios", tmp_path / "user"))
+    assert resolve("paper-delay").channel.delay == 0.5
+    with pytest.raises(NotFound) as err:
+        resolve("nope")
+    names = ", ".join(e.name for e in Library(root / "scenarios", tmp_path / "user").entries())
+    assert str(err.value) == f"no scenario named 'nope'; available: {names}"
+    assert "paper-delay" in names
+    empty = scenario_resolver(Library(tmp_path / "none", tmp_path / "user2"))
+    with pytest.raises(NotFound) as none:
+        empty("paper-delay")
+    assert str(none.value) == "no scenario named 'paper-delay'; available: none"
