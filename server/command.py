@@ -11,8 +11,9 @@ place where client numbers are checked) and hands the command to the trial, whic
   token or is dropped. Dropped commands are counted, not stored one by one: the trial records
   one ``rate-limited`` event per ``REPORT_PERIOD`` with the count.
 - **Clamp**: a command faster than vmax is scaled down to it (``server.speed.cap``).
-- **Dead-man**: a command older than ``deadman`` s counts as zero (a command exactly
-  ``deadman`` s old still applies).
+- **Dead-man** (:func:`applied`, the one place of the rule): a command older than
+  ``deadman`` s counts as zero (a command exactly ``deadman`` s old still applies), and the
+  tick is *stale*; no command yet, or one an emergency stop zeroed, is zero but not stale.
 - **Flood** (:class:`Flood`, one per connection): at most ``limit`` messages a second are
   read from a client (the rest waits in its socket); one that keeps the reader at that limit
   for ``FLOOD_SECONDS`` seconds in a row is closed with code 1008.
@@ -43,10 +44,29 @@ FLOOD_MIN = 200.0
 _EPS = 1e-9
 
 Status = Literal["ok", "clamped", "rate-limited", "ignored"]
-#: u_h (m/s, 2) and the seq of the command it came from (-1: none).
-Input = tuple[float, float, int]
+#: A command as accepted: u_h (m/s, 2), its seq (-1: none) and when it was received (s, on
+#: the clock of ``now``; -inf: none, or zeroed by an emergency stop).
+Accepted = tuple[float, float, int, float]
+#: u_h to apply (m/s, 2), the seq of the command it came from (-1: none), and whether the
+#: dead-man rule zeroed it (stale).
+Input = tuple[float, float, int, bool]
 
-_NONE: tuple[float, float, int, float] = (0.0, 0.0, -1, -math.inf)
+_NONE: Accepted = (0.0, 0.0, -1, -math.inf)
+
+
+def applied(cmd: Accepted, now: float, deadman: float) -> Input:
+    """The dead-man rule: the command ``cmd`` as applied at ``now`` (s).
+
+    Zero once it is older than ``deadman`` s (exactly ``deadman`` old still applies), the seq
+    staying that of the command; ``stale`` is True only then, when a command that was sent
+    has run out, so a trial's stale share counts the ticks a participant's command came too
+    late. No command (received -inf: none yet, or zeroed by an emergency stop) is zero and
+    not stale. The API process and the worker processes both apply it.
+    """
+    uh_x, uh_y, seq, received = cmd
+    if now - received > deadman:
+        return 0.0, 0.0, seq, received != -math.inf
+    return uh_x, uh_y, seq, False
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,13 +169,14 @@ class CommandGate:
         self._reported = now
         return n
 
+    @property
+    def command(self) -> Accepted:
+        """The accepted command, raw: (uh_x, uh_y, seq, received)."""
+        return self._cmd
+
     def current(self, now: float) -> Input:
-        """u_h to apply at ``now`` and its seq: the accepted command, or zero once it is
-        older than the dead-man timeout (the seq stays that of the last command)."""
-        uh_x, uh_y, seq, received = self._cmd
-        if now - received > self.deadman:
-            return 0.0, 0.0, seq
-        return uh_x, uh_y, seq
+        """u_h to apply at ``now``, its seq and whether it is stale (:func:`applied`)."""
+        return applied(self._cmd, now, self.deadman)
 
     def reset(self) -> None:
         """Forget the command (a participant joined or left)."""

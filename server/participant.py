@@ -52,9 +52,10 @@ class Seat:
         self.has_joined = False
         self._rate_warned = -math.inf
 
-    def input(self) -> tuple[float, float, int]:
-        """Runner thread: u_h (m/s) to apply now and the seq of its command: the accepted
-        command, zero once older than the dead-man timeout."""
+    def input(self) -> tuple[float, float, int, bool]:
+        """Runner thread: u_h (m/s) to apply now, the seq of its command and whether it is
+        stale: the accepted command, zero once older than the dead-man timeout
+        (``server.command.applied``)."""
         return self.gate.current(time.monotonic())
 
     def command(self, cmd: Command, now: float) -> Verdict:

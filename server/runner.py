@@ -56,9 +56,11 @@ LATENESS_BINS = 10_000
 #: handoff(): how long the calling thread sleeps at a time (s).
 HANDOFF_SLEEP = 50e-6
 
-#: What the input function returns: u_h (m/s) and the seq the frames echo (that of the
-#: participant command applied, -1 for none).
-Input = Callable[[float, FloatArray], tuple[float, float, int]]
+#: What the input function returns: u_h (m/s), the seq the frames echo (that of the
+#: participant command applied, -1 for none) and whether the participant's command was stale
+#: (``server.command.applied``: the dead-man rule zeroed it); None when no human drives the
+#: tick (a model, zero control), which the stale share does not count.
+Input = Callable[[float, FloatArray], tuple[float, float, int, "bool | None"]]
 EndReason = Literal["duration", "stop", "error"]
 #: After each tick: None to go on, or why to pause (a sentence for the console).
 Check = Callable[[], "str | None"]
@@ -88,6 +90,10 @@ class Timing:
     lateness_max: float
     priority: str
     """The runner thread's scheduling: ``fifo``, ``nice`` or ``normal`` (raise_priority)."""
+    stale_share: float = 0.0
+    """Share of the ticks a human drove whose command was stale (0.0 when none)."""
+    human_ticks: int = 0
+    """Ticks a human drove (the input said stale True or False)."""
 
     def as_dict(self) -> dict[str, float | int | str]:
         return {
@@ -98,6 +104,8 @@ class Timing:
             "lateness_p99": self.lateness_p99,
             "lateness_max": self.lateness_max,
             "priority": self.priority,
+            "stale_share": self.stale_share,
+            "human_ticks": self.human_ticks,
         }
 
 
@@ -110,9 +118,10 @@ class Runner:
         Stepped only by this runner's thread once started.
     ticks : int
         Ticks until the trial ends by itself.
-    input : callable (t, z) -> (uh_x, uh_y, seq)
+    input : callable (t, z) -> (uh_x, uh_y, seq, stale)
         Called in the runner's thread before each tick with the tick's time (s) and z (m,
-        shape (2,), a view valid during the call).
+        shape (2,), a view valid during the call); ``stale`` (bool, or None when no human
+        drives) is counted for :attr:`Timing.stale_share`.
     on_batch : callable (k0, rows)
         Receives every ``BATCH_SECONDS`` the sample rows (k, sim.layout.width) of ticks k0..,
         in the runner's thread; it must not block (hand them to a queue).
@@ -167,6 +176,8 @@ class Runner:
         self._hist = [0] * LATENESS_BINS
         self._late_max = 0.0
         self._counted = 0
+        self.human_ticks = 0
+        self.stale_ticks = 0
         # time.monotonic() at which the next tick not yet started is due; inf while not
         # running. Read by handoff() in other threads (a float: swapped whole).
         self._due = math.inf
@@ -231,6 +242,7 @@ class Runner:
 
     def timing(self) -> Timing:
         hist, total = list(self._hist), self._counted
+        human, stale = self.human_ticks, self.stale_ticks
         return Timing(
             ticks=total,
             overruns=self.overruns,
@@ -239,6 +251,8 @@ class Runner:
             lateness_p99=_percentile(hist, total, 0.99),
             lateness_max=self._late_max,
             priority=self.priority,
+            stale_share=stale / human if human else 0.0,
+            human_ticks=human,
         )
 
     def handoff(self) -> None:
@@ -307,7 +321,11 @@ class Runner:
                     if late > dt:
                         self.overruns += 1
                     row = buf[i]
-                    uh_x, uh_y, seq = inp(sim.k * dt, sim.z_view)
+                    uh_x, uh_y, seq, stale = inp(sim.k * dt, sim.z_view)
+                    if stale is not None:
+                        self.human_ticks += 1
+                        if stale:
+                            self.stale_ticks += 1
                     shown = self.shown
                     if shown is None:
                         step((uh_x, uh_y), row)  # the command as sent (the command link is in it)

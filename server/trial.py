@@ -189,14 +189,15 @@ class LiveTrial:
 
     # -- what the runner calls (runner thread) -----------------------------------------------
 
-    def _input(self, t: float, z: FloatArray) -> tuple[float, float, int]:
+    def _input(self, t: float, z: FloatArray) -> tuple[float, float, int, bool | None]:
         control = self.control
         if control == "human":
-            return self.seat.input()  # zero once older than the dead-man
+            return self.seat.input()  # zero (and stale) once older than the dead-man
+        # No human drives: not counted in the stale share.
         if control == "model" and self.model is not None:
             uh_x, uh_y = self.model.command(t, z, self.runner.sim.qr_view)
-            return uh_x, uh_y, -1
-        return 0.0, 0.0, -1
+            return uh_x, uh_y, -1, None
+        return 0.0, 0.0, -1, None
 
     def _on_batch(self, k0: int, rows: FloatArray) -> None:
         self.recorder.samples(self.id, k0, rows, then=self._measure)

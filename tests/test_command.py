@@ -18,6 +18,7 @@ from server.command import (
     CommandGate,
     Flood,
     TokenBucket,
+    applied,
     flood_limit,
 )
 from server.speed import cap, cap_rows
@@ -97,22 +98,41 @@ def test_one_speed_cap_for_commands_and_robots() -> None:
 
 def test_the_dead_man_is_exact_at_its_boundary() -> None:
     gate = CommandGate(100.0, deadman=0.25)
-    assert gate.current(0.0) == (0.0, 0.0, -1)
+    assert gate.current(0.0) == (0.0, 0.0, -1, False)  # no command yet: not stale
     gate.offer(7, (0.1, -0.05), 1.0, vmax=1.0)
-    assert gate.current(1.0) == (0.1, -0.05, 7)
-    assert gate.current(1.25) == (0.1, -0.05, 7)  # exactly deadman old: still applied
-    assert gate.current(math.nextafter(1.25, 2.0)) == (0.0, 0.0, 7)
+    assert gate.current(1.0) == (0.1, -0.05, 7, False)
+    assert gate.current(1.25) == (0.1, -0.05, 7, False)  # exactly deadman old: still applied
+    assert gate.current(math.nextafter(1.25, 2.0)) == (0.0, 0.0, 7, True)
     gate.zero()
-    assert gate.current(1.0) == (0.0, 0.0, 7)
+    assert gate.current(1.0) == (0.0, 0.0, 7, False)  # an estop's zero is not stale
     gate.reset()
-    assert gate.current(1.0) == (0.0, 0.0, -1)
+    assert gate.current(1.0) == (0.0, 0.0, -1, False)
+
+
+def test_applied_is_the_dead_man_rule_and_says_when_it_zeroed() -> None:
+    cmd = (0.1, -0.05, 7, 1.0)
+    assert applied(cmd, 1.0, 0.25) == (0.1, -0.05, 7, False)
+    assert applied(cmd, 1.25, 0.25) == (0.1, -0.05, 7, False)  # exactly deadman old
+    assert applied(cmd, math.nextafter(1.25, 2.0), 0.25) == (0.0, 0.0, 7, True)
+    assert applied(cmd, 0.5, 0.25) == (0.1, -0.05, 7, False)  # received "after" now
+    assert applied((0.1, 0.0, 3, -math.inf), 1.0, 0.25) == (0.0, 0.0, 3, False)  # estop, none
+    assert applied((0.1, 0.0, 3, 0.0), 1e9, math.inf) == (0.1, 0.0, 3, False)
+
+
+def test_the_gate_gives_its_raw_command() -> None:
+    gate = CommandGate(100.0, deadman=0.25)
+    assert gate.command == (0.0, 0.0, -1, -math.inf)
+    gate.offer(2, (3.0, 4.0), 1.5, vmax=1.0)
+    assert gate.command == pytest.approx((0.6, 0.8, 2, 1.5))
+    gate.zero()
+    assert gate.command == (0.0, 0.0, 2, -math.inf)
 
 
 def test_ignored_commands_change_nothing() -> None:
     gate = CommandGate(100.0, deadman=0.25)
     v = gate.offer(1, (0.1, 0.0), 0.0, vmax=1.0, human=False)
     assert v.status == "ignored" and v.u_h == (0.0, 0.0)
-    assert gate.current(0.0) == (0.0, 0.0, -1)
+    assert gate.current(0.0) == (0.0, 0.0, -1, False)
 
 
 def test_drops_are_counted_and_reported_once_a_period() -> None:
@@ -182,7 +202,7 @@ def test_a_dropped_command_is_zero() -> None:
     assert [gate.offer(i, (0.1, 0.2), 0.0, vmax=1.0).status for i in range(2)] == ["ok"] * 2
     dropped = gate.offer(2, (0.3, -0.4), 0.0, vmax=1.0)
     assert (dropped.status, dropped.u_h) == ("rate-limited", (0.0, 0.0))
-    assert gate.current(0.0) == (0.1, 0.2, 1)  # the last accepted command still applies
+    assert gate.current(0.0) == (0.1, 0.2, 1, False)  # the last accepted command still applies
 
 
 def test_a_report_is_due_exactly_a_period_after_the_first_drop() -> None:
@@ -214,9 +234,9 @@ def test_an_emergency_stop_zeroes_the_command_at_once() -> None:
     gate = CommandGate(100.0, deadman=0.25)
     gate.offer(3, (0.2, -0.1), 1.0, vmax=1.0)
     gate.zero()
-    assert gate.current(1.0) == (0.0, 0.0, 3)
+    assert gate.current(1.0) == (0.0, 0.0, 3, False)
     gate.offer(4, (0.05, 0.0), 1.1, vmax=1.0)  # the next command applies again
-    assert gate.current(1.1) == (0.05, 0.0, 4)
+    assert gate.current(1.1) == (0.05, 0.0, 4, False)
 
 
 def test_a_bucket_needs_a_finite_rate_and_burst() -> None:

@@ -178,10 +178,10 @@ def test_the_runner_applies_the_last_command_until_the_dead_man(tmp_path: Path) 
         live.join(_client())
         now = time.monotonic()
         live.command(cmd(3, 0.25, -0.5), now)
-        assert live.seat.input() == (0.25, -0.5, 3)
-        assert live._input(0.0, np.zeros(2)) == (0.25, -0.5, 3)
+        assert live.seat.input() == (0.25, -0.5, 3, False)
+        assert live._input(0.0, np.zeros(2)) == (0.25, -0.5, 3, False)
         live.command(cmd(4, 0.5, 0.5), now - 10.0)  # received long ago: the dead-man's zero
-        assert live.seat.input() == (0.0, 0.0, 4)
+        assert live.seat.input() == (0.0, 0.0, 4, True)
 
     seated(tmp_path, body)
 

@@ -31,12 +31,12 @@ def make(
     done = threading.Event()
     calls = {"n": 0}
 
-    def inp(t: float, z: FloatArray) -> tuple[float, float, int]:
+    def inp(t: float, z: FloatArray) -> tuple[float, float, int, bool | None]:
         assert abs(t - calls["n"] * dt) < 1e-12 and z.shape == (2,)
         if stall is not None and calls["n"] == stall[0]:
             time.sleep(stall[1])
         calls["n"] += 1
-        return 0.1, 0.0, calls["n"]
+        return 0.1, 0.0, calls["n"], None
 
     def end(reason: EndReason) -> None:
         ends.append(reason)
@@ -123,7 +123,7 @@ def test_a_check_that_gives_a_reason_pauses_after_that_tick() -> None:
     runner = Runner(
         sim,
         1000,
-        lambda t, z: (0.0, 0.0, -1),
+        lambda t, z: (0.0, 0.0, -1, None),
         lambda k0, rows: None,
         ends.append,
         check=check,
@@ -149,10 +149,10 @@ def test_an_error_in_the_loop_ends_the_trial_with_the_rows_so_far() -> None:
     ends: list[EndReason] = []
     done = threading.Event()
 
-    def inp(t: float, z: FloatArray) -> tuple[float, float, int]:
+    def inp(t: float, z: FloatArray) -> tuple[float, float, int, bool | None]:
         if sim.k == 7:
             raise RuntimeError("operator model broke")
-        return 0.1, 0.0, -1
+        return 0.1, 0.0, -1, None
 
     def end(reason: EndReason) -> None:
         ends.append(reason)
@@ -260,12 +260,12 @@ def clocked(
     costs = cost or {}
     seen: list[tuple[float, float, float, str, float]] = []
 
-    def inp(t: float, z: FloatArray) -> tuple[float, float, int]:
+    def inp(t: float, z: FloatArray) -> tuple[float, float, int, bool | None]:
         # What the runner hands over: the tick's time and z now; and what a handoff from
         # another thread sees as due while the tick runs.
         seen.append((t, z[0], z[1], threading.current_thread().name, runner._due))
         clock.now += costs.get(sim.k, 0.0)
-        return 0.1, -0.05, 100 + sim.k
+        return 0.1, -0.05, 100 + sim.k, None
 
     def end(reason: EndReason) -> None:
         ends.append(reason)
@@ -305,6 +305,8 @@ def test_ticks_on_time_are_never_late(monkeypatch: Any) -> None:
         "lateness_p99": runner_module.LATENESS_BIN,
         "lateness_max": 0.0,
         "priority": "normal",
+        "stale_share": 0.0,  # no human drove: nothing counted
+        "human_ticks": 0,
     }
     assert [k0 for k0, _ in batches] == [0, 25, 50] and [len(r) for _, r in batches] == [25, 25, 10]
     rows = np.concatenate([r for _, r in batches])
@@ -321,6 +323,25 @@ def test_ticks_on_time_are_never_late(monkeypatch: Any) -> None:
     np.testing.assert_allclose([s[4] - t0 for s in seen], np.arange(1, 61) * 0.01, atol=1e-9)
     dues = runner._wake.dues  # type: ignore[attr-defined]
     np.testing.assert_allclose(np.array(dues) - t0, np.arange(1, 60) * 0.01, atol=1e-9)
+
+
+def test_the_stale_share_counts_the_ticks_a_human_drove(monkeypatch: Any) -> None:
+    # 100 ticks: 20 with no human (None), 80 a human drove, of which 8 stale.
+    runner, _, _, ends, done = clocked(monkeypatch, 100)
+
+    def inp(t: float, z: FloatArray) -> tuple[float, float, int, bool | None]:
+        k = runner.sim.k
+        if k < 20:
+            return 0.0, 0.0, -1, None
+        return (0.0, 0.0, k, True) if k % 10 == 0 else (0.1, 0.0, k, False)
+
+    runner._input = inp
+    runner.start()
+    assert done.wait(10) and ends == ["duration"]
+    timing = runner.timing()
+    assert (runner.human_ticks, runner.stale_ticks) == (80, 8)
+    assert (timing.human_ticks, timing.stale_share) == (80, 0.1)
+    assert timing.as_dict()["stale_share"] == 0.1 and timing.as_dict()["human_ticks"] == 80
 
 
 def test_a_slow_tick_makes_the_next_ones_late_and_they_catch_up(monkeypatch: Any) -> None:
@@ -490,10 +511,10 @@ def test_an_error_ends_the_trial_on_the_clock(
 ) -> None:
     runner, _, batches, ends, done = clocked(monkeypatch, 100)
 
-    def broken(t: float, z: FloatArray) -> tuple[float, float, int]:
+    def broken(t: float, z: FloatArray) -> tuple[float, float, int, bool | None]:
         if runner.sim.k == 30:
             raise ValueError("bad input")
-        return 0.0, 0.0, -1
+        return 0.0, 0.0, -1, None
 
     runner._input = broken
     runner.start()
@@ -570,9 +591,9 @@ def test_the_runner_sends_the_command_and_keeps_the_shown_rows(monkeypatch: Any)
     ring = ShownRing(sim.layout.width, lag=10, dt=sim.dt)
     shown: list[int | None] = []
 
-    def inp(t: float, z: FloatArray) -> tuple[float, float, int]:
+    def inp(t: float, z: FloatArray) -> tuple[float, float, int, bool | None]:
         shown.append(runner.latest.shown)
-        return 0.1, -0.05, sim.k
+        return 0.1, -0.05, sim.k, None
 
     runner = Runner(
         sim, 60, inp, lambda k0, rows: batches.append(rows.copy()), lambda r: done.set(),

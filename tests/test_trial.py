@@ -374,11 +374,12 @@ def test_a_plant_that_fails_to_close_does_not_stop_the_end(
 def test_no_model_and_zero_control_give_zero_input(tmp_path: Path) -> None:
     async def body(live: LiveTrial, watcher: Watcher) -> None:
         z = np.array([1.0, 2.0])
-        assert live._input(0.0, z)[2] == -1 and live._input(0.0, z)[:2] != (0.0, 0.0)
+        model = live._input(0.0, z)
+        assert model[2] == -1 and model[:2] != (0.0, 0.0) and model[3] is None  # not counted
         live.control = "zero"
-        assert live._input(0.0, z) == (0.0, 0.0, -1)
+        assert live._input(0.0, z) == (0.0, 0.0, -1, None)
         live.control, live.model = "model", None
-        assert live._input(0.0, z) == (0.0, 0.0, -1)
+        assert live._input(0.0, z) == (0.0, 0.0, -1, None)
         assert live.robots_view() is None and live.driver is None
 
     lived(tmp_path, body, SPEC)
