@@ -55,7 +55,15 @@ def served(monkeypatch: pytest.MonkeyPatch) -> list[uvicorn.Server]:
     """``hrn serve``'s uvicorn servers, which record instead of serving."""
     started: list[uvicorn.Server] = []
     monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets=None: started.append(self))
-    for name in ("HRN_TOKEN", "HRN_HOST", "HRN_PORT", "HRN_PUBLIC_URL", "HRN_ALLOWED_HOSTS"):
+    for name in (
+        "HRN_TOKEN",
+        "HRN_HOST",
+        "HRN_PORT",
+        "HRN_PUBLIC_URL",
+        "HRN_ALLOWED_HOSTS",
+        "HRN_WORKERS",
+        "HRN_MAX_TRIALS",
+    ):
         monkeypatch.delenv(name, raising=False)
     return started
 
@@ -89,6 +97,10 @@ def test_serve_builds_the_server_its_options_describe(
         "lab2.local",
         "--log-level",
         "warning",
+        "--workers",
+        "3",
+        "--max-trials",
+        "7",
     ]
     assert main(args) == 0
     (server,) = served
@@ -111,6 +123,7 @@ def test_serve_builds_the_server_its_options_describe(
     )
     assert s.allowed_hosts == ("lab.local", "lab2.local") and s.public_url is None
     assert s.studies == tmp_path / "studies"
+    assert (s.workers, s.max_trials) == (3, 7)
     out = capsys.readouterr().out
     assert out == (
         f"hrn serve: http://127.0.0.2:8123  (database {tmp_path / 'x.db'}, user scenarios "
@@ -151,6 +164,43 @@ def test_serve_refuses_a_bad_setting_before_it_starts(
     with pytest.raises(SystemExit) as usage:
         main(["serve", "--port", "eighty"])
     assert usage.value.code == 2
+
+
+@pytest.mark.parametrize(
+    ("args", "env", "said"),
+    [
+        (["--workers", "-1"], {}, "workers (--workers, HRN_WORKERS) = -1: expected 0"),
+        (["--max-trials", "0"], {}, "max_trials (--max-trials, HRN_MAX_TRIALS) = 0: expected a"),
+        ([], {"HRN_WORKERS": "many"}, "HRN_WORKERS='many': expected int"),
+        ([], {"HRN_MAX_TRIALS": "-3"}, "max_trials (--max-trials, HRN_MAX_TRIALS) = -3"),
+    ],
+)
+def test_serve_refuses_a_bad_worker_count_or_trial_limit(
+    args: list[str],
+    env: dict[str, str],
+    said: str,
+    served: list[uvicorn.Server],
+    console: logging.Logger,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    assert main(["serve", *args]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {said}")
+    assert served == []
+
+
+def test_serve_options_win_over_the_worker_and_trial_environment(
+    served: list[uvicorn.Server],
+    made: list[Settings],
+    console: logging.Logger,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("HRN_WORKERS", "0")
+    monkeypatch.setenv("HRN_MAX_TRIALS", "9")
+    assert main(["serve", "--max-trials", "2"]) == 0
+    assert (made[0].workers, made[0].max_trials) == (0, 2)
 
 
 def test_the_first_signal_halts_the_robots_and_the_second_does_not_again(
@@ -237,6 +287,8 @@ def test_serve_help_says_what_the_docs_table_says(capsys: pytest.CaptureFixture[
         "--shipped",
         "--public-url",
         "--allowed-host",
+        "--workers",
+        "--max-trials",
     ]
     text = _help(["serve"], capsys)
     for option, placeholder, env, default in table:

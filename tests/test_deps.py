@@ -191,3 +191,34 @@ def test_the_scenario_resolver_loads_by_name_or_names_what_is_on_offer(tmp_path:
     with pytest.raises(NotFound) as none:
         empty("paper-delay")
     assert str(none.value) == "no scenario named 'paper-delay'; available: none"
+
+
+def test_workers_and_max_trials_default_to_the_cores_and_a_measurement(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.delenv("HRN_WORKERS", raising=False)
+    monkeypatch.delenv("HRN_MAX_TRIALS", raising=False)
+    s = Settings.from_env(token="t")
+    assert (s.workers, s.max_trials) == (None, None)
+    monkeypatch.setattr("os.cpu_count", lambda: 6)
+    assert s.worker_count() == 6
+    monkeypatch.setattr("os.cpu_count", lambda: None)
+    assert s.worker_count() == 1
+    assert Settings(workers=0, token="t").worker_count() == 0
+    monkeypatch.setenv("HRN_WORKERS", "3")
+    monkeypatch.setenv("HRN_MAX_TRIALS", "12")
+    s = Settings.from_env()
+    assert (s.workers, s.max_trials, s.worker_count()) == (3, 12, 3)
+    assert Settings.from_env(workers=0, max_trials=1).workers == 0
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True, "2"])
+def test_a_worker_count_that_is_no_count_is_refused(value: object) -> None:
+    with pytest.raises(ValueError, match=r"workers \(--workers, HRN_WORKERS\) = .*expected 0"):
+        Settings(workers=value, token="t")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("value", [0, -2, 2.0, False])
+def test_a_trial_limit_below_one_is_refused(value: object) -> None:
+    with pytest.raises(ValueError, match=r"max_trials \(--max-trials, HRN_MAX_TRIALS\) = "):
+        Settings(max_trials=value, token="t")  # type: ignore[arg-type]

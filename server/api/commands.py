@@ -62,6 +62,20 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "websockets, beside the bind address, localhost and 127.0.0.1 (repeatable; "
         "HRN_ALLOWED_HOSTS, comma-separated)",
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="worker processes that step the trials (HRN_WORKERS; default one per core; "
+        "0: every trial in the server's own process, for debugging)",
+    )
+    p.add_argument(
+        "--max-trials",
+        type=int,
+        metavar="N",
+        help="how many trials may run or be paused at once; starting one more answers 503 "
+        "(HRN_MAX_TRIALS; default measured at start-up, see docs/server.md)",
+    )
     p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
     p.set_defaults(func=cmd_serve)
 
@@ -134,6 +148,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             shipped=args.shipped,
             public_url=args.public_url,
             allowed_hosts=tuple(args.allowed_hosts) if args.allowed_hosts else None,
+            workers=args.workers,
+            max_trials=args.max_trials,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

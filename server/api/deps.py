@@ -63,14 +63,40 @@ class Settings:
     """Host names (beside the bind address, localhost, 127.0.0.1 and ::1) whose ``Host``
     header links may be built on and whose pages may open websockets
     (``HRN_ALLOWED_HOSTS``, comma-separated)."""
+    workers: int | None = None
+    """Worker processes that step the trials (``HRN_WORKERS``, ``--workers``); None: one
+    per core (``os.cpu_count()``); 0: every trial steps in the API process, as before."""
+    max_trials: int | None = None
+    """How many trials may run (or be paused) at once (``HRN_MAX_TRIALS``,
+    ``--max-trials``); None: measured at start-up (``server.capacity``)."""
 
     def __post_init__(self) -> None:
+        if self.workers is not None and (
+            isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 0
+        ):
+            raise ValueError(
+                f"workers (--workers, HRN_WORKERS) = {self.workers!r}: expected 0 (every "
+                "trial in the API process) or a positive number of worker processes"
+            )
+        if self.max_trials is not None and (
+            isinstance(self.max_trials, bool)
+            or not isinstance(self.max_trials, int)
+            or self.max_trials < 1
+        ):
+            raise ValueError(
+                f"max_trials (--max-trials, HRN_MAX_TRIALS) = {self.max_trials!r}: expected "
+                "a positive number of trials that may run at once (omit it to measure)"
+            )
         if self.public_url is not None:
             url = urlsplit(self.public_url)
             if url.scheme not in ("http", "https") or not url.hostname or url.query:
                 raise ValueError(
                     f"public URL {self.public_url!r}: expected http(s)://host[:port][/path]"
                 )
+
+    def worker_count(self) -> int:
+        """The number of worker processes: ``workers``, else the core count (0: in-process)."""
+        return self.workers if self.workers is not None else (os.cpu_count() or 1)
 
     def sweeps_folder(self) -> Path:
         """Where the server's sweeps go: ``sweeps``, else ``sweeps/`` beside the database."""
@@ -101,8 +127,8 @@ class Settings:
         """Settings from ``HRN_HOST``, ``HRN_PORT``, ``HRN_SCENARIOS``, ``HRN_STUDIES``,
         ``HRN_DB``, ``HRN_SWEEPS``,
         ``HRN_TOKEN``, ``HRN_SHIPPED``, ``HRN_WEB``, ``HRN_PUBLIC_URL``,
-        ``HRN_ALLOWED_HOSTS``; keyword arguments that are not None win over the
-        environment."""
+        ``HRN_ALLOWED_HOSTS``, ``HRN_WORKERS``, ``HRN_MAX_TRIALS``; keyword arguments that
+        are not None win over the environment."""
         env = os.environ
         values: dict[str, object] = {}
         for name, conv in (
@@ -117,6 +143,8 @@ class Settings:
             ("public_url", str),
             ("sweeps", Path),
             ("allowed_hosts", _names),
+            ("workers", int),
+            ("max_trials", int),
         ):
             raw = env.get(f"HRN_{name.upper()}")
             if raw:
