@@ -4,4 +4,6 @@ import sys
 
 from server.cli import main
 
-sys.exit(main())
+# Guarded: a worker process (multiprocessing's forkserver) imports the main module again.
+if __name__ == "__main__":
+    sys.exit(main())

@@ -22,6 +22,7 @@ place where client numbers are checked) and hands the command to the trial, whic
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -131,7 +132,10 @@ class CommandGate:
         self.burst = max(BURST_MIN, rate * BURST_SECONDS)
         self._bucket = TokenBucket(rate, self.burst)
         # (uh_x, uh_y, seq, receive time): the accepted command.
-        self._cmd = _NONE
+        self._accepted = _NONE
+        #: Called with the accepted command (raw) whenever it changes, in the thread that
+        #: changed it: a trial stepped in a worker puts it in its shared slot.
+        self.listener: Callable[[Accepted], None] | None = None
         self._dropped = 0
         self._reported: float | None = None
         self.dropped_total = 0
@@ -172,11 +176,22 @@ class CommandGate:
     @property
     def command(self) -> Accepted:
         """The accepted command, raw: (uh_x, uh_y, seq, received)."""
-        return self._cmd
+        return self._accepted
+
+    @property
+    def _cmd(self) -> Accepted:
+        return self._accepted
+
+    @_cmd.setter
+    def _cmd(self, cmd: Accepted) -> None:
+        self._accepted = cmd
+        listener = self.listener
+        if listener is not None:
+            listener(cmd)
 
     def current(self, now: float) -> Input:
         """u_h to apply at ``now``, its seq and whether it is stale (:func:`applied`)."""
-        return applied(self._cmd, now, self.deadman)
+        return applied(self._accepted, now, self.deadman)
 
     def reset(self) -> None:
         """Forget the command (a participant joined or left)."""

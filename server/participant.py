@@ -27,7 +27,6 @@ from server.broadcast import Client
 from server.command import CommandGate, Verdict
 from server.drivers.session import DriverUnavailable
 from server.errors import Conflict
-from server.operator import Proportional, make_operator
 from server.protocol import Command
 from server.scenario import ScenarioError
 
@@ -149,10 +148,7 @@ class Seat:
             )
             trial.status("disconnect")
         elif policy == "model":
-            trial.model = model = make_operator(trial.scenario)
-            if isinstance(model, Proportional):
-                model.gain, model.vmax = trial.gain, trial.vmax
-            trial.control = "model"
+            trial.take_over()
             trial.recorder.event(
                 trial.id,
                 t,

@@ -33,6 +33,7 @@ from server.recorder import Recorder, TrialRecord
 from server.rows import RowLayout
 from server.scenario import Scenario
 from server.trial import LiveTrial
+from server.workers import WorkerPool
 from server.writer import RETRY_SECONDS
 
 log = logging.getLogger(__name__)
@@ -64,10 +65,19 @@ class Trials:
     idle_evict : float, optional
         Seconds without a client after which a created trial leaves memory (default:
         ``HRN_IDLE_EVICT``, else ``IDLE_EVICT``).
+    pool : WorkerPool, optional
+        The worker processes that step the simulated trials (None: this process steps
+        them); started at the first trial created.
     """
 
-    def __init__(self, recorder: Recorder, idle_evict: float | None = None) -> None:
+    def __init__(
+        self,
+        recorder: Recorder,
+        idle_evict: float | None = None,
+        pool: WorkerPool | None = None,
+    ) -> None:
         self.recorder = recorder
+        self.pool = pool
         self.idle_evict = idle_evict_from_env() if idle_evict is None else idle_evict
         self._live: dict[str, LiveTrial] = {}
         self._tasks: set[asyncio.Task[None]] = set()
@@ -112,7 +122,9 @@ class Trials:
             columns=tuple(RowLayout.for_scenario(scenario, live=True).columns()),
         )
         # Built first, so that a scenario that cannot run stores nothing.
-        live = LiveTrial(record, scenario, self.recorder, self.all_live)
+        live = LiveTrial(record, scenario, self.recorder, self.all_live, self.pool)
+        if self.pool is not None and scenario.driver is None:
+            self.pool.warm()  # ready when the trial starts
         stored = threading.Event()
         self.recorder.create_trial(
             record,
@@ -208,7 +220,7 @@ class Trials:
         if rec is None or rec.state != "created":
             return None
         scenario = Scenario.parse(rec.scenario, source=f"trial {trial}")
-        live = LiveTrial(rec, scenario, self.recorder, self.all_live)
+        live = LiveTrial(rec, scenario, self.recorder, self.all_live, self.pool)
         self._keep(live)
         return live
 

@@ -16,7 +16,9 @@ time, and says so.
 
 Everything that changes the simulation from outside (a live parameter change, an emergency
 stop, pause) takes ``lock``, which the thread holds while it steps: changes land between two
-ticks, at a known trial time.
+ticks, at a known trial time. They are named operations (:meth:`Runner.halt`,
+:meth:`Runner.relink`, :meth:`Runner.link_state`), the same that a trial stepped in a worker
+process gets through ``server.remote.ProcessRunner``.
 
 On real robots a ``check`` runs after every tick (a plain read of what the driver judged the
 tick's command by): when it gives a reason, the runner pauses itself before the next tick and
@@ -33,13 +35,17 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, TypeVar
+from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from server.shown import ShownRing
+from server.shown import ShownRing, shown_ring
 from server.simulation import Simulation
+
+if TYPE_CHECKING:
+    from server.lanes import LinkState
+    from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
@@ -76,6 +82,25 @@ class Latest:
     row: FloatArray
     seq: int
     shown: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSnapshot:
+    """The channel's links between two ticks (``Runner.link_state``)."""
+
+    state: LinkState
+    """Each edge's link counters (m^2 before the paper's 1/m)."""
+    active: bool
+    """Whether the link layer is on."""
+    dissipated: float
+    """D so far (m^2 before 1/m)."""
+    m: float
+    """The network's m, the paper's 1/m."""
+
+    @classmethod
+    def of(cls, sim: Simulation) -> LinkSnapshot:
+        ch = sim.channel
+        return cls(ch.link_state(), ch.links_active, ch.dissipated, float(sim.network.m))
 
 
 @dataclass(frozen=True)
@@ -239,6 +264,48 @@ class Runner:
         """Run ``change(sim)`` between two ticks; return its result and the trial time."""
         with self.lock:
             return change(self.sim), self.t
+
+    # -- the named changes between two ticks (a worker's trial gets the same) -----------------
+
+    #: The worker process that steps this runner (None: this process).
+    worker: int | None = None
+
+    @property
+    def stepped(self) -> int:
+        """Ticks stepped so far (the index of the next tick)."""
+        return self.sim.k
+
+    def halt(self) -> float:
+        """Zero every body's velocity now (``plant.halt``: an emergency stop, robots zeroed),
+        between two ticks; return the trial time."""
+        with self.lock:
+            self.sim.plant.halt()
+            return self.t
+
+    def relink(self, changed: Scenario) -> float:
+        """Apply a live link change (``Simulation.apply_links``: all or nothing) between two
+        ticks, the shown ring following the new display link; return the trial time."""
+        with self.lock:
+            sim = self.sim
+            sim.apply_links(changed)
+            self.shown = shown_ring(changed, sim.layout.width, sim.dt, self.shown)
+            return self.t
+
+    def link_state(self) -> tuple[LinkSnapshot, float]:
+        """The channel's links now, between two ticks, and the trial time."""
+        with self.lock:
+            return LinkSnapshot.of(self.sim), self.t
+
+    def edge_delays(self) -> list[float]:
+        """Each edge's constant delay now (s, on the tick grid)."""
+        with self.lock:
+            delays: list[float] = (self.sim.channel.edge_ticks * self.dt).tolist()
+            return delays
+
+    def shown_row(self, k: int) -> FloatArray | None:
+        """Tick k's row from the shown ring (None: no display link, or no longer held)."""
+        ring = self.shown
+        return None if ring is None else ring.get(k)
 
     def timing(self) -> Timing:
         hist, total = list(self._hist), self._counted

@@ -23,9 +23,16 @@ asked for.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+
+from server import links
+from server.humanlinks import display_active
+
+if TYPE_CHECKING:
+    from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -90,3 +97,19 @@ class ShownRing:
         for k in np.sort(held)[-new.depth :].tolist():
             new.put(k, self._rows[k % self.depth])
         return new
+
+
+def shown_ring(
+    s: Scenario, width: int, dt: float, old: ShownRing | None = None
+) -> ShownRing | None:
+    """The ring of rows the participant's delayed frames come from, while ``s`` has a
+    display link (None without one: the frames are the newest tick's, and the tick pays
+    nothing); ``width`` floats a row, tick ``dt`` s. A ring kept across a live change keeps
+    the rows that fit; one switched on live starts empty, and holds the shown tick's row
+    from the next tick on (the display link starts by showing the current tick)."""
+    if not display_active(s.display):
+        return None
+    lag = links.LinkSpec.for_display(s).max_ticks
+    if old is None:
+        return ShownRing(width, lag, dt)
+    return old.resized(lag, dt)

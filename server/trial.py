@@ -15,6 +15,14 @@ A :class:`LiveTrial` exists while a trial can still run (``created``, ``running`
   batches of sample rows to the recorder, whose writer thread also updates the live metrics;
 - the broadcaster (event loop) reads the runner's newest tick at the display rate.
 
+Where the ticks run: with a worker pool (``hrn serve --workers N``, the default) a simulated
+trial's runner is a :class:`server.remote.ProcessRunner`, and the trial steps in a worker
+process (``server.workerproc``); with ``--workers 0``, and always for a trial on real robots
+(its driver's connection and watch stay in this process), it is a :class:`server.runner.Runner`
+in this process. Both have the same interface and the same named changes between two ticks
+(``halt``, ``relink``, ``link_state``); who drives (the control, the operator model) follows
+``server.steering`` in either, and the end of the stepping is one ``server.ends.TrialEnd``.
+
 Lifecycle: created -> running <-> paused -> finished; a server that stops (or dies) while a
 trial runs leaves it ``interrupted``, and so does an unhandled error in its tick. Every
 change is recorded as an event at its trial time.
@@ -40,32 +48,34 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
-from server import links, protocol
+from server import protocol
 from server.broadcast import Broadcaster, Client, Frames
 from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
+from server.ends import TrialEnd, end_of
 from server.errors import Conflict
-from server.humanlinks import display_active
 from server.linkwatch import LinkWatch
 from server.metrics import Metrics
-from server.operator import OperatorModel, Proportional, make_operator, with_operator
+from server.operator import OperatorModel, with_operator
 from server.params import Plan, plan
 from server.participant import Seat
 from server.protocol import HEARTBEAT, State
 from server.recorder import FloatArray, Recorder, TrialRecord
+from server.remote import ProcessRunner
 from server.runner import EndReason, Runner
 from server.scenario import Driver as DriverTable
 from server.scenario import Scenario
 from server.shown import ShownRing
+from server.shown import shown_ring as _ring
 from server.simulation import Simulation
+from server.steering import Control, initial_model, retune, steer, takeover_model
 from server.summary import measure
 
 if TYPE_CHECKING:
-    from server.receiver import LinkState
+    from server.workers import WorkerPool
 
-Control = Literal["human", "model", "zero"]
 log = logging.getLogger(__name__)
 
 #: The reason of a trial that the server interrupted on its way out.
@@ -83,6 +93,8 @@ class LiveTrial:
     recorder : Recorder
     peers : callable () -> iterable of LiveTrial
         The server's other live trials, so that two trials never drive the same robots.
+    pool : WorkerPool, optional
+        Where a simulated trial steps (None: in this process).
     """
 
     def __init__(
@@ -91,8 +103,10 @@ class LiveTrial:
         scenario: Scenario,
         recorder: Recorder,
         peers: Callable[[], Iterable[LiveTrial]] = tuple,
+        pool: WorkerPool | None = None,
     ) -> None:
         self.id = record.id
+        self.pool = pool
         self.record = record
         self.scenario = scenario
         self.recorder = recorder
@@ -112,13 +126,12 @@ class LiveTrial:
         self.gain = scenario.operator.gain
         self.vmax = scenario.operator.vmax
         self.model_spec = record.operator
-        self.model: OperatorModel | None = None
-        self.control: Control = "human"
+        self.model: OperatorModel | None = initial_model(scenario, record.operator)
+        self._control: Control = "human"
         if record.operator:
             driven = with_operator(scenario, record.operator)
-            self.model = make_operator(driven)
             self.gain, self.vmax = driven.operator.gain, driven.operator.vmax
-            self.control = "model"
+            self._control = "model"
         #: The participant: its connection and commands (the runner reads their slot).
         self.seat = seat = Seat(self)
         self.join, self.leave = seat.join, seat.leave
@@ -152,25 +165,73 @@ class LiveTrial:
     def _with_model(self, scenario: Scenario) -> Scenario:
         return with_operator(scenario, self.record.operator) if self.record.operator else scenario
 
-    def _make_runner(self, sim: Simulation, robots: RobotSession | None = None) -> Runner:
+    def _make_runner(
+        self, sim: Simulation, robots: RobotSession | None = None
+    ) -> Runner | ProcessRunner:
+        ticks = round(self.scenario.sim.duration / sim.dt)
+        shown = shown_ring(self.current, sim)
+        if self.pool is not None and self.scenario.driver is None:
+            return ProcessRunner(
+                self.pool,
+                self.id,
+                sim,
+                ticks,
+                self.scenario,
+                self.record.operator,
+                self.seat.gate.deadman,
+                on_batch=self._on_batch,
+                on_end=self._on_end,
+                shown=shown,
+            )
         return Runner(
             sim,
-            ticks=round(self.scenario.sim.duration / sim.dt),
+            ticks=ticks,
             input=self._input,
             on_batch=self._on_batch,
-            on_end=self._on_end,
+            on_end=self._ended_here,
             check=None if robots is None else robots.tick_check,
             on_check=None if self.watch is None else self.watch.checked,
-            shown=shown_ring(self.current, sim),
+            shown=shown,
         )
+
+    @property
+    def remote(self) -> ProcessRunner | None:
+        """The proxy of the worker that steps this trial (None: it steps in this process)."""
+        runner = self.runner
+        return runner if isinstance(runner, ProcessRunner) else None
+
+    @property
+    def control(self) -> Control:
+        """Who drives: ``human``, ``model`` or ``zero`` (``server.steering``)."""
+        return self._control
+
+    @control.setter
+    def control(self, control: Control) -> None:
+        self._control = control
+        remote = self.remote
+        if remote is not None:
+            remote.command(control=control)
+
+    def take_over(self) -> None:
+        """The scenario's operator model drives from now (the participant left), with the
+        trial's gain and vmax."""
+        self.model = takeover_model(self.scenario, self.gain, self.vmax)
+        remote = self.remote
+        if remote is not None:
+            remote.take_over(self.scenario, self.gain, self.vmax)
+        self.control = "model"
+
+    @property
+    def ticks(self) -> int:
+        """Ticks stepped so far."""
+        return self.runner.stepped
 
     def _frames(self, scenario: Scenario, sim: Simulation) -> Frames:
         # The ring is looked up at each frame: a live display change swaps it.
         return Frames(scenario, sim.s0, sim.layout, shown=lambda k: self._shown_row(k))
 
     def _shown_row(self, k: int) -> FloatArray | None:
-        ring = self.runner.shown
-        return None if ring is None else ring.get(k)
+        return self.runner.shown_row(k)
 
     @property
     def t(self) -> float:
@@ -190,14 +251,8 @@ class LiveTrial:
     # -- what the runner calls (runner thread) -----------------------------------------------
 
     def _input(self, t: float, z: FloatArray) -> tuple[float, float, int, bool | None]:
-        control = self.control
-        if control == "human":
-            return self.seat.input()  # zero (and stale) once older than the dead-man
-        # No human drives: not counted in the stale share.
-        if control == "model" and self.model is not None:
-            uh_x, uh_y = self.model.command(t, z, self.runner.sim.qr_view)
-            return uh_x, uh_y, -1, None
-        return 0.0, 0.0, -1, None
+        # The participant's command is zero (and stale) once older than the dead-man.
+        return steer(self._control, self.model, self.seat.input, t, z, self.sim.qr_view)
 
     def _on_batch(self, k0: int, rows: FloatArray) -> None:
         self.recorder.samples(self.id, k0, rows, then=self._measure)
@@ -211,25 +266,28 @@ class LiveTrial:
         """Event loop, before each websocket send: let a due tick have the GIL first."""
         self.runner.handoff()
 
-    def _on_end(self, reason: EndReason) -> None:
-        sim = self.sim
-        contacts = sim.contacts().as_dict()
-        ticks, t, s0 = sim.k, sim.t, sim.s0
-        link_summary = sim.link_summary()
-        try:
-            sim.plant.close()  # real robots: zero, then release the link
-        except Exception:
-            log.exception("trial %s: closing the plant failed", self.id)
+    def _ended_here(self, reason: EndReason) -> None:
+        # The runner thread of a trial stepped in this process.
+        runner = self.runner
+        timing = runner.timing() if runner.started else None
+        self._on_end(end_of(self.id, self.sim, reason, runner.error, timing))
+
+    def _on_end(self, end: TrialEnd) -> None:
+        """Record the end of the stepping (the thread that ended it)."""
+        reason, contacts, ticks, t = end.reason, end.contacts, end.ticks, end.t
+        s0, link_summary = self.sim.s0, end.link_summary
         now = time.time()
-        error = self.runner.error if reason == "error" else None
+        error = end.error
         why: str | None = None
-        if error is not None:
-            why = f"error in the tick: {error!r}"
+        if end.lost is not None:
+            why = end.lost
+        elif error is not None:
+            why = f"error in the tick: {error}"
         elif self._interrupting:
             why = self._interrupt_reason
         # As hrn run --operator writes it: the scenario with the model that drove the trial.
         scenario, tid, layout = self._with_model(self.scenario), self.id, self.sim.layout
-        timing = self.runner.timing().as_dict() if self.runner.started else None
+        timing = None if end.timing is None else end.timing.as_dict()
         self.ended = now
         if why is None:
             finished = threading.Event()
@@ -262,14 +320,14 @@ class LiveTrial:
                 tid, state="interrupted", ended=now, ticks=ticks, timing=timing
             )
             self.recorder.event(tid, t, "interrupted", {"reason": why})
-            if error is not None or why.startswith("storage:"):
+            if end.lost is not None or error is not None or why.startswith("storage:"):
                 log.error("trial %s interrupted at t = %.3f s: %s", tid, t, why)
             self._flush()
         self.state = "finished" if why is None else "interrupted"
         # The status message's reason: the end's own, an error, or the storage's failure.
         shown: str = reason
-        if error is not None:
-            shown = f"error: {error!r}"
+        if error is not None and end.lost is None:
+            shown = f"error: {error}"
         elif why is not None and why != SHUTDOWN:
             shown = why
         with contextlib.suppress(RuntimeError):  # the loop is closing
@@ -341,6 +399,11 @@ class LiveTrial:
             raise Conflict(f"trial {self.id} runs on real robots: it starts through begin()")
         self.state = "running"
         self.started = time.time()
+        remote = self.remote
+        if remote is not None:
+            # The participant's command reaches the worker through the trial's slot.
+            remote.command(self.seat.gate.command, self._control)
+            self.seat.gate.listener = lambda cmd: remote.command(cmd)
         self.runner.start()
         self.recorder.update_trial(self.id, state="running", started=self.started)
         self.recorder.event(self.id, 0.0, "start", {"control": self.control})
@@ -379,7 +442,7 @@ class LiveTrial:
         if self.runner.started:
             self.runner.stop()  # joins: on_end has run when this returns
         else:
-            self._on_end("stop")
+            self._on_end(end_of(self.id, self.sim, "stop", None, None))
 
     def interrupt(self, reason: str = SHUTDOWN) -> None:
         """End a started trial as ``interrupted`` with ``reason`` (the server is shutting
@@ -396,11 +459,7 @@ class LiveTrial:
         self._require("emergency-stop", "running", "paused")
         was_running = self.state == "running"
         t = self.runner.pause()
-
-        def halt(sim: Simulation) -> None:
-            sim.plant.halt()
-
-        self.runner.apply(halt)
+        self.runner.halt()
         self.seat.gate.zero()
         self.state = "paused"
         self.pause_reason = "estop"
@@ -416,11 +475,7 @@ class LiveTrial:
         """Zero the robots now, between two ticks (the tick's thread owns the filter)."""
         if self.robots is None:
             return
-
-        def halt(sim: Simulation) -> None:
-            sim.plant.halt()
-
-        self.runner.apply(halt)
+        self.runner.halt()
 
     def robots_view(self) -> dict[str, Any] | None:
         """The trial's robots for the API: kind, mode, address, health (None before start),
@@ -443,17 +498,13 @@ class LiveTrial:
             planned = plan(self.current, planned.values())
         t = self.runner.t
         if planned.links:
-            runner, changed = self.runner, planned.scenario
-
-            def relink(sim: Simulation) -> None:
-                sim.apply_links(changed)  # builds the new links, then swaps: all or nothing
-                runner.shown = shown_ring(changed, sim, runner.shown)
-
-            _, t = self.runner.apply(relink)
+            t = self.runner.relink(planned.scenario)  # all or nothing
         self.current = s = planned.scenario
         self.gain, self.vmax = s.operator.gain, s.operator.vmax
-        if isinstance(self.model, Proportional):
-            self.model.gain, self.model.vmax = self.gain, self.vmax
+        retune(self.model, self.gain, self.vmax)
+        remote = self.remote
+        if remote is not None:
+            remote.retune(self.gain, self.vmax)
         applied = []
         for c in planned.changes:
             data = {"field": c.field, "value": c.value, "previous": c.previous}
@@ -469,7 +520,8 @@ class LiveTrial:
         if self.runner.error is not None or self._links_failed:
             return None
         try:
-            (state, active, dissipated, m), t = self.runner.apply(_link_state)
+            snap, t = self.runner.link_state()
+            state, active, dissipated, m = snap.state, snap.active, snap.dissipated, snap.m
             events = self.watch_links.update(state.observer / m, state.observer_min / m, t)
         except Exception:
             # The frames go on without the block (the broadcaster must not die of it).
@@ -504,6 +556,10 @@ class LiveTrial:
         if latest.shown is None or latest.shown == latest.k:
             return self.runner.t
         return latest.shown * self.sim.dt
+
+    def edge_delays(self) -> list[float]:
+        """Each edge's constant delay now (s, on the tick grid), from whoever steps it."""
+        return self.runner.edge_delays()
 
     def hello(self, role: str) -> dict[str, Any]:
         s, d = self.scenario, self.display
@@ -560,20 +616,6 @@ class LiveTrial:
 
 
 def shown_ring(s: Scenario, sim: Simulation, old: ShownRing | None = None) -> ShownRing | None:
-    """The ring of rows the participant's delayed frames come from, while ``s`` has a
-    display link (None without one: the frames are the newest tick's, and the tick pays
-    nothing). A ring kept across a live change keeps the rows that fit; one switched on
-    live starts empty, and holds the shown tick's row from the next tick on (the display
-    link starts by showing the current tick)."""
-    if not display_active(s.display):
-        return None
-    lag = links.LinkSpec.for_display(s).max_ticks
-    if old is None:
-        return ShownRing(sim.layout.width, lag, sim.dt)
-    return old.resized(lag, sim.dt)
-
-
-def _link_state(sim: Simulation) -> tuple[LinkState, bool, float, float]:
-    """Between two ticks: the channel's link state, whether its layer is on, D and m."""
-    ch = sim.channel
-    return ch.link_state(), ch.links_active, ch.dissipated, float(sim.network.m)
+    """The ring of ``sim``'s rows the participant's delayed frames come from, while ``s`` has
+    a display link (``server.shown.shown_ring``)."""
+    return _ring(s, sim.layout.width, sim.dt, old)

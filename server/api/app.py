@@ -6,9 +6,11 @@ at ``/ws/trials/{id}``, OpenAPI at ``/docs``, and the web pages: ``/`` serves
 any file of ``web/`` (ES modules, styles), each when present.
 
 The lifespan opens the trial database (marking trials a previous process left running as
-``interrupted``, and settling the study sessions they belong to) and, on shutdown, stops a
-running sweep's process, zeroes real robots, then ends running trials as ``interrupted``
-after committing their samples.
+``interrupted``, and settling the study sessions they belong to), makes the worker pool of
+``settings.worker_count()`` processes (none for 0: trials step in this process; the pool
+starts at the first trial created), and, on shutdown, stops a running sweep's process,
+zeroes real robots, ends running trials as ``interrupted`` after committing their samples,
+then closes the pool.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from server.recorder import Recorder
 from server.registry import Trials
 from server.sessions import Sessions
 from server.studylib import SHIPPED_STUDIES, StudyLibrary
+from server.workers import WorkerPool
 
 _DESCRIPTION = """
 The live server of hrn-testbed: a person steers a network of mobile robots through
@@ -78,7 +81,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 flush=True,
             )
         library = Library(settings.shipped, settings.scenarios)
-        trials = Trials(recorder)
+        count = settings.worker_count()
+        # Started at the first trial created, closed after the trials ended (finally).
+        pool = WorkerPool(count) if count else None
+        trials = Trials(recorder, pool=pool)
         resolve = scenario_resolver(library)
         server = Server(
             settings=settings,
@@ -99,6 +105,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await asyncio.to_thread(jobs.close)
             await server.sessions.close()
             await server.trials.shutdown()
+            if pool is not None:
+                await asyncio.to_thread(pool.close)
             recorder.close()
 
     app = FastAPI(

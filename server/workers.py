@@ -1,0 +1,283 @@
+"""The worker processes that step the live trials (``hrn serve --workers N``).
+
+A :class:`WorkerPool` of ``size`` processes (``Settings.worker_count()``: the core count by
+default) is started lazily, at the first trial created (in a thread, so that the first start
+does not wait for it), from a multiprocessing ``forkserver`` with ``server.workerproc``
+preloaded: the fork server imports numpy, pymunk and the simulation once, and each worker is
+a cheap fork of it, free of the API process's threads. A trial that starts is placed on the
+worker with the fewest trials (``server.remote.ProcessRunner``).
+
+Each :class:`Worker` has one duplex pipe. Requests (pause, relink, timing...) are pickled,
+each waits for its reply; a reader thread takes everything the worker sends: rows (raw bytes,
+handed to the trial's recorder at once), replies, link states and ends (``server.workerproc``
+says the format). A worker that dies (its pipe closes) ends every trial it had as
+``interrupted``, with the reason ``worker N died (exit code C)``, and the pool starts a
+replacement at the same index; the other workers' trials go on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import logging
+import multiprocessing
+import pickle
+import threading
+from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from server import workerproc
+from server.workerproc import BATCH, PICKLED
+
+if TYPE_CHECKING:
+    from multiprocessing.context import ForkServerContext
+    from multiprocessing.process import BaseProcess
+
+    from server.remote import ProcessRunner
+
+log = logging.getLogger(__name__)
+
+#: Seconds a request waits for its reply before it gives up (the worker is stuck or gone).
+REPLY_TIMEOUT = 10.0
+#: Seconds a closing pool waits for each worker to exit before it kills it.
+CLOSE_TIMEOUT = 10.0
+
+
+class WorkerLost(RuntimeError):
+    """A request's worker died (or did not answer in ``REPLY_TIMEOUT`` s)."""
+
+
+class _Reply:
+    __slots__ = ("done", "error", "value")
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.value: Any = None
+        self.error: str | None = None
+
+
+class Worker:
+    """One worker process and the API process's end of its pipe."""
+
+    def __init__(self, pool: WorkerPool, index: int, ctx: ForkServerContext) -> None:
+        self.pool = pool
+        self.index = index
+        parent, child = ctx.Pipe(duplex=True)
+        self.process: BaseProcess = ctx.Process(
+            target=workerproc.main, args=(child, index), name=f"hrn-worker-{index}", daemon=True
+        )
+        self.process.start()
+        child.close()
+        self.conn: Connection = parent
+        self.trials: dict[int, ProcessRunner] = {}
+        self._send_lock = threading.Lock()
+        self._replies: dict[int, _Reply] = {}
+        self._ids = itertools.count(1)
+        self.dead: str | None = None
+        self._reader = threading.Thread(
+            target=self._read, name=f"hrn-worker-{index}-reader", daemon=True
+        )
+        self._reader.start()
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid
+
+    # -- to the worker -----------------------------------------------------------------------
+
+    def send(self, kind: str, handle: int, *args: Any) -> None:
+        """A message that wants no reply (create, start, stop...)."""
+        self._send((kind, 0, handle, *args))
+
+    def request(self, kind: str, handle: int, *args: Any) -> Any:
+        """A message and its reply; WorkerLost when the worker died or did not answer."""
+        rid = next(self._ids)
+        reply = self._replies[rid] = _Reply()
+        try:
+            if self.dead is not None:
+                raise WorkerLost(self.dead)
+            self._send((kind, rid, handle, *args))
+            if not reply.done.wait(REPLY_TIMEOUT):
+                raise WorkerLost(
+                    f"worker {self.index} did not answer {kind} within REPLY_TIMEOUT = "
+                    f"{REPLY_TIMEOUT} s"
+                )
+        finally:
+            self._replies.pop(rid, None)
+        if reply.error is not None:
+            raise WorkerLost(reply.error) if self.dead else RuntimeError(reply.error)
+        return reply.value
+
+    def _send(self, msg: tuple[Any, ...]) -> None:
+        try:
+            with self._send_lock:
+                self.conn.send(msg)
+        except OSError as exc:
+            raise WorkerLost(f"worker {self.index}: its pipe is closed ({exc})") from None
+
+    # -- from the worker (reader thread) -----------------------------------------------------
+
+    def _read(self) -> None:
+        conn = self.conn
+        while True:
+            try:
+                data = conn.recv_bytes()
+            except (EOFError, OSError):
+                break
+            try:
+                self._dispatch(data)
+            except Exception:
+                log.exception("worker %d: a message could not be handled", self.index)
+        self._died()
+
+    def _dispatch(self, data: bytes) -> None:
+        if data[:1] == b"B":
+            _, handle, k0, n = BATCH.unpack_from(data)
+            runner = self.trials.get(handle)
+            if runner is not None:
+                rows = np.frombuffer(data, np.float64, offset=BATCH.size).reshape(n, -1)
+                runner.batch(k0, rows)
+            return
+        if data[:1] != PICKLED:
+            raise ValueError(f"worker {self.index}: a message of unknown kind {data[:1]!r}")
+        msg = pickle.loads(data[1:])
+        kind = msg[0]
+        if kind in ("reply", "failed"):
+            reply = self._replies.get(msg[1])
+            if reply is not None:
+                if kind == "reply":
+                    reply.value = msg[2]
+                else:
+                    reply.error = msg[2]
+                reply.done.set()
+        elif kind == "links":
+            runner = self.trials.get(msg[1])
+            if runner is not None:
+                runner.links(msg[2], msg[3])
+        elif kind == "end":
+            runner = self.trials.pop(msg[1], None)
+            if runner is not None:
+                runner.ended(msg[2])
+
+    def _died(self) -> None:
+        """The pipe closed: the process exited (or the pool closed it)."""
+        self.process.join(CLOSE_TIMEOUT)
+        code = self.process.exitcode
+        self.dead = why = f"worker {self.index} died (exit code {code})"
+        for reply in list(self._replies.values()):
+            reply.error = why
+            reply.done.set()
+        lost = list(self.trials.values())
+        self.trials.clear()
+        if self.pool.closing:
+            return
+        log.error("%s: %d trial(s) interrupted; starting a replacement", why, len(lost))
+        for runner in lost:
+            runner.lost(why)
+        self.pool.replace(self)
+
+    def close(self) -> None:
+        """Ask the worker to end its trials and exit (the pool is closing)."""
+        with contextlib.suppress(WorkerLost):
+            self._send(("close", 0, 0))
+
+
+class WorkerPool:
+    """``size`` worker processes, started at the first :meth:`warm` or :meth:`place`.
+
+    Parameters
+    ----------
+    size : int
+        Worker processes, >= 1.
+    """
+
+    def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"a worker pool needs size >= 1 process, got {size}")
+        self.size = size
+        self.closing = False
+        self.workers: list[Worker] = []
+        self.restarts = 0
+        self._lock = threading.Lock()
+        self._handles = itertools.count(1)
+        self._warming: threading.Thread | None = None
+
+    def _started(self) -> list[Worker]:
+        with self._lock:
+            if self.closing:
+                raise WorkerLost("the worker pool is closed")
+            if not self.workers:
+                ctx = multiprocessing.get_context("forkserver")
+                ctx.set_forkserver_preload(["server.workerproc"])
+                self.workers = [Worker(self, i, ctx) for i in range(self.size)]
+            return self.workers
+
+    def warm(self) -> None:
+        """Start the processes in the background, if they are not (a trial was created)."""
+        with self._lock:
+            if self.workers or self._warming is not None or self.closing:
+                return
+            self._warming = threading.Thread(target=self._warm, name="hrn-pool-start", daemon=True)
+            self._warming.start()
+
+    def _warm(self) -> None:
+        try:
+            self._started()
+        except WorkerLost:
+            pass  # closed meanwhile
+        except Exception:
+            log.exception("starting the worker pool failed")
+
+    def place(self, runner: ProcessRunner) -> tuple[Worker, int]:
+        """The worker with the fewest trials, now holding ``runner``, and its handle."""
+        workers = self._started()
+        with self._lock:
+            worker = min(workers, key=lambda w: (len(w.trials), w.index))
+            handle = next(self._handles)
+            worker.trials[handle] = runner
+        return worker, handle
+
+    def replace(self, dead: Worker) -> None:
+        """A new process in a dead worker's place (its reader thread)."""
+        with self._lock:
+            if self.closing or dead not in self.workers:
+                return
+            ctx = multiprocessing.get_context("forkserver")
+            self.workers[dead.index] = Worker(self, dead.index, ctx)
+            self.restarts += 1
+
+    def describe(self) -> list[dict[str, Any]]:
+        """Each worker: index, pid (None before the pool started), the trials it steps."""
+        with self._lock:
+            workers = list(self.workers)
+        return [
+            {
+                "index": w.index,
+                "pid": w.pid,
+                "alive": w.dead is None and w.process.is_alive(),
+                "trials": sorted(r.trial for r in list(w.trials.values())),
+            }
+            for w in workers
+        ]
+
+    def close(self, timeout: float = CLOSE_TIMEOUT) -> None:
+        """Ask every worker to exit, and kill one that has not within ``timeout`` s."""
+        with self._lock:
+            self.closing = True
+            workers, warming = list(self.workers), self._warming
+        if warming is not None:
+            warming.join(timeout)
+            with self._lock:
+                workers = list(self.workers)
+        for w in workers:
+            w.close()
+        for w in workers:
+            w.process.join(timeout)
+            if w.process.is_alive():
+                log.error("worker %d did not exit within %g s: killed", w.index, timeout)
+                w.process.kill()
+                w.process.join(timeout)
+            w._reader.join(timeout)
+            w.conn.close()
