@@ -108,7 +108,7 @@ class Seat:
         if trial.state == "paused" and trial.pause_reason == "disconnect":
             trial.resume("rejoin")
         elif trial.state == "created" and trial.record.autostart:
-            if trial.scenario.driver is None:
+            if trial.ready:
                 trial.start()
             else:
                 trial.loop.create_task(self._autostart(), name=f"autostart-{trial.id}")

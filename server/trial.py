@@ -366,6 +366,8 @@ class LiveTrial:
         self.recorder.require_writable(f"start trial {self.id}")
         table = self.scenario.driver
         if table is None:
+            if self.pool is not None and not self.pool.ready:
+                await asyncio.to_thread(self.pool.start)  # not on the event loop
             self.start()
             return
         self._attach(await connect(self, table, self._peers()))
@@ -391,9 +393,18 @@ class LiveTrial:
         self.recorder.event(self.id, 0.0, "driver", data)
         log.info("trial %s: %s", self.id, data["message"])
 
+    @property
+    def ready(self) -> bool:
+        """Whether :meth:`start` can start the trial without waiting (for robots to connect,
+        or for the worker pool to start)."""
+        if self.scenario.driver is not None:
+            return self.robots is not None
+        return self.pool is None or self.pool.ready
+
     def start(self) -> None:
         """Start a trial now (created -> running). A trial on real robots starts through
-        :meth:`begin`, which connects first."""
+        :meth:`begin`, which connects first (and :meth:`begin` waits for the worker pool
+        to start without holding the event loop)."""
         self._require("start", "created")
         if self.scenario.driver is not None and self.robots is None:
             raise Conflict(f"trial {self.id} runs on real robots: it starts through begin()")

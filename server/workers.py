@@ -214,6 +214,16 @@ class WorkerPool:
                 self.workers = [Worker(self, i, ctx) for i in range(self.size)]
             return self.workers
 
+    @property
+    def ready(self) -> bool:
+        """Whether the processes are started (a start does not wait for them)."""
+        return bool(self.workers)
+
+    def start(self) -> None:
+        """Start the processes now if they are not (blocking: the first start in a process
+        starts the fork server, which imports the simulation, about a second)."""
+        self._started()
+
     def warm(self) -> None:
         """Start the processes in the background, if they are not (a trial was created)."""
         with self._lock:
