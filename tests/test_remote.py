@@ -1,0 +1,243 @@
+"""A live trial stepped in a worker process (server/remote.py's ProcessRunner): the same
+samples as in this process, to the bit; pause, resume, stop, estop, live parameters, the
+participant's command, a model taking over, the display link's shown rows and the links'
+state, all through the worker."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import time
+from collections.abc import Awaitable, Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from server.overrides import apply_overrides
+from server.protocol import Command
+from server.recorder import Recorder, TrialRecord
+from server.remote import ProcessRunner
+from server.rows import RowLayout
+from server.runner import Runner
+from server.scenario import Scenario
+from server.trial import LiveTrial
+from server.workers import WorkerPool
+from tests.servers import FAST
+from tests.test_trial import Watcher, record
+
+SPEC = "proportional:gain=1.0"
+#: Trial seconds every trial here runs at most (FAST's dt = 10 ms).
+SHORT = {"sim.duration": 1.0}
+
+Body = Callable[[LiveTrial], Awaitable[None]]
+
+
+@pytest.fixture(scope="module")
+def pool() -> Iterator[WorkerPool]:
+    workers = WorkerPool(2)
+    try:
+        yield workers
+    finally:
+        workers.close()
+
+
+async def until(check: Callable[[], bool], what: str, timeout: float = 20.0) -> None:
+    end = time.monotonic() + timeout
+    while not check():
+        assert time.monotonic() < end, f"not within {timeout} s: {what}"
+        await asyncio.sleep(0.01)
+
+
+async def to_the_end(live: LiveTrial) -> None:
+    await asyncio.wait_for(live.finished.wait(), 30)
+
+
+def run(
+    tmp: Path,
+    pool: WorkerPool | None,
+    over: dict[str, Any],
+    operator: str | None = SPEC,
+    changes: dict[str, Any] | None = None,
+    body: Body = to_the_end,
+) -> tuple[LiveTrial, np.ndarray, list[dict[str, Any]], TrialRecord]:
+    """A trial of FAST with ``over``, in a worker of ``pool`` (None: in this process), with
+    ``changes`` made before the start; ``body`` runs once it started. The trial, its stored
+    rows, events and record."""
+    box: list[LiveTrial] = []
+    db = tmp / ("pool.db" if pool is not None else "here.db")
+
+    async def go() -> None:
+        recorder = Recorder(db)
+        s = Scenario.parse(apply_overrides(FAST, over))
+        rec = dataclasses.replace(
+            record(s, operator), columns=tuple(RowLayout.for_scenario(s, live=True).columns())
+        )
+        live = LiveTrial(rec, s, recorder, pool=pool)
+        box.append(live)
+        recorder.create_trial(live.record)
+        try:
+            if changes:
+                live.set_params(live.plan_params(changes))
+            await live.begin()
+            await body(live)
+            if live.runner.alive:
+                await asyncio.to_thread(live.stop)
+            await to_the_end(live)
+        finally:
+            await live.broadcaster.aclose()
+            recorder.close()
+
+    asyncio.run(go())
+    stored = Recorder(db)
+    try:
+        rec = stored.trial("t1")
+        assert rec is not None
+        rows = np.concatenate(list(stored.sample_chunks("t1", rec.layout)))
+        events = stored.events("t1")
+    finally:
+        stored.close()
+    return box[0], rows, events, rec
+
+
+@pytest.mark.parametrize("plant", ["kinematic", "pymunk"])
+def test_a_trial_in_a_worker_gives_the_samples_of_this_process_to_the_bit(
+    tmp_path: Path, pool: WorkerPool, plant: str
+) -> None:
+    # Changes before the start are replayed in the worker: the same start, the same ticks.
+    changes = {"channel.delay": 0.2, "operator.gain": 2.0, "display.delay": 0.1}
+    over = {**SHORT, "sim.plant": plant}
+    here, rows_here, _, rec_here = run(tmp_path, None, over, changes=changes)
+    there, rows_there, _, rec_there = run(tmp_path, pool, over, changes=changes)
+    assert isinstance(here.runner, Runner) and isinstance(there.runner, ProcessRunner)
+    assert rows_there.shape == rows_here.shape == (100, len(rec_here.layout.columns()))
+    assert rows_there.tobytes() == rows_here.tobytes()
+    assert rec_there.state == rec_here.state == "finished" and rec_there.ticks == 100
+    assert rec_here.summary is not None and rec_there.summary is not None
+    a, b = json.loads(rec_here.summary), json.loads(rec_there.summary)
+    assert b.pop("timing")["ticks"] == a.pop("timing")["ticks"] == 100
+    assert a == b and there.runner.worker in (0, 1)
+    assert rec_there.timing is not None and rec_there.timing["ticks"] == 100
+
+
+def test_pause_resume_params_estop_and_stop_go_through_the_worker(
+    tmp_path: Path, pool: WorkerPool
+) -> None:
+    seen: dict[str, Any] = {}
+
+    async def body(live: LiveTrial) -> None:
+        await until(lambda: live.runner.t > 0.1, "ticks in the worker")
+        live.pause()
+        paused_at = live.runner.t
+        await asyncio.sleep(0.1)
+        seen["paused"] = (paused_at, live.runner.t, live.state)
+        live.resume()
+        await until(lambda: live.runner.t > paused_at + 0.05, "ticks after the resume")
+        seen["applied"] = live.set_params(live.plan_params({"channel.delay": 0.3}))
+        seen["delays"] = live.edge_delays()
+        seen["estop"] = live.estop()
+        seen["estopped"] = (live.state, live.pause_reason)
+        await asyncio.to_thread(live.stop)
+        seen["stopped"] = (live.state, live.ticks)
+
+    live, rows, events, rec = run(tmp_path, pool, {"sim.duration": 20.0}, body=body)
+    paused_at, later, state = seen["paused"]
+    assert later == paused_at and state == "paused"
+    assert seen["applied"][0]["field"] == "channel.delay"
+    assert seen["delays"] == [0.3] * 6 and live.edge_delays() == [0.3] * 6
+    assert seen["estopped"] == ("paused", "estop")
+    state, ticks = seen["stopped"]
+    assert state == "finished" and rec.state == "finished" and ticks == len(rows) == rec.ticks
+    kinds = [e["kind"] for e in events]
+    for kind in ("start", "pause", "resume", "param", "estop", "stop", "finish"):
+        assert kind in kinds, kinds
+    param = next(e for e in events if e["kind"] == "param")
+    # The change landed between two ticks in the worker, at the trial time it said.
+    assert 0 < param["t"] <= seen["estop"]
+    assert np.allclose(rows[:, 0], np.arange(len(rows)) * 0.01)
+
+
+def test_the_participants_command_reaches_the_worker_and_its_seq_comes_back(
+    tmp_path: Path, pool: WorkerPool
+) -> None:
+    seen: dict[str, Any] = {}
+
+    async def body(live: LiveTrial) -> None:
+        await until(lambda: live.runner.t > 0.05, "ticks")
+        cmd = Command(type="command", v=1, seq=7, vx=0.125, vy=-0.25)
+        seen["verdict"] = live.command(cmd, time.monotonic()).status
+        await until(lambda: live.runner.latest.seq == 7, "the command applied")
+        latest = live.runner.latest
+        seen["u"] = latest.row[live.sim.layout.u_h].tolist()
+
+    _, rows, _, _ = run(tmp_path, pool, {"sim.duration": 20.0}, operator=None, body=body)
+    assert seen["verdict"] == "ok" and seen["u"] == [0.125, -0.25]
+
+
+def test_a_model_takes_over_in_the_worker_when_the_participant_leaves(
+    tmp_path: Path, pool: WorkerPool
+) -> None:
+    seen: dict[str, Any] = {}
+
+    async def body(live: LiveTrial) -> None:
+        seat = Watcher("participant")
+        live.join(seat)
+        await until(lambda: live.runner.t > 0.05, "ticks")
+        live.leave(seat)
+        seen["control"] = live.control
+        k = live.runner.stepped
+        await until(lambda: live.runner.stepped > k + 20, "ticks of the model")
+        seen["from"] = k
+
+    over = {"sim.duration": 20.0, "display.on_disconnect": "model"}
+    _, rows, events, _ = run(tmp_path, pool, over, operator=None, body=body)
+    assert seen["control"] == "model"
+    assert "model_takeover" in [e["kind"] for e in events]
+    u = rows[seen["from"] + 10 :, 3:5]  # u_h: zero before, the model's after
+    assert np.all(np.hypot(u[:, 0], u[:, 1]) > 0)
+    assert not rows[: seen["from"] - 1, 3:5].any()
+
+
+def test_the_shown_rows_and_the_links_come_from_the_worker(
+    tmp_path: Path, pool: WorkerPool
+) -> None:
+    seen: dict[str, Any] = {}
+
+    async def body(live: LiveTrial) -> None:
+        await until(lambda: live.runner.t > 0.5, "ticks past the display delay")
+        latest = live.runner.latest
+        seen["k"], seen["shown"] = latest.k, latest.shown
+        seen["row"] = live._shown_row(latest.shown) if latest.shown is not None else None
+        await until(lambda: live.runner.link_state()[1] > 0, "the links' state")
+        snap, t = live.runner.link_state()
+        seen["links"] = (snap.active, t, live._links())
+
+    over = {"sim.duration": 20.0, "display.delay": 0.2, "channel.loss": 0.2}
+    _, rows, _, _ = run(tmp_path, pool, over, body=body)
+    k, shown = seen["k"], seen["shown"]
+    assert shown == k - 20
+    assert seen["row"] is not None and seen["row"].tobytes() == rows[shown].tobytes()
+    active, t, block = seen["links"]
+    assert active and t > 0 and block is not None and block["active"] is True
+
+
+def test_a_trial_stopped_before_it_starts_never_reaches_a_worker(
+    tmp_path: Path, pool: WorkerPool
+) -> None:
+    async def go() -> None:
+        recorder = Recorder(tmp_path / "hrn.db")
+        s = Scenario.parse(FAST)
+        live = LiveTrial(record(s, SPEC), s, recorder, pool=pool)
+        recorder.create_trial(live.record)
+        try:
+            assert isinstance(live.runner, ProcessRunner) and live.runner.worker is None
+            live.stop()
+            assert live.state == "finished" and not live.runner.started
+            assert live.runner.timing().ticks == 0
+        finally:
+            await live.broadcaster.aclose()
+            recorder.close()
+
+    asyncio.run(go())
