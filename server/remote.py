@@ -19,8 +19,8 @@ would have started from. From the start on:
 - the rows arrive every ``BATCH_SECONDS`` as raw bytes and go to the recorder at once; the
   links' state arrives at ``LINKS_RATE``; the end arrives once, after the last rows.
 
-A worker that dies ends the trial as ``interrupted`` (:meth:`ProcessRunner.lost`) with the
-ticks last seen in the slot; the rows up to the last batch received are stored.
+A worker that dies ends the trial as ``interrupted`` (:meth:`ProcessRunner.lost`) at its
+last batch received: the rows stored are all the trial has, and its ticks say so.
 """
 
 from __future__ import annotations
@@ -119,6 +119,7 @@ class ProcessRunner:
         self._timing: Timing | None = None
         self._final: Tick | None = None
         self._shown: tuple[int, FloatArray] | None = None
+        self._batched = sim.k  # ticks whose rows arrived
         self._ended = False
         self._ending = False
         self._end_lock = threading.Lock()
@@ -319,6 +320,7 @@ class ProcessRunner:
     # -- from the worker (its reader thread) ---------------------------------------------------
 
     def batch(self, k0: int, rows: FloatArray) -> None:
+        self._batched = k0 + len(rows)
         self._on_batch(k0, rows)
 
     def links(self, snap: LinkSnapshot, t: float) -> None:
@@ -333,10 +335,9 @@ class ProcessRunner:
         threading.Thread(target=self._finish, args=(end,), name="hrn-trial-end").start()
 
     def lost(self, why: str) -> None:
-        """The worker died: the trial ends ``interrupted`` with ``why``."""
-        tick = self._tick()
-        stepped = self._local.stepped if tick is None else tick.stepped
-        self.ended(lost(stepped, self.dt, why, None))
+        """The worker died: the trial ends ``interrupted`` with ``why``, as far as its last
+        batch of rows (what is stored; the ticks after it died with the worker)."""
+        self.ended(lost(self._batched, self.dt, why, None))
 
     def _finish(self, end: TrialEnd) -> None:
         slot = self._slot

@@ -231,7 +231,8 @@ class Worker:
         except Exception as exc:
             log.exception("worker %d: %s of trial %d failed", self.index, kind, handle)
             if kind == "create":
-                failed = TrialEnd("error", 0, 0.0, None, None, repr(exc), None)
+                why = f"worker {self.index} could not build the trial: {exc}"
+                failed = TrialEnd("error", 0, 0.0, None, None, why, None)
                 self.out.message(("end", handle, failed))
             elif rid:
                 self.out.message(("failed", rid, f"{kind} failed in worker {self.index}: {exc!r}"))

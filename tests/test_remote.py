@@ -172,7 +172,7 @@ def test_the_participants_command_reaches_the_worker_and_its_seq_comes_back(
         latest = live.runner.latest
         seen["u"] = latest.row[live.sim.layout.u_h].tolist()
 
-    _, rows, _, _ = run(tmp_path, pool, {"sim.duration": 20.0}, operator=None, body=body)
+    run(tmp_path, pool, {"sim.duration": 20.0}, operator=None, body=body)
     assert seen["verdict"] == "ok" and seen["u"] == [0.125, -0.25]
 
 

@@ -18,6 +18,7 @@ from server.errors import Conflict, NotFound, Unavailable
 from server.params import link_values
 from server.protocol import State
 from server.recorder import COMMANDS_OFFSET_MAX, COMMANDS_PAGE_MAX, TrialRecord
+from server.remote import ProcessRunner
 from server.scenario import Driver as DriverTable
 from server.scenario import Problem, Scenario, ScenarioError, apply_overrides
 from server.summary import summary_of
@@ -95,7 +96,7 @@ def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -
             participant_connected=live.participant is not None,
             driver=live.robots_view(),
             clients=len(live.broadcaster.clients),
-            timing={**live.runner.timing().as_dict(), "worker": live.runner.worker},
+            timing={**live.runner.timing().as_dict(), **_placed(live)},
             metrics=live.metrics_now,
             params={
                 **link_values(live.current),
@@ -126,6 +127,14 @@ def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -
             params=None,
         )
     return view
+
+
+def _placed(live: LiveTrial) -> dict[str, int | None]:
+    """Where a live trial steps: its worker's index and pid (None: in the API process)."""
+    runner = live.runner
+    if isinstance(runner, ProcessRunner):
+        return {"worker": runner.worker, "worker_pid": runner.worker_pid}
+    return {"worker": None, "worker_pid": None}
 
 
 def _stored_driver(rec: TrialRecord) -> dict[str, Any] | None:
@@ -331,6 +340,19 @@ async def estop_all(server: ServerDep) -> dict[str, Any]:
             stopped.append(live.id)
     await asyncio.to_thread(server.recorder.flush)
     return {"stopped": stopped}
+
+
+@router.get("/workers", summary="The worker processes")
+def list_workers(server: ServerDep) -> dict[str, Any]:
+    """The worker processes that step the simulated trials (``hrn serve --workers N``):
+    each one's index, pid (null until the pool starts, at the first trial created),
+    whether it is alive and the ids of the trials it steps; ``size`` 0 when every trial
+    steps in the API process (``--workers 0``); ``restarts``: workers replaced after they
+    died."""
+    pool = server.trials.pool
+    if pool is None:
+        return {"size": 0, "restarts": 0, "workers": []}
+    return {"size": pool.size, "restarts": pool.restarts, "workers": pool.describe()}
 
 
 @router.get("/trials/{trial}/events", summary="A trial's events")
