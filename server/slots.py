@@ -42,10 +42,10 @@ from server.runner import Latest
 from server.steering import CONTROLS, Control
 
 FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 # The int64 header: its fields' indices.
 _TICK_SEQ, _STEPPED, _K, _SEQ, _SHOWN, _SHOWN_AT, _OVERRUNS, _RESYNCS = range(8)
+_TICK_END = 8
 _CMD_SEQ, _CMD_CMDSEQ, _CMD_CONTROL = 8, 9, 10
 _INTS = 16
 #: The header's value for "none" (no shown tick: the newest is shown; no shown row).
@@ -71,7 +71,12 @@ class Slot:
         self.name = shm.name
         self._shm: SharedMemory | None = shm
         self._owner = owner
-        self._ints: IntArray = np.ndarray((_INTS,), np.int64, shm.buf, 0)
+        # Single fields through memoryviews (a Python int or float per access, far cheaper
+        # than numpy scalars); the rows through numpy views.
+        buf = shm.buf
+        assert buf is not None  # an open block
+        self._ints = buf[: _INTS * 8].cast("q")
+        self._cmd = buf[_INTS * 8 : _INTS * 8 + 24].cast("d")
         floats = 3 + 2 * width
         self._floats: FloatArray = np.ndarray((floats,), np.float64, shm.buf, _INTS * 8)
         self._row = self._floats[3 : 3 + width]
@@ -91,11 +96,12 @@ class Slot:
         if width < 1:
             raise ValueError(f"a slot needs rows of width >= 1 float, got {width}")
         slot = cls(SharedMemory(create=True, size=cls.size(width)), width, owner=True)
-        slot._ints[:] = 0
+        for i in range(_INTS):
+            slot._ints[i] = 0
         slot._ints[_SHOWN] = slot._ints[_SHOWN_AT] = _NONE
         slot._ints[_CMD_CMDSEQ] = -1
         slot._floats[:] = 0.0
-        slot._floats[2] = -math.inf
+        slot._cmd[2] = -math.inf
         return slot
 
     @classmethod
@@ -118,7 +124,9 @@ class Slot:
             self._closed = True
             shm, self._shm = self._shm, None
             # Drop every view first: a mapping with exported buffers cannot close.
-            del self._ints, self._floats, self._row, self._shown_row
+            self._ints.release()
+            self._cmd.release()
+            del self._ints, self._cmd, self._floats, self._row, self._shown_row
         if shm is not None:
             shm.close()
             if self._owner:
@@ -141,7 +149,7 @@ class Slot:
         """After a tick (the worker's runner thread): ticks stepped, the newest tick, the row
         of the tick shown (None: not held, or no display link)."""
         ints = self._ints
-        c = int(ints[_TICK_SEQ])
+        c = ints[_TICK_SEQ]
         ints[_TICK_SEQ] = c + 1
         ints[_STEPPED] = stepped
         ints[_K] = latest.k
@@ -164,24 +172,20 @@ class Slot:
                 return None
             ints = self._ints
             for _ in range(READ_TRIES):
-                c = int(ints[_TICK_SEQ])
+                c = ints[_TICK_SEQ]
                 if c & 1:
                     continue
-                head = ints[: _OVERRUNS + 2].copy()
+                stepped, k, seq, shown, shown_at, overruns, resyncs = ints[_STEPPED:_TICK_END]
                 row = self._row.copy()
-                shown_at = int(head[_SHOWN_AT])
                 shown_row = self._shown_row.copy() if shown_at != _NONE else None
-                if int(ints[_TICK_SEQ]) == c:
-                    shown = int(head[_SHOWN])
+                if ints[_TICK_SEQ] == c:
                     return Tick(
-                        stepped=int(head[_STEPPED]),
-                        latest=Latest(
-                            int(head[_K]), row, int(head[_SEQ]), None if shown == _NONE else shown
-                        ),
+                        stepped=stepped,
+                        latest=Latest(k, row, seq, None if shown == _NONE else shown),
                         shown_at=None if shown_at == _NONE else shown_at,
                         shown_row=shown_row,
-                        overruns=int(head[_OVERRUNS]),
-                        resyncs=int(head[_RESYNCS]),
+                        overruns=overruns,
+                        resyncs=resyncs,
                     )
         raise RuntimeError(f"slot {self.name}: the tick part stayed busy for {READ_TRIES} reads")
 
@@ -193,8 +197,8 @@ class Slot:
         with self._lock:
             if self._closed:
                 return
-            ints, floats = self._ints, self._floats
-            c = int(ints[_CMD_SEQ])
+            ints, floats = self._ints, self._cmd
+            c = ints[_CMD_SEQ]
             ints[_CMD_SEQ] = c + 1
             floats[0], floats[1], floats[2] = cmd[0], cmd[1], cmd[3]
             ints[_CMD_CMDSEQ] = cmd[2]
@@ -204,14 +208,14 @@ class Slot:
     def command(self) -> tuple[tuple[float, float, int, float], Control]:
         """A consistent copy of the command part: the raw command and the control (the
         worker's runner thread, before each tick)."""
-        ints, floats = self._ints, self._floats
+        ints, floats = self._ints, self._cmd
         for _ in range(READ_TRIES):
-            c = int(ints[_CMD_SEQ])
+            c = ints[_CMD_SEQ]
             if c & 1:
                 continue
-            uh_x, uh_y, received = float(floats[0]), float(floats[1]), float(floats[2])
-            seq, control = int(ints[_CMD_CMDSEQ]), int(ints[_CMD_CONTROL])
-            if int(ints[_CMD_SEQ]) == c:
+            uh_x, uh_y, received = floats[0], floats[1], floats[2]
+            seq, control = ints[_CMD_CMDSEQ], ints[_CMD_CONTROL]
+            if ints[_CMD_SEQ] == c:
                 return (uh_x, uh_y, seq, received), CONTROLS[control]
         raise RuntimeError(f"slot {self.name}: the command stayed busy for {READ_TRIES} reads")
 
