@@ -7,6 +7,10 @@ frame per role with orjson and drops it into every client's slot. A client's own
 what its slot holds when the previous send has gone out: a slow client simply skips frames
 (the slot is overwritten), it never builds a queue and never delays the others. Control
 messages are never dropped and go before a pending frame.
+
+Each trial's :class:`server.framestats.FrameStats` counts what the fan-out delivered: the
+latency from a frame's encoding to the end of its send, and the frames of each role
+(:meth:`Broadcaster.stats`).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 
+from server.framestats import FrameStats
 from server.linkwatch import LINKS_RATE
 from server.protocol import VERSION, Role
 from server.rows import RowLayout
@@ -62,20 +67,28 @@ class Client:
         self._handoff = handoff
         self._close = close
         self._frame: str | None = None
+        # time.monotonic() at the encoding of the frame in the slot.
+        self._frame_at = 0.0
         self._control: deque[str | tuple[int, str]] = deque()
         self._ready = asyncio.Event()
+        self.frames_offered = 0
         self.frames_sent = 0
         self.frames_dropped = 0
+        #: Where the latency of each frame sent goes (the trial's; set by Broadcaster.add).
+        self.frame_stats: FrameStats | None = None
 
     @property
     def sees_all(self) -> bool:
         return self.role != "participant"
 
-    def offer_frame(self, text: str) -> None:
-        """The newest frame; replaces one not sent yet."""
+    def offer_frame(self, text: str, at: float | None = None) -> None:
+        """The newest frame, encoded at ``at`` (``time.monotonic()``; None: now); replaces
+        one not sent yet."""
         if self._frame is not None:
             self.frames_dropped += 1
+        self.frames_offered += 1
         self._frame = text
+        self._frame_at = time.monotonic() if at is None else at
         self._ready.set()
 
     def send(self, text: str) -> None:
@@ -102,8 +115,11 @@ class Client:
                 await self._send_now(item)
             frame, self._frame = self._frame, None
             if frame is not None:
+                at = self._frame_at  # before the await: a newer frame may take the slot
                 await self._send_now(frame)
                 self.frames_sent += 1
+                if self.frame_stats is not None:
+                    self.frame_stats.sent(time.monotonic() - at)
 
     async def _send_now(self, text: str) -> None:
         if self._handoff is not None:
@@ -286,6 +302,7 @@ class Broadcaster:
         self.shown_trail = Trail()
         self._last_k: int | None = None
         self._task: asyncio.Task[None] | None = None
+        self.frame_stats = FrameStats()
 
     def start(self) -> None:
         if self._task is None:
@@ -311,10 +328,19 @@ class Broadcaster:
         """Register a client and give it the newest frame at once (a rejoin sees where
         the trial is without waiting for the next tick)."""
         self.clients.add(client)
-        client.offer_frame(self._encoded(client.sees_all, self._latest()))
+        client.frame_stats = self.frame_stats
+        at = time.monotonic()
+        client.offer_frame(self._encoded(client.sees_all, self._latest()), at)
 
     def discard(self, client: Client) -> None:
-        self.clients.discard(client)
+        if client in self.clients:
+            self.clients.discard(client)
+            self.frame_stats.left(client)
+
+    def stats(self) -> dict[str, Any]:
+        """The trial's frame latency and frame counts so far (``FrameStats.result``; any
+        thread)."""
+        return self.frame_stats.result(self.clients)
 
     def send_all(self, build: Callable[[bool], dict[str, Any]]) -> None:
         """A control message to every client; ``build(sees_all)`` makes each role's."""
@@ -356,6 +382,7 @@ class Broadcaster:
         if not self.clients:
             return
         texts: dict[bool, str] = {}
+        at = time.monotonic()  # the frames' encoding: their latency counts from here
         # The participant first: its pump wakes first, so the one client whose latency is a
         # closed loop (command -> frame) does not wait behind every observer's send.
         for c in sorted(self.clients, key=lambda c: c.sees_all):
@@ -364,7 +391,7 @@ class Broadcaster:
             if text is None:
                 # One encoding per role per frame, whatever the number of clients.
                 text = texts[sees] = self._encoded(sees, latest, links if sees else None)
-            c.offer_frame(text)
+            c.offer_frame(text, at)
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()

@@ -38,6 +38,7 @@ from typing import Literal, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from server.histogram import quantile
 from server.shown import ShownRing
 from server.simulation import Simulation
 
@@ -394,12 +395,4 @@ def raise_priority() -> str:
 
 def _percentile(hist: list[int], total: int, p: float) -> float:
     """The p-quantile of the lateness histogram (s), at the upper edge of its bin."""
-    if total == 0:
-        return 0.0
-    target = p * total
-    seen = 0
-    for b, count in enumerate(hist):
-        seen += count
-        if seen >= target and count:
-            return (b + 1) * LATENESS_BIN
-    return LATENESS_BINS * LATENESS_BIN
+    return quantile(hist, total, p, LATENESS_BIN)

@@ -42,7 +42,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, Any, Literal
 
-from server import links, protocol
+from server import degraded, links, protocol
 from server.broadcast import Broadcaster, Client, Frames
 from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
@@ -207,6 +207,14 @@ class LiveTrial:
         self.metrics.update(rows)
         self.metrics_now = self.metrics.result()
 
+    def timing(self) -> dict[str, Any]:
+        """How the trial kept time so far: the runner's ``Timing.as_dict``, the fan-out's
+        frame numbers (``Broadcaster.stats``) and ``degraded``, the reasons the trial is
+        degraded (``server.degraded``; empty: it is not). Any thread."""
+        out: dict[str, Any] = {**self.runner.timing().as_dict(), **self.broadcaster.stats()}
+        out["degraded"] = degraded.reasons(out)
+        return out
+
     def handoff(self) -> None:
         """Event loop, before each websocket send: let a due tick have the GIL first."""
         self.runner.handoff()
@@ -229,7 +237,7 @@ class LiveTrial:
             why = self._interrupt_reason
         # As hrn run --operator writes it: the scenario with the model that drove the trial.
         scenario, tid, layout = self._with_model(self.scenario), self.id, self.sim.layout
-        timing = self.runner.timing().as_dict() if self.runner.started else None
+        timing = self.timing() if self.runner.started else None
         self.ended = now
         if why is None:
             finished = threading.Event()

@@ -78,6 +78,7 @@ def test_a_new_trial_is_201_with_its_links_and_its_live_view(app: App) -> None:
         "driver": None,
         "clients": 0,
         "timing": view["timing"],
+        "degraded": None,  # judged once the trial has ended
         "metrics": view["metrics"],
         "params": {
             "channel.delay": 0.1,

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Body, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from server import export
+from server import degraded, export
 from server.api.auth import Experimenter
 from server.api.deps import Server, ServerDep
 from server.drivers.session import DriverUnavailable, describe
@@ -84,6 +84,7 @@ def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -
         "websocket": f"/ws/trials/{rec.id}",
     }
     if live is not None:
+        timing = live.timing()
         view.update(
             state=live.state,
             started=live.started,
@@ -95,7 +96,9 @@ def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -
             participant_connected=live.participant is not None,
             driver=live.robots_view(),
             clients=len(live.broadcaster.clients),
-            timing=live.runner.timing().as_dict(),
+            timing=timing,
+            # Judged once the trial has ended; its timing says how it goes so far.
+            degraded=timing["degraded"] if live.state in ("finished", "interrupted") else None,
             metrics=live.metrics_now,
             params={
                 **link_values(live.current),
@@ -122,6 +125,9 @@ def _view(server: Server, rec: TrialRecord, live: LiveTrial | None, base: str) -
             driver=_stored_driver(rec),
             clients=0,
             timing=rec.timing,
+            degraded=(
+                degraded.of_record(rec.timing) if rec.state in ("finished", "interrupted") else None
+            ),
             metrics=metrics,
             params=None,
         )

@@ -1,0 +1,64 @@
+"""Counts in fixed-width bins and their quantiles: how the runner's tick lateness and the
+broadcaster's frame latency are kept, at one list increment per value (no allocation), with
+the quantiles taken only when asked.
+
+A value x (s, >= 0) goes in bin ``min(int(x / width), bins - 1)``: the last bin is
+open-ended. A quantile is the upper edge of the bin that holds it, so it is never below the
+true value and at most one ``width`` above it (the last bin's edge for anything beyond).
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_left, bisect_right
+from itertools import accumulate
+
+
+def quantile(counts: list[int], total: int, p: float, width: float) -> float:
+    """The p-quantile (0 <= p <= 1) of ``total`` values counted in ``counts``, bins of
+    ``width``: the upper edge of the first bin where the running count reaches p * total
+    (p = 0: the first bin that holds a value); 0.0 when there is none."""
+    if total == 0:
+        return 0.0
+    target = p * total
+    running = list(accumulate(counts))
+    # The first bin whose running count reaches the target holds a value of its own (the
+    # one before it is short of the target); p = 0 asks for the first bin that holds one.
+    b = bisect_right(running, 0) if target <= 0 else bisect_left(running, target)
+    return (b + 1) * width if b < len(counts) else len(counts) * width
+
+
+class Histogram:
+    """Values (s) counted in ``bins`` bins of ``width`` s, the last open-ended; and the
+    largest value seen.
+
+    Parameters
+    ----------
+    width : float
+        Bin width (s), > 0.
+    bins : int
+        Number of bins, >= 1.
+    """
+
+    __slots__ = ("counts", "largest", "total", "width")
+
+    def __init__(self, width: float, bins: int) -> None:
+        if not (width > 0 and bins >= 1):
+            raise ValueError(f"a histogram needs width > 0 and bins >= 1, got {width}, {bins}")
+        self.width = width
+        self.counts = [0] * bins
+        self.total = 0
+        self.largest = 0.0
+
+    def add(self, x: float) -> None:
+        """Count one value x (s)."""
+        counts = self.counts
+        counts[min(int(x / self.width), len(counts) - 1)] += 1
+        self.total += 1
+        if x > self.largest:
+            self.largest = x
+
+    def quantile(self, p: float) -> float | None:
+        """The p-quantile (:func:`quantile`), None when nothing was counted."""
+        if self.total == 0:
+            return None
+        return quantile(list(self.counts), self.total, p, self.width)
