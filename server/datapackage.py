@@ -71,6 +71,19 @@ FIELDS: Mapping[str, tuple[str, str | None, str]] = {
         "sum over ticks of e^T u_h / sum of |e|^2, e = q_r - z",
     ),
     "min_supply": ("number", "m^2/s", "the minimum over t of the running integral of e^T u_h"),
+    "degraded": (
+        "integer",
+        None,
+        "1: the trial's timing fell short of a threshold of the server's degraded rule "
+        "(the reasons: summary.json timing.degraded), 0: it did not; empty: unknown",
+    ),
+    "lateness_p99": ("number", "s", "99th percentile of the real-time loop's tick lateness"),
+    "overruns": ("integer", None, "ticks that started more than a period late"),
+    "stale_share": (
+        "number",
+        None,
+        "share of the ticks a human drove whose command the dead-man timeout zeroed",
+    ),
     "tlx_raw": ("number", None, "raw NASA-TLX: the mean of the six subscales, 0 to 100"),
     "tlx_weighted": ("number", None, "weighted NASA-TLX: sum of weight x rating / 15, 0 to 100"),
     "id": ("string", None, "the session's id"),

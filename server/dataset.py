@@ -15,7 +15,8 @@ lists and tables flattened (``path_length`` -> ``path_length_1`` .. ``path_lengt
 ``contacts.total_events`` -> ``contacts_total_events``); the operator analysis' numbers
 (``server.identify.STUDY_COLUMNS``, empty where it cannot back them); the NASA-TLX scores of
 the trial (:data:`TLX_COLUMNS` when the study has the TLX, plus ``tlx_weighted`` when it
-weights); the study's own items of ``after = "trial"`` questionnaires, by their names.
+weights); the study's own items of ``after = "trial"`` questionnaires, by their names; then
+:data:`TIMING_COLUMNS`, how the trial kept time (its stored ``timing``, ``server.degraded``).
 Missing values are empty cells, booleans ``true``/``false``, floats written so that they
 read back exactly (``repr``).
 """
@@ -34,7 +35,7 @@ from typing import IO, Any
 import numpy as np
 import tomli_w
 
-from server import datapackage, export, identify, summary, tables
+from server import datapackage, degraded, export, identify, summary, tables
 from server.errors import Invalid
 from server.export import cell
 from server.questionnaires import TLX_ITEMS, TLX_PAIRS, answer_columns, tlx_scores, tlx_weights
@@ -60,6 +61,12 @@ ID_COLUMNS = (
     "repeat_of",
     "scripted",
 )
+#: The last columns of ``trials.csv``: how the trial kept time, from its stored timing.
+#: ``degraded`` is 1 when ``server.degraded`` gives a reason (the reasons are in the trial's
+#: summary.json ``timing.degraded``), 0 when none; empty, as the others, when the trial has
+#: no timing (not ended, never started); ``stale_share`` is empty for a trial recorded
+#: before it was measured.
+TIMING_COLUMNS = ("degraded", "lateness_p99", "overruns", "stale_share")
 #: The NASA-TLX columns of ``trials.csv`` (raw scores), when the study has the TLX.
 TLX_COLUMNS = (*(f"tlx_{item}" for item in TLX_ITEMS), "tlx_raw")
 #: The column added when a questionnaire of the study is weighted.
@@ -285,9 +292,29 @@ def trials_table(
             row.update(_tlx(scores, weights))
         for name in items.names:
             row[name] = given.get(name)
+        row.update(timing_row(json.loads(r["timing"]) if r["timing"] else None))
         rows.append(row)
-    columns = (*ID_COLUMNS, *_union(metric_orders), *identify.STUDY_COLUMNS, *items.columns)
+    columns = (
+        *ID_COLUMNS,
+        *_union(metric_orders),
+        *identify.STUDY_COLUMNS,
+        *items.columns,
+        *TIMING_COLUMNS,
+    )
     return Table(tuple(columns), tuple(rows))
+
+
+def timing_row(timing: Mapping[str, Any] | None) -> dict[str, Cell]:
+    """The :data:`TIMING_COLUMNS` of a trial of this stored ``timing`` (None: unknown)."""
+    if timing is None:
+        return dict.fromkeys(TIMING_COLUMNS)
+    reasons = degraded.of_record(timing)
+    return {
+        "degraded": None if reasons is None else int(bool(reasons)),
+        "lateness_p99": timing.get("lateness_p99"),
+        "overruns": timing.get("overruns"),
+        "stale_share": timing.get("stale_share"),
+    }
 
 
 def operator_row(

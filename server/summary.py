@@ -3,9 +3,12 @@
 The live server measures a trial's summary from the samples in the database, in the same
 chunks as ``hrn run`` (``headless.CHUNK``), so that every float sums in the same order and
 the two files are equal for the same scenario and inputs, but for one key: the server's has
-``timing``, how its real-time loop kept the deadlines (``runner.Timing.as_dict``: ticks,
-overruns, resyncs, lateness p50/p99/max in s, the thread's priority; null while the trial
-has not ended), which ``hrn run`` does not write: it does not run in real time.
+``timing``, how the trial kept time (``LiveTrial.timing``: the real-time loop's
+``runner.Timing.as_dict``, ticks, overruns, resyncs, lateness p50/p99/max in s, the thread's
+priority, the stale share; the fan-out's frame latency and frame counts,
+``Broadcaster.stats``; ``degraded``, the reasons of ``server.degraded``; null while the
+trial has not ended; docs/server.md), which ``hrn run`` does not write: it does not run in
+real time.
 """
 
 from __future__ import annotations

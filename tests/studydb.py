@@ -140,10 +140,11 @@ class StudyDb:
         repeat_of: str | None = None,
         duration: float = 0.5,
         participant: str = "p",
+        timing: dict[str, Any] | None = None,
     ) -> Made:
         """A real trial: FAST simulated headless for ``duration`` s by a proportional
         operator of ``gain``, stored as the server stores it (``state`` finished: with its
-        summary; interrupted: samples only; created: nothing)."""
+        summary; interrupted: samples only; created: nothing), with ``timing`` if given."""
         sc = with_operator(Scenario.parse(FAST), f"proportional:gain={gain}")
         result = headless.run(sc, duration=duration)
         tid = uuid.uuid4().hex[:12]
@@ -169,6 +170,8 @@ class StudyDb:
             self.recorder.samples(tid, 0, result.rows)
         if state == "finished":
             self.recorder.update_trial(tid, summary=export.summary_json(result.summary))
+        if timing is not None:
+            self.recorder.update_trial(tid, timing=timing)
         self.recorder.flush()
         with self.connect() as c:
             c.execute(

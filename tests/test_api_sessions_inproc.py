@@ -362,7 +362,7 @@ def test_trials_csv_has_the_items_of_the_study_file_before_any_session(app: App)
     }
     assert app.http.post("/api/studies", json=rated).status_code == 201
     header = app.http.get("/api/studies/rated/trials.csv").text.splitlines()[0].split(",")
-    assert header[-1] == "trust", header
+    assert header[-5:] == ["trust", "degraded", "lateness_p99", "overruns", "stale_share"], header
 
 
 def test_the_404_lists_every_study_by_name_or_says_none(

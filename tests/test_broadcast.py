@@ -13,6 +13,7 @@ import pytest
 
 from server import broadcast, protocol
 from server.broadcast import TRAIL_POINTS, TRAIL_SPACING, Broadcaster, Client, Frames, Trail
+from server.framestats import FRAME_LATENCY_BIN, FrameStats
 from server.linkwatch import LINKS_RATE
 from server.rows import RowLayout
 from server.runner import Latest
@@ -627,3 +628,135 @@ def test_below_links_rate_frames_every_frame_looks_at_the_links() -> None:
     for _ in range(4):
         b.publish()
     assert len(looked) == 4
+
+
+# -- what the fan-out delivered (FrameStats) --------------------------------------------------
+
+
+class Ticking:
+    """A stand-in for the ``time`` module: ``monotonic`` advances by ``step`` each call."""
+
+    def __init__(self, step: float) -> None:
+        self.now = 100.0
+        self.step = step
+
+    def monotonic(self) -> float:
+        self.now += self.step
+        return self.now
+
+    def time(self) -> float:
+        return 1.7e9
+
+
+def test_a_frames_latency_runs_from_its_encoding_to_the_end_of_its_send(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    clock = Ticking(0.0)
+    monkeypatch.setattr(broadcast, "time", clock)
+
+    async def run() -> Client:
+        sent: list[str] = []
+
+        async def send(text: str) -> None:
+            clock.now += 0.004  # the send takes 4 ms
+            sent.append(text)
+
+        client = Client("observer", send, Socket().close)
+        client.frame_stats = stats = FrameStats()
+        client.offer_frame("f1", at=clock.now - 0.001)  # encoded 1 ms before it is offered
+        pump = asyncio.create_task(client.pump())
+        while "f1" not in sent:
+            await asyncio.sleep(0)
+        client.offer_frame("f2")  # no stamp: encoded now
+        while "f2" not in sent:
+            await asyncio.sleep(0)
+        client.close(1000, "done")
+        await asyncio.wait_for(pump, 5)
+        assert stats.latency.total == 2 and stats.latency.largest == pytest.approx(0.005)
+        bins = [i for i, n in enumerate(stats.latency.counts) for _ in range(n)]
+        assert bins == sorted(int(x / FRAME_LATENCY_BIN) for x in (0.005, 0.004)), bins
+        return client
+
+    client = asyncio.run(run())
+    assert (client.frames_offered, client.frames_sent, client.frames_dropped) == (2, 2, 0)
+
+
+def test_a_client_without_stats_sends_all_the_same() -> None:
+    async def run() -> Client:
+        sock = Socket()
+        client = Client("observer", sock.send, sock.close)
+        client.offer_frame("f1")
+        client.close(1000, "done")
+        client._ready.set()
+        pump = asyncio.create_task(client.pump())
+        await asyncio.wait_for(pump, 5)
+        return client
+
+    client = asyncio.run(run())
+    assert client.frame_stats is None and client.frames_offered == 1
+
+
+def test_the_broadcasters_stats_count_each_role_and_the_clients_that_left(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    clock = Ticking(0.0)
+    monkeypatch.setattr(broadcast, "time", clock)
+
+    async def run() -> None:
+        s = scenario()
+        b, _, now = fan_out(s)
+        log: list[tuple[str, str]] = []
+        slow = Client("observer", Socket().send, Socket().close)  # never pumped: drops
+        participant = Slot("participant", log)
+        for c in (slow, participant):
+            b.add(c)
+        assert slow.frame_stats is b.frame_stats is participant.frame_stats
+        for k in range(1, 4):
+            now[0] = tick(s, k, k)
+            b.publish()
+        got = b.stats()
+        assert got["frames_by_role"]["observer"] == {"offered": 4, "sent": 0, "dropped": 3}
+        assert got["observer_frame_share"] == 0.0
+        assert got["frame_latency_p50"] is None  # nothing went out
+        b.discard(slow)
+        b.discard(slow)  # twice: counted once
+        assert slow not in b.clients
+        after = b.stats()
+        assert after["frames_by_role"]["observer"] == {"offered": 4, "sent": 0, "dropped": 3}
+        assert after["observer_frame_share"] == 0.0  # the worst, though it left
+        # The participant's Slot records its offers (no counters): none counted.
+        assert after["frames_by_role"]["participant"]["offered"] == 0
+
+    asyncio.run(run())
+
+
+class Stamped(Client):
+    """A client that records each frame's encoding stamp (no socket, no pump)."""
+
+    def __init__(self, role: Any, log: list[tuple[str, float | None]]) -> None:
+        super().__init__(role, Socket().send, Socket().close)
+        self.log = log
+
+    def offer_frame(self, text: str, at: float | None = None) -> None:
+        self.log.append((self.role, at))
+
+
+def test_each_publish_stamps_its_frames_once_before_encoding(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    clock = Ticking(1.0)  # every reading of the clock is a second later
+    monkeypatch.setattr(broadcast, "time", clock)
+
+    async def run() -> None:
+        s = scenario()
+        b, _, now = fan_out(s)
+        log: list[tuple[str, float | None]] = []
+        b.add(Stamped("observer", log))
+        b.add(Stamped("participant", log))
+        assert log == [("observer", 101.0), ("participant", 102.0)]  # each join its own
+        log.clear()
+        now[0] = tick(s, 1, 1)
+        b.publish()
+        assert log == [("participant", 103.0), ("observer", 103.0)]
+
+    asyncio.run(run())

@@ -99,7 +99,8 @@ def test_trials_csv_has_a_row_per_trial_with_its_measures_and_answers(db: StudyD
     assert header.index("path_length_1") == header.index("input_reversals") + 1
     assert f"path_length_{n}" in header and f"path_length_{n + 1}" not in header
     assert header.index("contacts_total_events") < header.index("s0")
-    assert header[-8:] == [*(f"tlx_{i}" for i in TLX_ITEMS), "tlx_raw", "sure"]
+    assert header[-12:-4] == [*(f"tlx_{i}" for i in TLX_ITEMS), "tlx_raw", "sure"]
+    assert header[-4:] == ["degraded", "lateness_p99", "overruns", "stale_share"]  # appended
     rows = rows_of(text)
     # Ordered by session number, then step: practice first, then the order of the session.
     assert [(r["session"], r["condition"], r["position"], r["practice"]) for r in rows] == [
@@ -348,7 +349,12 @@ def test_dataset_zip_holds_the_tables_every_trials_files_and_the_study(db: Study
     with db.connect() as c:
         dataset.write_zip(empty, c, {**DOC, "name": "later"}, toml="# as written\n")
     z = zipfile.ZipFile(io.BytesIO(empty.getvalue()))
-    assert z.read("trials.csv").decode().splitlines()[0].endswith(",tlx_raw,sure")
+    assert (
+        z.read("trials.csv")
+        .decode()
+        .splitlines()[0]
+        .endswith(",tlx_raw,sure," + ",".join(dataset.TIMING_COLUMNS))
+    )
     assert z.read("study.toml") == b"# as written\n"
 
 
@@ -361,7 +367,8 @@ def test_a_study_without_the_tlx_has_no_tlx_columns(db: StudyDb) -> None:
     with db.connect() as c:
         table = dataset.trials_table(c, "demo")
     assert not any(col.startswith("tlx_") for col in table.columns)
-    assert table.columns[-1] == "sure" and table.rows[0]["sure"] == 2
+    assert table.columns[-5:] == ("sure", *dataset.TIMING_COLUMNS)
+    assert table.rows[0]["sure"] == 2
 
 
 def test_each_kind_of_column_has_its_descriptor() -> None:
@@ -392,6 +399,49 @@ def test_each_kind_of_column_has_its_descriptor() -> None:
         "one row per session (participant)",
         "every questionnaire answer, one row per item",
     ]
+
+
+def test_trials_csv_ends_with_how_each_trial_kept_time(db: StudyDb) -> None:
+    """degraded (0/1), lateness_p99, overruns, stale_share from the stored timing; a timing
+    of an older database is judged by what it has; no timing: empty cells."""
+    kept = {"ticks": 50, "overruns": 0, "resyncs": 0, "lateness_p99": 1.5e-4}
+    sid = db.session("p01", ["slow", "quick"])
+    trials = []
+    timings: list[dict[str, object] | None] = [
+        {**kept, "stale_share": 0.0, "degraded": []},
+        {**kept, "lateness_p99": 4.3e-3, "stale_share": 0.02, "degraded": ["recorded"]},
+        {**kept, "overruns": 5},  # an older database's: no stale share, no reasons
+        None,
+    ]
+    for step, timing in enumerate(timings):
+        db.step(sid, step, "trial", {"condition": "slow", "position": step + 1})
+        trials.append(db.trial(sid, step, "slow", timing=timing).id)
+    text = trials_csv(db)
+    assert text.splitlines()[0].split(",")[-4:] == list(dataset.TIMING_COLUMNS)
+    by_trial = {r["trial"]: r for r in rows_of(text)}
+    got = [tuple(by_trial[t][c] for c in dataset.TIMING_COLUMNS) for t in trials]
+    assert got == [
+        ("0", "0.00015", "0", "0.0"),
+        ("1", "0.0043", "0", "0.02"),
+        ("1", "0.00015", "5", ""),  # 5 of 50 ticks overran: over DEGRADED_OVERRUN_SHARE
+        ("", "", "", ""),
+    ]
+    with db.connect() as c:
+        pkg = dataset.datapackage.datapackage(
+            DOC,
+            dataset.trials_table(c, "demo"),
+            dataset.sessions_table(c, "demo"),
+            dataset.answers_table(c, "demo"),
+            dataset.items_of([DOC]),
+        )
+    fields = {f["name"]: f for f in pkg["resources"][0]["schema"]["fields"]}
+    assert [fields[c]["type"] for c in dataset.TIMING_COLUMNS] == [
+        "integer",
+        "number",
+        "integer",
+        "number",
+    ]
+    assert fields["lateness_p99"]["unit"] == "s" and "degraded" in fields["degraded"]["description"]
 
 
 def test_the_columns_of_trials_of_different_sizes_come_longest_first() -> None:

@@ -269,7 +269,9 @@ def test_a_deleted_study_is_read_from_its_sessions(ran: Ran) -> None:
     assert ran.live.http.delete("/api/studies/gone").status_code == 204
     assert ran.live.http.get("/api/studies/gone").status_code == 404
     r = ran.live.http.get("/api/studies/gone/trials.csv")
-    assert r.status_code == 200 and r.text.splitlines()[0].endswith(",tlx_raw,sure")
+    assert r.status_code == 200 and r.text.splitlines()[0].endswith(
+        ",tlx_raw,sure,degraded,lateness_p99,overruns,stale_share"
+    )
     assert 'filename="gone-trials.csv"' in r.headers["content-disposition"]
     r = ran.live.http.get("/api/studies/gone/report", params={"figures": "false"})
     assert r.status_code == 200 and report_data(r.text)["title"] == "Gone"

@@ -13,12 +13,23 @@ from pathlib import Path
 
 import pytest
 
-from server import export, headless, summary, tables
+from server import degraded, export, headless, summary, tables
 from server.recorder import Recorder, TrialRecord
 from server.scenario import Scenario, ScenarioError
 from tests.servers import FAST, process_server
 
 TIMING_KEYS = {"ticks", "overruns", "resyncs", "lateness_p50", "lateness_p99", "lateness_max"}
+#: What issue 14 added: the stale share, the frame numbers, the reasons of the degraded rule.
+FRAME_KEYS = {
+    "stale_share",
+    "human_ticks",
+    "frame_latency_p50",
+    "frame_latency_p99",
+    "frames_sent",
+    "frames_dropped",
+    "observer_frame_share",
+    "degraded",
+}
 
 
 def test_the_timing_outlives_the_trial_and_the_server(tmp_path: Path) -> None:
@@ -34,7 +45,12 @@ def test_the_timing_outlives_the_trial_and_the_server(tmp_path: Path) -> None:
             time.sleep(0.05)
         view = live.trial(tid)
         timing = view["timing"]
-        assert timing is not None and set(timing) >= TIMING_KEYS, view
+        assert timing is not None and set(timing) >= TIMING_KEYS | FRAME_KEYS, view
+        # The model drove: no human tick, none stale; the reasons are the rule's.
+        assert (timing["human_ticks"], timing["stale_share"]) == (0, 0.0)
+        assert timing["degraded"] == degraded.reasons(timing)
+        listed = {t["id"]: t for t in live.http.get("/api/trials").json()}
+        assert listed[tid]["degraded"] == view["degraded"] == timing["degraded"]
         assert timing["ticks"] == view["ticks"] == 100
         assert 0 <= timing["lateness_p50"] <= timing["lateness_p99"] <= timing["lateness_max"]
         summary = live.http.get(f"/api/trials/{tid}/summary.json").json()
@@ -42,10 +58,13 @@ def test_the_timing_outlives_the_trial_and_the_server(tmp_path: Path) -> None:
         print(
             f"stored timing: p50 {timing['lateness_p50'] * 1e3:.2f} ms, p99 "
             f"{timing['lateness_p99'] * 1e3:.2f} ms, max {timing['lateness_max'] * 1e3:.2f} ms, "
-            f"overruns {timing['overruns']}, resyncs {timing['resyncs']}"
+            f"overruns {timing['overruns']}, resyncs {timing['resyncs']}, degraded "
+            f"{timing['degraded']}"
         )
     with process_server(tmp_path) as (again, _):
         assert again.trial(tid)["timing"] == timing
+        listed = {t["id"]: t for t in again.http.get("/api/trials").json()}
+        assert listed[tid]["degraded"] == timing["degraded"]
 
 
 def test_a_trial_stopped_before_it_started_has_no_timing(tmp_path: Path) -> None:

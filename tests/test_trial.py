@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
@@ -13,7 +14,7 @@ import numpy as np
 import orjson
 import pytest
 
-from server import export, headless, protocol
+from server import degraded, export, headless, protocol
 from server.broadcast import Client
 from server.drivers.health import Health
 from server.drivers.session import RobotSession, describe
@@ -180,6 +181,70 @@ def test_a_trial_runs_to_its_end_and_stores_hrn_runs_summary(tmp_path: Path) -> 
     # The model drives; the summary is hrn run --operator's: the scenario with that model.
     result = headless.run(with_operator(s, SPEC))
     assert rec.summary == export.summary_json({**result.summary, "timing": rec.timing})
+
+
+def stale_run(tmp_path: Path, received_ago: float, **over: Any) -> dict[str, Any]:
+    """The stored timing of a trial whose participant sent one command ``received_ago`` s
+    before the start, and none after."""
+
+    async def body(live: LiveTrial, watcher: Watcher) -> None:
+        live.join(Client("participant", _nothing, _nothing))
+        sent = protocol.Command(type="command", seq=1, vx=0.1, vy=0.0)
+        assert live.command(sent, time.monotonic() - received_ago).status == "ok"
+        live.start()
+        await ended(live)
+
+    _, _, rec = lived(tmp_path, body, **{"sim.duration": 0.3, **over})
+    assert rec is not None and rec.timing is not None and rec.summary is not None
+    assert json.loads(rec.summary)["timing"] == rec.timing  # summary.json has it too
+    return rec.timing
+
+
+def test_a_participant_that_stopped_sending_makes_every_tick_stale(tmp_path: Path) -> None:
+    timing = stale_run(tmp_path, 10.0)  # older than the dead-man (0.25 s) from the start
+    assert (timing["human_ticks"], timing["stale_share"]) == (30, 1.0)
+    assert (
+        "a stale command on 100.000% of 30 human ticks is over DEGRADED_STALE_SHARE = 1%"
+        in (timing["degraded"])
+    )
+
+
+def test_a_command_within_the_dead_man_is_not_stale(tmp_path: Path) -> None:
+    timing = stale_run(tmp_path, 0.0, **{"display.deadman": 10.0})
+    assert (timing["human_ticks"], timing["stale_share"]) == (30, 0.0)
+    assert not any("STALE" in r for r in timing["degraded"])
+
+
+def test_a_trial_the_model_drives_counts_no_stale_tick(tmp_path: Path) -> None:
+    async def body(live: LiveTrial, watcher: Watcher) -> None:
+        live.broadcaster.clients.discard(watcher)  # no observer that never reads
+        live.start()
+        await ended(live)
+        now = live.timing()
+        assert now == {**now, "stale_share": 0.0, "human_ticks": 0, "frames_sent": 0}
+        assert now["degraded"] == degraded.reasons(now)
+
+    _, _, rec = lived(tmp_path, body, SPEC, **{"sim.duration": 0.2})
+    assert rec is not None and rec.timing is not None
+    keys = {"ticks", "overruns", "resyncs", "lateness_p50", "lateness_p99", "lateness_max"}
+    assert keys | {"stale_share", "human_ticks", "degraded", "frame_latency_p99"} <= set(rec.timing)
+    assert (rec.timing["stale_share"], rec.timing["human_ticks"]) == (0.0, 0)
+    assert rec.timing["observer_frame_share"] == 1.0  # no observer
+    assert rec.timing["degraded"] == degraded.reasons(rec.timing)
+
+
+def test_an_observer_that_never_reads_makes_the_trial_degraded(tmp_path: Path) -> None:
+    # The Watcher takes no frame: each one replaces the last, unsent.
+    async def body(live: LiveTrial, watcher: Watcher) -> None:
+        watcher.offer_frame("a frame")
+        watcher.offer_frame("the next")  # at least one dropped, however few are published
+        live.start()
+        await ended(live)
+
+    _, _, rec = lived(tmp_path, body, SPEC, **{"sim.duration": 0.2})
+    assert rec is not None and rec.timing is not None
+    assert rec.timing["observer_frame_share"] == 0.0
+    assert any("DEGRADED_OBSERVER_SHARE" in r for r in rec.timing["degraded"])
 
 
 def test_a_trial_stopped_before_its_start_is_finished_with_no_ticks(tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from server import degraded
 from server.export import csv_header
 from server.recorder import COMMANDS_OFFSET_MAX, COMMANDS_PAGE_MAX
 from server.rows import RowLayout
@@ -218,6 +219,43 @@ def _stored_copy(app: App, tid: str, state: str = "interrupted") -> str:
     app.server.recorder.create_trial(old)
     app.server.recorder.flush()
     return old.id
+
+
+def test_the_trials_list_marks_a_trial_degraded_once_it_ended(app: App) -> None:
+    tid = app.create(overrides=SHORT, operator="proportional")["id"]
+    waiting = app.create()["id"]
+    app.act(tid, "start")
+    running = {t["id"]: t for t in app.http.get("/api/trials").json()}
+    assert running[waiting]["degraded"] is None  # not started: unknown
+    app.wait_state(tid, "finished")
+    _gone(app, tid)
+    rec = app.server.recorder.trial(tid)
+    assert rec is not None and rec.timing is not None
+    reasons = rec.timing["degraded"]
+    assert isinstance(reasons, list) and reasons == degraded.reasons(rec.timing)
+    listed = {t["id"]: t for t in app.http.get("/api/trials").json()}
+    assert listed[tid]["degraded"] == app.trial(tid)["degraded"] == reasons
+    assert listed[tid]["timing"] == rec.timing
+    summary = app.http.get(f"/api/trials/{tid}/summary.json").json()
+    assert summary["timing"] == rec.timing
+    assert {"stale_share", "human_ticks", "frame_latency_p50", "observer_frame_share"} <= set(
+        summary["timing"]
+    )
+    interrupted = _stored_copy(app, tid)
+    assert app.trial(interrupted)["degraded"] is None  # no timing: unknown
+    app.server.recorder.update_trial(interrupted, timing=rec.timing)
+    app.server.recorder.flush()
+    assert app.trial(interrupted)["degraded"] == reasons  # as recorded
+    # A trial of an older database: its timing lacks the new numbers and the reasons; it
+    # is judged by the numbers it has.
+    old = _stored_copy(app, interrupted, state="finished")
+    app.server.recorder.update_trial(
+        old, timing={"ticks": 100, "overruns": 5, "resyncs": 0, "lateness_p99": 1e-3}
+    )
+    app.server.recorder.flush()
+    assert app.trial(old)["degraded"] == [
+        "5 overruns in 100 ticks (5.000%) is over DEGRADED_OVERRUN_SHARE = 1%"
+    ]
 
 
 def test_a_stored_trial_that_never_finished_has_no_metrics(app: App) -> None:
