@@ -9,22 +9,23 @@ true value and at most one ``width`` above it (the last bin's edge for anything 
 
 from __future__ import annotations
 
-from bisect import bisect_left, bisect_right
-from itertools import accumulate
-
 
 def quantile(counts: list[int], total: int, p: float, width: float) -> float:
     """The p-quantile (0 <= p <= 1) of ``total`` values counted in ``counts``, bins of
-    ``width``: the upper edge of the first bin where the running count reaches p * total
-    (p = 0: the first bin that holds a value); 0.0 when there is none."""
+    ``width``: the upper edge of the first bin that holds a value and where the running count
+    reaches p * total; 0.0 when there is none."""
     if total == 0:
         return 0.0
     target = p * total
-    running = list(accumulate(counts))
-    # The first bin whose running count reaches the target holds a value of its own (the
-    # one before it is short of the target); p = 0 asks for the first bin that holds one.
-    b = bisect_right(running, 0) if target <= 0 else bisect_left(running, target)
-    return (b + 1) * width if b < len(counts) else len(counts) * width
+    seen = 0
+    # Bin by bin, stopping at the quantile's: the values sit in the first bins of a trial that
+    # kept time, so this reads a few of them, not all (a running sum of every bin costs
+    # about 1 ms for 20,000).
+    for b, count in enumerate(counts):
+        seen += count
+        if seen >= target and count:
+            return (b + 1) * width
+    return len(counts) * width
 
 
 class Histogram:
@@ -59,6 +60,8 @@ class Histogram:
 
     def quantile(self, p: float) -> float | None:
         """The p-quantile (:func:`quantile`), None when nothing was counted."""
-        if self.total == 0:
+        total = self.total
+        if total == 0:
             return None
-        return quantile(list(self.counts), self.total, p, self.width)
+        # Read in place while the event loop may count more: at worst a value off.
+        return quantile(self.counts, total, p, self.width)

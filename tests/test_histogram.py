@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import random
 
 import pytest
@@ -9,16 +10,14 @@ import pytest
 from server.histogram import Histogram, quantile
 
 
-def by_loop(counts: list[int], total: int, p: float, width: float) -> float:
-    """The quantile as the runner computed it before: bin by bin."""
-    if total == 0:
+def by_rank(counts: list[int], p: float, width: float) -> float:
+    """The quantile from the values themselves: the upper edge of the bin of the
+    ceil(p n)-th smallest (the smallest for p = 0)."""
+    values = sorted(b for b, n in enumerate(counts) for _ in range(n))
+    if not values:
         return 0.0
-    target, seen = p * total, 0
-    for b, count in enumerate(counts):
-        seen += count
-        if seen >= target and count:
-            return (b + 1) * width
-    return len(counts) * width
+    rank = max(1, math.ceil(p * len(values)))
+    return (values[rank - 1] + 1) * width if rank <= len(values) else len(counts) * width
 
 
 def test_the_quantile_is_the_upper_edge_of_the_bin_that_holds_it() -> None:
@@ -32,13 +31,13 @@ def test_the_quantile_is_the_upper_edge_of_the_bin_that_holds_it() -> None:
     assert quantile(counts, 4, 1.5, 1e-3) == 5e-3  # past every value: the last edge
 
 
-def test_the_quantile_is_the_runners_bin_by_bin_rule() -> None:
+def test_the_quantile_is_that_of_the_ranked_values() -> None:
     rng = random.Random(14)
     for _ in range(300):
         counts = [rng.choice((0, 0, 0, 1, 2, 7)) for _ in range(rng.randint(1, 40))]
         total = sum(counts)
-        for p in (0.0, 0.01, 0.5, 0.99, 1.0, rng.random()):
-            assert quantile(counts, total, p, 1e-5) == by_loop(counts, total, p, 1e-5)
+        for p in (0.0, 0.01, 0.5, 0.99, 1.0, 1.2, rng.random()):
+            assert quantile(counts, total, p, 1e-5) == by_rank(counts, p, 1e-5), (counts, p)
 
 
 def test_values_go_in_their_bins_and_the_last_is_open() -> None:

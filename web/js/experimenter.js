@@ -12,6 +12,7 @@ import { StripChart } from "./plot.js";
 import { TrialSocket, socketUrl } from "./protocol.js";
 import { errors, recordedFrames } from "./recorded.js";
 import { $, setError } from "./dom.js";
+import { markDegraded } from "./degraded.js";
 
 const TOKEN_KEY = "hrn-experimenter-token";
 const FIGURES = [
@@ -423,6 +424,7 @@ class ExperimenterApp {
       cells[2].textContent = t.condition ?? "—";
       cells[3].textContent = t.state;
       cells[3].dataset.state = t.state;
+      markDegraded(row, cells[3], t.degraded);
       cells[4].textContent = fmt(m.arrival_time);
       cells[5].textContent = fmt(m.input_variation, 3);
       cells[6].textContent = fmt(m.input_reversals);
