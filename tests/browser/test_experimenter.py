@@ -17,6 +17,7 @@ from playwright.sync_api import BrowserContext, Page
 
 from tests.browser.conftest import FAST, TOKEN, Server
 from tests.browser.support import RED, ROBOT, count_near, field_pixel, near, pixel
+from tests.servers import recv, send
 
 FIELD = (3.5, 2.5)
 Q_R = (0.55, 0.60)
@@ -145,6 +146,46 @@ def test_escape_is_an_emergency_stop(server: Server, page: Page) -> None:
         f"() => document.getElementById('estop-status').textContent.includes('{trial['id']}')"
     )
     server.act(trial["id"], "stop")
+
+
+def test_a_degraded_trial_is_marked_in_the_trials_list(
+    server: Server, page: Page, tmp_path: Path
+) -> None:
+    """A participant that sends one command and stops: its command goes stale 0.25 s later
+    (display.deadman), on most of the trial's ticks, and the ended trial is degraded."""
+    stale = server.create(overrides={**FAST, "sim.duration": 3.0}, participant="gone-quiet")
+    waiting = server.create(participant="not-yet")
+    with server.ws(stale) as ws:
+        recv(ws, "hello")
+        server.act(stale["id"], "start")
+        send(ws, type="command", seq=1, vx=0.1, vy=0.0)
+        while recv(ws, "frame")["seq"] != 1:  # applied; no command follows
+            pass
+        # Pings keep the participant connected (the heartbeat), frames are read as they come.
+        end, pinged = time.monotonic() + 20, 0.0
+        while (view := server.trial(stale["id"]))["state"] != "finished":
+            assert time.monotonic() < end, view["state"]
+            if time.monotonic() - pinged > 0.2:
+                send(ws, type="ping")
+                pinged = time.monotonic()
+            recv(ws)
+    assert view["degraded"] and any("DEGRADED_STALE_SHARE" in r for r in view["degraded"])
+    assert view["timing"]["stale_share"] > 0.5
+    console(page, server)
+    row = f"tr[data-trial='{stale['id']}']"
+    page.wait_for_selector(f"{row}[data-degraded] .degraded-mark")
+    mark = page.locator(f"{row} .degraded-mark")
+    assert mark.inner_text() == "⚠"
+    label = mark.get_attribute("aria-label") or ""
+    assert label.startswith("degraded: ") and "DEGRADED_STALE_SHARE" in label
+    assert mark.get_attribute("title") == label
+    assert page.locator(f"{row} td[data-state]").inner_text().startswith("finished")
+    other = page.locator(f"tr[data-trial='{waiting['id']}']")
+    assert other.get_attribute("data-degraded") is None  # not judged: no mark
+    assert other.locator(".degraded-mark").count() == 0
+    page.locator("#trials-table").screenshot(path=str(tmp_path / "degraded.png"))
+    print(f"screenshot: {tmp_path / 'degraded.png'}")
+    server.act(waiting["id"], "stop")
 
 
 def test_live_delay_change_and_a_bad_one_at_its_field(server: Server, page: Page) -> None:
