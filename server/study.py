@@ -112,6 +112,8 @@ RESERVED_NAMES = (
     *("op_gain", "op_delay", "op_lag", "op_vaf", "passive_band_upper", "shortage"),
     *("strict_index", "time_domain_index", "min_supply"),
     *("contacts", "s0"),
+    # How the trial kept time (server.dataset.TIMING_COLUMNS; a test keeps them equal).
+    *("degraded", "lateness_p99", "overruns", "stale_share"),
 )
 RESERVED_PREFIXES = ("tlx_", "path_length_", "contacts_")
 

@@ -444,6 +444,12 @@ def test_trials_csv_ends_with_how_each_trial_kept_time(db: StudyDb) -> None:
     assert fields["lateness_p99"]["unit"] == "s" and "degraded" in fields["degraded"]["description"]
 
 
+def test_no_item_of_a_study_can_take_a_timing_column() -> None:
+    from server.study import RESERVED_NAMES
+
+    assert set(dataset.TIMING_COLUMNS) <= set(RESERVED_NAMES)
+
+
 def test_the_columns_of_trials_of_different_sizes_come_longest_first() -> None:
     assert dataset._union([["b"], ["a", "c"], []]) == ["a", "c", "b"]
 

@@ -213,7 +213,8 @@ def test_an_item_cannot_take_a_tlx_or_column_name(scenarios: Library, name: str)
         "a TLX item or a trials.csv column takes that name (reserved: mental, physical"
     )
     assert got["questionnaires[0].items[0].name"].endswith(
-        ", contacts, s0 and names starting with tlx_, path_length_, contacts_)"
+        ", contacts, s0, degraded, lateness_p99, overruns, stale_share and names starting with "
+        "tlx_, path_length_, contacts_)"
     )
 
 
