@@ -7,18 +7,26 @@ What the broadcaster pays once per role per display frame (``Frames.participant`
 6 robots: its rows carry ``D`` and ``zshown`` (every live trial's) and, when the reference
 moves, ``qr``. Run it on two checkouts (``PYTHONPATH=/path/to/other``) to compare a change:
 the frames of a reference that does not move must cost what they did. Prints medians (us).
+
+Then what the fan-out's record of a frame costs (``server.framestats``): a client's
+``offer_frame`` with the encoding stamp, and ``FrameStats.sent`` with the stamp read back
+(one ``time.monotonic`` and one histogram increment per frame sent), against the bare slot
+swap; and ``Broadcaster.stats`` of a trial's frames, as the trials list asks for it.
 """
 
 from __future__ import annotations
 
 import argparse
+import random
 import statistics
+import time
 import timeit
 
 import numpy as np
 import orjson
 
-from server.broadcast import Frames
+from server.broadcast import Client, Frames
+from server.framestats import FrameStats
 from server.rows import RowLayout
 from server.runner import Latest
 from server.scenario import Scenario
@@ -62,7 +70,40 @@ def main() -> int:
             args.repeat,
         )
         print(f"{label:<22} {part * 1e6:>12.2f} {obs * 1e6:>10.2f}")
+    bookkeeping(args.number, args.repeat)
     return 0
+
+
+async def _nothing(*_: object) -> None:
+    return None
+
+
+def bookkeeping(number: int, repeat: int) -> None:
+    """The per-frame record against the bare slot swap, and one trial's stats read."""
+    client = Client("observer", _nothing, _nothing)
+    stats = FrameStats()
+    monotonic = time.monotonic
+
+    def bare() -> None:
+        client._frame = "frame"  # what offer_frame did before: the slot swap, no stamp
+        client._ready.set()
+
+    def recorded() -> None:
+        at = monotonic()
+        client.offer_frame("frame", at)
+        stats.sent(monotonic() - at)
+
+    swap = per_call(bare, number, repeat)
+    both = per_call(recorded, number, repeat)
+    print(f"\nper frame (us): slot swap {swap * 1e6:.3f}, offered + recorded {both * 1e6:.3f}")
+    rng = random.Random(14)
+    for label, spread in (("0-1 ms", 1e-3), ("0-10 ms", 1e-2)):
+        trial = FrameStats()
+        for _ in range(100_000):
+            trial.sent(rng.random() * spread)
+        clients = [Client("observer", _nothing, _nothing) for _ in range(5)]
+        read = per_call(lambda t=trial, c=clients: t.result(c), 200, repeat)
+        print(f"stats of 100,000 frames of latency {label}: {read * 1e6:.1f} us")
 
 
 if __name__ == "__main__":

@@ -40,20 +40,23 @@ class Histogram:
         Number of bins, >= 1.
     """
 
-    __slots__ = ("counts", "largest", "total", "width")
+    __slots__ = ("_last", "counts", "largest", "total", "width")
 
     def __init__(self, width: float, bins: int) -> None:
         if not (width > 0 and bins >= 1):
             raise ValueError(f"a histogram needs width > 0 and bins >= 1, got {width}, {bins}")
         self.width = width
         self.counts = [0] * bins
+        self._last = bins - 1
         self.total = 0
         self.largest = 0.0
 
     def add(self, x: float) -> None:
         """Count one value x (s)."""
-        counts = self.counts
-        counts[min(int(x / self.width), len(counts) - 1)] += 1
+        b = int(x / self.width)
+        if b > self._last:  # not min(): a builtin call costs a fifth of this method
+            b = self._last
+        self.counts[b] += 1
         self.total += 1
         if x > self.largest:
             self.largest = x

@@ -67,6 +67,9 @@ def test_lateness_p99_at_the_threshold_is_fine_and_just_over_is_degraded() -> No
     assert reasons(with_(lateness_p99=4.3e-3)) == [
         "lateness p99 4.3 ms is over DEGRADED_P99 = 2 ms"
     ]
+    assert reasons(with_(lateness_p99=9.99e-3)) == [
+        "lateness p99 9.99 ms is over DEGRADED_P99 = 2 ms"
+    ]
 
 
 def test_the_overrun_share_at_the_threshold_is_fine_and_one_more_is_degraded() -> None:

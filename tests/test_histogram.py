@@ -57,3 +57,9 @@ def test_values_go_in_their_bins_and_the_last_is_open() -> None:
 def test_a_histogram_needs_a_width_and_a_bin(width: float, bins: int) -> None:
     with pytest.raises(ValueError, match=f"width > 0 and bins >= 1, got {width}, {bins}"):
         Histogram(width, bins)
+
+
+def test_one_bin_holds_everything() -> None:
+    h = Histogram(1e-3, 1)
+    h.add(0.5)
+    assert h.counts == [1] and h.quantile(0.5) == 1e-3
