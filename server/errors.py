@@ -24,6 +24,10 @@ class HrnError(Exception):
         """The JSON ``detail`` of the error body: the message, unless a subclass has more."""
         return str(self)
 
+    def extra(self) -> Mapping[str, Any]:
+        """Machine-readable fields of the error body beside ``detail`` (none by default)."""
+        return {}
+
 
 class Invalid(HrnError, ValueError):
     """Input that breaks a rule (HTTP 422)."""

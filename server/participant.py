@@ -24,6 +24,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from server.broadcast import Client
+from server.capacity import AtCapacity
 from server.command import CommandGate, Verdict
 from server.drivers.session import DriverUnavailable
 from server.errors import Conflict
@@ -109,15 +110,28 @@ class Seat:
             trial.resume("rejoin")
         elif trial.state == "created" and trial.record.autostart:
             if trial.scenario.driver is None:
-                trial.start()
+                try:
+                    trial.start()
+                except AtCapacity as exc:
+                    self._refused(exc)
             else:
                 trial.loop.create_task(self._autostart(), name=f"autostart-{trial.id}")
 
     async def _autostart(self) -> None:
         try:
             await self.trial.begin()
+        except AtCapacity as exc:
+            self._refused(exc)
         except (Conflict, DriverUnavailable, ScenarioError) as exc:
             log.warning("trial %s: autostart failed: %s", self.trial.id, exc)
+
+    def _refused(self, exc: AtCapacity) -> None:
+        """The autostart found no place: the trial stays ``created`` (the experimenter may
+        start it later), the refusal is recorded and every client is told."""
+        trial = self.trial
+        log.warning("trial %s: autostart refused: %s", trial.id, exc)
+        trial.recorder.event(trial.id, 0.0, "at-capacity", {"reason": str(exc), **exc.extra()})
+        trial.status(f"waiting: {exc}")
 
     def leave(self, client: Client, why: str | None = None) -> None:
         """The participant's connection dropped (or its heartbeat lapsed: ``why``): follow

@@ -27,6 +27,7 @@ import uuid
 from collections.abc import Mapping
 from typing import Any
 
+from server.capacity import Capacity, count
 from server.errors import Unavailable
 from server.operator import with_operator
 from server.recorder import Recorder, TrialRecord
@@ -64,10 +65,18 @@ class Trials:
     idle_evict : float, optional
         Seconds without a client after which a created trial leaves memory (default:
         ``HRN_IDLE_EVICT``, else ``IDLE_EVICT``).
+    capacity : Capacity, optional
+        How many trials may hold a place at once (``server.capacity``); None: no limit.
     """
 
-    def __init__(self, recorder: Recorder, idle_evict: float | None = None) -> None:
+    def __init__(
+        self,
+        recorder: Recorder,
+        idle_evict: float | None = None,
+        capacity: Capacity | None = None,
+    ) -> None:
         self.recorder = recorder
+        self.capacity = capacity
         self.idle_evict = idle_evict_from_env() if idle_evict is None else idle_evict
         self._live: dict[str, LiveTrial] = {}
         self._tasks: set[asyncio.Task[None]] = set()
@@ -112,7 +121,7 @@ class Trials:
             columns=tuple(RowLayout.for_scenario(scenario, live=True).columns()),
         )
         # Built first, so that a scenario that cannot run stores nothing.
-        live = LiveTrial(record, scenario, self.recorder, self.all_live)
+        live = LiveTrial(record, scenario, self.recorder, self.all_live, self.admit)
         stored = threading.Event()
         self.recorder.create_trial(
             record,
@@ -208,12 +217,30 @@ class Trials:
         if rec is None or rec.state != "created":
             return None
         scenario = Scenario.parse(rec.scenario, source=f"trial {trial}")
-        live = LiveTrial(rec, scenario, self.recorder, self.all_live)
+        live = LiveTrial(rec, scenario, self.recorder, self.all_live, self.admit)
         self._keep(live)
         return live
 
     def all_live(self) -> list[LiveTrial]:
         return list(self._live.values())
+
+    def places(self, but: LiveTrial | None = None) -> dict[str, int]:
+        """The live trials that hold a place (``capacity.count``), ``but`` one left out."""
+        return count((t.state, t.connecting) for t in self._live.values() if t is not but)
+
+    def admit(self, live: LiveTrial) -> None:
+        """Refuse (``AtCapacity``, 503) to start ``live`` while the others hold every place
+        (event loop: the count and the start that follows are one step)."""
+        if self.capacity is not None:
+            self.capacity.admit(live.id, sum(self.places(but=live).values()))
+
+    def load(self) -> dict[str, Any]:
+        """The server's load (``GET /api/load``): the places held, the limit, its source."""
+        if self.capacity is None:
+            raise RuntimeError("these trials have no capacity: Trials(capacity=...)")
+        counts = self.places()
+        clients = sum(len(t.broadcaster.clients) for t in self._live.values())
+        return self.capacity.view(sum(counts.values()), counts, clients)
 
     def halt_robots(self, reason: str = "the server is shutting down") -> None:
         """Pause every running trial on real robots (zero sent) and keep every trial that

@@ -83,6 +83,9 @@ class LiveTrial:
     recorder : Recorder
     peers : callable () -> iterable of LiveTrial
         The server's other live trials, so that two trials never drive the same robots.
+    admit : callable (LiveTrial) -> None, optional
+        Raises (``AtCapacity``) when the server has no place for this trial to start
+        (``Trials.admit``); called by every start before anything changes.
     """
 
     def __init__(
@@ -91,8 +94,10 @@ class LiveTrial:
         scenario: Scenario,
         recorder: Recorder,
         peers: Callable[[], Iterable[LiveTrial]] = tuple,
+        admit: Callable[[LiveTrial], None] | None = None,
     ) -> None:
         self.id = record.id
+        self._admit = admit
         self.record = record
         self.scenario = scenario
         self.recorder = recorder
@@ -305,6 +310,8 @@ class LiveTrial:
         ``created`` then, and a later start may succeed."""
         self._require("start", "created")
         self.recorder.require_writable(f"start trial {self.id}")
+        if self._admit is not None:
+            self._admit(self)  # before robots connect: a trial connecting holds a place
         table = self.scenario.driver
         if table is None:
             self.start()
@@ -338,6 +345,8 @@ class LiveTrial:
         self._require("start", "created")
         if self.scenario.driver is not None and self.robots is None:
             raise Conflict(f"trial {self.id} runs on real robots: it starts through begin()")
+        if self._admit is not None:
+            self._admit(self)
         self.state = "running"
         self.started = time.time()
         self.runner.start()

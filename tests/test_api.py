@@ -299,6 +299,7 @@ API_ROUTES = {
     ("POST", "/api/trials/{trial}/stop"),
     ("GET", "/api/trials/{trial}/summary.json"),
     ("GET", "/api/trials/{trial}/operator.json"),
+    ("GET", "/api/load"),
     ("GET", "/api/sweeps"),
     ("POST", "/api/sweeps"),
     ("GET", "/api/sweeps/{sweep_id}"),

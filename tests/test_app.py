@@ -139,6 +139,8 @@ def test_each_operation_declares_every_status_it_can_answer() -> None:
         **AUTH,
         **NOT_FOUND,
         **MUTATES,
+        "503": MUTATES["503"] + " Or the server is at capacity: starting this trial would go "
+        "over the limit (--max-trials or measured); the body has running, limit and source.",
     }
     # a route's own description of a status is kept
     assert _codes(doc, "/api/trials/{trial}/figures/{name}.png", "get") == {
@@ -157,6 +159,10 @@ def test_each_operation_declares_every_status_it_can_answer() -> None:
     }
 
 
+#: The routes that start a trial (503 at capacity has more fields: ``server.capacity``).
+STARTS = {"/api/trials/{trial}/start", "/api/sessions/{session}/steps/{index}"}
+
+
 def test_every_error_body_is_problems_for_422_and_error_for_the_rest() -> None:
     doc = _doc()
     for path, ops in doc["paths"].items():
@@ -166,6 +172,8 @@ def test_every_error_body_is_problems_for_422_and_error_for_the_rest() -> None:
                     continue
                 ref = r["content"]["application/json"]["schema"]["$ref"]
                 expected = "Problems" if code == "422" else "Error"
+                if code == "503" and path in STARTS:  # at capacity: running, limit, source
+                    expected = "Unavailable"
                 assert ref == f"#/components/schemas/{expected}", (path, code)
     schemas = doc["components"]["schemas"]
     assert "HTTPValidationError" not in schemas and "ValidationError" not in schemas

@@ -14,6 +14,7 @@ after committing their samples.
 from __future__ import annotations
 
 import asyncio
+import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -26,9 +27,20 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.api import datasets, figures, scenarios, sessions, stream, studies, sweeps, trials
+from server.api import (
+    datasets,
+    figures,
+    load,
+    scenarios,
+    sessions,
+    stream,
+    studies,
+    sweeps,
+    trials,
+)
 from server.api.deps import Server, Settings, scenario_resolver
 from server.api.edge import BodyLimits, SecurityHeaders
+from server.capacity import Capacity
 from server.errors import (
     Conflict,
     HrnError,
@@ -55,7 +67,8 @@ Every `/api` call needs the experimenter token (printed by `hrn serve` at start,
 
 Every error body is `{"detail": ...}`: for 422 (invalid input) a list with one
 `{"field", "value", "message"}` per problem (schema `Problems`), for every other status a
-sentence saying what was expected and what arrived (schema `Error`). A request body over
+sentence saying what was expected and what arrived (schema `Error`; a start refused because
+the server is at capacity, 503, adds `running`, `limit` and `source`: schema `Unavailable`). A request body over
 4 MiB or nested deeper than 32 levels is 413 (`MAX_BODY_BYTES`, `MAX_BODY_DEPTH`); a
 scenario that would allocate more than its budgets (`MAX_DELAY_SLOTS`, `MAX_TICKS`...) is
 422 naming the field and the limit.
@@ -78,7 +91,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 flush=True,
             )
         library = Library(settings.shipped, settings.scenarios)
-        trials = Trials(recorder)
+        # Before the server serves, off the event loop: the measurement steps a trial.
+        capacity = await asyncio.to_thread(
+            Capacity.of, settings.max_trials, settings.worker_count(), os.cpu_count() or 1
+        )
+        trials = Trials(recorder, capacity=capacity)
         resolve = scenario_resolver(library)
         server = Server(
             settings=settings,
@@ -109,6 +126,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.include_router(scenarios.router)
     app.include_router(trials.router)
+    app.include_router(load.router)
     app.include_router(stream.router)
     app.include_router(figures.router)
     app.include_router(studies.router)
@@ -160,13 +178,16 @@ def _errors(app: FastAPI) -> None:
 
 def error_response(exc: HrnError) -> Response:
     """The one mapping of the server's errors to HTTP: ``exc.status`` with
-    ``{"detail": exc.detail()}`` (also used by the middleware that refuses bodies). A 422's
-    detail is always a list of ``{"field", "value", "message"}``, as the OpenAPI says."""
+    ``{"detail": exc.detail()}`` and the error's ``extra()`` fields (also used by the
+    middleware that refuses bodies). A 422's detail is always a list of ``{"field",
+    "value", "message"}``, as the OpenAPI says."""
     detail = exc.detail()
     if exc.status == 422 and not isinstance(detail, list):
         detail = [{"field": "body", "value": None, "message": str(detail)}]
     return JSONResponse(
-        status_code=exc.status, content={"detail": detail}, headers=dict(exc.headers) or None
+        status_code=exc.status,
+        content={**exc.extra(), "detail": detail},
+        headers=dict(exc.headers) or None,
     )
 
 
@@ -195,6 +216,25 @@ _SCHEMAS: dict[str, Any] = {
         "required": ["detail"],
         "properties": {"detail": {"type": "string", "description": "what went wrong and why"}},
     },
+    "Unavailable": {
+        "type": "object",
+        "required": ["detail"],
+        "properties": {
+            "detail": {"type": "string", "description": "what went wrong and why"},
+            "running": {
+                "type": "integer",
+                "description": "at capacity: the trials running or paused (GET /api/load)",
+            },
+            "limit": {"type": "integer", "description": "at capacity: the limit"},
+            "source": {
+                "type": "string",
+                "enum": ["measured", "--max-trials"],
+                "description": "at capacity: where the limit came from",
+            },
+        },
+        "description": "Unavailable now; when the server is at capacity (a trial would start "
+        "beyond the limit), with running, limit and source.",
+    },
 }
 
 
@@ -210,6 +250,12 @@ _AUTH = {
 }
 #: The routes a session's link opens (``auth.require_session``), and their statuses.
 _SESSION_ROUTES = frozenset({"/api/sessions/{session}", "/api/sessions/{session}/steps/{index}"})
+#: The routes that may start a trial, so answer 503 at capacity (``server.capacity``).
+_START_ROUTES = frozenset({"/api/trials/{trial}/start", "/api/sessions/{session}/steps/{index}"})
+_AT_CAPACITY = (
+    " Or the server is at capacity: starting this trial would go over the limit "
+    "(--max-trials or measured); the body has running, limit and source."
+)
 _SESSION_AUTH = {
     "401": "No token: neither the session link's (`?token=` or `Authorization: Bearer`) nor "
     "the experimenter's.",
@@ -245,12 +291,15 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
                 (".png", "/operator.json", "/results.csv")
             ):
                 codes["409"] = _described(Conflict)
+            starts = method == "post" and path in _START_ROUTES
             if method in ("post", "put", "delete"):
-                codes["503"] = _described(Unavailable)
+                codes["503"] = _described(Unavailable) + (_AT_CAPACITY if starts else "")
                 codes["507"] = _described(StorageFull)
             responses = op.setdefault("responses", {})
             for code, text in codes.items():
                 ref = "Problems" if code == "422" else "Error"
+                if code == "503" and starts:
+                    ref = "Unavailable"
                 given = responses.get(code, {})
                 responses[code] = {
                     "description": (
