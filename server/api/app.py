@@ -68,10 +68,10 @@ Every `/api` call needs the experimenter token (printed by `hrn serve` at start,
 Every error body is `{"detail": ...}`: for 422 (invalid input) a list with one
 `{"field", "value", "message"}` per problem (schema `Problems`), for every other status a
 sentence saying what was expected and what arrived (schema `Error`; a start refused because
-the server is at capacity, 503, adds `running`, `limit` and `source`: schema `Unavailable`). A request body over
-4 MiB or nested deeper than 32 levels is 413 (`MAX_BODY_BYTES`, `MAX_BODY_DEPTH`); a
-scenario that would allocate more than its budgets (`MAX_DELAY_SLOTS`, `MAX_TICKS`...) is
-422 naming the field and the limit.
+the server is at capacity, 503, adds `running`, `limit` and `source`: schema `Unavailable`).
+A request body over 4 MiB or nested deeper than 32 levels is 413 (`MAX_BODY_BYTES`,
+`MAX_BODY_DEPTH`); a scenario that would allocate more than its budgets (`MAX_DELAY_SLOTS`,
+`MAX_TICKS`...) is 422 naming the field and the limit.
 """
 
 
