@@ -40,6 +40,7 @@ from server.api import (
 )
 from server.api.deps import Server, Settings, scenario_resolver
 from server.api.edge import BodyLimits, SecurityHeaders
+from server.api.priority import Priority, Urgent
 from server.capacity import Capacity
 from server.errors import (
     Conflict,
@@ -78,6 +79,7 @@ A request body over 4 MiB or nested deeper than 32 levels is 413 (`MAX_BODY_BYTE
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The application for ``settings`` (default: from the environment)."""
     settings = settings or Settings.from_env()
+    priority = Priority()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -104,6 +106,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             library=library,
             studies=StudyLibrary(SHIPPED_STUDIES, settings.studies, resolve),
             sessions=Sessions(recorder, trials, resolve),
+            priority=priority,
         )
         app.state.server = server
         # A session whose trial the previous process left running offers its repeat now.
@@ -137,7 +140,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _pages(app, settings)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     app.add_middleware(BodyLimits, render=error_response)
-    app.add_middleware(SecurityHeaders)  # outermost: every answer has the headers
+    app.add_middleware(SecurityHeaders)  # every answer has the headers
+    # Outermost: an emergency stop holds the fan-out back from its first turn of the loop.
+    app.add_middleware(Urgent, priority=priority)
     return app
 
 

@@ -31,11 +31,12 @@ _bearer = HTTPBearer(
 )
 
 
-def require_experimenter(
+async def require_experimenter(
     server: ServerDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
-    """Refuse a request without the experimenter token (401 without one, 403 with another)."""
+    """Refuse a request without the experimenter token (401 without one, 403 with another).
+    A coroutine, so that no request waits for a worker thread to be checked."""
     if credentials is None or credentials.scheme.lower() != "bearer":
         raise Unauthorized(
             "this endpoint needs the experimenter token: send 'Authorization: Bearer TOKEN' "

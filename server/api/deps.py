@@ -18,6 +18,7 @@ from urllib.parse import urlsplit
 from fastapi import Depends
 from starlette.requests import HTTPConnection
 
+from server.api.priority import Priority
 from server.errors import NotFound
 from server.library import Library
 from server.recorder import Recorder
@@ -186,6 +187,8 @@ class Server:
     library: Library
     studies: StudyLibrary
     sessions: Sessions
+    priority: Priority = field(default_factory=Priority)
+    """The experimenter's urgent requests in flight (``server.api.priority``)."""
 
 
 def scenario_resolver(library: Library) -> Callable[[str], Scenario]:
@@ -207,4 +210,10 @@ def get_server(conn: HTTPConnection) -> Server:
     return server
 
 
-ServerDep = Annotated[Server, Depends(get_server)]
+async def _server(conn: HTTPConnection) -> Server:
+    # A coroutine: FastAPI runs a plain function dependency in a worker thread, and every
+    # request (an emergency stop first) would wait for one at load.
+    return get_server(conn)
+
+
+ServerDep = Annotated[Server, Depends(_server)]

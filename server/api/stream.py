@@ -33,7 +33,8 @@ from starlette.types import Message
 from server import protocol
 from server.api.auth import origin_refusal, websocket_refusal
 from server.api.deps import get_server
-from server.broadcast import Client, Close
+from server.api.priority import Priority
+from server.broadcast import Client, Close, Send
 from server.command import FLOOD_SECONDS, Flood, TokenBucket, flood_limit
 from server.protocol import HEARTBEAT, HEARTBEAT_CLOSE, POLICY_CLOSE, BadMessage, Command
 from server.trial import LiveTrial
@@ -100,7 +101,7 @@ async def trial_stream(
             return
 
     # role is checked above; live.handoff lets a due tick go first before each send.
-    client = Client(role, ws.send_text, _closer(ws), live.handoff)  # type: ignore[arg-type]
+    client = Client(role, _sender(ws, server.priority), _closer(ws), live.handoff)  # type: ignore[arg-type]
     client.send(protocol.encode(live.hello(role)))
     live.broadcaster.add(client)
     if role == "participant":
@@ -168,6 +169,17 @@ class _Discard(asyncio.Protocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._inner.connection_lost(exc)
+
+
+def _sender(ws: WebSocket, priority: Priority) -> Send:
+    """``ws.send_text``, after any urgent experimenter request in flight (estop first)."""
+
+    async def send(text: str) -> None:
+        if priority.urgent:
+            await priority.turn()
+        await ws.send_text(text)
+
+    return send
 
 
 def _closer(ws: WebSocket) -> Close:

@@ -314,22 +314,23 @@ async def set_params(
 @router.post("/trials/{trial}/estop", summary="Emergency stop of a trial")
 async def estop_trial(trial: str, request: Request, server: ServerDep) -> dict[str, Any]:
     """Every robot of the trial stops at once (no more ticks, every body's velocity zero,
-    input zero); the trial is paused with reason ``estop``."""
+    input zero); the trial is paused with reason ``estop``. First of the experimenter's
+    routes (``server.api.priority``), and it waits for nothing: the ``estop`` event is
+    stored by the writer within its commit period, not before the answer."""
     live = _live(server, trial)
     live.estop()
-    await asyncio.to_thread(server.recorder.flush)
     return _view(server, live.record, live, _base(request))
 
 
 @router.post("/estop", summary="Emergency stop of every trial")
 async def estop_all(server: ServerDep) -> dict[str, Any]:
-    """Emergency stop of every running or paused trial of this server, at once."""
+    """Emergency stop of every running or paused trial of this server, at once (waiting
+    for nothing, as the estop of one trial)."""
     stopped = []
     for live in server.trials.all_live():
         if live.state in ("running", "paused"):
             live.estop()
             stopped.append(live.id)
-    await asyncio.to_thread(server.recorder.flush)
     return {"stopped": stopped}
 
 

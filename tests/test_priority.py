@@ -1,0 +1,157 @@
+"""The experimenter's urgent routes first (server/api/priority.py): which requests are
+urgent, the websocket sends waiting for them (at most HOLD), and the middleware marking an
+estop in flight on the app's Priority."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from server.api.priority import HOLD, Priority, Urgent, urgent
+from tests.apps import App, in_process
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "expected"),
+    [
+        ("POST", "/api/estop", True),
+        ("POST", "/api/trials/abc123/estop", True),
+        ("POST", "/api/trials/abc123/pause", True),
+        ("POST", "/api/trials/abc123/stop", True),
+        ("POST", "/api/trials/abc123/start", False),
+        ("POST", "/api/trials/abc123/resume", False),
+        ("GET", "/api/trials/abc123/estop", False),
+        ("POST", "/api/trials/a/b/estop", False),
+        ("POST", "/api/trials//estop", False),
+        ("POST", "/api/estop/x", False),
+        ("POST", "/x/api/estop", False),
+        ("GET", "/api/trials", False),
+    ],
+)
+def test_the_emergency_stops_pause_and_stop_are_urgent(
+    method: str, path: str, expected: bool
+) -> None:
+    assert urgent(method, path) is expected
+
+
+def test_a_send_waits_until_the_urgent_requests_are_done() -> None:
+    async def run() -> list[str]:
+        p = Priority(hold=10.0)
+        order: list[str] = []
+        p.begin()
+        p.begin()
+
+        async def sender() -> None:
+            await p.turn()
+            order.append("sent")
+
+        task = asyncio.create_task(sender())
+        for _ in range(5):
+            await asyncio.sleep(0)
+        order.append("first done")
+        p.end()
+        for _ in range(5):
+            await asyncio.sleep(0)
+        order.append("second done")
+        p.end()
+        await task
+        assert p.urgent == 0
+        return order
+
+    assert asyncio.run(run()) == ["first done", "second done", "sent"]
+
+
+def test_a_send_waits_at_most_hold_and_not_at_all_when_nothing_is_urgent() -> None:
+    async def run() -> tuple[bool, bool]:
+        p = Priority(hold=0.01)
+        await asyncio.wait_for(p.turn(), 5.0)  # nothing urgent
+        p.begin()
+        waited = asyncio.create_task(p.turn())
+        await asyncio.sleep(0)
+        pending = not waited.done()
+        await asyncio.wait_for(waited, 5.0)  # the hold ends it
+        p.end()
+        p.end()  # one end too many stays at zero
+        return pending, p.urgent == 0
+
+    assert asyncio.run(run()) == (True, True)
+    assert 0 < HOLD <= 0.05
+
+
+def test_the_middleware_holds_the_fan_out_while_an_urgent_request_runs() -> None:
+    seen: list[tuple[str, int]] = []
+    p = Priority()
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        seen.append((scope["path"], p.urgent))
+
+    mw = Urgent(app, p)
+
+    async def run() -> None:
+        await mw({"type": "http", "method": "POST", "path": "/api/estop"}, None, None)
+        await mw({"type": "http", "method": "GET", "path": "/api/load"}, None, None)
+        await mw({"type": "websocket", "path": "/api/estop"}, None, None)
+
+    asyncio.run(run())
+    assert seen == [("/api/estop", 1), ("/api/load", 0), ("/api/estop", 0)]
+    assert p.urgent == 0
+
+
+def test_an_urgent_request_that_fails_is_no_longer_in_flight() -> None:
+    p = Priority()
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError):
+        asyncio.run(Urgent(app, p)({"type": "http", "method": "POST", "path": "/api/estop"}, 0, 0))
+    assert p.urgent == 0
+
+
+@pytest.fixture
+def app(tmp_path: Path) -> Iterator[App]:
+    with in_process(tmp_path, max_trials=4) as a:
+        yield a
+
+
+def test_an_estop_answers_paused_and_its_event_is_stored(app: App) -> None:
+    t = app.create("fast", operator="proportional", overrides={"sim.duration": 30.0})["id"]
+    app.act(t, "start")
+    r = app.http.post(f"/api/trials/{t}/estop")
+    assert r.status_code == 200 and r.json()["state"] == "paused"
+    assert r.json()["pause_reason"] == "estop"
+    kinds = [e["kind"] for e in app.http.get(f"/api/trials/{t}/events").json()]
+    assert kinds[-1] == "estop"
+    assert app.http.post("/api/estop").json() == {"stopped": [t]}
+    assert app.server.priority.urgent == 0
+    app.act(t, "stop")
+
+
+def test_a_websocket_send_goes_after_the_urgent_requests() -> None:
+    from server.api.stream import _sender
+
+    class Socket:
+        def __init__(self) -> None:
+            self.sent: list[str] = []
+
+        async def send_text(self, text: str) -> None:
+            self.sent.append(text)
+
+    async def run() -> list[str]:
+        p, ws = Priority(hold=10.0), Socket()
+        send = _sender(ws, p)  # type: ignore[arg-type]
+        await send("a")
+        p.begin()
+        task = asyncio.create_task(send("b"))
+        for _ in range(5):
+            await asyncio.sleep(0)
+        ws.sent.append("estop answered")
+        p.end()
+        await task
+        return ws.sent
+
+    assert asyncio.run(run()) == ["a", "estop answered", "b"]
