@@ -8,6 +8,7 @@ import { Api, ApiError } from "./api.js";
 import { ScenarioEditor } from "./editor.js";
 import { FieldView, Trail } from "./field.js";
 import { LinksPanel } from "./links.js";
+import { LoadView } from "./load.js";
 import { StripChart } from "./plot.js";
 import { TrialSocket, socketUrl } from "./protocol.js";
 import { errors, recordedFrames } from "./recorded.js";
@@ -111,6 +112,7 @@ class ExperimenterApp {
     this.figureUrls = [];
     this.figuresFor = null; // "id:state:compare" the figures shown were drawn for
     this.rows = new Map(); // id -> table row
+    this.load = new LoadView($("load"), $("load-warning"), this.api);
     this.links = new LinksPanel($("links-panel"), (changes) =>
       this.api.post(`/api/trials/${this.selected}/params`, changes),
     );
@@ -398,6 +400,8 @@ class ExperimenterApp {
   // -- trials --------------------------------------------------------------------------------
 
   async refreshTrials() {
+    this.load.api = this.api; // the token may have been given since
+    this.load.refresh();
     let list;
     try {
       list = await this.api.get("/api/trials");
