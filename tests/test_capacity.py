@@ -88,6 +88,8 @@ def test_in_process_trials_share_one_core_with_a_smaller_budget() -> None:
     # 0.3 / (0.03 + 0.01) = 7.5, whatever the cores.
     assert INPROCESS_BUDGET == 0.3
     assert limit_for(COSTS, workers=0, cores=8) == 7
+    # One worker on one core: the machine's 0.6 / 0.04 = 15, the worker's budget, not 7.
+    assert limit_for(COSTS, workers=1, cores=1) == 15
     assert limit_for(COSTS, workers=-1, cores=1) == 7
 
 
@@ -101,7 +103,12 @@ def test_the_limit_is_never_below_one_trial() -> None:
 
 @pytest.mark.parametrize(
     "bad",
-    [Costs(0.0, 0.01, 1e-5, 60.0), Costs(1e-4, 0.01, -1.0, 60.0), Costs(-1e-4, 0.01, 1e-5, 60.0)],
+    [
+        Costs(0.0, 0.01, 1e-5, 60.0),
+        Costs(1e-4, 0.01, -1.0, 60.0),
+        Costs(-1e-4, 0.01, 1e-5, 60.0),
+        Costs(1e-4, 0.01, -CLIENTS * SEND_COST, 60.0),  # fanout exactly 0
+    ],
 )
 def test_costs_that_take_no_time_are_refused(bad: Costs) -> None:
     with pytest.raises(ValueError, match="expected a tick and a frame that take time"):
@@ -223,11 +230,12 @@ def test_count_holds_running_paused_and_connecting_trials() -> None:
         ("paused", False),
         ("paused", False),
         ("created", True),
+        ("created", True),
         ("created", False),
         ("finished", False),
         ("interrupted", False),
     ]
-    assert count(states) == {"running": 1, "paused": 2, "starting": 1}
+    assert count(states) == {"running": 1, "paused": 2, "starting": 2}
 
 
 def test_the_view_is_the_load_and_where_its_limit_came_from() -> None:
