@@ -395,3 +395,35 @@ def test_the_openapi_declares_the_503_at_capacity_on_the_routes_that_start(app: 
     schema = doc["components"]["schemas"]["Unavailable"]
     assert set(schema["properties"]) == {"detail", "running", "limit", "source"}
     assert "/api/load" in doc["paths"]
+
+
+def test_the_measurement_steps_a_live_trial_and_encodes_both_roles(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from server.broadcast import Frames
+    from server.simulation import Simulation
+
+    steps: list[tuple[bool, bool]] = []
+    encoded: list[str] = []
+    step, participant, observer = Simulation.step, Frames.participant, Frames.observer
+
+    def spy_step(self: Simulation, u: Any, row: Any = None) -> Any:
+        steps.append((self.layout.zshown is not None, row is not None and len(row) > 1))
+        return step(self, u, row)
+
+    def spy_participant(self: Frames, *args: Any) -> Any:
+        encoded.append("participant")
+        return participant(self, *args)
+
+    def spy_observer(self: Frames, *args: Any) -> Any:
+        encoded.append("observer")
+        return observer(self, *args)
+
+    monkeypatch.setattr(Simulation, "step", spy_step)
+    monkeypatch.setattr(Frames, "participant", spy_participant)
+    monkeypatch.setattr(Frames, "observer", spy_observer)
+    measure()
+    # A live simulation (its rows carry zshown), each tick into a row of its own.
+    n = capacity.PROBE_WARMUP + capacity.PROBE_ROUNDS * capacity.PROBE_TICKS
+    assert steps == [(True, True)] * n
+    assert encoded == ["participant", "observer"] * capacity.PROBE_ROUNDS * capacity.PROBE_TICKS
