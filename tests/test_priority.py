@@ -58,8 +58,9 @@ def test_a_send_waits_until_the_urgent_requests_are_done() -> None:
             await asyncio.sleep(0)
         order.append("second done")
         p.end()
-        await task
-        assert p.urgent == 0
+        for _ in range(5):  # woken by the last end, within a few turns of the loop
+            await asyncio.sleep(0)
+        assert task.done() and p.urgent == 0
         return order
 
     assert asyncio.run(run()) == ["first done", "second done", "sent"]
@@ -83,21 +84,25 @@ def test_a_send_waits_at_most_hold_and_not_at_all_when_nothing_is_urgent() -> No
 
 
 def test_the_middleware_holds_the_fan_out_while_an_urgent_request_runs() -> None:
-    seen: list[tuple[str, int]] = []
+    seen: list[tuple[str, int, Any, Any]] = []
     p = Priority()
 
     async def app(scope: Any, receive: Any, send: Any) -> None:
-        seen.append((scope["path"], p.urgent))
+        seen.append((scope["path"], p.urgent, receive, send))
 
     mw = Urgent(app, p)
 
     async def run() -> None:
-        await mw({"type": "http", "method": "POST", "path": "/api/estop"}, None, None)
-        await mw({"type": "http", "method": "GET", "path": "/api/load"}, None, None)
-        await mw({"type": "websocket", "path": "/api/estop"}, None, None)
+        await mw({"type": "http", "method": "POST", "path": "/api/estop"}, "r1", "s1")
+        await mw({"type": "http", "method": "GET", "path": "/api/load"}, "r2", "s2")
+        await mw({"type": "websocket", "path": "/api/estop"}, "r3", "s3")
 
     asyncio.run(run())
-    assert seen == [("/api/estop", 1), ("/api/load", 0), ("/api/estop", 0)]
+    assert seen == [
+        ("/api/estop", 1, "r1", "s1"),
+        ("/api/load", 0, "r2", "s2"),
+        ("/api/estop", 0, "r3", "s3"),
+    ]
     assert p.urgent == 0
 
 
