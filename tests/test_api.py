@@ -299,6 +299,8 @@ API_ROUTES = {
     ("POST", "/api/trials/{trial}/stop"),
     ("GET", "/api/trials/{trial}/summary.json"),
     ("GET", "/api/trials/{trial}/operator.json"),
+    ("GET", "/api/load"),
+    ("GET", "/api/workers"),
     ("GET", "/api/sweeps"),
     ("POST", "/api/sweeps"),
     ("GET", "/api/sweeps/{sweep_id}"),
