@@ -207,11 +207,14 @@ class ProcessRunner:
         if self._worker is not None:
             raise RuntimeError("a runner starts once")
         sim = self._local.sim
+        try:
+            worker, handle = self.pool.place(self)
+        except WorkerLost as exc:  # the pool closed: the server is shutting down
+            self.lost(str(exc))
+            return
         slot = Slot.create(sim.layout.width)
-        latest = self._local.latest
-        slot.put_tick(sim.k, latest, None, 0, 0)
+        slot.put_tick(sim.k, self._local.latest, None, 0, 0)
         slot.put_command(self._cmd, self._control)
-        worker, handle = self.pool.place(self)
         self._slot, self._worker, self._handle = slot, worker, handle
         spec = Create(
             trial=self.trial,

@@ -193,7 +193,7 @@ class Slot:
 
     def put_command(self, cmd: tuple[float, float, int, float], control: Control) -> None:
         """The participant's accepted command, raw (``CommandGate.command``), and the control
-        (API process; one writer at a time: the caller holds its own lock)."""
+        (API process, any thread: one writer at a time, under this slot's lock)."""
         with self._lock:
             if self._closed:
                 return
