@@ -15,6 +15,7 @@ import pytest
 
 from server import degraded, export, headless, summary, tables
 from server.recorder import Recorder, TrialRecord
+from server.runner import LATENESS_BIN
 from server.scenario import Scenario, ScenarioError
 from tests.servers import FAST, process_server
 
@@ -52,7 +53,10 @@ def test_the_timing_outlives_the_trial_and_the_server(tmp_path: Path) -> None:
         listed = {t["id"]: t for t in live.http.get("/api/trials").json()}
         assert listed[tid]["degraded"] == view["degraded"] == timing["degraded"]
         assert timing["ticks"] == view["ticks"] == 100
-        assert 0 <= timing["lateness_p50"] <= timing["lateness_p99"] <= timing["lateness_max"]
+        # A quantile is its bin's upper edge: within a bin of the max (a worker's tight ticks
+        # put the p99 and the max in one bin).
+        assert 0 <= timing["lateness_p50"] <= timing["lateness_p99"]
+        assert timing["lateness_p99"] <= timing["lateness_max"] + LATENESS_BIN
         summary = live.http.get(f"/api/trials/{tid}/summary.json").json()
         assert summary["timing"] == timing
         print(
