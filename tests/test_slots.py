@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import threading
 from multiprocessing import shared_memory
+from typing import Any
 
 import numpy as np
 import pytest
@@ -129,4 +130,33 @@ def test_bad_sizes_say_what_was_expected() -> None:
         with pytest.raises(ValueError, match=r"at least \d+ bytes for rows of 400 floats"):
             Slot.attach(slot.name, 400)
     finally:
+        slot.close()
+
+
+def test_a_reader_waits_for_a_write_in_progress_to_finish() -> None:
+    slot = Slot.create(1)  # the smallest row
+    real = slot._ints
+
+    class Busy:
+        """The header, its counter ``part`` odd (a write in progress) at the first look."""
+
+        def __init__(self, part: int) -> None:
+            self.part, self.looks = part, 0
+
+        def __getitem__(self, i: Any) -> Any:
+            if i == self.part:
+                self.looks += 1
+                if self.looks == 1:
+                    return real[i] + 1
+            return real[i]
+
+    try:
+        for part in (0, 8):  # the tick's counter, the command's
+            busy = Busy(part)
+            slot._ints = busy  # type: ignore[assignment]
+            got = slot.tick() if part == 0 else slot.command()  # read again, then taken
+            slot._ints = real
+            assert got is not None and busy.looks == 3
+    finally:
+        slot._ints = real
         slot.close()
