@@ -14,6 +14,7 @@ after committing their samples.
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -57,6 +58,8 @@ from server.registry import Trials
 from server.sessions import Sessions
 from server.studylib import SHIPPED_STUDIES, StudyLibrary
 
+log = logging.getLogger(__name__)
+
 _DESCRIPTION = """
 The live server of hrn-testbed: a person steers a network of mobile robots through
 inter-robot communication delays.
@@ -98,6 +101,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             Capacity.of, settings.max_trials, settings.worker_count(), os.cpu_count() or 1
         )
         trials = Trials(recorder, capacity=capacity)
+        log.info(
+            "capacity: %d trials at once (%s; %d workers, %d cores)",
+            capacity.limit,
+            capacity.source,
+            capacity.workers,
+            capacity.cores,
+        )
         resolve = scenario_resolver(library)
         server = Server(
             settings=settings,
