@@ -64,6 +64,11 @@ def observers_process(urls: list[str], seconds: float, conn: Connection) -> None
     conn.close()
 
 
+def _ok(r: httpx.Response) -> None:
+    if not r.is_success:
+        raise RuntimeError(f"{r.request.method} {r.request.url}: {r.status_code} {r.text}")
+
+
 def pct(values: list[float], p: float) -> str:
     return f"{1e3 * float(np.percentile(values, p)):.1f} ms" if values else "n/a"
 
@@ -79,7 +84,7 @@ async def bench(base: str, k: int, observers: int, rounds: int, gap: float) -> N
                 json={
                     "scenario": "paper-delay",
                     "operator": "proportional",
-                    "overrides": {"sim.duration": seconds + 30},
+                    "overrides": {"sim.duration": 600.0},
                 },
             )
             r.raise_for_status()
@@ -101,9 +106,9 @@ async def bench(base: str, k: int, observers: int, rounds: int, gap: float) -> N
             t0 = time.perf_counter()
             r = await http.post(f"/api/trials/{t}/estop")
             estops.append(time.perf_counter() - t0)
-            r.raise_for_status()
+            _ok(r)
             await asyncio.sleep(gap)
-            (await http.post(f"/api/trials/{t}/resume")).raise_for_status()
+            _ok(await http.post(f"/api/trials/{t}/resume"))
             await asyncio.sleep(gap)
         t0 = time.perf_counter()
         (await http.post("/api/estop")).raise_for_status()

@@ -157,6 +157,21 @@ def test_a_websocket_send_goes_after_the_urgent_requests() -> None:
         ws.sent.append("estop answered")
         p.end()
         await task
+        # A request in flight that this client waited for already: it does not wait again.
+        p.hold = 0.001
+        p.begin()
+        await send("c")  # waits the hold once
+        task = asyncio.create_task(send("d"))
+        await asyncio.sleep(0)
+        assert task.done()  # no second wait for the same request
+        p.begin()
+        task = asyncio.create_task(send("e"))
+        await asyncio.sleep(0)
+        pending = not task.done()  # a new request: it waits again
+        p.end()
+        p.end()
+        await task
+        assert pending
         return ws.sent
 
-    assert asyncio.run(run()) == ["a", "estop answered", "b"]
+    assert asyncio.run(run()) == ["a", "estop answered", "b", "c", "d", "e"]

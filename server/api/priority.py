@@ -7,7 +7,8 @@ every callback that was ready before it, at each of the several loop turns it ta
 middleware) marks each request to an ``URGENT`` route as in flight on the server's
 :class:`Priority`, and every websocket send (``server.api.stream``) first waits for
 :meth:`Priority.turn`, so from the request's first turn on the loop runs little but it. A
-send waits at most ``HOLD`` s, so a request that hangs never starves the frames.
+send waits at most ``HOLD`` s, and each client once per urgent request, so a request that
+hangs (or an overloaded loop that makes it slow) never starves the frames.
 
 The route itself never waits for the disk (the estop's event is stored by the writer within
 its commit period) nor for a worker thread (its dependencies are coroutines).
@@ -38,11 +39,14 @@ class Priority:
     def __init__(self, hold: float = HOLD) -> None:
         self.hold = hold
         self.urgent = 0
+        #: Counts the urgent requests begun: a sender waits once per request at most.
+        self.begun = 0
         self._clear = asyncio.Event()
         self._clear.set()
 
     def begin(self) -> None:
         self.urgent += 1
+        self.begun += 1
         self._clear.clear()
 
     def end(self) -> None:

@@ -172,10 +172,14 @@ class _Discard(asyncio.Protocol):
 
 
 def _sender(ws: WebSocket, priority: Priority) -> Send:
-    """``ws.send_text``, after any urgent experimenter request in flight (estop first)."""
+    """``ws.send_text``, after any urgent experimenter request in flight (estop first): once
+    per request, at most ``priority.HOLD`` s."""
+    waited = 0  # the last urgent request this client waited for (Priority.begun)
 
     async def send(text: str) -> None:
-        if priority.urgent:
+        nonlocal waited
+        if priority.urgent and waited != priority.begun:
+            waited = priority.begun
             await priority.turn()
         await ws.send_text(text)
 
