@@ -16,6 +16,7 @@ then closes the pool.
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -59,6 +60,8 @@ from server.registry import Trials
 from server.sessions import Sessions
 from server.studylib import SHIPPED_STUDIES, StudyLibrary
 from server.workers import WorkerPool
+
+log = logging.getLogger(__name__)
 
 _DESCRIPTION = """
 The live server of hrn-testbed: a person steers a network of mobile robots through
@@ -104,6 +107,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # Started at the first trial created, closed after the trials ended (finally).
         pool = WorkerPool(count) if count else None
         trials = Trials(recorder, capacity=capacity, pool=pool)
+        log.info(
+            "capacity: %d trials at once (%s; %d workers, %d cores)",
+            capacity.limit,
+            capacity.source,
+            capacity.workers,
+            capacity.cores,
+        )
         resolve = scenario_resolver(library)
         server = Server(
             settings=settings,
