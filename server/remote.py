@@ -13,14 +13,16 @@ would have started from. From the start on:
   is due, never pickled; so do the overruns;
 - the participant's command and the control go into the slot whenever they change
   (:meth:`ProcessRunner.command`); the worker applies the dead-man rule to it each tick;
-- pause, resume, halt, relink, retune, take_over and timing are requests to the worker (a
+- pause, resume, estop, halt, relink, retune and take_over are requests to the worker (a
   pipe round trip, landing between two ticks there); stop waits until the trial's end is
   recorded, as ``Runner.stop`` does;
-- the rows arrive every ``BATCH_SECONDS`` as raw bytes and go to the recorder at once; the
-  links' state arrives at ``LINKS_RATE``; the end arrives once, after the last rows.
+- the rows arrive every ``BATCH_SECONDS`` as raw bytes, with the runner's timing so far in
+  the same message, and go to the recorder at once; the links' state arrives at
+  ``LINKS_RATE``; the end arrives once, after the last rows.
 
 A worker that dies ends the trial as ``interrupted`` (:meth:`ProcessRunner.lost`) at its
-last batch received: the rows stored are all the trial has, and its ticks say so.
+last batch received: the rows stored are all the trial has, its ticks say so, and its
+timing is the one that came with that batch.
 """
 
 from __future__ import annotations
@@ -117,6 +119,7 @@ class ProcessRunner:
         self._links: tuple[LinkSnapshot, float] | None = None
         self._edges: list[float] | None = None
         self._timing: Timing | None = None
+        self._pushed: Timing | None = None  # with the newest batch
         self._final: Tick | None = None
         self._shown: tuple[int, FloatArray] | None = None
         self._batched = sim.k  # ticks whose rows arrived
@@ -189,16 +192,13 @@ class ProcessRunner:
         return 0 if tick is None else tick.overruns
 
     def timing(self) -> Timing:
-        if self._ended:  # the end's (a worker that died left none: what this process has)
-            return self._timing or self._local.timing()
-        worker = self._worker
-        if worker is None:
-            return self._local.timing()
-        try:
-            timing: Timing = worker.request("timing", self._handle)
-        except WorkerLost:
-            return self._local.timing()
-        return timing
+        """The timing the worker sent with its newest batch of rows (at most
+        ``BATCH_SECONDS`` old; no request, so a view of the trial never waits for the
+        worker), the end's once ended; before the first batch, the local runner's."""
+        if self._ended and self._timing is not None:
+            return self._timing
+        pushed = self._pushed
+        return self._local.timing() if pushed is None else pushed
 
     # -- control -------------------------------------------------------------------------------
 
@@ -271,6 +271,13 @@ class ProcessRunner:
 
     # -- the named changes ---------------------------------------------------------------------
 
+    def estop(self) -> float:
+        """Pause and halt in one request (the worker does both between two ticks)."""
+        if self._worker is None:
+            return self._local.estop()
+        t = self._request("estop")
+        return self.t if t is None else float(t)
+
     def halt(self) -> float:
         if self._worker is None:
             self._ops.append(("halt",))
@@ -322,8 +329,9 @@ class ProcessRunner:
 
     # -- from the worker (its reader thread) ---------------------------------------------------
 
-    def batch(self, k0: int, rows: FloatArray) -> None:
+    def batch(self, k0: int, rows: FloatArray, timing: Timing) -> None:
         self._batched = k0 + len(rows)
+        self._pushed = timing
         self._on_batch(k0, rows)
 
     def links(self, snap: LinkSnapshot, t: float) -> None:
@@ -340,7 +348,7 @@ class ProcessRunner:
     def lost(self, why: str) -> None:
         """The worker died: the trial ends ``interrupted`` with ``why``, as far as its last
         batch of rows (what is stored; the ticks after it died with the worker)."""
-        self.ended(lost(self._batched, self.dt, why, None))
+        self.ended(lost(self._batched, self.dt, why, self._pushed))
 
     def _finish(self, end: TrialEnd) -> None:
         slot = self._slot

@@ -276,6 +276,17 @@ class Runner:
         """Ticks stepped so far (the index of the next tick)."""
         return self.sim.k
 
+    def estop(self) -> float:
+        """An emergency stop in one step: no more ticks after the current one, and every
+        body's velocity zeroed (``plant.halt``) before the next could start; return the
+        trial time it stopped at."""
+        with self.lock:
+            self._paused = True
+            self.sim.plant.halt()
+            t = self.t
+        self._wake.set()
+        return t
+
     def halt(self) -> float:
         """Zero every body's velocity now (``plant.halt``: an emergency stop, robots zeroed),
         between two ticks; return the trial time."""

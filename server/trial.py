@@ -489,8 +489,7 @@ class LiveTrial:
         the trial is paused (reason ``estop``) and can be resumed or stopped."""
         self._require("emergency-stop", "running", "paused")
         was_running = self.state == "running"
-        t = self.runner.pause()
-        self.runner.halt()
+        t = self.runner.estop()  # one step (for a worker, one request)
         self.seat.gate.zero()
         self.state = "paused"
         self.pause_reason = "estop"

@@ -6,7 +6,7 @@ What it reads and writes (``server.workers`` is the other end):
 
 - its pipe, control messages, pickled (rare): create (the scenario, the operator spec, the
   live changes made before the start, replayed here in order), start, pause, resume, stop,
-  halt, relink, retune, take_over, timing, close. Each is ``(kind, request id, handle,
+  estop, halt, relink, retune, take_over, close. Each is ``(kind, request id, handle,
   *args)``; a request id > 0 gets a ``("reply", id, value)`` or ``("failed", id, text)``;
 - each trial's shared slot (``server.slots``): the participant's command and the control,
   read before every tick; the newest tick, written after every tick;
@@ -36,7 +36,7 @@ from server.command import applied
 from server.ends import TrialEnd, end_of
 from server.linkwatch import LINKS_RATE
 from server.operator import OperatorModel, with_operator
-from server.runner import EndReason, FloatArray, Latest, Runner
+from server.runner import EndReason, FloatArray, Latest, Runner, Timing
 from server.scenario import Scenario
 from server.shown import shown_ring
 from server.simulation import Simulation
@@ -45,8 +45,12 @@ from server.steering import Input, initial_model, retune, steer, takeover_model
 
 log = logging.getLogger(__name__)
 
-#: A batch of rows: tag b"B", the trial's handle, k0, the number of rows; then the rows.
-BATCH = struct.Struct("<cxxxxxxxqqq")
+#: A batch of rows: tag b"B", the runner's priority (an index of ``PRIORITIES``), the
+#: trial's handle, k0, the number of rows, then the runner's timing so far (``Timing``:
+#: ticks, overruns, resyncs, human ticks, stale ticks, lateness p50, p99, max); then the rows.
+BATCH = struct.Struct("<cBxxxxxxqqqqqqqqddd")
+#: ``Timing.priority``'s values, by their index in ``BATCH``.
+PRIORITIES = ("normal", "nice", "fifo")
 #: The first byte of a pickled message.
 PICKLED = b"P"
 #: The worker's GIL switch interval (s), as ``hrn serve``'s: the control thread must not
@@ -90,8 +94,23 @@ class Out:
         self.conn = conn
         self._lock = threading.Lock()
 
-    def batch(self, handle: int, k0: int, rows: FloatArray) -> None:
-        self._send(BATCH.pack(b"B", handle, k0, len(rows)) + rows.tobytes())
+    def batch(self, handle: int, k0: int, rows: FloatArray, timing: Timing) -> None:
+        head = BATCH.pack(
+            b"B",
+            PRIORITIES.index(timing.priority),
+            handle,
+            k0,
+            len(rows),
+            timing.ticks,
+            timing.overruns,
+            timing.resyncs,
+            timing.human_ticks,
+            round(timing.stale_share * timing.human_ticks),
+            timing.lateness_p50,
+            timing.lateness_p99,
+            timing.lateness_max,
+        )
+        self._send(head + rows.tobytes())
 
     def message(self, msg: tuple[Any, ...]) -> None:
         self._send(PICKLED + pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
@@ -185,7 +204,9 @@ class WorkerTrial:
         )
 
     def _on_batch(self, k0: int, rows: FloatArray) -> None:
-        self.out.batch(self.handle, k0, rows)
+        # The timing goes with the rows: the API process never asks for it, and a worker
+        # that dies leaves its trials the timing of their last batch.
+        self.out.batch(self.handle, k0, rows, self.runner.timing())
 
     def _on_end(self, reason: EndReason) -> None:
         runner = self.runner
@@ -259,8 +280,8 @@ class Worker:
             self.trials.pop(handle, None)
             runner.stop(STOP_TIMEOUT)
             return None
-        if kind == "timing":
-            return runner.timing()
+        if kind == "estop":
+            return runner.estop()
         return trial.apply((kind, *args))
 
     def _links(self) -> None:

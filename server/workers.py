@@ -29,7 +29,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from server import workerproc
-from server.workerproc import BATCH, PICKLED
+from server.runner import Timing
+from server.workerproc import BATCH, PICKLED, PRIORITIES
 
 if TYPE_CHECKING:
     from multiprocessing.context import ForkServerContext
@@ -134,11 +135,36 @@ class Worker:
 
     def _dispatch(self, data: bytes) -> None:
         if data[:1] == b"B":
-            _, handle, k0, n = BATCH.unpack_from(data)
+            (
+                _,
+                priority,
+                handle,
+                k0,
+                n,
+                ticks,
+                overruns,
+                resyncs,
+                human,
+                stale,
+                p50,
+                p99,
+                late_max,
+            ) = BATCH.unpack_from(data)
             runner = self.trials.get(handle)
             if runner is not None:
                 rows = np.frombuffer(data, np.float64, offset=BATCH.size).reshape(n, -1)
-                runner.batch(k0, rows)
+                timing = Timing(
+                    ticks=ticks,
+                    overruns=overruns,
+                    resyncs=resyncs,
+                    lateness_p50=p50,
+                    lateness_p99=p99,
+                    lateness_max=late_max,
+                    priority=PRIORITIES[priority],
+                    stale_share=stale / human if human else 0.0,  # as Runner.timing
+                    human_ticks=human,
+                )
+                runner.batch(k0, rows, timing)
             return
         if data[:1] != PICKLED:
             raise ValueError(f"worker {self.index}: a message of unknown kind {data[:1]!r}")

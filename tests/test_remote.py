@@ -128,7 +128,10 @@ def test_pause_resume_params_estop_and_stop_go_through_the_worker(
     seen: dict[str, Any] = {}
 
     async def body(live: LiveTrial) -> None:
-        await until(lambda: live.runner.t > 0.1, "ticks in the worker")
+        await until(lambda: live.runner.timing().ticks > 0, "a batch from the worker")
+        # The timing came with a batch (25 ticks at dt = 10 ms), not from a request.
+        timing = live.runner.timing()
+        seen["pushed"] = (timing.ticks % 25, timing.priority, timing.human_ticks)
         live.pause()
         paused_at = live.runner.t
         await asyncio.sleep(0.1)
@@ -148,6 +151,8 @@ def test_pause_resume_params_estop_and_stop_go_through_the_worker(
     assert seen["applied"][0]["field"] == "channel.delay"
     assert seen["delays"] == [0.3] * 6 and live.edge_delays() == [0.3] * 6
     assert seen["estopped"] == ("paused", "estop")
+    assert seen["pushed"][0] == 0 and seen["pushed"][1] in ("fifo", "nice", "normal")
+    assert seen["pushed"][2] == 0  # no participant ever sent a command: no human tick
     state, ticks = seen["stopped"]
     assert state == "finished" and rec.state == "finished" and ticks == len(rows) == rec.ticks
     kinds = [e["kind"] for e in events]

@@ -95,6 +95,23 @@ def test_pause_holds_the_trial_time_and_resume_goes_on() -> None:
     assert np.allclose(np.diff(rows[:, 0]), 0.005)  # contiguous in trial time across the pause
 
 
+def test_an_estop_pauses_and_halts_in_one_step_between_two_ticks() -> None:
+    runner, _, ends, done = make(ticks=10_000, dt=0.005)
+    seen: list[tuple[int, bool]] = []
+    plant = runner.sim.plant
+    plant.halt = lambda: seen.append((runner.sim.k, runner.paused))  # type: ignore[method-assign]
+    runner.start()
+    time.sleep(0.1)
+    t = runner.estop()
+    k = runner.sim.k
+    # Halted once, already paused, at the tick it returned: no tick between the two.
+    assert seen == [(k, True)] and abs(t - k * 0.005) < 1e-12 and runner.paused
+    time.sleep(0.05)
+    assert runner.sim.k == k
+    runner.stop()
+    assert done.wait(5) and ends == ["stop"]
+
+
 def test_stop_before_the_first_deadline_of_a_slow_tick() -> None:
     runner, _, ends, done = make(ticks=100, dt=1.0)
     runner.start()

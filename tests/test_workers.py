@@ -105,8 +105,8 @@ def test_a_killed_worker_ends_only_its_trials_and_is_replaced() -> None:
         fresh = pool.workers[worker.index]
         assert fresh.pid != pid and fresh.process.is_alive() and pool.restarts == 1
         with pytest.raises(WorkerLost, match="died"):
-            worker.request("timing", 1)
-        assert fresh.request("timing", 12345) is None  # the new one answers
+            worker.request("pause", 1)
+        assert fresh.request("pause", 12345) is None  # the new one answers
     finally:
         pool.close()
 
@@ -144,6 +144,9 @@ def test_sigkill_of_a_worker_interrupts_its_trial_and_spares_the_other(tmp_path:
         # Up to the last batch (at least two of 25 rows), and the trial says as much.
         assert len(samples) - 1 >= 50 and len(samples) - 1 == view["ticks"]
         assert live.trial(doomed)["ticks"] == view["ticks"]
+        # Its timing is the one that came with its last batch: kept, not lost with it.
+        assert view["timing"]["ticks"] == view["ticks"]
+        assert isinstance(view["timing"]["degraded"], list)
         assert live.wait_state(spared, "finished", timeout=30)["ticks"] == 300
         after = live.http.get("/api/workers").json()
         assert after["restarts"] == 1 and pid not in [w["pid"] for w in after["workers"]]
