@@ -56,18 +56,18 @@ from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.ends import TrialEnd, end_of
 from server.errors import Conflict
+from server.hello import hello
 from server.linkwatch import LinkWatch
 from server.metrics import Metrics
 from server.operator import OperatorModel, with_operator
 from server.params import Plan, plan
 from server.participant import Seat
-from server.protocol import HEARTBEAT, State
+from server.protocol import State
 from server.recorder import FloatArray, Recorder, TrialRecord
 from server.remote import ProcessRunner
 from server.runner import EndReason, Runner, Timing
 from server.scenario import Driver as DriverTable
 from server.scenario import Scenario
-from server.shown import ShownRing
 from server.shown import shown_ring as _ring
 from server.simulation import Simulation
 from server.steering import Control, initial_model, retune, steer, takeover_model
@@ -174,7 +174,7 @@ class LiveTrial:
         self, sim: Simulation, robots: RobotSession | None = None
     ) -> Runner | ProcessRunner:
         ticks = round(self.scenario.sim.duration / sim.dt)
-        shown = shown_ring(self.current, sim)
+        shown = _ring(self.current, sim.layout.width, sim.dt)
         if self.pool is not None and self.scenario.driver is None:
             return ProcessRunner(
                 self.pool,
@@ -592,60 +592,5 @@ class LiveTrial:
         return self.runner.edge_delays()
 
     def hello(self, role: str) -> dict[str, Any]:
-        s, d = self.scenario, self.display
-        sees_all = role != "participant"
-        show = {
-            k: (True if sees_all else bool(getattr(d, k)))
-            for k in ("z", "reference", "obstacles", "trail", "robots", "graph", "condition")
-        }
-        msg: dict[str, Any] = protocol.hello(
-            role=role,
-            trial=self.id,
-            state=self.state,
-            t=self.runner.t if sees_all else self.shown_t(),
-            dt=s.sim.dt,
-            rate=d.rate,
-            field={"width": s.field.width, "height": s.field.height},
-            display=show,
-            vmax=self.vmax,
-            deadman=d.deadman,
-            command_rate=d.command_rate,
-            heartbeat=HEARTBEAT,
-            drag_gain=d.drag_gain,
-            control=self.control,
-        )
-        if show["reference"]:
-            qr = self.sim.layout.qr  # the rows carry q_r iff it moves
-            moving = qr is not None
-            # q_r at join: the newest tick's, never delayed (as the frames' qr).
-            at = self.runner.latest.row[qr].tolist() if qr is not None else s.reference.position
-            msg["reference"] = list(at)
-            msg["reference_moves"] = moving
-            msg["tolerance"] = s.reference.tolerance
-        if show["obstacles"]:
-            msg["obstacles"] = [o.model_dump(mode="json") for o in s.obstacles]
-        if show["trail"]:
-            trail = self.broadcaster.trail if sees_all else self.broadcaster.shown_trail
-            msg["trail"] = list(trail.points)
-        if show["robots"]:
-            msg["robots"] = {
-                "count": s.robots.count,
-                "radius": s.robots.radius,
-                "accessible": list(s.robots.accessible),
-                "offsets": [list(p) for p in s.offset_list()],
-            }
-        if show["graph"]:
-            msg["graph"] = [list(e) for e in s.edge_list()]
-        if show["condition"]:
-            msg["condition"] = self.record.condition
-        if sees_all:
-            msg["participant"] = self.record.participant
-            msg["scenario"] = self.record.scenario_name
-            msg["columns"] = self.sim.layout.columns()
-        return msg
-
-
-def shown_ring(s: Scenario, sim: Simulation, old: ShownRing | None = None) -> ShownRing | None:
-    """The ring of ``sim``'s rows the participant's delayed frames come from, while ``s`` has
-    a display link (``server.shown.shown_ring``)."""
-    return _ring(s, sim.layout.width, sim.dt, old)
+        """The ``hello`` a client of ``role`` gets when it joins (``server.hello``)."""
+        return hello(self, role)
