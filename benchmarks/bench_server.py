@@ -22,63 +22,11 @@ import asyncio
 import multiprocessing
 import sys
 import tempfile
-import time
 from multiprocessing.connection import Connection
 
 import httpx
 import numpy as np
-import orjson
-from serving import TOKEN, served
-from websockets.asyncio.client import connect
-
-
-async def observer(url: str, until: float, latencies: list[float], counts: list[int]) -> None:
-    async with connect(url, compression=None, max_size=2**24) as ws:
-        n = 0
-        while time.monotonic() < until:
-            try:
-                raw = await asyncio.wait_for(ws.recv(), timeout=1.0)
-            except TimeoutError:
-                continue
-            now = time.time()
-            msg = orjson.loads(raw)
-            if msg["type"] == "frame":
-                latencies.append(now - msg["ts"])
-                n += 1
-        counts.append(n)
-
-
-async def participant(url: str, until: float, trips: list[float]) -> None:
-    async with connect(url, compression=None) as ws:
-        pending: dict[int, float] = {}
-
-        async def sender() -> None:
-            seq = 0
-            next_at = time.monotonic()
-            while time.monotonic() < until:
-                pending[seq] = time.perf_counter()
-                await ws.send(
-                    orjson.dumps(
-                        {"type": "command", "v": 1, "seq": seq, "vx": -0.1, "vy": -0.05}
-                    ).decode()
-                )
-                seq += 1
-                next_at += 1 / 60
-                await asyncio.sleep(max(0.0, next_at - time.monotonic()))
-
-        task = asyncio.create_task(sender())
-        while time.monotonic() < until:
-            try:
-                raw = await asyncio.wait_for(ws.recv(), timeout=1.0)
-            except TimeoutError:
-                continue
-            now = time.perf_counter()
-            msg = orjson.loads(raw)
-            if msg["type"] == "frame":
-                echo = msg["seq"]
-                for s in [s for s in pending if s <= echo]:
-                    trips.append(now - pending.pop(s))
-        await task
+from serving import TOKEN, Seen, observe, participate, served, stop_after
 
 
 def pct(values: list[float], p: float) -> str:
@@ -90,11 +38,10 @@ def observers_process(url: str, count: int, seconds: float, conn: Connection) ->
     participant's measurements."""
 
     async def run() -> tuple[list[float], list[int]]:
-        latencies: list[float] = []
-        counts: list[int] = []
-        until = time.monotonic() + seconds
-        await asyncio.gather(*(observer(url, until, latencies, counts) for _ in range(count)))
-        return latencies, counts
+        seen = [Seen() for _ in range(count)]
+        stop = stop_after(seconds)
+        await asyncio.gather(*(observe(url, stop, s) for s in seen))
+        return [x for s in seen for x in s.latencies()], [len(s.ts) for s in seen]
 
     conn.send(asyncio.run(run()))
     conn.close()
@@ -125,13 +72,13 @@ async def bench(base: str, observers: int, seconds: float) -> None:
             args=(f"{ws}?role=observer&token={TOKEN}", observers, seconds + warmup, child),
         )
         proc.start()
-        trips: list[float] = []
-        until = time.monotonic() + seconds + warmup
+        seen = Seen()
         task = asyncio.create_task(
-            participant(f"{ws}?role=participant&token={ptoken}", until, trips)
+            participate(f"{ws}?role=participant&token={ptoken}", stop_after(seconds + warmup), seen)
         )
         await asyncio.sleep(warmup)
-        trips.clear()
+        seen.trips.clear()
+        trips = seen.trips
         before = (await http.get(f"/api/trials/{trial['id']}")).json()["timing"]
         await task
         view = (await http.get(f"/api/trials/{trial['id']}")).json()

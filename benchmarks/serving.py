@@ -1,18 +1,29 @@
 """What the live-server benchmarks share: a real ``hrn serve`` on a free loopback port with a
-database in a temporary folder, up until the block ends."""
+database in a temporary folder, up until the block ends; and the websocket clients that
+measure it (an observer, a participant sending commands at a fixed rate as the page does).
+
+Every time the clients record is this machine's wall clock (``time.time()``, s), the clock
+the server stamps its frames with (``ts``): a frame's latency is its arrival minus its
+``ts``, and several client processes' records compare directly."""
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import os
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+import orjson
+from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed
 
 TOKEN = "bench-token"
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,10 +37,13 @@ def free_port() -> int:
 
 
 @contextmanager
-def served(tmp: str | Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
-    """Start ``python -m server serve`` (token ``TOKEN``, database ``tmp/hrn.db``) and yield
-    its base URL and process once it answers; raise RuntimeError with its log if it does not
-    within 30 s. The server is stopped when the block ends."""
+def served(
+    tmp: str | Path, options: Sequence[str] = ()
+) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """Start ``python -m server serve`` (token ``TOKEN``, database ``tmp/hrn.db``, and
+    ``options`` such as ``["--workers", "2"]``) and yield its base URL and process once it
+    answers; raise RuntimeError with its log if it does not within 60 s. The server is
+    stopped when the block ends."""
     tmp = Path(tmp)
     port = free_port()
     log = tmp / "serve.log"
@@ -48,6 +62,7 @@ def served(tmp: str | Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
                 str(tmp / "user"),
                 "--log-level",
                 "warning",
+                *options,
             ],
             env={**os.environ, "HRN_TOKEN": TOKEN},
             stdout=out,
@@ -56,7 +71,7 @@ def served(tmp: str | Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
         )
         try:
             base = f"http://127.0.0.1:{port}"
-            end = time.monotonic() + 30
+            end = time.monotonic() + 60
             while True:
                 try:
                     if httpx.get(f"{base}/openapi.json", timeout=1).status_code == 200:
@@ -70,3 +85,138 @@ def served(tmp: str | Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
         finally:
             proc.terminate()
             proc.wait(20)
+
+
+def serve_options() -> str:
+    """``hrn serve --help`` of this checkout (to see which options it has)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "server", "serve", "--help"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        check=True,
+    )
+    return out.stdout
+
+
+# -- the clients -------------------------------------------------------------------------------
+
+
+@dataclass
+class Seen:
+    """What one websocket client saw; wall-clock times (s, ``time.time()``)."""
+
+    #: Each frame's ``ts`` (the server's wall clock when it encoded the frame) and arrival.
+    ts: list[float] = field(default_factory=list)
+    got: list[float] = field(default_factory=list)
+    #: Each command answered by a frame (participant): when it was sent, and its round trip
+    #: to the first frame that echoed its ``seq`` or a later one.
+    sent: list[float] = field(default_factory=list)
+    trips: list[float] = field(default_factory=list)
+    #: Each ``status`` message: arrival, state, reason.
+    statuses: list[tuple[float, str, str | None]] = field(default_factory=list)
+    #: The display rate ``hello`` gave (frames/s), once it arrived.
+    rate: float | None = None
+
+    def latencies(self) -> list[float]:
+        """Frame latency, server to this client (s), per frame."""
+        return [g - t for g, t in zip(self.got, self.ts, strict=True)]
+
+
+def stop_after(seconds: float) -> asyncio.Event:
+    """An event set ``seconds`` from now (the clients' end)."""
+    stop = asyncio.Event()
+    asyncio.get_running_loop().call_later(seconds, stop.set)
+    return stop
+
+
+async def _close_on(stop: asyncio.Event, ws: ClientConnection) -> None:
+    await stop.wait()
+    await ws.close()
+
+
+def _take(seen: Seen, raw: str | bytes, now: float) -> dict[str, object] | None:
+    """Record one message; the frame itself, or None when it is not one."""
+    msg = orjson.loads(raw)
+    kind = msg.get("type")
+    if kind == "frame":
+        seen.ts.append(msg["ts"])
+        seen.got.append(now)
+        frame: dict[str, object] = msg
+        return frame
+    if kind == "status":
+        seen.statuses.append((now, msg["state"], msg.get("reason")))
+    elif kind == "hello":
+        seen.rate = float(msg["rate"])
+    return None
+
+
+async def observe(
+    url: str, stop: asyncio.Event, seen: Seen, read_every: float = 0.0, rcvbuf: int = 0
+) -> None:
+    """An observer (or experimenter) socket: record what arrives until ``stop``. A slow
+    reader takes one message every ``read_every`` s, with a receive buffer of ``rcvbuf``
+    bytes (0: the system's), so that the server's sends to it soon block."""
+    sock = None
+    if rcvbuf:
+        host, port = url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        sock.connect((host, int(port)))
+        sock.setblocking(False)
+    options: dict[str, object] = {} if sock is None else {"sock": sock}
+    async with connect(
+        url,
+        compression=None,
+        max_size=2**24,
+        max_queue=1 if read_every else 16,
+        proxy=None,
+        open_timeout=60,
+        **options,  # type: ignore[arg-type]
+    ) as ws:
+        closer = asyncio.create_task(_close_on(stop, ws))
+        with contextlib.suppress(ConnectionClosed):
+            async for raw in ws:
+                _take(seen, raw, time.time())
+                if read_every:
+                    await asyncio.sleep(read_every)
+        closer.cancel()
+
+
+async def participate(url: str, stop: asyncio.Event, seen: Seen, hz: float = 60.0) -> None:
+    """A participant socket: a command every 1/``hz`` s (as the page sends a held input),
+    each frame recorded and matched to the commands its echoed ``seq`` applied."""
+    async with connect(url, compression=None, max_size=2**24, proxy=None, open_timeout=60) as ws:
+        pending: dict[int, float] = {}
+
+        async def sender() -> None:
+            seq = 0
+            period = 1.0 / hz
+            next_at = time.monotonic()
+            with contextlib.suppress(ConnectionClosed):
+                while not stop.is_set():
+                    pending[seq] = time.time()
+                    await ws.send(
+                        orjson.dumps(
+                            {"type": "command", "v": 1, "seq": seq, "vx": -0.1, "vy": -0.05}
+                        ).decode()
+                    )
+                    seq += 1
+                    next_at += period
+                    await asyncio.sleep(max(0.0, next_at - time.monotonic()))
+
+        task = asyncio.create_task(sender())
+        closer = asyncio.create_task(_close_on(stop, ws))
+        with contextlib.suppress(ConnectionClosed):
+            async for raw in ws:
+                now = time.time()
+                frame = _take(seen, raw, now)
+                if frame is not None:
+                    echo = frame["seq"]
+                    assert isinstance(echo, int)
+                    for s in [s for s in pending if s <= echo]:
+                        sent = pending.pop(s)
+                        seen.sent.append(sent)
+                        seen.trips.append(now - sent)
+        closer.cancel()
+        await task
