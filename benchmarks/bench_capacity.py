@@ -35,8 +35,11 @@ Per K it reports (medians over the repeats):
 observers reads one message every SLOW_READ s through a small receive buffer (so that the
 server's sends to it block): its own share is shown, and the other figures show whether it
 delays the participant or the other trials. ``--json`` prints every run and the medians as
-JSON. Every run is bounded in time (RUN_TIMEOUT beyond its own length). Not collected by
-pytest (outside tests/).
+JSON. ``--profile DIR`` runs each server under cProfile (``profiled.py``; its main
+thread: the event loop, the fan-out, the REST; in-process runner threads are not seen) and
+writes each run's profile to DIR, with the top functions as text beside it. Every run is
+bounded in time (RUN_TIMEOUT beyond its own length). Not collected by pytest (outside
+tests/).
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ import argparse
 import asyncio
 import multiprocessing
 import os
+import pstats
 import statistics
 import sys
 import tempfile
@@ -67,7 +71,7 @@ SLOW_RCVBUF = 4096
 #: Seconds after the window's end at which trial 0 gets its emergency stop, and after which
 #: the clients close.
 ESTOP_AFTER = 0.5
-CLIENTS_AFTER = 1.5
+CLIENTS_AFTER = 3.0
 #: Seconds a run may take beyond its warm-up, window and estop (connecting, starting).
 RUN_TIMEOUT = 120.0
 #: Issue 14's targets.
@@ -369,6 +373,8 @@ def medians(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _ms(v: float | None) -> str:
+    if v == float("inf"):
+        return "never"  # the status did not arrive before the clients closed
     return "n/a" if v is None else f"{1e3 * v:.2f}"
 
 
@@ -407,6 +413,14 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def profile_text(prof: Path) -> None:
+    """Beside a profile: its top functions by own time and by cumulative time."""
+    with prof.with_suffix(".txt").open("w") as out:
+        stats = pstats.Stats(str(prof), stream=out)
+        stats.sort_stats("tottime").print_stats(40)
+        stats.sort_stats("cumulative").print_stats(60)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--k", default="1,5,10,20,40", help="trial counts, comma-separated")
@@ -423,8 +437,11 @@ def main() -> int:
     )
     ap.add_argument("--slow-observer", action="store_true", help="add the slow-observer runs")
     ap.add_argument("--json", action="store_true", help="every run and the medians as JSON")
+    ap.add_argument("--profile", type=Path, metavar="DIR", help="cProfile each server into DIR")
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",")]
+    if args.profile is not None:
+        args.profile.mkdir(parents=True, exist_ok=True)
     if min(ks) < 1 or args.observers < 1 or args.repeat < 1 or args.procs < 1:
         ap.error("--k, --observers, --repeat and --procs must be at least 1")
     has = serve_options()
@@ -448,7 +465,15 @@ def main() -> int:
     for k in ks:
         for rep in range(args.repeat):
             for slow in variants:
-                with tempfile.TemporaryDirectory() as tmp, served(tmp, options) as (base, proc):
+                name = f"k{k}{'-slow' if slow else ''}-r{rep}"
+                prof = None if args.profile is None else args.profile / f"{name}.prof"
+                python = (
+                    () if prof is None else (str(Path(__file__).parent / "profiled.py"), str(prof))
+                )
+                with (
+                    tempfile.TemporaryDirectory() as tmp,
+                    served(tmp, options, python) as (base, proc),
+                ):
                     r = asyncio.run(
                         asyncio.wait_for(
                             one_run(
@@ -466,6 +491,8 @@ def main() -> int:
                         )
                     )
                 r["repeat"] = rep
+                if prof is not None:
+                    profile_text(prof)
                 runs.append(r)
                 print(table([r]).split("\n", 2)[2], file=log, flush=True)
     rows = [

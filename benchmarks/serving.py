@@ -38,12 +38,13 @@ def free_port() -> int:
 
 @contextmanager
 def served(
-    tmp: str | Path, options: Sequence[str] = ()
+    tmp: str | Path, options: Sequence[str] = (), python: Sequence[str] = ()
 ) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
     """Start ``python -m server serve`` (token ``TOKEN``, database ``tmp/hrn.db``, and
-    ``options`` such as ``["--workers", "2"]``) and yield its base URL and process once it
-    answers; raise RuntimeError with its log if it does not within 60 s. The server is
-    stopped when the block ends."""
+    ``options`` such as ``["--workers", "2"]``; ``python``: options of the interpreter
+    before ``-m server``, such as ``["profiled.py", FILE]``) and yield its base URL
+    and process once it answers; raise RuntimeError with its log if it does not within 60 s.
+    The server is stopped (SIGTERM: it shuts down cleanly) when the block ends."""
     tmp = Path(tmp)
     port = free_port()
     log = tmp / "serve.log"
@@ -51,6 +52,7 @@ def served(
         proc = subprocess.Popen(
             [
                 sys.executable,
+                *python,
                 "-m",
                 "server",
                 "serve",
