@@ -28,7 +28,6 @@ from server.capacity import AtCapacity
 from server.command import CommandGate, Verdict
 from server.drivers.session import DriverUnavailable
 from server.errors import Conflict
-from server.operator import Proportional, make_operator
 from server.protocol import Command
 from server.scenario import ScenarioError
 
@@ -53,9 +52,10 @@ class Seat:
         self.has_joined = False
         self._rate_warned = -math.inf
 
-    def input(self) -> tuple[float, float, int]:
-        """Runner thread: u_h (m/s) to apply now and the seq of its command: the accepted
-        command, zero once older than the dead-man timeout."""
+    def input(self) -> tuple[float, float, int, bool]:
+        """Runner thread: u_h (m/s) to apply now, the seq of its command and whether it is
+        stale: the accepted command, zero once older than the dead-man timeout
+        (``server.command.applied``)."""
         return self.gate.current(time.monotonic())
 
     def command(self, cmd: Command, now: float) -> Verdict:
@@ -109,7 +109,7 @@ class Seat:
         if trial.state == "paused" and trial.pause_reason == "disconnect":
             trial.resume("rejoin")
         elif trial.state == "created" and trial.record.autostart:
-            if trial.scenario.driver is None:
+            if trial.ready:
                 try:
                     trial.start()
                 except AtCapacity as exc:
@@ -162,10 +162,7 @@ class Seat:
             )
             trial.status("disconnect")
         elif policy == "model":
-            trial.model = model = make_operator(trial.scenario)
-            if isinstance(model, Proportional):
-                model.gain, model.vmax = trial.gain, trial.vmax
-            trial.control = "model"
+            trial.take_over()
             trial.recorder.event(
                 trial.id,
                 t,

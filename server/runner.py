@@ -16,7 +16,9 @@ time, and says so.
 
 Everything that changes the simulation from outside (a live parameter change, an emergency
 stop, pause) takes ``lock``, which the thread holds while it steps: changes land between two
-ticks, at a known trial time.
+ticks, at a known trial time. They are named operations (:meth:`Runner.halt`,
+:meth:`Runner.relink`, :meth:`Runner.link_state`), the same that a trial stepped in a worker
+process gets through ``server.remote.ProcessRunner``.
 
 On real robots a ``check`` runs after every tick (a plain read of what the driver judged the
 tick's command by): when it gives a reason, the runner pauses itself before the next tick and
@@ -33,13 +35,17 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, TypeVar
+from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from server.shown import ShownRing
+from server.shown import ShownRing, shown_ring
 from server.simulation import Simulation
+
+if TYPE_CHECKING:
+    from server.lanes import LinkState
+    from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
@@ -56,9 +62,11 @@ LATENESS_BINS = 10_000
 #: handoff(): how long the calling thread sleeps at a time (s).
 HANDOFF_SLEEP = 50e-6
 
-#: What the input function returns: u_h (m/s) and the seq the frames echo (that of the
-#: participant command applied, -1 for none).
-Input = Callable[[float, FloatArray], tuple[float, float, int]]
+#: What the input function returns: u_h (m/s), the seq the frames echo (that of the
+#: participant command applied, -1 for none) and whether the participant's command was stale
+#: (``server.command.applied``: the dead-man rule zeroed it); None when no human drives the
+#: tick (a model, zero control), which the stale share does not count.
+Input = Callable[[float, FloatArray], tuple[float, float, int, "bool | None"]]
 EndReason = Literal["duration", "stop", "error"]
 #: After each tick: None to go on, or why to pause (a sentence for the console).
 Check = Callable[[], "str | None"]
@@ -76,6 +84,25 @@ class Latest:
     shown: int | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class LinkSnapshot:
+    """The channel's links between two ticks (``Runner.link_state``)."""
+
+    state: LinkState
+    """Each edge's link counters (m^2 before the paper's 1/m)."""
+    active: bool
+    """Whether the link layer is on."""
+    dissipated: float
+    """D so far (m^2 before 1/m)."""
+    m: float
+    """The network's m, the paper's 1/m."""
+
+    @classmethod
+    def of(cls, sim: Simulation) -> LinkSnapshot:
+        ch = sim.channel
+        return cls(ch.link_state(), ch.links_active, ch.dissipated, float(sim.network.m))
+
+
 @dataclass(frozen=True)
 class Timing:
     """How well the loop kept its deadlines so far (seconds)."""
@@ -88,6 +115,10 @@ class Timing:
     lateness_max: float
     priority: str
     """The runner thread's scheduling: ``fifo``, ``nice`` or ``normal`` (raise_priority)."""
+    stale_share: float = 0.0
+    """Share of the ticks a human drove whose command was stale (0.0 when none)."""
+    human_ticks: int = 0
+    """Ticks a human drove (the input said stale True or False)."""
 
     def as_dict(self) -> dict[str, float | int | str]:
         return {
@@ -98,6 +129,8 @@ class Timing:
             "lateness_p99": self.lateness_p99,
             "lateness_max": self.lateness_max,
             "priority": self.priority,
+            "stale_share": self.stale_share,
+            "human_ticks": self.human_ticks,
         }
 
 
@@ -110,9 +143,10 @@ class Runner:
         Stepped only by this runner's thread once started.
     ticks : int
         Ticks until the trial ends by itself.
-    input : callable (t, z) -> (uh_x, uh_y, seq)
+    input : callable (t, z) -> (uh_x, uh_y, seq, stale)
         Called in the runner's thread before each tick with the tick's time (s) and z (m,
-        shape (2,), a view valid during the call).
+        shape (2,), a view valid during the call); ``stale`` (bool, or None when no human
+        drives) is counted for :attr:`Timing.stale_share`.
     on_batch : callable (k0, rows)
         Receives every ``BATCH_SECONDS`` the sample rows (k, sim.layout.width) of ticks k0..,
         in the runner's thread; it must not block (hand them to a queue).
@@ -167,6 +201,8 @@ class Runner:
         self._hist = [0] * LATENESS_BINS
         self._late_max = 0.0
         self._counted = 0
+        self.human_ticks = 0
+        self.stale_ticks = 0
         # time.monotonic() at which the next tick not yet started is due; inf while not
         # running. Read by handoff() in other threads (a float: swapped whole).
         self._due = math.inf
@@ -229,8 +265,51 @@ class Runner:
         with self.lock:
             return change(self.sim), self.t
 
+    # -- the named changes between two ticks (a worker's trial gets the same) -----------------
+
+    #: The worker process that steps this runner (None: this process).
+    worker: int | None = None
+
+    @property
+    def stepped(self) -> int:
+        """Ticks stepped so far (the index of the next tick)."""
+        return self.sim.k
+
+    def halt(self) -> float:
+        """Zero every body's velocity now (``plant.halt``: an emergency stop, robots zeroed),
+        between two ticks; return the trial time."""
+        with self.lock:
+            self.sim.plant.halt()
+            return self.t
+
+    def relink(self, changed: Scenario) -> float:
+        """Apply a live link change (``Simulation.apply_links``: all or nothing) between two
+        ticks, the shown ring following the new display link; return the trial time."""
+        with self.lock:
+            sim = self.sim
+            sim.apply_links(changed)
+            self.shown = shown_ring(changed, sim.layout.width, sim.dt, self.shown)
+            return self.t
+
+    def link_state(self) -> tuple[LinkSnapshot, float]:
+        """The channel's links now, between two ticks, and the trial time."""
+        with self.lock:
+            return LinkSnapshot.of(self.sim), self.t
+
+    def edge_delays(self) -> list[float]:
+        """Each edge's constant delay now (s, on the tick grid)."""
+        with self.lock:
+            delays: list[float] = (self.sim.channel.edge_ticks * self.dt).tolist()
+            return delays
+
+    def shown_row(self, k: int) -> FloatArray | None:
+        """Tick k's row from the shown ring (None: no display link, or no longer held)."""
+        ring = self.shown
+        return None if ring is None else ring.get(k)
+
     def timing(self) -> Timing:
         hist, total = list(self._hist), self._counted
+        human, stale = self.human_ticks, self.stale_ticks
         return Timing(
             ticks=total,
             overruns=self.overruns,
@@ -239,6 +318,8 @@ class Runner:
             lateness_p99=_percentile(hist, total, 0.99),
             lateness_max=self._late_max,
             priority=self.priority,
+            stale_share=stale / human if human else 0.0,
+            human_ticks=human,
         )
 
     def handoff(self) -> None:
@@ -307,7 +388,11 @@ class Runner:
                     if late > dt:
                         self.overruns += 1
                     row = buf[i]
-                    uh_x, uh_y, seq = inp(sim.k * dt, sim.z_view)
+                    uh_x, uh_y, seq, stale = inp(sim.k * dt, sim.z_view)
+                    if stale is not None:
+                        self.human_ticks += 1
+                        if stale:
+                            self.stale_ticks += 1
                     shown = self.shown
                     if shown is None:
                         step((uh_x, uh_y), row)  # the command as sent (the command link is in it)
