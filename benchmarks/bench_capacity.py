@@ -57,7 +57,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import httpx
 import numpy as np
@@ -167,6 +167,19 @@ def machine_busy() -> float:
     fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
     user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in fields[:8])
     return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
+def wait_quiet(cores: float, longest: float, log: IO[str]) -> float:
+    """Wait (at most ``longest`` s) until the machine's other work uses less than ``cores``
+    cores over 5 s (this benchmark is idle meanwhile); return what it used last."""
+    end = time.monotonic() + longest
+    while True:
+        busy0 = machine_busy()
+        time.sleep(5.0)
+        used = (machine_busy() - busy0) / 5.0
+        if used < cores or time.monotonic() > end:
+            return used
+        print(f"  (waiting for a quiet machine: others use {used:.2f} cores)", file=log, flush=True)
 
 
 # -- one run -------------------------------------------------------------------------------------
@@ -359,7 +372,7 @@ def medians(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Each measure's median over the runs (None when a run has none)."""
     out: dict[str, Any] = {"k": runs[0]["k"], "slow_observer": runs[0]["slow_observer"]}
     for key, value in runs[0].items():
-        if key in out or key == "holds" or isinstance(value, bool):
+        if key in out or key in ("holds", "repeat") or isinstance(value, bool | str):
             continue
         values = [r[key] for r in runs if r[key] is not None]
         out[key] = statistics.median(values) if values else None
@@ -436,6 +449,13 @@ def main() -> int:
         help="hrn serve --max-trials (default: the largest K, when the server has the option)",
     )
     ap.add_argument("--slow-observer", action="store_true", help="add the slow-observer runs")
+    ap.add_argument(
+        "--quiet",
+        type=float,
+        metavar="CORES",
+        help="before each run, wait until the rest of the machine uses less than CORES cores",
+    )
+    ap.add_argument("--quiet-wait", type=float, default=300.0, help="longest wait for --quiet (s)")
     ap.add_argument("--json", action="store_true", help="every run and the medians as JSON")
     ap.add_argument("--profile", type=Path, metavar="DIR", help="cProfile each server into DIR")
     args = ap.parse_args()
@@ -465,6 +485,9 @@ def main() -> int:
     for k in ks:
         for rep in range(args.repeat):
             for slow in variants:
+                before = None
+                if args.quiet is not None:
+                    before = wait_quiet(args.quiet, args.quiet_wait, log)
                 name = f"k{k}{'-slow' if slow else ''}-r{rep}"
                 prof = None if args.profile is None else args.profile / f"{name}.prof"
                 python = (
@@ -491,6 +514,8 @@ def main() -> int:
                         )
                     )
                 r["repeat"] = rep
+                r["others_before"] = before
+                r["at"] = time.strftime("%H:%M:%S UTC", time.gmtime())
                 if prof is not None:
                     profile_text(prof)
                 runs.append(r)
