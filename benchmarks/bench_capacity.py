@@ -36,7 +36,8 @@ observers reads one message every SLOW_READ s through a small receive buffer (so
 server's sends to it block): its own share is shown, and the other figures show whether it
 delays the participant or the other trials. ``--json`` prints every run and the medians as
 JSON. ``--profile DIR`` runs each server under cProfile (``profiled.py``; its main
-thread: the event loop, the fan-out, the REST; in-process runner threads are not seen) and
+thread: the event loop, the fan-out, the REST; in-process runner threads are not seen; by
+that thread's CPU time, or ``--clock wall``) and
 writes each run's profile to DIR, with the top functions as text beside it. Every run is
 bounded in time (RUN_TIMEOUT beyond its own length). Not collected by pytest (outside
 tests/).
@@ -263,13 +264,13 @@ async def one_run(
             for p in pipes:
                 p.send((t0, t1, t1 + CLIENTS_AFTER))
             await asyncio.sleep(max(0.0, t0 - time.time()))
-            before = await _timings(http, ids)
-            api0, below0 = tree_cpu(pid)
+            w0, (api0, below0) = time.time(), tree_cpu(pid)
             busy0, load0 = machine_busy(), os.getloadavg()[0]
+            before = await _timings(http, ids)
             await asyncio.sleep(max(0.0, t1 - time.time()))
-            after = await _timings(http, ids)
-            api1, below1 = tree_cpu(pid)
+            w1, (api1, below1) = time.time(), tree_cpu(pid)
             busy1, load1 = machine_busy(), os.getloadavg()[0]
+            after = await _timings(http, ids)
             await asyncio.sleep(max(0.0, t1 + ESTOP_AFTER - time.time()))
             sent = time.time()
             (await http.post(f"/api/trials/{ids[0]}/estop")).raise_for_status()
@@ -322,7 +323,7 @@ async def one_run(
     overruns = [int(a["overruns"]) - int(b["overruns"]) for a, b in zip(after, before, strict=True)]
     frame_lat = np.concatenate(lat) if lat else np.array([])
     trip = np.concatenate(trips) if trips else np.array([])
-    window = seconds
+    window = w1 - w0  # the CPU readings' interval: the window, give or take a read
     out: dict[str, Any] = {
         "k": k,
         "slow_observer": slow,
@@ -458,6 +459,12 @@ def main() -> int:
     ap.add_argument("--quiet-wait", type=float, default=300.0, help="longest wait for --quiet (s)")
     ap.add_argument("--json", action="store_true", help="every run and the medians as JSON")
     ap.add_argument("--profile", type=Path, metavar="DIR", help="cProfile each server into DIR")
+    ap.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="cpu",
+        help="--profile's clock: the main thread's CPU time (default) or the wall clock",
+    )
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",")]
     if args.profile is not None:
@@ -491,7 +498,9 @@ def main() -> int:
                 name = f"k{k}{'-slow' if slow else ''}-r{rep}"
                 prof = None if args.profile is None else args.profile / f"{name}.prof"
                 python = (
-                    () if prof is None else (str(Path(__file__).parent / "profiled.py"), str(prof))
+                    ()
+                    if prof is None
+                    else (str(Path(__file__).parent / "profiled.py"), str(prof), args.clock)
                 )
                 with (
                     tempfile.TemporaryDirectory() as tmp,

@@ -1,6 +1,9 @@
 """Run a module under cProfile and write the profile when it ends, even by SIGTERM:
-``python benchmarks/profiled.py OUT -m server serve ...`` (what ``bench_capacity.py
---profile`` starts).
+``python benchmarks/profiled.py OUT CLOCK -m server serve ...`` (what ``bench_capacity.py
+--profile`` starts). CLOCK ``wall`` times functions by the wall clock (waits included);
+``cpu`` by the main thread's own CPU time (``time.thread_time``), so that on a machine
+shared with other work what a function costs is not mixed with the time the thread was
+descheduled or waited for the GIL.
 
 ``python -m cProfile`` writes nothing when the process ends by a signal, and uvicorn, after
 its clean shutdown, raises the SIGTERM it caught again with the handler it found at start.
@@ -14,6 +17,7 @@ import cProfile
 import runpy
 import signal
 import sys
+import time
 from types import FrameType
 
 
@@ -22,12 +26,12 @@ def _exit(signum: int, frame: FrameType | None) -> None:
 
 
 def main() -> None:
-    if len(sys.argv) < 4 or sys.argv[2] != "-m":
-        raise SystemExit("usage: profiled.py OUT -m MODULE [ARGS...]")
-    out, module = sys.argv[1], sys.argv[3]
-    sys.argv = [module, *sys.argv[4:]]
+    if len(sys.argv) < 5 or sys.argv[2] not in ("wall", "cpu") or sys.argv[3] != "-m":
+        raise SystemExit("usage: profiled.py OUT wall|cpu -m MODULE [ARGS...]")
+    out, clock, module = sys.argv[1], sys.argv[2], sys.argv[4]
+    sys.argv = [module, *sys.argv[5:]]
     signal.signal(signal.SIGTERM, _exit)
-    prof = cProfile.Profile()
+    prof = cProfile.Profile(time.thread_time) if clock == "cpu" else cProfile.Profile()
     prof.enable()
     try:
         runpy.run_module(module, run_name="__main__", alter_sys=True)

@@ -83,7 +83,12 @@ def served(
                 if proc.poll() is not None or time.monotonic() > end:
                     raise RuntimeError(f"hrn serve did not start:\n{log.read_text()}")
                 time.sleep(0.1)
-            yield base, proc
+            try:
+                yield base, proc
+            except BaseException:
+                out.flush()
+                print(f"hrn serve's log:\n{log.read_text()[-4000:]}", file=sys.stderr)
+                raise
         finally:
             proc.terminate()
             proc.wait(20)
