@@ -35,9 +35,9 @@ Per K it reports (medians over the repeats):
 observers reads one message every SLOW_READ s through a small receive buffer (so that the
 server's sends to it block): its own share is shown, and the other figures show whether it
 delays the participant or the other trials. ``--json`` prints every run and the medians as
-JSON. ``--profile DIR`` runs each server under cProfile (``profiled.py``; its main
-thread: the event loop, the fan-out, the REST; in-process runner threads are not seen; by
-that thread's CPU time, or ``--clock wall``) and
+JSON. ``--profile DIR`` profiles each server (``profiled.py``: its main
+thread, i.e. the event loop, the fan-out, the REST, during the window only; in-process
+runner threads are not seen; stack samples, or ``--profile-how cpu|wall`` for cProfile) and
 writes each run's profile to DIR, with the top functions as text beside it. Every run is
 bounded in time (RUN_TIMEOUT beyond its own length). Not collected by pytest (outside
 tests/).
@@ -50,6 +50,7 @@ import asyncio
 import multiprocessing
 import os
 import pstats
+import signal
 import statistics
 import sys
 import tempfile
@@ -213,6 +214,7 @@ async def one_run(
     warmup: float,
     procs: int,
     nice: int,
+    profile: bool = False,
 ) -> dict[str, Any]:
     """K trials with their clients; the measures of one run (seconds, shares, counts)."""
     headers = {"Authorization": f"Bearer {TOKEN}"}
@@ -264,11 +266,15 @@ async def one_run(
             for p in pipes:
                 p.send((t0, t1, t1 + CLIENTS_AFTER))
             await asyncio.sleep(max(0.0, t0 - time.time()))
+            if profile:
+                os.kill(pid, signal.SIGUSR1)  # profiled.py: the window starts
             w0, (api0, below0) = time.time(), tree_cpu(pid)
             busy0, load0 = machine_busy(), os.getloadavg()[0]
             before = await _timings(http, ids)
             await asyncio.sleep(max(0.0, t1 - time.time()))
             w1, (api1, below1) = time.time(), tree_cpu(pid)
+            if profile:
+                os.kill(pid, signal.SIGUSR2)
             busy1, load1 = machine_busy(), os.getloadavg()[0]
             after = await _timings(http, ids)
             await asyncio.sleep(max(0.0, t1 + ESTOP_AFTER - time.time()))
@@ -460,10 +466,10 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="every run and the medians as JSON")
     ap.add_argument("--profile", type=Path, metavar="DIR", help="cProfile each server into DIR")
     ap.add_argument(
-        "--clock",
-        choices=("wall", "cpu"),
-        default="cpu",
-        help="--profile's clock: the main thread's CPU time (default) or the wall clock",
+        "--profile-how",
+        choices=("sample", "cpu", "wall"),
+        default="sample",
+        help="--profile: stack samples (default), or cProfile by CPU time or wall clock",
     )
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",")]
@@ -500,7 +506,7 @@ def main() -> int:
                 python = (
                     ()
                     if prof is None
-                    else (str(Path(__file__).parent / "profiled.py"), str(prof), args.clock)
+                    else (str(Path(__file__).parent / "profiled.py"), str(prof), args.profile_how)
                 )
                 with (
                     tempfile.TemporaryDirectory() as tmp,
@@ -518,6 +524,7 @@ def main() -> int:
                                 args.warmup,
                                 args.procs,
                                 args.nice,
+                                prof is not None,
                             ),
                             args.warmup + args.seconds + CLIENTS_AFTER + RUN_TIMEOUT,
                         )
@@ -525,7 +532,7 @@ def main() -> int:
                 r["repeat"] = rep
                 r["others_before"] = before
                 r["at"] = time.strftime("%H:%M:%S UTC", time.gmtime())
-                if prof is not None:
+                if prof is not None and args.profile_how != "sample":
                     profile_text(prof)
                 runs.append(r)
                 print(table([r]).split("\n", 2)[2], file=log, flush=True)
