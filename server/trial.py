@@ -50,7 +50,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, Any
 
-from server import protocol
+from server import degraded, protocol
 from server.broadcast import Broadcaster, Client, Frames
 from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
@@ -64,7 +64,7 @@ from server.participant import Seat
 from server.protocol import HEARTBEAT, State
 from server.recorder import FloatArray, Recorder, TrialRecord
 from server.remote import ProcessRunner
-from server.runner import EndReason, Runner
+from server.runner import EndReason, Runner, Timing
 from server.scenario import Driver as DriverTable
 from server.scenario import Scenario
 from server.shown import ShownRing
@@ -267,6 +267,17 @@ class LiveTrial:
         self.metrics.update(rows)
         self.metrics_now = self.metrics.result()
 
+    def timing(self) -> dict[str, Any]:
+        """How the trial kept time so far: the runner's ``Timing.as_dict``, the fan-out's
+        frame numbers (``Broadcaster.stats``) and ``degraded``, the reasons the trial is
+        degraded (``server.degraded``; empty: it is not). Any thread."""
+        return self._timed(self.runner.timing())
+
+    def _timed(self, timing: Timing) -> dict[str, Any]:
+        out: dict[str, Any] = {**timing.as_dict(), **self.broadcaster.stats()}
+        out["degraded"] = degraded.reasons(out)
+        return out
+
     def handoff(self) -> None:
         """Event loop, before each websocket send: let a due tick have the GIL first."""
         self.runner.handoff()
@@ -292,7 +303,7 @@ class LiveTrial:
             why = self._interrupt_reason
         # As hrn run --operator writes it: the scenario with the model that drove the trial.
         scenario, tid, layout = self._with_model(self.scenario), self.id, self.sim.layout
-        timing = None if end.timing is None else end.timing.as_dict()
+        timing = None if end.timing is None else self._timed(end.timing)
         self.ended = now
         if why is None:
             finished = threading.Event()

@@ -300,6 +300,7 @@ API_ROUTES = {
     ("GET", "/api/trials/{trial}/summary.json"),
     ("GET", "/api/trials/{trial}/operator.json"),
     ("GET", "/api/load"),
+    ("GET", "/api/workers"),
     ("GET", "/api/sweeps"),
     ("POST", "/api/sweeps"),
     ("GET", "/api/sweeps/{sweep_id}"),

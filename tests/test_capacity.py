@@ -88,6 +88,8 @@ def test_in_process_trials_share_one_core_with_a_smaller_budget() -> None:
     # 0.3 / (0.03 + 0.01) = 7.5, whatever the cores.
     assert INPROCESS_BUDGET == 0.3
     assert limit_for(COSTS, workers=0, cores=8) == 7
+    # One worker on one core: the machine's 0.6 / 0.04 = 15, the worker's budget, not 7.
+    assert limit_for(COSTS, workers=1, cores=1) == 15
     assert limit_for(COSTS, workers=-1, cores=1) == 7
 
 
@@ -101,7 +103,12 @@ def test_the_limit_is_never_below_one_trial() -> None:
 
 @pytest.mark.parametrize(
     "bad",
-    [Costs(0.0, 0.01, 1e-5, 60.0), Costs(1e-4, 0.01, -1.0, 60.0), Costs(-1e-4, 0.01, 1e-5, 60.0)],
+    [
+        Costs(0.0, 0.01, 1e-5, 60.0),
+        Costs(1e-4, 0.01, -1.0, 60.0),
+        Costs(-1e-4, 0.01, 1e-5, 60.0),
+        Costs(1e-4, 0.01, -CLIENTS * SEND_COST, 60.0),  # fanout exactly 0
+    ],
 )
 def test_costs_that_take_no_time_are_refused(bad: Costs) -> None:
     with pytest.raises(ValueError, match="expected a tick and a frame that take time"):
@@ -223,11 +230,12 @@ def test_count_holds_running_paused_and_connecting_trials() -> None:
         ("paused", False),
         ("paused", False),
         ("created", True),
+        ("created", True),
         ("created", False),
         ("finished", False),
         ("interrupted", False),
     ]
-    assert count(states) == {"running": 1, "paused": 2, "starting": 1}
+    assert count(states) == {"running": 1, "paused": 2, "starting": 2}
 
 
 def test_the_view_is_the_load_and_where_its_limit_came_from() -> None:
@@ -387,3 +395,35 @@ def test_the_openapi_declares_the_503_at_capacity_on_the_routes_that_start(app: 
     schema = doc["components"]["schemas"]["Unavailable"]
     assert set(schema["properties"]) == {"detail", "running", "limit", "source"}
     assert "/api/load" in doc["paths"]
+
+
+def test_the_measurement_steps_a_live_trial_and_encodes_both_roles(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from server.broadcast import Frames
+    from server.simulation import Simulation
+
+    steps: list[tuple[bool, bool]] = []
+    encoded: list[str] = []
+    step, participant, observer = Simulation.step, Frames.participant, Frames.observer
+
+    def spy_step(self: Simulation, u: Any, row: Any = None) -> Any:
+        steps.append((self.layout.zshown is not None, row is not None and len(row) > 1))
+        return step(self, u, row)
+
+    def spy_participant(self: Frames, *args: Any) -> Any:
+        encoded.append("participant")
+        return participant(self, *args)
+
+    def spy_observer(self: Frames, *args: Any) -> Any:
+        encoded.append("observer")
+        return observer(self, *args)
+
+    monkeypatch.setattr(Simulation, "step", spy_step)
+    monkeypatch.setattr(Frames, "participant", spy_participant)
+    monkeypatch.setattr(Frames, "observer", spy_observer)
+    measure()
+    # A live simulation (its rows carry zshown), each tick into a row of its own.
+    n = capacity.PROBE_WARMUP + capacity.PROBE_ROUNDS * capacity.PROBE_TICKS
+    assert steps == [(True, True)] * n
+    assert encoded == ["participant", "observer"] * capacity.PROBE_ROUNDS * capacity.PROBE_TICKS
