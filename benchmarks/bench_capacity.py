@@ -309,9 +309,13 @@ async def one_run(
     lost: list[int] = []
     trips: list[np.ndarray] = []
     estop_seen: list[float] = []
+    delivered = commands = 0
     for job, s in seen:
         ts, got = np.array(s.ts), np.array(s.got)
         inside = (ts >= t0) & (ts < t1)
+        delivered += int(((got >= t0) & (got < t1)).sum())
+        out_at = np.array(s.commands)
+        commands += int(((out_at >= t0) & (out_at < t1)).sum())
         if job.role == "participant":
             lost.append(lost_frames(ts[inside], period))
             sent_at = np.array(s.sent)
@@ -355,6 +359,10 @@ async def one_run(
         "cpu_clients": clients_cpu / window,
         "cpu_other": max(0.0, (busy1 - busy0 - (api1 - api0) - (below1 - below0) - clients_cpu))
         / window,
+        "frames_per_s": delivered / seconds,
+        "commands_per_s": commands / seconds,
+        # The API process's CPU per websocket message it handled (frames out, commands in).
+        "api_us_per_message": 1e6 * (api1 - api0) / max(1, delivered + commands),
         "load_start": load0,
         "load_end": load1,
     }
@@ -420,6 +428,8 @@ COLUMNS: list[tuple[str, Callable[[dict[str, Any]], str]]] = [
             f"{r['cpu_api']:.2f}/{r['cpu_workers']:.2f}/{r['cpu_clients']:.2f}/{r['cpu_other']:.2f}"
         ),
     ),
+    ("msgs/s", lambda r: f"{r['frames_per_s'] + r['commands_per_s']:.0f}"),
+    ("API us/msg", lambda r: f"{r['api_us_per_message']:.0f}"),
     ("load", lambda r: f"{r['load_start']:.1f}-{r['load_end']:.1f}"),
     ("holds", lambda r: ("yes" if r["holds"] else "no") + f" ({r.get('holds_runs', '-')})"),
 ]

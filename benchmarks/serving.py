@@ -120,6 +120,8 @@ class Seen:
     #: to the first frame that echoed its ``seq`` or a later one.
     sent: list[float] = field(default_factory=list)
     trips: list[float] = field(default_factory=list)
+    #: When each command went out (participant), answered or not.
+    commands: list[float] = field(default_factory=list)
     #: Each ``status`` message: arrival, state, reason.
     statuses: list[tuple[float, str, str | None]] = field(default_factory=list)
     #: The display rate ``hello`` gave (frames/s), once it arrived.
@@ -202,7 +204,8 @@ async def participate(url: str, stop: asyncio.Event, seen: Seen, hz: float = 60.
             next_at = time.monotonic()
             with contextlib.suppress(ConnectionClosed):
                 while not stop.is_set():
-                    pending[seq] = time.time()
+                    pending[seq] = now = time.time()
+                    seen.commands.append(now)
                     await ws.send(
                         orjson.dumps(
                             {"type": "command", "v": 1, "seq": seq, "vx": -0.1, "vy": -0.05}
