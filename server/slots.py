@@ -52,6 +52,12 @@ _INTS = 16
 _NONE = -(2**62)
 #: Reads retried this often at most (a writer takes microseconds) before giving up.
 READ_TRIES = 100_000
+#: Reads retried before a reader that holds an earlier whole copy takes that one instead. A
+#: writer that is running finishes within a few reads; one still busy after these was
+#: descheduled halfway (a loaded machine, or its GIL taken by another thread) and may stay
+#: so for tens of milliseconds: the worker then ticks with the previous command (its
+#: ``received`` time still says how old it is), the fan-out sends the previous tick.
+BUSY_TRIES = 100
 
 
 class Slot:
@@ -85,6 +91,9 @@ class Slot:
         # gone would read freed memory.
         self._lock = threading.Lock()
         self._closed = False
+        # The newest whole copies this process read (BUSY_TRIES).
+        self._last_tick: Tick | None = None
+        self._last_command: tuple[tuple[float, float, int, float], Control] | None = None
 
     @staticmethod
     def size(width: int) -> int:
@@ -166,12 +175,15 @@ class Slot:
         ints[_TICK_SEQ] = c + 2
 
     def tick(self) -> Tick | None:
-        """A consistent copy of the tick part (any thread); None once closed."""
+        """A consistent copy of the tick part (any thread); None once closed. While the
+        writer is stopped halfway, the previous copy read here (see ``BUSY_TRIES``)."""
         with self._lock:
             if self._closed:
                 return None
             ints = self._ints
-            for _ in range(READ_TRIES):
+            for tries in range(READ_TRIES):
+                if tries >= BUSY_TRIES and self._last_tick is not None:
+                    return self._last_tick
                 c = ints[_TICK_SEQ]
                 if c & 1:
                     continue
@@ -179,7 +191,7 @@ class Slot:
                 row = self._row.copy()
                 shown_row = self._shown_row.copy() if shown_at != _NONE else None
                 if ints[_TICK_SEQ] == c:
-                    return Tick(
+                    self._last_tick = Tick(
                         stepped=stepped,
                         latest=Latest(k, row, seq, None if shown == _NONE else shown),
                         shown_at=None if shown_at == _NONE else shown_at,
@@ -187,6 +199,7 @@ class Slot:
                         overruns=overruns,
                         resyncs=resyncs,
                     )
+                    return self._last_tick
         raise RuntimeError(f"slot {self.name}: the tick part stayed busy for {READ_TRIES} reads")
 
     # -- the command (API writes, worker reads) ----------------------------------------------
@@ -207,16 +220,20 @@ class Slot:
 
     def command(self) -> tuple[tuple[float, float, int, float], Control]:
         """A consistent copy of the command part: the raw command and the control (the
-        worker's runner thread, before each tick)."""
+        worker's runner thread, before each tick). While the writer is stopped halfway, the
+        previous copy read here (see ``BUSY_TRIES``)."""
         ints, floats = self._ints, self._cmd
-        for _ in range(READ_TRIES):
+        for tries in range(READ_TRIES):
+            if tries >= BUSY_TRIES and self._last_command is not None:
+                return self._last_command
             c = ints[_CMD_SEQ]
             if c & 1:
                 continue
             uh_x, uh_y, received = floats[0], floats[1], floats[2]
             seq, control = ints[_CMD_CMDSEQ], ints[_CMD_CONTROL]
             if ints[_CMD_SEQ] == c:
-                return (uh_x, uh_y, seq, received), CONTROLS[control]
+                self._last_command = (uh_x, uh_y, seq, received), CONTROLS[control]
+                return self._last_command
         raise RuntimeError(f"slot {self.name}: the command stayed busy for {READ_TRIES} reads")
 
 

@@ -130,3 +130,30 @@ def test_bad_sizes_say_what_was_expected() -> None:
             Slot.attach(slot.name, 400)
     finally:
         slot.close()
+
+
+def test_a_writer_stopped_halfway_leaves_the_reader_its_previous_copy() -> None:
+    # A writer descheduled between its two counter writes (a loaded machine) must not fail
+    # the reader: the worker ticks with the previous command, the fan-out sends the
+    # previous tick. READ_TRIES is left as it is: the reader gives up waiting long before.
+    slot = Slot.create(2)
+    try:
+        slot.put_tick(3, Latest(2, np.array([1.0, 2.0]), 4), None, 0, 0)
+        slot.put_command((0.1, 0.2, 7, 50.0), "human")
+        first, cmd = slot.tick(), slot.command()
+        assert first is not None and cmd == ((0.1, 0.2, 7, 50.0), "human")
+        ints = slot._ints
+        ints[0] += 1  # the tick's writer stops halfway...
+        slot._row[:] = [9.0, 9.0]  # ...having written part of a newer row
+        ints[8] += 1  # and so does the command's
+        slot._cmd[0] = 9.0
+        held = slot.tick()
+        assert held is first and held.latest.row.tolist() == [1.0, 2.0]
+        assert slot.command() == ((0.1, 0.2, 7, 50.0), "human")
+        ints[0] += 1  # both writers finish: the new parts are read
+        ints[8] += 1
+        later = slot.tick()
+        assert later is not None and later.latest.row.tolist() == [9.0, 9.0]
+        assert slot.command() == ((9.0, 0.2, 7, 50.0), "human")
+    finally:
+        slot.close()
