@@ -76,6 +76,8 @@ ESTOP_AFTER = 0.5
 CLIENTS_AFTER = 3.0
 #: Seconds a run may take beyond its warm-up, window and estop (connecting, starting).
 RUN_TIMEOUT = 120.0
+#: Times a failed run (a server error) is tried again before it is counted as failed.
+RETRIES = 1
 #: Issue 14's targets.
 TARGET_P99 = 2e-3
 TARGET_SHARE = 0.97
@@ -443,6 +445,46 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def run_once(
+    args: argparse.Namespace, options: list[str], k: int, rep: int, slow: bool, log: IO[str]
+) -> dict[str, Any]:
+    """One run on a fresh server (profiled with ``--profile``)."""
+    before = None
+    if args.quiet is not None:
+        before = wait_quiet(args.quiet, args.quiet_wait, log)
+    name = f"k{k}{'-slow' if slow else ''}-r{rep}"
+    prof = None if args.profile is None else args.profile / f"{name}.prof"
+    python = (
+        ()
+        if prof is None
+        else (str(Path(__file__).parent / "profiled.py"), str(prof), args.profile_how)
+    )
+    with tempfile.TemporaryDirectory() as tmp, served(tmp, options, python) as (base, proc):
+        r = asyncio.run(
+            asyncio.wait_for(
+                one_run(
+                    base,
+                    proc.pid,
+                    k,
+                    args.observers,
+                    slow,
+                    args.seconds,
+                    args.warmup,
+                    args.procs,
+                    args.nice,
+                    prof is not None,
+                ),
+                args.warmup + args.seconds + CLIENTS_AFTER + RUN_TIMEOUT,
+            )
+        )
+    r["repeat"] = rep
+    r["others_before"] = before
+    r["at"] = time.strftime("%H:%M:%S UTC", time.gmtime())
+    if prof is not None and args.profile_how != "sample":
+        profile_text(prof)
+    return r
+
+
 def profile_text(prof: Path) -> None:
     """Beside a profile: its top functions by own time and by cumulative time."""
     with prof.with_suffix(".txt").open("w") as out:
@@ -505,60 +547,46 @@ def main() -> int:
         file=log,
     )
     print("\n".join(table([]).split("\n")[:2]), file=log)
+    failures: list[dict[str, Any]] = []
     for k in ks:
         for rep in range(args.repeat):
             for slow in variants:
-                before = None
-                if args.quiet is not None:
-                    before = wait_quiet(args.quiet, args.quiet_wait, log)
-                name = f"k{k}{'-slow' if slow else ''}-r{rep}"
-                prof = None if args.profile is None else args.profile / f"{name}.prof"
-                python = (
-                    ()
-                    if prof is None
-                    else (str(Path(__file__).parent / "profiled.py"), str(prof), args.profile_how)
-                )
-                with (
-                    tempfile.TemporaryDirectory() as tmp,
-                    served(tmp, options, python) as (base, proc),
-                ):
-                    r = asyncio.run(
-                        asyncio.wait_for(
-                            one_run(
-                                base,
-                                proc.pid,
-                                k,
-                                args.observers,
-                                slow,
-                                args.seconds,
-                                args.warmup,
-                                args.procs,
-                                args.nice,
-                                prof is not None,
-                            ),
-                            args.warmup + args.seconds + CLIENTS_AFTER + RUN_TIMEOUT,
-                        )
-                    )
-                r["repeat"] = rep
-                r["others_before"] = before
-                r["at"] = time.strftime("%H:%M:%S UTC", time.gmtime())
-                if prof is not None and args.profile_how != "sample":
-                    profile_text(prof)
+                for attempt in range(1 + RETRIES):
+                    try:
+                        r = run_once(args, options, k, rep, slow, log)
+                        break
+                    except Exception as exc:  # a server error: say it, try again, go on
+                        print(f"  K = {k} run {rep + 1} failed: {exc!r}", file=log, flush=True)
+                        if attempt == RETRIES:
+                            failures.append(
+                                {"k": k, "slow_observer": slow, "repeat": rep, "error": repr(exc)}
+                            )
+                else:
+                    continue
                 runs.append(r)
                 print(table([r]).split("\n", 2)[2], file=log, flush=True)
-    rows = [
-        medians([r for r in runs if r["k"] == k and r["slow_observer"] == slow])
+    groups = [
+        [r for r in runs if r["k"] == k and r["slow_observer"] == slow]
         for k in ks
         for slow in variants
     ]
+    rows = [medians(g) for g in groups if g]
     held = [r["k"] for r in rows if r["holds"] and not r["slow_observer"]]
     if args.json:
-        out = {"options": options, "seconds": args.seconds, "runs": runs, "medians": rows}
+        out = {
+            "options": options,
+            "seconds": args.seconds,
+            "runs": runs,
+            "failures": failures,
+            "medians": rows,
+        }
         print(orjson.dumps(out, option=orjson.OPT_INDENT_2).decode())
     else:
         print(f"\nmedians of {args.repeat} runs (times in ms, CPU in cores over the window):")
         print(table(rows))
         print(f"largest K that holds: {max(held) if held else 'none'}")
+        for f in failures:
+            print(f"failed twice: K = {f['k']} run {f['repeat'] + 1}: {f['error']}")
     return 0
 
 

@@ -7,13 +7,14 @@ the handler it found at start; the handler found here raises SystemExit instead.
 
 HOW is one of
 
-- ``sample``: a thread looks at the main thread's stack every SAMPLE_PERIOD s; OUT gets the
-  count of each stack (``a;b;c N`` lines, the flame-graph format) and OUT.txt the functions
-  by own and inclusive samples. It costs the thread little, and it counts where the thread
-  is while it runs: a sample waits for the GIL, which the main thread gives up only while it
-  runs (or waits in a system call), so time it spent descheduled on a busy machine is not
-  counted. Samples whose innermost Python frame is the selector's ``select`` are the loop
-  waiting for work (``idle``).
+- ``sample``: a thread looks at the main thread's stack every SAMPLE_PERIOD s and charges
+  it the CPU time the main thread used since the previous look (its ``schedstat``, in ns):
+  what a function costs in CPU, not in wall time, so that time spent descheduled on a busy
+  machine, or waiting for the GIL, or idle, counts for nothing. OUT gets the microseconds
+  of each stack (``a;b;c N`` lines, the flame-graph format), OUT.txt the functions by own
+  and inclusive CPU. It costs the main thread little (a sample takes the GIL for some 20
+  us). Stacks whose innermost Python frame is the selector's ``select`` are the loop's wait
+  for work and its system call (``idle``).
 - ``cpu``: cProfile timed by the main thread's CPU time (``time.thread_time``): exact call
   counts, but a system call per function call: the thread runs about 2x slower.
 - ``wall``: cProfile by the wall clock (waits included).
@@ -42,11 +43,19 @@ def _exit(signum: int, frame: FrameType | None) -> None:
     raise SystemExit(128 + signum)
 
 
+def _cpu_ns(tid: int | None) -> int:
+    """CPU time (ns) thread ``tid`` of this process has used (``/proc``'s schedstat)."""
+    with open(f"/proc/self/task/{tid}/schedstat") as f:
+        return int(f.read().split()[0])
+
+
 class Sampler:
-    """Counts the main thread's stacks while ``on``, from a thread of its own."""
+    """Charges the main thread's stacks with its CPU time while ``on``, from a thread of its
+    own."""
 
     def __init__(self) -> None:
         self.main = threading.main_thread().ident
+        self.tid = threading.main_thread().native_id
         self.stacks: Counter[tuple[str, ...]] = Counter()
         self.on = False
         self._stop = threading.Event()
@@ -54,9 +63,16 @@ class Sampler:
         self._thread.start()
 
     def _run(self) -> None:
+        last: int | None = None
         while not self._stop.wait(SAMPLE_PERIOD):
             if not self.on:
+                last = None
                 continue
+            used = _cpu_ns(self.tid)
+            if last is None:
+                last = used
+                continue
+            ns, last = used - last, used
             frame = sys._current_frames().get(self.main)  # type: ignore[arg-type]
             stack: list[str] = []
             while frame is not None:
@@ -66,7 +82,7 @@ class Sampler:
                 frame = frame.f_back
             if stack and stack[0].startswith(IDLE[0]) and stack[0].endswith(f"({IDLE[1]})"):
                 stack.insert(0, "idle")
-            self.stacks[tuple(reversed(stack))] += 1
+            self.stacks[tuple(reversed(stack))] += ns // 1000
 
     def dump(self, out: str) -> None:
         self._stop.set()
@@ -81,13 +97,16 @@ class Sampler:
             for fn in set(stack):
                 inclusive[fn] += n
         with open(out + ".txt", "w") as f:
-            f.write(f"{total} samples, every {SAMPLE_PERIOD * 1e3:g} ms of the main thread\n")
-            f.write("\nown samples (share, function):\n")
-            for fn, n in own.most_common(40):
-                f.write(f"{100 * n / total:6.2f} %  {fn}\n")
-            f.write("\ninclusive samples (share, function):\n")
-            for fn, n in inclusive.most_common(80):
-                f.write(f"{100 * n / total:6.2f} %  {fn}\n")
+            f.write(
+                f"{total / 1e6:.3f} s of the main thread's CPU, sampled every "
+                f"{SAMPLE_PERIOD * 1e3:g} ms\n"
+            )
+            f.write("\nown CPU (share, ms, function):\n")
+            for fn, n in own.most_common(50):
+                f.write(f"{100 * n / total:6.2f} % {n / 1e3:9.1f}  {fn}\n")
+            f.write("\ninclusive CPU (share, ms, function):\n")
+            for fn, n in inclusive.most_common(100):
+                f.write(f"{100 * n / total:6.2f} % {n / 1e3:9.1f}  {fn}\n")
 
 
 def main() -> None:
