@@ -195,9 +195,11 @@ class ProcessRunner:
         if worker is None:
             return self._local.timing()
         try:
-            timing: Timing = worker.request("timing", self._handle)
+            timing: Timing | None = worker.request("timing", self._handle)
         except WorkerLost:
             return self._local.timing()
+        if timing is None:  # the worker holds it no more: it ended there, its end is on its way
+            return self._timing or self._local.timing()
         return timing
 
     # -- control -------------------------------------------------------------------------------

@@ -241,3 +241,36 @@ def test_a_trial_stopped_before_it_starts_never_reaches_a_worker(
             recorder.close()
 
     asyncio.run(go())
+
+
+def test_the_timing_asked_while_the_end_is_on_its_way_is_still_a_timing(
+    tmp_path: Path, pool: WorkerPool
+) -> None:
+    # The worker answers None for a trial it no longer holds (it ended there, and the API
+    # process has not read its end yet): GET /api/trials/{id} answered 500 in that moment.
+    from server.runner import Timing
+
+    seen: list[Any] = []
+
+    async def body(live: LiveTrial) -> None:
+        runner = live.runner
+        assert isinstance(runner, ProcessRunner)
+        await until(lambda: runner.t > 0, "a tick")
+        worker = runner._worker
+        assert worker is not None
+        real = worker.request
+
+        def gone(kind: str, handle: int, *args: Any) -> Any:
+            return None if kind == "timing" else real(kind, handle, *args)
+
+        worker.request = gone  # type: ignore[method-assign]
+        try:
+            seen.append(runner.timing())
+            seen.append(live.timing())
+        finally:
+            del worker.request
+        await to_the_end(live)
+
+    run(tmp_path, pool, SHORT, body=body)
+    assert isinstance(seen[0], Timing)
+    assert isinstance(seen[1], dict) and "lateness_p99" in seen[1]
