@@ -21,15 +21,21 @@ Per K it reports (medians over the repeats):
   frame's ``ts``; one machine, one clock), and the command -> frame round trip p50/p99 (from
   sending command seq k to the first frame echoing a seq >= k);
 - the observers' frames: the worst observer's share of the expected frames (display rate x
-  window), and the participants' frame loss (frames missing between those received: a gap
-  of n display periods is n - 1 lost frames; the worst participant);
+  window), and the participants' frames: the worst participant's gaps (frames missing
+  between those received: a gap of n display periods is n - 1; a frame encoded more than
+  half a period late counts as one) and missing frames (expected minus received: a late
+  frame is not missing; this is what the target counts, with one for the window's edges);
 - the estop at that load: time to the HTTP answer of ``POST /api/trials/{id}/estop``, and
   to its ``status`` message at the last of that trial's regular observers;
 - where the CPU went during the window (cores): the API process, its worker processes,
   the client processes, and everything else on the machine (other users' work), and the
   1-minute load average at the window's end;
 - whether K holds issue 14's targets: worst trial's lateness p99 < 2 ms, every observer
-  >= 97 % of its frames, no participant frame lost, estop (both times) < 50 ms.
+  >= 97 % of its frames, no participant frame missing, estop (both times) < 50 ms.
+
+The trials' timing is read at the window's start, inside it (K requests, each of which
+waits for a worker's answer on the server's event loop); ``--early-snapshot`` reads it
+EARLY_SNAPSHOT s before (the overruns then count from there).
 
 ``--slow-observer`` adds a second run beside each one, in which one of each trial's
 observers reads one message every SLOW_READ s through a small receive buffer (so that the
