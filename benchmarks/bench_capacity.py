@@ -271,8 +271,8 @@ async def one_run(
                 kind, value = await asyncio.to_thread(p.recv)
                 if kind != "ready":
                     raise RuntimeError(f"a client process failed: {value}")
-            for i in ids:
-                (await http.post(f"/api/trials/{i}/start")).raise_for_status()
+            for tid in ids:
+                (await http.post(f"/api/trials/{tid}/start")).raise_for_status()
             t0 = time.time() + warmup
             t1 = t0 + seconds
             for p in pipes:
@@ -308,8 +308,8 @@ async def one_run(
                 proc.join(30)
                 if proc.is_alive():
                     proc.kill()
-        for i in ids:
-            await http.post(f"/api/trials/{i}/stop")
+        for tid in ids:
+            await http.post(f"/api/trials/{tid}/stop")
 
     seen = [
         (job, s)
