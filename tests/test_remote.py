@@ -246,3 +246,37 @@ def test_a_trial_stopped_before_it_starts_never_reaches_a_worker(
             recorder.close()
 
     asyncio.run(go())
+
+
+def test_the_timing_is_read_without_asking_the_worker(tmp_path: Path, pool: WorkerPool) -> None:
+    # The timing comes with each batch: reading it never waits for the worker, which may
+    # hold the trial no more (it ended there, its end on its way: GET /api/trials/{id}
+    # once answered 500 in that moment) or be busy.
+    from server.runner import Timing
+
+    seen: list[Any] = []
+
+    async def body(live: LiveTrial) -> None:
+        runner = live.runner
+        assert isinstance(runner, ProcessRunner)
+        await until(lambda: runner.timing().ticks > 0, "a batch")
+        worker = runner._worker
+        assert worker is not None
+        real = worker.request
+
+        def refuse(kind: str, handle: int, *args: Any) -> Any:
+            if kind == "timing":
+                raise AssertionError("the timing was asked of the worker")
+            return real(kind, handle, *args)
+
+        worker.request = refuse  # type: ignore[method-assign]
+        try:
+            seen.append(runner.timing())
+            seen.append(live.timing())
+        finally:
+            del worker.request
+        await to_the_end(live)
+
+    run(tmp_path, pool, SHORT, body=body)
+    assert isinstance(seen[0], Timing) and seen[0].ticks > 0
+    assert isinstance(seen[1], dict) and "lateness_p99" in seen[1]
