@@ -45,9 +45,10 @@ INPROCESS_BUDGET = 0.3
 #: Websocket clients each trial is planned for: one participant and five observers.
 CLIENTS = 6
 #: CPU seconds of the API process per websocket message sent (the ASGI, websocket and
-#: socket layers): an estimate, not measured at start-up (a send needs a client); to be
-#: calibrated with benchmarks/bench_capacity.py (docs/server.md, "Capacity").
-SEND_COST = 60e-6
+#: socket layers): not measured at start-up (a send needs a client), but calibrated with
+#: benchmarks/bench_capacity.py, whose API process spent this per message at 20 trials
+#: (docs/server.md, "Capacity").
+SEND_COST = 80e-6
 #: The console warns once this share of the limit is in use (``Capacity.warn_at``).
 WARN_SHARE = 0.8
 #: The shipped scenario the start-up measurement steps and encodes.
