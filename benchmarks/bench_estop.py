@@ -17,9 +17,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import multiprocessing
-import os
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -28,17 +25,8 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from serving import ROOT, TOKEN, served
 from websockets.asyncio.client import connect
-
-TOKEN = "bench-token"
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 async def _observe(url: str, until: float, counts: list[int]) -> None:
@@ -142,43 +130,11 @@ def main() -> int:
     ap.add_argument("--root", type=Path, default=ROOT, help="the checkout to serve from")
     ap.add_argument("--serve-args", default="", help="more options of hrn serve")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        port = free_port()
-        extra = args.serve_args.split()
-        if "--max-trials" not in extra and args.root == ROOT:
-            extra += ["--max-trials", str(max(args.trials, 1))]
-        log = Path(tmp) / "serve.log"
-        with log.open("wb") as out:
-            proc = subprocess.Popen(
-                [
-                    *(sys.executable, "-m", "server", "serve", "--port", str(port)),
-                    *("--db", f"{tmp}/hrn.db", "--scenarios", f"{tmp}/user"),
-                    *("--log-level", "warning", *extra),
-                ],
-                env={**os.environ, "HRN_TOKEN": TOKEN, "PYTHONPATH": str(args.root)},
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                cwd=args.root,
-            )
-            try:
-                base = f"http://127.0.0.1:{port}"
-                end = time.monotonic() + 60
-                while True:
-                    try:
-                        if httpx.get(f"{base}/openapi.json", timeout=1).status_code == 200:
-                            break
-                    except httpx.TransportError:
-                        pass
-                    if proc.poll() is not None or time.monotonic() > end:
-                        raise RuntimeError(f"hrn serve did not start:\n{log.read_text()}")
-                    time.sleep(0.1)
-                asyncio.run(bench(base, args.trials, args.observers, args.rounds, args.gap))
-            except Exception:
-                print(log.read_text()[-4000:], file=sys.stderr)
-                raise
-            finally:
-                proc.terminate()
-                proc.wait(30)
+    extra = args.serve_args.split()
+    if "--max-trials" not in extra and args.root == ROOT:
+        extra += ["--max-trials", str(max(args.trials, 1))]
+    with tempfile.TemporaryDirectory() as tmp, served(tmp, extra, root=args.root) as (base, _):
+        asyncio.run(bench(base, args.trials, args.observers, args.rounds, args.gap))
     return 0
 
 

@@ -37,7 +37,7 @@ from server.simulation import Simulation
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def median_us(run: Callable[[], None], count: int, repeats: int) -> float:
+def median_us(run: Callable[[], object], count: int, repeats: int) -> float:
     """Median over ``repeats`` of the time of ``count`` calls of ``run``, per call (us)."""
     times = []
     for _ in range(repeats):

@@ -27,6 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from bench_live_links import median_us
 
 from server import scenario as scenario_mod
 from server.command import CommandGate
@@ -40,17 +41,6 @@ from server.workers import WorkerPool
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = "proportional:gain=1.0"
-
-
-def median_us(run: Callable[[], object], count: int, repeats: int) -> float:
-    """Median over ``repeats`` of the time of ``count`` calls of ``run``, per call (us)."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(count):
-            run()
-        times.append((time.perf_counter() - t0) / count * 1e6)
-    return statistics.median(times)
 
 
 def crossing(width: int, repeats: int) -> None:

@@ -38,13 +38,17 @@ def free_port() -> int:
 
 @contextmanager
 def served(
-    tmp: str | Path, options: Sequence[str] = (), python: Sequence[str] = ()
+    tmp: str | Path,
+    options: Sequence[str] = (),
+    python: Sequence[str] = (),
+    root: Path = ROOT,
 ) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
     """Start ``python -m server serve`` (token ``TOKEN``, database ``tmp/hrn.db``, and
     ``options`` such as ``["--workers", "2"]``; ``python``: options of the interpreter
-    before ``-m server``, such as ``["profiled.py", FILE]``) and yield its base URL
-    and process once it answers; raise RuntimeError with its log if it does not within 60 s.
-    The server is stopped (SIGTERM: it shuts down cleanly) when the block ends."""
+    before ``-m server``, such as ``["profiled.py", FILE]``; ``root``: the checkout to serve
+    from, e.g. an older one to compare with) and yield its base URL and process once it
+    answers; raise RuntimeError with its log if it does not within 60 s. The server is
+    stopped (SIGTERM: it shuts down cleanly) when the block ends."""
     tmp = Path(tmp)
     port = free_port()
     log = tmp / "serve.log"
@@ -66,10 +70,10 @@ def served(
                 "warning",
                 *options,
             ],
-            env={**os.environ, "HRN_TOKEN": TOKEN},
+            env={**os.environ, "HRN_TOKEN": TOKEN, "PYTHONPATH": str(root)},
             stdout=out,
             stderr=subprocess.STDOUT,
-            cwd=ROOT,
+            cwd=root,
         )
         try:
             base = f"http://127.0.0.1:{port}"
