@@ -31,6 +31,7 @@ unlinked twice.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 from multiprocessing.shared_memory import SharedMemory
@@ -58,6 +59,17 @@ READ_TRIES = 100_000
 #: so for tens of milliseconds: the worker then ticks with the previous command (its
 #: ``received`` time still says how old it is), the fan-out sends the previous tick.
 BUSY_TRIES = 100
+
+
+class _Block(SharedMemory):
+    """A ``SharedMemory`` whose collection never raises: one collected while a view into it
+    is still alive (a slot dropped without ``close``) cannot close its mapping then, and
+    Python 3.11's ``__del__`` lets that ``BufferError`` escape as an unraisable error at
+    whatever code the collector interrupted; the mapping goes with its last view instead."""
+
+    def __del__(self) -> None:
+        with contextlib.suppress(OSError, BufferError):
+            self.close()
 
 
 class Slot:
@@ -104,7 +116,7 @@ class Slot:
         """A new block for rows of ``width`` floats: no tick, no command, human control."""
         if width < 1:
             raise ValueError(f"a slot needs rows of width >= 1 float, got {width}")
-        slot = cls(SharedMemory(create=True, size=cls.size(width)), width, owner=True)
+        slot = cls(_Block(create=True, size=cls.size(width)), width, owner=True)
         for i in range(_INTS):
             slot._ints[i] = 0
         slot._ints[_SHOWN] = slot._ints[_SHOWN_AT] = _NONE
@@ -116,7 +128,7 @@ class Slot:
     @classmethod
     def attach(cls, name: str, width: int) -> Slot:
         """The block ``name`` made by :meth:`create` (a worker process)."""
-        shm = SharedMemory(name=name)
+        shm = _Block(name=name)
         if shm.size < cls.size(width):
             shm.close()
             raise ValueError(

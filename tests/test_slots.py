@@ -187,3 +187,22 @@ def test_a_writer_stopped_halfway_leaves_the_reader_its_previous_copy() -> None:
         assert slot.command() == ((9.0, 0.2, 7, 50.0), "human")
     finally:
         slot.close()
+
+
+def test_a_slot_dropped_unclosed_with_a_view_alive_raises_nothing() -> None:
+    # Collected while a view is alive, its block cannot close its mapping: that must not
+    # escape as an unraisable error at whatever the collector interrupted (pytest turns
+    # one into a failure of an unrelated test).
+    import gc
+    from multiprocessing.shared_memory import SharedMemory
+
+    slot = Slot.create(2)
+    name, view = slot.name, slot._row
+    del slot
+    gc.collect()  # the block's __del__ ran with the view still exported
+    assert view.shape == (2,)
+    del view
+    gc.collect()
+    stale = SharedMemory(name=name)  # the name is still there: unlink it
+    stale.close()
+    stale.unlink()
