@@ -352,6 +352,26 @@ async def one_run(
     frame_lat = np.concatenate(lat) if lat else np.array([])
     trip = np.concatenate(trips) if trips else np.array([])
     window = w1 - w0  # the CPU readings' interval: the window, give or take a read
+    # The server's own count of the observers' frames over the window (its FrameStats):
+    # published (offered to a client) per observer against the display rate, and the share
+    # of those it skipped (the client had not taken the previous one). Missing frames that
+    # were never published are the fan-out's clock (or the trial's ticks) falling behind;
+    # published ones the client lacks were dropped, or are in flight at the window's end.
+    offered = dropped = 0
+    for a, b in zip(after, before, strict=True):
+        now_, then = a["frames_by_role"].get("observer"), b["frames_by_role"].get("observer")
+        if now_ and then:
+            offered += now_["offered"] - then["offered"]
+            dropped += now_["dropped"] - then["dropped"]
+    late = sum(
+        a["frames_unpublished"]["late"] - b["frames_unpublished"]["late"]
+        for a, b in zip(after, before, strict=True)
+    )
+    idle = sum(
+        a["frames_unpublished"]["no_tick"] - b["frames_unpublished"]["no_tick"]
+        for a, b in zip(after, before, strict=True)
+    )
+    n_observers = sum(1 for job, _ in seen if job.role in ("observer", "slow")) or 1
     out: dict[str, Any] = {
         "k": k,
         "slow_observer": slow,
@@ -369,6 +389,10 @@ async def one_run(
         "observer_share_min": min(shares) if shares else None,
         "observer_share_median": statistics.median(shares) if shares else None,
         "slow_share": statistics.median(slow_shares) if slow_shares else None,
+        "observer_published": offered / n_observers / (rate * window),
+        "observer_skipped": dropped / offered if offered else None,
+        "unpublished_late": late / len(after) / (rate * window),
+        "unpublished_idle": idle / len(after) / (rate * window),
         "participant_lost": max(lost),
         "participant_missing": max(short),
         "estop_http": estop_http,
@@ -439,6 +463,14 @@ COLUMNS: list[tuple[str, Callable[[dict[str, Any]], str]]] = [
     ("trip p50/p99", lambda r: f"{_ms(r['round_trip_p50'])} / {_ms(r['round_trip_p99'])}"),
     ("obs min", lambda r: _share(r["observer_share_min"])),
     ("slow obs", lambda r: _share(r["slow_share"])),
+    (
+        "srv obs published/skipped",
+        lambda r: f"{_share(r['observer_published'])} / {_share(r['observer_skipped'])}",
+    ),
+    (
+        "unpublished late/no tick",
+        lambda r: f"{_share(r['unpublished_late'])} / {_share(r['unpublished_idle'])}",
+    ),
     (
         "part gaps/missing",
         lambda r: f"{r['participant_lost']:g} / {r.get('participant_missing', '-')}",

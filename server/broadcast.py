@@ -32,6 +32,7 @@ from server.protocol import VERSION, Role
 from server.rows import RowLayout
 from server.runner import Latest
 from server.scenario import Scenario
+from server.wire import text_frame
 
 FloatArray = NDArray[np.float64]
 
@@ -57,15 +58,29 @@ class Client:
     handoff : callable, optional
         Called (event loop) before each send: ``Runner.handoff``, which lets a tick that
         is due take the GIL before the socket writes.
+    wire : callable (frame bytes) -> bool or None, optional
+        Writes a frame's bytes on the wire (``server.wire``) at once: True if written,
+        False if skipped (the client has not taken the previous one), None when it cannot
+        now (the frame then takes the slot and ``send``). Without it, every frame is sent
+        by this client's task.
     """
 
     def __init__(
-        self, role: Role, send: Send, close: Close, handoff: Callable[[], None] | None = None
+        self,
+        role: Role,
+        send: Send,
+        close: Close,
+        handoff: Callable[[], None] | None = None,
+        wire: Callable[[bytes], bool | None] | None = None,
     ) -> None:
         self.role: Role = role
         self._send = send
         self._handoff = handoff
         self._close = close
+        self._wire = wire
+        # The task is sending (a control message, or a frame from the slot): a frame
+        # written on the wire meanwhile could overtake a message that was queued before it.
+        self._sending = False
         self._frame: str | None = None
         # time.monotonic() at the encoding of the frame in the slot.
         self._frame_at = 0.0
@@ -81,14 +96,33 @@ class Client:
     def sees_all(self) -> bool:
         return self.role != "participant"
 
-    def offer_frame(self, text: str, at: float | None = None) -> None:
+    def offer_frame(self, text: str, at: float | None = None, wire: bytes | None = None) -> None:
         """The newest frame, encoded at ``at`` (``time.monotonic()``; None: now); replaces
-        one not sent yet."""
+        one not sent yet. With ``wire`` (its bytes on the wire, ``server.wire.text_frame``)
+        it is written at once when nothing is queued before it."""
+        if at is None:
+            at = time.monotonic()
+        if wire is not None and self._wire is not None and not self._control and not self._sending:
+            if self._handoff is not None:
+                self._handoff()
+            written = self._wire(wire)
+            if written is not None:
+                self.frames_offered += 1
+                if self._frame is not None:  # an older frame in the slot: this one replaces it
+                    self._frame = None
+                    self.frames_dropped += 1
+                if written:
+                    self.frames_sent += 1
+                    if self.frame_stats is not None:
+                        self.frame_stats.sent(time.monotonic() - at)
+                else:
+                    self.frames_dropped += 1
+                return
         if self._frame is not None:
             self.frames_dropped += 1
         self.frames_offered += 1
         self._frame = text
-        self._frame_at = time.monotonic() if at is None else at
+        self._frame_at = at
         self._ready.set()
 
     def send(self, text: str) -> None:
@@ -109,6 +143,7 @@ class Client:
             while self._control:
                 item = self._control.popleft()
                 if isinstance(item, tuple):
+                    self._sending = True  # for good: nothing goes after the close
                     with contextlib.suppress(Exception):  # already gone: nothing to tell
                         await self._close(*item)
                     return
@@ -124,7 +159,11 @@ class Client:
     async def _send_now(self, text: str) -> None:
         if self._handoff is not None:
             self._handoff()
-        await self._send(text)
+        self._sending = True
+        try:
+            await self._send(text)
+        finally:
+            self._sending = False
 
 
 class Frames:
@@ -301,6 +340,10 @@ class Broadcaster:
         #: z as the participant was shown it (under a display link: late), for its hello.
         self.shown_trail = Trail()
         self._last_k: int | None = None
+        #: Display periods with no frame: the fan-out woke more than a period late and
+        #: skipped ahead (``late``), or the trial had no tick newer than the last frame's.
+        self.unpublished_late = 0
+        self.unpublished_idle = 0
         self._task: asyncio.Task[None] | None = None
         self.frame_stats = FrameStats()
 
@@ -340,7 +383,10 @@ class Broadcaster:
     def stats(self) -> dict[str, Any]:
         """The trial's frame latency and frame counts so far (``FrameStats.result``; any
         thread)."""
-        return self.frame_stats.result(self.clients)
+        return {
+            **self.frame_stats.result(self.clients),
+            "frames_unpublished": {"late": self.unpublished_late, "no_tick": self.unpublished_idle},
+        }
 
     def send_all(self, build: Callable[[bool], dict[str, Any]]) -> None:
         """A control message to every client; ``build(sees_all)`` makes each role's."""
@@ -353,18 +399,23 @@ class Broadcaster:
             c.close(code, reason)
 
     def _encoded(self, sees_all: bool, latest: Latest, links: dict[str, Any] | None = None) -> str:
+        return self._raw(sees_all, latest, links).decode()
+
+    def _raw(self, sees_all: bool, latest: Latest, links: dict[str, Any] | None = None) -> bytes:
+        """A role's frame message as UTF-8 JSON."""
         ts = time.time()
         if sees_all:
             metrics, overruns = self._extras()
             msg = self.frames.observer(latest, ts, metrics, overruns, links)
         else:
             msg = self.frames.participant(latest, ts)
-        return orjson.dumps(msg, option=_NUMPY).decode()
+        return orjson.dumps(msg, option=_NUMPY)
 
     def publish(self) -> None:
         """One display frame: the newest tick, if it is new, to every client."""
         latest = self._latest()
         if latest.k == self._last_k:
+            self.unpublished_idle += 1
             return
         self._last_k = latest.k
         rl = self.frames.layout
@@ -381,17 +432,18 @@ class Broadcaster:
                 links = self._links()
         if not self.clients:
             return
-        texts: dict[bool, str] = {}
+        texts: dict[bool, tuple[str, bytes]] = {}
         at = time.monotonic()  # the frames' encoding: their latency counts from here
         # The participant first: its pump wakes first, so the one client whose latency is a
         # closed loop (command -> frame) does not wait behind every observer's send.
         for c in sorted(self.clients, key=lambda c: c.sees_all):
             sees = c.sees_all
-            text = texts.get(sees)
-            if text is None:
+            encoded = texts.get(sees)
+            if encoded is None:
                 # One encoding per role per frame, whatever the number of clients.
-                text = texts[sees] = self._encoded(sees, latest, links if sees else None)
-            c.offer_frame(text, at)
+                raw = self._raw(sees, latest, links if sees else None)
+                encoded = texts[sees] = (raw.decode(), text_frame(raw))
+            c.offer_frame(encoded[0], at, encoded[1])
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
@@ -400,7 +452,9 @@ class Broadcaster:
             deadline += self.period
             delay = deadline - loop.time()
             if delay < -self.period:
-                deadline = loop.time()  # fell behind a whole frame: do not burst to catch up
+                # Fell behind a whole frame: do not burst to catch up.
+                self.unpublished_late += int(-delay / self.period)
+                deadline = loop.time()
             elif delay > 0:
                 await asyncio.sleep(delay)
             self.publish()

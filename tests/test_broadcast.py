@@ -242,7 +242,7 @@ class Slot(Client):
         super().__init__(role, Socket().send, Socket().close)
         self.log = log
 
-    def offer_frame(self, text: str, at: float | None = None) -> None:
+    def offer_frame(self, text: str, at: float | None = None, wire: bytes | None = None) -> None:
         self.log.append((self.role, text))
 
     def send(self, text: str) -> None:
@@ -484,7 +484,7 @@ def test_the_links_are_looked_at_at_links_rate_and_only_observers_get_them() -> 
         seen: dict[str, list[str]] = {"participant": [], "observer": []}
         for role in seen:
             c = Client(role, Socket().send, Socket().close)  # type: ignore[arg-type]
-            c.offer_frame = lambda text, at, log=seen[role]: log.append(text)  # type: ignore[method-assign]
+            c.offer_frame = lambda text, at, wire=None, log=seen[role]: log.append(text)  # type: ignore[method-assign]
             b.clients.add(c)
         for _ in range(60):
             b.publish()
@@ -737,7 +737,7 @@ class Stamped(Client):
         super().__init__(role, Socket().send, Socket().close)
         self.log = log
 
-    def offer_frame(self, text: str, at: float | None = None) -> None:
+    def offer_frame(self, text: str, at: float | None = None, wire: bytes | None = None) -> None:
         self.log.append((self.role, at))
 
 

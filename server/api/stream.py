@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+from collections.abc import Callable
 
 from fastapi import APIRouter, WebSocket
 from starlette.types import Message
@@ -38,6 +39,7 @@ from server.broadcast import Client, Close, Send
 from server.command import FLOOD_SECONDS, Flood, TokenBucket, flood_limit
 from server.protocol import HEARTBEAT, HEARTBEAT_CLOSE, POLICY_CLOSE, BadMessage, Command
 from server.trial import LiveTrial
+from server.wire import Wire
 
 router = APIRouter()
 
@@ -101,7 +103,13 @@ async def trial_stream(
             return
 
     # role is checked above; live.handoff lets a due tick go first before each send.
-    client = Client(role, _sender(ws, server.priority), _closer(ws), live.handoff)  # type: ignore[arg-type]
+    client = Client(
+        role,  # type: ignore[arg-type]
+        _sender(ws, server.priority),
+        _closer(ws),
+        live.handoff,
+        _wire(ws, server.priority),
+    )
     client.send(protocol.encode(live.hello(role)))
     live.broadcaster.add(client)
     if role == "participant":
@@ -184,6 +192,20 @@ def _sender(ws: WebSocket, priority: Priority) -> Send:
         await ws.send_text(text)
 
     return send
+
+
+def _wire(ws: WebSocket, priority: Priority) -> Callable[[bytes], bool | None] | None:
+    """The frames' direct write (``server.wire``), None where the server has none; while
+    an urgent request is in flight it declines (None), and the frame waits in the client's
+    slot for ``_sender``, which lets the request go first."""
+    wire = Wire.of(ws)
+    if wire is None:
+        return None
+
+    def write(frame: bytes) -> bool | None:
+        return None if priority.urgent else wire.write(frame)
+
+    return write
 
 
 def _closer(ws: WebSocket) -> Close:
