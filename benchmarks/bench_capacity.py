@@ -70,7 +70,7 @@ from typing import IO, Any
 import httpx
 import numpy as np
 import orjson
-from serving import TOKEN, Seen, observe, participate, serve_options, served
+from serving import ROOT, TOKEN, Seen, observe, observe_lean, participate, serve_options, served
 
 #: Seconds a slow observer waits after each message it reads.
 SLOW_READ = 0.2
@@ -102,7 +102,7 @@ class Job:
     url: str
 
 
-def clients_process(jobs: list[Job], nice: int, conn: Connection) -> None:
+def clients_process(jobs: list[Job], nice: int, client: str, conn: Connection) -> None:
     """Run ``jobs``' sockets: connect, say ``ready`` once each has its hello, take the
     schedule (window start, end, clients' end; wall clock), and send back what each saw and
     this process's CPU seconds in the window."""
@@ -118,6 +118,8 @@ def clients_process(jobs: list[Job], nice: int, conn: Connection) -> None:
                 coro = participate(job.url, stop, s)
             elif job.role == "slow":
                 coro = observe(job.url, stop, s, SLOW_READ, SLOW_RCVBUF)
+            elif client == "lean":
+                coro = observe_lean(job.url, stop, s)
             else:
                 coro = observe(job.url, stop, s)
             tasks.append(asyncio.create_task(coro))
@@ -227,6 +229,7 @@ async def one_run(
     nice: int,
     profile: bool = False,
     early: bool = False,
+    client: str = "lean",
 ) -> dict[str, Any]:
     """K trials with their clients; the measures of one run (seconds, shares, counts)."""
     headers = {"Authorization": f"Bearer {TOKEN}"}
@@ -261,7 +264,7 @@ async def one_run(
         pipes, workers = [], []
         for part in jobs:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=clients_process, args=(part, nice, child))
+            proc = ctx.Process(target=clients_process, args=(part, nice, client, child))
             proc.start()
             child.close()
             pipes.append(parent)
@@ -511,7 +514,10 @@ def run_once(
         if prof is None
         else (str(Path(__file__).parent / "profiled.py"), str(prof), args.profile_how)
     )
-    with tempfile.TemporaryDirectory() as tmp, served(tmp, options, python) as (base, proc):
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        served(tmp, options, python, root=args.root) as (base, proc),
+    ):
         r = asyncio.run(
             asyncio.wait_for(
                 one_run(
@@ -526,6 +532,7 @@ def run_once(
                     args.nice,
                     prof is not None,
                     args.early_snapshot,
+                    args.client,
                 ),
                 args.warmup + args.seconds + CLIENTS_AFTER + RUN_TIMEOUT,
             )
@@ -559,6 +566,20 @@ def main() -> int:
     ap.add_argument(
         "--max-trials",
         help="hrn serve --max-trials (default: the largest K, when the server has the option)",
+    )
+    ap.add_argument(
+        "--root",
+        type=Path,
+        default=ROOT,
+        help="the checkout whose server is measured (default this one): to compare two "
+        "servers with the same clients",
+    )
+    ap.add_argument(
+        "--client",
+        choices=("lean", "websockets"),
+        default="lean",
+        help="the observers' client: websockets' sans-I/O protocol on a plain asyncio "
+        "protocol (lean, default), or websockets' asyncio client",
     )
     ap.add_argument("--slow-observer", action="store_true", help="add the slow-observer runs")
     ap.add_argument(

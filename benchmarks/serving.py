@@ -23,7 +23,11 @@ from pathlib import Path
 import httpx
 import orjson
 from websockets.asyncio.client import ClientConnection, connect
+from websockets.client import ClientProtocol
 from websockets.exceptions import ConnectionClosed
+from websockets.frames import Frame, Opcode
+from websockets.protocol import State
+from websockets.uri import parse_uri
 
 TOKEN = "bench-token"
 ROOT = Path(__file__).resolve().parents[1]
@@ -194,6 +198,75 @@ async def observe(
                 if read_every:
                     await asyncio.sleep(read_every)
         closer.cancel()
+
+
+class _Lean(asyncio.Protocol):
+    """An observer's connection as websockets' sans-I/O client protocol on a plain asyncio
+    protocol: no reader task, no message queue, no assembler. It does what the asyncio
+    client does for an observer (the handshake, every frame read and parsed, pings
+    answered, the close) at a fraction of its CPU, so that the load generator, which
+    shares the machine with the server, takes less of it."""
+
+    def __init__(self, url: str, seen: Seen) -> None:
+        self.proto = ClientProtocol(parse_uri(url), max_size=2**24)
+        self.seen = seen
+        self.transport: asyncio.Transport | None = None
+        self.opened: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self.lost: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        self.proto.send_request(self.proto.connect())
+        self._flush()
+
+    def data_received(self, data: bytes) -> None:
+        now = time.time()
+        proto = self.proto
+        proto.receive_data(data)
+        for event in proto.events_received():
+            if isinstance(event, Frame):
+                if event.opcode is Opcode.TEXT:
+                    _take(self.seen, event.data, now)
+            elif not self.opened.done():  # the handshake's response
+                if proto.handshake_exc is not None:
+                    self.opened.set_exception(proto.handshake_exc)
+                else:
+                    self.opened.set_result(None)
+        self._flush()
+
+    def _flush(self) -> None:
+        assert self.transport is not None
+        for data in self.proto.data_to_send():
+            if data:
+                self.transport.write(data)
+            elif self.transport.can_write_eof():
+                self.transport.write_eof()
+
+    def close(self) -> None:
+        if self.proto.state is State.OPEN:
+            self.proto.send_close()
+            self._flush()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.opened.done():
+            self.opened.set_exception(exc or ConnectionError("closed before the handshake"))
+        if not self.lost.done():
+            self.lost.set_result(None)
+
+
+async def observe_lean(url: str, stop: asyncio.Event, seen: Seen) -> None:
+    """An observer socket like :func:`observe`'s, on the lean client (:class:`_Lean`)."""
+    host, port = url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)
+    loop = asyncio.get_running_loop()
+    _, conn = await loop.create_connection(lambda: _Lean(url, seen), host, int(port))
+    await asyncio.wait_for(conn.opened, 60)
+    await stop.wait()
+    conn.close()
+    with contextlib.suppress(TimeoutError):
+        await asyncio.wait_for(asyncio.shield(conn.lost), 5)
+    if conn.transport is not None:
+        conn.transport.close()
 
 
 async def participate(url: str, stop: asyncio.Event, seen: Seen, hz: float = 60.0) -> None:

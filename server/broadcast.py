@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable
@@ -40,6 +41,10 @@ FloatArray = NDArray[np.float64]
 TRAIL_POINTS = 2000
 #: Trial seconds between trail points at the start (doubles each time the trail is halved).
 TRAIL_SPACING = 0.05
+
+#: A late frame that found no new tick looks again this share of a tick (or of a display
+#: period, if shorter) later.
+RETRY_SHARE = 0.5
 
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
 
@@ -411,12 +416,12 @@ class Broadcaster:
             msg = self.frames.participant(latest, ts)
         return orjson.dumps(msg, option=_NUMPY)
 
-    def publish(self) -> None:
-        """One display frame: the newest tick, if it is new, to every client."""
+    def publish(self) -> bool:
+        """One display frame: the newest tick, if it is new, to every client. Whether there
+        was a new tick."""
         latest = self._latest()
         if latest.k == self._last_k:
-            self.unpublished_idle += 1
-            return
+            return False
         self._last_k = latest.k
         rl = self.frames.layout
         self.trail.add(float(latest.row[rl.t]), latest.row[rl.z])
@@ -431,7 +436,7 @@ class Broadcaster:
                 self._links_due = self._links_every
                 links = self._links()
         if not self.clients:
-            return
+            return True
         texts: dict[bool, tuple[str, bytes]] = {}
         at = time.monotonic()  # the frames' encoding: their latency counts from here
         # The participant first: its pump wakes first, so the one client whose latency is a
@@ -444,17 +449,52 @@ class Broadcaster:
                 raw = self._raw(sees, latest, links if sees else None)
                 encoded = texts[sees] = (raw.decode(), text_frame(raw))
             c.offer_frame(encoded[0], at, encoded[1])
+        return True
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
-        deadline = loop.time()
+        period = self.period
+        # Frame i is due at i * period on the loop's clock: every trial's fan-out at the
+        # same rate wakes on the same grid, so the loop runs them all in one turn, and a
+        # client process gets one burst of frames a period rather than a wake-up per trial
+        # (a wake-up costs the sender's send and the client more than the frame itself).
+        i = math.floor(loop.time() / period)
         while True:
-            deadline += self.period
-            delay = deadline - loop.time()
-            if delay < -self.period:
-                # Fell behind a whole frame: do not burst to catch up.
-                self.unpublished_late += int(-delay / self.period)
-                deadline = loop.time()
-            elif delay > 0:
-                await asyncio.sleep(delay)
-            self.publish()
+            i += 1
+            late = loop.time() - i * period
+            if late > period:
+                # Fell behind whole frames: publish now, the next one on the grid again
+                # (no burst to catch up).
+                missed = math.floor(late / period)
+                self.unpublished_late += missed
+                i += missed
+            elif late < 0:
+                await _sleep_until(loop, i * period)
+            if self.publish():
+                continue
+            if late >= 0:
+                # Woke late, so the frame before this one took the newest tick: this
+                # period's frame goes as soon as the next tick lands (looked for once,
+                # RETRY_SHARE of a tick later), not a whole period later.
+                retry = RETRY_SHARE * min(self.frames.dt, period)
+                if (i + 1) * period - loop.time() > 2 * retry:
+                    await asyncio.sleep(retry)
+                    if self.publish():
+                        continue
+            self.unpublished_idle += 1
+
+
+async def _sleep_until(loop: asyncio.AbstractEventLoop, when: float) -> None:
+    """Sleep until the loop's clock reads ``when`` (``asyncio.sleep`` takes a delay, which
+    would put each caller's wake-up a little off the shared grid)."""
+    woken: asyncio.Future[None] = loop.create_future()
+    handle = loop.call_at(when, _wake, woken)
+    try:
+        await woken
+    finally:
+        handle.cancel()
+
+
+def _wake(woken: asyncio.Future[None]) -> None:
+    if not woken.done():
+        woken.set_result(None)
