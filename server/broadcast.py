@@ -345,10 +345,7 @@ class Broadcaster:
         #: z as the participant was shown it (under a display link: late), for its hello.
         self.shown_trail = Trail()
         self._last_k: int | None = None
-        #: Display periods with no frame: the fan-out woke more than a period late and
-        #: skipped ahead (``late``), or the trial had no tick newer than the last frame's.
-        self.unpublished_late = 0
-        self.unpublished_idle = 0
+        self.clock = FrameClock(self.period, RETRY_SHARE * min(frames.dt, self.period))
         self._task: asyncio.Task[None] | None = None
         self.frame_stats = FrameStats()
 
@@ -390,7 +387,7 @@ class Broadcaster:
         thread)."""
         return {
             **self.frame_stats.result(self.clients),
-            "frames_unpublished": {"late": self.unpublished_late, "no_tick": self.unpublished_idle},
+            "frames_unpublished": {"late": self.clock.late, "no_tick": self.clock.idle},
         }
 
     def send_all(self, build: Callable[[bool], dict[str, Any]]) -> None:
@@ -453,35 +450,72 @@ class Broadcaster:
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
-        period = self.period
-        # Frame i is due at i * period on the loop's clock: every trial's fan-out at the
-        # same rate wakes on the same grid, so the loop runs them all in one turn, and a
-        # client process gets one burst of frames a period rather than a wake-up per trial
-        # (a wake-up costs the sender's send and the client more than the frame itself).
-        i = math.floor(loop.time() / period)
+        clock = self.clock
         while True:
-            i += 1
-            late = loop.time() - i * period
-            if late > period:
-                # Fell behind whole frames: publish now, the next one on the grid again
-                # (no burst to catch up).
-                missed = math.floor(late / period)
-                self.unpublished_late += missed
-                i += missed
-            elif late < 0:
-                await _sleep_until(loop, i * period)
-            if self.publish():
-                continue
-            if late >= 0:
-                # Woke late, so the frame before this one took the newest tick: this
-                # period's frame goes as soon as the next tick lands (looked for once,
-                # RETRY_SHARE of a tick later), not a whole period later.
-                retry = RETRY_SHARE * min(self.frames.dt, period)
-                if (i + 1) * period - loop.time() > 2 * retry:
-                    await asyncio.sleep(retry)
-                    if self.publish():
-                        continue
-            self.unpublished_idle += 1
+            at = clock.next(loop.time())
+            if at is not None:
+                await _sleep_until(loop, at)
+            again = clock.looked(self.publish(), loop.time())
+            if again is not None:
+                await _sleep_until(loop, again)
+                clock.looked_again(self.publish())
+
+
+class FrameClock:
+    """When a trial's frames go (sans I/O: the broadcaster's task sleeps and publishes).
+
+    Frame i is due at i * ``period`` on the event loop's clock. Every trial's fan-out at
+    the same rate so wakes on the same grid: the loop runs them all in one turn, and a
+    client process gets one burst of frames a period rather than a wake-up per trial (a
+    wake-up costs the sender's send and the client more than the frame itself). A frame
+    more than a period late skips the frames it missed (no burst to catch up). A frame that
+    finds no new tick while the trial is ticking (the one before it went late and took the
+    newest, or the tick lands late) looks once more ``retry`` s later, if the next frame
+    is not due by then: the frame goes when the tick lands, not a whole period later.
+    """
+
+    def __init__(self, period: float, retry: float) -> None:
+        self.period = period
+        self.retry = retry
+        self.i: int | None = None  # the frame due last
+        self._moving = False  # whether the last frame looked at had a new tick
+        #: Display periods with no frame: skipped because the fan-out woke more than a
+        #: period late (``late``), or with no tick newer than the last frame's (``idle``).
+        self.late = 0
+        self.idle = 0
+
+    def next(self, now: float) -> float | None:
+        """The next frame: the loop time to sleep until, None to look at once."""
+        period = self.period
+        i = math.floor(now / period) if self.i is None else self.i
+        i += 1
+        behind = now - i * period
+        if behind > period:
+            missed = math.floor(behind / period)
+            self.late += missed
+            i += missed
+        self.i = i
+        return i * period if behind < 0 else None
+
+    def looked(self, fresh: bool, now: float) -> float | None:
+        """After a frame was looked at (``fresh``: it had a new tick, and went): the loop
+        time to look again in this period, or None."""
+        if fresh:
+            self._moving = True
+            return None
+        assert self.i is not None, "next() before looked()"
+        moving, self._moving = self._moving, False
+        if moving and (self.i + 1) * self.period - now > 2 * self.retry:
+            return now + self.retry
+        self.idle += 1
+        return None
+
+    def looked_again(self, fresh: bool) -> None:
+        """After the second look of a period."""
+        if fresh:
+            self._moving = True
+        else:
+            self.idle += 1
 
 
 async def _sleep_until(loop: asyncio.AbstractEventLoop, when: float) -> None:

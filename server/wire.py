@@ -18,10 +18,18 @@ handshake, pings, the close) are whole frames too, in the transport's order.
 from __future__ import annotations
 
 import asyncio
+import socket
 import struct
 from typing import Any, Protocol
 
 from websockets.protocol import State
+
+#: The kernel's send buffer of each websocket (bytes; the kernel doubles it for its own
+#: bookkeeping): what may wait for a client that does not read before its frames are
+#: skipped. The default (up to megabytes on loopback) held tens of seconds of frames for a
+#: stalled observer, which then saw them that late; this holds a fraction of a second at
+#: the display rate, and still several frames of any size for a client that reads.
+SEND_BUFFER = 65536
 
 #: FIN set, opcode 1 (text): a whole text message in one frame.
 _TEXT = 0x81
@@ -71,6 +79,9 @@ class Wire:
         inner = getattr(getattr(ws, "_receive", None), "__self__", None)
         if not isinstance(inner, WebSocketsSansIOProtocol) or not inner.handshake_complete:
             return None
+        sock = inner.transport.get_extra_info("socket")
+        if sock is not None:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
         return cls(inner)
 
     def write(self, frame: bytes) -> bool:

@@ -360,38 +360,41 @@ class Stop(Exception):
 
 
 def test_frames_leave_on_display_deadlines_and_never_burst(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The broadcaster's loop on a clock of our own: a frame every period; a publish that
-    takes long makes the next one go at once; one that falls behind by more than a whole
-    period restarts the deadlines instead of sending the missed frames in a burst."""
+    """The broadcaster's loop on a clock of our own: a frame every period, on the grid of
+    the period; a publish that takes long makes the next one go at once; one that falls
+    behind by more than a whole period skips the frames it missed instead of sending them in
+    a burst, and the frames after it stay on the grid."""
     clock = [100.0]
     sleeps: list[float] = []
     published: list[float] = []
     costs = {2: 0.015, 5: 0.05, 7: 0.03}  # s spent in publish number 2, 5 and 7
 
-    async def sleep(delay: float) -> None:
-        sleeps.append(round(delay, 9))
-        clock[0] += delay
+    async def sleep_until(loop: Any, when: float) -> None:
+        sleeps.append(round(when - 100.0, 9))
+        clock[0] = when
 
     loop = SimpleNamespace(time=lambda: clock[0])
-    monkeypatch.setattr(
-        broadcast, "asyncio", SimpleNamespace(get_running_loop=lambda: loop, sleep=sleep)
-    )
+    monkeypatch.setattr(broadcast, "asyncio", SimpleNamespace(get_running_loop=lambda: loop))
+    monkeypatch.setattr(broadcast, "_sleep_until", sleep_until)
     b, _, _ = fan_out(scenario())  # 50 Hz: period 20 ms
 
-    def publish() -> None:
+    def publish() -> bool:
         published.append(round(clock[0] - 100.0, 9))
         clock[0] += costs.get(len(published), 0.0)
         if len(published) == 9:
             raise Stop
+        return True
 
     monkeypatch.setattr(b, "publish", publish)
     with pytest.raises(Stop):
         asyncio.run(b._run())
-    # 2 took 15 ms: 3 waits only 5 ms. 5 took 50 ms: 6 goes at once, late by 30 ms (more than
-    # a period): the deadlines restart from there, 7 comes a period after 6. 7 took 30 ms:
-    # 8 goes at once, 10 ms late (less than a period), and 9 keeps its deadline.
-    assert published == [0.02, 0.04, 0.06, 0.08, 0.10, 0.15, 0.17, 0.20, 0.21]
-    assert sleeps == [0.02, 0.02, 0.005, 0.02, 0.02, 0.02, 0.01]
+    # 2 took 15 ms: 3 waits only 5 ms, until its deadline. 5 took 50 ms: 6 (due at 0.12) is
+    # 30 ms late, more than a period: it is skipped, and 7 (due at 0.14) goes at once; 8
+    # keeps its deadline (0.16). 8 took 30 ms: 9 (0.18) goes at once, 10 ms late (less than
+    # a period), and 10 keeps its deadline.
+    assert published == [0.02, 0.04, 0.06, 0.08, 0.10, 0.15, 0.16, 0.19, 0.20]
+    assert sleeps == [0.02, 0.04, 0.06, 0.08, 0.10, 0.16, 0.20]
+    assert b.clock.late == 1 and b.clock.idle == 0
 
 
 # -- the participant's display link and the observers' links block ----------------------------
@@ -760,3 +763,232 @@ def test_each_publish_stamps_its_frames_once_before_encoding(
         assert log == [("participant", 103.0), ("observer", 103.0)]
 
     asyncio.run(run())
+
+
+# -- the frames' direct write (Client's ``wire``) ---------------------------------------------
+
+
+class Wired:
+    """A client's wire: what was written, and what the next write answers."""
+
+    def __init__(self, answer: bool | None = True) -> None:
+        self.written: list[bytes] = []
+        self.answer = answer
+
+    def __call__(self, frame: bytes) -> bool | None:
+        if self.answer:
+            self.written.append(frame)
+        return self.answer
+
+
+def test_a_frame_with_nothing_queued_before_it_goes_on_the_wire_at_once() -> None:
+    async def run() -> None:
+        sock, wire, stats = Socket(), Wired(), FrameStats()
+        client = Client("observer", sock.send, sock.close, wire=wire)
+        client.frame_stats = stats
+        client.offer_frame("f1", wire=b"F1")
+        assert wire.written == [b"F1"] and sock.log == []  # no task needed
+        assert (client.frames_offered, client.frames_sent, client.frames_dropped) == (1, 1, 0)
+        assert stats.latency.total == 1
+        client.offer_frame("f2")  # no bytes for the wire: the slot, sent by the task
+        assert wire.written == [b"F1"]
+        pump = asyncio.create_task(client.pump())
+        while client.frames_sent < 2:
+            await asyncio.sleep(0)
+        assert sock.log == ["f2"]
+        pump.cancel()
+
+    asyncio.run(run())
+
+
+def test_a_frame_never_overtakes_a_control_message_queued_before_it() -> None:
+    async def run() -> None:
+        sock, wire = Socket(), Wired()
+        client = Client("participant", sock.send, sock.close, wire=wire)
+        client.send("hello")
+        client.offer_frame("f1", wire=b"F1")  # behind the hello: the slot
+        assert wire.written == []
+        pump = asyncio.create_task(client.pump())
+        while client.frames_sent < 1:
+            await asyncio.sleep(0)
+        assert sock.log == ["hello", "f1"]
+        client.offer_frame("f2", wire=b"F2")  # nothing queued now: the wire
+        assert wire.written == [b"F2"] and sock.log == ["hello", "f1"]
+        pump.cancel()
+
+    asyncio.run(run())
+
+
+def test_a_frame_waits_while_the_task_is_sending() -> None:
+    async def run() -> None:
+        release = asyncio.Event()
+        log: list[str] = []
+
+        async def slow_send(text: str) -> None:
+            log.append(text)
+            await release.wait()
+
+        wire = Wired()
+        client = Client("observer", slow_send, Socket().close, wire=wire)
+        client.send("status")
+        pump = asyncio.create_task(client.pump())
+        while not log:
+            await asyncio.sleep(0)
+        client.offer_frame("f1", wire=b"F1")  # the status is still going out
+        assert wire.written == [] and client.frames_dropped == 0
+        release.set()
+        while "f1" not in log:
+            await asyncio.sleep(0)
+        assert log == ["status", "f1"]
+        pump.cancel()
+
+    asyncio.run(run())
+
+
+def test_a_frame_the_wire_skips_is_counted_dropped_and_one_it_declines_takes_the_slot() -> None:
+    async def run() -> None:
+        sock, wire = Socket(), Wired(answer=False)
+        client = Client("observer", sock.send, sock.close, wire=wire)
+        client.offer_frame("f1", wire=b"F1")  # the client has not taken the last one
+        assert (client.frames_offered, client.frames_sent, client.frames_dropped) == (1, 0, 1)
+        assert not client._ready.is_set()  # nothing for the task
+        wire.answer = None  # cannot now (an urgent request in flight)
+        client.offer_frame("f2", wire=b"F2")
+        assert client._frame == "f2" and client._ready.is_set()
+        wire.answer = True
+        client.offer_frame("f3", wire=b"F3")  # replaces f2, not yet sent
+        assert wire.written == [b"F3"] and client._frame is None
+        assert (client.frames_offered, client.frames_sent, client.frames_dropped) == (3, 1, 2)
+
+    asyncio.run(run())
+
+
+def test_after_a_close_nothing_goes_on_the_wire() -> None:
+    async def run() -> None:
+        sock, wire = Socket(), Wired()
+        client = Client("observer", sock.send, sock.close, wire=wire)
+        client.close(1000, "bye")
+        await client.pump()
+        client.offer_frame("f1", wire=b"F1")
+        assert wire.written == [] and sock.log == ["close 1000 bye"]
+
+    asyncio.run(run())
+
+
+def test_publish_writes_one_wire_frame_per_role_and_says_whether_the_tick_was_new() -> None:
+    async def run() -> None:
+        s = scenario()
+        b, _, now = fan_out(s)
+        wires = {role: Wired() for role in ("participant", "observer", "experimenter")}
+        clients = {r: Client(r, Socket().send, Socket().close, wire=w) for r, w in wires.items()}  # type: ignore[arg-type]
+        for c in clients.values():
+            b.clients.add(c)
+        now[0] = tick(s, 2, 5)
+        assert b.publish() is True
+        assert b.publish() is False  # the same tick again
+        for role, w in wires.items():
+            (frame,) = w.written
+            payload = frame[4:] if frame[1] == 126 else frame[2:]
+            assert frame[0] == 0x81
+            msg = orjson.loads(payload)
+            assert msg["type"] == "frame" and msg["k"] == 2
+            assert ("eta" in msg) == (role != "participant")
+        assert wires["observer"].written == wires["experimenter"].written
+
+    asyncio.run(run())
+
+
+# -- FrameClock: when the frames go --------------------------------------------------------------
+
+
+def test_frames_are_due_on_a_grid_of_the_period_whenever_the_clock_starts() -> None:
+    for start in (10.0001, 10.013, 10.0199):
+        clock = broadcast.FrameClock(0.02, 0.005)
+        at = clock.next(start)
+        assert at == pytest.approx(10.02) and clock.i == 501
+        assert clock.looked(True, at) is None
+        assert clock.next(at) == pytest.approx(10.04)
+
+
+def test_a_frame_late_by_less_than_a_period_goes_at_once_and_more_skips_ahead() -> None:
+    clock = broadcast.FrameClock(0.02, 0.005)
+    clock.next(1.0)  # frame 51 due at 1.02
+    assert clock.next(1.05) is None  # frame 52 (1.04) is 10 ms late: at once
+    assert clock.i == 52 and clock.late == 0
+    assert clock.next(1.125) is None  # frame 53 (1.06) is 65 ms late: 3 periods missed
+    assert clock.i == 56 and clock.late == 3
+    assert clock.next(1.125) == pytest.approx(1.14)  # back on the grid
+
+
+def test_a_frame_without_a_new_tick_looks_once_more_only_while_the_trial_ticks() -> None:
+    clock = broadcast.FrameClock(0.02, 0.005)
+    at = clock.next(1.0)
+    assert at is not None
+    assert clock.looked(True, at) is None  # ticking
+    at = clock.next(at)
+    assert at is not None
+    again = clock.looked(False, at)  # no new tick: once more, 5 ms later
+    assert again == pytest.approx(at + 0.005) and clock.idle == 0
+    clock.looked_again(True)  # it landed: no frame lost
+    assert clock.idle == 0
+    at = clock.next(again)
+    assert at is not None
+    assert clock.looked(False, at) == pytest.approx(at + 0.005)
+    clock.looked_again(False)  # still none: paused, say
+    assert clock.idle == 1
+    at = clock.next(at)
+    assert at is not None
+    assert clock.looked(False, at) is None  # paused: once a period only
+    assert clock.idle == 2
+
+
+def test_no_second_look_when_the_next_frame_is_due_first() -> None:
+    clock = broadcast.FrameClock(0.02, 0.005)
+    at = clock.next(1.0)
+    assert at is not None
+    clock.looked(True, at)
+    at = clock.next(at)
+    assert at is not None
+    assert clock.looked(False, at + 0.011) is None  # 9 ms left: less than 2 retries
+    assert clock.idle == 1
+
+
+def test_fan_outs_at_one_rate_wake_in_the_same_loop_turn() -> None:
+    async def run() -> list[str]:
+        s = scenario()
+        loop = asyncio.get_running_loop()
+        order: list[str] = []
+        ks = {"a": 0, "b": 0}
+        pending = [False]
+
+        def mark() -> None:  # runs once every callback ready in this turn has run
+            order.append("|")
+            pending[0] = False
+
+        def latest(name: str) -> Latest:
+            if not pending[0]:
+                pending[0] = True
+                loop.call_soon(mark)
+            ks[name] += 1
+            order.append(name)
+            return Latest(ks[name], tick(s).row, -1)
+
+        fans = []
+        for name in ("a", "b"):
+            fan = Broadcaster(
+                Frames(s, 0.0), lambda name=name: latest(name), lambda: (None, 0), rate=20.0
+            )
+            fan.start()
+            fans.append(fan)
+            await asyncio.sleep(0.013)  # b starts 13 ms after a
+        order.append("S")  # both run from here on
+        await asyncio.sleep(0.2)
+        for fan in fans:
+            await fan.aclose()
+        return order
+
+    order = asyncio.run(run())
+    # (The turn that S fell in may be cut by it: it is left out.)
+    turns = [t for t in "".join(order).split("S", 1)[1].split("|")[1:] if t]
+    # Every turn that published had both trials' frames.
+    assert len(turns) >= 3 and all(sorted(t) == ["a", "b"] for t in turns), turns
