@@ -123,6 +123,27 @@ def log_to_console(level: str) -> None:
     logger.setLevel(value if isinstance(value, int) else logging.DEBUG)
 
 
+#: The niceness ``hrn serve`` asks for (where allowed): below other processes' 0.
+SERVE_NICE = -5
+
+
+def serve_first() -> str:
+    """Raise this process's scheduling priority to ``SERVE_NICE``, where allowed (root or
+    CAP_SYS_NICE), before any thread or worker starts (they inherit it). The event loop
+    sends every trial's frames on the display's deadlines; at an ordinary priority, other
+    work on the machine (a lab PC's own load, clients on the same host) delays it by whole
+    time slices, and frames go late or are skipped (docs/server.md, *Capacity*). The
+    runner threads' SCHED_FIFO (``server.runner.raise_priority``) stays above it. What it
+    got, for the startup banner."""
+    import os
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, SERVE_NICE)
+    except (AttributeError, OSError) as exc:
+        return f"ordinary priority (nice {SERVE_NICE} not allowed: {exc})"
+    return f"nice {SERVE_NICE} (the frames and the API before other work on this machine)"
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -157,6 +178,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     # The runner threads need the GIL within a fraction of a tick: the default 5 ms switch
     # interval would let the event loop hold it for several 1 ms ticks when it is busy.
     sys.setswitchinterval(0.0005)
+    priority = serve_first()
     log_to_console(args.log_level)
     app = create_app(settings)
     config = uvicorn.Config(
@@ -176,7 +198,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         f"user studies {settings.studies})\n"
         f"  experimenter page: {base}/experimenter?token={settings.token}\n"
         f"  API docs:          {base}/docs\n"
-        f"  experimenter token (Authorization: Bearer ...): {settings.token}",
+        f"  experimenter token (Authorization: Bearer ...): {settings.token}\n"
+        f"  scheduling: {priority}",
         flush=True,
     )
     server.run()
