@@ -55,6 +55,8 @@ def served(monkeypatch: pytest.MonkeyPatch) -> list[uvicorn.Server]:
     """``hrn serve``'s uvicorn servers, which record instead of serving."""
     started: list[uvicorn.Server] = []
     monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets=None: started.append(self))
+    # The test process keeps its own priority.
+    monkeypatch.setattr(commands, "serve_first", lambda: "nice -5 (as the test says)")
     for name in (
         "HRN_TOKEN",
         "HRN_HOST",
@@ -131,8 +133,30 @@ def test_serve_builds_the_server_its_options_describe(
         "  experimenter page: http://127.0.0.2:8123/experimenter?token=tok\n"
         "  API docs:          http://127.0.0.2:8123/docs\n"
         "  experimenter token (Authorization: Bearer ...): tok\n"
+        "  scheduling: nice -5 (as the test says)\n"
     )
     assert sys.getswitchinterval() == pytest.approx(0.0005)
+
+
+def test_serve_first_asks_for_serve_nice_and_says_what_it_got(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    asked: list[tuple[int, int, int]] = []
+
+    def setpriority(which: int, who: int, prio: int) -> None:
+        asked.append((which, who, prio))
+
+    monkeypatch.setattr(commands.os, "setpriority", setpriority)
+    assert commands.serve_first().startswith(f"nice {commands.SERVE_NICE} ")
+    assert asked == [(commands.os.PRIO_PROCESS, 0, commands.SERVE_NICE)]
+    assert commands.SERVE_NICE < 0
+
+    def refused(which: int, who: int, prio: int) -> None:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(commands.os, "setpriority", refused)
+    said = commands.serve_first()
+    assert said.startswith("ordinary priority") and "Permission denied" in said
 
 
 def test_serve_links_start_at_the_public_url(

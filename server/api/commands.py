@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -135,8 +136,6 @@ def serve_first() -> str:
     time slices, and frames go late or are skipped (docs/server.md, *Capacity*). The
     runner threads' SCHED_FIFO (``server.runner.raise_priority``) stays above it. What it
     got, for the startup banner."""
-    import os
-
     try:
         os.setpriority(os.PRIO_PROCESS, 0, SERVE_NICE)
     except (AttributeError, OSError) as exc:
