@@ -54,9 +54,16 @@ def made(monkeypatch: pytest.MonkeyPatch) -> list[Settings]:
 def served(monkeypatch: pytest.MonkeyPatch) -> list[uvicorn.Server]:
     """``hrn serve``'s uvicorn servers, which record instead of serving."""
     started: list[uvicorn.Server] = []
-    monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets=None: started.append(self))
-    # The test process keeps its own priority.
+    frozen: list[int] = []
+
+    def run(self: uvicorn.Server, sockets: Any = None) -> None:
+        assert frozen, "the objects built before serving are frozen first"
+        started.append(self)
+
+    monkeypatch.setattr(uvicorn.Server, "run", run)
+    # The test process keeps its own priority and its garbage collector.
     monkeypatch.setattr(commands, "serve_first", lambda: "nice -5 (as the test says)")
+    monkeypatch.setattr(commands.gc, "freeze", lambda: frozen.append(1))
     for name in (
         "HRN_TOKEN",
         "HRN_HOST",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import sys
@@ -201,6 +202,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         f"  scheduling: {priority}",
         flush=True,
     )
+    # Everything built so far (the modules, the app, its routes and models: most of the
+    # process's objects) lives until the process ends: frozen, a full collection no longer
+    # walks it. Walking it took 60-110 ms with 20 trials running: every trial's frames
+    # stopped for that long (docs/server.md, *Capacity*).
+    gc.freeze()
     server.run()
     return 0
 
