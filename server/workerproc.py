@@ -21,6 +21,7 @@ pool (a worker left behind exits when its pipe closes, that is when the server i
 
 from __future__ import annotations
 
+import gc
 import logging
 import pickle
 import signal
@@ -304,6 +305,9 @@ def main(conn: Connection, index: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     sys.setswitchinterval(SWITCH_INTERVAL)
+    # What the forkserver imported lives as long as the process: frozen, a full collection
+    # (which stops every runner thread of this worker) no longer walks it.
+    gc.freeze()
     logging.basicConfig(
         level=logging.WARNING, format=f"worker {index} %(levelname)s %(name)s: %(message)s"
     )
