@@ -229,7 +229,7 @@ async def one_run(
     nice: int,
     profile: bool = False,
     early: bool = False,
-    client: str = "lean",
+    client: str = "websockets",
 ) -> dict[str, Any]:
     """K trials with their clients; the measures of one run (seconds, shares, counts)."""
     headers = {"Authorization": f"Bearer {TOKEN}"}
@@ -577,9 +577,9 @@ def main() -> int:
     ap.add_argument(
         "--client",
         choices=("lean", "websockets"),
-        default="lean",
-        help="the observers' client: websockets' sans-I/O protocol on a plain asyncio "
-        "protocol (lean, default), or websockets' asyncio client",
+        default="websockets",
+        help="the observers' client: websockets' asyncio client (default), or its sans-I/O "
+        "protocol on a plain asyncio protocol (lean: less of the machine's CPU)",
     )
     ap.add_argument("--slow-observer", action="store_true", help="add the slow-observer runs")
     ap.add_argument(
