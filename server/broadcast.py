@@ -42,8 +42,8 @@ TRAIL_POINTS = 2000
 #: Trial seconds between trail points at the start (doubles each time the trail is halved).
 TRAIL_SPACING = 0.05
 
-#: A late frame that found no new tick looks again this share of a tick (or of a display
-#: period, if shorter) later.
+#: A frame that found no new tick while the trial ticks looks again after this share of a
+#: tick (or of a display period, if shorter), until the next frame is due.
 RETRY_SHARE = 0.5
 
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
@@ -456,9 +456,9 @@ class Broadcaster:
             if at is not None:
                 await _sleep_until(loop, at)
             again = clock.looked(self.publish(), loop.time())
-            if again is not None:
+            while again is not None:
                 await _sleep_until(loop, again)
-                clock.looked_again(self.publish())
+                again = clock.looked(self.publish(), loop.time())
 
 
 class FrameClock:
@@ -470,8 +470,9 @@ class FrameClock:
     wake-up costs the sender's send and the client more than the frame itself). A frame
     more than a period late skips the frames it missed (no burst to catch up). A frame that
     finds no new tick while the trial is ticking (the one before it went late and took the
-    newest, or the tick lands late) looks once more ``retry`` s later, if the next frame
-    is not due by then: the frame goes when the tick lands, not a whole period later.
+    newest, or the tick lands late) looks again every ``retry`` s until the next frame is
+    due: it goes when the tick lands, not a whole period later. A trial that had no new
+    tick all period (paused, ended) is looked at once a period.
     """
 
     def __init__(self, period: float, retry: float) -> None:
@@ -498,24 +499,17 @@ class FrameClock:
         return i * period if behind < 0 else None
 
     def looked(self, fresh: bool, now: float) -> float | None:
-        """After a frame was looked at (``fresh``: it had a new tick, and went): the loop
-        time to look again in this period, or None."""
+        """After a look at the trial's newest tick (``fresh``: it was new, and the frame
+        went): the loop time of the next look in this period, or None."""
         if fresh:
             self._moving = True
             return None
         assert self.i is not None, "next() before looked()"
-        moving, self._moving = self._moving, False
-        if moving and (self.i + 1) * self.period - now > 2 * self.retry:
+        if self._moving and (self.i + 1) * self.period - now > self.retry:
             return now + self.retry
+        self._moving = False
         self.idle += 1
         return None
-
-    def looked_again(self, fresh: bool) -> None:
-        """After the second look of a period."""
-        if fresh:
-            self._moving = True
-        else:
-            self.idle += 1
 
 
 async def _sleep_until(loop: asyncio.AbstractEventLoop, when: float) -> None:

@@ -920,37 +920,42 @@ def test_a_frame_late_by_less_than_a_period_goes_at_once_and_more_skips_ahead() 
     assert clock.next(1.125) == pytest.approx(1.14)  # back on the grid
 
 
-def test_a_frame_without_a_new_tick_looks_once_more_only_while_the_trial_ticks() -> None:
-    clock = broadcast.FrameClock(0.02, 0.005)
-    at = clock.next(1.0)
+def test_a_frame_without_a_new_tick_looks_again_only_while_the_trial_ticks() -> None:
+    clock = broadcast.FrameClock(0.02, 0.006)
+    at = clock.next(1.0)  # frame 51, due at 1.02
     assert at is not None
     assert clock.looked(True, at) is None  # ticking
-    at = clock.next(at)
-    assert at is not None
-    again = clock.looked(False, at)  # no new tick: once more, 5 ms later
-    assert again == pytest.approx(at + 0.005) and clock.idle == 0
-    clock.looked_again(True)  # it landed: no frame lost
+    at = clock.next(at)  # frame 52, due at 1.04
+    assert at == pytest.approx(1.04)
+    again = clock.looked(False, at)  # no new tick: again 6 ms later
+    assert again == pytest.approx(1.046) and clock.idle == 0
+    assert clock.looked(True, again) is None  # it landed: no frame lost
     assert clock.idle == 0
-    at = clock.next(again)
+    at = clock.next(again)  # frame 53, due at 1.06
     assert at is not None
-    assert clock.looked(False, at) == pytest.approx(at + 0.005)
-    clock.looked_again(False)  # still none: paused, say
-    assert clock.idle == 1
-    at = clock.next(at)
+    looks = [at]
+    while (nxt := clock.looked(False, looks[-1])) is not None:
+        looks.append(nxt)
+    # Every 6 ms while more than 6 ms are left before frame 54 (1.08).
+    assert looks == pytest.approx([1.06, 1.066, 1.072, 1.078]) and clock.idle == 1
+    at = clock.next(looks[-1])  # paused, say: one look a period
     assert at is not None
-    assert clock.looked(False, at) is None  # paused: once a period only
-    assert clock.idle == 2
+    assert clock.looked(False, at) is None and clock.idle == 2
 
 
-def test_no_second_look_when_the_next_frame_is_due_first() -> None:
+def test_no_look_again_when_the_next_frame_is_due_first() -> None:
     clock = broadcast.FrameClock(0.02, 0.005)
     at = clock.next(1.0)
     assert at is not None
     clock.looked(True, at)
-    at = clock.next(at)
+    at = clock.next(at)  # due at 1.04, the next at 1.06
     assert at is not None
-    assert clock.looked(False, at + 0.011) is None  # 9 ms left: less than 2 retries
+    assert clock.looked(False, 1.0551) is None  # 4.9 ms left: less than a retry
     assert clock.idle == 1
+    assert clock.next(1.059) == pytest.approx(1.06)
+    clock.looked(True, 1.06)  # ticking again
+    assert clock.next(1.06) == pytest.approx(1.08)  # the next after it at 1.10
+    assert clock.looked(False, 1.0949) == pytest.approx(1.0999)  # 5.1 ms left
 
 
 def test_fan_outs_at_one_rate_wake_in_the_same_loop_turn() -> None:
