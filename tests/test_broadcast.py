@@ -375,7 +375,7 @@ def test_frames_leave_on_display_deadlines_and_never_burst(monkeypatch: pytest.M
 
     loop = SimpleNamespace(time=lambda: clock[0])
     monkeypatch.setattr(broadcast, "asyncio", SimpleNamespace(get_running_loop=lambda: loop))
-    monkeypatch.setattr(broadcast, "_sleep_until", sleep_until)
+    monkeypatch.setattr(broadcast, "sleep_until", sleep_until)
     b, _, _ = fan_out(scenario())  # 50 Hz: period 20 ms
 
     def publish() -> bool:
@@ -896,66 +896,6 @@ def test_publish_writes_one_wire_frame_per_role_and_says_whether_the_tick_was_ne
         assert wires["observer"].written == wires["experimenter"].written
 
     asyncio.run(run())
-
-
-# -- FrameClock: when the frames go --------------------------------------------------------------
-
-
-def test_frames_are_due_on_a_grid_of_the_period_whenever_the_clock_starts() -> None:
-    for start in (10.0001, 10.013, 10.0199):
-        clock = broadcast.FrameClock(0.02, 0.005)
-        at = clock.next(start)
-        assert at == pytest.approx(10.02) and clock.i == 501
-        assert clock.looked(True, at) is None
-        assert clock.next(at) == pytest.approx(10.04)
-
-
-def test_a_frame_late_by_less_than_a_period_goes_at_once_and_more_skips_ahead() -> None:
-    clock = broadcast.FrameClock(0.02, 0.005)
-    clock.next(1.0)  # frame 51 due at 1.02
-    assert clock.next(1.05) is None  # frame 52 (1.04) is 10 ms late: at once
-    assert clock.i == 52 and clock.late == 0
-    assert clock.next(1.125) is None  # frame 53 (1.06) is 65 ms late: 3 periods missed
-    assert clock.i == 56 and clock.late == 3
-    assert clock.next(1.125) == pytest.approx(1.14)  # back on the grid
-
-
-def test_a_frame_without_a_new_tick_looks_again_only_while_the_trial_ticks() -> None:
-    clock = broadcast.FrameClock(0.02, 0.006)
-    at = clock.next(1.0)  # frame 51, due at 1.02
-    assert at is not None
-    assert clock.looked(True, at) is None  # ticking
-    at = clock.next(at)  # frame 52, due at 1.04
-    assert at == pytest.approx(1.04)
-    again = clock.looked(False, at)  # no new tick: again 6 ms later
-    assert again == pytest.approx(1.046) and clock.idle == 0
-    assert clock.looked(True, again) is None  # it landed: no frame lost
-    assert clock.idle == 0
-    at = clock.next(again)  # frame 53, due at 1.06
-    assert at is not None
-    looks = [at]
-    while (nxt := clock.looked(False, looks[-1])) is not None:
-        looks.append(nxt)
-    # Every 6 ms while more than 6 ms are left before frame 54 (1.08).
-    assert looks == pytest.approx([1.06, 1.066, 1.072, 1.078]) and clock.idle == 1
-    at = clock.next(looks[-1])  # paused, say: one look a period
-    assert at is not None
-    assert clock.looked(False, at) is None and clock.idle == 2
-
-
-def test_no_look_again_when_the_next_frame_is_due_first() -> None:
-    clock = broadcast.FrameClock(0.02, 0.005)
-    at = clock.next(1.0)
-    assert at is not None
-    clock.looked(True, at)
-    at = clock.next(at)  # due at 1.04, the next at 1.06
-    assert at is not None
-    assert clock.looked(False, 1.0551) is None  # 4.9 ms left: less than a retry
-    assert clock.idle == 1
-    assert clock.next(1.059) == pytest.approx(1.06)
-    clock.looked(True, 1.06)  # ticking again
-    assert clock.next(1.06) == pytest.approx(1.08)  # the next after it at 1.10
-    assert clock.looked(False, 1.0949) == pytest.approx(1.0999)  # 5.1 ms left
 
 
 def test_fan_outs_at_one_rate_wake_in_the_same_loop_turn() -> None:

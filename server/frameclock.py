@@ -1,0 +1,79 @@
+"""When a trial's frames go: a display clock without I/O (``FrameClock``), and the sleep
+until a time on the event loop's clock that the broadcaster's task uses with it
+(``server.broadcast.Broadcaster``)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+#: A frame that found no new tick while the trial ticks looks again after this share of a
+#: tick (or of a display period, if shorter), until the next frame is due.
+RETRY_SHARE = 0.5
+
+
+class FrameClock:
+    """When a trial's frames go (sans I/O: the broadcaster's task sleeps and publishes).
+
+    Frame i is due at i * ``period`` on the event loop's clock. Every trial's fan-out at
+    the same rate so wakes on the same grid: the loop runs them all in one turn, and a
+    client process gets one burst of frames a period rather than a wake-up per trial (a
+    wake-up costs the sender's send and the client more than the frame itself). A frame
+    more than a period late skips the frames it missed (no burst to catch up). A frame that
+    finds no new tick while the trial is ticking (the one before it went late and took the
+    newest, or the tick lands late) looks again every ``retry`` s until the next frame is
+    due: it goes when the tick lands, not a whole period later. A trial that had no new
+    tick all period (paused, ended) is looked at once a period.
+    """
+
+    def __init__(self, period: float, retry: float) -> None:
+        self.period = period
+        self.retry = retry
+        self.i: int | None = None  # the frame due last
+        self._moving = False  # whether the last frame looked at had a new tick
+        #: Display periods with no frame: skipped because the fan-out woke more than a
+        #: period late (``late``), or with no tick newer than the last frame's (``idle``).
+        self.late = 0
+        self.idle = 0
+
+    def next(self, now: float) -> float | None:
+        """The next frame: the loop time to sleep until, None to look at once."""
+        period = self.period
+        i = math.floor(now / period) if self.i is None else self.i
+        i += 1
+        behind = now - i * period
+        if behind > period:
+            missed = math.floor(behind / period)
+            self.late += missed
+            i += missed
+        self.i = i
+        return i * period if behind < 0 else None
+
+    def looked(self, fresh: bool, now: float) -> float | None:
+        """After a look at the trial's newest tick (``fresh``: it was new, and the frame
+        went): the loop time of the next look in this period, or None."""
+        if fresh:
+            self._moving = True
+            return None
+        assert self.i is not None, "next() before looked()"
+        if self._moving and (self.i + 1) * self.period - now > self.retry:
+            return now + self.retry
+        self._moving = False
+        self.idle += 1
+        return None
+
+
+async def sleep_until(loop: asyncio.AbstractEventLoop, when: float) -> None:
+    """Sleep until the loop's clock reads ``when`` (``asyncio.sleep`` takes a delay, which
+    would put each caller's wake-up a little off the shared grid)."""
+    woken: asyncio.Future[None] = loop.create_future()
+    handle = loop.call_at(when, _wake, woken)
+    try:
+        await woken
+    finally:
+        handle.cancel()
+
+
+def _wake(woken: asyncio.Future[None]) -> None:
+    if not woken.done():
+        woken.set_result(None)
