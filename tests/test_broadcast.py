@@ -781,6 +781,12 @@ class Wired:
         return self.answer
 
 
+def payload(frame: bytes) -> bytes:
+    """A whole unmasked frame's payload (RFC 6455 5.2)."""
+    n = frame[1]
+    return frame[2:] if n < 126 else frame[4:] if n == 126 else frame[10:]
+
+
 def test_a_frame_with_nothing_queued_before_it_goes_on_the_wire_at_once() -> None:
     async def run() -> None:
         sock, wire, stats = Socket(), Wired(), FrameStats()
@@ -888,9 +894,8 @@ def test_publish_writes_one_wire_frame_per_role_and_says_whether_the_tick_was_ne
         assert b.publish() is False  # the same tick again
         for role, w in wires.items():
             (frame,) = w.written
-            payload = frame[4:] if frame[1] == 126 else frame[2:]
             assert frame[0] == 0x81
-            msg = orjson.loads(payload)
+            msg = orjson.loads(payload(frame))
             assert msg["type"] == "frame" and msg["k"] == 2
             assert ("eta" in msg) == (role != "participant")
         assert wires["observer"].written == wires["experimenter"].written
@@ -937,3 +942,103 @@ def test_fan_outs_at_one_rate_wake_in_the_same_loop_turn() -> None:
     turns = [t for t in "".join(order).split("S", 1)[1].split("|")[1:] if t]
     # Every turn that published had both trials' frames.
     assert len(turns) >= 3 and all(sorted(t) == ["a", "b"] for t in turns), turns
+
+
+def test_the_loop_looks_again_on_the_loops_clock_until_a_tick_lands(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The broadcaster's loop on a clock of our own: a frame that found no new tick looks
+    again every half tick (dt = 10 ms: 5 ms) until one lands; the frames after it stay on
+    the grid."""
+    clock = [100.0]
+    slept: list[float] = []
+    looks: list[float] = []
+    fresh = iter([True, False, False, True, True, False, False, False, True, True])
+
+    async def sleep_until(loop: Any, when: float) -> None:
+        slept.append(round(when - 100.0, 9))
+        clock[0] = when
+
+    loop = SimpleNamespace(time=lambda: clock[0])
+    monkeypatch.setattr(broadcast, "asyncio", SimpleNamespace(get_running_loop=lambda: loop))
+    monkeypatch.setattr(broadcast, "sleep_until", sleep_until)
+    b, _, _ = fan_out(scenario())  # 50 Hz: period 20 ms; retry 5 ms
+
+    def publish() -> bool:
+        looks.append(round(clock[0] - 100.0, 9))
+        try:
+            return next(fresh)
+        except StopIteration:
+            raise Stop from None
+
+    monkeypatch.setattr(b, "publish", publish)
+    with pytest.raises(Stop):
+        asyncio.run(b._run())
+    # 0.02 new; 0.04 none, again at 0.045 none, 0.05 new; 0.06 new; 0.08 none, 0.085 and
+    # 0.09 none, 0.095 new; 0.10 new; then the end of the made-up ticks.
+    assert looks == [0.02, 0.04, 0.045, 0.05, 0.06, 0.08, 0.085, 0.09, 0.095, 0.1, 0.12]
+    assert slept == looks
+    assert b.clock.retry == pytest.approx(0.005) and b.clock.idle == 0
+
+
+def test_the_retry_is_half_a_tick_or_half_a_period_whichever_is_shorter() -> None:
+    s = scenario()  # dt = 10 ms
+    for rate, retry in [(50.0, 0.005), (240.0, 0.5 / 240)]:
+        b = Broadcaster(Frames(s, 0.0), lambda: tick(s), lambda: (None, 0), rate=rate)
+        assert b.clock.retry == pytest.approx(retry) and b.clock.period == pytest.approx(1 / rate)
+
+
+def test_a_new_tick_with_no_one_watching_is_still_news() -> None:
+    s = scenario()
+    now = [tick(s, 0, -1)]
+    b = Broadcaster(Frames(s, 0.0), lambda: now[0], lambda: (None, 0), rate=50.0)
+    assert b.publish() is True and b.publish() is False
+    now[0] = tick(s, 1, -1)
+    assert b.publish() is True
+
+
+def test_only_observers_frames_carry_the_links_on_the_wire_too() -> None:
+    async def run() -> dict[str, dict[str, Any]]:
+        s = scenario()
+        b = Broadcaster(
+            Frames(s, 0.0), lambda: tick(s), lambda: (None, 0), rate=50.0, links=lambda: LINKS_BLOCK
+        )
+        wires = {role: Wired() for role in ("participant", "observer")}
+        for role, w in wires.items():
+            b.clients.add(Client(role, Socket().send, Socket().close, wire=w))  # type: ignore[arg-type]
+        b.publish()
+        return {r: orjson.loads(payload(w.written[0])) for r, w in wires.items()}
+
+    got = asyncio.run(run())
+    assert got["observer"]["links"] == orjson.loads(
+        orjson.dumps(LINKS_BLOCK, option=orjson.OPT_SERIALIZE_NUMPY)
+    )
+    assert "links" not in got["participant"]
+
+
+def test_the_stats_count_the_periods_without_a_frame() -> None:
+    s = scenario()
+    b = Broadcaster(Frames(s, 0.0), lambda: tick(s), lambda: (None, 0), rate=50.0)
+    b.clock.late, b.clock.idle = 3, 7
+    stats = b.stats()
+    assert stats["frames_unpublished"] == {"late": 3, "no_tick": 7}
+    assert stats["frames_sent"] == 0
+
+
+def test_frames_on_the_wire_are_counted_one_by_one_with_their_latency() -> None:
+    async def run() -> tuple[Client, FrameStats]:
+        wire, stats = Wired(), FrameStats()
+        client = Client("observer", Socket().send, Socket().close, wire=wire)
+        client.frame_stats = stats
+        for k in range(3):
+            client.offer_frame(f"f{k}", wire=b"F")
+        wire.answer = False
+        for k in range(2):
+            client.offer_frame(f"g{k}", wire=b"G")
+        return client, stats
+
+    client, stats = asyncio.run(run())
+    assert (client.frames_offered, client.frames_sent, client.frames_dropped) == (5, 3, 2)
+    assert stats.latency.total == 3
+    latency = stats.latency.quantile(1.0)
+    assert latency is not None and latency < FRAME_LATENCY_BIN * 20  # encoded just before

@@ -96,3 +96,37 @@ def test_a_wake_after_a_cancel_is_no_error() -> None:
         assert woken.done() and woken.result() is None
 
     asyncio.run(run())
+
+
+# Binary fractions below: the boundaries are exact.
+
+
+def test_a_frame_exactly_on_time_goes_at_once_and_exactly_a_period_late_is_not_skipped() -> None:
+    clock = FrameClock(0.25, 0.125)
+    assert clock.next(1.0) == 1.25  # frame 5
+    assert clock.next(1.5) is None  # frame 6, due at 1.5: at once, no sleep
+    assert clock.next(2.0) is None  # frame 7 (1.75) exactly a period late: not skipped
+    assert clock.i == 7 and clock.late == 0
+    assert clock.next(2.75) is None  # frame 8 (2.0) is 0.75 late: 8-10 skipped, 11 is due
+    assert clock.i == 11 and clock.late == 3
+    assert clock.next(3.5) is None  # frame 12 (3.0) is 0.5 late: 12 and 13 skipped
+    assert clock.i == 14 and clock.late == 5
+
+
+def test_a_look_again_needs_more_than_a_retry_left() -> None:
+    clock = FrameClock(0.25, 0.125)
+    clock.next(1.0)  # frame 5 due 1.25, frame 6 at 1.5
+    assert clock.looked(True, 1.25) is None
+    assert clock.looked(False, 1.375) is None  # exactly a retry left: no look
+    assert clock.idle == 1
+
+
+def test_a_clock_that_never_saw_a_tick_looks_once() -> None:
+    clock = FrameClock(0.25, 0.125)
+    clock.next(1.0)
+    assert clock.looked(False, 1.25) is None and clock.idle == 1
+
+
+def test_a_look_before_the_first_frame_is_a_mistake_that_says_so() -> None:
+    with pytest.raises(AssertionError, match=r"^next\(\) before looked\(\)$"):
+        FrameClock(0.25, 0.125).looked(False, 1.0)
