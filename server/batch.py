@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from server import links
+from server import batchkernel, links
 from server.batchchannel import BatchChannel, VariantChannel
 from server.humanlinks import HumanLinks
 from server.network import Network
@@ -104,9 +104,11 @@ class BatchSimulation:
     s0 : (K,): S[0] of each variant.
     """
 
-    def __init__(self, scenarios: Sequence[Scenario]) -> None:
+    def __init__(self, scenarios: Sequence[Scenario], kernel: str = "numpy") -> None:
         self.scenarios = tuple(scenarios)
         _check(self.scenarios)
+        self.kernel = batchkernel.check(kernel)
+        self._loops = batchkernel.loops() if kernel == "numba" else None
         first = self.scenarios[0]
         self.K = kk = len(self.scenarios)
         self.n = n = first.robots.count
@@ -164,11 +166,13 @@ class BatchSimulation:
             self._qr[:, order],
             dt,
             [receivers[i] for i in order],
+            kernel,
         )
         self._w = np.zeros(kk)
         self._z = np.einsum("ick->ck", self._acc_w * x[0])
         self._vel = np.zeros((n, 2, kk))
         self._tmp2 = np.zeros((2, kk))
+        self._sums = np.zeros((2, kk))
         self._half_m = 0.5 / self._m
         self._qr_sq = self._qr[0] * self._qr[0] + self._qr[1] * self._qr[1]
         humans = [
@@ -272,42 +276,55 @@ class BatchSimulation:
         z, qr = cols[rl.z], self._qr  # z of this tick, before the step
         flat = cols[rl.x]
         srob = cols[rl.S_rob]
-        _einsum("ek,ek->k", flat, flat, out=srob)
-        sum_q = x[0].sum(axis=0)  # (2, K)
-        perm = self._perm
-        if perm is None:
-            ch.couple()
-            mu = ch.mu
+        loops = self._loops
+        if loops is not None:
+            loops["storage"](flat, x, qr, self._qr_sq, self._half_m, srob, self._sums)
+            mu = self._couple()
         else:
-            np.take(x, perm, axis=3, out=ch.x)
-            ch.couple()
-            mu = self._mu
-            np.take(ch.mu, self._inv, axis=3, out=mu)
-        # S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2 m), as Simulation.step has it.
-        tmp2 = self._tmp2
-        np.multiply(sum_q, qr, out=tmp2)
-        srob -= 2.0 * (tmp2[0] + tmp2[1])
-        srob += n * self._qr_sq
-        srob *= self._half_m
+            _einsum("ek,ek->k", flat, flat, out=srob)
+            sum_q = x[0].sum(axis=0)  # (2, K)
+            mu = self._couple()
+            # S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2 m), as Simulation.step has it.
+            tmp2 = self._tmp2
+            np.multiply(sum_q, qr, out=tmp2)
+            srob -= 2.0 * (tmp2[0] + tmp2[1])
+            srob += n * self._qr_sq
+            srob *= self._half_m
         # W += h (z - q_r) . u_h
+        tmp2 = self._tmp2
         np.subtract(z, qr, out=tmp2)
         tmp2 *= u
         tmp2 *= h
         self._w += tmp2[0]
         self._w += tmp2[1]
 
-        vel = self._vel
-        np.multiply(self._delta, u[None], out=vel)
-        np.add(mu[0], vel, out=vel)
-        if self._capped:
-            self._cap_speed(vel)
-        np.add(x[1], mu[1], out=x[1])
-        vel *= h
-        self._eta += vel
-        np.subtract(self._eta, self._offsets, out=x[0])
-        np.multiply(self._acc_w, x[0], out=vel)
         z_new = self._z
-        vel.sum(axis=0, out=z_new)
+        if loops is not None:
+            loops["integrate"](
+                x,
+                mu,
+                u,
+                self._delta,
+                self._acc_w,
+                self._eta,
+                self._offsets,
+                self._cap,
+                self._capped,
+                h,
+                z_new,
+            )
+        else:
+            vel = self._vel
+            np.multiply(self._delta, u[None], out=vel)
+            np.add(mu[0], vel, out=vel)
+            if self._capped:
+                self._cap_speed(vel)
+            np.add(x[1], mu[1], out=x[1])
+            vel *= h
+            self._eta += vel
+            np.subtract(self._eta, self._offsets, out=x[0])
+            np.multiply(self._acc_w, x[0], out=vel)
+            vel.sum(axis=0, out=z_new)
         self.k += 1
         if self._moving:
             self._move_reference()
@@ -323,6 +340,17 @@ class BatchSimulation:
         if rl.qr is not None:
             np.copyto(cols[rl.qr], self._qr)
         return rows
+
+    def _couple(self) -> FloatArray:
+        """The channel's tick at the current state; mu (2, n, 2, K) in the variants' order."""
+        ch, perm = self.channel, self._perm
+        if perm is None:
+            ch.couple()
+            return ch.mu
+        np.take(self._x, perm, axis=3, out=ch.x)
+        ch.couple()
+        np.take(ch.mu, self._inv, axis=3, out=self._mu)
+        return self._mu
 
     def _cap_speed(self, vel: FloatArray) -> None:
         """Each robot's speed capped at its variant's ``robots.max_speed`` (``cap_rows``)."""

@@ -25,8 +25,9 @@ arithmetic stays batched. Energies are before the paper's 1/m, as ``Channel``'s.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,6 +37,7 @@ try:  # numpy's einsum without its Python wrapper (called a few times a tick)
 except ImportError:  # pragma: no cover - another numpy layout
     _einsum = np.einsum
 
+from server import batchkernel
 from server.channel import edge_blocks
 from server.network import Network
 from server.receiver import Receiver
@@ -146,6 +148,7 @@ class BatchChannel:
         q_r: FloatArray,
         dt: float,
         receivers: Sequence[Receiver | None],
+        kernel: str = "numpy",
     ) -> None:
         n, e, kk = network.n, network.n_edges, len(variants)
         h = 2 * e
@@ -229,6 +232,21 @@ class BatchChannel:
         for k, rx in self._receivers:
             self.wave[k] = rx.stored
         self._buf_in = np.zeros((2 * h, 2))
+        self._loops = batchkernel.loops() if batchkernel.check(kernel) == "numba" else None
+        if self._loops is not None:
+            self._compiled_arrays(weight)
+
+    def _compiled_arrays(self, weight: FloatArray) -> None:
+        """The coefficients as the compiled loops take them: (2, 2, rows, K), contiguous."""
+        self._owner_i = np.ascontiguousarray(self._owner, dtype=np.int64)
+        self._partner_i = np.ascontiguousarray(self._partner, dtype=np.int64)
+        self._gx4, self._gs4, self._mx4, self._ms4 = (
+            np.ascontiguousarray(a[..., 0, :]) for a in (self._gxr, self._gs, self._mx, self._ms)
+        )
+        self._w_emit_h = np.ascontiguousarray(weight[self._partner])
+        self._w_recv_h = np.ascontiguousarray(weight)
+        self._e_tmp = np.zeros(self._k_count)
+        self._dg_tmp = np.zeros((2, self._k_count))
 
     @property
     def dissipated(self) -> FloatArray:
@@ -240,6 +258,9 @@ class BatchChannel:
 
     def couple(self) -> None:
         """One tick of every variant's channel at the state ``x`` (mu into ``mu``)."""
+        if self._loops is not None:
+            self._couple_compiled(self._loops)
+            return
         x, msg, h = self.x, self.msg, self._h
         np.take(x, self._owner, axis=1, out=self._xo)
         lines = self._lines
@@ -277,6 +298,52 @@ class BatchChannel:
         elif lines is not None:
             np.take(msg, self._partner, axis=1, out=self._recv)
             lines.write(self._recv.reshape(-1))
+        for k, rx in self._receivers:
+            rx.send_rows(msg[..., k][:, self._partner].reshape(2 * h, 2))
+            self.wave[k] = rx.stored
+        self._k += 1
+
+    def _couple_compiled(self, loops: dict[str, Callable[..., Any]]) -> None:
+        """``couple`` by the compiled loops (server/batchkernel.py): the same steps, each
+        one pass over its arrays."""
+        x, msg, h, lines = self.x, self.msg, self._h, self._lines
+        if self._in_place:
+            assert lines is not None
+            inc = lines.slot()
+        else:
+            inc = self.inc
+            if lines is not None:
+                lines.read(inc.reshape(-1), loops)
+        if self._direct is not None:
+            np.take(x, self._other, axis=1, out=self._xother)
+            np.copyto(inc, self._xother, where=self._direct)
+        for k, rx in self._receivers:
+            rx.receive_rows(self._buf_in)
+            inc[..., k] = self._buf_in.reshape(2, h, 2)
+        loops["couple"](
+            x, inc, self._owner_i, self._gx4, self._gs4, self._mx4, self._ms4, self.mu, msg
+        )
+        if self._energetic:
+            loops["energy"](
+                msg,
+                inc,
+                self._w_emit_h,
+                self._w_recv_h,
+                self._c_emit,
+                self._c_recv,
+                self.q_r,
+                self._half_dt,
+                self.wave,
+                self._g,
+                self._e_tmp,
+                self._dg_tmp,
+            )
+        if self._in_place:
+            assert lines is not None
+            loops["ring_write"](inc, msg, self._partner_i)  # the slot just read
+            lines.advance()
+        elif lines is not None:
+            lines.write_from(msg, self._partner_i, loops)
         for k, rx in self._receivers:
             rx.send_rows(msg[..., k][:, self._partner].reshape(2 * h, 2))
             self.wave[k] = rx.stored
@@ -374,13 +441,28 @@ class Lines:
         """The next tick (after the slot was rewritten)."""
         self._t += 1
 
-    def read(self, out: FloatArray) -> None:
+    def read(self, out: FloatArray, loops: dict[str, Callable[..., Any]] | None = None) -> None:
         """What every line gives at this tick (the message sent d_e ticks ago), into
-        ``out`` (S,)."""
+        ``out`` (S,); by the compiled ``loops`` when given."""
         if self.uniform:
             np.copyto(out, self.slot().reshape(-1))
+        elif loops is not None:
+            loops["lines_read"](self._store, self._idx, out)
         else:
             self._store.take(self._idx, out=out, mode="clip")
+
+    def write_from(
+        self, msg: FloatArray, partner: IntArray, loops: dict[str, Callable[..., Any]]
+    ) -> None:
+        """``write(msg[:, partner].reshape(-1))`` by the compiled ``loops``: what each
+        half-edge emitted (2, H, 2, K), filed under the half-edge that receives it."""
+        if self.uniform:
+            loops["ring_write"](self.slot(), msg, partner)
+        else:
+            loops["lines_write"](
+                self._store, self._idx, self._step, self._end, self._span, msg, partner
+            )
+        self._t += 1
 
     def write(self, msgs: FloatArray) -> None:
         """File this tick's messages (S,), by receiving element; then the next tick."""
