@@ -172,7 +172,6 @@ class BatchSimulation:
         self._z = np.einsum("ick->ck", self._acc_w * x[0])
         self._vel = np.zeros((n, 2, kk))
         self._tmp2 = np.zeros((2, kk))
-        self._sums = np.zeros((2, kk))
         self._half_m = 0.5 / self._m
         self._qr_sq = self._qr[0] * self._qr[0] + self._qr[1] * self._qr[1]
         humans = [
@@ -246,9 +245,8 @@ class BatchSimulation:
         u_in = np.asarray(u_h, dtype=np.float64)
         if u_in.shape != (kk, 2):
             raise ValueError(f"u_h: expected shape ({kk}, 2) (m/s), got {u_in.shape}")
-        ok = np.isfinite(u_in).all(axis=1)
-        if not ok.all():
-            i = int(np.flatnonzero(~ok)[0])
+        if not np.isfinite(u_in).all():  # one pass; the rows only to name the culprit
+            i = int(np.flatnonzero(~np.isfinite(u_in).all(axis=1))[0])
             raise ValueError(
                 f"u_h of variant {i} must be two finite numbers (m/s), got {u_in[i].tolist()}"
             )
@@ -264,42 +262,39 @@ class BatchSimulation:
                 u[:, i] = link.value
         # The row of this tick, assembled by column (one contiguous row of K per column)
         # and handed out transposed at the end.
-        cols[rl.t] = self.k * h
-        np.copyto(cols[rl.x], x.reshape(4 * n, kk))
         m = self._m
-        np.divide(self._wave(), m, out=cols[rl.S_ch])
-        np.copyto(cols[rl.W], self._w)
+        z, qr = cols[rl.z], self._qr  # z of this tick, before the step
+        loops = self._loops
+        if loops is not None:
+            loops["begin_row"](
+                cols,
+                x,
+                ch.wave,
+                self._inv,
+                m,
+                self._w,
+                self.k * h,
+                qr,
+                self._qr_sq,
+                self._half_m,
+                rl.t,
+                rl.x.start,
+                rl.S_ch,
+                rl.W,
+                rl.S_rob,
+            )
+        else:
+            cols[rl.t] = self.k * h
+            np.copyto(cols[rl.x], x.reshape(4 * n, kk))
+            np.divide(self._wave(), m, out=cols[rl.S_ch])
+            np.copyto(cols[rl.W], self._w)
         if rl.D is not None:
             np.divide(ch.dissipated[self._inv], m, out=cols[rl.D])
         if rl.zshown is not None:
             np.copyto(cols[rl.zshown], self._shown)
-        z, qr = cols[rl.z], self._qr  # z of this tick, before the step
-        flat = cols[rl.x]
-        srob = cols[rl.S_rob]
-        loops = self._loops
-        if loops is not None:
-            loops["storage"](flat, x, qr, self._qr_sq, self._half_m, srob, self._sums)
-            mu = self._couple()
-        else:
-            _einsum("ek,ek->k", flat, flat, out=srob)
-            sum_q = x[0].sum(axis=0)  # (2, K)
-            mu = self._couple()
-            # S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2 m), as Simulation.step has it.
-            tmp2 = self._tmp2
-            np.multiply(sum_q, qr, out=tmp2)
-            srob -= 2.0 * (tmp2[0] + tmp2[1])
-            srob += n * self._qr_sq
-            srob *= self._half_m
-        # W += h (z - q_r) . u_h
-        tmp2 = self._tmp2
-        np.subtract(z, qr, out=tmp2)
-        tmp2 *= u
-        tmp2 *= h
-        self._w += tmp2[0]
-        self._w += tmp2[1]
-
         z_new = self._z
         if loops is not None:
+            mu = self._couple()
             loops["integrate"](
                 x,
                 mu,
@@ -312,8 +307,28 @@ class BatchSimulation:
                 self._capped,
                 h,
                 z_new,
+                z,
+                qr,
+                self._w,
             )
         else:
+            flat = cols[rl.x]
+            srob = cols[rl.S_rob]
+            _einsum("ek,ek->k", flat, flat, out=srob)
+            sum_q = x[0].sum(axis=0)  # (2, K)
+            mu = self._couple()
+            # S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2 m), as Simulation.step has it.
+            tmp2 = self._tmp2
+            np.multiply(sum_q, qr, out=tmp2)
+            srob -= 2.0 * (tmp2[0] + tmp2[1])
+            srob += n * self._qr_sq
+            srob *= self._half_m
+            # W += h (z - q_r) . u_h
+            np.subtract(z, qr, out=tmp2)
+            tmp2 *= u
+            tmp2 *= h
+            self._w += tmp2[0]
+            self._w += tmp2[1]
             vel = self._vel
             np.multiply(self._delta, u[None], out=vel)
             np.add(mu[0], vel, out=vel)

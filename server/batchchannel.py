@@ -233,8 +233,12 @@ class BatchChannel:
             self.wave[k] = rx.stored
         self._buf_in = np.zeros((2 * h, 2))
         self._loops = batchkernel.loops() if batchkernel.check(kernel) == "numba" else None
+        self._rings: batchkernel.Rings | None = None
         if self._loops is not None:
             self._compiled_arrays(weight)
+            if self._lines is not None and not self._lines.uniform:
+                self._rings = batchkernel.Rings(ticks, hist)
+                self._lines = None
 
     def _compiled_arrays(self, weight: FloatArray) -> None:
         """The coefficients as the compiled loops take them: (2, 2, rows, K), contiguous."""
@@ -312,8 +316,10 @@ class BatchChannel:
             inc = lines.slot()
         else:
             inc = self.inc
-            if lines is not None:
-                lines.read(inc.reshape(-1), loops)
+            if self._rings is not None:
+                self._rings.read(inc, loops)
+            elif lines is not None:
+                lines.read(inc.reshape(-1))
         if self._direct is not None:
             np.take(x, self._other, axis=1, out=self._xother)
             np.copyto(inc, self._xother, where=self._direct)
@@ -342,6 +348,8 @@ class BatchChannel:
             assert lines is not None
             loops["ring_write"](inc, msg, self._partner_i)  # the slot just read
             lines.advance()
+        elif self._rings is not None:
+            self._rings.write(msg, self._partner_i, loops)
         elif lines is not None:
             lines.write_from(msg, self._partner_i, loops)
         for k, rx in self._receivers:
@@ -441,27 +449,22 @@ class Lines:
         """The next tick (after the slot was rewritten)."""
         self._t += 1
 
-    def read(self, out: FloatArray, loops: dict[str, Callable[..., Any]] | None = None) -> None:
+    def read(self, out: FloatArray) -> None:
         """What every line gives at this tick (the message sent d_e ticks ago), into
-        ``out`` (S,); by the compiled ``loops`` when given."""
+        ``out`` (S,)."""
         if self.uniform:
             np.copyto(out, self.slot().reshape(-1))
-        elif loops is not None:
-            loops["lines_read"](self._store, self._idx, out)
         else:
             self._store.take(self._idx, out=out, mode="clip")
 
     def write_from(
         self, msg: FloatArray, partner: IntArray, loops: dict[str, Callable[..., Any]]
     ) -> None:
-        """``write(msg[:, partner].reshape(-1))`` by the compiled ``loops``: what each
-        half-edge emitted (2, H, 2, K), filed under the half-edge that receives it."""
-        if self.uniform:
-            loops["ring_write"](self.slot(), msg, partner)
-        else:
-            loops["lines_write"](
-                self._store, self._idx, self._step, self._end, self._span, msg, partner
-            )
+        """Uniform lines: ``write(msg[:, partner].reshape(-1))`` by the compiled ``loops``
+        (what each half-edge emitted, (2, H, 2, K), filed under the half-edge that receives
+        it); then the next tick. Other lines are ``batchkernel.Rings`` under the kernel."""
+        assert self.uniform
+        loops["ring_write"](self.slot(), msg, partner)
         self._t += 1
 
     def write(self, msgs: FloatArray) -> None:

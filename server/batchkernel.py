@@ -51,36 +51,127 @@ def loops() -> dict[str, Callable[..., Any]]:
         raise KernelUnavailable(
             "kernel = 'numba' needs numba: pip install -e '.[numba]' (or use kernel = 'numpy')"
         ) from exc
-    jit = numba.njit(cache=True, fastmath=False, boundscheck=False, nogil=True)
-    return {name: jit(f) for name, f in _PYTHON.items()}
+    return {name: _jit(numba, f) for name, f in _PYTHON.items()}
 
 
-def lines_read(store: Any, idx: Any, out: Any) -> None:
-    """out[e] = store[idx[e]]: what each element's line gives this tick (``Lines.read``)."""
-    for e in range(idx.shape[0]):
-        out[e] = store[idx[e]]
+def compile_loop(f: Callable[..., Any]) -> Callable[..., Any]:
+    """``f`` compiled as the loops here are (KernelUnavailable without numba)."""
+    loops()  # numba is there
+    return _jit(importlib.import_module("numba"), f)
 
 
-def lines_write(
-    store: Any, idx: Any, step: Any, end: Any, span: Any, msg: Any, partner: Any
+def _jit(numba: Any, f: Callable[..., Any]) -> Callable[..., Any]:
+    # Cached on disk beside the source; no fast-math: each variant's bits its own.
+    out: Callable[..., Any] = numba.njit(cache=True, fastmath=False, boundscheck=False)(f)
+    return out
+
+
+class Rings:
+    """The delay lines of every (half-edge, variant) as the compiled loops keep them: one
+    ring of d slots per line, the lines of one length d side by side in a block of the
+    store (slot, part, column, member), so that a tick reads and rewrites one slot of each
+    block, and the only index per line is its block and place in it (two int32s, not an
+    int64 for each of its four numbers). Read at tick t, a line of d ticks gives what was
+    written into it at t - d (its history before that).
+
+    Parameters
+    ----------
+    ticks : (H, K) int: each line's length d (0: no line, a ring of one slot nobody reads).
+    history : (2, H, 2, K): what each line holds before t = 0 (every slot).
+    """
+
+    def __init__(self, ticks: Any, history: Any) -> None:
+        import numpy as np
+
+        d = np.maximum(np.asarray(ticks, dtype=np.int64), 1)
+        hh, kk = d.shape
+        values, group, count = np.unique(d.reshape(-1), return_inverse=True, return_counts=True)
+        order = np.argsort(group, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(count)[:-1]])
+        rank = np.empty(hh * kk, dtype=np.int64)
+        rank[order] = np.arange(hh * kk) - np.repeat(starts, count)
+        block = values * 4 * count
+        self._off = np.concatenate([[0], np.cumsum(block)[:-1]]).astype(np.int64)
+        self._store = np.empty(int(block.sum()))
+        hist = np.asarray(history, dtype=np.float64).transpose(1, 3, 0, 2).reshape(hh * kk, 4)
+        for g in range(len(values)):
+            members = order[starts[g] : starts[g] + count[g]]
+            lo = int(self._off[g])
+            view = self._store[lo : lo + int(block[g])].reshape(int(values[g]), 4, int(count[g]))
+            view[:] = hist[members].T[None]
+        self._gid = group.reshape(hh, kk).astype(np.int32)
+        self._mid = rank.reshape(hh, kk).astype(np.int32)
+        self._len = values.astype(np.int64)
+        self._count = count.astype(np.int64)
+        self._slot = np.zeros(len(values), dtype=np.int64)
+        self._cur = self._off.copy()  # where each block's slot of this tick starts
+
+    def read(self, out: Any, loops: dict[str, Callable[..., Any]]) -> None:
+        """What every line gives at this tick, into ``out`` (2, H, 2, K)."""
+        loops["rings_read"](self._store, self._gid, self._mid, self._cur, self._count, out)
+
+    def write(self, msg: Any, partner: Any, loops: dict[str, Callable[..., Any]]) -> None:
+        """File this tick's messages (what each half-edge emitted, (2, H, 2, K), goes to
+        the line its partner receives on), then the next tick."""
+        loops["rings_write"](
+            self._store,
+            self._gid,
+            self._mid,
+            self._cur,
+            self._count,
+            msg,
+            partner,
+            self._slot,
+            self._len,
+            self._off,
+        )
+
+
+def rings_read(store: Any, gid: Any, mid: Any, cur: Any, count: Any, out: Any) -> None:
+    """out[r, h, c, k] = slot t of line (h, k), element (r, c) (``Rings.read``)."""
+    hh, kk = gid.shape
+    for h in range(hh):
+        for k in range(kk):
+            g = gid[h, k]
+            m = count[g]
+            b = cur[g] + mid[h, k]
+            out[0, h, 0, k] = store[b]
+            out[0, h, 1, k] = store[b + m]
+            out[1, h, 0, k] = store[b + 2 * m]
+            out[1, h, 1, k] = store[b + 3 * m]
+
+
+def rings_write(
+    store: Any,
+    gid: Any,
+    mid: Any,
+    cur: Any,
+    count: Any,
+    msg: Any,
+    partner: Any,
+    slot: Any,
+    length: Any,
+    off: Any,
 ) -> None:
-    """File this tick's messages into the lines (``Lines.write`` of ``msg[:, partner]``):
-    receiving element (r, h, c, k) takes what half-edge partner[h] emitted; each index then
-    moves a slot, wrapping within its block."""
-    nr, hh, nc, kk = msg.shape
-    e = 0
-    for r in range(nr):
-        for h in range(hh):
-            src = partner[h]
-            for c in range(nc):
-                for k in range(kk):
-                    i = idx[e]
-                    store[i] = msg[r, src, c, k]
-                    i += step[e]
-                    if i >= end[e]:
-                        i -= span[e]
-                    idx[e] = i
-                    e += 1
+    """Line (h, k) takes what half-edge partner[h] of variant k emitted, into the slot just
+    read; then every block's slot moves one on (``Rings.write``)."""
+    hh, kk = gid.shape
+    for h in range(hh):
+        src = partner[h]
+        for k in range(kk):
+            g = gid[h, k]
+            m = count[g]
+            b = cur[g] + mid[h, k]
+            store[b] = msg[0, src, 0, k]
+            store[b + m] = msg[0, src, 1, k]
+            store[b + 2 * m] = msg[1, src, 0, k]
+            store[b + 3 * m] = msg[1, src, 1, k]
+    for g in range(slot.shape[0]):
+        s = slot[g] + 1
+        if s == length[g]:
+            s = 0
+        slot[g] = s
+        cur[g] = off[g] + s * 4 * count[g]
 
 
 def ring_write(slot: Any, msg: Any, partner: Any) -> None:
@@ -185,11 +276,17 @@ def integrate(
     capped: bool,
     h: float,
     z: Any,
+    z_old: Any,
+    qr: Any,
+    w: Any,
 ) -> None:
-    """One kinematic step (``BatchSimulation.step``): v = mu^q + delta u_h, capped at each
-    variant's max speed; xi += h mu^xi; eta += h v, q = eta - offsets; z = sum acc_w q."""
+    """One kinematic step (``BatchSimulation.step``): W += h (z - q_r) . u_h at the old z;
+    v = mu^q + delta u_h, capped at each variant's max speed; xi += h mu^xi; eta += h v,
+    q = eta - offsets; the new z = sum acc_w q."""
     n, kk = x.shape[1], x.shape[3]
     for k in range(kk):
+        w[k] += ((z_old[0, k] - qr[0, k]) * u[0, k]) * h
+        w[k] += ((z_old[1, k] - qr[1, k]) * u[1, k]) * h
         z[0, k] = 0.0
         z[1, k] = 0.0
     for i in range(n):
@@ -216,37 +313,59 @@ def integrate(
             z[1, k] += acc_w[i, 1, k] * qy
 
 
-def storage(
-    flat: Any, x: Any, qr: Any, qr_sq: Any, half_m: Any, srob: Any, sums: Any
+def begin_row(
+    cols: Any,
+    x: Any,
+    wave: Any,
+    inv: Any,
+    m: Any,
+    w: Any,
+    t: float,
+    qr: Any,
+    qr_sq: Any,
+    half_m: Any,
+    c_t: int,
+    c_x: int,
+    c_sch: int,
+    c_w: int,
+    c_srob: int,
 ) -> None:
-    """S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2m) per variant, at the state ``flat``
-    (4n, K) = x (2, n, 2, K) (``BatchSimulation.step``'s), into ``srob``; ``sums`` (2, K)
-    is scratch."""
+    """The row of this tick by column, cols (width, K), at the state before the step
+    (``BatchSimulation.step``): t, x, S_ch = wave / m (wave in the channel's order, read
+    through ``inv``), W, and S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2m)."""
     n, kk = x.shape[1], x.shape[3]
     for k in range(kk):
-        srob[k] = 0.0
-        sums[0, k] = 0.0
-        sums[1, k] = 0.0
-    for e in range(flat.shape[0]):
-        for k in range(kk):
-            srob[k] += flat[e, k] * flat[e, k]
-    for i in range(n):
-        for k in range(kk):
-            sums[0, k] += x[0, i, 0, k]
-            sums[1, k] += x[0, i, 1, k]
+        cols[c_t, k] = t
+        cols[c_sch, k] = wave[inv[k]] / m[k]
+        cols[c_w, k] = w[k]
+        cols[c_srob, k] = 0.0
+    e = c_x
+    for p in range(2):
+        for i in range(n):
+            for c in range(2):
+                for k in range(kk):
+                    v = x[p, i, c, k]
+                    cols[e, k] = v
+                    cols[c_srob, k] += v * v
+                e += 1
     for k in range(kk):
-        cross = sums[0, k] * qr[0, k] + sums[1, k] * qr[1, k]
-        srob[k] = ((srob[k] - 2.0 * cross) + n * qr_sq[k]) * half_m[k]
+        sx = 0.0
+        sy = 0.0
+        for i in range(n):
+            sx += x[0, i, 0, k]
+            sy += x[0, i, 1, k]
+        cross = sx * qr[0, k] + sy * qr[1, k]
+        cols[c_srob, k] = ((cols[c_srob, k] - 2.0 * cross) + n * qr_sq[k]) * half_m[k]
 
 
 _PYTHON: dict[str, Callable[..., Any]] = {
-    "lines_read": lines_read,
-    "lines_write": lines_write,
+    "rings_read": rings_read,
+    "rings_write": rings_write,
     "ring_write": ring_write,
     "couple": couple,
     "energy": energy,
     "integrate": integrate,
-    "storage": storage,
+    "begin_row": begin_row,
 }
 
-__all__ = ["KERNELS", "KernelUnavailable", "check", "loops"]
+__all__ = ["KERNELS", "KernelUnavailable", "Rings", "check", "compile_loop", "loops"]

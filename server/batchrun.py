@@ -14,6 +14,7 @@ runs ``headless.run`` on its own; its ``Outcome`` says so and why.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -21,9 +22,10 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from server import headless
+from server import batchkernel, headless
 from server.batch import BatchRefused, BatchSimulation, batch_key, refusal
 from server.batchoperator import BatchOperator
+from server.kernelmetrics import CompiledMetrics
 from server.metrics import BatchMetrics, Metrics
 from server.reference import Motion
 from server.rows import RowLayout
@@ -46,6 +48,10 @@ CHUNK_TICKS = headless.CHUNK
 #: give a variant other last bits beside other batch mates (a sweep's cache and both
 #: engines rely on a run's numbers being its own).
 CHUNK_BYTES_PER_VARIANT = CHUNK_BYTES // BATCH_SIZE
+#: The environment variable that picks the batch tick's kernel when ``run_many`` is not
+#: told (``numpy``, the default, or ``numba``): so a sweep's worker processes, local or on a
+#: Dask cluster, take it from their environment.
+KERNEL_ENV = "HRN_BATCH_KERNEL"
 
 
 @dataclass(frozen=True)
@@ -70,13 +76,18 @@ def ticks_of(scenario: Scenario) -> int:
 
 
 def run_many(
-    scenarios: Sequence[Scenario], keep_rows: bool = False, max_batch: int = BATCH_SIZE
+    scenarios: Sequence[Scenario],
+    keep_rows: bool = False,
+    max_batch: int = BATCH_SIZE,
+    kernel: str | None = None,
 ) -> list[Outcome]:
     """Run every scenario for its ``sim.duration`` with its ``[operator]``, as
     ``headless.run`` does; the outcomes in input order. ``max_batch``: most variants per
-    ``BatchSimulation`` (>= 1)."""
+    ``BatchSimulation`` (>= 1). ``kernel``: the batch tick's (``server.batchkernel.KERNELS``;
+    None: the environment's ``HRN_BATCH_KERNEL``, else ``numpy``)."""
     if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
         raise ValueError(f"run_many: max_batch must be an int >= 1, got {max_batch!r}")
+    kernel = batchkernel.check(kernel_of(kernel))
     out: list[Outcome | None] = [None] * len(scenarios)
     groups: list[tuple[tuple[object, ...], list[int]]] = []
     for i, s in enumerate(scenarios):
@@ -94,7 +105,7 @@ def run_many(
     for _, members in groups:
         for start in range(0, len(members), max_batch):
             part = members[start : start + max_batch]
-            done = _batch([scenarios[i] for i in part], keep_rows)
+            done = _batch([scenarios[i] for i in part], keep_rows, kernel)
             for i, outcome in zip(part, done, strict=True):
                 out[i] = outcome
     assert all(o is not None for o in out)  # every index is in one group or ran alone
@@ -108,22 +119,30 @@ def _single(scenario: Scenario, reason: str, keep_rows: bool) -> Outcome:
     return Outcome(result.summary, "single", reason, rows, result.layout)
 
 
-def _batch(scenarios: list[Scenario], keep_rows: bool) -> list[Outcome]:
+def kernel_of(kernel: str | None) -> str:
+    """The kernel asked for: ``kernel``, else ``$HRN_BATCH_KERNEL``, else ``numpy``."""
+    if kernel is not None:
+        return kernel
+    return os.environ.get(KERNEL_ENV) or "numpy"
+
+
+def _batch(scenarios: list[Scenario], keep_rows: bool, kernel: str) -> list[Outcome]:
     """One BatchSimulation of scenarios that share a batch key and a tick count."""
     if len(scenarios) == 1:
         # numpy sums a lone variant's axis pairwise but K >= 2 variants one tick after
         # another: a batch of one runs beside a copy of itself, so that its numbers are
         # bit for bit those it gets in any batch.
-        return _batch(scenarios * 2, keep_rows)[:1]
+        return _batch(scenarios * 2, keep_rows, kernel)[:1]
     try:
-        sim = BatchSimulation(scenarios)
+        sim = BatchSimulation(scenarios, kernel)
     except BatchRefused as exc:  # a refusal of the set, not of one: each runs alone
         return [_single(s, f"the batch refused it: {exc}", keep_rows) for s in scenarios]
     op = BatchOperator.of(scenarios)
     layout, dt, K = sim.layout, sim.dt, sim.K
     ticks = ticks_of(scenarios[0])
     motions = [Motion.of(s) for s in scenarios]
-    metrics = BatchMetrics(
+    measures = BatchMetrics if kernel == "numpy" else CompiledMetrics
+    metrics = measures(
         layout,
         np.array([m.at(0) for m in motions], dtype=np.float64),
         np.array([s.reference.tolerance for s in scenarios]),
@@ -166,7 +185,9 @@ __all__ = [
     "BATCH_SIZE",
     "CHUNK_BYTES",
     "CHUNK_BYTES_PER_VARIANT",
+    "KERNEL_ENV",
     "Outcome",
+    "kernel_of",
     "run_many",
     "ticks_of",
 ]
