@@ -1,13 +1,15 @@
 """A sweep by the batch path against single ``hrn run`` processes. Run by hand:
 
     .venv/bin/python benchmarks/bench_sweep.py [--runs 1000] [--singles 20] [--repeat 3]
+        [--kernel numpy] [--kernel numba]
 
 The runs: ``paper-delay`` for 600 simulated s on the kinematic plant, ``graph.a`` and
 ``channel.delay`` varied over a grid (scattering, dt = 0.01 s: 60,000 ticks of 6 robots).
 
 - batch: ``server.batchrun.run_many`` on the runs, split in two halves over 2 worker
   processes (scenarios built in the workers; the time is the pool's wall time, start-up
-  included).
+  included: with ``--kernel numba`` also numba's import and the loading of its compiled
+  loops from its cache, which the first run fills), for each ``--kernel`` (default numpy).
 - single: ``--singles`` of the same runs (evenly picked) by the real CLI,
   ``hrn run scenarios/paper-delay.toml --set sim.plant=kinematic --set graph.a=.. --set
   channel.delay=.. --out DIR``, 2 processes at a time (fair on 2 cores), scaled to the
@@ -56,20 +58,21 @@ def overrides(a: float, delay: float) -> list[str]:
     return ["sim.plant=kinematic", f"graph.a={a!r}", f"channel.delay={delay!r}"]
 
 
-def _batch_part(pairs: list[tuple[float, float]]) -> tuple[int, int]:
-    """Run the pairs by run_many in this worker: (runs on the batch path, runs)."""
+def _batch_part(job: tuple[list[tuple[float, float]], str]) -> tuple[int, int]:
+    """Run the pairs by run_many on a kernel in this worker: (runs on the batch path, runs)."""
     from server.batchrun import run_many
     from server.scenario import loads
 
+    pairs, kernel = job
     text = SCENARIO.read_text(encoding="utf-8")
     scenarios = [loads(text, str(SCENARIO), overrides(a, d)) for a, d in pairs]
-    outcomes = run_many(scenarios)
+    outcomes = run_many(scenarios, kernel=kernel)
     return sum(o.path == "batch" for o in outcomes), len(outcomes)
 
 
-def time_batch(pairs: list[tuple[float, float]]) -> float:
+def time_batch(pairs: list[tuple[float, float]], kernel: str = "numpy") -> float:
     half = (len(pairs) + 1) // 2
-    parts = [pairs[:half], pairs[half:]]
+    parts = [(pairs[:half], kernel), (pairs[half:], kernel)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(WORKERS) as pool:
         done = list(pool.map(_batch_part, parts))
@@ -169,48 +172,72 @@ def main() -> None:
     p.add_argument("--runs", type=int, default=1000, help="runs by the batch path")
     p.add_argument("--singles", type=int, default=20, help="runs by single processes")
     p.add_argument("--repeat", type=int, default=3, help="repeats; medians are printed")
+    p.add_argument(
+        "--kernel",
+        action="append",
+        choices=["numpy", "numba"],
+        help="the batch tick's kernel (run_many's kernel=), repeatable; default numpy",
+    )
     args = p.parse_args()
+    kernels: list[str] = args.kernel or ["numpy"]
     pairs = grid(args.runs)
-    step = max(1, len(pairs) // args.singles)
-    picked = pairs[::step][: args.singles]
-    scale = len(pairs) / len(picked)
+    picked: list[tuple[float, float]] = []
+    if args.singles > 0:
+        picked = pairs[:: max(1, len(pairs) // args.singles)][: args.singles]
+    scale = len(pairs) / max(1, len(picked))
     ticks = round(DURATION / DT)
     print(
         f"paper-delay, {DURATION:.0f} s, kinematic, dt = {DT}: {len(pairs)} runs "
         f"(graph.a x channel.delay), {len(picked)} single processes scaled by {scale:g}; "
-        f"medians of {args.repeat}; {os.cpu_count()} cores"
+        f"medians of {args.repeat}; {os.cpu_count()} cores; load average "
+        f"{os.getloadavg()[0]:.1f} at the start"
     )
-    batch, pair2, seq = [], [], []
+    batch: dict[str, list[float]] = {k: [] for k in kernels}
+    pair2: list[float] = []
+    seq: list[float] = []
     for r in range(args.repeat):
-        batch.append(time_batch(pairs))
-        pair2.append(time_singles(picked, WORKERS) * scale)
-        seq.append(time_singles(picked, 1) * scale)
+        for kernel in kernels:
+            batch[kernel].append(time_batch(pairs, kernel))
+        if picked:
+            pair2.append(time_singles(picked, WORKERS) * scale)
+            seq.append(time_singles(picked, 1) * scale)
         print(
-            f"  repeat {r + 1}: batch {batch[-1]:.1f} s, single 2 at a time "
-            f"{pair2[-1]:.1f} s, single sequential {seq[-1]:.1f} s",
+            f"  repeat {r + 1}: "
+            + ", ".join(f"batch ({k}) {batch[k][-1]:.1f} s" for k in kernels)
+            + (
+                f", single 2 at a time {pair2[-1]:.1f} s, single sequential {seq[-1]:.1f} s"
+                if picked
+                else ""
+            )
+            + f"; load average {os.getloadavg()[0]:.1f}",
             flush=True,
         )
-    b, s2, s1 = (statistics.median(x) for x in (batch, pair2, seq))
-    print(
-        f"batch path ({WORKERS} workers): {b:.1f} s for {len(pairs)} runs, "
-        f"{b / len(pairs) * 1e3:.1f} ms a run"
-    )
-    print(f"single hrn run, 2 at a time:   {s2:.1f} s scaled ({s2 / len(pairs):.2f} s a run)")
-    print(f"single hrn run, sequential:    {s1:.1f} s scaled ({s1 / len(pairs):.2f} s a run)")
-    print(f"ratio: {s2 / b:.1f}x (against 2 at a time), {s1 / b:.1f}x (against sequential)")
-    print(f"aggregate: {len(pairs) * DURATION / b:,.0f}x real time")
-    robot_ticks = len(pairs) * ticks * N
-    cost = b * WORKERS / robot_ticks
+    s2 = statistics.median(pair2) if pair2 else None
+    s1 = statistics.median(seq) if seq else None
+    if s2 is not None and s1 is not None:
+        print(f"single hrn run, 2 at a time:   {s2:.1f} s scaled ({s2 / len(pairs):.2f} s a run)")
+        print(f"single hrn run, sequential:    {s1:.1f} s scaled ({s1 / len(pairs):.2f} s a run)")
     flops = tick_flops(N, N)
     total = sum(flops.values())
     rate = core_rate()
     floor = total / N / rate
-    print(f"per variant-tick: {b * WORKERS / (len(pairs) * ticks) * 1e6:.2f} us of core time")
-    print(
-        f"per robot-tick: {cost * 1e9:.0f} ns of core time; floor {total} flops a tick "
-        f"({total / N:.0f} a robot) at {rate / 1e9:.1f} GFLOP/s a core = "
-        f"{floor * 1e9:.1f} ns: {cost / floor:.0f}x the floor"
-    )
+    for kernel in kernels:
+        b = statistics.median(batch[kernel])
+        print(
+            f"batch path ({kernel}, {WORKERS} workers): {b:.1f} s for {len(pairs)} runs "
+            f"({', '.join(f'{x:.1f}' for x in batch[kernel])}), "
+            f"{b / len(pairs) * 1e3:.1f} ms a run"
+        )
+        if s2 is not None and s1 is not None:
+            print(f"  ratio: {s2 / b:.1f}x (against 2 at a time), {s1 / b:.1f}x (sequential)")
+        print(f"  aggregate: {len(pairs) * DURATION / b:,.0f}x real time")
+        cost = b * WORKERS / (len(pairs) * ticks * N)
+        print(f"  per variant-tick: {b * WORKERS / (len(pairs) * ticks) * 1e6:.2f} us of core time")
+        print(
+            f"  per robot-tick: {cost * 1e9:.0f} ns of core time; floor {total} flops a tick "
+            f"({total / N:.0f} a robot) at {rate / 1e9:.1f} GFLOP/s a core = "
+            f"{floor * 1e9:.1f} ns: {cost / floor:.0f}x the floor"
+        )
     for name, f in flops.items():
         print(f"    {name}: {f}")
 

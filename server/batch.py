@@ -173,6 +173,9 @@ class BatchSimulation:
         self._vel = np.zeros((n, 2, kk))
         self._tmp2 = np.zeros((2, kk))
         self._half_m = 0.5 / self._m
+        # The constants as the compiled loops take them: few arrays (docs/sweeps.md).
+        self._per_robot = np.stack([self._delta, self._acc_w, self._offsets])
+        self._per_variant = np.stack([self._m, self._half_m, self._cap])
         self._qr_sq = self._qr[0] * self._qr[0] + self._qr[1] * self._qr[1]
         humans = [
             HumanLinks.of(s, 0, self._z[:, i].copy(), np.zeros(2))
@@ -271,12 +274,11 @@ class BatchSimulation:
                 x,
                 ch.wave,
                 self._inv,
-                m,
+                self._per_variant,
                 self._w,
                 self.k * h,
                 qr,
                 self._qr_sq,
-                self._half_m,
                 rl.t,
                 rl.x.start,
                 rl.S_ch,
@@ -299,11 +301,9 @@ class BatchSimulation:
                 x,
                 mu,
                 u,
-                self._delta,
-                self._acc_w,
+                self._per_robot,
                 self._eta,
-                self._offsets,
-                self._cap,
+                self._per_variant,
                 self._capped,
                 h,
                 z_new,

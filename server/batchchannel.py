@@ -241,16 +241,22 @@ class BatchChannel:
                 self._lines = None
 
     def _compiled_arrays(self, weight: FloatArray) -> None:
-        """The coefficients as the compiled loops take them: (2, 2, rows, K), contiguous."""
-        self._owner_i = np.ascontiguousarray(self._owner, dtype=np.int64)
-        self._partner_i = np.ascontiguousarray(self._partner, dtype=np.int64)
-        self._gx4, self._gs4, self._mx4, self._ms4 = (
-            np.ascontiguousarray(a[..., 0, :]) for a in (self._gxr, self._gs, self._mx, self._ms)
+        """The coefficients as the compiled loops take them, in few arrays (a compiled call
+        costs about a microsecond for each array it is handed)."""
+        self._edges = np.stack([self._owner, self._partner]).astype(np.int64)
+        kk, h = self._k_count, self._h
+        blocks = [a[..., 0, :].reshape(4, h, kk) for a in (self._gs, self._mx, self._ms)]
+        rows = [weight[self._partner], weight, self._c_emit, self._c_recv]
+        self._coef = np.ascontiguousarray(np.concatenate([*blocks, np.stack(rows)]))
+        self._gx4 = np.ascontiguousarray(self._gxr[..., 0, :])
+        self._scratch = np.zeros((3, kk))
+        # No rings (one length for all, or no lines): empty stand-ins of the same types.
+        self._no_rings = (
+            np.zeros(1),
+            np.zeros((2, h, kk), dtype=np.int32),
+            np.zeros((3, 0), dtype=np.int64),
+            np.zeros((2, 0), dtype=np.int64),
         )
-        self._w_emit_h = np.ascontiguousarray(weight[self._partner])
-        self._w_recv_h = np.ascontiguousarray(weight)
-        self._e_tmp = np.zeros(self._k_count)
-        self._dg_tmp = np.zeros((2, self._k_count))
 
     @property
     def dissipated(self) -> FloatArray:
@@ -308,16 +314,20 @@ class BatchChannel:
         self._k += 1
 
     def _couple_compiled(self, loops: dict[str, Callable[..., Any]]) -> None:
-        """``couple`` by the compiled loops (server/batchkernel.py): the same steps, each
-        one pass over its arrays."""
-        x, msg, h, lines = self.x, self.msg, self._h, self._lines
-        if self._in_place:
+        """``couple`` by the compiled loops (server/batchkernel.py): the same steps, in one
+        call when the rings give every message (no direct rows, no link layer)."""
+        x, msg, h, lines, rings = self.x, self.msg, self._h, self._lines, self._rings
+        fill = self._direct is not None or bool(self._receivers)
+        read, write = False, 0
+        if self._in_place:  # one length for all, nothing else fills them
             assert lines is not None
-            inc = lines.slot()
+            inc, write = lines.slot(), 2
         else:
             inc = self.inc
-            if self._rings is not None:
-                self._rings.read(inc, loops)
+            if rings is not None:
+                read, write = not fill, 1
+                if fill:
+                    rings.read(inc, loops)
             elif lines is not None:
                 lines.read(inc.reshape(-1))
         if self._direct is not None:
@@ -326,32 +336,37 @@ class BatchChannel:
         for k, rx in self._receivers:
             rx.receive_rows(self._buf_in)
             inc[..., k] = self._buf_in.reshape(2, h, 2)
-        loops["couple"](
-            x, inc, self._owner_i, self._gx4, self._gs4, self._mx4, self._ms4, self.mu, msg
+        store, at, blocks, cursor = (
+            self._no_rings
+            if rings is None
+            else (rings.store, rings.lines, rings.blocks, rings.cursor)
         )
-        if self._energetic:
-            loops["energy"](
-                msg,
-                inc,
-                self._w_emit_h,
-                self._w_recv_h,
-                self._c_emit,
-                self._c_recv,
-                self.q_r,
-                self._half_dt,
-                self.wave,
-                self._g,
-                self._e_tmp,
-                self._dg_tmp,
-            )
+        loops["channel"](
+            x,
+            inc,
+            store,
+            at,
+            blocks,
+            cursor,
+            self._edges,
+            self._coef,
+            self._gx4,
+            self.mu,
+            msg,
+            self.q_r,
+            self.wave,
+            self._g,
+            self._scratch,
+            self._half_dt,
+            self._energetic,
+            read,
+            write,
+        )
         if self._in_place:
             assert lines is not None
-            loops["ring_write"](inc, msg, self._partner_i)  # the slot just read
             lines.advance()
-        elif self._rings is not None:
-            self._rings.write(msg, self._partner_i, loops)
-        elif lines is not None:
-            lines.write_from(msg, self._partner_i, loops)
+        elif rings is None and lines is not None:
+            lines.write_from(msg, self._edges[1], loops)
         for k, rx in self._receivers:
             rx.send_rows(msg[..., k][:, self._partner].reshape(2 * h, 2))
             self.wave[k] = rx.stored

@@ -24,6 +24,8 @@ from collections.abc import Callable
 from functools import cache
 from typing import Any
 
+import numpy as np
+
 #: The kernels ``BatchSimulation`` and ``run_many`` accept.
 KERNELS = ("numpy", "numba")
 
@@ -78,11 +80,17 @@ class Rings:
     ----------
     ticks : (H, K) int: each line's length d (0: no line, a ring of one slot nobody reads).
     history : (2, H, 2, K): what each line holds before t = 0 (every slot).
+
+    Attributes (what the loops take; few arrays, since a compiled call costs about a
+    microsecond per array it is handed)
+    ----------
+    store : the blocks, one after the other.
+    lines : (2, H, K) int32: each line's block and its place among the block's members.
+    blocks : (3, G) int64: each block's member count, length d and offset in the store.
+    cursor : (2, G) int64: where each block's slot of this tick starts, and the slot.
     """
 
     def __init__(self, ticks: Any, history: Any) -> None:
-        import numpy as np
-
         d = np.maximum(np.asarray(ticks, dtype=np.int64), 1)
         hh, kk = d.shape
         values, group, count = np.unique(d.reshape(-1), return_inverse=True, return_counts=True)
@@ -91,87 +99,62 @@ class Rings:
         rank = np.empty(hh * kk, dtype=np.int64)
         rank[order] = np.arange(hh * kk) - np.repeat(starts, count)
         block = values * 4 * count
-        self._off = np.concatenate([[0], np.cumsum(block)[:-1]]).astype(np.int64)
-        self._store = np.empty(int(block.sum()))
+        off = np.concatenate([[0], np.cumsum(block)[:-1]]).astype(np.int64)
+        self.store = np.empty(int(block.sum()))
         hist = np.asarray(history, dtype=np.float64).transpose(1, 3, 0, 2).reshape(hh * kk, 4)
         for g in range(len(values)):
             members = order[starts[g] : starts[g] + count[g]]
-            lo = int(self._off[g])
-            view = self._store[lo : lo + int(block[g])].reshape(int(values[g]), 4, int(count[g]))
+            lo = int(off[g])
+            view = self.store[lo : lo + int(block[g])].reshape(int(values[g]), 4, int(count[g]))
             view[:] = hist[members].T[None]
-        self._gid = group.reshape(hh, kk).astype(np.int32)
-        self._mid = rank.reshape(hh, kk).astype(np.int32)
-        self._len = values.astype(np.int64)
-        self._count = count.astype(np.int64)
-        self._slot = np.zeros(len(values), dtype=np.int64)
-        self._cur = self._off.copy()  # where each block's slot of this tick starts
+        self.lines = np.stack([group.reshape(hh, kk), rank.reshape(hh, kk)]).astype(np.int32)
+        self.blocks = np.stack([count, values, off]).astype(np.int64)
+        self.cursor = np.stack([off, np.zeros_like(off)]).astype(np.int64)
 
     def read(self, out: Any, loops: dict[str, Callable[..., Any]]) -> None:
         """What every line gives at this tick, into ``out`` (2, H, 2, K)."""
-        loops["rings_read"](self._store, self._gid, self._mid, self._cur, self._count, out)
+        loops["rings_read"](self.store, self.lines, self.blocks, self.cursor, out)
 
     def write(self, msg: Any, partner: Any, loops: dict[str, Callable[..., Any]]) -> None:
         """File this tick's messages (what each half-edge emitted, (2, H, 2, K), goes to
         the line its partner receives on), then the next tick."""
-        loops["rings_write"](
-            self._store,
-            self._gid,
-            self._mid,
-            self._cur,
-            self._count,
-            msg,
-            partner,
-            self._slot,
-            self._len,
-            self._off,
-        )
+        loops["rings_write"](self.store, self.lines, self.blocks, self.cursor, msg, partner)
 
 
-def rings_read(store: Any, gid: Any, mid: Any, cur: Any, count: Any, out: Any) -> None:
+def rings_read(store: Any, lines: Any, blocks: Any, cursor: Any, out: Any) -> None:
     """out[r, h, c, k] = slot t of line (h, k), element (r, c) (``Rings.read``)."""
-    hh, kk = gid.shape
+    hh, kk = lines.shape[1], lines.shape[2]
     for h in range(hh):
         for k in range(kk):
-            g = gid[h, k]
-            m = count[g]
-            b = cur[g] + mid[h, k]
+            g = lines[0, h, k]
+            m = blocks[0, g]
+            b = cursor[0, g] + lines[1, h, k]
             out[0, h, 0, k] = store[b]
             out[0, h, 1, k] = store[b + m]
             out[1, h, 0, k] = store[b + 2 * m]
             out[1, h, 1, k] = store[b + 3 * m]
 
 
-def rings_write(
-    store: Any,
-    gid: Any,
-    mid: Any,
-    cur: Any,
-    count: Any,
-    msg: Any,
-    partner: Any,
-    slot: Any,
-    length: Any,
-    off: Any,
-) -> None:
+def rings_write(store: Any, lines: Any, blocks: Any, cursor: Any, msg: Any, partner: Any) -> None:
     """Line (h, k) takes what half-edge partner[h] of variant k emitted, into the slot just
     read; then every block's slot moves one on (``Rings.write``)."""
-    hh, kk = gid.shape
+    hh, kk = lines.shape[1], lines.shape[2]
     for h in range(hh):
         src = partner[h]
         for k in range(kk):
-            g = gid[h, k]
-            m = count[g]
-            b = cur[g] + mid[h, k]
+            g = lines[0, h, k]
+            m = blocks[0, g]
+            b = cursor[0, g] + lines[1, h, k]
             store[b] = msg[0, src, 0, k]
             store[b + m] = msg[0, src, 1, k]
             store[b + 2 * m] = msg[1, src, 0, k]
             store[b + 3 * m] = msg[1, src, 1, k]
-    for g in range(slot.shape[0]):
-        s = slot[g] + 1
-        if s == length[g]:
+    for g in range(blocks.shape[1]):  # every block's slot one on, wrapping at its length
+        s = cursor[1, g] + 1
+        if s == blocks[1, g]:
             s = 0
-        slot[g] = s
-        cur[g] = off[g] + s * 4 * count[g]
+        cursor[1, g] = s
+        cursor[0, g] = blocks[2, g] + s * 4 * blocks[0, g]
 
 
 def ring_write(slot: Any, msg: Any, partner: Any) -> None:
@@ -185,21 +168,54 @@ def ring_write(slot: Any, msg: Any, partner: Any) -> None:
                     slot[r, h, c, k] = msg[r, src, c, k]
 
 
-def couple(
+def channel(
     x: Any,
     inc: Any,
-    owner: Any,
+    store: Any,
+    lines: Any,
+    blocks: Any,
+    cursor: Any,
+    edges: Any,
+    coef: Any,
     gx: Any,
-    gs: Any,
-    mx: Any,
-    ms: Any,
     mu: Any,
     msg: Any,
+    q_r: Any,
+    wave: Any,
+    g: Any,
+    scratch: Any,
+    half_dt: float,
+    energetic: bool,
+    read: bool,
+    write: int,
 ) -> None:
-    """mu = gx x (per robot) + sum over i's half-edges of gs incoming; msg = mx x_owner +
-    ms incoming (``BatchChannel.couple``'s arithmetic)."""
+    """One tick of the channel (``BatchChannel.couple``'s arithmetic) in one call:
+
+    - ``read``: the rings' slot of this tick into ``inc`` (else ``inc`` is filled);
+    - mu = gx x (per robot) + sum over i's half-edges of gs incoming; msg = mx x_owner +
+      ms incoming;
+    - ``energetic``: S_ch += (h/2) (|emitted - c|^2 - |received - c|^2) over the lines,
+      c = c_dir q_r, and G += emitted - received against c_dir (``_count_energy``);
+    - ``write``: 1, msg into the rings (as ``rings_write``); 2, into ``inc`` itself (the
+      slot of uniform lines, read in place); 0, not here.
+
+    ``edges`` (2, H): owner, partner; ``coef`` (16, H, K): gs, mx, ms (r * 2 + j each),
+    then the weights emitted and received and c_dir emitted and received; ``scratch``
+    (3, K). The reads and writes of the rings are ``rings_read``'s and ``rings_write``'s
+    (compiled code calls no Python function: they are spelled out again here).
+    """
     n, kk = x.shape[1], x.shape[3]
     hh = inc.shape[1]
+    if read:
+        for h in range(hh):
+            for k in range(kk):
+                gr = lines[0, h, k]
+                m = blocks[0, gr]
+                b = cursor[0, gr] + lines[1, h, k]
+                inc[0, h, 0, k] = store[b]
+                inc[0, h, 1, k] = store[b + m]
+                inc[1, h, 0, k] = store[b + 2 * m]
+                inc[1, h, 1, k] = store[b + 3 * m]
     for i in range(n):
         for c in range(2):
             for k in range(kk):
@@ -208,71 +224,76 @@ def couple(
                 mu[0, i, c, k] = gx[0, 0, i, k] * q + gx[0, 1, i, k] * xi
                 mu[1, i, c, k] = gx[1, 0, i, k] * q + gx[1, 1, i, k] * xi
     for h in range(hh):
-        i = owner[h]
+        i = edges[0, h]
         for c in range(2):
             for k in range(kk):
                 sq = inc[0, h, c, k]
                 sx = inc[1, h, c, k]
                 q = x[0, i, c, k]
                 xi = x[1, i, c, k]
-                mu[0, i, c, k] += gs[0, 0, h, k] * sq + gs[0, 1, h, k] * sx
-                mu[1, i, c, k] += gs[1, 0, h, k] * sq + gs[1, 1, h, k] * sx
-                msg[0, h, c, k] = (mx[0, 0, h, k] * q + mx[0, 1, h, k] * xi) + (
-                    ms[0, 0, h, k] * sq + ms[0, 1, h, k] * sx
+                mu[0, i, c, k] += coef[0, h, k] * sq + coef[1, h, k] * sx
+                mu[1, i, c, k] += coef[2, h, k] * sq + coef[3, h, k] * sx
+                msg[0, h, c, k] = (coef[4, h, k] * q + coef[5, h, k] * xi) + (
+                    coef[8, h, k] * sq + coef[9, h, k] * sx
                 )
-                msg[1, h, c, k] = (mx[1, 0, h, k] * q + mx[1, 1, h, k] * xi) + (
-                    ms[1, 0, h, k] * sq + ms[1, 1, h, k] * sx
+                msg[1, h, c, k] = (coef[6, h, k] * q + coef[7, h, k] * xi) + (
+                    coef[10, h, k] * sq + coef[11, h, k] * sx
                 )
-
-
-def energy(
-    msg: Any,
-    inc: Any,
-    w_emit: Any,
-    w_recv: Any,
-    c_emit: Any,
-    c_recv: Any,
-    q_r: Any,
-    half_dt: float,
-    wave: Any,
-    g: Any,
-    e: Any,
-    dg: Any,
-) -> None:
-    """S_ch += (h/2) (|emitted - c|^2 - |received - c|^2) over the lines, c = c_dir q_r, and
-    G += emitted - received against c_dir (``BatchChannel._count_energy``). ``e`` (K,) and
-    ``dg`` (2, K) are scratch."""
-    hh, kk = msg.shape[1], msg.shape[3]
-    for k in range(kk):
-        e[k] = 0.0
-        dg[0, k] = 0.0
-        dg[1, k] = 0.0
-    for h in range(hh):
-        for c in range(2):
+    if energetic:
+        for k in range(kk):
+            scratch[0, k] = 0.0
+            scratch[1, k] = 0.0
+            scratch[2, k] = 0.0
+        for h in range(hh):
+            for c in range(2):
+                for k in range(kk):
+                    m0 = msg[0, h, c, k]
+                    m1 = msg[1, h, c, k]
+                    s0 = inc[0, h, c, k]
+                    s1 = inc[1, h, c, k]
+                    scratch[0, k] += coef[12, h, k] * (m0 * m0 + m1 * m1) - coef[13, h, k] * (
+                        s0 * s0 + s1 * s1
+                    )
+                    scratch[1 + c, k] += coef[14, h, k] * m0 - coef[15, h, k] * s0
+        for k in range(kk):
+            d0 = scratch[1, k]
+            d1 = scratch[2, k]
+            wave[k] += (scratch[0, k] - 2.0 * (d0 * q_r[0, k] + d1 * q_r[1, k])) * half_dt
+            g[0, k] += d0
+            g[1, k] += d1
+    if write == 1:
+        for h in range(hh):
+            src = edges[1, h]
             for k in range(kk):
-                m0 = msg[0, h, c, k]
-                m1 = msg[1, h, c, k]
-                s0 = inc[0, h, c, k]
-                s1 = inc[1, h, c, k]
-                e[k] += w_emit[h, k] * (m0 * m0 + m1 * m1) - w_recv[h, k] * (s0 * s0 + s1 * s1)
-                dg[c, k] += c_emit[h, k] * m0 - c_recv[h, k] * s0
-    for k in range(kk):
-        d0 = dg[0, k]
-        d1 = dg[1, k]
-        wave[k] += (e[k] - 2.0 * (d0 * q_r[0, k] + d1 * q_r[1, k])) * half_dt
-        g[0, k] += d0
-        g[1, k] += d1
+                gr = lines[0, h, k]
+                m = blocks[0, gr]
+                b = cursor[0, gr] + lines[1, h, k]
+                store[b] = msg[0, src, 0, k]
+                store[b + m] = msg[0, src, 1, k]
+                store[b + 2 * m] = msg[1, src, 0, k]
+                store[b + 3 * m] = msg[1, src, 1, k]
+        for gr in range(blocks.shape[1]):
+            s = cursor[1, gr] + 1
+            if s == blocks[1, gr]:
+                s = 0
+            cursor[1, gr] = s
+            cursor[0, gr] = blocks[2, gr] + s * 4 * blocks[0, gr]
+    elif write == 2:
+        for r in range(2):
+            for h in range(hh):
+                src = edges[1, h]
+                for c in range(2):
+                    for k in range(kk):
+                        inc[r, h, c, k] = msg[r, src, c, k]
 
 
 def integrate(
     x: Any,
     mu: Any,
     u: Any,
-    delta: Any,
-    acc_w: Any,
+    per_robot: Any,
     eta: Any,
-    offsets: Any,
-    cap: Any,
+    per_variant: Any,
     capped: bool,
     h: float,
     z: Any,
@@ -282,7 +303,8 @@ def integrate(
 ) -> None:
     """One kinematic step (``BatchSimulation.step``): W += h (z - q_r) . u_h at the old z;
     v = mu^q + delta u_h, capped at each variant's max speed; xi += h mu^xi; eta += h v,
-    q = eta - offsets; the new z = sum acc_w q."""
+    q = eta - offsets; the new z = sum acc_w q. ``per_robot`` (3, n, 2, K): delta, acc_w,
+    offsets; ``per_variant`` (3, K): m, 1 / (2m), the speed cap."""
     n, kk = x.shape[1], x.shape[3]
     for k in range(kk):
         w[k] += ((z_old[0, k] - qr[0, k]) * u[0, k]) * h
@@ -291,12 +313,12 @@ def integrate(
         z[1, k] = 0.0
     for i in range(n):
         for k in range(kk):
-            vx = mu[0, i, 0, k] + delta[i, 0, k] * u[0, k]
-            vy = mu[0, i, 1, k] + delta[i, 1, k] * u[1, k]
+            vx = mu[0, i, 0, k] + per_robot[0, i, 0, k] * u[0, k]
+            vy = mu[0, i, 1, k] + per_robot[0, i, 1, k] * u[1, k]
             if capped:
                 speed = math.sqrt(vx * vx + vy * vy)
-                if speed > cap[k]:
-                    f = cap[k] / speed
+                if speed > per_variant[2, k]:
+                    f = per_variant[2, k] / speed
                     vx *= f
                     vy *= f
             x[1, i, 0, k] += mu[1, i, 0, k]
@@ -305,12 +327,12 @@ def integrate(
             ey = eta[i, 1, k] + vy * h
             eta[i, 0, k] = ex
             eta[i, 1, k] = ey
-            qx = ex - offsets[i, 0, k]
-            qy = ey - offsets[i, 1, k]
+            qx = ex - per_robot[2, i, 0, k]
+            qy = ey - per_robot[2, i, 1, k]
             x[0, i, 0, k] = qx
             x[0, i, 1, k] = qy
-            z[0, k] += acc_w[i, 0, k] * qx
-            z[1, k] += acc_w[i, 1, k] * qy
+            z[0, k] += per_robot[1, i, 0, k] * qx
+            z[1, k] += per_robot[1, i, 1, k] * qy
 
 
 def begin_row(
@@ -318,12 +340,11 @@ def begin_row(
     x: Any,
     wave: Any,
     inv: Any,
-    m: Any,
+    per_variant: Any,
     w: Any,
     t: float,
     qr: Any,
     qr_sq: Any,
-    half_m: Any,
     c_t: int,
     c_x: int,
     c_sch: int,
@@ -332,11 +353,12 @@ def begin_row(
 ) -> None:
     """The row of this tick by column, cols (width, K), at the state before the step
     (``BatchSimulation.step``): t, x, S_ch = wave / m (wave in the channel's order, read
-    through ``inv``), W, and S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2m)."""
+    through ``inv``), W, and S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2m);
+    ``per_variant`` (3, K): m, 1 / (2m), the speed cap."""
     n, kk = x.shape[1], x.shape[3]
     for k in range(kk):
         cols[c_t, k] = t
-        cols[c_sch, k] = wave[inv[k]] / m[k]
+        cols[c_sch, k] = wave[inv[k]] / per_variant[0, k]
         cols[c_w, k] = w[k]
         cols[c_srob, k] = 0.0
     e = c_x
@@ -355,15 +377,14 @@ def begin_row(
             sx += x[0, i, 0, k]
             sy += x[0, i, 1, k]
         cross = sx * qr[0, k] + sy * qr[1, k]
-        cols[c_srob, k] = ((cols[c_srob, k] - 2.0 * cross) + n * qr_sq[k]) * half_m[k]
+        cols[c_srob, k] = ((cols[c_srob, k] - 2.0 * cross) + n * qr_sq[k]) * per_variant[1, k]
 
 
 _PYTHON: dict[str, Callable[..., Any]] = {
     "rings_read": rings_read,
     "rings_write": rings_write,
     "ring_write": ring_write,
-    "couple": couple,
-    "energy": energy,
+    "channel": channel,
     "integrate": integrate,
     "begin_row": begin_row,
 }
