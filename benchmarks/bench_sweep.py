@@ -58,8 +58,10 @@ def overrides(a: float, delay: float) -> list[str]:
     return ["sim.plant=kinematic", f"graph.a={a!r}", f"channel.delay={delay!r}"]
 
 
-def _batch_part(job: tuple[list[tuple[float, float]], str]) -> tuple[int, int]:
-    """Run the pairs by run_many on a kernel in this worker: (runs on the batch path, runs)."""
+def _batch_part(job: tuple[list[tuple[float, float]], str]) -> tuple[int, int, float]:
+    """Run the pairs by run_many on a kernel in this worker: (runs on the batch path, runs,
+    the CPU time it took, s)."""
+    cpu = time.process_time()
     from server.batchrun import run_many
     from server.scenario import loads
 
@@ -67,20 +69,21 @@ def _batch_part(job: tuple[list[tuple[float, float]], str]) -> tuple[int, int]:
     text = SCENARIO.read_text(encoding="utf-8")
     scenarios = [loads(text, str(SCENARIO), overrides(a, d)) for a, d in pairs]
     outcomes = run_many(scenarios, kernel=kernel)
-    return sum(o.path == "batch" for o in outcomes), len(outcomes)
+    return sum(o.path == "batch" for o in outcomes), len(outcomes), time.process_time() - cpu
 
 
-def time_batch(pairs: list[tuple[float, float]], kernel: str = "numpy") -> float:
+def time_batch(pairs: list[tuple[float, float]], kernel: str = "numpy") -> tuple[float, float]:
+    """The pool's wall time and its workers' CPU time (s; robust to other load)."""
     half = (len(pairs) + 1) // 2
     parts = [(pairs[:half], kernel), (pairs[half:], kernel)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(WORKERS) as pool:
         done = list(pool.map(_batch_part, parts))
     wall = time.perf_counter() - t0
-    batched = sum(b for b, _ in done)
+    batched = sum(b for b, _, _ in done)
     if batched != len(pairs):
         raise SystemExit(f"bench_sweep: only {batched} of {len(pairs)} runs took the batch path")
-    return wall
+    return wall, sum(c for _, _, c in done)
 
 
 def hrn() -> list[str]:
@@ -117,7 +120,7 @@ def time_singles(pairs: list[tuple[float, float]], at_once: int) -> float:
 def _wait(p: subprocess.Popen[bytes]) -> None:
     _, err = p.communicate()
     if p.returncode:
-        raise SystemExit(f"bench_sweep: {p.args} failed: {err.decode()[-2000:]}")
+        raise SystemExit(f"bench_sweep: {p.args!r} failed: {err.decode()[-2000:]}")
 
 
 def tick_flops(n: int, edges: int) -> dict[str, int]:
@@ -193,17 +196,22 @@ def main() -> None:
         f"{os.getloadavg()[0]:.1f} at the start"
     )
     batch: dict[str, list[float]] = {k: [] for k in kernels}
+    cpu: dict[str, list[float]] = {k: [] for k in kernels}
     pair2: list[float] = []
     seq: list[float] = []
     for r in range(args.repeat):
         for kernel in kernels:
-            batch[kernel].append(time_batch(pairs, kernel))
+            wall, used = time_batch(pairs, kernel)
+            batch[kernel].append(wall)
+            cpu[kernel].append(used)
         if picked:
             pair2.append(time_singles(picked, WORKERS) * scale)
             seq.append(time_singles(picked, 1) * scale)
         print(
             f"  repeat {r + 1}: "
-            + ", ".join(f"batch ({k}) {batch[k][-1]:.1f} s" for k in kernels)
+            + ", ".join(
+                f"batch ({k}) {batch[k][-1]:.1f} s (CPU {cpu[k][-1]:.1f} s)" for k in kernels
+            )
             + (
                 f", single 2 at a time {pair2[-1]:.1f} s, single sequential {seq[-1]:.1f} s"
                 if picked
@@ -231,6 +239,11 @@ def main() -> None:
         if s2 is not None and s1 is not None:
             print(f"  ratio: {s2 / b:.1f}x (against 2 at a time), {s1 / b:.1f}x (sequential)")
         print(f"  aggregate: {len(pairs) * DURATION / b:,.0f}x real time")
+        c = statistics.median(cpu[kernel])
+        print(
+            f"  the workers' CPU time: {c:.1f} s ({c / WORKERS:.1f} s a core; "
+            f"{c / (len(pairs) * ticks) * 1e6:.2f} us a variant-tick)"
+        )
         cost = b * WORKERS / (len(pairs) * ticks * N)
         print(f"  per variant-tick: {b * WORKERS / (len(pairs) * ticks) * 1e6:.2f} us of core time")
         print(
