@@ -6,7 +6,9 @@ variants on the last axis of every array so that one numpy call serves all K. Th
 is server/batchchannel.py; the kinematic plant, the speed cap, z, the storages and the
 supply W (with a moving reference's) are here. What cannot be batched runs per variant
 behind the same arrays: the link layer's receivers (the arithmetic around them stays
-batched) and the human links. The pymunk plant is refused (``refusal``).
+batched) and the human links. The pymunk plant is refused (``refusal``). ``kernel="numba"``
+runs the tick's arithmetic as compiled loops (server/batchkernel.py, the ``numba`` extra);
+numpy is the default and the reference.
 
 Arrays: the state x (2, n, 2, K) (part q/xi, robot, column x/y, variant); per-variant
 vectors (K,) or (2, K); the views ``state`` (K, 2n, 2), ``z``, ``shown``, ``qr`` (K, 2).
@@ -102,6 +104,9 @@ class BatchSimulation:
     scenarios : the K scenarios, in order.
     layout : the row layout of every variant.
     s0 : (K,): S[0] of each variant.
+    kernel : ``numpy`` (the default, the reference) or ``numba`` (the compiled loops of
+        server/batchkernel.py; agree with numpy to 1e-12; KernelUnavailable without
+        numba).
     """
 
     def __init__(self, scenarios: Sequence[Scenario], kernel: str = "numpy") -> None:

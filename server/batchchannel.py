@@ -20,6 +20,10 @@ Arrays (K variants last, so that every operation runs along K):
 Under the link layer a variant's messages come from and go to its own
 ``server.receiver.Receiver`` (a per-variant Python call) instead of the ring; the
 arithmetic stays batched. Energies are before the paper's 1/m, as ``Channel``'s.
+
+With ``kernel="numba"`` the same tick runs as compiled loops (``server.batchkernel``: the
+delay lines of differing lengths as its ``Rings``, the arithmetic in one call); the numpy
+code here is the default and the reference.
 """
 
 from __future__ import annotations
