@@ -134,7 +134,10 @@ def _batch(scenarios: list[Scenario], keep_rows: bool, kernel: str) -> list[Outc
         # bit for bit those it gets in any batch.
         return _batch(scenarios * 2, keep_rows, kernel)[:1]
     try:
-        sim = BatchSimulation(scenarios, kernel)
+        # The default as the one-argument call it has always been (tests stand in for it).
+        sim = (
+            BatchSimulation(scenarios) if kernel == "numpy" else BatchSimulation(scenarios, kernel)
+        )
     except BatchRefused as exc:  # a refusal of the set, not of one: each runs alone
         return [_single(s, f"the batch refused it: {exc}", keep_rows) for s in scenarios]
     op = BatchOperator.of(scenarios)
