@@ -6,7 +6,9 @@ variants on the last axis of every array so that one numpy call serves all K. Th
 is server/batchchannel.py; the kinematic plant, the speed cap, z, the storages and the
 supply W (with a moving reference's) are here. What cannot be batched runs per variant
 behind the same arrays: the link layer's receivers (the arithmetic around them stays
-batched) and the human links. The pymunk plant is refused (``refusal``).
+batched) and the human links. The pymunk plant is refused (``refusal``). ``kernel="numba"``
+runs the tick's arithmetic as compiled loops (server/batchkernel.py, the ``numba`` extra);
+numpy is the default and the reference.
 
 Arrays: the state x (2, n, 2, K) (part q/xi, robot, column x/y, variant); per-variant
 vectors (K,) or (2, K); the views ``state`` (K, 2n, 2), ``z``, ``shown``, ``qr`` (K, 2).
@@ -21,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from server import links
+from server import batchkernel, links
 from server.batchchannel import BatchChannel, VariantChannel
 from server.humanlinks import HumanLinks
 from server.network import Network
@@ -102,11 +104,16 @@ class BatchSimulation:
     scenarios : the K scenarios, in order.
     layout : the row layout of every variant.
     s0 : (K,): S[0] of each variant.
+    kernel : ``numpy`` (the default, the reference) or ``numba`` (the compiled loops of
+        server/batchkernel.py; agree with numpy to 1e-12; KernelUnavailable without
+        numba).
     """
 
-    def __init__(self, scenarios: Sequence[Scenario]) -> None:
+    def __init__(self, scenarios: Sequence[Scenario], kernel: str = "numpy") -> None:
         self.scenarios = tuple(scenarios)
         _check(self.scenarios)
+        self.kernel = batchkernel.check(kernel)
+        self._loops = batchkernel.loops() if kernel == "numba" else None
         first = self.scenarios[0]
         self.K = kk = len(self.scenarios)
         self.n = n = first.robots.count
@@ -164,12 +171,16 @@ class BatchSimulation:
             self._qr[:, order],
             dt,
             [receivers[i] for i in order],
+            kernel,
         )
         self._w = np.zeros(kk)
         self._z = np.einsum("ick->ck", self._acc_w * x[0])
         self._vel = np.zeros((n, 2, kk))
         self._tmp2 = np.zeros((2, kk))
         self._half_m = 0.5 / self._m
+        # The constants as the compiled loops take them: few arrays (docs/sweeps.md).
+        self._per_robot = np.stack([self._delta, self._acc_w, self._offsets])
+        self._per_variant = np.stack([self._m, self._half_m, self._cap])
         self._qr_sq = self._qr[0] * self._qr[0] + self._qr[1] * self._qr[1]
         humans = [
             HumanLinks.of(s, 0, self._z[:, i].copy(), np.zeros(2))
@@ -242,9 +253,8 @@ class BatchSimulation:
         u_in = np.asarray(u_h, dtype=np.float64)
         if u_in.shape != (kk, 2):
             raise ValueError(f"u_h: expected shape ({kk}, 2) (m/s), got {u_in.shape}")
-        ok = np.isfinite(u_in).all(axis=1)
-        if not ok.all():
-            i = int(np.flatnonzero(~ok)[0])
+        if not np.isfinite(u_in).all():  # one pass; the rows only to name the culprit
+            i = int(np.flatnonzero(~np.isfinite(u_in).all(axis=1))[0])
             raise ValueError(
                 f"u_h of variant {i} must be two finite numbers (m/s), got {u_in[i].tolist()}"
             )
@@ -260,54 +270,81 @@ class BatchSimulation:
                 u[:, i] = link.value
         # The row of this tick, assembled by column (one contiguous row of K per column)
         # and handed out transposed at the end.
-        cols[rl.t] = self.k * h
-        np.copyto(cols[rl.x], x.reshape(4 * n, kk))
         m = self._m
-        np.divide(self._wave(), m, out=cols[rl.S_ch])
-        np.copyto(cols[rl.W], self._w)
+        z, qr = cols[rl.z], self._qr  # z of this tick, before the step
+        loops = self._loops
+        if loops is not None:
+            loops["begin_row"](
+                cols,
+                x,
+                ch.wave,
+                self._inv,
+                self._per_variant,
+                self._w,
+                self.k * h,
+                qr,
+                self._qr_sq,
+                rl.t,
+                rl.x.start,
+                rl.S_ch,
+                rl.W,
+                rl.S_rob,
+            )
+        else:
+            cols[rl.t] = self.k * h
+            np.copyto(cols[rl.x], x.reshape(4 * n, kk))
+            np.divide(self._wave(), m, out=cols[rl.S_ch])
+            np.copyto(cols[rl.W], self._w)
         if rl.D is not None:
             np.divide(ch.dissipated[self._inv], m, out=cols[rl.D])
         if rl.zshown is not None:
             np.copyto(cols[rl.zshown], self._shown)
-        z, qr = cols[rl.z], self._qr  # z of this tick, before the step
-        flat = cols[rl.x]
-        srob = cols[rl.S_rob]
-        _einsum("ek,ek->k", flat, flat, out=srob)
-        sum_q = x[0].sum(axis=0)  # (2, K)
-        perm = self._perm
-        if perm is None:
-            ch.couple()
-            mu = ch.mu
-        else:
-            np.take(x, perm, axis=3, out=ch.x)
-            ch.couple()
-            mu = self._mu
-            np.take(ch.mu, self._inv, axis=3, out=mu)
-        # S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2 m), as Simulation.step has it.
-        tmp2 = self._tmp2
-        np.multiply(sum_q, qr, out=tmp2)
-        srob -= 2.0 * (tmp2[0] + tmp2[1])
-        srob += n * self._qr_sq
-        srob *= self._half_m
-        # W += h (z - q_r) . u_h
-        np.subtract(z, qr, out=tmp2)
-        tmp2 *= u
-        tmp2 *= h
-        self._w += tmp2[0]
-        self._w += tmp2[1]
-
-        vel = self._vel
-        np.multiply(self._delta, u[None], out=vel)
-        np.add(mu[0], vel, out=vel)
-        if self._capped:
-            self._cap_speed(vel)
-        np.add(x[1], mu[1], out=x[1])
-        vel *= h
-        self._eta += vel
-        np.subtract(self._eta, self._offsets, out=x[0])
-        np.multiply(self._acc_w, x[0], out=vel)
         z_new = self._z
-        vel.sum(axis=0, out=z_new)
+        if loops is not None:
+            mu = self._couple()
+            loops["integrate"](
+                x,
+                mu,
+                u,
+                self._per_robot,
+                self._eta,
+                self._per_variant,
+                self._capped,
+                h,
+                z_new,
+                z,
+                qr,
+                self._w,
+            )
+        else:
+            flat = cols[rl.x]
+            srob = cols[rl.S_rob]
+            _einsum("ek,ek->k", flat, flat, out=srob)
+            sum_q = x[0].sum(axis=0)  # (2, K)
+            mu = self._couple()
+            # S_rob = (|x|^2 - 2 q_r . sum q + n |q_r|^2) / (2 m), as Simulation.step has it.
+            tmp2 = self._tmp2
+            np.multiply(sum_q, qr, out=tmp2)
+            srob -= 2.0 * (tmp2[0] + tmp2[1])
+            srob += n * self._qr_sq
+            srob *= self._half_m
+            # W += h (z - q_r) . u_h
+            np.subtract(z, qr, out=tmp2)
+            tmp2 *= u
+            tmp2 *= h
+            self._w += tmp2[0]
+            self._w += tmp2[1]
+            vel = self._vel
+            np.multiply(self._delta, u[None], out=vel)
+            np.add(mu[0], vel, out=vel)
+            if self._capped:
+                self._cap_speed(vel)
+            np.add(x[1], mu[1], out=x[1])
+            vel *= h
+            self._eta += vel
+            np.subtract(self._eta, self._offsets, out=x[0])
+            np.multiply(self._acc_w, x[0], out=vel)
+            vel.sum(axis=0, out=z_new)
         self.k += 1
         if self._moving:
             self._move_reference()
@@ -323,6 +360,17 @@ class BatchSimulation:
         if rl.qr is not None:
             np.copyto(cols[rl.qr], self._qr)
         return rows
+
+    def _couple(self) -> FloatArray:
+        """The channel's tick at the current state; mu (2, n, 2, K) in the variants' order."""
+        ch, perm = self.channel, self._perm
+        if perm is None:
+            ch.couple()
+            return ch.mu
+        np.take(self._x, perm, axis=3, out=ch.x)
+        ch.couple()
+        np.take(ch.mu, self._inv, axis=3, out=self._mu)
+        return self._mu
 
     def _cap_speed(self, vel: FloatArray) -> None:
         """Each robot's speed capped at its variant's ``robots.max_speed`` (``cap_rows``)."""

@@ -20,13 +20,18 @@ Arrays (K variants last, so that every operation runs along K):
 Under the link layer a variant's messages come from and go to its own
 ``server.receiver.Receiver`` (a per-variant Python call) instead of the ring; the
 arithmetic stays batched. Energies are before the paper's 1/m, as ``Channel``'s.
+
+With ``kernel="numba"`` the same tick runs as compiled loops (``server.batchkernel``: the
+delay lines of differing lengths as its ``Rings``, the arithmetic in one call); the numpy
+code here is the default and the reference.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,6 +41,7 @@ try:  # numpy's einsum without its Python wrapper (called a few times a tick)
 except ImportError:  # pragma: no cover - another numpy layout
     _einsum = np.einsum
 
+from server import batchkernel
 from server.channel import edge_blocks
 from server.network import Network
 from server.receiver import Receiver
@@ -146,6 +152,7 @@ class BatchChannel:
         q_r: FloatArray,
         dt: float,
         receivers: Sequence[Receiver | None],
+        kernel: str = "numpy",
     ) -> None:
         n, e, kk = network.n, network.n_edges, len(variants)
         h = 2 * e
@@ -229,6 +236,31 @@ class BatchChannel:
         for k, rx in self._receivers:
             self.wave[k] = rx.stored
         self._buf_in = np.zeros((2 * h, 2))
+        self._loops = batchkernel.loops() if batchkernel.check(kernel) == "numba" else None
+        self._rings: batchkernel.Rings | None = None
+        if self._loops is not None:
+            self._compiled_arrays(weight)
+            if self._lines is not None and not self._lines.uniform:
+                self._rings = batchkernel.Rings(ticks, hist)
+                self._lines = None
+
+    def _compiled_arrays(self, weight: FloatArray) -> None:
+        """The coefficients as the compiled loops take them, in few arrays (a compiled call
+        costs about a microsecond for each array it is handed)."""
+        self._edges = np.stack([self._owner, self._partner]).astype(np.int64)
+        kk, h = self._k_count, self._h
+        blocks = [a[..., 0, :].reshape(4, h, kk) for a in (self._gs, self._mx, self._ms)]
+        rows = [weight[self._partner], weight, self._c_emit, self._c_recv]
+        self._coef = np.ascontiguousarray(np.concatenate([*blocks, np.stack(rows)]))
+        self._gx4 = np.ascontiguousarray(self._gxr[..., 0, :])
+        self._scratch = np.zeros((3, kk))
+        # No rings (one length for all, or no lines): empty stand-ins of the same types.
+        self._no_rings = (
+            np.zeros(1),
+            np.zeros((2, h, kk), dtype=np.int32),
+            np.zeros((3, 0), dtype=np.int64),
+            np.zeros((2, 0), dtype=np.int64),
+        )
 
     @property
     def dissipated(self) -> FloatArray:
@@ -240,6 +272,9 @@ class BatchChannel:
 
     def couple(self) -> None:
         """One tick of every variant's channel at the state ``x`` (mu into ``mu``)."""
+        if self._loops is not None:
+            self._couple_compiled(self._loops)
+            return
         x, msg, h = self.x, self.msg, self._h
         np.take(x, self._owner, axis=1, out=self._xo)
         lines = self._lines
@@ -277,6 +312,65 @@ class BatchChannel:
         elif lines is not None:
             np.take(msg, self._partner, axis=1, out=self._recv)
             lines.write(self._recv.reshape(-1))
+        for k, rx in self._receivers:
+            rx.send_rows(msg[..., k][:, self._partner].reshape(2 * h, 2))
+            self.wave[k] = rx.stored
+        self._k += 1
+
+    def _couple_compiled(self, loops: dict[str, Callable[..., Any]]) -> None:
+        """``couple`` by the compiled loops (server/batchkernel.py): the same steps, in one
+        call when the rings give every message (no direct rows, no link layer)."""
+        x, msg, h, lines, rings = self.x, self.msg, self._h, self._lines, self._rings
+        fill = self._direct is not None or bool(self._receivers)
+        read, write = False, 0
+        if self._in_place:  # one length for all, nothing else fills them
+            assert lines is not None
+            inc, write = lines.slot(), 2
+        else:
+            inc = self.inc
+            if rings is not None:
+                read, write = not fill, 1
+                if fill:
+                    rings.read(inc, loops)
+            elif lines is not None:
+                lines.read(inc.reshape(-1))
+        if self._direct is not None:
+            np.take(x, self._other, axis=1, out=self._xother)
+            np.copyto(inc, self._xother, where=self._direct)
+        for k, rx in self._receivers:
+            rx.receive_rows(self._buf_in)
+            inc[..., k] = self._buf_in.reshape(2, h, 2)
+        store, at, blocks, cursor = (
+            self._no_rings
+            if rings is None
+            else (rings.store, rings.lines, rings.blocks, rings.cursor)
+        )
+        loops["channel"](
+            x,
+            inc,
+            store,
+            at,
+            blocks,
+            cursor,
+            self._edges,
+            self._coef,
+            self._gx4,
+            self.mu,
+            msg,
+            self.q_r,
+            self.wave,
+            self._g,
+            self._scratch,
+            self._half_dt,
+            self._energetic,
+            read,
+            write,
+        )
+        if self._in_place:
+            assert lines is not None
+            lines.advance()
+        elif rings is None and lines is not None:
+            lines.write_from(msg, self._edges[1], loops)
         for k, rx in self._receivers:
             rx.send_rows(msg[..., k][:, self._partner].reshape(2 * h, 2))
             self.wave[k] = rx.stored
@@ -381,6 +475,16 @@ class Lines:
             np.copyto(out, self.slot().reshape(-1))
         else:
             self._store.take(self._idx, out=out, mode="clip")
+
+    def write_from(
+        self, msg: FloatArray, partner: IntArray, loops: dict[str, Callable[..., Any]]
+    ) -> None:
+        """Uniform lines: ``write(msg[:, partner].reshape(-1))`` by the compiled ``loops``
+        (what each half-edge emitted, (2, H, 2, K), filed under the half-edge that receives
+        it); then the next tick. Other lines are ``batchkernel.Rings`` under the kernel."""
+        assert self.uniform
+        loops["ring_write"](self.slot(), msg, partner)
+        self._t += 1
 
     def write(self, msgs: FloatArray) -> None:
         """File this tick's messages (S,), by receiving element; then the next tick."""
