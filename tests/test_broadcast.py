@@ -369,7 +369,8 @@ def test_frames_leave_on_display_deadlines_and_never_burst(monkeypatch: pytest.M
     published: list[float] = []
     costs = {2: 0.015, 5: 0.05, 7: 0.03}  # s spent in publish number 2, 5 and 7
 
-    async def sleep_until(loop: Any, when: float) -> None:
+    async def sleep_until(on: Any, when: float) -> None:
+        assert on is loop  # the loop's clock, not another
         sleeps.append(round(when - 100.0, 9))
         clock[0] = when
 
@@ -955,7 +956,8 @@ def test_the_loop_looks_again_on_the_loops_clock_until_a_tick_lands(
     looks: list[float] = []
     fresh = iter([True, False, False, True, True, False, False, False, True, True])
 
-    async def sleep_until(loop: Any, when: float) -> None:
+    async def sleep_until(on: Any, when: float) -> None:
+        assert on is loop  # the loop's clock, not another
         slept.append(round(when - 100.0, 9))
         clock[0] = when
 
