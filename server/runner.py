@@ -35,7 +35,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal, TypeVar
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,7 +49,6 @@ if TYPE_CHECKING:
     from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
-T = TypeVar("T")
 
 log = logging.getLogger(__name__)
 
@@ -260,11 +259,6 @@ class Runner:
         self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
-
-    def apply(self, change: Callable[[Simulation], T]) -> tuple[T, float]:
-        """Run ``change(sim)`` between two ticks; return its result and the trial time."""
-        with self.lock:
-            return change(self.sim), self.t
 
     # -- the named changes between two ticks (a worker's trial gets the same) -----------------
 

@@ -83,8 +83,7 @@ def test_pause_holds_the_trial_time_and_resume_goes_on() -> None:
     assert abs(t - k * 0.005) < 1e-12
     time.sleep(0.15)
     assert runner.sim.k == k  # no tick while paused
-    value, t2 = runner.apply(lambda sim: sim.k)
-    assert value == k and t2 == t
+    assert runner.stepped == k and runner.t == t  # the trial time held, too
     runner.resume()
     time.sleep(0.1)
     assert runner.sim.k > k
@@ -518,9 +517,18 @@ def test_a_runner_starts_once() -> None:
 
 
 def test_a_change_lands_between_ticks_at_a_known_time(monkeypatch: Any) -> None:
-    runner, _, _, _, _ = clocked(monkeypatch, 10)
-    assert runner.apply(lambda sim: sim.k + 7) == (7, 0.0)
-    assert runner.pause() == 0.0 and runner.paused
+    runner, _, _, _, done = clocked(monkeypatch, 10)
+    halted: list[int] = []
+    runner.sim.plant.halt = lambda: halted.append(runner.sim.k)  # type: ignore[method-assign]
+    assert runner.halt() == 0.0 and halted == [0]
+    assert runner.link_state()[1] == 0.0
+    runner.start()
+    assert done.wait(10)
+    # after the last of the 10 ticks: each change answers the time of the next tick
+    assert runner.stepped == 10
+    assert runner.halt() == pytest.approx(0.1) and halted == [0, 10]
+    assert runner.link_state()[1] == pytest.approx(0.1)
+    assert runner.pause() == pytest.approx(0.1) and runner.paused
 
 
 def test_an_error_ends_the_trial_on_the_clock(
