@@ -13,17 +13,22 @@ below ``-BROKEN`` (and below the previous snapshot's minimum), so the watch give
 ``passivity`` event with the minimum as its value, and at once the ``passivity-restored`` if
 the edge is back at >= 0. Two such dips between two snapshots count once.
 
-Pure: arrays in, events out; no clock, no lock, no recorder (``server.trial`` stores them).
+:meth:`LinkWatch.look` also gives the links block of the observers' frames (``protocol.Links``)
+from the same snapshot. Pure: arrays in, events out; no clock, no lock, no recorder
+(``server.trial`` stores them).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from server.runner import LinkSnapshot
 
 FloatArray = NDArray[np.float64]
 
@@ -112,3 +117,21 @@ class LinkWatch:
             if restored[h]:
                 events.append(LinkEvent("passivity-restored", name, w, t))
         return events
+
+    def look(self, snap: LinkSnapshot, t: float) -> tuple[dict[str, Any], list[LinkEvent]]:
+        """The links block of the observers' frames (``protocol.Links``: the counters after
+        the paper's 1/m, each edge's broken flag after this snapshot) and the events since
+        the previous snapshot (:meth:`update`), from the snapshot at trial time ``t`` (s)."""
+        state, m = snap.state, snap.m
+        events = self.update(state.observer / m, state.observer_min / m, t)
+        block = {
+            "active": snap.active,
+            "observer": state.observer / m,
+            "emitted": state.emitted / m,
+            "given": state.given / m,
+            "lost": state.lost,
+            "actions": state.actions,
+            "broken": self.broken.tolist(),
+            "dissipated": snap.dissipated / m,
+        }
+        return block, events

@@ -42,10 +42,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import json
 import logging
-import sqlite3
-import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, Any
@@ -55,6 +52,7 @@ from server.broadcast import Broadcaster, Client, Frames
 from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.ends import TrialEnd, end_of
+from server.endstore import SHUTDOWN, interrupted_by, status_reason, store_end
 from server.errors import Conflict
 from server.hello import hello
 from server.linkwatch import LinkWatch
@@ -71,15 +69,13 @@ from server.scenario import Scenario
 from server.shown import shown_ring as _ring
 from server.simulation import Simulation
 from server.steering import Control, initial_model, retune, steer, takeover_model
-from server.summary import measure
 
 if TYPE_CHECKING:
     from server.workers import WorkerPool
 
 log = logging.getLogger(__name__)
 
-#: The reason of a trial that the server interrupted on its way out.
-SHUTDOWN = "the server shut down"
+__all__ = ["SHUTDOWN", "LiveTrial"]
 
 
 class LiveTrial:
@@ -289,71 +285,26 @@ class LiveTrial:
         self._on_end(end_of(self.id, self.sim, reason, runner.error, timing))
 
     def _on_end(self, end: TrialEnd) -> None:
-        """Record the end of the stepping (the thread that ended it)."""
-        reason, contacts, ticks, t = end.reason, end.contacts, end.ticks, end.t
-        s0, link_summary = self.sim.s0, end.link_summary
+        """Record the end of the stepping (the thread that ended it; ``server.endstore``)."""
         now = time.time()
-        error = end.error
-        why: str | None = None
-        if end.lost is not None:
-            why = end.lost
-        elif error is not None:
-            why = f"error in the tick: {error}"
-        elif self._interrupting:
-            why = self._interrupt_reason
-        # As hrn run --operator writes it: the scenario with the model that drove the trial.
-        scenario, tid, layout = self._with_model(self.scenario), self.id, self.sim.layout
+        why = interrupted_by(end, self._interrupt_reason if self._interrupting else None)
         timing = None if end.timing is None else self._timed(end.timing)
         self.ended = now
-        if why is None:
-            finished = threading.Event()
-
-            def finish(conn: sqlite3.Connection) -> None:
-                summary = measure(
-                    conn, tid, layout, scenario, contacts, s0, ticks, timing, link_summary
-                )
-                conn.execute(
-                    "UPDATE trials SET state = 'finished', ended = ?, ticks = ?, summary = ?, "
-                    "timing = ? WHERE id = ?",
-                    (now, ticks, summary, None if timing is None else json.dumps(timing), tid),
-                )
-                conn.execute(
-                    "INSERT INTO events (trial, wall, t, kind, data) VALUES (?, ?, ?, 'finish', ?)",
-                    (tid, now, t, json.dumps({"reason": reason})),
-                )
-
-            # Not kept for later when the storage fails: a trial whose samples are not all
-            # stored is never "finished"; it is interrupted below instead.
-            self.recorder.submit(finish, after=finished.set, retry=False)
-            # Never on the event loop (stop() runs in a worker thread): the state turns
-            # final only once it is on disk, so whoever sees "finished" finds every sample.
-            self._flush()
-            if not finished.is_set():
-                why = self.recorder.failure or "storage: the end of the trial was not stored"
-        if why is not None:
-            # Stored now, or (the storage failing) as soon as it can be, after the samples.
-            self.recorder.update_trial(
-                tid, state="interrupted", ended=now, ticks=ticks, timing=timing
-            )
-            self.recorder.event(tid, t, "interrupted", {"reason": why})
-            if end.lost is not None or error is not None or why.startswith("storage:"):
-                log.error("trial %s interrupted at t = %.3f s: %s", tid, t, why)
-            self._flush()
+        # As hrn run --operator writes it: the scenario with the model that drove the trial.
+        why = store_end(
+            self.recorder,
+            self.id,
+            end,
+            why,
+            scenario=self._with_model(self.scenario),
+            layout=self.sim.layout,
+            s0=self.sim.s0,
+            timing=timing,
+            now=now,
+        )
         self.state = "finished" if why is None else "interrupted"
-        # The status message's reason: the end's own, an error, or the storage's failure.
-        shown: str = reason
-        if error is not None and end.lost is None:
-            shown = f"error: {error}"
-        elif why is not None and why != SHUTDOWN:
-            shown = why
         with contextlib.suppress(RuntimeError):  # the loop is closing
-            self.loop.call_soon_threadsafe(self._ended_in_loop, shown)
-
-    def _flush(self) -> None:
-        try:
-            self.recorder.flush()
-        except Exception:
-            log.exception("trial %s: writing its end failed", self.id)
+            self.loop.call_soon_threadsafe(self._ended_in_loop, status_reason(end, why))
 
     def _ended_in_loop(self, reason: str) -> None:
         if self.watch is not None:
@@ -550,9 +501,7 @@ class LiveTrial:
         if self.runner.error is not None or self._links_failed:
             return None
         try:
-            snap, t = self.runner.link_state()
-            state, active, dissipated, m = snap.state, snap.active, snap.dissipated, snap.m
-            events = self.watch_links.update(state.observer / m, state.observer_min / m, t)
+            block, events = self.watch_links.look(*self.runner.link_state())
         except Exception:
             # The frames go on without the block (the broadcaster must not die of it).
             self._links_failed = True
@@ -560,16 +509,7 @@ class LiveTrial:
             return None
         for e in events:
             self.recorder.event(self.id, e.t, e.kind, e.data())
-        return {
-            "active": active,
-            "observer": state.observer / m,
-            "emitted": state.emitted / m,
-            "given": state.given / m,
-            "lost": state.lost,
-            "actions": state.actions,
-            "broken": self.watch_links.broken.tolist(),
-            "dissipated": dissipated / m,
-        }
+        return block
 
     # -- views -------------------------------------------------------------------------------
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from server.lanes import LinkState
 from server.linkwatch import BROKEN, LinkEvent, LinkWatch, edge_names
+from server.runner import LinkSnapshot
 
 EDGES = [(1, 2), (2, 3)]
 
@@ -107,3 +109,32 @@ def test_a_crossing_seen_says_the_observer_now_not_an_older_deeper_minimum() -> 
     # ... then a shallow crossing seen as it happens: its value is the observer now.
     (e,) = watch.update(snap((-0.1, 0.0), (0.0, 0.0)), snap((-0.4, 0.0), (0.0, 0.0)), 0.2)
     assert (e.kind, e.observer) == ("passivity", -0.1)
+
+
+def test_a_look_gives_the_frames_links_block_after_one_over_m_and_its_events() -> None:
+    m = 4.0
+    counts = np.array([[1, 2], [3, 4]], dtype=np.int64)
+    state = LinkState(
+        observer=snap((0.4, -2.0), (0.8, 1.2)),  # edge 1-2's side j below -BROKEN after 1/m
+        observer_min=snap((0.0, -2.0), (0.0, 0.0)),
+        emitted=snap((4.0, 8.0), (12.0, 16.0)),
+        given=snap((2.0, 6.0), (10.0, 14.0)),
+        reservoir=snap((0.0, 0.0), (0.0, 0.0)),
+        sent=counts,
+        lost=counts + 10,
+        dropped=counts,
+        held=counts,
+        actions=counts + 20,
+    )
+    watch = LinkWatch(EDGES)
+    block, events = watch.look(LinkSnapshot(state, True, 6.0, m), 0.7)
+    assert events == [LinkEvent("passivity", "1-2", -0.5, 0.7)]
+    np.testing.assert_array_equal(block.pop("observer"), state.observer / m)
+    np.testing.assert_array_equal(block.pop("emitted"), snap((1.0, 2.0), (3.0, 4.0)))
+    np.testing.assert_array_equal(block.pop("given"), snap((0.5, 1.5), (2.5, 3.5)))
+    np.testing.assert_array_equal(block.pop("lost"), counts + 10)  # counts: no 1/m
+    np.testing.assert_array_equal(block.pop("actions"), counts + 20)
+    # The flags after this snapshot's events; D after 1/m.
+    assert block == {"active": True, "broken": [True, False], "dissipated": 1.5}
+    block, events = watch.look(LinkSnapshot(state, False, 0.0, m), 0.8)
+    assert events == [] and block["broken"] == [True, False] and block["active"] is False
