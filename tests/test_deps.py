@@ -214,11 +214,19 @@ def test_workers_and_max_trials_default_to_the_cores_and_a_measurement(
 
 @pytest.mark.parametrize("value", [-1, 1.5, True, "2"])
 def test_a_worker_count_that_is_no_count_is_refused(value: object) -> None:
-    with pytest.raises(ValueError, match=r"workers \(--workers, HRN_WORKERS\) = .*expected 0"):
+    with pytest.raises(ValueError) as info:
         Settings(workers=value, token="t")  # type: ignore[arg-type]
+    assert str(info.value) == (
+        f"workers (--workers, HRN_WORKERS) = {value!r}: expected 0 (every trial in the API "
+        "process) or a positive number of worker processes"
+    )
 
 
 @pytest.mark.parametrize("value", [0, -2, 2.0, False])
 def test_a_trial_limit_below_one_is_refused(value: object) -> None:
-    with pytest.raises(ValueError, match=r"max_trials \(--max-trials, HRN_MAX_TRIALS\) = "):
+    with pytest.raises(ValueError) as info:
         Settings(max_trials=value, token="t")  # type: ignore[arg-type]
+    assert str(info.value) == (
+        f"max_trials (--max-trials, HRN_MAX_TRIALS) = {value!r}: expected a positive number "
+        "of trials that may run at once (omit it to measure)"
+    )
