@@ -3,11 +3,13 @@ interrupted with why, and the reason its last status gives."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from pathlib import Path
 from typing import Any, cast
 
+import numpy as np
 import pytest
 
 from server.ends import TrialEnd
@@ -18,6 +20,7 @@ from server.endstore import (
     status_reason,
     store_end,
 )
+from server.metrics import Metrics
 from server.recorder import Recorder, TrialRecord
 from server.scenario import Scenario
 from server.simulation import Simulation
@@ -194,3 +197,40 @@ def test_a_finished_end_that_was_not_stored_is_interrupted_by_the_storage(
         f"trial t1 interrupted at t = 0.040 s: {expected}",
         "trial t1: writing its end failed",
     ]
+
+
+def test_a_finished_summary_is_measured_from_the_trials_rows_with_the_ends_counts(
+    tmp_path: Path,
+) -> None:
+    s = Scenario.parse(FAST)
+    sim = Simulation(s)
+    rows = np.zeros((40, sim.layout.width))
+    for k in range(40):
+        sim.step((0.2, -0.1), out=rows[k])
+    recorder = Recorder(tmp_path / "hrn.db")
+    recorder.create_trial(record(s))
+    recorder.samples("t1", 0, rows)
+    e = dataclasses.replace(
+        end(ticks=40), contacts={"robot_robot": 2}, link_summary={"lost": [1, 0]}
+    )
+    try:
+        why = store_end(
+            recorder, "t1", e, None, scenario=s, layout=sim.layout, s0=1.25, timing=None, now=1.0
+        )
+        rec = recorder.trial("t1")
+        assert why is None and rec is not None and rec.summary is not None
+        summary = json.loads(rec.summary)
+        conn = recorder.reader()
+        try:
+            (raw,) = conn.execute("SELECT timing FROM trials WHERE id = 't1'").fetchone()
+        finally:
+            conn.close()
+    finally:
+        recorder.close()
+    assert raw is None  # no timing: NULL, not the JSON text null
+    assert summary["ticks"] == 40 and summary["links"] == {"lost": [1, 0]}
+    assert summary["timing"] is None
+    metrics = Metrics(sim.layout, sim.q_r, s.reference.tolerance, sim.dt, sim.motion.rest)
+    metrics.update(rows)  # every row stored for this trial, none other
+    expected = json.loads(json.dumps(metrics.result()))
+    assert summary["metrics"] == {**expected, "contacts": {"robot_robot": 2}, "s0": 1.25}
