@@ -412,3 +412,33 @@ def test_the_session_link_is_on_the_host_the_experimenter_asked_by(app: App) -> 
     assert r.status_code == 201, r.text
     e = r.json()
     assert e["session_url"] == f"http://localhost:8000/?session={e['id']}&token={e['token']}"
+
+
+def test_who_a_session_token_opens_and_what_each_refusal_says(
+    app: App, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    sid, tok = (e := enrol(app, "p1"))["id"], e["token"]
+    touched: list[str] = []
+    monkeypatch.setattr(app.server.sessions, "touch", lambda s, force=False: touched.append(s))
+    # The participant's look refreshes the session; the experimenter's does not.
+    assert app.http.get(f"/api/sessions/{sid}").status_code == 200  # the experimenter token
+    assert touched == []
+    assert app.http.get(f"/api/sessions/{sid}", headers=as_token(tok)).status_code == 200
+    assert touched == [sid]
+    # Credentials of another scheme do not count: the link's ?token= does.
+    basic = {"Authorization": "Basic dXNlcjpwdw=="}
+    r = app.http.get(f"/api/sessions/{sid}", params={"token": tok}, headers=basic)
+    assert r.status_code == 200 and touched == [sid, sid]
+    r = app.http.get(f"/api/sessions/{sid}", headers={"Authorization": ""})
+    assert r.status_code == 401
+    assert r.json()["detail"] == (
+        "this endpoint needs the session link's token (?token= from the link, or "
+        "'Authorization: Bearer TOKEN') or the experimenter token"
+    )
+    long = "s" * 50  # the message names at most 40 characters of what was asked
+    r = app.http.get(f"/api/sessions/{long}", headers=as_token(tok))
+    assert r.status_code == 403
+    assert r.json()["detail"] == (
+        f"the token sent opens neither session {'s' * 40!r} nor the experimenter's routes: "
+        "a session's routes take its link's token or the experimenter token"
+    )

@@ -70,9 +70,8 @@ def require_session(
     """Who may use a session's routes: the session link's token (``Authorization: Bearer``
     or ``?token=`` from the link) or the experimenter token. None is 401, another is 403
     (one text whatever the token: the answer must not tell which sessions exist)."""
+    # HTTPBearer gives None for another scheme: the link's ?token= counts then.
     given = credentials.credentials if credentials is not None else token
-    if credentials is not None and credentials.scheme.lower() != "bearer":
-        given = token
     if not given:
         raise Unauthorized(
             "this endpoint needs the session link's token (?token= from the link, or "
