@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import threading
 import time
 from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
@@ -23,6 +24,7 @@ from server.remote import ProcessRunner
 from server.rows import RowLayout
 from server.runner import Runner
 from server.scenario import Scenario
+from server.simulation import Simulation
 from server.trial import LiveTrial
 from server.workers import WorkerPool
 from tests.servers import FAST
@@ -280,3 +282,106 @@ def test_the_timing_is_read_without_asking_the_worker(tmp_path: Path, pool: Work
     run(tmp_path, pool, SHORT, body=body)
     assert isinstance(seen[0], Timing) and seen[0].ticks > 0
     assert isinstance(seen[1], dict) and "lateness_p99" in seen[1]
+
+
+# -- ProcessRunner against a worker of the test's own (no process) -------------------------
+
+
+class FakeWorker:
+    """What a ProcessRunner asks of its worker, recorded; ``answer`` replies to requests
+    (an exception instance: raised)."""
+
+    index, pid = 1, 4242
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[Any, ...]] = []
+        self.answer: Any = None
+
+    def send(self, kind: str, handle: int, *args: Any) -> None:
+        self.sent.append((kind, handle, *args))
+
+    def request(self, kind: str, handle: int, *args: Any) -> Any:
+        self.sent.append((kind, handle, *args))
+        if isinstance(self.answer, BaseException):
+            raise self.answer
+        return self.answer
+
+
+class FakePool:
+    def __init__(self) -> None:
+        self.worker = FakeWorker()
+
+    def place(self, runner: ProcessRunner) -> tuple[FakeWorker, int]:
+        return self.worker, 6
+
+
+def fake_runner(
+    ends: list[Any], done: threading.Event
+) -> tuple[ProcessRunner, FakeWorker, Scenario]:
+    s = Scenario.parse(FAST)
+    pool = FakePool()
+
+    def on_end(end: Any) -> None:
+        ends.append(end)
+        done.set()
+
+    runner = ProcessRunner(
+        pool,  # type: ignore[arg-type]
+        "t1",
+        Simulation(s, live=True),
+        500,
+        s,
+        None,
+        0.5,
+        on_batch=lambda k0, rows: None,
+        on_end=on_end,
+    )
+    return runner, pool.worker, s
+
+
+def test_a_halt_before_the_start_is_replayed_and_after_it_is_asked_of_the_worker() -> None:
+    from server.workers import WorkerLost
+
+    ends: list[Any] = []
+    runner, worker, _ = fake_runner(ends, threading.Event())
+    assert runner.halt() == 0.0  # the local simulation's time
+    runner.start()
+    try:
+        (create, start) = worker.sent
+        assert create[0] == "create" and create[1] == 6 and create[2].ops == (("halt",),)
+        assert start == ("start", 6)
+        worker.answer = 2.5  # the worker's trial time, not the slot's (still 0)
+        assert runner.halt() == 2.5 and worker.sent[-1] == ("halt", 6)
+        worker.answer = WorkerLost("worker 1 died")  # its death ends the trial
+        assert runner.halt() == runner.t == 0.0
+    finally:
+        runner._slot.close()  # type: ignore[union-attr]
+
+
+def test_a_lost_worker_ends_the_trial_at_its_last_batch_with_its_timing() -> None:
+    from server.runner import Timing
+
+    ends: list[Any] = []
+    done = threading.Event()
+    runner, _, s = fake_runner(ends, done)
+    runner.start()
+    timing = Timing(30, 1, 0, 0.0, 0.001, 0.002, "normal")
+    runner.batch(0, np.zeros((30, 3)), timing)
+    runner.lost("worker 1 died (exit code -9)")
+    assert done.wait(10)
+    (end,) = ends
+    assert (end.reason, end.ticks, end.lost, end.timing) == (
+        "error",
+        30,
+        "worker 1 died (exit code -9)",
+        timing,
+    )
+    assert end.t == 30 * s.sim.dt and end.contacts is None and end.error is None
+
+
+def test_the_api_process_never_steps_a_trial_placed_on_a_worker() -> None:
+    from server.remote import _never
+
+    with pytest.raises(AssertionError) as info:
+        _never(0.0, np.zeros(2))
+    assert str(info.value) == "the API process never steps a trial placed on a worker"
