@@ -334,3 +334,57 @@ def test_a_second_sigint_forces_the_exit(
     assert not server.force_exit
     server.handle_exit(signal.SIGINT, None)
     assert server.force_exit  # uvicorn's rule, kept: the second Ctrl-C does not wait
+
+
+#: What ``hrn serve --help`` and ``hrn operate --help`` say of each option, in full (the
+#: user's only documentation at the prompt; docs/server.md's table says it shorter).
+SERVE_HELP = {
+    "--host": "interface to listen on (HRN_HOST; default 127.0.0.1)",
+    "--port": "port (HRN_PORT; default 8000)",
+    "--db": "SQLite trial database (HRN_DB; default ~/.local/share/hrn-testbed/hrn.db)",
+    "--public-url": "where browsers reach the server, e.g. https://lab.example/hrn: every link "
+    "(participant_url...) is built on it (HRN_PUBLIC_URL; default: the request's Host when "
+    "allowed, else the bind address)",
+    "--allowed-host": "a host name whose Host header links may use and whose pages may open "
+    "websockets, beside the bind address, localhost and 127.0.0.1 (repeatable; "
+    "HRN_ALLOWED_HOSTS, comma-separated)",
+    "--workers": "worker processes that step the trials (HRN_WORKERS; default one per core; "
+    "0: every trial in the server's own process, for debugging)",
+    "--max-trials": "how many trials may run or be paused at once; starting one more answers "
+    "503 (HRN_MAX_TRIALS; default measured at start-up, see docs/server.md)",
+}
+OPERATE_HELP = {
+    "url": "the trial's participant_url (or its ws:// URL), or a study session's link "
+    "(?session=ID&token=T): then the whole session is walked",
+    "--answers": "a session's questionnaire answers: a JSON object from item name to value, "
+    "or a file holding one (default: every item at its midpoint)",
+    "--duration": "give up after this many seconds",
+    "--json": "print the report as JSON",
+}
+
+
+def test_serve_and_operate_say_what_they_do_and_each_option_in_full() -> None:
+    from server.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    helps = {c.dest: c.help for c in sub._choices_actions}
+    assert helps["serve"] == "run the live server (REST, websocket, web pages)"
+    assert helps["operate"] == "drive a live trial with an operator model over the websocket"
+    serve, operate = sub.choices["serve"], sub.choices["operate"]
+    assert serve.description == (
+        "Run the live server. Every option also has an environment variable; the "
+        "experimenter token comes from HRN_TOKEN or is generated and printed."
+    )
+    assert operate.description == (
+        "Join a trial as its participant, answer every frame with an operator model's "
+        "command, and report the command-to-frame round trip. With a study session's link, "
+        "walk the whole session as a participant would (consent, every step, each trial, "
+        "the answers), marked scripted; one JSON line per step."
+    )
+    for command, expected in ((serve, SERVE_HELP), (operate, OPERATE_HELP)):
+        said = {(a.option_strings or [a.dest])[0]: a for a in command._actions}
+        for option, text in expected.items():
+            assert said[option].help == text, option
+    said = {(a.option_strings or [a.dest])[0]: a for a in serve._actions}
+    assert said["--workers"].metavar == said["--max-trials"].metavar == "N"
