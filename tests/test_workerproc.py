@@ -45,14 +45,15 @@ def worker() -> Iterator[Connection]:
         yield ours
     finally:
         ours.send(("close", 0, 0))
-        thread.join(10)
+        thread.join(5)
         assert not thread.is_alive()
         ours.close()
 
 
 def read(conn: Connection) -> tuple[Any, ...]:
     """The next message: ("batch", header, rows) or the unpickled tuple."""
-    assert conn.poll(20), "the worker sent nothing for 20 s"
+    # Every message comes within a tick or a links period; a bound, not a timing.
+    assert conn.poll(5), "the worker sent nothing for 5 s"
     data = conn.recv_bytes()
     if data[:1] == b"B":
         head = BATCH.unpack_from(data)
@@ -270,3 +271,28 @@ def test_a_batch_header_packs_the_timing(priority: str) -> None:
         0.02,
     )
     np.testing.assert_array_equal(msg[2], rows)
+
+
+def test_main_ignores_the_servers_signals_and_serves_until_close() -> None:
+    # main() sets what a fresh worker process needs; here it runs on the test's main thread
+    # (signal handlers are set only there), everything it changes put back after.
+    import signal
+    import sys
+
+    from server.workerproc import SWITCH_INTERVAL, main
+
+    ours, theirs = Pipe()
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    interval = sys.getswitchinterval()
+    try:
+        ours.send(("close", 0, 0))
+        main(theirs, 3)  # returns once it read close
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+        assert sys.getswitchinterval() == pytest.approx(SWITCH_INTERVAL)
+    finally:
+        signal.signal(signal.SIGINT, before[0])
+        signal.signal(signal.SIGTERM, before[1])
+        sys.setswitchinterval(interval)
+        ours.close()
+        theirs.close()
