@@ -65,12 +65,14 @@ def read(conn: Connection) -> tuple[Any, ...]:
 
 
 def until(conn: Connection, kind: str, seen: list[tuple[Any, ...]]) -> tuple[Any, ...]:
-    """Read until a message of ``kind``; every message read goes to ``seen``."""
+    """Read until a message of ``kind``, past only the ones a running trial sends by itself
+    (batches, links); every message read goes to ``seen``."""
     while True:
         msg = read(conn)
         seen.append(msg)
         if msg[0] == kind:
             return msg
+        assert msg[0] in ("batch", "links"), f"expected {kind!r}, got {msg!r}"
 
 
 def create(slot: Slot, s: Scenario, ticks: int, ops: tuple[Any, ...] = ()) -> Create:
@@ -219,7 +221,8 @@ def test_a_running_trial_sends_its_links() -> None:
             (_, handle, snap, t) = until(conn, "links", seen)
             assert handle == 4 and t >= 0.0 and snap.m == float(Simulation(s).network.m)
             conn.send(("stop", 1, 4))
-            until(conn, "reply", seen)
+            assert until(conn, "end", seen)[2].reason == "stop"
+            assert until(conn, "reply", seen) == ("reply", 1, None)
     finally:
         slot.close()
 
