@@ -23,7 +23,7 @@ from server.runner import Timing
 from server.scenario import Scenario
 from server.simulation import Simulation
 from server.slots import Slot
-from server.steering import initial_model
+from server.steering import initial_model, retune, takeover_model
 from server.workerproc import BATCH, PICKLED, PRIORITIES, Create, Out, Worker
 from tests.servers import FAST
 
@@ -89,14 +89,21 @@ def create(slot: Slot, s: Scenario, ticks: int, ops: tuple[Any, ...] = ()) -> Cr
     )
 
 
-def test_a_trial_steps_to_its_end_and_sends_every_row_with_its_timing() -> None:
+@pytest.mark.parametrize("change", ["none", "retune", "take_over"])
+def test_a_trial_steps_to_its_end_and_sends_every_row_with_its_timing(change: str) -> None:
     s = scenario()
     width = Simulation(s, live=True).layout.width
     slot = Slot.create(width)
+    # A change made before the start, replayed by the worker before the first tick.
+    ops: tuple[Any, ...] = {
+        "none": (),
+        "retune": (("retune", 2.0, 0.3),),
+        "take_over": (("take_over", s, 1.5, 0.4),),
+    }[change]
     try:
         with worker() as conn:
             slot.put_command((0.0, 0.0, -1, float("-inf")), "model")
-            conn.send(("create", 0, 7, create(slot, s, 60)))
+            conn.send(("create", 0, 7, create(slot, s, 60, ops)))
             conn.send(("start", 0, 7))
             seen: list[tuple[Any, ...]] = []
             (_, handle, end) = until(conn, "end", seen)
@@ -106,6 +113,7 @@ def test_a_trial_steps_to_its_end_and_sends_every_row_with_its_timing() -> None:
     assert handle == 7 and isinstance(end, TrialEnd)
     assert (end.reason, end.ticks, end.error, end.lost) == ("duration", 60, None, None)
     assert end.timing is not None and end.timing.ticks == 60
+    assert end.timing.priority == "normal"  # realtime=False: no priority asked for
     batches = [m for m in seen if m[0] == "batch"]
     heads = [m[1] for m in batches]
     assert [h[2] for h in heads] == [7] * len(heads)  # the handle
@@ -120,6 +128,10 @@ def test_a_trial_steps_to_its_end_and_sends_every_row_with_its_timing() -> None:
     rows = np.concatenate([m[2] for m in batches])
     here = Simulation(s, live=True)
     model = initial_model(s, SPEC)
+    if change == "retune":
+        retune(model, 2.0, 0.3)
+    elif change == "take_over":
+        model = takeover_model(s, 1.5, 0.4)
     assert model is not None
     expected = here.layout.empty(60)
     for k in range(60):
