@@ -288,14 +288,20 @@ def test_a_batch_header_packs_the_timing(priority: str) -> None:
     np.testing.assert_array_equal(msg[2], rows)
 
 
-def test_main_ignores_the_servers_signals_and_serves_until_close() -> None:
+def test_main_ignores_the_servers_signals_and_serves_until_close(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     # main() sets what a fresh worker process needs; here it runs on the test's main thread
-    # (signal handlers are set only there), everything it changes put back after.
+    # (signal handlers are set only there), everything it changes put back after; the test
+    # process's objects are not frozen.
+    import gc
     import signal
     import sys
 
     from server.workerproc import SWITCH_INTERVAL, main
 
+    frozen: list[int] = []
+    monkeypatch.setattr(gc, "freeze", lambda: frozen.append(1))
     ours, theirs = Pipe()
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     interval = sys.getswitchinterval()
@@ -305,6 +311,7 @@ def test_main_ignores_the_servers_signals_and_serves_until_close() -> None:
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
         assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
         assert sys.getswitchinterval() == pytest.approx(SWITCH_INTERVAL)
+        assert frozen == [1]  # what the forkserver imported, once
     finally:
         signal.signal(signal.SIGINT, before[0])
         signal.signal(signal.SIGTERM, before[1])
