@@ -7,6 +7,12 @@ lanes need the energies of the waves, so ``Passivity.tick`` runs on them, and on
 at every tick of a block whose plan has ``special`` (a controller on some lane, or a
 reservoir that may hold energy). Arrays of shape (S,) are these S lanes' (``lanes``, indices
 into the receiver's H); energies before the paper's 1/m, in m^2.
+
+Without a reservoir that may hold energy, the controller's test at a tick needs only the
+energies of the waves it uses and of the newest received, all sent before they arrive: so
+``ahead`` tests, at once, every tick whose waves have all been sent, with the same float
+operations as ``tick`` (running maxima and sums are exact in any grouping that keeps their
+order), and ``tick`` runs only where the controller acts.
 """
 
 from __future__ import annotations
@@ -74,11 +80,43 @@ class Passivity:
         self._phrep = spec.ph_repeat[:, sp]
         self._phrep_any = rows_of(np.any(self._phrep, axis=1))
         self._wpos = self._pos[pl.waste_lane]
+        # the newest send tick any of these lanes has received by each tick (nondecreasing):
+        # ``ahead`` may test tick i from tick k on once this is below k
+        self._newest_sig = pl.newest_sig[:, sp].max(axis=1) - pl.k0 if len(sp) else None
         # given after each tick of the block (row 0: before it), for the receiver's sums
         self.given = np.empty((pl.ticks + 1, len(sp)))
         self.given[0] = given[sp]
         self._given_now = self.given[0]
         self._seen = seen[sp]
+
+    def ahead(self, pl: Plan, i: int, energy: FloatArray, esent: FloatArray) -> int:
+        """Block ticks i, i + 1, ... as far as their waves have all been sent (``esent``
+        summed up to tick k0 + i): run the controller's test on them at once; the ticks
+        before the first where it acts are done (as ``tick`` would do them: nothing is
+        scaled, the energy given is summed). Returns that tick (or the first not tested),
+        which ``tick`` must then do. Only for a plan that is not ``live``."""
+        assert not pl.live and self._newest_sig is not None
+        end = int(np.searchsorted(self._newest_sig, i, side="left"))
+        end = max(end, i + 1)  # tick i's waves were sent before it
+        plan_e = energy[self._planned[i:end]]  # (m, S)
+        seen = np.maximum.accumulate(esent[self._newest[i:end]], axis=0)
+        np.maximum(seen, self._seen, out=seen)
+        run = np.empty((end - i + 1, len(self.lanes)))
+        run[0] = self._given_now
+        run[1:] = plan_e
+        given = np.add.accumulate(run, axis=0)  # given[j]: before tick i + j
+        avail = seen - given[:-1]
+        act = plan_e > avail + TDPA_SLACK * seen
+        if not self._all_tdpa:
+            act &= self._tdpa
+        acts = act.any(axis=1)
+        j = int(acts.argmax()) if acts.any() else end - i
+        if j:
+            rows = self.given[i + 1 : i + j + 1]
+            rows[...] = given[1 : j + 1]
+            self._given_now = rows[-1]
+            self._seen = seen[j - 1].copy()
+        return i + j
 
     def tick(
         self,

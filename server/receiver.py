@@ -182,6 +182,8 @@ class Receiver:
         self._ok: FloatArray = np.zeros((0, h))
         self._all_ok: list[bool] = []
         self._ph: BoolArray = np.zeros(h, dtype=np.bool_)
+        self._eager = self._ahead = self._es_tick = False
+        self._free = 0
         self.set_rules(rules)
 
     # -- set-up ------------------------------------------------------------------------------
@@ -338,7 +340,13 @@ class Receiver:
         self._plan = pl
         self._ri = self._si = self._ci = self._cs = 0
         self._eager = pl.special is not None
+        # the controller alone (no reservoir may hold energy): test ticks ahead, run the
+        # tick's arithmetic only where it acts; else every tick, with E_sent kept each tick
+        self._ahead = self._eager and not pl.live
+        self._free = 0  # block ticks before this are done by Passivity.ahead
+        self._es_tick = self._eager and not self._ahead
         if self._eager:
+            self._sum_esent()
             self._pas.start(pl, self._given, self._seen)
 
     # -- the tick ------------------------------------------------------------------------------
@@ -369,12 +377,17 @@ class Receiver:
                     to_d -= to_r
             self.flight -= given - made + to_d + to_r
             self.dissipated += to_d - made
-            if self._eager:
+            if self._eager and i >= self._free:
                 pas = self._pas
-                out3 = out.reshape(2, self._h, 2)
-                self.dissipated += pas.tick(pl, i, a, b, ef, self._espool_flat, out3)
-                if pl.live:
-                    self._rsum = pas.rsum
+                if self._ahead:
+                    self._sum_esent()
+                    self._free = pas.ahead(pl, i, ef, self._espool_flat)
+                if i >= self._free:
+                    out3 = out.reshape(2, self._h, 2)
+                    self.dissipated += pas.tick(pl, i, a, b, ef, self._espool_flat, out3)
+                    self._free = i + 1
+                    if pl.live:
+                        self._rsum = pas.rsum
         self._ri = i + 1
 
     def receive(self, out: FloatArray) -> None:
@@ -429,7 +442,7 @@ class Receiver:
             d = self._tmp
             e = self._e_rows[slot]
             _einsum("phc,phc,->h", d, d, self._half_a, out=e)
-            if self._tdpa_any:  # the controller reads E_sent every tick; else summed later
+            if self._es_tick:  # the controller reads E_sent every tick; else summed later
                 es = self._espool[slot]
                 np.add(self._esent, e, out=es)
                 self._esent = es

@@ -6,11 +6,14 @@ test_receiver."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
+from server.passivity import Passivity
 from server.receiver import LaneRules, Receiver
-from tests.reference_links import Arrivals
+from tests.reference_links import Arrivals, random_arrivals
 
 DT = 0.01
 LANES = 4
@@ -91,3 +94,66 @@ def test_passive_hold_repeating_a_wave_at_rest_gives_c_and_pays_nothing() -> Non
     assert rx.dropped.tolist() == [1] * LANES
     assert rx.held.tolist() == [ticks - 2] * LANES
     assert rx.given.tolist() == pytest.approx([0.5 * DT * 4.0] * LANES, rel=1e-15)
+
+
+def run_controlled(seed: int, mix: bool) -> tuple[list[np.ndarray], Receiver, int]:
+    """A receiver whose lanes hold and are controlled (or a rule per edge, some lanes not
+    controlled; no passive-hold: its reservoirs make each tick's arithmetic due), on a lossy,
+    jittery schedule, with waves that depend on what it gave; its waves each tick, itself,
+    and how many ticks ``Passivity.tick`` ran."""
+    rng = np.random.default_rng(seed)
+    lanes, ticks = 8, 400
+    if mix:
+        e = lanes // 2
+        rules = LaneRules.for_edges(
+            ["hold", "zero", "hold", "zero"], [False, True, False, False], [True, False] * (e // 2)
+        )
+    else:
+        rules = LaneRules.uniform(lanes, "hold", False, True)
+    c = np.zeros((lanes, 2, 2))
+    c[:, 0, :] = rng.normal(0, 0.3, (lanes, 2))
+    d0 = rng.integers(3, 9, lanes)
+    sched = random_arrivals(rng, ticks, lanes, d0, 1.5, 0.3, 2.0, 1)
+    depth = max(sched.max_ticks, int(d0.max()))
+    rx = Receiver(rules, depth, DT, c, True, 0, sched, 64)
+    rx.preload(rng.normal(0, 1, (int(d0.max()), lanes, 2, 2)), d0.astype(np.int64))
+    calls = [0]
+    tick = Passivity.tick
+
+    def counted(self: Passivity, *args: Any) -> float:
+        calls[0] += 1
+        return tick(self, *args)
+
+    out = np.zeros((lanes, 2, 2))
+    got = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Passivity, "tick", counted)
+        for _ in range(ticks):
+            rx.receive(out)
+            got.append(out.copy())
+            rx.send(0.5 * out[::-1] + rng.normal(0, 0.5, (lanes, 2, 2)))
+    return got, rx, calls[0]
+
+
+@pytest.mark.parametrize("mix", [False, True])
+@pytest.mark.parametrize("seed", range(3))
+def test_testing_ticks_ahead_gives_what_the_tick_by_tick_controller_gives_bitwise(
+    seed: int, mix: bool
+) -> None:
+    """``Passivity.ahead`` (the controller's test over every tick whose waves were sent)
+    against ``Passivity.tick`` run at every tick: the same waves, energies and counts, to
+    the bit, and ``tick`` runs only where the controller acts."""
+    fast, rx, ticked = run_controlled(seed, mix)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Passivity, "ahead", lambda self, pl, i, energy, esent: i)
+        slow, ref, every = run_controlled(seed, mix)
+    assert every == len(slow)
+    for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
+        np.testing.assert_array_equal(a, b, err_msg=f"tick {k}")
+    for name in ("given", "observer", "observer_min", "emitted", "reservoir"):
+        np.testing.assert_array_equal(getattr(rx, name), getattr(ref, name), err_msg=name)
+    assert rx.actions.tolist() == ref.actions.tolist()
+    assert (rx.dissipated, rx.stored) == (ref.dissipated, ref.stored)
+    # the controller acted, and tick ran on far fewer ticks than every one
+    assert int(rx.actions.sum()) > 0
+    assert ticked < len(fast) // 2
