@@ -220,24 +220,33 @@ def plan(
     live = live or bool((wmask & ph_m).any())
 
     last = np.maximum.accumulate(np.where(fresh, np.arange(p)[:, None], -1), axis=0)
-    # the last message used before each tick (at a fresh tick, the one before it)
-    last_before = np.vstack([np.full((1, h), -1), last[:-1]])
-    prev_sig = np.take_along_axis(cand, np.maximum(last_before, 0), axis=0)
-    prev_slot = np.where(last_before >= 0, prev_sig & r, slots.held)
     cand_slot = cand & r
     not_fresh = ~fresh
     repeats = kinds.repeat | kinds.ph_repeat if live else kinds.repeat
-    slot = np.where(fresh, cand_slot, np.where(not_fresh & repeats, prev_slot, slots.zero))
+    special_due = tdpa or live
+    if special_due or bool(repeats.any()):
+        # the last message used before each tick (at a fresh tick, the one before it)
+        last_before = np.vstack([np.full((1, h), -1), last[:-1]])
+        prev_sig = np.take_along_axis(cand, np.maximum(last_before, 0), axis=0)
+        prev_slot = np.where(last_before >= 0, prev_sig & r, slots.held)
+        slot = np.where(fresh, cand_slot, np.where(not_fresh & repeats, prev_slot, slots.zero))
+        used = np.where(fresh, cand_slot, slots.zero) * h + lane_ix
+        prev = prev_slot * h + lane_ix
+    else:  # nothing repeats and nothing needs the last wave: a fresh candidate, else c
+        slot = np.where(fresh, cand_slot, slots.zero)
+        used = prev = slot * h + lane_ix
     base = slot * (2 * h) + lane_ix
     rows = np.empty((p, 2, h), dtype=np.int64)
     rows[:, 0] = base
     np.add(base, h, out=rows[:, 1])
-    used = np.where(fresh, cand_slot, slots.zero) * h + lane_ix
-    prev = prev_slot * h + lane_ix
-    made = not_fresh & kinds.made
-    made_any = made.any(axis=1)
-    planned = np.where(made, prev, used) if made_any.any() else used
-    made_ix = np.where(made, prev, slots.zero * h + lane_ix)
+    if kinds.made.any():  # made repeats (``made`` is within ``repeat``: prev is there)
+        made = not_fresh & kinds.made
+        made_any = made.any(axis=1)
+        planned = np.where(made, prev, used) if made_any.any() else used
+        made_ix = np.where(made, prev, slots.zero * h + lane_ix)
+    else:
+        made_any = np.zeros(p, dtype=np.bool_)
+        planned = made_ix = used  # made_ix is read only at a tick with a made repeat
     newest_run = np.maximum(np.maximum.accumulate(newest_f.reshape(p, h), axis=0), newest)
     newest_ix = np.where(newest_run > newest, newest_run & r, slots.held) * h + lane_ix
 
@@ -247,7 +256,7 @@ def plan(
     wsel = np.flatnonzero(wmask)[order]
     cuts = np.concatenate([[0], np.cumsum(np.bincount(wt, minlength=p))]).tolist()
     special = None
-    if tdpa or live:
+    if special_due:
         gap = np.zeros((p, h))
         if kinds.scaling.any():
             gap = np.where(fresh & kinds.scaling, cand - before - 1, 0).astype(np.float64)

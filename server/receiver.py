@@ -80,6 +80,9 @@ BLOCK_MIN = 4
 _SUM = np.add.reduce
 #: Most lanes x ticks in a block's plan arrays.
 BLOCK_VALUES = 2**15
+#: From this many lanes on, a wave's energy is summed by four elementwise passes, not
+#: einsum (whose loop costs about 16 ns a lane; docs/speed.md).
+WIDE = 192
 
 
 def block_ticks(lanes: int) -> int:
@@ -175,6 +178,8 @@ class Receiver:
         self._tmp_flat = self._tmp.reshape(2 * h, 2)
         self._c_flat = self._c_rows.reshape(2 * h, 2)
         self._out_tmp = np.zeros((2 * h, 2))
+        self._sq = np.zeros((2, h, 2)) if h >= WIDE else None
+        self._sums: FloatArray = np.zeros((2, 0, h))  # _sync's sums over a block
         self._flight = InFlight(self._block)
         self._plan: Plan | None = None
         self._ri = self._si = self._ci = self._cs = 0  # ticks of the block received, sent, summed
@@ -441,7 +446,15 @@ class Receiver:
             np.subtract(msgs, self._c_flat, out=self._tmp_flat)
             d = self._tmp
             e = self._e_rows[slot]
-            _einsum("phc,phc,->h", d, d, self._half_a, out=e)
+            sq = self._sq
+            if sq is None:
+                _einsum("phc,phc,->h", d, d, self._half_a, out=e)
+            else:  # (h/2) times the sum of a (2, 2) message's squares, in numpy's order
+                np.multiply(d, d, out=sq)
+                np.add(sq[0, :, 0], sq[0, :, 1], out=e)
+                np.add(e, sq[1, :, 0], out=e)
+                np.add(e, sq[1, :, 1], out=e)
+                np.multiply(e, self._half, out=e)
             if self._es_tick:  # the controller reads E_sent every tick; else summed later
                 es = self._espool[slot]
                 np.add(self._esent, e, out=es)
@@ -484,23 +497,32 @@ class Receiver:
             self._cs = self._si
         if b <= a:
             return
-        fresh = pl.fresh[a:b].sum(axis=0)
-        self._held += b - a - fresh
-        self._dropped += pl.count[a:b].sum(axis=0) - fresh
+        self._held += b - a - pl.fresh[a:b].sum(axis=0)
+        wa, wb = pl.cuts[a], pl.cuts[b]
+        if wb > wa:  # what arrived and was not used is what was dropped
+            self._dropped += np.bincount(pl.waste_lane[wa:wb], minlength=self._h)
         last = pl.last[b - 1]
         at = np.maximum(last, 0)
         self._su = np.where(last >= 0, pl.cand[at, self._lane], pl.sigma_used0)
         self._newest = pl.newest_sig[b - 1].copy()
         slots = self._slots
         if self.energetic:
-            planned = self._epool_flat[pl.planned[a:b]]
-            given = np.cumsum(np.vstack([self._given[None, :], planned]), axis=0)[1:]
+            if self._sums.shape[1] < b - a + 1:
+                self._sums = np.zeros((2, max(self._block, b - a) + 1, self._h))
+            # row 0 what was given before the block, then given after each tick (kept
+            # arrays: no fresh pages a block)
+            run, seen = self._sums[0, : b - a + 1], self._sums[1, : b - a]
+            run[0] = self._given
+            self._epool_flat.take(pl.planned[a:b], 0, run[1:], "clip")
+            np.add.accumulate(run, axis=0, out=run)
+            given = run[1:]
             if self._eager:  # the special lanes' own sums (the reservoirs, the controller)
                 given[:, self._pas.lanes] = self._pas.given[a + 1 : b + 1]
-            seen = self._espool_flat[pl.newest[a:b]]
-            obs = seen - given
+            self._espool_flat.take(pl.newest[a:b], 0, seen, "clip")
+            self._given, self._seen = given[-1].copy(), seen[-1].copy()
+            obs = np.subtract(seen, given, out=seen)
             np.minimum(self._observer_min, obs.min(axis=0), out=self._observer_min)
-            self._given, self._seen, self._observer = given[-1], seen[-1], obs[-1]
+            self._observer = obs[-1].copy()
             self._espool[slots.held] = self._seen
             if self._eager:
                 self._res[self._pas.lanes] = self._pas.res

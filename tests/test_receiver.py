@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.receiver import POLICIES, LaneRules, Receiver
+from server.receiver import POLICIES, WIDE, LaneRules, Receiver
 from tests.reference_links import Lane, random_arrivals
 
 DT = 0.01
@@ -247,3 +247,26 @@ def test_the_counts_are_integers() -> None:
         a = getattr(rx, name)
         assert (a.dtype, a.shape) == (np.dtype(np.int64), (4,)), name
     assert rx.sent.tolist() == [lane.sent for lane in slow]
+
+
+@pytest.mark.parametrize("lanes", [WIDE - 2, WIDE])
+def test_the_energy_emitted_is_the_slow_lanes_sum(lanes: int) -> None:
+    """Each wave's energy (h/2)|m - c|^2, summed as the slow lane sums it: to the bit from
+    WIDE lanes on (four elementwise passes), to rounding below (einsum)."""
+    rng = np.random.default_rng(lanes)
+    c = rng.normal(0, 0.3, (lanes, 2, 2))
+    rx = Receiver(LaneRules.uniform(lanes, "zero", False, False), 3, DT, c, True, 0)
+    slow = [Lane("zero", False, False, c[h], DT, True) for h in range(lanes)]
+    out = np.zeros((lanes, 2, 2))
+    ok = np.full(lanes, 3, dtype=np.int64)
+    for k in range(5):
+        rx.receive(out)
+        msgs = rng.normal(0, 1.0, (lanes, 2, 2))
+        rx.send(msgs, ok, np.zeros(lanes))
+        for h, lane in enumerate(slow):
+            lane.send(k, msgs[h], 3, 0.0)
+    want = [lane.emitted for lane in slow]
+    if lanes >= WIDE:
+        assert rx.emitted.tolist() == want
+    else:
+        np.testing.assert_allclose(rx.emitted, want, rtol=1e-14)
