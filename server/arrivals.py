@@ -192,18 +192,14 @@ def plan(
         is_cand = np.ones(len(cell), dtype=np.bool_)
     else:
         newest_f = cand_f.copy()
-        np.maximum.at(newest_f, cell, msgs.sig)
+        got = best_of_cells(cell, size, msgs.sig)
+        newest_f[got >= 0] = msgs.sig[got[got >= 0]]
         # The candidate: the newest sent with scaling, else the last to arrive (the later
         # sent on a tie).
         key = np.where(kinds.scaling[msgs.lane], 0.0, msgs.fr)
-        best = np.full(size, -np.inf)
-        np.maximum.at(best, cell, key)
-        top = key == best[cell]
-        if np.bincount(cell[top], minlength=size).max() <= 1:
-            cand_f[cell[top]] = msgs.sig[top]
-        else:
-            np.maximum.at(cand_f, cell[top], msgs.sig[top])
-        is_cand = top & (msgs.sig == cand_f[cell])
+        win = best_of_cells(cell, size, msgs.sig, key)
+        cand_f[win >= 0] = msgs.sig[win[win >= 0]]
+        is_cand = win[cell] == np.arange(len(cell))
     cand = cand_f.reshape(p, h)
     has = cand != EMPTY
 
@@ -283,6 +279,33 @@ def plan(
         msgs,
         live,
     )
+
+
+def best_of_cells(
+    cell: IntArray, size: int, sig: IntArray, key: FloatArray | None = None
+) -> IntArray:
+    """Shape (size,): the index of each cell's message with the largest ``key``, the largest
+    ``sig`` on a tie (no key: the largest ``sig``), -1 for a cell that got none; ``cell``,
+    ``sig``, ``key`` shape (N,), the sigs of one cell distinct.
+
+    One scatter gives each cell one of its messages; the messages that beat their cell's are
+    scattered again, until none does: each round the cells' winners get strictly better, so
+    a cell of c messages takes at most c rounds, and the few crowded cells alone run long
+    (numpy's ``maximum.at`` costs about 60 ns a message here, docs/speed.md)."""
+    win = np.full(size, -1, dtype=np.int64)
+    todo = np.arange(len(cell))
+    win[cell] = todo
+    while len(todo):
+        w = win[cell[todo]]
+        s_new, s_old = sig[todo], sig[w]
+        if key is None:
+            beats = s_new > s_old
+        else:
+            k_new, k_old = key[todo], key[w]
+            beats = (k_new > k_old) | ((k_new == k_old) & (s_new > s_old))
+        todo = todo[beats]
+        win[cell[todo]] = todo
+    return win
 
 
 class InFlight:

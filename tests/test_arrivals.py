@@ -352,3 +352,26 @@ def test_a_live_change_in_the_middle_of_a_block_to_the_same_link_changes_nothing
             getattr(changed, name), getattr(kept, name), rtol=1e-13, atol=1e-13, err_msg=name
         )
     assert changed.dissipated == pytest.approx(kept.dissipated, rel=1e-13, abs=1e-13)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_best_of_cells_is_each_cells_largest_key_then_sig(seed: int) -> None:
+    """Against a plain loop over the messages, in any order (a shuffled order makes the
+    scatters' first winners wrong, so the rounds matter), with ties of the key."""
+    rng = np.random.default_rng(seed)
+    n, size = 600, 150
+    cell = rng.integers(0, size, n)
+    # distinct sigs within a cell: a message is (cell, sig) once
+    sig = rng.permutation(n).astype(np.int64)
+    key = rng.integers(0, 4, n).astype(np.float64)  # many ties
+    for k in (None, key):
+        want = np.full(size, -1)
+        for i in range(n):
+            w = want[cell[i]]
+            mine = (sig[i],) if k is None else (k[i], sig[i])
+            theirs = None if w < 0 else ((sig[w],) if k is None else (k[w], sig[w]))
+            if theirs is None or mine > theirs:
+                want[cell[i]] = i
+        got = arrivals.best_of_cells(cell, size, sig, k)
+        assert got.tolist() == want.tolist()
+    assert arrivals.best_of_cells(cell[:0], size, sig[:0]).tolist() == [-1] * size
