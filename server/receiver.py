@@ -180,6 +180,8 @@ class Receiver:
         self._out_tmp = np.zeros((2 * h, 2))
         self._sq = np.zeros((2, h, 2)) if h >= WIDE else None
         self._sums: FloatArray = np.zeros((2, 0, h))  # _sync's sums over a block
+        # (tick, lane) of every message of a block of P ticks, flat (P H,): a block's grid
+        self._grid: IntArray = np.zeros((2, 0), dtype=np.int64)
         self._flight = InFlight(self._block)
         self._plan: Plan | None = None
         self._ri = self._si = self._ci = self._cs = 0  # ticks of the block received, sent, summed
@@ -329,14 +331,7 @@ class Receiver:
         self._rewind()
         k0, p = self._k, self._block
         if self._schedule is not None:
-            off, fr = arrivals.read(self._schedule, k0, p, self._h)
-            p = len(off)
-            ok: BoolArray = off >= 1
-            si, li = np.nonzero(ok)
-            sig = k0 + si
-            self._flight.add(Messages(sig, li, sig + off[si, li], fr[si, li]))
-            self._rows_off, self._ok = off, ok.astype(np.float64)
-            self._all_ok = rows_of(np.all(ok, axis=1))
+            p = self._read_block(self._schedule, k0, p)
         msgs = self._flight.take(k0, p)
         live = bool((self._res[self._ph] != 0).any())
         pl = arrivals.plan(
@@ -353,6 +348,27 @@ class Receiver:
         if self._eager:
             self._sum_esent()
             self._pas.start(pl, self._given, self._seen)
+
+    def _read_block(self, schedule: Emitter, k0: int, p: int) -> int:
+        """The schedule's arrivals for the messages sent at ticks k0 .. k0 + p - 1 put in
+        flight; returns how many ticks it gave."""
+        h = self._h
+        off, fr = arrivals.read(schedule, k0, p, h)
+        p = len(off)
+        ok: BoolArray = off >= 1
+        flat = np.flatnonzero(ok)
+        if len(flat) == p * h:  # nothing lost or unsent: the same grid every block
+            if self._grid.shape[1] != p * h:
+                self._grid = np.array(np.divmod(np.arange(p * h), h))
+            si, li = self._grid
+            self._all_ok = [True] * p
+        else:
+            si, li = np.divmod(flat, h)
+            self._all_ok = rows_of(np.all(ok, axis=1))
+        sig = k0 + si
+        self._flight.add(Messages(sig, li, sig + off.reshape(-1)[flat], fr.reshape(-1)[flat]))
+        self._rows_off, self._ok = off, ok.astype(np.float64)
+        return p
 
     # -- the tick ------------------------------------------------------------------------------
 
@@ -527,10 +543,15 @@ class Receiver:
             if self._eager:
                 self._res[self._pas.lanes] = self._pas.res
         got = np.flatnonzero(last >= a)
-        if len(got):
-            slot = self._su[got] % slots.ring
-            self._pool[slots.held, :, got] = self._pool[slot, :, got]
-            self._epool[slots.held, got] = self._epool[slot, got]
+        if len(got):  # the held slot: each lane's last used message (pool rows, flat)
+            h = self._h
+            src = (self._su[got] & slots.mask) * (2 * h) + got
+            dst = slots.held * (2 * h) + got
+            rows = self._pool_rows
+            rows[dst] = rows[src]
+            rows[dst + h] = rows[src + h]
+            ef = self._epool_flat
+            ef[slots.held * h + got] = ef[(self._su[got] & slots.mask) * h + got]
         self._ci = b
 
     @property
