@@ -290,8 +290,8 @@ def best_of_cells(
 
     One scatter gives each cell one of its messages; the messages that beat their cell's are
     scattered again, until none does: each round the cells' winners get strictly better, so
-    a cell of c messages takes at most c rounds, and the few crowded cells alone run long
-    (numpy's ``maximum.at`` costs about 60 ns a message here, docs/speed.md)."""
+    a cell of c messages takes at most c rounds, and the few crowded cells alone run long.
+    Several times cheaper than numpy's ``maximum.at`` (docs/links.md, "Speed")."""
     win = np.full(size, -1, dtype=np.int64)
     todo = np.arange(len(cell))
     win[cell] = todo

@@ -80,8 +80,8 @@ BLOCK_MIN = 4
 _SUM = np.add.reduce
 #: Most lanes x ticks in a block's plan arrays.
 BLOCK_VALUES = 2**15
-#: From this many lanes on, a wave's energy is summed by four elementwise passes, not
-#: einsum (whose loop costs about 16 ns a lane; docs/speed.md).
+#: From this many lanes on, a wave's energy is summed by four elementwise passes, not by
+#: einsum, whose loop is slower per lane (docs/links.md, "Speed").
 WIDE = 192
 
 
