@@ -1,7 +1,7 @@
 """Cost of one tick with each link feature on (issue 11), against the constant-delay tick.
 Run by hand:
 
-    .venv/bin/python benchmarks/bench_links.py [--repeat 7] [--only n6|n1000]
+    .venv/bin/python benchmarks/bench_links.py [--repeat 7] [--only n6|n1000] [--cpu]
 
 Prints medians. For n = 6 and n = 1000 robots on a ring with scattering at T = 0.5 s
 (the kinematic plant), each feature alone on top of that baseline, then all together: the
@@ -11,13 +11,18 @@ constant-delay tick (the issue's target: at most 2x). A policy needs something m
 act on, so the policy rows add 20% loss in bursts of 3 (compare them with that row too).
 Each repeat runs a whole number of the schedule's chunks (1024 ticks, fewer for many lanes), so
 drawing them is counted as often as a long trial draws them. Compare ratios within one run,
-not absolute times across machines.
+not absolute times across machines. ``--cpu`` times the process's CPU time instead of the
+wall clock: on a machine that others load, a wall-clock repeat also counts the time the
+process waited for a core.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import statistics
+import time
+import timeit
 from typing import Any
 
 from bench_core import network_of as core_network
@@ -74,18 +79,28 @@ def network_of(n: int, channel: dict[str, Any]) -> Scenario:
     return core_network(n, "kinematic", {"kind": "scattering", "delay": 0.5, **channel})
 
 
-def bench(n: int, repeat: int) -> None:
+def cpu_per_call(fn: object, number: int, repeat: int) -> float:
+    """bench_core's ``per_call`` on the process's CPU time."""
+    times = timeit.repeat(fn, number=number, repeat=repeat, timer=time.process_time)  # type: ignore[arg-type]
+    return statistics.median(times) / number
+
+
+def bench(n: int, repeat: int, cpu: bool = False) -> None:
+    per_call_ = cpu_per_call if cpu else per_call
     number = 4 * 1024 if n == 6 else 1024
-    print(f"\nn = {n}: one tick, median of {repeat} x {number} ticks (us; ratio to constant)")
+    clock = "CPU" if cpu else "wall"
+    print(
+        f"\nn = {n}: one tick, median of {repeat} x {number} ticks ({clock} us; ratio to constant)"
+    )
     print(f"{'feature':<28} {'network':>9} {'ratio':>6} {'tick':>9} {'ratio':>6}")
     base_net = base_tick = 0.0
     for label, channel in FEATURES:
         s = network_of(n, channel)
         sim = Simulation(s)
-        net = per_call(sim.channel.couple, number, repeat)
+        net = per_call_(sim.channel.couple, number, repeat)
         sim = Simulation(s)
         row = sim.layout.empty()
-        tick = per_call(lambda s_=sim, r=row: s_.step((0.05, 0.02), r), number, repeat)
+        tick = per_call_(lambda s_=sim, r=row: s_.step((0.05, 0.02), r), number, repeat)
         if not channel:
             base_net, base_tick = net, tick
         print(
@@ -99,10 +114,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeat", type=int, default=7)
     p.add_argument("--only", choices=("n6", "n1000"), default=None)
+    p.add_argument("--cpu", action="store_true", help="time CPU, not the wall clock")
     args = p.parse_args()
     for n in (6, 1000):
         if args.only in (None, f"n{n}"):
-            bench(n, args.repeat)
+            bench(n, args.repeat, args.cpu)
 
 
 if __name__ == "__main__":
