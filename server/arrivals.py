@@ -192,18 +192,14 @@ def plan(
         is_cand = np.ones(len(cell), dtype=np.bool_)
     else:
         newest_f = cand_f.copy()
-        np.maximum.at(newest_f, cell, msgs.sig)
+        got = best_of_cells(cell, size, msgs.sig)
+        newest_f[got >= 0] = msgs.sig[got[got >= 0]]
         # The candidate: the newest sent with scaling, else the last to arrive (the later
         # sent on a tie).
         key = np.where(kinds.scaling[msgs.lane], 0.0, msgs.fr)
-        best = np.full(size, -np.inf)
-        np.maximum.at(best, cell, key)
-        top = key == best[cell]
-        if np.bincount(cell[top], minlength=size).max() <= 1:
-            cand_f[cell[top]] = msgs.sig[top]
-        else:
-            np.maximum.at(cand_f, cell[top], msgs.sig[top])
-        is_cand = top & (msgs.sig == cand_f[cell])
+        win = best_of_cells(cell, size, msgs.sig, key)
+        cand_f[win >= 0] = msgs.sig[win[win >= 0]]
+        is_cand = win[cell] == np.arange(len(cell))
     cand = cand_f.reshape(p, h)
     has = cand != EMPTY
 
@@ -220,24 +216,33 @@ def plan(
     live = live or bool((wmask & ph_m).any())
 
     last = np.maximum.accumulate(np.where(fresh, np.arange(p)[:, None], -1), axis=0)
-    # the last message used before each tick (at a fresh tick, the one before it)
-    last_before = np.vstack([np.full((1, h), -1), last[:-1]])
-    prev_sig = np.take_along_axis(cand, np.maximum(last_before, 0), axis=0)
-    prev_slot = np.where(last_before >= 0, prev_sig & r, slots.held)
     cand_slot = cand & r
     not_fresh = ~fresh
     repeats = kinds.repeat | kinds.ph_repeat if live else kinds.repeat
-    slot = np.where(fresh, cand_slot, np.where(not_fresh & repeats, prev_slot, slots.zero))
+    special_due = tdpa or live
+    if special_due or bool(repeats.any()):
+        # the last message used before each tick (at a fresh tick, the one before it)
+        last_before = np.vstack([np.full((1, h), -1), last[:-1]])
+        prev_sig = np.take_along_axis(cand, np.maximum(last_before, 0), axis=0)
+        prev_slot = np.where(last_before >= 0, prev_sig & r, slots.held)
+        slot = np.where(fresh, cand_slot, np.where(not_fresh & repeats, prev_slot, slots.zero))
+        used = np.where(fresh, cand_slot, slots.zero) * h + lane_ix
+        prev = prev_slot * h + lane_ix
+    else:  # nothing repeats and nothing needs the last wave: a fresh candidate, else c
+        slot = np.where(fresh, cand_slot, slots.zero)
+        used = prev = slot * h + lane_ix
     base = slot * (2 * h) + lane_ix
     rows = np.empty((p, 2, h), dtype=np.int64)
     rows[:, 0] = base
     np.add(base, h, out=rows[:, 1])
-    used = np.where(fresh, cand_slot, slots.zero) * h + lane_ix
-    prev = prev_slot * h + lane_ix
-    made = not_fresh & kinds.made
-    made_any = made.any(axis=1)
-    planned = np.where(made, prev, used) if made_any.any() else used
-    made_ix = np.where(made, prev, slots.zero * h + lane_ix)
+    if kinds.made.any():  # made repeats (``made`` is within ``repeat``: prev is there)
+        made = not_fresh & kinds.made
+        made_any = made.any(axis=1)
+        planned = np.where(made, prev, used) if made_any.any() else used
+        made_ix = np.where(made, prev, slots.zero * h + lane_ix)
+    else:
+        made_any = np.zeros(p, dtype=np.bool_)
+        planned = made_ix = used  # made_ix is read only at a tick with a made repeat
     newest_run = np.maximum(np.maximum.accumulate(newest_f.reshape(p, h), axis=0), newest)
     newest_ix = np.where(newest_run > newest, newest_run & r, slots.held) * h + lane_ix
 
@@ -247,7 +252,7 @@ def plan(
     wsel = np.flatnonzero(wmask)[order]
     cuts = np.concatenate([[0], np.cumsum(np.bincount(wt, minlength=p))]).tolist()
     special = None
-    if tdpa or live:
+    if special_due:
         gap = np.zeros((p, h))
         if kinds.scaling.any():
             gap = np.where(fresh & kinds.scaling, cand - before - 1, 0).astype(np.float64)
@@ -274,6 +279,33 @@ def plan(
         msgs,
         live,
     )
+
+
+def best_of_cells(
+    cell: IntArray, size: int, sig: IntArray, key: FloatArray | None = None
+) -> IntArray:
+    """Shape (size,): the index of each cell's message with the largest ``key``, the largest
+    ``sig`` on a tie (no key: the largest ``sig``), -1 for a cell that got none; ``cell``,
+    ``sig``, ``key`` shape (N,), the sigs of one cell distinct.
+
+    One scatter gives each cell one of its messages; the messages that beat their cell's are
+    scattered again, until none does: each round the cells' winners get strictly better, so
+    a cell of c messages takes at most c rounds, and the few crowded cells alone run long.
+    Several times cheaper than numpy's ``maximum.at`` (docs/links.md, "Speed")."""
+    win = np.full(size, -1, dtype=np.int64)
+    todo = np.arange(len(cell))
+    win[cell] = todo
+    while len(todo):
+        w = win[cell[todo]]
+        s_new, s_old = sig[todo], sig[w]
+        if key is None:
+            beats = s_new > s_old
+        else:
+            k_new, k_old = key[todo], key[w]
+            beats = (k_new > k_old) | ((k_new == k_old) & (s_new > s_old))
+        todo = todo[beats]
+        win[cell[todo]] = todo
+    return win
 
 
 class InFlight:

@@ -80,6 +80,9 @@ BLOCK_MIN = 4
 _SUM = np.add.reduce
 #: Most lanes x ticks in a block's plan arrays.
 BLOCK_VALUES = 2**15
+#: From this many lanes on, a wave's energy is summed by four elementwise passes, not by
+#: einsum, whose loop is slower per lane (docs/links.md, "Speed").
+WIDE = 192
 
 
 def block_ticks(lanes: int) -> int:
@@ -175,6 +178,10 @@ class Receiver:
         self._tmp_flat = self._tmp.reshape(2 * h, 2)
         self._c_flat = self._c_rows.reshape(2 * h, 2)
         self._out_tmp = np.zeros((2 * h, 2))
+        self._sq = np.zeros((2, h, 2)) if h >= WIDE else None
+        self._sums: FloatArray = np.zeros((2, 0, h))  # _sync's sums over a block
+        # (tick, lane) of every message of a block of P ticks, flat (P H,): a block's grid
+        self._grid: IntArray = np.zeros((2, 0), dtype=np.int64)
         self._flight = InFlight(self._block)
         self._plan: Plan | None = None
         self._ri = self._si = self._ci = self._cs = 0  # ticks of the block received, sent, summed
@@ -182,6 +189,8 @@ class Receiver:
         self._ok: FloatArray = np.zeros((0, h))
         self._all_ok: list[bool] = []
         self._ph: BoolArray = np.zeros(h, dtype=np.bool_)
+        self._eager = self._ahead = self._es_tick = False
+        self._free = 0
         self.set_rules(rules)
 
     # -- set-up ------------------------------------------------------------------------------
@@ -322,14 +331,7 @@ class Receiver:
         self._rewind()
         k0, p = self._k, self._block
         if self._schedule is not None:
-            off, fr = arrivals.read(self._schedule, k0, p, self._h)
-            p = len(off)
-            ok: BoolArray = off >= 1
-            si, li = np.nonzero(ok)
-            sig = k0 + si
-            self._flight.add(Messages(sig, li, sig + off[si, li], fr[si, li]))
-            self._rows_off, self._ok = off, ok.astype(np.float64)
-            self._all_ok = rows_of(np.all(ok, axis=1))
+            p = self._read_block(self._schedule, k0, p)
         msgs = self._flight.take(k0, p)
         live = bool((self._res[self._ph] != 0).any())
         pl = arrivals.plan(
@@ -338,8 +340,35 @@ class Receiver:
         self._plan = pl
         self._ri = self._si = self._ci = self._cs = 0
         self._eager = pl.special is not None
+        # the controller alone (no reservoir may hold energy): test ticks ahead, run the
+        # tick's arithmetic only where it acts; else every tick, with E_sent kept each tick
+        self._ahead = self._eager and not pl.live
+        self._free = 0  # block ticks before this are done by Passivity.ahead
+        self._es_tick = self._eager and not self._ahead
         if self._eager:
+            self._sum_esent()
             self._pas.start(pl, self._given, self._seen)
+
+    def _read_block(self, schedule: Emitter, k0: int, p: int) -> int:
+        """The schedule's arrivals for the messages sent at ticks k0 .. k0 + p - 1 put in
+        flight; returns how many ticks it gave."""
+        h = self._h
+        off, fr = arrivals.read(schedule, k0, p, h)
+        p = len(off)
+        ok: BoolArray = off >= 1
+        flat = np.flatnonzero(ok)
+        if len(flat) == p * h:  # nothing lost or unsent: the same grid every block
+            if self._grid.shape[1] != p * h:
+                self._grid = np.array(np.divmod(np.arange(p * h), h))
+            si, li = self._grid
+            self._all_ok = [True] * p
+        else:
+            si, li = np.divmod(flat, h)
+            self._all_ok = rows_of(np.all(ok, axis=1))
+        sig = k0 + si
+        self._flight.add(Messages(sig, li, sig + off.reshape(-1)[flat], fr.reshape(-1)[flat]))
+        self._rows_off, self._ok = off, ok.astype(np.float64)
+        return p
 
     # -- the tick ------------------------------------------------------------------------------
 
@@ -369,12 +398,17 @@ class Receiver:
                     to_d -= to_r
             self.flight -= given - made + to_d + to_r
             self.dissipated += to_d - made
-            if self._eager:
+            if self._eager and i >= self._free:
                 pas = self._pas
-                out3 = out.reshape(2, self._h, 2)
-                self.dissipated += pas.tick(pl, i, a, b, ef, self._espool_flat, out3)
-                if pl.live:
-                    self._rsum = pas.rsum
+                if self._ahead:
+                    self._sum_esent()
+                    self._free = pas.ahead(pl, i, ef, self._espool_flat)
+                if i >= self._free:
+                    out3 = out.reshape(2, self._h, 2)
+                    self.dissipated += pas.tick(pl, i, a, b, ef, self._espool_flat, out3)
+                    self._free = i + 1
+                    if pl.live:
+                        self._rsum = pas.rsum
         self._ri = i + 1
 
     def receive(self, out: FloatArray) -> None:
@@ -428,8 +462,16 @@ class Receiver:
             np.subtract(msgs, self._c_flat, out=self._tmp_flat)
             d = self._tmp
             e = self._e_rows[slot]
-            _einsum("phc,phc,->h", d, d, self._half_a, out=e)
-            if self._tdpa_any:  # the controller reads E_sent every tick; else summed later
+            sq = self._sq
+            if sq is None:
+                _einsum("phc,phc,->h", d, d, self._half_a, out=e)
+            else:  # (h/2) times the sum of a (2, 2) message's squares, in numpy's order
+                np.multiply(d, d, out=sq)
+                np.add(sq[0, :, 0], sq[0, :, 1], out=e)
+                np.add(e, sq[1, :, 0], out=e)
+                np.add(e, sq[1, :, 1], out=e)
+                np.multiply(e, self._half, out=e)
+            if self._es_tick:  # the controller reads E_sent every tick; else summed later
                 es = self._espool[slot]
                 np.add(self._esent, e, out=es)
                 self._esent = es
@@ -471,31 +513,45 @@ class Receiver:
             self._cs = self._si
         if b <= a:
             return
-        fresh = pl.fresh[a:b].sum(axis=0)
-        self._held += b - a - fresh
-        self._dropped += pl.count[a:b].sum(axis=0) - fresh
+        self._held += b - a - pl.fresh[a:b].sum(axis=0)
+        wa, wb = pl.cuts[a], pl.cuts[b]
+        if wb > wa:  # what arrived and was not used is what was dropped
+            self._dropped += np.bincount(pl.waste_lane[wa:wb], minlength=self._h)
         last = pl.last[b - 1]
         at = np.maximum(last, 0)
         self._su = np.where(last >= 0, pl.cand[at, self._lane], pl.sigma_used0)
         self._newest = pl.newest_sig[b - 1].copy()
         slots = self._slots
         if self.energetic:
-            planned = self._epool_flat[pl.planned[a:b]]
-            given = np.cumsum(np.vstack([self._given[None, :], planned]), axis=0)[1:]
+            if self._sums.shape[1] < b - a + 1:
+                self._sums = np.zeros((2, max(self._block, b - a) + 1, self._h))
+            # row 0 what was given before the block, then given after each tick (kept
+            # arrays: no fresh pages a block)
+            run, seen = self._sums[0, : b - a + 1], self._sums[1, : b - a]
+            run[0] = self._given
+            self._epool_flat.take(pl.planned[a:b], 0, run[1:], "clip")
+            np.add.accumulate(run, axis=0, out=run)
+            given = run[1:]
             if self._eager:  # the special lanes' own sums (the reservoirs, the controller)
                 given[:, self._pas.lanes] = self._pas.given[a + 1 : b + 1]
-            seen = self._espool_flat[pl.newest[a:b]]
-            obs = seen - given
+            self._espool_flat.take(pl.newest[a:b], 0, seen, "clip")
+            self._given, self._seen = given[-1].copy(), seen[-1].copy()
+            obs = np.subtract(seen, given, out=seen)
             np.minimum(self._observer_min, obs.min(axis=0), out=self._observer_min)
-            self._given, self._seen, self._observer = given[-1], seen[-1], obs[-1]
+            self._observer = obs[-1].copy()
             self._espool[slots.held] = self._seen
             if self._eager:
                 self._res[self._pas.lanes] = self._pas.res
         got = np.flatnonzero(last >= a)
-        if len(got):
-            slot = self._su[got] % slots.ring
-            self._pool[slots.held, :, got] = self._pool[slot, :, got]
-            self._epool[slots.held, got] = self._epool[slot, got]
+        if len(got):  # the held slot: each lane's last used message (pool rows, flat)
+            h = self._h
+            src = (self._su[got] & slots.mask) * (2 * h) + got
+            dst = slots.held * (2 * h) + got
+            rows = self._pool_rows
+            rows[dst] = rows[src]
+            rows[dst + h] = rows[src + h]
+            ef = self._epool_flat
+            ef[slots.held * h + got] = ef[(self._su[got] & slots.mask) * h + got]
         self._ci = b
 
     @property
