@@ -138,3 +138,23 @@ def test_a_look_gives_the_frames_links_block_after_one_over_m_and_its_events() -
     assert block == {"active": True, "broken": [True, False], "dissipated": 1.5}
     block, events = watch.look(LinkSnapshot(state, False, 0.0, m), 0.8)
     assert events == [] and block["broken"] == [True, False] and block["active"] is False
+
+
+def test_a_dip_between_two_looks_is_told_at_its_lowest_after_one_over_m() -> None:
+    m = 4.0
+    counts = np.zeros((2, 2), dtype=np.int64)
+    zeros = snap((0.0, 0.0), (0.0, 0.0))
+    state = LinkState(
+        observer=snap((0.4, 0.4), (0.8, 1.2)),  # back above zero by this look
+        observer_min=snap((0.0, -2.0), (0.0, 0.0)),  # edge 1-2's side j dipped meanwhile
+        emitted=zeros,
+        given=zeros,
+        reservoir=zeros,
+        sent=counts,
+        lost=counts,
+        dropped=counts,
+        held=counts,
+        actions=counts,
+    )
+    _, events = LinkWatch(EDGES).look(LinkSnapshot(state, True, 0.0, m), 0.7)
+    assert events and events[0] == LinkEvent("passivity", "1-2", -2.0 / m, 0.7)

@@ -104,9 +104,12 @@ def run_controlled(seed: int, mix: bool) -> tuple[list[np.ndarray], Receiver, in
     rng = np.random.default_rng(seed)
     lanes, ticks = 8, 400
     if mix:
-        e = lanes // 2
         rules = LaneRules.for_edges(
-            ["hold", "zero", "hold", "zero"], [False, True, False, False], [True, False] * (e // 2)
+            # Edge 2 holds without the controller: a lane whose test would act, were it
+            # controlled.
+            ["hold", "zero", "hold", "zero"],
+            [False, True, False, False],
+            [True, False, False, True],
         )
     else:
         rules = LaneRules.uniform(lanes, "hold", False, True)
