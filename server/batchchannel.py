@@ -285,12 +285,7 @@ class BatchChannel:
             inc = self.inc
             if lines is not None:
                 lines.read(inc.reshape(-1))
-        if self._direct is not None:
-            np.take(x, self._other, axis=1, out=self._xother)
-            np.copyto(inc, self._xother, where=self._direct)
-        for k, rx in self._receivers:
-            rx.receive_rows(self._buf_in)
-            inc[..., k] = self._buf_in.reshape(2, h, 2)
+        self._arrive_elsewhere(inc)
         # p by half-edge from what arrived, summed into the robots; then gx x per robot.
         p, t0, mu = self._p, self._t0, self.mu
         for r in range(2):
@@ -317,6 +312,16 @@ class BatchChannel:
             self.wave[k] = rx.stored
         self._k += 1
 
+    def _arrive_elsewhere(self, inc: FloatArray) -> None:
+        """What does not come from the delay lines into ``inc`` (2, h, 2, K): the direct
+        rows' partner states, and each link-layer variant's received waves."""
+        if self._direct is not None:
+            np.take(self.x, self._other, axis=1, out=self._xother)
+            np.copyto(inc, self._xother, where=self._direct)
+        for k, rx in self._receivers:
+            rx.receive_rows(self._buf_in)
+            inc[..., k] = self._buf_in.reshape(2, self._h, 2)
+
     def _couple_compiled(self, loops: dict[str, Callable[..., Any]]) -> None:
         """``couple`` by the compiled loops (server/batchkernel.py): the same steps, in one
         call when the rings give every message (no direct rows, no link layer)."""
@@ -334,12 +339,7 @@ class BatchChannel:
                     rings.read(inc, loops)
             elif lines is not None:
                 lines.read(inc.reshape(-1))
-        if self._direct is not None:
-            np.take(x, self._other, axis=1, out=self._xother)
-            np.copyto(inc, self._xother, where=self._direct)
-        for k, rx in self._receivers:
-            rx.receive_rows(self._buf_in)
-            inc[..., k] = self._buf_in.reshape(2, h, 2)
+        self._arrive_elsewhere(inc)
         store, at, blocks, cursor = (
             self._no_rings
             if rings is None

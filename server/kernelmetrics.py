@@ -39,11 +39,7 @@ class CompiledMetrics(BatchMetrics):
     def update(self, rows: FloatArray) -> None:
         """Take a chunk of sample rows (k, layout.width, K), in time order."""
         rl, K = self.layout, self.K
-        if rows.ndim != 3 or rows.shape[1:] != (rl.width, K):
-            raise ValueError(
-                f"rows: expected shape (k, {rl.width}, {K}) for {self.n} robots and {K} "
-                f"trials, got {rows.shape}"
-            )
+        self.check_rows(rows)
         k = len(rows)
         if k == 0:
             return

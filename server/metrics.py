@@ -101,14 +101,19 @@ class BatchMetrics:
         self._s0: FloatArray | None = None
         self.passivity_excess = np.full(K, -math.inf)
 
-    def update(self, rows: FloatArray) -> None:
-        """Take a chunk of sample rows (k, layout.width, K), in time order."""
+    def check_rows(self, rows: FloatArray) -> None:
+        """A chunk of rows must be (k, layout.width, K): else ValueError saying so."""
         rl, K = self.layout, self.K
         if rows.ndim != 3 or rows.shape[1:] != (rl.width, K):
             raise ValueError(
                 f"rows: expected shape (k, {rl.width}, {K}) for {self.n} robots and {K} "
                 f"trials, got {rows.shape}"
             )
+
+    def update(self, rows: FloatArray) -> None:
+        """Take a chunk of sample rows (k, layout.width, K), in time order."""
+        rl, K = self.layout, self.K
+        self.check_rows(rows)
         k = len(rows)
         if k == 0:
             return
