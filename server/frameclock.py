@@ -23,7 +23,8 @@ class FrameClock:
     finds no new tick while the trial is ticking (the one before it went late and took the
     newest, or the tick lands late) looks again every ``retry`` s until the next frame is
     due: it goes when the tick lands, not a whole period later. A trial that had no new
-    tick all period (paused, ended) is looked at once a period.
+    tick all period (paused, ended) is looked at once a period, and counted only in the
+    first such period.
     """
 
     def __init__(self, period: float, retry: float) -> None:
@@ -32,7 +33,9 @@ class FrameClock:
         self.i: int | None = None  # the frame due last
         self._moving = False  # whether the last frame looked at had a new tick
         #: Display periods with no frame: skipped because the fan-out woke more than a
-        #: period late (``late``), or with no tick newer than the last frame's (``idle``).
+        #: period late (``late``), or, while the trial ticked, with no tick newer than the
+        #: last frame's even at the looks again (``idle``; a trial not yet started, paused
+        #: or ended counts none: the first period of a pause counts one).
         self.late = 0
         self.idle = 0
 
@@ -58,8 +61,9 @@ class FrameClock:
         assert self.i is not None, "next() before looked()"
         if self._moving and (self.i + 1) * self.period - now > self.retry:
             return now + self.retry
+        if self._moving:  # a ticking trial's period without a frame
+            self.idle += 1
         self._moving = False
-        self.idle += 1
         return None
 
 

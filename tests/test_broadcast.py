@@ -941,8 +941,10 @@ def test_fan_outs_at_one_rate_wake_in_the_same_loop_turn() -> None:
     order = asyncio.run(run())
     # (The turn that S fell in may be cut by it: it is left out.)
     turns = [t for t in "".join(order).split("S", 1)[1].split("|")[1:] if t]
-    # Every turn that published had both trials' frames.
-    assert len(turns) >= 3 and all(sorted(t) == ["a", "b"] for t in turns), turns
+    # Every turn that published had both trials' frames, as many of each (a stall of more
+    # than a period makes each publish twice in one turn: the frame due, then the next).
+    assert len(turns) >= 3, turns
+    assert all(set(t) == {"a", "b"} and t.count("a") == t.count("b") for t in turns), turns
 
 
 def test_the_loop_looks_again_on_the_loops_clock_until_a_tick_lands(

@@ -47,9 +47,9 @@ def test_a_frame_without_a_new_tick_looks_again_only_while_the_trial_ticks() -> 
         looks.append(nxt)
     # Every 6 ms while more than 6 ms are left before frame 54 (1.08).
     assert looks == pytest.approx([1.06, 1.066, 1.072, 1.078]) and clock.idle == 1
-    at = clock.next(looks[-1])  # paused, say: one look a period
+    at = clock.next(looks[-1])  # paused, say: one look a period, counted no more
     assert at is not None
-    assert clock.looked(False, at) is None and clock.idle == 2
+    assert clock.looked(False, at) is None and clock.idle == 1
 
 
 def test_no_look_again_when_the_next_frame_is_due_first() -> None:
@@ -121,10 +121,12 @@ def test_a_look_again_needs_more_than_a_retry_left() -> None:
     assert clock.idle == 1
 
 
-def test_a_clock_that_never_saw_a_tick_looks_once() -> None:
-    clock = FrameClock(0.25, 0.125)
-    clock.next(1.0)
-    assert clock.looked(False, 1.25) is None and clock.idle == 1
+def test_a_clock_that_never_saw_a_tick_looks_once_and_counts_nothing() -> None:
+    clock = FrameClock(0.25, 0.125)  # a trial not started yet
+    for now in (1.0, 1.25, 1.5):
+        clock.next(now)
+        assert clock.looked(False, now) is None
+    assert clock.idle == 0
 
 
 def test_a_look_before_the_first_frame_is_a_mistake_that_says_so() -> None:
