@@ -25,6 +25,7 @@ from server.recorder import Recorder, TrialRecord
 from server.scenario import Scenario
 from server.simulation import Simulation
 from tests.servers import FAST
+from tests.test_trial import record as trial_record
 
 
 def end(
@@ -66,21 +67,8 @@ def test_the_status_gives_the_error_or_why_but_not_a_shutdown() -> None:
 
 
 def record(s: Scenario) -> TrialRecord:
-    return TrialRecord(
-        id="t1",
-        created=0.0,
-        scenario_name=s.name,
-        scenario=s.resolved().model_dump(mode="json"),
-        overrides={},
-        participant=None,
-        condition=None,
-        operator=None,
-        autostart=False,
-        token="p",
-        observer_token="o",
-        n=s.robots.count,
-        state="running",
-    )
+    """A running trial's record (test_trial's, in another state)."""
+    return dataclasses.replace(trial_record(s, None), state="running")
 
 
 def stored(tmp_path: Path, e: TrialEnd, why: str | None) -> tuple[str | None, Recorder]:
