@@ -29,16 +29,35 @@ from typing import Annotated, Any, Literal, TypeVar
 import tomli_w
 from pydantic import (
     BaseModel,
-    ConfigDict,
-    Discriminator,
     Field,
     SerializationInfo,
     SerializerFunctionWrapHandler,
-    Tag,
     ValidationError,
     model_serializer,
 )
 
+from server.drivertable import Driver
+from server.fieldtypes import (
+    FROZEN,
+    Amplitude,
+    Burst,
+    DelayModel,
+    Every,
+    Finite,
+    Gain,
+    JumpLength,
+    Length,
+    NonNegative,
+    Point,
+    Policy,
+    Positive,
+    Probability,
+    ReferenceMotion,
+    Speed,
+    Steps,
+    Trace,
+    limited,
+)
 from server.limits import (
     MAX_DELAY_SLOTS,
     MAX_GAIN,
@@ -51,6 +70,7 @@ from server.limits import (
     MAX_TICKS,
     MAX_TOPIC_WIDTH,
 )
+from server.obstacles import Box, Circle, Obstacle, Polygon, Segment
 from server.overrides import apply_overrides, parse_override, read_toml
 from server.problems import ECHO_DEPTH, Problem, ScenarioError, problems_from_pydantic, too_deep
 from server.traces import inline_trace
@@ -99,45 +119,6 @@ __all__ = [
 ]
 
 
-def _limited(name: str, value: float) -> dict[str, Any]:
-    """Field arguments of an upper bound that the error message names (see
-    server/problems.py: _limit_name)."""
-    return {"le": value, "json_schema_extra": {"limit": name}}
-
-
-X = TypeVar("X")
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Length = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_LENGTH", MAX_LENGTH))]
-Coordinate = Annotated[
-    float, Field(ge=-MAX_LENGTH, allow_inf_nan=False, **_limited("MAX_LENGTH", MAX_LENGTH))
-]
-Speed = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))]
-Gain = Annotated[float, Field(gt=0, allow_inf_nan=False, **_limited("MAX_GAIN", MAX_GAIN))]
-Point = tuple[Coordinate, Coordinate]
-#: A probability below 1 (a link that loses every message is no link).
-Probability = Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)]
-#: A mean burst length of losses, in messages.
-Burst = Annotated[float, Field(ge=1, allow_inf_nan=False, **_limited("MAX_TICKS", MAX_TICKS))]
-#: A count of ticks between two messages.
-Every = Annotated[int, Field(ge=1, **_limited("MAX_TICKS", MAX_TICKS))]
-DelayModel = Literal["constant", "uniform", "steps", "random-walk", "trace"]
-Policy = Literal["hold", "zero", "passive-hold"]
-#: A row [t, T] of delay_steps: from t (s) on, messages are sent with delay T (s).
-Step = tuple[NonNegative, NonNegative]
-#: How the reference moves (issue 12).
-ReferenceMotion = Literal["none", "steps", "multisine", "path"]
-#: A jump length of a steps reference (m).
-JumpLength = Annotated[
-    float, Field(ge=0, allow_inf_nan=False, **_limited("MAX_LENGTH", MAX_LENGTH))
-]
-#: A multisine's amplitude (m): one for both axes, or [ax, ay].
-Amplitude = Annotated[
-    Annotated[Length, Tag("float")] | Annotated[tuple[Length, Length], Tag("tuple[ax, ay]")],
-    Discriminator(lambda v: "tuple[ax, ay]" if isinstance(v, list | tuple) else "float"),
-]
-#: The keys of [reference] that belong to each motion (the others are refused with it).
 REFERENCE_MOTION_KEYS: dict[str, tuple[str, ...]] = {
     "none": (),
     "steps": ("interval", "jump", "moves"),
@@ -147,48 +128,6 @@ REFERENCE_MOTION_KEYS: dict[str, tuple[str, ...]] = {
 #: Every motion key of [reference].
 REFERENCE_KEYS = tuple(k for keys in REFERENCE_MOTION_KEYS.values() for k in keys)
 
-
-# The unions below pick their member by the value's shape, so that a bad value is told
-# what is wrong with it as what it looks like, not as every member; the tags look like the
-# member names that server/problems.py leaves out of a field's path.
-
-
-def _rows_or_edges(value: Any) -> str:
-    nested = isinstance(value, list) and value and isinstance(value[0], list | tuple)
-    per_edge = nested and value[0] and isinstance(value[0][0], list | tuple)
-    return "list[per edge]" if per_edge else "list[rows]"
-
-
-def _row_width(value: Any) -> str:
-    return (
-        "tuple[t, edge, delay]"
-        if isinstance(value, list | tuple) and len(value) == 3
-        else ("tuple[t, delay]")
-    )
-
-
-def _file_or_rows(value: Any) -> str:
-    return "str" if isinstance(value, str) else "list[rows]"
-
-
-#: delay_steps: rows for every edge, or one list of rows per edge.
-Steps = Annotated[
-    Annotated[list[Step], Tag("list[rows]")] | Annotated[list[list[Step]], Tag("list[per edge]")],
-    Discriminator(_rows_or_edges),
-]
-#: A row of a delay trace: [t, delay] for every edge, or [t, "i-j", delay] for one edge.
-TraceRow = Annotated[
-    Annotated[tuple[NonNegative, NonNegative], Tag("tuple[t, delay]")]
-    | Annotated[tuple[NonNegative, str, NonNegative], Tag("tuple[t, edge, delay]")],
-    Discriminator(_row_width),
-]
-#: A trace: a file name (read by load), or its rows.
-Trace = Annotated[
-    Annotated[str, Tag("str")] | Annotated[list[TraceRow], Tag("list[rows]")],
-    Discriminator(_file_or_rows),
-]
-#: A topic template, made once per robot: short, and with a short field width.
-Topic = Annotated[str, Field(max_length=200)]
 
 #: The paper's formation offsets d_1..d_6 (m), Section V-A.
 PAPER_OFFSETS: tuple[Point, ...] = (
@@ -201,8 +140,11 @@ PAPER_OFFSETS: tuple[Point, ...] = (
 )
 
 
+X = TypeVar("X")
+
+
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = FROZEN
 
 
 class FieldSize(_Model):
@@ -298,7 +240,7 @@ class Reference(_Model):
     """steps: a jump at t = interval, 2 interval, ..., moves interval (s)."""
     jump: tuple[JumpLength, JumpLength] = (0.3, 0.5)
     """steps: [min, max] of the jump length (m), drawn uniformly; the direction uniformly."""
-    moves: Annotated[int, Field(ge=0, **_limited("MAX_REFERENCE_MOVES", MAX_REFERENCE_MOVES))] = 10
+    moves: Annotated[int, Field(ge=0, **limited("MAX_REFERENCE_MOVES", MAX_REFERENCE_MOVES))] = 10
     """steps: the number of jumps."""
     amplitude: Amplitude = 0.05
     """multisine: the amplitude of each sine (m), one for both axes or [ax, ay]."""
@@ -335,7 +277,7 @@ class Sim(_Model):
     duration: Positive = 600.0
     """Trial length (s)."""
     plant: Literal["pymunk", "kinematic"] = "pymunk"
-    seed: Annotated[int, Field(ge=0, **_limited("MAX_SEED", MAX_SEED))] = 0
+    seed: Annotated[int, Field(ge=0, **limited("MAX_SEED", MAX_SEED))] = 0
 
 
 class Operator(_Model):
@@ -355,13 +297,13 @@ class Operator(_Model):
     neuromuscular: NonNegative = 0.0
     """precision: T_N (s), the neuromuscular lag 1/(T_N s + 1); 0 means none."""
     remnant: Annotated[
-        float, Field(ge=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))
+        float, Field(ge=0, allow_inf_nan=False, **limited("MAX_SPEED", MAX_SPEED))
     ] = 0.0
     """precision: stationary RMS per axis (m/s) of the remnant, white noise through
     1/(T_N s + 1) added before the speed limit, seeded by sim.seed."""
-    noise: Annotated[
-        float, Field(ge=0, allow_inf_nan=False, **_limited("MAX_SPEED", MAX_SPEED))
-    ] = 0.0
+    noise: Annotated[float, Field(ge=0, allow_inf_nan=False, **limited("MAX_SPEED", MAX_SPEED))] = (
+        0.0
+    )
     """Standard deviation of white noise added to u_h per axis (m/s), seeded by sim.seed."""
     points: list[Point] = []
     """waypoints: targets visited in order before q_r."""
@@ -461,84 +403,6 @@ def _without_unused(
     return {
         k: v for k, v in data.items() if k not in keys or getattr(model, k) != fields[k].default
     }
-
-
-class Driver(_Model):
-    """Real robots (issue 5): where the velocity commands go and, in ``closed`` mode, where
-    the measured positions come from. See docs/robots.md. Fields that belong to another
-    ``kind`` are refused, so a typo in ``kind`` cannot pass silently."""
-
-    kind: Literal["rosbridge", "omni-serial", "udp"]
-    mode: Literal["mirror", "closed"] = "mirror"
-    """``mirror``: the simulation stays the plant and the robots get the same velocities (a
-    dry run); ``closed``: the robots are the plant, their measured poses are the positions."""
-    max_speed: Speed = 0.3
-    """Speed limit per robot applied before a command leaves the process (m/s)."""
-    max_accel: Positive = 1.0
-    """Acceleration limit per robot (m/s^2): |v[k] - v[k-1]| <= max_accel * dt."""
-    pose_timeout: Positive = 0.2
-    """A pose older than this (s) stops the robots and makes the driver unhealthy."""
-    command_timeout: Positive = 0.5
-    """Dead-man (s): with no new command for this long the driver sends zero by itself."""
-    # rosbridge
-    url: str = "ws://127.0.0.1:9090"
-    """rosbridge websocket, ``ws://host:port``."""
-    cmd_topic: Topic = "/robot{i}/cmd_vel"
-    """geometry_msgs/Twist topic per robot; ``{i}`` is the 1-based robot id."""
-    pose_topic: Topic | None = "/robot{i}/pose"
-    """geometry_msgs/PoseStamped topic per robot; ``{i}`` is the 1-based robot id."""
-    cmd_frame: Literal["body", "world"] = "body"
-    """Frame of the Twist: ``body`` (the ROS convention for cmd_vel: rotated by the measured
-    heading) or ``world``."""
-    # udp
-    host: str = "127.0.0.1"
-    """Where command datagrams go."""
-    send_port: Annotated[int, Field(ge=1, le=65535)] = 9870
-    listen_port: Annotated[int, Field(ge=0, le=65535)] = 9871
-    """Local UDP port that receives pose datagrams, on 127.0.0.1 unless listen_host says
-    otherwise (0: any free port)."""
-    listen_host: str = "127.0.0.1"
-    # omni-serial
-    port: str = "/dev/rfcomm0"
-    """Serial device (a Bluetooth SPP link appears as one, e.g. /dev/rfcomm0)."""
-    baud: Annotated[int, Field(ge=300, le=4_000_000)] = 115200
-    wheel_angles: list[Finite] = [90.0, 210.0, 330.0]
-    """Angle of each wheel's position around the base from the body x axis (degrees); 3 or
-    4 wheels, each driving tangentially (counter-clockwise positive)."""
-    wheel_radius: Positive = 0.024
-    """m."""
-    base_radius: Positive = 0.06
-    """Distance from the base centre to each wheel (m)."""
-    pose_source: Literal["serial", "udp", "none"] = "serial"
-    """omni-serial: where poses come from: pose frames on the same serial link, pose
-    datagrams on ``listen_port`` (a camera tracker), or none (mirror mode only: heading 0)."""
-
-
-class Box(_Model):
-    kind: Literal["box"]
-    min: Point
-    max: Point
-
-
-class Circle(_Model):
-    kind: Literal["circle"]
-    center: Point
-    radius: Length
-
-
-class Segment(_Model):
-    kind: Literal["segment"]
-    a: Point
-    b: Point
-    thickness: Length = 0.02
-
-
-class Polygon(_Model):
-    kind: Literal["polygon"]
-    points: Annotated[list[Point], Field(min_length=3)]
-
-
-Obstacle = Annotated[Box | Circle | Segment | Polygon, Field(discriminator="kind")]
 
 
 class Scenario(_Model):
