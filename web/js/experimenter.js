@@ -1,61 +1,23 @@
-// The experimenter console: scenarios and their editor, creating trials and their
-// participant links, a live view of the selected trial (every robot, the graph, z, q_r(t)),
-// live plots, controls (start, pause, resume, stop, emergency stop: also Escape), live
-// parameters, and the trials with their metrics, downloads and figures.
-// One app object; drawing on requestAnimationFrame from the newest frame.
+// The experimenter console: a live view of the selected trial (every robot, the graph, z,
+// q_r(t)), live plots, controls (start, pause, resume, stop, emergency stop: also Escape),
+// live parameters and links, and the trials list. The scenarios and their editor
+// (scenarios.js), the trial form (trialform.js) and the results (results.js) are panels of
+// its one app object; drawing on requestAnimationFrame from the newest frame.
 
 import { Api, ApiError } from "./api.js";
-import { ScenarioEditor } from "./editor.js";
 import { FieldView, Trail } from "./field.js";
 import { LinksPanel } from "./links.js";
 import { LoadView } from "./load.js";
 import { StripChart } from "./plot.js";
 import { TrialSocket, socketUrl } from "./protocol.js";
 import { errors, recordedFrames } from "./recorded.js";
+import { LIVE_STATES, ResultsPanel, fmt } from "./results.js";
+import { ScenarioPanel } from "./scenarios.js";
+import { TrialForm } from "./trialform.js";
 import { $, setError } from "./dom.js";
 import { markDegraded } from "./degraded.js";
 
 const TOKEN_KEY = "hrn-experimenter-token";
-const FIGURES = [
-  ["trajectories", "Trajectories of q_i and z"],
-  ["positions", "x(t) and y(t)"],
-  ["input", "Human input u_h(t)"],
-  ["energy", "Energy balance"],
-];
-const LIVE_STATES = new Set(["created", "running", "paused"]);
-
-function fmt(v, digits = 1) {
-  if (v === null || v === undefined) return "—";
-  if (typeof v === "number") return Number.isInteger(v) ? String(v) : v.toFixed(digits);
-  return String(v);
-}
-
-/**
- * Parse the overrides box: one `field = value` a line; values are JSON when they parse
- * (numbers, lists, true/false), else text.
- * @param {string} text
- * @returns {object}
- * @throws {Error} naming the line that is not `field = value`
- */
-export function parseOverrides(text) {
-  const out = {};
-  text.split("\n").forEach((line, i) => {
-    const s = line.trim();
-    if (!s || s.startsWith("#")) return;
-    const eq = s.indexOf("=");
-    if (eq <= 0) throw new Error(`line ${i + 1}: expected field = value, got ${JSON.stringify(s)}`);
-    const key = s.slice(0, eq).trim();
-    const raw = s.slice(eq + 1).trim();
-    let value;
-    try {
-      value = JSON.parse(raw);
-    } catch {
-      value = raw.replace(/^["']|["']$/g, "");
-    }
-    out[key] = value;
-  });
-  return out;
-}
 
 /** The console's one app object. */
 class ExperimenterApp {
@@ -72,7 +34,6 @@ class ExperimenterApp {
     }
     this.token = this.observer ? given : localStorage.getItem(TOKEN_KEY);
     this.api = new Api(this.token ?? "");
-    this.editor = new ScenarioEditor($("editor"));
     this.view = new FieldView($("ex-static"), $("ex-dynamic"), { margin: 12 });
     this.plots = {
       error: new StripChart($("plot-error"), {
@@ -102,7 +63,7 @@ class ExperimenterApp {
         ],
       }),
     };
-    this.scenarios = [];
+    this.scenarios = new ScenarioPanel(() => this.api, (text, bad) => this.status(text, bad));
     this.trials = new Map(); // id -> the API's view
     this.selected = null; // trial id
     this.socket = null;
@@ -110,8 +71,15 @@ class ExperimenterApp {
     this.frame = null;
     this.trail = new Trail(60);
     this.dirty = false;
-    this.figureUrls = [];
-    this.figuresFor = null; // "id:state:compare" the figures shown were drawn for
+    this.results = new ResultsPanel(() => this.api, () => this.selected);
+    this.form = new TrialForm(
+      () => this.api,
+      async (trial) => {
+        this.trials.set(trial.id, trial);
+        await this.refreshTrials();
+        this.select(trial.id);
+      },
+    );
     this.rows = new Map(); // id -> table row
     this.load = new LoadView($("load"), $("load-warning"), this.api);
     this.links = new LinksPanel($("links-panel"), (changes) =>
@@ -142,7 +110,7 @@ class ExperimenterApp {
 
   async boot() {
     try {
-      await this.loadScenarios();
+      await this.scenarios.load();
     } catch (err) {
       if (err instanceof ApiError && (err.status === 401 || err.status === 403)) {
         localStorage.removeItem(TOKEN_KEY);
@@ -189,19 +157,6 @@ class ExperimenterApp {
       }
     });
     $("estop-all").addEventListener("click", () => this.estopAll());
-    $("trial-form").addEventListener("submit", (e) => {
-      e.preventDefault();
-      this.createTrial();
-    });
-    $("tf-copy").addEventListener("click", () => this.copyLink());
-    $("editor").addEventListener("submit", (e) => {
-      e.preventDefault();
-      this.saveScenario();
-    });
-    $("editor-validate").addEventListener("click", () => this.validateScenario());
-    $("editor-close").addEventListener("click", () => {
-      $("editor").hidden = true;
-    });
     for (const action of ["start", "pause", "resume", "stop"]) {
       $(`act-${action}`).addEventListener("click", () => this.act(action));
     }
@@ -221,181 +176,6 @@ class ExperimenterApp {
     window.addEventListener("unhandledrejection", (e) =>
       this.status(`error: ${e.reason?.message ?? e.reason}`, true),
     );
-  }
-
-  // -- scenarios -----------------------------------------------------------------------------
-
-  async loadScenarios() {
-    this.scenarios = await this.api.get("/api/scenarios");
-    const list = $("scenario-list");
-    list.replaceChildren();
-    const select = $("tf-scenario");
-    const chosen = select.value;
-    select.replaceChildren();
-    for (const s of this.scenarios) {
-      const li = document.createElement("li");
-      const button = document.createElement("button");
-      button.type = "button";
-      button.className = "link";
-      button.textContent = s.name;
-      button.addEventListener("click", () => this.openEditor(s.name));
-      const tags = document.createElement("span");
-      tags.className = "tags";
-      tags.textContent = [s.read_only ? "shipped" : "yours", s.valid ? "" : "invalid"]
-        .filter(Boolean)
-        .join(" · ");
-      const desc = document.createElement("span");
-      desc.className = "hint";
-      desc.textContent = s.description;
-      li.append(button, tags, desc);
-      list.append(li);
-      if (s.valid) {
-        const opt = document.createElement("option");
-        opt.value = opt.textContent = s.name;
-        select.append(opt);
-      }
-    }
-    if (chosen) select.value = chosen;
-  }
-
-  async openEditor(name) {
-    const form = $("editor");
-    try {
-      const got = await this.api.get(`/api/scenarios/${encodeURIComponent(name)}`);
-      const resolved = (await this.api.post("/api/scenarios/validate", got.scenario)).scenario;
-      this.editor.load(got.scenario, resolved, got.read_only);
-      this.editing = { name, readOnly: got.read_only };
-      $("editor-title").textContent = `Edit ${name}`;
-      $("editor-note").textContent = got.read_only
-        ? "Shipped and read-only: change its name to save a copy."
-        : "Empty fields take their default (shown greyed).";
-      $("editor-status").textContent = "";
-      form.hidden = false;
-      form.scrollIntoView({ block: "nearest" });
-    } catch (err) {
-      this.status(`cannot open ${name}: ${err.message}`, true);
-    }
-  }
-
-  editorDocument() {
-    try {
-      return this.editor.value();
-    } catch (err) {
-      if (err.problems) return null; // shown at the fields
-      throw err;
-    }
-  }
-
-  async validateScenario() {
-    const doc = this.editorDocument();
-    if (!doc) return;
-    this.editor.clearProblems();
-    try {
-      await this.api.post("/api/scenarios/validate", doc);
-      $("editor-status").textContent = "Valid.";
-    } catch (err) {
-      this.editorFailed(err);
-    }
-  }
-
-  async saveScenario() {
-    const doc = this.editorDocument();
-    if (!doc) return;
-    this.editor.clearProblems();
-    const name = doc.name ?? this.editing?.name;
-    if (!name) {
-      this.editor.showProblems([{ field: "name", value: null, message: "a scenario needs a name" }]);
-      return;
-    }
-    try {
-      await this.api.put(`/api/scenarios/${encodeURIComponent(name)}`, doc);
-      $("editor-status").textContent = `Saved as ${name}.`;
-      await this.loadScenarios();
-      this.editing = { name, readOnly: false };
-    } catch (err) {
-      if (err instanceof ApiError && err.status === 403) {
-        this.editor.showProblems([{ field: "name", value: name, message: err.text }]);
-        return;
-      }
-      this.editorFailed(err);
-    }
-  }
-
-  editorFailed(err) {
-    $("editor-status").textContent = "";
-    if (err instanceof ApiError && err.problems.length) this.editor.showProblems(err.problems);
-    else this.editor.showProblems([{ field: "", value: null, message: err.message }]);
-  }
-
-  // -- creating a trial ----------------------------------------------------------------------
-
-  async createTrial() {
-    const fields = ["scenario", "participant", "condition", "overrides", "operator"];
-    for (const f of fields) setError($(`tf-${f}-error`), "");
-    setError($("tf-error"), "");
-    let overrides;
-    try {
-      overrides = parseOverrides($("tf-overrides").value);
-    } catch (err) {
-      setError($("tf-overrides-error"), err.message);
-      $("tf-overrides").focus();
-      return;
-    }
-    const body = { scenario: $("tf-scenario").value, overrides };
-    for (const f of ["participant", "condition", "operator"]) {
-      const v = $(`tf-${f}`).value.trim();
-      if (v) body[f] = v;
-    }
-    body.autostart = $("tf-autostart").checked;
-    $("tf-create").disabled = true;
-    try {
-      const trial = await this.api.post("/api/trials", body);
-      $("tf-url").value = trial.participant_url;
-      $("tf-open").href = trial.participant_url;
-      $("tf-copied").textContent = "";
-      $("tf-link").hidden = false;
-      this.trials.set(trial.id, trial);
-      await this.refreshTrials();
-      this.select(trial.id);
-    } catch (err) {
-      this.createFailed(err, overrides);
-    } finally {
-      $("tf-create").disabled = false;
-    }
-  }
-
-  createFailed(err, overrides) {
-    if (!(err instanceof ApiError) || !err.problems.length) {
-      setError($("tf-error"), err.message);
-      return;
-    }
-    const general = [];
-    for (const p of err.problems) {
-      const text = `${p.field}: ${p.message}${p.value !== undefined && p.value !== null ? ` (got ${JSON.stringify(p.value)})` : ""}`;
-      const top = p.field.split(".")[0];
-      let target = null;
-      if (["scenario", "participant", "condition", "operator"].includes(top)) target = top;
-      else if (top === "overrides" || Object.keys(overrides).some((k) => p.field.startsWith(k) || k.startsWith(p.field)))
-        target = "overrides";
-      if (target) {
-        const el = $(`tf-${target}-error`);
-        setError(el, el.textContent ? `${el.textContent}\n${text}` : text);
-        $(`tf-${target}`).setAttribute("aria-invalid", "true");
-      } else general.push(text);
-    }
-    setError($("tf-error"), general.join("\n"));
-  }
-
-  async copyLink() {
-    const input = $("tf-url");
-    try {
-      await navigator.clipboard.writeText(input.value);
-      $("tf-copied").textContent = "Copied.";
-    } catch {
-      input.select();
-      const ok = document.execCommand("copy");
-      $("tf-copied").textContent = ok ? "Copied." : "Select the link and copy it (Ctrl+C).";
-    }
   }
 
   // -- trials --------------------------------------------------------------------------------
@@ -479,7 +259,7 @@ class ExperimenterApp {
       this.frame = null;
       this.hello = null;
       this.liveMetrics = null;
-      this.figuresFor = null;
+      this.results.forget();
       this.links.clear();
       $("trial-id").textContent = id;
       for (const [rid, row] of this.rows) row.classList.toggle("selected", rid === id);
@@ -714,133 +494,9 @@ class ExperimenterApp {
     }
   }
 
-  // -- results -------------------------------------------------------------------------------
-
   showResults(force) {
     const view = this.trials.get(this.selected);
-    if (!view) return;
-    $("results-id").textContent = this.selected;
-    const m = (LIVE_STATES.has(view.state) ? this.liveMetrics : null) ?? view.metrics ?? {};
-    const items = [
-      ["arrival time", m.arrival_time, "s", 2],
-      ["z arrival time", m.z_arrival_time, "s", 2],
-      ["final max error", m.final_max_error, "m", 4],
-      ["input variation", m.input_variation, "m/s", 3],
-      ["input reversals", m.input_reversals, "", 0],
-      ["input integral", m.input_integral, "m", 3],
-      ["passivity excess", m.passivity_excess, "", 6],
-      ["duration", m.duration, "s", 1],
-    ];
-    const dl = $("metrics");
-    dl.replaceChildren();
-    for (const [name, v, unit, d] of items) {
-      const dt = document.createElement("dt");
-      dt.textContent = name;
-      const dd = document.createElement("dd");
-      dd.textContent = v === null || v === undefined ? "—" : `${fmt(v, d)}${unit ? ` ${unit}` : ""}`;
-      dl.append(dt, dd);
-    }
-    this.showDownloads(view);
-    const other = $("compare-with").value;
-    const key = `${view.id}:${view.state}:${other}`;
-    const drawable = view.ticks > 0 && !LIVE_STATES.has(view.state);
-    if (!drawable) {
-      if (this.figuresFor !== key) this.clearFigures(view.ticks > 0 ? "Figures are drawn when the trial ends." : "No samples yet.");
-      this.figuresFor = key;
-      return;
-    }
-    if (!force && this.figuresFor === key) return;
-    this.figuresFor = key;
-    this.loadFigures(view, other);
-  }
-
-  showDownloads(view) {
-    const box = $("downloads");
-    if (box.dataset.trial === `${view.id}:${view.ticks > 0}:${$("compare-with").value}`) return;
-    box.dataset.trial = `${view.id}:${view.ticks > 0}:${$("compare-with").value}`;
-    box.replaceChildren();
-    const files = [
-      [`/api/trials/${view.id}/samples.csv`, `${view.id}-samples.csv`, "samples.csv"],
-      [`/api/trials/${view.id}/summary.json`, `${view.id}-summary.json`, "summary.json"],
-    ];
-    if (view.ticks > 0) {
-      for (const [name] of FIGURES) {
-        files.push([`/api/trials/${view.id}/figures/${name}.png`, `${view.id}-${name}.png`, `${name}.png`]);
-      }
-      const other = $("compare-with").value;
-      if (other) files.push([`/api/trials/${view.id}/compare/${other}.png`, `${view.id}-vs-${other}.png`, "compare.png"]);
-    }
-    for (const [path, filename, label] of files) {
-      const b = document.createElement("button");
-      b.type = "button";
-      b.className = "small";
-      b.textContent = label;
-      b.title = `Download ${filename}`;
-      b.addEventListener("click", async () => {
-        try {
-          await this.api.download(path, filename);
-        } catch (err) {
-          setError($("results-error"), err.message);
-        }
-      });
-      box.append(b);
-    }
-  }
-
-  clearFigures(text) {
-    for (const url of this.figureUrls) URL.revokeObjectURL(url);
-    this.figureUrls = [];
-    const box = $("figures");
-    box.replaceChildren();
-    if (text) {
-      const p = document.createElement("p");
-      p.className = "hint";
-      p.textContent = text;
-      box.append(p);
-    }
-  }
-
-  async loadFigures(view, other) {
-    this.clearFigures("Drawing figures…");
-    setError($("results-error"), "");
-    const wanted = other
-      ? [[`/api/trials/${view.id}/compare/${other}.png`, `${view.id} compared with ${other}`, "compare"]]
-      : [];
-    for (const [name, title] of FIGURES) wanted.push([`/api/trials/${view.id}/figures/${name}.png`, title, name]);
-    const images = [];
-    try {
-      for (const [path, title, name] of wanted) {
-        const url = URL.createObjectURL(await this.api.blob(path));
-        images.push([url, title, name]);
-      }
-    } catch (err) {
-      for (const [url] of images) URL.revokeObjectURL(url);
-      this.clearFigures("");
-      setError($("results-error"), `cannot draw the figures: ${err.message}`);
-      return;
-    }
-    if (this.selected !== view.id) {
-      for (const [url] of images) URL.revokeObjectURL(url);
-      return;
-    }
-    this.clearFigures("");
-    this.figureUrls = images.map(([url]) => url);
-    for (const [url, title, name] of images) {
-      const fig = document.createElement("figure");
-      fig.dataset.figure = name;
-      const img = document.createElement("img");
-      img.src = url;
-      img.alt = title;
-      const cap = document.createElement("figcaption");
-      const link = document.createElement("a");
-      link.href = url;
-      link.target = "_blank";
-      link.rel = "noopener";
-      link.textContent = title;
-      cap.append(link);
-      fig.append(img, cap);
-      $("figures").append(fig);
-    }
+    if (view) this.results.show(view, this.liveMetrics, force);
   }
 }
 
