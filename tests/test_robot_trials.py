@@ -196,6 +196,16 @@ def test_peer_drop_zeroes_pauses_with_the_reason_and_reconnection_resumes(
             assert "link lost: " in reason or "s old (limit 0.2 s)" in reason, reason
             resumed = status_until(ws, "running")
             assert resumed["reason"] == "driver: healthy again"
+        # The driver's own events are drained and stored on their own schedule: a loaded
+        # machine may record the link's return after the resume was announced.
+        wanted = {"ready", "unhealthy", "healthy"}
+        if kind != "udp":
+            wanted |= {"link-lost", "link-restored"}
+
+        def driver_events() -> set[str]:
+            return {e["event"] for e in live.events(tid) if e["kind"] == "driver"}
+
+        wait_for(lambda: wanted <= driver_events(), 10.0)
         events = live.events(tid)
         pause = next(e for e in events if e["kind"] == "pause")
         assert pause["by"] == "driver" and pause["reason"] == reason
