@@ -1,4 +1,5 @@
-"""The real-time loop: one ``Simulation`` stepped at ``sim.dt`` on a thread of its own.
+"""The real-time loop: one ``Simulation`` stepped at ``sim.dt`` on a thread of its own, or
+with other trials on a ``server.tickgroup.TickGroup``'s thread (a worker's trials).
 
 Why a thread and not the event loop: asyncio's selector sleeps in whole milliseconds, so at
 dt = 1 ms an event-loop tick is late by up to a period every time and the websocket fan-out
@@ -12,7 +13,9 @@ pauses). A tick that starts more than one period late is an *overrun*; the loop 
 up by stepping without waiting, so the trial time keeps up with the wall clock. If it falls
 more than ``RESYNC`` behind (the machine stalled), it gives up catching up and restarts its
 deadlines from now, counting a *resync*: a trial then runs longer in wall time than in trial
-time, and says so.
+time, and says so. In a ``TickGroup`` "now" is the group's next grid point (at most one dt
+later), so that the group's trials of one dt share their deadlines; the tick itself
+(:meth:`Runner._tick`) is the same code either way.
 
 Everything that changes the simulation from outside (a live parameter change, an emergency
 stop, pause) takes ``lock``, which the thread holds while it steps: changes land between two
@@ -47,6 +50,7 @@ from server.simulation import Simulation
 if TYPE_CHECKING:
     from server.lanes import LinkState
     from server.scenario import Scenario
+    from server.tickgroup import TickGroup
 
 FloatArray = NDArray[np.float64]
 
@@ -164,6 +168,9 @@ class Runner:
     shown : ShownRing, optional
         Where every tick's row goes too, for the participant's frame under a display link
         (``server.shown``); swapped only under ``lock``.
+    group : TickGroup, optional
+        Step on the group's thread with its other trials (``server.tickgroup``), on its
+        tick grid, instead of on a thread of its own.
     """
 
     def __init__(
@@ -177,8 +184,10 @@ class Runner:
         check: Check | None = None,
         on_check: Callable[[str, float], None] | None = None,
         shown: ShownRing | None = None,
+        group: TickGroup | None = None,
     ) -> None:
         self.sim = sim
+        self.group = group
         self.shown = shown
         self.ticks = ticks
         self.dt = sim.dt
@@ -189,12 +198,21 @@ class Runner:
         self._on_check = on_check
         self.error: BaseException | None = None
         self.lock = threading.Lock()
-        self._wake = threading.Event()
+        # A group's runners share its event: any change to one wakes the group's thread.
+        self._wake = threading.Event() if group is None else group.wake
         self._paused = True
+        self._was_paused = False
+        self._started = False
+        self._over = threading.Event()  # set once on_end has run
         self._stopping = False
         self._thread: threading.Thread | None = None
         self._layout = sim.layout
         self._batch = max(1, round(BATCH_SECONDS / self.dt))
+        # The batch being filled: rows of ticks k0.., i of them so far.
+        self._buf = self._layout.empty(self._batch)
+        self._k0, self._i = sim.k, 0
+        # The next tick not yet started is due at origin + j dt (time.monotonic()).
+        self._origin, self._j = 0.0, 0
         self.latest = Latest(sim.k, sim.sample().row.copy(), -1)
         self.overruns = 0
         self.resyncs = 0
@@ -213,11 +231,13 @@ class Runner:
 
     @property
     def started(self) -> bool:
-        return self._thread is not None
+        return self._started
 
     @property
     def alive(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        if self._thread is not None:
+            return self._thread.is_alive()
+        return self._started and not self._over.is_set()
 
     @property
     def paused(self) -> bool:
@@ -230,9 +250,13 @@ class Runner:
 
     def start(self) -> None:
         """Start stepping now."""
-        if self._thread is not None:
+        if self._started:
             raise RuntimeError("a runner starts once")
+        self._started = True
         self._paused = False
+        if self.group is not None:
+            self.group.add(self)
+            return
         self._thread = threading.Thread(target=self._loop, name="hrn-runner", daemon=True)
         self._thread.start()
 
@@ -259,6 +283,8 @@ class Runner:
         self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
+        elif self.group is not None and self._started and not self.group.stepping():
+            self._over.wait(timeout)
 
     # -- the named changes between two ticks (a worker's trial gets the same) -----------------
 
@@ -351,94 +377,127 @@ class Runner:
     def _loop(self) -> None:
         if self.realtime:
             self.priority = raise_priority()
-        sim, dt, lock = self.sim, self.dt, self.lock
-        step, inp, check = sim.step, self._input, self._check
-        hist, nbins, width = self._hist, LATENESS_BINS - 1, LATENESS_BIN
         monotonic, wake = time.monotonic, self._wake
-        buf = self._layout.empty(self._batch)
-        k0, i = sim.k, 0
-        deadline = monotonic()
+        self._restart(monotonic())
         reason: EndReason = "stop"
-        was_paused = False
         try:
             while True:
                 wake.clear()
-                if self._stopping:
+                due = self._next_due(monotonic())
+                if due is None:
                     break
-                if self._paused:
-                    was_paused = True
-                    self._due = math.inf
-                    wake.wait()
-                    continue
-                if was_paused:
-                    # Deadlines restart from the resume: the pause is not time to catch up on.
-                    deadline = monotonic()
-                    was_paused = False
-                self._due = deadline
-                delay = deadline - monotonic()
+                delay = due - monotonic()
                 if delay > 0:
-                    wake.wait(delay)  # returns early on pause or stop; the flags are re-read
+                    # Untimed while paused; either returns early on pause, resume or stop.
+                    wake.wait(None if due == math.inf else delay)
                     continue
-                why: str | None = None
-                paused_at = 0.0
-                with lock:
-                    if self._paused or self._stopping:
-                        continue
-                    now = monotonic()
-                    late = now - deadline
-                    self._due = deadline + dt  # this one has started (handoff)
-                    hist[min(int(late / width), nbins)] += 1
-                    self._counted += 1
-                    if late > self._late_max:
-                        self._late_max = late
-                    if late > dt:
-                        self.overruns += 1
-                    row = buf[i]
-                    uh_x, uh_y, seq, stale = inp(sim.k * dt, sim.z_view)
-                    if stale is not None:
-                        self.human_ticks += 1
-                        if stale:
-                            self.stale_ticks += 1
-                    shown = self.shown
-                    if shown is None:
-                        step((uh_x, uh_y), row)  # the command as sent (the command link is in it)
-                        self.latest = Latest(sim.k - 1, row, seq)
-                    else:
-                        # The tick shown at this row's tick (as its zshown), read before the step.
-                        seen = sim.shown_tick
-                        step((uh_x, uh_y), row)
-                        shown.put(sim.k - 1, row)
-                        self.latest = Latest(sim.k - 1, row, seq, seen)
-                    i += 1
-                    done = sim.k >= self.ticks
-                    if check is not None and not done:
-                        why = check()
-                        if why is not None:
-                            self._paused = True
-                            paused_at = self.t
-                if i == len(buf) or done:
-                    self._on_batch(k0, buf[:i])
-                    buf = self._layout.empty(self._batch)
-                    k0, i = sim.k, 0
-                if done:
+                if self._tick():
                     reason = "duration"
                     break
-                if why is not None and self._on_check is not None:
-                    self._on_check(why, paused_at)
-                deadline += dt
-                if now - deadline > RESYNC:
-                    self.resyncs += 1
-                    deadline = now
         except Exception as exc:
-            # Whatever it was, the trial cannot go on: end it, so that its owner closes the
-            # plant (zeroing real robots) and records why.
-            self.error = exc
-            reason = "error"
-            log.exception("runner: tick %d failed", sim.k)
+            reason = self._failed(exc)
+        self._finish(reason)
+
+    # -- one tick, the same for a thread of its own and a TickGroup (stepping thread) --------
+
+    def _restart(self, now: float) -> None:
+        """Deadlines from ``now`` on: at once on a thread of its own, at the group's next grid
+        point (``TickGroup.point``) in a group."""
+        group = self.group
+        if group is None:
+            self._origin, self._j = now, 0
+        else:
+            self._origin, self._j = group.origin, group.point(now, self.dt)
+
+    def _next_due(self, now: float) -> float | None:
+        """When the next tick is due (``time.monotonic()``; inf while paused), a resume's
+        deadlines restarted from ``now``; None once stopping."""
+        if self._stopping:
+            return None
+        if self._paused:
+            self._was_paused = True
+            self._due = math.inf
+            return math.inf
+        if self._was_paused:
+            # Deadlines restart from the resume: the pause is not time to catch up on.
+            self._restart(now)
+            self._was_paused = False
+        due = self._due = self._origin + self._j * self.dt
+        return due
+
+    def _tick(self) -> bool:
+        """Step the tick that is due (none if paused or stopped meanwhile); True once the
+        trial reached its duration."""
+        sim, dt = self.sim, self.dt
+        deadline = self._origin + self._j * dt
+        why: str | None = None
+        paused_at = 0.0
+        with self.lock:
+            if self._paused or self._stopping:
+                return False
+            now = time.monotonic()
+            late = now - deadline
+            self._due = self._origin + (self._j + 1) * dt  # this one has started (handoff)
+            self._hist[min(int(late / LATENESS_BIN), LATENESS_BINS - 1)] += 1
+            self._counted += 1
+            if late > self._late_max:
+                self._late_max = late
+            if late > dt:
+                self.overruns += 1
+            row = self._buf[self._i]
+            uh_x, uh_y, seq, stale = self._input(sim.k * dt, sim.z_view)
+            if stale is not None:
+                self.human_ticks += 1
+                if stale:
+                    self.stale_ticks += 1
+            shown = self.shown
+            if shown is None:
+                sim.step((uh_x, uh_y), row)  # the command as sent (the command link is in it)
+                self.latest = Latest(sim.k - 1, row, seq)
+            else:
+                # The tick shown at this row's tick (as its zshown), read before the step.
+                seen = sim.shown_tick
+                sim.step((uh_x, uh_y), row)
+                shown.put(sim.k - 1, row)
+                self.latest = Latest(sim.k - 1, row, seq, seen)
+            self._i += 1
+            done = sim.k >= self.ticks
+            if self._check is not None and not done:
+                why = self._check()
+                if why is not None:
+                    self._paused = True
+                    paused_at = self.t
+        if self._i == len(self._buf) or done:
+            self._on_batch(self._k0, self._buf[: self._i])
+            self._buf = self._layout.empty(self._batch)
+            self._k0, self._i = sim.k, 0
+        if done:
+            return True
+        if why is not None and self._on_check is not None:
+            self._on_check(why, paused_at)
+        self._j += 1
+        if now - (self._origin + self._j * dt) > RESYNC:
+            self.resyncs += 1
+            self._restart(now)
+        return False
+
+    def _failed(self, exc: Exception) -> EndReason:
+        # Whatever it was, the trial cannot go on: end it, so that its owner closes the
+        # plant (zeroing real robots) and records why.
+        self.error = exc
+        log.exception("runner: tick %d failed", self.sim.k)
+        return "error"
+
+    def _finish(self, reason: EndReason) -> None:
+        """The rows not yet handed over, then ``on_end``; once."""
         self._due = math.inf
-        if i:
-            self._on_batch(k0, buf[:i])
-        self._on_end(reason)
+        if self._i:
+            self._on_batch(self._k0, self._buf[: self._i])
+            self._i = 0
+        try:
+            self._on_end(reason)
+        finally:
+            self._over.set()
 
 
 def raise_priority() -> str:

@@ -1,12 +1,14 @@
-"""The main of a worker process: the trials placed on it, each stepped by an unchanged
-:class:`server.runner.Runner` on its own real-time thread (SCHED_FIFO where allowed), as in
-the API process.
+"""The main of a worker process: the trials placed on it, each a :class:`server.runner.Runner`
+as in the API process, all stepped by the worker's one :class:`server.tickgroup.TickGroup`
+thread (real-time, SCHED_FIFO where allowed) on a shared tick grid: one wake-up per grid point
+for all of them, not one per trial (``grouped=False``: a thread per trial, as in the API
+process; docs/speed.md compares the two).
 
 What it reads and writes (``server.workers`` is the other end):
 
 - its pipe, control messages, pickled (rare): create (the scenario, the operator spec, the
   live changes made before the start, replayed here in order), start, pause, resume, stop,
-  estop, halt, relink, retune, take_over, close. Each is ``(kind, request id, handle,
+  estop, halt, relink, retune, take_over, ticks (the group's ``TickGroup.timing``), close. Each is ``(kind, request id, handle,
   *args)``; a request id > 0 gets a ``("reply", id, value)`` or ``("failed", id, text)``;
 - each trial's shared slot (``server.slots``): the participant's command and the control,
   read before every tick; the newest tick, written after every tick;
@@ -43,6 +45,7 @@ from server.shown import shown_ring
 from server.simulation import Simulation
 from server.slots import Slot
 from server.steering import Input, initial_model, retune, steer, takeover_model
+from server.tickgroup import TickGroup
 
 log = logging.getLogger(__name__)
 
@@ -149,7 +152,9 @@ class SlotRunner(Runner):
 class WorkerTrial:
     """One trial on this worker."""
 
-    def __init__(self, handle: int, spec: Create, out: Out) -> None:
+    def __init__(
+        self, handle: int, spec: Create, out: Out, group: TickGroup | None = None
+    ) -> None:
         self.handle = handle
         self.trial = spec.trial
         self.out = out
@@ -169,6 +174,7 @@ class WorkerTrial:
                 on_end=self._on_end,
                 realtime=spec.realtime,
                 shown=shown_ring(current, sim.layout.width, sim.dt),
+                group=group,
             )
             for op in spec.ops:
                 self.apply(op)
@@ -219,11 +225,13 @@ class WorkerTrial:
 
 
 class Worker:
-    """The trials of this process and its control loop."""
+    """The trials of this process and its control loop; ``grouped``: one ``TickGroup`` steps
+    them all (False: a thread per trial)."""
 
-    def __init__(self, conn: Connection, index: int) -> None:
+    def __init__(self, conn: Connection, index: int, grouped: bool = True) -> None:
         self.conn = conn
         self.index = index
+        self.group = TickGroup(f"hrn-ticks-{index}") if grouped else None
         self.out = Out(conn)
         self.trials: dict[int, WorkerTrial] = {}
         self._closing = threading.Event()
@@ -244,6 +252,8 @@ class Worker:
             self._closing.set()
             for trial in list(self.trials.values()):
                 trial.runner.stop(STOP_TIMEOUT)
+            if self.group is not None:
+                self.group.close(STOP_TIMEOUT)
             links.join(1.0)
 
     def _handle(self, msg: tuple[Any, ...]) -> None:
@@ -264,8 +274,10 @@ class Worker:
 
     def _do(self, kind: str, handle: int, args: tuple[Any, ...]) -> Any:
         if kind == "create":
-            self.trials[handle] = WorkerTrial(handle, args[0], self.out)
+            self.trials[handle] = WorkerTrial(handle, args[0], self.out, self.group)
             return None
+        if kind == "ticks":
+            return None if self.group is None else self.group.timing()
         trial = self.trials.get(handle)
         if trial is None:
             return None  # it ended meanwhile: the API process has its end
@@ -300,7 +312,7 @@ class Worker:
                 self.out.message(("links", trial.handle, snap, t))
 
 
-def main(conn: Connection, index: int) -> None:
+def main(conn: Connection, index: int, grouped: bool = True) -> None:
     """The worker process's entry point (``WorkerPool`` starts it)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -311,4 +323,4 @@ def main(conn: Connection, index: int) -> None:
     logging.basicConfig(
         level=logging.WARNING, format=f"worker {index} %(levelname)s %(name)s: %(message)s"
     )
-    Worker(conn, index).serve()
+    Worker(conn, index, grouped).serve()

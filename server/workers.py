@@ -67,7 +67,10 @@ class Worker:
         self.index = index
         parent, child = ctx.Pipe(duplex=True)
         self.process: BaseProcess = ctx.Process(
-            target=workerproc.main, args=(child, index), name=f"hrn-worker-{index}", daemon=True
+            target=workerproc.main,
+            args=(child, index, pool.grouped),
+            name=f"hrn-worker-{index}",
+            daemon=True,
         )
         self.process.start()
         child.close()
@@ -204,6 +207,11 @@ class Worker:
             runner.lost(why)
         self.pool.replace(self)
 
+    def tick_timing(self) -> dict[str, Any] | None:
+        """The worker's ``TickGroup.timing()`` (None: a thread per trial there)."""
+        timing: dict[str, Any] | None = self.request("ticks", 0)
+        return timing
+
     def close(self) -> None:
         """Ask the worker to end its trials and exit (the pool is closing)."""
         with contextlib.suppress(WorkerLost):
@@ -217,12 +225,16 @@ class WorkerPool:
     ----------
     size : int
         Worker processes, >= 1.
+    grouped : bool
+        Each worker steps all its trials on one ``TickGroup`` thread (False: a thread per
+        trial, the way to compare; benchmarks/bench_tickgroup.py).
     """
 
-    def __init__(self, size: int) -> None:
+    def __init__(self, size: int, grouped: bool = True) -> None:
         if size < 1:
             raise ValueError(f"a worker pool needs size >= 1 process, got {size}")
         self.size = size
+        self.grouped = grouped
         self.closing = False
         self.workers: list[Worker] = []
         self.restarts = 0
