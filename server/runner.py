@@ -252,10 +252,14 @@ class Runner:
         """Start stepping now."""
         if self._started:
             raise RuntimeError("a runner starts once")
-        self._started = True
         self._paused = False
+        self._started = True
         if self.group is not None:
-            self.group.add(self)
+            try:
+                self.group.add(self)
+            except BaseException:
+                self._started, self._paused = False, True  # the group is closed: not started
+                raise
             return
         self._thread = threading.Thread(target=self._loop, name="hrn-runner", daemon=True)
         self._thread.start()

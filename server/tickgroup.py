@@ -1,8 +1,8 @@
 """One stepping thread for many trials: a worker's trials on a shared tick grid.
 
 Why: with a thread per trial, K trials at dt = 10 ms wake 100 K times a second, and each
-wake-up is a futex, a GIL handoff and a context switch; at K = 20 on 2 cores that cost about
-half a core beyond the arithmetic of the ticks (docs/speed.md). A group wakes once per grid
+wake-up is a futex, a GIL handoff and a context switch, a cost of its own beside the ticks'
+arithmetic that grows with K (docs/speed.md measures both). A group wakes once per grid
 point and steps every trial that is due in that one wake-up.
 
 The grid: ``origin + j dt`` for each dt, ``origin`` the ``time.monotonic()`` at which the
@@ -12,12 +12,13 @@ own, so that the trials of one dt are due at the same instants.
 
 A round: the thread asks every trial when its next tick is due (``Runner._next_due``, the
 rule a runner's own thread follows too) and steps each one that is due (``Runner._tick``,
-the same tick), earliest deadline first, ties in an order that rotates by one each round
-(round r starts at the r-th trial, in the order they were added) so that no trial is always
-last; then it looks again at once (a trial behind catches up by stepping without waiting, as
-on its own thread) or, with nothing due, sleeps until the earliest deadline (untimed when
-nothing runs: no busy loop). A trial that stops ends there (its last rows, ``on_end``); one
-whose tick raised ends with ``"error"``, and the others go on.
+the same tick), earliest deadline first, ties in an order that rotates by one at each round
+of more than one trial (the r-th such round starts at the r-th trial, in the order they were
+added) so that no trial is always last; then it looks again at once (a trial behind
+catches up by stepping without waiting, as on its own thread) or, with nothing due, sleeps
+until the earliest deadline (untimed when nothing runs: no busy loop). A trial that stops
+ends there (its last rows, ``on_end``); one whose tick raised ends with ``"error"``, and the
+others go on.
 
 Each trial measures its lateness against its own deadline, so the last trial of a round is
 late by the round's work before it; the group keeps the lateness of the first and of the last
@@ -163,8 +164,11 @@ class TickGroup:
             if not due:
                 wake.wait(None if earliest == math.inf else earliest - monotonic())
                 continue
-            turn += 1
-            due.sort(key=_order)
+            if len(due) > 1:
+                # Counted only here: rounds of one trial between them (another dt, a trial
+                # catching up) would otherwise give the shared rounds one order every time.
+                turn += 1
+                due.sort(key=_order)
             last = len(due) - 1
             for place, (at, _, runner) in enumerate(due):
                 if place == 0:

@@ -8,8 +8,9 @@ What it reads and writes (``server.workers`` is the other end):
 
 - its pipe, control messages, pickled (rare): create (the scenario, the operator spec, the
   live changes made before the start, replayed here in order), start, pause, resume, stop,
-  estop, halt, relink, retune, take_over, ticks (the group's ``TickGroup.timing``), close. Each is ``(kind, request id, handle,
-  *args)``; a request id > 0 gets a ``("reply", id, value)`` or ``("failed", id, text)``;
+  estop, halt, relink, retune, take_over, ticks (the group's ``TickGroup.timing``), close.
+  Each is ``(kind, request id, handle, *args)``; a request id > 0 gets a
+  ``("reply", id, value)`` or ``("failed", id, text)``;
 - each trial's shared slot (``server.slots``): the participant's command and the control,
   read before every tick; the newest tick, written after every tick;
 - its pipe, the other way: every batch of sample rows as raw bytes (``BATCH``: a struct
@@ -152,9 +153,7 @@ class SlotRunner(Runner):
 class WorkerTrial:
     """One trial on this worker."""
 
-    def __init__(
-        self, handle: int, spec: Create, out: Out, group: TickGroup | None = None
-    ) -> None:
+    def __init__(self, handle: int, spec: Create, out: Out, group: TickGroup | None = None) -> None:
         self.handle = handle
         self.trial = spec.trial
         self.out = out
