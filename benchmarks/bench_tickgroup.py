@@ -4,8 +4,9 @@
 K concurrent trials of ``paper-delay`` (pymunk, dt = 10 ms), each driven by the proportional
 operator model (no sockets, no clients: the ticks alone), stepped in a real pool of
 ``--workers`` processes, once with ``WorkerPool(grouped=False)`` (a runner thread per trial,
-as before) and once with ``grouped=True`` (one stepping thread per worker), in one
-invocation, the order of the two alternating between repeats. Per run:
+as before) and with ``grouped=True`` (one stepping thread per worker) for each of
+``--phases`` (``TickGroup(phases=P)``: the trials spread over P shifted grids), in one
+invocation, the order of the modes reversed every other repeat. Per run:
 
 - the worker processes' CPU (``/proc/PID/stat`` utime + stime) per second of wall time,
   over the middle of the run (from 1 s after the last start to 1 s before the first end),
@@ -83,16 +84,17 @@ def switches(pid: int) -> int:
     return total
 
 
-def one_run(k: int, grouped: bool, workers: int, seconds: float, folder: Path) -> dict[str, Any]:
+def one_run(k: int, phases: int, workers: int, seconds: float, folder: Path) -> dict[str, Any]:
+    """One run of K trials; ``phases`` 0: a thread per trial, else a group of that many."""
     paper = scenario_mod.load(ROOT / "scenarios" / "paper-delay.toml")
     data = paper.model_dump()
     data["sim"] = {**data["sim"], "dt": 0.01, "duration": seconds}
     s = Scenario.model_validate(data)
-    pool = WorkerPool(workers, grouped=grouped)
-    out: dict[str, Any] = {"k": k, "grouped": grouped}
+    pool = WorkerPool(workers, grouped=phases > 0, phases=max(1, phases))
+    out: dict[str, Any] = {"k": k, "phases": phases}
 
     async def go() -> list[dict[str, Any]]:
-        recorder = Recorder(folder / f"bench-{k}-{grouped}-{time.monotonic_ns()}.db")
+        recorder = Recorder(folder / f"bench-{k}-{phases}-{time.monotonic_ns()}.db")
         trials = []
         try:
             await asyncio.to_thread(pool.start)
@@ -151,7 +153,7 @@ COLUMNS = (
 
 
 def line(r: dict[str, Any]) -> str:
-    mode = "group" if r["grouped"] else "threads"
+    mode = f"group/{r['phases']}" if r["phases"] else "threads"
     cells = [f"{r['k']:>3d}  {mode:<8s}"]
     for key, _, width, fmt in COLUMNS:
         v = r.get(key)
@@ -169,6 +171,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--trials", type=int, nargs="+", default=[10, 20])
+    ap.add_argument("--phases", type=int, nargs="+", default=[1, 2])
     args = ap.parse_args()
     print(
         f"paper-delay (pymunk, dt = 10 ms), proportional operator, no clients, "
@@ -180,17 +183,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(args.repeats):
             for k in args.trials:
-                order = (False, True) if rep % 2 == 0 else (True, False)
-                for grouped in order:
-                    r = one_run(k, grouped, args.workers, args.seconds, Path(tmp))
+                modes = [0, *args.phases]
+                for phases in modes if rep % 2 == 0 else modes[::-1]:
+                    r = one_run(k, phases, args.workers, args.seconds, Path(tmp))
                     runs.append(r)
                     print(line(r), flush=True)
     print(f"\nmedians of {args.repeats} (load average {os.getloadavg()[0]:.2f} at the end):")
     print(header())
     for k in args.trials:
-        for grouped in (False, True):
-            mine = [r for r in runs if r["k"] == k and r["grouped"] == grouped]
-            med: dict[str, Any] = {"k": k, "grouped": grouped}
+        for phases in (0, *args.phases):
+            mine = [r for r in runs if r["k"] == k and r["phases"] == phases]
+            med: dict[str, Any] = {"k": k, "phases": phases}
             for key, *_ in COLUMNS:
                 values = [r[key] for r in mine if key in r]
                 if values:

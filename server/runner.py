@@ -405,13 +405,13 @@ class Runner:
     # -- one tick, the same for a thread of its own and a TickGroup (stepping thread) --------
 
     def _restart(self, now: float) -> None:
-        """Deadlines from ``now`` on: at once on a thread of its own, at the group's next grid
-        point (``TickGroup.point``) in a group."""
+        """Deadlines from ``now`` on: at once on a thread of its own, at the next point of the
+        trial's grid (``TickGroup.grid``) in a group."""
         group = self.group
         if group is None:
             self._origin, self._j = now, 0
         else:
-            self._origin, self._j = group.origin, group.point(now, self.dt)
+            self._origin, self._j = group.grid(self, now)
 
     def _next_due(self, now: float) -> float | None:
         """When the next tick is due (``time.monotonic()``; inf while paused), a resume's

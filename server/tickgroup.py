@@ -8,7 +8,10 @@ point and steps every trial that is due in that one wake-up.
 The grid: ``origin + j dt`` for each dt, ``origin`` the ``time.monotonic()`` at which the
 group was made. A trial's deadlines (re)start, at its start, resume or resync, at the next
 grid point of its dt (:meth:`TickGroup.point`), at most one dt later than on a thread of its
-own, so that the trials of one dt are due at the same instants.
+own, so that the trials of one dt are due at the same instants. With ``phases`` P > 1 the
+grid of a trial is shifted by p dt / P, p its phase (the one with the fewest trials when it
+joined): a wake-up then steps about K / P trials, P times per dt, which trades wake-ups for
+the lateness a round's work gives its last trial (docs/speed.md measures both).
 
 A round: the thread asks every trial when its next tick is due (``Runner._next_due``, the
 rule a runner's own thread follows too) and steps each one that is due (``Runner._tick``,
@@ -52,10 +55,15 @@ class TickGroup:
     ----------
     name : str
         The thread's name.
+    phases : int
+        Phase offsets of the grid the trials are spread over, >= 1 (1: all on one grid).
     """
 
-    def __init__(self, name: str = "hrn-ticks") -> None:
+    def __init__(self, name: str = "hrn-ticks", phases: int = 1) -> None:
+        if isinstance(phases, bool) or not isinstance(phases, int) or phases < 1:
+            raise ValueError(f"a tick group needs phases >= 1 (an int), got {phases!r}")
         self.name = name
+        self.phases = phases
         self.origin = time.monotonic()
         #: Set by any change to a member (pause, resume, stop...) and by add: the thread
         #: looks again at once.
@@ -68,6 +76,7 @@ class TickGroup:
         """Ticks stepped."""
         self._lock = threading.Lock()
         self._members: list[Runner] = []
+        self._phase: dict[Runner, int] = {}
         self._thread: threading.Thread | None = None
         self._closing = False
         self._want_priority = False
@@ -77,20 +86,32 @@ class TickGroup:
 
     # -- any thread ----------------------------------------------------------------------------
 
-    def point(self, now: float, dt: float) -> int:
-        """The index j of the first grid point of ``dt``, ``origin + j dt``, at or after
-        ``now`` (s on ``time.monotonic()``)."""
-        return max(0, math.ceil((now - self.origin) / dt))
+    def point(self, now: float, dt: float, origin: float | None = None) -> int:
+        """The index j of the first grid point of ``dt``, ``origin + j dt`` (the group's
+        origin by default), at or after ``now`` (s on ``time.monotonic()``)."""
+        at = self.origin if origin is None else origin
+        return max(0, math.ceil((now - at) / dt))
+
+    def grid(self, runner: Runner, now: float) -> tuple[float, int]:
+        """``runner``'s grid, its origin (s) and the index of its first point at or after
+        ``now``: its deadlines are ``origin + j dt`` from there on."""
+        dt = runner.dt
+        origin = self.origin + self._phase.get(runner, 0) * dt / self.phases
+        return origin, self.point(now, dt, origin)
 
     def add(self, runner: Runner) -> None:
         """Step ``runner`` from the next grid point of its dt on (``Runner.start`` calls
         this); starts the thread at the first."""
         if runner.group is not self:
             raise ValueError("a runner joins the group it was made with (Runner(group=...))")
-        runner._restart(time.monotonic())
         with self._lock:
             if self._closing:
                 raise RuntimeError(f"tick group {self.name} is closed: no trial may join")
+            held = [0] * self.phases
+            for phase in self._phase.values():
+                held[phase] += 1
+            self._phase[runner] = held.index(min(held))
+            runner._restart(time.monotonic())
             runner.priority = self.priority
             self._members.append(runner)
             self._want_priority |= runner.realtime
@@ -201,6 +222,7 @@ class TickGroup:
         with self._lock:
             if runner in self._members:
                 self._members.remove(runner)
+            self._phase.pop(runner, None)
         try:
             runner._finish(reason)
         except Exception:

@@ -225,12 +225,12 @@ class WorkerTrial:
 
 class Worker:
     """The trials of this process and its control loop; ``grouped``: one ``TickGroup`` steps
-    them all (False: a thread per trial)."""
+    them all, on ``phases`` phases of its grid (False: a thread per trial)."""
 
-    def __init__(self, conn: Connection, index: int, grouped: bool = True) -> None:
+    def __init__(self, conn: Connection, index: int, grouped: bool = True, phases: int = 1) -> None:
         self.conn = conn
         self.index = index
-        self.group = TickGroup(f"hrn-ticks-{index}") if grouped else None
+        self.group = TickGroup(f"hrn-ticks-{index}", phases) if grouped else None
         self.out = Out(conn)
         self.trials: dict[int, WorkerTrial] = {}
         self._closing = threading.Event()
@@ -311,7 +311,7 @@ class Worker:
                 self.out.message(("links", trial.handle, snap, t))
 
 
-def main(conn: Connection, index: int, grouped: bool = True) -> None:
+def main(conn: Connection, index: int, grouped: bool = True, phases: int = 1) -> None:
     """The worker process's entry point (``WorkerPool`` starts it)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -322,4 +322,4 @@ def main(conn: Connection, index: int, grouped: bool = True) -> None:
     logging.basicConfig(
         level=logging.WARNING, format=f"worker {index} %(levelname)s %(name)s: %(message)s"
     )
-    Worker(conn, index, grouped).serve()
+    Worker(conn, index, grouped, phases).serve()

@@ -68,7 +68,7 @@ class Worker:
         parent, child = ctx.Pipe(duplex=True)
         self.process: BaseProcess = ctx.Process(
             target=workerproc.main,
-            args=(child, index, pool.grouped),
+            args=(child, index, pool.grouped, pool.phases),
             name=f"hrn-worker-{index}",
             daemon=True,
         )
@@ -228,13 +228,18 @@ class WorkerPool:
     grouped : bool
         Each worker steps all its trials on one ``TickGroup`` thread (False: a thread per
         trial, the way to compare; benchmarks/bench_tickgroup.py).
+    phases : int
+        The phases of each group's grid (``TickGroup(phases=...)``), >= 1.
     """
 
-    def __init__(self, size: int, grouped: bool = True) -> None:
+    def __init__(self, size: int, grouped: bool = True, phases: int = 1) -> None:
         if size < 1:
             raise ValueError(f"a worker pool needs size >= 1 process, got {size}")
+        if phases < 1:
+            raise ValueError(f"a worker pool's tick groups need phases >= 1, got {phases}")
         self.size = size
         self.grouped = grouped
+        self.phases = phases
         self.closing = False
         self.workers: list[Worker] = []
         self.restarts = 0

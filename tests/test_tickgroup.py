@@ -455,3 +455,34 @@ def test_a_group_gives_the_rows_of_a_thread_of_its_own_to_the_bit() -> None:
     for t in grouped:
         np.testing.assert_array_equal(t.rows(), own.rows())
         assert [k0 for k0, _ in t.batches] == [k0 for k0, _ in own.batches] == [0, 25, 50]
+
+
+def test_phases_spread_the_trials_over_shifted_grids(monkeypatch: Any) -> None:
+    group, clock, _ = clocked(monkeypatch)
+    group = TickGroup("test-phases", phases=2)
+    group.wake = Wake(clock)  # type: ignore[assignment]
+    log: list[tuple[str, int, float]] = []
+    a = Trial("A", group, 10, log, clock=clock, cost=0.004)  # every tick of A takes 4 ms
+    b = Trial("B", group, 10, log, clock=clock)
+    c = Trial("C", group, 4, log, clock=clock)
+    start_together([a, b, c])
+    for t in (a, b, c):
+        assert t.done.wait(10) and t.ends == ["duration"]
+    at = {n: [round(x, 9) for m, _, x in log if m == n] for n in "ABC"}
+    assert at["A"] == [round(0.01 * k, 9) for k in range(10)]  # phase 0
+    assert at["B"] == [round(0.005 + 0.01 * k, 9) for k in range(10)]  # phase 1: 5 ms later
+    # C joined with a trial on each phase: phase 0, after A's 4 ms in the rounds A went first.
+    assert at["C"][0] in (0.0, 0.004) and group.timing()["steps"] == 24
+    assert b.runner.timing().lateness_max == 0.0  # A's work is never in B's rounds
+    # Ended trials free their phases: the next one joins an empty group, on phase 0.
+    assert group._phase == {} and group.members == 0
+    d = Trial("D", group, 2, log, clock=clock)
+    d.runner.start()
+    assert d.done.wait(10)
+    first = next(x for m, _, x in log if m == "D")
+    assert first == pytest.approx(0.01 * round(first / 0.01))  # on phase 0's grid
+    group.close()
+    with pytest.raises(ValueError, match=r"phases >= 1 .* got 0"):
+        TickGroup("none", phases=0)
+    with pytest.raises(ValueError, match=r"got 1\.5"):
+        TickGroup("half", phases=1.5)  # type: ignore[arg-type]
