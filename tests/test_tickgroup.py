@@ -4,6 +4,7 @@ the others alone, and a thread that sleeps when nothing is due."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -45,11 +46,16 @@ class Wake:
         self.clock, self.event = clock, threading.Event()
         self.waits = 0
         self.untimed = 0
+        #: While set, the group's thread waits at the top of its loop (``clear``) for it.
+        self.gate: threading.Event | None = None
 
     def set(self) -> None:
         self.event.set()
 
     def clear(self) -> None:
+        gate = self.gate
+        if gate is not None:
+            assert gate.wait(10)
         self.event.clear()
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -137,12 +143,21 @@ def clocked(monkeypatch: Any) -> tuple[TickGroup, Clock, Wake]:
 
 
 def start_together(trials: list[Trial]) -> None:
-    """Start them all before the first one's first tick ends (it waits for the others)."""
-    first = trials[0]
-    first.hold = threading.Event()
+    """Start them all before the group's thread first looks at them (on a ``Wake``), or at
+    least before the first one's first tick ends (it waits for the others)."""
+    group = trials[0].runner.group
+    assert group is not None
+    wake = group.wake
+    gate = threading.Event()
+    if isinstance(wake, Wake):
+        wake.gate = gate
+    else:
+        trials[0].hold = gate
     for t in trials:
         t.runner.start()
-    first.hold.set()
+    if isinstance(wake, Wake):
+        wake.gate = None
+    gate.set()
 
 
 def rounds(log: list[tuple[str, int, float]]) -> list[list[str]]:
@@ -162,8 +177,8 @@ def test_a_round_steps_every_due_trial_in_an_order_that_rotates(monkeypatch: Any
         assert t.done.wait(10) and t.ends == ["duration"]
     group.close()
     steps = rounds(log)
-    # Every instant after the first two (A's held first tick, then B and C at that deadline)
-    # steps all three, in the order they were added, rotated by one each round.
+    # Every instant steps all three, in the order they were added, rotated by one each
+    # round.
     assert steps[0] == ["A", "B", "C"]
     full = steps[1:20]
     assert all(sorted(r) == ["A", "B", "C"] for r in full), full
@@ -258,10 +273,18 @@ def test_each_trial_is_late_by_the_work_before_it_in_its_round(monkeypatch: Any)
     assert tb.lateness_max == pytest.approx(0.004) and tb.overruns == 0
     assert tb.lateness_p99 == pytest.approx(0.004 + runner_module.LATENESS_BIN)
     assert tb.lateness_p50 == runner_module.LATENESS_BIN  # the other half: on time
-    timing = group.timing()
-    assert timing["last_max"] == pytest.approx(0.004) and timing["steps"] == 60
-    assert timing["first_p50"] == runner_module.LATENESS_BIN  # the first is never late here
-    assert timing["last_p99"] >= 0.004 and timing["priority"] == "normal"
+    # 30 rounds of both: B last (4 ms late) at turns 0, 2, ... 28, A (on time) at the rest.
+    bin_ = runner_module.LATENESS_BIN
+    assert group.timing() == {
+        "rounds": 30,
+        "steps": 60,
+        "priority": "normal",
+        "first_p50": bin_,
+        "first_p99": bin_,  # the first of a round is never late here
+        "last_p50": bin_,  # 15 of 30 on time
+        "last_p99": pytest.approx(0.004 + bin_, abs=bin_),
+        "last_max": pytest.approx(0.004),
+    }
 
 
 def test_an_error_in_one_trials_tick_ends_only_that_trial(monkeypatch: Any) -> None:
@@ -279,7 +302,9 @@ def test_an_error_in_one_trials_tick_ends_only_that_trial(monkeypatch: Any) -> N
     assert a.runner.error is None and not b.runner.alive and b.runner.started
 
 
-def test_an_end_that_raises_leaves_the_others_going(monkeypatch: Any) -> None:
+def test_an_end_that_raises_leaves_the_others_going(
+    monkeypatch: Any, caplog: pytest.LogCaptureFixture
+) -> None:
     group, clock, _ = clocked(monkeypatch)
     log: list[tuple[str, int, float]] = []
     a, b = Trial("A", group, 3, log, clock=clock), Trial("B", group, 30, log, clock=clock)
@@ -289,10 +314,12 @@ def test_an_end_that_raises_leaves_the_others_going(monkeypatch: Any) -> None:
         raise OSError("the recorder is gone")
 
     a.runner._on_end = bad_end
-    start_together([a, b])
-    assert a.done.wait(10) and b.done.wait(10)
-    group.close()
+    with caplog.at_level(logging.ERROR, logger="server.tickgroup"):
+        start_together([a, b])
+        assert a.done.wait(10) and b.done.wait(10)
+        group.close()
     assert b.ends == ["duration"] and not a.runner.alive
+    assert "tick group test-ticks: the end of a trial failed" in caplog.messages
 
 
 def test_a_paused_trial_does_not_stall_the_others(monkeypatch: Any) -> None:
@@ -346,6 +373,10 @@ def test_a_stall_past_resync_restarts_on_the_grid(monkeypatch: Any) -> None:
     at = {k: x for _, k, x in log}
     assert at[4] == pytest.approx(0.3133) and at[5] == pytest.approx(0.32)
     assert at[9] == pytest.approx(0.36)
+    # That tick was the last of its round (alone), 0.2733 s late: in the open-ended last bin.
+    timing = group.timing()
+    assert timing["last_max"] == pytest.approx(0.2733)
+    assert timing["last_p99"] == runner_module.LATENESS_BINS * runner_module.LATENESS_BIN
 
 
 def test_stop_ends_one_trial_and_close_joins_the_thread() -> None:
@@ -363,6 +394,7 @@ def test_stop_ends_one_trial_and_close_joins_the_thread() -> None:
         time.sleep(0.005)
     thread = group._thread
     assert thread is not None and thread.is_alive() and thread.name == "test-stop"
+    assert thread.daemon  # a worker exits without waiting for it
     group.close()
     assert not thread.is_alive() and b.ends == ["stop"]  # what was left ended with the group
     with pytest.raises(RuntimeError, match="test-stop is closed"):
@@ -428,11 +460,15 @@ def test_the_group_raises_its_priority_once_a_realtime_trial_joins(monkeypatch: 
     plain = Trial("A", group, 5, log)
     plain.runner.start()
     assert plain.done.wait(10) and plain.runner.timing().priority == "normal" and not asked
-    rt = [Trial(n, group, 5, log, realtime=True) for n in "BC"]
-    for t in rt:
-        t.runner.start()
-    for t in rt:
+    # B asks for it, C (joining after, before the thread looked) does not: still asked.
+    hold = Trial("H", group, 5, log)
+    b, c = Trial("B", group, 5, log, realtime=True), Trial("C", group, 5, log)
+    start_together([hold, b, c])
+    for t in (hold, b, c):
         assert t.done.wait(10) and t.runner.timing().priority == "fifo"
+    d = Trial("D", group, 5, log, realtime=True)
+    d.runner.start()
+    assert d.done.wait(10) and d.runner.timing().priority == "fifo"
     assert asked == [1] and group.priority == "fifo"  # once for the group's thread
     group.close()
 
@@ -465,7 +501,13 @@ def test_phases_spread_the_trials_over_shifted_grids(monkeypatch: Any) -> None:
     a = Trial("A", group, 10, log, clock=clock, cost=0.004)  # every tick of A takes 4 ms
     b = Trial("B", group, 10, log, clock=clock)
     c = Trial("C", group, 4, log, clock=clock)
-    start_together([a, b, c])
+    a.hold = threading.Event()
+    for t in (a, b, c):
+        t.runner.start()
+    # B on phase 1: its grid is shifted by dt / 2, and a start at 12.3 ms waits for 15 ms.
+    assert group.grid(b.runner, 0.0123) == (pytest.approx(0.005), 1)
+    assert group.grid(c.runner, 0.0123) == (0.0, 2)
+    a.hold.set()
     for t in (a, b, c):
         assert t.done.wait(10) and t.ends == ["duration"]
     at = {n: [round(x, 9) for m, _, x in log if m == n] for n in "ABC"}
@@ -482,7 +524,39 @@ def test_phases_spread_the_trials_over_shifted_grids(monkeypatch: Any) -> None:
     first = next(x for m, _, x in log if m == "D")
     assert first == pytest.approx(0.01 * round(first / 0.01))  # on phase 0's grid
     group.close()
+    # With three phases, each joins the one with the fewest: 0, 1, 2, 0, 1.
+    three = TickGroup("three", phases=3)
+    three.wake = Wake(clock)  # type: ignore[assignment]
+    five = [Trial(n, three, 1000, log, clock=clock) for n in "PQRST"]
+    for t in five:
+        t.runner._paused = True  # joined, never due: the phases are what is looked at
+    for t in five:
+        three.add(t.runner)
+    assert [three._phase[t.runner] for t in five] == [0, 1, 2, 0, 1]
+    outsider = Trial("U", three, 5, log, clock=clock).runner  # not a member: phase 0
+    assert three.grid(outsider, three.origin + 0.0123) == (three.origin, 2)
+    three.close()
+    assert TickGroup().name == "hrn-ticks"
     with pytest.raises(ValueError, match=r"phases >= 1 .* got 0"):
         TickGroup("none", phases=0)
     with pytest.raises(ValueError, match=r"got 1\.5"):
         TickGroup("half", phases=1.5)  # type: ignore[arg-type]
+
+
+def test_trials_of_two_dts_take_turns_at_being_last(monkeypatch: Any) -> None:
+    # A (10 ms) alone at every other grid point, with B (20 ms) at the others: the order of
+    # the shared rounds turns although single rounds come between them.
+    group, clock, _ = clocked(monkeypatch)
+    log: list[tuple[str, int, float]] = []
+    dues: list[tuple[int, float, str]] = []
+    a = Trial("A", group, 20, log, clock=clock, dues=dues)
+    b = Trial("B", group, 10, log, dt=0.02, clock=clock, dues=dues)
+    start_together([a, b])
+    assert a.done.wait(10) and b.done.wait(10)
+    group.close()
+    by_round: dict[int, list[str]] = {}
+    for r, _, name in dues:
+        by_round.setdefault(r, []).append(name)
+    shared = [v for v in by_round.values() if len(v) == 2]
+    assert len(shared) == 10  # 0, 20, ... 180 ms
+    assert {v[-1] for v in shared} == {"A", "B"}, shared  # none always last

@@ -35,10 +35,10 @@ def scenario() -> Scenario:
 
 
 @contextmanager
-def worker() -> Iterator[Connection]:
+def worker(grouped: bool = True) -> Iterator[Connection]:
     """A Worker (index 3) serving one end of a pipe on a thread; the other end."""
     ours, theirs = Pipe()
-    w = Worker(theirs, 3)
+    w = Worker(theirs, 3, grouped)
     thread = threading.Thread(target=w.serve, name="test-worker", daemon=True)
     thread.start()
     try:
@@ -187,6 +187,38 @@ def test_requests_are_answered_between_ticks_and_failures_name_the_worker() -> N
         slot.close()
     replies = [m for m in seen if m[0] in ("reply", "failed")]
     assert [m[1] for m in replies] == list(range(11, 21))  # none for request id 0
+
+
+@pytest.mark.parametrize("grouped", [True, False])
+def test_a_workers_trials_share_its_tick_group_or_each_have_a_thread(grouped: bool) -> None:
+    s = scenario()
+    width = Simulation(s, live=True).layout.width
+    slots = [Slot.create(width) for _ in range(2)]
+    seen: list[tuple[Any, ...]] = []
+    try:
+        with worker(grouped) as conn:
+            for handle, slot in enumerate(slots, 1):
+                slot.put_command((0.0, 0.0, -1, float("-inf")), "model")
+                conn.send(("create", 0, handle, create(slot, s, 30 * handle)))
+            for handle in (1, 2):
+                conn.send(("start", 0, handle))
+            ends = [until(conn, "end", seen), until(conn, "end", seen)]
+            conn.send(("ticks", 5, 0))
+            (_, rid, timing) = until(conn, "reply", seen)
+    finally:
+        for slot in slots:
+            slot.close()
+    assert sorted((e[1], e[2].reason, e[2].ticks) for e in ends) == [
+        (1, "duration", 30),
+        (2, "duration", 60),
+    ]
+    assert rid == 5
+    if not grouped:
+        assert timing is None  # a thread per trial: no group to tell of
+        return
+    # One thread stepped both: every tick of the two, in at most as many rounds.
+    assert timing["steps"] == 90 and 60 <= timing["rounds"] <= 90
+    assert timing["priority"] == "normal"  # realtime=False: no priority asked for
 
 
 def test_a_create_that_fails_ends_the_trial_naming_the_worker() -> None:

@@ -46,7 +46,10 @@ class Fake:
 def test_a_pool_starts_lazily_and_places_on_the_least_loaded_worker() -> None:
     with pytest.raises(ValueError, match="size >= 1 process, got 0"):
         WorkerPool(0)
+    with pytest.raises(ValueError, match="phases >= 1, got 0"):
+        WorkerPool(1, phases=0)
     pool = WorkerPool(2)
+    assert pool.grouped and pool.phases == 1
     try:
         assert not pool.ready and pool.describe() == []
         a, b, c = Fake("a"), Fake("b"), Fake("c")
@@ -58,6 +61,8 @@ def test_a_pool_starts_lazily_and_places_on_the_least_loaded_worker() -> None:
         pids = [w["pid"] for w in pool.describe()]
         assert len(set(pids)) == 2 and os.getpid() not in pids
         assert pool.describe()[wa.index]["trials"] == ["a"]
+        ticks = wa.tick_timing()  # the worker's tick group: nothing stepped yet
+        assert ticks is not None and (ticks["steps"], ticks["rounds"]) == (0, 0)
     finally:
         pool.close()
     assert all(not w.process.is_alive() for w in pool.workers)
