@@ -18,6 +18,7 @@ parts), lane h of part p at row (slot * 2 + p) * H + h; an energy at slot * H + 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +28,30 @@ from server.lanes import EMPTY, Emitter
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+
+#: ``accumulate_rows`` goes row by row when the rows are at least this many times longer than
+#: there are rows (numpy's accumulate along axis 0 runs an inner loop per column).
+ROW_BY_ROW = 8
+
+
+def accumulate_rows(
+    ufunc: np.ufunc, a: NDArray[Any], out: NDArray[Any] | None = None
+) -> NDArray[Any]:
+    """``ufunc.accumulate(a, axis=0)`` (a running maximum or sum down the rows of a 2-D
+    ``a``, each column in order), into ``out`` when given: the same numbers either way.
+    Row by row for wide, short arrays (a block of many lanes), where numpy's own loop, one
+    per column, costs several times more (docs/links.md, "Speed")."""
+    rows, cols = a.shape
+    if out is None:
+        out = np.empty_like(a)
+    if cols < ROW_BY_ROW * rows:
+        ufunc.accumulate(a, axis=0, out=out)
+        return out
+    if rows:
+        out[0] = a[0]
+    for i in range(1, rows):
+        ufunc(out[i - 1], a[i], out=out[i])
+    return out
 
 
 @dataclass(frozen=True)
@@ -185,27 +210,33 @@ def plan(
     cell = t * h + msgs.lane
     size = p * h
     count_f = np.bincount(cell, minlength=size)
-    cand_f = np.full(size, EMPTY, dtype=np.int64)
     if len(cell) == 0 or count_f.max() <= 1:  # one message a cell at most: it is the one
+        cand_f = np.full(size, EMPTY, dtype=np.int64)
         cand_f[cell] = msgs.sig
         newest_f = cand_f
         is_cand = np.ones(len(cell), dtype=np.bool_)
     else:
-        newest_f = cand_f.copy()
+        # a cell's message's sig, EMPTY for -1 (none): index -1 is the EMPTY appended
+        sig_or_empty = np.append(msgs.sig, EMPTY)
         got = best_of_cells(cell, size, msgs.sig)
-        newest_f[got >= 0] = msgs.sig[got[got >= 0]]
+        newest_f = sig_or_empty[got]
         # The candidate: the newest sent with scaling, else the last to arrive (the later
         # sent on a tie).
-        key = np.where(kinds.scaling[msgs.lane], 0.0, msgs.fr)
-        win = best_of_cells(cell, size, msgs.sig, key)
-        cand_f[win >= 0] = msgs.sig[win[win >= 0]]
+        if not kinds.scaling.any():
+            win = best_of_cells(cell, size, msgs.sig, msgs.fr)
+        elif kinds.scaling.all():  # every key equal: the newest sent, as ``got``
+            win = got
+        else:
+            key = np.where(kinds.scaling[msgs.lane], 0.0, msgs.fr)
+            win = best_of_cells(cell, size, msgs.sig, key)
+        cand_f = sig_or_empty[win]
         is_cand = win[cell] == np.arange(len(cell))
     cand = cand_f.reshape(p, h)
     has = cand != EMPTY
 
     # Fresh: any candidate, or with scaling one newer than every one used before.
     if kinds.scaling.any():
-        running = np.maximum(np.maximum.accumulate(cand, axis=0), sigma_used)
+        running = np.maximum(accumulate_rows(np.maximum, cand), sigma_used)
         before = np.vstack([sigma_used[None, :], running[:-1]])
         fresh = has & (~kinds.scaling | (cand > before))
     else:
@@ -215,7 +246,7 @@ def plan(
     ph_m = kinds.ph[msgs.lane]
     live = live or bool((wmask & ph_m).any())
 
-    last = np.maximum.accumulate(np.where(fresh, np.arange(p)[:, None], -1), axis=0)
+    last = accumulate_rows(np.maximum, np.where(fresh, np.arange(p)[:, None], -1))
     cand_slot = cand & r
     not_fresh = ~fresh
     repeats = kinds.repeat | kinds.ph_repeat if live else kinds.repeat
@@ -243,13 +274,14 @@ def plan(
     else:
         made_any = np.zeros(p, dtype=np.bool_)
         planned = made_ix = used  # made_ix is read only at a tick with a made repeat
-    newest_run = np.maximum(np.maximum.accumulate(newest_f.reshape(p, h), axis=0), newest)
+    newest_run = np.maximum(accumulate_rows(np.maximum, newest_f.reshape(p, h)), newest)
     newest_ix = np.where(newest_run > newest, newest_run & r, slots.held) * h + lane_ix
 
     # What arrived unused, by tick (few: extras and stale candidates).
-    wt = t[wmask]
+    wsel = np.flatnonzero(wmask)
+    wt = t[wsel]
     order = np.argsort(wt.astype(np.int16 if p < 2**15 else np.int64), kind="stable")
-    wsel = np.flatnonzero(wmask)[order]
+    wsel = wsel[order]
     cuts = np.concatenate([[0], np.cumsum(np.bincount(wt, minlength=p))]).tolist()
     special = None
     if special_due:
@@ -293,8 +325,11 @@ def best_of_cells(
     a cell of c messages takes at most c rounds, and the few crowded cells alone run long.
     Several times cheaper than numpy's ``maximum.at`` (docs/links.md, "Speed")."""
     win = np.full(size, -1, dtype=np.int64)
-    todo = np.arange(len(cell))
-    win[cell] = todo
+    every = np.arange(len(cell))
+    win[cell] = every
+    # the first round's contenders: the messages that lost the first scatter (a winner
+    # never beats itself)
+    todo = np.flatnonzero(win[cell] != every)
     while len(todo):
         w = win[cell[todo]]
         s_new, s_old = sig[todo], sig[w]

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from server.arrivals import Plan
+from server.arrivals import Plan, accumulate_rows
 from server.lanes import TDPA_SLACK
 
 FloatArray = NDArray[np.float64]
@@ -99,12 +99,12 @@ class Passivity:
         end = int(np.searchsorted(self._newest_sig, i, side="left"))
         end = max(end, i + 1)  # tick i's waves were sent before it
         plan_e = energy[self._planned[i:end]]  # (m, S)
-        seen = np.maximum.accumulate(esent[self._newest[i:end]], axis=0)
+        seen = accumulate_rows(np.maximum, esent[self._newest[i:end]])
         np.maximum(seen, self._seen, out=seen)
         run = np.empty((end - i + 1, len(self.lanes)))
         run[0] = self._given_now
         run[1:] = plan_e
-        given = np.add.accumulate(run, axis=0)  # given[j]: before tick i + j
+        given = accumulate_rows(np.add, run)  # given[j]: before tick i + j
         avail = seen - given[:-1]
         act = plan_e > avail + TDPA_SLACK * seen
         if not self._all_tdpa:

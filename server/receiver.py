@@ -34,7 +34,7 @@ except ImportError:  # pragma: no cover - another numpy layout
     _einsum = np.einsum
 
 from server import arrivals
-from server.arrivals import InFlight, LaneKinds, Messages, Plan, Slots
+from server.arrivals import InFlight, LaneKinds, Messages, Plan, Slots, accumulate_rows
 from server.lanes import (
     EMPTY,
     HOLD,
@@ -490,10 +490,20 @@ class Receiver:
         a, k = self._es_done, self._k
         if k <= a or not self.energetic:
             return
-        slots = np.arange(a, k) % self._slots.ring
-        cum = np.cumsum(np.vstack([self._esent[None, :], self._epool[slots]]), axis=0)[1:]
-        self._espool[slots] = cum
-        self._esent = cum[-1].copy()
+        ring = self._slots.ring
+        lo, hi = a % ring, (k - 1) % ring + 1
+        if k - a <= ring and lo < hi:  # the slots in one run of the ring: summed in place
+            run = self._espool[lo:hi]
+            np.copyto(run, self._epool[lo:hi])
+            run[0] += self._esent
+            accumulate_rows(np.add, run, run)
+            self._esent = run[-1].copy()
+        else:
+            slots = np.arange(a, k) % ring
+            rows = np.vstack([self._esent[None, :], self._epool[slots]])
+            cum = accumulate_rows(np.add, rows)[1:]
+            self._espool[slots] = cum
+            self._esent = cum[-1].copy()
         self._es_done = k
 
     # -- what was summed up ----------------------------------------------------------------
@@ -530,7 +540,7 @@ class Receiver:
             run, seen = self._sums[0, : b - a + 1], self._sums[1, : b - a]
             run[0] = self._given
             self._epool_flat.take(pl.planned[a:b], 0, run[1:], "clip")
-            np.add.accumulate(run, axis=0, out=run)
+            accumulate_rows(np.add, run, run)
             given = run[1:]
             if self._eager:  # the special lanes' own sums (the reservoirs, the controller)
                 given[:, self._pas.lanes] = self._pas.given[a + 1 : b + 1]

@@ -375,3 +375,71 @@ def test_best_of_cells_is_each_cells_largest_key_then_sig(seed: int) -> None:
         got = arrivals.best_of_cells(cell, size, sig, k)
         assert got.tolist() == want.tolist()
     assert arrivals.best_of_cells(cell[:0], size, sig[:0]).tolist() == [-1] * size
+
+
+@pytest.mark.parametrize("shape", [(16, 2000), (3, 40), (1024, 12), (1, 9), (0, 5)])
+def test_accumulate_rows_is_numpys_accumulate_to_the_bit(shape: tuple[int, int]) -> None:
+    """Row by row (wide, short) or numpy's own (tall): the same numbers, into a new array,
+    into ``out`` and in place; a running sum of floats keeps each column's order."""
+    rng = np.random.default_rng(7)
+    floats = rng.standard_normal(shape) * 10.0 ** rng.integers(-8, 8, shape)
+    ints = rng.integers(-(2**40), 2**40, shape)
+    for ufunc in (np.add, np.maximum):
+        for a in (floats, ints):
+            want = ufunc.accumulate(a, axis=0)
+            got = arrivals.accumulate_rows(ufunc, a)
+            assert got.dtype == want.dtype and got.shape == want.shape
+            assert got.tobytes() == want.tobytes()
+            out = np.full_like(a, 3)
+            assert arrivals.accumulate_rows(ufunc, a, out) is out
+            assert out.tobytes() == want.tobytes()
+            inplace = a.copy()
+            arrivals.accumulate_rows(ufunc, inplace, inplace)
+            assert inplace.tobytes() == want.tobytes()
+    wide = shape[1] >= arrivals.ROW_BY_ROW * shape[0]
+    assert wide == (shape in ((16, 2000), (3, 40), (1, 9), (0, 5)))
+
+
+@pytest.mark.parametrize(
+    "channel",
+    [
+        {"delay_model": "uniform", "delay_min": 0.3, "delay_max": 0.7, "jitter": 0.02},
+        {"loss": 0.2, "loss_burst": 3.0, "policy": "hold", "tdpa": True},
+        {"jitter": 0.02, "loss": 0.2, "loss_burst": 3.0, "policy": "passive-hold"},
+        {"delay_model": "random-walk", "delay_min": 0.3, "delay_max": 0.7, "scaling": True},
+    ],
+)
+def test_a_wide_receiver_sums_row_by_row_to_the_same_bits(
+    channel: dict[str, object], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """400 robots on a ring (800 lanes, blocks of 32 ticks: the running maxima and sums go
+    row by row) against the same trial with numpy's accumulate everywhere: every sample,
+    D, S_ch and counter to the bit."""
+    from server.simulation import Simulation
+
+    s = Scenario.parse(
+        {
+            "field": {"width": 14.0, "height": 14.0},
+            "robots": {"count": 400, "initial": [7.0, 7.0], "accessible": [1, 2]},
+            "reference": {"position": [3.5, 3.5]},
+            "channel": {"kind": "scattering", "delay": 0.5, **channel},
+            "sim": {"plant": "kinematic"},
+        }
+    )
+
+    def run() -> list[bytes]:
+        sim = Simulation(s)
+        row = sim.layout.empty()
+        got = []
+        for k in range(90):
+            sim.step((0.05 * np.sin(k / 9), 0.02), row)
+            got.append(row.tobytes())
+        ls = sim.channel.link_state()
+        got += [np.asarray(getattr(ls, f)).tobytes() for f in vars(ls)]
+        got.append(repr((sim.channel.wave_energy, sim.channel.dissipated)).encode())
+        return got
+
+    assert block_ticks(800) * arrivals.ROW_BY_ROW <= 800
+    wide = run()
+    monkeypatch.setattr(arrivals, "ROW_BY_ROW", 10**9)
+    assert run() == wide
