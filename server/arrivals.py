@@ -362,12 +362,13 @@ class InFlight:
         rel = block - lo
         order = np.argsort(rel.astype(np.int16 if hi - lo < 2**15 else np.int64), kind="stable")
         cuts = np.cumsum(np.bincount(rel, minlength=hi - lo + 1))
+        # sorted by block once; each block's part is a slice of that
+        s, ln, at, fr = msgs.sig[order], msgs.lane[order], msgs.at[order], msgs.fr[order]
         start = 0
         for b, end in enumerate(cuts.tolist()):
             if end > start:
-                part = order[start:end]
                 self._by_block.setdefault(lo + b, []).append(
-                    Messages(msgs.sig[part], msgs.lane[part], msgs.at[part], msgs.fr[part])
+                    Messages(s[start:end], ln[start:end], at[start:end], fr[start:end])
                 )
             start = end
 

@@ -368,13 +368,30 @@ class Schedule:
         """T(sigma) + J of every message of chunk c (s), shape (C, L), a new array."""
         s, shape = self.spec, (self.chunk, self.spec.lanes)
         sigma = self._ticks(c)[:, 0].astype(np.float64) * self.dt
-        delay = np.empty(shape)
-        delay[...] = s.delay
         cols = self._uniform
+        every_uniform = self._uniform_any and isinstance(cols, slice)
+        # Fresh chunk-sized arrays cost their pages (tens of MB at n = 1000): the draws are
+        # turned into delays in place where every lane's delay is theirs alone.
+        delay: FloatArray | None = None
         if self._uniform_any:
             u = self._rng(DELAY_PART, c).random(shape)
             lo, hi = s.delay_min[cols], s.delay_max[cols]
-            delay[:, cols] = lo + (hi - lo) * u[:, cols]
+            if every_uniform:  # lo + (hi - lo) u, in place (the same products and sums)
+                np.multiply(u, hi - lo, out=u)
+                delay = np.add(u, lo, out=u)
+            else:
+                delay = np.empty(shape)
+                delay[...] = s.delay
+                delay[:, cols] = lo + (hi - lo) * u[:, cols]
+        if delay is None and self._jitter and not (self._tables or self._walk.groups):
+            # constant delays plus the jitter: T + J summed in the jitter's own array
+            z = truncated_normal(self._rng(JITTER_PART, c), shape)
+            z *= s.jitter
+            z += s.delay
+            return z
+        if delay is None:
+            delay = np.empty(shape)
+            delay[...] = s.delay
         for rows, nominal, lanes in self._tables:
             at = np.searchsorted(rows[:, 0], sigma, side="right") - 1
             col = np.where(at >= 0, rows[np.maximum(at, 0), 1], nominal)
