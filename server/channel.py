@@ -12,10 +12,10 @@ M acts on both axes alike), with H = 2E half-edges:
 Then ``B @ V`` gives, in the same layout: the velocity command mu_i^q + delta_i u_h of each
 robot (rows 0 .. n-1), xi_i + h mu_i^xi (rows n .. 2n-1), the messages each half-edge
 *emits* this tick filed under the half-edge that will receive them, and sum_i q_i (last row,
-for the storage S_rob). ``B`` is assembled once from each half-edge's 2x2 blocks (the
-closed-form solution of the scattering loop, docs/model.md); a tick is then one matrix product
-plus copies in and out of the delay line, with no Python loop over robots or edges. Small
-networks use a dense ``B``, large ones a sparse one.
+for the storage S_rob). ``B`` is assembled once (server/coupling.py) from each half-edge's
+2x2 blocks (the closed-form solution of the scattering loop, docs/model.md); a tick is then
+one matrix product plus copies in and out of the delay line, with no Python loop over robots
+or edges. Small networks use a dense ``B``, large ones a sparse one.
 
 Half-edges whose delay rounds to zero ticks take their neighbour's current state instead of a
 message: ``direct`` (eq. uriorig), ``delayed`` with T = 0, and ``scattering`` with T = 0,
@@ -32,63 +32,23 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from server.coupling import Kind, operator
+from server.coupling import edge_blocks as edge_blocks
 from server.network import Network
 from server.receiver import Links, LinkState, Receiver
 from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-Kind = Literal["direct", "delayed", "scattering"]
 History = Literal["steady", "zero"]
 
 #: Above this many rows of V, B is kept sparse (a dense product costs O(rows^2)).
 DENSE_LIMIT = 200  # a little above where sparse overtakes dense (docs/speed.md)
-
-
-def edge_blocks(
-    kind: Kind, a: FloatArray, b: FloatArray, sigma: float, side_i: bool, delayed: bool
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Per half-edge 2x2 blocks of the linear map (own x, incoming) -> (p, emitted message).
-
-    Parameters
-    ----------
-    a, b : arrays with shape (k,)
-        Gains of the k half-edges.
-    side_i : bool
-        Whether these half-edges are the lower-id side i of their edge.
-    delayed : bool
-        Whether the incoming value is a delayed message (else the neighbour's current state).
-
-    Returns
-    -------
-    gx, gs, mx, ms : arrays with shape (k, 2, 2)
-        p = gx @ x_own + gs @ incoming; message = mx @ x_own + ms @ incoming.
-    """
-    k = len(a)
-    m = np.zeros((k, 2, 2))
-    m[:, 0, 0], m[:, 0, 1], m[:, 1, 0] = a, -b, b
-    eye = np.broadcast_to(np.eye(2), (k, 2, 2))
-    zero = np.zeros((k, 2, 2))
-    if kind != "scattering" or not delayed:
-        gain = 0.5 if kind == "scattering" else 1.0  # scattering at T = 0: half gain
-        # delayed messages are the emitter's own state; zero-delay edges send nothing.
-        mx = eye.copy() if delayed else zero
-        return -gain * m, gain * m, mx, zero.copy()
-    kappa = math.sqrt(2.0 * sigma)
-    a_inv: FloatArray = np.linalg.inv(m + sigma * eye).astype(np.float64)
-    rx = a_inv @ m
-    rs = (-kappa if side_i else kappa) * a_inv
-    px = m @ rx - m
-    ps = m @ rs
-    if side_i:  # s+_ij = (sigma r_ij - p_ij) / sqrt(2 sigma)
-        return px, ps, (sigma * rx - px) / kappa, (sigma * rs - ps) / kappa
-    # s-_ji = (p_ji - sigma r_ji) / sqrt(2 sigma)
-    return px, ps, (px - sigma * rx) / kappa, (ps - sigma * rs) / kappa
 
 
 class Channel:
@@ -194,58 +154,11 @@ class Channel:
         self.xi_next: FloatArray = self._out[n : 2 * n]
         self.sum_q: FloatArray = self._out[last]
 
-        owner, other, partner = net.owner, net.other, net.partner
-        a2, b2 = np.concatenate([net.a, net.a]), np.concatenate([net.b, net.b])
+        self._op_dense, self._op_sparse = operator(
+            net, self.kind, self.sigma, self.dt, line_h, rows, DENSE_LIMIT
+        )
+        partner = net.partner
         side_i = np.arange(h) < net.n_edges
-        gx = np.zeros((h, 2, 2))
-        gs, mx, ms = gx.copy(), gx.copy(), gx.copy()
-        for si in (True, False):
-            for dl in (True, False):
-                sel = (side_i == si) & (line_h == dl)
-                if sel.any():
-                    gx[sel], gs[sel], mx[sel], ms[sel] = edge_blocks(
-                        self.kind, a2[sel], b2[sel], self.sigma, si, dl
-                    )
-        r_idx: list[IntArray] = []
-        c_idx: list[IntArray] = []
-        vals: list[FloatArray] = []
-
-        def put(rows_: IntArray, cols_: IntArray, v: FloatArray) -> None:
-            keep = v != 0
-            r_idx.append(rows_[keep])
-            c_idx.append(cols_[keep])
-            vals.append(v[keep])
-
-        hs = np.arange(h)
-        ar = np.arange(n)
-        # The tick's other linear parts: delta_i u_h into the velocity, xi carried over to
-        # xi + h mu^xi (so the xi rows of the couplings are scaled by h), sum of q.
-        put(ar, np.full(n, last), net.delta)
-        put(n + ar, n + ar, np.ones(n))
-        put(np.full(n, last), ar, np.ones(n))
-        scale = np.array([1.0, self.dt])  # q rows give mu^q, xi rows h mu^xi
-        for c in range(2):
-            for c2 in range(2):
-                # mu_owner[c] += gx[c, c2] x_owner[c2]
-                put(c * n + owner, c2 * n + owner, scale[c] * gx[:, c, c2])
-                # ... + gs[c, c2] * (message received, or the neighbour's current state)
-                src = np.where(line_h, 2 * n + c2 * h + hs, c2 * n + other)
-                put(c * n + owner, src, scale[c] * gs[:, c, c2])
-                if has_line:
-                    # emitted message, filed under the receiving half-edge
-                    dst = 2 * n + c * h + partner
-                    put(dst[line_h], (c2 * n + owner)[line_h], mx[line_h, c, c2])
-                    put(dst[line_h], (2 * n + c2 * h + hs)[line_h], ms[line_h, c, c2])
-        r_all, c_all, v_all = np.concatenate(r_idx), np.concatenate(c_idx), np.concatenate(vals)
-        self._op_dense: FloatArray | None = None
-        self._op_sparse: Any = None
-        if rows <= DENSE_LIMIT:
-            self._op_dense = np.zeros((rows, rows))
-            np.add.at(self._op_dense, (r_all, c_all), v_all)
-        else:
-            import scipy.sparse  # only large networks pay for importing it
-
-            self._op_sparse = scipy.sparse.csr_matrix((v_all, (r_all, c_all)), shape=(rows, rows))
 
         # Delay line: slot k % D holds the messages emitted at tick k, by receiver.
         self._depth = int(self._ticks.max()) if has_line else 0

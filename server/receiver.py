@@ -3,7 +3,8 @@
 
 A *lane* is one direction of one edge: lane h carries the messages that half-edge h receives
 (H = 2E lanes, half-edges as ``server.network`` numbers them). Each message sent on a lane is
-kept in a ring under the tick it was sent; ``Schedule.emit`` says when it arrives, or that it
+kept in a ring under the tick it was sent (server/ring.py, which the receiver extends: the
+messages and their energies); ``Schedule.emit`` says when it arrives, or that it
 is lost or not sent. At each tick the receiver gives what it feeds into the coupling: the
 fresh *candidate* of the tick, or what its policy gives when there is none, scaled
 (``scaling``), and damped by the passivity controller (``tdpa``). Every joule is accounted
@@ -28,13 +29,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-try:  # numpy's einsum without its Python wrapper (called twice a tick)
-    from numpy._core.multiarray import c_einsum as _einsum
-except ImportError:  # pragma: no cover - another numpy layout
-    _einsum = np.einsum
-
 from server import arrivals
-from server.arrivals import InFlight, LaneKinds, Messages, Plan, Slots, accumulate_rows
+from server.arrivals import InFlight, LaneKinds, Messages, Plan, accumulate_rows
 from server.lanes import (
     EMPTY,
     HOLD,
@@ -50,6 +46,7 @@ from server.lanes import (
     LinkState,
 )
 from server.passivity import Passivity, rows_of
+from server.ring import WIDE, Ring
 
 __all__ = [
     "BLOCK",
@@ -60,6 +57,7 @@ __all__ = [
     "POLICIES",
     "TDPA_SLACK",
     "UNSENT",
+    "WIDE",
     "ZERO",
     "Emitter",
     "LaneRules",
@@ -80,9 +78,6 @@ BLOCK_MIN = 4
 _SUM = np.add.reduce
 #: Most lanes x ticks in a block's plan arrays.
 BLOCK_VALUES = 2**15
-#: From this many lanes on, a wave's energy is summed by four elementwise passes, not by
-#: einsum, whose loop is slower per lane (docs/links.md, "Speed").
-WIDE = 192
 
 
 def block_ticks(lanes: int) -> int:
@@ -92,7 +87,7 @@ def block_ticks(lanes: int) -> int:
     return int(min(BLOCK, max(BLOCK_MIN, 2 ** (fit.bit_length() - 1))))
 
 
-class Receiver:
+class Receiver(Ring):
     """The receiving half of H lanes, fed one tick at a time: ``receive`` then ``send``.
 
     Parameters
@@ -137,30 +132,12 @@ class Receiver:
         block: int = 0,
     ) -> None:
         h = rules.lanes
-        if offset.shape != (h, 2, 2):
-            raise ValueError(f"offset: expected shape ({h}, 2, 2), got {offset.shape}")
-        self.dt = float(dt)
-        self.energetic = energetic
-        self._h = h
-        self._lane = np.arange(h)
-        self._c_rows = np.ascontiguousarray(np.asarray(offset, np.float64).transpose(1, 0, 2))
-        self._half = 0.5 * self.dt
-        self._half_a = np.array(self._half)
-        self._es_done = k  # E_sent is summed for the messages sent before this tick
-        self._k = k
         self._schedule = schedule
         self._block_set = int(block) or block_ticks(h)
-        self._block = self._block_set if schedule is not None else 1
-        self.depth = 0
-        self._slots = Slots(1, h)
-        self._pool: FloatArray = np.zeros((3, 2, h, 2))
-        self._epool: FloatArray = np.zeros((3, h))
-        self._espool: FloatArray = np.zeros((3, h))
-        self._alloc(max(int(depth), 1))
+        block_now = self._block_set if schedule is not None else 1
+        super().__init__(h, depth, dt, offset, energetic, k, block_now)
         self._su = np.full(h, EMPTY, dtype=np.int64)
         self._newest = np.full(h, EMPTY, dtype=np.int64)
-        self._esent = np.zeros(h)  # E_sent so far: what the next message adds to
-        self._esent0 = np.zeros(h)  # E_sent of the messages preloaded
         self._given = np.zeros(h)
         self._seen = np.zeros(h)
         self._observer = np.zeros(h)
@@ -171,14 +148,8 @@ class Receiver:
         self._dropped = np.zeros(h, dtype=np.int64)
         self._held = np.zeros(h, dtype=np.int64)
         self.actions = np.zeros(h, dtype=np.int64)
-        self.flight = 0.0
-        self.dissipated = 0.0
         self._rsum = 0.0
-        self._tmp = np.zeros((2, h, 2))
-        self._tmp_flat = self._tmp.reshape(2 * h, 2)
-        self._c_flat = self._c_rows.reshape(2 * h, 2)
         self._out_tmp = np.zeros((2 * h, 2))
-        self._sq = np.zeros((2, h, 2)) if h >= WIDE else None
         self._sums: FloatArray = np.zeros((2, 0, h))  # _sync's sums over a block
         # (tick, lane) of every message of a block of P ticks, flat (P H,): a block's grid
         self._grid: IntArray = np.zeros((2, 0), dtype=np.int64)
@@ -189,40 +160,11 @@ class Receiver:
         self._ok: FloatArray = np.zeros((0, h))
         self._all_ok: list[bool] = []
         self._ph: BoolArray = np.zeros(h, dtype=np.bool_)
-        self._eager = self._ahead = self._es_tick = False
+        self._eager = self._ahead = False
         self._free = 0
         self.set_rules(rules)
 
     # -- set-up ------------------------------------------------------------------------------
-
-    def _alloc(self, depth: int) -> None:
-        """Pools for ``depth`` (the largest arrival offset), keeping what they hold: every
-        message sent in the last ring's span moves to its slot in the new ring."""
-        self._sum_esent()
-        h = self._h
-        # what a block can reach back to, and more, as a power of two
-        ring = 1 << (depth + self._block + 1).bit_length()
-        slots = Slots(ring, h)
-        pool = np.zeros((ring + 2, 2, h, 2))
-        epool = np.zeros((ring + 2, h))
-        espool = np.zeros((ring + 2, h))
-        pool[slots.zero] = self._c_rows
-        if self.depth:
-            old = self._slots
-            sig = np.arange(self._k - old.ring, self._k)
-            pool[sig % ring] = self._pool[sig % old.ring]
-            epool[sig % ring] = self._epool[sig % old.ring]
-            espool[sig % ring] = self._espool[sig % old.ring]
-            pool[slots.held] = self._pool[old.held]
-            epool[slots.held] = self._epool[old.held]
-            espool[slots.held] = self._espool[old.held]
-        self.depth, self._slots, self._mask = depth, slots, slots.mask
-        self._pool, self._epool, self._espool = pool, epool, espool
-        self._pool_rows = pool.reshape(-1, 2)
-        self._slot_rows = [pool[i].reshape(2 * h, 2) for i in range(ring)]
-        self._e_rows = [epool[i] for i in range(ring)]
-        self._epool_flat = epool.reshape(-1)
-        self._espool_flat = espool.reshape(-1)
 
     def set_rules(self, rules: LaneRules, depth: int = 0) -> None:
         """New rules (a live change), with at least ``depth`` ring slots; what is in flight
@@ -287,14 +229,6 @@ class Receiver:
         self._su = np.where(first, k - count - 1, self._su)
         self._pool[slots.held, :, first] = msgs[0, first]
         self._epool[slots.held, first] = e[0, first]
-
-    def _energy(self, m: FloatArray) -> FloatArray:
-        """e(m) = (h/2)|m - c|^2 per lane of messages shape (..., H, 2, 2); 0 for states."""
-        if not self.energetic:
-            return np.zeros(m.shape[:-2])
-        d = m - self._c_rows.transpose(1, 0, 2)
-        out: FloatArray = self._half * (d * d).sum(axis=(-2, -1))
-        return out
 
     def set_schedule(self, schedule: Emitter) -> None:
         """Read the arrivals of the messages sent from now on from ``schedule`` (a live
@@ -452,60 +386,6 @@ class Receiver:
         self._file(rows, bool(ok.all()), ok.astype(np.float64))
         self._si += 1
 
-    def _file(self, msgs: FloatArray, all_ok: bool, ok: FloatArray) -> None:
-        """Keep this tick's messages (shape (2H, 2), V's row order) and their energies;
-        ``ok``: which are sent and not lost (shape (H,), 0 or 1)."""
-        k = self._k
-        slot = k & self._mask
-        self._slot_rows[slot][...] = msgs
-        if self.energetic:
-            np.subtract(msgs, self._c_flat, out=self._tmp_flat)
-            d = self._tmp
-            e = self._e_rows[slot]
-            sq = self._sq
-            if sq is None:
-                _einsum("phc,phc,->h", d, d, self._half_a, out=e)
-            else:  # (h/2) times the sum of a (2, 2) message's squares, in numpy's order
-                np.multiply(d, d, out=sq)
-                np.add(sq[0, :, 0], sq[0, :, 1], out=e)
-                np.add(e, sq[1, :, 0], out=e)
-                np.add(e, sq[1, :, 1], out=e)
-                np.multiply(e, self._half, out=e)
-            if self._es_tick:  # the controller reads E_sent every tick; else summed later
-                es = self._espool[slot]
-                np.add(self._esent, e, out=es)
-                self._esent = es
-                self._es_done = k + 1
-            total = float(_SUM(e))
-            if all_ok:
-                self.flight += total
-            else:
-                flying = float(e @ ok)
-                self.flight += flying
-                self.dissipated += total - flying  # lost and unsent waves
-        self._k = k + 1
-
-    def _sum_esent(self) -> None:
-        """E_sent of every message sent since it was last summed (the ring's E_sent pool)."""
-        a, k = self._es_done, self._k
-        if k <= a or not self.energetic:
-            return
-        ring = self._slots.ring
-        lo, hi = a % ring, (k - 1) % ring + 1
-        if k - a <= ring and lo < hi:  # the slots in one run of the ring: summed in place
-            run = self._espool[lo:hi]
-            np.copyto(run, self._epool[lo:hi])
-            run[0] += self._esent
-            accumulate_rows(np.add, run, run)
-            self._esent = run[-1].copy()
-        else:
-            slots = np.arange(a, k) % ring
-            rows = np.vstack([self._esent[None, :], self._epool[slots]])
-            cum = accumulate_rows(np.add, rows)[1:]
-            self._espool[slots] = cum
-            self._esent = cum[-1].copy()
-        self._es_done = k
-
     # -- what was summed up ----------------------------------------------------------------
 
     def _sync(self) -> None:
@@ -563,13 +443,6 @@ class Receiver:
             ef = self._epool_flat
             ef[slots.held * h + got] = ef[(self._su[got] & slots.mask) * h + got]
         self._ci = b
-
-    @property
-    def emitted(self) -> FloatArray:
-        """Shape (H,): the energy each lane's sender emitted since the receiver was built."""
-        self._sum_esent()
-        out: FloatArray = self._esent - self._esent0
-        return out
 
     @property
     def given(self) -> FloatArray:

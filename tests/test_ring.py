@@ -1,0 +1,102 @@
+"""The ring of a receiver's messages (server/ring.py): each message's energy, E_sent summed
+when read (in one run of the ring or across its end), what a lost message costs, and a ring
+that grows keeping what it holds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.ring import WIDE, Ring
+
+DT = 0.01
+
+
+def ring_of(lanes: int, depth: int = 5, block: int = 4) -> Ring:
+    c = np.random.default_rng(1).standard_normal((lanes, 2, 2))
+    return Ring(lanes, depth, DT, c, True, 0, block)
+
+
+def energies(ring: Ring, rows: np.ndarray) -> np.ndarray:
+    """(h/2)|m - c|^2 per lane, messages in V's row order (2H, 2)."""
+    h = ring._h
+    d = rows.reshape(2, h, 2) - ring._c_rows
+    out: np.ndarray = 0.5 * DT * (d * d).sum(axis=(0, 2))
+    return out
+
+
+@pytest.mark.parametrize("lanes", [3, WIDE])
+def test_each_message_keeps_its_energy_and_e_sent_sums_them(lanes: int) -> None:
+    """Across more ticks than the ring holds (the sums then wrap the ring's end), E_sent of
+    each slot is the running sum of the lane's energies, the flight their sum, and a lost
+    message's energy goes to D."""
+    ring = ring_of(lanes)
+    rng = np.random.default_rng(2)
+    total = np.zeros(lanes)
+    flight = lost = 0.0
+    for k in range(3 * ring._slots.ring + 5):
+        rows = rng.standard_normal((2 * lanes, 2))
+        ok = (rng.random(lanes) > 0.3).astype(np.float64)
+        e = energies(ring, rows)
+        ring._file(rows, bool(ok.all()), ok)
+        slot = k & ring._slots.mask
+        np.testing.assert_allclose(ring._epool[slot], e, rtol=1e-12, atol=0.0)
+        assert np.array_equal(ring._pool[slot].reshape(2 * lanes, 2), rows)
+        total += e
+        flight += float(e @ ok)
+        lost += float(e.sum() - e @ ok)
+        if k % 7 == 3:  # read now and then, as a block's start does
+            np.testing.assert_allclose(ring.emitted, total, rtol=1e-12)
+            np.testing.assert_allclose(ring._espool[slot], total, rtol=1e-12)
+    np.testing.assert_allclose(ring.emitted, total, rtol=1e-12)
+    assert ring.flight == pytest.approx(flight, rel=1e-12)
+    assert ring.dissipated == pytest.approx(lost, rel=1e-12)
+    assert ring._k == 3 * ring._slots.ring + 5
+
+
+def test_e_sent_summed_late_across_the_rings_end_is_each_slots_running_sum() -> None:
+    """Messages filed over the ring's end and summed only then: every slot's E_sent is the
+    sum up to its own message, in order."""
+    ring = ring_of(4)
+    r = ring._slots.ring
+    rng = np.random.default_rng(3)
+    for _ in range(r - 2):  # nearly round the ring, summed
+        ring._file(rng.standard_normal((8, 2)), True, np.ones(4))
+    before = ring.emitted.copy()
+    es = []
+    for _ in range(5):  # two before the end, three after: summed in two runs
+        rows = rng.standard_normal((8, 2))
+        ring._file(rows, True, np.ones(4))
+        es.append(energies(ring, rows))
+    ring._sum_esent()
+    want = before + np.cumsum(es, axis=0)
+    got = ring._espool[[(r - 2 + i) % r for i in range(5)]]
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+def test_a_ring_that_grows_keeps_every_message_and_its_sums() -> None:
+    ring = ring_of(3, depth=2, block=2)
+    rng = np.random.default_rng(4)
+    sent = []
+    for _ in range(ring._slots.ring):
+        rows = rng.standard_normal((6, 2))
+        ring._file(rows, True, np.ones(3))
+        sent.append(rows)
+    es = ring.emitted.copy()
+    old_ring = ring._slots.ring
+    ring._alloc(40)
+    assert ring._slots.ring > old_ring and ring.depth == 40
+    for k, rows in enumerate(sent):
+        slot = k % ring._slots.ring
+        assert np.array_equal(ring._pool[slot].reshape(6, 2), rows)
+    np.testing.assert_allclose(ring.emitted, es, rtol=0.0)
+    assert np.array_equal(ring._pool[ring._slots.zero], ring._c_rows)
+
+
+def test_states_have_no_energy_and_a_bad_offset_is_named() -> None:
+    ring = Ring(2, 3, DT, np.zeros((2, 2, 2)), False, 0, 1)
+    ring._file(np.ones((4, 2)), False, np.zeros(2))
+    assert ring.flight == 0.0 and ring.dissipated == 0.0
+    assert not ring._energy(np.ones((5, 2, 2, 2))).any()
+    with pytest.raises(ValueError, match=r"offset: expected shape \(2, 2, 2\), got \(3, 2, 2\)"):
+        Ring(2, 3, DT, np.zeros((3, 2, 2)), True, 0, 1)
