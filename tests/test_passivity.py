@@ -13,7 +13,7 @@ import pytest
 
 from server.passivity import Passivity
 from server.receiver import LaneRules, Receiver
-from tests.reference_links import Arrivals, random_arrivals
+from tests.reference_links import LOST, Arrivals, random_arrivals
 
 DT = 0.01
 LANES = 4
@@ -26,7 +26,25 @@ def rest_waves(value: float) -> np.ndarray:
     return c
 
 
-def test_a_controlled_lane_that_has_received_nothing_gives_c_and_damps_nothing() -> None:
+def tick_calls(mp: pytest.MonkeyPatch) -> list[int]:
+    """Count the ticks ``Passivity.tick`` runs (the ones ``ahead`` could not pass)."""
+    calls = [0]
+    tick = Passivity.tick
+
+    def counted(self: Passivity, *args: Any) -> float:
+        calls[0] += 1
+        return tick(self, *args)
+
+    mp.setattr(Passivity, "tick", counted)
+    return calls
+
+
+def test_a_controlled_lane_that_has_received_nothing_gives_c_and_damps_nothing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Nothing given, nothing seen: the test ahead passes every tick (0 is not above 0), so
+    ``tick`` never runs."""
+    calls = tick_calls(monkeypatch)
     ticks, delay = 8, 3
     sched = Arrivals(np.full((ticks, LANES), delay, dtype=np.int64), np.zeros((ticks, LANES)))
     c = rest_waves(0.5)
@@ -42,11 +60,17 @@ def test_a_controlled_lane_that_has_received_nothing_gives_c_and_damps_nothing()
         rx.send(m)
     assert rx.actions.tolist() == [0] * LANES
     assert rx.dissipated == 0.0
+    assert calls == [0]
 
 
-def test_a_lossless_controlled_link_leaves_large_waves_untouched() -> None:
+def test_a_lossless_controlled_link_leaves_large_waves_untouched(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """The sender's E_sent and the receiver's given are running sums of the same energies;
-    with large waves they differ by more than 1e-12 / E_sent, never by 1e-12 E_sent."""
+    with large waves they differ by more than 1e-12 / E_sent, never by 1e-12 E_sent. Each
+    fresh wave's energy is then the observer's to within rounding, inside the slack: the
+    test ahead passes it, and ``tick`` never runs."""
+    calls = tick_calls(monkeypatch)
     ticks, delay = 300, 2
     rng = np.random.default_rng(4)
     sched = Arrivals(np.full((ticks, LANES), delay, dtype=np.int64), np.zeros((ticks, LANES)))
@@ -65,6 +89,7 @@ def test_a_lossless_controlled_link_leaves_large_waves_untouched() -> None:
     assert rx.actions.tolist() == [0] * LANES
     assert rx.dissipated == 0.0
     assert float(rx.observer_min.min()) > -1e-12 * float(rx.emitted.min())
+    assert calls == [0]
 
 
 def test_passive_hold_repeating_a_wave_at_rest_gives_c_and_pays_nothing() -> None:
@@ -96,14 +121,26 @@ def test_passive_hold_repeating_a_wave_at_rest_gives_c_and_pays_nothing() -> Non
     assert rx.given.tolist() == pytest.approx([0.5 * DT * 4.0] * LANES, rel=1e-15)
 
 
-def run_controlled(seed: int, mix: bool) -> tuple[list[np.ndarray], Receiver, int]:
+def run_controlled(
+    seed: int, mix: bool, ph: bool = False
+) -> tuple[list[np.ndarray], Receiver, int, int]:
     """A receiver whose lanes hold and are controlled (or a rule per edge, some lanes not
     controlled; no passive-hold: its reservoirs make each tick's arithmetic due), on a lossy,
     jittery schedule, with waves that depend on what it gave; its waves each tick, itself,
-    and how many ticks ``Passivity.tick`` ran."""
+    how many ticks ``Passivity.tick`` ran and on how many the controller acted.
+
+    ``ph``: passive-hold lanes without the controller beside controlled ``hold`` lanes, on
+    a constant delay with losses (nothing arrives unused: their reservoirs stay empty, so
+    the controller's test still runs ahead, over lanes of which some are not controlled)."""
     rng = np.random.default_rng(seed)
     lanes, ticks = 8, 400
-    if mix:
+    if ph:
+        rules = LaneRules.for_edges(
+            ["passive-hold", "hold", "passive-hold", "hold"],
+            [False] * 4,
+            [False, True, False, True],
+        )
+    elif mix:
         rules = LaneRules.for_edges(
             # Edge 2 holds without the controller: a lane whose test would act, were it
             # controlled.
@@ -117,6 +154,9 @@ def run_controlled(seed: int, mix: bool) -> tuple[list[np.ndarray], Receiver, in
     c[:, 0, :] = rng.normal(0, 0.3, (lanes, 2))
     d0 = rng.integers(3, 9, lanes)
     sched = random_arrivals(rng, ticks, lanes, d0, 1.5, 0.3, 2.0, 1)
+    if ph:
+        off = np.where(rng.random((ticks, lanes)) < 0.3, LOST, d0[None, :])
+        sched = Arrivals(off.astype(np.int64), np.zeros((ticks, lanes)))
     depth = max(sched.max_ticks, int(d0.max()))
     rx = Receiver(rules, depth, DT, c, True, 0, sched, 64)
     rx.preload(rng.normal(0, 1, (int(d0.max()), lanes, 2, 2)), d0.astype(np.int64))
@@ -129,27 +169,30 @@ def run_controlled(seed: int, mix: bool) -> tuple[list[np.ndarray], Receiver, in
 
     out = np.zeros((lanes, 2, 2))
     got = []
+    acted = 0
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(Passivity, "tick", counted)
         for _ in range(ticks):
+            before = int(rx.actions.sum())  # the array the controller counts into
             rx.receive(out)
+            acted += int(rx.actions.sum()) > before
             got.append(out.copy())
             rx.send(0.5 * out[::-1] + rng.normal(0, 0.5, (lanes, 2, 2)))
-    return got, rx, calls[0]
+    return got, rx, calls[0], acted
 
 
-@pytest.mark.parametrize("mix", [False, True])
+@pytest.mark.parametrize(("mix", "ph"), [(False, False), (True, False), (False, True)])
 @pytest.mark.parametrize("seed", range(3))
 def test_testing_ticks_ahead_gives_what_the_tick_by_tick_controller_gives_bitwise(
-    seed: int, mix: bool
+    seed: int, mix: bool, ph: bool
 ) -> None:
     """``Passivity.ahead`` (the controller's test over every tick whose waves were sent)
     against ``Passivity.tick`` run at every tick: the same waves, energies and counts, to
     the bit, and ``tick`` runs only where the controller acts."""
-    fast, rx, ticked = run_controlled(seed, mix)
+    fast, rx, ticked, acted = run_controlled(seed, mix, ph)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(Passivity, "ahead", lambda self, pl, i, energy, esent: i)
-        slow, ref, every = run_controlled(seed, mix)
+        slow, ref, every, acted_slow = run_controlled(seed, mix, ph)
     assert every == len(slow)
     for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
         np.testing.assert_array_equal(a, b, err_msg=f"tick {k}")
@@ -160,3 +203,6 @@ def test_testing_ticks_ahead_gives_what_the_tick_by_tick_controller_gives_bitwis
     # the controller acted, and tick ran on far fewer ticks than every one
     assert int(rx.actions.sum()) > 0
     assert ticked < len(fast) // 2
+    # exactly: ``tick`` runs on the ticks where the controller acts, and on no other
+    assert acted == acted_slow > 0
+    assert ticked == acted
