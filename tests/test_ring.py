@@ -72,6 +72,18 @@ def test_e_sent_summed_late_across_the_rings_end_is_each_slots_running_sum() -> 
     want = before + np.cumsum(es, axis=0)
     got = ring._espool[[(r - 2 + i) % r for i in range(5)]]
     np.testing.assert_allclose(got, want, rtol=1e-12)
+    # a whole ring's worth at once, from a slot that is not the first: every slot once
+    start = ring._k
+    before = ring.emitted.copy()
+    es = []
+    for _ in range(r):
+        rows = rng.standard_normal((8, 2))
+        ring._file(rows, True, np.ones(4))
+        es.append(energies(ring, rows))
+    assert start % r != 0
+    ring._sum_esent()
+    got = ring._espool[[(start + i) % r for i in range(r)]]
+    np.testing.assert_allclose(got, before + np.cumsum(es, axis=0), rtol=1e-12)
 
 
 def test_a_ring_that_grows_keeps_every_message_and_its_sums() -> None:
@@ -83,20 +95,36 @@ def test_a_ring_that_grows_keeps_every_message_and_its_sums() -> None:
         ring._file(rows, True, np.ones(3))
         sent.append(rows)
     es = ring.emitted.copy()
-    old_ring = ring._slots.ring
+    old_ring, old_held = ring._slots.ring, ring._slots.held
+    energy, esent = ring._epool.copy(), ring._espool.copy()
+    # the held slot: each lane's last used message, as a receiver keeps it
+    ring._pool[old_held] = 7.0
+    ring._epool[old_held] = energy[old_held] = 3.0
+    ring._espool[old_held] = esent[old_held] = 5.0
     ring._alloc(40)
-    assert ring._slots.ring > old_ring and ring.depth == 40
+    new = ring._slots
+    assert new.ring > old_ring and ring.depth == 40
     for k, rows in enumerate(sent):
-        slot = k % ring._slots.ring
+        slot = k % new.ring
         assert np.array_equal(ring._pool[slot].reshape(6, 2), rows)
+        assert np.array_equal(ring._epool[slot], energy[k % old_ring])
+        assert np.array_equal(ring._espool[slot], esent[k % old_ring])
+    assert (ring._pool[new.held] == 7.0).all()
+    assert (ring._epool[new.held] == 3.0).all() and (ring._espool[new.held] == 5.0).all()
     np.testing.assert_allclose(ring.emitted, es, rtol=0.0)
-    assert np.array_equal(ring._pool[ring._slots.zero], ring._c_rows)
+    assert np.array_equal(ring._pool[new.zero], ring._c_rows)
+    # the flat views are the new pools'
+    assert np.shares_memory(ring._pool_rows, ring._pool)
+    assert ring._epool_flat.shape == (ring._epool.size,)
+    assert ring._espool_flat.shape == (ring._espool.size,)
+    assert np.shares_memory(ring._espool_flat, ring._espool)
 
 
 def test_states_have_no_energy_and_a_bad_offset_is_named() -> None:
     ring = Ring(2, 3, DT, np.zeros((2, 2, 2)), False, 0, 1)
     ring._file(np.ones((4, 2)), False, np.zeros(2))
     assert ring.flight == 0.0 and ring.dissipated == 0.0
-    assert not ring._energy(np.ones((5, 2, 2, 2))).any()
+    none = ring._energy(np.ones((5, 2, 2, 2)))
+    assert none.shape == (5, 2) and not none.any()
     with pytest.raises(ValueError, match=r"offset: expected shape \(2, 2, 2\), got \(3, 2, 2\)"):
         Ring(2, 3, DT, np.zeros((3, 2, 2)), True, 0, 1)
