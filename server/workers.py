@@ -218,6 +218,12 @@ class Worker:
             self._send(("close", 0, 0))
 
 
+#: A worker's tick-group phases when the server does not say: 4 grids dt / 4 apart, so that
+#: a worker's trials queue in rounds of a quarter of them (the last tick of a round is late
+#: by the work of those before it) for 4 wake-ups a tick (docs/speed.md).
+PHASES = 4
+
+
 class WorkerPool:
     """``size`` worker processes, started at the first :meth:`warm` or :meth:`place`.
 
@@ -229,10 +235,12 @@ class WorkerPool:
         Each worker steps all its trials on one ``TickGroup`` thread (False: a thread per
         trial, the way to compare; benchmarks/bench_tickgroup.py).
     phases : int
-        The phases of each group's grid (``TickGroup(phases=...)``), >= 1.
+        The phases of each group's grid (``TickGroup(phases=...)``), >= 1; ``PHASES`` by
+        default.
     """
 
-    def __init__(self, size: int, grouped: bool = True, phases: int = 1) -> None:
+    def __init__(self, size: int, grouped: bool = True, phases: int | None = None) -> None:
+        phases = PHASES if phases is None else phases
         if size < 1:
             raise ValueError(f"a worker pool needs size >= 1 process, got {size}")
         if phases < 1:

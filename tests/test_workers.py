@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from server.ends import TrialEnd
-from server.workers import WorkerLost, WorkerPool
+from server.workers import PHASES, WorkerLost, WorkerPool
 from tests.servers import Live, process_server
 
 
@@ -49,7 +49,7 @@ def test_a_pool_starts_lazily_and_places_on_the_least_loaded_worker() -> None:
     with pytest.raises(ValueError, match="phases >= 1, got 0"):
         WorkerPool(1, phases=0)
     pool = WorkerPool(2)
-    assert pool.grouped and pool.phases == 1
+    assert pool.grouped and pool.phases == PHASES == 4
     try:
         assert not pool.ready and pool.describe() == []
         a, b, c = Fake("a"), Fake("b"), Fake("c")
