@@ -120,10 +120,16 @@ def _single(scenario: Scenario, reason: str, keep_rows: bool) -> Outcome:
 
 
 def kernel_of(kernel: str | None) -> str:
-    """The kernel asked for: ``kernel``, else ``$HRN_BATCH_KERNEL``, else ``numpy``."""
+    """The kernel asked for: ``kernel``, else ``$HRN_BATCH_KERNEL``, else ``numpy``; a
+    ValueError naming the variable when it names no kernel."""
     if kernel is not None:
         return kernel
-    return os.environ.get(KERNEL_ENV) or "numpy"
+    chosen = os.environ.get(KERNEL_ENV) or "numpy"
+    if chosen not in batchkernel.KERNELS:
+        raise ValueError(
+            f"{KERNEL_ENV}: expected one of {', '.join(batchkernel.KERNELS)}, got {chosen!r}"
+        )
+    return chosen
 
 
 def _batch(scenarios: list[Scenario], keep_rows: bool, kernel: str) -> list[Outcome]:

@@ -63,11 +63,14 @@ class Finished:
     rows: FloatArray | None
 
 
-def run_batch(jobs: Sequence[Job], keep_rows: bool = False) -> list[Finished]:
+def run_batch(
+    jobs: Sequence[Job], keep_rows: bool = False, kernel: str | None = None
+) -> list[Finished]:
     """Run one batch (in whatever process this is): each document parsed, then all of them
-    through ``run_many``, results in the order of ``jobs``."""
+    through ``run_many`` on ``kernel`` (None: this process's ``$HRN_BATCH_KERNEL``, else
+    numpy), results in the order of ``jobs``."""
     scenarios = [Scenario.model_validate(doc) for _, doc in jobs]
-    outcomes = run_many(scenarios, keep_rows=keep_rows)
+    outcomes = run_many(scenarios, keep_rows=keep_rows, kernel=kernel)
     return [
         Finished(h, o.summary, o.path, o.reason, o.rows)
         for (h, _), o in zip(jobs, outcomes, strict=True)
@@ -123,11 +126,14 @@ def batches(
 
 
 def run_serial(
-    chunks: Sequence[Sequence[Job]], keep_rows: bool, done: Callable[[list[Finished]], None]
+    chunks: Sequence[Sequence[Job]],
+    keep_rows: bool,
+    done: Callable[[list[Finished]], None],
+    kernel: str | None = None,
 ) -> None:
     """Every batch in this process, one after another."""
     for chunk in chunks:
-        done(run_batch(chunk, keep_rows))
+        done(run_batch(chunk, keep_rows, kernel))
 
 
 def run_local(
@@ -135,18 +141,19 @@ def run_local(
     keep_rows: bool,
     done: Callable[[list[Finished]], None],
     workers: int,
+    kernel: str | None = None,
 ) -> None:
     """Every batch in a pool of ``workers`` processes, ``done`` told of each as it finishes.
     The processes are spawned, not forked: a fork of a process with threads (a progress
     bar's, a server's) may deadlock. On an error or Ctrl-C the batches not started are
     dropped."""
     if workers <= 1 or len(chunks) <= 1:
-        run_serial(chunks, keep_rows, done)
+        run_serial(chunks, keep_rows, done, kernel)
         return
     context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=min(workers, len(chunks)), mp_context=context)
     try:
-        futures = [pool.submit(run_batch, chunk, keep_rows) for chunk in chunks]
+        futures = [pool.submit(run_batch, chunk, keep_rows, kernel) for chunk in chunks]
         for future in as_completed(futures):
             done(future.result())
     finally:
@@ -202,12 +209,15 @@ def run_dask(
     keep_rows: bool,
     done: Callable[[list[Finished]], None],
     client: Any,
+    kernel: str | None = None,
 ) -> None:
     """Every batch as a Dask task of ``run_batch`` on ``client``'s cluster (its workers
     import hrn-testbed), ``done`` told of each as it finishes."""
     from distributed import as_completed as dask_completed
 
-    futures = [client.submit(run_batch, list(chunk), keep_rows, pure=False) for chunk in chunks]
+    futures = [
+        client.submit(run_batch, list(chunk), keep_rows, kernel, pure=False) for chunk in chunks
+    ]
     try:
         for future in dask_completed(futures):  # type: ignore[no-untyped-call]
             done(future.result())

@@ -38,7 +38,7 @@ from server.operator import with_operator
 from server.overrides import apply_overrides, read_toml
 from server.problems import Problem, ScenarioError
 from server.scenario import Scenario
-from server.sweepcache import run_hash
+from server.sweepcache import DEFAULT_KERNEL, run_hash
 from server.sweeprun import Progress, run_sweep
 from server.traces import inline_trace
 
@@ -92,9 +92,10 @@ class Sweep:
     def __len__(self) -> int:
         return len(self.points)
 
-    def runs(self) -> list[Run]:
+    def runs(self, kernel: str = DEFAULT_KERNEL) -> list[Run]:
         """Every run, validated; a SweepError naming the first bad run's values and the
-        scenario's own problems (and how many runs in all are bad)."""
+        scenario's own problems (and how many runs in all are bad). ``kernel``: the batch
+        tick's that will run them, which their hashes name (server.sweepcache.run_hash)."""
         fixed = self.document["fixed"]
         runs: list[Run] = []
         bad: list[tuple[int, dict[str, Any], ScenarioError]] = []
@@ -105,7 +106,9 @@ class Sweep:
             except ScenarioError as exc:
                 bad.append((index, values, exc))
                 continue
-            runs.append(Run(index, f"{index:0{ID_WIDTH}d}", values, scenario, run_hash(scenario)))
+            runs.append(
+                Run(index, f"{index:0{ID_WIDTH}d}", values, scenario, run_hash(scenario, kernel))
+            )
         if bad:
             first, point, error = bad[0]
             where = ", ".join(f"{k} = {v!r}" for k, v in point.items()) or "no swept values"

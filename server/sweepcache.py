@@ -19,6 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from server.batchkernel import KERNELS
 from server.export import cell
 from server.scenario import Scenario
 
@@ -29,16 +30,25 @@ HASH_CHARS = 20
 #: The columns of results.csv before the swept keys, and after the measures.
 HEAD_COLUMNS = ("run", "hash")
 TAIL_COLUMNS = ("path", "reason")
+#: The batch tick's kernel that a hash leaves unnamed: the reference, so that the caches
+#: filled before kernels existed keep their hashes.
+DEFAULT_KERNEL = "numpy"
 
 
-def run_hash(scenario: Scenario) -> str:
+def run_hash(scenario: Scenario, kernel: str = DEFAULT_KERNEL) -> str:
     """The cache key of a run: sha256 of the canonical JSON of the resolved scenario, its
-    duration and CACHE_VERSION, first HASH_CHARS hex digits."""
-    doc = {
+    duration and CACHE_VERSION (and ``kernel`` unless it is DEFAULT_KERNEL), first
+    HASH_CHARS hex digits. The kernel is in it because the compiled one agrees with numpy
+    to 1e-12, not bit for bit: a cache must give back only what its own kernel computes."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel: expected one of {', '.join(KERNELS)}, got {kernel!r}")
+    doc: dict[str, Any] = {
         "cache_version": CACHE_VERSION,
         "duration": scenario.sim.duration,
         "scenario": scenario.resolved().model_dump(mode="json"),
     }
+    if kernel != DEFAULT_KERNEL:
+        doc["kernel"] = kernel
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:HASH_CHARS]
 

@@ -1,6 +1,7 @@
 """``hrn sweep SWEEP.toml --out DIR [--engine local|dask] [--scheduler tcp://H:P]
-[--workers N] [--keep-samples] [--quiet]``: run a sweep (server/sweep.py), with a progress
-bar on a terminal, and say in one last line what was computed and where the results are."""
+[--workers N] [--kernel numpy|numba] [--keep-samples] [--quiet]``: run a sweep
+(server/sweep.py), with a progress bar on a terminal, and say in one last line what was
+computed and where the results are."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from server.batchkernel import KERNELS
 from server.engines import ENGINES
 
 
@@ -35,6 +37,12 @@ def add_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         "--workers", type=int, metavar="N", help="worker processes (default: every core)"
     )
     p.add_argument(
+        "--kernel",
+        choices=KERNELS,
+        help="the batch tick's kernel (default: $HRN_BATCH_KERNEL, else numpy); a run's "
+        "cache entry is its kernel's own",
+    )
+    p.add_argument(
         "--keep-samples",
         action="store_true",
         help="also write DIR/runs/<run id>/samples.csv and summary.json of every run",
@@ -44,6 +52,8 @@ def add_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    from server.batchkernel import KernelUnavailable, check
+    from server.batchrun import kernel_of
     from server.engines import EngineUnavailable
     from server.sweep import load_sweep, run_sweep
 
@@ -53,6 +63,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.scheduler and args.engine != "dask":
         print("error: --scheduler needs --engine dask", file=sys.stderr)
         return 2
+    try:
+        kernel = check(kernel_of(args.kernel))
+    except (ValueError, KernelUnavailable) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     sweep = load_sweep(args.sweep)
     out = Path(args.out)
     try:
@@ -65,6 +80,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                 scheduler=args.scheduler,
                 keep_samples=args.keep_samples,
                 progress=progress,
+                kernel=kernel,
             )
     except EngineUnavailable as exc:
         print(f"error: {exc}", file=sys.stderr)

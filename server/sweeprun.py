@@ -17,7 +17,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from server import engines, export, headless, sweepcache
+from server import batchkernel, engines, export, headless, sweepcache
+from server.batchrun import kernel_of
 from server.rows import RowLayout
 
 if TYPE_CHECKING:
@@ -54,19 +55,24 @@ def run_sweep(
     scheduler: str | None = None,
     keep_samples: bool = False,
     progress: Callable[[Progress], None] | None = None,
+    kernel: str | None = None,
 ) -> dict[str, Any]:
     """Run every run of ``sweep`` not in ``out/cache`` on ``engine``, then write
-        results.csv and sweep.json (returned). ``workers``: processes (default every core);
-        ``scheduler``: a Dask scheduler's address (``engine="dask"``; without it a LocalCluster
-        of ``workers`` processes on loopback); ``progress``: told after every batch (a new
-    Progress each time, so a listener may keep it)."""
+    results.csv and sweep.json (returned). ``workers``: processes (default every core);
+    ``scheduler``: a Dask scheduler's address (``engine="dask"``; without it a LocalCluster
+    of ``workers`` processes on loopback); ``progress``: told after every batch (a new
+    Progress each time, so a listener may keep it); ``kernel``: the batch tick's
+    (``server.batchkernel.KERNELS``; None: ``$HRN_BATCH_KERNEL`` of this process, else
+    numpy), named in every run's hash and in sweep.json, and sent with every batch, so
+    that a Dask worker's own environment does not choose it."""
     if engine not in engines.ENGINES:
         raise ValueError(f"engine must be one of {engines.ENGINES}, got {engine!r}")
     if workers is not None and (type(workers) is not int or workers < 1):
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    kernel = batchkernel.check(kernel_of(kernel))  # here, before any worker starts
     started = datetime.now(UTC).isoformat(timespec="seconds")
     start = time.monotonic()
-    runs = sweep.runs()  # before any file: a sweep with a bad run writes nothing
+    runs = sweep.runs(kernel)  # before any file: a sweep with a bad run writes nothing
     out = Path(out)
     cache = out / "cache"
     cache.mkdir(parents=True, exist_ok=True)
@@ -98,12 +104,12 @@ def run_sweep(
     groups = engines.groups_of([by_hash[h][0].scenario for h in missing])
     n = workers if workers is not None else engines.default_workers()
     if engine == "local":
-        engines.run_local(engines.batches(jobs, groups), keep_samples, done, n)
+        engines.run_local(engines.batches(jobs, groups), keep_samples, done, n, kernel)
     elif jobs:
         with engines.dask_client(scheduler, n) as client:
             if scheduler is not None and workers is None:
                 n = engines.dask_workers(client)
-            engines.run_dask(engines.batches(jobs, groups), keep_samples, done, client)
+            engines.run_dask(engines.batches(jobs, groups), keep_samples, done, client, kernel)
     items = {h: sweepcache.load(cache, h) for h in by_hash}
     lost = [h for h, item in items.items() if item is None]
     if lost:
@@ -125,6 +131,7 @@ def run_sweep(
         "cached": len(runs) - computed_runs,
         "fallbacks": dict(sorted(fallbacks.items())),
         "engine": engine,
+        "kernel": kernel,
         "workers": n,
         "started": started,
         "elapsed_s": elapsed,

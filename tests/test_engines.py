@@ -10,7 +10,7 @@ import pytest
 
 from server import engines
 from server.batch import batch_key, refusal
-from server.batchrun import run_many, ticks_of
+from server.batchrun import KERNEL_ENV, run_many, ticks_of
 from server.sweep import run_sweep, sweep_of
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,12 +130,17 @@ def test_local_and_dask_give_the_same_results_csv_byte_for_byte(tmp_path: Path) 
 
 
 @pytest.mark.timeout(240)
-def test_dask_on_a_running_schedulers_address_counts_its_workers(tmp_path: Path) -> None:
+def test_dask_on_a_running_schedulers_address_counts_its_workers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from distributed import LocalCluster
 
     sweep = small_sweep(2)
     serial = tmp_path / "serial"
     run_sweep(sweep, serial, workers=1)
+    # workers whose environment names no kernel: the sweep's own kernel travels with each
+    # task (a worker left to choose would fail the batch)
+    monkeypatch.setenv(KERNEL_ENV, "cuda")
     with LocalCluster(
         n_workers=1,
         threads_per_worker=1,
@@ -147,9 +152,13 @@ def test_dask_on_a_running_schedulers_address_counts_its_workers(tmp_path: Path)
     ) as cluster:
         address = cluster.scheduler_address
         assert address.startswith("tcp://127.0.0.1:")
-        meta = run_sweep(sweep, tmp_path / "remote", engine="dask", scheduler=address)
+        meta = run_sweep(
+            sweep, tmp_path / "remote", engine="dask", scheduler=address, kernel="numpy"
+        )
         assert (meta["engine"], meta["workers"], meta["computed"]) == ("dask", 1, 4)
-        told = run_sweep(sweep, tmp_path / "told", engine="dask", scheduler=address, workers=5)
+        told = run_sweep(
+            sweep, tmp_path / "told", engine="dask", scheduler=address, workers=5, kernel="numpy"
+        )
         assert told["workers"] == 5
     for name in ("remote", "told"):
         assert (tmp_path / name / "results.csv").read_bytes() == (

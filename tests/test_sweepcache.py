@@ -50,6 +50,42 @@ def test_the_operator_is_in_the_hash() -> None:
     assert run_hash(with_operator(s, "precision:gain=0.5")) != run_hash(s)
 
 
+#: run_hash of paper-delay as shipped, and with a kinematic plant and a 0.7 s delay, computed
+#: on main (951495b, 24 Dec 2026) before the kernel was in the hash: numpy's caches of then
+#: must keep their keys (a changed literal here means every cache is computed again).
+PINNED = {
+    (): "16666a4d7fa8575aea3a",
+    ("sim.plant='kinematic'", "channel.delay=0.7"): "f38499a628920d9da56f",
+}
+
+
+@pytest.mark.parametrize("overrides", list(PINNED))
+def test_the_numpy_hash_is_the_one_it_always_was(overrides: tuple[str, ...]) -> None:
+    s = base(*overrides)
+    assert run_hash(s) == PINNED[overrides]
+    assert run_hash(s, "numpy") == PINNED[overrides]
+    assert sweepcache.DEFAULT_KERNEL == "numpy"
+
+
+def test_the_compiled_kernel_is_another_hash_naming_it() -> None:
+    s = base("sim.plant='kinematic'")
+    doc = {
+        "cache_version": sweepcache.CACHE_VERSION,
+        "duration": s.sim.duration,
+        "kernel": "numba",
+        "scenario": s.resolved().model_dump(mode="json"),
+    }
+    text = json.dumps(doc, sort_keys=True, separators=(",", ":"))
+    assert run_hash(s, "numba") == hashlib.sha256(text.encode()).hexdigest()[:20]
+    assert run_hash(s, "numba") != run_hash(s, "numpy")
+    assert run_hash(s.resolved(), "numba") == run_hash(s, "numba")
+
+
+def test_a_hash_of_an_unknown_kernel_is_refused_naming_the_valid_ones() -> None:
+    with pytest.raises(ValueError, match=r"kernel: expected one of numpy, numba, got 'cuda'"):
+        run_hash(base(), "cuda")
+
+
 def test_the_cache_version_is_in_the_hash(monkeypatch: pytest.MonkeyPatch) -> None:
     before = run_hash(base())
     monkeypatch.setattr(sweepcache, "CACHE_VERSION", sweepcache.CACHE_VERSION + 1)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from server import engines
+from server import batchkernel, engines
 from server.cli import main
 from server.sweep import Progress, load_sweep
 from server.sweepcli import _bar
@@ -74,6 +74,32 @@ def test_in_process_bad_options_and_files_are_errors_naming_them(
     with pytest.raises(SystemExit) as usage:
         main(["sweep", str(path), "--engine", "slurm", "--out", out])
     assert usage.value.code == 2
+
+
+def test_in_process_the_kernel_is_the_options_else_the_environments(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    args = ["sweep", str(write(tmp_path, a="[0.2]")), "--workers", "1", "--quiet"]
+    monkeypatch.setenv("HRN_BATCH_KERNEL", "cuda")
+    assert main([*args, "--out", str(tmp_path / "bad")]) == 1
+    assert "error: HRN_BATCH_KERNEL: expected one of numpy, numba, got 'cuda'" in (
+        capsys.readouterr().err
+    )
+    assert not (tmp_path / "bad").exists()
+    assert main([*args, "--out", str(tmp_path / "out"), "--kernel", "numpy"]) == 0
+    meta = json.loads((tmp_path / "out" / "sweep.json").read_text(encoding="utf-8"))
+    assert meta["kernel"] == "numpy"
+    with pytest.raises(SystemExit) as usage:
+        main([*args, "--out", str(tmp_path / "out"), "--kernel", "fortran"])
+    assert usage.value.code == 2
+
+    def missing() -> None:
+        raise batchkernel.KernelUnavailable("kernel = 'numba' needs numba: pip install it")
+
+    monkeypatch.setattr(batchkernel, "loops", missing)
+    assert main([*args, "--out", str(tmp_path / "none"), "--kernel", "numba"]) == 1
+    assert "error: kernel = 'numba' needs numba" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists()
 
 
 def test_in_process_a_scheduler_that_does_not_answer_is_an_error(

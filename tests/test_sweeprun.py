@@ -13,7 +13,7 @@ import pytest
 
 from server import engines, headless, sweeprun
 from server.batch import refusal
-from server.batchrun import run_many
+from server.batchrun import KERNEL_ENV, run_many
 from server.sweep import Progress, Sweep, run_sweep, sweep_of
 from server.sweepcache import CACHE_VERSION, cell, flatten
 
@@ -125,6 +125,7 @@ def test_sweep_json_records_the_sweep_and_its_timing(tmp_path: Path) -> None:
         "cached",
         "fallbacks",
         "engine",
+        "kernel",
         "workers",
         "started",
         "elapsed_s",
@@ -139,6 +140,7 @@ def test_sweep_json_records_the_sweep_and_its_timing(tmp_path: Path) -> None:
         "fixed": FAST,
     }
     assert meta["version"] == 1 and meta["engine"] == "local" and meta["workers"] == 1
+    assert meta["kernel"] == "numpy"
     assert meta["started"].endswith("+00:00")
     assert meta["elapsed_s"] > 0 and meta["runs_per_second"] > 0
     paths = [r["path"] for r in rows_of(tmp_path)]
@@ -262,3 +264,71 @@ def test_a_run_folder_being_rewritten_has_no_summary(
     with pytest.raises(OSError, match="disk full"):
         run_sweep(make({"graph.a": [0.3]}), tmp_path, workers=1, keep_samples=True)
     assert not (folder / "summary.json").exists()  # so the next run computes it again
+
+
+def test_each_kernel_has_its_own_cache_entries_and_sweep_json_names_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("numba")
+    monkeypatch.delenv(KERNEL_ENV, raising=False)
+    s = make({"graph.a": [0.2, 2.0]})
+    first = run_sweep(s, tmp_path, workers=1)
+    assert first["kernel"] == "numpy"
+    numpy_rows = rows_of(tmp_path)
+    assert [r["hash"] for r in numpy_rows] == [r.hash for r in s.runs()]
+    # numpy's results are not the compiled kernel's (1e-12, not bit for bit): computed again
+    compiled = run_sweep(s, tmp_path, workers=1, kernel="numba")
+    assert (compiled["kernel"], compiled["computed"], compiled["cached"]) == ("numba", 2, 0)
+    rows = rows_of(tmp_path)
+    assert [r["hash"] for r in rows] == [r.hash for r in s.runs("numba")]
+    assert not {r["hash"] for r in rows} & {r["hash"] for r in numpy_rows}
+    assert len(list((tmp_path / "cache").glob("*.json"))) == 4
+    for a, b in zip(numpy_rows, rows, strict=True):
+        assert list(a) == list(b)
+        assert (a["path"], b["path"]) == ("batch", "batch")
+        for column in a:
+            try:
+                want = float(a[column])
+            except ValueError:  # the hash, the path, an empty cell, a boolean
+                assert column == "hash" or b[column] == a[column], column
+                continue
+            assert float(b[column]) == pytest.approx(want, rel=1e-9, abs=1e-12), column
+    # and each kernel finds its own again, named by the argument or by the environment
+    assert run_sweep(s, tmp_path, workers=1)["computed"] == 0
+    monkeypatch.setenv(KERNEL_ENV, "numba")
+    told = run_sweep(s, tmp_path, workers=1)
+    assert (told["kernel"], told["computed"]) == ("numba", 0)
+    assert [r["hash"] for r in rows_of(tmp_path)] == [r["hash"] for r in rows]
+
+
+def test_the_sweeps_kernel_is_sent_with_every_batch_not_left_to_the_worker(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a worker whose environment names no kernel would fail the batch if it chose one
+    monkeypatch.setenv(KERNEL_ENV, "cuda")
+    s = sweep_of(  # two tick counts: two batches, so the pool runs
+        {"scenario": "paper-delay", "grid": {"sim.duration": [1, 2]}}
+        | {"fixed": {"sim.plant": "kinematic"}},
+        "t",
+        ROOT,
+    )
+    assert len(engines.batches([(r.hash, r.document()) for r in s.runs()], [0, 1])) == 2
+    for workers in (1, 2):
+        meta = run_sweep(s, tmp_path / str(workers), workers=workers, kernel="numpy")
+        assert (meta["kernel"], meta["computed"]) == ("numpy", 2)
+    assert (tmp_path / "1" / "results.csv").read_bytes() == (
+        tmp_path / "2" / "results.csv"
+    ).read_bytes()
+
+
+def test_an_unknown_kernel_in_the_environment_is_named_and_writes_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv(KERNEL_ENV, "cuda")
+    with pytest.raises(
+        ValueError, match=r"HRN_BATCH_KERNEL: expected one of numpy, numba, got 'cuda'"
+    ):
+        run_sweep(make({"graph.a": [0.2]}), tmp_path / "out", workers=1)
+    with pytest.raises(ValueError, match=r"kernel: expected one of numpy, numba, got 'fortran'"):
+        run_sweep(make({"graph.a": [0.2]}), tmp_path / "out", workers=1, kernel="fortran")
+    assert not (tmp_path / "out").exists()
