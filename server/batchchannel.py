@@ -247,11 +247,18 @@ class BatchChannel:
     def _compiled_arrays(self, weight: FloatArray) -> None:
         """The coefficients as the compiled loops take them, in few arrays (a compiled call
         costs about a microsecond for each array it is handed)."""
-        self._edges = np.stack([self._owner, self._partner]).astype(np.int64)
         kk, h = self._k_count, self._h
         blocks = [a[..., 0, :].reshape(4, h, kk) for a in (self._gs, self._mx, self._ms)]
         rows = [weight[self._partner], weight, self._c_emit, self._c_recv]
-        self._coef = np.ascontiguousarray(np.concatenate([*blocks, np.stack(rows)]))
+        coef = np.concatenate([*blocks, np.stack(rows)])  # (16, H, K)
+        # Half-edges whose 16 x K coefficients are equal, bit for bit, share one row (every
+        # half-edge of a graph with one gain and one delay): a tick then streams 16 x K
+        # numbers instead of 16 x H x K, the same numbers, so the same bits.
+        bits = np.ascontiguousarray(coef.transpose(1, 0, 2)).view(np.int64).reshape(h, -1)
+        unique, row = np.unique(bits, axis=0, return_inverse=True)
+        rows_of = unique.view(np.float64).reshape(-1, 16, kk).transpose(1, 0, 2)
+        self._coef = np.ascontiguousarray(rows_of)
+        self._edges = np.stack([self._owner, self._partner, row.reshape(h)]).astype(np.int64)
         self._gx4 = np.ascontiguousarray(self._gxr[..., 0, :])
         self._scratch = np.zeros((3, kk))
         # No rings (one length for all, or no lines): empty stand-ins of the same types.

@@ -199,10 +199,12 @@ def channel(
     - ``write``: 1, msg into the rings (as ``rings_write``); 2, into ``inc`` itself (the
       slot of uniform lines, read in place); 0, not here.
 
-    ``edges`` (2, H): owner, partner; ``coef`` (16, H, K): gs, mx, ms (r * 2 + j each),
-    then the weights emitted and received and c_dir emitted and received; ``scratch``
-    (3, K). The reads and writes of the rings are ``rings_read``'s and ``rings_write``'s
-    (compiled code calls no Python function: they are spelled out again here).
+    ``edges`` (3, H): owner, partner, and the row of ``coef`` of each half-edge; ``coef``
+    (16, E, K), one row for each distinct set of a half-edge's coefficients (E <= H): gs,
+    mx, ms (r * 2 + j each), then the weights emitted and received and c_dir emitted and
+    received; ``scratch`` (3, K). The reads and writes of the rings are ``rings_read``'s
+    and ``rings_write``'s (compiled code calls no Python function: they are spelled out
+    again here).
     """
     n, kk = x.shape[1], x.shape[3]
     hh = inc.shape[1]
@@ -225,19 +227,20 @@ def channel(
                 mu[1, i, c, k] = gx[1, 0, i, k] * q + gx[1, 1, i, k] * xi
     for h in range(hh):
         i = edges[0, h]
+        e = edges[2, h]
         for c in range(2):
             for k in range(kk):
                 sq = inc[0, h, c, k]
                 sx = inc[1, h, c, k]
                 q = x[0, i, c, k]
                 xi = x[1, i, c, k]
-                mu[0, i, c, k] += coef[0, h, k] * sq + coef[1, h, k] * sx
-                mu[1, i, c, k] += coef[2, h, k] * sq + coef[3, h, k] * sx
-                msg[0, h, c, k] = (coef[4, h, k] * q + coef[5, h, k] * xi) + (
-                    coef[8, h, k] * sq + coef[9, h, k] * sx
+                mu[0, i, c, k] += coef[0, e, k] * sq + coef[1, e, k] * sx
+                mu[1, i, c, k] += coef[2, e, k] * sq + coef[3, e, k] * sx
+                msg[0, h, c, k] = (coef[4, e, k] * q + coef[5, e, k] * xi) + (
+                    coef[8, e, k] * sq + coef[9, e, k] * sx
                 )
-                msg[1, h, c, k] = (coef[6, h, k] * q + coef[7, h, k] * xi) + (
-                    coef[10, h, k] * sq + coef[11, h, k] * sx
+                msg[1, h, c, k] = (coef[6, e, k] * q + coef[7, e, k] * xi) + (
+                    coef[10, e, k] * sq + coef[11, e, k] * sx
                 )
     if energetic:
         for k in range(kk):
@@ -245,16 +248,17 @@ def channel(
             scratch[1, k] = 0.0
             scratch[2, k] = 0.0
         for h in range(hh):
+            e = edges[2, h]
             for c in range(2):
                 for k in range(kk):
                     m0 = msg[0, h, c, k]
                     m1 = msg[1, h, c, k]
                     s0 = inc[0, h, c, k]
                     s1 = inc[1, h, c, k]
-                    scratch[0, k] += coef[12, h, k] * (m0 * m0 + m1 * m1) - coef[13, h, k] * (
+                    scratch[0, k] += coef[12, e, k] * (m0 * m0 + m1 * m1) - coef[13, e, k] * (
                         s0 * s0 + s1 * s1
                     )
-                    scratch[1 + c, k] += coef[14, h, k] * m0 - coef[15, h, k] * s0
+                    scratch[1 + c, k] += coef[14, e, k] * m0 - coef[15, e, k] * s0
         for k in range(kk):
             d0 = scratch[1, k]
             d1 = scratch[2, k]
