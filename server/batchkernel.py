@@ -2,7 +2,8 @@
 
 ``BatchSimulation(..., kernel="numba")`` hands the arithmetic of its tick to the loops
 below: the delay lines' read and write, the channel's couplings, messages and wave energy
-(``BatchChannel.couple``), and the integrator with the storages (``BatchSimulation.step``).
+(``BatchChannel.couple``), and the integrator with the storages (``BatchSimulation.step``);
+``BatchOperator(..., kernel="numba")`` its proportional operators' command.
 Each loop visits every number once and keeps the variants innermost, so a tick is a few
 passes over memory instead of about 80 numpy calls, each a pass of its own
 (docs/sweeps.md, "The compiled kernel"). The numpy path is the default and the reference:
@@ -384,6 +385,23 @@ def begin_row(
         cols[c_srob, k] = ((cols[c_srob, k] - 2.0 * cross) + n * qr_sq[k]) * per_variant[1, k]
 
 
+def proportional(seen: Any, gain: Any, vmax: Any, alpha: Any, u: Any) -> None:
+    """``Proportionals.command`` without noise in one pass (server/batchoperator.py):
+    v = gain e_seen, capped at vmax (its direction kept; the speed by ``math.hypot``),
+    then the lag u += alpha (v - u), into ``u`` (K, 2). ``seen`` (K, 2) m, ``gain`` and
+    ``alpha`` (K, 1), ``vmax`` (K,) m/s."""
+    for k in range(u.shape[0]):
+        vx = gain[k, 0] * seen[k, 0]
+        vy = gain[k, 0] * seen[k, 1]
+        speed = math.hypot(vx, vy)
+        if speed > vmax[k]:
+            f = vmax[k] / speed
+            vx = vx * f
+            vy = vy * f
+        u[k, 0] += alpha[k, 0] * (vx - u[k, 0])
+        u[k, 1] += alpha[k, 0] * (vy - u[k, 1])
+
+
 _PYTHON: dict[str, Callable[..., Any]] = {
     "rings_read": rings_read,
     "rings_write": rings_write,
@@ -391,6 +409,7 @@ _PYTHON: dict[str, Callable[..., Any]] = {
     "channel": channel,
     "integrate": integrate,
     "begin_row": begin_row,
+    "proportional": proportional,
 }
 
 __all__ = ["KERNELS", "KernelUnavailable", "Rings", "check", "compile_loop", "loops"]

@@ -23,11 +23,13 @@ the last bit.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from server import batchkernel
 from server.operator import OperatorModel, make_operator
 from server.scenario import Scenario
 from server.transfer import transfer
@@ -121,9 +123,13 @@ def _subset(mask: Sequence[bool]) -> IntArray | slice | None:
 
 
 class Proportionals:
-    """``server.operator.Proportional`` of K variants: u = lag(cap(K e(t - tau) + noise))."""
+    """``server.operator.Proportional`` of K variants: u = lag(cap(K e(t - tau) + noise)).
+    With ``loops`` (the compiled kernel's) and no noise, the gain, the cap and the lag are
+    one compiled pass (``batchkernel.proportional``) instead of about ten numpy calls."""
 
-    def __init__(self, scenarios: Sequence[Scenario]) -> None:
+    def __init__(
+        self, scenarios: Sequence[Scenario], loops: dict[str, Callable[..., Any]] | None = None
+    ) -> None:
         ops = [s.operator for s in scenarios]
         pairs = [(s.operator, s) for s in scenarios]
         self.gain = np.array([[o.gain] for o in ops])
@@ -138,8 +144,12 @@ class Proportionals:
             [np.random.default_rng(scenarios[i].sim.seed) for i in keep],
             [ops[i].noise for i in keep],
         )
+        self._loop = loops["proportional"] if loops is not None and not keep else None
 
     def command(self, e: FloatArray) -> FloatArray:
+        if self._loop is not None:
+            self._loop(self.delay.push(e), self.gain, self.vmax, self.alpha, self.u)
+            return self.u
         v = self.gain * self.delay.push(e)
         if self.noisy is not None:
             v[self.noisy] += self.draws.next()
@@ -221,9 +231,10 @@ class BatchOperator:
 
     ``K`` variants; ``models[i]`` the model name of variant i."""
 
-    def __init__(self, scenarios: Sequence[Scenario]) -> None:
+    def __init__(self, scenarios: Sequence[Scenario], kernel: str = "numpy") -> None:
         if not scenarios:
             raise ValueError("BatchOperator: expected at least one scenario, got none")
+        loops = batchkernel.loops() if batchkernel.check(kernel) == "numba" else None
         dts = {s.sim.dt for s in scenarios}
         if len(dts) > 1:
             raise ValueError(
@@ -233,11 +244,13 @@ class BatchOperator:
         self.K = len(scenarios)
         self.models = tuple(s.operator.model for s in scenarios)
         self._groups: list[tuple[IntArray | slice, Proportionals | Precisions]] = []
-        for name, kind in (("proportional", Proportionals), ("precision", Precisions)):
+        for name in BATCHED:
             idx = _subset([m == name for m in self.models])
             if idx is not None:
                 chosen = range(self.K) if isinstance(idx, slice) else idx.tolist()
-                self._groups.append((idx, kind([scenarios[i] for i in chosen])))
+                some = [scenarios[i] for i in chosen]
+                group = Proportionals(some, loops) if name == "proportional" else Precisions(some)
+                self._groups.append((idx, group))
         self._singles: list[tuple[int, OperatorModel]] = [
             (i, make_operator(s))
             for i, s in enumerate(scenarios)
@@ -245,9 +258,11 @@ class BatchOperator:
         ]
 
     @classmethod
-    def of(cls, scenarios: Sequence[Scenario]) -> BatchOperator:
-        """The models each scenario's ``[operator]`` describes, as ``make_operator``."""
-        return cls(scenarios)
+    def of(cls, scenarios: Sequence[Scenario], kernel: str = "numpy") -> BatchOperator:
+        """The models each scenario's ``[operator]`` describes, as ``make_operator``;
+        ``kernel="numba"``: the proportional ones by a compiled loop (server/batchkernel.py;
+        equal to numpy's to 1e-12: its speed is ``math.hypot``'s)."""
+        return cls(scenarios, kernel)
 
     def command(self, t: float, z: FloatArray, q_r: FloatArray) -> FloatArray:
         """u_h (K, 2) (m/s) for the tick at time t (s), given each variant's z and q_r(t)

@@ -146,7 +146,7 @@ def _batch(scenarios: list[Scenario], keep_rows: bool, kernel: str) -> list[Outc
         )
     except BatchRefused as exc:  # a refusal of the set, not of one: each runs alone
         return [_single(s, f"the batch refused it: {exc}", keep_rows) for s in scenarios]
-    op = BatchOperator.of(scenarios)
+    op = BatchOperator.of(scenarios, kernel)
     layout, dt, K = sim.layout, sim.dt, sim.K
     ticks = ticks_of(scenarios[0])
     motions = [Motion.of(s) for s in scenarios]

@@ -11,13 +11,22 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from server.batchoperator import DRAW_BLOCK, BatchOperator, Delay, Draws, cap
+from server.batchoperator import DRAW_BLOCK, BatchOperator, Delay, Draws, Proportionals, cap
 from server.operator import make_operator
 from server.scenario import Scenario
 from server.speed import cap as cap_one
 
 #: More ticks than a block of draws and than any delay drawn below.
 TICKS = DRAW_BLOCK + 150
+
+try:
+    import numba  # noqa: F401
+
+    HAVE_NUMBA = True
+except ImportError:
+    HAVE_NUMBA = False
+
+needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="the numba extra is not installed")
 
 
 def _scenario(seed: int = 0, dt: float = 0.01, **operator: Any) -> Scenario:
@@ -26,12 +35,14 @@ def _scenario(seed: int = 0, dt: float = 0.01, **operator: Any) -> Scenario:
     )
 
 
-def _drive(scenarios: list[Scenario], ticks: int, seed: int = 7) -> tuple[Any, Any]:
+def _drive(
+    scenarios: list[Scenario], ticks: int, seed: int = 7, kernel: str = "numpy"
+) -> tuple[Any, Any]:
     """(batch, singles): u_h (ticks, K, 2) of the batch and of K single models, on the same
     random z and q_r (open loop: what the models compute does not depend on who feeds them)."""
     rng = np.random.default_rng(seed)
     K = len(scenarios)
-    batch = BatchOperator.of(scenarios)
+    batch = BatchOperator.of(scenarios, kernel)
     singles = [make_operator(s) for s in scenarios]
     got, want = np.zeros((ticks, K, 2)), np.zeros((ticks, K, 2))
     z = rng.normal(0.0, 1.0, (K, 2))
@@ -160,6 +171,59 @@ def _variant(draw: st.DrawFn) -> Scenario:
 def test_random_batches_equal_their_single_models(scenarios: list[Scenario], seed: int) -> None:
     got, want = _drive(scenarios, TICKS, seed)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+# -- the compiled kernel's proportional operators -----------------------------------------
+
+PROPORTIONALS = [
+    _scenario(),
+    _scenario(gain=2.0, vmax=0.3, reaction_delay=0.05, lag=0.2),
+    _scenario(gain=0.7, vmax=1.5, reaction_delay=0.2),
+    _scenario(gain=1.0, vmax=0.1, lag=0.5),
+    _scenario(gain=5.0, vmax=0.05, reaction_delay=0.03, lag=0.01),
+]
+
+
+@needs_numba
+def test_compiled_proportionals_equal_their_single_models_and_numpys() -> None:
+    got, want = _drive(PROPORTIONALS, TICKS, kernel="numba")
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    numpy, _ = _drive(PROPORTIONALS, TICKS)
+    np.testing.assert_allclose(got, numpy, rtol=1e-12, atol=1e-12)
+    # every variant capped at some tick and not at others: both branches of the cap ran
+    speeds = np.hypot(got[..., 0], got[..., 1])
+    op = BatchOperator.of(PROPORTIONALS, "numba")
+    group = op._groups[0][1]
+    assert isinstance(group, Proportionals) and group._loop is not None
+    vmax = group.vmax
+    lagless = [i for i, s in enumerate(PROPORTIONALS) if s.operator.lag == 0]
+    assert all((speeds[:, i] >= vmax[i] * (1 - 1e-12)).any() for i in lagless)
+    assert all((speeds[:, i] < vmax[i] * (1 - 1e-9)).any() for i in lagless)
+
+
+@needs_numba
+def test_a_noisy_proportional_keeps_the_numpy_path_under_the_kernel() -> None:
+    scenarios = [_scenario(), _scenario(seed=3, gain=1.2, noise=0.03, reaction_delay=0.03)]
+    op = BatchOperator.of(scenarios, "numba")
+    group = op._groups[0][1]
+    assert isinstance(group, Proportionals) and group._loop is None
+    got, want = _drive(scenarios, TICKS, kernel="numba")
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+@needs_numba
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(_variant(), min_size=1, max_size=6), st.integers(0, 2**31))
+def test_random_compiled_batches_equal_their_single_models(
+    scenarios: list[Scenario], seed: int
+) -> None:
+    got, want = _drive(scenarios, TICKS, seed, kernel="numba")
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_an_unknown_kernel_is_named() -> None:
+    with pytest.raises(ValueError, match=r"kernel: expected one of numpy, numba, got 'cuda'"):
+        BatchOperator.of([_scenario()], "cuda")
 
 
 def test_what_the_batch_returns_is_its_own() -> None:
