@@ -12,10 +12,11 @@ Arrays (K variants last, so that every operation runs along K):
 - the state ``x``: (2, n, 2, K): part (0 = q, 1 = xi), robot, column (x, y), variant;
 - messages: (2, H, 2, K): part, half-edge, column, variant; what half-edge h *receives*
   (a wave, or a neighbour's delayed state), or what it *emits* (filed under its partner);
-- the delay lines: one ring of D slots (D the longest line of the batch), slot ``t % D``
-  read at tick t, so every variant's messages are read as one slice; a message emitted at
-  t on a line of d ticks is written to slot ``(t + d) % D``, so each variant and each
-  half-edge keeps its own line length (one write index per element, moved a slot a tick).
+- the delay lines (``server.batchlines.Lines``): each variant and each half-edge keeps its
+  own line length; one plain ring of slices when every line has the same length.
+
+Each variant's blocks, line lengths and history come from its scenario as
+``server.variantchannel.VariantChannel``.
 
 Under the link layer a variant's messages come from and go to its own
 ``server.receiver.Receiver`` (a per-variant Python call) instead of the ring; the
@@ -28,9 +29,7 @@ code here is the default and the reference.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -42,80 +41,18 @@ except ImportError:  # pragma: no cover - another numpy layout
     _einsum = np.einsum
 
 from server import batchkernel
-from server.channel import edge_blocks
+from server.batchlines import Lines
 from server.network import Network
 from server.receiver import Receiver
-from server.scenario import Scenario
+from server.variantchannel import VariantChannel
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-__all__ = ["BatchChannel", "VariantChannel"]
-
-
-@dataclass(frozen=True)
-class VariantChannel:
-    """One variant's channel as ``Channel._build`` makes it, by half-edge.
-
-    gx, gs, mx, ms : (H, 2, 2): p = gx x_own + gs incoming, emitted = mx x_own + ms incoming
-        (``edge_blocks``), the xi rows of gx and gs scaled by h as B's are.
-    ticks : (H,) int: the line of what half-edge h receives (0: the neighbour's state now).
-    c_dir : (H,): s_q per unit q_r of what half-edge h receives (``Channel._c_dir``).
-    history : (2, H, 2): what each line holds before t = 0 (``Channel._history_messages``).
-    energetic : whether the messages are waves with an energy (``scattering``).
-    """
-
-    gx: FloatArray
-    gs: FloatArray
-    mx: FloatArray
-    ms: FloatArray
-    ticks: IntArray
-    c_dir: FloatArray
-    history: FloatArray
-    energetic: bool
-
-    @classmethod
-    def of(cls, scenario: Scenario, net: Network, x0: FloatArray, linked: bool) -> VariantChannel:
-        """The channel of ``scenario`` (network ``net``, initial state ``x0`` (2n, 2));
-        ``linked``: its link layer is on (every edge has a line of at least one tick)."""
-        ch, dt, n, e = scenario.channel, scenario.sim.dt, net.n, net.n_edges
-        h = 2 * e
-        delays = np.array(scenario.per_edge(ch.delay), dtype=np.float64)
-        ticks = np.rint(delays / dt).astype(np.int64)
-        if ch.kind == "direct":
-            ticks[:] = 0
-        if linked:
-            ticks = np.maximum(ticks, 1)
-        ticks = np.concatenate([ticks, ticks])
-        line = ticks > 0
-        a2, b2 = np.concatenate([net.a, net.a]), np.concatenate([net.b, net.b])
-        side_i = np.arange(h) < e
-        gx = np.zeros((h, 2, 2))
-        gs, mx, ms = gx.copy(), gx.copy(), gx.copy()
-        for si in (True, False):
-            for dl in (True, False):
-                sel = (side_i == si) & (line == dl)
-                if sel.any():
-                    gx[sel], gs[sel], mx[sel], ms[sel] = edge_blocks(
-                        ch.kind, a2[sel], b2[sel], ch.sigma, si, dl
-                    )
-        scale = np.array([1.0, dt])[None, :, None]  # q rows give mu^q, xi rows h mu^xi
-        energetic = ch.kind == "scattering" and bool(line.any())
-        c_dir = np.zeros(h)
-        history = np.zeros((2, h, 2))
-        partner = net.partner
-        if energetic:
-            sign = np.where(side_i[partner], 1.0, -1.0) * line
-            c_dir = sign * math.sqrt(ch.sigma / 2)
-        if ch.history == "steady" and bool(line.any()):
-            emitter = net.owner[partner]
-            x_em = np.stack([x0[emitter], x0[n + emitter]])
-            if ch.kind == "scattering":
-                sign3 = np.where(partner < e, 1.0, -1.0)[None, :, None]
-                x_em = sign3 * ch.sigma * x_em / math.sqrt(2 * ch.sigma)
-            history = x_em * line[None, :, None]
-        return cls(gx * scale, gs * scale, mx, ms, ticks, c_dir, history, energetic)
+# Lines and VariantChannel live in their own modules (server/batchlines.py,
+# server/variantchannel.py) and are re-exported here, where the batch has always found them.
+__all__ = ["BatchChannel", "Lines", "VariantChannel"]
 
 
 def _stack(values: Sequence[FloatArray]) -> FloatArray:
@@ -417,93 +354,6 @@ class BatchChannel:
         self.wave += delta
         self.q_r = np.array(q_r, dtype=np.float64)
         return delta
-
-
-class Lines:
-    """The delay lines of every message element: element e (of the flat (2, H, 2, K)
-    messages, by receiving row) has a line of d_e ticks, a ring of d_e slots read and
-    then rewritten at slot t % d_e, so each variant and row keeps its own length.
-
-    The elements of one length share one block of the store, slot-major, so that a tick
-    reads and writes each block's slot as one run of memory (one gather and one scatter
-    for the whole batch, each element's index moved a slot a tick). Elements without a
-    line (d = 0) get a line of one slot nobody reads. When every element has the same
-    length the store is a plain ring of slices.
-
-    Parameters
-    ----------
-    ticks : (S,) int: d_e.
-    history : (S,): what each line holds before t = 0 (every slot).
-    """
-
-    def __init__(self, ticks: IntArray, history: FloatArray, shape: tuple[int, ...]) -> None:
-        d = np.maximum(ticks, 1)
-        size = len(d)
-        self._t = 0
-        #: Whether every line has the same length (then ``slot`` and ``advance``).
-        self.uniform = bool((d == d[0]).all())
-        if self.uniform:
-            self._depth = int(d[0])
-            self._ring = np.empty((self._depth, *shape))
-            self._ring[:] = history.reshape(shape)[None]
-            return
-        values, group, count = np.unique(d, return_inverse=True, return_counts=True)
-        order = np.argsort(group, kind="stable")
-        rank = np.empty(size, dtype=np.int64)
-        starts = np.concatenate([[0], np.cumsum(count)[:-1]])
-        rank[order] = np.arange(size) - np.repeat(starts, count)
-        block = values * count
-        offset = np.concatenate([[0], np.cumsum(block)[:-1]])
-        self._store = np.empty(int(block.sum()))
-        for g in range(len(values)):
-            members = order[starts[g] : starts[g] + count[g]]
-            lo, hi = int(offset[g]), int(offset[g] + block[g])
-            self._store[lo:hi].reshape(int(values[g]), int(count[g]))[:] = history[members]
-        self._idx = (offset[group] + rank).astype(np.int64)
-        self._step = count[group].astype(np.int64)
-        self._end = (offset + block)[group].astype(np.int64)
-        self._span = block[group].astype(np.int64)
-        self._wrap = np.zeros(size, dtype=np.bool_)
-
-    def slot(self) -> FloatArray:
-        """Uniform lines: the ring's slot of this tick, the messages sent D ticks ago
-        (a view, shape ``shape``), to be overwritten with this tick's (then ``advance``)."""
-        out: FloatArray = self._ring[self._t % self._depth]
-        return out
-
-    def advance(self) -> None:
-        """The next tick (after the slot was rewritten)."""
-        self._t += 1
-
-    def read(self, out: FloatArray) -> None:
-        """What every line gives at this tick (the message sent d_e ticks ago), into
-        ``out`` (S,)."""
-        if self.uniform:
-            np.copyto(out, self.slot().reshape(-1))
-        else:
-            self._store.take(self._idx, out=out, mode="clip")
-
-    def write_from(
-        self, msg: FloatArray, partner: IntArray, loops: dict[str, Callable[..., Any]]
-    ) -> None:
-        """Uniform lines: ``write(msg[:, partner].reshape(-1))`` by the compiled ``loops``
-        (what each half-edge emitted, (2, H, 2, K), filed under the half-edge that receives
-        it); then the next tick. Other lines are ``batchkernel.Rings`` under the kernel."""
-        assert self.uniform
-        loops["ring_write"](self.slot(), msg, partner)
-        self._t += 1
-
-    def write(self, msgs: FloatArray) -> None:
-        """File this tick's messages (S,), by receiving element; then the next tick."""
-        if self.uniform:
-            np.copyto(self.slot().reshape(-1), msgs)
-        else:
-            idx = self._idx
-            self._store[idx] = msgs
-            np.add(idx, self._step, out=idx)
-            np.greater_equal(idx, self._end, out=self._wrap)
-            np.subtract(idx, self._span, out=idx, where=self._wrap)
-        self._t += 1
 
 
 def _flat(weights: FloatArray, shape: tuple[int, ...]) -> FloatArray:

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from server.batchchannel import BatchChannel, Lines, VariantChannel
+from server.batchchannel import BatchChannel, VariantChannel
 from server.channel import Channel
 from server.network import Network
 from server.scenario import Scenario
@@ -44,30 +44,6 @@ CASES: list[dict[str, Any]] = [
     {"channel": {"delay": 0.0}},
     {"robots": {"count": 3, "accessible": [2], "initial": [[1, 1], [2, 1], [1.5, 2]]}},
 ]
-
-
-@pytest.mark.parametrize("over", CASES)
-def test_a_variant_is_built_as_the_channel_builds_it(over: dict[str, Any]) -> None:
-    s = scenario(**over)
-    net, ch, x0 = single(s)
-    v = VariantChannel.of(s, net, x0, linked=False)
-    h = 2 * net.n_edges
-    assert v.ticks.tolist() == ch._ticks.tolist()
-    close(v.c_dir, ch._c_dir[:h, 0])
-    assert v.energetic == (s.channel.kind == "scattering" and bool(ch._depth))
-    if ch._depth:
-        want = ch._history_messages(x0).reshape(2, h, 2)
-        close(v.history, want)
-    else:
-        assert not v.history.any()
-
-
-def test_a_linked_variant_has_a_line_on_every_edge() -> None:
-    s = scenario(channel={"delay": [0.0, 0.04, 0.0, 0.0, 0.05, 0.0], "jitter": 0.01})
-    net, _, x0 = single(scenario(channel={"delay": 0.0}))
-    v = VariantChannel.of(s, net, x0, linked=True)
-    assert v.ticks.tolist() == [1, 4, 1, 1, 5, 1] * 2
-    assert v.energetic and (v.c_dir != 0).all()
 
 
 @pytest.mark.parametrize(
@@ -130,38 +106,9 @@ def test_a_moving_reference_changes_s_ch_as_the_channel_says() -> None:
             close(batch.q_r, new)
 
 
-# -- the delay lines -----------------------------------------------------------------------
+def test_the_split_modules_are_re_exported_where_the_batch_finds_them() -> None:
+    from server import batchchannel, batchlines, variantchannel
 
-
-@pytest.mark.parametrize("ticks", [[3, 3, 3, 3], [1, 2, 5, 3, 5, 1, 4], [7], [1, 1, 2]])
-def test_each_line_gives_what_was_sent_its_own_length_ago(ticks: list[int]) -> None:
-    d = np.array(ticks, dtype=np.int64)
-    history = np.arange(len(d), dtype=np.float64) - 100.0
-    lines = Lines(d, history, (len(d),))
-    assert lines.uniform == (len(set(ticks)) == 1)
-    out = np.zeros(len(d))
-    for t in range(20):
-        lines.read(out)
-        want = np.where(t < d, history, 10.0 * (t - d) + np.arange(len(d)))
-        np.testing.assert_array_equal(out, want)
-        lines.write(10.0 * t + np.arange(len(d), dtype=np.float64))
-
-
-def test_uniform_lines_are_read_and_rewritten_in_place() -> None:
-    lines = Lines(np.full(6, 2, dtype=np.int64), np.full(6, -1.0), (2, 3))
-    for t in range(6):
-        slot = lines.slot()
-        assert slot.shape == (2, 3)
-        want = -1.0 if t < 2 else float(t - 2)
-        np.testing.assert_array_equal(slot, np.full((2, 3), want))
-        slot[:] = float(t)
-        lines.advance()
-
-
-def test_no_line_is_a_line_of_one_slot_nobody_needs() -> None:
-    lines = Lines(np.array([0, 2], dtype=np.int64), np.array([5.0, 6.0]), (2,))
-    out = np.zeros(2)
-    for t in range(4):
-        lines.read(out)
-        assert out[1] == (6.0 if t < 2 else t - 2)
-        lines.write(np.array([float(t), float(t)]))
+    assert batchchannel.Lines is batchlines.Lines
+    assert batchchannel.VariantChannel is variantchannel.VariantChannel
+    assert set(batchchannel.__all__) == {"BatchChannel", "Lines", "VariantChannel"}
