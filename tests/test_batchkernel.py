@@ -86,6 +86,8 @@ def test_without_numba_the_compiled_kernel_says_how_to_get_it(
     try:
         with pytest.raises(batchkernel.KernelUnavailable, match=r"pip install -e '\.\[numba\]'"):
             BatchSimulation([scenario()], kernel="numba")
+        with pytest.raises(batchkernel.KernelUnavailable, match="needs numba"):
+            batchkernel.check("numba")  # the check itself, not only what it guards
         # the numpy path needs nothing
         assert BatchSimulation([scenario()]).kernel == "numpy"
     finally:
@@ -104,6 +106,44 @@ def test_the_kernel_comes_from_the_argument_else_the_environment(
     monkeypatch.setenv(KERNEL_ENV, "cuda")
     with pytest.raises(ValueError, match="'cuda'"):
         run_many([scenario()])
+
+
+def test_every_loop_is_compiled_cached_without_fast_math_or_bounds_checks(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """What numba is asked for, by a stand-in that records it (so this holds with
+    NUMBA_DISABLE_JIT=1 too, as under mutation testing): fast-math would reassociate sums
+    and give a variant other bits beside other batch mates."""
+    asked: list[tuple[str, dict[str, Any]]] = []
+
+    class Numba:
+        @staticmethod
+        def njit(**options: Any) -> Any:
+            def wrap(f: Any) -> Any:
+                asked.append((f.__name__, options))
+                return f
+
+            return wrap
+
+    def import_module(name: str) -> Any:
+        if name != "numba":
+            raise ImportError(f"No module named {name!r}")
+        return Numba
+
+    batchkernel.loops.cache_clear()
+    monkeypatch.setattr(batchkernel.importlib, "import_module", import_module)
+    try:
+        got = batchkernel.loops()
+        names = ["rings_read", "rings_write", "ring_write", "channel", "integrate"]
+        names += ["begin_row", "proportional"]
+        assert sorted(got) == sorted(names)
+        assert all(got[name] is getattr(batchkernel, name) for name in names)
+        assert batchkernel.compile_loop(batchkernel.channel) is batchkernel.channel
+        want = {"cache": True, "fastmath": False, "boundscheck": False}
+        assert sorted(name for name, _ in asked) == sorted([*names, "channel"])
+        assert all(options == want for _, options in asked)
+    finally:
+        batchkernel.loops.cache_clear()
 
 
 # -- the loops -------------------------------------------------------------------------------
@@ -132,6 +172,19 @@ def test_one_delay_for_all_reads_the_ring_in_place() -> None:
     scenarios = [scenario(graph={"a": a}, channel={"delay": 0.05}) for a in (0.2, 1.0, 2.5)]
     assert BatchSimulation(scenarios, kernel="numba").channel._in_place
     compare(scenarios, ticks=25)
+
+
+@needs_numba
+def test_one_line_length_beside_direct_rows_is_rewritten_by_the_ring_write() -> None:
+    """Lines of one tick beside edges without a delay: one length for every line (a plain
+    ring), but not read in place, since the direct rows fill their messages from the
+    neighbours' state (``Lines.write_from``, the compiled ``ring_write``)."""
+    delay = [0.01, 0.0, 0.01, 0.01, 0.0, 0.01]
+    scenarios = [scenario(graph={"a": a}, channel={"delay": delay}) for a in (0.3, 1.5)]
+    channel = BatchSimulation(scenarios, kernel="numba").channel
+    assert channel._lines is not None and channel._lines.uniform and not channel._in_place
+    assert channel._rings is None
+    compare(scenarios, ticks=12)
 
 
 @needs_numba
