@@ -18,7 +18,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from server.metrics import BatchMetrics
+from server.metrics import REVERSAL_SPEED, BatchMetrics
+from server.reference import STEP_SLACK
 from server.rows import RowLayout
 
 try:
@@ -103,3 +104,75 @@ def test_a_chunk_of_the_wrong_shape_is_refused_naming_both() -> None:
         m.update(np.zeros((4, 16, 2)))
     m.update(np.zeros((0, 16, 3)))  # nothing: nothing changes
     assert m.samples == 0 and m.result(0)["tracking_rms"] is None
+
+
+# -- the boundaries, where > and >= differ (the random rows never land on them) ------------
+
+
+def still(ticks: int, kk: int, n: int = 2) -> tuple[RowLayout, np.ndarray]:
+    """Rows of trials at rest on q_r = (1, 1), commands zero, a tick of 0.01 s."""
+    rl = RowLayout(n)
+    rows = np.zeros((ticks, rl.width, kk))
+    rows[:, rl.t] = (np.arange(ticks) * 0.01)[:, None]
+    rows[:, rl.q] = 1.0
+    rows[:, rl.z] = 1.0
+    return rl, rows
+
+
+def both(
+    rl: RowLayout, rows: np.ndarray, chunks: list[int], tol: float, rest: float = 0.0
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    kk = rows.shape[2]
+    args = (rl, np.ones((kk, 2)), np.full(kk, tol), 0.01, np.full(kk, rest))
+    want, got = BatchMetrics(*args), CompiledMetrics(*args)
+    start = 0
+    for c in chunks:
+        want.update(rows[start : start + c])
+        got.update(rows[start : start + c].copy())
+        start += c
+    assert start == len(rows)
+    for i in range(kk):
+        same(got.result(i), want.result(i))
+    return got.results(), want.results()
+
+
+def test_exactly_at_the_tolerance_is_arrived() -> None:
+    """An error of exactly the tolerance is not over it (0.25 and its square are exact)."""
+    rl, rows = still(30, 2)
+    rows[:, rl.q.start :: 2] = 1.25  # every robot 0.25 m from q_r in x
+    rows[:, rl.z.start] = 1.25
+    rows[:10, rl.q.start, 1] = 1.5  # trial 1: one robot out until tick 10
+    rows[:10, rl.z.start, 1] = 1.5
+    _, want = both(rl, rows, [7, 23], tol=0.25)
+    assert want[0]["final_max_error"] == 0.25 and want[0]["final_z_error"] == 0.25
+    assert want[0]["arrival_time"] == 0.0 and want[0]["z_arrival_time"] == 0.0
+    assert want[1]["arrival_time"] == pytest.approx(0.10)
+    assert want[1]["z_arrival_time"] == pytest.approx(0.10)
+
+
+def test_a_command_at_the_reversal_speed_or_at_right_angles_is_no_reversal() -> None:
+    """Reversals count only faster than REVERSAL_SPEED and against the last direction."""
+    rl, rows = still(12, 2)
+    slow = REVERSAL_SPEED
+    assert math.sqrt(slow * slow) == slow  # the speed computed is exactly the limit
+    rows[0::2, rl.u_h.start, 0] = slow  # trial 0: back and forth at exactly the limit
+    rows[1::2, rl.u_h.start, 0] = -slow
+    rows[0::2, rl.u_h.start, 1] = 1.0  # trial 1: fast, turning by right angles
+    rows[1::2, rl.u_h.start + 1, 1] = 1.0
+    _, want = both(rl, rows, [5, 7], tol=0.1)
+    assert [w["input_reversals"] for w in want] == [0, 0]
+    rows[1::2, rl.u_h.start, 1] = -0.5  # now against the last direction: reversals
+    _, want = both(rl, rows, [5, 7], tol=0.1)
+    assert want[1]["input_reversals"] == 11  # every turn after the first command
+
+
+def test_a_row_exactly_at_the_references_rest_is_its_first_at_rest() -> None:
+    """The first row at or after ``rest - STEP_SLACK``, here the last row of a chunk."""
+    rl, rows = still(30, 1)
+    rest = 0.1
+    at = rest - STEP_SLACK  # as the measures compute it
+    rows[10, rl.t] = at
+    _, want = both(rl, rows, [11, 19], tol=0.1, rest=rest)
+    assert want[0]["arrival_time"] == at
+    _, want = both(rl, rows, [30], tol=0.1, rest=rest)
+    assert want[0]["arrival_time"] == at
