@@ -56,6 +56,9 @@ def test_the_operator_is_in_the_hash() -> None:
 PINNED = {
     (): "16666a4d7fa8575aea3a",
     ("sim.plant='kinematic'", "channel.delay=0.7"): "f38499a628920d9da56f",
+    # Text beyond ASCII is hashed as its \u escapes (computed 24 Dec 2026, round 16), so the
+    # key does not hang on how a platform would encode it.
+    ("description='Düsseldorf lab, Δ run'",): "8ecebe70809ac670af50",
 }
 
 
