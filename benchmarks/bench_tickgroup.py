@@ -32,42 +32,18 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench_flood import cpu_seconds
+from bench_workers import record
+
 from server import scenario as scenario_mod
-from server.recorder import Recorder, TrialRecord
-from server.rows import RowLayout
+from server.recorder import Recorder
 from server.scenario import Scenario
 from server.trial import LiveTrial
 from server.workers import WorkerPool
 
 ROOT = Path(__file__).resolve().parents[1]
-SPEC = "proportional:gain=1.0"
 #: Seconds cut at each end of a run before the CPU is read (starts, ends).
 MARGIN = 1.0
-
-
-def record(s: Scenario, i: int) -> TrialRecord:
-    return TrialRecord(
-        id=f"g{i:03d}",
-        created=0.0,
-        scenario_name=s.name,
-        scenario=s.resolved().model_dump(mode="json"),
-        overrides={},
-        participant=None,
-        condition=None,
-        operator=SPEC,
-        autostart=False,
-        token="p",
-        observer_token="o",
-        n=s.robots.count,
-        state="created",
-        columns=tuple(RowLayout.for_scenario(s, live=True).columns()),
-    )
-
-
-def cpu_seconds(pid: int) -> float:
-    """utime + stime of process ``pid`` (all its threads, those ended included)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def switches(pid: int) -> int:
