@@ -17,6 +17,7 @@ parts), lane h of part p at row (slot * 2 + p) * H + h; an energy at slot * H + 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -347,9 +348,11 @@ class InFlight:
     """The messages sent and not yet planned, kept by arrival block (ticks b * P to
     b * P + P - 1 for block b), so that taking a block's arrivals touches only them."""
 
-    def __init__(self, ticks: int) -> None:
+    def __init__(self, ticks: int, by_block: Callable[..., Any] | None = None) -> None:
         self.ticks = ticks
         self._by_block: dict[int, list[Messages]] = {}
+        # the compiled stable order by block (server/arrivalkernel.py), else numpy's
+        self._order = by_block
 
     def add(self, msgs: Messages) -> None:
         if not len(msgs.sig):
@@ -359,9 +362,12 @@ class InFlight:
         if lo == hi:
             self._by_block.setdefault(lo, []).append(msgs)
             return
-        rel = block - lo
-        order = np.argsort(rel.astype(np.int16 if hi - lo < 2**15 else np.int64), kind="stable")
-        cuts = np.cumsum(np.bincount(rel, minlength=hi - lo + 1))
+        if self._order is not None:
+            order, cuts = self._order(msgs.at, self.ticks, lo, hi - lo + 1)
+        else:
+            rel = block - lo
+            order = np.argsort(rel.astype(np.int16 if hi - lo < 2**15 else np.int64), kind="stable")
+            cuts = np.cumsum(np.bincount(rel, minlength=hi - lo + 1))
         # sorted by block once; each block's part is a slice of that
         s, ln, at, fr = msgs.sig[order], msgs.lane[order], msgs.at[order], msgs.fr[order]
         start = 0

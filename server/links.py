@@ -303,9 +303,16 @@ class Schedule:
 
     def block(self, k0: int, count: int) -> tuple[IntArray, FloatArray]:
         """``emit`` of ticks k0 .. k0 + count - 1 at once: arrival offsets and times, shape
-        (count, L) each (new arrays)."""
+        (count, L) each (read-only views of the chunk when it holds them all, else new
+        arrays)."""
         if k0 < 0 or count < 1:
             raise ValueError(f"k0, count: expected a tick >= 0 and >= 1 ticks, got {k0}, {count}")
+        c = k0 // self.chunk
+        at = k0 - c * self.chunk
+        if at + count <= self.chunk:  # one chunk: its rows, not a copy
+            if c != self._index:
+                self._load(c)
+            return self._offsets[at : at + count], self._within[at : at + count]
         off = np.empty((count, self.spec.lanes), dtype=np.int64)
         within = np.empty((count, self.spec.lanes))
         i = 0

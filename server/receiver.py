@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from server import arrivals
+from server import arrivalkernel, arrivals
 from server.arrivals import InFlight, LaneKinds, Messages, Plan, accumulate_rows
 from server.lanes import (
     EMPTY,
@@ -130,8 +130,14 @@ class Receiver(Ring):
         k: int,
         schedule: Emitter | None = None,
         block: int = 0,
+        kernel: str | None = None,
     ) -> None:
         h = rules.lanes
+        self.kernel = arrivalkernel.resolve(kernel)
+        compiled = arrivalkernel.loops() if self.kernel == "numba" else None
+        self._sums_loop = None if compiled is None else compiled["block_sums"]
+        self._by_block = None if compiled is None else compiled["by_block"]
+        self._planner = arrivals.plan if compiled is None else arrivalkernel.plan
         self._schedule = schedule
         self._block_set = int(block) or block_ticks(h)
         block_now = self._block_set if schedule is not None else 1
@@ -151,9 +157,10 @@ class Receiver(Ring):
         self._rsum = 0.0
         self._out_tmp = np.zeros((2 * h, 2))
         self._sums: FloatArray = np.zeros((2, 0, h))  # _sync's sums over a block
+        self._no_lanes: IntArray = np.zeros(0, dtype=np.int64)
         # (tick, lane) of every message of a block of P ticks, flat (P H,): a block's grid
         self._grid: IntArray = np.zeros((2, 0), dtype=np.int64)
-        self._flight = InFlight(self._block)
+        self._flight = InFlight(self._block, self._by_block)
         self._plan: Plan | None = None
         self._ri = self._si = self._ci = self._cs = 0  # ticks of the block received, sent, summed
         self._rows_off: IntArray = np.zeros((0, h), dtype=np.int64)
@@ -239,7 +246,7 @@ class Receiver(Ring):
             self._block = self._block_set
             self._alloc(self.depth)
             flying = self._flight.all()
-            self._flight = InFlight(self._block)
+            self._flight = InFlight(self._block, self._by_block)
             self._flight.add(flying)
 
     # -- blocks ------------------------------------------------------------------------------
@@ -256,7 +263,7 @@ class Receiver(Ring):
         if k < pl.k0 + pl.ticks:  # in the middle of the block (a live change)
             back = pl.messages.where(pl.messages.at >= k)
             flying = self._flight.all() + back
-            self._flight = InFlight(self._block)
+            self._flight = InFlight(self._block, self._by_block)
             self._flight.add(flying.where(flying.sig < k) if self._schedule else flying)
         self._plan = None
 
@@ -268,7 +275,7 @@ class Receiver(Ring):
             p = self._read_block(self._schedule, k0, p)
         msgs = self._flight.take(k0, p)
         live = bool((self._res[self._ph] != 0).any())
-        pl = arrivals.plan(
+        pl = self._planner(
             k0, p, msgs, self._kinds, self._su, self._newest, self._slots, live, self._tdpa_any
         )
         self._plan = pl
@@ -413,22 +420,10 @@ class Receiver(Ring):
         self._newest = pl.newest_sig[b - 1].copy()
         slots = self._slots
         if self.energetic:
-            if self._sums.shape[1] < b - a + 1:
-                self._sums = np.zeros((2, max(self._block, b - a) + 1, self._h))
-            # row 0 what was given before the block, then given after each tick (kept
-            # arrays: no fresh pages a block)
-            run, seen = self._sums[0, : b - a + 1], self._sums[1, : b - a]
-            run[0] = self._given
-            self._epool_flat.take(pl.planned[a:b], 0, run[1:], "clip")
-            accumulate_rows(np.add, run, run)
-            given = run[1:]
-            if self._eager:  # the special lanes' own sums (the reservoirs, the controller)
-                given[:, self._pas.lanes] = self._pas.given[a + 1 : b + 1]
-            self._espool_flat.take(pl.newest[a:b], 0, seen, "clip")
-            self._given, self._seen = given[-1].copy(), seen[-1].copy()
-            obs = np.subtract(seen, given, out=seen)
-            np.minimum(self._observer_min, obs.min(axis=0), out=self._observer_min)
-            self._observer = obs[-1].copy()
+            if self._sums_loop is not None:
+                self._sync_compiled(pl, a, b)
+            else:
+                self._sync_numpy(pl, a, b)
             self._espool[slots.held] = self._seen
             if self._eager:
                 self._res[self._pas.lanes] = self._pas.res
@@ -443,6 +438,43 @@ class Receiver(Ring):
             ef = self._epool_flat
             ef[slots.held * h + got] = ef[(self._su[got] & slots.mask) * h + got]
         self._ci = b
+
+    def _sync_numpy(self, pl: Plan, a: int, b: int) -> None:
+        """The energy given and the observers over block ticks a .. b - 1, by numpy."""
+        if self._sums.shape[1] < b - a + 1:
+            self._sums = np.zeros((2, max(self._block, b - a) + 1, self._h))
+        # row 0 what was given before the block, then given after each tick (kept
+        # arrays: no fresh pages a block)
+        run, seen = self._sums[0, : b - a + 1], self._sums[1, : b - a]
+        run[0] = self._given
+        self._epool_flat.take(pl.planned[a:b], 0, run[1:], "clip")
+        accumulate_rows(np.add, run, run)
+        given = run[1:]
+        if self._eager:  # the special lanes' own sums (the reservoirs, the controller)
+            given[:, self._pas.lanes] = self._pas.given[a + 1 : b + 1]
+        self._espool_flat.take(pl.newest[a:b], 0, seen, "clip")
+        self._given, self._seen = given[-1].copy(), seen[-1].copy()
+        obs = np.subtract(seen, given, out=seen)
+        np.minimum(self._observer_min, obs.min(axis=0), out=self._observer_min)
+        self._observer = obs[-1].copy()
+
+    def _sync_compiled(self, pl: Plan, a: int, b: int) -> None:
+        """``_sync_numpy`` by the compiled loop (server/arrivalkernel.py): the same bits."""
+        assert self._sums_loop is not None
+        if self._eager:
+            lanes, lanes_given = self._pas.lanes, self._pas.given[a + 1 : b + 1]
+        else:
+            lanes, lanes_given = self._no_lanes, np.zeros((b - a, 0))
+        self._given, self._seen, self._observer = self._sums_loop(
+            pl.planned[a:b],
+            pl.newest[a:b],
+            self._epool_flat,
+            self._espool_flat,
+            self._given,
+            self._observer_min,
+            lanes,
+            lanes_given,
+        )
 
     @property
     def given(self) -> FloatArray:

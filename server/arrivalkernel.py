@@ -1,0 +1,379 @@
+"""Compiled loops for a receiver's block (optional: the ``numba`` extra): the plan of
+server/arrivals.py, the block's sums of server/receiver.py and the filing of a block's
+messages by arrival block, each a loop or two over the block's messages and its (ticks x
+lanes) cells instead of some tens of numpy passes (docs/links.md, "Speed").
+
+The numpy path is the reference, and these loops give **the same bits**: the plan is integer
+arithmetic and comparisons; the sums add each lane's energies in tick order, as
+``accumulate_rows`` does, and take the same differences and minima (no fast-math, so no
+reassociation or fused multiply-adds). tests/test_arrivalkernel.py compares both paths on
+random link mixes.
+
+Which path a receiver takes is resolved once, when it is built (``resolve``): the compiled
+loops when numba is installed, unless ``HRN_LINK_KERNEL=numpy`` (``KERNEL_ENV``) forces numpy
+(for A/B runs and tests); ``HRN_LINK_KERNEL=numba`` without numba is an error that says how
+to get it. Arrays as server/arrivals.py's: messages shape (N,), cells (P, H) row-major,
+lanes (H,).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Callable
+from functools import cache
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.arrivals import LaneKinds, Messages, Plan, Slots, Special
+from server.batchkernel import KernelUnavailable
+from server.lanes import EMPTY
+
+IntArray = NDArray[np.int64]
+
+#: The kernels a receiver can take.
+KERNELS = ("numpy", "numba")
+#: The environment variable that forces a receiver's kernel (unset: numba when installed).
+KERNEL_ENV = "HRN_LINK_KERNEL"
+
+
+def resolve(kernel: str | None = None) -> str:
+    """The kernel a receiver takes: ``kernel`` when given, else the environment's
+    ``HRN_LINK_KERNEL``, else ``numba`` when it is installed and ``numpy`` when not.
+    ValueError for another name; KernelUnavailable when numba is asked for and missing."""
+    chosen = kernel or os.environ.get(KERNEL_ENV) or ""
+    if chosen and chosen not in KERNELS:
+        where = "kernel" if kernel else KERNEL_ENV
+        raise ValueError(f"{where}: expected one of {', '.join(KERNELS)}, got {chosen!r}")
+    if chosen == "numpy":
+        return "numpy"
+    try:
+        loops()
+    except KernelUnavailable:
+        if chosen == "numba":
+            raise
+        return "numpy"
+    return "numba"
+
+
+@cache
+def loops() -> dict[str, Callable[..., Any]]:
+    """The compiled loops by name, compiled on first use (cached on disk by numba)."""
+    try:
+        numba = importlib.import_module("numba")
+    except ImportError as exc:
+        raise KernelUnavailable(
+            f"{KERNEL_ENV}=numba needs numba: pip install -e '.[numba]' (or use numpy)"
+        ) from exc
+    jit = numba.njit(cache=True, fastmath=False, boundscheck=False)
+    return {name: jit(f) for name, f in _PYTHON.items()}
+
+
+def plan_cells(
+    t: Any,
+    lane: Any,
+    sig: Any,
+    fr: Any,
+    p: int,
+    h: int,
+    scaling: Any,
+    repeat: Any,
+    made: Any,
+    ph: Any,
+    ph_repeat: Any,
+    sigma_used: Any,
+    newest: Any,
+    mask: int,
+    held: int,
+    zero: int,
+    live: bool,
+    tdpa: bool,
+) -> Any:
+    """The plan's arrays (server/arrivals.py, ``plan``) for messages arriving at block
+    ticks ``t`` on lanes ``lane``, sent at ``sig``, at ``fr`` within their tick.
+
+    Returns (count, cand, newest_sig, newest_ix, fresh, last, rows, used, prev, planned,
+    made_ix, made_any, gap, ph_rep, waste, cuts, live): cells shape (P, H); ``rows``
+    (P, 2, H); ``made_any`` (P,); ``waste`` the message indices that arrived unused, by
+    tick (stable), tick i's at ``cuts[i]:cuts[i + 1]``; ``live`` as the plan's."""
+    n = len(t)
+    # Each cell's count, newest send tick, and candidate (its message, send tick, arrival
+    # time), kept in the cell so that a message reads no other message: the messages come
+    # in send order, the cells at random.
+    count = np.zeros((p, h), dtype=np.int64)
+    newest_f = np.full((p, h), EMPTY, dtype=np.int64)
+    win = np.full((p, h), -1, dtype=np.int64)
+    cand = np.full((p, h), EMPTY, dtype=np.int64)
+    key = np.full((p, h), -1.0)  # below any arrival time: an empty cell's
+    # branch-free (the comparisons are data-dependent): the key is the arrival time, or 0
+    # on scaling lanes (then the newest sent wins), the send tick breaks a tie
+    timed = np.empty(h)
+    for ln in range(h):
+        timed[ln] = 0.0 if scaling[ln] else 1.0
+    for m in range(n):
+        i, ln = t[m], lane[m]
+        count[i, ln] += 1
+        s = sig[m]
+        newest_f[i, ln] = max(newest_f[i, ln], s)
+        k = fr[m] * timed[ln]
+        c, kc = cand[i, ln], key[i, ln]
+        beats = (k > kc) | ((k == kc) & (s > c))
+        win[i, ln] = m if beats else win[i, ln]
+        cand[i, ln] = s if beats else c
+        key[i, ln] = k if beats else kc
+    # Tick by tick, each lane's state in (H,) rows: the largest send tick used or seen
+    # before the tick, the newest received, the block tick of the last fresh candidate.
+    newest_ix = np.empty((p, h), dtype=np.int64)
+    fresh = np.zeros((p, h), dtype=np.bool_)
+    gap = np.zeros((p, h))
+    last = np.empty((p, h), dtype=np.int64)
+    used_m = np.zeros(n, dtype=np.bool_)
+    before = sigma_used.copy()
+    run = newest.copy()
+    lst = np.full(h, -1, dtype=np.int64)
+    for i in range(p):
+        for ln in range(h):
+            c = cand[i, ln]
+            if c != EMPTY:
+                if not scaling[ln]:
+                    fresh[i, ln] = True
+                elif c > before[ln]:
+                    fresh[i, ln] = True
+                    gap[i, ln] = c - before[ln] - 1
+                if c > before[ln]:
+                    before[ln] = c
+                if fresh[i, ln]:
+                    used_m[win[i, ln]] = True
+                    lst[ln] = i
+            last[i, ln] = lst[ln]
+            nf = newest_f[i, ln]
+            if nf > run[ln]:
+                run[ln] = nf
+            newest_f[i, ln] = run[ln]  # from here on the running newest
+            slot = (run[ln] & mask) if run[ln] > newest[ln] else held
+            newest_ix[i, ln] = slot * h + ln
+    newest_sig = newest_f
+    per_tick = np.zeros(p, dtype=np.int64)
+    for m in range(n):
+        if not used_m[m]:
+            per_tick[t[m]] += 1
+            if ph[lane[m]]:
+                live = True
+    repeats = np.zeros(h, dtype=np.bool_)
+    any_repeat = False
+    for ln in range(h):
+        if repeat[ln] or (live and ph_repeat[ln]):
+            repeats[ln] = True
+            any_repeat = True
+    need_prev = tdpa or live or any_repeat
+    rows = np.empty((p, 2, h), dtype=np.int64)
+    used = np.empty((p, h), dtype=np.int64)
+    prev = np.empty((p, h), dtype=np.int64)
+    planned = np.empty((p, h), dtype=np.int64)
+    made_ix = np.empty((p, h), dtype=np.int64)
+    made_any = np.zeros(p, dtype=np.bool_)
+    ph_rep = np.zeros((p, h), dtype=np.bool_)
+    for i in range(p):
+        for ln in range(h):
+            f = fresh[i, ln]
+            cand_slot = cand[i, ln] & mask
+            if need_prev:
+                lb = last[i - 1, ln] if i > 0 else -1  # the last used before the tick
+                prev_slot = (cand[lb, ln] & mask) if lb >= 0 else held
+                if f:
+                    slot = cand_slot
+                elif repeats[ln]:
+                    slot = prev_slot
+                else:
+                    slot = zero
+                u = (cand_slot if f else zero) * h + ln
+                pv = prev_slot * h + ln
+            else:
+                slot = cand_slot if f else zero
+                u = pv = slot * h + ln
+            base = slot * 2 * h + ln
+            rows[i, 0, ln] = base
+            rows[i, 1, ln] = base + h
+            used[i, ln] = u
+            prev[i, ln] = pv
+            is_made = made[ln] and not f
+            if is_made:
+                made_any[i] = True
+            planned[i, ln] = pv if is_made else u
+            made_ix[i, ln] = pv if is_made else zero * h + ln
+            ph_rep[i, ln] = ph_repeat[ln] and not f
+    cuts = np.zeros(p + 1, dtype=np.int64)
+    for i in range(p):
+        cuts[i + 1] = cuts[i] + per_tick[i]
+    fill = cuts[:p].copy()
+    waste = np.empty(cuts[p], dtype=np.int64)
+    for m in range(n):
+        if not used_m[m]:
+            i = t[m]
+            waste[fill[i]] = m
+            fill[i] += 1
+    return (
+        count,
+        cand,
+        newest_sig,
+        newest_ix,
+        fresh,
+        last,
+        rows,
+        used,
+        prev,
+        planned,
+        made_ix,
+        made_any,
+        gap,
+        ph_rep,
+        waste,
+        cuts,
+        live,
+    )
+
+
+def block_sums(
+    planned: Any,
+    newest: Any,
+    energy: Any,
+    esent: Any,
+    given: Any,
+    observer_min: Any,
+    lanes: Any,
+    lanes_given: Any,
+) -> Any:
+    """The receiver's sums over block ticks (``Receiver._sync``): from ``given`` (H,) the
+    energy given after each tick (``energy`` at ``planned`` (m, H) summed in tick order;
+    the ``lanes`` (S,) of server/passivity.py take their own, ``lanes_given`` (m, S)), the
+    observer E_sent(newest) - given after each, its minimum into ``observer_min`` (H,).
+    Returns (given, seen, observer) after the last tick, shape (H,) each."""
+    m, h = planned.shape
+    run = given.copy()
+    out = given.copy()
+    seen = np.zeros(h)
+    obs = np.zeros(h)
+    special = np.full(h, -1, dtype=np.int64)
+    for j in range(len(lanes)):
+        special[lanes[j]] = j
+    for i in range(m):
+        for ln in range(h):
+            run[ln] = run[ln] + energy[planned[i, ln]]
+            g = run[ln] if special[ln] < 0 else lanes_given[i, special[ln]]
+            s = esent[newest[i, ln]]
+            o = s - g
+            if o < observer_min[ln]:
+                observer_min[ln] = o
+            out[ln] = g
+            seen[ln] = s
+            obs[ln] = o
+    return out, seen, obs
+
+
+def by_block(at: Any, ticks: int, lo: int, blocks: int) -> Any:
+    """The stable order of messages arriving at ticks ``at`` (N,) by arrival block
+    (``at // ticks - lo``, in [0, blocks)), and each block's end in that order (blocks,)."""
+    n = len(at)
+    ends = np.zeros(blocks, dtype=np.int64)
+    for m in range(n):
+        ends[at[m] // ticks - lo] += 1
+    fill = np.zeros(blocks, dtype=np.int64)
+    total = 0
+    for b in range(blocks):
+        fill[b] = total
+        total += ends[b]
+        ends[b] = total
+    order = np.empty(n, dtype=np.int64)
+    for m in range(n):
+        b = at[m] // ticks - lo
+        order[fill[b]] = m
+        fill[b] += 1
+    return order, ends
+
+
+def plan(
+    k0: int,
+    ticks: int,
+    msgs: Messages,
+    kinds: LaneKinds,
+    sigma_used: IntArray,
+    newest: IntArray,
+    slots: Slots,
+    live: bool,
+    tdpa: bool,
+) -> Plan:
+    """``arrivals.plan`` by the compiled loops: the same plan, to the bit."""
+    h, p = slots.lanes, ticks
+    (
+        count,
+        cand,
+        newest_sig,
+        newest_ix,
+        fresh,
+        last,
+        rows,
+        used,
+        prev,
+        planned,
+        made_ix,
+        made_any,
+        gap,
+        ph_rep,
+        waste,
+        cuts,
+        live,
+    ) = loops()["plan_cells"](
+        msgs.at - k0,
+        msgs.lane,
+        msgs.sig,
+        msgs.fr,
+        p,
+        h,
+        kinds.scaling,
+        kinds.repeat,
+        kinds.made,
+        kinds.ph,
+        kinds.ph_repeat,
+        sigma_used,
+        newest,
+        slots.mask,
+        slots.held,
+        slots.zero,
+        bool(live),
+        bool(tdpa),
+    )
+    if not kinds.made.any():
+        made_ix = used  # as numpy's plan (read only at a tick with a made repeat)
+    wlane = msgs.lane[waste]
+    special = Special(used, prev, gap, ph_rep) if tdpa or live else None
+    return Plan(
+        k0,
+        p,
+        rows.reshape(p, 2 * h),
+        fresh,
+        cand,
+        last,
+        count,
+        planned,
+        made_any.tolist(),
+        made_ix,
+        newest_sig,
+        newest_ix,
+        (msgs.sig[waste] & slots.mask) * h + wlane,
+        wlane,
+        kinds.ph[wlane],
+        cuts.tolist(),
+        sigma_used,
+        special,
+        msgs,
+        bool(live),
+    )
+
+
+_PYTHON: dict[str, Callable[..., Any]] = {
+    "plan_cells": plan_cells,
+    "block_sums": block_sums,
+    "by_block": by_block,
+}
