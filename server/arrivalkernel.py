@@ -22,12 +22,12 @@ import importlib
 import os
 from collections.abc import Callable
 from functools import cache
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from server.arrivals import LaneKinds, Messages, Plan, Slots, Special
+from server.arrivals import LaneKinds, Messages, Plan, Special
 from server.batchkernel import KernelUnavailable
 from server.lanes import EMPTY
 
@@ -71,6 +71,11 @@ def loops() -> dict[str, Callable[..., Any]]:
     return {name: jit(f) for name, f in _PYTHON.items()}
 
 
+def loop(name: str, kernel: str) -> Callable[..., Any] | None:
+    """The compiled loop ``name`` for ``kernel`` ``numba`` (a resolved one), None for numpy."""
+    return loops()[name] if kernel == "numba" else None
+
+
 def plan_cells(
     t: Any,
     lane: Any,
@@ -94,10 +99,9 @@ def plan_cells(
     """The plan's arrays (server/arrivals.py, ``plan``) for messages arriving at block
     ticks ``t`` on lanes ``lane``, sent at ``sig``, at ``fr`` within their tick.
 
-    Returns (count, cand, newest_sig, newest_ix, fresh, last, rows, used, prev, planned,
-    made_ix, made_any, gap, ph_rep, waste, cuts, live): cells shape (P, H); ``rows``
-    (P, 2, H); ``made_any`` (P,); ``waste`` the message indices that arrived unused, by
-    tick (stable), tick i's at ``cuts[i]:cuts[i + 1]``; ``live`` as the plan's."""
+    Returns the fields of ``Cells``: cells shape (P, H); ``rows`` (P, 2, H); ``made_any``
+    (P,); ``waste`` the message indices that arrived unused, by tick (stable), tick i's at
+    ``cuts[i]:cuts[i + 1]``; ``live`` as the plan's."""
     n = len(t)
     # Each cell's count, newest send tick, and candidate (its message, send tick, arrival
     # time), kept in the cell so that a message reads no other message: the messages come
@@ -214,25 +218,8 @@ def plan_cells(
             i = t[m]
             waste[fill[i]] = m
             fill[i] += 1
-    return (
-        count,
-        cand,
-        newest_sig,
-        newest_ix,
-        fresh,
-        last,
-        rows,
-        used,
-        prev,
-        planned,
-        made_ix,
-        made_any,
-        gap,
-        ph_rep,
-        waste,
-        cuts,
-        live,
-    )
+    out = (count, cand, newest_sig, newest_ix, fresh, last, rows, used, prev, planned)
+    return (*out, made_ix, made_any, gap, ph_rep, waste, cuts, live)
 
 
 def block_sums(
@@ -293,86 +280,136 @@ def by_block(at: Any, ticks: int, lo: int, blocks: int) -> Any:
     return order, ends
 
 
-def plan(
-    k0: int,
-    ticks: int,
-    msgs: Messages,
-    kinds: LaneKinds,
-    sigma_used: IntArray,
-    newest: IntArray,
-    slots: Slots,
-    live: bool,
-    tdpa: bool,
-) -> Plan:
-    """``arrivals.plan`` by the compiled loops: the same plan, to the bit."""
-    h, p = slots.lanes, ticks
-    (
-        count,
-        cand,
-        newest_sig,
-        newest_ix,
-        fresh,
-        last,
-        rows,
-        used,
-        prev,
-        planned,
-        made_ix,
-        made_any,
-        gap,
-        ph_rep,
-        waste,
-        cuts,
-        live,
-    ) = loops()["plan_cells"](
-        msgs.at - k0,
-        msgs.lane,
-        msgs.sig,
-        msgs.fr,
-        p,
-        h,
-        kinds.scaling,
-        kinds.repeat,
-        kinds.made,
-        kinds.ph,
-        kinds.ph_repeat,
-        sigma_used,
-        newest,
-        slots.mask,
-        slots.held,
-        slots.zero,
-        bool(live),
-        bool(tdpa),
+class Cells(NamedTuple):
+    """What ``plan_cells`` returns, by name."""
+
+    counts: IntArray
+    cand: IntArray
+    newest_sig: IntArray
+    newest_ix: IntArray
+    fresh: NDArray[np.bool_]
+    last: IntArray
+    rows: IntArray
+    used: IntArray
+    prev: IntArray
+    planned: IntArray
+    made_ix: IntArray
+    made_any: NDArray[np.bool_]
+    gap: NDArray[np.float64]
+    ph_rep: NDArray[np.bool_]
+    waste: IntArray
+    cuts: IntArray
+    live: bool
+
+
+def plan(*args: Any) -> Plan:
+    """``arrivals.plan(k0, ticks, msgs, kinds, sigma_used, newest, slots, live, tdpa)`` by
+    the compiled loops: the same plan, to the bit."""
+    k0, p, msgs, kinds, sigma_used, newest, slots, live, tdpa = args
+    h, mask = slots.lanes, slots.mask
+    kd: LaneKinds = kinds
+    m: Messages = msgs
+    c = Cells(
+        *loops()["plan_cells"](
+            m.at - k0,
+            m.lane,
+            m.sig,
+            m.fr,
+            p,
+            h,
+            kd.scaling,
+            kd.repeat,
+            kd.made,
+            kd.ph,
+            kd.ph_repeat,
+            sigma_used,
+            newest,
+            mask,
+            slots.held,
+            slots.zero,
+            bool(live),
+            bool(tdpa),
+        )
     )
-    if not kinds.made.any():
-        made_ix = used  # as numpy's plan (read only at a tick with a made repeat)
-    wlane = msgs.lane[waste]
-    special = Special(used, prev, gap, ph_rep) if tdpa or live else None
+    # as numpy's plan: made_ix is read only at a tick with a made repeat
+    made_ix = c.made_ix if kd.made.any() else c.used
+    wlane = m.lane[c.waste]
+    special = Special(c.used, c.prev, c.gap, c.ph_rep) if tdpa or c.live else None
     return Plan(
         k0,
         p,
-        rows.reshape(p, 2 * h),
-        fresh,
-        cand,
-        last,
-        count,
-        planned,
-        made_any.tolist(),
+        c.rows.reshape(p, 2 * h),
+        c.fresh,
+        c.cand,
+        c.last,
+        c.counts,
+        c.planned,
+        c.made_any.tolist(),
         made_ix,
-        newest_sig,
-        newest_ix,
-        (msgs.sig[waste] & slots.mask) * h + wlane,
+        c.newest_sig,
+        c.newest_ix,
+        (m.sig[c.waste] & mask) * h + wlane,
         wlane,
-        kinds.ph[wlane],
-        cuts.tolist(),
+        kd.ph[wlane],
+        c.cuts.tolist(),
         sigma_used,
         special,
-        msgs,
-        bool(live),
+        m,
+        bool(c.live),
     )
 
 
+def arrival_offsets(delay: Any, dt: float, top: float, offsets: Any) -> None:
+    """A chunk's arrivals (server/links.py, ``Schedule._load``) from its delays ``delay``
+    (C, L), s: the arrival offset max(1, rint(T / h)) ticks into ``offsets`` (C, L), and
+    the arrival time within the arrival tick, (T / h - offset + 1/2) h clipped to [0, top],
+    into ``delay`` (in place)."""
+    rows, cols = delay.shape
+    for i in range(rows):
+        for j in range(cols):
+            x = delay[i, j] / dt
+            r = max(np.rint(x), 1.0)
+            offsets[i, j] = np.int64(r)
+            w = ((x - r) + 0.5) * dt
+            delay[i, j] = min(max(w, 0.0), top)
+
+
+def messages_of(off: Any, fr: Any, k0: int) -> Any:
+    """The messages of a block's sends (``Receiver._read_block``): from the schedule's
+    arrival offsets ``off`` and times ``fr`` (P, H) of ticks k0 .., those that fly (offset
+    >= 1), in (tick, lane) order: (sig, lane, at, fr) (N,) each; and which fly, (P, H) as
+    0.0 or 1.0, and whether all of a tick's do, (P,)."""
+    p, h = off.shape
+    n = 0
+    for i in range(p):
+        for ln in range(h):
+            if off[i, ln] >= 1:
+                n += 1
+    sig = np.empty(n, dtype=np.int64)
+    lane = np.empty(n, dtype=np.int64)
+    at = np.empty(n, dtype=np.int64)
+    frm = np.empty(n)
+    ok = np.zeros((p, h))
+    all_ok = np.ones(p, dtype=np.bool_)
+    m = 0
+    for i in range(p):
+        for ln in range(h):
+            d = off[i, ln]
+            if d >= 1:
+                sig[m] = k0 + i
+                lane[m] = ln
+                at[m] = k0 + i + d
+                frm[m] = fr[i, ln]
+                ok[i, ln] = 1.0
+                m += 1
+            else:
+                all_ok[i] = False
+    return sig, lane, at, frm, ok, all_ok
+
+
 _PYTHON: dict[str, Callable[..., Any]] = {
+    "messages_of": messages_of,
+    "arrival_offsets": arrival_offsets,
     "plan_cells": plan_cells,
     "block_sums": block_sums,
     "by_block": by_block,

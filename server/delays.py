@@ -11,7 +11,7 @@ linear between knots, the jitter a normal truncated at JITTER_SPAN standard devi
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -190,3 +190,24 @@ def fold(x: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
     y = np.mod(x - lo, 2.0 * safe)
     folded = lo + np.where(y > safe, 2.0 * safe - y, y)
     return np.where(width > 0, folded, lo)
+
+
+def arrivals_of(
+    delay: FloatArray, dt: float, top: float, loop: Callable[..., Any] | None = None
+) -> tuple[IntArray, FloatArray]:
+    """A chunk's arrivals from its delays T + J (shape (C, L), s; the array is used up):
+    the arrival offsets max(1, rint((T + J) / h)) ticks, and the arrival times within the
+    arrival tick, ((T + J) / h - offset + 1/2) h clipped to [0, top]. By ``loop``
+    (server/arrivalkernel.py's ``arrival_offsets``, one pass, the same numbers) or numpy."""
+    if loop is not None:
+        offsets = np.empty(delay.shape, dtype=np.int64)
+        loop(delay, dt, top, offsets)
+        return offsets, delay
+    np.divide(delay, dt, out=delay)
+    rounded = np.rint(delay)
+    np.maximum(rounded, 1.0, out=rounded)
+    offsets = rounded.astype(np.int64)
+    delay -= rounded
+    delay += 0.5
+    delay *= dt
+    return offsets, np.clip(delay, 0.0, top, out=delay)

@@ -29,6 +29,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from server import arrivalkernel, delays
 from server.delays import DELAY_PART, JITTER_PART, Walk, edge_tables, table_groups, truncated_normal
 from server.delays import JITTER_SPAN as JITTER_SPAN
 from server.delays import parse_edge as parse_edge
@@ -244,6 +245,9 @@ class Schedule:
         self.spec = spec
         self.dt = float(dt)
         self.chunk = chunk_ticks(spec.lanes)
+        # the chunk's arithmetic: the environment's kernel (the same numbers either way)
+        self.kernel = arrivalkernel.resolve()
+        self._offsets_loop = arrivalkernel.loop("arrival_offsets", self.kernel)
         self._seed = seed
         s = spec
         uniform = np.array([m == "uniform" for m in s.model], dtype=bool)
@@ -307,8 +311,7 @@ class Schedule:
         arrays)."""
         if k0 < 0 or count < 1:
             raise ValueError(f"k0, count: expected a tick >= 0 and >= 1 ticks, got {k0}, {count}")
-        c = k0 // self.chunk
-        at = k0 - c * self.chunk
+        c, at = divmod(k0, self.chunk)
         if at + count <= self.chunk:  # one chunk: its rows, not a copy
             if c != self._index:
                 self._load(c)
@@ -347,16 +350,8 @@ class Schedule:
             offsets[...] = self._base_offsets
             within = np.broadcast_to(self._base_within, shape)
         else:
-            ticks = self._delays(c)
-            np.divide(ticks, self.dt, out=ticks)
-            rounded = np.rint(ticks)
-            np.maximum(rounded, 1.0, out=rounded)
-            offsets = rounded.astype(np.int64)
-            # The arrival time within the arrival tick: (T + J)/h - d + 1/2 ticks.
-            ticks -= rounded
-            ticks += 0.5
-            ticks *= self.dt
-            within = np.clip(ticks, 0.0, self._top, out=ticks)
+            t_j = self._delays(c)  # T + J, s
+            offsets, within = delays.arrivals_of(t_j, self.dt, self._top, self._offsets_loop)
         if self._lossy:
             np.copyto(offsets, LOST, where=self._lost(c))
         ks = self._ticks(c)[:, 0]

@@ -30,7 +30,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server import arrivalkernel, arrivals
-from server.arrivals import InFlight, LaneKinds, Messages, Plan, accumulate_rows
+from server.arrivals import InFlight, LaneKinds, Messages, Plan
+from server.blocksums import BlockSums
 from server.lanes import (
     EMPTY,
     HOLD,
@@ -93,22 +94,17 @@ class Receiver(Ring):
     Parameters
     ----------
     rules : LaneRules
-    depth : int
-        At least the largest arrival offset of any message (ticks).
-    dt : float
-        Tick period h (s).
-    offset : array with shape (H, 2, 2)
-        c_h, each lane's rest wave (the zero of its energy): e(m) = (h/2)|m - c_h|^2.
-    energetic : bool
-        Whether messages are waves with an energy (``scattering``); else states
-        (``delayed``), which are held when missing, with no energy kept.
-    k : int
-        The tick of the next ``receive``.
+    depth, dt, offset, energetic, k
+        As ``Ring``'s (states, not waves, are held when missing, with no energy kept; k is
+        the tick of the next ``receive``).
     schedule : Emitter, optional
         When given, the receiver reads each tick's arrival offsets from it, BLOCK ticks
         ahead, and ``send``/``send_rows`` take the messages alone; else ``send`` takes them.
     block : int, optional
         Ticks planned at once with a schedule (default ``block_ticks(H)``).
+    kernel : str, optional
+        ``numpy`` or ``numba`` for the block's plan and sums (server/arrivalkernel.py,
+        ``resolve``: the same bits either way); ``kernel`` says which it took.
 
     Attributes (lane arrays, shape (H,))
     ------------------------------------
@@ -134,10 +130,10 @@ class Receiver(Ring):
     ) -> None:
         h = rules.lanes
         self.kernel = arrivalkernel.resolve(kernel)
-        compiled = arrivalkernel.loops() if self.kernel == "numba" else None
-        self._sums_loop = None if compiled is None else compiled["block_sums"]
-        self._by_block = None if compiled is None else compiled["by_block"]
-        self._planner = arrivals.plan if compiled is None else arrivalkernel.plan
+        self._block_sums = BlockSums(h, arrivalkernel.loop("block_sums", self.kernel))
+        self._by_block = arrivalkernel.loop("by_block", self.kernel)
+        self._messages_of = arrivalkernel.loop("messages_of", self.kernel)
+        self._planner = arrivalkernel.plan if self.kernel == "numba" else arrivals.plan
         self._schedule = schedule
         self._block_set = int(block) or block_ticks(h)
         block_now = self._block_set if schedule is not None else 1
@@ -156,8 +152,6 @@ class Receiver(Ring):
         self.actions = np.zeros(h, dtype=np.int64)
         self._rsum = 0.0
         self._out_tmp = np.zeros((2 * h, 2))
-        self._sums: FloatArray = np.zeros((2, 0, h))  # _sync's sums over a block
-        self._no_lanes: IntArray = np.zeros(0, dtype=np.int64)
         # (tick, lane) of every message of a block of P ticks, flat (P H,): a block's grid
         self._grid: IntArray = np.zeros((2, 0), dtype=np.int64)
         self._flight = InFlight(self._block, self._by_block)
@@ -296,6 +290,12 @@ class Receiver(Ring):
         h = self._h
         off, fr = arrivals.read(schedule, k0, p, h)
         p = len(off)
+        if self._messages_of is not None:  # the same messages and flags, by one loop
+            sig, li, at, frm, okf, all_ok = self._messages_of(off, fr, k0)
+            self._all_ok = all_ok.tolist()
+            self._flight.add(Messages(sig, li, at, frm))
+            self._rows_off, self._ok = off, okf
+            return p
         ok: BoolArray = off >= 1
         flat = np.flatnonzero(ok)
         if len(flat) == p * h:  # nothing lost or unsent: the same grid every block
@@ -420,10 +420,17 @@ class Receiver(Ring):
         self._newest = pl.newest_sig[b - 1].copy()
         slots = self._slots
         if self.energetic:
-            if self._sums_loop is not None:
-                self._sync_compiled(pl, a, b)
-            else:
-                self._sync_numpy(pl, a, b)
+            pas = self._pas
+            own = (pas.lanes, pas.given[a + 1 : b + 1]) if self._eager else None
+            self._given, self._seen, self._observer = self._block_sums.run(
+                pl.planned[a:b],
+                pl.newest[a:b],
+                self._epool_flat,
+                self._espool_flat,
+                self._given,
+                self._observer_min,
+                own,
+            )
             self._espool[slots.held] = self._seen
             if self._eager:
                 self._res[self._pas.lanes] = self._pas.res
@@ -438,43 +445,6 @@ class Receiver(Ring):
             ef = self._epool_flat
             ef[slots.held * h + got] = ef[(self._su[got] & slots.mask) * h + got]
         self._ci = b
-
-    def _sync_numpy(self, pl: Plan, a: int, b: int) -> None:
-        """The energy given and the observers over block ticks a .. b - 1, by numpy."""
-        if self._sums.shape[1] < b - a + 1:
-            self._sums = np.zeros((2, max(self._block, b - a) + 1, self._h))
-        # row 0 what was given before the block, then given after each tick (kept
-        # arrays: no fresh pages a block)
-        run, seen = self._sums[0, : b - a + 1], self._sums[1, : b - a]
-        run[0] = self._given
-        self._epool_flat.take(pl.planned[a:b], 0, run[1:], "clip")
-        accumulate_rows(np.add, run, run)
-        given = run[1:]
-        if self._eager:  # the special lanes' own sums (the reservoirs, the controller)
-            given[:, self._pas.lanes] = self._pas.given[a + 1 : b + 1]
-        self._espool_flat.take(pl.newest[a:b], 0, seen, "clip")
-        self._given, self._seen = given[-1].copy(), seen[-1].copy()
-        obs = np.subtract(seen, given, out=seen)
-        np.minimum(self._observer_min, obs.min(axis=0), out=self._observer_min)
-        self._observer = obs[-1].copy()
-
-    def _sync_compiled(self, pl: Plan, a: int, b: int) -> None:
-        """``_sync_numpy`` by the compiled loop (server/arrivalkernel.py): the same bits."""
-        assert self._sums_loop is not None
-        if self._eager:
-            lanes, lanes_given = self._pas.lanes, self._pas.given[a + 1 : b + 1]
-        else:
-            lanes, lanes_given = self._no_lanes, np.zeros((b - a, 0))
-        self._given, self._seen, self._observer = self._sums_loop(
-            pl.planned[a:b],
-            pl.newest[a:b],
-            self._epool_flat,
-            self._espool_flat,
-            self._given,
-            self._observer_min,
-            lanes,
-            lanes_given,
-        )
 
     @property
     def given(self) -> FloatArray:

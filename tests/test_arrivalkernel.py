@@ -1,0 +1,255 @@
+"""The receiver's compiled loops (server/arrivalkernel.py) against the numpy path, the
+reference: the same plans, schedules and trials to the bit, on random link mixes at 6 and
+at 800 lanes; and which kernel a receiver takes.
+
+The comparisons need numba (the ``numba`` extra, which the test extras install): without
+it they skip, saying so.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from server import arrivalkernel, arrivals, links
+from server.arrivalkernel import KERNEL_ENV, resolve
+from server.arrivals import LaneKinds, Messages, Slots
+from server.batchkernel import KernelUnavailable
+from server.lanes import EMPTY
+from server.scenario import Scenario
+from server.simulation import Simulation
+from tests.test_batchkernel import HAVE_NUMBA, needs_numba
+
+POLICY_NAMES = ("zero", "hold", "passive-hold")
+
+
+def random_channel(rng: np.random.Generator, edges: int) -> dict[str, Any]:
+    """A link mix: a delay model, jitter, bursty loss, send_every, a policy per edge,
+    scaling and the controller (each on or off at random)."""
+    ch: dict[str, Any] = {"kind": "scattering", "delay": 0.5}
+    model = str(rng.choice(["constant", "uniform", "random-walk", "steps"]))
+    if model in ("uniform", "random-walk"):
+        ch.update(delay_model=model, delay_min=0.3, delay_max=0.7)
+    elif model == "steps":
+        ch.update(delay_model="steps", delay_steps=[[0.0, 0.5], [0.3, 0.2], [0.6, 0.7]])
+    if rng.random() < 0.6:
+        ch["jitter"] = float(rng.choice([0.01, 0.03]))
+    if rng.random() < 0.7:
+        ch["loss"] = float(rng.uniform(0.1, 0.4))
+        ch["loss_burst"] = float(rng.choice([1.0, 3.0]))
+    if rng.random() < 0.4:
+        ch["send_every"] = int(rng.integers(2, 4))
+    ch["policy"] = [str(rng.choice(POLICY_NAMES)) for _ in range(edges)]
+    ch["scaling"] = bool(rng.random() < 0.5)
+    ch["tdpa"] = bool(rng.random() < 0.5)
+    return ch
+
+
+def trial(robots: int, channel: dict[str, Any], ticks: int, kernel: str) -> list[bytes]:
+    """Every sample, the link state's arrays, S_ch and D of a trial run with ``kernel``."""
+    s = Scenario.parse(
+        {
+            "field": {"width": 14.0, "height": 14.0},
+            "robots": {"count": robots, "initial": [7.0, 7.0], "accessible": [1, 2]},
+            "reference": {"position": [3.5, 3.5]},
+            "channel": channel,
+            "sim": {"plant": "kinematic", "seed": 7},
+        }
+    )
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(KERNEL_ENV, kernel)
+        sim = Simulation(s)
+    rx = sim.channel._rx
+    assert rx is not None and rx.kernel == kernel
+    row = sim.layout.empty()
+    got = []
+    for k in range(ticks):
+        sim.step((0.05 * np.sin(k / 9), 0.02), row)
+        got.append(row.tobytes())
+        if k % 37 == 0:  # counters read in the middle of a block too
+            got.append(rx.observer.tobytes() + rx.held.tobytes())
+    ls = sim.channel.link_state()
+    got += [np.asarray(getattr(ls, f)).tobytes() for f in vars(ls)]
+    got.append(repr((sim.channel.wave_energy, sim.channel.dissipated)).encode())
+    return got
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(8))
+def test_the_kernels_give_the_same_trial_at_6_lanes(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    ch = random_channel(rng, 3)
+    assert trial(3, ch, 400, "numba") == trial(3, ch, 400, "numpy"), ch
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(3))
+def test_the_kernels_give_the_same_trial_at_800_lanes(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    ch = random_channel(rng, 400)
+    assert trial(400, ch, 120, "numba") == trial(400, ch, 120, "numpy"), ch
+
+
+def random_plan_inputs(seed: int) -> tuple[Any, ...]:
+    """A block's messages (crowded cells, ties of the arrival time) and random lane kinds."""
+    rng = np.random.default_rng(seed)
+    h, p, k0 = int(rng.integers(1, 30)), int(rng.integers(1, 20)), int(rng.integers(0, 500))
+    n = int(rng.integers(0, 4 * p * h))
+    sends = rng.choice(np.arange(k0 - 60, k0 + p), size=n)
+    lane = rng.integers(0, h, n)
+    # one message a (send tick, lane)
+    key = np.unique(sends * h + lane)
+    rng.shuffle(key)
+    sig, lane = key // h, key % h
+    at = k0 + rng.integers(0, p, len(key))
+    fr = rng.integers(0, 3, len(key)) * 0.004  # many ties
+    scal = rng.random(h) < rng.choice([0.0, 0.5, 1.0])
+    rep = rng.random(h) < 0.5
+    made = rep & (rng.random(h) < 0.7)
+    ph = ~rep & (rng.random(h) < 0.5)
+    kinds = LaneKinds(scal, rep, made, ph, ph & ~scal)
+    su = np.where(rng.random(h) < 0.3, EMPTY, k0 - rng.integers(1, 80, h))
+    newest = np.maximum(su, np.where(rng.random(h) < 0.5, su, k0 - rng.integers(1, 20, h)))
+    msgs = Messages(sig.astype(np.int64), lane.astype(np.int64), at.astype(np.int64), fr)
+    live, tdpa = bool(rng.random() < 0.3), bool(rng.random() < 0.4)
+    return (
+        k0,
+        p,
+        msgs,
+        kinds,
+        su.astype(np.int64),
+        newest.astype(np.int64),
+        Slots(128, h),
+        live,
+        tdpa,
+    )
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(60))
+def test_the_compiled_plan_is_numpys_plan(seed: int) -> None:
+    args = random_plan_inputs(seed)
+    want, got = arrivals.plan(*args), arrivalkernel.plan(*args)
+    for name in vars(want):
+        a, b = getattr(want, name), getattr(got, name)
+        if name == "special":
+            assert (a is None) == (b is None)
+            if a is None:
+                continue
+            for part in vars(a):
+                x, y = getattr(a, part), getattr(b, part)
+                assert x.dtype == y.dtype and np.array_equal(x, y), (seed, part)
+        elif isinstance(a, np.ndarray):
+            assert a.dtype == b.dtype and a.shape == b.shape, (seed, name)
+            assert a.tobytes() == b.tobytes(), (seed, name)
+        elif name != "messages":
+            assert a == b, (seed, name)
+
+
+@needs_numba
+def test_filing_by_block_is_numpys_stable_order() -> None:
+    rng = np.random.default_rng(3)
+    at = rng.integers(40, 400, 5000)
+    n = len(at)
+    msgs = Messages(np.arange(n), rng.integers(0, 9, n), at, rng.random(n))
+    fast, slow = (
+        arrivals.InFlight(16, arrivalkernel.loops()["by_block"]),
+        arrivals.InFlight(16),
+    )
+    fast.add(msgs)
+    slow.add(msgs)
+    for k0 in range(32, 416, 16):
+        a, b = fast.take(k0, 16), slow.take(k0, 16)
+        for f in ("sig", "lane", "at", "fr"):
+            assert getattr(a, f).tolist() == getattr(b, f).tolist(), (k0, f)
+
+
+@needs_numba
+@pytest.mark.parametrize(
+    "channel",
+    [
+        {"delay_model": "uniform", "delay_min": 0.003, "delay_max": 0.7, "jitter": 0.02},
+        {"delay_model": "random-walk", "delay_min": 0.3, "delay_max": 0.7, "loss": 0.3},
+        {"jitter": 0.05, "delay": 0.02, "send_every": 2},
+    ],
+)
+def test_a_schedules_chunks_are_the_same_either_way(channel: dict[str, Any]) -> None:
+    """The compiled chunk arithmetic (rint, the floor of one tick, the clip below h)
+    against numpy's, to the bit, over chunks with delays below a tick."""
+    s = Scenario.parse(
+        {"robots": {"count": 5}, "channel": {"kind": "scattering", "delay": 0.5, **channel}}
+    )
+    spec = links.LinkSpec.for_channel(s)
+    seed = np.random.SeedSequence(11)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(KERNEL_ENV, "numba")
+        fast = links.Schedule(spec, s.sim.dt, seed)
+        mp.setenv(KERNEL_ENV, "numpy")
+        slow = links.Schedule(spec, s.sim.dt, seed)
+    assert (fast.kernel, slow.kernel) == ("numba", "numpy")
+    for k0 in (0, fast.chunk - 3, 5 * fast.chunk + 1):
+        for x, y in zip(fast.block(k0, 9), slow.block(k0, 9), strict=True):
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
+
+
+def test_the_kernel_is_the_environments_else_numba_when_installed(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.delenv(KERNEL_ENV, raising=False)
+    assert resolve() == ("numba" if HAVE_NUMBA else "numpy")
+    monkeypatch.setenv(KERNEL_ENV, "numpy")
+    assert resolve() == "numpy"
+    if HAVE_NUMBA:
+        assert resolve("numba") == "numba"  # told beats the environment
+    monkeypatch.setenv(KERNEL_ENV, "fortran")
+    with pytest.raises(ValueError, match=r"HRN_LINK_KERNEL: expected one of numpy, numba, got"):
+        resolve()
+    with pytest.raises(ValueError, match=r"^kernel: expected one of numpy, numba, got 'c'"):
+        resolve("c")
+
+
+def test_without_numba_a_receiver_takes_numpy_and_asking_for_numba_says_how_to_get_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    def missing(name: str) -> Any:
+        raise ImportError(f"No module named {name!r}")
+
+    monkeypatch.delenv(KERNEL_ENV, raising=False)
+    arrivalkernel.loops.cache_clear()
+    monkeypatch.setattr(arrivalkernel.importlib, "import_module", missing)
+    try:
+        assert resolve() == "numpy"
+        with pytest.raises(KernelUnavailable, match=r"needs numba: pip install -e '\.\[numba\]'"):
+            resolve("numba")
+        monkeypatch.setenv(KERNEL_ENV, "numba")
+        with pytest.raises(KernelUnavailable, match="HRN_LINK_KERNEL=numba needs numba"):
+            resolve()
+    finally:
+        arrivalkernel.loops.cache_clear()
+
+
+def test_every_loop_is_compiled_cached_without_fast_math_or_bounds_checks(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """What numba is asked for, by a stand-in that records it (so this holds without numba
+    and under NUMBA_DISABLE_JIT): fast-math would reassociate the sums, and the bits would
+    no longer be numpy's."""
+    asked: list[dict[str, Any]] = []
+
+    class Stand:
+        @staticmethod
+        def njit(**options: Any) -> Any:
+            asked.append(options)
+            return lambda f: ("compiled", f)
+
+    arrivalkernel.loops.cache_clear()
+    monkeypatch.setattr(arrivalkernel.importlib, "import_module", lambda name: Stand)
+    try:
+        got = arrivalkernel.loops()
+        assert asked == [{"cache": True, "fastmath": False, "boundscheck": False}]
+        assert set(got) == set(arrivalkernel._PYTHON)
+        assert all(v == ("compiled", arrivalkernel._PYTHON[k]) for k, v in got.items())
+    finally:
+        arrivalkernel.loops.cache_clear()
