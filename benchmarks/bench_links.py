@@ -2,6 +2,7 @@
 Run by hand:
 
     .venv/bin/python benchmarks/bench_links.py [--repeat 7] [--only n6|n1000] [--cpu]
+        [--kernel numpy --kernel numba]
 
 Prints medians. For n = 6 and n = 1000 robots on a ring with scattering at T = 0.5 s
 (the kinematic plant), each feature alone on top of that baseline, then all together: the
@@ -13,21 +14,26 @@ Each repeat runs a whole number of the schedule's chunks (1024 ticks, fewer for 
 drawing them is counted as often as a long trial draws them. Compare ratios within one run,
 not absolute times across machines. ``--cpu`` times the process's CPU time instead of the
 wall clock: on a machine that others load, a wall-clock repeat also counts the time the
-process waited for a core.
+process waited for a core. Each row runs with each ``--kernel`` in turn (the receiver's
+block plan by numpy or by the compiled loops of server/arrivalkernel.py; the same numbers);
+the constant-delay row has no receiver, so its two lines differ only by noise.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import time
 import timeit
+from collections.abc import Sequence
 from typing import Any
 
 from bench_core import network_of as core_network
 from bench_core import per_call
 
+from server.arrivalkernel import KERNEL_ENV, KERNELS
 from server.scenario import Scenario
 from server.simulation import Simulation
 
@@ -85,29 +91,34 @@ def cpu_per_call(fn: object, number: int, repeat: int) -> float:
     return statistics.median(times) / number
 
 
-def bench(n: int, repeat: int, cpu: bool = False) -> None:
+def bench(n: int, repeat: int, cpu: bool = False, kernels: Sequence[str] = ("numpy",)) -> None:
+    """Each row with each of ``kernels`` (the receiver's, ``HRN_LINK_KERNEL``) one after
+    the other, so that an A/B of the kernels shares the machine's load row by row."""
     per_call_ = cpu_per_call if cpu else per_call
     number = 4 * 1024 if n == 6 else 1024
     clock = "CPU" if cpu else "wall"
     print(
         f"\nn = {n}: one tick, median of {repeat} x {number} ticks ({clock} us; ratio to constant)"
     )
-    print(f"{'feature':<28} {'network':>9} {'ratio':>6} {'tick':>9} {'ratio':>6}")
-    base_net = base_tick = 0.0
+    print(f"{'feature':<28} {'kernel':<6} {'network':>9} {'ratio':>6} {'tick':>9} {'ratio':>6}")
+    base: dict[str, tuple[float, float]] = {}
     for label, channel in FEATURES:
-        s = network_of(n, channel)
-        sim = Simulation(s)
-        net = per_call_(sim.channel.couple, number, repeat)
-        sim = Simulation(s)
-        row = sim.layout.empty()
-        tick = per_call_(lambda s_=sim, r=row: s_.step((0.05, 0.02), r), number, repeat)
-        if not channel:
-            base_net, base_tick = net, tick
-        print(
-            f"{label:<28} {net * 1e6:>9.1f} {net / base_net:>6.2f} "
-            f"{tick * 1e6:>9.1f} {tick / base_tick:>6.2f}",
-            flush=True,
-        )
+        for kernel in kernels:
+            os.environ[KERNEL_ENV] = kernel
+            s = network_of(n, channel)
+            sim = Simulation(s)
+            net = per_call_(sim.channel.couple, number, repeat)
+            sim = Simulation(s)
+            row = sim.layout.empty()
+            tick = per_call_(lambda s_=sim, r=row: s_.step((0.05, 0.02), r), number, repeat)
+            if not channel:
+                base[kernel] = (net, tick)
+            b_net, b_tick = base[kernel]
+            print(
+                f"{label:<28} {kernel:<6} {net * 1e6:>9.1f} {net / b_net:>6.2f} "
+                f"{tick * 1e6:>9.1f} {tick / b_tick:>6.2f}",
+                flush=True,
+            )
 
 
 def main() -> None:
@@ -115,10 +126,17 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=7)
     p.add_argument("--only", choices=("n6", "n1000"), default=None)
     p.add_argument("--cpu", action="store_true", help="time CPU, not the wall clock")
+    p.add_argument(
+        "--kernel",
+        action="append",
+        choices=KERNELS,
+        help="the receiver's kernel (repeat for an A/B, row by row; default: numpy and numba)",
+    )
     args = p.parse_args()
+    kernels = args.kernel or list(KERNELS)
     for n in (6, 1000):
         if args.only in (None, f"n{n}"):
-            bench(n, args.repeat, args.cpu)
+            bench(n, args.repeat, args.cpu, kernels)
 
 
 if __name__ == "__main__":
