@@ -9,10 +9,9 @@ arithmetic and comparisons; the sums add each lane's energies in tick order, as
 reassociation or fused multiply-adds). tests/test_arrivalkernel.py compares both paths on
 random link mixes.
 
-Which path a receiver takes is resolved once, when it is built (``resolve``): the compiled
-loops when numba is installed, unless ``HRN_LINK_KERNEL=numpy`` (``KERNEL_ENV``) forces numpy
-(for A/B runs and tests); ``HRN_LINK_KERNEL=numba`` without numba is an error that says how
-to get it. Arrays as server/arrivals.py's: messages shape (N,), cells (P, H) row-major,
+Which path a receiver takes is resolved once, when it is built (``resolve``): numpy unless
+``HRN_LINK_KERNEL=numba`` (``KERNEL_ENV``) asks for the compiled loops (large networks,
+headless runs; without numba that is an error that says how to get it). Arrays as server/arrivals.py's: messages shape (N,), cells (P, H) row-major,
 lanes (H,).
 """
 
@@ -35,27 +34,24 @@ IntArray = NDArray[np.int64]
 
 #: The kernels a receiver can take.
 KERNELS = ("numpy", "numba")
-#: The environment variable that forces a receiver's kernel (unset: numba when installed).
+#: The environment variable that chooses a receiver's kernel (unset: numpy).
 KERNEL_ENV = "HRN_LINK_KERNEL"
 
 
 def resolve(kernel: str | None = None) -> str:
     """The kernel a receiver takes: ``kernel`` when given, else the environment's
-    ``HRN_LINK_KERNEL``, else ``numba`` when it is installed and ``numpy`` when not.
-    ValueError for another name; KernelUnavailable when numba is asked for and missing."""
-    chosen = kernel or os.environ.get(KERNEL_ENV) or ""
-    if chosen and chosen not in KERNELS:
+    ``HRN_LINK_KERNEL``, else ``numpy``. The compiled loops are asked for, never taken by
+    default: importing numba and loading the loops cost a receiver's build about 0.7 s and
+    its first planned tick about 25 ms (cached on disk; seconds when compiling), an overrun
+    in a live trial. ValueError for another name; KernelUnavailable when numba is asked for
+    and missing."""
+    chosen = kernel or os.environ.get(KERNEL_ENV) or "numpy"
+    if chosen not in KERNELS:
         where = "kernel" if kernel else KERNEL_ENV
         raise ValueError(f"{where}: expected one of {', '.join(KERNELS)}, got {chosen!r}")
-    if chosen == "numpy":
-        return "numpy"
-    try:
-        loops()
-    except KernelUnavailable:
-        if chosen == "numba":
-            raise
-        return "numpy"
-    return "numba"
+    if chosen == "numba":
+        loops()  # KernelUnavailable, saying how to get it, when numba is missing
+    return chosen
 
 
 @cache

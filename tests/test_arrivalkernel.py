@@ -194,11 +194,14 @@ def test_a_schedules_chunks_are_the_same_either_way(channel: dict[str, Any]) -> 
             assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
 
 
-def test_the_kernel_is_the_environments_else_numba_when_installed(
+def test_the_kernel_is_the_environments_else_numpy(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.delenv(KERNEL_ENV, raising=False)
-    assert resolve() == ("numba" if HAVE_NUMBA else "numpy")
+    assert resolve() == "numpy"  # even with numba installed: its loading stalls a live tick
+    if HAVE_NUMBA:
+        monkeypatch.setenv(KERNEL_ENV, "numba")
+        assert resolve() == "numba"
     monkeypatch.setenv(KERNEL_ENV, "numpy")
     assert resolve() == "numpy"
     if HAVE_NUMBA:
