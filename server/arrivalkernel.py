@@ -11,8 +11,8 @@ random link mixes.
 
 Which path a receiver takes is resolved once, when it is built (``resolve``): numpy unless
 ``HRN_LINK_KERNEL=numba`` (``KERNEL_ENV``) asks for the compiled loops (large networks,
-headless runs; without numba that is an error that says how to get it). Arrays as server/arrivals.py's: messages shape (N,), cells (P, H) row-major,
-lanes (H,).
+headless runs; without numba that is an error that says how to get it). Arrays as
+server/arrivals.py's: messages shape (N,), cells (P, H) row-major, lanes (H,).
 """
 
 from __future__ import annotations
