@@ -14,8 +14,10 @@ would have started from. From the start on:
 - the participant's command and the control go into the slot whenever they change
   (:meth:`ProcessRunner.command`); the worker applies the dead-man rule to it each tick;
 - pause, resume, estop, halt, relink, retune and take_over are requests to the worker (a
-  pipe round trip, landing between two ticks there); stop waits until the trial's end is
-  recorded, as ``Runner.stop`` does;
+  pipe round trip, landing between two ticks there): :meth:`ProcessRunner.ask` from the
+  event loop, which awaits the reply and runs on meanwhile, :meth:`ProcessRunner.call`
+  (and the ``Runner`` methods of the same names) from a thread that may block; stop waits
+  until the trial's end is recorded, as ``Runner.stop`` does;
 - the rows arrive every ``BATCH_SECONDS`` as raw bytes, with the runner's timing so far in
   the same message, and go to the recorder at once; the links' state arrives at
   ``LINKS_RATE``; the end arrives once, after the last rows.
@@ -29,8 +31,8 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from collections.abc import Awaitable, Callable
+from typing import TYPE_CHECKING, Any, Literal
 
 from server.command import Accepted
 from server.ends import TrialEnd, lost
@@ -49,6 +51,15 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 _NO_COMMAND: Accepted = (0.0, 0.0, -1, float("-inf"))
+
+#: The named changes a worker's trial gets (``server.workerproc``: pause, resume, estop,
+#: halt, relink, retune, take_over).
+Change = Literal["pause", "resume", "estop", "halt", "relink", "retune", "take_over"]
+
+
+async def _now(value: Any) -> Any:
+    """A result already there, as an awaitable (a change made before the start)."""
+    return value
 
 
 def _never(t: float, z: FloatArray) -> tuple[float, float, int, bool | None]:
@@ -145,6 +156,11 @@ class ProcessRunner:
         return None if self._worker is None else self._worker.index
 
     @property
+    def gone(self) -> str | None:
+        """Why the worker that steps the trial is gone (None: it is not, or none yet)."""
+        return None if self._worker is None else self._worker.dead
+
+    @property
     def worker_pid(self) -> int | None:
         return None if self._worker is None else self._worker.pid
 
@@ -233,27 +249,6 @@ class ProcessRunner:
         except WorkerLost as exc:
             self.lost(str(exc))
 
-    def _request(self, kind: str, *args: Any) -> Any:
-        """A request to the worker; None when the worker is gone (its death ends the
-        trial)."""
-        assert self._worker is not None
-        try:
-            return self._worker.request(kind, self._handle, *args)
-        except WorkerLost:
-            return None
-
-    def pause(self) -> float:
-        if self._worker is None:
-            return self._local.pause()
-        t = self._request("pause")
-        return self.t if t is None else float(t)
-
-    def resume(self) -> float:
-        if self._worker is None:
-            return self._local.resume()
-        t = self._request("resume")
-        return self.t if t is None else float(t)
-
     def stop(self, timeout: float = 5.0) -> None:
         """End the trial after the current tick and wait (at most ``timeout`` s) for its end
         to have been recorded."""
@@ -271,30 +266,79 @@ class ProcessRunner:
 
     # -- the named changes ---------------------------------------------------------------------
 
-    def estop(self) -> float:
-        """Pause and halt in one request (the worker does both between two ticks)."""
+    def call(self, kind: Change, *args: Any) -> Any:
+        """A named change, from a thread that may block (not the event loop's: :meth:`ask`):
+        before the start applied to the local simulation and kept for the worker to replay;
+        after it, a request that waits for the worker's reply. Its result (the trial time
+        it landed at...; a worker gone answers with the last time known, its death ends
+        the trial)."""
         if self._worker is None:
-            return self._local.estop()
-        t = self._request("estop")
-        return self.t if t is None else float(t)
+            return self._before_start(kind, args)
+        try:
+            reply = self._worker.request(kind, self._handle, *args)
+        except WorkerLost:
+            reply = None
+        return self._landed(kind, reply)
 
-    def halt(self) -> float:
+    def ask(self, kind: Change, *args: Any) -> Awaitable[Any]:
+        """:meth:`call` from the event loop: sent now (so changes reach the worker in the
+        order they were made), its result awaited while the loop runs on. A worker gone (or
+        silent past ``REPLY_TIMEOUT``) raises WorkerLost, naming it, from the await."""
         if self._worker is None:
-            self._ops.append(("halt",))
-            return self._local.halt()
-        t = self._request("halt")
-        return self.t if t is None else float(t)
+            return _now(self._before_start(kind, args))
+        return self._reply(kind, self._worker.ask(kind, self._handle, *args))
 
-    def relink(self, changed: Scenario) -> float:
-        if self._worker is None:
-            t = self._local.relink(changed)
-            self._ops.append(("relink", changed))
-            return t
-        reply = self._request("relink", changed)
+    async def _reply(self, kind: Change, reply: Awaitable[Any]) -> Any:
+        return self._landed(kind, await reply)
+
+    def _before_start(self, kind: Change, args: tuple[Any, ...]) -> Any:
+        local = self._local
+        if kind == "pause":
+            return local.pause()
+        if kind == "resume":
+            return local.resume()
+        if kind == "estop":
+            return local.estop()
+        result: Any = None  # retune, take_over: the model is the worker's
+        if kind == "halt":
+            result = local.halt()
+        elif kind == "relink":
+            result = local.relink(args[0])  # all or nothing: not kept when it raises
+        self._ops.append((kind, *args))
+        return result
+
+    def _landed(self, kind: Change, reply: Any) -> Any:
+        """The worker's reply as the change's result (None: the worker no longer has the
+        trial, or is gone; the last trial time known stands in)."""
+        if kind in ("retune", "take_over"):
+            return None
         if reply is None:
             return self.t
-        t, self._edges = reply
-        return float(t)
+        if kind == "relink":
+            t, self._edges = reply
+            return float(t)
+        return float(reply)
+
+    def pause(self) -> float:
+        t: float = self.call("pause")
+        return t
+
+    def resume(self) -> float:
+        t: float = self.call("resume")
+        return t
+
+    def estop(self) -> float:
+        """Pause and halt in one request (the worker does both between two ticks)."""
+        t: float = self.call("estop")
+        return t
+
+    def halt(self) -> float:
+        t: float = self.call("halt")
+        return t
+
+    def relink(self, changed: Scenario) -> float:
+        t: float = self.call("relink", changed)
+        return t
 
     def link_state(self) -> tuple[LinkSnapshot, float]:
         links = self._links
@@ -305,17 +349,11 @@ class ProcessRunner:
 
     def retune(self, gain: float, vmax: float) -> None:
         """A live ``operator.gain``/``operator.vmax`` for the worker's model."""
-        self._change(("retune", gain, vmax))
+        self.call("retune", gain, vmax)
 
     def take_over(self, scenario: Scenario, gain: float, vmax: float) -> None:
         """The worker's model becomes a fresh ``takeover_model`` (the control follows)."""
-        self._change(("take_over", scenario, gain, vmax))
-
-    def _change(self, op: Op) -> None:
-        if self._worker is None:
-            self._ops.append(op)
-        else:
-            self._request(op[0], *op[1:])
+        self.call("take_over", scenario, gain, vmax)
 
     def command(self, cmd: Accepted | None = None, control: Control | None = None) -> None:
         """The participant's accepted command (raw) or the control changed (event loop)."""

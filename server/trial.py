@@ -49,6 +49,7 @@ from typing import TYPE_CHECKING, Any
 
 from server import degraded, protocol
 from server.broadcast import Broadcaster, Client, Frames
+from server.controls import Controls
 from server.drivers.session import RobotSession
 from server.drivers.watch import PausedBy, RobotWatch, connect, ready_event, robots_view
 from server.ends import TrialEnd, end_of
@@ -68,7 +69,7 @@ from server.scenario import Driver as DriverTable
 from server.scenario import Scenario
 from server.shown import shown_ring as _ring
 from server.simulation import Simulation
-from server.steering import Control, initial_model, retune, steer, takeover_model
+from server.steering import Control, initial_model, steer
 
 if TYPE_CHECKING:
     from server.workers import WorkerPool
@@ -135,6 +136,7 @@ class LiveTrial:
             self._control = "model"
         #: The participant: its connection and commands (the runner reads their slot).
         self.seat = seat = Seat(self)
+        self.controls = Controls(self)
         self.join, self.leave = seat.join, seat.leave
         self.command, self.rate_warning_due = seat.command, seat.rate_warning_due
         self.metrics = Metrics(
@@ -213,14 +215,10 @@ class LiveTrial:
         if remote is not None:
             remote.command(control=control)
 
-    def take_over(self) -> None:
+    def take_over(self) -> asyncio.Future[None]:
         """The scenario's operator model drives from now (the participant left), with the
-        trial's gain and vmax."""
-        self.model = takeover_model(self.scenario, self.gain, self.vmax)
-        remote = self.remote
-        if remote is not None:
-            remote.take_over(self.scenario, self.gain, self.vmax)
-        self.control = "model"
+        trial's gain and vmax (``Controls.take_over``)."""
+        return self.controls.take_over()
 
     @property
     def ticks(self) -> int:
@@ -289,7 +287,8 @@ class LiveTrial:
         now = time.time()
         why = interrupted_by(end, self._interrupt_reason if self._interrupting else None)
         timing = None if end.timing is None else self._timed(end.timing)
-        self.ended = now
+        with self.controls.lock:  # a control landing now records no state after this end's
+            self.ended = now
         # As hrn run --operator writes it: the scenario with the model that drove the trial.
         why = store_end(
             self.recorder,
@@ -393,29 +392,20 @@ class LiveTrial:
         if self.watch is not None:
             self.watch.start()
 
-    def pause(self, reason: str = "pause", by: PausedBy = "experimenter") -> None:
-        """running -> paused: no more ticks (real robots get zero at once)."""
-        self._require("pause", "running")
-        t = self.runner.pause()
-        self._halt_robots()
-        self.state = "paused"
-        self.pause_reason = reason
-        self.paused_by = by
-        self.recorder.update_trial(self.id, state="paused")
-        self.recorder.event(self.id, t, "pause", {"reason": reason, "by": by})
-        self.status(reason)
+    # The controls (``server.controls``): checked and changed now, recorded once landed.
 
-    def resume(self, reason: str = "resume") -> None:
-        """paused -> running. On robots whose driver is still unhealthy, the first tick
-        pauses the trial again (by the driver), and it resumes once the driver is well."""
-        self._require("resume", "paused")
-        t = self.runner.resume()
-        self.state = "running"
-        self.pause_reason = None
-        self.paused_by = None
-        self.recorder.update_trial(self.id, state="running")
-        self.recorder.event(self.id, t, "resume", {"reason": reason})
-        self.status(reason)
+    def pause(self, reason: str = "pause", by: PausedBy = "experimenter") -> asyncio.Future[float]:
+        """running -> paused: no more ticks (real robots get zero at once)."""
+        return self.controls.pause(reason, by)
+
+    def resume(self, reason: str = "resume") -> asyncio.Future[float]:
+        """paused -> running (``Controls.resume``)."""
+        return self.controls.resume(reason)
+
+    def estop(self) -> asyncio.Future[float]:
+        """Emergency stop: no more ticks, every body's velocity zeroed at once, input zeroed;
+        the trial is paused (reason ``estop``) and can be resumed or stopped."""
+        return self.controls.estop()
 
     def stop(self) -> None:
         """End the trial now; it is ``finished`` with the samples so far."""
@@ -434,21 +424,6 @@ class LiveTrial:
             self._interrupt_reason = reason
             self._interrupting = True
             self.runner.stop()
-
-    def estop(self) -> float:
-        """Emergency stop: no more ticks, every body's velocity zeroed at once, input zeroed;
-        the trial is paused (reason ``estop``) and can be resumed or stopped."""
-        self._require("emergency-stop", "running", "paused")
-        was_running = self.state == "running"
-        t = self.runner.estop()  # one step (for a worker, one request)
-        self.seat.gate.zero()
-        self.state = "paused"
-        self.pause_reason = "estop"
-        self.paused_by = "experimenter"
-        self.recorder.update_trial(self.id, state="paused")
-        self.recorder.event(self.id, t, "estop", {"was": "running" if was_running else "paused"})
-        self.status("estop")
-        return t
 
     # -- real robots (event loop) -------------------------------------------------------------
 
@@ -471,27 +446,10 @@ class LiveTrial:
         self._require("change parameters of", "created", "running", "paused")
         return plan(self.current, changes)
 
-    def set_params(self, planned: Plan) -> list[dict[str, Any]]:
-        """Apply a planned change now (event loop); each change is recorded as an event.
-        A plan made on parameters that changed since is made again first."""
-        self._require("change parameters of", "created", "running", "paused")
-        if planned.base is not self.current:
-            planned = plan(self.current, planned.values())
-        t = self.runner.t
-        if planned.links:
-            t = self.runner.relink(planned.scenario)  # all or nothing
-        self.current = s = planned.scenario
-        self.gain, self.vmax = s.operator.gain, s.operator.vmax
-        retune(self.model, self.gain, self.vmax)
-        remote = self.remote
-        if remote is not None:
-            remote.retune(self.gain, self.vmax)
-        applied = []
-        for c in planned.changes:
-            data = {"field": c.field, "value": c.value, "previous": c.previous}
-            self.recorder.event(self.id, t, "param", data)
-            applied.append({**data, "t": t})
-        return applied
+    def set_params(self, planned: Plan) -> asyncio.Future[list[dict[str, Any]]]:
+        """Apply a planned change (event loop; ``Controls.set_params``): each change is
+        recorded as an event at the trial time it landed at."""
+        return self.controls.set_params(planned)
 
     # -- links (event loop) ------------------------------------------------------------------
 

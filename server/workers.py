@@ -8,21 +8,25 @@ a cheap fork of it, free of the API process's threads. A trial that starts is pl
 worker with the fewest trials (``server.remote.ProcessRunner``).
 
 Each :class:`Worker` has one duplex pipe. Requests (pause, relink, timing...) are pickled,
-each waits for its reply; a reader thread takes everything the worker sends: rows (raw bytes,
-handed to the trial's recorder at once), replies, link states and ends (``server.workerproc``
-says the format). A worker that dies (its pipe closes) ends every trial it had as
+each waits for its reply: the event loop awaits it (:meth:`Worker.ask`, the loop runs on
+meanwhile), any other thread blocks on it (:meth:`Worker.request`). A reader thread takes
+everything the worker sends: rows (raw bytes, handed to the trial's recorder at once),
+replies (answered in the order sent), link states and ends (``server.workerproc`` says the
+format). A worker that dies (its pipe closes) ends every trial it had as
 ``interrupted``, with the reason ``worker N died (exit code C)``, and the pool starts a
 replacement at the same index; the other workers' trials go on.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import itertools
 import logging
 import multiprocessing
 import pickle
 import threading
+from collections.abc import Awaitable
 from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING, Any
 
@@ -51,12 +55,46 @@ class WorkerLost(RuntimeError):
 
 
 class _Reply:
-    __slots__ = ("done", "error", "value")
+    """One request's answer, resolved by the worker's reader thread: an Event that a thread
+    blocks on (:meth:`Worker.request`), or an asyncio future of the event loop that awaits
+    it (:meth:`Worker.ask`), resolved on that loop (``call_soon_threadsafe``)."""
 
-    def __init__(self) -> None:
+    __slots__ = ("done", "error", "future", "loop", "value")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
         self.done = threading.Event()
         self.value: Any = None
-        self.error: str | None = None
+        self.error: BaseException | None = None
+        self.loop = loop
+        self.future: asyncio.Future[None] | None = None if loop is None else loop.create_future()
+
+    def settle(self, value: Any = None, error: BaseException | None = None) -> None:
+        """The answer arrived (reader thread), or the worker died: ``error`` is raised to
+        whoever waits (``RuntimeError``: the request failed there; ``WorkerLost``)."""
+        self.value, self.error = value, error
+        self.done.set()
+        if self.loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: nobody awaits
+                self.loop.call_soon_threadsafe(self._wake)
+
+    def _wake(self) -> None:
+        future = self.future
+        if future is not None and not future.done():  # not given up on (REPLY_TIMEOUT)
+            future.set_result(None)
+
+    def outcome(self) -> Any:
+        if self.error is not None:
+            raise self.error
+        return self.value
+
+
+def _on_loop() -> bool:
+    """Whether the calling thread runs an asyncio event loop (which must never block)."""
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return False
+    return True
 
 
 class Worker:
@@ -96,23 +134,66 @@ class Worker:
         self._send((kind, 0, handle, *args))
 
     def request(self, kind: str, handle: int, *args: Any) -> Any:
-        """A message and its reply; WorkerLost when the worker died or did not answer."""
+        """A message and its reply, blocking the calling thread (not an event loop's: that
+        one uses :meth:`ask`); WorkerLost when the worker died or did not answer within
+        ``REPLY_TIMEOUT``, RuntimeError when the request failed in the worker."""
+        if _on_loop():
+            raise RuntimeError(
+                f"Worker.request({kind!r}) would block the event loop until worker "
+                f"{self.index} answers: await Worker.ask there"
+            )
+        rid, reply = self._open(kind, handle, args, None)
+        try:
+            if reply.error is None and not reply.done.wait(REPLY_TIMEOUT):
+                raise self._timed_out(kind)
+        finally:
+            self._replies.pop(rid, None)
+        return reply.outcome()
+
+    def ask(self, kind: str, handle: int, *args: Any) -> Awaitable[Any]:
+        """A message sent now, from the event loop, and its reply to await: the loop runs
+        on meanwhile (the reader thread resolves the reply on it). Requests are answered in
+        the order they were sent, as :meth:`request`'s; the awaitable raises what
+        :meth:`request` would (WorkerLost naming ``REPLY_TIMEOUT``, or the death)."""
+        rid, reply = self._open(kind, handle, args, asyncio.get_running_loop())
+        return self._answer(rid, reply, kind)
+
+    def _open(
+        self,
+        kind: str,
+        handle: int,
+        args: tuple[Any, ...],
+        loop: asyncio.AbstractEventLoop | None,
+    ) -> tuple[int, _Reply]:
+        """Register a reply and send its request (a send that fails settles it)."""
         rid = next(self._ids)
-        reply = self._replies[rid] = _Reply()
+        reply = self._replies[rid] = _Reply(loop)
         try:
             if self.dead is not None:
                 raise WorkerLost(self.dead)
             self._send((kind, rid, handle, *args))
-            if not reply.done.wait(REPLY_TIMEOUT):
-                raise WorkerLost(
-                    f"worker {self.index} did not answer {kind} within REPLY_TIMEOUT = "
-                    f"{REPLY_TIMEOUT} s"
-                )
+        except WorkerLost as exc:
+            self._replies.pop(rid, None)
+            reply.settle(error=exc)
+        return rid, reply
+
+    async def _answer(self, rid: int, reply: _Reply, kind: str) -> Any:
+        future = reply.future
+        assert future is not None
+        try:
+            if reply.error is None:
+                try:
+                    await asyncio.wait_for(future, REPLY_TIMEOUT)
+                except TimeoutError:
+                    raise self._timed_out(kind) from None
         finally:
             self._replies.pop(rid, None)
-        if reply.error is not None:
-            raise WorkerLost(reply.error) if self.dead else RuntimeError(reply.error)
-        return reply.value
+        return reply.outcome()
+
+    def _timed_out(self, kind: str) -> WorkerLost:
+        return WorkerLost(
+            f"worker {self.index} did not answer {kind} within REPLY_TIMEOUT = {REPLY_TIMEOUT} s"
+        )
 
     def _send(self, msg: tuple[Any, ...]) -> None:
         try:
@@ -177,10 +258,9 @@ class Worker:
             reply = self._replies.get(msg[1])
             if reply is not None:
                 if kind == "reply":
-                    reply.value = msg[2]
+                    reply.settle(msg[2])
                 else:
-                    reply.error = msg[2]
-                reply.done.set()
+                    reply.settle(error=RuntimeError(msg[2]))
         elif kind == "links":
             runner = self.trials.get(msg[1])
             if runner is not None:
@@ -196,8 +276,7 @@ class Worker:
         code = self.process.exitcode
         self.dead = why = f"worker {self.index} died (exit code {code})"
         for reply in list(self._replies.values()):
-            reply.error = why
-            reply.done.set()
+            reply.settle(error=WorkerLost(why))
         lost = list(self.trials.values())
         self.trials.clear()
         if self.pool.closing:

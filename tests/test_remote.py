@@ -82,7 +82,7 @@ def run(
         recorder.create_trial(live.record)
         try:
             if changes:
-                live.set_params(live.plan_params(changes))
+                await live.set_params(live.plan_params(changes))
             await live.begin()
             await body(live)
             if live.runner.alive:
@@ -134,15 +134,14 @@ def test_pause_resume_params_estop_and_stop_go_through_the_worker(
         # The timing came with a batch (25 ticks at dt = 10 ms), not from a request.
         timing = live.runner.timing()
         seen["pushed"] = (timing.ticks % 25, timing.priority, timing.human_ticks)
-        live.pause()
-        paused_at = live.runner.t
+        paused_at = await live.pause()
         await asyncio.sleep(0.1)
         seen["paused"] = (paused_at, live.runner.t, live.state)
-        live.resume()
+        await live.resume()
         await until(lambda: live.runner.t > paused_at + 0.05, "ticks after the resume")
-        seen["applied"] = live.set_params(live.plan_params({"channel.delay": 0.3}))
+        seen["applied"] = await live.set_params(live.plan_params({"channel.delay": 0.3}))
         seen["delays"] = live.edge_delays()
-        seen["estop"] = live.estop()
+        seen["estop"] = await live.estop()
         seen["estopped"] = (live.state, live.pause_reason)
         await asyncio.to_thread(live.stop)
         seen["stopped"] = (live.state, live.ticks)

@@ -63,7 +63,7 @@ def test_a_plan_applies_whole_and_a_refused_one_changes_nothing(tmp_path: Path) 
             np.testing.assert_array_equal(live.sim.channel.edge_ticks, lines)
 
             planned = live.plan_params({"channel.delay": 0.3, "operator.vmax": 0.5})
-            applied = live.set_params(planned)
+            applied = await live.set_params(planned)
             assert [(a["field"], a["value"], a["previous"]) for a in applied] == [
                 ("channel.delay", 0.3, 0.1),
                 ("operator.vmax", 0.5, 1.0),
@@ -73,8 +73,8 @@ def test_a_plan_applies_whole_and_a_refused_one_changes_nothing(tmp_path: Path) 
 
             # A plan made before another change applied is made again on the new base.
             stale = live.plan_params({"operator.gain": 4.0})
-            live.set_params(live.plan_params({"operator.vmax": 0.25}))
-            (change,) = live.set_params(stale)
+            await live.set_params(live.plan_params({"operator.vmax": 0.25}))
+            (change,) = await live.set_params(stale)
             assert change["previous"] == 1.0 and live.gain == 4.0 and live.vmax == 0.25
             live.stop()
         finally:
@@ -301,7 +301,7 @@ def test_pause_resume_and_an_emergency_stop_are_recorded_at_their_times(tmp_path
             "pause",
             "experimenter",
         )
-        assert live.estop() == t  # paused already: the same time
+        assert await live.estop() == t  # paused already: the same time
         assert (live.state, live.pause_reason) == ("paused", "estop")
         live.resume()
         assert live.state == "running" and live.pause_reason is None and live.paused_by is None
@@ -553,7 +553,9 @@ def test_live_changes_are_events_at_the_trial_time_they_land(tmp_path: Path) -> 
         await asyncio.sleep(0.05)
         live.pause()
         t = live.t
-        applied = live.set_params(live.plan_params({"channel.delay": 0.2, "operator.gain": 2.0}))
+        applied = await live.set_params(
+            live.plan_params({"channel.delay": 0.2, "operator.gain": 2.0})
+        )
         assert [a["t"] for a in applied] == [t, t]
         assert live.model is not None and live.model.gain == 2.0  # type: ignore[attr-defined]
         assert set(live.sim.channel.edge_ticks.tolist()) == {20}
@@ -691,15 +693,15 @@ def test_live_links_on_a_created_trial_and_what_the_participant_is_told(tmp_path
             assert block is not None and block["active"] is False
             assert block["broken"] == [False] * 6 and block["dissipated"] == 0.0
             change = {"channel.loss": 0.1, "channel.policy": "hold", "display.delay": 2.0}
-            applied = live.set_params(live.plan_params(change))
+            applied = await live.set_params(live.plan_params(change))
             assert [a["field"] for a in applied] == list(change)
             assert live.sim.channel.links_active and live.sim.human is not None
             assert live.sim.scenario is live.current and live.current.display.delay == 2.0
             ring = live.runner.shown
             assert ring is not None and ring.depth == 200 + 100 + 1  # 2 s, the 1 s margin
-            live.set_params(live.plan_params({"display.delay": 0.5}))
+            await live.set_params(live.plan_params({"display.delay": 0.5}))
             assert live.runner.shown is not None and live.runner.shown.depth == 50 + 100 + 1
-            live.set_params(live.plan_params({"display.delay": 2.0}))
+            await live.set_params(live.plan_params({"display.delay": 2.0}))
             block = live._links()
             assert block is not None and block["active"] is True
             assert np.asarray(block["observer"]).shape == (6, 2)
@@ -712,7 +714,7 @@ def test_live_links_on_a_created_trial_and_what_the_participant_is_told(tmp_path
             live.runner.latest = Latest(300, row, -1, None)
             assert live.shown_t() == live.runner.t
             # The display link off: no ring, the frames the newest tick's again.
-            live.set_params(live.plan_params({"display.delay": 0.0}))
+            await live.set_params(live.plan_params({"display.delay": 0.0}))
             assert live.runner.shown is None
             live.stop()
         finally:

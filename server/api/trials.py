@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Iterator
 from typing import Annotated, Any, Literal
 
@@ -257,10 +258,11 @@ async def _act(server: Server, trial: str, action: Action, request: Request) -> 
         except DriverUnavailable as exc:
             raise Unavailable(f"cannot start trial {trial}: {exc}") from None
     elif action == "pause":
-        live.pause()
+        await live.pause()
     elif action == "resume":
-        live.resume()
+        await live.resume()
     else:
+        await live.controls.settled()  # their events before the stop's
         await asyncio.to_thread(live.stop)
     await asyncio.to_thread(server.recorder.flush)
     return _view(server, live.record, live, _base(request))
@@ -321,7 +323,7 @@ async def set_params(
     live = _live(server, trial)
     # Planned in a worker thread (validating a large scenario takes a while), applied here.
     planned = await asyncio.to_thread(live.plan_params, changes)
-    applied = live.set_params(planned)
+    applied = await live.set_params(planned)
     await asyncio.to_thread(server.recorder.flush)
     return {"id": trial, "applied": applied}
 
@@ -333,20 +335,41 @@ async def estop_trial(trial: str, request: Request, server: ServerDep) -> dict[s
     routes (``server.api.priority``), and it waits for nothing: the ``estop`` event is
     stored by the writer within its commit period, not before the answer."""
     live = _live(server, trial)
-    live.estop()
+    await live.estop()  # the loop runs every other trial's frames while a worker answers
     return _view(server, live.record, live, _base(request))
 
 
 @router.post("/estop", summary="Emergency stop of every trial")
 async def estop_all(server: ServerDep) -> dict[str, Any]:
     """Emergency stop of every running or paused trial of this server, at once (waiting
-    for nothing, as the estop of one trial)."""
-    stopped = []
+    for nothing, as the estop of one trial): every trial's estop is sent before any is
+    awaited. A trial whose worker died or did not answer is a 503 naming it and why, with
+    the trials that did stop under ``stopped``."""
+    landings: dict[str, asyncio.Future[float]] = {}
     for live in server.trials.all_live():
         if live.state in ("running", "paused"):
-            live.estop()
-            stopped.append(live.id)
+            with contextlib.suppress(Conflict):  # its end is being stored: it is stopping
+                landings[live.id] = live.estop()
+    results = await asyncio.gather(*landings.values(), return_exceptions=True)
+    stopped = [
+        i for i, r in zip(landings, results, strict=True) if not isinstance(r, BaseException)
+    ]
+    failed = [r for r in results if isinstance(r, BaseException)]
+    if failed:
+        raise EstopFailed(stopped, failed)
     return {"stopped": stopped}
+
+
+class EstopFailed(Unavailable):
+    """Some trials of an emergency stop of all did not stop (HTTP 503): each one's reason,
+    and the trials that did under ``stopped``."""
+
+    def __init__(self, stopped: list[str], failed: list[BaseException]) -> None:
+        super().__init__("; ".join(str(e) for e in failed))
+        self.stopped = stopped
+
+    def extra(self) -> dict[str, Any]:
+        return {"stopped": self.stopped}
 
 
 @router.get("/workers", summary="The worker processes")
