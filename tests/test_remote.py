@@ -384,3 +384,155 @@ def test_the_api_process_never_steps_a_trial_placed_on_a_worker() -> None:
     with pytest.raises(AssertionError) as info:
         _never(0.0, np.zeros(2))
     assert str(info.value) == "the API process never steps a trial placed on a worker"
+
+
+# -- controls in flight: the loop runs on, the state machine and the record stay in order ----
+
+
+def _stopped(live: LiveTrial) -> int:
+    """Stop (SIGSTOP) the worker of ``live``: it answers nothing until continued."""
+    import os
+    import signal
+
+    pid = live.runner.worker_pid  # type: ignore[union-attr]
+    assert isinstance(pid, int)
+    os.kill(pid, signal.SIGSTOP)
+    return pid
+
+
+def _continue(pid: int) -> None:
+    import os
+    import signal
+
+    os.kill(pid, signal.SIGCONT)
+
+
+def test_an_estop_during_a_pause_in_flight_finds_the_trial_paused(
+    tmp_path: Path, pool: WorkerPool
+) -> None:
+    seen: dict[str, Any] = {}
+
+    async def body(live: LiveTrial) -> None:
+        await until(lambda: live.runner.timing().ticks > 0, "a batch")
+        pid = _stopped(live)
+        try:
+            pause = live.pause()
+            seen["after pause"] = (live.state, live.pause_reason)  # at once, not landed
+            estop = live.estop()  # the pause in flight: the trial is paused already
+            seen["after estop"] = (live.state, live.pause_reason)
+            turns = 0
+            while turns < 5:  # the loop runs while both wait for the worker
+                await asyncio.sleep(0)
+                assert not pause.done() and not estop.done()
+                turns += 1
+        finally:
+            _continue(pid)
+        seen["t"] = (await pause, await estop)
+        await live.controls.settled()
+        stop = asyncio.create_task(asyncio.to_thread(live.stop))
+        await stop
+
+    _, rows, events, rec = run(tmp_path, pool, {"sim.duration": 20.0}, body=body)
+    assert seen["after pause"] == ("paused", "pause")
+    assert seen["after estop"] == ("paused", "estop")
+    t_pause, t_estop = seen["t"]
+    assert t_estop == t_pause  # the worker was paused when the estop landed
+    kinds = [e["kind"] for e in events]
+    assert kinds[kinds.index("pause") :] == ["pause", "estop", "stop", "finish"], kinds
+    estop = next(e for e in events if e["kind"] == "estop")
+    assert estop["was"] == "paused" and estop["t"] == t_estop
+    assert rec.state == "finished" and rec.ticks == len(rows)
+
+
+def test_a_stop_after_an_estop_in_flight_is_recorded_after_it(
+    tmp_path: Path, pool: WorkerPool
+) -> None:
+    async def body(live: LiveTrial) -> None:
+        await until(lambda: live.runner.timing().ticks > 0, "a batch")
+        pid = _stopped(live)
+        try:
+            estop = live.estop()
+            settled = asyncio.ensure_future(live.controls.settled())
+            await asyncio.sleep(0)
+            assert not settled.done()  # the stop waits for the estop to land
+        finally:
+            _continue(pid)
+        await settled
+        assert estop.done()
+        await asyncio.to_thread(live.stop)
+
+    _, rows, events, rec = run(tmp_path, pool, {"sim.duration": 20.0}, body=body)
+    kinds = [e["kind"] for e in events]
+    assert kinds[-3:] == ["estop", "stop", "finish"], kinds
+    assert rec.state == "finished" and rec.ticks == len(rows)
+
+
+def test_a_worker_killed_during_an_estop_interrupts_the_trial_and_says_so(
+    tmp_path: Path, pool: WorkerPool
+) -> None:
+    import os
+    import signal
+
+    from server.errors import Unavailable
+
+    seen: dict[str, Any] = {}
+
+    async def body(live: LiveTrial) -> None:
+        await until(lambda: live.runner.timing().ticks >= 50, "two batches")
+        pid = _stopped(live)
+        estop = live.estop()
+        os.kill(pid, signal.SIGKILL)
+        with pytest.raises(Unavailable) as info:
+            await estop
+        seen["error"] = str(info.value)
+        seen["state"] = live.state
+        seen["worker"] = live.runner.worker
+
+    _, rows, events, rec = run(tmp_path, pool, {"sim.duration": 20.0}, body=body)
+    index = seen["worker"]
+    why = f"worker {index} died (exit code -9)"
+    assert seen["error"] == f"cannot emergency-stop trial t1: {why}; it is interrupted"
+    assert seen["state"] == rec.state == "interrupted"
+    kinds = [e["kind"] for e in events]
+    assert "estop" not in kinds and kinds[-1] == "interrupted", kinds  # it never landed
+    assert events[-1]["reason"] == why
+    assert rec.ticks == len(rows) >= 50  # every batch that came is kept
+
+
+def test_asking_before_the_start_is_local_and_after_it_the_workers() -> None:
+    from server.workers import WorkerLost
+
+    ends: list[Any] = []
+    runner, worker, s = fake_runner(ends, threading.Event())
+    replies: list[Any] = []
+
+    async def ask(kind: str, handle: int, *args: Any) -> Any:
+        worker.sent.append((kind, handle, *args))
+        reply = replies.pop(0)
+        if isinstance(reply, BaseException):
+            raise reply
+        return reply
+
+    worker.ask = ask  # type: ignore[attr-defined]
+
+    async def go() -> list[Any]:
+        out = [await runner.ask("halt"), await runner.ask("retune", 2.0, 0.5)]
+        runner.start()
+        replies.extend([1.5, (2.0, [0.3, 0.3]), 7.0, None, WorkerLost("worker 1 died")])
+        out.append(await runner.ask("estop"))
+        out.append(await runner.ask("relink", s))
+        out.append(await runner.ask("take_over", s, 1.0, 1.0))
+        out.append(await runner.ask("pause"))  # the worker no longer has it
+        with pytest.raises(WorkerLost, match="worker 1 died"):
+            await runner.ask("resume")
+        return out
+
+    try:
+        out = asyncio.run(go())
+    finally:
+        runner._slot.close()  # type: ignore[union-attr]
+    assert out == [0.0, None, 1.5, 2.0, None, runner.t]
+    create = worker.sent[0]
+    assert create[0] == "create" and create[2].ops == (("halt",), ("retune", 2.0, 0.5))
+    assert [m[0] for m in worker.sent[2:]] == ["estop", "relink", "take_over", "pause", "resume"]
+    assert runner.edge_delays() == [0.3, 0.3]

@@ -446,3 +446,101 @@ def test_a_start_on_robots_that_are_not_ready_is_503_naming_them(
         f"cannot start trial {tid}: omni-serial driver on /nonexistent/rfcomm7: "
     )
     assert app.trial(tid)["state"] == "created"
+
+
+# -- emergency stops through the worker pool: sent at once, awaited together --------------------
+
+
+def _workers_of(app: App, trials: list[str]) -> list[Any]:
+    pool = app.server.trials.pool
+    assert pool is not None
+    indices = {app.trial(t)["timing"]["worker"] for t in trials}
+    return [w for w in pool.workers if w.index in indices]
+
+
+def _when(check: Any, then: Any, bound: float = 20.0) -> Any:
+    """A thread that runs ``then()`` once ``check()`` holds (or after ``bound`` s, so that
+    the request it waits for ends either way); its ``seen`` says whether it held."""
+    import threading
+
+    seen: list[bool] = []
+
+    def watch() -> None:
+        end = time.monotonic() + bound
+        while not check() and time.monotonic() < end:
+            time.sleep(0.005)
+        seen.append(bool(check()))
+        then()
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread, seen
+
+
+def test_the_estop_of_every_trial_is_sent_to_every_worker_before_any_answers(
+    app: App,
+) -> None:
+    import os
+    import signal
+
+    trials = [app.create(overrides={"sim.duration": 30.0})["id"] for _ in range(4)]
+    for t in trials:
+        app.act(t, "start")
+    workers = _workers_of(app, trials)
+    assert len(workers) == 2  # the pool's two workers, two trials each
+    pids = [w.pid for w in workers]
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+
+    def continued() -> None:
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+
+    # Stopped workers answer nothing: all four estops in flight at once, or the POST
+    # would wait for the first before it sent the second.
+    thread, seen = _when(lambda: sum(len(w._replies) for w in workers) == 4, continued)
+    r = app.http.post("/api/estop")
+    thread.join()
+    assert seen == [True]
+    assert r.status_code == 200 and r.json() == {"stopped": trials}
+    for t in trials:
+        view = app.trial(t)
+        assert (view["state"], view["pause_reason"]) == ("paused", "estop")
+        (estop,) = [
+            e for e in app.http.get(f"/api/trials/{t}/events").json() if e["kind"] == "estop"
+        ]
+        assert estop["was"] == "running" and estop["t"] > 0
+
+
+def test_a_worker_killed_during_an_estop_answers_503_and_the_trial_is_interrupted(
+    app: App,
+) -> None:
+    import os
+    import signal
+
+    doomed = app.create(overrides={"sim.duration": 30.0})["id"]
+    app.act(doomed, "start")
+    end = time.monotonic() + 20
+    while app.trial(doomed)["timing"]["ticks"] < 50:  # two batches stored
+        assert time.monotonic() < end, "no batch from the worker"
+        time.sleep(0.02)
+    (worker,) = _workers_of(app, [doomed])
+    pid = worker.pid
+    os.kill(pid, signal.SIGSTOP)
+    thread, seen = _when(lambda: len(worker._replies) == 1, lambda: os.kill(pid, signal.SIGKILL))
+    r = app.http.post(f"/api/trials/{doomed}/estop")
+    thread.join()
+    assert seen == [True]
+    why = f"worker {worker.index} died (exit code -9)"
+    assert r.status_code == 503, r.text
+    assert r.json()["detail"] == f"cannot emergency-stop trial {doomed}: {why}; it is interrupted"
+    view = app.trial(doomed)
+    assert view["state"] == "interrupted"
+    events = app.http.get(f"/api/trials/{doomed}/events").json()
+    assert [e["kind"] for e in events][-1] == "interrupted" and events[-1]["reason"] == why
+    rows = app.http.get(f"/api/trials/{doomed}/samples.csv").text.splitlines()
+    assert len(rows) - 1 == view["ticks"] >= 50  # nothing stored is lost
+    # The estop of all no longer finds it; a trial on the replacement stops.
+    other = app.create(overrides={"sim.duration": 30.0})["id"]
+    app.act(other, "start")
+    assert app.http.post("/api/estop").json() == {"stopped": [other]}

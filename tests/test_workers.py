@@ -5,6 +5,7 @@ and is replaced; against a real ``hrn serve`` too."""
 
 from __future__ import annotations
 
+import asyncio
 import os
 import signal
 import threading
@@ -163,3 +164,124 @@ def test_sigkill_of_a_worker_interrupts_its_trial_and_spares_the_other(tmp_path:
     log = proc.output()
     # Nothing leaked, nothing unlinked twice: the resource tracker had nothing to say.
     assert "resource_tracker" not in log and "leaked" not in log, log
+
+
+# -- requests the event loop awaits (Worker.ask) ---------------------------------------------
+
+
+def _pending(worker: Any) -> int:
+    return len(worker._replies)
+
+
+def test_the_loop_runs_on_while_a_request_waits_for_its_worker() -> None:
+    # The worker is stopped (SIGSTOP): it answers only once a loop callback continues it.
+    # A request that blocked the loop would never let that callback run (and would end
+    # as WorkerLost after REPLY_TIMEOUT).
+    pool = WorkerPool(1)
+    try:
+        (worker,) = pool._started()
+        pid = worker.pid
+        assert pid is not None
+        seen: list[str] = []
+
+        async def go() -> list[Any]:
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                first = worker.ask("pause", 12345)
+                second = worker.ask("ticks", 0)
+                seen.append("sent")
+                assert _pending(worker) == 2  # both on the pipe, neither answered
+                answers = asyncio.ensure_future(asyncio.gather(first, second))
+                for _ in range(5):
+                    await asyncio.sleep(0)
+                    assert not answers.done()
+                    seen.append("turn")
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            seen.append("continued")
+            out = await answers
+            seen.append("answered")
+            return out
+
+        pause, ticks = asyncio.run(go())
+        assert seen == ["sent", *["turn"] * 5, "continued", "answered"]
+        assert pause is None and ticks is not None and ticks["steps"] == 0  # in order
+        assert _pending(worker) == 0
+    finally:
+        pool.close()
+
+
+def test_a_blocking_request_is_refused_on_the_event_loop() -> None:
+    pool = WorkerPool(1)
+    try:
+        (worker,) = pool._started()
+
+        async def go() -> None:
+            with pytest.raises(RuntimeError, match=r"block the event loop until worker 0.*ask"):
+                worker.request("pause", 1)
+
+        asyncio.run(go())
+        assert _pending(worker) == 0
+        assert worker.request("pause", 1) is None  # from a thread without a loop
+    finally:
+        pool.close()
+
+
+def test_a_worker_killed_mid_request_fails_the_await_naming_its_death() -> None:
+    pool = WorkerPool(1)
+    try:
+        (worker,) = pool._started()
+        pid = worker.pid
+        assert pid is not None
+
+        async def go() -> str:
+            os.kill(pid, signal.SIGSTOP)
+            pending = worker.ask("pause", 1)
+            os.kill(pid, signal.SIGKILL)
+            with pytest.raises(WorkerLost) as info:
+                await pending
+            return str(info.value)
+
+        assert asyncio.run(go()) == "worker 0 died (exit code -9)"
+        assert _pending(worker) == 0
+
+        async def after() -> None:
+            with pytest.raises(WorkerLost, match="died"):
+                await worker.ask("pause", 1)  # to a dead worker: at once
+
+        asyncio.run(after())
+    finally:
+        pool.close()
+
+
+def test_an_unanswered_request_gives_up_after_reply_timeout(monkeypatch: Any) -> None:
+    import server.workers as workers_module
+
+    monkeypatch.setattr(workers_module, "REPLY_TIMEOUT", 0.2)
+    pool = WorkerPool(1)
+    try:
+        (worker,) = pool._started()
+        pid = worker.pid
+        assert pid is not None
+
+        async def go() -> str:
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                with pytest.raises(WorkerLost) as info:
+                    await worker.ask("estop", 1)
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            # The late answer finds nobody waiting; the next request is answered.
+            assert await worker.ask("pause", 1) is None
+            return str(info.value)
+
+        assert asyncio.run(go()) == "worker 0 did not answer estop within REPLY_TIMEOUT = 0.2 s"
+        with pytest.raises(WorkerLost, match=r"did not answer pause within REPLY_TIMEOUT = 0\.2 s"):
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                worker.request("pause", 1)
+            finally:
+                os.kill(pid, signal.SIGCONT)
+        assert _pending(worker) == 0
+    finally:
+        pool.close()
