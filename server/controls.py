@@ -156,16 +156,14 @@ class Controls:
             trial.state = "paused"
             trial.pause_reason = reason
             trial.paused_by = by
-        runner = trial.runner
 
         def paused(t: float) -> float:
+            trial._halt_robots()  # real robots (never in a worker): zeroed at once
             self._stored("paused", t, "pause", {"reason": reason, "by": by})
             trial.status(reason)
             return t
 
-        landing = self._land("pause", runner.pause, "pause", (), paused)
-        trial._halt_robots()  # real robots (never in a worker): zeroed now
-        return landing
+        return self._land("pause", trial.runner.pause, "pause", (), paused)
 
     def resume(self, reason: str = "resume") -> asyncio.Future[float]:
         """paused -> running. On robots whose driver is still unhealthy, the first tick

@@ -544,3 +544,30 @@ def test_a_worker_killed_during_an_estop_answers_503_and_the_trial_is_interrupte
     other = app.create(overrides={"sim.duration": 30.0})["id"]
     app.act(other, "start")
     assert app.http.post("/api/estop").json() == {"stopped": [other]}
+
+
+def test_an_estop_of_all_with_a_worker_killed_answers_503_naming_it_and_the_stopped(
+    app: App,
+) -> None:
+    import os
+    import signal
+
+    doomed, spared = (app.create(overrides={"sim.duration": 30.0})["id"] for _ in range(2))
+    app.act(doomed, "start")
+    app.act(spared, "start")
+    (worker,) = _workers_of(app, [doomed])
+    assert _workers_of(app, [spared])[0] is not worker
+    pid = worker.pid
+    os.kill(pid, signal.SIGSTOP)
+    thread, seen = _when(lambda: len(worker._replies) == 1, lambda: os.kill(pid, signal.SIGKILL))
+    r = app.http.post("/api/estop")
+    thread.join()
+    assert seen == [True]
+    why = f"worker {worker.index} died (exit code -9)"
+    assert r.status_code == 503, r.text
+    assert r.json() == {
+        "detail": f"cannot emergency-stop trial {doomed}: {why}; it is interrupted",
+        "stopped": [spared],
+    }
+    assert app.trial(doomed)["state"] == "interrupted"
+    assert app.trial(spared)["pause_reason"] == "estop"
