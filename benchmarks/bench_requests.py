@@ -28,6 +28,7 @@ import asyncio
 import dataclasses
 import itertools
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -166,6 +167,7 @@ def main() -> None:
     parser.add_argument("--gap", type=float, default=0.2, help="s between rounds (0.2)")
     parser.add_argument("--repeats", type=int, default=3, help="runs per K and mode (3)")
     args = parser.parse_args()
+    sys.setswitchinterval(0.0005)  # as hrn serve's (server/api/commands.py)
     runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         print(header(), flush=True)

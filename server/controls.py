@@ -193,7 +193,11 @@ class Controls:
             trial.state = "paused"
             trial.pause_reason = "estop"
             trial.paused_by = "experimenter"
-        trial.seat.gate.zero()
+        gate = trial.seat.gate
+        gate.zero()
+        remote = trial.remote
+        if remote is not None:  # a worker reads the command from the trial's slot
+            remote.command(gate.command)
 
         def stopped(t: float) -> float:
             self._stored("paused", t, "estop", {"was": was})

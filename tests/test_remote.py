@@ -177,9 +177,13 @@ def test_the_participants_command_reaches_the_worker_and_its_seq_comes_back(
         await until(lambda: live.runner.latest.seq == 7, "the command applied")
         latest = live.runner.latest
         seen["u"] = latest.row[live.sim.layout.u_h].tolist()
+        await live.estop()  # the input zeroed in the slot the worker reads, the seq kept
+        slot = live.runner._slot  # type: ignore[union-attr]
+        seen["zeroed"] = slot.command()[0][:3]
 
     run(tmp_path, pool, {"sim.duration": 20.0}, operator=None, body=body)
     assert seen["verdict"] == "ok" and seen["u"] == [0.125, -0.25]
+    assert seen["zeroed"] == (0.0, 0.0, 7)
 
 
 def test_a_model_takes_over_in_the_worker_when_the_participant_leaves(

@@ -641,3 +641,81 @@ def test_the_runner_sends_the_command_and_keeps_the_shown_rows(monkeypatch: Any)
     assert runner.latest.k == 59 and runner.latest.shown == 59 - 10
     assert rl.zshown is not None
     np.testing.assert_array_equal(rows[59, rl.zshown], rows[49, rl.z])
+
+
+# -- a display link: the shown ring and the shown tick (round 17: mutants of _tick) ----------
+
+
+def _displayed(delay: float) -> Scenario:
+    from server.overrides import apply_overrides
+
+    return Scenario.parse(apply_overrides(FAST, {"display.delay": delay}))
+
+
+def test_under_a_display_link_every_row_goes_to_the_ring_and_latest_names_the_shown_tick(
+    monkeypatch: Any,
+) -> None:
+    from server.shown import shown_ring
+
+    clock = Clock()
+    monkeypatch.setattr(runner_module, "time", clock)
+    s = _displayed(0.05)  # 5 ticks at dt = 10 ms
+    sim = Simulation(s, live=True)
+    ring = shown_ring(s, sim.layout.width, sim.dt)
+    assert ring is not None
+    batches: list[tuple[int, Any]] = []
+    ends: list[EndReason] = []
+    done = threading.Event()
+    here = Simulation(s, live=True)  # the same ticks, stepped by hand
+    expected = here.layout.empty(40)
+    for k in range(40):
+        here.step((0.1, -0.05), expected[k])
+
+    def end(reason: EndReason) -> None:
+        ends.append(reason)
+        done.set()
+
+    runner = Runner(
+        sim,
+        40,
+        lambda t, z: (0.1, -0.05, 7, None),
+        lambda k0, rows: batches.append((k0, rows.copy())),
+        end,
+        realtime=False,
+        shown=ring,
+    )
+    runner._wake = Wake(clock, runner)  # type: ignore[assignment]
+    runner.start()
+    assert done.wait(10) and ends == ["duration"]
+    rows = np.concatenate([b[1] for b in batches])
+    assert rows.tobytes() == expected.tobytes()
+    latest = runner.latest
+    assert (latest.k, latest.seq, latest.shown) == (39, 7, 34)
+    assert latest.row.tobytes() == rows[39].tobytes()
+    for k in (34, 38, 39):
+        held = runner.shown_row(k)
+        assert held is not None and held.tobytes() == rows[k].tobytes()
+
+
+def test_a_relink_swaps_the_delays_and_the_shown_ring_between_two_ticks() -> None:
+    s = _displayed(0.05)
+    sim = Simulation(s, live=True)
+    runner = Runner(sim, 10, lambda t, z: (0.0, 0.0, -1, None), lambda k0, r: None, print)
+    assert runner.shown_row(0) is None  # no ring given
+    from server.overrides import apply_overrides
+
+    changed = Scenario.parse(apply_overrides(FAST, {"display.delay": 0.1, "channel.delay": 0.3}))
+    assert runner.relink(changed) == 0.0
+    ring = runner.shown
+    edges = len(sim.channel.edge_ticks)
+    assert ring is not None and runner.edge_delays() == pytest.approx([0.3] * edges)
+    ring.put(0, np.arange(sim.layout.width, dtype=np.float64))
+    held = runner.shown_row(0)
+    assert held is not None and held.tolist() == list(range(sim.layout.width))
+    assert runner.shown_row(1) is None
+    # A change that keeps a display link keeps the rows that fit; none without one.
+    runner.relink(_displayed(0.08))
+    kept = runner.shown_row(0)
+    assert runner.shown is not ring and kept is not None and kept.tobytes() == held.tobytes()
+    runner.relink(Scenario.parse(FAST))
+    assert runner.shown is None and runner.shown_row(0) is None
