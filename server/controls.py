@@ -6,8 +6,9 @@ Each control is two parts:
 - **now**, on the event loop, before anything is awaited: the trial's state is checked
   (``Conflict``), changed (its ``state``, pause reason, who drives) and the change is sent;
 - **when it has landed**, between two ticks where the trial steps: its event is recorded at
-  the trial time it landed at (a worker's own ``t``), with the trial's stored state and the
-  status to its clients.
+  the trial time it landed at (a worker's own ``t``), with the trial's stored state. The
+  status to its clients goes when the control is made, so that what they are told keeps
+  the order of the controls and of the frames (a rejoin's resume before the next frame).
 
 Where the ticks run decides how a change lands, in one place (:meth:`Controls._land`): a
 trial stepped in a worker process is *asked* (``ProcessRunner.ask``: the reply is awaited,
@@ -160,10 +161,11 @@ class Controls:
         def paused(t: float) -> float:
             trial._halt_robots()  # real robots (never in a worker): zeroed at once
             self._stored("paused", t, "pause", {"reason": reason, "by": by})
-            trial.status(reason)
             return t
 
-        return self._land("pause", trial.runner.pause, "pause", (), paused)
+        landing = self._land("pause", trial.runner.pause, "pause", (), paused)
+        trial.status(reason)  # now: the clients' messages keep the order of the controls
+        return landing
 
     def resume(self, reason: str = "resume") -> asyncio.Future[float]:
         """paused -> running. On robots whose driver is still unhealthy, the first tick
@@ -177,10 +179,11 @@ class Controls:
 
         def resumed(t: float) -> float:
             self._stored("running", t, "resume", {"reason": reason})
-            trial.status(reason)
             return t
 
-        return self._land("resume", trial.runner.resume, "resume", (), resumed)
+        landing = self._land("resume", trial.runner.resume, "resume", (), resumed)
+        trial.status(reason)
+        return landing
 
     def estop(self) -> asyncio.Future[float]:
         """Emergency stop: no more ticks, every body's velocity zeroed at once, input zeroed;
@@ -201,11 +204,12 @@ class Controls:
 
         def stopped(t: float) -> float:
             self._stored("paused", t, "estop", {"was": was})
-            trial.status("estop")
             return t
 
         # One step here, one request to a worker (pause and halt between two ticks).
-        return self._land("emergency-stop", trial.runner.estop, "estop", (), stopped)
+        landing = self._land("emergency-stop", trial.runner.estop, "estop", (), stopped)
+        trial.status("estop")
+        return landing
 
     def take_over(self) -> asyncio.Future[None]:
         """The scenario's operator model drives from now (the participant left), with the

@@ -23,6 +23,10 @@ in this process. Both have the same interface and the same named changes between
 (``halt``, ``relink``, ``link_state``); who drives (the control, the operator model) follows
 ``server.steering`` in either, and the end of the stepping is one ``server.ends.TrialEnd``.
 
+The controls (pause, resume, estop, live parameters, a model taking over) are
+``server.controls``'s: checked and changed now, on the event loop, recorded once they have
+landed where the ticks run (a worker's reply awaited, never blocked on).
+
 Lifecycle: created -> running <-> paused -> finished; a server that stops (or dies) while a
 trial runs leaves it ``interrupted``, and so does an unhandled error in its tick. Every
 change is recorded as an event at its trial time.
