@@ -70,7 +70,17 @@ from typing import IO, Any
 import httpx
 import numpy as np
 import orjson
-from serving import ROOT, TOKEN, Seen, observe, observe_lean, participate, serve_options, served
+from serving import (
+    ROOT,
+    TOKEN,
+    Seen,
+    observe,
+    observe_lean,
+    participate,
+    participate_lean,
+    serve_options,
+    served,
+)
 
 #: Seconds a slow observer waits after each message it reads.
 SLOW_READ = 0.2
@@ -115,7 +125,8 @@ def clients_process(jobs: list[Job], nice: int, client: str, conn: Connection) -
         tasks = []
         for job, s in zip(jobs, seen, strict=True):
             if job.role == "participant":
-                coro = participate(job.url, stop, s)
+                lean = client == "lean"
+                coro = (participate_lean if lean else participate)(job.url, stop, s)
             elif job.role == "slow":
                 coro = observe(job.url, stop, s, SLOW_READ, SLOW_RCVBUF)
             elif client == "lean":
@@ -431,7 +442,11 @@ def holds(r: dict[str, Any]) -> bool:
 
 def medians(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Each measure's median over the runs (None when a run has none)."""
-    out: dict[str, Any] = {"k": runs[0]["k"], "slow_observer": runs[0]["slow_observer"]}
+    out: dict[str, Any] = {
+        "k": runs[0]["k"],
+        "slow_observer": runs[0]["slow_observer"],
+        "root": runs[0].get("root", 0),
+    }
     for key, value in runs[0].items():
         if key in out or key in ("holds", "repeat") or isinstance(value, bool | str):
             continue
@@ -457,7 +472,13 @@ def _share(v: float | None) -> str:
 
 
 COLUMNS: list[tuple[str, Callable[[dict[str, Any]], str]]] = [
-    ("K", lambda r: f"{r['k']}{' slow' if r['slow_observer'] else ''}"),
+    (
+        "K",
+        lambda r: (
+            f"{r['k']}{' slow' if r['slow_observer'] else ''}"
+            + (f" [{r['root']}]" if r.get("root") else "")
+        ),
+    ),
     ("late p50", lambda r: _ms(r["lateness_p50"])),
     ("p99 med/worst", lambda r: f"{_ms(r['lateness_p99'])} / {_ms(r['lateness_p99_worst'])}"),
     ("max", lambda r: _ms(r["lateness_max"])),
@@ -501,9 +522,15 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 
 def run_once(
-    args: argparse.Namespace, options: list[str], k: int, rep: int, slow: bool, log: IO[str]
+    args: argparse.Namespace,
+    options: list[str],
+    k: int,
+    rep: int,
+    slow: bool,
+    log: IO[str],
+    root: Path = ROOT,
 ) -> dict[str, Any]:
-    """One run on a fresh server (profiled with ``--profile``)."""
+    """One run on a fresh server of checkout ``root`` (profiled with ``--profile``)."""
     before = None
     if args.quiet is not None:
         before = wait_quiet(args.quiet, args.quiet_wait, log)
@@ -516,7 +543,7 @@ def run_once(
     )
     with (
         tempfile.TemporaryDirectory() as tmp,
-        served(tmp, options, python, root=args.root) as (base, proc),
+        served(tmp, options, python, root=root) as (base, proc),
     ):
         r = asyncio.run(
             asyncio.wait_for(
@@ -570,16 +597,18 @@ def main() -> int:
     ap.add_argument(
         "--root",
         type=Path,
-        default=ROOT,
-        help="the checkout whose server is measured (default this one): to compare two "
-        "servers with the same clients",
+        action="append",
+        help="the checkout whose server is measured (default this one): to compare servers "
+        "with the same clients; repeated, each repeat runs every root in turn (A/B in one "
+        "invocation), and the rows are marked [1], [2]... after the first",
     )
     ap.add_argument(
         "--client",
         choices=("lean", "websockets"),
-        default="websockets",
-        help="the observers' client: websockets' asyncio client (default), or its sans-I/O "
-        "protocol on a plain asyncio protocol (lean: less of the machine's CPU)",
+        default="lean",
+        help="the clients (participants and observers; a slow observer is always "
+        "websockets'): websockets' sans-I/O protocol on a plain asyncio protocol (lean, the "
+        "default: less of the machine's CPU, which the server shares), or its asyncio client",
     )
     ap.add_argument("--slow-observer", action="store_true", help="add the slow-observer runs")
     ap.add_argument(
@@ -605,6 +634,7 @@ def main() -> int:
     )
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",")]
+    roots: list[Path] = args.root or [ROOT]
     if args.profile is not None:
         args.profile.mkdir(parents=True, exist_ok=True)
     if args.early_snapshot and args.warmup <= EARLY_SNAPSHOT:
@@ -633,30 +663,40 @@ def main() -> int:
     for k in ks:
         for rep in range(args.repeat):
             for slow in variants:
-                for attempt in range(1 + RETRIES):
-                    try:
-                        r = run_once(args, options, k, rep, slow, log)
-                        break
-                    except Exception as exc:  # a server error: say it, try again, go on
-                        print(f"  K = {k} run {rep + 1} failed: {exc!r}", file=log, flush=True)
-                        if attempt == RETRIES:
-                            failures.append(
-                                {"k": k, "slow_observer": slow, "repeat": rep, "error": repr(exc)}
-                            )
-                else:
-                    continue
-                runs.append(r)
-                print(table([r]).split("\n", 2)[2], file=log, flush=True)
+                for which, root in enumerate(roots):
+                    for attempt in range(1 + RETRIES):
+                        try:
+                            r = run_once(args, options, k, rep, slow, log, root)
+                            break
+                        except Exception as exc:  # a server error: say it, try again, go on
+                            print(f"  K = {k} run {rep + 1} failed: {exc!r}", file=log, flush=True)
+                            if attempt == RETRIES:
+                                failures.append(
+                                    {
+                                        "k": k,
+                                        "slow_observer": slow,
+                                        "repeat": rep,
+                                        "root": str(root),
+                                        "error": repr(exc),
+                                    }
+                                )
+                    else:
+                        continue
+                    r["root"] = which
+                    runs.append(r)
+                    print(table([r]).split("\n", 2)[2], file=log, flush=True)
     groups = [
-        [r for r in runs if r["k"] == k and r["slow_observer"] == slow]
+        [r for r in runs if r["k"] == k and r["slow_observer"] == slow and r["root"] == which]
         for k in ks
         for slow in variants
+        for which in range(len(roots))
     ]
     rows = [medians(g) for g in groups if g]
-    held = [r["k"] for r in rows if r["holds"] and not r["slow_observer"]]
+    held = [r["k"] for r in rows if r["holds"] and not r["slow_observer"] and not r["root"]]
     if args.json:
         out = {
             "options": options,
+            "roots": [str(r) for r in roots],
             "seconds": args.seconds,
             "runs": runs,
             "failures": failures,
@@ -666,7 +706,9 @@ def main() -> int:
     else:
         print(f"\nmedians of {args.repeat} runs (times in ms, CPU in cores over the window):")
         print(table(rows))
-        print(f"largest K that holds: {max(held) if held else 'none'}")
+        for which, root in enumerate(roots):
+            print(f"[{which}]: {root}")
+        print(f"largest K that holds [0]: {max(held) if held else 'none'}")
         for f in failures:
             print(f"failed twice: K = {f['k']} run {f['repeat'] + 1}: {f['error']}")
     return 0

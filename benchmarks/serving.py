@@ -15,7 +15,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -201,15 +201,22 @@ async def observe(
 
 
 class _Lean(asyncio.Protocol):
-    """An observer's connection as websockets' sans-I/O client protocol on a plain asyncio
+    """A client's connection as websockets' sans-I/O client protocol on a plain asyncio
     protocol: no reader task, no message queue, no assembler. It does what the asyncio
-    client does for an observer (the handshake, every frame read and parsed, pings
-    answered, the close) at a fraction of its CPU, so that the load generator, which
-    shares the machine with the server, takes less of it."""
+    client does (the handshake, every frame read and parsed, pings answered, the close, and
+    for a participant its commands written) at a fraction of its CPU, so that the load
+    generator, which shares the machine with the server, takes less of it. ``on_frame``
+    (frame message, arrival) is called for each ``frame`` after it is recorded."""
 
-    def __init__(self, url: str, seen: Seen) -> None:
+    def __init__(
+        self,
+        url: str,
+        seen: Seen,
+        on_frame: Callable[[dict[str, object], float], None] | None = None,
+    ) -> None:
         self.proto = ClientProtocol(parse_uri(url), max_size=2**24)
         self.seen = seen
+        self.on_frame = on_frame
         self.transport: asyncio.Transport | None = None
         self.opened: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self.lost: asyncio.Future[None] = asyncio.get_running_loop().create_future()
@@ -227,13 +234,25 @@ class _Lean(asyncio.Protocol):
         for event in proto.events_received():
             if isinstance(event, Frame):
                 if event.opcode is Opcode.TEXT:
-                    _take(self.seen, event.data, now)
+                    frame = _take(self.seen, event.data, now)
+                    if frame is not None and self.on_frame is not None:
+                        self.on_frame(frame, now)
             elif not self.opened.done():  # the handshake's response
                 if proto.handshake_exc is not None:
                     self.opened.set_exception(proto.handshake_exc)
                 else:
                     self.opened.set_result(None)
         self._flush()
+
+    def send_text(self, text: bytes) -> bool:
+        """Send one text message; False once the connection is no longer open."""
+        if self.proto.state is not State.OPEN or self.transport is None:
+            return False
+        if self.transport.is_closing():
+            return False
+        self.proto.send_text(text)
+        self._flush()
+        return True
 
     def _flush(self) -> None:
         assert self.transport is not None
@@ -255,13 +274,17 @@ class _Lean(asyncio.Protocol):
             self.lost.set_result(None)
 
 
-async def observe_lean(url: str, stop: asyncio.Event, seen: Seen) -> None:
-    """An observer socket like :func:`observe`'s, on the lean client (:class:`_Lean`)."""
+async def _lean_connect(
+    url: str, seen: Seen, on_frame: Callable[[dict[str, object], float], None] | None = None
+) -> _Lean:
     host, port = url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)
     loop = asyncio.get_running_loop()
-    _, conn = await loop.create_connection(lambda: _Lean(url, seen), host, int(port))
+    _, conn = await loop.create_connection(lambda: _Lean(url, seen, on_frame), host, int(port))
     await asyncio.wait_for(conn.opened, 60)
-    await stop.wait()
+    return conn
+
+
+async def _lean_close(conn: _Lean) -> None:
     conn.close()
     with contextlib.suppress(TimeoutError):
         await asyncio.wait_for(asyncio.shield(conn.lost), 5)
@@ -269,11 +292,65 @@ async def observe_lean(url: str, stop: asyncio.Event, seen: Seen) -> None:
         conn.transport.close()
 
 
+async def observe_lean(url: str, stop: asyncio.Event, seen: Seen) -> None:
+    """An observer socket like :func:`observe`'s, on the lean client (:class:`_Lean`)."""
+    conn = await _lean_connect(url, seen)
+    await stop.wait()
+    await _lean_close(conn)
+
+
+def _command(seq: int) -> bytes:
+    """The participant's held input: a constant command, numbered ``seq``."""
+    return orjson.dumps({"type": "command", "v": 1, "seq": seq, "vx": -0.1, "vy": -0.05})
+
+
+class _Trips:
+    """The commands a participant sent and not yet seen echoed (seq -> wall time sent):
+    a frame echoing seq k answers every command up to k."""
+
+    def __init__(self, seen: Seen) -> None:
+        self.seen = seen
+        self.pending: dict[int, float] = {}
+
+    def sent(self, seq: int, at: float) -> None:
+        self.pending[seq] = at
+        self.seen.commands.append(at)
+
+    def frame(self, frame: dict[str, object], now: float) -> None:
+        echo = frame["seq"]
+        assert isinstance(echo, int)
+        pending = self.pending
+        for s in [s for s in pending if s <= echo]:
+            sent = pending.pop(s)
+            self.seen.sent.append(sent)
+            self.seen.trips.append(now - sent)
+
+
+async def participate_lean(url: str, stop: asyncio.Event, seen: Seen, hz: float = 60.0) -> None:
+    """A participant socket like :func:`participate`'s, on the lean client (:class:`_Lean`):
+    a command every 1/``hz`` s, each frame matched to the commands its echoed ``seq``
+    applied."""
+    trips = _Trips(seen)
+    conn = await _lean_connect(url, seen, trips.frame)
+    seq = 0
+    period = 1.0 / hz
+    next_at = time.monotonic()
+    while not stop.is_set():
+        now = time.time()
+        if not conn.send_text(_command(seq)):
+            break
+        trips.sent(seq, now)
+        seq += 1
+        next_at += period
+        await asyncio.sleep(max(0.0, next_at - time.monotonic()))
+    await _lean_close(conn)
+
+
 async def participate(url: str, stop: asyncio.Event, seen: Seen, hz: float = 60.0) -> None:
     """A participant socket: a command every 1/``hz`` s (as the page sends a held input),
     each frame recorded and matched to the commands its echoed ``seq`` applied."""
     async with connect(url, compression=None, max_size=2**24, proxy=None, open_timeout=60) as ws:
-        pending: dict[int, float] = {}
+        trips = _Trips(seen)
 
         async def sender() -> None:
             seq = 0
@@ -281,13 +358,8 @@ async def participate(url: str, stop: asyncio.Event, seen: Seen, hz: float = 60.
             next_at = time.monotonic()
             with contextlib.suppress(ConnectionClosed):
                 while not stop.is_set():
-                    pending[seq] = now = time.time()
-                    seen.commands.append(now)
-                    await ws.send(
-                        orjson.dumps(
-                            {"type": "command", "v": 1, "seq": seq, "vx": -0.1, "vy": -0.05}
-                        ).decode()
-                    )
+                    trips.sent(seq, time.time())
+                    await ws.send(_command(seq).decode())
                     seq += 1
                     next_at += period
                     await asyncio.sleep(max(0.0, next_at - time.monotonic()))
@@ -299,11 +371,6 @@ async def participate(url: str, stop: asyncio.Event, seen: Seen, hz: float = 60.
                 now = time.time()
                 frame = _take(seen, raw, now)
                 if frame is not None:
-                    echo = frame["seq"]
-                    assert isinstance(echo, int)
-                    for s in [s for s in pending if s <= echo]:
-                        sent = pending.pop(s)
-                        seen.sent.append(sent)
-                        seen.trips.append(now - sent)
+                    trips.frame(frame, now)
         closer.cancel()
         await task

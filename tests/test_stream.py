@@ -154,8 +154,9 @@ def test_commands_are_rate_limited(live: Live) -> None:
     with live.ws(trial) as p:
         recv(p, "hello")
         t0 = time.monotonic()
-        for seq in range(100):
-            send(p, type="command", seq=seq, vx=0.01, vy=0.0)
+        for seq in range(100):  # 100/s: read one by one (a burst read at once is
+            send(p, type="command", seq=seq, vx=0.01, vy=0.0)  # applied newest only)
+            time.sleep(0.01)
         elapsed = time.monotonic() - t0
         err = recv(p, "error")
         assert err["code"] == "rate-limit" and "command_rate = 20 commands/s" in err["message"]
@@ -171,8 +172,63 @@ def test_commands_are_rate_limited(live: Live) -> None:
     live.act(trial["id"], "stop")
     cmds = live.http.get(f"/api/trials/{trial['id']}/commands").json()
     ok = [c for c in cmds if c["status"] == "ok"]
-    assert len(ok) == len(cmds) and dropped == 100 - len(ok)
-    assert 2 <= len(ok) <= 2 + 20 * (elapsed + 0.5)  # burst of 0.1 s (min 2) + 20/s
+    # What the server read in one go is applied newest only (the rest superseded, counted).
+    superseded = sum(e["superseded"] for e in live.events(trial["id"]) if e["kind"] == "superseded")
+    assert len(ok) == len(cmds) and dropped + superseded == 100 - len(ok) and dropped > 0
+    assert 1 <= len(ok) <= 2 + 20 * (elapsed + 0.5)  # burst of 0.1 s (min 2) + 20/s
+
+
+def _burst(p: ClientConnection, messages: list[bytes]) -> None:
+    """Send ``messages`` as text frames in one write (the server reads them in one go, as
+    it finds a backlog when its loop comes back to a connection late)."""
+    with p.send_context():
+        for m in messages:
+            p.protocol.send_text(m)
+        p.socket.sendall(b"".join(p.protocol.data_to_send()))
+
+
+def test_a_backlog_of_commands_applies_the_newest_and_answers_every_message(
+    live: Live,
+) -> None:
+    """A held input's newest value wins: of the commands read together only the last is
+    applied (before, each went through the rate limit in turn, which dropped the newest
+    ones and applied old ones for as long as the backlog lasted); each message is still
+    checked (an error for the bad one, a pong for the ping) and the rest counted."""
+    trial = live.create(overrides={"display.on_disconnect": "continue"})
+    tid = trial["id"]
+    live.act(tid, "start")
+    n = 150  # valid commands: over the rate limit's burst (10 at 100/s), under the flood's
+    cmd = b'{"type":"command","v":1,"seq":%d,"vx":0.01,"vy":0.0}'
+    burst = [cmd % seq for seq in range(n - 1)]
+    burst[70:70] = [
+        b'{"type":"command","v":1,"seq":1,"vx":"fast","vy":0}',
+        b'{"type":"ping","id":7}',
+    ]
+    burst.append(b'{"type":"command","v":1,"seq":%d,"vx":0.2,"vy":-0.1}' % (n - 1))
+    with live.ws(trial) as p:
+        recv(p, "hello")
+        _burst(p, burst)
+        seen: list[dict[str, Any]] = []
+        end = time.monotonic() + 10
+        while not any(m["type"] == "frame" and m["seq"] == n - 1 for m in seen):
+            seen.append(recv(p, timeout=max(0.01, end - time.monotonic())))
+        assert seen[-1]["u"] == [0.2, -0.1]
+        assert [m["field"] for m in seen if m["type"] == "error"] == ["vx"]
+        assert [m["id"] for m in seen if m["type"] == "pong"] == [7]
+        still_live(live, trial, p)
+    end = time.monotonic() + 10  # the last count is recorded as the participant leaves
+    events = live.events(tid)
+    while not any(e["kind"] == "disconnect" for e in events):
+        assert time.monotonic() < end, events
+        time.sleep(0.05)
+        events = live.events(tid)
+    live.act(tid, "stop")
+    cmds = live.http.get(f"/api/trials/{tid}/commands").json()
+    superseded = sum(e["superseded"] for e in events if e["kind"] == "superseded")
+    dropped = sum(e["dropped"] for e in events if e["kind"] == "rate-limited")
+    # Nothing dropped: no backlog went through the rate limit; every command is accounted.
+    assert dropped == 0 and superseded + len(cmds) == n and len(cmds) < n // 10
+    assert cmds[-1]["seq"] == n - 1 and cmds[-1]["status"] == "ok"
 
 
 def test_dead_man_zeroes_a_stale_command(live: Live) -> None:

@@ -7,7 +7,12 @@ participant sends ``command`` messages; anyone may ``ping``. A bad message gets 
 and the connection stays open.
 
 What one message costs the event loop is O(1) and small (a parse without pydantic, a token
-bucket, a counter), and the handler yields to the loop after each one. At most
+bucket, a counter), and the handler yields to the loop after each read. A held input's
+newest value wins over a backlog: each read takes every message the server has already
+read from the client (an overloaded loop gets to a connection less often than a page sends),
+checks and answers each, and applies only the newest of their commands; the older ones are
+*superseded*, counted in a ``superseded`` event at most every ``SUPERSEDED_REPORT`` s (not
+recorded one by one, like those the rate limit drops). At most
 ``command.flood_limit(command_rate)`` messages a second are read from one client: uvicorn
 reads the socket only once this handler has taken what it holds, so the rest waits in the
 client's socket buffers (TCP slows the sender), not in the server's memory or time. A client
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from collections.abc import Callable
 
@@ -50,8 +56,10 @@ REPLY_RATE = 20.0
 HEARTBEAT_CHECK = 0.05
 #: A flooding client's connection is dropped this long after its close frame went out (s).
 FLOOD_DROP_AFTER = 0.5
+#: Superseded commands are recorded as counts (a ``superseded`` event) at most this often (s).
+SUPERSEDED_REPORT = 1.0
 
-__all__ = ["FLOOD_SECONDS", "HEARTBEAT_CHECK", "REPLY_RATE", "router"]
+__all__ = ["FLOOD_SECONDS", "HEARTBEAT_CHECK", "REPLY_RATE", "SUPERSEDED_REPORT", "router"]
 
 
 async def _refuse(ws: WebSocket, code: str, message: str) -> None:
@@ -229,6 +237,10 @@ class _Connection:
         self.pongs = TokenBucket(REPLY_RATE, REPLY_RATE)
         self.closing = False
         self.flooded = False
+        #: Commands read but not applied since the last report: a newer one read with them
+        #: took their place (``receive``).
+        self.superseded = 0
+        self._superseded_at = -math.inf
 
     def reply(self, text: str, now: float, bucket: TokenBucket) -> None:
         if bucket.take(now):
@@ -263,27 +275,51 @@ class _Connection:
 
     async def receive(self) -> None:
         ws, monotonic = self.ws, time.monotonic
-        while True:
-            msg = await ws.receive()
-            if msg["type"] == "websocket.disconnect":
-                return
-            now = self.last = monotonic()
-            wait = self.flood.arrive(now)
-            if self.flood.flooding:
-                self.flooded = True
-                self.close(POLICY_CLOSE, self.flood.reason())
-                return
-            self._take(msg, now)
-            # Let the frames and the other clients go before the next message (uvicorn may
-            # hold many already read), and read no more than the budget allows: the client
-            # is not silent while it waits for us.
-            if wait:
-                self.last = now + wait
-            await asyncio.sleep(wait)
+        try:
+            while True:
+                msg = await ws.receive()
+                if msg["type"] == "websocket.disconnect":
+                    return
+                now = self.last = monotonic()
+                wait = self.flood.arrive(now)
+                if self.flood.flooding:
+                    self.flooded = True
+                    self.close(POLICY_CLOSE, self.flood.reason())
+                    return
+                self.live.handoff()  # a tick that is due goes first
+                newest = self._take(msg, now)
+                # What the server already read from this client behind this message (an
+                # overloaded loop reads one message a turn, a participant sends 60 a
+                # second): each is checked and counted, and of the commands only the newest
+                # is applied, so that a held input's newest value wins over a backlog.
+                while not wait and _queued(ws):
+                    msg = await ws.receive()  # queued: returns without waiting
+                    if msg["type"] == "websocket.disconnect":
+                        self._apply(newest, now)
+                        return
+                    wait = self.flood.arrive(now)
+                    if self.flood.flooding:
+                        self.flooded = True
+                        self.close(POLICY_CLOSE, self.flood.reason())
+                        return
+                    newer = self._take(msg, now)
+                    if newer is not None:
+                        if newest is not None:
+                            self.superseded += 1
+                        newest = newer
+                self._apply(newest, now)
+                self._report_superseded(now, SUPERSEDED_REPORT)
+                # Let the frames and the other clients go before the next message, and read
+                # no more than the budget allows: the client is not silent while it waits.
+                if wait:
+                    self.last = now + wait
+                await asyncio.sleep(wait)
+        finally:
+            self._report_superseded(monotonic(), 0.0)
 
-    def _take(self, msg: Message, now: float) -> None:
-        live, client = self.live, self.client
-        live.handoff()  # a tick that is due goes first
+    def _take(self, msg: Message, now: float) -> Command | None:
+        """Check one message and answer it; a participant's command is returned, to be
+        applied (``_apply``) unless a newer one read with it supersedes it."""
         data = msg.get("text")
         if data is None:
             data = msg.get("bytes") or b""
@@ -292,19 +328,45 @@ class _Connection:
         except BadMessage as exc:
             e = exc.error
             self.reply(protocol.error(e.code, e.message, e.field, e.value), now, self.errors)
-            return
+            return None
         if not isinstance(parsed, Command):
             self.reply(protocol.pong(parsed, time.time()), now, self.pongs)
-        elif self.role != "participant":
+            return None
+        if self.role != "participant":
             why = f"role {self.role} is read-only: only the participant sends commands"
             self.reply(protocol.error("read-only", why), now, self.errors)
-        elif live.command(parsed, now).status == "rate-limited" and live.rate_warning_due(now):
-            client.send(
+            return None
+        return parsed
+
+    def _apply(self, cmd: Command | None, now: float) -> None:
+        live = self.live
+        if cmd is None:
+            return
+        if live.command(cmd, now).status == "rate-limited" and live.rate_warning_due(now):
+            self.client.send(
                 protocol.error(
                     "rate-limit",
                     f"at most display.command_rate = {live.display.command_rate:g} "
                     "commands/s are accepted; the excess is dropped (and counted)",
                     "seq",
-                    parsed.seq,
+                    cmd.seq,
                 )
             )
+
+    def _report_superseded(self, now: float, every: float) -> None:
+        """Record the commands superseded since the last report (a ``superseded`` event
+        with their count), if there are any and ``every`` s have passed since it."""
+        if self.superseded and now - self._superseded_at >= every:
+            live = self.live
+            live.recorder.event(live.id, live.t, "superseded", {"superseded": self.superseded})
+            self.superseded = 0
+            self._superseded_at = now
+
+
+def _queued(ws: WebSocket) -> bool:
+    """Whether the server has already read a message from ``ws`` that the app has not taken
+    (uvicorn's protocol queues every whole message of the bytes it read; ``ws.receive``
+    then returns without waiting); False with a server whose queue is not reachable."""
+    inner = getattr(ws._receive, "__self__", None)
+    queue = getattr(inner, "queue", None)
+    return isinstance(queue, asyncio.Queue) and not queue.empty()
