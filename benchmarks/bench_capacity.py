@@ -341,6 +341,7 @@ async def one_run(
     trips: list[np.ndarray] = []
     estop_seen: list[float] = []
     delivered = commands = 0
+    gaps_at: list[tuple[str, float, float]] = []
     for job, s in seen:
         ts, got = np.array(s.ts), np.array(s.got)
         inside = (ts >= t0) & (ts < t1)
@@ -349,6 +350,11 @@ async def one_run(
         commands += int(((out_at >= t0) & (out_at < t1)).sum())
         if job.role == "participant":
             lost.append(lost_frames(ts[inside], period))
+            # Where its frames went missing (wall clock): the frames before and after each
+            # gap of more than half a period beyond one.
+            tin = ts[inside]
+            for j in np.flatnonzero(np.diff(tin) > 1.5 * period):
+                gaps_at.append((ids[job.trial], float(tin[j]), float(tin[j + 1])))
             short.append(max(0, round(expected) - int(inside.sum())))
             sent_at = np.array(s.sent)
             trips.append(np.array(s.trips)[(sent_at >= t0) & (sent_at < t1)])
@@ -422,6 +428,8 @@ async def one_run(
         "api_us_per_message": 1e6 * (api1 - api0) / max(1, delivered + commands),
         "load_start": load0,
         "load_end": load1,
+        "participant_gaps_at": gaps_at,
+        "window": (t0, t1),
     }
     out["holds"] = holds(out)
     return out
@@ -448,7 +456,7 @@ def medians(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "root": runs[0].get("root", 0),
     }
     for key, value in runs[0].items():
-        if key in out or key in ("holds", "repeat") or isinstance(value, bool | str):
+        if key in out or key in ("holds", "repeat") or isinstance(value, bool | str | list | tuple):
             continue
         values = [r[key] for r in runs if r[key] is not None]
         out[key] = statistics.median(values) if values else None
@@ -529,18 +537,21 @@ def run_once(
     slow: bool,
     log: IO[str],
     root: Path = ROOT,
+    which: int = 0,
 ) -> dict[str, Any]:
-    """One run on a fresh server of checkout ``root`` (profiled with ``--profile``)."""
+    """One run on a fresh server of checkout ``root`` (the ``which``-th; profiled with
+    ``--profile``, traced with ``--trace``)."""
     before = None
     if args.quiet is not None:
         before = wait_quiet(args.quiet, args.quiet_wait, log)
-    name = f"k{k}{'-slow' if slow else ''}-r{rep}"
+    name = f"k{k}{'-slow' if slow else ''}-r{rep}" + (f"-{which}" if which else "")
     prof = None if args.profile is None else args.profile / f"{name}.prof"
-    python = (
-        ()
-        if prof is None
-        else (str(Path(__file__).parent / "profiled.py"), str(prof), args.profile_how)
-    )
+    traced = None if args.trace is None else args.trace / f"{name}.json"
+    python: tuple[str, ...] = ()
+    if prof is not None:
+        python = (str(Path(__file__).parent / "profiled.py"), str(prof), args.profile_how)
+    elif traced is not None:
+        python = (str(Path(__file__).parent / "traced.py"), str(traced))
     with (
         tempfile.TemporaryDirectory() as tmp,
         served(tmp, options, python, root=root) as (base, proc),
@@ -569,7 +580,51 @@ def run_once(
     r["at"] = time.strftime("%H:%M:%S UTC", time.gmtime())
     if prof is not None and args.profile_how != "sample":
         profile_text(prof)
+    if traced is not None:
+        print(trace_report(traced, r), file=log, flush=True)
     return r
+
+
+def trace_report(path: Path, r: dict[str, Any]) -> str:
+    """What the server's trace (``traced.py``) saw around each of the participants' gaps
+    of run ``r``: the trial's own missed periods, the event loop's lags (with the main
+    thread's CPU and run-queue wait over them) and the garbage collections, within the gap
+    (from the frame before it to the frame after it); then the window's totals."""
+    trace = orjson.loads(path.read_bytes())
+    t0, t1 = r["window"]
+    lines = [f"trace {path.name}: {len(r['participant_gaps_at'])} participant gaps"]
+
+    def near(kind: str, a: float, b: float) -> list[list[Any]]:
+        return [e for e in trace[kind] if a - 0.005 <= e[0] <= b + 0.005]
+
+    for trial, a, b in r["participant_gaps_at"]:
+        missed = [e for e in near("missed", a, b) if e[2] == trial]
+        lags = near("lag", a, b)
+        worst = max(lags, key=lambda e: e[1]) if lags else None
+        lines.append(
+            f"  {a - t0:7.3f} s +{1e3 * (b - a):5.1f} ms {trial[:8]}: "
+            + (", ".join(f"{e[1]} {e[3]}" for e in missed) or "no miss traced")
+            + (
+                f"; loop lag {1e3 * worst[1]:.1f} ms (cpu {1e3 * worst[2]:.1f}, "
+                f"run-queue {1e3 * worst[3]:.1f} ms)"
+                if worst
+                else ""
+            )
+            + "".join(f"; gc{e[1]} {1e3 * e[2]:.1f} ms" for e in near("gc", a, b))
+        )
+    inside = [e for e in trace["lag"] if t0 <= e[0] < t1]
+    late = sum(e[3] for e in trace["missed"] if t0 <= e[0] < t1 and e[1] == "late")
+    idle = sum(e[3] for e in trace["missed"] if t0 <= e[0] < t1 and e[1] == "idle")
+    gcs = [e for e in trace["gc"] if t0 <= e[0] < t1]
+    lines.append(
+        f"  window: {len(inside)} loop lags > 4 ms (longest "
+        f"{1e3 * max((e[1] for e in inside), default=0):.1f} ms; run-queue wait "
+        f"{1e3 * sum(e[3] for e in inside):.0f} ms, cpu {1e3 * sum(e[2] for e in inside):.0f} ms "
+        f"over them), periods missed late {late}, idle {idle}; {len(gcs)} collections "
+        f"(gen2 {sum(1 for e in gcs if e[1] == 2)}, longest "
+        f"{1e3 * max((e[2] for e in gcs), default=0):.1f} ms)"
+    )
+    return "\n".join(lines)
 
 
 def profile_text(prof: Path) -> None:
@@ -625,6 +680,13 @@ def main() -> int:
         "(the overruns then count from there)",
     )
     ap.add_argument("--json", action="store_true", help="every run and the medians as JSON")
+    ap.add_argument(
+        "--trace",
+        type=Path,
+        metavar="DIR",
+        help="trace each server's fan-out (traced.py) into DIR, and say what it saw around "
+        "each participant gap",
+    )
     ap.add_argument("--profile", type=Path, metavar="DIR", help="cProfile each server into DIR")
     ap.add_argument(
         "--profile-how",
@@ -637,6 +699,8 @@ def main() -> int:
     roots: list[Path] = args.root or [ROOT]
     if args.profile is not None:
         args.profile.mkdir(parents=True, exist_ok=True)
+    if args.trace is not None:
+        args.trace.mkdir(parents=True, exist_ok=True)
     if args.early_snapshot and args.warmup <= EARLY_SNAPSHOT:
         ap.error(f"--early-snapshot needs --warmup > EARLY_SNAPSHOT = {EARLY_SNAPSHOT} s")
     if min(ks) < 1 or args.observers < 1 or args.repeat < 1 or args.procs < 1:
@@ -666,7 +730,7 @@ def main() -> int:
                 for which, root in enumerate(roots):
                     for attempt in range(1 + RETRIES):
                         try:
-                            r = run_once(args, options, k, rep, slow, log, root)
+                            r = run_once(args, options, k, rep, slow, log, root, which)
                             break
                         except Exception as exc:  # a server error: say it, try again, go on
                             print(f"  K = {k} run {rep + 1} failed: {exc!r}", file=log, flush=True)

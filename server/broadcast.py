@@ -409,9 +409,12 @@ class Broadcaster:
             msg = self.frames.participant(latest, ts)
         return orjson.dumps(msg, option=_NUMPY)
 
-    def publish(self) -> bool:
+    def publish(self, later: Callable[[Callable[[], None]], object] | None = None) -> bool:
         """One display frame: the newest tick, if it is new, to every client. Whether there
-        was a new tick."""
+        was a new tick. With ``later`` (the fan-out's task passes ``loop.call_soon``) the
+        participant's frame goes now and the other roles' in the callback handed to it:
+        every trial that publishes in this loop turn writes its participant's frame before
+        any trial writes its observers'."""
         latest = self._latest()
         if latest.k == self._last_k:
             return False
@@ -430,28 +433,42 @@ class Broadcaster:
                 links = self._links()
         if not self.clients:
             return True
-        texts: dict[bool, tuple[str, bytes]] = {}
         at = time.monotonic()  # the frames' encoding: their latency counts from here
-        # The participant first: its pump wakes first, so the one client whose latency is a
-        # closed loop (command -> frame) does not wait behind every observer's send.
-        for c in sorted(self.clients, key=lambda c: c.sees_all):
-            sees = c.sees_all
-            encoded = texts.get(sees)
-            if encoded is None:
-                # One encoding per role per frame, whatever the number of clients.
-                raw = self._raw(sees, latest, links if sees else None)
-                encoded = texts[sees] = (raw.decode(), text_frame(raw))
-            c.offer_frame(encoded[0], at, encoded[1])
+        # The participant first: the one client whose latency is a closed loop (command ->
+        # frame) does not wait behind every observer's send.
+        seeing = [c for c in self.clients if c.sees_all]
+        if len(seeing) < len(self.clients):
+            self._offer([c for c in self.clients if not c.sees_all], latest, None, at)
+        if seeing:
+            if later is None:
+                self._offer(seeing, latest, links, at)
+            else:
+                later(
+                    lambda: self._offer([c for c in seeing if c in self.clients], latest, links, at)
+                )
         return True
+
+    def _offer(
+        self, clients: list[Client], latest: Latest, links: dict[str, Any] | None, at: float
+    ) -> None:
+        """Offer ``clients`` (all of one role's view: ``sees_all`` alike) ``latest``'s frame,
+        encoded once, stamped ``at``."""
+        if not clients:
+            return
+        sees = clients[0].sees_all
+        raw = self._raw(sees, latest, links if sees else None)
+        text, wire = raw.decode(), text_frame(raw)
+        for c in clients:
+            c.offer_frame(text, at, wire)
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
-        clock = self.clock
+        clock, later = self.clock, loop.call_soon
         while True:
             at = clock.next(loop.time())
             if at is not None:
                 await sleep_until(loop, at)
-            again = clock.looked(self.publish(), loop.time())
+            again = clock.looked(self.publish(later), loop.time())
             while again is not None:
                 await sleep_until(loop, again)
-                again = clock.looked(self.publish(), loop.time())
+                again = clock.looked(self.publish(later), loop.time())

@@ -374,12 +374,12 @@ def test_frames_leave_on_display_deadlines_and_never_burst(monkeypatch: pytest.M
         sleeps.append(round(when - 100.0, 9))
         clock[0] = when
 
-    loop = SimpleNamespace(time=lambda: clock[0])
+    loop = SimpleNamespace(time=lambda: clock[0], call_soon=lambda f: f())
     monkeypatch.setattr(broadcast, "asyncio", SimpleNamespace(get_running_loop=lambda: loop))
     monkeypatch.setattr(broadcast, "sleep_until", sleep_until)
     b, _, _ = fan_out(scenario())  # 50 Hz: period 20 ms
 
-    def publish() -> bool:
+    def publish(later: Any = None) -> bool:
         published.append(round(clock[0] - 100.0, 9))
         clock[0] += costs.get(len(published), 0.0)
         if len(published) == 9:
@@ -947,6 +947,39 @@ def test_fan_outs_at_one_rate_wake_in_the_same_loop_turn() -> None:
     assert all(set(t) == {"a", "b"} and t.count("a") == t.count("b") for t in turns), turns
 
 
+def test_in_a_shared_turn_every_trials_participant_goes_before_any_observer() -> None:
+    """Trials whose frames are due together write their participants' frames first, then
+    their observers': a participant does not wait behind the other trials' observers."""
+
+    async def run() -> list[str]:
+        s = scenario()
+        log: list[tuple[str, str]] = []
+        ks = [0]
+
+        def latest() -> Latest:  # a new tick at every look
+            ks[0] += 1
+            return Latest(ks[0], tick(s).row, -1)
+
+        fans = [Broadcaster(Frames(s, 0.0), latest, lambda: (None, 0), 20.0) for _ in "abc"]
+        for fan in fans:
+            for role in ("observer", "participant", "observer"):
+                fan.add(Slot(role, log))
+        log.clear()
+        for fan in fans:
+            fan.start()
+        await asyncio.sleep(0.22)  # 4 or 5 display frames at 20 Hz
+        for fan in fans:
+            await fan.aclose()
+        return [role for role, _ in log]
+
+    roles = asyncio.run(run())
+    turns = [roles[i : i + 9] for i in range(0, len(roles), 9)]
+    assert len(turns) >= 3 and len(roles) % 9 == 0, roles
+    for turn in turns:  # one frame per client of each trial, the three participants' first
+        assert turn == ["participant"] * 3 + ["observer"] * 6, turn
+    # (A publish called on its own, as the tests above do, still offers every role at once.)
+
+
 def test_the_loop_looks_again_on_the_loops_clock_until_a_tick_lands(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -963,12 +996,12 @@ def test_the_loop_looks_again_on_the_loops_clock_until_a_tick_lands(
         slept.append(round(when - 100.0, 9))
         clock[0] = when
 
-    loop = SimpleNamespace(time=lambda: clock[0])
+    loop = SimpleNamespace(time=lambda: clock[0], call_soon=lambda f: f())
     monkeypatch.setattr(broadcast, "asyncio", SimpleNamespace(get_running_loop=lambda: loop))
     monkeypatch.setattr(broadcast, "sleep_until", sleep_until)
     b, _, _ = fan_out(scenario())  # 50 Hz: period 20 ms; retry 5 ms
 
-    def publish() -> bool:
+    def publish(later: Any = None) -> bool:
         looks.append(round(clock[0] - 100.0, 9))
         try:
             return next(fresh)
