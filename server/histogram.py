@@ -9,8 +9,11 @@ true value and at most one ``width`` above it (the last bin's edge for anything 
 
 from __future__ import annotations
 
+from array import array
+from collections.abc import Sequence
 
-def quantile(counts: list[int], total: int, p: float, width: float) -> float:
+
+def quantile(counts: Sequence[int], total: int, p: float, width: float) -> float:
     """The p-quantile (0 <= p <= 1) of ``total`` values counted in ``counts``, bins of
     ``width``: the upper edge of the first bin that holds a value and where the running count
     reaches p * total; 0.0 when there is none."""
@@ -46,7 +49,10 @@ class Histogram:
         if not (width > 0 and bins >= 1):
             raise ValueError(f"a histogram needs width > 0 and bins >= 1, got {width}, {bins}")
         self.width = width
-        self.counts = [0] * bins
+        # Machine integers, not a list: the garbage collector does not walk an array, and a
+        # list of 20,000 counts per trial was most of a full collection's time in the API
+        # process (docs/server.md, "Round 17").
+        self.counts = array("q", bytes(8 * bins))
         self._last = bins - 1
         self.total = 0
         self.largest = 0.0

@@ -5,9 +5,12 @@ robots, the testbed's console log, and ``operate``'s arguments."""
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
+import os
 import signal
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -154,9 +157,16 @@ def test_serve_first_asks_for_serve_nice_and_says_what_it_got(
         asked.append((which, who, prio))
 
     monkeypatch.setattr(commands.os, "setpriority", setpriority)
-    assert commands.serve_first().startswith(f"nice {commands.SERVE_NICE} ")
+    sliced: list[tuple[float, int]] = []
+    monkeypatch.setattr(commands, "ask_slice", lambda s, n: sliced.append((s, n)))
+    said = commands.serve_first()
+    assert said.startswith(f"nice {commands.SERVE_NICE}, 0.3 ms slices ")
     assert asked == [(commands.os.PRIO_PROCESS, 0, commands.SERVE_NICE)]
+    assert sliced == [(commands.SERVE_SLICE, commands.SERVE_NICE)]
     assert commands.SERVE_NICE < 0
+    monkeypatch.setattr(commands, "ask_slice", lambda s, n: "Operation not permitted")
+    said = commands.serve_first()
+    assert said.startswith(f"nice {commands.SERVE_NICE}, default slices (Operation not permitted)")
 
     def refused(which: int, who: int, prio: int) -> None:
         raise PermissionError(13, "Permission denied")
@@ -164,6 +174,40 @@ def test_serve_first_asks_for_serve_nice_and_says_what_it_got(
     monkeypatch.setattr(commands.os, "setpriority", refused)
     said = commands.serve_first()
     assert said.startswith("ordinary priority") and "Permission denied" in said
+
+
+def _sched_getattr(tid: int) -> commands._SchedAttr:
+    attr = commands._SchedAttr()
+    libc = ctypes.CDLL(None, use_errno=True)
+    number = {"x86_64": 315, "aarch64": 275}[os.uname().machine]
+    assert libc.syscall(number, tid, ctypes.byref(attr), ctypes.sizeof(attr), 0) == 0
+    return attr
+
+
+@pytest.mark.skipif(
+    sys.platform != "linux" or os.uname().machine not in commands._SCHED_SETATTR,
+    reason="sched_setattr is Linux's (x86_64, aarch64)",
+)
+def test_ask_slice_sets_the_calling_threads_slice_and_keeps_its_nice() -> None:
+    """In a thread of its own (the test's process keeps its scheduling): the slice and the
+    nice asked for are what the kernel then reports."""
+    got: list[tuple[str | None, int, int, int]] = []
+
+    def run() -> None:
+        nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        lower = min(nice + 1, 19)  # lowering a priority is always allowed
+        why = commands.ask_slice(500e-6, lower)
+        attr = _sched_getattr(0)
+        got.append((why, attr.sched_runtime, attr.sched_nice - lower, attr.sched_policy))
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    thread.join(10)
+    ((why, runtime, off, policy),) = got
+    assert why is None and off == 0 and policy == 0
+    # Kernels before 6.12 keep no slice of their own for an ordinary thread.
+    major, minor = (int(x) for x in os.uname().release.split(".")[:2])
+    assert runtime == 500_000 or (major, minor) < (6, 12)
 
 
 def test_serve_links_start_at_the_public_url(

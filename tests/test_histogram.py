@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 import random
 
@@ -45,7 +46,7 @@ def test_values_go_in_their_bins_and_the_last_is_open() -> None:
     assert (h.total, h.largest, h.quantile(0.5)) == (0, 0.0, None)
     for x in (0.0, 0.9e-3, 1e-3, 4.2e-3, 7.0):
         h.add(x)
-    assert h.counts == [2, 1, 0, 0, 2]  # 4.2 ms and 7 s both in the last, open bin
+    assert list(h.counts) == [2, 1, 0, 0, 2]  # 4.2 ms and 7 s both in the last, open bin
     assert (h.total, h.largest) == (5, 7.0)
     assert h.quantile(0.4) == 1e-3 and h.quantile(0.6) == 2e-3
     assert h.quantile(1.0) == 5e-3  # the last edge, however far beyond
@@ -62,4 +63,14 @@ def test_a_histogram_needs_a_width_and_a_bin(width: float, bins: int) -> None:
 def test_one_bin_holds_everything() -> None:
     h = Histogram(1e-3, 1)
     h.add(0.5)
-    assert h.counts == [1] and h.quantile(0.5) == 1e-3
+    assert list(h.counts) == [1] and h.quantile(0.5) == 1e-3
+
+
+def test_the_garbage_collector_does_not_walk_the_counts() -> None:
+    """A trial's frame latency histogram has 20,000 bins: as a list, every full collection
+    of the API process visited each of them (most of its time with 20 trials)."""
+    h = Histogram(1e-3, 20_000)
+    h.add(0.0025)
+    # What a collection visits in it (its traverse): no count, at most its type.
+    assert len(gc.get_referents(h.counts)) <= 1
+    assert h.counts[2] == 1 and len(h.counts) == 20_000 and sum(h.counts) == 1

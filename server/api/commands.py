@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import logging
 import os
@@ -127,21 +128,69 @@ def log_to_console(level: str) -> None:
 
 #: The niceness ``hrn serve`` asks for (where allowed): below other processes' 0.
 SERVE_NICE = -5
+#: The time slice ``hrn serve`` asks for (s; Linux 6.12 and later, whose EEVDF scheduler
+#: takes a thread's requested slice, ``sched_attr.sched_runtime``; the default is 0.7 ms x
+#: (1 + log2 of the cores)). A shorter slice gives the thread an earlier deadline, so that
+#: when the event loop wakes for a frame it preempts whatever runs instead of waiting for
+#: that task's slice to end. The kernel clamps it to 0.1-100 ms.
+SERVE_SLICE = 300e-6
+
+# sched_setattr(2) by machine (glibc has no wrapper), and the size of struct sched_attr
+# (SCHED_ATTR_SIZE_VER1: with the utilisation clamps).
+_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}
+_SCHED_OTHER = 0
+
+
+class _SchedAttr(ctypes.Structure):
+    _fields_ = [
+        ("size", ctypes.c_uint32),
+        ("sched_policy", ctypes.c_uint32),
+        ("sched_flags", ctypes.c_uint64),
+        ("sched_nice", ctypes.c_int32),
+        ("sched_priority", ctypes.c_uint32),
+        ("sched_runtime", ctypes.c_uint64),
+        ("sched_deadline", ctypes.c_uint64),
+        ("sched_period", ctypes.c_uint64),
+        ("sched_util_min", ctypes.c_uint32),
+        ("sched_util_max", ctypes.c_uint32),
+    ]
+
+
+def ask_slice(seconds: float, nice: int) -> str | None:
+    """Ask for a time slice of ``seconds`` for the calling thread (its later threads and
+    child processes inherit it), keeping the ordinary policy at niceness ``nice``; None if
+    granted, else why not."""
+    number = _SCHED_SETATTR.get(os.uname().machine) if sys.platform == "linux" else None
+    if number is None:
+        return f"no sched_setattr on {sys.platform} {os.uname().machine}"
+    attr = _SchedAttr(
+        size=ctypes.sizeof(_SchedAttr),
+        sched_policy=_SCHED_OTHER,
+        sched_nice=nice,
+        sched_runtime=round(seconds * 1e9),
+    )
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.syscall(number, 0, ctypes.byref(attr), 0) != 0:
+        return os.strerror(ctypes.get_errno())
+    return None
 
 
 def serve_first() -> str:
-    """Raise this process's scheduling priority to ``SERVE_NICE``, where allowed (root or
-    CAP_SYS_NICE), before any thread or worker starts (they inherit it). The event loop
-    sends every trial's frames on the display's deadlines; at an ordinary priority, other
-    work on the machine (a lab PC's own load, clients on the same host) delays it by whole
-    time slices, and frames go late or are skipped (docs/server.md, *Capacity*). The
-    runner threads' SCHED_FIFO (``server.runner.raise_priority``) stays above it. What it
-    got, for the startup banner."""
+    """Raise this process's scheduling priority to ``SERVE_NICE`` with a ``SERVE_SLICE``
+    time slice, where allowed (root or CAP_SYS_NICE), before any thread or worker starts
+    (they inherit both). The event loop sends every trial's frames on the display's
+    deadlines; at an ordinary priority, other work on the machine (a lab PC's own load,
+    clients on the same host) delays it by whole time slices, and frames go late or are
+    skipped (docs/server.md, *Capacity*). The runner threads' SCHED_FIFO
+    (``server.runner.raise_priority``) stays above it. What it got, for the startup
+    banner."""
     try:
         os.setpriority(os.PRIO_PROCESS, 0, SERVE_NICE)
     except (AttributeError, OSError) as exc:
         return f"ordinary priority (nice {SERVE_NICE} not allowed: {exc})"
-    return f"nice {SERVE_NICE} (the frames and the API before other work on this machine)"
+    why = ask_slice(SERVE_SLICE, SERVE_NICE)
+    got = f"{SERVE_SLICE * 1e3:g} ms slices" if why is None else f"default slices ({why})"
+    return f"nice {SERVE_NICE}, {got} (the frames and the API before other work on this machine)"
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
