@@ -127,7 +127,7 @@ def log_to_console(level: str) -> None:
 
 
 #: The niceness ``hrn serve`` asks for (where allowed): below other processes' 0.
-SERVE_NICE = -5
+SERVE_NICE = -15
 #: The time slice ``hrn serve`` asks for (s; Linux 6.12 and later, whose EEVDF scheduler
 #: takes a thread's requested slice, ``sched_attr.sched_runtime``; the default is 0.7 ms x
 #: (1 + log2 of the cores)). A shorter slice gives the thread an earlier deadline, so that
