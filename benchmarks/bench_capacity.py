@@ -5,9 +5,10 @@ fresh ``python -m server serve`` on a free loopback port (tmp database; ``--work
 ``--max-trials`` passed through), creates K trials of the shipped ``paper-delay`` scenario
 (pymunk plant, dt = 10 ms), and connects to each one scripted participant (a command every
 1/60 s, as the page sends a held input) and ``--observers`` observers (default 5). The
-K * 6 sockets live in ``--procs`` client processes on this machine (asyncio + websockets):
-the participants in one, the observers spread over the others, so that decoding the
-observers' frames does not delay the participants' round trips. Once every socket has its
+K * 6 sockets live in ``--procs`` client processes on this machine (asyncio, with
+websockets' sans-I/O protocol by default, ``--client lean``, or its asyncio client,
+``--client websockets``): the participants in one, the observers spread over the others, so
+that decoding the observers' frames does not delay the participants' round trips. Once every socket has its
 ``hello`` the trials are started; after ``--warmup`` s the measured window of ``--seconds``
 begins. At its end each trial's ``timing`` is read (``GET /api/trials/{id}``), and, while the
 load goes on, trial 0 gets an emergency stop.
@@ -36,6 +37,10 @@ Per K it reports (medians over the repeats):
 The trials' timing is read at the window's start, inside it (K requests, each of which
 waits for a worker's answer on the server's event loop); ``--early-snapshot`` reads it
 EARLY_SNAPSHOT s before (the overruns then count from there).
+
+``--root`` (repeatable) serves another checkout with the same clients: each repeat runs every
+root in turn, for A/B runs in one invocation. ``--trace DIR`` runs each server under
+``traced.py`` and prints, for each participant gap, what the server saw meanwhile.
 
 ``--slow-observer`` adds a second run beside each one, in which one of each trial's
 observers reads one message every SLOW_READ s through a small receive buffer (so that the
