@@ -9,8 +9,8 @@ K * 6 sockets live in ``--procs`` client processes on this machine (asyncio, wit
 websockets' sans-I/O protocol by default, ``--client lean``, or its asyncio client,
 ``--client websockets``): the participants in one, the observers spread over the others, so
 that decoding the observers' frames does not delay the participants' round trips. Once
-every socket has its ``hello`` the trials are started; after ``--warmup`` s the measured window of ``--seconds``
-begins. At its end each trial's ``timing`` is read (``GET /api/trials/{id}``), and, while the
+every socket has its ``hello`` the trials are started; after ``--warmup`` s the measured
+window of ``--seconds`` begins. At its end each trial's ``timing`` is read (``GET /api/trials/{id}``), and, while the
 load goes on, trial 0 gets an emergency stop.
 
 Per K it reports (medians over the repeats):
