@@ -4,14 +4,14 @@ For each K of ``--k`` (default 1, 5, 10, 20, 40) and each of ``--repeat`` runs, 
 fresh ``python -m server serve`` on a free loopback port (tmp database; ``--workers`` and
 ``--max-trials`` passed through), creates K trials of the shipped ``paper-delay`` scenario
 (pymunk plant, dt = 10 ms), and connects to each one scripted participant (a command every
-1/60 s, as the page sends a held input) and ``--observers`` observers (default 5). The
-K * 6 sockets live in ``--procs`` client processes on this machine (asyncio, with
-websockets' sans-I/O protocol by default, ``--client lean``, or its asyncio client,
-``--client websockets``): the participants in one, the observers spread over the others, so
-that decoding the observers' frames does not delay the participants' round trips. Once
-every socket has its ``hello`` the trials are started; after ``--warmup`` s the measured
-window of ``--seconds`` begins. At its end each trial's ``timing`` is read (``GET /api/trials/{id}``), and, while the
-load goes on, trial 0 gets an emergency stop.
+1/60 s, as the page sends a held input) and ``--observers`` observers (default 5). The K * 6
+sockets live in ``--procs`` client processes on this machine (asyncio, with websockets'
+sans-I/O protocol by default, ``--client lean``, or its asyncio client, ``--client
+websockets``): the participants in one, the observers spread over the others, so that
+decoding the observers' frames does not delay the participants' round trips. Once every
+socket has its ``hello`` the trials are started; after ``--warmup`` s the measured window of
+``--seconds`` begins. At its end each trial's ``timing`` is read (``GET /api/trials/{id}``),
+and, while the load goes on, trial 0 gets an emergency stop.
 
 Per K it reports (medians over the repeats):
 
