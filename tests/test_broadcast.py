@@ -967,16 +967,19 @@ def test_in_a_shared_turn_every_trials_participant_goes_before_any_observer() ->
         log.clear()
         for fan in fans:
             fan.start()
-        await asyncio.sleep(0.22)  # 4 or 5 display frames at 20 Hz
+        for _ in range(100):  # until three display frames went (20 Hz), at most 5 s
+            await asyncio.sleep(0.05)
+            if len(log) >= 27:
+                break
         for fan in fans:
             await fan.aclose()
         return [role for role, _ in log]
 
     roles = asyncio.run(run())
-    turns = [roles[i : i + 9] for i in range(0, len(roles), 9)]
-    assert len(turns) >= 3 and len(roles) % 9 == 0, roles
+    # (A turn the closing cut short may follow: only the first three are whole.)
+    turns = [roles[i : i + 9] for i in range(0, 27, 9)]
     for turn in turns:  # one frame per client of each trial, the three participants' first
-        assert turn == ["participant"] * 3 + ["observer"] * 6, turn
+        assert turn == ["participant"] * 3 + ["observer"] * 6, roles
     # (A publish called on its own, as the tests above do, still offers every role at once.)
 
 

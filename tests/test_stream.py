@@ -438,7 +438,9 @@ def test_a_flood_costs_the_disk_nothing_and_is_closed_with_1008(live: Live) -> N
         f"\nflood: {sent} commands in {closed_after:.2f} s until the 1008 close; "
         f"{len(cmds)} stored, {dropped} counted as dropped; DB +{growth / 1e3:.0f} kB"
     )
-    assert dropped > 0 and len(cmds) + dropped <= sent
+    # What was read together was superseded but for its newest; the rest met the rate limit.
+    superseded = sum(e["superseded"] for e in events if e["kind"] == "superseded")
+    assert dropped + superseded > 0 and len(cmds) + dropped + superseded <= sent
     assert all(c["status"] != "rate-limited" for c in cmds)
     assert growth < 1_000_000  # done-when: the database grows by less than 1 MB
 
@@ -449,10 +451,10 @@ def test_the_commands_route_pages(live: Live) -> None:
     live.act(tid, "start")
     with live.ws(trial) as p:
         recv(p, "hello")
-        for seq in range(6):
+        for seq in range(6):  # each read on its own (commands read together: the newest)
             send(p, type="command", seq=seq, vx=0.01, vy=0.0)
+            frames_until(p, lambda m, seq=seq: m["seq"] == seq)
             time.sleep(0.02)  # under the rate
-        frames_until(p, lambda m: m["seq"] == 5)
     live.act(tid, "stop")
     url = f"/api/trials/{tid}/commands"
     page = live.http.get(url, params={"limit": 4})
