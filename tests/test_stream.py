@@ -33,6 +33,8 @@ from tests.apps import App, closed, in_process, message
 from tests.servers import Live, recv, send, thread_server, trial_token
 
 ROBOT_KEYS = {"q", "eta", "xi", "energy", "metrics", "overruns"}
+#: The heartbeat of the tests that are not about it (s).
+SLOW_HEARTBEAT = 30.0
 
 
 @pytest.fixture
@@ -188,12 +190,13 @@ def _burst(p: ClientConnection, messages: list[bytes]) -> None:
 
 
 def test_a_backlog_of_commands_applies_the_newest_and_answers_every_message(
-    live: Live,
+    live: Live, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A held input's newest value wins: of the commands read together only the last is
     applied (before, each went through the rate limit in turn, which dropped the newest
     ones and applied old ones for as long as the backlog lasted); each message is still
     checked (an error for the bad one, a pong for the ping) and the rest counted."""
+    monkeypatch.setattr(stream, "HEARTBEAT", SLOW_HEARTBEAT)  # it sends nothing after
     trial = live.create(overrides={"display.on_disconnect": "continue"})
     tid = trial["id"]
     live.act(tid, "start")
@@ -579,7 +582,12 @@ def test_replies_to_a_burst_of_bad_messages_are_limited(live: Live) -> None:
 
 
 @pytest.fixture
-def app(tmp_path: Path) -> Iterator[App]:
+def app(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[App]:
+    # A long heartbeat: on a loaded machine (mutation runs at nice 19 beside other suites)
+    # a test's own steps between two of its participant's messages took more than the 1 s
+    # HEARTBEAT, and the participant was closed mid-test. The heartbeat's own test puts
+    # the real one back.
+    monkeypatch.setattr(stream, "HEARTBEAT", SLOW_HEARTBEAT)
     with in_process(tmp_path) as running:
         yield running
 
@@ -799,6 +807,7 @@ def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(
 ) -> None:
     dropped: list[object] = []  # only a flood's connection is dropped unread
     monkeypatch.setattr(stream, "_stop_reading", dropped.append)
+    monkeypatch.setattr(stream, "HEARTBEAT", protocol.HEARTBEAT)
     trial = app.create()
     tid = trial["id"]
     app.act(tid, "start")
