@@ -35,6 +35,9 @@ from tests.servers import Live, recv, send, thread_server, trial_token
 ROBOT_KEYS = {"q", "eta", "xi", "energy", "metrics", "overruns"}
 #: The heartbeat of the tests that are not about it (s).
 SLOW_HEARTBEAT = 30.0
+#: A trial that outlasts an in-process test on a loaded machine (the fast scenario's 4 s
+#: ran out before a nice-19 mutation run's test had sent its command).
+LONG = {"sim.duration": 60.0}
 
 
 @pytest.fixture
@@ -680,7 +683,7 @@ def test_in_process_a_model_driven_trial_and_a_second_participant_are_refused(
 
 
 def test_in_process_each_role_gets_its_hello_then_frames(app: App) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     for role in ("participant", "observer", "experimenter"):
         with app.ws(trial, role) as ws:
             hello = message(ws)
@@ -689,7 +692,7 @@ def test_in_process_each_role_gets_its_hello_then_frames(app: App) -> None:
 
 
 def test_in_process_a_participant_joins_and_leaves_its_trial(app: App) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     tid = trial["id"]
     with app.ws(trial, "observer") as o:
         message(o, "hello")
@@ -710,7 +713,7 @@ def test_in_process_a_participant_joins_and_leaves_its_trial(app: App) -> None:
 def test_in_process_commands_are_applied_and_echoed_and_others_are_read_only(
     app: App,
 ) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     tid = trial["id"]
     app.act(tid, "start")
     with app.ws(trial) as p, app.ws(trial, "observer") as o:
@@ -738,7 +741,7 @@ def test_in_process_commands_are_applied_and_echoed_and_others_are_read_only(
 
 
 def test_in_process_pings_are_answered_and_bad_messages_named(app: App) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     with app.ws(trial) as p:
         message(p, "hello")
         before = time.time()
@@ -758,7 +761,7 @@ def test_in_process_pings_are_answered_and_bad_messages_named(app: App) -> None:
 
 
 def test_in_process_a_participant_over_the_command_rate_is_told_once(app: App) -> None:
-    trial = app.create(overrides={"display.command_rate": 20})
+    trial = app.create(overrides={**LONG, "display.command_rate": 20})
     tid = trial["id"]
     app.act(tid, "start")
     with app.ws(trial) as p:
@@ -779,7 +782,7 @@ def test_in_process_a_participant_over_the_command_rate_is_told_once(app: App) -
 
 
 def test_in_process_replies_to_a_burst_are_limited(app: App) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     with app.ws(trial) as p:
         message(p, "hello")
         t0 = time.monotonic()
@@ -808,7 +811,7 @@ def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(
     dropped: list[object] = []  # only a flood's connection is dropped unread
     monkeypatch.setattr(stream, "_stop_reading", dropped.append)
     monkeypatch.setattr(stream, "HEARTBEAT", protocol.HEARTBEAT)
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     tid = trial["id"]
     app.act(tid, "start")
     with app.ws(trial, "observer") as o, app.ws(trial) as p:
@@ -842,7 +845,7 @@ def test_in_process_a_flooding_client_is_closed_with_1008(
     monkeypatch.setattr(stream, "Flood", functools.partial(Flood, seconds=1))
     dropped: list[object] = []  # the flooding connection is dropped, an ordinary one not
     monkeypatch.setattr(stream, "_stop_reading", dropped.append)
-    trial = app.create(overrides={"display.on_disconnect": "continue"})
+    trial = app.create(overrides={**LONG, "display.on_disconnect": "continue"})
     tid = trial["id"]
     app.act(tid, "start")
     with app.ws(trial) as p:
@@ -967,7 +970,7 @@ def _replies(ws: WebSocketTestSession) -> dict[str, int]:
 
 def test_in_process_reply_budgets_refill_with_time(app: App) -> None:
     # REPLY_RATE errors and REPLY_RATE pongs a second, each budget on its own.
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     bad = '{"type": "command", "v": 1, "seq": "x", "vx": 0, "vy": 0}'
     with app.ws(trial, "observer") as o:
         message(o, "hello")
