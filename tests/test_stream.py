@@ -36,8 +36,10 @@ ROBOT_KEYS = {"q", "eta", "xi", "energy", "metrics", "overruns"}
 #: The heartbeat of the tests that are not about it (s).
 SLOW_HEARTBEAT = 30.0
 #: A trial that outlasts an in-process test on a loaded machine (the fast scenario's 4 s
-#: ran out before a nice-19 mutation run's test had sent its command).
-LONG = {"sim.duration": 60.0}
+#: ran out before a nice-19 mutation run's test had sent its command), and whose commands
+#: outlast the gaps of such a run (the first frame echoing a command came after the 0.25 s
+#: dead-man, with u_h zeroed).
+LONG = {"sim.duration": 60.0, "display.deadman": 10.0}
 
 
 @pytest.fixture
