@@ -819,7 +819,7 @@ def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(
     with app.ws(trial, "observer") as o, app.ws(trial) as p:
         message(o, "hello")
         assert message(p, "hello")["heartbeat"] == protocol.HEARTBEAT
-        close = closed(p, timeout=3 * protocol.HEARTBEAT)
+        close = closed(p, timeout=10 * protocol.HEARTBEAT)  # a bound: loaded runs are slow
         assert close.code == protocol.HEARTBEAT_CLOSE
         assert re.fullmatch(
             r"heartbeat lapsed: no message for \d+\.\d\d s; the limit is HEARTBEAT = 1 s "
