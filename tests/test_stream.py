@@ -202,7 +202,7 @@ def test_a_backlog_of_commands_applies_the_newest_and_answers_every_message(
     ones and applied old ones for as long as the backlog lasted); each message is still
     checked (an error for the bad one, a pong for the ping) and the rest counted."""
     monkeypatch.setattr(stream, "HEARTBEAT", SLOW_HEARTBEAT)  # it sends nothing after
-    trial = live.create(overrides={"display.on_disconnect": "continue"})
+    trial = live.create(overrides={**LONG, "display.on_disconnect": "continue"})
     tid = trial["id"]
     live.act(tid, "start")
     n = 150  # valid commands: over the rate limit's burst (10 at 100/s), under the flood's
