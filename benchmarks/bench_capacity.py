@@ -4,13 +4,14 @@ For each K of ``--k`` (default 1, 5, 10, 20, 40) and each of ``--repeat`` runs, 
 fresh ``python -m server serve`` on a free loopback port (tmp database; ``--workers`` and
 ``--max-trials`` passed through), creates K trials of the shipped ``paper-delay`` scenario
 (pymunk plant, dt = 10 ms), and connects to each one scripted participant (a command every
-1/60 s, as the page sends a held input) and ``--observers`` observers (default 5). The
-K * 6 sockets live in ``--procs`` client processes on this machine (asyncio + websockets):
-the participants in one, the observers spread over the others, so that decoding the
-observers' frames does not delay the participants' round trips. Once every socket has its
-``hello`` the trials are started; after ``--warmup`` s the measured window of ``--seconds``
-begins. At its end each trial's ``timing`` is read (``GET /api/trials/{id}``), and, while the
-load goes on, trial 0 gets an emergency stop.
+1/60 s, as the page sends a held input) and ``--observers`` observers (default 5). The K * 6
+sockets live in ``--procs`` client processes on this machine (asyncio, with websockets'
+sans-I/O protocol by default, ``--client lean``, or its asyncio client, ``--client
+websockets``): the participants in one, the observers spread over the others, so that
+decoding the observers' frames does not delay the participants' round trips. Once every
+socket has its ``hello`` the trials are started; after ``--warmup`` s the measured window of
+``--seconds`` begins. At its end each trial's ``timing`` is read (``GET /api/trials/{id}``),
+and, while the load goes on, trial 0 gets an emergency stop.
 
 Per K it reports (medians over the repeats):
 
@@ -36,6 +37,10 @@ Per K it reports (medians over the repeats):
 The trials' timing is read at the window's start, inside it (K requests, each of which
 waits for a worker's answer on the server's event loop); ``--early-snapshot`` reads it
 EARLY_SNAPSHOT s before (the overruns then count from there).
+
+``--root`` (repeatable) serves another checkout with the same clients: each repeat runs every
+root in turn, for A/B runs in one invocation. ``--trace DIR`` runs each server under
+``traced.py`` and prints, for each participant gap, what the server saw meanwhile.
 
 ``--slow-observer`` adds a second run beside each one, in which one of each trial's
 observers reads one message every SLOW_READ s through a small receive buffer (so that the
@@ -70,7 +75,17 @@ from typing import IO, Any
 import httpx
 import numpy as np
 import orjson
-from serving import ROOT, TOKEN, Seen, observe, observe_lean, participate, serve_options, served
+from serving import (
+    ROOT,
+    TOKEN,
+    Seen,
+    observe,
+    observe_lean,
+    participate,
+    participate_lean,
+    serve_options,
+    served,
+)
 
 #: Seconds a slow observer waits after each message it reads.
 SLOW_READ = 0.2
@@ -115,7 +130,8 @@ def clients_process(jobs: list[Job], nice: int, client: str, conn: Connection) -
         tasks = []
         for job, s in zip(jobs, seen, strict=True):
             if job.role == "participant":
-                coro = participate(job.url, stop, s)
+                lean = client == "lean"
+                coro = (participate_lean if lean else participate)(job.url, stop, s)
             elif job.role == "slow":
                 coro = observe(job.url, stop, s, SLOW_READ, SLOW_RCVBUF)
             elif client == "lean":
@@ -330,6 +346,7 @@ async def one_run(
     trips: list[np.ndarray] = []
     estop_seen: list[float] = []
     delivered = commands = 0
+    gaps_at: list[tuple[str, float, float]] = []
     for job, s in seen:
         ts, got = np.array(s.ts), np.array(s.got)
         inside = (ts >= t0) & (ts < t1)
@@ -338,6 +355,11 @@ async def one_run(
         commands += int(((out_at >= t0) & (out_at < t1)).sum())
         if job.role == "participant":
             lost.append(lost_frames(ts[inside], period))
+            # Where its frames went missing (wall clock): the frames before and after each
+            # gap of more than half a period beyond one.
+            tin = ts[inside]
+            for j in np.flatnonzero(np.diff(tin) > 1.5 * period):
+                gaps_at.append((ids[job.trial], float(tin[j]), float(tin[j + 1])))
             short.append(max(0, round(expected) - int(inside.sum())))
             sent_at = np.array(s.sent)
             trips.append(np.array(s.trips)[(sent_at >= t0) & (sent_at < t1)])
@@ -411,6 +433,8 @@ async def one_run(
         "api_us_per_message": 1e6 * (api1 - api0) / max(1, delivered + commands),
         "load_start": load0,
         "load_end": load1,
+        "participant_gaps_at": gaps_at,
+        "window": (t0, t1),
     }
     out["holds"] = holds(out)
     return out
@@ -431,9 +455,13 @@ def holds(r: dict[str, Any]) -> bool:
 
 def medians(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Each measure's median over the runs (None when a run has none)."""
-    out: dict[str, Any] = {"k": runs[0]["k"], "slow_observer": runs[0]["slow_observer"]}
+    out: dict[str, Any] = {
+        "k": runs[0]["k"],
+        "slow_observer": runs[0]["slow_observer"],
+        "root": runs[0].get("root", 0),
+    }
     for key, value in runs[0].items():
-        if key in out or key in ("holds", "repeat") or isinstance(value, bool | str):
+        if key in out or key in ("holds", "repeat") or isinstance(value, bool | str | list | tuple):
             continue
         values = [r[key] for r in runs if r[key] is not None]
         out[key] = statistics.median(values) if values else None
@@ -457,7 +485,13 @@ def _share(v: float | None) -> str:
 
 
 COLUMNS: list[tuple[str, Callable[[dict[str, Any]], str]]] = [
-    ("K", lambda r: f"{r['k']}{' slow' if r['slow_observer'] else ''}"),
+    (
+        "K",
+        lambda r: (
+            f"{r['k']}{' slow' if r['slow_observer'] else ''}"
+            + (f" [{r['root']}]" if r.get("root") else "")
+        ),
+    ),
     ("late p50", lambda r: _ms(r["lateness_p50"])),
     ("p99 med/worst", lambda r: f"{_ms(r['lateness_p99'])} / {_ms(r['lateness_p99_worst'])}"),
     ("max", lambda r: _ms(r["lateness_max"])),
@@ -501,22 +535,31 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 
 def run_once(
-    args: argparse.Namespace, options: list[str], k: int, rep: int, slow: bool, log: IO[str]
+    args: argparse.Namespace,
+    options: list[str],
+    k: int,
+    rep: int,
+    slow: bool,
+    log: IO[str],
+    root: Path = ROOT,
+    which: int = 0,
 ) -> dict[str, Any]:
-    """One run on a fresh server (profiled with ``--profile``)."""
+    """One run on a fresh server of checkout ``root`` (the ``which``-th; profiled with
+    ``--profile``, traced with ``--trace``)."""
     before = None
     if args.quiet is not None:
         before = wait_quiet(args.quiet, args.quiet_wait, log)
-    name = f"k{k}{'-slow' if slow else ''}-r{rep}"
+    name = f"k{k}{'-slow' if slow else ''}-r{rep}" + (f"-{which}" if which else "")
     prof = None if args.profile is None else args.profile / f"{name}.prof"
-    python = (
-        ()
-        if prof is None
-        else (str(Path(__file__).parent / "profiled.py"), str(prof), args.profile_how)
-    )
+    traced = None if args.trace is None else args.trace / f"{name}.json"
+    python: tuple[str, ...] = ()
+    if prof is not None:
+        python = (str(Path(__file__).parent / "profiled.py"), str(prof), args.profile_how)
+    elif traced is not None:
+        python = (str(Path(__file__).parent / "traced.py"), str(traced))
     with (
         tempfile.TemporaryDirectory() as tmp,
-        served(tmp, options, python, root=args.root) as (base, proc),
+        served(tmp, options, python, root=root) as (base, proc),
     ):
         r = asyncio.run(
             asyncio.wait_for(
@@ -542,7 +585,51 @@ def run_once(
     r["at"] = time.strftime("%H:%M:%S UTC", time.gmtime())
     if prof is not None and args.profile_how != "sample":
         profile_text(prof)
+    if traced is not None:
+        print(trace_report(traced, r), file=log, flush=True)
     return r
+
+
+def trace_report(path: Path, r: dict[str, Any]) -> str:
+    """What the server's trace (``traced.py``) saw around each of the participants' gaps
+    of run ``r``: the trial's own missed periods, the event loop's lags (with the main
+    thread's CPU and run-queue wait over them) and the garbage collections, within the gap
+    (from the frame before it to the frame after it); then the window's totals."""
+    trace = orjson.loads(path.read_bytes())
+    t0, t1 = r["window"]
+    lines = [f"trace {path.name}: {len(r['participant_gaps_at'])} participant gaps"]
+
+    def near(kind: str, a: float, b: float) -> list[list[Any]]:
+        return [e for e in trace[kind] if a - 0.005 <= e[0] <= b + 0.005]
+
+    for trial, a, b in r["participant_gaps_at"]:
+        missed = [e for e in near("missed", a, b) if e[2] == trial]
+        lags = near("lag", a, b)
+        worst = max(lags, key=lambda e: e[1]) if lags else None
+        lines.append(
+            f"  {a - t0:7.3f} s +{1e3 * (b - a):5.1f} ms {trial[:8]}: "
+            + (", ".join(f"{e[1]} {e[3]}" for e in missed) or "no miss traced")
+            + (
+                f"; loop lag {1e3 * worst[1]:.1f} ms (cpu {1e3 * worst[2]:.1f}, "
+                f"run-queue {1e3 * worst[3]:.1f} ms)"
+                if worst
+                else ""
+            )
+            + "".join(f"; gc{e[1]} {1e3 * e[2]:.1f} ms" for e in near("gc", a, b))
+        )
+    inside = [e for e in trace["lag"] if t0 <= e[0] < t1]
+    late = sum(e[3] for e in trace["missed"] if t0 <= e[0] < t1 and e[1] == "late")
+    idle = sum(e[3] for e in trace["missed"] if t0 <= e[0] < t1 and e[1] == "idle")
+    gcs = [e for e in trace["gc"] if t0 <= e[0] < t1]
+    lines.append(
+        f"  window: {len(inside)} loop lags > 4 ms (longest "
+        f"{1e3 * max((e[1] for e in inside), default=0):.1f} ms; run-queue wait "
+        f"{1e3 * sum(e[3] for e in inside):.0f} ms, cpu {1e3 * sum(e[2] for e in inside):.0f} ms "
+        f"over them), periods missed late {late}, idle {idle}; {len(gcs)} collections "
+        f"(gen2 {sum(1 for e in gcs if e[1] == 2)}, longest "
+        f"{1e3 * max((e[2] for e in gcs), default=0):.1f} ms)"
+    )
+    return "\n".join(lines)
 
 
 def profile_text(prof: Path) -> None:
@@ -570,16 +657,18 @@ def main() -> int:
     ap.add_argument(
         "--root",
         type=Path,
-        default=ROOT,
-        help="the checkout whose server is measured (default this one): to compare two "
-        "servers with the same clients",
+        action="append",
+        help="the checkout whose server is measured (default this one): to compare servers "
+        "with the same clients; repeated, each repeat runs every root in turn (A/B in one "
+        "invocation), and the rows are marked [1], [2]... after the first",
     )
     ap.add_argument(
         "--client",
         choices=("lean", "websockets"),
-        default="websockets",
-        help="the observers' client: websockets' asyncio client (default), or its sans-I/O "
-        "protocol on a plain asyncio protocol (lean: less of the machine's CPU)",
+        default="lean",
+        help="the clients (participants and observers; a slow observer is always "
+        "websockets'): websockets' sans-I/O protocol on a plain asyncio protocol (lean, the "
+        "default: less of the machine's CPU, which the server shares), or its asyncio client",
     )
     ap.add_argument("--slow-observer", action="store_true", help="add the slow-observer runs")
     ap.add_argument(
@@ -596,6 +685,13 @@ def main() -> int:
         "(the overruns then count from there)",
     )
     ap.add_argument("--json", action="store_true", help="every run and the medians as JSON")
+    ap.add_argument(
+        "--trace",
+        type=Path,
+        metavar="DIR",
+        help="trace each server's fan-out (traced.py) into DIR, and say what it saw around "
+        "each participant gap",
+    )
     ap.add_argument("--profile", type=Path, metavar="DIR", help="cProfile each server into DIR")
     ap.add_argument(
         "--profile-how",
@@ -605,8 +701,11 @@ def main() -> int:
     )
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",")]
+    roots: list[Path] = args.root or [ROOT]
     if args.profile is not None:
         args.profile.mkdir(parents=True, exist_ok=True)
+    if args.trace is not None:
+        args.trace.mkdir(parents=True, exist_ok=True)
     if args.early_snapshot and args.warmup <= EARLY_SNAPSHOT:
         ap.error(f"--early-snapshot needs --warmup > EARLY_SNAPSHOT = {EARLY_SNAPSHOT} s")
     if min(ks) < 1 or args.observers < 1 or args.repeat < 1 or args.procs < 1:
@@ -633,30 +732,40 @@ def main() -> int:
     for k in ks:
         for rep in range(args.repeat):
             for slow in variants:
-                for attempt in range(1 + RETRIES):
-                    try:
-                        r = run_once(args, options, k, rep, slow, log)
-                        break
-                    except Exception as exc:  # a server error: say it, try again, go on
-                        print(f"  K = {k} run {rep + 1} failed: {exc!r}", file=log, flush=True)
-                        if attempt == RETRIES:
-                            failures.append(
-                                {"k": k, "slow_observer": slow, "repeat": rep, "error": repr(exc)}
-                            )
-                else:
-                    continue
-                runs.append(r)
-                print(table([r]).split("\n", 2)[2], file=log, flush=True)
+                for which, root in enumerate(roots):
+                    for attempt in range(1 + RETRIES):
+                        try:
+                            r = run_once(args, options, k, rep, slow, log, root, which)
+                            break
+                        except Exception as exc:  # a server error: say it, try again, go on
+                            print(f"  K = {k} run {rep + 1} failed: {exc!r}", file=log, flush=True)
+                            if attempt == RETRIES:
+                                failures.append(
+                                    {
+                                        "k": k,
+                                        "slow_observer": slow,
+                                        "repeat": rep,
+                                        "root": str(root),
+                                        "error": repr(exc),
+                                    }
+                                )
+                    else:
+                        continue
+                    r["root"] = which
+                    runs.append(r)
+                    print(table([r]).split("\n", 2)[2], file=log, flush=True)
     groups = [
-        [r for r in runs if r["k"] == k and r["slow_observer"] == slow]
+        [r for r in runs if r["k"] == k and r["slow_observer"] == slow and r["root"] == which]
         for k in ks
         for slow in variants
+        for which in range(len(roots))
     ]
     rows = [medians(g) for g in groups if g]
-    held = [r["k"] for r in rows if r["holds"] and not r["slow_observer"]]
+    held = [r["k"] for r in rows if r["holds"] and not r["slow_observer"] and not r["root"]]
     if args.json:
         out = {
             "options": options,
+            "roots": [str(r) for r in roots],
             "seconds": args.seconds,
             "runs": runs,
             "failures": failures,
@@ -666,7 +775,9 @@ def main() -> int:
     else:
         print(f"\nmedians of {args.repeat} runs (times in ms, CPU in cores over the window):")
         print(table(rows))
-        print(f"largest K that holds: {max(held) if held else 'none'}")
+        for which, root in enumerate(roots):
+            print(f"[{which}]: {root}")
+        print(f"largest K that holds [0]: {max(held) if held else 'none'}")
         for f in failures:
             print(f"failed twice: K = {f['k']} run {f['repeat'] + 1}: {f['error']}")
     return 0

@@ -33,6 +33,13 @@ from tests.apps import App, closed, in_process, message
 from tests.servers import Live, recv, send, thread_server, trial_token
 
 ROBOT_KEYS = {"q", "eta", "xi", "energy", "metrics", "overruns"}
+#: The heartbeat of the tests that are not about it (s).
+SLOW_HEARTBEAT = 30.0
+#: A trial that outlasts an in-process test on a loaded machine (the fast scenario's 4 s
+#: ran out before a nice-19 mutation run's test had sent its command), and whose commands
+#: outlast the gaps of such a run (the first frame echoing a command came after the 0.25 s
+#: dead-man, with u_h zeroed).
+LONG = {"sim.duration": 60.0, "display.deadman": 10.0}
 
 
 @pytest.fixture
@@ -154,8 +161,9 @@ def test_commands_are_rate_limited(live: Live) -> None:
     with live.ws(trial) as p:
         recv(p, "hello")
         t0 = time.monotonic()
-        for seq in range(100):
-            send(p, type="command", seq=seq, vx=0.01, vy=0.0)
+        for seq in range(100):  # 100/s: read one by one (a burst read at once is
+            send(p, type="command", seq=seq, vx=0.01, vy=0.0)  # applied newest only)
+            time.sleep(0.01)
         elapsed = time.monotonic() - t0
         err = recv(p, "error")
         assert err["code"] == "rate-limit" and "command_rate = 20 commands/s" in err["message"]
@@ -171,8 +179,64 @@ def test_commands_are_rate_limited(live: Live) -> None:
     live.act(trial["id"], "stop")
     cmds = live.http.get(f"/api/trials/{trial['id']}/commands").json()
     ok = [c for c in cmds if c["status"] == "ok"]
-    assert len(ok) == len(cmds) and dropped == 100 - len(ok)
-    assert 2 <= len(ok) <= 2 + 20 * (elapsed + 0.5)  # burst of 0.1 s (min 2) + 20/s
+    # What the server read in one go is applied newest only (the rest superseded, counted).
+    superseded = sum(e["superseded"] for e in live.events(trial["id"]) if e["kind"] == "superseded")
+    assert len(ok) == len(cmds) and dropped + superseded == 100 - len(ok) and dropped > 0
+    assert 1 <= len(ok) <= 2 + 20 * (elapsed + 0.5)  # burst of 0.1 s (min 2) + 20/s
+
+
+def _burst(p: ClientConnection, messages: list[bytes]) -> None:
+    """Send ``messages`` as text frames in one write (the server reads them in one go, as
+    it finds a backlog when its loop comes back to a connection late)."""
+    with p.send_context():
+        for m in messages:
+            p.protocol.send_text(m)
+        p.socket.sendall(b"".join(p.protocol.data_to_send()))
+
+
+def test_a_backlog_of_commands_applies_the_newest_and_answers_every_message(
+    live: Live, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A held input's newest value wins: of the commands read together only the last is
+    applied (before, each went through the rate limit in turn, which dropped the newest
+    ones and applied old ones for as long as the backlog lasted); each message is still
+    checked (an error for the bad one, a pong for the ping) and the rest counted."""
+    monkeypatch.setattr(stream, "HEARTBEAT", SLOW_HEARTBEAT)  # it sends nothing after
+    trial = live.create(overrides={**LONG, "display.on_disconnect": "continue"})
+    tid = trial["id"]
+    live.act(tid, "start")
+    n = 150  # valid commands: over the rate limit's burst (10 at 100/s), under the flood's
+    cmd = b'{"type":"command","v":1,"seq":%d,"vx":0.01,"vy":0.0}'
+    burst = [cmd % seq for seq in range(n - 1)]
+    burst[70:70] = [
+        b'{"type":"command","v":1,"seq":1,"vx":"fast","vy":0}',
+        b'{"type":"ping","id":7}',
+    ]
+    burst.append(b'{"type":"command","v":1,"seq":%d,"vx":0.2,"vy":-0.1}' % (n - 1))
+    with live.ws(trial) as p:
+        recv(p, "hello")
+        _burst(p, burst)
+        seen: list[dict[str, Any]] = []
+        end = time.monotonic() + 10
+        while not any(m["type"] == "frame" and m["seq"] == n - 1 for m in seen):
+            seen.append(recv(p, timeout=max(0.01, end - time.monotonic())))
+        assert seen[-1]["u"] == [0.2, -0.1]
+        assert [m["field"] for m in seen if m["type"] == "error"] == ["vx"]
+        assert [m["id"] for m in seen if m["type"] == "pong"] == [7]
+        still_live(live, trial, p)
+    end = time.monotonic() + 10  # the last count is recorded as the participant leaves
+    events = live.events(tid)
+    while not any(e["kind"] == "disconnect" for e in events):
+        assert time.monotonic() < end, events
+        time.sleep(0.05)
+        events = live.events(tid)
+    live.act(tid, "stop")
+    cmds = live.http.get(f"/api/trials/{tid}/commands").json()
+    superseded = sum(e["superseded"] for e in events if e["kind"] == "superseded")
+    dropped = sum(e["dropped"] for e in events if e["kind"] == "rate-limited")
+    # Nothing dropped: no backlog went through the rate limit; every command is accounted.
+    assert dropped == 0 and superseded + len(cmds) == n and len(cmds) < n // 10
+    assert cmds[-1]["seq"] == n - 1 and cmds[-1]["status"] == "ok"
 
 
 def test_dead_man_zeroes_a_stale_command(live: Live) -> None:
@@ -382,7 +446,9 @@ def test_a_flood_costs_the_disk_nothing_and_is_closed_with_1008(live: Live) -> N
         f"\nflood: {sent} commands in {closed_after:.2f} s until the 1008 close; "
         f"{len(cmds)} stored, {dropped} counted as dropped; DB +{growth / 1e3:.0f} kB"
     )
-    assert dropped > 0 and len(cmds) + dropped <= sent
+    # What was read together was superseded but for its newest; the rest met the rate limit.
+    superseded = sum(e["superseded"] for e in events if e["kind"] == "superseded")
+    assert dropped + superseded > 0 and len(cmds) + dropped + superseded <= sent
     assert all(c["status"] != "rate-limited" for c in cmds)
     assert growth < 1_000_000  # done-when: the database grows by less than 1 MB
 
@@ -393,10 +459,10 @@ def test_the_commands_route_pages(live: Live) -> None:
     live.act(tid, "start")
     with live.ws(trial) as p:
         recv(p, "hello")
-        for seq in range(6):
+        for seq in range(6):  # each read on its own (commands read together: the newest)
             send(p, type="command", seq=seq, vx=0.01, vy=0.0)
+            frames_until(p, lambda m, seq=seq: m["seq"] == seq)
             time.sleep(0.02)  # under the rate
-        frames_until(p, lambda m: m["seq"] == 5)
     live.act(tid, "stop")
     url = f"/api/trials/{tid}/commands"
     page = live.http.get(url, params={"limit": 4})
@@ -521,7 +587,12 @@ def test_replies_to_a_burst_of_bad_messages_are_limited(live: Live) -> None:
 
 
 @pytest.fixture
-def app(tmp_path: Path) -> Iterator[App]:
+def app(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[App]:
+    # A long heartbeat: on a loaded machine (mutation runs at nice 19 beside other suites)
+    # a test's own steps between two of its participant's messages took more than the 1 s
+    # HEARTBEAT, and the participant was closed mid-test. The heartbeat's own test puts
+    # the real one back.
+    monkeypatch.setattr(stream, "HEARTBEAT", SLOW_HEARTBEAT)
     with in_process(tmp_path) as running:
         yield running
 
@@ -614,7 +685,7 @@ def test_in_process_a_model_driven_trial_and_a_second_participant_are_refused(
 
 
 def test_in_process_each_role_gets_its_hello_then_frames(app: App) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     for role in ("participant", "observer", "experimenter"):
         with app.ws(trial, role) as ws:
             hello = message(ws)
@@ -623,7 +694,7 @@ def test_in_process_each_role_gets_its_hello_then_frames(app: App) -> None:
 
 
 def test_in_process_a_participant_joins_and_leaves_its_trial(app: App) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     tid = trial["id"]
     with app.ws(trial, "observer") as o:
         message(o, "hello")
@@ -644,7 +715,7 @@ def test_in_process_a_participant_joins_and_leaves_its_trial(app: App) -> None:
 def test_in_process_commands_are_applied_and_echoed_and_others_are_read_only(
     app: App,
 ) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     tid = trial["id"]
     app.act(tid, "start")
     with app.ws(trial) as p, app.ws(trial, "observer") as o:
@@ -672,7 +743,7 @@ def test_in_process_commands_are_applied_and_echoed_and_others_are_read_only(
 
 
 def test_in_process_pings_are_answered_and_bad_messages_named(app: App) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     with app.ws(trial) as p:
         message(p, "hello")
         before = time.time()
@@ -692,7 +763,7 @@ def test_in_process_pings_are_answered_and_bad_messages_named(app: App) -> None:
 
 
 def test_in_process_a_participant_over_the_command_rate_is_told_once(app: App) -> None:
-    trial = app.create(overrides={"display.command_rate": 20})
+    trial = app.create(overrides={**LONG, "display.command_rate": 20})
     tid = trial["id"]
     app.act(tid, "start")
     with app.ws(trial) as p:
@@ -713,7 +784,7 @@ def test_in_process_a_participant_over_the_command_rate_is_told_once(app: App) -
 
 
 def test_in_process_replies_to_a_burst_are_limited(app: App) -> None:
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     with app.ws(trial) as p:
         message(p, "hello")
         t0 = time.monotonic()
@@ -741,13 +812,14 @@ def test_in_process_a_silent_participant_is_closed_by_its_heartbeat(
 ) -> None:
     dropped: list[object] = []  # only a flood's connection is dropped unread
     monkeypatch.setattr(stream, "_stop_reading", dropped.append)
-    trial = app.create()
+    monkeypatch.setattr(stream, "HEARTBEAT", protocol.HEARTBEAT)
+    trial = app.create(overrides=LONG)
     tid = trial["id"]
     app.act(tid, "start")
     with app.ws(trial, "observer") as o, app.ws(trial) as p:
         message(o, "hello")
         assert message(p, "hello")["heartbeat"] == protocol.HEARTBEAT
-        close = closed(p, timeout=3 * protocol.HEARTBEAT)
+        close = closed(p, timeout=10 * protocol.HEARTBEAT)  # a bound: loaded runs are slow
         assert close.code == protocol.HEARTBEAT_CLOSE
         assert re.fullmatch(
             r"heartbeat lapsed: no message for \d+\.\d\d s; the limit is HEARTBEAT = 1 s "
@@ -775,7 +847,7 @@ def test_in_process_a_flooding_client_is_closed_with_1008(
     monkeypatch.setattr(stream, "Flood", functools.partial(Flood, seconds=1))
     dropped: list[object] = []  # the flooding connection is dropped, an ordinary one not
     monkeypatch.setattr(stream, "_stop_reading", dropped.append)
-    trial = app.create(overrides={"display.on_disconnect": "continue"})
+    trial = app.create(overrides={**LONG, "display.on_disconnect": "continue"})
     tid = trial["id"]
     app.act(tid, "start")
     with app.ws(trial) as p:
@@ -900,7 +972,7 @@ def _replies(ws: WebSocketTestSession) -> dict[str, int]:
 
 def test_in_process_reply_budgets_refill_with_time(app: App) -> None:
     # REPLY_RATE errors and REPLY_RATE pongs a second, each budget on its own.
-    trial = app.create()
+    trial = app.create(overrides=LONG)
     bad = '{"type": "command", "v": 1, "seq": "x", "vx": 0, "vy": 0}'
     with app.ws(trial, "observer") as o:
         message(o, "hello")
