@@ -261,3 +261,19 @@ export class ScenarioEditor {
     if (first) first.focus();
   }
 }
+
+/**
+ * The document an editor's inputs say, or null when an input cannot be read (its problem
+ * is shown at its field already); any other error is thrown. The console's scenario and
+ * study editors both save and validate through it.
+ * @param {ScenarioEditor} editor
+ * @returns {object | null}
+ */
+export function readDocument(editor) {
+  try {
+    return editor.value();
+  } catch (err) {
+    if (err.problems) return null; // shown at the fields
+    throw err;
+  }
+}

@@ -2,7 +2,7 @@
 // choice of the valid ones), and the editor that opens, validates and saves one.
 
 import { ApiError } from "./api.js";
-import { ScenarioEditor } from "./editor.js";
+import { ScenarioEditor, readDocument } from "./editor.js";
 import { $ } from "./dom.js";
 
 /** The scenario list and its editor (the #scenario-list, #tf-scenario and #editor elements). */
@@ -79,17 +79,8 @@ export class ScenarioPanel {
     }
   }
 
-  document() {
-    try {
-      return this.editor.value();
-    } catch (err) {
-      if (err.problems) return null; // shown at the fields
-      throw err;
-    }
-  }
-
   async validate() {
-    const doc = this.document();
+    const doc = readDocument(this.editor);
     if (!doc) return;
     this.editor.clearProblems();
     try {
@@ -101,7 +92,7 @@ export class ScenarioPanel {
   }
 
   async save() {
-    const doc = this.document();
+    const doc = readDocument(this.editor);
     if (!doc) return;
     this.editor.clearProblems();
     const name = doc.name ?? this.editing?.name;

@@ -5,7 +5,7 @@
 // Its own module beside experimenter.js; it borrows that page's REST client (the token).
 
 import { ApiError } from "./api.js";
-import { ScenarioEditor } from "./editor.js";
+import { ScenarioEditor, readDocument } from "./editor.js";
 import { $, setError } from "./dom.js";
 
 /** How often the sessions of the selected study are refreshed (ms). */
@@ -193,17 +193,8 @@ export class StudiesView {
     $("study-editor").hidden = false;
   }
 
-  editorDocument() {
-    try {
-      return this.editor.value();
-    } catch (err) {
-      if (err.problems) return null; // shown at the fields
-      throw err;
-    }
-  }
-
   async validate() {
-    const doc = this.editorDocument();
+    const doc = readDocument(this.editor);
     if (!doc) return;
     this.editor.clearProblems();
     try {
@@ -220,7 +211,7 @@ export class StudiesView {
   }
 
   async save() {
-    const doc = this.editorDocument();
+    const doc = readDocument(this.editor);
     if (!doc) return;
     this.editor.clearProblems();
     const name = doc.name;
