@@ -5,8 +5,9 @@ mutmut 3 copies the tree into a ``mutants/`` folder and runs the tests there. Ea
 gets its own work folder, ``.mutate/<module>/``, holding a copy of server/, tests/ and
 scenarios/ and a pyproject.toml whose ``[tool.mutmut]`` is the project's with the module
 (``only_mutate``) and its tests (``pytest_add_cli_args_test_selection``, from
-``[tool.hrn-mutate.tests]``, else ``tests/test_<module>.py``) filled in. The folder stays, so
-a second run re-tests only the functions or tests that changed.
+``[tool.hrn-mutate.tests]``, else ``tests/test_<module>.py``) filled in, and mutmut's
+``timeout_multiplier`` when ``[tool.hrn-mutate.timeout]`` names the module. The folder
+stays, so a second run re-tests only the functions or tests that changed.
 """
 
 from __future__ import annotations
@@ -45,6 +46,22 @@ def tests_for(module: str, table: dict[str, Any]) -> list[str]:
     return [default]
 
 
+def timeout_for(module: str, table: dict[str, Any]) -> float | None:
+    """The module's ``timeout_multiplier`` from ``[tool.hrn-mutate.timeout]``, else None
+    (mutmut's own, 15). mutmut stops a mutant after (its tests' clean time + 1 s) times
+    this many seconds: a module whose mutants can hang a test that waits on other processes
+    (a process pool, a Dask cluster) wastes that long on each of them."""
+    value = table.get("timeout", {}).get(module)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or value < 2:
+        sys.exit(
+            f"error: [tool.hrn-mutate.timeout] {module!r} = {value!r}: expected a number "
+            "of at least 2 (times the clean run of the mutant's tests)"
+        )
+    return float(value)
+
+
 def prepare(module: str, project: dict[str, Any]) -> Path:
     """The module's work folder, with fresh copies of the code, the tests and the config."""
     work = ROOT / ".mutate" / Path(module).stem
@@ -57,6 +74,9 @@ def prepare(module: str, project: dict[str, Any]) -> Path:
     config = dict(project["tool"]["mutmut"])
     config["only_mutate"] = [module]
     config["pytest_add_cli_args_test_selection"] = tests_for(module, project["tool"]["hrn-mutate"])
+    multiplier = timeout_for(module, project["tool"]["hrn-mutate"])
+    if multiplier is not None:
+        config["timeout_multiplier"] = multiplier
     data = {**project, "tool": {**project["tool"], "mutmut": config}}
     (work / "pyproject.toml").write_text(tomli_w.dumps(data))
     return work
@@ -181,7 +201,10 @@ def main() -> int:
         if not (ROOT / module).is_file():
             sys.exit(f"error: {module}: no such module (expected a path like server/channel.py)")
         work = prepare(module, project)
-        print(f"== {module}: tests {tests_for(module, project['tool']['hrn-mutate'])}", flush=True)
+        table = project["tool"]["hrn-mutate"]
+        told = timeout_for(module, table)
+        extra = f", timeout {told:g} x its tests' time" if told is not None else ""
+        print(f"== {module}: tests {tests_for(module, table)}{extra}", flush=True)
         run = subprocess.run([str(mutmut), "run", "--max-children", str(args.jobs)], cwd=work)
         if run.returncode != 0:
             print(f"error: mutmut run failed for {module} (exit {run.returncode})")

@@ -112,3 +112,69 @@ def test_the_split_modules_are_re_exported_where_the_batch_finds_them() -> None:
     assert batchchannel.Lines is batchlines.Lines
     assert batchchannel.VariantChannel is variantchannel.VariantChannel
     assert set(batchchannel.__all__) == {"BatchChannel", "Lines", "VariantChannel"}
+
+
+def test_terms_keep_each_nonzero_coefficient_and_mark_a_one_everywhere() -> None:
+    """``_terms``: for each output row the inputs it takes, None for a coefficient of
+    exactly 1 in every half-edge and variant (added without a product), none for 0."""
+    from server.batchchannel import _terms
+
+    blocks = np.zeros((2, 2, 3, 1, 2))
+    blocks[0, 0] = 1.0
+    blocks[0, 1] = 2.0  # the same everywhere, but not 1: kept as a coefficient
+    blocks[1, 1, 0, 0, 1] = 1.0  # 1 only somewhere: a coefficient
+    terms = _terms(blocks)
+    assert [[j for j, _ in row] for row in terms] == [[0, 1], [1]]
+    assert terms[0][0][1] is None
+    two, one_somewhere = terms[0][1][1], terms[1][0][1]
+    assert two is not None and two.shape == (3, 2, 2) and (two == 2.0).all()
+    assert one_somewhere is not None and one_somewhere.sum() == 2.0  # both columns
+
+
+@pytest.mark.parametrize("kinds", [[None], [None, None], [None, "c"], ["c", None], ["c", "c"], []])
+def test_apply_and_accumulate_sum_coefficient_times_input(kinds: list[str | None]) -> None:
+    """``_apply`` writes, ``_accumulate`` adds, the sum over the terms of coefficient
+    (None: 1) times the input the term names; no terms write zeros."""
+    from server.batchchannel import _accumulate, _apply
+
+    rng = np.random.default_rng(7)
+    inputs = tuple(rng.normal(size=(3, 2, 4)) for _ in range(3))
+    terms = [
+        (j, None if kind is None else rng.normal(size=(3, 2, 4)))
+        for j, kind in zip([2, 0], kinds, strict=False)
+    ]
+    parts = [inputs[j] if c is None else c * inputs[j] for j, c in terms]
+    want = np.zeros((3, 2, 4))
+    for part in parts:
+        want = want + part
+    out, tmp = np.full((3, 2, 4), 5.0), np.zeros((3, 2, 4))
+    _apply(terms, inputs, out, tmp)
+    np.testing.assert_array_equal(out, want)
+    for part in parts:  # added in the terms' order
+        want = want + part
+    _accumulate(terms, inputs, out, tmp)
+    np.testing.assert_array_equal(out, want)
+    assert all(x is not out for x in inputs) and not np.shares_memory(out, inputs[0])
+
+
+def test_without_rings_the_compiled_call_gets_empty_arrays_of_the_rings_types() -> None:
+    """The compiled channel is handed the rings' four arrays, or (one line length, no
+    lines) stand-ins of the same dtypes and leading shapes with nothing in them: a loop
+    compiled for one set of types serves both, and there is no block to walk."""
+    from server.batch import BatchSimulation
+
+    def channel(delays: list[float]) -> Any:
+        ss = [scenario(channel={"delay": d}) for d in delays]
+        return BatchSimulation(ss, kernel="numba").channel
+
+    rings = channel([0.02, 0.05])._rings
+    assert rings is not None
+    real = (rings.store, rings.lines, rings.blocks, rings.cursor)
+    for delays in ([0.02, 0.02], [0.0, 0.0]):
+        ch = channel(delays)
+        assert ch._rings is None
+        for stand_in, want in zip(ch._no_rings, real, strict=True):
+            assert stand_in.dtype == want.dtype and stand_in.ndim == want.ndim
+        _, at, blocks, cursor = ch._no_rings
+        assert at.shape == rings.lines.shape  # (2, H, K): the same graph and K
+        assert blocks.shape == (3, 0) and cursor.shape == (2, 0)

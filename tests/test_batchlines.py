@@ -8,7 +8,11 @@ import pytest
 from server.batchlines import Lines
 
 
-@pytest.mark.parametrize("ticks", [[3, 3, 3, 3], [1, 2, 5, 3, 5, 1, 4], [7], [1, 1, 2]])
+# Uniform lines of an even length too: a ring walked two slots a tick would then miss half
+# its slots.
+@pytest.mark.parametrize(
+    "ticks", [[3, 3, 3, 3], [1, 2, 5, 3, 5, 1, 4], [7], [1, 1, 2], [2, 2, 2], [4]]
+)
 def test_each_line_gives_what_was_sent_its_own_length_ago(ticks: list[int]) -> None:
     d = np.array(ticks, dtype=np.int64)
     history = np.arange(len(d), dtype=np.float64) - 100.0
@@ -40,3 +44,21 @@ def test_no_line_is_a_line_of_one_slot_nobody_needs() -> None:
         lines.read(out)
         assert out[1] == (6.0 if t < 2 else t - 2)
         lines.write(np.array([float(t), float(t)]))
+
+
+def test_uniform_lines_are_rewritten_from_the_emitted_messages_by_partner() -> None:
+    """``write_from``: the slot just read gets what each half-edge's partner emitted
+    (``ring_write``), read again two ticks later from a ring of two slots."""
+    from server.batchkernel import ring_write
+
+    partner = np.array([1, 0, 2], dtype=np.int64)
+    shape = (2, 3, 2, 1)
+    lines = Lines(np.full(12, 2, dtype=np.int64), np.full(12, -1.0), shape)
+    out = np.zeros(12)
+    sent: list[np.ndarray] = []
+    for t in range(7):
+        lines.read(out)
+        want = np.full(shape, -1.0) if t < 2 else sent[t - 2][:, partner]
+        np.testing.assert_array_equal(out.reshape(shape), want)
+        sent.append(np.arange(12.0).reshape(shape) + 100.0 * t)
+        lines.write_from(sent[-1], partner, {"ring_write": ring_write})

@@ -108,25 +108,35 @@ def test_groups_are_equal_for_runs_that_can_share_a_batch() -> None:
     assert engines.groups_of([scenarios[0], longer]) == [0, 1]
 
 
-@pytest.mark.timeout(240)
-def test_local_and_dask_give_the_same_results_csv_byte_for_byte(tmp_path: Path) -> None:
+def serial_and(engine: engines.Engine, tmp_path: Path) -> None:
+    """The small sweep run in this process and on ``engine`` with 2 workers, compared byte
+    for byte (results.csv and every cache file) and by their sweep.json."""
     sweep = small_sweep()
     serial = run_sweep(sweep, tmp_path / "serial", workers=1)
-    local = run_sweep(sweep, tmp_path / "local", engine="local", workers=2)
-    dask = run_sweep(sweep, tmp_path / "dask", engine="dask", workers=2)
-    texts = {
-        name: (tmp_path / name / "results.csv").read_bytes() for name in ("serial", "local", "dask")
-    }
-    assert texts["local"] == texts["serial"]
-    assert texts["dask"] == texts["serial"]
-    assert texts["serial"].count(b"\n") == 1 + 6
-    for meta, engine in ((serial, "local"), (local, "local"), (dask, "dask")):
-        assert meta["engine"] == engine
+    other = run_sweep(sweep, tmp_path / engine, engine=engine, workers=2)
+    text = (tmp_path / "serial" / "results.csv").read_bytes()
+    assert (tmp_path / engine / "results.csv").read_bytes() == text
+    assert text.count(b"\n") == 1 + 6
+    assert (serial["engine"], other["engine"]) == ("local", engine)
+    for meta in (serial, other):
         assert meta["computed"] == 6 and meta["cached"] == 0
-    assert (local["workers"], dask["workers"]) == (2, 2)
+    assert other["workers"] == 2
     # the cache files are the same too, whoever wrote them
     for f in (tmp_path / "serial" / "cache").iterdir():
-        assert (tmp_path / "dask" / "cache" / f.name).read_bytes() == f.read_bytes()
+        assert (tmp_path / engine / "cache" / f.name).read_bytes() == f.read_bytes()
+
+
+# Two tests, not one: the process pool's is shorter, so mutmut (which runs a mutant's tests
+# fastest first, stopping at the first failure) sees a mutant of the shared path fail
+# there before any Dask cluster starts (docs/testing.md, engines.py).
+@pytest.mark.timeout(240)
+def test_a_local_pool_gives_the_same_results_csv_byte_for_byte(tmp_path: Path) -> None:
+    serial_and("local", tmp_path)
+
+
+@pytest.mark.timeout(240)
+def test_dask_gives_the_same_results_csv_byte_for_byte(tmp_path: Path) -> None:
+    serial_and("dask", tmp_path)
 
 
 @pytest.mark.timeout(240)

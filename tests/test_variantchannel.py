@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import pytest
 
 from server.variantchannel import VariantChannel
@@ -16,7 +17,7 @@ def test_a_variant_is_built_as_the_channel_builds_it(over: dict[str, Any]) -> No
     net, ch, x0 = single(s)
     v = VariantChannel.of(s, net, x0, linked=False)
     h = 2 * net.n_edges
-    assert v.ticks.tolist() == ch._ticks.tolist()
+    assert v.ticks.dtype == np.int64 and v.ticks.tolist() == ch._ticks.tolist()
     close(v.c_dir, ch._c_dir[:h, 0])
     assert v.energetic == (s.channel.kind == "scattering" and bool(ch._depth))
     if ch._depth:
