@@ -252,3 +252,29 @@ def test_bad_batches_and_shapes_are_named() -> None:
         op.command(0.0, np.zeros((3, 2)), np.zeros((2, 2)))
     with pytest.raises(ValueError, match=r"got z \(2, 2\) and q_r \(2,\)"):
         op.command(0.0, np.zeros((2, 2)), np.zeros(2))
+
+
+def test_the_numpy_operators_need_no_numba_and_are_the_default(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Without numba, the numpy kernel (also when none is named) builds and commands the
+    proportional operators itself, with no compiled loop."""
+    from server import batchkernel
+
+    def missing(name: str) -> Any:
+        raise ImportError(f"No module named {name!r}")
+
+    batchkernel.loops.cache_clear()
+    monkeypatch.setattr(batchkernel.importlib, "import_module", missing)
+    try:
+        scenarios = [_scenario(gain=0.5), _scenario(gain=2.0, lag=0.1)]
+        want = [make_operator(s).command(0.0, np.zeros(2), np.ones(2)) for s in scenarios]
+        for op in (BatchOperator(scenarios), BatchOperator.of(scenarios, "numpy")):
+            group = op._groups[0][1]
+            assert isinstance(group, Proportionals) and group._loop is None
+            got = op.command(0.0, np.zeros((2, 2)), np.ones((2, 2)))
+            np.testing.assert_array_equal(got, want)
+        with pytest.raises(batchkernel.KernelUnavailable):
+            BatchOperator(scenarios, "numba")
+    finally:
+        batchkernel.loops.cache_clear()
