@@ -217,3 +217,57 @@ def test_a_runs_numbers_are_its_own_bit_for_bit_whatever_its_batch_mates() -> No
         assert json.dumps(among.summary) == want and json.dumps(last.summary) == want
         assert alone.rows is not None and among.rows is not None and last.rows is not None
         assert np.array_equal(among.rows, alone.rows) and np.array_equal(last.rows, alone.rows)
+
+
+def test_each_kernel_builds_its_own_batch_operator_and_metrics(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """numpy: ``BatchSimulation(scenarios)`` (the one-argument call), the numpy operators
+    and ``BatchMetrics``; numba: each of them told the kernel, and ``CompiledMetrics``. A lone
+    run is batched beside one copy of itself."""
+    from server.batchoperator import BatchOperator
+    from server.kernelmetrics import CompiledMetrics
+    from server.metrics import BatchMetrics
+
+    seen: list[Any] = []
+    real_sim, real_of = batchrun.BatchSimulation, BatchOperator.of
+
+    def sim(*args: Any) -> BatchSimulation:
+        seen.append(("sim", len(args[0]), args[1:]))
+        return real_sim(*args)
+
+    def of(scenarios: list[Scenario], kernel: str = "default") -> BatchOperator:
+        seen.append(("op", len(scenarios), kernel))
+        return real_of(scenarios, kernel)
+
+    class Numpy(BatchMetrics):
+        def __init__(self, *args: Any) -> None:
+            seen.append("BatchMetrics")
+            super().__init__(*args)
+
+    class Compiled(CompiledMetrics):
+        def __init__(self, *args: Any) -> None:
+            seen.append("CompiledMetrics")
+            super().__init__(*args)
+
+    monkeypatch.setattr(batchrun, "BatchSimulation", sim)
+    monkeypatch.setattr(batchrun.BatchOperator, "of", staticmethod(of))
+    monkeypatch.setattr(batchrun, "BatchMetrics", Numpy)
+    monkeypatch.setattr(batchrun, "CompiledMetrics", Compiled)
+    pair = [_scenario(sim={"duration": 0.3}), _scenario(sim={"duration": 0.3}, graph={"a": 2.0})]
+    run_many(pair, kernel="numpy")
+    assert seen == [("sim", 2, ()), ("op", 2, "numpy"), "BatchMetrics"]
+    seen.clear()
+    run_many(pair[:1], kernel="numba")
+    assert seen == [("sim", 2, ("numba",)), ("op", 2, "numba"), "CompiledMetrics"]
+
+
+def test_a_kernel_the_environment_names_wrongly_is_named_with_the_valid_ones(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv(batchrun.KERNEL_ENV, "cuda")
+    want = "HRN_BATCH_KERNEL: expected one of numpy, numba, got 'cuda'"
+    with pytest.raises(ValueError) as exc:
+        run_many([_scenario()])
+    assert str(exc.value) == want
+    assert run_many([], kernel="numpy") == []  # an argument is not the environment's
