@@ -6,7 +6,8 @@ gets its own work folder, ``.mutate/<module>/``, holding a copy of server/, test
 scenarios/ and a pyproject.toml whose ``[tool.mutmut]`` is the project's with the module
 (``only_mutate``) and its tests (``pytest_add_cli_args_test_selection``, from
 ``[tool.hrn-mutate.tests]``, else ``tests/test_<module>.py``) filled in, and mutmut's
-``timeout_multiplier`` when ``[tool.hrn-mutate.timeout]`` names the module. The folder
+``timeout_multiplier`` and ``process_isolation`` when ``[tool.hrn-mutate.timeout]`` and
+``[tool.hrn-mutate.isolation]`` name the module. The folder
 stays, so a second run re-tests only the functions or tests that changed.
 """
 
@@ -62,6 +63,27 @@ def timeout_for(module: str, table: dict[str, Any]) -> float | None:
     return float(value)
 
 
+#: mutmut's ways to start a mutant's process (its ``process_isolation``).
+ISOLATIONS = ("fork", "forkserver", "spawn")
+
+
+def isolation_for(module: str, table: dict[str, Any]) -> str | None:
+    """The module's ``process_isolation`` from ``[tool.hrn-mutate.isolation]``, else None
+    (mutmut's own: fork). mutmut forks each mutant from its main process, which has run the
+    tests' clean run: after a test that started threads (a Dask LocalCluster's), a fork may
+    inherit their locks held and hang; ``forkserver`` forks from a process that never ran
+    a test."""
+    value = table.get("isolation", {}).get(module)
+    if value is None:
+        return None
+    if value not in ISOLATIONS:
+        sys.exit(
+            f"error: [tool.hrn-mutate.isolation] {module!r} = {value!r}: expected one of "
+            f"{', '.join(ISOLATIONS)}"
+        )
+    return str(value)
+
+
 def prepare(module: str, project: dict[str, Any]) -> Path:
     """The module's work folder, with fresh copies of the code, the tests and the config."""
     work = ROOT / ".mutate" / Path(module).stem
@@ -77,6 +99,9 @@ def prepare(module: str, project: dict[str, Any]) -> Path:
     multiplier = timeout_for(module, project["tool"]["hrn-mutate"])
     if multiplier is not None:
         config["timeout_multiplier"] = multiplier
+    isolation = isolation_for(module, project["tool"]["hrn-mutate"])
+    if isolation is not None:
+        config["process_isolation"] = isolation
     data = {**project, "tool": {**project["tool"], "mutmut": config}}
     (work / "pyproject.toml").write_text(tomli_w.dumps(data))
     return work
@@ -204,6 +229,8 @@ def main() -> int:
         table = project["tool"]["hrn-mutate"]
         told = timeout_for(module, table)
         extra = f", timeout {told:g} x its tests' time" if told is not None else ""
+        if isolation_for(module, table) is not None:
+            extra += f", mutants from a {isolation_for(module, table)}"
         print(f"== {module}: tests {tests_for(module, table)}{extra}", flush=True)
         run = subprocess.run([str(mutmut), "run", "--max-children", str(args.jobs)], cwd=work)
         if run.returncode != 0:
