@@ -111,15 +111,29 @@ def test_groups_are_equal_for_runs_that_can_share_a_batch() -> None:
 def serial_and(engine: engines.Engine, tmp_path: Path) -> None:
     """The small sweep run in this process and on ``engine`` with 2 workers, compared byte
     for byte (results.csv and every cache file) and by their sweep.json."""
-    sweep = small_sweep()
+    # Two durations: two groups of runs, so two batches, and the pool or the cluster runs
+    # them (one batch would run in this process).
+    sweep = sweep_of(
+        {
+            "scenario": "paper-delay",
+            "seeds": 1,
+            "fixed": {"sim.plant": "kinematic"},
+            "grid": {"channel.kind": ["delayed", "scattering"], "sim.duration": [4, 5]},
+            "random": {"graph.a": [0.1, 2.0], "samples": 2, "seed": 11},
+        },
+        "engines.toml",
+        ROOT,
+    )
+    jobs = [(r.hash, r.document()) for r in sweep.runs()]
+    assert len(engines.batches(jobs, engines.groups_of([r.scenario for r in sweep.runs()]))) > 1
     serial = run_sweep(sweep, tmp_path / "serial", workers=1)
     other = run_sweep(sweep, tmp_path / engine, engine=engine, workers=2)
     text = (tmp_path / "serial" / "results.csv").read_bytes()
     assert (tmp_path / engine / "results.csv").read_bytes() == text
-    assert text.count(b"\n") == 1 + 6
+    assert text.count(b"\n") == 1 + 8
     assert (serial["engine"], other["engine"]) == ("local", engine)
     for meta in (serial, other):
-        assert meta["computed"] == 6 and meta["cached"] == 0
+        assert meta["computed"] == 8 and meta["cached"] == 0
     assert other["workers"] == 2
     # the cache files are the same too, whoever wrote them
     for f in (tmp_path / "serial" / "cache").iterdir():
