@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import itertools
 import statistics
 import sys
@@ -34,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench_workers import record
+from bench_workers import begin_trials
 
 from server import scenario as scenario_mod
 from server.recorder import Recorder
@@ -92,13 +91,7 @@ def one_run(k: int, mode: str, args: argparse.Namespace, folder: Path) -> dict[s
         stop = asyncio.Event()
         beat = asyncio.create_task(heartbeat(beats, stop))
         try:
-            await asyncio.to_thread(pool.start)
-            for i in range(k):
-                live = LiveTrial(record(s, i), s, recorder, pool=pool)
-                recorder.create_trial(dataclasses.replace(live.record))
-                trials.append(live)
-            for live in trials:
-                await live.begin()
+            trials.extend(await begin_trials(pool, recorder, s, k))
             await asyncio.sleep(1.0)
             cpu0, wall0 = time.process_time(), time.perf_counter()
             for _ in range(args.rounds):

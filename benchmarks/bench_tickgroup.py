@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import os
 import statistics
 import tempfile
@@ -33,12 +32,11 @@ from pathlib import Path
 from typing import Any
 
 from bench_flood import cpu_seconds
-from bench_workers import record
+from bench_workers import begin_trials
 
 from server import scenario as scenario_mod
 from server.recorder import Recorder
 from server.scenario import Scenario
-from server.trial import LiveTrial
 from server.workers import WorkerPool
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,13 +71,7 @@ def one_run(k: int, phases: int, workers: int, seconds: float, folder: Path) -> 
         recorder = Recorder(folder / f"bench-{k}-{phases}-{time.monotonic_ns()}.db")
         trials = []
         try:
-            await asyncio.to_thread(pool.start)
-            for i in range(k):
-                live = LiveTrial(record(s, i), s, recorder, pool=pool)
-                recorder.create_trial(dataclasses.replace(live.record))
-                trials.append(live)
-            for live in trials:
-                await live.begin()
+            trials = await begin_trials(pool, recorder, s, k)
             pids = [w.pid for w in pool.workers if w.pid is not None]
             await asyncio.sleep(MARGIN)
             c0, s0, t0 = sum(map(cpu_seconds, pids)), sum(map(switches, pids)), time.monotonic()

@@ -84,6 +84,22 @@ def record(s: Scenario, i: int) -> TrialRecord:
     )
 
 
+async def begin_trials(
+    pool: WorkerPool | None, recorder: Recorder, s: Scenario, k: int
+) -> list[LiveTrial]:
+    """K trials of ``s`` recorded and begun (on ``pool``'s workers, or in this process)."""
+    if pool is not None:
+        await asyncio.to_thread(pool.start)
+    trials = []
+    for i in range(k):
+        live = LiveTrial(record(s, i), s, recorder, pool=pool)
+        recorder.create_trial(dataclasses.replace(live.record))
+        trials.append(live)
+    for live in trials:
+        await live.begin()
+    return trials
+
+
 def lateness(k: int, workers: int, seconds: float, folder: Path) -> tuple[float, float, int]:
     """Median over K trials of lateness p50, p99 (ms), and the total overruns."""
     paper = scenario_mod.load(ROOT / "scenarios" / "paper-delay.toml")
@@ -96,14 +112,7 @@ def lateness(k: int, workers: int, seconds: float, folder: Path) -> tuple[float,
         recorder = Recorder(folder / f"bench-{k}-{workers}.db")
         trials = []
         try:
-            if pool is not None:
-                await asyncio.to_thread(pool.start)
-            for i in range(k):
-                live = LiveTrial(record(s, i), s, recorder, pool=pool)
-                recorder.create_trial(dataclasses.replace(live.record))
-                trials.append(live)
-            for live in trials:
-                await live.begin()
+            trials = await begin_trials(pool, recorder, s, k)
             for live in trials:
                 await asyncio.wait_for(live.finished.wait(), seconds * 3 + 30)
             return [live.runner.timing().as_dict() for live in trials]  # type: ignore[misc]

@@ -17,7 +17,6 @@ server/arrivals.py's: messages shape (N,), cells (P, H) row-major, lanes (H,).
 
 from __future__ import annotations
 
-import importlib
 import os
 from collections.abc import Callable
 from functools import cache
@@ -27,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.arrivals import LaneKinds, Messages, Plan, Special
-from server.batchkernel import KernelUnavailable
+from server.batchkernel import import_numba
 from server.lanes import EMPTY
 
 IntArray = NDArray[np.int64]
@@ -57,12 +56,7 @@ def resolve(kernel: str | None = None) -> str:
 @cache
 def loops() -> dict[str, Callable[..., Any]]:
     """The compiled loops by name, compiled on first use (cached on disk by numba)."""
-    try:
-        numba = importlib.import_module("numba")
-    except ImportError as exc:
-        raise KernelUnavailable(
-            f"{KERNEL_ENV}=numba needs numba: pip install -e '.[numba]' (or use numpy)"
-        ) from exc
+    numba = import_numba(f"{KERNEL_ENV}=numba", "numpy")
     jit = numba.njit(cache=True, fastmath=False, boundscheck=False)
     return {name: jit(f) for name, f in _PYTHON.items()}
 

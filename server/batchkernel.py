@@ -45,15 +45,21 @@ def check(kernel: str) -> str:
     return kernel
 
 
+def import_numba(needs: str, instead: str) -> Any:
+    """The numba module, or KernelUnavailable saying what ``needs`` it, how to get it and
+    what to use ``instead``."""
+    try:
+        return importlib.import_module("numba")
+    except ImportError as exc:
+        raise KernelUnavailable(
+            f"{needs} needs numba: pip install -e '.[numba]' (or use {instead})"
+        ) from exc
+
+
 @cache
 def loops() -> dict[str, Callable[..., Any]]:
     """The compiled loops by name, compiled on first use (cached on disk by numba)."""
-    try:
-        numba = importlib.import_module("numba")
-    except ImportError as exc:
-        raise KernelUnavailable(
-            "kernel = 'numba' needs numba: pip install -e '.[numba]' (or use kernel = 'numpy')"
-        ) from exc
+    numba = import_numba("kernel = 'numba'", "kernel = 'numpy'")
     return {name: _jit(numba, f) for name, f in _PYTHON.items()}
 
 

@@ -8,6 +8,7 @@ it they skip, saying so.
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 import numpy as np
@@ -221,7 +222,7 @@ def test_without_numba_a_receiver_takes_numpy_and_asking_for_numba_says_how_to_g
 
     monkeypatch.delenv(KERNEL_ENV, raising=False)
     arrivalkernel.loops.cache_clear()
-    monkeypatch.setattr(arrivalkernel.importlib, "import_module", missing)
+    monkeypatch.setattr(importlib, "import_module", missing)
     try:
         assert resolve() == "numpy"
         with pytest.raises(KernelUnavailable, match=r"needs numba: pip install -e '\.\[numba\]'"):
@@ -248,7 +249,7 @@ def test_every_loop_is_compiled_cached_without_fast_math_or_bounds_checks(
             return lambda f: ("compiled", f)
 
     arrivalkernel.loops.cache_clear()
-    monkeypatch.setattr(arrivalkernel.importlib, "import_module", lambda name: Stand)
+    monkeypatch.setattr(importlib, "import_module", lambda name: Stand)
     try:
         got = arrivalkernel.loops()
         assert asked == [{"cache": True, "fastmath": False, "boundscheck": False}]
