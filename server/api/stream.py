@@ -281,10 +281,8 @@ class _Connection:
                 if msg["type"] == "websocket.disconnect":
                     return
                 now = self.last = monotonic()
-                wait = self.flood.arrive(now)
-                if self.flood.flooding:
-                    self.flooded = True
-                    self.close(POLICY_CLOSE, self.flood.reason())
+                wait = self._arrive(now)
+                if wait is None:
                     return
                 self.live.handoff()  # a tick that is due goes first
                 newest = self._take(msg, now)
@@ -297,10 +295,8 @@ class _Connection:
                     if msg["type"] == "websocket.disconnect":
                         self._apply(newest, now)
                         return
-                    wait = self.flood.arrive(now)
-                    if self.flood.flooding:
-                        self.flooded = True
-                        self.close(POLICY_CLOSE, self.flood.reason())
+                    wait = self._arrive(now)
+                    if wait is None:
                         return
                     newer = self._take(msg, now)
                     if newer is not None:
@@ -316,6 +312,16 @@ class _Connection:
                 await asyncio.sleep(wait)
         finally:
             self._report_superseded(monotonic(), 0.0)
+
+    def _arrive(self, now: float) -> float | None:
+        """One message read: the wait the flood budget asks for before the next, or None
+        when the client floods (its connection is then closing)."""
+        wait = self.flood.arrive(now)
+        if self.flood.flooding:
+            self.flooded = True
+            self.close(POLICY_CLOSE, self.flood.reason())
+            return None
+        return wait
 
     def _take(self, msg: Message, now: float) -> Command | None:
         """Check one message and answer it; a participant's command is returned, to be
