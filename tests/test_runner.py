@@ -85,7 +85,9 @@ def test_pause_holds_the_trial_time_and_resume_goes_on() -> None:
     assert runner.sim.k == k  # no tick while paused
     assert runner.stepped == k and runner.t == t  # the trial time held, too
     runner.resume()
-    time.sleep(0.1)
+    until = time.monotonic() + 5.0  # a loaded machine may take a while to tick again
+    while runner.sim.k == k and time.monotonic() < until:
+        time.sleep(0.01)
     assert runner.sim.k > k
     runner.stop()
     assert done.wait(5) and ends == ["stop"]
