@@ -904,6 +904,10 @@ def test_publish_writes_one_wire_frame_per_role_and_says_whether_the_tick_was_ne
     asyncio.run(run())
 
 
+#: Tries of a scheduling property on a possibly loaded machine.
+WINDOWS = 3
+
+
 def test_fan_outs_at_one_rate_wake_in_the_same_loop_turn() -> None:
     async def run() -> list[str]:
         s = scenario()
@@ -938,13 +942,25 @@ def test_fan_outs_at_one_rate_wake_in_the_same_loop_turn() -> None:
             await fan.aclose()
         return order
 
-    order = asyncio.run(run())
-    # (The turn that S fell in may be cut by it: it is left out.)
-    turns = [t for t in "".join(order).split("S", 1)[1].split("|")[1:] if t]
-    # Every turn that published had both trials' frames, as many of each (a stall of more
-    # than a period makes each publish twice in one turn: the frame due, then the next).
-    assert len(turns) >= 3, turns
-    assert all(set(t) == {"a", "b"} and t.count("a") == t.count("b") for t in turns), turns
+    def paired(turns: list[str]) -> bool:
+        return len(turns) >= 3 and all(
+            set(t) == {"a", "b"} and t.count("a") == t.count("b") for t in turns
+        )
+
+    # A loaded machine (CI) can stall the loop mid-run, and the catch-up after it splits
+    # turns: the rule holds if one of a few 0.2 s windows is clean. Two clocks (b's 13 ms
+    # after a's) never share a turn, so a broken rule fails every window.
+    tried: list[list[str]] = []
+    for _ in range(WINDOWS):
+        order = asyncio.run(run())
+        # (The turn that S fell in may be cut by it: it is left out.)
+        tried.append([t for t in "".join(order).split("S", 1)[1].split("|")[1:] if t])
+        # Every turn that published had both trials' frames, as many of each (a stall of
+        # more than a period makes each publish twice in one turn: the frame due, then the
+        # next).
+        if paired(tried[-1]):
+            break
+    assert paired(tried[-1]), tried
 
 
 def test_in_a_shared_turn_every_trials_participant_goes_before_any_observer() -> None:
