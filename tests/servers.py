@@ -24,6 +24,7 @@ from websockets.sync.client import ClientConnection, connect
 
 from server.api.app import create_app
 from server.api.deps import Settings
+from server.api.readahead import ReadAhead
 
 TOKEN = "test-experimenter-token"
 
@@ -171,7 +172,7 @@ def thread_server(tmp: Path, **kw: Any) -> Iterator[Live]:
         create_app(settings(tmp, port, **kw)),
         host="127.0.0.1",
         port=port,
-        ws="websockets-sansio",
+        ws=ReadAhead,  # what hrn serve runs
         ws_per_message_deflate=False,
         log_level="warning",
         lifespan="on",

@@ -21,6 +21,7 @@ import uvicorn
 from server.api import app as app_module
 from server.api import commands
 from server.api.deps import Settings
+from server.api.readahead import ReadAhead
 from server.cli import main
 
 
@@ -120,7 +121,7 @@ def test_serve_builds_the_server_its_options_describe(
     assert (config.host, config.port, config.ws, config.lifespan) == (
         "127.0.0.2",
         8123,
-        "websockets-sansio",
+        ReadAhead,
         "on",
     )
     assert config.ws_per_message_deflate is False and config.log_level == "warning"

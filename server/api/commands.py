@@ -198,6 +198,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from server.api.app import create_app, halt_robots_soon
     from server.api.deps import Settings
+    from server.api.readahead import ReadAhead
 
     class Server(uvicorn.Server):
         """uvicorn's server, except that the first SIGINT or SIGTERM zeroes every real
@@ -234,7 +235,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         app,
         host=settings.host,
         port=settings.port,
-        ws="websockets-sansio",
+        ws=ReadAhead,  # uvicorn's websockets-sansio, one message read ahead
         # Deflate multiplies the broadcast cost by 3-4 with many clients (architecture.md).
         ws_per_message_deflate=False,
         log_level=args.log_level,
