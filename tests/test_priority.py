@@ -175,3 +175,91 @@ def test_a_websocket_send_goes_after_the_urgent_requests() -> None:
         return ws.sent
 
     assert asyncio.run(run()) == ["a", "estop answered", "b", "c", "d", "e"]
+
+
+def test_an_urgent_request_awaiting_a_worker_is_set_aside_meanwhile() -> None:
+    p = Priority(hold=10.0)
+    seen: list[tuple[str, int, int]] = []
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        seen.append(("route", p.urgent, p.begun))
+
+        async def worker() -> str:
+            seen.append(("worker", p.urgent, p.begun))
+            return "landed"
+
+        assert await p.away(scope, worker()) == "landed"
+        seen.append(("answer", p.urgent, p.begun))
+
+    async def run() -> None:
+        await Urgent(app, p)({"type": "http", "method": "POST", "path": "/api/estop"}, 0, 0)
+
+    asyncio.run(run())
+    # Not in flight while the worker answers; in flight again for the answer, not begun again.
+    assert seen == [("route", 1, 1), ("worker", 0, 1), ("answer", 1, 1)]
+    assert p.urgent == 0
+
+
+def test_a_send_waiting_for_an_urgent_request_goes_once_it_awaits_a_worker() -> None:
+    async def run() -> list[str]:
+        p = Priority(hold=10.0)
+        order: list[str] = []
+        reply: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        scope = {"type": "http", "method": "POST", "path": "/api/estop"}
+
+        async def app(scope: Any, receive: Any, send: Any) -> None:
+            await p.away(scope, reply)
+            order.append("answered")
+
+        p_task = asyncio.create_task(Urgent(app, p)(scope, 0, 0))
+        await asyncio.sleep(0)  # the request is in flight, then awaits its worker
+
+        async def sender() -> None:
+            await p.turn()
+            order.append("sent")
+
+        s_task = asyncio.create_task(sender())
+        for _ in range(5):
+            await asyncio.sleep(0)
+        order.append("worker replies")
+        reply.set_result(None)
+        await asyncio.gather(p_task, s_task)
+        return order
+
+    assert asyncio.run(run()) == ["sent", "worker replies", "answered"]
+
+
+def test_a_request_not_counted_urgent_is_not_set_aside() -> None:
+    async def run() -> tuple[int, int]:
+        p = Priority()
+        p.begin()  # another urgent request in flight
+
+        async def work() -> int:
+            return p.urgent
+
+        during = await p.away({"type": "http", "method": "GET", "path": "/api/load"}, work())
+        return during, p.urgent
+
+    assert asyncio.run(run()) == (1, 1)
+
+
+def test_an_estop_route_sets_its_request_aside(app: App, monkeypatch: pytest.MonkeyPatch) -> None:
+    t = app.create("fast", operator="proportional", overrides={"sim.duration": 30.0})["id"]
+    app.act(t, "start")
+    p = app.server.priority
+    during: list[int] = []  # urgent requests in flight while each route awaits its landing
+    away = p.away
+
+    async def counted(scope: Any, work: Any) -> Any:
+        async def landing() -> Any:
+            result = await work
+            during.append(p.urgent)
+            return result
+
+        return await away(scope, landing())
+
+    monkeypatch.setattr(p, "away", counted)
+    assert app.http.post(f"/api/trials/{t}/estop").status_code == 200
+    assert app.http.post("/api/estop").json() == {"stopped": [t]}
+    assert during == [0, 0] and p.urgent == 0
+    app.act(t, "stop")

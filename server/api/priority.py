@@ -11,7 +11,11 @@ send waits at most ``HOLD`` s, and each client once per urgent request, so a req
 hangs (or an overloaded loop that makes it slow) never starves the frames.
 
 The route itself never waits for the disk (the estop's event is stored by the writer within
-its commit period) nor for a worker thread (its dependencies are coroutines).
+its commit period) nor for a worker thread (its dependencies are coroutines). While it awaits
+what is not the loop's work (a worker process's reply, a thread), it is set aside
+(:meth:`Priority.away`): the loop has nothing of it to run then, and the fan-out (the estop's
+own ``status`` to the clients first) goes on instead of waiting ``HOLD`` s for a worker's
+round trip; the answer is urgent again.
 """
 
 from __future__ import annotations
@@ -19,13 +23,19 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import re
+from collections.abc import Awaitable
+from typing import Any, TypeVar
 
 from starlette.types import ASGIApp, Receive, Scope, Send
+
+T = TypeVar("T")
 
 #: The routes that go first: the emergency stops, then pause and stop.
 URGENT = re.compile(r"/api/(estop|trials/[^/]+/(estop|pause|stop))")
 #: The longest a send waits for urgent requests to be done (s).
 HOLD = 0.02
+#: The ASGI scope key that marks a request the middleware counts as urgent (``Urgent``).
+SCOPE_KEY = "hrn.urgent"
 
 
 def urgent(method: str, path: str) -> bool:
@@ -55,6 +65,20 @@ class Priority:
             self.urgent = 0
             self._clear.set()
 
+    async def away(self, scope: Scope | Any, work: Awaitable[T]) -> T:
+        """Await ``work`` (a worker's reply, a thread's) with the request of ``scope`` (its
+        ASGI scope, or a starlette ``Request``) not in flight meanwhile, if it is an urgent
+        one; in flight again (but not begun again: a sender waits once a request) after."""
+        scope = getattr(scope, "scope", scope)
+        if not scope.get(SCOPE_KEY):
+            return await work
+        self.end()
+        try:
+            return await work
+        finally:
+            self.urgent += 1
+            self._clear.clear()
+
     async def turn(self) -> None:
         """Return once no urgent request is in flight, or after ``hold`` s at most."""
         if self.urgent:
@@ -73,6 +97,7 @@ class Urgent:
         if scope["type"] != "http" or not urgent(scope["method"], scope["path"]):
             await self.app(scope, receive, send)
             return
+        scope[SCOPE_KEY] = True
         self.priority.begin()
         try:
             await self.app(scope, receive, send)

@@ -252,19 +252,21 @@ Action = Literal["start", "pause", "resume", "stop"]
 
 async def _act(server: Server, trial: str, action: Action, request: Request) -> dict[str, Any]:
     live = _live(server, trial)
+    # An urgent request (pause, stop) is set aside while it waits for a worker or a thread.
+    away = server.priority.away
     if action == "start":
         try:
             await live.begin()
         except DriverUnavailable as exc:
             raise Unavailable(f"cannot start trial {trial}: {exc}") from None
     elif action == "pause":
-        await live.pause()
+        await away(request, live.pause())
     elif action == "resume":
         await live.resume()
     else:
-        await live.controls.settled()  # their events before the stop's
-        await asyncio.to_thread(live.stop)
-    await asyncio.to_thread(server.recorder.flush)
+        await away(request, live.controls.settled())  # their events before the stop's
+        await away(request, asyncio.to_thread(live.stop))
+    await away(request, asyncio.to_thread(server.recorder.flush))
     return _view(server, live.record, live, _base(request))
 
 
@@ -335,12 +337,14 @@ async def estop_trial(trial: str, request: Request, server: ServerDep) -> dict[s
     routes (``server.api.priority``), and it waits for nothing: the ``estop`` event is
     stored by the writer within its commit period, not before the answer."""
     live = _live(server, trial)
-    await live.estop()  # the loop runs every other trial's frames while a worker answers
+    # The loop runs every trial's frames (this one's estop status first) while a worker
+    # answers: the request is set aside meanwhile.
+    await server.priority.away(request, live.estop())
     return _view(server, live.record, live, _base(request))
 
 
 @router.post("/estop", summary="Emergency stop of every trial")
-async def estop_all(server: ServerDep) -> dict[str, Any]:
+async def estop_all(request: Request, server: ServerDep) -> dict[str, Any]:
     """Emergency stop of every running or paused trial of this server, at once (waiting
     for nothing, as the estop of one trial): every trial's estop is sent before any is
     awaited. A trial whose worker died or did not answer is a 503 naming it and why, with
@@ -350,7 +354,9 @@ async def estop_all(server: ServerDep) -> dict[str, Any]:
         if live.state in ("running", "paused"):
             with contextlib.suppress(Conflict):  # its end is being stored: it is stopping
                 landings[live.id] = live.estop()
-    results = await asyncio.gather(*landings.values(), return_exceptions=True)
+    results = await server.priority.away(
+        request, asyncio.gather(*landings.values(), return_exceptions=True)
+    )
     stopped = [
         i for i, r in zip(landings, results, strict=True) if not isinstance(r, BaseException)
     ]
