@@ -38,9 +38,12 @@ The trials' timing is read at the window's start, inside it (K requests, each of
 waits for a worker's answer on the server's event loop); ``--early-snapshot`` reads it
 EARLY_SNAPSHOT s before (the overruns then count from there).
 
-``--root`` (repeatable) serves another checkout with the same clients: each repeat runs every
-root in turn, for A/B runs in one invocation. ``--trace DIR`` runs each server under
-``traced.py`` and prints, for each participant gap, what the server saw meanwhile.
+``--root`` (repeatable) serves another checkout with the same clients, ``--serve-args``
+(repeatable) other options of ``hrn serve``: each repeat runs every root with each in turn,
+for A/B runs in one invocation. ``--trace DIR`` runs each server under ``traced.py`` and
+prints, for each participant gap, what the server saw meanwhile. The clients are
+``capacity_clients.py``, the CPU readings ``capacity_machine.py``, the measures, verdicts
+and tables ``capacity_report.py``.
 
 ``--slow-observer`` adds a second run beside each one, in which one of each trial's
 observers reads one message every SLOW_READ s through a small receive buffer (so that the
@@ -60,37 +63,34 @@ import argparse
 import asyncio
 import multiprocessing
 import os
-import pstats
+import shlex
 import signal
 import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import IO, Any
 
 import httpx
 import numpy as np
 import orjson
-from serving import (
-    ROOT,
-    TOKEN,
-    Seen,
-    observe,
-    observe_lean,
-    participate,
-    participate_lean,
-    serve_options,
-    served,
-)
 
-#: Seconds a slow observer waits after each message it reads.
-SLOW_READ = 0.2
-#: Its socket's receive buffer (bytes): small, so that the server's sends block soon.
-SLOW_RCVBUF = 4096
+from capacity_args import parser
+from capacity_clients import Job, clients_process
+from capacity_machine import machine_busy, tree_cpu, wait_quiet
+from capacity_report import (
+    holds,
+    lost_frames,
+    medians,
+    pct,
+    profile_text,
+    table,
+    timings,
+    trace_report,
+)
+from serving import ROOT, TOKEN, serve_options, served
+
 #: Seconds after the window's end at which trial 0 gets its emergency stop, and after which
 #: the clients close.
 ESTOP_AFTER = 0.5
@@ -102,135 +102,6 @@ RUN_TIMEOUT = 120.0
 EARLY_SNAPSHOT = 1.0
 #: Times a failed run (a server error) is tried again before it is counted as failed.
 RETRIES = 1
-#: Issue 14's targets.
-TARGET_P99 = 2e-3
-TARGET_SHARE = 0.97
-TARGET_ESTOP = 50e-3
-
-
-@dataclass(frozen=True)
-class Job:
-    """One client socket: its trial (index), role and URL."""
-
-    trial: int
-    role: str  # "participant", "observer" or "slow" (a slow observer)
-    url: str
-
-
-def clients_process(jobs: list[Job], nice: int, client: str, conn: Connection) -> None:
-    """Run ``jobs``' sockets: connect, say ``ready`` once each has its hello, take the
-    schedule (window start, end, clients' end; wall clock), and send back what each saw and
-    this process's CPU seconds in the window."""
-    if nice:
-        os.nice(nice)
-
-    async def run() -> tuple[list[Seen], float]:
-        seen = [Seen() for _ in jobs]
-        stop = asyncio.Event()
-        tasks = []
-        for job, s in zip(jobs, seen, strict=True):
-            if job.role == "participant":
-                lean = client == "lean"
-                coro = (participate_lean if lean else participate)(job.url, stop, s)
-            elif job.role == "slow":
-                coro = observe(job.url, stop, s, SLOW_READ, SLOW_RCVBUF)
-            elif client == "lean":
-                coro = observe_lean(job.url, stop, s)
-            else:
-                coro = observe(job.url, stop, s)
-            tasks.append(asyncio.create_task(coro))
-        while any(s.rate is None for s in seen):
-            failed = [t for t in tasks if t.done()]
-            if failed:
-                failed[0].result()
-                raise RuntimeError("a client ended before its hello")
-            await asyncio.sleep(0.05)
-        conn.send(("ready", None))
-        t0, t1, end = await asyncio.to_thread(conn.recv)
-        await asyncio.sleep(max(0.0, t0 - time.time()))
-        cpu0 = time.process_time()
-        await asyncio.sleep(max(0.0, t1 - time.time()))
-        cpu = time.process_time() - cpu0
-        await asyncio.sleep(max(0.0, end - time.time()))
-        stop.set()
-        await asyncio.gather(*tasks)
-        return seen, cpu
-
-    try:
-        conn.send(("done", asyncio.run(run())))
-    except Exception as exc:
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
-    conn.close()
-
-
-# -- CPU on this machine -----------------------------------------------------------------------
-
-
-def _stat(pid: int) -> list[str] | None:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-
-
-def tree_cpu(pid: int) -> tuple[float, float]:
-    """CPU seconds so far of process ``pid`` and of all its descendants (live ones)."""
-    tick = os.sysconf("SC_CLK_TCK")
-    parent: dict[int, int] = {}
-    cpu: dict[int, float] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit() and (f := _stat(int(entry))) is not None:
-            parent[int(entry)] = int(f[1])
-            cpu[int(entry)] = (int(f[11]) + int(f[12])) / tick
-    below = 0.0
-    for p, c in cpu.items():
-        q = parent.get(p)
-        while q is not None and q > 1:
-            if q == pid:
-                below += c
-                break
-            q = parent.get(q)
-    return cpu.get(pid, 0.0), below
-
-
-def machine_busy() -> float:
-    """CPU seconds the whole machine has been busy (every core; /proc/stat)."""
-    fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
-    user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in fields[:8])
-    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
-
-
-def wait_quiet(cores: float, longest: float, log: IO[str]) -> float:
-    """Wait (at most ``longest`` s) until the machine's other work uses less than ``cores``
-    cores over 5 s (this benchmark is idle meanwhile); return what it used last."""
-    end = time.monotonic() + longest
-    while True:
-        busy0 = machine_busy()
-        time.sleep(5.0)
-        used = (machine_busy() - busy0) / 5.0
-        if used < cores or time.monotonic() > end:
-            return used
-        print(f"  (waiting for a quiet machine: others use {used:.2f} cores)", file=log, flush=True)
-
-
-# -- one run -------------------------------------------------------------------------------------
-
-
-def _pct(values: list[float] | np.ndarray, p: float) -> float | None:
-    return float(np.percentile(values, p)) if len(values) else None
-
-
-def lost_frames(ts: np.ndarray, period: float) -> int:
-    """Frames missing between those received (``ts`` sorted): a gap of n periods is n - 1."""
-    if len(ts) < 2:
-        return 0
-    gaps = np.rint(np.diff(ts) / period).astype(int) - 1
-    return int(gaps[gaps > 0].sum())
-
-
-async def _timings(http: httpx.AsyncClient, ids: list[str]) -> list[dict[str, Any]]:
-    views = await asyncio.gather(*(http.get(f"/api/trials/{i}") for i in ids))
-    return [v.raise_for_status().json()["timing"] for v in views]
 
 
 async def one_run(
@@ -298,20 +169,20 @@ async def one_run(
                 p.send((t0, t1, t1 + CLIENTS_AFTER))
             if early:  # the K requests before the window: they hold the event loop up
                 await asyncio.sleep(max(0.0, t0 - EARLY_SNAPSHOT - time.time()))
-                before = await _timings(http, ids)
+                before = await timings(http, ids)
             await asyncio.sleep(max(0.0, t0 - time.time()))
             if profile:
                 os.kill(pid, signal.SIGUSR1)  # profiled.py: the window starts
             w0, (api0, below0) = time.time(), tree_cpu(pid)
             busy0, load0 = machine_busy(), os.getloadavg()[0]
             if not early:
-                before = await _timings(http, ids)
+                before = await timings(http, ids)
             await asyncio.sleep(max(0.0, t1 - time.time()))
             w1, (api1, below1) = time.time(), tree_cpu(pid)
             if profile:
                 os.kill(pid, signal.SIGUSR2)
             busy1, load1 = machine_busy(), os.getloadavg()[0]
-            after = await _timings(http, ids)
+            after = await timings(http, ids)
             await asyncio.sleep(max(0.0, t1 + ESTOP_AFTER - time.time()))
             sent = time.time()
             (await http.post(f"/api/trials/{ids[0]}/estop")).raise_for_status()
@@ -407,10 +278,10 @@ async def one_run(
         "overruns": statistics.median(overruns),
         "overruns_worst": max(overruns),
         "resyncs": sum(int(t["resyncs"]) for t in after),
-        "frame_latency_p50": _pct(frame_lat, 50),
-        "frame_latency_p99": _pct(frame_lat, 99),
-        "round_trip_p50": _pct(trip, 50),
-        "round_trip_p99": _pct(trip, 99),
+        "frame_latency_p50": pct(frame_lat, 50),
+        "frame_latency_p99": pct(frame_lat, 99),
+        "round_trip_p50": pct(trip, 50),
+        "round_trip_p99": pct(trip, 99),
         "observer_share_min": min(shares) if shares else None,
         "observer_share_median": statistics.median(shares) if shares else None,
         "slow_share": statistics.median(slow_shares) if slow_shares else None,
@@ -438,100 +309,6 @@ async def one_run(
     }
     out["holds"] = holds(out)
     return out
-
-
-def holds(r: dict[str, Any]) -> bool:
-    """Issue 14's targets at this K (``r``: one run's measures or their medians)."""
-    return bool(
-        r["lateness_p99_worst"] < TARGET_P99
-        and r["observer_share_min"] is not None
-        and r["observer_share_min"] >= TARGET_SHARE
-        and r["participant_missing"] <= 1  # the window's edges may cut one
-        and r["estop_http"] < TARGET_ESTOP
-        and r["estop_observer"] is not None
-        and r["estop_observer"] < TARGET_ESTOP
-    )
-
-
-def medians(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Each measure's median over the runs (None when a run has none)."""
-    out: dict[str, Any] = {
-        "k": runs[0]["k"],
-        "slow_observer": runs[0]["slow_observer"],
-        "root": runs[0].get("root", 0),
-    }
-    for key, value in runs[0].items():
-        if key in out or key in ("holds", "repeat") or isinstance(value, bool | str | list | tuple):
-            continue
-        values = [r[key] for r in runs if r[key] is not None]
-        out[key] = statistics.median(values) if values else None
-    out["holds"] = holds(out)
-    out["runs"] = len(runs)
-    out["holds_runs"] = sum(bool(r["holds"]) for r in runs)
-    return out
-
-
-# -- the table -----------------------------------------------------------------------------------
-
-
-def _ms(v: float | None) -> str:
-    if v == float("inf"):
-        return "never"  # the status did not arrive before the clients closed
-    return "n/a" if v is None else f"{1e3 * v:.2f}"
-
-
-def _share(v: float | None) -> str:
-    return "n/a" if v is None else f"{100 * v:.1f}%"
-
-
-COLUMNS: list[tuple[str, Callable[[dict[str, Any]], str]]] = [
-    (
-        "K",
-        lambda r: (
-            f"{r['k']}{' slow' if r['slow_observer'] else ''}"
-            + (f" [{r['root']}]" if r.get("root") else "")
-        ),
-    ),
-    ("late p50", lambda r: _ms(r["lateness_p50"])),
-    ("p99 med/worst", lambda r: f"{_ms(r['lateness_p99'])} / {_ms(r['lateness_p99_worst'])}"),
-    ("max", lambda r: _ms(r["lateness_max"])),
-    ("overruns med/worst", lambda r: f"{r['overruns']:g} / {r['overruns_worst']:g}"),
-    ("frame p50/p99", lambda r: f"{_ms(r['frame_latency_p50'])} / {_ms(r['frame_latency_p99'])}"),
-    ("trip p50/p99", lambda r: f"{_ms(r['round_trip_p50'])} / {_ms(r['round_trip_p99'])}"),
-    ("obs min", lambda r: _share(r["observer_share_min"])),
-    ("slow obs", lambda r: _share(r["slow_share"])),
-    (
-        "srv obs published/skipped",
-        lambda r: f"{_share(r['observer_published'])} / {_share(r['observer_skipped'])}",
-    ),
-    (
-        "unpublished late/no tick",
-        lambda r: f"{_share(r['unpublished_late'])} / {_share(r['unpublished_idle'])}",
-    ),
-    (
-        "part gaps/missing",
-        lambda r: f"{r['participant_lost']:g} / {r.get('participant_missing', '-')}",
-    ),
-    ("estop http/obs", lambda r: f"{_ms(r['estop_http'])} / {_ms(r['estop_observer'])}"),
-    (
-        "CPU api/wk/cl/other",
-        lambda r: (
-            f"{r['cpu_api']:.2f}/{r['cpu_workers']:.2f}/{r['cpu_clients']:.2f}/{r['cpu_other']:.2f}"
-        ),
-    ),
-    ("msgs/s", lambda r: f"{r['frames_per_s'] + r['commands_per_s']:.0f}"),
-    ("API us/msg", lambda r: f"{r['api_us_per_message']:.0f}"),
-    ("load", lambda r: f"{r['load_start']:.1f}-{r['load_end']:.1f}"),
-    ("holds", lambda r: ("yes" if r["holds"] else "no") + f" ({r.get('holds_runs', '-')})"),
-]
-
-
-def table(rows: list[dict[str, Any]]) -> str:
-    """A Markdown table of ``rows`` (times in ms, CPU in cores)."""
-    cells = [[name for name, _ in COLUMNS]] + [[f(r) for _, f in COLUMNS] for r in rows]
-    lines = ["| " + " | ".join(row) + " |" for row in cells]
-    lines.insert(1, "|" + "---|" * len(COLUMNS))
-    return "\n".join(lines)
 
 
 def run_once(
@@ -590,118 +367,13 @@ def run_once(
     return r
 
 
-def trace_report(path: Path, r: dict[str, Any]) -> str:
-    """What the server's trace (``traced.py``) saw around each of the participants' gaps
-    of run ``r``: the trial's own missed periods, the event loop's lags (with the main
-    thread's CPU and run-queue wait over them) and the garbage collections, within the gap
-    (from the frame before it to the frame after it); then the window's totals."""
-    trace = orjson.loads(path.read_bytes())
-    t0, t1 = r["window"]
-    lines = [f"trace {path.name}: {len(r['participant_gaps_at'])} participant gaps"]
-
-    def near(kind: str, a: float, b: float) -> list[list[Any]]:
-        return [e for e in trace[kind] if a - 0.005 <= e[0] <= b + 0.005]
-
-    for trial, a, b in r["participant_gaps_at"]:
-        missed = [e for e in near("missed", a, b) if e[2] == trial]
-        lags = near("lag", a, b)
-        worst = max(lags, key=lambda e: e[1]) if lags else None
-        lines.append(
-            f"  {a - t0:7.3f} s +{1e3 * (b - a):5.1f} ms {trial[:8]}: "
-            + (", ".join(f"{e[1]} {e[3]}" for e in missed) or "no miss traced")
-            + (
-                f"; loop lag {1e3 * worst[1]:.1f} ms (cpu {1e3 * worst[2]:.1f}, "
-                f"run-queue {1e3 * worst[3]:.1f} ms)"
-                if worst
-                else ""
-            )
-            + "".join(f"; gc{e[1]} {1e3 * e[2]:.1f} ms" for e in near("gc", a, b))
-        )
-    inside = [e for e in trace["lag"] if t0 <= e[0] < t1]
-    late = sum(e[3] for e in trace["missed"] if t0 <= e[0] < t1 and e[1] == "late")
-    idle = sum(e[3] for e in trace["missed"] if t0 <= e[0] < t1 and e[1] == "idle")
-    gcs = [e for e in trace["gc"] if t0 <= e[0] < t1]
-    lines.append(
-        f"  window: {len(inside)} loop lags > 4 ms (longest "
-        f"{1e3 * max((e[1] for e in inside), default=0):.1f} ms; run-queue wait "
-        f"{1e3 * sum(e[3] for e in inside):.0f} ms, cpu {1e3 * sum(e[2] for e in inside):.0f} ms "
-        f"over them), periods missed late {late}, idle {idle}; {len(gcs)} collections "
-        f"(gen2 {sum(1 for e in gcs if e[1] == 2)}, longest "
-        f"{1e3 * max((e[2] for e in gcs), default=0):.1f} ms)"
-    )
-    return "\n".join(lines)
-
-
-def profile_text(prof: Path) -> None:
-    """Beside a profile: its top functions by own time and by cumulative time."""
-    with prof.with_suffix(".txt").open("w") as out:
-        stats = pstats.Stats(str(prof), stream=out)
-        stats.sort_stats("tottime").print_stats(40)
-        stats.sort_stats("cumulative").print_stats(60)
-
-
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--k", default="1,5,10,20,40", help="trial counts, comma-separated")
-    ap.add_argument("--seconds", type=float, default=20.0, help="measured window per run")
-    ap.add_argument("--warmup", type=float, default=3.0, help="seconds before the window")
-    ap.add_argument("--repeat", type=int, default=3, help="runs per K (medians reported)")
-    ap.add_argument("--observers", type=int, default=5, help="observers per trial")
-    ap.add_argument("--procs", type=int, default=4, help="client processes (1 participants)")
-    ap.add_argument("--nice", type=int, default=0, help="niceness of the client processes")
-    ap.add_argument("--workers", help="hrn serve --workers (default: the server's default)")
-    ap.add_argument(
-        "--max-trials",
-        help="hrn serve --max-trials (default: the largest K, when the server has the option)",
-    )
-    ap.add_argument(
-        "--root",
-        type=Path,
-        action="append",
-        help="the checkout whose server is measured (default this one): to compare servers "
-        "with the same clients; repeated, each repeat runs every root in turn (A/B in one "
-        "invocation), and the rows are marked [1], [2]... after the first",
-    )
-    ap.add_argument(
-        "--client",
-        choices=("lean", "websockets"),
-        default="lean",
-        help="the clients (participants and observers; a slow observer is always "
-        "websockets'): websockets' sans-I/O protocol on a plain asyncio protocol (lean, the "
-        "default: less of the machine's CPU, which the server shares), or its asyncio client",
-    )
-    ap.add_argument("--slow-observer", action="store_true", help="add the slow-observer runs")
-    ap.add_argument(
-        "--quiet",
-        type=float,
-        metavar="CORES",
-        help="before each run, wait until the rest of the machine uses less than CORES cores",
-    )
-    ap.add_argument("--quiet-wait", type=float, default=300.0, help="longest wait for --quiet (s)")
-    ap.add_argument(
-        "--early-snapshot",
-        action="store_true",
-        help="read the trials' timing EARLY_SNAPSHOT s before the window, not at its start "
-        "(the overruns then count from there)",
-    )
-    ap.add_argument("--json", action="store_true", help="every run and the medians as JSON")
-    ap.add_argument(
-        "--trace",
-        type=Path,
-        metavar="DIR",
-        help="trace each server's fan-out (traced.py) into DIR, and say what it saw around "
-        "each participant gap",
-    )
-    ap.add_argument("--profile", type=Path, metavar="DIR", help="cProfile each server into DIR")
-    ap.add_argument(
-        "--profile-how",
-        choices=("sample", "cpu", "wall"),
-        default="sample",
-        help="--profile: stack samples (default), or cProfile by CPU time or wall clock",
-    )
+    ap = parser(__doc__.split("\n\n")[0])
     args = ap.parse_args()
     ks = [int(x) for x in args.k.split(",")]
     roots: list[Path] = args.root or [ROOT]
+    # Every server measured: each root with each --serve-args, [0], [1]... in this order.
+    servers = [(root, shlex.split(extra)) for root in roots for extra in args.serve_args or [""]]
     if args.profile is not None:
         args.profile.mkdir(parents=True, exist_ok=True)
     if args.trace is not None:
@@ -732,10 +404,10 @@ def main() -> int:
     for k in ks:
         for rep in range(args.repeat):
             for slow in variants:
-                for which, root in enumerate(roots):
+                for which, (root, extra) in enumerate(servers):
                     for attempt in range(1 + RETRIES):
                         try:
-                            r = run_once(args, options, k, rep, slow, log, root, which)
+                            r = run_once(args, options + extra, k, rep, slow, log, root, which)
                             break
                         except Exception as exc:  # a server error: say it, try again, go on
                             print(f"  K = {k} run {rep + 1} failed: {exc!r}", file=log, flush=True)
@@ -746,6 +418,7 @@ def main() -> int:
                                         "slow_observer": slow,
                                         "repeat": rep,
                                         "root": str(root),
+                                        "serve_args": extra,
                                         "error": repr(exc),
                                     }
                                 )
@@ -758,14 +431,14 @@ def main() -> int:
         [r for r in runs if r["k"] == k and r["slow_observer"] == slow and r["root"] == which]
         for k in ks
         for slow in variants
-        for which in range(len(roots))
+        for which in range(len(servers))
     ]
     rows = [medians(g) for g in groups if g]
     held = [r["k"] for r in rows if r["holds"] and not r["slow_observer"] and not r["root"]]
     if args.json:
         out = {
             "options": options,
-            "roots": [str(r) for r in roots],
+            "servers": [{"root": str(r), "serve_args": e} for r, e in servers],
             "seconds": args.seconds,
             "runs": runs,
             "failures": failures,
@@ -775,8 +448,8 @@ def main() -> int:
     else:
         print(f"\nmedians of {args.repeat} runs (times in ms, CPU in cores over the window):")
         print(table(rows))
-        for which, root in enumerate(roots):
-            print(f"[{which}]: {root}")
+        for which, (root, extra) in enumerate(servers):
+            print(f"[{which}]: {root}" + (f" ({shlex.join(extra)})" if extra else ""))
         print(f"largest K that holds [0]: {max(held) if held else 'none'}")
         for f in failures:
             print(f"failed twice: K = {f['k']} run {f['repeat'] + 1}: {f['error']}")
