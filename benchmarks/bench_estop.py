@@ -29,24 +29,32 @@ from serving import ROOT, TOKEN, served
 from websockets.asyncio.client import connect
 
 
-async def _observe(url: str, until: float, counts: list[int]) -> None:
+async def _observe(
+    url: str, until: float, counts: list[int], estops: dict[str, list[float]]
+) -> None:
+    """Count the frames; note when (``time.monotonic``, which the processes of one machine
+    share) each ``status`` of an estop arrives, under the trial's URL."""
     async with connect(url, compression=None, max_size=2**24) as ws:
         n = 0
+        seen = estops.setdefault(url, [])
         while time.monotonic() < until:
             try:
-                await asyncio.wait_for(ws.recv(), timeout=1.0)
+                msg = await asyncio.wait_for(ws.recv(), timeout=1.0)
             except TimeoutError:
                 continue
             n += 1
+            if '"status"' in msg[:40] and '"estop"' in msg:
+                seen.append(time.monotonic())
         counts.append(n)
 
 
 def observers_process(urls: list[str], seconds: float, conn: Connection) -> None:
-    async def run() -> list[int]:
+    async def run() -> tuple[list[int], dict[str, list[float]]]:
         counts: list[int] = []
+        estops: dict[str, list[float]] = {}
         until = time.monotonic() + seconds
-        await asyncio.gather(*(_observe(u, until, counts) for u in urls))
-        return counts
+        await asyncio.gather(*(_observe(u, until, counts, estops) for u in urls))
+        return counts, estops
 
     conn.send(asyncio.run(run()))
     conn.close()
@@ -89,9 +97,11 @@ async def bench(base: str, k: int, observers: int, rounds: int, gap: float) -> N
         proc.start()
         await asyncio.sleep(6.0)  # connected and steady
         estops: list[float] = []
+        sent: list[tuple[str, float]] = []  # each round's trial and send (time.monotonic)
         for i in range(rounds):
             t = ids[i % k]
             t0 = time.perf_counter()
+            sent.append((t, time.monotonic()))
             r = await http.post(f"/api/trials/{t}/estop")
             estops.append(time.perf_counter() - t0)
             _ok(r)
@@ -102,16 +112,31 @@ async def bench(base: str, k: int, observers: int, rounds: int, gap: float) -> N
         (await http.post("/api/estop")).raise_for_status()
         all_at_once = time.perf_counter() - t0
         views = [(await http.get(f"/api/trials/{t}")).json() for t in ids]
-        counts = await asyncio.to_thread(parent.recv)
+        counts, statuses = await asyncio.to_thread(parent.recv)
         proc.join(30)
         for t in ids:
             await http.post(f"/api/trials/{t}/stop")
+    # Each round's estop status at the last of its trial's observers (inf: not seen).
+    seen_at: list[float] = []
+    for (t, at), until in zip(sent, [*(a for _, a in sent[1:]), float("inf")], strict=True):
+        firsts = [
+            min((w for w in got if at <= w < until), default=float("inf"))
+            for url, got in statuses.items()
+            if f"/ws/trials/{t}?" in url
+        ]
+        seen_at.append(max(firsts, default=float("inf")) - at)
     p99 = [v["timing"]["lateness_p99"] for v in views]
     overruns = [v["timing"]["overruns"] for v in views]
     print(f"paper-delay (dt = 10 ms), K = {k} trials x {observers} observers, {rounds} estops")
     print(
         f"  estop of one trial: p50 {pct(estops, 50)}, p99 {pct(estops, 99)}, "
         f"max {1e3 * max(estops):.1f} ms"
+    )
+    got = [x for x in seen_at if x != float("inf")]
+    print(
+        f"  its status at the trial's last observer: p50 {pct(got, 50)}, "
+        f"p99 {pct(got, 99)}, max {1e3 * max(got, default=float('nan')):.1f} ms; "
+        f"not seen by one of them {len(seen_at) - len(got)} of {len(seen_at)}"
     )
     print(f"  estop of all {k}: {1e3 * all_at_once:.1f} ms")
     print(
@@ -127,14 +152,21 @@ def main() -> int:
     ap.add_argument("--observers", type=int, default=5)
     ap.add_argument("--rounds", type=int, default=40)
     ap.add_argument("--gap", type=float, default=0.1)
-    ap.add_argument("--root", type=Path, default=ROOT, help="the checkout to serve from")
+    ap.add_argument(
+        "--root",
+        type=Path,
+        action="append",
+        help="the checkout to serve from (default this one); repeated, each in turn",
+    )
     ap.add_argument("--serve-args", default="", help="more options of hrn serve")
     args = ap.parse_args()
-    extra = args.serve_args.split()
-    if "--max-trials" not in extra and args.root == ROOT:
-        extra += ["--max-trials", str(max(args.trials, 1))]
-    with tempfile.TemporaryDirectory() as tmp, served(tmp, extra, root=args.root) as (base, _):
-        asyncio.run(bench(base, args.trials, args.observers, args.rounds, args.gap))
+    for root in args.root or [ROOT]:
+        extra = args.serve_args.split()
+        if "--max-trials" not in extra and root == ROOT:
+            extra += ["--max-trials", str(max(args.trials, 1))]
+        print(f"[{root}]")
+        with tempfile.TemporaryDirectory() as tmp, served(tmp, extra, root=root) as (base, _):
+            asyncio.run(bench(base, args.trials, args.observers, args.rounds, args.gap))
     return 0
 
 
