@@ -30,13 +30,14 @@ from websockets.asyncio.client import connect
 
 
 async def _observe(
-    url: str, until: float, counts: list[int], estops: dict[str, list[float]]
+    url: str, until: float, counts: list[int], estops: list[tuple[str, list[float]]]
 ) -> None:
     """Count the frames; note when (``time.monotonic``, which the processes of one machine
-    share) each ``status`` of an estop arrives, under the trial's URL."""
+    share) each ``status`` of an estop arrives, with the trial's URL."""
     async with connect(url, compression=None, max_size=2**24) as ws:
         n = 0
-        seen = estops.setdefault(url, [])
+        seen: list[float] = []
+        estops.append((url, seen))
         while time.monotonic() < until:
             try:
                 msg = await asyncio.wait_for(ws.recv(), timeout=1.0)
@@ -49,9 +50,9 @@ async def _observe(
 
 
 def observers_process(urls: list[str], seconds: float, conn: Connection) -> None:
-    async def run() -> tuple[list[int], dict[str, list[float]]]:
+    async def run() -> tuple[list[int], list[tuple[str, list[float]]]]:
         counts: list[int] = []
-        estops: dict[str, list[float]] = {}
+        estops: list[tuple[str, list[float]]] = []
         until = time.monotonic() + seconds
         await asyncio.gather(*(_observe(u, until, counts, estops) for u in urls))
         return counts, estops
@@ -121,7 +122,7 @@ async def bench(base: str, k: int, observers: int, rounds: int, gap: float) -> N
     for (t, at), until in zip(sent, [*(a for _, a in sent[1:]), float("inf")], strict=True):
         firsts = [
             min((w for w in got if at <= w < until), default=float("inf"))
-            for url, got in statuses.items()
+            for url, got in statuses
             if f"/ws/trials/{t}?" in url
         ]
         seen_at.append(max(firsts, default=float("inf")) - at)
