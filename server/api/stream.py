@@ -14,8 +14,9 @@ checks and answers each, and applies only the newest of their commands; the olde
 *superseded*, counted in a ``superseded`` event at most every ``SUPERSEDED_REPORT`` s (not
 recorded one by one, like those the rate limit drops). At most
 ``command.flood_limit(command_rate)`` messages a second are read from one client: uvicorn
-reads the socket only once this handler has taken what it holds, so the rest waits in the
-client's socket buffers (TCP slows the sender), not in the server's memory or time. A client
+stops reading the socket while it holds messages this handler has not taken (two, with
+``hrn serve``'s ``server.api.readahead``), so the rest waits in the client's socket buffers
+(TCP slows the sender), not in the server's memory or time. A client
 kept at that limit for ``FLOOD_SECONDS`` s is closed with 1008. Replies are limited to
 ``REPLY_RATE`` a second (``error`` and ``pong`` each), so a flood cannot grow a client's
 queue.
@@ -241,6 +242,9 @@ class _Connection:
         #: took their place (``receive``).
         self.superseded = 0
         self._superseded_at = -math.inf
+        # Looked up once, not at each message read.
+        self._queue = _queue_of(ws)
+        self._handoff = live.handoff
 
     def reply(self, text: str, now: float, bucket: TokenBucket) -> None:
         if bucket.take(now):
@@ -284,13 +288,13 @@ class _Connection:
                 wait = self._arrive(now)
                 if wait is None:
                     return
-                self.live.handoff()  # a tick that is due goes first
+                self._handoff()  # a tick that is due goes first
                 newest = self._take(msg, now)
                 # What the server already read from this client behind this message (an
                 # overloaded loop reads one message a turn, a participant sends 60 a
                 # second): each is checked and counted, and of the commands only the newest
                 # is applied, so that a held input's newest value wins over a backlog.
-                while not wait and _queued(ws):
+                while not wait and self._queued():
                     msg = await ws.receive()  # queued: returns without waiting
                     if msg["type"] == "websocket.disconnect":
                         self._apply(newest, now)
@@ -312,6 +316,12 @@ class _Connection:
                 await asyncio.sleep(wait)
         finally:
             self._report_superseded(monotonic(), 0.0)
+
+    def _queued(self) -> bool:
+        """Whether the server has already read a message from this client that the handler
+        has not taken (``ws.receive`` then returns without waiting)."""
+        queue = self._queue
+        return queue is not None and not queue.empty()
 
     def _arrive(self, now: float) -> float | None:
         """One message read: the wait the flood budget asks for before the next, or None
@@ -369,10 +379,10 @@ class _Connection:
             self._superseded_at = now
 
 
-def _queued(ws: WebSocket) -> bool:
-    """Whether the server has already read a message from ``ws`` that the app has not taken
-    (uvicorn's protocol queues every whole message of the bytes it read; ``ws.receive``
-    then returns without waiting); False with a server whose queue is not reachable."""
+def _queue_of(ws: WebSocket) -> asyncio.Queue[Message] | None:
+    """The queue of the messages the server has read from ``ws`` and the app has not taken
+    (uvicorn's protocol queues every whole message of the bytes it read); None with a server
+    whose queue is not reachable (then no message counts as queued)."""
     inner = getattr(ws._receive, "__self__", None)
     queue = getattr(inner, "queue", None)
-    return isinstance(queue, asyncio.Queue) and not queue.empty()
+    return queue if isinstance(queue, asyncio.Queue) else None
