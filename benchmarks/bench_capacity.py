@@ -75,7 +75,6 @@ from typing import IO, Any
 import httpx
 import numpy as np
 import orjson
-
 from capacity_args import parser
 from capacity_clients import Job, clients_process
 from capacity_machine import machine_busy, tree_cpu, wait_quiet
