@@ -370,8 +370,15 @@ class InFlight:
             cuts = np.cumsum(np.bincount(rel, minlength=hi - lo + 1))
         # sorted by block once; each block's part is a slice of that
         s, ln, at, fr = msgs.sig[order], msgs.lane[order], msgs.at[order], msgs.fr[order]
+        self.add_sorted(Messages(s, ln, at, fr), lo, cuts)
+
+    def add_sorted(self, msgs: Messages, lo: int, ends: IntArray) -> None:
+        """``add`` for messages already in its order: stably by arrival block from block
+        ``lo`` on, block lo + b's ending at ``ends[b]`` (server/tickkernel.py's
+        ``sends_by_block``)."""
+        s, ln, at, fr = msgs.sig, msgs.lane, msgs.at, msgs.fr
         start = 0
-        for b, end in enumerate(cuts.tolist()):
+        for b, end in enumerate(ends.tolist()):
             if end > start:
                 self._by_block.setdefault(lo + b, []).append(
                     Messages(s[start:end], ln[start:end], at[start:end], fr[start:end])

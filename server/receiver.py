@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from server import arrivalkernel, arrivals
+from server import arrivalkernel, arrivals, tickkernel
 from server.arrivals import InFlight, LaneKinds, Messages, Plan
 from server.blocksums import BlockSums
 from server.lanes import (
@@ -132,12 +132,15 @@ class Receiver(Ring):
         self.kernel = arrivalkernel.resolve(kernel)
         self._block_sums = BlockSums(h, arrivalkernel.loop("block_sums", self.kernel))
         self._by_block = arrivalkernel.loop("by_block", self.kernel)
-        self._messages_of = arrivalkernel.loop("messages_of", self.kernel)
         self._planner = arrivalkernel.plan if self.kernel == "numba" else arrivals.plan
+        self._sends_of = tickkernel.loop("sends_by_block", self.kernel)
+        self._sync_loop = tickkernel.loop("sync_block", self.kernel) or tickkernel.sync_numpy
         self._schedule = schedule
         self._block_set = int(block) or block_ticks(h)
         block_now = self._block_set if schedule is not None else 1
         super().__init__(h, depth, dt, offset, energetic, k, block_now)
+        if h >= WIDE:  # the wide energies (numpy's order) by one loop
+            self._file_loop = tickkernel.loop("file_wide", self.kernel)
         self._su = np.full(h, EMPTY, dtype=np.int64)
         self._newest = np.full(h, EMPTY, dtype=np.int64)
         self._given = np.zeros(h)
@@ -285,15 +288,14 @@ class Receiver(Ring):
             self._pas.start(pl, self._given, self._seen)
 
     def _read_block(self, schedule: Emitter, k0: int, p: int) -> int:
-        """The schedule's arrivals for the messages sent at ticks k0 .. k0 + p - 1 put in
-        flight; returns how many ticks it gave."""
+        """Puts the messages sent at ticks k0 .. k0 + p - 1 in flight; the ticks it read."""
         h = self._h
         off, fr = arrivals.read(schedule, k0, p, h)
         p = len(off)
-        if self._messages_of is not None:  # the same messages and flags, by one loop
-            sig, li, at, frm, okf, all_ok = self._messages_of(off, fr, k0)
+        if self._sends_of is not None:  # the same messages, flags and filing, by one loop
+            sig, li, at, frm, lo, ends, okf, all_ok = self._sends_of(off, fr, k0, self._block)
             self._all_ok = all_ok.tolist()
-            self._flight.add(Messages(sig, li, at, frm))
+            self._flight.add_sorted(Messages(sig, li, at, frm), int(lo), ends)
             self._rows_off, self._ok = off, okf
             return p
         ok: BoolArray = off >= 1
@@ -396,30 +398,16 @@ class Receiver(Ring):
     # -- what was summed up ----------------------------------------------------------------
 
     def _sync(self) -> None:
-        """Sum the counters, the energy given and the observers over the ticks of the block
-        done since the last sum."""
+        """Sum the counters, the energy given and the observers over the block's ticks done
+        since the last sum: ``BlockSums``, then (the sums read the held slot) tickkernel's
+        ``sync_block`` (or ``sync_numpy``): the counters and the held slot's copies."""
         self._sum_esent()
         pl = self._plan
         if pl is None:
             return
         a, b = self._ci, self._ri
-        if self._schedule is not None and self._si > self._cs:
-            off = self._rows_off[self._cs : self._si]
-            self._sent += (off != UNSENT).sum(axis=0)
-            self._lost += (off == LOST).sum(axis=0)
-            self._cs = self._si
-        if b <= a:
-            return
-        self._held += b - a - pl.fresh[a:b].sum(axis=0)
-        wa, wb = pl.cuts[a], pl.cuts[b]
-        if wb > wa:  # what arrived and was not used is what was dropped
-            self._dropped += np.bincount(pl.waste_lane[wa:wb], minlength=self._h)
-        last = pl.last[b - 1]
-        at = np.maximum(last, 0)
-        self._su = np.where(last >= 0, pl.cand[at, self._lane], pl.sigma_used0)
-        self._newest = pl.newest_sig[b - 1].copy()
-        slots = self._slots
-        if self.energetic:
+        cs, si = (self._cs, self._si) if self._schedule is not None else (0, 0)
+        if b > a and self.energetic:
             pas = self._pas
             own = (pas.lanes, pas.given[a + 1 : b + 1]) if self._eager else None
             self._given, self._seen, self._observer = self._block_sums.run(
@@ -431,20 +419,33 @@ class Receiver(Ring):
                 self._observer_min,
                 own,
             )
-            self._espool[slots.held] = self._seen
+            self._espool[self._slots.held] = self._seen
             if self._eager:
-                self._res[self._pas.lanes] = self._pas.res
-        got = np.flatnonzero(last >= a)
-        if len(got):  # the held slot: each lane's last used message (pool rows, flat)
-            h = self._h
-            src = (self._su[got] & slots.mask) * (2 * h) + got
-            dst = slots.held * (2 * h) + got
-            rows = self._pool_rows
-            rows[dst] = rows[src]
-            rows[dst + h] = rows[src + h]
-            ef = self._epool_flat
-            ef[slots.held * h + got] = ef[(self._su[got] & slots.mask) * h + got]
-        self._ci = b
+                self._res[pas.lanes] = pas.res
+        at = max(b - 1, 0)
+        su, newest = self._sync_loop(
+            self._rows_off[cs:si],
+            self._sent,
+            self._lost,
+            pl.fresh,
+            a,
+            b,
+            self._held,
+            pl.waste_lane[pl.cuts[a] : pl.cuts[b]] if b > a else pl.waste_lane[:0],
+            self._dropped,
+            pl.last[at],
+            pl.cand,
+            pl.sigma_used0,
+            pl.newest_sig[at],
+            self._pool_rows,
+            self._epool_flat,
+            self._slots.mask,
+            self._slots.held,
+        )
+        if self._schedule is not None:
+            self._cs = si
+        if b > a:
+            self._su, self._newest, self._ci = su, newest, b
 
     @property
     def given(self) -> FloatArray:

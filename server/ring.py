@@ -12,6 +12,9 @@ every tick (``_es_tick``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -90,6 +93,8 @@ class Ring:
         self._c_flat = self._c_rows.reshape(2 * h, 2)
         self._sq = np.zeros((2, h, 2)) if h >= WIDE else None
         self._es_tick = False  # whether E_sent is kept every tick (the controller reads it)
+        # tickkernel's file_wide, for the wide path's copy and energies (the same bits)
+        self._file_loop: Callable[..., Any] | None = None
 
     def _alloc(self, depth: int) -> None:
         """Pools for ``depth`` (the largest arrival offset), keeping what they hold: every
@@ -133,6 +138,11 @@ class Ring:
         ``ok``: which are sent and not lost (shape (H,), 0 or 1)."""
         k = self._k
         slot = k & self._mask
+        if self._file_loop is not None and self.energetic:
+            e = self._e_rows[slot]
+            self._file_loop(msgs, self._slot_rows[slot], self._c_flat, e, self._half)
+            self._count(k, slot, e, all_ok, ok)
+            return
         self._slot_rows[slot][...] = msgs
         if self.energetic:
             np.subtract(msgs, self._c_flat, out=self._tmp_flat)
@@ -147,18 +157,24 @@ class Ring:
                 np.add(e, sq[1, :, 0], out=e)
                 np.add(e, sq[1, :, 1], out=e)
                 np.multiply(e, self._half, out=e)
-            if self._es_tick:  # the controller reads E_sent every tick; else summed later
-                es = self._espool[slot]
-                np.add(self._esent, e, out=es)
-                self._esent = es
-                self._es_done = k + 1
-            total = float(_SUM(e))
-            if all_ok:
-                self.flight += total
-            else:
-                flying = float(e @ ok)
-                self.flight += flying
-                self.dissipated += total - flying  # lost and unsent waves
+            self._count(k, slot, e, all_ok, ok)
+            return
+        self._k = k + 1
+
+    def _count(self, k: int, slot: int, e: FloatArray, all_ok: bool, ok: FloatArray) -> None:
+        """Tick k's energies ``e`` (H,), in ring slot ``slot``: E_sent, in flight, lost."""
+        if self._es_tick:  # the controller reads E_sent every tick; else summed later
+            es = self._espool[slot]
+            np.add(self._esent, e, out=es)
+            self._esent = es
+            self._es_done = k + 1
+        total = float(_SUM(e))
+        if all_ok:
+            self.flight += total
+        else:
+            flying = float(e @ ok)
+            self.flight += flying
+            self.dissipated += total - flying  # lost and unsent waves
         self._k = k + 1
 
     def _sum_esent(self) -> None:

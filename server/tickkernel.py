@@ -1,0 +1,237 @@
+"""Compiled loops for a receiver's bookkeeping around the plan (optional: the ``numba``
+extra), each one call where the numpy path (the reference) makes some ten to twenty passes
+over a block's (ticks x lanes) arrays or a tick's lanes (docs/links.md, "Speed"):
+
+- ``sends_by_block``: a block's sends from the schedule's arrival offsets, already in the
+  stable order by arrival block that ``InFlight`` files them in (``messages_of`` of
+  server/arrivalkernel.py and ``by_block`` and the four gathers of ``InFlight.add`` fused);
+- ``sync_block``: ``Receiver._sync``'s counters (sent, lost, held, dropped), the lanes'
+  last used and newest send ticks, and the held slot's copies, in one pass;
+- ``file_wide``: ``Ring._file``'s copy of a tick's messages into the ring and their
+  energies (h/2)|m - c|^2, for the wide receivers (H >= ``ring.WIDE``) whose numpy path adds
+  the four squares elementwise, in that order.
+
+**The same bits** as numpy's: integer work and copies, and the energies' products and sums
+in numpy's order (no fast-math: no reassociation, no fused multiply-adds). Sums over lanes
+(numpy's pairwise ``add.reduce``) stay numpy's. tests/test_tickkernel.py and
+tests/test_arrivalkernel.py compare both paths. A receiver takes these loops when it takes
+server/arrivalkernel.py's (``arrivalkernel.resolve``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import cache
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.arrivalkernel import KERNEL_ENV
+from server.batchkernel import import_numba
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+#: ``Schedule.emit``'s offsets of a message not sent and of a lost one (server/links.py);
+#: repeated here as plain ints for the compiled loop (tests/test_tickkernel.py checks them).
+UNSENT_OFFSET = 0
+LOST_OFFSET = -1
+
+
+@cache
+def loops() -> dict[str, Callable[..., Any]]:
+    """The compiled loops by name, compiled on first use (cached on disk by numba)."""
+    numba = import_numba(f"{KERNEL_ENV}=numba", "numpy")
+    jit = numba.njit(cache=True, fastmath=False, boundscheck=False)
+    return {name: jit(f) for name, f in _PYTHON.items()}
+
+
+def loop(name: str, kernel: str) -> Callable[..., Any] | None:
+    """The compiled loop ``name`` for ``kernel`` ``numba`` (a resolved one), None for numpy."""
+    return loops()[name] if kernel == "numba" else None
+
+
+def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
+    """A block's sends: from the schedule's arrival offsets ``off`` and times ``fr`` (P, H)
+    of ticks k0 .., the messages that fly (offset >= 1), stably ordered by arrival block
+    (``at // ticks``) from their (tick, lane) order: (sig, lane, at, fr) (N,) each; the
+    first arrival block ``lo`` and each block's end in that order (blocks,); which fly,
+    (P, H) as 0.0 or 1.0; whether all of a tick's do, (P,)."""
+    p, h = off.shape
+    n = 0
+    lo = 0
+    hi = -1
+    for i in range(p):
+        for ln in range(h):
+            d = off[i, ln]
+            if d >= 1:
+                b = (k0 + i + d) // ticks
+                if n == 0 or b < lo:
+                    lo = b
+                if n == 0 or b > hi:
+                    hi = b
+                n += 1
+    blocks = hi - lo + 1 if n else 0
+    ends = np.zeros(blocks, dtype=np.int64)
+    for i in range(p):
+        for ln in range(h):
+            d = off[i, ln]
+            if d >= 1:
+                ends[(k0 + i + d) // ticks - lo] += 1
+    fill = np.zeros(blocks, dtype=np.int64)
+    total = 0
+    for b in range(blocks):
+        fill[b] = total
+        total += ends[b]
+        ends[b] = total
+    sig = np.empty(n, dtype=np.int64)
+    lane = np.empty(n, dtype=np.int64)
+    at = np.empty(n, dtype=np.int64)
+    frm = np.empty(n)
+    ok = np.zeros((p, h))
+    all_ok = np.ones(p, dtype=np.bool_)
+    for i in range(p):
+        for ln in range(h):
+            d = off[i, ln]
+            if d >= 1:
+                a = k0 + i + d
+                b = a // ticks - lo
+                m = fill[b]
+                fill[b] = m + 1
+                sig[m] = k0 + i
+                lane[m] = ln
+                at[m] = a
+                frm[m] = fr[i, ln]
+                ok[i, ln] = 1.0
+            else:
+                all_ok[i] = False
+    return sig, lane, at, frm, lo, ends, ok, all_ok
+
+
+def sync_block(
+    off: Any,
+    sent: Any,
+    lost: Any,
+    fresh: Any,
+    a: int,
+    b: int,
+    held: Any,
+    waste_lane: Any,
+    dropped: Any,
+    last_row: Any,
+    cand: Any,
+    sigma_used0: Any,
+    newest_row: Any,
+    pool_rows: Any,
+    energy: Any,
+    mask: int,
+    held_slot: int,
+) -> Any:
+    """``Receiver._sync`` but for the energy sums: counts the sends ``off`` (m, H) into
+    ``sent`` and ``lost``; for block ticks a .. b - 1 the ticks held (no fresh candidate in
+    ``fresh`` (P, H)) into ``held`` and the unused arrivals ``waste_lane`` into ``dropped``
+    (all (H,), in place); copies each lane's last used message (where it used one since
+    tick a: ``last_row`` >= a) into the held slot of ``pool_rows`` (V's rows, flat) and its
+    energy into ``energy`` (flat). Returns the lanes' last used send tick and newest
+    received (H,) each, new arrays (the plan keeps the ones it was given)."""
+    m, h = off.shape
+    for i in range(m):
+        for ln in range(h):
+            d = off[i, ln]
+            if d != UNSENT_OFFSET:
+                sent[ln] += 1
+            if d == LOST_OFFSET:
+                lost[ln] += 1
+    su = np.empty(h, dtype=np.int64)
+    newest = np.empty(h, dtype=np.int64)
+    if b <= a:
+        return su, newest
+    for ln in range(h):
+        used = 0
+        for i in range(a, b):
+            if fresh[i, ln]:
+                used += 1
+        held[ln] += b - a - used
+    for w in range(len(waste_lane)):
+        dropped[waste_lane[w]] += 1
+    for ln in range(h):
+        lt = last_row[ln]
+        su[ln] = cand[lt, ln] if lt >= 0 else sigma_used0[ln]
+        newest[ln] = newest_row[ln]
+        if lt >= a:
+            src = (su[ln] & mask) * (2 * h) + ln
+            dst = held_slot * (2 * h) + ln
+            for r in (0, h):
+                pool_rows[dst + r, 0] = pool_rows[src + r, 0]
+                pool_rows[dst + r, 1] = pool_rows[src + r, 1]
+            energy[held_slot * h + ln] = energy[(su[ln] & mask) * h + ln]
+    return su, newest
+
+
+def sync_numpy(
+    off: IntArray,
+    sent: IntArray,
+    lost: IntArray,
+    fresh: BoolArray,
+    a: int,
+    b: int,
+    held: IntArray,
+    waste_lane: IntArray,
+    dropped: IntArray,
+    last_row: IntArray,
+    cand: IntArray,
+    sigma_used0: IntArray,
+    newest_row: IntArray,
+    pool_rows: FloatArray,
+    energy: FloatArray,
+    mask: int,
+    held_slot: int,
+) -> tuple[IntArray, IntArray]:
+    """``sync_block`` by numpy: the reference."""
+    h = len(sent)
+    if len(off):
+        sent += (off != UNSENT_OFFSET).sum(axis=0)
+        lost += (off == LOST_OFFSET).sum(axis=0)
+    if b <= a:
+        return sigma_used0, newest_row
+    held += b - a - fresh[a:b].sum(axis=0)
+    if len(waste_lane):  # what arrived and was not used is what was dropped
+        dropped += np.bincount(waste_lane, minlength=h)
+    su = np.where(last_row >= 0, cand[np.maximum(last_row, 0), np.arange(h)], sigma_used0)
+    got = np.flatnonzero(last_row >= a)
+    if len(got):  # the held slot: each lane's last used message (pool rows, flat)
+        src = (su[got] & mask) * (2 * h) + got
+        dst = held_slot * (2 * h) + got
+        pool_rows[dst] = pool_rows[src]
+        pool_rows[dst + h] = pool_rows[src + h]
+        energy[held_slot * h + got] = energy[(su[got] & mask) * h + got]
+    return su, newest_row.copy()
+
+
+def file_wide(msgs: Any, slot_rows: Any, c_flat: Any, e: Any, half: float) -> None:
+    """A tick's messages ``msgs`` (2H, 2), V's row order, into the ring's ``slot_rows``
+    (2H, 2), and their energies into ``e`` (H,): (h/2) times the sum of each message's
+    four squared differences from ``c_flat``, added as numpy's wide path adds them
+    (q part x, q part y, xi part x, xi part y)."""
+    h = len(e)
+    for r in range(2 * h):
+        slot_rows[r, 0] = msgs[r, 0]
+        slot_rows[r, 1] = msgs[r, 1]
+    for ln in range(h):
+        d0 = msgs[ln, 0] - c_flat[ln, 0]
+        d1 = msgs[ln, 1] - c_flat[ln, 1]
+        d2 = msgs[h + ln, 0] - c_flat[h + ln, 0]
+        d3 = msgs[h + ln, 1] - c_flat[h + ln, 1]
+        s = d0 * d0 + d1 * d1
+        s = s + d2 * d2
+        s = s + d3 * d3
+        e[ln] = s * half
+
+
+_PYTHON: dict[str, Callable[..., Any]] = {
+    "sends_by_block": sends_by_block,
+    "sync_block": sync_block,
+    "file_wide": file_wide,
+}

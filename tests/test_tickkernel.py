@@ -1,0 +1,189 @@
+"""The receiver's compiled bookkeeping (server/tickkernel.py) against the numpy path, the
+reference: the same counters, copies, energies and filing order to the bit, on random
+inputs; and whole trials with every link feature on at 800 lanes, both ways.
+
+The comparisons need numba (the ``numba`` extra, which the test extras install): without
+it they skip, saying so.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from server import arrivalkernel, arrivals, links, tickkernel
+from server.arrivals import Messages
+from server.lanes import EMPTY
+from server.ring import WIDE, Ring
+from tests.test_arrivalkernel import trial
+from tests.test_batchkernel import needs_numba
+
+
+def test_the_loops_offsets_are_the_schedules() -> None:
+    assert (tickkernel.UNSENT_OFFSET, tickkernel.LOST_OFFSET) == (links.UNSENT, links.LOST)
+
+
+def random_offsets(rng: np.random.Generator, p: int, h: int) -> np.ndarray:
+    """A block's arrival offsets: most fly (1 to 80 ticks), some lost, some not sent."""
+    off = rng.integers(1, 80, (p, h))
+    off[rng.random((p, h)) < 0.2] = links.LOST
+    off[rng.random((p, h)) < 0.1] = links.UNSENT
+    return off.astype(np.int64)
+
+
+def sync_inputs(seed: int) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    h, p, ring = int(rng.integers(1, 40)), int(rng.integers(1, 20)), 128
+    a = int(rng.integers(0, p))
+    b = int(rng.integers(a, p + 1)) if rng.random() < 0.9 else a
+    cand = np.where(rng.random((p, h)) < 0.3, EMPTY, rng.integers(0, 5000, (p, h)))
+    last = np.maximum.accumulate(np.where(rng.random((p, h)) < 0.3, np.arange(p)[:, None], -1))
+    return {
+        "off": random_offsets(rng, int(rng.integers(0, p + 1)), h),
+        "sent": rng.integers(0, 9, h),
+        "lost": rng.integers(0, 9, h),
+        "fresh": rng.random((p, h)) < 0.6,
+        "a": a,
+        "b": b,
+        "held": rng.integers(0, 9, h),
+        "waste_lane": rng.integers(0, h, int(rng.integers(0, 3 * h))),
+        "dropped": rng.integers(0, 9, h),
+        "last_row": last[max(b - 1, 0)].astype(np.int64),
+        "cand": cand.astype(np.int64),
+        "sigma_used0": rng.integers(-5, 5000, h),
+        "newest_row": rng.integers(-5, 5000, h),
+        "pool_rows": rng.standard_normal(((ring + 2) * 2 * h, 2)),
+        "energy": rng.random((ring + 2) * h),
+        "mask": ring - 1,
+        "held_slot": ring,
+    }
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(40))
+def test_the_compiled_sync_is_numpys(seed: int) -> None:
+    want, got = sync_inputs(seed), sync_inputs(seed)
+    r_want = tickkernel.sync_numpy(**want)
+    r_got = tickkernel.loops()["sync_block"](**got)
+    for name, x in want.items():  # every array changed in place alike
+        y = got[name]
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), (seed, name)
+    if want["b"] > want["a"]:
+        for x, y in zip(r_want, r_got, strict=True):
+            assert x.tobytes() == y.tobytes(), seed
+
+
+def test_the_numpy_sync_counts_holds_drops_and_copies_the_last_used() -> None:
+    """sync_numpy's rules on a hand-made block of 2 lanes (the reference the loop must
+    match): lane 0 used send tick 9 at block tick 1, lane 1 nothing in the block."""
+    h, ring = 2, 16
+    pool = np.arange((ring + 2) * 2 * h * 2, dtype=np.float64).reshape(-1, 2)
+    energy = np.arange((ring + 2) * h, dtype=np.float64)
+    sent, lost, held, dropped = (np.zeros(h, dtype=np.int64) for _ in range(4))
+    off = np.array([[links.LOST, 3], [links.UNSENT, 2]], dtype=np.int64)
+    cand = np.array([[EMPTY, EMPTY], [9, EMPTY], [EMPTY, EMPTY]], dtype=np.int64)
+    fresh = cand != EMPTY
+    su, newest = tickkernel.sync_numpy(
+        off, sent, lost, fresh, 0, 3, held, np.array([1, 1, 0]), dropped,
+        np.array([1, -1]), cand, np.array([4, 5]), np.array([9, 7]),
+        pool, energy, ring - 1, ring,
+    )  # fmt: skip
+    assert sent.tolist() == [1, 2] and lost.tolist() == [1, 0]
+    assert held.tolist() == [2, 3] and dropped.tolist() == [1, 2]
+    assert su.tolist() == [9, 5] and newest.tolist() == [9, 7]
+    src, dst = 9 * 2 * h, ring * 2 * h
+    assert pool[dst].tolist() == pool[src].tolist()
+    assert pool[dst + h].tolist() == pool[src + h].tolist()
+    assert energy[ring * h] == energy[9 * h]
+    assert pool[dst + 1].tolist() != pool[9 * 2 * h + 1].tolist()  # lane 1 kept its own
+    assert energy[ring * h + 1] == ring * h + 1
+
+
+def numpy_sends(off: np.ndarray, fr: np.ndarray, k0: int, ticks: int) -> Any:
+    """The numpy path's messages of a block, filed by ``InFlight.add``."""
+    ok = off >= 1
+    si, li = np.divmod(np.flatnonzero(ok), off.shape[1])
+    sig = k0 + si
+    msgs = Messages(sig, li, sig + off[ok], fr[ok])
+    flight = arrivals.InFlight(ticks)
+    flight.add(msgs)
+    return flight, ok.astype(np.float64), np.all(ok, axis=1)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(20))
+def test_the_compiled_sends_are_numpys_in_the_same_order(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    ticks = int(rng.choice([4, 16, 64]))
+    p, h, k0 = int(rng.integers(1, 40)), int(rng.integers(1, 30)), int(rng.integers(0, 900))
+    off = random_offsets(rng, p, h)
+    if seed == 0:
+        off[:] = links.LOST  # nothing flies
+    fr = rng.random((p, h))
+    slow, ok_want, all_want = numpy_sends(off, fr, k0, ticks)
+    sig, lane, at, frm, lo, ends, ok, all_ok = tickkernel.loops()["sends_by_block"](
+        off, fr, k0, ticks
+    )
+    assert ok.tobytes() == ok_want.tobytes() and all_ok.tolist() == all_want.tolist()
+    fast = arrivals.InFlight(ticks)
+    fast.add_sorted(Messages(sig, lane, at, frm), int(lo), ends)
+    for b0 in range(k0 // ticks, (k0 + p + 80) // ticks + 1):
+        x, y = fast.take(b0 * ticks, ticks), slow.take(b0 * ticks, ticks)
+        for f in ("sig", "lane", "at", "fr"):
+            assert getattr(x, f).tobytes() == getattr(y, f).tobytes(), (seed, b0, f)
+
+
+@needs_numba
+@pytest.mark.parametrize("lanes", [WIDE, 1000])
+def test_the_compiled_filing_gives_numpys_wide_energies(lanes: int) -> None:
+    rng = np.random.default_rng(lanes)
+    c = rng.standard_normal((lanes, 2, 2))
+    rings = [Ring(lanes, 8, 0.01, c, True, 0, 4) for _ in range(2)]
+    rings[1]._file_loop = tickkernel.loops()["file_wide"]
+    for _ in range(12):
+        msgs = rng.standard_normal((2 * lanes, 2)) * 10.0 ** rng.integers(-3, 3)
+        ok = (rng.random(lanes) < 0.8).astype(np.float64)
+        for r in rings:
+            r._file(msgs, bool(ok.all()), ok)
+    a, b = rings
+    assert a._pool.tobytes() == b._pool.tobytes() and a._epool.tobytes() == b._epool.tobytes()
+    assert (a.flight, a.dissipated, a._k) == (b.flight, b.dissipated, b._k)
+
+
+EVERYTHING: dict[str, Any] = {
+    "kind": "scattering",
+    "delay": 0.5,
+    "delay_model": "random-walk",
+    "delay_min": 0.3,
+    "delay_max": 0.7,
+    "jitter": 0.02,
+    "loss": 0.2,
+    "loss_burst": 3.0,
+    "send_every": 2,
+    "scaling": True,
+    "tdpa": True,
+}
+
+
+@needs_numba
+@pytest.mark.parametrize(
+    "channel",
+    [
+        {**EVERYTHING, "policy": "passive-hold"},
+        {**EVERYTHING, "scaling": False, "policy": ["hold", "zero", "passive-hold", "hold"] * 100},
+        {"kind": "scattering", "delay": 0.5, "jitter": 0.03, "loss": 0.3, "policy": "hold"},
+    ],
+)
+def test_the_kernels_give_the_same_trial_with_every_feature_at_800_lanes(
+    channel: dict[str, Any],
+) -> None:
+    assert trial(400, channel, 150, "numba") == trial(400, channel, 150, "numpy")
+
+
+def test_a_receivers_kernel_is_the_plans(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The bookkeeping takes the kernel the plan takes: numpy's reference by default."""
+    monkeypatch.delenv(arrivalkernel.KERNEL_ENV, raising=False)
+    assert tickkernel.loop("sync_block", "numpy") is None
