@@ -17,6 +17,8 @@ order), and ``tick`` runs only where the controller acts.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -57,6 +59,8 @@ class Passivity:
         self._tdpa_any = bool(self._tdpa.any())
         self._all_tdpa = bool(self._tdpa.all())
         self._ph = ph[self.lanes]
+        self._ph_any = bool(self._ph.any())
+        self._every = len(self.lanes) == len(ph)  # every lane is one of these
         self._pos = np.cumsum(special) - 1  # a lane's place among these
         self.res = reservoir[self.lanes].copy()
         self.rsum = float(self.res.sum())
@@ -71,18 +75,27 @@ class Passivity:
         spec = pl.special
         assert spec is not None
         sp = self.lanes
-        self._planned = pl.planned[:, sp]
-        self._used = spec.used[:, sp]
-        self._prev = spec.prev[:, sp]
-        self._newest = pl.newest[:, sp]
-        self._gap = np.where(self._ph, spec.gap[:, sp], 0.0)
-        self._gap_any = rows_of(np.any(self._gap > 0, axis=1))
-        self._phrep = spec.ph_repeat[:, sp]
+
+        def cols(a: NDArray[Any]) -> NDArray[Any]:
+            """These lanes' columns: the plan's own arrays (read only) when they are all."""
+            return a if self._every else a[:, sp]
+
+        self._planned = cols(pl.planned)
+        self._used = cols(spec.used)
+        self._prev = cols(spec.prev)
+        self._newest = cols(pl.newest)
+        if self._ph_any:
+            self._gap = np.where(self._ph, cols(spec.gap), 0.0)
+            self._gap_any = rows_of(np.any(self._gap > 0, axis=1))
+        else:  # no reservoir pays: the same zeros
+            self._gap = np.zeros((pl.ticks, len(sp)))
+            self._gap_any = [False] * pl.ticks
+        self._phrep = cols(spec.ph_repeat)
         self._phrep_any = rows_of(np.any(self._phrep, axis=1))
         self._wpos = self._pos[pl.waste_lane]
         # the newest send tick any of these lanes has received by each tick (nondecreasing):
         # ``ahead`` may test tick i from tick k on once this is below k
-        self._newest_sig = pl.newest_sig[:, sp].max(axis=1) - pl.k0 if len(sp) else None
+        self._newest_sig = cols(pl.newest_sig).max(axis=1) - pl.k0 if len(sp) else None
         # given after each tick of the block (row 0: before it), for the receiver's sums
         self.given = np.empty((pl.ticks + 1, len(sp)))
         self.given[0] = given[sp]

@@ -46,7 +46,7 @@ from server.lanes import (
     Links,
     LinkState,
 )
-from server.passivity import Passivity, rows_of
+from server.passivity import Passivity
 from server.ring import WIDE, Ring
 
 __all__ = [
@@ -75,8 +75,6 @@ BoolArray = NDArray[np.bool_]
 #: lanes: ``block_ticks``), and the fewest.
 BLOCK = 1024
 BLOCK_MIN = 4
-#: A sum without numpy's Python wrapper (called a few times a tick).
-_SUM = np.add.reduce
 #: Most lanes x ticks in a block's plan arrays.
 BLOCK_VALUES = 2**15
 
@@ -140,7 +138,9 @@ class Receiver(Ring):
         block_now = self._block_set if schedule is not None else 1
         super().__init__(h, depth, dt, offset, energetic, k, block_now)
         if h >= WIDE:  # the wide energies (numpy's order) by one loop
-            self._file_loop = tickkernel.loop("file_wide", self.kernel)
+            self._file_loop = tickkernel.loop("file_tick", self.kernel)
+        self._tick = tickkernel.loop("receive_tick", self.kernel) or tickkernel.receive_numpy
+        self._buf = np.zeros(h)  # receive_tick's scratch
         self._su = np.full(h, EMPTY, dtype=np.int64)
         self._newest = np.full(h, EMPTY, dtype=np.int64)
         self._given = np.zeros(h)
@@ -298,19 +298,9 @@ class Receiver(Ring):
             self._flight.add_sorted(Messages(sig, li, at, frm), int(lo), ends)
             self._rows_off, self._ok = off, okf
             return p
-        ok: BoolArray = off >= 1
-        flat = np.flatnonzero(ok)
-        if len(flat) == p * h:  # nothing lost or unsent: the same grid every block
-            if self._grid.shape[1] != p * h:
-                self._grid = np.array(np.divmod(np.arange(p * h), h))
-            si, li = self._grid
-            self._all_ok = [True] * p
-        else:
-            si, li = np.divmod(flat, h)
-            self._all_ok = rows_of(np.all(ok, axis=1))
-        sig = k0 + si
-        self._flight.add(Messages(sig, li, sig + off.reshape(-1)[flat], fr.reshape(-1)[flat]))
-        self._rows_off, self._ok = off, ok.astype(np.float64)
+        msgs, self._ok, self._all_ok, self._grid = tickkernel.sends_numpy(off, fr, k0, self._grid)
+        self._flight.add(msgs)
+        self._rows_off = off
         return p
 
     # -- the tick ------------------------------------------------------------------------------
@@ -324,21 +314,29 @@ class Receiver(Ring):
             pl = self._plan
             assert pl is not None
         i = self._ri
-        self._pool_rows.take(pl.rows[i], 0, out, "clip")
-        if self.energetic:
-            ef, total = self._epool_flat, _SUM
-            # given (before the reservoirs and the controller): the fresh waves and the
-            # made repeats; what arrived unused goes to D or to a reservoir
-            given = float(total(ef.take(pl.planned[i])))
-            made = float(total(ef.take(pl.made_ix[i]))) if pl.made[i] else 0.0
-            a, b = pl.cuts[i], pl.cuts[i + 1]
-            to_d = to_r = 0.0
-            if b > a:
-                we = ef.take(pl.waste_ix[a:b])
-                to_d = float(total(we))
-                if pl.live:
-                    to_r = float(total(we[pl.waste_ph[a:b]]))
-                    to_d -= to_r
+        if not self.energetic:
+            self._pool_rows.take(pl.rows[i], 0, out, "clip")
+        else:
+            ef, a, b = self._epool_flat, pl.cuts[i], pl.cuts[i + 1]
+            if len(self._buf) < b - a:
+                self._buf = np.zeros(b - a)
+            # the gather, and the energy given (before the reservoirs and the controller):
+            # the fresh waves and the made repeats; what arrived unused goes to D or to a
+            # reservoir (tickkernel's receive_tick, or receive_numpy: the same bits)
+            given, made, to_d, to_r = self._tick(
+                self._pool_rows,
+                pl.rows[i],
+                out,
+                ef,
+                pl.planned[i],
+                pl.made_ix[i],
+                pl.made[i],
+                pl.waste_ix[a:b],
+                pl.waste_ph[a:b],
+                pl.live,
+                self._buf,
+            )
+            to_d -= to_r
             self.flight -= given - made + to_d + to_r
             self.dissipated += to_d - made
             if self._eager and i >= self._free:

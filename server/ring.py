@@ -140,8 +140,8 @@ class Ring:
         slot = k & self._mask
         if self._file_loop is not None and self.energetic:
             e = self._e_rows[slot]
-            self._file_loop(msgs, self._slot_rows[slot], self._c_flat, e, self._half)
-            self._count(k, slot, e, all_ok, ok)
+            total = self._file_loop(msgs, self._slot_rows[slot], self._c_flat, e, self._half)
+            self._count(k, slot, e, all_ok, ok, total)
             return
         self._slot_rows[slot][...] = msgs
         if self.energetic:
@@ -161,14 +161,18 @@ class Ring:
             return
         self._k = k + 1
 
-    def _count(self, k: int, slot: int, e: FloatArray, all_ok: bool, ok: FloatArray) -> None:
-        """Tick k's energies ``e`` (H,), in ring slot ``slot``: E_sent, in flight, lost."""
+    def _count(
+        self, k: int, slot: int, e: FloatArray, all_ok: bool, ok: FloatArray, total: float = -1.0
+    ) -> None:
+        """Tick k's energies ``e`` (H,), in ring slot ``slot`` (their sum ``total`` when
+        known, else -1): E_sent, in flight, lost."""
         if self._es_tick:  # the controller reads E_sent every tick; else summed later
             es = self._espool[slot]
             np.add(self._esent, e, out=es)
             self._esent = es
             self._es_done = k + 1
-        total = float(_SUM(e))
+        if total < 0.0:
+            total = float(_SUM(e))
         if all_ok:
             self.flight += total
         else:

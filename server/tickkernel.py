@@ -7,13 +7,15 @@ over a block's (ticks x lanes) arrays or a tick's lanes (docs/links.md, "Speed")
   server/arrivalkernel.py and ``by_block`` and the four gathers of ``InFlight.add`` fused);
 - ``sync_block``: ``Receiver._sync``'s counters (sent, lost, held, dropped), the lanes'
   last used and newest send ticks, and the held slot's copies, in one pass;
-- ``file_wide``: ``Ring._file``'s copy of a tick's messages into the ring and their
-  energies (h/2)|m - c|^2, for the wide receivers (H >= ``ring.WIDE``) whose numpy path adds
-  the four squares elementwise, in that order.
+- server/tickjit.py's ``receive_tick`` (``receive_numpy`` here the reference): a tick's
+  gather of each lane's message and its energy sums; and ``file_tick``: ``Ring._file``'s
+  copy of a tick's messages into the ring, their energies (h/2)|m - c|^2 and their sum, for
+  the wide receivers (H >= ``ring.WIDE``) whose numpy path adds the four squares
+  elementwise, in that order.
 
 **The same bits** as numpy's: integer work and copies, and the energies' products and sums
-in numpy's order (no fast-math: no reassociation, no fused multiply-adds). Sums over lanes
-(numpy's pairwise ``add.reduce``) stay numpy's. tests/test_tickkernel.py and
+in numpy's order (no fast-math: no reassociation, no fused multiply-adds), sums over lanes
+in numpy's pairwise order (server/tickjit.py). tests/test_tickkernel.py and
 tests/test_arrivalkernel.py compare both paths. A receiver takes these loops when it takes
 server/arrivalkernel.py's (``arrivalkernel.resolve``).
 """
@@ -28,12 +30,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.arrivalkernel import KERNEL_ENV
+from server.arrivals import Messages
 from server.batchkernel import import_numba
+from server.passivity import rows_of
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
+#: A sum without numpy's Python wrapper (the receiver's, server/receiver.py).
+_SUM = np.add.reduce
 #: ``Schedule.emit``'s offsets of a message not sent and of a lost one (server/links.py);
 #: repeated here as plain ints for the compiled loop (tests/test_tickkernel.py checks them).
 UNSENT_OFFSET = 0
@@ -45,7 +51,13 @@ def loops() -> dict[str, Callable[..., Any]]:
     """The compiled loops by name, compiled on first use (cached on disk by numba)."""
     numba = import_numba(f"{KERNEL_ENV}=numba", "numpy")
     jit = numba.njit(cache=True, fastmath=False, boundscheck=False)
-    return {name: jit(f) for name, f in _PYTHON.items()}
+    from server import tickjit  # numba's own module-level loops: they call each other
+
+    jitted: dict[str, Callable[..., Any]] = {
+        "receive_tick": tickjit.receive_tick,
+        "file_tick": tickjit.file_tick,
+    }
+    return {name: jit(f) for name, f in _PYTHON.items()} | jitted
 
 
 def loop(name: str, kernel: str) -> Callable[..., Any] | None:
@@ -108,6 +120,29 @@ def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
             else:
                 all_ok[i] = False
     return sig, lane, at, frm, lo, ends, ok, all_ok
+
+
+def sends_numpy(
+    off: IntArray, fr: FloatArray, k0: int, grid: IntArray
+) -> tuple[Messages, FloatArray, list[bool], IntArray]:
+    """A block's sends by numpy (the reference), for ``InFlight.add`` to file: the messages
+    that fly, in (tick, lane) order; which fly (P, H) as 0.0 or 1.0; whether all of a
+    tick's do; and ``grid``, the (tick, lane) of every cell (2, P H), kept from block to
+    block (renewed when the block's size changes)."""
+    p, h = off.shape
+    ok: BoolArray = off >= 1
+    flat = np.flatnonzero(ok)
+    if len(flat) == p * h:  # nothing lost or unsent: the same grid every block
+        if grid.shape[1] != p * h:
+            grid = np.array(np.divmod(np.arange(p * h), h))
+        si, li = grid
+        all_ok = [True] * p
+    else:
+        si, li = np.divmod(flat, h)
+        all_ok = rows_of(np.all(ok, axis=1))
+    sig = k0 + si
+    msgs = Messages(sig, li, sig + off.reshape(-1)[flat], fr.reshape(-1)[flat])
+    return msgs, ok.astype(np.float64), all_ok, grid
 
 
 def sync_block(
@@ -210,28 +245,33 @@ def sync_numpy(
     return su, newest_row.copy()
 
 
-def file_wide(msgs: Any, slot_rows: Any, c_flat: Any, e: Any, half: float) -> None:
-    """A tick's messages ``msgs`` (2H, 2), V's row order, into the ring's ``slot_rows``
-    (2H, 2), and their energies into ``e`` (H,): (h/2) times the sum of each message's
-    four squared differences from ``c_flat``, added as numpy's wide path adds them
-    (q part x, q part y, xi part x, xi part y)."""
-    h = len(e)
-    for r in range(2 * h):
-        slot_rows[r, 0] = msgs[r, 0]
-        slot_rows[r, 1] = msgs[r, 1]
-    for ln in range(h):
-        d0 = msgs[ln, 0] - c_flat[ln, 0]
-        d1 = msgs[ln, 1] - c_flat[ln, 1]
-        d2 = msgs[h + ln, 0] - c_flat[h + ln, 0]
-        d3 = msgs[h + ln, 1] - c_flat[h + ln, 1]
-        s = d0 * d0 + d1 * d1
-        s = s + d2 * d2
-        s = s + d3 * d3
-        e[ln] = s * half
+def receive_numpy(
+    pool_rows: FloatArray,
+    rows: IntArray,
+    out: FloatArray,
+    energy: FloatArray,
+    planned: IntArray,
+    made_ix: IntArray,
+    made: bool,
+    waste_ix: IntArray,
+    waste_ph: BoolArray,
+    live: bool,
+    buf: FloatArray,
+) -> tuple[float, float, float, float]:
+    """server/tickjit.py's ``receive_tick`` by numpy: the reference (``buf`` unused)."""
+    pool_rows.take(rows, 0, out, "clip")
+    given = float(_SUM(energy.take(planned)))
+    made_e = float(_SUM(energy.take(made_ix))) if made else 0.0
+    wasted = to_r = 0.0
+    if len(waste_ix):
+        we = energy.take(waste_ix)
+        wasted = float(_SUM(we))
+        if live:
+            to_r = float(_SUM(we[waste_ph]))
+    return given, made_e, wasted, to_r
 
 
 _PYTHON: dict[str, Callable[..., Any]] = {
     "sends_by_block": sends_by_block,
     "sync_block": sync_block,
-    "file_wide": file_wide,
 }

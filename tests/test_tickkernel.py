@@ -104,13 +104,23 @@ def test_the_numpy_sync_counts_holds_drops_and_copies_the_last_used() -> None:
 
 def numpy_sends(off: np.ndarray, fr: np.ndarray, k0: int, ticks: int) -> Any:
     """The numpy path's messages of a block, filed by ``InFlight.add``."""
-    ok = off >= 1
-    si, li = np.divmod(np.flatnonzero(ok), off.shape[1])
-    sig = k0 + si
-    msgs = Messages(sig, li, sig + off[ok], fr[ok])
+    msgs, ok, all_ok, _ = tickkernel.sends_numpy(off, fr, k0, np.zeros((2, 0), dtype=np.int64))
     flight = arrivals.InFlight(ticks)
     flight.add(msgs)
-    return flight, ok.astype(np.float64), np.all(ok, axis=1)
+    return flight, ok, np.array(all_ok, dtype=np.bool_)
+
+
+def test_the_numpy_sends_are_the_cells_that_fly_in_tick_then_lane_order() -> None:
+    off = np.array([[3, links.LOST, 1], [links.UNSENT, 2, 5]], dtype=np.int64)
+    fr = np.arange(6, dtype=np.float64).reshape(2, 3) / 10
+    msgs, ok, all_ok, _ = tickkernel.sends_numpy(off, fr, 40, np.zeros((2, 0), dtype=np.int64))
+    assert msgs.sig.tolist() == [40, 40, 41, 41] and msgs.lane.tolist() == [0, 2, 1, 2]
+    assert msgs.at.tolist() == [43, 41, 43, 46] and msgs.fr.tolist() == [0.0, 0.2, 0.4, 0.5]
+    assert ok.tolist() == [[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]] and all_ok == [False, False]
+    every = np.ones((2, 3), dtype=np.int64)
+    msgs, _, all_ok, grid = tickkernel.sends_numpy(every, fr, 0, np.zeros((2, 0), np.int64))
+    assert all_ok == [True, True] and grid.tolist() == [[0, 0, 0, 1, 1, 1], [0, 1, 2] * 2]
+    assert msgs.at.tolist() == [1, 1, 1, 2, 2, 2]
 
 
 @needs_numba
@@ -142,7 +152,7 @@ def test_the_compiled_filing_gives_numpys_wide_energies(lanes: int) -> None:
     rng = np.random.default_rng(lanes)
     c = rng.standard_normal((lanes, 2, 2))
     rings = [Ring(lanes, 8, 0.01, c, True, 0, 4) for _ in range(2)]
-    rings[1]._file_loop = tickkernel.loops()["file_wide"]
+    rings[1]._file_loop = tickkernel.loops()["file_tick"]
     for _ in range(12):
         msgs = rng.standard_normal((2 * lanes, 2)) * 10.0 ** rng.integers(-3, 3)
         ok = (rng.random(lanes) < 0.8).astype(np.float64)
@@ -151,6 +161,50 @@ def test_the_compiled_filing_gives_numpys_wide_energies(lanes: int) -> None:
     a, b = rings
     assert a._pool.tobytes() == b._pool.tobytes() and a._epool.tobytes() == b._epool.tobytes()
     assert (a.flight, a.dissipated, a._k) == (b.flight, b.dissipated, b._k)
+
+
+@needs_numba
+def test_the_compiled_sum_is_numpys_pairwise_sum_at_every_length() -> None:
+    rng = np.random.default_rng(5)
+    tickkernel.loops()
+    from server.tickjit import pairwise_sum as pairwise
+
+    for n in [*range(0, 1100), 2047, 2048, 4000, 4001, 9000, 70001]:
+        a = rng.random(n) * 10.0 ** rng.integers(-9, 9, n)
+        assert pairwise(a, n) == float(np.add.reduce(a)), n
+        if n > 1:  # of a prefix only
+            assert pairwise(a, n - 1) == float(np.add.reduce(a[: n - 1])), n
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(30))
+def test_the_compiled_tick_gathers_and_sums_as_numpy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(1, 700)), int(rng.integers(0, 900))
+    pool = rng.standard_normal((50 * 2 * h, 2))
+    energy = rng.random(50 * h) * 10.0 ** rng.integers(-6, 6, 50 * h)
+    args = (
+        rng.integers(0, len(pool), 2 * h),
+        rng.integers(0, len(energy), h),
+        rng.integers(0, len(energy), h),
+        bool(rng.random() < 0.5),
+        rng.integers(0, len(energy), w),
+        rng.random(w) < 0.4,
+        bool(rng.random() < 0.5),
+    )
+    rows, planned, made_ix, made, waste_ix, waste_ph, live = args
+    outs = [np.zeros((2 * h, 2)) for _ in range(2)]
+    want = tickkernel.receive_numpy(
+        pool, rows, outs[0], energy, planned, made_ix, made, waste_ix, waste_ph, live, np.zeros(0)
+    )
+    got = tickkernel.loops()["receive_tick"](
+        pool, rows, outs[1], energy, planned, made_ix, made, waste_ix, waste_ph, live,
+        np.zeros(max(h, w)),
+    )  # fmt: skip
+    assert outs[0].tobytes() == outs[1].tobytes() and outs[0].tobytes() == pool[rows].tobytes()
+    assert want == tuple(got), seed
+    if made and live and w:
+        assert want[1] > 0.0 and want[3] == float(np.add.reduce(energy[waste_ix[waste_ph]]))
 
 
 EVERYTHING: dict[str, Any] = {

@@ -1,0 +1,176 @@
+"""The compiled tick of a wide receiver (server/receiver.py, ``receive_rows``): the gather of
+each lane's message from the ring and the tick's energy sums in one call, with numpy's own
+summation order, so that every number is the numpy path's to the bit.
+
+numpy sums a 1-D float64 array (``np.add.reduce``) as 0.0 plus its *pairwise* sum: blocks of
+at most 128 numbers, each added in eight interleaved running sums combined as
+((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)) and the rest after them one by one, fewer
+than 8 numbers one by one; longer arrays split in two at a multiple of 8 near the middle.
+``pairwise_sum`` does the same (tests/test_tickkernel.py checks it against numpy for every
+length up to some thousands). Imported only by ``tickkernel.loops`` (it needs numba), which
+has checked that numba is there; compiled on first use, cached on disk, no fast-math.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numpy as np
+
+_numba: Any = importlib.import_module("numba")  # untyped; tickkernel checked it is there
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _jit(f: F) -> F:
+    """``f`` compiled as every link loop is: cached on disk, no fast-math."""
+    out: F = _numba.njit(cache=True, fastmath=False, boundscheck=False)(f)
+    return out
+
+
+#: numpy's pairwise block (``PW_BLOCKSIZE``).
+PW_BLOCK = 128
+
+
+@_jit
+def _leaf(a: Any, lo: int, n: int) -> Any:
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    end = lo + n - n % 8
+    i = lo + 8
+    while i < end:
+        r0 += a[i]
+        r1 += a[i + 1]
+        r2 += a[i + 2]
+        r3 += a[i + 3]
+        r4 += a[i + 4]
+        r5 += a[i + 5]
+        r6 += a[i + 6]
+        r7 += a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < lo + n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@_jit
+def pairwise_sum(a: Any, n: int) -> Any:
+    """``np.add.reduce(a[:n])`` to the bit: 0.0 plus numpy's pairwise sum (an explicit
+    stack of the halves instead of numpy's recursion)."""
+    if n <= PW_BLOCK:
+        return 0.0 + _leaf(a, 0, n)
+    f_lo = np.empty(64, dtype=np.int64)
+    f_n = np.empty(64, dtype=np.int64)
+    f_stage = np.zeros(64, dtype=np.int64)
+    f_left = np.empty(64)
+    depth = 0
+    f_lo[0] = 0
+    f_n[0] = n
+    value = 0.0
+    have = False  # whether ``value`` is a finished half of the frame at ``depth``
+    while True:
+        if not have:
+            lo, m = f_lo[depth], f_n[depth]
+            if m <= PW_BLOCK:
+                value = _leaf(a, lo, m)
+                have = True
+                depth -= 1
+                if depth < 0:
+                    return 0.0 + value
+            else:
+                half = m // 2
+                half -= half % 8
+                f_stage[depth] = 0
+                f_lo[depth + 1] = lo
+                f_n[depth + 1] = half
+                depth += 1
+        elif f_stage[depth] == 0:  # the left half is done: the right one next
+            f_left[depth] = value
+            f_stage[depth] = 1
+            lo, m = f_lo[depth], f_n[depth]
+            half = m // 2
+            half -= half % 8
+            f_lo[depth + 1] = lo + half
+            f_n[depth + 1] = m - half
+            depth += 1
+            have = False
+        else:
+            value = f_left[depth] + value
+            depth -= 1
+            if depth < 0:
+                return 0.0 + value
+
+
+@_jit
+def receive_tick(
+    pool_rows: Any,
+    rows: Any,
+    out: Any,
+    energy: Any,
+    planned: Any,
+    made_ix: Any,
+    made: bool,
+    waste_ix: Any,
+    waste_ph: Any,
+    live: bool,
+    buf: Any,
+) -> Any:
+    """One tick of ``Receiver.receive_rows`` but for the controller: the pool rows ``rows``
+    (2H,) into ``out`` (2H, 2); the sums of ``energy`` at ``planned`` (H,) (given), at
+    ``made_ix`` (H,) when ``made``, at the tick's unused arrivals ``waste_ix`` (all, and
+    those of ``waste_ph`` lanes when ``live``); ``buf`` scratch of at least H and
+    len(waste_ix). Returns (given, made, wasted, to the reservoirs)."""
+    for r in range(len(rows)):
+        src = rows[r]
+        out[r, 0] = pool_rows[src, 0]
+        out[r, 1] = pool_rows[src, 1]
+    h = len(planned)
+    for ln in range(h):
+        buf[ln] = energy[planned[ln]]
+    given = pairwise_sum(buf, h)
+    made_e = 0.0
+    if made:
+        for ln in range(h):
+            buf[ln] = energy[made_ix[ln]]
+        made_e = pairwise_sum(buf, h)
+    w = len(waste_ix)
+    wasted = to_r = 0.0
+    if w:
+        for j in range(w):
+            buf[j] = energy[waste_ix[j]]
+        wasted = pairwise_sum(buf, w)
+        if live:
+            m = 0
+            for j in range(w):
+                if waste_ph[j]:
+                    buf[m] = energy[waste_ix[j]]
+                    m += 1
+            to_r = pairwise_sum(buf, m)
+    return given, made_e, wasted, to_r
+
+
+@_jit
+def file_tick(msgs: Any, slot_rows: Any, c_flat: Any, e: Any, half: float) -> Any:
+    """``tickkernel.file_wide`` and the sum of the tick's energies (``np.add.reduce(e)``)."""
+    h = len(e)
+    for r in range(2 * h):
+        slot_rows[r, 0] = msgs[r, 0]
+        slot_rows[r, 1] = msgs[r, 1]
+    for ln in range(h):
+        d0 = msgs[ln, 0] - c_flat[ln, 0]
+        d1 = msgs[ln, 1] - c_flat[ln, 1]
+        d2 = msgs[h + ln, 0] - c_flat[h + ln, 0]
+        d3 = msgs[h + ln, 1] - c_flat[h + ln, 1]
+        s = d0 * d0 + d1 * d1
+        s = s + d2 * d2
+        s = s + d3 * d3
+        e[ln] = s * half
+    return pairwise_sum(e, h)
