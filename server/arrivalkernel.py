@@ -26,25 +26,38 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.arrivals import LaneKinds, Messages, Plan, Special
-from server.batchkernel import import_numba
+from server.batchkernel import KernelUnavailable, import_numba
 from server.lanes import EMPTY
 
 IntArray = NDArray[np.int64]
 
 #: The kernels a receiver can take.
 KERNELS = ("numpy", "numba")
-#: The environment variable that chooses a receiver's kernel (unset: numpy).
+#: The environment variable that chooses a receiver's kernel (unset: numpy, or numba from
+#: AUTO_LANES lanes on).
 KERNEL_ENV = "HRN_LINK_KERNEL"
+#: From this many lanes on (n = 500 robots on a ring) a receiver takes the compiled loops
+#: unless told otherwise, when numba is installed.
+AUTO_LANES = 1000
 
 
-def resolve(kernel: str | None = None) -> str:
-    """The kernel a receiver takes: ``kernel`` when given, else the environment's
-    ``HRN_LINK_KERNEL``, else ``numpy``. The compiled loops are asked for, never taken by
-    default: importing numba and loading the loops cost a receiver's build about 0.7 s and
-    its first planned tick about 25 ms (cached on disk; seconds when compiling), an overrun
-    in a live trial. ValueError for another name; KernelUnavailable when numba is asked for
-    and missing."""
-    chosen = kernel or os.environ.get(KERNEL_ENV) or "numpy"
+def resolve(kernel: str | None = None, lanes: int = 0) -> str:
+    """The kernel a receiver (or a schedule) of ``lanes`` lanes takes: ``kernel`` when
+    given, else the environment's ``HRN_LINK_KERNEL``, else ``numba`` from AUTO_LANES lanes
+    on when numba is installed, else ``numpy``. Not by default for fewer lanes: importing
+    numba and loading the loops cost a receiver's build about 0.7 s and its first planned
+    tick about 25 ms (cached on disk; seconds when compiling), an overrun in a live trial of
+    a few robots; with many lanes a block's numpy passes cost more than that within
+    seconds. ValueError for another name; KernelUnavailable when numba is asked for and
+    missing."""
+    told = kernel or os.environ.get(KERNEL_ENV)
+    if not told and lanes >= AUTO_LANES:
+        try:
+            loops()
+        except KernelUnavailable:
+            return "numpy"
+        return "numba"
+    chosen = told or "numpy"
     if chosen not in KERNELS:
         where = "kernel" if kernel else KERNEL_ENV
         raise ValueError(f"{where}: expected one of {', '.join(KERNELS)}, got {chosen!r}")

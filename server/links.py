@@ -246,7 +246,7 @@ class Schedule:
         self.dt = float(dt)
         self.chunk = chunk_ticks(spec.lanes)
         # the chunk's arithmetic: the environment's kernel (the same numbers either way)
-        self.kernel = arrivalkernel.resolve()
+        self.kernel = arrivalkernel.resolve(lanes=spec.lanes)
         self._offsets_loop = arrivalkernel.loop("arrival_offsets", self.kernel)
         self._seed = seed
         s = spec

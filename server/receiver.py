@@ -127,7 +127,7 @@ class Receiver(Ring):
         kernel: str | None = None,
     ) -> None:
         h = rules.lanes
-        self.kernel = arrivalkernel.resolve(kernel)
+        self.kernel = arrivalkernel.resolve(kernel, h)
         self._block_sums = BlockSums(h, arrivalkernel.loop("block_sums", self.kernel))
         self._by_block = arrivalkernel.loop("by_block", self.kernel)
         self._planner = arrivalkernel.plan if self.kernel == "numba" else arrivals.plan

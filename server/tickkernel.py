@@ -72,6 +72,14 @@ def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
     first arrival block ``lo`` and each block's end in that order (blocks,); which fly,
     (P, H) as 0.0 or 1.0; whether all of a tick's do, (P,)."""
     p, h = off.shape
+    # each cell's arrival block (-1: it does not fly), divided once (a shift for a power of
+    # two, as blocks are: arrival ticks are >= 0)
+    shift = -1
+    if ticks & (ticks - 1) == 0:
+        shift = 0
+        while (1 << shift) < ticks:
+            shift += 1
+    blk = np.empty((p, h), dtype=np.int64)
     n = 0
     lo = 0
     hi = -1
@@ -79,19 +87,22 @@ def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
         for ln in range(h):
             d = off[i, ln]
             if d >= 1:
-                b = (k0 + i + d) // ticks
+                a = k0 + i + d
+                b = (a >> shift) if shift >= 0 else a // ticks
+                blk[i, ln] = b
                 if n == 0 or b < lo:
                     lo = b
                 if n == 0 or b > hi:
                     hi = b
                 n += 1
+            else:
+                blk[i, ln] = -1
     blocks = hi - lo + 1 if n else 0
     ends = np.zeros(blocks, dtype=np.int64)
     for i in range(p):
         for ln in range(h):
-            d = off[i, ln]
-            if d >= 1:
-                ends[(k0 + i + d) // ticks - lo] += 1
+            if blk[i, ln] >= 0:
+                ends[blk[i, ln] - lo] += 1
     fill = np.zeros(blocks, dtype=np.int64)
     total = 0
     for b in range(blocks):
@@ -106,15 +117,13 @@ def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
     all_ok = np.ones(p, dtype=np.bool_)
     for i in range(p):
         for ln in range(h):
-            d = off[i, ln]
-            if d >= 1:
-                a = k0 + i + d
-                b = a // ticks - lo
-                m = fill[b]
-                fill[b] = m + 1
+            b = blk[i, ln]
+            if b >= 0:
+                m = fill[b - lo]
+                fill[b - lo] = m + 1
                 sig[m] = k0 + i
                 lane[m] = ln
-                at[m] = a
+                at[m] = k0 + i + off[i, ln]
                 frm[m] = fr[i, ln]
                 ok[i, ln] = 1.0
             else:

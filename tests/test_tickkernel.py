@@ -8,6 +8,7 @@ it they skip, saying so.
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 import numpy as np
@@ -18,7 +19,7 @@ from server.arrivals import Messages
 from server.lanes import EMPTY
 from server.ring import WIDE, Ring
 from tests.test_arrivalkernel import trial
-from tests.test_batchkernel import needs_numba
+from tests.test_batchkernel import HAVE_NUMBA, needs_numba
 
 
 def test_the_loops_offsets_are_the_schedules() -> None:
@@ -127,7 +128,7 @@ def test_the_numpy_sends_are_the_cells_that_fly_in_tick_then_lane_order() -> Non
 @pytest.mark.parametrize("seed", range(20))
 def test_the_compiled_sends_are_numpys_in_the_same_order(seed: int) -> None:
     rng = np.random.default_rng(seed)
-    ticks = int(rng.choice([4, 16, 64]))
+    ticks = int(rng.choice([4, 10, 16, 64]))
     p, h, k0 = int(rng.integers(1, 40)), int(rng.integers(1, 30)), int(rng.integers(0, 900))
     off = random_offsets(rng, p, h)
     if seed == 0:
@@ -237,7 +238,25 @@ def test_the_kernels_give_the_same_trial_with_every_feature_at_800_lanes(
     assert trial(400, channel, 150, "numba") == trial(400, channel, 150, "numpy")
 
 
-def test_a_receivers_kernel_is_the_plans(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The bookkeeping takes the kernel the plan takes: numpy's reference by default."""
+def test_many_lanes_take_the_compiled_loops_unless_told_or_without_numba(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    many = arrivalkernel.AUTO_LANES
     monkeypatch.delenv(arrivalkernel.KERNEL_ENV, raising=False)
+    assert arrivalkernel.resolve(lanes=many - 1) == "numpy"
+    assert arrivalkernel.resolve(lanes=many) == ("numba" if HAVE_NUMBA else "numpy")
+    assert arrivalkernel.resolve("numpy", many) == "numpy"  # told
+    monkeypatch.setenv(arrivalkernel.KERNEL_ENV, "numpy")
+    assert arrivalkernel.resolve(lanes=many) == "numpy"
+    monkeypatch.delenv(arrivalkernel.KERNEL_ENV)
+
+    def missing(name: str) -> Any:
+        raise ImportError(f"No module named {name!r}")
+
+    arrivalkernel.loops.cache_clear()
+    monkeypatch.setattr(importlib, "import_module", missing)
+    try:
+        assert arrivalkernel.resolve(lanes=many) == "numpy"
+    finally:
+        arrivalkernel.loops.cache_clear()
     assert tickkernel.loop("sync_block", "numpy") is None
