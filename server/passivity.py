@@ -17,6 +17,7 @@ order), and ``tick`` runs only where the controller acts.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -43,6 +44,8 @@ class Passivity:
         Each lane's rest wave, in V's row order.
     actions : array with shape (H,)
         The receiver's count of the controller's actions (added to here).
+    ahead_loop : optional
+        server/tickkernel.py's ``controller_ahead`` for ``ahead`` (the same bits).
     """
 
     def __init__(
@@ -52,8 +55,10 @@ class Passivity:
         reservoir: FloatArray,
         c_rows: FloatArray,
         actions: IntArray,
+        ahead_loop: Callable[..., Any] | None = None,
     ) -> None:
         special = ph | tdpa
+        self._ahead_loop = ahead_loop  # tickkernel's compiled ``ahead``, or None: numpy's
         self.lanes = np.flatnonzero(special)
         self._tdpa = tdpa[self.lanes]
         self._tdpa_any = bool(self._tdpa.any())
@@ -111,6 +116,15 @@ class Passivity:
         assert not pl.live and self._newest_sig is not None
         end = int(np.searchsorted(self._newest_sig, i, side="left"))
         end = max(end, i + 1)  # tick i's waves were sent before it
+        if self._ahead_loop is not None:  # tickkernel's controller_ahead: the same bits
+            self.given[i] = self._given_now
+            j, seen_j = self._ahead_loop(
+                energy, esent, self._planned, self._newest, self._tdpa, self._all_tdpa,
+                TDPA_SLACK, self.given, self._seen, i, end,
+            )  # fmt: skip
+            if j:
+                self._given_now, self._seen = self.given[i + j], seen_j
+            return int(i + j)
         plan_e = energy[self._planned[i:end]]  # (m, S)
         seen = accumulate_rows(np.maximum, esent[self._newest[i:end]])
         np.maximum(seen, self._seen, out=seen)

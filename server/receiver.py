@@ -199,7 +199,8 @@ class Receiver(Ring):
         self._tdpa_any = bool(tdpa.any())
         self._res = res
         self._rsum = float(res.sum())
-        self._pas = Passivity(ph, tdpa, res, self._c_rows, self.actions)
+        ahead = tickkernel.loop("controller_ahead", self.kernel)
+        self._pas = Passivity(ph, tdpa, res, self._c_rows, self.actions, ahead)
 
     def preload(self, msgs: FloatArray, count: IntArray) -> None:
         """Put messages in flight as if sent before now: message i (0 = the oldest) of lane

@@ -131,6 +131,47 @@ def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
     return sig, lane, at, frm, lo, ends, ok, all_ok
 
 
+def controller_ahead(
+    energy: Any,
+    esent: Any,
+    planned: Any,
+    newest: Any,
+    tdpa: Any,
+    every: bool,
+    slack: float,
+    given: Any,
+    seen0: Any,
+    i: int,
+    end: int,
+) -> Any:
+    """``Passivity.ahead``'s test of block ticks i .. end - 1 (server/passivity.py, its
+    numpy code the reference), one tick row at a time, stopping at the first where the
+    controller acts (on a ``tdpa`` lane (S,), or on any when ``every``): the energy given
+    after each tick done into ``given`` rows i + 1 .. (row i: before tick i), from
+    ``energy`` at ``planned`` and the running maximum of ``esent`` at ``newest`` ((P, S)
+    pool indices) from ``seen0`` (S,). Returns (ticks done, seen after them)."""
+    s_n = len(seen0)
+    seen = seen0.copy()
+    row = np.empty(s_n)
+    for r in range(end - i):
+        t = i + r
+        acts = False
+        for ln in range(s_n):
+            x = esent[newest[t, ln]]
+            a = seen[ln]
+            m = a if (a >= x or a != a) else x  # np.maximum, NaN and all
+            row[ln] = m
+            e = energy[planned[t, ln]]
+            if (every or tdpa[ln]) and e > (m - given[t, ln]) + slack * m:
+                acts = True
+        if acts:
+            return r, seen
+        for ln in range(s_n):
+            seen[ln] = row[ln]
+            given[t + 1, ln] = given[t, ln] + energy[planned[t, ln]]
+    return end - i, seen
+
+
 def sends_numpy(
     off: IntArray, fr: FloatArray, k0: int, grid: IntArray
 ) -> tuple[Messages, FloatArray, list[bool], IntArray]:
@@ -281,6 +322,7 @@ def receive_numpy(
 
 
 _PYTHON: dict[str, Callable[..., Any]] = {
+    "controller_ahead": controller_ahead,
     "sends_by_block": sends_by_block,
     "sync_block": sync_block,
 }

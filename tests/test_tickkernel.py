@@ -230,6 +230,9 @@ EVERYTHING: dict[str, Any] = {
         {**EVERYTHING, "policy": "passive-hold"},
         {**EVERYTHING, "scaling": False, "policy": ["hold", "zero", "passive-hold", "hold"] * 100},
         {"kind": "scattering", "delay": 0.5, "jitter": 0.03, "loss": 0.3, "policy": "hold"},
+        # the controller alone (tested ahead), acting on hold's made repeats
+        {**EVERYTHING, "scaling": False, "policy": "hold", "send_every": 1},
+        {**EVERYTHING, "delay_model": "constant", "jitter": 0.0, "policy": "zero"},
     ],
 )
 def test_the_kernels_give_the_same_trial_with_every_feature_at_800_lanes(
