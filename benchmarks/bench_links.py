@@ -14,9 +14,12 @@ Each repeat runs a whole number of the schedule's chunks (1024 ticks, fewer for 
 drawing them is counted as often as a long trial draws them. Compare ratios within one run,
 not absolute times across machines. ``--cpu`` times the process's CPU time instead of the
 wall clock: on a machine that others load, a wall-clock repeat also counts the time the
-process waited for a core. Each row runs with each ``--kernel`` in turn (the receiver's
-block plan by numpy or by the compiled loops of server/arrivalkernel.py; the same numbers);
-the constant-delay row has no receiver, so its two lines differ only by noise.
+process waited for a core. Each row runs with each ``--kernel`` in turn (``HRN_LINK_KERNEL``
+set for the row, so the automatic choice from ``arrivalkernel.AUTO_LANES`` lanes does not
+apply): the receiver by numpy, or by the compiled loops of server/arrivalkernel.py (the
+block's plan and sums), server/tickkernel.py (its sends, bookkeeping and the controller's
+test ahead) and server/tickjit.py (a wide receiver's tick); the same numbers either way. The
+constant-delay row has no receiver, so its two lines differ only by noise.
 """
 
 from __future__ import annotations

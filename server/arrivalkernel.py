@@ -377,6 +377,39 @@ def arrival_offsets(delay: Any, dt: float, top: float, offsets: Any) -> None:
             delay[i, j] = min(max(w, 0.0), top)
 
 
+def loss_chain(
+    refresh_u: Any,
+    fresh: Any,
+    carry: Any,
+    thresh: Any,
+    every: Any,
+    flip: Any,
+    k0: int,
+    every_one: bool,
+) -> Any:
+    """The loss chain's states (server/links.py, ``Schedule._chain``, its numpy code the
+    reference) at ticks k0 .. of a chunk, (C, L) bools: each lane's state is its fresh
+    state ``fresh`` at its last refresh (``refresh_u`` < ``thresh``, on a sent tick: one of
+    ``every``), else ``carry``, flipped once a message since on ``flip`` lanes."""
+    c, lanes = refresh_u.shape
+    out = np.empty((c, lanes), dtype=np.bool_)
+    last = np.full(lanes, -1, dtype=np.int64)
+    for i in range(c):
+        k = k0 + i
+        for j in range(lanes):
+            if refresh_u[i, j] < thresh[j] and (every_one or k % every[j] == 0):
+                last[j] = i
+            lt = last[j]
+            b = fresh[lt, j] if lt >= 0 else carry[j]
+            if flip[j]:
+                since = k0 + lt if lt >= 0 else k0 - 1
+                steps = (k - since) if every_one else (k // every[j] - since // every[j])
+                if steps % 2 == 1:
+                    b = not b
+            out[i, j] = b
+    return out
+
+
 def messages_of(off: Any, fr: Any, k0: int) -> Any:
     """The messages of a block's sends (``Receiver._read_block``): from the schedule's
     arrival offsets ``off`` and times ``fr`` (P, H) of ticks k0 .., those that fly (offset
@@ -411,6 +444,7 @@ def messages_of(off: Any, fr: Any, k0: int) -> Any:
 
 
 _PYTHON: dict[str, Callable[..., Any]] = {
+    "loss_chain": loss_chain,
     "messages_of": messages_of,
     "arrival_offsets": arrival_offsets,
     "plan_cells": plan_cells,

@@ -211,3 +211,11 @@ def arrivals_of(
     delay += 0.5
     delay *= dt
     return offsets, np.clip(delay, 0.0, top, out=delay)
+
+
+def select_lanes(mask: NDArray[np.bool_]) -> slice | IntArray:
+    """The lanes where ``mask`` holds: all of them as a slice (a view, no copy), else their
+    indices."""
+    if bool(mask.all()):
+        return slice(None)
+    return np.flatnonzero(mask)

@@ -248,11 +248,12 @@ class Schedule:
         # the chunk's arithmetic: the environment's kernel (the same numbers either way)
         self.kernel = arrivalkernel.resolve(lanes=spec.lanes)
         self._offsets_loop = arrivalkernel.loop("arrival_offsets", self.kernel)
+        self._chain_loop = arrivalkernel.loop("loss_chain", self.kernel)
         self._seed = seed
         s = spec
         uniform = np.array([m == "uniform" for m in s.model], dtype=bool)
         self._uniform_any = bool(uniform.any())
-        self._uniform = _select(uniform)
+        self._uniform = delays.select_lanes(uniform)
         self._tables = table_groups(s)
         self._walk = Walk(spec, seed)
         self._jitter = bool((s.jitter > 0).any())
@@ -264,7 +265,9 @@ class Schedule:
         self._base_within = np.clip((base - offsets + 0.5) * self.dt, 0.0, self._top)
         # Lanes grouped by send_every > 1: (every, lanes), to mark whole rows unsent.
         self._sending = [
-            (int(e), _select(s.send_every == e)) for e in np.unique(s.send_every) if e > 1
+            (int(e), delays.select_lanes(s.send_every == e))
+            for e in np.unique(s.send_every)
+            if e > 1
         ]
         # The loss chain (docs/model.md): P(good->bad) = a, P(bad->good) = b; Bernoulli
         # lanes are the chain with a + b = 1. Each step draws the state afresh, with
@@ -278,7 +281,7 @@ class Schedule:
         self._lossy = bool((s.loss > 0).any())
         chain = (s.loss > 0) & burst
         self._chained = bool(chain.any())
-        cols = self._chain_cols = _select(chain)
+        cols = self._chain_cols = delays.select_lanes(chain)
         self._refresh = (1.0 - np.abs(lam))[cols]
         self._flip = (lam < 0)[cols]
         self._flips = bool(self._flip.any())
@@ -452,12 +455,16 @@ class Schedule:
     ) -> BoolArray:
         """The chain lanes' states at each tick of chunk c (True = bad), shape (C, Lc), given
         their fresh states and their states at the tick before the chunk."""
+        k0 = c * self.chunk
+        if self._chain_loop is not None:  # arrivalkernel's loss_chain: the same states
+            flips = (self._refresh, self._every, self._flip, k0, self._every_one)
+            got: BoolArray = self._chain_loop(refresh_u, fresh, carry, *flips)
+            return got
         refresh = self._refreshes(c, refresh_u)
         rows = np.arange(self.chunk)[:, None]
         last = np.maximum.accumulate(np.where(refresh, rows, -1), axis=0)
         drawn = last >= 0
         base = np.where(drawn, np.take_along_axis(fresh, np.maximum(last, 0), axis=0), carry)
-        k0 = c * self.chunk
         return self._flipped(base, self._ticks(c), k0 + np.where(drawn, last, -1))
 
     def _loss_into(self, c: int) -> BoolArray:
@@ -489,11 +496,3 @@ class Schedule:
             if not open_.any():
                 break
         return state
-
-
-def _select(mask: BoolArray) -> slice | IntArray:
-    """The lanes where ``mask`` holds: all of them as a slice (a view, no copy), else their
-    indices."""
-    if bool(mask.all()):
-        return slice(None)
-    return np.flatnonzero(mask)

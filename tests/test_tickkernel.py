@@ -18,6 +18,7 @@ from server import arrivalkernel, arrivals, links, tickkernel
 from server.arrivals import Messages
 from server.lanes import EMPTY
 from server.ring import WIDE, Ring
+from server.scenario import Scenario
 from tests.test_arrivalkernel import trial
 from tests.test_batchkernel import HAVE_NUMBA, needs_numba
 
@@ -263,3 +264,33 @@ def test_many_lanes_take_the_compiled_loops_unless_told_or_without_numba(
     finally:
         arrivalkernel.loops.cache_clear()
     assert tickkernel.loop("sync_block", "numpy") is None
+
+
+@needs_numba
+@pytest.mark.parametrize(
+    "channel",
+    [
+        {"loss": 0.2, "loss_burst": 3.0},
+        {"loss": 0.5, "loss_burst": 1.5, "send_every": [1, 2, 3, 2, 1]},  # flips (a + b > 1)
+        {"loss": [0.5, 0.0, 0.3, 0.5, 0.2], "loss_burst": [1.5, 1.0, 4.0, 1.0, 2.0]},
+    ],
+)
+def test_the_compiled_loss_chain_is_numpys(channel: dict[str, Any]) -> None:
+    s = Scenario.parse(
+        {"robots": {"count": 5}, "channel": {"kind": "scattering", "delay": 0.5, **channel}}
+    )
+    spec = links.LinkSpec.for_channel(s)
+    seed = np.random.SeedSequence(12)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(arrivalkernel.KERNEL_ENV, "numba")
+        fast = links.Schedule(spec, s.sim.dt, seed)
+        mp.setenv(arrivalkernel.KERNEL_ENV, "numpy")
+        slow = links.Schedule(spec, s.sim.dt, seed)
+    assert fast._chain_loop is not None and slow._chain_loop is None
+    assert fast._flips == (channel["loss_burst"] != 3.0)  # a lane of 0.5 in bursts of 1.5
+    lost = 0
+    for k0 in (0, 5, fast.chunk - 3, 3 * fast.chunk + 1, 2 * fast.chunk):  # 2: out of order
+        for x, y in zip(fast.block(k0, 40), slow.block(k0, 40), strict=True):
+            assert x.tobytes() == y.tobytes(), k0
+        lost += int((slow.block(k0, 40)[0] == links.LOST).sum())
+    assert lost > 0
