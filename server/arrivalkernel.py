@@ -26,25 +26,38 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.arrivals import LaneKinds, Messages, Plan, Special
-from server.batchkernel import import_numba
+from server.batchkernel import KernelUnavailable, import_numba
 from server.lanes import EMPTY
 
 IntArray = NDArray[np.int64]
 
 #: The kernels a receiver can take.
 KERNELS = ("numpy", "numba")
-#: The environment variable that chooses a receiver's kernel (unset: numpy).
+#: The environment variable that chooses a receiver's kernel (unset: numpy, or numba from
+#: AUTO_LANES lanes on).
 KERNEL_ENV = "HRN_LINK_KERNEL"
+#: From this many lanes on (n = 500 robots on a ring) a receiver takes the compiled loops
+#: unless told otherwise, when numba is installed.
+AUTO_LANES = 1000
 
 
-def resolve(kernel: str | None = None) -> str:
-    """The kernel a receiver takes: ``kernel`` when given, else the environment's
-    ``HRN_LINK_KERNEL``, else ``numpy``. The compiled loops are asked for, never taken by
-    default: importing numba and loading the loops cost a receiver's build about 0.7 s and
-    its first planned tick about 25 ms (cached on disk; seconds when compiling), an overrun
-    in a live trial. ValueError for another name; KernelUnavailable when numba is asked for
-    and missing."""
-    chosen = kernel or os.environ.get(KERNEL_ENV) or "numpy"
+def resolve(kernel: str | None = None, lanes: int = 0) -> str:
+    """The kernel a receiver (or a schedule) of ``lanes`` lanes takes: ``kernel`` when
+    given, else the environment's ``HRN_LINK_KERNEL``, else ``numba`` from AUTO_LANES lanes
+    on when numba is installed, else ``numpy``. Not by default for fewer lanes: importing
+    numba and loading the loops cost a receiver's build about 0.7 s and its first planned
+    tick about 25 ms (cached on disk; seconds when compiling), an overrun in a live trial of
+    a few robots; with many lanes a block's numpy passes cost more than that within
+    seconds. ValueError for another name; KernelUnavailable when numba is asked for and
+    missing."""
+    told = kernel or os.environ.get(KERNEL_ENV)
+    if not told and lanes >= AUTO_LANES:
+        try:
+            loops()
+        except KernelUnavailable:
+            return "numpy"
+        return "numba"
+    chosen = told or "numpy"
     if chosen not in KERNELS:
         where = "kernel" if kernel else KERNEL_ENV
         raise ValueError(f"{where}: expected one of {', '.join(KERNELS)}, got {chosen!r}")
@@ -364,6 +377,39 @@ def arrival_offsets(delay: Any, dt: float, top: float, offsets: Any) -> None:
             delay[i, j] = min(max(w, 0.0), top)
 
 
+def loss_chain(
+    refresh_u: Any,
+    fresh: Any,
+    carry: Any,
+    thresh: Any,
+    every: Any,
+    flip: Any,
+    k0: int,
+    every_one: bool,
+) -> Any:
+    """The loss chain's states (server/links.py, ``Schedule._chain``, its numpy code the
+    reference) at ticks k0 .. of a chunk, (C, L) bools: each lane's state is its fresh
+    state ``fresh`` at its last refresh (``refresh_u`` < ``thresh``, on a sent tick: one of
+    ``every``), else ``carry``, flipped once a message since on ``flip`` lanes."""
+    c, lanes = refresh_u.shape
+    out = np.empty((c, lanes), dtype=np.bool_)
+    last = np.full(lanes, -1, dtype=np.int64)
+    for i in range(c):
+        k = k0 + i
+        for j in range(lanes):
+            if refresh_u[i, j] < thresh[j] and (every_one or k % every[j] == 0):
+                last[j] = i
+            lt = last[j]
+            b = fresh[lt, j] if lt >= 0 else carry[j]
+            if flip[j]:
+                since = k0 + lt if lt >= 0 else k0 - 1
+                steps = (k - since) if every_one else (k // every[j] - since // every[j])
+                if steps % 2 == 1:
+                    b = not b
+            out[i, j] = b
+    return out
+
+
 def messages_of(off: Any, fr: Any, k0: int) -> Any:
     """The messages of a block's sends (``Receiver._read_block``): from the schedule's
     arrival offsets ``off`` and times ``fr`` (P, H) of ticks k0 .., those that fly (offset
@@ -398,6 +444,7 @@ def messages_of(off: Any, fr: Any, k0: int) -> Any:
 
 
 _PYTHON: dict[str, Callable[..., Any]] = {
+    "loss_chain": loss_chain,
     "messages_of": messages_of,
     "arrival_offsets": arrival_offsets,
     "plan_cells": plan_cells,

@@ -17,6 +17,9 @@ order), and ``tick`` runs only where the controller acts.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -41,6 +44,8 @@ class Passivity:
         Each lane's rest wave, in V's row order.
     actions : array with shape (H,)
         The receiver's count of the controller's actions (added to here).
+    ahead_loop : optional
+        server/tickkernel.py's ``controller_ahead`` for ``ahead`` (the same bits).
     """
 
     def __init__(
@@ -50,13 +55,17 @@ class Passivity:
         reservoir: FloatArray,
         c_rows: FloatArray,
         actions: IntArray,
+        ahead_loop: Callable[..., Any] | None = None,
     ) -> None:
         special = ph | tdpa
+        self._ahead_loop = ahead_loop  # tickkernel's compiled ``ahead``, or None: numpy's
         self.lanes = np.flatnonzero(special)
         self._tdpa = tdpa[self.lanes]
         self._tdpa_any = bool(self._tdpa.any())
         self._all_tdpa = bool(self._tdpa.all())
         self._ph = ph[self.lanes]
+        self._ph_any = bool(self._ph.any())
+        self._every = len(self.lanes) == len(ph)  # every lane is one of these
         self._pos = np.cumsum(special) - 1  # a lane's place among these
         self.res = reservoir[self.lanes].copy()
         self.rsum = float(self.res.sum())
@@ -71,18 +80,27 @@ class Passivity:
         spec = pl.special
         assert spec is not None
         sp = self.lanes
-        self._planned = pl.planned[:, sp]
-        self._used = spec.used[:, sp]
-        self._prev = spec.prev[:, sp]
-        self._newest = pl.newest[:, sp]
-        self._gap = np.where(self._ph, spec.gap[:, sp], 0.0)
-        self._gap_any = rows_of(np.any(self._gap > 0, axis=1))
-        self._phrep = spec.ph_repeat[:, sp]
+
+        def cols(a: NDArray[Any]) -> NDArray[Any]:
+            """These lanes' columns: the plan's own arrays (read only) when they are all."""
+            return a if self._every else a[:, sp]
+
+        self._planned = cols(pl.planned)
+        self._used = cols(spec.used)
+        self._prev = cols(spec.prev)
+        self._newest = cols(pl.newest)
+        if self._ph_any:
+            self._gap = np.where(self._ph, cols(spec.gap), 0.0)
+            self._gap_any = rows_of(np.any(self._gap > 0, axis=1))
+        else:  # no reservoir pays: the same zeros
+            self._gap = np.zeros((pl.ticks, len(sp)))
+            self._gap_any = [False] * pl.ticks
+        self._phrep = cols(spec.ph_repeat)
         self._phrep_any = rows_of(np.any(self._phrep, axis=1))
         self._wpos = self._pos[pl.waste_lane]
         # the newest send tick any of these lanes has received by each tick (nondecreasing):
         # ``ahead`` may test tick i from tick k on once this is below k
-        self._newest_sig = pl.newest_sig[:, sp].max(axis=1) - pl.k0 if len(sp) else None
+        self._newest_sig = cols(pl.newest_sig).max(axis=1) - pl.k0 if len(sp) else None
         # given after each tick of the block (row 0: before it), for the receiver's sums
         self.given = np.empty((pl.ticks + 1, len(sp)))
         self.given[0] = given[sp]
@@ -98,6 +116,15 @@ class Passivity:
         assert not pl.live and self._newest_sig is not None
         end = int(np.searchsorted(self._newest_sig, i, side="left"))
         end = max(end, i + 1)  # tick i's waves were sent before it
+        if self._ahead_loop is not None:  # tickkernel's controller_ahead: the same bits
+            self.given[i] = self._given_now
+            j, seen_j = self._ahead_loop(
+                energy, esent, self._planned, self._newest, self._tdpa, self._all_tdpa,
+                TDPA_SLACK, self.given, self._seen, i, end,
+            )  # fmt: skip
+            if j:
+                self._given_now, self._seen = self.given[i + j], seen_j
+            return int(i + j)
         plan_e = energy[self._planned[i:end]]  # (m, S)
         seen = accumulate_rows(np.maximum, esent[self._newest[i:end]])
         np.maximum(seen, self._seen, out=seen)

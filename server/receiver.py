@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from server import arrivalkernel, arrivals
+from server import arrivalkernel, arrivals, tickkernel
 from server.arrivals import InFlight, LaneKinds, Messages, Plan
 from server.blocksums import BlockSums
 from server.lanes import (
@@ -46,7 +46,7 @@ from server.lanes import (
     Links,
     LinkState,
 )
-from server.passivity import Passivity, rows_of
+from server.passivity import Passivity
 from server.ring import WIDE, Ring
 
 __all__ = [
@@ -75,8 +75,6 @@ BoolArray = NDArray[np.bool_]
 #: lanes: ``block_ticks``), and the fewest.
 BLOCK = 1024
 BLOCK_MIN = 4
-#: A sum without numpy's Python wrapper (called a few times a tick).
-_SUM = np.add.reduce
 #: Most lanes x ticks in a block's plan arrays.
 BLOCK_VALUES = 2**15
 
@@ -129,15 +127,20 @@ class Receiver(Ring):
         kernel: str | None = None,
     ) -> None:
         h = rules.lanes
-        self.kernel = arrivalkernel.resolve(kernel)
+        self.kernel = arrivalkernel.resolve(kernel, h)
         self._block_sums = BlockSums(h, arrivalkernel.loop("block_sums", self.kernel))
         self._by_block = arrivalkernel.loop("by_block", self.kernel)
-        self._messages_of = arrivalkernel.loop("messages_of", self.kernel)
         self._planner = arrivalkernel.plan if self.kernel == "numba" else arrivals.plan
+        self._sends_of = tickkernel.loop("sends_by_block", self.kernel)
+        self._sync_loop = tickkernel.loop("sync_block", self.kernel) or tickkernel.sync_numpy
         self._schedule = schedule
         self._block_set = int(block) or block_ticks(h)
         block_now = self._block_set if schedule is not None else 1
         super().__init__(h, depth, dt, offset, energetic, k, block_now)
+        if h >= WIDE:  # the wide energies (numpy's order) by one loop
+            self._file_loop = tickkernel.loop("file_tick", self.kernel)
+        self._tick = tickkernel.loop("receive_tick", self.kernel) or tickkernel.receive_numpy
+        self._buf = np.zeros(h)  # receive_tick's scratch
         self._su = np.full(h, EMPTY, dtype=np.int64)
         self._newest = np.full(h, EMPTY, dtype=np.int64)
         self._given = np.zeros(h)
@@ -196,7 +199,8 @@ class Receiver(Ring):
         self._tdpa_any = bool(tdpa.any())
         self._res = res
         self._rsum = float(res.sum())
-        self._pas = Passivity(ph, tdpa, res, self._c_rows, self.actions)
+        ahead = tickkernel.loop("controller_ahead", self.kernel)
+        self._pas = Passivity(ph, tdpa, res, self._c_rows, self.actions, ahead)
 
     def preload(self, msgs: FloatArray, count: IntArray) -> None:
         """Put messages in flight as if sent before now: message i (0 = the oldest) of lane
@@ -285,30 +289,19 @@ class Receiver(Ring):
             self._pas.start(pl, self._given, self._seen)
 
     def _read_block(self, schedule: Emitter, k0: int, p: int) -> int:
-        """The schedule's arrivals for the messages sent at ticks k0 .. k0 + p - 1 put in
-        flight; returns how many ticks it gave."""
+        """Puts the messages sent at ticks k0 .. k0 + p - 1 in flight; the ticks it read."""
         h = self._h
         off, fr = arrivals.read(schedule, k0, p, h)
         p = len(off)
-        if self._messages_of is not None:  # the same messages and flags, by one loop
-            sig, li, at, frm, okf, all_ok = self._messages_of(off, fr, k0)
+        if self._sends_of is not None:  # the same messages, flags and filing, by one loop
+            sig, li, at, frm, lo, ends, okf, all_ok = self._sends_of(off, fr, k0, self._block)
             self._all_ok = all_ok.tolist()
-            self._flight.add(Messages(sig, li, at, frm))
+            self._flight.add_sorted(Messages(sig, li, at, frm), int(lo), ends)
             self._rows_off, self._ok = off, okf
             return p
-        ok: BoolArray = off >= 1
-        flat = np.flatnonzero(ok)
-        if len(flat) == p * h:  # nothing lost or unsent: the same grid every block
-            if self._grid.shape[1] != p * h:
-                self._grid = np.array(np.divmod(np.arange(p * h), h))
-            si, li = self._grid
-            self._all_ok = [True] * p
-        else:
-            si, li = np.divmod(flat, h)
-            self._all_ok = rows_of(np.all(ok, axis=1))
-        sig = k0 + si
-        self._flight.add(Messages(sig, li, sig + off.reshape(-1)[flat], fr.reshape(-1)[flat]))
-        self._rows_off, self._ok = off, ok.astype(np.float64)
+        msgs, self._ok, self._all_ok, self._grid = tickkernel.sends_numpy(off, fr, k0, self._grid)
+        self._flight.add(msgs)
+        self._rows_off = off
         return p
 
     # -- the tick ------------------------------------------------------------------------------
@@ -322,21 +315,29 @@ class Receiver(Ring):
             pl = self._plan
             assert pl is not None
         i = self._ri
-        self._pool_rows.take(pl.rows[i], 0, out, "clip")
-        if self.energetic:
-            ef, total = self._epool_flat, _SUM
-            # given (before the reservoirs and the controller): the fresh waves and the
-            # made repeats; what arrived unused goes to D or to a reservoir
-            given = float(total(ef.take(pl.planned[i])))
-            made = float(total(ef.take(pl.made_ix[i]))) if pl.made[i] else 0.0
-            a, b = pl.cuts[i], pl.cuts[i + 1]
-            to_d = to_r = 0.0
-            if b > a:
-                we = ef.take(pl.waste_ix[a:b])
-                to_d = float(total(we))
-                if pl.live:
-                    to_r = float(total(we[pl.waste_ph[a:b]]))
-                    to_d -= to_r
+        if not self.energetic:
+            self._pool_rows.take(pl.rows[i], 0, out, "clip")
+        else:
+            ef, a, b = self._epool_flat, pl.cuts[i], pl.cuts[i + 1]
+            if len(self._buf) < b - a:
+                self._buf = np.zeros(b - a)
+            # the gather, and the energy given (before the reservoirs and the controller):
+            # the fresh waves and the made repeats; what arrived unused goes to D or to a
+            # reservoir (tickkernel's receive_tick, or receive_numpy: the same bits)
+            given, made, to_d, to_r = self._tick(
+                self._pool_rows,
+                pl.rows[i],
+                out,
+                ef,
+                pl.planned[i],
+                pl.made_ix[i],
+                pl.made[i],
+                pl.waste_ix[a:b],
+                pl.waste_ph[a:b],
+                pl.live,
+                self._buf,
+            )
+            to_d -= to_r
             self.flight -= given - made + to_d + to_r
             self.dissipated += to_d - made
             if self._eager and i >= self._free:
@@ -396,30 +397,16 @@ class Receiver(Ring):
     # -- what was summed up ----------------------------------------------------------------
 
     def _sync(self) -> None:
-        """Sum the counters, the energy given and the observers over the ticks of the block
-        done since the last sum."""
+        """Sum the counters, the energy given and the observers over the block's ticks done
+        since the last sum: ``BlockSums``, then (the sums read the held slot) tickkernel's
+        ``sync_block`` (or ``sync_numpy``): the counters and the held slot's copies."""
         self._sum_esent()
         pl = self._plan
         if pl is None:
             return
         a, b = self._ci, self._ri
-        if self._schedule is not None and self._si > self._cs:
-            off = self._rows_off[self._cs : self._si]
-            self._sent += (off != UNSENT).sum(axis=0)
-            self._lost += (off == LOST).sum(axis=0)
-            self._cs = self._si
-        if b <= a:
-            return
-        self._held += b - a - pl.fresh[a:b].sum(axis=0)
-        wa, wb = pl.cuts[a], pl.cuts[b]
-        if wb > wa:  # what arrived and was not used is what was dropped
-            self._dropped += np.bincount(pl.waste_lane[wa:wb], minlength=self._h)
-        last = pl.last[b - 1]
-        at = np.maximum(last, 0)
-        self._su = np.where(last >= 0, pl.cand[at, self._lane], pl.sigma_used0)
-        self._newest = pl.newest_sig[b - 1].copy()
-        slots = self._slots
-        if self.energetic:
+        cs, si = (self._cs, self._si) if self._schedule is not None else (0, 0)
+        if b > a and self.energetic:
             pas = self._pas
             own = (pas.lanes, pas.given[a + 1 : b + 1]) if self._eager else None
             self._given, self._seen, self._observer = self._block_sums.run(
@@ -431,20 +418,33 @@ class Receiver(Ring):
                 self._observer_min,
                 own,
             )
-            self._espool[slots.held] = self._seen
+            self._espool[self._slots.held] = self._seen
             if self._eager:
-                self._res[self._pas.lanes] = self._pas.res
-        got = np.flatnonzero(last >= a)
-        if len(got):  # the held slot: each lane's last used message (pool rows, flat)
-            h = self._h
-            src = (self._su[got] & slots.mask) * (2 * h) + got
-            dst = slots.held * (2 * h) + got
-            rows = self._pool_rows
-            rows[dst] = rows[src]
-            rows[dst + h] = rows[src + h]
-            ef = self._epool_flat
-            ef[slots.held * h + got] = ef[(self._su[got] & slots.mask) * h + got]
-        self._ci = b
+                self._res[pas.lanes] = pas.res
+        at = max(b - 1, 0)
+        su, newest = self._sync_loop(
+            self._rows_off[cs:si],
+            self._sent,
+            self._lost,
+            pl.fresh,
+            a,
+            b,
+            self._held,
+            pl.waste_lane[pl.cuts[a] : pl.cuts[b]] if b > a else pl.waste_lane[:0],
+            self._dropped,
+            pl.last[at],
+            pl.cand,
+            pl.sigma_used0,
+            pl.newest_sig[at],
+            self._pool_rows,
+            self._epool_flat,
+            self._slots.mask,
+            self._slots.held,
+        )
+        if self._schedule is not None:
+            self._cs = si
+        if b > a:
+            self._su, self._newest, self._ci = su, newest, b
 
     @property
     def given(self) -> FloatArray:

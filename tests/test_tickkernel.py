@@ -1,0 +1,296 @@
+"""The receiver's compiled bookkeeping (server/tickkernel.py) against the numpy path, the
+reference: the same counters, copies, energies and filing order to the bit, on random
+inputs; and whole trials with every link feature on at 800 lanes, both ways.
+
+The comparisons need numba (the ``numba`` extra, which the test extras install): without
+it they skip, saying so.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+import numpy as np
+import pytest
+
+from server import arrivalkernel, arrivals, links, tickkernel
+from server.arrivals import Messages
+from server.lanes import EMPTY
+from server.ring import WIDE, Ring
+from server.scenario import Scenario
+from tests.test_arrivalkernel import trial
+from tests.test_batchkernel import HAVE_NUMBA, needs_numba
+
+
+def test_the_loops_offsets_are_the_schedules() -> None:
+    assert (tickkernel.UNSENT_OFFSET, tickkernel.LOST_OFFSET) == (links.UNSENT, links.LOST)
+
+
+def random_offsets(rng: np.random.Generator, p: int, h: int) -> np.ndarray:
+    """A block's arrival offsets: most fly (1 to 80 ticks), some lost, some not sent."""
+    off = rng.integers(1, 80, (p, h))
+    off[rng.random((p, h)) < 0.2] = links.LOST
+    off[rng.random((p, h)) < 0.1] = links.UNSENT
+    return off.astype(np.int64)
+
+
+def sync_inputs(seed: int) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    h, p, ring = int(rng.integers(1, 40)), int(rng.integers(1, 20)), 128
+    a = int(rng.integers(0, p))
+    b = int(rng.integers(a, p + 1)) if rng.random() < 0.9 else a
+    cand = np.where(rng.random((p, h)) < 0.3, EMPTY, rng.integers(0, 5000, (p, h)))
+    last = np.maximum.accumulate(np.where(rng.random((p, h)) < 0.3, np.arange(p)[:, None], -1))
+    return {
+        "off": random_offsets(rng, int(rng.integers(0, p + 1)), h),
+        "sent": rng.integers(0, 9, h),
+        "lost": rng.integers(0, 9, h),
+        "fresh": rng.random((p, h)) < 0.6,
+        "a": a,
+        "b": b,
+        "held": rng.integers(0, 9, h),
+        "waste_lane": rng.integers(0, h, int(rng.integers(0, 3 * h))),
+        "dropped": rng.integers(0, 9, h),
+        "last_row": last[max(b - 1, 0)].astype(np.int64),
+        "cand": cand.astype(np.int64),
+        "sigma_used0": rng.integers(-5, 5000, h),
+        "newest_row": rng.integers(-5, 5000, h),
+        "pool_rows": rng.standard_normal(((ring + 2) * 2 * h, 2)),
+        "energy": rng.random((ring + 2) * h),
+        "mask": ring - 1,
+        "held_slot": ring,
+    }
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(40))
+def test_the_compiled_sync_is_numpys(seed: int) -> None:
+    want, got = sync_inputs(seed), sync_inputs(seed)
+    r_want = tickkernel.sync_numpy(**want)
+    r_got = tickkernel.loops()["sync_block"](**got)
+    for name, x in want.items():  # every array changed in place alike
+        y = got[name]
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), (seed, name)
+    if want["b"] > want["a"]:
+        for x, y in zip(r_want, r_got, strict=True):
+            assert x.tobytes() == y.tobytes(), seed
+
+
+def test_the_numpy_sync_counts_holds_drops_and_copies_the_last_used() -> None:
+    """sync_numpy's rules on a hand-made block of 2 lanes (the reference the loop must
+    match): lane 0 used send tick 9 at block tick 1, lane 1 nothing in the block."""
+    h, ring = 2, 16
+    pool = np.arange((ring + 2) * 2 * h * 2, dtype=np.float64).reshape(-1, 2)
+    energy = np.arange((ring + 2) * h, dtype=np.float64)
+    sent, lost, held, dropped = (np.zeros(h, dtype=np.int64) for _ in range(4))
+    off = np.array([[links.LOST, 3], [links.UNSENT, 2]], dtype=np.int64)
+    cand = np.array([[EMPTY, EMPTY], [9, EMPTY], [EMPTY, EMPTY]], dtype=np.int64)
+    fresh = cand != EMPTY
+    su, newest = tickkernel.sync_numpy(
+        off, sent, lost, fresh, 0, 3, held, np.array([1, 1, 0]), dropped,
+        np.array([1, -1]), cand, np.array([4, 5]), np.array([9, 7]),
+        pool, energy, ring - 1, ring,
+    )  # fmt: skip
+    assert sent.tolist() == [1, 2] and lost.tolist() == [1, 0]
+    assert held.tolist() == [2, 3] and dropped.tolist() == [1, 2]
+    assert su.tolist() == [9, 5] and newest.tolist() == [9, 7]
+    src, dst = 9 * 2 * h, ring * 2 * h
+    assert pool[dst].tolist() == pool[src].tolist()
+    assert pool[dst + h].tolist() == pool[src + h].tolist()
+    assert energy[ring * h] == energy[9 * h]
+    assert pool[dst + 1].tolist() != pool[9 * 2 * h + 1].tolist()  # lane 1 kept its own
+    assert energy[ring * h + 1] == ring * h + 1
+
+
+def numpy_sends(off: np.ndarray, fr: np.ndarray, k0: int, ticks: int) -> Any:
+    """The numpy path's messages of a block, filed by ``InFlight.add``."""
+    msgs, ok, all_ok, _ = tickkernel.sends_numpy(off, fr, k0, np.zeros((2, 0), dtype=np.int64))
+    flight = arrivals.InFlight(ticks)
+    flight.add(msgs)
+    return flight, ok, np.array(all_ok, dtype=np.bool_)
+
+
+def test_the_numpy_sends_are_the_cells_that_fly_in_tick_then_lane_order() -> None:
+    off = np.array([[3, links.LOST, 1], [links.UNSENT, 2, 5]], dtype=np.int64)
+    fr = np.arange(6, dtype=np.float64).reshape(2, 3) / 10
+    msgs, ok, all_ok, _ = tickkernel.sends_numpy(off, fr, 40, np.zeros((2, 0), dtype=np.int64))
+    assert msgs.sig.tolist() == [40, 40, 41, 41] and msgs.lane.tolist() == [0, 2, 1, 2]
+    assert msgs.at.tolist() == [43, 41, 43, 46] and msgs.fr.tolist() == [0.0, 0.2, 0.4, 0.5]
+    assert ok.tolist() == [[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]] and all_ok == [False, False]
+    every = np.ones((2, 3), dtype=np.int64)
+    msgs, _, all_ok, grid = tickkernel.sends_numpy(every, fr, 0, np.zeros((2, 0), np.int64))
+    assert all_ok == [True, True] and grid.tolist() == [[0, 0, 0, 1, 1, 1], [0, 1, 2] * 2]
+    assert msgs.at.tolist() == [1, 1, 1, 2, 2, 2]
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(20))
+def test_the_compiled_sends_are_numpys_in_the_same_order(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    ticks = int(rng.choice([4, 10, 16, 64]))
+    p, h, k0 = int(rng.integers(1, 40)), int(rng.integers(1, 30)), int(rng.integers(0, 900))
+    off = random_offsets(rng, p, h)
+    if seed == 0:
+        off[:] = links.LOST  # nothing flies
+    fr = rng.random((p, h))
+    slow, ok_want, all_want = numpy_sends(off, fr, k0, ticks)
+    sig, lane, at, frm, lo, ends, ok, all_ok = tickkernel.loops()["sends_by_block"](
+        off, fr, k0, ticks
+    )
+    assert ok.tobytes() == ok_want.tobytes() and all_ok.tolist() == all_want.tolist()
+    fast = arrivals.InFlight(ticks)
+    fast.add_sorted(Messages(sig, lane, at, frm), int(lo), ends)
+    for b0 in range(k0 // ticks, (k0 + p + 80) // ticks + 1):
+        x, y = fast.take(b0 * ticks, ticks), slow.take(b0 * ticks, ticks)
+        for f in ("sig", "lane", "at", "fr"):
+            assert getattr(x, f).tobytes() == getattr(y, f).tobytes(), (seed, b0, f)
+
+
+@needs_numba
+@pytest.mark.parametrize("lanes", [WIDE, 1000])
+def test_the_compiled_filing_gives_numpys_wide_energies(lanes: int) -> None:
+    rng = np.random.default_rng(lanes)
+    c = rng.standard_normal((lanes, 2, 2))
+    rings = [Ring(lanes, 8, 0.01, c, True, 0, 4) for _ in range(2)]
+    rings[1]._file_loop = tickkernel.loops()["file_tick"]
+    for _ in range(12):
+        msgs = rng.standard_normal((2 * lanes, 2)) * 10.0 ** rng.integers(-3, 3)
+        ok = (rng.random(lanes) < 0.8).astype(np.float64)
+        for r in rings:
+            r._file(msgs, bool(ok.all()), ok)
+    a, b = rings
+    assert a._pool.tobytes() == b._pool.tobytes() and a._epool.tobytes() == b._epool.tobytes()
+    assert (a.flight, a.dissipated, a._k) == (b.flight, b.dissipated, b._k)
+
+
+@needs_numba
+def test_the_compiled_sum_is_numpys_pairwise_sum_at_every_length() -> None:
+    rng = np.random.default_rng(5)
+    tickkernel.loops()
+    from server.tickjit import pairwise_sum as pairwise
+
+    for n in [*range(0, 1100), 2047, 2048, 4000, 4001, 9000, 70001]:
+        a = rng.random(n) * 10.0 ** rng.integers(-9, 9, n)
+        assert pairwise(a, n) == float(np.add.reduce(a)), n
+        if n > 1:  # of a prefix only
+            assert pairwise(a, n - 1) == float(np.add.reduce(a[: n - 1])), n
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(30))
+def test_the_compiled_tick_gathers_and_sums_as_numpy(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(1, 700)), int(rng.integers(0, 900))
+    pool = rng.standard_normal((50 * 2 * h, 2))
+    energy = rng.random(50 * h) * 10.0 ** rng.integers(-6, 6, 50 * h)
+    args = (
+        rng.integers(0, len(pool), 2 * h),
+        rng.integers(0, len(energy), h),
+        rng.integers(0, len(energy), h),
+        bool(rng.random() < 0.5),
+        rng.integers(0, len(energy), w),
+        rng.random(w) < 0.4,
+        bool(rng.random() < 0.5),
+    )
+    rows, planned, made_ix, made, waste_ix, waste_ph, live = args
+    outs = [np.zeros((2 * h, 2)) for _ in range(2)]
+    want = tickkernel.receive_numpy(
+        pool, rows, outs[0], energy, planned, made_ix, made, waste_ix, waste_ph, live, np.zeros(0)
+    )
+    got = tickkernel.loops()["receive_tick"](
+        pool, rows, outs[1], energy, planned, made_ix, made, waste_ix, waste_ph, live,
+        np.zeros(max(h, w)),
+    )  # fmt: skip
+    assert outs[0].tobytes() == outs[1].tobytes() and outs[0].tobytes() == pool[rows].tobytes()
+    assert want == tuple(got), seed
+    if made and live and w:
+        assert want[1] > 0.0 and want[3] == float(np.add.reduce(energy[waste_ix[waste_ph]]))
+
+
+EVERYTHING: dict[str, Any] = {
+    "kind": "scattering",
+    "delay": 0.5,
+    "delay_model": "random-walk",
+    "delay_min": 0.3,
+    "delay_max": 0.7,
+    "jitter": 0.02,
+    "loss": 0.2,
+    "loss_burst": 3.0,
+    "send_every": 2,
+    "scaling": True,
+    "tdpa": True,
+}
+
+
+@needs_numba
+@pytest.mark.parametrize(
+    "channel",
+    [
+        {**EVERYTHING, "policy": "passive-hold"},
+        {**EVERYTHING, "scaling": False, "policy": ["hold", "zero", "passive-hold", "hold"] * 100},
+        {"kind": "scattering", "delay": 0.5, "jitter": 0.03, "loss": 0.3, "policy": "hold"},
+        # the controller alone (tested ahead), acting on hold's made repeats
+        {**EVERYTHING, "scaling": False, "policy": "hold", "send_every": 1},
+        {**EVERYTHING, "delay_model": "constant", "jitter": 0.0, "policy": "zero"},
+    ],
+)
+def test_the_kernels_give_the_same_trial_with_every_feature_at_800_lanes(
+    channel: dict[str, Any],
+) -> None:
+    assert trial(400, channel, 150, "numba") == trial(400, channel, 150, "numpy")
+
+
+def test_many_lanes_take_the_compiled_loops_unless_told_or_without_numba(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    many = arrivalkernel.AUTO_LANES
+    monkeypatch.delenv(arrivalkernel.KERNEL_ENV, raising=False)
+    assert arrivalkernel.resolve(lanes=many - 1) == "numpy"
+    assert arrivalkernel.resolve(lanes=many) == ("numba" if HAVE_NUMBA else "numpy")
+    assert arrivalkernel.resolve("numpy", many) == "numpy"  # told
+    monkeypatch.setenv(arrivalkernel.KERNEL_ENV, "numpy")
+    assert arrivalkernel.resolve(lanes=many) == "numpy"
+    monkeypatch.delenv(arrivalkernel.KERNEL_ENV)
+
+    def missing(name: str) -> Any:
+        raise ImportError(f"No module named {name!r}")
+
+    arrivalkernel.loops.cache_clear()
+    monkeypatch.setattr(importlib, "import_module", missing)
+    try:
+        assert arrivalkernel.resolve(lanes=many) == "numpy"
+    finally:
+        arrivalkernel.loops.cache_clear()
+    assert tickkernel.loop("sync_block", "numpy") is None
+
+
+@needs_numba
+@pytest.mark.parametrize(
+    "channel",
+    [
+        {"loss": 0.2, "loss_burst": 3.0},
+        {"loss": 0.5, "loss_burst": 1.5, "send_every": [1, 2, 3, 2, 1]},  # flips (a + b > 1)
+        {"loss": [0.5, 0.0, 0.3, 0.5, 0.2], "loss_burst": [1.5, 1.0, 4.0, 1.0, 2.0]},
+    ],
+)
+def test_the_compiled_loss_chain_is_numpys(channel: dict[str, Any]) -> None:
+    s = Scenario.parse(
+        {"robots": {"count": 5}, "channel": {"kind": "scattering", "delay": 0.5, **channel}}
+    )
+    spec = links.LinkSpec.for_channel(s)
+    seed = np.random.SeedSequence(12)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(arrivalkernel.KERNEL_ENV, "numba")
+        fast = links.Schedule(spec, s.sim.dt, seed)
+        mp.setenv(arrivalkernel.KERNEL_ENV, "numpy")
+        slow = links.Schedule(spec, s.sim.dt, seed)
+    assert fast._chain_loop is not None and slow._chain_loop is None
+    assert fast._flips == (channel["loss_burst"] != 3.0)  # a lane of 0.5 in bursts of 1.5
+    lost = 0
+    for k0 in (0, 5, fast.chunk - 3, 3 * fast.chunk + 1, 2 * fast.chunk):  # 2: out of order
+        for x, y in zip(fast.block(k0, 40), slow.block(k0, 40), strict=True):
+            assert x.tobytes() == y.tobytes(), k0
+        lost += int((slow.block(k0, 40)[0] == links.LOST).sum())
+    assert lost > 0
