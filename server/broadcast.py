@@ -20,7 +20,7 @@ import contextlib
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import orjson
@@ -46,6 +46,17 @@ _NUMPY = orjson.OPT_SERIALIZE_NUMPY
 
 Send = Callable[[str], Awaitable[None]]
 Close = Callable[[int, str], Awaitable[None]]
+#: A trial's observer frame to the fan-out process (``server.fanout``): its bytes on the
+#: wire, and its encoding time (``time.monotonic()``).
+Publish = Callable[[bytes, float], None]
+
+
+class Relay(Protocol):
+    """Where an adopted client's messages go (``server.fanout.Adopted``): in order, now."""
+
+    def send(self, text: str) -> None: ...
+
+    def close(self, code: int, reason: str) -> None: ...
 
 
 class Client:
@@ -92,6 +103,16 @@ class Client:
         self.frames_dropped = 0
         #: Where the latency of each frame sent goes (the trial's; set by Broadcaster.add).
         self.frame_stats: FrameStats | None = None
+        #: Set once the fan-out process has adopted this client's socket
+        #: (``server.fanout``): its control messages and its close go there at once, its
+        #: frames go once per trial (``Broadcaster.fanout``), and its counts come back
+        #: from that process.
+        self.adopted: Relay | None = None
+
+    @property
+    def idle(self) -> bool:
+        """Nothing queued, in the slot or being sent: what was offered has gone out."""
+        return not self._control and self._frame is None and not self._sending
 
     @property
     def sees_all(self) -> bool:
@@ -101,6 +122,8 @@ class Client:
         """The newest frame, encoded at ``at`` (``time.monotonic()``; None: now); replaces
         one not sent yet. With ``wire`` (its bytes on the wire, ``server.wire.text_frame``)
         it is written at once when nothing is queued before it."""
+        if self.adopted is not None:  # the trial's frame goes to the fan-out process
+            return
         if at is None:
             at = time.monotonic()
         if wire is not None and self._wire is not None and not self._control and not self._sending:
@@ -128,11 +151,17 @@ class Client:
 
     def send(self, text: str) -> None:
         """A control message: sent in order, never dropped."""
+        if self.adopted is not None:
+            self.adopted.send(text)
+            return
         self._control.append(text)
         self._ready.set()
 
     def close(self, code: int, reason: str) -> None:
         """Close after the control messages queued so far."""
+        if self.adopted is not None:
+            self.adopted.close(code, reason)
+            return
         self._control.append((code, reason))
         self._ready.set()
 
@@ -344,6 +373,9 @@ class Broadcaster:
         self.clock = FrameClock(self.period, RETRY_SHARE * min(frames.dt, self.period))
         self._task: asyncio.Task[None] | None = None
         self.frame_stats = FrameStats()
+        #: The fan-out process's publisher of this trial's observer frame, once it has
+        #: adopted a client of this trial (``server.fanout.Fanout.adopt``).
+        self.fanout: Publish | None = None
 
     def start(self) -> None:
         if self._task is None:
@@ -457,9 +489,17 @@ class Broadcaster:
             return
         sees = clients[0].sees_all
         raw = self._raw(sees, latest, links if sees else None)
-        text, wire = raw.decode(), text_frame(raw)
-        for c in clients:
-            c.offer_frame(text, at, wire)
+        wire = text_frame(raw)
+        fanout = self.fanout
+        if fanout is not None:  # once for every adopted client, the others as before
+            direct = [c for c in clients if c.adopted is None]
+            if len(direct) < len(clients):
+                fanout(wire, at)
+            clients = direct
+        if clients:
+            text = raw.decode()
+            for c in clients:
+                c.offer_frame(text, at, wire)
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()

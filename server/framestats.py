@@ -1,6 +1,8 @@
 """What a trial's fan-out delivered: the latency of its frames and how many each role got.
 
-Measured in the API process (``server.broadcast``), per trial:
+Measured in the API process (``server.broadcast``), per trial, and for the clients the
+fan-out process has adopted in that process (``server.fanout``: its counts and latency bins
+come back every ``server.fanoutproc.REPORT`` s):
 
 - **frame latency**: seconds from a frame's encoding (one stamp per published tick, taken
   before its roles' frames are encoded) to the end of its websocket send, for every frame to
@@ -56,6 +58,17 @@ class FrameStats:
     def sent(self, seconds: float) -> None:
         """A frame's send ended ``seconds`` after its encoding."""
         self.latency.add(seconds)
+
+    def merge(self, bins: Iterable[tuple[int, int]], largest: float) -> None:
+        """Frame latencies counted elsewhere (the fan-out process, ``server.fanout``): (bin,
+        count) pairs in ``latency``'s bins, and the largest of them (s)."""
+        latency, counts, n = self.latency, self.latency.counts, 0
+        for b, count in bins:
+            counts[b] += count
+            n += count
+        latency.total += n
+        if largest > latency.largest:
+            latency.largest = largest
 
     def left(self, client: Counted) -> None:
         """A client left: its counters join its role's totals."""

@@ -33,6 +33,8 @@ SEND_BUFFER = 65536
 
 #: FIN set, opcode 1 (text): a whole text message in one frame.
 _TEXT = 0x81
+#: FIN set, opcode 8: a close frame.
+_CLOSE = 0x88
 #: Payload lengths above these take a 16-bit, then a 64-bit extended length (RFC 6455 5.2).
 _SHORT, _MEDIUM = 125, 0xFFFF
 
@@ -47,6 +49,13 @@ def text_frame(payload: bytes) -> bytes:
     else:
         head = struct.pack("!BBQ", _TEXT, 127, n)
     return head + payload
+
+
+def close_frame(code: int, reason: str) -> bytes:
+    """The unmasked close frame with ``code`` and ``reason`` (cut to the 123 bytes a
+    control frame has room for)."""
+    body = struct.pack("!H", code) + reason.encode()[:123]
+    return bytes((_CLOSE, len(body))) + body
 
 
 class _Sansio(Protocol):

@@ -54,6 +54,7 @@ from server.errors import (
     TooLarge,
     Unavailable,
 )
+from server.fanout import Fanout
 from server.library import Library
 from server.recorder import Recorder
 from server.registry import Trials
@@ -123,6 +124,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             studies=StudyLibrary(SHIPPED_STUDIES, settings.studies, resolve),
             sessions=Sessions(recorder, trials, resolve),
             priority=priority,
+            # Started at the first observer adopted, stopped after the trials ended.
+            fanout=Fanout() if settings.fanout == "process" else None,
         )
         app.state.server = server
         # A session whose trial the previous process left running offers its repeat now.
@@ -135,6 +138,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await asyncio.to_thread(jobs.close)
             await server.sessions.close()
             await server.trials.shutdown()
+            if server.fanout is not None:
+                await server.fanout.aclose()
             if pool is not None:
                 await asyncio.to_thread(pool.close)
             recorder.close()

@@ -79,6 +79,12 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         help="how many trials may run or be paused at once; starting one more answers 503 "
         "(HRN_MAX_TRIALS; default measured at start-up, see docs/server.md)",
     )
+    p.add_argument(
+        "--fanout",
+        choices=("process", "loop"),
+        help="who writes the observers' frames: a fan-out process (process, the default) or "
+        "the server's event loop (loop) (HRN_FANOUT; docs/server.md, Fan-out process)",
+    )
     p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
     p.set_defaults(func=cmd_serve)
 
@@ -220,6 +226,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             allowed_hosts=tuple(args.allowed_hosts) if args.allowed_hosts else None,
             workers=args.workers,
             max_trials=args.max_trials,
+            fanout=args.fanout,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -20,6 +20,7 @@ from starlette.requests import HTTPConnection
 
 from server.api.priority import Priority
 from server.errors import NotFound
+from server.fanout import Fanout
 from server.library import Library
 from server.recorder import Recorder
 from server.registry import Trials
@@ -70,6 +71,9 @@ class Settings:
     max_trials: int | None = None
     """How many trials may run (or be paused) at once (``HRN_MAX_TRIALS``,
     ``--max-trials``); None: measured at start-up (``server.capacity``)."""
+    fanout: str = "process"
+    """Who writes the observers' frames (``HRN_FANOUT``, ``--fanout``): ``process``, a
+    fan-out process (``server.fanout``); ``loop``, the API process's event loop."""
 
     def __post_init__(self) -> None:
         if self.workers is not None and (
@@ -87,6 +91,11 @@ class Settings:
             raise ValueError(
                 f"max_trials (--max-trials, HRN_MAX_TRIALS) = {self.max_trials!r}: expected "
                 "a positive number of trials that may run at once (omit it to measure)"
+            )
+        if self.fanout not in FANOUTS:
+            raise ValueError(
+                f"fanout (--fanout, HRN_FANOUT) = {self.fanout!r}: expected one of "
+                + ", ".join(FANOUTS)
             )
         if self.public_url is not None:
             url = urlsplit(self.public_url)
@@ -128,8 +137,8 @@ class Settings:
         """Settings from ``HRN_HOST``, ``HRN_PORT``, ``HRN_SCENARIOS``, ``HRN_STUDIES``,
         ``HRN_DB``, ``HRN_SWEEPS``,
         ``HRN_TOKEN``, ``HRN_SHIPPED``, ``HRN_WEB``, ``HRN_PUBLIC_URL``,
-        ``HRN_ALLOWED_HOSTS``, ``HRN_WORKERS``, ``HRN_MAX_TRIALS``; keyword arguments that
-        are not None win over the environment."""
+        ``HRN_ALLOWED_HOSTS``, ``HRN_WORKERS``, ``HRN_MAX_TRIALS``, ``HRN_FANOUT``; keyword
+        arguments that are not None win over the environment."""
         env = os.environ
         values: dict[str, object] = {}
         for name, conv in (
@@ -146,6 +155,7 @@ class Settings:
             ("allowed_hosts", _names),
             ("workers", int),
             ("max_trials", int),
+            ("fanout", str),
         ):
             raw = env.get(f"HRN_{name.upper()}")
             if raw:
@@ -158,6 +168,9 @@ class Settings:
         values.update({k: v for k, v in given.items() if v is not None})
         return cls(**values)  # type: ignore[arg-type]
 
+
+#: Who may write the observers' frames (``Settings.fanout``).
+FANOUTS = ("process", "loop")
 
 #: A Host header that may go into a link: a name or an IP address, and a port.
 HOST = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+)(:[0-9]{1,5})?")
@@ -189,6 +202,8 @@ class Server:
     sessions: Sessions
     priority: Priority = field(default_factory=Priority)
     """The experimenter's urgent requests in flight (``server.api.priority``)."""
+    fanout: Fanout | None = None
+    """The fan-out process's handle (``settings.fanout == "process"``), else None."""
 
 
 def scenario_resolver(library: Library) -> Callable[[str], Scenario]:

@@ -128,6 +128,8 @@ async def trial_stream(
         if role == "participant":
             await conn.run_with_heartbeat()
         else:
+            if server.fanout is not None:  # its frames from the fan-out process from now on
+                await server.fanout.adopt(ws, client, live.broadcaster)
             await conn.receive()
     finally:
         live.broadcaster.discard(client)

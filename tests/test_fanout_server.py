@@ -1,0 +1,104 @@
+"""The fan-out process against a real server (uvicorn on 127.0.0.1, a free port): observers
+get their frames through it, a status arrives, a ping is answered, and a fan-out process
+killed with SIGKILL closes its observers with ``LOST_CLOSE`` while the trial and its
+participant go on."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from websockets.exceptions import ConnectionClosed
+
+from server.fanout import LOST_CLOSE
+from tests.servers import Live, recv, send, thread_server, write_fast
+
+#: Longer than the fast scenario's 4 s: the trial outlives the test.
+LONG = {"sim": {"duration": 30.0}}
+
+
+@pytest.fixture
+def live(tmp_path: Path) -> Iterator[Live]:
+    write_fast(tmp_path / "shipped", "long", **LONG)
+    with thread_server(tmp_path) as server:
+        yield server
+
+
+def _fanout_pids() -> list[int]:
+    """This process's children running ``server.fanoutproc``."""
+    pids: list[int] = []
+    for task in os.listdir(f"/proc/{os.getpid()}/task"):
+        with open(f"/proc/{os.getpid()}/task/{task}/children") as f:
+            for pid in f.read().split():
+                with open(f"/proc/{pid}/cmdline", "rb") as cmd:
+                    if b"server.fanoutproc" in cmd.read():
+                        pids.append(int(pid))
+    return pids
+
+
+def _frames(ws: object, n: int) -> list[dict[str, object]]:
+    return [recv(ws, "frame") for _ in range(n)]  # type: ignore[arg-type]
+
+
+def test_observers_get_frames_status_and_pongs_through_the_fanout_process(live: Live) -> None:
+    trial = live.create("long")
+    with live.ws(trial, "observer") as o, live.ws(trial, "experimenter") as e:
+        assert recv(o, "hello")["role"] == "observer"
+        assert recv(e, "hello")["role"] == "experimenter"
+        _frames(o, 1)  # a created trial: its one frame, then none until it starts
+        _frames(e, 1)
+        end = time.monotonic() + 5
+        while not _fanout_pids():  # adopted: the process runs
+            assert time.monotonic() < end, "no fan-out process"
+            time.sleep(0.02)
+        live.act(trial["id"], "start")
+        for ws in (o, e):  # the status before the frames of the running trial
+            while (msg := recv(ws))["type"] != "status":
+                assert msg["type"] == "frame"
+            assert msg["state"] == "running"
+            later = _frames(ws, 3)
+            assert all("xi" in f and "energy" in f for f in later)  # the observers' view
+            assert later[0]["k"] < later[-1]["k"]
+        send(o, type="ping", id=7)
+        assert recv(o, "pong")["id"] == 7
+        send(o, type="command", seq=1, vx=0.1, vy=0.0)  # read-only: answered, stays open
+        assert recv(o, "error")["code"] == "read-only"
+        _frames(o, 2)
+        o.ping().wait(5)  # a websocket ping: answered by the fan-out process
+    live.act(trial["id"], "stop")
+    timing = live.wait_state(trial["id"], "finished")["timing"]
+    observer = timing["frames_by_role"]["observer"]
+    assert observer["sent"] >= 6  # 1 before the adoption, the rest counted there
+    assert timing["frame_latency_p50"] is not None
+
+
+def test_a_killed_fanout_process_closes_its_observers_and_the_trial_goes_on(
+    live: Live,
+) -> None:
+    trial = live.create("long")
+    live.act(trial["id"], "start")
+    with live.ws(trial) as p, live.ws(trial, "observer") as o:
+        recv(p, "hello")
+        recv(o, "hello")
+        _frames(o, 3)
+        (pid,) = _fanout_pids()
+        os.kill(pid, signal.SIGKILL)
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                o.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == LOST_CLOSE
+        # The participant and the trial go on; a new observer gets a new fan-out process.
+        first = recv(p, "frame")["k"]
+        end = time.monotonic() + 10
+        while recv(p, "frame")["k"] < first + 20:
+            assert time.monotonic() < end
+        assert live.trial(trial["id"])["state"] == "running"
+        with live.ws(trial, "observer") as again:
+            recv(again, "hello")
+            _frames(again, 3)
+            assert _fanout_pids() and _fanout_pids() != [pid]
+    live.act(trial["id"], "stop")
