@@ -10,6 +10,7 @@ import signal
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from websockets.exceptions import ConnectionClosed
@@ -40,7 +41,7 @@ def _fanout_pids() -> list[int]:
     return pids
 
 
-def _frames(ws: object, n: int) -> list[dict[str, object]]:
+def _frames(ws: object, n: int) -> list[dict[str, Any]]:
     return [recv(ws, "frame") for _ in range(n)]  # type: ignore[arg-type]
 
 
