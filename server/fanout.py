@@ -55,6 +55,9 @@ LOST_CLOSE = 1011
 ADOPT_WAIT = 1.0
 #: Seconds between two looks whether they have gone.
 ADOPT_POLL = 0.005
+#: Seconds an observer waits for a fan-out process that is starting (its frames meanwhile
+#: from the event loop); longer, and it stays there.
+READY_WAIT = 10.0
 #: How many times a fan-out process that died is replaced.
 RESTARTS = 3
 #: Seconds a stopping fan-out process has to close its sockets before it is killed.
@@ -142,6 +145,8 @@ class Fanout:
         self._pending: deque[tuple[bytes, int | None]] = deque()
         self.deaths = 0
         self._stopping = False
+        # Set when the running process says it serves (its first message).
+        self._ready: asyncio.Event | None = None
         # Sockets closed with LOST_CLOSE, open for LOST_LINGER s more (closed by aclose).
         self._lingering: set[socket.socket] = set()
 
@@ -183,8 +188,19 @@ class Fanout:
         self._channel = ours
         self._loop = asyncio.get_running_loop()
         self._loop.add_reader(ours.fileno(), self._readable)
+        self._ready = asyncio.Event()
         log.info("fan-out process %d started", self._proc.pid)
         return True
+
+    async def _started(self) -> bool:
+        """Start the process if none runs, and wait (``READY_WAIT`` s at most) until it
+        serves: meanwhile the event loop writes the observer's frames, as before."""
+        if not self._start() or self._ready is None:
+            return False
+        ready = self._ready
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(ready.wait(), READY_WAIT)
+        return ready.is_set() and self._ready is ready
 
     # -- adoption -------------------------------------------------------------------------
 
@@ -196,7 +212,7 @@ class Fanout:
         ``ADOPT_WAIT`` s, closing, or no fan-out process: the event loop writes, as
         before)."""
         inner = _sansio(ws)
-        if inner is None or not self.usable:
+        if inner is None or not await self._started():
             return False
         loop = asyncio.get_running_loop()
         transport = inner.transport
@@ -210,7 +226,8 @@ class Fanout:
             or inner.close_sent
             or inner.conn.state is not State.OPEN
             or inner.conn.reader.buffer  # a message half read: not at a boundary
-            or not self._start()
+            or self._ready is None
+            or not self._ready.is_set()  # died meanwhile
         ):
             return False
         # From here to the end, no await: no frame or message can slip in between.
@@ -331,6 +348,8 @@ class Fanout:
         elif kind == 0x47:  # G
             sink, code = _CLOSE.unpack_from(message, 1)
             self._ended(sink, code)
+        elif kind == 0x48 and self._ready is not None:  # H: it serves
+            self._ready.set()
 
     def _counts(self, message: bytes) -> None:
         at = 1
@@ -373,7 +392,7 @@ class Fanout:
         proc, channel, loop = self._proc, self._channel, self._loop
         if channel is None:
             return
-        self._proc = self._channel = None
+        self._proc = self._channel = self._ready = None
         if loop is not None:
             loop.remove_reader(channel.fileno())
             loop.remove_writer(channel.fileno())

@@ -24,6 +24,7 @@ Messages, API -> here (``!`` network order)::
 
 here -> API::
 
+    H                             serving (the first message)
     R  sink:I binary:B  data      a message the client sent
     G  sink:I code:H              the socket is closed (the code it closed with)
     S  sinks:I (sink:I offered:I sent:I dropped:I)*  keys:I (key:I largest:d n:I
@@ -259,6 +260,7 @@ class Fanout:
     def run(self) -> None:
         """Serve until the API process says ``Q`` or goes away."""
         select, report_at = self.selector.select, time.monotonic() + REPORT
+        self._send(b"H")  # serving
         while self.running:
             now = time.monotonic()
             timeout = report_at - now

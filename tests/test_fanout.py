@@ -207,6 +207,7 @@ class Running:
         self.fanout = Fanout(theirs, FRAME_LATENCY_BIN, 100)
         self.thread = threading.Thread(target=self.fanout.run, daemon=True)
         self.thread.start()
+        assert self.api.recv(100) == b"H"  # serving: the first message
 
     def adopt(self, sink: int, key: int) -> socket.socket:
         ours, peer = socket.socketpair()

@@ -5,6 +5,7 @@ participant go on."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import time
@@ -41,6 +42,27 @@ def _fanout_pids() -> list[int]:
     return pids
 
 
+def _adopted(pid: int) -> int:
+    """How many client sockets the fan-out process ``pid`` holds (its channel aside)."""
+    fds = os.listdir(f"/proc/{pid}/fd")
+    sockets = 0
+    for fd in fds:
+        with contextlib.suppress(OSError):  # closed meanwhile
+            sockets += os.readlink(f"/proc/{pid}/fd/{fd}").startswith("socket:")
+    return sockets - 1
+
+
+def _until_adopted(n: int) -> int:
+    """The fan-out process's pid, once it holds ``n`` client sockets (at most 10 s)."""
+    end = time.monotonic() + 10
+    while True:
+        pids = _fanout_pids()
+        if len(pids) == 1 and _adopted(pids[0]) == n:
+            return pids[0]
+        assert time.monotonic() < end, f"no fan-out process with {n} sockets: {pids}"
+        time.sleep(0.02)
+
+
 def _frames(ws: object, n: int) -> list[dict[str, Any]]:
     return [recv(ws, "frame") for _ in range(n)]  # type: ignore[arg-type]
 
@@ -52,10 +74,7 @@ def test_observers_get_frames_status_and_pongs_through_the_fanout_process(live: 
         assert recv(e, "hello")["role"] == "experimenter"
         _frames(o, 1)  # a created trial: its one frame, then none until it starts
         _frames(e, 1)
-        end = time.monotonic() + 5
-        while not _fanout_pids():  # adopted: the process runs
-            assert time.monotonic() < end, "no fan-out process"
-            time.sleep(0.02)
+        _until_adopted(2)  # both: their frames from now on through the process
         live.act(trial["id"], "start")
         for ws in (o, e):  # the status before the frames of the running trial
             while (msg := recv(ws))["type"] != "status":
@@ -86,12 +105,12 @@ def test_a_killed_fanout_process_closes_its_observers_and_the_trial_goes_on(
         recv(p, "hello")
         recv(o, "hello")
         _frames(o, 3)
-        (pid,) = _fanout_pids()
+        pid = _until_adopted(1)
         os.kill(pid, signal.SIGKILL)
         with pytest.raises(ConnectionClosed) as closed:
             while True:
                 o.recv(timeout=10)
-        assert closed.value.rcvd is not None and closed.value.rcvd.code == LOST_CLOSE
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == LOST_CLOSE == 1011
         # The participant and the trial go on; a new observer gets a new fan-out process.
         first = recv(p, "frame")["k"]
         end = time.monotonic() + 10
@@ -100,6 +119,6 @@ def test_a_killed_fanout_process_closes_its_observers_and_the_trial_goes_on(
         assert live.trial(trial["id"])["state"] == "running"
         with live.ws(trial, "observer") as again:
             recv(again, "hello")
+            assert _until_adopted(1) != pid  # a new process
             _frames(again, 3)
-            assert _fanout_pids() and _fanout_pids() != [pid]
     live.act(trial["id"], "stop")
