@@ -81,6 +81,8 @@ class Adopted:
         self.queue: asyncio.Queue[Message] = asyncio.Queue()
         self.held: _Held | None = None
         self.gone = False
+        #: Messages relayed since the last credit given back (``fanoutproc.CREDIT``).
+        self.relayed = 0
 
     def send(self, text: str) -> None:
         self._fanout._control(b"C" + _SINK.pack(self.sink) + text_frame(text.encode()))
@@ -90,8 +92,13 @@ class Adopted:
         self._fanout._control(b"X" + _CLOSE.pack(self.sink, code) + reason.encode())
 
     async def receive(self) -> Message:
-        """The next ASGI message (the websocket's receive, once adopted)."""
-        return await self.queue.get()
+        """The next ASGI message (the websocket's receive, once adopted); once every message
+        relayed is taken, the fan-out process may read that many more."""
+        message = await self.queue.get()
+        if self.relayed and self.queue.empty() and not self.gone:
+            self._fanout._control(b"M" + _ADOPT.pack(self.sink, self.relayed))
+            self.relayed = 0
+        return message
 
     async def asgi_send(self, message: Message) -> None:
         """The websocket's ASGI send, once adopted: a text message or the close."""
@@ -339,6 +346,7 @@ class Fanout:
             sink, binary = _RECV.unpack_from(message, 1)
             adopted = self._sinks.get(sink)
             if adopted is not None:
+                adopted.relayed += 1
                 data = message[1 + _RECV.size :]
                 if binary:
                     adopted.queue.put_nowait({"type": "websocket.receive", "bytes": data})

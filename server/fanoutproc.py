@@ -20,6 +20,7 @@ Messages, API -> here (``!`` network order)::
     F  key:I at:d  frame bytes    the frame of trial ``key``, encoded at ``at`` (monotonic)
     C  sink:I      frame bytes    a control message for one socket (never dropped)
     X  sink:I code:H reason       close that socket after what is queued for it
+    M  sink:I n:I                 its handler took n more of the messages relayed (credit)
     Q                             close every socket and exit
 
 here -> API::
@@ -59,6 +60,10 @@ CLOSE_WAIT = 1.0
 MAX_MESSAGE = 1 << 20
 #: The largest message a client may send (bytes; more fails its connection with 1009).
 MAX_CLIENT_MESSAGE = 1 << 16
+#: Most messages of one client relayed to the API process and not yet taken by its handler
+#: (``M`` gives them back); then this client's socket is not read (TCP slows it, as
+#: uvicorn's pause until the app has taken a message does).
+CREDIT = 32
 #: What goes wrong in the fan-out process: the socket is closed with this (internal error).
 ERROR_CLOSE = 1011
 #: A connection that ended without a close frame.
@@ -124,6 +129,13 @@ class Sink:
         self.close_by: float | None = None
         self.code = ABNORMAL_CLOSE
         self.closed = False
+        #: How many more of the client's messages may be relayed (``CREDIT``); at 0, its
+        #: socket is not read.
+        self.credit = CREDIT
+        #: The client's messages read and not yet relayed (for want of credit).
+        self.inbox: deque[tuple[bool, bytes]] = deque()
+        #: The selector events this socket is registered for (0: none).
+        self.watched = 0
 
     @property
     def busy(self) -> bool:
@@ -323,6 +335,12 @@ class Fanout:
                     reason = bytes(view[1 + _CLOSE.size : n]).decode(errors="replace")
                     latency = self.latency[one.key]
                     self._guard(one, one.close, code, reason, latency, time.monotonic())
+            elif kind == 0x4D:  # M
+                sid, more = _ADOPT.unpack_from(view, 1)
+                one = self.sinks.get(sid)
+                if one is not None:
+                    one.credit += more
+                    self._guard(one, self._relay, one)
             elif kind == 0x51:  # Q
                 self.running = False
                 return
@@ -342,7 +360,7 @@ class Fanout:
         self.by_key.setdefault(key, []).append(sink)
         if key not in self.latency:
             self.latency[key] = Latency(self.width, self.last)
-        self.selector.register(sink.sock, selectors.EVENT_READ, sink)
+        self._watch(sink, selectors.EVENT_READ)
 
     def _guard(self, sink: Sink, action: Callable[..., None], *args: object) -> None:
         """Run one sink's ``action``, then settle it; a socket error ends that sink only."""
@@ -365,9 +383,16 @@ class Fanout:
             sink.received(b"")
             self._end(sink)
             return
-        for binary, payload in sink.received(data):
-            self._send(b"R" + _RECV.pack(sink.id, binary) + payload)
+        sink.inbox.extend(sink.received(data))
+        self._relay(sink)
         self._settle(sink)
+
+    def _relay(self, sink: Sink) -> None:
+        """The client's messages to the API process, as far as its credit goes."""
+        while sink.inbox and sink.credit > 0:
+            binary, payload = sink.inbox.popleft()
+            self._send(b"R" + _RECV.pack(sink.id, binary) + payload)
+            sink.credit -= 1
 
     def _settle(self, sink: Sink) -> None:
         """Write what the sink holds; watch for writable while it owes; end it when done."""
@@ -377,9 +402,20 @@ class Fanout:
         if sink.done:
             self._end(sink)
             return
-        want = selectors.EVENT_READ | (0 if everything else selectors.EVENT_WRITE)
-        if self.selector.get_key(sink.sock).events != want:
-            self.selector.modify(sink.sock, want, sink)
+        read = selectors.EVENT_READ if sink.credit > 0 and not sink.inbox else 0
+        self._watch(sink, read | (0 if everything else selectors.EVENT_WRITE))
+
+    def _watch(self, sink: Sink, events: int) -> None:
+        """Register ``sink`` for ``events`` (0: for none)."""
+        if events == sink.watched:
+            return
+        if not sink.watched:
+            self.selector.register(sink.sock, events, sink)
+        elif not events:
+            self.selector.unregister(sink.sock)
+        else:
+            self.selector.modify(sink.sock, events, sink)
+        sink.watched = events
 
     def _closing_overdue(self, now: float) -> None:
         for sink in list(self.sinks.values()):
@@ -389,8 +425,10 @@ class Fanout:
     def _end(self, sink: Sink) -> None:
         if self.sinks.pop(sink.id, None) is None:
             return
-        with contextlib.suppress(KeyError, ValueError, OSError):
-            self.selector.unregister(sink.sock)
+        if sink.watched:
+            with contextlib.suppress(KeyError, ValueError, OSError):
+                self.selector.unregister(sink.sock)
+            sink.watched = 0
         siblings = self.by_key.get(sink.key, [])
         if sink in siblings:
             siblings.remove(sink)

@@ -5,6 +5,7 @@ routing of an adopted client (server/broadcast.py, server/framestats.py, server/
 from __future__ import annotations
 
 import asyncio
+import selectors
 import socket
 import struct
 import threading
@@ -20,7 +21,7 @@ from websockets.server import ServerProtocol
 from websockets.streams import StreamReader
 
 from server.broadcast import Client
-from server.fanoutproc import _ADOPT, _CLOSE, _FRAME, _SINK, Fanout, Latency, Sink
+from server.fanoutproc import _ADOPT, _CLOSE, _FRAME, _SINK, CREDIT, Fanout, Latency, Sink
 from server.framestats import FRAME_LATENCY_BIN, FrameStats
 from server.wire import close_frame, text_frame
 from tests.test_broadcast import Socket, fan_out, scenario, tick
@@ -270,6 +271,26 @@ def test_the_loop_writes_each_trials_frame_to_its_sockets_only_and_reports() -> 
         run.stop()
         for peer in (a, b, other):
             peer.close()
+
+
+def test_a_client_is_read_only_while_the_api_has_credit_for_its_messages() -> None:
+    run = Running()
+    peer = run.adopt(1, 10)
+    try:
+        peer.sendall(b"".join(client_frame(Opcode.TEXT, b"%d" % i) for i in range(CREDIT + 5)))
+        got = [run.until(b"R")[6:] for _ in range(CREDIT)]
+        assert got == [b"%d" % i for i in range(CREDIT)]
+        end = time.monotonic() + 5
+        while run.fanout.sinks[1].watched & selectors.EVENT_READ:  # no credit: not read
+            assert time.monotonic() < end
+            time.sleep(0.01)
+        sink = run.fanout.sinks[1]
+        assert sink.credit == 0 and len(sink.inbox) == 5  # read at once, not relayed
+        run.api.send(b"M" + _ADOPT.pack(1, 5))
+        assert [run.until(b"R")[6:] for _ in range(5)] == [b"%d" % i for i in range(32, 37)]
+    finally:
+        run.stop()
+        peer.close()
 
 
 # -- the API side: an adopted client -------------------------------------------------------
