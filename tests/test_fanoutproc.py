@@ -1,0 +1,288 @@
+"""The fan-out process without a server (server/fanoutproc.py): a sink's framing,
+newest-only slot, control queue and close, and its main loop over real socketpairs."""
+
+from __future__ import annotations
+
+import selectors
+import socket
+import struct
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+from websockets.frames import Close, Frame, Opcode
+from websockets.protocol import State
+from websockets.server import ServerProtocol
+from websockets.streams import StreamReader
+
+from server.fanoutproc import _ADOPT, _CLOSE, _FRAME, _SINK, CREDIT, Fanout, Latency, Sink
+from server.framestats import FRAME_LATENCY_BIN
+from server.wire import text_frame
+
+
+def frames_of(data: bytes) -> list[Frame]:
+    """The unmasked frames a server wrote, parsed as a client would."""
+    reader = StreamReader()
+    reader.feed_data(data)
+    out: list[Frame] = []
+    while reader.buffer:
+        parser = Frame.parse(reader.read_exact, mask=False)
+        try:
+            while True:
+                next(parser)
+        except StopIteration as done:
+            out.append(done.value)
+    return out
+
+
+def client_frame(opcode: Opcode, data: bytes) -> bytes:
+    """A frame as a client sends it (masked)."""
+    return Frame(opcode, data).serialize(mask=True, extensions=[])
+
+
+def read_all(sock: socket.socket) -> bytes:
+    sock.setblocking(False)
+    out = b""
+    while True:
+        try:
+            chunk = sock.recv(1 << 20)
+        except BlockingIOError:
+            return out
+        if not chunk:
+            return out
+        out += chunk
+
+
+def take(sock: socket.socket, n: int) -> bytes:
+    """Exactly n bytes from a (blocking, timed-out) socket."""
+    out = b""
+    while len(out) < n:
+        chunk = sock.recv(n - len(out))
+        assert chunk, f"the socket closed after {len(out)} of {n} bytes"
+        out += chunk
+    return out
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[Sink, socket.socket]]:
+    ours, peer = socket.socketpair()
+    sink = Sink(ours, 1, 7)
+    yield sink, peer
+    sink.finish()
+    peer.close()
+
+
+def latency() -> Latency:
+    return Latency(FRAME_LATENCY_BIN, 99)
+
+
+# -- Sink ---------------------------------------------------------------------------------
+
+
+def test_a_frame_goes_out_at_once_and_is_counted(pair: tuple[Sink, socket.socket]) -> None:
+    sink, peer = pair
+    lat = latency()
+    sink.offer(text_frame(b'{"k":1}'), time.monotonic() - 0.001, lat)
+    (frame,) = frames_of(read_all(peer))
+    assert (frame.opcode, frame.data, frame.fin) == (Opcode.TEXT, b'{"k":1}', True)
+    assert (sink.offered, sink.sent, sink.dropped) == (1, 1, 0)
+    ((b, count),) = lat.bins.items()
+    assert count == 1 and lat.largest >= 0.001
+    assert b == int(lat.largest / FRAME_LATENCY_BIN) >= 20
+    sink.offer(text_frame(b"{}"), time.monotonic() - 1.0, lat)  # past the last bin
+    assert lat.bins[99] == 1 and lat.largest >= 1.0
+
+
+def test_a_slow_client_gets_the_frame_begun_then_only_the_newest() -> None:
+    ours, peer = socket.socketpair()
+    ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+    sink, lat = Sink(ours, 1, 7), latency()
+    big = [text_frame(bytes([0x61 + k]) * 50_000) for k in range(4)]
+    for k, wire in enumerate(big):  # the first fills the socket; 1, 2 wait in turn; 3 wins
+        sink.offer(wire, time.monotonic(), lat)
+        assert sink.busy
+        assert sink.frame is (None if k == 0 else wire)
+    assert (sink.offered, sink.sent, sink.dropped) == (4, 0, 2)
+    got = b""
+    while sink.busy or sink.frame is not None:
+        got += read_all(peer)
+        sink.flush(lat)
+    got += read_all(peer)
+    assert [f.data[:1] for f in frames_of(got)] == [b"a", b"d"]
+    assert (sink.sent, sink.dropped) == (2, 2)
+    sink.finish()
+    peer.close()
+
+
+def full() -> tuple[Sink, socket.socket, Latency]:
+    """A sink whose socket took only part of a first frame (``b"big"`` x 20,000)."""
+    ours, peer = socket.socketpair()
+    ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+    sink, lat = Sink(ours, 1, 7), latency()
+    sink.offer(text_frame(b"big" * 20_000), 0.0, lat)
+    assert sink.owed
+    return sink, peer, lat
+
+
+def drain(sink: Sink, peer: socket.socket, lat: Latency) -> list[Frame]:
+    got = b""
+    while sink.busy or sink.frame is not None:
+        got += read_all(peer)
+        sink.flush(lat)
+    return frames_of(got + read_all(peer))
+
+
+def test_control_messages_are_never_dropped_and_go_before_the_slot() -> None:
+    sink, peer, lat = full()
+    sink.offer(text_frame(b"f1"), 0.0, lat)
+    sink.control(text_frame(b"status"), lat)
+    sink.control(text_frame(b"error"), lat)
+    sink.offer(text_frame(b"f2"), 0.0, lat)
+    got = [bytes(f.data[:6]) for f in drain(sink, peer, lat)]
+    assert got == [b"bigbig", b"status", b"error", b"f2"]
+    assert (sink.offered, sink.sent, sink.dropped) == (3, 2, 1)
+    sink.finish()
+    peer.close()
+
+
+def test_a_close_goes_after_the_queue_and_then_nothing() -> None:
+    sink, peer, lat = full()
+    sink.control(text_frame(b"status"), lat)
+    sink.offer(text_frame(b"f1"), 0.0, lat)  # in the slot: not sent after the close
+    sink.close(1000, "trial finished", lat, time.monotonic())
+    sink.offer(text_frame(b"f2"), 0.0, lat)
+    sink.control(text_frame(b"late"), lat)
+    got = drain(sink, peer, lat)
+    assert [f.opcode for f in got] == [Opcode.TEXT, Opcode.TEXT, Opcode.CLOSE]
+    assert got[1].data == b"status"
+    assert Close.parse(got[-1].data) == Close(1000, "trial finished")
+    assert not sink.done  # waits for the reply
+    sink.received(client_frame(Opcode.CLOSE, Close(1000, "").serialize()))
+    assert sink.done and sink.code == 1000
+    sink.finish()
+    peer.close()
+
+
+def test_a_clients_messages_pings_and_close_are_answered_here(
+    pair: tuple[Sink, socket.socket],
+) -> None:
+    sink, peer = pair
+    lat = latency()
+    text = client_frame(Opcode.TEXT, b'{"type":"ping"}')
+    assert sink.received(text[:3]) == []  # half a frame: nothing yet
+    assert sink.received(text[3:] + client_frame(Opcode.PING, b"p")) == [
+        (False, b'{"type":"ping"}')
+    ]
+    first = Frame(Opcode.BINARY, b"ab", fin=False).serialize(mask=True, extensions=[])
+    assert sink.received(first + client_frame(Opcode.CONT, b"cd")) == [(True, b"abcd")]
+    sink.received(client_frame(Opcode.CLOSE, Close(1001, "bye").serialize()))
+    sink.flush(lat)
+    got = frames_of(read_all(peer))
+    assert [(f.opcode, f.data) for f in got[:1]] == [(Opcode.PONG, b"p")]
+    assert got[1].opcode is Opcode.CLOSE and sink.eof and sink.done and sink.code == 1001
+
+
+# -- the main loop --------------------------------------------------------------------------
+
+
+class Running:
+    """``Fanout.run`` in a thread, on one end of a SEQPACKET pair (the other: ``api``)."""
+
+    def __init__(self) -> None:
+        self.api, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self.api.settimeout(5)
+        self.fanout = Fanout(theirs, FRAME_LATENCY_BIN, 100)
+        self.thread = threading.Thread(target=self.fanout.run, daemon=True)
+        self.thread.start()
+        assert self.api.recv(100) == b"H"  # serving: the first message
+
+    def adopt(self, sink: int, key: int) -> socket.socket:
+        ours, peer = socket.socketpair()
+        socket.send_fds(self.api, [b"A" + _ADOPT.pack(sink, key)], [ours.fileno()])
+        ours.close()
+        peer.settimeout(5)
+        return peer
+
+    def until(self, kind: bytes) -> bytes:
+        while True:
+            message = self.api.recv(1 << 20)
+            assert message, "the fan-out loop ended"
+            if message[:1] == kind:
+                return message
+
+    def stop(self) -> None:
+        if self.api.fileno() >= 0:
+            self.api.send(b"Q")
+            self.thread.join(5)
+            self.api.close()
+        self.fanout.channel.close()
+        self.fanout.selector.close()
+
+
+def test_the_loop_writes_each_trials_frame_to_its_sockets_only_and_reports() -> None:
+    run = Running()
+    try:
+        a, b, other = run.adopt(1, 10), run.adopt(2, 10), run.adopt(3, 11)
+        wire = text_frame(b'{"type":"frame","k":5}')
+        run.api.send(b"F" + _FRAME.pack(10, time.monotonic()) + wire)
+        run.api.send(b"C" + _SINK.pack(2) + text_frame(b"status"))
+        assert take(a, len(wire)) == wire
+        status = text_frame(b"status")
+        assert take(b, len(wire) + len(status)) == wire + status
+        a.send(client_frame(Opcode.TEXT, b"hi"))
+        assert run.until(b"R")[1:] == struct.pack("!IB", 1, 0) + b"hi"
+        report = run.until(b"S")
+        (n,) = struct.unpack_from("!I", report, 1)
+        counts = {struct.unpack_from("!IIII", report, 5 + 16 * i)[0]: i for i in range(n)}
+        assert sorted(counts) == [1, 2]  # socket 3 (trial 11) got nothing
+        for i in range(n):
+            _, offered, sent, dropped = struct.unpack_from("!IIII", report, 5 + 16 * i)
+            assert (offered, sent, dropped) == (1, 1, 0)
+        (keys,) = struct.unpack_from("!I", report, 5 + 16 * n)
+        key, largest, bins = struct.unpack_from("!IdI", report, 9 + 16 * n)
+        pairs = [struct.unpack_from("!II", report, 25 + 16 * n + 8 * i) for i in range(bins)]
+        assert (keys, key, sum(c for _, c in pairs)) == (1, 10, 2)  # both sockets' frames
+        assert largest >= max(b for b, _ in pairs) * FRAME_LATENCY_BIN
+        run.api.send(b"X" + _CLOSE.pack(1, 1000) + b"done")
+        assert frames_of(take(a, 8))[0].opcode is Opcode.CLOSE
+        a.send(client_frame(Opcode.CLOSE, Close(1000, "").serialize()))
+        assert run.until(b"G") == b"G" + _CLOSE.pack(1, 1000)
+        assert a.recv(100) == b""  # shut down
+        other.close()  # the client goes: its end comes back with 1006
+        assert run.until(b"G") == b"G" + _CLOSE.pack(3, 1006)
+        run.stop()
+        assert not run.thread.is_alive()
+        assert b.recv(100) == b""  # Q: every socket closed
+    finally:
+        run.stop()
+        for peer in (a, b, other):
+            peer.close()
+
+
+def test_a_client_is_read_only_while_the_api_has_credit_for_its_messages() -> None:
+    run = Running()
+    peer = run.adopt(1, 10)
+    try:
+        peer.sendall(b"".join(client_frame(Opcode.TEXT, b"%d" % i) for i in range(CREDIT + 5)))
+        got = [run.until(b"R")[6:] for _ in range(CREDIT)]
+        assert got == [b"%d" % i for i in range(CREDIT)]
+        end = time.monotonic() + 5
+        while run.fanout.sinks[1].watched & selectors.EVENT_READ:  # no credit: not read
+            assert time.monotonic() < end
+            time.sleep(0.01)
+        sink = run.fanout.sinks[1]
+        assert sink.credit == 0 and len(sink.inbox) == 5  # read at once, not relayed
+        run.api.send(b"M" + _ADOPT.pack(1, 5))
+        assert [run.until(b"R")[6:] for _ in range(5)] == [b"%d" % i for i in range(32, 37)]
+    finally:
+        run.stop()
+        peer.close()
+
+
+def test_a_sink_parses_with_an_open_protocol() -> None:
+    # The adopted socket is past its handshake: the parser starts OPEN, as a server's.
+    protocol = ServerProtocol(state=State.OPEN)
+    protocol.receive_data(client_frame(Opcode.TEXT, b"x"))
+    (event,) = protocol.events_received()
+    assert isinstance(event, Frame) and event.data == b"x"
