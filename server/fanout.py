@@ -150,6 +150,7 @@ class Fanout:
         self._members: dict[int, set[int]] = {}
         # Messages the channel did not take at once (its buffer full), with their socket.
         self._pending: deque[tuple[bytes, int | None]] = deque()
+        self._buffer = bytearray(MAX_MESSAGE)  # what the channel brings, one message a time
         self.deaths = 0
         self._stopping = False
         # Set when the running process says it serves (its first message).
@@ -324,18 +325,18 @@ class Fanout:
             self._loop.remove_writer(self._channel.fileno())
 
     def _readable(self) -> None:
-        channel = self._channel
+        channel, buffer = self._channel, self._buffer
         while channel is not None:
             try:
-                message = channel.recv(MAX_MESSAGE)
+                n = channel.recv_into(buffer)
             except BlockingIOError:
                 return
             except OSError:
-                message = b""
-            if not message:
+                n = 0
+            if not n:
                 self._died()
                 return
-            self._take(message)
+            self._take(bytes(buffer[:n]))
             channel = self._channel
 
     def _take(self, message: bytes) -> None:
