@@ -9,6 +9,7 @@ import struct
 import threading
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 from websockets.frames import Close, Frame, Opcode
@@ -62,6 +63,23 @@ def take(sock: socket.socket, n: int) -> bytes:
         assert chunk, f"the socket closed after {len(out)} of {n} bytes"
         out += chunk
     return out
+
+
+@pytest.fixture(autouse=True)
+def _closed(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """Every socketpair a test makes is closed after it, whether it passed or not."""
+    made: list[socket.socket] = []
+    real = socket.socketpair
+
+    def pair(*args: Any, **kwargs: Any) -> tuple[socket.socket, socket.socket]:
+        ends = real(*args, **kwargs)
+        made.extend(ends)
+        return ends
+
+    monkeypatch.setattr(socket, "socketpair", pair)
+    yield
+    for end in made:
+        end.close()
 
 
 @pytest.fixture
