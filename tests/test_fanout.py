@@ -12,7 +12,9 @@ import orjson
 import pytest
 from websockets.frames import Close, Opcode
 
+from server.api.deps import Settings
 from server.broadcast import Client
+from server.cli import build_parser as main_parser
 from server.framestats import FRAME_LATENCY_BIN, FrameStats
 from server.wire import close_frame
 from tests.test_broadcast import Socket, fan_out, scenario, tick
@@ -90,3 +92,17 @@ def test_a_close_frame_from_the_api_side_is_what_websockets_reads() -> None:
     assert frame.opcode is Opcode.CLOSE
     close = Close.parse(frame.data)
     assert close.code == 1011 and close.reason == "x" * 123
+
+
+def test_the_fanout_setting_is_process_or_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("HRN_FANOUT", raising=False)
+    assert Settings(token="t").fanout == "process"
+    monkeypatch.setenv("HRN_FANOUT", "loop")
+    assert Settings.from_env(token="t").fanout == "loop"
+    assert Settings.from_env(token="t", fanout="process").fanout == "process"
+    with pytest.raises(ValueError) as bad:
+        Settings(token="t", fanout="threads")
+    assert str(bad.value) == (
+        "fanout (--fanout, HRN_FANOUT) = 'threads': expected one of process, loop"
+    )
+    assert main_parser().parse_args(["serve", "--fanout", "loop"]).fanout == "loop"
