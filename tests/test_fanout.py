@@ -15,6 +15,7 @@ from websockets.frames import Close, Opcode
 from server.api.deps import Settings
 from server.broadcast import Client
 from server.cli import build_parser as main_parser
+from server.fanout import RESTARTS, Fanout
 from server.framestats import FRAME_LATENCY_BIN, FrameStats
 from server.wire import close_frame
 from tests.test_broadcast import Socket, fan_out, scenario, tick
@@ -106,3 +107,14 @@ def test_the_fanout_setting_is_process_or_loop(monkeypatch: pytest.MonkeyPatch) 
         "fanout (--fanout, HRN_FANOUT) = 'threads': expected one of process, loop"
     )
     assert main_parser().parse_args(["serve", "--fanout", "loop"]).fanout == "loop"
+
+
+def test_after_restarts_deaths_no_process_starts_and_observers_stay_on_the_loop() -> None:
+    async def run() -> tuple[bool, bool]:
+        fanout = Fanout()
+        fanout.deaths = RESTARTS  # the last replacement may still start ...
+        usable = fanout.usable
+        fanout.deaths = RESTARTS + 1  # ... not one more
+        return usable, await fanout._started()
+
+    assert asyncio.run(run()) == (True, False)
