@@ -17,7 +17,17 @@ from websockets.protocol import State
 from websockets.server import ServerProtocol
 from websockets.streams import StreamReader
 
-from server.fanoutproc import _ADOPT, _CLOSE, _FRAME, _SINK, CREDIT, Fanout, Latency, Sink
+from server.fanoutproc import (
+    _ADOPT,
+    _CLOSE,
+    _FRAME,
+    _SINK,
+    CLOSE_WAIT,
+    CREDIT,
+    Fanout,
+    Latency,
+    Sink,
+)
 from server.framestats import FRAME_LATENCY_BIN
 from server.wire import text_frame
 
@@ -304,3 +314,47 @@ def test_a_sink_parses_with_an_open_protocol() -> None:
     protocol.receive_data(client_frame(Opcode.TEXT, b"x"))
     (event,) = protocol.events_received()
     assert isinstance(event, Frame) and event.data == b"x"
+
+
+def test_a_frame_only_dropped_into_the_slot_is_still_reported() -> None:
+    sink, _, lat = full()
+    sink.reported = True  # as just after a report
+    sink.offer(text_frame(b"f1"), 0.0, lat)
+    sink.offer(text_frame(b"f2"), 0.0, lat)  # f1 dropped: nothing sent since the report
+    assert not sink.reported and (sink.offered, sink.dropped) == (3, 1)
+
+
+def test_a_control_or_close_finishing_a_frame_times_it() -> None:
+    for act in ("control", "close"):
+        ours, peer = socket.socketpair()
+        sink, lat = Sink(ours, 1, 7), latency()
+        sink.owed, sink.owed_at = b"\x81\x01x", time.monotonic()  # the rest of a frame
+        if act == "control":
+            sink.frame, sink.frame_at = text_frame(b"f1"), time.monotonic()
+            sink.control(text_frame(b"status"), lat)
+            assert [f.data for f in frames_of(read_all(peer))] == [b"x", b"status", b"f1"]
+            assert (sink.sent, sum(lat.bins.values())) == (2, 2)
+        else:
+            sink.close(4001, "", lat, time.monotonic())
+            assert (sink.sent, sum(lat.bins.values())) == (1, 1), act
+
+
+def test_after_the_clients_close_or_our_own_nothing_more_is_queued() -> None:
+    ours, _ = socket.socketpair()
+    sink, lat = Sink(ours, 1, 7), latency()
+    sink.received(client_frame(Opcode.CLOSE, Close(1000, "").serialize()))
+    assert sink.eof and not sink.closed and sink.close_by is None
+    queued = list(sink.controls)  # the close reply
+    sink.offer(text_frame(b"f"), 0.0, lat)
+    sink.control(text_frame(b"late"), lat)
+    sink.close(1000, "again", lat, 0.0)
+    assert list(sink.controls) == queued and sink.frame is None and sink.offered == 0
+    ours2, _ = socket.socketpair()
+    closing = Sink(ours2, 2, 7)
+    now = time.monotonic()
+    closing.close(4001, "bye", lat, now)
+    assert closing.close_by == pytest.approx(now + CLOSE_WAIT) and closing.code == 4001
+    before = list(closing.controls)
+    closing.close(4002, "twice", lat, now + 1)
+    closing.offer(text_frame(b"f"), 0.0, lat)
+    assert list(closing.controls) == before and closing.code == 4001 and closing.offered == 0
