@@ -24,6 +24,7 @@ from server.fanoutproc import (
     _SINK,
     CLOSE_WAIT,
     CREDIT,
+    MAX_CLIENT_MESSAGE,
     Fanout,
     Latency,
     Sink,
@@ -367,3 +368,21 @@ def test_after_the_clients_close_or_our_own_nothing_more_is_queued() -> None:
     closing.close(4002, "twice", lat, now + 1)
     closing.offer(text_frame(b"f"), 0.0, lat)
     assert list(closing.controls) == before and closing.code == 4001 and closing.offered == 0
+
+
+def test_a_message_after_a_ping_in_the_same_read_is_kept(pair: tuple[Sink, socket.socket]) -> None:
+    sink, _ = pair
+    data = client_frame(Opcode.PING, b"p") + client_frame(Opcode.TEXT, b"after")
+    assert sink.received(data) == [(False, b"after")]
+
+
+def test_a_client_message_over_the_limit_fails_its_connection_with_1009(
+    pair: tuple[Sink, socket.socket],
+) -> None:
+    sink, peer = pair
+    lat = latency()
+    assert sink.received(client_frame(Opcode.TEXT, b"x" * (MAX_CLIENT_MESSAGE + 1))) == []
+    sink.flush(lat)
+    (close,) = frames_of(read_all(peer))
+    assert close.opcode is Opcode.CLOSE and Close.parse(close.data).code == 1009
+    assert sink.eof and sink.done
