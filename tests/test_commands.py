@@ -365,6 +365,7 @@ def test_serve_help_says_what_the_docs_table_says(capsys: pytest.CaptureFixture[
         "--allowed-host",
         "--workers",
         "--max-trials",
+        "--fanout",
     ]
     text = _help(["serve"], capsys)
     for option, placeholder, env, default in table:

@@ -97,7 +97,7 @@ def test_a_close_frame_from_the_api_side_is_what_websockets_reads() -> None:
 
 def test_the_fanout_setting_is_process_or_loop(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("HRN_FANOUT", raising=False)
-    assert Settings(token="t").fanout == "process"
+    assert Settings(token="t").fanout == "loop"
     monkeypatch.setenv("HRN_FANOUT", "loop")
     assert Settings.from_env(token="t").fanout == "loop"
     assert Settings.from_env(token="t", fanout="process").fanout == "process"

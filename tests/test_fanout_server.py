@@ -26,7 +26,7 @@ LONG = {"sim": {"duration": 30.0}}
 @pytest.fixture
 def live(tmp_path: Path) -> Iterator[Live]:
     write_fast(tmp_path / "shipped", "long", **LONG)
-    with thread_server(tmp_path) as server:
+    with thread_server(tmp_path, fanout="process") as server:
         yield server
 
 

@@ -82,8 +82,8 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument(
         "--fanout",
         choices=("process", "loop"),
-        help="who writes the observers' frames: a fan-out process (process, the default) or "
-        "the server's event loop (loop) (HRN_FANOUT; docs/server.md, Fan-out process)",
+        help="who writes the observers' frames: the server's event loop (loop) or a fan-out "
+        "process (process) (HRN_FANOUT; default loop; docs/server.md, Fan-out process)",
     )
     p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
     p.set_defaults(func=cmd_serve)
