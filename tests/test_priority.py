@@ -10,8 +10,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from starlette.requests import Request
 
-from server.api.priority import HOLD, Priority, Urgent, urgent
+from server.api.priority import HOLD, SCOPE_KEY, Priority, Urgent, urgent
 from tests.apps import App, in_process
 
 
@@ -197,6 +198,26 @@ def test_an_urgent_request_awaiting_a_worker_is_set_aside_meanwhile() -> None:
     asyncio.run(run())
     # Not in flight while the worker answers; in flight again for the answer, not begun again.
     assert seen == [("route", 1, 1), ("worker", 0, 1), ("answer", 1, 1)]
+    assert p.urgent == 0
+
+
+def test_a_request_set_aside_comes_back_beside_another_in_flight() -> None:
+    """Two estops in flight: one awaiting its worker leaves one in flight, and both are in
+    flight again once it has its reply (a count, not a flag). A starlette Request is a
+    Mapping of its scope, so ``away`` takes one as it takes the scope."""
+    p = Priority(hold=10.0)
+    scope = {"type": "http", "method": "POST", "path": "/api/estop", SCOPE_KEY: True}
+    p.begin()
+    p.begin()
+    seen: list[int] = []
+
+    async def worker() -> None:
+        seen.append(p.urgent)
+
+    asyncio.run(p.away(Request(scope), worker()))
+    assert seen == [1] and p.urgent == 2
+    p.end()
+    p.end()
     assert p.urgent == 0
 
 

@@ -68,8 +68,8 @@ class Priority:
     async def away(self, scope: Scope | Any, work: Awaitable[T]) -> T:
         """Await ``work`` (a worker's reply, a thread's) with the request of ``scope`` (its
         ASGI scope, or a starlette ``Request``) not in flight meanwhile, if it is an urgent
-        one; in flight again (but not begun again: a sender waits once a request) after."""
-        scope = getattr(scope, "scope", scope)
+        one; in flight again (but not begun again: a sender waits once a request) after.
+        (A ``Request`` is a Mapping of its scope: ``.get`` reads the scope's key.)"""
         if not scope.get(SCOPE_KEY):
             return await work
         self.end()
