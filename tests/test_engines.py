@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import pytest
 
@@ -106,6 +106,256 @@ def test_groups_are_equal_for_runs_that_can_share_a_batch() -> None:
         update={"sim": scenarios[0].sim.model_copy(update={"duration": 6.0})}
     )
     assert engines.groups_of([scenarios[0], longer]) == [0, 1]
+
+
+# In-process stand-ins for the process pool and for distributed: what each engine asks of
+# them, and what it tells `done`, checked in milliseconds (mutmut runs a mutant's tests
+# fastest first, so a mutant of these paths fails here before any pool or cluster starts).
+
+
+class FakeFuture:
+    def __init__(self, value: Any = None, error: BaseException | None = None) -> None:
+        self.value, self.error, self.released = value, error, False
+
+    def result(self) -> Any:
+        if self.error is not None:
+            raise self.error
+        return self.value
+
+    def release(self) -> None:
+        self.released = True
+
+
+class FakePool:
+    """A ProcessPoolExecutor that runs each batch when it is submitted, in this process."""
+
+    made: ClassVar[list[FakePool]]  # set per test (monkeypatch)
+
+    def __init__(self, max_workers: int, mp_context: Any) -> None:
+        self.max_workers, self.mp_context = max_workers, mp_context
+        self.submitted: list[tuple[Any, ...]] = []
+        self.shutdowns: list[dict[str, bool]] = []
+        FakePool.made.append(self)
+
+    def submit(self, fn: Any, *args: Any) -> Any:
+        import concurrent.futures
+
+        self.submitted.append((fn, *args))
+        future: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        try:
+            future.set_result(fn(*args))
+        except Exception as exc:  # the pool's future holds the batch's error
+            future.set_exception(exc)
+        return future
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        self.shutdowns.append({"wait": wait, "cancel_futures": cancel_futures})
+
+
+def real_jobs(n_per_kind: int = 1) -> list[list[engines.Job]]:
+    """One batch per channel kind of the small sweep (its runs as jobs)."""
+    runs = small_sweep(n_per_kind).runs()
+    chunks: dict[str, list[engines.Job]] = {}
+    for r in runs:
+        chunks.setdefault(r.scenario.channel.kind, []).append((r.hash, r.document()))
+    return list(chunks.values())
+
+
+def test_a_batch_runs_on_the_kernel_it_is_given_not_the_environments(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    chunk = real_jobs()[0]
+    monkeypatch.setenv(KERNEL_ENV, "cuda")  # no kernel: only a batch told its kernel runs
+    with pytest.raises(ValueError, match=KERNEL_ENV):
+        engines.run_batch(chunk)
+    assert [f.hash for f in engines.run_batch(chunk, kernel="numpy")] == [h for h, _ in chunk]
+    told: list[list[engines.Finished]] = []
+    engines.run_serial([chunk, chunk], True, told.append, "numpy")
+    assert [[f.hash for f in b] for b in told] == [[h for h, _ in chunk]] * 2
+    assert all(f.rows is not None for b in told for f in b)
+    engines.run_local([chunk], True, told.append, 4, "numpy")  # one batch: in this process
+    assert len(told) == 3 and all(f.rows is not None for f in told[2])
+
+
+def test_the_pool_is_spawned_of_as_many_workers_as_batches_at_most(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(engines, "ProcessPoolExecutor", FakePool)
+    monkeypatch.setattr(FakePool, "made", [], raising=False)
+    monkeypatch.setenv(KERNEL_ENV, "cuda")
+    chunks = real_jobs()
+    assert len(chunks) == 2
+    told: list[list[engines.Finished]] = []
+    engines.run_local(chunks, True, told.append, 5, "numpy")
+    (pool,) = FakePool.made
+    assert pool.max_workers == 2
+    assert pool.mp_context.get_start_method() == "spawn"
+    assert pool.submitted == [(engines.run_batch, c, True, "numpy") for c in chunks]
+    assert pool.shutdowns == [{"wait": True, "cancel_futures": True}]
+    assert sorted(f.hash for b in told for f in b) == sorted(h for c in chunks for h, _ in c)
+    assert all(f.rows is not None for b in told for f in b)
+    engines.run_local(chunks * 2, False, told.append, 3, "numpy")
+    assert FakePool.made[1].max_workers == 3
+    assert all(f.rows is None for b in told[2:] for f in b)
+    # one worker, or one batch: no pool, the batches in this process
+    engines.run_local(chunks, False, told.append, 1, "numpy")
+    engines.run_local(chunks[:1], False, told.append, 2, "numpy")
+    assert len(FakePool.made) == 2 and len(told) == 2 + 4 + 2 + 1
+    # two workers and two batches: a pool
+    engines.run_local(chunks, False, told.append, 2, "numpy")
+    assert len(FakePool.made) == 3 and FakePool.made[2].max_workers == 2
+
+
+def test_a_failed_batch_in_the_pool_is_raised_and_the_rest_cancelled(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(engines, "ProcessPoolExecutor", FakePool)
+    monkeypatch.setattr(FakePool, "made", [], raising=False)
+    bad: list[engines.Job] = [("h", {"not": "a scenario"})]
+    with pytest.raises(ValueError):
+        engines.run_local([bad, bad], False, lambda _: None, 2, "numpy")
+    assert FakePool.made[0].shutdowns == [{"wait": True, "cancel_futures": True}]
+
+
+class FakeClient:
+    """distributed.Client: of an address (with a timeout) or of a cluster; runs a submitted
+    batch at once."""
+
+    made: ClassVar[list[FakeClient]]  # set per test (monkeypatch)
+
+    def __init__(self, target: Any, timeout: float | None = None) -> None:
+        if isinstance(target, str) and target.startswith("refuse"):
+            raise {"refuse-os": OSError, "refuse-value": ValueError}.get(target, TypeError)(
+                "no answer"
+            )
+        self.target, self.timeout = target, timeout
+        self.submitted: list[tuple[Any, ...]] = []
+        self.futures: list[FakeFuture] = []
+        self.cancelled: list[Any] = []
+        self.entered = self.exited = False
+        self.workers: dict[str, Any] = {}
+        FakeClient.made.append(self)
+
+    def __enter__(self) -> FakeClient:
+        self.entered = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.exited = True
+
+    def submit(self, fn: Any, *args: Any, **kwargs: Any) -> FakeFuture:
+        self.submitted.append((fn, *args, kwargs))
+        try:
+            future = FakeFuture(fn(*args))
+        except Exception as exc:
+            future = FakeFuture(error=exc)
+        self.futures.append(future)
+        return future
+
+    def cancel(self, futures: Any) -> None:
+        self.cancelled.append(futures)
+
+    def scheduler_info(self) -> dict[str, Any]:
+        return {"workers": self.workers} if self.workers is not None else {}
+
+
+class FakeCluster:
+    made: ClassVar[list[FakeCluster]]  # set per test (monkeypatch)
+
+    def __init__(self, **kwargs: Any) -> None:
+        self.kwargs, self.closed = kwargs, False
+        FakeCluster.made.append(self)
+
+    def __enter__(self) -> FakeCluster:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.closed = True
+
+
+@pytest.fixture
+def fake_distributed(monkeypatch: pytest.MonkeyPatch) -> Any:
+    import sys
+    import types
+
+    module = types.ModuleType("distributed")
+    module.Client = FakeClient  # type: ignore[attr-defined]
+    module.LocalCluster = FakeCluster  # type: ignore[attr-defined]
+    module.as_completed = lambda futures: iter(list(futures))  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "distributed", module)
+    monkeypatch.setattr(FakeClient, "made", [], raising=False)
+    monkeypatch.setattr(FakeCluster, "made", [], raising=False)
+    return module
+
+
+def test_a_local_cluster_is_single_threaded_processes_on_loopback_only(
+    fake_distributed: Any,
+) -> None:
+    with engines.dask_client(None, 3) as client:
+        (cluster,) = FakeCluster.made
+        assert client is FakeClient.made[0] and client.target is cluster
+        assert client.entered and not client.exited and not cluster.closed
+    assert client.exited and cluster.closed
+    assert cluster.kwargs == {
+        "n_workers": 3,
+        "threads_per_worker": 1,
+        "processes": True,
+        "host": "127.0.0.1",
+        "dashboard_address": None,
+        "scheduler_kwargs": {"dashboard_address": "127.0.0.1:0"},
+        "silence_logs": logging.ERROR,
+    }
+    assert engines.LOOPBACK == "127.0.0.1"
+
+
+def test_a_scheduler_is_asked_within_the_connect_timeout(fake_distributed: Any) -> None:
+    with engines.dask_client("tcp://10.0.0.1:8786", 3) as client:
+        assert (client.target, client.timeout) == ("tcp://10.0.0.1:8786", engines.CONNECT_TIMEOUT)
+        assert client.entered and not client.exited
+    assert client.exited and FakeCluster.made == []
+    assert engines.CONNECT_TIMEOUT == 10.0
+    for address in ("refuse-os", "refuse-value", "refuse-type"):
+        with pytest.raises(engines.EngineUnavailable) as exc, engines.dask_client(address, 1):
+            pass
+        assert str(exc.value) == (
+            f"--scheduler {address!r}: no Dask scheduler answered within 10.0 s "
+            "(CONNECT_TIMEOUT): no answer"
+        )
+
+
+def test_the_workers_of_a_cluster_are_counted_at_least_one(fake_distributed: Any) -> None:
+    client = FakeClient("tcp://x")
+    assert engines.dask_workers(client) == 1
+    client.workers = {"a": {}, "b": {}, "c": {}}
+    assert engines.dask_workers(client) == 3
+    client.workers = None  # type: ignore[assignment]
+    assert engines.dask_workers(client) == 1
+
+
+def test_each_batch_is_one_impure_task_with_its_kernel_released_when_told(
+    fake_distributed: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv(KERNEL_ENV, "cuda")
+    chunks = real_jobs()
+    client = FakeClient("tcp://x")
+    told: list[list[engines.Finished]] = []
+    engines.run_dask(tuple(tuple(c) for c in chunks), True, told.append, client, "numpy")
+    assert client.submitted == [
+        (engines.run_batch, c, True, "numpy", {"pure": False}) for c in chunks
+    ]
+    assert all(type(s[1]) is list for s in client.submitted)
+    assert [[f.hash for f in b] for b in told] == [[h for h, _ in c] for c in chunks]
+    assert all(f.rows is not None for b in told for f in b)
+    assert all(f.released for f in client.futures)
+    assert client.cancelled == [client.futures]
+    # a failed task: raised, every task cancelled, the ones before it told
+    bad: list[engines.Job] = [("h", {"not": "a scenario"})]
+    client = FakeClient("tcp://x")
+    told = []
+    with pytest.raises(ValueError):
+        engines.run_dask([chunks[0], bad, chunks[1]], False, told.append, client, "numpy")
+    assert len(told) == 1 and told[0][0].rows is None
+    assert client.cancelled == [client.futures] and len(client.futures) == 3
 
 
 def serial_and(engine: engines.Engine, tmp_path: Path) -> None:
