@@ -332,3 +332,47 @@ def test_an_unknown_kernel_in_the_environment_is_named_and_writes_nothing(
     with pytest.raises(ValueError, match=r"kernel: expected one of numpy, numba, got 'fortran'"):
         run_sweep(make({"graph.a": [0.2]}), tmp_path / "out", workers=1, kernel="fortran")
     assert not (tmp_path / "out").exists()
+
+
+def test_the_dask_path_keeps_samples_and_counts_the_workers_it_is_told(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """run_sweep's Dask branch with the cluster replaced (test_engines runs real ones):
+    what it hands the client and run_dask, and the workers sweep.json names."""
+    from contextlib import contextmanager
+
+    asked: list[tuple[Any, ...]] = []
+    client = object()
+
+    @contextmanager
+    def dask_client(scheduler: str | None, workers: int) -> Any:
+        asked.append(("client", scheduler, workers))
+        yield client
+
+    def run_dask(chunks: Any, keep_rows: bool, done: Any, on: Any, kernel: str) -> None:
+        asked.append(("run", keep_rows, on, kernel))
+        engines.run_serial(chunks, keep_rows, done, kernel)
+
+    monkeypatch.setattr(engines, "dask_client", dask_client)
+    monkeypatch.setattr(engines, "run_dask", run_dask)
+    monkeypatch.setattr(engines, "dask_workers", lambda c: 7 if c is client else -1)
+    s = make({"graph.a": [0.2, 2.0]})
+    meta = run_sweep(s, tmp_path / "a", engine="dask", workers=3, keep_samples=True)
+    assert asked == [("client", None, 3), ("run", True, client, "numpy")]
+    assert (meta["engine"], meta["workers"], meta["computed"]) == ("dask", 3, 2)
+    for run in s.runs():
+        assert (tmp_path / "a" / "runs" / run.id / "samples.csv").is_file()
+    asked.clear()
+    meta = run_sweep(s, tmp_path / "b", engine="dask", scheduler="tcp://h:1", kernel="numpy")
+    assert asked == [
+        ("client", "tcp://h:1", engines.default_workers()),
+        ("run", False, client, "numpy"),
+    ]
+    assert meta["workers"] == 7 and not (tmp_path / "b" / "runs").exists()
+    asked.clear()
+    meta = run_sweep(s, tmp_path / "c", engine="dask", scheduler="tcp://h:1", workers=2)
+    assert asked[0] == ("client", "tcp://h:1", 2) and meta["workers"] == 2
+    # nothing to compute: no cluster at all
+    asked.clear()
+    meta = run_sweep(s, tmp_path / "c", engine="dask", scheduler="tcp://h:1", workers=2)
+    assert asked == [] and (meta["computed"], meta["cached"]) == (0, 2)
