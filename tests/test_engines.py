@@ -68,6 +68,14 @@ def test_the_default_spread_is_two_batches_per_core(monkeypatch: pytest.MonkeyPa
     assert [len(b) for b in engines.batches(jobs(1500))] == [512, 512, 476]
 
 
+def test_a_spread_of_one_or_less_is_one_batch_and_a_batch_has_one_job_at_least() -> None:
+    for spread in (1, 0, -3):
+        assert [len(b) for b in engines.batches(jobs(10), most=100, least=1, spread=spread)] == [10]
+    # the most wins over the least, down to one job a batch
+    assert [len(b) for b in engines.batches(jobs(3), most=1, least=5, spread=1)] == [1, 1, 1]
+    assert [len(b) for b in engines.batches(jobs(3), most=0, least=0, spread=1)] == [1, 1, 1]
+
+
 def test_batches_do_not_mix_groups() -> None:
     groups = [0, 1, 0, 1, 0, 2]
     cut = engines.batches(jobs(6), groups, most=2, least=1)
@@ -85,6 +93,18 @@ def test_a_batch_gives_what_run_many_gives_for_its_documents() -> None:
     without = engines.run_batch([(r.hash, r.document()) for r in runs])
     assert [f.rows for f in without] == [None] * len(runs)
     assert [f.summary for f in without] == [f.summary for f in finished]
+
+
+def test_a_batch_tells_why_a_run_ran_alone() -> None:
+    run = small_sweep(1).runs()[0]
+    alone = run.scenario.model_copy(
+        update={"sim": run.scenario.sim.model_copy(update={"plant": "pymunk", "duration": 0.2})}
+    )
+    why = refusal(alone)
+    assert why is not None
+    doc = alone.model_dump(mode="json", exclude_none=True)
+    (finished,) = engines.run_batch([("h", doc)])
+    assert (finished.hash, finished.path, finished.reason) == ("h", "single", why)
 
 
 def test_groups_are_equal_for_runs_that_can_share_a_batch() -> None:
