@@ -21,6 +21,17 @@ ROOT = Path(__file__).resolve().parents[1]
 FAST = {"sim.plant": "kinematic", "sim.duration": 5}
 
 
+@pytest.fixture(autouse=True)
+def no_cluster(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No test here starts a Dask cluster (test_engines runs real ones): the local engine
+    never asks for one, and a test of the Dask branch puts its own stand-in."""
+
+    def refuse(scheduler: str | None, workers: int) -> Any:
+        raise AssertionError(f"a Dask cluster was asked for ({scheduler!r}, {workers})")
+
+    monkeypatch.setattr(engines, "dask_client", refuse)
+
+
 def make(grid: dict[str, Any], **more: Any) -> Sweep:
     return sweep_of({"scenario": "paper-delay", "fixed": FAST, "grid": grid, **more}, "t", ROOT)
 
