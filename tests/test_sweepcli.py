@@ -16,7 +16,7 @@ import pytest
 from server import batchkernel, engines
 from server.cli import main
 from server.sweep import Progress, load_sweep
-from server.sweepcli import _bar
+from server.sweepcli import _bar, summary_line
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -129,6 +129,54 @@ def test_the_progress_bar_shows_runs_rate_and_time_left(
     assert "3/12" in text and "1.0 runs/s" in text and "9 s left" in text
     with _bar(False) as none:
         assert none is None
+
+
+def test_the_last_line_names_each_fallbacks_reason_with_its_count() -> None:
+    meta = {"runs": 9, "computed": 5, "cached": 4, "fallbacks": {"pymunk": 2, "cap": 1}}
+    assert summary_line(meta, Path("o")) == (
+        "9 runs: 5 computed, 4 cached, 3 single-run fallbacks (2 pymunk; 1 cap); "
+        f"results in {Path('o') / 'results.csv'}"
+    )
+    meta["fallbacks"] = {}
+    assert summary_line(meta, Path("o")) == (
+        "9 runs: 5 computed, 4 cached, 0 single-run fallbacks; "
+        f"results in {Path('o') / 'results.csv'}"
+    )
+
+
+def test_a_bar_not_told_of_any_run_shows_no_time_left(monkeypatch: pytest.MonkeyPatch) -> None:
+    err = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", err)
+    with _bar(True) as update:
+        assert update is not None
+    assert "sweep" in err.getvalue() and "0.0 runs/s, ? left" in err.getvalue()
+    err = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", err)
+    with _bar(True) as update:
+        assert update is not None
+        update(Progress(done=0, total=5, cached=0, elapsed=1.0, rate=0.0))
+    assert "0/5" in err.getvalue() and "0.0 runs/s, ? left" in err.getvalue()
+
+
+class Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_a_terminal_gets_the_bar_and_quiet_or_a_pipe_does_not(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = write(tmp_path, a="[0.2]", duration=1)
+    for quiet, tty, shown in ((False, True, True), (True, True, False), (False, False, False)):
+        err = Terminal() if tty else io.StringIO()
+        monkeypatch.setattr(sys, "stderr", err)
+        out = tmp_path / f"out-{quiet}-{tty}"
+        args = ["sweep", str(path), "--out", str(out), "--workers", "1"]
+        assert main(args + ["--quiet"] * quiet) == 0
+        assert ("runs/s" in err.getvalue()) is shown, (quiet, tty)
+        meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+        assert (meta["workers"], meta["engine"]) == (1, "local")
+    capsys.readouterr()
 
 
 def cached(out: Path) -> int:
