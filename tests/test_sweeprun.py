@@ -277,6 +277,26 @@ def test_a_run_folder_being_rewritten_has_no_summary(
     assert not (folder / "summary.json").exists()  # so the next run computes it again
 
 
+def test_a_kept_run_without_its_samples_or_a_readable_summary_is_computed_again(
+    tmp_path: Path,
+) -> None:
+    s = make({"graph.a": [0.2, 2.0]})
+    run_sweep(s, tmp_path, workers=1, keep_samples=True)
+    first, second = (tmp_path / "runs" / r.id for r in s.runs())
+    samples = (first / "samples.csv").read_bytes()
+    (first / "samples.csv").unlink()  # the summary still says this run
+    assert run_sweep(s, tmp_path, workers=1, keep_samples=True)["computed"] == 1
+    assert (first / "samples.csv").read_bytes() == samples
+    for broken in ("{", None):  # not JSON, then no summary at all
+        if broken is None:
+            (second / "summary.json").unlink()
+        else:
+            (second / "summary.json").write_text(broken, encoding="utf-8")
+        assert run_sweep(s, tmp_path, workers=1, keep_samples=True)["computed"] == 1
+        assert json.loads((second / "summary.json").read_text("utf-8"))["scenario"]
+    assert run_sweep(s, tmp_path, workers=1, keep_samples=True)["computed"] == 0
+
+
 def test_each_kernel_has_its_own_cache_entries_and_sweep_json_names_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
