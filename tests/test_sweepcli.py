@@ -65,7 +65,7 @@ def test_in_process_bad_options_and_files_are_errors_naming_them(
     assert main(["sweep", str(path), "--out", out, "--workers", "0"]) == 2
     assert "--workers must be at least 1 (got 0)" in capsys.readouterr().err
     assert main(["sweep", str(path), "--out", out, "--scheduler", "tcp://127.0.0.1:1"]) == 2
-    assert "--scheduler needs --engine dask" in capsys.readouterr().err
+    assert capsys.readouterr().err == "error: --scheduler needs --engine dask\n"
     bad = write(tmp_path, a="[]")
     assert main(["sweep", str(bad), "--out", out]) == 1
     err = capsys.readouterr().err
@@ -174,9 +174,33 @@ def test_a_terminal_gets_the_bar_and_quiet_or_a_pipe_does_not(
         args = ["sweep", str(path), "--out", str(out), "--workers", "1"]
         assert main(args + ["--quiet"] * quiet) == 0
         assert ("runs/s" in err.getvalue()) is shown, (quiet, tty)
+        assert ("2/2" in err.getvalue() and " 0 s left" in err.getvalue()) is shown  # told
         meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
         assert (meta["workers"], meta["engine"]) == (1, "local")
     capsys.readouterr()
+
+
+def test_hrn_sweep_and_every_option_of_it_say_what_they_are(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import argparse
+
+    from server.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert {c.dest: c.help for c in sub._choices_actions}["sweep"]
+    sweep = sub.choices["sweep"]
+    assert sweep.description and "DIR/results.csv" in sweep.description
+    for action in sweep._actions:
+        assert action.help, action.dest
+    said = {(a.option_strings or [a.dest])[0]: a for a in sweep._actions}
+    assert (said["--workers"].metavar, said["--scheduler"].metavar) == ("N", "ADDRESS")
+    assert said["--out"].required and said["--quiet"].default is False
+    with pytest.raises(SystemExit):
+        main(["sweep", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--workers N worker processes (default: every core)" in out
 
 
 def cached(out: Path) -> int:
