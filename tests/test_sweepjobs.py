@@ -67,6 +67,7 @@ class FakeProcess:
         self.exitcode: int | None = None
         self.calls: list[str] = []
         self.joins: list[float | None] = []
+        self.main_joins: list[float | None] = []
         self.stop = threading.Event()
         self.stubborn = False
         #: join() waits for it: a test may look at the live status the reader set at the
@@ -90,8 +91,11 @@ class FakeProcess:
         return self._thread.is_alive()
 
     def join(self, timeout: float | None = None) -> None:
+        main = threading.current_thread() is threading.main_thread()
         self.joins.append(timeout)
-        assert self.hold.wait(WAIT)
+        self.main_joins += [timeout] if main else []
+        if not main:  # the reader's join
+            assert self.hold.wait(WAIT)
         self._thread.join(WAIT if timeout is None else min(timeout, 1.0))
 
     def terminate(self) -> None:
@@ -381,6 +385,9 @@ def test_close_terminates_then_kills_and_the_sweep_is_interrupted(
     jobs.close()
     assert process.calls == ["start", "terminate", "kill"]
     assert not process.is_alive()
+    # what is left of the grace once every child was told, then until it is gone
+    (grace, after_kill) = process.main_joins
+    assert grace is not None and 0.0 <= grace <= 0.2 and after_kill is None
     s = jobs.status(sid)
     assert (s.state, s.error) == ("failed", INTERRUPTED)
     assert (tmp_path / "sweeps" / sid / sweepjobs.ERROR).read_text() == INTERRUPTED + "\n"
@@ -390,6 +397,26 @@ def test_close_terminates_then_kills_and_the_sweep_is_interrupted(
     jobs.start(small(), ROOT)
     jobs.close()
     assert ctx.processes[1].calls == ["start", "terminate"]
+
+
+def test_close_waits_for_a_reader_its_grace_only_and_wait_its_timeout(
+    ctx: FakeContext, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(sweepjobs, "STOP_GRACE", 0.2)
+    child = scripted(("done", None))
+    jobs = SweepJobs(tmp_path / "sweeps", target=child)
+    sid = jobs.start(small(), ROOT).id
+    (process,) = ctx.processes
+    process.hold.clear()  # the reader, once told, is held in its join of the child
+    assert jobs.wait(sid, 0.05).state == "running"  # not done within the timeout
+    child.go.set()
+    until(lambda: jobs.status(sid).state == "done")
+    jobs.close()  # returns with the reader still held
+    (reader,) = [t for t in threading.enumerate() if t.name.endswith("(_read)")]
+    assert reader.is_alive() and reader.daemon
+    process.hold.set()
+    reader.join(WAIT)
+    assert jobs.running() == []
 
 
 def write_folder(
