@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from server import engines, headless, sweeprun
+from server import engines, headless, sweepcache, sweeprun
 from server.batch import refusal
 from server.batchrun import KERNEL_ENV, run_many
 from server.sweep import Progress, Sweep, run_sweep, sweep_of
@@ -30,6 +30,16 @@ def no_cluster(monkeypatch: pytest.MonkeyPatch) -> None:
         raise AssertionError(f"a Dask cluster was asked for ({scheduler!r}, {workers})")
 
     monkeypatch.setattr(engines, "dask_client", refuse)
+
+
+def two_durations() -> Sweep:
+    """Runs of two tick counts (1 s and 2 s), two each: two groups of the batch core."""
+    return sweep_of(
+        {"scenario": "paper-delay", "fixed": {"sim.plant": "kinematic"}}
+        | {"grid": {"sim.duration": [1, 2], "graph.a": [0.2, 2.0]}},
+        "t",
+        ROOT,
+    )
 
 
 def make(grid: dict[str, Any], **more: Any) -> Sweep:
@@ -127,7 +137,9 @@ def test_runs_with_the_same_scenario_are_computed_once(tmp_path: Path) -> None:
 
 def test_sweep_json_records_the_sweep_and_its_timing(tmp_path: Path) -> None:
     s = make({"graph.a": [0.2, 2.0]}, operator="proportional:gain=0.4")
+    before = time.monotonic()
     meta = run_sweep(s, tmp_path, workers=1)
+    assert 0 < meta["elapsed_s"] <= time.monotonic() - before  # since its own start
     assert list(meta) == [
         "version",
         "sweep",
@@ -154,6 +166,10 @@ def test_sweep_json_records_the_sweep_and_its_timing(tmp_path: Path) -> None:
     assert meta["kernel"] == "numpy"
     assert meta["started"].endswith("+00:00")
     assert meta["elapsed_s"] > 0 and meta["runs_per_second"] > 0
+    assert meta["runs_per_second"] == meta["computed"] / meta["elapsed_s"]
+    assert (tmp_path / "sweep.json").read_text(encoding="utf-8") == json.dumps(
+        meta, indent=2
+    ) + "\n"
     paths = [r["path"] for r in rows_of(tmp_path)]
     reasons = [r["reason"] for r in rows_of(tmp_path)]
     expected: dict[str, int] = {}
@@ -297,6 +313,41 @@ def test_a_kept_run_without_its_samples_or_a_readable_summary_is_computed_again(
     assert run_sweep(s, tmp_path, workers=1, keep_samples=True)["computed"] == 0
 
 
+def test_a_batch_holds_only_runs_that_can_share_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Runs of two tick counts, on one worker: run_sweep cuts them apart (run_many would
+    regroup a mixed batch, so only the cut shows it)."""
+    from server.batch import batch_key
+    from server.batchrun import ticks_of
+
+    cut: list[list[tuple[Any, ...]]] = []
+    real = engines.run_local
+
+    def run_local(chunks: Any, *args: Any) -> None:
+        cut.extend(chunks)
+        real(chunks, *args)
+
+    monkeypatch.setattr(engines, "run_local", run_local)
+    s = two_durations()
+    run_sweep(s, tmp_path, workers=1)
+    by_hash = {r.hash: r.scenario for r in s.runs()}
+    keys = [{(batch_key(by_hash[h]), ticks_of(by_hash[h])) for h, _ in chunk} for chunk in cut]
+    assert [len(k) for k in keys] == [1, 1] and sum(len(c) for c in cut) == 4
+
+
+def test_a_finished_run_missing_from_the_cache_is_an_error_naming_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(sweepcache, "store", lambda cache, entry: None)
+    s = make({"graph.a": [0.1, 0.2, 1.0, 2.0]})
+    lost = [r.hash for r in s.runs()]
+    with pytest.raises(RuntimeError) as exc:
+        run_sweep(s, tmp_path, workers=1)
+    assert str(exc.value) == (f"4 run(s) finished but are not in {tmp_path / 'cache'}: {lost[:3]}")
+    assert not (tmp_path / "results.csv").exists()
+
+
 def test_each_kernel_has_its_own_cache_entries_and_sweep_json_names_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -382,12 +433,20 @@ def test_the_dask_path_keeps_samples_and_counts_the_workers_it_is_told(
 
     def run_dask(chunks: Any, keep_rows: bool, done: Any, on: Any, kernel: str) -> None:
         asked.append(("run", keep_rows, on, kernel))
+        ticks.append([{by_hash[h] for h, _ in chunk} for chunk in chunks])
         engines.run_serial(chunks, keep_rows, done, kernel)
 
     monkeypatch.setattr(engines, "dask_client", dask_client)
     monkeypatch.setattr(engines, "run_dask", run_dask)
     monkeypatch.setattr(engines, "dask_workers", lambda c: 7 if c is client else -1)
+    ticks: list[list[set[float]]] = []
     s = make({"graph.a": [0.2, 2.0]})
+    by_hash = {r.hash: r.scenario.sim.duration for r in s.runs()}
+    two = two_durations()
+    by_hash |= {r.hash: r.scenario.sim.duration for r in two.runs()}
+    run_sweep(two, tmp_path / "two", engine="dask", workers=3)
+    assert sorted(map(sorted, ticks[0])) == [[1.0], [2.0]]  # one batch per tick count
+    asked.clear()
     meta = run_sweep(s, tmp_path / "a", engine="dask", workers=3, keep_samples=True)
     assert asked == [("client", None, 3), ("run", True, client, "numpy")]
     assert (meta["engine"], meta["workers"], meta["computed"]) == ("dask", 3, 2)
