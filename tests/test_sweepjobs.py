@@ -11,6 +11,7 @@ import os
 import queue
 import threading
 from collections.abc import Callable, Iterator, Mapping
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -252,6 +253,8 @@ def test_a_start_spawns_one_named_child_and_writes_the_request(
         "workers": 3,
     }
     assert (folder / sweepjobs.REQUEST).read_text() == json.dumps(request, indent=2) + "\n"
+    when = datetime.fromisoformat(started.created)  # in UTC, to the second
+    assert when.utcoffset() == timedelta(0) and when.microsecond == 0
     assert (started.state, started.total, started.scenario) == ("running", 6, "paper-delay")
     assert (started.keys, started.done, started.eta) == (["graph.a", "channel.delay"], 0, None)
     # the caller's copy, not the live status
