@@ -200,7 +200,7 @@ def test_a_status_as_json_has_every_field_and_its_own_keys() -> None:
 def test_an_id_is_twelve_lowercase_hex_digits() -> None:
     assert sweepjobs.ID_HEX == 12
     assert sweepjobs.is_id("0123456789ab") and sweepjobs.is_id("cdefcdefcdef")
-    for bad in ("0123456789a", "0123456789abc", "0123456789AB", "0123456789ag", ""):
+    for bad in ("0123456789a", "0123456789abc", "0123456789AB", "0123456789ag", "", "X" * 12):
         assert not sweepjobs.is_id(bad)
 
 
