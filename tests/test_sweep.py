@@ -561,3 +561,15 @@ def test_a_base_scenario_that_is_not_toml_or_names_a_missing_trace_names_its_fil
     text = message({"scenario": "t.toml"}, tmp_path)
     assert f"the base scenario is invalid: {tmp_path / 't.toml'}: 1 problem(s)" in text
     assert "channel.trace" in text and "gone.csv" in text
+
+
+def test_each_runs_hash_names_the_kernel_it_is_for() -> None:
+    s = sweep_of(
+        {"scenario": "paper-delay", "grid": {"graph.a": [0.2, 2.0]}},
+        "kernels.toml",
+        ROOT,
+    )
+    numpy, numba = s.runs(), s.runs("numba")
+    assert [r.hash for r in numpy] == [run_hash(r.scenario, "numpy") for r in numpy]
+    assert [r.hash for r in numba] == [run_hash(r.scenario, "numba") for r in numba]
+    assert all(a.hash != b.hash for a, b in zip(numpy, numba, strict=True))
