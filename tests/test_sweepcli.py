@@ -16,7 +16,7 @@ import pytest
 from server import batchkernel, engines
 from server.cli import main
 from server.sweep import Progress, load_sweep
-from server.sweepcli import _bar
+from server.sweepcli import _bar, summary_line
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,7 +65,7 @@ def test_in_process_bad_options_and_files_are_errors_naming_them(
     assert main(["sweep", str(path), "--out", out, "--workers", "0"]) == 2
     assert "--workers must be at least 1 (got 0)" in capsys.readouterr().err
     assert main(["sweep", str(path), "--out", out, "--scheduler", "tcp://127.0.0.1:1"]) == 2
-    assert "--scheduler needs --engine dask" in capsys.readouterr().err
+    assert capsys.readouterr().err == "error: --scheduler needs --engine dask\n"
     bad = write(tmp_path, a="[]")
     assert main(["sweep", str(bad), "--out", out]) == 1
     err = capsys.readouterr().err
@@ -129,6 +129,78 @@ def test_the_progress_bar_shows_runs_rate_and_time_left(
     assert "3/12" in text and "1.0 runs/s" in text and "9 s left" in text
     with _bar(False) as none:
         assert none is None
+
+
+def test_the_last_line_names_each_fallbacks_reason_with_its_count() -> None:
+    meta = {"runs": 9, "computed": 5, "cached": 4, "fallbacks": {"pymunk": 2, "cap": 1}}
+    assert summary_line(meta, Path("o")) == (
+        "9 runs: 5 computed, 4 cached, 3 single-run fallbacks (2 pymunk; 1 cap); "
+        f"results in {Path('o') / 'results.csv'}"
+    )
+    meta["fallbacks"] = {}
+    assert summary_line(meta, Path("o")) == (
+        "9 runs: 5 computed, 4 cached, 0 single-run fallbacks; "
+        f"results in {Path('o') / 'results.csv'}"
+    )
+
+
+def test_a_bar_not_told_of_any_run_shows_no_time_left(monkeypatch: pytest.MonkeyPatch) -> None:
+    err = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", err)
+    with _bar(True) as update:
+        assert update is not None
+    assert "sweep" in err.getvalue() and "0.0 runs/s, ? left" in err.getvalue()
+    err = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", err)
+    with _bar(True) as update:
+        assert update is not None
+        update(Progress(done=0, total=5, cached=0, elapsed=1.0, rate=0.0))
+    assert "0/5" in err.getvalue() and "0.0 runs/s, ? left" in err.getvalue()
+
+
+class Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_a_terminal_gets_the_bar_and_quiet_or_a_pipe_does_not(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = write(tmp_path, a="[0.2]", duration=1)
+    for quiet, tty, shown in ((False, True, True), (True, True, False), (False, False, False)):
+        err = Terminal() if tty else io.StringIO()
+        monkeypatch.setattr(sys, "stderr", err)
+        out = tmp_path / f"out-{quiet}-{tty}"
+        args = ["sweep", str(path), "--out", str(out), "--workers", "1"]
+        assert main(args + ["--quiet"] * quiet) == 0
+        assert ("runs/s" in err.getvalue()) is shown, (quiet, tty)
+        assert ("2/2" in err.getvalue() and " 0 s left" in err.getvalue()) is shown  # told
+        meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+        assert (meta["workers"], meta["engine"]) == (1, "local")
+    capsys.readouterr()
+
+
+def test_hrn_sweep_and_every_option_of_it_say_what_they_are(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import argparse
+
+    from server.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert {c.dest: c.help for c in sub._choices_actions}["sweep"]
+    sweep = sub.choices["sweep"]
+    assert sweep.description and "DIR/results.csv" in sweep.description
+    for action in sweep._actions:
+        assert action.help, action.dest
+    said = {(a.option_strings or [a.dest])[0]: a for a in sweep._actions}
+    assert (said["--workers"].metavar, said["--scheduler"].metavar) == ("N", "ADDRESS")
+    assert said["--out"].required and said["--quiet"].default is False
+    with pytest.raises(SystemExit):
+        main(["sweep", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--workers N worker processes (default: every core)" in out
 
 
 def cached(out: Path) -> int:
