@@ -57,6 +57,8 @@ REQUEST = "request.json"
 ERROR = "error.txt"
 #: Seconds a stopping child is given before it is killed.
 STOP_GRACE = 5.0
+#: Seconds the reader waits once more for a child found ended, for a report it sent last.
+LAST_REPORT = 0.5
 #: The error of a sweep whose server stopped while it ran (and of a folder left so).
 INTERRUPTED = "interrupted: the server stopped before the sweep finished"
 
@@ -254,14 +256,17 @@ class SweepJobs:
             except queue.Empty:
                 if child.is_alive():
                     continue
-                kind = "failed"
-                with self._lock:
-                    stopped = self._stopping
-                body = (
-                    INTERRUPTED
-                    if stopped
-                    else f"the sweep's process ended with exit code {child.exitcode}"
-                )
+                try:  # its last report may have come between the wait and the check
+                    kind, body = reports.get(timeout=LAST_REPORT)
+                except queue.Empty:
+                    kind = "failed"
+                    with self._lock:
+                        stopped = self._stopping
+                    body = (
+                        INTERRUPTED
+                        if stopped
+                        else f"the sweep's process ended with exit code {child.exitcode}"
+                    )
             with self._lock:
                 status = self._live[sweep_id]
                 if kind == "progress":

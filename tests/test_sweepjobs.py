@@ -357,6 +357,45 @@ def test_a_failure_is_written_to_error_txt_unless_the_child_wrote_it(
     assert (tmp_path / "sweeps" / sid / sweepjobs.ERROR).read_text() == "the child's own words\n"
 
 
+class RacedQueue(FakeQueue):
+    """The reader's poll times out just before the child's last report lands and the child
+    exits: the first ``get`` waits for both, then answers Empty."""
+
+    def __init__(self, ctx: FakeContext) -> None:
+        super().__init__()
+        self.ctx, self.raced = ctx, False
+
+    def get(self, timeout: float) -> tuple[str, Any]:
+        if not self.raced:
+            self.raced = True
+            until(lambda: not self.items.empty())
+            process = self.ctx.processes[0]
+            process._thread.join(WAIT)
+            process.hold.clear()  # the test reads the live status before the reader ends
+            raise queue.Empty
+        return super().get(timeout)
+
+
+def test_a_report_that_lands_as_the_child_ends_is_read_not_taken_for_a_failure(
+    ctx: FakeContext, jobs: SweepJobs, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    raced = RacedQueue(ctx)
+    monkeypatch.setattr(ctx, "Queue", lambda: raced)
+
+    def child(document: Mapping[str, Any], base: str, out: str, workers: int, q: Any) -> None:
+        q.put(("done", None))  # and exits at once, before the reader takes it
+
+    jobs.target = child
+    sid = jobs.start(small(), ROOT).id
+    until(lambda: jobs.status(sid).state != "running")
+    s = jobs.status(sid)
+    ctx.processes[0].hold.set()
+    jobs.wait(sid, WAIT)
+    assert (s.state, s.error) == ("done", None)
+    assert raced.timeouts == [sweepjobs.LAST_REPORT]
+    assert not (tmp_path / "sweeps" / sid / sweepjobs.ERROR).exists()
+
+
 def test_a_child_that_ends_without_a_word_failed_with_its_exit_code(
     ctx: FakeContext, jobs: SweepJobs, tmp_path: Path
 ) -> None:
