@@ -191,6 +191,7 @@ class TickGroup:
                 turn += 1
                 due.sort(key=_order)
             last = len(due) - 1
+            ended: list[tuple[Runner, EndReason]] = []
             for place, (at, _, runner) in enumerate(due):
                 if place == 0:
                     self._first[min(int((monotonic() - at) / width), nbins)] += 1
@@ -201,11 +202,15 @@ class TickGroup:
                         self._last_max = late
                 try:
                     if runner._tick():
-                        self._end(runner, "duration")
+                        ended.append((runner, "duration"))
                 except Exception as exc:
-                    self._end(runner, runner._failed(exc))
+                    ended.append((runner, runner._failed(exc)))
             self.rounds += 1
             self.steps += len(due)
+            # Ended once the round is counted: whoever reads the timing on an end finds its
+            # last tick in it.
+            for runner, reason in ended:
+                self._end(runner, reason)
         with self._lock:
             left, self._members = self._members, []
         for runner in left:

@@ -560,3 +560,27 @@ def test_trials_of_two_dts_take_turns_at_being_last(monkeypatch: Any) -> None:
     shared = [v for v in by_round.values() if len(v) == 2]
     assert len(shared) == 10  # 0, 20, ... 180 ms
     assert {v[-1] for v in shared} == {"A", "B"}, shared  # none always last
+
+
+def test_a_trials_end_finds_its_last_tick_counted_in_the_groups_timing() -> None:
+    """A worker answers a ``ticks`` request right after a trial's end: the round that ended
+    it is counted by then (it was counted after the end once, and a test read 89 of 90)."""
+    group = TickGroup("test-end-counted")
+    log: list[tuple[str, int, float]] = []
+    seen: list[tuple[int, int]] = []
+    a = Trial("A", group, 5, log)
+    b = Trial("B", group, 3, log)
+    for t in (a, b):
+
+        def end(reason: EndReason, own: Callable[[EndReason], None] = t._end) -> None:
+            timing = group.timing()
+            seen.append((int(timing["steps"]), int(timing["rounds"])))
+            own(reason)
+
+        t.runner._on_end = end
+    start_together([a, b])
+    assert a.done.wait(10) and b.done.wait(10)
+    group.close()
+    steps = sorted(s for s, _ in seen)
+    assert steps[0] >= 6 and steps[1] == 8, seen  # B's 3 with A's first 3 at least; all 8
+    assert all(rounds >= 3 for _, rounds in seen), seen
