@@ -305,10 +305,11 @@ def test_a_client_is_read_only_while_the_api_has_credit_for_its_messages() -> No
         run.api.send(b"M" + _ADOPT.pack(1, 5))
         assert [run.until(b"R")[6:] for _ in range(5)] == [b"%d" % i for i in range(32, 37)]
         end = time.monotonic() + 5
-        while sink.watched & selectors.EVENT_READ or sink.inbox:  # spent, nothing held
-            assert time.monotonic() < end
+        # Spent, nothing held. (The process's thread relays a message before it takes its
+        # credit: read all three until they settle, as a CI run once caught it in between.)
+        while sink.watched & selectors.EVENT_READ or sink.inbox or sink.credit:
+            assert time.monotonic() < end, (sink.watched, len(sink.inbox), sink.credit)
             time.sleep(0.01)
-        assert sink.credit == 0
         run.api.send(b"M" + _ADOPT.pack(1, 3))  # credit given back adds up
         run.api.send(b"M" + _ADOPT.pack(1, 2))
         peer.sendall(b"".join(client_frame(Opcode.TEXT, b"x%d" % i) for i in range(5)))
