@@ -3,12 +3,13 @@ one measure over one or two swept keys out, as a figure (``hrn plot DIR --x KEY 
 --measure NAME [--facet KEY]``).
 
 What flows through it: the folder's two files, read into :class:`SweepResults` (the swept
-columns, the measures, one row per run, as text); a choice of keys and a measure, checked
-against them (:func:`check`); per panel (one per value of ``facet``) a :class:`Panel`, the
-median of the measure per cell over every other swept dimension (seeds, other keys) with
-the counts of its runs that never arrived and that broke passivity; then a
-``matplotlib.figure.Figure`` (:func:`draw`): heat maps with two keys, lines with one,
-points when an axis is a ``[random]`` key (its values do not repeat, so there are no cells).
+columns, the measures, one row per run, as text; server/figures/sweepresults.py); a choice
+of keys and a measure, checked against them (:func:`check`); per panel (one per value of
+``facet``) a :class:`Panel`, the median of the measure per cell over every other swept
+dimension (seeds, other keys) with the counts of its runs that never arrived and that broke
+passivity; then a ``matplotlib.figure.Figure`` (:func:`draw`): heat maps with two keys,
+lines with one, points when an axis is a ``[random]`` key (its values do not repeat, so
+there are no cells).
 
 Nothing else of the sweep is read: not its scenario, not its cache, so a folder copied off a
 cluster draws the same map.
@@ -16,8 +17,6 @@ cluster draws the same map.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -30,6 +29,14 @@ from numpy.typing import NDArray
 
 from server.figures.canvas import LEGEND_RIGHT, new_figure, plain, png, style_axes
 from server.figures.recorded import FigureError, FloatArray
+from server.figures.sweepresults import BOOKKEEPING as BOOKKEEPING
+from server.figures.sweepresults import RESULTS_CSV as RESULTS_CSV
+from server.figures.sweepresults import SEED_KEY as SEED_KEY
+from server.figures.sweepresults import SWEEP_JSON as SWEEP_JSON
+from server.figures.sweepresults import SweepResults as SweepResults
+from server.figures.sweepresults import as_number
+from server.figures.sweepresults import is_sweep as is_sweep
+from server.figures.sweepresults import load as load
 
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
@@ -40,13 +47,6 @@ if TYPE_CHECKING:
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
-#: The two files of a sweep's folder this module reads (docs/sweeps.md).
-SWEEP_JSON = "sweep.json"
-RESULTS_CSV = "results.csv"
-#: results.csv's columns that are neither a swept key nor a measure.
-BOOKKEEPING = ("run", "hash", "path", "reason")
-#: The seed column ``seeds = N`` adds (a swept key).
-SEED_KEY = "sim.seed"
 #: The measure that says whether a run arrived (empty: it never did).
 ARRIVAL = "arrival_time"
 #: The measure compared with PASSIVITY_TOLERANCE.
@@ -86,102 +86,6 @@ class ChoiceError(FigureError):
         super().__init__(message)
         self.option = option
         self.value = value
-
-
-@dataclass(frozen=True)
-class SweepResults:
-    """A sweep's results, as its folder holds them.
-
-    ``keys``: the swept columns of results.csv in its order (grid keys, random keys,
-    ``sim.seed``); ``random``: those drawn from ``[random]`` (continuous: no cells);
-    ``measures``: every other column but the bookkeeping ones; ``rows``: one per run, each
-    column's text as written (an empty cell is a null measure); ``label``: the sweep's
-    scenario name (or the folder's name)."""
-
-    keys: tuple[str, ...]
-    random: frozenset[str]
-    measures: tuple[str, ...]
-    rows: tuple[dict[str, str], ...]
-    label: str
-
-    def column(self, name: str) -> FloatArray:
-        """A measure's values, shape (runs,): NaN where the cell is empty (null)."""
-        out = np.full(len(self.rows), np.nan)
-        for i, row in enumerate(self.rows):
-            text = row.get(name, "")
-            if text == "":
-                continue
-            try:
-                out[i] = float(text)
-            except ValueError:
-                raise FigureError(
-                    f"{RESULTS_CSV}: run {row.get('run', i)}: {name} = {text!r} is not a number"
-                ) from None
-        return out
-
-    def values(self, key: str) -> list[str]:
-        """The distinct values of a swept key: ascending when each is a number, else in the
-        order they first appear (a grid's order)."""
-        seen = list(dict.fromkeys(row[key] for row in self.rows))
-        numbers = [_number(v) for v in seen]
-        if all(n is not None for n in numbers):
-            return [
-                v for _, v in sorted(zip([float(n or 0.0) for n in numbers], seen, strict=True))
-            ]
-        return seen
-
-
-def _number(text: str) -> float | None:
-    try:
-        return float(text)
-    except ValueError:
-        return None
-
-
-def is_sweep(folder: str | Path) -> bool:
-    """Whether ``folder`` is a sweep's folder (it has ``sweep.json``)."""
-    return (Path(folder) / SWEEP_JSON).is_file()
-
-
-def load(folder: str | Path) -> SweepResults:
-    """The results of the sweep in ``folder``; a FigureError saying which file is missing
-    or what in it is not as ``hrn sweep`` writes it."""
-    folder = Path(folder)
-    try:
-        doc = json.loads((folder / SWEEP_JSON).read_text())
-    except FileNotFoundError:
-        raise FigureError(f"{folder}: no {SWEEP_JSON}: not a sweep's folder") from None
-    except json.JSONDecodeError as exc:
-        raise FigureError(f"{folder / SWEEP_JSON}: not JSON ({exc})") from None
-    sweep = doc.get("sweep") if isinstance(doc, dict) else None
-    if not isinstance(sweep, dict):
-        raise FigureError(f"{folder / SWEEP_JSON}: expected an object with a 'sweep' object")
-    try:
-        text = (folder / RESULTS_CSV).read_text()
-    except FileNotFoundError:
-        raise FigureError(
-            f"{folder}: no {RESULTS_CSV} yet (the sweep writes it as its runs finish)"
-        ) from None
-    reader = csv.DictReader(text.splitlines())
-    header = list(reader.fieldnames or [])
-    if not header or header[0] != "run":
-        raise FigureError(f"{folder / RESULTS_CSV}: expected a header starting with 'run'")
-    rows = tuple(reader)
-    for row in rows:
-        if None in row or None in row.values():
-            raise FigureError(
-                f"{folder / RESULTS_CSV}: run {row.get('run')}: expected {len(header)} cells"
-            )
-    if not rows:
-        raise FigureError(f"{folder / RESULTS_CSV}: no runs yet")
-    grid = sweep.get("grid") or {}
-    drawn = {k for k in (sweep.get("random") or {}) if k not in ("samples", "seed")}
-    swept = {*grid, *drawn, SEED_KEY}
-    keys = tuple(c for c in header if c in swept)
-    measures = tuple(c for c in header if c not in swept and c not in BOOKKEEPING)
-    name = sweep.get("scenario")
-    label = Path(name).stem if isinstance(name, str) and name else folder.name
-    return SweepResults(keys, frozenset(drawn), measures, rows, label)
 
 
 def check(
@@ -415,7 +319,7 @@ def _ticks(set_ticks: Any, set_labels: Any, values: Sequence[str]) -> None:
 
 
 def _short(text: str) -> str:
-    n = _number(text)
+    n = as_number(text)
     return f"{n:.4g}" if n is not None and len(text) > 6 else text
 
 
@@ -437,7 +341,7 @@ def _lines(
     ax = fig.add_subplot(1, 1, 1)
     style_axes(ax)
     xs = cells[0].xs
-    numbers = [_number(v) for v in xs]
+    numbers = [as_number(v) for v in xs]
     numeric = all(n is not None for n in numbers)
     at = np.array(numbers, dtype=float) if numeric else np.arange(len(xs), dtype=float)
     for k, p in enumerate(cells):
@@ -505,7 +409,7 @@ def _axis(results: SweepResults, key: str) -> FloatArray:
     """A key's value per run as a number (its rank among the values when not numbers)."""
     values = results.values(key)
     rank = {v: i for i, v in enumerate(values)}
-    numbers = [_number(v) for v in values]
+    numbers = [as_number(v) for v in values]
     if all(n is not None for n in numbers):
         return np.array([float(row[key]) for row in results.rows])
     return np.array([float(rank[row[key]]) for row in results.rows])
