@@ -1,8 +1,8 @@
 // The experimenter console: a live view of the selected trial (every robot, the graph, z,
-// q_r(t)), live plots, controls (start, pause, resume, stop, emergency stop: also Escape),
-// live parameters and links, and the trials list. The scenarios and their editor
-// (scenarios.js), the trial form (trialform.js) and the results (results.js) are panels of
-// its one app object; drawing on requestAnimationFrame from the newest frame.
+// q_r(t)), live plots, links, and the trials list. The controls (start, pause, resume, stop,
+// emergency stop: also Escape; the live parameters: controls.js), the scenarios and their
+// editor (scenarios.js), the trial form (trialform.js) and the results (results.js) are
+// panels of its one app object; drawing on requestAnimationFrame from the newest frame.
 
 import { Api, ApiError } from "./api.js";
 import { FieldView, Trail } from "./field.js";
@@ -13,6 +13,7 @@ import { TrialSocket, socketUrl } from "./protocol.js";
 import { errors, recordedFrames } from "./recorded.js";
 import { LIVE_STATES, ResultsPanel, fmt } from "./results.js";
 import { ScenarioPanel } from "./scenarios.js";
+import { ControlsPanel } from "./controls.js";
 import { TrialForm } from "./trialform.js";
 import { $, setError } from "./dom.js";
 import { markDegraded } from "./degraded.js";
@@ -85,6 +86,16 @@ class ExperimenterApp {
     this.links = new LinksPanel($("links-panel"), (changes) =>
       this.api.post(`/api/trials/${this.selected}/params`, changes),
     );
+    this.controls = new ControlsPanel({
+      api: () => this.api,
+      selected: () => this.selected,
+      changed: (id, view) => {
+        this.trials.set(id, view);
+        this.trialChanged(view);
+      },
+      refresh: () => this.refreshTrials(),
+      observer: this.observer,
+    });
   }
 
   start() {
@@ -150,22 +161,7 @@ class ExperimenterApp {
     $("token-dialog").addEventListener("cancel", (e) => {
       if (!this.token) e.preventDefault(); // the console cannot work without it
     });
-    window.addEventListener("keydown", (e) => {
-      if (e.key === "Escape" && !this.observer) {
-        e.preventDefault();
-        this.estopAll();
-      }
-    });
-    $("estop-all").addEventListener("click", () => this.estopAll());
-    for (const action of ["start", "pause", "resume", "stop"]) {
-      $(`act-${action}`).addEventListener("click", () => this.act(action));
-    }
-    $("act-estop").addEventListener("click", () => this.act("estop"));
-    $("params").addEventListener("submit", (e) => {
-      e.preventDefault();
-      const key = e.submitter?.dataset.param;
-      if (key) this.setParam(key);
-    });
+    this.controls.wire();
     $("compare-with").addEventListener("change", () => this.showResults(true));
     window.addEventListener("resize", () => {
       this.view.resize();
@@ -420,78 +416,6 @@ class ExperimenterApp {
       edges: this.hello.graph,
     });
     if (f) $("trial-info").dataset.t = f.t.toFixed(2);
-  }
-
-  // -- controls ------------------------------------------------------------------------------
-
-  async act(action) {
-    const id = this.selected;
-    if (!id) return;
-    setError($("trial-error"), "");
-    try {
-      const view = await this.api.post(`/api/trials/${id}/${action}`);
-      this.trials.set(id, view);
-      this.trialChanged(view);
-    } catch (err) {
-      setError($("trial-error"), err.message);
-    }
-    this.refreshTrials();
-  }
-
-  async estopAll() {
-    const button = $("estop-all");
-    button.classList.add("pressed");
-    setTimeout(() => button.classList.remove("pressed"), 600);
-    const said = $("estop-status");
-    try {
-      const got = await this.api.post("/api/estop");
-      said.textContent = got.stopped.length
-        ? `Emergency stop: ${got.stopped.join(", ")}`
-        : "Emergency stop: nothing was running";
-      said.classList.remove("bad");
-    } catch (err) {
-      said.textContent = `EMERGENCY STOP FAILED: ${err.message}`;
-      said.classList.add("bad");
-    }
-    said.hidden = false;
-    clearTimeout(this.estopTimer);
-    this.estopTimer = setTimeout(() => {
-      said.hidden = true;
-    }, 15_000);
-    this.refreshTrials();
-  }
-
-  async setParam(key) {
-    const id = this.selected;
-    const inputId = key === "channel.delay" ? "p-delay" : "p-gain";
-    const input = $(inputId);
-    const error = $(`${inputId}-error`);
-    setError(error, "");
-    input.removeAttribute("aria-invalid");
-    let value;
-    try {
-      value = JSON.parse(input.value);
-    } catch {
-      setError(error, `${key}: expected a number (or a JSON list, one per edge), got ${JSON.stringify(input.value)}`);
-      input.setAttribute("aria-invalid", "true");
-      return;
-    }
-    try {
-      const got = await this.api.post(`/api/trials/${id}/params`, { [key]: value });
-      const a = got.applied[0];
-      setError(error, "");
-      error.hidden = false;
-      error.classList.add("ok");
-      error.textContent = `set at t = ${a.t.toFixed(2)} s (was ${JSON.stringify(a.previous)})`;
-      setTimeout(() => {
-        error.classList.remove("ok");
-        setError(error, "");
-      }, 4000);
-    } catch (err) {
-      const p = err instanceof ApiError ? err.problems.find((q) => q.field === key) : null;
-      setError(error, p ? `${p.field}: ${p.message}` : err.message);
-      input.setAttribute("aria-invalid", "true");
-    }
   }
 
   showResults(force) {
