@@ -5,6 +5,7 @@ field, and a finished trial's metrics, figures and downloads."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import subprocess
 import sys
@@ -14,6 +15,7 @@ from typing import Any
 
 import httpx
 from playwright.sync_api import BrowserContext, Page
+from websockets.exceptions import ConnectionClosed
 
 from tests.browser.conftest import FAST, TOKEN, Server
 from tests.browser.support import RED, ROBOT, count_near, field_pixel, near, pixel
@@ -162,13 +164,17 @@ def test_a_degraded_trial_is_marked_in_the_trials_list(
         while recv(ws, "frame")["seq"] != 1:  # applied; no command follows
             pass
         # Pings keep the participant connected (the heartbeat), frames are read as they come.
+        # The server closes the socket once the trial has ended, which can be before the
+        # API reports it finished (that waits for its summary's commit).
         end, pinged = time.monotonic() + 20, 0.0
-        while (view := server.trial(stale["id"]))["state"] != "finished":
-            assert time.monotonic() < end, view["state"]
-            if time.monotonic() - pinged > 0.2:
-                send(ws, type="ping")
-                pinged = time.monotonic()
-            recv(ws)
+        with contextlib.suppress(ConnectionClosed):
+            while (view := server.trial(stale["id"]))["state"] != "finished":
+                assert time.monotonic() < end, view["state"]
+                if time.monotonic() - pinged > 0.2:
+                    send(ws, type="ping")
+                    pinged = time.monotonic()
+                recv(ws)
+    view = server.wait_state(stale["id"], "finished")
     assert view["degraded"] and any("DEGRADED_STALE_SHARE" in r for r in view["degraded"])
     assert view["timing"]["stale_share"] > 0.5
     console(page, server)
