@@ -78,9 +78,9 @@ CASES: list[PlantCase] = [
     # Each real-robot driver against its protocol peer on 127.0.0.1 (tests/peers), paced in
     # real time; the tolerance is the peers' pose lag at the suite's speeds (m): 0.6 s of
     # lag at 0.05 m/s, since a busy machine delays a pose by several ticks (seen: 5.8 mm on
-    # a quiet machine, 10.9 mm in a loaded CI run, 21.4 mm at load 6). The check's random free motion moves a
-    # body only a few mm, so here it bounds the lag; that the peers' robots really move is
-    # tests/test_drivers.py's closed trial reaching the reference.
+    # a quiet machine, 10.9 mm in a loaded CI run, 21.4 mm at load 6). The check's random
+    # free motion moves a body only a few mm, so here it bounds the lag; that the peers'
+    # robots really move is tests/test_drivers.py's closed trial reaching the reference.
     *(PlantCase(f"driver-{name}", make, tolerance=3e-2) for name, make in DRIVER_FACTORIES.items()),
 ]
 
