@@ -45,6 +45,7 @@ from server.api.deps import Server, Settings, scenario_resolver
 from server.api.edge import BodyLimits, SecurityHeaders
 from server.api.priority import Priority, Urgent
 from server.capacity import Capacity
+from server.collector import Collector
 from server.errors import (
     Conflict,
     HrnError,
@@ -130,9 +131,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.server = server
         # A session whose trial the previous process left running offers its repeat now.
         await server.sessions.resume()
+        collecting = (
+            asyncio.create_task(Collector().run(lambda: any(trials.places().values())))
+            if settings.collector
+            else None
+        )
         try:
             yield
         finally:
+            if collecting is not None:
+                collecting.cancel()
             jobs = getattr(app.state, "sweeps", None)
             if jobs is not None:  # a running sweep's child process ends with the server
                 await asyncio.to_thread(jobs.close)

@@ -228,6 +228,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             workers=args.workers,
             max_trials=args.max_trials,
             fanout=args.fanout,
+            collector=True,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -65,6 +65,10 @@ class Settings:
     """Host names (beside the bind address, localhost, 127.0.0.1 and ::1) whose ``Host``
     header links may be built on and whose pages may open websockets
     (``HRN_ALLOWED_HOSTS``, comma-separated)."""
+    collector: bool = False
+    """Keep the garbage collector off the live trials' objects while any trial holds a place
+    (``server.collector``): ``hrn serve`` sets it; a test's in-process app does not, since it
+    would freeze the test process's objects too."""
     workers: int | None = None
     """Worker processes that step the trials (``HRN_WORKERS``, ``--workers``); None: one
     per core (``os.cpu_count()``); 0: every trial steps in the API process, as before."""
