@@ -258,6 +258,13 @@ async def one_run(
         if now_ and then:
             offered += now_["offered"] - then["offered"]
             dropped += now_["dropped"] - then["dropped"]
+    # The participants' frames the server skipped on the wire (the client had not taken the
+    # previous one): a missing frame that was published.
+    part_dropped = sum(
+        a["frames_by_role"].get("participant", {}).get("dropped", 0)
+        - b["frames_by_role"].get("participant", {}).get("dropped", 0)
+        for a, b in zip(after, before, strict=True)
+    )
     late = sum(
         a["frames_unpublished"]["late"] - b["frames_unpublished"]["late"]
         for a, b in zip(after, before, strict=True)
@@ -290,6 +297,7 @@ async def one_run(
         "unpublished_idle": idle / len(after) / (rate * window),
         "participant_lost": max(lost),
         "participant_missing": max(short),
+        "participant_skipped": part_dropped,
         "estop_http": estop_http,
         "estop_observer": max(estop_seen) if estop_seen else None,
         "cpu_api": (api1 - api0) / window,

@@ -142,18 +142,26 @@ def trace_report(path: Path, r: dict[str, Any]) -> str:
     (from the frame before it to the frame after it); then the window's totals."""
     trace = orjson.loads(path.read_bytes())
     t0, t1 = r["window"]
-    lines = [f"trace {path.name}: {len(r['participant_gaps_at'])} participant gaps"]
+    lines = [
+        f"trace {path.name}: {len(r['participant_gaps_at'])} participant gaps, "
+        f"{r.get('participant_skipped')} participant frames skipped on the wire"
+    ]
 
     def near(kind: str, a: float, b: float) -> list[list[Any]]:
         return [e for e in trace[kind] if a - 0.005 <= e[0] <= b + 0.005]
 
+    kinds: dict[str, int] = {}
     for trial, a, b in r["participant_gaps_at"]:
         missed = [e for e in near("missed", a, b) if e[2] == trial]
+        for e in missed:
+            kinds[e[1]] = kinds.get(e[1], 0) + e[3]
+        if not missed:
+            kinds["none"] = kinds.get("none", 0) + 1
         lags = near("lag", a, b)
         worst = max(lags, key=lambda e: e[1]) if lags else None
         lines.append(
             f"  {a - t0:7.3f} s +{1e3 * (b - a):5.1f} ms {trial[:8]}: "
-            + (", ".join(f"{e[1]} {e[3]}" for e in missed) or "no miss traced")
+            + (", ".join(_miss(e) for e in missed) or "no miss traced")
             + (
                 f"; loop lag {1e3 * worst[1]:.1f} ms (cpu {1e3 * worst[2]:.1f}, "
                 f"run-queue {1e3 * worst[3]:.1f} ms)"
@@ -162,6 +170,12 @@ def trace_report(path: Path, r: dict[str, Any]) -> str:
             )
             + "".join(f"; gc{e[1]} {1e3 * e[2]:.1f} ms" for e in near("gc", a, b))
         )
+        for e in [e for e in trace.get("turns", []) if a - 0.01 <= e[0] <= b + 0.005]:
+            lines.append(
+                f"      turn ends {1e3 * (e[0] - a):+6.1f} ms: {e[1]:.1f} ms wall, cpu {e[2]:.1f},"
+                f" {e[3]} callbacks; " + ", ".join(f"{n} {d:.1f}" for n, d in e[4])
+            )
+    lines.append(f"  gaps by kind (periods): {kinds}")
     inside = [e for e in trace["lag"] if t0 <= e[0] < t1]
     late = sum(e[3] for e in trace["missed"] if t0 <= e[0] < t1 and e[1] == "late")
     idle = sum(e[3] for e in trace["missed"] if t0 <= e[0] < t1 and e[1] == "idle")
@@ -175,6 +189,20 @@ def trace_report(path: Path, r: dict[str, Any]) -> str:
         f"{1e3 * max((e[2] for e in gcs), default=0):.1f} ms)"
     )
     return "\n".join(lines)
+
+
+def _miss(e: list[Any]) -> str:
+    """One traced miss: its kind and periods, how late the loop was (late), the trial's
+    last looks (ms after their frame's deadline, tick, new) and, for idle, how late the
+    awaited tick landed against its due time and after the frame's deadline."""
+    text = f"{e[1]} {e[3]}"
+    if e[1] == "late":
+        text += f" (behind {1e3 * e[4]:.1f} ms)"
+    if len(e) > 5:
+        text += " looks " + " ".join(f"{d:+.1f}/{k}{'*' if new else ''}" for d, k, new in e[5][-4:])
+    if len(e) > 6 and e[6] is not None:
+        text += f"; next tick {e[6][0]} landed {e[6][1]:.1f} ms after due, seen {e[6][2]:+.1f}"
+    return text
 
 
 def profile_text(prof: Path) -> None:

@@ -10,7 +10,14 @@ by SIGTERM, as in ``profiled.py``) OUT gets one JSON object of wall-clock times
   late, with the main thread's CPU time and run-queue wait over that sleep (its
   ``schedstat``): CPU used means the loop was busy, a run-queue wait that it was runnable
   but not running (other processes had the cores), neither that it waited (the GIL, I/O);
-- ``gc``: each garbage collection of the API process: its generation and duration.
+- ``gc``: each garbage collection of the API process: its generation and duration;
+- ``turns``: each event-loop turn whose callbacks ran longer than TURN s: its end, its
+  callbacks' wall time, the main thread's CPU time over them, how many ran, and the longest
+  few (name, duration);
+- ``looks`` (inside each ``missed`` entry): the trial's last looks at its newest tick
+  before the miss (loop time minus the frame's deadline, the tick index, whether new), and
+  for ``idle`` how late the next tick landed against its own due time (``t0 + k dt`` on
+  the loop clock, ``t0`` the earliest any tick of the trial was seen).
 
 For finding where a participant's missing frames went (docs/server.md, "Round 17").
 """
@@ -18,8 +25,10 @@ For finding where a participant's missing frames went (docs/server.md, "Round 17
 from __future__ import annotations
 
 import asyncio
+import collections
 import gc
 import json
+import math
 import runpy
 import signal
 import sys
@@ -32,6 +41,10 @@ from typing import Any
 LAG = 0.004
 #: The watcher's sleep (s).
 WATCH = 0.002
+#: A loop turn whose callbacks ran longer than this (s) is recorded.
+TURN = 0.003
+#: Looks kept per trial (for the context of a miss).
+LOOKS = 8
 
 
 def _exit(signum: int, frame: FrameType | None) -> None:
@@ -45,6 +58,61 @@ def _schedstat(tid: int) -> tuple[int, int]:
     return int(cpu), int(wait)
 
 
+def _looks(clock: object) -> list[Any]:
+    """The clock's trial's last looks (ms after their frame's deadline, tick, new), and
+    for the last one how late its tick was against the tick's due time (ms)."""
+    looks = getattr(clock, "looks", None)
+    if not looks:
+        return []
+    return list(looks)
+
+
+def _name(callback: Any) -> str:
+    """A loop callback's name: a task's coroutine, else the function's qualified name."""
+    owner = getattr(callback, "__self__", None)
+    if isinstance(owner, asyncio.Task):
+        coro = owner.get_coro()
+        return f"task {getattr(coro, '__qualname__', repr(coro))}"
+    return str(getattr(callback, "__qualname__", repr(callback)))[:80]
+
+
+def _trace_turns(trace: dict[str, list[Any]]) -> None:
+    """Record the event loop's long turns (``trace["turns"]``): every callback's duration,
+    summed per turn, the main thread's CPU over the turn, and the longest few."""
+    trace["turns"] = []
+    turn: list[tuple[float, Any]] = []
+    handle_run = asyncio.events.Handle._run
+    run_once = asyncio.base_events.BaseEventLoop._run_once  # type: ignore[attr-defined]
+
+    def timed_run(self: asyncio.Handle) -> None:
+        t = time.perf_counter()
+        try:
+            handle_run(self)
+        finally:
+            turn.append((time.perf_counter() - t, self._callback))  # type: ignore[attr-defined]
+
+    def timed_once(self: asyncio.AbstractEventLoop) -> None:
+        turn.clear()
+        c0 = time.thread_time()
+        run_once(self)
+        busy = sum(d for d, _ in turn)
+        if busy > TURN:
+            cpu = time.thread_time() - c0
+            top = sorted(turn, key=lambda e: -e[0])[:4]
+            trace["turns"].append(
+                (
+                    time.time(),
+                    round(1e3 * busy, 2),
+                    round(1e3 * cpu, 2),
+                    len(turn),
+                    [(_name(cb), round(1e3 * d, 2)) for d, cb in top],
+                )
+            )
+
+    asyncio.events.Handle._run = timed_run  # type: ignore[method-assign]
+    asyncio.base_events.BaseEventLoop._run_once = timed_once  # type: ignore[attr-defined]
+
+
 def _trial(clock: object) -> str | None:
     trial: str | None = getattr(clock, "trial_id", None)
     return trial
@@ -56,7 +124,7 @@ def main() -> None:
     out, module = sys.argv[1], sys.argv[3]
     sys.argv = [module, *sys.argv[4:]]
     signal.signal(signal.SIGTERM, _exit)
-    trace: dict[str, list[Any]] = {"missed": [], "lag": [], "gc": []}
+    trace: dict[str, list[Any]] = {"missed": [], "lag": [], "gc": [], "turns": []}
     gc_start: list[float] = []
 
     def on_gc(phase: str, info: dict[str, Any]) -> None:
@@ -66,6 +134,7 @@ def main() -> None:
             trace["gc"].append((time.time(), info["generation"], time.perf_counter() - gc_start[0]))
 
     gc.callbacks.append(on_gc)
+    _trace_turns(trace)
 
     from server import broadcast, frameclock, trial
 
@@ -85,18 +154,45 @@ def main() -> None:
         at = clock_next(self, now)
         if self.late != late:
             behind = now - (self.i or 0) * self.period
-            trace["missed"].append((time.time(), "late", _trial(self), self.late - late, behind))
+            trace["missed"].append(
+                (time.time(), "late", _trial(self), self.late - late, behind, _looks(self))
+            )
         return at
 
     def traced_looked(self: frameclock.FrameClock, fresh: bool, now: float) -> float | None:
         idle = self.idle
         at = clock_looked(self, fresh, now)
         if self.idle != idle:
-            trace["missed"].append((time.time(), "idle", _trial(self), 1, 0.0))
+            entry = [time.time(), "idle", _trial(self), 1, 0.0, _looks(self), None]
+            trace["missed"].append(entry)
+            self.pending_idle = entry  # type: ignore[attr-defined]
         return at
 
     frameclock.FrameClock.next = traced_next  # type: ignore[method-assign]
     frameclock.FrameClock.looked = traced_looked  # type: ignore[method-assign]
+    publish = broadcast.Broadcaster.publish
+
+    def traced_publish(self: broadcast.Broadcaster, later: Any = None) -> bool:
+        fresh = publish(self, later)
+        clock, k = self.clock, self._last_k
+        now = asyncio.get_running_loop().time()
+        looks = getattr(clock, "looks", None)
+        if looks is None:
+            looks = clock.looks = collections.deque(maxlen=LOOKS)  # type: ignore[attr-defined]
+            clock.t0 = math.inf  # type: ignore[attr-defined]
+            clock.dt = self.frames.dt  # type: ignore[attr-defined]
+        due = (clock.i or 0) * clock.period
+        looks.append((round(1e3 * (now - due), 2), k, fresh))
+        if fresh and k is not None:
+            clock.t0 = min(clock.t0, now - k * clock.dt)  # type: ignore[attr-defined]
+            pending = getattr(clock, "pending_idle", None)
+            if pending is not None:  # the tick the idle period waited for: how late it was
+                clock.pending_idle = None  # type: ignore[attr-defined]
+                landed = now - (clock.t0 + k * clock.dt)  # type: ignore[attr-defined]
+                pending[6] = (k, round(1e3 * landed, 2), round(1e3 * (now - due), 2))
+        return fresh
+
+    broadcast.Broadcaster.publish = traced_publish  # type: ignore[method-assign]
     start = broadcast.Broadcaster.start
     watching: list[asyncio.Task[None]] = []
     tid = threading.main_thread().native_id
