@@ -1,12 +1,10 @@
 """Websocket fan-out: frames at the display rate, encoded once, newest only to a slow client.
 
-Each connected client has a :class:`Client` with one *frame slot* and a queue of control
-messages (hello, status, error, pong). The :class:`Broadcaster` of a trial wakes at the
-display rate (deadlines on the event loop clock), takes the runner's newest tick, encodes one
-frame per role with orjson and drops it into every client's slot. A client's own task sends
-what its slot holds when the previous send has gone out: a slow client simply skips frames
-(the slot is overwritten), it never builds a queue and never delays the others. Control
-messages are never dropped and go before a pending frame.
+The :class:`Broadcaster` of a trial wakes at the display rate (deadlines on the event loop
+clock, ``server.frameclock``), takes the runner's newest tick, encodes one frame per role
+with orjson and offers it to every client (``server.fanclient.Client``: one frame slot, a
+slow client skips frames). The participant's frames have a clock of their own on the same
+grid, which sends a frame late rather than skip it (``FrameClock.slack``).
 
 Each trial's :class:`server.framestats.FrameStats` counts what the fan-out delivered: the
 latency from a frame's encoding to the end of its send, and the frames of each role
@@ -18,18 +16,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections import deque
-from collections.abc import Awaitable, Callable
-from typing import Any, Protocol
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import orjson
 from numpy.typing import NDArray
 
-from server.frameclock import RETRY_SHARE, FrameClock, sleep_until
+from server.fanclient import Client
+from server.frameclock import PARTICIPANT_SLACK, RETRY_SHARE, FrameClock, sleep_until
 from server.framestats import FrameStats
 from server.linkwatch import LINKS_RATE
-from server.protocol import VERSION, Role
+from server.protocol import VERSION
 from server.rows import RowLayout
 from server.runner import Latest
 from server.scenario import Scenario
@@ -44,156 +42,9 @@ TRAIL_SPACING = 0.05
 
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
 
-Send = Callable[[str], Awaitable[None]]
-Close = Callable[[int, str], Awaitable[None]]
 #: A trial's observer frame to the fan-out process (``server.fanout``): its bytes on the
 #: wire, and its encoding time (``time.monotonic()``).
 Publish = Callable[[bytes, float], None]
-
-
-class Relay(Protocol):
-    """Where an adopted client's messages go (``server.fanout.Adopted``): in order, now."""
-
-    def send(self, text: str) -> None: ...
-
-    def close(self, code: int, reason: str) -> None: ...
-
-
-class Client:
-    """One websocket connection's outgoing side.
-
-    Parameters
-    ----------
-    role : "participant" | "observer" | "experimenter"
-    send, close : coroutines
-        Send one text message; close with a code and reason.
-    handoff : callable, optional
-        Called (event loop) before each send: ``Runner.handoff``, which lets a tick that
-        is due take the GIL before the socket writes.
-    wire : callable (frame bytes) -> bool or None, optional
-        Writes a frame's bytes on the wire (``server.wire``) at once: True if written,
-        False if skipped (the client has not taken the previous one), None when it cannot
-        now (the frame then takes the slot and ``send``). Without it, every frame is sent
-        by this client's task.
-    """
-
-    def __init__(
-        self,
-        role: Role,
-        send: Send,
-        close: Close,
-        handoff: Callable[[], None] | None = None,
-        wire: Callable[[bytes], bool | None] | None = None,
-    ) -> None:
-        self.role: Role = role
-        self._send = send
-        self._handoff = handoff
-        self._close = close
-        self._wire = wire
-        # The task is sending (a control message, or a frame from the slot): a frame
-        # written on the wire meanwhile could overtake a message that was queued before it.
-        self._sending = False
-        self._frame: str | None = None
-        # time.monotonic() at the encoding of the frame in the slot.
-        self._frame_at = 0.0
-        self._control: deque[str | tuple[int, str]] = deque()
-        self._ready = asyncio.Event()
-        self.frames_offered = 0
-        self.frames_sent = 0
-        self.frames_dropped = 0
-        #: Where the latency of each frame sent goes (the trial's; set by Broadcaster.add).
-        self.frame_stats: FrameStats | None = None
-        #: Set once the fan-out process has adopted this client's socket
-        #: (``server.fanout``): its control messages and its close go there at once, its
-        #: frames go once per trial (``Broadcaster.fanout``), and its counts come back
-        #: from that process.
-        self.adopted: Relay | None = None
-
-    @property
-    def idle(self) -> bool:
-        """Nothing queued, in the slot or being sent: what was offered has gone out."""
-        return not self._control and self._frame is None and not self._sending
-
-    @property
-    def sees_all(self) -> bool:
-        return self.role != "participant"
-
-    def offer_frame(self, text: str, at: float | None = None, wire: bytes | None = None) -> None:
-        """The newest frame, encoded at ``at`` (``time.monotonic()``; None: now); replaces
-        one not sent yet. With ``wire`` (its bytes on the wire, ``server.wire.text_frame``)
-        it is written at once when nothing is queued before it."""
-        if self.adopted is not None:  # the trial's frame goes to the fan-out process
-            return
-        if at is None:
-            at = time.monotonic()
-        if wire is not None and self._wire is not None and not self._control and not self._sending:
-            if self._handoff is not None:
-                self._handoff()
-            written = self._wire(wire)
-            if written is not None:
-                self.frames_offered += 1
-                if self._frame is not None:  # an older frame in the slot: this one replaces it
-                    self._frame = None
-                    self.frames_dropped += 1
-                if written:
-                    self.frames_sent += 1
-                    if self.frame_stats is not None:
-                        self.frame_stats.sent(time.monotonic() - at)
-                else:
-                    self.frames_dropped += 1
-                return
-        if self._frame is not None:
-            self.frames_dropped += 1
-        self.frames_offered += 1
-        self._frame = text
-        self._frame_at = at
-        self._ready.set()
-
-    def send(self, text: str) -> None:
-        """A control message: sent in order, never dropped."""
-        if self.adopted is not None:
-            self.adopted.send(text)
-            return
-        self._control.append(text)
-        self._ready.set()
-
-    def close(self, code: int, reason: str) -> None:
-        """Close after the control messages queued so far."""
-        if self.adopted is not None:
-            self.adopted.close(code, reason)
-            return
-        self._control.append((code, reason))
-        self._ready.set()
-
-    async def pump(self) -> None:
-        """Send until closed (run as this connection's task)."""
-        while True:
-            await self._ready.wait()
-            self._ready.clear()
-            while self._control:
-                item = self._control.popleft()
-                if isinstance(item, tuple):
-                    self._sending = True  # for good: nothing goes after the close
-                    with contextlib.suppress(Exception):  # already gone: nothing to tell
-                        await self._close(*item)
-                    return
-                await self._send_now(item)
-            frame, self._frame = self._frame, None
-            if frame is not None:
-                at = self._frame_at  # before the await: a newer frame may take the slot
-                await self._send_now(frame)
-                self.frames_sent += 1
-                if self.frame_stats is not None:
-                    self.frame_stats.sent(time.monotonic() - at)
-
-    async def _send_now(self, text: str) -> None:
-        if self._handoff is not None:
-            self._handoff()
-        self._sending = True
-        try:
-            await self._send(text)
-        finally:
-            self._sending = False
 
 
 class Frames:
@@ -369,8 +220,16 @@ class Broadcaster:
         self.trail = Trail()
         #: z as the participant was shown it (under a display link: late), for its hello.
         self.shown_trail = Trail()
+        # The tick each role's frame showed last, and the trail's.
         self._last_k: int | None = None
-        self.clock = FrameClock(self.period, RETRY_SHARE * min(frames.dt, self.period))
+        self._part_k: int | None = None
+        self._trail_k: int | None = None
+        retry = RETRY_SHARE * min(frames.dt, self.period)
+        #: When the observers' (and the experimenter's) frames go, and the participant's:
+        #: the same grid, but the participant's frame may go up to PARTICIPANT_SLACK periods
+        #: late rather than be skipped (``FrameClock``).
+        self.clock = FrameClock(self.period, retry)
+        self.participant_clock = FrameClock(self.period, retry, PARTICIPANT_SLACK)
         self._task: asyncio.Task[None] | None = None
         self.frame_stats = FrameStats()
         #: The fan-out process's publisher of this trial's observer frame, once it has
@@ -395,7 +254,7 @@ class Broadcaster:
         self.frames = frames
         self.trail = Trail()
         self.shown_trail = Trail()
-        self._last_k = None
+        self._last_k = self._part_k = self._trail_k = None
 
     def add(self, client: Client) -> None:
         """Register a client and give it the newest frame at once (a rejoin sees where
@@ -416,6 +275,10 @@ class Broadcaster:
         return {
             **self.frame_stats.result(self.clients),
             "frames_unpublished": {"late": self.clock.late, "no_tick": self.clock.idle},
+            "participant_unpublished": {
+                "late": self.participant_clock.late,
+                "no_tick": self.participant_clock.idle,
+            },
         }
 
     def send_all(self, build: Callable[[bool], dict[str, Any]]) -> None:
@@ -442,43 +305,64 @@ class Broadcaster:
         return orjson.dumps(msg, option=_NUMPY)
 
     def publish(self, later: Callable[[Callable[[], None]], object] | None = None) -> bool:
-        """One display frame: the newest tick, if it is new, to every client. Whether there
-        was a new tick. With ``later`` (the fan-out's task passes ``loop.call_soon``) the
+        """One display frame of every role: the newest tick, if it is new, to every client.
+        Whether there was a new tick (``_publish``)."""
+        return any(self._publish(later, True, True))
+
+    def _publish(
+        self,
+        later: Callable[[Callable[[], None]], object] | None,
+        participant: bool,
+        seeing: bool,
+    ) -> tuple[bool, bool]:
+        """The participant's frame (if ``participant``) and the other roles' (if
+        ``seeing``): the newest tick, to each that did not show it yet. Whether each had a
+        new tick. With ``later`` (the fan-out's task passes ``loop.call_soon``) the
         participant's frame goes now and the other roles' in the callback handed to it:
         every trial that publishes in this loop turn writes its participant's frame before
         any trial writes its observers'."""
         latest = self._latest()
-        if latest.k == self._last_k:
-            return False
-        self._last_k = latest.k
+        k = latest.k
+        part = participant and k != self._part_k
+        sees = seeing and k != self._last_k
+        if part:
+            self._part_k = k
+        if sees:
+            self._last_k = k
+        if not (part or sees):
+            return part, sees
         rl = self.frames.layout
-        self.trail.add(float(latest.row[rl.t]), latest.row[rl.z])
-        if latest.shown is not None and rl.zshown is not None:
-            self.shown_trail.add(latest.shown * self.frames.dt, latest.row[rl.zshown])
-        else:
-            self.shown_trail.add(float(latest.row[rl.t]), latest.row[rl.z])
+        if k != self._trail_k:
+            self._trail_k = k
+            self.trail.add(float(latest.row[rl.t]), latest.row[rl.z])
+            if latest.shown is not None and rl.zshown is not None:
+                self.shown_trail.add(latest.shown * self.frames.dt, latest.row[rl.zshown])
+            else:
+                self.shown_trail.add(float(latest.row[rl.t]), latest.row[rl.z])
         links = None
-        if self._links is not None:
+        if sees and self._links is not None:
             self._links_due -= 1
             if self._links_due <= 0:
                 self._links_due = self._links_every
                 links = self._links()
         if not self.clients:
-            return True
+            return part, sees
         at = time.monotonic()  # the frames' encoding: their latency counts from here
         # The participant first: the one client whose latency is a closed loop (command ->
         # frame) does not wait behind every observer's send.
-        seeing = [c for c in self.clients if c.sees_all]
-        if len(seeing) < len(self.clients):
+        if part:
             self._offer([c for c in self.clients if not c.sees_all], latest, None, at)
-        if seeing:
+        seeing_clients = [c for c in self.clients if c.sees_all] if sees else []
+        if seeing_clients:
             if later is None:
-                self._offer(seeing, latest, links, at)
+                self._offer(seeing_clients, latest, links, at)
             else:
                 later(
-                    lambda: self._offer([c for c in seeing if c in self.clients], latest, links, at)
+                    lambda: self._offer(
+                        [c for c in seeing_clients if c in self.clients], latest, links, at
+                    )
                 )
-        return True
+        return part, sees
 
     def _offer(
         self, clients: list[Client], latest: Latest, links: dict[str, Any] | None, at: float
@@ -490,25 +374,33 @@ class Broadcaster:
         sees = clients[0].sees_all
         raw = self._raw(sees, latest, links if sees else None)
         wire = text_frame(raw)
-        fanout = self.fanout
-        if fanout is not None:  # once for every adopted client, the others as before
-            direct = [c for c in clients if c.adopted is None]
-            if len(direct) < len(clients):
-                fanout(wire, at)
-            clients = direct
-        if clients:
+        # An adopted client's frame goes to the fan-out process, once for all of the trial's
+        # (none before the broadcaster was told of it); the others' as before.
+        direct = [c for c in clients if c.adopted is None]
+        if len(direct) < len(clients) and self.fanout is not None:
+            self.fanout(wire, at)
+        if direct:
             text = raw.decode()
-            for c in clients:
+            for c in direct:
                 c.offer_frame(text, at, wire)
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
-        clock, later = self.clock, loop.call_soon
+        later = loop.call_soon
+        # The participant's clock and the others': on the same grid, so both are due in
+        # the same wake-up (and read the slot once) unless one frame is late or retried.
+        part, seeing = self.participant_clock, self.clock
+        now = loop.time()
+        at_part, at_seeing = part.after(None, now), seeing.after(None, now)
         while True:
-            at = clock.next(loop.time())
-            if at is not None:
-                await sleep_until(loop, at)
-            again = clock.looked(self.publish(later), loop.time())
-            while again is not None:
-                await sleep_until(loop, again)
-                again = clock.looked(self.publish(later), loop.time())
+            when = min(at_part, at_seeing)
+            if when > loop.time():
+                await sleep_until(loop, when)
+            now = max(loop.time(), when)  # a wake-up on time is due, to the clock's tick
+            due_part, due_seeing = at_part <= now, at_seeing <= now
+            fresh_part, fresh_seeing = self._publish(later, due_part, due_seeing)
+            now = loop.time()
+            if due_part:
+                at_part = part.after(fresh_part, now)
+            if due_seeing:
+                at_seeing = seeing.after(fresh_seeing, now)

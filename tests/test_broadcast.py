@@ -4,6 +4,7 @@ each role's frame from a sample row, the trail, and the broadcaster's display cl
 from __future__ import annotations
 
 import asyncio
+import math
 from types import SimpleNamespace
 from typing import Any
 
@@ -11,8 +12,9 @@ import numpy as np
 import orjson
 import pytest
 
-from server import broadcast, protocol
+from server import broadcast, fanclient, protocol
 from server.broadcast import TRAIL_POINTS, TRAIL_SPACING, Broadcaster, Client, Frames, Trail
+from server.frameclock import FrameClock
 from server.framestats import FRAME_LATENCY_BIN, FrameStats
 from server.linkwatch import LINKS_RATE
 from server.rows import RowLayout
@@ -379,14 +381,19 @@ def test_frames_leave_on_display_deadlines_and_never_burst(monkeypatch: pytest.M
     monkeypatch.setattr(broadcast, "sleep_until", sleep_until)
     b, _, _ = fan_out(scenario())  # 50 Hz: period 20 ms
 
-    def publish(later: Any = None) -> bool:
+    # The participant's clock like the observers' here (both due at each wake-up): this
+    # is the observers' rule (the participant's: the test after this one).
+    b.participant_clock = FrameClock(b.period, b.clock.retry)
+
+    def publish(later: Any, participant: bool, seeing: bool) -> tuple[bool, bool]:
+        assert participant and seeing
         published.append(round(clock[0] - 100.0, 9))
         clock[0] += costs.get(len(published), 0.0)
         if len(published) == 9:
             raise Stop
-        return True
+        return True, True
 
-    monkeypatch.setattr(b, "publish", publish)
+    monkeypatch.setattr(b, "_publish", publish)
     with pytest.raises(Stop):
         asyncio.run(b._run())
     # 2 took 15 ms: 3 waits only 5 ms, until its deadline. 5 took 50 ms: 6 (due at 0.12) is
@@ -657,6 +664,7 @@ def test_a_frames_latency_runs_from_its_encoding_to_the_end_of_its_send(
 ) -> None:
     clock = Ticking(0.0)
     monkeypatch.setattr(broadcast, "time", clock)
+    monkeypatch.setattr(fanclient, "time", clock)
 
     async def run() -> Client:
         sent: list[str] = []
@@ -705,6 +713,7 @@ def test_the_broadcasters_stats_count_each_role_and_the_clients_that_left(
 ) -> None:
     clock = Ticking(0.0)
     monkeypatch.setattr(broadcast, "time", clock)
+    monkeypatch.setattr(fanclient, "time", clock)
 
     async def run() -> None:
         s = scenario()
@@ -750,6 +759,7 @@ def test_each_publish_stamps_its_frames_once_before_encoding(
 ) -> None:
     clock = Ticking(1.0)  # every reading of the clock is a second later
     monkeypatch.setattr(broadcast, "time", clock)
+    monkeypatch.setattr(fanclient, "time", clock)
 
     async def run() -> None:
         s = scenario()
@@ -1020,14 +1030,18 @@ def test_the_loop_looks_again_on_the_loops_clock_until_a_tick_lands(
     monkeypatch.setattr(broadcast, "sleep_until", sleep_until)
     b, _, _ = fan_out(scenario())  # 50 Hz: period 20 ms; retry 5 ms
 
-    def publish(later: Any = None) -> bool:
+    b.participant_clock = FrameClock(b.period, b.clock.retry)  # the observers' rule here
+
+    def publish(later: Any, participant: bool, seeing: bool) -> tuple[bool, bool]:
+        assert participant and seeing
         looks.append(round(clock[0] - 100.0, 9))
         try:
-            return next(fresh)
+            new = next(fresh)
         except StopIteration:
             raise Stop from None
+        return new, new
 
-    monkeypatch.setattr(b, "publish", publish)
+    monkeypatch.setattr(b, "_publish", publish)
     with pytest.raises(Stop):
         asyncio.run(b._run())
     # 0.02 new; 0.04 none, again at 0.045 none, 0.05 new; 0.06 new; 0.08 none, 0.085 and
@@ -1035,6 +1049,56 @@ def test_the_loop_looks_again_on_the_loops_clock_until_a_tick_lands(
     assert looks == [0.02, 0.04, 0.045, 0.05, 0.06, 0.08, 0.085, 0.09, 0.095, 0.1, 0.12]
     assert slept == looks
     assert b.clock.retry == pytest.approx(0.005) and b.clock.idle == 0
+
+
+def test_a_stalled_loop_sends_the_participant_its_frame_late_and_skips_the_observers(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The participant's clock against the observers', on a clock of our own: a publish
+    that stalls the loop for 50 ms (a full garbage collection took 32) skips the observers'
+    frame that fell more than a period behind, but the participant's goes late, and its next
+    ones go one per new tick (a tick every 10 ms) until they are back on the grid: none of
+    its periods is lost, and none gets two frames at once."""
+    clock = [100.0]
+    seen = {"participant": -1, "seeing": -1}
+    sent: dict[str, list[float]] = {"participant": [], "seeing": []}
+
+    async def sleep_until(on: Any, when: float) -> None:
+        clock[0] = when
+
+    loop = SimpleNamespace(time=lambda: clock[0], call_soon=lambda f: f())
+    monkeypatch.setattr(broadcast, "asyncio", SimpleNamespace(get_running_loop=lambda: loop))
+    monkeypatch.setattr(broadcast, "sleep_until", sleep_until)
+    b, _, _ = fan_out(scenario())  # 50 Hz: period 20 ms; retry 5 ms
+
+    def publish(later: Any, participant: bool, seeing: bool) -> tuple[bool, bool]:
+        if clock[0] > 100.2 + 1e-9:
+            raise Stop
+        k = math.floor(round((clock[0] - 100.0) / 0.01, 9))  # the newest tick: one per 10 ms
+        fresh = []
+        for role, due in (("participant", participant), ("seeing", seeing)):
+            new = due and k > seen[role]
+            if new:
+                seen[role] = k
+                sent[role].append(round(clock[0] - 100.0, 9))
+            fresh.append(new)
+        if len(sent["participant"]) == 3 and participant:
+            clock[0] += 0.05  # the third frame's publish stalls the loop
+        return fresh[0], fresh[1]
+
+    monkeypatch.setattr(b, "_publish", publish)
+    with pytest.raises(Stop):
+        asyncio.run(b._run())
+    # Frame 3 (due 0.06) ends at 0.11: frame 4 (0.08) is 30 ms late. The observers skip it
+    # (more than a period) and take frame 5 (0.10) at once, then 6 at 0.12 and on.
+    assert sent["seeing"] == [0.02, 0.04, 0.06, 0.11, 0.12, 0.14, 0.16, 0.18, 0.2]
+    assert b.clock.late == 1
+    # The participant: frame 4 at once with tick 11; frame 5 (0.10) waits for tick 12,
+    # looking again every 5 ms (0.115, 0.12); frame 6 (0.12) for tick 13 (0.125, 0.13);
+    # frame 7 (0.14) on time, with tick 14.
+    assert sent["participant"] == [0.02, 0.04, 0.06, 0.11, 0.12, 0.13, 0.14, 0.16, 0.18, 0.2]
+    assert b.participant_clock.late == 0 and b.participant_clock.idle == 0
+    assert b.stats()["participant_unpublished"] == {"late": 0, "no_tick": 0}
 
 
 def test_the_retry_is_half_a_tick_or_half_a_period_whichever_is_shorter() -> None:

@@ -39,7 +39,10 @@ def test_an_adopted_client_sends_and_closes_through_its_relay_and_takes_no_frame
     assert client.idle
     client.adopted = relay
     client.send("status")
-    client.offer_frame("f1")
+    b, _, now = fan_out(scenario())
+    b.clients.add(client)
+    now[0] = tick(scenario(), 2, 5)
+    b.publish()  # no publisher told yet: the frame goes nowhere, not to its slot
     client.close(1000, "done")
     assert relay.log == ["status", (1000, "done")]
     assert client.idle and client.frames_offered == 0

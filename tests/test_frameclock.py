@@ -132,3 +132,41 @@ def test_a_clock_that_never_saw_a_tick_looks_once_and_counts_nothing() -> None:
 def test_a_look_before_the_first_frame_is_a_mistake_that_says_so() -> None:
     with pytest.raises(AssertionError, match=r"^next\(\) before looked\(\)$"):
         FrameClock(0.25, 0.125).looked(False, 1.0)
+
+
+def test_a_clock_with_slack_sends_a_frame_up_to_that_many_periods_late_and_skips_beyond() -> None:
+    clock = FrameClock(0.02, 0.005, slack=2)  # the participant's
+    clock.next(1.0)  # frame 51 due at 1.02
+    assert clock.next(1.075) is None  # frame 52 (1.04) is 35 ms late: it still goes
+    assert clock.i == 52 and clock.late == 0
+    assert clock.next(1.075) is None  # frame 53 (1.06) 15 ms late: at once too
+    assert clock.i == 53 and clock.late == 0
+    assert clock.next(1.185) is None  # frame 54 (1.08) 105 ms late: to frame 58 (45 ms)
+    assert clock.i == 58 and clock.late == 4
+    assert clock.next(1.185) is None and clock.i == 59  # (1.18) 5 ms late
+    assert clock.next(1.185) == pytest.approx(1.20)  # back on the grid
+    exact = FrameClock(0.02, 0.005, slack=2)
+    exact.next(1.0)
+    assert exact.next(1.0799) is None and exact.i == 52 and exact.late == 0  # just under 2
+
+
+def test_a_clock_with_slack_looks_again_for_its_tick_past_the_next_deadline() -> None:
+    clock = FrameClock(0.02, 0.005, slack=2)
+    clock.next(1.0)
+    clock.looked(True, 1.02)  # frame 51 had its tick: the trial ticks
+    clock.next(1.02)  # frame 52 due at 1.04
+    assert clock.looked(False, 1.04) == pytest.approx(1.045)
+    assert clock.looked(False, 1.06) == pytest.approx(1.065)  # past frame 53's deadline
+    assert clock.looked(False, 1.0751) is None  # less than a retry before 1.08: given up
+    assert clock.idle == 1
+    with pytest.raises(ValueError, match="slack: expected at least 1 period, got 0"):
+        FrameClock(0.02, 0.005, slack=0)
+
+
+def test_after_a_look_the_next_look_is_the_retry_or_the_next_deadline() -> None:
+    clock = FrameClock(0.02, 0.005)
+    assert clock.after(None, 1.0) == pytest.approx(1.02)  # the first: no look yet
+    assert clock.after(True, 1.02) == pytest.approx(1.04)
+    assert clock.after(False, 1.04) == pytest.approx(1.045)  # no tick: again
+    assert clock.after(False, 1.0551) == pytest.approx(1.06)  # given up: the next frame
+    assert clock.after(True, 1.085) == pytest.approx(1.085)  # frame 54 (1.08) late: at once

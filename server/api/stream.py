@@ -42,8 +42,8 @@ from server import protocol
 from server.api.auth import origin_refusal, websocket_refusal
 from server.api.deps import get_server
 from server.api.priority import Priority
-from server.broadcast import Client, Close, Send
 from server.command import FLOOD_SECONDS, Flood, TokenBucket, flood_limit
+from server.fanclient import Client, Close, Send
 from server.protocol import HEARTBEAT, HEARTBEAT_CLOSE, POLICY_CLOSE, BadMessage, Command
 from server.trial import LiveTrial
 from server.wire import Wire
