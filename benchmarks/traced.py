@@ -139,10 +139,13 @@ def main() -> None:
     from server import broadcast, frameclock, trial
 
     trial_init = trial.LiveTrial.__init__
+    dt_of = [0.01]  # the trials' tick (the same scenario in the benchmark)
 
     def traced_init(self: trial.LiveTrial, *args: Any, **kw: Any) -> None:
         trial_init(self, *args, **kw)
         self.broadcaster.clock.trial_id = self.id  # type: ignore[attr-defined]
+        self.broadcaster.participant_clock.trial_id = self.id  # type: ignore[attr-defined]
+        dt_of[0] = self.broadcaster.frames.dt
 
     trial.LiveTrial.__init__ = traced_init  # type: ignore[method-assign]
 
@@ -170,29 +173,36 @@ def main() -> None:
 
     frameclock.FrameClock.next = traced_next  # type: ignore[method-assign]
     frameclock.FrameClock.looked = traced_looked  # type: ignore[method-assign]
-    publish = broadcast.Broadcaster.publish
+    publish = broadcast.Broadcaster._publish
 
-    def traced_publish(self: broadcast.Broadcaster, later: Any = None) -> bool:
-        fresh = publish(self, later)
-        clock, k = self.clock, self._last_k
+    def traced_publish(
+        self: broadcast.Broadcaster, later: Any, participant: bool, seeing: bool
+    ) -> tuple[bool, bool]:
+        fresh = publish(self, later, participant, seeing)
         now = asyncio.get_running_loop().time()
+        if participant:
+            _look(self.participant_clock, fresh[0], self._part_k, now)
+        if seeing:
+            _look(self.clock, fresh[1], self._last_k, now)
+        return fresh
+
+    def _look(clock: frameclock.FrameClock, fresh: bool, k: int | None, now: float) -> None:
         looks = getattr(clock, "looks", None)
         if looks is None:
             looks = clock.looks = collections.deque(maxlen=LOOKS)  # type: ignore[attr-defined]
             clock.t0 = math.inf  # type: ignore[attr-defined]
-            clock.dt = self.frames.dt  # type: ignore[attr-defined]
+            clock.dt = dt_of[0]  # type: ignore[attr-defined]
         due = (clock.i or 0) * clock.period
         looks.append((round(1e3 * (now - due), 2), k, fresh))
-        if fresh and k is not None:
+        if fresh and k:  # tick 0 is the state before the start: no arrival time
             clock.t0 = min(clock.t0, now - k * clock.dt)  # type: ignore[attr-defined]
             pending = getattr(clock, "pending_idle", None)
             if pending is not None:  # the tick the idle period waited for: how late it was
                 clock.pending_idle = None  # type: ignore[attr-defined]
                 landed = now - (clock.t0 + k * clock.dt)  # type: ignore[attr-defined]
                 pending[6] = (k, round(1e3 * landed, 2), round(1e3 * (now - due), 2))
-        return fresh
 
-    broadcast.Broadcaster.publish = traced_publish  # type: ignore[method-assign]
+    broadcast.Broadcaster._publish = traced_publish  # type: ignore[method-assign]
     start = broadcast.Broadcaster.start
     watching: list[asyncio.Task[None]] = []
     tid = threading.main_thread().native_id

@@ -170,3 +170,15 @@ def test_after_a_look_the_next_look_is_the_retry_or_the_next_deadline() -> None:
     assert clock.after(False, 1.04) == pytest.approx(1.045)  # no tick: again
     assert clock.after(False, 1.0551) == pytest.approx(1.06)  # given up: the next frame
     assert clock.after(True, 1.085) == pytest.approx(1.085)  # frame 54 (1.08) late: at once
+
+
+def test_each_ticking_period_without_a_frame_counts_once_more() -> None:
+    clock = FrameClock(0.02, 0.005)
+    clock.next(1.0)
+    clock.looked(True, 1.02)  # the trial ticks
+    for start in (1.04, 1.08):  # twice: a period without a tick, then one with
+        clock.next(start - 0.02)
+        assert clock.looked(False, start + 0.016) is None  # given up: counted
+        clock.next(start + 0.016)
+        clock.looked(True, start + 0.02)
+    assert clock.idle == 2
