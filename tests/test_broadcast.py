@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Callable
 from types import SimpleNamespace
 from typing import Any
 
@@ -1162,3 +1163,67 @@ def test_frames_on_the_wire_are_counted_one_by_one_with_their_latency() -> None:
     assert stats.latency.total == 3
     latency = stats.latency.quantile(1.0)
     assert latency is not None and latency < FRAME_LATENCY_BIN * 20  # encoded just before
+
+
+def test_each_clocks_look_publishes_its_roles_frame_alone_and_the_observers_go_later(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``_publish`` for one role (the participant's clock looking again, or the observers'
+    alone) sends that role's frame and not the other's; a tick each role showed already is
+    not new to it; the observers' frame (with its links block) goes in the callback handed
+    to ``later``, stamped with the encoding time, as through ``publish(later)``."""
+    s = scenario()
+    k = [5]
+    monkeypatch.setattr(broadcast, "time", Ticking(0.001))
+    b = Broadcaster(
+        Frames(s, 0.0),
+        lambda: Latest(k[0], tick(s).row, -1),
+        lambda: (None, 0),
+        rate=60.0,
+        links=lambda: LINKS_BLOCK,
+    )
+    seen: list[tuple[str, int, bool, float | None]] = []
+    for role in ("participant", "observer"):
+        c = Client(role, Socket().send, Socket().close)  # type: ignore[arg-type]
+
+        def offer(text: str, at: float | None, wire: bytes | None = None, r: str = role) -> None:
+            msg = orjson.loads(text)
+            seen.append((r, msg["k"], "links" in msg, at))
+
+        c.offer_frame = offer  # type: ignore[method-assign]
+        b.clients.add(c)
+    later: list[Callable[[], None]] = []
+    assert b._publish(later.append, True, False) == (True, False)  # the participant's look
+    assert [(r, kk) for r, kk, _, _ in seen] == [("participant", 5)] and not later
+    assert b._publish(later.append, True, False) == (False, False)  # tick 5 again
+    assert b._publish(later.append, False, True) == (False, True)  # the observers': new to them
+    assert len(seen) == 1 and len(later) == 1
+    later.pop()()
+    role, kk, links, at = seen[-1]
+    assert (role, kk, links) == ("observer", 5, True)  # every 6th frame at 60 Hz: this one
+    assert at is not None and at == pytest.approx(100.0 + 0.001 * 2)  # its encoding's stamp
+    k[0] = 6
+    assert b.publish(later.append) is True  # both roles, the observers' later
+    assert [(r, kk) for r, kk, _, _ in seen[-1:]] == [("participant", 6)] and len(later) == 1
+    later.pop()()
+    assert [(r, kk) for r, kk, _, _ in seen[-1:]] == [("observer", 6)]
+
+
+def test_the_fanout_process_gets_a_roles_frame_only_when_a_client_of_it_is_adopted() -> None:
+    s = scenario()
+    b, _, now = fan_out(s)
+    published: list[bytes] = []
+    b.fanout = lambda wire, at: published.append(wire)
+    part = Client("participant", Socket().send, Socket().close)
+    direct = Client("observer", Socket().send, Socket().close)
+    adopted = Client("observer", Socket().send, Socket().close)
+    adopted.adopted = SimpleNamespace(send=lambda text: None, close=lambda code, why: None)
+    b.clients |= {part, direct}
+    now[0] = tick(s, 2, 5)
+    b.publish()
+    assert published == []  # nobody adopted: nothing for the fan-out process
+    b.clients.add(adopted)
+    now[0] = tick(s, 3, 6)
+    b.publish()
+    assert len(published) == 1 and b'"energy"' in published[0]  # the observers' frame, once
+    assert (part.frames_offered, direct.frames_offered, adopted.frames_offered) == (2, 2, 0)
