@@ -23,7 +23,7 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 
-from server.fanclient import Client
+from server.fanclient import Client as Client  # still server.broadcast.Client for its users
 from server.frameclock import PARTICIPANT_SLACK, RETRY_SHARE, FrameClock, sleep_until
 from server.framestats import FrameStats
 from server.linkwatch import LINKS_RATE

@@ -18,6 +18,7 @@ from server.broadcast import TRAIL_POINTS, TRAIL_SPACING, Broadcaster, Client, F
 from server.frameclock import FrameClock
 from server.framestats import FRAME_LATENCY_BIN, FrameStats
 from server.linkwatch import LINKS_RATE
+from server.protocol import Role
 from server.rows import RowLayout
 from server.runner import Latest
 from server.scenario import Scenario
@@ -1183,14 +1184,15 @@ def test_each_clocks_look_publishes_its_roles_frame_alone_and_the_observers_go_l
         links=lambda: LINKS_BLOCK,
     )
     seen: list[tuple[str, int, bool, float | None]] = []
-    for role in ("participant", "observer"):
-        c = Client(role, Socket().send, Socket().close)  # type: ignore[arg-type]
+    roles: tuple[Role, ...] = ("participant", "observer")
+    for role in roles:
+        c = Client(role, Socket().send, Socket().close)
 
         def offer(text: str, at: float | None, wire: bytes | None = None, r: str = role) -> None:
             msg = orjson.loads(text)
             seen.append((r, msg["k"], "links" in msg, at))
 
-        c.offer_frame = offer  # type: ignore[method-assign]
+        c.offer_frame = offer  # type: ignore[method-assign,assignment]
         b.clients.add(c)
     later: list[Callable[[], None]] = []
     assert b._publish(later.append, True, False) == (True, False)  # the participant's look
@@ -1199,8 +1201,8 @@ def test_each_clocks_look_publishes_its_roles_frame_alone_and_the_observers_go_l
     assert b._publish(later.append, False, True) == (False, True)  # the observers': new to them
     assert len(seen) == 1 and len(later) == 1
     later.pop()()
-    role, kk, links, at = seen[-1]
-    assert (role, kk, links) == ("observer", 5, True)  # every 6th frame at 60 Hz: this one
+    who, kk, links, at = seen[-1]
+    assert (who, kk, links) == ("observer", 5, True)  # every 6th frame at 60 Hz: this one
     assert at is not None and at == pytest.approx(100.0 + 0.001 * 2)  # its encoding's stamp
     k[0] = 6
     assert b.publish(later.append) is True  # both roles, the observers' later
