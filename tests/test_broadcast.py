@@ -1214,18 +1214,23 @@ def test_each_clocks_look_publishes_its_roles_frame_alone_and_the_observers_go_l
 def test_the_fanout_process_gets_a_roles_frame_only_when_a_client_of_it_is_adopted() -> None:
     s = scenario()
     b, _, now = fan_out(s)
-    published: list[bytes] = []
-    b.fanout = lambda wire, at: published.append(wire)
+    published: list[tuple[bytes, float]] = []
     part = Client("participant", Socket().send, Socket().close)
     direct = Client("observer", Socket().send, Socket().close)
     adopted = Client("observer", Socket().send, Socket().close)
     adopted.adopted = SimpleNamespace(send=lambda text: None, close=lambda code, why: None)
-    b.clients |= {part, direct}
+    b.clients |= {part, direct, adopted}
+    now[0] = tick(s, 1, 4)
+    b.publish()  # no publisher told yet: the adopted client's frame goes nowhere
+    assert adopted.frames_offered == 0
+    b.clients.discard(adopted)
+    b.fanout = lambda wire, at: published.append((wire, at))
     now[0] = tick(s, 2, 5)
     b.publish()
     assert published == []  # nobody adopted: nothing for the fan-out process
     b.clients.add(adopted)
     now[0] = tick(s, 3, 6)
     b.publish()
-    assert len(published) == 1 and b'"energy"' in published[0]  # the observers' frame, once
-    assert (part.frames_offered, direct.frames_offered, adopted.frames_offered) == (2, 2, 0)
+    assert len(published) == 1 and b'"energy"' in published[0][0]  # the observers', once
+    assert isinstance(published[0][1], float)  # with its encoding's stamp
+    assert (part.frames_offered, direct.frames_offered, adopted.frames_offered) == (3, 3, 0)
