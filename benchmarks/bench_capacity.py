@@ -265,6 +265,16 @@ async def one_run(
         - b["frames_by_role"].get("participant", {}).get("dropped", 0)
         for a, b in zip(after, before, strict=True)
     )
+    # The participants' own clock (a server with one: its periods without a frame).
+    part_unpublished = [
+        sum(
+            a["participant_unpublished"][kind] - b["participant_unpublished"][kind]
+            for a, b in zip(after, before, strict=True)
+        )
+        if "participant_unpublished" in after[0]
+        else None
+        for kind in ("late", "no_tick")
+    ]
     late = sum(
         a["frames_unpublished"]["late"] - b["frames_unpublished"]["late"]
         for a, b in zip(after, before, strict=True)
@@ -298,6 +308,7 @@ async def one_run(
         "participant_lost": max(lost),
         "participant_missing": max(short),
         "participant_skipped": part_dropped,
+        "participant_unpublished": part_unpublished,
         "estop_http": estop_http,
         "estop_observer": max(estop_seen) if estop_seen else None,
         "cpu_api": (api1 - api0) / window,
