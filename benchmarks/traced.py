@@ -5,7 +5,7 @@ by SIGTERM, as in ``profiled.py``) OUT gets one JSON object of wall-clock times
 
 - ``missed``: each time a trial's frame clock gave up display periods (``late``: the loop
   woke more than a period late: how many periods, and how late; ``idle``: no new tick at
-  any look), with the trial's id;
+  any look), with the trial's id; ``p-late``, ``p-idle`` on the participant's clock;
 - ``lag``: each time a watcher task on the event loop (a 2 ms sleep) woke more than LAG s
   late, with the main thread's CPU time and run-queue wait over that sleep (its
   ``schedstat``): CPU used means the loop was busy, a run-queue wait that it was runnable
@@ -113,6 +113,11 @@ def _trace_turns(trace: dict[str, list[Any]]) -> None:
     asyncio.base_events.BaseEventLoop._run_once = timed_once  # type: ignore[attr-defined]
 
 
+def _kind(clock: object, kind: str) -> str:
+    """A miss's kind, marked ``p-`` on the participant's clock (one with slack)."""
+    return f"p-{kind}" if getattr(clock, "slack", 1) > 1 else kind
+
+
 def _trial(clock: object) -> str | None:
     trial: str | None = getattr(clock, "trial_id", None)
     return trial
@@ -158,7 +163,7 @@ def main() -> None:
         if self.late != late:
             behind = now - (self.i or 0) * self.period
             trace["missed"].append(
-                (time.time(), "late", _trial(self), self.late - late, behind, _looks(self))
+                (time.time(), _kind(self, "late"), _trial(self), self.late - late, behind, _looks(self))
             )
         return at
 
@@ -166,7 +171,7 @@ def main() -> None:
         idle = self.idle
         at = clock_looked(self, fresh, now)
         if self.idle != idle:
-            entry = [time.time(), "idle", _trial(self), 1, 0.0, _looks(self), None]
+            entry = [time.time(), _kind(self, "idle"), _trial(self), 1, 0.0, _looks(self), None]
             trace["missed"].append(entry)
             self.pending_idle = entry  # type: ignore[attr-defined]
         return at
