@@ -163,7 +163,14 @@ def main() -> None:
         if self.late != late:
             behind = now - (self.i or 0) * self.period
             trace["missed"].append(
-                (time.time(), _kind(self, "late"), _trial(self), self.late - late, behind, _looks(self))
+                (
+                    time.time(),
+                    _kind(self, "late"),
+                    _trial(self),
+                    self.late - late,
+                    behind,
+                    _looks(self),
+                )
             )
         return at
 
