@@ -32,8 +32,8 @@ class FrameClock:
     for its tick): 1 for the observers (the rule above), ``PARTICIPANT_SLACK`` = 2 for the
     participant, the one client in a closed loop. A stall of the loop (a full garbage
     collection took 32 ms at K = 20) then costs the participant no frame: the frame it
-    delayed goes late, and the next ones go with the next ticks (one frame per new tick, at
-    most one a period late), until they are back on the grid.
+    delayed goes late, and the next ones go with the next ticks (one frame per new tick,
+    none more than ``slack`` periods late), until they are back on the grid.
     """
 
     def __init__(self, period: float, retry: float, slack: int = 1) -> None:
