@@ -71,7 +71,9 @@ def loops() -> dict[str, Callable[..., Any]]:
     """The compiled loops by name, compiled on first use (cached on disk by numba)."""
     numba = import_numba(f"{KERNEL_ENV}=numba", "numpy")
     jit = numba.njit(cache=True, fastmath=False, boundscheck=False)
-    return {name: jit(f) for name, f in _PYTHON.items()}
+    from server import tickjit  # numba's own module-level loops: they call each other
+
+    return {name: jit(f) for name, f in _PYTHON.items()} | {"by_block": tickjit.by_block}
 
 
 def loop(name: str, kernel: str) -> Callable[..., Any] | None:
@@ -262,27 +264,6 @@ def block_sums(
     return out, seen, obs
 
 
-def by_block(at: Any, ticks: int, lo: int, blocks: int) -> Any:
-    """The stable order of messages arriving at ticks ``at`` (N,) by arrival block
-    (``at // ticks - lo``, in [0, blocks)), and each block's end in that order (blocks,)."""
-    n = len(at)
-    ends = np.zeros(blocks, dtype=np.int64)
-    for m in range(n):
-        ends[at[m] // ticks - lo] += 1
-    fill = np.zeros(blocks, dtype=np.int64)
-    total = 0
-    for b in range(blocks):
-        fill[b] = total
-        total += ends[b]
-        ends[b] = total
-    order = np.empty(n, dtype=np.int64)
-    for m in range(n):
-        b = at[m] // ticks - lo
-        order[fill[b]] = m
-        fill[b] += 1
-    return order, ends
-
-
 class Cells(NamedTuple):
     """What ``plan_cells`` returns, by name."""
 
@@ -449,5 +430,4 @@ _PYTHON: dict[str, Callable[..., Any]] = {
     "arrival_offsets": arrival_offsets,
     "plan_cells": plan_cells,
     "block_sums": block_sums,
-    "by_block": by_block,
 }

@@ -7,8 +7,11 @@ at most 128 numbers, each added in eight interleaved running sums combined as
 ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)) and the rest after them one by one, fewer
 than 8 numbers one by one; longer arrays split in two at a multiple of 8 near the middle.
 ``pairwise_sum`` does the same (tests/test_tickkernel.py checks it against numpy for every
-length up to some thousands). Imported only by ``tickkernel.loops`` (it needs numba), which
-has checked that numba is there; compiled on first use, cached on disk, no fast-math.
+length up to some thousands). Also the two counting sorts by arrival block, which share
+their prefix sum (``bucket_ends``): ``by_block`` (server/arrivalkernel.py's filing) and
+``sends_by_block`` (server/tickkernel.py's block of sends). Imported only by
+``tickkernel.loops`` and ``arrivalkernel.loops`` (it needs numba), which have checked that
+numba is there; compiled on first use, cached on disk, no fast-math.
 """
 
 from __future__ import annotations
@@ -174,3 +177,103 @@ def file_tick(msgs: Any, slot_rows: Any, c_flat: Any, e: Any, half: float) -> An
         s = s + d3 * d3
         e[ln] = s * half
     return pairwise_sum(e, h)
+
+
+@_jit
+def bucket_ends(ends: Any) -> Any:
+    """A counting sort's prefix sum: each bucket's count ``ends`` (B,) becomes, in place,
+    its end in the sorted order; returns each bucket's start (B,) (where its next item
+    goes)."""
+    fill = np.zeros(len(ends), dtype=np.int64)
+    total = 0
+    for b in range(len(ends)):
+        fill[b] = total
+        total += ends[b]
+        ends[b] = total
+    return fill
+
+
+@_jit
+def by_block(at: Any, ticks: int, lo: int, blocks: int) -> Any:
+    """The stable order of messages arriving at ticks ``at`` (N,) by arrival block
+    (``at // ticks - lo``, in [0, blocks)), and each block's end in that order (blocks,)."""
+    n = len(at)
+    ends = np.zeros(blocks, dtype=np.int64)
+    for m in range(n):
+        ends[at[m] // ticks - lo] += 1
+    fill = bucket_ends(ends)
+    order = np.empty(n, dtype=np.int64)
+    for m in range(n):
+        b = at[m] // ticks - lo
+        order[fill[b]] = m
+        fill[b] += 1
+    return order, ends
+
+
+@_jit
+def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
+    """A block's sends: from the schedule's arrival offsets ``off`` and times ``fr`` (P, H)
+    of ticks k0 .., the messages that fly (offset >= 1), stably ordered by arrival block
+    (``at // ticks``) from their (tick, lane) order: (sig, lane, at, fr) (N,) each; the
+    first arrival block ``lo`` and each block's end in that order (blocks,); which fly,
+    (P, H) as 0.0 or 1.0; whether all of a tick's do, (P,).
+
+    Branch-free where the data decide (a lossy link's cells fly or not at random): the
+    cells that do not fly are sorted too, into a last bucket past the messages' arrays."""
+    p, h = off.shape
+    # each cell's arrival block, divided once (a shift for a power of two, as blocks are:
+    # arrival ticks are >= 0)
+    shift = -1
+    if ticks & (ticks - 1) == 0:
+        shift = 0
+        while (1 << shift) < ticks:
+            shift += 1
+    blk = np.empty((p, h), dtype=np.int64)
+    big = np.iinfo(np.int64).max
+    n = 0
+    lo = big
+    hi = -1
+    for i in range(p):
+        for ln in range(h):
+            d = off[i, ln]
+            flies = d >= 1
+            a = k0 + i + d
+            b = (a >> shift) if shift >= 0 else a // ticks
+            b = b if flies else -1
+            blk[i, ln] = b
+            lo = min(lo, b if flies else big)
+            hi = max(hi, b)
+            n += flies
+    if n == 0:
+        lo = 0
+    blocks = hi - lo + 1 if n else 0
+    # bucket ``blocks``: the cells that do not fly
+    ends = np.zeros(blocks + 1, dtype=np.int64)
+    for i in range(p):
+        for ln in range(h):
+            b = blk[i, ln]
+            r = b - lo if b >= 0 else blocks
+            blk[i, ln] = r
+            ends[r] += 1
+    fill = bucket_ends(ends)
+    sig = np.empty(p * h, dtype=np.int64)
+    lane = np.empty(p * h, dtype=np.int64)
+    at = np.empty(p * h, dtype=np.int64)
+    frm = np.empty(p * h)
+    ok = np.empty((p, h))
+    all_ok = np.ones(p, dtype=np.bool_)
+    for i in range(p):
+        every = True
+        for ln in range(h):
+            r = blk[i, ln]
+            m = fill[r]
+            fill[r] = m + 1
+            sig[m] = k0 + i
+            lane[m] = ln
+            at[m] = k0 + i + off[i, ln]
+            frm[m] = fr[i, ln]
+            flies = r < blocks
+            ok[i, ln] = 1.0 if flies else 0.0
+            every &= flies
+        all_ok[i] = every
+    return sig[:n], lane[:n], at[:n], frm[:n], lo, ends[:blocks], ok, all_ok

@@ -2,9 +2,10 @@
 extra), each one call where the numpy path (the reference) makes some ten to twenty passes
 over a block's (ticks x lanes) arrays or a tick's lanes (docs/links.md, "Speed"):
 
-- ``sends_by_block``: a block's sends from the schedule's arrival offsets, already in the
-  stable order by arrival block that ``InFlight`` files them in (``messages_of`` of
-  server/arrivalkernel.py and ``by_block`` and the four gathers of ``InFlight.add`` fused);
+- server/tickjit.py's ``sends_by_block``: a block's sends from the schedule's arrival
+  offsets, already in the stable order by arrival block that ``InFlight`` files them in
+  (``messages_of`` of server/arrivalkernel.py and ``by_block`` and the four gathers of
+  ``InFlight.add`` fused; ``sends_numpy`` here the reference);
 - ``sync_block``: ``Receiver._sync``'s counters (sent, lost, held, dropped), the lanes'
   last used and newest send ticks, and the held slot's copies, in one pass;
 - server/tickjit.py's ``receive_tick`` (``receive_numpy`` here the reference): a tick's
@@ -56,6 +57,7 @@ def loops() -> dict[str, Callable[..., Any]]:
     jitted: dict[str, Callable[..., Any]] = {
         "receive_tick": tickjit.receive_tick,
         "file_tick": tickjit.file_tick,
+        "sends_by_block": tickjit.sends_by_block,
     }
     return {name: jit(f) for name, f in _PYTHON.items()} | jitted
 
@@ -63,72 +65,6 @@ def loops() -> dict[str, Callable[..., Any]]:
 def loop(name: str, kernel: str) -> Callable[..., Any] | None:
     """The compiled loop ``name`` for ``kernel`` ``numba`` (a resolved one), None for numpy."""
     return loops()[name] if kernel == "numba" else None
-
-
-def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
-    """A block's sends: from the schedule's arrival offsets ``off`` and times ``fr`` (P, H)
-    of ticks k0 .., the messages that fly (offset >= 1), stably ordered by arrival block
-    (``at // ticks``) from their (tick, lane) order: (sig, lane, at, fr) (N,) each; the
-    first arrival block ``lo`` and each block's end in that order (blocks,); which fly,
-    (P, H) as 0.0 or 1.0; whether all of a tick's do, (P,)."""
-    p, h = off.shape
-    # each cell's arrival block (-1: it does not fly), divided once (a shift for a power of
-    # two, as blocks are: arrival ticks are >= 0)
-    shift = -1
-    if ticks & (ticks - 1) == 0:
-        shift = 0
-        while (1 << shift) < ticks:
-            shift += 1
-    blk = np.empty((p, h), dtype=np.int64)
-    n = 0
-    lo = 0
-    hi = -1
-    for i in range(p):
-        for ln in range(h):
-            d = off[i, ln]
-            if d >= 1:
-                a = k0 + i + d
-                b = (a >> shift) if shift >= 0 else a // ticks
-                blk[i, ln] = b
-                if n == 0 or b < lo:
-                    lo = b
-                if n == 0 or b > hi:
-                    hi = b
-                n += 1
-            else:
-                blk[i, ln] = -1
-    blocks = hi - lo + 1 if n else 0
-    ends = np.zeros(blocks, dtype=np.int64)
-    for i in range(p):
-        for ln in range(h):
-            if blk[i, ln] >= 0:
-                ends[blk[i, ln] - lo] += 1
-    fill = np.zeros(blocks, dtype=np.int64)
-    total = 0
-    for b in range(blocks):
-        fill[b] = total
-        total += ends[b]
-        ends[b] = total
-    sig = np.empty(n, dtype=np.int64)
-    lane = np.empty(n, dtype=np.int64)
-    at = np.empty(n, dtype=np.int64)
-    frm = np.empty(n)
-    ok = np.zeros((p, h))
-    all_ok = np.ones(p, dtype=np.bool_)
-    for i in range(p):
-        for ln in range(h):
-            b = blk[i, ln]
-            if b >= 0:
-                m = fill[b - lo]
-                fill[b - lo] = m + 1
-                sig[m] = k0 + i
-                lane[m] = ln
-                at[m] = k0 + i + off[i, ln]
-                frm[m] = fr[i, ln]
-                ok[i, ln] = 1.0
-            else:
-                all_ok[i] = False
-    return sig, lane, at, frm, lo, ends, ok, all_ok
 
 
 def controller_ahead(
@@ -323,6 +259,5 @@ def receive_numpy(
 
 _PYTHON: dict[str, Callable[..., Any]] = {
     "controller_ahead": controller_ahead,
-    "sends_by_block": sends_by_block,
     "sync_block": sync_block,
 }

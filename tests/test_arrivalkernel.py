@@ -9,11 +9,14 @@ it they skip, saying so.
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 from typing import Any
 
 import numpy as np
 import pytest
 
+import server
 from server import arrivalkernel, arrivals, links
 from server.arrivalkernel import KERNEL_ENV, resolve
 from server.arrivals import LaneKinds, Messages, Slots
@@ -113,7 +116,9 @@ def random_plan_inputs(seed: int) -> tuple[Any, ...]:
     kinds = LaneKinds(scal, rep, made, ph, ph & ~scal)
     su = np.where(rng.random(h) < 0.3, EMPTY, k0 - rng.integers(1, 80, h))
     newest = np.maximum(su, np.where(rng.random(h) < 0.5, su, k0 - rng.integers(1, 20, h)))
-    msgs = Messages(sig.astype(np.int64), lane.astype(np.int64), at.astype(np.int64), fr)
+    msgs = Messages(
+        sig.astype(np.int64), lane.astype(np.int64), at.astype(np.int64), fr.astype(np.float64)
+    )
     live, tdpa = bool(rng.random() < 0.3), bool(rng.random() < 0.4)
     return (
         k0,
@@ -248,12 +253,17 @@ def test_every_loop_is_compiled_cached_without_fast_math_or_bounds_checks(
             asked.append(options)
             return lambda f: ("compiled", f)
 
+    # the filing is server/tickjit.py's (it shares its prefix sum with tickkernel's sends)
+    tickjit = types.SimpleNamespace(by_block="tickjit's by_block")
+    monkeypatch.setitem(sys.modules, "server.tickjit", tickjit)
+    monkeypatch.setattr(server, "tickjit", tickjit, raising=False)
     arrivalkernel.loops.cache_clear()
     monkeypatch.setattr(importlib, "import_module", lambda name: Stand)
     try:
-        got = arrivalkernel.loops()
+        got: dict[str, Any] = dict(arrivalkernel.loops())
         assert asked == [{"cache": True, "fastmath": False, "boundscheck": False}]
-        assert set(got) == set(arrivalkernel._PYTHON)
+        assert set(got) == {*arrivalkernel._PYTHON, "by_block"}
+        assert got.pop("by_block") == "tickjit's by_block"
         assert all(v == ("compiled", arrivalkernel._PYTHON[k]) for k, v in got.items())
     finally:
         arrivalkernel.loops.cache_clear()
