@@ -106,7 +106,10 @@ def plan_cells(
 
     Returns the fields of ``Cells``: cells shape (P, H); ``rows`` (P, 2, H); ``made_any``
     (P,); ``waste`` the message indices that arrived unused, by tick (stable), tick i's at
-    ``cuts[i]:cuts[i + 1]``; ``live`` as the plan's."""
+    ``cuts[i]:cuts[i + 1]``; ``live`` as the plan's; ``prev``, ``gap`` and ``ph_rep`` (the
+    special lanes' cells) shape (0, H) unless ``tdpa`` or ``live`` or a passive-hold lane
+    (``ph``) can make the plan have special lanes, ``used`` too unless also no lane makes
+    repeats (``made``: then it is the plan's made_ix), ``made_ix`` unless one does."""
     n = len(t)
     # Each cell's count, newest send tick, and candidate (its message, send tick, arrival
     # time), kept in the cell so that a message reads no other message: the messages come
@@ -136,7 +139,14 @@ def plan_cells(
     # before the tick, the newest received, the block tick of the last fresh candidate.
     newest_ix = np.empty((p, h), dtype=np.int64)
     fresh = np.zeros((p, h), dtype=np.bool_)
-    gap = np.zeros((p, h))
+    # the special lanes' arrays (arrivals.Special) only where the plan can have them: the
+    # controller, or a passive-hold lane (a reservoir may come to hold energy); else they
+    # are left empty (the plan's memory traffic is most of its cost at many lanes)
+    special = tdpa or live
+    for ln in range(h):
+        special = special or ph[ln]
+    sp = p if special else 0
+    gap = np.zeros((sp, h))
     last = np.empty((p, h), dtype=np.int64)
     used_m = np.zeros(n, dtype=np.bool_)
     before = sigma_used.copy()
@@ -150,7 +160,8 @@ def plan_cells(
                     fresh[i, ln] = True
                 elif c > before[ln]:
                     fresh[i, ln] = True
-                    gap[i, ln] = c - before[ln] - 1
+                    if special:
+                        gap[i, ln] = c - before[ln] - 1
                 if c > before[ln]:
                     before[ln] = c
                 if fresh[i, ln]:
@@ -178,12 +189,17 @@ def plan_cells(
             any_repeat = True
     need_prev = tdpa or live or any_repeat
     rows = np.empty((p, 2, h), dtype=np.int64)
-    used = np.empty((p, h), dtype=np.int64)
-    prev = np.empty((p, h), dtype=np.int64)
+    # ``plan`` takes ``used`` for made_ix where no lane makes repeats (as numpy's plan)
+    any_made = False
+    for ln in range(h):
+        any_made = any_made or made[ln]
+    keep_used = special or not any_made
+    used = np.empty((p if keep_used else 0, h), dtype=np.int64)
+    prev = np.empty((sp, h), dtype=np.int64)
     planned = np.empty((p, h), dtype=np.int64)
-    made_ix = np.empty((p, h), dtype=np.int64)
+    made_ix = np.empty((p if any_made else 0, h), dtype=np.int64)
     made_any = np.zeros(p, dtype=np.bool_)
-    ph_rep = np.zeros((p, h), dtype=np.bool_)
+    ph_rep = np.zeros((sp, h), dtype=np.bool_)
     for i in range(p):
         for ln in range(h):
             f = fresh[i, ln]
@@ -205,14 +221,17 @@ def plan_cells(
             base = slot * 2 * h + ln
             rows[i, 0, ln] = base
             rows[i, 1, ln] = base + h
-            used[i, ln] = u
-            prev[i, ln] = pv
+            if keep_used:
+                used[i, ln] = u
+            if special:
+                prev[i, ln] = pv
+                ph_rep[i, ln] = ph_repeat[ln] and not f
             is_made = made[ln] and not f
             if is_made:
                 made_any[i] = True
             planned[i, ln] = pv if is_made else u
-            made_ix[i, ln] = pv if is_made else zero * h + ln
-            ph_rep[i, ln] = ph_repeat[ln] and not f
+            if any_made:
+                made_ix[i, ln] = pv if is_made else zero * h + ln
     cuts = np.zeros(p + 1, dtype=np.int64)
     for i in range(p):
         cuts[i + 1] = cuts[i] + per_tick[i]
