@@ -76,7 +76,7 @@ def trial(robots: int, channel: dict[str, Any], ticks: int, kernel: str) -> list
             got.append(rx.observer.tobytes() + rx.held.tobytes())
     ls = sim.channel.link_state()
     got += [np.asarray(getattr(ls, f)).tobytes() for f in vars(ls)]
-    got.append(repr((sim.channel.wave_energy, sim.channel.dissipated)).encode())
+    got.append(np.array([sim.channel.wave_energy, sim.channel.dissipated]).tobytes())
     return got
 
 
