@@ -36,8 +36,7 @@ def _jit(f: F) -> F:
 PW_BLOCK = 128
 
 
-@_jit
-def _leaf(a: Any, lo: int, n: int) -> Any:
+def py_leaf(a: Any, lo: int, n: int) -> Any:
     if n < 8:
         res = 0.0
         for i in range(lo, lo + n):
@@ -64,8 +63,7 @@ def _leaf(a: Any, lo: int, n: int) -> Any:
     return res
 
 
-@_jit
-def pairwise_sum(a: Any, n: int) -> Any:
+def py_pairwise_sum(a: Any, n: int) -> Any:
     """``np.add.reduce(a[:n])`` to the bit: 0.0 plus numpy's pairwise sum (an explicit
     stack of the halves instead of numpy's recursion)."""
     if n <= PW_BLOCK:
@@ -112,8 +110,7 @@ def pairwise_sum(a: Any, n: int) -> Any:
                 return 0.0 + value
 
 
-@_jit
-def receive_tick(
+def py_receive_tick(
     pool_rows: Any,
     rows: Any,
     out: Any,
@@ -160,8 +157,7 @@ def receive_tick(
     return given, made_e, wasted, to_r
 
 
-@_jit
-def file_tick(msgs: Any, slot_rows: Any, c_flat: Any, e: Any, half: float) -> Any:
+def py_file_tick(msgs: Any, slot_rows: Any, c_flat: Any, e: Any, half: float) -> Any:
     """``tickkernel.file_wide`` and the sum of the tick's energies (``np.add.reduce(e)``)."""
     h = len(e)
     for r in range(2 * h):
@@ -179,8 +175,7 @@ def file_tick(msgs: Any, slot_rows: Any, c_flat: Any, e: Any, half: float) -> An
     return pairwise_sum(e, h)
 
 
-@_jit
-def bucket_ends(ends: Any) -> Any:
+def py_bucket_ends(ends: Any) -> Any:
     """A counting sort's prefix sum: each bucket's count ``ends`` (B,) becomes, in place,
     its end in the sorted order; returns each bucket's start (B,) (where its next item
     goes)."""
@@ -193,8 +188,7 @@ def bucket_ends(ends: Any) -> Any:
     return fill
 
 
-@_jit
-def by_block(at: Any, ticks: int, lo: int, blocks: int) -> Any:
+def py_by_block(at: Any, ticks: int, lo: int, blocks: int) -> Any:
     """The stable order of messages arriving at ticks ``at`` (N,) by arrival block
     (``at // ticks - lo``, in [0, blocks)), and each block's end in that order (blocks,)."""
     n = len(at)
@@ -210,8 +204,7 @@ def by_block(at: Any, ticks: int, lo: int, blocks: int) -> Any:
     return order, ends
 
 
-@_jit
-def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
+def py_sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
     """A block's sends: from the schedule's arrival offsets ``off`` and times ``fr`` (P, H)
     of ticks k0 .., the messages that fly (offset >= 1), stably ordered by arrival block
     (``at // ticks``) from their (tick, lane) order: (sig, lane, at, fr) (N,) each; the
@@ -277,3 +270,14 @@ def sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
             every &= flies
         all_ok[i] = every
     return sig[:n], lane[:n], at[:n], frm[:n], lo, ends[:blocks], ok, all_ok
+
+
+# The compiled loops, under the names the loops above call each other by (mutmut mutates
+# only undecorated functions: each is compiled here, after it is defined).
+_leaf = _jit(py_leaf)
+pairwise_sum = _jit(py_pairwise_sum)
+receive_tick = _jit(py_receive_tick)
+file_tick = _jit(py_file_tick)
+bucket_ends = _jit(py_bucket_ends)
+by_block = _jit(py_by_block)
+sends_by_block = _jit(py_sends_by_block)
