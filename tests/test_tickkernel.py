@@ -9,6 +9,8 @@ it they skip, saying so.
 from __future__ import annotations
 
 import importlib
+import importlib.util
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -129,8 +131,11 @@ def test_the_numpy_sends_are_the_cells_that_fly_in_tick_then_lane_order() -> Non
 @pytest.mark.parametrize("seed", range(20))
 def test_the_compiled_sends_are_numpys_in_the_same_order(seed: int) -> None:
     rng = np.random.default_rng(seed)
-    ticks = int(rng.choice([4, 10, 16, 64]))
+    # blocks of a power of two (divided by a shift) or not, 2^k - 1 among them
+    ticks = int(rng.choice([1, 2, 4, 7, 8, 10, 16, 32, 64]))
     p, h, k0 = int(rng.integers(1, 40)), int(rng.integers(1, 30)), int(rng.integers(0, 900))
+    if seed % 4 == 1:
+        k0 = 0  # arrivals in block 0
     off = random_offsets(rng, p, h)
     if seed == 0:
         off[:] = links.LOST  # nothing flies
@@ -140,6 +145,13 @@ def test_the_compiled_sends_are_numpys_in_the_same_order(seed: int) -> None:
         off, fr, k0, ticks
     )
     assert ok.tobytes() == ok_want.tobytes() and all_ok.tolist() == all_want.tolist()
+    assert all_ok.dtype == np.bool_
+    # the first arrival block and each block's end, exactly (no empty blocks around them)
+    flying = np.flatnonzero(off.reshape(-1) >= 1)
+    blocks = (k0 + flying // h + off.reshape(-1)[flying]) // ticks
+    lo_want = int(blocks.min()) if len(blocks) else 0
+    ends_want: Any = np.cumsum(np.bincount(blocks - lo_want)) if len(blocks) else []
+    assert (int(lo), ends.tolist()) == (lo_want, list(ends_want)), seed
     fast = arrivals.InFlight(ticks)
     fast.add_sorted(Messages(sig, lane, at, frm), int(lo), ends)
     for b0 in range(k0 // ticks, (k0 + p + 80) // ticks + 1):
@@ -176,6 +188,10 @@ def test_the_compiled_sum_is_numpys_pairwise_sum_at_every_length() -> None:
         assert pairwise(a, n) == float(np.add.reduce(a)), n
         if n > 1:  # of a prefix only
             assert pairwise(a, n - 1) == float(np.add.reduce(a[: n - 1])), n
+        # numbers of one size, whose sum's rounding depends on the order of the additions
+        # (of mixed sizes the largest decide it, and most orders round alike)
+        b = 1.0 + rng.random(n)
+        assert pairwise(b, n) == float(np.add.reduce(b)), n
 
 
 @needs_numba
@@ -294,3 +310,34 @@ def test_the_compiled_loss_chain_is_numpys(channel: dict[str, Any]) -> None:
             assert x.tobytes() == y.tobytes(), k0
         lost += int((slow.block(k0, 40)[0] == links.LOST).sum())
     assert lost > 0
+
+
+def test_every_compiled_tick_loop_is_cached_without_fast_math_or_bounds_checks(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """What server/tickjit.py asks numba for, each loop, by a stand-in that records it (a
+    fresh copy of the module, so this holds without numba and under NUMBA_DISABLE_JIT)."""
+    asked: list[tuple[dict[str, Any], str]] = []
+
+    class Stand:
+        @staticmethod
+        def njit(**options: Any) -> Any:
+            def compiled(f: Any) -> tuple[str, Any]:
+                asked.append((options, f.__name__))
+                return ("compiled", f)
+
+            return compiled
+
+    monkeypatch.setattr(importlib, "import_module", lambda name: Stand)
+    path = Path(tickkernel.__file__).with_name("tickjit.py")
+    spec = importlib.util.spec_from_file_location(
+        "server.tickjit", path
+    )  # (mutmut's mutants go by it)
+    assert spec is not None and spec.loader is not None
+    copy = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(copy)
+    loops = ["_leaf", "pairwise_sum", "receive_tick", "file_tick", "bucket_ends", "by_block"]
+    for name in [*loops, "sends_by_block"]:
+        assert getattr(copy, name)[0] == "compiled", name
+    options = {"cache": True, "fastmath": False, "boundscheck": False}
+    assert [o for o, _ in asked] == [options] * 7
