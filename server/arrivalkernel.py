@@ -1,6 +1,7 @@
 """Compiled loops for a receiver's block (optional: the ``numba`` extra): the plan of
 server/arrivals.py, the block's sums of server/receiver.py and the filing of a block's
-messages by arrival block, each a loop or two over the block's messages and its (ticks x
+messages by arrival block (server/tickjit.py's ``by_block``, which shares its counting sort
+with tickkernel's sends), each a loop or two over the block's messages and its (ticks x
 lanes) cells instead of some tens of numpy passes (docs/links.md, "Speed").
 
 The numpy path is the reference, and these loops give **the same bits**: the plan is integer
