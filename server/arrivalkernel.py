@@ -411,42 +411,8 @@ def loss_chain(
     return out
 
 
-def messages_of(off: Any, fr: Any, k0: int) -> Any:
-    """The messages of a block's sends (``Receiver._read_block``): from the schedule's
-    arrival offsets ``off`` and times ``fr`` (P, H) of ticks k0 .., those that fly (offset
-    >= 1), in (tick, lane) order: (sig, lane, at, fr) (N,) each; and which fly, (P, H) as
-    0.0 or 1.0, and whether all of a tick's do, (P,)."""
-    p, h = off.shape
-    n = 0
-    for i in range(p):
-        for ln in range(h):
-            if off[i, ln] >= 1:
-                n += 1
-    sig = np.empty(n, dtype=np.int64)
-    lane = np.empty(n, dtype=np.int64)
-    at = np.empty(n, dtype=np.int64)
-    frm = np.empty(n)
-    ok = np.zeros((p, h))
-    all_ok = np.ones(p, dtype=np.bool_)
-    m = 0
-    for i in range(p):
-        for ln in range(h):
-            d = off[i, ln]
-            if d >= 1:
-                sig[m] = k0 + i
-                lane[m] = ln
-                at[m] = k0 + i + d
-                frm[m] = fr[i, ln]
-                ok[i, ln] = 1.0
-                m += 1
-            else:
-                all_ok[i] = False
-    return sig, lane, at, frm, ok, all_ok
-
-
 _PYTHON: dict[str, Callable[..., Any]] = {
     "loss_chain": loss_chain,
-    "messages_of": messages_of,
     "arrival_offsets": arrival_offsets,
     "plan_cells": plan_cells,
     "block_sums": block_sums,

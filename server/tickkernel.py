@@ -4,8 +4,8 @@ over a block's (ticks x lanes) arrays or a tick's lanes (docs/links.md, "Speed")
 
 - server/tickjit.py's ``sends_by_block``: a block's sends from the schedule's arrival
   offsets, already in the stable order by arrival block that ``InFlight`` files them in
-  (``messages_of`` of server/arrivalkernel.py and ``by_block`` and the four gathers of
-  ``InFlight.add`` fused; ``sends_numpy`` here the reference);
+  (round 17's ``messages_of``, ``by_block`` and the four gathers of ``InFlight.add``
+  fused; ``sends_numpy`` here the reference);
 - ``sync_block``: ``Receiver._sync``'s counters (sent, lost, held, dropped), the lanes'
   last used and newest send ticks, and the held slot's copies, in one pass;
 - server/tickjit.py's ``receive_tick`` (``receive_numpy`` here the reference): a tick's

@@ -133,10 +133,21 @@ def random_plan_inputs(seed: int) -> tuple[Any, ...]:
     )
 
 
+def plain_plan_inputs(seed: int) -> tuple[Any, ...]:
+    """``random_plan_inputs`` with no lane that can make the plan special (no passive-hold
+    lane, no controller, no live reservoir), and on odd seeds no lane that makes repeats."""
+    k0, p, msgs, kinds, su, newest, slots, _, _ = random_plan_inputs(seed)
+    no = np.zeros_like(kinds.ph)
+    made = kinds.made if seed % 2 == 0 else no
+    return (k0, p, msgs, LaneKinds(kinds.scaling, kinds.repeat, made, no, no), su, newest, slots)
+
+
 @needs_numba
 @pytest.mark.parametrize("seed", range(60))
 def test_the_compiled_plan_is_numpys_plan(seed: int) -> None:
-    args = random_plan_inputs(seed)
+    args: tuple[Any, ...] = (
+        random_plan_inputs(seed) if seed < 40 else (*plain_plan_inputs(seed), False, False)
+    )
     want, got = arrivals.plan(*args), arrivalkernel.plan(*args)
     for name in vars(want):
         a, b = getattr(want, name), getattr(got, name)
@@ -152,6 +163,37 @@ def test_the_compiled_plan_is_numpys_plan(seed: int) -> None:
             assert a.tobytes() == b.tobytes(), (seed, name)
         elif name != "messages":
             assert a == b, (seed, name)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_plan_writes_the_special_lanes_cells_only_where_it_can_read_them(
+    seed: int,
+) -> None:
+    k0, p, m, kd, su, newest, slots = plain_plan_inputs(seed)
+    h = slots.lanes
+    cells = arrivalkernel.Cells(
+        *arrivalkernel.loops()["plan_cells"](
+            m.at - k0, m.lane, m.sig, m.fr, p, h, kd.scaling, kd.repeat, kd.made, kd.ph,
+            kd.ph_repeat, su, newest, slots.mask, slots.held, slots.zero, False, False,
+        )
+    )  # fmt: skip
+    made = bool(kd.made.any())
+    assert cells.prev.shape == cells.gap.shape == cells.ph_rep.shape == (0, h)
+    assert cells.used.shape == ((0, h) if made else (p, h)), seed  # made_ix when none makes
+    assert cells.made_ix.shape == ((p, h) if made else (0, h)), seed
+    assert cells.rows.shape == (p, 2, h) and cells.planned.shape == (p, h)
+    # a controller, a live reservoir or one passive-hold lane: all of them
+    for tdpa, live, ph in [(True, False, 0), (False, True, 0), (False, False, 1)]:
+        phs = kd.ph.copy()
+        phs[:ph] = True
+        c = arrivalkernel.loops()["plan_cells"](
+            m.at - k0, m.lane, m.sig, m.fr, p, h, kd.scaling, kd.repeat, kd.made, phs,
+            kd.ph_repeat, su, newest, slots.mask, slots.held, slots.zero, live, tdpa,
+        )  # fmt: skip
+        full = arrivalkernel.Cells(*c)
+        assert full.prev.shape == full.gap.shape == full.ph_rep.shape == (p, h)
+        assert full.used.shape == (p, h)
 
 
 @needs_numba
