@@ -132,7 +132,7 @@ def test_the_numpy_sends_are_the_cells_that_fly_in_tick_then_lane_order() -> Non
 def test_the_compiled_sends_are_numpys_in_the_same_order(seed: int) -> None:
     rng = np.random.default_rng(seed)
     # blocks of a power of two (divided by a shift) or not, 2^k - 1 among them
-    ticks = int(rng.choice([1, 2, 4, 7, 8, 10, 16, 32, 64]))
+    ticks = [1, 2, 4, 7, 8, 10, 16, 32, 64][seed % 9]
     p, h, k0 = int(rng.integers(1, 40)), int(rng.integers(1, 30)), int(rng.integers(0, 900))
     if seed % 4 == 1:
         k0 = 0  # arrivals in block 0
@@ -158,6 +158,16 @@ def test_the_compiled_sends_are_numpys_in_the_same_order(seed: int) -> None:
         x, y = fast.take(b0 * ticks, ticks), slow.take(b0 * ticks, ticks)
         for f in ("sig", "lane", "at", "fr"):
             assert getattr(x, f).tobytes() == getattr(y, f).tobytes(), (seed, b0, f)
+
+
+@needs_numba
+def test_the_compiled_sends_of_block_0_are_one_block() -> None:
+    off = np.array([[1, 2, links.LOST]], dtype=np.int64)
+    got = tickkernel.loops()["sends_by_block"](off, np.zeros((1, 3)), 0, 16)
+    sig, lane, at, _, lo, ends, ok, all_ok = got
+    assert (sig.tolist(), lane.tolist(), at.tolist()) == ([0, 0], [0, 1], [1, 2])
+    assert (int(lo), ends.tolist()) == (0, [2])
+    assert ok.tolist() == [[1.0, 1.0, 0.0]] and all_ok.tolist() == [False]
 
 
 @needs_numba
