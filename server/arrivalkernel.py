@@ -1,6 +1,7 @@
 """Compiled loops for a receiver's block (optional: the ``numba`` extra): the plan of
 server/arrivals.py, the block's sums of server/receiver.py and the filing of a block's
-messages by arrival block, each a loop or two over the block's messages and its (ticks x
+messages by arrival block (server/tickjit.py's ``by_block``, which shares its counting sort
+with tickkernel's sends), each a loop or two over the block's messages and its (ticks x
 lanes) cells instead of some tens of numpy passes (docs/links.md, "Speed").
 
 The numpy path is the reference, and these loops give **the same bits**: the plan is integer
@@ -71,7 +72,9 @@ def loops() -> dict[str, Callable[..., Any]]:
     """The compiled loops by name, compiled on first use (cached on disk by numba)."""
     numba = import_numba(f"{KERNEL_ENV}=numba", "numpy")
     jit = numba.njit(cache=True, fastmath=False, boundscheck=False)
-    return {name: jit(f) for name, f in _PYTHON.items()}
+    from server import tickjit  # numba's own module-level loops: they call each other
+
+    return {name: jit(f) for name, f in _PYTHON.items()} | {"by_block": tickjit.by_block}
 
 
 def loop(name: str, kernel: str) -> Callable[..., Any] | None:
@@ -104,7 +107,10 @@ def plan_cells(
 
     Returns the fields of ``Cells``: cells shape (P, H); ``rows`` (P, 2, H); ``made_any``
     (P,); ``waste`` the message indices that arrived unused, by tick (stable), tick i's at
-    ``cuts[i]:cuts[i + 1]``; ``live`` as the plan's."""
+    ``cuts[i]:cuts[i + 1]``; ``live`` as the plan's; ``prev``, ``gap`` and ``ph_rep`` (the
+    special lanes' cells) shape (0, H) unless ``tdpa`` or ``live`` or a passive-hold lane
+    (``ph``) can make the plan have special lanes, ``used`` too unless also no lane makes
+    repeats (``made``: then it is the plan's made_ix), ``made_ix`` unless one does."""
     n = len(t)
     # Each cell's count, newest send tick, and candidate (its message, send tick, arrival
     # time), kept in the cell so that a message reads no other message: the messages come
@@ -134,7 +140,14 @@ def plan_cells(
     # before the tick, the newest received, the block tick of the last fresh candidate.
     newest_ix = np.empty((p, h), dtype=np.int64)
     fresh = np.zeros((p, h), dtype=np.bool_)
-    gap = np.zeros((p, h))
+    # the special lanes' arrays (arrivals.Special) only where the plan can have them: the
+    # controller, or a passive-hold lane (a reservoir may come to hold energy); else they
+    # are left empty (the plan's memory traffic is most of its cost at many lanes)
+    special = tdpa or live
+    for ln in range(h):
+        special = special or ph[ln]
+    sp = p if special else 0
+    gap = np.zeros((sp, h))
     last = np.empty((p, h), dtype=np.int64)
     used_m = np.zeros(n, dtype=np.bool_)
     before = sigma_used.copy()
@@ -148,7 +161,8 @@ def plan_cells(
                     fresh[i, ln] = True
                 elif c > before[ln]:
                     fresh[i, ln] = True
-                    gap[i, ln] = c - before[ln] - 1
+                    if special:
+                        gap[i, ln] = c - before[ln] - 1
                 if c > before[ln]:
                     before[ln] = c
                 if fresh[i, ln]:
@@ -176,12 +190,17 @@ def plan_cells(
             any_repeat = True
     need_prev = tdpa or live or any_repeat
     rows = np.empty((p, 2, h), dtype=np.int64)
-    used = np.empty((p, h), dtype=np.int64)
-    prev = np.empty((p, h), dtype=np.int64)
+    # ``plan`` takes ``used`` for made_ix where no lane makes repeats (as numpy's plan)
+    any_made = False
+    for ln in range(h):
+        any_made = any_made or made[ln]
+    keep_used = special or not any_made
+    used = np.empty((p if keep_used else 0, h), dtype=np.int64)
+    prev = np.empty((sp, h), dtype=np.int64)
     planned = np.empty((p, h), dtype=np.int64)
-    made_ix = np.empty((p, h), dtype=np.int64)
+    made_ix = np.empty((p if any_made else 0, h), dtype=np.int64)
     made_any = np.zeros(p, dtype=np.bool_)
-    ph_rep = np.zeros((p, h), dtype=np.bool_)
+    ph_rep = np.zeros((sp, h), dtype=np.bool_)
     for i in range(p):
         for ln in range(h):
             f = fresh[i, ln]
@@ -203,14 +222,17 @@ def plan_cells(
             base = slot * 2 * h + ln
             rows[i, 0, ln] = base
             rows[i, 1, ln] = base + h
-            used[i, ln] = u
-            prev[i, ln] = pv
+            if keep_used:
+                used[i, ln] = u
+            if special:
+                prev[i, ln] = pv
+                ph_rep[i, ln] = ph_repeat[ln] and not f
             is_made = made[ln] and not f
             if is_made:
                 made_any[i] = True
             planned[i, ln] = pv if is_made else u
-            made_ix[i, ln] = pv if is_made else zero * h + ln
-            ph_rep[i, ln] = ph_repeat[ln] and not f
+            if any_made:
+                made_ix[i, ln] = pv if is_made else zero * h + ln
     cuts = np.zeros(p + 1, dtype=np.int64)
     for i in range(p):
         cuts[i + 1] = cuts[i] + per_tick[i]
@@ -260,27 +282,6 @@ def block_sums(
             seen[ln] = s
             obs[ln] = o
     return out, seen, obs
-
-
-def by_block(at: Any, ticks: int, lo: int, blocks: int) -> Any:
-    """The stable order of messages arriving at ticks ``at`` (N,) by arrival block
-    (``at // ticks - lo``, in [0, blocks)), and each block's end in that order (blocks,)."""
-    n = len(at)
-    ends = np.zeros(blocks, dtype=np.int64)
-    for m in range(n):
-        ends[at[m] // ticks - lo] += 1
-    fill = np.zeros(blocks, dtype=np.int64)
-    total = 0
-    for b in range(blocks):
-        fill[b] = total
-        total += ends[b]
-        ends[b] = total
-    order = np.empty(n, dtype=np.int64)
-    for m in range(n):
-        b = at[m] // ticks - lo
-        order[fill[b]] = m
-        fill[b] += 1
-    return order, ends
 
 
 class Cells(NamedTuple):
@@ -410,44 +411,9 @@ def loss_chain(
     return out
 
 
-def messages_of(off: Any, fr: Any, k0: int) -> Any:
-    """The messages of a block's sends (``Receiver._read_block``): from the schedule's
-    arrival offsets ``off`` and times ``fr`` (P, H) of ticks k0 .., those that fly (offset
-    >= 1), in (tick, lane) order: (sig, lane, at, fr) (N,) each; and which fly, (P, H) as
-    0.0 or 1.0, and whether all of a tick's do, (P,)."""
-    p, h = off.shape
-    n = 0
-    for i in range(p):
-        for ln in range(h):
-            if off[i, ln] >= 1:
-                n += 1
-    sig = np.empty(n, dtype=np.int64)
-    lane = np.empty(n, dtype=np.int64)
-    at = np.empty(n, dtype=np.int64)
-    frm = np.empty(n)
-    ok = np.zeros((p, h))
-    all_ok = np.ones(p, dtype=np.bool_)
-    m = 0
-    for i in range(p):
-        for ln in range(h):
-            d = off[i, ln]
-            if d >= 1:
-                sig[m] = k0 + i
-                lane[m] = ln
-                at[m] = k0 + i + d
-                frm[m] = fr[i, ln]
-                ok[i, ln] = 1.0
-                m += 1
-            else:
-                all_ok[i] = False
-    return sig, lane, at, frm, ok, all_ok
-
-
 _PYTHON: dict[str, Callable[..., Any]] = {
     "loss_chain": loss_chain,
-    "messages_of": messages_of,
     "arrival_offsets": arrival_offsets,
     "plan_cells": plan_cells,
     "block_sums": block_sums,
-    "by_block": by_block,
 }
