@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 from websockets.protocol import State
 
+from server import fanoutproc
 from server.fanoutproc import _ADOPT, _BIN, _CLOSE, _COUNTS, _FRAME, _KEY, _RECV, _SINK, MAX_MESSAGE
 from server.framestats import FRAME_LATENCY_BIN, FRAME_LATENCY_BINS, FrameStats
 from server.wire import close_frame, text_frame
@@ -62,6 +63,8 @@ READY_WAIT = 10.0
 RESTARTS = 3
 #: Seconds a stopping fan-out process has to close its sockets before it is killed.
 STOP_WAIT = 2.0
+#: Seconds a trial's final timing waits for the fan-out process's report (``settle``).
+SETTLE_WAIT = 1.0
 #: Seconds a socket closed with ``LOST_CLOSE`` stays open for its close frame to go out.
 LOST_LINGER = 1.0
 
@@ -157,6 +160,8 @@ class Fanout:
         self._ready: asyncio.Event | None = None
         # Sockets closed with LOST_CLOSE, open for LOST_LINGER s more (closed by aclose).
         self._lingering: set[socket.socket] = set()
+        # Reports asked for (``settle``) by their number: set when the process's ``Y`` comes.
+        self._settling: dict[int, asyncio.Future[None]] = {}
 
     @property
     def usable(self) -> bool:
@@ -177,7 +182,8 @@ class Fanout:
         root = str(Path(__file__).resolve().parent.parent)
         path = os.environ.get("PYTHONPATH")
         env = {**os.environ, "PYTHONPATH": root if not path else f"{root}{os.pathsep}{path}"}
-        args = [str(theirs.fileno()), repr(FRAME_LATENCY_BIN), str(FRAME_LATENCY_BINS)]
+        every = repr(fanoutproc.REPORT)  # read now: a test may lengthen it
+        args = [str(theirs.fileno()), repr(FRAME_LATENCY_BIN), str(FRAME_LATENCY_BINS), every]
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "server.fanoutproc", *args],
@@ -251,6 +257,7 @@ class Fanout:
         adopted = Adopted(self, sink, client, keep)
         self._sinks[sink] = adopted
         self._stats[key] = broadcaster.frame_stats
+        broadcaster.frame_stats.settle = self.settle
         self._members.setdefault(key, set()).add(sink)
         inner.stop_keepalive()
         transport.pause_reading()
@@ -282,6 +289,33 @@ class Fanout:
             c = self._sinks[sink].client
             c.frames_offered += 1
             c.frames_dropped += 1
+
+    def settle(self) -> None:
+        """Off the event loop (the thread recording a trial's end): wait, at most
+        ``SETTLE_WAIT`` s, until the fan-out process has reported every frame it counted so
+        far (its report comes every ``REPORT`` s, so a trial's final timing would miss up to
+        that many seconds of its observers' frames). On the loop, or with no process: at
+        once (a reading there lags by up to ``REPORT`` s)."""
+        loop = self._loop
+        if loop is None or self._channel is None or loop.is_closed():
+            return
+        with contextlib.suppress(RuntimeError):  # RuntimeError: no loop runs in this thread
+            if asyncio.get_running_loop() is loop:
+                return
+        future = asyncio.run_coroutine_threadsafe(self._settled(), loop)
+        with contextlib.suppress(Exception):  # not in time, or the loop closing: as they are
+            future.result(SETTLE_WAIT)
+        future.cancel()
+
+    async def _settled(self) -> None:
+        seq = next(self._ids)
+        reported = asyncio.get_running_loop().create_future()
+        self._settling[seq] = reported
+        try:
+            if self._control(b"P" + _SINK.pack(seq)):
+                await reported
+        finally:
+            self._settling.pop(seq, None)
 
     # -- the channel --------------------------------------------------------------------------
 
@@ -357,6 +391,11 @@ class Fanout:
         elif kind == 0x47:  # G
             sink, code = _CLOSE.unpack_from(message, 1)
             self._ended(sink, code)
+        elif kind == 0x59:  # Y: the reports asked for have come (the S before it)
+            (seq,) = _SINK.unpack_from(message, 1)
+            reported = self._settling.get(seq)
+            if reported is not None and not reported.done():
+                reported.set_result(None)
         elif kind == 0x48 and self._ready is not None:  # H: it serves
             self._ready.set()
 
@@ -429,6 +468,9 @@ class Fanout:
         self._sinks.clear()
         self._members.clear()
         self._stats.clear()
+        for reported in self._settling.values():  # no report comes now: counts as they are
+            if not reported.done():
+                reported.set_result(None)
 
     async def aclose(self) -> None:
         """Stop the process: it closes its sockets (as they are) and exits; then this

@@ -21,6 +21,7 @@ Messages, API -> here (``!`` network order)::
     C  sink:I      frame bytes    a control message for one socket (never dropped)
     X  sink:I code:H reason       close that socket after what is queued for it
     M  sink:I n:I                 its handler took n more of the messages relayed (credit)
+    P  seq:I                      report now, then answer ``Y``
     Q                             close every socket and exit
 
 here -> API::
@@ -30,10 +31,13 @@ here -> API::
     G  sink:I code:H              the socket is closed (the code it closed with)
     S  sinks:I (sink:I offered:I sent:I dropped:I)*  keys:I (key:I largest:d n:I
        (bin:I count:I)*n)*        frame counts and latency bins since the last report
+    Y  seq:I                      every count up to ``P seq`` is reported (the ``S`` before)
 
 Frame latency is binned here (``server.framestats``' bins, given on the command line) and
-reported every ``REPORT`` s, and before a socket's ``G``, so that its last counts arrive
-before its end.
+reported every ``REPORT`` s (the command line's, by default ``REPORT``), before a socket's
+``G``, so that its last counts arrive before its end, and when asked (``P``): a trial's
+final timing is taken after such a report (``server.fanout.Fanout.settle``), not up to
+``REPORT`` s of frames behind.
 """
 
 from __future__ import annotations
@@ -255,9 +259,13 @@ class Sink:
 class Fanout:
     """The process's main loop: the channel to the API process and every adopted socket."""
 
-    def __init__(self, channel: socket.socket, width: float, bins: int) -> None:
+    def __init__(
+        self, channel: socket.socket, width: float, bins: int, every: float = REPORT
+    ) -> None:
         channel.setblocking(False)
         self.width, self.last = width, bins - 1
+        #: Seconds between two reports.
+        self.every = every
         self.channel = channel
         self.selector = selectors.DefaultSelector()
         self.selector.register(channel, selectors.EVENT_READ, None)
@@ -271,7 +279,8 @@ class Fanout:
 
     def run(self) -> None:
         """Serve until the API process says ``Q`` or goes away."""
-        select, report_at = self.selector.select, time.monotonic() + REPORT
+        select, every = self.selector.select, self.every
+        report_at = time.monotonic() + every
         self._send(b"H")  # serving
         while self.running:
             now = time.monotonic()
@@ -292,7 +301,7 @@ class Fanout:
             if now >= report_at:
                 self._closing_overdue(now)
                 self.report()
-                report_at = now + REPORT
+                report_at = now + every
         for sink in list(self.sinks.values()):
             self._end(sink)
         self.report()
@@ -341,6 +350,9 @@ class Fanout:
                 if one is not None:
                     one.credit += more
                     self._guard(one, self._relay, one)
+            elif kind == 0x50:  # P
+                self.report()
+                self._send(b"Y" + bytes(view[1 : 1 + _SINK.size]))
             elif kind == 0x51:  # Q
                 self.running = False
                 return
@@ -473,11 +485,12 @@ class Fanout:
 
 
 def main(argv: list[str]) -> int:
-    """``python -m server.fanoutproc FD BIN_WIDTH BINS``: the channel's descriptor, and the
-    frame latency bins (``server.framestats``)."""
+    """``python -m server.fanoutproc FD BIN_WIDTH BINS [REPORT]``: the channel's descriptor,
+    the frame latency bins (``server.framestats``) and the seconds between two reports."""
     channel = socket.socket(fileno=int(argv[0]))
     channel.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, MAX_MESSAGE * 4)
-    Fanout(channel, float(argv[1]), int(argv[2])).run()
+    every = float(argv[3]) if len(argv) > 3 else REPORT
+    Fanout(channel, float(argv[1]), int(argv[2]), every).run()
     return 0
 
 

@@ -18,7 +18,7 @@ come back every ``server.fanoutproc.REPORT`` s):
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, Protocol
 
 from server.histogram import Histogram
@@ -54,6 +54,9 @@ class FrameStats:
         # Counters of the clients that left, per role: offered, sent, dropped.
         self._gone = {role: [0, 0, 0] for role in ROLES}
         self._worst_gone = 1.0
+        #: Brings in what was counted elsewhere and not yet merged, before a reading (the
+        #: fan-out process's ``server.fanout.Fanout.settle``; None: nothing is).
+        self.settle: Callable[[], None] | None = None
 
     def sent(self, seconds: float) -> None:
         """A frame's send ended ``seconds`` after its encoding."""
@@ -85,7 +88,10 @@ class FrameStats:
         """The trial's frame numbers so far, ``clients`` being those still connected:
         ``frame_latency_p50``, ``_p99``, ``_max`` (s; None before a frame was sent),
         ``frames_sent``, ``frames_dropped`` (all roles), ``observer_frame_share`` and
-        ``frames_by_role`` (role -> offered, sent, dropped)."""
+        ``frames_by_role`` (role -> offered, sent, dropped). Off the event loop this first
+        waits for the fan-out process's counts so far (``settle``)."""
+        if self.settle is not None:
+            self.settle()
         by_role = {role: list(counts) for role, counts in self._gone.items()}
         worst = self._worst_gone
         for c in tuple(clients):  # a copy: the event loop may add one meanwhile

@@ -8,14 +8,18 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sqlite3
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import orjson
 import pytest
 from websockets.exceptions import ConnectionClosed
 
+from server import fanoutproc
 from server.fanout import LOST_CLOSE
 from tests.servers import Live, recv, send, thread_server, write_fast
 
@@ -122,3 +126,53 @@ def test_a_killed_fanout_process_closes_its_observers_and_the_trial_goes_on(
             assert _until_adopted(1) != pid  # a new process
             _frames(again, 3)
     live.act(trial["id"], "stop")
+
+
+def _count_frames(ws: Any, counts: list[int], i: int) -> None:
+    """Count the frames ``ws`` gets until it is closed (a thread per client)."""
+    with contextlib.suppress(ConnectionClosed, TimeoutError):
+        while True:
+            if orjson.loads(ws.recv(timeout=20))["type"] == "frame":
+                counts[i] += 1
+
+
+def test_a_trials_final_timing_counts_every_frame_its_observers_got(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # No periodic report within the trial: its final counts must come from asking the
+    # fan-out process at its end, not from whichever report came last (up to REPORT s, 15
+    # frames a client, behind).
+    monkeypatch.setattr(fanoutproc, "REPORT", 60.0)
+    write_fast(tmp_path / "shipped", "short", sim={"duration": 1.5})
+    with thread_server(tmp_path, fanout="process") as live:
+        trial = live.create("short")
+        n = 3
+        with contextlib.ExitStack() as stack:
+            clients = [stack.enter_context(live.ws(trial, "observer")) for _ in range(n)]
+            for ws in clients:
+                recv(ws, "hello")
+            _until_adopted(n)
+            counts = [0] * n
+            readers = [
+                threading.Thread(target=_count_frames, args=(ws, counts, i))
+                for i, ws in enumerate(clients)
+            ]
+            for r in readers:
+                r.start()
+            live.act(trial["id"], "start")
+            live.wait_state(trial["id"], "finished")
+            for r in readers:  # the server closes them once the trial has ended
+                r.join(20)
+            assert not any(r.is_alive() for r in readers)
+    # The timing recorded at the trial's end (the live view would count on since).
+    with contextlib.closing(sqlite3.connect(tmp_path / "hrn.db")) as db:
+        (stored,) = db.execute("SELECT timing FROM trials WHERE id = ?", (trial["id"],)).fetchone()
+    timing = orjson.loads(stored)
+    observer = timing["frames_by_role"]["observer"]
+    got = sum(counts)
+    assert min(counts) > 60  # the trial's frames, not only the first
+    # At most the trial's last frame, published after its end was recorded, uncounted.
+    assert got - n <= observer["sent"] <= got, (observer, counts)
+    assert observer["offered"] == observer["sent"] + observer["dropped"] or (
+        observer["offered"] - observer["sent"] - observer["dropped"] <= n
+    ), observer
