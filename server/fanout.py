@@ -16,7 +16,7 @@ delivered every ``REPORT`` s: they are counted in the trial's ``FrameStats`` as 
 If the fan-out process dies, this process (which keeps a duplicate of every adopted socket
 for that) closes each of them with ``LOST_CLOSE``; the trials go on, and the next observer
 that connects starts a new fan-out process, up to ``RESTARTS`` times; after that observers
-stay with the event loop's writes (``--fanout loop``).
+stay with the event loop's writes (``--fanout loop``): ``server.fanoutdeath``.
 """
 
 from __future__ import annotations
@@ -37,9 +37,10 @@ from typing import TYPE_CHECKING, Any
 from websockets.protocol import State
 
 from server import fanoutproc
+from server.fanoutdeath import LOST_CLOSE, Deaths
 from server.fanoutproc import _ADOPT, _BIN, _CLOSE, _COUNTS, _FRAME, _KEY, _RECV, _SINK, MAX_MESSAGE
 from server.framestats import FRAME_LATENCY_BIN, FRAME_LATENCY_BINS, FrameStats
-from server.wire import close_frame, text_frame
+from server.wire import text_frame
 
 if TYPE_CHECKING:
     from starlette.types import Message
@@ -49,8 +50,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-#: The close code of an adopted client whose fan-out process died (1011: internal error).
-LOST_CLOSE = 1011
 #: Seconds an observer's hello and first frame may take to go out before its socket is
 #: adopted; longer, and it stays with the event loop's writes.
 ADOPT_WAIT = 1.0
@@ -59,14 +58,10 @@ ADOPT_POLL = 0.005
 #: Seconds an observer waits for a fan-out process that is starting (its frames meanwhile
 #: from the event loop); longer, and it stays there.
 READY_WAIT = 10.0
-#: How many times a fan-out process that died is replaced.
-RESTARTS = 3
 #: Seconds a stopping fan-out process has to close its sockets before it is killed.
 STOP_WAIT = 2.0
 #: Seconds a trial's final timing waits for the fan-out process's report (``settle``).
 SETTLE_WAIT = 1.0
-#: Seconds a socket closed with ``LOST_CLOSE`` stays open for its close frame to go out.
-LOST_LINGER = 1.0
 
 
 class Adopted:
@@ -154,19 +149,17 @@ class Fanout:
         # Messages the channel did not take at once (its buffer full), with their socket.
         self._pending: deque[tuple[bytes, int | None]] = deque()
         self._buffer = bytearray(MAX_MESSAGE)  # what the channel brings, one message a time
-        self.deaths = 0
-        self._stopping = False
+        #: Its deaths, and the sockets they left (``server.fanoutdeath``).
+        self.deaths = Deaths()
         # Set when the running process says it serves (its first message).
         self._ready: asyncio.Event | None = None
-        # Sockets closed with LOST_CLOSE, open for LOST_LINGER s more (closed by aclose).
-        self._lingering: set[socket.socket] = set()
         # Reports asked for (``settle``) by their number: set when the process's ``Y`` comes.
         self._settling: dict[int, asyncio.Future[None]] = {}
 
     @property
     def usable(self) -> bool:
         """Whether observers may still be adopted (the process is not past its restarts)."""
-        return self.deaths <= RESTARTS
+        return self.deaths.usable
 
     @property
     def pid(self) -> int | None:
@@ -193,7 +186,7 @@ class Fanout:
             )
         except OSError:
             log.exception("the fan-out process did not start; observers stay on the event loop")
-            self.deaths = RESTARTS + 1
+            self.deaths.give_up()
             ours.close()
             return False
         finally:
@@ -446,24 +439,9 @@ class Fanout:
             loop.remove_writer(channel.fileno())
         channel.close()
         self._pending.clear()
-        pid, code = (None, None) if proc is None else (proc.pid, _reap(proc, loop))
-        if self._stopping:
-            log.info("fan-out process %s stopped (exit code %s)", pid, code)
-        else:
-            self.deaths += 1
-            log.error(
-                "fan-out process %s died (exit code %s): its %d observers are closed with %d; %s",
-                pid,
-                code,
-                len(self._sinks),
-                LOST_CLOSE,
-                "the next observer starts a new one"
-                if self.usable
-                else "observers stay on the event loop from now on",
-            )
-        frame = close_frame(LOST_CLOSE, "the server's fan-out process died; reconnect")
+        self.deaths.buried(proc, loop, len(self._sinks))
+        self.deaths.close([adopted.keep for adopted in self._sinks.values()], loop)
         for adopted in list(self._sinks.values()):
-            _lost(adopted.keep, frame, loop, self._lingering)
             adopted.ended(LOST_CLOSE)
         self._sinks.clear()
         self._members.clear()
@@ -476,7 +454,7 @@ class Fanout:
         """Stop the process: it closes its sockets (as they are) and exits; then this
         process's duplicates are closed."""
         proc = self._proc
-        self._stopping = True
+        self.deaths.stopping = True
         if proc is not None and self._channel is not None:
             self._control(b"Q")
             for _ in range(round(STOP_WAIT / 0.05)):
@@ -495,50 +473,7 @@ class Fanout:
             adopted.keep.close()
             adopted.ended(1001)
         self._sinks.clear()
-        for sock in list(self._lingering):
-            sock.close()
-        self._lingering.clear()
-
-
-def _lost(
-    sock: socket.socket,
-    frame: bytes,
-    loop: asyncio.AbstractEventLoop | None,
-    lingering: set[socket.socket],
-) -> None:
-    """Close an adopted socket whose fan-out process died: the close frame, the end of the
-    stream, and the descriptor ``LOST_LINGER`` s later (at once, unread data would reset
-    the connection before the client read the close)."""
-    with contextlib.suppress(OSError):
-        sock.setblocking(False)
-        sock.send(frame)
-    with contextlib.suppress(OSError):
-        sock.shutdown(socket.SHUT_WR)
-    if loop is None or loop.is_closed():
-        sock.close()
-        return
-
-    def drop() -> None:
-        with contextlib.suppress(OSError):
-            while sock.recv(65536):
-                pass
-        sock.close()
-        lingering.discard(sock)
-
-    lingering.add(sock)
-    loop.call_later(LOST_LINGER, drop)
-
-
-def _reap(proc: subprocess.Popen[bytes], loop: asyncio.AbstractEventLoop | None) -> int | None:
-    """The exit code of a fan-out process whose channel closed (it has exited, or is about
-    to: else it is killed and waited for in a thread)."""
-    try:
-        return proc.wait(0.1)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        if loop is not None and not loop.is_closed():
-            loop.run_in_executor(None, proc.wait)
-        return None
+        self.deaths.aclose()
 
 
 def _sansio(ws: Any) -> Any | None:

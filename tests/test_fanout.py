@@ -15,7 +15,8 @@ from websockets.frames import Close, Opcode
 from server.api.deps import Settings
 from server.broadcast import Client
 from server.cli import build_parser as main_parser
-from server.fanout import RESTARTS, Fanout
+from server.fanout import Fanout
+from server.fanoutdeath import RESTARTS
 from server.framestats import FRAME_LATENCY_BIN, FrameStats
 from server.wire import close_frame
 from tests.test_broadcast import Socket, fan_out, scenario, tick
@@ -112,9 +113,9 @@ def test_the_fanout_setting_is_process_or_loop(monkeypatch: pytest.MonkeyPatch) 
 def test_after_restarts_deaths_no_process_starts_and_observers_stay_on_the_loop() -> None:
     async def run() -> tuple[bool, bool]:
         fanout = Fanout()
-        fanout.deaths = RESTARTS  # the last replacement may still start ...
+        fanout.deaths.count = RESTARTS  # the last replacement may still start ...
         usable = fanout.usable
-        fanout.deaths = RESTARTS + 1  # ... not one more
+        fanout.deaths.count = RESTARTS + 1  # ... not one more
         return usable, await fanout._started()
 
     assert asyncio.run(run()) == (True, False)
