@@ -5,6 +5,7 @@ frame the API process writes when the process died (server/wire.py)."""
 from __future__ import annotations
 
 import asyncio
+import socket
 import time
 from typing import Any
 
@@ -98,7 +99,7 @@ def test_a_close_frame_from_the_api_side_is_what_websockets_reads() -> None:
 
 def test_the_fanout_setting_is_process_or_loop(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("HRN_FANOUT", raising=False)
-    assert Settings(token="t").fanout == "loop"
+    assert Settings(token="t").fanout == "process"  # the default
     monkeypatch.setenv("HRN_FANOUT", "loop")
     assert Settings.from_env(token="t").fanout == "loop"
     assert Settings.from_env(token="t", fanout="process").fanout == "process"
@@ -119,3 +120,39 @@ def test_after_restarts_deaths_no_process_starts_and_observers_stay_on_the_loop(
         return usable, await fanout._started()
 
     assert asyncio.run(run()) == (True, False)
+
+
+def test_a_reading_off_the_loop_waits_for_the_processs_report_one_on_it_does_not() -> None:
+    # The fan-out process's side of the channel played here: P asks, Y answers (after S).
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+
+    async def run() -> tuple[bytes | None, bytes, bool]:
+        fanout = Fanout()
+        loop = asyncio.get_running_loop()
+        ours.setblocking(False)
+        fanout._channel, fanout._loop = ours, loop
+        loop.add_reader(ours.fileno(), fanout._readable)
+        theirs.setblocking(False)
+        fanout.settle()  # on the loop: nothing asked, nothing waited for
+        try:
+            on_loop: bytes | None = theirs.recv(64)
+        except BlockingIOError:
+            on_loop = None
+        waiting = asyncio.ensure_future(asyncio.to_thread(fanout.settle))
+        theirs.setblocking(True)
+        asked = await asyncio.to_thread(theirs.recv, 64)
+        await asyncio.sleep(0.05)
+        still = not waiting.done()  # it waits for the answer ...
+        theirs.send(b"Y" + asked[1:])
+        await asyncio.wait_for(waiting, 5)  # ... which ends the wait
+        loop.remove_reader(ours.fileno())
+        return on_loop, asked, still
+
+    try:
+        on_loop, asked, waited = asyncio.run(run())
+    finally:
+        ours.close()
+        theirs.close()
+    assert on_loop is None
+    assert asked[:1] == b"P" and len(asked) == 5
+    assert waited

@@ -83,3 +83,19 @@ def test_the_worst_observer_counts_those_that_left_and_the_roles_sum() -> None:
     # The result is read, not folded: asking again gives the same.
     assert stats.result(here) == got
     assert stats.result([])["observer_frame_share"] == 0.8
+
+
+def test_a_reading_first_brings_in_what_was_counted_elsewhere() -> None:
+    # The fan-out process's counts (server.fanout.Fanout.settle) land before the reading.
+    stats, c = FrameStats(), Counts("observer", 5, 5, 0)
+    assert stats.settle is None
+
+    def settle() -> None:
+        c.frames_offered += 2
+        c.frames_sent += 1
+        c.frames_dropped += 1
+
+    stats.settle = settle
+    got = stats.result([c])
+    assert got["frames_by_role"]["observer"] == {"offered": 7, "sent": 6, "dropped": 1}
+    assert got["observer_frame_share"] == 6 / 7

@@ -83,7 +83,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "--fanout",
         choices=("process", "loop"),
         help="who writes the observers' frames: the server's event loop (loop) or a fan-out "
-        "process (process) (HRN_FANOUT; default loop; docs/server.md, Fan-out process)",
+        "process (process) (HRN_FANOUT; default process; docs/server.md, Fan-out process)",
     )
     p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
     p.set_defaults(func=cmd_serve)

@@ -71,12 +71,10 @@ class Settings:
     max_trials: int | None = None
     """How many trials may run (or be paused) at once (``HRN_MAX_TRIALS``,
     ``--max-trials``); None: measured at start-up (``server.capacity``)."""
-    fanout: str = "loop"
-    """Who writes the observers' frames (``HRN_FANOUT``, ``--fanout``): ``loop`` (the
-    default), the API process's event loop; ``process``, a fan-out process
-    (``server.fanout``). Not the default: with it the server's own count of the observers'
-    frames reads 95-101 % where the clients counted 99.7-99.9 %, which would mark trials
-    degraded that were not (docs/server.md, "Fan-out process")."""
+    fanout: str = "process"
+    """Who writes the observers' frames (``HRN_FANOUT``, ``--fanout``): ``process`` (the
+    default), a fan-out process (``server.fanout``); ``loop``, the API process's event
+    loop, as before it (docs/server.md, "Fan-out process")."""
 
     def __post_init__(self) -> None:
         if self.workers is not None and (
