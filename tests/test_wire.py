@@ -90,7 +90,8 @@ def test_no_wire_without_uvicorns_websockets_sansio_protocol() -> None:
 
 @pytest.fixture
 def live(tmp_path: Path) -> Iterator[Live]:
-    with thread_server(tmp_path) as server:
+    # The event loop's own writes (server/wire.py): not the fan-out process's.
+    with thread_server(tmp_path, fanout="loop") as server:
         yield server
 
 
