@@ -387,3 +387,153 @@ def test_a_client_message_over_the_limit_fails_its_connection_with_1009(
     (close,) = frames_of(read_all(peer))
     assert close.opcode is Opcode.CLOSE and Close.parse(close.data).code == 1009
     assert sink.eof and sink.done
+
+
+# -- the main loop's steps, called here in turn (no thread) --------------------------------
+
+
+class Stepped:
+    """A ``Fanout`` on one end of a SEQPACKET pair (the other: ``api``), not running: each
+    test sends what the API would and calls ``_from_api`` itself."""
+
+    def __init__(self, bins: int = 100) -> None:
+        self.api, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self.api.setblocking(False)
+        self.fanout = Fanout(theirs, FRAME_LATENCY_BIN, bins)
+
+    def adopt(self, sink: int, key: int) -> socket.socket:
+        return self.adopt_with(sink, key, 0)[0]
+
+    def adopt_with(
+        self, sink: int, key: int, extra: int
+    ) -> tuple[socket.socket, list[socket.socket]]:
+        """Adopt a socket passed with ``extra`` more: its peer, and theirs."""
+        ours, peer = socket.socketpair()
+        more = [socket.socketpair() for _ in range(extra)]
+        fds = [ours.fileno(), *(a.fileno() for a, _ in more)]
+        socket.send_fds(self.api, [b"A" + _ADOPT.pack(sink, key)], fds)
+        ours.close()
+        for a, _ in more:
+            a.close()
+        self.fanout._from_api()
+        peer.settimeout(5)
+        return peer, [b for _, b in more]
+
+    def said(self) -> list[bytes]:
+        """What the fan-out sent the API since the last look."""
+        out = []
+        while True:
+            try:
+                out.append(self.api.recv(1 << 20))
+            except BlockingIOError:
+                return out
+
+    def close(self) -> None:
+        for sink in list(self.fanout.sinks.values()):
+            sink.finish()
+        self.api.close()
+        self.fanout.channel.close()
+        self.fanout.selector.close()
+
+
+def test_asked_to_report_it_reports_then_answers_with_the_number() -> None:
+    s = Stepped()
+    try:
+        peer = s.adopt(1, 10)
+        wire = text_frame(b'{"type":"frame"}')
+        s.api.send(b"F" + _FRAME.pack(10, time.monotonic()) + wire)
+        s.api.send(b"P" + _SINK.pack(77))
+        s.fanout._from_api()
+        report, answer = s.said()
+        assert report[:1] == b"S" and struct.unpack_from("!IIIII", report, 1) == (1, 1, 1, 1, 0)
+        assert answer == b"Y" + _SINK.pack(77)
+        assert take(peer, len(wire)) == wire
+        s.api.send(b"P" + _SINK.pack(78))  # nothing new: the answer alone
+        s.fanout._from_api()
+        assert s.said() == [b"Y" + _SINK.pack(78)]
+    finally:
+        s.close()
+
+
+def test_an_adoption_keeps_one_socket_and_closes_any_other_passed() -> None:
+    s = Stepped()
+    try:
+        peers = s.adopt_with(1, 10, 2)[1]
+        assert list(s.fanout.sinks) == [1]
+        for other in peers:  # every copy of their ends closed: they read the end
+            other.setblocking(False)
+            assert other.recv(10) == b""
+    finally:
+        s.close()
+
+
+def test_a_trials_latency_bins_end_with_the_last_of_the_bins_given() -> None:
+    s = Stepped(bins=100)
+    try:
+        s.adopt(1, 10)
+        lat = s.fanout.latency[10]
+        lat.add(1e3)  # far beyond the bins: the last, open-ended one
+        assert lat.bins == {99: 1}
+    finally:
+        s.close()
+
+
+@pytest.mark.parametrize("how", ["closed", "broken"])
+def test_the_api_process_gone_ends_the_loop(how: str) -> None:
+    s = Stepped()
+    try:
+        # Its end closed (a read of nothing), or the channel failing (an OSError).
+        (s.api if how == "closed" else s.fanout.channel).close()
+        s.fanout._from_api()
+        assert s.fanout.running is False
+    finally:
+        s.api.close()
+        s.fanout.channel.close()
+        s.fanout.selector.close()
+
+
+def test_a_close_the_client_never_answers_ends_its_socket_when_overdue() -> None:
+    s = Stepped()
+    try:
+        peer = s.adopt(1, 10)
+        s.api.send(b"X" + _CLOSE.pack(1, 1000) + b"bye")
+        s.fanout._from_api()
+        sink = s.fanout.sinks[1]
+        assert sink.close_by is not None
+        s.fanout._closing_overdue(sink.close_by - 0.5)  # not yet
+        assert 1 in s.fanout.sinks
+        s.fanout._closing_overdue(sink.close_by)  # now: ended, its end told
+        assert 1 not in s.fanout.sinks and sink.closed
+        assert s.said()[-1] == b"G" + _CLOSE.pack(1, 1000)
+        peer.close()
+    finally:
+        s.close()
+
+
+@pytest.mark.parametrize("kind", [b"C", b"X"])
+def test_a_control_or_close_after_a_frame_waiting_in_the_slot_times_that_frame(
+    kind: bytes,
+) -> None:
+    # A frame partly written, a newer one in the slot; the client reads; the next control
+    # writes the rest, itself and the slot's frame (both timed); a close, the rest and
+    # itself (the slot's frame is not sent after a close).
+    s = Stepped()
+    try:
+        peer = s.adopt(1, 10)
+        sink = s.fanout.sinks[1]
+        sink.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+        big = text_frame(b"x" * 50_000)
+        for _ in range(2):
+            s.api.send(b"F" + _FRAME.pack(10, time.monotonic()) + big)
+        s.fanout._from_api()
+        assert sink.owed and sink.frame is not None  # one begun, one waiting
+        sink.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 21)
+        peer.setblocking(False)
+        read_all(peer)
+        body = _SINK.pack(1) + text_frame(b"status") if kind == b"C" else _CLOSE.pack(1, 1000)
+        s.api.send(kind + body)
+        s.fanout._from_api()
+        assert not sink.owed and sink.frame is None
+        assert sum(s.fanout.latency[10].bins.values()) == (2 if kind == b"C" else 1)
+    finally:
+        s.close()
