@@ -537,3 +537,63 @@ def test_a_control_or_close_after_a_frame_waiting_in_the_slot_times_that_frame(
         assert sum(s.fanout.latency[10].bins.values()) == (2 if kind == b"C" else 1)
     finally:
         s.close()
+
+
+def _report(message: bytes) -> tuple[dict[int, tuple[int, int, int]], dict[int, float]]:
+    """An ``S`` message: counts by socket, and the largest latency by trial."""
+    assert message[:1] == b"S"
+    (n,) = struct.unpack_from("!I", message, 1)
+    counts = {}
+    for i in range(n):
+        sid, *c = struct.unpack_from("!IIII", message, 5 + 16 * i)
+        counts[sid] = (c[0], c[1], c[2])
+    at = 5 + 16 * n
+    (keys,) = struct.unpack_from("!I", message, at)
+    at += 4
+    largest = {}
+    for _ in range(keys):
+        key, big, bins = struct.unpack_from("!IdI", message, at)
+        largest[key] = big
+        at += 16 + 8 * bins
+    return counts, largest
+
+
+def test_reports_count_from_the_last_and_ends_leave_the_rest_of_the_trial_alone() -> None:
+    s = Stepped()
+    try:
+        a, b, c = s.adopt(1, 10), s.adopt(2, 10), s.adopt(3, 11)
+        one, two = s.fanout.sinks[1], s.fanout.sinks[2]
+        wire = text_frame(b'{"type":"frame"}')
+        s.api.send(b"F" + _FRAME.pack(10, time.monotonic()) + wire)
+        s.api.send(b"P" + _SINK.pack(1))
+        s.fanout._from_api()
+        report, _ = s.said()
+        counts, largest = _report(report)
+        assert counts == {1: (1, 1, 0), 2: (1, 1, 0)} and list(largest) == [10]
+        s.api.send(b"F" + _FRAME.pack(10, time.monotonic()) + wire)
+        s.api.send(b"P" + _SINK.pack(2))
+        s.fanout._from_api()
+        report, _ = s.said()
+        counts, largest = _report(report)
+        assert counts == {1: (1, 1, 0), 2: (1, 1, 0)}  # since the last report only
+        assert 0 <= largest[10] < 0.5  # this report's frames, from zero
+        take(a, 2 * len(wire))
+        a.close()  # the client goes: its socket ends, the trial's other stays
+        s.fanout._readable(one)
+        assert list(s.fanout.sinks) == [2, 3] and one.closed and not one.watched
+        assert s.fanout.by_key == {10: [two], 11: [s.fanout.sinks[3]]}
+        assert one.sock not in [k.fileobj for k in s.fanout.selector.get_map().values()]
+        assert 10 in s.fanout.latency and 11 in s.fanout.latency
+        assert s.said() == [b"G" + _CLOSE.pack(1, 1006)]  # its counts were all reported
+        s.api.send(b"F" + _FRAME.pack(10, time.monotonic()) + wire)
+        s.fanout._from_api()
+        b.close()  # the trial's last socket: its counts, then its end; the trial forgotten
+        s.fanout._readable(two)
+        ended = s.said()
+        assert [m[:1] for m in ended] == [b"S", b"G"] and _report(ended[0])[0] == {2: (1, 1, 0)}
+        assert s.fanout.by_key == {11: [s.fanout.sinks[3]]} and list(s.fanout.latency) == [11]
+        s.fanout._end(two)  # once only
+        assert s.said() == []
+        c.close()
+    finally:
+        s.close()
