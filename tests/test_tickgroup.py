@@ -441,8 +441,9 @@ def test_nothing_due_means_no_wake_ups() -> None:
 def test_a_runner_joins_only_its_own_group() -> None:
     mine, other = TickGroup("mine"), TickGroup("other")
     t = Trial("A", mine, 5, [])
-    with pytest.raises(ValueError, match="the group it was made with"):
+    with pytest.raises(ValueError) as refused:
         other.add(t.runner)
+    assert str(refused.value) == ("a runner joins the group it was made with (Runner(group=...))")
     mine.close()
     other.close()
 
@@ -584,3 +585,61 @@ def test_a_trials_end_finds_its_last_tick_counted_in_the_groups_timing() -> None
     steps = sorted(s for s, _ in seen)
     assert steps[0] >= 6 and steps[1] == 8, seen  # B's 3 with A's first 3 at least; all 8
     assert all(rounds >= 3 for _, rounds in seen), seen
+
+
+class LateWake(Wake):
+    """A ``Wake`` whose timed waits pass ``late`` s more than asked: the group's thread wakes
+    after each deadline (a loaded machine)."""
+
+    def __init__(self, clock: Clock, late: float) -> None:
+        super().__init__(clock)
+        self.late = late
+
+    def wait(self, timeout: float | None = None) -> bool:
+        woke = super().wait(timeout)
+        if timeout is not None and not woke:
+            self.clock.now += self.late  # type: ignore[union-attr]
+        return woke
+
+
+def test_a_group_that_wakes_late_counts_the_first_tick_of_each_round_late(
+    monkeypatch: Any,
+) -> None:
+    # One trial of 4 ticks: the first at its start (on time), the other 3 each 3.205 ms
+    # after its deadline; each is the first (and the last) of its round.
+    group, clock, _ = clocked(monkeypatch)
+    late = 0.003205
+    group.wake = LateWake(clock, late)  # type: ignore[assignment]
+    a = Trial("A", group, 4, [], clock=clock)
+    a.runner.start()
+    assert a.done.wait(10)
+    group.close()
+    bin_ = runner_module.LATENESS_BIN
+    edge = (int(late / bin_) + 1) * bin_  # the upper edge of 3.205 ms's bin
+    assert group.timing() == {
+        "rounds": 4,
+        "steps": 4,
+        "priority": "normal",
+        "first_p50": pytest.approx(edge),  # 3 of 4 late: the median is late
+        "first_p99": pytest.approx(edge),
+        "last_p50": pytest.approx(edge),
+        "last_p99": pytest.approx(edge),
+        "last_max": pytest.approx(late),
+    }
+
+
+def test_a_realtime_trial_raises_the_priority_though_a_plain_one_joins_right_after(
+    monkeypatch: Any,
+) -> None:
+    # Both join before the group's thread first looks (its Wake holds it): the realtime
+    # one's wish is kept, not replaced by the plain one's.
+    group, clock, _ = clocked(monkeypatch)
+    monkeypatch.setattr(tickgroup_module, "raise_priority", lambda: "fifo")
+    log: list[tuple[str, int, float]] = []
+    b = Trial("B", group, 3, log, clock=clock, realtime=True)
+    c = Trial("C", group, 3, log, clock=clock)
+    start_together([b, c])
+    assert b.done.wait(10) and c.done.wait(10)
+    group.close()
+    assert group.priority == "fifo"
+    assert b.runner.timing().priority == c.runner.timing().priority == "fifo"
