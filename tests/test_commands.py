@@ -6,11 +6,14 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import errno
+import io
 import logging
 import os
 import signal
 import sys
 import threading
+import types
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -76,6 +79,7 @@ def served(monkeypatch: pytest.MonkeyPatch) -> list[uvicorn.Server]:
         "HRN_ALLOWED_HOSTS",
         "HRN_WORKERS",
         "HRN_MAX_TRIALS",
+        "HRN_FANOUT",
     ):
         monkeypatch.delenv(name, raising=False)
     return started
@@ -175,6 +179,23 @@ def test_serve_first_asks_for_serve_nice_and_says_what_it_got(
     monkeypatch.setattr(commands.os, "setpriority", refused)
     said = commands.serve_first()
     assert said.startswith("ordinary priority") and "Permission denied" in said
+
+
+def test_ask_slice_says_where_there_is_no_sched_setattr(monkeypatch: pytest.MonkeyPatch) -> None:
+    machine = os.uname().machine
+    monkeypatch.setattr(commands, "sys", types.SimpleNamespace(platform="darwin"))
+    assert commands.ask_slice(300e-6, 0) == f"no sched_setattr on darwin {machine}"
+    monkeypatch.setattr(commands, "sys", types.SimpleNamespace(platform="linux"))
+    monkeypatch.setattr(commands, "_SCHED_SETATTR", {})
+    assert commands.ask_slice(300e-6, 0) == f"no sched_setattr on linux {machine}"
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="the syscall(2) of Linux's libc")
+def test_a_refused_slice_is_the_kernels_reason(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A syscall number no kernel has: refused with ENOSYS, whose text is the answer.
+    monkeypatch.setattr(commands, "_SCHED_SETATTR", {os.uname().machine: 100_000})
+    ctypes.set_errno(0)  # ctypes' own copy, which an earlier refusal in this thread left set
+    assert commands.ask_slice(300e-6, 0) == os.strerror(errno.ENOSYS)
 
 
 def _sched_getattr(tid: int) -> commands._SchedAttr:
@@ -279,6 +300,42 @@ def test_serve_options_win_over_the_worker_and_trial_environment(
     assert (made[0].workers, made[0].max_trials) == (0, 2)
 
 
+def test_serve_fanout_option_reaches_the_settings_over_the_environment(
+    served: list[uvicorn.Server],
+    made: list[Settings],
+    console: logging.Logger,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("HRN_FANOUT", "loop")
+    assert main(["serve", "--fanout", "process"]) == 0
+    assert main(["serve"]) == 0
+    assert [s.fanout for s in made] == ["process", "loop"]
+
+
+def test_the_start_up_lines_are_flushed_before_the_server_runs(
+    served: list[uvicorn.Server],
+    console: logging.Logger,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Through a pipe (a lab's service log), the token must show before uvicorn runs,
+    not when a buffer fills."""
+
+    class Pipe(io.StringIO):
+        flushed = ""
+
+        def flush(self) -> None:
+            self.flushed = self.getvalue()
+
+    out = Pipe()
+    seen: list[str] = []
+    monkeypatch.setattr(sys, "stdout", out)
+    monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets=None: seen.append(out.flushed))
+    assert main(["serve"]) == 0
+    (flushed,) = seen
+    assert "  experimenter token (Authorization: Bearer ...): " in flushed
+    assert flushed.endswith("  scheduling: nice -5 (as the test says)\n")
+
+
 def test_the_first_signal_halts_the_robots_and_the_second_does_not_again(
     served: list[uvicorn.Server], console: logging.Logger, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -376,6 +433,10 @@ def test_serve_help_says_what_the_docs_table_says(capsys: pytest.CaptureFixture[
             assert f"default {default}" in text, (option, default)
     assert "the experimenter token comes from HRN_TOKEN" in text
     assert "--log-level LOG_LEVEL uvicorn log level (default info)" in text
+    assert (
+        "--fanout {process,loop} who writes the observers' frames: the server's event loop "
+        "(loop) or a fan-out process (process)"
+    ) in text
 
 
 def test_every_option_of_serve_and_operate_says_what_it_is() -> None:

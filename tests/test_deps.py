@@ -230,3 +230,22 @@ def test_a_trial_limit_below_one_is_refused(value: object) -> None:
         f"max_trials (--max-trials, HRN_MAX_TRIALS) = {value!r}: expected a positive number "
         "of trials that may run at once (omit it to measure)"
     )
+
+
+def test_the_fanout_comes_from_its_environment_variable_unless_given(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.delenv("HRN_FANOUT", raising=False)
+    assert Settings.from_env(token="t").fanout == "loop"  # the default
+    monkeypatch.setenv("HRN_FANOUT", "process")
+    assert Settings.from_env(token="t").fanout == "process"
+    assert Settings.from_env(token="t", fanout="loop").fanout == "loop"
+
+
+@pytest.mark.parametrize("value", ["thread", "", "LOOP"])
+def test_a_fanout_that_is_neither_process_nor_loop_is_refused_naming_both(value: str) -> None:
+    with pytest.raises(ValueError) as info:
+        Settings(fanout=value, token="t")
+    assert str(info.value) == (
+        f"fanout (--fanout, HRN_FANOUT) = {value!r}: expected one of process, loop"
+    )
