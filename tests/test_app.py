@@ -5,6 +5,7 @@ the pages, the lifespan, and the emergency halt of real robots."""
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -112,6 +113,25 @@ BODY = {
     "413": "A body, a nesting or an allocation over a named limit (HTTP 413). The limits: "
     "MAX_BODY_BYTES, MAX_BODY_DEPTH."
 }
+
+
+def test_the_routes_a_session_link_opens_declare_the_session_tokens_refusals() -> None:
+    doc = _doc()
+    session = {
+        "401": "No token: neither the session link's (`?token=` or `Authorization: Bearer`) "
+        "nor the experimenter's.",
+        "403": "A token that opens neither this session nor the experimenter's routes.",
+    }
+    for path, method in (
+        ("/api/sessions/{session}", "get"),
+        ("/api/sessions/{session}/steps/{index}", "post"),
+    ):
+        codes = _codes(doc, path, method)
+        assert {c: codes[c] for c in ("401", "403")} == session, path
+    # The experimenter's own session routes keep the experimenter token's.
+    for path, method in (("/api/sessions", "get"), ("/api/sessions/{session}/abandon", "post")):
+        codes = _codes(doc, path, method)
+        assert {c: codes[c] for c in ("401", "403")} == {c: AUTH[c] for c in ("401", "403")}
 
 
 def test_each_operation_declares_every_status_it_can_answer() -> None:
@@ -231,6 +251,11 @@ def test_a_server_that_stops_ends_its_running_trials_as_interrupted(tmp_path: Pa
         running = app.create(overrides={"sim.duration": 60})["id"]
         app.act(running, "start")
         idle = app.create()["id"]
+        # It has stepped before the server stops (on a loaded machine its first tick can
+        # come after the stop).
+        end = time.monotonic() + 10
+        while app.trial(running)["ticks"] == 0 and time.monotonic() < end:
+            time.sleep(0.01)
     with in_process(tmp_path) as again:
         assert again.trial(running)["state"] == "interrupted"
         assert again.trial(idle)["state"] == "created"

@@ -488,6 +488,11 @@ def test_the_estop_of_every_trial_is_sent_to_every_worker_before_any_answers(
         app.act(t, "start")
     workers = _workers_of(app, trials)
     assert len(workers) == 2  # the pool's two workers, two trials each
+    # Each has stepped before its worker is stopped (on a loaded machine a start's first
+    # tick can come after the SIGSTOP, and its estop would land at t = 0).
+    end = time.monotonic() + 10
+    while any(app.trial(t)["t"] == 0 for t in trials) and time.monotonic() < end:
+        time.sleep(0.01)
     pids = [w.pid for w in workers]
     for pid in pids:
         os.kill(pid, signal.SIGSTOP)
