@@ -311,6 +311,8 @@ def test_progress_reports_set_the_counts_and_the_eta(ctx: FakeContext, jobs: Swe
     ctx.processes[0].hold.set()
     jobs.wait(sid, WAIT)
     assert ctx.queues[0].timeouts[0] == 0.5
+    # Ended: the server lets go of its child and its reader (close has nothing to stop).
+    assert jobs._children == {} and jobs._readers == {}
 
 
 def test_a_rate_of_zero_has_no_eta(ctx: FakeContext, jobs: SweepJobs) -> None:
