@@ -236,10 +236,10 @@ def test_the_fanout_comes_from_its_environment_variable_unless_given(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.delenv("HRN_FANOUT", raising=False)
-    assert Settings.from_env(token="t").fanout == "loop"  # the default
-    monkeypatch.setenv("HRN_FANOUT", "process")
-    assert Settings.from_env(token="t").fanout == "process"
-    assert Settings.from_env(token="t", fanout="loop").fanout == "loop"
+    assert Settings.from_env(token="t").fanout == "process"  # the default
+    monkeypatch.setenv("HRN_FANOUT", "loop")
+    assert Settings.from_env(token="t").fanout == "loop"
+    assert Settings.from_env(token="t", fanout="process").fanout == "process"
 
 
 @pytest.mark.parametrize("value", ["thread", "", "LOOP"])
