@@ -162,7 +162,9 @@ def test_closed_trial_through_hrn_serve_reaches_q_r(kind: str, tmp_path: Path) -
         true_q = lb.robots.state()[0] - OFFSETS
         assert np.linalg.norm(true_q - np.array(Q_R), axis=1).max() < 2 * TOLERANCE
         assert not lb.robots.state()[2].any()
-        kinds = [(e["kind"], e.get("event")) for e in live.events(tid)]
+        # The participant's superseded commands are counted at most once a second and at
+        # its disconnect, which comes after the finish: the trial's own last event is it.
+        kinds = [(e["kind"], e.get("event")) for e in live.events(tid) if e["kind"] != "superseded"]
         assert ("driver", "ready") in kinds and kinds[-1] == ("finish", None)
         print(f"{kind}: closed trial via hrn serve: arrival at {metrics['arrival_time']:.2f} s")
         assert "Traceback" not in proc.output()
