@@ -312,6 +312,16 @@ def test_serve_fanout_option_reaches_the_settings_over_the_environment(
     assert [s.fanout for s in made] == ["process", "loop"]
 
 
+def test_serve_keeps_the_collector_off_the_trials_objects_an_app_by_default_does_not(
+    served: list[uvicorn.Server],
+    made: list[Settings],
+    console: logging.Logger,
+) -> None:
+    assert main(["serve"]) == 0
+    assert made[0].collector is True  # hrn serve: server.collector's rule
+    assert Settings(token="t").collector is False  # an in-process app (a test's) leaves it
+
+
 def test_the_start_up_lines_are_flushed_before_the_server_runs(
     served: list[uvicorn.Server],
     console: logging.Logger,
