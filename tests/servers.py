@@ -103,6 +103,8 @@ class Live(TrialCalls):
     base: str
     tmp: Path
     http: httpx.Client
+    #: The app, when it runs in a thread of this process (``thread_server``): its state.
+    app: Any = None
 
     @property
     def ws_base(self) -> str:
@@ -168,8 +170,9 @@ def thread_server(tmp: Path, **kw: Any) -> Iterator[Live]:
     """uvicorn in a thread of this process (the app's state stays inspectable); ``kw``:
     more fields of its Settings."""
     port = free_port()
+    app = create_app(settings(tmp, port, **kw))
     config = uvicorn.Config(
-        create_app(settings(tmp, port, **kw)),
+        app,
         host="127.0.0.1",
         port=port,
         ws=ReadAhead,  # what hrn serve runs
@@ -189,7 +192,7 @@ def thread_server(tmp: Path, **kw: Any) -> Iterator[Live]:
         base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
     ) as http:
         try:
-            yield Live(base, tmp, http)
+            yield Live(base, tmp, http, app)
         finally:
             server.should_exit = True
             thread.join(30)

@@ -67,6 +67,22 @@ def _until_adopted(n: int) -> int:
         time.sleep(0.02)
 
 
+def _through_the_process(live: Live, n: int) -> None:
+    """The API process's side of ``n`` adoptions (at most 10 s after the fan-out process
+    holds their sockets): each client's messages go to the fan-out process, none to the
+    event loop's writes, and each trial's frame goes there once (its publisher)."""
+    fanout = live.app.state.server.fanout
+    end = time.monotonic() + 10
+    while True:
+        adopted = list(fanout._sinks.values())
+        routed = [a for a in adopted if a.client.adopted is a and a.client.idle]
+        published = all(b.fanout is not None for b in list(fanout._keys))
+        if len(routed) == len(adopted) == n and published:
+            break
+        assert time.monotonic() < end, f"{len(routed)} of {len(adopted)} adopted, not {n}"
+        time.sleep(0.02)
+
+
 def _frames(ws: object, n: int) -> list[dict[str, Any]]:
     return [recv(ws, "frame") for _ in range(n)]  # type: ignore[arg-type]
 
@@ -79,6 +95,7 @@ def test_observers_get_frames_status_and_pongs_through_the_fanout_process(live: 
         _frames(o, 1)  # a created trial: its one frame, then none until it starts
         _frames(e, 1)
         _until_adopted(2)  # both: their frames from now on through the process
+        _through_the_process(live, 2)
         live.act(trial["id"], "start")
         for ws in (o, e):  # the status before the frames of the running trial
             while (msg := recv(ws))["type"] != "status":
@@ -86,7 +103,8 @@ def test_observers_get_frames_status_and_pongs_through_the_fanout_process(live: 
             assert msg["state"] == "running"
             later = _frames(ws, 3)
             assert all("xi" in f and "energy" in f for f in later)  # the observers' view
-            assert later[0]["k"] < later[-1]["k"]
+            ks = [f["k"] for f in later]
+            assert ks == sorted(set(ks))  # each frame once, in order
         send(o, type="ping", id=7)
         assert recv(o, "pong")["id"] == 7
         send(o, type="command", seq=1, vx=0.1, vy=0.0)  # read-only: answered, stays open
@@ -110,6 +128,7 @@ def test_a_killed_fanout_process_closes_its_observers_and_the_trial_goes_on(
         recv(o, "hello")
         _frames(o, 3)
         pid = _until_adopted(1)
+        _through_the_process(live, 1)
         os.kill(pid, signal.SIGKILL)
         with pytest.raises(ConnectionClosed) as closed:
             while True:
@@ -152,6 +171,7 @@ def test_a_trials_final_timing_counts_every_frame_its_observers_got(
             for ws in clients:
                 recv(ws, "hello")
             _until_adopted(n)
+            _through_the_process(live, n)
             counts = [0] * n
             readers = [
                 threading.Thread(target=_count_frames, args=(ws, counts, i))
