@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import os
 import socket
+import subprocess
 import time
 from typing import Any
 
@@ -14,10 +15,11 @@ import orjson
 import pytest
 from websockets.frames import Close, Opcode
 
+from server import fanout as fanout_module
 from server.api.deps import Settings
 from server.broadcast import Client
 from server.cli import build_parser as main_parser
-from server.fanout import Adopted, Fanout, _Held
+from server.fanout import STOP_WAIT, Adopted, Fanout, _Held
 from server.fanoutdeath import LOST_CLOSE, RESTARTS
 from server.fanoutproc import (
     _ADOPT,
@@ -229,6 +231,7 @@ def test_an_adopted_sockets_sends_and_closes_go_to_the_process_in_order() -> Non
         await adopted.asgi_send({"type": "websocket.send", "bytes": b"\x01"})  # none sent
         await adopted.asgi_send({"type": "websocket.close"})
         await adopted.asgi_send({"type": "websocket.close", "code": 4001, "reason": None})
+        await adopted.asgi_send({"type": "websocket.close", "code": 1001, "reason": "bye"})
         adopted.client.close(1008, "é" * 100)  # 200 bytes: cut to 123, at a character
         adopted.client.send("error")
         held.retire(1.0)  # a lame duck: nothing to do
@@ -244,6 +247,7 @@ def test_an_adopted_sockets_sends_and_closes_go_to_the_process_in_order() -> Non
         b"C" + sink + text_frame(b"status"),
         b"X" + _CLOSE.pack(7, 1000),
         b"X" + _CLOSE.pack(7, 4001),
+        b"X" + _CLOSE.pack(7, 1001) + b"bye",
         b"X" + _CLOSE.pack(7, 1008) + ("é" * 61).encode(),
         b"C" + sink + text_frame(b"error"),
         b"X" + _CLOSE.pack(7, 1012),
@@ -414,18 +418,27 @@ def test_messages_the_full_channel_did_not_take_go_later_in_order_with_their_soc
 def test_a_channel_closed_by_the_process_closes_its_sockets_with_lost_close() -> None:
     async def run() -> None:
         fanout, theirs = _wired()
+        loop = asyncio.get_running_loop()
+        proc = _Proc(theirs, exits_after=None)  # not yet reaped when its channel closes
+        fanout._proc = proc  # type: ignore[assignment]
+        assert fanout._channel is not None
+        fd = fanout._channel.fileno()
+        loop.add_reader(fd, fanout._readable)  # as _start registers it
         stats = FrameStats()
         a, peer = _adopted(fanout, 7, 2, stats)
         stats.settle = fanout.settle
-        waiting = asyncio.get_running_loop().create_future()
+        waiting = loop.create_future()
         fanout._settling = {4: waiting}
         theirs.close()  # the process is gone
         fanout._readable()
         assert fanout._channel is None and fanout._ready is None and fanout.pid is None
+        assert not loop.remove_reader(fd)  # no longer watched
         assert fanout.deaths.count == 1 and fanout.usable
         assert waiting.done()  # no report comes now
         assert await a.receive() == {"type": "websocket.disconnect", "code": LOST_CLOSE}
         assert not fanout._sinks and not fanout._members and not fanout._stats
+        # Its duplicate lingers (open), for the close frame to go out before the reset.
+        assert fanout.deaths.lingering == {a.keep} and a.keep.fileno() != -1
         peer.settimeout(5)
         data = b""
         while chunk := peer.recv(4096):  # the close frame, then the end of the stream
@@ -435,6 +448,11 @@ def test_a_channel_closed_by_the_process_closes_its_sockets_with_lost_close() ->
         assert not fanout._control(b"C")  # no process: nothing queued
         fanout._died()  # once only
         assert fanout.deaths.count == 1
+        end = time.monotonic() + 10
+        while None not in proc.waited:  # reaped: killed, then waited for off the loop
+            assert time.monotonic() < end, proc.waited
+            await asyncio.sleep(0.01)
+        assert proc.waited[0] == 0.1 and proc.kills == 1
         fanout.deaths.aclose()
         peer.close()
 
@@ -442,41 +460,50 @@ def test_a_channel_closed_by_the_process_closes_its_sockets_with_lost_close() ->
 
 
 class _Proc:
-    """A stand-in for the fan-out process's Popen: it exits once the test's side has read
-    ``Q`` and sent its last report and ends."""
+    """A stand-in for the fan-out process's Popen. Once the test's side has read ``Q`` it
+    sends its last end (sink 7) and closes its end of the channel; it has exited
+    ``exits_after`` s after that (None: never; then only a kill ends it, and a wait with a
+    timeout times out)."""
 
     pid = 4242
 
-    def __init__(self, theirs: socket.socket) -> None:
+    def __init__(self, theirs: socket.socket, exits_after: float | None = 0.0) -> None:
         self.theirs = theirs
+        self.exits_after = exits_after
+        self.quit_at: float | None = None
         self.waited: list[float | None] = []
-        self.exited = False
+        self.kills = 0
 
     def poll(self) -> int | None:
-        if not self.exited and b"Q" in _heard(self.theirs):
+        if self.quit_at is None and b"Q" in _heard(self.theirs):
             self.theirs.send(b"G" + _CLOSE.pack(7, 1000))
             self.theirs.close()
-            self.exited = True
-        return 0 if self.exited else None
+            self.quit_at = time.monotonic()
+        if self.quit_at is None or self.exits_after is None:
+            return None
+        return 0 if time.monotonic() >= self.quit_at + self.exits_after else None
 
     def wait(self, timeout: float | None = None) -> int:
         self.waited.append(timeout)
+        if timeout is not None and (self.exits_after is None or self.poll() is None):
+            raise subprocess.TimeoutExpired("fanoutproc", timeout)
         return 0
 
     def kill(self) -> None:
-        raise AssertionError("killed: it had exited")
+        self.kills += 1
 
 
-def test_stopping_asks_the_process_to_close_its_sockets_and_ends_the_rest_here() -> None:
+def test_stopping_asks_the_process_to_close_its_sockets_and_waits_for_it_to_exit() -> None:
     async def run() -> None:
         fanout, theirs = _wired()
-        proc = _Proc(theirs)
+        proc = _Proc(theirs, exits_after=0.5)  # well within STOP_WAIT: not killed
         fanout._proc = proc  # type: ignore[assignment]
         a, p1 = _adopted(fanout, 7, 2, FrameStats())
         b, p2 = _adopted(fanout, 8, 2, FrameStats())
         await fanout.aclose()
-        assert proc.exited and proc.waited  # reaped
+        assert proc.quit_at is not None and proc.kills == 0 and proc.waited[-1] == STOP_WAIT
         assert await a.receive() == {"type": "websocket.disconnect", "code": 1000}  # its G
+        # One the process did not end (it exited first) is closed here, as at a death.
         assert await b.receive() == {"type": "websocket.disconnect", "code": LOST_CLOSE}
         assert fanout.deaths.count == 0  # stopped, not dead: no restart counted
         assert fanout.deaths.stopping and not fanout._sinks and fanout._channel is None
@@ -487,9 +514,38 @@ def test_stopping_asks_the_process_to_close_its_sockets_and_ends_the_rest_here()
     asyncio.run(run())
 
 
-def test_a_socket_handed_to_a_real_fanout_process_is_served_there_until_it_stops() -> None:
+def test_a_process_that_does_not_stop_is_killed_and_waited_for_at_most_stop_wait(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(fanout_module, "STOP_WAIT", 0.2)
+
+    async def run() -> None:
+        fanout, theirs = _wired()
+        proc = _Proc(theirs, exits_after=None)
+        fanout._proc = proc  # type: ignore[assignment]
+        a, peer = _adopted(fanout, 8, 2, FrameStats())
+        await fanout.aclose()  # the wait after the kill times out: the stop goes on
+        assert proc.quit_at is not None and proc.kills >= 1
+        assert 0.2 in proc.waited
+        assert await a.receive() == {"type": "websocket.disconnect", "code": LOST_CLOSE}
+        assert fanout._channel is None and fanout.deaths.count == 0
+        assert a.keep.fileno() == -1 and not fanout.deaths.lingering
+        peer.close()
+
+    asyncio.run(run())
+
+
+def test_a_socket_handed_to_a_real_fanout_process_is_served_there_until_it_stops(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     # ``python -m server.fanoutproc`` started as ``hrn serve`` starts it; the client's TCP
     # connection played by a socketpair: the frames it reads can only come from the process.
+    # Its waits lengthened: on a loaded machine (a mutation run, niced) the process may
+    # take seconds to start or to exit, and a kill would be another test's case.
+    monkeypatch.setattr(fanout_module, "READY_WAIT", 60.0)
+    monkeypatch.setattr(fanout_module, "STOP_WAIT", 60.0)
+    monkeypatch.setattr(fanout_module, "SETTLE_WAIT", 60.0)
+
     async def run(fanout: Fanout) -> None:
         assert fanout.pid is None
         assert await fanout._started()  # it says it serves
@@ -509,13 +565,13 @@ def test_a_socket_handed_to_a_real_fanout_process_is_served_there_until_it_stops
         stats.settle = fanout.settle  # as adopt sets it
         wire = text_frame(b'{"type":"frame","k":3}')
         fanout._publisher(2)(wire, time.monotonic())
-        peer.settimeout(10)
+        peer.settimeout(60)
         got = b""
         while len(got) < len(wire):
             got += await asyncio.to_thread(peer.recv, 4096)
         assert got == wire
         peer.sendall(client_frame(Opcode.TEXT, b'{"type":"ping","id":1}'))
-        assert await asyncio.wait_for(adopted.receive(), 10) == {
+        assert await asyncio.wait_for(adopted.receive(), 60) == {
             "type": "websocket.receive",
             "text": '{"type":"ping","id":1}',
         }
