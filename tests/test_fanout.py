@@ -9,11 +9,13 @@ import os
 import socket
 import subprocess
 import time
+import types
 from typing import Any
 
 import orjson
 import pytest
 from websockets.frames import Close, Opcode
+from websockets.protocol import State
 
 from server import fanout as fanout_module
 from server.api.deps import Settings
@@ -595,3 +597,174 @@ def test_a_socket_handed_to_a_real_fanout_process_is_served_there_until_it_stops
             await fanout.aclose()  # a failed run's process too
 
     asyncio.run(main())
+
+
+# -- adoption, with uvicorn's protocol played by the test ------------------------------------
+
+
+class _Transport:
+    """uvicorn's transport of one websocket, as ``adopt`` uses it: its write buffer empties
+    after ``busy`` looks; what was done to it is recorded."""
+
+    def __init__(self, sock: socket.socket, busy: int = 0) -> None:
+        self.sock, self.busy = sock, busy
+        self.closing = False
+        self.paused = False
+        self.closed_with: int | None = None  # the write buffer's size when it was closed
+
+    def get_write_buffer_size(self) -> int:
+        if self.busy:
+            self.busy -= 1
+            return 10
+        return 0
+
+    def is_closing(self) -> bool:
+        return self.closing
+
+    def get_extra_info(self, name: str) -> socket.socket:
+        assert name == "socket"
+        return self.sock
+
+    def pause_reading(self) -> None:
+        self.paused = True
+
+    def close(self) -> None:
+        self.closed_with = self.get_write_buffer_size()
+
+
+class _Inner:
+    """uvicorn's websockets-sansio protocol of one connection (what ``_sansio`` finds)."""
+
+    def __init__(self, sock: socket.socket, busy: int = 0) -> None:
+        self.transport = _Transport(sock, busy)
+        self.close_sent = False
+        self.conn = types.SimpleNamespace(
+            state=State.OPEN, reader=types.SimpleNamespace(buffer=bytearray())
+        )
+        self.queue: asyncio.Queue[Any] = asyncio.Queue()
+        self.connections: set[Any] = set()
+        self.keepalive = True
+
+    def stop_keepalive(self) -> None:
+        self.keepalive = False
+
+    async def receive(self) -> Any:
+        return await self.queue.get()
+
+    async def send(self, message: Any) -> None:
+        raise AssertionError(f"sent through uvicorn once adopted: {message}")
+
+
+class _Trial:
+    """What ``adopt`` reads and sets of a trial's Broadcaster."""
+
+    def __init__(self) -> None:
+        self.frame_stats = FrameStats()
+        self.fanout: Any = None
+
+
+def _socket(inner: _Inner) -> Any:
+    """A websocket as starlette holds it: uvicorn's receive and send."""
+    return types.SimpleNamespace(_receive=inner.receive, _send=inner.send)
+
+
+def _sansio_of(ws: Any) -> Any:
+    inner = getattr(getattr(ws, "_receive", None), "__self__", None)
+    return inner if isinstance(inner, _Inner) else None
+
+
+def test_adoption_hands_over_once_what_was_offered_went_out(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    plain = _socket(_Inner(socket.socket()))
+    assert fanout_module._sansio(plain) is None  # not served by uvicorn's sansio protocol
+    plain._receive.__self__.transport.sock.close()
+    monkeypatch.setattr(fanout_module, "_sansio", _sansio_of)
+
+    async def run() -> None:
+        fanout, theirs = _wired()
+        fanout._proc = _Proc(theirs)  # type: ignore[assignment]
+        assert fanout._ready is not None
+        fanout._ready.set()
+        lone = Client("observer", Socket().send, Socket().close)
+        assert not await fanout.adopt(object(), lone, _Trial())  # type: ignore[arg-type]
+        assert _heard(theirs) == []  # not uvicorn's: stays on the loop, nothing asked
+        trial, other = _Trial(), _Trial()
+        pairs = [socket.socketpair() for _ in range(3)]
+        inners = [_Inner(pairs[0][0], busy=2), _Inner(pairs[1][0]), _Inner(pairs[2][0])]
+        inners[0].queue.put_nowait({"type": "websocket.receive", "text": "read by uvicorn"})
+        clients = [Client("observer", Socket().send, Socket().close) for _ in range(3)]
+        wss = [_socket(i) for i in inners]
+        assert await fanout.adopt(wss[0], clients[0], trial)  # type: ignore[arg-type]
+        publisher = trial.fanout
+        assert await fanout.adopt(wss[1], clients[1], trial)  # type: ignore[arg-type]
+        assert await fanout.adopt(wss[2], clients[2], other)  # type: ignore[arg-type]
+        heard = _heard(theirs)
+        sinks = [_ADOPT.unpack_from(m, 1) for m in heard]
+        assert [m[:1] for m in heard] == [b"A"] * 3
+        (s0, k0), (s1, k1), (s2, k2) = sinks
+        assert len({s0, s1, s2}) == 3 and k0 == k1 != k2  # one key a trial
+        assert trial.fanout is publisher and other.fanout is not None  # one publisher a trial
+        assert trial.frame_stats.settle == fanout.settle
+        for inner, ws, client, (sink, _) in zip(inners, wss, clients, sinks, strict=True):
+            adopted = fanout._sinks[sink]
+            assert client.adopted is adopted and adopted.client is client
+            assert ws._receive == adopted.receive and ws._send == adopted.asgi_send
+            assert adopted.keep.fileno() != inner.transport.sock.fileno()  # a duplicate
+            assert inner.transport.closed_with == 0  # closed once it had written it all
+            assert inner.transport.paused and not inner.keepalive
+            assert inner.connections == {adopted.held}
+        assert fanout._members == {k0: {s0, s1}, k2: {s2}}
+        first = fanout._sinks[s0]
+        assert await first.receive() == {"type": "websocket.receive", "text": "read by uvicorn"}
+        publisher(text_frame(b"f"), 1.0)
+        assert _heard(theirs)[0][:1] == b"F"
+        for adopted in list(fanout._sinks.values()):
+            adopted.keep.close()
+        _shut(theirs, fanout._channel, *(s for p in pairs for s in p))
+
+    asyncio.run(run())
+
+
+@pytest.mark.parametrize(
+    "why", ["closing", "close sent", "not open", "half read", "no process", "died", "slow"]
+)
+def test_no_adoption_of_a_socket_not_at_a_boundary_or_without_a_process(
+    why: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(fanout_module, "_sansio", _sansio_of)
+    monkeypatch.setattr(fanout_module, "ADOPT_WAIT", 0.05)
+
+    async def run() -> None:
+        fanout, theirs = _wired()
+        fanout._proc = _Proc(theirs)  # type: ignore[assignment]
+        assert fanout._ready is not None
+        fanout._ready.set()
+        mine, peer = socket.socketpair()
+        inner = _Inner(mine, busy=1 << 30 if why == "slow" else 0)
+        client = Client("observer", Socket().send, Socket().close)
+        if why == "closing":
+            inner.transport.closing = True
+        elif why == "close sent":
+            inner.close_sent = True
+        elif why == "not open":
+            inner.conn.state = State.CLOSING
+        elif why == "half read":
+            inner.conn.reader.buffer = bytearray(b"\x81")
+        elif why == "no process":
+            fanout._ready = None
+        elif why == "died":
+            fanout._ready = asyncio.Event()  # a new process, not serving yet
+            fanout._started = lambda: _true()  # type: ignore[method-assign]
+        ws = _socket(inner)
+        adopted = await asyncio.wait_for(fanout.adopt(ws, client, _Trial()), 10)  # type: ignore[arg-type]
+        assert not adopted and client.adopted is None and not fanout._sinks
+        assert ws._receive == inner.receive and inner.transport.closed_with is None
+        assert _heard(theirs) == []
+        _shut(theirs, fanout._channel, mine, peer)
+
+    asyncio.run(run())
+
+
+async def _true() -> bool:
+    return True
