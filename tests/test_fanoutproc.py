@@ -17,6 +17,7 @@ from websockets.protocol import State
 from websockets.server import ServerProtocol
 from websockets.streams import StreamReader
 
+from server import fanoutproc
 from server.fanoutproc import (
     _ADOPT,
     _CLOSE,
@@ -25,6 +26,7 @@ from server.fanoutproc import (
     CLOSE_WAIT,
     CREDIT,
     MAX_CLIENT_MESSAGE,
+    REPORT,
     Fanout,
     Latency,
     Sink,
@@ -597,3 +599,39 @@ def test_reports_count_from_the_last_and_ends_leave_the_rest_of_the_trial_alone(
         c.close()
     finally:
         s.close()
+
+
+@pytest.mark.parametrize(
+    ("args", "every"), [(["1000.0", "10", "60.0"], 60.0), (["1000.0", "10"], REPORT)]
+)
+def test_main_serves_the_channel_named_with_the_bins_and_report_period_given(
+    args: list[str], every: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # ``python -m server.fanoutproc FD BIN_WIDTH BINS [REPORT]`` called in this process: the
+    # API's Q already waiting, so its loop says it serves, reads Q and returns.
+    made: list[Fanout] = []
+
+    class Kept(Fanout):
+        def __init__(self, *a: Any, **kw: Any) -> None:
+            super().__init__(*a, **kw)
+            made.append(self)
+
+    monkeypatch.setattr(fanoutproc, "Fanout", Kept)
+    api, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    fresh = api.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    fd = theirs.detach()
+    api.send(b"Q")
+    try:
+        assert fanoutproc.main([str(fd), *args]) == 0
+        (f,) = made
+        assert f.channel.fileno() == fd
+        assert (f.width, f.last, f.every) == (1000.0, 9, every)
+        # Its receive buffer enlarged (to MAX_MESSAGE * 4, as far as the kernel allows).
+        assert f.channel.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) > fresh
+        api.settimeout(5)
+        assert api.recv(64) == b"H"
+    finally:
+        api.close()
+        for f in made:
+            f.channel.close()
+            f.selector.close()
