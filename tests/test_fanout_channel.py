@@ -454,3 +454,32 @@ def test_a_socket_handed_to_a_real_fanout_process_is_served_there_until_it_stops
             await fanout.aclose()  # a failed run's process too
 
     asyncio.run(main())
+
+
+def test_a_process_that_cannot_start_leaves_observers_on_the_loop_for_good(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    made: list[socket.socket] = []
+    pair = socket.socketpair
+
+    def socketpair(*args: Any) -> tuple[socket.socket, socket.socket]:
+        ends = pair(*args)
+        if socket.SOCK_SEQPACKET in args:  # the channel (not the event loop's own pair)
+            made.extend(ends)
+        return ends
+
+    def popen(*args: Any, **kw: Any) -> Any:
+        raise OSError("no such interpreter")
+
+    monkeypatch.setattr(fanout_module.socket, "socketpair", socketpair)
+    monkeypatch.setattr(fanout_module.subprocess, "Popen", popen)
+
+    async def run() -> None:
+        fanout = Fanout()
+        assert not await fanout._started()
+        assert fanout._channel is None and fanout.pid is None and not fanout.usable
+        assert [s.fileno() for s in made] == [-1, -1]  # both ends closed
+        assert not await fanout._started()  # not tried again
+        assert len(made) == 2
+
+    asyncio.run(run())
