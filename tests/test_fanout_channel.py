@@ -483,3 +483,19 @@ def test_a_process_that_cannot_start_leaves_observers_on_the_loop_for_good(
         assert len(made) == 2
 
     asyncio.run(run())
+
+
+def test_a_send_the_channel_refuses_for_good_is_the_processs_death() -> None:
+    async def run() -> None:
+        fanout, theirs = _wired()
+        a, peer = _adopted(fanout, 7, 2, FrameStats())
+        theirs.close()  # gone, its end not yet read here: the next send fails (EPIPE)
+        assert not fanout._control(b"C" + _SINK.pack(7))  # not queued: nothing to send to
+        assert fanout._channel is None and not fanout._pending and fanout.deaths.count == 1
+        fanout._publisher(2)(text_frame(b"f"), 1.0)  # nothing to publish to, nothing counted
+        assert a.client.frames_offered == 0
+        assert await a.receive() == {"type": "websocket.disconnect", "code": LOST_CLOSE}
+        fanout.deaths.aclose()
+        peer.close()
+
+    asyncio.run(run())
