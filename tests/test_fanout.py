@@ -249,6 +249,8 @@ def test_adoption_hands_over_once_what_was_offered_went_out(
 ) -> None:
     plain = _socket(_Inner(socket.socket()))
     assert fanout_module._sansio(plain) is None  # not served by uvicorn's sansio protocol
+    assert fanout_module._sansio(object()) is None  # no ASGI receive at all
+    assert fanout_module._sansio(types.SimpleNamespace(_receive=_true)) is None  # a function
     plain._receive.__self__.transport.sock.close()
     monkeypatch.setattr(fanout_module, "_sansio", _sansio_of)
 
@@ -286,6 +288,7 @@ def test_adoption_hands_over_once_what_was_offered_went_out(
             assert inner.transport.paused and not inner.keepalive
             assert inner.connections == {adopted.held}
         assert fanout._members == {k0: {s0, s1}, k2: {s2}}
+        assert fanout._stats == {k0: trial.frame_stats, k2: other.frame_stats}
         first = fanout._sinks[s0]
         assert await first.receive() == {"type": "websocket.receive", "text": "read by uvicorn"}
         publisher(text_frame(b"f"), 1.0)
@@ -298,7 +301,8 @@ def test_adoption_hands_over_once_what_was_offered_went_out(
 
 
 @pytest.mark.parametrize(
-    "why", ["closing", "close sent", "not open", "half read", "no process", "died", "slow"]
+    "why",
+    ["closing", "close sent", "not open", "half read", "no process", "died", "slow", "gone"],
 )
 def test_no_adoption_of_a_socket_not_at_a_boundary_or_without_a_process(
     why: str, monkeypatch: pytest.MonkeyPatch
@@ -327,11 +331,14 @@ def test_no_adoption_of_a_socket_not_at_a_boundary_or_without_a_process(
         elif why == "died":
             fanout._ready = asyncio.Event()  # a new process, not serving yet
             fanout._started = lambda: _true()  # type: ignore[method-assign]
+        elif why == "gone":  # it died, not yet seen: the hand-over's send fails (EPIPE)
+            theirs.close()
         ws = _socket(inner)
         adopted = await asyncio.wait_for(fanout.adopt(ws, client, _Trial()), 10)  # type: ignore[arg-type]
         assert not adopted and client.adopted is None and not fanout._sinks
         assert ws._receive == inner.receive and inner.transport.closed_with is None
-        assert _heard(theirs) == []
+        assert why == "gone" or _heard(theirs) == []
+        assert (fanout.deaths.count == 1) is (why == "gone")
         _shut(theirs, fanout._channel, mine, peer)
 
     asyncio.run(run())

@@ -334,7 +334,7 @@ class _Proc:
         self.kills = 0
 
     def poll(self) -> int | None:
-        if self.quit_at is None and b"Q" in _heard(self.theirs):
+        if self.quit_at is None and self.theirs.fileno() != -1 and b"Q" in _heard(self.theirs):
             self.theirs.send(b"G" + _CLOSE.pack(7, 1000))
             self.theirs.close()
             self.quit_at = time.monotonic()
