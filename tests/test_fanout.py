@@ -25,6 +25,7 @@ from server.fanout import Fanout
 from server.fanoutdeath import RESTARTS
 from server.fanoutproc import (
     _ADOPT,
+    _CLOSE,
 )
 from server.framestats import FRAME_LATENCY_BIN, FrameStats
 from server.wire import close_frame, text_frame
@@ -145,6 +146,7 @@ def test_a_reading_off_the_loop_waits_for_the_processs_report_one_on_it_does_not
         fanout._channel, fanout._loop = ours, loop
         loop.add_reader(ours.fileno(), fanout._readable)
         theirs.setblocking(False)
+        Fanout().settle()  # no process ever started: nothing to wait for
         fanout.settle()  # on the loop: nothing asked, nothing waited for
         try:
             on_loop: bytes | None = theirs.recv(64)
@@ -291,6 +293,9 @@ def test_adoption_hands_over_once_what_was_offered_went_out(
         assert fanout._stats == {k0: trial.frame_stats, k2: other.frame_stats}
         first = fanout._sinks[s0]
         assert await first.receive() == {"type": "websocket.receive", "text": "read by uvicorn"}
+        assert first.held is not None
+        first.held.shutdown()  # uvicorn's graceful shutdown closes this one, through the process
+        assert _heard(theirs) == [b"X" + _CLOSE.pack(s0, 1012)]
         publisher(text_frame(b"f"), 1.0)
         assert _heard(theirs)[0][:1] == b"F"
         for adopted in list(fanout._sinks.values()):
