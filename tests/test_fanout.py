@@ -153,7 +153,7 @@ def test_a_reading_off_the_loop_waits_for_the_processs_report_one_on_it_does_not
         except BlockingIOError:
             on_loop = None
         waiting = asyncio.ensure_future(asyncio.to_thread(fanout.settle))
-        theirs.setblocking(True)
+        theirs.settimeout(10)  # a mutant that asks nothing fails, not hangs
         asked = await asyncio.to_thread(theirs.recv, 64)
         await asyncio.sleep(0.05)
         still = not waiting.done()  # it waits for the answer ...
