@@ -159,6 +159,7 @@ def test_a_reading_off_the_loop_waits_for_the_processs_report_one_on_it_does_not
         still = not waiting.done()  # it waits for the answer ...
         theirs.send(b"Y" + asked[1:])
         await asyncio.wait_for(waiting, 5)  # ... which ends the wait
+        assert not fanout._settling  # answered: forgotten
         loop.remove_reader(ours.fileno())
         return on_loop, asked, still
 
@@ -170,6 +171,29 @@ def test_a_reading_off_the_loop_waits_for_the_processs_report_one_on_it_does_not
     assert on_loop is None
     assert asked[:1] == b"P" and len(asked) == 5
     assert waited
+
+
+def test_a_reading_whose_report_does_not_come_goes_on_after_settle_wait(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(fanout_module, "SETTLE_WAIT", 0.1)
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+
+    async def run() -> bytes:
+        fanout = Fanout()
+        loop = asyncio.get_running_loop()
+        ours.setblocking(False)
+        fanout._channel, fanout._loop = ours, loop
+        # Never answered: the reading goes on with the counts as they are, no error.
+        await asyncio.wait_for(asyncio.to_thread(fanout.settle), 10)
+        theirs.settimeout(10)
+        return theirs.recv(64)
+
+    try:
+        assert asyncio.run(run())[:1] == b"P"
+    finally:
+        ours.close()
+        theirs.close()
 
 
 # -- adoption, with uvicorn's protocol played by the test ------------------------------------

@@ -11,6 +11,7 @@ import os
 import socket
 import subprocess
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -394,8 +395,9 @@ def test_a_process_that_does_not_stop_is_killed_and_waited_for_at_most_stop_wait
     asyncio.run(run())
 
 
+@pytest.mark.parametrize("pythonpath", [None, "/elsewhere"])
 def test_a_socket_handed_to_a_real_fanout_process_is_served_there_until_it_stops(
-    monkeypatch: pytest.MonkeyPatch,
+    pythonpath: str | None, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # ``python -m server.fanoutproc`` started as ``hrn serve`` starts it; the client's TCP
     # connection played by a socketpair: the frames it reads can only come from the process.
@@ -404,6 +406,13 @@ def test_a_socket_handed_to_a_real_fanout_process_is_served_there_until_it_stops
     monkeypatch.setattr(fanout_module, "READY_WAIT", 60.0)
     monkeypatch.setattr(fanout_module, "STOP_WAIT", 60.0)
     monkeypatch.setattr(fanout_module, "SETTLE_WAIT", 60.0)
+    if pythonpath is None:
+        monkeypatch.delenv("PYTHONPATH", raising=False)
+    else:
+        monkeypatch.setenv("PYTHONPATH", pythonpath)
+    # The process imports this tree's server package, whatever the directory or path.
+    root = str(Path(fanout_module.__file__).resolve().parent.parent)
+    expected = root if pythonpath is None else f"{root}{os.pathsep}{pythonpath}"
 
     async def run(fanout: Fanout) -> None:
         assert fanout.pid is None
@@ -414,6 +423,9 @@ def test_a_socket_handed_to_a_real_fanout_process_is_served_there_until_it_stops
             argv = f.read().split(b"\0")
         assert argv[1:3] == [b"-m", b"server.fanoutproc"]
         assert [float(x) for x in argv[4:7]] == [FRAME_LATENCY_BIN, FRAME_LATENCY_BINS, REPORT]
+        with open(f"/proc/{fanout.pid}/environ", "rb") as f:
+            env = dict(v.split(b"=", 1) for v in f.read().split(b"\0") if b"=" in v)
+        assert env[b"PYTHONPATH"] == expected.encode()
         conn, peer = socket.socketpair()
         stats = FrameStats()
         assert fanout._control(b"A" + _ADOPT.pack(7, 2), conn.fileno())
