@@ -511,3 +511,20 @@ def test_a_send_the_channel_refuses_for_good_is_the_processs_death() -> None:
         peer.close()
 
     asyncio.run(run())
+
+
+def test_a_process_that_does_not_say_it_serves_in_ready_wait_adopts_nobody(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(fanout_module, "READY_WAIT", 0.05)
+
+    async def run() -> None:
+        fanout, theirs = _wired()  # its H never comes
+        fanout._proc = _Proc(theirs)  # type: ignore[assignment]
+        assert not await asyncio.wait_for(fanout._started(), 10)
+        theirs.send(b"H")  # late: the next observer is adopted
+        fanout._readable()
+        assert await asyncio.wait_for(fanout._started(), 10)
+        _shut(theirs, fanout._channel)
+
+    asyncio.run(run())
