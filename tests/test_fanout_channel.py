@@ -254,7 +254,7 @@ def test_messages_the_full_channel_did_not_take_go_later_in_order_with_their_soc
         assert [m[:1] for m, _ in fanout._pending] == [b"C", b"A", b"Q"]
         heard: list[bytes] = []
         fds: list[int] = []
-        theirs.setblocking(True)
+        theirs.settimeout(10)  # a message never sent fails the test, not hangs it
         end = time.monotonic() + 10
         while not heard or heard[-1] != b"Q":  # read: the loop's writer sends the rest
             assert time.monotonic() < end, heard[-3:]
@@ -528,3 +528,50 @@ def test_a_process_that_does_not_say_it_serves_in_ready_wait_adopts_nobody(
         _shut(theirs, fanout._channel)
 
     asyncio.run(run())
+
+
+def test_one_message_the_full_channel_did_not_take_goes_once_it_has_room() -> None:
+    async def run() -> int:
+        fanout, theirs = _wired()
+        assert fanout._channel is not None
+        fanout._channel.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)
+        sent = 0
+        while fanout._control(b"C" + bytes(1000)) and not fanout._pending:
+            sent += 1
+        theirs.settimeout(10)  # the one queued must come without another message after it
+        for _ in range(sent + 1):
+            assert len(await asyncio.to_thread(theirs.recv, MAX_MESSAGE)) == 1001
+        _shut(theirs, fanout._channel)
+        return sent
+
+    assert asyncio.run(run()) > 0
+
+
+class _Failing(socket.socket):
+    """A channel whose read fails (not for want of data): a reset."""
+
+    def recv_into(self, *args: Any, **kw: Any) -> int:
+        raise ConnectionResetError("reset")
+
+
+def test_a_channel_whose_read_fails_is_the_processs_death() -> None:
+    async def run() -> None:
+        fanout = Fanout()
+        fanout._channel, fanout._loop = (
+            _Failing(socket.AF_UNIX, socket.SOCK_SEQPACKET),
+            (asyncio.get_running_loop()),
+        )
+        a, peer = _adopted(fanout, 7, 2, FrameStats())
+        fanout._readable()
+        assert fanout._channel is None and fanout.deaths.count == 1
+        assert await a.receive() == {"type": "websocket.disconnect", "code": LOST_CLOSE}
+        fanout.deaths.aclose()
+        peer.close()
+
+    asyncio.run(run())
+
+
+def test_a_stop_with_no_process_ever_started_does_nothing() -> None:
+    fanout = Fanout()
+    asyncio.run(fanout.aclose())
+    assert fanout.pid is None and fanout._channel is None and fanout.deaths.count == 0
