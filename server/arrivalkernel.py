@@ -378,42 +378,124 @@ def arrival_offsets(delay: Any, dt: float, top: float, offsets: Any) -> None:
             delay[i, j] = min(max(w, 0.0), top)
 
 
+def affine_arrivals(
+    a: Any,
+    scale: Any,
+    shift: Any,
+    dt: float,
+    top: float,
+    span: float,
+    offsets: Any,
+) -> Any:
+    """``arrival_offsets`` of the delays a * scale + shift in one pass (server/delays.py,
+    ``affine_arrivals``): ``a`` (C, L) the draws (the jitter's z, or the uniform's u),
+    ``scale`` (L,), ``shift`` (C, L), or (1, L) for every row. Writes the offsets into
+    ``offsets`` (C, L) and the times within the tick into ``a`` (in place). Returns the flat
+    indices (C order) where abs(a) > span: jitter draws to draw again, their cells written
+    with what is to be replaced."""
+    rows, cols = a.shape
+    every_row = shift.shape[0] > 1
+    # room for every cell, of which only the few written are touched (a growing array,
+    # reassigned in the loop, would cost its reference counts at every step)
+    bad = np.empty(rows * cols, dtype=np.int64)
+    n = 0
+    for i in range(rows):
+        r = i if every_row else 0
+        if span < np.inf:  # the row's test first: the loop below then has no branch
+            for j in range(cols):
+                if abs(a[i, j]) > span:
+                    bad[n] = i * cols + j
+                    n += 1
+        for j in range(cols):
+            x = (a[i, j] * scale[j] + shift[r, j]) / dt
+            k = max(np.rint(x), 1.0)
+            offsets[i, j] = np.int64(k)
+            w = ((x - k) + 0.5) * dt
+            a[i, j] = min(max(w, 0.0), top)
+    return bad[:n].copy()
+
+
+def walk_lerp(value: Any, at: Any, frac: Any, cols: Any, delay: Any) -> None:
+    """The random walk's T(sigma) between its knots (server/delays.py, ``Walk.fill``, its
+    numpy code the reference): ``delay[i, cols[c]]`` (C, L) = (1 - frac[i]) value[at[i], c]
+    + frac[i] value[at[i] + 1, c], ``value`` the knots' delays (M, Lc), ``at`` and ``frac``
+    (C,) each send time's knot before it and the fraction of the period since."""
+    for i in range(len(at)):
+        f, g, a = frac[i], 1.0 - frac[i], at[i]
+        for c in range(len(cols)):
+            delay[i, cols[c]] = g * value[a, c] + f * value[a + 1, c]
+
+
 def loss_chain(
+    fresh_u: Any,
     refresh_u: Any,
-    fresh: Any,
-    carry: Any,
+    rho: Any,
+    chained: Any,
     thresh: Any,
     every: Any,
     flip: Any,
+    carry: Any,
     k0: int,
     every_one: bool,
+    offsets: Any,
+    lost: int,
 ) -> Any:
-    """The loss chain's states (server/links.py, ``Schedule._chain``, its numpy code the
-    reference) at ticks k0 .. of a chunk, (C, L) bools: each lane's state is its fresh
-    state ``fresh`` at its last refresh (``refresh_u`` < ``thresh``, on a sent tick: one of
-    ``every``), else ``carry``, flipped once a message since on ``flip`` lanes."""
-    c, lanes = refresh_u.shape
-    out = np.empty((c, lanes), dtype=np.bool_)
-    last = np.full(lanes, -1, dtype=np.int64)
+    """The losses of a chunk (server/links.py, ``Schedule._lost`` and ``_chain``, its numpy
+    code the reference) at ticks k0 .., marked ``lost`` (links.LOST) in ``offsets`` (C, L):
+    a lane's fresh state is bad where ``fresh_u`` < ``rho``; a ``chained`` lane's state is
+    its fresh state at its last refresh (``refresh_u`` < ``thresh``, on a sent tick: one of
+    ``every``), else ``carry``, flipped once a message since on ``flip`` lanes (chained
+    ones); any other lane's is its fresh state. Arrays (L,) but the draws (C, L). Returns
+    each lane's state at the chunk's last tick ((L,) bools: ``carry``'s where not chained).
+    Row by row, branch-free but for the flips (their lanes' own pass)."""
+    c, lanes = fresh_u.shape
+    base = carry.copy()  # each chained lane's fresh state at its last refresh, or carried
+    state = carry.copy()  # the flipping lanes' states
+    last = np.full(lanes, -1, dtype=np.int64)  # the row of the last refresh, for the flips
+    sent = chained.copy()  # whether a chained lane sends at the row's tick
+    plain = np.empty(lanes, dtype=np.bool_)  # lanes marked in the first pass
+    flips = chains = False
+    for j in range(lanes):
+        plain[j] = not (chained[j] and flip[j])
+        flips = flips or not plain[j]
+        chains = chains or chained[j]
+    if not chains:  # Bernoulli lanes alone: each message's own draw
+        for i in range(c):
+            for j in range(lanes):
+                offsets[i, j] = lost if fresh_u[i, j] < rho[j] else offsets[i, j]
+        return state
     for i in range(c):
         k = k0 + i
+        if not every_one:
+            for j in range(lanes):
+                sent[j] = chained[j] and k % every[j] == 0
         for j in range(lanes):
-            if refresh_u[i, j] < thresh[j] and (every_one or k % every[j] == 0):
-                last[j] = i
-            lt = last[j]
-            b = fresh[lt, j] if lt >= 0 else carry[j]
-            if flip[j]:
-                since = k0 + lt if lt >= 0 else k0 - 1
-                steps = (k - since) if every_one else (k // every[j] - since // every[j])
-                if steps % 2 == 1:
-                    b = not b
-            out[i, j] = b
-    return out
+            b = fresh_u[i, j] < rho[j]
+            hit = (refresh_u[i, j] < thresh[j]) & sent[j]
+            base[j] = b if hit else base[j]
+            bad = (base[j] if chained[j] else b) & plain[j]
+            offsets[i, j] = lost if bad else offsets[i, j]
+        if flips:
+            for j in range(lanes):
+                if not plain[j]:
+                    if (refresh_u[i, j] < thresh[j]) & sent[j]:
+                        last[j] = i
+                    since = k0 + last[j]
+                    steps = (k - since) if every_one else (k // every[j] - since // every[j])
+                    state[j] = base[j] ^ (steps % 2 == 1)
+                    if state[j]:
+                        offsets[i, j] = lost
+    for j in range(lanes):
+        if plain[j]:
+            state[j] = base[j]
+    return state
 
 
 _PYTHON: dict[str, Callable[..., Any]] = {
     "loss_chain": loss_chain,
     "arrival_offsets": arrival_offsets,
+    "affine_arrivals": affine_arrivals,
+    "walk_lerp": walk_lerp,
     "plan_cells": plan_cells,
     "block_sums": block_sums,
 }

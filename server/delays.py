@@ -83,11 +83,50 @@ def truncated_normal(rng: np.random.Generator, shape: tuple[int, int]) -> FloatA
     """Standard normal draws truncated at +-JITTER_SPAN: the few outside are drawn again
     (about 6 in 100,000), from the same stream, so a chunk's draws are still its own."""
     z = rng.standard_normal(shape)
-    out = np.abs(z) > JITTER_SPAN
-    while out.any():
-        z[out] = rng.standard_normal(int(out.sum()))
-        out = np.abs(z) > JITTER_SPAN
+    redraw(rng, z, np.flatnonzero(np.abs(z) > JITTER_SPAN))
     return z
+
+
+def redraw(rng: np.random.Generator, z: FloatArray, bad: IntArray) -> None:
+    """The truncation of ``truncated_normal``: the draws of ``z`` (C-contiguous) at the
+    flat indices ``bad`` (increasing: C order) drawn again from ``rng``, one number each in
+    that order, and again for those still outside +-JITTER_SPAN, until none is."""
+    flat = z.reshape(-1)
+    while len(bad):
+        flat[bad] = rng.standard_normal(len(bad))
+        bad = bad[np.abs(flat[bad]) > JITTER_SPAN]
+
+
+def affine_arrivals(
+    a: FloatArray,
+    scale: FloatArray,
+    shift: FloatArray,
+    dt: float,
+    top: float,
+    loop: Callable[..., Any],
+    rng: np.random.Generator | None = None,
+) -> tuple[IntArray, FloatArray]:
+    """``arrivals_of`` the delays a * scale + shift in one pass, by ``loop``
+    (server/arrivalkernel.py's ``affine_arrivals``): ``a`` shape (C, L) (used up: it becomes
+    the times within the tick), ``scale`` (L,), ``shift`` (C, L) or (1, L) for every row.
+    With ``rng``, ``a`` is standard normal draws from it, truncated as by
+    ``truncated_normal`` (the same draws): the loop names those outside the span, and
+    their cells are done again here once they are drawn again. The same numbers as numpy's
+    a * scale + shift and ``arrivals_of``."""
+    offsets = np.empty(a.shape, dtype=np.int64)
+    bad = loop(a, scale, shift, dt, top, JITTER_SPAN if rng is not None else math.inf, offsets)
+    if len(bad):
+        assert rng is not None  # a span of inf leaves none
+        redraw(rng, a, bad)
+        lanes = a.shape[1]
+        col = bad % lanes
+        row = bad // lanes if len(shift) > 1 else np.zeros_like(bad)
+        off, within = arrivals_of(
+            (a.reshape(-1)[bad] * scale[col] + shift[row, col])[None, :], dt, top
+        )
+        offsets.reshape(-1)[bad] = off[0]
+        a.reshape(-1)[bad] = within[0]
+    return offsets, a
 
 
 def table_groups(s: LinkSpec) -> list[tuple[FloatArray, float, IntArray]]:
@@ -115,8 +154,14 @@ class Walk:
     conditioned on that sum (a Gaussian bridge: eta - mean(eta) + sum / WALK_BLOCK).
     """
 
-    def __init__(self, spec: LinkSpec, seed: np.random.SeedSequence) -> None:
+    def __init__(
+        self,
+        spec: LinkSpec,
+        seed: np.random.SeedSequence,
+        lerp: Callable[..., Any] | None = None,
+    ) -> None:
         self.spec = spec
+        self._lerp = lerp  # server/arrivalkernel.py's walk_lerp, or None for numpy
         self._seed = seed
         lanes = [i for i, m in enumerate(spec.model) if m == "random-walk"]
         periods = sorted({float(spec.delay_period[i]) for i in lanes})
@@ -146,7 +191,10 @@ class Walk:
             lo, hi = s.delay_min[cols], s.delay_max[cols]
             value = fold(s.delay[cols] + s.delay_walk[cols] * z, lo, hi)
             at = knot - first
-            delay[:, cols] = (1.0 - frac) * value[at] + frac * value[at + 1]
+            if self._lerp is not None:  # the same products and sums, in one pass
+                self._lerp(value, at, frac[:, 0], cols, delay)
+            else:
+                delay[:, cols] = (1.0 - frac) * value[at] + frac * value[at + 1]
 
     def _z(self, knots: IntArray) -> FloatArray:
         """Z at the knots (shape (M,)), shape (M, L)."""

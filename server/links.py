@@ -248,15 +248,19 @@ class Schedule:
         # the chunk's arithmetic: the environment's kernel (the same numbers either way)
         self.kernel = arrivalkernel.resolve(lanes=spec.lanes)
         self._offsets_loop = arrivalkernel.loop("arrival_offsets", self.kernel)
+        self._affine_loop = arrivalkernel.loop("affine_arrivals", self.kernel)
         self._chain_loop = arrivalkernel.loop("loss_chain", self.kernel)
         self._seed = seed
         s = spec
         uniform = np.array([m == "uniform" for m in s.model], dtype=bool)
         self._uniform_any = bool(uniform.any())
         self._uniform = delays.select_lanes(uniform)
+        self._every_uniform = self._uniform_any and isinstance(self._uniform, slice)
         self._tables = table_groups(s)
-        self._walk = Walk(spec, seed)
+        self._walk = Walk(spec, seed, arrivalkernel.loop("walk_lerp", self.kernel))
         self._jitter = bool((s.jitter > 0).any())
+        # whether some lane keeps its nominal delay (the others' are all drawn or looked up)
+        self._nominal = "constant" in s.model
         self._static = not (self._uniform_any or self._tables or self._walk.groups or self._jitter)
         self._top = math.nextafter(self.dt, 0.0)  # within-tick times stay below h
         base = s.delay / self.dt
@@ -288,6 +292,10 @@ class Schedule:
         self._every = s.send_every[cols]
         self._every_one = bool((self._every == 1).all())
         self._stationary = (a / (a + b))[cols]
+        # the compiled loop's (L,) arrays: which lanes are chains, and their refresh rule
+        self._chain_lanes = chain
+        self._refresh_all = 1.0 - np.abs(lam)
+        self._flip_all = lam < 0
         self._loss_end: BoolArray | None = None
         self._index = -1
         self._offsets: IntArray = np.zeros((0, spec.lanes), dtype=np.int64)
@@ -353,9 +361,10 @@ class Schedule:
             offsets[...] = self._base_offsets
             within = np.broadcast_to(self._base_within, shape)
         else:
-            t_j = self._delays(c)  # T + J, s
-            offsets, within = delays.arrivals_of(t_j, self.dt, self._top, self._offsets_loop)
-        if self._lossy:
+            offsets, within = self._arrivals(c)
+        if self._lossy and self._chain_loop is not None:
+            self._mark_lost(c, offsets)
+        elif self._lossy:
             np.copyto(offsets, LOST, where=self._lost(c))
         ks = self._ticks(c)[:, 0]
         for every, lanes in self._sending:  # unsent comes last: it takes precedence
@@ -369,43 +378,66 @@ class Schedule:
             within.flags.writeable = False
         self._index, self._offsets, self._within = c, offsets, within
 
-    def _delays(self, c: int) -> FloatArray:
-        """T(sigma) + J of every message of chunk c (s), shape (C, L), a new array."""
+    def _arrivals(self, c: int) -> tuple[IntArray, FloatArray]:
+        """Chunk c's arrival offsets and times within the tick (server/delays.py,
+        ``arrivals_of``) of T(sigma) + J, shape (C, L) each, new arrays."""
+        s, shape = self.spec, (self.chunk, self.spec.lanes)
+        fused, dt, top = self._affine_loop, self.dt, self._top
+        if fused is not None and self._every_uniform and not self._jitter:
+            # lo + (hi - lo) u, as numpy's in place below, and its arrivals in one pass
+            u = self._rng(DELAY_PART, c).random(shape)
+            return delays.affine_arrivals(
+                u, s.delay_max - s.delay_min, s.delay_min[None, :], dt, top, fused
+            )
+        delay = self._delay_model(c)
+        if not self._jitter:
+            assert delay is not None  # else the schedule is static
+            return delays.arrivals_of(delay, dt, top, self._offsets_loop)
+        rng = self._rng(JITTER_PART, c)
+        if fused is not None:  # T + jitter z, truncated and turned into arrivals in one pass
+            shift = s.delay[None, :] if delay is None else delay
+            return delays.affine_arrivals(
+                rng.standard_normal(shape), s.jitter, shift, dt, top, fused, rng
+            )
+        z = truncated_normal(rng, shape)
+        z *= s.jitter
+        if delay is None:  # constant delays plus the jitter: T + J summed in z
+            z += s.delay
+            return delays.arrivals_of(z, dt, top)
+        delay += z
+        return delays.arrivals_of(delay, dt, top)
+
+    def _delay_model(self, c: int) -> FloatArray | None:
+        """T(sigma) of every message of chunk c (s), shape (C, L), a new array; None if
+        every lane's is its nominal delay."""
         s, shape = self.spec, (self.chunk, self.spec.lanes)
         sigma = self._ticks(c)[:, 0].astype(np.float64) * self.dt
         cols = self._uniform
-        every_uniform = self._uniform_any and isinstance(cols, slice)
         # Fresh chunk-sized arrays cost their pages (tens of MB at n = 1000): the draws are
         # turned into delays in place where every lane's delay is theirs alone.
         delay: FloatArray | None = None
         if self._uniform_any:
             u = self._rng(DELAY_PART, c).random(shape)
             lo, hi = s.delay_min[cols], s.delay_max[cols]
-            if every_uniform:  # lo + (hi - lo) u, in place (the same products and sums)
+            if self._every_uniform:  # lo + (hi - lo) u, in place (the same products and sums)
                 np.multiply(u, hi - lo, out=u)
                 delay = np.add(u, lo, out=u)
             else:
                 delay = np.empty(shape)
-                delay[...] = s.delay
+                if self._nominal:
+                    delay[...] = s.delay
                 delay[:, cols] = lo + (hi - lo) * u[:, cols]
-        if delay is None and self._jitter and not (self._tables or self._walk.groups):
-            # constant delays plus the jitter: T + J summed in the jitter's own array
-            z = truncated_normal(self._rng(JITTER_PART, c), shape)
-            z *= s.jitter
-            z += s.delay
-            return z
+        elif not (self._tables or self._walk.groups):
+            return None
         if delay is None:
             delay = np.empty(shape)
-            delay[...] = s.delay
+            if self._nominal:  # else each lane's is written below
+                delay[...] = s.delay
         for rows, nominal, lanes in self._tables:
             at = np.searchsorted(rows[:, 0], sigma, side="right") - 1
             col = np.where(at >= 0, rows[np.maximum(at, 0), 1], nominal)
             delay[:, lanes] = col[:, None]
         self._walk.fill(delay, sigma)
-        if self._jitter:
-            z = truncated_normal(self._rng(JITTER_PART, c), shape)
-            z *= s.jitter
-            delay += z
         return delay
 
     # -- losses ----------------------------------------------------------------------------
@@ -424,6 +456,32 @@ class Schedule:
             lost[:, cols] = state
             self._loss_end = state[-1].copy()
         return lost
+
+    def _mark_lost(self, c: int, offsets: IntArray) -> None:
+        """``_lost`` by the compiled loop (arrivalkernel's ``loss_chain``): chunk c's lost
+        messages marked LOST in ``offsets`` (C, L), the same draws and states."""
+        fresh_u, refresh_u = self._loss_draws(c)
+        carry = np.zeros(self.spec.lanes, dtype=bool)
+        if self._chained:
+            before = self._loss_end if c == self._index + 1 else None
+            carry[self._chain_cols] = self._loss_into(c) if before is None else before
+        assert self._chain_loop is not None
+        end = self._chain_loop(
+            fresh_u,
+            fresh_u if refresh_u is None else refresh_u,  # not read without a chain
+            self._rho,
+            self._chain_lanes,
+            self._refresh_all,
+            self.spec.send_every,
+            self._flip_all,
+            carry,
+            c * self.chunk,
+            self._every_one,
+            offsets,
+            LOST,
+        )
+        if self._chained:
+            self._loss_end = end[self._chain_cols]
 
     def _loss_draws(self, c: int) -> tuple[FloatArray, FloatArray | None]:
         """Chunk c's uniforms for the losses, shape (C, L): the fresh states first, then
@@ -456,10 +514,6 @@ class Schedule:
         """The chain lanes' states at each tick of chunk c (True = bad), shape (C, Lc), given
         their fresh states and their states at the tick before the chunk."""
         k0 = c * self.chunk
-        if self._chain_loop is not None:  # arrivalkernel's loss_chain: the same states
-            flips = (self._refresh, self._every, self._flip, k0, self._every_one)
-            got: BoolArray = self._chain_loop(refresh_u, fresh, carry, *flips)
-            return got
         refresh = self._refreshes(c, refresh_u)
         rows = np.arange(self.chunk)[:, None]
         last = np.maximum.accumulate(np.where(refresh, rows, -1), axis=0)
