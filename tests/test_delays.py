@@ -1,0 +1,161 @@
+"""The draws of a chunk (server/delays.py) and their one-pass loops (server/arrivalkernel.py's
+``affine_arrivals``, ``walk_lerp`` and ``loss_chain``, run here as Python, so without numba
+too): the jitter's truncation draws again what it always drew again, in the same order, and
+the loops give numpy's numbers to the bit."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from server import arrivalkernel, delays, links
+from server.delays import JITTER_SPAN
+from server.scenario import Scenario
+
+DT = 0.01
+TOP = math.nextafter(DT, 0.0)
+
+
+def masked_refill(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """The truncation as it was first written: every draw outside the span at once, by a
+    mask, until none is."""
+    z = rng.standard_normal(shape)
+    out = np.abs(z) > JITTER_SPAN
+    while out.any():
+        z[out] = rng.standard_normal(int(out.sum()))
+        out = np.abs(z) > JITTER_SPAN
+    return z
+
+
+class Scripted:
+    """A stand-in generator: ``standard_normal(n)`` gives the next scripted numbers."""
+
+    def __init__(self, *draws: list[float]) -> None:
+        self.draws = list(draws)
+        self.asked: list[int] = []
+
+    def standard_normal(self, n: int) -> np.ndarray:
+        self.asked.append(n)
+        got = np.array(self.draws.pop(0))
+        assert len(got) == n, (n, got)
+        return got
+
+
+def test_redraw_draws_again_in_c_order_until_each_is_within_the_span() -> None:
+    z = np.array([[5.0, 0.1, -4.5], [0.2, -9.0, 4.0]])
+    rng = Scripted([4.5, 1.0, -7.0], [0.5, 2.0], [-3.0])
+    delays.redraw(rng, z, np.array([0, 2, 4]))  # type: ignore[arg-type]
+    # cells 0, 2, 4 get 4.5, 1.0, -7.0; 0 and 4 are still outside: 0.5, 2.0; ... until none
+    assert rng.asked == [3, 2] and rng.draws == [[-3.0]]
+    assert z.tolist() == [[0.5, 0.1, 1.0], [0.2, 2.0, 4.0]]  # 4.0 is within (not above)
+    delays.redraw(rng, z, np.array([], dtype=np.int64))  # type: ignore[arg-type]
+    assert rng.asked == [3, 2]
+
+
+@pytest.mark.parametrize("seed", [3, 8])
+def test_the_truncated_normal_is_the_masked_refill_to_the_bit(seed: int) -> None:
+    a, b = (np.random.Generator(np.random.PCG64(seed)) for _ in range(2))
+    shape = (128, 1000)  # about 8 draws outside the span
+    got, want = delays.truncated_normal(a, shape), masked_refill(b, shape)
+    assert (np.abs(want) > 3.9).sum() > 0
+    assert got.tobytes() == want.tobytes() and abs(got).max() <= JITTER_SPAN
+    assert a.random() == b.random()  # as many draws taken
+
+
+def numpy_arrivals(
+    draws: np.ndarray, scale: np.ndarray, shift: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """What links.Schedule does without the loops: the draws scaled, shifted, then
+    ``arrivals_of``."""
+    t_j = draws * scale
+    t_j += shift
+    return delays.arrivals_of(t_j, DT, TOP)
+
+
+@pytest.mark.parametrize("every_row", [False, True])
+def test_the_one_pass_jitter_is_numpys_with_the_same_redraws(every_row: bool) -> None:
+    lanes, rows = 500, 64  # 32,000 draws: a couple outside the span
+    scale = np.linspace(0.0, 0.05, lanes)  # a lane without jitter too
+    shift = np.linspace(0.0, 0.2, lanes * (rows if every_row else 1)).reshape(-1, lanes)
+    a, b = (np.random.Generator(np.random.PCG64(21)) for _ in range(2))
+    want = numpy_arrivals(delays.truncated_normal(b, (rows, lanes)), scale, shift)
+    z = a.standard_normal((rows, lanes))
+    assert (np.abs(z) > JITTER_SPAN).sum() >= 2
+    got = delays.affine_arrivals(z, scale, shift, DT, TOP, arrivalkernel.affine_arrivals, a)
+    assert got[1] is z  # the times are written into the draws
+    for x, y in zip(got, want, strict=True):
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
+    assert a.random() == b.random()
+
+
+def test_the_one_pass_uniform_is_numpys_and_draws_nothing_again() -> None:
+    lanes, rows = 300, 40
+    lo, hi = np.full(lanes, 0.003), np.linspace(0.004, 0.7, lanes)
+    u = np.random.default_rng(5).random((rows, lanes))
+    want = numpy_arrivals(u, hi - lo, lo[None, :])
+    got = delays.affine_arrivals(u.copy(), hi - lo, lo[None, :], DT, TOP, arrivals_loop())
+    for x, y in zip(got, want, strict=True):
+        assert x.tobytes() == y.tobytes()
+    assert (want[0] == 1).any() and (want[0] > 60).any()  # the floor of one tick is reached
+
+
+def arrivals_loop() -> Any:
+    """The loop, refusing to be asked to draw again (a uniform has no span)."""
+
+    def loop(*args: Any) -> Any:
+        bad = arrivalkernel.affine_arrivals(*args)
+        assert args[5] == math.inf and len(bad) == 0
+        return bad
+
+    return loop
+
+
+def channel_schedule(channel: dict[str, Any], loops: bool) -> links.Schedule:
+    """A numpy schedule of 5 robots, with the compiled loops' Python code put in when
+    ``loops``."""
+    s = Scenario.parse(
+        {"robots": {"count": 5}, "channel": {"kind": "scattering", "delay": 0.5, **channel}}
+    )
+    spec = links.LinkSpec.for_channel(s)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(arrivalkernel.KERNEL_ENV, "numpy")
+        sch = links.Schedule(spec, s.sim.dt, np.random.SeedSequence(4))
+    if loops:
+        sch._offsets_loop = arrivalkernel.arrival_offsets
+        sch._affine_loop = arrivalkernel.affine_arrivals
+        sch._chain_loop = arrivalkernel.loss_chain
+        sch._walk._lerp = arrivalkernel.walk_lerp
+    return sch
+
+
+WALK = {"delay_model": "random-walk", "delay_min": 0.3, "delay_max": 0.7, "delay_period": 0.05}
+MIXED = {
+    "delay_model": ["uniform", "constant", "steps", "random-walk", "uniform"],
+    "delay_min": 0.2,
+    "delay_max": 0.6,
+    "delay_steps": [[0.0, 0.4], [3.0, 0.1]],
+}
+
+
+@pytest.mark.parametrize(
+    "channel",
+    [
+        {"jitter": 0.05, "delay": 0.02},
+        {"delay_model": "uniform", "delay_min": 0.003, "delay_max": 0.7},
+        {"delay_model": "uniform", "delay_min": 0.3, "delay_max": 0.7, "jitter": 0.02},
+        {**WALK, "loss": 0.3},
+        {**WALK, "jitter": [0.0, 0.02, 0.01, 0.0, 0.03], "loss": 0.2, "loss_burst": 3.0},
+        {**MIXED, "jitter": 0.01, "send_every": [1, 2, 1, 3, 1]},
+        {**MIXED, "loss": [0.5, 0.0, 0.3, 0.5, 0.2], "loss_burst": [1.5, 1.0, 4.0, 1.0, 2.0]},
+        {"loss": 0.5, "loss_burst": 1.5, "send_every": [1, 2, 3, 2, 1]},  # chains that flip
+    ],
+)
+def test_a_schedule_by_the_loops_is_numpys_to_the_bit(channel: dict[str, Any]) -> None:
+    fast, slow = channel_schedule(channel, True), channel_schedule(channel, False)
+    chunk = fast.chunk
+    for k0 in (0, chunk - 3, 3 * chunk + 1, 2 * chunk):  # 2: out of order
+        for x, y in zip(fast.block(k0, 40), slow.block(k0, 40), strict=True):
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), k0
