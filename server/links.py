@@ -297,6 +297,7 @@ class Schedule:
         self._refresh_all = 1.0 - np.abs(lam)
         self._flip_all = lam < 0
         self._loss_end: BoolArray | None = None
+        self._loss_scratch: FloatArray | None = None  # _loss_draws' buffers, (1 or 2, C, L)
         self._index = -1
         self._offsets: IntArray = np.zeros((0, spec.lanes), dtype=np.int64)
         self._within: FloatArray = np.zeros((0, spec.lanes))
@@ -460,7 +461,7 @@ class Schedule:
     def _mark_lost(self, c: int, offsets: IntArray) -> None:
         """``_lost`` by the compiled loop (arrivalkernel's ``loss_chain``): chunk c's lost
         messages marked LOST in ``offsets`` (C, L), the same draws and states."""
-        fresh_u, refresh_u = self._loss_draws(c)
+        fresh_u, refresh_u = self._loss_draws(c, scratch=True)
         carry = np.zeros(self.spec.lanes, dtype=bool)
         if self._chained:
             before = self._loss_end if c == self._index + 1 else None
@@ -483,13 +484,22 @@ class Schedule:
         if self._chained:
             self._loss_end = end[self._chain_cols]
 
-    def _loss_draws(self, c: int) -> tuple[FloatArray, FloatArray | None]:
+    def _loss_draws(self, c: int, scratch: bool = False) -> tuple[FloatArray, FloatArray | None]:
         """Chunk c's uniforms for the losses, shape (C, L): the fresh states first, then
-        (only if some lane is a chain) whether each step draws afresh."""
+        (only if some lane is a chain) whether each step draws afresh. With ``scratch``,
+        into the schedule's own buffers (the same numbers), overwritten by the next call
+        with scratch: its pages stay mapped, where a fresh 16 MB array a chunk is paged in
+        each time."""
         shape = (self.chunk, self.spec.lanes)
         rng = self._rng(_LOSS, c)
-        fresh = rng.random(shape)
-        return fresh, rng.random(shape) if self._chained else None
+        if not scratch:
+            fresh = rng.random(shape)
+            return fresh, rng.random(shape) if self._chained else None
+        if self._loss_scratch is None:
+            self._loss_scratch = np.empty((2 if self._chained else 1, *shape))
+        buf = self._loss_scratch
+        rng.random(out=buf[0])
+        return buf[0], rng.random(out=buf[1]) if self._chained else None
 
     def _refreshes(self, c: int, refresh_u: FloatArray) -> BoolArray:
         """Where chunk c's chain lanes draw afresh, shape (C, Lc): only on sent ticks (the
