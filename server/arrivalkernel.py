@@ -401,7 +401,13 @@ def affine_arrivals(
     n = 0
     for i in range(rows):
         r = i if every_row else 0
-        if span < np.inf:  # the row's test first: the loop below then has no branch
+        # the row's test first (a count, without a branch: about 1 row in 8 has one at
+        # 2000 lanes), so that the loop below has none
+        out = 0
+        if span < np.inf:
+            for j in range(cols):
+                out += abs(a[i, j]) > span
+        if out:
             for j in range(cols):
                 if abs(a[i, j]) > span:
                     bad[n] = i * cols + j
@@ -420,10 +426,15 @@ def walk_lerp(value: Any, at: Any, frac: Any, cols: Any, delay: Any) -> None:
     numpy code the reference): ``delay[i, cols[c]]`` (C, L) = (1 - frac[i]) value[at[i], c]
     + frac[i] value[at[i] + 1, c], ``value`` the knots' delays (M, Lc), ``at`` and ``frac``
     (C,) each send time's knot before it and the fraction of the period since."""
+    every = len(cols) == delay.shape[1]  # cols are then 0 .. L - 1: no scatter
     for i in range(len(at)):
         f, g, a = frac[i], 1.0 - frac[i], at[i]
-        for c in range(len(cols)):
-            delay[i, cols[c]] = g * value[a, c] + f * value[a + 1, c]
+        if every:
+            for c in range(len(cols)):
+                delay[i, c] = g * value[a, c] + f * value[a + 1, c]
+        else:
+            for c in range(len(cols)):
+                delay[i, cols[c]] = g * value[a, c] + f * value[a + 1, c]
 
 
 def loss_chain(
