@@ -30,8 +30,15 @@ JITTER_SPAN = 4.0
 #: Knots per block of the random walk's increments.
 WALK_BLOCK = 256
 #: Child streams of a schedule's seed (spawn key (part, chunk or block)) for the delays;
-#: server/links.py's losses take the next ones.
+#: server/losses.py's take the next ones.
 DELAY_PART, WALK_PART, WALK_TOTALS_PART, JITTER_PART = 0, 1, 2, 3
+
+
+def stream(seed: np.random.SeedSequence, part: int, index: int) -> np.random.Generator:
+    """The child stream (part, index) of a schedule's seed: spawn key (*seed's, part,
+    index), so that each part of each chunk (or block) draws on its own."""
+    child = np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, part, index))
+    return np.random.Generator(np.random.PCG64(child))
 
 
 def edge_tables(
@@ -219,9 +226,7 @@ class Walk:
                 parts.append(last + np.cumsum(sums, axis=0))
                 last = parts[-1][-1]
             self._prefix = np.vstack(parts)
-        s = self._seed
-        child = np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, WALK_PART, b))
-        eta = np.random.Generator(np.random.PCG64(child)).standard_normal((WALK_BLOCK, lanes))
+        eta = stream(self._seed, WALK_PART, b).standard_normal((WALK_BLOCK, lanes))
         total = self._prefix[b + 1] - self._prefix[b]
         steps = eta - eta.mean(axis=0) + total / WALK_BLOCK
         z = np.vstack([self._prefix[b], self._prefix[b] + np.cumsum(steps, axis=0)])

@@ -15,8 +15,8 @@ draws depend only on the seed and the chunk's index: what ``emit(k)`` gives depe
 alone, not on when the schedule was built or how it was called. The two things that carry
 over from chunk to chunk (the random walk's position, the loss chain's state) are built so
 that any chunk can be reached without drawing the ones before it (see
-``server.delays.Walk`` and ``Schedule._loss_into``). The delay models' own draws (T and J)
-are server/delays.py's.
+``server.delays.Walk`` and ``server.losses.Losses``). The delay models' own draws (T and J)
+are server/delays.py's, the losses server/losses.py's.
 """
 
 from __future__ import annotations
@@ -33,14 +33,13 @@ from server import arrivalkernel, delays
 from server.delays import DELAY_PART, JITTER_PART, Walk, edge_tables, table_groups, truncated_normal
 from server.delays import JITTER_SPAN as JITTER_SPAN
 from server.delays import parse_edge as parse_edge
+from server.losses import LOST as LOST
+from server.losses import Losses
 from server.scenario import Channel, DelayModel, Display, Scenario
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
 
-#: The arrival offset of a lost message.
-LOST = -1
 #: The arrival offset of a message not sent (``send_every``); it takes precedence over LOST.
 UNSENT = 0
 #: Most ticks per chunk of draws (fewer for many lanes: chunk_ticks).
@@ -53,8 +52,7 @@ STREAMS = {"channel": 110_001, "display": 110_002, "commands": 110_003}
 Stream = Literal["channel", "display", "commands"]
 
 # Child streams of a schedule's seed, spawn key (part, chunk): the delays' parts are
-# server/delays.py's, 0 to 3.
-_LOSS, _LOSS_START = 4, 5
+# server/delays.py's, 0 to 3, the losses' server/losses.py's, 4 and 5.
 
 
 def seed(scenario: Scenario, stream: Stream) -> np.random.SeedSequence:
@@ -249,7 +247,6 @@ class Schedule:
         self.kernel = arrivalkernel.resolve(lanes=spec.lanes)
         self._offsets_loop = arrivalkernel.loop("arrival_offsets", self.kernel)
         self._affine_loop = arrivalkernel.loop("affine_arrivals", self.kernel)
-        self._chain_loop = arrivalkernel.loop("loss_chain", self.kernel)
         self._seed = seed
         s = spec
         uniform = np.array([m == "uniform" for m in s.model], dtype=bool)
@@ -273,31 +270,7 @@ class Schedule:
             for e in np.unique(s.send_every)
             if e > 1
         ]
-        # The loss chain (docs/model.md): P(good->bad) = a, P(bad->good) = b; Bernoulli
-        # lanes are the chain with a + b = 1. Each step draws the state afresh, with
-        # P(bad) = rho, with probability `refresh`; otherwise it keeps the state (lam >= 0)
-        # or flips it (lam < 0).
-        burst = s.loss_burst > 1
-        b = np.where(burst, 1.0 / s.loss_burst, 1.0 - s.loss)
-        a = np.where(burst, s.loss / ((1.0 - s.loss) * s.loss_burst), s.loss)
-        lam = 1.0 - a - b
-        self._rho = np.where(lam >= 0, a / (a + b), (1.0 - b) / (1.0 + lam))
-        self._lossy = bool((s.loss > 0).any())
-        chain = (s.loss > 0) & burst
-        self._chained = bool(chain.any())
-        cols = self._chain_cols = delays.select_lanes(chain)
-        self._refresh = (1.0 - np.abs(lam))[cols]
-        self._flip = (lam < 0)[cols]
-        self._flips = bool(self._flip.any())
-        self._every = s.send_every[cols]
-        self._every_one = bool((self._every == 1).all())
-        self._stationary = (a / (a + b))[cols]
-        # the compiled loop's (L,) arrays: which lanes are chains, and their refresh rule
-        self._chain_lanes = chain
-        self._refresh_all = 1.0 - np.abs(lam)
-        self._flip_all = lam < 0
-        self._loss_end: BoolArray | None = None
-        self._loss_scratch: FloatArray | None = None  # _loss_draws' buffers, (1 or 2, C, L)
+        self._losses = Losses(spec, seed, self.chunk, arrivalkernel.loop("loss_chain", self.kernel))
         self._index = -1
         self._offsets: IntArray = np.zeros((0, spec.lanes), dtype=np.int64)
         self._within: FloatArray = np.zeros((0, spec.lanes))
@@ -345,9 +318,7 @@ class Schedule:
     # -- one chunk -------------------------------------------------------------------------
 
     def _rng(self, part: int, index: int) -> np.random.Generator:
-        s = self._seed
-        child = np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, part, index))
-        return np.random.Generator(np.random.PCG64(child))
+        return delays.stream(self._seed, part, index)
 
     def _ticks(self, c: int) -> IntArray:
         """The ticks of chunk c, shape (C, 1)."""
@@ -363,10 +334,8 @@ class Schedule:
             within = np.broadcast_to(self._base_within, shape)
         else:
             offsets, within = self._arrivals(c)
-        if self._lossy and self._chain_loop is not None:
-            self._mark_lost(c, offsets)
-        elif self._lossy:
-            np.copyto(offsets, LOST, where=self._lost(c))
+        if self._losses.lossy:
+            self._losses.mark(c, offsets)
         ks = self._ticks(c)[:, 0]
         for every, lanes in self._sending:  # unsent comes last: it takes precedence
             rows = np.flatnonzero(ks % every != 0)
@@ -440,123 +409,3 @@ class Schedule:
             delay[:, lanes] = col[:, None]
         self._walk.fill(delay, sigma)
         return delay
-
-    # -- losses ----------------------------------------------------------------------------
-
-    def _lost(self, c: int) -> BoolArray:
-        """Which messages of chunk c are lost, shape (C, L) (unsent ones included)."""
-        fresh_u, refresh_u = self._loss_draws(c)
-        lost: BoolArray = fresh_u < self._rho  # the Bernoulli lanes, and every fresh state
-        if self._chained:
-            assert refresh_u is not None
-            carry = self._loss_end if c == self._index + 1 else None
-            if carry is None:
-                carry = self._loss_into(c)
-            cols = self._chain_cols
-            state = self._chain(c, refresh_u[:, cols], lost[:, cols], carry)
-            lost[:, cols] = state
-            self._loss_end = state[-1].copy()
-        return lost
-
-    def _mark_lost(self, c: int, offsets: IntArray) -> None:
-        """``_lost`` by the compiled loop (arrivalkernel's ``loss_chain``): chunk c's lost
-        messages marked LOST in ``offsets`` (C, L), the same draws and states."""
-        fresh_u, refresh_u = self._loss_draws(c, scratch=True)
-        carry = np.zeros(self.spec.lanes, dtype=bool)
-        if self._chained:
-            before = self._loss_end if c == self._index + 1 else None
-            carry[self._chain_cols] = self._loss_into(c) if before is None else before
-        assert self._chain_loop is not None
-        end = self._chain_loop(
-            fresh_u,
-            fresh_u if refresh_u is None else refresh_u,  # not read without a chain
-            self._rho,
-            self._chain_lanes,
-            self._refresh_all,
-            self.spec.send_every,
-            self._flip_all,
-            carry,
-            c * self.chunk,
-            self._every_one,
-            offsets,
-            LOST,
-        )
-        if self._chained:
-            self._loss_end = end[self._chain_cols]
-
-    def _loss_draws(self, c: int, scratch: bool = False) -> tuple[FloatArray, FloatArray | None]:
-        """Chunk c's uniforms for the losses, shape (C, L): the fresh states first, then
-        (only if some lane is a chain) whether each step draws afresh. With ``scratch``,
-        into the schedule's own buffers (the same numbers), overwritten by the next call
-        with scratch: its pages stay mapped, where a fresh 16 MB array a chunk is paged in
-        each time."""
-        shape = (self.chunk, self.spec.lanes)
-        rng = self._rng(_LOSS, c)
-        if not scratch:
-            fresh = rng.random(shape)
-            return fresh, rng.random(shape) if self._chained else None
-        if self._loss_scratch is None:
-            self._loss_scratch = np.empty((2 if self._chained else 1, *shape))
-        buf = self._loss_scratch
-        rng.random(out=buf[0])
-        return buf[0], rng.random(out=buf[1]) if self._chained else None
-
-    def _refreshes(self, c: int, refresh_u: FloatArray) -> BoolArray:
-        """Where chunk c's chain lanes draw afresh, shape (C, Lc): only on sent ticks (the
-        chain steps once a message)."""
-        refresh: BoolArray = refresh_u < self._refresh
-        if not self._every_one:
-            refresh &= self._ticks(c) % self._every == 0
-        return refresh
-
-    def _flipped(self, state: BoolArray, ks: IntArray, since: IntArray) -> BoolArray:
-        """``state`` flipped once a message sent after tick ``since`` up to tick ``ks``, on
-        the lanes that flip (lam < 0)."""
-        if not self._flips:
-            return state
-        steps = ks - since if self._every_one else ks // self._every - since // self._every
-        out: BoolArray = state ^ (self._flip & (steps % 2 == 1))
-        return out
-
-    def _chain(
-        self, c: int, refresh_u: FloatArray, fresh: BoolArray, carry: BoolArray
-    ) -> BoolArray:
-        """The chain lanes' states at each tick of chunk c (True = bad), shape (C, Lc), given
-        their fresh states and their states at the tick before the chunk."""
-        k0 = c * self.chunk
-        refresh = self._refreshes(c, refresh_u)
-        rows = np.arange(self.chunk)[:, None]
-        last = np.maximum.accumulate(np.where(refresh, rows, -1), axis=0)
-        drawn = last >= 0
-        base = np.where(drawn, np.take_along_axis(fresh, np.maximum(last, 0), axis=0), carry)
-        return self._flipped(base, self._ticks(c), k0 + np.where(drawn, last, -1))
-
-    def _loss_into(self, c: int) -> BoolArray:
-        """The chain lanes' states at tick c * C - 1 without the chunks before it: each is
-        set by its last fresh draw, found by looking back chunk by chunk (almost always in
-        chunk c - 1), and the flips since; before tick 0, a stationary draw."""
-        cols = self._chain_cols
-        every = self._every
-        end = np.array(c * self.chunk - 1)
-        start = self._rng(_LOSS_START, 0).random(self.spec.lanes)[cols] < self._stationary
-        state = self._flipped(start, end, np.array(-1))
-        open_ = np.ones(len(start), dtype=bool)
-        for b in range(c - 1, -1, -1):
-            k0 = b * self.chunk
-            # Lanes that send nothing in chunk b cannot be settled by it.
-            sends = (k0 + self.chunk - 1) // every - (k0 - 1) // every > 0
-            if not (open_ & sends).any():
-                continue
-            fresh_u, refresh_u = self._loss_draws(b)
-            assert refresh_u is not None
-            refresh = self._refreshes(b, refresh_u[:, cols])
-            hit = refresh.any(axis=0) & open_
-            if hit.any():
-                last = self.chunk - 1 - np.argmax(refresh[::-1], axis=0)
-                fresh = np.take_along_axis(fresh_u[:, cols], last[None, :], axis=0)[0]
-                fresh = fresh < self._rho[cols]
-                state = np.where(hit, self._flipped(fresh, end, k0 + last), state)
-                open_ &= ~hit
-            if not open_.any():
-                break
-        return state

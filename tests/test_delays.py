@@ -126,7 +126,7 @@ def channel_schedule(channel: dict[str, Any], loops: bool) -> links.Schedule:
     if loops:
         sch._offsets_loop = arrivalkernel.arrival_offsets
         sch._affine_loop = arrivalkernel.affine_arrivals
-        sch._chain_loop = arrivalkernel.loss_chain
+        sch._losses._loop = arrivalkernel.loss_chain
         sch._walk._lerp = arrivalkernel.walk_lerp
     return sch
 

@@ -312,8 +312,8 @@ def test_the_compiled_loss_chain_is_numpys(channel: dict[str, Any]) -> None:
         fast = links.Schedule(spec, s.sim.dt, seed)
         mp.setenv(arrivalkernel.KERNEL_ENV, "numpy")
         slow = links.Schedule(spec, s.sim.dt, seed)
-    assert fast._chain_loop is not None and slow._chain_loop is None
-    assert fast._flips == (channel["loss_burst"] != 3.0)  # a lane of 0.5 in bursts of 1.5
+    assert fast._losses._loop is not None and slow._losses._loop is None
+    assert fast._losses._flips == (channel["loss_burst"] != 3.0)  # a lane of 0.5 in bursts of 1.5
     lost = 0
     for k0 in (0, 5, fast.chunk - 3, 3 * fast.chunk + 1, 2 * fast.chunk):  # 2: out of order
         for x, y in zip(fast.block(k0, 40), slow.block(k0, 40), strict=True):
