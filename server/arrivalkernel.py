@@ -364,7 +364,7 @@ def plan(*args: Any) -> Plan:
 
 
 def arrival_offsets(delay: Any, dt: float, top: float, offsets: Any) -> None:
-    """A chunk's arrivals (server/links.py, ``Schedule._load``) from its delays ``delay``
+    """A chunk's arrivals (server/links.py, ``Schedule._arrivals``) from its delays ``delay``
     (C, L), s: the arrival offset max(1, rint(T / h)) ticks into ``offsets`` (C, L), and
     the arrival time within the arrival tick, (T / h - offset + 1/2) h clipped to [0, top],
     into ``delay`` (in place)."""
@@ -451,8 +451,8 @@ def loss_chain(
     offsets: Any,
     lost: int,
 ) -> Any:
-    """The losses of a chunk (server/links.py, ``Schedule._lost`` and ``_chain``, its numpy
-    code the reference) at ticks k0 .., marked ``lost`` (links.LOST) in ``offsets`` (C, L):
+    """The losses of a chunk (server/losses.py, ``Losses._lost`` and ``_chain``, its numpy
+    code the reference) at ticks k0 .., marked ``lost`` (losses.LOST) in ``offsets`` (C, L):
     a lane's fresh state is bad where ``fresh_u`` < ``rho``; a ``chained`` lane's state is
     its fresh state at its last refresh (``refresh_u`` < ``thresh``, on a sent tick: one of
     ``every``), else ``carry``, flipped once a message since on ``flip`` lanes (chained
