@@ -33,26 +33,33 @@ def masked_refill(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarra
 class Scripted:
     """A stand-in generator: ``standard_normal(n)`` gives the next scripted numbers."""
 
-    def __init__(self, *draws: list[float]) -> None:
+    def __init__(self, *draws: Any) -> None:
         self.draws = list(draws)
-        self.asked: list[int] = []
+        self.asked: list[int | tuple[int, int]] = []
 
-    def standard_normal(self, n: int) -> np.ndarray:
+    def standard_normal(self, n: int | tuple[int, int]) -> np.ndarray:
         self.asked.append(n)
         got = np.array(self.draws.pop(0))
-        assert len(got) == n, (n, got)
-        return got
+        assert got.size == np.prod(n), (n, got)
+        return got.reshape(n)
 
 
 def test_redraw_draws_again_in_c_order_until_each_is_within_the_span() -> None:
     z = np.array([[5.0, 0.1, -4.5], [0.2, -9.0, 4.0]])
-    rng = Scripted([4.5, 1.0, -7.0], [0.5, 2.0], [-3.0])
+    rng = Scripted([4.5, 1.0, -7.0], [-4.0, 2.0], [-3.0])
     delays.redraw(rng, z, np.array([0, 2, 4]))  # type: ignore[arg-type]
-    # cells 0, 2, 4 get 4.5, 1.0, -7.0; 0 and 4 are still outside: 0.5, 2.0; ... until none
+    # cells 0, 2, 4 get 4.5, 1.0, -7.0; 0 and 4 are still outside: -4.0, 2.0; none is then
+    # (-4.0 is within: the span is not above)
     assert rng.asked == [3, 2] and rng.draws == [[-3.0]]
-    assert z.tolist() == [[0.5, 0.1, 1.0], [0.2, 2.0, 4.0]]  # 4.0 is within (not above)
+    assert z.tolist() == [[-4.0, 0.1, 1.0], [0.2, 2.0, 4.0]]
     delays.redraw(rng, z, np.array([], dtype=np.int64))  # type: ignore[arg-type]
     assert rng.asked == [3, 2]
+
+
+def test_the_truncation_keeps_draws_at_the_span_and_draws_again_beyond() -> None:
+    rng = Scripted([[4.0, -4.5], [-4.0, 0.3]], [1.5])
+    z = delays.truncated_normal(rng, (2, 2))  # type: ignore[arg-type]
+    assert rng.asked == [(2, 2), 1] and z.tolist() == [[4.0, 1.5], [-4.0, 0.3]]
 
 
 @pytest.mark.parametrize("seed", [3, 8])
@@ -75,9 +82,9 @@ def numpy_arrivals(
     return delays.arrivals_of(t_j, DT, TOP)
 
 
-@pytest.mark.parametrize("every_row", [False, True])
-def test_the_one_pass_jitter_is_numpys_with_the_same_redraws(every_row: bool) -> None:
-    lanes, rows = 500, 64  # 32,000 draws: a couple outside the span
+@pytest.mark.parametrize(("every_row", "rows"), [(False, 64), (True, 64), (True, 2)])
+def test_the_one_pass_jitter_is_numpys_with_the_same_redraws(every_row: bool, rows: int) -> None:
+    lanes = 32_000 // rows  # 32,000 draws: a couple outside the span
     scale = np.linspace(0.0, 0.05, lanes)  # a lane without jitter too
     shift = np.linspace(0.0, 0.2, lanes * (rows if every_row else 1)).reshape(-1, lanes)
     a, b = (np.random.Generator(np.random.PCG64(21)) for _ in range(2))
@@ -100,6 +107,21 @@ def test_the_one_pass_uniform_is_numpys_and_draws_nothing_again() -> None:
     for x, y in zip(got, want, strict=True):
         assert x.tobytes() == y.tobytes()
     assert (want[0] == 1).any() and (want[0] > 60).any()  # the floor of one tick is reached
+
+
+def test_the_draws_drawn_again_are_clipped_below_the_tick_as_numpy_clips_them() -> None:
+    """Delays of 2.5 ticks exactly (an even tie: rint gives 2, the time within the tick h):
+    clipped to the largest time below h, in the loop and where a cell is drawn again."""
+    dt = 0.5
+    top = math.nextafter(dt, 0.0)
+    a = np.zeros((3, 4))
+    a[1, 2], a[2, 0] = 9.0, -5.0  # outside the span
+    scale, shift = np.zeros(4), np.full((1, 4), 1.25)
+    rng = np.random.Generator(np.random.PCG64(2))
+    offsets, within = delays.affine_arrivals(
+        a, scale, shift, dt, top, arrivalkernel.affine_arrivals, rng
+    )
+    assert (offsets == 2).all() and (within == top).all()
 
 
 def arrivals_loop() -> Any:
@@ -159,3 +181,53 @@ def test_a_schedule_by_the_loops_is_numpys_to_the_bit(channel: dict[str, Any]) -
     for k0 in (0, chunk - 3, 3 * chunk + 1, 2 * chunk):  # 2: out of order
         for x, y in zip(fast.block(k0, 40), slow.block(k0, 40), strict=True):
             assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), k0
+
+
+def walk_spec(delay: float = 500.0) -> links.LinkSpec:
+    """Random-walk lanes whose bounds it never reaches in a few blocks (no folding)."""
+    s = Scenario.parse(
+        {
+            "robots": {"count": 4},
+            "channel": {
+                "kind": "scattering",
+                "delay": delay,
+                "delay_model": "random-walk",
+                "delay_min": 0.0,
+                "delay_max": 2 * delay,
+                "delay_walk": 0.1,
+                "delay_period": 0.5,
+            },
+        }
+    )
+    return links.LinkSpec.for_channel(s)
+
+
+def test_the_walk_at_each_block_is_the_sum_of_the_totals_streams_draws() -> None:
+    """Z at knot j * WALK_BLOCK is the sum of the first j rows of the totals' own stream
+    (child WALK_TOTALS_PART of the seed) times sqrt(WALK_BLOCK), and T there is
+    fold(delay + delay_walk Z)."""
+    spec, seed = walk_spec(), np.random.SeedSequence(9, spawn_key=(3,))
+    totals = np.random.SeedSequence(9, spawn_key=(3, delays.WALK_TOTALS_PART))
+    sums = np.random.Generator(np.random.PCG64(totals)).standard_normal((64, spec.lanes))
+    z = np.vstack([np.zeros(spec.lanes), np.cumsum(sums * math.sqrt(delays.WALK_BLOCK), axis=0)])
+    sigma = np.array([0.0, 1.0, 2.0]) * delays.WALK_BLOCK * 0.5  # knots 0, 256, 512
+    for lerp in (None, arrivalkernel.walk_lerp):
+        got = np.full((3, spec.lanes), np.nan)
+        delays.Walk(spec, seed, lerp).fill(got, sigma)
+        want = delays.fold(spec.delay + spec.delay_walk * z[:3], spec.delay_min, spec.delay_max)
+        assert got.tobytes() == want.tobytes()
+
+
+def test_the_walk_takes_the_loop_it_is_given_with_numpys_numbers() -> None:
+    spec, seed = walk_spec(0.5), np.random.SeedSequence(4)
+    called: list[int] = []
+
+    def lerp(*args: Any) -> None:
+        called.append(len(args[1]))
+        arrivalkernel.walk_lerp(*args)
+
+    sigma = np.arange(300) * 0.01 + 7.0
+    got, want = np.zeros((300, spec.lanes)), np.zeros((300, spec.lanes))
+    delays.Walk(spec, seed, lerp).fill(got, sigma)
+    delays.Walk(spec, seed).fill(want, sigma)
+    assert called == [300] and got.tobytes() == want.tobytes()
