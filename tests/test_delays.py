@@ -231,3 +231,23 @@ def test_the_walk_takes_the_loop_it_is_given_with_numpys_numbers() -> None:
     delays.Walk(spec, seed, lerp).fill(got, sigma)
     delays.Walk(spec, seed).fill(want, sigma)
     assert called == [300] and got.tobytes() == want.tobytes()
+
+
+def test_a_walk_between_equal_bounds_stays_there_whatever_its_step() -> None:
+    s = Scenario.parse(
+        {
+            "robots": {"count": 4},
+            "channel": {
+                "kind": "scattering",
+                "delay": 0.5,
+                "delay_model": "random-walk",
+                "delay_min": 0.5,
+                "delay_max": 0.5,
+                "delay_walk": 0.1,
+            },
+        }
+    )
+    spec = links.LinkSpec.for_channel(s)
+    got = np.zeros((500, spec.lanes))
+    delays.Walk(spec, np.random.SeedSequence(1)).fill(got, np.arange(500.0) * 0.37)
+    assert (got == 0.5).all()
