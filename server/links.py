@@ -15,8 +15,8 @@ draws depend only on the seed and the chunk's index: what ``emit(k)`` gives depe
 alone, not on when the schedule was built or how it was called. The two things that carry
 over from chunk to chunk (the random walk's position, the loss chain's state) are built so
 that any chunk can be reached without drawing the ones before it (see
-``server.delays.Walk`` and ``Schedule._loss_into``). The delay models' own draws (T and J)
-are server/delays.py's.
+``server.delays.Walk`` and ``server.losses.Losses``). The delay models' own draws (T and J)
+are server/delays.py's, the losses server/losses.py's.
 """
 
 from __future__ import annotations
@@ -33,14 +33,13 @@ from server import arrivalkernel, delays
 from server.delays import DELAY_PART, JITTER_PART, Walk, edge_tables, table_groups, truncated_normal
 from server.delays import JITTER_SPAN as JITTER_SPAN
 from server.delays import parse_edge as parse_edge
+from server.losses import LOST as LOST
+from server.losses import Losses
 from server.scenario import Channel, DelayModel, Display, Scenario
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
 
-#: The arrival offset of a lost message.
-LOST = -1
 #: The arrival offset of a message not sent (``send_every``); it takes precedence over LOST.
 UNSENT = 0
 #: Most ticks per chunk of draws (fewer for many lanes: chunk_ticks).
@@ -53,8 +52,7 @@ STREAMS = {"channel": 110_001, "display": 110_002, "commands": 110_003}
 Stream = Literal["channel", "display", "commands"]
 
 # Child streams of a schedule's seed, spawn key (part, chunk): the delays' parts are
-# server/delays.py's, 0 to 3.
-_LOSS, _LOSS_START = 4, 5
+# server/delays.py's, 0 to 3, the losses' server/losses.py's, 4 and 5.
 
 
 def seed(scenario: Scenario, stream: Stream) -> np.random.SeedSequence:
@@ -248,15 +246,18 @@ class Schedule:
         # the chunk's arithmetic: the environment's kernel (the same numbers either way)
         self.kernel = arrivalkernel.resolve(lanes=spec.lanes)
         self._offsets_loop = arrivalkernel.loop("arrival_offsets", self.kernel)
-        self._chain_loop = arrivalkernel.loop("loss_chain", self.kernel)
+        self._affine_loop = arrivalkernel.loop("affine_arrivals", self.kernel)
         self._seed = seed
         s = spec
         uniform = np.array([m == "uniform" for m in s.model], dtype=bool)
         self._uniform_any = bool(uniform.any())
         self._uniform = delays.select_lanes(uniform)
+        self._every_uniform = self._uniform_any and isinstance(self._uniform, slice)
         self._tables = table_groups(s)
-        self._walk = Walk(spec, seed)
+        self._walk = Walk(spec, seed, arrivalkernel.loop("walk_lerp", self.kernel))
         self._jitter = bool((s.jitter > 0).any())
+        # whether some lane keeps its nominal delay (the others' are all drawn or looked up)
+        self._nominal = "constant" in s.model
         self._static = not (self._uniform_any or self._tables or self._walk.groups or self._jitter)
         self._top = math.nextafter(self.dt, 0.0)  # within-tick times stay below h
         base = s.delay / self.dt
@@ -269,26 +270,7 @@ class Schedule:
             for e in np.unique(s.send_every)
             if e > 1
         ]
-        # The loss chain (docs/model.md): P(good->bad) = a, P(bad->good) = b; Bernoulli
-        # lanes are the chain with a + b = 1. Each step draws the state afresh, with
-        # P(bad) = rho, with probability `refresh`; otherwise it keeps the state (lam >= 0)
-        # or flips it (lam < 0).
-        burst = s.loss_burst > 1
-        b = np.where(burst, 1.0 / s.loss_burst, 1.0 - s.loss)
-        a = np.where(burst, s.loss / ((1.0 - s.loss) * s.loss_burst), s.loss)
-        lam = 1.0 - a - b
-        self._rho = np.where(lam >= 0, a / (a + b), (1.0 - b) / (1.0 + lam))
-        self._lossy = bool((s.loss > 0).any())
-        chain = (s.loss > 0) & burst
-        self._chained = bool(chain.any())
-        cols = self._chain_cols = delays.select_lanes(chain)
-        self._refresh = (1.0 - np.abs(lam))[cols]
-        self._flip = (lam < 0)[cols]
-        self._flips = bool(self._flip.any())
-        self._every = s.send_every[cols]
-        self._every_one = bool((self._every == 1).all())
-        self._stationary = (a / (a + b))[cols]
-        self._loss_end: BoolArray | None = None
+        self._losses = Losses(spec, seed, self.chunk, arrivalkernel.loop("loss_chain", self.kernel))
         self._index = -1
         self._offsets: IntArray = np.zeros((0, spec.lanes), dtype=np.int64)
         self._within: FloatArray = np.zeros((0, spec.lanes))
@@ -336,9 +318,7 @@ class Schedule:
     # -- one chunk -------------------------------------------------------------------------
 
     def _rng(self, part: int, index: int) -> np.random.Generator:
-        s = self._seed
-        child = np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, part, index))
-        return np.random.Generator(np.random.PCG64(child))
+        return delays.stream(self._seed, part, index)
 
     def _ticks(self, c: int) -> IntArray:
         """The ticks of chunk c, shape (C, 1)."""
@@ -353,10 +333,9 @@ class Schedule:
             offsets[...] = self._base_offsets
             within = np.broadcast_to(self._base_within, shape)
         else:
-            t_j = self._delays(c)  # T + J, s
-            offsets, within = delays.arrivals_of(t_j, self.dt, self._top, self._offsets_loop)
-        if self._lossy:
-            np.copyto(offsets, LOST, where=self._lost(c))
+            offsets, within = self._arrivals(c)
+        if self._losses.lossy:
+            self._losses.mark(c, offsets)
         ks = self._ticks(c)[:, 0]
         for every, lanes in self._sending:  # unsent comes last: it takes precedence
             rows = np.flatnonzero(ks % every != 0)
@@ -369,130 +348,64 @@ class Schedule:
             within.flags.writeable = False
         self._index, self._offsets, self._within = c, offsets, within
 
-    def _delays(self, c: int) -> FloatArray:
-        """T(sigma) + J of every message of chunk c (s), shape (C, L), a new array."""
+    def _arrivals(self, c: int) -> tuple[IntArray, FloatArray]:
+        """Chunk c's arrival offsets and times within the tick (server/delays.py,
+        ``arrivals_of``) of T(sigma) + J, shape (C, L) each, new arrays."""
+        s, shape = self.spec, (self.chunk, self.spec.lanes)
+        fused, dt, top = self._affine_loop, self.dt, self._top
+        if fused is not None and self._every_uniform and not self._jitter:
+            # lo + (hi - lo) u, as numpy's in place below, and its arrivals in one pass
+            u = self._rng(DELAY_PART, c).random(shape)
+            return delays.affine_arrivals(
+                u, s.delay_max - s.delay_min, s.delay_min[None, :], dt, top, fused
+            )
+        delay = self._delay_model(c)
+        if not self._jitter:
+            assert delay is not None  # else the schedule is static
+            return delays.arrivals_of(delay, dt, top, self._offsets_loop)
+        rng = self._rng(JITTER_PART, c)
+        if fused is not None:  # T + jitter z, truncated and turned into arrivals in one pass
+            shift = s.delay[None, :] if delay is None else delay
+            return delays.affine_arrivals(
+                rng.standard_normal(shape), s.jitter, shift, dt, top, fused, rng
+            )
+        z = truncated_normal(rng, shape)
+        z *= s.jitter
+        if delay is None:  # constant delays plus the jitter: T + J summed in z
+            z += s.delay
+            return delays.arrivals_of(z, dt, top)
+        delay += z
+        return delays.arrivals_of(delay, dt, top)
+
+    def _delay_model(self, c: int) -> FloatArray | None:
+        """T(sigma) of every message of chunk c (s), shape (C, L), a new array; None if
+        every lane's is its nominal delay."""
         s, shape = self.spec, (self.chunk, self.spec.lanes)
         sigma = self._ticks(c)[:, 0].astype(np.float64) * self.dt
         cols = self._uniform
-        every_uniform = self._uniform_any and isinstance(cols, slice)
         # Fresh chunk-sized arrays cost their pages (tens of MB at n = 1000): the draws are
         # turned into delays in place where every lane's delay is theirs alone.
         delay: FloatArray | None = None
         if self._uniform_any:
             u = self._rng(DELAY_PART, c).random(shape)
             lo, hi = s.delay_min[cols], s.delay_max[cols]
-            if every_uniform:  # lo + (hi - lo) u, in place (the same products and sums)
+            if self._every_uniform:  # lo + (hi - lo) u, in place (the same products and sums)
                 np.multiply(u, hi - lo, out=u)
                 delay = np.add(u, lo, out=u)
             else:
                 delay = np.empty(shape)
-                delay[...] = s.delay
+                if self._nominal:
+                    delay[...] = s.delay
                 delay[:, cols] = lo + (hi - lo) * u[:, cols]
-        if delay is None and self._jitter and not (self._tables or self._walk.groups):
-            # constant delays plus the jitter: T + J summed in the jitter's own array
-            z = truncated_normal(self._rng(JITTER_PART, c), shape)
-            z *= s.jitter
-            z += s.delay
-            return z
+        elif not (self._tables or self._walk.groups):
+            return None
         if delay is None:
             delay = np.empty(shape)
-            delay[...] = s.delay
+            if self._nominal:  # else each lane's is written below
+                delay[...] = s.delay
         for rows, nominal, lanes in self._tables:
             at = np.searchsorted(rows[:, 0], sigma, side="right") - 1
             col = np.where(at >= 0, rows[np.maximum(at, 0), 1], nominal)
             delay[:, lanes] = col[:, None]
         self._walk.fill(delay, sigma)
-        if self._jitter:
-            z = truncated_normal(self._rng(JITTER_PART, c), shape)
-            z *= s.jitter
-            delay += z
         return delay
-
-    # -- losses ----------------------------------------------------------------------------
-
-    def _lost(self, c: int) -> BoolArray:
-        """Which messages of chunk c are lost, shape (C, L) (unsent ones included)."""
-        fresh_u, refresh_u = self._loss_draws(c)
-        lost: BoolArray = fresh_u < self._rho  # the Bernoulli lanes, and every fresh state
-        if self._chained:
-            assert refresh_u is not None
-            carry = self._loss_end if c == self._index + 1 else None
-            if carry is None:
-                carry = self._loss_into(c)
-            cols = self._chain_cols
-            state = self._chain(c, refresh_u[:, cols], lost[:, cols], carry)
-            lost[:, cols] = state
-            self._loss_end = state[-1].copy()
-        return lost
-
-    def _loss_draws(self, c: int) -> tuple[FloatArray, FloatArray | None]:
-        """Chunk c's uniforms for the losses, shape (C, L): the fresh states first, then
-        (only if some lane is a chain) whether each step draws afresh."""
-        shape = (self.chunk, self.spec.lanes)
-        rng = self._rng(_LOSS, c)
-        fresh = rng.random(shape)
-        return fresh, rng.random(shape) if self._chained else None
-
-    def _refreshes(self, c: int, refresh_u: FloatArray) -> BoolArray:
-        """Where chunk c's chain lanes draw afresh, shape (C, Lc): only on sent ticks (the
-        chain steps once a message)."""
-        refresh: BoolArray = refresh_u < self._refresh
-        if not self._every_one:
-            refresh &= self._ticks(c) % self._every == 0
-        return refresh
-
-    def _flipped(self, state: BoolArray, ks: IntArray, since: IntArray) -> BoolArray:
-        """``state`` flipped once a message sent after tick ``since`` up to tick ``ks``, on
-        the lanes that flip (lam < 0)."""
-        if not self._flips:
-            return state
-        steps = ks - since if self._every_one else ks // self._every - since // self._every
-        out: BoolArray = state ^ (self._flip & (steps % 2 == 1))
-        return out
-
-    def _chain(
-        self, c: int, refresh_u: FloatArray, fresh: BoolArray, carry: BoolArray
-    ) -> BoolArray:
-        """The chain lanes' states at each tick of chunk c (True = bad), shape (C, Lc), given
-        their fresh states and their states at the tick before the chunk."""
-        k0 = c * self.chunk
-        if self._chain_loop is not None:  # arrivalkernel's loss_chain: the same states
-            flips = (self._refresh, self._every, self._flip, k0, self._every_one)
-            got: BoolArray = self._chain_loop(refresh_u, fresh, carry, *flips)
-            return got
-        refresh = self._refreshes(c, refresh_u)
-        rows = np.arange(self.chunk)[:, None]
-        last = np.maximum.accumulate(np.where(refresh, rows, -1), axis=0)
-        drawn = last >= 0
-        base = np.where(drawn, np.take_along_axis(fresh, np.maximum(last, 0), axis=0), carry)
-        return self._flipped(base, self._ticks(c), k0 + np.where(drawn, last, -1))
-
-    def _loss_into(self, c: int) -> BoolArray:
-        """The chain lanes' states at tick c * C - 1 without the chunks before it: each is
-        set by its last fresh draw, found by looking back chunk by chunk (almost always in
-        chunk c - 1), and the flips since; before tick 0, a stationary draw."""
-        cols = self._chain_cols
-        every = self._every
-        end = np.array(c * self.chunk - 1)
-        start = self._rng(_LOSS_START, 0).random(self.spec.lanes)[cols] < self._stationary
-        state = self._flipped(start, end, np.array(-1))
-        open_ = np.ones(len(start), dtype=bool)
-        for b in range(c - 1, -1, -1):
-            k0 = b * self.chunk
-            # Lanes that send nothing in chunk b cannot be settled by it.
-            sends = (k0 + self.chunk - 1) // every - (k0 - 1) // every > 0
-            if not (open_ & sends).any():
-                continue
-            fresh_u, refresh_u = self._loss_draws(b)
-            assert refresh_u is not None
-            refresh = self._refreshes(b, refresh_u[:, cols])
-            hit = refresh.any(axis=0) & open_
-            if hit.any():
-                last = self.chunk - 1 - np.argmax(refresh[::-1], axis=0)
-                fresh = np.take_along_axis(fresh_u[:, cols], last[None, :], axis=0)[0]
-                fresh = fresh < self._rho[cols]
-                state = np.where(hit, self._flipped(fresh, end, k0 + last), state)
-                open_ &= ~hit
-            if not open_.any():
-                break
-        return state
