@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from server.arrivals import LaneKinds, Messages, Plan, Special
+from server.arrivals import CELL_ROWS, LaneKinds, Messages, Plan, Special
 from server.batchkernel import KernelUnavailable, import_numba
 from server.lanes import EMPTY
 
@@ -219,9 +219,9 @@ def plan_cells(
             else:
                 slot = cand_slot if f else zero
                 u = pv = slot * h + ln
-            base = slot * 2 * h + ln
+            base = (slot * h + ln) * CELL_ROWS
             rows[i, 0, ln] = base
-            rows[i, 1, ln] = base + h
+            rows[i, 1, ln] = base + 1
             if keep_used:
                 used[i, ln] = u
             if special:

@@ -11,8 +11,9 @@ receiver what it needs to do that arithmetic tick by tick on those lanes alone.
 
 Indices are into the receiver's pools (``Slots``): the ring of messages by send tick
 (slot sigma % R), then the held slot (each lane's last used message as of the block's start,
-and its energy) and the zero slot (c, energy 0). A message is 2 rows of V's layout (q and xi
-parts), lane h of part p at row (slot * 2 + p) * H + h; an energy at slot * H + h.
+and its energy) and the zero slot (c, energy 0). A message is 2 rows of 2 floats (q and xi
+parts) in its (slot, lane) cell of ``CELL_ROWS`` rows: lane h of part p at row
+(slot * H + h) * CELL_ROWS + p; an energy at slot * H + h.
 """
 
 from __future__ import annotations
@@ -30,6 +31,11 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
+#: Rows of 2 floats in each (slot, lane) cell of a receiver's message pool: the message's two
+#: parts (q, xi) side by side, so that a lane's message is one cache line, not two
+#: (server/ring.py). Compiled into the loops of arrivalkernel, tickkernel and tickjit, whose
+#: disk cache does not see a change here: touch those files when changing it.
+CELL_ROWS = 2
 #: ``accumulate_rows`` goes row by row when the rows are at least this many times longer than
 #: there are rows (numpy's accumulate along axis 0 runs an inner loop per column).
 ROW_BY_ROW = 8
@@ -263,10 +269,10 @@ def plan(
     else:  # nothing repeats and nothing needs the last wave: a fresh candidate, else c
         slot = np.where(fresh, cand_slot, slots.zero)
         used = prev = slot * h + lane_ix
-    base = slot * (2 * h) + lane_ix
+    base = (slot * h + lane_ix) * CELL_ROWS
     rows = np.empty((p, 2, h), dtype=np.int64)
     rows[:, 0] = base
-    np.add(base, h, out=rows[:, 1])
+    np.add(base, 1, out=rows[:, 1])
     if kinds.made.any():  # made repeats (``made`` is within ``repeat``: prev is there)
         made = not_fresh & kinds.made
         made_any = made.any(axis=1)

@@ -222,7 +222,7 @@ class Receiver(Ring):
         si, li = np.nonzero(live)
         sig = k + si - count[li]
         slot = sig % slots.ring
-        self._pool[slot, :, li] = msgs[si, li]
+        self._pool[slot, li] = msgs[si, li]
         self._epool[slot, li] = e[si, li]
         self._espool[slot, li] = cum[si, li] + self._esent[li]
         self._flight.add(Messages(sig, li, k + si, np.zeros(len(si))))
@@ -232,7 +232,7 @@ class Receiver(Ring):
         self.flight += float(e.sum())
         first = count > 0
         self._su = np.where(first, k - count - 1, self._su)
-        self._pool[slots.held, :, first] = msgs[0, first]
+        self._pool[slots.held, first] = msgs[0, first]
         self._epool[slots.held, first] = e[0, first]
 
     def set_schedule(self, schedule: Emitter) -> None:

@@ -4,10 +4,14 @@ had emitted on the lane up to it (E_sent), with the held slot and the zero wave.
 
 What flows in: each tick's messages, H lanes in V's row order (``_file``); what flows out:
 the pools that server/receiver.py gathers from with server/arrivals.py's indices (a message
-at pool row (slot * 2 + p) * H + h, an energy at slot * H + h), and the energy in flight and
-lost (``flight``, ``dissipated``, before the paper's 1/m, in m^2 as ``S_ch`` is). E_sent is
-summed when it is read (``_sum_esent``), not every tick, unless the controller reads it
-every tick (``_es_tick``).
+at pool row (slot * H + h) * CELL_ROWS + p, an energy at slot * H + h), and the energy in
+flight and lost (``flight``, ``dissipated``, before the paper's 1/m, in m^2 as ``S_ch`` is).
+E_sent is summed when it is read (``_sum_esent``), not every tick, unless the controller
+reads it every tick (``_es_tick``).
+
+The message pool is slot-major (a tick's filing writes one run of memory), each (slot, lane)
+cell its message's two parts side by side: under random delays every lane reads another
+slot, and a lane's message is then one cache line, not two (docs/links.md, "Round 21").
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ try:  # numpy's einsum without its Python wrapper (called twice a tick)
 except ImportError:  # pragma: no cover - another numpy layout
     _einsum = np.einsum
 
-from server.arrivals import Slots, accumulate_rows
+from server.arrivals import CELL_ROWS, Slots, accumulate_rows
 
 FloatArray = NDArray[np.float64]
 
@@ -32,6 +36,18 @@ _SUM = np.add.reduce
 #: From this many lanes on, a wave's energy is summed by four elementwise passes, not by
 #: einsum, whose loop is slower per lane (docs/links.md, "Speed").
 WIDE = 192
+#: Floats in a cache line.
+_LINE = 8
+
+
+def _zeros_aligned(shape: tuple[int, ...]) -> FloatArray:
+    """Zeros of ``shape`` starting on a cache line (64 bytes), so that no cell of the pool
+    straddles two."""
+    n = int(np.prod(shape))
+    raw = np.zeros(n + _LINE)
+    at = (-raw.ctypes.data % (_LINE * 8)) // 8
+    out: FloatArray = raw[at : at + n].reshape(shape)
+    return out
 
 
 class Ring:
@@ -80,7 +96,7 @@ class Ring:
         self._block = block
         self.depth = 0
         self._slots = Slots(1, h)
-        self._pool: FloatArray = np.zeros((3, 2, h, 2))
+        self._pool: FloatArray = np.zeros((3, h, CELL_ROWS, 2))
         self._epool: FloatArray = np.zeros((3, h))
         self._espool: FloatArray = np.zeros((3, h))
         self._alloc(max(int(depth), 1))
@@ -93,7 +109,7 @@ class Ring:
         self._c_flat = self._c_rows.reshape(2 * h, 2)
         self._sq = np.zeros((2, h, 2)) if h >= WIDE else None
         self._es_tick = False  # whether E_sent is kept every tick (the controller reads it)
-        # tickkernel's file_wide, for the wide path's copy and energies (the same bits)
+        # tickjit's file_tick, for the wide path's copy and energies (the same bits)
         self._file_loop: Callable[..., Any] | None = None
 
     def _alloc(self, depth: int) -> None:
@@ -104,10 +120,10 @@ class Ring:
         # what a block can reach back to, and more, as a power of two
         ring = 1 << (depth + self._block + 1).bit_length()
         slots = Slots(ring, h)
-        pool = np.zeros((ring + 2, 2, h, 2))
+        pool = _zeros_aligned((ring + 2, h, CELL_ROWS, 2))  # (slot, lane, part, x/y)
         epool = np.zeros((ring + 2, h))
         espool = np.zeros((ring + 2, h))
-        pool[slots.zero] = self._c_rows
+        pool[slots.zero] = self._c_rows.transpose(1, 0, 2)
         if self.depth:
             old = self._slots
             sig = np.arange(self._k - old.ring, self._k)
@@ -120,7 +136,9 @@ class Ring:
         self.depth, self._slots, self._mask = depth, slots, slots.mask
         self._pool, self._epool, self._espool = pool, epool, espool
         self._pool_rows = pool.reshape(-1, 2)
-        self._slot_rows = [pool[i].reshape(2 * h, 2) for i in range(ring)]
+        # each slot's cells as file_tick writes them (H CELL_ROWS, 2), and as V's (2, H, 2)
+        self._cells = [pool[i].reshape(h * CELL_ROWS, 2) for i in range(ring)]
+        self._slot_msgs = [pool[i].transpose(1, 0, 2) for i in range(ring)]
         self._e_rows = [epool[i] for i in range(ring)]
         self._epool_flat = epool.reshape(-1)
         self._espool_flat = espool.reshape(-1)
@@ -140,10 +158,10 @@ class Ring:
         slot = k & self._mask
         if self._file_loop is not None and self.energetic:
             e = self._e_rows[slot]
-            total = self._file_loop(msgs, self._slot_rows[slot], self._c_flat, e, self._half)
+            total = self._file_loop(msgs, self._cells[slot], self._c_flat, e, self._half)
             self._count(k, slot, e, all_ok, ok, total)
             return
-        self._slot_rows[slot][...] = msgs
+        self._slot_msgs[slot][...] = msgs.reshape(self._tmp.shape)
         if self.energetic:
             np.subtract(msgs, self._c_flat, out=self._tmp_flat)
             d = self._tmp

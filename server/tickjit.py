@@ -22,6 +22,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from server.arrivals import CELL_ROWS
+
 _numba: Any = importlib.import_module("numba")  # untyped; tickkernel checked it is there
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -157,12 +159,18 @@ def py_receive_tick(
     return given, made_e, wasted, to_r
 
 
-def py_file_tick(msgs: Any, slot_rows: Any, c_flat: Any, e: Any, half: float) -> Any:
-    """``tickkernel.file_wide`` and the sum of the tick's energies (``np.add.reduce(e)``)."""
+def py_file_tick(msgs: Any, cells: Any, c_flat: Any, e: Any, half: float) -> Any:
+    """``Ring._file``'s copy of a tick's messages ``msgs`` (2H, 2, V's row order) into their
+    slot's ``cells`` (H CELL_ROWS, 2: lane h's part p at row h CELL_ROWS + p), each wave's
+    energy (h/2)|m - c|^2 in the numpy wide path's order into ``e`` (H,), and their sum
+    (``np.add.reduce(e)``)."""
     h = len(e)
-    for r in range(2 * h):
-        slot_rows[r, 0] = msgs[r, 0]
-        slot_rows[r, 1] = msgs[r, 1]
+    for ln in range(h):
+        r = ln * CELL_ROWS
+        cells[r, 0] = msgs[ln, 0]
+        cells[r, 1] = msgs[ln, 1]
+        cells[r + 1, 0] = msgs[h + ln, 0]
+        cells[r + 1, 1] = msgs[h + ln, 1]
     for ln in range(h):
         d0 = msgs[ln, 0] - c_flat[ln, 0]
         d1 = msgs[ln, 1] - c_flat[ln, 1]

@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.arrivalkernel import KERNEL_ENV
-from server.arrivals import Messages
+from server.arrivals import CELL_ROWS, Messages
 from server.batchkernel import import_numba
 from server.passivity import rows_of
 
@@ -154,9 +154,10 @@ def sync_block(
     ``sent`` and ``lost``; for block ticks a .. b - 1 the ticks held (no fresh candidate in
     ``fresh`` (P, H)) into ``held`` and the unused arrivals ``waste_lane`` into ``dropped``
     (all (H,), in place); copies each lane's last used message (where it used one since
-    tick a: ``last_row`` >= a) into the held slot of ``pool_rows`` (V's rows, flat) and its
-    energy into ``energy`` (flat). Returns the lanes' last used send tick and newest
-    received (H,) each, new arrays (the plan keeps the ones it was given)."""
+    tick a: ``last_row`` >= a) into the held slot of ``pool_rows`` (the pool's rows, flat,
+    a lane's CELL_ROWS in a row) and its energy into ``energy`` (flat). Returns the lanes'
+    last used send tick and newest received (H,) each, new arrays (the plan keeps the ones
+    it was given)."""
     m, h = off.shape
     for i in range(m):
         for ln in range(h):
@@ -182,9 +183,9 @@ def sync_block(
         su[ln] = cand[lt, ln] if lt >= 0 else sigma_used0[ln]
         newest[ln] = newest_row[ln]
         if lt >= a:
-            src = (su[ln] & mask) * (2 * h) + ln
-            dst = held_slot * (2 * h) + ln
-            for r in (0, h):
+            src = ((su[ln] & mask) * h + ln) * CELL_ROWS
+            dst = (held_slot * h + ln) * CELL_ROWS
+            for r in range(CELL_ROWS):  # the message and the cell's copy of its energy
                 pool_rows[dst + r, 0] = pool_rows[src + r, 0]
                 pool_rows[dst + r, 1] = pool_rows[src + r, 1]
             energy[held_slot * h + ln] = energy[(su[ln] & mask) * h + ln]
@@ -223,10 +224,10 @@ def sync_numpy(
     su = np.where(last_row >= 0, cand[np.maximum(last_row, 0), np.arange(h)], sigma_used0)
     got = np.flatnonzero(last_row >= a)
     if len(got):  # the held slot: each lane's last used message (pool rows, flat)
-        src = (su[got] & mask) * (2 * h) + got
-        dst = held_slot * (2 * h) + got
-        pool_rows[dst] = pool_rows[src]
-        pool_rows[dst + h] = pool_rows[src + h]
+        src = ((su[got] & mask) * h + got) * CELL_ROWS
+        dst = (held_slot * h + got) * CELL_ROWS
+        for r in range(CELL_ROWS):  # the message and the cell's copy of its energy
+            pool_rows[dst + r] = pool_rows[src + r]
         energy[held_slot * h + got] = energy[(su[got] & mask) * h + got]
     return su, newest_row.copy()
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from server.arrivals import CELL_ROWS
 from server.ring import WIDE, Ring
 
 DT = 0.01
@@ -15,6 +16,14 @@ DT = 0.01
 def ring_of(lanes: int, depth: int = 5, block: int = 4) -> Ring:
     c = np.random.default_rng(1).standard_normal((lanes, 2, 2))
     return Ring(lanes, depth, DT, c, True, 0, block)
+
+
+def filed(ring: Ring, slot: int) -> np.ndarray:
+    """Slot ``slot``'s messages in V's row order (2H, 2), read at the pool rows a plan gives
+    (server/arrivals.py: lane h's part p at (slot H + h) CELL_ROWS + p)."""
+    base = (slot * ring._h + np.arange(ring._h)) * CELL_ROWS
+    out: np.ndarray = ring._pool_rows[np.concatenate([base, base + 1])]
+    return out
 
 
 def energies(ring: Ring, rows: np.ndarray) -> np.ndarray:
@@ -41,7 +50,7 @@ def test_each_message_keeps_its_energy_and_e_sent_sums_them(lanes: int) -> None:
         ring._file(rows, bool(ok.all()), ok)
         slot = k & ring._slots.mask
         np.testing.assert_allclose(ring._epool[slot], e, rtol=1e-12, atol=0.0)
-        assert np.array_equal(ring._pool[slot].reshape(2 * lanes, 2), rows)
+        assert np.array_equal(filed(ring, slot), rows)
         total += e
         flight += float(e @ ok)
         lost += float(e.sum() - e @ ok)
@@ -106,15 +115,16 @@ def test_a_ring_that_grows_keeps_every_message_and_its_sums() -> None:
     assert new.ring > old_ring and ring.depth == 40
     for k, rows in enumerate(sent):
         slot = k % new.ring
-        assert np.array_equal(ring._pool[slot].reshape(6, 2), rows)
+        assert np.array_equal(filed(ring, slot), rows)
         assert np.array_equal(ring._epool[slot], energy[k % old_ring])
         assert np.array_equal(ring._espool[slot], esent[k % old_ring])
     assert (ring._pool[new.held] == 7.0).all()
     assert (ring._epool[new.held] == 3.0).all() and (ring._espool[new.held] == 5.0).all()
     np.testing.assert_allclose(ring.emitted, es, rtol=0.0)
-    assert np.array_equal(ring._pool[new.zero], ring._c_rows)
-    # the flat views are the new pools'
+    assert np.array_equal(filed(ring, new.zero), ring._c_flat)
+    # the flat views are the new pools'; a lane's cell (its message) is within a cache line
     assert np.shares_memory(ring._pool_rows, ring._pool)
+    assert ring._pool.ctypes.data % 64 == 0 and ring._pool.flags.c_contiguous
     assert ring._epool_flat.shape == (ring._epool.size,)
     assert ring._espool_flat.shape == (ring._espool.size,)
     assert np.shares_memory(ring._espool_flat, ring._espool)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from server import arrivalkernel, arrivals, links, tickkernel
-from server.arrivals import Messages
+from server.arrivals import CELL_ROWS, Messages
 from server.lanes import EMPTY
 from server.ring import WIDE, Ring
 from server.scenario import Scenario
@@ -98,11 +98,14 @@ def test_the_numpy_sync_counts_holds_drops_and_copies_the_last_used() -> None:
     assert sent.tolist() == [1, 2] and lost.tolist() == [1, 0]
     assert held.tolist() == [2, 3] and dropped.tolist() == [1, 2]
     assert su.tolist() == [9, 5] and newest.tolist() == [9, 7]
-    src, dst = 9 * 2 * h, ring * 2 * h
+    # lane l's part p of slot s at pool row (s H + l) CELL_ROWS + p (server/arrivals.py)
+    src, dst = 9 * h * CELL_ROWS, ring * h * CELL_ROWS
     assert pool[dst].tolist() == pool[src].tolist()
-    assert pool[dst + h].tolist() == pool[src + h].tolist()
+    assert pool[dst + 1].tolist() == pool[src + 1].tolist()
     assert energy[ring * h] == energy[9 * h]
-    assert pool[dst + 1].tolist() != pool[9 * 2 * h + 1].tolist()  # lane 1 kept its own
+    lane1 = dst + CELL_ROWS  # lane 1 kept its own
+    assert pool[lane1].tolist() != pool[src + CELL_ROWS].tolist()
+    assert pool[lane1 + 1].tolist() == [2.0 * (lane1 + 1), 2.0 * (lane1 + 1) + 1]
     assert energy[ring * h + 1] == ring * h + 1
 
 
