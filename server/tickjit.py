@@ -165,17 +165,18 @@ def py_file_tick(msgs: Any, cells: Any, c_flat: Any, e: Any, half: float) -> Any
     energy (h/2)|m - c|^2 in the numpy wide path's order into ``e`` (H,), and their sum
     (``np.add.reduce(e)``)."""
     h = len(e)
-    for ln in range(h):
+    for ln in range(h):  # one pass: each message read once
+        a0, a1 = msgs[ln, 0], msgs[ln, 1]
+        b0, b1 = msgs[h + ln, 0], msgs[h + ln, 1]
         r = ln * CELL_ROWS
-        cells[r, 0] = msgs[ln, 0]
-        cells[r, 1] = msgs[ln, 1]
-        cells[r + 1, 0] = msgs[h + ln, 0]
-        cells[r + 1, 1] = msgs[h + ln, 1]
-    for ln in range(h):
-        d0 = msgs[ln, 0] - c_flat[ln, 0]
-        d1 = msgs[ln, 1] - c_flat[ln, 1]
-        d2 = msgs[h + ln, 0] - c_flat[h + ln, 0]
-        d3 = msgs[h + ln, 1] - c_flat[h + ln, 1]
+        cells[r, 0] = a0
+        cells[r, 1] = a1
+        cells[r + 1, 0] = b0
+        cells[r + 1, 1] = b1
+        d0 = a0 - c_flat[ln, 0]
+        d1 = a1 - c_flat[ln, 1]
+        d2 = b0 - c_flat[h + ln, 0]
+        d3 = b1 - c_flat[h + ln, 1]
         s = d0 * d0 + d1 * d1
         s = s + d2 * d2
         s = s + d3 * d3
