@@ -43,6 +43,11 @@ from server.network import Network
 from server.receiver import Links, LinkState, Receiver
 from server.scenario import Scenario
 
+try:  # scipy's own loop for a CSR matrix times a dense V, without its Python around it
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # pragma: no cover - another scipy layout: B @ V
+    _csr_matvecs = None
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 History = Literal["steady", "zero"]
@@ -421,7 +426,11 @@ class Channel:
         rx.receive_rows(self._v_msg)
         if self._op_dense is not None:
             np.matmul(self._op_dense, v, out=out)
-        else:
+        elif _csr_matvecs is not None:  # what ``B @ V`` calls, into ``out``: the same bits
+            b = self._op_sparse
+            out.fill(0.0)
+            _csr_matvecs(*b.shape, 2, b.indptr, b.indices, b.data, v.reshape(-1), out.reshape(-1))
+        else:  # pragma: no cover - another scipy layout
             out[:] = self._op_sparse @ v
         rx.send_rows(self._out_msg)
         self.wave_energy = rx.stored

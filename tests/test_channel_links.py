@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from server import channel as channel_module
 from server import headless
 from server.channel import Channel
 from server.operator import make_operator
@@ -418,3 +419,18 @@ def test_the_scenario_s_rules_reach_each_lane() -> None:
     assert (
         set(one.rules.policy.tolist()) == {1} and one.rules.scaling.all() and one.rules.tdpa.all()
     )
+
+
+def test_a_sparse_b_applied_by_scipys_loop_is_b_at_v(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Under the link layer a sparse B is applied by the loop ``B @ V`` calls, into the
+    channel's own output (``_couple_links``): the same trial, to the bit, as by ``@``."""
+    from tests.test_arrivalkernel import trial
+
+    jitter = {"kind": "scattering", "delay": 0.5, "jitter": 0.02, "loss": 0.1}
+    many = {"count": 120, "initial": [7.0, 7.0], "accessible": [1, 2]}
+    s = Scenario.parse({"field": {"width": 14.0, "height": 14.0}, "robots": many})
+    assert 2 * s.robots.count > channel_module.DENSE_LIMIT  # B is sparse there
+    assert channel_module._csr_matvecs is not None
+    direct = trial(120, jitter, 60, "numpy")
+    monkeypatch.setattr(channel_module, "_csr_matvecs", None)
+    assert direct == trial(120, jitter, 60, "numpy")
