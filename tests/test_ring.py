@@ -9,6 +9,7 @@ import pytest
 
 from server.arrivals import CELL_ROWS
 from server.ring import WIDE, Ring
+from tests.test_batchkernel import needs_numba
 
 DT = 0.01
 
@@ -138,3 +139,21 @@ def test_states_have_no_energy_and_a_bad_offset_is_named() -> None:
     assert none.shape == (5, 2) and not none.any()
     with pytest.raises(ValueError, match=r"offset: expected shape \(2, 2, 2\), got \(3, 2, 2\)"):
         Ring(2, 3, DT, np.zeros((3, 2, 2)), True, 0, 1)
+
+
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=needs_numba)])
+def test_a_tick_whose_waves_all_fly_is_in_flight_whole_and_costs_nothing(compiled: bool) -> None:
+    """Every wave of a tick sent and not lost: their sum (numpy's) goes into the flight, and
+    D stays exactly 0 (no dot product with the flags, whose order is not the sum's)."""
+    ring = ring_of(WIDE)
+    if compiled:
+        from server import tickkernel
+
+        ring._file_loop = tickkernel.loops()["file_tick"]
+    rng = np.random.default_rng(5)
+    flight = 0.0
+    for _ in range(40):
+        rows = rng.standard_normal((2 * WIDE, 2)) * 10.0 ** rng.integers(-3, 3)
+        ring._file(rows, True, np.ones(WIDE))
+        flight += float(np.add.reduce(ring._e_rows[(ring._k - 1) & ring._slots.mask]))
+    assert ring.dissipated == 0.0 and ring.flight == flight
