@@ -426,6 +426,9 @@ class Channel:
         rx.receive_rows(self._v_msg)
         if self._op_dense is not None:
             np.matmul(self._op_dense, v, out=out)
+        elif rx.csr_product is not None:  # the compiled product: the same bits
+            b = self._op_sparse
+            rx.csr_product(b.indptr, b.indices, b.data, v, out)
         elif _csr_matvecs is not None:  # what ``B @ V`` calls, into ``out``: the same bits
             b = self._op_sparse
             out.fill(0.0)

@@ -184,6 +184,23 @@ def py_file_tick(msgs: Any, cells: Any, c_flat: Any, e: Any, half: float) -> Any
     return pairwise_sum(e, h)
 
 
+def py_csr_product(indptr: Any, indices: Any, data: Any, x: Any, y: Any) -> None:
+    """``y = B @ x`` for a CSR matrix B (``indptr``, ``indices``, ``data``) and x, y (.., 2),
+    as scipy's ``csr_matvecs`` sums it: each row from 0.0, its entries in order, a product
+    then a sum each (no fused multiply-add). Each row's two sums are kept in registers, not
+    read back from ``y`` at every entry."""
+    for i in range(len(indptr) - 1):
+        s0 = 0.0
+        s1 = 0.0
+        for jj in range(indptr[i], indptr[i + 1]):
+            j = indices[jj]
+            a = data[jj]
+            s0 += a * x[j, 0]
+            s1 += a * x[j, 1]
+        y[i, 0] = s0
+        y[i, 1] = s1
+
+
 def py_bucket_ends(ends: Any) -> Any:
     """A counting sort's prefix sum: each bucket's count ``ends`` (B,) becomes, in place,
     its end in the sorted order; returns each bucket's start (B,) (where its next item
@@ -287,6 +304,7 @@ _leaf = _jit(py_leaf)
 pairwise_sum = _jit(py_pairwise_sum)
 receive_tick = _jit(py_receive_tick)
 file_tick = _jit(py_file_tick)
+csr_product = _jit(py_csr_product)
 bucket_ends = _jit(py_bucket_ends)
 by_block = _jit(py_by_block)
 sends_by_block = _jit(py_sends_by_block)

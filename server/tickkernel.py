@@ -12,7 +12,8 @@ over a block's (ticks x lanes) arrays or a tick's lanes (docs/links.md, "Speed")
   gather of each lane's message and its energy sums; and ``file_tick``: ``Ring._file``'s
   copy of a tick's messages into the ring, their energies (h/2)|m - c|^2 and their sum, for
   the wide receivers (H >= ``ring.WIDE``) whose numpy path adds the four squares
-  elementwise, in that order.
+  elementwise, in that order; ``csr_product``: the channel's sparse B times V (scipy's
+  ``csr_matvecs`` the reference, in its order).
 
 **The same bits** as numpy's: integer work and copies, and the energies' products and sums
 in numpy's order (no fast-math: no reassociation, no fused multiply-adds), sums over lanes
@@ -57,6 +58,7 @@ def loops() -> dict[str, Callable[..., Any]]:
     jitted: dict[str, Callable[..., Any]] = {
         "receive_tick": tickjit.receive_tick,
         "file_tick": tickjit.file_tick,
+        "csr_product": tickjit.csr_product,
         "sends_by_block": tickjit.sends_by_block,
     }
     return {name: jit(f) for name, f in _PYTHON.items()} | jitted

@@ -349,8 +349,35 @@ def test_every_compiled_tick_loop_is_cached_without_fast_math_or_bounds_checks(
     assert spec is not None and spec.loader is not None
     copy = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(copy)
-    loops = ["_leaf", "pairwise_sum", "receive_tick", "file_tick", "bucket_ends", "by_block"]
-    for name in [*loops, "sends_by_block"]:
+    loops = ["_leaf", "pairwise_sum", "receive_tick", "file_tick", "csr_product", "bucket_ends"]
+    for name in [*loops, "by_block", "sends_by_block"]:
         assert getattr(copy, name)[0] == "compiled", name
     options = {"cache": True, "fastmath": False, "boundscheck": False}
-    assert [o for o, _ in asked] == [options] * 7
+    assert [o for o, _ in asked] == [options] * 8
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_sparse_product_is_scipys(seed: int) -> None:
+    """``csr_product`` (the channel's B V under the compiled kernel) against scipy's own
+    product, to the bit: rows with no entry, duplicate entries, either index width, zeros
+    and values of every size in V."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    m, n = int(rng.integers(1, 300)), int(rng.integers(1, 300))
+    nnz = int(rng.integers(0, 4 * m))
+    rows, cols = rng.integers(0, m, nnz), rng.integers(0, n, nnz)
+    vals = rng.standard_normal(nnz) * 10.0 ** rng.integers(-8, 8, nnz)
+    b = sp.csr_matrix((vals, (rows, cols)), shape=(m, n))
+    if seed % 2:  # duplicates kept and columns unsorted (scipy's loop takes them as given)
+        order = np.argsort(rows, kind="stable")
+        ptr = np.searchsorted(rows[order], np.arange(m + 1))
+        b = sp.csr_matrix((vals[order], cols[order], ptr), shape=(m, n))
+    if seed % 3 == 0:
+        b.indptr, b.indices = b.indptr.astype(np.int64), b.indices.astype(np.int64)
+    x = rng.standard_normal((n, 2)) * 10.0 ** rng.integers(-8, 8, (n, 2))
+    x[rng.random((n, 2)) < 0.2] = 0.0
+    y = np.full((m, 2), np.nan)
+    tickkernel.loops()["csr_product"](b.indptr, b.indices, b.data, x, y)
+    assert y.tobytes() == (b @ x).tobytes()
