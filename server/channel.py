@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -43,10 +43,15 @@ from server.network import Network
 from server.receiver import Links, LinkState, Receiver
 from server.scenario import Scenario
 
-try:  # scipy's own loop for a CSR matrix times a dense V, without its Python around it
-    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
-except ImportError:  # pragma: no cover - another scipy layout: B @ V
-    _csr_matvecs = None
+#: scipy's own loop for a CSR matrix times a dense V, without its Python around it (None:
+#: another scipy layout, then B @ V).
+_csr_matvecs: Any = None
+try:
+    from scipy.sparse import _sparsetools
+
+    _csr_matvecs = _sparsetools.csr_matvecs
+except (ImportError, AttributeError):  # pragma: no cover - another scipy layout
+    pass
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
