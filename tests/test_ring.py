@@ -135,6 +135,12 @@ def test_states_have_no_energy_and_a_bad_offset_is_named() -> None:
     ring = Ring(2, 3, DT, np.zeros((2, 2, 2)), False, 0, 1)
     ring._file(np.ones((4, 2)), False, np.zeros(2))
     assert ring.flight == 0.0 and ring.dissipated == 0.0
+    sent = [np.arange(4 * 2.0).reshape(4, 2) + k for k in range(1, 4)]
+    for rows in sent:  # each tick's states in its own slot, the tick after the last
+        ring._file(rows, True, np.ones(2))
+    assert ring._k == 4
+    for k, rows in enumerate(sent, start=1):
+        assert np.array_equal(filed(ring, k & ring._slots.mask), rows)
     none = ring._energy(np.ones((5, 2, 2, 2)))
     assert none.shape == (5, 2) and not none.any()
     with pytest.raises(ValueError, match=r"offset: expected shape \(2, 2, 2\), got \(3, 2, 2\)"):

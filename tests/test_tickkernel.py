@@ -180,13 +180,17 @@ def test_the_compiled_filing_gives_numpys_wide_energies(lanes: int) -> None:
     c = rng.standard_normal((lanes, 2, 2))
     rings = [Ring(lanes, 8, 0.01, c, True, 0, 4) for _ in range(2)]
     rings[1]._file_loop = tickkernel.loops()["file_tick"]
-    for _ in range(12):
+    for k in range(12):
         msgs = rng.standard_normal((2 * lanes, 2)) * 10.0 ** rng.integers(-3, 3)
         ok = (rng.random(lanes) < 0.8).astype(np.float64)
         for r in rings:
+            if k == 6:  # from here E_sent kept every tick, as for the controller
+                r._sum_esent()
+                r._es_tick = True
             r._file(msgs, bool(ok.all()), ok)
     a, b = rings
     assert a._pool.tobytes() == b._pool.tobytes() and a._epool.tobytes() == b._epool.tobytes()
+    assert a._espool.tobytes() == b._espool.tobytes() and a._es_done == b._es_done == 12
     assert (a.flight, a.dissipated, a._k) == (b.flight, b.dissipated, b._k)
 
 
