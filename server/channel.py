@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +42,16 @@ from server.coupling import edge_blocks as edge_blocks
 from server.network import Network
 from server.receiver import Links, LinkState, Receiver
 from server.scenario import Scenario
+
+#: scipy's own loop for a CSR matrix times a dense V, without its Python around it (None:
+#: another scipy layout, then B @ V).
+_csr_matvecs: Any = None
+try:
+    from scipy.sparse import _sparsetools
+
+    _csr_matvecs = _sparsetools.csr_matvecs
+except (ImportError, AttributeError):  # pragma: no cover - another scipy layout
+    pass
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -421,7 +431,14 @@ class Channel:
         rx.receive_rows(self._v_msg)
         if self._op_dense is not None:
             np.matmul(self._op_dense, v, out=out)
-        else:
+        elif rx.csr_product is not None:  # the compiled product: the same bits
+            b = self._op_sparse
+            rx.csr_product(b.indptr, b.indices, b.data, v, out)
+        elif _csr_matvecs is not None:  # what ``B @ V`` calls, into ``out``: the same bits
+            b = self._op_sparse
+            out.fill(0.0)
+            _csr_matvecs(*b.shape, 2, b.indptr, b.indices, b.data, v.reshape(-1), out.reshape(-1))
+        else:  # pragma: no cover - another scipy layout
             out[:] = self._op_sparse @ v
         rx.send_rows(self._out_msg)
         self.wave_energy = rx.stored

@@ -140,6 +140,9 @@ class Receiver(Ring):
         if h >= WIDE:  # the wide energies (numpy's order) by one loop
             self._file_loop = tickkernel.loop("file_tick", self.kernel)
         self._tick = tickkernel.loop("receive_tick", self.kernel) or tickkernel.receive_numpy
+        #: ``y = B @ x`` for a sparse B in CSR and V's (.., 2), to the bit (tickjit's
+        #: ``csr_product``, for the channel's tick: server/channel.py), None with numpy
+        self.csr_product = tickkernel.loop("csr_product", self.kernel)
         self._buf = np.zeros(h)  # receive_tick's scratch
         self._su = np.full(h, EMPTY, dtype=np.int64)
         self._newest = np.full(h, EMPTY, dtype=np.int64)
@@ -222,7 +225,7 @@ class Receiver(Ring):
         si, li = np.nonzero(live)
         sig = k + si - count[li]
         slot = sig % slots.ring
-        self._pool[slot, :, li] = msgs[si, li]
+        self._pool[slot, li] = msgs[si, li]
         self._epool[slot, li] = e[si, li]
         self._espool[slot, li] = cum[si, li] + self._esent[li]
         self._flight.add(Messages(sig, li, k + si, np.zeros(len(si))))
@@ -232,7 +235,7 @@ class Receiver(Ring):
         self.flight += float(e.sum())
         first = count > 0
         self._su = np.where(first, k - count - 1, self._su)
-        self._pool[slots.held, :, first] = msgs[0, first]
+        self._pool[slots.held, first] = msgs[0, first]
         self._epool[slots.held, first] = e[0, first]
 
     def set_schedule(self, schedule: Emitter) -> None:

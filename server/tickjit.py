@@ -22,6 +22,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from server.arrivals import CELL_ROWS
+
 _numba: Any = importlib.import_module("numba")  # untyped; tickkernel checked it is there
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -157,22 +159,46 @@ def py_receive_tick(
     return given, made_e, wasted, to_r
 
 
-def py_file_tick(msgs: Any, slot_rows: Any, c_flat: Any, e: Any, half: float) -> Any:
-    """``tickkernel.file_wide`` and the sum of the tick's energies (``np.add.reduce(e)``)."""
+def py_file_tick(msgs: Any, cells: Any, c_flat: Any, e: Any, half: float) -> Any:
+    """``Ring._file``'s copy of a tick's messages ``msgs`` (2H, 2, V's row order) into their
+    slot's ``cells`` (H CELL_ROWS, 2: lane h's part p at row h CELL_ROWS + p), each wave's
+    energy (h/2)|m - c|^2 in the numpy wide path's order into ``e`` (H,), and their sum
+    (``np.add.reduce(e)``)."""
     h = len(e)
-    for r in range(2 * h):
-        slot_rows[r, 0] = msgs[r, 0]
-        slot_rows[r, 1] = msgs[r, 1]
-    for ln in range(h):
-        d0 = msgs[ln, 0] - c_flat[ln, 0]
-        d1 = msgs[ln, 1] - c_flat[ln, 1]
-        d2 = msgs[h + ln, 0] - c_flat[h + ln, 0]
-        d3 = msgs[h + ln, 1] - c_flat[h + ln, 1]
+    for ln in range(h):  # one pass: each message read once
+        a0, a1 = msgs[ln, 0], msgs[ln, 1]
+        b0, b1 = msgs[h + ln, 0], msgs[h + ln, 1]
+        r = ln * CELL_ROWS
+        cells[r, 0] = a0
+        cells[r, 1] = a1
+        cells[r + 1, 0] = b0
+        cells[r + 1, 1] = b1
+        d0 = a0 - c_flat[ln, 0]
+        d1 = a1 - c_flat[ln, 1]
+        d2 = b0 - c_flat[h + ln, 0]
+        d3 = b1 - c_flat[h + ln, 1]
         s = d0 * d0 + d1 * d1
         s = s + d2 * d2
         s = s + d3 * d3
         e[ln] = s * half
     return pairwise_sum(e, h)
+
+
+def py_csr_product(indptr: Any, indices: Any, data: Any, x: Any, y: Any) -> None:
+    """``y = B @ x`` for a CSR matrix B (``indptr``, ``indices``, ``data``) and x, y (.., 2),
+    as scipy's ``csr_matvecs`` sums it: each row from 0.0, its entries in order, a product
+    then a sum each (no fused multiply-add). Each row's two sums are kept in registers, not
+    read back from ``y`` at every entry."""
+    for i in range(len(indptr) - 1):
+        s0 = 0.0
+        s1 = 0.0
+        for jj in range(indptr[i], indptr[i + 1]):
+            j = indices[jj]
+            a = data[jj]
+            s0 += a * x[j, 0]
+            s1 += a * x[j, 1]
+        y[i, 0] = s0
+        y[i, 1] = s1
 
 
 def py_bucket_ends(ends: Any) -> Any:
@@ -278,6 +304,7 @@ _leaf = _jit(py_leaf)
 pairwise_sum = _jit(py_pairwise_sum)
 receive_tick = _jit(py_receive_tick)
 file_tick = _jit(py_file_tick)
+csr_product = _jit(py_csr_product)
 bucket_ends = _jit(py_bucket_ends)
 by_block = _jit(py_by_block)
 sends_by_block = _jit(py_sends_by_block)

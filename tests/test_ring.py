@@ -7,7 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from server.arrivals import CELL_ROWS
 from server.ring import WIDE, Ring
+from tests.test_batchkernel import needs_numba
 
 DT = 0.01
 
@@ -15,6 +17,14 @@ DT = 0.01
 def ring_of(lanes: int, depth: int = 5, block: int = 4) -> Ring:
     c = np.random.default_rng(1).standard_normal((lanes, 2, 2))
     return Ring(lanes, depth, DT, c, True, 0, block)
+
+
+def filed(ring: Ring, slot: int) -> np.ndarray:
+    """Slot ``slot``'s messages in V's row order (2H, 2), read at the pool rows a plan gives
+    (server/arrivals.py: lane h's part p at (slot H + h) CELL_ROWS + p)."""
+    base = (slot * ring._h + np.arange(ring._h)) * CELL_ROWS
+    out: np.ndarray = ring._pool_rows[np.concatenate([base, base + 1])]
+    return out
 
 
 def energies(ring: Ring, rows: np.ndarray) -> np.ndarray:
@@ -41,7 +51,7 @@ def test_each_message_keeps_its_energy_and_e_sent_sums_them(lanes: int) -> None:
         ring._file(rows, bool(ok.all()), ok)
         slot = k & ring._slots.mask
         np.testing.assert_allclose(ring._epool[slot], e, rtol=1e-12, atol=0.0)
-        assert np.array_equal(ring._pool[slot].reshape(2 * lanes, 2), rows)
+        assert np.array_equal(filed(ring, slot), rows)
         total += e
         flight += float(e @ ok)
         lost += float(e.sum() - e @ ok)
@@ -106,15 +116,16 @@ def test_a_ring_that_grows_keeps_every_message_and_its_sums() -> None:
     assert new.ring > old_ring and ring.depth == 40
     for k, rows in enumerate(sent):
         slot = k % new.ring
-        assert np.array_equal(ring._pool[slot].reshape(6, 2), rows)
+        assert np.array_equal(filed(ring, slot), rows)
         assert np.array_equal(ring._epool[slot], energy[k % old_ring])
         assert np.array_equal(ring._espool[slot], esent[k % old_ring])
     assert (ring._pool[new.held] == 7.0).all()
     assert (ring._epool[new.held] == 3.0).all() and (ring._espool[new.held] == 5.0).all()
     np.testing.assert_allclose(ring.emitted, es, rtol=0.0)
-    assert np.array_equal(ring._pool[new.zero], ring._c_rows)
-    # the flat views are the new pools'
+    assert np.array_equal(filed(ring, new.zero), ring._c_flat)
+    # the flat views are the new pools'; a lane's cell (its message) is within a cache line
     assert np.shares_memory(ring._pool_rows, ring._pool)
+    assert ring._pool.ctypes.data % 64 == 0 and ring._pool.flags.c_contiguous
     assert ring._epool_flat.shape == (ring._epool.size,)
     assert ring._espool_flat.shape == (ring._espool.size,)
     assert np.shares_memory(ring._espool_flat, ring._espool)
@@ -124,7 +135,31 @@ def test_states_have_no_energy_and_a_bad_offset_is_named() -> None:
     ring = Ring(2, 3, DT, np.zeros((2, 2, 2)), False, 0, 1)
     ring._file(np.ones((4, 2)), False, np.zeros(2))
     assert ring.flight == 0.0 and ring.dissipated == 0.0
+    sent = [np.arange(4 * 2.0).reshape(4, 2) + k for k in range(1, 4)]
+    for rows in sent:  # each tick's states in its own slot, the tick after the last
+        ring._file(rows, True, np.ones(2))
+    assert ring._k == 4
+    for k, rows in enumerate(sent, start=1):
+        assert np.array_equal(filed(ring, k & ring._slots.mask), rows)
     none = ring._energy(np.ones((5, 2, 2, 2)))
     assert none.shape == (5, 2) and not none.any()
     with pytest.raises(ValueError, match=r"offset: expected shape \(2, 2, 2\), got \(3, 2, 2\)"):
         Ring(2, 3, DT, np.zeros((3, 2, 2)), True, 0, 1)
+
+
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=needs_numba)])
+def test_a_tick_whose_waves_all_fly_is_in_flight_whole_and_costs_nothing(compiled: bool) -> None:
+    """Every wave of a tick sent and not lost: their sum (numpy's) goes into the flight, and
+    D stays exactly 0 (no dot product with the flags, whose order is not the sum's)."""
+    ring = ring_of(WIDE)
+    if compiled:
+        from server import tickkernel
+
+        ring._file_loop = tickkernel.loops()["file_tick"]
+    rng = np.random.default_rng(5)
+    flight = 0.0
+    for _ in range(40):
+        rows = rng.standard_normal((2 * WIDE, 2)) * 10.0 ** rng.integers(-3, 3)
+        ring._file(rows, True, np.ones(WIDE))
+        flight += float(np.add.reduce(ring._e_rows[(ring._k - 1) & ring._slots.mask]))
+    assert ring.dissipated == 0.0 and ring.flight == flight

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from server import arrivalkernel, arrivals, links, tickkernel
-from server.arrivals import Messages
+from server.arrivals import CELL_ROWS, Messages
 from server.lanes import EMPTY
 from server.ring import WIDE, Ring
 from server.scenario import Scenario
@@ -98,11 +98,14 @@ def test_the_numpy_sync_counts_holds_drops_and_copies_the_last_used() -> None:
     assert sent.tolist() == [1, 2] and lost.tolist() == [1, 0]
     assert held.tolist() == [2, 3] and dropped.tolist() == [1, 2]
     assert su.tolist() == [9, 5] and newest.tolist() == [9, 7]
-    src, dst = 9 * 2 * h, ring * 2 * h
+    # lane l's part p of slot s at pool row (s H + l) CELL_ROWS + p (server/arrivals.py)
+    src, dst = 9 * h * CELL_ROWS, ring * h * CELL_ROWS
     assert pool[dst].tolist() == pool[src].tolist()
-    assert pool[dst + h].tolist() == pool[src + h].tolist()
+    assert pool[dst + 1].tolist() == pool[src + 1].tolist()
     assert energy[ring * h] == energy[9 * h]
-    assert pool[dst + 1].tolist() != pool[9 * 2 * h + 1].tolist()  # lane 1 kept its own
+    lane1 = dst + CELL_ROWS  # lane 1 kept its own
+    assert pool[lane1].tolist() != pool[src + CELL_ROWS].tolist()
+    assert pool[lane1 + 1].tolist() == [2.0 * (lane1 + 1), 2.0 * (lane1 + 1) + 1]
     assert energy[ring * h + 1] == ring * h + 1
 
 
@@ -177,13 +180,17 @@ def test_the_compiled_filing_gives_numpys_wide_energies(lanes: int) -> None:
     c = rng.standard_normal((lanes, 2, 2))
     rings = [Ring(lanes, 8, 0.01, c, True, 0, 4) for _ in range(2)]
     rings[1]._file_loop = tickkernel.loops()["file_tick"]
-    for _ in range(12):
+    for k in range(12):
         msgs = rng.standard_normal((2 * lanes, 2)) * 10.0 ** rng.integers(-3, 3)
         ok = (rng.random(lanes) < 0.8).astype(np.float64)
         for r in rings:
+            if k == 6:  # from here E_sent kept every tick, as for the controller
+                r._sum_esent()
+                r._es_tick = True
             r._file(msgs, bool(ok.all()), ok)
     a, b = rings
     assert a._pool.tobytes() == b._pool.tobytes() and a._epool.tobytes() == b._epool.tobytes()
+    assert a._espool.tobytes() == b._espool.tobytes() and a._es_done == b._es_done == 12
     assert (a.flight, a.dissipated, a._k) == (b.flight, b.dissipated, b._k)
 
 
@@ -346,8 +353,35 @@ def test_every_compiled_tick_loop_is_cached_without_fast_math_or_bounds_checks(
     assert spec is not None and spec.loader is not None
     copy = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(copy)
-    loops = ["_leaf", "pairwise_sum", "receive_tick", "file_tick", "bucket_ends", "by_block"]
-    for name in [*loops, "sends_by_block"]:
+    loops = ["_leaf", "pairwise_sum", "receive_tick", "file_tick", "csr_product", "bucket_ends"]
+    for name in [*loops, "by_block", "sends_by_block"]:
         assert getattr(copy, name)[0] == "compiled", name
     options = {"cache": True, "fastmath": False, "boundscheck": False}
-    assert [o for o, _ in asked] == [options] * 7
+    assert [o for o, _ in asked] == [options] * 8
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_sparse_product_is_scipys(seed: int) -> None:
+    """``csr_product`` (the channel's B V under the compiled kernel) against scipy's own
+    product, to the bit: rows with no entry, duplicate entries, either index width, zeros
+    and values of every size in V."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    m, n = int(rng.integers(1, 300)), int(rng.integers(1, 300))
+    nnz = int(rng.integers(0, 4 * m))
+    rows, cols = rng.integers(0, m, nnz), rng.integers(0, n, nnz)
+    vals = rng.standard_normal(nnz) * 10.0 ** rng.integers(-8, 8, nnz)
+    b = sp.csr_matrix((vals, (rows, cols)), shape=(m, n))
+    if seed % 2:  # duplicates kept and columns unsorted (scipy's loop takes them as given)
+        order = np.argsort(rows, kind="stable")
+        ptr = np.searchsorted(rows[order], np.arange(m + 1))
+        b = sp.csr_matrix((vals[order], cols[order], ptr), shape=(m, n))
+    if seed % 3 == 0:
+        b.indptr, b.indices = b.indptr.astype(np.int64), b.indices.astype(np.int64)
+    x = rng.standard_normal((n, 2)) * 10.0 ** rng.integers(-8, 8, (n, 2))
+    x[rng.random((n, 2)) < 0.2] = 0.0
+    y = np.full((m, 2), np.nan)
+    tickkernel.loops()["csr_product"](b.indptr, b.indices, b.data, x, y)
+    assert y.tobytes() == (b @ x).tobytes()
