@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from functools import cache
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,6 +40,8 @@ KERNEL_ENV = "HRN_LINK_KERNEL"
 #: From this many lanes on (n = 500 robots on a ring) a receiver takes the compiled loops
 #: unless told otherwise, when numba is installed.
 AUTO_LANES = 1000
+#: Pool indices up to this are int32 in the compiled plan (half the memory of int64).
+IDX_MAX = 2**31 - 1
 
 
 def resolve(kernel: str | None = None, lanes: int = 0) -> str:
@@ -83,17 +85,12 @@ def loop(name: str, kernel: str) -> Callable[..., Any] | None:
 
 
 def plan_cells(
-    t: Any,
+    at: Any,
     lane: Any,
     sig: Any,
     fr: Any,
-    p: int,
-    h: int,
-    scaling: Any,
-    repeat: Any,
-    made: Any,
-    ph: Any,
-    ph_repeat: Any,
+    k0: int,
+    kinds: Any,
     sigma_used: Any,
     newest: Any,
     mask: int,
@@ -101,150 +98,171 @@ def plan_cells(
     zero: int,
     live: bool,
     tdpa: bool,
+    special: bool,
+    any_made: bool,
+    scratch: Any,
+    key: Any,
+    sg: Any,
+    ix: Any,
+    rows: Any,
+    flags: Any,
+    gap: Any,
+    made_any: Any,
+    waste: Any,
+    waste_ph: Any,
+    cuts: Any,
 ) -> Any:
-    """The plan's arrays (server/arrivals.py, ``plan``) for messages arriving at block
-    ticks ``t`` on lanes ``lane``, sent at ``sig``, at ``fr`` within their tick.
+    """The plan's arrays (server/arrivals.py, ``plan``) for messages arriving at ticks
+    ``at`` (block tick 0 at ``k0``) on lanes ``lane``, sent at ``sig``, at ``fr`` within
+    their tick, written in place into ``Planner``'s buffers (P ticks, H lanes):
 
-    Returns the fields of ``Cells``: cells shape (P, H); ``rows`` (P, 2, H); ``made_any``
-    (P,); ``waste`` the message indices that arrived unused, by tick (stable), tick i's at
-    ``cuts[i]:cuts[i + 1]``; ``live`` as the plan's; ``prev``, ``gap`` and ``ph_rep`` (the
-    special lanes' cells) shape (0, H) unless ``tdpa`` or ``live`` or a passive-hold lane
-    (``ph``) can make the plan have special lanes, ``used`` too unless also no lane makes
-    repeats (``made``: then it is the plan's made_ix), ``made_ix`` unless one does."""
-    n = len(t)
-    # Each cell's count, newest send tick, and candidate (its message, send tick, arrival
-    # time), kept in the cell so that a message reads no other message: the messages come
-    # in send order, the cells at random.
-    count = np.zeros((p, h), dtype=np.int64)
-    newest_f = np.full((p, h), EMPTY, dtype=np.int64)
-    win = np.full((p, h), -1, dtype=np.int64)
-    cand = np.full((p, h), EMPTY, dtype=np.int64)
-    key = np.full((p, h), -1.0)  # below any arrival time: an empty cell's
-    # branch-free (the comparisons are data-dependent): the key is the arrival time, or 0
-    # on scaling lanes (then the newest sent wins), the send tick breaks a tie
+    - ``kinds`` (5, H) bool: ``LaneKinds``' scaling, repeat, made, ph, ph_repeat;
+    - ``scratch`` (P, H, 2) int64 and ``key`` (P, H): each cell's candidate and newest send
+      tick, and the candidate's key; EMPTY, EMPTY and -1.0 on entry and again on return
+      (the pass that reads them puts them back: no fill a block);
+    - ``sg`` (2, P, H) int64: cand, newest_sig; ``ix`` (6, P, H) (int32 or int64): planned,
+      used, prev, made_ix, newest (the pool index of E_sent), last; ``rows`` (P, 2, H) the
+      pool rows; ``flags`` (2, P, H) bool: fresh, ph_rep; ``gap`` (P, H); ``made_any`` (P,);
+    - ``waste`` (3, N) (as ``ix``): what arrived unused, by tick (stable): its energy pool
+      index and lane, then a scratch row; ``waste_ph`` (N,) whether its lane is
+      passive-hold; tick i's at ``cuts[0, i]:cuts[0, i + 1]`` (``cuts`` (2, P + 1), its
+      second row scratch).
+
+    ``used`` is written only when ``special`` and ``any_made`` (else it is ``planned``),
+    ``made_ix`` only when ``any_made`` (else nothing reads it), ``prev``, ``gap`` and
+    ``ph_rep`` only when ``special`` (the plan can have special lanes: the controller, a
+    live reservoir or a passive-hold lane; the plan's memory traffic is most of its cost).
+    Returns (live as the plan's, how many arrived unused)."""
+    n = len(at)
+    p, h = key.shape
+    scaling, repeat, made, ph, ph_repeat = kinds[0], kinds[1], kinds[2], kinds[3], kinds[4]
+    cand, newest_sig = sg[0], sg[1]
+    planned, used, prev, made_ix, newest_ix, last = ix[0], ix[1], ix[2], ix[3], ix[4], ix[5]
+    fresh, ph_rep = flags[0], flags[1]
+    own_used = special and any_made
+    # Each cell's candidate (its send tick and key) and newest send tick, kept in the cell
+    # so that a message reads no other message: the messages come in send order, the cells
+    # at random. Branch-free (the comparisons are data-dependent): the key is the arrival
+    # time, or 0 on scaling lanes (then the newest sent wins), the send tick breaks a tie
+    # (a cell's send ticks are distinct: one message a lane and send tick).
     timed = np.empty(h)
     for ln in range(h):
         timed[ln] = 0.0 if scaling[ln] else 1.0
     for m in range(n):
-        i, ln = t[m], lane[m]
-        count[i, ln] += 1
+        i, ln = at[m] - k0, lane[m]
         s = sig[m]
-        newest_f[i, ln] = max(newest_f[i, ln], s)
+        c, nf, kc = scratch[i, ln, 0], scratch[i, ln, 1], key[i, ln]
         k = fr[m] * timed[ln]
-        c, kc = cand[i, ln], key[i, ln]
         beats = (k > kc) | ((k == kc) & (s > c))
-        win[i, ln] = m if beats else win[i, ln]
-        cand[i, ln] = s if beats else c
+        scratch[i, ln, 0] = s if beats else c
+        scratch[i, ln, 1] = max(nf, s)
         key[i, ln] = k if beats else kc
     # Tick by tick, each lane's state in (H,) rows: the largest send tick used or seen
     # before the tick, the newest received, the block tick of the last fresh candidate.
-    newest_ix = np.empty((p, h), dtype=np.int64)
-    fresh = np.zeros((p, h), dtype=np.bool_)
-    # the special lanes' arrays (arrivals.Special) only where the plan can have them: the
-    # controller, or a passive-hold lane (a reservoir may come to hold energy); else they
-    # are left empty (the plan's memory traffic is most of its cost at many lanes)
-    special = tdpa or live
-    for ln in range(h):
-        special = special or ph[ln]
-    sp = p if special else 0
-    gap = np.zeros((sp, h))
-    last = np.empty((p, h), dtype=np.int64)
-    used_m = np.zeros(n, dtype=np.bool_)
     before = sigma_used.copy()
     run = newest.copy()
     lst = np.full(h, -1, dtype=np.int64)
+    used_n = 0  # fresh cells: messages used
     for i in range(p):
         for ln in range(h):
-            c = cand[i, ln]
-            if c != EMPTY:
-                if not scaling[ln]:
-                    fresh[i, ln] = True
-                elif c > before[ln]:
-                    fresh[i, ln] = True
-                    if special:
-                        gap[i, ln] = c - before[ln] - 1
-                if c > before[ln]:
-                    before[ln] = c
-                if fresh[i, ln]:
-                    used_m[win[i, ln]] = True
-                    lst[ln] = i
-            last[i, ln] = lst[ln]
-            nf = newest_f[i, ln]
-            if nf > run[ln]:
-                run[ln] = nf
-            newest_f[i, ln] = run[ln]  # from here on the running newest
-            slot = (run[ln] & mask) if run[ln] > newest[ln] else held
+            c, nf = scratch[i, ln, 0], scratch[i, ln, 1]
+            scratch[i, ln, 0] = EMPTY
+            scratch[i, ln, 1] = EMPTY
+            key[i, ln] = -1.0
+            b, lt, r = before[ln], lst[ln], run[ln]  # (loads outside a select's arms)
+            newer = c > b  # EMPTY is below any send tick
+            f = (c != EMPTY) & (newer | (not scaling[ln]))
+            if special:
+                gap[i, ln] = (c - b - 1) if (newer & scaling[ln]) else 0
+            before[ln] = c if newer else b
+            lt = i if f else lt
+            lst[ln] = lt
+            cand[i, ln] = c
+            fresh[i, ln] = f
+            used_n += f
+            last[i, ln] = lt
+            r = max(r, nf)
+            run[ln] = r
+            newest_sig[i, ln] = r  # the running newest
+            slot = (r & mask) if r > newest[ln] else held
             newest_ix[i, ln] = slot * h + ln
-    newest_sig = newest_f
-    per_tick = np.zeros(p, dtype=np.int64)
-    for m in range(n):
-        if not used_m[m]:
-            per_tick[t[m]] += 1
-            if ph[lane[m]]:
-                live = True
-    repeats = np.zeros(h, dtype=np.bool_)
+    # What arrived unused: all but each fresh cell's candidate (branch-free: each message
+    # goes to the list, which grows by the unused ones only); a passive-hold lane's makes
+    # the plan live.
+    nw = 0
+    lit = 0
+    for m in range(n if n > used_n else 0):  # none when each message was its cell's
+        i, ln = at[m] - k0, lane[m]
+        w = 1 - (fresh[i, ln] & (sig[m] == cand[i, ln]))
+        waste[2, nw] = m
+        nw += w
+        lit |= w & ph[ln]
+    live = live or lit > 0
+    repeats = np.empty(h, dtype=np.bool_)
     any_repeat = False
     for ln in range(h):
-        if repeat[ln] or (live and ph_repeat[ln]):
-            repeats[ln] = True
-            any_repeat = True
+        repeats[ln] = repeat[ln] or (live and ph_repeat[ln])
+        any_repeat = any_repeat or repeats[ln]
     need_prev = tdpa or live or any_repeat
-    rows = np.empty((p, 2, h), dtype=np.int64)
-    # ``plan`` takes ``used`` for made_ix where no lane makes repeats (as numpy's plan)
-    any_made = False
-    for ln in range(h):
-        any_made = any_made or made[ln]
-    keep_used = special or not any_made
-    used = np.empty((p if keep_used else 0, h), dtype=np.int64)
-    prev = np.empty((sp, h), dtype=np.int64)
-    planned = np.empty((p, h), dtype=np.int64)
-    made_ix = np.empty((p if any_made else 0, h), dtype=np.int64)
-    made_any = np.zeros(p, dtype=np.bool_)
-    ph_rep = np.zeros((sp, h), dtype=np.bool_)
-    for i in range(p):
+    if not need_prev:  # no lane repeats (nor makes repeats): a fresh candidate, else c
+        for i in range(p):
+            for ln in range(h):
+                c, f = cand[i, ln], fresh[i, ln]
+                slot = (c & mask) if f else zero
+                u = slot * h + ln
+                base = slot * 2 * h + ln
+                rows[i, 0, ln] = base
+                rows[i, 1, ln] = base + h
+                planned[i, ln] = u
+                if special:
+                    prev[i, ln] = u
+                    ph_rep[i, ln] = ph_repeat[ln] & (not f)
+            made_any[i] = False
+    # Each lane's ring slot of the last used before the tick (what a repeat gives).
+    last_slot = np.full(h, held, dtype=np.int64)
+    for i in range(p if need_prev else 0):
+        mk = False
         for ln in range(h):
-            f = fresh[i, ln]
-            cand_slot = cand[i, ln] & mask
-            if need_prev:
-                lb = last[i - 1, ln] if i > 0 else -1  # the last used before the tick
-                prev_slot = (cand[lb, ln] & mask) if lb >= 0 else held
-                if f:
-                    slot = cand_slot
-                elif repeats[ln]:
-                    slot = prev_slot
-                else:
-                    slot = zero
-                u = (cand_slot if f else zero) * h + ln
-                pv = prev_slot * h + ln
-            else:
-                slot = cand_slot if f else zero
-                u = pv = slot * h + ln
+            c, f = cand[i, ln], fresh[i, ln]
+            cand_slot = c & mask
+            prev_slot = last_slot[ln]
+            rep = repeats[ln]
+            slot = cand_slot if f else (prev_slot if rep else zero)
+            u = (cand_slot if f else zero) * h + ln
+            pv = prev_slot * h + ln
+            last_slot[ln] = cand_slot if f else prev_slot
             base = slot * 2 * h + ln
             rows[i, 0, ln] = base
             rows[i, 1, ln] = base + h
-            if keep_used:
+            is_made = made[ln] & (not f)
+            mk |= is_made
+            planned[i, ln] = pv if is_made else u
+            if own_used:
                 used[i, ln] = u
             if special:
                 prev[i, ln] = pv
-                ph_rep[i, ln] = ph_repeat[ln] and not f
-            is_made = made[ln] and not f
-            if is_made:
-                made_any[i] = True
-            planned[i, ln] = pv if is_made else u
+                ph_rep[i, ln] = ph_repeat[ln] & (not f)
             if any_made:
                 made_ix[i, ln] = pv if is_made else zero * h + ln
-    cuts = np.zeros(p + 1, dtype=np.int64)
+        made_any[i] = mk
+    # ... by tick: a counting sort (of the unused alone: their count, not every
+    # message's, waits on the last)
+    for i in range(p + 1):
+        cuts[0, i] = 0
+    for j in range(nw):
+        cuts[0, at[waste[2, j]] - k0 + 1] += 1
     for i in range(p):
-        cuts[i + 1] = cuts[i] + per_tick[i]
-    fill = cuts[:p].copy()
-    waste = np.empty(cuts[p], dtype=np.int64)
-    for m in range(n):
-        if not used_m[m]:
-            i = t[m]
-            waste[fill[i]] = m
-            fill[i] += 1
-    out = (count, cand, newest_sig, newest_ix, fresh, last, rows, used, prev, planned)
-    return (*out, made_ix, made_any, gap, ph_rep, waste, cuts, live)
+        cuts[0, i + 1] += cuts[0, i]
+        cuts[1, i] = cuts[0, i]
+    for j in range(nw):
+        m = waste[2, j]
+        i, ln = at[m] - k0, lane[m]
+        d = cuts[1, i]
+        cuts[1, i] = d + 1
+        waste[0, d] = (sig[m] & mask) * h + ln
+        waste[1, d] = ln
+        waste_ph[d] = ph[ln]
+    return live, nw
 
 
 def block_sums(
@@ -284,83 +302,94 @@ def block_sums(
     return out, seen, obs
 
 
-class Cells(NamedTuple):
-    """What ``plan_cells`` returns, by name."""
+class Planner:
+    """``arrivals.plan`` by the compiled loops, the same plan to the bit, into buffers kept
+    from block to block (a receiver's: a plan's arrays are overwritten by the next plan's,
+    so a receiver drops its plan before it asks for the next). Pool indices are int32 where
+    every pool index fits (``IDX_MAX``), else int64."""
 
-    counts: IntArray
-    cand: IntArray
-    newest_sig: IntArray
-    newest_ix: IntArray
-    fresh: NDArray[np.bool_]
-    last: IntArray
-    rows: IntArray
-    used: IntArray
-    prev: IntArray
-    planned: IntArray
-    made_ix: IntArray
-    made_any: NDArray[np.bool_]
-    gap: NDArray[np.float64]
-    ph_rep: NDArray[np.bool_]
-    waste: IntArray
-    cuts: IntArray
-    live: bool
+    def __init__(self) -> None:
+        self._shape = (0, 0, 0)
+        self._idx: type = np.int64
+        self._kinds: LaneKinds | None = None
+        self._kind_rows: NDArray[np.bool_] = np.zeros((5, 0), dtype=np.bool_)
+
+    def _buffers(self, p: int, h: int, n: int, idx: type) -> None:
+        """Buffers for at least ``p`` ticks, ``h`` lanes and ``n`` messages."""
+        cap_p, cap_h, cap_n = self._shape
+        if cap_h != h or cap_p < p or self._idx is not idx:
+            cap_p, cap_n = p, 0
+            self._idx = idx
+            self._scratch = np.full((p, h, 2), EMPTY, dtype=np.int64)
+            self._key = np.full((p, h), -1.0)
+            self._sg = np.empty((2, p, h), dtype=np.int64)
+            self._ix: NDArray[Any] = np.empty((6, p, h), dtype=idx)
+            self._rows: NDArray[Any] = np.empty((p, 2, h), dtype=idx)
+            self._flags = np.zeros((2, p, h), dtype=np.bool_)
+            self._gap = np.zeros((p, h))
+            self._made_any = np.zeros(p, dtype=np.bool_)
+            self._cuts = np.zeros((2, p + 1), dtype=np.int64)
+        if cap_n < max(n, 1):
+            cap_n = max(n, 1, cap_n + cap_n // 4)
+            self._waste: NDArray[Any] = np.empty((3, cap_n), dtype=idx)
+            self._waste_ph = np.empty(cap_n, dtype=np.bool_)
+        self._shape = (cap_p, h, cap_n)
+
+    def plan(self, *args: Any) -> Plan:
+        """``arrivals.plan(k0, ticks, msgs, kinds, sigma_used, newest, slots, live,
+        tdpa)``."""
+        k0, p, msgs, kinds, sigma_used, newest, slots, live, tdpa = args
+        h, mask = slots.lanes, slots.mask
+        m: Messages = msgs
+        if kinds is not self._kinds:  # the receiver's, until its rules change
+            kd: LaneKinds = kinds
+            self._kinds = kd
+            self._kind_rows = np.array([kd.scaling, kd.repeat, kd.made, kd.ph, kd.ph_repeat])
+            self._ph_any, self._made_any_lane = bool(kd.ph.any()), bool(kd.made.any())
+        special = bool(tdpa or live or self._ph_any)
+        any_made = self._made_any_lane
+        wide = (slots.zero + 1) * 2 * h > IDX_MAX
+        self._buffers(p, h, len(m.sig), np.int64 if wide else np.int32)
+        sg, ix, flags = self._sg[:, :p], self._ix[:, :p], self._flags[:, :p]
+        gap, rows, cuts = self._gap[:p], self._rows[:p], self._cuts[:, : p + 1]
+        made_any, waste, waste_ph = self._made_any[:p], self._waste, self._waste_ph
+        live_now, nw = loops()["plan_cells"](
+            m.at, m.lane, m.sig, m.fr, k0, self._kind_rows, sigma_used, newest, mask,
+            slots.held, slots.zero, bool(live), bool(tdpa), special, any_made,
+            self._scratch[:p], self._key[:p], sg, ix, rows, flags, gap, made_any, waste,
+            waste_ph, cuts,
+        )  # fmt: skip
+        planned = ix[0]
+        spec = None
+        if tdpa or live_now:
+            spec = Special(ix[1] if any_made else planned, ix[2], gap, flags[1])
+        return Plan(
+            k0,
+            p,
+            rows.reshape(p, 2 * h),
+            flags[0],
+            sg[0],
+            ix[5],
+            planned,
+            made_any.tolist(),
+            ix[3] if any_made else planned,  # read only at a tick with a made repeat
+            sg[1],
+            ix[4],
+            waste[0, :nw],
+            waste[1, :nw],
+            waste_ph[:nw],
+            cuts[0].tolist(),
+            sigma_used,
+            spec,
+            m,
+            bool(live_now),
+        )
 
 
 def plan(*args: Any) -> Plan:
     """``arrivals.plan(k0, ticks, msgs, kinds, sigma_used, newest, slots, live, tdpa)`` by
-    the compiled loops: the same plan, to the bit."""
-    k0, p, msgs, kinds, sigma_used, newest, slots, live, tdpa = args
-    h, mask = slots.lanes, slots.mask
-    kd: LaneKinds = kinds
-    m: Messages = msgs
-    c = Cells(
-        *loops()["plan_cells"](
-            m.at - k0,
-            m.lane,
-            m.sig,
-            m.fr,
-            p,
-            h,
-            kd.scaling,
-            kd.repeat,
-            kd.made,
-            kd.ph,
-            kd.ph_repeat,
-            sigma_used,
-            newest,
-            mask,
-            slots.held,
-            slots.zero,
-            bool(live),
-            bool(tdpa),
-        )
-    )
-    # as numpy's plan: made_ix is read only at a tick with a made repeat
-    made_ix = c.made_ix if kd.made.any() else c.used
-    wlane = m.lane[c.waste]
-    special = Special(c.used, c.prev, c.gap, c.ph_rep) if tdpa or c.live else None
-    return Plan(
-        k0,
-        p,
-        c.rows.reshape(p, 2 * h),
-        c.fresh,
-        c.cand,
-        c.last,
-        c.counts,
-        c.planned,
-        c.made_any.tolist(),
-        made_ix,
-        c.newest_sig,
-        c.newest_ix,
-        (m.sig[c.waste] & mask) * h + wlane,
-        wlane,
-        kd.ph[wlane],
-        c.cuts.tolist(),
-        sigma_used,
-        special,
-        m,
-        bool(c.live),
-    )
+    the compiled loops: the same plan, to the bit, in arrays of its own."""
+    return Planner().plan(*args)
 
 
 def arrival_offsets(delay: Any, dt: float, top: float, offsets: Any) -> None:

@@ -146,7 +146,6 @@ class Plan:
     fresh : (P, H) whether the lane used a fresh candidate.
     cand : (P, H) the candidate's send tick (EMPTY when none arrived).
     last : (P, H) the block tick of the last fresh candidate so far (-1: none in the block).
-    count : (P, H) messages that arrived.
     planned : (P, H) energy pool index of what each lane gives before the reservoir and the
         controller: its fresh candidate, its last message again on a made repeat, else zero.
     made : per tick, whether a made repeat happens (then ``made_ix`` (P, H) indexes its
@@ -162,6 +161,10 @@ class Plan:
     messages : what arrives in the block.
     live : whether a passive-hold reservoir may hold energy in the block (its repeats then
         follow the reservoir; else they give c).
+    count : (P, H) messages that arrived (derived when read: no tick reads it).
+
+    Integer arrays are int64, or (the compiled plan, server/arrivalkernel.py) the pool
+    indices and ``last`` int32 where they fit: the same numbers.
     """
 
     k0: int
@@ -170,7 +173,6 @@ class Plan:
     fresh: BoolArray
     cand: IntArray
     last: IntArray
-    count: IntArray
     planned: IntArray
     made: list[bool]
     made_ix: IntArray
@@ -184,6 +186,12 @@ class Plan:
     special: Special | None
     messages: Messages
     live: bool
+
+    @property
+    def count(self) -> IntArray:
+        p, h = self.fresh.shape
+        cell = (self.messages.at - self.k0) * h + self.messages.lane
+        return np.bincount(cell, minlength=p * h).reshape(p, h)
 
 
 def plan(
@@ -297,7 +305,6 @@ def plan(
         fresh,
         cand,
         last,
-        count_f.reshape(p, h),
         planned,
         made_any.tolist(),
         made_ix,

@@ -130,7 +130,7 @@ class Receiver(Ring):
         self.kernel = arrivalkernel.resolve(kernel, h)
         self._block_sums = BlockSums(h, arrivalkernel.loop("block_sums", self.kernel))
         self._by_block = arrivalkernel.loop("by_block", self.kernel)
-        self._planner = arrivalkernel.plan if self.kernel == "numba" else arrivals.plan
+        self._planner = arrivalkernel.Planner().plan if self.kernel == "numba" else arrivals.plan
         self._sends_of = tickkernel.loop("sends_by_block", self.kernel)
         self._sync_loop = tickkernel.loop("sync_block", self.kernel) or tickkernel.sync_numpy
         self._schedule = schedule

@@ -142,14 +142,9 @@ def plain_plan_inputs(seed: int) -> tuple[Any, ...]:
     return (k0, p, msgs, LaneKinds(kinds.scaling, kinds.repeat, made, no, no), su, newest, slots)
 
 
-@needs_numba
-@pytest.mark.parametrize("seed", range(60))
-def test_the_compiled_plan_is_numpys_plan(seed: int) -> None:
-    args: tuple[Any, ...] = (
-        random_plan_inputs(seed) if seed < 40 else (*plain_plan_inputs(seed), False, False)
-    )
-    want, got = arrivals.plan(*args), arrivalkernel.plan(*args)
-    for name in vars(want):
+def assert_same_plan(want: arrivals.Plan, got: arrivals.Plan, seed: int) -> None:
+    """Every field the same numbers (the compiled plan's pool indices may be int32)."""
+    for name in [*vars(want), "count"]:
         a, b = getattr(want, name), getattr(got, name)
         if name == "special":
             assert (a is None) == (b is None)
@@ -157,12 +152,38 @@ def test_the_compiled_plan_is_numpys_plan(seed: int) -> None:
                 continue
             for part in vars(a):
                 x, y = getattr(a, part), getattr(b, part)
-                assert x.dtype == y.dtype and np.array_equal(x, y), (seed, part)
+                assert x.dtype.kind == y.dtype.kind and x.shape == y.shape, (seed, part)
+                assert np.array_equal(x, y), (seed, part)
         elif isinstance(a, np.ndarray):
-            assert a.dtype == b.dtype and a.shape == b.shape, (seed, name)
-            assert a.tobytes() == b.tobytes(), (seed, name)
+            assert a.dtype.kind == b.dtype.kind and a.shape == b.shape, (seed, name)
+            assert np.array_equal(a, b), (seed, name)
         elif name != "messages":
             assert a == b, (seed, name)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(60))
+def test_the_compiled_plan_is_numpys_plan(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    args: tuple[Any, ...] = (
+        random_plan_inputs(seed) if seed < 40 else (*plain_plan_inputs(seed), False, False)
+    )
+    if seed % 3 == 0:  # int64 pool indices, as for pools too large for int32
+        monkeypatch.setattr(arrivalkernel, "IDX_MAX", 0)
+    want, got = arrivals.plan(*args), arrivalkernel.plan(*args)
+    assert got.rows.dtype == (np.int64 if seed % 3 == 0 else np.int32)
+    assert_same_plan(want, got, seed)
+
+
+@needs_numba
+def test_a_planner_reuses_its_buffers_and_gives_each_block_its_plan() -> None:
+    """One Planner, block after block of different sizes and kinds (its scratch is put
+    back as it is read): each plan as a fresh one."""
+    planner = arrivalkernel.Planner()
+    for seed in range(30):
+        args = random_plan_inputs(seed % 7 if seed < 14 else seed)
+        want = arrivals.plan(*args)
+        got = planner.plan(*args)
+        assert_same_plan(want, got, seed)
 
 
 @needs_numba
@@ -170,30 +191,46 @@ def test_the_compiled_plan_is_numpys_plan(seed: int) -> None:
 def test_the_compiled_plan_writes_the_special_lanes_cells_only_where_it_can_read_them(
     seed: int,
 ) -> None:
+    """Without a controller, a live reservoir or a passive-hold lane the plan writes no
+    ``used``, ``prev``, ``gap``, ``ph_rep``, nor ``made_ix`` without made repeats; with
+    one of them, all (each of those cells then is as numpy's plan's)."""
     k0, p, m, kd, su, newest, slots = plain_plan_inputs(seed)
     h = slots.lanes
-    cells = arrivalkernel.Cells(
-        *arrivalkernel.loops()["plan_cells"](
-            m.at - k0, m.lane, m.sig, m.fr, p, h, kd.scaling, kd.repeat, kd.made, kd.ph,
-            kd.ph_repeat, su, newest, slots.mask, slots.held, slots.zero, False, False,
-        )
-    )  # fmt: skip
     made = bool(kd.made.any())
-    assert cells.prev.shape == cells.gap.shape == cells.ph_rep.shape == (0, h)
-    assert cells.used.shape == ((0, h) if made else (p, h)), seed  # made_ix when none makes
-    assert cells.made_ix.shape == ((p, h) if made else (0, h)), seed
-    assert cells.rows.shape == (p, 2, h) and cells.planned.shape == (p, h)
+
+    def run(kinds: LaneKinds, live: bool, tdpa: bool, special: bool) -> tuple[Any, ...]:
+        ix = np.full((6, p, h), -7, dtype=np.int64)
+        flags = np.zeros((2, p, h), dtype=np.bool_)
+        flags[1] = True
+        gap = np.full((p, h), -7.0)
+        rows = np.empty((p, 2, h), dtype=np.int64)
+        kind_rows = np.array([kinds.scaling, kinds.repeat, kinds.made, kinds.ph, kinds.ph_repeat])
+        arrivalkernel.loops()["plan_cells"](
+            m.at, m.lane, m.sig, m.fr, k0, kind_rows, su, newest, slots.mask, slots.held,
+            slots.zero, live, tdpa, special, bool(kinds.made.any()),
+            np.full((p, h, 2), EMPTY, dtype=np.int64), np.full((p, h), -1.0),
+            np.empty((2, p, h), dtype=np.int64), ix, rows, flags, gap,
+            np.empty(p, dtype=np.bool_), np.empty((3, len(m.sig) + 1), dtype=np.int64),
+            np.empty(len(m.sig) + 1, dtype=np.bool_), np.empty((2, p + 1), dtype=np.int64),
+        )  # fmt: skip
+        return ix, flags, gap
+
+    ix, flags, gap = run(kd, False, False, False)
+    assert (ix[1:3] == -7).all() and (gap == -7.0).all() and flags[1].all()
+    assert (ix[3] != -7).all() if made else (ix[3] == -7).all(), seed
     # a controller, a live reservoir or one passive-hold lane: all of them
     for tdpa, live, ph in [(True, False, 0), (False, True, 0), (False, False, 1)]:
         phs = kd.ph.copy()
         phs[:ph] = True
-        c = arrivalkernel.loops()["plan_cells"](
-            m.at - k0, m.lane, m.sig, m.fr, p, h, kd.scaling, kd.repeat, kd.made, phs,
-            kd.ph_repeat, su, newest, slots.mask, slots.held, slots.zero, live, tdpa,
-        )  # fmt: skip
-        full = arrivalkernel.Cells(*c)
-        assert full.prev.shape == full.gap.shape == full.ph_rep.shape == (p, h)
-        assert full.used.shape == (p, h)
+        kinds = LaneKinds(kd.scaling, kd.repeat, kd.made, phs, kd.ph_repeat)
+        ix, flags, gap = run(kinds, live, tdpa, True)
+        assert (ix[2] != -7).all() and (gap != -7.0).all()
+        assert (ix[1] != -7).all() if made else (ix[1] == -7).all(), seed
+        want = arrivals.plan(k0, p, m, kinds, su, newest, slots, live, tdpa)
+        if want.special is not None:
+            assert np.array_equal(ix[2], want.special.prev)
+            assert np.array_equal(gap, want.special.gap)
+            assert np.array_equal(flags[1], want.special.ph_repeat)
 
 
 @needs_numba
