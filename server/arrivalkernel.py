@@ -282,23 +282,29 @@ def block_sums(
     Returns (given, seen, observer) after the last tick, shape (H,) each."""
     m, h = planned.shape
     run = given.copy()
-    out = given.copy()
-    seen = np.zeros(h)
-    obs = np.zeros(h)
     special = np.full(h, -1, dtype=np.int64)
     for j in range(len(lanes)):
         special[lanes[j]] = j
+    own = len(lanes) > 0
     for i in range(m):
         for ln in range(h):
-            run[ln] = run[ln] + energy[planned[i, ln]]
-            g = run[ln] if special[ln] < 0 else lanes_given[i, special[ln]]
-            s = esent[newest[i, ln]]
-            o = s - g
-            if o < observer_min[ln]:
-                observer_min[ln] = o
-            out[ln] = g
-            seen[ln] = s
-            obs[ln] = o
+            g = run[ln] + energy[planned[i, ln]]
+            run[ln] = g
+            if own and special[ln] >= 0:
+                g = lanes_given[i, special[ln]]
+            o = esent[newest[i, ln]] - g
+            low = observer_min[ln]
+            observer_min[ln] = o if o < low else low  # branch-free (the data decide)
+    # after the last tick (none: as before the first)
+    out = given.copy()
+    seen = np.zeros(h)
+    obs = np.zeros(h)
+    for ln in range(h if m else 0):
+        g = run[ln] if special[ln] < 0 else lanes_given[m - 1, special[ln]]
+        s = esent[newest[m - 1, ln]]
+        out[ln] = g
+        seen[ln] = s
+        obs[ln] = s - g
     return out, seen, obs
 
 

@@ -221,7 +221,9 @@ def py_sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
         shift = 0
         while (1 << shift) < ticks:
             shift += 1
-    blk = np.empty((p, h), dtype=np.int64)
+    # each cell's block from k0's (a few: int32), -1 for a cell that does not fly
+    first = (k0 >> shift) if shift >= 0 else k0 // ticks
+    blk = np.empty((p, h), dtype=np.int32)
     big = np.iinfo(np.int64).max
     n = 0
     lo = big
@@ -233,21 +235,25 @@ def py_sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
             a = k0 + i + d
             b = (a >> shift) if shift >= 0 else a // ticks
             b = b if flies else -1
-            blk[i, ln] = b
+            blk[i, ln] = (b - first) if flies else -1
             lo = min(lo, b if flies else big)
             hi = max(hi, b)
             n += flies
     if n == 0:
         lo = 0
     blocks = hi - lo + 1 if n else 0
-    # bucket ``blocks``: the cells that do not fly
-    ends = np.zeros(blocks + 1, dtype=np.int64)
+    # bucket ``blocks``: the cells that do not fly; counted in four interleaved rows, so
+    # that a count does not wait on the last cell's (most of a row's cells share a block)
+    counts = np.zeros((4, blocks + 1), dtype=np.int64)
     for i in range(p):
         for ln in range(h):
             b = blk[i, ln]
-            r = b - lo if b >= 0 else blocks
+            r = b + first - lo if b >= 0 else blocks
             blk[i, ln] = r
-            ends[r] += 1
+            counts[ln & 3, r] += 1
+    ends = np.empty(blocks + 1, dtype=np.int64)
+    for r in range(blocks + 1):
+        ends[r] = counts[0, r] + counts[1, r] + counts[2, r] + counts[3, r]
     fill = bucket_ends(ends)
     sig = np.empty(p * h, dtype=np.int64)
     lane = np.empty(p * h, dtype=np.int64)

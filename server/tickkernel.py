@@ -158,23 +158,19 @@ def sync_block(
     energy into ``energy`` (flat). Returns the lanes' last used send tick and newest
     received (H,) each, new arrays (the plan keeps the ones it was given)."""
     m, h = off.shape
+    # tick by tick, branch-free (a lossy link's cells fly or not at random)
     for i in range(m):
         for ln in range(h):
             d = off[i, ln]
-            if d != UNSENT_OFFSET:
-                sent[ln] += 1
-            if d == LOST_OFFSET:
-                lost[ln] += 1
+            sent[ln] += d != UNSENT_OFFSET
+            lost[ln] += d == LOST_OFFSET
     su = np.empty(h, dtype=np.int64)
     newest = np.empty(h, dtype=np.int64)
     if b <= a:
         return su, newest
-    for ln in range(h):
-        used = 0
-        for i in range(a, b):
-            if fresh[i, ln]:
-                used += 1
-        held[ln] += b - a - used
+    for i in range(a, b):
+        for ln in range(h):
+            held[ln] += not fresh[i, ln]
     for w in range(len(waste_lane)):
         dropped[waste_lane[w]] += 1
     for ln in range(h):
