@@ -163,13 +163,13 @@ def plan_cells(
     run = newest.copy()
     lst = np.full(h, -1, dtype=np.int64)
     used_n = 0  # fresh cells: messages used
+    # (two loops: the newest apart, each loop of few arrays runs several times faster)
     for i in range(p):
         for ln in range(h):
-            c, nf = scratch[i, ln, 0], scratch[i, ln, 1]
+            c = scratch[i, ln, 0]
             scratch[i, ln, 0] = EMPTY
-            scratch[i, ln, 1] = EMPTY
             key[i, ln] = -1.0
-            b, lt, r = before[ln], lst[ln], run[ln]  # (loads outside a select's arms)
+            b, lt = before[ln], lst[ln]  # (loads outside a select's arms)
             newer = c > b  # EMPTY is below any send tick
             f = (c != EMPTY) & (newer | (not scaling[ln]))
             if special:
@@ -181,7 +181,11 @@ def plan_cells(
             fresh[i, ln] = f
             used_n += f
             last[i, ln] = lt
-            r = max(r, nf)
+    for i in range(p):
+        for ln in range(h):
+            nf = scratch[i, ln, 1]
+            scratch[i, ln, 1] = EMPTY
+            r = max(run[ln], nf)
             run[ln] = r
             newest_sig[i, ln] = r  # the running newest
             slot = (r & mask) if r > newest[ln] else held
