@@ -42,6 +42,8 @@ KERNEL_ENV = "HRN_LINK_KERNEL"
 AUTO_LANES = 1000
 #: Pool indices up to this are int32 in the compiled plan (half the memory of int64).
 IDX_MAX = 2**31 - 1
+#: An empty cell's send tick from k0 in ``plan_cells``' int32 scratch (below any).
+NONE = -(2**31)
 
 
 def resolve(kernel: str | None = None, lanes: int = 0) -> str:
@@ -117,9 +119,11 @@ def plan_cells(
     their tick, written in place into ``Planner``'s buffers (P ticks, H lanes):
 
     - ``kinds`` (5, H) bool: ``LaneKinds``' scaling, repeat, made, ph, ph_repeat;
-    - ``scratch`` (P, H, 2) int64 and ``key`` (P, H): each cell's candidate and newest send
-      tick, and the candidate's key; EMPTY, EMPTY and -1.0 on entry and again on return
-      (the pass that reads them puts them back: no fill a block);
+    - ``scratch`` (P, H, 2) int32 and ``key`` (P, H): each cell's candidate and newest send
+      tick from k0 (the messages in flight were sent within a ring of k0: ``Planner``
+      checks that int32 holds the ring), and the candidate's key; NONE, NONE and -1.0 on
+      entry and again on return (the pass that reads them puts them back: no fill a
+      block);
     - ``sg`` (2, P, H) int64: cand, newest_sig; ``ix`` (6, P, H) (int32 or int64): planned,
       used, prev, made_ix, newest (the pool index of E_sent), last; ``rows`` (P, 2, H) the
       pool rows; ``flags`` (2, P, H) bool: fresh, ph_rep; ``gap`` (P, H); ``made_any`` (P,);
@@ -150,7 +154,7 @@ def plan_cells(
         timed[ln] = 0.0 if scaling[ln] else 1.0
     for m in range(n):
         i, ln = at[m] - k0, lane[m]
-        s = sig[m]
+        s = sig[m] - k0
         c, nf, kc = scratch[i, ln, 0], scratch[i, ln, 1], key[i, ln]
         k = fr[m] * timed[ln]
         beats = (k > kc) | ((k == kc) & (s > c))
@@ -166,8 +170,9 @@ def plan_cells(
     # (two loops: the newest apart, each loop of few arrays runs several times faster)
     for i in range(p):
         for ln in range(h):
-            c = scratch[i, ln, 0]
-            scratch[i, ln, 0] = EMPTY
+            rel = scratch[i, ln, 0]
+            scratch[i, ln, 0] = NONE
+            c = (rel + k0) if rel != NONE else EMPTY
             key[i, ln] = -1.0
             b, lt = before[ln], lst[ln]  # (loads outside a select's arms)
             newer = c > b  # EMPTY is below any send tick
@@ -183,8 +188,9 @@ def plan_cells(
             last[i, ln] = lt
     for i in range(p):
         for ln in range(h):
-            nf = scratch[i, ln, 1]
-            scratch[i, ln, 1] = EMPTY
+            rel = scratch[i, ln, 1]
+            scratch[i, ln, 1] = NONE
+            nf = (rel + k0) if rel != NONE else EMPTY
             r = max(run[ln], nf)
             run[ln] = r
             newest_sig[i, ln] = r  # the running newest
@@ -330,7 +336,7 @@ class Planner:
         if cap_h != h or cap_p < p or self._idx is not idx:
             cap_p, cap_n = p, 0
             self._idx = idx
-            self._scratch = np.full((p, h, 2), EMPTY, dtype=np.int64)
+            self._scratch = np.full((p, h, 2), NONE, dtype=np.int32)
             self._key = np.full((p, h), -1.0)
             self._sg = np.empty((2, p, h), dtype=np.int64)
             self._ix: NDArray[Any] = np.empty((6, p, h), dtype=idx)
@@ -359,6 +365,8 @@ class Planner:
         special = bool(tdpa or live or self._ph_any)
         any_made = self._made_any_lane
         wide = (slots.zero + 1) * 2 * h > IDX_MAX
+        if slots.ring + p >= -NONE:  # the scratch's send ticks from k0 (int32)
+            raise ValueError(f"plan: expected a ring and block within int32, got {slots}, {p}")
         self._buffers(p, h, len(m.sig), np.int64 if wide else np.int32)
         sg, ix, flags = self._sg[:, :p], self._ix[:, :p], self._flags[:, :p]
         gap, rows, cuts = self._gap[:p], self._rows[:p], self._cuts[:, : p + 1]
