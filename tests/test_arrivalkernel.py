@@ -21,6 +21,7 @@ from server import arrivalkernel, arrivals, links
 from server.arrivalkernel import KERNEL_ENV, resolve
 from server.arrivals import LaneKinds, Messages, Slots
 from server.batchkernel import KernelUnavailable
+from server.blocksums import BlockSums
 from server.lanes import EMPTY
 from server.scenario import Scenario
 from server.simulation import Simulation
@@ -231,6 +232,31 @@ def test_the_compiled_plan_writes_the_special_lanes_cells_only_where_it_can_read
             assert np.array_equal(ix[2], want.special.prev)
             assert np.array_equal(gap, want.special.gap)
             assert np.array_equal(flags[1], want.special.ph_repeat)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(12))
+def test_the_compiled_block_sums_are_numpys(seed: int) -> None:
+    """``block_sums`` against BlockSums' numpy path: the energy given, E_sent seen and the
+    observer after the last tick, and the observer's minimum, to the bit; with and without
+    lanes that take their own sums."""
+    rng = np.random.default_rng(seed)
+    h, m, pool = int(rng.integers(1, 40)), int(rng.integers(1, 9)), 300
+    planned = rng.integers(0, pool, (m, h))
+    newest = rng.integers(0, pool, (m, h))
+    energy, esent = rng.random(pool), rng.random(pool) * 3
+    given, low = rng.random(h), rng.random(h) - rng.random(h)
+    own = None
+    if seed % 2:
+        lanes = np.flatnonzero(rng.random(h) < 0.5)
+        own = (lanes, rng.random((m, len(lanes))))
+    slow, fast = BlockSums(h, None), BlockSums(h, arrivalkernel.loops()["block_sums"])
+    low_slow, low_fast = low.copy(), low.copy()
+    want = slow.run(planned, newest, energy, esent, given, low_slow, own)
+    got = fast.run(planned, newest, energy, esent, given, low_fast, own)
+    for a, b in zip(want, got, strict=True):
+        assert a.tobytes() == b.tobytes(), seed
+    assert low_slow.tobytes() == low_fast.tobytes(), seed
 
 
 @needs_numba
