@@ -113,17 +113,18 @@ def plan_cells(
     waste: Any,
     waste_ph: Any,
     cuts: Any,
+    used_m: Any,
 ) -> Any:
     """The plan's arrays (server/arrivals.py, ``plan``) for messages arriving at ticks
     ``at`` (block tick 0 at ``k0``) on lanes ``lane``, sent at ``sig``, at ``fr`` within
     their tick, written in place into ``Planner``'s buffers (P ticks, H lanes):
 
     - ``kinds`` (5, H) bool: ``LaneKinds``' scaling, repeat, made, ph, ph_repeat;
-    - ``scratch`` (P, H, 2) int32 and ``key`` (P, H): each cell's candidate and newest send
+    - ``scratch`` (P, H, 3) int32 and ``key`` (P, H): each cell's candidate and newest send
       tick from k0 (the messages in flight were sent within a ring of k0: ``Planner``
-      checks that int32 holds the ring), and the candidate's key; NONE, NONE and -1.0 on
-      entry and again on return (the pass that reads them puts them back: no fill a
-      block);
+      checks that int32 holds the ring), the candidate's message, and its key; NONE, NONE,
+      any and -1.0 on entry and the same on return (the pass that reads them puts them
+      back: no fill a block); ``used`` (N + 1,) bool scratch, False on entry and return;
     - ``sg`` (2, P, H) int64: cand, newest_sig; ``ix`` (6, P, H) (int32 or int64): planned,
       used, prev, made_ix, newest (the pool index of E_sent), last; ``rows`` (P, 2, H) the
       pool rows; ``flags`` (2, P, H) bool: fresh, ph_rep; ``gap`` (P, H); ``made_any`` (P,);
@@ -155,10 +156,11 @@ def plan_cells(
     for m in range(n):
         i, ln = at[m] - k0, lane[m]
         s = sig[m] - k0
-        c, nf, kc = scratch[i, ln, 0], scratch[i, ln, 1], key[i, ln]
+        c, nf, w, kc = scratch[i, ln, 0], scratch[i, ln, 1], scratch[i, ln, 2], key[i, ln]
         k = fr[m] * timed[ln]
         beats = (k > kc) | ((k == kc) & (s > c))
         scratch[i, ln, 0] = s if beats else c
+        scratch[i, ln, 2] = m if beats else w
         scratch[i, ln, 1] = max(nf, s)
         key[i, ln] = k if beats else kc
     # Tick by tick, each lane's state in (H,) rows: the largest send tick used or seen
@@ -170,7 +172,7 @@ def plan_cells(
     # (two loops: the newest apart, each loop of few arrays runs several times faster)
     for i in range(p):
         for ln in range(h):
-            rel = scratch[i, ln, 0]
+            rel, w = scratch[i, ln, 0], scratch[i, ln, 2]
             scratch[i, ln, 0] = NONE
             c = (rel + k0) if rel != NONE else EMPTY
             key[i, ln] = -1.0
@@ -185,6 +187,7 @@ def plan_cells(
             cand[i, ln] = c
             fresh[i, ln] = f
             used_n += f
+            used_m[w if f else n] = True  # (branch-free: index n is a spare)
             last[i, ln] = lt
     for i in range(p):
         for ln in range(h):
@@ -201,12 +204,18 @@ def plan_cells(
     # the plan live.
     nw = 0
     lit = 0
+    ph_any = False
+    for ln in range(h):
+        ph_any = ph_any or ph[ln]
     for m in range(n if n > used_n else 0):  # none when each message was its cell's
-        i, ln = at[m] - k0, lane[m]
-        w = 1 - (fresh[i, ln] & (sig[m] == cand[i, ln]))
+        w = 1 - used_m[m]
         waste[2, nw] = m
         nw += w
-        lit |= w & ph[ln]
+        if ph_any:
+            lit |= w & ph[lane[m]]
+    for m in range(n):
+        used_m[m] = False
+    used_m[n] = False
     live = live or lit > 0
     repeats = np.empty(h, dtype=np.bool_)
     any_repeat = False
@@ -336,7 +345,7 @@ class Planner:
         if cap_h != h or cap_p < p or self._idx is not idx:
             cap_p, cap_n = p, 0
             self._idx = idx
-            self._scratch = np.full((p, h, 2), NONE, dtype=np.int32)
+            self._scratch = np.full((p, h, 3), NONE, dtype=np.int32)
             self._key = np.full((p, h), -1.0)
             self._sg = np.empty((2, p, h), dtype=np.int64)
             self._ix: NDArray[Any] = np.empty((6, p, h), dtype=idx)
@@ -349,6 +358,7 @@ class Planner:
             cap_n = max(n, 1, cap_n + cap_n // 4)
             self._waste: NDArray[Any] = np.empty((3, cap_n), dtype=idx)
             self._waste_ph = np.empty(cap_n, dtype=np.bool_)
+            self._used = np.zeros(cap_n + 1, dtype=np.bool_)
         self._shape = (cap_p, h, cap_n)
 
     def plan(self, *args: Any) -> Plan:
@@ -375,7 +385,7 @@ class Planner:
             m.at, m.lane, m.sig, m.fr, k0, self._kind_rows, sigma_used, newest, mask,
             slots.held, slots.zero, bool(live), bool(tdpa), special, any_made,
             self._scratch[:p], self._key[:p], sg, ix, rows, flags, gap, made_any, waste,
-            waste_ph, cuts,
+            waste_ph, cuts, self._used,
         )  # fmt: skip
         planned = ix[0]
         spec = None

@@ -209,10 +209,11 @@ def test_the_compiled_plan_writes_the_special_lanes_cells_only_where_it_can_read
         arrivalkernel.loops()["plan_cells"](
             m.at, m.lane, m.sig, m.fr, k0, kind_rows, su, newest, slots.mask, slots.held,
             slots.zero, live, tdpa, special, bool(kinds.made.any()),
-            np.full((p, h, 2), arrivalkernel.NONE, dtype=np.int32), np.full((p, h), -1.0),
+            np.full((p, h, 3), arrivalkernel.NONE, dtype=np.int32), np.full((p, h), -1.0),
             np.empty((2, p, h), dtype=np.int64), ix, rows, flags, gap,
             np.empty(p, dtype=np.bool_), np.empty((3, len(m.sig) + 1), dtype=np.int64),
             np.empty(len(m.sig) + 1, dtype=np.bool_), np.empty((2, p + 1), dtype=np.int64),
+            np.zeros(len(m.sig) + 1, dtype=np.bool_),
         )  # fmt: skip
         return ix, flags, gap
 
