@@ -161,23 +161,19 @@ def sync_block(
     last used send tick and newest received (H,) each, new arrays (the plan keeps the ones
     it was given)."""
     m, h = off.shape
+    # tick by tick, branch-free (a lossy link's cells fly or not at random)
     for i in range(m):
         for ln in range(h):
             d = off[i, ln]
-            if d != UNSENT_OFFSET:
-                sent[ln] += 1
-            if d == LOST_OFFSET:
-                lost[ln] += 1
+            sent[ln] += d != UNSENT_OFFSET
+            lost[ln] += d == LOST_OFFSET
     su = np.empty(h, dtype=np.int64)
     newest = np.empty(h, dtype=np.int64)
     if b <= a:
         return su, newest
-    for ln in range(h):
-        used = 0
-        for i in range(a, b):
-            if fresh[i, ln]:
-                used += 1
-        held[ln] += b - a - used
+    for i in range(a, b):
+        for ln in range(h):
+            held[ln] += not fresh[i, ln]
     for w in range(len(waste_lane)):
         dropped[waste_lane[w]] += 1
     for ln in range(h):
@@ -187,7 +183,7 @@ def sync_block(
         if lt >= a:
             src = ((su[ln] & mask) * h + ln) * CELL_ROWS
             dst = (held_slot * h + ln) * CELL_ROWS
-            for r in range(CELL_ROWS):  # the message and the cell's copy of its energy
+            for r in range(CELL_ROWS):  # the message's two parts
                 pool_rows[dst + r, 0] = pool_rows[src + r, 0]
                 pool_rows[dst + r, 1] = pool_rows[src + r, 1]
             energy[held_slot * h + ln] = energy[(su[ln] & mask) * h + ln]
@@ -228,7 +224,7 @@ def sync_numpy(
     if len(got):  # the held slot: each lane's last used message (pool rows, flat)
         src = ((su[got] & mask) * h + got) * CELL_ROWS
         dst = (held_slot * h + got) * CELL_ROWS
-        for r in range(CELL_ROWS):  # the message and the cell's copy of its energy
+        for r in range(CELL_ROWS):  # the message's two parts
             pool_rows[dst + r] = pool_rows[src + r]
         energy[held_slot * h + got] = energy[(su[got] & mask) * h + got]
     return su, newest_row.copy()
