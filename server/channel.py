@@ -32,11 +32,13 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from server import arrivalkernel, tickkernel
 from server.coupling import Kind, operator
 from server.coupling import edge_blocks as edge_blocks
 from server.network import Network
@@ -167,6 +169,7 @@ class Channel:
         self._op_dense, self._op_sparse = operator(
             net, self.kind, self.sigma, self.dt, line_h, rows, DENSE_LIMIT
         )
+        self._apply = self._product()
         partner = net.partner
         side_i = np.arange(h) < net.n_edges
 
@@ -268,10 +271,7 @@ class Channel:
                 flat = self._line.reshape(-1, 2)
                 idx = ((self._k - self._ticks_rows) % depth) * 2 * self._h + self._row_index
                 v[rows] = flat[idx]
-        if self._op_dense is not None:
-            np.matmul(self._op_dense, v, out=out)
-        else:
-            out[:] = self._op_sparse @ v
+        self._apply(v, out)
         if depth:
             msg = out[rows]
             self._line[slot] = msg
@@ -393,6 +393,41 @@ class Channel:
 
     # -- the link layer (server/receiver.py) ---------------------------------------------------
 
+    def _product(self) -> Callable[[FloatArray, FloatArray], None]:
+        """The one way this channel applies B: ``apply(v, out)`` writes B V (R, 2) into
+        ``out``, every tick, with or without the link layer. Dense: ``np.matmul``. Sparse:
+        tickjit's ``csr_product`` when the kernel for this channel's lanes is numba
+        (``arrivalkernel.resolve``, the receiver's rule), else scipy's ``csr_matvecs`` into
+        ``out`` (what ``B @ V`` calls, without its new array and copy), else ``@``; the
+        same bits each way."""
+        dense, b = self._op_dense, self._op_sparse
+        if dense is not None:
+
+            def by_matmul_dense(v: FloatArray, out: FloatArray) -> None:
+                np.matmul(dense, v, out=out)
+
+            return by_matmul_dense
+        compiled = tickkernel.loop("csr_product", arrivalkernel.resolve(None, self._h))
+        if compiled is not None:
+
+            def by_kernel(v: FloatArray, out: FloatArray) -> None:
+                compiled(b.indptr, b.indices, b.data, v, out)
+
+            return by_kernel
+        if _csr_matvecs is not None:
+            matvecs, shape = _csr_matvecs, b.shape
+
+            def by_scipy(v: FloatArray, out: FloatArray) -> None:
+                out.fill(0.0)  # csr_matvecs adds into y
+                matvecs(*shape, 2, b.indptr, b.indices, b.data, v.reshape(-1), out.reshape(-1))
+
+            return by_scipy
+
+        def by_matmul(v: FloatArray, out: FloatArray) -> None:  # pragma: no cover
+            out[:] = b @ v  # another scipy layout
+
+        return by_matmul
+
     def _lanes(self, rows: FloatArray) -> FloatArray:
         """Messages in V's layout, shape (S, 2H, 2), as the receiver's lanes (S, H, 2, 2)."""
         s = rows.shape[0]
@@ -429,17 +464,7 @@ class Channel:
         rx, v, out = self._rx, self._v, self._out
         assert rx is not None
         rx.receive_rows(self._v_msg)
-        if self._op_dense is not None:
-            np.matmul(self._op_dense, v, out=out)
-        elif rx.csr_product is not None:  # the compiled product: the same bits
-            b = self._op_sparse
-            rx.csr_product(b.indptr, b.indices, b.data, v, out)
-        elif _csr_matvecs is not None:  # what ``B @ V`` calls, into ``out``: the same bits
-            b = self._op_sparse
-            out.fill(0.0)
-            _csr_matvecs(*b.shape, 2, b.indptr, b.indices, b.data, v.reshape(-1), out.reshape(-1))
-        else:  # pragma: no cover - another scipy layout
-            out[:] = self._op_sparse @ v
+        self._apply(v, out)
         rx.send_rows(self._out_msg)
         self.wave_energy = rx.stored
         self._k += 1

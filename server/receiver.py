@@ -140,9 +140,6 @@ class Receiver(Ring):
         if h >= WIDE:  # the wide energies (numpy's order) by one loop
             self._file_loop = tickkernel.loop("file_tick", self.kernel)
         self._tick = tickkernel.loop("receive_tick", self.kernel) or tickkernel.receive_numpy
-        #: ``y = B @ x`` for a sparse B in CSR and V's (.., 2), to the bit (tickjit's
-        #: ``csr_product``, for the channel's tick: server/channel.py), None with numpy
-        self.csr_product = tickkernel.loop("csr_product", self.kernel)
         self._buf = np.zeros(h)  # receive_tick's scratch
         self._su = np.full(h, EMPTY, dtype=np.int64)
         self._newest = np.full(h, EMPTY, dtype=np.int64)

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from server import channel as channel_module
 from server import headless
+from server.arrivalkernel import KERNEL_ENV
 from server.channel import Channel
 from server.operator import make_operator
 from server.receiver import POLICIES, LaneRules, Links
@@ -434,3 +435,33 @@ def test_a_sparse_b_applied_by_scipys_loop_is_b_at_v(monkeypatch: pytest.MonkeyP
     direct = trial(120, jitter, 60, "numpy")
     monkeypatch.setattr(channel_module, "_csr_matvecs", None)
     assert direct == trial(120, jitter, 60, "numpy")
+
+
+@pytest.mark.parametrize("links", [False, True])
+def test_b_is_applied_one_way_with_and_without_links(
+    links: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A sparse B is applied by the channel's one product on the constant-delay path and
+    under the link layer alike: the compiled ``csr_product`` when the lanes' kernel is numba,
+    scipy's loop with numpy, and both give the same trial to the bit."""
+    pytest.importorskip("numba")
+    channel = {"kind": "scattering", "delay": 0.5}
+    if links:
+        channel["jitter"] = 0.02
+    many = {"count": 120, "initial": [7.0, 7.0], "accessible": [1, 2]}
+    s = Scenario.parse(
+        {"field": {"width": 14.0, "height": 14.0}, "robots": many, "channel": channel}
+    )
+    runs = {}
+    for kernel in ("numpy", "numba"):
+        monkeypatch.setenv(KERNEL_ENV, kernel)
+        sim = Simulation(s)
+        assert sim.channel.links_active == links
+        assert sim.channel._apply.__name__ == ("by_kernel" if kernel == "numba" else "by_scipy")
+        row = sim.layout.empty()
+        got = []
+        for k in range(40):
+            sim.step((0.05 * np.sin(k / 9), 0.02), row)
+            got.append(row.tobytes())
+        runs[kernel] = got
+    assert runs["numpy"] == runs["numba"]
