@@ -124,6 +124,54 @@ def bench(n: int, repeat: int, cpu: bool = False, kernels: Sequence[str] = ("num
             )
 
 
+def paired(n: int, repeat: int, cpu: bool, kernel: str) -> None:
+    """The tick ratio by pairs: a constant-delay trial and the feature's run side by side
+    in this process, ``number`` ticks of one then of the other (the order swapped each
+    round), ``repeat`` rounds; each round's ratio is of two runs a fraction of a second
+    apart, so a load that drifts over a minute (another tenant's, a clock's) cancels in it.
+    Prints the medians of each's tick and of the rounds' ratios."""
+    clock = time.process_time if cpu else time.perf_counter
+    number = 4 * 1024 if n == 6 else 1024
+    os.environ[KERNEL_ENV] = kernel
+    print(
+        f"\nn = {n}, {kernel}: one tick by pairs, median of {repeat} rounds x {number} ticks "
+        f"({'CPU' if cpu else 'wall'} us; the median of the rounds' ratios)"
+    )
+    print(f"{'feature':<28} {'baseline':>9} {'tick':>9} {'ratio':>6} {'min':>6} {'max':>6}")
+
+    def runner(channel: dict[str, Any]) -> Any:
+        sim = Simulation(network_of(n, channel))
+        row = sim.layout.empty()
+
+        def run() -> float:
+            t0 = clock()
+            for _ in range(number):
+                sim.step((0.05, 0.02), row)
+            return (clock() - t0) / number
+
+        run()  # warm: the first chunk's draws, compiled loops loaded
+        return run
+
+    base = runner({})
+    for label, channel in FEATURES[1:]:
+        feature = runner(channel)
+        b_t, f_t, ratios = [], [], []
+        for r in range(repeat):
+            if r % 2:
+                f, b = feature(), base()
+            else:
+                b, f = base(), feature()
+            b_t.append(b)
+            f_t.append(f)
+            ratios.append(f / b)
+        print(
+            f"{label:<28} {statistics.median(b_t) * 1e6:>9.1f} "
+            f"{statistics.median(f_t) * 1e6:>9.1f} {statistics.median(ratios):>6.2f} "
+            f"{min(ratios):>6.2f} {max(ratios):>6.2f}",
+            flush=True,
+        )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeat", type=int, default=7)
@@ -135,11 +183,20 @@ def main() -> None:
         choices=KERNELS,
         help="the receiver's kernel (repeat for an A/B, row by row; default: numpy and numba)",
     )
+    p.add_argument(
+        "--paired",
+        action="store_true",
+        help="each feature's tick against a constant-delay trial run beside it, round by round",
+    )
     args = p.parse_args()
     kernels = args.kernel or list(KERNELS)
     for n in (6, 1000):
         if args.only in (None, f"n{n}"):
-            bench(n, args.repeat, args.cpu, kernels)
+            if args.paired:
+                for kernel in kernels:
+                    paired(n, args.repeat, args.cpu, kernel)
+            else:
+                bench(n, args.repeat, args.cpu, kernels)
 
 
 if __name__ == "__main__":
