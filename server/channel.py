@@ -418,8 +418,8 @@ class Channel:
             matvecs, shape = _csr_matvecs, b.shape
 
             def by_scipy(v: FloatArray, out: FloatArray) -> None:
-                out.fill(0.0)  # csr_matvecs adds into y
-                matvecs(*shape, 2, b.indptr, b.indices, b.data, v.reshape(-1), out.reshape(-1))
+                out.fill(0.0)  # csr_matvecs adds into y (C-contiguous arrays, read flat)
+                matvecs(*shape, 2, b.indptr, b.indices, b.data, v, out)
 
             return by_scipy
 

@@ -465,3 +465,25 @@ def test_b_is_applied_one_way_with_and_without_links(
             got.append(row.tobytes())
         runs[kernel] = got
     assert runs["numpy"] == runs["numba"]
+
+
+def test_the_product_follows_the_receivers_kernel_rule(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Told nothing, a channel takes the compiled product from AUTO_LANES lanes on (when numba
+    is installed), as its receivers take their loops (``arrivalkernel.resolve``), and
+    scipy's loop below that."""
+    pytest.importorskip("numba")
+    from server.arrivalkernel import AUTO_LANES
+
+    monkeypatch.delenv(KERNEL_ENV, raising=False)
+    for robots, name in ((AUTO_LANES // 2 + 10, "by_kernel"), (120, "by_scipy")):
+        many = {"count": robots, "initial": [7.0, 7.0], "accessible": [1, 2]}
+        s = Scenario.parse(
+            {
+                "field": {"width": 14.0, "height": 14.0},
+                "robots": many,
+                "channel": {"kind": "scattering", "delay": 0.5},
+            }
+        )
+        sim = Simulation(s)
+        assert (sim.channel._h >= AUTO_LANES) == (name == "by_kernel")
+        assert sim.channel._apply.__name__ == name
