@@ -436,21 +436,25 @@ def arrival_offsets(delay: Any, dt: float, top: float, offsets: Any) -> None:
 
 
 def affine_arrivals(
-    a: Any,
+    rng: Any,
+    normal: bool,
     scale: Any,
     shift: Any,
     dt: float,
     top: float,
     span: float,
     offsets: Any,
+    within: Any,
 ) -> Any:
-    """``arrival_offsets`` of the delays a * scale + shift in one pass (server/delays.py,
-    ``affine_arrivals``): ``a`` (C, L) the draws (the jitter's z, or the uniform's u),
-    ``scale`` (L,), ``shift`` (C, L), or (1, L) for every row. Writes the offsets into
-    ``offsets`` (C, L) and the times within the tick into ``a`` (in place). Returns the flat
-    indices (C order) where abs(a) > span: jitter draws to draw again, their cells written
-    with what is to be replaced."""
-    rows, cols = a.shape
+    """``arrival_offsets`` of the delays a * scale + shift, the draws ``a`` (C, L) drawn
+    here from ``rng`` (server/delays.py, ``affine_arrivals``): standard normal when
+    ``normal`` (the jitter's z), else uniform on [0, 1) (the uniform's u), row by row, the
+    same numbers in the same order as ``rng.standard_normal((C, L))`` (or ``random``)
+    gives. ``scale`` (L,), ``shift`` (C, L), or (1, L) for every row. Writes the offsets
+    into ``offsets`` (C, L) and the times within the tick into ``within`` (C, L). Returns
+    the flat indices (C order) where abs(a) > span: jitter draws to draw again, their
+    cells written with what is to be replaced."""
+    rows, cols = within.shape
     every_row = shift.shape[0] > 1
     # room for every cell, of which only the few written are touched (a growing array,
     # reassigned in the loop, would cost its reference counts at every step)
@@ -458,23 +462,28 @@ def affine_arrivals(
     n = 0
     for i in range(rows):
         r = i if every_row else 0
+        # Compiled, the Generator's draws run here, not in numpy's fill (about 3x faster for
+        # the normals: the same algorithm on the same bit generator), and the row stays in
+        # cache: no (C, L) array of draws.
+        a = rng.standard_normal(cols) if normal else rng.random(cols)
         # the row's test first (a count, without a branch: about 1 row in 8 has one at
         # 2000 lanes), so that the loop below has none
         out = 0
         if span < np.inf:
             for j in range(cols):
-                out += abs(a[i, j]) > span
+                out += abs(a[j]) > span
         if out:
             for j in range(cols):
-                if abs(a[i, j]) > span:
+                if abs(a[j]) > span:
                     bad[n] = i * cols + j
                     n += 1
+        # no branch and no aliasing (the row is its own array): LLVM vectorizes it
         for j in range(cols):
-            x = (a[i, j] * scale[j] + shift[r, j]) / dt
+            x = (a[j] * scale[j] + shift[r, j]) / dt
             k = max(np.rint(x), 1.0)
             offsets[i, j] = np.int64(k)
             w = ((x - k) + 0.5) * dt
-            a[i, j] = min(max(w, 0.0), top)
+            within[i, j] = min(max(w, 0.0), top)
     return bad[:n].copy()
 
 

@@ -105,35 +105,37 @@ def redraw(rng: np.random.Generator, z: FloatArray, bad: IntArray) -> None:
 
 
 def affine_arrivals(
-    a: FloatArray,
+    rng: np.random.Generator,
+    normal: bool,
+    shape: tuple[int, int],
     scale: FloatArray,
     shift: FloatArray,
     dt: float,
     top: float,
     loop: Callable[..., Any],
-    rng: np.random.Generator | None = None,
 ) -> tuple[IntArray, FloatArray]:
     """``arrivals_of`` the delays a * scale + shift in one pass, by ``loop``
-    (server/arrivalkernel.py's ``affine_arrivals``): ``a`` shape (C, L) (used up: it becomes
-    the times within the tick), ``scale`` (L,), ``shift`` (C, L) or (1, L) for every row.
-    With ``rng``, ``a`` is standard normal draws from it, truncated as by
-    ``truncated_normal`` (the same draws): the loop names those outside the span, and
-    their cells are done again here once they are drawn again. The same numbers as numpy's
+    (server/arrivalkernel.py's ``affine_arrivals``), ``a`` of ``shape`` (C, L) drawn by the
+    loop from ``rng``: with ``normal``, ``rng.standard_normal(shape)`` truncated as by
+    ``truncated_normal`` (the same draws: the loop names those outside the span, and their
+    cells are done again here once they are drawn again), else ``rng.random(shape)``.
+    ``scale`` (L,), ``shift`` (C, L) or (1, L) for every row. The same numbers as numpy's
     a * scale + shift and ``arrivals_of``."""
-    offsets = np.empty(a.shape, dtype=np.int64)
-    bad = loop(a, scale, shift, dt, top, JITTER_SPAN if rng is not None else math.inf, offsets)
+    offsets = np.empty(shape, dtype=np.int64)
+    within = np.empty(shape)
+    span = JITTER_SPAN if normal else math.inf
+    bad = loop(rng, normal, scale, shift, dt, top, span, offsets, within)
     if len(bad):
-        assert rng is not None  # a span of inf leaves none
-        redraw(rng, a, bad)
-        lanes = a.shape[1]
+        redraw(rng, within, bad)
+        lanes = shape[1]
         col = bad % lanes
         row = bad // lanes if len(shift) > 1 else np.zeros_like(bad)
-        off, within = arrivals_of(
-            (a.reshape(-1)[bad] * scale[col] + shift[row, col])[None, :], dt, top
+        off, times = arrivals_of(
+            (within.reshape(-1)[bad] * scale[col] + shift[row, col])[None, :], dt, top
         )
         offsets.reshape(-1)[bad] = off[0]
-        a.reshape(-1)[bad] = within[0]
-    return offsets, a
+        within.reshape(-1)[bad] = times[0]
+    return offsets, within
 
 
 def table_groups(s: LinkSpec) -> list[tuple[FloatArray, float, IntArray]]:

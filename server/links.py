@@ -355,9 +355,15 @@ class Schedule:
         fused, dt, top = self._affine_loop, self.dt, self._top
         if fused is not None and self._every_uniform and not self._jitter:
             # lo + (hi - lo) u, as numpy's in place below, and its arrivals in one pass
-            u = self._rng(DELAY_PART, c).random(shape)
             return delays.affine_arrivals(
-                u, s.delay_max - s.delay_min, s.delay_min[None, :], dt, top, fused
+                self._rng(DELAY_PART, c),
+                False,
+                shape,
+                s.delay_max - s.delay_min,
+                s.delay_min[None, :],
+                dt,
+                top,
+                fused,
             )
         delay = self._delay_model(c)
         if not self._jitter:
@@ -366,9 +372,7 @@ class Schedule:
         rng = self._rng(JITTER_PART, c)
         if fused is not None:  # T + jitter z, truncated and turned into arrivals in one pass
             shift = s.delay[None, :] if delay is None else delay
-            return delays.affine_arrivals(
-                rng.standard_normal(shape), s.jitter, shift, dt, top, fused, rng
-            )
+            return delays.affine_arrivals(rng, True, shape, s.jitter, shift, dt, top, fused)
         z = truncated_normal(rng, shape)
         z *= s.jitter
         if delay is None:  # constant delays plus the jitter: T + J summed in z

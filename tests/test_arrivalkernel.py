@@ -306,6 +306,31 @@ def test_a_schedules_chunks_are_the_same_either_way(channel: dict[str, Any]) -> 
             assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
 
 
+@needs_numba
+@pytest.mark.parametrize("normal", [True, False])
+def test_the_compiled_chunk_draws_are_numpys_generator_draws_to_the_bit(normal: bool) -> None:
+    """The compiled ``affine_arrivals`` draws on the Generator itself (numba's own
+    standard_normal and random, on the same bit generator): a chunk of 2,000,000 draws,
+    some hundreds through the ziggurat's tails, against numpy's, to the bit, the
+    arithmetic vectorized (its rows apart from the draws), and as many draws taken."""
+    from server import delays
+
+    shape, dt = (1024, 2000), 0.01
+    top = float(np.nextafter(dt, 0.0))
+    scale = np.linspace(0.0, 0.05, shape[1])
+    shift = np.linspace(0.0, 0.7, shape[1])[None, :]
+    a, b = (np.random.Generator(np.random.PCG64(77)) for _ in range(2))
+    draws = delays.truncated_normal(b, shape) if normal else b.random(shape)
+    t_j = draws * scale
+    t_j += shift
+    want = delays.arrivals_of(t_j, dt, top)
+    loop = arrivalkernel.loops()["affine_arrivals"]
+    got = delays.affine_arrivals(a, normal, shape, scale, shift, dt, top, loop)
+    for x, y in zip(got, want, strict=True):
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
+    assert a.random() == b.random()
+
+
 def test_the_kernel_is_the_environments_else_numpy(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

@@ -87,12 +87,11 @@ def test_the_one_pass_jitter_is_numpys_with_the_same_redraws(every_row: bool, ro
     lanes = 32_000 // rows  # 32,000 draws: a couple outside the span
     scale = np.linspace(0.0, 0.05, lanes)  # a lane without jitter too
     shift = np.linspace(0.0, 0.2, lanes * (rows if every_row else 1)).reshape(-1, lanes)
-    a, b = (np.random.Generator(np.random.PCG64(21)) for _ in range(2))
+    a, b, c = (np.random.Generator(np.random.PCG64(21)) for _ in range(3))
     want = numpy_arrivals(delays.truncated_normal(b, (rows, lanes)), scale, shift)
-    z = a.standard_normal((rows, lanes))
-    assert (np.abs(z) > JITTER_SPAN).sum() >= 2
-    got = delays.affine_arrivals(z, scale, shift, DT, TOP, arrivalkernel.affine_arrivals, a)
-    assert got[1] is z  # the times are written into the draws
+    assert (np.abs(c.standard_normal((rows, lanes))) > JITTER_SPAN).sum() >= 2
+    loop = arrivalkernel.affine_arrivals
+    got = delays.affine_arrivals(a, True, (rows, lanes), scale, shift, DT, TOP, loop)
     for x, y in zip(got, want, strict=True):
         assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
     assert a.random() == b.random()
@@ -101,12 +100,13 @@ def test_the_one_pass_jitter_is_numpys_with_the_same_redraws(every_row: bool, ro
 def test_the_one_pass_uniform_is_numpys_and_draws_nothing_again() -> None:
     lanes, rows = 300, 40
     lo, hi = np.full(lanes, 0.003), np.linspace(0.004, 0.7, lanes)
-    u = np.random.default_rng(5).random((rows, lanes))
-    want = numpy_arrivals(u, hi - lo, lo[None, :])
-    got = delays.affine_arrivals(u.copy(), hi - lo, lo[None, :], DT, TOP, arrivals_loop())
+    a, b = (np.random.Generator(np.random.PCG64(5)) for _ in range(2))
+    want = numpy_arrivals(b.random((rows, lanes)), hi - lo, lo[None, :])
+    got = delays.affine_arrivals(a, False, (rows, lanes), hi - lo, lo[None, :], DT, TOP, loop_())
     for x, y in zip(got, want, strict=True):
-        assert x.tobytes() == y.tobytes()
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
     assert (want[0] == 1).any() and (want[0] > 60).any()  # the floor of one tick is reached
+    assert a.random() == b.random()  # as many draws taken
 
 
 def test_the_draws_drawn_again_are_clipped_below_the_tick_as_numpy_clips_them() -> None:
@@ -114,22 +114,33 @@ def test_the_draws_drawn_again_are_clipped_below_the_tick_as_numpy_clips_them() 
     clipped to the largest time below h, in the loop and where a cell is drawn again."""
     dt = 0.5
     top = math.nextafter(dt, 0.0)
-    a = np.zeros((3, 4))
-    a[1, 2], a[2, 0] = 9.0, -5.0  # outside the span
     scale, shift = np.zeros(4), np.full((1, 4), 1.25)
-    rng = np.random.Generator(np.random.PCG64(2))
-    offsets, within = delays.affine_arrivals(
-        a, scale, shift, dt, top, arrivalkernel.affine_arrivals, rng
-    )
-    assert (offsets == 2).all() and (within == top).all()
+    for first in (0.0, 9.0):  # none outside the span, then every draw outside it
+        rng = np.random.Generator(np.random.PCG64(2))
+        draws = rng.standard_normal((3, 4))
+        draws[...] = first
+        scripted = Scripted(draws[0], draws[1], draws[2], *([[0.5] * 12] if first else []))
+        loop = arrivalkernel.affine_arrivals
+        offsets, within = delays.affine_arrivals(
+            scripted,
+            True,
+            (3, 4),
+            scale,
+            shift,
+            dt,
+            top,
+            loop,  # type: ignore[arg-type]
+        )
+        assert (offsets == 2).all() and (within == top).all()
+        assert scripted.draws == [] and scripted.asked == [4, 4, 4, *([12] if first else [])]
 
 
-def arrivals_loop() -> Any:
+def loop_() -> Any:
     """The loop, refusing to be asked to draw again (a uniform has no span)."""
 
     def loop(*args: Any) -> Any:
         bad = arrivalkernel.affine_arrivals(*args)
-        assert args[5] == math.inf and len(bad) == 0
+        assert args[6] == math.inf and len(bad) == 0
         return bad
 
     return loop
