@@ -504,8 +504,7 @@ def walk_lerp(value: Any, at: Any, frac: Any, cols: Any, delay: Any) -> None:
 
 
 def loss_chain(
-    fresh_u: Any,
-    refresh_u: Any,
+    rng: Any,
     rho: Any,
     chained: Any,
     thresh: Any,
@@ -513,49 +512,65 @@ def loss_chain(
     flip: Any,
     carry: Any,
     k0: int,
+    chains: bool,
     every_one: bool,
     offsets: Any,
     lost: int,
 ) -> Any:
     """The losses of a chunk (server/losses.py, ``Losses._lost`` and ``_chain``, its numpy
-    code the reference) at ticks k0 .., marked ``lost`` (losses.LOST) in ``offsets`` (C, L):
-    a lane's fresh state is bad where ``fresh_u`` < ``rho``; a ``chained`` lane's state is
-    its fresh state at its last refresh (``refresh_u`` < ``thresh``, on a sent tick: one of
-    ``every``), else ``carry``, flipped once a message since on ``flip`` lanes (chained
-    ones); any other lane's is its fresh state. Arrays (L,) but the draws (C, L). Returns
-    each lane's state at the chunk's last tick ((L,) bools: ``carry``'s where not chained).
-    Row by row, branch-free but for the flips (their lanes' own pass)."""
-    c, lanes = fresh_u.shape
+    code the reference) at ticks k0 .., marked ``lost`` (losses.LOST) in ``offsets`` (C, L),
+    drawn here from ``rng`` as ``Losses._draws`` draws them: (C, L) uniforms ``fresh_u``,
+    then, when ``chains``, (C, L) ``refresh_u``, the same numbers in the same order (row by
+    row: no (C, L) arrays of draws). A lane's fresh state is bad where ``fresh_u`` <
+    ``rho``; a ``chained`` lane's state is its fresh state at its last refresh (``refresh_u``
+    < ``thresh``, on a sent tick: one of ``every``), else ``carry``, flipped once a message
+    since on ``flip`` lanes (chained ones); any other lane's is its fresh state. Arrays (L,).
+    Returns each lane's state at the chunk's last tick ((L,) bools: ``carry``'s where not
+    chained). Row by row, branch-free but for the flips (their lanes' own pass)."""
+    c, lanes = offsets.shape
     base = carry.copy()  # each chained lane's fresh state at its last refresh, or carried
     state = carry.copy()  # the flipping lanes' states
     last = np.full(lanes, -1, dtype=np.int64)  # the row of the last refresh, for the flips
     sent = chained.copy()  # whether a chained lane sends at the row's tick
     plain = np.empty(lanes, dtype=np.bool_)  # lanes marked in the first pass
-    flips = chains = False
+    flips = False
     for j in range(lanes):
         plain[j] = not (chained[j] and flip[j])
         flips = flips or not plain[j]
-        chains = chains or chained[j]
     if not chains:  # Bernoulli lanes alone: each message's own draw
         for i in range(c):
+            u = rng.random(lanes)
             for j in range(lanes):
-                offsets[i, j] = lost if fresh_u[i, j] < rho[j] else offsets[i, j]
+                offsets[i, j] = lost if u[j] < rho[j] else offsets[i, j]
         return state
+    fresh = np.empty((c, lanes), dtype=np.bool_)  # the fresh states: the first C x L draws
+    for i in range(c):
+        u = rng.random(lanes)
+        for j in range(lanes):
+            fresh[i, j] = u[j] < rho[j]
+    # each lane's tick modulo its send_every (a count, not a division a cell)
+    phase = np.empty(lanes, dtype=np.int64)
+    for j in range(lanes):
+        phase[j] = k0 % every[j]
     for i in range(c):
         k = k0 + i
+        refresh_u = rng.random(lanes)  # whether each step draws afresh: the next C x L
         if not every_one:
             for j in range(lanes):
-                sent[j] = chained[j] and k % every[j] == 0
+                ph = phase[j]
+                sent[j] = chained[j] & (ph == 0)
+                ph += 1
+                phase[j] = 0 if ph == every[j] else ph
         for j in range(lanes):
-            b = fresh_u[i, j] < rho[j]
-            hit = (refresh_u[i, j] < thresh[j]) & sent[j]
+            b = fresh[i, j]
+            hit = (refresh_u[j] < thresh[j]) & sent[j]
             base[j] = b if hit else base[j]
             bad = (base[j] if chained[j] else b) & plain[j]
             offsets[i, j] = lost if bad else offsets[i, j]
         if flips:
             for j in range(lanes):
                 if not plain[j]:
-                    if (refresh_u[i, j] < thresh[j]) & sent[j]:
+                    if (refresh_u[j] < thresh[j]) & sent[j]:
                         last[j] = i
                     since = k0 + last[j]
                     steps = (k - since) if every_one else (k // every[j] - since // every[j])

@@ -83,7 +83,6 @@ class Losses:
         self._flip_all = lam < 0
         self._end: BoolArray | None = None  # the chain lanes' states at the last chunk's end
         self._index = -1  # the last chunk marked
-        self._scratch: FloatArray | None = None  # _draws' buffers, (1 or 2, C, L)
 
     def mark(self, c: int, offsets: IntArray) -> None:
         """Chunk c's lost messages set to LOST in ``offsets`` (C, L)."""
@@ -118,16 +117,15 @@ class Losses:
 
     def _mark_by_loop(self, c: int, offsets: IntArray) -> None:
         """``_lost`` by the compiled loop (arrivalkernel's ``loss_chain``): chunk c's lost
-        messages marked LOST in ``offsets`` (C, L), the same draws and states."""
-        fresh_u, refresh_u = self._draws(c, scratch=True)
+        messages marked LOST in ``offsets`` (C, L), the same draws (the loop draws them, as
+        ``_draws`` does) and states."""
         carry = np.zeros(self.lanes, dtype=bool)
         if self._chained:
             before = self._end if c == self._index + 1 else None
             carry[self._chain_cols] = self._into(c) if before is None else before
         assert self._loop is not None
         end = self._loop(
-            fresh_u,
-            fresh_u if refresh_u is None else refresh_u,  # not read without a chain
+            self._rng(LOSS_PART, c),
             self._rho,
             self._chain_lanes,
             self._refresh_all,
@@ -135,6 +133,7 @@ class Losses:
             self._flip_all,
             carry,
             c * self.chunk,
+            self._chained,
             self._every_one,
             offsets,
             LOST,
@@ -142,22 +141,13 @@ class Losses:
         if self._chained:
             self._end = end[self._chain_cols]
 
-    def _draws(self, c: int, scratch: bool = False) -> tuple[FloatArray, FloatArray | None]:
+    def _draws(self, c: int) -> tuple[FloatArray, FloatArray | None]:
         """Chunk c's uniforms for the losses, shape (C, L): the fresh states first, then
-        (only if some lane is a chain) whether each step draws afresh. With ``scratch``,
-        into the schedule's own buffers (the same numbers), overwritten by the next call
-        with scratch: its pages stay mapped, where a fresh 16 MB array a chunk is paged in
-        each time."""
+        (only if some lane is a chain) whether each step draws afresh."""
         shape = (self.chunk, self.lanes)
         rng = self._rng(LOSS_PART, c)
-        if not scratch:
-            fresh = rng.random(shape)
-            return fresh, rng.random(shape) if self._chained else None
-        if self._scratch is None:
-            self._scratch = np.empty((2 if self._chained else 1, *shape))
-        buf = self._scratch
-        rng.random(out=buf[0])
-        return buf[0], rng.random(out=buf[1]) if self._chained else None
+        fresh = rng.random(shape)
+        return fresh, rng.random(shape) if self._chained else None
 
     def _refreshes(self, c: int, refresh_u: FloatArray) -> BoolArray:
         """Where chunk c's chain lanes draw afresh, shape (C, Lc): only on sent ticks (the
