@@ -201,7 +201,9 @@ class Walk:
             value = fold(s.delay[cols] + s.delay_walk[cols] * z, lo, hi)
             at = knot - first
             if self._lerp is not None:  # the same products and sums, in one pass
-                self._lerp(value, at, frac[:, 0], cols, delay)
+                # (C order: the fancy index above leaves it F, and the loop then does not
+                # vectorize)
+                self._lerp(np.ascontiguousarray(value), at, frac[:, 0], cols, delay)
             else:
                 delay[:, cols] = (1.0 - frac) * value[at] + frac * value[at + 1]
 
