@@ -410,6 +410,7 @@ class Schedule:
         for rows, nominal, lanes in self._tables:
             at = np.searchsorted(rows[:, 0], sigma, side="right") - 1
             col = np.where(at >= 0, rows[np.maximum(at, 0), 1], nominal)
-            delay[:, lanes] = col[:, None]
+            # every lane's the same rows: a broadcast, not a scatter of C x L cells
+            delay[:, slice(None) if len(lanes) == s.lanes else lanes] = col[:, None]
         self._walk.fill(delay, sigma)
         return delay
