@@ -354,7 +354,8 @@ class Schedule:
         s, shape = self.spec, (self.chunk, self.spec.lanes)
         fused, dt, top = self._affine_loop, self.dt, self._top
         if fused is not None and self._every_uniform and not self._jitter:
-            # lo + (hi - lo) u, as numpy's in place below, and its arrivals in one pass
+            # lo + (hi - lo) u, as numpy's in place below, and its arrivals in one pass, u
+            # drawn by the loop (the same Generator's draws, in the same order)
             return delays.affine_arrivals(
                 self._rng(DELAY_PART, c),
                 False,
@@ -370,7 +371,7 @@ class Schedule:
             assert delay is not None  # else the schedule is static
             return delays.arrivals_of(delay, dt, top, self._offsets_loop)
         rng = self._rng(JITTER_PART, c)
-        if fused is not None:  # T + jitter z, truncated and turned into arrivals in one pass
+        if fused is not None:  # T + jitter z (drawn by the loop), truncated, into arrivals
             shift = s.delay[None, :] if delay is None else delay
             return delays.affine_arrivals(rng, True, shape, s.jitter, shift, dt, top, fused)
         z = truncated_normal(rng, shape)
