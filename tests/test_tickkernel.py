@@ -304,6 +304,7 @@ def test_many_lanes_take_the_compiled_loops_unless_told_or_without_numba(
     "channel",
     [
         {"loss": 0.2, "loss_burst": 3.0},
+        {"loss": 0.2, "loss_burst": 3.0, "send_every": [1, 2, 3, 2, 4]},  # phases, no flips
         {"loss": 0.5, "loss_burst": 1.5, "send_every": [1, 2, 3, 2, 1]},  # flips (a + b > 1)
         {"loss": [0.5, 0.0, 0.3, 0.5, 0.2], "loss_burst": [1.5, 1.0, 4.0, 1.0, 2.0]},
     ],
