@@ -354,21 +354,26 @@ class Schedule:
         s, shape = self.spec, (self.chunk, self.spec.lanes)
         fused, dt, top = self._affine_loop, self.dt, self._top
         if fused is not None and self._every_uniform and not self._jitter:
-            # lo + (hi - lo) u, as numpy's in place below, and its arrivals in one pass
-            u = self._rng(DELAY_PART, c).random(shape)
+            # lo + (hi - lo) u, as numpy's in place below, and its arrivals in one pass, u
+            # drawn by the loop (the same Generator's draws, in the same order)
             return delays.affine_arrivals(
-                u, s.delay_max - s.delay_min, s.delay_min[None, :], dt, top, fused
+                self._rng(DELAY_PART, c),
+                False,
+                shape,
+                s.delay_max - s.delay_min,
+                s.delay_min[None, :],
+                dt,
+                top,
+                fused,
             )
         delay = self._delay_model(c)
         if not self._jitter:
             assert delay is not None  # else the schedule is static
             return delays.arrivals_of(delay, dt, top, self._offsets_loop)
         rng = self._rng(JITTER_PART, c)
-        if fused is not None:  # T + jitter z, truncated and turned into arrivals in one pass
+        if fused is not None:  # T + jitter z (drawn by the loop), truncated, into arrivals
             shift = s.delay[None, :] if delay is None else delay
-            return delays.affine_arrivals(
-                rng.standard_normal(shape), s.jitter, shift, dt, top, fused, rng
-            )
+            return delays.affine_arrivals(rng, True, shape, s.jitter, shift, dt, top, fused)
         z = truncated_normal(rng, shape)
         z *= s.jitter
         if delay is None:  # constant delays plus the jitter: T + J summed in z
@@ -406,6 +411,7 @@ class Schedule:
         for rows, nominal, lanes in self._tables:
             at = np.searchsorted(rows[:, 0], sigma, side="right") - 1
             col = np.where(at >= 0, rows[np.maximum(at, 0), 1], nominal)
-            delay[:, lanes] = col[:, None]
+            # every lane's the same rows: a broadcast, not a scatter of C x L cells
+            delay[:, slice(None) if len(lanes) == s.lanes else lanes] = col[:, None]
         self._walk.fill(delay, sigma)
         return delay
