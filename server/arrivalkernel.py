@@ -18,6 +18,7 @@ server/arrivals.py's: messages shape (N,), cells (P, H) row-major, lanes (H,).
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Callable
 from functools import cache
@@ -78,12 +79,47 @@ def loops() -> dict[str, Callable[..., Any]]:
     jit = numba.njit(cache=True, fastmath=False, boundscheck=False)
     from server import tickjit  # numba's own module-level loops: they call each other
 
-    return {name: jit(f) for name, f in _PYTHON.items()} | {"by_block": tickjit.by_block}
+    compiled = {name: jit(f) for name, f in _PYTHON.items()} | {"by_block": tickjit.by_block}
+    if not draws_agree(compiled["draw_rows"]):
+        logging.getLogger(__name__).warning(
+            "numba's Generator draws differ from numpy's here: the link schedule draws by "
+            "numpy (the same numbers, slower)"
+        )
+        for name in DRAWING:
+            del compiled[name]
+    return compiled
 
 
 def loop(name: str, kernel: str) -> Callable[..., Any] | None:
-    """The compiled loop ``name`` for ``kernel`` ``numba`` (a resolved one), None for numpy."""
-    return loops()[name] if kernel == "numba" else None
+    """The compiled loop ``name`` for ``kernel`` ``numba`` (a resolved one), None for numpy,
+    and None for a loop of ``DRAWING`` where numba's draws are not numpy's."""
+    if kernel != "numba":
+        return None
+    compiled = loops()
+    return compiled.get(name) if name in DRAWING else compiled[name]
+
+
+def draw_rows(rng: Any, normal: bool, out: Any) -> None:
+    """``out`` (C, L) drawn row by row from ``rng`` as the DRAWING loops draw: standard
+    normal when ``normal``, else uniform on [0, 1)."""
+    for i in range(out.shape[0]):
+        out[i] = rng.standard_normal(out.shape[1]) if normal else rng.random(out.shape[1])
+
+
+def draws_agree(draw: Callable[..., Any], seed: int = 2026, rows: int = 100) -> bool:
+    """Whether ``draw`` (``draw_rows``, compiled) gives numpy's own numbers: (rows, 2000)
+    normals (some 50 through the ziggurat's tail at 100 rows), then as many uniforms, from
+    one Generator against another of the same seed, and the same state after. The DRAWING
+    loops call numba's port of numpy's Generator methods, which keeps today's numbers only
+    while the two agree to the bit (a numba or numpy release could part them)."""
+    ours, theirs = (np.random.Generator(np.random.PCG64(seed)) for _ in range(2))
+    for normal in (True, False):
+        got = np.empty((rows, 2000))
+        draw(ours, normal, got)
+        want = theirs.standard_normal(got.shape) if normal else theirs.random(got.shape)
+        if got.tobytes() != want.tobytes():
+            return False
+    return bool(ours.random() == theirs.random())
 
 
 def plan_cells(
@@ -583,7 +619,12 @@ def loss_chain(
     return state
 
 
+#: The loops that draw on the schedule's Generator themselves (numba's own standard_normal
+#: and random): taken only while ``draws_agree`` (checked once, when the loops load).
+DRAWING = ("affine_arrivals", "loss_chain")
+
 _PYTHON: dict[str, Callable[..., Any]] = {
+    "draw_rows": draw_rows,
     "loss_chain": loss_chain,
     "arrival_offsets": arrival_offsets,
     "affine_arrivals": affine_arrivals,

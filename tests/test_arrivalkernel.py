@@ -390,11 +390,66 @@ def test_every_loop_is_compiled_cached_without_fast_math_or_bounds_checks(
     monkeypatch.setattr(server, "tickjit", tickjit, raising=False)
     arrivalkernel.loops.cache_clear()
     monkeypatch.setattr(importlib, "import_module", lambda name: Stand)
+    checked: list[Any] = []
+    agree = True
+    monkeypatch.setattr(arrivalkernel, "draws_agree", lambda d: checked.append(d) or agree)
     try:
         got: dict[str, Any] = dict(arrivalkernel.loops())
         assert asked == [{"cache": True, "fastmath": False, "boundscheck": False}]
         assert set(got) == {*arrivalkernel._PYTHON, "by_block"}
+        assert checked == [got["draw_rows"]]  # the compiled draw is what is checked
         assert got.pop("by_block") == "tickjit's by_block"
         assert all(v == ("compiled", arrivalkernel._PYTHON[k]) for k, v in got.items())
+        # numba's draws not numpy's: the loops that draw are left out (numpy draws)
+        arrivalkernel.loops.cache_clear()
+        agree = False
+        assert set(arrivalkernel.loops()) == {*arrivalkernel._PYTHON, "by_block"} - set(
+            arrivalkernel.DRAWING
+        )
     finally:
         arrivalkernel.loops.cache_clear()
+
+
+def test_draws_agree_only_with_numpys_own_draws_and_state() -> None:
+    """``draws_agree`` passes numpy's own draws row by row (``draw_rows`` as Python), and
+    fails a draw one bit off, a uniform for a normal, or one that takes a draw more."""
+
+    def off_by_a_bit(rng: np.random.Generator, normal: bool, out: Any) -> None:
+        arrivalkernel.draw_rows(rng, normal, out)
+        out[7, 11] = np.nextafter(out[7, 11], np.inf)
+
+    def uniforms(rng: np.random.Generator, normal: bool, out: Any) -> None:
+        arrivalkernel.draw_rows(rng, False, out)
+
+    def one_more(rng: np.random.Generator, normal: bool, out: Any) -> None:
+        arrivalkernel.draw_rows(rng, normal, out)
+        if not normal:
+            rng.random()
+
+    assert arrivalkernel.draws_agree(arrivalkernel.draw_rows)
+    assert arrivalkernel.draws_agree(arrivalkernel.draw_rows, seed=5, rows=3)
+    for bad in (off_by_a_bit, uniforms, one_more):
+        assert not arrivalkernel.draws_agree(bad)
+
+
+@needs_numba
+def test_numbas_draws_are_numpys_here_and_the_drawing_loops_are_taken() -> None:
+    compiled = arrivalkernel.loops()
+    assert arrivalkernel.draws_agree(compiled["draw_rows"])
+    for name in arrivalkernel.DRAWING:
+        assert arrivalkernel.loop(name, "numba") is compiled[name]
+
+
+def test_where_numbas_draws_differ_the_schedule_draws_by_numpy(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A loop of DRAWING missing from the loaded loops (their draws differed) is None, as for
+    numpy; any other loop is still required; numpy takes none."""
+    loaded = {"plan_cells": len, "loss_chain": len}
+    monkeypatch.setattr(arrivalkernel, "loops", lambda: loaded)
+    assert arrivalkernel.loop("affine_arrivals", "numba") is None
+    assert arrivalkernel.loop("loss_chain", "numba") is len
+    assert arrivalkernel.loop("plan_cells", "numba") is len
+    assert arrivalkernel.loop("plan_cells", "numpy") is None
+    with pytest.raises(KeyError):
+        arrivalkernel.loop("block_sums", "numba")
