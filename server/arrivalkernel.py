@@ -122,9 +122,9 @@ def plan_cells(
     - ``kinds`` (5, H) bool: ``LaneKinds``' scaling, repeat, made, ph, ph_repeat;
     - ``scratch`` (P, H, 3) int32 and ``key`` (P, H): each cell's candidate and newest send
       tick from k0 (the messages in flight were sent within a ring of k0: ``Planner``
-      checks that int32 holds the ring), the candidate's message, and its key; NONE, NONE,
-      any and -1.0 on entry and the same on return (the pass that reads them puts them
-      back: no fill a block); ``used`` (N + 1,) bool scratch, False on entry and return;
+      checks that int32 holds the ring), the candidate's message, and its key; any on
+      entry (the plan fills them first); ``used`` (N + 1,) bool scratch, False on entry
+      and return;
     - ``sg`` (2, P, H) int64: cand, newest_sig; ``ix`` (6, P, H) (int32 or int64): planned,
       used, prev, made_ix, newest (the pool index of E_sent), last; ``rows`` (P, 2, H) the
       pool rows; ``flags`` (2, P, H) bool: fresh, ph_rep; ``gap`` (P, H); ``made_any`` (P,);
@@ -153,6 +153,13 @@ def plan_cells(
     timed = np.empty(h)
     for ln in range(h):
         timed[ln] = 0.0 if scaling[ln] else 1.0
+    # Empty cells first, in order: the scatter then finds the cells in the cache (filled
+    # when the last block's plan read them, they had left it: a third of the plan's time)
+    for i in range(p):
+        for ln in range(h):
+            scratch[i, ln, 0] = NONE
+            scratch[i, ln, 1] = NONE
+            key[i, ln] = -1.0
     for m in range(n):
         i, ln = at[m] - k0, lane[m]
         s = sig[m] - k0
@@ -173,9 +180,7 @@ def plan_cells(
     for i in range(p):
         for ln in range(h):
             rel, w = scratch[i, ln, 0], scratch[i, ln, 2]
-            scratch[i, ln, 0] = NONE
             c = (rel + k0) if rel != NONE else EMPTY
-            key[i, ln] = -1.0
             b, lt = before[ln], lst[ln]  # (loads outside a select's arms)
             newer = c > b  # EMPTY is below any send tick
             f = (c != EMPTY) & (newer | (not scaling[ln]))
@@ -192,7 +197,6 @@ def plan_cells(
     for i in range(p):
         for ln in range(h):
             rel = scratch[i, ln, 1]
-            scratch[i, ln, 1] = NONE
             nf = (rel + k0) if rel != NONE else EMPTY
             r = max(run[ln], nf)
             run[ln] = r
@@ -285,9 +289,8 @@ def plan_cells(
 
 
 def block_sums(
-    planned: Any,
+    gave: Any,
     newest: Any,
-    energy: Any,
     esent: Any,
     given: Any,
     observer_min: Any,
@@ -295,11 +298,12 @@ def block_sums(
     lanes_given: Any,
 ) -> Any:
     """The receiver's sums over block ticks (``Receiver._sync``): from ``given`` (H,) the
-    energy given after each tick (``energy`` at ``planned`` (m, H) summed in tick order;
+    energy given after each tick (``gave`` (m, H), the energies at the plan's ``planned``
+    as the ticks read them, summed in tick order;
     the ``lanes`` (S,) of server/passivity.py take their own, ``lanes_given`` (m, S)), the
     observer E_sent(newest) - given after each, its minimum into ``observer_min`` (H,).
     Returns (given, seen, observer) after the last tick, shape (H,) each."""
-    m, h = planned.shape
+    m, h = gave.shape
     run = given.copy()
     special = np.full(h, -1, dtype=np.int64)
     for j in range(len(lanes)):
@@ -307,7 +311,7 @@ def block_sums(
     own = len(lanes) > 0
     for i in range(m):
         for ln in range(h):
-            g = run[ln] + energy[planned[i, ln]]
+            g = run[ln] + gave[i, ln]
             run[ln] = g
             if own and special[ln] >= 0:
                 g = lanes_given[i, special[ln]]
@@ -345,8 +349,8 @@ class Planner:
         if cap_h != h or cap_p < p or self._idx is not idx:
             cap_p, cap_n = p, 0
             self._idx = idx
-            self._scratch = np.full((p, h, 3), NONE, dtype=np.int32)
-            self._key = np.full((p, h), -1.0)
+            self._scratch = np.empty((p, h, 3), dtype=np.int32)  # filled by the plan
+            self._key = np.empty((p, h))
             self._sg = np.empty((2, p, h), dtype=np.int64)
             self._ix: NDArray[Any] = np.empty((6, p, h), dtype=idx)
             self._rows: NDArray[Any] = np.empty((p, 2, h), dtype=idx)

@@ -40,15 +40,19 @@ class BlockSums:
         given: FloatArray,
         observer_min: FloatArray,
         special: tuple[IntArray, FloatArray] | None,
+        gave: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """From ``given`` before the ticks: (given, seen, observer) after the last, shape
         (H,) each, ``observer_min`` lowered in place. ``planned`` and ``newest`` (m, H)
         index ``energy`` and ``esent``; ``special``: the lanes (S,) whose given is their own
-        (server/passivity.py) and that given after each tick (m, S)."""
+        (server/passivity.py) and that given after each tick (m, S). ``gave`` (m, H): the
+        energies at ``planned`` as the ticks read them (receive_tick's), if kept: the loop
+        reads them in order, not again at random (numpy takes its own)."""
         if self._loop is not None:
             lanes, own = special or (self._no_lanes, np.zeros((len(planned), 0)))
+            at_planned = energy.take(planned) if gave is None else gave
             out: tuple[FloatArray, FloatArray, FloatArray] = self._loop(
-                planned, newest, energy, esent, given, observer_min, lanes, own
+                at_planned, newest, esent, given, observer_min, lanes, own
             )
             return out
         m = len(planned)

@@ -141,6 +141,8 @@ class Receiver(Ring):
             self._file_loop = tickkernel.loop("file_tick", self.kernel)
         self._tick = tickkernel.loop("receive_tick", self.kernel) or tickkernel.receive_numpy
         self._buf = np.zeros(h)  # receive_tick's scratch
+        # the energies each tick of the block gave (receive_tick's), for the block's sums
+        self._gave: FloatArray = np.zeros((0, h))
         self._su = np.full(h, EMPTY, dtype=np.int64)
         self._newest = np.full(h, EMPTY, dtype=np.int64)
         self._given = np.zeros(h)
@@ -277,6 +279,8 @@ class Receiver(Ring):
             k0, p, msgs, self._kinds, self._su, self._newest, self._slots, live, self._tdpa_any
         )
         self._plan = pl
+        if len(self._gave) < pl.ticks:
+            self._gave = np.zeros((pl.ticks, self._h))
         self._ri = self._si = self._ci = self._cs = 0
         self._eager = pl.special is not None
         # the controller alone (no reservoir may hold energy): test ticks ahead, run the
@@ -336,6 +340,7 @@ class Receiver(Ring):
                 pl.waste_ph[a:b],
                 pl.live,
                 self._buf,
+                self._gave[i],
             )
             to_d -= to_r
             self.flight -= given - made + to_d + to_r
@@ -417,6 +422,7 @@ class Receiver(Ring):
                 self._given,
                 self._observer_min,
                 own,
+                self._gave[a:b],
             )
             self._espool[self._slots.held] = self._seen
             if self._eager:

@@ -124,20 +124,22 @@ def py_receive_tick(
     waste_ph: Any,
     live: bool,
     buf: Any,
+    gave: Any,
 ) -> Any:
     """One tick of ``Receiver.receive_rows`` but for the controller: the pool rows ``rows``
-    (2H,) into ``out`` (2H, 2); the sums of ``energy`` at ``planned`` (H,) (given), at
-    ``made_ix`` (H,) when ``made``, at the tick's unused arrivals ``waste_ix`` (all, and
-    those of ``waste_ph`` lanes when ``live``); ``buf`` scratch of at least H and
-    len(waste_ix). Returns (given, made, wasted, to the reservoirs)."""
+    (2H,) into ``out`` (2H, 2); the sums of ``energy`` at ``planned`` (H,) (given; those
+    energies are left in ``gave`` (H,), for the block's sums), at ``made_ix`` (H,) when
+    ``made``, at the tick's unused arrivals ``waste_ix`` (all, and those of ``waste_ph``
+    lanes when ``live``); ``buf`` scratch of at least H and len(waste_ix). Returns (given,
+    made, wasted, to the reservoirs)."""
     for r in range(len(rows)):
         src = rows[r]
         out[r, 0] = pool_rows[src, 0]
         out[r, 1] = pool_rows[src, 1]
     h = len(planned)
     for ln in range(h):
-        buf[ln] = energy[planned[ln]]
-    given = pairwise_sum(buf, h)
+        gave[ln] = energy[planned[ln]]
+    given = pairwise_sum(gave, h)
     made_e = 0.0
     if made:
         for ln in range(h):

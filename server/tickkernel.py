@@ -242,10 +242,12 @@ def receive_numpy(
     waste_ph: BoolArray,
     live: bool,
     buf: FloatArray,
+    gave: FloatArray,
 ) -> tuple[float, float, float, float]:
     """server/tickjit.py's ``receive_tick`` by numpy: the reference (``buf`` unused)."""
     pool_rows.take(rows, 0, out, "clip")
-    given = float(_SUM(energy.take(planned)))
+    energy.take(planned, 0, gave, "clip")
+    given = float(_SUM(gave))
     made_e = float(_SUM(energy.take(made_ix))) if made else 0.0
     wasted = to_r = 0.0
     if len(waste_ix):

@@ -177,8 +177,8 @@ def test_the_compiled_plan_is_numpys_plan(seed: int, monkeypatch: pytest.MonkeyP
 
 @needs_numba
 def test_a_planner_reuses_its_buffers_and_gives_each_block_its_plan() -> None:
-    """One Planner, block after block of different sizes and kinds (its scratch is put
-    back as it is read): each plan as a fresh one."""
+    """One Planner, block after block of different sizes and kinds (its scratch, left as
+    the last plan filled it, is filled anew first): each plan as a fresh one."""
     planner = arrivalkernel.Planner()
     for seed in range(30):
         args = random_plan_inputs(seed % 7 if seed < 14 else seed)
@@ -209,7 +209,7 @@ def test_the_compiled_plan_writes_the_special_lanes_cells_only_where_it_can_read
         arrivalkernel.loops()["plan_cells"](
             m.at, m.lane, m.sig, m.fr, k0, kind_rows, su, newest, slots.mask, slots.held,
             slots.zero, live, tdpa, special, bool(kinds.made.any()),
-            np.full((p, h, 3), arrivalkernel.NONE, dtype=np.int32), np.full((p, h), -1.0),
+            np.full((p, h, 3), 3, dtype=np.int32), np.full((p, h), 9.0),  # any: filled first
             np.empty((2, p, h), dtype=np.int64), ix, rows, flags, gap,
             np.empty(p, dtype=np.bool_), np.empty((3, len(m.sig) + 1), dtype=np.int64),
             np.empty(len(m.sig) + 1, dtype=np.bool_), np.empty((2, p + 1), dtype=np.int64),
@@ -258,6 +258,12 @@ def test_the_compiled_block_sums_are_numpys(seed: int) -> None:
     for a, b in zip(want, got, strict=True):
         assert a.tobytes() == b.tobytes(), seed
     assert low_slow.tobytes() == low_fast.tobytes(), seed
+    # with the ticks' energies kept (the receiver's receive_tick rows), the same sums
+    low_kept = low.copy()
+    kept = fast.run(planned, newest, energy, esent, given, low_kept, own, energy[planned])
+    for a, b in zip(want, kept, strict=True):
+        assert a.tobytes() == b.tobytes(), seed
+    assert low_slow.tobytes() == low_kept.tobytes(), seed
 
 
 @needs_numba

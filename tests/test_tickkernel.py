@@ -229,14 +229,18 @@ def test_the_compiled_tick_gathers_and_sums_as_numpy(seed: int) -> None:
     )
     rows, planned, made_ix, made, waste_ix, waste_ph, live = args
     outs = [np.zeros((2 * h, 2)) for _ in range(2)]
+    gave = [np.full(h, np.nan) for _ in range(2)]
     want = tickkernel.receive_numpy(
-        pool, rows, outs[0], energy, planned, made_ix, made, waste_ix, waste_ph, live, np.zeros(0)
-    )
+        pool, rows, outs[0], energy, planned, made_ix, made, waste_ix, waste_ph, live,
+        np.zeros(0), gave[0],
+    )  # fmt: skip
     got = tickkernel.loops()["receive_tick"](
         pool, rows, outs[1], energy, planned, made_ix, made, waste_ix, waste_ph, live,
-        np.zeros(max(h, w)),
+        np.zeros(max(h, w)), gave[1],
     )  # fmt: skip
     assert outs[0].tobytes() == outs[1].tobytes() and outs[0].tobytes() == pool[rows].tobytes()
+    # the energies given, left for the block's sums
+    assert gave[0].tobytes() == gave[1].tobytes() == energy[planned].tobytes()
     assert want == tuple(got), seed
     if made and live and w:
         assert want[1] > 0.0 and want[3] == float(np.add.reduce(energy[waste_ix[waste_ph]]))
