@@ -404,6 +404,8 @@ class InFlight:
         for b in range(k0 // self.ticks, (k0 + ticks - 1) // self.ticks + 1):
             parts.extend(self._by_block.pop(b, []))
         got = _joined(parts)
+        if k0 % self.ticks == 0 and ticks % self.ticks == 0:  # whole blocks: all of them
+            return got
         inside = got.at < k0 + ticks
         if bool(inside.all()):
             return got
