@@ -34,6 +34,42 @@ def _jit(f: F) -> F:
     return out
 
 
+def _prefetch() -> Callable[[Any, Any], None]:
+    """``prefetch(a, j)``: asks for the cache line of ``a``'s j-th element (flat, C order)
+    without waiting for it (LLVM's prefetch: read, kept in all levels); compiled loops
+    only (without the JIT it does nothing)."""
+    if getattr(getattr(_numba, "config", None), "DISABLE_JIT", True):  # (or a stand-in)
+
+        def nothing(a: Any, j: Any) -> None:
+            """(no JIT: nothing to ask)"""
+
+        return nothing
+    ir: Any = importlib.import_module("llvmlite.ir")  # (untyped, as numba)
+    cgutils: Any = importlib.import_module("numba.core.cgutils")
+    types: Any = importlib.import_module("numba.core.types")
+    intrinsic: Any = importlib.import_module("numba.extending").intrinsic
+
+    def typed(typingctx: Any, a: Any, j: Any) -> Any:
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            ary = context.make_array(signature.args[0])(context, builder, args[0])
+            at = context.cast(builder, args[1], signature.args[1], types.intp)
+            byte = ir.IntType(8).as_pointer()
+            i32 = ir.IntType(32)
+            fnty = ir.FunctionType(ir.VoidType(), [byte, i32, i32, i32])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+            where = builder.bitcast(builder.gep(ary.data, [at]), byte)
+            # read (0), locality 3 (keep in every level), data cache (1)
+            builder.call(fn, [where, i32(0), i32(3), i32(1)])
+            return context.get_dummy_value()
+
+        return types.void(a, j), codegen
+
+    out: Callable[[Any, Any], None] = intrinsic(typed)
+    return out
+
+
+prefetch = _prefetch()
+
 #: numpy's pairwise block (``PW_BLOCKSIZE``).
 PW_BLOCK = 128
 
@@ -132,11 +168,19 @@ def py_receive_tick(
     ``made``, at the tick's unused arrivals ``waste_ix`` (all, and those of ``waste_ph``
     lanes when ``live``); ``buf`` scratch of at least H and len(waste_ix). Returns (given,
     made, wasted, to the reservoirs)."""
+    h = len(planned)
+    w = len(waste_ix)
+    # every line the tick reads at random asked for first (a lane's message is one line,
+    # server/ring.py): the misses then overlap, the loops below wait less on each
+    for ln in range(h):
+        prefetch(pool_rows, rows[ln] * 2)
+        prefetch(energy, planned[ln])
+    for j in range(w):
+        prefetch(energy, waste_ix[j])
     for r in range(len(rows)):
         src = rows[r]
         out[r, 0] = pool_rows[src, 0]
         out[r, 1] = pool_rows[src, 1]
-    h = len(planned)
     for ln in range(h):
         gave[ln] = energy[planned[ln]]
     given = pairwise_sum(gave, h)
@@ -145,7 +189,6 @@ def py_receive_tick(
         for ln in range(h):
             buf[ln] = energy[made_ix[ln]]
         made_e = pairwise_sum(buf, h)
-    w = len(waste_ix)
     wasted = to_r = 0.0
     if w:
         for j in range(w):
