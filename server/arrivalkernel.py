@@ -71,12 +71,24 @@ def resolve(kernel: str | None = None, lanes: int = 0) -> str:
     return chosen
 
 
+def _ask_nothing(a: Any, j: Any) -> None:
+    """(in Python: nothing to ask)"""
+
+
+#: server/tickjit.py's ``prefetch`` once the loops are compiled (``loops``): asks for the
+#: cache line of a[j] without waiting (``block_sums``' reads at random); else nothing.
+prefetch: Callable[[Any, Any], None] = _ask_nothing
+
+
 @cache
 def loops() -> dict[str, Callable[..., Any]]:
     """The compiled loops by name, compiled on first use (cached on disk by numba)."""
+    global prefetch
     numba = import_numba(f"{KERNEL_ENV}=numba", "numpy")
     jit = numba.njit(cache=True, fastmath=False, boundscheck=False)
     from server import tickjit  # numba's own module-level loops: they call each other
+
+    prefetch = tickjit.prefetch  # (a global of the loops, bound before they compile)
 
     return {name: jit(f) for name, f in _PYTHON.items()} | {"by_block": tickjit.by_block}
 
@@ -309,7 +321,12 @@ def block_sums(
     for j in range(len(lanes)):
         special[lanes[j]] = j
     own = len(lanes) > 0
+    # E_sent at the newest is read at random: each tick's lines asked for a tick ahead
+    for ln in range(h if m else 0):
+        prefetch(esent, newest[0, ln])
     for i in range(m):
+        for ln in range(h if i + 1 < m else 0):
+            prefetch(esent, newest[i + 1, ln])
         for ln in range(h):
             g = run[ln] + gave[i, ln]
             run[ln] = g

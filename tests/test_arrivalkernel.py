@@ -366,8 +366,9 @@ def test_every_loop_is_compiled_cached_without_fast_math_or_bounds_checks(
             return lambda f: ("compiled", f)
 
     # the filing is server/tickjit.py's (it shares its prefix sum with tickkernel's sends)
-    tickjit = types.SimpleNamespace(by_block="tickjit's by_block")
+    tickjit = types.SimpleNamespace(by_block="tickjit's by_block", prefetch="tickjit's prefetch")
     monkeypatch.setitem(sys.modules, "server.tickjit", tickjit)
+    monkeypatch.setattr(arrivalkernel, "prefetch", arrivalkernel.prefetch)  # (put back after)
     monkeypatch.setattr(server, "tickjit", tickjit, raising=False)
     arrivalkernel.loops.cache_clear()
     monkeypatch.setattr(importlib, "import_module", lambda name: Stand)
@@ -376,6 +377,7 @@ def test_every_loop_is_compiled_cached_without_fast_math_or_bounds_checks(
         assert asked == [{"cache": True, "fastmath": False, "boundscheck": False}]
         assert set(got) == {*arrivalkernel._PYTHON, "by_block"}
         assert got.pop("by_block") == "tickjit's by_block"
+        assert arrivalkernel.prefetch == "tickjit's prefetch"  # bound before the loops compile
         assert all(v == ("compiled", arrivalkernel._PYTHON[k]) for k, v in got.items())
     finally:
         arrivalkernel.loops.cache_clear()
