@@ -48,12 +48,24 @@ UNSENT_OFFSET = 0
 LOST_OFFSET = -1
 
 
+def _ask_nothing(a: Any, j: Any) -> None:
+    """(in Python: nothing to ask)"""
+
+
+#: server/tickjit.py's ``prefetch`` once the loops are compiled (``loops``): asks for the
+#: cache line of a[j] without waiting (``sync_block``'s held copies); else nothing.
+prefetch: Callable[[Any, Any], None] = _ask_nothing
+
+
 @cache
 def loops() -> dict[str, Callable[..., Any]]:
     """The compiled loops by name, compiled on first use (cached on disk by numba)."""
+    global prefetch
     numba = import_numba(f"{KERNEL_ENV}=numba", "numpy")
     jit = numba.njit(cache=True, fastmath=False, boundscheck=False)
     from server import tickjit  # numba's own module-level loops: they call each other
+
+    prefetch = tickjit.prefetch  # (a global of the loops, bound before they compile)
 
     jitted: dict[str, Callable[..., Any]] = {
         "receive_tick": tickjit.receive_tick,
@@ -180,6 +192,12 @@ def sync_block(
         lt = last_row[ln]
         su[ln] = cand[lt, ln] if lt >= 0 else sigma_used0[ln]
         newest[ln] = newest_row[ln]
+        # the copies' sources are read at random: their lines asked for first
+        slot = su[ln] & mask
+        prefetch(pool_rows, (slot * h + ln) * CELL_ROWS * 2)
+        prefetch(energy, slot * h + ln)
+    for ln in range(h):
+        lt = last_row[ln]
         if lt >= a:
             src = ((su[ln] & mask) * h + ln) * CELL_ROWS
             dst = (held_slot * h + ln) * CELL_ROWS
