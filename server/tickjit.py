@@ -22,6 +22,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from server.arrivalkernel import prefetch
 from server.arrivals import CELL_ROWS
 
 _numba: Any = importlib.import_module("numba")  # untyped; tickkernel checked it is there
@@ -33,6 +34,46 @@ def _jit(f: F) -> F:
     out: F = _numba.njit(cache=True, fastmath=False, boundscheck=False)(f)
     return out
 
+
+def _overload_prefetch() -> None:
+    """Compiled loops call arrivalkernel's ``prefetch`` as LLVM's prefetch of the line of
+    ``a``'s j-th element (flat, C order; read, kept in every level): numba's overload of
+    that Python function (which does nothing), so the loops' Python form stays as it is.
+    Not under NUMBA_DISABLE_JIT (or a stand-in), where the Python function runs."""
+    if getattr(getattr(_numba, "config", None), "DISABLE_JIT", True):
+        return
+    ir: Any = importlib.import_module("llvmlite.ir")  # (untyped, as numba)
+    cgutils: Any = importlib.import_module("numba.core.cgutils")
+    types: Any = importlib.import_module("numba.core.types")
+    extending: Any = importlib.import_module("numba.extending")
+
+    def typed(typingctx: Any, a: Any, j: Any) -> Any:
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            ary = context.make_array(signature.args[0])(context, builder, args[0])
+            at = context.cast(builder, args[1], signature.args[1], types.intp)
+            byte = ir.IntType(8).as_pointer()
+            i32 = ir.IntType(32)
+            fnty = ir.FunctionType(ir.VoidType(), [byte, i32, i32, i32])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+            where = builder.bitcast(builder.gep(ary.data, [at]), byte)
+            # read (0), locality 3 (keep in every level), data cache (1)
+            builder.call(fn, [where, i32(0), i32(3), i32(1)])
+            return context.get_dummy_value()
+
+        return types.void(a, j), codegen
+
+    ask = extending.intrinsic(typed)
+
+    def compiled(a: Any, j: Any) -> Callable[[Any, Any], None]:
+        def impl(a: Any, j: Any) -> None:  # (numba checks the two signatures are one)
+            ask(a, j)
+
+        return impl
+
+    extending.overload(prefetch)(compiled)
+
+
+_overload_prefetch()
 
 #: numpy's pairwise block (``PW_BLOCKSIZE``).
 PW_BLOCK = 128
@@ -124,26 +165,35 @@ def py_receive_tick(
     waste_ph: Any,
     live: bool,
     buf: Any,
+    gave: Any,
 ) -> Any:
     """One tick of ``Receiver.receive_rows`` but for the controller: the pool rows ``rows``
-    (2H,) into ``out`` (2H, 2); the sums of ``energy`` at ``planned`` (H,) (given), at
-    ``made_ix`` (H,) when ``made``, at the tick's unused arrivals ``waste_ix`` (all, and
-    those of ``waste_ph`` lanes when ``live``); ``buf`` scratch of at least H and
-    len(waste_ix). Returns (given, made, wasted, to the reservoirs)."""
+    (2H,) into ``out`` (2H, 2); the sums of ``energy`` at ``planned`` (H,) (given; those
+    energies are left in ``gave`` (H,), for the block's sums), at ``made_ix`` (H,) when
+    ``made``, at the tick's unused arrivals ``waste_ix`` (all, and those of ``waste_ph``
+    lanes when ``live``); ``buf`` scratch of at least H and len(waste_ix). Returns (given,
+    made, wasted, to the reservoirs)."""
+    h = len(planned)
+    w = len(waste_ix)
+    # every line the tick reads at random asked for first (a lane's message is one line,
+    # server/ring.py): the misses then overlap, the loops below wait less on each
+    for ln in range(h):
+        prefetch(pool_rows, rows[ln] * 2)
+        prefetch(energy, planned[ln])
+    for j in range(w):
+        prefetch(energy, waste_ix[j])
     for r in range(len(rows)):
         src = rows[r]
         out[r, 0] = pool_rows[src, 0]
         out[r, 1] = pool_rows[src, 1]
-    h = len(planned)
     for ln in range(h):
-        buf[ln] = energy[planned[ln]]
-    given = pairwise_sum(buf, h)
+        gave[ln] = energy[planned[ln]]
+    given = pairwise_sum(gave, h)
     made_e = 0.0
     if made:
         for ln in range(h):
             buf[ln] = energy[made_ix[ln]]
         made_e = pairwise_sum(buf, h)
-    w = len(waste_ix)
     wasted = to_r = 0.0
     if w:
         for j in range(w):

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from server.arrivalkernel import KERNEL_ENV
+from server.arrivalkernel import KERNEL_ENV, prefetch
 from server.arrivals import CELL_ROWS, Messages
 from server.batchkernel import import_numba
 from server.passivity import rows_of
@@ -180,6 +180,12 @@ def sync_block(
         lt = last_row[ln]
         su[ln] = cand[lt, ln] if lt >= 0 else sigma_used0[ln]
         newest[ln] = newest_row[ln]
+        # the copies' sources are read at random: their lines asked for first
+        slot = su[ln] & mask
+        prefetch(pool_rows, (slot * h + ln) * CELL_ROWS * 2)
+        prefetch(energy, slot * h + ln)
+    for ln in range(h):
+        lt = last_row[ln]
         if lt >= a:
             src = ((su[ln] & mask) * h + ln) * CELL_ROWS
             dst = (held_slot * h + ln) * CELL_ROWS
@@ -242,10 +248,12 @@ def receive_numpy(
     waste_ph: BoolArray,
     live: bool,
     buf: FloatArray,
+    gave: FloatArray,
 ) -> tuple[float, float, float, float]:
     """server/tickjit.py's ``receive_tick`` by numpy: the reference (``buf`` unused)."""
     pool_rows.take(rows, 0, out, "clip")
-    given = float(_SUM(energy.take(planned)))
+    energy.take(planned, 0, gave, "clip")
+    given = float(_SUM(gave))
     made_e = float(_SUM(energy.take(made_ix))) if made else 0.0
     wasted = to_r = 0.0
     if len(waste_ix):
