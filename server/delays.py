@@ -113,6 +113,7 @@ def affine_arrivals(
     dt: float,
     top: float,
     loop: Callable[..., Any],
+    out: tuple[IntArray | None, FloatArray | None] = (None, None),
 ) -> tuple[IntArray, FloatArray]:
     """``arrivals_of`` the delays a * scale + shift in one pass, by ``loop``
     (server/arrivalkernel.py's ``affine_arrivals``), ``a`` of ``shape`` (C, L) drawn by the
@@ -120,9 +121,10 @@ def affine_arrivals(
     ``truncated_normal`` (the same draws: the loop names those outside the span, and their
     cells are done again here once they are drawn again), else ``rng.random(shape)``.
     ``scale`` (L,), ``shift`` (C, L) or (1, L) for every row. The same numbers as numpy's
-    a * scale + shift and ``arrivals_of``."""
-    offsets = np.empty(shape, dtype=np.int64)
-    within = np.empty(shape)
+    a * scale + shift and ``arrivals_of``. ``out``: (C, L) arrays to write the offsets and
+    times into (each None: a new one)."""
+    offsets = np.empty(shape, dtype=np.int64) if out[0] is None else out[0]
+    within = np.empty(shape) if out[1] is None else out[1]
     span = JITTER_SPAN if normal else math.inf
     bad = loop(rng, normal, scale, shift, dt, top, span, offsets, within)
     if len(bad):
@@ -250,14 +252,20 @@ def fold(x: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
 
 
 def arrivals_of(
-    delay: FloatArray, dt: float, top: float, loop: Callable[..., Any] | None = None
+    delay: FloatArray,
+    dt: float,
+    top: float,
+    loop: Callable[..., Any] | None = None,
+    offsets: IntArray | None = None,
 ) -> tuple[IntArray, FloatArray]:
     """A chunk's arrivals from its delays T + J (shape (C, L), s; the array is used up):
     the arrival offsets max(1, rint((T + J) / h)) ticks, and the arrival times within the
     arrival tick, ((T + J) / h - offset + 1/2) h clipped to [0, top]. By ``loop``
-    (server/arrivalkernel.py's ``arrival_offsets``, one pass, the same numbers) or numpy."""
+    (server/arrivalkernel.py's ``arrival_offsets``, one pass, the same numbers; into
+    ``offsets`` when given) or numpy."""
     if loop is not None:
-        offsets = np.empty(delay.shape, dtype=np.int64)
+        if offsets is None:
+            offsets = np.empty(delay.shape, dtype=np.int64)
         loop(delay, dt, top, offsets)
         return offsets, delay
     np.divide(delay, dt, out=delay)

@@ -22,6 +22,7 @@ are server/delays.py's, the losses server/losses.py's.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -274,6 +275,8 @@ class Schedule:
         self._index = -1
         self._offsets: IntArray = np.zeros((0, spec.lanes), dtype=np.int64)
         self._within: FloatArray = np.zeros((0, spec.lanes))
+        #: the chunk before's arrays, to be written again (``_spare``)
+        self._older: tuple[Any, Any] = (None, None)
         self._load(start // self.chunk)
 
     def emit(self, k: int) -> tuple[IntArray, FloatArray]:
@@ -325,15 +328,31 @@ class Schedule:
         k0 = c * self.chunk
         return np.arange(k0, k0 + self.chunk, dtype=np.int64)[:, None]
 
+    def _spare(self, a: Any) -> Any:
+        """``a``, an array of the chunk before the last (``_older``), writable again to hold
+        the next chunk's, when nothing but this schedule holds it, else None. A view of its
+        rows holds it as its base, so while one lives it is not written; a receiver holds
+        its block's rows of the last chunk while the next loads, seldom older ones. New
+        pages of a chunk's arrays (32 MB at n = 1000) cost their faults, at times tens of ms;
+        these cost twice the chunk arrays' memory."""
+        if a is None or a.base is not None or a.shape != (self.chunk, self.spec.lanes):
+            return None
+        if sys.getrefcount(a) > 3:  # _older's, ``a`` and getrefcount's argument
+            return None
+        a.flags.writeable = True
+        return a
+
     def _load(self, c: int) -> None:
         shape = (self.chunk, self.spec.lanes)
         within: FloatArray
+        spare = self._spare(self._older[0]), self._spare(self._older[1])
+        self._older = (None, None)
         if self._static:
-            offsets = np.empty(shape, dtype=np.int64)
+            offsets = spare[0] if spare[0] is not None else np.empty(shape, dtype=np.int64)
             offsets[...] = self._base_offsets
             within = np.broadcast_to(self._base_within, shape)
         else:
-            offsets, within = self._arrivals(c)
+            offsets, within = self._arrivals(c, *spare)
         if self._losses.lossy:
             self._losses.mark(c, offsets)
         ks = self._ticks(c)[:, 0]
@@ -346,11 +365,15 @@ class Schedule:
         offsets.flags.writeable = False
         if within.flags.writeable:
             within.flags.writeable = False
+        self._older = (self._offsets, self._within)
         self._index, self._offsets, self._within = c, offsets, within
 
-    def _arrivals(self, c: int) -> tuple[IntArray, FloatArray]:
+    def _arrivals(
+        self, c: int, offsets: IntArray | None = None, within: FloatArray | None = None
+    ) -> tuple[IntArray, FloatArray]:
         """Chunk c's arrival offsets and times within the tick (server/delays.py,
-        ``arrivals_of``) of T(sigma) + J, shape (C, L) each, new arrays."""
+        ``arrivals_of``) of T(sigma) + J, shape (C, L) each: new arrays, or ``offsets`` and
+        ``within`` written again where the compiled loops write them."""
         s, shape = self.spec, (self.chunk, self.spec.lanes)
         fused, dt, top = self._affine_loop, self.dt, self._top
         if fused is not None and self._every_uniform and not self._jitter:
@@ -365,15 +388,18 @@ class Schedule:
                 dt,
                 top,
                 fused,
+                (offsets, within),
             )
         delay = self._delay_model(c)
         if not self._jitter:
             assert delay is not None  # else the schedule is static
-            return delays.arrivals_of(delay, dt, top, self._offsets_loop)
+            return delays.arrivals_of(delay, dt, top, self._offsets_loop, offsets)
         rng = self._rng(JITTER_PART, c)
         if fused is not None:  # T + jitter z (drawn by the loop), truncated, into arrivals
             shift = s.delay[None, :] if delay is None else delay
-            return delays.affine_arrivals(rng, True, shape, s.jitter, shift, dt, top, fused)
+            return delays.affine_arrivals(
+                rng, True, shape, s.jitter, shift, dt, top, fused, (offsets, within)
+            )
         z = truncated_normal(rng, shape)
         z *= s.jitter
         if delay is None:  # constant delays plus the jitter: T + J summed in z

@@ -192,6 +192,46 @@ def test_any_call_pattern_gives_the_same_answers() -> None:
         assert np.array_equal(sch.emit(int(k))[0], whole[k]), k
 
 
+@pytest.mark.parametrize("kernel", ["numpy", "numba"])
+@pytest.mark.parametrize(
+    "channel",
+    [
+        {"loss": 0.2, "loss_burst": 3.0},  # static offsets, losses marked in them
+        {"jitter": 0.01, "delay": 0.3},  # the compiled loop writes both arrays
+        {"delay_model": "uniform", "delay_min": 0.1, "delay_max": 0.6},
+        BUSY,
+    ],
+)
+def test_a_chunks_arrays_are_written_again_only_when_no_view_of_them_lives(
+    kernel: str, channel: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A schedule writes the next chunk into the arrays of the chunk before the last when
+    nothing else holds them: a view kept of a chunk's rows keeps its values (its arrays are
+    not written again), and every chunk's answers are a fresh schedule's."""
+    if kernel == "numba":
+        pytest.importorskip("numba")
+    monkeypatch.setenv(links.arrivalkernel.KERNEL_ENV, kernel)
+    s = scenario(channel)
+    want_d, want_w = run(s, 6 * CHUNK)
+    sch = schedule(s)
+    kept_d, kept_w = sch.emit(3)  # views of chunk 0, kept to the end
+    at_first = kept_d.copy(), kept_w.copy()
+    ids = []
+    for c in range(6):
+        for k in (c * CHUNK, c * CHUNK + 517, (c + 1) * CHUNK - 1):
+            d, w = sch.emit(k)
+            assert d.tobytes() == want_d[k].tobytes() and w.tobytes() == want_w[k].tobytes()
+        del d, w
+        ids.append(id(sch._offsets))
+    assert kept_d.tobytes() == at_first[0].tobytes()
+    assert kept_w.tobytes() == at_first[1].tobytes()
+    assert ids[2] != ids[0]  # chunk 0's arrays held by the kept views
+    if kernel == "numba" or sch._static:  # (numpy's passes make new arrays)
+        assert ids[5] == ids[3] and ids[4] != ids[3]  # two arrays in turn, once free
+    with pytest.raises(ValueError):  # written again, and read-only again
+        sch.emit(5 * CHUNK)[0][0] = 3
+
+
 def test_emit_gives_read_only_views() -> None:
     d, w = schedule(scenario(BUSY)).emit(0)
     with pytest.raises(ValueError):
