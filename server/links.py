@@ -390,10 +390,12 @@ class Schedule:
                 fused,
                 (offsets, within),
             )
-        delay = self._delay_model(c)
-        if not self._jitter:
+        if not self._jitter:  # the delays become the times within the tick, in place
+            delay = self._delay_model(c, within if self._offsets_loop is not None else None)
             assert delay is not None  # else the schedule is static
             return delays.arrivals_of(delay, dt, top, self._offsets_loop, offsets)
+        # (with the jitter the delays are the loop's shift, read again after it: new ones)
+        delay = self._delay_model(c)
         rng = self._rng(JITTER_PART, c)
         if fused is not None:  # T + jitter z (drawn by the loop), truncated, into arrivals
             shift = s.delay[None, :] if delay is None else delay
@@ -408,9 +410,10 @@ class Schedule:
         delay += z
         return delays.arrivals_of(delay, dt, top)
 
-    def _delay_model(self, c: int) -> FloatArray | None:
-        """T(sigma) of every message of chunk c (s), shape (C, L), a new array; None if
-        every lane's is its nominal delay."""
+    def _delay_model(self, c: int, out: FloatArray | None = None) -> FloatArray | None:
+        """T(sigma) of every message of chunk c (s), shape (C, L), a new array (or ``out``
+        written again, where not drawn into one); None if every lane's is its nominal
+        delay."""
         s, shape = self.spec, (self.chunk, self.spec.lanes)
         sigma = self._ticks(c)[:, 0].astype(np.float64) * self.dt
         cols = self._uniform
@@ -424,14 +427,14 @@ class Schedule:
                 np.multiply(u, hi - lo, out=u)
                 delay = np.add(u, lo, out=u)
             else:
-                delay = np.empty(shape)
+                delay = np.empty(shape) if out is None else out
                 if self._nominal:
                     delay[...] = s.delay
                 delay[:, cols] = lo + (hi - lo) * u[:, cols]
         elif not (self._tables or self._walk.groups):
             return None
         if delay is None:
-            delay = np.empty(shape)
+            delay = np.empty(shape) if out is None else out
             if self._nominal:  # else each lane's is written below
                 delay[...] = s.delay
         for rows, nominal, lanes in self._tables:
