@@ -328,16 +328,16 @@ class Schedule:
         k0 = c * self.chunk
         return np.arange(k0, k0 + self.chunk, dtype=np.int64)[:, None]
 
-    def _spare(self, a: Any) -> Any:
-        """``a``, an array of the chunk before the last (``_older``), writable again to hold
-        the next chunk's, when nothing but this schedule holds it, else None. A view of its
-        rows holds it as its base, so while one lives it is not written; a receiver holds
+    def _spare(self, a: Any, held_elsewhere: bool) -> Any:
+        """``a``, an array of the chunk before the last, writable again to hold the next
+        chunk's, unless something else holds it (``held_elsewhere``: a view of its rows holds
+        it as its base, so while one lives it is not written), else None. A receiver holds
         its block's rows of the last chunk while the next loads, seldom older ones. New
         pages of a chunk's arrays (32 MB at n = 1000) cost their faults, at times tens of ms;
         these cost twice the chunk arrays' memory."""
-        if a is None or a.base is not None or a.shape != (self.chunk, self.spec.lanes):
+        if held_elsewhere or a is None or a.base is not None:
             return None
-        if sys.getrefcount(a) > 3:  # _older's, ``a`` and getrefcount's argument
+        if a.shape != (self.chunk, self.spec.lanes):
             return None
         a.flags.writeable = True
         return a
@@ -345,8 +345,11 @@ class Schedule:
     def _load(self, c: int) -> None:
         shape = (self.chunk, self.spec.lanes)
         within: FloatArray
-        spare = self._spare(self._older[0]), self._spare(self._older[1])
-        self._older = (None, None)
+        older, self._older = self._older, (None, None)
+        # counted here, alone (a call's arguments, a wrapper's, would count too): 2
+        # references are ``older``'s and getrefcount's argument, more a view's or a caller's
+        held = sys.getrefcount(older[0]) > 2, sys.getrefcount(older[1]) > 2
+        spare = self._spare(older[0], held[0]), self._spare(older[1], held[1])
         if self._static:
             offsets = spare[0] if spare[0] is not None else np.empty(shape, dtype=np.int64)
             offsets[...] = self._base_offsets
