@@ -394,7 +394,7 @@ class Schedule:
                 (offsets, within),
             )
         if not self._jitter:  # the delays become the times within the tick, in place
-            delay = self._delay_model(c, within if self._offsets_loop is not None else None)
+            delay = self._delay_model(c, within)
             assert delay is not None  # else the schedule is static
             return delays.arrivals_of(delay, dt, top, self._offsets_loop, offsets)
         # (with the jitter the delays are the loop's shift, read again after it: new ones)

@@ -291,6 +291,13 @@ def test_filing_by_block_is_numpys_stable_order() -> None:
         {"delay_model": "uniform", "delay_min": 0.003, "delay_max": 0.7, "jitter": 0.02},
         {"delay_model": "random-walk", "delay_min": 0.3, "delay_max": 0.7, "loss": 0.3},
         {"jitter": 0.05, "delay": 0.02, "send_every": 2},
+        {"delay_model": "uniform", "delay_min": 0.003, "delay_max": 0.7},
+        {
+            "delay_model": "steps",
+            "delay_steps": [[0.0, 0.003], [3.0, 0.5], [7.0, 0.2]],
+            "loss": 0.2,
+            "loss_burst": 3.0,
+        },
     ],
 )
 def test_a_schedules_chunks_are_the_same_either_way(channel: dict[str, Any]) -> None:

@@ -199,6 +199,7 @@ def test_any_call_pattern_gives_the_same_answers() -> None:
         {"loss": 0.2, "loss_burst": 3.0},  # static offsets, losses marked in them
         {"jitter": 0.01, "delay": 0.3},  # the compiled loop writes both arrays
         {"delay_model": "uniform", "delay_min": 0.1, "delay_max": 0.6},
+        {"delay_model": "steps", "delay_steps": [[0.0, 0.2], [5.0, 0.5]], "loss": 0.1},
         BUSY,
     ],
 )
@@ -220,14 +221,19 @@ def test_a_chunks_arrays_are_written_again_only_when_no_view_of_them_lives(
     for c in range(6):
         for k in (c * CHUNK, c * CHUNK + 517, (c + 1) * CHUNK - 1):
             d, w = sch.emit(k)
+            assert d.dtype == np.int64 and w.dtype == np.float64
             assert d.tobytes() == want_d[k].tobytes() and w.tobytes() == want_w[k].tobytes()
         del d, w
-        ids.append(id(sch._offsets))
+        ids.append((id(sch._offsets), id(sch._within)))
     assert kept_d.tobytes() == at_first[0].tobytes()
     assert kept_w.tobytes() == at_first[1].tobytes()
-    assert ids[2] != ids[0]  # chunk 0's arrays held by the kept views
-    if kernel == "numba" or sch._static:  # (numpy's passes make new arrays)
-        assert ids[5] == ids[3] and ids[4] != ids[3]  # two arrays in turn, once free
+    assert ids[2][0] != ids[0][0] and ids[2][1] != ids[0][1]  # chunk 0's, held by the views
+    if kernel == "numba" or sch._static:  # (numpy's passes make new offsets)
+        assert ids[5][0] == ids[3][0] and ids[4][0] != ids[3][0]  # two arrays in turn, once free
+    if not sch._static and (kernel == "numba" or channel.get("delay_model") == "steps"):
+        # the times too: the loops' draws, or the delays put into them (numpy draws its
+        # jitter and its uniforms into new arrays)
+        assert ids[5][1] == ids[3][1] and ids[4][1] != ids[3][1]
     with pytest.raises(ValueError):  # written again, and read-only again
         sch.emit(5 * CHUNK)[0][0] = 3
 
