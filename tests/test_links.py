@@ -336,6 +336,29 @@ def test_uniform_delays_are_uniform_between_their_bounds() -> None:
     assert abs(stats.pearsonr(t[:-12], t[12:]).statistic) < 0.01
 
 
+@pytest.mark.parametrize("kernel", ["numpy", "numba"])
+@pytest.mark.parametrize("jitter", [0.0, 0.01])
+def test_uniform_lanes_beside_constant_ones_each_keep_their_own_delay(
+    kernel: str, jitter: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Uniform lanes among constant ones are drawn between their bounds, the constant
+    lanes keep their delay (both plus the jitter when there is one), by either kernel."""
+    if kernel == "numba":
+        pytest.importorskip("numba")
+    monkeypatch.setenv(links.arrivalkernel.KERNEL_ENV, kernel)
+    models = ["uniform", "constant"] * 3
+    channel = {"delay_model": models, "delay_min": 0.1, "delay_max": 0.6, "delay": 0.3}
+    s = scenario({**channel, "jitter": jitter})
+    lanes = np.array([m == "uniform" for m in LinkSpec.for_channel(s).model])
+    assert lanes.any() and not lanes.all()
+    offsets, within = run(s, 3 * CHUNK)
+    t = arrival(offsets, within)
+    drawn, kept = t[:, lanes].ravel(), t[:, ~lanes].ravel()
+    assert drawn.min() < 0.15 and drawn.max() > 0.55  # spread over [0.1, 0.6]
+    assert abs(drawn.mean() - 0.35) < 0.01
+    assert abs(kept.mean() - 0.3) < 1e-3 and kept.std() <= jitter + 1e-9
+
+
 def test_a_random_walk_stays_in_its_bounds_starts_at_delay_and_is_linear_between_knots() -> None:
     period = 0.2
     s = scenario(
