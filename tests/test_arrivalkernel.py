@@ -97,16 +97,22 @@ def test_the_kernels_give_the_same_trial_at_800_lanes(seed: int) -> None:
     assert trial(400, ch, 120, "numba") == trial(400, ch, 120, "numpy"), ch
 
 
-def random_plan_inputs(seed: int) -> tuple[Any, ...]:
-    """A block's messages (crowded cells, ties of the arrival time) and random lane kinds."""
+def random_plan_inputs(
+    seed: int, lanes: int = 0, ticks: int = 0, count: int = -1
+) -> tuple[Any, ...]:
+    """A block's messages (crowded cells, ties of the arrival time) and random lane kinds;
+    ``lanes``, ``ticks`` and ``count`` (messages) chosen when given."""
     rng = np.random.default_rng(seed)
     h, p, k0 = int(rng.integers(1, 30)), int(rng.integers(1, 20)), int(rng.integers(0, 500))
+    h, p = lanes or h, ticks or p
     n = int(rng.integers(0, 4 * p * h))
     sends = rng.choice(np.arange(k0 - 60, k0 + p), size=n)
     lane = rng.integers(0, h, n)
     # one message a (send tick, lane)
     key = np.unique(sends * h + lane)
     rng.shuffle(key)
+    if count >= 0:
+        key = rng.choice(np.arange((k0 - 60) * h, (k0 + p) * h), size=count, replace=False)
     sig, lane = key // h, key % h
     at = k0 + rng.integers(0, p, len(key))
     fr = rng.integers(0, 3, len(key)) * 0.004  # many ties
@@ -160,6 +166,8 @@ def assert_same_plan(want: arrivals.Plan, got: arrivals.Plan, seed: int) -> None
             assert np.array_equal(a, b), (seed, name)
         elif name != "messages":
             assert a == b, (seed, name)
+            if isinstance(a, list):  # made: bools, as numpy's (not 0.0 and 1.0)
+                assert [type(x) for x in a] == [type(x) for x in b], (seed, name)
 
 
 @needs_numba
@@ -185,6 +193,102 @@ def test_a_planner_reuses_its_buffers_and_gives_each_block_its_plan() -> None:
         want = arrivals.plan(*args)
         got = planner.plan(*args)
         assert_same_plan(want, got, seed)
+
+
+@needs_numba
+def test_a_planner_keeps_its_buffers_while_they_hold_the_block_and_grows_them_by_a_quarter(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Buffers are made anew only for more ticks, other lanes, another index width or more
+    messages than they hold (then a quarter more than asked for); a shorter block or fewer
+    messages after a longer one (whose scratch then holds more than the block) still gives
+    numpy's plan, and wide pool indices are int64."""
+    planner = arrivalkernel.Planner()
+
+    def check(seed: int, ticks: int, count: int) -> arrivals.Plan:
+        args = random_plan_inputs(seed, lanes=6, ticks=ticks, count=count)
+        got = planner.plan(*args)
+        assert_same_plan(arrivals.plan(*args), got, seed)
+        return got
+
+    check(1, 8, 100)
+    ix, waste = planner._ix, planner._waste
+    check(2, 8, 100)  # the same size: the same buffers
+    assert planner._ix is ix and planner._waste is waste
+    check(3, 8, 110)  # more messages: room for a quarter more
+    assert planner._ix is ix and planner._waste is not waste
+    waste = planner._waste
+    assert waste.shape[1] == 125
+    check(4, 8, 125)
+    assert planner._waste is waste
+    check(5, 3, 40)  # fewer ticks and messages: the same buffers, the plan of 3 ticks
+    assert planner._ix is ix and planner._waste is waste
+    for seed in range(6, 16):  # after a plan of fewer messages, one of more
+        check(seed, 3 + seed % 6, [125, 7, 0, 90][seed % 4])
+    assert planner._ix is ix and planner._ix.dtype == np.int32
+    monkeypatch.setattr(arrivalkernel, "IDX_MAX", 0)  # another width: buffers anew
+    got = check(20, 8, 100)
+    assert planner._ix is not ix and got.planned.dtype == got.waste_ix.dtype == np.int64
+
+
+@needs_numba
+def test_pool_indices_are_int32_up_to_idx_max_and_the_ring_within_int32(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The largest pool index of the plan, (zero + 1) * 2H (E_sent's and the rows' pools),
+    at IDX_MAX: int32; one more: int64. A ring and block reaching 2**31 send ticks (the
+    scratch's int32) are refused."""
+    args = list(random_plan_inputs(7, lanes=5, ticks=6))
+    slots: Slots = args[6]
+    top = (slots.zero + 1) * 2 * slots.lanes
+    for limit, idx in [(top, np.int32), (top - 1, np.int64)]:
+        monkeypatch.setattr(arrivalkernel, "IDX_MAX", limit)
+        got = arrivalkernel.Planner().plan(*args)
+        assert got.planned.dtype == got.rows.dtype == idx, limit
+        assert_same_plan(arrivals.plan(*args), got, limit)
+    for ring, ticks in [(2**31, 0), (2**31, 1), (2**30, 2**30)]:
+        args[1], args[6] = ticks, Slots(ring, 5)
+        with pytest.raises(ValueError, match=r"^plan: expected a ring and block within int32"):
+            arrivalkernel.plan(*args)
+
+
+def lane_kinds(h: int, **on: list[int]) -> LaneKinds:
+    """Lane kinds with the named ones (scaling, repeat, made, ph, ph_repeat) on the lanes
+    listed, the others off."""
+    rows = {f: np.zeros(h, dtype=np.bool_) for f in ("scaling", "repeat", "made", "ph")}
+    rows["ph_repeat"] = np.zeros(h, dtype=np.bool_)
+    for f, where in on.items():
+        rows[f][where] = True
+    return LaneKinds(rows["scaling"], rows["repeat"], rows["made"], rows["ph"], rows["ph_repeat"])
+
+
+@needs_numba
+def test_the_compiled_plan_of_special_lanes_without_repeats_is_numpys() -> None:
+    """No lane repeats: with the controller each lane's ``prev`` is the last used before
+    the tick (numpy's); a passive-hold lane whose messages were all used leaves the plan
+    not live, an unused message on another lane too (it goes to D), one unused on it makes
+    it live; one message unused in all is found."""
+    h, p, k0 = 3, 5, 200
+    # one message a cell on lanes 0 and 2, and on lane 1 two in one cell (one unused)
+    sig = [190, 191, 192, 193, 194, 180, 185, 195, 196, 197, 198, 199]
+    lane = [0, 0, 0, 0, 0, 1, 1, 2, 2, 2, 2, 2]
+    at = [200, 201, 202, 203, 204, 202, 202, 200, 201, 202, 203, 204]
+    msgs = Messages(*(np.array(v, dtype=np.int64) for v in (sig, lane, at)), np.zeros(12))
+    su = np.array([150, 150, EMPTY], dtype=np.int64)
+    newest = np.array([160, 150, 170], dtype=np.int64)
+    slots = Slots(128, h)
+    cases = [
+        (lane_kinds(h), True, False),  # the controller alone
+        (lane_kinds(h, scaling=[1]), True, False),
+        (lane_kinds(h, ph=[0], ph_repeat=[0]), False, False),  # lane 0's all used
+        (lane_kinds(h, ph=[1]), False, True),  # lane 1's unused: live
+    ]
+    for case, (kinds, tdpa, live) in enumerate(cases):
+        args = (k0, p, msgs, kinds, su, newest, slots, False, tdpa)
+        want, got = arrivals.plan(*args), arrivalkernel.plan(*args)
+        assert_same_plan(want, got, case)
+        assert want.live == live and len(want.waste_ix) == 1, case
+        assert (want.special is not None) == (tdpa or live), case
 
 
 @needs_numba
@@ -264,6 +368,52 @@ def test_the_compiled_block_sums_are_numpys(seed: int) -> None:
     for a, b in zip(want, kept, strict=True):
         assert a.tobytes() == b.tobytes(), seed
     assert low_slow.tobytes() == low_kept.tobytes(), seed
+
+
+@needs_numba
+def test_the_compiled_block_sums_of_one_own_lane_and_of_no_tick() -> None:
+    """One lane taking its own sums (the controller's): its observer minimum from its own
+    given, as numpy's; a block of no ticks leaves the given as it was, the observer's
+    minimum too, and sees nothing (zeros)."""
+    rng = np.random.default_rng(4)
+    h, m, pool = 5, 6, 50
+    planned, newest = rng.integers(0, pool, (m, h)), rng.integers(0, pool, (m, h))
+    energy, esent = rng.random(pool), rng.random(pool) * 3
+    given, low = rng.random(h), np.full(h, 5.0)
+    own = (np.array([2]), rng.random((m, 1)) + 4.0)  # its given above the others'
+    loop = arrivalkernel.loops()["block_sums"]
+    low_slow, low_fast = low.copy(), low.copy()
+    want = BlockSums(h, None).run(planned, newest, energy, esent, given, low_slow, own)
+    got = BlockSums(h, loop).run(planned, newest, energy, esent, given, low_fast, own)
+    for a, b in zip(want, got, strict=True):
+        assert a.tobytes() == b.tobytes()
+    assert low_slow.tobytes() == low_fast.tobytes()
+    assert low_fast[2] == min(esent[newest[:, 2]] - own[1][:, 0])
+    none = np.zeros((0, h), dtype=np.int64)
+    out = loop(np.zeros((0, h)), none, esent, given, low_fast, np.zeros(0, np.int64), own[1][:0])
+    assert [x.tolist() for x in out] == [given.tolist(), [0.0] * h, [0.0] * h]
+    assert low_fast.tobytes() == low_slow.tobytes()
+
+
+@needs_numba
+def test_the_compiled_arrival_offsets_are_numpys_at_least_one_tick() -> None:
+    """``arrival_offsets`` against numpy's ``arrivals_of``, to the bit, on delays from 0 to
+    3 ticks: under 1.5 ticks the offset is 1 tick (rint, floored at one), the time within
+    the tick clipped to [0, top]."""
+    from server import delays
+
+    dt = 0.01
+    top = float(np.nextafter(dt, 0.0))
+    rng = np.random.default_rng(9)
+    delay = np.concatenate([np.linspace(0.0, 3 * dt, 61), rng.uniform(0, 2 * dt, 139)])
+    delay = delay.reshape(8, 25)
+    loop = arrivalkernel.loops()["arrival_offsets"]
+    want = delays.arrivals_of(delay.copy(), dt, top)
+    got = delays.arrivals_of(delay.copy(), dt, top, loop)
+    for x, y in zip(got, want, strict=True):
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
+    assert (got[0][delay < 1.49 * dt] == 1).all() and (got[0][delay > 1.51 * dt] >= 2).all()
+    assert got[1].min() == 0.0 and got[1].max() == top
 
 
 @needs_numba
