@@ -273,7 +273,8 @@ def test_the_compiled_plan_of_special_lanes_without_repeats_is_numpys() -> None:
     sig = [190, 191, 192, 193, 194, 180, 185, 195, 196, 197, 198, 199]
     lane = [0, 0, 0, 0, 0, 1, 1, 2, 2, 2, 2, 2]
     at = [200, 201, 202, 203, 204, 202, 202, 200, 201, 202, 203, 204]
-    msgs = Messages(*(np.array(v, dtype=np.int64) for v in (sig, lane, at)), np.zeros(12))
+    ints = [np.array(v, dtype=np.int64) for v in (sig, lane, at)]
+    msgs = Messages(ints[0], ints[1], ints[2], np.zeros(12))
     su = np.array([150, 150, EMPTY], dtype=np.int64)
     newest = np.array([160, 150, 170], dtype=np.int64)
     slots = Slots(128, h)
