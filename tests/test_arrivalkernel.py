@@ -488,6 +488,31 @@ def test_the_compiled_chunk_draws_are_numpys_generator_draws_to_the_bit(normal: 
     assert a.random() == b.random()
 
 
+@needs_numba
+def test_the_compiled_loss_chain_carries_numpys_state_into_the_next_chunk() -> None:
+    """A chunk ends on a tick where lanes of send_every 2 and 3 send nothing: each lane's
+    state there is that of its last message (flipped once a message since its last
+    refresh, not once a tick), carried into the next chunk; the compiled loss chain
+    against numpy's over four chunks read in order, every lane's end state too."""
+    channel = {"loss": 0.5, "loss_burst": 1.5, "send_every": [1, 2, 3, 2, 1]}  # flips
+    s = Scenario.parse(
+        {"robots": {"count": 5}, "channel": {"kind": "scattering", "delay": 0.5, **channel}}
+    )
+    spec = links.LinkSpec.for_channel(s)
+    seed = np.random.SeedSequence(12)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(KERNEL_ENV, "numba")
+        fast = links.Schedule(spec, s.sim.dt, seed)
+        mp.setenv(KERNEL_ENV, "numpy")
+        slow = links.Schedule(spec, s.sim.dt, seed)
+    assert fast._losses._loop is not None and fast._losses._flips
+    assert fast.chunk % 6 == 4  # the chunks' last ticks: unsent on the lanes of 2 and 3
+    for k0 in range(0, 4 * fast.chunk, 40):
+        for x, y in zip(fast.block(k0, 40), slow.block(k0, 40), strict=True):
+            assert x.tobytes() == y.tobytes(), k0
+        assert fast._losses._end.tolist() == slow._losses._end.tolist(), k0
+
+
 def test_the_kernel_is_the_environments_else_numpy(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
