@@ -262,3 +262,29 @@ def test_a_walk_between_equal_bounds_stays_there_whatever_its_step() -> None:
     got = np.zeros((500, spec.lanes))
     delays.Walk(spec, np.random.SeedSequence(1)).fill(got, np.arange(500.0) * 0.37)
     assert (got == 0.5).all()
+
+
+def test_affine_arrivals_writes_into_either_array_given_and_makes_the_other() -> None:
+    """``out`` may give the offsets, the times, both or neither (a schedule's spare arrays,
+    one of them still held elsewhere): the same numbers each way, written into what was
+    given."""
+    shape, dt = (6, 40), 0.01
+    top = float(np.nextafter(dt, 0.0))
+    scale = np.linspace(0.0, 0.05, shape[1])
+    shift = np.linspace(0.0, 0.7, shape[1])[None, :]
+
+    def arrivals(out: tuple[Any, Any]) -> tuple[Any, Any]:
+        rng = np.random.Generator(np.random.PCG64(11))
+        loop = arrivalkernel.affine_arrivals  # as Python: the same draws, row by row
+        return delays.affine_arrivals(rng, True, shape, scale, shift, dt, top, loop, out)
+
+    want = arrivals((None, None))
+    for given in (
+        (np.empty(shape, np.int64), None),
+        (None, np.empty(shape)),
+        (np.empty(shape, np.int64), np.empty(shape)),
+    ):
+        got = arrivals(given)
+        for x, y, g in zip(got, want, given, strict=True):
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
+            assert g is None or x is g
