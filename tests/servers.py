@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -104,7 +104,8 @@ class Live(TrialCalls):
     tmp: Path
     http: httpx.Client
     #: The app, when it runs in a thread of this process (``thread_server``): its state.
-    app: Any = None
+    #: Keyword-only, so that a subclass's fields after it stay where their callers put them.
+    app: Any = field(default=None, kw_only=True)
 
     @property
     def ws_base(self) -> str:
@@ -192,7 +193,7 @@ def thread_server(tmp: Path, **kw: Any) -> Iterator[Live]:
         base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
     ) as http:
         try:
-            yield Live(base, tmp, http, app)
+            yield Live(base, tmp, http, app=app)
         finally:
             server.should_exit = True
             thread.join(30)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from server.errors import Conflict
 from server.overrides import apply_overrides
 from server.protocol import Command
 from server.recorder import Recorder, TrialRecord
@@ -86,7 +87,10 @@ def run(
             await live.begin()
             await body(live)
             if live.runner.alive:
-                await asyncio.to_thread(live.stop)
+                try:
+                    await asyncio.to_thread(live.stop)
+                except Conflict:  # it reached its end between the look and the stop
+                    assert live.state == "finished"
             await to_the_end(live)
         finally:
             await live.broadcaster.aclose()

@@ -132,7 +132,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         with httpx.Client(
             base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
         ) as http:
-            yield Server(url, tmp, http, TOKEN)
+            yield Server(url, tmp, http, token=TOKEN)
     finally:
         proc.terminate()
         try:

@@ -53,7 +53,7 @@ def small(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         with httpx.Client(
             base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30
         ) as http:
-            yield Server(url, Path(tmp), http, TOKEN)
+            yield Server(url, Path(tmp), http, token=TOKEN)
     finally:
         proc.terminate()
         try:
