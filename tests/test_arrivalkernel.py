@@ -435,6 +435,21 @@ def test_filing_by_block_is_numpys_stable_order() -> None:
             assert getattr(a, f).tolist() == getattr(b, f).tolist(), (k0, f)
 
 
+def both_schedules(channel: dict[str, Any], seed: int) -> tuple[links.Schedule, links.Schedule]:
+    """The same schedule of 5 robots (scattering at 0.5 s plus ``channel``) by the compiled
+    kernel and by numpy."""
+    s = Scenario.parse(
+        {"robots": {"count": 5}, "channel": {"kind": "scattering", "delay": 0.5, **channel}}
+    )
+    spec = links.LinkSpec.for_channel(s)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(KERNEL_ENV, "numba")
+        fast = links.Schedule(spec, s.sim.dt, np.random.SeedSequence(seed))
+        mp.setenv(KERNEL_ENV, "numpy")
+        slow = links.Schedule(spec, s.sim.dt, np.random.SeedSequence(seed))
+    return fast, slow
+
+
 @needs_numba
 @pytest.mark.parametrize(
     "channel",
@@ -454,16 +469,7 @@ def test_filing_by_block_is_numpys_stable_order() -> None:
 def test_a_schedules_chunks_are_the_same_either_way(channel: dict[str, Any]) -> None:
     """The compiled chunk arithmetic (rint, the floor of one tick, the clip below h)
     against numpy's, to the bit, over chunks with delays below a tick."""
-    s = Scenario.parse(
-        {"robots": {"count": 5}, "channel": {"kind": "scattering", "delay": 0.5, **channel}}
-    )
-    spec = links.LinkSpec.for_channel(s)
-    seed = np.random.SeedSequence(11)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv(KERNEL_ENV, "numba")
-        fast = links.Schedule(spec, s.sim.dt, seed)
-        mp.setenv(KERNEL_ENV, "numpy")
-        slow = links.Schedule(spec, s.sim.dt, seed)
+    fast, slow = both_schedules(channel, 11)
     assert (fast.kernel, slow.kernel) == ("numba", "numpy")
     for k0 in (0, fast.chunk - 3, 5 * fast.chunk + 1):
         for x, y in zip(fast.block(k0, 9), slow.block(k0, 9), strict=True):
@@ -502,16 +508,7 @@ def test_the_compiled_loss_chain_carries_numpys_state_into_the_next_chunk() -> N
     refresh, not once a tick), carried into the next chunk; the compiled loss chain
     against numpy's over four chunks read in order, every lane's end state too."""
     channel = {"loss": 0.5, "loss_burst": 1.5, "send_every": [1, 2, 3, 2, 1]}  # flips
-    s = Scenario.parse(
-        {"robots": {"count": 5}, "channel": {"kind": "scattering", "delay": 0.5, **channel}}
-    )
-    spec = links.LinkSpec.for_channel(s)
-    seed = np.random.SeedSequence(12)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv(KERNEL_ENV, "numba")
-        fast = links.Schedule(spec, s.sim.dt, seed)
-        mp.setenv(KERNEL_ENV, "numpy")
-        slow = links.Schedule(spec, s.sim.dt, seed)
+    fast, slow = both_schedules(channel, 12)
     assert fast._losses._loop is not None and fast._losses._flips
     assert fast.chunk % 6 == 4  # the chunks' last ticks: unsent on the lanes of 2 and 3
     for k0 in range(0, 4 * fast.chunk, 40):
