@@ -116,7 +116,7 @@ def affine_arrivals(
     out: tuple[IntArray | None, FloatArray | None] = (None, None),
 ) -> tuple[IntArray, FloatArray]:
     """``arrivals_of`` the delays a * scale + shift in one pass, by ``loop``
-    (server/arrivalkernel.py's ``affine_arrivals``), ``a`` of ``shape`` (C, L) drawn by the
+    (server/chunkkernel.py's ``affine_arrivals``), ``a`` of ``shape`` (C, L) drawn by the
     loop from ``rng``: with ``normal``, ``rng.standard_normal(shape)`` truncated as by
     ``truncated_normal`` (the same draws: the loop names those outside the span, and their
     cells are done again here once they are drawn again), else ``rng.random(shape)``.
@@ -172,7 +172,7 @@ class Walk:
         lerp: Callable[..., Any] | None = None,
     ) -> None:
         self.spec = spec
-        self._lerp = lerp  # server/arrivalkernel.py's walk_lerp, or None for numpy
+        self._lerp = lerp  # server/chunkkernel.py's walk_lerp, or None for numpy
         self._seed = seed
         lanes = [i for i, m in enumerate(spec.model) if m == "random-walk"]
         periods = sorted({float(spec.delay_period[i]) for i in lanes})
@@ -261,7 +261,7 @@ def arrivals_of(
     """A chunk's arrivals from its delays T + J (shape (C, L), s; the array is used up):
     the arrival offsets max(1, rint((T + J) / h)) ticks, and the arrival times within the
     arrival tick, ((T + J) / h - offset + 1/2) h clipped to [0, top]. By ``loop``
-    (server/arrivalkernel.py's ``arrival_offsets``, one pass, the same numbers; into
+    (server/chunkkernel.py's ``arrival_offsets``, one pass, the same numbers; into
     ``offsets`` when given) or numpy."""
     if loop is not None:
         if offsets is None:

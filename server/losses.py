@@ -5,7 +5,7 @@ docs/model.md, "Link models": each lane is a two-state chain (good, bad: lost), 
 = a, P(bad->good) = b; Bernoulli lanes are the chain with a + b = 1, each message's own
 draw. A chain steps once a message (on the lane's sent ticks). The state at the tick before
 a chunk is found without the chunks before it (``Losses._into``), so any chunk can be drawn
-first. By numpy (the reference) or by arrivalkernel's compiled ``loss_chain`` (the same
+first. By numpy (the reference) or by chunkkernel's compiled ``loss_chain`` (the same
 draws and states).
 """
 
@@ -44,7 +44,7 @@ class Losses:
     chunk : int
         Ticks per chunk.
     loop : callable or None
-        arrivalkernel's compiled ``loss_chain``, or None for numpy.
+        chunkkernel's compiled ``loss_chain``, or None for numpy.
     """
 
     def __init__(
@@ -116,7 +116,7 @@ class Losses:
         return lost
 
     def _mark_by_loop(self, c: int, offsets: IntArray) -> None:
-        """``_lost`` by the compiled loop (arrivalkernel's ``loss_chain``): chunk c's lost
+        """``_lost`` by the compiled loop (chunkkernel's ``loss_chain``): chunk c's lost
         messages marked LOST in ``offsets`` (C, L), the same draws (the loop draws them, as
         ``_draws`` does) and states."""
         carry = np.zeros(self.lanes, dtype=bool)

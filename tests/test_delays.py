@@ -1,4 +1,4 @@
-"""The draws of a chunk (server/delays.py) and their one-pass loops (server/arrivalkernel.py's
+"""The draws of a chunk (server/delays.py) and their one-pass loops (server/chunkkernel.py's
 ``affine_arrivals``, ``walk_lerp`` and ``loss_chain``, run here as Python, so without numba
 too): the jitter's truncation draws again what it always drew again, in the same order, and
 the loops give numpy's numbers to the bit."""
@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from server import arrivalkernel, delays, links
+from server import arrivalkernel, chunkkernel, delays, links
 from server.delays import JITTER_SPAN
 from server.scenario import Scenario
 
@@ -90,7 +90,7 @@ def test_the_one_pass_jitter_is_numpys_with_the_same_redraws(every_row: bool, ro
     a, b, c = (np.random.Generator(np.random.PCG64(21)) for _ in range(3))
     want = numpy_arrivals(delays.truncated_normal(b, (rows, lanes)), scale, shift)
     assert (np.abs(c.standard_normal((rows, lanes))) > JITTER_SPAN).sum() >= 2
-    loop = arrivalkernel.affine_arrivals
+    loop = chunkkernel.affine_arrivals
     got = delays.affine_arrivals(a, True, (rows, lanes), scale, shift, DT, TOP, loop)
     for x, y in zip(got, want, strict=True):
         assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
@@ -120,7 +120,7 @@ def test_the_draws_drawn_again_are_clipped_below_the_tick_as_numpy_clips_them() 
         draws = rng.standard_normal((3, 4))
         draws[...] = first
         scripted = Scripted(draws[0], draws[1], draws[2], *([[0.5] * 12] if first else []))
-        loop = arrivalkernel.affine_arrivals
+        loop = chunkkernel.affine_arrivals
         offsets, within = delays.affine_arrivals(
             scripted,
             True,
@@ -139,7 +139,7 @@ def loop_() -> Any:
     """The loop, refusing to be asked to draw again (a uniform has no span)."""
 
     def loop(*args: Any) -> Any:
-        bad = arrivalkernel.affine_arrivals(*args)
+        bad = chunkkernel.affine_arrivals(*args)
         assert args[6] == math.inf and len(bad) == 0
         return bad
 
@@ -157,10 +157,10 @@ def channel_schedule(channel: dict[str, Any], loops: bool) -> links.Schedule:
         mp.setenv(arrivalkernel.KERNEL_ENV, "numpy")
         sch = links.Schedule(spec, s.sim.dt, np.random.SeedSequence(4))
     if loops:
-        sch._offsets_loop = arrivalkernel.arrival_offsets
-        sch._affine_loop = arrivalkernel.affine_arrivals
-        sch._losses._loop = arrivalkernel.loss_chain
-        sch._walk._lerp = arrivalkernel.walk_lerp
+        sch._offsets_loop = chunkkernel.arrival_offsets
+        sch._affine_loop = chunkkernel.affine_arrivals
+        sch._losses._loop = chunkkernel.loss_chain
+        sch._walk._lerp = chunkkernel.walk_lerp
     return sch
 
 
@@ -222,7 +222,7 @@ def test_the_walk_at_each_block_is_the_sum_of_the_totals_streams_draws() -> None
     sums = np.random.Generator(np.random.PCG64(totals)).standard_normal((64, spec.lanes))
     z = np.vstack([np.zeros(spec.lanes), np.cumsum(sums * math.sqrt(delays.WALK_BLOCK), axis=0)])
     sigma = np.array([0.0, 1.0, 2.0]) * delays.WALK_BLOCK * 0.5  # knots 0, 256, 512
-    for lerp in (None, arrivalkernel.walk_lerp):
+    for lerp in (None, chunkkernel.walk_lerp):
         got = np.full((3, spec.lanes), np.nan)
         delays.Walk(spec, seed, lerp).fill(got, sigma)
         want = delays.fold(spec.delay + spec.delay_walk * z[:3], spec.delay_min, spec.delay_max)
@@ -235,7 +235,7 @@ def test_the_walk_takes_the_loop_it_is_given_with_numpys_numbers() -> None:
 
     def lerp(*args: Any) -> None:
         called.append(len(args[1]))
-        arrivalkernel.walk_lerp(*args)
+        chunkkernel.walk_lerp(*args)
 
     sigma = np.arange(300) * 0.01 + 7.0
     got, want = np.zeros((300, spec.lanes)), np.zeros((300, spec.lanes))
@@ -275,7 +275,7 @@ def test_affine_arrivals_writes_into_either_array_given_and_makes_the_other() ->
 
     def arrivals(out: tuple[Any, Any]) -> tuple[Any, Any]:
         rng = np.random.Generator(np.random.PCG64(11))
-        loop = arrivalkernel.affine_arrivals  # as Python: the same draws, row by row
+        loop = chunkkernel.affine_arrivals  # as Python: the same draws, row by row
         return delays.affine_arrivals(rng, True, shape, scale, shift, dt, top, loop, out)
 
     want = arrivals((None, None))
