@@ -32,28 +32,16 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Callable
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from server import arrivalkernel, tickkernel
-from server.coupling import Kind, operator
+from server.coupling import Kind, operator, product
 from server.coupling import edge_blocks as edge_blocks
 from server.network import Network
 from server.receiver import Links, LinkState, Receiver
 from server.scenario import Scenario
-
-#: scipy's own loop for a CSR matrix times a dense V, without its Python around it (None:
-#: another scipy layout, then B @ V).
-_csr_matvecs: Any = None
-try:
-    from scipy.sparse import _sparsetools
-
-    _csr_matvecs = _sparsetools.csr_matvecs
-except (ImportError, AttributeError):  # pragma: no cover - another scipy layout
-    pass
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -169,7 +157,7 @@ class Channel:
         self._op_dense, self._op_sparse = operator(
             net, self.kind, self.sigma, self.dt, line_h, rows, DENSE_LIMIT
         )
-        self._apply = self._product()
+        self._apply = product(self._op_dense, self._op_sparse, self._h)
         partner = net.partner
         side_i = np.arange(h) < net.n_edges
 
@@ -392,41 +380,6 @@ class Channel:
         self.__dict__.update(new.__dict__)
 
     # -- the link layer (server/receiver.py) ---------------------------------------------------
-
-    def _product(self) -> Callable[[FloatArray, FloatArray], None]:
-        """The one way this channel applies B: ``apply(v, out)`` writes B V (R, 2) into
-        ``out``, every tick, with or without the link layer. Dense: ``np.matmul``. Sparse:
-        tickjit's ``csr_product`` when the kernel for this channel's lanes is numba
-        (``arrivalkernel.resolve``, the receiver's rule), else scipy's ``csr_matvecs`` into
-        ``out`` (what ``B @ V`` calls, without its new array and copy), else ``@``; the
-        same bits each way."""
-        dense, b = self._op_dense, self._op_sparse
-        if dense is not None:
-
-            def by_matmul_dense(v: FloatArray, out: FloatArray) -> None:
-                np.matmul(dense, v, out=out)
-
-            return by_matmul_dense
-        compiled = tickkernel.loop("csr_product", arrivalkernel.resolve(None, self._h))
-        if compiled is not None:
-
-            def by_kernel(v: FloatArray, out: FloatArray) -> None:
-                compiled(b.indptr, b.indices, b.data, v, out)
-
-            return by_kernel
-        if _csr_matvecs is not None:
-            matvecs, shape = _csr_matvecs, b.shape
-
-            def by_scipy(v: FloatArray, out: FloatArray) -> None:
-                out.fill(0.0)  # csr_matvecs adds into y (C-contiguous arrays, read flat)
-                matvecs(*shape, 2, b.indptr, b.indices, b.data, v, out)
-
-            return by_scipy
-
-        def by_matmul(v: FloatArray, out: FloatArray) -> None:  # pragma: no cover
-            out[:] = b @ v  # another scipy layout
-
-        return by_matmul
 
     def _lanes(self, rows: FloatArray) -> FloatArray:
         """Messages in V's layout, shape (S, 2H, 2), as the receiver's lanes (S, H, 2, 2)."""

@@ -1,23 +1,36 @@
 """The linear map B of a channel's tick (docs/model.md), assembled from each half-edge's
 2x2 blocks: what flows in is the network (gains, half-edges), the coupling's kind and which
 half-edges have a line; what flows out is B, dense or sparse, in the row layout of V that
-server/channel.py describes (robot q rows, xi rows, the message rows, the last row u_h).
+server/channel.py describes (robot q rows, xi rows, the message rows, the last row u_h);
+and ``product``, the one way a channel applies B every tick.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from server import arrivalkernel, tickkernel
 from server.network import Network
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 Kind = Literal["direct", "delayed", "scattering"]
+
+#: scipy's own loop for a CSR matrix times a dense V, without its Python around it (None:
+#: another scipy layout, then B @ V).
+_csr_matvecs: Any = None
+try:
+    from scipy.sparse import _sparsetools
+
+    _csr_matvecs = _sparsetools.csr_matvecs
+except (ImportError, AttributeError):  # pragma: no cover - another scipy layout
+    pass
 
 
 def edge_blocks(
@@ -134,3 +147,40 @@ def operator(
     import scipy.sparse  # only large networks pay for importing it
 
     return None, scipy.sparse.csr_matrix((v_all, (r_all, c_all)), shape=(rows, rows))
+
+
+def product(dense: FloatArray | None, sparse: Any, lanes: int) -> Callable[..., None]:
+    """The one way a channel applies its B (``operator``'s, dense or else ``sparse``; the
+    channel has ``lanes`` lanes): ``apply(v, out)`` writes B V (R, 2) into ``out``, every
+    tick, with or without the link layer. Dense: ``np.matmul``. Sparse:
+    tickjit's ``csr_product`` when the kernel for this channel's lanes is numba
+    (``arrivalkernel.resolve``, the receiver's rule), else scipy's ``csr_matvecs`` into
+    ``out`` (what ``B @ V`` calls, without its new array and copy), else ``@``; the
+    same bits each way."""
+    b = sparse
+    if dense is not None:
+
+        def by_matmul_dense(v: FloatArray, out: FloatArray) -> None:
+            np.matmul(dense, v, out=out)
+
+        return by_matmul_dense
+    compiled = tickkernel.loop("csr_product", arrivalkernel.resolve(None, lanes))
+    if compiled is not None:
+
+        def by_kernel(v: FloatArray, out: FloatArray) -> None:
+            compiled(b.indptr, b.indices, b.data, v, out)
+
+        return by_kernel
+    if _csr_matvecs is not None:
+        matvecs, shape = _csr_matvecs, b.shape
+
+        def by_scipy(v: FloatArray, out: FloatArray) -> None:
+            out.fill(0.0)  # csr_matvecs adds into y (C-contiguous arrays, read flat)
+            matvecs(*shape, 2, b.indptr, b.indices, b.data, v, out)
+
+        return by_scipy
+
+    def by_matmul(v: FloatArray, out: FloatArray) -> None:  # pragma: no cover
+        out[:] = b @ v  # another scipy layout
+
+    return by_matmul

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from server import channel as channel_module
-from server import headless
+from server import coupling, headless
 from server.arrivalkernel import KERNEL_ENV
 from server.channel import Channel
 from server.operator import make_operator
@@ -431,9 +431,9 @@ def test_a_sparse_b_applied_by_scipys_loop_is_b_at_v(monkeypatch: pytest.MonkeyP
     many = {"count": 120, "initial": [7.0, 7.0], "accessible": [1, 2]}
     s = Scenario.parse({"field": {"width": 14.0, "height": 14.0}, "robots": many})
     assert 2 * s.robots.count > channel_module.DENSE_LIMIT  # B is sparse there
-    assert channel_module._csr_matvecs is not None
+    assert coupling._csr_matvecs is not None
     direct = trial(120, jitter, 60, "numpy")
-    monkeypatch.setattr(channel_module, "_csr_matvecs", None)
+    monkeypatch.setattr(coupling, "_csr_matvecs", None)
     assert direct == trial(120, jitter, 60, "numpy")
 
 
