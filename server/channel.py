@@ -39,8 +39,9 @@ from numpy.typing import NDArray
 
 from server.coupling import Kind, operator, product
 from server.coupling import edge_blocks as edge_blocks
+from server.lanes import Links, LinkState
 from server.network import Network
-from server.receiver import Links, LinkState, Receiver
+from server.receiver import Receiver
 from server.scenario import Scenario
 
 FloatArray = NDArray[np.float64]

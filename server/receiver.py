@@ -37,35 +37,12 @@ from server.lanes import (
     HOLD,
     LOST,
     PASSIVE_HOLD,
-    POLICIES,
-    TDPA_SLACK,
     UNSENT,
-    ZERO,
     Emitter,
     LaneRules,
-    Links,
-    LinkState,
 )
 from server.passivity import Passivity
 from server.ring import WIDE, Ring
-
-__all__ = [
-    "BLOCK",
-    "EMPTY",
-    "HOLD",
-    "LOST",
-    "PASSIVE_HOLD",
-    "POLICIES",
-    "TDPA_SLACK",
-    "UNSENT",
-    "WIDE",
-    "ZERO",
-    "Emitter",
-    "LaneRules",
-    "LinkState",
-    "Links",
-    "Receiver",
-]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

@@ -29,9 +29,9 @@ from server import links
 from server.channel import Channel
 from server.export import columns
 from server.humanlinks import HumanLinks
+from server.lanes import Links
 from server.network import Network
 from server.plant import Contacts, KinematicPlant, Plant
-from server.receiver import Links
 from server.reference import Motion
 from server.rows import RowLayout
 from server.scenario import Scenario

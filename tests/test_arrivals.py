@@ -10,8 +10,8 @@ import pytest
 
 from server import arrivals, links
 from server.arrivals import InFlight, LaneKinds, Messages, Slots
-from server.lanes import EMPTY
-from server.receiver import BLOCK, POLICIES, LaneRules, Receiver, block_ticks
+from server.lanes import EMPTY, POLICIES, LaneRules
+from server.receiver import BLOCK, Receiver, block_ticks
 from server.scenario import Scenario
 from tests.reference_links import Arrivals, Lane, random_arrivals
 from tests.test_receiver import rules_of

@@ -13,7 +13,7 @@ import pytest
 
 from server import channel as channel_mod
 from server.channel import Channel, edge_blocks
-from server.receiver import LaneRules, Links
+from server.lanes import LaneRules, Links
 from server.scenario import Scenario
 from server.simulation import Simulation
 from tests.reference_links import Arrivals

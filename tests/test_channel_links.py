@@ -15,8 +15,8 @@ from server import channel as channel_module
 from server import coupling, headless
 from server.arrivalkernel import KERNEL_ENV
 from server.channel import Channel
+from server.lanes import POLICIES, LaneRules, Links
 from server.operator import make_operator
-from server.receiver import POLICIES, LaneRules, Links
 from server.scenario import Scenario
 from server.simulation import Simulation
 from tests.reference_links import Arrivals, random_arrivals

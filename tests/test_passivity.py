@@ -11,8 +11,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from server.lanes import LaneRules
 from server.passivity import Passivity
-from server.receiver import LaneRules, Receiver
+from server.receiver import Receiver
 from tests.reference_links import LOST, Arrivals, random_arrivals
 
 DT = 0.01

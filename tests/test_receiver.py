@@ -6,7 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.receiver import POLICIES, WIDE, LaneRules, Receiver
+from server.lanes import POLICIES, LaneRules
+from server.receiver import Receiver
+from server.ring import WIDE
 from tests.reference_links import Lane, random_arrivals
 
 DT = 0.01
