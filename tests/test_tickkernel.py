@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,7 @@ import pytest
 from server import arrivalkernel, arrivals, links, tickkernel
 from server.arrivals import CELL_ROWS, Messages
 from server.lanes import EMPTY
+from server.passivity import Passivity
 from server.ring import WIDE, Ring
 from server.scenario import Scenario
 from tests.test_arrivalkernel import trial
@@ -109,6 +111,88 @@ def test_the_numpy_sync_counts_holds_drops_and_copies_the_last_used() -> None:
     assert energy[ring * h + 1] == ring * h + 1
 
 
+@needs_numba
+def test_the_numba_kernel_takes_each_compiled_loop_and_numpy_none() -> None:
+    compiled = tickkernel.loops()
+    for name, f in compiled.items():
+        assert tickkernel.loop(name, "numba") is f, name
+        assert tickkernel.loop(name, "numpy") is None, name
+
+
+def controlled_block(seed: int, compiled: bool) -> tuple[list[int], list[bytes]]:
+    """A block of controlled lanes (beside passive-hold ones without the controller, at
+    random) driven as ``Receiver.receive_rows`` drives it: ``Passivity.ahead`` from each
+    tick not yet done, ``tick`` where it stops; with tickkernel's ``controller_ahead``
+    (``compiled``) or numpy's test. The pools: random (seed % 3 == 0), nothing received
+    (1: no energy given, none seen), or a lossless link of large waves (2: each tick's
+    E_sent is what was given before it plus the wave's energy, the receiver's own sum).
+    Returns the ticks ``tick`` ran, and the energies given after each tick, the actions,
+    the waves and what was damped."""
+    rng = np.random.default_rng(seed)
+    h, p, mode = int(rng.integers(1, 12)), int(rng.integers(1, 40)), seed % 3
+    tdpa = rng.random(h) < float(rng.choice([0.5, 1.0]))
+    tdpa[int(rng.integers(h))] = True
+    ph = ~tdpa & (rng.random(h) < 0.7)
+    seen0 = rng.uniform(0.0, 10.0, h)
+    given0 = seen0 * rng.random(h)  # never more than was seen (the controller keeps it so)
+    if mode == 0:  # random pools; ticks whose waves were sent at random too
+        n = 64
+        energy = rng.uniform(0.0, 1.0, n)
+        energy[rng.random(n) < 0.2] = 0.0
+        esent = rng.uniform(0.0, 12.0, n)
+        planned, newest = rng.integers(0, n, (p, h)), rng.integers(0, n, (p, h))
+        sig = np.maximum.accumulate(rng.integers(-5, p, (p, h)), axis=0)
+    else:  # message (t, lane) at pool index t H + lane, every wave sent
+        energy = np.zeros(p * h) if mode == 1 else rng.uniform(0.0, 1e3, p * h)
+        esent = np.zeros(p * h)
+        given0 = seen0 = np.zeros(h) if mode == 1 else rng.uniform(1e4, 1e5, h)
+        run = given0.copy()
+        for t in range(p):
+            run = run + energy[t * h : (t + 1) * h]
+            esent[t * h : (t + 1) * h] = run
+        planned = newest = np.arange(p * h).reshape(p, h)
+        sig = np.full((p, h), -1)
+    zeros = np.zeros((p, h), dtype=np.int64)
+    special = arrivals.Special(zeros, zeros, np.zeros((p, h)), np.zeros((p, h), dtype=bool))
+    pl: Any = SimpleNamespace(
+        k0=0, ticks=p, planned=planned, newest=newest, newest_sig=sig, live=False,
+        waste_lane=np.zeros(0, dtype=np.int64), special=special,
+    )  # fmt: skip
+    actions = np.zeros(h, dtype=np.int64)
+    loop = tickkernel.loops()["controller_ahead"] if compiled else None
+    c = rng.standard_normal((2, h, 2))
+    pas = Passivity(ph, tdpa, np.zeros(h), c, actions, loop)
+    pas.start(pl, given0, seen0)
+    waves = rng.standard_normal((p, 2, h, 2))
+    ticked, got, free = [], [], 0
+    for i in range(p):
+        if i >= free:
+            free = pas.ahead(pl, i, energy, esent)
+        if i >= free:
+            out = waves[i].copy()
+            got.append(np.array(pas.tick(pl, i, 0, 0, energy, esent, out)).tobytes())
+            got.append(out.tobytes())
+            ticked.append(i)
+            free = i + 1
+    return ticked, [pas.given.tobytes(), actions.tobytes(), *got]
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(36))
+def test_the_compiled_controller_test_ahead_is_numpys(seed: int) -> None:
+    """``controller_ahead`` against numpy's ``Passivity.ahead``: the same ticks passed, the
+    same energies given after each, the same seen (the running maximum of E_sent, which
+    the next ticks' tests read), so the same ticks left to ``tick`` and what it does
+    there; on controlled lanes alone and beside lanes without the controller. The
+    controller acts where a wave's energy exceeds what the observer has to give (plus
+    the slack): never where nothing was received (0 is not above 0), nor on a lossless
+    link, where the difference is rounding, inside the slack."""
+    fast, slow = controlled_block(seed, True), controlled_block(seed, False)
+    assert fast == slow, seed
+    if seed % 3:
+        assert fast[0] == [], seed
+
+
 def numpy_sends(off: np.ndarray, fr: np.ndarray, k0: int, ticks: int) -> Any:
     """The numpy path's messages of a block, filed by ``InFlight.add``."""
     msgs, ok, all_ok, _ = tickkernel.sends_numpy(off, fr, k0, np.zeros((2, 0), dtype=np.int64))
@@ -128,6 +212,24 @@ def test_the_numpy_sends_are_the_cells_that_fly_in_tick_then_lane_order() -> Non
     msgs, _, all_ok, grid = tickkernel.sends_numpy(every, fr, 0, np.zeros((2, 0), np.int64))
     assert all_ok == [True, True] and grid.tolist() == [[0, 0, 0, 1, 1, 1], [0, 1, 2] * 2]
     assert msgs.at.tolist() == [1, 1, 1, 2, 2, 2]
+
+
+def test_the_numpy_sends_renew_the_kept_grid_when_the_blocks_size_changes() -> None:
+    """The (tick, lane) grid ``sends_numpy`` keeps from block to block while every cell
+    flies is renewed for a block of another size, whichever way it changed (8 ticks of 2
+    lanes after 2 ticks: 16 cells, where 8 / 2 is the old 2 x 2): each block's messages
+    are those of a fresh grid."""
+    rng = np.random.default_rng(3)
+    grid = np.zeros((2, 0), dtype=np.int64)
+    for p in (2, 8, 3, 8, 8, 1):
+        off = rng.integers(1, 9, (p, 2))
+        fr = rng.random((p, 2))
+        msgs, _, all_ok, grid = tickkernel.sends_numpy(off, fr, 50, grid)
+        want, _, _, _ = tickkernel.sends_numpy(off, fr, 50, np.zeros((2, 0), dtype=np.int64))
+        assert all_ok == [True] * p and grid.shape == (2, 2 * p)
+        for f in ("sig", "lane", "at", "fr"):
+            assert getattr(msgs, f).tolist() == getattr(want, f).tolist(), (p, f)
+    assert msgs.sig.tolist() == [50, 50] and msgs.lane.tolist() == [0, 1]
 
 
 @needs_numba
