@@ -276,6 +276,23 @@ def test_the_compiled_sends_of_block_0_are_one_block() -> None:
 
 
 @needs_numba
+@pytest.mark.parametrize("ticks", [2, 3])
+def test_the_compiled_sends_end_at_the_last_arrivals_block(ticks: int) -> None:
+    """The blocks run from the first message's arrival block to the last's: cells that do
+    not fly name no block, though their ticks come later than every arrival (the block's
+    last ticks send nothing, or lose it)."""
+    off = np.full((8, 2), links.UNSENT, dtype=np.int64)
+    off[:2] = [[1, 1], [1, links.LOST]]
+    off[7, 1] = links.LOST
+    sig, lane, at, _, lo, ends, ok, all_ok = tickkernel.loops()["sends_by_block"](
+        off, np.zeros((8, 2)), 0, ticks
+    )
+    assert (sig.tolist(), lane.tolist(), at.tolist()) == ([0, 0, 1], [0, 1, 0], [1, 1, 2])
+    assert (int(lo), ends.tolist()) == ((0, [2, 3]) if ticks == 2 else (0, [3]))
+    assert all_ok.tolist() == [True] + [False] * 7
+
+
+@needs_numba
 @pytest.mark.parametrize("lanes", [WIDE, 1000])
 def test_the_compiled_filing_gives_numpys_wide_energies(lanes: int) -> None:
     rng = np.random.default_rng(lanes)
