@@ -289,6 +289,7 @@ def test_the_compiled_sends_end_at_the_last_arrivals_block(ticks: int) -> None:
     )
     assert (sig.tolist(), lane.tolist(), at.tolist()) == ([0, 0, 1], [0, 1, 0], [1, 1, 2])
     assert (int(lo), ends.tolist()) == ((0, [2, 3]) if ticks == 2 else (0, [3]))
+    assert ok.tolist() == [[1.0, 1.0], [1.0, 0.0]] + [[0.0, 0.0]] * 6
     assert all_ok.tolist() == [True] + [False] * 7
 
 
