@@ -163,3 +163,19 @@ def test_a_tick_whose_waves_all_fly_is_in_flight_whole_and_costs_nothing(compile
         ring._file(rows, True, np.ones(WIDE))
         flight += float(np.add.reduce(ring._e_rows[(ring._k - 1) & ring._slots.mask]))
     assert ring.dissipated == 0.0 and ring.flight == flight
+
+
+@pytest.mark.parametrize("depth", [0, 1, 2])
+def test_the_ring_is_as_deep_as_asked_and_at_least_one_tick(depth: int) -> None:
+    """``depth`` is what a receiver may be preloaded with (docs/model.md: count <= S <=
+    depth): a ring asked for 0 or 1 ticks holds 1, and a receiver on it refuses 2 messages
+    in flight however large the power of two it keeps them in."""
+    from server.receiver import LaneRules, Receiver
+
+    assert ring_of(2, depth=depth).depth == max(depth, 1)
+    rules = LaneRules.uniform(2, "zero", False, False)
+    rx = Receiver(rules, depth, DT, np.zeros((2, 2, 2)), True, 0)
+    too_many = max(depth, 1) + 1
+    with pytest.raises(ValueError, match=rf"^preload: {too_many} messages for a ring of "):
+        rx.preload(np.zeros((too_many, 2, 2, 2)), np.ones(2, dtype=np.int64))
+    rx.preload(np.zeros((too_many - 1, 2, 2, 2)), np.ones(2, dtype=np.int64))
