@@ -34,7 +34,8 @@ def lost_by_chunk(losses: Losses, c: int) -> np.ndarray:
     offsets = np.zeros((CHUNK, losses.lanes), dtype=np.int64)
     losses.mark(c, offsets)
     assert set(np.unique(offsets).tolist()) <= {0, LOST}
-    return offsets == LOST
+    lost: np.ndarray = offsets == LOST
+    return lost
 
 
 @pytest.mark.parametrize("sim_seed", [7, 8, 9])
