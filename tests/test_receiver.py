@@ -8,6 +8,7 @@ import pytest
 
 from server.receiver import POLICIES, WIDE, LaneRules, Receiver
 from tests.reference_links import Lane, random_arrivals
+from tests.test_batchkernel import needs_numba
 
 DT = 0.01
 
@@ -270,3 +271,104 @@ def test_the_energy_emitted_is_the_slow_lanes_sum(lanes: int) -> None:
         assert rx.emitted.tolist() == want
     else:
         np.testing.assert_allclose(rx.emitted, want, rtol=1e-14)
+
+
+@pytest.mark.parametrize("scheduled", [False, True])
+def test_waves_that_all_fly_cost_nothing_at_any_width(scheduled: bool) -> None:
+    """A lossless link (every message sent, none lost) dissipates nothing: D stays exactly
+    0, whether the arrivals come with ``send`` or from the schedule, also on WIDE lanes
+    (where a dot product with the flags would not be the sum's order)."""
+    rng = np.random.default_rng(8)
+    lanes, ticks = WIDE, 12
+    c = rng.standard_normal((lanes, 2, 2))
+    rules = LaneRules.uniform(lanes, "zero", False, False)
+    sched = random_arrivals(rng, ticks, lanes, 2) if scheduled else None
+    rx = Receiver(rules, 4, DT, c, True, 0, schedule=sched, kernel="numpy")
+    out = np.zeros((lanes, 2, 2))
+    for _ in range(ticks):
+        rx.receive(out)
+        m = rng.standard_normal((lanes, 2, 2))
+        if scheduled:
+            rx.send(m)
+        else:
+            rx.send(m, np.full(lanes, 2, dtype=np.int64), rng.uniform(0, DT, lanes))
+    assert rx.dissipated == 0.0 and rx.flight > 0.0
+
+
+def test_a_lane_with_nothing_preloaded_gives_what_a_new_receiver_gives() -> None:
+    """docs/model.md: a preloaded lane h holds count_h messages; a lane of count 0 holds
+    none, so what it gives (on a lane that holds its last wave) and counts is what a
+    receiver that was never preloaded gives, whatever ``msgs`` holds in its column."""
+    rng = np.random.default_rng(6)
+    lanes, ticks = 4, 8
+    c = rng.standard_normal((lanes, 2, 2))
+    rules = LaneRules.uniform(lanes, "hold", False, False)
+    plain = Receiver(rules, 3, DT, c, True, 0)
+    loaded = Receiver(rules, 3, DT, c, True, 0)
+    count = np.array([2, 0, 1, 0])
+    loaded.preload(rng.standard_normal((2, lanes, 2, 2)), count)
+    empty = count == 0
+    got, want = np.zeros((lanes, 2, 2)), np.zeros((lanes, 2, 2))
+    for k in range(ticks):
+        loaded.receive(got)
+        plain.receive(want)
+        assert np.array_equal(got[empty], want[empty]), k
+        m = rng.standard_normal((lanes, 2, 2))
+        offsets = np.full(lanes, 3, dtype=np.int64)
+        times = np.zeros(lanes)
+        loaded.send(m, offsets, times)
+        plain.send(m, offsets, times)
+    for name in ("given", "observer", "observer_min", "sigma_used", "held"):
+        a, b = getattr(loaded, name), getattr(plain, name)
+        assert np.array_equal(a[empty], b[empty]), name
+
+
+@needs_numba
+@pytest.mark.parametrize("lanes", [4, WIDE])
+def test_the_numba_kernel_takes_every_compiled_loop(
+    lanes: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``kernel="numba"`` (and, unset, from AUTO_LANES lanes on) runs each stage's compiled
+    loop, the wide filing from WIDE lanes on, also after a live change in the middle of a
+    block and after a schedule is set later (the same bits as numpy's, test_arrivalkernel:
+    only which runs is checked here)."""
+    from server import arrivalkernel, tickkernel
+
+    monkeypatch.delenv("HRN_LINK_KERNEL", raising=False)
+    ak, tk = arrivalkernel.loops(), tickkernel.loops()
+    rules = LaneRules.uniform(lanes, "hold", False, True)
+    c = np.zeros((lanes, 2, 2))
+
+    def check(rx: Receiver) -> None:
+        assert rx.kernel == "numba"
+        assert rx._block_sums._loop is ak["block_sums"]
+        assert rx._by_block is ak["by_block"] and rx._flight._order is ak["by_block"]
+        assert isinstance(getattr(rx._planner, "__self__", None), arrivalkernel.Planner)
+        assert rx._sends_of is tk["sends_by_block"] and rx._sync_loop is tk["sync_block"]
+        assert rx._tick is tk["receive_tick"] and rx._pas._ahead_loop is tk["controller_ahead"]
+        assert rx._file_loop is (tk["file_tick"] if lanes >= WIDE else None)
+
+    sched = random_arrivals(np.random.default_rng(1), 20, lanes, 2)
+    rx = Receiver(rules, 3, DT, c, True, 0, schedule=sched, kernel="numba")
+    check(rx)
+    out = np.zeros((lanes, 2, 2))
+    rx.receive(out)
+    rx.send(out)
+    rx.set_rules(rules)  # a live change in the middle of the block
+    check(rx)
+    later = Receiver(rules, 3, DT, c, True, 0, kernel="numba")
+    later.set_schedule(sched)
+    check(later)
+    wide = LaneRules.uniform(arrivalkernel.AUTO_LANES, "hold", False, False)
+    assert Receiver(wide, 3, DT, np.zeros((wide.lanes, 2, 2)), True, 0).kernel == "numba"
+
+
+def test_the_numpy_kernel_takes_numpys_stages() -> None:
+    from server import arrivals, tickkernel
+
+    rules = LaneRules.uniform(WIDE, "hold", False, True)
+    rx = Receiver(rules, 3, DT, np.zeros((WIDE, 2, 2)), True, 0, kernel="numpy")
+    assert rx.kernel == "numpy" and rx._planner is arrivals.plan
+    assert rx._block_sums._loop is None and rx._by_block is None and rx._sends_of is None
+    assert rx._sync_loop is tickkernel.sync_numpy and rx._tick is tickkernel.receive_numpy
+    assert rx._file_loop is None and rx._pas._ahead_loop is None
