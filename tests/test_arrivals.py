@@ -318,9 +318,13 @@ def test_a_hold_repeats_the_wave_used_at_the_first_tick_of_a_block() -> None:
 
 
 @pytest.mark.parametrize("change", ["rules", "schedule"])
+@pytest.mark.parametrize("at", [SMALL + 13, SMALL + 1])
 def test_a_live_change_in_the_middle_of_a_block_to_the_same_link_changes_nothing(
-    change: str,
+    change: str, at: int
 ) -> None:
+    """A change at tick ``at`` plans from there: the next plan is of ticks at .. at + P - 1,
+    across two of the flight's blocks (at SMALL + 1 one tick into the first, where a block
+    that starts a whole number of blocks in is taken whole), and gives what no change gives."""
     rng = np.random.default_rng(11)
     lanes, ticks = 6, 3 * SMALL
     rules = LaneRules.for_edges(["passive-hold", "hold", "zero"], [True, False, False], [True] * 3)
@@ -337,7 +341,7 @@ def test_a_live_change_in_the_middle_of_a_block_to_the_same_link_changes_nothing
     msgs = rng.normal(0, 1, (ticks, lanes, 2, 2))
     out_a, out_b = np.zeros((lanes, 2, 2)), np.zeros((lanes, 2, 2))
     for k in range(ticks):
-        if k == SMALL + 13:
+        if k == at:
             if change == "rules":
                 changed.set_rules(rules)
             else:
