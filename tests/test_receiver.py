@@ -374,3 +374,21 @@ def test_the_numpy_kernel_takes_numpys_stages() -> None:
     assert rx._block_sums._loop is None and rx._by_block is None and rx._sends_of is None
     assert rx._sync_loop is tickkernel.sync_numpy and rx._tick is tickkernel.receive_numpy
     assert rx._file_loop is None and rx._pas._ahead_loop is None
+
+
+@needs_numba
+def test_a_link_of_states_gives_the_same_trial_by_either_kernel() -> None:
+    """``delayed`` sends states, not waves: every lane holds what it last got, and the lane
+    kinds the compiled plan reads (one row each, none of them missing) give numpy's trial to
+    the bit under jitter, bursty loss and a message every other tick."""
+    from tests.test_arrivalkernel import trial
+
+    states = {
+        "kind": "delayed",
+        "delay": 0.3,
+        "jitter": 0.02,
+        "loss": 0.3,
+        "loss_burst": 2.0,
+        "send_every": 2,
+    }
+    assert trial(6, states, 200, "numba") == trial(6, states, 200, "numpy")
