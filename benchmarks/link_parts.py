@@ -17,9 +17,11 @@ row interleaved so that a load that drifts moves them all. The parts:
 - ``rest``: everything else, the Python around the calls (the timing wrappers' own cost,
   some 0.1 us a call, included).
 
-The wall clock (``perf_counter_ns``) times the parts; compare rows of one run. The
-constant-delay row has B and the rest only: for 2x, a feature's parts other than B may add at
-most that row's whole tick.
+The wall clock (``perf_counter_ns``) times the parts; compare rows of one run. Each round of
+a feature runs beside a round of the constant-delay trial, and ``ratio`` is the median of
+the rounds' ratios of the two ticks (as ``bench_links.py --paired``). The constant-delay row
+has B and the rest only: for 2x, a feature's parts other than B may add at most that row's
+whole tick.
 """
 
 from __future__ import annotations
@@ -101,24 +103,28 @@ def main() -> None:
         if not ch or not args.only or any(label.startswith(o) for o in args.only)
     ]
     runs = {label: rounds_of(ch, args.robots) for label, ch in rows}
+    base_run = runs[rows[0][0]]
     got: dict[str, list[dict[str, float]]] = {label: [] for label in runs}
     for r in range(args.rounds):
         order = list(runs.items())
         for label, run in order if r % 2 == 0 else reversed(order):
-            got[label].append(run())
+            # each round of a feature beside a round of the baseline, the order swapped
+            # each round (this VM's tick moves between two speeds, from second to second)
+            if r % 2:
+                part, base = run(), base_run()
+            else:
+                base, part = base_run(), run()
+            got[label].append(part | {"ratio": part["total"] / base["total"]})
     cols = [part for part, _, _ in PARTS] + ["rest", "total"]
     print(
         f"n = {args.robots}, {args.kernel}: us per tick, median of {args.rounds} rounds x "
         f"{TICKS} ticks (wall clock)"
     )
     print(f"{'feature':<28}" + "".join(f"{c:>7}" for c in cols) + f"{'ratio':>7}")
-    base = statistics.median(x["total"] for x in got[rows[0][0]])
     for label, runs_ in got.items():
-        med = {c: statistics.median(x[c] for x in runs_) for c in cols}
+        med = {c: statistics.median(x[c] for x in runs_) for c in [*cols, "ratio"]}
         print(
-            f"{label:<28}"
-            + "".join(f"{med[c]:>7.1f}" for c in cols)
-            + f"{med['total'] / base:>7.2f}",
+            f"{label:<28}" + "".join(f"{med[c]:>7.1f}" for c in cols) + f"{med['ratio']:>7.2f}",
             flush=True,
         )
 
