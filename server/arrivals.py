@@ -18,7 +18,6 @@ parts) in its (slot, lane) cell of ``CELL_ROWS`` rows: lane h of part p at row
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -355,81 +354,6 @@ def best_of_cells(
         todo = todo[beats]
         win[cell[todo]] = todo
     return win
-
-
-class InFlight:
-    """The messages sent and not yet planned, kept by arrival block (ticks b * P to
-    b * P + P - 1 for block b), so that taking a block's arrivals touches only them."""
-
-    def __init__(self, ticks: int, by_block: Callable[..., Any] | None = None) -> None:
-        self.ticks = ticks
-        self._by_block: dict[int, list[Messages]] = {}
-        # the compiled stable order by block (server/arrivalkernel.py), else numpy's
-        self._order = by_block
-
-    def add(self, msgs: Messages) -> None:
-        if not len(msgs.sig):
-            return
-        block = msgs.at // self.ticks
-        lo, hi = int(block.min()), int(block.max())
-        if lo == hi:
-            self._by_block.setdefault(lo, []).append(msgs)
-            return
-        if self._order is not None:
-            order, cuts = self._order(msgs.at, self.ticks, lo, hi - lo + 1)
-        else:
-            rel = block - lo
-            order = np.argsort(rel.astype(np.int16 if hi - lo < 2**15 else np.int64), kind="stable")
-            cuts = np.cumsum(np.bincount(rel, minlength=hi - lo + 1))
-        # sorted by block once; each block's part is a slice of that
-        s, ln, at, fr = msgs.sig[order], msgs.lane[order], msgs.at[order], msgs.fr[order]
-        self.add_sorted(Messages(s, ln, at, fr), lo, cuts)
-
-    def add_sorted(self, msgs: Messages, lo: int, ends: IntArray) -> None:
-        """``add`` for messages already in its order: stably by arrival block from block
-        ``lo`` on, block lo + b's ending at ``ends[b]`` (server/tickkernel.py's
-        ``sends_by_block``)."""
-        s, ln, at, fr = msgs.sig, msgs.lane, msgs.at, msgs.fr
-        start = 0
-        for b, end in enumerate(ends.tolist()):
-            if end > start:
-                self._by_block.setdefault(lo + b, []).append(
-                    Messages(s[start:end], ln[start:end], at[start:end], fr[start:end])
-                )
-            start = end
-
-    def take(self, k0: int, ticks: int) -> Messages:
-        """Every message arriving at ticks k0 .. k0 + ticks - 1 (they leave)."""
-        parts: list[Messages] = []
-        for b in range(k0 // self.ticks, (k0 + ticks - 1) // self.ticks + 1):
-            parts.extend(self._by_block.pop(b, []))
-        got = _joined(parts)
-        if k0 % self.ticks == 0 and ticks % self.ticks == 0:  # whole blocks: all of them
-            return got
-        inside = got.at < k0 + ticks
-        if bool(inside.all()):
-            return got
-        self.add(got.where(~inside))
-        return got.where(inside)
-
-    def all(self) -> Messages:
-        """Every message (they leave)."""
-        parts = [m for b in sorted(self._by_block) for m in self._by_block[b]]
-        self._by_block = {}
-        return _joined(parts)
-
-
-def _joined(parts: list[Messages]) -> Messages:
-    if not parts:
-        return Messages.none()
-    if len(parts) == 1:
-        return parts[0]
-    return Messages(
-        np.concatenate([m.sig for m in parts]),
-        np.concatenate([m.lane for m in parts]),
-        np.concatenate([m.at for m in parts]),
-        np.concatenate([m.fr for m in parts]),
-    )
 
 
 def read(schedule: Emitter, k0: int, ticks: int, lanes: int) -> tuple[IntArray, FloatArray]:

@@ -30,8 +30,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server import arrivalkernel, arrivals, tickkernel
-from server.arrivals import InFlight, LaneKinds, Messages, Plan
+from server.arrivals import LaneKinds, Messages, Plan
 from server.blocksums import BlockSums
+from server.inflight import InFlight
 from server.lanes import (
     EMPTY,
     HOLD,
@@ -108,7 +109,8 @@ class Receiver(Ring):
         self._block_sums = BlockSums(h, arrivalkernel.loop("block_sums", self.kernel))
         self._by_block = arrivalkernel.loop("by_block", self.kernel)
         self._planner = arrivalkernel.Planner().plan if self.kernel == "numba" else arrivals.plan
-        self._sends_of = tickkernel.loop("sends_by_block", self.kernel)
+        count, write = (tickkernel.loop(f"sends_{n}", self.kernel) for n in ("blocks", "file"))
+        self._sends_of = (count, write) if count is not None and write is not None else None
         self._sync_loop = tickkernel.loop("sync_block", self.kernel) or tickkernel.sync_numpy
         self._schedule = schedule
         self._block_set = int(block) or block_ticks(h)
@@ -274,11 +276,10 @@ class Receiver(Ring):
         h = self._h
         off, fr = arrivals.read(schedule, k0, p, h)
         p = len(off)
-        if self._sends_of is not None:  # the same messages, flags and filing, by one loop
-            sig, li, at, frm, lo, ends, okf, all_ok = self._sends_of(off, fr, k0, self._block)
+        if self._sends_of is not None:  # the same messages, flags and filing, by two loops
+            self._ok, all_ok = self._flight.add_sends(off, fr, k0, *self._sends_of)
             self._all_ok = all_ok.tolist()
-            self._flight.add_sorted(Messages(sig, li, at, frm), int(lo), ends)
-            self._rows_off, self._ok = off, okf
+            self._rows_off = off
             return p
         msgs, self._ok, self._all_ok, self._grid = tickkernel.sends_numpy(off, fr, k0, self._grid)
         self._flight.add(msgs)

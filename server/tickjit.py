@@ -7,9 +7,10 @@ at most 128 numbers, each added in eight interleaved running sums combined as
 ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)) and the rest after them one by one, fewer
 than 8 numbers one by one; longer arrays split in two at a multiple of 8 near the middle.
 ``pairwise_sum`` does the same (tests/test_tickkernel.py checks it against numpy for every
-length up to some thousands). Also the two counting sorts by arrival block, which share
-their prefix sum (``bucket_ends``): ``by_block`` (server/arrivalkernel.py's filing) and
-``sends_by_block`` (server/tickkernel.py's block of sends). Imported only by
+length up to some thousands). Also the filing by arrival block: ``by_block``
+(server/arrivalkernel.py's, a counting sort with its prefix sum ``bucket_ends``), and a
+block's sends counted and written into ``InFlight``'s store by block (``sends_blocks`` and
+``sends_file``, server/tickkernel.py's). Imported only by
 ``tickkernel.loops`` and ``arrivalkernel.loops`` (it needs numba), which have checked that
 numba is there; compiled on first use, cached on disk, no fast-math.
 """
@@ -280,15 +281,15 @@ def py_by_block(at: Any, ticks: int, lo: int, blocks: int) -> Any:
     return order, ends
 
 
-def py_sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
-    """A block's sends: from the schedule's arrival offsets ``off`` and times ``fr`` (P, H)
-    of ticks k0 .., the messages that fly (offset >= 1), stably ordered by arrival block
-    (``at // ticks``) from their (tick, lane) order: (sig, lane, at, fr) (N,) each; the
-    first arrival block ``lo`` and each block's end in that order (blocks,); which fly,
-    (P, H) as 0.0 or 1.0; whether all of a tick's do, (P,).
+def py_sends_blocks(off: Any, k0: int, ticks: int, blk: Any) -> Any:
+    """A block's sends, counted by arrival block: from the schedule's arrival offsets
+    ``off`` (P, H) of ticks k0 .., each cell's arrival block from the first one ``lo``
+    written into ``blk`` (P, H) int32, and the cells that do not fly (offset < 1) into a
+    last bucket past the blocks; returns ``lo`` and each block's count (blocks,), from the
+    first message's arrival block to the last's (``InFlight.add_sends`` makes room for them,
+    then ``sends_file`` writes them).
 
-    Branch-free where the data decide (a lossy link's cells fly or not at random): the
-    cells that do not fly are sorted too, into a last bucket past the messages' arrays."""
+    Branch-free where the data decide (a lossy link's cells fly or not at random)."""
     p, h = off.shape
     # each cell's arrival block, divided once (a shift for a power of two, as blocks are:
     # arrival ticks are >= 0)
@@ -299,7 +300,6 @@ def py_sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
             shift += 1
     # each cell's block from k0's (a few: int32), -1 for a cell that does not fly
     first = (k0 >> shift) if shift >= 0 else k0 // ticks
-    blk = np.empty((p, h), dtype=np.int32)
     big = np.iinfo(np.int64).max
     n = 0
     lo = big
@@ -327,31 +327,50 @@ def py_sends_by_block(off: Any, fr: Any, k0: int, ticks: int) -> Any:
             r = b + first - lo if b >= 0 else blocks
             blk[i, ln] = r
             counts[ln & 3, r] += 1
-    ends = np.empty(blocks + 1, dtype=np.int64)
-    for r in range(blocks + 1):
-        ends[r] = counts[0, r] + counts[1, r] + counts[2, r] + counts[3, r]
-    fill = bucket_ends(ends)
-    sig = np.empty(p * h, dtype=np.int64)
-    lane = np.empty(p * h, dtype=np.int64)
-    at = np.empty(p * h, dtype=np.int64)
-    frm = np.empty(p * h)
+    out = np.empty(blocks, dtype=np.int64)
+    for r in range(blocks):
+        out[r] = counts[0, r] + counts[1, r] + counts[2, r] + counts[3, r]
+    return lo, out
+
+
+def py_sends_file(
+    off: Any,
+    fr: Any,
+    k0: int,
+    blk: Any,
+    rows: Any,
+    pos: Any,
+    sig: Any,
+    lane: Any,
+    at: Any,
+    frm: Any,
+) -> Any:
+    """A block's sends written where ``InFlight`` keeps them: the cell of ``blk``'s bucket r
+    (``sends_blocks``') at row ``rows[r]``, from column ``pos[r]`` on (advanced in place),
+    of the store's (sig, lane, at, frm) (rows, capacity) each, in (tick, lane) order: each
+    block's messages stably by arrival block, after those already there. The last bucket's
+    cells (those that do not fly) all go to one scratch cell, ``rows[-1]``'s ``pos[-1]``,
+    which does not advance (branch-free). Returns which fly, (P, H) as 0.0 or 1.0, and
+    whether all of a tick's do, (P,)."""
+    p, h = off.shape
+    blocks = len(rows) - 1
     ok = np.empty((p, h))
     all_ok = np.ones(p, dtype=np.bool_)
     for i in range(p):
         every = True
         for ln in range(h):
             r = blk[i, ln]
-            m = fill[r]
-            fill[r] = m + 1
-            sig[m] = k0 + i
-            lane[m] = ln
-            at[m] = k0 + i + off[i, ln]
-            frm[m] = fr[i, ln]
             flies = r < blocks
+            row, m = rows[r], pos[r]
+            pos[r] = m + flies
+            sig[row, m] = k0 + i
+            lane[row, m] = ln
+            at[row, m] = k0 + i + off[i, ln]
+            frm[row, m] = fr[i, ln]
             ok[i, ln] = 1.0 if flies else 0.0
             every &= flies
         all_ok[i] = every
-    return sig[:n], lane[:n], at[:n], frm[:n], lo, ends[:blocks], ok, all_ok
+    return ok, all_ok
 
 
 # The compiled loops, under the names the loops above call each other by (mutmut mutates
@@ -363,4 +382,5 @@ file_tick = _jit(py_file_tick)
 csr_product = _jit(py_csr_product)
 bucket_ends = _jit(py_bucket_ends)
 by_block = _jit(py_by_block)
-sends_by_block = _jit(py_sends_by_block)
+sends_blocks = _jit(py_sends_blocks)
+sends_file = _jit(py_sends_file)

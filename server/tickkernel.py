@@ -2,10 +2,10 @@
 extra), each one call where the numpy path (the reference) makes some ten to twenty passes
 over a block's (ticks x lanes) arrays or a tick's lanes (docs/links.md, "Speed"):
 
-- server/tickjit.py's ``sends_by_block``: a block's sends from the schedule's arrival
-  offsets, already in the stable order by arrival block that ``InFlight`` files them in
-  (round 17's ``messages_of``, ``by_block`` and the four gathers of ``InFlight.add``
-  fused; ``sends_numpy`` here the reference);
+- server/tickjit.py's ``sends_blocks`` and ``sends_file``: a block's sends from the
+  schedule's arrival offsets, counted by arrival block and written into ``InFlight``'s
+  store in the stable order by arrival block that ``InFlight.add`` files them in
+  (``sends_numpy`` here the reference);
 - ``sync_block``: ``Receiver._sync``'s counters (sent, lost, held, dropped), the lanes'
   last used and newest send ticks, and the held slot's copies, in one pass;
 - server/tickjit.py's ``receive_tick`` (``receive_numpy`` here the reference): a tick's
@@ -59,7 +59,8 @@ def loops() -> dict[str, Callable[..., Any]]:
         "receive_tick": tickjit.receive_tick,
         "file_tick": tickjit.file_tick,
         "csr_product": tickjit.csr_product,
-        "sends_by_block": tickjit.sends_by_block,
+        "sends_blocks": tickjit.sends_blocks,
+        "sends_file": tickjit.sends_file,
     }
     return {name: jit(f) for name, f in _PYTHON.items()} | jitted
 

@@ -22,6 +22,7 @@ from server.arrivalkernel import KERNEL_ENV, resolve
 from server.arrivals import LaneKinds, Messages, Slots
 from server.batchkernel import KernelUnavailable
 from server.blocksums import BlockSums
+from server.inflight import InFlight
 from server.lanes import EMPTY
 from server.scenario import Scenario
 from server.simulation import Simulation
@@ -403,8 +404,8 @@ def test_filing_by_block_is_numpys_stable_order() -> None:
     n = len(at)
     msgs = Messages(np.arange(n), rng.integers(0, 9, n), at, rng.random(n))
     fast, slow = (
-        arrivals.InFlight(16, arrivalkernel.loops()["by_block"]),
-        arrivals.InFlight(16),
+        InFlight(16, arrivalkernel.loops()["by_block"]),
+        InFlight(16),
     )
     fast.add(msgs)
     slow.add(msgs)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from server import arrivals, links
-from server.arrivals import InFlight, LaneKinds, Messages, Slots
+from server.arrivals import LaneKinds, Messages, Slots
 from server.lanes import EMPTY, POLICIES, LaneRules
 from server.receiver import BLOCK, Receiver, block_ticks
 from server.scenario import Scenario
@@ -251,26 +251,6 @@ def test_read_of_rows_that_end_gives_what_there_is_and_refuses_none() -> None:
     np.testing.assert_array_equal(fr, sched.times[7:])
     with pytest.raises(IndexError):
         arrivals.read(sched, 10, 8, 4)
-
-
-def test_messages_in_flight_leave_once_by_arrival_tick() -> None:
-    fl = InFlight(4)  # blocks of 4 ticks
-    at = np.array([9, 2, 5, 3, 6, 12, 4])
-    n = len(at)
-    fl.add(Messages(np.arange(n), np.arange(n) % 2, at, np.zeros(n)))
-    got = fl.take(2, 3)  # ticks 2, 3, 4: across blocks 0 and 1
-    assert sorted(zip(got.at.tolist(), got.sig.tolist(), strict=True)) == [(2, 1), (3, 3), (4, 6)]
-    assert fl.take(2, 3).sig.tolist() == []
-    rest = fl.all()
-    assert sorted(zip(rest.at.tolist(), rest.sig.tolist(), strict=True)) == [
-        (5, 2),
-        (6, 4),
-        (9, 0),
-        (12, 5),
-    ]
-    assert fl.all().sig.tolist() == []
-    fl.add(Messages(np.array([20]), np.array([1]), np.array([21]), np.array([0.5])))
-    assert fl.take(20, 4).at.tolist() == [21]
 
 
 def test_the_candidate_does_not_depend_on_the_order_of_the_messages() -> None:

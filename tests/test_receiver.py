@@ -346,7 +346,8 @@ def test_the_numba_kernel_takes_every_compiled_loop(
         assert rx._block_sums._loop is ak["block_sums"]
         assert rx._by_block is ak["by_block"] and rx._flight._order is ak["by_block"]
         assert isinstance(getattr(rx._planner, "__self__", None), arrivalkernel.Planner)
-        assert rx._sends_of is tk["sends_by_block"] and rx._sync_loop is tk["sync_block"]
+        assert rx._sends_of == (tk["sends_blocks"], tk["sends_file"])
+        assert rx._sync_loop is tk["sync_block"]
         assert rx._tick is tk["receive_tick"] and rx._pas._ahead_loop is tk["controller_ahead"]
         assert rx._file_loop is (tk["file_tick"] if lanes >= WIDE else None)
 

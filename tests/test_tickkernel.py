@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from server import arrivalkernel, arrivals, links, tickkernel
-from server.arrivals import CELL_ROWS, Messages
+from server.arrivals import CELL_ROWS
+from server.inflight import InFlight
 from server.lanes import EMPTY
 from server.passivity import Passivity
 from server.ring import WIDE, Ring
@@ -196,7 +197,7 @@ def test_the_compiled_controller_test_ahead_is_numpys(seed: int) -> None:
 def numpy_sends(off: np.ndarray, fr: np.ndarray, k0: int, ticks: int) -> Any:
     """The numpy path's messages of a block, filed by ``InFlight.add``."""
     msgs, ok, all_ok, _ = tickkernel.sends_numpy(off, fr, k0, np.zeros((2, 0), dtype=np.int64))
-    flight = arrivals.InFlight(ticks)
+    flight = InFlight(ticks)
     flight.add(msgs)
     return flight, ok, np.array(all_ok, dtype=np.bool_)
 
@@ -232,6 +233,14 @@ def test_the_numpy_sends_renew_the_kept_grid_when_the_blocks_size_changes() -> N
     assert msgs.sig.tolist() == [50, 50] and msgs.lane.tolist() == [0, 1]
 
 
+def compiled_sends(off: np.ndarray, fr: np.ndarray, k0: int, ticks: int) -> Any:
+    """The compiled path's messages of a block, filed by ``InFlight.add_sends``."""
+    loops = tickkernel.loops()
+    flight = InFlight(ticks)
+    ok, all_ok = flight.add_sends(off, fr, k0, loops["sends_blocks"], loops["sends_file"])
+    return flight, ok, all_ok
+
+
 @needs_numba
 @pytest.mark.parametrize("seed", range(20))
 def test_the_compiled_sends_are_numpys_in_the_same_order(seed: int) -> None:
@@ -246,32 +255,38 @@ def test_the_compiled_sends_are_numpys_in_the_same_order(seed: int) -> None:
         off[:] = links.LOST  # nothing flies
     fr = rng.random((p, h))
     slow, ok_want, all_want = numpy_sends(off, fr, k0, ticks)
-    sig, lane, at, frm, lo, ends, ok, all_ok = tickkernel.loops()["sends_by_block"](
-        off, fr, k0, ticks
-    )
-    assert ok.tobytes() == ok_want.tobytes() and all_ok.tolist() == all_want.tolist()
-    assert all_ok.dtype == np.bool_
-    # the first arrival block and each block's end, exactly (no empty blocks around them)
+    lo, counts = tickkernel.loops()["sends_blocks"](off, k0, ticks, np.empty(off.shape, np.int32))
+    # the first arrival block and each block's count, exactly (no empty blocks around them)
     flying = np.flatnonzero(off.reshape(-1) >= 1)
     blocks = (k0 + flying // h + off.reshape(-1)[flying]) // ticks
     lo_want = int(blocks.min()) if len(blocks) else 0
-    ends_want: Any = np.cumsum(np.bincount(blocks - lo_want)) if len(blocks) else []
-    assert (int(lo), ends.tolist()) == (lo_want, list(ends_want)), seed
-    fast = arrivals.InFlight(ticks)
-    fast.add_sorted(Messages(sig, lane, at, frm), int(lo), ends)
-    for b0 in range(k0 // ticks, (k0 + p + 80) // ticks + 1):
+    counts_want: Any = np.bincount(blocks - lo_want) if len(blocks) else []
+    assert (int(lo), counts.tolist()) == (lo_want, list(counts_want)), seed
+    fast, ok, all_ok = compiled_sends(off, fr, k0, ticks)
+    assert ok.tobytes() == ok_want.tobytes() and all_ok.tolist() == all_want.tolist()
+    assert all_ok.dtype == np.bool_
+    # a second block's sends after the first's, filed after them in each block
+    off2 = random_offsets(rng, p, h)
+    fr2 = rng.random((p, h))
+    more, _, _, _ = tickkernel.sends_numpy(off2, fr2, k0 + p, np.zeros((2, 0), np.int64))
+    slow.add(more)
+    loops = tickkernel.loops()
+    fast.add_sends(off2, fr2, k0 + p, loops["sends_blocks"], loops["sends_file"])
+    for b0 in range(k0 // ticks, (k0 + 2 * p + 80) // ticks + 1):
         x, y = fast.take(b0 * ticks, ticks), slow.take(b0 * ticks, ticks)
         for f in ("sig", "lane", "at", "fr"):
             assert getattr(x, f).tobytes() == getattr(y, f).tobytes(), (seed, b0, f)
+    assert fast.all().sig.tolist() == slow.all().sig.tolist() == []
 
 
 @needs_numba
 def test_the_compiled_sends_of_block_0_are_one_block() -> None:
     off = np.array([[1, 2, links.LOST]], dtype=np.int64)
-    got = tickkernel.loops()["sends_by_block"](off, np.zeros((1, 3)), 0, 16)
-    sig, lane, at, _, lo, ends, ok, all_ok = got
-    assert (sig.tolist(), lane.tolist(), at.tolist()) == ([0, 0], [0, 1], [1, 2])
-    assert (int(lo), ends.tolist()) == (0, [2])
+    lo, counts = tickkernel.loops()["sends_blocks"](off, 0, 16, np.empty((1, 3), np.int32))
+    assert (int(lo), counts.tolist()) == (0, [2])
+    flight, ok, all_ok = compiled_sends(off, np.zeros((1, 3)), 0, 16)
+    got = flight.take(0, 16)
+    assert (got.sig.tolist(), got.lane.tolist(), got.at.tolist()) == ([0, 0], [0, 1], [1, 2])
     assert ok.tolist() == [[1.0, 1.0, 0.0]] and all_ok.tolist() == [False]
 
 
@@ -284,11 +299,15 @@ def test_the_compiled_sends_end_at_the_last_arrivals_block(ticks: int) -> None:
     off = np.full((8, 2), links.UNSENT, dtype=np.int64)
     off[:2] = [[1, 1], [1, links.LOST]]
     off[7, 1] = links.LOST
-    sig, lane, at, _, lo, ends, ok, all_ok = tickkernel.loops()["sends_by_block"](
-        off, np.zeros((8, 2)), 0, ticks
+    lo, counts = tickkernel.loops()["sends_blocks"](off, 0, ticks, np.empty((8, 2), np.int32))
+    assert (int(lo), counts.tolist()) == ((0, [2, 1]) if ticks == 2 else (0, [3]))
+    flight, ok, all_ok = compiled_sends(off, np.zeros((8, 2)), 0, ticks)
+    got = flight.all()
+    assert (got.sig.tolist(), got.lane.tolist(), got.at.tolist()) == (
+        [0, 0, 1],
+        [0, 1, 0],
+        [1, 1, 2],
     )
-    assert (sig.tolist(), lane.tolist(), at.tolist()) == ([0, 0, 1], [0, 1, 0], [1, 1, 2])
-    assert (int(lo), ends.tolist()) == ((0, [2, 3]) if ticks == 2 else (0, [3]))
     assert ok.tolist() == [[1.0, 1.0], [1.0, 0.0]] + [[0.0, 0.0]] * 6
     assert all_ok.tolist() == [True] + [False] * 7
 
@@ -479,10 +498,10 @@ def test_every_compiled_tick_loop_is_cached_without_fast_math_or_bounds_checks(
     copy = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(copy)
     loops = ["_leaf", "pairwise_sum", "receive_tick", "file_tick", "csr_product", "bucket_ends"]
-    for name in [*loops, "by_block", "sends_by_block"]:
+    for name in [*loops, "by_block", "sends_blocks", "sends_file"]:
         assert getattr(copy, name)[0] == "compiled", name
     options = {"cache": True, "fastmath": False, "boundscheck": False}
-    assert [o for o, _ in asked] == [options] * 8
+    assert [o for o, _ in asked] == [options] * 9
 
 
 @needs_numba
