@@ -11,7 +11,8 @@ row interleaved so that a load that drifts moves them all. The parts:
 
 - ``B``: the channel's product B V (the same call with and without links);
 - ``chunk``: the schedule's chunk, its draws and arrivals (``Schedule._load``);
-- ``sends``: a block's sends sorted by arrival block; ``plan``: the block's plan;
+- ``sends``: a block's sends filed by arrival block (``InFlight.add_sends``); ``plan``: the
+  block's plan;
 - ``tick``: the tick's gather and energy sums; ``file``: the filing of the tick's messages;
 - ``sums`` and ``sync``: the block's sums and counters;
 - ``rest``: everything else, the Python around the calls (the timing wrappers' own cost,
@@ -43,7 +44,7 @@ TICKS = 1024
 PARTS = (
     ("B", "", "_apply"),
     ("chunk", "_rx._schedule", "_load"),
-    ("sends", "_rx", "_sends_of"),
+    ("sends", "_rx._flight", "add_sends"),
     ("plan", "_rx", "_planner"),
     ("tick", "_rx", "_tick"),
     ("file", "_rx", "_file_loop"),

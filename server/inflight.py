@@ -105,9 +105,9 @@ class InFlight:
             self._blk = np.empty(off.shape, dtype=np.int32)
         lo, counts = count(off, k0, self.ticks, self._blk)
         rows, pos = self._room(int(lo), counts)
-        ok, all_ok = write(
-            off, fr, k0, self._blk, rows, pos, self._sig, self._lane, self._at, self._fr
-        )
+        start = rows * self._cap + pos  # flat indices into the store
+        flat = (a.reshape(-1) for a in (self._sig, self._lane, self._at, self._fr))
+        ok, all_ok = write(off, fr, k0, self._blk, start, *flat)
         return ok, all_ok
 
     def _room(self, lo: int, counts: IntArray) -> tuple[IntArray, IntArray]:

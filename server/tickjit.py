@@ -334,39 +334,31 @@ def py_sends_blocks(off: Any, k0: int, ticks: int, blk: Any) -> Any:
 
 
 def py_sends_file(
-    off: Any,
-    fr: Any,
-    k0: int,
-    blk: Any,
-    rows: Any,
-    pos: Any,
-    sig: Any,
-    lane: Any,
-    at: Any,
-    frm: Any,
+    off: Any, fr: Any, k0: int, blk: Any, start: Any, sig: Any, lane: Any, at: Any, frm: Any
 ) -> Any:
-    """A block's sends written where ``InFlight`` keeps them: the cell of ``blk``'s bucket r
-    (``sends_blocks``') at row ``rows[r]``, from column ``pos[r]`` on (advanced in place),
-    of the store's (sig, lane, at, frm) (rows, capacity) each, in (tick, lane) order: each
-    block's messages stably by arrival block, after those already there. The last bucket's
-    cells (those that do not fly) all go to one scratch cell, ``rows[-1]``'s ``pos[-1]``,
-    which does not advance (branch-free). Returns which fly, (P, H) as 0.0 or 1.0, and
-    whether all of a tick's do, (P,)."""
+    """A block's sends written where ``InFlight`` keeps them: the cells of ``blk``'s bucket r
+    (``sends_blocks``') from flat index ``start[r]`` on (advanced in place) of the store's
+    (sig, lane, at, frm), each flat (rows x capacity), in (tick, lane) order: each block's
+    messages stably by arrival block, after those already there. The last bucket's cells
+    (those that do not fly) all go to one scratch cell, ``start[-1]``, which does not
+    advance (branch-free). Returns which fly, (P, H) as 0.0 or 1.0, and whether all of a
+    tick's do, (P,). (Flat indices: two-dimensional ones cost this loop a third more.)"""
     p, h = off.shape
-    blocks = len(rows) - 1
+    blocks = len(start) - 1
     ok = np.empty((p, h))
     all_ok = np.ones(p, dtype=np.bool_)
     for i in range(p):
         every = True
+        k = k0 + i
         for ln in range(h):
             r = blk[i, ln]
             flies = r < blocks
-            row, m = rows[r], pos[r]
-            pos[r] = m + flies
-            sig[row, m] = k0 + i
-            lane[row, m] = ln
-            at[row, m] = k0 + i + off[i, ln]
-            frm[row, m] = fr[i, ln]
+            m = start[r]
+            start[r] = m + flies
+            sig[m] = k
+            lane[m] = ln
+            at[m] = k + off[i, ln]
+            frm[m] = fr[i, ln]
             ok[i, ln] = 1.0 if flies else 0.0
             every &= flies
         all_ok[i] = every
