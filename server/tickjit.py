@@ -214,20 +214,23 @@ def py_file_tick(msgs: Any, cells: Any, c_flat: Any, e: Any, half: float) -> Any
     """``Ring._file``'s copy of a tick's messages ``msgs`` (2H, 2, V's row order) into their
     slot's ``cells`` (H CELL_ROWS, 2: lane h's part p at row h CELL_ROWS + p), each wave's
     energy (h/2)|m - c|^2 in the numpy wide path's order into ``e`` (H,), and their sum
-    (``np.add.reduce(e)``)."""
+    (``np.add.reduce(e)``). By flat indices (each array C-contiguous): by (row, column)
+    ones the loop costs some 60% more."""
     h = len(e)
+    m, cf, c = msgs.reshape(4 * h), cells.reshape(4 * h), c_flat.reshape(4 * h)
     for ln in range(h):  # one pass: each message read once
-        a0, a1 = msgs[ln, 0], msgs[ln, 1]
-        b0, b1 = msgs[h + ln, 0], msgs[h + ln, 1]
-        r = ln * CELL_ROWS
-        cells[r, 0] = a0
-        cells[r, 1] = a1
-        cells[r + 1, 0] = b0
-        cells[r + 1, 1] = b1
-        d0 = a0 - c_flat[ln, 0]
-        d1 = a1 - c_flat[ln, 1]
-        d2 = b0 - c_flat[h + ln, 0]
-        d3 = b1 - c_flat[h + ln, 1]
+        i, j = 2 * ln, 2 * (h + ln)  # lane ln's q part's row in msgs and c_flat, its xi's
+        a0, a1 = m[i], m[i + 1]
+        b0, b1 = m[j], m[j + 1]
+        r = 2 * CELL_ROWS * ln  # its cell's first row, then the second (r + 2)
+        cf[r] = a0
+        cf[r + 1] = a1
+        cf[r + 2] = b0
+        cf[r + 3] = b1
+        d0 = a0 - c[i]
+        d1 = a1 - c[i + 1]
+        d2 = b0 - c[j]
+        d3 = b1 - c[j + 1]
         s = d0 * d0 + d1 * d1
         s = s + d2 * d2
         s = s + d3 * d3
@@ -291,6 +294,8 @@ def py_sends_blocks(off: Any, k0: int, ticks: int, blk: Any) -> Any:
 
     Branch-free where the data decide (a lossy link's cells fly or not at random)."""
     p, h = off.shape
+    # (flat indices, in C order: by (row, column) ones the loops cost more)
+    d_flat, blk_flat = np.ascontiguousarray(off).reshape(p * h), blk.reshape(p * h)
     # each cell's arrival block, divided once (a shift for a power of two, as blocks are:
     # arrival ticks are >= 0)
     shift = -1
@@ -306,12 +311,12 @@ def py_sends_blocks(off: Any, k0: int, ticks: int, blk: Any) -> Any:
     hi = -1
     for i in range(p):
         for ln in range(h):
-            d = off[i, ln]
+            d = d_flat[i * h + ln]
             flies = d >= 1
             a = k0 + i + d
             b = (a >> shift) if shift >= 0 else a // ticks
             b = b if flies else -1
-            blk[i, ln] = (b - first) if flies else -1
+            blk_flat[i * h + ln] = (b - first) if flies else -1
             lo = min(lo, b if flies else big)
             hi = max(hi, b)
             n += flies
@@ -320,16 +325,16 @@ def py_sends_blocks(off: Any, k0: int, ticks: int, blk: Any) -> Any:
     blocks = hi - lo + 1 if n else 0
     # bucket ``blocks``: the cells that do not fly; counted in four interleaved rows, so
     # that a count does not wait on the last cell's (most of a row's cells share a block)
-    counts = np.zeros((4, blocks + 1), dtype=np.int64)
-    for i in range(p):
-        for ln in range(h):
-            b = blk[i, ln]
-            r = b + first - lo if b >= 0 else blocks
-            blk[i, ln] = r
-            counts[ln & 3, r] += 1
+    counts = np.zeros(4 * (blocks + 1), dtype=np.int64)
+    for c in range(p * h):
+        b = blk_flat[c]
+        r = b + first - lo if b >= 0 else blocks
+        blk_flat[c] = r
+        counts[(c & 3) * (blocks + 1) + r] += 1
     out = np.empty(blocks, dtype=np.int64)
     for r in range(blocks):
-        out[r] = counts[0, r] + counts[1, r] + counts[2, r] + counts[3, r]
+        w = blocks + 1
+        out[r] = counts[r] + counts[w + r] + counts[2 * w + r] + counts[3 * w + r]
     return lo, out
 
 
@@ -345,24 +350,27 @@ def py_sends_file(
     tick's do, (P,). (Flat indices: two-dimensional ones cost this loop a third more.)"""
     p, h = off.shape
     blocks = len(start) - 1
-    ok = np.empty((p, h))
+    # (``fr`` may be a broadcast row, of stride 0: read by (row, column))
+    d_flat, blk_flat = np.ascontiguousarray(off).reshape(p * h), blk.reshape(p * h)
+    ok = np.empty(p * h)
     all_ok = np.ones(p, dtype=np.bool_)
     for i in range(p):
         every = True
         k = k0 + i
         for ln in range(h):
-            r = blk[i, ln]
+            c = i * h + ln
+            r = blk_flat[c]
             flies = r < blocks
             m = start[r]
             start[r] = m + flies
             sig[m] = k
             lane[m] = ln
-            at[m] = k + off[i, ln]
+            at[m] = k + d_flat[c]
             frm[m] = fr[i, ln]
-            ok[i, ln] = 1.0 if flies else 0.0
+            ok[c] = 1.0 if flies else 0.0
             every &= flies
         all_ok[i] = every
-    return ok, all_ok
+    return ok.reshape(p, h), all_ok
 
 
 # The compiled loops, under the names the loops above call each other by (mutmut mutates
