@@ -331,18 +331,21 @@ def block_sums(
     for j in range(len(lanes)):
         special[lanes[j]] = j
     own = len(lanes) > 0
+    # (flat indices in C order: by (row, column) ones the loop costs more)
+    gv = np.ascontiguousarray(gave).reshape(m * h)
+    nw = np.ascontiguousarray(newest).reshape(newest.size)
     # E_sent at the newest is read at random: each tick's lines asked for a tick ahead
     for ln in range(h if m else 0):
-        prefetch(esent, newest[0, ln])
+        prefetch(esent, nw[ln])
     for i in range(m):
         for ln in range(h if i + 1 < m else 0):
-            prefetch(esent, newest[i + 1, ln])
+            prefetch(esent, nw[(i + 1) * h + ln])
         for ln in range(h):
-            g = run[ln] + gave[i, ln]
+            g = run[ln] + gv[i * h + ln]
             run[ln] = g
             if own and special[ln] >= 0:
                 g = lanes_given[i, special[ln]]
-            o = esent[newest[i, ln]] - g
+            o = esent[nw[i * h + ln]] - g
             low = observer_min[ln]
             observer_min[ln] = o if o < low else low  # branch-free (the data decide)
     # after the last tick (none: as before the first)

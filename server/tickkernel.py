@@ -162,19 +162,22 @@ def sync_block(
     last used send tick and newest received (H,) each, new arrays (the plan keeps the ones
     it was given)."""
     m, h = off.shape
-    # tick by tick, branch-free (a lossy link's cells fly or not at random)
+    # tick by tick, branch-free (a lossy link's cells fly or not at random); by flat
+    # indices in C order (by (row, column) ones the loops cost more)
+    d_flat = np.ascontiguousarray(off).reshape(m * h)
     for i in range(m):
         for ln in range(h):
-            d = off[i, ln]
+            d = d_flat[i * h + ln]
             sent[ln] += d != UNSENT_OFFSET
             lost[ln] += d == LOST_OFFSET
     su = np.empty(h, dtype=np.int64)
     newest = np.empty(h, dtype=np.int64)
     if b <= a:
         return su, newest
+    f_flat = np.ascontiguousarray(fresh).reshape(fresh.size)
     for i in range(a, b):
         for ln in range(h):
-            held[ln] += not fresh[i, ln]
+            held[ln] += not f_flat[i * h + ln]
     for w in range(len(waste_lane)):
         dropped[waste_lane[w]] += 1
     for ln in range(h):
