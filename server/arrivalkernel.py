@@ -163,9 +163,15 @@ def plan_cells(
     n = len(at)
     p, h = key.shape
     scaling, repeat, made, ph, ph_repeat = kinds[0], kinds[1], kinds[2], kinds[3], kinds[4]
-    cand, newest_sig = sg[0], sg[1]
-    planned, used, prev, made_ix, newest_ix, last = ix[0], ix[1], ix[2], ix[3], ix[4], ix[5]
-    fresh, ph_rep = flags[0], flags[1]
+    # every (P, H) array by flat indices, cell c = i H + ln (C order): by (row, column) ones
+    # some loops cost a fifth more
+    ph_ = p * h
+    sc, ky, gp = scratch.reshape(3 * ph_), key.reshape(ph_), gap.reshape(ph_)
+    cand, newest_sig = sg[0].reshape(ph_), sg[1].reshape(ph_)
+    planned, used, prev = ix[0].reshape(ph_), ix[1].reshape(ph_), ix[2].reshape(ph_)
+    made_ix, newest_ix, last = ix[3].reshape(ph_), ix[4].reshape(ph_), ix[5].reshape(ph_)
+    fresh, ph_rep = flags[0].reshape(ph_), flags[1].reshape(ph_)
+    rw = rows.reshape(2 * ph_)  # tick i's part r of lane ln at (2 i + r) H + ln
     own_used = special and any_made
     # Each cell's candidate (its send tick and key) and newest send tick, kept in the cell
     # so that a message reads no other message: the messages come in send order, the cells
@@ -177,21 +183,21 @@ def plan_cells(
         timed[ln] = 0.0 if scaling[ln] else 1.0
     # Empty cells first, in order: the scatter then finds the cells in the cache (filled
     # when the last block's plan read them, they had left it: a third of the plan's time)
-    for i in range(p):
-        for ln in range(h):
-            scratch[i, ln, 0] = NONE
-            scratch[i, ln, 1] = NONE
-            key[i, ln] = -1.0
+    for c in range(ph_):
+        sc[3 * c] = NONE
+        sc[3 * c + 1] = NONE
+        ky[c] = -1.0
     for m in range(n):
-        i, ln = at[m] - k0, lane[m]
+        ln = lane[m]
+        c = (at[m] - k0) * h + ln
         s = sig[m] - k0
-        c, nf, w, kc = scratch[i, ln, 0], scratch[i, ln, 1], scratch[i, ln, 2], key[i, ln]
+        c0, nf, w, kc = sc[3 * c], sc[3 * c + 1], sc[3 * c + 2], ky[c]
         k = fr[m] * timed[ln]
-        beats = (k > kc) | ((k == kc) & (s > c))
-        scratch[i, ln, 0] = s if beats else c
-        scratch[i, ln, 2] = m if beats else w
-        scratch[i, ln, 1] = max(nf, s)
-        key[i, ln] = k if beats else kc
+        beats = (k > kc) | ((k == kc) & (s > c0))
+        sc[3 * c] = s if beats else c0
+        sc[3 * c + 2] = m if beats else w
+        sc[3 * c + 1] = max(nf, s)
+        ky[c] = k if beats else kc
     # Tick by tick, each lane's state in (H,) rows: the largest send tick used or seen
     # before the tick, the newest received, the block tick of the last fresh candidate.
     before = sigma_used.copy()
@@ -201,30 +207,32 @@ def plan_cells(
     # (two loops: the newest apart, each loop of few arrays runs several times faster)
     for i in range(p):
         for ln in range(h):
-            rel, w = scratch[i, ln, 0], scratch[i, ln, 2]
-            c = (rel + k0) if rel != NONE else EMPTY
+            c = i * h + ln
+            rel, w = sc[3 * c], sc[3 * c + 2]
+            cv = (rel + k0) if rel != NONE else EMPTY
             b, lt = before[ln], lst[ln]  # (loads outside a select's arms)
-            newer = c > b  # EMPTY is below any send tick
-            f = (c != EMPTY) & (newer | (not scaling[ln]))
+            newer = cv > b  # EMPTY is below any send tick
+            f = (cv != EMPTY) & (newer | (not scaling[ln]))
             if special:
-                gap[i, ln] = (c - b - 1) if (newer & scaling[ln]) else 0
-            before[ln] = c if newer else b
+                gp[c] = (cv - b - 1) if (newer & scaling[ln]) else 0
+            before[ln] = cv if newer else b
             lt = i if f else lt
             lst[ln] = lt
-            cand[i, ln] = c
-            fresh[i, ln] = f
+            cand[c] = cv
+            fresh[c] = f
             used_n += f
             used_m[w if f else n] = True  # (branch-free: index n is a spare)
-            last[i, ln] = lt
+            last[c] = lt
     for i in range(p):
         for ln in range(h):
-            rel = scratch[i, ln, 1]
+            c = i * h + ln
+            rel = sc[3 * c + 1]
             nf = (rel + k0) if rel != NONE else EMPTY
             r = max(run[ln], nf)
             run[ln] = r
-            newest_sig[i, ln] = r  # the running newest
+            newest_sig[c] = r  # the running newest
             slot = (r & mask) if r > newest[ln] else held
-            newest_ix[i, ln] = slot * h + ln
+            newest_ix[c] = slot * h + ln
     # What arrived unused: all but each fresh cell's candidate (branch-free: each message
     # goes to the list, which grows by the unused ones only); a passive-hold lane's makes
     # the plan live.
@@ -252,24 +260,26 @@ def plan_cells(
     if not need_prev:  # no lane repeats (nor makes repeats): a fresh candidate, else c
         for i in range(p):
             for ln in range(h):
-                c, f = cand[i, ln], fresh[i, ln]
-                slot = (c & mask) if f else zero
+                c = i * h + ln
+                cv, f = cand[c], fresh[c]
+                slot = (cv & mask) if f else zero
                 u = slot * h + ln
                 base = (slot * h + ln) * CELL_ROWS
-                rows[i, 0, ln] = base
-                rows[i, 1, ln] = base + 1
-                planned[i, ln] = u
+                rw[2 * i * h + ln] = base
+                rw[(2 * i + 1) * h + ln] = base + 1
+                planned[c] = u
                 if special:
-                    prev[i, ln] = u
-                    ph_rep[i, ln] = ph_repeat[ln] & (not f)
+                    prev[c] = u
+                    ph_rep[c] = ph_repeat[ln] & (not f)
             made_any[i] = False
     # Each lane's ring slot of the last used before the tick (what a repeat gives).
     last_slot = np.full(h, held, dtype=np.int64)
     for i in range(p if need_prev else 0):
         mk = False
         for ln in range(h):
-            c, f = cand[i, ln], fresh[i, ln]
-            cand_slot = c & mask
+            c = i * h + ln
+            cv, f = cand[c], fresh[c]
+            cand_slot = cv & mask
             prev_slot = last_slot[ln]
             rep = repeats[ln]
             slot = cand_slot if f else (prev_slot if rep else zero)
@@ -277,18 +287,18 @@ def plan_cells(
             pv = prev_slot * h + ln
             last_slot[ln] = cand_slot if f else prev_slot
             base = (slot * h + ln) * CELL_ROWS
-            rows[i, 0, ln] = base
-            rows[i, 1, ln] = base + 1
+            rw[2 * i * h + ln] = base
+            rw[(2 * i + 1) * h + ln] = base + 1
             is_made = made[ln] & (not f)
             mk |= is_made
-            planned[i, ln] = pv if is_made else u
+            planned[c] = pv if is_made else u
             if own_used:
-                used[i, ln] = u
+                used[c] = u
             if special:
-                prev[i, ln] = pv
-                ph_rep[i, ln] = ph_repeat[ln] & (not f)
+                prev[c] = pv
+                ph_rep[c] = ph_repeat[ln] & (not f)
             if any_made:
-                made_ix[i, ln] = pv if is_made else zero * h + ln
+                made_ix[c] = pv if is_made else zero * h + ln
         made_any[i] = mk
     # ... by tick: a counting sort (of the unused alone: their count, not every
     # message's, waits on the last)
@@ -381,10 +391,11 @@ class Planner:
             self._idx = idx
             self._scratch = np.empty((p, h, 3), dtype=np.int32)  # filled by the plan
             self._key = np.empty((p, h))
-            self._sg = np.empty((2, p, h), dtype=np.int64)
-            self._ix: NDArray[Any] = np.empty((6, p, h), dtype=idx)
+            # (flat: the first 2 p H numbers are a C-contiguous (2, p, H) for any p <= P)
+            self._sg = np.empty(2 * p * h, dtype=np.int64)
+            self._ix: NDArray[Any] = np.empty(6 * p * h, dtype=idx)
             self._rows: NDArray[Any] = np.empty((p, 2, h), dtype=idx)
-            self._flags = np.zeros((2, p, h), dtype=np.bool_)
+            self._flags = np.zeros(2 * p * h, dtype=np.bool_)
             self._gap = np.zeros((p, h))
             self._made_any = np.zeros(p, dtype=np.bool_)
             self._cuts = np.zeros((2, p + 1), dtype=np.int64)
@@ -412,7 +423,8 @@ class Planner:
         if slots.ring + p >= -NONE:  # the scratch's send ticks from k0 (int32)
             raise ValueError(f"plan: expected a ring and block within int32, got {slots}, {p}")
         self._buffers(p, h, len(m.sig), np.int64 if wide else np.int32)
-        sg, ix, flags = self._sg[:, :p], self._ix[:, :p], self._flags[:, :p]
+        sg, ix = self._sg[: 2 * p * h].reshape(2, p, h), self._ix[: 6 * p * h].reshape(6, p, h)
+        flags = self._flags[: 2 * p * h].reshape(2, p, h)
         gap, rows, cuts = self._gap[:p], self._rows[:p], self._cuts[:, : p + 1]
         made_any, waste, waste_ph = self._made_any[:p], self._waste, self._waste_ph
         live_now, nw = loops()["plan_cells"](
