@@ -176,17 +176,19 @@ def py_receive_tick(
     made, wasted, to the reservoirs)."""
     h = len(planned)
     w = len(waste_ix)
+    # (flat indices in C order: the pool's rows of 2 floats, and out's)
+    pool, got = pool_rows.reshape(pool_rows.size), out.reshape(out.size)
     # every line the tick reads at random asked for first (a lane's message is one line,
     # server/ring.py): the misses then overlap, the loops below wait less on each
     for ln in range(h):
-        prefetch(pool_rows, rows[ln] * 2)
+        prefetch(pool, rows[ln] * 2)
         prefetch(energy, planned[ln])
     for j in range(w):
         prefetch(energy, waste_ix[j])
     for r in range(len(rows)):
-        src = rows[r]
-        out[r, 0] = pool_rows[src, 0]
-        out[r, 1] = pool_rows[src, 1]
+        src = 2 * rows[r]
+        got[2 * r] = pool[src]
+        got[2 * r + 1] = pool[src + 1]
     for ln in range(h):
         gave[ln] = energy[planned[ln]]
     given = pairwise_sum(gave, h)
