@@ -184,7 +184,7 @@ class InFlight:
             got = self._row(rows[0])
             self._pinned = rows[0]
         else:
-            got = _joined([self._row(r) for r in rows])
+            got = _joined([self._row(r) for r in rows])  # (a copy: the rows are freed)
             for r in rows:
                 self._fill[r] = 0
                 self._free.append(r)
@@ -200,7 +200,7 @@ class InFlight:
         """Every message (they leave), in arrays of their own."""
         self._release()
         parts = [self._row(self._row_of[b]) for b in sorted(self._row_of)]
-        got = _joined(parts, copy=True)
+        got = _joined(parts)
         for row in self._row_of.values():
             self._fill[row] = 0
             self._free.append(row)
@@ -208,11 +208,10 @@ class InFlight:
         return got
 
 
-def _joined(parts: list[Messages], copy: bool = False) -> Messages:
+def _joined(parts: list[Messages]) -> Messages:
+    """The parts one after another, in arrays of their own."""
     if not parts:
         return Messages.none()
-    if len(parts) == 1 and not copy:
-        return parts[0]
     return Messages(
         np.concatenate([m.sig for m in parts]),
         np.concatenate([m.lane for m in parts]),

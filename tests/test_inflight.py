@@ -9,6 +9,7 @@ import pytest
 
 from server.arrivals import Messages
 from server.inflight import SCRATCH_ROW, InFlight
+from tests.test_batchkernel import needs_numba
 
 
 def msgs(sig: list[int], lane: list[int], at: list[int], fr: list[float] | None = None) -> Messages:
@@ -124,3 +125,62 @@ def test_a_take_within_a_block_keeps_the_rest_in_flight_in_order() -> None:
     assert rows(fl.take(4, 3)) == [(0, 0, 5, 0.0), (0, 1, 6, 0.0), (1, 0, 6, 0.0)]
     fl.add(msgs([2], [1], [7]))
     assert rows(fl.take(7, 4)) == [(0, 2, 7, 0.0), (2, 1, 7, 0.0)]
+
+
+def test_the_store_reuses_the_rows_it_frees() -> None:
+    """Block after block, the rows taken come back: as many rows as blocks in flight at
+    once (two here) and the scratch row, however long the trial."""
+    fl = InFlight(4)
+    for k in range(0, 400, 4):
+        fl.add(msgs([k, k], [0, 1], [k + 1, k + 6]))
+        assert len(fl.take(k, 4).sig) == (1 if k == 0 else 2)
+    assert len(fl._fill) <= 4
+
+
+def test_the_store_grows_by_a_quarter_more_than_asked_or_half_its_columns() -> None:
+    fl = InFlight(4)
+    fl.add(msgs(list(range(20)), [0] * 20, [8] * 20))
+    assert fl._cap == 25  # 20 asked: a quarter more
+    fl.add(msgs([30] * 5, list(range(1, 6)), [9] * 5))  # exactly full: no growth
+    assert fl._cap == 25
+    fl.add(msgs([31], [0], [10]))  # 26 asked: half the 25 more (a quarter of 26 is less)
+    assert fl._cap == 37
+    assert len(fl.take(8, 4).sig) == 26
+
+
+def test_filing_by_block_takes_the_order_it_is_given() -> None:
+    """Messages of several blocks are ordered by the compiled stable order when one is
+    given (server/arrivalkernel.py's ``by_block``), by numpy's otherwise: the same order."""
+    asked: list[int] = []
+
+    def order(at: np.ndarray, ticks: int, lo: int, blocks: int) -> tuple[np.ndarray, np.ndarray]:
+        asked.append(blocks)
+        rel = at // ticks - lo
+        return np.argsort(rel, kind="stable"), np.cumsum(np.bincount(rel, minlength=blocks))
+
+    fast, slow = InFlight(4, order), InFlight(4)
+    for fl in (fast, slow):
+        fl.add(msgs([0, 0, 0], [0, 1, 2], [9, 2, 5]))
+    assert asked == [3]
+    for k0 in (0, 4, 8):
+        assert rows(fast.take(k0, 4)) == rows(slow.take(k0, 4))
+
+
+@needs_numba
+def test_the_compiled_sends_never_write_a_blocks_row_for_what_does_not_fly() -> None:
+    """What does not fly is written to the scratch row, which no block ever gets: not after
+    takes that handed out no row, nor after rows were freed."""
+    from server import links, tickkernel
+
+    loops = tickkernel.loops()
+    fl = InFlight(4)
+    assert len(fl.take(0, 4).sig) == 0  # nothing pinned: nothing freed
+    fl.add(msgs([0], [0], [5]))
+    off = np.array([[links.LOST, 2], [links.UNSENT, links.LOST]], dtype=np.int64)
+    for k0 in (3, 7):
+        ok, _ = fl.add_sends(
+            off, np.full((2, 2), 0.25), k0, loops["sends_blocks"], loops["sends_file"]
+        )
+        assert ok.tolist() == [[0.0, 1.0], [0.0, 0.0]]
+    assert rows(fl.take(4, 4)) == [(0, 0, 5, 0.0), (3, 1, 5, 0.25)]
+    assert rows(fl.take(8, 4)) == [(7, 1, 9, 0.25)]
