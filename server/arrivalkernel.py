@@ -163,8 +163,8 @@ def plan_cells(
     n = len(at)
     p, h = key.shape
     scaling, repeat, made, ph, ph_repeat = kinds[0], kinds[1], kinds[2], kinds[3], kinds[4]
-    # every (P, H) array by flat indices, cell c = i H + ln (C order): by (row, column) ones
-    # some loops cost a fifth more
+    # every (P, H) array by flat indices, cell c = i H + ln (C order): numba's (row, column)
+    # indexing costs a stride product and a wraparound test an axis (docs/links.md)
     ph_ = p * h
     sc, ky, gp = scratch.reshape(3 * ph_), key.reshape(ph_), gap.reshape(ph_)
     cand, newest_sig = sg[0].reshape(ph_), sg[1].reshape(ph_)

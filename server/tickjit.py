@@ -216,8 +216,8 @@ def py_file_tick(msgs: Any, cells: Any, c_flat: Any, e: Any, half: float) -> Any
     """``Ring._file``'s copy of a tick's messages ``msgs`` (2H, 2, V's row order) into their
     slot's ``cells`` (H CELL_ROWS, 2: lane h's part p at row h CELL_ROWS + p), each wave's
     energy (h/2)|m - c|^2 in the numpy wide path's order into ``e`` (H,), and their sum
-    (``np.add.reduce(e)``). By flat indices (each array C-contiguous): by (row, column)
-    ones the loop costs some 60% more."""
+    (``np.add.reduce(e)``). By flat indices (each array C-contiguous), as the other loops
+    here (docs/links.md, "Filed once, indexed flat")."""
     h = len(e)
     m, cf, c = msgs.reshape(4 * h), cells.reshape(4 * h), c_flat.reshape(4 * h)
     for ln in range(h):  # one pass: each message read once
@@ -349,7 +349,7 @@ def py_sends_file(
     messages stably by arrival block, after those already there. The last bucket's cells
     (those that do not fly) all go to one scratch cell, ``start[-1]``, which does not
     advance (branch-free). Returns which fly, (P, H) as 0.0 or 1.0, and whether all of a
-    tick's do, (P,). (Flat indices: two-dimensional ones cost this loop a third more.)"""
+    tick's do, (P,)."""
     p, h = off.shape
     blocks = len(start) - 1
     # (``fr`` may be a broadcast row, of stride 0: read by (row, column))
