@@ -3,10 +3,9 @@ arrival block: block b is the ticks b P .. b P + P - 1.
 
 Each block's messages are one row of a store, in the order they were filed: a block's
 sends, stably by arrival block, after those of the blocks sent before. Taking a block is
-then a view of its row, not a copy of its pieces (docs/links.md, "Filed once, indexed
-flat"), and the compiled sends
-(server/tickjit.py's ``sends_blocks`` and ``sends_file``) write each message once, into
-its row. Arrays as server/arrivals.py's ``Messages``: shape (N,) each.
+then a view of its row, not a copy of its pieces, and the compiled sends (server/tickjit.py's
+``sends_blocks`` and ``sends_file``) write each message once, into its row (docs/links.md,
+"Filed once, indexed flat"). Arrays as server/arrivals.py's ``Messages``: shape (N,) each.
 """
 
 from __future__ import annotations
