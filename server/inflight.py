@@ -132,26 +132,28 @@ class InFlight:
         return rows, pos
 
     def _new_row(self) -> int:
-        """A row more (the store's rows copied into one more)."""
+        """A row more (the store copied into one row more)."""
         row = len(self._fill)
         self._fill.append(0)
-        self._sig, self._lane, self._at = (
-            np.concatenate([a, np.zeros((1, self._cap), dtype=np.int64)])
-            for a in (self._sig, self._lane, self._at)
-        )
-        self._fr = np.concatenate([self._fr, np.zeros((1, self._cap))])
+        self._resize(row + 1, self._cap)
         return row
 
     def _grow(self, need: int) -> None:
         """Columns for at least ``need`` messages a row (a quarter more, or half the
         present capacity more: a few times while a trial's flight fills)."""
-        cap = max(need + need // 4, self._cap + self._cap // 2)
-        more = (len(self._fill), cap - self._cap)
-        self._sig, self._lane, self._at = (
-            np.concatenate([a, np.zeros(more, dtype=np.int64)], axis=1)
-            for a in (self._sig, self._lane, self._at)
-        )
-        self._fr = np.concatenate([self._fr, np.zeros(more)], axis=1)
+        self._resize(len(self._fill), max(need + need // 4, self._cap + self._cap // 2))
+
+    def _resize(self, rows: int, cap: int) -> None:
+        """The store as ``rows`` rows of ``cap`` columns, what it holds kept in place."""
+        old_rows, old_cap = self._sig.shape
+
+        def bigger(a: NDArray[Any]) -> NDArray[Any]:
+            out = np.zeros((rows, cap), dtype=a.dtype)
+            out[:old_rows, :old_cap] = a
+            return out
+
+        self._sig, self._lane, self._at = bigger(self._sig), bigger(self._lane), bigger(self._at)
+        self._fr = bigger(self._fr)
         self._cap = cap
 
     # -- taking ------------------------------------------------------------------------------

@@ -334,8 +334,8 @@ def py_sends_blocks(off: Any, k0: int, ticks: int, blk: Any) -> Any:
         blk_flat[c] = r
         counts[(c & 3) * (blocks + 1) + r] += 1
     out = np.empty(blocks, dtype=np.int64)
+    w = blocks + 1  # a row of counts
     for r in range(blocks):
-        w = blocks + 1
         out[r] = counts[r] + counts[w + r] + counts[2 * w + r] + counts[3 * w + r]
     return lo, out
 
