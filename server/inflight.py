@@ -45,12 +45,16 @@ class InFlight:
         self._free: list[int] = []
         self._fill = [0]  # messages in each row
         self._pinned = SCRATCH_ROW  # the row the last take handed out (none: the scratch)
-        self._cap = 1
         self._sig: IntArray = np.zeros((1, 1), dtype=np.int64)
         self._lane: IntArray = np.zeros((1, 1), dtype=np.int64)
         self._at: IntArray = np.zeros((1, 1), dtype=np.int64)
         self._fr: FloatArray = np.zeros((1, 1))
         self._blk: NDArray[np.int32] = np.zeros((0, 0), dtype=np.int32)
+
+    @property
+    def _cap(self) -> int:
+        """Messages a row holds (the store's columns)."""
+        return int(self._sig.shape[1])
 
     # -- filing ------------------------------------------------------------------------------
 
@@ -145,16 +149,12 @@ class InFlight:
 
     def _resize(self, rows: int, cap: int) -> None:
         """The store as ``rows`` rows of ``cap`` columns, what it holds kept in place."""
-        old_rows, old_cap = self._sig.shape
-
-        def bigger(a: NDArray[Any]) -> NDArray[Any]:
-            out = np.zeros((rows, cap), dtype=a.dtype)
-            out[:old_rows, :old_cap] = a
-            return out
-
-        self._sig, self._lane, self._at = bigger(self._sig), bigger(self._lane), bigger(self._at)
-        self._fr = bigger(self._fr)
-        self._cap = cap
+        self._sig, self._lane, self._at, self._fr = (
+            _enlarged(self._sig, rows, cap),
+            _enlarged(self._lane, rows, cap),
+            _enlarged(self._at, rows, cap),
+            _enlarged(self._fr, rows, cap),
+        )
 
     # -- taking ------------------------------------------------------------------------------
 
@@ -207,6 +207,13 @@ class InFlight:
             self._free.append(row)
         self._row_of = {}
         return got
+
+
+def _enlarged(a: NDArray[Any], rows: int, cap: int) -> NDArray[Any]:
+    """``a`` (2-D) in the top left corner of zeros of shape (rows, cap)."""
+    out = np.zeros((rows, cap), dtype=a.dtype)
+    out[: a.shape[0], : a.shape[1]] = a
+    return out
 
 
 def _joined(parts: list[Messages]) -> Messages:
