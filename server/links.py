@@ -48,6 +48,11 @@ CHUNK = 1024
 #: Most numbers per chunk array (chunk_ticks): 1024 ticks up to 2048 lanes (n = 1000 on a
 #: ring), fewer beyond, so that a chunk's arrays stay within a few tens of MB.
 CHUNK_VALUES = 2**21
+#: From this many numbers a chunk array on (2 MB), a schedule makes the arrays its second
+#: chunk is written into when it is built, their pages written (``Schedule._prefaulted``):
+#: fresh arrays of that size cost their page faults when first written, some 30 to 80 ms
+#: at n = 1000, which a running trial would take as one overlong tick at its second chunk.
+PREFAULT_VALUES = 2**18
 #: The seed streams of the links (docs/model.md, "Seeds"): SeedSequence([sim.seed, id]).
 STREAMS = {"channel": 110_001, "display": 110_002, "commands": 110_003}
 Stream = Literal["channel", "display", "commands"]
@@ -278,6 +283,8 @@ class Schedule:
         #: the chunk before's arrays, to be written again (``_spare``)
         self._older: tuple[Any, Any] = (None, None)
         self._load(start // self.chunk)
+        if self.chunk * spec.lanes >= PREFAULT_VALUES:
+            self._older = self._prefaulted()
 
     def emit(self, k: int) -> tuple[IntArray, FloatArray]:
         """For the messages sent at tick k: arrival offsets in ticks, shape (L,), int64: >= 1,
@@ -327,6 +334,14 @@ class Schedule:
         """The ticks of chunk c, shape (C, 1)."""
         k0 = c * self.chunk
         return np.arange(k0, k0 + self.chunk, dtype=np.int64)[:, None]
+
+    def _prefaulted(self) -> tuple[IntArray, FloatArray | None]:
+        """Arrays for the next chunk (``_spare``'s), every page written now: the offsets,
+        and the times within the tick unless they are a broadcast row (static). Where the
+        chunk's path makes arrays of its own (numpy's), these are dropped unused."""
+        shape = (self.chunk, self.spec.lanes)
+        offsets = np.full(shape, 0, dtype=np.int64)
+        return offsets, None if self._static else np.full(shape, 0.0)
 
     def _spare(self, a: Any, held_elsewhere: bool) -> Any:
         """``a``, an array of the chunk before the last, writable again to hold the next

@@ -238,6 +238,48 @@ def test_a_chunks_arrays_are_written_again_only_when_no_view_of_them_lives(
         sch.emit(5 * CHUNK)[0][0] = 3
 
 
+@pytest.mark.parametrize("kernel", ["numpy", "numba"])
+@pytest.mark.parametrize(
+    "channel",
+    [
+        {"loss": 0.2, "loss_burst": 3.0},  # static: the offsets alone
+        {"jitter": 0.01, "delay": 0.3},
+        {"delay_model": "uniform", "delay_min": 0.1, "delay_max": 0.6},
+        {"delay_model": "steps", "delay_steps": [[0.0, 0.2], [5.0, 0.5]]},
+    ],
+)
+def test_a_large_schedule_makes_its_second_chunks_arrays_when_built(
+    kernel: str, channel: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """From PREFAULT_VALUES numbers a chunk array on, a schedule writes the arrays of its
+    second chunk when it is built (their pages then, not in the trial's 1025th tick), and
+    its chunks are the same numbers as without; below, it makes none."""
+    if kernel == "numba":
+        pytest.importorskip("numba")
+    monkeypatch.setenv(links.arrivalkernel.KERNEL_ENV, kernel)
+    s = scenario(channel)
+    want_d, want_w = run(s, 3 * CHUNK)
+    small = schedule(s)  # 12 lanes: below PREFAULT_VALUES
+    assert small._older[0] is None or small._older[0].size == 0
+    monkeypatch.setattr(links, "PREFAULT_VALUES", CHUNK * 12)
+    sch = schedule(s)
+    made = sch._older
+    assert made[0].shape == (CHUNK, 12) and made[0].dtype == np.int64
+    assert (made[1] is None) == sch._static
+    if made[1] is not None:
+        assert made[1].shape == (CHUNK, 12) and made[1].dtype == np.float64
+    ids = id(made[0]), id(made[1])
+    del made
+    for k in range(0, 3 * CHUNK, 97):
+        d, w = sch.emit(k)
+        assert d.tobytes() == want_d[k].tobytes() and w.tobytes() == want_w[k].tobytes()
+        if k // CHUNK == 1 and (kernel == "numba" or sch._static):
+            assert id(sch._offsets) == ids[0]  # the arrays made when it was built
+            if not sch._static:  # the compiled draws write the times into theirs too
+                assert id(sch._within) == ids[1]
+        del d, w
+
+
 def test_emit_gives_read_only_views() -> None:
     d, w = schedule(scenario(BUSY)).emit(0)
     with pytest.raises(ValueError):
