@@ -109,7 +109,11 @@ def test_a_new_trial_is_201_with_its_links_and_its_live_view(app: App) -> None:
         },
     }
     assert view["timing"]["ticks"] == 0
-    assert app.trial(rec.id) == {**view, "timing": app.trial(rec.id)["timing"]}
+    # one GET, compared with its own timing: the participant's frame clock runs before the
+    # start, so a second GET can count one more frame with no tick (``no_tick``)
+    got = app.trial(rec.id)
+    assert got == {**view, "timing": got["timing"]}
+    assert got["timing"]["ticks"] == 0
 
 
 def test_overrides_and_an_operator_model_are_kept(app: App) -> None:
