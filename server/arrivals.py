@@ -105,11 +105,18 @@ class Messages:
         return Messages(self.sig[keep], self.lane[keep], self.at[keep], self.fr[keep])
 
     def __add__(self, other: Messages) -> Messages:
-        return Messages(
-            np.concatenate([self.sig, other.sig]),
-            np.concatenate([self.lane, other.lane]),
-            np.concatenate([self.at, other.at]),
-            np.concatenate([self.fr, other.fr]),
+        return Messages.joined([self, other])
+
+    @classmethod
+    def joined(cls, parts: list[Messages]) -> Messages:
+        """The parts one after another, in arrays of their own (none: no messages)."""
+        if not parts:
+            return cls.none()
+        return cls(
+            np.concatenate([m.sig for m in parts]),
+            np.concatenate([m.lane for m in parts]),
+            np.concatenate([m.at for m in parts]),
+            np.concatenate([m.fr for m in parts]),
         )
 
 

@@ -185,7 +185,7 @@ class InFlight:
             got = self._row(rows[0])
             self._pinned = rows[0]
         else:
-            got = _joined([self._row(r) for r in rows])  # (a copy: the rows are freed)
+            got = Messages.joined([self._row(r) for r in rows])  # (a copy: the rows are freed)
             for r in rows:
                 self._fill[r] = 0
                 self._free.append(r)
@@ -201,7 +201,7 @@ class InFlight:
         """Every message (they leave), in arrays of their own."""
         self._release()
         parts = [self._row(self._row_of[b]) for b in sorted(self._row_of)]
-        got = _joined(parts)
+        got = Messages.joined(parts)
         for row in self._row_of.values():
             self._fill[row] = 0
             self._free.append(row)
@@ -214,15 +214,3 @@ def _enlarged(a: NDArray[Any], rows: int, cap: int) -> NDArray[Any]:
     out = np.zeros((rows, cap), dtype=a.dtype)
     out[: a.shape[0], : a.shape[1]] = a
     return out
-
-
-def _joined(parts: list[Messages]) -> Messages:
-    """The parts one after another, in arrays of their own."""
-    if not parts:
-        return Messages.none()
-    return Messages(
-        np.concatenate([m.sig for m in parts]),
-        np.concatenate([m.lane for m in parts]),
-        np.concatenate([m.at for m in parts]),
-        np.concatenate([m.fr for m in parts]),
-    )
