@@ -109,8 +109,10 @@ class Receiver(Ring):
         self._block_sums = BlockSums(h, arrivalkernel.loop("block_sums", self.kernel))
         self._by_block = arrivalkernel.loop("by_block", self.kernel)
         self._planner = arrivalkernel.Planner().plan if self.kernel == "numba" else arrivals.plan
-        count, write = (tickkernel.loop(f"sends_{n}", self.kernel) for n in ("blocks", "file"))
-        self._sends_of = (count, write) if count is not None and write is not None else None
+        compiled = tickkernel.loops() if self.kernel == "numba" else None
+        self._sends_of = (
+            (compiled["sends_blocks"], compiled["sends_file"]) if compiled is not None else None
+        )
         self._sync_loop = tickkernel.loop("sync_block", self.kernel) or tickkernel.sync_numpy
         self._schedule = schedule
         self._block_set = int(block) or block_ticks(h)
